@@ -1,0 +1,152 @@
+"""Input validation for every reliefops op, in one place.
+
+Every check raises :class:`ReliefValueError` (a ``ValueError``) or :class:`ReliefTypeError`
+(a ``TypeError``) whose message names the op, the argument, what was expected, the fix
+where one is obvious, and ends with ``but got X`` (torchvision v2 style).  Ops call these
+helpers at their top; nothing else in the package validates inputs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+__all__ = [
+    "ReliefValueError",
+    "ReliefTypeError",
+    "fail",
+    "check_tensor",
+    "check_image",
+    "check_float_image",
+    "check_vec3",
+    "check_mat3",
+    "check_batch",
+    "broadcast_batch",
+    "check_choice",
+    "check_finite",
+    "check_size",
+]
+
+
+class ReliefValueError(ValueError):
+    """A reliefops argument has the wrong shape, range or value."""
+
+
+class ReliefTypeError(TypeError):
+    """A reliefops argument has the wrong type or dtype."""
+
+
+def fail(op: str, arg: str, expected: str, got: object, fix: str | None = None,
+         kind: type[Exception] = ReliefValueError) -> None:
+    """Raise a uniform error: ``op: `arg` must be <expected>[; fix], but got <got>``."""
+    message = f"{op}: `{arg}` must be {expected}"
+    if fix:
+        message += f" ({fix})"
+    message += f", but got {got}"
+    raise kind(message)
+
+
+def _describe(x: object) -> str:
+    if isinstance(x, torch.Tensor):
+        return f"a {x.dtype} tensor of shape {tuple(x.shape)}"
+    return f"{type(x).__name__} {x!r}"[:200]
+
+
+def check_tensor(op: str, arg: str, x: object) -> torch.Tensor:
+    """``x`` must be a torch tensor."""
+    if not isinstance(x, torch.Tensor):
+        fail(op, arg, "a torch.Tensor", _describe(x),
+             "convert NumPy arrays with torch.from_numpy or reliefops.io", ReliefTypeError)
+    return x  # type: ignore[return-value]
+
+
+def check_float_image(op: str, arg: str, x: torch.Tensor) -> None:
+    """Floating dtype (float32 or float64); integer images are rejected with the fix."""
+    if not x.is_floating_point():
+        fail(op, arg, "a float32 or float64 tensor",
+             f"dtype {x.dtype}",
+             "convert with x.float() / 255 for 8-bit images", ReliefTypeError)
+
+
+def check_image(op: str, arg: str, x: object, channels: int | None = None,
+                float_only: bool = True) -> torch.Tensor:
+    """A ``(B, C, H, W)`` tensor, optionally with ``C == channels``."""
+    x = check_tensor(op, arg, x)
+    expected = f"(B, {channels if channels is not None else 'C'}, H, W)"
+    if x.ndim != 4:
+        fail(op, arg, f"a 4-D tensor of shape {expected}", f"shape {tuple(x.shape)}",
+             "add a batch dimension with x[None]" if x.ndim == 3 else None)
+    if channels is not None and x.shape[1] != channels:
+        fail(op, arg, f"of shape {expected}", f"shape {tuple(x.shape)}")
+    if float_only:
+        check_float_image(op, arg, x)
+    return x
+
+
+def check_finite(op: str, arg: str, x: torch.Tensor) -> None:
+    """No NaN or infinity."""
+    if x.numel() and not bool(torch.isfinite(x).all()):
+        bad = int((~torch.isfinite(x)).sum())
+        fail(op, arg, "finite", f"{bad} non-finite value(s)",
+             "replace NaN/inf, e.g. with torch.nan_to_num")
+
+
+def check_vec3(op: str, arg: str, x: object, finite: bool = True) -> torch.Tensor:
+    """A ``(B, 3)`` or ``(3,)`` tensor; returns it as ``(B, 3)``."""
+    x = check_tensor(op, arg, x)
+    if x.ndim == 1:
+        x = x[None]
+    if x.ndim != 2 or x.shape[-1] != 3:
+        fail(op, arg, "of shape (B, 3) or (3,)", f"shape {tuple(x.shape)}")
+    check_float_image(op, arg, x)
+    if finite:
+        check_finite(op, arg, x)
+    return x
+
+
+def check_mat3(op: str, arg: str, x: object) -> torch.Tensor:
+    """A ``(B, 3, 3)`` or ``(3, 3)`` tensor; returns it as ``(B, 3, 3)``."""
+    x = check_tensor(op, arg, x)
+    if x.ndim == 2:
+        x = x[None]
+    if x.ndim != 3 or tuple(x.shape[-2:]) != (3, 3):
+        fail(op, arg, "of shape (B, 3, 3) or (3, 3)", f"shape {tuple(x.shape)}")
+    check_float_image(op, arg, x)
+    check_finite(op, arg, x)
+    return x
+
+
+def check_batch(op: str, named_sizes: dict[str, int]) -> int:
+    """All batch sizes must agree, except 1 which broadcasts; returns the common size."""
+    sizes = {n: s for n, s in named_sizes.items() if s != 1}
+    distinct = set(sizes.values())
+    if len(distinct) > 1:
+        listing = ", ".join(f"{n}={s}" for n, s in named_sizes.items())
+        fail(op, "batch sizes", "equal or 1 (a batch of 1 broadcasts against N)", listing)
+    return distinct.pop() if distinct else 1
+
+
+def broadcast_batch(x: torch.Tensor, batch: int) -> torch.Tensor:
+    """Expand a leading batch of 1 to ``batch`` (a view, no copy)."""
+    if x.shape[0] == batch:
+        return x
+    return x.expand(batch, *x.shape[1:])
+
+
+def check_choice(op: str, arg: str, value: object, choices: Sequence[object]) -> None:
+    """``value`` must be one of ``choices``."""
+    if value not in choices:
+        fail(op, arg, "one of " + ", ".join(repr(c) for c in choices), repr(value))
+
+
+def check_size(op: str, arg: str, size: object) -> tuple[int, int]:
+    """An image size ``(height, width)`` of positive ints."""
+    try:
+        h, w = (int(s) for s in size)  # type: ignore[union-attr]
+        ok = all(float(s) == int(s) for s in size) and h > 0 and w > 0  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        fail(op, arg, "a (height, width) pair of positive integers", repr(size))
+    return h, w

@@ -1,0 +1,59 @@
+"""reliefops: relief texture mapping as batched, composable torch ops.
+
+Oliveira et al. (SIGGRAPH 2000) factor McMillan's 3D image warp into a pre-warp in texture
+space plus texture mapping; Fujita and Kanai (2003) make the pre-warp write an offset map so one
+map re-samples colour, normals and any texel image, with per-pixel shading and depth.
+
+Example:
+    >>> import torch, reliefops as ro
+    >>> tex = ro.ReliefTexture(torch.rand(1, 3, 32, 32), torch.rand(1, 1, 32, 32) * 0.5)
+    >>> frame = ro.ReliefFrame.from_quad([0., 0, 0], (1.0, 1.0), height_scale=0.2)
+    >>> K = torch.tensor([[60., 0, 31.5], [0, 60., 31.5], [0, 0, 1]])
+    >>> cam = ro.Camera.look_at([0.3, -0.4, -2.0], [0., 0, 0], [0., -1, 0], K, (64, 64))
+    >>> ro.render(tex, frame, cam).mask.any().item()
+    True
+"""
+
+from reliefops._validation import ReliefTypeError, ReliefValueError
+from reliefops.ops.fetch import fetch_offset, sample_offset_map, sample_texels
+from reliefops.ops.prewarp import (
+    OffsetMap,
+    frame_coordinates,
+    offset_map,
+    prewarp_constants,
+    prewarp_coordinates,
+)
+from reliefops.render import render, visible_surface
+from reliefops.types import (
+    Camera,
+    CubeMap,
+    DirectionalLight,
+    PointLight,
+    ReliefFrame,
+    ReliefTexture,
+    RenderResult,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Camera",
+    "CubeMap",
+    "DirectionalLight",
+    "OffsetMap",
+    "PointLight",
+    "ReliefFrame",
+    "ReliefTexture",
+    "ReliefTypeError",
+    "ReliefValueError",
+    "RenderResult",
+    "fetch_offset",
+    "frame_coordinates",
+    "offset_map",
+    "prewarp_constants",
+    "prewarp_coordinates",
+    "render",
+    "sample_offset_map",
+    "sample_texels",
+    "visible_surface",
+]

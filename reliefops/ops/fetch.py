@@ -1,0 +1,300 @@
+"""View rays through the base plane and the offset-texture fetch.
+
+The final step of relief texture mapping is ordinary perspective texture mapping: each target
+pixel's ray meets the base plane at ``P``; the offset map there says which source texel is
+seen; one bilinear fetch per attribute (colour, normals, anything per texel) then reads it.
+Two fetch backends agree to float32 rounding: ``grid_sample`` (``"torch"``, differentiable)
+and ``cv2.remap`` with ``INTER_LINEAR | WARP_RELATIVE_MAP`` (``"opencv"``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from reliefops import _validation as V
+from reliefops.ops.prewarp import OffsetMap, texel_centers
+from reliefops.types import Camera, ReliefFrame
+
+__all__ = [
+    "BACKENDS",
+    "pixel_rays",
+    "plane_intersections",
+    "project_points",
+    "sample_texels",
+    "fetch_offset",
+    "sample_offset_map",
+]
+
+BACKENDS = ("torch", "opencv")
+
+# Two neighbouring cells of an offset map belong to one continuous surface when their source
+# texels are at most this far apart (texels, per axis); farther apart, the cells straddle an
+# occlusion edge and must not be blended (a blend would fetch the hidden texels in between).
+_CONTINUITY_TEXELS = 2.5
+
+
+def pixel_rays(camera: Camera, dtype=None, device=None) -> torch.Tensor:
+    """World-space ray directions of every pixel, scaled to unit camera depth.
+
+    Convention:
+        Pixel ``(row y, col x)`` is the integer point ``(x, y)`` of OpenCV's image plane;
+        the ray is ``R^T K^-1 (x, y, 1)``, so a point at camera depth ``z`` on it is
+        ``C + z * ray``.
+
+    Returns:
+        ``(B, 3, h, w)`` directions.
+    """
+    dtype = dtype or camera.K.dtype
+    height, width = camera.size
+    K_inv = torch.linalg.inv(camera.K.double())
+    M = (camera.R.double().transpose(-1, -2) @ K_inv).to(dtype)  # (B, 3, 3)
+    if device is not None:
+        M = M.to(device)
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=dtype, device=M.device),
+                            torch.arange(width, dtype=dtype, device=M.device), indexing="ij")
+    pix = torch.stack([xs, ys, torch.ones_like(xs)])  # (3, h, w)
+    return torch.einsum("bij,jhw->bihw", M, pix)
+
+
+def plane_intersections(frame: ReliefFrame, camera: Camera, tex_size: tuple[int, int]
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where each pixel's ray meets the texture's base plane.
+
+    Convention:
+        Returns texel coordinates ``(u, v)`` on the base plane (``u`` first) and the camera
+        depth ``z(P)`` of that point; rays parallel to the plane or meeting it behind the
+        camera do not hit (``hit`` False, ``P = 0``, ``z = inf``).
+
+    Args:
+        frame: batch ``B`` or 1.
+        camera: batch ``B`` or 1.
+        tex_size: ``(H, W)`` in texels.
+
+    Returns:
+        ``(P, z_plane, hit)``: ``(B, 2, h, w)``, ``(B, 1, h, w)`` and ``(B, 1, h, w)`` bool.
+    """
+    from reliefops.ops.prewarp import _plane_basis, frame_coordinates
+
+    batch = V.check_batch("plane_intersections", {"frame": frame.batch, "camera": camera.batch})
+    dtype = frame.origin.dtype
+    frame, camera = frame.expand(batch), camera.expand(batch)
+    eye = frame_coordinates(frame, camera.center.to(dtype), tex_size).double()
+    basis_inv = torch.linalg.inv(_plane_basis(frame, tex_size).double())
+    K_inv = torch.linalg.inv(camera.K.double())
+    # Ray direction of pixel (x, y) in frame coordinates: M @ (x, y, 1).
+    M = basis_inv @ camera.R.double().transpose(-1, -2) @ K_inv
+    height, width = camera.size
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float64),
+                            torch.arange(width, dtype=torch.float64), indexing="ij")
+    pix = torch.stack([xs, ys, torch.ones_like(xs)]).to(M.device)
+    delta = torch.einsum("bij,jhw->bihw", M, pix)
+    h = eye[:, 2, None, None]
+    dh = delta[:, 2]
+    safe = torch.where(dh != 0, dh, torch.ones_like(dh))
+    s = torch.where(dh != 0, -h / safe, torch.full_like(dh, -1.0))
+    hit = (s > 0) & torch.isfinite(s)
+    s = torch.where(hit, s, torch.zeros_like(s))
+    P = torch.stack([eye[:, 0, None, None] + s * delta[:, 0],
+                     eye[:, 1, None, None] + s * delta[:, 1]], dim=1)
+    P = torch.where(hit[:, None], P, torch.zeros_like(P))
+    z = torch.where(hit, s, torch.full_like(s, float("inf")))
+    return P.to(dtype), z[:, None].to(dtype), hit[:, None]
+
+
+def project_points(points: torch.Tensor, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project world points ``(B, 3, ...)`` to pixels ``(B, 2, ...)`` (x first) and depth
+    ``(B, 1, ...)``: ``x_cam = R X + t``, ``pixel = (K x_cam)_xy / z``.  Points at or behind
+    the camera (``z <= 0``) get pixel 0 (test ``z > 0``)."""
+    batch = points.shape[0]
+    camera = camera.expand(batch) if camera.batch == 1 else camera
+    shape = points.shape
+    flat = points.reshape(batch, 3, -1)
+    R, t, K = (x.to(points.dtype) for x in (camera.R, camera.t, camera.K))
+    cam_pts = R @ flat + t[..., None]
+    z = cam_pts[:, 2:3]
+    safe = torch.where(z > 0, z, torch.ones_like(z))
+    pix = (K[:, :2] @ cam_pts) / safe
+    pix = torch.where(z > 0, pix, torch.zeros_like(pix))
+    return pix.reshape(batch, 2, *shape[2:]), z.reshape(batch, 1, *shape[2:])
+
+
+def sample_texels(image: torch.Tensor, coords: torch.Tensor, backend: str = "torch"
+                  ) -> torch.Tensor:
+    """Bilinear, border-clamped fetch of a texel image at texel coordinates.
+
+    Convention:
+        ``image`` is ``(B, C, H, W)`` with texel ``(row i, col j)`` centred at
+        ``(u, v) = (j + 0.5, i + 0.5)``; ``coords`` are ``(B, 2, h, w)`` absolute texel
+        coordinates, channel 0 = ``u`` (along width), channel 1 = ``v``.  Outside the
+        texel centres the edge texels are repeated (``padding_mode="border"``,
+        ``cv2.BORDER_REPLICATE``).  NaN coordinates fetch 0.
+
+    Args:
+        image: ``(B, C, H, W)`` float, batch ``B`` or 1.
+        coords: ``(B, 2, h, w)``, batch ``B`` or 1.
+        backend: ``"torch"`` (``grid_sample``, differentiable in ``image``) or ``"opencv"``
+            (``cv2.remap`` with ``INTER_LINEAR | WARP_RELATIVE_MAP``, not differentiable).
+
+    Returns:
+        ``(B, C, h, w)`` in the image's dtype and device.
+
+    Example:
+        >>> img = torch.arange(4.).reshape(1, 1, 2, 2)
+        >>> sample_texels(img, torch.tensor([1.0, 1.0]).reshape(1, 2, 1, 1))
+        tensor([[[[1.5000]]]])
+    """
+    op = "sample_texels"
+    V.check_choice(op, "backend", backend, BACKENDS)
+    V.check_image(op, "image", image)
+    V.check_image(op, "coords", coords, channels=2)
+    batch = V.check_batch(op, {"image": image.shape[0], "coords": coords.shape[0]})
+    empty = torch.isnan(coords).any(dim=1, keepdim=True)
+    coords = torch.where(empty, torch.zeros_like(coords), coords)
+    if backend == "torch":
+        out = _sample_torch(V.broadcast_batch(image, batch),
+                            V.broadcast_batch(coords, batch).to(image.dtype))
+    else:
+        out = _sample_opencv(image, coords, batch)
+    if bool(empty.any()):
+        out = torch.where(V.broadcast_batch(empty, batch), torch.zeros_like(out), out)
+    return out
+
+
+def _sample_torch(image: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    height, width = image.shape[-2:]
+    scale = torch.tensor([2.0 / width, 2.0 / height], dtype=coords.dtype, device=coords.device)
+    grid = coords.permute(0, 2, 3, 1) * scale - 1.0
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="border",
+                         align_corners=False)
+
+
+def _sample_opencv(image: torch.Tensor, coords: torch.Tensor, batch: int) -> torch.Tensor:
+    """One ``cv2.remap`` for the whole batch: items are stacked vertically with a common row
+    pitch, so every destination row sits at the same height as its source item and the
+    relative map stays small (float32 maps keep their precision)."""
+    import cv2
+
+    _, channels, height, width = image.shape
+    out_h, out_w = coords.shape[-2:]
+    dtype = image.dtype
+    np_dtype = np.float64 if dtype == torch.float64 else np.float32
+    pitch = max(height, out_h) + 1
+    src = image.detach().to("cpu", torch.float64 if dtype == torch.float64 else torch.float32)
+    src = V.broadcast_batch(src, batch)
+    tall = np.zeros((batch * pitch, width, channels), dtype=np_dtype)
+    tall.reshape(batch, pitch, width, channels)[:, :height] = src.permute(0, 2, 3, 1).numpy()
+    # Border clamp first (texel centres u - 0.5 in [0, W - 1]), so bilinear never reaches
+    # into the neighbouring item (their weight is exactly 0 at the clamp).
+    c = V.broadcast_batch(coords, batch).detach().to("cpu", torch.float64)
+    x = (c[:, 0] - 0.5).clamp(0, width - 1)
+    y = (c[:, 1] - 0.5).clamp(0, height - 1)
+    xs = torch.arange(out_w, dtype=torch.float64)[None, None, :]
+    ys = torch.arange(out_h, dtype=torch.float64)[None, :, None]
+    map_x = np.zeros((batch, pitch, out_w), dtype=np.float32)
+    map_y = np.zeros((batch, pitch, out_w), dtype=np.float32)
+    map_x[:, :out_h] = (x - xs).numpy()
+    map_y[:, :out_h] = (y - ys).numpy()
+    result = cv2.remap(tall, map_x.reshape(-1, out_w), map_y.reshape(-1, out_w),
+                       cv2.INTER_LINEAR | cv2.WARP_RELATIVE_MAP,
+                       borderMode=cv2.BORDER_REPLICATE)
+    # OpenCV drops the channel axis of single-channel images.
+    result = result.reshape(batch, pitch, out_w, channels)[:, :out_h]
+    return torch.from_numpy(np.ascontiguousarray(result)).permute(0, 3, 1, 2).to(
+        device=image.device, dtype=dtype)
+
+
+def fetch_offset(image: torch.Tensor, offset_map: OffsetMap, backend: str = "torch"
+                 ) -> torch.Tensor:
+    """The seed's offset-texture fetch (OFFSET_TEXTURE_2D): the pre-warped image.
+
+    ``prewarped(p) = image(p + offset(p))`` at every cell ``p`` of the offset map, bilinear,
+    0 where the map is empty.  One offset map fetches colour, normals, or any texel image.
+
+    Convention:
+        See :class:`reliefops.ops.prewarp.OffsetMap`.  Without margin (``origin = (0, 0)``)
+        the offsets are exactly OpenCV's relative map in texel units:
+        ``cv2.remap(img, off_u, off_v, INTER_LINEAR | WARP_RELATIVE_MAP)``.
+
+    Args:
+        image: ``(B, C, H, W)`` texel image.
+        offset_map: from :func:`reliefops.ops.prewarp.offset_map`.
+        backend: ``"torch"`` or ``"opencv"``.
+
+    Returns:
+        ``(B, C, Ho, Wo)``.
+    """
+    return sample_texels(image, offset_map.source(), backend)
+
+
+def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Read an offset map at arbitrary plane positions, without blending across edges.
+
+    The offset map is bilinear-interpolated where its four neighbouring cells belong to one
+    continuous surface; across an occlusion edge (neighbouring sources more than 2.5 texels
+    apart) only the cells on the side of the cell that contains the position are blended, so
+    the fetch never reads the hidden texels between a foreground and a background.
+
+    Convention:
+        ``positions`` are ``(B, 2, h, w)`` base-plane texel coordinates (``u`` first);
+        the position is covered when the cell containing it is.
+
+    Returns:
+        ``(source, displacement, mask)``: ``(B, 2, h, w)`` source texel coordinates
+        ``position + offset`` (NaN where empty), ``(B, 1, h, w)`` displacement seen and the
+        ``(B, 1, h, w)`` bool mask.
+    """
+    batch = V.check_batch("sample_offset_map", {"offset_map": offset_map.offsets.shape[0],
+                                                "positions": positions.shape[0]})
+    offsets = V.broadcast_batch(offset_map.offsets, batch)
+    mask = V.broadcast_batch(offset_map.mask, batch)
+    disp = V.broadcast_batch(offset_map.displacement, batch)
+    positions = V.broadcast_batch(positions, batch).to(offsets.dtype)
+    ho, wo = offset_map.size
+    u0, v0 = offset_map.origin
+    gx = positions[:, 0] - u0 - 0.5
+    gy = positions[:, 1] - v0 - 0.5
+    x0, y0 = torch.floor(gx), torch.floor(gy)
+    fx, fy = gx - x0, gy - y0
+    near_x = torch.round(gx).long()
+    near_y = torch.round(gy).long()
+    inside = (near_x >= 0) & (near_x < wo) & (near_y >= 0) & (near_y < ho)
+    centers = texel_centers((ho, wo), offsets.dtype, offsets.device)[None] + torch.tensor(
+        [u0, v0], dtype=offsets.dtype, device=offsets.device)[None, :, None, None]
+    source_map = centers + offsets
+    flat_src = source_map.reshape(batch, 2, -1)
+    flat_off = offsets.reshape(batch, 2, -1)
+    flat_disp = disp.reshape(batch, 1, -1)
+    flat_mask = mask.reshape(batch, -1)
+    b_index = torch.arange(batch, device=offsets.device)[:, None, None]
+
+    def gather(ix, iy):
+        ok = (ix >= 0) & (ix < wo) & (iy >= 0) & (iy < ho)
+        lin = (iy.clamp(0, ho - 1) * wo + ix.clamp(0, wo - 1))
+        valid = ok & flat_mask[b_index, lin]
+        src = torch.stack([flat_src[:, 0][b_index, lin], flat_src[:, 1][b_index, lin]], 1)
+        off = torch.stack([flat_off[:, 0][b_index, lin], flat_off[:, 1][b_index, lin]], 1)
+        return valid, src, off, flat_disp[:, 0][b_index, lin]
+
+    ref_valid, ref_src, _, _ = gather(near_x, near_y)
+    mask_out = inside & ref_valid
+    total_w = torch.zeros_like(gx)
+    acc_off = torch.zeros_like(positions)
+    acc_disp = torch.zeros_like(gx)
+    xi, yi = x0.long(), y0.long()
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
+                      (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        valid, src, off, d = gather(xi + dx, yi + dy)
+        close = (src - ref_src).abs().amax(dim=1) <= _CONTINUITY_TEXELS
+        wk = torch.where(valid & close, w, torch.zeros_like(w))
+        total_w = total_w + wk
+        acc_off = acc_off + wk[:, None] * off
+        acc_disp = acc_disp + wk * d
+    mask_out = mask_out & (total_w > 0)
+    safe_w = torch.where(total_w > 0, total_w, torch.ones_like(total_w))
+    source = positions + acc_off / safe_w[:, None]
+    source = torch.where(mask_out[:, None], source, torch.full_like(source, float("nan")))
+    displacement = torch.where(mask_out, acc_disp / safe_w, torch.zeros_like(acc_disp))
+    return source, displacement[:, None], mask_out[:, None]

@@ -1,0 +1,201 @@
+"""A vectorised, crack-free triangle rasteriser for warped texel grids.
+
+This is the engine of the ``"mesh"`` method: the texel grid, displaced and warped, is a
+surface of two triangles per cell; rasterising it with a z-test gives an exact, hole-free
+offset map (no cracks at walls, no holes at disocclusions), in texture space or directly in
+view space.  It is written with whole-tensor operations only (a scanline decomposition with
+``repeat_interleave``), so the work is proportional to the covered samples, never to the
+triangles' bounding boxes, and there is no Python loop over triangles, pixels or the batch.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["rasterize_grid_mesh"]
+
+# Samples within this distance (in grid units) of an edge count as inside: a conservative
+# rasteriser.  Shared edges are then covered twice and the z-test picks one, which is what
+# makes the result crack-free even where floating point puts a sample exactly on an edge.
+_EDGE_EPS = 1e-4
+
+
+def _as_int_key(key: torch.Tensor) -> torch.Tensor:
+    """Order-preserving int64 image of positive float32 keys (their IEEE bit patterns)."""
+    return key.to(torch.float32).clamp_min(1e-30).view(torch.int32).to(torch.int64)
+
+
+def rasterize_grid_mesh(
+    positions: torch.Tensor,
+    weight: torch.Tensor,
+    valid: torch.Tensor,
+    attributes: torch.Tensor,
+    size: tuple[int, int],
+    front_sign: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rasterise the two triangles of every cell of a warped vertex grid, nearest wins.
+
+    Convention:
+        - ``positions`` are in *grid space*: output sample ``(row r, col c)`` sits at
+          ``(x, y) = (c, r)`` (sample centres at integer coordinates, as OpenCV pixels);
+          channel 0 is x, channel 1 is y.
+        - Cell ``(i, j)`` of the vertex grid is split into triangles
+          ``(v[i,j], v[i,j+1], v[i+1,j])`` and ``(v[i+1,j+1], v[i+1,j], v[i,j+1])``, both
+          positively oriented when the grid is not warped (x right, y down).
+        - ``weight`` is the perspective weight of each vertex (``1 / z`` in view space,
+          ``1 / (1 + k3 d)`` in the pre-warp plane): it is affine over every triangle in grid
+          space, so the z-test compares interpolated weights (larger = nearer) and
+          attributes are interpolated perspective-correctly as
+          ``sum(l_i w_i a_i) / sum(l_i w_i)`` with barycentrics ``l_i``.
+
+    Triangles are dropped when any vertex is invalid, when their signed area has the wrong
+    sign (``front_sign`` is the sign front-facing triangles have; the others face away from
+    the viewer and are culled), or when they are degenerate (area below 1e-12).
+
+    Args:
+        positions: ``(B, 2, Hv, Wv)`` vertex positions in grid space (x first).
+        weight: ``(B, 1, Hv, Wv)`` positive perspective weights.
+        valid: ``(B, 1, Hv, Wv)`` bool, False for vertices that must not be drawn.
+        attributes: ``(B, A, Hv, Wv)`` per-vertex attributes to interpolate.
+        size: ``(Ho, Wo)`` of the output grid.
+        front_sign: ``(B,)`` +1 or -1.
+
+    Returns:
+        ``(attributes, weight, mask)``: ``(B, A, Ho, Wo)`` interpolated attributes (0 where
+        empty), ``(B, 1, Ho, Wo)`` interpolated weight of the winner (0 where empty), and the
+        ``(B, 1, Ho, Wo)`` bool coverage mask.
+
+    Example:
+        >>> ys, xs = torch.meshgrid(torch.arange(3.), torch.arange(3.), indexing="ij")
+        >>> pos = torch.stack([xs, ys])[None]
+        >>> attr, w, mask = rasterize_grid_mesh(pos, torch.ones(1, 1, 3, 3),
+        ...     torch.ones(1, 1, 3, 3, dtype=torch.bool), pos, (3, 3), torch.ones(1))
+        >>> bool(mask.all()), torch.allclose(attr, pos)
+        (True, True)
+    """
+    batch, _, hv, wv = positions.shape
+    ho, wo = size
+    num_attr = attributes.shape[1]
+    device = positions.device
+    dtype = positions.dtype
+    out_attr = positions.new_zeros(batch, num_attr, ho, wo)
+    out_weight = positions.new_zeros(batch, 1, ho, wo)
+    out_mask = torch.zeros(batch, 1, ho, wo, dtype=torch.bool, device=device)
+    if batch == 0 or hv < 2 or wv < 2 or ho == 0 or wo == 0:
+        return out_attr, out_weight, out_mask
+
+    # Vertex indices of both triangles of every cell, flattened over (batch, cell, tri).
+    def corner(di: int, dj: int) -> torch.Tensor:
+        rows = torch.arange(di, hv - 1 + di, device=device)
+        cols = torch.arange(dj, wv - 1 + dj, device=device)
+        return (rows[:, None] * wv + cols[None, :]).reshape(-1)
+
+    v00, v01, v10, v11 = corner(0, 0), corner(0, 1), corner(1, 0), corner(1, 1)
+    tri_vertices = torch.stack(
+        [torch.cat([v00, v11]), torch.cat([v01, v10]), torch.cat([v10, v01])], dim=1
+    )  # (T, 3) per batch item
+    num_tri = tri_vertices.shape[0]
+    flat_vertex = tri_vertices[None] + (torch.arange(batch, device=device) * hv * wv)[:, None, None]
+    flat_vertex = flat_vertex.reshape(-1, 3)  # (B*T, 3)
+
+    pos_flat = positions.permute(0, 2, 3, 1).reshape(-1, 2)
+    px = pos_flat[:, 0][flat_vertex]  # (N, 3)
+    py = pos_flat[:, 1][flat_vertex]
+    valid_flat = valid.reshape(-1)[flat_vertex].all(dim=1)
+    signed_area = (px[:, 1] - px[:, 0]) * (py[:, 2] - py[:, 0]) - (
+        px[:, 2] - px[:, 0]
+    ) * (py[:, 1] - py[:, 0])
+    tri_batch = torch.arange(batch, device=device).repeat_interleave(num_tri)
+    sign = front_sign.to(dtype)[tri_batch]
+    keep = valid_flat & (signed_area * sign > 1e-12)
+    keep &= torch.isfinite(px).all(1) & torch.isfinite(py).all(1)
+    # Rows (integer y) each triangle spans, clipped to the grid.
+    y_lo = torch.ceil(py.amin(1) - _EDGE_EPS).clamp(min=0)
+    y_hi = torch.floor(py.amax(1) + _EDGE_EPS).clamp(max=ho - 1)
+    x_lo_tri = torch.ceil(px.amin(1) - _EDGE_EPS)
+    x_hi_tri = torch.floor(px.amax(1) + _EDGE_EPS)
+    keep &= (y_hi >= y_lo) & (x_hi_tri >= 0) & (x_lo_tri <= wo - 1)
+    tri_ids = keep.nonzero()[:, 0]
+    if tri_ids.numel() == 0:
+        return out_attr, out_weight, out_mask
+    px, py = px[tri_ids], py[tri_ids]
+    y_lo = y_lo[tri_ids].long()
+    row_counts = (y_hi[tri_ids].long() - y_lo + 1).clamp_min(0)
+
+    # --- rows: one entry per (triangle, integer y) -------------------------------------
+    row_tri = torch.repeat_interleave(torch.arange(tri_ids.numel(), device=device), row_counts)
+    row_start = torch.cumsum(row_counts, 0) - row_counts
+    row_y = y_lo[row_tri] + (torch.arange(row_tri.numel(), device=device) - row_start[row_tri])
+    y = row_y.to(dtype)
+    # Intersect the row with the three edges.  Edge endpoints are put in a canonical order
+    # (by y, then x) so the two triangles that share an edge compute bit-identical
+    # crossings: with the inclusive rounding below this leaves no cracks.
+    x_min = torch.full_like(y, float("inf"))
+    x_max = torch.full_like(y, float("-inf"))
+    rpx, rpy = px[row_tri], py[row_tri]
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        xa, ya, xb, yb = rpx[:, a], rpy[:, a], rpx[:, b], rpy[:, b]
+        swap = (ya > yb) | ((ya == yb) & (xa > xb))
+        xa, xb = torch.where(swap, xb, xa), torch.where(swap, xa, xb)
+        ya, yb = torch.where(swap, yb, ya), torch.where(swap, ya, yb)
+        span = yb - ya
+        inside = (y >= ya - _EDGE_EPS) & (y <= yb + _EDGE_EPS)
+        frac = ((y - ya) / torch.where(span > 0, span, torch.ones_like(span))).clamp(0, 1)
+        x_cross = xa + frac * (xb - xa)
+        # A horizontal edge on the row covers its whole extent.
+        flat = span <= 0
+        x_min = torch.where(inside, torch.minimum(x_min, torch.where(flat, xa, x_cross)), x_min)
+        x_max = torch.where(inside, torch.maximum(x_max, torch.where(flat, xb, x_cross)), x_max)
+    x_lo = torch.ceil(x_min - _EDGE_EPS).clamp(min=0)
+    x_hi = torch.floor(x_max + _EDGE_EPS).clamp(max=wo - 1)
+    span_counts = torch.where(torch.isfinite(x_lo) & torch.isfinite(x_hi),
+                              x_hi - x_lo + 1, torch.zeros_like(x_lo)).clamp_min(0).long()
+
+    # --- fragments: one entry per covered sample ----------------------------------------
+    frag_row = torch.repeat_interleave(torch.arange(row_tri.numel(), device=device), span_counts)
+    if frag_row.numel() == 0:
+        return out_attr, out_weight, out_mask
+    span_start = torch.cumsum(span_counts, 0) - span_counts
+    frag_x = x_lo.long()[frag_row] + (
+        torch.arange(frag_row.numel(), device=device) - span_start[frag_row]
+    )
+    frag_y = row_y[frag_row]
+    frag_tri = row_tri[frag_row]  # index into tri_ids
+    # Barycentrics by the triangle's affine inverse.
+    tx, ty = px[frag_tri], py[frag_tri]
+    e1x, e1y = tx[:, 1] - tx[:, 0], ty[:, 1] - ty[:, 0]
+    e2x, e2y = tx[:, 2] - tx[:, 0], ty[:, 2] - ty[:, 0]
+    det = e1x * e2y - e2x * e1y
+    dx, dy = frag_x.to(dtype) - tx[:, 0], frag_y.to(dtype) - ty[:, 0]
+    l1 = ((dx * e2y - e2x * dy) / det).clamp(0, 1)
+    l2 = ((e1x * dy - dx * e1y) / det).clamp(0, 1)
+    l0 = (1 - l1 - l2).clamp_min(0)
+    bary = torch.stack([l0, l1, l2], dim=1)
+    bary = bary / bary.sum(1, keepdim=True)
+
+    global_tri = tri_ids[frag_tri]
+    vert = flat_vertex[global_tri]  # (F, 3) flat vertex ids
+    w_vert = weight.reshape(-1)[vert]  # (F, 3)
+    lw = bary * w_vert
+    frag_weight = lw.sum(1)
+    frag_batch = tri_batch[global_tri]
+    pixel = (frag_batch * ho + frag_y) * wo + frag_x
+    # z-test in one pass: the nearer fragment has the larger weight; pack (weight, id).
+    packed = (_as_int_key(frag_weight) << 32) | torch.arange(frag_weight.numel(), device=device)
+    best = torch.full((batch * ho * wo,), -1, dtype=torch.int64, device=device)
+    best.scatter_reduce_(0, pixel, packed, reduce="amax", include_self=True)
+    covered = best >= 0
+    winner = (best[covered] & 0xFFFFFFFF)
+    win_lw = lw[winner]
+    win_vert = vert[winner]
+    attr_flat = attributes.permute(1, 0, 2, 3).reshape(num_attr, -1)  # (A, B*Hv*Wv)
+    numer = (attr_flat[:, win_vert] * win_lw[None]).sum(-1)  # (A, n)
+    denom = win_lw.sum(1)
+    values = numer / denom
+    covered_idx = covered.nonzero()[:, 0]
+    b_idx = covered_idx // (ho * wo)
+    pix_idx = covered_idx % (ho * wo)
+    out_attr.view(batch, num_attr, -1)[b_idx, :, pix_idx] = values.t().to(out_attr.dtype)
+    out_weight.view(batch, -1)[b_idx, pix_idx] = denom.to(out_weight.dtype)
+    out_mask.view(batch, -1)[b_idx, pix_idx] = True
+    return out_attr, out_weight, out_mask

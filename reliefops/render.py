@@ -1,0 +1,240 @@
+"""The relief texture mapping pipeline, composed from the ops.
+
+``render`` = pre-warp (offset map) + perspective texture mapping through the base plane +
+one offset-texture fetch per attribute (+ per-pixel shading).  It only composes
+:mod:`reliefops.ops`; it holds no maths of its own.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from reliefops import _validation as V
+from reliefops.ops import fetch as _fetch
+from reliefops.ops import prewarp as _prewarp
+from reliefops.ops.raster import rasterize_grid_mesh
+from reliefops.types import Camera, CubeMap, ReliefFrame, ReliefTexture, RenderResult
+
+__all__ = ["render", "SHADINGS", "EYE_MODES", "visible_surface"]
+
+SHADINGS = ("color", "lambert", "phong", "reflect")
+EYE_MODES = ("per_pixel", "constant")
+
+
+def _check_inputs(op, tex, frame, cam):
+    if not isinstance(tex, ReliefTexture):
+        V.fail(op, "tex", "a reliefops.ReliefTexture", type(tex).__name__,
+               "build one with ro.ReliefTexture(color, displacement)", V.ReliefTypeError)
+    if not isinstance(frame, ReliefFrame):
+        V.fail(op, "frame", "a reliefops.ReliefFrame", type(frame).__name__, None,
+               V.ReliefTypeError)
+    if not isinstance(cam, Camera):
+        V.fail(op, "cam", "a reliefops.Camera", type(cam).__name__,
+               "build one with ro.Camera(K, R, t, size) or ro.Camera.look_at", V.ReliefTypeError)
+    return V.check_batch(op, {"tex": tex.batch, "frame": frame.batch, "cam": cam.batch})
+
+
+def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
+                    margin: int | str = "auto", side: str = "front") -> dict[str, torch.Tensor]:
+    """Which source texel every pixel sees, and at what camera depth.
+
+    The geometric half of :func:`render` (no colour fetched):
+
+    - ``"mesh"``: the warped texel grid (two triangles per cell, the quad's border included)
+      rasterised with a z-test.  Composing the pre-warp with the texture mapping, the offset
+      map is evaluated exactly at each pixel's base-plane point ``P``: the triangles are
+      rasterised at the view's own sample positions, which is the pre-warp plane seen
+      through the perspective map, so no second resampling of the offset map happens.
+      Attributes are perspective-correct, depth is the triangle's exact camera ``z``.
+    - ``"two_pass"``, ``"splat"``: the texture-space offset map of
+      :func:`reliefops.ops.prewarp.offset_map`, read at ``P`` by
+      :func:`reliefops.ops.fetch.sample_offset_map`; depth ``z(X) = z(P) (h - d) / h``.
+
+    Returns:
+        dict with ``coords`` ``(B, 2, h, w)`` (NaN where empty), ``mask`` ``(B, 1, h, w)``,
+        ``depth`` ``(B, 1, h, w)`` (+inf where empty), ``displacement`` ``(B, 1, h, w)``
+        (displacement seen, 0 where empty) and ``rays`` ``(B, 3, h, w)`` (world ray per
+        pixel at unit depth).
+    """
+    op = "render"
+    batch = _check_inputs(op, tex, frame, cam)
+    V.check_choice(op, "method", method, _prewarp.METHODS)
+    sign = _prewarp.viewer_sign(side)
+    dtype, device = tex.dtype, tex.device
+    frame = frame.expand(batch).to(dtype=dtype, device=device)
+    cam = cam.expand(batch).to(dtype=dtype, device=device)
+    tex_size = tex.size
+    height, width = tex_size
+    if margin != "auto" and (isinstance(margin, bool) or not isinstance(margin, int)
+                             or margin < 0):
+        V.fail(op, "margin", '"auto" or a non-negative int (texels)', repr(margin))
+    rays = _fetch.pixel_rays(cam, dtype, device)
+    need_plane = method != "mesh" or margin != "auto"
+    if need_plane:
+        plane, z_plane, hit = _fetch.plane_intersections(frame, cam, tex_size)
+    eye = _prewarp.frame_coordinates(frame, cam.center, tex_size)
+    h = eye[:, 2]
+
+    if method == "mesh":
+        coords_v, disp_v, valid_v = _prewarp.texel_vertex_grid(tex)
+        disp_v = V.broadcast_batch(disp_v, batch)
+        valid_v = V.broadcast_batch(valid_v, batch)
+        u_v, v_v = coords_v[:, 0:1], coords_v[:, 1:2]
+        # X(u, v, d) = origin + (u / W) u_axis + (v / H) v_axis + d height
+        points = (frame.origin[:, :, None, None]
+                  + (u_v / width) * frame.u_axis[:, :, None, None]
+                  + (v_v / height) * frame.v_axis[:, :, None, None]
+                  + disp_v * frame.height[:, :, None, None])
+        pixels, z = _fetch.project_points(points, cam)
+        near = 1e-6 * frame.u_axis.norm(dim=-1)[:, None, None, None]
+        facing = (h * sign > 0)[:, None, None, None]
+        valid = valid_v & (z > near) & facing
+        # Front-facing triangles keep the orientation of the flat quad seen from the
+        # viewer's side (sign of (a x b).f decides how the texel grid's handedness maps).
+        a_x_b = torch.cross(frame.u_axis, frame.v_axis, dim=-1)
+        front = -torch.sign((a_x_b * frame.height).sum(-1)) * sign
+        inv_z = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)),
+                            torch.zeros_like(z))
+        attributes = torch.cat([V.broadcast_batch(coords_v, batch), disp_v], dim=1)
+        values, weight, mask = rasterize_grid_mesh(pixels, inv_z, valid, attributes, cam.size,
+                                                   front)
+        coords = values[:, :2]
+        displacement = values[:, 2:3]
+        depth = torch.where(mask, 1.0 / torch.where(mask, weight, torch.ones_like(weight)),
+                            torch.full_like(weight, float("inf")))
+        if margin != "auto":
+            lo = -float(margin)
+            inside = ((plane[:, 0:1] >= lo) & (plane[:, 0:1] <= width - lo)
+                      & (plane[:, 1:2] >= lo) & (plane[:, 1:2] <= height - lo) & hit)
+            mask = mask & inside
+    else:
+        if sign > 0 and bool((h > 0).any()):
+            top = tex.displacement.amax(dim=(1, 2, 3)) if tex.mask is None else torch.where(
+                tex.mask, tex.displacement, torch.zeros_like(tex.displacement)).amax(
+                    dim=(1, 2, 3))
+            inside = (h > 0) & (V.broadcast_batch(top, batch) >= h)
+            if bool(inside.any()):
+                i = int(inside.nonzero()[0, 0])
+                tallest = float(V.broadcast_batch(top, batch)[i])
+                V.fail(op, "cam", f"above the relief for method={method!r} (the pre-warp is "
+                       "undefined for texels at or above the eye: 1 + k3 d <= 0)",
+                       f"batch item {i} with the camera at h = {float(h[i]):.4g} of the "
+                       f"frame's height, below the tallest texel {tallest:.4g}",
+                       "move the camera above the relief or use method='mesh', which "
+                       "rasterises the relief directly")
+        visible_box = None
+        if bool(hit.any()):
+            pu, pv = plane[:, 0:1][hit], plane[:, 1:2][hit]
+            visible_box = torch.stack([pu.min() - 1, pv.min() - 1, pu.max() + 1, pv.max() + 1])
+        om = _prewarp.offset_map(tex, frame, cam.center, method=method, margin=margin,
+                                 side=side, visible_box=visible_box)
+        coords, displacement, mask = _fetch.sample_offset_map(om, plane)
+        mask = mask & hit
+        safe_h = torch.where(h != 0, h, torch.ones_like(h))[:, None, None, None]
+        depth = z_plane * (safe_h - displacement) / safe_h
+        depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
+
+    nan = torch.full_like(coords, float("nan"))
+    coords = torch.where(mask, coords, nan)
+    displacement = torch.where(mask, displacement, torch.zeros_like(displacement))
+    return {"coords": coords, "mask": mask, "depth": depth, "displacement": displacement,
+            "rays": rays}
+
+
+def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
+           shading: str = "color", env: CubeMap | None = None, eye: str = "per_pixel",
+           lights=None, margin: int | str = "auto", backend: str = "torch",
+           side: str = "front", **shading_options) -> RenderResult:
+    """Render a relief texture from a camera (batched).
+
+    Convention:
+        Cameras follow OpenCV (``x_cam = R X + t``, +z forward, +y down, pixel centres at
+        integers); the frame places texel ``(u, v)`` at
+        ``origin + (u / W) u_axis + (v / H) v_axis + d height``; ``coords`` are source texel
+        coordinates (``u`` first, texel centres at half integers); depth is camera ``z``.
+
+    The pipeline of Oliveira et al. and Fujita-Kanai: the pre-warp writes an offset map
+    (which source texel lands where on the base plane), each pixel's ray meets the base
+    plane at ``P``, the offset map there gives the source texel, and one bilinear fetch per
+    attribute reads colour (and normals for shading).  Per-pixel depth is exact:
+    ``z(X) = z(P) (h - d) / h``.
+
+    Edge cases: a camera behind or in the base plane (``h <= 0`` for ``side="front"``) sees
+    nothing: empty mask, zero colour, ``+inf`` depth, NaN coords, and no error.  A camera
+    inside the relief volume (below its tallest texel) is drawn exactly by ``"mesh"``, which
+    rasterises the relief directly; ``"two_pass"`` and ``"splat"`` raise a
+    ``ValueError`` there, since their pre-warp is undefined (``1 + k3 d <= 0``).
+
+    Args:
+        tex: :class:`ReliefTexture`, batch ``B`` or 1.
+        frame: :class:`ReliefFrame`, batch ``B`` or 1.
+        cam: :class:`Camera`, batch ``B`` or 1 (one texture, many cameras broadcasts).
+        method: ``"mesh"`` (default, exact and hole-free), ``"two_pass"`` (Oliveira's serial
+            warp) or ``"splat"`` (point splats with hole filling).
+        shading: ``"color"``, ``"lambert"``, ``"phong"`` or ``"reflect"``.
+        env: :class:`CubeMap` for ``"reflect"``.
+        eye: ``"per_pixel"`` (true incident direction) or ``"constant"`` (the seed's
+            constant-eye reflection: the camera's viewing axis for the whole image).
+        lights: a light or a list of lights for ``"lambert"``/``"phong"``.
+        margin: ``"auto"`` (relief that projects beyond the quad is kept) or a non-negative
+            int of texels (0: the classical quad-bounded result).
+        backend: ``"torch"`` (``grid_sample``, differentiable) or ``"opencv"``
+            (``cv2.remap`` with ``WARP_RELATIVE_MAP``) for the offset-texture fetch.
+        side: ``"front"`` (default: the camera on the side ``height`` points to) or
+            ``"back"`` (the camera on the other side, seeing the surface from below: object
+            faces whose displacement is measured inward).
+        **shading_options: passed to :func:`reliefops.ops.shading.shade` (``reflectivity``,
+            ``fresnel``, ``ambient``, ``specular``, ``shininess``, ``shadows``...).
+
+    Returns:
+        :class:`RenderResult` with ``color (B, C, h, w)`` (0 where empty), ``depth
+        (B, 1, h, w)`` (camera z, +inf where empty), ``mask (B, 1, h, w)`` and ``coords
+        (B, 2, h, w)`` (NaN where empty); ``normal`` (world, 0 where empty) for lit shadings.
+
+    Example:
+        >>> import reliefops as ro
+        >>> tex = ro.ReliefTexture(torch.rand(1, 3, 32, 32), torch.rand(1, 1, 32, 32) * 0.5)
+        >>> frame = ro.ReliefFrame.from_quad([0., 0, 0], (1.0, 1.0), height_scale=0.2)
+        >>> K = torch.tensor([[60., 0, 31.5], [0, 60., 31.5], [0, 0, 1]])
+        >>> cam = ro.Camera.look_at([0.3, -0.4, -2.0], [0., 0, 0], [0., -1, 0], K, (64, 64))
+        >>> out = ro.render(tex, frame, cam)
+        >>> out.color.shape, out.depth.shape
+        (torch.Size([1, 3, 64, 64]), torch.Size([1, 1, 64, 64]))
+    """
+    op = "render"
+    batch = _check_inputs(op, tex, frame, cam)
+    V.check_choice(op, "shading", shading, SHADINGS)
+    V.check_choice(op, "eye", eye, EYE_MODES)
+    V.check_choice(op, "backend", backend, _fetch.BACKENDS)
+    if shading == "color" and shading_options:
+        V.fail(op, "shading_options", 'empty for shading="color"',
+               ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
+    surface = visible_surface(tex, frame, cam, method=method, margin=margin, side=side)
+    coords, mask = surface["coords"], surface["mask"]
+    albedo = _fetch.sample_texels(tex.color, coords, backend)
+    albedo = torch.where(mask, albedo, torch.zeros_like(albedo))
+    result = RenderResult(color=albedo, depth=surface["depth"], mask=mask, coords=coords)
+    if shading == "color":
+        return result
+
+    from reliefops.ops import shading as _shading
+
+    dtype, device = tex.dtype, tex.device
+    frame_b = frame.expand(batch).to(dtype=dtype, device=device)
+    cam_b = cam.expand(batch).to(dtype=dtype, device=device)
+    normals_tex = _shading.texel_normals(tex, frame_b)
+    normal = _fetch.sample_texels(normals_tex, coords, backend)
+    length = normal.norm(dim=1, keepdim=True)
+    normal = torch.where(mask & (length > 0), normal / length.clamp_min(1e-12),
+                         torch.zeros_like(normal))
+    depth = torch.where(mask, surface["depth"], torch.zeros_like(surface["depth"]))
+    position = cam_b.center[:, :, None, None] + depth * surface["rays"]
+    position = torch.where(mask, position, torch.zeros_like(position))
+    sample = _shading.SurfaceSample(
+        albedo=albedo, normal=normal, position=position, mask=mask, coords=coords,
+        camera_center=cam_b.center, view_axis=cam_b.forward,
+        displacement=V.broadcast_batch(tex.displacement, batch), frame=frame_b)
+    color = _shading.shade(shading, sample, lights=lights, env=env, eye=eye, **shading_options)
+    color = torch.where(mask, color, torch.zeros_like(color))
+    return RenderResult(color=color, depth=surface["depth"], mask=mask, coords=coords,
+                        normal=normal)

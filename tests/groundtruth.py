@@ -1,0 +1,369 @@
+"""An independent ground truth for relief rendering: a ray-marcher of the bilinear height field.
+
+Written from the geometry in DESIGN.md alone; it imports nothing from :mod:`reliefops.ops`
+(only the dataclasses of :mod:`reliefops.types`), so that a bug in the renderer cannot hide
+in a shared helper.
+
+Convention:
+    * Frame coordinates ``(u, v, d)``: ``X(u, v, d) = origin + (u / W) u_axis + (v / H) v_axis
+      + d height``; ``u`` (column, first) and ``v`` (row) in texels, ``d`` a fraction of
+      ``height``.  Texel ``(row i, col j)`` has its centre at ``(j + 0.5, i + 0.5)``.
+    * The surface is the bilinear, border-clamped height field ``d = D(u, v)`` over the quad
+      ``[0, W] x [0, H]`` (``grid_sample(align_corners=False, padding_mode="border")``
+      semantics), with no side walls: outside the quad there is nothing.
+    * Camera: OpenCV pinhole, ``x_cam = R X + t``, pixel ``= K x_cam / z``, pixel centres at
+      integer coordinates.  The ray of pixel ``(x, y)`` is ``X(s) = C + s R^T K^-1 (x, y, 1)``,
+      so the ray parameter ``s`` *is* the camera depth ``z``.
+    * A pixel sees the FIRST crossing of its ray from above the surface (``d > D``) to below
+      it (``d <= D``) inside the quad.  Back-facing crossings (from below to above, e.g. a ray
+      that entered the volume through the missing side wall under a plateau at the quad's
+      edge) are not drawn; pixels whose ray was below the surface before its first front
+      crossing are flagged in :attr:`Truth.below` so comparisons can tell them apart.
+    * A viewer behind or in the base plane (``h <= 0`` in frame coordinates) sees nothing:
+      a relief texture is only seen from its front side.
+
+Method: in frame coordinates the ray is affine in ``s``:
+``(u, v, d)(s) = (u_e, v_e, h) + s (du, dv, dd)``.  Each ray is clipped to the box
+``[0, W] x [0, H] x [0, 1]`` (slightly padded in ``d`` so that surfaces exactly at ``d = 0`` or
+``d = 1`` are bracketed), sampled densely (at most ``step`` texels apart in ``(u, v)``), and
+the first sign change of ``g(s) = d(s) - D(u(s), v(s))`` from ``> 0`` to ``<= 0`` is refined by
+bisection.  Everything is float64 and vectorised over rays; rays are processed in chunks to
+bound memory.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from reliefops.types import Camera, ReliefFrame, ReliefTexture
+
+__all__ = ["Truth", "raymarch", "bilinear_height", "frame_matrix"]
+
+# Padding of the slab in d: a surface lying exactly on d = 1 (or d = 0) must be bracketed by
+# a sample strictly above it (or strictly below it).
+_SLAB_PAD = 1e-7
+
+
+@dataclass
+class Truth:
+    """What the ray-marcher sees at every pixel (all float64 except the bool masks).
+
+    Attributes:
+        mask: ``(B, 1, h, w)`` bool, True where the ray hits the surface from above.
+        coords: ``(B, 2, h, w)`` source ``(u, v)`` in texels at the hit (u first), NaN where none.
+        depth: ``(B, 1, h, w)`` camera z of the hit, ``+inf`` where none.
+        color: ``(B, C, h, w)`` bilinear border-clamped colour at the hit, 0 where none.
+        position: ``(B, 3, h, w)`` world position of the hit, NaN where none.
+        normal: ``(B, 3, h, w)`` world unit normal of the bilinear surface at the hit, on the
+            front side (along ``height``), 0 where none.
+        displacement: ``(B, 1, h, w)`` ``D(u, v)`` at the hit, NaN where none.
+        direction: ``(B, 3, h, w)`` unit world direction of every pixel's ray (eye to surface).
+        below: ``(B, 1, h, w)`` bool, True where the ray was below the surface (inside the
+            relief volume, having entered it through the missing side wall) before its first
+            front crossing, or anywhere along it if it has none.
+    """
+
+    mask: torch.Tensor
+    coords: torch.Tensor
+    depth: torch.Tensor
+    color: torch.Tensor
+    position: torch.Tensor
+    normal: torch.Tensor
+    displacement: torch.Tensor
+    direction: torch.Tensor
+    below: torch.Tensor
+
+
+def frame_matrix(frame: ReliefFrame, tex_size: tuple[int, int]) -> torch.Tensor:
+    """``(B, 3, 3)`` float64 matrix ``M`` with columns ``u_axis / W, v_axis / H, height``, so that
+    ``X = origin + M (u, v, d)``."""
+    height, width = tex_size
+    cols = (frame.u_axis.double() / width, frame.v_axis.double() / height,
+            frame.height.double())
+    return torch.stack(cols, dim=-1)
+
+
+def bilinear_height(disp: torch.Tensor, rows: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
+                    derivatives: bool = False):
+    """The bilinear, border-clamped height ``D(u, v)`` of ``disp[rows]`` at ``(u, v)``.
+
+    ``disp`` is ``(B, H, W)``; ``rows`` ``(R,)`` long picks the image each row of ``u, v``
+    ``(R, n)`` reads (texel coordinates, u first, texel centres at ``j + 0.5``).  With
+    ``derivatives``, also returns ``dD/du`` and ``dD/dv`` (zero in the clamped half-texel
+    border, where the surface is flat).
+    """
+    _, height, width = disp.shape
+    x = (u - 0.5).clamp(0.0, width - 1.0)
+    y = (v - 0.5).clamp(0.0, height - 1.0)
+    j0 = x.floor().clamp(0, max(width - 2, 0))
+    i0 = y.floor().clamp(0, max(height - 2, 0))
+    fx = x - j0
+    fy = y - i0
+    j0 = j0.long()
+    i0 = i0.long()
+    j1 = (j0 + 1).clamp(max=width - 1)
+    i1 = (i0 + 1).clamp(max=height - 1)
+    flat = disp.reshape(-1)
+    base = (rows * (height * width))[:, None]
+    h00 = flat[base + i0 * width + j0]
+    h01 = flat[base + i0 * width + j1]
+    h10 = flat[base + i1 * width + j0]
+    h11 = flat[base + i1 * width + j1]
+    top = h00 + fx * (h01 - h00)
+    bottom = h10 + fx * (h11 - h10)
+    value = top + fy * (bottom - top)
+    if not derivatives:
+        return value
+    in_x = ((u - 0.5) > 0) & ((u - 0.5) < width - 1)
+    in_y = ((v - 0.5) > 0) & ((v - 0.5) < height - 1)
+    d_du = ((1 - fy) * (h01 - h00) + fy * (h11 - h10)) * in_x
+    d_dv = (bottom - top) * in_y
+    return value, d_du, d_dv
+
+
+def _texel_valid(mask: torch.Tensor, rows: torch.Tensor, u: torch.Tensor,
+                 v: torch.Tensor) -> torch.Tensor:
+    """Whether the texel of ``mask[rows]`` (``(B, H, W)`` bool) containing ``(u, v)`` is valid."""
+    _, height, width = mask.shape
+    j = u.floor().clamp(0, width - 1).long()
+    i = v.floor().clamp(0, height - 1).long()
+    return mask.reshape(-1)[(rows * (height * width))[:, None] + i * width + j]
+
+
+def _slab_interval(eye: torch.Tensor, delta: torch.Tensor, tex_size: tuple[int, int]):
+    """Ray parameters ``[s_lo, s_hi]`` where ``(u, v, d)`` lies in the padded box, ``s > 0``.
+
+    ``eye`` and ``delta`` are ``(R, 3)`` frame coordinates of the ray origin and direction.
+    Returns ``s_lo, s_hi`` ``(R,)`` and ``valid`` (non-empty interval).
+    """
+    height, width = tex_size
+    lower = eye.new_tensor([0.0, 0.0, -_SLAB_PAD])
+    upper = eye.new_tensor([float(width), float(height), 1.0 + _SLAB_PAD])
+    moving = delta != 0
+    safe = torch.where(moving, delta, torch.ones_like(delta))
+    t1 = (lower - eye) / safe
+    t2 = (upper - eye) / safe
+    inside = (eye >= lower) & (eye <= upper)
+    # A coordinate that does not change along the ray bounds nothing if it is inside its range
+    # and empties the interval otherwise.
+    t_near = torch.where(moving, torch.minimum(t1, t2),
+                         torch.where(inside, -math.inf, math.inf))
+    t_far = torch.where(moving, torch.maximum(t1, t2),
+                        torch.where(inside, math.inf, -math.inf))
+    s_lo = t_near.amax(dim=-1).clamp_min(0.0)
+    s_hi = t_far.amin(dim=-1)
+    valid = s_hi > s_lo
+    return s_lo, s_hi, valid
+
+
+def _grid_line_params(origin, speed, lo, hi, offset, spacing):
+    """Ray parameters ``(R, n)`` where the coordinate ``origin + s speed`` crosses the lines
+    ``offset + k spacing`` inside ``[lo, hi]``, ascending in ``k`` order (padded with ``hi``)."""
+    moving = speed != 0
+    safe = torch.where(moving, speed, torch.ones_like(speed))
+    at_lo = origin + lo * speed
+    at_hi = origin + hi * speed
+    first = torch.ceil((torch.minimum(at_lo, at_hi) - offset) / spacing)
+    last = torch.floor((torch.maximum(at_lo, at_hi) - offset) / spacing)
+    count = torch.where(moving, (last - first + 1).clamp_min(0), torch.zeros_like(first))
+    n = int(count.max()) if count.numel() else 0
+    k = torch.arange(n, dtype=torch.float64)[None]
+    lines = offset + (first[:, None] + k) * spacing
+    params = (lines - origin[:, None]) / safe[:, None]
+    params = torch.where(k < count[:, None], params.clamp(lo[:, None], hi[:, None]),
+                         hi[:, None])
+    return params
+
+
+def _march(eye, delta, rows, disp, mask, tex_size, iterations, max_elements):
+    """March ``R`` rays (ray ``r`` over ``disp[rows[r]]``); returns ``hit``, ``s``, ``below``
+    ``(R,)``.
+
+    Each ray is cut at the grid lines through the texel centres (``u = j + 0.5``,
+    ``v = i + 0.5``; with a mask also at the texel edges): between two cuts the bilinear
+    surface is one patch, so ``g(s) = d(s) - D(u(s), v(s))`` is exactly a quadratic, known from
+    its values at the segment's ends and middle.  A segment holds a crossing from above to
+    below iff ``g > 0`` at its start and the quadratic's minimum over it is ``<= 0``; between
+    the start and that minimum the root is unique, and bisection finds it.  No feature is too
+    thin to be seen: this is exact up to round-off.
+    """
+    height, width = tex_size
+    rays = eye.shape[0]
+    hit = torch.zeros(rays, dtype=torch.bool)
+    below = torch.zeros(rays, dtype=torch.bool)
+    s_hit = torch.full((rays,), math.inf, dtype=torch.float64)
+    s_lo, s_hi, valid = _slab_interval(eye, delta, tex_size)
+    valid &= eye[:, 2] > 0  # a viewer behind or in the base plane sees nothing
+    index = valid.nonzero()[:, 0]
+    if index.numel() == 0:
+        return hit, s_hit, below
+    offset, spacing = (0.0, 0.5) if mask is not None else (0.5, 1.0)
+    span = (s_hi - s_lo).clamp_min(0)
+    cuts = ((span * delta[:, 0]).abs() + (span * delta[:, 1]).abs()) / spacing + 4
+    start = 0
+    while start < index.numel():
+        # Chunks bounded by the samples they hold; neighbouring rays (pixel order) have
+        # similar numbers of cuts.
+        probe = index[start:start + 4096]
+        per_ray = 2 * float(cuts[probe].max()) + 2
+        chunk = max(1, min(probe.numel(), int(max_elements // per_ray)))
+        idx = index[start:start + chunk]
+        start += chunk
+
+        e, dl, r = eye[idx], delta[idx], rows[idx]
+        lo, hi = s_lo[idx], s_hi[idx]
+        knots = torch.cat([lo[:, None],
+                           _grid_line_params(e[:, 0], dl[:, 0], lo, hi, offset, spacing),
+                           _grid_line_params(e[:, 1], dl[:, 1], lo, hi, offset, spacing),
+                           hi[:, None]], dim=1).sort(dim=1).values
+        mids = 0.5 * (knots[:, :-1] + knots[:, 1:])
+
+        def g(s, e=e, dl=dl, r=r):
+            u = e[:, 0:1] + s * dl[:, 0:1]
+            v = e[:, 1:2] + s * dl[:, 1:2]
+            return e[:, 2:3] + s * dl[:, 2:3] - bilinear_height(disp, r, u, v)
+
+        g_knots = g(knots)
+        g_a, g_b, g_m = g_knots[:, :-1], g_knots[:, 1:], g(mids)
+        # g(t) = g_a + slope t + curve t^2 on t in [0, 1] through the three values.
+        curve = 2 * (g_a + g_b - 2 * g_m)
+        slope = g_b - g_a - curve
+        t_vertex = torch.where(curve > 0, -slope / (2 * curve).clamp_min(1e-300), 2.0)
+        interior = (t_vertex > 0) & (t_vertex < 1)
+        g_vertex = g_a + slope * t_vertex + curve * t_vertex**2
+        t_min = torch.where(interior & (g_vertex < g_b), t_vertex, torch.ones_like(g_a))
+        g_min = torch.where(interior, torch.minimum(g_vertex, g_b), g_b)
+        usable = torch.ones_like(g_a, dtype=torch.bool)
+        if mask is not None:
+            # No surface over empty texels; the cuts include texel edges, so each segment
+            # lies in one texel.
+            mu = e[:, 0:1] + mids * dl[:, 0:1]
+            mv = e[:, 1:2] + mids * dl[:, 1:2]
+            usable = _texel_valid(mask, r, mu, mv)
+        front = usable & (g_a > 0) & (g_min <= 0)
+        has = front.any(dim=1)
+        segments = front.shape[1]
+        first = torch.where(has, front.to(torch.int8).argmax(dim=1), segments)
+        starts_below = usable & (g_a < 0)
+        seg = torch.arange(segments)[None]
+        below[idx] = (starts_below & (seg < first[:, None])).any(dim=1) | (
+            ~has & (usable & (g_min < 0)).any(dim=1))
+
+        hits = has.nonzero()[:, 0]
+        if hits.numel() == 0:
+            continue
+        k = first[hits]
+        a = knots[hits, k]
+        b = a + (knots[hits, k + 1] - a) * t_min[hits, k]
+        e_h, dl_h, r_h = e[hits], dl[hits], r[hits]
+        for _ in range(iterations):  # bisection keeps g(a) > 0 >= g(b)
+            mid = 0.5 * (a + b)
+            above = g(mid[:, None], e_h, dl_h, r_h)[:, 0] > 0
+            a = torch.where(above, mid, a)
+            b = torch.where(above, b, mid)
+        hit[idx[hits]] = True
+        s_hit[idx[hits]] = 0.5 * (a + b)
+    return hit, s_hit, below
+
+
+def raymarch(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, iterations: int = 50,
+             max_elements: int = 1 << 21) -> Truth:
+    """Ray-trace the relief texture ``tex`` placed by ``frame`` as seen by ``cam``.
+
+    Args:
+        tex: the relief texture (colour ``(Bt, C, H, W)``, displacement ``(Bt, 1, H, W)``,
+            optional mask: the surface exists over valid texels only, the texel containing
+            ``(u, v)`` deciding).
+        frame: its frame (batch ``Bf`` or 1).
+        cam: the camera (batch ``Bc`` or 1); batches of 1 broadcast.
+        iterations: bisection steps refining each crossing.
+        max_elements: the most samples held at once (memory bound).
+
+    Returns:
+        :class:`Truth` of batch ``B = max(Bt, Bf, Bc)``, float64.
+
+    Example:
+        >>> import torch
+        >>> from reliefops.types import Camera, ReliefFrame, ReliefTexture
+        >>> tex = ReliefTexture(torch.rand(1, 3, 8, 8), torch.zeros(1, 1, 8, 8))
+        >>> frame = ReliefFrame.from_quad([0., 0, 0], (1., 1.))
+        >>> K = torch.tensor([[20., 0, 7.5], [0, 20., 7.5], [0, 0, 1]])
+        >>> cam = Camera.look_at([0., 0, -3], [0., 0, 0], [0., -1, 0], K, size=(16, 16))
+        >>> truth = raymarch(tex, frame, cam)
+        >>> float(truth.depth[0, 0, 8, 8])
+        3.0
+    """
+    tex_size = tex.size
+    height, width = tex_size
+    batch = max(tex.batch, frame.batch, cam.batch)
+    frame = frame.expand(batch)
+    cam = cam.expand(batch)
+    K, R, t = cam.K.double(), cam.R.double(), cam.t.double()
+    h_img, w_img = cam.size
+
+    # Rays: pixel centres at integer coordinates, world direction R^T K^-1 (x, y, 1).
+    ys, xs = torch.meshgrid(torch.arange(h_img, dtype=torch.float64),
+                            torch.arange(w_img, dtype=torch.float64), indexing="ij")
+    pix = torch.stack([xs, ys, torch.ones_like(xs)], dim=-1).reshape(-1, 3)  # (P, 3)
+    cam_dir = torch.einsum("bij,pj->bpi", torch.linalg.inv(K), pix)  # z component is 1
+    world_dir = torch.einsum("bji,bpj->bpi", R, cam_dir)  # R^T
+    center = -(R.transpose(-1, -2) @ t[..., None])[..., 0]  # (B, 3)
+
+    M = frame_matrix(frame, tex_size)
+    origin = frame.origin.double()
+    eye = torch.linalg.solve(M, (center - origin)[..., None])[..., 0]  # (B, 3) = (u_e, v_e, h)
+    delta = torch.linalg.solve(M[:, None], world_dir[..., None])[..., 0]  # (B, P, 3)
+
+    pixels = pix.shape[0]
+    disp = tex.displacement.double()[:, 0].expand(batch, height, width).contiguous()
+    mask = None
+    if tex.mask is not None:
+        mask = tex.mask[:, 0].expand(batch, height, width).contiguous()
+    ray_batch = torch.arange(batch).repeat_interleave(pixels)
+    hit, s, below = _march(eye[:, None].expand(batch, pixels, 3).reshape(-1, 3),
+                           delta.reshape(-1, 3), ray_batch, disp, mask, tex_size,
+                           iterations, max_elements)
+
+    hit = hit.reshape(batch, pixels)
+    s = s.reshape(batch, pixels)
+    s_safe = torch.where(hit, s, torch.zeros_like(s))
+    uvd = eye[:, None] + s_safe[..., None] * delta  # (B, P, 3)
+    u, v = uvd[..., 0], uvd[..., 1]
+    surf, d_du, d_dv = bilinear_height(disp, torch.arange(batch), u, v, derivatives=True)
+    position = center[:, None] + s_safe[..., None] * world_dir  # (B, P, 3)
+    depth = torch.einsum("bij,bpj->bpi", R, position)[..., 2] + t[:, None, 2]
+
+    # Normal of X(u, v, D(u, v)): (a + D_u f) x (b + D_v f), turned to the front side.
+    a, b, f = M[..., 0], M[..., 1], M[..., 2]
+    tangent_u = a[:, None] + d_du[..., None] * f[:, None]
+    tangent_v = b[:, None] + d_dv[..., None] * f[:, None]
+    normal = torch.cross(tangent_u, tangent_v, dim=-1)
+    side = torch.sign((normal * f[:, None]).sum(-1, keepdim=True))
+    normal = normal * side / normal.norm(dim=-1, keepdim=True)
+
+    grid = torch.stack([2 * u / width - 1, 2 * v / height - 1], dim=-1)
+    color_tex = tex.color.double().expand(batch, -1, -1, -1)
+    color = F.grid_sample(color_tex, grid.reshape(batch, h_img, w_img, 2), mode="bilinear",
+                          padding_mode="border", align_corners=False)
+
+    def image(x, fill):  # (B, P, k) -> (B, k, h, w) with `fill` where there is no hit
+        x = torch.where(hit[..., None], x, torch.full_like(x, fill))
+        return x.permute(0, 2, 1).reshape(batch, -1, h_img, w_img)
+
+    hit_img = hit.reshape(batch, 1, h_img, w_img)
+    direction = world_dir / world_dir.norm(dim=-1, keepdim=True)
+    return Truth(
+        mask=hit_img,
+        coords=image(torch.stack([u, v], dim=-1), math.nan),
+        depth=image(depth[..., None], math.inf),
+        color=torch.where(hit_img, color, torch.zeros_like(color)),
+        position=image(position, math.nan),
+        normal=image(normal, 0.0),
+        displacement=image(surf[..., None], math.nan),
+        direction=direction.permute(0, 2, 1).reshape(batch, 3, h_img, w_img),
+        below=below.reshape(batch, 1, h_img, w_img),
+    )

@@ -1,0 +1,167 @@
+"""Low-level OpenImageIO reading and atomic writing; every file access of reliefops goes here.
+
+Reading returns NumPy ``H x W x C`` arrays in the file's native pixel type (or float32) plus
+the file's :class:`OpenImageIO.ImageSpec`; every failure becomes a :class:`ReliefIOError`
+naming the path.  Writing goes to a temporary file in the destination's folder and is moved
+over the final name with :func:`os.replace` only once it is complete, so an interrupted or
+failed write never leaves a half-written file under the final name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import uuid
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+from reliefops.io.errors import ReliefIOError
+
+__all__ = ["open_spec", "read_pixels", "write_pixels", "atomic_path", "check_readable"]
+
+_NP_TO_OIIO = {
+    np.dtype(np.uint8): oiio.UINT8,
+    np.dtype(np.uint16): oiio.UINT16,
+    np.dtype(np.float16): oiio.HALF,
+    np.dtype(np.float32): oiio.FLOAT,
+}
+
+
+def _oiio_error(obj=None) -> str:
+    message = obj.geterror() if obj is not None else ""
+    message = message or oiio.geterror()
+    message = " ".join(message.split())  # libraries report multi-line errors: keep one line
+    return message or "unknown OpenImageIO error"
+
+
+def check_readable(path: str | os.PathLike) -> Path:
+    """``path`` as a :class:`Path`; a missing file or a folder raises :class:`ReliefIOError`."""
+    path = Path(path)
+    if not path.exists():
+        raise ReliefIOError(path, "no such file")
+    if path.is_dir():
+        raise ReliefIOError(path, "is a folder, not an image file")
+    return path
+
+
+@contextlib.contextmanager
+def _open(path: str | os.PathLike) -> Iterator[oiio.ImageInput]:
+    path = check_readable(path)
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ReliefIOError(path, f"not a readable image ({_oiio_error()})")
+    try:
+        yield inp
+    finally:
+        inp.close()
+
+
+def open_spec(path: str | os.PathLike) -> oiio.ImageSpec:
+    """The header (:class:`OpenImageIO.ImageSpec`) of ``path``'s first subimage, no pixels."""
+    with _open(path) as inp:
+        return inp.spec()
+
+
+def read_pixels(path: str | os.PathLike, native: bool = False,
+                ) -> tuple[np.ndarray, oiio.ImageSpec]:
+    """All pixels of ``path`` as an ``H x W x C`` array and its spec.
+
+    Args:
+        path: an image file any OpenImageIO plugin reads (EXR, PNG, TIFF, JPEG, HDR, ...).
+        native: keep the file's pixel type (uint8, uint16, half, float32); otherwise float32,
+            with integer types scaled to ``[0, 1]`` by OpenImageIO (``v / 255``, ``v / 65535``).
+
+    Raises:
+        ReliefIOError: missing, unreadable, truncated or corrupted files.
+    """
+    with _open(path) as inp:
+        spec = inp.spec()
+        if spec.deep:
+            raise ReliefIOError(path, "is a deep image; reliefops reads flat images only")
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, "unknown" if native else "float")
+        if pixels is None:
+            raise ReliefIOError(path, f"truncated or corrupted pixel data ({_oiio_error(inp)})")
+    pixels = np.asarray(pixels)
+    if pixels.ndim == 2:  # single-channel images come back as H x W in some builds
+        pixels = pixels[..., None]
+    if pixels.dtype == np.float64:
+        pixels = pixels.astype(np.float32)
+    return pixels, spec
+
+
+def atomic_path(path: str | os.PathLike) -> Path:
+    """A fresh temporary name beside ``path`` that keeps its extension (OpenImageIO picks
+    the file format from the extension)."""
+    path = Path(path)
+    return path.with_name(f".{path.stem}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+
+
+def _set_attribute(spec: oiio.ImageSpec, name: str, value) -> None:
+    if isinstance(value, bool):
+        spec.attribute(name, int(value))
+    elif isinstance(value, (int, float, str)):
+        spec.attribute(name, value)
+    elif isinstance(value, (tuple, list)) and len(value) == 3:
+        spec.attribute(name, oiio.TypeDesc("vector"), tuple(float(v) for v in value))
+    else:  # pragma: no cover - internal misuse
+        raise TypeError(f"unsupported attribute {name}={value!r}")
+
+
+def write_pixels(path: str | os.PathLike, pixels: np.ndarray,
+                 channel_names: Sequence[str] | None = None,
+                 attributes: Mapping[str, object] | None = None,
+                 compression: str | None = None) -> Path:
+    """Write an ``H x W x C`` array (uint8, uint16, float16 or float32) atomically.
+
+    The pixel type of the file is the array's dtype where the format supports it.  The file
+    appears under ``path`` only when it is complete (temporary file + :func:`os.replace`).
+
+    Raises:
+        ReliefIOError: unknown format, missing folder, or any write failure.
+    """
+    path = Path(path)
+    pixels = np.ascontiguousarray(pixels)
+    if pixels.ndim == 2:
+        pixels = pixels[..., None]
+    if pixels.dtype not in _NP_TO_OIIO:  # pragma: no cover - callers convert first
+        raise TypeError(f"write_pixels: unsupported dtype {pixels.dtype}")
+    if not path.parent.exists():
+        raise ReliefIOError(path, f"folder {str(path.parent)!r} does not exist",
+                            "create it first, e.g. with --out pointing at an existing folder")
+    height, width, channels = pixels.shape
+    tmp = atomic_path(path)
+    out = oiio.ImageOutput.create(str(tmp))
+    if out is None:
+        oiio.geterror()  # clear OpenImageIO's pending message: ours replaces it
+        raise ReliefIOError(path, f"no image writer for the extension {path.suffix!r}",
+                            "use .exr, .png, .tif, .jpg or .hdr")
+    spec = oiio.ImageSpec(width, height, channels, _NP_TO_OIIO[pixels.dtype])
+    if channel_names is not None:
+        spec.channelnames = tuple(channel_names)
+        if "A" in channel_names:
+            spec.alpha_channel = list(channel_names).index("A")
+        if "Z" in channel_names:
+            spec.z_channel = list(channel_names).index("Z")
+    if compression is not None:
+        spec.attribute("compression", compression)
+    for name, value in (attributes or {}).items():
+        _set_attribute(spec, name, value)
+    try:
+        if not out.open(str(tmp), spec):
+            raise ReliefIOError(path, f"cannot open for writing ({_oiio_error(out)})")
+        ok = out.write_image(pixels)
+        closed = out.close()
+        if not ok or not closed:
+            raise ReliefIOError(path, f"write failed ({_oiio_error(out)})")
+        os.replace(tmp, path)
+    except BaseException:
+        # Whatever interrupted us (an error, KeyboardInterrupt), never leave the temp behind.
+        with contextlib.suppress(OSError):
+            out.close()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return path

@@ -1,0 +1,83 @@
+"""What a file holds, in words (``reliefops info FILE``)."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from reliefops.io._core import read_pixels
+
+__all__ = ["describe"]
+
+
+def _fmt(values) -> str:
+    return "(" + ", ".join(f"{v:.6g}" for v in values) + ")"
+
+
+def _range(array: np.ndarray) -> str:
+    finite = array[np.isfinite(array)]
+    if finite.size == 0:
+        return "no finite values"
+    return f"[{finite.min():.6g}, {finite.max():.6g}]"
+
+
+def describe(path: str | os.PathLike) -> str:
+    """A multi-line description of an image file: format, size, channels, what reliefops
+    sees in it (relief texture, render, cube map, object face or plain image), the stored
+    frame, and value ranges.
+
+    Raises:
+        ReliefIOError: missing, unreadable or truncated files.
+    """
+    pixels, spec = read_pixels(path)
+    names = list(spec.channelnames)
+    index = {n: i for i, n in enumerate(names)}
+    kind_attr = spec.getattribute("reliefops:kind")
+    h, w = pixels.shape[:2]
+    lines = [f"file:     {os.fspath(path)}",
+             f"pixels:   {w} x {h}, {len(names)} channel(s) of {spec.format}",
+             f"channels: {', '.join(names)}"]
+    if "displacement" in index:
+        kind = "relief texture (reliefops.io.load_relief)"
+    elif "A" in index and "Z" in index:
+        kind = "render (colour, alpha = mask, Z = camera depth; reliefops.io.load_render)"
+    elif kind_attr:
+        kind = str(kind_attr)
+    elif w * 3 == h * 4 or w * 4 == h * 3:
+        kind = ("image; loads as a cube map in a "
+                f"{'horizontal' if w > h else 'vertical'} cross (reliefops.io.load_cubemap)")
+    elif w == 2 * h:
+        kind = "image; loads as a lat-long environment (reliefops.io.load_cubemap)"
+    else:
+        kind = "image (reliefops.io.read_image)"
+    lines.append(f"kind:     {kind}")
+    frame_text = spec.getattribute("reliefops:frame")
+    if frame_text:
+        try:
+            frame = json.loads(frame_text)
+            for name in ("origin", "u_axis", "v_axis", "height"):
+                lines.append(f"frame.{name + ':':8s}{_fmt(frame[name])}")
+            lines.append(f"physical: {np.linalg.norm(frame['u_axis']):.6g} x "
+                         f"{np.linalg.norm(frame['v_axis']):.6g} world units, relief height "
+                         f"{np.linalg.norm(frame['height']):.6g}")
+        except (ValueError, KeyError, TypeError):
+            lines.append("frame:    (malformed reliefops:frame attribute)")
+    for attr in spec.extra_attribs:
+        if attr.name.startswith("reliefops:") and attr.name[10:] not in (
+                "kind", "frame", "origin", "u_axis", "v_axis", "height", "physical_width",
+                "physical_height", "height_scale"):
+            lines.append(f"{attr.name[10:] + ':':10s}{attr.value}")
+    if "mask" in index:
+        lines.append(f"mask:     {100 * (pixels[..., index['mask']] > 0.5).mean():.1f} % of "
+                     "texels present")
+    if "A" in index and "Z" in index:
+        seen = pixels[..., index["A"]] > 0.5
+        lines.append(f"coverage: {100 * seen.mean():.1f} % of pixels show relief")
+        lines.append(f"depth Z:  {_range(pixels[..., index['Z']][seen])} (camera z; +inf "
+                     "where empty)")
+    for name in names:
+        if name not in ("mask", "A", "Z"):
+            lines.append(f"  {name:14s} {_range(pixels[..., index[name]])}")
+    return "\n".join(lines)

@@ -10,6 +10,7 @@ Every write is atomic (a temporary file in the same folder, then :func:`os.repla
 every unreadable, truncated or mismatched file raises :class:`ReliefIOError` naming the path.
 """
 
+from reliefops.io.cubemap import load_cubemap, save_cubemap
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.images import (
     from_numpy_image,
@@ -18,6 +19,7 @@ from reliefops.io.images import (
     to_numpy_image,
     write_image,
 )
+from reliefops.io.info import describe
 from reliefops.io.relief import load_relief, load_relief_images, save_relief
 from reliefops.io.results import load_depth_png, load_render, save_depth_png, save_render
 
@@ -35,4 +37,7 @@ __all__ = [
     "load_render",
     "save_depth_png",
     "load_depth_png",
+    "save_cubemap",
+    "load_cubemap",
+    "describe",
 ]

@@ -13,10 +13,11 @@ Convention:
                                                       .   -Z*  .     (* rotated 180 deg)
 
     Empty cells are written as 0.  ``"faces"`` layout: six files, the path contains the
-    placeholder ``{face}``, replaced by ``posx, negx, posy, negy, posz, negz``.
+    placeholder ``{face}``, replaced by ``px, nx, py, ny, pz, nz``.
     ``"latlong"``: an equirectangular ``2H x H`` map in OpenImageIO's y-up convention,
     converted by :func:`reliefops.ops.cubemap.latlong_to_cubemap` /
-    :func:`~reliefops.ops.cubemap.cubemap_to_latlong`.
+    :func:`~reliefops.ops.cubemap.cubemap_to_latlong`; the cross layouts are
+    :func:`~reliefops.ops.cubemap.cubemap_to_cross` / ``cross_to_cubemap``.
 """
 
 from __future__ import annotations
@@ -33,59 +34,30 @@ from reliefops.io.errors import ReliefIOError
 from reliefops.io.images import write_image
 from reliefops.types import CubeMap
 
-__all__ = ["save_cubemap", "load_cubemap", "cross_from_faces", "faces_from_cross",
-           "FACE_NAMES", "LAYOUTS"]
+__all__ = ["save_cubemap", "load_cubemap", "FACE_FILE_NAMES", "LAYOUTS"]
 
-FACE_NAMES = ("posx", "negx", "posy", "negy", "posz", "negz")
+FACE_FILE_NAMES = ("px", "nx", "py", "ny", "pz", "nz")
 LAYOUTS = ("hcross", "vcross", "faces", "latlong")
-
-# face index -> (grid row, grid column, rotated by 180 degrees)
-_CROSS = {
-    "hcross": ((3, 4), {0: (1, 2, False), 1: (1, 0, False), 2: (0, 1, False),
-                        3: (2, 1, False), 4: (1, 1, False), 5: (1, 3, False)}),
-    "vcross": ((4, 3), {0: (1, 2, False), 1: (1, 0, False), 2: (0, 1, False),
-                        3: (2, 1, False), 4: (1, 1, False), 5: (3, 1, True)}),
-}
-
-
-def cross_from_faces(faces: np.ndarray, layout: str = "hcross") -> np.ndarray:
-    """Six ``S x S x C`` faces (``6 x S x S x C``) -> one cross image (see module doc)."""
-    V.check_choice("cross_from_faces", "layout", layout, tuple(_CROSS))
-    (rows, cols), cells = _CROSS[layout]
-    size = faces.shape[1]
-    cross = np.zeros((rows * size, cols * size, faces.shape[-1]), dtype=faces.dtype)
-    for k, (r, c, flip) in cells.items():
-        cross[r * size:(r + 1) * size, c * size:(c + 1) * size] = (
-            faces[k, ::-1, ::-1] if flip else faces[k])
-    return cross
-
-
-def faces_from_cross(cross: np.ndarray, layout: str = "hcross", path=None) -> np.ndarray:
-    """One cross image -> ``6 x S x S x C`` faces (the inverse of :func:`cross_from_faces`).
-
-    Raises:
-        ReliefIOError: the image's size is not ``(4S, 3S)`` / ``(3S, 4S)``.
-    """
-    V.check_choice("faces_from_cross", "layout", layout, tuple(_CROSS))
-    (rows, cols), cells = _CROSS[layout]
-    height, width = cross.shape[:2]
-    size = width // cols
-    if size == 0 or width != cols * size or height != rows * size:
-        raise ReliefIOError(path or "<array>", f"is {width}x{height}, not a {layout} "
-                            f"({cols}S x {rows}S pixels for faces of S x S)",
-                            "pass the right layout=")
-    faces = []
-    for k in range(6):
-        r, c, flip = cells[k]
-        face = cross[r * size:(r + 1) * size, c * size:(c + 1) * size]
-        faces.append(face[::-1, ::-1] if flip else face)
-    return np.ascontiguousarray(np.stack(faces))
+_CROSS_NAMES = {"hcross": "horizontal", "vcross": "vertical"}
 
 
 def _faces_tensor(faces: np.ndarray, dtype, device) -> torch.Tensor:
     """``6 x S x S x C`` -> ``(1, 6, C, S, S)``."""
     return torch.from_numpy(np.ascontiguousarray(faces)).permute(0, 3, 1, 2)[None].to(
         dtype=dtype, device=device)
+
+
+def _cross_to_faces(path, pixels: np.ndarray, layout: str, dtype, device) -> torch.Tensor:
+    from reliefops.ops.cubemap import cross_to_cubemap
+
+    (cols, rows) = (4, 3) if layout == "hcross" else (3, 4)
+    height, width = pixels.shape[:2]
+    size = width // cols
+    if size == 0 or width != cols * size or height != rows * size:
+        raise ReliefIOError(path, f"is {width}x{height}, not a {layout} ({cols}S x {rows}S "
+                            "pixels for faces of S x S)", "pass the right layout=")
+    image = torch.from_numpy(np.ascontiguousarray(pixels)).permute(2, 0, 1)[None]
+    return cross_to_cubemap(image.to(dtype=dtype, device=device), _CROSS_NAMES[layout])
 
 
 def _detect_layout(path: Path) -> str:
@@ -114,7 +86,7 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
 
     Args:
         path: a cross image, a lat-long image, or a path containing ``{face}`` for six face
-            images (``posx`` ... ``negz``).
+            images (``px`` ... ``nz``).
         layout: ``"auto"`` (the header's ``reliefops:layout``, else from the aspect ratio:
             4:3 hcross, 3:4 vcross, 2:1 latlong), or one of ``hcross, vcross, faces,
             latlong``.
@@ -134,9 +106,9 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
     if layout == "faces":
         if "{face}" not in str(path):
             V.fail(op, "path", "a pattern containing '{face}' for the 'faces' layout",
-                   repr(str(path)), "e.g. 'env_{face}.png' for env_posx.png ... env_negz.png")
+                   repr(str(path)), "e.g. 'env_{face}.png' for env_px.png ... env_nz.png")
         faces = []
-        for name in FACE_NAMES:
+        for name in FACE_FILE_NAMES:
             face_path = Path(str(path).replace("{face}", name))
             pixels, _ = read_pixels(face_path)
             if pixels.shape[0] != pixels.shape[1]:
@@ -144,7 +116,7 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
                                     "faces must be square")
             if faces and pixels.shape != faces[0].shape:
                 raise ReliefIOError(face_path, f"is {pixels.shape[1]}x{pixels.shape[0]}x"
-                                    f"{pixels.shape[2]} but the posx face is "
+                                    f"{pixels.shape[2]} but the px face is "
                                     f"{faces[0].shape[1]}x{faces[0].shape[0]}x"
                                     f"{faces[0].shape[2]}", "all six faces must match")
             faces.append(pixels)
@@ -159,7 +131,7 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
                                 "resize it to twice as wide as high")
         image = torch.from_numpy(pixels).permute(2, 0, 1)[None].to(dtype=dtype, device=device)
         return CubeMap(latlong_to_cubemap(image, face_size))
-    return CubeMap(_faces_tensor(faces_from_cross(pixels, layout, path), dtype, device))
+    return CubeMap(_cross_to_faces(path, pixels, layout, dtype, device))
 
 
 def save_cubemap(path: str | os.PathLike, env: CubeMap, layout: str = "hcross",
@@ -192,11 +164,14 @@ def save_cubemap(path: str | os.PathLike, env: CubeMap, layout: str = "hcross",
 
         image = cubemap_to_latlong(faces[None], latlong_height)[0]
         return [write_image(path, image.permute(1, 2, 0).numpy(), bits=bits)]
-    faces_np = faces.permute(0, 2, 3, 1).numpy()
     if layout == "faces":
         if "{face}" not in str(path):
             V.fail(op, "path", "a pattern containing '{face}' for the 'faces' layout",
                    repr(os.fspath(path)), "e.g. 'env_{face}.png'")
+        faces_np = faces.permute(0, 2, 3, 1).numpy()
         return [write_image(str(path).replace("{face}", name), faces_np[k], bits=bits)
-                for k, name in enumerate(FACE_NAMES)]
-    return [write_image(path, cross_from_faces(faces_np, layout), bits=bits)]
+                for k, name in enumerate(FACE_FILE_NAMES)]
+    from reliefops.ops.cubemap import cubemap_to_cross
+
+    cross = cubemap_to_cross(faces[None], _CROSS_NAMES[layout])[0]
+    return [write_image(path, cross.permute(1, 2, 0).numpy(), bits=bits)]

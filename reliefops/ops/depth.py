@@ -323,8 +323,9 @@ def composite_results(results: Sequence[RenderResult]) -> RenderResult:
     ref = results[0].color
     for i, r in enumerate(results):
         if tuple(r.color.shape[1:]) != tuple(ref.shape[1:]):
-            V.fail(op, f"results[{i}].color", f"of shape (B, {ref.shape[1]}, "
-                   f"{ref.shape[2]}, {ref.shape[3]}) like results[0]", f"shape {tuple(r.color.shape)}")
+            expected = (f"of shape (B, {ref.shape[1]}, {ref.shape[2]}, {ref.shape[3]}) "
+                        "like results[0]")
+            V.fail(op, f"results[{i}].color", expected, f"shape {tuple(r.color.shape)}")
         if r.color.dtype != ref.dtype:
             V.fail(op, f"results[{i}].color", f"of dtype {ref.dtype} like results[0]",
                    f"dtype {r.color.dtype}", kind=V.ReliefTypeError)

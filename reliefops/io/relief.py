@@ -24,14 +24,11 @@ Convention (the relief EXR):
 Convention (separate images, :func:`load_relief_images`):
     Integer images scale to ``[0, 1]`` (``v / 255`` or ``v / 65535``); float EXR/TIFF
     displacement must already lie in ``[0, 1]`` (or pass ``normalize=True``).  Normal maps
-    decode ``n = 2 rgb - 1`` into the file's own tangent axes, then map them onto reliefops'
-    tangent frame (x along ``u_axis`` = right along a row, y along ``v_axis`` = *down* the
-    rows, z along ``height``), and renormalise to unit length (zero vectors stay zero):
-
-    - ``normal_convention="opengl"`` (default; "Y+", green points *up* the image: Blender,
-      Maya, Unity, glTF): ``n_y = -(2 g - 1)``;
-    - ``normal_convention="directx"`` ("Y-", green points *down* the image: Unreal, 3ds Max):
-      ``n_y = 2 g - 1``, which is reliefops' own tangent frame stored as is.
+    decode through :func:`reliefops.ops.shading.decode_normal_map` (the one decoder of the
+    library): ``n = 2 rgb - 1`` in the texture's tangent frame (x along ``u_axis``, y along
+    ``v_axis``, z along ``height``; DESIGN.md's ``rgb = 0.5 n + 0.5``) for
+    ``normal_convention="opengl"`` (default), with green negated for ``"directx"``;
+    renormalised to unit length (zero vectors stay zero).
 """
 
 from __future__ import annotations
@@ -226,8 +223,8 @@ def load_relief_images(color_path: str | os.PathLike, displacement_path: str | o
             as RGB), or pick one with ``displacement_channel``.
         normal_path: optional normal map, ``n = 2 rgb - 1``, renormalised.
         mask_path: optional mask image, a texel exists where its first channel is > 0.5.
-        normal_convention: ``"opengl"`` (green up the image, flipped on load) or
-            ``"directx"`` (green down the image, reliefops' own frame).
+        normal_convention: ``"opengl"`` (``n = 2 rgb - 1``) or ``"directx"`` (green
+            negated), as :func:`reliefops.ops.shading.decode_normal_map`.
         displacement_channel: which channel of a multi-channel displacement image to use.
         invert: use ``1 - d`` (for depth maps where white is deep).
         normalize: rescale the displacement to ``(d - min) / (max - min)`` (all-equal maps
@@ -294,14 +291,9 @@ def load_relief_images(color_path: str | os.PathLike, displacement_path: str | o
         if rgb.shape[-1] not in (3, 4):
             raise ReliefIOError(normal_path, f"has {rgb.shape[-1]} channel(s); a normal map "
                                 "needs 3 (RGB, n = 2 rgb - 1)")
-        n = 2.0 * rgb[..., :3] - 1.0
-        if normal_convention == "opengl":
-            # OpenGL maps point green up the image; reliefops' v grows down the rows.
-            n[..., 1] = -n[..., 1]
-        length = np.linalg.norm(n, axis=-1, keepdims=True)
-        # Zero vectors (unused texels) stay zero rather than becoming NaN.
-        n = np.where(length > 0, n / np.where(length > 0, length, 1.0), 0.0)
-        normal = tensor(n)
+        from reliefops.ops.shading import decode_normal_map
+
+        normal = decode_normal_map(tensor(rgb[..., :3]).double(), normal_convention).to(dtype)
     mask = None
     if mask_path is not None:
         m = read_image(mask_path, np.float64)

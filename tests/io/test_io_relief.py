@@ -159,20 +159,24 @@ def test_relief_images_8_and_16_bit_and_float(tmp_path):
 
 
 def test_relief_images_normal_map_conventions(tmp_path):
-    """A map whose green is full: OpenGL (green up the image) means the normal tilts toward
-    -v (up the rows); DirectX (green down) means +v."""
-    color = np.zeros((4, 4, 3), np.uint8)
-    write_image(tmp_path / "c.png", color)
+    """``n = 2 rgb - 1`` in the tangent frame (green along +v_axis, DESIGN.md); "directx"
+    negates green; both renormalised, exactly as ops.shading.decode_normal_map."""
+    from reliefops.ops.shading import decode_normal_map
+
+    write_image(tmp_path / "c.png", np.zeros((4, 4, 3), np.uint8))
     write_image(tmp_path / "d.png", np.zeros((4, 4), np.uint8))
-    rgb = np.zeros((4, 4, 3), np.float64)
-    rgb[..., 0], rgb[..., 1], rgb[..., 2] = 0.5, 1.0, 0.5  # n_file = (0, 1, 0)
+    rgb = np.random.default_rng(5).random((4, 4, 3))
+    rgb[0, 0] = (0.5, 1.0, 0.5)  # n = (0, 1, 0)
     write_image(tmp_path / "n.png", rgb, bits=16)
     gl = load_relief_images(tmp_path / "c.png", tmp_path / "d.png", tmp_path / "n.png")
     dx = load_relief_images(tmp_path / "c.png", tmp_path / "d.png", tmp_path / "n.png",
                             normal_convention="directx")
-    expected = torch.tensor([0.0, -1.0, 0.0])
-    torch.testing.assert_close(gl.normal[0, :, 2, 2], expected, atol=2e-5, rtol=0)
-    torch.testing.assert_close(dx.normal[0, :, 2, 2], -expected, atol=2e-5, rtol=0)
+    torch.testing.assert_close(gl.normal[0, :, 0, 0], torch.tensor([0.0, 1.0, 0.0]),
+                               atol=2e-5, rtol=0)
+    torch.testing.assert_close(dx.normal[0, :, 0, 0], torch.tensor([0.0, -1.0, 0.0]),
+                               atol=2e-5, rtol=0)
+    stored = torch.from_numpy(read_image(tmp_path / "n.png", np.float64)).permute(2, 0, 1)[None]
+    torch.testing.assert_close(gl.normal, decode_normal_map(stored).float())
     torch.testing.assert_close(gl.normal.norm(dim=1), torch.ones(1, 4, 4))
 
 

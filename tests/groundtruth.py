@@ -20,7 +20,8 @@ Convention:
       edge) are not drawn; pixels whose ray was below the surface before its first front
       crossing are flagged in :attr:`Truth.below` so comparisons can tell them apart.
     * A viewer behind or in the base plane (``h <= 0`` in frame coordinates) sees nothing:
-      a relief texture is only seen from its front side.
+      a relief texture is only seen from its front side.  ``side="back"`` mirrors all of
+      this for faces seen from below (``h < 0``, crossings from ``d < D`` to ``d >= D``).
 
 Method: in frame coordinates the ray is affine in ``s``:
 ``(u, v, d)(s) = (u_e, v_e, h) + s (du, dv, dd)``.  Each ray is clipped to the box
@@ -179,7 +180,7 @@ def _grid_line_params(origin, speed, lo, hi, offset, spacing):
     return params
 
 
-def _march(eye, delta, rows, disp, mask, tex_size, iterations, max_elements):
+def _march(eye, delta, rows, disp, mask, tex_size, iterations, max_elements, sign=1.0):
     """March ``R`` rays (ray ``r`` over ``disp[rows[r]]``); returns ``hit``, ``s``, ``below``
     ``(R,)``.
 
@@ -197,7 +198,7 @@ def _march(eye, delta, rows, disp, mask, tex_size, iterations, max_elements):
     below = torch.zeros(rays, dtype=torch.bool)
     s_hit = torch.full((rays,), math.inf, dtype=torch.float64)
     s_lo, s_hi, valid = _slab_interval(eye, delta, tex_size)
-    valid &= eye[:, 2] > 0  # a viewer behind or in the base plane sees nothing
+    valid &= sign * eye[:, 2] > 0  # a viewer behind or in the base plane sees nothing
     index = valid.nonzero()[:, 0]
     if index.numel() == 0:
         return hit, s_hit, below
@@ -225,7 +226,7 @@ def _march(eye, delta, rows, disp, mask, tex_size, iterations, max_elements):
         def g(s, e=e, dl=dl, r=r):
             u = e[:, 0:1] + s * dl[:, 0:1]
             v = e[:, 1:2] + s * dl[:, 1:2]
-            return e[:, 2:3] + s * dl[:, 2:3] - bilinear_height(disp, r, u, v)
+            return sign * (e[:, 2:3] + s * dl[:, 2:3] - bilinear_height(disp, r, u, v))
 
         g_knots = g(knots)
         g_a, g_b, g_m = g_knots[:, :-1], g_knots[:, 1:], g(mids)
@@ -271,7 +272,7 @@ def _march(eye, delta, rows, disp, mask, tex_size, iterations, max_elements):
 
 
 def raymarch(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, iterations: int = 50,
-             max_elements: int = 1 << 21) -> Truth:
+             max_elements: int = 1 << 21, side: str = "front") -> Truth:
     """Ray-trace the relief texture ``tex`` placed by ``frame`` as seen by ``cam``.
 
     Args:
@@ -282,6 +283,9 @@ def raymarch(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, iterations: in
         cam: the camera (batch ``Bc`` or 1); batches of 1 broadcast.
         iterations: bisection steps refining each crossing.
         max_elements: the most samples held at once (memory bound).
+        side: ``"front"`` (the viewer on the side ``height`` points to, ``h > 0``) or
+            ``"back"`` (the viewer on the other side, ``h < 0``, seeing the surface from
+            below: "above" and "below" swap, and normals point away from ``height``).
 
     Returns:
         :class:`Truth` of batch ``B = max(Bt, Bf, Bc)``, float64.
@@ -297,6 +301,9 @@ def raymarch(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, iterations: in
         >>> float(truth.depth[0, 0, 8, 8])
         3.0
     """
+    if side not in ("front", "back"):
+        raise ValueError(f"raymarch: `side` must be 'front' or 'back', but got {side!r}")
+    sign = 1.0 if side == "front" else -1.0
     tex_size = tex.size
     height, width = tex_size
     batch = max(tex.batch, frame.batch, cam.batch)
@@ -326,7 +333,7 @@ def raymarch(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, iterations: in
     ray_batch = torch.arange(batch).repeat_interleave(pixels)
     hit, s, below = _march(eye[:, None].expand(batch, pixels, 3).reshape(-1, 3),
                            delta.reshape(-1, 3), ray_batch, disp, mask, tex_size,
-                           iterations, max_elements)
+                           iterations, max_elements, sign)
 
     hit = hit.reshape(batch, pixels)
     s = s.reshape(batch, pixels)
@@ -342,8 +349,8 @@ def raymarch(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, iterations: in
     tangent_u = a[:, None] + d_du[..., None] * f[:, None]
     tangent_v = b[:, None] + d_dv[..., None] * f[:, None]
     normal = torch.cross(tangent_u, tangent_v, dim=-1)
-    side = torch.sign((normal * f[:, None]).sum(-1, keepdim=True))
-    normal = normal * side / normal.norm(dim=-1, keepdim=True)
+    facing = sign * torch.sign((normal * f[:, None]).sum(-1, keepdim=True))
+    normal = normal * facing / normal.norm(dim=-1, keepdim=True)
 
     grid = torch.stack([2 * u / width - 1, 2 * v / height - 1], dim=-1)
     color_tex = tex.color.double().expand(batch, -1, -1, -1)

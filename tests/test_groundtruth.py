@@ -304,3 +304,27 @@ def test_batch_broadcasts_one_texture_over_cameras():
         assert torch.equal(truth.mask[i:i + 1], single.mask)
         torch.testing.assert_close(truth.depth[i:i + 1], single.depth, rtol=0, atol=0)
         torch.testing.assert_close(truth.color[i:i + 1], single.color, rtol=0, atol=0)
+
+
+def test_back_side_sees_the_surface_from_below():
+    """side="back": a viewer behind the base plane sees the constant surface d = c from
+    below (normal away from `height`); from the front it sees nothing."""
+    H, W, level = 8, 10, 0.6
+    frame = tilted_frame()
+    center = frame.origin[0] + 0.5 * frame.u_axis[0] + 0.5 * frame.v_axis[0]
+    n = frame.normal[0]
+    front = camera_towards(frame, (0.3, 0.4), 55.0, 3.0)
+    eye = front.center[0] - 2 * ((front.center[0] - center) @ n) * n
+    back = Camera.look_at(eye, center, n, front.K, size=front.size)
+    tex = ReliefTexture(torch.rand(1, 3, H, W), torch.full((1, 1, H, W), level))
+    truth = raymarch(tex, frame, back, side="back")
+    s, _, _ = plane_hits(frame, (H, W), back, level)
+    hit = torch.isfinite(s)
+    assert int(hit.sum()) > 50
+    assert torch.equal(truth.mask.reshape(-1), hit)
+    torch.testing.assert_close(truth.depth.reshape(-1)[hit], s[hit], rtol=1e-10, atol=0)
+    torch.testing.assert_close(truth.normal.reshape(3, -1)[:, hit].T,
+                               -frame.normal.expand(int(hit.sum()), 3), rtol=0, atol=1e-12)
+    assert not raymarch(tex, frame, front, side="back").mask.any()
+    with pytest.raises(ValueError, match="side"):
+        raymarch(tex, frame, front, side="up")

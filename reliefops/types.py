@@ -24,6 +24,19 @@ __all__ = [
 ]
 
 
+def _trusted(cls, *values):
+    """Build a dataclass from already-validated values without re-validating them.
+
+    ``expand`` and ``to`` of a validated object cannot make it invalid, and re-running the
+    checks (determinants, norms, host syncs) on every internal broadcast would dominate the
+    cost of a small render.
+    """
+    obj = object.__new__(cls)
+    for f, value in zip(fields(cls), values):
+        object.__setattr__(obj, f.name, value)
+    return obj
+
+
 def _as_tensor(x, dtype=None) -> torch.Tensor:
     """Sequences and NumPy arrays become tensors; tensors pass through untouched."""
     if isinstance(x, torch.Tensor):
@@ -94,6 +107,19 @@ class ReliefTexture:
                        f"shape {tuple(mask.shape)}")
             sizes["mask"] = mask.shape[0]
         V.check_batch(op, sizes)
+        # Every op takes its dtype from the texture and mixes the fields in one computation:
+        # a float64 displacement under float32 colour would silently change the output dtype.
+        for name in ("displacement", "normal", "mask"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if name != "mask" and value.dtype != color.dtype:
+                V.fail(op, name, f"of the same dtype as `color` ({color.dtype})",
+                       f"dtype {value.dtype}", f"cast it with .to({color.dtype})",
+                       V.ReliefTypeError)
+            if value.device != color.device:
+                V.fail(op, name, f"on the same device as `color` ({color.device})",
+                       f"device {value.device}", f"move it with .to({str(color.device)!r})")
 
     @property
     def batch(self) -> int:
@@ -124,8 +150,8 @@ class ReliefTexture:
                 moved = t.to(*args, **kwargs)
                 return moved.to(torch.bool)
             return t.to(*args, **kwargs)
-        return ReliefTexture(move(self.color), move(self.displacement), move(self.normal),
-                             move(self.mask, keep_dtype=True))
+        return _trusted(ReliefTexture, move(self.color), move(self.displacement),
+                        move(self.normal), move(self.mask, keep_dtype=True))
 
 
 @dataclass
@@ -177,10 +203,12 @@ class ReliefFrame:
 
     def expand(self, batch: int) -> ReliefFrame:
         """The frame with every field broadcast to ``(batch, 3)``."""
-        return ReliefFrame(*(V.broadcast_batch(getattr(self, f.name), batch) for f in fields(self)))
+        return _trusted(ReliefFrame, *(V.broadcast_batch(getattr(self, f.name), batch)
+                                       for f in fields(self)))
 
     def to(self, *args, **kwargs) -> ReliefFrame:
-        return ReliefFrame(*(getattr(self, f.name).to(*args, **kwargs) for f in fields(self)))
+        return _trusted(ReliefFrame, *(getattr(self, f.name).to(*args, **kwargs)
+                                       for f in fields(self)))
 
     @property
     def normal(self) -> torch.Tensor:
@@ -250,10 +278,12 @@ class Camera:
                    f"last row {K[0, 2].tolist()}", "divide K by K[2, 2]")
         Rd = R.double()
         eye = torch.eye(3, dtype=torch.float64)
-        err = (Rd @ Rd.transpose(-1, -2) - eye).abs().amax()
-        if float(err) > 1e-3 or bool((torch.linalg.det(Rd) < 0).any()):
+        # An empty batch (B = 0) has nothing to check; amax of an empty tensor would raise.
+        err = (Rd @ Rd.transpose(-1, -2) - eye).abs().amax() if Rd.numel() else Rd.new_zeros(())
+        det_r = torch.linalg.det(Rd)
+        if float(err) > 1e-3 or bool((det_r < 0).any()):
             V.fail(op, "R", "a rotation matrix (orthonormal, det +1)",
-                   f"|R R^T - I| = {float(err):.3g}")
+                   f"|R R^T - I| = {float(err):.3g} and det(R) = {float(det_r.min()):.3g}")
 
     @property
     def batch(self) -> int:
@@ -270,12 +300,12 @@ class Camera:
         return self.R[:, 2, :]
 
     def expand(self, batch: int) -> Camera:
-        return Camera(V.broadcast_batch(self.K, batch), V.broadcast_batch(self.R, batch),
-                      V.broadcast_batch(self.t, batch), self.size)
+        return _trusted(Camera, V.broadcast_batch(self.K, batch), V.broadcast_batch(self.R, batch),
+                        V.broadcast_batch(self.t, batch), self.size)
 
     def to(self, *args, **kwargs) -> Camera:
-        return Camera(self.K.to(*args, **kwargs), self.R.to(*args, **kwargs),
-                      self.t.to(*args, **kwargs), self.size)
+        return _trusted(Camera, self.K.to(*args, **kwargs), self.R.to(*args, **kwargs),
+                        self.t.to(*args, **kwargs), self.size)
 
     def with_size(self, size: tuple[int, int]) -> Camera:
         return replace(self, size=size)

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import torch
 
+from reliefops.ops import _raster_cpu
+
 __all__ = ["rasterize_grid_mesh"]
 
 # Samples within this distance (in grid units) of an edge count as inside: a conservative
@@ -32,6 +34,7 @@ def rasterize_grid_mesh(
     attributes: torch.Tensor,
     size: tuple[int, int],
     front_sign: torch.Tensor,
+    engine: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Rasterise the two triangles of every cell of a warped vertex grid, nearest wins.
 
@@ -59,6 +62,9 @@ def rasterize_grid_mesh(
         attributes: ``(B, A, Hv, Wv)`` per-vertex attributes to interpolate.
         size: ``(Ho, Wo)`` of the output grid.
         front_sign: ``(B,)`` +1 or -1.
+        engine: ``"auto"`` (the compiled CPU kernel for CPU tensors when numba is
+            available, else the vectorised torch rasteriser), ``"torch"`` or ``"numba"``.
+            Both find the same winners (up to exact ties); the interpolation is shared.
 
     Returns:
         ``(attributes, weight, mask)``: ``(B, A, Ho, Wo)`` interpolated attributes (0 where
@@ -77,27 +83,83 @@ def rasterize_grid_mesh(
     ho, wo = size
     num_attr = attributes.shape[1]
     device = positions.device
-    dtype = positions.dtype
     out_attr = positions.new_zeros(batch, num_attr, ho, wo)
     out_weight = positions.new_zeros(batch, 1, ho, wo)
     out_mask = torch.zeros(batch, 1, ho, wo, dtype=torch.bool, device=device)
     if batch == 0 or hv < 2 or wv < 2 or ho == 0 or wo == 0:
         return out_attr, out_weight, out_mask
 
-    # Vertex indices of both triangles of every cell, flattened over (batch, cell, tri).
-    def corner(di: int, dj: int) -> torch.Tensor:
-        rows = torch.arange(di, hv - 1 + di, device=device)
-        cols = torch.arange(dj, wv - 1 + dj, device=device)
-        return (rows[:, None] * wv + cols[None, :]).reshape(-1)
+    if engine == "auto":
+        engine = "numba" if (positions.device.type == "cpu" and _raster_cpu.AVAILABLE) else "torch"
+    if engine == "numba":
+        covered_idx, win_vert, win_bary = _visibility_numba(positions, weight, valid, front_sign,
+                                                            size)
+    else:
+        covered_idx, win_vert, win_bary = _visibility_torch(positions, weight, valid, front_sign,
+                                                            size)
+    if covered_idx.numel() == 0:
+        return out_attr, out_weight, out_mask
+    # Perspective-correct interpolation, shared by both engines (differentiable in
+    # `attributes`): sum(l_i w_i a_i) / sum(l_i w_i).
+    win_lw = win_bary * weight.reshape(-1)[win_vert]
+    attr_flat = attributes.permute(1, 0, 2, 3).reshape(num_attr, -1)  # (A, B*Hv*Wv)
+    denom = win_lw.sum(1)
+    values = (attr_flat[:, win_vert] * win_lw[None]).sum(-1) / denom
+    b_idx = covered_idx // (ho * wo)
+    pix_idx = covered_idx % (ho * wo)
+    out_attr.view(batch, num_attr, -1)[b_idx, :, pix_idx] = values.t().to(out_attr.dtype)
+    out_weight.view(batch, -1)[b_idx, pix_idx] = denom.to(out_weight.dtype)
+    out_mask.view(batch, -1)[b_idx, pix_idx] = True
+    return out_attr, out_weight, out_mask
 
-    v00, v01, v10, v11 = corner(0, 0), corner(0, 1), corner(1, 0), corner(1, 1)
-    tri_vertices = torch.stack(
-        [torch.cat([v00, v11]), torch.cat([v01, v10]), torch.cat([v10, v01])], dim=1
-    )  # (T, 3) per batch item
+
+def _cell_vertices(hv: int, wv: int, device) -> torch.Tensor:
+    """``(T, 3)`` vertex ids (within one grid) of both triangles of every cell; triangle
+    ``2 * cell + k``."""
+    rows = torch.arange(hv - 1, device=device)[:, None] * wv
+    cols = torch.arange(wv - 1, device=device)[None, :]
+    v00 = (rows + cols).reshape(-1)
+    v01, v10, v11 = v00 + 1, v00 + wv, v00 + wv + 1
+    first = torch.stack([v00, v01, v10], dim=1)
+    second = torch.stack([v11, v10, v01], dim=1)
+    return torch.stack([first, second], dim=1).reshape(-1, 3)
+
+
+def _visibility_numba(positions, weight, valid, front_sign, size):
+    from reliefops.ops import _raster_cpu
+
+    batch, _, hv, wv = positions.shape
+    pos = positions.detach().to(torch.float64).numpy()
+    best_w, best_tri, best_bary = _raster_cpu.visibility(
+        pos[:, 0], pos[:, 1], weight.detach()[:, 0].to(torch.float64).numpy(),
+        valid[:, 0].numpy(), front_sign.detach().to(torch.float64).numpy(), size)
+    tri = torch.from_numpy(best_tri).reshape(-1)
+    covered_idx = (tri >= 0).nonzero()[:, 0]
+    tri = tri[covered_idx]
+    ho, wo = size
+    b_idx = covered_idx // (ho * wo)
+    # Triangle 2 * cell + k of cell (i, j): k = 0 is (v00, v01, v10), k = 1 (v11, v10, v01).
+    cell, second = tri // 2, (tri % 2).bool()
+    v00 = (cell // (wv - 1)) * wv + cell % (wv - 1) + b_idx * hv * wv
+    first_vertex = torch.where(second, v00 + wv + 1, v00)
+    win_vert = torch.stack([first_vertex, torch.where(second, v00 + wv, v00 + 1),
+                            torch.where(second, v00 + 1, v00 + wv)], dim=1)
+    win_bary = torch.from_numpy(best_bary).reshape(-1, 3)[covered_idx].to(positions.dtype)
+    return covered_idx, win_vert, win_bary
+
+
+def _visibility_torch(positions, weight, valid, front_sign, size):
+    """Vectorised scanline visibility: rows per triangle, then samples per row."""
+    batch, _, hv, wv = positions.shape
+    ho, wo = size
+    device, dtype = positions.device, positions.dtype
+    none = (torch.zeros(0, dtype=torch.int64, device=device),
+            torch.zeros(0, 3, dtype=torch.int64, device=device),
+            torch.zeros(0, 3, dtype=dtype, device=device))
+    tri_vertices = _cell_vertices(hv, wv, device)
     num_tri = tri_vertices.shape[0]
     flat_vertex = tri_vertices[None] + (torch.arange(batch, device=device) * hv * wv)[:, None, None]
     flat_vertex = flat_vertex.reshape(-1, 3)  # (B*T, 3)
-
     pos_flat = positions.permute(0, 2, 3, 1).reshape(-1, 2)
     px = pos_flat[:, 0][flat_vertex]  # (N, 3)
     py = pos_flat[:, 1][flat_vertex]
@@ -117,7 +179,7 @@ def rasterize_grid_mesh(
     keep &= (y_hi >= y_lo) & (x_hi_tri >= 0) & (x_lo_tri <= wo - 1)
     tri_ids = keep.nonzero()[:, 0]
     if tri_ids.numel() == 0:
-        return out_attr, out_weight, out_mask
+        return none
     px, py = px[tri_ids], py[tri_ids]
     y_lo = y_lo[tri_ids].long()
     row_counts = (y_hi[tri_ids].long() - y_lo + 1).clamp_min(0)
@@ -154,7 +216,7 @@ def rasterize_grid_mesh(
     # --- fragments: one entry per covered sample ----------------------------------------
     frag_row = torch.repeat_interleave(torch.arange(row_tri.numel(), device=device), span_counts)
     if frag_row.numel() == 0:
-        return out_attr, out_weight, out_mask
+        return none
     span_start = torch.cumsum(span_counts, 0) - span_counts
     frag_x = x_lo.long()[frag_row] + (
         torch.arange(frag_row.numel(), device=device) - span_start[frag_row]
@@ -175,27 +237,13 @@ def rasterize_grid_mesh(
 
     global_tri = tri_ids[frag_tri]
     vert = flat_vertex[global_tri]  # (F, 3) flat vertex ids
-    w_vert = weight.reshape(-1)[vert]  # (F, 3)
-    lw = bary * w_vert
-    frag_weight = lw.sum(1)
+    frag_weight = (bary * weight.reshape(-1)[vert]).sum(1)
     frag_batch = tri_batch[global_tri]
     pixel = (frag_batch * ho + frag_y) * wo + frag_x
     # z-test in one pass: the nearer fragment has the larger weight; pack (weight, id).
     packed = (_as_int_key(frag_weight) << 32) | torch.arange(frag_weight.numel(), device=device)
     best = torch.full((batch * ho * wo,), -1, dtype=torch.int64, device=device)
     best.scatter_reduce_(0, pixel, packed, reduce="amax", include_self=True)
-    covered = best >= 0
-    winner = (best[covered] & 0xFFFFFFFF)
-    win_lw = lw[winner]
-    win_vert = vert[winner]
-    attr_flat = attributes.permute(1, 0, 2, 3).reshape(num_attr, -1)  # (A, B*Hv*Wv)
-    numer = (attr_flat[:, win_vert] * win_lw[None]).sum(-1)  # (A, n)
-    denom = win_lw.sum(1)
-    values = numer / denom
-    covered_idx = covered.nonzero()[:, 0]
-    b_idx = covered_idx // (ho * wo)
-    pix_idx = covered_idx % (ho * wo)
-    out_attr.view(batch, num_attr, -1)[b_idx, :, pix_idx] = values.t().to(out_attr.dtype)
-    out_weight.view(batch, -1)[b_idx, pix_idx] = denom.to(out_weight.dtype)
-    out_mask.view(batch, -1)[b_idx, pix_idx] = True
-    return out_attr, out_weight, out_mask
+    covered_idx = (best >= 0).nonzero()[:, 0]
+    winner = best[covered_idx] & 0xFFFFFFFF
+    return covered_idx, vert[winner], bary[winner]

@@ -472,7 +472,10 @@ def sample_latlong(image: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
 
     Returns:
         ``(B, C, ...)``.  Wraps around in ``s`` (longitude), clamps in ``t`` (latitude).
-        Zero-length directions look along ``+z`` (the map's centre).
+        Within one texel of a pole (``t Hl < 1`` or ``t Hl > Hl - 1``) the colour fades to
+        the mean of the edge row with weight ``(1 - texels from the edge)^2``, exactly as
+        OpenImageIO's ``fade_to_pole``, so the pole has one colour.  Zero-length directions
+        look along ``+z`` (the map's centre).
 
     Example:
         >>> sample_latlong(torch.rand(1, 3, 8, 16), torch.randn(1, 3, 5)).shape
@@ -500,7 +503,17 @@ def sample_latlong(image: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
     out = F.grid_sample(wrapped, grid, mode="bilinear", padding_mode="border",
                         align_corners=False)
     out = out.reshape(C, batch, -1).transpose(0, 1) if out.shape[0] != batch else out
-    return out.reshape(batch, C, *rest)
+    out = out.reshape(batch, C, *rest)
+    # Within a texel of either pole, fade to the mean of the edge row with weight
+    # (1 - distance in texels)^2, as OpenImageIO does: without it the lookup at the pole
+    # would depend on the longitude (a pinch point).
+    rows = t.reshape(batch if t.shape[0] == batch else t.shape[0], 1, *rest) * H
+    w_top = (1 - rows).clamp(0, 1) ** 2
+    w_bottom = (rows - (H - 1)).clamp(0, 1) ** 2
+    shape = (image.shape[0], C) + (1,) * len(rest)
+    top = image[..., 0, :].mean(-1).reshape(shape)
+    bottom = image[..., -1, :].mean(-1).reshape(shape)
+    return (out * (1 - w_top - w_bottom) + w_top * top + w_bottom * bottom)
 
 
 def latlong_to_cubemap(image: torch.Tensor, face_size: int | None = None) -> torch.Tensor:

@@ -37,6 +37,13 @@ def _trusted(cls, *values):
     return obj
 
 
+def _common_batch(sizes: list[int]) -> int:
+    """The batch a set of (validated, broadcast-compatible) batch sizes has: the size that is
+    not 1, else 1.  Not ``max``: a batch of 0 broadcasts a batch of 1 to 0."""
+    others = [int(s) for s in sizes if s != 1]
+    return others[0] if others else 1
+
+
 def _as_tensor(x, dtype=None) -> torch.Tensor:
     """Sequences and NumPy arrays become tensors; tensors pass through untouched."""
     if isinstance(x, torch.Tensor):
@@ -123,10 +130,10 @@ class ReliefTexture:
 
     @property
     def batch(self) -> int:
-        """The batch size (the largest of the fields' batch sizes)."""
+        """The batch size (the fields' common batch size; a field of batch 1 broadcasts)."""
         sizes = [self.color.shape[0], self.displacement.shape[0]]
         sizes += [t.shape[0] for t in (self.normal, self.mask) if t is not None]
-        return max(sizes)
+        return _common_batch(sizes)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -198,8 +205,8 @@ class ReliefFrame:
 
     @property
     def batch(self) -> int:
-        return max(self.origin.shape[0], self.u_axis.shape[0], self.v_axis.shape[0],
-                   self.height.shape[0])
+        return _common_batch([self.origin.shape[0], self.u_axis.shape[0],
+                              self.v_axis.shape[0], self.height.shape[0]])
 
     def expand(self, batch: int) -> ReliefFrame:
         """The frame with every field broadcast to ``(batch, 3)``."""
@@ -287,7 +294,7 @@ class Camera:
 
     @property
     def batch(self) -> int:
-        return max(self.K.shape[0], self.R.shape[0], self.t.shape[0])
+        return _common_batch([self.K.shape[0], self.R.shape[0], self.t.shape[0]])
 
     @property
     def center(self) -> torch.Tensor:

@@ -7,9 +7,11 @@ one offset-texture fetch per attribute (+ per-pixel shading).  It only composes
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from reliefops import _validation as V
+from reliefops.ops import _raster_cpu
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
 from reliefops.ops.raster import rasterize_grid_mesh
@@ -76,28 +78,17 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     h = eye[:, 2]
 
     if method == "mesh":
-        coords_v, disp_v, valid_v = _prewarp.texel_vertex_grid(tex)
-        disp_v = V.broadcast_batch(disp_v, batch)
-        valid_v = V.broadcast_batch(valid_v, batch)
-        u_v, v_v = coords_v[:, 0:1], coords_v[:, 1:2]
-        # X(u, v, d) = origin + (u / W) u_axis + (v / H) v_axis + d height
-        points = (frame.origin[:, :, None, None]
-                  + (u_v / width) * frame.u_axis[:, :, None, None]
-                  + (v_v / height) * frame.v_axis[:, :, None, None]
-                  + disp_v * frame.height[:, :, None, None])
-        pixels, z = _fetch.project_points(points, cam)
-        near = 1e-6 * frame.u_axis.norm(dim=-1)[:, None, None, None]
-        facing = (h * sign > 0)[:, None, None, None]
-        valid = valid_v & (z > near) & facing
         # Front-facing triangles keep the orientation of the flat quad seen from the
-        # viewer's side (sign of (a x b).f decides how the texel grid's handedness maps).
+        # viewer's side (sign of (a x b).f decides how the texel grid's handedness maps);
+        # a camera on the wrong side of the plane sees no front face at all.
         a_x_b = torch.cross(frame.u_axis, frame.v_axis, dim=-1)
         front = -torch.sign((a_x_b * frame.height).sum(-1)) * sign
-        inv_z = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)),
-                            torch.zeros_like(z))
-        attributes = torch.cat([V.broadcast_batch(coords_v, batch), disp_v], dim=1)
-        values, weight, mask = rasterize_grid_mesh(pixels, inv_z, valid, attributes, cam.size,
-                                                   front)
+        front = torch.where(h * sign > 0, front, torch.zeros_like(front))
+        near = 1e-6 * float(frame.u_axis.norm(dim=-1).min())
+        if device.type == "cpu" and _raster_cpu.AVAILABLE:
+            values, weight, mask = _mesh_cpu(tex, frame, cam, front, near, batch)
+        else:
+            values, weight, mask = _mesh_torch(tex, frame, cam, front, near, batch)
         coords = values[:, :2]
         displacement = values[:, 2:3]
         depth = torch.where(mask, 1.0 / torch.where(mask, weight, torch.ones_like(weight)),
@@ -139,6 +130,47 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     displacement = torch.where(mask, displacement, torch.zeros_like(displacement))
     return {"coords": coords, "mask": mask, "depth": depth, "displacement": displacement,
             "rays": rays}
+
+
+def _mesh_torch(tex, frame, cam, front, near, batch):
+    """The warped texel grid projected to the view and rasterised (any device)."""
+    height, width = tex.size
+    coords_v, disp_v, valid_v = _prewarp.texel_vertex_grid(tex)
+    disp_v = V.broadcast_batch(disp_v, batch)
+    valid_v = V.broadcast_batch(valid_v, batch)
+    # X(u, v, d) = origin + (u / W) u_axis + (v / H) v_axis + d height
+    points = (frame.origin[:, :, None, None]
+              + (coords_v[:, 0:1] / width) * frame.u_axis[:, :, None, None]
+              + (coords_v[:, 1:2] / height) * frame.v_axis[:, :, None, None]
+              + disp_v * frame.height[:, :, None, None])
+    pixels, z = _fetch.project_points(points, cam)
+    valid = valid_v & (z > near)
+    inv_z = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)),
+                        torch.zeros_like(z))
+    attributes = torch.cat([V.broadcast_batch(coords_v, batch), disp_v], dim=1)
+    return rasterize_grid_mesh(pixels, inv_z, valid, attributes, cam.size, front)
+
+
+def _mesh_cpu(tex, frame, cam, front, near, batch):
+    """Same as :func:`_mesh_torch`, fused into one compiled CPU kernel."""
+    height, width = tex.size
+    # Homogeneous pixel of texel (u, v, d): K (R X + t) = c0 + u c1 + v c2 + d c3.
+    K, R, t = cam.K.double(), cam.R.double(), cam.t.double()
+    KR = K @ R
+    c0 = (KR @ frame.origin.double()[..., None])[..., 0] + (K @ t[..., None])[..., 0]
+    c1 = (KR @ (frame.u_axis.double() / width)[..., None])[..., 0]
+    c2 = (KR @ (frame.v_axis.double() / height)[..., None])[..., 0]
+    c3 = (KR @ frame.height.double()[..., None])[..., 0]
+    coeffs = torch.stack([c0, c1, c2, c3], dim=1).numpy()
+    disp = tex.displacement.detach()[:, 0].double().numpy()
+    valid = None if tex.mask is None else tex.mask[:, 0].numpy()
+    u, v, d, inv_z = _raster_cpu.render_mesh(disp, valid, coeffs, front.double().numpy(),
+                                             cam.size, near)
+    dtype = tex.dtype
+    values = torch.from_numpy(np.stack([u, v, d], axis=1)).to(dtype)
+    weight = torch.from_numpy(inv_z)[:, None]
+    mask = weight > 0
+    return values, weight.to(dtype), mask
 
 
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",

@@ -18,7 +18,7 @@ import numpy as np
 try:  # numba is a declared dependency; the import guard only keeps `import reliefops` light.
     import numba
 
-    _njit = numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+    _njit = numba.njit(cache=True, nogil=True, error_model="numpy")
     _prange = numba.prange
     AVAILABLE = True
 except ImportError:  # pragma: no cover - exercised only where numba is missing
@@ -137,3 +137,154 @@ def visibility(px: np.ndarray, py: np.ndarray, weight: np.ndarray, valid: np.nda
                 np.ascontiguousarray(valid, dtype=np.bool_),
                 np.ascontiguousarray(front, dtype=np.float64), ho, wo, best_w, best_tri, best_bary)
     return best_w, best_tri, best_bary
+
+
+@_njit
+def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near,
+                 out_u, out_v, out_d, out_w):  # noqa: C901
+    """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
+
+    disp: (Bd, H, W) displacement; valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
+    coeffs: (B, 4, 3) with x_h = c0 + u c1 + v c2 + d c3 the homogeneous pixel of texel
+    (u, v, d) (its third component is camera z); front: (B,) orientation of front faces.
+    Outputs (B, ho, wo): source u, v, displacement seen and the winner's 1/z (0 = empty).
+    """
+    batch = coeffs.shape[0]
+    bd, height, width = disp.shape
+    bm = valid_tex.shape[0]
+    hv, wv = height + 2, width + 2
+    for b in range(batch):
+        # Project the vertex grid (texel centres plus the quad's border ring).
+        xs = np.empty((hv, wv))
+        ys = np.empty((hv, wv))
+        ws = np.empty((hv, wv))
+        us = np.empty(wv)
+        vs = np.empty(hv)
+        ok = np.empty((hv, wv), dtype=np.bool_)
+        for j in range(wv):
+            us[j] = 0.0 if j == 0 else (float(width) if j == wv - 1 else j - 0.5)
+        for i in range(hv):
+            vs[i] = 0.0 if i == 0 else (float(height) if i == hv - 1 else i - 0.5)
+        for i in range(hv):
+            ti = min(max(i - 1, 0), height - 1)
+            for j in range(wv):
+                tj = min(max(j - 1, 0), width - 1)
+                d = disp[b if bd > 1 else 0, ti, tj]
+                u, v = us[j], vs[i]
+                cb = coeffs[b]
+                hx = cb[0, 0] + u * cb[1, 0] + v * cb[2, 0] + d * cb[3, 0]
+                hy = cb[0, 1] + u * cb[1, 1] + v * cb[2, 1] + d * cb[3, 1]
+                hz = cb[0, 2] + u * cb[1, 2] + v * cb[2, 2] + d * cb[3, 2]
+                good = hz > near
+                if bm > 0:
+                    good = good and valid_tex[b if bm > 1 else 0, ti, tj]
+                ok[i, j] = good
+                if good:
+                    xs[i, j] = hx / hz
+                    ys[i, j] = hy / hz
+                    ws[i, j] = 1.0 / hz
+                else:
+                    xs[i, j] = 0.0
+                    ys[i, j] = 0.0
+                    ws[i, j] = 0.0
+        best_w = out_w[b]
+        for i in range(hv - 1):
+            for j in range(wv - 1):
+                for k in range(2):
+                    if k == 0:
+                        i0, j0, i1, j1, i2, j2 = i, j, i, j + 1, i + 1, j
+                    else:
+                        i0, j0, i1, j1, i2, j2 = i + 1, j + 1, i + 1, j, i, j + 1
+                    if not (ok[i0, j0] and ok[i1, j1] and ok[i2, j2]):
+                        continue
+                    x0, y0 = xs[i0, j0], ys[i0, j0]
+                    x1, y1 = xs[i1, j1], ys[i1, j1]
+                    x2, y2 = xs[i2, j2], ys[i2, j2]
+                    e1x, e1y = x1 - x0, y1 - y0
+                    e2x, e2y = x2 - x0, y2 - y0
+                    det = e1x * e2y - e2x * e1y
+                    if det * front[b] <= 1e-12:
+                        continue
+                    r0 = max(int(math.ceil(min(y0, min(y1, y2)) - _EDGE_EPS)), 0)
+                    r1 = min(int(math.floor(max(y0, max(y1, y2)) + _EDGE_EPS)), ho - 1)
+                    if r1 < r0:
+                        continue
+                    if max(x0, max(x1, x2)) + _EDGE_EPS < 0:
+                        continue
+                    if min(x0, min(x1, x2)) - _EDGE_EPS > wo - 1:
+                        continue
+                    w0, w1, w2 = ws[i0, j0], ws[i1, j1], ws[i2, j2]
+                    for r in range(r0, r1 + 1):
+                        yr = float(r)
+                        lo = np.inf
+                        hi = -np.inf
+                        for e in range(3):
+                            if e == 0:
+                                xa, ya, xb, yb = x0, y0, x1, y1
+                            elif e == 1:
+                                xa, ya, xb, yb = x1, y1, x2, y2
+                            else:
+                                xa, ya, xb, yb = x2, y2, x0, y0
+                            if ya > yb or (ya == yb and xa > xb):
+                                xa, ya, xb, yb = xb, yb, xa, ya
+                            if yr < ya - _EDGE_EPS or yr > yb + _EDGE_EPS:
+                                continue
+                            span = yb - ya
+                            if span <= 0:
+                                lo = min(lo, xa)
+                                hi = max(hi, xb)
+                            else:
+                                t = min(max((yr - ya) / span, 0.0), 1.0)
+                                xc = xa + t * (xb - xa)
+                                lo = min(lo, xc)
+                                hi = max(hi, xc)
+                        if hi < lo:
+                            continue
+                        c0 = max(int(math.ceil(lo - _EDGE_EPS)), 0)
+                        c1 = min(int(math.floor(hi + _EDGE_EPS)), wo - 1)
+                        for c in range(c0, c1 + 1):
+                            dx = c - x0
+                            dy = yr - y0
+                            l1 = min(max((dx * e2y - e2x * dy) / det, 0.0), 1.0)
+                            l2 = min(max((e1x * dy - dx * e1y) / det, 0.0), 1.0)
+                            l0 = max(1.0 - l1 - l2, 0.0)
+                            norm = l0 + l1 + l2
+                            lw0 = l0 * w0 / norm
+                            lw1 = l1 * w1 / norm
+                            lw2 = l2 * w2 / norm
+                            wfrag = lw0 + lw1 + lw2
+                            if wfrag > best_w[r, c]:
+                                best_w[r, c] = wfrag
+                                ti0 = min(max(i0 - 1, 0), height - 1)
+                                ti1 = min(max(i1 - 1, 0), height - 1)
+                                ti2 = min(max(i2 - 1, 0), height - 1)
+                                tj0 = min(max(j0 - 1, 0), width - 1)
+                                tj1 = min(max(j1 - 1, 0), width - 1)
+                                tj2 = min(max(j2 - 1, 0), width - 1)
+                                bb = b if bd > 1 else 0
+                                inv = 1.0 / wfrag
+                                out_u[b, r, c] = (lw0 * us[j0] + lw1 * us[j1] + lw2 * us[j2]) * inv
+                                out_v[b, r, c] = (lw0 * vs[i0] + lw1 * vs[i1] + lw2 * vs[i2]) * inv
+                                out_d[b, r, c] = (lw0 * disp[bb, ti0, tj0]
+                                                  + lw1 * disp[bb, ti1, tj1]
+                                                  + lw2 * disp[bb, ti2, tj2]) * inv
+
+
+def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
+                front: np.ndarray, size: tuple[int, int], near: float):
+    """Run the fused mesh kernel; returns ``(u, v, displacement, inv_z)``, each
+    ``(B, ho, wo)`` float64 (``inv_z = 0`` where empty)."""
+    batch = coeffs.shape[0]
+    ho, wo = size
+    out_u = np.zeros((batch, ho, wo))
+    out_v = np.zeros((batch, ho, wo))
+    out_d = np.zeros((batch, ho, wo))
+    out_w = np.zeros((batch, ho, wo))
+    if valid_tex is None:
+        valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
+    _render_mesh(np.ascontiguousarray(disp, dtype=np.float64),
+                 np.ascontiguousarray(valid_tex, dtype=np.bool_),
+                 np.ascontiguousarray(coeffs, dtype=np.float64),
+                 np.ascontiguousarray(front, dtype=np.float64), ho, wo, float(near),
+                 out_u, out_v, out_d, out_w)
+    return out_u, out_v, out_d, out_w

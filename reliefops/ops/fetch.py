@@ -179,6 +179,8 @@ def _sample_opencv(image: torch.Tensor, coords: torch.Tensor, batch: int) -> tor
     _, channels, height, width = image.shape
     out_h, out_w = coords.shape[-2:]
     dtype = image.dtype
+    if batch == 0 or channels == 0 or out_h == 0 or out_w == 0:  # cv2.remap rejects empties
+        return image.new_zeros(batch, channels, out_h, out_w)
     np_dtype = np.float64 if dtype == torch.float64 else np.float32
     pitch = max(height, out_h) + 1
     src = image.detach().to("cpu", torch.float64 if dtype == torch.float64 else torch.float32)
@@ -264,10 +266,11 @@ def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor
     centers = texel_centers((ho, wo), offsets.dtype, offsets.device)[None] + torch.tensor(
         [u0, v0], dtype=offsets.dtype, device=offsets.device)[None, :, None, None]
     source_map = centers + offsets
-    flat_src = source_map.reshape(batch, 2, -1)
-    flat_off = offsets.reshape(batch, 2, -1)
-    flat_disp = disp.reshape(batch, 1, -1)
-    flat_mask = mask.reshape(batch, -1)
+    # Explicit sizes, not -1: reshape cannot infer -1 for an empty batch.
+    flat_src = source_map.reshape(batch, 2, ho * wo)
+    flat_off = offsets.reshape(batch, 2, ho * wo)
+    flat_disp = disp.reshape(batch, 1, ho * wo)
+    flat_mask = mask.reshape(batch, ho * wo)
     b_index = torch.arange(batch, device=offsets.device)[:, None, None]
 
     def gather(ix, iy):

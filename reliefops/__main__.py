@@ -1,0 +1,7 @@
+"""``python -m reliefops``: the same command line as the ``reliefops`` script."""
+
+import sys
+
+from reliefops.cli import main
+
+sys.exit(main())

@@ -1,0 +1,161 @@
+"""The ``reliefops`` command line: ``demo``, ``render SCENE.toml`` and ``info FILE``.
+
+Every command takes ``--device`` (``cpu``, ``cuda``, ``cuda:1`` ...) and ``--threads`` (torch
+CPU threads).  Errors the user can fix (a missing file, a bad scene key, an unreadable image)
+print one line on stderr, ``reliefops: error: ...``, and exit with status 2; no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+EXIT_USAGE = 2
+
+
+def _common(top: bool) -> argparse.ArgumentParser:
+    # The options are accepted before and after the command; a subcommand's parser must not
+    # overwrite a value given before the command with its own default, hence SUPPRESS there.
+    common = argparse.ArgumentParser(add_help=False)
+    group = common.add_argument_group("execution")
+    group.add_argument("--device", default="cpu" if top else argparse.SUPPRESS,
+                       help="torch device to render on: cpu (default), cuda, cuda:1, ...")
+    group.add_argument("--threads", type=int, default=None if top else argparse.SUPPRESS,
+                       metavar="N", help="torch CPU threads (default: torch's choice)")
+    return common
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (exposed for the docs and the tests)."""
+    common = _common(top=False)
+    parser = argparse.ArgumentParser(
+        prog="reliefops", parents=[_common(top=True)],
+        description="Relief texture mapping (Oliveira 2000, Fujita-Kanai 2003) from the "
+                    "command line: render the built-in demo, render a TOML scene file, or "
+                    "describe an image file.",
+        epilog="Run 'reliefops COMMAND --help' for a command's options; the scene file "
+               "format is documented in docs/scene-file.md.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    demo = sub.add_parser(
+        "demo", parents=[common], help="render the built-in procedural scene to files",
+        description="Render the built-in procedural relief texture and object from several "
+                    "views with cube-map reflection mapping; writes PNG (over the "
+                    "environment) and EXR (colour, A = mask, Z = camera depth) per view, "
+                    "contact strips, the relief texture and the environment; prints the paths.")
+    demo.add_argument("--out", default="reliefops_demo", metavar="DIR",
+                      help="output folder (created; default: ./reliefops_demo)")
+    demo.add_argument("--views", type=int, default=6, metavar="N",
+                      help="views of the relief and of the object (default 6)")
+    demo.add_argument("--size", type=int, default=256, metavar="PX",
+                      help="square image size in pixels (default 256)")
+    demo.add_argument("--no-object", action="store_true",
+                      help="render the relief texture only")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    render = sub.add_parser(
+        "render", parents=[common], help="render a TOML scene file",
+        description="Render a scene file: relief textures and objects from files, frames, "
+                    "cameras (intrinsics + look-at, OpenCV extrinsics or orbits of N views), "
+                    "lights, an environment, shading, method and output formats. The file "
+                    "is validated before anything is rendered. Reference: "
+                    "docs/scene-file.md.")
+    render.add_argument("scene", metavar="SCENE.toml", help="the scene file")
+    render.add_argument("--out", default=None, metavar="DIR",
+                        help="output folder (default: [output] dir of the scene, else "
+                             "<scene>_out beside it)")
+    render.add_argument("--check", action="store_true",
+                        help="only validate the scene file (and that its files exist)")
+    render.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    info = sub.add_parser(
+        "info", parents=[common], help="describe what an image file holds",
+        description="Describe a relief texture, relief object, render, cube map or plain "
+                    "image file: size, channels, stored frame, value ranges.")
+    info.add_argument("files", nargs="+", metavar="FILE", help="image file(s)")
+    return parser
+
+
+def _setup(args) -> None:
+    import torch
+
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be a positive integer, but got {args.threads}")
+        torch.set_num_threads(args.threads)
+    try:
+        device = torch.device(args.device)
+    except RuntimeError:
+        raise ValueError(f"--device must be a torch device such as cpu or cuda, but got "
+                         f"{args.device!r}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {args.device}: CUDA is not available in this torch build "
+                         "(use --device cpu)")
+    args.device = device
+
+
+def _cmd_demo(args) -> int:
+    from reliefops.demo import run_demo
+
+    if args.views < 1 or args.size < 16:
+        raise ValueError(f"--views must be >= 1 and --size >= 16, but got --views {args.views} "
+                         f"--size {args.size}")
+    paths = run_demo(Path(args.out), views=args.views, size=args.size,
+                     with_object=not args.no_object, progress=not args.quiet,
+                     device=args.device)
+    for path in paths:
+        print(path)
+    return 0
+
+
+def _cmd_render(args) -> int:
+    from reliefops.scene import load_scene, parse_scene, render_scene
+
+    spec = parse_scene(args.scene)
+    if args.check:
+        views = sum(c.pose.get("views", 1) for c in spec.cameras)
+        print(f"{args.scene}: ok ({len(spec.reliefs)} relief(s), {len(spec.objects)} "
+              f"object(s), {views} view(s))")
+        return 0
+    scene = load_scene(spec, device=args.device)
+    for path in render_scene(scene, args.out, progress=not args.quiet):
+        print(path)
+    return 0
+
+
+def _cmd_info(args) -> int:
+    from reliefops.io import describe
+
+    texts = [describe(path) for path in args.files]
+    print("\n\n".join(texts))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 ok, 2 a user error)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USAGE
+    from reliefops._validation import ReliefTypeError, ReliefValueError
+    from reliefops.io.errors import ReliefIOError
+    from reliefops.scene import SceneError
+
+    try:
+        _setup(args)
+        return {"demo": _cmd_demo, "render": _cmd_render, "info": _cmd_info}[args.command](args)
+    except (SceneError, ReliefIOError, ReliefValueError, ReliefTypeError, ValueError) as err:
+        message = " ".join(str(err).split())  # one line, whatever the source
+        print(f"reliefops: error: {message}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("reliefops: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

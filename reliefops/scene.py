@@ -1,0 +1,703 @@
+"""Scene files for ``reliefops render``: TOML in, validated up front, rendered to files.
+
+A scene names relief textures and/or relief objects (from files, or the built-in demo
+assets), where they sit, the cameras (intrinsics plus look-at, OpenCV extrinsics, or an orbit
+of N views), lights, an environment, the shading and the output formats.  The full reference
+with every key is ``docs/scene-file.md``; a minimal scene::
+
+    [[relief]]
+    file = "wall.exr"                 # written by reliefops.io.save_relief (frame inside)
+
+    [[camera]]
+    size = [240, 320]                 # [height, width] in pixels
+    fov_deg = 45
+    orbit = { radius = 2.5, elevation_deg = 30, views = 8 }
+
+Validation happens before anything is loaded or rendered: every error is a
+:class:`SceneError` whose one-line message names the file, the key and the fix, e.g.
+``scene.toml: [[relief]] #1: key 'displacement': file 'd.png' does not exist (paths are
+relative to the scene file's folder /data)``.
+
+Convention:
+    Vectors are ``[x, y, z]`` lists in world units, matrices are lists of rows (``K``, ``R``
+    row-major, as NumPy prints them), image sizes are ``[height, width]``.  Cameras follow
+    OpenCV (``x_cam = R X + t``); ``up`` is the world direction that appears up in the image.
+    Relative paths are relative to the scene file's folder.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+# The renderer's own lists of choices, so the scene file accepts exactly what render does.
+from reliefops.ops.fetch import BACKENDS
+from reliefops.ops.prewarp import METHODS
+from reliefops.render import EYE_MODES as EYES
+from reliefops.render import SHADINGS
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+__all__ = ["SceneError", "SceneSpec", "parse_scene", "load_scene", "render_scene", "Scene"]
+
+FORMATS = ("png", "jpg", "exr", "depth_png")
+LAYOUTS = ("auto", "hcross", "vcross", "faces", "latlong")
+SHADING_OPTIONS = ("reflectivity", "fresnel", "ambient", "specular", "shininess", "shadows")
+
+_TOP_KEYS = {"output", "render", "relief", "object", "camera", "light", "environment"}
+_OUTPUT_KEYS = {"dir", "name", "formats", "depth_scale", "background", "alpha"}
+_RENDER_KEYS = {"method", "shading", "eye", "margin", "backend", "dtype", *SHADING_OPTIONS}
+_RELIEF_KEYS = {"name", "file", "color", "displacement", "normal", "mask", "normal_convention",
+                "invert", "normalize", "builtin", "frame", "quad"}
+_FRAME_KEYS = {"origin", "u_axis", "v_axis", "height"}
+_QUAD_KEYS = {"center", "size", "height_scale", "rotation"}
+_OBJECT_KEYS = {"name", "file", "builtin", "resolution"}
+_CAMERA_KEYS = {"name", "size", "K", "fx", "fy", "cx", "cy", "fov_deg", "eye", "target", "up",
+                "R", "t", "rvec", "tvec", "orbit"}
+_ORBIT_KEYS = {"target", "radius", "elevation_deg", "views", "axis", "start_deg", "sweep_deg",
+               "up"}
+_LIGHT_KEYS = {"type", "direction", "position", "color", "attenuation"}
+_ENV_KEYS = {"file", "layout", "face_size", "builtin"}
+
+
+class SceneError(ValueError):
+    """A scene file is malformed: the message names the file, the key and the fix."""
+
+
+# -- small validated readers -----------------------------------------------------------------
+
+class _Reader:
+    """Reads one table of the scene with messages that say where ("file: [table]: key")."""
+
+    def __init__(self, path: Path, where: str, table: dict[str, Any], allowed: set[str]):
+        self.path, self.where, self.table = path, where, table
+        unknown = sorted(set(table) - allowed)
+        if unknown:
+            self.fail(unknown[0], "is not a known key", "allowed keys: "
+                      + ", ".join(sorted(allowed)) + "; see docs/scene-file.md")
+
+    def fail(self, key: str | None, problem: str, fix: str | None = None):
+        where = f"{self.path}: {self.where}" + (f": key '{key}'" if key else "")
+        raise SceneError(f"{where}: {problem}" + (f" ({fix})" if fix else ""))
+
+    def has(self, key: str) -> bool:
+        return key in self.table
+
+    def get(self, key: str, kind, default=None, required: bool = False):
+        if key not in self.table:
+            if required:
+                self.fail(key, "is missing", f"add {key} = ...")
+            return default
+        value = self.table[key]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+            names = " or ".join(k.__name__ for k in kinds).replace("str", "a string").replace(
+                "float", "a number").replace("int", "an integer").replace("bool", "true/false")
+            self.fail(key, f"must be {names}, but got {value!r}")
+        return value
+
+    def number(self, key: str, default=None, required=False, positive=False, minimum=None):
+        value = self.get(key, float, default, required)
+        if value is None:
+            return None
+        if not math.isfinite(value):
+            self.fail(key, f"must be finite, but got {value!r}")
+        if positive and value <= 0:
+            self.fail(key, f"must be > 0, but got {value!r}")
+        if minimum is not None and value < minimum:
+            self.fail(key, f"must be >= {minimum}, but got {value!r}")
+        return value
+
+    def integer(self, key: str, default=None, required=False, minimum=None):
+        value = self.get(key, int, default, required)
+        if value is not None and minimum is not None and value < minimum:
+            self.fail(key, f"must be >= {minimum}, but got {value!r}")
+        return value
+
+    def choice(self, key: str, choices, default):
+        value = self.get(key, str, default)
+        if value not in choices:
+            self.fail(key, f"must be one of {', '.join(repr(c) for c in choices)}, "
+                      f"but got {value!r}")
+        return value
+
+    def vector(self, key: str, length: int = 3, default=None, required=False):
+        value = self.get(key, list, default, required)
+        if value is None:
+            return None
+        if len(value) != length or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                for v in value):
+            self.fail(key, f"must be a list of {length} finite numbers, but got {value!r}")
+        return [float(v) for v in value]
+
+    def matrix(self, key: str, default=None):
+        value = self.get(key, list, default)
+        if value is None:
+            return None
+        ok = len(value) == 3 and all(isinstance(r, list) and len(r) == 3 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            for v in r) for r in value)
+        if not ok:
+            self.fail(key, f"must be a 3x3 matrix as a list of 3 rows of 3 numbers, "
+                      f"but got {value!r}")
+        return [[float(v) for v in r] for r in value]
+
+    def file(self, key: str, required=False, pattern=False):
+        value = self.get(key, str, None, required)
+        if value is None:
+            return None
+        resolved = Path(value).expanduser()
+        if not resolved.is_absolute():
+            resolved = self.path.parent / resolved
+        probe = [Path(str(resolved).replace("{face}", "px"))] if pattern else [resolved]
+        for p in probe:
+            if not p.is_file():
+                self.fail(key, f"file {value!r} does not exist", "paths are relative to the "
+                          f"scene file's folder {self.path.parent}")
+        return resolved
+
+    def table_of(self, key: str, allowed: set[str]) -> _Reader | None:
+        value = self.get(key, dict)
+        if value is None:
+            return None
+        where = f"[{key}]" if self.where == "top level" else f"{self.where}.{key}"
+        return _Reader(self.path, where, value, allowed)
+
+
+# -- the validated scene (plain data, nothing loaded) ------------------------------------------
+
+@dataclass
+class ReliefSpec:
+    name: str
+    file: Path | None = None
+    color: Path | None = None
+    displacement: Path | None = None
+    normal: Path | None = None
+    mask: Path | None = None
+    normal_convention: str = "opengl"
+    invert: bool = False
+    normalize: bool = False
+    builtin: str | None = None
+    frame: dict[str, Any] | None = None
+    quad: dict[str, Any] | None = None
+
+
+@dataclass
+class ObjectSpec:
+    name: str
+    file: Path | None = None
+    builtin: str | None = None
+    resolution: int = 48
+
+
+@dataclass
+class CameraSpec:
+    name: str
+    size: tuple[int, int]
+    K: list[list[float]]
+    pose: dict[str, Any]
+
+
+@dataclass
+class SceneSpec:
+    """A validated scene file: every key checked, every file known to exist."""
+
+    path: Path
+    reliefs: list[ReliefSpec]
+    objects: list[ObjectSpec]
+    cameras: list[CameraSpec]
+    lights: list[dict[str, Any]]
+    environment: dict[str, Any] | None
+    render: dict[str, Any]
+    shading_options: dict[str, Any]
+    output: dict[str, Any] = field(default_factory=dict)
+
+
+def _intrinsics(r: _Reader, size: tuple[int, int]) -> list[list[float]]:
+    h, w = size
+    given = [k for k in ("K", "fov_deg", "fx") if r.has(k)]
+    if len(given) != 1:
+        r.fail(None, "needs exactly one of K, fov_deg or fx (+ fy, cx, cy)" if not given else
+               f"gives {' and '.join(given)}; use exactly one way to set the intrinsics",
+               "e.g. fov_deg = 45 (horizontal field of view)")
+    if r.has("K"):
+        K = r.matrix("K")
+        if K[2] != [0.0, 0.0, 1.0] or K[0][0] == 0 or K[1][1] == 0:
+            r.fail("K", f"must be an intrinsic matrix [[fx,0,cx],[0,fy,cy],[0,0,1]], but got {K}")
+        return K
+    if r.has("fov_deg"):
+        fov = r.number("fov_deg")
+        if not 0 < fov < 180:
+            r.fail("fov_deg", f"must be in (0, 180) degrees, but got {fov}")
+        f = 0.5 * w / math.tan(math.radians(fov) / 2)
+        return [[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]
+    fx = r.number("fx", positive=True)
+    fy = r.number("fy", default=fx, positive=True)
+    cx = r.number("cx", default=(w - 1) / 2)
+    cy = r.number("cy", default=(h - 1) / 2)
+    return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+
+
+def _camera(path: Path, index: int, table: dict) -> CameraSpec:
+    r = _Reader(path, f"[[camera]] #{index + 1}", table, _CAMERA_KEYS)
+    name = r.get("name", str, f"camera{index + 1}")
+    size_list = r.get("size", list, required=True)
+    if (len(size_list) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0
+                                       for s in size_list)):
+        r.fail("size", f"must be [height, width] in pixels (two positive integers), "
+               f"but got {size_list!r}")
+    size = (int(size_list[0]), int(size_list[1]))
+    K = _intrinsics(r, size)
+    ways = [w for w in ("eye", "R", "rvec", "orbit") if r.has(w)]
+    if len(ways) != 1:
+        r.fail(None, "needs exactly one pose: eye (+ target, up), R + t, rvec + tvec, or orbit"
+               if not ways else f"gives {' and '.join(ways)}; use exactly one pose",
+               "e.g. eye = [0, 0, -2] and target = [0, 0, 0]")
+    way = ways[0]
+    if way == "eye":
+        pose = {"kind": "look_at", "eye": r.vector("eye"),
+                "target": r.vector("target", default=[0.0, 0.0, 0.0]),
+                "up": r.vector("up", default=[0.0, -1.0, 0.0])}
+        if pose["eye"] == pose["target"]:
+            r.fail("target", "must differ from eye", "move the camera or the target")
+    elif way == "R":
+        pose = {"kind": "extrinsics", "R": r.matrix("R"), "t": r.vector("t", required=True)}
+    elif way == "rvec":
+        pose = {"kind": "opencv", "rvec": r.vector("rvec"), "tvec": r.vector("tvec",
+                                                                            required=True)}
+    else:
+        o = r.table_of("orbit", _ORBIT_KEYS)
+        pose = {"kind": "orbit", "target": o.vector("target", default=[0.0, 0.0, 0.0]),
+                "radius": o.number("radius", required=True, positive=True),
+                "elevation_deg": o.number("elevation_deg", default=30.0),
+                "views": o.integer("views", default=8, minimum=1),
+                "axis": o.choice("axis", ("-z", "y"), "-z"),
+                "start_deg": o.number("start_deg", default=0.0),
+                "sweep_deg": o.number("sweep_deg", default=360.0)}
+    for key in ("target", "up"):
+        if way != "eye" and r.has(key):
+            r.fail(key, f"only goes with eye (a look-at camera), not with {way}",
+                   "for an orbit put target inside the orbit table")
+    if way != "R" and r.has("t"):
+        r.fail("t", "only goes with R")
+    if way != "rvec" and r.has("tvec"):
+        r.fail("tvec", "only goes with rvec")
+    return CameraSpec(name, size, K, pose)
+
+
+def _relief(path: Path, index: int, table: dict) -> ReliefSpec:
+    r = _Reader(path, f"[[relief]] #{index + 1}", table, _RELIEF_KEYS)
+    spec = ReliefSpec(name=r.get("name", str, f"relief{index + 1}"))
+    sources = [k for k in ("file", "color", "builtin") if r.has(k)]
+    if len(sources) != 1:
+        r.fail(None, "needs exactly one source: file (a relief EXR), color + displacement "
+               "(images), or builtin = \"demo\"" if not sources else
+               f"gives {' and '.join(sources)}; use exactly one source")
+    if r.has("file"):
+        spec.file = r.file("file")
+        for key in ("displacement", "normal", "mask"):
+            if r.has(key):
+                r.fail(key, "only goes with color (separate images), not with file")
+    elif r.has("color"):
+        spec.color = r.file("color")
+        spec.displacement = r.file("displacement", required=True)
+        spec.normal = r.file("normal")
+        spec.mask = r.file("mask")
+        spec.normal_convention = r.choice("normal_convention", ("opengl", "directx"), "opengl")
+        spec.invert = r.get("invert", bool, False)
+        spec.normalize = r.get("normalize", bool, False)
+    else:
+        spec.builtin = r.choice("builtin", ("demo",), "demo")
+    if r.has("frame") and r.has("quad"):
+        r.fail("quad", "cannot be combined with frame; give one placement")
+    if r.has("frame"):
+        f = r.table_of("frame", _FRAME_KEYS)
+        spec.frame = {k: f.vector(k, required=True) for k in ("origin", "u_axis", "v_axis",
+                                                               "height")}
+    elif r.has("quad"):
+        q = r.table_of("quad", _QUAD_KEYS)
+        spec.quad = {"center": q.vector("center", default=[0.0, 0.0, 0.0]),
+                     "size": q.vector("size", 2, default=[1.0, 1.0]),
+                     "height_scale": q.number("height_scale", default=0.2, positive=True),
+                     "rotation": q.matrix("rotation")}
+    elif spec.color is not None:
+        r.fail(None, "needs a placement: frame = {origin, u_axis, v_axis, height} or quad = "
+               "{center, size, height_scale}", "separate images carry no frame")
+    return spec
+
+
+def _light(path: Path, index: int, table: dict) -> dict[str, Any]:
+    r = _Reader(path, f"[[light]] #{index + 1}", table, _LIGHT_KEYS)
+    kind = r.choice("type", ("directional", "point"), "directional")
+    light = {"type": kind, "color": r.vector("color", default=[1.0, 1.0, 1.0])}
+    if kind == "directional":
+        light["direction"] = r.vector("direction", required=True)
+        if not any(light["direction"]):
+            r.fail("direction", "must be a non-zero vector (from the surface toward the light)")
+        for key in ("position", "attenuation"):
+            if r.has(key):
+                r.fail(key, "only goes with type = \"point\"")
+    else:
+        light["position"] = r.vector("position", required=True)
+        light["attenuation"] = r.number("attenuation", default=0.0, minimum=0.0)
+        if r.has("direction"):
+            r.fail("direction", "only goes with type = \"directional\"")
+    return light
+
+
+def _as_list(path: Path, data: dict, key: str) -> list[dict]:
+    value = data.get(key, [])
+    if isinstance(value, dict):
+        value = [value]
+    if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+        raise SceneError(f"{path}: key '{key}' must be an array of tables ([[{key}]]), "
+                         f"but got {value!r}")
+    return value
+
+
+def parse_scene(path: str | os.PathLike) -> SceneSpec:
+    """Read and validate a scene file; nothing is loaded or rendered.
+
+    Raises:
+        SceneError: a missing or unreadable file, invalid TOML (with line and column), an
+            unknown, missing or ill-typed key, a referenced file that does not exist, or an
+            inconsistent combination; one line naming the file, the key and the fix.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SceneError(f"{path}: scene file does not exist" + (
+            " (it is a folder)" if path.is_dir() else ""))
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
+        raise SceneError(f"{path}: invalid TOML: {err}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise SceneError(f"{path}: cannot read the scene file: {err}") from None
+    top = _Reader(path, "top level", data, _TOP_KEYS)
+
+    reliefs = [_relief(path, i, t) for i, t in enumerate(_as_list(path, data, "relief"))]
+    objects = []
+    for i, t in enumerate(_as_list(path, data, "object")):
+        r = _Reader(path, f"[[object]] #{i + 1}", t, _OBJECT_KEYS)
+        sources = [k for k in ("file", "builtin") if r.has(k)]
+        if len(sources) != 1:
+            r.fail(None, "needs exactly one source: file (an object EXR from "
+                   "reliefops.io.save_object) or builtin = \"demo\"")
+        objects.append(ObjectSpec(r.get("name", str, f"object{i + 1}"), r.file("file"),
+                                  r.choice("builtin", ("demo",), "demo") if r.has("builtin")
+                                  else None, r.integer("resolution", 48, minimum=4)))
+    if not reliefs and not objects:
+        top.fail(None, "has nothing to render", "add a [[relief]] or an [[object]] table")
+    cameras = [_camera(path, i, t) for i, t in enumerate(_as_list(path, data, "camera"))]
+    if not cameras:
+        top.fail(None, "has no camera", "add a [[camera]] table with size, fov_deg and a pose")
+    lights = [_light(path, i, t) for i, t in enumerate(_as_list(path, data, "light"))]
+
+    render_r = top.table_of("render", _RENDER_KEYS) or _Reader(path, "[render]", {},
+                                                                _RENDER_KEYS)
+    margin = render_r.get("margin", (str, int), "auto")
+    if margin != "auto" and (isinstance(margin, str) or margin < 0):
+        render_r.fail("margin", f"must be \"auto\" or a non-negative integer, but got {margin!r}")
+    render_opts = {
+        "method": render_r.choice("method", METHODS, "mesh"),
+        "shading": render_r.choice("shading", SHADINGS, "color"),
+        "eye": render_r.choice("eye", EYES, "per_pixel"),
+        "margin": margin,
+        "backend": render_r.choice("backend", BACKENDS, "torch"),
+        "dtype": render_r.choice("dtype", ("float32", "float64"), "float32"),
+    }
+    shading_options: dict[str, Any] = {}
+    for key in ("reflectivity", "ambient", "specular", "shininess"):
+        if render_r.has(key):
+            shading_options[key] = render_r.number(key, minimum=0.0)
+    if render_r.has("fresnel"):
+        shading_options["fresnel"] = render_r.number("fresnel", minimum=0.0)
+    if render_r.has("shadows"):
+        shading_options["shadows"] = render_r.get("shadows", bool)
+    if shading_options and render_opts["shading"] == "color":
+        render_r.fail(sorted(shading_options)[0], "only applies to a lit shading",
+                      "set shading = \"lambert\", \"phong\" or \"reflect\", or drop it")
+    if render_opts["shading"] in ("lambert", "phong") and not lights:
+        render_r.fail("shading", f"\"{render_opts['shading']}\" needs at least one light",
+                      "add a [[light]] table with direction = [x, y, z]")
+
+    environment = None
+    env_r = top.table_of("environment", _ENV_KEYS)
+    if env_r is not None:
+        sources = [k for k in ("file", "builtin") if env_r.has(k)]
+        if len(sources) != 1:
+            env_r.fail(None, "needs exactly one source: file (a cube map or lat-long image) "
+                       "or builtin = \"sky\"")
+        layout = env_r.choice("layout", LAYOUTS, "auto")
+        environment = {"file": env_r.file("file", pattern=layout == "faces"
+                                          or "{face}" in str(env_r.table.get("file", ""))),
+                       "builtin": env_r.choice("builtin", ("sky",), "sky")
+                       if env_r.has("builtin") else None,
+                       "layout": layout, "face_size": env_r.integer("face_size", minimum=1)}
+    if render_opts["shading"] == "reflect" and environment is None:
+        render_r.fail("shading", "\"reflect\" needs an environment",
+                      "add [environment] with file = \"sky.exr\" or builtin = \"sky\"")
+
+    out_r = top.table_of("output", _OUTPUT_KEYS) or _Reader(path, "[output]", {}, _OUTPUT_KEYS)
+    formats = out_r.get("formats", list, ["png", "exr"])
+    for fmt in formats:
+        if fmt not in FORMATS:
+            out_r.fail("formats", f"must list formats among {', '.join(FORMATS)}, but got "
+                       f"{fmt!r}")
+    if not formats:
+        out_r.fail("formats", "must name at least one format", "e.g. formats = [\"png\", "
+                   "\"exr\"]")
+    background = out_r.get("background", (str, list), "black")
+    if isinstance(background, str) and background not in ("black", "environment"):
+        out_r.fail("background", f"must be \"black\", \"environment\" or [r, g, b], but got "
+                   f"{background!r}")
+    if isinstance(background, list):
+        background = out_r.vector("background")
+    if background == "environment" and environment is None:
+        out_r.fail("background", "\"environment\" needs an [environment] table")
+    name = out_r.get("name", str, "view")
+    if not name or any(c in name for c in "/\\"):
+        out_r.fail("name", f"must be a plain file-name prefix, but got {name!r}")
+    dir_value = out_r.get("dir", str, None)
+    output = {
+        "dir": (path.parent / dir_value) if dir_value else path.parent / f"{path.stem}_out",
+        "name": name,
+        "formats": list(dict.fromkeys(formats)),
+        "depth_scale": out_r.number("depth_scale", default=1000.0, positive=True),
+        "background": background,
+        "alpha": out_r.get("alpha", bool, False),
+    }
+    if output["alpha"] and "jpg" in formats and len(formats) == 1:
+        out_r.fail("alpha", "has no effect on jpg (no alpha channel)", "add \"png\"")
+    return SceneSpec(path, reliefs, objects, cameras, lights, environment, render_opts,
+                     shading_options, output)
+
+
+# -- loading and rendering --------------------------------------------------------------------
+
+@dataclass
+class Scene:
+    """A loaded scene: tensors ready for :func:`reliefops.render`."""
+
+    spec: SceneSpec
+    reliefs: list[tuple[str, Any, Any]]   # (name, ReliefTexture, ReliefFrame)
+    objects: list[tuple[str, Any]]        # (name, ReliefObject)
+    cameras: list[tuple[str, Any]]        # (name, Camera batch of its views)
+    lights: list[Any]
+    env: Any | None
+
+
+def _tensor(x, dtype, device):
+    return torch.tensor(x, dtype=dtype, device=device)
+
+
+def load_scene(spec: SceneSpec, device: str | torch.device = "cpu") -> Scene:
+    """Load the files and build the tensors of a validated scene.
+
+    Raises:
+        ReliefIOError: a referenced file is unreadable, truncated or of the wrong kind.
+        SceneError: a relief file without a frame and no frame/quad in the scene; a frame
+            or camera the types reject (degenerate axes, a non-rotation R).
+    """
+    from reliefops import _validation as V
+    from reliefops import demo
+    from reliefops import io as rio
+    from reliefops.types import Camera, DirectionalLight, PointLight, ReliefFrame
+
+    dtype = torch.float64 if spec.render["dtype"] == "float64" else torch.float32
+    path = spec.path
+
+    def wrap(where: str, fn):
+        try:
+            return fn()
+        except (V.ReliefValueError, V.ReliefTypeError) as err:
+            raise SceneError(f"{path}: {where}: {err}") from None
+
+    reliefs = []
+    for i, r in enumerate(spec.reliefs):
+        where = f"[[relief]] #{i + 1}"
+        frame = None
+        if r.file is not None:
+            tex, frame = rio.load_relief(r.file, dtype=dtype, device=device)
+        elif r.color is not None:
+            tex = rio.load_relief_images(r.color, r.displacement, r.normal, r.mask,
+                                         normal_convention=r.normal_convention,
+                                         invert=r.invert, normalize=r.normalize, dtype=dtype,
+                                         device=device)
+        else:
+            tex, frame = demo.demo_texture(dtype=dtype).to(device), demo.demo_frame(dtype)
+        if r.frame is not None:
+            frame = wrap(where + ": frame", lambda r=r: ReliefFrame(
+                *(_tensor(r.frame[k], dtype, device) for k in ("origin", "u_axis", "v_axis",
+                                                              "height"))))
+        elif r.quad is not None:
+            q = r.quad
+            frame = wrap(where + ": quad", lambda q=q: ReliefFrame.from_quad(
+                _tensor(q["center"], dtype, device), q["size"], q["height_scale"],
+                None if q["rotation"] is None else _tensor(q["rotation"], dtype, device)))
+        if frame is None:
+            raise SceneError(f"{path}: {where}: the relief file {r.file} stores no frame (fix: "
+                             "add frame = {origin, u_axis, v_axis, height} or quad = {center, "
+                             "size, height_scale})")
+        reliefs.append((r.name, tex, frame.to(dtype=dtype, device=device)))
+
+    objects = []
+    for o in spec.objects:
+        if o.file is not None:
+            from reliefops.io.objects import load_object
+
+            obj = load_object(o.file, dtype=dtype, device=device)
+        else:
+            obj = demo.demo_object(o.resolution, dtype=dtype).to(device=device)
+        objects.append((o.name, obj))
+
+    cameras = []
+    for i, c in enumerate(spec.cameras):
+        where = f"[[camera]] #{i + 1}"
+        K = _tensor(c.K, dtype, device)
+        p = c.pose
+
+        def build(p=p, K=K, c=c):
+            if p["kind"] == "look_at":
+                return Camera.look_at(_tensor(p["eye"], dtype, device),
+                                      _tensor(p["target"], dtype, device),
+                                      _tensor(p["up"], dtype, device), K, c.size)
+            if p["kind"] == "extrinsics":
+                return Camera(K, _tensor(p["R"], dtype, device), _tensor(p["t"], dtype, device),
+                              c.size)
+            if p["kind"] == "opencv":
+                return Camera.from_opencv(K, p["rvec"], p["tvec"], c.size).to(device=device)
+            cams = demo.orbit_cameras(p["views"], p["radius"], p["elevation_deg"], c.size,
+                                      target=p["target"], axis=p["axis"],
+                                      start_deg=p["start_deg"], sweep_deg=p["sweep_deg"],
+                                      dtype=dtype)
+            return Camera(K.expand(p["views"], 3, 3), cams.R, cams.t, c.size).to(device=device)
+
+        cameras.append((c.name, wrap(where, build)))
+
+    lights = []
+    for i, light in enumerate(spec.lights):
+        where = f"[[light]] #{i + 1}"
+        color = _tensor(light["color"], dtype, device)
+        if light["type"] == "directional":
+            lights.append(wrap(where, lambda light=light, color=color: DirectionalLight(
+                _tensor(light["direction"], dtype, device), color)))
+        else:
+            lights.append(wrap(where, lambda light=light, color=color: PointLight(
+                _tensor(light["position"], dtype, device), color, light["attenuation"])))
+
+    env = None
+    if spec.environment is not None:
+        e = spec.environment
+        if e["file"] is not None:
+            env = rio.load_cubemap(e["file"], layout=e["layout"], face_size=e["face_size"],
+                                   dtype=dtype, device=device)
+        else:
+            env = demo.demo_environment(e["face_size"] or 64, dtype=dtype).to(device)
+    return Scene(spec, reliefs, objects, cameras, lights, env)
+
+
+def _slice_camera(cams, start: int, stop: int):
+    def part(x):
+        return x if x.shape[0] == 1 else x[start:stop]
+
+    return type(cams)(part(cams.K), part(cams.R), part(cams.t), cams.size)
+
+
+def _slice_result(result, k: int):
+    def part(x):
+        return None if x is None else x[k:k + 1]
+
+    return type(result)(part(result.color), part(result.depth), part(result.mask),
+                        part(result.coords), part(result.normal), part(result.face))
+
+
+def render_scene(scene: Scene, out_dir: str | os.PathLike | None = None,
+                 progress: bool = True, chunk: int = 4) -> list[Path]:
+    """Render every camera's views of every relief and object, z-composited into one image
+    per view, and write the requested formats.
+
+    Files: ``<dir>/<name>_<camera>_<view:03d>.<ext>`` with ``.png``/``.jpg`` (colour over the
+    background), ``.exr`` (colour, A = mask, Z = camera depth, coords) and
+    ``_depth.png`` (16-bit, ``round(z * depth_scale)``, 0 = empty).
+
+    Returns:
+        The paths written, in order.
+    """
+    from tqdm import tqdm
+
+    from reliefops import demo
+    from reliefops import io as rio
+    from reliefops.ops.depth import composite_results
+    from reliefops.render import render
+
+    spec = scene.spec
+    out = Path(out_dir) if out_dir is not None else spec.output["dir"]
+    out.mkdir(parents=True, exist_ok=True)
+    options = dict(method=spec.render["method"], shading=spec.render["shading"],
+                   eye=spec.render["eye"], margin=spec.render["margin"],
+                   backend=spec.render["backend"])
+    if spec.render["shading"] != "color":
+        options.update(env=scene.env, lights=scene.lights or None, **spec.shading_options)
+    total = sum(cam.batch for _, cam in scene.cameras)
+    written: list[Path] = []
+    with tqdm(total=total, desc="render", unit="view", disable=not progress or total < 2,
+              file=sys.stderr) as bar:
+        for cam_name, cams in scene.cameras:
+            # Views go through render in batches (one call per chunk, no per-view loop in
+            # the renderer), small enough to keep memory flat and the progress bar moving.
+            for start in range(0, cams.batch, chunk):
+                stop = min(start + chunk, cams.batch)
+                cam = _slice_camera(cams, start, stop)
+                results = [render(tex, frame, cam, **options) for _, tex, frame in scene.reliefs]
+                if scene.objects:
+                    from reliefops.objects import render_object
+
+                    results += [render_object(obj, cam, **options) for _, obj in scene.objects]
+                result = results[0] if len(results) == 1 else composite_results(results)
+                for k in range(stop - start):
+                    stem = out / f"{spec.output['name']}_{cam_name}_{start + k:03d}"
+                    written += _write_view(stem, _slice_result(result, k), spec.output,
+                                           scene.env, _slice_camera(cam, k, k + 1), demo, rio)
+                    bar.update(1)
+    return written
+
+
+def _write_view(stem: Path, result, output: dict, env, cam, demo, rio) -> list[Path]:
+    written = []
+    background = output["background"]
+    if "png" in output["formats"] or "jpg" in output["formats"]:
+        if background == "environment":
+            backdrop = demo.environment_background(env, cam).to(result.color.dtype)
+        elif background == "black":
+            backdrop = torch.zeros_like(result.color)
+        else:
+            backdrop = torch.tensor(background, dtype=result.color.dtype,
+                                    device=result.color.device).view(1, -1, 1, 1)
+        if backdrop.shape[1] != result.color.shape[1]:
+            backdrop = backdrop[:, :1].expand_as(result.color)
+        color = torch.where(result.mask, result.color, backdrop.expand_as(result.color))
+        composed = type(result)(color, result.depth, result.mask, result.coords)
+        if "png" in output["formats"]:
+            written.append(rio.save_render(stem.with_suffix(".png"), composed,
+                                           alpha=output["alpha"]))
+        if "jpg" in output["formats"]:
+            written.append(rio.save_render(stem.with_suffix(".jpg"), composed))
+    if "exr" in output["formats"]:
+        written.append(rio.save_render(stem.with_suffix(".exr"), result))
+    if "depth_png" in output["formats"]:
+        written.append(rio.save_depth_png(stem.with_name(stem.name + "_depth.png"),
+                                          result.depth[:1], output["depth_scale"]))
+    return written

@@ -1,0 +1,214 @@
+"""Scene files: validation (every error names the file, the key and the fix) and rendering
+(the scene renders exactly what the equivalent ro.render call renders)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import reliefops as ro
+from reliefops.io import (
+    load_relief,
+    load_render,
+    read_image,
+    save_cubemap,
+    save_relief,
+    write_image,
+)
+from reliefops.scene import SceneError, load_scene, parse_scene, render_scene
+
+
+def _tex(size=32):
+    y, x = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size),
+                          indexing="ij")
+    disp = torch.exp(-(x**2 + y**2) * 4)[None, None]
+    color = torch.stack([0.5 + 0.5 * x, 0.5 + 0.5 * y, 0.5 + 0 * x])[None]
+    return ro.ReliefTexture(color, disp)
+
+
+@pytest.fixture
+def relief_file(tmp_path):
+    frame = ro.ReliefFrame.from_quad([0.0, 0.0, 0.0], (1.0, 1.0), 0.2)
+    return save_relief(tmp_path / "bump.exr", _tex(), frame)
+
+
+def _write(tmp_path, text, name="scene.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+BASIC = """
+[output]
+dir = "out"
+formats = ["png", "exr", "depth_png"]
+
+[[relief]]
+file = "bump.exr"
+
+[[camera]]
+name = "front"
+size = [33, 41]
+fov_deg = 50
+eye = [0.3, -0.2, -2.0]
+"""
+
+
+def test_scene_renders_what_render_renders(tmp_path, relief_file):
+    spec = parse_scene(_write(tmp_path, BASIC))
+    paths = render_scene(load_scene(spec), progress=False)
+    names = sorted(p.name for p in paths)
+    assert names == ["view_front_000.exr", "view_front_000.png", "view_front_000_depth.png"]
+    assert all(p.parent == tmp_path / "out" for p in paths)
+    tex, frame = load_relief(relief_file)
+    f = 0.5 * 41 / math.tan(math.radians(25))
+    K = torch.tensor([[f, 0, 20.0], [0, f, 16.0], [0, 0, 1]])
+    cam = ro.Camera.look_at(torch.tensor([0.3, -0.2, -2.0]), torch.zeros(3),
+                            torch.tensor([0.0, -1.0, 0.0]), K, (33, 41))
+    expected = ro.render(tex, frame, cam)
+    got = load_render(tmp_path / "out" / "view_front_000.exr")
+    assert got.mask.sum() > 100
+    assert torch.equal(got.mask, expected.mask)
+    torch.testing.assert_close(got.color, expected.color, atol=1e-6, rtol=0)
+    torch.testing.assert_close(got.depth, expected.depth, atol=1e-6, rtol=1e-6)
+    png = read_image(tmp_path / "out" / "view_front_000.png")
+    assert png.shape == (33, 41, 3) and png[~expected.mask[0, 0].numpy()].max() == 0  # black
+
+
+def test_orbit_lights_env_and_object(tmp_path, relief_file):
+    env = ro.CubeMap(torch.rand(1, 6, 3, 8, 8, generator=torch.Generator().manual_seed(0)))
+    save_cubemap(tmp_path / "env.exr", env)
+    text = """
+[render]
+shading = "reflect"
+reflectivity = 0.5
+method = "splat"
+
+[output]
+formats = ["png"]
+background = "environment"
+
+[environment]
+file = "env.exr"
+
+[[relief]]
+file = "bump.exr"
+quad = { center = [0, 0, 0.5], size = [2, 2], height_scale = 0.3 }
+
+[[light]]
+direction = [0, -1, -1]
+color = [1, 0.9, 0.8]
+
+[[camera]]
+size = [24, 24]
+fx = 30
+orbit = { radius = 3, elevation_deg = 25, views = 3 }
+"""
+    spec = parse_scene(_write(tmp_path, text))
+    scene = load_scene(spec)
+    assert scene.cameras[0][1].batch == 3
+    torch.testing.assert_close(scene.reliefs[0][2].u_axis, torch.tensor([[2.0, 0, 0]]))
+    paths = render_scene(scene, tmp_path / "elsewhere", progress=False)
+    assert [p.name for p in paths] == [f"view_camera1_{i:03d}.png" for i in range(3)]
+    centres = [scene.cameras[0][1].center[i] for i in range(3)]
+    for c in centres:  # orbit at the given radius around the target
+        assert float(c.norm()) == pytest.approx(3.0, rel=1e-5)
+    assert read_image(paths[0]).std() > 0.01  # environment backdrop, not black
+
+
+def _fails(tmp_path, text, pattern):
+    with pytest.raises(SceneError, match=pattern):
+        parse_scene(_write(tmp_path, text))
+
+
+CAM = '\n[[camera]]\nsize = [8, 8]\nfov_deg = 40\neye = [0, 0, -2]\n'
+REL = '\n[[relief]]\nfile = "bump.exr"\n'
+
+
+def test_scene_errors_name_file_key_and_fix(tmp_path, relief_file):
+    s = r"scene\.toml: "
+    _fails(tmp_path, REL + CAM + "\n[render]\nmethd = 'mesh'\n",
+           s + r"\[render\]: key 'methd': is not a known key \(allowed keys: .*method")
+    _fails(tmp_path, '[[relief]]\nfile = "nope.exr"\n' + CAM,
+           s + r"\[\[relief\]\] #1: key 'file': file 'nope.exr' does not exist \(paths are "
+           r"relative to the scene file's folder")
+    _fails(tmp_path, REL + "\n[[camera]]\nfov_deg = 40\neye = [0, 0, -2]\n",
+           s + r"\[\[camera\]\] #1: key 'size': is missing \(add size = \.\.\.\)")
+    _fails(tmp_path, REL + "\n[[camera]]\nsize = [8, 0]\nfov_deg = 40\neye = [0, 0, -2]\n",
+           r"key 'size': must be \[height, width\] in pixels")
+    _fails(tmp_path, REL + "\n[[camera]]\nsize = [8, 8]\nfov_deg = 200\neye = [0, 0, -2]\n",
+           r"key 'fov_deg': must be in \(0, 180\) degrees, but got 200")
+    _fails(tmp_path, REL + "\n[[camera]]\nsize = [8, 8]\neye = [0, 0, -2]\n",
+           r"#1: needs exactly one of K, fov_deg or fx .*fov_deg = 45")
+    _fails(tmp_path, REL + "\n[[camera]]\nsize = [8, 8]\nfx = 10\n",
+           r"needs exactly one pose: eye .*orbit")
+    _fails(tmp_path, REL + "\n[[camera]]\nsize = [8, 8]\nfx = 10\neye = [0, 0, -2]\n"
+           "orbit = {radius = 2}\n", r"gives eye and orbit; use exactly one pose")
+    _fails(tmp_path, REL + "\n[[camera]]\nsize = [8, 8]\nfx = 10\norbit = {views = 3}\n",
+           r"\[\[camera\]\] #1\.orbit: key 'radius': is missing")
+    _fails(tmp_path, REL + "\n[[camera]]\nsize = [8, 8]\nfx = 10\neye = [0, 0]\n",
+           r"key 'eye': must be a list of 3 finite numbers, but got \[0, 0\]")
+    _fails(tmp_path, REL + "\n[[camera]]\nsize = [8, 8]\nfx = 'ten'\neye = [0, 0, -2]\n",
+           r"key 'fx': must be a number, but got 'ten'")
+    _fails(tmp_path, REL, s + r"top level: has no camera \(add a \[\[camera\]\] table")
+    _fails(tmp_path, CAM, s + r"top level: has nothing to render \(add a \[\[relief\]\]")
+    _fails(tmp_path, REL + CAM + "[render]\nshading = 'reflect'\n",
+           r"\[render\]: key 'shading': \"reflect\" needs an environment \(add \[environment\]")
+    _fails(tmp_path, REL + CAM + "[render]\nshading = 'lambert'\n",
+           r"key 'shading': \"lambert\" needs at least one light \(add a \[\[light\]\]")
+    _fails(tmp_path, REL + CAM + "[render]\nreflectivity = 0.5\n",
+           r"key 'reflectivity': only applies to a lit shading")
+    _fails(tmp_path, REL + CAM + "[render]\nmethod = 'magic'\n",
+           r"key 'method': must be one of 'mesh', 'two_pass', 'splat', but got 'magic'")
+    _fails(tmp_path, REL + CAM + "[render]\nmargin = -3\n",
+           r"key 'margin': must be \"auto\" or a non-negative integer, but got -3")
+    _fails(tmp_path, REL + CAM + "[output]\nformats = ['gif']\n",
+           r"\[output\]: key 'formats': must list formats among png, jpg, exr, depth_png")
+    _fails(tmp_path, REL + CAM + "[output]\nbackground = 'environment'\n",
+           r"key 'background': \"environment\" needs an \[environment\] table")
+    _fails(tmp_path, REL + CAM + "[[light]]\ntype = 'point'\n",
+           r"\[\[light\]\] #1: key 'position': is missing")
+    _fails(tmp_path, REL + CAM + "[[light]]\ndirection = [0, 0, 0]\n",
+           r"key 'direction': must be a non-zero vector")
+    _fails(tmp_path, '[[relief]]\ncolor = "c.png"\n' + CAM,
+           r"\[\[relief\]\] #1: key 'color': file 'c.png' does not exist")
+    write_image(tmp_path / "c.png", np.zeros((4, 4, 3), np.uint8))
+    _fails(tmp_path, '[[relief]]\ncolor = "c.png"\ndisplacement = "c.png"\n' + CAM,
+           r"needs a placement: frame = .*separate images carry no frame")
+    _fails(tmp_path, '[[relief]]\nfile = "bump.exr"\nbuiltin = "demo"\n' + CAM,
+           r"gives file and builtin; use exactly one source")
+    _fails(tmp_path, REL + "[relief.frame]\norigin = [0, 0, 0]\n" + CAM,
+           r"\[\[relief\]\] #1\.frame: key 'u_axis': is missing")
+    _fails(tmp_path, "relief = 3\n" + CAM,
+           r"key 'relief' must be an array of tables \(\[\[relief\]\]\)")
+    _fails(tmp_path, REL + CAM + "[environment]\nlayout = 'hcross'\n",
+           r"\[environment\]: needs exactly one source")
+    _fails(tmp_path, "[[relief]\nfile = 1", s + r"invalid TOML: .*line 1")
+    with pytest.raises(SceneError, match=r"missing\.toml: scene file does not exist"):
+        parse_scene(tmp_path / "missing.toml")
+
+
+def test_load_errors_are_scene_errors(tmp_path):
+    save_relief(tmp_path / "noframe.exr", _tex())
+    spec = parse_scene(_write(tmp_path, '[[relief]]\nfile = "noframe.exr"\n' + CAM))
+    with pytest.raises(SceneError, match=r"scene\.toml: \[\[relief\]\] #1: the relief file "
+                                         r".*noframe\.exr stores no frame \(fix: add frame"):
+        load_scene(spec)
+    spec = parse_scene(_write(tmp_path, '[[relief]]\nfile = "noframe.exr"\n[relief.frame]\n'
+                              "origin = [0, 0, 0]\nu_axis = [1, 0, 0]\nv_axis = [2, 0, 0]\n"
+                              "height = [0, 0, -1]\n" + CAM))
+    with pytest.raises(SceneError, match=r"\[\[relief\]\] #1: frame: ReliefFrame: `u_axis, "
+                                         r"v_axis` must be non-parallel"):
+        load_scene(spec)
+    text = REL.replace("bump", "noframe") + "quad = {size = [1, 1]}\n" + \
+        "\n[[camera]]\nsize = [8, 8]\nfx = 10\nR = [[1, 0, 0], [0, 1, 0], [0, 0, 2]]\n" \
+        "t = [0, 0, 2]\n"
+    with pytest.raises(SceneError, match=r"\[\[camera\]\] #1: Camera: `R` must be a rotation"):
+        load_scene(parse_scene(_write(tmp_path, text)))
+    (tmp_path / "broken.exr").write_bytes(b"not an exr")
+    spec = parse_scene(_write(tmp_path, '[[relief]]\nfile = "broken.exr"\n' + CAM))
+    with pytest.raises(OSError, match=r"broken\.exr: not a readable image"):
+        load_scene(spec)

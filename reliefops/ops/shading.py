@@ -511,8 +511,9 @@ def self_shadow(displacement: torch.Tensor, frame: ReliefFrame, coords: torch.Te
         direction: ``(B, 3)`` world direction toward the light (any length).
         surface_height: optional ``(B, 1, h, w)`` displacement at the points; default: the
             bilinear height field at ``coords``.
-        steps: samples along each ray; default: one per texel of the longest ray's path
-            across the texture, capped at ``max_steps``.
+        steps: samples along each ray; default: two per texel of the longest ray's path
+            across the texture, capped at ``max_steps`` (so shadow edges are within about
+            half a texel; a capped, very long path is coarser).
         bias: a sample occludes when the surface is more than ``bias`` (fraction of
             ``height``) above the ray, which keeps smooth surfaces from shadowing themselves.
 
@@ -574,7 +575,9 @@ def self_shadow(displacement: torch.Tensor, frame: ReliefFrame, coords: torch.Te
     speed = torch.sqrt(du * du + dv * dv)
     if steps is None:
         longest = float((s_end * speed).amax()) if s_end.numel() else 0.0
-        steps = int(min(max_steps, max(8, math.ceil(longest))))
+        # Two samples per texel: the bilinear surface's corners are then never stepped over
+        # by more than half a texel.
+        steps = int(min(max_steps, max(8, math.ceil(2 * longest))))
     steps = max(1, int(steps))
     occluded = torch.zeros_like(d0, dtype=torch.bool)
     chunk = 16

@@ -1,0 +1,303 @@
+"""Shared helpers of the benchmark scripts: thread control, warm-up + median timing, machine
+information, the standard benchmark scene, PSNR/IoU against a truth, JSON and tables.
+
+Every script in ``benchmarks/`` follows one methodology (see ``benchmarks/README.md``):
+
+* **Threads.** ``threads(1)`` pins torch (intra- and inter-op) and OpenCV to one thread;
+  ``threads(None)`` restores the process defaults (torch's default intra-op count, OpenCV's
+  default pool).  Both are measured in the same process, on the same inputs.
+* **Warm-up and medians.** :func:`time_call` runs the callable ``warmup`` times untimed (first
+  calls allocate, fill caches and lazily import), then ``repeats`` timed runs with
+  ``time.perf_counter``; the figure reported is the **median**, with min and max kept in the
+  JSON.
+* **Machine.** :func:`machine_info` records the CPU model, core count, thread defaults and the
+  versions of Python, torch, OpenCV, kornia and NumPy into every JSON file.
+
+Each script takes ``--quick`` (fewer repeats, under ~30 s) and writes
+``benchmarks/results/<script>.json``; ``benchmarks/run_all.py`` runs them all and merges the
+files into ``benchmarks/results/summary.json``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = Path(__file__).resolve().parent / "results"
+
+# The process defaults, read before any script changes them.
+_DEFAULT_TORCH_THREADS = torch.get_num_threads()
+_DEFAULT_CV2_THREADS = cv2.getNumThreads()
+
+
+# -- threads and timing ------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def threads(count: int | None) -> Iterator[int]:
+    """Run the block with ``count`` threads in torch and OpenCV (``None``: process defaults).
+
+    Yields the torch intra-op thread count in force.  The previous settings are restored on
+    exit.  (torch's inter-op pool cannot be resized once used, so only the intra-op count,
+    which is what CPU kernels parallelise over, is changed.)
+    """
+    before_torch, before_cv2 = torch.get_num_threads(), cv2.getNumThreads()
+    torch_count = _DEFAULT_TORCH_THREADS if count is None else int(count)
+    # cv2.setNumThreads(-1) resets OpenCV to its default pool.
+    cv2.setNumThreads(-1 if count is None else int(count))
+    torch.set_num_threads(torch_count)
+    try:
+        yield torch_count
+    finally:
+        torch.set_num_threads(before_torch)
+        cv2.setNumThreads(before_cv2)
+
+
+def thread_label(count: int | None) -> str:
+    """``"1"`` or ``"default (N)"`` for the tables."""
+    return "1" if count == 1 else f"default ({_DEFAULT_TORCH_THREADS})"
+
+
+def time_call(fn: Callable[[], Any], repeats: int = 20, warmup: int = 3,
+              budget_s: float | None = None) -> dict[str, float]:
+    """Median wall time of ``fn()`` in milliseconds, after ``warmup`` untimed calls.
+
+    Args:
+        fn: the work, called with no arguments.
+        repeats: timed runs (at least 1).
+        warmup: untimed runs before timing.
+        budget_s: optional time budget for the timed runs: stop early once it is spent (after
+            at least one run) so slow baselines stay bounded.
+
+    Returns:
+        ``{"median_ms", "min_ms", "max_ms", "runs"}``.
+    """
+    for _ in range(max(0, warmup)):
+        fn()
+    samples: list[float] = []
+    start_all = time.perf_counter()
+    for _ in range(max(1, repeats)):
+        start = time.perf_counter()
+        fn()
+        samples.append((time.perf_counter() - start) * 1e3)
+        spent = time.perf_counter() - start_all
+        if budget_s is not None and spent > budget_s:
+            break
+    return {"median_ms": statistics.median(samples), "min_ms": min(samples),
+            "max_ms": max(samples), "runs": len(samples)}
+
+
+# -- machine -----------------------------------------------------------------------------------
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict[str, Any]:
+    """What the figures were measured on."""
+    import kornia
+
+    try:
+        affinity = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        affinity = os.cpu_count()
+    return {
+        "cpu": _cpu_model(),
+        "logical_cores": os.cpu_count(),
+        "usable_cores": affinity,
+        "torch_default_threads": _DEFAULT_TORCH_THREADS,
+        "opencv_default_threads": _DEFAULT_CV2_THREADS,
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "opencv": cv2.__version__,
+        "kornia": kornia.__version__,
+        "numpy": np.__version__,
+    }
+
+
+def machine_line(info: dict[str, Any] | None = None) -> str:
+    info = info or machine_info()
+    return (f"{info['cpu']}, {info['usable_cores']} usable cores; python {info['python']}, "
+            f"torch {info['torch']}, opencv {info['opencv']}, kornia {info['kornia']}")
+
+
+# -- the standard benchmark scene ------------------------------------------------------------
+
+def bench_texture(size: int | tuple[int, int] = 256, dtype=torch.float32):
+    """The benchmark's relief texture: a textured height field with smooth bumps, a sharp-
+    walled plateau and a thin pillar, and a colour pattern with detail at several scales
+    (smooth gradients, stripes, a checker), so PSNR reflects geometry, not noise.
+
+    Deterministic (no random numbers).  Returns a ``ReliefTexture`` of batch 1.
+    """
+    import reliefops as ro
+
+    height, width = (size, size) if isinstance(size, int) else size
+    v, u = torch.meshgrid((torch.arange(height, dtype=torch.float64) + 0.5) / height,
+                          (torch.arange(width, dtype=torch.float64) + 0.5) / width,
+                          indexing="ij")
+    bumps = 0.25 + 0.15 * torch.sin(2 * math.pi * 2 * u) * torch.cos(2 * math.pi * 1.5 * v)
+    plateau = ((u - 0.68).abs() < 0.14) & ((v - 0.32).abs() < 0.12)
+    pillar = (u - 0.3) ** 2 + (v - 0.7) ** 2 < 0.045 ** 2
+    disp = torch.where(plateau, torch.full_like(u, 0.7), bumps)
+    disp = torch.where(pillar, torch.full_like(u, 0.95), disp).clamp(0, 1)
+    checker = ((torch.floor(u * 8) + torch.floor(v * 8)) % 2)
+    stripes = 0.5 + 0.5 * torch.sin(2 * math.pi * 12 * (u + 0.5 * v))
+    red = 0.25 + 0.5 * u + 0.2 * checker
+    green = 0.2 + 0.5 * v * stripes + 0.1 * checker
+    blue = 0.3 + 0.4 * (1 - u) * (1 - v) + 0.25 * disp
+    color = torch.stack([red, green, blue]).clamp(0, 1)
+    return ro.ReliefTexture(color[None].to(dtype), disp[None, None].to(dtype))
+
+
+def bench_frame(dtype=torch.float32):
+    """A unit quad at the world origin (z = 0 plane), relief rising 0.2 toward -z."""
+    import reliefops as ro
+
+    return ro.ReliefFrame.from_quad(torch.zeros(3, dtype=dtype), (1.0, 1.0), height_scale=0.2)
+
+
+def bench_intrinsics(view: int = 256, distance: float = 1.6, fill: float = 0.75,
+                     dtype=torch.float32) -> torch.Tensor:
+    """``K`` for a ``view x view`` image in which the unit quad seen head-on from
+    ``distance`` spans ``fill`` of the width (so an oblique view at that distance stays in
+    the image and sees about one texel of a 256 texture per pixel)."""
+    focal = fill * view * distance
+    centre = (view - 1) / 2
+    return torch.tensor([[focal, 0, centre], [0, focal, centre], [0, 0, 1]], dtype=dtype)
+
+
+def orbit_eye(azimuth_deg: float, tilt_deg: float, distance: float = 1.6) -> list[float]:
+    """Camera centre at ``tilt`` degrees from the quad's normal (-z), ``azimuth`` around it."""
+    az, tilt = math.radians(azimuth_deg), math.radians(tilt_deg)
+    return [distance * math.sin(tilt) * math.cos(az), distance * math.sin(tilt) * math.sin(az),
+            -distance * math.cos(tilt)]
+
+
+def bench_camera(view: int = 256, azimuth_deg: float | Sequence[float] = 35.0,
+                 tilt_deg: float = 40.0, distance: float = 1.6, dtype=torch.float32):
+    """The typical oblique view: ``tilt`` from the normal, looking at the quad's centre.
+
+    ``azimuth_deg`` may be a sequence: a batched camera, one view per azimuth.
+    """
+    import reliefops as ro
+
+    azimuths = [azimuth_deg] if isinstance(azimuth_deg, (int, float)) else list(azimuth_deg)
+    eyes = torch.tensor([orbit_eye(a, tilt_deg, distance) for a in azimuths], dtype=dtype)
+    K = bench_intrinsics(view, distance, dtype=dtype)
+    return ro.Camera.look_at(eyes, torch.zeros(3, dtype=dtype),
+                             torch.tensor([0.0, -1.0, 0.0], dtype=dtype), K, (view, view))
+
+
+def head_on_camera(view: int = 256, fill: float = 0.98, dtype=torch.float32):
+    """The reference camera straight above the quad's centre, with the same ``K`` as
+    :func:`bench_camera` (``cv2.warpFrame`` takes one camera matrix for both frames), placed
+    so the base quad spans ``fill`` of the image: one pixel per texel at 256, the RGB-D frame
+    the warp peers start from."""
+    focal = float(bench_intrinsics(view, dtype=torch.float64)[0, 0])
+    distance = focal / (fill * view)
+    import reliefops as ro
+
+    eye = torch.tensor([0.0, 0.0, -distance], dtype=dtype)
+    return ro.Camera.look_at(eye, torch.zeros(3, dtype=dtype),
+                             torch.tensor([0.0, -1.0, 0.0], dtype=dtype),
+                             bench_intrinsics(view, dtype=dtype), (view, view))
+
+
+def import_groundtruth():
+    """``tests/groundtruth.py``'s ray-marcher module, or None if it is not there."""
+    tests = str(ROOT / "tests")
+    if tests not in sys.path:
+        sys.path.insert(0, tests)
+    try:
+        import groundtruth
+    except ImportError:
+        return None
+    return groundtruth
+
+
+# -- quality -----------------------------------------------------------------------------------
+
+def psnr(color: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor) -> float:
+    """PSNR (dB, peak 1) of ``color`` against ``truth`` over the pixels of ``mask``
+    (``(B, 1, h, w)``, both covering), NaN if ``mask`` is empty, +inf if exact."""
+    mask = mask.expand_as(color)
+    if not bool(mask.any()):
+        return float("nan")
+    err = (color.double() - truth.double())[mask]
+    mse = float((err ** 2).mean())
+    return float("inf") if mse == 0 else 10.0 * math.log10(1.0 / mse)
+
+
+def iou(mask: torch.Tensor, truth: torch.Tensor) -> float:
+    """Intersection over union of two bool masks (1.0 when both are empty)."""
+    union = int((mask | truth).sum())
+    return 1.0 if union == 0 else int((mask & truth).sum()) / union
+
+
+# -- output ------------------------------------------------------------------------------------
+
+def fmt(value: Any, digits: int = 2) -> str:
+    """Table cell: floats rounded, None/NaN as ``n/a``."""
+    if value is None:
+        return "n/a"
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "n/a"
+        if math.isinf(value):
+            return "inf"
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
+    """A GitHub-markdown table (pastes into the README as is)."""
+    cells = [[str(h) for h in header]] + [[fmt(c) for c in row] for row in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = ["| " + " | ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) + " |"
+             for r in cells]
+    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    return "\n".join(lines)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and (math.isnan(value) or math.isinf(value)):
+        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return _jsonable(value.item())
+    return value
+
+
+def write_json(name: str, payload: dict[str, Any], path: str | Path | None = None) -> Path:
+    """Write ``payload`` (NaN -> null, inf -> "inf") to ``results/<name>.json`` or ``path``,
+    atomically (temp file then rename)."""
+    target = Path(path) if path is not None else RESULTS / f"{name}.json"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_suffix(target.suffix + ".tmp")
+    tmp.write_text(json.dumps(_jsonable(payload), indent=2) + "\n")
+    tmp.replace(target)
+    return target

@@ -1,0 +1,272 @@
+"""The warped-grid triangle rasteriser (reliefops.ops.raster.rasterize_grid_mesh).
+
+Oracles: point-in-polygon coverage of the warped grid's outline (OpenCV's
+``pointPolygonTest``), barycentric reproduction of affine attributes, the closed form of
+perspective-correct interpolation, and hand-built folds for the z-test and culling.  Both
+engines (the vectorised torch one and the compiled CPU one) are held to the same oracles and
+to each other.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from reliefops.ops import _raster_cpu
+from reliefops.ops.raster import rasterize_grid_mesh
+
+ENGINES = ["torch", pytest.param("numba", marks=pytest.mark.skipif(
+    not _raster_cpu.AVAILABLE, reason="numba not installed"))]
+
+
+def grid(hv, wv, spacing=1.0, offset=(0.0, 0.0), dtype=torch.float64):
+    ys, xs = torch.meshgrid(torch.arange(hv, dtype=dtype), torch.arange(wv, dtype=dtype),
+                            indexing="ij")
+    return torch.stack([xs * spacing + offset[0], ys * spacing + offset[1]])[None]
+
+
+def raster(positions, size, weight=None, valid=None, attributes=None, front=1.0,
+           engine="torch"):
+    batch, _, hv, wv = positions.shape
+    if weight is None:
+        weight = torch.ones(batch, 1, hv, wv, dtype=positions.dtype)
+    if valid is None:
+        valid = torch.ones(batch, 1, hv, wv, dtype=torch.bool)
+    if attributes is None:
+        attributes = positions
+    front_sign = torch.full((batch,), float(front), dtype=positions.dtype)
+    return rasterize_grid_mesh(positions, weight, valid, attributes, size, front_sign,
+                               engine=engine)
+
+
+def sample_points(size):
+    ys, xs = torch.meshgrid(torch.arange(size[0], dtype=torch.float64),
+                            torch.arange(size[1], dtype=torch.float64), indexing="ij")
+    return xs, ys
+
+
+def outline(positions):
+    """The boundary polygon of a (non-folded) warped vertex grid, as an OpenCV contour."""
+    p = positions[0].permute(1, 2, 0).numpy()  # (Hv, Wv, 2)
+    ring = np.concatenate([p[0, :], p[1:, -1], p[-1, -2::-1], p[-2:0:-1, 0]])
+    return ring.astype(np.float32).reshape(-1, 1, 2)
+
+
+def signed_distance_to_outline(positions, size):
+    contour = outline(positions)
+    xs, ys = sample_points(size)
+    return np.array([[cv2.pointPolygonTest(contour, (float(x), float(y)), True)
+                      for x, y in zip(rx, ry, strict=True)]
+                     for rx, ry in zip(xs.numpy(), ys.numpy(), strict=True)])
+
+
+def smooth_warp(hv, wv, amplitude, seed):
+    """A random, smooth, fold-free warp of a regular grid (spacing 1.7 samples)."""
+    gen = torch.Generator().manual_seed(seed)
+    base = grid(hv, wv, spacing=1.7, offset=(2.3, 1.9))
+    coarse = torch.randn(1, 2, 4, 4, generator=gen, dtype=torch.float64)
+    field = torch.nn.functional.interpolate(coarse, size=(hv, wv), mode="bicubic",
+                                            align_corners=True)
+    return base + amplitude * field
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_identity_grid_reproduces_positions(engine):
+    pos = grid(5, 6)
+    attr, weight, mask = raster(pos, (5, 6), engine=engine)
+    assert bool(mask.all())
+    torch.testing.assert_close(attr, pos, atol=1e-12, rtol=0)
+    assert bool((weight == 1).all())
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_warped_grid_has_no_cracks_and_no_spill(engine, seed):
+    """A finely warped random grid covers every sample inside its outline (holes = 0), no
+    sample outside it, and the interpolated positions are the samples themselves."""
+    pos = smooth_warp(24, 28, amplitude=1.2, seed=seed)
+    size = (48, 54)
+    attr, _, mask = raster(pos, size, engine=engine)
+    dist = signed_distance_to_outline(pos, size)  # > 0 inside
+    inside = torch.from_numpy(dist > 1e-3)
+    outside = torch.from_numpy(dist < -1e-3)
+    holes = int((inside & ~mask[0, 0]).sum())
+    spill = int((outside & mask[0, 0]).sum())
+    assert inside.sum() > 1000
+    assert holes == 0, f"{holes} holes inside the warped grid"
+    assert spill == 0, f"{spill} samples covered outside the grid"
+    xs, ys = sample_points(size)
+    m = mask[0, 0]
+    # Affine attributes are reproduced by barycentric interpolation: exactly inside, and
+    # within the conservative edge tolerance (1e-4 samples, barycentrics clamped) on edges.
+    err = torch.maximum((attr[0, 0] - xs).abs(), (attr[0, 1] - ys).abs())[m]
+    assert float(err.max()) < 2e-4
+    assert float(err.median()) < 1e-9
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_samples_exactly_on_shared_edges_and_vertices_are_covered(engine):
+    """Vertices on integer samples and diagonals through samples: every shared edge is hit
+    exactly by floating point, the classical crack case."""
+    pos = grid(9, 9, spacing=2.0)  # vertices at even samples, diagonals through odd ones
+    attr, _, mask = raster(pos, (17, 17), engine=engine)
+    assert bool(mask.all())
+    xs, ys = sample_points((17, 17))
+    torch.testing.assert_close(attr[0, 0], xs, atol=1e-9, rtol=0)
+    torch.testing.assert_close(attr[0, 1], ys, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_perspective_correct_interpolation(engine):
+    """One cell, per-vertex weights w: attribute = sum(l_i w_i a_i) / sum(l_i w_i)."""
+    pos = grid(2, 2, spacing=8.0)
+    weight = torch.tensor([[[[1.0, 0.25], [0.5, 2.0]]]], dtype=torch.float64)
+    values = torch.tensor([[[[3.0, -1.0], [7.0, 5.0]]]], dtype=torch.float64)
+    attr, out_w, mask = raster(pos, (9, 9), weight=weight, attributes=values, engine=engine)
+    assert bool(mask.all())
+    xs, ys = sample_points((9, 9))
+    fx, fy = xs / 8, ys / 8
+    # Triangle 0 (v00, v01, v10) holds fx + fy <= 1, triangle 1 (v11, v10, v01) the rest.
+    lower = fx + fy <= 1
+    l00, l01, l10 = 1 - fx - fy, fx, fy
+    k11, k10, k01 = fx + fy - 1, 1 - fx, 1 - fy
+    w, a = weight[0, 0], values[0, 0]
+    num_lo = l00 * w[0, 0] * a[0, 0] + l01 * w[0, 1] * a[0, 1] + l10 * w[1, 0] * a[1, 0]
+    den_lo = l00 * w[0, 0] + l01 * w[0, 1] + l10 * w[1, 0]
+    num_hi = k11 * w[1, 1] * a[1, 1] + k10 * w[1, 0] * a[1, 0] + k01 * w[0, 1] * a[0, 1]
+    den_hi = k11 * w[1, 1] + k10 * w[1, 0] + k01 * w[0, 1]
+    expect = torch.where(lower, num_lo / den_lo, num_hi / den_hi)
+    expect_w = torch.where(lower, den_lo, den_hi)
+    # On the shared diagonal both triangles agree, whichever wins.
+    torch.testing.assert_close(attr[0, 0], expect, atol=1e-9, rtol=0)
+    torch.testing.assert_close(out_w[0, 0], expect_w, atol=1e-9, rtol=0)
+
+
+def folded_strip(weights):
+    """A 2 x 4 vertex strip folded like a Z: cells 0 and 2 face front and overlap on
+    x in [2, 6]; cell 1 runs backwards (back-facing)."""
+    xs = torch.tensor([0.0, 6.0, 2.0, 8.0], dtype=torch.float64)
+    pos = torch.stack([xs.repeat(2, 1), torch.tensor([[0.0] * 4, [4.0] * 4],
+                                                     dtype=torch.float64)])[None]
+    weight = torch.tensor(weights, dtype=torch.float64).repeat(2, 1)[None, None]
+    ident = torch.tensor([0.0, 1.0, 2.0, 3.0], dtype=torch.float64).repeat(2, 1)[None, None]
+    return pos, weight, ident
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.parametrize("near_cell", [0, 2])
+def test_z_test_picks_the_nearer_surface(engine, near_cell):
+    # Weight is 1/z: the larger weight is nearer.
+    weights = [3.0, 3.0, 1.0, 1.0] if near_cell == 0 else [1.0, 1.0, 3.0, 3.0]
+    pos, weight, ident = folded_strip(weights)
+    attr, out_w, mask = raster(pos, (5, 9), weight=weight, attributes=ident, engine=engine)
+    overlap = mask[0, 0].clone()
+    overlap[:, :3] = False
+    overlap[:, 6:] = False  # strictly inside x in (2, 6)
+    # The attribute is the column index: cell 0 interpolates in [0, 1], cell 2 in [2, 3].
+    seen = attr[0, 0][overlap]
+    if near_cell == 0:
+        assert bool((seen <= 1 + 1e-9).all())
+    else:
+        assert bool((seen >= 2 - 1e-9).all())
+    assert bool((out_w[0, 0][overlap] > 1.0).all())
+    # Outside the overlap each cell is drawn alone.
+    assert bool(mask[0, 0, :, 0].all()) and bool(mask[0, 0, :, 8].all())
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_back_facing_triangles_are_culled(engine):
+    pos, weight, ident = folded_strip([1.0, 1.0, 1.0, 1.0])
+    attr, _, mask = raster(pos, (5, 9), weight=weight, attributes=ident, front=-1.0,
+                           engine=engine)
+    # Only cell 1 (x from 6 back to 2) faces the -1 side.
+    xs, _ = sample_points((5, 9))
+    m = mask[0, 0]
+    assert bool(m.any())
+    assert bool(((xs[m] >= 2) & (xs[m] <= 6)).all())
+    assert bool(((attr[0, 0][m] >= 1 - 1e-9) & (attr[0, 0][m] <= 2 + 1e-9)).all())
+    # An unwarped grid seen from its back draws nothing.
+    _, _, mask = raster(grid(4, 4), (4, 4), front=-1.0, engine=engine)
+    assert not bool(mask.any())
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_invalid_vertices_remove_their_triangles(engine):
+    pos = grid(5, 5, spacing=4.0)
+    valid = torch.ones(1, 1, 5, 5, dtype=torch.bool)
+    valid[0, 0, 2, 2] = False  # the centre vertex: its six triangles go
+    _, _, mask = raster(pos, (17, 17), valid=valid, engine=engine)
+    xs, ys = sample_points((17, 17))
+    fx, fy = xs - 8, ys - 8  # relative to the removed vertex
+    # The hexagon of the six triangles touching (8, 8): |dx|, |dy| < 4 and not in the two
+    # corners cut off by the diagonals of cells (1,1) and (2,2) (the lower-left/upper-right
+    # triangles of those cells do not touch the vertex).
+    in_cell = (fx.abs() < 4 - 1e-6) & (fy.abs() < 4 - 1e-6)
+    far_corner = ((fx < 0) & (fy < 0) & (fx + fy < -4 + 1e-6)) | (
+        (fx > 0) & (fy > 0) & (fx + fy > 4 - 1e-6))
+    hexagon = in_cell & ~far_corner
+    assert int(hexagon.sum()) > 20
+    assert not bool(mask[0, 0][hexagon].any())
+    assert bool(mask[0, 0][~hexagon].all())
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_degenerate_and_non_finite_vertices_draw_nothing(engine):
+    pos = torch.zeros(1, 2, 3, 3, dtype=torch.float64) + 1.0  # every cell collapsed
+    _, _, mask = raster(pos, (4, 4), engine=engine)
+    assert not bool(mask.any())
+    pos = grid(3, 3, spacing=2.0)
+    pos[0, 0, 1, 1] = float("nan")
+    pos[0, 1, 0, 0] = float("inf")
+    # Cell (1, 1)'s second triangle (v11, v10, v01) is the only one touching neither the
+    # centre vertex nor the corner: it covers x + y >= 6 in [2, 4]^2.
+    xs, ys = sample_points((5, 5))
+    expect = (xs >= 2) & (ys >= 2) & (xs + ys >= 6)
+    for valid in (torch.isfinite(pos).all(1, keepdim=True), None):  # flagged or not
+        attr, w, mask = raster(pos, (5, 5), valid=valid, engine=engine)
+        assert not bool(torch.isnan(attr).any()) and not bool(torch.isnan(w).any())
+        assert torch.equal(mask[0, 0], expect)
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_off_screen_and_huge_triangles_are_clipped(engine):
+    pos = grid(3, 3, spacing=1e4, offset=(-5e3, -5e3))
+    attr, _, mask = raster(pos, (6, 7), engine=engine)
+    assert bool(mask.all())
+    xs, ys = sample_points((6, 7))
+    torch.testing.assert_close(attr[0, 0], xs, atol=1e-6, rtol=0)
+    _, _, mask = raster(grid(3, 3, offset=(100.0, 100.0)), (6, 7), engine=engine)
+    assert not bool(mask.any())
+
+
+@pytest.mark.skipif(not _raster_cpu.AVAILABLE, reason="numba not installed")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_engines_agree(dtype):
+    pos = smooth_warp(20, 22, amplitude=3.0, seed=4).to(dtype)  # strong warp: folds
+    gen = torch.Generator().manual_seed(9)
+    weight = (0.5 + torch.rand(1, 1, 20, 22, generator=gen, dtype=torch.float64)).to(dtype)
+    valid = torch.rand(1, 1, 20, 22, generator=gen) > 0.05
+    attributes = torch.cat([pos, weight], 1)
+    out_t = raster(pos, (40, 44), weight, valid, attributes, engine="torch")
+    out_n = raster(pos, (40, 44), weight, valid, attributes, engine="numba")
+    ties = (out_t[2] != out_n[2]).sum()
+    assert int(ties) <= 2, f"{int(ties)} samples covered by one engine only"
+    both = out_t[2] & out_n[2]
+    diff = (out_t[0] - out_n[0]).abs()[both.expand_as(out_t[0])]
+    tol = 1e-4 if dtype == torch.float32 else 1e-9
+    assert float((diff > tol).float().mean()) < 2e-3  # exact ties may pick either surface
+
+
+def test_rasteriser_gradient_flows_to_attributes():
+    pos = smooth_warp(4, 4, amplitude=0.3, seed=1)
+    attributes = torch.rand(1, 2, 4, 4, dtype=torch.float64, requires_grad=True)
+    weight = torch.ones(1, 1, 4, 4, dtype=torch.float64)
+    valid = torch.ones(1, 1, 4, 4, dtype=torch.bool)
+    front = torch.ones(1, dtype=torch.float64)
+
+    def f(a):
+        return rasterize_grid_mesh(pos, weight, valid, a, (8, 8), front, engine="torch")[0]
+
+    assert torch.autograd.gradcheck(f, (attributes,), eps=1e-6, atol=1e-6)

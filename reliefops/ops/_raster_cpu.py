@@ -30,6 +30,8 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 
 
 _EDGE_EPS = 1e-4
+# Barycentric tolerance of the small-triangle path (same role as _EDGE_EPS).
+_BARY_EPS = 1e-7
 
 
 @_njit
@@ -214,6 +216,46 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near,
                     if min(x0, min(x1, x2)) - _EDGE_EPS > wo - 1:
                         continue
                     w0, w1, w2 = ws[i0, j0], ws[i1, j1], ws[i2, j2]
+                    bb = b if bd > 1 else 0
+                    ti0 = min(max(i0 - 1, 0), height - 1)
+                    ti1 = min(max(i1 - 1, 0), height - 1)
+                    ti2 = min(max(i2 - 1, 0), height - 1)
+                    tj0 = min(max(j0 - 1, 0), width - 1)
+                    tj1 = min(max(j1 - 1, 0), width - 1)
+                    tj2 = min(max(j2 - 1, 0), width - 1)
+                    d0, d1, d2 = disp[bb, ti0, tj0], disp[bb, ti1, tj1], disp[bb, ti2, tj2]
+                    u0, u1, u2 = us[j0], us[j1], us[j2]
+                    v0, v1, v2 = vs[i0], vs[i1], vs[i2]
+                    inv_det = 1.0 / det
+                    cb0 = max(int(math.ceil(min(x0, min(x1, x2)) - _EDGE_EPS)), 0)
+                    cb1 = min(int(math.floor(max(x0, max(x1, x2)) + _EDGE_EPS)), wo - 1)
+                    if (r1 - r0 + 1) * (cb1 - cb0 + 1) <= 16:
+                        # Small triangle (the common case at 1-2x magnification): test the
+                        # few samples of its bounding box with a tolerance, which includes
+                        # samples on shared edges from both sides (no cracks).
+                        for r in range(r0, r1 + 1):
+                            dy = r - y0
+                            for c in range(cb0, cb1 + 1):
+                                dx = c - x0
+                                l1 = (dx * e2y - e2x * dy) * inv_det
+                                l2 = (e1x * dy - dx * e1y) * inv_det
+                                l0 = 1.0 - l1 - l2
+                                if l0 < -_BARY_EPS or l1 < -_BARY_EPS or l2 < -_BARY_EPS:
+                                    continue
+                                l0 = max(l0, 0.0)
+                                l1 = max(l1, 0.0)
+                                l2 = max(l2, 0.0)
+                                lw0 = l0 * w0
+                                lw1 = l1 * w1
+                                lw2 = l2 * w2
+                                wfrag = (lw0 + lw1 + lw2) / (l0 + l1 + l2)
+                                if wfrag > best_w[r, c]:
+                                    best_w[r, c] = wfrag
+                                    inv = 1.0 / (lw0 + lw1 + lw2)
+                                    out_u[b, r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
+                                    out_v[b, r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
+                                    out_d[b, r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+                        continue
                     for r in range(r0, r1 + 1):
                         yr = float(r)
                         lo = np.inf
@@ -255,19 +297,10 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near,
                             wfrag = lw0 + lw1 + lw2
                             if wfrag > best_w[r, c]:
                                 best_w[r, c] = wfrag
-                                ti0 = min(max(i0 - 1, 0), height - 1)
-                                ti1 = min(max(i1 - 1, 0), height - 1)
-                                ti2 = min(max(i2 - 1, 0), height - 1)
-                                tj0 = min(max(j0 - 1, 0), width - 1)
-                                tj1 = min(max(j1 - 1, 0), width - 1)
-                                tj2 = min(max(j2 - 1, 0), width - 1)
-                                bb = b if bd > 1 else 0
                                 inv = 1.0 / wfrag
-                                out_u[b, r, c] = (lw0 * us[j0] + lw1 * us[j1] + lw2 * us[j2]) * inv
-                                out_v[b, r, c] = (lw0 * vs[i0] + lw1 * vs[i1] + lw2 * vs[i2]) * inv
-                                out_d[b, r, c] = (lw0 * disp[bb, ti0, tj0]
-                                                  + lw1 * disp[bb, ti1, tj1]
-                                                  + lw2 * disp[bb, ti2, tj2]) * inv
+                                out_u[b, r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
+                                out_v[b, r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
+                                out_d[b, r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
 
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,

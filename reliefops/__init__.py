@@ -15,6 +15,15 @@ Example:
 """
 
 from reliefops._validation import ReliefTypeError, ReliefValueError
+from reliefops.objects import ReliefObject, object_from_mesh, object_from_sdf, render_object
+from reliefops.ops.depth import (
+    camera_depth_from_ndc,
+    camera_depth_from_window,
+    composite,
+    composite_results,
+    ndc_depth,
+    window_depth,
+)
 from reliefops.ops.fetch import fetch_offset, sample_offset_map, sample_texels
 from reliefops.ops.prewarp import (
     OffsetMap,
@@ -41,19 +50,29 @@ __all__ = [
     "CubeMap",
     "DirectionalLight",
     "OffsetMap",
+    "ReliefObject",
     "PointLight",
     "ReliefFrame",
     "ReliefTexture",
     "ReliefTypeError",
     "ReliefValueError",
     "RenderResult",
+    "camera_depth_from_ndc",
+    "camera_depth_from_window",
+    "composite",
+    "composite_results",
     "fetch_offset",
     "frame_coordinates",
+    "ndc_depth",
+    "object_from_mesh",
+    "object_from_sdf",
     "offset_map",
     "prewarp_constants",
     "prewarp_coordinates",
     "render",
+    "render_object",
     "sample_offset_map",
     "sample_texels",
     "visible_surface",
+    "window_depth",
 ]

@@ -200,8 +200,8 @@ def run_demo(out_dir, views: int = 6, size: int = 256, texture_size: int = 128,
     ``demo_relief_###.exr`` (colour, A = mask, Z = camera depth, coords); the same for
     ``demo_object_###``; plus contact strips ``demo_relief_strip.png`` /
     ``demo_object_strip.png``, the relief texture itself (``demo_relief_texture.exr``, a
-    relief EXR with its frame) and the environment (``demo_environment.png``, a horizontal
-    cross).
+    relief EXR with its frame), the object (``demo_object.exr``) and the environment
+    (``demo_environment.png``, a horizontal cross): inputs for your own scene files.
     """
     from pathlib import Path
 
@@ -233,6 +233,9 @@ def run_demo(out_dir, views: int = 6, size: int = 256, texture_size: int = 128,
             if kind == "object" and obj is None:
                 bar.set_postfix_str("building the object's six faces")
                 obj = demo_object().to(device=device)
+                from reliefops.io.objects import save_object
+
+                written.append(save_object(out / "demo_object.exr", obj.to(device="cpu")))
             strip = []
             for start in range(0, cams.batch, chunk):  # batched: one render call per chunk
                 stop = min(start + chunk, cams.batch)

@@ -4,6 +4,7 @@
 - :mod:`.relief`   relief textures: one EXR, or colour + displacement + normal images
 - :mod:`.results`  renders: EXR with colour, A (mask), Z (camera depth); PNG/JPEG; depth PNG
 - :mod:`.cubemap`  environments: six faces, cross layouts, lat-long
+- :mod:`.objects`  relief objects: six faces plus the box in one multi-part EXR
 - :mod:`.info`     what a file holds (``reliefops info``)
 
 Every write is atomic (a temporary file in the same folder, then :func:`os.replace`), and
@@ -20,6 +21,7 @@ from reliefops.io.images import (
     write_image,
 )
 from reliefops.io.info import describe
+from reliefops.io.objects import load_object, save_object
 from reliefops.io.relief import load_relief, load_relief_images, save_relief
 from reliefops.io.results import load_depth_png, load_render, save_depth_png, save_render
 
@@ -40,4 +42,6 @@ __all__ = [
     "save_cubemap",
     "load_cubemap",
     "describe",
+    "save_object",
+    "load_object",
 ]

@@ -39,7 +39,10 @@ def describe(path: str | os.PathLike) -> str:
     lines = [f"file:     {os.fspath(path)}",
              f"pixels:   {w} x {h}, {len(names)} channel(s) of {spec.format}",
              f"channels: {', '.join(names)}"]
-    if "displacement" in index:
+    if kind_attr == "relief_object":
+        kind = ("relief object: six faces + box in a multi-part EXR; this is face "
+                f"{spec.getattribute('reliefops:face')} (reliefops.io.load_object)")
+    elif "displacement" in index:
         kind = "relief texture (reliefops.io.load_relief)"
     elif "A" in index and "Z" in index:
         kind = "render (colour, alpha = mask, Z = camera depth; reliefops.io.load_render)"

@@ -148,3 +148,11 @@ def test_info_describes_render_and_relief(tmp_path):
     assert "kind:     render" in text and "coverage:" in text and "depth Z:" in text
     with pytest.raises(ReliefIOError, match=r"none\.exr: no such file"):
         describe(tmp_path / "none.exr")
+
+
+def test_info_describes_relief_object(tmp_path):
+    from reliefops.demo import demo_object
+    from reliefops.io import save_object
+
+    text = describe(save_object(tmp_path / "o.exr", demo_object(8)))
+    assert "kind:     relief object: six faces + box" in text and "box:" in text

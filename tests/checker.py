@@ -404,7 +404,10 @@ register(KernelCase("frame_coordinates", prewarp_ops.frame_coordinates, make_fra
 register(KernelCase("prewarp_constants", prewarp_ops.prewarp_constants, make_frame_and_centre))
 register(KernelCase("prewarp_coordinates", prewarp_ops.prewarp_coordinates,
                     make_prewarp_coordinates))
-register(KernelCase("rasterize_grid_mesh", rasterize_grid_mesh, make_raster))
+for _engine in ("torch", "numba"):
+    register(KernelCase(f"rasterize_grid_mesh-{_engine}",
+                        lambda _engine=_engine, **kw: rasterize_grid_mesh(**kw, engine=_engine),
+                        make_raster, requires="numba" if _engine == "numba" else None))
 _METHOD_MODULES = {"mesh": None, "two_pass": "reliefops.ops._two_pass",
                    "splat": "reliefops.ops._splat"}
 for _method, _module in _METHOD_MODULES.items():

@@ -1,0 +1,147 @@
+"""Render every picture of the docs into docs/img/ from the code, so they never go stale.
+
+    python docs/gallery.py            # about a minute on 2 CPU cores
+
+Pictures (all PNG; each caption in the docs names its file):
+
+- ``demo_relief.png``, ``demo_object.png``: the strips of ``reliefops demo`` (README).
+- ``environment_cross.png``: the demo's procedural cube map as a horizontal cross.
+- ``shadings.png``: one relief in colour, lambert, phong, reflect (per-pixel eye) and
+  reflect (constant eye), beside the cube map used.
+- ``methods.png``: ``mesh``, ``two_pass`` and ``splat`` beside the ray-traced truth
+  (tests/groundtruth.py), with each method's PSNR in the console output.
+- ``depth.png``: a render's camera depth (``Z``), false-coloured.
+- ``composite.png``: a relief z-composited with a polygon plane cutting through it.
+- ``object_turn.png``: the demo object turning (a strip of views).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import reliefops as ro  # noqa: E402
+from reliefops import demo  # noqa: E402
+from reliefops.io import save_cubemap, write_image  # noqa: E402
+from reliefops.objects import render_object  # noqa: E402
+from reliefops.ops.depth import composite  # noqa: E402
+
+OUT = ROOT / "docs" / "img"
+
+
+def _over(result, backdrop):
+    return torch.where(result.mask, result.color, backdrop).clamp(0, 1)
+
+
+def _strip(images, gap=4):
+    pad = torch.ones(images[0].shape[0], images[0].shape[1], gap)
+    parts = []
+    for im in images:
+        parts += [im, pad]
+    return torch.cat(parts[:-1], dim=-1)
+
+
+def _psnr(a, b, mask):
+    mse = ((a - b) ** 2 * mask).sum() / (mask.sum() * a.shape[1]).clamp_min(1)
+    return float(10 * torch.log10(1 / mse.clamp_min(1e-12)))
+
+
+def main() -> None:
+    torch.manual_seed(0)
+    OUT.mkdir(parents=True, exist_ok=True)
+    written = []
+    tex, frame = demo.demo_texture(128), demo.demo_frame()
+    env = demo.demo_environment(64)
+    lights = demo.demo_lights()
+
+    # README: the demo's strips.
+    cams = demo.orbit_cameras(4, 2.2, 35.0, (192, 192))
+    res = ro.render(tex, frame, cams, shading="reflect", env=env, lights=lights,
+                    reflectivity=0.35)
+    written.append(write_image(OUT / "demo_relief.png", _strip(list(_over(
+        res, demo.environment_background(env, cams))))))
+    obj = demo.demo_object()
+    ocams = demo.orbit_cameras(6, 3.3, 20.0, (160, 160), axis="y")
+    ores = render_object(obj, ocams, shading="reflect", env=env, lights=lights,
+                         reflectivity=0.35)
+    turn = _strip(list(_over(ores, demo.environment_background(env, ocams))))
+    written.append(write_image(OUT / "demo_object.png", turn[:, :, : 4 * 164 - 4]))
+    written.append(write_image(OUT / "object_turn.png", turn))
+    written += save_cubemap(OUT / "environment_cross.png", env)
+
+    # Shadings, one view.
+    cam = demo.orbit_cameras(1, 2.2, 30.0, (192, 192), start_deg=200.0)
+    backdrop = demo.environment_background(env, cam)
+    variants = [("color", {}), ("lambert", dict(lights=lights, ambient=0.15)),
+                ("phong", dict(lights=lights, ambient=0.15, shininess=48.0)),
+                ("reflect", dict(env=env, eye="per_pixel")),
+                ("reflect", dict(env=env, eye="constant"))]
+    images = []
+    for shading, options in variants:
+        images.append(_over(ro.render(tex, frame, cam, shading=shading, **options), backdrop)[0])
+    cross = ro.ops.cubemap.cubemap_to_cross(env.faces)[0].clamp(0, 1)
+    cross = torch.nn.functional.interpolate(cross[None], size=(144, 192), mode="bilinear",
+                                            align_corners=False)[0]
+    cross = torch.cat([torch.ones(3, 24, 192), cross, torch.ones(3, 24, 192)], dim=1)
+    written.append(write_image(OUT / "shadings.png", _strip(images + [cross])))
+
+    # Methods beside the ray-traced truth.
+    from tests.groundtruth import raymarch
+
+    y, x = torch.meshgrid(torch.linspace(-1, 1, 96), torch.linspace(-1, 1, 96), indexing="ij")
+    steps = ((x.abs() < 0.45) & (y.abs() < 0.45)).double() * 0.6
+    pillar = torch.exp(-((x - 0.55) ** 2 + (y + 0.5) ** 2) / 0.01) * 0.95
+    disp = torch.maximum(steps, pillar).clamp(0, 1)
+    checker = ((torch.floor((x + 1) * 6) + torch.floor((y + 1) * 6)) % 2)
+    color = torch.stack([0.2 + 0.6 * checker, 0.3 + 0.4 * (x + 1) / 2, 0.8 - 0.5 * checker])
+    mtex = ro.ReliefTexture(color[None].double(), disp[None, None].double())
+    mframe = ro.ReliefFrame.from_quad(torch.zeros(3, dtype=torch.float64), (1.0, 1.0), 0.25)
+    K = torch.tensor([[170.0, 0, 79.5], [0, 170.0, 79.5], [0, 0, 1]], dtype=torch.float64)
+    mcam = ro.Camera.look_at(torch.tensor([0.9, -0.7, -1.2], dtype=torch.float64),
+                             torch.zeros(3, dtype=torch.float64),
+                             torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64), K, (160, 160))
+    truth = raymarch(mtex, mframe, mcam)
+    images = [torch.where(truth.mask, truth.color, torch.ones_like(truth.color))[0].float()]
+    print("method     PSNR vs ray-traced truth (pixels both cover)")
+    for method in ("mesh", "two_pass", "splat"):
+        out = ro.render(mtex, mframe, mcam, method=method)
+        both = (out.mask & truth.mask).double()
+        print(f"{method:10s} {_psnr(out.color, truth.color, both):6.2f} dB")
+        images.append(torch.where(out.mask, out.color, torch.ones_like(out.color))[0].float())
+    written.append(write_image(OUT / "methods.png", _strip(images)))
+
+    # Depth, false-coloured (near = yellow, far = purple), and a composite with a plane.
+    z = res.depth[0, 0]
+    finite = torch.isfinite(z)
+    lo, hi = float(z[finite].min()), float(z[finite].max())
+    t = ((z - lo) / (hi - lo)).clamp(0, 1)
+    false = torch.stack([0.25 + 0.75 * (1 - t), 0.1 + 0.8 * (1 - t) ** 2, 0.5 + 0.3 * t])
+    written.append(write_image(OUT / "depth.png", torch.where(finite, false, torch.ones(3, 1,
+                                                                                       1))))
+    # A polygon plane through the relief, tilted about x: its camera depth per pixel from
+    # the ray-plane intersection (what any rasteriser's depth buffer would hold).
+    cam0 = ro.Camera(cams.K[:1], cams.R[:1], cams.t[:1], cams.size)
+    rays = ro.ops.fetch.pixel_rays(cam0)  # (1, 3, h, w) world directions with camera z = 1
+    normal = torch.tensor([0.0, math.sin(0.5), math.cos(0.5)])
+    point = torch.tensor([0.0, 0.0, -0.06])
+    centre = cam0.center[0]
+    s = ((point - centre) @ normal) / torch.einsum("bchw,c->bhw", rays, normal)
+    plane_depth = torch.where(s > 0, s, torch.full_like(s, math.inf))[:, None]
+    hit = centre[None, :, None, None] + s[:, None] * rays
+    stripes = (torch.floor(hit[:, 0] * 10) % 2)[:, None]
+    plane_color = torch.cat([0.9 - 0.3 * stripes, 0.9 - 0.3 * stripes, 0.95 + 0 * stripes], 1)
+    single = ro.RenderResult(res.color[:1], res.depth[:1], res.mask[:1], res.coords[:1])
+    comp = composite(single, plane_color, plane_depth)
+    written.append(write_image(OUT / "composite.png", comp.color[0].clamp(0, 1)))
+    for path in written:
+        print(path.relative_to(ROOT))
+
+
+if __name__ == "__main__":
+    main()

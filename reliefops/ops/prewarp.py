@@ -224,7 +224,7 @@ class OffsetMap:
         texture's size when there is no margin).  ``offsets`` point from the position to its
         source texel: ``source = position + offset``, in texels, ``u`` first, so
         ``cv2.remap(image, offsets[0] + dx, offsets[1] + dy, INTER_LINEAR | WARP_RELATIVE_MAP)``
-        (``dx = -u0``, ``dy = -v0``, zero without margin) and ``grid_sample`` both fetch the
+        (``dx = u0``, ``dy = v0``, zero without margin) and ``grid_sample`` both fetch the
         pre-warped image (:func:`reliefops.ops.fetch.fetch_offset`).
 
     Attributes:

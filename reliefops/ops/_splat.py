@@ -1,0 +1,332 @@
+"""Point-splat pre-warp with a z-test and hole filling (``method="splat"``), the fastest.
+
+Every valid vertex of the warped texel grid splats onto the few integer cells of its
+footprint; a z-test on ``ray_param`` (``1 + k3 d``, smaller = nearer the viewer) keeps the
+nearest vertex per cell; a few iterations of nearest-neighbour propagation that prefers the
+*farther* neighbour then fill the small holes splats leave (magnified surfaces, walls seen
+obliquely, disocclusions: the background shows through a disocclusion, as a relief warp
+expects), and a morphological closing bounds the fill so the silhouette never grows.
+
+Three things make it accurate as well as fast:
+
+- **Sub-cell reconstruction.**  A cell does not copy its winner's attributes: it evaluates
+  the winner's local first-order model of the surface, ``a(p) = a_v + M_v (p - x_v)``, where
+  ``M_v`` (``A x 2``) is the derivative of the attributes with respect to position, from the
+  differences to the vertex's grid neighbours (one-sided on the smoother side at a wall,
+  central on smooth surfaces).  The map is then exact wherever the pre-warp is locally
+  affine (a flat texture gives the identity map, a constant displacement an exact scaling
+  about the epipole) and first-order elsewhere; filled holes extrapolate their source
+  surface instead of copying a constant.
+- **Footprints sized to the local magnification.**  A vertex covers the cells within half its
+  grid spacing (at least half a cell, at most ``_MAX_RADIUS``), so a magnified foreground
+  leaves no gaps through which hidden background vertices would win the z-test.
+- **One packed key.**  ``(bits(ray_param) << 32) | vertex_id`` makes the z-test a single
+  ``scatter_reduce(amin)``; hole filling propagates the same keys with a max, which prefers
+  the farther surface.  Only the winners' ids travel; attributes are evaluated once at the
+  end.
+
+Failure modes (measured in ``docs/methods.md``): holes wider than ``2 * _FILL_ITERATIONS``
+cells (walls of tall features seen obliquely, large disocclusions) stay empty; walls and
+disocclusions are filled with the extrapolated background rather than the stretched wall the
+mesh draws; magnification beyond ``2 * _MAX_RADIUS`` leaves footprint gaps that the fill
+closes with the farther neighbour.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["splat_warp"]
+
+# A vertex at exactly half a cell from two cells covers both (float noise never opens a gap).
+_RADIUS_EPS = 1e-3
+# Hole filling: propagation steps (each fills one ring of cells) and the closing that bounds
+# it: holes up to 2 * _FILL_ITERATIONS cells across are filled, the silhouette never grows.
+_FILL_ITERATIONS = 2
+# Two one-sided differences count as the same smooth surface (use their average) when the
+# longer is at most this multiple of the shorter; otherwise the shorter (smoother) side wins.
+_SMOOTH_RATIO = 2.0
+# Positions whose local Jacobian determinant is below this (cells^2 per unit of the vertex
+# grid) are treated as degenerate: their attributes are copied, not extrapolated.
+_MIN_DET = 1e-8
+
+# Grid neighbours farther apart than this (cells, per axis) straddle a wall: the segment
+# between them is drawn as a line of cells (footprints cover shorter gaps).
+_LINE_MIN_GAP = 2.0
+
+_EMPTY = -1
+
+
+def _as_int_key(key: torch.Tensor) -> torch.Tensor:
+    """Order-preserving int64 image of positive float keys (their float32 IEEE bits)."""
+    return key.to(torch.float32).clamp_min(1e-30).view(torch.int32).to(torch.int64)
+
+
+def _neighbour_differences(values: torch.Tensor, valid: torch.Tensor, dim: int
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One difference per vertex along ``dim`` of ``(B, C, Hv, Wv)`` values (channels 0-1 are
+    the positions): central on a smooth surface, the shorter one-sided difference at a wall,
+    the only one at a border; ``ok`` is False where the vertex has no valid neighbour."""
+    def shift(x, step):
+        # x[..., k + step] along dim, invalid beyond the grid
+        n = x.shape[dim]
+        if step > 0:
+            body = x.narrow(dim, step, n - step)
+            pad = torch.zeros_like(x.narrow(dim, 0, step))
+            return torch.cat([body, pad], dim)
+        body = x.narrow(dim, 0, n + step)
+        pad = torch.zeros_like(x.narrow(dim, 0, -step))
+        return torch.cat([pad, body], dim)
+
+    forward = shift(values, 1) - values
+    backward = values - shift(values, -1)
+    ok_f = valid & shift(valid, 1)
+    ok_b = valid & shift(valid, -1)
+    len_f = forward[:, 0:2].abs().amax(1, keepdim=True)
+    len_b = backward[:, 0:2].abs().amax(1, keepdim=True)
+    both = ok_f & ok_b
+    smooth = both & (torch.maximum(len_f, len_b) <= _SMOOTH_RATIO * torch.minimum(len_f, len_b))
+    use_f = ok_f & (~ok_b | (len_f <= len_b))
+    diff = torch.where(use_f, forward, backward)
+    diff = torch.where(smooth, 0.5 * (forward + backward), diff)
+    return diff, ok_f | ok_b
+
+
+def _local_models(grid_positions, valid, attributes):
+    """Per-vertex derivative ``M (B, A, 2, Hv, Wv)`` of the attributes w.r.t. position and the
+    footprint half-widths ``(B, 2, Hv, Wv)`` (x, y) in cells."""
+    stacked = torch.cat([grid_positions, attributes.to(grid_positions.dtype)], dim=1)
+    d_row, ok_row = _neighbour_differences(stacked, valid, 3)  # along j (source u)
+    d_col, ok_col = _neighbour_differences(stacked, valid, 2)  # along i (source v)
+    # Jacobian of position w.r.t. the vertex grid: columns d_row[:2], d_col[:2].
+    a, c = d_row[:, 0], d_row[:, 1]
+    b, d = d_col[:, 0], d_col[:, 1]
+    det = a * d - b * c
+    usable = (ok_row & ok_col)[:, 0] & (det.abs() > _MIN_DET)
+    inv_det = torch.where(usable, 1.0 / torch.where(usable, det, torch.ones_like(det)),
+                          torch.zeros_like(det))
+    # M = [da_row da_col] @ inv([[a, b], [c, d]]) = [da_row da_col] @ [[d, -b], [-c, a]] / det
+    da_row, da_col = d_row[:, 2:], d_col[:, 2:]
+    m_x = (da_row * d[:, None] - da_col * c[:, None]) * inv_det[:, None]
+    m_y = (da_col * a[:, None] - da_row * b[:, None]) * inv_det[:, None]
+    model = torch.stack([m_x, m_y], dim=2)  # (B, A, 2, Hv, Wv)
+    return model, _footprints(grid_positions, valid)
+
+
+def _footprints(grid_positions: torch.Tensor, valid: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-vertex footprint ``[x - low, x + high]`` per axis, ``(B, 2, Hv, Wv)`` each: half way
+    to its farthest valid grid neighbour on each side, over the neighbours that are on the
+    same surface (nearer than ``_LINE_MIN_GAP``; farther ones are joined by wall lines).  A
+    vertex on the quad's border or a mask's edge reaches nothing beyond it, so the coverage
+    ends exactly where the mesh's does."""
+    low = torch.zeros_like(grid_positions)
+    high = torch.zeros_like(grid_positions)
+    for dim, step in ((3, 1), (3, -1), (2, 1), (2, -1)):
+        n = grid_positions.shape[dim]
+        if n < 2:
+            continue
+        # Views of the neighbour (`nb`) and of the vertex itself (`me`) along `dim`.
+        nb_start, me_start = max(step, 0), max(-step, 0)
+        delta = (grid_positions.narrow(dim, nb_start, n - 1)
+                 - grid_positions.narrow(dim, me_start, n - 1))
+        ok = valid.narrow(dim, nb_start, n - 1) & valid.narrow(dim, me_start, n - 1)
+        ok = ok & (delta.abs().amax(1, keepdim=True) <= _LINE_MIN_GAP)
+        half = torch.where(ok, 0.5 * delta, torch.zeros_like(delta))
+        lo, hi = low.narrow(dim, me_start, n - 1), high.narrow(dim, me_start, n - 1)
+        lo.copy_(torch.maximum(lo, -half))
+        hi.copy_(torch.maximum(hi, half))
+    return low + _RADIUS_EPS, high + _RADIUS_EPS
+
+
+def _wall_lines(grid_positions, ray_param, valid, size):
+    """Cells along the segments between grid neighbours that land far apart (walls).
+
+    Returns ``(cells, keys, pairs)``: flat cell indices (``B * Ho * Wo`` = outside), packed
+    z-test keys whose ids are ``num_vertices + pair`` and the ``(P, 2)`` flat vertex ids of
+    each long pair."""
+    batch, _, hv, wv = grid_positions.shape
+    ho, wo = size
+    device = grid_positions.device
+    ids = torch.arange(batch * hv * wv, device=device).reshape(batch, hv, wv)
+    ok = valid[:, 0]
+    pos = grid_positions
+    ends = []
+    for di, dj in ((0, 1), (1, 0)):  # row and column neighbours
+        a = (slice(None), slice(0, hv - di), slice(0, wv - dj))
+        b = (slice(None), slice(di, hv), slice(dj, wv))
+        gap = (pos[:, :, di:, dj:] - pos[:, :, :hv - di, :wv - dj]).abs().amax(1)
+        long = ok[a] & ok[b] & (gap > _LINE_MIN_GAP) & torch.isfinite(gap)
+        ends.append(torch.stack([ids[a][long], ids[b][long]], 1))
+    pairs = torch.cat(ends)
+    empty = torch.zeros(0, dtype=torch.int64, device=device)
+    if pairs.numel() == 0:
+        return empty, empty, pairs.reshape(0, 2)
+    pos_flat = pos.permute(0, 2, 3, 1).reshape(-1, 2)
+    s_flat = ray_param.reshape(-1)
+    xa, xb = pos_flat[pairs[:, 0]], pos_flat[pairs[:, 1]]
+    # Cap the samples per wall: views this oblique are beyond what a splat should fill.
+    steps = (xb - xa).abs().amax(1).clamp(max=max(ho, wo)).ceil().long() + 1
+    pair = torch.repeat_interleave(torch.arange(pairs.shape[0], device=device), steps)
+    start = torch.cumsum(steps, 0) - steps
+    k = torch.arange(pair.numel(), device=device) - start[pair]
+    t = (k.to(pos.dtype) / (steps[pair] - 1).to(pos.dtype))[:, None]
+    point = torch.round(xa[pair] + t * (xb[pair] - xa[pair]))
+    inside = ((point[:, 0] >= 0) & (point[:, 0] <= wo - 1) & (point[:, 1] >= 0)
+              & (point[:, 1] <= ho - 1))
+    b_idx = pairs[pair, 0] // (hv * wv)
+    cells = (b_idx * ho + point[:, 1].clamp(0, ho - 1).long()) * wo + point[:, 0].clamp(
+        0, wo - 1).long()
+    cells = torch.where(inside, cells, torch.full_like(cells, batch * ho * wo))
+    sa, sb = s_flat[pairs[pair, 0]], s_flat[pairs[pair, 1]]
+    depth = sa + t[:, 0].to(sa.dtype) * (sb - sa)
+    keys = (_as_int_key(depth) << 32) | (batch * hv * wv + pair)
+    return cells, keys, pairs
+
+
+def _max3(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Max over each element and its two neighbours along ``dim`` (grid edges: the two)."""
+    out = x.clone()
+    n = x.shape[dim]
+    out.narrow(dim, 1, n - 1).copy_(torch.maximum(out.narrow(dim, 1, n - 1),
+                                                  x.narrow(dim, 0, n - 1)))
+    out.narrow(dim, 0, n - 1).copy_(torch.maximum(out.narrow(dim, 0, n - 1),
+                                                  x.narrow(dim, 1, n - 1)))
+    return out
+
+
+def _erode3(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Boolean 3-wide erosion along ``dim``; outside the grid counts as empty."""
+    out = torch.zeros_like(x)
+    n = x.shape[dim]
+    if n >= 3:
+        out.narrow(dim, 1, n - 2).copy_(x.narrow(dim, 0, n - 2) & x.narrow(dim, 1, n - 2)
+                                        & x.narrow(dim, 2, n - 2))
+    return out
+
+
+def _fill_holes(best: torch.Tensor, iterations: int) -> torch.Tensor:
+    """Propagate packed keys ``(B, Ho, Wo)`` (``-1`` = empty) into empty cells, the largest
+    key (the farthest neighbour) of each 3x3 neighbourhood first, then keep only the closing
+    of the original coverage: holes up to ``2 * iterations`` cells across are filled, the
+    silhouette does not grow."""
+    if iterations == 0:
+        return best
+    covered = best >= 0
+    filled = best
+    for _ in range(iterations):  # a fixed, tiny number of whole-image steps
+        grown = _max3(_max3(filled, 2), 1)
+        filled = torch.where(filled >= 0, filled, grown)
+    # Closing = erosion of the dilated coverage (the fill was exactly a 3x3 dilation).
+    keep = filled >= 0
+    for _ in range(iterations):
+        keep = _erode3(_erode3(keep, 2), 1)
+    return torch.where(keep | covered, filled, torch.full_like(filled, _EMPTY))
+
+
+def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: torch.Tensor,
+               attributes: torch.Tensor, size: tuple[int, int]
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Splat a warped texel vertex grid into an offset-map grid, nearest wins, holes filled.
+
+    Each valid vertex ``v`` at ``x_v`` covers the cells ``c`` with
+    ``|c - x_v| <= r_v`` per axis (``r_v`` half its grid spacing, clamped to
+    ``[0.5, 1.49]`` cells); per cell the vertex with the smallest ``ray_param`` wins; empty
+    cells are filled from their farthest (largest ``ray_param``) covered neighbour, two rings
+    deep, within the closing of the coverage.  A covered cell ``p`` gets
+    ``a_v + M_v (p - x_v)``, the winner's attributes extrapolated by its local derivative.
+
+    Convention:
+        Grid space: output cell ``(row y, col x)`` is the point ``(x, y)``, cell centres at
+        integers, ``x`` first in ``grid_positions``.  Vertices form a grid (row ``i``,
+        column ``j``) whose neighbours are neighbours on the surface
+        (:func:`reliefops.ops.prewarp.texel_vertex_grid`).
+
+    Empty (invalid) vertices are never drawn, and holes are filled only from covered cells
+    (never across more than ``2 * 2`` cells), so empty regions stay empty.  Extrapolation
+    uses only valid neighbours; an isolated vertex copies its attributes.
+
+    Args:
+        grid_positions: ``(B, 2, Hv, Wv)`` warped vertex positions in grid space.
+        ray_param: ``(B, 1, Hv, Wv)`` positive depth key of each vertex, smaller = nearer
+            (``1 + k3 d`` in the pre-warp plane; camera ``z`` in a view).
+        valid: ``(B, 1, Hv, Wv)`` bool.
+        attributes: ``(B, A, Hv, Wv)`` attributes (source ``u``, ``v``, displacement).
+        size: ``(Ho, Wo)`` of the output grid.
+
+    Returns:
+        ``(values, mask)``: ``(B, A, Ho, Wo)`` (0 where empty) and ``(B, 1, Ho, Wo)`` bool.
+
+    Example:
+        >>> ys, xs = torch.meshgrid(torch.arange(4.), torch.arange(4.), indexing="ij")
+        >>> pos = torch.stack([xs, ys])[None] * 1.5  # a uniform 1.5x magnification
+        >>> vals, mask = splat_warp(pos, torch.ones(1, 1, 4, 4),
+        ...     torch.ones(1, 1, 4, 4, dtype=torch.bool), pos / 1.5, (6, 6))
+        >>> bool(mask[..., :5, :5].all()), float(vals[0, 0, 2, 3])  # cell x = 3 -> u = 2
+        (True, 2.0)
+    """
+    batch, num_attr, hv, wv = attributes.shape
+    ho, wo = size
+    device = grid_positions.device
+    values = attributes.new_zeros(batch, num_attr, ho, wo)
+    mask = torch.zeros(batch, 1, ho, wo, dtype=torch.bool, device=device)
+    if batch == 0 or hv == 0 or wv == 0 or ho == 0 or wo == 0:
+        return values, mask
+    valid = valid & torch.isfinite(grid_positions).all(1, keepdim=True)
+    model, (low, high) = _local_models(grid_positions, valid, attributes)
+    # --- splat: footprint candidates of every vertex, one packed-key z-test ---------------
+    # Footprints are at most _LINE_MIN_GAP wide: 3 candidate cells per axis suffice.
+    steps = int(torch.floor((low + high).amax()).item()) + 1 if bool(valid.any()) else 1
+    offsets = torch.arange(steps, device=device, dtype=grid_positions.dtype)
+    first = torch.ceil(grid_positions - low)  # (B, 2, Hv, Wv)
+    cand = first[..., None] + offsets  # (B, 2, Hv, Wv, n)
+    reach = grid_positions + high
+    ok_x = (cand[:, 0] <= reach[:, 0, ..., None]) & (cand[:, 0] >= 0) & (cand[:, 0] <= wo - 1)
+    ok_y = (cand[:, 1] <= reach[:, 1, ..., None]) & (cand[:, 1] >= 0) & (cand[:, 1] <= ho - 1)
+    ok = ok_y[..., :, None] & ok_x[..., None, :] & valid[:, 0, ..., None, None]
+    cx = cand[:, 0].clamp(0, wo - 1).long()
+    cy = cand[:, 1].clamp(0, ho - 1).long()
+    b_off = (torch.arange(batch, device=device) * (ho * wo))[:, None, None, None, None]
+    cell = b_off + cy[..., :, None] * wo + cx[..., None, :]  # (B, Hv, Wv, n, n)
+    dump = batch * ho * wo
+    cell = torch.where(ok, cell, torch.full_like(cell, dump))
+    vertex_id = torch.arange(batch * hv * wv, device=device).reshape(batch, hv, wv)
+    key = (_as_int_key(ray_param[:, 0]) << 32) | vertex_id
+    key = key[..., None, None].expand_as(cell)
+    line_cell, line_key, pairs = _wall_lines(grid_positions, ray_param, valid, size)
+    best = torch.full((dump + 1,), torch.iinfo(torch.int64).max, dtype=torch.int64,
+                      device=device)
+    best.scatter_reduce_(0, torch.cat([cell.reshape(-1), line_cell]),
+                         torch.cat([key.reshape(-1), line_key]), reduce="amin",
+                         include_self=True)
+    best = best[:dump].reshape(batch, ho, wo)
+    best = torch.where(best == torch.iinfo(torch.int64).max, torch.full_like(best, _EMPTY), best)
+    # --- hole filling (farther neighbour first), bounded by a closing ----------------------
+    best = _fill_holes(best, _FILL_ITERATIONS)
+    # --- evaluate the winners' local models at the cell centres ---------------------------
+    flat = best.reshape(-1)
+    covered = (flat >= 0).nonzero()[:, 0]
+    winner = flat[covered] & 0xFFFFFFFF
+    b_idx, rest = covered // (ho * wo), covered % (ho * wo)
+    p = torch.stack([rest % wo, rest // wo], 1).to(grid_positions.dtype)  # (n, 2) x, y
+    pos_flat = grid_positions.permute(0, 2, 3, 1).reshape(-1, 2)
+    attr_flat = attributes.permute(0, 2, 3, 1).reshape(-1, num_attr)
+    num_vertices = batch * hv * wv
+    on_line = winner >= num_vertices
+    vert = torch.where(on_line, torch.zeros_like(winner), winner)
+    delta = p - pos_flat[vert]  # (n, 2)
+    model_flat = model.permute(0, 3, 4, 1, 2).reshape(-1, num_attr, 2)
+    out = attr_flat[vert] + (model_flat[vert] @ delta[:, :, None])[..., 0].to(attributes.dtype)
+    if pairs.numel():
+        # Wall cells: linear interpolation between the pair's ends, at the projection of the
+        # cell centre on the segment (the stretched wall the mesh would draw).
+        line_ids = on_line.nonzero()[:, 0]
+        va, vb = pairs[winner[line_ids] - num_vertices].unbind(1)
+        xa, xb = pos_flat[va], pos_flat[vb]
+        seg = xb - xa
+        t = ((p[line_ids] - xa) * seg).sum(1) / (seg * seg).sum(1)
+        t = t.clamp(0, 1).to(attributes.dtype)[:, None]
+        out[line_ids] = attr_flat[va] + t * (attr_flat[vb] - attr_flat[va])
+    values[b_idx, :, rest // wo, rest % wo] = out
+    mask.view(batch, -1)[b_idx, rest] = True
+    return values, mask

@@ -212,3 +212,34 @@ def test_load_errors_are_scene_errors(tmp_path):
     spec = parse_scene(_write(tmp_path, '[[relief]]\nfile = "broken.exr"\n' + CAM))
     with pytest.raises(OSError, match=r"broken\.exr: not a readable image"):
         load_scene(spec)
+
+
+def test_reliefs_and_objects_are_z_composited(tmp_path, relief_file):
+    from reliefops.demo import demo_object
+    from reliefops.objects import render_object
+
+    text = """
+[output]
+formats = ["exr"]
+
+[[relief]]
+file = "bump.exr"
+quad = { center = [0, 0, 0.5], size = [2, 2], height_scale = 0.3 }
+
+[[object]]
+builtin = "demo"
+resolution = 12
+
+[[camera]]
+size = [24, 24]
+fx = 20
+eye = [0.4, -0.3, -3]
+"""
+    scene = load_scene(parse_scene(_write(tmp_path, text)))
+    (path,) = render_scene(scene, progress=False)
+    got = load_render(path)
+    cam = scene.cameras[0][1]
+    relief = ro.render(scene.reliefs[0][1], scene.reliefs[0][2], cam)
+    obj = render_object(demo_object(12), cam)
+    assert bool(obj.mask.any()) and bool((relief.mask & ~obj.mask).any())
+    torch.testing.assert_close(got.depth, torch.minimum(relief.depth, obj.depth))

@@ -1,0 +1,221 @@
+"""Oliveira's serial two-pass pre-warp (``method="two_pass"``) on analytic cases.
+
+Ground truths: a flat texture's offset map is the identity; a constant displacement ``d`` is
+an exact scaling about the epipole by ``h / (h - d)`` (so the map's source at cell ``p`` is
+``e + (p - e)(h - d) / h``, and linear interpolation reproduces it exactly); of two texels
+that land on one cell the one nearer the epipole is nearer the viewer; and the ray-marcher of
+:mod:`tests.groundtruth` for whole renders.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import reliefops as ro
+from reliefops.ops import prewarp as P
+from reliefops.ops._two_pass import two_pass_warp
+from tests.groundtruth import raymarch
+from tests.scenes import compare, scene
+
+
+def axis_frame(size, dtype=torch.float64):
+    """One world unit per texel: ``u`` along x, ``v`` along y, ``height`` along -z (8 units)."""
+    height, width = size
+    return ro.ReliefFrame(torch.zeros(3, dtype=dtype),
+                          torch.tensor([float(width), 0, 0], dtype=dtype),
+                          torch.tensor([0, float(height), 0], dtype=dtype),
+                          torch.tensor([0, 0, -8.0], dtype=dtype))
+
+
+def center_at(frame, size, ue, ve, h):
+    """World camera centre at frame coordinates ``(u_e, v_e, h)``."""
+    height, width = size
+    return (frame.origin + ue / width * frame.u_axis + ve / height * frame.v_axis
+            + h * frame.height)
+
+
+def texture(displacement, mask=None):
+    disp = displacement.to(torch.float64)
+    color = torch.rand(disp.shape[0], 3, *disp.shape[-2:], dtype=torch.float64,
+                       generator=torch.Generator().manual_seed(0))
+    return ro.ReliefTexture(color, disp, mask=mask)
+
+
+@pytest.mark.parametrize("view", [(7.0, 5.0, 1.5), (-20.0, 30.0, 2.0), (40.0, -9.0, 0.9)],
+                         ids=["epipole_inside", "epipole_outside_low_left", "epipole_far_right"])
+def test_constant_displacement_is_an_exact_scaling_about_the_epipole(view):
+    size, d = (12, 16), 0.4
+    ue, ve, h = view
+    frame = axis_frame(size)
+    om = P.offset_map(texture(torch.full((1, 1, *size), d, dtype=torch.float64)), frame,
+                      center_at(frame, size, *view), method="two_pass", margin="auto")
+    s = (h - d) / h
+    pos = om.positions()[0]
+    expected = torch.stack([ue + (pos[0] - ue) * s, ve + (pos[1] - ve) * s])
+    m = om.mask[0, 0]
+    # Every cell whose exact source lies inside the quad (half a cell in from its edge) is
+    # covered, and nothing lands outside the scaled quad.
+    inside = ((expected[0] > 0.5 * s) & (expected[0] < size[1] - 0.5 * s)
+              & (expected[1] > 0.5 * s) & (expected[1] < size[0] - 0.5 * s))
+    assert bool(m[inside].all())
+    outside = ((expected[0] < -1e-6) | (expected[0] > size[1] + 1e-6)
+               | (expected[1] < -1e-6) | (expected[1] > size[0] + 1e-6))
+    assert not bool(m[outside].any())
+    torch.testing.assert_close(om.source()[0][:, m], expected[:, m], atol=1e-9, rtol=0)
+    torch.testing.assert_close(om.displacement[0, 0][m], torch.full_like(pos[0][m], d))
+
+
+def block_texture(size, rows, cols, top=0.6):
+    disp = torch.zeros(1, 1, *size, dtype=torch.float64)
+    disp[..., rows[0]:rows[1], cols[0]:cols[1]] = top
+    return disp
+
+
+def step_case(side, method):
+    """A block of height 0.6 (4 texels wide) seen from the left or the right of a 10 x 32
+    texture (mirror images of each other); returns the offset map and the analytic extent
+    ``(lo, hi)`` of the pre-warped top, its rows and the block's source columns."""
+    size, top = (10, 32), 0.6
+    cols = (9, 13) if side == "left" else (19, 23)
+    disp = block_texture(size, (0, 10), cols, top)
+    ue = -30.0 if side == "left" else 62.0
+    ve, h = 5.0, 4.0
+    frame = axis_frame(size)
+    om = P.offset_map(texture(disp), frame, center_at(frame, size, ue, ve, h), method=method,
+                      margin="auto")
+    s = (h - top) / h
+    # The top's texel centres (cols[0] + 0.5 .. cols[1] - 0.5) scale about u_e by 1 / s.
+    lo, hi = sorted([ue + (cols[0] + 0.5 - ue) / s, ue + (cols[1] - 0.5 - ue) / s])
+    pos = om.positions()[0]
+    rows = (pos[1] > ve + (1.0 - ve) / s) & (pos[1] < ve + (9.0 - ve) / s)
+    return om, pos, rows, (lo, hi), cols, top
+
+
+def check_step(side, method):
+    om, pos, rows, (lo, hi), cols, top = step_case(side, method)
+    on_top = rows & (pos[0] > lo + 0.5) & (pos[0] < hi - 0.5)
+    seen = om.displacement[0, 0][on_top]
+    assert seen.numel() >= 16
+    torch.testing.assert_close(seen, torch.full_like(seen, top))
+    # ...including cells that ground texels also reach: the top moved over the ground.
+    ground_src = (pos[0] > cols[1]) if side == "left" else (pos[0] < cols[0])
+    assert int((on_top & ground_src).sum()) >= 2 * 8
+    # Beyond the top, away from the epipole, the ground is seen again.
+    far = (pos[0] > hi + 1.5) if side == "left" else (pos[0] < lo - 1.5)
+    far &= rows & (pos[0] > 0.5) & (pos[0] < 31.5) & (pos[1] > 0.5) & (pos[1] < 9.5)
+    assert int(far.sum()) >= 8 * 4
+    assert bool(om.mask[0, 0][far].all())
+    assert float(om.displacement[0, 0][far].abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_step_the_texel_nearer_the_epipole_wins(side):
+    """Where the block's top pre-warps over the ground (scaled away from the epipole), the
+    top is seen, with the epipole on either side."""
+    check_step(side, "two_pass")
+
+
+def test_empty_texels_are_never_drawn_nor_stretched_into():
+    size = (16, 20)
+    disp = torch.zeros(1, 1, *size, dtype=torch.float64)
+    disp[..., 2:6, 2:6] = 0.5  # a bump away from the hole, so things move
+    mask = torch.ones(1, 1, *size, dtype=torch.bool)
+    mask[..., 6:11, 8:14] = False
+    frame = axis_frame(size)
+    om = P.offset_map(texture(disp, mask), frame, center_at(frame, size, -10.0, 30.0, 1.8),
+                      method="two_pass", margin="auto")
+    src = om.source()[0][:, om.mask[0, 0]]
+    # Interpolation only spans pairs of valid texel centres: nothing strictly between the
+    # centres around the hole (7.5 .. 14.5 in u, 5.5 .. 11.5 in v) is ever fetched.
+    inside = (src[0] > 7.5 + 1e-6) & (src[0] < 14.5 - 1e-6) & (src[1] > 5.5 + 1e-6) & (
+        src[1] < 11.5 - 1e-6)
+    assert not bool(inside.any())
+    assert bool(om.mask.any())
+
+
+def row_case(xs, sources, epipole_x, width):
+    """A two-row vertex grid (rows at y = 0 and y = 1) whose vertex j lands at ``xs[j]`` and
+    comes from ``sources[j]``: ray_param is what the pre-warp would give,
+    ``(source - e) / (x - e)``.  Attribute 0 is the vertex index."""
+    xs = torch.tensor(xs, dtype=torch.float64)
+    src = torch.tensor(sources, dtype=torch.float64)
+    n = xs.numel()
+    pos = torch.stack([xs.expand(2, n), torch.arange(2.0, dtype=torch.float64)[:, None].expand(
+        2, n)])[None]
+    ray = ((src - epipole_x) / (xs - epipole_x)).expand(2, n)[None, None]
+    ids = torch.arange(float(n), dtype=torch.float64).expand(2, n)[None, None]
+    ok = torch.ones(1, 1, 2, n, dtype=torch.bool)
+    epi = torch.tensor([[epipole_x, 0.5]], dtype=torch.float64)
+    vals, mask = two_pass_warp(pos, ray, ok, ids, (2, width), epi)
+    return vals[0, 0, 0], mask[0, 0, 0]
+
+
+def test_linear_interpolation_between_neighbouring_texels():
+    vals, mask = row_case([0.0, 1.0, 5.0, 6.0], [0.0, 1.0, 2.0, 3.0], 100.0, 8)
+    assert mask.tolist() == [True] * 7 + [False]
+    torch.testing.assert_close(vals[:7], torch.tensor([0.0, 1.0, 1.25, 1.5, 1.75, 2.0, 3.0],
+                                                      dtype=torch.float64))
+
+
+def test_a_fold_is_resolved_toward_the_epipole():
+    """Vertex 2 jumps left over vertices 0-1 (a taller texel).  Traversing toward the
+    epipole, the last write wins: with the epipole on the right the segments nearer the
+    right (2-3) are written last; on the left, the segments nearer the left (0-1)."""
+    xs, sources = [2.0, 3.0, 0.0, 4.0], [0.0, 1.0, 2.0, 3.0]
+    vals, mask = row_case(xs, sources, 100.0, 6)
+    # segment 2-3 spans cells 0..4 (value 2 + x / 4): it is nearest the epipole, it wins.
+    torch.testing.assert_close(vals[:5], torch.tensor([2.0, 2.25, 2.5, 2.75, 3.0],
+                                                      dtype=torch.float64))
+    vals, mask = row_case(xs, sources, -100.0, 6)
+    # now segment 0-1 (cells 2, 3) is nearest the epipole and wins there; 1-2 (cells 0..3)
+    # beats 2-3 on cells 0, 1; cell 4 only 2-3 reaches.
+    torch.testing.assert_close(vals[:5], torch.tensor([2.0, 5 / 3, 0.0, 1.0, 3.0],
+                                                      dtype=torch.float64))
+    assert mask[:5].all() and not mask[5]
+
+
+def test_batch_equals_looped_and_float32_matches_float64():
+    size = (12, 14)
+    disp = torch.zeros(2, 1, *size, dtype=torch.float64)
+    disp[0, :, 3:8, 4:9] = 0.7
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, size[0]), torch.linspace(-1, 1, size[1]),
+                            indexing="ij")
+    disp[1, 0] = 0.5 * torch.exp(-3 * (xx**2 + yy**2)).double()
+    tex = texture(disp)
+    frame = axis_frame(size)
+    centers = torch.cat([center_at(frame, size, -15.0, 4.0, 1.6),
+                         center_at(frame, size, 20.0, 30.0, 2.5)])
+    batched = P.offset_map(tex, frame, centers, method="two_pass", margin=6)
+    for b in range(2):
+        single_tex = ro.ReliefTexture(tex.color[b:b + 1], tex.displacement[b:b + 1])
+        single = P.offset_map(single_tex, frame, centers[b:b + 1], method="two_pass", margin=6)
+        assert torch.equal(batched.mask[b:b + 1], single.mask)
+        assert torch.equal(batched.offsets[b:b + 1], single.offsets)
+        assert torch.equal(batched.displacement[b:b + 1], single.displacement)
+    tex32 = ro.ReliefTexture(tex.color.float(), tex.displacement.float())
+    frame32 = ro.ReliefFrame(*(x.float() for x in (frame.origin, frame.u_axis, frame.v_axis,
+                                                   frame.height)))
+    om32 = P.offset_map(tex32, frame32, centers.float(), method="two_pass", margin=6)
+    assert om32.offsets.dtype == torch.float32 and batched.offsets.dtype == torch.float64
+    both = om32.mask & batched.mask
+    # float32 rounding can move a cell across a segment end; nearly all agree.
+    assert float((om32.mask ^ batched.mask).float().mean()) < 0.01
+    err = (om32.offsets.double() - batched.offsets).abs().amax(1, keepdim=True)[both]
+    assert float(err.quantile(0.99)) < 1e-3
+
+
+def test_render_two_pass_against_the_ray_marcher_and_mesh():
+    """A smooth scene (no tall features): two_pass is close to the truth and to the mesh."""
+    sc = scene("bumps", size=40)
+    truth = raymarch(sc.tex, sc.frame, sc.cam)
+    two = ro.render(sc.tex, sc.frame, sc.cam, method="two_pass")
+    mesh = ro.render(sc.tex, sc.frame, sc.cam, method="mesh")
+    got = compare(two, truth)
+    # measured: 43.2 / 50.4 dB, IoU 0.991 / 0.992, median depth error 1e-4
+    assert bool((got["psnr"] >= 40.0).all()), got
+    assert bool((got["iou"] >= 0.98).all()), got
+    assert bool((got["depth_median"] <= 5e-4).all()), got
+    both = two.mask & mesh.mask
+    assert float((two.mask ^ mesh.mask).float().sum() / mesh.mask.float().sum()) < 0.03
+    assert float((two.coords - mesh.coords).abs().amax(1, keepdim=True)[both].median()) < 0.02

@@ -98,14 +98,16 @@ def main() -> None:
     steps = ((x.abs() < 0.45) & (y.abs() < 0.45)).double() * 0.6
     pillar = torch.exp(-((x - 0.55) ** 2 + (y + 0.5) ** 2) / 0.01) * 0.95
     disp = torch.maximum(steps, pillar).clamp(0, 1)
-    checker = ((torch.floor((x + 1) * 6) + torch.floor((y + 1) * 6)) % 2)
-    color = torch.stack([0.2 + 0.6 * checker, 0.3 + 0.4 * (x + 1) / 2, 0.8 - 0.5 * checker])
+    checker = ((torch.floor((x + 1) * 3) + torch.floor((y + 1) * 3)) % 2)
+    shade = 0.55 + 0.45 * disp  # brighter on top, so the steps read at a glance
+    color = torch.stack([(0.35 + 0.5 * checker) * shade, (0.55 - 0.2 * checker) * shade,
+                         (0.8 - 0.5 * checker) * shade])
     mtex = ro.ReliefTexture(color[None].double(), disp[None, None].double())
-    mframe = ro.ReliefFrame.from_quad(torch.zeros(3, dtype=torch.float64), (1.0, 1.0), 0.25)
-    K = torch.tensor([[170.0, 0, 79.5], [0, 170.0, 79.5], [0, 0, 1]], dtype=torch.float64)
-    mcam = ro.Camera.look_at(torch.tensor([0.9, -0.7, -1.2], dtype=torch.float64),
+    mframe = ro.ReliefFrame.from_quad(torch.zeros(3, dtype=torch.float64), (1.0, 1.0), 0.4)
+    K = torch.tensor([[190.0, 0, 89.5], [0, 190.0, 89.5], [0, 0, 1]], dtype=torch.float64)
+    mcam = ro.Camera.look_at(torch.tensor([1.0, -0.6, -1.1], dtype=torch.float64),
                              torch.zeros(3, dtype=torch.float64),
-                             torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64), K, (160, 160))
+                             torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64), K, (180, 180))
     truth = raymarch(mtex, mframe, mcam)
     images = [torch.where(truth.mask, truth.color, torch.ones_like(truth.color))[0].float()]
     print("method     PSNR vs ray-traced truth (pixels both cover)")
@@ -128,14 +130,14 @@ def main() -> None:
     # the ray-plane intersection (what any rasteriser's depth buffer would hold).
     cam0 = ro.Camera(cams.K[:1], cams.R[:1], cams.t[:1], cams.size)
     rays = ro.ops.fetch.pixel_rays(cam0)  # (1, 3, h, w) world directions with camera z = 1
-    normal = torch.tensor([0.0, math.sin(0.5), math.cos(0.5)])
+    normal = torch.tensor([math.sin(0.6), 0.0, math.cos(0.6)])
     point = torch.tensor([0.0, 0.0, -0.06])
     centre = cam0.center[0]
     s = ((point - centre) @ normal) / torch.einsum("bchw,c->bhw", rays, normal)
     plane_depth = torch.where(s > 0, s, torch.full_like(s, math.inf))[:, None]
     hit = centre[None, :, None, None] + s[:, None] * rays
-    stripes = (torch.floor(hit[:, 0] * 10) % 2)[:, None]
-    plane_color = torch.cat([0.9 - 0.3 * stripes, 0.9 - 0.3 * stripes, 0.95 + 0 * stripes], 1)
+    stripes = ((torch.floor(hit[:, 1] * 8) + torch.floor(hit[:, 2] * 8)) % 2)[:, None]
+    plane_color = torch.cat([0.75 + 0.1 * stripes, 0.78 + 0.1 * stripes, 0.85 + 0 * stripes], 1)
     single = ro.RenderResult(res.color[:1], res.depth[:1], res.mask[:1], res.coords[:1])
     comp = composite(single, plane_color, plane_depth)
     written.append(write_image(OUT / "composite.png", comp.color[0].clamp(0, 1)))

@@ -171,7 +171,14 @@ def _wall_lines(grid_positions, ray_param, valid, size):
     start = torch.cumsum(steps, 0) - steps
     k = torch.arange(pair.numel(), device=device) - start[pair]
     t = (k.to(pos.dtype) / (steps[pair] - 1).to(pos.dtype))[:, None]
-    point = torch.round(xa[pair] + t * (xb[pair] - xa[pair]))
+    pa, pb = xa[pair], xb[pair]
+    point = torch.round(pa + t * (pb - pa))
+    # Along its major axis a line never rounds past its own end points (a wall ends where
+    # its vertices are); across it, the nearest cell row or column is drawn.
+    major = ((pb - pa).abs().argmax(1, keepdim=True) == torch.arange(2, device=device))
+    lo = torch.where(major, torch.ceil(torch.minimum(pa, pb) - _RADIUS_EPS), point)
+    hi = torch.where(major, torch.floor(torch.maximum(pa, pb) + _RADIUS_EPS), point)
+    point = torch.minimum(torch.maximum(point, lo), hi)
     inside = ((point[:, 0] >= 0) & (point[:, 0] <= wo - 1) & (point[:, 1] >= 0)
               & (point[:, 1] <= ho - 1))
     b_idx = pairs[pair, 0] // (hv * wv)
@@ -212,8 +219,12 @@ def _fill_holes(best: torch.Tensor, iterations: int) -> torch.Tensor:
     silhouette does not grow."""
     if iterations == 0:
         return best
-    covered = best >= 0
-    filled = best
+    # Work on a grid padded by `iterations` empty cells: the closing is then that of the
+    # unbounded plane, with no border effect (a hole next to the grid's edge is closed).
+    k = iterations
+    padded = torch.nn.functional.pad(best, (k, k, k, k), value=_EMPTY)
+    covered = padded >= 0
+    filled = padded
     for _ in range(iterations):  # a fixed, tiny number of whole-image steps
         grown = _max3(_max3(filled, 2), 1)
         filled = torch.where(filled >= 0, filled, grown)
@@ -221,7 +232,8 @@ def _fill_holes(best: torch.Tensor, iterations: int) -> torch.Tensor:
     keep = filled >= 0
     for _ in range(iterations):
         keep = _erode3(_erode3(keep, 2), 1)
-    return torch.where(keep | covered, filled, torch.full_like(filled, _EMPTY))
+    out = torch.where(keep | covered, filled, torch.full_like(filled, _EMPTY))
+    return out[:, k:-k, k:-k]
 
 
 def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: torch.Tensor,

@@ -1,0 +1,191 @@
+"""The point-splat pre-warp (``method="splat"``) on analytic cases.
+
+Ground truths as in :mod:`tests.ops.test_two_pass`: the identity for a flat texture, an exact
+scaling about the epipole for a constant displacement (the splat's first-order sub-cell model
+is exact where the warp is affine, filled holes included), the nearer-the-epipole texel for a
+step, empty texels never fetched, and the ray-marcher for whole renders.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import reliefops as ro
+from reliefops.ops import prewarp as P
+from reliefops.ops._splat import _fill_holes, splat_warp
+from tests.groundtruth import raymarch
+from tests.ops.test_two_pass import axis_frame, center_at, check_step, texture
+from tests.scenes import compare, scene
+
+
+def grid(height, width, scale=1.0, dtype=torch.float64):
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=dtype), torch.arange(width, dtype=dtype),
+                            indexing="ij")
+    return torch.stack([xs, ys])[None] * scale
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.7, 2.6], ids=["same", "magnified", "beyond_footprint"])
+def test_uniform_magnification_is_reconstructed_exactly_and_hole_free(scale):
+    """A 6 x 7 vertex grid scaled about the origin: every cell inside the scaled grid is
+    covered (by footprints up to 2x, by wall lines and hole filling beyond) and holds the
+    exact inverse ``source = cell / scale``; nothing is drawn more than half a cell outside
+    (beyond 2x the edge is a line of cells drawn at the nearest cell column)."""
+    src = grid(6, 7)
+    pos = src * scale
+    ok = torch.ones(1, 1, 6, 7, dtype=torch.bool)
+    size = (int(6 * scale) + 3, int(7 * scale) + 3)
+    vals, mask = splat_warp(pos, torch.ones(1, 1, 6, 7, dtype=torch.float64), ok, src, size)
+    cells = grid(*size)[0]
+    inside = (cells[0] <= 6 * scale + 1e-9) & (cells[1] <= 5 * scale + 1e-9)
+    near = (cells[0] <= 6 * scale + 0.5) & (cells[1] <= 5 * scale + 0.5)
+    m = mask[0, 0]
+    assert bool(m[inside].all()) and not bool(m[~near].any())
+    if scale <= 2.0:
+        assert torch.equal(m, inside)
+        torch.testing.assert_close(vals[0][:, m], cells[:, m] / scale, atol=1e-12, rtol=0)
+    else:
+        # Beyond the footprints' reach, gaps are joined by wall lines, which interpolate
+        # along the line only: within one source texel.
+        assert float((vals[0][:, m] - cells[:, m] / scale).abs().max()) < 1.0
+
+
+@pytest.mark.parametrize("view", [(7.0, 5.0, 1.5), (-20.0, 30.0, 2.0), (40.0, -9.0, 0.9)],
+                         ids=["epipole_inside", "epipole_outside_low_left", "epipole_far_right"])
+def test_constant_displacement_is_an_exact_scaling_about_the_epipole(view):
+    size, d = (12, 16), 0.4
+    ue, ve, h = view
+    frame = axis_frame(size)
+    om = P.offset_map(texture(torch.full((1, 1, *size), d, dtype=torch.float64)), frame,
+                      center_at(frame, size, *view), method="splat", margin="auto")
+    s = (h - d) / h
+    pos = om.positions()[0]
+    expected = torch.stack([ue + (pos[0] - ue) * s, ve + (pos[1] - ve) * s])
+    m = om.mask[0, 0]
+    # Exactly the cells whose exact source lies on the quad are covered.
+    on_quad = ((expected[0] >= -1e-9) & (expected[0] <= size[1] + 1e-9)
+               & (expected[1] >= -1e-9) & (expected[1] <= size[0] + 1e-9))
+    assert torch.equal(m, on_quad)
+    torch.testing.assert_close(om.source()[0][:, m], expected[:, m], atol=1e-9, rtol=0)
+    torch.testing.assert_close(om.displacement[0, 0][m], torch.full_like(pos[0][m], d))
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_step_the_texel_nearer_the_viewer_wins(side):
+    """The z-test on ``1 + k3 d``: where the block's top pre-warps over the ground, the top is
+    seen; beyond it the ground; with the epipole on either side."""
+    check_step(side, "splat")
+
+
+def test_a_wall_seen_obliquely_is_filled_between_its_top_and_foot():
+    """The wall between a block's top and the ground spans many cells when seen obliquely:
+    wall lines plus hole filling cover it like the mesh does, with displacements between the
+    ground's and the top's."""
+    size = (10, 32)
+    disp = torch.zeros(1, 1, *size, dtype=torch.float64)
+    disp[..., 9:13] = 0.6
+    frame = axis_frame(size)
+    center = center_at(frame, size, 62.0, 5.0, 1.5)  # the wall at u = 13 faces the camera
+    splat = P.offset_map(texture(disp), frame, center, method="splat", margin="auto")
+    mesh = P.offset_map(texture(disp), frame, center, method="mesh", margin="auto")
+    # Every cell the mesh covers is covered (hole-free across the wall); the wall's lines
+    # round to the nearest cell across their direction, so along the slanted silhouette
+    # edge they overshoot it by at most half a cell (measured IoU 0.937).
+    inter = (splat.mask & mesh.mask).sum()
+    assert float(inter / mesh.mask.sum()) >= 0.995
+    assert float(inter / (splat.mask | mesh.mask).sum()) >= 0.92
+    pos = splat.positions()[0]
+    wall = splat.mask[0, 0] & (pos[0] > 14.0) & (pos[0] < 20.0) & (pos[1] > 1) & (pos[1] < 9)
+    assert int(wall.sum()) >= 30  # the wall is ~7 cells wide here
+    d = splat.displacement[0, 0][wall]
+    assert float(d.min()) >= 0.0 and float(d.max()) <= 0.6
+
+
+def test_empty_texels_are_never_drawn_nor_stretched_into():
+    size = (16, 20)
+    disp = torch.zeros(1, 1, *size, dtype=torch.float64)
+    disp[..., 2:6, 2:6] = 0.5
+    mask = torch.ones(1, 1, *size, dtype=torch.bool)
+    mask[..., 6:11, 8:14] = False
+    frame = axis_frame(size)
+    om = P.offset_map(texture(disp, mask), frame, center_at(frame, size, -10.0, 30.0, 1.8),
+                      method="splat", margin="auto")
+    src = om.source()[0][:, om.mask[0, 0]]
+    # The splat reaches half way to the next (empty) texel centre, never into an empty
+    # texel: nothing is fetched from [8, 14] x [6, 11].
+    inside = (src[0] > 8.0 + 1e-9) & (src[0] < 14.0 - 1e-9) & (src[1] > 6.0 + 1e-9) & (
+        src[1] < 11.0 - 1e-9)
+    assert not bool(inside.any())
+    assert bool(om.mask.any())
+    # A vertex grid with invalid vertices only: nothing drawn at all.
+    vals, m = splat_warp(grid(4, 4), torch.ones(1, 1, 4, 4, dtype=torch.float64),
+                         torch.zeros(1, 1, 4, 4, dtype=torch.bool), grid(4, 4), (4, 4))
+    assert not bool(m.any()) and float(vals.abs().max()) == 0.0
+
+
+def test_hole_filling_prefers_the_farther_neighbour_and_never_grows_the_silhouette():
+    """On packed keys (larger = farther): a 1-cell gap between a near patch and a far one is
+    filled from the far one, a 2 x 2 hole inside the far patch is closed, a 6-cell-wide hole
+    and the empty space around the patches stay empty."""
+    near, far, empty = 5 << 32, 9 << 32, -1
+    keys = torch.full((1, 12, 20), empty, dtype=torch.int64)
+    keys[:, 2:10, 2:6] = near
+    keys[:, 2:10, 7:18] = far  # column 6 is a 1-cell gap
+    keys[:, 4:6, 9:11] = empty  # a 2 x 2 hole
+    keys[:, 2:10, 12:18] = far
+    keys[:, 3:9, 12:16] = empty  # a 6 x 4 hole... open towards nothing: stays
+    keys[:, 3:9, 12:18] = empty
+    filled = _fill_holes(keys, 2)
+    assert bool((filled[:, 2:10, 6] == far).all())
+    assert bool((filled[:, 4:6, 9:11] == far).all())
+    assert bool((filled[:, 4:8, 13:17] == empty).all())
+    outside = torch.ones(12, 20, dtype=torch.bool)
+    outside[2:10, 2:18] = False
+    assert bool((filled[0][outside] == empty).all())
+    # Covered cells never change.
+    covered = keys >= 0
+    assert torch.equal(filled[covered], keys[covered])
+
+
+def test_batch_equals_looped_and_float32_matches_float64():
+    size = (12, 14)
+    disp = torch.zeros(2, 1, *size, dtype=torch.float64)
+    disp[0, :, 3:8, 4:9] = 0.7
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, size[0], dtype=torch.float64),
+                            torch.linspace(-1, 1, size[1], dtype=torch.float64), indexing="ij")
+    disp[1, 0] = 0.5 * torch.exp(-3 * (xx**2 + yy**2))
+    tex = texture(disp)
+    frame = axis_frame(size)
+    centers = torch.cat([center_at(frame, size, -15.0, 4.0, 1.6),
+                         center_at(frame, size, 20.0, 30.0, 2.5)])
+    batched = P.offset_map(tex, frame, centers, method="splat", margin=6)
+    for b in range(2):
+        single_tex = ro.ReliefTexture(tex.color[b:b + 1], tex.displacement[b:b + 1])
+        single = P.offset_map(single_tex, frame, centers[b:b + 1], method="splat", margin=6)
+        assert torch.equal(batched.mask[b:b + 1], single.mask)
+        assert torch.equal(batched.offsets[b:b + 1], single.offsets)
+        assert torch.equal(batched.displacement[b:b + 1], single.displacement)
+    tex32 = ro.ReliefTexture(tex.color.float(), tex.displacement.float())
+    frame32 = ro.ReliefFrame(*(x.float() for x in (frame.origin, frame.u_axis, frame.v_axis,
+                                                   frame.height)))
+    om32 = P.offset_map(tex32, frame32, centers.float(), method="splat", margin=6)
+    assert om32.offsets.dtype == torch.float32 and batched.offsets.dtype == torch.float64
+    assert float((om32.mask ^ batched.mask).float().mean()) < 0.01
+    both = om32.mask & batched.mask
+    err = (om32.offsets.double() - batched.offsets).abs().amax(1, keepdim=True)[both]
+    assert float(err.quantile(0.99)) < 1e-3
+
+
+def test_render_splat_against_the_ray_marcher_and_mesh():
+    sc = scene("bumps", size=40)
+    truth = raymarch(sc.tex, sc.frame, sc.cam)
+    splat = ro.render(sc.tex, sc.frame, sc.cam, method="splat")
+    mesh = ro.render(sc.tex, sc.frame, sc.cam, method="mesh")
+    got = compare(splat, truth)
+    # measured at 40 texels: 39 / 48 dB, IoU 0.99, median depth error 1e-4
+    assert bool((got["psnr"] >= 36.0).all()), got
+    assert bool((got["iou"] >= 0.98).all()), got
+    assert bool((got["depth_median"] <= 5e-4).all()), got
+    both = splat.mask & mesh.mask
+    assert float((splat.mask ^ mesh.mask).float().sum() / mesh.mask.float().sum()) < 0.03
+    assert float((splat.coords - mesh.coords).abs().amax(1, keepdim=True)[both].median()) < 0.05

@@ -30,6 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import pytest
 import torch
 
 import reliefops as ro
@@ -38,6 +39,7 @@ from reliefops.ops import prewarp as prewarp_ops
 from reliefops.ops.raster import rasterize_grid_mesh
 
 __all__ = [
+    "float32_default_dtype",
     "KernelCase",
     "CASES",
     "register",
@@ -55,6 +57,21 @@ __all__ = [
     "scene_frame",
     "scene_cameras",
 ]
+
+@pytest.fixture(autouse=True)
+def float32_default_dtype():
+    """Run a test under torch's float32 default dtype and restore the previous one.
+
+    Some test modules set ``torch.set_default_dtype(torch.float64)`` at import; pytest
+    imports every module before running any test, so without this a test's untyped
+    ``torch.rand`` depends on which files were collected.  Import it into a test module
+    (``from tests.checker import float32_default_dtype``) to make it autouse there.
+    """
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float32)
+    yield
+    torch.set_default_dtype(previous)
+
 
 # --------------------------------------------------------------------------------------
 # Small scenes shared by the factories: tiny sizes so the whole checker runs in seconds.

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from tests import checker
+from tests.checker import float32_default_dtype  # noqa: F401 (autouse fixture)
 
 DTYPES = [torch.float32, torch.float64]
 

@@ -20,6 +20,7 @@ import torch
 
 import reliefops as ro
 from reliefops.ops.fetch import BACKENDS
+from tests.checker import float32_default_dtype  # noqa: F401 (autouse fixture)
 
 ALL_METHODS = ["mesh"] + [pytest.param(m, marks=pytest.mark.skipif(
     importlib.util.find_spec(f"reliefops.ops._{m}") is None,

@@ -11,6 +11,7 @@ import torch
 import reliefops as ro
 from reliefops.ops import fetch as F
 from reliefops.ops import prewarp as P
+from tests.checker import float32_default_dtype  # noqa: F401 (autouse fixture)
 
 
 def bilinear_oracle(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:

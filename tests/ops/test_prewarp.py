@@ -15,8 +15,7 @@ import torch
 
 import reliefops as ro
 from reliefops.ops import prewarp as P
-
-torch.set_default_dtype(torch.float32)
+from tests.checker import float32_default_dtype  # noqa: F401 (autouse fixture)
 
 
 def random_frames(batch, seed, orthogonal=False):

@@ -16,6 +16,7 @@ import torch
 
 from reliefops.ops import _raster_cpu
 from reliefops.ops.raster import rasterize_grid_mesh
+from tests.checker import float32_default_dtype  # noqa: F401 (autouse fixture)
 
 ENGINES = ["torch", pytest.param("numba", marks=pytest.mark.skipif(
     not _raster_cpu.AVAILABLE, reason="numba not installed"))]

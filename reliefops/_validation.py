@@ -50,6 +50,8 @@ def fail(op: str, arg: str, expected: str, got: object, fix: str | None = None,
 def _describe(x: object) -> str:
     if isinstance(x, torch.Tensor):
         return f"a {x.dtype} tensor of shape {tuple(x.shape)}"
+    if hasattr(x, "shape") and hasattr(x, "dtype"):  # NumPy (or array-like): not its values
+        return f"a {type(x).__name__} of shape {tuple(x.shape)} and dtype {x.dtype}"
     return f"{type(x).__name__} {x!r}"[:200]
 
 
@@ -67,6 +69,10 @@ def check_float_image(op: str, arg: str, x: torch.Tensor) -> None:
         fail(op, arg, "a float32 or float64 tensor",
              f"dtype {x.dtype}",
              "convert with x.float() / 255 for 8-bit images", ReliefTypeError)
+    if x.dtype not in (torch.float32, torch.float64):
+        # Half precision cannot hold texel coordinates or the z-test keys exactly enough.
+        fail(op, arg, "a float32 or float64 tensor", f"dtype {x.dtype}",
+             "convert with x.float()", ReliefTypeError)
 
 
 def check_image(op: str, arg: str, x: object, channels: int | None = None,
@@ -95,10 +101,11 @@ def check_finite(op: str, arg: str, x: torch.Tensor) -> None:
 def check_vec3(op: str, arg: str, x: object, finite: bool = True) -> torch.Tensor:
     """A ``(B, 3)`` or ``(3,)`` tensor; returns it as ``(B, 3)``."""
     x = check_tensor(op, arg, x)
+    shape = tuple(x.shape)  # as given, before the batch dimension is added
     if x.ndim == 1:
         x = x[None]
     if x.ndim != 2 or x.shape[-1] != 3:
-        fail(op, arg, "of shape (B, 3) or (3,)", f"shape {tuple(x.shape)}")
+        fail(op, arg, "of shape (B, 3) or (3,)", f"shape {shape}")
     check_float_image(op, arg, x)
     if finite:
         check_finite(op, arg, x)
@@ -108,10 +115,11 @@ def check_vec3(op: str, arg: str, x: object, finite: bool = True) -> torch.Tenso
 def check_mat3(op: str, arg: str, x: object) -> torch.Tensor:
     """A ``(B, 3, 3)`` or ``(3, 3)`` tensor; returns it as ``(B, 3, 3)``."""
     x = check_tensor(op, arg, x)
+    shape = tuple(x.shape)  # as given, before the batch dimension is added
     if x.ndim == 2:
         x = x[None]
     if x.ndim != 3 or tuple(x.shape[-2:]) != (3, 3):
-        fail(op, arg, "of shape (B, 3, 3) or (3, 3)", f"shape {tuple(x.shape)}")
+        fail(op, arg, "of shape (B, 3, 3) or (3, 3)", f"shape {shape}")
     check_float_image(op, arg, x)
     check_finite(op, arg, x)
     return x

@@ -227,7 +227,15 @@ def fetch_offset(image: torch.Tensor, offset_map: OffsetMap, backend: str = "tor
     Returns:
         ``(B, C, Ho, Wo)``.
     """
+    _check_offset_map("fetch_offset", offset_map)
     return sample_texels(image, offset_map.source(), backend)
+
+
+def _check_offset_map(op: str, offset_map: object) -> None:
+    if not isinstance(offset_map, OffsetMap):
+        V.fail(op, "offset_map", "a reliefops.OffsetMap", type(offset_map).__name__,
+               "build one with reliefops.offset_map(tex, frame, camera_center)",
+               V.ReliefTypeError)
 
 
 def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor
@@ -248,6 +256,8 @@ def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor
         ``position + offset`` (NaN where empty), ``(B, 1, h, w)`` displacement seen and the
         ``(B, 1, h, w)`` bool mask.
     """
+    _check_offset_map("sample_offset_map", offset_map)
+    V.check_image("sample_offset_map", "positions", positions, channels=2)
     batch = V.check_batch("sample_offset_map", {"offset_map": offset_map.offsets.shape[0],
                                                 "positions": positions.shape[0]})
     offsets = V.broadcast_batch(offset_map.offsets, batch)

@@ -78,6 +78,7 @@ def frame_coordinates(frame: ReliefFrame, camera_center: torch.Tensor,
         tensor([[4., 2., 3.]])
     """
     center = V.check_vec3("frame_coordinates", "camera_center", camera_center)
+    tex_size = V.check_size("frame_coordinates", "tex_size", tex_size)
     batch = V.check_batch("frame_coordinates", {"frame": frame.batch, "camera_center":
                                                 center.shape[0]})
     frame = frame.expand(batch)
@@ -107,6 +108,7 @@ def prewarp_constants(frame: ReliefFrame, camera_center: torch.Tensor,
         tensor([[-1.3333, -0.6667, -0.3333]])
     """
     center = V.check_vec3("prewarp_constants", "camera_center", camera_center)
+    tex_size = V.check_size("prewarp_constants", "tex_size", tex_size)
     batch = V.check_batch("prewarp_constants", {"frame": frame.batch,
                                                 "camera_center": center.shape[0]})
     frame = frame.expand(batch)
@@ -153,6 +155,9 @@ def prewarp_coordinates(displacement: torch.Tensor, constants: torch.Tensor,
         tensor([-1., -1.])
     """
     V.check_image("prewarp_coordinates", "displacement", displacement, channels=1)
+    constants = V.check_vec3("prewarp_coordinates", "constants", constants, finite=False)
+    V.check_batch("prewarp_coordinates", {"displacement": displacement.shape[0],
+                                          "constants": constants.shape[0]})
     batch, _, height, width = displacement.shape
     k = constants.to(displacement.dtype)[:, :, None, None]
     if coords is None:

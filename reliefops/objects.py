@@ -66,6 +66,7 @@ __all__ = [
     "face_directions",
     "face_frames",
     "face_points",
+    "face_sampling",
     "visible_faces",
     "render_object",
     "object_from_sdf",
@@ -286,6 +287,54 @@ def face_points(obj: ReliefObject) -> torch.Tensor:
     return torch.where(mask, pts, torch.full_like(pts, float("nan")))
 
 
+def face_sampling(obj: ReliefObject) -> torch.Tensor:
+    """How well each texel samples the surface, ``(Bf, 6, 1, H, W)`` in ``(0, 1]``.
+
+    The cosine between the face's axis and the surface normal estimated from the
+    displacement, ``1 / sqrt(1 + |grad z|^2)`` with ``z`` the depth in world units and the
+    gradient per world unit across the face (the steepest valid one-sided difference along
+    each of ``u`` and ``v``: texels beside a silhouette or a gap count as steep). 1 where the
+    surface faces the face squarely, toward 0 at grazing walls, 0 at empty texels.
+    :func:`render_object` prefers the best-sampled face where faces agree on the depth.
+
+    Example:
+        >>> faces = [ReliefTexture(torch.rand(1, 3, 4, 4), torch.full((1, 1, 4, 4), 0.3))] * 6
+        >>> obj = ReliefObject(torch.zeros(3), torch.ones(3), torch.eye(3), faces)
+        >>> float(face_sampling(obj).min())  # flat faces
+        1.0
+    """
+    _, disp, _, mask = obj.stacked()
+    dtype = disp.dtype
+    half = obj.half_extents.to(dtype)
+    axis = torch.tensor(_AXIS_OF_FACE, device=disp.device)
+    full = 2 * half[:, axis]  # (Bh, 6)
+    z = disp * full[:, :, None, None, None]
+    _, S, T = face_axes(dtype, disp.device)
+    h, w = obj.face_size
+    du = (2 * (half[:, None, :] * S).norm(dim=-1) / w)[:, :, None, None, None]
+    dv = (2 * (half[:, None, :] * T).norm(dim=-1) / h)[:, :, None, None, None]
+
+    def steepest(dim: int, spacing: torch.Tensor) -> torch.Tensor:
+        n = z.shape[dim] - 1
+        slope = (z.narrow(dim, 1, n) - z.narrow(dim, 0, n)).abs() / spacing
+        ok = mask.narrow(dim, 1, n) & mask.narrow(dim, 0, n)
+        slope = torch.where(ok, slope, torch.zeros_like(slope))
+        broken = (mask.narrow(dim, 1, n) ^ mask.narrow(dim, 0, n)).to(dtype)
+        pad = [0, 0] * (z.ndim - 1 - dim)
+        fwd = torch.nn.functional.pad(slope, pad + [0, 1])
+        bwd = torch.nn.functional.pad(slope, pad + [1, 0])
+        edge = torch.maximum(torch.nn.functional.pad(broken, pad + [0, 1]),
+                             torch.nn.functional.pad(broken, pad + [1, 0]))
+        # A texel beside an empty one is a silhouette texel: treat it as a 45-degree slope at
+        # least, so a face's ragged rim never beats another face's interior.
+        return torch.maximum(torch.maximum(fwd, bwd), edge)
+
+    gu = steepest(4, du)
+    gv = steepest(3, dv)
+    quality = torch.rsqrt(1 + gu * gu + gv * gv)
+    return torch.where(mask, quality, torch.zeros_like(quality))
+
+
 def _camera_local(obj: ReliefObject, cam: Camera) -> torch.Tensor:
     """``(B, 3)`` camera centres in the box's local frame."""
     batch = V.check_batch("render_object", {"obj": obj.batch, "cam": cam.batch})
@@ -340,7 +389,7 @@ def _gather_batch(value, index: torch.Tensor, batch: int):
 def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading: str = "color",
                   env: CubeMap | None = None, eye: str = "per_pixel", lights=None,
                   margin: int | str = "auto", backend: str = "torch",
-                  **shading_options) -> RenderResult:
+                  face_select: str = "sampling", **shading_options) -> RenderResult:
     """Render a :class:`ReliefObject`: the visible faces in one batched render, z-composited.
 
     For every camera, the faces whose plane it is in front of (:func:`visible_faces`, at most
@@ -348,7 +397,16 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
     over faces or cameras), each with its own frame (:func:`face_frames`), its mask (empty
     texels never drawn or stretched into) and ``margin="auto"`` (samples that pre-warp beyond
     the face's quad are kept, so silhouettes are not clipped); the per-face results are then
-    z-min composited (nearer wins, the lower face index on exact ties).
+    z-composited per pixel.
+
+    Two faces often see the same surface (a sphere's side is in the +X and the +Z face);
+    their depths then differ only by reconstruction error, and a plain z-min would pick
+    whichever face happens to reconstruct the surface slightly in front, often the one that
+    sees it at a grazing angle (coarse, stretched texels). ``face_select="sampling"``
+    (default) therefore takes, among the faces within one texel (the box's largest texel
+    size, in camera z) of the nearest sample, the one that samples the surface best
+    (:func:`face_sampling`, fetched per pixel at the source texel the render reports);
+    ``"nearest"`` is the plain z-min (the lower face index wins exact ties).
 
     Convention:
         As :func:`reliefops.render`: OpenCV camera, ``depth`` camera z (``+inf`` empty),
@@ -362,6 +420,7 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
         cam: camera(s), batch ``B`` or 1.
         method, shading, env, eye, lights, margin, backend, **shading_options: passed to
             :func:`reliefops.render` unchanged.
+        face_select: ``"sampling"`` or ``"nearest"`` (see above).
 
     Returns:
         :class:`RenderResult` with ``color (B, C, h, w)``, ``depth``/``mask``/``face``
@@ -388,6 +447,7 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
         V.fail(op, "obj", "a ReliefObject", V._describe(obj), kind=V.ReliefTypeError)
     if not isinstance(cam, Camera):
         V.fail(op, "cam", "a reliefops.Camera", V._describe(cam), kind=V.ReliefTypeError)
+    V.check_choice(op, "face_select", face_select, ("sampling", "nearest"))
     seen = visible_faces(obj, cam)  # (B, 6)
     batch = seen.shape[0]
     inside = ~seen.any(dim=1)
@@ -419,7 +479,21 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
                                 env=_gather_batch(env, cam_index, batch), eye=eye,
                                 lights=_gather_batch(lights, cam_index, batch), margin=margin,
                                 backend=backend, **options)
-    return _scatter_and_composite(result, cam_index, face_index, batch)
+    tolerance, priority = 0.0, None
+    if face_select == "sampling":
+        from reliefops.ops.fetch import sample_texels
+
+        # The sampling quality of the texel each pixel sees, fetched like colour at the
+        # source coordinates the render reports (NaN -> 0 where empty).
+        quality = face_sampling(obj).to(color.dtype)
+        q_b = cam_index if quality.shape[0] > 1 else torch.zeros_like(cam_index)
+        priority = sample_texels(quality[q_b, face_index], result.coords)
+        _, S, T = face_axes(obj.half_extents.dtype, obj.half_extents.device)
+        h, w = obj.face_size
+        texel = torch.maximum(2 * (obj.half_extents[:, None, :] * S).norm(dim=-1) / w,
+                              2 * (obj.half_extents[:, None, :] * T).norm(dim=-1) / h)
+        tolerance = float(texel.max())
+    return _scatter_and_composite(result, cam_index, face_index, batch, priority, tolerance)
 
 
 def _render_back_faces(render, tex: ReliefTexture, frame: ReliefFrame, cam: Camera,
@@ -442,8 +516,10 @@ def _render_back_faces(render, tex: ReliefTexture, frame: ReliefFrame, cam: Came
 
 
 def _scatter_and_composite(result: RenderResult, cam_index: torch.Tensor,
-                           face_index: torch.Tensor, batch: int) -> RenderResult:
-    """Place the per-(camera, face) renders into ``(B, 6, ...)`` and z-min over the faces."""
+                           face_index: torch.Tensor, batch: int,
+                           priority: torch.Tensor | None, tolerance: float) -> RenderResult:
+    """Place the per-(camera, face) renders into ``(B, 6, ...)`` and composite over the faces
+    (see :func:`reliefops.ops.depth.zmin_stack` for ``priority`` and ``tolerance``)."""
 
     def place(x: torch.Tensor | None, fill) -> torch.Tensor | None:
         if x is None:
@@ -452,13 +528,13 @@ def _scatter_and_composite(result: RenderResult, cam_index: torch.Tensor,
         buf[cam_index, face_index] = x
         return buf
 
-    face = torch.full((batch, 6, 1, *result.mask.shape[-2:]), -1, dtype=torch.int64,
-                      device=result.mask.device)
-    face[cam_index, face_index] = face_index[:, None, None, None].expand(
-        -1, 1, *result.mask.shape[-2:])
+    size = result.mask.shape[-2:]
+    face = torch.full((batch, 6, 1, *size), -1, dtype=torch.int64, device=result.mask.device)
+    face[cam_index, face_index] = face_index[:, None, None, None].expand(-1, 1, *size)
     return zmin_stack(place(result.color, 0), place(result.depth, math.inf),
                       place(result.mask, False), place(result.coords, math.nan),
-                      place(result.normal, 0), face)
+                      place(result.normal, 0), face, priority=place(priority, 0),
+                      tolerance=tolerance)
 
 
 # -- making objects ---------------------------------------------------------------------------
@@ -522,7 +598,7 @@ def _call_field(op: str, name: str, fn: Callable, points: torch.Tensor, channels
 
 def _sdf_first_hit(op: str, sdf: Callable, start: torch.Tensor, inward: torch.Tensor,
                    length: torch.Tensor, steps: int, bisections: int,
-                   chunk: int = 1 << 21) -> tuple[torch.Tensor, torch.Tensor]:
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth fraction of the first ``sdf <= 0`` along every face ray, and whether it hit.
 
     Dense sampling at ``steps + 1`` evenly spaced depths brackets the first crossing (any
@@ -532,20 +608,24 @@ def _sdf_first_hit(op: str, sdf: Callable, start: torch.Tensor, inward: torch.Te
     origins = start.reshape(faces, h * w, 3)
     direction = (inward * length[:, None])[:, None, :]  # full-extent ray per face
     fractions = torch.linspace(0, 1, steps + 1, dtype=start.dtype, device=start.device)
-    first = torch.full((faces, h * w), steps + 1, dtype=torch.long, device=start.device)
-    # Walk the samples in blocks: each block evaluates all rays at a few depths (vectorised);
-    # rays whose crossing is already found cost nothing more than a masked read.
-    block = max(1, chunk // max(1, faces * h * w))
-    for lo in range(0, steps + 1, block):
-        frac = fractions[lo:lo + block]
-        pts = origins[:, :, None, :] + frac[None, None, :, None] * direction[:, :, None, :]
-        values = _call_field(op, "sdf", sdf, pts.reshape(-1, 3), 0).reshape(faces, h * w, -1)
+    first = torch.full((faces * h * w,), steps + 1, dtype=torch.long, device=start.device)
+    flat_origins = origins.reshape(-1, 3)
+    flat_dirs = direction.expand(faces, h * w, 3).reshape(-1, 3)
+    active = torch.arange(first.numel(), device=start.device)
+    for lo in range(0, steps + 1, 8):
+        # Only the rays whose crossing is not found yet are evaluated, a block of 8 depths
+        # at a time (vectorised over rays and depths).
+        if active.numel() == 0:
+            break
+        frac = fractions[lo:lo + 8]
+        pts = (flat_origins[active, None, :]
+               + frac[None, :, None] * flat_dirs[active, None, :])
+        values = _call_field(op, "sdf", sdf, pts.reshape(-1, 3), 0).reshape(active.numel(), -1)
         inside = values <= 0
         has = inside.any(dim=-1)
-        idx = torch.argmax(inside.to(torch.uint8), dim=-1) + lo
-        first = torch.where((first > steps) & has, idx, first)
-        if bool((first <= steps).all()):
-            break
+        first[active[has]] = torch.argmax(inside[has].to(torch.uint8), dim=-1) + lo
+        active = active[~has]
+    first = first.reshape(faces, h * w)
     hit = first <= steps
     hi = fractions[first.clamp(max=steps)]
     lo_frac = fractions[(first - 1).clamp(min=0, max=steps)]
@@ -560,30 +640,105 @@ def _sdf_first_hit(op: str, sdf: Callable, start: torch.Tensor, inward: torch.Te
     return depth.reshape(faces, h, w), hit.reshape(faces, h, w)
 
 
+def _texel_spacing(half: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, ...]:
+    """World size of a texel along ``u`` and along ``v`` for each face, ``(6,)`` each."""
+    _, S, T = face_axes(half.dtype, half.device)
+    h, w = size
+    return (2 * (half * S).norm(dim=-1) / w, 2 * (half * T).norm(dim=-1) / h)
+
+
+def _gradient(op: str, sdf: Callable, points: torch.Tensor, eps: float) -> torch.Tensor:
+    """Central-difference gradient ``(N, 3)`` of the implicit function at ``points (N, 3)``."""
+    steps = torch.eye(3, dtype=points.dtype, device=points.device) * eps
+    probes = torch.cat([points + steps[a] for a in range(3)] + [points - steps[a]
+                                                                   for a in range(3)])
+    values = _call_field(op, "sdf", sdf, probes, 0).reshape(6, -1)
+    return ((values[:3] - values[3:]) / (2 * eps)).T
+
+
+def _distance(op: str, sdf: Callable, points: torch.Tensor, eps: float) -> torch.Tensor:
+    """First-order distance estimate ``f / |grad f|`` (signed, negative inside) at ``(N, 3)``:
+    exact for a true SDF, and a distance in world units for any smooth implicit function."""
+    value = _call_field(op, "sdf", sdf, points, 0)
+    grad = _gradient(op, sdf, points, eps).norm(dim=-1)
+    return value / grad.clamp_min(1e-12)
+
+
+def _extend_rim(op: str, sdf: Callable, start: torch.Tensor, direction: torch.Tensor,
+                depth: torch.Tensor, hit: torch.Tensor, tolerance: torch.Tensor, steps: int,
+                eps: float, slack: float = 0.02) -> tuple[torch.Tensor, torch.Tensor]:
+    """Add the empty texels next to the silhouette whose ray grazes the surface.
+
+    The renderer only draws cells whose four corners exist, so a face's surface stops at its
+    last hit texel: up to one texel inside the true silhouette (as seen along the face's
+    axis). An empty texel beside a hit whose ray passes within ``tolerance`` (half a texel)
+    of the surface is given the depth of its closest approach (the first point of the ray
+    within ``slack * tolerance`` of the closest distance), so its vertex lies within half a
+    texel of the surface and the face's
+    surface ends within half a texel of the true silhouette on either side instead of up to
+    a whole texel inside it.
+    """
+    pad = torch.nn.functional.pad(hit[:, None].float(), (1, 1, 1, 1))[:, 0] > 0
+    near = pad[:, :-2, 1:-1] | pad[:, 2:, 1:-1] | pad[:, 1:-1, :-2] | pad[:, 1:-1, 2:]
+    cand = (~hit & near).nonzero(as_tuple=True)
+    if cand[0].numel() == 0:
+        return depth, hit
+    origins = start[cand]  # (N, 3)
+    dirs = direction[cand[0]]  # (N, 3): the full-extent ray of each texel's face
+    tol = tolerance[cand[0]]
+    fractions = torch.linspace(0, 1, steps + 1, dtype=start.dtype, device=start.device)
+    pts = origins[:, None, :] + fractions[None, :, None] * dirs[:, None, :]
+    dist = _distance(op, sdf, pts.reshape(-1, 3), eps).reshape(-1, steps + 1)
+    # Near the closest approach, but the first such point along the ray: on a sphere that is
+    # just before the tangent point; on a flat side wall (where the closest approach could be
+    # anywhere along the wall) it is the wall's near edge.
+    closest = dist.amin(dim=-1)
+    grazing = closest <= tol
+    level = closest + slack * tol
+    near = dist <= level[:, None]
+    first = torch.argmax(near.to(torch.uint8), dim=-1)
+    hi = fractions[first]
+    lo = fractions[(first - 1).clamp_min(0)]
+    lo = torch.where(first == 0, hi, lo)
+    for _ in range(30):  # bisect distance = level between the last far and first near sample
+        mid = 0.5 * (lo + hi)
+        ok = _distance(op, sdf, origins + mid[:, None] * dirs, eps) <= level
+        hi = torch.where(ok, mid, hi)
+        lo = torch.where(ok, lo, mid)
+    frac = hi
+    depth = depth.clone()
+    hit = hit.clone()
+    index = tuple(c[grazing] for c in cand)
+    depth[index] = frac[grazing]
+    hit[index] = True
+    return depth, hit
+
+
 def _cut_gaps(op: str, sdf: Callable, points: torch.Tensor, depth: torch.Tensor,
-              hit: torch.Tensor, tolerance: torch.Tensor) -> torch.Tensor:
+              hit: torch.Tensor, tolerance: torch.Tensor, eps: float) -> torch.Tensor:
     """Mask the farther texel of neighbours whose connecting segment leaves the surface.
 
     A relief texture is a height field: the renderer joins neighbouring texels into one
     surface, which at a depth discontinuity (one part of the object hiding another along the
     face's axis) would be a wall through empty space, drawn over whatever lies behind it
     from oblique views. Where the segment between two neighbours' surface points runs more
-    than ``tolerance`` outside the surface (``sdf > tolerance`` at 1/4, 1/2 or 3/4 of it), the
+    than ``tolerance`` outside the surface (distance estimate at 1/4, 1/2 or 3/4 of it), the
     pair is a gap, and the farther texel is masked (other faces see that part of the object).
     A steep but continuous surface (a sphere's rim) is kept: its chords run inside.
     """
     keep = hit.clone()
-    for dim in (1, 2):  # neighbours along rows, then columns
+    for dim in (1, 2):  # neighbours along rows (v), then along columns (u)
         n = points.shape[dim] - 1
         p = points.narrow(dim, 0, n)
         q = points.narrow(dim, 1, n)
         both = hit.narrow(dim, 0, n) & hit.narrow(dim, 1, n)
+        probes = torch.stack([p + frac * (q - p) for frac in (0.25, 0.5, 0.75)])
+        sel = both.nonzero(as_tuple=True)
         worst = torch.full(both.shape, -math.inf, dtype=points.dtype, device=points.device)
-        for frac in (0.25, 0.5, 0.75):
-            probe = p + frac * (q - p)
-            values = _call_field(op, "sdf", sdf, probe.reshape(-1, 3), 0).reshape(both.shape)
-            worst = torch.maximum(worst, values)
-        gap = both & (worst > tolerance[:, None, None])
+        if sel[0].numel():
+            dist = _distance(op, sdf, probes[(slice(None),) + sel].reshape(-1, 3), eps)
+            worst[sel] = dist.reshape(3, -1).amax(0)
+        gap = both & (worst > tolerance[dim - 1][:, None, None])
         d_p, d_q = depth.narrow(dim, 0, n), depth.narrow(dim, 1, n)
         far_is_q = d_q > d_p
         cut_p = torch.zeros_like(keep)
@@ -618,7 +773,8 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
                     rotation=None, resolution: int | tuple[int, int] = 64,
                     color_fn: Callable[[torch.Tensor], torch.Tensor] | None = None,
                     normals: bool = False, steps: int | None = None, bisections: int = 30,
-                    cut_gaps: bool = True, dtype: torch.dtype = torch.float32) -> ReliefObject:
+                    cut_gaps: bool = True, extend_rim: bool = True,
+                    dtype: torch.dtype = torch.float32) -> ReliefObject:
     """Build a :class:`ReliefObject` from an implicit surface by orthographic depth rendering.
 
     Every texel of every face casts a ray inward along the face's axis (from the face to the
@@ -629,8 +785,8 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
 
     Convention:
         ``sdf(points)`` takes world points ``(N, 3)`` (float64 tensor) and returns ``(N,)``,
-        negative inside; it need not be a true distance (any implicit function works) unless
-        ``cut_gaps`` is used, which reads its values as approximate distances.
+        negative inside; it need not be a true distance: any smooth implicit function works
+        (``cut_gaps`` and ``extend_rim`` measure distances as ``f / |grad f|``).
         ``color_fn(points) -> (N, C)`` gives the colour of world surface points (default:
         white, ``C = 3``). The object is the part of the surface inside the box: a surface
         that leaves the box is clipped by it (displacement 0 where it covers the face).
@@ -642,11 +798,15 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
         resolution: texels per face side, int or ``(H, W)`` (all six faces share it).
         color_fn: optional colour of world points.
         normals: also store normal maps from the sdf's central-difference gradient.
-        steps: dense samples per ray (default ``4 * max(H, W)``); thinner features may be
-            missed.
+        steps: dense samples per ray (default ``2 * max(H, W)``, half a texel apart for a
+            cube); features thinner than ``1 / steps`` of the box may be missed.
         bisections: refinement halvings after the bracket.
-        cut_gaps: mask the farther texel at depth discontinuities (see module docs), so the
-            renderer draws no walls through empty space.
+        cut_gaps: mask the farther texel at depth discontinuities (a neighbour segment that
+            leaves the surface by more than half a texel), so the renderer draws no walls
+            through empty space.
+        extend_rim: add the empty texels beside the silhouette whose ray grazes the surface
+            within half a texel, at the depth of closest approach, so a face's surface ends
+            within half a texel of the true silhouette rather than up to one texel inside.
         dtype: dtype of the textures and box.
 
     Returns:
@@ -668,7 +828,7 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
                kind=V.ReliefTypeError)
     center, half, rot = _box_tensors(op, center, half_extents, rotation, torch.float64)
     size = _face_size(op, resolution)
-    steps = 4 * max(size) if steps is None else int(steps)
+    steps = 2 * max(size) if steps is None else int(steps)
     if steps < 1:
         V.fail(op, "steps", "a positive int", repr(steps))
     start, inward, length = _face_rays(center, half, rot, size)
@@ -677,13 +837,16 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
         V.fail(op, "sdf", "a surface inside the box (no face ray meets sdf <= 0)",
                f"no hit in the box center={center.tolist()}, half_extents={half.tolist()}",
                "check the box encloses the object and the sign convention (negative inside)")
-    points = start + depth[..., None] * (inward * length[:, None])[:, None, None, :]
+    direction = inward * length[:, None]  # (6, 3) full-extent inward rays
+    spacing_u, spacing_v = _texel_spacing(half, size)
+    eps = 1e-4 * float(half.min())
+    if extend_rim:
+        depth, hit = _extend_rim(op, sdf, start, direction, depth, hit,
+                                 0.5 * torch.minimum(spacing_u, spacing_v), steps, eps)
+    points = start + depth[..., None] * direction[:, None, None, :]
     keep = hit
     if cut_gaps:
-        spacing = 2 * torch.stack([
-            torch.minimum(half[(a + 1) % 3] / size[1], half[(a + 2) % 3] / size[0])
-            for a in _AXIS_OF_FACE])
-        keep = _cut_gaps(op, sdf, points, depth, hit, 0.5 * spacing)
+        keep = _cut_gaps(op, sdf, points, depth, hit, (0.5 * spacing_v, 0.5 * spacing_u), eps)
     flat = points.reshape(-1, 3)
     if color_fn is None:
         color = torch.ones(6, 3, *size, dtype=torch.float64)
@@ -692,14 +855,7 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
         color = values.reshape(6, *size, -1).permute(0, 3, 1, 2)
     normal = None
     if normals:
-        eps = 1e-3 * float(half.min())
-        grads = []
-        for axis in range(3):
-            step = torch.zeros(3, dtype=flat.dtype)
-            step[axis] = eps
-            grads.append(_call_field(op, "sdf", sdf, flat + step, 0)
-                         - _call_field(op, "sdf", sdf, flat - step, 0))
-        grad = torch.stack(grads, dim=-1)
+        grad = _gradient(op, sdf, flat, eps)
         grad = grad / grad.norm(dim=-1, keepdim=True).clamp_min(1e-300)
         normal = _tangent_normals(grad.reshape(6, *size, 3), rot)
     faces = _faces_from_layers(depth, keep, color, normal, dtype)

@@ -264,8 +264,15 @@ def composite(result: RenderResult, scene_color: torch.Tensor,
 
 def zmin_stack(color: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor,
                coords: torch.Tensor, normal: torch.Tensor | None = None,
-               face: torch.Tensor | None = None) -> RenderResult:
+               face: torch.Tensor | None = None, priority: torch.Tensor | None = None,
+               tolerance: torch.Tensor | float = 0.0) -> RenderResult:
     """Z-min over dim 1 of stacked renders ``(B, N, C, h, w)``; the lowest index wins ties.
+
+    With ``priority`` (``(B, N, 1, h, w)``), every sample within ``tolerance`` (camera-z
+    units; a float or ``(B, 1, 1, 1, 1)``) of the nearest one is a candidate and the candidate
+    of highest priority wins (then the lowest index): samples of one surface from several
+    renders compete on quality rather than on reconstruction noise in depth. ``tolerance=0``
+    is the plain z-min. The returned depth is the winner's.
 
     ``face`` (``(B, N, 1, h, w)`` int64) is gathered like the other fields; when it is None
     the index ``n`` of the winning render is *not* recorded (``face`` stays None).
@@ -274,13 +281,20 @@ def zmin_stack(color: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor,
     """
     inf = torch.full_like(depth, float("inf"))
     depth = torch.where(mask, depth, inf)
-    best_depth, best = depth.min(dim=1, keepdim=True)  # first minimum on ties
+    nearest, best = depth.min(dim=1, keepdim=True)  # first minimum on ties
+    if priority is not None:
+        candidate = mask & (depth <= nearest + tolerance)
+        lowest = torch.full_like(depth, float("-inf"))
+        score = torch.where(candidate, priority.to(depth.dtype), lowest)
+        # argmax returns the first maximum: the lowest index wins exact ties.
+        best = score.argmax(dim=1, keepdim=True)
     any_mask = mask.any(dim=1)
 
     def pick(x: torch.Tensor) -> torch.Tensor:
         index = best.expand(-1, -1, x.shape[2], -1, -1)
         return torch.gather(x, 1, index)[:, 0]
 
+    out_depth = torch.where(any_mask, pick(depth), torch.full_like(depth[:, 0], float("inf")))
     out_color = torch.where(any_mask, pick(color), torch.zeros_like(color[:, 0]))
     out_coords = torch.where(any_mask, pick(coords), torch.full_like(coords[:, 0], float("nan")))
     out_normal = None
@@ -289,7 +303,7 @@ def zmin_stack(color: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor,
     out_face = None
     if face is not None:
         out_face = torch.where(any_mask, pick(face), torch.full_like(face[:, 0], -1))
-    return RenderResult(out_color, best_depth[:, 0], any_mask, out_coords, out_normal, out_face)
+    return RenderResult(out_color, out_depth, any_mask, out_coords, out_normal, out_face)
 
 
 def composite_results(results: Sequence[RenderResult]) -> RenderResult:

@@ -243,30 +243,44 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
                ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
     surface = visible_surface(tex, frame, cam, method=method, margin=margin, side=side)
     coords, mask = surface["coords"], surface["mask"]
-    albedo = _fetch.sample_texels(tex.color, coords, backend)
-    albedo = torch.where(mask, albedo, torch.zeros_like(albedo))
-    result = RenderResult(color=albedo, depth=surface["depth"], mask=mask, coords=coords)
     if shading == "color":
-        return result
+        albedo = _fetch.sample_texels(tex.color, coords, backend)
+        albedo = torch.where(mask, albedo, torch.zeros_like(albedo))
+        return RenderResult(color=albedo, depth=surface["depth"], mask=mask, coords=coords)
 
     from reliefops.ops import shading as _shading
 
     dtype, device = tex.dtype, tex.device
     frame_b = frame.expand(batch).to(dtype=dtype, device=device)
     cam_b = cam.expand(batch).to(dtype=dtype, device=device)
-    normals_tex = _shading.texel_normals(tex, frame_b)
-    normal = _fetch.sample_texels(normals_tex, coords, backend)
-    length = normal.norm(dim=1, keepdim=True)
-    normal = torch.where(mask & (length > 0), normal / length.clamp_min(1e-12),
-                         torch.zeros_like(normal))
+    # The frame as given (not expanded): one texture seen by N cameras converts its normals
+    # once (and texel_normals caches them across calls).
+    normals_tex = _shading.texel_normals(tex, frame.to(dtype=dtype, device=device))
+    channels = tex.color.shape[1]
+    if backend == "torch" and normals_tex.shape[0] == tex.color.shape[0]:
+        # Colour and normals through one fetch: one grid_sample of C + 3 channels costs
+        # less than two calls.
+        fetched = _fetch.sample_texels(torch.cat([tex.color, normals_tex], dim=1), coords,
+                                       backend)
+        albedo, normal = fetched[:, :channels], fetched[:, channels:]
+    else:
+        albedo = _fetch.sample_texels(tex.color, coords, backend)
+        normal = _fetch.sample_texels(normals_tex, coords, backend)
+    # Products with the 0/1 mask instead of torch.where (several times slower on CPU): the
+    # fetched values are finite (0 where coords are NaN).  A sum of squares rather than
+    # Tensor.norm (over dim 1 it is ~100x slower); the clamp keeps zero normals (empty
+    # pixels) at 0 with a finite gradient.
+    keep = mask.to(dtype)
+    albedo = albedo * keep
+    inverse = torch.rsqrt((normal * normal).sum(1, keepdim=True).clamp_min(1e-24))
+    normal = normal * (inverse * keep)
     depth = torch.where(mask, surface["depth"], torch.zeros_like(surface["depth"]))
-    position = cam_b.center[:, :, None, None] + depth * surface["rays"]
-    position = torch.where(mask, position, torch.zeros_like(position))
+    position = (cam_b.center[:, :, None, None] + depth * surface["rays"]) * keep
     sample = _shading.SurfaceSample(
         albedo=albedo, normal=normal, position=position, mask=mask, coords=coords,
         camera_center=cam_b.center, view_axis=cam_b.forward,
         displacement=V.broadcast_batch(tex.displacement, batch), frame=frame_b)
     color = _shading.shade(shading, sample, lights=lights, env=env, eye=eye, **shading_options)
-    color = torch.where(mask, color, torch.zeros_like(color))
+    color = color * keep  # shade already returns 0 where empty; kept as the contract
     return RenderResult(color=color, depth=surface["depth"], mask=mask, coords=coords,
                         normal=normal)

@@ -39,6 +39,7 @@ Reflection follows GLSL: ``reflect(I, N) = I - 2 (N . I) N``.
 from __future__ import annotations
 
 import math
+import weakref
 from functools import lru_cache
 
 import torch
@@ -145,21 +146,25 @@ def check_directions(op: str, arg: str, directions: object) -> torch.Tensor:
 # -- direction <-> face ----------------------------------------------------------------------
 
 def _major_axis(directions: torch.Tensor):
-    """Face index, sc, tc and |ma| of ``(B, 3, ...)`` directions (ties: x, then y, then z)."""
+    """Face index (as a float), sc, tc and |ma| of ``(B, 3, ...)`` directions.
+
+    Ties go to x, then y, then z.  The table is evaluated with 0/1 selectors and products
+    rather than ``torch.where`` chains or a dim-1 ``argmax`` (both far slower on CPU):
+    with ``m`` the signed major component and ``sgn = sign(m)``, the table reads
+    ``sc = -sgn rz | rx | sgn rx`` and ``tc = -ry | sgn rz | -ry`` for x-, y-, z-major.
+    """
     x, y, z = directions.unbind(1)
     ax, ay, az = x.abs(), y.abs(), z.abs()
-    is_x = (ax >= ay) & (ax >= az)
-    is_y = ~is_x & (ay >= az)
-    one = torch.ones((), dtype=directions.dtype, device=directions.device)
-    sign_x = torch.where(x < 0, -one, one)
-    sign_y = torch.where(y < 0, -one, one)
-    sign_z = torch.where(z < 0, -one, one)
-    face = torch.where(is_x, (x < 0).long(),
-                       torch.where(is_y, 2 + (y < 0).long(), 4 + (z < 0).long()))
-    sc = torch.where(is_x, -sign_x * z, torch.where(is_y, x, sign_z * x))
-    tc = torch.where(is_x, -y, torch.where(is_y, sign_y * z, -y))
-    ma = torch.where(is_x, ax, torch.where(is_y, ay, az))
-    return face, sc, tc, ma
+    dtype = directions.dtype
+    pick_x = ((ax >= ay) & (ax >= az)).to(dtype)
+    pick_y = ((ay > ax) & (ay >= az)).to(dtype)
+    pick_z = 1 - pick_x - pick_y
+    major = pick_x * x + pick_y * y + pick_z * z
+    sgn = torch.sign(major)
+    face = 2 * pick_y + 4 * pick_z + (major < 0).to(dtype)
+    sc = sgn * (pick_z * x - pick_x * z) + pick_y * x
+    tc = pick_y * sgn * z - (1 - pick_y) * y
+    return face, sc, tc, major.abs()
 
 
 def direction_to_face(directions: torch.Tensor):
@@ -185,7 +190,7 @@ def direction_to_face(directions: torch.Tensor):
     directions = check_directions("direction_to_face", "directions", directions)
     face, sc, tc, ma = _major_axis(directions)
     ma = torch.where(ma > 0, ma, torch.ones_like(ma))
-    return face, 0.5 * (sc / ma + 1), 0.5 * (tc / ma + 1)
+    return face.long(), 0.5 * (sc / ma + 1), 0.5 * (tc / ma + 1)
 
 
 def face_to_direction(face, s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -393,20 +398,21 @@ def sample_cubemap(faces: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
     B_f, _, C, S, _ = faces.shape
     rest = tuple(directions.shape[2:])
     directions = directions.to(faces.dtype)
-    finite = torch.isfinite(directions).all(dim=1)
-    safe = torch.where(finite[:, None], directions, torch.zeros_like(directions))
-    face, sc, tc, ma = _major_axis(safe)
-    valid = finite & (ma > 0)
-    ma = torch.where(valid, ma, torch.ones_like(ma))
-    s = 0.5 * (sc / ma + 1)
-    t = 0.5 * (tc / ma + 1)
+    # A sum is non-finite iff a component is (or it overflows): one fast reduction.
+    finite = torch.isfinite(directions.sum(1))
+    face, sc, tc, ma = _major_axis(torch.nan_to_num(directions, nan=0.0, posinf=0.0,
+                                                    neginf=0.0))
+    valid = (finite & (ma > 0)).to(faces.dtype)
+    inverse = valid / (ma + (1 - valid))  # 1 / |ma|, and 0 (no gradient) where invalid
     P = S + 2
-    # Faces stacked vertically into one (6P x P) atlas; a padded face's pixel-index
-    # coordinate is s S + 0.5 (texel j of the face is padded pixel j + 1).
-    atlas = pad_faces(faces).permute(0, 2, 1, 3, 4).reshape(B_f, C, 6 * P, P)
-    gx = (s * S + 1) * (2.0 / P) - 1
-    gy = (face.to(s.dtype) * P + t * S + 1) * (2.0 / (6 * P)) - 1
-    grid = torch.stack([gx, gy], dim=-1).reshape(directions.shape[0], -1, 1, 2)
+    # Faces stacked vertically into one (6P x P) atlas of padded faces: grid_sample's
+    # normalised coordinates of (face, s, t) are gx = sc/|ma| S/P and
+    # gy = face/3 + tc/|ma| S/(6P) - 5/6 (texel j of a face is padded pixel j + 1).
+    atlas = _atlas(faces)
+    grid = faces.new_empty(directions.shape[0], *rest, 2)
+    grid[..., 0] = sc * inverse * (S / P)
+    grid[..., 1] = face * (1.0 / 3.0) + tc * inverse * (S / (6.0 * P)) - 5.0 / 6.0
+    grid = grid.reshape(directions.shape[0], -1, 1, 2)
     if B_f == 1 and batch > 1:
         # One environment, many views: fold the batch into the grid (no atlas copies).
         grid = grid.reshape(1, -1, 1, 2)
@@ -418,8 +424,37 @@ def sample_cubemap(faces: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
                         align_corners=False)  # (b, C, N, 1)
     out = out.reshape(C, batch, -1).transpose(0, 1) if out.shape[0] != batch else out
     out = out.reshape(batch, C, *rest)
-    valid = V.broadcast_batch(valid, batch).reshape(batch, 1, *rest)
-    return torch.where(valid, out, torch.zeros((), dtype=out.dtype, device=out.device))
+    return out * V.broadcast_batch(valid, batch).reshape(batch, 1, *rest)
+
+
+_ATLAS_CACHE: dict[int, tuple] = {}
+
+
+def _atlas(faces: torch.Tensor) -> torch.Tensor:
+    """The padded faces as one ``(B, C, 6 (S + 2), S + 2)`` atlas.
+
+    Cached per faces tensor (by identity and in-place version counter, through a weak
+    reference) when no gradient is needed: a fixed environment sampled by many renders pays
+    for the padding once.  With gradients it is rebuilt, so autograd sees the gather.
+    """
+    if faces.requires_grad and torch.is_grad_enabled():
+        return _build_atlas(faces)
+    key = id(faces)
+    hit = _ATLAS_CACHE.get(key)
+    if hit is not None and hit[0]() is faces and hit[1] == faces._version:
+        return hit[2]
+    atlas = _build_atlas(faces.detach())
+    if len(_ATLAS_CACHE) >= 8:
+        for stale in [k for k, v in _ATLAS_CACHE.items() if v[0]() is None] or \
+                list(_ATLAS_CACHE)[:1]:
+            del _ATLAS_CACHE[stale]
+    _ATLAS_CACHE[key] = (weakref.ref(faces), faces._version, atlas)
+    return atlas
+
+
+def _build_atlas(faces: torch.Tensor) -> torch.Tensor:
+    B, _, C, S, _ = faces.shape
+    return pad_faces(faces).permute(0, 2, 1, 3, 4).reshape(B, C, 6 * (S + 2), S + 2)
 
 
 # -- lat-long ---------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ Convention:
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -79,13 +80,15 @@ NORMAL_MAP_CONVENTIONS = ("opengl", "directx")
 def _normalize(vectors: torch.Tensor, dim: int = 1) -> torch.Tensor:
     """Unit vectors along ``dim``; zero vectors stay zero with zero gradient (no NaN).
 
-    The squared norm is guarded before the square root: differentiating ``norm`` at 0 gives
-    NaN, which a later ``where`` would not mask (0 * NaN = NaN).
+    Written with ``rsqrt`` of the clamped squared norm times a 0/1 factor: differentiating
+    ``norm`` at 0 gives NaN (which a later ``where`` would not mask, 0 * NaN = NaN), and both
+    ``Tensor.norm`` over dim 1 and ``torch.where`` are an order of magnitude slower on CPU
+    than these elementwise products.
     """
     squared = (vectors * vectors).sum(dim, keepdim=True)
-    nonzero = squared > 0
-    length = torch.sqrt(torch.where(nonzero, squared, torch.ones_like(squared)))
-    return torch.where(nonzero, vectors / length, torch.zeros_like(vectors))
+    nonzero = (squared > 0).to(vectors.dtype)
+    inverse = torch.rsqrt(squared.clamp_min(torch.finfo(vectors.dtype).tiny)) * nonzero
+    return vectors * inverse
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -224,6 +227,10 @@ def texel_normals(tex, frame: ReliefFrame) -> torch.Tensor:
     space (:func:`tangent_to_world`), or, without one, the displacement's gradient
     (:func:`normals_from_displacement`).
 
+    When no gradient is needed the result is cached (a few entries, keyed by the map's
+    identity and in-place version and by the frame's values), so rendering one texture from
+    many cameras converts its normals once.  Treat the returned tensor as read-only.
+
     Args:
         tex: :class:`reliefops.ReliefTexture`.
         frame: its :class:`ReliefFrame`.
@@ -243,9 +250,30 @@ def texel_normals(tex, frame: ReliefFrame) -> torch.Tensor:
     if not isinstance(tex, ReliefTexture):
         V.fail("texel_normals", "tex", "a reliefops.ReliefTexture", type(tex).__name__, None,
                V.ReliefTypeError)
+    frame = _check_frame("texel_normals", frame)
+    source = tex.normal if tex.normal is not None else tex.displacement
+    tensors = (source, frame.u_axis, frame.v_axis, frame.height)
+    cacheable = not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+    if cacheable:
+        # A static texture seen by many cameras (the seed's case) converts its normals once.
+        # The key: the map by identity and in-place version, the (tiny) frame by value.
+        key = (id(source), source._version, source.dtype, str(source.device),
+               tuple(tuple(t.detach().cpu().reshape(-1).tolist()) for t in tensors[1:]))
+        hit = _NORMALS_CACHE.get(key)
+        if hit is not None and hit[0]() is source:
+            return hit[1]
     if tex.normal is not None:
-        return tangent_to_world(tex.normal, frame)
-    return normals_from_displacement(tex.displacement, frame)
+        normals = tangent_to_world(tex.normal, frame)
+    else:
+        normals = normals_from_displacement(tex.displacement, frame)
+    if cacheable:
+        while len(_NORMALS_CACHE) >= 4:
+            del _NORMALS_CACHE[next(iter(_NORMALS_CACHE))]
+        _NORMALS_CACHE[key] = (weakref.ref(source), normals)
+    return normals
+
+
+_NORMALS_CACHE: dict[tuple, tuple] = {}
 
 
 def decode_normal_map(rgb: torch.Tensor, convention: str = "opengl") -> torch.Tensor:
@@ -772,4 +800,7 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
                            ambient=ambient, visibility=visibility)
         color = reflection_shading(albedo, normal, incident, env, reflectivity=reflectivity,
                                    fresnel=fresnel, base=base)
-    return torch.where(mask, color, torch.zeros((), dtype=color.dtype, device=color.device))
+    # 0 where the mask is False: a product (torch.where is ~10x slower on CPU) whose 0 * inf
+    # or 0 * NaN (from non-finite inputs at empty pixels) nan_to_num turns into 0.
+    color = color * mask.to(color.dtype)
+    return torch.nan_to_num(color, nan=0.0, posinf=math.inf, neginf=-math.inf)

@@ -1,0 +1,334 @@
+"""Bad input: every error path of the core names the op, the argument, what was expected
+and what it got ("... but got X"), and subclasses ValueError / TypeError.  Plus the
+documented non-errors: viewers behind the plane get an empty result, viewers inside the
+relief volume are rendered by "mesh" and refused by the texture-space methods."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+
+import numpy as np
+import pytest
+import torch
+
+import reliefops as ro
+from reliefops.ops import fetch as F
+from reliefops.ops import prewarp as P
+from tests.checker import float32_default_dtype  # noqa: F401 (autouse fixture)
+
+F32 = torch.float32
+
+
+def color(*shape):
+    return torch.rand(*shape, dtype=F32)
+
+
+def disp(*shape):
+    return 0.5 * torch.rand(*shape, dtype=F32)
+
+
+def texture():
+    return ro.ReliefTexture(color(1, 3, 8, 8), disp(1, 1, 8, 8))
+
+
+def frame():
+    return ro.ReliefFrame.from_quad(torch.zeros(3, dtype=F32), (1.0, 1.0), 0.2)
+
+
+def K():
+    return torch.tensor([[20.0, 0, 7.5], [0, 20.0, 7.5], [0, 0, 1]], dtype=F32)
+
+
+def camera(eye=(0.1, -0.2, -2.0), batch=None):
+    eye = torch.tensor(eye, dtype=F32)
+    if batch:
+        eye = eye.expand(batch, 3)
+    return ro.Camera.look_at(eye, torch.zeros(3, dtype=F32), torch.tensor([0.0, -1, 0]), K(),
+                             (16, 16))
+
+
+def vec(*x):
+    return torch.tensor(x, dtype=F32)
+
+
+@contextlib.contextmanager
+def raises(kind, *fragments):
+    """pytest.raises for a reliefops error whose message has every fragment (regexes), in
+    order, and the house style's ", but got <actual>" clause."""
+    with pytest.raises(kind, match=".*".join(fragments)) as info:
+        yield info
+    assert ", but got " in str(info.value), str(info.value)
+
+
+# ----------------------------------------------------------------------------------------
+# ReliefTexture
+
+@pytest.mark.parametrize("build, kind, fragments", [
+    (lambda: ro.ReliefTexture(color(3, 8, 8), disp(1, 1, 8, 8)), ValueError,
+     ("ReliefTexture", "`color`", r"\(B, C, H, W\)", r"x\[None\]", r"\(3, 8, 8\)")),
+    (lambda: ro.ReliefTexture(color(1, 1, 3, 8, 8), disp(1, 1, 8, 8)), ValueError,
+     ("ReliefTexture", "`color`", "4-D", r"\(1, 1, 3, 8, 8\)")),
+    (lambda: ro.ReliefTexture(color(1, 3, 8, 8), disp(1, 2, 8, 8)), ValueError,
+     ("`displacement`", r"\(B, 1, H, W\)", r"\(1, 2, 8, 8\)")),
+    (lambda: ro.ReliefTexture(color(1, 3, 8, 8), disp(1, 1, 8, 9)), ValueError,
+     ("`displacement`", r"spatial size \(8, 8\)", r"\(1, 1, 8, 9\)")),
+    (lambda: ro.ReliefTexture(color(1, 3, 8, 8), disp(1, 1, 8, 8), normal=color(1, 2, 8, 8)),
+     ValueError, ("`normal`", r"\(B, 3, H, W\)")),
+    (lambda: ro.ReliefTexture(color(2, 3, 8, 8), disp(3, 1, 8, 8)), ValueError,
+     ("ReliefTexture", "batch sizes", "equal or 1", "color=2, displacement=3")),
+    (lambda: ro.ReliefTexture((color(1, 3, 8, 8) * 255).to(torch.uint8), disp(1, 1, 8, 8)),
+     TypeError, ("`color`", "float32 or float64", r"x.float\(\) / 255", "uint8")),
+    (lambda: ro.ReliefTexture(color(1, 3, 8, 8).half(), disp(1, 1, 8, 8).half()), TypeError,
+     ("`color`", "float32 or float64", "float16")),
+    (lambda: ro.ReliefTexture(color(1, 3, 8, 8).numpy(), disp(1, 1, 8, 8)), TypeError,
+     ("`color`", "torch.Tensor", "torch.from_numpy", r"ndarray of shape \(1, 3, 8, 8\)")),
+    (lambda: ro.ReliefTexture(color(1, 3, 8, 8), disp(1, 1, 8, 8).double()), TypeError,
+     ("`displacement`", "same dtype as `color`", "float64")),
+    (lambda: ro.ReliefTexture(color(1, 3, 8, 8), disp(1, 1, 8, 8),
+                              mask=torch.ones(1, 1, 8, 8)), TypeError,
+     ("`mask`", "bool", "mask > 0.5", "float32")),
+    (lambda: ro.ReliefTexture(color(1, 3, 8, 8), disp(1, 1, 8, 8),
+                              mask=torch.ones(1, 1, 4, 4, dtype=torch.bool)), ValueError,
+     ("`mask`", "spatial size")),
+], ids=["color_rank3", "color_rank5", "disp_channels", "disp_size", "normal_channels",
+        "batch_mismatch", "integer_color", "half_color", "numpy_color", "mixed_dtypes",
+        "float_mask", "mask_size"])
+def test_texture_shape_and_type_errors(build, kind, fragments):
+    with raises(kind, *fragments):
+        build()
+
+
+@pytest.mark.parametrize("bad, fragments", [
+    (float("nan"), ("`displacement`", "finite", "nan_to_num", "non-finite")),
+    (float("inf"), ("`displacement`", "finite", "non-finite")),
+    (1.5, ("`displacement`", r"in \[0, 1\]", r"d / d.max\(\)", r"values in \[.*1.5\]")),
+    (-0.25, ("`displacement`", r"in \[0, 1\]", r"values in \[-0.25")),
+], ids=["nan", "inf", "above_one", "negative"])
+def test_texture_displacement_must_be_finite_and_in_range(bad, fragments):
+    d = disp(1, 1, 8, 8)
+    d[0, 0, 3, 3] = bad
+    with raises(ValueError, *fragments):
+        ro.ReliefTexture(color(1, 3, 8, 8), d)
+
+
+def test_texture_normal_must_be_finite():
+    n = color(1, 3, 8, 8)
+    n[0, 1, 2, 2] = float("nan")
+    with raises(ValueError, "`normal`", "finite", "1 non-finite"):
+        ro.ReliefTexture(color(1, 3, 8, 8), disp(1, 1, 8, 8), normal=n)
+
+
+# ----------------------------------------------------------------------------------------
+# ReliefFrame
+
+@pytest.mark.parametrize("args, kind, fragments", [
+    ((vec(0, 0, 0), vec(0, 0, 0), vec(0, 1, 0), vec(0, 0, -1)), ValueError,
+     ("ReliefFrame", "`u_axis`", "non-zero")),
+    ((vec(0, 0, 0), vec(1, 0, 0), vec(0, 0, 0), vec(0, 0, -1)), ValueError,
+     ("`v_axis`", "non-zero")),
+    ((vec(0, 0, 0), vec(1, 0, 0), vec(0, 1, 0), vec(0, 0, 0)), ValueError,
+     ("`height`", "non-zero")),
+    ((vec(0, 0, 0), vec(1, 0, 0), vec(-2, 0, 0), vec(0, 0, -1)), ValueError,
+     ("`u_axis, v_axis`", "non-parallel", r"sin\(angle\)")),
+    ((vec(0, 0, 0), vec(1, 0, 0), vec(0, 1, 0), vec(1, 1, 0)), ValueError,
+     ("`height`", "out of the base plane", r"cos\(angle to the normal\)")),
+    ((torch.zeros(2, dtype=F32), vec(1, 0, 0), vec(0, 1, 0), vec(0, 0, -1)), ValueError,
+     ("`origin`", r"\(B, 3\) or \(3,\)", r"shape \(2,\)")),
+    ((vec(float("nan"), 0, 0), vec(1, 0, 0), vec(0, 1, 0), vec(0, 0, -1)), ValueError,
+     ("`origin`", "finite")),
+    ((torch.zeros(3, dtype=torch.int64), vec(1, 0, 0), vec(0, 1, 0), vec(0, 0, -1)), TypeError,
+     ("`origin`", "float32 or float64", "int64")),
+    ((torch.zeros(2, 3, dtype=F32), torch.tensor([[1.0, 0, 0]] * 3), vec(0, 1, 0),
+      vec(0, 0, -1)), ValueError, ("batch sizes", "origin=2, u_axis=3")),
+], ids=["zero_u", "zero_v", "zero_height", "parallel_axes", "height_in_plane", "bad_shape",
+        "non_finite", "integer", "batch_mismatch"])
+def test_degenerate_frames(args, kind, fragments):
+    with raises(kind, *fragments):
+        ro.ReliefFrame(*args)
+
+
+# ----------------------------------------------------------------------------------------
+# Camera
+
+EYE = torch.eye(3, dtype=F32)
+ZERO = torch.zeros(3, dtype=F32)
+
+
+@pytest.mark.parametrize("args, fragments", [
+    ((torch.tensor([[20.0, 0, 7.5], [0, 0.0, 7.5], [0, 0, 1]]), EYE, ZERO, (16, 16)),
+     ("Camera", "`K`", "invertible", r"det\(K\) = 0")),
+    ((torch.tensor([[20.0, 0, 7.5], [0, 20.0, 7.5], [0, 0, 2.0]]), EYE, ZERO, (16, 16)),
+     ("`K`", r"last row \[0, 0, 1\]", r"divide K by K\[2, 2\]", r"last row \[0.0, 0.0, 2.0\]")),
+    ((torch.eye(4), EYE, ZERO, (16, 16)), ("`K`", r"\(B, 3, 3\) or \(3, 3\)", r"shape \(4, 4\)")),
+    ((K(), 2 * EYE, ZERO, (16, 16)), ("`R`", "rotation matrix", r"R R\^T - I\| = 3")),
+    ((K(), torch.diag(vec(1, 1, -1)), ZERO, (16, 16)), ("`R`", "det \\+1", r"det\(R\) = -1")),
+    ((K(), EYE, torch.zeros(4), (16, 16)), ("`t`", r"\(B, 3\)", r"shape \(4,\)")),
+    ((K(), EYE, ZERO, (0, 16)), ("`size`", "positive integers", r"\(0, 16\)")),
+    ((K(), EYE, ZERO, (16, 16, 3)), ("`size`", r"\(height, width\)", r"\(16, 16, 3\)")),
+    ((K(), EYE, ZERO, (16.5, 16)), ("`size`", r"\(16.5, 16\)")),
+    ((K(), EYE, ZERO, 16), ("`size`", "16")),
+    ((K(), EYE.expand(2, 3, 3), torch.zeros(3, 3), (16, 16)),
+     ("Camera", "batch sizes", "K=1, R=2, t=3")),
+], ids=["singular_K", "K_last_row", "K_shape", "R_scaled", "R_reflection", "t_shape",
+        "size_zero", "size_three", "size_float", "size_scalar", "batch_mismatch"])
+def test_bad_cameras(args, fragments):
+    with raises(ValueError, *fragments):
+        ro.Camera(*args)
+
+
+def test_look_at_errors():
+    with raises(ValueError, "Camera.look_at", "`target`", "different from `eye`"):
+        ro.Camera.look_at(vec(0, 0, 0), vec(0, 0, 0), vec(0, -1, 0), K(), (16, 16))
+    with raises(ValueError, "Camera.look_at", "`up`", "not parallel"):
+        ro.Camera.look_at(vec(0, 0, -1), vec(0, 0, 0), vec(0, 0, 1), K(), (16, 16))
+
+
+# ----------------------------------------------------------------------------------------
+# render / visible_surface
+
+@pytest.mark.parametrize("kwargs, fragments", [
+    ({"method": "raytrace"}, ("render", "`method`", "'mesh', 'two_pass', 'splat'", "'raytrace'")),
+    ({"shading": "toon"}, ("`shading`", "'color', 'lambert', 'phong', 'reflect'", "'toon'")),
+    ({"backend": "cuda"}, ("`backend`", "'torch', 'opencv'", "'cuda'")),
+    ({"eye": "center"}, ("`eye`", "'per_pixel', 'constant'", "'center'")),
+    ({"side": "top"}, ("`side`", "'front', 'back'", "'top'")),
+    ({"margin": -1}, ("`margin`", '"auto" or a non-negative int', "-1")),
+    ({"margin": 1.5}, ("`margin`", "non-negative int", "1.5")),
+    ({"margin": True}, ("`margin`", "non-negative int", "True")),
+    ({"margin": "AUTO"}, ("`margin`", "'AUTO'")),
+    ({"ambient": 0.2}, ("`shading_options`", 'empty for shading="color"', "ambient")),
+], ids=["method", "shading", "backend", "eye", "side", "margin_negative", "margin_float",
+        "margin_bool", "margin_string", "options_for_color"])
+def test_render_unknown_options(kwargs, fragments):
+    with raises(ValueError, *fragments):
+        ro.render(texture(), frame(), camera(), **kwargs)
+
+
+@pytest.mark.parametrize("method", ["two_pass", "splat"])
+def test_render_bad_margin_for_texture_space_methods(method):
+    with raises(ValueError, "`margin`", "non-negative int", "-2"):
+        ro.render(texture(), frame(), camera(), method=method, margin=-2)
+
+
+def test_render_wrong_argument_types():
+    with raises(TypeError, "render", "`tex`", "ReliefTexture", r"ro.ReliefTexture\(", "Tensor"):
+        ro.render(color(1, 3, 8, 8), frame(), camera())
+    with raises(TypeError, "render", "`frame`", "ReliefFrame", "NoneType"):
+        ro.render(texture(), None, camera())
+    with raises(TypeError, "render", "`cam`", "Camera", "look_at", "Tensor"):
+        ro.render(texture(), frame(), K())
+
+
+def test_render_mismatched_batch_sizes():
+    tex = ro.ReliefTexture(color(2, 3, 8, 8), disp(2, 1, 8, 8))
+    with raises(ValueError, "render", "batch sizes", "equal or 1", "tex=2, frame=1, cam=3"):
+        ro.render(tex, frame(), camera(batch=3))
+
+
+# ----------------------------------------------------------------------------------------
+# The ops
+
+def test_op_errors():
+    tex, fr, cam = texture(), frame(), camera()
+    with raises(ValueError, "offset_map", "`method`", "'x'"):
+        P.offset_map(tex, fr, cam.center, method="x")
+    with raises(ValueError, "offset_map", "`margin`", "-2"):
+        P.offset_map(tex, fr, cam.center, margin=-2)
+    with raises(ValueError, "offset_map", "`camera_center`", r"\(B, 3\)", r"shape \(2,\)"):
+        P.offset_map(tex, fr, torch.zeros(2))
+    with raises(ValueError, "offset_map", "batch sizes", "camera_center=3"):
+        P.offset_map(ro.ReliefTexture(color(2, 3, 8, 8), disp(2, 1, 8, 8)), fr,
+                     torch.zeros(3, 3))
+    with raises(ValueError, "prewarp_constants", "`camera_center`", r"shape \(4,\)"):
+        P.prewarp_constants(fr, torch.zeros(4), (8, 8))
+    with raises(ValueError, "prewarp_constants", "`tex_size`", r"\(0, 8\)"):
+        P.prewarp_constants(fr, cam.center, (0, 8))
+    with raises(ValueError, "frame_coordinates", "`tex_size`"):
+        P.frame_coordinates(fr, cam.center, (8,))
+    with raises(ValueError, "prewarp_coordinates", "`displacement`", r"x\[None\]"):
+        P.prewarp_coordinates(disp(1, 8, 8), torch.zeros(1, 3))
+    with raises(ValueError, "prewarp_coordinates", "`constants`", r"\(B, 3\)", r"\(1, 2\)"):
+        P.prewarp_coordinates(disp(1, 1, 8, 8), torch.zeros(1, 2))
+    with raises(ValueError, "prewarp_coordinates", "batch sizes", "constants=3"):
+        P.prewarp_coordinates(disp(2, 1, 8, 8), torch.zeros(3, 3))
+
+
+def test_fetch_errors():
+    image = color(1, 3, 4, 4)
+    with raises(ValueError, "sample_texels", "`backend`", "'cv2'"):
+        F.sample_texels(image, color(1, 2, 3, 3), "cv2")
+    with raises(ValueError, "sample_texels", "`coords`", r"\(B, 2, H, W\)", r"\(1, 3, 3, 3\)"):
+        F.sample_texels(image, color(1, 3, 3, 3))
+    with raises(ValueError, "sample_texels", "batch sizes", "image=2, coords=3"):
+        F.sample_texels(color(2, 3, 4, 4), color(3, 2, 3, 3))
+    with raises(TypeError, "sample_texels", "`image`", "float32 or float64", "int32"):
+        F.sample_texels(torch.ones(1, 3, 4, 4, dtype=torch.int32), color(1, 2, 3, 3))
+    with raises(TypeError, "sample_texels", "`image`", "torch.Tensor", "ndarray of shape"):
+        F.sample_texels(np.zeros((4, 4, 3), np.float32), color(1, 2, 3, 3))
+    om = P.offset_map(texture(), frame(), camera().center)
+    with raises(TypeError, "fetch_offset", "`offset_map`", "OffsetMap", "str"):
+        F.fetch_offset(image, "offsets")
+    with raises(ValueError, "sample_offset_map", "`positions`", r"\(B, 2, H, W\)"):
+        F.sample_offset_map(om, color(1, 3, 2, 2))
+    with raises(TypeError, "sample_offset_map", "`offset_map`", "OffsetMap"):
+        F.sample_offset_map(om.offsets, color(1, 2, 2, 2))
+
+
+def test_errors_are_the_package_error_types():
+    with pytest.raises(ro.ReliefValueError):
+        ro.render(texture(), frame(), camera(), method="nope")
+    with pytest.raises(ro.ReliefTypeError):
+        ro.render(None, frame(), camera())
+
+
+# ----------------------------------------------------------------------------------------
+# Documented non-errors and refusals.
+
+METHODS = ["mesh", "two_pass", "splat"]
+
+
+def _needs(method):
+    if method != "mesh" and importlib.util.find_spec(f"reliefops.ops._{method}") is None:
+        pytest.skip(f"reliefops/ops/_{method}.py not written yet")
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("where", ["behind", "in_plane"])
+def test_viewer_behind_or_in_the_base_plane_is_an_empty_result(method, where):
+    _needs(method)
+    # from_quad: the plane is z = 0 and the relief rises toward -z: z > 0 is behind.
+    eye = (0.1, -0.2, 2.0) if where == "behind" else (-2.0, 0.3, 0.0)
+    target = torch.zeros(3, dtype=F32) if where == "behind" else vec(0.4, 0.3, 0.0)
+    up = vec(0, -1, 0) if where == "behind" else vec(0, 0, -1)
+    cam = ro.Camera.look_at(vec(*eye), target, up, K(), (16, 16))
+    out = ro.render(texture(), frame(), cam, method=method)
+    assert not bool(out.mask.any())
+    assert not bool(torch.isnan(out.color).any()) and bool((out.color == 0).all())
+    assert bool(torch.isposinf(out.depth).all())
+    assert bool(torch.isnan(out.coords).all())
+
+
+def inside_scene():
+    tex = ro.ReliefTexture(color(1, 3, 8, 8), torch.full((1, 1, 8, 8), 0.9, dtype=F32))
+    # h = 0.5 of the height (0.2 world units toward -z): below the 0.9 plateau.
+    cam = ro.Camera.look_at(vec(0.0, 0.0, -0.1), vec(0.3, 0.3, 0.0), vec(0, 0, -1), K(),
+                            (16, 16))
+    return tex, cam
+
+
+def test_viewer_inside_the_relief_volume_mesh_renders():
+    tex, cam = inside_scene()
+    out = ro.render(tex, frame(), cam, method="mesh")
+    assert not bool(torch.isnan(out.color).any())
+    assert bool(torch.isfinite(out.depth[out.mask]).all())
+    assert bool(torch.isposinf(out.depth[~out.mask]).all())
+
+
+@pytest.mark.parametrize("method", ["two_pass", "splat"])
+def test_viewer_inside_the_relief_volume_texture_space_methods_raise(method):
+    _needs(method)
+    tex, cam = inside_scene()
+    with raises(ValueError, "render", "`cam`", "above the relief", f"method='{method}'",
+                "method='mesh'", "batch item 0", "h = 0.5"):
+        ro.render(tex, frame(), cam, method=method)

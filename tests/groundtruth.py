@@ -180,17 +180,83 @@ def _grid_line_params(origin, speed, lo, hi, offset, spacing):
     return params
 
 
-def _march(eye, delta, rows, disp, mask, tex_size, iterations, max_elements, sign=1.0):
+def _segment_quadratics(e, dl, r, s_a, s_b, disp, sign):
+    """``g(t) = c0 + c1 t + c2 t^2`` on each segment ``[s_a, s_b]`` (``t`` in ``[0, 1]``), exact
+    when the segment lies in one bilinear cell (its ends on consecutive grid-line cuts).
+
+    ``e, dl`` ``(R, 3)``, ``r`` ``(R,)``, ``s_a, s_b`` ``(R, n)``.  The cell comes from the
+    segment's midpoint; within it the clamped texel coordinates are affine in ``t``, so the
+    bilinear ``D`` is a quadratic, and ``g = sign (d - D)``.
+    """
+    _, height, width = disp.shape
+
+    def at(s):
+        u = e[:, 0:1] + s * dl[:, 0:1]
+        v = e[:, 1:2] + s * dl[:, 1:2]
+        d = e[:, 2:3] + s * dl[:, 2:3]
+        return (u - 0.5).clamp(0.0, width - 1.0), (v - 0.5).clamp(0.0, height - 1.0), d
+
+    x_a, y_a, d_a = at(s_a)
+    x_b, y_b, d_b = at(s_b)
+    j0 = (0.5 * (x_a + x_b)).floor().clamp(0, max(width - 2, 0))
+    i0 = (0.5 * (y_a + y_b)).floor().clamp(0, max(height - 2, 0))
+    fx_a, fy_a = x_a - j0, y_a - i0
+    dfx, dfy = x_b - x_a, y_b - y_a
+    j0, i0 = j0.long(), i0.long()
+    j1 = (j0 + 1).clamp(max=width - 1)
+    i1 = (i0 + 1).clamp(max=height - 1)
+    flat = disp.reshape(-1)
+    base = (r * (height * width))[:, None]
+    h00 = flat[base + i0 * width + j0]
+    p = flat[base + i0 * width + j1] - h00
+    q = flat[base + i1 * width + j0] - h00
+    cross = flat[base + i1 * width + j1] - h00 - p - q
+    # D(t) = h00 + p fx + q fy + cross fx fy with fx = fx_a + t dfx, fy = fy_a + t dfy.
+    c0 = d_a - (h00 + p * fx_a + q * fy_a + cross * fx_a * fy_a)
+    c1 = (d_b - d_a) - (p * dfx + q * dfy + cross * (fx_a * dfy + fy_a * dfx))
+    c2 = -cross * dfx * dfy
+    return sign * c0, sign * c1, sign * c2
+
+
+def _first_front_crossing(c0, c1, c2, usable):
+    """Per segment: does ``g`` cross from ``> 0`` to ``<= 0``, and where is its minimum.
+
+    Returns ``front`` (bool), ``t_min`` (the minimum's ``t``, where ``g <= 0`` on a front
+    segment), ``g_min`` (the minimum) and ``g_a`` (the value at the start).
+    """
+    g_a, g_b = c0, c0 + c1 + c2
+    t_vertex = torch.where(c2 > 0, -c1 / (2 * c2).clamp_min(1e-300), torch.full_like(c2, 2.0))
+    interior = (t_vertex > 0) & (t_vertex < 1)
+    g_vertex = c0 + c1 * t_vertex + c2 * t_vertex**2
+    use_vertex = interior & (g_vertex < g_b)
+    t_min = torch.where(use_vertex, t_vertex, torch.ones_like(c0))
+    g_min = torch.where(use_vertex, g_vertex, g_b)
+    front = usable & (g_a > 0) & (g_min <= 0)
+    return front, t_min, g_min, g_a
+
+
+def _march(eye, delta, rows, disp, mask, tex_size, iterations, max_elements, sign=1.0,
+           block=8, group=4):
     """March ``R`` rays (ray ``r`` over ``disp[rows[r]]``); returns ``hit``, ``s``, ``below``
     ``(R,)``.
 
-    Each ray is cut at the grid lines through the texel centres (``u = j + 0.5``,
-    ``v = i + 0.5``; with a mask also at the texel edges): between two cuts the bilinear
-    surface is one patch, so ``g(s) = d(s) - D(u(s), v(s))`` is exactly a quadratic, known from
-    its values at the segment's ends and middle.  A segment holds a crossing from above to
-    below iff ``g > 0`` at its start and the quadratic's minimum over it is ``<= 0``; between
-    the start and that minimum the root is unique, and bisection finds it.  No feature is too
-    thin to be seen: this is exact up to round-off.
+    Exact, in three steps:
+
+    1. *Empty space.*  The quad is cut into ``block x block`` texel blocks holding the largest
+       height the bilinear surface reaches over them (their texels and a one-texel rim).
+       Along a ray, a block segment can only hold surface if the ray's lowest ``d`` there is
+       at most that height; the other block segments are skipped.
+    2. *Cells.*  Each candidate block segment is cut at the grid lines through the texel
+       centres (``u = j + 0.5``, ``v = i + 0.5``; with a mask also at the texel edges):
+       between two cuts the bilinear surface is one patch, so ``g(s) = d(s) - D(u(s), v(s))``
+       is exactly a quadratic.  A piece holds a crossing from above to below iff ``g > 0`` at
+       its start and the quadratic's minimum over it is ``<= 0``; between the start and that
+       minimum the root is unique.  Candidate block segments are visited ``group`` at a time,
+       front to back, and a ray stops at its first crossing.
+    3. *Root.*  Bisection on that quadratic (``iterations`` halvings of the piece, which is
+       under a texel long) refines it to round-off.
+
+    No feature is too thin to be seen: there is no sampling step.
     """
     height, width = tex_size
     rays = eye.shape[0]
@@ -203,71 +269,122 @@ def _march(eye, delta, rows, disp, mask, tex_size, iterations, max_elements, sig
     if index.numel() == 0:
         return hit, s_hit, below
     offset, spacing = (0.0, 0.5) if mask is not None else (0.5, 1.0)
+
+    # Block maxima of sign * D over texels [m k - 1, (m + 1) k] (the rim: bilinear cells
+    # straddle block edges by half a texel), by a replicate-padded max pool.
+    blocks_h, blocks_w = -(-height // block), -(-width // block)
+    padded = F.pad((sign * disp)[:, None], (1, blocks_w * block - width + 1, 1,
+                                            blocks_h * block - height + 1), mode="replicate")
+    block_top = F.max_pool2d(padded, kernel_size=block + 2, stride=block)[:, 0]
+    block_flat = block_top.reshape(-1)
+
     span = (s_hi - s_lo).clamp_min(0)
-    cuts = ((span * delta[:, 0]).abs() + (span * delta[:, 1]).abs()) / spacing + 4
+    coarse_cuts = ((span * delta[:, 0]).abs() + (span * delta[:, 1]).abs()) / block + 4
     start = 0
     while start < index.numel():
-        # Chunks bounded by the samples they hold; neighbouring rays (pixel order) have
-        # similar numbers of cuts.
         probe = index[start:start + 4096]
-        per_ray = 2 * float(cuts[probe].max()) + 2
+        per_ray = 8 * float(coarse_cuts[probe].max()) + 8 * group * (block / spacing + 2)
         chunk = max(1, min(probe.numel(), int(max_elements // per_ray)))
         idx = index[start:start + chunk]
         start += chunk
-
         e, dl, r = eye[idx], delta[idx], rows[idx]
         lo, hi = s_lo[idx], s_hi[idx]
+
+        # 1. Candidate block segments, front to back.
         knots = torch.cat([lo[:, None],
-                           _grid_line_params(e[:, 0], dl[:, 0], lo, hi, offset, spacing),
-                           _grid_line_params(e[:, 1], dl[:, 1], lo, hi, offset, spacing),
+                           _grid_line_params(e[:, 0], dl[:, 0], lo, hi, 0.0, float(block)),
+                           _grid_line_params(e[:, 1], dl[:, 1], lo, hi, 0.0, float(block)),
                            hi[:, None]], dim=1).sort(dim=1).values
-        mids = 0.5 * (knots[:, :-1] + knots[:, 1:])
+        k_a, k_b = knots[:, :-1], knots[:, 1:]
+        mid = 0.5 * (k_a + k_b)
+        bu = ((e[:, 0:1] + mid * dl[:, 0:1]) / block).floor().clamp(0, blocks_w - 1).long()
+        bv = ((e[:, 1:2] + mid * dl[:, 1:2]) / block).floor().clamp(0, blocks_h - 1).long()
+        top = block_flat[(r * (blocks_h * blocks_w))[:, None] + bv * blocks_w + bu]
+        d_low = torch.minimum(sign * (e[:, 2:3] + k_a * dl[:, 2:3]),
+                              sign * (e[:, 2:3] + k_b * dl[:, 2:3]))
+        candidate = (d_low <= top) & (k_b > k_a)
+        count = candidate.sum(dim=1)
+        # Candidates first, in ray order (a stable sort on "not a candidate").
+        order = torch.sort((~candidate).to(torch.int8), dim=1, stable=True).indices
+        cand_a, cand_b = k_a.gather(1, order), k_b.gather(1, order)
 
-        def g(s, e=e, dl=dl, r=r):
-            u = e[:, 0:1] + s * dl[:, 0:1]
-            v = e[:, 1:2] + s * dl[:, 1:2]
-            return sign * (e[:, 2:3] + s * dl[:, 2:3] - bilinear_height(disp, r, u, v))
+        # 2. Visit the candidates `group` at a time; rays leave at their first crossing.
+        active = (count > 0).nonzero()[:, 0]
+        first_seg = torch.zeros(idx.numel(), dtype=torch.long)
+        found_a = torch.zeros(idx.numel(), dtype=torch.float64)
+        found_b = torch.zeros(idx.numel(), dtype=torch.float64)
+        found_t = torch.zeros(idx.numel(), dtype=torch.float64)
+        found_c = torch.zeros(idx.numel(), 3, dtype=torch.float64)
+        was_below = torch.zeros(idx.numel(), dtype=torch.bool)
+        found = torch.zeros(idx.numel(), dtype=torch.bool)
+        while active.numel():
+            take = torch.arange(group)[None] + first_seg[active, None]  # (A, G)
+            in_range = take < count[active, None]
+            take = take.clamp(max=cand_a.shape[1] - 1)
+            g_lo = cand_a[active].gather(1, take)
+            g_hi = torch.where(in_range, cand_b[active].gather(1, take), g_lo)
+            a_n = active.numel()
+            flat_lo, flat_hi = g_lo.reshape(-1), g_hi.reshape(-1)
+            rep = torch.arange(a_n).repeat_interleave(group)
+            ea, dla = e[active][rep], dl[active][rep]
+            fine = torch.cat([flat_lo[:, None],
+                              _grid_line_params(ea[:, 0], dla[:, 0], flat_lo, flat_hi, offset,
+                                                spacing),
+                              _grid_line_params(ea[:, 1], dla[:, 1], flat_lo, flat_hi, offset,
+                                                spacing),
+                              flat_hi[:, None]], dim=1).sort(dim=1).values
+            f_a, f_b = fine[:, :-1], fine[:, 1:]
+            ra = r[active][rep]
+            c0, c1, c2 = _segment_quadratics(ea, dla, ra, f_a, f_b, disp, sign)
+            usable = torch.ones_like(c0, dtype=torch.bool)
+            if mask is not None:
+                # No surface over empty texels; the cuts include texel edges, so each piece
+                # lies in one texel.
+                fm = 0.5 * (f_a + f_b)
+                usable = _texel_valid(mask, ra, ea[:, 0:1] + fm * dla[:, 0:1],
+                                      ea[:, 1:2] + fm * dla[:, 1:2])
+            front, t_min, g_min, g_a = _first_front_crossing(c0, c1, c2, usable)
+            pieces = f_a.shape[1]
+            front = front.reshape(a_n, group * pieces)
+            has = front.any(dim=1)
+            first = torch.where(has, front.to(torch.int8).argmax(dim=1), group * pieces)
+            starts_below = (usable & (g_a < 0)).reshape(a_n, group * pieces)
+            before = torch.arange(group * pieces)[None] < first[:, None]
+            ever_below = (usable & (g_min < 0)).reshape(a_n, group * pieces).any(dim=1)
+            was_below[active] |= torch.where(has, (starts_below & before).any(dim=1),
+                                             ever_below)
+            rows_hit = has.nonzero()[:, 0]
+            if rows_hit.numel():
+                k = first[rows_hit]
+                fa = f_a.reshape(a_n, -1)[rows_hit, k]
+                fb = f_b.reshape(a_n, -1)[rows_hit, k]
+                where = active[rows_hit]
+                found_a[where] = fa
+                found_b[where] = fb
+                found_t[where] = t_min.reshape(a_n, -1)[rows_hit, k]
+                found_c[where] = torch.stack([c.reshape(a_n, -1)[rows_hit, k]
+                                              for c in (c0, c1, c2)], dim=-1)
+                found[where] = True
+            first_seg[active] += group
+            active = active[~has & (first_seg[active] < count[active])]
+        below[idx] = was_below
 
-        g_knots = g(knots)
-        g_a, g_b, g_m = g_knots[:, :-1], g_knots[:, 1:], g(mids)
-        # g(t) = g_a + slope t + curve t^2 on t in [0, 1] through the three values.
-        curve = 2 * (g_a + g_b - 2 * g_m)
-        slope = g_b - g_a - curve
-        t_vertex = torch.where(curve > 0, -slope / (2 * curve).clamp_min(1e-300), 2.0)
-        interior = (t_vertex > 0) & (t_vertex < 1)
-        g_vertex = g_a + slope * t_vertex + curve * t_vertex**2
-        t_min = torch.where(interior & (g_vertex < g_b), t_vertex, torch.ones_like(g_a))
-        g_min = torch.where(interior, torch.minimum(g_vertex, g_b), g_b)
-        usable = torch.ones_like(g_a, dtype=torch.bool)
-        if mask is not None:
-            # No surface over empty texels; the cuts include texel edges, so each segment
-            # lies in one texel.
-            mu = e[:, 0:1] + mids * dl[:, 0:1]
-            mv = e[:, 1:2] + mids * dl[:, 1:2]
-            usable = _texel_valid(mask, r, mu, mv)
-        front = usable & (g_a > 0) & (g_min <= 0)
-        has = front.any(dim=1)
-        segments = front.shape[1]
-        first = torch.where(has, front.to(torch.int8).argmax(dim=1), segments)
-        starts_below = usable & (g_a < 0)
-        seg = torch.arange(segments)[None]
-        below[idx] = (starts_below & (seg < first[:, None])).any(dim=1) | (
-            ~has & (usable & (g_min < 0)).any(dim=1))
-
-        hits = has.nonzero()[:, 0]
+        # 3. Bisection on the piece's quadratic (g itself there) keeps g(lo) > 0 >= g(hi)
+        # between its start and its minimum, where the root is unique.
+        hits = found.nonzero()[:, 0]
         if hits.numel() == 0:
             continue
-        k = first[hits]
-        a = knots[hits, k]
-        b = a + (knots[hits, k + 1] - a) * t_min[hits, k]
-        e_h, dl_h, r_h = e[hits], dl[hits], r[hits]
-        for _ in range(iterations):  # bisection keeps g(a) > 0 >= g(b)
-            mid = 0.5 * (a + b)
-            above = g(mid[:, None], e_h, dl_h, r_h)[:, 0] > 0
-            a = torch.where(above, mid, a)
-            b = torch.where(above, b, mid)
+        c0, c1, c2 = found_c[hits].unbind(-1)
+        t_lo = torch.zeros_like(c0)
+        t_hi = found_t[hits]
+        for _ in range(iterations):
+            t_mid = 0.5 * (t_lo + t_hi)
+            above = c0 + t_mid * (c1 + t_mid * c2) > 0
+            t_lo = torch.where(above, t_mid, t_lo)
+            t_hi = torch.where(above, t_hi, t_mid)
+        fa, fb = found_a[hits], found_b[hits]
         hit[idx[hits]] = True
-        s_hit[idx[hits]] = 0.5 * (a + b)
+        s_hit[idx[hits]] = fa + (fb - fa) * (0.5 * (t_lo + t_hi))
     return hit, s_hit, below
 
 

@@ -171,9 +171,14 @@ def _sample_torch(image: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
 
 
 def _sample_opencv(image: torch.Tensor, coords: torch.Tensor, batch: int) -> torch.Tensor:
-    """One ``cv2.remap`` for the whole batch: items are stacked vertically with a common row
-    pitch, so every destination row sits at the same height as its source item and the
-    relative map stays small (float32 maps keep their precision)."""
+    """``cv2.remap`` with ``INTER_LINEAR | WARP_RELATIVE_MAP``, minding OpenCV's quirks.
+
+    OpenCV 5 interpolates float maps exactly only for float32 images of at most 4 channels
+    (other images fall back to 1/32 fixed-point weights), it has no batch axis, and it adds a
+    relative map to the absolute destination row in float32.  So: one call per batch item
+    (rows stay small, below SHRT_MAX), channels in groups of at most 4, and float64 images as
+    a float32 high part plus a float32 remainder, summed back in float64.
+    """
     import cv2
 
     _, channels, height, width = image.shape
@@ -181,30 +186,31 @@ def _sample_opencv(image: torch.Tensor, coords: torch.Tensor, batch: int) -> tor
     dtype = image.dtype
     if batch == 0 or channels == 0 or out_h == 0 or out_w == 0:  # cv2.remap rejects empties
         return image.new_zeros(batch, channels, out_h, out_w)
-    np_dtype = np.float64 if dtype == torch.float64 else np.float32
-    pitch = max(height, out_h) + 1
     src = image.detach().to("cpu", torch.float64 if dtype == torch.float64 else torch.float32)
-    src = V.broadcast_batch(src, batch)
-    tall = np.zeros((batch * pitch, width, channels), dtype=np_dtype)
-    tall.reshape(batch, pitch, width, channels)[:, :height] = src.permute(0, 2, 3, 1).numpy()
-    # Border clamp first (texel centres u - 0.5 in [0, W - 1]), so bilinear never reaches
-    # into the neighbouring item (their weight is exactly 0 at the clamp).
+    src = src.permute(0, 2, 3, 1).numpy()  # (Bi, H, W, C)
+    parts = [src.astype(np.float32)]
+    if dtype == torch.float64:
+        parts.append((src - parts[0].astype(np.float64)).astype(np.float32))
+    # Border clamp first (texel centres u - 0.5 in [0, W - 1]), the replicate border of
+    # grid_sample; the relative map is source pixel minus destination pixel.
     c = V.broadcast_batch(coords, batch).detach().to("cpu", torch.float64)
-    x = (c[:, 0] - 0.5).clamp(0, width - 1)
-    y = (c[:, 1] - 0.5).clamp(0, height - 1)
     xs = torch.arange(out_w, dtype=torch.float64)[None, None, :]
     ys = torch.arange(out_h, dtype=torch.float64)[None, :, None]
-    map_x = np.zeros((batch, pitch, out_w), dtype=np.float32)
-    map_y = np.zeros((batch, pitch, out_w), dtype=np.float32)
-    map_x[:, :out_h] = (x - xs).numpy()
-    map_y[:, :out_h] = (y - ys).numpy()
-    result = cv2.remap(tall, map_x.reshape(-1, out_w), map_y.reshape(-1, out_w),
-                       cv2.INTER_LINEAR | cv2.WARP_RELATIVE_MAP,
-                       borderMode=cv2.BORDER_REPLICATE)
-    # OpenCV drops the channel axis of single-channel images.
-    result = result.reshape(batch, pitch, out_w, channels)[:, :out_h]
-    return torch.from_numpy(np.ascontiguousarray(result)).permute(0, 3, 1, 2).to(
-        device=image.device, dtype=dtype)
+    map_x = ((c[:, 0] - 0.5).clamp(0, width - 1) - xs).to(torch.float32).numpy()
+    map_y = ((c[:, 1] - 0.5).clamp(0, height - 1) - ys).to(torch.float32).numpy()
+    out = np.zeros((batch, out_h, out_w, channels), dtype=np.float64)
+    flags = cv2.INTER_LINEAR | cv2.WARP_RELATIVE_MAP
+    # OpenCV has no batched remap: this loop is over the calls OpenCV needs, at its boundary.
+    for b in range(batch):
+        item = 0 if src.shape[0] == 1 else b
+        for part in parts:
+            for c0 in range(0, channels, 4):
+                chunk = np.ascontiguousarray(part[item, :, :, c0:c0 + 4])
+                res = cv2.remap(chunk, map_x[b], map_y[b], flags,
+                                borderMode=cv2.BORDER_REPLICATE)
+                # OpenCV drops the channel axis of single-channel images.
+                out[b, :, :, c0:c0 + 4] += res.reshape(out_h, out_w, -1)
+    return torch.from_numpy(out).permute(0, 3, 1, 2).to(device=image.device, dtype=dtype)
 
 
 def fetch_offset(image: torch.Tensor, offset_map: OffsetMap, backend: str = "torch"

@@ -64,9 +64,6 @@ def test_sample_texels_backends_agree_float32(channels, shapes):
     assert float((a - b).abs().max()) < 1e-4
 
 
-@pytest.mark.xfail(strict=True, reason="bug: cv2.remap's float path is exact bilinear only for "
-                   "float32 with <= 4 channels; 5+ channels use 1/32 fixed-point weights "
-                   "(error ~1e-2). Fix: remap channel groups of <= 4")
 @pytest.mark.parametrize("channels", [5, 7])
 def test_sample_texels_backends_agree_many_channels(channels):
     image = torch.rand(1, channels, 9, 9, generator=torch.Generator().manual_seed(0))
@@ -75,8 +72,6 @@ def test_sample_texels_backends_agree_many_channels(channels):
     assert float((a - b).abs().max()) < 1e-4
 
 
-@pytest.mark.xfail(strict=True, reason="bug: cv2.remap on float64 images uses 1/32 fixed-point "
-                   "weights (error ~1e-2). Fix: remap float64 as hi + lo float32 parts")
 @pytest.mark.parametrize("channels", [1, 3])
 def test_sample_texels_backends_agree_float64(channels):
     image = torch.rand(1, channels, 9, 9, generator=torch.Generator().manual_seed(0),
@@ -98,10 +93,6 @@ def test_sample_texels_float64_torch_is_exact():
         np.testing.assert_allclose(out[b].numpy(), ref, atol=1e-12)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: the opencv backend stacks the batch into one tall "
-                   "image; cv2.remap adds the relative map to the absolute row in float32, so "
-                   "precision falls with the batch index (4.5e-5 at B=16 of 64x64, 2e-4 at "
-                   "B=100). Fix: one cv2.remap per batch item")
 def test_opencv_backend_large_batch_precision():
     image = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(0))
     coords = random_coords(100, (64, 64), (64, 64), seed=5)
@@ -109,9 +100,6 @@ def test_opencv_backend_large_batch_precision():
     assert float((a - b).abs().max()) < 1e-4
 
 
-@pytest.mark.xfail(strict=True, raises=cv2.error, reason="bug: the tall stacked image exceeds "
-                   "cv2.remap's SHRT_MAX (32767) rows for B * (max(H, h) + 1) >= 32767. Fix: "
-                   "one cv2.remap per batch item")
 def test_opencv_backend_batch_beyond_shrt_max_rows():
     image = torch.rand(1, 1, 4, 4)
     coords = random_coords(110, (300, 4), (4, 4), seed=6)

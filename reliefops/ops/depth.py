@@ -240,7 +240,8 @@ def composite(result: RenderResult, scene_color: torch.Tensor,
                                "scene_depth": depth.shape[0]})
     dtype = result.color.dtype
     color = V.broadcast_batch(color.to(dtype), batch)
-    depth = torch.nan_to_num(depth.to(result.depth.dtype), nan=float("inf"))
+    depth = depth.to(result.depth.dtype)
+    depth = torch.where(torch.isnan(depth), torch.full_like(depth, float("inf")), depth)
     depth = V.broadcast_batch(depth, batch)
     rel_depth = V.broadcast_batch(torch.where(result.mask, result.depth,
                                               torch.full_like(result.depth, float("inf"))), batch)

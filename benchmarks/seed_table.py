@@ -135,7 +135,8 @@ def run(quick: bool = False) -> dict:
     surface = captured["surface"]
     stages = {
         "texel_normals (cached)": lambda: shading_ops.texel_normals(tex, frame),
-        "normal fetch (sample_texels)": lambda: fetch_ops.sample_texels(normals, plain.coords),
+        "normal fetch alone (render fuses it with colour)":
+            lambda: fetch_ops.sample_texels(normals, plain.coords),
         "shade(reflect, constant eye)": lambda: original("reflect", surface, env=env,
                                                          eye="constant"),
         "  of which sample_cubemap": lambda: cm.sample_cubemap(env.faces, surface.normal),
@@ -150,7 +151,8 @@ def run(quick: bool = False) -> dict:
         rows[name] = dict(figures, fps=1e3 / figures["wall_ms"], fps_cpu=1e3 / figures["cpu_ms"],
                           ratio_wall=figures["wall_ms"] / base["wall_ms"],
                           ratio_cpu=figures["cpu_ms"] / base["cpu_ms"])
-    worst = max(max(r["ratio_wall"], r["ratio_cpu"]) for n, r in rows.items() if n != "plain colour")
+    worst = max(max(r["ratio_wall"], r["ratio_cpu"]) for n, r in rows.items()
+                if n != "plain colour")
     return {"benchmark": "seed_table", "quick": quick, "machine": C.machine_info(),
             "threads": 1, "view": [VIEW, VIEW], "texels": [TEXELS, TEXELS], "cube_face": FACE,
             "textures_per_frame": len(textures), "seed_fps": SEED, "frames": rows,

@@ -411,3 +411,11 @@ def test_direction_and_layout_errors():
         cm.latlong_to_cubemap(torch.rand(1, 3, 8, 16), face_size=0)
     with pytest.raises(ValueError, match=r"cubemap_to_latlong: `height` must be a positive"):
         cm.cubemap_to_latlong(faces, height=-2)
+
+
+def test_cached_atlas_follows_in_place_edits():
+    faces = torch.rand(1, 6, 3, 4, 4)
+    d = torch.randn(1, 3, 50)
+    before = cm.sample_cubemap(faces, d)
+    faces.mul_(2.0)  # bumps the version counter: the cached padded atlas must not be reused
+    torch.testing.assert_close(cm.sample_cubemap(faces, d), 2 * before)

@@ -436,3 +436,19 @@ def test_normal_and_light_errors():
     with pytest.raises(ValueError, match=r"light_vectors: `position` must be given for a "
                        r"PointLight"):
         sh.lambert(torch.rand(1, 3, 2, 2, dtype=DTYPE), torch.rand(1, 3, 2, 2, dtype=DTYPE), point)
+
+
+def test_texel_normals_cache_follows_in_place_edits_and_frames():
+    frame = axis_frame()
+    normal = unit(torch.randn(1, 3, 4, 4, dtype=DTYPE)
+                  + torch.tensor([0, 0, 2.0], dtype=DTYPE).view(1, 3, 1, 1))
+    tex = ro.ReliefTexture(torch.rand(1, 3, 4, 4, dtype=DTYPE), torch.zeros(1, 1, 4, 4,
+                                                                         dtype=DTYPE), normal)
+    first = sh.texel_normals(tex, frame).clone()
+    assert torch.equal(sh.texel_normals(tex, frame), first)        # served from the cache
+    tex.normal[:, :, 0, 0] = torch.tensor([1.0, 0.0, 0.0], dtype=DTYPE)  # in-place edit
+    edited = sh.texel_normals(tex, frame)
+    torch.testing.assert_close(edited[0, :, 0, 0], torch.tensor([1.0, 0, 0], dtype=DTYPE))
+    torch.testing.assert_close(edited[..., 1:, :], first[..., 1:, :])
+    flipped = sh.texel_normals(tex, axis_frame(height=-0.3))          # another frame's values
+    torch.testing.assert_close(flipped[:, 2], -edited[:, 2])

@@ -80,13 +80,18 @@ def time_call(fn: Callable[[], Any], repeats: int = 20, warmup: int = 3,
         repeats: timed runs (at least 1).
         warmup: untimed runs before timing.
         budget_s: optional time budget for the timed runs: stop early once it is spent (after
-            at least one run) so slow baselines stay bounded.
+            at least one run) so slow baselines stay bounded; a first warm-up call longer
+            than a quarter of it is the only warm-up.
 
     Returns:
         ``{"median_ms", "min_ms", "max_ms", "runs"}``.
     """
-    for _ in range(max(0, warmup)):
+    start_all = time.perf_counter()
+    for done in range(max(0, warmup)):
         fn()
+        # A slow call warms up once: further warm-ups would only spend the budget.
+        if budget_s is not None and done == 0 and time.perf_counter() - start_all > budget_s / 4:
+            break
     samples: list[float] = []
     start_all = time.perf_counter()
     for _ in range(max(1, repeats)):
@@ -234,6 +239,44 @@ def import_groundtruth():
     except ImportError:
         return None
     return groundtruth
+
+
+def cached_truth(tex, frame, cam, groundtruth=None):
+    """``groundtruth.raymarch(tex, frame, cam)``, cached on disk.
+
+    The ray-marcher is exact but slow at 256x256 (seconds to tens of seconds on a loaded
+    2-core machine); its result depends only on its own source and the inputs, so it is
+    stored under ``$TMPDIR/reliefops-bench/<sha1 of both>.pt`` and reused by later runs.
+    Returns None when ``tests/groundtruth.py`` is not there.
+    """
+    import dataclasses
+    import hashlib
+    import tempfile
+
+    groundtruth = groundtruth or import_groundtruth()
+    if groundtruth is None:
+        return None
+    digest = hashlib.sha1(Path(groundtruth.__file__).read_bytes())
+    tensors = [tex.color, tex.displacement, frame.origin, frame.u_axis, frame.v_axis,
+               frame.height, cam.K, cam.R, cam.t]
+    if tex.mask is not None:
+        tensors.append(tex.mask)
+    for tensor in tensors:
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        digest.update(str(tuple(tensor.shape)).encode())
+    digest.update(str(tuple(cam.size)).encode())
+    path = Path(tempfile.gettempdir()) / "reliefops-bench" / f"{digest.hexdigest()}.pt"
+    if path.exists():
+        try:
+            return groundtruth.Truth(**torch.load(path))
+        except Exception:  # a stale or truncated cache file: recompute
+            pass
+    truth = groundtruth.raymarch(tex, frame, cam)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    torch.save({f.name: getattr(truth, f.name) for f in dataclasses.fields(truth)}, tmp)
+    tmp.replace(path)
+    return truth
 
 
 # -- quality -----------------------------------------------------------------------------------

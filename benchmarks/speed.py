@@ -62,7 +62,7 @@ BATCH_VIEWS = 16
 
 def rgbd_frame(tex, frame, ref_cam, groundtruth):
     """The reference RGB-D frame the warp peers start from (ray-traced, head-on)."""
-    truth = groundtruth.raymarch(tex, frame, ref_cam)
+    truth = C.cached_truth(tex, frame, ref_cam, groundtruth)
     mask = truth.mask[0, 0].numpy()
     depth = torch.where(truth.mask, truth.depth, torch.zeros_like(truth.depth))[0, 0]
     color = truth.color[0].permute(1, 2, 0).numpy()
@@ -192,16 +192,16 @@ def profile_mesh(tex, frame, cam, top: int = 12) -> dict:
 
 def run(quick: bool = False) -> dict:
     started = time.perf_counter()
-    repeats, warmup = (7, 2) if quick else (30, 3)
+    repeats, warmup = (5, 1) if quick else (20, 3)
     # Each row stops early once this much time is spent (slow methods stay bounded).
-    row_budget_s = 1.5 if quick else 8.0
+    row_budget_s = 0.5 if quick else 2.0
     tex_size, view = 256, 256
     tex = C.bench_texture(tex_size)
     frame = C.bench_frame()
     cam = C.bench_camera(view)
     ref_cam = C.head_on_camera(view)
     groundtruth = C.import_groundtruth()
-    truth = groundtruth.raymarch(tex, frame, cam) if groundtruth is not None else None
+    truth = C.cached_truth(tex, frame, cam, groundtruth)
     K = cam.K[0].double().numpy()
     Rt = relative_pose(ref_cam, cam)
     rgbd = rgbd_frame(tex, frame, ref_cam, groundtruth) if groundtruth is not None else None
@@ -252,7 +252,7 @@ def run(quick: bool = False) -> dict:
         if threads == 1:
             fidelity_cache["software"] = software_fidelity(soft, truth)
             add("software loop", "Oliveira 2-pass, per texel", soft, threads,
-                fidelity_cache["software"], budget_s=4.0 if quick else 15.0,
+                fidelity_cache["software"], budget_s=4.0 if quick else 6.0,
                 reps=1 if quick else 5, warm=0)
         else:
             # Pure Python: threads change nothing; report the single-threaded figure.
@@ -284,9 +284,9 @@ def run(quick: bool = False) -> dict:
     cams = C.bench_camera(view, azimuths)
     singles = [C.bench_camera(view, a) for a in azimuths]
     batched = []
-    batch_reps = 3 if quick else 10
-    # --quick times the two methods issue 2 sets targets for; the full run all three.
-    batch_methods = ("mesh", "splat") if quick else METHODS
+    batch_reps = 2 if quick else 5
+    # --quick times the default method only; the full run all three.
+    batch_methods = ("mesh",) if quick else METHODS
     for threads in (1, None):
         for method in batch_methods:
             if isinstance(fidelity_cache.get((method, "torch")), Exception):

@@ -84,7 +84,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         a_x_b = torch.cross(frame.u_axis, frame.v_axis, dim=-1)
         front = -torch.sign((a_x_b * frame.height).sum(-1)) * sign
         front = torch.where(h * sign > 0, front, torch.zeros_like(front))
-        near = 1e-6 * float(frame.u_axis.norm(dim=-1).min())
+        near = 1e-6 * float(frame.u_axis.norm(dim=-1).min()) if batch else 0.0  # B = 0: no min
         if device.type == "cpu" and _raster_cpu.AVAILABLE:
             values, weight, mask = _mesh_cpu(tex, frame, cam, front, near, batch)
         else:

@@ -432,11 +432,10 @@ for _method, _module in _METHOD_MODULES.items():
         register(KernelCase(f"offset_map-{_method}-margin{_margin}", prewarp_ops.offset_map,
                             _bind(make_offset_map, method=_method, margin=_margin),
                             semantics=offset_map_semantics, requires=_module))
-# cv2.remap adds the relative map to each destination row's absolute position in float32;
-# the backend stacks a batch into one tall image, so item i rounds at row ~i * pitch and the
-# batched call differs from the per-item call by ~1e-6 at B = 3 (it grows with B: see
-# tests/ops/test_fetch.py::test_opencv_backend_large_batch_precision).
-_ATOL = {"torch": None, "opencv": 1e-5}
+# Both backends must give the per-item results up to float rounding (the opencv backend
+# remaps every batch item on its own: stacking items into one tall image once made item i
+# round at row ~i * pitch, 2e-4 off at B = 100).
+_ATOL = {"torch": None, "opencv": None}
 for _backend in fetch_ops.BACKENDS:
     for _channels in (1, 3, 4, 5):
         register(KernelCase(f"sample_texels-{_backend}-C{_channels}", fetch_ops.sample_texels,

@@ -58,9 +58,43 @@ def _toward(count: int, target: float) -> list[list[int]]:
     return [run for run in runs if run]
 
 
+def _row_span(inter, inter_v, inter_ok, i, prev, cur):
+    """Linearly interpolate colour and target row between two pre-warped texels of row ``i``
+    into every intermediate pixel centre ``x + 0.5`` their ``u_i`` span (later writes win)."""
+    cols = inter.shape[1]
+    pu, pv, pc = prev
+    cu, cv, cc = cur
+    lo, hi = min(pu, cu), max(pu, cu)
+    x0 = max(int(math.ceil(lo - 0.5)), 0)
+    x1 = min(int(math.floor(hi - 0.5)), cols - 1)
+    for x in range(x0, x1 + 1):
+        t = 0.0 if hi == lo else (x + 0.5 - pu) / (cu - pu)
+        inter[i, x] = pc + t * (cc - pc)
+        inter_v[i, x] = pv + t * (cv - pv)
+        inter_ok[i, x] = True
+
+
+def _column_span(out, filled, x, prev, cur):
+    """Linearly interpolate colour between two entries of column ``x`` into every pixel
+    centre ``y + 0.5`` their ``v_i`` span (later writes win)."""
+    rows = out.shape[0]
+    pv, pc = prev
+    cv, cc = cur
+    lo, hi = min(pv, cv), max(pv, cv)
+    y0 = max(int(math.ceil(lo - 0.5)), 0)
+    y1 = min(int(math.floor(hi - 0.5)), rows - 1)
+    for y in range(y0, y1 + 1):
+        t = 0.0 if hi == lo else (y + 0.5 - pv) / (cv - pv)
+        out[y, x] = pc + t * (cc - pc)
+        filled[y, x] = True
+
+
 def prewarp_two_pass(color: np.ndarray, displacement: np.ndarray, eye) -> tuple[np.ndarray,
                                                                                 np.ndarray]:
     """Oliveira's serial two-pass pre-warp as a per-texel loop.
+
+    Each row (then column) is visited from both ends toward the epipole; the gap between the
+    two texels that straddle the epipole is filled last (they are the nearest the viewer).
 
     Args:
         color: ``(H, W, C)`` float32 texel colours.
@@ -77,47 +111,38 @@ def prewarp_two_pass(color: np.ndarray, displacement: np.ndarray, eye) -> tuple[
     inter_ok = np.zeros((rows, cols), bool)
     # Pass 1: rows.  Each texel moves horizontally to u_i and remembers its target row v_i.
     for i in range(rows):
+        ends = []
         for run in _toward(cols, u_e):
             prev = None
             for j in run:
                 d = displacement[i, j]
                 scale = h / (h - d)
-                u_i = u_e + (j + 0.5 - u_e) * scale
-                v_i = v_e + (i + 0.5 - v_e) * scale
-                c = color[i, j]
+                cur = (u_e + (j + 0.5 - u_e) * scale, v_e + (i + 0.5 - v_e) * scale,
+                       color[i, j])
                 if prev is not None:
-                    pu, pv, pc = prev
-                    lo, hi = min(pu, u_i), max(pu, u_i)
-                    x0 = max(int(math.ceil(lo - 0.5)), 0)
-                    x1 = min(int(math.floor(hi - 0.5)), cols - 1)
-                    for x in range(x0, x1 + 1):
-                        t = 0.0 if hi == lo else (x + 0.5 - pu) / (u_i - pu)
-                        inter[i, x] = pc + t * (c - pc)
-                        inter_v[i, x] = pv + t * (v_i - pv)
-                        inter_ok[i, x] = True
-                prev = (u_i, v_i, c)
+                    _row_span(inter, inter_v, inter_ok, i, prev, cur)
+                prev = cur
+            ends.append(prev)
+        if len(ends) == 2:
+            _row_span(inter, inter_v, inter_ok, i, ends[0], ends[1])
     # Pass 2: columns of the intermediate image, moving entries vertically to v_i.
     out = np.zeros((rows, cols, channels), np.float32)
     filled = np.zeros((rows, cols), bool)
     for x in range(cols):
+        ends = []
         for run in _toward(rows, v_e):
             prev = None
             for i in run:
                 if not inter_ok[i, x]:
                     prev = None
                     continue
-                v_i = inter_v[i, x]
-                c = inter[i, x]
+                cur = (inter_v[i, x], inter[i, x])
                 if prev is not None:
-                    pv, pc = prev
-                    lo, hi = min(pv, v_i), max(pv, v_i)
-                    y0 = max(int(math.ceil(lo - 0.5)), 0)
-                    y1 = min(int(math.floor(hi - 0.5)), rows - 1)
-                    for y in range(y0, y1 + 1):
-                        t = 0.0 if hi == lo else (y + 0.5 - pv) / (v_i - pv)
-                        out[y, x] = pc + t * (c - pc)
-                        filled[y, x] = True
-                prev = (v_i, c)
+                    _column_span(out, filled, x, prev, cur)
+                prev = cur
+            ends.append(prev)
+        if len(ends) == 2 and ends[0] is not None and ends[1] is not None:
+            _column_span(out, filled, x, ends[0], ends[1])
     return out, filled
 
 

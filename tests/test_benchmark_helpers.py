@@ -1,0 +1,105 @@
+"""The benchmark's own building blocks: the per-texel software baseline (Oliveira's serial
+two-pass pre-warp) against the analytic pre-warp, and the timing/metric helpers.
+
+No timings are asserted here (speed lives in benchmarks/speed.py); these check that the
+peer the benchmark compares against computes the right thing.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+
+import _common as C  # noqa: E402
+import _oliveira_loop as L  # noqa: E402
+
+
+def _ramp(rows, cols):
+    """Colour linear in (u, v): linear interpolation reproduces it exactly."""
+    v, u = np.meshgrid(np.arange(rows) + 0.5, np.arange(cols) + 0.5, indexing="ij")
+    return np.stack([0.01 * u, 0.02 * v, 0.3 + 0.005 * (u + v)], axis=-1).astype(np.float32)
+
+
+def test_flat_relief_prewarps_to_itself():
+    color = _ramp(12, 16)
+    out, filled = L.prewarp_two_pass(color, np.zeros((12, 16), np.float32), (5.0, 7.0, 3.0))
+    assert filled.all()
+    np.testing.assert_allclose(out, color, atol=1e-6)
+
+
+@pytest.mark.parametrize("eye", [(4.3, 9.6, 2.5), (30.0, -8.0, 4.0)])  # epipole inside, outside
+def test_constant_displacement_is_a_radial_scaling(eye):
+    """d constant: u_i - u_e = (u_s - u_e) h / (h - d), so the pre-warped image at cell centre
+    p is the source colour at u_s = u_e + (p - u_e) (h - d) / h (exact for a linear ramp)."""
+    rows, cols, d = 14, 18, 0.5
+    color = _ramp(rows, cols)
+    out, filled = L.prewarp_two_pass(color, np.full((rows, cols), d, np.float32), eye)
+    u_e, v_e, h = eye
+    shrink = (h - d) / h
+    v, u = np.meshgrid(np.arange(rows) + 0.5, np.arange(cols) + 0.5, indexing="ij")
+    us, vs = u_e + (u - u_e) * shrink, v_e + (v - v_e) * shrink
+    inside = (us >= 0.5) & (us <= cols - 0.5) & (vs >= 0.5) & (vs <= rows - 0.5)
+    # The ramp evaluated at the source position (the colour is linear in u, v).
+    expected = np.stack([0.01 * us, 0.02 * vs, 0.3 + 0.005 * (us + vs)], axis=-1)
+    assert filled[inside].all()
+    assert not filled[~inside].any()
+    np.testing.assert_allclose(out[inside], expected[inside], atol=1e-5)
+
+
+def test_software_render_of_a_flat_quad_matches_the_ray_tracer():
+    """Flat relief: the software pipeline is plain perspective texture mapping."""
+    groundtruth = C.import_groundtruth()
+    tex = C.bench_texture(32)
+    tex = type(tex)(tex.color, torch.zeros_like(tex.displacement))
+    frame = C.bench_frame()
+    cam = C.bench_camera(48, 20.0, 25.0)
+    truth = groundtruth.raymarch(tex, frame, cam)
+    rgb, mask = L.render_software(tex.color[0].permute(1, 2, 0).numpy(),
+                                  tex.displacement[0, 0].numpy(), frame.origin, frame.u_axis,
+                                  frame.v_axis, frame.height, cam.K[0], cam.R[0], cam.t[0],
+                                  cam.size)
+    mask_t = torch.from_numpy(mask)[None, None]
+    color = torch.from_numpy(rgb).permute(2, 0, 1)[None]
+    assert C.iou(mask_t, truth.mask) > 0.95
+    # Inside the quad (away from its anti-aliased rim) it is the same bilinear texture.
+    interior = mask_t & truth.mask
+    assert C.psnr(color, truth.color, interior) > 35.0
+
+
+def test_time_call_reports_median_of_the_timed_runs():
+    calls = []
+    timing = C.time_call(lambda: calls.append(1), repeats=5, warmup=2)
+    assert len(calls) == 7 and timing["runs"] == 5
+    assert timing["min_ms"] <= timing["median_ms"] <= timing["max_ms"]
+
+
+def test_threads_context_restores_settings():
+    before = torch.get_num_threads()
+    with C.threads(1) as count:
+        assert count == 1 and torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+
+
+def test_metrics():
+    a = torch.rand(1, 3, 4, 4)
+    mask = torch.ones(1, 1, 4, 4, dtype=torch.bool)
+    assert C.psnr(a, a, mask) == math.inf
+    assert C.psnr(a + 0.1, a, mask) == pytest.approx(20.0, abs=1e-4)
+    assert math.isnan(C.psnr(a, a, torch.zeros_like(mask)))
+    half = mask.clone()
+    half[..., :2] = False
+    assert C.iou(half, mask) == 0.5
+
+
+def test_table_and_json(tmp_path):
+    text = C.table([["mesh", 1.234, None, float("nan")]], ["m", "ms", "x", "y"])
+    assert "1.23" in text and text.count("n/a") == 2
+    path = C.write_json("x", {"a": float("inf"), "b": float("nan")}, tmp_path / "x.json")
+    assert path.read_text().split() == ["{", '"a":', '"inf",', '"b":', "null", "}"]

@@ -53,7 +53,8 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
       :func:`reliefops.ops.fetch.sample_offset_map`; depth ``z(X) = z(P) (h - d) / h``.
 
     Returns:
-        dict with ``coords`` ``(B, 2, h, w)`` (NaN where empty), ``mask`` ``(B, 1, h, w)``,
+        dict with ``coords`` ``(B, 2, h, w)`` (NaN where empty), ``grid`` (the same with 0
+        where empty: the finite sampling grid of the fetch), ``mask`` ``(B, 1, h, w)``,
         ``depth`` ``(B, 1, h, w)`` (+inf where empty), ``displacement`` ``(B, 1, h, w)``
         (displacement seen, 0 where empty) and ``rays`` ``(B, 3, h, w)`` (world ray per
         pixel at unit depth).
@@ -125,11 +126,13 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         depth = z_plane * (safe_h - displacement) / safe_h
         depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
 
-    nan = torch.full_like(coords, float("nan"))
-    coords = torch.where(mask, coords, nan)
+    # `grid` is the composed sampling grid with 0 where empty (finite, for the fetch);
+    # `coords` the same with NaN there (the public convention).
+    grid = torch.where(mask, coords, torch.zeros_like(coords))
+    coords = torch.where(mask, coords, torch.full_like(coords, float("nan")))
     displacement = torch.where(mask, displacement, torch.zeros_like(displacement))
-    return {"coords": coords, "mask": mask, "depth": depth, "displacement": displacement,
-            "rays": rays}
+    return {"coords": coords, "grid": grid, "mask": mask, "depth": depth,
+            "displacement": displacement, "rays": rays}
 
 
 def _mesh_torch(tex, frame, cam, front, near, batch):
@@ -242,10 +245,10 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
         V.fail(op, "shading_options", 'empty for shading="color"',
                ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
     surface = visible_surface(tex, frame, cam, method=method, margin=margin, side=side)
-    coords, mask = surface["coords"], surface["mask"]
+    coords, mask, grid = surface["coords"], surface["mask"], surface["grid"]
     if shading == "color":
-        albedo = _fetch.sample_texels(tex.color, coords, backend)
-        albedo = torch.where(mask, albedo, torch.zeros_like(albedo))
+        albedo = _fetch.sample_finite(tex.color, grid, backend, batch)
+        albedo = albedo * mask.to(albedo.dtype)
         return RenderResult(color=albedo, depth=surface["depth"], mask=mask, coords=coords)
 
     from reliefops.ops import shading as _shading
@@ -260,12 +263,12 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     if backend == "torch" and normals_tex.shape[0] == tex.color.shape[0]:
         # Colour and normals through one fetch: one grid_sample of C + 3 channels costs
         # less than two calls.
-        fetched = _fetch.sample_texels(torch.cat([tex.color, normals_tex], dim=1), coords,
-                                       backend)
+        fetched = _fetch.sample_finite(torch.cat([tex.color, normals_tex], dim=1), grid,
+                                       backend, batch)
         albedo, normal = fetched[:, :channels], fetched[:, channels:]
     else:
-        albedo = _fetch.sample_texels(tex.color, coords, backend)
-        normal = _fetch.sample_texels(normals_tex, coords, backend)
+        albedo = _fetch.sample_finite(tex.color, grid, backend, batch)
+        normal = _fetch.sample_finite(normals_tex, grid, backend, batch)
     # Products with the 0/1 mask instead of torch.where (several times slower on CPU): the
     # fetched values are finite (0 where coords are NaN).  A sum of squares rather than
     # Tensor.norm (over dim 1 it is ~100x slower); the clamp keeps zero normals (empty

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
-from reliefops.ops.prewarp import OffsetMap, texel_centers
+from reliefops.ops.prewarp import OffsetMap
 from reliefops.types import Camera, ReliefFrame
 
 __all__ = [
@@ -152,14 +152,20 @@ def sample_texels(image: torch.Tensor, coords: torch.Tensor, backend: str = "tor
     batch = V.check_batch(op, {"image": image.shape[0], "coords": coords.shape[0]})
     empty = torch.isnan(coords).any(dim=1, keepdim=True)
     coords = torch.where(empty, torch.zeros_like(coords), coords)
-    if backend == "torch":
-        out = _sample_torch(V.broadcast_batch(image, batch),
-                            V.broadcast_batch(coords, batch).to(image.dtype))
-    else:
-        out = _sample_opencv(image, coords, batch)
+    out = sample_finite(image, coords, backend, batch)
     if bool(empty.any()):
         out = torch.where(V.broadcast_batch(empty, batch), torch.zeros_like(out), out)
     return out
+
+
+def sample_finite(image: torch.Tensor, coords: torch.Tensor, backend: str, batch: int
+                  ) -> torch.Tensor:
+    """:func:`sample_texels` without the checks and the NaN handling, for callers that
+    already hold validated, finite coordinates and mask the result themselves (render)."""
+    if backend == "torch":
+        return _sample_torch(V.broadcast_batch(image, batch),
+                             V.broadcast_batch(coords, batch).to(image.dtype))
+    return _sample_opencv(image, coords, batch)
 
 
 def _sample_torch(image: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
@@ -255,7 +261,9 @@ def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor
 
     Convention:
         ``positions`` are ``(B, 2, h, w)`` base-plane texel coordinates (``u`` first);
-        the position is covered when the cell containing it is.
+        a position is covered when at least half of its bilinear footprint (the weights of
+        its four neighbouring cell centres) is; the surface it sees is that of its heaviest
+        covered neighbour.
 
     Returns:
         ``(source, displacement, mask)``: ``(B, 2, h, w)`` source texel coordinates
@@ -276,44 +284,36 @@ def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor
     gy = positions[:, 1] - v0 - 0.5
     x0, y0 = torch.floor(gx), torch.floor(gy)
     fx, fy = gx - x0, gy - y0
-    near_x = torch.round(gx).long()
-    near_y = torch.round(gy).long()
-    inside = (near_x >= 0) & (near_x < wo) & (near_y >= 0) & (near_y < ho)
-    centers = texel_centers((ho, wo), offsets.dtype, offsets.device)[None] + torch.tensor(
-        [u0, v0], dtype=offsets.dtype, device=offsets.device)[None, :, None, None]
-    source_map = centers + offsets
-    # Explicit sizes, not -1: reshape cannot infer -1 for an empty batch.
-    flat_src = source_map.reshape(batch, 2, ho * wo)
-    flat_off = offsets.reshape(batch, 2, ho * wo)
-    flat_disp = disp.reshape(batch, 1, ho * wo)
-    flat_mask = mask.reshape(batch, ho * wo)
-    b_index = torch.arange(batch, device=offsets.device)[:, None, None]
-
-    def gather(ix, iy):
-        ok = (ix >= 0) & (ix < wo) & (iy >= 0) & (iy < ho)
-        lin = (iy.clamp(0, ho - 1) * wo + ix.clamp(0, wo - 1))
-        valid = ok & flat_mask[b_index, lin]
-        src = torch.stack([flat_src[:, 0][b_index, lin], flat_src[:, 1][b_index, lin]], 1)
-        off = torch.stack([flat_off[:, 0][b_index, lin], flat_off[:, 1][b_index, lin]], 1)
-        return valid, src, off, flat_disp[:, 0][b_index, lin]
-
-    ref_valid, ref_src, _, _ = gather(near_x, near_y)
-    mask_out = inside & ref_valid
-    total_w = torch.zeros_like(gx)
-    acc_off = torch.zeros_like(positions)
-    acc_disp = torch.zeros_like(gx)
-    xi, yi = x0.long(), y0.long()
-    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
-                      (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-        valid, src, off, d = gather(xi + dx, yi + dy)
-        close = (src - ref_src).abs().amax(dim=1) <= _CONTINUITY_TEXELS
-        wk = torch.where(valid & close, w, torch.zeros_like(w))
-        total_w = total_w + wk
-        acc_off = acc_off + wk[:, None] * off
-        acc_disp = acc_disp + wk * d
-    mask_out = mask_out & (total_w > 0)
+    # The four neighbouring cells at once: (B, 4, h, w) indices and bilinear weights.
+    xi = x0.long()[:, None] + torch.tensor([0, 1, 0, 1], device=gx.device)[None, :, None, None]
+    yi = y0.long()[:, None] + torch.tensor([0, 0, 1, 1], device=gx.device)[None, :, None, None]
+    wx = torch.stack([1 - fx, fx, 1 - fx, fx], dim=1)
+    wy = torch.stack([1 - fy, 1 - fy, fy, fy], dim=1)
+    weights = wx * wy
+    inside = (xi >= 0) & (xi < wo) & (yi >= 0) & (yi < ho)
+    lin = (yi.clamp(0, ho - 1) * wo + xi.clamp(0, wo - 1)).reshape(batch, -1)
+    valid = inside & torch.gather(mask.reshape(batch, -1), 1, lin).reshape(xi.shape)
+    off_u = torch.gather(offsets[:, 0].reshape(batch, -1), 1, lin).reshape(xi.shape)
+    off_v = torch.gather(offsets[:, 1].reshape(batch, -1), 1, lin).reshape(xi.shape)
+    disp_k = torch.gather(disp[:, 0].reshape(batch, -1), 1, lin).reshape(xi.shape)
+    src_u = off_u + (xi + u0).to(offsets.dtype) + 0.5
+    src_v = off_v + (yi + v0).to(offsets.dtype) + 0.5
+    # A position is covered when at least half of its bilinear footprint is (a silhouette
+    # as sharp as the map allows); the reference surface is its heaviest covered cell.
+    valid_w = weights * valid
+    covered = valid_w.sum(1) >= 0.5
+    ref = valid_w.argmax(dim=1, keepdim=True)
+    ref_u = torch.gather(src_u, 1, ref)
+    ref_v = torch.gather(src_v, 1, ref)
+    close = ((src_u - ref_u).abs() <= _CONTINUITY_TEXELS) & (
+        (src_v - ref_v).abs() <= _CONTINUITY_TEXELS)
+    wk = valid_w * close
+    total_w = wk.sum(1)
+    mask_out = covered & (total_w > 0)
     safe_w = torch.where(total_w > 0, total_w, torch.ones_like(total_w))
+    acc_off = torch.stack([(wk * off_u).sum(1), (wk * off_v).sum(1)], dim=1)
     source = positions + acc_off / safe_w[:, None]
     source = torch.where(mask_out[:, None], source, torch.full_like(source, float("nan")))
-    displacement = torch.where(mask_out, acc_disp / safe_w, torch.zeros_like(acc_disp))
+    displacement = torch.where(mask_out, (wk * disp_k).sum(1) / safe_w,
+                               torch.zeros_like(total_w))
     return source, displacement[:, None], mask_out[:, None]

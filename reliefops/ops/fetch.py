@@ -291,11 +291,11 @@ def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor
     wy = torch.stack([1 - fy, 1 - fy, fy, fy], dim=1)
     weights = wx * wy
     inside = (xi >= 0) & (xi < wo) & (yi >= 0) & (yi < ho)
-    lin = (yi.clamp(0, ho - 1) * wo + xi.clamp(0, wo - 1)).reshape(batch, -1)
-    valid = inside & torch.gather(mask.reshape(batch, -1), 1, lin).reshape(xi.shape)
-    off_u = torch.gather(offsets[:, 0].reshape(batch, -1), 1, lin).reshape(xi.shape)
-    off_v = torch.gather(offsets[:, 1].reshape(batch, -1), 1, lin).reshape(xi.shape)
-    disp_k = torch.gather(disp[:, 0].reshape(batch, -1), 1, lin).reshape(xi.shape)
+    lin = (yi.clamp(0, ho - 1) * wo + xi.clamp(0, wo - 1)).flatten(1)
+    valid = inside & torch.gather(mask.flatten(1), 1, lin).reshape(xi.shape)
+    off_u = torch.gather(offsets[:, 0].flatten(1), 1, lin).reshape(xi.shape)
+    off_v = torch.gather(offsets[:, 1].flatten(1), 1, lin).reshape(xi.shape)
+    disp_k = torch.gather(disp[:, 0].flatten(1), 1, lin).reshape(xi.shape)
     src_u = off_u + (xi + u0).to(offsets.dtype) + 0.5
     src_v = off_v + (yi + v0).to(offsets.dtype) + 0.5
     # A position is covered when at least half of its bilinear footprint is (a silhouette

@@ -16,7 +16,16 @@ import torch
 from reliefops.types import Camera, ReliefFrame, ReliefTexture
 from tests.groundtruth import bilinear_height, raymarch
 
-torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def _float64_default():
+    """This module's analytic cases are float64; scoped per test so the default dtype never
+    leaks into other modules (pytest imports every module before it runs any test)."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def rotation(axis, angle):

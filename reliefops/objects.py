@@ -518,19 +518,24 @@ def _render_back_faces(render, tex: ReliefTexture, frame: ReliefFrame, cam: Came
 def _scatter_and_composite(result: RenderResult, cam_index: torch.Tensor,
                            face_index: torch.Tensor, batch: int,
                            priority: torch.Tensor | None, tolerance: float) -> RenderResult:
-    """Place the per-(camera, face) renders into ``(B, 6, ...)`` and composite over the faces
-    (see :func:`reliefops.ops.depth.zmin_stack` for ``priority`` and ``tolerance``)."""
+    """Place the per-(camera, face) renders into ``(B, S, ...)`` slots (``S <= 3``: the faces
+    each camera sees, in face order) and composite over the slots (see
+    :func:`reliefops.ops.depth.zmin_stack` for ``priority`` and ``tolerance``)."""
+    counts = torch.bincount(cam_index, minlength=batch)
+    starts = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(cam_index.numel(), device=cam_index.device) - starts[cam_index]
+    slots = int(counts.max())
 
     def place(x: torch.Tensor | None, fill) -> torch.Tensor | None:
         if x is None:
             return None
-        buf = torch.full((batch, 6, *x.shape[1:]), fill, dtype=x.dtype, device=x.device)
-        buf[cam_index, face_index] = x
+        buf = torch.full((batch, slots, *x.shape[1:]), fill, dtype=x.dtype, device=x.device)
+        buf[cam_index, slot] = x
         return buf
 
     size = result.mask.shape[-2:]
-    face = torch.full((batch, 6, 1, *size), -1, dtype=torch.int64, device=result.mask.device)
-    face[cam_index, face_index] = face_index[:, None, None, None].expand(-1, 1, *size)
+    face = torch.full((batch, slots, 1, *size), -1, dtype=torch.int64, device=result.mask.device)
+    face[cam_index, slot] = face_index[:, None, None, None].expand(-1, 1, *size)
     return zmin_stack(place(result.color, 0), place(result.depth, math.inf),
                       place(result.mask, False), place(result.coords, math.nan),
                       place(result.normal, 0), face, priority=place(priority, 0),

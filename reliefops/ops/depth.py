@@ -282,13 +282,17 @@ def zmin_stack(color: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor,
     """
     inf = torch.full_like(depth, float("inf"))
     depth = torch.where(mask, depth, inf)
-    nearest, best = depth.min(dim=1, keepdim=True)  # first minimum on ties
+    # Reductions over a short leading stack dim are slow on CPU when strided: reduce over a
+    # contiguous last dim instead.
+    depth_last = depth.movedim(1, -1).contiguous()
+    nearest, best = depth_last.min(dim=-1)  # first minimum on ties
     if priority is not None:
-        candidate = mask & (depth <= nearest + tolerance)
-        lowest = torch.full_like(depth, float("-inf"))
-        score = torch.where(candidate, priority.to(depth.dtype), lowest)
+        candidate = mask.movedim(1, -1) & (depth_last <= nearest[..., None] + tolerance)
+        lowest = torch.full_like(depth_last, float("-inf"))
+        score = torch.where(candidate, priority.movedim(1, -1).to(depth.dtype), lowest)
         # argmax returns the first maximum: the lowest index wins exact ties.
-        best = score.argmax(dim=1, keepdim=True)
+        best = score.argmax(dim=-1)
+    best = best[:, None]  # (B, 1, C=1, h, w) index into the stack dim
     any_mask = mask.any(dim=1)
 
     def pick(x: torch.Tensor) -> torch.Tensor:

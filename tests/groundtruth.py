@@ -389,7 +389,7 @@ def _march(eye, delta, rows, disp, mask, tex_size, iterations, max_elements, sig
 
 
 def raymarch(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, iterations: int = 50,
-             max_elements: int = 1 << 21, side: str = "front") -> Truth:
+             max_elements: int = 1 << 21, side: str = "front", threads: int | None = 1) -> Truth:
     """Ray-trace the relief texture ``tex`` placed by ``frame`` as seen by ``cam``.
 
     Args:
@@ -403,6 +403,9 @@ def raymarch(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, iterations: in
         side: ``"front"`` (the viewer on the side ``height`` points to, ``h > 0``) or
             ``"back"`` (the viewer on the other side, ``h < 0``, seeing the surface from
             below: "above" and "below" swap, and normals point away from ``height``).
+        threads: torch intra-op threads while marching (restored after; ``None`` keeps the
+            current setting).  One thread is the default: the work is many mid-sized ops,
+            and on a shared, loaded machine extra threads only spin (4-5x slower measured).
 
     Returns:
         :class:`Truth` of batch ``B = max(Bt, Bf, Bc)``, float64.
@@ -420,6 +423,17 @@ def raymarch(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, iterations: in
     """
     if side not in ("front", "back"):
         raise ValueError(f"raymarch: `side` must be 'front' or 'back', but got {side!r}")
+    if threads is None:
+        return _raymarch(tex, frame, cam, iterations, max_elements, side)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _raymarch(tex, frame, cam, iterations, max_elements, side)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _raymarch(tex, frame, cam, iterations, max_elements, side) -> Truth:
     sign = 1.0 if side == "front" else -1.0
     tex_size = tex.size
     height, width = tex_size

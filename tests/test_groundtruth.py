@@ -17,7 +17,6 @@ from reliefops.types import Camera, ReliefFrame, ReliefTexture
 from tests.groundtruth import bilinear_height, raymarch
 
 
-
 @pytest.fixture(autouse=True)
 def _float64_default():
     """This module's analytic cases are float64; scoped per test so the default dtype never

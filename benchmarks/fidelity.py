@@ -1,0 +1,186 @@
+"""Fidelity of every render method against the ray-traced truth: the full table.
+
+For each scene of ``tests/scenes.py`` (smooth bumps, sharp steps and walls, thin pillars, an
+overhanging plateau, a non-square texture, a tilted frame with rolled cameras, grazing views,
+the epipole inside the texture) at 100-250 texels and 1-2x magnification, every method of
+``reliefops.render`` (``mesh``, ``two_pass``, ``splat``, ``margin="auto"``, float32) is
+compared with ``tests/groundtruth.py``'s exact ray-marcher of the bilinear height field:
+
+* PSNR (dB, peak 1) of the colour over the pixels both cover,
+* IoU of the masks,
+* median relative camera-depth error over the common pixels (and its 99th percentile).
+
+The core issue's targets for ``mesh``: median PSNR >= 36 dB and every view >= 30 dB, IoU
+>= 0.99, depth within 0.2 %.  The table is printed (markdown) and written to
+``benchmarks/results/fidelity.json``.
+
+Usage::
+
+    python benchmarks/fidelity.py            # the full table (under ~3 minutes on 2 cores)
+    python benchmarks/fidelity.py --quick    # one size, ~30 s
+    python benchmarks/fidelity.py --images /tmp/fidelity   # also render | truth | diff PNGs
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+for path in (str(ROOT), str(ROOT / "benchmarks")):
+    if path not in sys.path:
+        sys.path.insert(0, path)
+
+import torch  # noqa: E402
+from _common import machine_info, machine_line, table, threads, write_json  # noqa: E402
+
+import reliefops as ro  # noqa: E402
+from tests.groundtruth import raymarch  # noqa: E402
+from tests.scenes import SCENES, compare, scene  # noqa: E402
+
+METHODS = ("mesh", "two_pass", "splat")
+# (texels along H, magnification): 100-250 texels at 1-2x.
+FULL = ((100, 2.0), (160, 1.5), (250, 1.0))
+QUICK = ((100, 1.0),)
+TARGETS = {"median_psnr": 36.0, "min_psnr": 30.0, "min_iou": 0.99, "max_depth": 0.002}
+
+
+def _save_images(directory: Path, label: str, result, truth) -> None:
+    """``render | truth | 4 x |diff| | mask diff`` per view (mask diff: red = truth only,
+    blue = render only)."""
+    import cv2
+    import numpy as np
+
+    def to8(x):
+        return (x.clamp(0, 1).permute(1, 2, 0).cpu().numpy()[..., ::-1] * 255).astype(np.uint8)
+
+    directory.mkdir(parents=True, exist_ok=True)
+    for b in range(result.color.shape[0]):
+        got, want = result.color[b].double(), truth.color[b]
+        only_truth = (truth.mask[b] & ~result.mask[b]).double()[0]
+        only_render = (result.mask[b] & ~truth.mask[b]).double()[0]
+        masks = torch.stack([only_truth, torch.zeros_like(only_truth), only_render])
+        strip = np.concatenate([to8(got), to8(want), to8((got - want).abs() * 4), to8(masks)], 1)
+        cv2.imwrite(str(directory / f"{label}_{b}.png"), strip)
+
+
+def run(configs, methods, images: Path | None = None) -> dict:
+    rows = []
+    for size, magnification in configs:
+        for name in SCENES:
+            sc = scene(name, size=size, magnification=magnification)
+            start = time.perf_counter()
+            truth = raymarch(sc.tex, sc.frame, sc.cam)
+            truth_s = time.perf_counter() - start
+            tex32, frame32, cam32 = (x.to(torch.float32) for x in (sc.tex, sc.frame, sc.cam))
+            for method in methods:
+                row = {"scene": name, "texels": list(sc.tex.size), "magnification": magnification,
+                       "view": list(sc.cam.size), "views": sc.cam.batch, "method": method,
+                       "truth_s": truth_s}
+                try:
+                    start = time.perf_counter()
+                    result = ro.render(tex32, frame32, cam32, method=method)
+                    row["render_s"] = time.perf_counter() - start
+                except Exception as err:  # a method that cannot render a scene is reported
+                    row["error"] = f"{type(err).__name__}: {err}"
+                    rows.append(row)
+                    print(f"  {name} {method}: {row['error']}", file=sys.stderr)
+                    continue
+                figures = compare(result, truth)
+                row.update({k: [float(x) for x in v] for k, v in figures.items()})
+                rows.append(row)
+                if images is not None:
+                    _save_images(images, f"{name}_{size}_{method}", result, truth)
+            print(f"  {name:15s} {size:4d} texels x{magnification:g} view {sc.cam.size} "
+                  f"truth {truth_s:.2f} s", file=sys.stderr)
+    return {"rows": rows, "summary": summarise(rows, methods)}
+
+
+def summarise(rows, methods) -> dict:
+    out = {}
+    for method in methods:
+        mine = [r for r in rows if r["method"] == method and "psnr" in r]
+        if not mine:
+            out[method] = {"error": "no scene rendered"}
+            continue
+        psnr = [x for r in mine for x in r["psnr"]]
+        ious = [x for r in mine for x in r["iou"]]
+        depth = [x for r in mine for x in r["depth_median"]]
+        entry = {"views": len(psnr), "median_psnr": statistics.median(psnr),
+                 "min_psnr": min(psnr), "min_iou": min(ious), "median_iou": statistics.median(ious),
+                 "max_depth": max(depth), "median_depth": statistics.median(depth),
+                 "failed_scenes": sorted({r["scene"] for r in rows
+                                          if r["method"] == method and "error" in r})}
+        entry["meets_mesh_targets"] = (
+            entry["median_psnr"] >= TARGETS["median_psnr"] and entry["min_psnr"] >= TARGETS[
+                "min_psnr"] and entry["min_iou"] >= TARGETS["min_iou"]
+            and entry["max_depth"] <= TARGETS["max_depth"] and not entry["failed_scenes"])
+        out[method] = entry
+    return out
+
+
+def print_tables(payload) -> None:
+    rows = payload["rows"]
+    header = ["scene", "texels", "view", "method", "PSNR min", "PSNR med", "IoU min",
+              "depth med %", "depth p99 %", "render s"]
+    body = []
+    for r in rows:
+        texels = f"{r['texels'][1]}x{r['texels'][0]} x{r['magnification']:g}"
+        view = f"{r['view'][1]}x{r['view'][0]}x{r['views']}"
+        if "error" in r:
+            body.append([r["scene"], texels, view, r["method"], "error", r["error"][:40], "",
+                         "", "", ""])
+            continue
+        body.append([r["scene"], texels, view, r["method"], min(r["psnr"]),
+                     statistics.median(r["psnr"]), f"{min(r['iou']):.4f}",
+                     f"{100 * max(r['depth_median']):.4f}", f"{100 * max(r['depth_p99']):.2f}",
+                     r["render_s"]])
+    print(table(body, header))
+    print()
+    header = ["method", "views", "PSNR median", "PSNR min", "IoU min", "IoU median",
+              "depth med % (worst view)", "meets mesh targets"]
+    body = []
+    for method, s in payload["summary"].items():
+        if "error" in s:
+            body.append([method, 0, "n/a", "n/a", "n/a", "n/a", "n/a", False])
+            continue
+        body.append([method, s["views"], s["median_psnr"], s["min_psnr"], f"{s['min_iou']:.4f}",
+                     f"{s['median_iou']:.4f}", f"{100 * s['max_depth']:.4f}",
+                     s["meets_mesh_targets"]])
+    print(table(body, header))
+    print(f"\ntargets (mesh): median PSNR >= {TARGETS['median_psnr']} dB, every view >= "
+          f"{TARGETS['min_psnr']} dB, IoU >= {TARGETS['min_iou']}, depth <= "
+          f"{100 * TARGETS['max_depth']} %")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="one size (100 texels, 1x)")
+    parser.add_argument("--methods", default=",".join(METHODS),
+                        help="comma-separated methods (default: all)")
+    parser.add_argument("--images", type=Path, default=None,
+                        help="also write render | truth | diff PNGs to this folder")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="JSON path (default benchmarks/results/fidelity.json)")
+    args = parser.parse_args(argv)
+    methods = tuple(m for m in args.methods.split(",") if m)
+    configs = QUICK if args.quick else FULL
+    start = time.perf_counter()
+    # One thread: the figures do not depend on it, and on a shared machine it is the fastest
+    # and steadiest setting (speed is measured in benchmarks/speed.py).
+    with threads(1):
+        payload = run(configs, methods, args.images)
+    payload.update({"machine": machine_info(), "quick": args.quick, "targets": TARGETS,
+                    "configs": [list(c) for c in configs], "dtype": "float32",
+                    "margin": "auto", "threads": 1, "wall_s": time.perf_counter() - start})
+    print_tables(payload)
+    path = write_json("fidelity", payload, args.out)
+    print(f"\n{machine_line(payload['machine'])}\nwrote {path} in {payload['wall_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

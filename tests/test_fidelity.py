@@ -256,3 +256,33 @@ def test_scene_figures_are_finite():
     for key in ("psnr", "iou", "depth_median"):
         values = flat(rows, key)
         assert all(math.isfinite(x) for x in values.tolist()), (key, rows)
+
+
+@pytest.mark.parametrize("method", [
+    "mesh",
+    pytest.param("two_pass", marks=pytest.mark.xfail(strict=True, reason=(
+        "known bug: the texture-space offset map's coverage of a raised border is off by up to "
+        "half a texel (a rim lost on one side, source coords outside [0, W] x [0, H] on the "
+        "other); flips to a pass when fixed"))),
+    pytest.param("splat", marks=pytest.mark.xfail(strict=True, reason=(
+        "known bug: same border coverage as two_pass (shared offset-map read)"))),
+])
+def test_raised_border_is_covered_exactly(method):
+    """A constant plateau d = 0.5 over the whole quad: its border is a plane edge, not a
+    wall, so every method should cover exactly the quad's [0, W] x [0, H] at that height.
+    Measured: mesh IoU 1.000; two_pass and splat IoU 0.947, 76 truth pixels missed along two
+    edges, 28 extra along the other two, 31 of them with source coords outside the texture."""
+    H = W = 16
+    f64 = {"dtype": torch.float64}
+    gen = torch.Generator().manual_seed(0)
+    tex = ro.ReliefTexture(torch.rand(1, 3, H, W, generator=gen, **f64),
+                           torch.full((1, 1, H, W), 0.5, **f64))
+    frame = ro.ReliefFrame.from_quad(torch.zeros(3, **f64), (1.0, 1.0), height_scale=0.2)
+    K = torch.tensor([[64.0, 0, 31.5], [0, 64.0, 31.5], [0, 0, 1]], **f64)
+    cam = ro.Camera.look_at(torch.tensor([0.3, 0.2, -1.5], **f64), torch.zeros(3, **f64),
+                            torch.tensor([0.0, -1, 0], **f64), K, (64, 64))
+    truth = raymarch(tex, frame, cam)
+    out = ro.render(tex, frame, cam, method=method)
+    u, v = out.coords[:, 0:1][out.mask], out.coords[:, 1:2][out.mask]
+    assert int(((u < 0) | (u > W) | (v < 0) | (v > H)).sum()) == 0
+    assert float(iou(out.mask, truth.mask)[0]) >= 0.99

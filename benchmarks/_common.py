@@ -125,8 +125,16 @@ def machine_info() -> dict[str, Any]:
         affinity = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         affinity = os.cpu_count()
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):  # not on Unix
+        load = None
     return {
         "cpu": _cpu_model(),
+        # Other processes' load when the figures were taken (1, 5, 15 min averages): on a
+        # shared machine with load above its core count, timings are inflated and the
+        # threaded ones stall (a descheduled worker holds up every parallel region).
+        "load_average": load,
         "logical_cores": os.cpu_count(),
         "usable_cores": affinity,
         "torch_default_threads": _DEFAULT_TORCH_THREADS,
@@ -142,8 +150,11 @@ def machine_info() -> dict[str, Any]:
 
 def machine_line(info: dict[str, Any] | None = None) -> str:
     info = info or machine_info()
-    return (f"{info['cpu']}, {info['usable_cores']} usable cores; python {info['python']}, "
-            f"torch {info['torch']}, opencv {info['opencv']}, kornia {info['kornia']}")
+    load = info.get("load_average")
+    load_text = f", load average {load[0]:.1f}" if load else ""
+    return (f"{info['cpu']}, {info['usable_cores']} usable cores{load_text}; python "
+            f"{info['python']}, torch {info['torch']}, opencv {info['opencv']}, kornia "
+            f"{info['kornia']}")
 
 
 # -- the standard benchmark scene ------------------------------------------------------------

@@ -192,6 +192,7 @@ def profile_mesh(tex, frame, cam, top: int = 12) -> dict:
 
 def run(quick: bool = False) -> dict:
     started = time.perf_counter()
+    machine_before = C.machine_info()
     repeats, warmup = (5, 1) if quick else (20, 3)
     # Each row stops early once this much time is spent (slow methods stay bounded).
     row_budget_s = 0.5 if quick else 2.0
@@ -320,7 +321,8 @@ def run(quick: bool = False) -> dict:
     return {
         "benchmark": "speed",
         "quick": quick,
-        "machine": C.machine_info(),
+        "machine": machine_before,
+        "load_average_after": C.machine_info()["load_average"],
         "setup": {
             "texture": [tex_size, tex_size], "view": [view, view],
             "camera": "look-at, 40 deg from the quad normal, azimuth 35 deg, distance 1.6",
@@ -342,6 +344,11 @@ def report(result: dict) -> str:
              r["psnr_db"], r["iou"], r["note"]] for r in result["rows"]]
     machine = C.machine_line(result["machine"])
     lines = [f"## speed: 256x256 relief texture -> 256x256 view ({machine})", "",
+             f"load average (1/5/15 min) before: {result['machine'].get('load_average')}, "
+             f"after: {result.get('load_average_after')}; mesh rasteriser engine: "
+             f"{result['setup']['mesh_raster_engine']}; median of up to "
+             f"{result['setup']['repeats']} runs after {result['setup']['warmup']} warm-ups",
+             "",
              C.table(rows, ["method", "variant", "threads", "median ms", "min ms", "runs",
                                 "PSNR dB", "IoU", "note"]), ""]
     ratio_rows = [[r["method"], r["backend"], r["threads"], r["ratio_to_warpFrame"],

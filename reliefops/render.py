@@ -37,7 +37,8 @@ def _check_inputs(op, tex, frame, cam):
 
 
 def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
-                    margin: int | str = "auto", side: str = "front") -> dict[str, torch.Tensor]:
+                    margin: int | str = "auto", side: str = "front", with_rays: bool = True
+                    ) -> dict[str, torch.Tensor]:
     """Which source texel every pixel sees, and at what camera depth.
 
     The geometric half of :func:`render` (no colour fetched):
@@ -57,7 +58,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         where empty: the finite sampling grid of the fetch), ``mask`` ``(B, 1, h, w)``,
         ``depth`` ``(B, 1, h, w)`` (+inf where empty), ``displacement`` ``(B, 1, h, w)``
         (displacement seen, 0 where empty) and ``rays`` ``(B, 3, h, w)`` (world ray per
-        pixel at unit depth).
+        pixel at unit depth; None when ``with_rays=False``).
     """
     op = "render"
     batch = _check_inputs(op, tex, frame, cam)
@@ -71,7 +72,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     if margin != "auto" and (isinstance(margin, bool) or not isinstance(margin, int)
                              or margin < 0):
         V.fail(op, "margin", '"auto" or a non-negative int (texels)', repr(margin))
-    rays = _fetch.pixel_rays(cam, dtype, device)
+    rays = _fetch.pixel_rays(cam, dtype, device) if with_rays else None
     need_plane = method != "mesh" or margin != "auto"
     if need_plane:
         plane, z_plane, hit = _fetch.plane_intersections(frame, cam, tex_size)
@@ -87,13 +88,12 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         front = torch.where(h * sign > 0, front, torch.zeros_like(front))
         near = 1e-6 * float(frame.u_axis.norm(dim=-1).min()) if batch else 0.0  # B = 0: no min
         if device.type == "cpu" and _raster_cpu.AVAILABLE:
-            values, weight, mask = _mesh_cpu(tex, frame, cam, front, near, batch)
+            values, depth, mask = _mesh_cpu(tex, frame, cam, front, near, batch)
         else:
-            values, weight, mask = _mesh_torch(tex, frame, cam, front, near, batch)
+            values, depth, mask = _mesh_torch(tex, frame, cam, front, near, batch)
+        # Both engines leave the attributes 0 where nothing is drawn.
         coords = values[:, :2]
         displacement = values[:, 2:3]
-        depth = torch.where(mask, 1.0 / torch.where(mask, weight, torch.ones_like(weight)),
-                            torch.full_like(weight, float("inf")))
         if margin != "auto":
             lo = -float(margin)
             inside = ((plane[:, 0:1] >= lo) & (plane[:, 0:1] <= width - lo)
@@ -126,11 +126,15 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         depth = z_plane * (safe_h - displacement) / safe_h
         depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
 
+    if not (method == "mesh" and margin == "auto"):
+        # (The mesh kernels already leave 0 / +inf wherever nothing is drawn.)
+        depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
+        coords = torch.where(mask, coords, torch.zeros_like(coords))
+        displacement = torch.where(mask, displacement, torch.zeros_like(displacement))
     # `grid` is the composed sampling grid with 0 where empty (finite, for the fetch);
     # `coords` the same with NaN there (the public convention).
-    grid = torch.where(mask, coords, torch.zeros_like(coords))
+    grid = coords
     coords = torch.where(mask, coords, torch.full_like(coords, float("nan")))
-    displacement = torch.where(mask, displacement, torch.zeros_like(displacement))
     return {"coords": coords, "grid": grid, "mask": mask, "depth": depth,
             "displacement": displacement, "rays": rays}
 
@@ -151,7 +155,10 @@ def _mesh_torch(tex, frame, cam, front, near, batch):
     inv_z = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)),
                         torch.zeros_like(z))
     attributes = torch.cat([V.broadcast_batch(coords_v, batch), disp_v], dim=1)
-    return rasterize_grid_mesh(pixels, inv_z, valid, attributes, cam.size, front)
+    values, weight, mask = rasterize_grid_mesh(pixels, inv_z, valid, attributes, cam.size, front)
+    depth = torch.where(mask, 1.0 / torch.where(mask, weight, torch.ones_like(weight)),
+                        torch.full_like(weight, float("inf")))
+    return values, depth, mask
 
 
 def _mesh_cpu(tex, frame, cam, front, near, batch):
@@ -167,13 +174,14 @@ def _mesh_cpu(tex, frame, cam, front, near, batch):
     coeffs = torch.stack([c0, c1, c2, c3], dim=1).numpy()
     disp = tex.displacement.detach()[:, 0].double().numpy()
     valid = None if tex.mask is None else tex.mask[:, 0].numpy()
-    u, v, d, inv_z = _raster_cpu.render_mesh(disp, valid, coeffs, front.double().numpy(),
-                                             cam.size, near)
     dtype = tex.dtype
-    values = torch.from_numpy(np.stack([u, v, d], axis=1)).to(dtype)
-    weight = torch.from_numpy(inv_z)[:, None]
-    mask = weight > 0
-    return values, weight.to(dtype), mask
+    packed = torch.from_numpy(_raster_cpu.render_mesh(
+        disp, valid, coeffs, front.double().numpy(), cam.size, near,
+        np.float64 if dtype == torch.float64 else np.float32))
+    values = packed[:3].permute(1, 0, 2, 3)
+    depth = packed[3][:, None]
+    mask = depth < float("inf")
+    return values, depth, mask
 
 
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
@@ -244,7 +252,8 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     if shading == "color" and shading_options:
         V.fail(op, "shading_options", 'empty for shading="color"',
                ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
-    surface = visible_surface(tex, frame, cam, method=method, margin=margin, side=side)
+    surface = visible_surface(tex, frame, cam, method=method, margin=margin, side=side,
+                              with_rays=shading != "color")
     coords, mask, grid = surface["coords"], surface["mask"], surface["grid"]
     if shading == "color":
         albedo = _fetch.sample_finite(tex.color, grid, backend, batch)

@@ -32,7 +32,7 @@ def _trusted(cls, *values):
     cost of a small render.
     """
     obj = object.__new__(cls)
-    for f, value in zip(fields(cls), values):
+    for f, value in zip(fields(cls), values, strict=True):
         object.__setattr__(obj, f.name, value)
     return obj
 

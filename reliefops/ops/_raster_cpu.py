@@ -142,81 +142,87 @@ def visibility(px: np.ndarray, py: np.ndarray, weight: np.ndarray, valid: np.nda
 
 
 @_njit
-def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near,
-                 out_u, out_v, out_d, out_w):  # noqa: C901
+def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out):  # noqa: C901
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
     disp: (Bd, H, W) displacement; valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
     coeffs: (B, 4, 3) with x_h = c0 + u c1 + v c2 + d c3 the homogeneous pixel of texel
     (u, v, d) (its third component is camera z); front: (B,) orientation of front faces.
-    Outputs (B, ho, wo): source u, v, displacement seen and the winner's 1/z (0 = empty).
+    out: (4, B, ho, wo), zero-filled: source u, v, displacement seen (0 where empty) and,
+    on return, camera depth (+inf where empty; the kernel z-tests on 1/z in that slot).
     """
+    out_u, out_v, out_d, out_w = out[0], out[1], out[2], out[3]
     batch = coeffs.shape[0]
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
     hv, wv = height + 2, width + 2
     for b in range(batch):
-        # Project the vertex grid (texel centres plus the quad's border ring).
-        xs = np.empty((hv, wv))
-        ys = np.empty((hv, wv))
-        ws = np.empty((hv, wv))
+        # Project the vertex grid (texel centres plus the quad's border ring) two rows at a
+        # time: cell row i needs vertex rows i and i + 1, kept in slots i % 2 and (i+1) % 2.
+        # (Whole-grid scratch arrays would be fresh pages every call; first-touch page
+        # faults cost more than the projection itself.)
+        xs = np.empty((2, wv))
+        ys = np.empty((2, wv))
+        ws = np.empty((2, wv))
+        ok = np.empty((2, wv), dtype=np.bool_)
         us = np.empty(wv)
         vs = np.empty(hv)
-        ok = np.empty((hv, wv), dtype=np.bool_)
         for j in range(wv):
             us[j] = 0.0 if j == 0 else (float(width) if j == wv - 1 else j - 0.5)
         for i in range(hv):
             vs[i] = 0.0 if i == 0 else (float(height) if i == hv - 1 else i - 0.5)
-        for i in range(hv):
-            ti = min(max(i - 1, 0), height - 1)
+        cb = coeffs[b]
+        bb = b if bd > 1 else 0
+        best_w = out_w[b]
+        for i in range(-1, hv - 1):
+            # project vertex row i + 1 into slot (i + 1) % 2
+            row = i + 1
+            slot = row % 2
+            ti = min(max(row - 1, 0), height - 1)
             for j in range(wv):
                 tj = min(max(j - 1, 0), width - 1)
-                d = disp[b if bd > 1 else 0, ti, tj]
-                u, v = us[j], vs[i]
-                cb = coeffs[b]
+                d = disp[bb, ti, tj]
+                u, v = us[j], vs[row]
                 hx = cb[0, 0] + u * cb[1, 0] + v * cb[2, 0] + d * cb[3, 0]
                 hy = cb[0, 1] + u * cb[1, 1] + v * cb[2, 1] + d * cb[3, 1]
                 hz = cb[0, 2] + u * cb[1, 2] + v * cb[2, 2] + d * cb[3, 2]
                 good = hz > near
                 if bm > 0:
                     good = good and valid_tex[b if bm > 1 else 0, ti, tj]
-                ok[i, j] = good
-                if good:
-                    xs[i, j] = hx / hz
-                    ys[i, j] = hy / hz
-                    ws[i, j] = 1.0 / hz
-                else:
-                    xs[i, j] = 0.0
-                    ys[i, j] = 0.0
-                    ws[i, j] = 0.0
-        best_w = out_w[b]
-        for i in range(hv - 1):
+                ok[slot, j] = good
+                inv_z = 1.0 / hz if good else 0.0
+                xs[slot, j] = hx * inv_z
+                ys[slot, j] = hy * inv_z
+                ws[slot, j] = inv_z
+            if i < 0:
+                continue
             for j in range(wv - 1):
                 for k in range(2):
                     if k == 0:
                         i0, j0, i1, j1, i2, j2 = i, j, i, j + 1, i + 1, j
                     else:
                         i0, j0, i1, j1, i2, j2 = i + 1, j + 1, i + 1, j, i, j + 1
-                    if not (ok[i0, j0] and ok[i1, j1] and ok[i2, j2]):
+                    s0, s1, s2 = i0 % 2, i1 % 2, i2 % 2
+                    # Cheapest rejections first: at minification most triangles contain
+                    # no sample row or column at all.
+                    y0, y1, y2 = ys[s0, j0], ys[s1, j1], ys[s2, j2]
+                    r0 = max(int(math.ceil(min(y0, min(y1, y2)) - _EDGE_EPS)), 0)
+                    r1 = min(int(math.floor(max(y0, max(y1, y2)) + _EDGE_EPS)), ho - 1)
+                    if r1 < r0:
                         continue
-                    x0, y0 = xs[i0, j0], ys[i0, j0]
-                    x1, y1 = xs[i1, j1], ys[i1, j1]
-                    x2, y2 = xs[i2, j2], ys[i2, j2]
+                    x0, x1, x2 = xs[s0, j0], xs[s1, j1], xs[s2, j2]
+                    cb0 = max(int(math.ceil(min(x0, min(x1, x2)) - _EDGE_EPS)), 0)
+                    cb1 = min(int(math.floor(max(x0, max(x1, x2)) + _EDGE_EPS)), wo - 1)
+                    if cb1 < cb0:
+                        continue
+                    if not (ok[s0, j0] and ok[s1, j1] and ok[s2, j2]):
+                        continue
                     e1x, e1y = x1 - x0, y1 - y0
                     e2x, e2y = x2 - x0, y2 - y0
                     det = e1x * e2y - e2x * e1y
                     if det * front[b] <= 1e-12:
                         continue
-                    r0 = max(int(math.ceil(min(y0, min(y1, y2)) - _EDGE_EPS)), 0)
-                    r1 = min(int(math.floor(max(y0, max(y1, y2)) + _EDGE_EPS)), ho - 1)
-                    if r1 < r0:
-                        continue
-                    if max(x0, max(x1, x2)) + _EDGE_EPS < 0:
-                        continue
-                    if min(x0, min(x1, x2)) - _EDGE_EPS > wo - 1:
-                        continue
-                    w0, w1, w2 = ws[i0, j0], ws[i1, j1], ws[i2, j2]
-                    bb = b if bd > 1 else 0
+                    w0, w1, w2 = ws[s0, j0], ws[s1, j1], ws[s2, j2]
                     ti0 = min(max(i0 - 1, 0), height - 1)
                     ti1 = min(max(i1 - 1, 0), height - 1)
                     ti2 = min(max(i2 - 1, 0), height - 1)
@@ -227,8 +233,6 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near,
                     u0, u1, u2 = us[j0], us[j1], us[j2]
                     v0, v1, v2 = vs[i0], vs[i1], vs[i2]
                     inv_det = 1.0 / det
-                    cb0 = max(int(math.ceil(min(x0, min(x1, x2)) - _EDGE_EPS)), 0)
-                    cb1 = min(int(math.floor(max(x0, max(x1, x2)) + _EDGE_EPS)), wo - 1)
                     if (r1 - r0 + 1) * (cb1 - cb0 + 1) <= 16:
                         # Small triangle (the common case at 1-2x magnification): test the
                         # few samples of its bounding box with a tolerance, which includes
@@ -301,23 +305,29 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near,
                                 out_u[b, r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
                                 out_v[b, r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
                                 out_d[b, r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+        # The z-buffer held 1/z; hand back camera depth, +inf where nothing was drawn.
+        for r in range(ho):
+            for c in range(wo):
+                wz = best_w[r, c]
+                best_w[r, c] = 1.0 / wz if wz > 0 else np.inf
 
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
-                front: np.ndarray, size: tuple[int, int], near: float):
-    """Run the fused mesh kernel; returns ``(u, v, displacement, inv_z)``, each
-    ``(B, ho, wo)`` float64 (``inv_z = 0`` where empty)."""
+                front: np.ndarray, size: tuple[int, int], near: float, dtype=np.float64):
+    """Run the fused mesh kernel; returns one ``(4, B, ho, wo)`` array of ``dtype``: source
+    ``u``, ``v``, displacement seen (0 where empty) and camera depth (+inf where empty).
+
+    The output is zero-filled with ``np.full`` rather than ``np.zeros``: calloc'ed pages
+    are only zeroed on first touch, inside the kernel's scattered writes, which costs more
+    than the rasterisation of a 256x256 grid.
+    """
     batch = coeffs.shape[0]
     ho, wo = size
-    out_u = np.zeros((batch, ho, wo))
-    out_v = np.zeros((batch, ho, wo))
-    out_d = np.zeros((batch, ho, wo))
-    out_w = np.zeros((batch, ho, wo))
+    out = np.full((4, batch, ho, wo), 0.0, dtype=dtype)
     if valid_tex is None:
         valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
     _render_mesh(np.ascontiguousarray(disp, dtype=np.float64),
                  np.ascontiguousarray(valid_tex, dtype=np.bool_),
                  np.ascontiguousarray(coeffs, dtype=np.float64),
-                 np.ascontiguousarray(front, dtype=np.float64), ho, wo, float(near),
-                 out_u, out_v, out_d, out_w)
-    return out_u, out_v, out_d, out_w
+                 np.ascontiguousarray(front, dtype=np.float64), ho, wo, float(near), out)
+    return out

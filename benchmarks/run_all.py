@@ -6,7 +6,8 @@ Runs, each in its own process (so thread settings and imports never leak between
 ``speed.py``, ``fidelity.py``, ``seed_table.py``, ``objects.py`` and any other
 ``benchmarks/*.py`` script not starting with ``_`` (helpers) or named ``run_all.py``; each
 script prints its tables and writes ``benchmarks/results/<script>.json``.  The results are
-merged into ``benchmarks/results/summary.json``::
+merged into ``benchmarks/results/summary.json`` (``summary_quick.json`` with ``--quick``,
+which also puts every script's previous full ``<script>.json`` back afterwards)::
 
     {"machine": {...}, "quick": bool, "scripts": {"speed": {"status": "ok", "seconds": 12.3,
      "results": {...the script's JSON...}}, "fidelity": {"status": "missing"}, ...}}
@@ -46,6 +47,17 @@ def run_script(name: str, quick: bool, timeout_s: float) -> dict:
         return {"status": "missing"}
     result_path = C.RESULTS / f"{name}.json"
     before = result_path.stat().st_mtime if result_path.exists() else None
+    # A --quick run must not replace the full results kept in results/ (they are what the
+    # README quotes): its figures go to summary_quick.json only, the file is put back.
+    kept = result_path.read_bytes() if (quick and result_path.exists()) else None
+    try:
+        return _run(name, script, result_path, before, quick, timeout_s)
+    finally:
+        if kept is not None:
+            result_path.write_bytes(kept)
+
+
+def _run(name, script, result_path, before, quick, timeout_s) -> dict:
     command = [sys.executable, str(script)] + (["--quick"] if quick else [])
     print(f"\n===== {name}: {' '.join(command[1:])} =====", flush=True)
     started = time.perf_counter()
@@ -84,7 +96,7 @@ def main(argv=None) -> int:
     scripts = {name: run_script(name, args.quick, timeout_s) for name in names}
     summary = {"benchmark": "summary", "quick": args.quick, "machine": C.machine_info(),
                "seconds": time.perf_counter() - started, "scripts": scripts}
-    path = C.write_json("summary", summary)
+    path = C.write_json("summary_quick" if args.quick else "summary", summary)
     rows = [[name, info["status"], info.get("seconds"),
              (info.get("error") or "").strip().splitlines()[-1][:80] if info.get("error")
              else ""] for name, info in scripts.items()]

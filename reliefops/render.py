@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from reliefops import _validation as V
 from reliefops.ops import _raster_cpu
@@ -88,10 +89,15 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         front = torch.where(h * sign > 0, front, torch.zeros_like(front))
         near = 1e-6 * float(frame.u_axis.norm(dim=-1).min()) if batch else 0.0  # B = 0: no min
         if device.type == "cpu" and _raster_cpu.AVAILABLE:
-            values, depth, mask = _mesh_cpu(tex, frame, cam, front, near, batch)
+            values, depth, mask, sampling_grid = _mesh_cpu(tex, frame, cam, front, near)
+            if margin == "auto":
+                # The kernel already wrote the public convention (NaN coords, +inf depth,
+                # 0 displacement where empty) and the fetch's grid_sample grid.
+                return {"coords": values[:, :2], "grid": None, "sampling_grid": sampling_grid,
+                        "mask": mask, "depth": depth, "displacement": values[:, 2:3],
+                        "rays": rays}
         else:
             values, depth, mask = _mesh_torch(tex, frame, cam, front, near, batch)
-        # Both engines leave the attributes 0 where nothing is drawn.
         coords = values[:, :2]
         displacement = values[:, 2:3]
         if margin != "auto":
@@ -126,17 +132,31 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         depth = z_plane * (safe_h - displacement) / safe_h
         depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
 
-    if not (method == "mesh" and margin == "auto"):
-        # (The mesh kernels already leave 0 / +inf wherever nothing is drawn.)
-        depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
-        coords = torch.where(mask, coords, torch.zeros_like(coords))
-        displacement = torch.where(mask, displacement, torch.zeros_like(displacement))
+    depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
+    grid = torch.where(mask, coords, torch.zeros_like(coords))
+    displacement = torch.where(mask, displacement, torch.zeros_like(displacement))
     # `grid` is the composed sampling grid with 0 where empty (finite, for the fetch);
     # `coords` the same with NaN there (the public convention).
-    grid = coords
     coords = torch.where(mask, coords, torch.full_like(coords, float("nan")))
-    return {"coords": coords, "grid": grid, "mask": mask, "depth": depth,
-            "displacement": displacement, "rays": rays}
+    return {"coords": coords, "grid": grid, "sampling_grid": None, "mask": mask,
+            "depth": depth, "displacement": displacement, "rays": rays}
+
+
+def _fetch_surface(image: torch.Tensor, surface: dict, backend: str, batch: int
+                   ) -> torch.Tensor:
+    """One offset-texture fetch of a texel image through the composed sampling grid, 0
+    where nothing is seen."""
+    if backend == "torch" and surface["sampling_grid"] is not None:
+        # The kernel's grid is clamped to the texel centres (= border padding) and points far
+        # outside where empty, so zeros padding gives the masked fetch in one pass.
+        return F.grid_sample(V.broadcast_batch(image, batch),
+                             surface["sampling_grid"].to(image.dtype), mode="bilinear",
+                             padding_mode="zeros", align_corners=False)
+    grid = surface["grid"]
+    if grid is None:
+        grid = torch.nan_to_num(surface["coords"], nan=0.0)
+    fetched = _fetch.sample_finite(image, grid, backend, batch)
+    return fetched * surface["mask"].to(fetched.dtype)
 
 
 def _mesh_torch(tex, frame, cam, front, near, batch):
@@ -161,7 +181,7 @@ def _mesh_torch(tex, frame, cam, front, near, batch):
     return values, depth, mask
 
 
-def _mesh_cpu(tex, frame, cam, front, near, batch):
+def _mesh_cpu(tex, frame, cam, front, near):
     """Same as :func:`_mesh_torch`, fused into one compiled CPU kernel."""
     height, width = tex.size
     # Homogeneous pixel of texel (u, v, d): K (R X + t) = c0 + u c1 + v c2 + d c3.
@@ -175,13 +195,15 @@ def _mesh_cpu(tex, frame, cam, front, near, batch):
     disp = tex.displacement.detach()[:, 0].double().numpy()
     valid = None if tex.mask is None else tex.mask[:, 0].numpy()
     dtype = tex.dtype
-    packed = torch.from_numpy(_raster_cpu.render_mesh(
+    out, grid = _raster_cpu.render_mesh(
         disp, valid, coeffs, front.double().numpy(), cam.size, near,
-        np.float64 if dtype == torch.float64 else np.float32))
-    values = packed[:3].permute(1, 0, 2, 3)
-    depth = packed[3][:, None]
+        np.float64 if dtype == torch.float64 else np.float32, threads=torch.get_num_threads())
+    packed = torch.from_numpy(out)
+    values = packed[:, :3]
+    depth = packed[:, 3:4]
     mask = depth < float("inf")
-    return values, depth, mask
+    return values, depth, mask, torch.from_numpy(grid)
+
 
 
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
@@ -254,10 +276,9 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
                ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
     surface = visible_surface(tex, frame, cam, method=method, margin=margin, side=side,
                               with_rays=shading != "color")
-    coords, mask, grid = surface["coords"], surface["mask"], surface["grid"]
+    coords, mask = surface["coords"], surface["mask"]
     if shading == "color":
-        albedo = _fetch.sample_finite(tex.color, grid, backend, batch)
-        albedo = albedo * mask.to(albedo.dtype)
+        albedo = _fetch_surface(tex.color, surface, backend, batch)
         return RenderResult(color=albedo, depth=surface["depth"], mask=mask, coords=coords)
 
     from reliefops.ops import shading as _shading
@@ -272,18 +293,17 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     if backend == "torch" and normals_tex.shape[0] == tex.color.shape[0]:
         # Colour and normals through one fetch: one grid_sample of C + 3 channels costs
         # less than two calls.
-        fetched = _fetch.sample_finite(torch.cat([tex.color, normals_tex], dim=1), grid,
-                                       backend, batch)
+        fetched = _fetch_surface(torch.cat([tex.color, normals_tex], dim=1), surface,
+                                 backend, batch)
         albedo, normal = fetched[:, :channels], fetched[:, channels:]
     else:
-        albedo = _fetch.sample_finite(tex.color, grid, backend, batch)
-        normal = _fetch.sample_finite(normals_tex, grid, backend, batch)
-    # Products with the 0/1 mask instead of torch.where (several times slower on CPU): the
-    # fetched values are finite (0 where coords are NaN).  A sum of squares rather than
-    # Tensor.norm (over dim 1 it is ~100x slower); the clamp keeps zero normals (empty
-    # pixels) at 0 with a finite gradient.
+        albedo = _fetch_surface(tex.color, surface, backend, batch)
+        normal = _fetch_surface(normals_tex, surface, backend, batch)
+    # The fetches are already 0 where empty.  Products with the 0/1 mask instead of
+    # torch.where (several times slower on CPU); a sum of squares rather than Tensor.norm
+    # (over dim 1 it is ~100x slower); the clamp keeps zero normals (empty pixels) at 0 with
+    # a finite gradient.
     keep = mask.to(dtype)
-    albedo = albedo * keep
     inverse = torch.rsqrt((normal * normal).sum(1, keepdim=True).clamp_min(1e-24))
     normal = normal * (inverse * keep)
     depth = torch.where(mask, surface["depth"], torch.zeros_like(surface["depth"]))

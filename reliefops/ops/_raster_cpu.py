@@ -12,6 +12,7 @@ way).  The two engines are tested against each other.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -142,16 +143,19 @@ def visibility(px: np.ndarray, py: np.ndarray, weight: np.ndarray, valid: np.nda
 
 
 @_njit
-def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out):  # noqa: C901
+def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid):  # noqa: C901
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
     disp: (Bd, H, W) displacement; valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
     coeffs: (B, 4, 3) with x_h = c0 + u c1 + v c2 + d c3 the homogeneous pixel of texel
     (u, v, d) (its third component is camera z); front: (B,) orientation of front faces.
-    out: (4, B, ho, wo), zero-filled: source u, v, displacement seen (0 where empty) and,
-    on return, camera depth (+inf where empty; the kernel z-tests on 1/z in that slot).
+    out: (B, 4, ho, wo): source u, v (NaN-filled), displacement seen (zero-filled) and,
+    on return, camera depth (zero-filled on entry: the kernel z-tests on 1/z in that slot;
+    +inf where empty on return).
+    grid: (B, ho, wo, 2), on return the ``grid_sample`` grid (``align_corners=False``) of
+    the source texels, clamped to the texel centres (which is ``padding_mode="border"``) and
+    far outside the image where empty, so ``padding_mode="zeros"`` fetches exactly 0 there.
     """
-    out_u, out_v, out_d, out_w = out[0], out[1], out[2], out[3]
     batch = coeffs.shape[0]
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
@@ -173,7 +177,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out):  # noqa: C9
             vs[i] = 0.0 if i == 0 else (float(height) if i == hv - 1 else i - 0.5)
         cb = coeffs[b]
         bb = b if bd > 1 else 0
-        best_w = out_w[b]
+        out_u, out_v, out_d, best_w = out[b, 0], out[b, 1], out[b, 2], out[b, 3]
         for i in range(-1, hv - 1):
             # project vertex row i + 1 into slot (i + 1) % 2
             row = i + 1
@@ -256,9 +260,9 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out):  # noqa: C9
                                 if wfrag > best_w[r, c]:
                                     best_w[r, c] = wfrag
                                     inv = 1.0 / (lw0 + lw1 + lw2)
-                                    out_u[b, r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
-                                    out_v[b, r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
-                                    out_d[b, r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+                                    out_u[r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
+                                    out_v[r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
+                                    out_d[r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
                         continue
                     for r in range(r0, r1 + 1):
                         yr = float(r)
@@ -302,32 +306,66 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out):  # noqa: C9
                             if wfrag > best_w[r, c]:
                                 best_w[r, c] = wfrag
                                 inv = 1.0 / wfrag
-                                out_u[b, r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
-                                out_v[b, r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
-                                out_d[b, r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
-        # The z-buffer held 1/z; hand back camera depth, +inf where nothing was drawn.
+                                out_u[r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
+                                out_v[r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
+                                out_d[r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+        # The z-buffer held 1/z; hand back camera depth, +inf where nothing was drawn, and
+        # the normalised sampling grid of the fetch.
+        sx, sy = 2.0 / width, 2.0 / height
         for r in range(ho):
             for c in range(wo):
                 wz = best_w[r, c]
-                best_w[r, c] = 1.0 / wz if wz > 0 else np.inf
+                if wz > 0:
+                    best_w[r, c] = 1.0 / wz
+                    uc = min(max(out_u[r, c], 0.5), width - 0.5)
+                    vc = min(max(out_v[r, c], 0.5), height - 0.5)
+                    grid[b, r, c, 0] = uc * sx - 1.0
+                    grid[b, r, c, 1] = vc * sy - 1.0
+                else:
+                    best_w[r, c] = np.inf
 
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
-                front: np.ndarray, size: tuple[int, int], near: float, dtype=np.float64):
-    """Run the fused mesh kernel; returns one ``(4, B, ho, wo)`` array of ``dtype``: source
-    ``u``, ``v``, displacement seen (0 where empty) and camera depth (+inf where empty).
+                front: np.ndarray, size: tuple[int, int], near: float, dtype=np.float64,
+                threads: int = 1):
+    """Run the fused mesh kernel.
 
-    The output is zero-filled with ``np.full`` rather than ``np.zeros``: calloc'ed pages
-    are only zeroed on first touch, inside the kernel's scattered writes, which costs more
-    than the rasterisation of a 256x256 grid.
+    Returns ``(out, grid)``: ``out`` is ``(B, 4, ho, wo)`` of ``dtype`` with source ``u``,
+    ``v`` (NaN where empty), displacement seen (0 where empty) and camera depth (+inf where
+    empty); ``grid`` is the ``(B, ho, wo, 2)`` sampling grid for
+    ``grid_sample(..., padding_mode="zeros", align_corners=False)`` (see the kernel).
+
+    Outputs are filled with ``np.full`` rather than ``np.zeros``: calloc'ed pages are only
+    zeroed on first touch, inside the kernel's scattered writes, which costs more than the
+    rasterisation of a 256x256 grid.  With ``threads > 1`` a batch is split into contiguous
+    chunks rendered concurrently (the kernel releases the GIL; each chunk writes its own
+    slice of the outputs).
     """
     batch = coeffs.shape[0]
     ho, wo = size
-    out = np.full((4, batch, ho, wo), 0.0, dtype=dtype)
+    out = np.empty((batch, 4, ho, wo), dtype=dtype)
+    out[:, :2] = np.nan
+    out[:, 2:] = 0.0
+    grid = np.full((batch, ho, wo, 2), -3.0, dtype=dtype)
     if valid_tex is None:
         valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
-    _render_mesh(np.ascontiguousarray(disp, dtype=np.float64),
-                 np.ascontiguousarray(valid_tex, dtype=np.bool_),
-                 np.ascontiguousarray(coeffs, dtype=np.float64),
-                 np.ascontiguousarray(front, dtype=np.float64), ho, wo, float(near), out)
-    return out
+    disp = np.ascontiguousarray(disp, dtype=np.float64)
+    valid_tex = np.ascontiguousarray(valid_tex, dtype=np.bool_)
+    coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
+    front = np.ascontiguousarray(front, dtype=np.float64)
+
+    def run(b0: int, b1: int) -> None:
+        # A per-item texture or mask is sliced with the cameras; a shared one (batch 1) is not.
+        d = disp if disp.shape[0] == 1 else disp[b0:b1]
+        m = valid_tex if valid_tex.shape[0] <= 1 else valid_tex[b0:b1]
+        _render_mesh(d, m, coeffs[b0:b1], front[b0:b1], ho, wo, float(near), out[b0:b1],
+                     grid[b0:b1])
+
+    chunks = min(max(int(threads), 1), batch)
+    if chunks <= 1:
+        run(0, batch)
+        return out, grid
+    bounds = np.linspace(0, batch, chunks + 1).astype(int)
+    with ThreadPoolExecutor(max_workers=chunks) as pool:
+        list(pool.map(run, bounds[:-1], bounds[1:]))
+    return out, grid

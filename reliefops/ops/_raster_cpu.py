@@ -16,23 +16,58 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-try:  # numba is a declared dependency; the import guard only keeps `import reliefops` light.
+try:  # numba is a declared dependency; without it the torch engines do all the work.
     import numba
 
     _njit = numba.njit(cache=True, nogil=True, error_model="numpy")
-    _prange = numba.prange
+    _njit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
     AVAILABLE = True
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     AVAILABLE = False
-    _prange = range
 
     def _njit(f):
         return f
+
+    _njit_inline = _njit
 
 
 _EDGE_EPS = 1e-4
 # Barycentric tolerance of the small-triangle path (same role as _EDGE_EPS).
 _BARY_EPS = 1e-7
+
+
+@_njit_inline
+def _row_span(x0, y0, x1, y1, x2, y2, yr):
+    """The x-interval of triangle (x0, y0), (x1, y1), (x2, y2) on the row ``y = yr``
+    (``lo > hi`` when the row misses it), from the crossings of its three edges.
+
+    Each edge is put in a canonical order (by y, then x), so the two triangles that share an
+    edge compute bit-identical crossings: with the callers' inclusive rounding (and
+    ``_EDGE_EPS``) a sample on a shared edge is covered by at least one of them, no cracks.
+    """
+    lo = np.inf
+    hi = -np.inf
+    for e in range(3):
+        if e == 0:
+            xa, ya, xb, yb = x0, y0, x1, y1
+        elif e == 1:
+            xa, ya, xb, yb = x1, y1, x2, y2
+        else:
+            xa, ya, xb, yb = x2, y2, x0, y0
+        if ya > yb or (ya == yb and xa > xb):
+            xa, ya, xb, yb = xb, yb, xa, ya
+        if yr < ya - _EDGE_EPS or yr > yb + _EDGE_EPS:
+            continue
+        span = yb - ya
+        if span <= 0:  # a horizontal edge on the row covers its whole extent
+            lo = min(lo, xa)
+            hi = max(hi, xb)
+        else:
+            t = min(max((yr - ya) / span, 0.0), 1.0)
+            xc = xa + t * (xb - xa)
+            lo = min(lo, xc)
+            hi = max(hi, xc)
+    return lo, hi
 
 
 @_njit
@@ -44,7 +79,7 @@ def _visibility(px, py, weight, valid, front, ho, wo, best_w, best_tri, best_bar
     best_bary (B, ho, wo, 3).
     """
     batch, hv, wv = px.shape
-    for b in _prange(batch):
+    for b in range(batch):
         for i in range(hv - 1):
             for j in range(wv - 1):
                 for k in range(2):
@@ -76,31 +111,7 @@ def _visibility(px, py, weight, valid, front, ho, wo, best_w, best_tri, best_bar
                     tri = (i * (wv - 1) + j) * 2 + k
                     for r in range(r0, r1 + 1):
                         yr = float(r)
-                        lo = np.inf
-                        hi = -np.inf
-                        for e in range(3):
-                            if e == 0:
-                                xa, ya, xb, yb = x0, y0, x1, y1
-                            elif e == 1:
-                                xa, ya, xb, yb = x1, y1, x2, y2
-                            else:
-                                xa, ya, xb, yb = x2, y2, x0, y0
-                            # canonical edge order: both triangles sharing an edge compute
-                            # bit-identical crossings, so inclusive rounding leaves no cracks
-                            if ya > yb or (ya == yb and xa > xb):
-                                xa, ya, xb, yb = xb, yb, xa, ya
-                            if yr < ya - _EDGE_EPS or yr > yb + _EDGE_EPS:
-                                continue
-                            span = yb - ya
-                            if span <= 0:
-                                lo = min(lo, xa)
-                                hi = max(hi, xb)
-                            else:
-                                t = (yr - ya) / span
-                                t = min(max(t, 0.0), 1.0)
-                                xc = xa + t * (xb - xa)
-                                lo = min(lo, xc)
-                                hi = max(hi, xc)
+                        lo, hi = _row_span(x0, y0, x1, y1, x2, y2, yr)
                         if hi < lo:
                             continue
                         c0 = max(int(math.ceil(lo - _EDGE_EPS)), 0)
@@ -266,28 +277,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid):  # no
                         continue
                     for r in range(r0, r1 + 1):
                         yr = float(r)
-                        lo = np.inf
-                        hi = -np.inf
-                        for e in range(3):
-                            if e == 0:
-                                xa, ya, xb, yb = x0, y0, x1, y1
-                            elif e == 1:
-                                xa, ya, xb, yb = x1, y1, x2, y2
-                            else:
-                                xa, ya, xb, yb = x2, y2, x0, y0
-                            if ya > yb or (ya == yb and xa > xb):
-                                xa, ya, xb, yb = xb, yb, xa, ya
-                            if yr < ya - _EDGE_EPS or yr > yb + _EDGE_EPS:
-                                continue
-                            span = yb - ya
-                            if span <= 0:
-                                lo = min(lo, xa)
-                                hi = max(hi, xb)
-                            else:
-                                t = min(max((yr - ya) / span, 0.0), 1.0)
-                                xc = xa + t * (xb - xa)
-                                lo = min(lo, xc)
-                                hi = max(hi, xc)
+                        lo, hi = _row_span(x0, y0, x1, y1, x2, y2, yr)
                         if hi < lo:
                             continue
                         c0 = max(int(math.ceil(lo - _EDGE_EPS)), 0)

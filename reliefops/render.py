@@ -18,9 +18,11 @@ from reliefops.ops import prewarp as _prewarp
 from reliefops.ops.raster import rasterize_grid_mesh
 from reliefops.types import Camera, CubeMap, ReliefFrame, ReliefTexture, RenderResult
 
-__all__ = ["render", "SHADINGS", "EYE_MODES", "visible_surface"]
+__all__ = ["render", "SHADINGS", "EYE_MODES", "RENDER_METHODS", "visible_surface"]
 
 SHADINGS = ("color", "lambert", "phong", "reflect")
+# The offset-map methods plus the per-pixel ray search, which needs no offset map.
+RENDER_METHODS = (*_prewarp.METHODS, "raymarch")
 EYE_MODES = ("per_pixel", "constant")
 
 
@@ -53,6 +55,8 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     - ``"two_pass"``, ``"splat"``: the texture-space offset map of
       :func:`reliefops.ops.prewarp.offset_map`, read at ``P`` by
       :func:`reliefops.ops.fetch.sample_offset_map`; depth ``z(X) = z(P) (h - d) / h``.
+    - ``"raymarch"``: no offset map; every pixel searches its own ray
+      (:func:`reliefops.ops.raymarch.raymarch_surface`), depth is the ray parameter.
 
     Returns:
         dict with ``coords`` ``(B, 2, h, w)`` (NaN where empty), ``grid`` (the same with 0
@@ -63,7 +67,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     """
     op = "render"
     batch = _check_inputs(op, tex, frame, cam)
-    V.check_choice(op, "method", method, _prewarp.METHODS)
+    V.check_choice(op, "method", method, RENDER_METHODS)
     sign = _prewarp.viewer_sign(side)
     dtype, device = tex.dtype, tex.device
     frame = frame.expand(batch).to(dtype=dtype, device=device)
@@ -74,13 +78,21 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
                              or margin < 0):
         V.fail(op, "margin", '"auto" or a non-negative int (texels)', repr(margin))
     rays = _fetch.pixel_rays(cam, dtype, device) if with_rays else None
-    need_plane = method != "mesh" or margin != "auto"
+    need_plane = method not in ("mesh", "raymarch") or margin != "auto"
     if need_plane:
         plane, z_plane, hit = _fetch.plane_intersections(frame, cam, tex_size)
     eye = _prewarp.frame_coordinates(frame, cam.center, tex_size)
     h = eye[:, 2]
 
-    if method == "mesh":
+    if method == "raymarch":
+        from reliefops.ops.raymarch import raymarch_surface
+
+        found = raymarch_surface(tex, frame, cam, side=side)
+        coords, depth, mask = found["coords"], found["depth"], found["mask"]
+        displacement = found["displacement"]
+        if margin != "auto":
+            mask = mask & _within_margin(plane, hit, margin, tex_size)
+    elif method == "mesh":
         # Front-facing triangles keep the orientation of the flat quad seen from the
         # viewer's side (sign of (a x b).f decides how the texel grid's handedness maps);
         # a camera on the wrong side of the plane sees no front face at all.
@@ -101,10 +113,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         coords = values[:, :2]
         displacement = values[:, 2:3]
         if margin != "auto":
-            lo = -float(margin)
-            inside = ((plane[:, 0:1] >= lo) & (plane[:, 0:1] <= width - lo)
-                      & (plane[:, 1:2] >= lo) & (plane[:, 1:2] <= height - lo) & hit)
-            mask = mask & inside
+            mask = mask & _within_margin(plane, hit, margin, tex_size)
     else:
         if sign > 0 and bool((h > 0).any()):
             top = tex.displacement.amax(dim=(1, 2, 3)) if tex.mask is None else torch.where(
@@ -157,6 +166,16 @@ def _fetch_surface(image: torch.Tensor, surface: dict, backend: str, batch: int
         grid = torch.nan_to_num(surface["coords"], nan=0.0)
     fetched = _fetch.sample_finite(image, grid, backend, batch)
     return fetched * surface["mask"].to(fetched.dtype)
+
+
+def _within_margin(plane: torch.Tensor, hit: torch.Tensor, margin: int,
+                   tex_size: tuple[int, int]) -> torch.Tensor:
+    """Pixels whose base-plane point lies within ``margin`` texels of the quad: the
+    classical quad-bounded relief for ``margin=0``, for the methods that draw in the view."""
+    height, width = tex_size
+    lo = -float(margin)
+    return ((plane[:, 0:1] >= lo) & (plane[:, 0:1] <= width - lo)
+            & (plane[:, 1:2] >= lo) & (plane[:, 1:2] <= height - lo) & hit)
 
 
 def _mesh_torch(tex, frame, cam, front, near, batch):
@@ -227,15 +246,17 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     Edge cases: a camera behind or in the base plane (``h <= 0`` for ``side="front"``) sees
     nothing: empty mask, zero colour, ``+inf`` depth, NaN coords, and no error.  A camera
     inside the relief volume (below its tallest texel) is drawn exactly by ``"mesh"``, which
-    rasterises the relief directly; ``"two_pass"`` and ``"splat"`` raise a
-    ``ValueError`` there, since their pre-warp is undefined (``1 + k3 d <= 0``).
+    rasterises the relief directly, and by ``"raymarch"``; ``"two_pass"`` and ``"splat"``
+    raise a ``ValueError`` there, since their pre-warp is undefined (``1 + k3 d <= 0``).
 
     Args:
         tex: :class:`ReliefTexture`, batch ``B`` or 1.
         frame: :class:`ReliefFrame`, batch ``B`` or 1.
         cam: :class:`Camera`, batch ``B`` or 1 (one texture, many cameras broadcasts).
         method: ``"mesh"`` (default, exact and hole-free), ``"two_pass"`` (Oliveira's serial
-            warp) or ``"splat"`` (point splats with hole filling).
+            warp), ``"splat"`` (point splats with hole filling) or ``"raymarch"`` (per-pixel
+            linear + binary search of the height field, no pre-warp:
+            :mod:`reliefops.ops.raymarch`).
         shading: ``"color"``, ``"lambert"``, ``"phong"`` or ``"reflect"``.
         env: :class:`CubeMap` for ``"reflect"``.
         eye: ``"per_pixel"`` (true incident direction) or ``"constant"`` (the seed's

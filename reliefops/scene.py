@@ -38,9 +38,8 @@ import torch
 
 # The renderer's own lists of choices, so the scene file accepts exactly what render does.
 from reliefops.ops.fetch import BACKENDS
-from reliefops.ops.prewarp import METHODS
 from reliefops.render import EYE_MODES as EYES
-from reliefops.render import SHADINGS
+from reliefops.render import RENDER_METHODS, SHADINGS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -411,7 +410,7 @@ def parse_scene(path: str | os.PathLike) -> SceneSpec:
     if margin != "auto" and (isinstance(margin, str) or margin < 0):
         render_r.fail("margin", f"must be \"auto\" or a non-negative integer, but got {margin!r}")
     render_opts = {
-        "method": render_r.choice("method", METHODS, "mesh"),
+        "method": render_r.choice("method", RENDER_METHODS, "mesh"),
         "shading": render_r.choice("shading", SHADINGS, "color"),
         "eye": render_r.choice("eye", EYES, "per_pixel"),
         "margin": margin,

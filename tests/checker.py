@@ -445,7 +445,9 @@ for _backend in fetch_ops.BACKENDS:
                         _bind(make_fetch_offset, backend=_backend), atol=_ATOL[_backend]))
 register(KernelCase("sample_offset_map", fetch_ops.sample_offset_map, make_sample_offset_map,
                     semantics=sampled_offset_semantics))
-for _method, _module in _METHOD_MODULES.items():
+# render's methods: the offset-map methods plus the per-pixel ray search.
+_RENDER_METHODS = {**_METHOD_MODULES, "raymarch": None}
+for _method, _module in _RENDER_METHODS.items():
     register(KernelCase(f"visible_surface-{_method}", ro.visible_surface,
                         lambda n, m, dt, dev, _method=_method: {
                             k: v for k, v in make_render(n, m, dt, dev, method=_method).items()

@@ -20,7 +20,7 @@ from tests.groundtruth import frame_matrix, raymarch
 from tests.scenes import SCENES, compare, iou, psnr, scene
 
 SIZE = 40
-METHODS = ("mesh", "two_pass", "splat")
+METHODS = ("mesh", "two_pass", "splat", "raymarch")
 
 
 @functools.cache
@@ -102,10 +102,13 @@ BOUNDS = {
     # Measured at 40 texels: median 35.3 dB, worst 28.2 dB (pillars), median depth error
     # <= 5e-4.
     "splat": (32.0, 25.0, 0.93, 0.002),
+    # raymarch measured at 40 texels: median 43 dB, worst 36.9 dB (pillars), IoU >= 0.9946
+    # (a linear search of 2 steps per texel can step over the thinnest features).
+    "raymarch": (38.0, 33.0, 0.99, 0.001),
 }
 
 
-@pytest.mark.parametrize("method", ["two_pass", "splat"])
+@pytest.mark.parametrize("method", ["two_pass", "splat", "raymarch"])
 def test_approximate_methods_reach_their_measured_fidelity(method):
     rows = figures(method)
     median_psnr, worst_psnr, worst_iou, worst_depth = BOUNDS[method]
@@ -286,3 +289,16 @@ def test_raised_border_is_covered_exactly(method):
     u, v = out.coords[:, 0:1][out.mask], out.coords[:, 1:2][out.mask]
     assert int(((u < 0) | (u > W) | (v < 0) | (v > H)).sum()) == 0
     assert float(iou(out.mask, truth.mask)[0]) >= 0.99
+
+
+@pytest.mark.parametrize("name", ["bumps", "pillars"])
+def test_viewer_inside_the_relief_volume_raymarch_finds_the_truth(name):
+    """The per-pixel search needs no pre-warp, so a camera inside the volume is an ordinary
+    view for it: it finds the same first crossings as the ground truth."""
+    sc, _ = case(name)
+    cam = _camera_inside_the_volume(sc)
+    truth = raymarch(sc.tex, sc.frame, cam)
+    got = compare(render(sc, "raymarch", cam=cam), truth)
+    assert float(got["iou"].min()) >= 0.99, got
+    assert float(got["psnr"].min()) >= 35.0, got
+    assert float(got["depth_median"].max()) <= 1e-4, got

@@ -24,7 +24,8 @@ from tests.checker import float32_default_dtype  # noqa: F401 (autouse fixture)
 
 ALL_METHODS = ["mesh"] + [pytest.param(m, marks=pytest.mark.skipif(
     importlib.util.find_spec(f"reliefops.ops._{m}") is None,
-    reason=f"reliefops/ops/_{m}.py not written yet")) for m in ("two_pass", "splat")]
+    reason=f"reliefops/ops/_{m}.py not written yet")) for m in ("two_pass", "splat")] + [
+    "raymarch"]
 
 
 def rotation(rvec):

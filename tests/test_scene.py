@@ -162,7 +162,7 @@ def test_scene_errors_name_file_key_and_fix(tmp_path, relief_file):
     _fails(tmp_path, REL + CAM + "[render]\nreflectivity = 0.5\n",
            r"key 'reflectivity': only applies to a lit shading")
     _fails(tmp_path, REL + CAM + "[render]\nmethod = 'magic'\n",
-           r"key 'method': must be one of 'mesh', 'two_pass', 'splat', but got 'magic'")
+           r"key 'method': must be one of 'mesh', 'two_pass', 'splat', 'raymarch', but got 'magic'")
     _fails(tmp_path, REL + CAM + "[render]\nmargin = -3\n",
            r"key 'margin': must be \"auto\" or a non-negative integer, but got -3")
     _fails(tmp_path, REL + CAM + "[output]\nformats = ['gif']\n",

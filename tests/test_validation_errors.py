@@ -285,11 +285,12 @@ def test_errors_are_the_package_error_types():
 # ----------------------------------------------------------------------------------------
 # Documented non-errors and refusals.
 
-METHODS = ["mesh", "two_pass", "splat"]
+METHODS = ["mesh", "two_pass", "splat", "raymarch"]
 
 
 def _needs(method):
-    if method != "mesh" and importlib.util.find_spec(f"reliefops.ops._{method}") is None:
+    module = f"reliefops.ops._{method}"
+    if method in ("two_pass", "splat") and importlib.util.find_spec(module) is None:
         pytest.skip(f"reliefops/ops/_{method}.py not written yet")
 
 
@@ -317,9 +318,10 @@ def inside_scene():
     return tex, cam
 
 
-def test_viewer_inside_the_relief_volume_mesh_renders():
+@pytest.mark.parametrize("method", ["mesh", "raymarch"])
+def test_viewer_inside_the_relief_volume_mesh_renders(method):
     tex, cam = inside_scene()
-    out = ro.render(tex, frame(), cam, method="mesh")
+    out = ro.render(tex, frame(), cam, method=method)
     assert not bool(torch.isnan(out.color).any())
     assert bool(torch.isfinite(out.depth[out.mask]).all())
     assert bool(torch.isposinf(out.depth[~out.mask]).all())

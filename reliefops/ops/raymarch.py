@@ -1,0 +1,183 @@
+"""Per-pixel ray / height-field search: ``method="raymarch"``, the modern successor.
+
+Relief mapping as fragment shaders later did it (Policarpo, Oliveira and Comba 2005): no
+pre-warp at all; every pixel marches its own ray through the relief volume, a linear search
+for the first step that ends below the surface followed by a binary search for the crossing.
+It needs no offset map and handles every viewpoint the height field allows (a camera inside
+the relief volume included), at a cost proportional to pixels x steps.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from reliefops import _validation as V
+from reliefops.types import Camera, ReliefFrame, ReliefTexture
+
+__all__ = ["raymarch_surface"]
+
+# Rays per chunk: bounds the (steps x rays) working set of the linear search.
+_CHUNK_SAMPLES = 1 << 22
+_SLAB_EPS = 1e-4
+
+
+def _height_at(disp: torch.Tensor, valid: torch.Tensor | None, u: torch.Tensor, v: torch.Tensor,
+               batch_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear, border-clamped displacement at texel coordinates (any shape per item), and
+    whether a surface exists there (inside the quad and, with a mask, its nearest texel is
+    not empty)."""
+    height, width = disp.shape[-2:]
+    # grid_sample per batch item: positions of shape (B, N) -> (B, 1, N, 2)
+    grid = torch.stack([u * (2.0 / width) - 1.0, v * (2.0 / height) - 1.0], dim=-1)[:, None]
+    d = F.grid_sample(disp[batch_index], grid, mode="bilinear", padding_mode="border",
+                      align_corners=False)[:, 0, 0]
+    inside = (u >= 0) & (u <= width) & (v >= 0) & (v <= height)
+    if valid is not None:
+        texel_u = u.floor().clamp(0, width - 1).long()
+        texel_v = v.floor().clamp(0, height - 1).long()
+        flat = valid[batch_index].flatten(1)
+        inside = inside & torch.gather(flat, 1, (texel_v * width + texel_u).flatten(1)).reshape(
+            u.shape)
+    return d, inside
+
+
+def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str = "front",
+                     steps_per_texel: float = 2.0, refinements: int = 24
+                     ) -> dict[str, torch.Tensor]:
+    """The first surface point along every pixel's ray, by linear + binary search.
+
+    Convention:
+        The relief is the bilinear, border-clamped height field of ``tex.displacement`` over
+        the quad ``[0, W] x [0, H]`` (texel centres at half integers), with no side walls.
+        A ray hits where it first crosses from the viewer's side of the surface to the other
+        (from above to below for ``side="front"``; from below to above for ``"back"``).
+        Pixel rays are ``R^T K^-1 (x, y, 1)`` (OpenCV, pixel centres at integers), so the ray
+        parameter at the hit is the camera depth.
+
+    The linear search takes ``ceil(steps_per_texel * max(H, W))`` steps over each ray's
+    segment inside the slab ``0 <= d <= 1`` and the quad (so at least ``steps_per_texel``
+    per texel crossed); features thinner than a step can be missed, as in any relief-mapping
+    shader; ``refinements`` bisection steps then place the crossing.  A camera behind or in
+    the base plane (``h <= 0`` for ``side="front"``) sees nothing, as with every method.
+
+    Args:
+        tex: batch ``B`` or 1 (``mask`` respected: empty texels hold no surface).
+        frame: batch ``B`` or 1.
+        cam: batch ``B`` or 1.
+        side: ``"front"`` or ``"back"``.
+        steps_per_texel: linear-search density.
+        refinements: bisection steps.
+
+    Returns:
+        dict with ``coords`` ``(B, 2, h, w)`` (source ``(u, v)``, 0 where empty), ``mask``
+        ``(B, 1, h, w)``, ``depth`` ``(B, 1, h, w)`` (+inf where empty) and ``displacement``
+        ``(B, 1, h, w)`` (0 where empty).
+    """
+    from reliefops.ops.fetch import pixel_rays
+    from reliefops.ops.prewarp import _plane_basis, frame_coordinates, viewer_sign
+
+    op = "render"
+    sign = viewer_sign(side)
+    if not (steps_per_texel > 0):
+        V.fail(op, "steps_per_texel", "> 0", repr(steps_per_texel))
+    batch = V.check_batch(op, {"tex": tex.batch, "frame": frame.batch, "cam": cam.batch})
+    dtype, device = tex.dtype, tex.device
+    frame = frame.expand(batch).to(dtype=dtype, device=device)
+    cam = cam.expand(batch).to(dtype=dtype, device=device)
+    height, width = tex.size
+    out_h, out_w = cam.size
+    # Rays in the frame's own coordinates (u, v in texels, d in fractions of `height`):
+    # p(t) = eye + t * delta, t = camera depth.
+    # (In float64, then rounded: a batched float32 einsum rounds differently from a single
+    # one, and the search would amplify that into batched != looped.)
+    eye = frame_coordinates(frame.to(torch.float64), cam.center.double(), tex.size).to(dtype)
+    basis_inv = torch.linalg.inv(_plane_basis(frame, tex.size).double())
+    delta = torch.einsum("bij,bjhw->bihw", basis_inv,
+                         pixel_rays(cam.to(torch.float64), torch.float64, device))
+    delta = delta.flatten(2).to(dtype)  # (B, 3, N)
+    e = eye[:, :, None]
+    # The part of the ray inside the slab 0 <= d <= 1, in front of the camera.
+    dh = delta[:, 2]
+    safe = torch.where(dh.abs() > 1e-12, dh, torch.full_like(dh, 1e-12))
+    # The slab is taken a hair thicker than [0, 1] so the first sample is strictly on the
+    # viewer's side even where the relief touches d = 0 or 1.
+    t_a, t_b = (-_SLAB_EPS - e[:, 2]) / safe, (1 + _SLAB_EPS - e[:, 2]) / safe
+    t_enter = torch.minimum(t_a, t_b).clamp_min(0)
+    t_exit = torch.maximum(t_a, t_b)
+    parallel = dh.abs() <= 1e-12
+    in_slab = (e[:, 2] >= -_SLAB_EPS) & (e[:, 2] <= 1 + _SLAB_EPS)
+    t_enter = torch.where(parallel, torch.zeros_like(t_enter), t_enter)
+    far = torch.full_like(t_exit, 0.0)
+    t_exit = torch.where(parallel, torch.where(in_slab, far + 1e30, far), t_exit)
+    # Clip the slab interval to the quad's bounding box (no surface outside it).
+    for axis, size in ((0, width), (1, height)):
+        da = delta[:, axis]
+        safe_a = torch.where(da.abs() > 1e-12, da, torch.full_like(da, 1e-12))
+        t0, t1 = (0 - e[:, axis]) / safe_a, (size - e[:, axis]) / safe_a
+        lo, hi = torch.minimum(t0, t1), torch.maximum(t0, t1)
+        flat = da.abs() <= 1e-12
+        inside = (e[:, axis] >= 0) & (e[:, axis] <= size)
+        lo = torch.where(flat, torch.where(inside, torch.full_like(lo, -1e30),
+                                           torch.full_like(lo, 1e30)), lo)
+        hi = torch.where(flat, torch.full_like(hi, 1e30), hi)
+        t_enter, t_exit = torch.maximum(t_enter, lo), torch.minimum(t_exit, hi)
+    # Like every method, a relief is seen from its own side only: a camera behind or in
+    # the base plane (h <= 0 for side="front") sees nothing.
+    live = (t_exit > t_enter) & ((eye[:, 2] * sign) > 0)[:, None]
+    # A fixed number of steps from the texture's size alone (a segment inside the quad
+    # advances at most max(W, H) texels along its dominant axis), so every ray is searched
+    # the same way whatever else is in the batch: batched == looped.
+    steps = max(8, math.ceil(steps_per_texel * max(height, width)))
+
+    n_rays = out_h * out_w
+    coords = torch.zeros(batch, 2, n_rays, dtype=dtype, device=device)
+    depth = torch.full((batch, 1, out_h * out_w), float("inf"), dtype=dtype, device=device)
+    disp_seen = torch.zeros(batch, 1, out_h * out_w, dtype=dtype, device=device)
+    mask = torch.zeros(batch, 1, out_h * out_w, dtype=torch.bool, device=device)
+    disp = V.broadcast_batch(tex.displacement, batch)
+    valid = None if tex.mask is None else V.broadcast_batch(tex.mask, batch)[:, 0]
+    all_items = torch.arange(batch, device=device)
+    chunk = max(1, _CHUNK_SAMPLES // max(1, batch * (steps + 1)))
+    for start in range(0, n_rays if batch else 0, chunk):  # bounded memory, not a per-pixel loop
+        sl = slice(start, min(n_rays, start + chunk))
+        t0, t1, ok = t_enter[:, sl], t_exit[:, sl], live[:, sl]
+        dl, el = delta[:, :, sl], eye
+
+        def point(t, el=el, dl=dl):
+            return el[:, :, None] + t[:, None] * dl  # (B, 3, ...)
+
+        fractions = torch.linspace(0, 1, steps + 1, dtype=dtype, device=device)
+        ts = t0[..., None] + (t1 - t0)[..., None] * fractions  # (B, n, S+1)
+        p = el[:, :, None, None] + ts[:, None] * dl[..., None]
+        surf, exists = _height_at(disp, valid, p[:, 0].flatten(1), p[:, 1].flatten(1),
+                                  all_items)
+        surf, exists = surf.reshape(ts.shape), exists.reshape(ts.shape)
+        # > 0 on the viewer's side of the surface (or where there is none).
+        gap = sign * (p[:, 2] - surf)
+        gap = torch.where(exists, gap, torch.ones_like(gap))
+        crossing = (gap[..., :-1] > 0) & (gap[..., 1:] <= 0) & exists[..., 1:]
+        hit = crossing.any(-1) & ok
+        first = crossing.to(torch.int8).argmax(-1)
+        lo = torch.gather(ts, -1, first[..., None])[..., 0]
+        hi = torch.gather(ts, -1, (first + 1)[..., None])[..., 0]
+        for _ in range(refinements):
+            mid = 0.5 * (lo + hi)
+            pm = point(mid)
+            sm, _ = _height_at(disp, None, pm[:, 0], pm[:, 1], all_items)
+            below = sign * (pm[:, 2] - sm) <= 0
+            hi = torch.where(below, mid, hi)
+            lo = torch.where(below, lo, mid)
+        ph = point(hi)
+        sh, _ = _height_at(disp, None, ph[:, 0], ph[:, 1], all_items)
+        coords[:, :, sl] = torch.where(hit[:, None], ph[:, :2], torch.zeros_like(ph[:, :2]))
+        depth[:, 0, sl] = torch.where(hit, hi, torch.full_like(hi, float("inf")))
+        disp_seen[:, 0, sl] = torch.where(hit, sh.clamp(0, 1), torch.zeros_like(sh))
+        mask[:, 0, sl] = hit
+    def image(x):
+        return x.reshape(batch, x.shape[1], out_h, out_w)
+
+    return {"coords": image(coords), "mask": image(mask), "depth": image(depth),
+            "displacement": image(disp_seen)}

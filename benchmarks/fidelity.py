@@ -41,7 +41,7 @@ import reliefops as ro  # noqa: E402
 from tests.groundtruth import raymarch  # noqa: E402
 from tests.scenes import SCENES, compare, scene  # noqa: E402
 
-METHODS = ("mesh", "two_pass", "splat")
+METHODS = ("mesh", "two_pass", "splat", "raymarch")
 # (texels along H, magnification): 100-250 texels at 1-2x.
 FULL = ((100, 2.0), (160, 1.5), (250, 1.0))
 QUICK = ((100, 1.0),)

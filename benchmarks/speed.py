@@ -53,7 +53,7 @@ import _oliveira_loop as software  # noqa: E402
 
 import reliefops as ro  # noqa: E402
 
-METHODS = ("mesh", "two_pass", "splat")
+METHODS = ("mesh", "two_pass", "splat", "raymarch")
 BACKENDS = ("torch", "opencv")
 BATCH_VIEWS = 16
 
@@ -267,7 +267,8 @@ def run(quick: bool = False) -> dict:
         label = C.thread_label(threads)
         peer = next((r for r in rows if r["name"] == "cv2.warpFrame" and r["threads"] == label),
                     None)
-        for method, target in (("mesh", 3.0), ("splat", 1.5), ("two_pass", None)):
+        for method, target in (("mesh", 3.0), ("splat", 1.5), ("two_pass", None),
+                               ("raymarch", None)):
             for backend in BACKENDS:
                 row = next(r for r in rows if r["name"] == f"reliefops {method}"
                            and r["variant"] == backend and r["threads"] == label)
@@ -286,8 +287,9 @@ def run(quick: bool = False) -> dict:
     singles = [C.bench_camera(view, a) for a in azimuths]
     batched = []
     batch_reps = 2 if quick else 5
-    # --quick times the default method only; the full run all three.
-    batch_methods = ("mesh",) if quick else METHODS
+    # --quick times the default method only; the full run the offset-map methods (the
+    # ray search's 16 views would take seconds and show nothing new about batching).
+    batch_methods = ("mesh",) if quick else ("mesh", "two_pass", "splat")
     for threads in (1, None):
         for method in batch_methods:
             if isinstance(fidelity_cache.get((method, "torch")), Exception):

@@ -149,19 +149,27 @@ def write_pixels(path: str | os.PathLike, pixels: np.ndarray,
         spec.attribute("compression", compression)
     for name, value in (attributes or {}).items():
         _set_attribute(spec, name, value)
-    try:
+    with replace_when_done(path, tmp, out):
         if not out.open(str(tmp), spec):
             raise ReliefIOError(path, f"cannot open for writing ({_oiio_error(out)})")
         ok = out.write_image(pixels)
         closed = out.close()
         if not ok or not closed:
             raise ReliefIOError(path, f"write failed ({_oiio_error(out)})")
+    return path
+
+
+@contextlib.contextmanager
+def replace_when_done(path: Path, tmp: Path, out):
+    """Move the temporary ``tmp`` onto ``path`` when the block completes; on anything that
+    interrupts it (an error, KeyboardInterrupt) close ``out`` and delete ``tmp``, so no
+    half-written file is ever left under either name."""
+    try:
+        yield
         os.replace(tmp, path)
     except BaseException:
-        # Whatever interrupted us (an error, KeyboardInterrupt), never leave the temp behind.
         with contextlib.suppress(OSError):
             out.close()
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-    return path

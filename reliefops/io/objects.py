@@ -23,7 +23,6 @@ Convention (the object EXR):
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 from pathlib import Path
@@ -33,7 +32,7 @@ import OpenImageIO as oiio
 import torch
 
 from reliefops import _validation as V
-from reliefops.io._core import atomic_path, check_readable
+from reliefops.io._core import atomic_path, check_readable, replace_when_done
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.relief import (
     NORMAL_CHANNELS,
@@ -132,7 +131,7 @@ def save_object(path: str | os.PathLike, obj: ReliefObject) -> Path:
     if out is None:
         oiio.geterror()
         raise ReliefIOError(path, "no OpenEXR writer in this OpenImageIO build")
-    try:
+    with replace_when_done(path, tmp, out):
         if not out.supports("multiimage"):
             raise ReliefIOError(path, "this OpenImageIO's EXR writer has no multi-part support")
         if not out.open(str(tmp), specs):
@@ -146,13 +145,6 @@ def save_object(path: str | os.PathLike, obj: ReliefObject) -> Path:
                                     f"({out.geterror()})")
         if not out.close():
             raise ReliefIOError(path, f"write failed ({out.geterror()})")
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            out.close()
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
     return path
 
 

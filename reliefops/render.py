@@ -60,7 +60,9 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
 
     Returns:
         dict with ``coords`` ``(B, 2, h, w)`` (NaN where empty), ``grid`` (the same with 0
-        where empty: the finite sampling grid of the fetch), ``mask`` ``(B, 1, h, w)``,
+        where empty: the finite sampling grid of the fetch; None when ``sampling_grid`` is
+        given), ``sampling_grid`` (None, or the CPU mesh kernel's ``(B, h, w, 2)``
+        ``grid_sample`` grid, zeros-padded), ``mask`` ``(B, 1, h, w)``,
         ``depth`` ``(B, 1, h, w)`` (+inf where empty), ``displacement`` ``(B, 1, h, w)``
         (displacement seen, 0 where empty) and ``rays`` ``(B, 3, h, w)`` (world ray per
         pixel at unit depth; None when ``with_rays=False``).
@@ -139,7 +141,6 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         mask = mask & hit
         safe_h = torch.where(h != 0, h, torch.ones_like(h))[:, None, None, None]
         depth = z_plane * (safe_h - displacement) / safe_h
-        depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
 
     depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
     grid = torch.where(mask, coords, torch.zeros_like(coords))

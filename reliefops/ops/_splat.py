@@ -1,4 +1,4 @@
-"""Point-splat pre-warp with a z-test and hole filling (``method="splat"``), the fastest.
+"""Point-splat pre-warp with a z-test and hole filling (``method="splat"``).
 
 Every valid vertex of the warped texel grid splats onto the few integer cells of its
 footprint; a z-test on ``ray_param`` (``1 + k3 d``, smaller = nearer the viewer) keeps the

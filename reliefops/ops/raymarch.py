@@ -99,30 +99,21 @@ def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: 
                          pixel_rays(cam.to(torch.float64), torch.float64, device))
     delta = delta.flatten(2).to(dtype)  # (B, 3, N)
     e = eye[:, :, None]
-    # The part of the ray inside the slab 0 <= d <= 1, in front of the camera.
-    dh = delta[:, 2]
-    safe = torch.where(dh.abs() > 1e-12, dh, torch.full_like(dh, 1e-12))
-    # The slab is taken a hair thicker than [0, 1] so the first sample is strictly on the
-    # viewer's side even where the relief touches d = 0 or 1.
-    t_a, t_b = (-_SLAB_EPS - e[:, 2]) / safe, (1 + _SLAB_EPS - e[:, 2]) / safe
-    t_enter = torch.minimum(t_a, t_b).clamp_min(0)
-    t_exit = torch.maximum(t_a, t_b)
-    parallel = dh.abs() <= 1e-12
-    in_slab = (e[:, 2] >= -_SLAB_EPS) & (e[:, 2] <= 1 + _SLAB_EPS)
-    t_enter = torch.where(parallel, torch.zeros_like(t_enter), t_enter)
-    far = torch.full_like(t_exit, 0.0)
-    t_exit = torch.where(parallel, torch.where(in_slab, far + 1e30, far), t_exit)
-    # Clip the slab interval to the quad's bounding box (no surface outside it).
-    for axis, size in ((0, width), (1, height)):
+    # The part of each ray in front of the camera and inside the relief's box: the quad in
+    # u and v, the slab 0 <= d <= 1 taken a hair thicker, so the first sample is strictly on
+    # the viewer's side even where the relief touches d = 0 or 1 (slab clipping per axis).
+    t_enter = torch.zeros_like(delta[:, 0])
+    t_exit = torch.full_like(delta[:, 0], 1e30)
+    for axis, (low, high) in enumerate(((0.0, width), (0.0, height),
+                                        (-_SLAB_EPS, 1 + _SLAB_EPS))):
         da = delta[:, axis]
-        safe_a = torch.where(da.abs() > 1e-12, da, torch.full_like(da, 1e-12))
-        t0, t1 = (0 - e[:, axis]) / safe_a, (size - e[:, axis]) / safe_a
-        lo, hi = torch.minimum(t0, t1), torch.maximum(t0, t1)
-        flat = da.abs() <= 1e-12
-        inside = (e[:, axis] >= 0) & (e[:, axis] <= size)
-        lo = torch.where(flat, torch.where(inside, torch.full_like(lo, -1e30),
-                                           torch.full_like(lo, 1e30)), lo)
-        hi = torch.where(flat, torch.full_like(hi, 1e30), hi)
+        flat = da.abs() <= 1e-12  # parallel to the slab: all of it or none of it
+        safe_a = torch.where(flat, torch.full_like(da, 1e-12), da)
+        t0, t1 = (low - e[:, axis]) / safe_a, (high - e[:, axis]) / safe_a
+        inside = (e[:, axis] >= low) & (e[:, axis] <= high)
+        lo = torch.where(flat, torch.where(inside, torch.full_like(da, -1e30),
+                                           torch.full_like(da, 1e30)), torch.minimum(t0, t1))
+        hi = torch.where(flat, torch.full_like(da, 1e30), torch.maximum(t0, t1))
         t_enter, t_exit = torch.maximum(t_enter, lo), torch.minimum(t_exit, hi)
     # Like every method, a relief is seen from its own side only: a camera behind or in
     # the base plane (h <= 0 for side="front") sees nothing.

@@ -70,6 +70,18 @@ def _row_span(x0, y0, x1, y1, x2, y2, yr):
     return lo, hi
 
 
+@_njit_inline
+def _clamped_barycentric(dx, dy, e1x, e1y, e2x, e2y, det):
+    """Barycentrics of the point ``(x0 + dx, y0 + dy)`` in the triangle with edges ``e1``,
+    ``e2`` from vertex 0 (``det = e1 x e2``), clamped into the triangle and renormalised:
+    samples the conservative rasteriser admits just outside an edge interpolate as if on it."""
+    l1 = min(max((dx * e2y - e2x * dy) / det, 0.0), 1.0)
+    l2 = min(max((e1x * dy - dx * e1y) / det, 0.0), 1.0)
+    l0 = max(1.0 - l1 - l2, 0.0)
+    norm = l0 + l1 + l2
+    return l0 / norm, l1 / norm, l2 / norm
+
+
 @_njit
 def _visibility(px, py, weight, valid, front, ho, wo, best_w, best_tri, best_bary):  # noqa: C901
     """Z-buffered scanline rasterisation of the two triangles of every cell.
@@ -117,17 +129,8 @@ def _visibility(px, py, weight, valid, front, ho, wo, best_w, best_tri, best_bar
                         c0 = max(int(math.ceil(lo - _EDGE_EPS)), 0)
                         c1 = min(int(math.floor(hi + _EDGE_EPS)), wo - 1)
                         for c in range(c0, c1 + 1):
-                            dx = c - x0
-                            dy = yr - y0
-                            l1 = (dx * e2y - e2x * dy) / det
-                            l2 = (e1x * dy - dx * e1y) / det
-                            l1 = min(max(l1, 0.0), 1.0)
-                            l2 = min(max(l2, 0.0), 1.0)
-                            l0 = max(1.0 - l1 - l2, 0.0)
-                            norm = l0 + l1 + l2
-                            l0 /= norm
-                            l1 /= norm
-                            l2 /= norm
+                            l0, l1, l2 = _clamped_barycentric(c - x0, yr - y0, e1x, e1y,
+                                                              e2x, e2y, det)
                             wfrag = l0 * w0 + l1 * w1 + l2 * w2
                             if wfrag > best_w[b, r, c]:
                                 best_w[b, r, c] = wfrag
@@ -283,15 +286,11 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid):  # no
                         c0 = max(int(math.ceil(lo - _EDGE_EPS)), 0)
                         c1 = min(int(math.floor(hi + _EDGE_EPS)), wo - 1)
                         for c in range(c0, c1 + 1):
-                            dx = c - x0
-                            dy = yr - y0
-                            l1 = min(max((dx * e2y - e2x * dy) / det, 0.0), 1.0)
-                            l2 = min(max((e1x * dy - dx * e1y) / det, 0.0), 1.0)
-                            l0 = max(1.0 - l1 - l2, 0.0)
-                            norm = l0 + l1 + l2
-                            lw0 = l0 * w0 / norm
-                            lw1 = l1 * w1 / norm
-                            lw2 = l2 * w2 / norm
+                            l0, l1, l2 = _clamped_barycentric(c - x0, yr - y0, e1x, e1y,
+                                                              e2x, e2y, det)
+                            lw0 = l0 * w0
+                            lw1 = l1 * w1
+                            lw2 = l2 * w2
                             wfrag = lw0 + lw1 + lw2
                             if wfrag > best_w[r, c]:
                                 best_w[r, c] = wfrag

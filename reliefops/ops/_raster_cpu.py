@@ -156,6 +156,127 @@ def visibility(px: np.ndarray, py: np.ndarray, weight: np.ndarray, valid: np.nda
     return best_w, best_tri, best_bary
 
 
+@_njit_inline
+def _sample_bounds(lo, hi, size):
+    """The integer samples ``ceil(lo - eps) .. floor(hi + eps)`` clipped to ``[0, size)``;
+    clamped before the integer conversion (a vertex near the camera plane may project
+    arbitrarily far, and a float beyond int64 has no integer)."""
+    first = max(int(math.ceil(max(lo - _EDGE_EPS, -1.0))), 0)
+    last = min(int(math.floor(min(hi + _EDGE_EPS, size + 1.0))), size - 1)
+    return first, last
+
+
+@_njit_inline
+def _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, inv_det, w1, u1, v1, d1,
+                     w2, u2, v2, d2, out_u, out_v, out_d, best_w):
+    """z-test sample ``(c, r)`` against the triangle of vertex 0 and edges ``e1``, ``e2``
+    (inside within a barycentric tolerance, which includes samples on shared edges from
+    both sides: no cracks) and write its perspective-correct attributes if it wins."""
+    dy = r - y0
+    dx = c - x0
+    l1 = (dx * e2y - e2x * dy) * inv_det
+    l2 = (e1x * dy - dx * e1y) * inv_det
+    l0 = 1.0 - l1 - l2
+    if min(l0, min(l1, l2)) < -_BARY_EPS:
+        return
+    lw0 = max(l0, 0.0) * w0
+    lw1 = max(l1, 0.0) * w1
+    lw2 = max(l2, 0.0) * w2
+    wfrag = lw0 + lw1 + lw2
+    if wfrag > best_w[r, c]:
+        best_w[r, c] = wfrag
+        inv = 1.0 / wfrag
+        out_u[r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
+        out_v[r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
+        out_d[r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+
+
+@_njit_inline
+def _raster_triangle(x0, y0, w0, u0, v0, d0, x1, y1, w1, u1, v1, d1, x2, y2, w2, u2, v2, d2,
+                     front, ho, wo, out_u, out_v, out_d, best_w):
+    """One triangle whose cell covers many samples (magnified): conservative scanline
+    spans (:func:`_row_span`), or its box's samples when that box is small."""
+    e1x, e1y = x1 - x0, y1 - y0
+    e2x, e2y = x2 - x0, y2 - y0
+    det = e1x * e2y - e2x * e1y
+    if det * front <= 1e-12 or not min(w0, min(w1, w2)) > 0:  # back face, or unusable vertex
+        return
+    r0, r1 = _sample_bounds(min(y0, min(y1, y2)), max(y0, max(y1, y2)), ho)
+    c0, c1 = _sample_bounds(min(x0, min(x1, x2)), max(x0, max(x1, x2)), wo)
+    if r1 < r0 or c1 < c0:
+        return
+    if (r1 - r0 + 1) * (c1 - c0 + 1) <= 16:
+        inv_det = 1.0 / det
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, inv_det,
+                                 w1, u1, v1, d1, w2, u2, v2, d2, out_u, out_v, out_d, best_w)
+        return
+    for r in range(r0, r1 + 1):
+        yr = float(r)
+        lo, hi = _row_span(x0, y0, x1, y1, x2, y2, yr)
+        if hi < lo:
+            continue
+        s0, s1 = _sample_bounds(lo, hi, wo)
+        for c in range(s0, s1 + 1):
+            l0, l1, l2 = _clamped_barycentric(c - x0, yr - y0, e1x, e1y, e2x, e2y, det)
+            lw0 = l0 * w0
+            lw1 = l1 * w1
+            lw2 = l2 * w2
+            wfrag = lw0 + lw1 + lw2
+            if wfrag > best_w[r, c]:
+                best_w[r, c] = wfrag
+                inv = 1.0 / wfrag
+                out_u[r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
+                out_v[r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
+                out_d[r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+
+
+@_njit_inline
+def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, front, ho, wo,
+                 out_u, out_v, out_d, best_w):
+    """The two triangles ABC and DCB of cell ``j`` between vertex rows 0 and 1
+    (A = (0, j), B = (0, j + 1), C = (1, j), D = (1, j + 1)).
+
+    One box test rejects both triangles (at 1-2x magnification a cell holds about one
+    sample, and a third to a half of the cells none); a small box is tested sample by
+    sample against both triangles.  Returns True when the box is too large for that and the
+    caller must rasterise the two triangles by scanlines."""
+    xa, ya, wa, da = px0[j], py0[j], pw0[j], pd0[j]
+    xb, yb, wb, db = px0[j + 1], py0[j + 1], pw0[j + 1], pd0[j + 1]
+    xc, yc, wc, dc = px1[j], py1[j], pw1[j], pd1[j]
+    xd, yd, wd, dd = px1[j + 1], py1[j + 1], pw1[j + 1], pd1[j + 1]
+    ua, ub = us[j], us[j + 1]
+    r0, r1 = _sample_bounds(min(min(ya, yb), min(yc, yd)), max(max(ya, yb), max(yc, yd)), ho)
+    if r1 < r0:
+        return False
+    c0, c1 = _sample_bounds(min(min(xa, xb), min(xc, xd)), max(max(xa, xb), max(xc, xd)), wo)
+    if c1 < c0:
+        return False
+    if (r1 - r0 + 1) * (c1 - c0 + 1) > 16:
+        return True
+    e1x, e1y = xb - xa, yb - ya
+    e2x, e2y = xc - xa, yc - ya
+    det0 = e1x * e2y - e2x * e1y
+    f1x, f1y = xc - xd, yc - yd
+    f2x, f2y = xb - xd, yb - yd
+    det1 = f1x * f2y - f2x * f1y
+    # front-facing, and no unusable vertex (w = 0)
+    ok0 = det0 * front > 1e-12 and min(wa, min(wb, wc)) > 0
+    ok1 = det1 * front > 1e-12 and min(wd, min(wb, wc)) > 0
+    inv0 = 1.0 / det0 if ok0 else 0.0
+    inv1 = 1.0 / det1 if ok1 else 0.0
+    for r in range(r0, r1 + 1):
+        for c in range(c0, c1 + 1):
+            if ok0:
+                _sample_triangle(r, c, xa, ya, wa, ua, v0, da, e1x, e1y, e2x, e2y, inv0,
+                                 wb, ub, v0, db, wc, ua, v1, dc, out_u, out_v, out_d, best_w)
+            if ok1:
+                _sample_triangle(r, c, xd, yd, wd, ub, v1, dd, f1x, f1y, f2x, f2y, inv1,
+                                 wc, ua, v1, dc, wb, ub, v0, db, out_u, out_v, out_d, best_w)
+    return False
+
+
 @_njit
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid):  # noqa: C901
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
@@ -169,135 +290,73 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid):  # no
     grid: (B, ho, wo, 2), on return the ``grid_sample`` grid (``align_corners=False``) of
     the source texels, clamped to the texel centres (which is ``padding_mode="border"``) and
     far outside the image where empty, so ``padding_mode="zeros"`` fetches exactly 0 there.
+
+    The vertex grid (texel centres plus the quad's border ring) is projected one row at a
+    time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
+    every call, and first-touch page faults cost more than the projection itself); each new
+    row then rasterises the row of cells above it.
     """
     batch = coeffs.shape[0]
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
     hv, wv = height + 2, width + 2
+    us = np.empty(wv)
+    vs = np.empty(hv)
+    for j in range(wv):
+        us[j] = 0.0 if j == 0 else (float(width) if j == wv - 1 else j - 0.5)
+    for i in range(hv):
+        vs[i] = 0.0 if i == 0 else (float(height) if i == hv - 1 else i - 0.5)
+    # previous (x0 ...) and current (x1 ...) vertex row: pixel x, y, w = 1/z (0 for an
+    # unusable vertex: behind the near plane or masked out), displacement
+    x0, y0, w0, d0 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
+    x1, y1, w1, d1 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
     for b in range(batch):
-        # Project the vertex grid (texel centres plus the quad's border ring) two rows at a
-        # time: cell row i needs vertex rows i and i + 1, kept in slots i % 2 and (i+1) % 2.
-        # (Whole-grid scratch arrays would be fresh pages every call; first-touch page
-        # faults cost more than the projection itself.)
-        xs = np.empty((2, wv))
-        ys = np.empty((2, wv))
-        ws = np.empty((2, wv))
-        ok = np.empty((2, wv), dtype=np.bool_)
-        us = np.empty(wv)
-        vs = np.empty(hv)
-        for j in range(wv):
-            us[j] = 0.0 if j == 0 else (float(width) if j == wv - 1 else j - 0.5)
-        for i in range(hv):
-            vs[i] = 0.0 if i == 0 else (float(height) if i == hv - 1 else i - 0.5)
         cb = coeffs[b]
         bb = b if bd > 1 else 0
+        front_b = front[b]
         out_u, out_v, out_d, best_w = out[b, 0], out[b, 1], out[b, 2], out[b, 3]
-        for i in range(-1, hv - 1):
-            # project vertex row i + 1 into slot (i + 1) % 2
-            row = i + 1
-            slot = row % 2
+        for row in range(hv):
+            x0, x1 = x1, x0
+            y0, y1 = y1, y0
+            w0, w1 = w1, w0
+            d0, d1 = d1, d0
             ti = min(max(row - 1, 0), height - 1)
+            v = vs[row]
             for j in range(wv):
                 tj = min(max(j - 1, 0), width - 1)
                 d = disp[bb, ti, tj]
-                u, v = us[j], vs[row]
+                u = us[j]
                 hx = cb[0, 0] + u * cb[1, 0] + v * cb[2, 0] + d * cb[3, 0]
                 hy = cb[0, 1] + u * cb[1, 1] + v * cb[2, 1] + d * cb[3, 1]
                 hz = cb[0, 2] + u * cb[1, 2] + v * cb[2, 2] + d * cb[3, 2]
                 good = hz > near
                 if bm > 0:
                     good = good and valid_tex[b if bm > 1 else 0, ti, tj]
-                ok[slot, j] = good
-                inv_z = 1.0 / hz if good else 0.0
-                xs[slot, j] = hx * inv_z
-                ys[slot, j] = hy * inv_z
-                ws[slot, j] = inv_z
-            if i < 0:
+                if good:
+                    inv_z = 1.0 / hz
+                    x1[j] = hx * inv_z
+                    y1[j] = hy * inv_z
+                    w1[j] = inv_z
+                else:  # finite placeholders; w = 0 rejects every triangle using the vertex
+                    x1[j] = 0.0
+                    y1[j] = 0.0
+                    w1[j] = 0.0
+                d1[j] = d
+            if row == 0:
                 continue
+            va, vc = vs[row - 1], vs[row]
             for j in range(wv - 1):
-                for k in range(2):
-                    if k == 0:
-                        i0, j0, i1, j1, i2, j2 = i, j, i, j + 1, i + 1, j
-                    else:
-                        i0, j0, i1, j1, i2, j2 = i + 1, j + 1, i + 1, j, i, j + 1
-                    s0, s1, s2 = i0 % 2, i1 % 2, i2 % 2
-                    # Cheapest rejections first: at minification most triangles contain
-                    # no sample row or column at all.
-                    y0, y1, y2 = ys[s0, j0], ys[s1, j1], ys[s2, j2]
-                    r0 = max(int(math.ceil(min(y0, min(y1, y2)) - _EDGE_EPS)), 0)
-                    r1 = min(int(math.floor(max(y0, max(y1, y2)) + _EDGE_EPS)), ho - 1)
-                    if r1 < r0:
-                        continue
-                    x0, x1, x2 = xs[s0, j0], xs[s1, j1], xs[s2, j2]
-                    cb0 = max(int(math.ceil(min(x0, min(x1, x2)) - _EDGE_EPS)), 0)
-                    cb1 = min(int(math.floor(max(x0, max(x1, x2)) + _EDGE_EPS)), wo - 1)
-                    if cb1 < cb0:
-                        continue
-                    if not (ok[s0, j0] and ok[s1, j1] and ok[s2, j2]):
-                        continue
-                    e1x, e1y = x1 - x0, y1 - y0
-                    e2x, e2y = x2 - x0, y2 - y0
-                    det = e1x * e2y - e2x * e1y
-                    if det * front[b] <= 1e-12:
-                        continue
-                    w0, w1, w2 = ws[s0, j0], ws[s1, j1], ws[s2, j2]
-                    ti0 = min(max(i0 - 1, 0), height - 1)
-                    ti1 = min(max(i1 - 1, 0), height - 1)
-                    ti2 = min(max(i2 - 1, 0), height - 1)
-                    tj0 = min(max(j0 - 1, 0), width - 1)
-                    tj1 = min(max(j1 - 1, 0), width - 1)
-                    tj2 = min(max(j2 - 1, 0), width - 1)
-                    d0, d1, d2 = disp[bb, ti0, tj0], disp[bb, ti1, tj1], disp[bb, ti2, tj2]
-                    u0, u1, u2 = us[j0], us[j1], us[j2]
-                    v0, v1, v2 = vs[i0], vs[i1], vs[i2]
-                    inv_det = 1.0 / det
-                    if (r1 - r0 + 1) * (cb1 - cb0 + 1) <= 16:
-                        # Small triangle (the common case at 1-2x magnification): test the
-                        # few samples of its bounding box with a tolerance, which includes
-                        # samples on shared edges from both sides (no cracks).
-                        for r in range(r0, r1 + 1):
-                            dy = r - y0
-                            for c in range(cb0, cb1 + 1):
-                                dx = c - x0
-                                l1 = (dx * e2y - e2x * dy) * inv_det
-                                l2 = (e1x * dy - dx * e1y) * inv_det
-                                l0 = 1.0 - l1 - l2
-                                if l0 < -_BARY_EPS or l1 < -_BARY_EPS or l2 < -_BARY_EPS:
-                                    continue
-                                l0 = max(l0, 0.0)
-                                l1 = max(l1, 0.0)
-                                l2 = max(l2, 0.0)
-                                lw0 = l0 * w0
-                                lw1 = l1 * w1
-                                lw2 = l2 * w2
-                                wfrag = (lw0 + lw1 + lw2) / (l0 + l1 + l2)
-                                if wfrag > best_w[r, c]:
-                                    best_w[r, c] = wfrag
-                                    inv = 1.0 / (lw0 + lw1 + lw2)
-                                    out_u[r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
-                                    out_v[r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
-                                    out_d[r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
-                        continue
-                    for r in range(r0, r1 + 1):
-                        yr = float(r)
-                        lo, hi = _row_span(x0, y0, x1, y1, x2, y2, yr)
-                        if hi < lo:
-                            continue
-                        c0 = max(int(math.ceil(lo - _EDGE_EPS)), 0)
-                        c1 = min(int(math.floor(hi + _EDGE_EPS)), wo - 1)
-                        for c in range(c0, c1 + 1):
-                            l0, l1, l2 = _clamped_barycentric(c - x0, yr - y0, e1x, e1y,
-                                                              e2x, e2y, det)
-                            lw0 = l0 * w0
-                            lw1 = l1 * w1
-                            lw2 = l2 * w2
-                            wfrag = lw0 + lw1 + lw2
-                            if wfrag > best_w[r, c]:
-                                best_w[r, c] = wfrag
-                                inv = 1.0 / wfrag
-                                out_u[r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
-                                out_v[r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
-                                out_d[r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+                if _raster_cell(x0, y0, w0, d0, x1, y1, w1, d1, us, j, va, vc, front_b, ho, wo,
+                                out_u, out_v, out_d, best_w):
+                    ua, ub = us[j], us[j + 1]
+                    _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
+                                     x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
+                                     x1[j], y1[j], w1[j], ua, vc, d1[j],
+                                     front_b, ho, wo, out_u, out_v, out_d, best_w)
+                    _raster_triangle(x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
+                                     x1[j], y1[j], w1[j], ua, vc, d1[j],
+                                     x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
+                                     front_b, ho, wo, out_u, out_v, out_d, best_w)
         # The z-buffer held 1/z; hand back camera depth, +inf where nothing was drawn, and
         # the normalised sampling grid of the fetch.
         sx, sy = 2.0 / width, 2.0 / height

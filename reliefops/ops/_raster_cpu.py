@@ -167,19 +167,28 @@ def _sample_bounds(lo, hi, size):
 
 
 @_njit_inline
-def _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, inv_det, w1, u1, v1, d1,
-                     w2, u2, v2, d2, out_u, out_v, out_d, best_w):
+def _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, det, front, w1, u1, v1,
+                     d1, w2, u2, v2, d2, out_u, out_v, out_d, best_w):
     """z-test sample ``(c, r)`` against the triangle of vertex 0 and edges ``e1``, ``e2``
-    (inside within a barycentric tolerance, which includes samples on shared edges from
-    both sides: no cracks) and write its perspective-correct attributes if it wins."""
+    (``det = e1 x e2``, of the sign ``front``) and write its perspective-correct attributes
+    if it wins.
+
+    Inside means barycentrics >= -_BARY_EPS, a tolerance that includes samples on shared
+    edges from both sides (no cracks).  It is tested on the unnormalised edge functions
+    ``det * l``, so the division by ``det`` happens only for samples inside (most tested
+    samples are not, and a branch waiting on a division is a slow branch to mispredict).
+    """
     dy = r - y0
     dx = c - x0
-    l1 = (dx * e2y - e2x * dy) * inv_det
-    l2 = (e1x * dy - dx * e1y) * inv_det
-    l0 = 1.0 - l1 - l2
-    if min(l0, min(l1, l2)) < -_BARY_EPS:
+    a1 = dx * e2y - e2x * dy
+    a2 = e1x * dy - dx * e1y
+    a0 = det - a1 - a2
+    if min(a0, min(a1, a2)) * front < -_BARY_EPS * det * front:
         return
-    lw0 = max(l0, 0.0) * w0
+    inv_det = 1.0 / det
+    l1 = a1 * inv_det
+    l2 = a2 * inv_det
+    lw0 = max(1.0 - l1 - l2, 0.0) * w0
     lw1 = max(l1, 0.0) * w1
     lw2 = max(l2, 0.0) * w2
     wfrag = lw0 + lw1 + lw2
@@ -206,10 +215,9 @@ def _raster_triangle(x0, y0, w0, u0, v0, d0, x1, y1, w1, u1, v1, d1, x2, y2, w2,
     if r1 < r0 or c1 < c0:
         return
     if (r1 - r0 + 1) * (c1 - c0 + 1) <= 16:
-        inv_det = 1.0 / det
         for r in range(r0, r1 + 1):
             for c in range(c0, c1 + 1):
-                _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, inv_det,
+                _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, det, front,
                                  w1, u1, v1, d1, w2, u2, v2, d2, out_u, out_v, out_d, best_w)
         return
     for r in range(r0, r1 + 1):
@@ -233,26 +241,20 @@ def _raster_triangle(x0, y0, w0, u0, v0, d0, x1, y1, w1, u1, v1, d1, x2, y2, w2,
 
 
 @_njit_inline
-def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, front, ho, wo,
+def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, c0, c1, front,
                  out_u, out_v, out_d, best_w):
     """The two triangles ABC and DCB of cell ``j`` between vertex rows 0 and 1
-    (A = (0, j), B = (0, j + 1), C = (1, j), D = (1, j + 1)).
+    (A = (0, j), B = (0, j + 1), C = (1, j), D = (1, j + 1)), whose box holds the samples
+    ``r0..r1`` x ``c0..c1`` (not empty).
 
-    One box test rejects both triangles (at 1-2x magnification a cell holds about one
-    sample, and a third to a half of the cells none); a small box is tested sample by
-    sample against both triangles.  Returns True when the box is too large for that and the
-    caller must rasterise the two triangles by scanlines."""
+    A small box is tested sample by sample against both triangles.  Returns True when the
+    box is too large for that and the caller must rasterise the two triangles by
+    scanlines."""
     xa, ya, wa, da = px0[j], py0[j], pw0[j], pd0[j]
     xb, yb, wb, db = px0[j + 1], py0[j + 1], pw0[j + 1], pd0[j + 1]
     xc, yc, wc, dc = px1[j], py1[j], pw1[j], pd1[j]
     xd, yd, wd, dd = px1[j + 1], py1[j + 1], pw1[j + 1], pd1[j + 1]
     ua, ub = us[j], us[j + 1]
-    r0, r1 = _sample_bounds(min(min(ya, yb), min(yc, yd)), max(max(ya, yb), max(yc, yd)), ho)
-    if r1 < r0:
-        return False
-    c0, c1 = _sample_bounds(min(min(xa, xb), min(xc, xd)), max(max(xa, xb), max(xc, xd)), wo)
-    if c1 < c0:
-        return False
     if (r1 - r0 + 1) * (c1 - c0 + 1) > 16:
         return True
     e1x, e1y = xb - xa, yb - ya
@@ -264,15 +266,13 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, front, h
     # front-facing, and no unusable vertex (w = 0)
     ok0 = det0 * front > 1e-12 and min(wa, min(wb, wc)) > 0
     ok1 = det1 * front > 1e-12 and min(wd, min(wb, wc)) > 0
-    inv0 = 1.0 / det0 if ok0 else 0.0
-    inv1 = 1.0 / det1 if ok1 else 0.0
     for r in range(r0, r1 + 1):
         for c in range(c0, c1 + 1):
             if ok0:
-                _sample_triangle(r, c, xa, ya, wa, ua, v0, da, e1x, e1y, e2x, e2y, inv0,
+                _sample_triangle(r, c, xa, ya, wa, ua, v0, da, e1x, e1y, e2x, e2y, det0, front,
                                  wb, ub, v0, db, wc, ua, v1, dc, out_u, out_v, out_d, best_w)
             if ok1:
-                _sample_triangle(r, c, xd, yd, wd, ub, v1, dd, f1x, f1y, f2x, f2y, inv1,
+                _sample_triangle(r, c, xd, yd, wd, ub, v1, dd, f1x, f1y, f2x, f2y, det1, front,
                                  wc, ua, v1, dc, wb, ub, v0, db, out_u, out_v, out_d, best_w)
     return False
 
@@ -310,6 +310,10 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid):  # no
     # unusable vertex: behind the near plane or masked out), displacement
     x0, y0, w0, d0 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
     x1, y1, w1, d1 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
+    # per cell of a row: its box of samples, and the list of cells with a sample
+    box_r0, box_r1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
+    box_c0, box_c1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
+    cells = np.empty(wv, np.int64)
     for b in range(batch):
         cb = coeffs[b]
         bb = b if bd > 1 else 0
@@ -322,32 +326,54 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid):  # no
             d0, d1 = d1, d0
             ti = min(max(row - 1, 0), height - 1)
             v = vs[row]
+            # row constants: x_h = base + u cu + d cd
+            bx = cb[0, 0] + v * cb[2, 0]
+            by = cb[0, 1] + v * cb[2, 1]
+            bz = cb[0, 2] + v * cb[2, 2]
+            drow = disp[bb, ti]
+            # Branch-free, so that the compiler vectorises the row (w = 0 marks a vertex
+            # behind the near plane; its x, y become 0, finite placeholders).
             for j in range(wv):
-                tj = min(max(j - 1, 0), width - 1)
-                d = disp[bb, ti, tj]
+                d = drow[min(max(j - 1, 0), width - 1)]
                 u = us[j]
-                hx = cb[0, 0] + u * cb[1, 0] + v * cb[2, 0] + d * cb[3, 0]
-                hy = cb[0, 1] + u * cb[1, 1] + v * cb[2, 1] + d * cb[3, 1]
-                hz = cb[0, 2] + u * cb[1, 2] + v * cb[2, 2] + d * cb[3, 2]
-                good = hz > near
-                if bm > 0:
-                    good = good and valid_tex[b if bm > 1 else 0, ti, tj]
-                if good:
-                    inv_z = 1.0 / hz
-                    x1[j] = hx * inv_z
-                    y1[j] = hy * inv_z
-                    w1[j] = inv_z
-                else:  # finite placeholders; w = 0 rejects every triangle using the vertex
-                    x1[j] = 0.0
-                    y1[j] = 0.0
-                    w1[j] = 0.0
+                hx = bx + u * cb[1, 0] + d * cb[3, 0]
+                hy = by + u * cb[1, 1] + d * cb[3, 1]
+                hz = bz + u * cb[1, 2] + d * cb[3, 2]
+                inv_z = 1.0 / hz if hz > near else 0.0
+                x1[j] = hx * inv_z
+                y1[j] = hy * inv_z
+                w1[j] = inv_z
                 d1[j] = d
+            if bm > 0:  # masked-out texels are unusable vertices too
+                mrow = valid_tex[b if bm > 1 else 0, ti]
+                for j in range(wv):
+                    if not mrow[min(max(j - 1, 0), width - 1)]:
+                        x1[j] = 0.0
+                        y1[j] = 0.0
+                        w1[j] = 0.0
             if row == 0:
                 continue
-            va, vc = vs[row - 1], vs[row]
+            # The sample box of every cell of the row, in a loop the compiler vectorises;
+            # then the cells whose box holds a sample are listed without a branch (at 1-2x
+            # magnification a third to a half of the cells hold none, in no predictable
+            # pattern).
             for j in range(wv - 1):
-                if _raster_cell(x0, y0, w0, d0, x1, y1, w1, d1, us, j, va, vc, front_b, ho, wo,
-                                out_u, out_v, out_d, best_w):
+                box_r0[j], box_r1[j] = _sample_bounds(
+                    min(min(y0[j], y0[j + 1]), min(y1[j], y1[j + 1])),
+                    max(max(y0[j], y0[j + 1]), max(y1[j], y1[j + 1])), ho)
+                box_c0[j], box_c1[j] = _sample_bounds(
+                    min(min(x0[j], x0[j + 1]), min(x1[j], x1[j + 1])),
+                    max(max(x0[j], x0[j + 1]), max(x1[j], x1[j + 1])), wo)
+            count = 0
+            for j in range(wv - 1):
+                cells[count] = j
+                count += (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
+            va, vc = vs[row - 1], vs[row]
+            for k in range(count):
+                j = cells[k]
+                if _raster_cell(x0, y0, w0, d0, x1, y1, w1, d1, us, j, va, vc, box_r0[j],
+                                box_r1[j], box_c0[j], box_c1[j], front_b, out_u, out_v, out_d,
+                                best_w):
                     ua, ub = us[j], us[j + 1]
                     _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
                                      x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],

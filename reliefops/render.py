@@ -72,13 +72,21 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     V.check_choice(op, "method", method, RENDER_METHODS)
     sign = _prewarp.viewer_sign(side)
     dtype, device = tex.dtype, tex.device
-    frame = frame.expand(batch).to(dtype=dtype, device=device)
-    cam = cam.expand(batch).to(dtype=dtype, device=device)
     tex_size = tex.size
-    height, width = tex_size
     if margin != "auto" and (isinstance(margin, bool) or not isinstance(margin, int)
                              or margin < 0):
         V.fail(op, "margin", '"auto" or a non-negative int (texels)', repr(margin))
+    if method == "mesh" and device.type == "cpu" and _raster_cpu.AVAILABLE and margin == "auto":
+        rays = _fetch.pixel_rays(cam.expand(batch), dtype, device) if with_rays else None
+        # The compiled kernel already writes the public convention (NaN coords, +inf depth,
+        # 0 displacement where empty) and the fetch's grid_sample grid; its set-up is NumPy
+        # float64 on the frames and cameras as given (a few microseconds, where the torch
+        # path's small tensor ops cost a fifth of the kernel's time at 256x256).
+        values, depth, mask, sampling_grid = _mesh_cpu(tex, frame, cam, batch, sign)
+        return {"coords": values[:, :2], "grid": None, "sampling_grid": sampling_grid,
+                "mask": mask, "depth": depth, "displacement": values[:, 2:3], "rays": rays}
+    frame = frame.expand(batch).to(dtype=dtype, device=device)
+    cam = cam.expand(batch).to(dtype=dtype, device=device)
     rays = _fetch.pixel_rays(cam, dtype, device) if with_rays else None
     need_plane = method not in ("mesh", "raymarch") or margin != "auto"
     if need_plane:
@@ -103,13 +111,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         front = torch.where(h * sign > 0, front, torch.zeros_like(front))
         near = 1e-6 * float(frame.u_axis.norm(dim=-1).min()) if batch else 0.0  # B = 0: no min
         if device.type == "cpu" and _raster_cpu.AVAILABLE:
-            values, depth, mask, sampling_grid = _mesh_cpu(tex, frame, cam, front, near)
-            if margin == "auto":
-                # The kernel already wrote the public convention (NaN coords, +inf depth,
-                # 0 displacement where empty) and the fetch's grid_sample grid.
-                return {"coords": values[:, :2], "grid": None, "sampling_grid": sampling_grid,
-                        "mask": mask, "depth": depth, "displacement": values[:, 2:3],
-                        "rays": rays}
+            values, depth, mask, _ = _mesh_cpu(tex, frame, cam, batch, sign)
         else:
             values, depth, mask = _mesh_torch(tex, frame, cam, front, near, batch)
         coords = values[:, :2]
@@ -201,29 +203,49 @@ def _mesh_torch(tex, frame, cam, front, near, batch):
     return values, depth, mask
 
 
-def _mesh_cpu(tex, frame, cam, front, near):
-    """Same as :func:`_mesh_torch`, fused into one compiled CPU kernel."""
+def _mesh_cpu(tex, frame, cam, batch, sign):
+    """Same as :func:`_mesh_torch`, fused into one compiled CPU kernel; ``frame`` and
+    ``cam`` as given (batch 1 or ``batch``)."""
     height, width = tex.size
+
+    def array(tensor):
+        return tensor.detach().cpu().numpy().astype(np.float64, copy=False)
+
+    def apply(matrix, vector):  # batched matrix @ vector, batch 1 broadcasting
+        return (matrix @ vector[..., None])[..., 0]
+
+    origin, a, b, f = (array(x) for x in (frame.origin, frame.u_axis, frame.v_axis,
+                                          frame.height))
+    K, R, t = array(cam.K), array(cam.R), array(cam.t)
     # Homogeneous pixel of texel (u, v, d): K (R X + t) = c0 + u c1 + v c2 + d c3.
-    K, R, t = cam.K.double(), cam.R.double(), cam.t.double()
     KR = K @ R
-    c0 = (KR @ frame.origin.double()[..., None])[..., 0] + (K @ t[..., None])[..., 0]
-    c1 = (KR @ (frame.u_axis.double() / width)[..., None])[..., 0]
-    c2 = (KR @ (frame.v_axis.double() / height)[..., None])[..., 0]
-    c3 = (KR @ frame.height.double()[..., None])[..., 0]
-    coeffs = torch.stack([c0, c1, c2, c3], dim=1).numpy()
-    disp = tex.displacement.detach()[:, 0].double().numpy()
+    c0 = apply(KR, origin) + apply(K, t)
+    c1, c2, c3 = apply(KR, a / width), apply(KR, b / height), apply(KR, f)
+    c0, c1, c2, c3 = np.broadcast_arrays(c0, c1, c2, c3)
+    coeffs = np.broadcast_to(np.stack([c0, c1, c2, c3], axis=1), (batch, 4, 3))
+    # Front-facing triangles keep the orientation of the flat quad seen from the viewer's
+    # side: the sign of (a x b).f decides how the texel grid's handedness maps to the view.
+    # A camera on the wrong side of the plane, or in it, sees no front face at all: its
+    # height h = (a x b).(C - O) / (a x b).f (in units of `height`, as frame_coordinates)
+    # must be positive beyond rounding (a camera put in the plane gets h ~ 1e-17).
+    a_x_b = np.cross(a, b)
+    center = -apply(np.swapaxes(R, -1, -2), t)
+    facing = (a_x_b * f).sum(-1)
+    h = (a_x_b * (center - origin)).sum(-1) / np.where(facing != 0, facing, 1.0)
+    above = h * sign > 1e-9
+    front = np.broadcast_to(np.where(above, -np.sign(facing) * sign, 0.0), (batch,))
+    near = 1e-6 * float(np.sqrt((a * a).sum(-1)).min()) if batch else 0.0
+    disp = tex.displacement.detach()[:, 0].numpy()
     valid = None if tex.mask is None else tex.mask[:, 0].numpy()
-    dtype = tex.dtype
     out, grid = _raster_cpu.render_mesh(
-        disp, valid, coeffs, front.double().numpy(), cam.size, near,
-        np.float64 if dtype == torch.float64 else np.float32, threads=torch.get_num_threads())
+        disp, valid, coeffs, front, cam.size, near,
+        np.float64 if tex.dtype == torch.float64 else np.float32,
+        threads=torch.get_num_threads())
     packed = torch.from_numpy(out)
     values = packed[:, :3]
     depth = packed[:, 3:4]
     mask = depth < float("inf")
     return values, depth, mask, torch.from_numpy(grid)
-
 
 
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",

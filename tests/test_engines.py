@@ -47,6 +47,30 @@ def test_fused_kernel_matches_torch_rasteriser(monkeypatch, mask):
     assert (fused.color - vectorised.color).abs().amax(1, keepdim=True)[both].max() < 1e-4
 
 
+@pytest.mark.parametrize("view", ["magnified", "inside_the_relief"])
+def test_fused_kernel_matches_torch_rasteriser_close_up(monkeypatch, view):
+    """Cells covering many samples (the kernel's scanline path), and a camera inside the
+    relief volume with vertices behind it (unusable vertices, clipped triangles)."""
+    tex, frame, _ = _scene()
+    dtype = torch.float64
+    if view == "magnified":  # about 6 pixels per texel
+        eye, target, focal = [0.1, -0.2, -0.45], [0.0, 0.0, 0.0], 300.0
+    else:  # 0.12 above the plane, below the tallest relief (0.3 * 0.7 + ...)
+        eye, target, focal = [-0.5, -0.3, -0.12], [0.3, 0.1, -0.05], 60.0
+    K = torch.tensor([[focal, 0, 39.5], [0, focal, 29.5], [0, 0, 1]], dtype=dtype)
+    cam = ro.Camera.look_at(torch.tensor(eye, dtype=dtype), torch.tensor(target, dtype=dtype),
+                            torch.tensor([0.0, -1, 0], dtype=dtype), K, (60, 80))
+    fused = ro.render(tex, frame, cam)
+    monkeypatch.setattr(_raster_cpu, "AVAILABLE", False)
+    vectorised = ro.render(tex, frame, cam)
+    assert (fused.mask != vectorised.mask).float().mean() < 1e-3
+    both = fused.mask & vectorised.mask
+    assert both.sum() > 1000
+    coord_err = (fused.coords - vectorised.coords).abs().amax(1, keepdim=True)[both]
+    assert torch.quantile(coord_err, 0.99) < 1e-9
+    assert ((fused.depth - vectorised.depth).abs()[both] / fused.depth[both]).max() < 1e-6
+
+
 def test_visibility_engines_agree_on_a_warped_grid():
     torch.manual_seed(0)
     hv, wv = 20, 26

@@ -228,7 +228,8 @@ def _mesh_cpu(tex, frame, cam, batch, sign):
     # A camera on the wrong side of the plane, or in it, sees no front face at all: its
     # height h = (a x b).(C - O) / (a x b).f (in units of `height`, as frame_coordinates)
     # must be positive beyond rounding (a camera put in the plane gets h ~ 1e-17).
-    a_x_b = np.cross(a, b)
+    a_x_b = np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                      a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=-1)  # (np.cross costs more)
     center = -apply(np.swapaxes(R, -1, -2), t)
     facing = (a_x_b * f).sum(-1)
     h = (a_x_b * (center - origin)).sum(-1) / np.where(facing != 0, facing, 1.0)
@@ -237,15 +238,12 @@ def _mesh_cpu(tex, frame, cam, batch, sign):
     near = 1e-6 * float(np.sqrt((a * a).sum(-1)).min()) if batch else 0.0
     disp = tex.displacement.detach()[:, 0].numpy()
     valid = None if tex.mask is None else tex.mask[:, 0].numpy()
-    out, grid = _raster_cpu.render_mesh(
+    out, grid, mask = _raster_cpu.render_mesh(
         disp, valid, coeffs, front, cam.size, near,
         np.float64 if tex.dtype == torch.float64 else np.float32,
         threads=torch.get_num_threads())
     packed = torch.from_numpy(out)
-    values = packed[:, :3]
-    depth = packed[:, 3:4]
-    mask = depth < float("inf")
-    return values, depth, mask, torch.from_numpy(grid)
+    return packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), torch.from_numpy(grid)
 
 
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",

@@ -278,7 +278,7 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
 
 
 @_njit
-def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid):  # noqa: C901
+def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):  # noqa: C901
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
     disp: (Bd, H, W) displacement; valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
@@ -290,6 +290,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid):  # no
     grid: (B, ho, wo, 2), on return the ``grid_sample`` grid (``align_corners=False``) of
     the source texels, clamped to the texel centres (which is ``padding_mode="border"``) and
     far outside the image where empty, so ``padding_mode="zeros"`` fetches exactly 0 there.
+    mask: (B, 1, ho, wo) bool, on return True where something was drawn.
 
     The vertex grid (texel centres plus the quad's border ring) is projected one row at a
     time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
@@ -389,6 +390,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid):  # no
         for r in range(ho):
             for c in range(wo):
                 wz = best_w[r, c]
+                mask[b, 0, r, c] = wz > 0
                 if wz > 0:
                     best_w[r, c] = 1.0 / wz
                     uc = min(max(out_u[r, c], 0.5), width - 0.5)
@@ -404,10 +406,11 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                 threads: int = 1):
     """Run the fused mesh kernel.
 
-    Returns ``(out, grid)``: ``out`` is ``(B, 4, ho, wo)`` of ``dtype`` with source ``u``,
+    Returns ``(out, grid, mask)``: ``out`` is ``(B, 4, ho, wo)`` of ``dtype`` with source ``u``,
     ``v`` (NaN where empty), displacement seen (0 where empty) and camera depth (+inf where
     empty); ``grid`` is the ``(B, ho, wo, 2)`` sampling grid for
-    ``grid_sample(..., padding_mode="zeros", align_corners=False)`` (see the kernel).
+    ``grid_sample(..., padding_mode="zeros", align_corners=False)`` (see the kernel);
+    ``mask`` the ``(B, 1, ho, wo)`` coverage.
 
     Outputs are filled with ``np.full`` rather than ``np.zeros``: calloc'ed pages are only
     zeroed on first touch, inside the kernel's scattered writes, which costs more than the
@@ -421,6 +424,7 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     out[:, :2] = np.nan
     out[:, 2:] = 0.0
     grid = np.full((batch, ho, wo, 2), -3.0, dtype=dtype)
+    mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
     if valid_tex is None:
         valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
     disp = np.ascontiguousarray(disp, dtype=np.float64)
@@ -433,13 +437,13 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
         d = disp if disp.shape[0] == 1 else disp[b0:b1]
         m = valid_tex if valid_tex.shape[0] <= 1 else valid_tex[b0:b1]
         _render_mesh(d, m, coeffs[b0:b1], front[b0:b1], ho, wo, float(near), out[b0:b1],
-                     grid[b0:b1])
+                     grid[b0:b1], mask[b0:b1])
 
     chunks = min(max(int(threads), 1), batch)
     if chunks <= 1:
         run(0, batch)
-        return out, grid
+        return out, grid, mask
     bounds = np.linspace(0, batch, chunks + 1).astype(int)
     with ThreadPoolExecutor(max_workers=chunks) as pool:
         list(pool.map(run, bounds[:-1], bounds[1:]))
-    return out, grid
+    return out, grid, mask

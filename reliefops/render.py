@@ -203,9 +203,10 @@ def _mesh_torch(tex, frame, cam, front, near, batch):
     return values, depth, mask
 
 
-def _mesh_cpu(tex, frame, cam, batch, sign):
+def _mesh_cpu(tex, frame, cam, batch, sign, color=None):
     """Same as :func:`_mesh_torch`, fused into one compiled CPU kernel; ``frame`` and
-    ``cam`` as given (batch 1 or ``batch``)."""
+    ``cam`` as given (batch 1 or ``batch``).  Given ``color`` (no gradient), also its fetch
+    (see :func:`reliefops.ops._raster_cpu.render_mesh`), as a fifth item."""
     height, width = tex.size
 
     def array(tensor):
@@ -238,12 +239,25 @@ def _mesh_cpu(tex, frame, cam, batch, sign):
     near = 1e-6 * float(np.sqrt((a * a).sum(-1)).min()) if batch else 0.0
     disp = tex.displacement.detach()[:, 0].numpy()
     valid = None if tex.mask is None else tex.mask[:, 0].numpy()
+    fetch = fetched = None
+    if color is not None:
+        fetched = torch.empty((batch, color.shape[1], *cam.size), dtype=color.dtype)
+
+        def fetch(b0, b1, grid_chunk):
+            # the same grid_sample as _fetch_surface, on this chunk of views
+            image = color if color.shape[0] == 1 else color[b0:b1]
+            grid_t = torch.from_numpy(grid_chunk)
+            fetched[b0:b1] = F.grid_sample(image.expand(b1 - b0, -1, -1, -1), grid_t,
+                                           mode="bilinear", padding_mode="zeros",
+                                           align_corners=False)
+
     out, grid, mask = _raster_cpu.render_mesh(
         disp, valid, coeffs, front, cam.size, near,
         np.float64 if tex.dtype == torch.float64 else np.float32,
-        threads=torch.get_num_threads())
+        threads=torch.get_num_threads(), fetch=fetch)
     packed = torch.from_numpy(out)
-    return packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), torch.from_numpy(grid)
+    found = packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), torch.from_numpy(grid)
+    return found if color is None else (*found, fetched)
 
 
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
@@ -316,6 +330,18 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     if shading == "color" and shading_options:
         V.fail(op, "shading_options", 'empty for shading="color"',
                ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
+    if (shading == "color" and backend == "torch" and method == "mesh" and margin == "auto"
+            and batch > 1 and torch.get_num_threads() > 1 and tex.device.type == "cpu"
+            and _raster_cpu.AVAILABLE
+            and not (torch.is_grad_enabled() and tex.color.requires_grad)):
+        # A batch on several CPU threads: each kernel thread fetches the colour of its own
+        # views (the same grid_sample, per chunk) right after rasterising them; see
+        # _raster_cpu.render_mesh for why one grid_sample after the threads is slower.
+        with torch.no_grad():
+            values, depth, mask, _, color = _mesh_cpu(tex, frame, cam, batch,
+                                                      _prewarp.viewer_sign(side),
+                                                      color=tex.color)
+        return RenderResult(color=color, depth=depth, mask=mask, coords=values[:, :2])
     surface = visible_surface(tex, frame, cam, method=method, margin=margin, side=side,
                               with_rays=shading != "color")
     coords, mask = surface["coords"], surface["mask"]

@@ -86,3 +86,31 @@ def test_visibility_engines_agree_on_a_warped_grid():
     assert torch.equal(m_t, m_n)
     assert (a_t - a_n).abs().max() < 1e-9
     assert (w_t - w_n).abs().max() < 1e-12
+
+
+def test_threaded_batch_fetches_exactly_the_single_threaded_colour():
+    """With several threads, each kernel thread fetches its own views' colour (grid_sample
+    per chunk): exactly the single-threaded path's colour, mask, depth and coords."""
+    tex, frame, cam = _scene(dtype=torch.float32)
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        single = ro.render(tex, frame, cam)
+        torch.set_num_threads(2)
+        threaded = ro.render(tex, frame, cam)
+    finally:
+        torch.set_num_threads(previous)
+    assert torch.equal(single.mask, threaded.mask)
+    assert torch.equal(single.depth, threaded.depth)
+    torch.testing.assert_close(threaded.coords, single.coords, equal_nan=True)
+    assert threaded.color.dtype == torch.float32
+    assert torch.equal(threaded.color, single.color)
+    # A colour that needs a gradient takes grid_sample (differentiable) on any thread count.
+    color = tex.color.clone().requires_grad_(True)
+    torch.set_num_threads(2)
+    try:
+        out = ro.render(ro.ReliefTexture(color, tex.displacement), frame, cam)
+    finally:
+        torch.set_num_threads(previous)
+    out.color.sum().backward()
+    assert color.grad is not None and float(color.grad.abs().sum()) > 0

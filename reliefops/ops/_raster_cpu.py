@@ -403,14 +403,18 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
                 front: np.ndarray, size: tuple[int, int], near: float, dtype=np.float64,
-                threads: int = 1):
-    """Run the fused mesh kernel.
+                threads: int = 1, fetch=None):
+    """Run the fused mesh kernel (and, given ``fetch``, the fetch of each chunk's views).
 
     Returns ``(out, grid, mask)``: ``out`` is ``(B, 4, ho, wo)`` of ``dtype`` with source ``u``,
     ``v`` (NaN where empty), displacement seen (0 where empty) and camera depth (+inf where
     empty); ``grid`` is the ``(B, ho, wo, 2)`` sampling grid for
     ``grid_sample(..., padding_mode="zeros", align_corners=False)`` (see the kernel);
-    ``mask`` the ``(B, 1, ho, wo)`` coverage.
+    ``mask`` the ``(B, 1, ho, wo)`` coverage.  ``fetch(b0, b1, grid[b0:b1])``, if given, is
+    called by each chunk's own thread right after it rasterised views ``b0:b1``: for batches
+    rendered with several threads, where one ``grid_sample`` after the pool would run alone
+    and leave torch's OpenMP workers spinning for milliseconds on the cores the next call's
+    kernel threads need.
 
     Outputs are filled with ``np.full`` rather than ``np.zeros``: calloc'ed pages are only
     zeroed on first touch, inside the kernel's scattered writes, which costs more than the
@@ -438,12 +442,14 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
         m = valid_tex if valid_tex.shape[0] <= 1 else valid_tex[b0:b1]
         _render_mesh(d, m, coeffs[b0:b1], front[b0:b1], ho, wo, float(near), out[b0:b1],
                      grid[b0:b1], mask[b0:b1])
+        if fetch is not None:
+            fetch(b0, b1, grid[b0:b1])
 
     chunks = min(max(int(threads), 1), batch)
     if chunks <= 1:
         run(0, batch)
-        return out, grid, mask
-    bounds = np.linspace(0, batch, chunks + 1).astype(int)
-    with ThreadPoolExecutor(max_workers=chunks) as pool:
-        list(pool.map(run, bounds[:-1], bounds[1:]))
+    else:
+        bounds = np.linspace(0, batch, chunks + 1).astype(int)
+        with ThreadPoolExecutor(max_workers=chunks) as pool:
+            list(pool.map(run, bounds[:-1], bounds[1:]))
     return out, grid, mask

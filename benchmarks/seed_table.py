@@ -15,8 +15,13 @@ over rounds of the wall-clock time (``time.perf_counter``), reported as frames p
 the process CPU time (``time.process_time``) is kept beside it, as the load-robust measure on a
 shared machine.  The target of issue 3: reflection costs less than 1.5x plain colour.
 
+Reflection is rendered by the compiled CPU kernel (``reliefops/ops/_shade_cpu.py``) that
+``render`` runs on the CPU when no gradient is asked for; a fourth row times the
+differentiable torch ops path (what ``render`` runs with gradients or on another device) on
+the same frames, for reference (not judged against the target).
+
 Also: a breakdown of one reflection frame into the extra stages (normal conversion, normal
-fetch, shading) measured the same way.
+fetch, torch shading, the compiled reflection) measured the same way.
 
 Run: ``python benchmarks/seed_table.py [--quick] [--out PATH]``; writes
 ``benchmarks/results/seed_table.json``.
@@ -25,6 +30,7 @@ Run: ``python benchmarks/seed_table.py [--quick] [--out PATH]``; writes
 from __future__ import annotations
 
 import argparse
+import importlib
 import statistics
 import sys
 import time
@@ -41,6 +47,8 @@ import reliefops as ro  # noqa: E402
 from reliefops.ops import cubemap as cm  # noqa: E402
 from reliefops.ops import fetch as fetch_ops  # noqa: E402
 from reliefops.ops import shading as shading_ops  # noqa: E402
+
+render_module = importlib.import_module("reliefops.render")  # the module, not ro.render
 
 SEED = {"plain colour": {"software": 14.0, "seed hardware": 13.0},
         "reflection mapping": {"software": 8.3, "seed hardware": 10.4}}
@@ -111,10 +119,24 @@ def run(quick: bool = False) -> dict:
                 ro.render(tex, frame, cam, **options)
         return draw
 
+    def torch_path(draw):
+        # The differentiable torch ops path (what render runs when a gradient is asked for,
+        # or on another device): the compiled CPU reflection switched off.
+        def run_torch():
+            original_options = render_module._fused_reflect_options
+            render_module._fused_reflect_options = lambda *args, **kwargs: None
+            try:
+                draw()
+            finally:
+                render_module._fused_reflect_options = original_options
+        return run_torch
+
     modes = {
         "plain colour": frame_of(),
         "reflection (constant eye)": frame_of(shading="reflect", env=env, eye="constant"),
         "reflection (per-pixel eye)": frame_of(shading="reflect", env=env, eye="per_pixel"),
+        "reflection (per-pixel eye), torch ops path": torch_path(
+            frame_of(shading="reflect", env=env, eye="per_pixel")),
     }
     # Stages of the reflection path beyond plain colour, for one texture and view.
     tex, cam = textures[0], cameras[0]
@@ -129,17 +151,27 @@ def run(quick: bool = False) -> dict:
 
     shading_ops.shade = spy
     try:
-        ro.render(tex, frame, cam, shading="reflect", env=env, eye="constant")
+        torch_path(lambda: ro.render(tex, frame, cam, shading="reflect", env=env,
+                                     eye="constant"))()
     finally:
         shading_ops.shade = original
     surface = captured["surface"]
+    found = ro.visible_surface(tex, frame, cam, with_rays=False)
+    options = render_module._fused_reflect_options(tex, env, None, "torch", "mesh", "auto",
+                                                   "reflect", {})
+
+    def reflect_kernel():
+        return render_module._reflect_cpu(tex, frame, cam, env, "per_pixel", found, 1,
+                                          **options)
+
     stages = {
         "texel_normals (cached)": lambda: shading_ops.texel_normals(tex, frame),
         "normal fetch alone (render fuses it with colour)":
             lambda: fetch_ops.sample_texels(normals, plain.coords),
-        "shade(reflect, constant eye)": lambda: original("reflect", surface, env=env,
-                                                         eye="constant"),
+        "shade(reflect, constant eye), torch ops": lambda: original("reflect", surface, env=env,
+                                                                    eye="constant"),
         "  of which sample_cubemap": lambda: cm.sample_cubemap(env.faces, surface.normal),
+        "compiled CPU reflection on the mesh grid (render's path)": lambda: reflect_kernel(),
         "plain render, one texture": lambda: ro.render(tex, frame, cam),
     }
     with C.threads(1):
@@ -151,14 +183,15 @@ def run(quick: bool = False) -> dict:
         rows[name] = dict(figures, fps=1e3 / figures["wall_ms"], fps_cpu=1e3 / figures["cpu_ms"],
                           ratio_wall=figures["wall_ms"] / base["wall_ms"],
                           ratio_cpu=figures["cpu_ms"] / base["cpu_ms"])
-    worst = max(max(r["ratio_wall"], r["ratio_cpu"]) for n, r in rows.items()
-                if n != "plain colour")
+    # The target is render's reflection; the torch ops path row is for reference.
+    judged = [n for n in rows if n != "plain colour" and "torch ops" not in n]
+    worst = max(max(rows[n]["ratio_wall"], rows[n]["ratio_cpu"]) for n in judged)
     return {"benchmark": "seed_table", "quick": quick, "machine": C.machine_info(),
             "threads": 1, "view": [VIEW, VIEW], "texels": [TEXELS, TEXELS], "cube_face": FACE,
             "textures_per_frame": len(textures), "seed_fps": SEED, "frames": rows,
             "stages_ms": parts, "target_ratio": TARGET_RATIO,
-            "target_met": {name: r["ratio_wall"] < TARGET_RATIO and r["ratio_cpu"] < TARGET_RATIO
-                           for name, r in rows.items() if name != "plain colour"},
+            "target_met": {name: rows[name]["ratio_wall"] < TARGET_RATIO
+                           and rows[name]["ratio_cpu"] < TARGET_RATIO for name in judged},
             "worst_ratio": worst, "seconds": time.perf_counter() - started}
 
 

@@ -260,6 +260,62 @@ def _mesh_cpu(tex, frame, cam, batch, sign, color=None):
     return found if color is None else (*found, fetched)
 
 
+def _fused_reflect_options(tex, env, lights, backend, method, margin, shading,
+                           shading_options) -> dict | None:
+    """The options of the compiled CPU reflection (:mod:`reliefops.ops._shade_cpu`) when it
+    applies to this call, else None (the torch path runs): a mirror or a blend with the
+    albedo (no lights), float reflectivity and Fresnel, nothing that asks for a gradient."""
+    from reliefops.ops import _shade_cpu
+    from reliefops.ops import shading as _shading
+
+    if not (shading == "reflect" and backend == "torch" and method == "mesh"
+            and margin == "auto" and lights is None and _shade_cpu.AVAILABLE
+            and tex.device.type == "cpu" and isinstance(env, CubeMap)
+            and env.faces.dtype == tex.dtype and env.faces.device.type == "cpu"
+            and set(shading_options) <= {"reflectivity", "fresnel"}):
+        return None
+    reflectivity = shading_options.get("reflectivity", 1.0)
+    fresnel = shading_options.get("fresnel")
+    if isinstance(reflectivity, torch.Tensor) or isinstance(fresnel, torch.Tensor):
+        return None
+    # the torch path's own checks (and errors) on the values
+    _shading._check_unit_float("shade", "reflectivity", reflectivity)
+    if fresnel is not None:
+        _shading._check_unit_float("shade", "fresnel", fresnel)
+    blend = fresnel is not None or float(reflectivity) != 1.0
+    if blend and env.faces.shape[2] != tex.color.shape[1]:
+        return None  # the torch path raises the channel mismatch
+    sources = (tex.color, tex.displacement, env.faces) + (
+        () if tex.normal is None else (tex.normal,))
+    if torch.is_grad_enabled() and any(t.requires_grad for t in sources):
+        return None
+    return {"reflectivity": float(reflectivity),
+            "fresnel": None if fresnel is None else float(fresnel), "blend": blend}
+
+
+def _reflect_cpu(tex, frame, cam, env, eye, surface, batch, reflectivity, fresnel, blend):
+    """``shading="reflect"`` by the compiled CPU kernel on the mesh kernel's grid."""
+    from reliefops.ops import _shade_cpu
+    from reliefops.ops import shading as _shading
+    from reliefops.ops.cubemap import _atlas
+
+    dtype = tex.dtype
+    normals = _shading.texel_normals(tex, frame.to(dtype=dtype))
+    cam_b = cam.expand(batch)
+    K_inv = torch.linalg.inv(cam_b.K.double())
+    rays = (cam_b.R.double().transpose(-1, -2) @ K_inv).numpy()
+    axis = cam_b.forward.double()
+    axis = (axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-300)).numpy()
+    V.check_batch("shade", {"surface": batch, "env": env.batch})
+    color, normal = _shade_cpu.reflect_on_grid(
+        surface["sampling_grid"].numpy(), surface["mask"].numpy(), normals.detach().numpy(),
+        tex.color.detach().numpy() if blend else None, _atlas(env.faces).detach().numpy(),
+        env.faces.shape[-1], rays, axis, eye == "per_pixel", reflectivity, fresnel)
+    return RenderResult(color=torch.from_numpy(color), depth=surface["depth"],
+                        mask=surface["mask"], coords=surface["coords"],
+                        normal=torch.from_numpy(normal))
+
+
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
            shading: str = "color", env: CubeMap | None = None, eye: str = "per_pixel",
            lights=None, margin: int | str = "auto", backend: str = "torch",
@@ -342,9 +398,15 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
                                                       _prewarp.viewer_sign(side),
                                                       color=tex.color)
         return RenderResult(color=color, depth=depth, mask=mask, coords=values[:, :2])
+    fused_reflect = _fused_reflect_options(tex, env, lights, backend, method, margin,
+                                           shading, shading_options)
     surface = visible_surface(tex, frame, cam, method=method, margin=margin, side=side,
-                              with_rays=shading != "color")
+                              with_rays=shading != "color" and fused_reflect is None)
     coords, mask = surface["coords"], surface["mask"]
+    if fused_reflect is not None and surface["sampling_grid"] is not None:
+        return _reflect_cpu(tex, frame, cam, env, eye, surface, batch, **fused_reflect)
+    if surface["rays"] is None and shading != "color":
+        surface["rays"] = _fetch.pixel_rays(cam.expand(batch), tex.dtype, tex.device)
     if shading == "color":
         albedo = _fetch_surface(tex.color, surface, backend, batch)
         return RenderResult(color=albedo, depth=surface["depth"], mask=mask, coords=coords)

@@ -1,0 +1,114 @@
+"""The compiled CPU reflection (reliefops/ops/_shade_cpu.py) against render's torch ops path.
+
+``render(shading="reflect")`` runs the compiled kernel on the CPU when no gradient is asked
+for; the torch path (switched on here by disabling the kernel) is the reference, itself
+tested against the analytic truth in tests/test_render_shading.py.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import pytest
+import torch
+
+import reliefops as ro
+from reliefops.ops import _shade_cpu
+
+render_module = importlib.import_module("reliefops.render")
+
+pytestmark = pytest.mark.skipif(not _shade_cpu.AVAILABLE, reason="numba is not installed")
+
+
+def _scene(dtype, normal_map: bool):
+    torch.manual_seed(3)
+    height, width = 20, 28
+    v, u = torch.meshgrid(torch.arange(height, dtype=dtype) + 0.5,
+                          torch.arange(width, dtype=dtype) + 0.5, indexing="ij")
+    displacement = (0.6 * torch.exp(-((u - 10) ** 2 + (v - 9) ** 2) / 25.0)
+                    + 0.4 * ((u > 17) & (u < 23) & (v > 5) & (v < 14)).to(dtype))
+    color = torch.stack([u / width, v / height, 0.5 + 0.5 * torch.sin(u / 3)])[None]
+    normal = None
+    if normal_map:
+        n = torch.stack([0.3 * torch.cos(u / 4), 0.2 * torch.sin(v / 3), torch.ones_like(u)])
+        normal = (n / n.norm(dim=0, keepdim=True))[None]
+    tex = ro.ReliefTexture(color, displacement[None, None], normal=normal)
+    frame = ro.ReliefFrame.from_quad(torch.zeros(3, dtype=dtype), (1.2, 0.9), height_scale=0.3)
+    K = torch.tensor([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]], dtype=dtype)
+    eyes = torch.tensor([[0.4, -0.6, -1.3], [-1.0, 0.3, -0.7], [0.0, 0.1, -1.8]], dtype=dtype)
+    cam = ro.Camera.look_at(eyes, torch.zeros(3, dtype=dtype),
+                            torch.tensor([0.0, -1, 0], dtype=dtype), K, (48, 64))
+    # a high-frequency environment: any lookup error shows
+    env = ro.CubeMap(torch.rand(1, 6, 3, 16, 16, dtype=dtype))
+    return tex, frame, cam, env
+
+
+def _torch_path(monkeypatch, *args, **kwargs):
+    with monkeypatch.context() as patch:
+        patch.setattr(render_module, "_fused_reflect_options", lambda *a, **k: None)
+        return ro.render(*args, **kwargs)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("normal_map", [True, False], ids=["normal_map", "from_height"])
+@pytest.mark.parametrize("eye", ["per_pixel", "constant"])
+@pytest.mark.parametrize("options", [{}, {"reflectivity": 0.6},
+                                     {"reflectivity": 0.9, "fresnel": 0.04}],
+                         ids=["mirror", "blend", "fresnel"])
+def test_compiled_reflection_matches_the_torch_path(monkeypatch, dtype, normal_map, eye,
+                                                    options):
+    tex, frame, cam, env = _scene(dtype, normal_map)
+    assert render_module._fused_reflect_options(tex, env, None, "torch", "mesh", "auto",
+                                                "reflect", options) is not None
+    fused = ro.render(tex, frame, cam, shading="reflect", env=env, eye=eye, **options)
+    reference = _torch_path(monkeypatch, tex, frame, cam, shading="reflect", env=env, eye=eye,
+                            **options)
+    assert torch.equal(fused.mask, reference.mask)
+    assert fused.mask.sum() > 1500
+    assert torch.equal(fused.depth, reference.depth)
+    assert fused.color.dtype == dtype and fused.normal.dtype == dtype
+    # float32: the torch path computes the cube-atlas coordinate (~100 texels) in float32,
+    # the kernel in float64; on a random 16-texel face that moves a lookup by ~1e-5.
+    atol = 2e-4 if dtype == torch.float32 else 1e-9
+    torch.testing.assert_close(fused.color, reference.color, atol=atol, rtol=0)
+    torch.testing.assert_close(fused.normal, reference.normal, atol=atol, rtol=0)
+    empty = ~fused.mask.expand_as(fused.color)
+    assert bool((fused.color[empty] == 0).all())
+
+
+def test_what_the_compiled_path_leaves_to_torch():
+    tex, frame, cam, env = _scene(torch.float32, True)
+    options = render_module._fused_reflect_options
+    # lights (a Lambert base), tensor reflectivity, another backend or method, gradients
+    light = ro.DirectionalLight([0.0, 0, 1.0], [1.0, 1, 1])
+    assert options(tex, env, light, "torch", "mesh", "auto", "reflect", {}) is None
+    assert options(tex, env, None, "torch", "mesh", "auto", "reflect",
+                   {"reflectivity": torch.tensor(0.5)}) is None
+    assert options(tex, env, None, "opencv", "mesh", "auto", "reflect", {}) is None
+    assert options(tex, env, None, "torch", "splat", "auto", "reflect", {}) is None
+    assert options(tex, env, None, "torch", "mesh", 0, "reflect", {}) is None
+    faces = env.faces.clone().requires_grad_(True)
+    assert options(tex, ro.CubeMap(faces), None, "torch", "mesh", "auto", "reflect",
+                   {}) is None
+    with torch.no_grad():
+        assert options(tex, ro.CubeMap(faces), None, "torch", "mesh", "auto", "reflect",
+                       {}) is not None
+
+
+def test_a_gradient_request_takes_the_differentiable_path():
+    tex, frame, cam, env = _scene(torch.float64, True)
+    faces = env.faces.clone().requires_grad_(True)
+    out = ro.render(tex, frame, cam, shading="reflect", env=ro.CubeMap(faces))
+    out.color.sum().backward()
+    assert faces.grad is not None and float(faces.grad.abs().sum()) > 0
+
+
+def test_bad_reflectivity_gets_the_same_error_on_both_paths(monkeypatch):
+    tex, frame, cam, env = _scene(torch.float32, True)
+    with pytest.raises(ValueError, match=r"reflectivity.*in \[0, 1\].*but got 1.5"):
+        ro.render(tex, frame, cam, shading="reflect", env=env, reflectivity=1.5)
+    with pytest.raises(ValueError, match=r"reflectivity.*in \[0, 1\].*but got 1.5"):
+        _torch_path(monkeypatch, tex, frame, cam, shading="reflect", env=env,
+                    reflectivity=1.5)
+    with pytest.raises(ValueError, match=r"fresnel.*in \[0, 1\].*but got -0.1"):
+        ro.render(tex, frame, cam, shading="reflect", env=env, fresnel=-0.1)

@@ -206,7 +206,8 @@ def _mesh_torch(tex, frame, cam, front, near, batch):
 def _mesh_cpu(tex, frame, cam, batch, sign, color=None):
     """Same as :func:`_mesh_torch`, fused into one compiled CPU kernel; ``frame`` and
     ``cam`` as given (batch 1 or ``batch``).  Given ``color`` (no gradient), also its fetch
-    (see :func:`reliefops.ops._raster_cpu.render_mesh`), as a fifth item."""
+    (see :func:`reliefops.ops._raster_cpu.render_mesh`) as a fifth item, and no sampling
+    grid (None)."""
     height, width = tex.size
 
     def array(tensor):
@@ -256,7 +257,8 @@ def _mesh_cpu(tex, frame, cam, batch, sign, color=None):
         np.float64 if tex.dtype == torch.float64 else np.float32,
         threads=torch.get_num_threads(), fetch=fetch)
     packed = torch.from_numpy(out)
-    found = packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), torch.from_numpy(grid)
+    sampling_grid = None if grid is None else torch.from_numpy(grid)
+    found = packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), sampling_grid
     return found if color is None else (*found, fetched)
 
 
@@ -387,12 +389,11 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
         V.fail(op, "shading_options", 'empty for shading="color"',
                ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
     if (shading == "color" and backend == "torch" and method == "mesh" and margin == "auto"
-            and batch > 1 and torch.get_num_threads() > 1 and tex.device.type == "cpu"
-            and _raster_cpu.AVAILABLE
+            and batch > 1 and tex.device.type == "cpu" and _raster_cpu.AVAILABLE
             and not (torch.is_grad_enabled() and tex.color.requires_grad)):
-        # A batch on several CPU threads: each kernel thread fetches the colour of its own
-        # views (the same grid_sample, per chunk) right after rasterising them; see
-        # _raster_cpu.render_mesh for why one grid_sample after the threads is slower.
+        # A batch on the CPU: each view's colour is fetched (the same grid_sample, view by
+        # view) by the kernel thread that drew it, right after; see _raster_cpu.render_mesh
+        # for why one grid_sample of the whole batch afterwards is slower.
         with torch.no_grad():
             values, depth, mask, _, color = _mesh_cpu(tex, frame, cam, batch,
                                                       _prewarp.viewer_sign(side),

@@ -88,23 +88,31 @@ def test_visibility_engines_agree_on_a_warped_grid():
     assert (w_t - w_n).abs().max() < 1e-12
 
 
-def test_threaded_batch_fetches_exactly_the_single_threaded_colour():
-    """With several threads, each kernel thread fetches its own views' colour (grid_sample
-    per chunk): exactly the single-threaded path's colour, mask, depth and coords."""
+def test_batched_colour_is_exactly_the_per_view_colour_on_any_thread_count():
+    """A batch's colour is fetched view by view by the kernel thread that drew the view
+    (grid_sample per view): exactly the colour, mask, depth and coords of per-view calls."""
     tex, frame, cam = _scene(dtype=torch.float32)
     previous = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        single = ro.render(tex, frame, cam)
-        torch.set_num_threads(2)
-        threaded = ro.render(tex, frame, cam)
+        full = cam.expand(cam.batch)
+        views = [ro.render(tex, frame, ro.Camera(full.K[i:i + 1], full.R[i:i + 1],
+                                                 full.t[i:i + 1], cam.size))
+                 for i in range(cam.batch)]
+        batched = {}
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            batched[threads] = ro.render(tex, frame, cam)
     finally:
         torch.set_num_threads(previous)
-    assert torch.equal(single.mask, threaded.mask)
-    assert torch.equal(single.depth, threaded.depth)
-    torch.testing.assert_close(threaded.coords, single.coords, equal_nan=True)
-    assert threaded.color.dtype == torch.float32
-    assert torch.equal(threaded.color, single.color)
+    for out in batched.values():
+        assert out.color.dtype == torch.float32
+        for i, one in enumerate(views):
+            assert torch.equal(out.mask[i:i + 1], one.mask)
+            assert torch.equal(out.depth[i:i + 1], one.depth)
+            assert torch.equal(out.color[i:i + 1], one.color)
+            torch.testing.assert_close(out.coords[i:i + 1], one.coords, equal_nan=True,
+                                       atol=0, rtol=0)
     # A colour that needs a gradient takes grid_sample (differentiable) on any thread count.
     color = tex.color.clone().requires_grad_(True)
     torch.set_num_threads(2)

@@ -410,11 +410,12 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     ``v`` (NaN where empty), displacement seen (0 where empty) and camera depth (+inf where
     empty); ``grid`` is the ``(B, ho, wo, 2)`` sampling grid for
     ``grid_sample(..., padding_mode="zeros", align_corners=False)`` (see the kernel);
-    ``mask`` the ``(B, 1, ho, wo)`` coverage.  ``fetch(b0, b1, grid[b0:b1])``, if given, is
-    called by each chunk's own thread right after it rasterised views ``b0:b1``: for batches
-    rendered with several threads, where one ``grid_sample`` after the pool would run alone
-    and leave torch's OpenMP workers spinning for milliseconds on the cores the next call's
-    kernel threads need.
+    ``mask`` the ``(B, 1, ho, wo)`` coverage.  ``fetch(b0, b1, grid_part)``, if given, is
+    called right after views ``b0:b1`` are rasterised, with their grid, by the thread that
+    drew them; ``grid`` is then None (the grid is per-view scratch).  That is for batches:
+    with several threads, one ``grid_sample`` after the pool would run alone and leave
+    torch's OpenMP workers spinning for milliseconds on the cores the next call's kernel
+    threads need; with one, a whole batch's grid would be fresh memory paid in page faults.
 
     Outputs are filled with ``np.full`` rather than ``np.zeros``: calloc'ed pages are only
     zeroed on first touch, inside the kernel's scattered writes, which costs more than the
@@ -427,7 +428,8 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     out = np.empty((batch, 4, ho, wo), dtype=dtype)
     out[:, :2] = np.nan
     out[:, 2:] = 0.0
-    grid = np.full((batch, ho, wo, 2), -3.0, dtype=dtype)
+    # With a fetch the grid is scratch, one view at a time (see below); else returned.
+    grid = None if fetch is not None else np.full((batch, ho, wo, 2), -3.0, dtype=dtype)
     mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
     if valid_tex is None:
         valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
@@ -436,14 +438,25 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
     front = np.ascontiguousarray(front, dtype=np.float64)
 
-    def run(b0: int, b1: int) -> None:
+    def draw(b0: int, b1: int, grid_part: np.ndarray) -> None:
         # A per-item texture or mask is sliced with the cameras; a shared one (batch 1) is not.
         d = disp if disp.shape[0] == 1 else disp[b0:b1]
         m = valid_tex if valid_tex.shape[0] <= 1 else valid_tex[b0:b1]
         _render_mesh(d, m, coeffs[b0:b1], front[b0:b1], ho, wo, float(near), out[b0:b1],
-                     grid[b0:b1], mask[b0:b1])
-        if fetch is not None:
-            fetch(b0, b1, grid[b0:b1])
+                     grid_part, mask[b0:b1])
+
+    def run(b0: int, b1: int) -> None:
+        if fetch is None:
+            draw(b0, b1, grid[b0:b1])
+            return
+        # One view at a time through a small scratch grid, fetched while it is still in
+        # cache: a whole batch's grid is fresh memory, whose first-touch page faults cost
+        # more than its fetch.
+        scratch = np.empty((1, ho, wo, 2), dtype=dtype)
+        for item in range(b0, b1):
+            scratch.fill(-3.0)
+            draw(item, item + 1, scratch)
+            fetch(item, item + 1, scratch)
 
     chunks = min(max(int(threads), 1), batch)
     if chunks <= 1:

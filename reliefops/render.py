@@ -164,6 +164,10 @@ def _fetch_surface(image: torch.Tensor, surface: dict, backend: str, batch: int
         return F.grid_sample(V.broadcast_batch(image, batch),
                              surface["sampling_grid"].to(image.dtype), mode="bilinear",
                              padding_mode="zeros", align_corners=False)
+    if (backend == "opencv" and surface["sampling_grid"] is not None
+            and image.dtype == torch.float32):
+        # The kernel's grid is 0-padded by construction: one remap, no mask pass.
+        return _fetch.remap_on_grid(image, surface["sampling_grid"])
     grid = surface["grid"]
     if grid is None:
         grid = torch.nan_to_num(surface["coords"], nan=0.0)

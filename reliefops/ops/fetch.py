@@ -9,6 +9,8 @@ and ``cv2.remap`` with ``INTER_LINEAR | WARP_RELATIVE_MAP`` (``"opencv"``).
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -176,14 +178,26 @@ def _sample_torch(image: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
                          align_corners=False)
 
 
+def _remap_groups(channels: int) -> list[tuple[int, int]]:
+    """Channel ranges of at most 4 channels, none of exactly 2: OpenCV 5 interpolates float
+    maps exactly for 1-, 3- and 4-channel float32 images, but a 2-channel one takes the
+    1/32 fixed-point weights (errors of 1e-2, measured)."""
+    groups = [(c0, min(c0 + 4, channels)) for c0 in range(0, channels, 4)]
+    if groups and groups[-1][1] - groups[-1][0] == 2:
+        c0 = groups.pop()[0]
+        groups += [(c0, c0 + 1), (c0 + 1, c0 + 2)]
+    return groups
+
+
 def _sample_opencv(image: torch.Tensor, coords: torch.Tensor, batch: int) -> torch.Tensor:
     """``cv2.remap`` with ``INTER_LINEAR | WARP_RELATIVE_MAP``, minding OpenCV's quirks.
 
-    OpenCV 5 interpolates float maps exactly only for float32 images of at most 4 channels
-    (other images fall back to 1/32 fixed-point weights), it has no batch axis, and it adds a
+    OpenCV 5 interpolates float maps exactly only for float32 images of 1, 3 or 4 channels
+    (others fall back to 1/32 fixed-point weights), it has no batch axis, and it adds a
     relative map to the absolute destination row in float32.  So: one call per batch item
-    (rows stay small, below SHRT_MAX), channels in groups of at most 4, and float64 images as
-    a float32 high part plus a float32 remainder, summed back in float64.
+    (rows stay small, below SHRT_MAX), channels in groups of 1, 3 or 4
+    (:func:`_remap_groups`), and float64 images as a float32 high part plus a float32
+    remainder, summed back in float64.
     """
     import cv2
 
@@ -192,31 +206,107 @@ def _sample_opencv(image: torch.Tensor, coords: torch.Tensor, batch: int) -> tor
     dtype = image.dtype
     if batch == 0 or channels == 0 or out_h == 0 or out_w == 0:  # cv2.remap rejects empties
         return image.new_zeros(batch, channels, out_h, out_w)
-    src = image.detach().to("cpu", torch.float64 if dtype == torch.float64 else torch.float32)
-    src = src.permute(0, 2, 3, 1).numpy()  # (Bi, H, W, C)
-    parts = [src.astype(np.float32)]
-    if dtype == torch.float64:
-        parts.append((src - parts[0].astype(np.float64)).astype(np.float32))
-    # Border clamp first (texel centres u - 0.5 in [0, W - 1]), the replicate border of
-    # grid_sample; the relative map is source pixel minus destination pixel.
-    c = V.broadcast_batch(coords, batch).detach().to("cpu", torch.float64)
-    xs = torch.arange(out_w, dtype=torch.float64)[None, None, :]
-    ys = torch.arange(out_h, dtype=torch.float64)[None, :, None]
-    map_x = ((c[:, 0] - 0.5).clamp(0, width - 1) - xs).to(torch.float32).numpy()
-    map_y = ((c[:, 1] - 0.5).clamp(0, height - 1) - ys).to(torch.float32).numpy()
-    out = np.zeros((batch, out_h, out_w, channels), dtype=np.float64)
     flags = cv2.INTER_LINEAR | cv2.WARP_RELATIVE_MAP
+    # Border clamp first (texel centres u - 0.5 in [0, W - 1]), the replicate border of
+    # grid_sample; the relative map is source pixel minus destination pixel.  float32
+    # images take float32 maps (the offsets are small: a float32 relative map is what
+    # OpenCV adds to the destination pixel anyway); float64 ones float64 arithmetic first.
+    work = torch.float64 if dtype == torch.float64 else torch.float32
+    c = V.broadcast_batch(coords, batch).detach().to("cpu", work).numpy()
+    xs = np.arange(out_w, dtype=c.dtype)[None, None, :]
+    ys = np.arange(out_h, dtype=c.dtype)[None, :, None]
+    map_x = (np.clip(c[:, 0] - 0.5, 0, width - 1) - xs).astype(np.float32)
+    map_y = (np.clip(c[:, 1] - 0.5, 0, height - 1) - ys).astype(np.float32)
+    src = image.detach().to("cpu", work).permute(0, 2, 3, 1).numpy()  # (Bi, H, W, C)
+    if dtype != torch.float64:
+        # One remap per item and group of <= 4 channels, written straight into the
+        # channel-first result.
+        out = np.empty((batch, channels, out_h, out_w), dtype=np.float32)
+        for b in range(batch):  # OpenCV has no batch axis: the calls it needs
+            item = src[0 if src.shape[0] == 1 else b]
+            for c0, c1 in _remap_groups(channels):
+                res = cv2.remap(np.ascontiguousarray(item[:, :, c0:c1]), map_x[b],
+                                map_y[b], flags, borderMode=cv2.BORDER_REPLICATE)
+                # OpenCV drops the channel axis of single-channel images.
+                out[b, c0:c1] = res.reshape(out_h, out_w, -1).transpose(2, 0, 1)
+        return torch.from_numpy(out).to(device=image.device, dtype=dtype)
+    parts = [src.astype(np.float32)]
+    parts.append((src - parts[0].astype(np.float64)).astype(np.float32))
+    out = np.zeros((batch, out_h, out_w, channels), dtype=np.float64)
     # OpenCV has no batched remap: this loop is over the calls OpenCV needs, at its boundary.
     for b in range(batch):
         item = 0 if src.shape[0] == 1 else b
         for part in parts:
-            for c0 in range(0, channels, 4):
-                chunk = np.ascontiguousarray(part[item, :, :, c0:c0 + 4])
+            for c0, c1 in _remap_groups(channels):
+                chunk = np.ascontiguousarray(part[item, :, :, c0:c1])
                 res = cv2.remap(chunk, map_x[b], map_y[b], flags,
                                 borderMode=cv2.BORDER_REPLICATE)
-                # OpenCV drops the channel axis of single-channel images.
-                out[b, :, :, c0:c0 + 4] += res.reshape(out_h, out_w, -1)
+                out[b, :, :, c0:c1] += res.reshape(out_h, out_w, -1)
     return torch.from_numpy(out).permute(0, 3, 1, 2).to(device=image.device, dtype=dtype)
+
+
+_CHANNELS_LAST_CACHE: dict[tuple, tuple] = {}
+# Larger images are converted on every call rather than kept twice in memory.
+_CHANNELS_LAST_CACHE_BYTES = 64 << 20
+
+
+def _channels_last(image: torch.Tensor) -> list:
+    """Per batch item, the image's channel groups (:func:`_remap_groups`) as contiguous
+    ``(H, W, c)`` float32 arrays, the layout ``cv2.remap`` takes.  Cached (a few entries, by identity and
+    in-place version, through a weak reference): a static texture seen from many cameras is
+    converted once, and the conversion costs as much as the remap."""
+    key = (id(image), image._version)
+    hit = _CHANNELS_LAST_CACHE.get(key)
+    if hit is not None and hit[0]() is image:
+        return hit[1]
+    hwc = image.detach().permute(0, 2, 3, 1).numpy()
+    groups = [[np.ascontiguousarray(item[:, :, c0:c1]) for c0, c1 in
+               _remap_groups(image.shape[1])] for item in hwc]
+    if image.numel() * image.element_size() <= _CHANNELS_LAST_CACHE_BYTES:
+        for stale in [k for k, v in _CHANNELS_LAST_CACHE.items() if v[0]() is None]:
+            del _CHANNELS_LAST_CACHE[stale]
+        while len(_CHANNELS_LAST_CACHE) >= 4:
+            del _CHANNELS_LAST_CACHE[next(iter(_CHANNELS_LAST_CACHE))]
+        _CHANNELS_LAST_CACHE[key] = (weakref.ref(image), groups)
+    return groups
+
+
+def remap_on_grid(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """``cv2.remap`` through a ``grid_sample`` grid whose points are clamped to the texel
+    centres where covered and far outside where empty (the CPU mesh kernel's grid): float32,
+    channels in groups of 1, 3 or 4 (:func:`_remap_groups`),
+    absolute float32 maps (exact for views below 2^16 pixels: OpenCV 5 interpolates float
+    maps exactly), ``BORDER_CONSTANT`` 0 where empty, so no separate mask.  Same values as
+    :func:`sample_texels` with ``backend="opencv"`` there, to float32 rounding.
+
+    Args:
+        image: ``(B, C, H, W)`` float32 (batch ``B`` or 1), on the CPU.
+        grid: ``(B, h, w, 2)`` float32, ``align_corners=False`` normalised.
+
+    Returns:
+        ``(B, C, h, w)`` float32.
+    """
+    import cv2
+
+    batch, out_h, out_w = grid.shape[:3]
+    _, channels, height, width = image.shape
+    if batch == 0 or channels == 0 or out_h == 0 or out_w == 0:
+        return image.new_zeros(batch, channels, out_h, out_w)
+    g = grid.detach().numpy()
+    # grid_sample's unnormalisation: pixel x = ((g + 1) W - 1) / 2
+    map_x = np.ascontiguousarray(g[..., 0] * (0.5 * width) + (0.5 * width - 0.5),
+                                 dtype=np.float32)
+    map_y = np.ascontiguousarray(g[..., 1] * (0.5 * height) + (0.5 * height - 0.5),
+                                 dtype=np.float32)
+    src = _channels_last(image)
+    out = np.empty((batch, channels, out_h, out_w), dtype=np.float32)
+    for b in range(batch):  # OpenCV has no batch axis: the calls it needs
+        item = src[0 if len(src) == 1 else b]
+        for (c0, c1), chunk in zip(_remap_groups(channels), item, strict=True):
+            res = cv2.remap(chunk, map_x[b], map_y[b], cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            out[b, c0:c1] = res.reshape(out_h, out_w, -1).transpose(2, 0, 1)
+    return torch.from_numpy(out)
 
 
 def fetch_offset(image: torch.Tensor, offset_map: OffsetMap, backend: str = "torch"

@@ -64,8 +64,10 @@ def test_sample_texels_backends_agree_float32(channels, shapes):
     assert float((a - b).abs().max()) < 1e-4
 
 
-@pytest.mark.parametrize("channels", [5, 7])
+@pytest.mark.parametrize("channels", [2, 5, 6, 7])
 def test_sample_texels_backends_agree_many_channels(channels):
+    """Including 2 and 6 channels: OpenCV remaps a 2-channel float image with 1/32
+    fixed-point weights, so groups of 2 are split (1e-2 errors otherwise)."""
     image = torch.rand(1, channels, 9, 9, generator=torch.Generator().manual_seed(0))
     coords = random_coords(1, (12, 12), (9, 9), seed=2)
     a, b = F.sample_texels(image, coords, "torch"), F.sample_texels(image, coords, "opencv")
@@ -298,3 +300,27 @@ def test_project_points_inverts_pixel_rays():
     behind = cam.center[:, :, None, None] - rays
     pix, z = F.project_points(behind, cam)
     assert bool((z < 0).all()) and bool((pix == 0).all())
+
+
+@pytest.mark.parametrize("channels", [1, 3, 6])
+def test_remap_on_grid_matches_grid_sample_and_sees_in_place_edits(channels):
+    """The OpenCV fetch render uses on the CPU mesh kernel's grid: grid_sample's values with
+    zeros padding (empty pixels point far outside), any channel count (groups of <= 4), and
+    a texture edited in place is converted again (its cached layout is keyed by version)."""
+    from reliefops.ops.fetch import remap_on_grid
+
+    torch.manual_seed(1)
+    image = torch.rand(1, channels, 12, 17)
+    grid = torch.rand(2, 9, 11, 2) * 2 - 1
+    # clamp to the texel centres, as the kernel's grid is, and mark a few pixels empty
+    half = torch.tensor([1.0 / 17, 1.0 / 12])
+    grid = torch.maximum(torch.minimum(grid, 1 - half), -1 + half)
+    grid[0, :3, :4] = -3.0
+    expected = torch.nn.functional.grid_sample(image.expand(2, -1, -1, -1), grid, mode="bilinear",
+                             padding_mode="zeros", align_corners=False)
+    got = remap_on_grid(image, grid)
+    assert got.shape == (2, channels, 9, 11) and got.dtype == torch.float32
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=0)
+    assert bool((got[0, :, :3, :4] == 0).all())
+    image.mul_(0.5)  # in place: a new version, so a new conversion
+    torch.testing.assert_close(remap_on_grid(image, grid), 0.5 * expected, atol=1e-5, rtol=0)

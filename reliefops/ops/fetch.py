@@ -252,9 +252,9 @@ _CHANNELS_LAST_CACHE_BYTES = 64 << 20
 
 def _channels_last(image: torch.Tensor) -> list:
     """Per batch item, the image's channel groups (:func:`_remap_groups`) as contiguous
-    ``(H, W, c)`` float32 arrays, the layout ``cv2.remap`` takes.  Cached (a few entries, by identity and
-    in-place version, through a weak reference): a static texture seen from many cameras is
-    converted once, and the conversion costs as much as the remap."""
+    ``(H, W, c)`` float32 arrays, the layout ``cv2.remap`` takes.  Cached (a few entries,
+    by identity and in-place version, through a weak reference): a static texture seen from
+    many cameras is converted once, and the conversion costs as much as the remap."""
     key = (id(image), image._version)
     hit = _CHANNELS_LAST_CACHE.get(key)
     if hit is not None and hit[0]() is image:

@@ -166,7 +166,7 @@ def run(quick: bool = False) -> dict:
 
     stages = {
         "texel_normals (cached)": lambda: shading_ops.texel_normals(tex, frame),
-        "normal fetch alone (render fuses it with colour)":
+        "normal fetch alone (the torch ops path fuses it with colour)":
             lambda: fetch_ops.sample_texels(normals, plain.coords),
         "shade(reflect, constant eye), torch ops": lambda: original("reflect", surface, env=env,
                                                                     eye="constant"),

@@ -167,6 +167,21 @@ def _sample_bounds(lo, hi, size):
 
 
 @_njit_inline
+def _write_fragment(r, c, lw0, lw1, lw2, u0, v0, d0, u1, v1, d1, u2, v2, d2, out_u, out_v,
+                    out_d, best_w):
+    """The z-test of a fragment with barycentrics ``l`` times vertex ``w = 1/z`` (``lw``):
+    its ``1/z`` is their sum; if nearer than the pixel's, write it and the
+    perspective-correct attributes."""
+    wfrag = lw0 + lw1 + lw2
+    if wfrag > best_w[r, c]:
+        best_w[r, c] = wfrag
+        inv = 1.0 / wfrag
+        out_u[r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
+        out_v[r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
+        out_d[r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+
+
+@_njit_inline
 def _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, det, front, w1, u1, v1,
                      d1, w2, u2, v2, d2, out_u, out_v, out_d, best_w):
     """z-test sample ``(c, r)`` against the triangle of vertex 0 and edges ``e1``, ``e2``
@@ -188,16 +203,8 @@ def _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, det, fron
     inv_det = 1.0 / det
     l1 = a1 * inv_det
     l2 = a2 * inv_det
-    lw0 = max(1.0 - l1 - l2, 0.0) * w0
-    lw1 = max(l1, 0.0) * w1
-    lw2 = max(l2, 0.0) * w2
-    wfrag = lw0 + lw1 + lw2
-    if wfrag > best_w[r, c]:
-        best_w[r, c] = wfrag
-        inv = 1.0 / wfrag
-        out_u[r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
-        out_v[r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
-        out_d[r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+    _write_fragment(r, c, max(1.0 - l1 - l2, 0.0) * w0, max(l1, 0.0) * w1, max(l2, 0.0) * w2,
+                    u0, v0, d0, u1, v1, d1, u2, v2, d2, out_u, out_v, out_d, best_w)
 
 
 @_njit_inline
@@ -228,16 +235,8 @@ def _raster_triangle(x0, y0, w0, u0, v0, d0, x1, y1, w1, u1, v1, d1, x2, y2, w2,
         s0, s1 = _sample_bounds(lo, hi, wo)
         for c in range(s0, s1 + 1):
             l0, l1, l2 = _clamped_barycentric(c - x0, yr - y0, e1x, e1y, e2x, e2y, det)
-            lw0 = l0 * w0
-            lw1 = l1 * w1
-            lw2 = l2 * w2
-            wfrag = lw0 + lw1 + lw2
-            if wfrag > best_w[r, c]:
-                best_w[r, c] = wfrag
-                inv = 1.0 / wfrag
-                out_u[r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
-                out_v[r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
-                out_d[r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+            _write_fragment(r, c, l0 * w0, l1 * w1, l2 * w2, u0, v0, d0, u1, v1, d1, u2, v2,
+                            d2, out_u, out_v, out_d, best_w)
 
 
 @_njit_inline

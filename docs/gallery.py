@@ -8,8 +8,9 @@ Pictures (all PNG; each caption in the docs names its file):
 - ``environment_cross.png``: the demo's procedural cube map as a horizontal cross.
 - ``shadings.png``: one relief in colour, lambert, phong, reflect (per-pixel eye) and
   reflect (constant eye), beside the cube map used.
-- ``methods.png``: ``mesh``, ``two_pass`` and ``splat`` beside the ray-traced truth
-  (tests/groundtruth.py), with each method's PSNR in the console output.
+- ``methods.png``: the ray-traced truth (tests/groundtruth.py), ``mesh``, ``two_pass`` and
+  ``splat`` on two test scenes (tests/scenes.py: ``pillar_oblique`` on top,
+  ``plateau_edge`` below), with each method's PSNR in the console output.
 - ``depth.png``: a render's camera depth (``Z``), false-coloured.
 - ``composite.png``: a relief z-composited with a polygon plane cutting through it.
 - ``object_turn.png``: the demo object turning (a strip of views).
@@ -94,29 +95,30 @@ def main() -> None:
     # Methods beside the ray-traced truth.
     from tests.groundtruth import raymarch
 
-    y, x = torch.meshgrid(torch.linspace(-1, 1, 96), torch.linspace(-1, 1, 96), indexing="ij")
-    steps = ((x.abs() < 0.45) & (y.abs() < 0.45)).double() * 0.6
-    pillar = torch.exp(-((x - 0.55) ** 2 + (y + 0.5) ** 2) / 0.01) * 0.95
-    disp = torch.maximum(steps, pillar).clamp(0, 1)
-    checker = ((torch.floor((x + 1) * 3) + torch.floor((y + 1) * 3)) % 2)
-    shade = 0.55 + 0.45 * disp  # brighter on top, so the steps read at a glance
-    color = torch.stack([(0.35 + 0.5 * checker) * shade, (0.55 - 0.2 * checker) * shade,
-                         (0.8 - 0.5 * checker) * shade])
-    mtex = ro.ReliefTexture(color[None].double(), disp[None, None].double())
-    mframe = ro.ReliefFrame.from_quad(torch.zeros(3, dtype=torch.float64), (1.0, 1.0), 0.4)
-    K = torch.tensor([[190.0, 0, 89.5], [0, 190.0, 89.5], [0, 0, 1]], dtype=torch.float64)
-    mcam = ro.Camera.look_at(torch.tensor([1.0, -0.6, -1.1], dtype=torch.float64),
-                             torch.zeros(3, dtype=torch.float64),
-                             torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64), K, (180, 180))
-    truth = raymarch(mtex, mframe, mcam)
-    images = [torch.where(truth.mask, truth.color, torch.ones_like(truth.color))[0].float()]
-    print("method     PSNR vs ray-traced truth (pixels both cover)")
-    for method in ("mesh", "two_pass", "splat"):
-        out = ro.render(mtex, mframe, mcam, method=method)
-        both = (out.mask & truth.mask).double()
-        print(f"{method:10s} {_psnr(out.color, truth.color, both):6.2f} dB")
-        images.append(torch.where(out.mask, out.color, torch.ones_like(out.color))[0].float())
-    written.append(write_image(OUT / "methods.png", _strip(images)))
+    # The methods beside the ray-traced truth, on two of the test scenes (tests/scenes.py):
+    # one thin tall pillar seen obliquely, and a plateau whose wall faces the camera.
+    from tests.scenes import scene as test_scene
+
+    rows = []
+    print("scene           method     PSNR vs ray-traced truth (pixels both cover)")
+    for name in ("pillar_oblique", "plateau_edge"):
+        case = test_scene(name, size=64, magnification=2.0, max_view=200)
+        view = ro.Camera(case.cam.K[:1], case.cam.R[:1], case.cam.t[:1], case.cam.size)
+        truth = raymarch(case.tex, case.frame, view)
+        black = torch.zeros_like(truth.color)
+        images = [torch.where(truth.mask, truth.color, black)[0].float()]
+        for method in ("mesh", "two_pass", "splat"):
+            out = ro.render(case.tex, case.frame, view, method=method)
+            both = (out.mask & truth.mask).double()
+            print(f"{name:15s} {method:10s} {_psnr(out.color, truth.color, both):6.2f} dB")
+            images.append(torch.where(out.mask, out.color, black)[0].float())
+        rows.append(_strip(images))
+    width = max(row.shape[-1] for row in rows)
+    rows = [torch.cat([row, torch.ones(3, row.shape[1], width - row.shape[-1])], dim=-1)
+            for row in rows]
+    gap = torch.ones(3, 6, width)
+    written.append(write_image(OUT / "methods.png", torch.cat([rows[0], gap, rows[1]], dim=1)))
+
 
     # Depth, false-coloured (near = yellow, far = purple), and a composite with a plane.
     z = res.depth[0, 0]

@@ -263,6 +263,21 @@ def composite(result: RenderResult, scene_color: torch.Tensor,
     return RenderResult(out_color, out_depth, mask, coords, normal, face)
 
 
+def _first_argmax(score: torch.Tensor) -> torch.Tensor:
+    """``score.argmax(dim=-1)`` (the first maximum: the lowest index wins exact ties) for a
+    short last dim, as a running comparison: ``argmax`` over a last dim of a few entries
+    costs ~80 ns per row on CPU (5 ms for a 256x256 view of six faces), these elementwise
+    passes a few microseconds each."""
+    best = torch.zeros(score.shape[:-1], dtype=torch.long, device=score.device)
+    best_score = score[..., 0]
+    for n in range(1, score.shape[-1]):
+        candidate = score[..., n]
+        better = candidate > best_score
+        best_score = torch.where(better, candidate, best_score)
+        best = torch.where(better, torch.full_like(best, n), best)
+    return best
+
+
 def zmin_stack(color: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor,
                coords: torch.Tensor, normal: torch.Tensor | None = None,
                face: torch.Tensor | None = None, priority: torch.Tensor | None = None,
@@ -290,8 +305,7 @@ def zmin_stack(color: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor,
         candidate = mask.movedim(1, -1) & (depth_last <= nearest[..., None] + tolerance)
         lowest = torch.full_like(depth_last, float("-inf"))
         score = torch.where(candidate, priority.movedim(1, -1).to(depth.dtype), lowest)
-        # argmax returns the first maximum: the lowest index wins exact ties.
-        best = score.argmax(dim=-1)
+        best = _first_argmax(score)
     best = best[:, None]  # (B, 1, C=1, h, w) index into the stack dim
     any_mask = mask.any(dim=1)
 

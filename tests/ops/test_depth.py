@@ -67,3 +67,26 @@ def test_bad_planes_and_types():
         window_depth([1.0], 1.0, 2.0)
     with pytest.raises(ReliefValueError, match=r"`near` must be a float, a 0-d tensor or a"):
         window_depth(z, torch.ones(2, 2), 3.0)
+
+
+def test_zmin_stack_priority_picks_the_best_candidate_and_the_lowest_index_on_ties():
+    """Within the depth tolerance the highest priority wins, then the lowest index (the
+    running comparison that replaced argmax must keep argmax's first-maximum rule)."""
+    from reliefops.ops.depth import _first_argmax, zmin_stack
+
+    torch.manual_seed(0)
+    scores = torch.randint(0, 3, (2, 5, 4, 6)).double()
+    assert torch.equal(_first_argmax(scores), scores.argmax(-1))
+    # three renders of one pixel row: depths 1.0, 1.05, 3.0; priorities 0, 2, 9
+    depth = torch.tensor([1.0, 1.05, 3.0]).reshape(1, 3, 1, 1, 1).expand(1, 3, 1, 1, 2)
+    color = torch.arange(3.0).reshape(1, 3, 1, 1, 1).expand(1, 3, 3, 1, 2)
+    mask = torch.ones(1, 3, 1, 1, 2, dtype=torch.bool)
+    coords = torch.zeros(1, 3, 2, 1, 2)
+    priority = torch.tensor([0.0, 2.0, 9.0]).reshape(1, 3, 1, 1, 1).expand(1, 3, 1, 1, 2)
+    plain = zmin_stack(color, depth, mask, coords)
+    assert bool((plain.color == 0).all())  # the nearest
+    picked = zmin_stack(color, depth, mask, coords, priority=priority, tolerance=0.1)
+    assert bool((picked.color == 1).all())  # best priority within 0.1 of the nearest
+    tied = zmin_stack(color, depth, mask, coords, priority=torch.zeros_like(priority),
+                      tolerance=0.1)
+    assert bool((tied.color == 0).all())  # equal priority: the lowest index

@@ -139,8 +139,10 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
             visible_box = torch.stack([pu.min() - 1, pv.min() - 1, pu.max() + 1, pv.max() + 1])
         om = _prewarp.offset_map(tex, frame, cam.center, method=method, margin=margin,
                                  side=side, visible_box=visible_box)
-        coords, displacement, mask = _fetch.sample_offset_map(om, plane)
+        coords, displacement, mask = _fetch.sample_offset_map(om, plane, tex_size)
         mask = mask & hit
+        if margin != "auto":  # the map's cells reach half a texel past its domain
+            mask = mask & _within_margin(plane, hit, margin, tex_size)
         safe_h = torch.where(h != 0, h, torch.ones_like(h))[:, None, None, None]
         depth = z_plane * (safe_h - displacement) / safe_h
 

@@ -124,12 +124,13 @@ def test_two_pass_loses_a_thin_tall_pillar_seen_obliquely():
     """Oliveira's serial warp resolves visibility row by row before the column pass has moved
     samples apart: a thin tall pillar seen obliquely loses samples (DESIGN.md).  Measured at
     40 texels: mesh covers 100 % of the pillar's pixels (IoU 1.000, 43 dB), two_pass 79 %
-    (IoU 0.980, 33 dB): the pillar breaks into pieces."""
+    (IoU 0.992, 33 dB): the pillar breaks into pieces.  (The whole view's IoU says little:
+    the pillar is a few dozen pixels of it.)"""
     sc, truth = case("pillar_oblique")
     mesh_out, two_out = render(sc, "mesh"), render(sc, "two_pass")
     mesh, two_pass = compare(mesh_out, truth), compare(two_out, truth)
     assert float(mesh["iou"][0]) >= 0.99, mesh
-    assert float(two_pass["iou"][0]) <= float(mesh["iou"][0]) - 0.01, (mesh, two_pass)
+    assert float(two_pass["iou"][0]) < float(mesh["iou"][0]), (mesh, two_pass)
     assert float(two_pass["psnr"][0]) <= float(mesh["psnr"][0]) - 5.0, (mesh, two_pass)
     # Where the pillar is (the truth sees its upper part), not elsewhere.
     pillar = truth.mask & (truth.displacement > 0.3)
@@ -261,20 +262,14 @@ def test_scene_figures_are_finite():
         assert all(math.isfinite(x) for x in values.tolist()), (key, rows)
 
 
-@pytest.mark.parametrize("method", [
-    "mesh",
-    pytest.param("two_pass", marks=pytest.mark.xfail(strict=True, reason=(
-        "known bug: the texture-space offset map's coverage of a raised border is off by up to "
-        "half a texel (a rim lost on one side, source coords outside [0, W] x [0, H] on the "
-        "other); flips to a pass when fixed"))),
-    pytest.param("splat", marks=pytest.mark.xfail(strict=True, reason=(
-        "known bug: same border coverage as two_pass (shared offset-map read)"))),
-])
+@pytest.mark.parametrize("method", ["mesh", "two_pass", "splat"])
 def test_raised_border_is_covered_exactly(method):
     """A constant plateau d = 0.5 over the whole quad: its border is a plane edge, not a
     wall, so every method should cover exactly the quad's [0, W] x [0, H] at that height.
-    Measured: mesh IoU 1.000; two_pass and splat IoU 0.947, 76 truth pixels missed along two
-    edges, 28 extra along the other two, 31 of them with source coords outside the texture."""
+    The texture-space methods used to draw it to the nearest half cell of their offset map
+    (IoU 0.947: 76 truth pixels missed along two edges, 28 extra along the other two, 31 of
+    them with source coords outside the texture); sample_offset_map now cuts the border where
+    the source crosses it (see its docstring)."""
     H = W = 16
     f64 = {"dtype": torch.float64}
     gen = torch.Generator().manual_seed(0)

@@ -340,7 +340,8 @@ def _check_offset_map(op: str, offset_map: object) -> None:
                V.ReliefTypeError)
 
 
-def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor
+def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor,
+                      tex_size: tuple[int, int] | None = None
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Read an offset map at arbitrary plane positions, without blending across edges.
 
@@ -353,7 +354,12 @@ def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor
         ``positions`` are ``(B, 2, h, w)`` base-plane texel coordinates (``u`` first);
         a position is covered when at least half of its bilinear footprint (the weights of
         its four neighbouring cell centres) is; the surface it sees is that of its heaviest
-        covered neighbour.
+        covered neighbour.  Given ``tex_size`` ``(H, W)``, the quad's own border is cut where
+        the source crosses it rather than at the nearest half cell: a position whose source
+        falls outside ``[0, W] x [0, H]`` is empty, and within a texel of the border any
+        covered neighbour covers it.  The edge is then placed to within a cell times the
+        map's local stretch (``|1 - (h - d) / h|`` for a plateau at ``d``: hundredths of a
+        texel for ordinary relief), the error of carrying the nearest cell's offset.
 
     Returns:
         ``(source, displacement, mask)``: ``(B, 2, h, w)`` source texel coordinates
@@ -399,10 +405,18 @@ def sample_offset_map(offset_map: OffsetMap, positions: torch.Tensor
         (src_v - ref_v).abs() <= _CONTINUITY_TEXELS)
     wk = valid_w * close
     total_w = wk.sum(1)
-    mask_out = covered & (total_w > 0)
     safe_w = torch.where(total_w > 0, total_w, torch.ones_like(total_w))
     acc_off = torch.stack([(wk * off_u).sum(1), (wk * off_v).sum(1)], dim=1)
     source = positions + acc_off / safe_w[:, None]
+    if tex_size is not None:
+        height, width = V.check_size("sample_offset_map", "tex_size", tex_size)
+        ref_u, ref_v = ref_u[:, 0], ref_v[:, 0]
+        near_border = ((ref_u <= 1.0) | (ref_u >= width - 1.0) | (ref_v <= 1.0)
+                       | (ref_v >= height - 1.0))
+        covered = torch.where(near_border, valid_w.sum(1) > 0, covered)
+        su, sv = source[:, 0], source[:, 1]
+        covered = covered & (su >= 0) & (su <= width) & (sv >= 0) & (sv <= height)
+    mask_out = covered & (total_w > 0)
     source = torch.where(mask_out[:, None], source, torch.full_like(source, float("nan")))
     displacement = torch.where(mask_out, (wk * disp_k).sum(1) / safe_w,
                                torch.zeros_like(total_w))

@@ -324,3 +324,32 @@ def test_remap_on_grid_matches_grid_sample_and_sees_in_place_edits(channels):
     assert bool((got[0, :, :3, :4] == 0).all())
     image.mul_(0.5)  # in place: a new version, so a new conversion
     torch.testing.assert_close(remap_on_grid(image, grid), 0.5 * expected, atol=1e-5, rtol=0)
+
+
+def test_sample_offset_map_cuts_a_raised_border_where_the_source_crosses_it():
+    """A constant plateau (d = 0.5) over the whole quad: its edge at u = 0 and u = W pre-warps
+    to P = E + (X - E) h / (h - d) about the epipole E.  Given tex_size the read-back covers
+    that span to within a cell times the map's stretch |1 - (h - d) / h| (0.05 texel here:
+    the nearest covered cell's offset is carried to the edge) instead of half a cell, and
+    every source lies in [0, W] x [0, H]."""
+    H = W = 16
+    dtype = torch.float64
+    tex = ro.ReliefTexture(torch.rand(1, 3, H, W, dtype=dtype),
+                           torch.full((1, 1, H, W), 0.5, dtype=dtype))
+    frame = ro.ReliefFrame.from_quad(torch.zeros(3, dtype=dtype), (1.0, 1.0), height_scale=0.2)
+    center = torch.tensor([[0.3, 0.2, -1.5]], dtype=dtype)
+    om = P.offset_map(tex, frame, center, method="mesh", margin="auto")
+    u_e, v_e, h = P.frame_coordinates(frame, center, (H, W))[0].tolist()
+    scale = h / (h - 0.5)
+    lo, hi = u_e + (0.0 - u_e) * scale, u_e + (W - u_e) * scale
+    u = torch.linspace(-2.0, W + 2.0, 2001, dtype=dtype)
+    positions = torch.stack([u, torch.full_like(u, H / 2)])[None, :, None, :]
+    source, _, mask = F.sample_offset_map(om, positions, (H, W))
+    covered = u[mask[0, 0, 0]]
+    stretch = abs(1 - 1 / scale) + 0.01  # + the sampling step of the line
+    assert abs(float(covered.min()) - lo) < stretch and abs(float(covered.max()) - hi) < stretch
+    seen = source[0, 0, 0][mask[0, 0, 0]]
+    assert float(seen.min()) >= 0.0 and float(seen.max()) <= W
+    # Without tex_size: the half-cell rule of the map's resolution (what the fix replaced).
+    _, _, coarse = F.sample_offset_map(om, positions)
+    assert abs(float(u[coarse[0, 0, 0]].max()) - hi) > 0.1

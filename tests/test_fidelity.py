@@ -93,15 +93,13 @@ def test_mesh_float64_and_opencv_backend_match_the_truth_alike():
 # (median PSNR, worst PSNR, worst IoU, worst median depth error) each must reach; the measured
 # figures are in benchmarks/results/fidelity.json and the report.
 BOUNDS = {
-    # measured at 40 texels: median 36.9 dB, worst 23.8 dB (pillars), IoU >= 0.929
-    # (plateau_edge), median depth error <= 3e-4
-    "two_pass": (33.0, 21.0, 0.90, 0.001),
-    # splat measured: worst IoU 0.949 (plateau_edge, view 0): a texture-space map decides
-    # coverage at texel resolution, so a silhouette lands up to half a cell off, and at 1x
-    # magnification under an oblique view that is one row of pixels along the quad's edge.
-    # Measured at 40 texels: median 35.3 dB, worst 28.2 dB (pillars), median depth error
-    # <= 5e-4.
-    "splat": (32.0, 25.0, 0.93, 0.002),
+    # measured at 40 texels: median 37.1 dB, worst 23.8 dB (pillars), IoU >= 0.974, median
+    # depth error <= 3e-4 (IoU was >= 0.929 before sample_offset_map cut the quad's border
+    # where the source crosses it; it used to land up to half a cell off)
+    "two_pass": (33.0, 21.0, 0.96, 0.001),
+    # splat measured at 40 texels: median 35.3 dB, worst 28.3 dB (pillars), IoU >= 0.984
+    # (0.949 before the border fix), median depth error <= 5e-4.
+    "splat": (32.0, 25.0, 0.975, 0.002),
     # raymarch measured at 40 texels: median 43 dB, worst 36.9 dB (pillars), IoU >= 0.9946
     # (a linear search of 2 steps per texel can step over the thinnest features).
     "raymarch": (38.0, 33.0, 0.99, 0.001),

@@ -280,13 +280,13 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):  # noqa: C901
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
-    disp: (Bd, H, W) displacement; valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
+    disp: (Bd, H, W) displacement (float32 or float64); valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
     coeffs: (B, 4, 3) with x_h = c0 + u c1 + v c2 + d c3 the homogeneous pixel of texel
     (u, v, d) (its third component is camera z); front: (B,) orientation of front faces.
-    out: (B, 4, ho, wo): source u, v (NaN-filled), displacement seen (zero-filled) and,
-    on return, camera depth (zero-filled on entry: the kernel z-tests on 1/z in that slot;
-    +inf where empty on return).
-    grid: (B, ho, wo, 2), on return the ``grid_sample`` grid (``align_corners=False``) of
+    out: (B, 4, ho, wo): on return source u, v (NaN where empty), displacement seen (0 where
+    empty) and camera depth (+inf where empty); slot 3 zero-filled on entry (the kernel
+    z-tests on 1/z there), the others need no initial value.
+    grid: (B, ho, wo, 2), any initial value; on return the ``grid_sample`` grid (``align_corners=False``) of
     the source texels, clamped to the texel centres (which is ``padding_mode="border"``) and
     far outside the image where empty, so ``padding_mode="zeros"`` fetches exactly 0 there.
     mask: (B, 1, ho, wo) bool, on return True where something was drawn.
@@ -396,8 +396,13 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
                     vc = min(max(out_v[r, c], 0.5), height - 0.5)
                     grid[b, r, c, 0] = uc * sx - 1.0
                     grid[b, r, c, 1] = vc * sy - 1.0
-                else:
+                else:  # the public convention of an empty pixel
                     best_w[r, c] = np.inf
+                    out_u[r, c] = np.nan
+                    out_v[r, c] = np.nan
+                    out_d[r, c] = 0.0
+                    grid[b, r, c, 0] = -3.0
+                    grid[b, r, c, 1] = -3.0
 
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
@@ -416,23 +421,24 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     torch's OpenMP workers spinning for milliseconds on the cores the next call's kernel
     threads need; with one, a whole batch's grid would be fresh memory paid in page faults.
 
-    Outputs are filled with ``np.full`` rather than ``np.zeros``: calloc'ed pages are only
-    zeroed on first touch, inside the kernel's scattered writes, which costs more than the
-    rasterisation of a 256x256 grid.  With ``threads > 1`` a batch is split into contiguous
+    The z-buffer is zero-filled by a plain write rather than ``np.zeros``: calloc'ed pages
+    are only zeroed on first touch, inside the kernel's scattered writes, which costs more
+    than the rasterisation of a 256x256 grid; every other output is written by the kernel's
+    last pass, empty pixels included.  With ``threads > 1`` a batch is split into contiguous
     chunks rendered concurrently (the kernel releases the GIL; each chunk writes its own
     slice of the outputs).
     """
     batch = coeffs.shape[0]
     ho, wo = size
     out = np.empty((batch, 4, ho, wo), dtype=dtype)
-    out[:, :2] = np.nan
-    out[:, 2:] = 0.0
+    out[:, 3] = 0.0  # the z-buffer; the kernel's last pass writes every other empty pixel
     # With a fetch the grid is scratch, one view at a time (see below); else returned.
-    grid = None if fetch is not None else np.full((batch, ho, wo, 2), -3.0, dtype=dtype)
+    grid = None if fetch is not None else np.empty((batch, ho, wo, 2), dtype=dtype)
     mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
     if valid_tex is None:
         valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
-    disp = np.ascontiguousarray(disp, dtype=np.float64)
+    # float32 or float64 as given (a conversion would cost a pass over the texture)
+    disp = np.ascontiguousarray(disp)
     valid_tex = np.ascontiguousarray(valid_tex, dtype=np.bool_)
     coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
     front = np.ascontiguousarray(front, dtype=np.float64)
@@ -453,7 +459,6 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
         # more than its fetch.
         scratch = np.empty((1, ho, wo, 2), dtype=dtype)
         for item in range(b0, b1):
-            scratch.fill(-3.0)
             draw(item, item + 1, scratch)
             fetch(item, item + 1, scratch)
 

@@ -280,15 +280,17 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):  # noqa: C901
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
-    disp: (Bd, H, W) displacement (float32 or float64); valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
+    disp: (Bd, H, W) displacement (float32 or float64);
+    valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
     coeffs: (B, 4, 3) with x_h = c0 + u c1 + v c2 + d c3 the homogeneous pixel of texel
     (u, v, d) (its third component is camera z); front: (B,) orientation of front faces.
     out: (B, 4, ho, wo): on return source u, v (NaN where empty), displacement seen (0 where
     empty) and camera depth (+inf where empty); slot 3 zero-filled on entry (the kernel
     z-tests on 1/z there), the others need no initial value.
-    grid: (B, ho, wo, 2), any initial value; on return the ``grid_sample`` grid (``align_corners=False``) of
-    the source texels, clamped to the texel centres (which is ``padding_mode="border"``) and
-    far outside the image where empty, so ``padding_mode="zeros"`` fetches exactly 0 there.
+    grid: (B, ho, wo, 2), any initial value; on return the ``grid_sample`` grid
+    (``align_corners=False``) of the source texels, clamped to the texel centres (which is
+    ``padding_mode="border"``) and far outside the image where empty, so
+    ``padding_mode="zeros"`` fetches exactly 0 there.
     mask: (B, 1, ho, wo) bool, on return True where something was drawn.
 
     The vertex grid (texel centres plus the quad's border ring) is projected one row at a

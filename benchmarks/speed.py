@@ -26,10 +26,7 @@ the pixels both cover, and the IoU of the coverage masks.
 
 Also: batched throughput (16 views of one texture in one call against 16 single calls), the
 ratios to warpFrame that issue 2 sets as targets (mesh <= 3x, splat <= 1.5x), and a profile
-of ``render(method="mesh")`` single-threaded (torch.profiler ops + cProfile functions).  The
-targets are judged on an interleaved head-to-head (rounds of warpFrame then the targeted
-method, each called twice and timed warm; the median of the per-round ratios), since rows
-timed one after another see different machine states on a shared machine.
+of ``render(method="mesh")`` single-threaded (torch.profiler ops + cProfile functions).
 
 Run: ``python benchmarks/speed.py [--quick] [--out PATH]``.
 """
@@ -40,7 +37,6 @@ import argparse
 import cProfile
 import io
 import pstats
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -265,60 +261,25 @@ def run(quick: bool = False) -> dict:
             rows.append({**previous, "threads": C.thread_label(threads),
                          "note": "pure Python: same as 1 thread"})
 
-    # The targets' head-to-head, interleaved: in each round warpFrame, then each targeted
-    # method, each called twice and timed on its second (warm) call, and the ratio of the
-    # two; the median over rounds.  A change of machine load (or the first rows' machine
-    # state) then hits both sides alike, where the rows above are timed one after another;
-    # the untimed first call keeps one side's data from evicting the other's from cache.
-    targets = {"mesh": 3.0, "splat": 1.5}
-    interleaved: dict = {}
-    if rgbd is not None:
-        rounds = 8 if quick else 30
-        warp = warpframe_call(rgbd, Rt, K)
-        for threads in (1, None):
-            label = C.thread_label(threads)
-            calls = {(m, b): reliefops_call(tex, frame, cam, m, b) for m in targets
-                     for b in BACKENDS if not isinstance(fidelity_cache.get((m, b)), Exception)}
-            with C.threads(threads):
-                for call in (warp, *calls.values()):
-                    call()
-                    call()
-                samples = {key: [] for key in calls}
-                for _ in range(rounds):
-                    for key, call in calls.items():
-                        warp()
-                        start = time.perf_counter()
-                        warp()
-                        peer_ms = time.perf_counter() - start
-                        call()
-                        start = time.perf_counter()
-                        call()
-                        samples[key].append((time.perf_counter() - start) / peer_ms)
-            for key, values in samples.items():
-                interleaved[(*key, label)] = statistics.median(values)
-
     # Ratios to warpFrame, per thread setting and backend.
     ratios = []
     for threads in (1, None):
         label = C.thread_label(threads)
         peer = next((r for r in rows if r["name"] == "cv2.warpFrame" and r["threads"] == label),
                     None)
-        for method in ("mesh", "splat", "two_pass", "raymarch"):
-            target = targets.get(method)
+        for method, target in (("mesh", 3.0), ("splat", 1.5), ("two_pass", None),
+                               ("raymarch", None)):
             for backend in BACKENDS:
                 row = next(r for r in rows if r["name"] == f"reliefops {method}"
                            and r["variant"] == backend and r["threads"] == label)
                 ok = peer is not None and row["median_ms"] is not None
                 ratio = row["median_ms"] / peer["median_ms"] if ok else None
                 ratio_min = row["min_ms"] / peer["min_ms"] if ok else None
-                head_to_head = interleaved.get((method, backend, label))
-                judged = head_to_head if head_to_head is not None else ratio
                 ratios.append({"method": method, "backend": backend, "threads": label,
-                               "ratio_interleaved": head_to_head,
                                "ratio_to_warpFrame": ratio, "ratio_of_minima": ratio_min,
                                "target": target,
-                               "meets_target": (None if judged is None or target is None
-                                                else judged <= target)})
+                               "meets_target": (None if ratio is None or target is None
+                                                else ratio <= target)})
 
     # Batched throughput: 16 views of one texture in one call vs 16 single calls.
     azimuths = [360.0 * k / BATCH_VIEWS for k in range(BATCH_VIEWS)]
@@ -392,13 +353,13 @@ def report(result: dict) -> str:
              "",
              C.table(rows, ["method", "variant", "threads", "median ms", "min ms", "runs",
                                 "PSNR dB", "IoU", "note"]), ""]
-    ratio_rows = [[r["method"], r["backend"], r["threads"], r.get("ratio_interleaved"),
-                   r["ratio_to_warpFrame"], r["ratio_of_minima"], r["target"],
+    ratio_rows = [[r["method"], r["backend"], r["threads"], r["ratio_to_warpFrame"],
+                   r["ratio_of_minima"], r["target"],
                    {None: "n/a", True: "yes", False: "NO"}[r["meets_target"]]]
                   for r in result["ratios"]]
-    lines += ["### ratio to cv2.warpFrame (target judged on the interleaved median)", "",
-              C.table(ratio_rows, ["method", "backend", "threads", "x warpFrame (interleaved)",
-                                   "x (row medians)", "x (row minima)", "target", "met"]), ""]
+    lines += ["### ratio to cv2.warpFrame (target judged on medians)", "",
+              C.table(ratio_rows, ["method", "backend", "threads", "x warpFrame (median)",
+                                   "x warpFrame (min)", "target", "met"]), ""]
     batch_rows = [[b["method"], b["threads"], b["single_ms"], b["batched_ms"], b["singles_ms"],
                    b["batched_over_single"], b["batched_over_singles"]]
                   for b in result["batched"]]

@@ -39,13 +39,13 @@ Reflection follows GLSL: ``reflect(I, N) = I - 2 (N . I) N``.
 from __future__ import annotations
 
 import math
-import weakref
 from functools import lru_cache
 
 import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
+from reliefops._cache import TensorCache
 
 __all__ = [
     "FACE_NAMES",
@@ -427,7 +427,7 @@ def sample_cubemap(faces: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
     return out * V.broadcast_batch(valid, batch).reshape(batch, 1, *rest)
 
 
-_ATLAS_CACHE: dict[int, tuple] = {}
+_ATLAS_CACHE = TensorCache(8)
 
 
 def _atlas(faces: torch.Tensor) -> torch.Tensor:
@@ -439,16 +439,9 @@ def _atlas(faces: torch.Tensor) -> torch.Tensor:
     """
     if faces.requires_grad and torch.is_grad_enabled():
         return _build_atlas(faces)
-    key = id(faces)
-    hit = _ATLAS_CACHE.get(key)
-    if hit is not None and hit[0]() is faces and hit[1] == faces._version:
-        return hit[2]
-    atlas = _build_atlas(faces.detach())
-    if len(_ATLAS_CACHE) >= 8:
-        for stale in [k for k, v in _ATLAS_CACHE.items() if v[0]() is None] or \
-                list(_ATLAS_CACHE)[:1]:
-            del _ATLAS_CACHE[stale]
-    _ATLAS_CACHE[key] = (weakref.ref(faces), faces._version, atlas)
+    atlas = _ATLAS_CACHE.get(faces)
+    if atlas is None:
+        atlas = _ATLAS_CACHE.put(faces, _build_atlas(faces.detach()))
     return atlas
 
 

@@ -9,13 +9,12 @@ and ``cv2.remap`` with ``INTER_LINEAR | WARP_RELATIVE_MAP`` (``"opencv"``).
 
 from __future__ import annotations
 
-import weakref
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
+from reliefops._cache import TensorCache
 from reliefops.ops.prewarp import OffsetMap
 from reliefops.types import Camera, ReliefFrame
 
@@ -245,7 +244,7 @@ def _sample_opencv(image: torch.Tensor, coords: torch.Tensor, batch: int) -> tor
     return torch.from_numpy(out).permute(0, 3, 1, 2).to(device=image.device, dtype=dtype)
 
 
-_CHANNELS_LAST_CACHE: dict[tuple, tuple] = {}
+_CHANNELS_LAST_CACHE = TensorCache(4)
 # Larger images are converted on every call rather than kept twice in memory.
 _CHANNELS_LAST_CACHE_BYTES = 64 << 20
 
@@ -255,19 +254,14 @@ def _channels_last(image: torch.Tensor) -> list:
     ``(H, W, c)`` float32 arrays, the layout ``cv2.remap`` takes.  Cached (a few entries,
     by identity and in-place version, through a weak reference): a static texture seen from
     many cameras is converted once, and the conversion costs as much as the remap."""
-    key = (id(image), image._version)
-    hit = _CHANNELS_LAST_CACHE.get(key)
-    if hit is not None and hit[0]() is image:
-        return hit[1]
+    groups = _CHANNELS_LAST_CACHE.get(image)
+    if groups is not None:
+        return groups
     hwc = image.detach().permute(0, 2, 3, 1).numpy()
     groups = [[np.ascontiguousarray(item[:, :, c0:c1]) for c0, c1 in
                _remap_groups(image.shape[1])] for item in hwc]
     if image.numel() * image.element_size() <= _CHANNELS_LAST_CACHE_BYTES:
-        for stale in [k for k, v in _CHANNELS_LAST_CACHE.items() if v[0]() is None]:
-            del _CHANNELS_LAST_CACHE[stale]
-        while len(_CHANNELS_LAST_CACHE) >= 4:
-            del _CHANNELS_LAST_CACHE[next(iter(_CHANNELS_LAST_CACHE))]
-        _CHANNELS_LAST_CACHE[key] = (weakref.ref(image), groups)
+        _CHANNELS_LAST_CACHE.put(image, groups)
     return groups
 
 

@@ -13,13 +13,13 @@ Convention:
 from __future__ import annotations
 
 import math
-import weakref
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
+from reliefops._cache import TensorCache
 from reliefops.types import DirectionalLight, PointLight, ReliefFrame
 
 
@@ -257,23 +257,21 @@ def texel_normals(tex, frame: ReliefFrame) -> torch.Tensor:
     if cacheable:
         # A static texture seen by many cameras (the seed's case) converts its normals once.
         # The key: the map by identity and in-place version, the (tiny) frame by value.
-        key = (id(source), source._version, source.dtype, str(source.device),
+        key = (source.dtype, str(source.device),
                tuple(tuple(t.detach().cpu().reshape(-1).tolist()) for t in tensors[1:]))
-        hit = _NORMALS_CACHE.get(key)
-        if hit is not None and hit[0]() is source:
-            return hit[1]
+        hit = _NORMALS_CACHE.get(source, key)
+        if hit is not None:
+            return hit
     if tex.normal is not None:
         normals = tangent_to_world(tex.normal, frame)
     else:
         normals = normals_from_displacement(tex.displacement, frame)
     if cacheable:
-        while len(_NORMALS_CACHE) >= 4:
-            del _NORMALS_CACHE[next(iter(_NORMALS_CACHE))]
-        _NORMALS_CACHE[key] = (weakref.ref(source), normals)
+        _NORMALS_CACHE.put(source, normals, key)
     return normals
 
 
-_NORMALS_CACHE: dict[tuple, tuple] = {}
+_NORMALS_CACHE = TensorCache(4)
 
 
 def decode_normal_map(rgb: torch.Tensor, convention: str = "opengl") -> torch.Tensor:

@@ -395,7 +395,7 @@ def sample_cubemap(faces: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
     faces = check_faces(op, "faces", faces)
     directions = check_directions(op, "directions", directions)
     batch = V.check_batch(op, {"faces": faces.shape[0], "directions": directions.shape[0]})
-    B_f, _, C, S, _ = faces.shape
+    _, _, C, S, _ = faces.shape
     rest = tuple(directions.shape[2:])
     directions = directions.to(faces.dtype)
     # A sum is non-finite iff a component is (or it overflows): one fast reduction.
@@ -412,19 +412,28 @@ def sample_cubemap(faces: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
     grid = faces.new_empty(directions.shape[0], *rest, 2)
     grid[..., 0] = sc * inverse * (S / P)
     grid[..., 1] = face * (1.0 / 3.0) + tc * inverse * (S / (6.0 * P)) - 5.0 / 6.0
-    grid = grid.reshape(directions.shape[0], -1, 1, 2)
-    if B_f == 1 and batch > 1:
-        # One environment, many views: fold the batch into the grid (no atlas copies).
+    out = _sample_broadcast(atlas, grid, batch).reshape(batch, C, *rest)
+    return out * V.broadcast_batch(valid, batch).reshape(batch, 1, *rest)
+
+
+def _sample_broadcast(image: torch.Tensor, grid: torch.Tensor, batch: int) -> torch.Tensor:
+    """Bilinear, border-padded ``grid_sample`` of ``image`` ``(Bi, C, Hi, Wi)`` at the
+    normalised points ``grid`` ``(Bg, ..., 2)``, batches 1 or ``batch``; returns
+    ``(batch, C, N)`` with ``N`` the points per item.  One image and many point sets (one
+    environment, many views) folds the batch into the points: no copies of the image."""
+    channels = image.shape[1]
+    grid = grid.reshape(grid.shape[0], -1, 1, 2)
+    if image.shape[0] == 1 and batch > 1:
         grid = grid.reshape(1, -1, 1, 2)
     elif grid.shape[0] != batch:
         grid = grid.expand(batch, -1, -1, -1)
-    if atlas.shape[0] != grid.shape[0]:
-        atlas = atlas.expand(grid.shape[0], -1, -1, -1)
-    out = F.grid_sample(atlas, grid, mode="bilinear", padding_mode="border",
+    if image.shape[0] != grid.shape[0]:
+        image = image.expand(grid.shape[0], -1, -1, -1)
+    out = F.grid_sample(image, grid, mode="bilinear", padding_mode="border",
                         align_corners=False)  # (b, C, N, 1)
-    out = out.reshape(C, batch, -1).transpose(0, 1) if out.shape[0] != batch else out
-    out = out.reshape(batch, C, *rest)
-    return out * V.broadcast_batch(valid, batch).reshape(batch, 1, *rest)
+    if out.shape[0] != batch:
+        return out.reshape(channels, batch, -1).transpose(0, 1)
+    return out.reshape(batch, channels, -1)
 
 
 _ATLAS_CACHE = TensorCache(8)
@@ -513,7 +522,7 @@ def sample_latlong(image: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
     image = V.check_image(op, "image", image)
     directions = check_directions(op, "directions", directions)
     batch = V.check_batch(op, {"image": image.shape[0], "directions": directions.shape[0]})
-    B_i, C, H, W = image.shape
+    _, C, H, W = image.shape
     rest = tuple(directions.shape[2:])
     s, t = direction_to_latlong(directions.to(image.dtype))
     # One wrapped column on each side makes the horizontal lookup periodic; border padding
@@ -521,16 +530,7 @@ def sample_latlong(image: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
     wrapped = torch.cat([image[..., -1:], image, image[..., :1]], dim=-1)
     gx = (s * W + 1) * (2.0 / (W + 2)) - 1
     gy = 2 * t - 1
-    grid = torch.stack([gx, gy], dim=-1).reshape(directions.shape[0], -1, 1, 2)
-    if B_i == 1 and batch > 1:
-        grid = grid.reshape(1, -1, 1, 2)
-    elif grid.shape[0] != batch:
-        grid = grid.expand(batch, -1, -1, -1)
-    if wrapped.shape[0] != grid.shape[0]:
-        wrapped = wrapped.expand(grid.shape[0], -1, -1, -1)
-    out = F.grid_sample(wrapped, grid, mode="bilinear", padding_mode="border",
-                        align_corners=False)
-    out = out.reshape(C, batch, -1).transpose(0, 1) if out.shape[0] != batch else out
+    out = _sample_broadcast(wrapped, torch.stack([gx, gy], dim=-1), batch)
     out = out.reshape(batch, C, *rest)
     # Within a texel of either pole, fade to the mean of the edge row with weight
     # (1 - distance in texels)^2, as OpenImageIO does: without it the lookup at the pole

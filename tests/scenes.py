@@ -26,7 +26,9 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
+import reliefops as ro
 from reliefops.types import Camera, ReliefFrame, ReliefTexture
+from tests.groundtruth import raymarch
 
 __all__ = [
     "Scene",
@@ -375,3 +377,23 @@ def compare(result, truth) -> dict[str, torch.Tensor]:
         "coverage": both.sum(dim=(1, 2, 3)).double()
         / truth.mask.sum(dim=(1, 2, 3)).double().clamp_min(1),
     }
+
+
+def check_against_truth_and_mesh(method: str, psnr_min: float, coords_median_max: float,
+                                 name: str = "bumps", size: int = 40) -> None:
+    """Render a scene with ``method`` and assert its figures against the ray-traced truth
+    (every view at least ``psnr_min`` dB, IoU >= 0.98, median depth error <= 5e-4) and its
+    agreement with ``mesh`` (masks differing on < 3 % of mesh's pixels, median source
+    coordinate difference below ``coords_median_max`` texels)."""
+    sc = scene(name, size=size)
+    truth = raymarch(sc.tex, sc.frame, sc.cam)
+    out = ro.render(sc.tex, sc.frame, sc.cam, method=method)
+    mesh = ro.render(sc.tex, sc.frame, sc.cam, method="mesh")
+    got = compare(out, truth)
+    assert bool((got["psnr"] >= psnr_min).all()), got
+    assert bool((got["iou"] >= 0.98).all()), got
+    assert bool((got["depth_median"] <= 5e-4).all()), got
+    both = out.mask & mesh.mask
+    assert float((out.mask ^ mesh.mask).float().sum() / mesh.mask.float().sum()) < 0.03
+    coords_error = (out.coords - mesh.coords).abs().amax(1, keepdim=True)[both]
+    assert float(coords_error.median()) < coords_median_max

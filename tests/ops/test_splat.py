@@ -14,9 +14,8 @@ import torch
 import reliefops as ro
 from reliefops.ops import prewarp as P
 from reliefops.ops._splat import _fill_holes, splat_warp
-from tests.groundtruth import raymarch
 from tests.ops.test_two_pass import axis_frame, center_at, check_step, texture
-from tests.scenes import compare, scene
+from tests.scenes import check_against_truth_and_mesh
 
 
 def grid(height, width, scale=1.0, dtype=torch.float64):
@@ -177,15 +176,5 @@ def test_batch_equals_looped_and_float32_matches_float64():
 
 
 def test_render_splat_against_the_ray_marcher_and_mesh():
-    sc = scene("bumps", size=40)
-    truth = raymarch(sc.tex, sc.frame, sc.cam)
-    splat = ro.render(sc.tex, sc.frame, sc.cam, method="splat")
-    mesh = ro.render(sc.tex, sc.frame, sc.cam, method="mesh")
-    got = compare(splat, truth)
     # measured at 40 texels: 39 / 48 dB, IoU 0.99, median depth error 1e-4
-    assert bool((got["psnr"] >= 36.0).all()), got
-    assert bool((got["iou"] >= 0.98).all()), got
-    assert bool((got["depth_median"] <= 5e-4).all()), got
-    both = splat.mask & mesh.mask
-    assert float((splat.mask ^ mesh.mask).float().sum() / mesh.mask.float().sum()) < 0.03
-    assert float((splat.coords - mesh.coords).abs().amax(1, keepdim=True)[both].median()) < 0.05
+    check_against_truth_and_mesh("splat", psnr_min=36.0, coords_median_max=0.05)

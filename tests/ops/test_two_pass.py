@@ -15,8 +15,7 @@ import torch
 import reliefops as ro
 from reliefops.ops import prewarp as P
 from reliefops.ops._two_pass import two_pass_warp
-from tests.groundtruth import raymarch
-from tests.scenes import compare, scene
+from tests.scenes import check_against_truth_and_mesh
 
 
 def axis_frame(size, dtype=torch.float64):
@@ -207,15 +206,5 @@ def test_batch_equals_looped_and_float32_matches_float64():
 
 def test_render_two_pass_against_the_ray_marcher_and_mesh():
     """A smooth scene (no tall features): two_pass is close to the truth and to the mesh."""
-    sc = scene("bumps", size=40)
-    truth = raymarch(sc.tex, sc.frame, sc.cam)
-    two = ro.render(sc.tex, sc.frame, sc.cam, method="two_pass")
-    mesh = ro.render(sc.tex, sc.frame, sc.cam, method="mesh")
-    got = compare(two, truth)
     # measured: 43.2 / 50.4 dB, IoU 0.991 / 0.992, median depth error 1e-4
-    assert bool((got["psnr"] >= 40.0).all()), got
-    assert bool((got["iou"] >= 0.98).all()), got
-    assert bool((got["depth_median"] <= 5e-4).all()), got
-    both = two.mask & mesh.mask
-    assert float((two.mask ^ mesh.mask).float().sum() / mesh.mask.float().sum()) < 0.03
-    assert float((two.coords - mesh.coords).abs().amax(1, keepdim=True)[both].median()) < 0.02
+    check_against_truth_and_mesh("two_pass", psnr_min=40.0, coords_median_max=0.02)

@@ -11,10 +11,15 @@ from __future__ import annotations
 import pytest
 import torch
 
-import reliefops as ro
 from reliefops.ops import prewarp as P
 from reliefops.ops._splat import _fill_holes, splat_warp
-from tests.ops.test_two_pass import axis_frame, center_at, check_step, texture
+from tests.ops.test_two_pass import (
+    axis_frame,
+    center_at,
+    check_batch_and_float32,
+    check_step,
+    texture,
+)
 from tests.scenes import check_against_truth_and_mesh
 
 
@@ -147,32 +152,7 @@ def test_hole_filling_prefers_the_farther_neighbour_and_never_grows_the_silhouet
 
 
 def test_batch_equals_looped_and_float32_matches_float64():
-    size = (12, 14)
-    disp = torch.zeros(2, 1, *size, dtype=torch.float64)
-    disp[0, :, 3:8, 4:9] = 0.7
-    yy, xx = torch.meshgrid(torch.linspace(-1, 1, size[0], dtype=torch.float64),
-                            torch.linspace(-1, 1, size[1], dtype=torch.float64), indexing="ij")
-    disp[1, 0] = 0.5 * torch.exp(-3 * (xx**2 + yy**2))
-    tex = texture(disp)
-    frame = axis_frame(size)
-    centers = torch.cat([center_at(frame, size, -15.0, 4.0, 1.6),
-                         center_at(frame, size, 20.0, 30.0, 2.5)])
-    batched = P.offset_map(tex, frame, centers, method="splat", margin=6)
-    for b in range(2):
-        single_tex = ro.ReliefTexture(tex.color[b:b + 1], tex.displacement[b:b + 1])
-        single = P.offset_map(single_tex, frame, centers[b:b + 1], method="splat", margin=6)
-        assert torch.equal(batched.mask[b:b + 1], single.mask)
-        assert torch.equal(batched.offsets[b:b + 1], single.offsets)
-        assert torch.equal(batched.displacement[b:b + 1], single.displacement)
-    tex32 = ro.ReliefTexture(tex.color.float(), tex.displacement.float())
-    frame32 = ro.ReliefFrame(*(x.float() for x in (frame.origin, frame.u_axis, frame.v_axis,
-                                                   frame.height)))
-    om32 = P.offset_map(tex32, frame32, centers.float(), method="splat", margin=6)
-    assert om32.offsets.dtype == torch.float32 and batched.offsets.dtype == torch.float64
-    assert float((om32.mask ^ batched.mask).float().mean()) < 0.01
-    both = om32.mask & batched.mask
-    err = (om32.offsets.double() - batched.offsets).abs().amax(1, keepdim=True)[both]
-    assert float(err.quantile(0.99)) < 1e-3
+    check_batch_and_float32("splat")
 
 
 def test_render_splat_against_the_ray_marcher_and_mesh():

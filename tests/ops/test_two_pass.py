@@ -174,34 +174,41 @@ def test_a_fold_is_resolved_toward_the_epipole():
     assert mask[:5].all() and not mask[5]
 
 
-def test_batch_equals_looped_and_float32_matches_float64():
+def check_batch_and_float32(method: str) -> None:
+    """``offset_map(method=...)`` on two textures and two cameras in one call equals the
+    per-item calls exactly, and float32 agrees with float64 (masks on 99 % of the cells,
+    offsets within 1e-3 texel on 99 % of the common ones)."""
     size = (12, 14)
     disp = torch.zeros(2, 1, *size, dtype=torch.float64)
     disp[0, :, 3:8, 4:9] = 0.7
-    yy, xx = torch.meshgrid(torch.linspace(-1, 1, size[0]), torch.linspace(-1, 1, size[1]),
-                            indexing="ij")
-    disp[1, 0] = 0.5 * torch.exp(-3 * (xx**2 + yy**2)).double()
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, size[0], dtype=torch.float64),
+                            torch.linspace(-1, 1, size[1], dtype=torch.float64), indexing="ij")
+    disp[1, 0] = 0.5 * torch.exp(-3 * (xx**2 + yy**2))
     tex = texture(disp)
     frame = axis_frame(size)
     centers = torch.cat([center_at(frame, size, -15.0, 4.0, 1.6),
                          center_at(frame, size, 20.0, 30.0, 2.5)])
-    batched = P.offset_map(tex, frame, centers, method="two_pass", margin=6)
+    batched = P.offset_map(tex, frame, centers, method=method, margin=6)
     for b in range(2):
         single_tex = ro.ReliefTexture(tex.color[b:b + 1], tex.displacement[b:b + 1])
-        single = P.offset_map(single_tex, frame, centers[b:b + 1], method="two_pass", margin=6)
+        single = P.offset_map(single_tex, frame, centers[b:b + 1], method=method, margin=6)
         assert torch.equal(batched.mask[b:b + 1], single.mask)
         assert torch.equal(batched.offsets[b:b + 1], single.offsets)
         assert torch.equal(batched.displacement[b:b + 1], single.displacement)
     tex32 = ro.ReliefTexture(tex.color.float(), tex.displacement.float())
     frame32 = ro.ReliefFrame(*(x.float() for x in (frame.origin, frame.u_axis, frame.v_axis,
                                                    frame.height)))
-    om32 = P.offset_map(tex32, frame32, centers.float(), method="two_pass", margin=6)
+    om32 = P.offset_map(tex32, frame32, centers.float(), method=method, margin=6)
     assert om32.offsets.dtype == torch.float32 and batched.offsets.dtype == torch.float64
     both = om32.mask & batched.mask
     # float32 rounding can move a cell across a segment end; nearly all agree.
     assert float((om32.mask ^ batched.mask).float().mean()) < 0.01
     err = (om32.offsets.double() - batched.offsets).abs().amax(1, keepdim=True)[both]
     assert float(err.quantile(0.99)) < 1e-3
+
+
+def test_batch_equals_looped_and_float32_matches_float64():
+    check_batch_and_float32("two_pass")
 
 
 def test_render_two_pass_against_the_ray_marcher_and_mesh():

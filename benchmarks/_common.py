@@ -355,3 +355,21 @@ def write_json(name: str, payload: dict[str, Any], path: str | Path | None = Non
     tmp.write_text(json.dumps(_jsonable(payload), indent=2) + "\n")
     tmp.replace(target)
     return target
+
+
+def script_main(name: str, doc: str, run: Callable[..., dict], report: Callable[[dict], str],
+                quick_help: str, argv: Sequence[str] | None = None) -> int:
+    """The command line of a benchmark whose ``run(quick=...)`` returns its JSON payload
+    (with ``"seconds"``) and ``report(payload)`` its tables: parse ``--quick`` / ``--out``,
+    print the tables, write ``results/<name>.json``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help=quick_help)
+    parser.add_argument("--out", default=None, help=f"JSON path (default results/{name}.json)")
+    args = parser.parse_args(argv)
+    result = run(quick=args.quick)
+    print(report(result))
+    path = write_json(name, result, args.out)
+    print(f"\nwrote {path} in {result['seconds']:.1f} s")
+    return 0

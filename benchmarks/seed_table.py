@@ -29,7 +29,6 @@ Run: ``python benchmarks/seed_table.py [--quick] [--out PATH]``; writes
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import statistics
 import sys
@@ -215,15 +214,7 @@ def report(result: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer rounds (~15 s)")
-    parser.add_argument("--out", default=None, help="JSON path (default results/seed_table.json)")
-    args = parser.parse_args(argv)
-    result = run(quick=args.quick)
-    print(report(result))
-    path = C.write_json("seed_table", result, args.out)
-    print(f"\nwrote {path} in {result['seconds']:.1f} s")
-    return 0
+    return C.script_main("seed_table", __doc__, run, report, "fewer rounds (~15 s)", argv)
 
 
 if __name__ == "__main__":

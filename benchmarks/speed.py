@@ -33,7 +33,6 @@ Run: ``python benchmarks/speed.py [--quick] [--out PATH]``.
 
 from __future__ import annotations
 
-import argparse
 import cProfile
 import io
 import pstats
@@ -380,15 +379,7 @@ def report(result: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repeats (~30 s)")
-    parser.add_argument("--out", default=None, help="JSON path (default results/speed.json)")
-    args = parser.parse_args(argv)
-    result = run(quick=args.quick)
-    print(report(result))
-    path = C.write_json("speed", result, args.out)
-    print(f"\nwrote {path} in {result['seconds']:.1f} s")
-    return 0
+    return C.script_main("speed", __doc__, run, report, "fewer repeats (~30 s)", argv)
 
 
 if __name__ == "__main__":

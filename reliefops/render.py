@@ -108,7 +108,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         # a camera on the wrong side of the plane sees no front face at all.
         a_x_b = torch.cross(frame.u_axis, frame.v_axis, dim=-1)
         front = -torch.sign((a_x_b * frame.height).sum(-1)) * sign
-        front = torch.where(h * sign > 0, front, torch.zeros_like(front))
+        front = torch.where(_prewarp.viewer_in_front(h, sign), front, torch.zeros_like(front))
         near = 1e-6 * float(frame.u_axis.norm(dim=-1).min()) if batch else 0.0  # B = 0: no min
         if device.type == "cpu" and _raster_cpu.AVAILABLE:
             values, depth, mask, _ = _mesh_cpu(tex, frame, cam, batch, sign)
@@ -119,11 +119,12 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         if margin != "auto":
             mask = mask & _within_margin(plane, hit, margin, tex_size)
     else:
-        if sign > 0 and bool((h > 0).any()):
+        in_front = _prewarp.viewer_in_front(h, 1)
+        if sign > 0 and bool(in_front.any()):
             top = tex.displacement.amax(dim=(1, 2, 3)) if tex.mask is None else torch.where(
                 tex.mask, tex.displacement, torch.zeros_like(tex.displacement)).amax(
                     dim=(1, 2, 3))
-            inside = (h > 0) & (V.broadcast_batch(top, batch) >= h)
+            inside = in_front & (V.broadcast_batch(top, batch) >= h)
             if bool(inside.any()):
                 i = int(inside.nonzero()[0, 0])
                 tallest = float(V.broadcast_batch(top, batch)[i])
@@ -233,15 +234,14 @@ def _mesh_cpu(tex, frame, cam, batch, sign, color=None):
     coeffs = np.broadcast_to(np.stack([c0, c1, c2, c3], axis=1), (batch, 4, 3))
     # Front-facing triangles keep the orientation of the flat quad seen from the viewer's
     # side: the sign of (a x b).f decides how the texel grid's handedness maps to the view.
-    # A camera on the wrong side of the plane, or in it, sees no front face at all: its
-    # height h = (a x b).(C - O) / (a x b).f (in units of `height`, as frame_coordinates)
-    # must be positive beyond rounding (a camera put in the plane gets h ~ 1e-17).
+    # A camera on the wrong side of the plane, or in it, sees no front face at all; its
+    # height h = (a x b).(C - O) / (a x b).f (in units of `height`, as frame_coordinates).
     a_x_b = np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
                       a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=-1)  # (np.cross costs more)
     center = -apply(np.swapaxes(R, -1, -2), t)
     facing = (a_x_b * f).sum(-1)
     h = (a_x_b * (center - origin)).sum(-1) / np.where(facing != 0, facing, 1.0)
-    above = h * sign > 1e-9
+    above = _prewarp.viewer_in_front(h, sign)
     front = np.broadcast_to(np.where(above, -np.sign(facing) * sign, 0.0), (batch,))
     near = 1e-6 * float(np.sqrt((a * a).sum(-1)).min()) if batch else 0.0
     disp = tex.displacement.detach()[:, 0].numpy()

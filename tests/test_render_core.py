@@ -288,7 +288,7 @@ def test_viewer_behind_or_in_the_base_plane_gives_an_empty_result():
     for eye in (target - 2.0 * frame.normal[0],  # behind
                 target + 0.8 * frame.u_axis[0]):  # in the plane
         back = ro.Camera.look_at(eye, target, up, cam.K, cam.size)
-        for method in ("mesh",):
+        for method in ("mesh", "two_pass", "splat", "raymarch"):
             out = ro.render(tex, frame, back, method=method)
             assert not bool(out.mask.any())
             assert bool((out.color == 0).all())

@@ -218,6 +218,18 @@ def viewer_sign(side: str) -> int:
     return 1 if side == "front" else -1
 
 
+# A camera within this fraction of `height` of the base plane is in it: rounding puts a
+# camera placed exactly in the plane at |h| ~ 1e-17, on either side.
+IN_PLANE_HEIGHT = 1e-9
+
+
+def viewer_in_front(h, sign: int):
+    """Whether a camera at height ``h`` (``frame_coordinates``' third component; a tensor or
+    an array) sees the relief from ``side`` ``sign``: strictly on that side of the base
+    plane, beyond rounding.  Behind or in the plane, every method sees nothing."""
+    return h * sign > IN_PLANE_HEIGHT
+
+
 @dataclass
 class OffsetMap:
     """The seed's offset map: for every position of the pre-warp plane, where its texel is.
@@ -347,7 +359,7 @@ def offset_map(tex: ReliefTexture, frame: ReliefFrame, camera_center: torch.Tens
     disp = V.broadcast_batch(disp, batch)
     valid = V.broadcast_batch(valid, batch)
     h = eye[:, 2]
-    facing = (h * sign) > 0
+    facing = viewer_in_front(h, sign)
     # The pre-warp as a radial scaling about the epipole; s = (h - d) / h = 1 + k3 d is the
     # ray parameter of the displaced point between the camera (0) and the base plane (1).
     ray_param = (h[:, None, None, None] - disp) / torch.where(facing, h, torch.ones_like(h))[

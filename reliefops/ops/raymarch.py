@@ -77,7 +77,7 @@ def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: 
         ``(B, 1, h, w)`` (0 where empty).
     """
     from reliefops.ops.fetch import pixel_rays
-    from reliefops.ops.prewarp import _plane_basis, frame_coordinates, viewer_sign
+    from reliefops.ops.prewarp import _plane_basis, frame_coordinates, viewer_in_front, viewer_sign
 
     op = "render"
     sign = viewer_sign(side)
@@ -117,7 +117,7 @@ def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: 
         t_enter, t_exit = torch.maximum(t_enter, lo), torch.minimum(t_exit, hi)
     # Like every method, a relief is seen from its own side only: a camera behind or in
     # the base plane (h <= 0 for side="front") sees nothing.
-    live = (t_exit > t_enter) & ((eye[:, 2] * sign) > 0)[:, None]
+    live = (t_exit > t_enter) & viewer_in_front(eye[:, 2], sign)[:, None]
     # A fixed number of steps from the texture's size alone (a segment inside the quad
     # advances at most max(W, H) texels along its dominant axis), so every ray is searched
     # the same way whatever else is in the batch: batched == looped.

@@ -216,19 +216,12 @@ def _sample_opencv(image: torch.Tensor, coords: torch.Tensor, batch: int) -> tor
     ys = np.arange(out_h, dtype=c.dtype)[None, :, None]
     map_x = (np.clip(c[:, 0] - 0.5, 0, width - 1) - xs).astype(np.float32)
     map_y = (np.clip(c[:, 1] - 0.5, 0, height - 1) - ys).astype(np.float32)
-    src = image.detach().to("cpu", work).permute(0, 2, 3, 1).numpy()  # (Bi, H, W, C)
     if dtype != torch.float64:
-        # One remap per item and group of <= 4 channels, written straight into the
-        # channel-first result.
-        out = np.empty((batch, channels, out_h, out_w), dtype=np.float32)
-        for b in range(batch):  # OpenCV has no batch axis: the calls it needs
-            item = src[0 if src.shape[0] == 1 else b]
-            for c0, c1 in _remap_groups(channels):
-                res = cv2.remap(np.ascontiguousarray(item[:, :, c0:c1]), map_x[b],
-                                map_y[b], flags, borderMode=cv2.BORDER_REPLICATE)
-                # OpenCV drops the channel axis of single-channel images.
-                out[b, c0:c1] = res.reshape(out_h, out_w, -1).transpose(2, 0, 1)
-        return torch.from_numpy(out).to(device=image.device, dtype=dtype)
+        # .to returns the image itself when it already is a float32 CPU tensor, so a static
+        # texture's channels-last copy is found in the cache
+        out = _remap_items(image.to("cpu", work), map_x, map_y, flags, cv2.BORDER_REPLICATE)
+        return out.to(device=image.device, dtype=dtype)
+    src = image.detach().to("cpu", work).permute(0, 2, 3, 1).numpy()  # (Bi, H, W, C)
     parts = [src.astype(np.float32)]
     parts.append((src - parts[0].astype(np.float64)).astype(np.float32))
     out = np.zeros((batch, out_h, out_w, channels), dtype=np.float64)
@@ -265,6 +258,28 @@ def _channels_last(image: torch.Tensor) -> list:
     return groups
 
 
+def _remap_items(image: torch.Tensor, map_x: np.ndarray, map_y: np.ndarray, flags: int,
+                 border: int) -> torch.Tensor:
+    """``(B, C, h, w)`` float32: one ``cv2.remap`` per batch item (OpenCV has no batch axis)
+    and channel group of the float32 CPU ``image`` (``(B, C, H, W)`` or batch 1), with the
+    ``(B, h, w)`` maps, a zero border value, written straight into the channel-first
+    result."""
+    import cv2
+
+    batch, out_h, out_w = map_x.shape
+    channels = image.shape[1]
+    items = _channels_last(image)
+    out = np.empty((batch, channels, out_h, out_w), dtype=np.float32)
+    for b in range(batch):
+        item = items[0 if len(items) == 1 else b]
+        for (c0, c1), chunk in zip(_remap_groups(channels), item, strict=True):
+            res = cv2.remap(chunk, map_x[b], map_y[b], flags, borderMode=border,
+                            borderValue=0)
+            # OpenCV drops the channel axis of single-channel images.
+            out[b, c0:c1] = res.reshape(out_h, out_w, -1).transpose(2, 0, 1)
+    return torch.from_numpy(out)
+
+
 def remap_on_grid(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     """``cv2.remap`` through a ``grid_sample`` grid whose points are clamped to the texel
     centres where covered and far outside where empty (the CPU mesh kernel's grid): float32,
@@ -292,15 +307,7 @@ def remap_on_grid(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
                                  dtype=np.float32)
     map_y = np.ascontiguousarray(g[..., 1] * (0.5 * height) + (0.5 * height - 0.5),
                                  dtype=np.float32)
-    src = _channels_last(image)
-    out = np.empty((batch, channels, out_h, out_w), dtype=np.float32)
-    for b in range(batch):  # OpenCV has no batch axis: the calls it needs
-        item = src[0 if len(src) == 1 else b]
-        for (c0, c1), chunk in zip(_remap_groups(channels), item, strict=True):
-            res = cv2.remap(chunk, map_x[b], map_y[b], cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            out[b, c0:c1] = res.reshape(out_h, out_w, -1).transpose(2, 0, 1)
-    return torch.from_numpy(out)
+    return _remap_items(image, map_x, map_y, cv2.INTER_LINEAR, cv2.BORDER_CONSTANT)
 
 
 def fetch_offset(image: torch.Tensor, offset_map: OffsetMap, backend: str = "torch"

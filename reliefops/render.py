@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
-from reliefops.ops import _raster_cpu
+from reliefops.ops import _raster_cpu, _splat_cpu
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
 from reliefops.ops.raster import rasterize_grid_mesh
@@ -23,6 +23,9 @@ __all__ = ["render", "SHADINGS", "EYE_MODES", "RENDER_METHODS", "visible_surface
 SHADINGS = ("color", "lambert", "phong", "reflect")
 # The offset-map methods plus the per-pixel ray search, which needs no offset map.
 RENDER_METHODS = (*_prewarp.METHODS, "raymarch")
+# The methods render draws straight into the view (the pre-warp plane sampled at the pixels'
+# base-plane points, see visible_surface); "two_pass" goes through a texture-space offset map.
+_DRAWN_IN_VIEW = ("mesh", "splat")
 EYE_MODES = ("per_pixel", "constant")
 
 
@@ -76,19 +79,20 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     if margin != "auto" and (isinstance(margin, bool) or not isinstance(margin, int)
                              or margin < 0):
         V.fail(op, "margin", '"auto" or a non-negative int (texels)', repr(margin))
-    if method == "mesh" and device.type == "cpu" and _raster_cpu.AVAILABLE and margin == "auto":
+    fused = method in _DRAWN_IN_VIEW and device.type == "cpu" and _raster_cpu.AVAILABLE
+    if fused and margin == "auto":
         rays = _fetch.pixel_rays(cam.expand(batch), dtype, device) if with_rays else None
         # The compiled kernel already writes the public convention (NaN coords, +inf depth,
         # 0 displacement where empty) and the fetch's grid_sample grid; its set-up is NumPy
         # float64 on the frames and cameras as given (a few microseconds, where the torch
         # path's small tensor ops cost a fifth of the kernel's time at 256x256).
-        values, depth, mask, sampling_grid = _mesh_cpu(tex, frame, cam, batch, sign)
+        values, depth, mask, sampling_grid = _fused_cpu(method, tex, frame, cam, batch, sign)
         return {"coords": values[:, :2], "grid": None, "sampling_grid": sampling_grid,
                 "mask": mask, "depth": depth, "displacement": values[:, 2:3], "rays": rays}
     frame = frame.expand(batch).to(dtype=dtype, device=device)
     cam = cam.expand(batch).to(dtype=dtype, device=device)
     rays = _fetch.pixel_rays(cam, dtype, device) if with_rays else None
-    need_plane = method not in ("mesh", "raymarch") or margin != "auto"
+    need_plane = method not in (*_DRAWN_IN_VIEW, "raymarch") or margin != "auto"
     if need_plane:
         plane, z_plane, hit = _fetch.plane_intersections(frame, cam, tex_size)
     eye = _prewarp.frame_coordinates(frame, cam.center, tex_size)
@@ -102,38 +106,30 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         displacement = found["displacement"]
         if margin != "auto":
             mask = mask & _within_margin(plane, hit, margin, tex_size)
-    elif method == "mesh":
-        # Front-facing triangles keep the orientation of the flat quad seen from the
-        # viewer's side (sign of (a x b).f decides how the texel grid's handedness maps);
-        # a camera on the wrong side of the plane sees no front face at all.
-        a_x_b = torch.cross(frame.u_axis, frame.v_axis, dim=-1)
-        front = -torch.sign((a_x_b * frame.height).sum(-1)) * sign
-        front = torch.where(_prewarp.viewer_in_front(h, sign), front, torch.zeros_like(front))
+    elif method in _DRAWN_IN_VIEW:
+        if method == "splat":
+            _check_outside_the_volume(op, method, tex, h, sign, batch)
         near = 1e-6 * float(frame.u_axis.norm(dim=-1).min()) if batch else 0.0  # B = 0: no min
-        if device.type == "cpu" and _raster_cpu.AVAILABLE:
-            values, depth, mask, _ = _mesh_cpu(tex, frame, cam, batch, sign)
-        else:
+        if fused:
+            values, depth, mask, _ = _fused_cpu(method, tex, frame, cam, batch, sign)
+        elif method == "mesh":
+            # Front-facing triangles keep the orientation of the flat quad seen from the
+            # viewer's side (sign of (a x b).f decides how the texel grid's handedness maps);
+            # a camera on the wrong side of the plane sees no front face at all.
+            a_x_b = torch.cross(frame.u_axis, frame.v_axis, dim=-1)
+            front = -torch.sign((a_x_b * frame.height).sum(-1)) * sign
+            front = torch.where(_prewarp.viewer_in_front(h, sign), front,
+                                torch.zeros_like(front))
             values, depth, mask = _mesh_torch(tex, frame, cam, front, near, batch)
+        else:
+            values, depth, mask = _splat_torch(tex, frame, cam, _prewarp.viewer_in_front(
+                h, sign), near, batch)
         coords = values[:, :2]
         displacement = values[:, 2:3]
         if margin != "auto":
             mask = mask & _within_margin(plane, hit, margin, tex_size)
     else:
-        in_front = _prewarp.viewer_in_front(h, 1)
-        if sign > 0 and bool(in_front.any()):
-            top = tex.displacement.amax(dim=(1, 2, 3)) if tex.mask is None else torch.where(
-                tex.mask, tex.displacement, torch.zeros_like(tex.displacement)).amax(
-                    dim=(1, 2, 3))
-            inside = in_front & (V.broadcast_batch(top, batch) >= h)
-            if bool(inside.any()):
-                i = int(inside.nonzero()[0, 0])
-                tallest = float(V.broadcast_batch(top, batch)[i])
-                V.fail(op, "cam", f"above the relief for method={method!r} (the pre-warp is "
-                       "undefined for texels at or above the eye: 1 + k3 d <= 0)",
-                       f"batch item {i} with the camera at h = {float(h[i]):.4g} of the "
-                       f"frame's height, below the tallest texel {tallest:.4g}",
-                       "move the camera above the relief or use method='mesh', which "
-                       "rasterises the relief directly")
+        _check_outside_the_volume(op, method, tex, h, sign, batch)
         visible_box = None
         if bool(hit.any()):
             pu, pv = plane[:, 0:1][hit], plane[:, 1:2][hit]
@@ -155,6 +151,33 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     coords = torch.where(mask, coords, torch.full_like(coords, float("nan")))
     return {"coords": coords, "grid": grid, "sampling_grid": None, "mask": mask,
             "depth": depth, "displacement": displacement, "rays": rays}
+
+
+def _check_outside_the_volume(op, method, tex, h, sign, batch):
+    """``two_pass`` and ``splat`` cannot draw a camera inside the relief volume (below its
+    tallest texel, in front of the plane): a ValueError naming the batch item.  ``h``: the
+    cameras' heights, ``(B,)`` or ``(1,)``, a tensor or an array."""
+    h = torch.as_tensor(h, dtype=torch.float64)
+    in_front = _prewarp.viewer_in_front(h, 1)
+    if sign < 0 or not bool(in_front.any()):
+        return
+    disp = tex.displacement.detach()
+    if tex.mask is not None:
+        disp = torch.where(tex.mask, disp, torch.zeros_like(disp))
+    top = V.broadcast_batch(disp.amax(dim=(1, 2, 3)).double().cpu(), batch)
+    inside = V.broadcast_batch(in_front, batch) & (top >= V.broadcast_batch(h, batch))
+    if not bool(inside.any()):
+        return
+    i = int(inside.nonzero()[0, 0])
+    why = ("the pre-warp is undefined for texels at or above the eye: 1 + k3 d <= 0"
+           if method == "two_pass" else
+           "its footprints reach 2 pixels, and the texels next to a camera inside the "
+           "relief are magnified far beyond that")
+    V.fail(op, "cam", f"above the relief for method={method!r} ({why})",
+           f"batch item {i} with the camera at h = {float(V.broadcast_batch(h, batch)[i]):.4g}"
+           f" of the frame's height, below the tallest texel {float(top[i]):.4g}",
+           "move the camera above the relief or use method='mesh', which rasterises the "
+           "relief directly")
 
 
 def _fetch_surface(image: torch.Tensor, surface: dict, backend: str, batch: int
@@ -190,31 +213,61 @@ def _within_margin(plane: torch.Tensor, hit: torch.Tensor, margin: int,
 
 def _mesh_torch(tex, frame, cam, front, near, batch):
     """The warped texel grid projected to the view and rasterised (any device)."""
-    height, width = tex.size
-    coords_v, disp_v, valid_v = _prewarp.texel_vertex_grid(tex)
-    disp_v = V.broadcast_batch(disp_v, batch)
-    valid_v = V.broadcast_batch(valid_v, batch)
-    # X(u, v, d) = origin + (u / W) u_axis + (v / H) v_axis + d height
-    points = (frame.origin[:, :, None, None]
-              + (coords_v[:, 0:1] / width) * frame.u_axis[:, :, None, None]
-              + (coords_v[:, 1:2] / height) * frame.v_axis[:, :, None, None]
-              + disp_v * frame.height[:, :, None, None])
+    points, attributes, valid_v = _vertex_points(tex, frame, batch)
     pixels, z = _fetch.project_points(points, cam)
     valid = valid_v & (z > near)
     inv_z = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)),
                         torch.zeros_like(z))
-    attributes = torch.cat([V.broadcast_batch(coords_v, batch), disp_v], dim=1)
     values, weight, mask = rasterize_grid_mesh(pixels, inv_z, valid, attributes, cam.size, front)
     depth = torch.where(mask, 1.0 / torch.where(mask, weight, torch.ones_like(weight)),
                         torch.full_like(weight, float("inf")))
     return values, depth, mask
 
 
-def _mesh_cpu(tex, frame, cam, batch, sign, color=None):
-    """Same as :func:`_mesh_torch`, fused into one compiled CPU kernel; ``frame`` and
-    ``cam`` as given (batch 1 or ``batch``).  Given ``color`` (no gradient), also its fetch
-    (see :func:`reliefops.ops._raster_cpu.render_mesh`) as a fifth item, and no sampling
-    grid (None)."""
+def _vertex_points(tex, frame, batch):
+    """World points ``X(u, v, d) = origin + (u / W) u_axis + (v / H) v_axis + d height`` of the
+    texel vertex grid, with its attributes ``(u, v, d)`` and validity."""
+    height, width = tex.size
+    coords_v, disp_v, valid_v = _prewarp.texel_vertex_grid(tex)
+    disp_v = V.broadcast_batch(disp_v, batch)
+    valid_v = V.broadcast_batch(valid_v, batch)
+    points = (frame.origin[:, :, None, None]
+              + (coords_v[:, 0:1] / width) * frame.u_axis[:, :, None, None]
+              + (coords_v[:, 1:2] / height) * frame.v_axis[:, :, None, None]
+              + disp_v * frame.height[:, :, None, None])
+    attributes = torch.cat([V.broadcast_batch(coords_v, batch), disp_v], dim=1)
+    return points, attributes, valid_v
+
+
+def _splat_torch(tex, frame, cam, in_front, near, batch):
+    """The texel vertex grid projected to the view and splatted there (any device):
+    :func:`reliefops.ops._splat.splat_warp` with pixels as its grid and camera ``z`` as its
+    depth key.  Depth is the camera ``z`` of the surface point ``X(u, v, d)`` each pixel
+    found."""
+    from reliefops.ops._splat import VIEW_FILL_ITERATIONS, splat_warp
+
+    points, attributes, valid = _vertex_points(tex, frame, batch)
+    pixels, z = _fetch.project_points(points, cam)
+    valid = valid & (z > near) & in_front[:, None, None, None]
+    pixels = torch.where(valid, pixels, torch.zeros_like(pixels))
+    key = torch.where(valid, z, torch.ones_like(z))
+    values, mask = splat_warp(pixels, key, valid, attributes, cam.size, VIEW_FILL_ITERATIONS)
+    height, width = tex.size
+    found = (frame.origin[:, :, None, None]
+             + (values[:, 0:1] / width) * frame.u_axis[:, :, None, None]
+             + (values[:, 1:2] / height) * frame.v_axis[:, :, None, None]
+             + values[:, 2:3] * frame.height[:, :, None, None])
+    depth = (torch.einsum("bk,bkhw->bhw", cam.R[:, 2], found) + cam.t[:, 2, None, None])[:, None]
+    depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
+    return values, depth, mask
+
+
+def _fused_cpu(method, tex, frame, cam, batch, sign, color=None):  # noqa: C901
+    """``"mesh"`` as :func:`_mesh_torch` or ``"splat"`` as :func:`_splat_torch`, fused into
+    one compiled CPU kernel; ``frame`` and ``cam`` as given (batch 1 or ``batch``).  Given
+    ``color`` (no gradient), also its fetch (see
+    :func:`reliefops.ops._raster_cpu.render_mesh`) as a fifth item, and no sampling grid
+    (None)."""
     height, width = tex.size
 
     def array(tensor):
@@ -242,6 +295,8 @@ def _mesh_cpu(tex, frame, cam, batch, sign, color=None):
     facing = (a_x_b * f).sum(-1)
     h = (a_x_b * (center - origin)).sum(-1) / np.where(facing != 0, facing, 1.0)
     above = _prewarp.viewer_in_front(h, sign)
+    if method == "splat":
+        _check_outside_the_volume("render", method, tex, h, sign, batch)
     front = np.broadcast_to(np.where(above, -np.sign(facing) * sign, 0.0), (batch,))
     near = 1e-6 * float(np.sqrt((a * a).sum(-1)).min()) if batch else 0.0
     disp = tex.displacement.detach()[:, 0].numpy()
@@ -258,10 +313,15 @@ def _mesh_cpu(tex, frame, cam, batch, sign, color=None):
                                            mode="bilinear", padding_mode="zeros",
                                            align_corners=False)
 
-    out, grid, mask = _raster_cpu.render_mesh(
-        disp, valid, coeffs, front, cam.size, near,
-        np.float64 if tex.dtype == torch.float64 else np.float32,
-        threads=torch.get_num_threads(), fetch=fetch)
+    out_dtype = np.float64 if tex.dtype == torch.float64 else np.float32
+    if method == "mesh":
+        out, grid, mask = _raster_cpu.render_mesh(
+            disp, valid, coeffs, front, cam.size, near, out_dtype,
+            threads=torch.get_num_threads(), fetch=fetch)
+    else:
+        out, grid, mask = _splat_cpu.render_splat(
+            disp, valid, coeffs, np.broadcast_to(above, (batch,)), cam.size, near, out_dtype,
+            threads=torch.get_num_threads(), fetch=fetch)
     packed = torch.from_numpy(out)
     sampling_grid = None if grid is None else torch.from_numpy(grid)
     found = packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), sampling_grid
@@ -276,7 +336,7 @@ def _fused_reflect_options(tex, env, lights, backend, method, margin, shading,
     from reliefops.ops import _shade_cpu
     from reliefops.ops import shading as _shading
 
-    if not (shading == "reflect" and backend == "torch" and method == "mesh"
+    if not (shading == "reflect" and backend == "torch" and method in _DRAWN_IN_VIEW
             and margin == "auto" and lights is None and _shade_cpu.AVAILABLE
             and tex.device.type == "cpu" and isinstance(env, CubeMap)
             and env.faces.dtype == tex.dtype and env.faces.device.type == "cpu"
@@ -394,16 +454,17 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     if shading == "color" and shading_options:
         V.fail(op, "shading_options", 'empty for shading="color"',
                ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
-    if (shading == "color" and backend == "torch" and method == "mesh" and margin == "auto"
+    if (shading == "color" and backend == "torch" and method in _DRAWN_IN_VIEW
+            and margin == "auto"
             and batch > 1 and tex.device.type == "cpu" and _raster_cpu.AVAILABLE
             and not (torch.is_grad_enabled() and tex.color.requires_grad)):
         # A batch on the CPU: each view's colour is fetched (the same grid_sample, view by
         # view) by the kernel thread that drew it, right after; see _raster_cpu.render_mesh
         # for why one grid_sample of the whole batch afterwards is slower.
         with torch.no_grad():
-            values, depth, mask, _, color = _mesh_cpu(tex, frame, cam, batch,
-                                                      _prewarp.viewer_sign(side),
-                                                      color=tex.color)
+            values, depth, mask, _, color = _fused_cpu(method, tex, frame, cam, batch,
+                                                       _prewarp.viewer_sign(side),
+                                                       color=tex.color)
         return RenderResult(color=color, depth=depth, mask=mask, coords=values[:, :2])
     fused_reflect = _fused_reflect_options(tex, env, lights, backend, method, margin,
                                            shading, shading_options)

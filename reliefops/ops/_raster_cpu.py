@@ -430,13 +430,6 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     chunks rendered concurrently (the kernel releases the GIL; each chunk writes its own
     slice of the outputs).
     """
-    batch = coeffs.shape[0]
-    ho, wo = size
-    out = np.empty((batch, 4, ho, wo), dtype=dtype)
-    out[:, 3] = 0.0  # the z-buffer; the kernel's last pass writes every other empty pixel
-    # With a fetch the grid is scratch, one view at a time (see below); else returned.
-    grid = None if fetch is not None else np.empty((batch, ho, wo, 2), dtype=dtype)
-    mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
     if valid_tex is None:
         valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
     # float32 or float64 as given (a conversion would cost a pass over the texture)
@@ -444,24 +437,43 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     valid_tex = np.ascontiguousarray(valid_tex, dtype=np.bool_)
     coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
     front = np.ascontiguousarray(front, dtype=np.float64)
+    ho, wo = size
 
-    def draw(b0: int, b1: int, grid_part: np.ndarray) -> None:
+    def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
         # A per-item texture or mask is sliced with the cameras; a shared one (batch 1) is not.
         d = disp if disp.shape[0] == 1 else disp[b0:b1]
         m = valid_tex if valid_tex.shape[0] <= 1 else valid_tex[b0:b1]
-        _render_mesh(d, m, coeffs[b0:b1], front[b0:b1], ho, wo, float(near), out[b0:b1],
-                     grid_part, mask[b0:b1])
+        _render_mesh(d, m, coeffs[b0:b1], front[b0:b1], ho, wo, float(near), out_part,
+                     grid_part, mask_part)
+
+    return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=True)
+
+
+def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetch,
+              zero_depth: bool):
+    """Allocate the outputs of a per-view kernel and run ``draw(b0, b1, out, grid, mask)``
+    on contiguous chunks of views, concurrently with ``threads > 1`` (the kernels release the
+    GIL; each chunk writes its own slices).  ``out`` is ``(B, 4, ho, wo)`` (u, v,
+    displacement, depth; the depth slot zero-filled with ``zero_depth``), ``grid``
+    ``(B, ho, wo, 2)``, ``mask`` ``(B, 1, ho, wo)``; see :func:`render_mesh` for ``fetch``."""
+    ho, wo = size
+    out = np.empty((batch, 4, ho, wo), dtype=dtype)
+    if zero_depth:
+        out[:, 3] = 0.0
+    # With a fetch the grid is scratch, one view at a time (see render_mesh); else returned.
+    grid = None if fetch is not None else np.empty((batch, ho, wo, 2), dtype=dtype)
+    mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
 
     def run(b0: int, b1: int) -> None:
         if fetch is None:
-            draw(b0, b1, grid[b0:b1])
+            draw(b0, b1, out[b0:b1], grid[b0:b1], mask[b0:b1])
             return
         # One view at a time through a small scratch grid, fetched while it is still in
         # cache: a whole batch's grid is fresh memory, whose first-touch page faults cost
         # more than its fetch.
         scratch = np.empty((1, ho, wo, 2), dtype=dtype)
         for item in range(b0, b1):
-            draw(item, item + 1, scratch)
+            draw(item, item + 1, out[item:item + 1], scratch, mask[item:item + 1])
             fetch(item, item + 1, scratch)
 
     chunks = min(max(int(threads), 1), batch)

@@ -40,9 +40,18 @@ __all__ = ["splat_warp"]
 
 # A vertex at exactly half a cell from two cells covers both (float noise never opens a gap).
 _RADIUS_EPS = 1e-3
+# Neighbouring footprints overlap by this much in source coordinates (texels): two
+# vertices' first-order models disagree slightly at the cell boundary between them, and a
+# pixel there must fall in at least one of the two cells.
+_SOURCE_EPS = 0.05
 # Hole filling: propagation steps (each fills one ring of cells) and the closing that bounds
 # it: holes up to 2 * _FILL_ITERATIONS cells across are filled, the silhouette never grows.
 _FILL_ITERATIONS = 2
+# Drawn straight into a view (render), footprints are each vertex's exact source cell mapped
+# through its model, so only one-pixel cracks (and walls between lines) remain: one ring is
+# enough, and a second closes concave nooks of silhouettes that the truth leaves empty
+# (measured: the pillars' IoU falls from 0.977 to 0.971 at 40 texels, nothing gains).
+VIEW_FILL_ITERATIONS = 1
 # Two one-sided differences count as the same smooth surface (use their average) when the
 # longer is at most this multiple of the shorter; otherwise the shorter (smoother) side wins.
 _SMOOTH_RATIO = 2.0
@@ -93,8 +102,10 @@ def _neighbour_differences(values: torch.Tensor, valid: torch.Tensor, dim: int
 
 
 def _local_models(grid_positions, valid, attributes):
-    """Per-vertex derivative ``M (B, A, 2, Hv, Wv)`` of the attributes w.r.t. position and the
-    footprint half-widths ``(B, 2, Hv, Wv)`` (x, y) in cells."""
+    """Per-vertex derivative ``M (B, A, 2, Hv, Wv)`` of the attributes w.r.t. position, and
+    the footprint: the cells to test ``[x - low, x + high]`` per axis (``(B, 2, Hv, Wv)``
+    each) and the vertex's cell in source coordinates, ``[a - a_low, a + a_high]`` for the
+    first two attributes (``(B, 2, Hv, Wv)`` each), see :func:`splat_warp`."""
     stacked = torch.cat([grid_positions, attributes.to(grid_positions.dtype)], dim=1)
     d_row, ok_row = _neighbour_differences(stacked, valid, 3)  # along j (source u)
     d_col, ok_col = _neighbour_differences(stacked, valid, 2)  # along i (source v)
@@ -110,33 +121,60 @@ def _local_models(grid_positions, valid, attributes):
     m_x = (da_row * d[:, None] - da_col * c[:, None]) * inv_det[:, None]
     m_y = (da_col * a[:, None] - da_row * b[:, None]) * inv_det[:, None]
     model = torch.stack([m_x, m_y], dim=2)  # (B, A, 2, Hv, Wv)
-    return model, _footprints(grid_positions, valid)
+    # The vertex's cell in source coordinates: half way to each neighbour on the same
+    # surface (nothing beyond the quad's border or a mask's edge).
+    src_low, src_high = _footprints(attributes[:, :2].to(grid_positions.dtype), grid_positions,
+                                    valid)
+    # The cells to test: the box of that cell's image through the local model, whose
+    # inverse maps a source step to a position step: d(position)/d(u, v) =
+    # [[a / du_row, b / dv_col], [c / du_row, d / dv_col]] (u changes only along rows, v only
+    # along columns).  Where the model is unusable, half way to the neighbours in position.
+    du_row, dv_col = d_row[:, 2], d_col[:, 3]
+    usable = usable & (du_row != 0) & (dv_col != 0)
+    safe_du = torch.where(usable, du_row, torch.ones_like(du_row))
+    safe_dv = torch.where(usable, dv_col, torch.ones_like(dv_col))
+    jac = torch.stack([torch.stack([a / safe_du, b / safe_dv], 1),
+                       torch.stack([c / safe_du, d / safe_dv], 1)], 1)  # (B, 2, 2, Hv, Wv)
+    lows, highs = [], []
+    for su in (-src_low[:, 0], src_high[:, 0]):
+        for sv in (-src_low[:, 1], src_high[:, 1]):
+            corner = jac[:, :, 0] * su[:, None] + jac[:, :, 1] * sv[:, None]  # (B, 2, Hv, Wv)
+            lows.append(corner)
+            highs.append(corner)
+    low = torch.stack(lows).amin(0).neg().clamp_min(0.0)
+    high = torch.stack(highs).amax(0).clamp_min(0.0)
+    pos_low, pos_high = _footprints(grid_positions, grid_positions, valid)
+    keep = usable[:, None]
+    low = torch.where(keep, low, pos_low) + _RADIUS_EPS
+    high = torch.where(keep, high, pos_high) + _RADIUS_EPS
+    return model, (low, high), (src_low, src_high)
 
 
-def _footprints(grid_positions: torch.Tensor, valid: torch.Tensor
+def _footprints(values: torch.Tensor, grid_positions: torch.Tensor, valid: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-vertex footprint ``[x - low, x + high]`` per axis, ``(B, 2, Hv, Wv)`` each: half way
-    to its farthest valid grid neighbour on each side, over the neighbours that are on the
-    same surface (nearer than ``_LINE_MIN_GAP``; farther ones are joined by wall lines).  A
-    vertex on the quad's border or a mask's edge reaches nothing beyond it, so the coverage
-    ends exactly where the mesh's does."""
-    low = torch.zeros_like(grid_positions)
-    high = torch.zeros_like(grid_positions)
+    """Per-vertex reach ``[v - low, v + high]`` of ``values`` ``(B, 2, Hv, Wv)`` (positions or
+    source coordinates): half way to its farthest valid grid neighbour on each side, over
+    the neighbours that are on the same surface (nearer than ``_LINE_MIN_GAP`` in position;
+    farther ones are joined by wall lines).  A vertex on the quad's border or a mask's edge
+    reaches nothing beyond it, so the coverage ends exactly where the mesh's does."""
+    low = torch.zeros_like(values)
+    high = torch.zeros_like(values)
     for dim, step in ((3, 1), (3, -1), (2, 1), (2, -1)):
         n = grid_positions.shape[dim]
         if n < 2:
             continue
         # Views of the neighbour (`nb`) and of the vertex itself (`me`) along `dim`.
         nb_start, me_start = max(step, 0), max(-step, 0)
-        delta = (grid_positions.narrow(dim, nb_start, n - 1)
-                 - grid_positions.narrow(dim, me_start, n - 1))
+        gap = (grid_positions.narrow(dim, nb_start, n - 1)
+               - grid_positions.narrow(dim, me_start, n - 1))
         ok = valid.narrow(dim, nb_start, n - 1) & valid.narrow(dim, me_start, n - 1)
-        ok = ok & (delta.abs().amax(1, keepdim=True) <= _LINE_MIN_GAP)
+        ok = ok & (gap.abs().amax(1, keepdim=True) <= _LINE_MIN_GAP)
+        delta = values.narrow(dim, nb_start, n - 1) - values.narrow(dim, me_start, n - 1)
         half = torch.where(ok, 0.5 * delta, torch.zeros_like(delta))
         lo, hi = low.narrow(dim, me_start, n - 1), high.narrow(dim, me_start, n - 1)
         lo.copy_(torch.maximum(lo, -half))
         hi.copy_(torch.maximum(hi, half))
-    return low + _RADIUS_EPS, high + _RADIUS_EPS
+    return low, high
 
 
 def _wall_lines(grid_positions, ray_param, valid, size):
@@ -237,8 +275,8 @@ def _fill_holes(best: torch.Tensor, iterations: int) -> torch.Tensor:
 
 
 def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: torch.Tensor,
-               attributes: torch.Tensor, size: tuple[int, int]
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+               attributes: torch.Tensor, size: tuple[int, int],
+               fill_iterations: int = _FILL_ITERATIONS) -> tuple[torch.Tensor, torch.Tensor]:
     """Splat a warped texel vertex grid into an offset-map grid, nearest wins, holes filled.
 
     Each valid vertex ``v`` at ``x_v`` covers the cells ``c`` with
@@ -285,7 +323,7 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     if batch == 0 or hv == 0 or wv == 0 or ho == 0 or wo == 0:
         return values, mask
     valid = valid & torch.isfinite(grid_positions).all(1, keepdim=True)
-    model, (low, high) = _local_models(grid_positions, valid, attributes)
+    model, (low, high), (src_low, src_high) = _local_models(grid_positions, valid, attributes)
     # --- splat: footprint candidates of every vertex, one packed-key z-test ---------------
     # Footprints are at most _LINE_MIN_GAP wide: 3 candidate cells per axis suffice.
     steps = int(torch.floor((low + high).amax()).item()) + 1 if bool(valid.any()) else 1
@@ -296,6 +334,15 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     ok_x = (cand[:, 0] <= reach[:, 0, ..., None]) & (cand[:, 0] >= 0) & (cand[:, 0] <= wo - 1)
     ok_y = (cand[:, 1] <= reach[:, 1, ..., None]) & (cand[:, 1] >= 0) & (cand[:, 1] <= ho - 1)
     ok = ok_y[..., :, None] & ok_x[..., None, :] & valid[:, 0, ..., None, None]
+    # A candidate is covered when the vertex's model maps it into the vertex's cell in
+    # source coordinates (with a little overlap, so neighbours' cells leave no crack).
+    dx = (cand[:, 0] - grid_positions[:, 0, ..., None])[..., None, :]  # (B, Hv, Wv, 1, n)
+    dy = (cand[:, 1] - grid_positions[:, 1, ..., None])[..., :, None]  # (B, Hv, Wv, n, 1)
+    for k in range(2):
+        step = (model[:, k, 0, ..., None, None].to(dx.dtype) * dx
+                + model[:, k, 1, ..., None, None].to(dx.dtype) * dy)
+        ok = ok & (step >= -(src_low[:, k, ..., None, None] + _SOURCE_EPS)) & (
+            step <= src_high[:, k, ..., None, None] + _SOURCE_EPS)
     cx = cand[:, 0].clamp(0, wo - 1).long()
     cy = cand[:, 1].clamp(0, ho - 1).long()
     b_off = (torch.arange(batch, device=device) * (ho * wo))[:, None, None, None, None]
@@ -314,7 +361,7 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     best = best[:dump].reshape(batch, ho, wo)
     best = torch.where(best == torch.iinfo(torch.int64).max, torch.full_like(best, _EMPTY), best)
     # --- hole filling (farther neighbour first), bounded by a closing ----------------------
-    best = _fill_holes(best, _FILL_ITERATIONS)
+    best = _fill_holes(best, fill_iterations)
     # --- evaluate the winners' local models at the cell centres ---------------------------
     flat = best.reshape(-1)
     covered = (flat >= 0).nonzero()[:, 0]

@@ -1,0 +1,582 @@
+"""Compiled CPU kernel of the view-space point splat (numba): ``render(method="splat")``.
+
+The splat of :func:`reliefops.ops._splat.splat_warp`, step for step, drawn straight into the
+view: the warped texel vertex grid is projected to pixels, every vertex covers the pixels of
+its footprint with a z-test on camera depth, walls between far-apart neighbours are drawn as
+lines, two rings of holes are filled from the farther neighbour within the closing of the
+coverage, and each covered pixel evaluates its winner's first-order model of the surface.
+The torch function is the reference (any device, the same winners up to rounding); this
+kernel does the same work in a few passes over the grid instead of ~80 whole-array torch
+operations, which is what keeps a 256x256 splat within a small fraction of a millisecond.
+
+Scratch memory (the vertex grid's projection and models, the z-buffer, the fill's padded
+key grids) is kept between calls (:class:`_ScratchPool`): fresh pages would be paid in
+first-touch page faults on every call, which at this size cost as much as the splat.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+
+from reliefops.ops import _splat
+from reliefops.ops._raster_cpu import AVAILABLE, _njit, _njit_inline, run_views
+
+__all__ = ["AVAILABLE", "render_splat"]
+
+_RADIUS_EPS = _splat._RADIUS_EPS
+_SOURCE_EPS = _splat._SOURCE_EPS
+_SMOOTH_RATIO = _splat._SMOOTH_RATIO
+_MIN_DET = _splat._MIN_DET
+_LINE_MIN_GAP = _splat._LINE_MIN_GAP
+
+
+@_njit_inline
+def _project_vertex(cb, bx, by, bz, u, d, near, in_front):
+    """Pixel ``x, y``, camera ``z`` of the vertex ``(u, v, d)`` (row terms ``b*`` hold
+    ``v``) and whether it is usable: in front of the near plane, camera on the right side."""
+    hx = bx + u * cb[1, 0] + d * cb[3, 0]
+    hy = by + u * cb[1, 1] + d * cb[3, 1]
+    hz = bz + u * cb[1, 2] + d * cb[3, 2]
+    good = (hz > near) & in_front
+    inv_z = 1.0 / hz if good else 0.0
+    return hx * inv_z, hy * inv_z, hz, good
+
+
+@_njit
+def _project(disp_b, mask_b, cb, near, in_front, us, vs, px, py, pz, pd, ok):
+    """Pixel position, camera depth, displacement and usability of every grid vertex.
+
+    The vertex arrays are padded by one unusable vertex all round (vertex ``(i, j)`` of the
+    grid at ``[i + 1, j + 1]``; the ring is written once, by the scratch), so that every
+    neighbour access in the passes below is a fixed non-negative offset in a row: loops of
+    that form are the ones the compiler vectorises.  ``ok`` is False behind the near plane,
+    for masked-out texels and for a camera on the wrong side of the base plane
+    (``in_front`` False); positions there are 0 (finite)."""
+    hv, wv = len(vs), len(us)
+    height, width = disp_b.shape
+    has_mask = mask_b.shape[0] > 0
+    for i in range(hv):
+        ti = min(max(i - 1, 0), height - 1)
+        v = vs[i]
+        bx = cb[0, 0] + v * cb[2, 0]
+        by = cb[0, 1] + v * cb[2, 1]
+        bz = cb[0, 2] + v * cb[2, 2]
+        drow = disp_b[ti]
+        rx, ry, rz, rd, rok = px[i + 1], py[i + 1], pz[i + 1], pd[i + 1], ok[i + 1]
+        for t in range(width):  # texel t is vertex t + 1, at t + 2 in the padded row
+            d = np.float64(drow[t])
+            rx[t + 2], ry[t + 2], rz[t + 2], rok[t + 2] = _project_vertex(
+                cb, bx, by, bz, us[t + 1], d, near, in_front)
+            rd[t + 2] = d
+        for j, t in ((0, 0), (wv - 1, width - 1)):  # the quad's border ring
+            d = np.float64(drow[t])
+            rx[j + 1], ry[j + 1], rz[j + 1], rok[j + 1] = _project_vertex(
+                cb, bx, by, bz, us[j], d, near, in_front)
+            rd[j + 1] = d
+        if has_mask:
+            mrow = mask_b[ti]
+            for t in range(width):
+                rok[t + 2] = rok[t + 2] & mrow[t]
+            rok[1] = rok[1] & mrow[0]
+            rok[wv] = rok[wv] & mrow[width - 1]
+
+
+@_njit_inline
+def _difference(fx, fy, fa, bx, by, ba, ok_f, ok_b):
+    """One difference of position ``(x, y)`` and an attribute ``a`` along a grid direction,
+    from the forward (``f``) and backward (``b``) one-sided differences: their mean on a
+    smooth surface (lengths within ``_SMOOTH_RATIO``), else the shorter one, else the only
+    one (as ``_splat._neighbour_differences``; lengths are the max norm).  Returns it and
+    whether it exists (a valid neighbour on either side)."""
+    len_f, len_b = max(abs(fx), abs(fy)), max(abs(bx), abs(by))
+    smooth = ok_f & ok_b & (max(len_f, len_b) <= _SMOOTH_RATIO * min(len_f, len_b))
+    use_f = ok_f & ((not ok_b) | (len_f <= len_b))
+    dx = 0.5 * (fx + bx) if smooth else (fx if use_f else bx)
+    dy = 0.5 * (fy + by) if smooth else (fy if use_f else by)
+    da = 0.5 * (fa + ba) if smooth else (fa if use_f else ba)
+    return dx, dy, da, ok_f | ok_b
+
+
+@_njit_inline
+def _half_way(delta, near, lo, hi):
+    """The footprint's reach ``(lo, hi)`` on one axis grown to half a neighbour's offset
+    ``delta`` on that axis, if that neighbour is on the same surface (``near``)."""
+    half = 0.5 * delta if near else 0.0
+    return max(lo, -half), max(hi, half)
+
+
+@_njit_inline
+def _jacobian(x, y, d, me, xr, yr, dr, okr, xl, yl, dl, okl, xd, yd, dd, okd, xu, yu, du,
+              oku, fu, bu, fv, bv):
+    """A vertex's differences along the row (source ``u``; right ``r``, left ``l``) and the
+    column (source ``v``; down ``d``, up ``u``): ``(rx, ry, ru, rd)``, ``(cx, cy, cv, cd)`` and
+    the inverse of ``det [[rx, cx], [ry, cy]]`` (0 where either difference is missing or the
+    determinant is below ``_MIN_DET``), as ``_splat._local_models``.  Scalars only: the
+    callers load the stencil (an inlined helper taking arrays defeats the compiler)."""
+    ok_r, ok_l, ok_d, ok_u = me & okr, me & okl, me & okd, me & oku
+    rx, ry, rd, row_ok = _difference(xr - x, yr - y, dr - d, x - xl, y - yl, d - dl, ok_r, ok_l)
+    _, _, ru, _ = _difference(xr - x, yr - y, fu, x - xl, y - yl, bu, ok_r, ok_l)
+    cx, cy, cd, col_ok = _difference(xd - x, yd - y, dd - d, x - xu, y - yu, d - du, ok_d, ok_u)
+    _, _, cv, _ = _difference(xd - x, yd - y, fv, x - xu, y - yu, bv, ok_d, ok_u)
+    det = rx * cy - cx * ry
+    usable = row_ok & col_ok & (abs(det) > _MIN_DET)
+    inv_det = 1.0 / (det if usable else 1.0) if usable else 0.0
+    return rx, ry, ru, rd, cx, cy, cv, cd, inv_det
+
+
+@_njit
+def _models(px, py, pd, ok, us, vs, model):
+    """Per vertex, the derivative of its attributes ``(u, v, d)`` w.r.t. pixel position,
+    ``model[:, i + 1, j + 1] = du/dx, du/dy, dv/dx, dv/dy, dd/dx, dd/dy`` (0 where it cannot
+    be estimated): ``M = [da_row da_col] inv([[rx, cx], [ry, cy]])`` as
+    ``_splat._local_models`` (``u`` does not change along a column, nor ``v`` along a row).
+    Two passes of three outputs each (see :func:`_footprints`); ``us``, ``vs`` padded like
+    the vertex arrays."""
+    hv, wv = px.shape[0] - 2, px.shape[1] - 2
+    for i in range(hv):
+        xa, xm, xz = px[i], px[i + 1], px[i + 2]
+        ya, ym, yz = py[i], py[i + 1], py[i + 2]
+        da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
+        oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
+        fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
+        m0, m1, m2 = model[0, i + 1], model[1, i + 1], model[2, i + 1]
+        for j in range(wv):
+            rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
+                xm[j + 1], ym[j + 1], dm[j + 1], om[j + 1],
+                xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
+                xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
+                xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
+                us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
+            m0[j + 1] = ru * cy * inv_det
+            m1[j + 1] = -ru * cx * inv_det
+            m2[j + 1] = -cv * ry * inv_det
+        m3, m4, m5 = model[3, i + 1], model[4, i + 1], model[5, i + 1]
+        for j in range(wv):
+            rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
+                xm[j + 1], ym[j + 1], dm[j + 1], om[j + 1],
+                xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
+                xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
+                xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
+                us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
+            m3[j + 1] = cv * rx * inv_det
+            m4[j + 1] = (rd * cy - cd * ry) * inv_det
+            m5[j + 1] = (cd * rx - rd * cx) * inv_det
+
+
+@_njit
+def _footprints(px, py, pd, ok, us, vs, box, cell, ho, wo):  # noqa: C901
+    """Each vertex's footprint (as ``_splat._local_models``): its cell in source
+    coordinates, ``cell[:, i + 1, j + 1] = u_low, u_high, v_low, v_high`` (half way to each
+    grid neighbour on the same surface, nearer than ``_LINE_MIN_GAP`` in pixels; nothing
+    beyond the quad's border or a mask's edge), and the pixels to test, ``box[:, i + 1,
+    j + 1] = c0, c1, r0, r1`` (empty: ``c1 < c0``): the box of that cell's image through the
+    vertex's local model, or half way to the neighbours in pixels where the model is
+    unusable.  An unusable vertex covers nothing.
+
+    Passes touch the padded vertex rows at fixed non-negative offsets and write few output
+    rows: the form the compiler vectorises (with many outputs per loop it gives up on the
+    aliasing checks between them), which is why footprints and models are separate passes
+    and each recomputes the differences it needs."""
+    hv, wv = px.shape[0] - 2, px.shape[1] - 2
+    for i in range(hv):
+        xa, xm, xz = px[i], px[i + 1], px[i + 2]
+        ya, ym, yz = py[i], py[i + 1], py[i + 2]
+        da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
+        oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
+        fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
+        l0, l1, l2, l3 = cell[0, i + 1], cell[1, i + 1], cell[2, i + 1], cell[3, i + 1]
+        for j in range(wv):
+            me = om[j + 1]
+            x, y = xm[j + 1], ym[j + 1]
+            fu, bu = us[j + 2] - us[j + 1], us[j + 1] - us[j]
+            # neighbours right, left, down, up: on the same surface?
+            near_r = me & om[j + 2] & (max(abs(xm[j + 2] - x), abs(ym[j + 2] - y)) <= _LINE_MIN_GAP)
+            near_l = me & om[j] & (max(abs(xm[j] - x), abs(ym[j] - y)) <= _LINE_MIN_GAP)
+            near_d = me & oz[j + 1] & (max(abs(xz[j + 1] - x), abs(yz[j + 1] - y))
+                                       <= _LINE_MIN_GAP)
+            near_u = me & oa[j + 1] & (max(abs(xa[j + 1] - x), abs(ya[j + 1] - y))
+                                       <= _LINE_MIN_GAP)
+            # source cell: u changes only along the row, v only along the column
+            l0[j + 1] = 0.5 * bu if near_l else 0.0
+            l1[j + 1] = 0.5 * fu if near_r else 0.0
+            l2[j + 1] = 0.5 * bv if near_u else 0.0
+            l3[j + 1] = 0.5 * fv if near_d else 0.0
+    for i in range(hv):
+        xa, xm, xz = px[i], px[i + 1], px[i + 2]
+        ya, ym, yz = py[i], py[i + 1], py[i + 2]
+        da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
+        oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
+        fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
+        l0, l1, l2, l3 = cell[0, i + 1], cell[1, i + 1], cell[2, i + 1], cell[3, i + 1]
+        b0, b1, b2, b3 = box[0, i + 1], box[1, i + 1], box[2, i + 1], box[3, i + 1]
+        for j in range(wv):
+            me = om[j + 1]
+            x, y = xm[j + 1], ym[j + 1]
+            rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
+                x, y, dm[j + 1], me,
+                xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
+                xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
+                xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
+                us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
+            usable = (inv_det != 0.0) & (ru != 0.0) & (cv != 0.0)
+            safe_u = ru if usable else 1.0
+            safe_v = cv if usable else 1.0
+            j00, j01, j10, j11 = rx / safe_u, cx / safe_v, ry / safe_u, cy / safe_v
+            lo_x = hi_x = lo_y = hi_y = 0.0
+            if usable:  # the box of the cell's four corners through the model
+                lo_x, hi_x, lo_y, hi_y = np.inf, -np.inf, np.inf, -np.inf
+                for su in (-l0[j + 1], l1[j + 1]):
+                    for sv in (-l2[j + 1], l3[j + 1]):
+                        ox = j00 * su + j01 * sv
+                        oy = j10 * su + j11 * sv
+                        lo_x, hi_x = min(lo_x, ox), max(hi_x, ox)
+                        lo_y, hi_y = min(lo_y, oy), max(hi_y, oy)
+                lo_x, lo_y = max(-lo_x, 0.0), max(-lo_y, 0.0)
+                hi_x, hi_y = max(hi_x, 0.0), max(hi_y, 0.0)
+            else:  # half way to the neighbours on the same surface, in pixels
+                for nx, ny, nok in ((xm[j + 2], ym[j + 2], om[j + 2]), (xm[j], ym[j], om[j]),
+                                    (xz[j + 1], yz[j + 1], oz[j + 1]),
+                                    (xa[j + 1], ya[j + 1], oa[j + 1])):
+                    dx, dy = nx - x, ny - y
+                    near = me & nok & (max(abs(dx), abs(dy)) <= _LINE_MIN_GAP)
+                    lo_x, hi_x = _half_way(dx, near, lo_x, hi_x)
+                    lo_y, hi_y = _half_way(dy, near, lo_y, hi_y)
+            # clamped to the image before the integer conversion
+            c0 = min(max(np.ceil(x - (lo_x + _RADIUS_EPS)), 0.0), wo)
+            c1 = max(min(np.floor(x + (hi_x + _RADIUS_EPS)), wo - 1.0), -1.0)
+            r0 = min(max(np.ceil(y - (lo_y + _RADIUS_EPS)), 0.0), ho)
+            r1 = max(min(np.floor(y + (hi_y + _RADIUS_EPS)), ho - 1.0), -1.0)
+            b0[j + 1] = np.int32(c0)
+            b1[j + 1] = np.int32(c1 if me else -1.0)
+            b2[j + 1] = np.int32(r0)
+            b3[j + 1] = np.int32(r1)
+
+
+@_njit
+def _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed):
+    """Z-test every vertex on the pixels of its footprint: those of its box that its model
+    maps into its source cell (within ``_SOURCE_EPS``).  The key is ``(float32 z, id)``,
+    smallest first, as the torch reference's packed key; the id is the padded flat index,
+    which orders vertices as the reference's ids do, and vertices go in that order, so a tie
+    keeps the smaller id.  ``listed``: scratch for a row's drawn vertices."""
+    hv, wv = pz.shape[0] - 2, pz.shape[1] - 2
+    wp = wv + 2
+    for i in range(1, hv + 1):
+        c0, c1, r0, r1 = box[0, i], box[1, i], box[2, i], box[3, i]
+        count = 0
+        for j in range(wv):  # the vertices whose box holds a pixel, listed without a branch
+            listed[count] = j + 1
+            count += (c1[j + 1] >= c0[j + 1]) & (r1[j + 1] >= r0[j + 1])
+        zrow, xrow, yrow = pz[i], px[i], py[i]
+        m0, m1, m2, m3 = model[0, i], model[1, i], model[2, i], model[3, i]
+        u_lo, u_hi, v_lo, v_hi = cell[0, i], cell[1, i], cell[2, i], cell[3, i]
+        for k in range(count):
+            j = listed[k]
+            z32 = np.float32(zrow[j])
+            vid = np.int32(i * wp + j)
+            x, y = xrow[j], yrow[j]
+            a0, a1, a2, a3 = m0[j], m1[j], m2[j], m3[j]
+            lo_u, hi_u = -(u_lo[j] + _SOURCE_EPS), u_hi[j] + _SOURCE_EPS
+            lo_v, hi_v = -(v_lo[j] + _SOURCE_EPS), v_hi[j] + _SOURCE_EPS
+            for r in range(r0[j], r1[j] + 1):
+                zb, ib = best_z[r], best_id[r]
+                dy = r - y
+                for c in range(c0[j], c1[j] + 1):
+                    dx = c - x
+                    step_u = a0 * dx + a1 * dy
+                    step_v = a2 * dx + a3 * dy
+                    if (step_u >= lo_u and step_u <= hi_u and step_v >= lo_v and step_v <= hi_v
+                            and z32 < zb[c]):
+                        zb[c] = z32
+                        ib[c] = vid
+
+
+@_njit
+def _wall_pairs(px, py, ok, pairs):
+    """The grid neighbours that land farther apart than ``_LINE_MIN_GAP`` (walls): row
+    neighbours first, then column neighbours, each in raster order (the reference's order,
+    which numbers the lines).  Each row is counted first in a loop that vectorises and only
+    searched where it has any.  Writes ``pairs[n] = (a, b)`` (padded flat indices); returns
+    ``n``."""
+    hv, wv = px.shape[0] - 2, px.shape[1] - 2
+    wp = wv + 2
+    count = 0
+    for di, dj in ((0, 1), (1, 0)):
+        for i in range(1, hv + 1):
+            x0, y0, o0 = px[i], py[i], ok[i]
+            x1, y1, o1 = px[i + di], py[i + di], ok[i + di]
+            found = 0
+            for j in range(1, wv + 1):
+                gap = max(abs(x1[j + dj] - x0[j]), abs(y1[j + dj] - y0[j]))
+                found += o0[j] & o1[j + dj] & (gap > _LINE_MIN_GAP)
+            if found == 0:
+                continue
+            for j in range(1, wv + 1):
+                gap = max(abs(x1[j + dj] - x0[j]), abs(y1[j + dj] - y0[j]))
+                if o0[j] and o1[j + dj] and gap > _LINE_MIN_GAP and math.isfinite(gap):
+                    pairs[count, 0] = i * wp + j
+                    pairs[count, 1] = (i + di) * wp + j + dj
+                    count += 1
+    return count
+
+
+@_njit
+def _draw_walls(px, py, pz, pairs, count, ho, wo, best_z, best_id):
+    """Each wall pair as a line of pixels with linearly interpolated depth (as
+    ``_splat._wall_lines``); line ``n`` has id ``len(px) + n`` (flat arrays)."""
+    num_vertices = px.shape[0]
+    cap = float(max(ho, wo))
+    for n in range(count):
+        a, b = pairs[n, 0], pairs[n, 1]
+        xa, ya, xb, yb = px[a], py[a], px[b], py[b]
+        sa, sb = pz[a], pz[b]
+        ex, ey = xb - xa, yb - ya
+        steps = int(math.ceil(min(max(abs(ex), abs(ey)), cap))) + 1
+        major_x = abs(ex) >= abs(ey)
+        if major_x:
+            lo, hi = math.ceil(min(xa, xb) - _RADIUS_EPS), math.floor(max(xa, xb) + _RADIUS_EPS)
+        else:
+            lo, hi = math.ceil(min(ya, yb) - _RADIUS_EPS), math.floor(max(ya, yb) + _RADIUS_EPS)
+        vid = np.int32(num_vertices + n)
+        for k in range(steps):
+            t = k / (steps - 1)
+            qx = np.rint(xa + t * ex)
+            qy = np.rint(ya + t * ey)
+            if major_x:
+                qx = min(max(qx, lo), hi)
+            else:
+                qy = min(max(qy, lo), hi)
+            if not (qx >= 0 and qx <= wo - 1 and qy >= 0 and qy <= ho - 1):
+                continue
+            r, c = int(qy), int(qx)
+            z32 = np.float32(sa + t * (sb - sa))
+            if z32 < best_z[r, c] or (z32 == best_z[r, c] and vid < best_id[r, c]):
+                best_z[r, c] = z32
+                best_id[r, c] = vid
+
+
+@_njit
+def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo):
+    """One ring of hole filling from the farther neighbour, kept within the 3x3 closing of
+    the coverage: ``_splat._fill_holes`` with ``VIEW_FILL_ITERATIONS = 1``, exactly.
+
+    The closing is computed with separable 3-wide passes on byte images padded by 2
+    (``cover``, ``dilated``, ``closed``: ``(ho + 4, wo + 4)`` uint8; row views and fixed
+    offsets, so they vectorise); only the empty pixels inside it (one-pixel cracks, walls'
+    gaps, concave corners of the silhouette: few) then take the largest packed key
+    ``(bits(z) << 32) | id`` of their 3x3 (the farthest surface; positive float32 values order
+    as their bits), read from the coverage before any fill.  ``holes`` ``(ho * wo, 2)``
+    scratch; ``zbits`` the z-buffer's float32 seen as int32."""
+    pad = 2
+    hp, wp = ho + 2 * pad, wo + 2 * pad
+    for r in range(ho):
+        crow, irow = cover[r + pad], best_id[r]
+        for c in range(wo):
+            crow[c + pad] = irow[c] >= 0
+    # dilation: any covered pixel within 1 (along rows into `dilated`, then columns)
+    for r in range(hp):
+        a, o = cover[r], dilated[r]
+        for c in range(wp - 2):
+            o[c + 1] = a[c] | a[c + 1] | a[c + 2]
+    for r in range(hp - 2):
+        a0, a1, a2, o = dilated[r], dilated[r + 1], dilated[r + 2], closed[r + 1]
+        for c in range(1, wp - 1):
+            o[c] = a0[c] | a1[c] | a2[c]
+    # erosion of the dilation: along rows (into `dilated`), then columns at each pixel
+    for r in range(1, hp - 1):
+        a, o = closed[r], dilated[r]
+        for c in range(wo):
+            o[c + pad] = a[c + 1] & a[c + 2] & a[c + 3]
+    count = 0
+    for r in range(ho):
+        a0, a1, a2, crow = dilated[r + 1], dilated[r + 2], dilated[r + 3], cover[r + pad]
+        for c in range(wo):
+            cp = c + pad
+            holes[count, 0] = r * wo + c
+            count += a0[cp] & a1[cp] & a2[cp] & (crow[cp] == 0)
+    for k in range(count):
+        r, c = holes[k, 0] // wo, holes[k, 0] % wo
+        best = np.int64(-1)
+        for rr in range(max(r - 1, 0), min(r + 2, ho)):
+            for cc in range(max(c - 1, 0), min(c + 2, wo)):
+                if best_id[rr, cc] >= 0:
+                    best = max(best, (np.int64(zbits[rr, cc]) << 32) | np.int64(best_id[rr, cc]))
+        holes[k, 1] = best & 0xFFFFFFFF
+    for k in range(count):  # written after all are found: each reads the coverage
+        best_id[holes[k, 0] // wo, holes[k, 0] % wo] = np.int32(holes[k, 1])
+
+
+@_njit
+def _evaluate(best_id, px, py, pd, model, pairs, us, vs, cz, wp, width, height, out, grid,
+              mask):
+    """Every pixel's attributes from its winner: a vertex's first-order model at the pixel
+    centre, or a wall line's interpolation at the pixel's projection on it; then camera
+    depth (the exact ``z`` of the surface point found), the fetch grid and the empty-pixel
+    convention (as the mesh kernel).  Vertex arrays flat (padded rows of ``wp``), ``us``,
+    ``vs`` padded likewise."""
+    ho, wo = best_id.shape
+    num_vertices = px.shape[0]
+    inv_wp = 1.0 / wp
+    sx, sy = 2.0 / width, 2.0 / height
+    for r in range(ho):
+        ids, out_u, out_v, out_d, out_z = best_id[r], out[0, r], out[1, r], out[2, r], out[3, r]
+        grid_r, mask_r = grid[r], mask[0, r]
+        for c in range(wo):
+            n = ids[c]
+            if n < 0:
+                mask_r[c] = False
+                out_u[c] = np.nan
+                out_v[c] = np.nan
+                out_d[c] = 0.0
+                out_z[c] = np.inf
+                grid_r[c, 0] = -3.0
+                grid_r[c, 1] = -3.0
+                continue
+            if n < num_vertices:
+                i = int((n + 0.5) * inv_wp)  # n // wp without an integer division
+                j = n - i * wp
+                dx, dy = c - px[n], r - py[n]
+                u = us[j] + model[0, n] * dx + model[1, n] * dy
+                v = vs[i] + model[2, n] * dx + model[3, n] * dy
+                d = pd[n] + model[4, n] * dx + model[5, n] * dy
+            else:
+                a, b = pairs[n - num_vertices, 0], pairs[n - num_vertices, 1]
+                ex, ey = px[b] - px[a], py[b] - py[a]
+                t = ((c - px[a]) * ex + (r - py[a]) * ey) / (ex * ex + ey * ey)
+                t = min(max(t, 0.0), 1.0)
+                u = us[a % wp] + t * (us[b % wp] - us[a % wp])
+                v = vs[a // wp] + t * (vs[b // wp] - vs[a // wp])
+                d = pd[a] + t * (pd[b] - pd[a])
+            mask_r[c] = True
+            out_u[c] = u
+            out_v[c] = v
+            out_d[c] = d
+            out_z[c] = cz[0] + u * cz[1] + v * cz[2] + d * cz[3]
+            grid_r[c, 0] = min(max(u, 0.5), width - 0.5) * sx - 1.0
+            grid_r[c, 1] = min(max(v, 0.5), height - 0.5) * sy - 1.0
+
+
+class _Scratch:
+    """One chunk's working memory (see the module docstring); the vertex arrays padded by
+    one unusable vertex all round (see :func:`_project`)."""
+
+    def __init__(self, hv: int, wv: int, ho: int, wo: int):
+        self.shape = (hv, wv, ho, wo)
+        grid = (hv + 2, wv + 2)
+        self.px, self.py, self.pz, self.pd = (np.zeros(grid) for _ in range(4))
+        self.ok = np.zeros(grid, dtype=np.bool_)  # the ring stays False
+        self.model = np.zeros((6, *grid))
+        self.box = np.zeros((4, *grid), dtype=np.int32)
+        self.cell = np.zeros((4, *grid))
+        self.listed = np.empty(wv, dtype=np.int64)
+        self.pairs = np.empty((2 * hv * wv, 2), dtype=np.int64)
+        self.best_z = np.empty((ho, wo), dtype=np.float32)
+        self.zbits = self.best_z.view(np.int32)
+        self.best_id = np.empty((ho, wo), dtype=np.int32)
+        # the byte images' 2-pixel borders stay 0 (empty)
+        self.cover, self.dilated, self.closed = (np.zeros((ho + 4, wo + 4), dtype=np.uint8)
+                                                 for _ in range(3))
+        self.holes = np.empty((ho * wo, 2), dtype=np.int64)
+
+    def arrays(self):
+        return (self.px, self.py, self.pz, self.pd, self.ok, self.model, self.box, self.cell,
+                self.listed, self.pairs, self.best_z, self.zbits,
+                self.best_id, self.cover, self.dilated, self.closed, self.holes)
+
+
+class _ScratchPool:
+    """Scratch sets reused across calls, one per concurrently running chunk of views."""
+
+    def __init__(self, keep: int = 8):
+        self._free: list[_Scratch] = []
+        self._lock = threading.Lock()
+        self._keep = keep
+
+    def take(self, shape) -> _Scratch:
+        with self._lock:
+            for k, s in enumerate(self._free):
+                if s.shape == shape:
+                    return self._free.pop(k)
+        return _Scratch(*shape)
+
+    def give(self, scratch: _Scratch) -> None:
+        with self._lock:
+            self._free.insert(0, scratch)
+            del self._free[self._keep:]
+
+
+_POOL = _ScratchPool()
+
+
+def _vertex_coordinates(height: int, width: int):
+    """Source ``u`` of the vertex grid's columns and ``v`` of its rows (texel centres plus
+    the quad's border, as :func:`reliefops.ops.prewarp.texel_vertex_grid`), and the same
+    padded by one entry each side (any finite value) to index as the padded vertex arrays."""
+    us = np.concatenate([[0.0], np.arange(width) + 0.5, [float(width)]])
+    vs = np.concatenate([[0.0], np.arange(height) + 0.5, [float(height)]])
+    return us, vs, np.pad(us, 1, mode="edge"), np.pad(vs, 1, mode="edge")
+
+
+@_njit
+def _render_splat(disp, valid_tex, coeffs, in_front, near, us, vs, us_pad, vs_pad, out, grid,
+                  mask, px, py, pz, pd, ok, model, box, cell, listed, pairs, best_z,
+                  zbits, best_id, cover, dilated, closed, holes):
+    """Views ``b`` of a chunk, one after another through the same scratch."""
+    batch = coeffs.shape[0]
+    bd, height, width = disp.shape
+    bm = valid_tex.shape[0]
+    ho, wo = best_id.shape
+    wp = px.shape[1]
+    for b in range(batch):
+        cb = coeffs[b]
+        _project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], cb, near,
+                 in_front[b], us, vs, px, py, pz, pd, ok)
+        _models(px, py, pd, ok, us_pad, vs_pad, model)
+        _footprints(px, py, pd, ok, us_pad, vs_pad, box, cell, ho, wo)
+        best_z[:, :] = np.inf
+        best_id[:, :] = -1
+        _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed)
+        count = _wall_pairs(px, py, ok, pairs)
+        flat_x, flat_y, flat_z, flat_d = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
+        if count:
+            _draw_walls(flat_x, flat_y, flat_z, pairs, count, ho, wo, best_z, best_id)
+        _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo)
+        cz = np.empty(4)
+        for k in range(4):
+            cz[k] = cb[k, 2]
+        _evaluate(best_id, flat_x, flat_y, flat_d, model.reshape(6, -1), pairs, us_pad, vs_pad,
+                  cz, wp, float(width), float(height), out[b], grid[b], mask[b])
+
+
+def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
+                 in_front: np.ndarray, size: tuple[int, int], near: float, dtype=np.float64,
+                 threads: int = 1, fetch=None):
+    """Run the splat kernel on every view; the same outputs as
+    :func:`reliefops.ops._raster_cpu.render_mesh` (``(out, grid, mask)``, ``fetch``
+    likewise), ``in_front`` ``(B,)`` bool in place of the mesh's facing."""
+    height, width = disp.shape[1:]
+    us, vs, us_pad, vs_pad = _vertex_coordinates(height, width)
+    disp = np.ascontiguousarray(disp)
+    # no mask: one empty (0 x 0) mask image
+    valid_tex = np.zeros((1, 0, 0), dtype=np.bool_) if valid_tex is None else (
+        np.ascontiguousarray(valid_tex, dtype=np.bool_))
+    coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
+    in_front = np.ascontiguousarray(in_front, dtype=np.bool_)
+
+    ho, wo = size
+
+    def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
+        # A per-item texture or mask is sliced with the cameras; a shared one (batch 1) is not.
+        d = disp if disp.shape[0] == 1 else disp[b0:b1]
+        m = valid_tex if valid_tex.shape[0] <= 1 else valid_tex[b0:b1]
+        scratch = _POOL.take((height + 2, width + 2, ho, wo))
+        try:
+            _render_splat(d, m, coeffs[b0:b1], in_front[b0:b1], float(near), us, vs, us_pad,
+                          vs_pad, out_part, grid_part, mask_part, *scratch.arrays())
+        finally:
+            _POOL.give(scratch)
+
+    return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=False)

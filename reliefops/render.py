@@ -252,12 +252,11 @@ def _splat_torch(tex, frame, cam, in_front, near, batch):
     pixels = torch.where(valid, pixels, torch.zeros_like(pixels))
     key = torch.where(valid, z, torch.ones_like(z))
     values, mask = splat_warp(pixels, key, valid, attributes, cam.size, VIEW_FILL_ITERATIONS)
-    height, width = tex.size
-    found = (frame.origin[:, :, None, None]
-             + (values[:, 0:1] / width) * frame.u_axis[:, :, None, None]
-             + (values[:, 1:2] / height) * frame.v_axis[:, :, None, None]
-             + values[:, 2:3] * frame.height[:, :, None, None])
-    depth = (torch.einsum("bk,bkhw->bhw", cam.R[:, 2], found) + cam.t[:, 2, None, None])[:, None]
+    # z(X) = z(P) (h - d) / h: where the pixel's ray reaches the displacement found
+    _, z_plane, _ = _fetch.plane_intersections(frame, cam, tex.size)
+    h = _prewarp.frame_coordinates(frame, cam.center, tex.size)[:, 2, None, None, None]
+    safe_h = torch.where(h != 0, h, torch.ones_like(h))
+    depth = z_plane.to(values.dtype) * (safe_h - values[:, 2:3]) / safe_h
     depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
     return values, depth, mask
 
@@ -319,9 +318,16 @@ def _fused_cpu(method, tex, frame, cam, batch, sign, color=None):  # noqa: C901
             disp, valid, coeffs, front, cam.size, near, out_dtype,
             threads=torch.get_num_threads(), fetch=fetch)
     else:
+        # Depth where each pixel's ray reaches the displacement found: the ray of pixel p at
+        # unit camera depth changes height at the rate q . p, q = n R^T K^-1 with n the
+        # third row of the frame basis' inverse, (a x b) / ((a x b) . f).
+        q = apply(np.swapaxes(np.linalg.inv(K), -1, -2),
+                  apply(R, a_x_b / np.where(facing != 0, facing, 1.0)[:, None]))
+        depth_coeffs = np.concatenate([np.broadcast_to(q, (batch, 3)),
+                                       np.broadcast_to(h[:, None], (batch, 1))], 1)
         out, grid, mask = _splat_cpu.render_splat(
-            disp, valid, coeffs, np.broadcast_to(above, (batch,)), cam.size, near, out_dtype,
-            threads=torch.get_num_threads(), fetch=fetch)
+            disp, valid, coeffs, depth_coeffs, np.broadcast_to(above, (batch,)), cam.size, near,
+            out_dtype, threads=torch.get_num_threads(), fetch=fetch)
     packed = torch.from_numpy(out)
     sampling_grid = None if grid is None else torch.from_numpy(grid)
     found = packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), sampling_grid

@@ -62,6 +62,9 @@ _MIN_DET = 1e-8
 # Grid neighbours farther apart than this (cells, per axis) straddle a wall: the segment
 # between them is drawn as a line of cells (footprints cover shorter gaps).
 _LINE_MIN_GAP = 2.0
+# ... and neighbours farther apart than this are never on one surface (the footprints, and
+# so the candidate cells per vertex, stay bounded: magnification up to 4 is drawn whole).
+_MAX_LINK_GAP = 4.0
 
 _EMPTY = -1
 
@@ -150,30 +153,52 @@ def _local_models(grid_positions, valid, attributes):
     return model, (low, high), (src_low, src_high)
 
 
+def _linked(grid_positions: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
+    """Whether each pair of grid neighbours along ``dim`` (``k``, ``k + 1``; ``(B, 1, ...)``
+    with ``n - 1`` along ``dim``) lies on one surface, rather than across a wall.
+
+    Their gap (max norm, in cells) must be at most ``_LINE_MIN_GAP``, or at most
+    ``_SMOOTH_RATIO`` times the gap on the far side of *each* end along the same direction
+    (``k - 1 .. k`` and ``k + 1 .. k + 2``) and at most ``_MAX_LINK_GAP``: a magnified surface
+    spreads its vertices evenly, a wall is a jump against its neighbours.  Beyond the grid
+    or an invalid vertex there is no far side; invalid vertices link nothing."""
+    n = grid_positions.shape[dim]
+    gap = (grid_positions.narrow(dim, 1, n - 1) - grid_positions.narrow(dim, 0, n - 1)
+           ).abs().amax(1, keepdim=True)
+    both = valid.narrow(dim, 1, n - 1) & valid.narrow(dim, 0, n - 1)
+    # NaN where a pair is not both valid: every comparison with it is then False
+    gap = torch.where(both, gap, torch.full_like(gap, float("nan")))
+    pad = torch.full_like(gap.narrow(dim, 0, 1), float("nan"))
+    before = torch.cat([pad, gap.narrow(dim, 0, n - 2)], dim)  # the pair k - 1 .. k
+    after = torch.cat([gap.narrow(dim, 1, n - 2), pad], dim)  # the pair k + 1 .. k + 2
+    close = gap <= _LINE_MIN_GAP
+    return (both & (gap <= _MAX_LINK_GAP) & (close | (gap <= _SMOOTH_RATIO * before))
+            & (close | (gap <= _SMOOTH_RATIO * after)))
+
+
 def _footprints(values: torch.Tensor, grid_positions: torch.Tensor, valid: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-vertex reach ``[v - low, v + high]`` of ``values`` ``(B, 2, Hv, Wv)`` (positions or
-    source coordinates): half way to its farthest valid grid neighbour on each side, over
-    the neighbours that are on the same surface (nearer than ``_LINE_MIN_GAP`` in position;
-    farther ones are joined by wall lines).  A vertex on the quad's border or a mask's edge
-    reaches nothing beyond it, so the coverage ends exactly where the mesh's does."""
+    source coordinates): half way to its farthest grid neighbour on each side, over the
+    neighbours on the same surface (:func:`_linked`; the others are joined by wall lines).
+    A vertex on the quad's border or a mask's edge reaches nothing beyond it, so the
+    coverage ends exactly where the mesh's does."""
     low = torch.zeros_like(values)
     high = torch.zeros_like(values)
-    for dim, step in ((3, 1), (3, -1), (2, 1), (2, -1)):
+    for dim in (3, 2):
         n = grid_positions.shape[dim]
         if n < 2:
             continue
-        # Views of the neighbour (`nb`) and of the vertex itself (`me`) along `dim`.
-        nb_start, me_start = max(step, 0), max(-step, 0)
-        gap = (grid_positions.narrow(dim, nb_start, n - 1)
-               - grid_positions.narrow(dim, me_start, n - 1))
-        ok = valid.narrow(dim, nb_start, n - 1) & valid.narrow(dim, me_start, n - 1)
-        ok = ok & (gap.abs().amax(1, keepdim=True) <= _LINE_MIN_GAP)
-        delta = values.narrow(dim, nb_start, n - 1) - values.narrow(dim, me_start, n - 1)
-        half = torch.where(ok, 0.5 * delta, torch.zeros_like(delta))
-        lo, hi = low.narrow(dim, me_start, n - 1), high.narrow(dim, me_start, n - 1)
-        lo.copy_(torch.maximum(lo, -half))
-        hi.copy_(torch.maximum(hi, half))
+        linked = _linked(grid_positions, valid, dim)
+        for step in (1, -1):
+            # Views of the neighbour (`nb`) and of the vertex itself (`me`) along `dim`; the
+            # pair between them is `linked` at the smaller index of the two.
+            nb_start, me_start = max(step, 0), max(-step, 0)
+            delta = values.narrow(dim, nb_start, n - 1) - values.narrow(dim, me_start, n - 1)
+            half = torch.where(linked, 0.5 * delta, torch.zeros_like(delta))
+            lo, hi = low.narrow(dim, me_start, n - 1), high.narrow(dim, me_start, n - 1)
+            lo.copy_(torch.maximum(lo, -half))
+            hi.copy_(torch.maximum(hi, half))
     return low, high
 
 
@@ -193,9 +218,14 @@ def _wall_lines(grid_positions, ray_param, valid, size):
     for di, dj in ((0, 1), (1, 0)):  # row and column neighbours
         a = (slice(None), slice(0, hv - di), slice(0, wv - dj))
         b = (slice(None), slice(di, hv), slice(dj, wv))
+        if (wv if dj else hv) < 2:
+            continue
         gap = (pos[:, :, di:, dj:] - pos[:, :, :hv - di, :wv - dj]).abs().amax(1)
-        long = ok[a] & ok[b] & (gap > _LINE_MIN_GAP) & torch.isfinite(gap)
+        linked = _linked(pos, valid, 3 if dj else 2)[:, 0]
+        long = ok[a] & ok[b] & ~linked & torch.isfinite(gap)
         ends.append(torch.stack([ids[a][long], ids[b][long]], 1))
+    if not ends:
+        ends.append(torch.zeros(0, 2, dtype=torch.int64, device=device))
     pairs = torch.cat(ends)
     empty = torch.zeros(0, dtype=torch.int64, device=device)
     if pairs.numel() == 0:
@@ -325,7 +355,7 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     valid = valid & torch.isfinite(grid_positions).all(1, keepdim=True)
     model, (low, high), (src_low, src_high) = _local_models(grid_positions, valid, attributes)
     # --- splat: footprint candidates of every vertex, one packed-key z-test ---------------
-    # Footprints are at most _LINE_MIN_GAP wide: 3 candidate cells per axis suffice.
+    # Footprints reach half way to linked neighbours (at most _MAX_LINK_GAP apart).
     steps = int(torch.floor((low + high).amax()).item()) + 1 if bool(valid.any()) else 1
     offsets = torch.arange(steps, device=device, dtype=grid_positions.dtype)
     first = torch.ceil(grid_positions - low)  # (B, 2, Hv, Wv)
@@ -335,14 +365,17 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     ok_y = (cand[:, 1] <= reach[:, 1, ..., None]) & (cand[:, 1] >= 0) & (cand[:, 1] <= ho - 1)
     ok = ok_y[..., :, None] & ok_x[..., None, :] & valid[:, 0, ..., None, None]
     # A candidate is covered when the vertex's model maps it into the vertex's cell in
-    # source coordinates (with a little overlap, so neighbours' cells leave no crack).
+    # source coordinates, with a little overlap towards linked neighbours (so neighbouring
+    # cells leave no crack) and none past a free side (the quad's border stays exact).
     dx = (cand[:, 0] - grid_positions[:, 0, ..., None])[..., None, :]  # (B, Hv, Wv, 1, n)
     dy = (cand[:, 1] - grid_positions[:, 1, ..., None])[..., :, None]  # (B, Hv, Wv, n, 1)
+    src_low = torch.where(src_low > 0, src_low + _SOURCE_EPS, src_low)
+    src_high = torch.where(src_high > 0, src_high + _SOURCE_EPS, src_high)
     for k in range(2):
         step = (model[:, k, 0, ..., None, None].to(dx.dtype) * dx
                 + model[:, k, 1, ..., None, None].to(dx.dtype) * dy)
-        ok = ok & (step >= -(src_low[:, k, ..., None, None] + _SOURCE_EPS)) & (
-            step <= src_high[:, k, ..., None, None] + _SOURCE_EPS)
+        ok = ok & (step >= -src_low[:, k, ..., None, None]) & (
+            step <= src_high[:, k, ..., None, None])
     cx = cand[:, 0].clamp(0, wo - 1).long()
     cy = cand[:, 1].clamp(0, ho - 1).long()
     b_off = (torch.arange(batch, device=device) * (ho * wo))[:, None, None, None, None]

@@ -31,6 +31,7 @@ _SOURCE_EPS = _splat._SOURCE_EPS
 _SMOOTH_RATIO = _splat._SMOOTH_RATIO
 _MIN_DET = _splat._MIN_DET
 _LINE_MIN_GAP = _splat._LINE_MIN_GAP
+_MAX_LINK_GAP = _splat._MAX_LINK_GAP
 
 
 @_njit_inline
@@ -167,48 +168,70 @@ def _models(px, py, pd, ok, us, vs, model):
 
 
 @_njit
-def _footprints(px, py, pd, ok, us, vs, box, cell, ho, wo):  # noqa: C901
+def _links(px, py, ok, gap_row, gap_col, link_row, link_col):
+    """Which grid neighbours lie on one surface (as ``_splat._linked``): ``gap_row[i, j]`` is
+    the max-norm gap from padded vertex ``(i, j)`` to ``(i, j + 1)`` and ``gap_col[i, j]`` to
+    ``(i + 1, j)`` (NaN unless both are usable: every comparison with it is False);
+    ``link_*`` at the same index say whether that pair is linked.  ``(Hv + 3, Wv + 3)`` each;
+    entries past the last pair stay NaN / False, as the scratch leaves them."""
+    hp, wp = px.shape
+    for i in range(hp):
+        x0, y0, o0, g = px[i], py[i], ok[i], gap_row[i]
+        for j in range(wp - 1):
+            gap = max(abs(x0[j + 1] - x0[j]), abs(y0[j + 1] - y0[j]))
+            g[j] = gap if o0[j] & o0[j + 1] else np.nan
+    for i in range(hp - 1):
+        x0, y0, o0, x1, y1, o1, g = px[i], py[i], ok[i], px[i + 1], py[i + 1], ok[i + 1], gap_col[i]
+        for j in range(wp):
+            gap = max(abs(x1[j] - x0[j]), abs(y1[j] - y0[j]))
+            g[j] = gap if o0[j] & o1[j] else np.nan
+    for i in range(hp):  # along rows: the pairs before and after share the row
+        g, link = gap_row[i], link_row[i]
+        for q in range(wp - 2):
+            gap = g[q + 1]
+            close = gap <= _LINE_MIN_GAP
+            link[q + 1] = ((gap <= _MAX_LINK_GAP) & (close | (gap <= _SMOOTH_RATIO * g[q]))
+                           & (close | (gap <= _SMOOTH_RATIO * g[q + 2])))
+    for i in range(1, hp - 1):  # along columns: the rows of pairs above and below
+        before, g, after, link = gap_col[i - 1], gap_col[i], gap_col[i + 1], link_col[i]
+        for j in range(wp):
+            gap = g[j]
+            close = gap <= _LINE_MIN_GAP
+            link[j] = ((gap <= _MAX_LINK_GAP) & (close | (gap <= _SMOOTH_RATIO * before[j]))
+                       & (close | (gap <= _SMOOTH_RATIO * after[j])))
+
+
+@_njit
+def _footprints(px, py, pd, ok, us, vs, link_row, link_col, box, cell, ho, wo):
     """Each vertex's footprint (as ``_splat._local_models``): its cell in source
     coordinates, ``cell[:, i + 1, j + 1] = u_low, u_high, v_low, v_high`` (half way to each
-    grid neighbour on the same surface, nearer than ``_LINE_MIN_GAP`` in pixels; nothing
-    beyond the quad's border or a mask's edge), and the pixels to test, ``box[:, i + 1,
-    j + 1] = c0, c1, r0, r1`` (empty: ``c1 < c0``): the box of that cell's image through the
-    vertex's local model, or half way to the neighbours in pixels where the model is
-    unusable.  An unusable vertex covers nothing.
+    linked grid neighbour, :func:`_links`; nothing beyond the quad's border or a mask's
+    edge), and the pixels to test, ``box[:, i + 1, j + 1] = c0, c1, r0, r1`` (empty:
+    ``c1 < c0``): the box of that cell's image through the vertex's local model, or half way
+    to the linked neighbours in pixels where the model is unusable.  An unusable vertex
+    covers nothing.
 
     Passes touch the padded vertex rows at fixed non-negative offsets and write few output
     rows: the form the compiler vectorises (with many outputs per loop it gives up on the
-    aliasing checks between them), which is why footprints and models are separate passes
-    and each recomputes the differences it needs."""
+    aliasing checks between them), which is why links, footprints and models are separate
+    passes and each recomputes the differences it needs."""
     hv, wv = px.shape[0] - 2, px.shape[1] - 2
     for i in range(hv):
-        xa, xm, xz = px[i], px[i + 1], px[i + 2]
-        ya, ym, yz = py[i], py[i + 1], py[i + 2]
-        da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
-        oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
+        lr, la, lm = link_row[i + 1], link_col[i], link_col[i + 1]
         fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
         l0, l1, l2, l3 = cell[0, i + 1], cell[1, i + 1], cell[2, i + 1], cell[3, i + 1]
         for j in range(wv):
-            me = om[j + 1]
-            x, y = xm[j + 1], ym[j + 1]
-            fu, bu = us[j + 2] - us[j + 1], us[j + 1] - us[j]
-            # neighbours right, left, down, up: on the same surface?
-            near_r = me & om[j + 2] & (max(abs(xm[j + 2] - x), abs(ym[j + 2] - y)) <= _LINE_MIN_GAP)
-            near_l = me & om[j] & (max(abs(xm[j] - x), abs(ym[j] - y)) <= _LINE_MIN_GAP)
-            near_d = me & oz[j + 1] & (max(abs(xz[j + 1] - x), abs(yz[j + 1] - y))
-                                       <= _LINE_MIN_GAP)
-            near_u = me & oa[j + 1] & (max(abs(xa[j + 1] - x), abs(ya[j + 1] - y))
-                                       <= _LINE_MIN_GAP)
             # source cell: u changes only along the row, v only along the column
-            l0[j + 1] = 0.5 * bu if near_l else 0.0
-            l1[j + 1] = 0.5 * fu if near_r else 0.0
-            l2[j + 1] = 0.5 * bv if near_u else 0.0
-            l3[j + 1] = 0.5 * fv if near_d else 0.0
+            l0[j + 1] = 0.5 * (us[j + 1] - us[j]) if lr[j] else 0.0
+            l1[j + 1] = 0.5 * (us[j + 2] - us[j + 1]) if lr[j + 1] else 0.0
+            l2[j + 1] = 0.5 * bv if la[j + 1] else 0.0
+            l3[j + 1] = 0.5 * fv if lm[j + 1] else 0.0
     for i in range(hv):
         xa, xm, xz = px[i], px[i + 1], px[i + 2]
         ya, ym, yz = py[i], py[i + 1], py[i + 2]
         da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
         oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
+        lr, la, lm = link_row[i + 1], link_col[i], link_col[i + 1]
         fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
         l0, l1, l2, l3 = cell[0, i + 1], cell[1, i + 1], cell[2, i + 1], cell[3, i + 1]
         b0, b1, b2, b3 = box[0, i + 1], box[1, i + 1], box[2, i + 1], box[3, i + 1]
@@ -236,14 +259,12 @@ def _footprints(px, py, pd, ok, us, vs, box, cell, ho, wo):  # noqa: C901
                         lo_y, hi_y = min(lo_y, oy), max(hi_y, oy)
                 lo_x, lo_y = max(-lo_x, 0.0), max(-lo_y, 0.0)
                 hi_x, hi_y = max(hi_x, 0.0), max(hi_y, 0.0)
-            else:  # half way to the neighbours on the same surface, in pixels
-                for nx, ny, nok in ((xm[j + 2], ym[j + 2], om[j + 2]), (xm[j], ym[j], om[j]),
-                                    (xz[j + 1], yz[j + 1], oz[j + 1]),
-                                    (xa[j + 1], ya[j + 1], oa[j + 1])):
-                    dx, dy = nx - x, ny - y
-                    near = me & nok & (max(abs(dx), abs(dy)) <= _LINE_MIN_GAP)
-                    lo_x, hi_x = _half_way(dx, near, lo_x, hi_x)
-                    lo_y, hi_y = _half_way(dy, near, lo_y, hi_y)
+            else:  # half way to the linked neighbours, in pixels
+                for nx, ny, near in ((xm[j + 2], ym[j + 2], lr[j + 1]), (xm[j], ym[j], lr[j]),
+                                     (xz[j + 1], yz[j + 1], lm[j + 1]),
+                                     (xa[j + 1], ya[j + 1], la[j + 1])):
+                    lo_x, hi_x = _half_way(nx - x, near, lo_x, hi_x)
+                    lo_y, hi_y = _half_way(ny - y, near, lo_y, hi_y)
             # clamped to the image before the integer conversion
             c0 = min(max(np.ceil(x - (lo_x + _RADIUS_EPS)), 0.0), wo)
             c1 = max(min(np.floor(x + (hi_x + _RADIUS_EPS)), wo - 1.0), -1.0)
@@ -258,8 +279,9 @@ def _footprints(px, py, pd, ok, us, vs, box, cell, ho, wo):  # noqa: C901
 @_njit
 def _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed):
     """Z-test every vertex on the pixels of its footprint: those of its box that its model
-    maps into its source cell (within ``_SOURCE_EPS``).  The key is ``(float32 z, id)``,
-    smallest first, as the torch reference's packed key; the id is the padded flat index,
+    maps into its source cell (``_SOURCE_EPS`` beyond it towards linked neighbours).  The
+    key is ``(float32 z, id)``, smallest first, as the torch reference's packed key; the id
+    is the padded flat index,
     which orders vertices as the reference's ids do, and vertices go in that order, so a tie
     keeps the smaller id.  ``listed``: scratch for a row's drawn vertices."""
     hv, wv = pz.shape[0] - 2, pz.shape[1] - 2
@@ -279,8 +301,11 @@ def _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed):
             vid = np.int32(i * wp + j)
             x, y = xrow[j], yrow[j]
             a0, a1, a2, a3 = m0[j], m1[j], m2[j], m3[j]
-            lo_u, hi_u = -(u_lo[j] + _SOURCE_EPS), u_hi[j] + _SOURCE_EPS
-            lo_v, hi_v = -(v_lo[j] + _SOURCE_EPS), v_hi[j] + _SOURCE_EPS
+            # overlap towards linked neighbours only (a free side stays exact)
+            lo_u = -(u_lo[j] + _SOURCE_EPS) if u_lo[j] > 0 else -u_lo[j]
+            hi_u = u_hi[j] + _SOURCE_EPS if u_hi[j] > 0 else u_hi[j]
+            lo_v = -(v_lo[j] + _SOURCE_EPS) if v_lo[j] > 0 else -v_lo[j]
+            hi_v = v_hi[j] + _SOURCE_EPS if v_hi[j] > 0 else v_hi[j]
             for r in range(r0[j], r1[j] + 1):
                 zb, ib = best_z[r], best_id[r]
                 dy = r - y
@@ -295,30 +320,27 @@ def _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed):
 
 
 @_njit
-def _wall_pairs(px, py, ok, pairs):
-    """The grid neighbours that land farther apart than ``_LINE_MIN_GAP`` (walls): row
+def _wall_pairs(gap_row, gap_col, link_row, link_col, wv, hv, pairs):
+    """The grid neighbours joined by a wall line: usable, not linked (:func:`_links`); row
     neighbours first, then column neighbours, each in raster order (the reference's order,
     which numbers the lines).  Each row is counted first in a loop that vectorises and only
     searched where it has any.  Writes ``pairs[n] = (a, b)`` (padded flat indices); returns
     ``n``."""
-    hv, wv = px.shape[0] - 2, px.shape[1] - 2
     wp = wv + 2
     count = 0
-    for di, dj in ((0, 1), (1, 0)):
+    for rows in (True, False):
+        gaps, links = (gap_row, link_row) if rows else (gap_col, link_col)
         for i in range(1, hv + 1):
-            x0, y0, o0 = px[i], py[i], ok[i]
-            x1, y1, o1 = px[i + di], py[i + di], ok[i + di]
+            g, link = gaps[i], links[i]
             found = 0
             for j in range(1, wv + 1):
-                gap = max(abs(x1[j + dj] - x0[j]), abs(y1[j + dj] - y0[j]))
-                found += o0[j] & o1[j + dj] & (gap > _LINE_MIN_GAP)
+                found += (g[j] <= np.inf) & (not link[j])
             if found == 0:
                 continue
             for j in range(1, wv + 1):
-                gap = max(abs(x1[j + dj] - x0[j]), abs(y1[j + dj] - y0[j]))
-                if o0[j] and o1[j + dj] and gap > _LINE_MIN_GAP and math.isfinite(gap):
+                if math.isfinite(g[j]) and not link[j]:
                     pairs[count, 0] = i * wp + j
-                    pairs[count, 1] = (i + di) * wp + j + dj
+                    pairs[count, 1] = i * wp + j + 1 if rows else (i + 1) * wp + j
                     count += 1
     return count
 
@@ -410,13 +432,14 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo):
 
 
 @_njit
-def _evaluate(best_id, px, py, pd, model, pairs, us, vs, cz, wp, width, height, out, grid,
+def _evaluate(best_id, px, py, pd, model, pairs, us, vs, dq, wp, width, height, out, grid,
               mask):
     """Every pixel's attributes from its winner: a vertex's first-order model at the pixel
     centre, or a wall line's interpolation at the pixel's projection on it; then camera
-    depth (the exact ``z`` of the surface point found), the fetch grid and the empty-pixel
-    convention (as the mesh kernel).  Vertex arrays flat (padded rows of ``wp``), ``us``,
-    ``vs`` padded likewise."""
+    depth where the pixel's ray reaches the displacement found, ``z(P) (h - d) / h`` with
+    ``z(P) = -h / (q . (x, y, 1))`` (``dq = q0, q1, q2, h``: ``(d - h) / (q . (x, y, 1))``),
+    the fetch grid and the empty-pixel convention (as the mesh kernel).  Vertex arrays flat
+    (padded rows of ``wp``), ``us``, ``vs`` padded likewise."""
     ho, wo = best_id.shape
     num_vertices = px.shape[0]
     inv_wp = 1.0 / wp
@@ -454,7 +477,7 @@ def _evaluate(best_id, px, py, pd, model, pairs, us, vs, cz, wp, width, height, 
             out_u[c] = u
             out_v[c] = v
             out_d[c] = d
-            out_z[c] = cz[0] + u * cz[1] + v * cz[2] + d * cz[3]
+            out_z[c] = (d - dq[3]) / (dq[0] * c + dq[1] * r + dq[2])
             grid_r[c, 0] = min(max(u, 0.5), width - 0.5) * sx - 1.0
             grid_r[c, 1] = min(max(v, 0.5), height - 0.5) * sy - 1.0
 
@@ -470,6 +493,10 @@ class _Scratch:
         self.ok = np.zeros(grid, dtype=np.bool_)  # the ring stays False
         self.model = np.zeros((6, *grid))
         self.box = np.zeros((4, *grid), dtype=np.int32)
+        # pairs of neighbours: one more row and column, past the last pair NaN / unlinked
+        self.gap_row, self.gap_col = (np.full((hv + 3, wv + 3), np.nan) for _ in range(2))
+        self.link_row, self.link_col = (np.zeros((hv + 3, wv + 3), dtype=np.bool_)
+                                        for _ in range(2))
         self.cell = np.zeros((4, *grid))
         self.listed = np.empty(wv, dtype=np.int64)
         self.pairs = np.empty((2 * hv * wv, 2), dtype=np.int64)
@@ -482,9 +509,10 @@ class _Scratch:
         self.holes = np.empty((ho * wo, 2), dtype=np.int64)
 
     def arrays(self):
-        return (self.px, self.py, self.pz, self.pd, self.ok, self.model, self.box, self.cell,
-                self.listed, self.pairs, self.best_z, self.zbits,
-                self.best_id, self.cover, self.dilated, self.closed, self.holes)
+        return (self.px, self.py, self.pz, self.pd, self.ok, self.gap_row, self.gap_col,
+                self.link_row, self.link_col, self.model, self.box, self.cell, self.listed,
+                self.pairs, self.best_z, self.zbits, self.best_id, self.cover, self.dilated,
+                self.closed, self.holes)
 
 
 class _ScratchPool:
@@ -521,8 +549,10 @@ def _vertex_coordinates(height: int, width: int):
 
 
 @_njit
-def _render_splat(disp, valid_tex, coeffs, in_front, near, us, vs, us_pad, vs_pad, out, grid,
-                  mask, px, py, pz, pd, ok, model, box, cell, listed, pairs, best_z,
+def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad,
+                  out, grid,
+                  mask, px, py, pz, pd, ok, gap_row, gap_col, link_row, link_col, model, box, cell,
+                  listed, pairs, best_z,
                   zbits, best_id, cover, dilated, closed, holes):
     """Views ``b`` of a chunk, one after another through the same scratch."""
     batch = coeffs.shape[0]
@@ -534,29 +564,31 @@ def _render_splat(disp, valid_tex, coeffs, in_front, near, us, vs, us_pad, vs_pa
         cb = coeffs[b]
         _project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], cb, near,
                  in_front[b], us, vs, px, py, pz, pd, ok)
+        _links(px, py, ok, gap_row, gap_col, link_row, link_col)
         _models(px, py, pd, ok, us_pad, vs_pad, model)
-        _footprints(px, py, pd, ok, us_pad, vs_pad, box, cell, ho, wo)
+        _footprints(px, py, pd, ok, us_pad, vs_pad, link_row, link_col, box, cell, ho, wo)
         best_z[:, :] = np.inf
         best_id[:, :] = -1
         _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed)
-        count = _wall_pairs(px, py, ok, pairs)
+        count = _wall_pairs(gap_row, gap_col, link_row, link_col, wp - 2, px.shape[0] - 2,
+                            pairs)
         flat_x, flat_y, flat_z, flat_d = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
         if count:
             _draw_walls(flat_x, flat_y, flat_z, pairs, count, ho, wo, best_z, best_id)
         _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo)
-        cz = np.empty(4)
-        for k in range(4):
-            cz[k] = cb[k, 2]
         _evaluate(best_id, flat_x, flat_y, flat_d, model.reshape(6, -1), pairs, us_pad, vs_pad,
-                  cz, wp, float(width), float(height), out[b], grid[b], mask[b])
+                  depth_coeffs[b], wp, float(width), float(height), out[b], grid[b], mask[b])
 
 
 def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
-                 in_front: np.ndarray, size: tuple[int, int], near: float, dtype=np.float64,
-                 threads: int = 1, fetch=None):
+                 depth_coeffs: np.ndarray, in_front: np.ndarray, size: tuple[int, int],
+                 near: float, dtype=np.float64, threads: int = 1, fetch=None):
     """Run the splat kernel on every view; the same outputs as
     :func:`reliefops.ops._raster_cpu.render_mesh` (``(out, grid, mask)``, ``fetch``
-    likewise), ``in_front`` ``(B,)`` bool in place of the mesh's facing."""
+    likewise), with ``in_front`` ``(B,)`` bool in place of the mesh's facing and
+    ``depth_coeffs`` ``(B, 4)``: ``q0, q1, q2, h`` with ``q . (x, y, 1)`` the rate at which
+    pixel ``(x, y)``'s ray (at unit camera depth) changes height (in units of ``height``) and
+    ``h`` the camera's height, so that depth is ``(d - h) / (q . (x, y, 1))``."""
     height, width = disp.shape[1:]
     us, vs, us_pad, vs_pad = _vertex_coordinates(height, width)
     disp = np.ascontiguousarray(disp)
@@ -564,6 +596,7 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
     valid_tex = np.zeros((1, 0, 0), dtype=np.bool_) if valid_tex is None else (
         np.ascontiguousarray(valid_tex, dtype=np.bool_))
     coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
+    depth_coeffs = np.ascontiguousarray(depth_coeffs, dtype=np.float64)
     in_front = np.ascontiguousarray(in_front, dtype=np.bool_)
 
     ho, wo = size
@@ -574,7 +607,8 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
         m = valid_tex if valid_tex.shape[0] <= 1 else valid_tex[b0:b1]
         scratch = _POOL.take((height + 2, width + 2, ho, wo))
         try:
-            _render_splat(d, m, coeffs[b0:b1], in_front[b0:b1], float(near), us, vs, us_pad,
+            _render_splat(d, m, coeffs[b0:b1], depth_coeffs[b0:b1], in_front[b0:b1],
+                          float(near), us, vs, us_pad,
                           vs_pad, out_part, grid_part, mask_part, *scratch.arrays())
         finally:
             _POOL.give(scratch)

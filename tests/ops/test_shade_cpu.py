@@ -55,14 +55,16 @@ def _torch_path(monkeypatch, *args, **kwargs):
 @pytest.mark.parametrize("options", [{}, {"reflectivity": 0.6},
                                      {"reflectivity": 0.9, "fresnel": 0.04}],
                          ids=["mirror", "blend", "fresnel"])
+@pytest.mark.parametrize("method", ["mesh", "splat"])
 def test_compiled_reflection_matches_the_torch_path(monkeypatch, dtype, normal_map, eye,
-                                                    options):
+                                                    options, method):
     tex, frame, cam, env = _scene(dtype, normal_map)
-    assert render_module._fused_reflect_options(tex, env, None, "torch", "mesh", "auto",
+    assert render_module._fused_reflect_options(tex, env, None, "torch", method, "auto",
                                                 "reflect", options) is not None
-    fused = ro.render(tex, frame, cam, shading="reflect", env=env, eye=eye, **options)
-    reference = _torch_path(monkeypatch, tex, frame, cam, shading="reflect", env=env, eye=eye,
-                            **options)
+    fused = ro.render(tex, frame, cam, method=method, shading="reflect", env=env, eye=eye,
+                      **options)
+    reference = _torch_path(monkeypatch, tex, frame, cam, method=method, shading="reflect",
+                            env=env, eye=eye, **options)
     assert torch.equal(fused.mask, reference.mask)
     assert fused.mask.sum() > 1500
     assert torch.equal(fused.depth, reference.depth)
@@ -85,7 +87,7 @@ def test_what_the_compiled_path_leaves_to_torch():
     assert options(tex, env, None, "torch", "mesh", "auto", "reflect",
                    {"reflectivity": torch.tensor(0.5)}) is None
     assert options(tex, env, None, "opencv", "mesh", "auto", "reflect", {}) is None
-    assert options(tex, env, None, "torch", "splat", "auto", "reflect", {}) is None
+    assert options(tex, env, None, "torch", "two_pass", "auto", "reflect", {}) is None
     assert options(tex, env, None, "torch", "mesh", 0, "reflect", {}) is None
     faces = env.faces.clone().requires_grad_(True)
     assert options(tex, ro.CubeMap(faces), None, "torch", "mesh", "auto", "reflect",

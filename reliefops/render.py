@@ -157,25 +157,28 @@ def _check_outside_the_volume(op, method, tex, h, sign, batch):
     """``two_pass`` and ``splat`` cannot draw a camera inside the relief volume (below its
     tallest texel, in front of the plane): a ValueError naming the batch item.  ``h``: the
     cameras' heights, ``(B,)`` or ``(1,)``, a tensor or an array."""
-    h = torch.as_tensor(h, dtype=torch.float64)
+    h = np.broadcast_to(h.detach().cpu().numpy() if isinstance(h, torch.Tensor)
+                        else np.asarray(h), (batch,)).astype(np.float64)
     in_front = _prewarp.viewer_in_front(h, 1)
-    if sign < 0 or not bool(in_front.any()):
+    # displacement is at most 1 (validated): a camera higher than that is above all relief,
+    # and the usual case costs no pass over the texture
+    if sign < 0 or not bool((in_front & (h <= 1.0)).any()):
         return
     disp = tex.displacement.detach()
     if tex.mask is not None:
         disp = torch.where(tex.mask, disp, torch.zeros_like(disp))
-    top = V.broadcast_batch(disp.amax(dim=(1, 2, 3)).double().cpu(), batch)
-    inside = V.broadcast_batch(in_front, batch) & (top >= V.broadcast_batch(h, batch))
+    top = np.broadcast_to(disp.amax(dim=(1, 2, 3)).double().cpu().numpy(), (batch,))
+    inside = in_front & (top >= h)
     if not bool(inside.any()):
         return
-    i = int(inside.nonzero()[0, 0])
+    i = int(np.flatnonzero(inside)[0])
     why = ("the pre-warp is undefined for texels at or above the eye: 1 + k3 d <= 0"
            if method == "two_pass" else
-           "its footprints reach 2 pixels, and the texels next to a camera inside the "
+           "its footprints reach a few pixels, and the texels next to a camera inside the "
            "relief are magnified far beyond that")
     V.fail(op, "cam", f"above the relief for method={method!r} ({why})",
-           f"batch item {i} with the camera at h = {float(V.broadcast_batch(h, batch)[i]):.4g}"
-           f" of the frame's height, below the tallest texel {float(top[i]):.4g}",
+           f"batch item {i} with the camera at h = {h[i]:.4g} of the frame's height, below "
+           f"the tallest texel {top[i]:.4g}",
            "move the camera above the relief or use method='mesh', which rasterises the "
            "relief directly")
 

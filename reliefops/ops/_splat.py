@@ -129,15 +129,17 @@ def _local_models(grid_positions, valid, attributes):
     src_low, src_high = _footprints(attributes[:, :2].to(grid_positions.dtype), grid_positions,
                                     valid)
     # The cells to test: the box of that cell's image through the local model, whose
-    # inverse maps a source step to a position step: d(position)/d(u, v) =
-    # [[a / du_row, b / dv_col], [c / du_row, d / dv_col]] (u changes only along rows, v only
-    # along columns).  Where the model is unusable, half way to the neighbours in position.
-    du_row, dv_col = d_row[:, 2], d_col[:, 3]
-    usable = usable & (du_row != 0) & (dv_col != 0)
-    safe_du = torch.where(usable, du_row, torch.ones_like(du_row))
-    safe_dv = torch.where(usable, dv_col, torch.ones_like(dv_col))
-    jac = torch.stack([torch.stack([a / safe_du, b / safe_dv], 1),
-                       torch.stack([c / safe_du, d / safe_dv], 1)], 1)  # (B, 2, 2, Hv, Wv)
+    # inverse maps a source step to a position step (d(position)/d(u, v) = inv(M_uv), M_uv
+    # the derivative of u, v w.r.t. position).  Where the model is unusable (M = 0), half way
+    # to the neighbours in position.
+    mux, muy = model[:, 0, 0], model[:, 0, 1]
+    mvx, mvy = model[:, 1, 0], model[:, 1, 1]
+    det_m = mux * mvy - muy * mvx
+    usable = det_m != 0
+    inv_m = torch.where(usable, 1.0 / torch.where(usable, det_m, torch.ones_like(det_m)),
+                        torch.zeros_like(det_m))
+    jac = torch.stack([torch.stack([mvy * inv_m, -muy * inv_m], 1),
+                       torch.stack([-mvx * inv_m, mux * inv_m], 1)], 1)  # (B, 2, 2, Hv, Wv)
     lows, highs = [], []
     for su in (-src_low[:, 0], src_high[:, 0]):
         for sv in (-src_low[:, 1], src_high[:, 1]):

@@ -16,6 +16,7 @@ first-touch page faults on every call, which at this size cost as much as the sp
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 
@@ -202,14 +203,14 @@ def _links(px, py, ok, gap_row, gap_col, link_row, link_col):
 
 
 @_njit
-def _footprints(px, py, pd, ok, us, vs, link_row, link_col, box, cell, ho, wo):
+def _footprints(px, py, ok, us, vs, link_row, link_col, model, box, cell, ho, wo):
     """Each vertex's footprint (as ``_splat._local_models``): its cell in source
     coordinates, ``cell[:, i + 1, j + 1] = u_low, u_high, v_low, v_high`` (half way to each
     linked grid neighbour, :func:`_links`; nothing beyond the quad's border or a mask's
     edge), and the pixels to test, ``box[:, i + 1, j + 1] = c0, c1, r0, r1`` (empty:
-    ``c1 < c0``): the box of that cell's image through the vertex's local model, or half way
-    to the linked neighbours in pixels where the model is unusable.  An unusable vertex
-    covers nothing.
+    ``c1 < c0``): the box of that cell's image through the inverse of the vertex's model
+    (``model`` from :func:`_models`), or half way to the linked neighbours in pixels where
+    the model is unusable.  An unusable vertex covers nothing.
 
     Passes touch the padded vertex rows at fixed non-negative offsets and write few output
     rows: the form the compiler vectorises (with many outputs per loop it gives up on the
@@ -229,49 +230,46 @@ def _footprints(px, py, pd, ok, us, vs, link_row, link_col, box, cell, ho, wo):
     for i in range(hv):
         xa, xm, xz = px[i], px[i + 1], px[i + 2]
         ya, ym, yz = py[i], py[i + 1], py[i + 2]
-        da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
-        oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
+        om = ok[i + 1]
         lr, la, lm = link_row[i + 1], link_col[i], link_col[i + 1]
-        fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
+        m0, m1, m2, m3 = model[0, i + 1], model[1, i + 1], model[2, i + 1], model[3, i + 1]
         l0, l1, l2, l3 = cell[0, i + 1], cell[1, i + 1], cell[2, i + 1], cell[3, i + 1]
         b0, b1, b2, b3 = box[0, i + 1], box[1, i + 1], box[2, i + 1], box[3, i + 1]
-        for j in range(wv):
-            me = om[j + 1]
+        for j in range(wv):  # branch-free: both boxes, then the one that applies
             x, y = xm[j + 1], ym[j + 1]
-            rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
-                x, y, dm[j + 1], me,
-                xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
-                xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
-                xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
-                us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
-            usable = (inv_det != 0.0) & (ru != 0.0) & (cv != 0.0)
-            safe_u = ru if usable else 1.0
-            safe_v = cv if usable else 1.0
-            j00, j01, j10, j11 = rx / safe_u, cx / safe_v, ry / safe_u, cy / safe_v
+            # the box of the cell's four corners through inv(M_uv) ...
+            det_m = m0[j + 1] * m3[j + 1] - m1[j + 1] * m2[j + 1]
+            usable = det_m != 0
+            inv_m = 1.0 / (det_m if usable else 1.0) if usable else 0.0
+            j00, j01 = m3[j + 1] * inv_m, -m1[j + 1] * inv_m
+            j10, j11 = -m2[j + 1] * inv_m, m0[j + 1] * inv_m
+            su0, su1, sv0, sv1 = -l0[j + 1], l1[j + 1], -l2[j + 1], l3[j + 1]
+            x00, x01, x10, x11 = (j00 * su0 + j01 * sv0, j00 * su0 + j01 * sv1,
+                                  j00 * su1 + j01 * sv0, j00 * su1 + j01 * sv1)
+            y00, y01, y10, y11 = (j10 * su0 + j11 * sv0, j10 * su0 + j11 * sv1,
+                                  j10 * su1 + j11 * sv0, j10 * su1 + j11 * sv1)
+            cell_lo_x = max(-min(min(x00, x01), min(x10, x11)), 0.0)
+            cell_hi_x = max(max(max(x00, x01), max(x10, x11)), 0.0)
+            cell_lo_y = max(-min(min(y00, y01), min(y10, y11)), 0.0)
+            cell_hi_y = max(max(max(y00, y01), max(y10, y11)), 0.0)
+            # ... or half way to the linked neighbours, in pixels
             lo_x = hi_x = lo_y = hi_y = 0.0
-            if usable:  # the box of the cell's four corners through the model
-                lo_x, hi_x, lo_y, hi_y = np.inf, -np.inf, np.inf, -np.inf
-                for su in (-l0[j + 1], l1[j + 1]):
-                    for sv in (-l2[j + 1], l3[j + 1]):
-                        ox = j00 * su + j01 * sv
-                        oy = j10 * su + j11 * sv
-                        lo_x, hi_x = min(lo_x, ox), max(hi_x, ox)
-                        lo_y, hi_y = min(lo_y, oy), max(hi_y, oy)
-                lo_x, lo_y = max(-lo_x, 0.0), max(-lo_y, 0.0)
-                hi_x, hi_y = max(hi_x, 0.0), max(hi_y, 0.0)
-            else:  # half way to the linked neighbours, in pixels
-                for nx, ny, near in ((xm[j + 2], ym[j + 2], lr[j + 1]), (xm[j], ym[j], lr[j]),
-                                     (xz[j + 1], yz[j + 1], lm[j + 1]),
-                                     (xa[j + 1], ya[j + 1], la[j + 1])):
-                    lo_x, hi_x = _half_way(nx - x, near, lo_x, hi_x)
-                    lo_y, hi_y = _half_way(ny - y, near, lo_y, hi_y)
+            for nx, ny, near in ((xm[j + 2], ym[j + 2], lr[j + 1]), (xm[j], ym[j], lr[j]),
+                                 (xz[j + 1], yz[j + 1], lm[j + 1]),
+                                 (xa[j + 1], ya[j + 1], la[j + 1])):
+                lo_x, hi_x = _half_way(nx - x, near, lo_x, hi_x)
+                lo_y, hi_y = _half_way(ny - y, near, lo_y, hi_y)
+            lo_x = cell_lo_x if usable else lo_x
+            hi_x = cell_hi_x if usable else hi_x
+            lo_y = cell_lo_y if usable else lo_y
+            hi_y = cell_hi_y if usable else hi_y
             # clamped to the image before the integer conversion
             c0 = min(max(np.ceil(x - (lo_x + _RADIUS_EPS)), 0.0), wo)
             c1 = max(min(np.floor(x + (hi_x + _RADIUS_EPS)), wo - 1.0), -1.0)
             r0 = min(max(np.ceil(y - (lo_y + _RADIUS_EPS)), 0.0), ho)
             r1 = max(min(np.floor(y + (hi_y + _RADIUS_EPS)), ho - 1.0), -1.0)
             b0[j + 1] = np.int32(c0)
-            b1[j + 1] = np.int32(c1 if me else -1.0)
+            b1[j + 1] = np.int32(c1 if om[j + 1] else -1.0)
             b2[j + 1] = np.int32(r0)
             b3[j + 1] = np.int32(r1)
 
@@ -539,13 +537,17 @@ class _ScratchPool:
 _POOL = _ScratchPool()
 
 
+@functools.lru_cache(maxsize=16)
 def _vertex_coordinates(height: int, width: int):
     """Source ``u`` of the vertex grid's columns and ``v`` of its rows (texel centres plus
     the quad's border, as :func:`reliefops.ops.prewarp.texel_vertex_grid`), and the same
     padded by one entry each side (any finite value) to index as the padded vertex arrays."""
     us = np.concatenate([[0.0], np.arange(width) + 0.5, [float(width)]])
     vs = np.concatenate([[0.0], np.arange(height) + 0.5, [float(height)]])
-    return us, vs, np.pad(us, 1, mode="edge"), np.pad(vs, 1, mode="edge")
+    arrays = us, vs, np.pad(us, 1, mode="edge"), np.pad(vs, 1, mode="edge")
+    for a in arrays:  # cached: shared by every call
+        a.flags.writeable = False
+    return arrays
 
 
 @_njit
@@ -566,7 +568,7 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
                  in_front[b], us, vs, px, py, pz, pd, ok)
         _links(px, py, ok, gap_row, gap_col, link_row, link_col)
         _models(px, py, pd, ok, us_pad, vs_pad, model)
-        _footprints(px, py, pd, ok, us_pad, vs_pad, link_row, link_col, box, cell, ho, wo)
+        _footprints(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, cell, ho, wo)
         best_z[:, :] = np.inf
         best_id[:, :] = -1
         _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed)

@@ -458,8 +458,10 @@ for _method, _module in _RENDER_METHODS.items():
                             _bind(make_render, method=_method, backend=_backend),
                             semantics=render_semantics, requires=_module,
                             atol=_ATOL[_backend]))
-register(KernelCase("render-mesh-torch-margin0", ro.render, _bind(make_render, margin=0),
-                    semantics=render_semantics))
+for _method in ("mesh", "splat"):  # drawn in the view, then clipped to the margin
+    register(KernelCase(f"render-{_method}-torch-margin0", ro.render,
+                        _bind(make_render, method=_method, margin=0),
+                        semantics=render_semantics))
 
 
 # --------------------------------------------------------------------------------------

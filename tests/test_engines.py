@@ -1,11 +1,18 @@
-"""The compiled CPU kernels agree with the vectorised torch rasteriser (any-device path)."""
+"""The compiled CPU kernels agree with their vectorised torch references (the any-device
+paths): the mesh rasteriser, and the view-space splat (``_splat_cpu`` against
+``_splat.splat_warp`` on pixels, step for step: the same winners, so float64 agrees to
+rounding)."""
+
+import importlib
 
 import pytest
 import torch
 
 import reliefops as ro
-from reliefops.ops import _raster_cpu
+from reliefops.ops import _raster_cpu, _splat
 from reliefops.ops.raster import rasterize_grid_mesh
+
+render_module = importlib.import_module("reliefops.render")
 
 pytestmark = pytest.mark.skipif(not _raster_cpu.AVAILABLE, reason="numba is not installed")
 
@@ -122,3 +129,106 @@ def test_batched_colour_is_exactly_the_per_view_colour_on_any_thread_count():
         torch.set_num_threads(previous)
     out.color.sum().backward()
     assert color.grad is not None and float(color.grad.abs().sum()) > 0
+
+
+def _splat_reference(monkeypatch, tex, frame, cam, **kwargs):
+    """``render(method="splat")`` through the torch reference (numba switched off)."""
+    with monkeypatch.context() as patch:
+        patch.setattr(_raster_cpu, "AVAILABLE", False)
+        return ro.render(tex, frame, cam, method="splat", **kwargs)
+
+
+def _assert_same_splat(kernel, reference, min_pixels, coords_atol=1e-9, depth_rtol=1e-12,
+                       mask_mismatch=0.0):
+    assert float((kernel.mask != reference.mask).float().mean()) <= mask_mismatch
+    both = kernel.mask & reference.mask
+    assert int(both.sum()) > min_pixels
+    coord_err = (kernel.coords - reference.coords).abs().amax(1, keepdim=True)[both]
+    assert float(coord_err.max()) < coords_atol
+    rel = ((kernel.depth - reference.depth).abs()[both] / reference.depth[both]).max()
+    assert float(rel) < depth_rtol
+    assert float((kernel.color - reference.color).abs().amax(1, keepdim=True)[both].max()) < 1e-4
+    empty = ~kernel.mask
+    assert bool(torch.isnan(kernel.coords[empty.expand_as(kernel.coords)]).all())
+    assert bool(torch.isinf(kernel.depth[empty]).all())
+
+
+@pytest.mark.parametrize("mask", [False, True])
+def test_splat_kernel_matches_its_torch_reference(monkeypatch, mask):
+    """Three views (oblique, low grazing, head-on) of bumps and a block (walls): footprints,
+    wall lines, hole filling and the models agree to rounding in float64."""
+    tex, frame, cam = _scene(mask=mask)
+    kernel = ro.render(tex, frame, cam, method="splat")
+    reference = _splat_reference(monkeypatch, tex, frame, cam)
+    _assert_same_splat(kernel, reference, 2000 if mask else 3000)
+
+
+@pytest.mark.parametrize("view", ["magnified", "beyond_reach", "minified"])
+def test_splat_kernel_matches_its_torch_reference_close_up_and_far(monkeypatch, view):
+    """3 to 9 pixels per texel (footprints of many pixels; the nearest neighbours beyond
+    the lines' reach), about 30 (beyond every footprint: wall lines and the fill join the
+    vertices) and about 3 texels per pixel (many vertices per pixel, most footprints holding
+    no pixel centre)."""
+    tex, frame, _ = _scene()
+    dtype = torch.float64
+    eye, focal = {"magnified": ([0.1, -0.2, -0.45], 60.0),
+                  "beyond_reach": ([0.1, -0.2, -0.45], 300.0),
+                  "minified": ([0.3, -0.5, -3.0], 22.0)}[view]
+    K = torch.tensor([[focal, 0, 39.5], [0, focal, 29.5], [0, 0, 1]], dtype=dtype)
+    cam = ro.Camera.look_at(torch.tensor(eye, dtype=dtype), torch.zeros(3, dtype=dtype),
+                            torch.tensor([0.0, -1, 0], dtype=dtype), K, (60, 80))
+    kernel = ro.render(tex, frame, cam, method="splat")
+    reference = _splat_reference(monkeypatch, tex, frame, cam)
+    _assert_same_splat(kernel, reference, {"magnified": 4000, "beyond_reach": 200,
+                                           "minified": 60}[view])
+
+
+def test_splat_kernel_float32_matches_its_torch_reference(monkeypatch):
+    """float32: the kernel works in float64 and the reference in float32, so a few footprint
+    boundaries and z-test ties fall the other way; a pixel that changes winner moves by at
+    most the overlap between neighbouring footprints."""
+    tex, frame, cam = _scene(dtype=torch.float32)
+    kernel = ro.render(tex, frame, cam, method="splat")
+    reference = _splat_reference(monkeypatch, tex, frame, cam)
+    assert kernel.coords.dtype == torch.float32 and kernel.depth.dtype == torch.float32
+    assert float((kernel.mask != reference.mask).float().mean()) < 2e-3
+    both = kernel.mask & reference.mask
+    coord_err = (kernel.coords - reference.coords).abs().amax(1, keepdim=True)[both]
+    assert float(torch.quantile(coord_err, 0.99)) < 1e-4
+    assert float(coord_err.max()) < 0.2
+
+
+def test_splat_kernel_constants_are_the_references():
+    """The kernel writes the reference's constants out (numba caches compiled code per
+    file), and its hole filling is written for the one ring the reference uses in a view."""
+    from reliefops.ops import _splat_cpu
+
+    for name in ("_RADIUS_EPS", "_SOURCE_EPS", "_SMOOTH_RATIO", "_MIN_DET", "_LINE_MIN_GAP",
+                 "_MAX_LINK_GAP"):
+        assert getattr(_splat_cpu, name) == getattr(_splat, name), name
+    assert _splat_cpu.FILL_ITERATIONS == _splat.VIEW_FILL_ITERATIONS
+
+
+@pytest.mark.parametrize("method", ["mesh", "splat"])
+def test_batched_views_equal_single_views_on_any_thread_count(method):
+    """One texture, three cameras, with no gradient asked: each view of the batch (drawn and
+    fetched by the kernel thread that has it) is exactly the single-view result."""
+    tex, frame, cam = _scene(dtype=torch.float32)
+    previous = torch.get_num_threads()
+    full = cam.expand(cam.batch)
+    try:
+        torch.set_num_threads(1)
+        views = [ro.render(tex, frame, ro.Camera(full.K[i:i + 1], full.R[i:i + 1],
+                                                 full.t[i:i + 1], cam.size), method=method)
+                 for i in range(cam.batch)]
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            out = ro.render(tex, frame, cam, method=method)
+            for i, one in enumerate(views):
+                assert torch.equal(out.mask[i:i + 1], one.mask)
+                assert torch.equal(out.depth[i:i + 1], one.depth)
+                assert torch.equal(out.color[i:i + 1], one.color)
+                torch.testing.assert_close(out.coords[i:i + 1], one.coords, equal_nan=True,
+                                           atol=0, rtol=0)
+    finally:
+        torch.set_num_threads(previous)

@@ -63,8 +63,8 @@ _MIN_DET = 1e-8
 # between them is drawn as a line of cells (footprints cover shorter gaps).
 _LINE_MIN_GAP = 2.0
 # ... and neighbours farther apart than this are never on one surface (the footprints, and
-# so the candidate cells per vertex, stay bounded: magnification up to 4 is drawn whole).
-_MAX_LINK_GAP = 4.0
+# so the candidate cells per vertex, stay bounded: magnification up to 16 is drawn whole).
+_MAX_LINK_GAP = 16.0
 
 _EMPTY = -1
 
@@ -357,42 +357,40 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     valid = valid & torch.isfinite(grid_positions).all(1, keepdim=True)
     model, (low, high), (src_low, src_high) = _local_models(grid_positions, valid, attributes)
     # --- splat: footprint candidates of every vertex, one packed-key z-test ---------------
-    # Footprints reach half way to linked neighbours (at most _MAX_LINK_GAP apart).
+    # Footprints reach half way to linked neighbours (at most _MAX_LINK_GAP apart).  The
+    # candidates are visited one offset (dy, dx) of the footprint boxes at a time, each a
+    # pass over all vertices: memory stays that of the vertex grid at any magnification.
     steps = int(torch.floor((low + high).amax()).item()) + 1 if bool(valid.any()) else 1
-    offsets = torch.arange(steps, device=device, dtype=grid_positions.dtype)
     first = torch.ceil(grid_positions - low)  # (B, 2, Hv, Wv)
-    cand = first[..., None] + offsets  # (B, 2, Hv, Wv, n)
     reach = grid_positions + high
-    ok_x = (cand[:, 0] <= reach[:, 0, ..., None]) & (cand[:, 0] >= 0) & (cand[:, 0] <= wo - 1)
-    ok_y = (cand[:, 1] <= reach[:, 1, ..., None]) & (cand[:, 1] >= 0) & (cand[:, 1] <= ho - 1)
-    ok = ok_y[..., :, None] & ok_x[..., None, :] & valid[:, 0, ..., None, None]
     # A candidate is covered when the vertex's model maps it into the vertex's cell in
     # source coordinates, with a little overlap towards linked neighbours (so neighbouring
     # cells leave no crack) and none past a free side (the quad's border stays exact).
-    dx = (cand[:, 0] - grid_positions[:, 0, ..., None])[..., None, :]  # (B, Hv, Wv, 1, n)
-    dy = (cand[:, 1] - grid_positions[:, 1, ..., None])[..., :, None]  # (B, Hv, Wv, n, 1)
     src_low = torch.where(src_low > 0, src_low + _SOURCE_EPS, src_low)
     src_high = torch.where(src_high > 0, src_high + _SOURCE_EPS, src_high)
-    for k in range(2):
-        step = (model[:, k, 0, ..., None, None].to(dx.dtype) * dx
-                + model[:, k, 1, ..., None, None].to(dx.dtype) * dy)
-        ok = ok & (step >= -src_low[:, k, ..., None, None]) & (
-            step <= src_high[:, k, ..., None, None])
-    cx = cand[:, 0].clamp(0, wo - 1).long()
-    cy = cand[:, 1].clamp(0, ho - 1).long()
-    b_off = (torch.arange(batch, device=device) * (ho * wo))[:, None, None, None, None]
-    cell = b_off + cy[..., :, None] * wo + cx[..., None, :]  # (B, Hv, Wv, n, n)
+    model_xy = model[:, :2].to(grid_positions.dtype)  # (B, 2, 2, Hv, Wv): u, v by x, y
     dump = batch * ho * wo
-    cell = torch.where(ok, cell, torch.full_like(cell, dump))
+    b_off = (torch.arange(batch, device=device) * (ho * wo))[:, None, None]
     vertex_id = torch.arange(batch * hv * wv, device=device).reshape(batch, hv, wv)
     key = (_as_int_key(ray_param[:, 0]) << 32) | vertex_id
-    key = key[..., None, None].expand_as(cell)
-    line_cell, line_key, pairs = _wall_lines(grid_positions, ray_param, valid, size)
     best = torch.full((dump + 1,), torch.iinfo(torch.int64).max, dtype=torch.int64,
                       device=device)
-    best.scatter_reduce_(0, torch.cat([cell.reshape(-1), line_cell]),
-                         torch.cat([key.reshape(-1), line_key]), reduce="amin",
-                         include_self=True)
+    for oy in range(steps):
+        cy = first[:, 1] + oy
+        ok_y = (cy <= reach[:, 1]) & (cy >= 0) & (cy <= ho - 1) & valid[:, 0]
+        dy = cy - grid_positions[:, 1]
+        for ox in range(steps):
+            cx = first[:, 0] + ox
+            ok = ok_y & (cx <= reach[:, 0]) & (cx >= 0) & (cx <= wo - 1)
+            dx = cx - grid_positions[:, 0]
+            for k in range(2):
+                step = model_xy[:, k, 0] * dx + model_xy[:, k, 1] * dy
+                ok = ok & (step >= -src_low[:, k]) & (step <= src_high[:, k])
+            cell = b_off + cy.clamp(0, ho - 1).long() * wo + cx.clamp(0, wo - 1).long()
+            best.scatter_reduce_(0, torch.where(ok, cell, torch.full_like(cell, dump)).reshape(-1),
+                                 key.reshape(-1), reduce="amin", include_self=True)
+    line_cell, line_key, pairs = _wall_lines(grid_positions, ray_param, valid, size)
+    best.scatter_reduce_(0, line_cell, line_key, reduce="amin", include_self=True)
     best = best[:dump].reshape(batch, ho, wo)
     best = torch.where(best == torch.iinfo(torch.int64).max, torch.full_like(best, _EMPTY), best)
     # --- hole filling (farther neighbour first), bounded by a closing ----------------------

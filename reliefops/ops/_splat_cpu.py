@@ -22,17 +22,20 @@ import threading
 
 import numpy as np
 
-from reliefops.ops import _splat
 from reliefops.ops._raster_cpu import AVAILABLE, _njit, _njit_inline, run_views
 
 __all__ = ["AVAILABLE", "render_splat"]
 
-_RADIUS_EPS = _splat._RADIUS_EPS
-_SOURCE_EPS = _splat._SOURCE_EPS
-_SMOOTH_RATIO = _splat._SMOOTH_RATIO
-_MIN_DET = _splat._MIN_DET
-_LINE_MIN_GAP = _splat._LINE_MIN_GAP
-_MAX_LINK_GAP = _splat._MAX_LINK_GAP
+# The reference's constants, written out: numba's cache keys compiled code on this file
+# only, so a constant imported from _splat would stay frozen at its cached value when that
+# file changes (tests/test_engines.py checks that they agree).
+_RADIUS_EPS = 1e-3
+_SOURCE_EPS = 0.05
+_SMOOTH_RATIO = 2.0
+_MIN_DET = 1e-8
+_LINE_MIN_GAP = 2.0
+_MAX_LINK_GAP = 16.0
+FILL_ITERATIONS = 1  # the hole filling below is written for one ring (a 3x3 closing)
 
 
 @_njit_inline

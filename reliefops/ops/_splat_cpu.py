@@ -172,45 +172,69 @@ def _models(px, py, pd, ok, us, vs, model):
 
 
 @_njit
-def _links(px, py, ok, gap_row, gap_col, link_row, link_col):
-    """Which grid neighbours lie on one surface (as ``_splat._linked``): ``gap_row[i, j]`` is
-    the max-norm gap from padded vertex ``(i, j)`` to ``(i, j + 1)`` and ``gap_col[i, j]`` to
-    ``(i + 1, j)`` (NaN unless both are usable: every comparison with it is False);
-    ``link_*`` at the same index say whether that pair is linked.  ``(Hv + 3, Wv + 3)`` each;
-    entries past the last pair stay NaN / False, as the scratch leaves them."""
-    hp, wp = px.shape
-    for i in range(hp):
-        x0, y0, o0, g = px[i], py[i], ok[i], gap_row[i]
-        for j in range(wp - 1):
-            gap = max(abs(x0[j + 1] - x0[j]), abs(y0[j + 1] - y0[j]))
-            g[j] = gap if o0[j] & o0[j + 1] else np.nan
-    for i in range(hp - 1):
-        x0, y0, o0, x1, y1, o1, g = px[i], py[i], ok[i], px[i + 1], py[i + 1], ok[i + 1], gap_col[i]
-        for j in range(wp):
-            gap = max(abs(x1[j] - x0[j]), abs(y1[j] - y0[j]))
-            g[j] = gap if o0[j] & o1[j] else np.nan
-    for i in range(hp):  # along rows: the pairs before and after share the row
-        g, link = gap_row[i], link_row[i]
-        for q in range(wp - 2):
-            gap = g[q + 1]
-            close = gap <= _LINE_MIN_GAP
-            link[q + 1] = ((gap <= _MAX_LINK_GAP) & (close | (gap <= _SMOOTH_RATIO * g[q]))
-                           & (close | (gap <= _SMOOTH_RATIO * g[q + 2])))
-    for i in range(1, hp - 1):  # along columns: the rows of pairs above and below
-        before, g, after, link = gap_col[i - 1], gap_col[i], gap_col[i + 1], link_col[i]
-        for j in range(wp):
-            gap = g[j]
-            close = gap <= _LINE_MIN_GAP
-            link[j] = ((gap <= _MAX_LINK_GAP) & (close | (gap <= _SMOOTH_RATIO * before[j]))
-                       & (close | (gap <= _SMOOTH_RATIO * after[j])))
+def _gaps(x0, y0, o0, x1, y1, o1, shift, out):
+    """Max-norm gaps from vertex ``j`` of one row to vertex ``j + shift`` of another (the
+    same row and ``shift = 1``: row neighbours; the next row and ``shift = 0``: column
+    neighbours), NaN unless both are usable (every comparison with NaN is False); entries
+    with no pair stay NaN."""
+    n = x0.shape[0] - shift
+    for j in range(n):
+        gap = max(abs(x1[j + shift] - x0[j]), abs(y1[j + shift] - y0[j]))
+        out[j] = gap if o0[j] & o1[j + shift] else np.nan
+    for j in range(n, out.shape[0]):
+        out[j] = np.nan
+
+
+@_njit_inline
+def _linked(before, gap, after):
+    """The link rule of ``_splat._linked`` on a pair's gap and the gaps beyond its ends."""
+    close = gap <= _LINE_MIN_GAP
+    return ((gap <= _MAX_LINK_GAP) & (close | (gap <= _SMOOTH_RATIO * before))
+            & (close | (gap <= _SMOOTH_RATIO * after)))
 
 
 @_njit
-def _footprints(px, py, ok, us, vs, link_row, link_col, model, box, cell, ho, wo):
-    """Each vertex's footprint (as ``_splat._local_models``): its cell in source
-    coordinates, ``cell[:, i + 1, j + 1] = u_low, u_high, v_low, v_high`` (half way to each
-    linked grid neighbour, :func:`_links`; nothing beyond the quad's border or a mask's
-    edge), and the pixels to test, ``box[:, i + 1, j + 1] = c0, c1, r0, r1`` (empty:
+def _links(px, py, ok, gaps, link_row, link_col):
+    """Which grid neighbours lie on one surface (as ``_splat._linked``): ``link_row[i, j]``
+    for padded vertices ``(i, j)`` and ``(i, j + 1)``, ``link_col[i, j]`` for ``(i, j)`` and
+    ``(i + 1, j)``; pairs with an unusable end (the padding ring included) are not linked.
+    ``gaps``: ``(4, Wv + 3)`` scratch rows (the row's gaps, and three rolling rows of column
+    gaps), so no whole-grid gap array is written."""
+    hp, wp = px.shape
+    g = gaps[0]
+    for i in range(hp):  # along rows: the pairs before and after share the row
+        _gaps(px[i], py[i], ok[i], px[i], py[i], ok[i], 1, g)
+        link = link_row[i]
+        for q in range(wp - 2):
+            link[q + 1] = _linked(g[q], g[q + 1], g[q + 2])
+    # along columns: the gaps of rows of pairs k - 1, k, k + 1 (slots k % 3)
+    for k in range(2):
+        _gaps(px[k], py[k], ok[k], px[k + 1], py[k + 1], ok[k + 1], 0, gaps[1 + k])
+    for i in range(1, hp - 1):
+        after = gaps[1 + (i + 1) % 3]
+        if i + 1 < hp - 1:
+            _gaps(px[i + 1], py[i + 1], ok[i + 1], px[i + 2], py[i + 2], ok[i + 2], 0, after)
+        else:
+            after[:] = np.nan
+        before, gap, link = gaps[1 + (i - 1) % 3], gaps[1 + i % 3], link_col[i]
+        for j in range(wp):
+            link[j] = _linked(before[j], gap[j], after[j])
+
+
+@_njit_inline
+def _source_cell(du_back, du_fore, dv_back, dv_fore, link_l, link_r, link_u, link_d):
+    """A vertex's cell in source coordinates, ``u_low, u_high, v_low, v_high``: half way to
+    each linked grid neighbour (``du``, ``dv``: the source steps to them; u changes only
+    along rows, v only along columns), nothing towards an unlinked one (the quad's border,
+    a mask's edge, a wall), as ``_splat._footprints`` on the source coordinates."""
+    return (0.5 * du_back if link_l else 0.0, 0.5 * du_fore if link_r else 0.0,
+            0.5 * dv_back if link_u else 0.0, 0.5 * dv_fore if link_d else 0.0)
+
+
+@_njit
+def _footprints(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo):
+    """Each vertex's footprint (as ``_splat._local_models``): the pixels to test for its
+    source cell (:func:`_source_cell`), ``box[:, i + 1, j + 1] = c0, c1, r0, r1`` (empty:
     ``c1 < c0``): the box of that cell's image through the inverse of the vertex's model
     (``model`` from :func:`_models`), or half way to the linked neighbours in pixels where
     the model is unusable.  An unusable vertex covers nothing.
@@ -221,32 +245,25 @@ def _footprints(px, py, ok, us, vs, link_row, link_col, model, box, cell, ho, wo
     passes and each recomputes the differences it needs."""
     hv, wv = px.shape[0] - 2, px.shape[1] - 2
     for i in range(hv):
-        lr, la, lm = link_row[i + 1], link_col[i], link_col[i + 1]
-        fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
-        l0, l1, l2, l3 = cell[0, i + 1], cell[1, i + 1], cell[2, i + 1], cell[3, i + 1]
-        for j in range(wv):
-            # source cell: u changes only along the row, v only along the column
-            l0[j + 1] = 0.5 * (us[j + 1] - us[j]) if lr[j] else 0.0
-            l1[j + 1] = 0.5 * (us[j + 2] - us[j + 1]) if lr[j + 1] else 0.0
-            l2[j + 1] = 0.5 * bv if la[j + 1] else 0.0
-            l3[j + 1] = 0.5 * fv if lm[j + 1] else 0.0
-    for i in range(hv):
         xa, xm, xz = px[i], px[i + 1], px[i + 2]
         ya, ym, yz = py[i], py[i + 1], py[i + 2]
         om = ok[i + 1]
         lr, la, lm = link_row[i + 1], link_col[i], link_col[i + 1]
         m0, m1, m2, m3 = model[0, i + 1], model[1, i + 1], model[2, i + 1], model[3, i + 1]
-        l0, l1, l2, l3 = cell[0, i + 1], cell[1, i + 1], cell[2, i + 1], cell[3, i + 1]
         b0, b1, b2, b3 = box[0, i + 1], box[1, i + 1], box[2, i + 1], box[3, i + 1]
+        fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
         for j in range(wv):  # branch-free: both boxes, then the one that applies
             x, y = xm[j + 1], ym[j + 1]
+            u_lo, u_hi, v_lo, v_hi = _source_cell(us[j + 1] - us[j], us[j + 2] - us[j + 1],
+                                                  bv, fv, lr[j], lr[j + 1], la[j + 1],
+                                                  lm[j + 1])
             # the box of the cell's four corners through inv(M_uv) ...
             det_m = m0[j + 1] * m3[j + 1] - m1[j + 1] * m2[j + 1]
             usable = det_m != 0
             inv_m = 1.0 / (det_m if usable else 1.0) if usable else 0.0
             j00, j01 = m3[j + 1] * inv_m, -m1[j + 1] * inv_m
             j10, j11 = -m2[j + 1] * inv_m, m0[j + 1] * inv_m
-            su0, su1, sv0, sv1 = -l0[j + 1], l1[j + 1], -l2[j + 1], l3[j + 1]
+            su0, su1, sv0, sv1 = -u_lo, u_hi, -v_lo, v_hi
             x00, x01, x10, x11 = (j00 * su0 + j01 * sv0, j00 * su0 + j01 * sv1,
                                   j00 * su1 + j01 * sv0, j00 * su1 + j01 * sv1)
             y00, y01, y10, y11 = (j10 * su0 + j11 * sv0, j10 * su0 + j11 * sv1,
@@ -278,7 +295,8 @@ def _footprints(px, py, ok, us, vs, link_row, link_col, model, box, cell, ho, wo
 
 
 @_njit
-def _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed):
+def _splat_vertices(px, py, pz, us, vs, link_row, link_col, model, box, best_z, best_id,
+                    listed):
     """Z-test every vertex on the pixels of its footprint: those of its box that its model
     maps into its source cell (``_SOURCE_EPS`` beyond it towards linked neighbours).  The
     key is ``(float32 z, id)``, smallest first, as the torch reference's packed key; the id
@@ -295,18 +313,21 @@ def _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed):
             count += (c1[j + 1] >= c0[j + 1]) & (r1[j + 1] >= r0[j + 1])
         zrow, xrow, yrow = pz[i], px[i], py[i]
         m0, m1, m2, m3 = model[0, i], model[1, i], model[2, i], model[3, i]
-        u_lo, u_hi, v_lo, v_hi = cell[0, i], cell[1, i], cell[2, i], cell[3, i]
+        lr, la, lm = link_row[i], link_col[i - 1], link_col[i]
+        bv, fv = vs[i] - vs[i - 1], vs[i + 1] - vs[i]
         for k in range(count):
             j = listed[k]
             z32 = np.float32(zrow[j])
             vid = np.int32(i * wp + j)
             x, y = xrow[j], yrow[j]
             a0, a1, a2, a3 = m0[j], m1[j], m2[j], m3[j]
+            u_lo, u_hi, v_lo, v_hi = _source_cell(us[j] - us[j - 1], us[j + 1] - us[j], bv, fv,
+                                                  lr[j - 1], lr[j], la[j], lm[j])
             # overlap towards linked neighbours only (a free side stays exact)
-            lo_u = -(u_lo[j] + _SOURCE_EPS) if u_lo[j] > 0 else -u_lo[j]
-            hi_u = u_hi[j] + _SOURCE_EPS if u_hi[j] > 0 else u_hi[j]
-            lo_v = -(v_lo[j] + _SOURCE_EPS) if v_lo[j] > 0 else -v_lo[j]
-            hi_v = v_hi[j] + _SOURCE_EPS if v_hi[j] > 0 else v_hi[j]
+            lo_u = -(u_lo + _SOURCE_EPS) if u_lo > 0 else -u_lo
+            hi_u = u_hi + _SOURCE_EPS if u_hi > 0 else u_hi
+            lo_v = -(v_lo + _SOURCE_EPS) if v_lo > 0 else -v_lo
+            hi_v = v_hi + _SOURCE_EPS if v_hi > 0 else v_hi
             for r in range(r0[j], r1[j] + 1):
                 zb, ib = best_z[r], best_id[r]
                 dy = r - y
@@ -321,25 +342,27 @@ def _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed):
 
 
 @_njit
-def _wall_pairs(gap_row, gap_col, link_row, link_col, wv, hv, pairs):
-    """The grid neighbours joined by a wall line: usable, not linked (:func:`_links`); row
-    neighbours first, then column neighbours, each in raster order (the reference's order,
-    which numbers the lines).  Each row is counted first in a loop that vectorises and only
-    searched where it has any.  Writes ``pairs[n] = (a, b)`` (padded flat indices); returns
-    ``n``."""
+def _wall_pairs(ok, link_row, link_col, pairs):
+    """The grid neighbours joined by a wall line: both usable, not linked (:func:`_links`);
+    row neighbours first, then column neighbours, each in raster order (the reference's
+    order, which numbers the lines).  Each row is counted first in a loop that vectorises and
+    only searched where it has any.  Writes ``pairs[n] = (a, b)`` (padded flat indices);
+    returns ``n``."""
+    hv, wv = ok.shape[0] - 2, ok.shape[1] - 2
     wp = wv + 2
     count = 0
     for rows in (True, False):
-        gaps, links = (gap_row, link_row) if rows else (gap_col, link_col)
         for i in range(1, hv + 1):
-            g, link = gaps[i], links[i]
+            o0 = ok[i]
+            o1, link = (ok[i], link_row[i]) if rows else (ok[i + 1], link_col[i])
+            shift = 1 if rows else 0
             found = 0
             for j in range(1, wv + 1):
-                found += (g[j] <= np.inf) & (not link[j])
+                found += o0[j] & o1[j + shift] & (not link[j])
             if found == 0:
                 continue
             for j in range(1, wv + 1):
-                if math.isfinite(g[j]) and not link[j]:
+                if o0[j] and o1[j + shift] and not link[j]:
                     pairs[count, 0] = i * wp + j
                     pairs[count, 1] = i * wp + j + 1 if rows else (i + 1) * wp + j
                     count += 1
@@ -418,8 +441,9 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo):
         a0, a1, a2, crow = dilated[r + 1], dilated[r + 2], dilated[r + 3], cover[r + pad]
         for c in range(wo):
             cp = c + pad
-            holes[count, 0] = r * wo + c
-            count += a0[cp] & a1[cp] & a2[cp] & (crow[cp] == 0)
+            if a0[cp] & a1[cp] & a2[cp] & (crow[cp] == 0):  # rare: a branch predicts well
+                holes[count, 0] = r * wo + c
+                count += 1
     for k in range(count):
         r, c = holes[k, 0] // wo, holes[k, 0] % wo
         best = np.int64(-1)
@@ -494,11 +518,10 @@ class _Scratch:
         self.ok = np.zeros(grid, dtype=np.bool_)  # the ring stays False
         self.model = np.zeros((6, *grid))
         self.box = np.zeros((4, *grid), dtype=np.int32)
-        # pairs of neighbours: one more row and column, past the last pair NaN / unlinked
-        self.gap_row, self.gap_col = (np.full((hv + 3, wv + 3), np.nan) for _ in range(2))
+        # pairs of neighbours: one more row and column, past the last pair unlinked
+        self.gaps = np.empty((4, wv + 3))
         self.link_row, self.link_col = (np.zeros((hv + 3, wv + 3), dtype=np.bool_)
                                         for _ in range(2))
-        self.cell = np.zeros((4, *grid))
         self.listed = np.empty(wv, dtype=np.int64)
         self.pairs = np.empty((2 * hv * wv, 2), dtype=np.int64)
         self.best_z = np.empty((ho, wo), dtype=np.float32)
@@ -510,8 +533,8 @@ class _Scratch:
         self.holes = np.empty((ho * wo, 2), dtype=np.int64)
 
     def arrays(self):
-        return (self.px, self.py, self.pz, self.pd, self.ok, self.gap_row, self.gap_col,
-                self.link_row, self.link_col, self.model, self.box, self.cell, self.listed,
+        return (self.px, self.py, self.pz, self.pd, self.ok, self.gaps, self.link_row,
+                self.link_col, self.model, self.box, self.listed,
                 self.pairs, self.best_z, self.zbits, self.best_id, self.cover, self.dilated,
                 self.closed, self.holes)
 
@@ -555,10 +578,8 @@ def _vertex_coordinates(height: int, width: int):
 
 @_njit
 def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad,
-                  out, grid,
-                  mask, px, py, pz, pd, ok, gap_row, gap_col, link_row, link_col, model, box, cell,
-                  listed, pairs, best_z,
-                  zbits, best_id, cover, dilated, closed, holes):
+                  out, grid, mask, px, py, pz, pd, ok, gaps, link_row, link_col, model, box,
+                  listed, pairs, best_z, zbits, best_id, cover, dilated, closed, holes):
     """Views ``b`` of a chunk, one after another through the same scratch."""
     batch = coeffs.shape[0]
     bd, height, width = disp.shape
@@ -569,14 +590,14 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
         cb = coeffs[b]
         _project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], cb, near,
                  in_front[b], us, vs, px, py, pz, pd, ok)
-        _links(px, py, ok, gap_row, gap_col, link_row, link_col)
+        _links(px, py, ok, gaps, link_row, link_col)
         _models(px, py, pd, ok, us_pad, vs_pad, model)
-        _footprints(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, cell, ho, wo)
+        _footprints(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, ho, wo)
         best_z[:, :] = np.inf
         best_id[:, :] = -1
-        _splat_vertices(px, py, pz, model, box, cell, best_z, best_id, listed)
-        count = _wall_pairs(gap_row, gap_col, link_row, link_col, wp - 2, px.shape[0] - 2,
-                            pairs)
+        _splat_vertices(px, py, pz, us_pad, vs_pad, link_row, link_col, model, box, best_z,
+                        best_id, listed)
+        count = _wall_pairs(ok, link_row, link_col, pairs)
         flat_x, flat_y, flat_z, flat_d = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
         if count:
             _draw_walls(flat_x, flat_y, flat_z, pairs, count, ho, wo, best_z, best_id)

@@ -55,16 +55,23 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
       rasterised at the view's own sample positions, which is the pre-warp plane seen
       through the perspective map, so no second resampling of the offset map happens.
       Attributes are perspective-correct, depth is the triangle's exact camera ``z``.
-    - ``"two_pass"``, ``"splat"``: the texture-space offset map of
-      :func:`reliefops.ops.prewarp.offset_map`, read at ``P`` by
-      :func:`reliefops.ops.fetch.sample_offset_map`; depth ``z(X) = z(P) (h - d) / h``.
+    - ``"splat"``: the warped texel grid splatted at the view's pixels, likewise the
+      pre-warp plane sampled at each pixel's ``P`` (:mod:`reliefops.ops._splat`: each
+      vertex's footprint is its own source cell mapped through its first-order model, z-test
+      on camera ``z``, walls as lines, one ring of hole filling; a compiled kernel on the
+      CPU, :mod:`reliefops.ops._splat_cpu`, and the torch function elsewhere); depth
+      ``z(X) = z(P) (h - d) / h`` on the pixel's ray.
+    - ``"two_pass"``: the texture-space offset map of
+      :func:`reliefops.ops.prewarp.offset_map` (rows, then columns, of the texel grid),
+      read at ``P`` by :func:`reliefops.ops.fetch.sample_offset_map`; depth
+      ``z(X) = z(P) (h - d) / h``.
     - ``"raymarch"``: no offset map; every pixel searches its own ray
       (:func:`reliefops.ops.raymarch.raymarch_surface`), depth is the ray parameter.
 
     Returns:
         dict with ``coords`` ``(B, 2, h, w)`` (NaN where empty), ``grid`` (the same with 0
         where empty: the finite sampling grid of the fetch; None when ``sampling_grid`` is
-        given), ``sampling_grid`` (None, or the CPU mesh kernel's ``(B, h, w, 2)``
+        given), ``sampling_grid`` (None, or the CPU mesh or splat kernel's ``(B, h, w, 2)``
         ``grid_sample`` grid, zeros-padded), ``mask`` ``(B, 1, h, w)``,
         ``depth`` ``(B, 1, h, w)`` (+inf where empty), ``displacement`` ``(B, 1, h, w)``
         (displacement seen, 0 where empty) and ``rays`` ``(B, 3, h, w)`` (world ray per
@@ -414,15 +421,18 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     Edge cases: a camera behind or in the base plane (``h <= 0`` for ``side="front"``) sees
     nothing: empty mask, zero colour, ``+inf`` depth, NaN coords, and no error.  A camera
     inside the relief volume (below its tallest texel) is drawn exactly by ``"mesh"``, which
-    rasterises the relief directly, and by ``"raymarch"``; ``"two_pass"`` and ``"splat"``
-    raise a ``ValueError`` there, since their pre-warp is undefined (``1 + k3 d <= 0``).
+    rasterises the relief directly, and by ``"raymarch"``; ``"two_pass"`` raises a
+    ``ValueError`` there, since its pre-warp is undefined (``1 + k3 d <= 0``), and so does
+    ``"splat"``, whose footprints reach a few pixels (``_splat._MAX_LINK_GAP``) while texels
+    next to such a camera are magnified without bound.
 
     Args:
         tex: :class:`ReliefTexture`, batch ``B`` or 1.
         frame: :class:`ReliefFrame`, batch ``B`` or 1.
         cam: :class:`Camera`, batch ``B`` or 1 (one texture, many cameras broadcasts).
         method: ``"mesh"`` (default, exact and hole-free), ``"two_pass"`` (Oliveira's serial
-            warp), ``"splat"`` (point splats with hole filling) or ``"raymarch"`` (per-pixel
+            warp), ``"splat"`` (point splats with hole filling, for views of up to a few
+            pixels per texel) or ``"raymarch"`` (per-pixel
             linear + binary search of the height field, no pre-warp:
             :mod:`reliefops.ops.raymarch`).
         shading: ``"color"``, ``"lambert"``, ``"phong"`` or ``"reflect"``.

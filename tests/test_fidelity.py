@@ -97,9 +97,10 @@ BOUNDS = {
     # depth error <= 3e-4 (IoU was >= 0.929 before sample_offset_map cut the quad's border
     # where the source crosses it; it used to land up to half a cell off)
     "two_pass": (33.0, 21.0, 0.96, 0.001),
-    # splat measured at 40 texels: median 35.3 dB, worst 28.3 dB (pillars), IoU >= 0.984
-    # (0.949 before the border fix), median depth error <= 5e-4.
-    "splat": (32.0, 25.0, 0.975, 0.002),
+    # splat (drawn in the view) measured at 40 texels: median 37.0 dB, worst 28.4 dB
+    # (pillars), IoU >= 0.983, median depth error <= 2.7e-4 (in texture space and read at P
+    # it measured 35.3 dB, 28.3 dB, IoU >= 0.984, 5e-4).
+    "splat": (34.0, 26.5, 0.978, 0.001),
     # raymarch measured at 40 texels: median 43 dB, worst 36.9 dB (pillars), IoU >= 0.9946
     # (a linear search of 2 steps per texel can step over the thinnest features).
     "raymarch": (38.0, 33.0, 0.99, 0.001),

@@ -1,35 +1,44 @@
-"""Point-splat pre-warp with a z-test and hole filling (``method="splat"``).
+"""Point splats with a z-test and hole filling (``method="splat"``).
 
-Every valid vertex of the warped texel grid splats onto the few integer cells of its
-footprint; a z-test on ``ray_param`` (``1 + k3 d``, smaller = nearer the viewer) keeps the
-nearest vertex per cell; a few iterations of nearest-neighbour propagation that prefers the
-*farther* neighbour then fill the small holes splats leave (magnified surfaces, walls seen
-obliquely, disocclusions: the background shows through a disocclusion, as a relief warp
-expects), and a morphological closing bounds the fill so the silhouette never grows.
+One algorithm, two grids: :func:`splat_warp` splats the warped texel vertex grid into the
+texture-space offset map of :func:`reliefops.ops.prewarp.offset_map` (depth key
+``1 + k3 d``), and ``render`` splats it straight into the view (pixels as the grid, camera
+``z`` as the key; :mod:`reliefops.ops._splat_cpu` is the compiled CPU twin of that call).
 
-Three things make it accurate as well as fast:
+Every valid vertex covers the cells of its footprint; a z-test keeps the nearest vertex per
+cell; walls are drawn as lines; one or two rings of propagation that prefers the *farther*
+neighbour fill the cracks that remain (the background shows through a disocclusion, as a
+relief warp expects), bounded by a morphological closing so the silhouette never grows; each
+covered cell evaluates its winner's first-order model of the surface.
 
-- **Sub-cell reconstruction.**  A cell does not copy its winner's attributes: it evaluates
-  the winner's local first-order model of the surface, ``a(p) = a_v + M_v (p - x_v)``, where
-  ``M_v`` (``A x 2``) is the derivative of the attributes with respect to position, from the
-  differences to the vertex's grid neighbours (one-sided on the smoother side at a wall,
-  central on smooth surfaces).  The map is then exact wherever the pre-warp is locally
+- **Footprints: each vertex's own cell.**  A vertex owns the part of the source plane half
+  way to each grid neighbour it is *linked* to (:func:`_linked`: on the same surface, not
+  across a wall); nothing towards an unlinked one, so coverage ends at the quad's border or
+  a mask's edge exactly where the mesh's does.  A candidate cell is covered when the
+  vertex's model maps it into that source cell (with ``_SOURCE_EPS`` of overlap towards
+  linked neighbours, so neighbouring cells leave no crack).  The cells tested are the box
+  of the source cell's image through the model, so the footprint follows the local
+  magnification and orientation: a rotated or magnified grid is tiled, a background
+  vertex never wins through a gap in a magnified foreground.
+- **Linking.**  Two neighbours are linked when their gap is at most ``_LINE_MIN_GAP`` cells,
+  or at most ``_SMOOTH_RATIO`` times the gaps beyond each of them along the same direction
+  (a magnified surface spreads its vertices evenly; a wall is a jump against its
+  neighbours), and never beyond ``_MAX_LINK_GAP``.  Unlinked neighbours are joined by a
+  line of cells (the stretched wall the mesh draws).
+- **Sub-cell reconstruction.**  A cell evaluates its winner's model
+  ``a(p) = a_v + M_v (p - x_v)``, ``M_v`` (``A x 2``) the derivative of the attributes with
+  respect to position, from the differences to the grid neighbours (one-sided on the
+  smoother side at a wall, central on smooth surfaces): exact wherever the warp is locally
   affine (a flat texture gives the identity map, a constant displacement an exact scaling
-  about the epipole) and first-order elsewhere; filled holes extrapolate their source
-  surface instead of copying a constant.
-- **Footprints sized to the local magnification.**  A vertex covers the cells within half its
-  grid spacing (at least half a cell, at most ``_MAX_RADIUS``), so a magnified foreground
-  leaves no gaps through which hidden background vertices would win the z-test.
-- **One packed key.**  ``(bits(ray_param) << 32) | vertex_id`` makes the z-test a single
-  ``scatter_reduce(amin)``; hole filling propagates the same keys with a max, which prefers
-  the farther surface.  Only the winners' ids travel; attributes are evaluated once at the
-  end.
+  about the epipole) and first-order elsewhere; filled cells extrapolate their source.
+- **One packed key.**  ``(bits(depth) << 32) | vertex_id`` makes the z-test one
+  ``scatter_reduce(amin)``; hole filling propagates the same keys with a max.
 
-Failure modes (measured in ``docs/methods.md``): holes wider than ``2 * _FILL_ITERATIONS``
-cells (walls of tall features seen obliquely, large disocclusions) stay empty; walls and
-disocclusions are filled with the extrapolated background rather than the stretched wall the
-mesh draws; magnification beyond ``2 * _MAX_RADIUS`` leaves footprint gaps that the fill
-closes with the farther neighbour.
+Failure modes (measured in ``docs/methods.md``): cracks wider than the fill (walls seen very
+obliquely, large disocclusions) stay empty; walls are lines one cell thick; beyond
+``_MAX_LINK_GAP`` cells per texel (extreme magnification, a camera right at the surface) the
+surface is a lattice of lines with holes: ``render`` refuses a camera inside the relief
+volume for that reason, and close-ups belong to ``mesh``.
 """
 
 from __future__ import annotations
@@ -159,11 +168,12 @@ def _linked(grid_positions: torch.Tensor, valid: torch.Tensor, dim: int) -> torc
     """Whether each pair of grid neighbours along ``dim`` (``k``, ``k + 1``; ``(B, 1, ...)``
     with ``n - 1`` along ``dim``) lies on one surface, rather than across a wall.
 
-    Their gap (max norm, in cells) must be at most ``_LINE_MIN_GAP``, or at most
-    ``_SMOOTH_RATIO`` times the gap on the far side of *each* end along the same direction
-    (``k - 1 .. k`` and ``k + 1 .. k + 2``) and at most ``_MAX_LINK_GAP``: a magnified surface
+    Their gap (max norm, in cells) must be at most ``_MAX_LINK_GAP``, and at most
+    ``_LINE_MIN_GAP`` or at most ``_SMOOTH_RATIO`` times the gap on the far side of each end
+    along the same direction (``k - 1 .. k`` and ``k + 1 .. k + 2``): a magnified surface
     spreads its vertices evenly, a wall is a jump against its neighbours.  Beyond the grid
-    or an invalid vertex there is no far side; invalid vertices link nothing."""
+    or an invalid vertex there is no far side, which does not object (but one far side must
+    exist); invalid vertices link nothing."""
     n = grid_positions.shape[dim]
     gap = (grid_positions.narrow(dim, 1, n - 1) - grid_positions.narrow(dim, 0, n - 1)
            ).abs().amax(1, keepdim=True)
@@ -174,8 +184,12 @@ def _linked(grid_positions: torch.Tensor, valid: torch.Tensor, dim: int) -> torc
     before = torch.cat([pad, gap.narrow(dim, 0, n - 2)], dim)  # the pair k - 1 .. k
     after = torch.cat([gap.narrow(dim, 1, n - 2), pad], dim)  # the pair k + 1 .. k + 2
     close = gap <= _LINE_MIN_GAP
-    return (both & (gap <= _MAX_LINK_GAP) & (close | (gap <= _SMOOTH_RATIO * before))
-            & (close | (gap <= _SMOOTH_RATIO * after)))
+    # a missing far side (the grid's end, an invalid vertex) does not object, but one must
+    # be there to compare with
+    no_before, no_after = torch.isnan(before), torch.isnan(after)
+    even = ((no_before | (gap <= _SMOOTH_RATIO * before))
+            & (no_after | (gap <= _SMOOTH_RATIO * after)) & ~(no_before & no_after))
+    return both & (gap <= _MAX_LINK_GAP) & (close | even)
 
 
 def _footprints(values: torch.Tensor, grid_positions: torch.Tensor, valid: torch.Tensor
@@ -309,14 +323,16 @@ def _fill_holes(best: torch.Tensor, iterations: int) -> torch.Tensor:
 def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: torch.Tensor,
                attributes: torch.Tensor, size: tuple[int, int],
                fill_iterations: int = _FILL_ITERATIONS) -> tuple[torch.Tensor, torch.Tensor]:
-    """Splat a warped texel vertex grid into an offset-map grid, nearest wins, holes filled.
+    """Splat a warped texel vertex grid into a grid of cells, nearest wins, holes filled.
 
-    Each valid vertex ``v`` at ``x_v`` covers the cells ``c`` with
-    ``|c - x_v| <= r_v`` per axis (``r_v`` half its grid spacing, clamped to
-    ``[0.5, 1.49]`` cells); per cell the vertex with the smallest ``ray_param`` wins; empty
-    cells are filled from their farthest (largest ``ray_param``) covered neighbour, two rings
-    deep, within the closing of the coverage.  A covered cell ``p`` gets
-    ``a_v + M_v (p - x_v)``, the winner's attributes extrapolated by its local derivative.
+    Each valid vertex ``v`` at ``x_v`` covers the cells ``c`` whose source coordinates by its
+    model, ``a_v + M_v (c - x_v)`` (the first two attributes), fall in its source cell (half
+    way to each linked grid neighbour, see the module docstring); per cell the vertex with
+    the smallest ``ray_param`` wins; unlinked neighbours are joined by lines of cells; empty
+    cells are then filled from their farthest (largest ``ray_param``) covered neighbour,
+    ``fill_iterations`` rings deep, within the closing of the coverage.  A covered cell ``p``
+    gets ``a_v + M_v (p - x_v)``, the winner's attributes extrapolated by its local
+    derivative (a line's cells interpolate between its two ends).
 
     Convention:
         Grid space: output cell ``(row y, col x)`` is the point ``(x, y)``, cell centres at
@@ -325,16 +341,19 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
         (:func:`reliefops.ops.prewarp.texel_vertex_grid`).
 
     Empty (invalid) vertices are never drawn, and holes are filled only from covered cells
-    (never across more than ``2 * 2`` cells), so empty regions stay empty.  Extrapolation
-    uses only valid neighbours; an isolated vertex copies its attributes.
+    (never across more than ``2 * fill_iterations`` cells), so empty regions stay empty.
+    Extrapolation uses only valid neighbours; an isolated vertex copies its attributes.
 
     Args:
         grid_positions: ``(B, 2, Hv, Wv)`` warped vertex positions in grid space.
         ray_param: ``(B, 1, Hv, Wv)`` positive depth key of each vertex, smaller = nearer
             (``1 + k3 d`` in the pre-warp plane; camera ``z`` in a view).
         valid: ``(B, 1, Hv, Wv)`` bool.
-        attributes: ``(B, A, Hv, Wv)`` attributes (source ``u``, ``v``, displacement).
+        attributes: ``(B, A, Hv, Wv)`` attributes, the first two the source coordinates
+            (source ``u``, ``v``, displacement).
         size: ``(Ho, Wo)`` of the output grid.
+        fill_iterations: rings of hole filling (2 in texture space; ``render`` uses
+            :data:`VIEW_FILL_ITERATIONS` in a view).
 
     Returns:
         ``(values, mask)``: ``(B, A, Ho, Wo)`` (0 where empty) and ``(B, 1, Ho, Wo)`` bool.

@@ -189,8 +189,10 @@ def _gaps(x0, y0, o0, x1, y1, o1, shift, out):
 def _linked(before, gap, after):
     """The link rule of ``_splat._linked`` on a pair's gap and the gaps beyond its ends."""
     close = gap <= _LINE_MIN_GAP
-    return ((gap <= _MAX_LINK_GAP) & (close | (gap <= _SMOOTH_RATIO * before))
-            & (close | (gap <= _SMOOTH_RATIO * after)))
+    no_before, no_after = before != before, after != after  # NaN: no far side there
+    even = ((no_before | (gap <= _SMOOTH_RATIO * before))
+            & (no_after | (gap <= _SMOOTH_RATIO * after)) & (not (no_before & no_after)))
+    return (gap <= _MAX_LINK_GAP) & (close | even)
 
 
 @_njit

@@ -29,12 +29,14 @@ def grid(height, width, scale=1.0, dtype=torch.float64):
     return torch.stack([xs, ys])[None] * scale
 
 
-@pytest.mark.parametrize("scale", [1.0, 1.7, 2.6], ids=["same", "magnified", "beyond_footprint"])
+@pytest.mark.parametrize("scale", [1.0, 1.7, 2.6, 7.5, 20.0],
+                         ids=["same", "magnified", "more", "much_more", "beyond_footprint"])
 def test_uniform_magnification_is_reconstructed_exactly_and_hole_free(scale):
     """A 6 x 7 vertex grid scaled about the origin: every cell inside the scaled grid is
-    covered (by footprints up to 2x, by wall lines and hole filling beyond) and holds the
-    exact inverse ``source = cell / scale``; nothing is drawn more than half a cell outside
-    (beyond 2x the edge is a line of cells drawn at the nearest cell column)."""
+    covered while neighbours are linked (up to 16 cells apart) and holds the exact inverse
+    ``source = cell / scale``; beyond, wall lines and hole filling leave the squares between
+    the lines open; nothing is drawn more than half a cell outside (beyond the links the
+    edge is a line of cells drawn at the nearest cell column)."""
     src = grid(6, 7)
     pos = src * scale
     ok = torch.ones(1, 1, 6, 7, dtype=torch.bool)
@@ -44,14 +46,43 @@ def test_uniform_magnification_is_reconstructed_exactly_and_hole_free(scale):
     inside = (cells[0] <= 6 * scale + 1e-9) & (cells[1] <= 5 * scale + 1e-9)
     near = (cells[0] <= 6 * scale + 0.5) & (cells[1] <= 5 * scale + 0.5)
     m = mask[0, 0]
-    assert bool(m[inside].all()) and not bool(m[~near].any())
-    if scale <= 2.0:
+    assert not bool(m[~near].any())
+    if scale <= 16.0:
         assert torch.equal(m, inside)
         torch.testing.assert_close(vals[0][:, m], cells[:, m] / scale, atol=1e-12, rtol=0)
     else:
-        # Beyond the footprints' reach, gaps are joined by wall lines, which interpolate
-        # along the line only: within one source texel.
+        # Beyond the footprints' reach, neighbours are joined by wall lines (the fill closes
+        # two cells beside them, not the 20-cell squares between), which interpolate along
+        # the line only: within one source texel.
+        assert 0.05 < float(m[inside].float().mean()) < 0.3
         assert float((vals[0][:, m] - cells[:, m] / scale).abs().max()) < 1.0
+
+
+@pytest.mark.parametrize("angle, scale", [(30.0, 1.0), (-50.0, 2.2), (75.0, 5.0)])
+def test_rotated_grid_is_tiled_exactly_up_to_its_border(angle, scale):
+    """A rotated, scaled vertex grid (a view of a flat quad, without perspective): the
+    footprints are each vertex's source cell mapped through its model, so every cell whose
+    source lies inside the grid is covered with the exact inverse, and none beyond its
+    border (axis-aligned boxes would cover a diagonal edge's corners and leave gaps between
+    rotated vertices)."""
+    src = grid(6, 7)
+    theta = torch.tensor(angle * torch.pi / 180, dtype=torch.float64)
+    rot = torch.stack([torch.stack([theta.cos(), -theta.sin()]),
+                       torch.stack([theta.sin(), theta.cos()])])
+    offset = torch.tensor([25.0, 25.0], dtype=torch.float64)
+    pos = (torch.einsum("ij,bjhw->bihw", rot, src) * scale + offset[None, :, None, None])
+    ok = torch.ones(1, 1, 6, 7, dtype=torch.bool)
+    vals, mask = splat_warp(pos, torch.ones(1, 1, 6, 7, dtype=torch.float64), ok, src, (50, 50))
+    cells = grid(50, 50)[0]
+    source = torch.einsum("ji,jhw->ihw", rot, cells - offset[:, None, None]) / scale
+    margin = 1e-2 / scale  # texels; beyond that a cell centre is clearly in or out
+    inside = ((source[0] >= margin) & (source[0] <= 6 - margin)
+              & (source[1] >= margin) & (source[1] <= 5 - margin))
+    outside = ((source[0] < -margin) | (source[0] > 6 + margin)
+               | (source[1] < -margin) | (source[1] > 5 + margin))
+    m = mask[0, 0]
+    assert bool(m[inside].all()) and not bool(m[outside].any())
+    torch.testing.assert_close(vals[0][:, m], source[:, m], atol=1e-9, rtol=0)
 
 
 @pytest.mark.parametrize("view", [(7.0, 5.0, 1.5), (-20.0, 30.0, 2.0), (40.0, -9.0, 0.9)],
@@ -156,5 +187,6 @@ def test_batch_equals_looped_and_float32_matches_float64():
 
 
 def test_render_splat_against_the_ray_marcher_and_mesh():
-    # measured at 40 texels: 39 / 48 dB, IoU 0.99, median depth error 1e-4
+    # measured at 40 texels (drawn in the view): 41.0 / 46.5 dB, IoU 0.991 / 0.997, median
+    # depth error 2e-4
     check_against_truth_and_mesh("splat", psnr_min=36.0, coords_median_max=0.05)

@@ -95,7 +95,8 @@ def test_visibility_engines_agree_on_a_warped_grid():
     assert (w_t - w_n).abs().max() < 1e-12
 
 
-def test_batched_colour_is_exactly_the_per_view_colour_on_any_thread_count():
+@pytest.mark.parametrize("method", ["mesh", "splat"])
+def test_batched_colour_is_exactly_the_per_view_colour_on_any_thread_count(method):
     """A batch's colour is fetched view by view by the kernel thread that drew the view
     (grid_sample per view): exactly the colour, mask, depth and coords of per-view calls."""
     tex, frame, cam = _scene(dtype=torch.float32)
@@ -104,12 +105,12 @@ def test_batched_colour_is_exactly_the_per_view_colour_on_any_thread_count():
         torch.set_num_threads(1)
         full = cam.expand(cam.batch)
         views = [ro.render(tex, frame, ro.Camera(full.K[i:i + 1], full.R[i:i + 1],
-                                                 full.t[i:i + 1], cam.size))
+                                                 full.t[i:i + 1], cam.size), method=method)
                  for i in range(cam.batch)]
         batched = {}
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            batched[threads] = ro.render(tex, frame, cam)
+            batched[threads] = ro.render(tex, frame, cam, method=method)
     finally:
         torch.set_num_threads(previous)
     for out in batched.values():
@@ -124,7 +125,7 @@ def test_batched_colour_is_exactly_the_per_view_colour_on_any_thread_count():
     color = tex.color.clone().requires_grad_(True)
     torch.set_num_threads(2)
     try:
-        out = ro.render(ro.ReliefTexture(color, tex.displacement), frame, cam)
+        out = ro.render(ro.ReliefTexture(color, tex.displacement), frame, cam, method=method)
     finally:
         torch.set_num_threads(previous)
     out.color.sum().backward()
@@ -207,28 +208,3 @@ def test_splat_kernel_constants_are_the_references():
                  "_MAX_LINK_GAP"):
         assert getattr(_splat_cpu, name) == getattr(_splat, name), name
     assert _splat_cpu.FILL_ITERATIONS == _splat.VIEW_FILL_ITERATIONS
-
-
-@pytest.mark.parametrize("method", ["mesh", "splat"])
-def test_batched_views_equal_single_views_on_any_thread_count(method):
-    """One texture, three cameras, with no gradient asked: each view of the batch (drawn and
-    fetched by the kernel thread that has it) is exactly the single-view result."""
-    tex, frame, cam = _scene(dtype=torch.float32)
-    previous = torch.get_num_threads()
-    full = cam.expand(cam.batch)
-    try:
-        torch.set_num_threads(1)
-        views = [ro.render(tex, frame, ro.Camera(full.K[i:i + 1], full.R[i:i + 1],
-                                                 full.t[i:i + 1], cam.size), method=method)
-                 for i in range(cam.batch)]
-        for threads in (1, 2):
-            torch.set_num_threads(threads)
-            out = ro.render(tex, frame, cam, method=method)
-            for i, one in enumerate(views):
-                assert torch.equal(out.mask[i:i + 1], one.mask)
-                assert torch.equal(out.depth[i:i + 1], one.depth)
-                assert torch.equal(out.color[i:i + 1], one.color)
-                torch.testing.assert_close(out.coords[i:i + 1], one.coords, equal_nan=True,
-                                           atol=0, rtol=0)
-    finally:
-        torch.set_num_threads(previous)

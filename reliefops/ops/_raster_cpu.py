@@ -440,13 +440,16 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     ho, wo = size
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
-        # A per-item texture or mask is sliced with the cameras; a shared one (batch 1) is not.
-        d = disp if disp.shape[0] == 1 else disp[b0:b1]
-        m = valid_tex if valid_tex.shape[0] <= 1 else valid_tex[b0:b1]
-        _render_mesh(d, m, coeffs[b0:b1], front[b0:b1], ho, wo, float(near), out_part,
-                     grid_part, mask_part)
+        _render_mesh(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
+                     front[b0:b1], ho, wo, float(near), out_part, grid_part, mask_part)
 
     return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=True)
+
+
+def chunk(array: np.ndarray, b0: int, b1: int) -> np.ndarray:
+    """Views ``b0:b1`` of a per-item texture or mask; a shared one (batch 1, or an empty
+    mask) as it is: it is sliced with the cameras only when it has one item per camera."""
+    return array if array.shape[0] <= 1 else array[b0:b1]
 
 
 def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetch,

@@ -22,7 +22,7 @@ import threading
 
 import numpy as np
 
-from reliefops.ops._raster_cpu import AVAILABLE, _njit, _njit_inline, run_views
+from reliefops.ops._raster_cpu import AVAILABLE, _njit, _njit_inline, chunk, run_views
 
 __all__ = ["AVAILABLE", "render_splat"]
 
@@ -147,28 +147,24 @@ def _models(px, py, pd, ok, us, vs, model):
         da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
         oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
         fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
-        m0, m1, m2 = model[0, i + 1], model[1, i + 1], model[2, i + 1]
-        for j in range(wv):
-            rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
-                xm[j + 1], ym[j + 1], dm[j + 1], om[j + 1],
-                xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
-                xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
-                xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
-                us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
-            m0[j + 1] = ru * cy * inv_det
-            m1[j + 1] = -ru * cx * inv_det
-            m2[j + 1] = -cv * ry * inv_det
-        m3, m4, m5 = model[3, i + 1], model[4, i + 1], model[5, i + 1]
-        for j in range(wv):
-            rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
-                xm[j + 1], ym[j + 1], dm[j + 1], om[j + 1],
-                xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
-                xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
-                xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
-                us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
-            m3[j + 1] = cv * rx * inv_det
-            m4[j + 1] = (rd * cy - cd * ry) * inv_det
-            m5[j + 1] = (cd * rx - rd * cx) * inv_det
+        for half in range(2):  # three output rows per pass: the form that vectorises
+            ma, mb, mc = model[3 * half, i + 1], model[3 * half + 1, i + 1], model[
+                3 * half + 2, i + 1]
+            for j in range(wv):
+                rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
+                    xm[j + 1], ym[j + 1], dm[j + 1], om[j + 1],
+                    xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
+                    xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
+                    xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
+                    us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
+                if half == 0:  # attribute u: da_row = ru, da_col = 0; v: 0, cv
+                    ma[j + 1] = ru * cy * inv_det
+                    mb[j + 1] = -ru * cx * inv_det
+                    mc[j + 1] = -cv * ry * inv_det
+                else:  # ... and d: rd, cd
+                    ma[j + 1] = cv * rx * inv_det
+                    mb[j + 1] = (rd * cy - cd * ry) * inv_det
+                    mc[j + 1] = (cd * rx - rd * cx) * inv_det
 
 
 @_njit
@@ -630,13 +626,10 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
     ho, wo = size
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
-        # A per-item texture or mask is sliced with the cameras; a shared one (batch 1) is not.
-        d = disp if disp.shape[0] == 1 else disp[b0:b1]
-        m = valid_tex if valid_tex.shape[0] <= 1 else valid_tex[b0:b1]
         scratch = _POOL.take((height + 2, width + 2, ho, wo))
         try:
-            _render_splat(d, m, coeffs[b0:b1], depth_coeffs[b0:b1], in_front[b0:b1],
-                          float(near), us, vs, us_pad,
+            _render_splat(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
+                          depth_coeffs[b0:b1], in_front[b0:b1], float(near), us, vs, us_pad,
                           vs_pad, out_part, grid_part, mask_part, *scratch.arrays())
         finally:
             _POOL.give(scratch)

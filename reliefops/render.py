@@ -114,8 +114,6 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         if margin != "auto":
             mask = mask & _within_margin(plane, hit, margin, tex_size)
     elif method in _DRAWN_IN_VIEW:
-        if method == "splat":
-            _check_outside_the_volume(op, method, tex, h, sign, batch)
         near = 1e-6 * float(frame.u_axis.norm(dim=-1).min()) if batch else 0.0  # B = 0: no min
         if fused:
             values, depth, mask, _ = _fused_cpu(method, tex, frame, cam, batch, sign)
@@ -129,6 +127,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
                                 torch.zeros_like(front))
             values, depth, mask = _mesh_torch(tex, frame, cam, front, near, batch)
         else:
+            _check_outside_the_volume(op, method, tex, h, sign, batch)
             values, depth, mask = _splat_torch(tex, frame, cam, _prewarp.viewer_in_front(
                 h, sign), near, batch)
         coords = values[:, :2]
@@ -252,8 +251,8 @@ def _vertex_points(tex, frame, batch):
 def _splat_torch(tex, frame, cam, in_front, near, batch):
     """The texel vertex grid projected to the view and splatted there (any device):
     :func:`reliefops.ops._splat.splat_warp` with pixels as its grid and camera ``z`` as its
-    depth key.  Depth is the camera ``z`` of the surface point ``X(u, v, d)`` each pixel
-    found."""
+    depth key.  Depth is ``z(P) (h - d) / h``: where the pixel's ray reaches the
+    displacement found."""
     from reliefops.ops._splat import VIEW_FILL_ITERATIONS, splat_warp
 
     points, attributes, valid = _vertex_points(tex, frame, batch)
@@ -262,7 +261,6 @@ def _splat_torch(tex, frame, cam, in_front, near, batch):
     pixels = torch.where(valid, pixels, torch.zeros_like(pixels))
     key = torch.where(valid, z, torch.ones_like(z))
     values, mask = splat_warp(pixels, key, valid, attributes, cam.size, VIEW_FILL_ITERATIONS)
-    # z(X) = z(P) (h - d) / h: where the pixel's ray reaches the displacement found
     _, z_plane, _ = _fetch.plane_intersections(frame, cam, tex.size)
     h = _prewarp.frame_coordinates(frame, cam.center, tex.size)[:, 2, None, None, None]
     safe_h = torch.where(h != 0, h, torch.ones_like(h))

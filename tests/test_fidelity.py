@@ -243,13 +243,28 @@ def test_viewer_inside_the_relief_volume_mesh_draws_it(name, min_iou, min_psnr):
     assert float(got["depth_median"][0]) <= 0.002, got
 
 
-@pytest.mark.parametrize("method", ["two_pass", "splat"])
-def test_viewer_inside_the_relief_volume_is_an_error_for_prewarp_methods(method):
-    """render's docstring: the pre-warp is undefined there (1 + k3 d <= 0): a ValueError."""
+@pytest.mark.parametrize("method, why", [("two_pass", r"1 \+ k3 d <= 0"),
+                                         ("splat", "footprints reach a few pixels")])
+def test_viewer_inside_the_relief_volume_is_an_error_for_prewarp_methods(method, why):
+    """render's docstring: two_pass's pre-warp is undefined there (1 + k3 d <= 0), and the
+    splat's footprints cannot reach the texels magnified next to the camera: a ValueError
+    that says which, on the CPU kernel and on the torch path alike."""
     sc, _ = case("pillars")
     cam = _camera_inside_the_volume(sc)
-    with pytest.raises(ValueError, match="above the relief"):
+    with pytest.raises(ValueError, match=f"above the relief for method='{method}' .*{why}"):
         render(sc, method, cam=cam)
+    with pytest.raises(ValueError, match="batch item 0 with the camera at h = "):
+        render(sc, method, cam=cam)
+
+
+def test_viewer_inside_the_relief_volume_is_an_error_for_the_torch_splat(monkeypatch):
+    from reliefops.ops import _raster_cpu
+
+    sc, _ = case("pillars")
+    cam = _camera_inside_the_volume(sc)
+    monkeypatch.setattr(_raster_cpu, "AVAILABLE", False)
+    with pytest.raises(ValueError, match="above the relief for method='splat'"):
+        render(sc, "splat", cam=cam)
 
 
 def test_scene_figures_are_finite():

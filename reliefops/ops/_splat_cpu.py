@@ -1,17 +1,19 @@
 """Compiled CPU kernel of the view-space point splat (numba): ``render(method="splat")``.
 
 The splat of :func:`reliefops.ops._splat.splat_warp`, step for step, drawn straight into the
-view: the warped texel vertex grid is projected to pixels, every vertex covers the pixels of
-its footprint with a z-test on camera depth, walls between far-apart neighbours are drawn as
-lines, two rings of holes are filled from the farther neighbour within the closing of the
-coverage, and each covered pixel evaluates its winner's first-order model of the surface.
-The torch function is the reference (any device, the same winners up to rounding); this
-kernel does the same work in a few passes over the grid instead of ~80 whole-array torch
-operations, which is what keeps a 256x256 splat within a small fraction of a millisecond.
+view: the warped texel vertex grid is projected to pixels; neighbours are linked where they
+lie on one surface; every vertex covers the pixels that its first-order model maps into its
+source cell, with a z-test on camera depth; unlinked neighbours are joined by wall lines; one
+ring of holes is filled from the farther neighbour within the closing of the coverage; each
+covered pixel evaluates its winner's model.  The torch function is the reference (any
+device; the same winners, so float64 agrees to rounding); this kernel does the same work in
+a few passes over the padded vertex grid instead of about a hundred whole-array torch
+operations (a 256x256 view: about 1.1 ms against 44 ms; ``docs/design-decisions.md`` §6c
+says what each pass does to vectorise).
 
-Scratch memory (the vertex grid's projection and models, the z-buffer, the fill's padded
-key grids) is kept between calls (:class:`_ScratchPool`): fresh pages would be paid in
-first-touch page faults on every call, which at this size cost as much as the splat.
+Scratch memory (the vertex grid's projection, links and models, the z-buffer, the fill's
+byte images) is kept between calls (:class:`_ScratchPool`): fresh pages would be paid in
+first-touch page faults on every call.
 """
 
 from __future__ import annotations

@@ -113,7 +113,7 @@ def _neighbour_differences(values: torch.Tensor, valid: torch.Tensor, dim: int
     return diff, ok_f | ok_b
 
 
-def _local_models(grid_positions, valid, attributes):
+def _local_models(grid_positions, valid, attributes, links):
     """Per-vertex derivative ``M (B, A, 2, Hv, Wv)`` of the attributes w.r.t. position, and
     the footprint: the cells to test ``[x - low, x + high]`` per axis (``(B, 2, Hv, Wv)``
     each) and the vertex's cell in source coordinates, ``[a - a_low, a + a_high]`` for the
@@ -135,8 +135,7 @@ def _local_models(grid_positions, valid, attributes):
     model = torch.stack([m_x, m_y], dim=2)  # (B, A, 2, Hv, Wv)
     # The vertex's cell in source coordinates: half way to each neighbour on the same
     # surface (nothing beyond the quad's border or a mask's edge).
-    src_low, src_high = _footprints(attributes[:, :2].to(grid_positions.dtype), grid_positions,
-                                    valid)
+    src_low, src_high = _footprints(attributes[:, :2].to(grid_positions.dtype), links)
     # The cells to test: the box of that cell's image through the local model, whose
     # inverse maps a source step to a position step (d(position)/d(u, v) = inv(M_uv), M_uv
     # the derivative of u, v w.r.t. position).  Where the model is unusable (M = 0), half way
@@ -157,7 +156,7 @@ def _local_models(grid_positions, valid, attributes):
             highs.append(corner)
     low = torch.stack(lows).amin(0).neg().clamp_min(0.0)
     high = torch.stack(highs).amax(0).clamp_min(0.0)
-    pos_low, pos_high = _footprints(grid_positions, grid_positions, valid)
+    pos_low, pos_high = _footprints(grid_positions, links)
     keep = usable[:, None]
     low = torch.where(keep, low, pos_low) + _RADIUS_EPS
     high = torch.where(keep, high, pos_high) + _RADIUS_EPS
@@ -192,20 +191,25 @@ def _linked(grid_positions: torch.Tensor, valid: torch.Tensor, dim: int) -> torc
     return both & (gap <= _MAX_LINK_GAP) & (close | even)
 
 
-def _footprints(values: torch.Tensor, grid_positions: torch.Tensor, valid: torch.Tensor
+def _links(grid_positions: torch.Tensor, valid: torch.Tensor) -> dict[int, torch.Tensor]:
+    """:func:`_linked` along rows (dim 3) and columns (dim 2), where the grid has pairs: one
+    evaluation shared by the footprints and the wall lines."""
+    return {dim: _linked(grid_positions, valid, dim) for dim in (3, 2)
+            if grid_positions.shape[dim] >= 2}
+
+
+def _footprints(values: torch.Tensor, links: dict[int, torch.Tensor]
                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-vertex reach ``[v - low, v + high]`` of ``values`` ``(B, 2, Hv, Wv)`` (positions or
     source coordinates): half way to its farthest grid neighbour on each side, over the
-    neighbours on the same surface (:func:`_linked`; the others are joined by wall lines).
+    neighbours on the same surface (``links``, :func:`_links`; the others are joined by wall
+    lines).
     A vertex on the quad's border or a mask's edge reaches nothing beyond it, so the
     coverage ends exactly where the mesh's does."""
     low = torch.zeros_like(values)
     high = torch.zeros_like(values)
-    for dim in (3, 2):
-        n = grid_positions.shape[dim]
-        if n < 2:
-            continue
-        linked = _linked(grid_positions, valid, dim)
+    for dim, linked in links.items():
+        n = values.shape[dim]
         for step in (1, -1):
             # Views of the neighbour (`nb`) and of the vertex itself (`me`) along `dim`; the
             # pair between them is `linked` at the smaller index of the two.
@@ -218,7 +222,7 @@ def _footprints(values: torch.Tensor, grid_positions: torch.Tensor, valid: torch
     return low, high
 
 
-def _wall_lines(grid_positions, ray_param, valid, size):
+def _wall_lines(grid_positions, ray_param, valid, size, links):
     """Cells along the segments between grid neighbours that land far apart (walls).
 
     Returns ``(cells, keys, pairs)``: flat cell indices (``B * Ho * Wo`` = outside), packed
@@ -234,10 +238,10 @@ def _wall_lines(grid_positions, ray_param, valid, size):
     for di, dj in ((0, 1), (1, 0)):  # row and column neighbours
         a = (slice(None), slice(0, hv - di), slice(0, wv - dj))
         b = (slice(None), slice(di, hv), slice(dj, wv))
-        if (wv if dj else hv) < 2:
+        if (3 if dj else 2) not in links:
             continue
         gap = (pos[:, :, di:, dj:] - pos[:, :, :hv - di, :wv - dj]).abs().amax(1)
-        linked = _linked(pos, valid, 3 if dj else 2)[:, 0]
+        linked = links[3 if dj else 2][:, 0]
         long = ok[a] & ok[b] & ~linked & torch.isfinite(gap)
         ends.append(torch.stack([ids[a][long], ids[b][long]], 1))
     if not ends:
@@ -374,7 +378,9 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     if batch == 0 or hv == 0 or wv == 0 or ho == 0 or wo == 0:
         return values, mask
     valid = valid & torch.isfinite(grid_positions).all(1, keepdim=True)
-    model, (low, high), (src_low, src_high) = _local_models(grid_positions, valid, attributes)
+    links = _links(grid_positions, valid)
+    model, (low, high), (src_low, src_high) = _local_models(grid_positions, valid, attributes,
+                                                            links)
     # --- splat: footprint candidates of every vertex, one packed-key z-test ---------------
     # Footprints reach half way to linked neighbours (at most _MAX_LINK_GAP apart).  The
     # candidates are visited one offset (dy, dx) of the footprint boxes at a time, each a
@@ -408,7 +414,7 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
             cell = b_off + cy.clamp(0, ho - 1).long() * wo + cx.clamp(0, wo - 1).long()
             best.scatter_reduce_(0, torch.where(ok, cell, torch.full_like(cell, dump)).reshape(-1),
                                  key.reshape(-1), reduce="amin", include_self=True)
-    line_cell, line_key, pairs = _wall_lines(grid_positions, ray_param, valid, size)
+    line_cell, line_key, pairs = _wall_lines(grid_positions, ray_param, valid, size, links)
     best.scatter_reduce_(0, line_cell, line_key, reduce="amin", include_self=True)
     best = best[:dump].reshape(batch, ho, wo)
     best = torch.where(best == torch.iinfo(torch.int64).max, torch.full_like(best, _EMPTY), best)

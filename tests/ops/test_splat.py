@@ -14,10 +14,13 @@ import torch
 from reliefops.ops import prewarp as P
 from reliefops.ops._splat import _fill_holes, splat_warp
 from tests.ops.test_two_pass import (
+    EPIPOLE_VIEWS,
     axis_frame,
     center_at,
     check_batch_and_float32,
+    check_exact_source,
     check_step,
+    constant_displacement_map,
     texture,
 )
 from tests.scenes import check_against_truth_and_mesh
@@ -85,24 +88,15 @@ def test_rotated_grid_is_tiled_exactly_up_to_its_border(angle, scale):
     torch.testing.assert_close(vals[0][:, m], source[:, m], atol=1e-9, rtol=0)
 
 
-@pytest.mark.parametrize("view", [(7.0, 5.0, 1.5), (-20.0, 30.0, 2.0), (40.0, -9.0, 0.9)],
-                         ids=["epipole_inside", "epipole_outside_low_left", "epipole_far_right"])
+@EPIPOLE_VIEWS
 def test_constant_displacement_is_an_exact_scaling_about_the_epipole(view):
-    size, d = (12, 16), 0.4
-    ue, ve, h = view
-    frame = axis_frame(size)
-    om = P.offset_map(texture(torch.full((1, 1, *size), d, dtype=torch.float64)), frame,
-                      center_at(frame, size, *view), method="splat", margin="auto")
-    s = (h - d) / h
-    pos = om.positions()[0]
-    expected = torch.stack([ue + (pos[0] - ue) * s, ve + (pos[1] - ve) * s])
-    m = om.mask[0, 0]
+    size = (12, 16)
+    om, expected, _ = constant_displacement_map("splat", view, size)
     # Exactly the cells whose exact source lies on the quad are covered.
     on_quad = ((expected[0] >= -1e-9) & (expected[0] <= size[1] + 1e-9)
                & (expected[1] >= -1e-9) & (expected[1] <= size[0] + 1e-9))
-    assert torch.equal(m, on_quad)
-    torch.testing.assert_close(om.source()[0][:, m], expected[:, m], atol=1e-9, rtol=0)
-    torch.testing.assert_close(om.displacement[0, 0][m], torch.full_like(pos[0][m], d))
+    assert torch.equal(om.mask[0, 0], on_quad)
+    check_exact_source(om, expected)
 
 
 @pytest.mark.parametrize("side", ["left", "right"])

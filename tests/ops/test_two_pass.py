@@ -41,17 +41,37 @@ def texture(displacement, mask=None):
     return ro.ReliefTexture(color, disp, mask=mask)
 
 
-@pytest.mark.parametrize("view", [(7.0, 5.0, 1.5), (-20.0, 30.0, 2.0), (40.0, -9.0, 0.9)],
-                         ids=["epipole_inside", "epipole_outside_low_left", "epipole_far_right"])
-def test_constant_displacement_is_an_exact_scaling_about_the_epipole(view):
-    size, d = (12, 16), 0.4
+# Cameras for a constant displacement: epipole inside, far outside low left, far right.
+EPIPOLE_VIEWS = pytest.mark.parametrize(
+    "view", [(7.0, 5.0, 1.5), (-20.0, 30.0, 2.0), (40.0, -9.0, 0.9)],
+    ids=["epipole_inside", "epipole_outside_low_left", "epipole_far_right"])
+
+
+def constant_displacement_map(method, view, size=(12, 16), d=0.4):
+    """The offset map of a constant displacement ``d`` seen from ``view = (u_e, v_e, h)`` and
+    its analytic source: the exact scaling about the epipole by ``s = (h - d) / h``.
+    Returns ``(om, expected source (2, H', W'), s)``."""
     ue, ve, h = view
     frame = axis_frame(size)
     om = P.offset_map(texture(torch.full((1, 1, *size), d, dtype=torch.float64)), frame,
-                      center_at(frame, size, *view), method="two_pass", margin="auto")
+                      center_at(frame, size, *view), method=method, margin="auto")
     s = (h - d) / h
     pos = om.positions()[0]
-    expected = torch.stack([ue + (pos[0] - ue) * s, ve + (pos[1] - ve) * s])
+    return om, torch.stack([ue + (pos[0] - ue) * s, ve + (pos[1] - ve) * s]), s
+
+
+def check_exact_source(om, expected, d=0.4):
+    """Every covered cell holds the analytic source and the constant displacement."""
+    m = om.mask[0, 0]
+    torch.testing.assert_close(om.source()[0][:, m], expected[:, m], atol=1e-9, rtol=0)
+    torch.testing.assert_close(om.displacement[0, 0][m],
+                               torch.full_like(expected[0][m], d))
+
+
+@EPIPOLE_VIEWS
+def test_constant_displacement_is_an_exact_scaling_about_the_epipole(view):
+    size = (12, 16)
+    om, expected, s = constant_displacement_map("two_pass", view, size)
     m = om.mask[0, 0]
     # Every cell whose exact source lies inside the quad (half a cell in from its edge) is
     # covered, and nothing lands outside the scaled quad.
@@ -61,8 +81,7 @@ def test_constant_displacement_is_an_exact_scaling_about_the_epipole(view):
     outside = ((expected[0] < -1e-6) | (expected[0] > size[1] + 1e-6)
                | (expected[1] < -1e-6) | (expected[1] > size[0] + 1e-6))
     assert not bool(m[outside].any())
-    torch.testing.assert_close(om.source()[0][:, m], expected[:, m], atol=1e-9, rtol=0)
-    torch.testing.assert_close(om.displacement[0, 0][m], torch.full_like(pos[0][m], d))
+    check_exact_source(om, expected)
 
 
 def block_texture(size, rows, cols, top=0.6):

@@ -294,10 +294,7 @@ def decode_normal_map(rgb: torch.Tensor, convention: str = "opengl") -> torch.Te
     op = "decode_normal_map"
     rgb = V.check_image(op, "rgb", rgb, channels=3)
     V.check_choice(op, "convention", convention, NORMAL_MAP_CONVENTIONS)
-    normal = 2 * rgb - 1
-    if convention == "directx":
-        normal = normal * normal.new_tensor([1.0, -1.0, 1.0]).view(1, 3, 1, 1)
-    return _normalize(normal)
+    return _normalize(_green_convention(2 * rgb - 1, convention))
 
 
 def encode_normal_map(normal: torch.Tensor, convention: str = "opengl") -> torch.Tensor:
@@ -312,10 +309,16 @@ def encode_normal_map(normal: torch.Tensor, convention: str = "opengl") -> torch
     op = "encode_normal_map"
     normal = V.check_image(op, "normal", normal, channels=3)
     V.check_choice(op, "convention", convention, NORMAL_MAP_CONVENTIONS)
-    normal = _normalize(normal)
-    if convention == "directx":
-        normal = normal * normal.new_tensor([1.0, -1.0, 1.0]).view(1, 3, 1, 1)
+    normal = _green_convention(_normalize(normal), convention)
     return (0.5 * normal + 0.5).clamp(0.0, 1.0)
+
+
+def _green_convention(normal: torch.Tensor, convention: str) -> torch.Tensor:
+    """``"directx"`` stores green with the opposite sign of ``"opengl"``: the same flip
+    decodes and encodes."""
+    if convention == "directx":
+        return normal * normal.new_tensor([1.0, -1.0, 1.0]).view(1, 3, 1, 1)
+    return normal
 
 
 # -- lights -----------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ from tests.ops.test_two_pass import (
     check_exact_source,
     check_step,
     constant_displacement_map,
+    masked_hole_map,
     texture,
 )
 from tests.scenes import check_against_truth_and_mesh
@@ -131,15 +132,7 @@ def test_a_wall_seen_obliquely_is_filled_between_its_top_and_foot():
 
 
 def test_empty_texels_are_never_drawn_nor_stretched_into():
-    size = (16, 20)
-    disp = torch.zeros(1, 1, *size, dtype=torch.float64)
-    disp[..., 2:6, 2:6] = 0.5
-    mask = torch.ones(1, 1, *size, dtype=torch.bool)
-    mask[..., 6:11, 8:14] = False
-    frame = axis_frame(size)
-    om = P.offset_map(texture(disp, mask), frame, center_at(frame, size, -10.0, 30.0, 1.8),
-                      method="splat", margin="auto")
-    src = om.source()[0][:, om.mask[0, 0]]
+    om, src = masked_hole_map("splat")
     # The splat reaches half way to the next (empty) texel centre, never into an empty
     # texel: nothing is fetched from [8, 14] x [6, 11].
     inside = (src[0] > 8.0 + 1e-9) & (src[0] < 14.0 - 1e-9) & (src[1] > 6.0 + 1e-9) & (

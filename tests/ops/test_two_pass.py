@@ -134,16 +134,22 @@ def test_step_the_texel_nearer_the_epipole_wins(side):
     check_step(side, "two_pass")
 
 
-def test_empty_texels_are_never_drawn_nor_stretched_into():
+def masked_hole_map(method):
+    """The offset map of a 16 x 20 texture with empty texels ``[8, 14) x [6, 11)`` (u, v) and
+    a bump away from the hole, so things move; returns ``(om, sources of covered cells)``."""
     size = (16, 20)
     disp = torch.zeros(1, 1, *size, dtype=torch.float64)
-    disp[..., 2:6, 2:6] = 0.5  # a bump away from the hole, so things move
+    disp[..., 2:6, 2:6] = 0.5
     mask = torch.ones(1, 1, *size, dtype=torch.bool)
     mask[..., 6:11, 8:14] = False
     frame = axis_frame(size)
     om = P.offset_map(texture(disp, mask), frame, center_at(frame, size, -10.0, 30.0, 1.8),
-                      method="two_pass", margin="auto")
-    src = om.source()[0][:, om.mask[0, 0]]
+                      method=method, margin="auto")
+    return om, om.source()[0][:, om.mask[0, 0]]
+
+
+def test_empty_texels_are_never_drawn_nor_stretched_into():
+    om, src = masked_hole_map("two_pass")
     # Interpolation only spans pairs of valid texel centres: nothing strictly between the
     # centres around the hole (7.5 .. 14.5 in u, 5.5 .. 11.5 in v) is ever fetched.
     inside = (src[0] > 7.5 + 1e-6) & (src[0] < 14.5 - 1e-6) & (src[1] > 5.5 + 1e-6) & (

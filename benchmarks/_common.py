@@ -105,6 +105,76 @@ def time_call(fn: Callable[[], Any], repeats: int = 20, warmup: int = 3,
             "max_ms": max(samples), "runs": len(samples)}
 
 
+
+def time_paired(calls: dict[str, Callable[[], Any]], reference: str, rounds: int = 100,
+                warmup: int = 3, budget_s: float | None = None, block: int = 10
+                ) -> dict[str, dict[str, float]]:
+    """Paired timing in alternating blocks: every round runs each call in turn, once
+    untimed and then ``block`` times timed, and divides each call's block median by the
+    ``reference``'s of the same round.
+
+    On a shared machine whose speed drifts by up to 2x over seconds (seen here), the medians
+    of separately timed rows compare different moments; a ratio within one round compares
+    the same moment (a fraction of a second), and the median of those ratios is what a
+    target is judged on.  Blocks rather than single calls: a call timed straight after the
+    other's also pays for the caches and allocator state the other left (see
+    ``benchmarks/README.md``); the untimed call and the block keep each call as warm as in a
+    row of its own.
+
+    Args:
+        calls: name -> callable, the reference among them.
+        reference: the name of the peer every ratio is taken to.
+        rounds: timed rounds (at least 1).
+        warmup: untimed rounds before.
+        budget_s: optional time budget for the timed rounds (stops after at least 3).
+        block: timed runs of each call per round (at least 1).
+
+    Returns:
+        per name ``{"median_ms", "min_ms", "runs", "ratio_median", "ratio_q1", "ratio_q3",
+        "ratio_of_minima"}`` (times over all timed runs; ratios per round, see
+        :func:`paired_ratios`).
+    """
+    if reference not in calls:
+        raise ValueError(f"time_paired: reference {reference!r} is not one of the calls "
+                         f"{sorted(calls)}")
+    for _ in range(max(0, warmup)):
+        for fn in calls.values():
+            fn()
+    block = max(1, int(block))
+    samples: dict[str, list[float]] = {name: [] for name in calls}
+    per_round: dict[str, list[float]] = {name: [] for name in calls}
+    start_all = time.perf_counter()
+    for done in range(max(1, rounds)):
+        for name, fn in calls.items():
+            fn()  # back to this call's own working set
+            times = []
+            for _ in range(block):
+                start = time.perf_counter()
+                fn()
+                times.append((time.perf_counter() - start) * 1e3)
+            samples[name] += times
+            per_round[name].append(statistics.median(times))
+        if budget_s is not None and done >= 2 and time.perf_counter() - start_all > budget_s:
+            break
+    return {name: {"median_ms": statistics.median(samples[name]), "min_ms": min(samples[name]),
+                   "runs": len(samples[name]), "rounds": len(per_round[name]),
+                   **paired_ratios(per_round[name], per_round[reference]),
+                   "ratio_of_minima": min(samples[name]) / min(samples[reference])}
+            for name in calls}
+
+
+def paired_ratios(times: Sequence[float], reference: Sequence[float]) -> dict[str, float]:
+    """Ratios of paired samples (the same round's): their median and quartiles (linear
+    interpolation between order statistics, ``statistics.quantiles(method="inclusive")``)."""
+    if len(times) != len(reference) or not times:
+        raise ValueError(f"paired_ratios: expected two equally long, non-empty sequences, "
+                         f"but got {len(times)} and {len(reference)} samples")
+    ratios = [t / r for t, r in zip(times, reference, strict=True)]
+    q1, _, q3 = (statistics.quantiles(ratios, n=4, method="inclusive") if len(ratios) > 1
+                 else (ratios[0],) * 3)
+    return {"ratio_median": statistics.median(ratios), "ratio_q1": q1, "ratio_q3": q3}
+
+
 # -- machine -----------------------------------------------------------------------------------
 
 def _cpu_model() -> str:

@@ -32,7 +32,7 @@ sys.path.insert(0, str(HERE))
 import _common as C  # noqa: E402
 
 # The scripts in their documented order; other non-helper scripts found are run after them.
-KNOWN = ("speed", "fidelity", "seed_table", "objects")
+KNOWN = ("speed", "splat_budget", "fidelity", "seed_table", "objects")
 
 
 def discover() -> list[str]:

@@ -26,7 +26,10 @@ the pixels both cover, and the IoU of the coverage masks.
 
 Also: batched throughput (16 views of one texture in one call against 16 single calls), the
 ratios to warpFrame that issue 2 sets as targets (mesh <= 3x, splat <= 1.5x), and a profile
-of ``render(method="mesh")`` single-threaded (torch.profiler ops + cProfile functions).
+of ``render(method="mesh")`` single-threaded (torch.profiler ops + cProfile functions).  The
+targets are judged on paired rounds (``_common.time_paired``: warpFrame and each targeted call
+timed in alternating blocks of 10, the median of the rounds' ratios), which a machine whose
+speed drifts between rows does not bias.
 
 Run: ``python benchmarks/speed.py [--quick] [--out PATH]``.
 """
@@ -260,25 +263,52 @@ def run(quick: bool = False) -> dict:
             rows.append({**previous, "threads": C.thread_label(threads),
                          "note": "pure Python: same as 1 thread"})
 
-    # Ratios to warpFrame, per thread setting and backend.
+    # Ratios to warpFrame, per thread setting and backend.  The targeted methods (mesh,
+    # splat) are judged on paired rounds (C.time_paired), the others on the medians of
+    # their own rows.
     ratios = []
+    targets = {"mesh": 3.0, "splat": 1.5, "two_pass": None, "raymarch": None}
+    paired_rounds = 6 if quick else 20
     for threads in (1, None):
         label = C.thread_label(threads)
         peer = next((r for r in rows if r["name"] == "cv2.warpFrame" and r["threads"] == label),
                     None)
-        for method, target in (("mesh", 3.0), ("splat", 1.5), ("two_pass", None),
-                               ("raymarch", None)):
+        # One paired series per targeted call (warpFrame and that call only): a call timed
+        # in rounds with other heavy calls would pay for their working sets too.
+        paired = {}
+        if rgbd is not None:
+            for method in ("mesh", "splat"):
+                for backend in BACKENDS:
+                    if isinstance(fidelity_cache.get((method, backend)), Exception):
+                        continue
+                    calls = {"warpFrame": warpframe_call(rgbd, Rt, K),
+                             "call": reliefops_call(tex, frame, cam, method, backend)}
+                    with C.threads(threads):
+                        paired[(method, backend)] = C.time_paired(
+                            calls, "warpFrame", paired_rounds, warmup,
+                            budget_s=row_budget_s)["call"]
+        for method, target in targets.items():
             for backend in BACKENDS:
                 row = next(r for r in rows if r["name"] == f"reliefops {method}"
                            and r["variant"] == backend and r["threads"] == label)
-                ok = peer is not None and row["median_ms"] is not None
-                ratio = row["median_ms"] / peer["median_ms"] if ok else None
-                ratio_min = row["min_ms"] / peer["min_ms"] if ok else None
-                ratios.append({"method": method, "backend": backend, "threads": label,
-                               "ratio_to_warpFrame": ratio, "ratio_of_minima": ratio_min,
-                               "target": target,
-                               "meets_target": (None if ratio is None or target is None
-                                                else ratio <= target)})
+                entry = {"method": method, "backend": backend, "threads": label,
+                         "target": target}
+                if (method, backend) in paired:
+                    timing = paired[(method, backend)]
+                    entry.update(how=f"paired, {timing['rounds']} rounds",
+                                 ratio_to_warpFrame=timing["ratio_median"],
+                                 ratio_q1=timing["ratio_q1"], ratio_q3=timing["ratio_q3"],
+                                 ratio_of_minima=timing["ratio_of_minima"])
+                else:
+                    ok = peer is not None and row["median_ms"] is not None
+                    entry.update(how="row medians", ratio_q1=None, ratio_q3=None,
+                                 ratio_to_warpFrame=(row["median_ms"] / peer["median_ms"]
+                                                     if ok else None),
+                                 ratio_of_minima=row["min_ms"] / peer["min_ms"] if ok else None)
+                ratio = entry["ratio_to_warpFrame"]
+                entry["meets_target"] = (None if ratio is None or target is None
+                                         else ratio <= target)
+                ratios.append(entry)
 
     # Batched throughput: 16 views of one texture in one call vs 16 single calls.
     azimuths = [360.0 * k / BATCH_VIEWS for k in range(BATCH_VIEWS)]
@@ -353,12 +383,18 @@ def report(result: dict) -> str:
              C.table(rows, ["method", "variant", "threads", "median ms", "min ms", "runs",
                                 "PSNR dB", "IoU", "note"]), ""]
     ratio_rows = [[r["method"], r["backend"], r["threads"], r["ratio_to_warpFrame"],
-                   r["ratio_of_minima"], r["target"],
+                   "n/a" if r["ratio_q1"] is None else
+                   f"{r['ratio_q1']:.2f}-{r['ratio_q3']:.2f}",
+                   r["ratio_of_minima"], r["how"], r["target"],
                    {None: "n/a", True: "yes", False: "NO"}[r["meets_target"]]]
                   for r in result["ratios"]]
-    lines += ["### ratio to cv2.warpFrame (target judged on medians)", "",
+    lines += ["### ratio to cv2.warpFrame (target judged on the median ratio)", "",
+              "Paired: one series per targeted call, each round timing warpFrame and the call "
+              "in turn (one untimed call, then a block of 10); the target is judged on the "
+              "median of the rounds' ratios, their quartiles beside it.", "",
               C.table(ratio_rows, ["method", "backend", "threads", "x warpFrame (median)",
-                                   "x warpFrame (min)", "target", "met"]), ""]
+                                   "quartiles", "x warpFrame (min/min)", "measured", "target",
+                                   "met"]), ""]
     batch_rows = [[b["method"], b["threads"], b["single_ms"], b["batched_ms"], b["singles_ms"],
                    b["batched_over_single"], b["batched_over_singles"]]
                   for b in result["batched"]]

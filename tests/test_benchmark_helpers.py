@@ -103,3 +103,41 @@ def test_table_and_json(tmp_path):
     assert "1.23" in text and text.count("n/a") == 2
     path = C.write_json("x", {"a": float("inf"), "b": float("nan")}, tmp_path / "x.json")
     assert path.read_text().split() == ["{", '"a":', '"inf",', '"b":', "null", "}"]
+
+
+def test_paired_ratios_are_per_round():
+    """Each round's ratio, then their median and quartiles: a drift that slows both calls of
+    a round alike leaves the ratio alone."""
+    reference = [1.0, 2.0, 1.0, 4.0, 1.0]
+    times = [3.0, 6.0, 3.0, 12.0, 2.0]  # ratio 3 in four rounds, 2 in one
+    out = C.paired_ratios(times, reference)
+    assert out == {"ratio_median": 3.0, "ratio_q1": 3.0, "ratio_q3": 3.0}
+    out = C.paired_ratios([1.0, 2.0, 3.0, 4.0, 5.0], [1.0] * 5)
+    assert (out["ratio_q1"], out["ratio_median"], out["ratio_q3"]) == (2.0, 3.0, 4.0)
+    assert C.paired_ratios([2.0], [4.0])["ratio_median"] == 0.5
+
+
+def test_paired_ratios_reject_unpaired_samples():
+    with pytest.raises(ValueError, match=r"paired_ratios: expected two equally long.*but got 2 "
+                                         r"and 3"):
+        C.paired_ratios([1.0, 2.0], [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="but got 0 and 0"):
+        C.paired_ratios([], [])
+
+
+def test_time_paired_runs_every_call_in_alternating_blocks():
+    order = []
+    calls = {"peer": lambda: order.append("peer"), "op": lambda: order.append("op")}
+    out = C.time_paired(calls, "peer", rounds=3, warmup=1, block=2)
+    # one warm-up round, then per round each call: one untimed + a block of 2
+    assert order == ["peer", "op"] + (["peer"] * 3 + ["op"] * 3) * 3
+    assert out["peer"]["runs"] == 6 and out["peer"]["rounds"] == 3
+    assert out["peer"]["ratio_median"] == 1.0
+    assert set(out["op"]) == {"median_ms", "min_ms", "runs", "rounds", "ratio_median",
+                              "ratio_q1", "ratio_q3", "ratio_of_minima"}
+
+
+def test_time_paired_needs_its_reference():
+    with pytest.raises(ValueError, match=r"time_paired: reference 'warpFrame' is not one of "
+                                         r"the calls \['op'\]"):
+        C.time_paired({"op": lambda: None}, "warpFrame")

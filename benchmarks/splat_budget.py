@@ -1,0 +1,275 @@
+"""Where a ``render(method="splat")`` spends its time, and what the issue's ``<= 1.5x
+cv2.warpFrame`` would leave for the splat itself.
+
+One thread, the speed benchmark's scene (a 256x256 relief texture into a 256x256 view from
+40 degrees; ``benchmarks/speed.py``).  Four measurements:
+
+* **Paired ratios** (``_common.time_paired``: every round times each call in turn, in blocks
+  of 10, and takes its ratio to warpFrame's):
+  ``cv2.warpFrame``; ``render`` with ``method="splat"`` and ``"mesh"``; and the **nearest
+  floor**: the same ``render`` call with the splat kernel swapped for the cheapest splat with
+  hole filling there is, a warpFrame-grade one (every vertex z-tested at its nearest pixel
+  only, the splat kernel's own one ring of hole filling and output pass, each pixel given its
+  winning vertex's texel: no sub-texel model, no footprint, no walls).  The floor is what
+  any splat pays in this pipeline before it does the work that makes it accurate.
+* **The render's split**, medians inside the same calls: the kernel, the colour fetch
+  (``grid_sample``) and the rest (argument checks, the NumPy set-up of the camera
+  coefficients, wrapping the outputs).
+* **The kernel's passes**, each timed alone on the scene's own data.
+* **Fidelity** against the ray-traced truth (PSNR over pixels both cover, mask IoU) of the
+  splat, the floor and warpFrame.
+
+Run: ``python benchmarks/splat_budget.py [--quick] [--out PATH]``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import _common as C  # noqa: E402
+import speed  # noqa: E402
+
+import reliefops as ro  # noqa: E402
+from reliefops.ops import _splat_cpu as S  # noqa: E402
+from reliefops.ops._raster_cpu import AVAILABLE, _njit  # noqa: E402
+
+# -- the nearest floor -------------------------------------------------------------------------
+
+@_njit
+def _nearest_splat(px, py, pz, ok, best_z, best_id):
+    """Every usable vertex z-tested at its nearest pixel only (``cv2.warpFrame``'s splat),
+    with the splat kernel's key: float32 ``z``, then the padded flat id."""
+    hp, wp = px.shape
+    ho, wo = best_z.shape
+    for i in range(hp):
+        for j in range(wp):
+            c, r = np.rint(px[i, j]), np.rint(py[i, j])
+            if ok[i, j] and c >= 0 and c <= wo - 1 and r >= 0 and r <= ho - 1:
+                z32 = np.float32(pz[i, j])
+                if z32 < best_z[int(r), int(c)]:
+                    best_z[int(r), int(c)] = z32
+                    best_id[int(r), int(c)] = i * wp + j
+
+
+@_njit
+def _nearest_floor(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad,
+                   vs_pad, out, grid, mask, px, py, pz, pd, ok, gaps, link_row, link_col,
+                   model, box, listed, pairs, best_z, zbits, best_id, cover, dilated, closed,
+                   holes):
+    """``_splat_cpu._render_splat``'s signature and outputs: its projection, hole filling
+    and output pass around :func:`_nearest_splat`; the models are zero, so each pixel gets
+    its winning vertex's texel."""
+    bd, height, width = disp.shape
+    bm = valid_tex.shape[0]
+    ho, wo = best_id.shape
+    wp = px.shape[1]
+    model[:, :, :] = 0.0
+    for b in range(coeffs.shape[0]):
+        S._project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], coeffs[b], near,
+                   in_front[b], us, vs, px, py, pz, pd, ok)
+        best_z[:, :] = np.inf
+        best_id[:, :] = -1
+        _nearest_splat(px, py, pz, ok, best_z, best_id)
+        S._fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo)
+        S._evaluate(best_id, px.ravel(), py.ravel(), pd.ravel(), model.reshape(6, -1), pairs,
+                    us_pad, vs_pad, depth_coeffs[b], wp, float(width), float(height), out[b],
+                    grid[b], mask[b])
+
+
+@contextlib.contextmanager
+def _swapped_kernel(kernel):
+    """``render(method="splat")`` with its CPU kernel swapped (module attribute, restored)."""
+    real = S._render_splat
+    S._render_splat = kernel
+    try:
+        yield
+    finally:
+        S._render_splat = real
+
+
+def _floor_call(tex, frame, cam):
+    def call():
+        with _swapped_kernel(_nearest_floor):
+            return ro.render(tex, frame, cam, method="splat")
+    return call
+
+
+# -- the render's split ------------------------------------------------------------------------
+
+def render_split(tex, frame, cam, rounds: int) -> dict[str, float]:
+    """Median ms of the splat kernel, the ``grid_sample`` fetch and the rest, inside the same
+    ``render`` calls (both wrapped with a timer for the duration)."""
+    spent = {"kernel": [], "fetch": []}
+    real_kernel, real_fetch = S._render_splat, F.grid_sample
+
+    def timed(fn, key):
+        def wrapper(*args, **kwargs):
+            start = time.perf_counter()
+            result = fn(*args, **kwargs)
+            spent[key].append((time.perf_counter() - start) * 1e3)
+            return result
+        return wrapper
+
+    totals = []
+    for _ in range(3):
+        ro.render(tex, frame, cam, method="splat")
+    S._render_splat, F.grid_sample = timed(real_kernel, "kernel"), timed(real_fetch, "fetch")
+    try:
+        for _ in range(rounds):
+            start = time.perf_counter()
+            ro.render(tex, frame, cam, method="splat")
+            totals.append((time.perf_counter() - start) * 1e3)
+    finally:
+        S._render_splat, F.grid_sample = real_kernel, real_fetch
+    rest = [t - k - f for t, k, f in zip(totals, spent["kernel"], spent["fetch"], strict=True)]
+    return {"render": statistics.median(totals), "kernel": statistics.median(spent["kernel"]),
+            "fetch": statistics.median(spent["fetch"]), "rest": statistics.median(rest)}
+
+
+# -- the kernel's passes -----------------------------------------------------------------------
+
+def kernel_passes(tex, frame, cam, repeats: int) -> list[dict]:
+    """Each pass of ``_splat_cpu._render_splat`` timed alone (median and min ms) on the
+    arguments of a real call, captured once."""
+    captured = {}
+
+    def capture(*args):
+        captured["args"] = args
+        return real(*args)
+
+    real = S._render_splat
+    with _swapped_kernel(capture):
+        ro.render(tex, frame, cam, method="splat")
+    (disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad, out, grid,
+     mask, px, py, pz, pd, ok, gaps, link_row, link_col, model, box, listed, pairs, best_z,
+     zbits, best_id, cover, dilated, closed, holes) = captured["args"]
+    ho, wo = best_id.shape
+    height, width = disp.shape[1:]
+    flat = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
+    count = S._wall_pairs(ok, link_row, link_col, pairs)
+
+    def z_test():
+        best_z[:, :] = np.inf
+        best_id[:, :] = -1
+        S._splat_vertices(px, py, pz, us_pad, vs_pad, link_row, link_col, model, box, best_z,
+                          best_id, listed)
+
+    z_test()
+    S._draw_walls(*flat[:3], pairs, count, ho, wo, best_z, best_id)
+    drawn = best_id.copy()
+
+    def fill():
+        best_id[:] = drawn
+        S._fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo)
+
+    passes = {
+        "project": lambda: S._project(disp[0], valid_tex[0], coeffs[0], near, in_front[0], us,
+                                      vs, px, py, pz, pd, ok),
+        "links": lambda: S._links(px, py, ok, gaps, link_row, link_col),
+        "models": lambda: S._models(px, py, pd, ok, us_pad, vs_pad, model),
+        "footprints": lambda: S._footprints(px, py, ok, us_pad, vs_pad, link_row, link_col,
+                                            model, box, ho, wo),
+        "z-test (clear + footprints)": z_test,
+        "wall pairs + lines": lambda: (S._wall_pairs(ok, link_row, link_col, pairs),
+                                       S._draw_walls(*flat[:3], pairs, count, ho, wo, best_z,
+                                                     best_id)),
+        "hole filling (copy + fill)": fill,
+        "evaluate (outputs)": lambda: S._evaluate(
+            best_id, flat[0], flat[1], flat[3], model.reshape(6, -1), pairs, us_pad, vs_pad,
+            depth_coeffs[0], px.shape[1], float(width), float(height), out[0], grid[0],
+            mask[0]),
+        "whole kernel": lambda: real(*captured["args"]),
+    }
+    rows = []
+    for name, fn in passes.items():
+        timing = C.time_call(fn, repeats, 3)
+        rows.append({"pass": name, "median_ms": timing["median_ms"], "min_ms": timing["min_ms"]})
+    fill()  # leave the captured state as the kernel left it
+    return rows
+
+
+# -- main --------------------------------------------------------------------------------------
+
+def run(quick: bool = False) -> dict:
+    started = time.perf_counter()
+    machine_before = C.machine_info()
+    rounds = 8 if quick else 40
+    tex, frame = C.bench_texture(256), C.bench_frame()
+    cam, ref_cam = C.bench_camera(256), C.head_on_camera(256)
+    if not AVAILABLE:
+        raise SystemExit("splat_budget measures the compiled splat kernel: install numba")
+    groundtruth = C.import_groundtruth()
+    if groundtruth is None:
+        raise SystemExit("splat_budget needs tests/groundtruth.py (the RGB-D frame and truth)")
+    truth = C.cached_truth(tex, frame, cam, groundtruth)
+    rgbd = speed.rgbd_frame(tex, frame, ref_cam, groundtruth)
+    K, Rt = cam.K[0].double().numpy(), speed.relative_pose(ref_cam, cam)
+    calls = {"cv2.warpFrame": speed.warpframe_call(rgbd, Rt, K),
+             "render splat": speed.reliefops_call(tex, frame, cam, "splat", "torch"),
+             "render mesh": speed.reliefops_call(tex, frame, cam, "mesh", "torch"),
+             "nearest floor": _floor_call(tex, frame, cam)}
+    fidelity = {"cv2.warpFrame": speed.warpframe_fidelity(rgbd, Rt, K, truth)}
+    for name in ("render splat", "render mesh", "nearest floor"):
+        out = calls[name]()
+        fidelity[name] = speed.fidelity(out.color, out.mask, truth)
+    with C.threads(1):
+        paired = C.time_paired(calls, "cv2.warpFrame", rounds, 5)
+        split = render_split(tex, frame, cam, 5 * rounds)
+        passes = kernel_passes(tex, frame, cam, 50 if quick else 300)
+    warp_ms = paired["cv2.warpFrame"]["median_ms"]
+    return {
+        "benchmark": "splat_budget",
+        "quick": quick,
+        "machine": machine_before,
+        "load_average_after": C.machine_info()["load_average"],
+        "setup": {"texture": [256, 256], "view": [256, 256], "threads": 1,
+                  "rounds": rounds, "camera": "as benchmarks/speed.py"},
+        "paired": [{"call": name, **timing, **fidelity[name]} for name, timing in paired.items()],
+        "split": split,
+        "budget_at_1_5x_ms": 1.5 * warp_ms,
+        "passes": passes,
+        "seconds": time.perf_counter() - started,
+    }
+
+
+def report(result: dict) -> str:
+    machine = C.machine_line(result["machine"])
+    rows = [[p["call"], p["median_ms"], p["min_ms"], p["ratio_median"],
+             f"{p['ratio_q1']:.2f}-{p['ratio_q3']:.2f}", p["ratio_of_minima"], p["psnr_db"],
+             p["iou"]] for p in result["paired"]]
+    split = result["split"]
+    split_rows = [[part, split[part], 100 * split[part] / split["render"]]
+                  for part in ("kernel", "fetch", "rest")] + [["render", split["render"], 100.0]]
+    pass_rows = [[p["pass"], p["median_ms"], p["min_ms"]] for p in result["passes"]]
+    return "\n".join([
+        f"## splat budget: 256x256 relief texture -> 256x256 view, 1 thread ({machine})", "",
+        f"load average before: {result['machine'].get('load_average')}, after: "
+        f"{result.get('load_average_after')}; {result['setup']['rounds']} paired rounds", "",
+        "### paired with cv2.warpFrame (each round times every call in turn, in blocks of 10)",
+        "",
+        C.table(rows, ["call", "median ms", "min ms", "x warpFrame (median)", "quartiles",
+                       "x warpFrame (min/min)", "PSNR dB", "IoU"]), "",
+        f"1.5x warpFrame is {result['budget_at_1_5x_ms']:.2f} ms here.", "",
+        "### render(method='splat') split (medians inside the same calls)", "",
+        C.table(split_rows, ["part", "median ms", "% of render"]), "",
+        "### the splat kernel's passes, each alone", "",
+        C.table(pass_rows, ["pass", "median ms", "min ms"]),
+    ])
+
+
+def main(argv=None) -> int:
+    return C.script_main("splat_budget", __doc__, run, report, "fewer rounds (~10 s)", argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

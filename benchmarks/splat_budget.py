@@ -67,13 +67,12 @@ def _nearest_floor(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs
                    model, box, listed, pairs, best_z, zbits, best_id, cover, dilated, closed,
                    holes):
     """``_splat_cpu._render_splat``'s signature and outputs: its projection, hole filling
-    and output pass around :func:`_nearest_splat`; the models are zero, so each pixel gets
-    its winning vertex's texel."""
+    and output pass around :func:`_nearest_splat`; ``model`` must be zero (see
+    :func:`_floor_kernel`), so each pixel gets its winning vertex's texel."""
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
     ho, wo = best_id.shape
     wp = px.shape[1]
-    model[:, :, :] = 0.0
     for b in range(coeffs.shape[0]):
         S._project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], coeffs[b], near,
                    in_front[b], us, vs, px, py, pz, pd, ok)
@@ -84,6 +83,21 @@ def _nearest_floor(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs
         S._evaluate(best_id, px.ravel(), py.ravel(), pd.ravel(), model.reshape(6, -1), pairs,
                     us_pad, vs_pad, depth_coeffs[b], wp, float(width), float(height), out[b],
                     grid[b], mask[b])
+
+
+_ZERO_MODELS: dict = {}
+
+
+def _floor_kernel(*args):
+    """:func:`_nearest_floor` with a zero model array of the scratch's shape, made once (the
+    pooled scratch's models belong to the real splat; zeroing them every call would time a
+    3 MB write that the floor does not need)."""
+    args = list(args)
+    model = args[21]
+    if model.shape not in _ZERO_MODELS:
+        _ZERO_MODELS[model.shape] = np.zeros_like(model)
+    args[21] = _ZERO_MODELS[model.shape]
+    _nearest_floor(*args)
 
 
 @contextlib.contextmanager
@@ -99,7 +113,7 @@ def _swapped_kernel(kernel):
 
 def _floor_call(tex, frame, cam):
     def call():
-        with _swapped_kernel(_nearest_floor):
+        with _swapped_kernel(_floor_kernel):
             return ro.render(tex, frame, cam, method="splat")
     return call
 

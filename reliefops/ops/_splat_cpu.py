@@ -135,38 +135,55 @@ def _jacobian(x, y, d, me, xr, yr, dr, okr, xl, yl, dl, okl, xd, yd, dd, okd, xu
 
 
 @_njit
-def _models(px, py, pd, ok, us, vs, model):
-    """Per vertex, the derivative of its attributes ``(u, v, d)`` w.r.t. pixel position,
-    ``model[:, i + 1, j + 1] = du/dx, du/dy, dv/dx, dv/dy, dd/dx, dd/dy`` (0 where it cannot
-    be estimated): ``M = [da_row da_col] inv([[rx, cx], [ry, cy]])`` as
-    ``_splat._local_models`` (``u`` does not change along a column, nor ``v`` along a row).
-    Two passes of three outputs each (see :func:`_footprints`); ``us``, ``vs`` padded like
-    the vertex arrays."""
-    hv, wv = px.shape[0] - 2, px.shape[1] - 2
-    for i in range(hv):
-        xa, xm, xz = px[i], px[i + 1], px[i + 2]
-        ya, ym, yz = py[i], py[i + 1], py[i + 2]
-        da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
-        oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
-        fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
-        for half in range(2):  # three output rows per pass: the form that vectorises
-            ma, mb, mc = model[3 * half, i + 1], model[3 * half + 1, i + 1], model[
-                3 * half + 2, i + 1]
-            for j in range(wv):
-                rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
-                    xm[j + 1], ym[j + 1], dm[j + 1], om[j + 1],
-                    xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
-                    xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
-                    xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
-                    us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
-                if half == 0:  # attribute u: da_row = ru, da_col = 0; v: 0, cv
-                    ma[j + 1] = ru * cy * inv_det
-                    mb[j + 1] = -ru * cx * inv_det
-                    mc[j + 1] = -cv * ry * inv_det
-                else:  # ... and d: rd, cd
-                    ma[j + 1] = cv * rx * inv_det
-                    mb[j + 1] = (rd * cy - cd * ry) * inv_det
-                    mc[j + 1] = (cd * rx - rd * cx) * inv_det
+def _model_row(px, py, pd, ok, us, vs, i, model):
+    """The derivative of the attributes ``(u, v, d)`` w.r.t. pixel position of every vertex
+    of grid row ``i`` (padded row ``i + 1``), ``model[:, j + 1] = du/dx, du/dy, dv/dx, dv/dy,
+    dd/dx, dd/dy`` (0 where it cannot be estimated): ``M = [da_row da_col] inv([[rx, cx],
+    [ry, cy]])`` as ``_splat._local_models`` (``u`` does not change along a column, nor
+    ``v`` along a row).  ``model``: a ``(6, Wv + 2)`` row buffer (the rows are consumed as
+    they are made, see :func:`_render_splat`).  Two passes of three outputs each (see
+    :func:`_footprint_row`); ``us``, ``vs`` padded like the vertex arrays."""
+    wv = px.shape[1] - 2
+    xa, xm, xz = px[i], px[i + 1], px[i + 2]
+    ya, ym, yz = py[i], py[i + 1], py[i + 2]
+    da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
+    oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
+    fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
+    for half in range(2):  # three output rows per pass: the form that vectorises
+        ma, mb, mc = model[3 * half], model[3 * half + 1], model[3 * half + 2]
+        for j in range(wv):
+            rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
+                xm[j + 1], ym[j + 1], dm[j + 1], om[j + 1],
+                xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
+                xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
+                xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
+                us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
+            if half == 0:  # attribute u: da_row = ru, da_col = 0; v: 0, cv
+                ma[j + 1] = ru * cy * inv_det
+                mb[j + 1] = -ru * cx * inv_det
+                mc[j + 1] = -cv * ry * inv_det
+            else:  # ... and d: rd, cd
+                ma[j + 1] = cv * rx * inv_det
+                mb[j + 1] = (rd * cy - cd * ry) * inv_det
+                mc[j + 1] = (cd * rx - rd * cx) * inv_det
+
+
+@_njit_inline
+def _vertex_model(px, py, pd, ok, us, vs, n):
+    """The six coefficients of :func:`_model_row` for one vertex (padded flat index ``n``
+    into the flat vertex arrays, rows of ``len(us)``), with the same arithmetic: a filled
+    hole's winner, whose row buffer is gone by then."""
+    wp = us.shape[0]
+    i = n // wp
+    j = n - i * wp
+    rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
+        px[n], py[n], pd[n], ok[n], px[n + 1], py[n + 1], pd[n + 1], ok[n + 1],
+        px[n - 1], py[n - 1], pd[n - 1], ok[n - 1],
+        px[n + wp], py[n + wp], pd[n + wp], ok[n + wp],
+        px[n - wp], py[n - wp], pd[n - wp], ok[n - wp],
+        us[j + 1] - us[j], us[j] - us[j - 1], vs[i + 1] - vs[i], vs[i] - vs[i - 1])
+    return (ru * cy * inv_det, -ru * cx * inv_det, -cv * ry * inv_det, cv * rx * inv_det,
+            (rd * cy - cd * ry) * inv_det, (cd * rx - rd * cx) * inv_det)
 
 
 @_njit
@@ -232,113 +249,118 @@ def _source_cell(du_back, du_fore, dv_back, dv_fore, link_l, link_r, link_u, lin
 
 
 @_njit
-def _footprints(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo):
-    """Each vertex's footprint (as ``_splat._local_models``): the pixels to test for its
-    source cell (:func:`_source_cell`), ``box[:, i + 1, j + 1] = c0, c1, r0, r1`` (empty:
-    ``c1 < c0``): the box of that cell's image through the inverse of the vertex's model
-    (``model`` from :func:`_models`), or half way to the linked neighbours in pixels where
-    the model is unusable.  An unusable vertex covers nothing.
+def _footprint_row(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i):
+    """The footprint of every vertex of grid row ``i`` (as ``_splat._local_models``): the
+    pixels to test for its source cell (:func:`_source_cell`), ``box[:, j + 1] = c0, c1, r0,
+    r1`` (empty: ``c1 < c0``; a ``(4, Wv + 2)`` row buffer): the box of that cell's image
+    through the inverse of the vertex's model (the row's ``model`` from :func:`_model_row`),
+    or half way to the linked neighbours in pixels where the model is unusable.  An unusable
+    vertex covers nothing.
 
     Passes touch the padded vertex rows at fixed non-negative offsets and write few output
     rows: the form the compiler vectorises (with many outputs per loop it gives up on the
     aliasing checks between them), which is why links, footprints and models are separate
     passes and each recomputes the differences it needs."""
-    hv, wv = px.shape[0] - 2, px.shape[1] - 2
-    for i in range(hv):
-        xa, xm, xz = px[i], px[i + 1], px[i + 2]
-        ya, ym, yz = py[i], py[i + 1], py[i + 2]
-        om = ok[i + 1]
-        lr, la, lm = link_row[i + 1], link_col[i], link_col[i + 1]
-        m0, m1, m2, m3 = model[0, i + 1], model[1, i + 1], model[2, i + 1], model[3, i + 1]
-        b0, b1, b2, b3 = box[0, i + 1], box[1, i + 1], box[2, i + 1], box[3, i + 1]
-        fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
-        for j in range(wv):  # branch-free: both boxes, then the one that applies
-            x, y = xm[j + 1], ym[j + 1]
-            u_lo, u_hi, v_lo, v_hi = _source_cell(us[j + 1] - us[j], us[j + 2] - us[j + 1],
-                                                  bv, fv, lr[j], lr[j + 1], la[j + 1],
-                                                  lm[j + 1])
-            # the box of the cell's four corners through inv(M_uv) ...
-            det_m = m0[j + 1] * m3[j + 1] - m1[j + 1] * m2[j + 1]
-            usable = det_m != 0
-            inv_m = 1.0 / (det_m if usable else 1.0) if usable else 0.0
-            j00, j01 = m3[j + 1] * inv_m, -m1[j + 1] * inv_m
-            j10, j11 = -m2[j + 1] * inv_m, m0[j + 1] * inv_m
-            su0, su1, sv0, sv1 = -u_lo, u_hi, -v_lo, v_hi
-            x00, x01, x10, x11 = (j00 * su0 + j01 * sv0, j00 * su0 + j01 * sv1,
-                                  j00 * su1 + j01 * sv0, j00 * su1 + j01 * sv1)
-            y00, y01, y10, y11 = (j10 * su0 + j11 * sv0, j10 * su0 + j11 * sv1,
-                                  j10 * su1 + j11 * sv0, j10 * su1 + j11 * sv1)
-            cell_lo_x = max(-min(min(x00, x01), min(x10, x11)), 0.0)
-            cell_hi_x = max(max(max(x00, x01), max(x10, x11)), 0.0)
-            cell_lo_y = max(-min(min(y00, y01), min(y10, y11)), 0.0)
-            cell_hi_y = max(max(max(y00, y01), max(y10, y11)), 0.0)
-            # ... or half way to the linked neighbours, in pixels
-            lo_x = hi_x = lo_y = hi_y = 0.0
-            for nx, ny, near in ((xm[j + 2], ym[j + 2], lr[j + 1]), (xm[j], ym[j], lr[j]),
-                                 (xz[j + 1], yz[j + 1], lm[j + 1]),
-                                 (xa[j + 1], ya[j + 1], la[j + 1])):
-                lo_x, hi_x = _half_way(nx - x, near, lo_x, hi_x)
-                lo_y, hi_y = _half_way(ny - y, near, lo_y, hi_y)
-            lo_x = cell_lo_x if usable else lo_x
-            hi_x = cell_hi_x if usable else hi_x
-            lo_y = cell_lo_y if usable else lo_y
-            hi_y = cell_hi_y if usable else hi_y
-            # clamped to the image before the integer conversion
-            c0 = min(max(np.ceil(x - (lo_x + _RADIUS_EPS)), 0.0), wo)
-            c1 = max(min(np.floor(x + (hi_x + _RADIUS_EPS)), wo - 1.0), -1.0)
-            r0 = min(max(np.ceil(y - (lo_y + _RADIUS_EPS)), 0.0), ho)
-            r1 = max(min(np.floor(y + (hi_y + _RADIUS_EPS)), ho - 1.0), -1.0)
-            b0[j + 1] = np.int32(c0)
-            b1[j + 1] = np.int32(c1 if om[j + 1] else -1.0)
-            b2[j + 1] = np.int32(r0)
-            b3[j + 1] = np.int32(r1)
+    wv = px.shape[1] - 2
+    xa, xm, xz = px[i], px[i + 1], px[i + 2]
+    ya, ym, yz = py[i], py[i + 1], py[i + 2]
+    om = ok[i + 1]
+    lr, la, lm = link_row[i + 1], link_col[i], link_col[i + 1]
+    m0, m1, m2, m3 = model[0], model[1], model[2], model[3]
+    b0, b1, b2, b3 = box[0], box[1], box[2], box[3]
+    fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
+    for j in range(wv):  # branch-free: both boxes, then the one that applies
+        x, y = xm[j + 1], ym[j + 1]
+        u_lo, u_hi, v_lo, v_hi = _source_cell(us[j + 1] - us[j], us[j + 2] - us[j + 1],
+                                              bv, fv, lr[j], lr[j + 1], la[j + 1], lm[j + 1])
+        # the box of the cell's four corners through inv(M_uv) ...
+        det_m = m0[j + 1] * m3[j + 1] - m1[j + 1] * m2[j + 1]
+        usable = det_m != 0
+        inv_m = 1.0 / (det_m if usable else 1.0) if usable else 0.0
+        j00, j01 = m3[j + 1] * inv_m, -m1[j + 1] * inv_m
+        j10, j11 = -m2[j + 1] * inv_m, m0[j + 1] * inv_m
+        su0, su1, sv0, sv1 = -u_lo, u_hi, -v_lo, v_hi
+        x00, x01, x10, x11 = (j00 * su0 + j01 * sv0, j00 * su0 + j01 * sv1,
+                              j00 * su1 + j01 * sv0, j00 * su1 + j01 * sv1)
+        y00, y01, y10, y11 = (j10 * su0 + j11 * sv0, j10 * su0 + j11 * sv1,
+                              j10 * su1 + j11 * sv0, j10 * su1 + j11 * sv1)
+        cell_lo_x = max(-min(min(x00, x01), min(x10, x11)), 0.0)
+        cell_hi_x = max(max(max(x00, x01), max(x10, x11)), 0.0)
+        cell_lo_y = max(-min(min(y00, y01), min(y10, y11)), 0.0)
+        cell_hi_y = max(max(max(y00, y01), max(y10, y11)), 0.0)
+        # ... or half way to the linked neighbours, in pixels
+        lo_x = hi_x = lo_y = hi_y = 0.0
+        for nx, ny, near in ((xm[j + 2], ym[j + 2], lr[j + 1]), (xm[j], ym[j], lr[j]),
+                             (xz[j + 1], yz[j + 1], lm[j + 1]),
+                             (xa[j + 1], ya[j + 1], la[j + 1])):
+            lo_x, hi_x = _half_way(nx - x, near, lo_x, hi_x)
+            lo_y, hi_y = _half_way(ny - y, near, lo_y, hi_y)
+        lo_x = cell_lo_x if usable else lo_x
+        hi_x = cell_hi_x if usable else hi_x
+        lo_y = cell_lo_y if usable else lo_y
+        hi_y = cell_hi_y if usable else hi_y
+        # clamped to the image before the integer conversion
+        c0 = min(max(np.ceil(x - (lo_x + _RADIUS_EPS)), 0.0), wo)
+        c1 = max(min(np.floor(x + (hi_x + _RADIUS_EPS)), wo - 1.0), -1.0)
+        r0 = min(max(np.ceil(y - (lo_y + _RADIUS_EPS)), 0.0), ho)
+        r1 = max(min(np.floor(y + (hi_y + _RADIUS_EPS)), ho - 1.0), -1.0)
+        b0[j + 1] = np.int32(c0)
+        b1[j + 1] = np.int32(c1 if om[j + 1] else -1.0)
+        b2[j + 1] = np.int32(r0)
+        b3[j + 1] = np.int32(r1)
 
 
 @_njit
-def _splat_vertices(px, py, pz, us, vs, link_row, link_col, model, box, best_z, best_id,
-                    listed):
-    """Z-test every vertex on the pixels of its footprint: those of its box that its model
-    maps into its source cell (``_SOURCE_EPS`` beyond it towards linked neighbours).  The
-    key is ``(float32 z, id)``, smallest first, as the torch reference's packed key; the id
-    is the padded flat index,
+def _splat_row(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z, best_id,
+               listed, out_u, out_v, out_d, i):
+    """Z-test every vertex of padded row ``i`` on the pixels of its footprint: those of its
+    box (the row's ``box``) that its model (the row's ``model``) maps into its source cell
+    (``_SOURCE_EPS`` beyond it towards linked neighbours).  The key is ``(float32 z, id)``,
+    smallest first, as the torch reference's packed key; the id is the padded flat index,
     which orders vertices as the reference's ids do, and vertices go in that order, so a tie
-    keeps the smaller id.  ``listed``: scratch for a row's drawn vertices."""
-    hv, wv = pz.shape[0] - 2, pz.shape[1] - 2
+    keeps the smaller id.  A pixel a vertex wins gets that vertex's model evaluated at its
+    centre, ``a + M (p - x)``, in ``out_u, out_v, out_d`` (a later winner overwrites it).
+    ``listed``: scratch for the row's drawn vertices."""
+    wv = pz.shape[1] - 2
     wp = wv + 2
-    for i in range(1, hv + 1):
-        c0, c1, r0, r1 = box[0, i], box[1, i], box[2, i], box[3, i]
-        count = 0
-        for j in range(wv):  # the vertices whose box holds a pixel, listed without a branch
-            listed[count] = j + 1
-            count += (c1[j + 1] >= c0[j + 1]) & (r1[j + 1] >= r0[j + 1])
-        zrow, xrow, yrow = pz[i], px[i], py[i]
-        m0, m1, m2, m3 = model[0, i], model[1, i], model[2, i], model[3, i]
-        lr, la, lm = link_row[i], link_col[i - 1], link_col[i]
-        bv, fv = vs[i] - vs[i - 1], vs[i + 1] - vs[i]
-        for k in range(count):
-            j = listed[k]
-            z32 = np.float32(zrow[j])
-            vid = np.int32(i * wp + j)
-            x, y = xrow[j], yrow[j]
-            a0, a1, a2, a3 = m0[j], m1[j], m2[j], m3[j]
-            u_lo, u_hi, v_lo, v_hi = _source_cell(us[j] - us[j - 1], us[j + 1] - us[j], bv, fv,
-                                                  lr[j - 1], lr[j], la[j], lm[j])
-            # overlap towards linked neighbours only (a free side stays exact)
-            lo_u = -(u_lo + _SOURCE_EPS) if u_lo > 0 else -u_lo
-            hi_u = u_hi + _SOURCE_EPS if u_hi > 0 else u_hi
-            lo_v = -(v_lo + _SOURCE_EPS) if v_lo > 0 else -v_lo
-            hi_v = v_hi + _SOURCE_EPS if v_hi > 0 else v_hi
-            for r in range(r0[j], r1[j] + 1):
-                zb, ib = best_z[r], best_id[r]
-                dy = r - y
-                for c in range(c0[j], c1[j] + 1):
-                    dx = c - x
-                    step_u = a0 * dx + a1 * dy
-                    step_v = a2 * dx + a3 * dy
-                    if (step_u >= lo_u and step_u <= hi_u and step_v >= lo_v and step_v <= hi_v
-                            and z32 < zb[c]):
-                        zb[c] = z32
-                        ib[c] = vid
+    c0, c1, r0, r1 = box[0], box[1], box[2], box[3]
+    count = 0
+    for j in range(wv):  # the vertices whose box holds a pixel, listed without a branch
+        listed[count] = j + 1
+        count += (c1[j + 1] >= c0[j + 1]) & (r1[j + 1] >= r0[j + 1])
+    zrow, xrow, yrow, drow = pz[i], px[i], py[i], pd[i]
+    m0, m1, m2, m3, m4, m5 = model[0], model[1], model[2], model[3], model[4], model[5]
+    lr, la, lm = link_row[i], link_col[i - 1], link_col[i]
+    bv, fv = vs[i] - vs[i - 1], vs[i + 1] - vs[i]
+    vi = vs[i]
+    for k in range(count):
+        j = listed[k]
+        z32 = np.float32(zrow[j])
+        vid = np.int32(i * wp + j)
+        x, y, uj, dj = xrow[j], yrow[j], us[j], drow[j]
+        a0, a1, a2, a3, a4, a5 = m0[j], m1[j], m2[j], m3[j], m4[j], m5[j]
+        u_lo, u_hi, v_lo, v_hi = _source_cell(us[j] - us[j - 1], us[j + 1] - us[j], bv, fv,
+                                              lr[j - 1], lr[j], la[j], lm[j])
+        # overlap towards linked neighbours only (a free side stays exact)
+        lo_u = -(u_lo + _SOURCE_EPS) if u_lo > 0 else -u_lo
+        hi_u = u_hi + _SOURCE_EPS if u_hi > 0 else u_hi
+        lo_v = -(v_lo + _SOURCE_EPS) if v_lo > 0 else -v_lo
+        hi_v = v_hi + _SOURCE_EPS if v_hi > 0 else v_hi
+        for r in range(r0[j], r1[j] + 1):
+            zb, ib = best_z[r], best_id[r]
+            ou, ov, od = out_u[r], out_v[r], out_d[r]
+            dy = r - y
+            for c in range(c0[j], c1[j] + 1):
+                dx = c - x
+                step_u = a0 * dx + a1 * dy
+                step_v = a2 * dx + a3 * dy
+                if (step_u >= lo_u and step_u <= hi_u and step_v >= lo_v and step_v <= hi_v
+                        and z32 < zb[c]):
+                    zb[c] = z32
+                    ib[c] = vid
+                    ou[c] = uj + step_u
+                    ov[c] = vi + step_v
+                    od[c] = dj + (a4 * dx + a5 * dy)
 
 
 @_njit
@@ -369,10 +391,25 @@ def _wall_pairs(ok, link_row, link_col, pairs):
     return count
 
 
+@_njit_inline
+def _wall_value(a, b, r, c, px, py, pd, us, vs):
+    """``(u, v, d)`` of the wall line from vertex ``a`` to vertex ``b`` (padded flat indices;
+    ``us``, ``vs`` padded) at pixel ``(r, c)``: linear interpolation between its ends at the
+    projection of the pixel centre on the segment (as ``_splat.splat_warp``)."""
+    wp = us.shape[0]
+    ex, ey = px[b] - px[a], py[b] - py[a]
+    t = ((c - px[a]) * ex + (r - py[a]) * ey) / (ex * ex + ey * ey)
+    t = min(max(t, 0.0), 1.0)
+    ua, va = us[a % wp], vs[a // wp]
+    return (ua + t * (us[b % wp] - ua), va + t * (vs[b // wp] - va), pd[a] + t * (pd[b] - pd[a]))
+
+
 @_njit
-def _draw_walls(px, py, pz, pairs, count, ho, wo, best_z, best_id):
+def _draw_walls(px, py, pz, pd, us, vs, pairs, count, ho, wo, best_z, best_id, out_u, out_v,
+                out_d):
     """Each wall pair as a line of pixels with linearly interpolated depth (as
-    ``_splat._wall_lines``); line ``n`` has id ``len(px) + n`` (flat arrays)."""
+    ``_splat._wall_lines``); line ``n`` has id ``len(px) + n`` (flat arrays).  A pixel a
+    line wins gets its :func:`_wall_value`."""
     num_vertices = px.shape[0]
     cap = float(max(ho, wo))
     for n in range(count):
@@ -402,10 +439,13 @@ def _draw_walls(px, py, pz, pairs, count, ho, wo, best_z, best_id):
             if z32 < best_z[r, c] or (z32 == best_z[r, c] and vid < best_id[r, c]):
                 best_z[r, c] = z32
                 best_id[r, c] = vid
+                out_u[r, c], out_v[r, c], out_d[r, c] = _wall_value(a, b, r, c, px, py, pd,
+                                                                    us, vs)
 
 
 @_njit
-def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo):
+def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, pd, ok, us, vs,
+                pairs, out_u, out_v, out_d):
     """One ring of hole filling from the farther neighbour, kept within the 3x3 closing of
     the coverage: ``_splat._fill_holes`` with ``VIEW_FILL_ITERATIONS = 1``, exactly.
 
@@ -414,8 +454,9 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo):
     offsets, so they vectorise); only the empty pixels inside it (one-pixel cracks, walls'
     gaps, concave corners of the silhouette: few) then take the largest packed key
     ``(bits(z) << 32) | id`` of their 3x3 (the farthest surface; positive float32 values order
-    as their bits), read from the coverage before any fill.  ``holes`` ``(ho * wo, 2)``
-    scratch; ``zbits`` the z-buffer's float32 seen as int32."""
+    as their bits), read from the coverage before any fill, and that winner's attributes
+    at the pixel (its model or its line; flat vertex arrays, ``us``, ``vs`` padded).
+    ``holes`` ``(ho * wo, 2)`` scratch; ``zbits`` the z-buffer's float32 seen as int32."""
     pad = 2
     hp, wp = ho + 2 * pad, wo + 2 * pad
     for r in range(ho):
@@ -453,28 +494,35 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo):
                     best = max(best, (np.int64(zbits[rr, cc]) << 32) | np.int64(best_id[rr, cc]))
         holes[k, 1] = best & 0xFFFFFFFF
     for k in range(count):  # written after all are found: each reads the coverage
-        best_id[holes[k, 0] // wo, holes[k, 0] % wo] = np.int32(holes[k, 1])
+        r, c = holes[k, 0] // wo, holes[k, 0] % wo
+        n = holes[k, 1]
+        best_id[r, c] = np.int32(n)
+        if n < px.shape[0]:  # the winner's model, recomputed (see _vertex_model)
+            m0, m1, m2, m3, m4, m5 = _vertex_model(px, py, pd, ok, us, vs, n)
+            dx, dy = c - px[n], r - py[n]
+            wp = us.shape[0]
+            out_u[r, c] = us[n % wp] + (m0 * dx + m1 * dy)
+            out_v[r, c] = vs[n // wp] + (m2 * dx + m3 * dy)
+            out_d[r, c] = pd[n] + (m4 * dx + m5 * dy)
+        else:
+            line = n - px.shape[0]
+            out_u[r, c], out_v[r, c], out_d[r, c] = _wall_value(
+                pairs[line, 0], pairs[line, 1], r, c, px, py, pd, us, vs)
 
 
 @_njit
-def _evaluate(best_id, px, py, pd, model, pairs, us, vs, dq, wp, width, height, out, grid,
-              mask):
-    """Every pixel's attributes from its winner: a vertex's first-order model at the pixel
-    centre, or a wall line's interpolation at the pixel's projection on it; then camera
-    depth where the pixel's ray reaches the displacement found, ``z(P) (h - d) / h`` with
-    ``z(P) = -h / (q . (x, y, 1))`` (``dq = q0, q1, q2, h``: ``(d - h) / (q . (x, y, 1))``),
-    the fetch grid and the empty-pixel convention (as the mesh kernel).  Vertex arrays flat
-    (padded rows of ``wp``), ``us``, ``vs`` padded likewise."""
+def _finish(best_id, dq, width, height, out, grid, mask):
+    """Every pixel's camera depth where its ray reaches the displacement found (written by
+    the z-tests and the fill in ``out[2]``), ``z(P) (h - d) / h`` with ``z(P) = -h / (q .
+    (x, y, 1))`` (``dq = q0, q1, q2, h``: ``(d - h) / (q . (x, y, 1))``), the fetch grid and
+    the empty-pixel convention (as the mesh kernel)."""
     ho, wo = best_id.shape
-    num_vertices = px.shape[0]
-    inv_wp = 1.0 / wp
     sx, sy = 2.0 / width, 2.0 / height
     for r in range(ho):
         ids, out_u, out_v, out_d, out_z = best_id[r], out[0, r], out[1, r], out[2, r], out[3, r]
         grid_r, mask_r = grid[r], mask[0, r]
         for c in range(wo):
-            n = ids[c]
-            if n < 0:
+            if ids[c] < 0:
                 mask_r[c] = False
                 out_u[c] = np.nan
                 out_v[c] = np.nan
@@ -483,26 +531,9 @@ def _evaluate(best_id, px, py, pd, model, pairs, us, vs, dq, wp, width, height, 
                 grid_r[c, 0] = -3.0
                 grid_r[c, 1] = -3.0
                 continue
-            if n < num_vertices:
-                i = int((n + 0.5) * inv_wp)  # n // wp without an integer division
-                j = n - i * wp
-                dx, dy = c - px[n], r - py[n]
-                u = us[j] + model[0, n] * dx + model[1, n] * dy
-                v = vs[i] + model[2, n] * dx + model[3, n] * dy
-                d = pd[n] + model[4, n] * dx + model[5, n] * dy
-            else:
-                a, b = pairs[n - num_vertices, 0], pairs[n - num_vertices, 1]
-                ex, ey = px[b] - px[a], py[b] - py[a]
-                t = ((c - px[a]) * ex + (r - py[a]) * ey) / (ex * ex + ey * ey)
-                t = min(max(t, 0.0), 1.0)
-                u = us[a % wp] + t * (us[b % wp] - us[a % wp])
-                v = vs[a // wp] + t * (vs[b // wp] - vs[a // wp])
-                d = pd[a] + t * (pd[b] - pd[a])
+            u, v = out_u[c], out_v[c]
             mask_r[c] = True
-            out_u[c] = u
-            out_v[c] = v
-            out_d[c] = d
-            out_z[c] = (d - dq[3]) / (dq[0] * c + dq[1] * r + dq[2])
+            out_z[c] = (out_d[c] - dq[3]) / (dq[0] * c + dq[1] * r + dq[2])
             grid_r[c, 0] = min(max(u, 0.5), width - 0.5) * sx - 1.0
             grid_r[c, 1] = min(max(v, 0.5), height - 0.5) * sy - 1.0
 
@@ -516,8 +547,9 @@ class _Scratch:
         grid = (hv + 2, wv + 2)
         self.px, self.py, self.pz, self.pd = (np.zeros(grid) for _ in range(4))
         self.ok = np.zeros(grid, dtype=np.bool_)  # the ring stays False
-        self.model = np.zeros((6, *grid))
-        self.box = np.zeros((4, *grid), dtype=np.int32)
+        # one vertex row's models and footprint boxes: made and consumed row by row
+        self.model = np.zeros((6, wv + 2))
+        self.box = np.zeros((4, wv + 2), dtype=np.int32)
         # pairs of neighbours: one more row and column, past the last pair unlinked
         self.gaps = np.empty((4, wv + 3))
         self.link_row, self.link_col = (np.zeros((hv + 3, wv + 3), dtype=np.bool_)
@@ -580,30 +612,38 @@ def _vertex_coordinates(height: int, width: int):
 def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad,
                   out, grid, mask, px, py, pz, pd, ok, gaps, link_row, link_col, model, box,
                   listed, pairs, best_z, zbits, best_id, cover, dilated, closed, holes):
-    """Views ``b`` of a chunk, one after another through the same scratch."""
+    """Views ``b`` of a chunk, one after another through the same scratch.  Each vertex
+    row's models, footprints and z-test follow one another while the row is in cache (the
+    models and boxes are row buffers, never whole-grid arrays); the winners write their
+    attributes as they win, so no pass gathers models afterwards."""
     batch = coeffs.shape[0]
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
     ho, wo = best_id.shape
-    wp = px.shape[1]
+    hv = px.shape[0] - 2
     for b in range(batch):
         cb = coeffs[b]
+        out_u, out_v, out_d = out[b, 0], out[b, 1], out[b, 2]
         _project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], cb, near,
                  in_front[b], us, vs, px, py, pz, pd, ok)
         _links(px, py, ok, gaps, link_row, link_col)
-        _models(px, py, pd, ok, us_pad, vs_pad, model)
-        _footprints(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, ho, wo)
         best_z[:, :] = np.inf
         best_id[:, :] = -1
-        _splat_vertices(px, py, pz, us_pad, vs_pad, link_row, link_col, model, box, best_z,
-                        best_id, listed)
+        for i in range(hv):
+            _model_row(px, py, pd, ok, us_pad, vs_pad, i, model)
+            _footprint_row(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, ho, wo,
+                           i)
+            _splat_row(px, py, pz, pd, us_pad, vs_pad, link_row, link_col, model, box, best_z,
+                       best_id, listed, out_u, out_v, out_d, i + 1)
         count = _wall_pairs(ok, link_row, link_col, pairs)
         flat_x, flat_y, flat_z, flat_d = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
         if count:
-            _draw_walls(flat_x, flat_y, flat_z, pairs, count, ho, wo, best_z, best_id)
-        _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo)
-        _evaluate(best_id, flat_x, flat_y, flat_d, model.reshape(6, -1), pairs, us_pad, vs_pad,
-                  depth_coeffs[b], wp, float(width), float(height), out[b], grid[b], mask[b])
+            _draw_walls(flat_x, flat_y, flat_z, flat_d, us_pad, vs_pad, pairs, count, ho, wo,
+                        best_z, best_id, out_u, out_v, out_d)
+        _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, flat_x, flat_y,
+                    flat_d, ok.ravel(), us_pad, vs_pad, pairs, out_u, out_v, out_d)
+        _finish(best_id, depth_coeffs[b], float(width), float(height), out[b], grid[b],
+                mask[b])
 
 
 def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,

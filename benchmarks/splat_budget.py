@@ -10,7 +10,8 @@ One thread, the speed benchmark's scene (a 256x256 relief texture into a 256x256
   floor**: the same ``render`` call with the splat kernel swapped for the cheapest splat with
   hole filling there is, a warpFrame-grade one (every vertex z-tested at its nearest pixel
   only, the splat kernel's own one ring of hole filling and output pass, each pixel given its
-  winning vertex's texel: no sub-texel model, no footprint, no walls).  The floor is what
+  winning vertex's texel: no sub-texel model, no footprint, no walls; the few filled pixels
+  get their winner's model, as the splat's do).  The floor is what
   any splat pays in this pipeline before it does the work that makes it accurate.
 * **The render's split**, medians inside the same calls: the kernel, the colour fetch
   (``grid_sample``) and the rest (argument checks, the NumPy set-up of the camera
@@ -46,9 +47,10 @@ from reliefops.ops._raster_cpu import AVAILABLE, _njit  # noqa: E402
 # -- the nearest floor -------------------------------------------------------------------------
 
 @_njit
-def _nearest_splat(px, py, pz, ok, best_z, best_id):
+def _nearest_splat(px, py, pz, pd, ok, us, vs, best_z, best_id, out_u, out_v, out_d):
     """Every usable vertex z-tested at its nearest pixel only (``cv2.warpFrame``'s splat),
-    with the splat kernel's key: float32 ``z``, then the padded flat id."""
+    with the splat kernel's key (float32 ``z``, then the padded flat id); a pixel a vertex
+    wins gets that vertex's own texel (no sub-texel model)."""
     hp, wp = px.shape
     ho, wo = best_z.shape
     for i in range(hp):
@@ -56,9 +58,11 @@ def _nearest_splat(px, py, pz, ok, best_z, best_id):
             c, r = np.rint(px[i, j]), np.rint(py[i, j])
             if ok[i, j] and c >= 0 and c <= wo - 1 and r >= 0 and r <= ho - 1:
                 z32 = np.float32(pz[i, j])
-                if z32 < best_z[int(r), int(c)]:
-                    best_z[int(r), int(c)] = z32
-                    best_id[int(r), int(c)] = i * wp + j
+                rr, cc = int(r), int(c)
+                if z32 < best_z[rr, cc]:
+                    best_z[rr, cc] = z32
+                    best_id[rr, cc] = i * wp + j
+                    out_u[rr, cc], out_v[rr, cc], out_d[rr, cc] = us[j], vs[i], pd[i, j]
 
 
 @_njit
@@ -67,37 +71,24 @@ def _nearest_floor(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs
                    model, box, listed, pairs, best_z, zbits, best_id, cover, dilated, closed,
                    holes):
     """``_splat_cpu._render_splat``'s signature and outputs: its projection, hole filling
-    and output pass around :func:`_nearest_splat`; ``model`` must be zero (see
-    :func:`_floor_kernel`), so each pixel gets its winning vertex's texel."""
+    (a filled pixel gets its winner's model, as in the splat) and output pass around
+    :func:`_nearest_splat`."""
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
     ho, wo = best_id.shape
-    wp = px.shape[1]
     for b in range(coeffs.shape[0]):
+        out_u, out_v, out_d = out[b, 0], out[b, 1], out[b, 2]
         S._project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], coeffs[b], near,
                    in_front[b], us, vs, px, py, pz, pd, ok)
         best_z[:, :] = np.inf
         best_id[:, :] = -1
-        _nearest_splat(px, py, pz, ok, best_z, best_id)
-        S._fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo)
-        S._evaluate(best_id, px.ravel(), py.ravel(), pd.ravel(), model.reshape(6, -1), pairs,
-                    us_pad, vs_pad, depth_coeffs[b], wp, float(width), float(height), out[b],
-                    grid[b], mask[b])
-
-
-_ZERO_MODELS: dict = {}
-
-
-def _floor_kernel(*args):
-    """:func:`_nearest_floor` with a zero model array of the scratch's shape, made once (the
-    pooled scratch's models belong to the real splat; zeroing them every call would time a
-    3 MB write that the floor does not need)."""
-    args = list(args)
-    model = args[21]
-    if model.shape not in _ZERO_MODELS:
-        _ZERO_MODELS[model.shape] = np.zeros_like(model)
-    args[21] = _ZERO_MODELS[model.shape]
-    _nearest_floor(*args)
+        _nearest_splat(px, py, pz, pd, ok, us_pad, vs_pad, best_z, best_id, out_u, out_v,
+                       out_d)
+        S._fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px.ravel(),
+                      py.ravel(), pd.ravel(), ok.ravel(), us_pad, vs_pad, pairs, out_u, out_v,
+                      out_d)
+        S._finish(best_id, depth_coeffs[b], float(width), float(height), out[b], grid[b],
+                  mask[b])
 
 
 @contextlib.contextmanager
@@ -113,7 +104,7 @@ def _swapped_kernel(kernel):
 
 def _floor_call(tex, frame, cam):
     def call():
-        with _swapped_kernel(_floor_kernel):
+        with _swapped_kernel(_nearest_floor):
             return ro.render(tex, frame, cam, method="splat")
     return call
 
@@ -152,9 +143,42 @@ def render_split(tex, frame, cam, rounds: int) -> dict[str, float]:
 
 # -- the kernel's passes -----------------------------------------------------------------------
 
+@_njit
+def _all_models(px, py, pd, ok, us, vs, model):
+    for i0 in range(0, px.shape[0] - 2, S._BLOCK):
+        i1 = min(i0 + S._BLOCK, px.shape[0] - 2)
+        S._model_rows(px, py, pd, ok, us, vs, i0, i1, model)
+
+
+@_njit
+def _all_footprints(px, py, pd, ok, us, vs, link_row, link_col, model, box, ho, wo):
+    """The footprints of every block (each after its block's models, which it needs)."""
+    for i0 in range(0, px.shape[0] - 2, S._BLOCK):
+        i1 = min(i0 + S._BLOCK, px.shape[0] - 2)
+        S._model_rows(px, py, pd, ok, us, vs, i0, i1, model)
+        S._footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i0, i1)
+
+
+@_njit
+def _all_z_tests(px, py, pz, pd, ok, us, vs, link_row, link_col, model, box, best_z,
+                 best_id, listed, out_u, out_v, out_d, ho, wo):
+    """The z-test of every block (each after its block's models and footprints)."""
+    best_z[:, :] = np.inf
+    best_id[:, :] = -1
+    for i0 in range(0, px.shape[0] - 2, S._BLOCK):
+        i1 = min(i0 + S._BLOCK, px.shape[0] - 2)
+        S._model_rows(px, py, pd, ok, us, vs, i0, i1, model)
+        S._footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i0, i1)
+        S._splat_rows(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z, best_id,
+                      listed, out_u, out_v, out_d, i0, i1)
+
+
 def kernel_passes(tex, frame, cam, repeats: int) -> list[dict]:
     """Each pass of ``_splat_cpu._render_splat`` timed alone (median and min ms) on the
-    arguments of a real call, captured once."""
+    arguments of a real call, captured once.  The models, footprints and z-test run block of
+    rows by block, each needing the block's earlier steps, so they are timed cumulatively
+    (models; models + footprints; models + footprints + z-test): a step's own cost is the
+    difference from the line above."""
     captured = {}
 
     def capture(*args):
@@ -169,39 +193,40 @@ def kernel_passes(tex, frame, cam, repeats: int) -> list[dict]:
      zbits, best_id, cover, dilated, closed, holes) = captured["args"]
     ho, wo = best_id.shape
     height, width = disp.shape[1:]
+    out_u, out_v, out_d = out[0, 0], out[0, 1], out[0, 2]
     flat = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
     count = S._wall_pairs(ok, link_row, link_col, pairs)
 
     def z_test():
-        best_z[:, :] = np.inf
-        best_id[:, :] = -1
-        S._splat_vertices(px, py, pz, us_pad, vs_pad, link_row, link_col, model, box, best_z,
-                          best_id, listed)
+        _all_z_tests(px, py, pz, pd, ok, us_pad, vs_pad, link_row, link_col, model, box,
+                     best_z, best_id, listed, out_u, out_v, out_d, ho, wo)
+
+    def walls():
+        S._wall_pairs(ok, link_row, link_col, pairs)
+        S._draw_walls(*flat, us_pad, vs_pad, pairs, count, ho, wo, best_z, best_id, out_u,
+                      out_v, out_d)
 
     z_test()
-    S._draw_walls(*flat[:3], pairs, count, ho, wo, best_z, best_id)
+    walls()
     drawn = best_id.copy()
 
     def fill():
         best_id[:] = drawn
-        S._fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo)
+        S._fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, flat[0], flat[1],
+                      flat[3], ok.ravel(), us_pad, vs_pad, pairs, out_u, out_v, out_d)
 
     passes = {
         "project": lambda: S._project(disp[0], valid_tex[0], coeffs[0], near, in_front[0], us,
                                       vs, px, py, pz, pd, ok),
         "links": lambda: S._links(px, py, ok, gaps, link_row, link_col),
-        "models": lambda: S._models(px, py, pd, ok, us_pad, vs_pad, model),
-        "footprints": lambda: S._footprints(px, py, ok, us_pad, vs_pad, link_row, link_col,
-                                            model, box, ho, wo),
-        "z-test (clear + footprints)": z_test,
-        "wall pairs + lines": lambda: (S._wall_pairs(ok, link_row, link_col, pairs),
-                                       S._draw_walls(*flat[:3], pairs, count, ho, wo, best_z,
-                                                     best_id)),
+        "models": lambda: _all_models(px, py, pd, ok, us_pad, vs_pad, model),
+        "+ footprints": lambda: _all_footprints(px, py, pd, ok, us_pad, vs_pad,
+                                                       link_row, link_col, model, box, ho, wo),
+        "+ z-test (and its clear)": z_test,
+        "wall pairs + lines": walls,
         "hole filling (copy + fill)": fill,
-        "evaluate (outputs)": lambda: S._evaluate(
-            best_id, flat[0], flat[1], flat[3], model.reshape(6, -1), pairs, us_pad, vs_pad,
-            depth_coeffs[0], px.shape[1], float(width), float(height), out[0], grid[0],
-            mask[0]),
+        "output pass": lambda: S._finish(best_id, depth_coeffs[0], float(width),
+                                         float(height), out[0], grid[0], mask[0]),
         "whole kernel": lambda: real(*captured["args"]),
     }
     rows = []

@@ -38,6 +38,7 @@ _MIN_DET = 1e-8
 _LINE_MIN_GAP = 2.0
 _MAX_LINK_GAP = 16.0
 FILL_ITERATIONS = 1  # the hole filling below is written for one ring (a 3x3 closing)
+_BLOCK = 16  # vertex rows whose models and footprints are made before their z-test
 
 
 @_njit_inline
@@ -135,42 +136,45 @@ def _jacobian(x, y, d, me, xr, yr, dr, okr, xl, yl, dl, okl, xd, yd, dd, okd, xu
 
 
 @_njit
-def _model_row(px, py, pd, ok, us, vs, i, model):
+def _model_rows(px, py, pd, ok, us, vs, i0, i1, model):
     """The derivative of the attributes ``(u, v, d)`` w.r.t. pixel position of every vertex
-    of grid row ``i`` (padded row ``i + 1``), ``model[:, j + 1] = du/dx, du/dy, dv/dx, dv/dy,
-    dd/dx, dd/dy`` (0 where it cannot be estimated): ``M = [da_row da_col] inv([[rx, cx],
-    [ry, cy]])`` as ``_splat._local_models`` (``u`` does not change along a column, nor
-    ``v`` along a row).  ``model``: a ``(6, Wv + 2)`` row buffer (the rows are consumed as
-    they are made, see :func:`_render_splat`).  Two passes of three outputs each (see
-    :func:`_footprint_row`); ``us``, ``vs`` padded like the vertex arrays."""
+    of grid rows ``i0 <= i < i1`` (padded row ``i + 1``), ``model[:, i - i0, j + 1] = du/dx,
+    du/dy, dv/dx, dv/dy, dd/dx, dd/dy`` (0 where it cannot be estimated): ``M = [da_row
+    da_col] inv([[rx, cx], [ry, cy]])`` as ``_splat._local_models`` (``u`` does not change
+    along a column, nor ``v`` along a row).  ``model``: a ``(6, _BLOCK, Wv + 2)`` buffer of a
+    block of rows, consumed as it is made (see :func:`_render_splat`).  Two passes of three
+    outputs each (see :func:`_footprint_rows`); ``us``, ``vs`` padded like the vertex
+    arrays."""
     wv = px.shape[1] - 2
-    xa, xm, xz = px[i], px[i + 1], px[i + 2]
-    ya, ym, yz = py[i], py[i + 1], py[i + 2]
-    da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
-    oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
-    fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
-    for half in range(2):  # three output rows per pass: the form that vectorises
-        ma, mb, mc = model[3 * half], model[3 * half + 1], model[3 * half + 2]
-        for j in range(wv):
-            rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
-                xm[j + 1], ym[j + 1], dm[j + 1], om[j + 1],
-                xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
-                xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
-                xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
-                us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
-            if half == 0:  # attribute u: da_row = ru, da_col = 0; v: 0, cv
-                ma[j + 1] = ru * cy * inv_det
-                mb[j + 1] = -ru * cx * inv_det
-                mc[j + 1] = -cv * ry * inv_det
-            else:  # ... and d: rd, cd
-                ma[j + 1] = cv * rx * inv_det
-                mb[j + 1] = (rd * cy - cd * ry) * inv_det
-                mc[j + 1] = (cd * rx - rd * cx) * inv_det
+    for i in range(i0, i1):
+        xa, xm, xz = px[i], px[i + 1], px[i + 2]
+        ya, ym, yz = py[i], py[i + 1], py[i + 2]
+        da, dm, dz = pd[i], pd[i + 1], pd[i + 2]
+        oa, om, oz = ok[i], ok[i + 1], ok[i + 2]
+        fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
+        for half in range(2):  # three output rows per pass: the form that vectorises
+            ma, mb, mc = (model[3 * half, i - i0], model[3 * half + 1, i - i0],
+                          model[3 * half + 2, i - i0])
+            for j in range(wv):
+                rx, ry, ru, rd, cx, cy, cv, cd, inv_det = _jacobian(
+                    xm[j + 1], ym[j + 1], dm[j + 1], om[j + 1],
+                    xm[j + 2], ym[j + 2], dm[j + 2], om[j + 2], xm[j], ym[j], dm[j], om[j],
+                    xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
+                    xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
+                    us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
+                if half == 0:  # attribute u: da_row = ru, da_col = 0; v: 0, cv
+                    ma[j + 1] = ru * cy * inv_det
+                    mb[j + 1] = -ru * cx * inv_det
+                    mc[j + 1] = -cv * ry * inv_det
+                else:  # ... and d: rd, cd
+                    ma[j + 1] = cv * rx * inv_det
+                    mb[j + 1] = (rd * cy - cd * ry) * inv_det
+                    mc[j + 1] = (cd * rx - rd * cx) * inv_det
 
 
 @_njit_inline
 def _vertex_model(px, py, pd, ok, us, vs, n):
-    """The six coefficients of :func:`_model_row` for one vertex (padded flat index ``n``
+    """The six coefficients of :func:`_model_rows` for one vertex (padded flat index ``n``
     into the flat vertex arrays, rows of ``len(us)``), with the same arithmetic: a filled
     hole's winner, whose row buffer is gone by then."""
     wp = us.shape[0]
@@ -249,118 +253,125 @@ def _source_cell(du_back, du_fore, dv_back, dv_fore, link_l, link_r, link_u, lin
 
 
 @_njit
-def _footprint_row(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i):
-    """The footprint of every vertex of grid row ``i`` (as ``_splat._local_models``): the
-    pixels to test for its source cell (:func:`_source_cell`), ``box[:, j + 1] = c0, c1, r0,
-    r1`` (empty: ``c1 < c0``; a ``(4, Wv + 2)`` row buffer): the box of that cell's image
-    through the inverse of the vertex's model (the row's ``model`` from :func:`_model_row`),
-    or half way to the linked neighbours in pixels where the model is unusable.  An unusable
-    vertex covers nothing.
+def _footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i0, i1):
+    """The footprint of every vertex of grid rows ``i0 <= i < i1`` (as
+    ``_splat._local_models``): the pixels to test for its source cell
+    (:func:`_source_cell`), ``box[:, i - i0, j + 1] = c0, c1, r0, r1`` (empty: ``c1 < c0``;
+    a ``(4, _BLOCK, Wv + 2)`` block buffer): the box of that cell's image through the
+    inverse of the vertex's model (the block's ``model`` from :func:`_model_rows`), or half
+    way to the linked neighbours in pixels where the model is unusable.  An unusable vertex
+    covers nothing.
 
     Passes touch the padded vertex rows at fixed non-negative offsets and write few output
     rows: the form the compiler vectorises (with many outputs per loop it gives up on the
     aliasing checks between them), which is why links, footprints and models are separate
     passes and each recomputes the differences it needs."""
     wv = px.shape[1] - 2
-    xa, xm, xz = px[i], px[i + 1], px[i + 2]
-    ya, ym, yz = py[i], py[i + 1], py[i + 2]
-    om = ok[i + 1]
-    lr, la, lm = link_row[i + 1], link_col[i], link_col[i + 1]
-    m0, m1, m2, m3 = model[0], model[1], model[2], model[3]
-    b0, b1, b2, b3 = box[0], box[1], box[2], box[3]
-    fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
-    for j in range(wv):  # branch-free: both boxes, then the one that applies
-        x, y = xm[j + 1], ym[j + 1]
-        u_lo, u_hi, v_lo, v_hi = _source_cell(us[j + 1] - us[j], us[j + 2] - us[j + 1],
-                                              bv, fv, lr[j], lr[j + 1], la[j + 1], lm[j + 1])
-        # the box of the cell's four corners through inv(M_uv) ...
-        det_m = m0[j + 1] * m3[j + 1] - m1[j + 1] * m2[j + 1]
-        usable = det_m != 0
-        inv_m = 1.0 / (det_m if usable else 1.0) if usable else 0.0
-        j00, j01 = m3[j + 1] * inv_m, -m1[j + 1] * inv_m
-        j10, j11 = -m2[j + 1] * inv_m, m0[j + 1] * inv_m
-        su0, su1, sv0, sv1 = -u_lo, u_hi, -v_lo, v_hi
-        x00, x01, x10, x11 = (j00 * su0 + j01 * sv0, j00 * su0 + j01 * sv1,
-                              j00 * su1 + j01 * sv0, j00 * su1 + j01 * sv1)
-        y00, y01, y10, y11 = (j10 * su0 + j11 * sv0, j10 * su0 + j11 * sv1,
-                              j10 * su1 + j11 * sv0, j10 * su1 + j11 * sv1)
-        cell_lo_x = max(-min(min(x00, x01), min(x10, x11)), 0.0)
-        cell_hi_x = max(max(max(x00, x01), max(x10, x11)), 0.0)
-        cell_lo_y = max(-min(min(y00, y01), min(y10, y11)), 0.0)
-        cell_hi_y = max(max(max(y00, y01), max(y10, y11)), 0.0)
-        # ... or half way to the linked neighbours, in pixels
-        lo_x = hi_x = lo_y = hi_y = 0.0
-        for nx, ny, near in ((xm[j + 2], ym[j + 2], lr[j + 1]), (xm[j], ym[j], lr[j]),
-                             (xz[j + 1], yz[j + 1], lm[j + 1]),
-                             (xa[j + 1], ya[j + 1], la[j + 1])):
-            lo_x, hi_x = _half_way(nx - x, near, lo_x, hi_x)
-            lo_y, hi_y = _half_way(ny - y, near, lo_y, hi_y)
-        lo_x = cell_lo_x if usable else lo_x
-        hi_x = cell_hi_x if usable else hi_x
-        lo_y = cell_lo_y if usable else lo_y
-        hi_y = cell_hi_y if usable else hi_y
-        # clamped to the image before the integer conversion
-        c0 = min(max(np.ceil(x - (lo_x + _RADIUS_EPS)), 0.0), wo)
-        c1 = max(min(np.floor(x + (hi_x + _RADIUS_EPS)), wo - 1.0), -1.0)
-        r0 = min(max(np.ceil(y - (lo_y + _RADIUS_EPS)), 0.0), ho)
-        r1 = max(min(np.floor(y + (hi_y + _RADIUS_EPS)), ho - 1.0), -1.0)
-        b0[j + 1] = np.int32(c0)
-        b1[j + 1] = np.int32(c1 if om[j + 1] else -1.0)
-        b2[j + 1] = np.int32(r0)
-        b3[j + 1] = np.int32(r1)
+    for i in range(i0, i1):
+        xa, xm, xz = px[i], px[i + 1], px[i + 2]
+        ya, ym, yz = py[i], py[i + 1], py[i + 2]
+        om = ok[i + 1]
+        lr, la, lm = link_row[i + 1], link_col[i], link_col[i + 1]
+        row = i - i0  # in the block buffers
+        m0, m1, m2, m3 = model[0, row], model[1, row], model[2, row], model[3, row]
+        b0, b1, b2, b3 = box[0, row], box[1, row], box[2, row], box[3, row]
+        fv, bv = vs[i + 2] - vs[i + 1], vs[i + 1] - vs[i]
+        for j in range(wv):  # branch-free: both boxes, then the one that applies
+            x, y = xm[j + 1], ym[j + 1]
+            u_lo, u_hi, v_lo, v_hi = _source_cell(us[j + 1] - us[j], us[j + 2] - us[j + 1],
+                                                  bv, fv, lr[j], lr[j + 1], la[j + 1],
+                                                  lm[j + 1])
+            # the box of the cell's four corners through inv(M_uv) ...
+            det_m = m0[j + 1] * m3[j + 1] - m1[j + 1] * m2[j + 1]
+            usable = det_m != 0
+            inv_m = 1.0 / (det_m if usable else 1.0) if usable else 0.0
+            j00, j01 = m3[j + 1] * inv_m, -m1[j + 1] * inv_m
+            j10, j11 = -m2[j + 1] * inv_m, m0[j + 1] * inv_m
+            su0, su1, sv0, sv1 = -u_lo, u_hi, -v_lo, v_hi
+            x00, x01, x10, x11 = (j00 * su0 + j01 * sv0, j00 * su0 + j01 * sv1,
+                                  j00 * su1 + j01 * sv0, j00 * su1 + j01 * sv1)
+            y00, y01, y10, y11 = (j10 * su0 + j11 * sv0, j10 * su0 + j11 * sv1,
+                                  j10 * su1 + j11 * sv0, j10 * su1 + j11 * sv1)
+            cell_lo_x = max(-min(min(x00, x01), min(x10, x11)), 0.0)
+            cell_hi_x = max(max(max(x00, x01), max(x10, x11)), 0.0)
+            cell_lo_y = max(-min(min(y00, y01), min(y10, y11)), 0.0)
+            cell_hi_y = max(max(max(y00, y01), max(y10, y11)), 0.0)
+            # ... or half way to the linked neighbours, in pixels
+            lo_x = hi_x = lo_y = hi_y = 0.0
+            for nx, ny, near in ((xm[j + 2], ym[j + 2], lr[j + 1]), (xm[j], ym[j], lr[j]),
+                                 (xz[j + 1], yz[j + 1], lm[j + 1]),
+                                 (xa[j + 1], ya[j + 1], la[j + 1])):
+                lo_x, hi_x = _half_way(nx - x, near, lo_x, hi_x)
+                lo_y, hi_y = _half_way(ny - y, near, lo_y, hi_y)
+            lo_x = cell_lo_x if usable else lo_x
+            hi_x = cell_hi_x if usable else hi_x
+            lo_y = cell_lo_y if usable else lo_y
+            hi_y = cell_hi_y if usable else hi_y
+            # clamped to the image before the integer conversion
+            c0 = min(max(np.ceil(x - (lo_x + _RADIUS_EPS)), 0.0), wo)
+            c1 = max(min(np.floor(x + (hi_x + _RADIUS_EPS)), wo - 1.0), -1.0)
+            r0 = min(max(np.ceil(y - (lo_y + _RADIUS_EPS)), 0.0), ho)
+            r1 = max(min(np.floor(y + (hi_y + _RADIUS_EPS)), ho - 1.0), -1.0)
+            b0[j + 1] = np.int32(c0)
+            b1[j + 1] = np.int32(c1 if om[j + 1] else -1.0)
+            b2[j + 1] = np.int32(r0)
+            b3[j + 1] = np.int32(r1)
 
 
 @_njit
-def _splat_row(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z, best_id,
-               listed, out_u, out_v, out_d, i):
-    """Z-test every vertex of padded row ``i`` on the pixels of its footprint: those of its
-    box (the row's ``box``) that its model (the row's ``model``) maps into its source cell
-    (``_SOURCE_EPS`` beyond it towards linked neighbours).  The key is ``(float32 z, id)``,
-    smallest first, as the torch reference's packed key; the id is the padded flat index,
-    which orders vertices as the reference's ids do, and vertices go in that order, so a tie
-    keeps the smaller id.  A pixel a vertex wins gets that vertex's model evaluated at its
-    centre, ``a + M (p - x)``, in ``out_u, out_v, out_d`` (a later winner overwrites it).
-    ``listed``: scratch for the row's drawn vertices."""
+def _splat_rows(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z, best_id,
+                listed, out_u, out_v, out_d, i0, i1):
+    """Z-test every vertex of padded rows ``i0 < i <= i1`` on the pixels of its footprint:
+    those of its box (the block's ``box``) that its model (the block's ``model``) maps into
+    its source cell (``_SOURCE_EPS`` beyond it towards linked neighbours).  The key is
+    ``(float32 z, id)``, smallest first, as the torch reference's packed key; the id is the
+    padded flat index, which orders vertices as the reference's ids do, and vertices go in
+    that order, so a tie keeps the smaller id.  A pixel a vertex wins gets that vertex's
+    model evaluated at its centre, ``a + M (p - x)``, in ``out_u, out_v, out_d`` (a later
+    winner overwrites it).  ``listed``: scratch for a row's drawn vertices."""
     wv = pz.shape[1] - 2
     wp = wv + 2
-    c0, c1, r0, r1 = box[0], box[1], box[2], box[3]
-    count = 0
-    for j in range(wv):  # the vertices whose box holds a pixel, listed without a branch
-        listed[count] = j + 1
-        count += (c1[j + 1] >= c0[j + 1]) & (r1[j + 1] >= r0[j + 1])
-    zrow, xrow, yrow, drow = pz[i], px[i], py[i], pd[i]
-    m0, m1, m2, m3, m4, m5 = model[0], model[1], model[2], model[3], model[4], model[5]
-    lr, la, lm = link_row[i], link_col[i - 1], link_col[i]
-    bv, fv = vs[i] - vs[i - 1], vs[i + 1] - vs[i]
-    vi = vs[i]
-    for k in range(count):
-        j = listed[k]
-        z32 = np.float32(zrow[j])
-        vid = np.int32(i * wp + j)
-        x, y, uj, dj = xrow[j], yrow[j], us[j], drow[j]
-        a0, a1, a2, a3, a4, a5 = m0[j], m1[j], m2[j], m3[j], m4[j], m5[j]
-        u_lo, u_hi, v_lo, v_hi = _source_cell(us[j] - us[j - 1], us[j + 1] - us[j], bv, fv,
-                                              lr[j - 1], lr[j], la[j], lm[j])
-        # overlap towards linked neighbours only (a free side stays exact)
-        lo_u = -(u_lo + _SOURCE_EPS) if u_lo > 0 else -u_lo
-        hi_u = u_hi + _SOURCE_EPS if u_hi > 0 else u_hi
-        lo_v = -(v_lo + _SOURCE_EPS) if v_lo > 0 else -v_lo
-        hi_v = v_hi + _SOURCE_EPS if v_hi > 0 else v_hi
-        for r in range(r0[j], r1[j] + 1):
-            zb, ib = best_z[r], best_id[r]
-            ou, ov, od = out_u[r], out_v[r], out_d[r]
-            dy = r - y
-            for c in range(c0[j], c1[j] + 1):
-                dx = c - x
-                step_u = a0 * dx + a1 * dy
-                step_v = a2 * dx + a3 * dy
-                if (step_u >= lo_u and step_u <= hi_u and step_v >= lo_v and step_v <= hi_v
-                        and z32 < zb[c]):
-                    zb[c] = z32
-                    ib[c] = vid
-                    ou[c] = uj + step_u
-                    ov[c] = vi + step_v
-                    od[c] = dj + (a4 * dx + a5 * dy)
+    for i in range(i0 + 1, i1 + 1):
+        row = i - 1 - i0  # in the block buffers
+        c0, c1, r0, r1 = box[0, row], box[1, row], box[2, row], box[3, row]
+        count = 0
+        for j in range(wv):  # the vertices whose box holds a pixel, listed without a branch
+            listed[count] = j + 1
+            count += (c1[j + 1] >= c0[j + 1]) & (r1[j + 1] >= r0[j + 1])
+        zrow, xrow, yrow, drow = pz[i], px[i], py[i], pd[i]
+        m0, m1, m2, m3, m4, m5 = (model[0, row], model[1, row], model[2, row], model[3, row],
+                                  model[4, row], model[5, row])
+        lr, la, lm = link_row[i], link_col[i - 1], link_col[i]
+        bv, fv = vs[i] - vs[i - 1], vs[i + 1] - vs[i]
+        vi = vs[i]
+        for k in range(count):
+            j = listed[k]
+            z32 = np.float32(zrow[j])
+            vid = np.int32(i * wp + j)
+            x, y, uj, dj = xrow[j], yrow[j], us[j], drow[j]
+            a0, a1, a2, a3, a4, a5 = m0[j], m1[j], m2[j], m3[j], m4[j], m5[j]
+            u_lo, u_hi, v_lo, v_hi = _source_cell(us[j] - us[j - 1], us[j + 1] - us[j], bv,
+                                                  fv, lr[j - 1], lr[j], la[j], lm[j])
+            # overlap towards linked neighbours only (a free side stays exact)
+            lo_u = -(u_lo + _SOURCE_EPS) if u_lo > 0 else -u_lo
+            hi_u = u_hi + _SOURCE_EPS if u_hi > 0 else u_hi
+            lo_v = -(v_lo + _SOURCE_EPS) if v_lo > 0 else -v_lo
+            hi_v = v_hi + _SOURCE_EPS if v_hi > 0 else v_hi
+            for r in range(r0[j], r1[j] + 1):
+                zb, ib = best_z[r], best_id[r]
+                ou, ov, od = out_u[r], out_v[r], out_d[r]
+                dy = r - y
+                for c in range(c0[j], c1[j] + 1):
+                    dx = c - x
+                    step_u = a0 * dx + a1 * dy
+                    step_v = a2 * dx + a3 * dy
+                    if (step_u >= lo_u and step_u <= hi_u and step_v >= lo_v
+                            and step_v <= hi_v and z32 < zb[c]):
+                        zb[c] = z32
+                        ib[c] = vid
+                        ou[c] = uj + step_u
+                        ov[c] = vi + step_v
+                        od[c] = dj + (a4 * dx + a5 * dy)
 
 
 @_njit
@@ -547,9 +558,9 @@ class _Scratch:
         grid = (hv + 2, wv + 2)
         self.px, self.py, self.pz, self.pd = (np.zeros(grid) for _ in range(4))
         self.ok = np.zeros(grid, dtype=np.bool_)  # the ring stays False
-        # one vertex row's models and footprint boxes: made and consumed row by row
-        self.model = np.zeros((6, wv + 2))
-        self.box = np.zeros((4, wv + 2), dtype=np.int32)
+        # a block of vertex rows' models and footprint boxes: made and consumed in turn
+        self.model = np.zeros((6, _BLOCK, wv + 2))
+        self.box = np.zeros((4, _BLOCK, wv + 2), dtype=np.int32)
         # pairs of neighbours: one more row and column, past the last pair unlinked
         self.gaps = np.empty((4, wv + 3))
         self.link_row, self.link_col = (np.zeros((hv + 3, wv + 3), dtype=np.bool_)
@@ -612,10 +623,12 @@ def _vertex_coordinates(height: int, width: int):
 def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad,
                   out, grid, mask, px, py, pz, pd, ok, gaps, link_row, link_col, model, box,
                   listed, pairs, best_z, zbits, best_id, cover, dilated, closed, holes):
-    """Views ``b`` of a chunk, one after another through the same scratch.  Each vertex
-    row's models, footprints and z-test follow one another while the row is in cache (the
-    models and boxes are row buffers, never whole-grid arrays); the winners write their
-    attributes as they win, so no pass gathers models afterwards."""
+    """Views ``b`` of a chunk, one after another through the same scratch.  Each block of
+    vertex rows has its models, footprints and z-test in turn while it is in cache (the
+    models and boxes are block buffers, never whole-grid arrays; blocks rather than single
+    rows, since every call of a compiled function costs a reference count per array
+    argument); the winners write their attributes as they win, so no pass gathers models
+    afterwards."""
     batch = coeffs.shape[0]
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
@@ -629,12 +642,13 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
         _links(px, py, ok, gaps, link_row, link_col)
         best_z[:, :] = np.inf
         best_id[:, :] = -1
-        for i in range(hv):
-            _model_row(px, py, pd, ok, us_pad, vs_pad, i, model)
-            _footprint_row(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, ho, wo,
-                           i)
-            _splat_row(px, py, pz, pd, us_pad, vs_pad, link_row, link_col, model, box, best_z,
-                       best_id, listed, out_u, out_v, out_d, i + 1)
+        for i0 in range(0, hv, _BLOCK):
+            i1 = min(i0 + _BLOCK, hv)
+            _model_rows(px, py, pd, ok, us_pad, vs_pad, i0, i1, model)
+            _footprint_rows(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, ho, wo,
+                            i0, i1)
+            _splat_rows(px, py, pz, pd, us_pad, vs_pad, link_row, link_col, model, box,
+                        best_z, best_id, listed, out_u, out_v, out_d, i0, i1)
         count = _wall_pairs(ok, link_row, link_col, pairs)
         flat_x, flat_y, flat_z, flat_d = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
         if count:

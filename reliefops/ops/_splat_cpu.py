@@ -5,15 +5,17 @@ view: the warped texel vertex grid is projected to pixels; neighbours are linked
 lie on one surface; every vertex covers the pixels that its first-order model maps into its
 source cell, with a z-test on camera depth; unlinked neighbours are joined by wall lines; one
 ring of holes is filled from the farther neighbour within the closing of the coverage; each
-covered pixel evaluates its winner's model.  The torch function is the reference (any
-device; the same winners, so float64 agrees to rounding); this kernel does the same work in
-a few passes over the padded vertex grid instead of about a hundred whole-array torch
-operations (a 256x256 view: about 1.1 ms against 44 ms; ``docs/design-decisions.md`` §6c
-says what each pass does to vectorise).
+covered pixel holds its winner's model evaluated at its centre.  The torch function is the
+reference (any device; the same winners, so float64 agrees to rounding); this kernel does the
+same work in a few passes over the padded vertex grid instead of about a hundred whole-array
+torch operations (a 256x256 view: about 1.2 ms against 44 ms; ``docs/design-decisions.md``
+§6c says what each pass does to vectorise).  The models, footprints and z-test go block of
+vertex rows by block through small buffers, and a winning vertex writes its attributes as it
+wins, so no model of the whole grid is ever stored.
 
-Scratch memory (the vertex grid's projection, links and models, the z-buffer, the fill's
-byte images) is kept between calls (:class:`_ScratchPool`): fresh pages would be paid in
-first-touch page faults on every call.
+Scratch memory (the vertex grid's projection and links, the block buffers, the z-buffer, the
+fill's byte images) is kept between calls (:class:`_ScratchPool`): fresh pages would be paid
+in first-touch page faults on every call.
 """
 
 from __future__ import annotations

@@ -137,6 +137,16 @@ def _jacobian(x, y, d, me, xr, yr, dr, okr, xl, yl, dl, okl, xd, yd, dd, okd, xu
     return rx, ry, ru, rd, cx, cy, cv, cd, inv_det
 
 
+@_njit_inline
+def _model(rx, ry, ru, rd, cx, cy, cv, cd, inv_det):
+    """The six model coefficients ``du/dx, du/dy, dv/dx, dv/dy, dd/dx, dd/dy`` from a
+    vertex's differences (:func:`_jacobian`): ``M = [da_row da_col] inv([[rx, cx], [ry,
+    cy]])``, with ``da = (ru, 0)`` for u, ``(0, cv)`` for v and ``(rd, cd)`` for d.  One
+    formula for the row passes and for a filled hole's winner, so both get the same bits."""
+    return (ru * cy * inv_det, -ru * cx * inv_det, -cv * ry * inv_det, cv * rx * inv_det,
+            (rd * cy - cd * ry) * inv_det, (cd * rx - rd * cx) * inv_det)
+
+
 @_njit
 def _model_rows(px, py, pd, ok, us, vs, i0, i1, model):
     """The derivative of the attributes ``(u, v, d)`` w.r.t. pixel position of every vertex
@@ -164,14 +174,11 @@ def _model_rows(px, py, pd, ok, us, vs, i0, i1, model):
                     xz[j + 1], yz[j + 1], dz[j + 1], oz[j + 1],
                     xa[j + 1], ya[j + 1], da[j + 1], oa[j + 1],
                     us[j + 2] - us[j + 1], us[j + 1] - us[j], fv, bv)
-                if half == 0:  # attribute u: da_row = ru, da_col = 0; v: 0, cv
-                    ma[j + 1] = ru * cy * inv_det
-                    mb[j + 1] = -ru * cx * inv_det
-                    mc[j + 1] = -cv * ry * inv_det
-                else:  # ... and d: rd, cd
-                    ma[j + 1] = cv * rx * inv_det
-                    mb[j + 1] = (rd * cy - cd * ry) * inv_det
-                    mc[j + 1] = (cd * rx - rd * cx) * inv_det
+                m0, m1, m2, m3, m4, m5 = _model(rx, ry, ru, rd, cx, cy, cv, cd, inv_det)
+                if half == 0:  # (the other three are dead code in each pass)
+                    ma[j + 1], mb[j + 1], mc[j + 1] = m0, m1, m2
+                else:
+                    ma[j + 1], mb[j + 1], mc[j + 1] = m3, m4, m5
 
 
 @_njit_inline
@@ -188,8 +195,7 @@ def _vertex_model(px, py, pd, ok, us, vs, n):
         px[n + wp], py[n + wp], pd[n + wp], ok[n + wp],
         px[n - wp], py[n - wp], pd[n - wp], ok[n - wp],
         us[j + 1] - us[j], us[j] - us[j - 1], vs[i + 1] - vs[i], vs[i] - vs[i - 1])
-    return (ru * cy * inv_det, -ru * cx * inv_det, -cv * ry * inv_det, cv * rx * inv_det,
-            (rd * cy - cd * ry) * inv_det, (cd * rx - rd * cx) * inv_det)
+    return _model(rx, ry, ru, rd, cx, cy, cv, cd, inv_det)
 
 
 @_njit

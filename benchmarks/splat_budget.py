@@ -144,33 +144,23 @@ def render_split(tex, frame, cam, rounds: int) -> dict[str, float]:
 # -- the kernel's passes -----------------------------------------------------------------------
 
 @_njit
-def _all_models(px, py, pd, ok, us, vs, model):
-    for i0 in range(0, px.shape[0] - 2, S._BLOCK):
-        i1 = min(i0 + S._BLOCK, px.shape[0] - 2)
-        S._model_rows(px, py, pd, ok, us, vs, i0, i1, model)
-
-
-@_njit
-def _all_footprints(px, py, pd, ok, us, vs, link_row, link_col, model, box, ho, wo):
-    """The footprints of every block (each after its block's models, which it needs)."""
-    for i0 in range(0, px.shape[0] - 2, S._BLOCK):
-        i1 = min(i0 + S._BLOCK, px.shape[0] - 2)
-        S._model_rows(px, py, pd, ok, us, vs, i0, i1, model)
-        S._footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i0, i1)
-
-
-@_njit
-def _all_z_tests(px, py, pz, pd, ok, us, vs, link_row, link_col, model, box, best_z,
+def _block_steps(steps, px, py, pz, pd, ok, us, vs, link_row, link_col, model, box, best_z,
                  best_id, listed, out_u, out_v, out_d, ho, wo):
-    """The z-test of every block (each after its block's models and footprints)."""
-    best_z[:, :] = np.inf
-    best_id[:, :] = -1
+    """The kernel's block loop with its first ``steps`` steps of each block (1: models; 2:
+    + footprints; 3: + z-test, after clearing the z-buffer): each step needs the block's
+    earlier ones."""
+    if steps >= 3:
+        best_z[:, :] = np.inf
+        best_id[:, :] = -1
     for i0 in range(0, px.shape[0] - 2, S._BLOCK):
         i1 = min(i0 + S._BLOCK, px.shape[0] - 2)
         S._model_rows(px, py, pd, ok, us, vs, i0, i1, model)
-        S._footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i0, i1)
-        S._splat_rows(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z, best_id,
-                      listed, out_u, out_v, out_d, i0, i1)
+        if steps >= 2:
+            S._footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i0,
+                              i1)
+        if steps >= 3:
+            S._splat_rows(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z,
+                          best_id, listed, out_u, out_v, out_d, i0, i1)
 
 
 def kernel_passes(tex, frame, cam, repeats: int) -> list[dict]:
@@ -197,9 +187,12 @@ def kernel_passes(tex, frame, cam, repeats: int) -> list[dict]:
     flat = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
     count = S._wall_pairs(ok, link_row, link_col, pairs)
 
-    def z_test():
-        _all_z_tests(px, py, pz, pd, ok, us_pad, vs_pad, link_row, link_col, model, box,
-                     best_z, best_id, listed, out_u, out_v, out_d, ho, wo)
+    def blocks(steps):
+        return lambda: _block_steps(steps, px, py, pz, pd, ok, us_pad, vs_pad, link_row,
+                                    link_col, model, box, best_z, best_id, listed, out_u,
+                                    out_v, out_d, ho, wo)
+
+    z_test = blocks(3)
 
     def walls():
         S._wall_pairs(ok, link_row, link_col, pairs)
@@ -219,9 +212,8 @@ def kernel_passes(tex, frame, cam, repeats: int) -> list[dict]:
         "project": lambda: S._project(disp[0], valid_tex[0], coeffs[0], near, in_front[0], us,
                                       vs, px, py, pz, pd, ok),
         "links": lambda: S._links(px, py, ok, gaps, link_row, link_col),
-        "models": lambda: _all_models(px, py, pd, ok, us_pad, vs_pad, model),
-        "+ footprints": lambda: _all_footprints(px, py, pd, ok, us_pad, vs_pad,
-                                                       link_row, link_col, model, box, ho, wo),
+        "models": blocks(1),
+        "+ footprints": blocks(2),
         "+ z-test (and its clear)": z_test,
         "wall pairs + lines": walls,
         "hole filling (copy + fill)": fill,

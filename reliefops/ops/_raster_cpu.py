@@ -198,7 +198,9 @@ def _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, det, fron
     a1 = dx * e2y - e2x * dy
     a2 = e1x * dy - dx * e1y
     a0 = det - a1 - a2
-    if min(a0, min(a1, a2)) * front < -_BARY_EPS * det * front:
+    # Scaled by ``front`` (the sign of ``det``) the edge functions are ``|det| * l``: the
+    # test must see them so, or for a clockwise triangle the minimum picks the wrong one.
+    if min(a0 * front, min(a1 * front, a2 * front)) < -_BARY_EPS * det * front:
         return
     inv_det = 1.0 / det
     l1 = a1 * inv_det

@@ -53,7 +53,10 @@ def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: 
         The relief is the bilinear, border-clamped height field of ``tex.displacement`` over
         the quad ``[0, W] x [0, H]`` (texel centres at half integers), with no side walls.
         A ray hits where it first crosses from the viewer's side of the surface to the other
-        (from above to below for ``side="front"``; from below to above for ``"back"``).
+        (from above to below for ``side="front"``; from below to above for ``"back"``) over
+        a texel that holds surface.  A ray that enters the relief's box through a side below
+        the surface, or passes under the surface of an empty texel, hits nothing there: it
+        can only hit where it later comes through the surface from the viewer's side.
         Pixel rays are ``R^T K^-1 (x, y, 1)`` (OpenCV, pixel centres at integers), so the ray
         parameter at the hit is the camera depth.
 
@@ -143,24 +146,44 @@ def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: 
         fractions = torch.linspace(0, 1, steps + 1, dtype=dtype, device=device)
         ts = t0[..., None] + (t1 - t0)[..., None] * fractions  # (B, n, S+1)
         p = el[:, :, None, None] + ts[:, None] * dl[..., None]
-        surf, exists = _height_at(disp, valid, p[:, 0].flatten(1), p[:, 1].flatten(1),
-                                  all_items)
-        surf, exists = surf.reshape(ts.shape), exists.reshape(ts.shape)
-        # > 0 on the viewer's side of the surface (or where there is none).
-        gap = sign * (p[:, 2] - surf)
-        gap = torch.where(exists, gap, torch.ones_like(gap))
-        crossing = (gap[..., :-1] > 0) & (gap[..., 1:] <= 0) & exists[..., 1:]
-        hit = crossing.any(-1) & ok
-        first = crossing.to(torch.int8).argmax(-1)
-        lo = torch.gather(ts, -1, first[..., None])[..., 0]
-        hi = torch.gather(ts, -1, (first + 1)[..., None])[..., 0]
-        for _ in range(refinements):
-            mid = 0.5 * (lo + hi)
-            pm = point(mid)
-            sm, _ = _height_at(disp, None, pm[:, 0], pm[:, 1], all_items)
-            below = sign * (pm[:, 2] - sm) <= 0
-            hi = torch.where(below, mid, hi)
-            lo = torch.where(below, lo, mid)
+        surf, _ = _height_at(disp, None, p[:, 0].flatten(1), p[:, 1].flatten(1), all_items)
+        # > 0 on the viewer's side of the surface.  The border-clamped height is continuous
+        # over the whole segment (and beyond a mask's edge), so a ray that enters the box
+        # through a side, or passes an empty texel, below the surface stays below: there are
+        # no side walls, and it hits only where it later comes down through the surface.
+        gap = sign * (p[:, 2] - surf.reshape(ts.shape))
+        crossing = (gap[..., :-1] > 0) & (gap[..., 1:] <= 0) & ok[..., None]
+        if valid is not None:  # a crossing next to an empty texel may still lie on a valid one
+            _, exists = _height_at(disp, valid, p[:, 0].flatten(1), p[:, 1].flatten(1),
+                                   all_items)
+            exists = exists.reshape(ts.shape)
+            crossing &= exists[..., :-1] | exists[..., 1:]
+        hit = torch.zeros_like(ok)
+        hi = t0
+        pending = crossing.any(-1)
+        # The first crossing of each ray, refined; with a mask, a crossing that lands on an
+        # empty texel is no surface, and the ray goes on to its next one.  Each round
+        # settles or discards one crossing per ray, so the loop ends.
+        while bool(pending.any()):
+            first = crossing.to(torch.int8).argmax(-1)
+            lo_k = torch.gather(ts, -1, first[..., None])[..., 0]
+            hi_k = torch.gather(ts, -1, (first + 1)[..., None])[..., 0]
+            for _ in range(refinements):
+                mid = 0.5 * (lo_k + hi_k)
+                pm = point(mid)
+                sm, _ = _height_at(disp, None, pm[:, 0], pm[:, 1], all_items)
+                below = sign * (pm[:, 2] - sm) <= 0
+                hi_k = torch.where(below, mid, hi_k)
+                lo_k = torch.where(below, lo_k, mid)
+            found = pending
+            if valid is not None:
+                pk = point(hi_k)
+                _, on_surface = _height_at(disp, valid, pk[:, 0], pk[:, 1], all_items)
+                found = pending & on_surface
+            hi = torch.where(found, hi_k, hi)
+            hit |= found
+            crossing.scatter_(-1, first[..., None], False)
+            pending = pending & ~found & crossing.any(-1)
         ph = point(hi)
         sh, _ = _height_at(disp, None, ph[:, 0], ph[:, 1], all_items)
         coords[:, :, sl] = torch.where(hit[:, None], ph[:, :2], torch.zeros_like(ph[:, :2]))

@@ -208,3 +208,56 @@ def test_splat_kernel_constants_are_the_references():
                  "_MAX_LINK_GAP"):
         assert getattr(_splat_cpu, name) == getattr(_splat, name), name
     assert _splat_cpu.FILL_ITERATIONS == _splat.VIEW_FILL_ITERATIONS
+
+
+def _median_pixels_per_texel(out) -> float:
+    """Median magnification of a render (pixels per texel, from the source coordinates'
+    differences between neighbouring pixels)."""
+    c = out.coords[0]
+    dx, dy = c[:, :-1, 1:] - c[:, :-1, :-1], c[:, 1:, :-1] - c[:, :-1, :-1]
+    det = (dx[0] * dy[1] - dx[1] * dy[0]).abs()
+    det = det[torch.isfinite(det) & (det > 0)]
+    return float(torch.median(det.rsqrt()))
+
+
+def _magnified_view(frame, tex, eye, pixels_per_texel, dtype=torch.float64):
+    """A camera at ``eye`` looking at the quad's centre with the focal length that gives
+    the wanted median magnification, and an image that holds the whole relief box."""
+    import math
+
+    def view(focal):
+        pose = ro.Camera.look_at(eye, torch.zeros(3, dtype=dtype),
+                                 torch.tensor([0.0, -1, 0], dtype=dtype),
+                                 torch.eye(3, dtype=dtype), (1, 1))
+        o, a, b, f = frame.origin[0], frame.u_axis[0], frame.v_axis[0], frame.height[0]
+        box = torch.stack([o + i * a + j * b + k * f for i in (0, 1) for j in (0, 1)
+                           for k in (0, 1)]) @ pose.R[0].T + pose.t[0]
+        xy = box[:, :2] / box[:, 2:]
+        lo, hi = xy.min(0).values, xy.max(0).values
+        w, h = (int(math.ceil(float(x) * focal)) + 6 for x in hi - lo)
+        principal = -lo * focal + 3.41  # silhouettes off the pixel centres
+        K = torch.tensor([[focal, 0, float(principal[0])], [0, focal, float(principal[1])],
+                          [0, 0, 1]], dtype=dtype)
+        return ro.Camera(K[None], pose.R, pose.t, (h, w))
+
+    # the magnification scales with the focal length (the same rays, a scaled image)
+    measured = _median_pixels_per_texel(ro.render(tex, frame, view(70.0)))
+    return view(70.0 * pixels_per_texel / measured)
+
+
+@pytest.mark.parametrize("pixels_per_texel", [1, 2, 4, 6, 8])
+def test_splat_covers_what_mesh_covers_up_to_8_pixels_per_texel(monkeypatch, pixels_per_texel):
+    """The engine tests' scene (bumps and a block) from its three eyes, magnified to a median
+    of 1-8 pixels per texel: splat's mask against mesh's, IoU >= 0.98 in each view, by the
+    kernel and by the torch reference (before the fix: 0.977 at 4, 0.949 at 6, 0.940 at 8;
+    links compared each gap with its neighbours', which the quad's half-texel border ring,
+    foreshortened walls and the 16-pixel link cap broke)."""
+    tex, frame, cam = _scene()
+    for eye in cam.center:
+        view = _magnified_view(frame, tex, eye, pixels_per_texel)
+        mesh = ro.render(tex, frame, view)
+        kernel = ro.render(tex, frame, view, method="splat")
+        reference = _splat_reference(monkeypatch, tex, frame, view)
+        for out in (kernel, reference):
+            iou = float((out.mask & mesh.mask).sum() / (out.mask | mesh.mask).sum())
+            assert iou >= 0.98, (eye.tolist(), iou)

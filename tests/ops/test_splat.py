@@ -177,3 +177,136 @@ def test_render_splat_against_the_ray_marcher_and_mesh():
     # measured at 40 texels (drawn in the view): 41.0 / 46.5 dB, IoU 0.991 / 0.997, median
     # depth error 2e-4
     check_against_truth_and_mesh("splat", psnr_min=36.0, coords_median_max=0.05)
+
+
+# -- render(method="splat")'s output contract with the camera close above the relief ------
+
+
+def _smooth_relief(size=32, top=0.8, seed=0, dtype=torch.float64):
+    """Colour and a smooth displacement (four gaussians scaled to ``top``) of ``size``^2."""
+    generator = torch.Generator().manual_seed(seed)
+    v, u = torch.meshgrid(torch.arange(size, dtype=dtype) + 0.5,
+                          torch.arange(size, dtype=dtype) + 0.5, indexing="ij")
+    disp = torch.zeros_like(u)
+    for _ in range(4):
+        cu, cv = (torch.rand(2, generator=generator, dtype=dtype) * size).tolist()
+        sigma = float(torch.rand(1, generator=generator, dtype=dtype)) * size / 4 + size / 10
+        disp = disp + torch.exp(-((u - cu) ** 2 + (v - cv) ** 2) / (2 * sigma * sigma))
+    color = torch.stack([torch.sin(u / 3) * 0.5 + 0.5, torch.cos(v / 4) * 0.5 + 0.5,
+                         (u + v) / (2 * size)])[None]
+    return color, (disp / disp.max() * top)[None, None]
+
+
+def _orbit_view(color, disp, distance, elevation, azimuth, height_scale=0.25, focal=20.0,
+                size=(48, 48), transposed=False, side="front"):
+    """A unit quad at the origin (relief towards -z) seen from ``distance`` at ``elevation``
+    degrees, looking at its centre.  ``transposed``: u and v axes swapped and the texture
+    transposed (the same world surface, the other handedness); ``side="back"``: the
+    height flipped (the camera on the far side of it, relief measured away from it)."""
+    import math
+
+    import reliefops as ro
+
+    dtype = disp.dtype
+    frame = ro.ReliefFrame.from_quad(torch.zeros(3, dtype=dtype), (1.0, 1.0),
+                                     height_scale=height_scale)
+    if transposed:
+        frame = ro.ReliefFrame(frame.origin, frame.v_axis, frame.u_axis, frame.height)
+        color, disp = color.transpose(-1, -2), disp.transpose(-1, -2)
+    if side == "back":
+        frame = ro.ReliefFrame(frame.origin, frame.u_axis, frame.v_axis, -frame.height)
+    el, az = math.radians(elevation), math.radians(azimuth)
+    eye = distance * torch.tensor([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
+                                   -math.sin(el)], dtype=dtype)
+    h, w = size
+    K = torch.tensor([[focal, 0, (w - 1) / 2], [0, focal, (h - 1) / 2], [0, 0, 1]], dtype=dtype)
+    cam = ro.Camera.look_at(eye, torch.zeros(3, dtype=dtype),
+                            torch.tensor([0.0, 0.0, -1.0], dtype=dtype), K, size)
+    return ro.ReliefTexture(color, disp), frame, cam
+
+
+def _render_splat(tex, frame, cam, engine, side="front"):
+    """``render(method="splat")`` by the compiled kernel or the torch reference."""
+    import reliefops as ro
+    from reliefops.ops import _raster_cpu
+
+    if engine == "kernel" and not _raster_cpu.AVAILABLE:
+        pytest.skip("numba is not installed")
+    previous = _raster_cpu.AVAILABLE
+    _raster_cpu.AVAILABLE = engine == "kernel"
+    try:
+        return ro.render(tex, frame, cam, method="splat", side=side)
+    finally:
+        _raster_cpu.AVAILABLE = previous
+
+
+def _contract_violations(out, tex_size) -> dict[str, int]:
+    """Pixels that break render's output contract: depth finite and > 0 exactly where the
+    mask is set (+inf elsewhere), coords within ``[0, W] x [0, H]`` where set, finite
+    colour."""
+    height, width = tex_size
+    m, depth = out.mask, out.depth
+    u, v = out.coords[:, 0:1], out.coords[:, 1:2]
+    return {"depth": int((m & ~(torch.isfinite(depth) & (depth > 0))).sum()),
+            "empty_depth": int((~m & ~torch.isposinf(depth)).sum()),
+            "coords": int((m & ~((u >= 0) & (u <= width) & (v >= 0) & (v <= height))).sum()),
+            "color": int((~torch.isfinite(out.color)).sum())}
+
+
+@pytest.mark.parametrize("engine", ["kernel", "torch"])
+def test_render_splat_close_above_the_relief_keeps_its_contract(engine):
+    """The issue's scene: 32 x 32 texels of smooth relief up to 0.8, height 0.25, the camera
+    0.35 from the centre at 40 degrees (its height 0.90, just above the tallest texel).
+    Before the fix: negative depths (the linear model covered pixels whose rays rise), coords
+    down to u = -0.66 (the fill extrapolated a model a pixel past its cell) and about 900
+    pixels fewer than mesh covers (footprints beyond 16 pixels became lattices of lines)."""
+    import reliefops as ro
+
+    color, disp = _smooth_relief()
+    tex, frame, cam = _orbit_view(color, disp, 0.35, 40.0, 180.0)
+    out = _render_splat(tex, frame, cam, engine)
+    assert _contract_violations(out, tex.size) == {"depth": 0, "empty_depth": 0, "coords": 0,
+                                                   "color": 0}
+    mesh = ro.render(tex, frame, cam, method="mesh")
+    iou = float((out.mask & mesh.mask).sum() / (out.mask | mesh.mask).sum())
+    assert iou >= 0.97, iou
+
+
+def _random_view(rng, transposed, side):
+    """A seeded scene: smooth relief (with a block, walls, in some), the camera above the
+    tallest texel at a close, far or grazing distance and elevation, any focal length
+    (minified to magnified)."""
+    import math
+
+    color, disp = _smooth_relief(top=float(rng.uniform(0.2, 1.0)), seed=int(rng.integers(1e6)))
+    if rng.random() < 0.4:
+        i0, j0 = (int(k) for k in rng.integers(0, 24, 2))
+        disp[..., i0:i0 + 6, j0:j0 + 6] = float(rng.uniform(0.3, 1.0))
+    height_scale = float(rng.uniform(0.1, 0.4))
+    elevation = float(rng.choice([rng.uniform(6, 20), rng.uniform(20, 85)]))
+    lowest = height_scale * float(disp.max()) / math.sin(math.radians(elevation)) * 1.02
+    distance = max(lowest, float(math.exp(rng.uniform(math.log(0.2), math.log(4.0)))))
+    size = (int(rng.integers(32, 80)), int(rng.integers(32, 80)))
+    focal = float(math.exp(rng.uniform(math.log(0.1), math.log(1.5)))) * size[1]
+    return _orbit_view(color, disp, distance, elevation, float(rng.uniform(0, 360)),
+                       height_scale, focal, size, transposed, side)
+
+
+@pytest.mark.parametrize("transposed", [False, True], ids=["frame", "transposed_frame"])
+@pytest.mark.parametrize("side", ["front", "back"])
+def test_render_splat_keeps_its_contract_on_random_views_above_the_relief(transposed, side):
+    """A seeded sweep of close, far and grazing cameras above the relief, minified to
+    magnified, on both handednesses and sides: no contract violation anywhere, the torch
+    reference and the kernel alike (before the fix: 31 of 300 such scenes broke it)."""
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    for k in range(12):
+        tex, frame, cam = _random_view(rng, transposed, side)
+        for engine in ("torch", "kernel"):
+            try:
+                out = _render_splat(tex, frame, cam, engine, side)
+            except pytest.skip.Exception:
+                continue
+            bad = _contract_violations(out, tex.size)
+            assert not any(bad.values()), (k, engine, bad)

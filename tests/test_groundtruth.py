@@ -336,3 +336,60 @@ def test_back_side_sees_the_surface_from_below():
     assert not raymarch(tex, frame, front, side="back").mask.any()
     with pytest.raises(ValueError, match="side"):
         raymarch(tex, frame, front, side="up")
+
+
+def _low_camera(frame, tex_size, azimuth_deg, elevation_deg, side):
+    """A camera low over (or, for ``side="back"``, under) the quad, looking across it from
+    ``azimuth_deg`` (in the quad's (u, v) axes), framing the whole quad."""
+    az = math.radians(azimuth_deg)
+    cam = camera_towards(frame, (math.cos(az), math.sin(az)), elevation_deg, 3.0,
+                         size=(36, 48), focal=45.0)
+    if side == "front":
+        return cam
+    center = frame.origin[0] + 0.5 * frame.u_axis[0] + 0.5 * frame.v_axis[0]
+    n = frame.normal[0]
+    eye = cam.center[0] - 2 * ((cam.center[0] - center) @ n) * n
+    return Camera.look_at(eye, center, n, cam.K, size=cam.size)
+
+
+@pytest.mark.parametrize("side", ["front", "back"])
+@pytest.mark.parametrize("swap_axes", [False, True])
+def test_raised_plate_has_no_side_walls(side, swap_axes):
+    """A constant d = 0.5 is a plate at half height: seen from low, from every diagonal, on
+    either side and with either handedness (u_axis and v_axis swapped), the truth is exactly
+    the plate (rays that enter the volume through a side below it hit nothing there)."""
+    H, W, level = 9, 11, 0.5
+    frame = tilted_frame(height_scale=0.6)
+    if swap_axes:
+        frame = ReliefFrame(frame.origin, frame.v_axis, frame.u_axis, frame.height)
+    tex = ReliefTexture(torch.rand(1, 3, H, W), torch.full((1, 1, H, W), level))
+    for azimuth in (35.0, 125.0, 215.0, 305.0):
+        cam = _low_camera(frame, (H, W), azimuth, 14.0, side)
+        truth = raymarch(tex, frame, cam, side=side)
+        s, u, v = plane_hits(frame, (H, W), cam, level)
+        # Rays through the plate's very edge are ties between hit and miss.
+        to_edge = torch.stack([u, W - u, v, H - v]).amin(0).abs()
+        decided = to_edge > 1e-6
+        assert int(torch.isfinite(s).sum()) > 50
+        assert bool(truth.below.any())  # rays did pass under the plate
+        assert torch.equal(truth.mask.reshape(-1)[decided], torch.isfinite(s)[decided])
+
+
+def test_no_walls_around_empty_texels():
+    """A plate at d = 0.5 with a hole of empty texels: rays that pass under the hole's plate
+    and come out under the valid texels beyond hit nothing; the truth is the plane hits over
+    valid texels."""
+    H, W, level = 10, 10, 0.5
+    frame = tilted_frame(height_scale=0.6)
+    mask = torch.ones(1, 1, H, W, dtype=torch.bool)
+    mask[..., 3:7, 2:8] = False
+    tex = ReliefTexture(torch.rand(1, 3, H, W), torch.full((1, 1, H, W), level), mask=mask)
+    cam = _low_camera(frame, (H, W), 60.0, 25.0, "front")
+    truth = raymarch(tex, frame, cam)
+    s, u, v = plane_hits(frame, (H, W), cam, level)
+    j, i = u.floor().clamp(0, W - 1).long(), v.floor().clamp(0, H - 1).long()
+    expected = torch.isfinite(s) & mask.reshape(-1)[i * W + j]
+    off_grid = ((u - u.round()).abs() > 1e-6) & ((v - v.round()).abs() > 1e-6)
+    assert int((torch.isfinite(s) & ~expected).sum()) > 20  # the hole is in view
+    assert bool(truth.below.any())
+    assert torch.equal(truth.mask.reshape(-1)[off_grid], expected[off_grid])

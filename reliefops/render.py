@@ -15,7 +15,7 @@ from reliefops import _validation as V
 from reliefops.ops import _raster_cpu, _splat_cpu
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
-from reliefops.ops.raster import rasterize_grid_mesh
+from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from reliefops.types import Camera, CubeMap, ReliefFrame, ReliefTexture, RenderResult
 
 __all__ = ["render", "SHADINGS", "EYE_MODES", "RENDER_METHODS", "visible_surface"]
@@ -227,7 +227,10 @@ def _mesh_torch(tex, frame, cam, front, near, batch):
     valid = valid_v & (z > near)
     inv_z = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)),
                         torch.zeros_like(z))
-    values, weight, mask = rasterize_grid_mesh(pixels, inv_z, valid, attributes, cam.size, front)
+    # the triangulation is the texture's (its mask, not the view's near plane)
+    diagonal = cell_diagonals(attributes[:, 2:3], valid_v)
+    values, weight, mask = rasterize_grid_mesh(pixels, inv_z, valid, attributes, cam.size, front,
+                                               diagonal=diagonal)
     depth = torch.where(mask, 1.0 / torch.where(mask, weight, torch.ones_like(weight)),
                         torch.full_like(weight, float("inf")))
     return values, depth, mask
@@ -255,16 +258,39 @@ def _splat_torch(tex, frame, cam, in_front, near, batch):
     displacement found."""
     from reliefops.ops._splat import VIEW_FILL_ITERATIONS, splat_warp
 
+    height, width = tex.size
     points, attributes, valid = _vertex_points(tex, frame, batch)
     pixels, z = _fetch.project_points(points, cam)
     valid = valid & (z > near) & in_front[:, None, None, None]
     pixels = torch.where(valid, pixels, torch.zeros_like(pixels))
     key = torch.where(valid, z, torch.ones_like(z))
-    values, mask = splat_warp(pixels, key, valid, attributes, cam.size, VIEW_FILL_ITERATIONS)
-    _, z_plane, _ = _fetch.plane_intersections(frame, cam, tex.size)
+    # The local magnification at fixed displacement, pixels per unit of source u and v (max
+    # norm): with c = K R axis / size, d(pixel)/du = (c_xy - pixel c_z) / z.  The links
+    # compare each gap with it (a wall is a gap its source step does not explain).
+    KR = cam.K @ cam.R
+    safe_z = torch.where(valid, z, torch.ones_like(z))
+    tangents = []
+    for axis, size in ((frame.u_axis, width), (frame.v_axis, height)):
+        c = (KR @ (axis / size)[..., None])[..., 0][:, :, None, None]  # (B, 3, 1, 1)
+        step = (c[:, :2] - pixels * c[:, 2:3]) / safe_z
+        tangents.append(step.abs().amax(1, keepdim=True))
+    values, mask = splat_warp(pixels, key, valid, attributes, cam.size, VIEW_FILL_ITERATIONS,
+                              tangents=torch.cat(tangents, 1))
+    # Depth where the pixel's ray reaches the displacement found, (d - h) / (q . p): q . p
+    # the rate at which the ray (at unit camera depth) changes height (in units of
+    # `height`), h the camera's height.  With the camera outside the relief volume and d
+    # within the texels' range, d - h has one sign; a pixel whose ray does not go towards
+    # the relief (a footprint's linear model reaching past the horizon) sees nothing there.
+    basis_inv = torch.linalg.inv(_prewarp._plane_basis(frame, tex.size).double())
+    rate = (basis_inv @ cam.R.double().transpose(-1, -2) @ torch.linalg.inv(cam.K.double()))
+    ys, xs = torch.meshgrid(torch.arange(cam.size[0], dtype=torch.float64, device=z.device),
+                            torch.arange(cam.size[1], dtype=torch.float64, device=z.device),
+                            indexing="ij")
+    slope = (rate[:, 2, 0, None, None] * xs + rate[:, 2, 1, None, None] * ys
+             + rate[:, 2, 2, None, None])[:, None].to(values.dtype)
     h = _prewarp.frame_coordinates(frame, cam.center, tex.size)[:, 2, None, None, None]
-    safe_h = torch.where(h != 0, h, torch.ones_like(h))
-    depth = z_plane.to(values.dtype) * (safe_h - values[:, 2:3]) / safe_h
+    depth = (values[:, 2:3] - h.to(values.dtype)) / slope
+    mask = mask & torch.isfinite(depth) & (depth > 0)
     depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
     return values, depth, mask
 

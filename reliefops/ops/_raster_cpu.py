@@ -83,10 +83,13 @@ def _clamped_barycentric(dx, dy, e1x, e1y, e2x, e2y, det):
 
 
 @_njit
-def _visibility(px, py, weight, valid, front, ho, wo, best_w, best_tri, best_bary):  # noqa: C901
+def _visibility(px, py, weight, valid, front, diagonal, ho, wo, best_w, best_tri,
+                best_bary):  # noqa: C901
     """Z-buffered scanline rasterisation of the two triangles of every cell.
 
-    px, py, weight: (B, Hv, Wv) float64; valid: (B, Hv, Wv) bool; front: (B,) float64.
+    px, py, weight: (B, Hv, Wv) float64; valid: (B, Hv, Wv) bool; front: (B,) float64;
+    diagonal: (B, Hv-1, Wv-1) bool (True: the cell is split along v[i,j]-v[i+1,j+1], see
+    :func:`reliefops.ops.raster.rasterize_grid_mesh` for the vertex order).
     Writes best_w (B, ho, wo) (0 = empty), best_tri (B, ho, wo) (cell*2 + k, -1 = empty),
     best_bary (B, ho, wo, 3).
     """
@@ -94,8 +97,14 @@ def _visibility(px, py, weight, valid, front, ho, wo, best_w, best_tri, best_bar
     for b in range(batch):
         for i in range(hv - 1):
             for j in range(wv - 1):
+                along_ad = diagonal[b, i, j]
                 for k in range(2):
-                    if k == 0:
+                    if along_ad:
+                        if k == 0:
+                            i0, j0, i1, j1, i2, j2 = i, j, i, j + 1, i + 1, j + 1
+                        else:
+                            i0, j0, i1, j1, i2, j2 = i, j, i + 1, j + 1, i + 1, j
+                    elif k == 0:
                         i0, j0, i1, j1, i2, j2 = i, j, i, j + 1, i + 1, j
                     else:
                         i0, j0, i1, j1, i2, j2 = i + 1, j + 1, i + 1, j, i, j + 1
@@ -141,7 +150,7 @@ def _visibility(px, py, weight, valid, front, ho, wo, best_w, best_tri, best_bar
 
 
 def visibility(px: np.ndarray, py: np.ndarray, weight: np.ndarray, valid: np.ndarray,
-               front: np.ndarray, size: tuple[int, int]):
+               front: np.ndarray, size: tuple[int, int], diagonal: np.ndarray):
     """Run the kernel; returns ``(best_w, best_tri, best_bary)`` NumPy arrays."""
     batch = px.shape[0]
     ho, wo = size
@@ -152,7 +161,9 @@ def visibility(px: np.ndarray, py: np.ndarray, weight: np.ndarray, valid: np.nda
                 np.ascontiguousarray(py, dtype=np.float64),
                 np.ascontiguousarray(weight, dtype=np.float64),
                 np.ascontiguousarray(valid, dtype=np.bool_),
-                np.ascontiguousarray(front, dtype=np.float64), ho, wo, best_w, best_tri, best_bary)
+                np.ascontiguousarray(front, dtype=np.float64),
+                np.ascontiguousarray(diagonal, dtype=np.bool_), ho, wo, best_w, best_tri,
+                best_bary)
     return best_w, best_tri, best_bary
 
 
@@ -242,22 +253,56 @@ def _raster_triangle(x0, y0, w0, u0, v0, d0, x1, y1, w1, u1, v1, d1, x2, y2, w2,
 
 
 @_njit_inline
+def _split_along_ad(da, db, dc, dd, ok_a, ok_b, ok_c, ok_d):
+    """The diagonal rule of :func:`reliefops.ops.raster.cell_diagonals` for one cell with
+    corners A = (i, j), B = (i, j + 1), C = (i + 1, j), D = (i + 1, j + 1): True to split
+    along A-D.  Float64 on the same values, so the same choice bit for bit."""
+    invalid = 4 - (int(ok_a) + int(ok_b) + int(ok_c) + int(ok_d))
+    if invalid == 1:
+        return not (ok_b and ok_c)
+    gap_ad = abs(da - dd)
+    gap_bc = abs(db - dc)
+    return gap_ad < gap_bc or (gap_ad == gap_bc and da + dd > db + dc)
+
+
+@_njit_inline
 def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, c0, c1, front,
-                 out_u, out_v, out_d, best_w):
-    """The two triangles ABC and DCB of cell ``j`` between vertex rows 0 and 1
-    (A = (0, j), B = (0, j + 1), C = (1, j), D = (1, j + 1)), whose box holds the samples
-    ``r0..r1`` x ``c0..c1`` (not empty).
+                 along_ad, out_u, out_v, out_d, best_w):
+    """The two triangles of cell ``j`` between vertex rows 0 and 1 (A = (0, j),
+    B = (0, j + 1), C = (1, j), D = (1, j + 1)): ABC and DCB, or ABD and ADC when
+    ``along_ad``; the cell's box holds the samples ``r0..r1`` x ``c0..c1`` (not empty).
 
     A small box is tested sample by sample against both triangles.  Returns True when the
     box is too large for that and the caller must rasterise the two triangles by
     scanlines."""
+    if (r1 - r0 + 1) * (c1 - c0 + 1) > 16:
+        return True
     xa, ya, wa, da = px0[j], py0[j], pw0[j], pd0[j]
     xb, yb, wb, db = px0[j + 1], py0[j + 1], pw0[j + 1], pd0[j + 1]
     xc, yc, wc, dc = px1[j], py1[j], pw1[j], pd1[j]
     xd, yd, wd, dd = px1[j + 1], py1[j + 1], pw1[j + 1], pd1[j + 1]
     ua, ub = us[j], us[j + 1]
-    if (r1 - r0 + 1) * (c1 - c0 + 1) > 16:
-        return True
+    if along_ad:
+        # ABD (vertex 0 = A) and ADC (vertex 0 = A)
+        e1x, e1y = xb - xa, yb - ya
+        e2x, e2y = xd - xa, yd - ya
+        det0 = e1x * e2y - e2x * e1y
+        f1x, f1y = xd - xa, yd - ya
+        f2x, f2y = xc - xa, yc - ya
+        det1 = f1x * f2y - f2x * f1y
+        ok0 = det0 * front > 1e-12 and min(wa, min(wb, wd)) > 0
+        ok1 = det1 * front > 1e-12 and min(wa, min(wd, wc)) > 0
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                if ok0:
+                    _sample_triangle(r, c, xa, ya, wa, ua, v0, da, e1x, e1y, e2x, e2y, det0,
+                                     front, wb, ub, v0, db, wd, ub, v1, dd, out_u, out_v,
+                                     out_d, best_w)
+                if ok1:
+                    _sample_triangle(r, c, xa, ya, wa, ua, v0, da, f1x, f1y, f2x, f2y, det1,
+                                     front, wd, ub, v1, dd, wc, ua, v1, dc, out_u, out_v,
+                                     out_d, best_w)
+        return False
     e1x, e1y = xb - xa, yb - ya
     e2x, e2y = xc - xa, yc - ya
     det0 = e1x * e2y - e2x * e1y
@@ -314,6 +359,9 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
     # unusable vertex: behind the near plane or masked out), displacement
     x0, y0, w0, d0 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
     x1, y1, w1, d1 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
+    # the texture's validity of the two vertex rows (the cells' diagonal rule reads it; w = 0
+    # also marks vertices behind the near plane, which must not change the surface)
+    t0, t1 = np.ones(wv, np.bool_), np.ones(wv, np.bool_)
     # per cell of a row: its box of samples, and the list of cells with a sample
     box_r0, box_r1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
     box_c0, box_c1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
@@ -328,6 +376,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
             y0, y1 = y1, y0
             w0, w1 = w1, w0
             d0, d1 = d1, d0
+            t0, t1 = t1, t0
             ti = min(max(row - 1, 0), height - 1)
             v = vs[row]
             # row constants: x_h = base + u cu + d cd
@@ -351,7 +400,8 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
             if bm > 0:  # masked-out texels are unusable vertices too
                 mrow = valid_tex[b if bm > 1 else 0, ti]
                 for j in range(wv):
-                    if not mrow[min(max(j - 1, 0), width - 1)]:
+                    t1[j] = mrow[min(max(j - 1, 0), width - 1)]
+                    if not t1[j]:
                         x1[j] = 0.0
                         y1[j] = 0.0
                         w1[j] = 0.0
@@ -375,10 +425,23 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
             va, vc = vs[row - 1], vs[row]
             for k in range(count):
                 j = cells[k]
-                if _raster_cell(x0, y0, w0, d0, x1, y1, w1, d1, us, j, va, vc, box_r0[j],
-                                box_r1[j], box_c0[j], box_c1[j], front_b, out_u, out_v, out_d,
-                                best_w):
-                    ua, ub = us[j], us[j + 1]
+                along_ad = _split_along_ad(d0[j], d0[j + 1], d1[j], d1[j + 1], t0[j],
+                                           t0[j + 1], t1[j], t1[j + 1])
+                if not _raster_cell(x0, y0, w0, d0, x1, y1, w1, d1, us, j, va, vc, box_r0[j],
+                                    box_r1[j], box_c0[j], box_c1[j], front_b, along_ad, out_u,
+                                    out_v, out_d, best_w):
+                    continue
+                ua, ub = us[j], us[j + 1]
+                if along_ad:  # ABD and ADC
+                    _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
+                                     x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
+                                     x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
+                                     front_b, ho, wo, out_u, out_v, out_d, best_w)
+                    _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
+                                     x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
+                                     x1[j], y1[j], w1[j], ua, vc, d1[j],
+                                     front_b, ho, wo, out_u, out_v, out_d, best_w)
+                else:  # ABC and DCB
                     _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
                                      x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
                                      x1[j], y1[j], w1[j], ua, vc, d1[j],

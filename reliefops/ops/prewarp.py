@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from reliefops import _validation as V
-from reliefops.ops.raster import rasterize_grid_mesh
+from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from reliefops.types import ReliefFrame, ReliefTexture
 
 __all__ = [
@@ -358,6 +358,8 @@ def offset_map(tex: ReliefTexture, frame: ReliefFrame, camera_center: torch.Tens
     coords, disp, valid = texel_vertex_grid(tex)
     disp = V.broadcast_batch(disp, batch)
     valid = V.broadcast_batch(valid, batch)
+    # the surface's triangulation, from the texture alone (before the view's own validity)
+    diagonal = cell_diagonals(disp, valid) if method == "mesh" else None
     h = eye[:, 2]
     facing = viewer_in_front(h, sign)
     # The pre-warp as a radial scaling about the epipole; s = (h - d) / h = 1 + k3 d is the
@@ -378,7 +380,7 @@ def offset_map(tex: ReliefTexture, frame: ReliefFrame, camera_center: torch.Tens
     if method == "mesh":
         values, _, mask = rasterize_grid_mesh(
             grid_positions, 1.0 / safe_param, valid, attributes, size,
-            torch.ones(batch, dtype=dtype, device=device))
+            torch.ones(batch, dtype=dtype, device=device), diagonal=diagonal)
     elif method == "two_pass":
         from reliefops.ops._two_pass import two_pass_warp
 

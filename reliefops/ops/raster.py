@@ -14,7 +14,7 @@ import torch
 
 from reliefops.ops import _raster_cpu
 
-__all__ = ["rasterize_grid_mesh"]
+__all__ = ["rasterize_grid_mesh", "cell_diagonals"]
 
 # Samples within this distance (in grid units) of an edge count as inside: a conservative
 # rasteriser.  Shared edges are then covered twice and the z-test picks one, which is what
@@ -27,6 +27,53 @@ def _as_int_key(key: torch.Tensor) -> torch.Tensor:
     return key.to(torch.float32).clamp_min(1e-30).view(torch.int32).to(torch.int64)
 
 
+def cell_diagonals(displacement: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Which diagonal splits each cell of a vertex grid into its two triangles.
+
+    The rule depends only on the cell's four corner values, never on which corner is
+    "first", so the reconstructed surface is a property of the relief and not of its
+    parametrisation: reversing ``u`` or ``v``, or exchanging them, maps every cell's split to
+    the same split in the world (a fixed diagonal would flip with the axis, and with it the
+    walls at every sharp corner).
+
+    With corners ``A = v[i, j]``, ``B = v[i, j+1]``, ``C = v[i+1, j]``, ``D = v[i+1, j+1]``:
+
+    1. exactly one corner invalid: the diagonal that keeps the triangle of the other three
+       (``A``–``D`` when ``B`` or ``C`` is the invalid one);
+    2. otherwise the diagonal whose ends differ least, ``|d_A - d_D| < |d_B - d_C|`` (flat
+       plateaus and floors stay flat, a block's corner is cut the same way whichever
+       corner it is);
+    3. on a tie, the higher diagonal, ``d_A + d_D > d_B + d_C`` (a saddle keeps its ridge);
+       a tie of both means the cell is planar and both splits are the same surface.
+
+    Evaluated in float64 (exact for float32 and float64 inputs), so every engine, compiled
+    or torch, at either precision, makes the same choice.
+
+    Args:
+        displacement: ``(B, 1, Hv, Wv)`` vertex displacements.
+        valid: ``(B, 1, Hv, Wv)`` bool vertex validity (the texture's mask).
+
+    Returns:
+        ``(B, Hv - 1, Wv - 1)`` bool, True where the cell is split along ``A``–``D``
+        (triangles ``(A, B, D)`` and ``(A, D, C)``), False along ``B``–``C`` (triangles
+        ``(A, B, C)`` and ``(D, C, B)``).
+
+    Example:
+        >>> d = torch.tensor([[[[1., 0.], [0., 0.]]]])  # a peak at A
+        >>> cell_diagonals(d, torch.ones_like(d, dtype=torch.bool)).tolist()
+        [[[False]]]
+    """
+    d = displacement.detach()[:, 0].to(torch.float64)
+    ok = valid[:, 0]
+    d_a, d_b, d_c, d_d = d[:, :-1, :-1], d[:, :-1, 1:], d[:, 1:, :-1], d[:, 1:, 1:]
+    ok_a, ok_b, ok_c, ok_d = ok[:, :-1, :-1], ok[:, :-1, 1:], ok[:, 1:, :-1], ok[:, 1:, 1:]
+    gap_ad, gap_bc = (d_a - d_d).abs(), (d_b - d_c).abs()
+    by_height = (gap_ad < gap_bc) | ((gap_ad == gap_bc) & (d_a + d_d > d_b + d_c))
+    invalid = 4 - (ok_a.int() + ok_b.int() + ok_c.int() + ok_d.int())
+    keep_three = ~(ok_b & ok_c)  # B or C is the invalid corner
+    return torch.where(invalid == 1, keep_three, by_height)
+
+
 def rasterize_grid_mesh(
     positions: torch.Tensor,
     weight: torch.Tensor,
@@ -35,6 +82,7 @@ def rasterize_grid_mesh(
     size: tuple[int, int],
     front_sign: torch.Tensor,
     engine: str = "auto",
+    diagonal: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Rasterise the two triangles of every cell of a warped vertex grid, nearest wins.
 
@@ -43,8 +91,10 @@ def rasterize_grid_mesh(
           ``(x, y) = (c, r)`` (sample centres at integer coordinates, as OpenCV pixels);
           channel 0 is x, channel 1 is y.
         - Cell ``(i, j)`` of the vertex grid is split into triangles
-          ``(v[i,j], v[i,j+1], v[i+1,j])`` and ``(v[i+1,j+1], v[i+1,j], v[i,j+1])``, both
-          positively oriented when the grid is not warped (x right, y down).
+          ``(v[i,j], v[i,j+1], v[i+1,j])`` and ``(v[i+1,j+1], v[i+1,j], v[i,j+1])``, or,
+          where ``diagonal`` is True, ``(v[i,j], v[i,j+1], v[i+1,j+1])`` and
+          ``(v[i,j], v[i+1,j+1], v[i+1,j])``; all positively oriented when the grid is not
+          warped (x right, y down).
         - ``weight`` is the perspective weight of each vertex (``1 / z`` in view space,
           ``1 / (1 + k3 d)`` in the pre-warp plane): it is affine over every triangle in grid
           space, so the z-test compares interpolated weights (larger = nearer) and
@@ -65,6 +115,8 @@ def rasterize_grid_mesh(
         engine: ``"auto"`` (the compiled CPU kernel for CPU tensors when numba is
             available, else the vectorised torch rasteriser), ``"torch"`` or ``"numba"``.
             Both find the same winners (up to exact ties); the interpolation is shared.
+        diagonal: None (every cell split along ``v[i,j+1]``–``v[i+1,j]``) or ``(B, Hv-1,
+            Wv-1)`` bool per cell (:func:`cell_diagonals` for a relief's vertex grid).
 
     Returns:
         ``(attributes, weight, mask)``: ``(B, A, Ho, Wo)`` interpolated attributes (0 where
@@ -89,14 +141,16 @@ def rasterize_grid_mesh(
     if batch == 0 or hv < 2 or wv < 2 or ho == 0 or wo == 0:
         return out_attr, out_weight, out_mask
 
+    if diagonal is None:
+        diagonal = torch.zeros(batch, hv - 1, wv - 1, dtype=torch.bool, device=device)
     if engine == "auto":
         engine = "numba" if (positions.device.type == "cpu" and _raster_cpu.AVAILABLE) else "torch"
     if engine == "numba":
         covered_idx, win_vert, win_bary = _visibility_numba(positions, weight, valid, front_sign,
-                                                            size)
+                                                            size, diagonal)
     else:
         covered_idx, win_vert, win_bary = _visibility_torch(positions, weight, valid, front_sign,
-                                                            size)
+                                                            size, diagonal)
     if covered_idx.numel() == 0:
         return out_attr, out_weight, out_mask
     # Perspective-correct interpolation, shared by both engines (differentiable in
@@ -113,42 +167,55 @@ def rasterize_grid_mesh(
     return out_attr, out_weight, out_mask
 
 
-def _cell_vertices(hv: int, wv: int, device) -> torch.Tensor:
-    """``(T, 3)`` vertex ids (within one grid) of both triangles of every cell; triangle
+def _triangle_vertices(v00: torch.Tensor, second: torch.Tensor, along_ad: torch.Tensor,
+                       wv: int) -> torch.Tensor:
+    """``(N, 3)`` vertex ids of triangle ``second`` (0 or 1) of the cells whose corner
+    ``A = v[i, j]`` has id ``v00``, split along ``A``–``D`` where ``along_ad`` (see
+    :func:`rasterize_grid_mesh` for the vertex order)."""
+    v01, v10, v11 = v00 + 1, v00 + wv, v00 + wv + 1
+    first = torch.where(second & ~along_ad, v11, v00)
+    middle = torch.where(along_ad, torch.where(second, v11, v01),
+                         torch.where(second, v10, v01))
+    last = torch.where(along_ad, torch.where(second, v10, v11), torch.where(second, v01, v10))
+    return torch.stack([first, middle, last], dim=1)
+
+
+def _cell_vertices(hv: int, wv: int, diagonal: torch.Tensor) -> torch.Tensor:
+    """``(B, T, 3)`` vertex ids (within one grid) of both triangles of every cell; triangle
     ``2 * cell + k``."""
+    device = diagonal.device
+    batch = diagonal.shape[0]
     rows = torch.arange(hv - 1, device=device)[:, None] * wv
     cols = torch.arange(wv - 1, device=device)[None, :]
-    v00 = (rows + cols).reshape(-1)
-    v01, v10, v11 = v00 + 1, v00 + wv, v00 + wv + 1
-    first = torch.stack([v00, v01, v10], dim=1)
-    second = torch.stack([v11, v10, v01], dim=1)
-    return torch.stack([first, second], dim=1).reshape(-1, 3)
+    v00 = (rows + cols).reshape(1, -1, 1).expand(batch, -1, 2)
+    second = torch.tensor([False, True], device=device).expand(batch, (hv - 1) * (wv - 1), 2)
+    along_ad = diagonal.reshape(batch, -1, 1).expand(-1, -1, 2)
+    ids = _triangle_vertices(v00.reshape(-1), second.reshape(-1), along_ad.reshape(-1), wv)
+    return ids.reshape(batch, -1, 3)
 
 
-def _visibility_numba(positions, weight, valid, front_sign, size):
-    from reliefops.ops import _raster_cpu
-
+def _visibility_numba(positions, weight, valid, front_sign, size, diagonal):
     batch, _, hv, wv = positions.shape
     pos = positions.detach().to(torch.float64).numpy()
     best_w, best_tri, best_bary = _raster_cpu.visibility(
         pos[:, 0], pos[:, 1], weight.detach()[:, 0].to(torch.float64).numpy(),
-        valid[:, 0].numpy(), front_sign.detach().to(torch.float64).numpy(), size)
+        valid[:, 0].numpy(), front_sign.detach().to(torch.float64).numpy(), size,
+        diagonal.numpy())
     tri = torch.from_numpy(best_tri).reshape(-1)
     covered_idx = (tri >= 0).nonzero()[:, 0]
     tri = tri[covered_idx]
     ho, wo = size
     b_idx = covered_idx // (ho * wo)
-    # Triangle 2 * cell + k of cell (i, j): k = 0 is (v00, v01, v10), k = 1 (v11, v10, v01).
+    # Triangle 2 * cell + k of cell (i, j), its vertices as rasterize_grid_mesh lists them.
     cell, second = tri // 2, (tri % 2).bool()
     v00 = (cell // (wv - 1)) * wv + cell % (wv - 1) + b_idx * hv * wv
-    first_vertex = torch.where(second, v00 + wv + 1, v00)
-    win_vert = torch.stack([first_vertex, torch.where(second, v00 + wv, v00 + 1),
-                            torch.where(second, v00 + 1, v00 + wv)], dim=1)
+    along_ad = diagonal.reshape(-1)[b_idx * (hv - 1) * (wv - 1) + cell]
+    win_vert = _triangle_vertices(v00, second, along_ad, wv)
     win_bary = torch.from_numpy(best_bary).reshape(-1, 3)[covered_idx].to(positions.dtype)
     return covered_idx, win_vert, win_bary
 
 
-def _visibility_torch(positions, weight, valid, front_sign, size):
+def _visibility_torch(positions, weight, valid, front_sign, size, diagonal):
     """Vectorised scanline visibility: rows per triangle, then samples per row."""
     batch, _, hv, wv = positions.shape
     ho, wo = size
@@ -156,9 +223,9 @@ def _visibility_torch(positions, weight, valid, front_sign, size):
     none = (torch.zeros(0, dtype=torch.int64, device=device),
             torch.zeros(0, 3, dtype=torch.int64, device=device),
             torch.zeros(0, 3, dtype=dtype, device=device))
-    tri_vertices = _cell_vertices(hv, wv, device)
-    num_tri = tri_vertices.shape[0]
-    flat_vertex = tri_vertices[None] + (torch.arange(batch, device=device) * hv * wv)[:, None, None]
+    tri_vertices = _cell_vertices(hv, wv, diagonal)
+    num_tri = tri_vertices.shape[1]
+    flat_vertex = tri_vertices + (torch.arange(batch, device=device) * hv * wv)[:, None, None]
     flat_vertex = flat_vertex.reshape(-1, 3)  # (B*T, 3)
     pos_flat = positions.permute(0, 2, 3, 1).reshape(-1, 2)
     px = pos_flat[:, 0][flat_vertex]  # (N, 3)

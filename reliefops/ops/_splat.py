@@ -74,6 +74,9 @@ _LINE_MIN_GAP = 2.0
 # ... and neighbours farther apart than this are never on one surface (the footprints, and
 # so the candidate cells per vertex, stay bounded: magnification up to 16 is drawn whole).
 _MAX_LINK_GAP = 16.0
+# In a view: neighbours farther apart than this multiple of the gap their source step makes
+# at one displacement straddle a wall (the height step, not the source step, made the gap).
+_WALL_RATIO = 3.0
 
 _EMPTY = -1
 
@@ -191,11 +194,47 @@ def _linked(grid_positions: torch.Tensor, valid: torch.Tensor, dim: int) -> torc
     return both & (gap <= _MAX_LINK_GAP) & (close | even)
 
 
-def _links(grid_positions: torch.Tensor, valid: torch.Tensor) -> dict[int, torch.Tensor]:
-    """:func:`_linked` along rows (dim 3) and columns (dim 2), where the grid has pairs: one
-    evaluation shared by the footprints and the wall lines."""
-    return {dim: _linked(grid_positions, valid, dim) for dim in (3, 2)
-            if grid_positions.shape[dim] >= 2}
+def _linked_by_tangents(grid_positions: torch.Tensor, valid: torch.Tensor,
+                        sources: torch.Tensor, tangents: torch.Tensor, dim: int
+                        ) -> torch.Tensor:
+    """Whether each pair of grid neighbours along ``dim`` lies on one surface, judged against
+    the magnification where they are (a view, whose projection is known): their gap (max
+    norm, in cells) is at most ``_LINE_MIN_GAP``, or at most ``_SMOOTH_RATIO`` times the gap
+    that their source step would have at one displacement (``|source step| * max(t_k,
+    t_k+1)``, ``tangents`` the cells per unit of source ``u`` (channel 0) or ``v`` (1) at
+    fixed displacement).  A wall is a pair whose height difference, not its source step,
+    makes the gap; the test reads nothing beyond the pair, so the quad's half-texel border
+    ring, a foreshortened neighbour or any magnification (no cap) cannot break a link.
+
+    Args:
+        grid_positions: ``(B, 2, Hv, Wv)``; valid: ``(B, 1, Hv, Wv)``; sources: ``(B, 2, Hv,
+            Wv)`` source ``u, v``; tangents: ``(B, 2, Hv, Wv)``, non-negative.
+
+    Returns:
+        ``(B, 1, ...)`` bool with ``n - 1`` along ``dim``."""
+    n = grid_positions.shape[dim]
+
+    def pair(x):
+        return x.narrow(dim, 1, n - 1), x.narrow(dim, 0, n - 1)
+
+    (p1, p0), (s1, s0), (v1, v0) = pair(grid_positions), pair(sources), pair(valid)
+    gap = (p1 - p0).abs().amax(1, keepdim=True)
+    axis = 0 if dim == 3 else 1  # rows step source u, columns source v
+    t1, t0 = pair(tangents[:, axis:axis + 1])
+    flat = (s1[:, axis:axis + 1] - s0[:, axis:axis + 1]).abs() * torch.maximum(t0, t1)
+    return v0 & v1 & ((gap <= _LINE_MIN_GAP) | (gap <= _WALL_RATIO * flat))
+
+
+def _links(grid_positions: torch.Tensor, valid: torch.Tensor, sources: torch.Tensor | None = None,
+           tangents: torch.Tensor | None = None) -> dict[int, torch.Tensor]:
+    """Links along rows (dim 3) and columns (dim 2), where the grid has pairs: one
+    evaluation shared by the footprints and the wall lines.  With ``tangents`` (a view:
+    :func:`_linked_by_tangents`), else from the neighbouring gaps (:func:`_linked`)."""
+    if tangents is None:
+        return {dim: _linked(grid_positions, valid, dim) for dim in (3, 2)
+                if grid_positions.shape[dim] >= 2}
+    return {dim: _linked_by_tangents(grid_positions, valid, sources, tangents, dim)
+            for dim in (3, 2) if grid_positions.shape[dim] >= 2}
 
 
 def _footprints(values: torch.Tensor, links: dict[int, torch.Tensor]
@@ -326,7 +365,8 @@ def _fill_holes(best: torch.Tensor, iterations: int) -> torch.Tensor:
 
 def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: torch.Tensor,
                attributes: torch.Tensor, size: tuple[int, int],
-               fill_iterations: int = _FILL_ITERATIONS) -> tuple[torch.Tensor, torch.Tensor]:
+               fill_iterations: int = _FILL_ITERATIONS, tangents: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
     """Splat a warped texel vertex grid into a grid of cells, nearest wins, holes filled.
 
     Each valid vertex ``v`` at ``x_v`` covers the cells ``c`` whose source coordinates by its
@@ -336,7 +376,10 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     cells are then filled from their farthest (largest ``ray_param``) covered neighbour,
     ``fill_iterations`` rings deep, within the closing of the coverage.  A covered cell ``p``
     gets ``a_v + M_v (p - x_v)``, the winner's attributes extrapolated by its local
-    derivative (a line's cells interpolate between its two ends).
+    derivative (a line's cells interpolate between its two ends), its source coordinates
+    kept within the winner's source cell (a filled cell's extrapolation would leave it: one
+    cell of a minified view is several texels) and its further attributes within the range
+    the valid vertices hold (a first-order model overshoots at a curved top).
 
     Convention:
         Grid space: output cell ``(row y, col x)`` is the point ``(x, y)``, cell centres at
@@ -358,6 +401,10 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
         size: ``(Ho, Wo)`` of the output grid.
         fill_iterations: rings of hole filling (2 in texture space; ``render`` uses
             :data:`VIEW_FILL_ITERATIONS` in a view).
+        tangents: ``(B, 2, Hv, Wv)`` cells per unit of source ``u`` and ``v`` at each vertex
+            at fixed displacement (the local magnification, known in a view): neighbours are
+            then linked by :func:`_linked_by_tangents`, with no cap on their gap.  None
+            (texture space): by :func:`_linked`, from the neighbouring gaps.
 
     Returns:
         ``(values, mask)``: ``(B, A, Ho, Wo)`` (0 where empty) and ``(B, 1, Ho, Wo)`` bool.
@@ -378,16 +425,19 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     if batch == 0 or hv == 0 or wv == 0 or ho == 0 or wo == 0:
         return values, mask
     valid = valid & torch.isfinite(grid_positions).all(1, keepdim=True)
-    links = _links(grid_positions, valid)
+    sources = attributes[:, :2].to(grid_positions.dtype)
+    links = _links(grid_positions, valid, sources, tangents)
     model, (low, high), (src_low, src_high) = _local_models(grid_positions, valid, attributes,
                                                             links)
     # --- splat: footprint candidates of every vertex, one packed-key z-test ---------------
-    # Footprints reach half way to linked neighbours (at most _MAX_LINK_GAP apart).  The
-    # candidates are visited one offset (dy, dx) of the footprint boxes at a time, each a
-    # pass over all vertices: memory stays that of the vertex grid at any magnification.
-    steps = int(torch.floor((low + high).amax()).item()) + 1 if bool(valid.any()) else 1
-    first = torch.ceil(grid_positions - low)  # (B, 2, Hv, Wv)
-    reach = grid_positions + high
+    # Each vertex's candidates are the cells of its footprint box within the grid, listed
+    # once (memory: the boxes' total area, about the covered cells; any magnification).
+    first = torch.ceil(grid_positions - low).clamp_min(0)  # (B, 2, Hv, Wv)
+    size_xy = torch.tensor([wo - 1, ho - 1], dtype=grid_positions.dtype,
+                           device=device)[None, :, None, None]
+    last = torch.minimum(torch.floor(grid_positions + high), size_xy)
+    extent = torch.where(valid, (last - first + 1).clamp_min(0),
+                         torch.zeros_like(first))  # cells per axis, 0 if invalid
     # A candidate is covered when the vertex's model maps it into the vertex's cell in
     # source coordinates, with a little overlap towards linked neighbours (so neighbouring
     # cells leave no crack) and none past a free side (the quad's border stays exact).
@@ -395,25 +445,32 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     src_high = torch.where(src_high > 0, src_high + _SOURCE_EPS, src_high)
     model_xy = model[:, :2].to(grid_positions.dtype)  # (B, 2, 2, Hv, Wv): u, v by x, y
     dump = batch * ho * wo
-    b_off = (torch.arange(batch, device=device) * (ho * wo))[:, None, None]
     vertex_id = torch.arange(batch * hv * wv, device=device).reshape(batch, hv, wv)
     key = (_as_int_key(ray_param[:, 0]) << 32) | vertex_id
     best = torch.full((dump + 1,), torch.iinfo(torch.int64).max, dtype=torch.int64,
                       device=device)
-    for oy in range(steps):
-        cy = first[:, 1] + oy
-        ok_y = (cy <= reach[:, 1]) & (cy >= 0) & (cy <= ho - 1) & valid[:, 0]
-        dy = cy - grid_positions[:, 1]
-        for ox in range(steps):
-            cx = first[:, 0] + ox
-            ok = ok_y & (cx <= reach[:, 0]) & (cx >= 0) & (cx <= wo - 1)
-            dx = cx - grid_positions[:, 0]
-            for k in range(2):
-                step = model_xy[:, k, 0] * dx + model_xy[:, k, 1] * dy
-                ok = ok & (step >= -src_low[:, k]) & (step <= src_high[:, k])
-            cell = b_off + cy.clamp(0, ho - 1).long() * wo + cx.clamp(0, wo - 1).long()
-            best.scatter_reduce_(0, torch.where(ok, cell, torch.full_like(cell, dump)).reshape(-1),
-                                 key.reshape(-1), reduce="amin", include_self=True)
+    per_x = extent[:, 0].reshape(-1).long()
+    count = per_x * extent[:, 1].reshape(-1).long()
+    vert = torch.repeat_interleave(torch.arange(count.numel(), device=device), count)
+    k = torch.arange(vert.numel(), device=device) - (torch.cumsum(count, 0) - count)[vert]
+
+    def per_vertex(x):  # (B, C, Hv, Wv) -> (B * Hv * Wv, C)
+        return x.permute(0, 2, 3, 1).reshape(-1, x.shape[1])
+
+    start = per_vertex(first)[vert]
+    cx = start[:, 0] + (k % per_x[vert]).to(start.dtype)
+    cy = start[:, 1] + (k // per_x[vert]).to(start.dtype)
+    pos_v = per_vertex(grid_positions)[vert]
+    dx, dy = cx - pos_v[:, 0], cy - pos_v[:, 1]
+    m_flat = model_xy.permute(0, 3, 4, 1, 2).reshape(-1, 2, 2)[vert]
+    lo_flat, hi_flat = per_vertex(src_low)[vert], per_vertex(src_high)[vert]
+    ok = torch.ones_like(dx, dtype=torch.bool)
+    for a in range(2):
+        step = m_flat[:, a, 0] * dx + m_flat[:, a, 1] * dy
+        ok = ok & (step >= -lo_flat[:, a]) & (step <= hi_flat[:, a])
+    cell = (vert // (hv * wv)) * (ho * wo) + cy.long() * wo + cx.long()
+    best.scatter_reduce_(0, torch.where(ok, cell, torch.full_like(cell, dump)),
+                         key.reshape(-1)[vert], reduce="amin", include_self=True)
     line_cell, line_key, pairs = _wall_lines(grid_positions, ray_param, valid, size, links)
     best.scatter_reduce_(0, line_cell, line_key, reduce="amin", include_self=True)
     best = best[:dump].reshape(batch, ho, wo)
@@ -433,7 +490,12 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     vert = torch.where(on_line, torch.zeros_like(winner), winner)
     delta = p - pos_flat[vert]  # (n, 2)
     model_flat = model.permute(0, 3, 4, 1, 2).reshape(-1, num_attr, 2)
-    out = attr_flat[vert] + (model_flat[vert] @ delta[:, :, None])[..., 0].to(attributes.dtype)
+    step = (model_flat[vert] @ delta[:, :, None])[..., 0]
+    # within the winner's source cell (footprint cells already are; filled cells not)
+    step_uv = torch.minimum(torch.maximum(step[:, :2], -per_vertex(src_low)[vert]),
+                            per_vertex(src_high)[vert])
+    step = torch.cat([step_uv, step[:, 2:]], 1)
+    out = attr_flat[vert] + step.to(attributes.dtype)
     if pairs.numel():
         # Wall cells: linear interpolation between the pair's ends, at the projection of the
         # cell centre on the segment (the stretched wall the mesh would draw).
@@ -444,6 +506,15 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
         t = ((p[line_ids] - xa) * seg).sum(1) / (seg * seg).sum(1)
         t = t.clamp(0, 1).to(attributes.dtype)[:, None]
         out[line_ids] = attr_flat[va] + t * (attr_flat[vb] - attr_flat[va])
+    if num_attr > 2:
+        # within the range of the valid vertices' values (per batch item)
+        extra = attributes[:, 2:].permute(1, 0, 2, 3).reshape(num_attr - 2, batch, -1)
+        keep = valid[:, 0].reshape(1, batch, -1)
+        big = torch.finfo(extra.dtype).max
+        lowest = torch.where(keep, extra, torch.full_like(extra, big)).amin(2)  # (A - 2, B)
+        highest = torch.where(keep, extra, torch.full_like(extra, -big)).amax(2)
+        out[:, 2:] = torch.minimum(torch.maximum(out[:, 2:], lowest.T[b_idx]),
+                                   highest.T[b_idx])
     values[b_idx, :, rest // wo, rest % wo] = out
     mask.view(batch, -1)[b_idx, rest] = True
     return values, mask

@@ -38,7 +38,7 @@ _SOURCE_EPS = 0.05
 _SMOOTH_RATIO = 2.0
 _MIN_DET = 1e-8
 _LINE_MIN_GAP = 2.0
-_MAX_LINK_GAP = 16.0
+_WALL_RATIO = 3.0
 FILL_ITERATIONS = 1  # the hole filling below is written for one ring (a 3x3 closing)
 _BLOCK = 16  # vertex rows whose models and footprints are made before their z-test
 
@@ -53,6 +53,47 @@ def _project_vertex(cb, bx, by, bz, u, d, near, in_front):
     good = (hz > near) & in_front
     inv_z = 1.0 / hz if good else 0.0
     return hx * inv_z, hy * inv_z, hz, good
+
+
+@_njit_inline
+def _tangent(c, x, y, z, good):
+    """Pixels per unit of a source coordinate at fixed displacement (max norm) at a vertex
+    projected to ``(x, y)`` at depth ``z``: ``(c_xy - (x, y) c_z) / z`` with ``c`` the
+    homogeneous pixel's rate along that coordinate (as ``render._splat_torch``); 0 where
+    the vertex is unusable."""
+    if not good:
+        return 0.0
+    return max(abs((c[0] - x * c[2]) / z), abs((c[1] - y * c[2]) / z))
+
+
+@_njit
+def _tangents(cb, px, py, pz, ok, tu, tv):
+    """:func:`_tangent` along source ``u`` (``cb[1]``) and ``v`` (``cb[2]``) of every padded
+    vertex, for the links (:func:`_links`)."""
+    hp, wp = px.shape
+    cu, cv = cb[1], cb[2]
+    for i in range(hp):
+        xr, yr, zr, okr, ur, vr = px[i], py[i], pz[i], ok[i], tu[i], tv[i]
+        for j in range(wp):
+            ur[j] = _tangent(cu, xr[j], yr[j], zr[j], okr[j])
+            vr[j] = _tangent(cv, xr[j], yr[j], zr[j], okr[j])
+
+
+@_njit
+def _value_range(pd, ok):
+    """The lowest and highest displacement of the usable vertices (``(0, 0)`` if none): a
+    pixel's first-order displacement is kept within them (as ``_splat.splat_warp``)."""
+    lo, hi = np.inf, -np.inf
+    hp, wp = pd.shape
+    for i in range(hp):
+        dr, okr = pd[i], ok[i]
+        for j in range(wp):
+            if okr[j]:
+                lo = min(lo, dr[j])
+                hi = max(hi, dr[j])
+    if lo > hi:
+        return 0.0, 0.0
+    return lo, hi
 
 
 @_njit
@@ -198,56 +239,34 @@ def _vertex_model(px, py, pd, ok, us, vs, n):
     return _model(rx, ry, ru, rd, cx, cy, cv, cd, inv_det)
 
 
-@_njit
-def _gaps(x0, y0, o0, x1, y1, o1, shift, out):
-    """Max-norm gaps from vertex ``j`` of one row to vertex ``j + shift`` of another (the
-    same row and ``shift = 1``: row neighbours; the next row and ``shift = 0``: column
-    neighbours), NaN unless both are usable (every comparison with NaN is False); entries
-    with no pair stay NaN."""
-    n = x0.shape[0] - shift
-    for j in range(n):
-        gap = max(abs(x1[j + shift] - x0[j]), abs(y1[j + shift] - y0[j]))
-        out[j] = gap if o0[j] & o1[j + shift] else np.nan
-    for j in range(n, out.shape[0]):
-        out[j] = np.nan
-
-
 @_njit_inline
-def _linked(before, gap, after):
-    """The link rule of ``_splat._linked`` on a pair's gap and the gaps beyond its ends."""
-    close = gap <= _LINE_MIN_GAP
-    no_before, no_after = before != before, after != after  # NaN: no far side there
-    even = ((no_before | (gap <= _SMOOTH_RATIO * before))
-            & (no_after | (gap <= _SMOOTH_RATIO * after)) & (not (no_before & no_after)))
-    return (gap <= _MAX_LINK_GAP) & (close | even)
+def _linked(gap, step, t0, t1):
+    """The view's link rule of ``_splat._linked_by_tangents``: a pair's max-norm ``gap`` is
+    short, or at most ``_WALL_RATIO`` times what its source ``step`` makes at one
+    displacement (the larger of its ends' tangents ``t0``, ``t1``)."""
+    return (gap <= _LINE_MIN_GAP) | (gap <= _WALL_RATIO * (abs(step) * max(t0, t1)))
 
 
 @_njit
-def _links(px, py, ok, gaps, link_row, link_col):
-    """Which grid neighbours lie on one surface (as ``_splat._linked``): ``link_row[i, j]``
-    for padded vertices ``(i, j)`` and ``(i, j + 1)``, ``link_col[i, j]`` for ``(i, j)`` and
-    ``(i + 1, j)``; pairs with an unusable end (the padding ring included) are not linked.
-    ``gaps``: ``(4, Wv + 3)`` scratch rows (the row's gaps, and three rolling rows of column
-    gaps), so no whole-grid gap array is written."""
+def _links(px, py, ok, tu, tv, us, vs, link_row, link_col):
+    """Which grid neighbours lie on one surface (as ``_splat._linked_by_tangents``):
+    ``link_row[i, j]`` for padded vertices ``(i, j)`` and ``(i, j + 1)``, ``link_col[i, j]``
+    for ``(i, j)`` and ``(i + 1, j)``; pairs with an unusable end (the padding ring
+    included) are not linked.  Each pair is judged on its own two ends: the gap against the
+    tangents (:func:`_tangents`); ``us``, ``vs`` padded like the vertex arrays."""
     hp, wp = px.shape
-    g = gaps[0]
-    for i in range(hp):  # along rows: the pairs before and after share the row
-        _gaps(px[i], py[i], ok[i], px[i], py[i], ok[i], 1, g)
-        link = link_row[i]
-        for q in range(wp - 2):
-            link[q + 1] = _linked(g[q], g[q + 1], g[q + 2])
-    # along columns: the gaps of rows of pairs k - 1, k, k + 1 (slots k % 3)
-    for k in range(2):
-        _gaps(px[k], py[k], ok[k], px[k + 1], py[k + 1], ok[k + 1], 0, gaps[1 + k])
-    for i in range(1, hp - 1):
-        after = gaps[1 + (i + 1) % 3]
-        if i + 1 < hp - 1:
-            _gaps(px[i + 1], py[i + 1], ok[i + 1], px[i + 2], py[i + 2], ok[i + 2], 0, after)
-        else:
-            after[:] = np.nan
-        before, gap, link = gaps[1 + (i - 1) % 3], gaps[1 + i % 3], link_col[i]
+    for i in range(hp):
+        xr, yr, okr, tr, link = px[i], py[i], ok[i], tu[i], link_row[i]
+        for j in range(wp - 1):
+            gap = max(abs(xr[j + 1] - xr[j]), abs(yr[j + 1] - yr[j]))
+            link[j] = okr[j] & okr[j + 1] & _linked(gap, us[j + 1] - us[j], tr[j], tr[j + 1])
+    for i in range(hp - 1):
+        x0, y0, o0, t0 = px[i], py[i], ok[i], tv[i]
+        x1, y1, o1, t1 = px[i + 1], py[i + 1], ok[i + 1], tv[i + 1]
+        link, step = link_col[i], vs[i + 1] - vs[i]
         for j in range(wp):
-            link[j] = _linked(before[j], gap[j], after[j])
+            gap = max(abs(x1[j] - x0[j]), abs(y1[j] - y0[j]))
+            link[j] = o0[j] & o1[j] & _linked(gap, step, t0[j], t1[j])
 
 
 @_njit_inline
@@ -258,6 +277,15 @@ def _source_cell(du_back, du_fore, dv_back, dv_fore, link_l, link_r, link_u, lin
     a mask's edge, a wall), as ``_splat._footprints`` on the source coordinates."""
     return (0.5 * du_back if link_l else 0.0, 0.5 * du_fore if link_r else 0.0,
             0.5 * dv_back if link_u else 0.0, 0.5 * dv_fore if link_d else 0.0)
+
+
+@_njit_inline
+def _cell_bounds(u_lo, u_hi, v_lo, v_hi):
+    """The bounds of a source step from a vertex that its footprint accepts, ``lo_u, hi_u,
+    lo_v, hi_v``: its source cell (:func:`_source_cell`) with ``_SOURCE_EPS`` of overlap
+    towards linked neighbours only (a free side stays exact)."""
+    return (-(u_lo + _SOURCE_EPS) if u_lo > 0 else -u_lo, u_hi + _SOURCE_EPS if u_hi > 0 else u_hi,
+            -(v_lo + _SOURCE_EPS) if v_lo > 0 else -v_lo, v_hi + _SOURCE_EPS if v_hi > 0 else v_hi)
 
 
 @_njit
@@ -360,11 +388,7 @@ def _splat_rows(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z, 
             a0, a1, a2, a3, a4, a5 = m0[j], m1[j], m2[j], m3[j], m4[j], m5[j]
             u_lo, u_hi, v_lo, v_hi = _source_cell(us[j] - us[j - 1], us[j + 1] - us[j], bv,
                                                   fv, lr[j - 1], lr[j], la[j], lm[j])
-            # overlap towards linked neighbours only (a free side stays exact)
-            lo_u = -(u_lo + _SOURCE_EPS) if u_lo > 0 else -u_lo
-            hi_u = u_hi + _SOURCE_EPS if u_hi > 0 else u_hi
-            lo_v = -(v_lo + _SOURCE_EPS) if v_lo > 0 else -v_lo
-            hi_v = v_hi + _SOURCE_EPS if v_hi > 0 else v_hi
+            lo_u, hi_u, lo_v, hi_v = _cell_bounds(u_lo, u_hi, v_lo, v_hi)
             for r in range(r0[j], r1[j] + 1):
                 zb, ib = best_z[r], best_id[r]
                 ou, ov, od = out_u[r], out_v[r], out_d[r]
@@ -464,7 +488,7 @@ def _draw_walls(px, py, pz, pd, us, vs, pairs, count, ho, wo, best_z, best_id, o
 
 @_njit
 def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, pd, ok, us, vs,
-                pairs, out_u, out_v, out_d):
+                pairs, link_row, link_col, out_u, out_v, out_d):
     """One ring of hole filling from the farther neighbour, kept within the 3x3 closing of
     the coverage: ``_splat._fill_holes`` with ``VIEW_FILL_ITERATIONS = 1``, exactly.
 
@@ -474,7 +498,8 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, p
     gaps, concave corners of the silhouette: few) then take the largest packed key
     ``(bits(z) << 32) | id`` of their 3x3 (the farthest surface; positive float32 values order
     as their bits), read from the coverage before any fill, and that winner's attributes
-    at the pixel (its model or its line; flat vertex arrays, ``us``, ``vs`` padded).
+    at the pixel (its model, its source coordinates kept within its source cell as the
+    footprints' test bounds them, or its line; flat vertex arrays, ``us``, ``vs`` padded).
     ``holes`` ``(ho * wo, 2)`` scratch; ``zbits`` the z-buffer's float32 seen as int32."""
     pad = 2
     hp, wp = ho + 2 * pad, wo + 2 * pad
@@ -520,8 +545,13 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, p
             m0, m1, m2, m3, m4, m5 = _vertex_model(px, py, pd, ok, us, vs, n)
             dx, dy = c - px[n], r - py[n]
             wp = us.shape[0]
-            out_u[r, c] = us[n % wp] + (m0 * dx + m1 * dy)
-            out_v[r, c] = vs[n // wp] + (m2 * dx + m3 * dy)
+            i, j = n // wp, n % wp
+            u_lo, u_hi, v_lo, v_hi = _source_cell(
+                us[j] - us[j - 1], us[j + 1] - us[j], vs[i] - vs[i - 1], vs[i + 1] - vs[i],
+                link_row[i, j - 1], link_row[i, j], link_col[i - 1, j], link_col[i, j])
+            lo_u, hi_u, lo_v, hi_v = _cell_bounds(u_lo, u_hi, v_lo, v_hi)
+            out_u[r, c] = us[j] + min(max(m0 * dx + m1 * dy, lo_u), hi_u)
+            out_v[r, c] = vs[i] + min(max(m2 * dx + m3 * dy, lo_v), hi_v)
             out_d[r, c] = pd[n] + (m4 * dx + m5 * dy)
         else:
             line = n - px.shape[0]
@@ -530,18 +560,25 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, p
 
 
 @_njit
-def _finish(best_id, dq, width, height, out, grid, mask):
+def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask):
     """Every pixel's camera depth where its ray reaches the displacement found (written by
-    the z-tests and the fill in ``out[2]``), ``z(P) (h - d) / h`` with ``z(P) = -h / (q .
-    (x, y, 1))`` (``dq = q0, q1, q2, h``: ``(d - h) / (q . (x, y, 1))``), the fetch grid and
-    the empty-pixel convention (as the mesh kernel)."""
+    the z-tests and the fill in ``out[2]``, kept within ``[d_lo, d_hi]``, the usable
+    vertices' range), ``z(P) (h - d) / h`` with ``z(P) = -h / (q . (x, y, 1))`` (``dq = q0,
+    q1, q2, h``: ``(d - h) / (q . (x, y, 1))``), the fetch grid and the empty-pixel
+    convention (as the mesh kernel).  A pixel whose ray does not reach that displacement in
+    front of the camera (not a finite positive depth: a footprint's linear model reached
+    past the horizon) is empty, as ``render._splat_torch``."""
     ho, wo = best_id.shape
     sx, sy = 2.0 / width, 2.0 / height
     for r in range(ho):
         ids, out_u, out_v, out_d, out_z = best_id[r], out[0, r], out[1, r], out[2, r], out[3, r]
         grid_r, mask_r = grid[r], mask[0, r]
         for c in range(wo):
-            if ids[c] < 0:
+            z = np.inf
+            if ids[c] >= 0:
+                out_d[c] = min(max(out_d[c], d_lo), d_hi)
+                z = (out_d[c] - dq[3]) / (dq[0] * c + dq[1] * r + dq[2])
+            if not (z > 0.0 and z < np.inf):
                 mask_r[c] = False
                 out_u[c] = np.nan
                 out_v[c] = np.nan
@@ -552,7 +589,7 @@ def _finish(best_id, dq, width, height, out, grid, mask):
                 continue
             u, v = out_u[c], out_v[c]
             mask_r[c] = True
-            out_z[c] = (out_d[c] - dq[3]) / (dq[0] * c + dq[1] * r + dq[2])
+            out_z[c] = z
             grid_r[c, 0] = min(max(u, 0.5), width - 0.5) * sx - 1.0
             grid_r[c, 1] = min(max(v, 0.5), height - 0.5) * sy - 1.0
 
@@ -564,13 +601,13 @@ class _Scratch:
     def __init__(self, hv: int, wv: int, ho: int, wo: int):
         self.shape = (hv, wv, ho, wo)
         grid = (hv + 2, wv + 2)
-        self.px, self.py, self.pz, self.pd = (np.zeros(grid) for _ in range(4))
+        self.px, self.py, self.pz, self.pd, self.tu, self.tv = (np.zeros(grid)
+                                                                for _ in range(6))
         self.ok = np.zeros(grid, dtype=np.bool_)  # the ring stays False
         # a block of vertex rows' models and footprint boxes: made and consumed in turn
         self.model = np.zeros((6, _BLOCK, wv + 2))
         self.box = np.zeros((4, _BLOCK, wv + 2), dtype=np.int32)
         # pairs of neighbours: one more row and column, past the last pair unlinked
-        self.gaps = np.empty((4, wv + 3))
         self.link_row, self.link_col = (np.zeros((hv + 3, wv + 3), dtype=np.bool_)
                                         for _ in range(2))
         self.listed = np.empty(wv, dtype=np.int64)
@@ -584,7 +621,7 @@ class _Scratch:
         self.holes = np.empty((ho * wo, 2), dtype=np.int64)
 
     def arrays(self):
-        return (self.px, self.py, self.pz, self.pd, self.ok, self.gaps, self.link_row,
+        return (self.px, self.py, self.pz, self.pd, self.ok, self.tu, self.tv, self.link_row,
                 self.link_col, self.model, self.box, self.listed,
                 self.pairs, self.best_z, self.zbits, self.best_id, self.cover, self.dilated,
                 self.closed, self.holes)
@@ -629,7 +666,7 @@ def _vertex_coordinates(height: int, width: int):
 
 @_njit
 def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad,
-                  out, grid, mask, px, py, pz, pd, ok, gaps, link_row, link_col, model, box,
+                  out, grid, mask, px, py, pz, pd, ok, tu, tv, link_row, link_col, model, box,
                   listed, pairs, best_z, zbits, best_id, cover, dilated, closed, holes):
     """Views ``b`` of a chunk, one after another through the same scratch.  Each block of
     vertex rows has its models, footprints and z-test in turn while it is in cache (the
@@ -647,7 +684,9 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
         out_u, out_v, out_d = out[b, 0], out[b, 1], out[b, 2]
         _project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], cb, near,
                  in_front[b], us, vs, px, py, pz, pd, ok)
-        _links(px, py, ok, gaps, link_row, link_col)
+        _tangents(cb, px, py, pz, ok, tu, tv)
+        _links(px, py, ok, tu, tv, us_pad, vs_pad, link_row, link_col)
+        d_lo, d_hi = _value_range(pd, ok)
         best_z[:, :] = np.inf
         best_id[:, :] = -1
         for i0 in range(0, hv, _BLOCK):
@@ -663,9 +702,10 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
             _draw_walls(flat_x, flat_y, flat_z, flat_d, us_pad, vs_pad, pairs, count, ho, wo,
                         best_z, best_id, out_u, out_v, out_d)
         _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, flat_x, flat_y,
-                    flat_d, ok.ravel(), us_pad, vs_pad, pairs, out_u, out_v, out_d)
-        _finish(best_id, depth_coeffs[b], float(width), float(height), out[b], grid[b],
-                mask[b])
+                    flat_d, ok.ravel(), us_pad, vs_pad, pairs, link_row, link_col, out_u, out_v,
+                    out_d)
+        _finish(best_id, depth_coeffs[b], d_lo, d_hi, float(width), float(height), out[b],
+                grid[b], mask[b])
 
 
 def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,

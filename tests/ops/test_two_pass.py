@@ -240,3 +240,137 @@ def test_render_two_pass_against_the_ray_marcher_and_mesh():
     """A smooth scene (no tall features): two_pass is close to the truth and to the mesh."""
     # measured: 43.2 / 50.4 dB, IoU 0.991 / 0.992, median depth error 1e-4
     check_against_truth_and_mesh("two_pass", psnr_min=40.0, coords_median_max=0.02)
+
+
+# -- the serial warp under a change of the texture's axes ---------------------------------
+#
+# Swapping u_axis and v_axis (the texture transposed) is the same world surface, but the
+# serial warp then runs along the other axis first: its row pass resolves visibility within
+# what were columns.  Reversing u (u_axis negated, origin moved to the other end, columns
+# flipped) changes the frame's handedness without changing which axis goes first.
+
+
+def _random_view(case: int):
+    """A seeded random relief, frame and camera: smooth (bicubic from a 3 x 3 grid, values in
+    [0.2, 0.7]) or sharp (blocks of any height) displacement of 8-24 texels, a frame rotated
+    off the world axes in either handedness, seen from the front or the back at 15-75
+    degrees of elevation from any azimuth.
+    Returns ``(tex, frame, cam, side, smooth)``."""
+    from tests.scenes import color_texture, orbit_camera, rotation
+
+    gen = torch.Generator().manual_seed(7919 * case + 11)
+
+    def rnd():
+        return float(torch.rand((), generator=gen, dtype=torch.float64))
+
+    height = 8 + int(rnd() * 17)
+    width = min(24, max(8, int(height * (0.6 + 0.8 * rnd()))))
+    smooth = case % 2 == 0
+    if smooth:
+        # gentle: at most about 0.5 of the relief's height over half the texture
+        coarse = 0.2 + 0.5 * torch.rand(1, 1, 3, 3, generator=gen, dtype=torch.float64)
+        disp = torch.nn.functional.interpolate(coarse, size=(height, width), mode="bicubic",
+                                               align_corners=True)
+    else:
+        disp = torch.full((1, 1, height, width), 0.1 + 0.3 * rnd(), dtype=torch.float64)
+        for _ in range(3):
+            bh, bw = 2 + int(rnd() * height // 2), 2 + int(rnd() * width // 2)
+            i, j = int(rnd() * (height - bh + 1)), int(rnd() * (width - bw + 1))
+            disp[..., i:i + bh, j:j + bw] = rnd()
+    tex = ro.ReliefTexture(color_texture(height, width, seed=case), disp.clamp(0, 1))
+    axis = [rnd() - 0.5, rnd() - 0.5, rnd() - 0.5]
+    frame = ro.ReliefFrame.from_quad(torch.tensor([rnd(), rnd(), rnd()], dtype=torch.float64),
+                                     (width / height, 1.0), height_scale=0.15 + 0.25 * rnd(),
+                                     rotation=rotation(axis, 360 * rnd()))
+    if case % 4 >= 2:
+        frame, tex = _swap_axes(frame, tex)
+    side = "back" if case % 8 >= 4 else "front"
+    elevation = 15 + 60 * rnd()
+    cam = orbit_camera(frame, tex.size, 360 * rnd(), elevation if side == "front" else
+                       -elevation, 2.2 + rnd(), magnification=2.0)
+    return tex, frame, cam, side, smooth
+
+
+def _swap_axes(frame, tex):
+    """The same world surface with ``u`` and ``v`` exchanged (texture transposed)."""
+    return (ro.ReliefFrame(frame.origin, frame.v_axis, frame.u_axis, frame.height),
+            ro.ReliefTexture(tex.color.transpose(-1, -2).contiguous(),
+                             tex.displacement.transpose(-1, -2).contiguous()))
+
+
+def _reverse_u(frame, tex):
+    """The same world surface with ``u`` running the other way (texture columns flipped)."""
+    return (ro.ReliefFrame(frame.origin + frame.u_axis, -frame.u_axis, frame.v_axis,
+                           frame.height),
+            ro.ReliefTexture(tex.color.flip(-1).contiguous(),
+                             tex.displacement.flip(-1).contiguous()))
+
+
+def test_reversing_u_draws_the_same_surface():
+    """A reversal of u flips the frame's handedness and the row pass's direction, not the
+    order of the passes: the serial warp must draw the same pixels with mirrored source
+    coordinates (measured: identical masks, coordinates equal to 1e-9 texel), front and
+    back, in either handedness.  A sign that depends on the handedness or on the traversal
+    direction would break this."""
+    for case in range(0, 8, 2):  # smooth; front, back; either handedness
+        tex, frame, cam, side, _ = _random_view(case)
+        out = ro.render(tex, frame, cam, method="two_pass", side=side)
+        frame_r, tex_r = _reverse_u(frame, tex)
+        rev = ro.render(tex_r, frame_r, cam, method="two_pass", side=side)
+        assert int(out.mask.sum()) > 100
+        assert torch.equal(out.mask, rev.mask), case
+        width = tex.size[1]
+        coords = out.coords[:, :, out.mask[0, 0]]
+        mirrored = rev.coords[:, :, out.mask[0, 0]]
+        torch.testing.assert_close(mirrored[:, 0], width - coords[:, 0], rtol=0, atol=1e-6)
+        torch.testing.assert_close(mirrored[:, 1], coords[:, 1], rtol=0, atol=1e-6)
+
+
+def test_planar_relief_does_not_depend_on_the_pass_order():
+    """A planar (ramp) displacement has no occlusion: each 1-D pass is a monotonic warp and
+    the order of the passes cannot matter beyond a cell at the silhouette (measured: IoU
+    >= 0.994 between the two orders, front and back, epipole inside and outside)."""
+    size = (12, 16)
+    jj, ii = torch.meshgrid(torch.arange(size[1], dtype=torch.float64) + 0.5,
+                            torch.arange(size[0], dtype=torch.float64) + 0.5, indexing="xy")
+    from tests.scenes import color_texture, iou, orbit_camera
+
+    views = [(30.0, 40.0, 2.4, "front"), (200.0, 70.0, 1.0, "front"),
+             (120.0, 35.0, 2.4, "back"), (300.0, 60.0, 1.5, "back")]
+    for k, (azimuth, elevation, distance, side) in enumerate(views):
+        slope_u, slope_v = (0.4, -0.3) if k % 2 else (-0.2, 0.45)
+        disp = (0.5 + slope_u * (jj / size[1] - 0.5) + slope_v * (ii / size[0] - 0.5))
+        tex = ro.ReliefTexture(color_texture(*size, seed=k), disp[None, None])
+        frame = ro.ReliefFrame.from_quad(torch.zeros(3, dtype=torch.float64), (4 / 3, 1.0),
+                                         height_scale=0.3)
+        cam = orbit_camera(frame, size, azimuth, elevation if side == "front" else -elevation,
+                           distance, magnification=3.0)
+        first = ro.render(tex, frame, cam, method="two_pass", side=side).mask
+        frame_s, tex_s = _swap_axes(frame, tex)
+        second = ro.render(tex_s, frame_s, cam, method="two_pass", side=side).mask
+        assert float(iou(first, second)[0]) >= 0.99, (k, float(iou(first, second)[0]))
+
+
+def test_pass_order_dependence_is_bounded():
+    """The measured price of the serial warp's order, on a seeded random sweep (16 views;
+    gentle smooth and sharp relief, both handednesses, front and back, 15-75 degrees): IoU
+    between the masks drawn with rows first and with columns first (the u/v swap).  Measured
+    on this sweep: median 0.9985, lower quartile 0.9975, worst 0.973 (sharp blocks; smooth
+    relief: worst 0.9974).  The bounds leave room for rounding, not for an error that depends
+    on which texture axis is which (an epipole, size or margin read along the wrong axis)."""
+    from tests.scenes import iou
+
+    smooth_ious, all_ious = [], []
+    for case in range(16):
+        tex, frame, cam, side, smooth = _random_view(case)
+        first = ro.render(tex, frame, cam, method="two_pass", side=side).mask
+        frame_s, tex_s = _swap_axes(frame, tex)
+        second = ro.render(tex_s, frame_s, cam, method="two_pass", side=side).mask
+        value = float(iou(first, second)[0])
+        all_ious.append(value)
+        if smooth:
+            smooth_ious.append(value)
+    all_ious = torch.tensor(all_ious)
+    assert float(all_ious.median()) >= 0.995, all_ious
+    assert float(all_ious.min()) >= 0.96, all_ious
+    assert min(smooth_ious) >= 0.99, smooth_ious

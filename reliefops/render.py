@@ -269,13 +269,19 @@ def _splat_torch(tex, frame, cam, in_front, near, batch):
     # compare each gap with it (a wall is a gap its source step does not explain).
     KR = cam.K @ cam.R
     safe_z = torch.where(valid, z, torch.ones_like(z))
-    tangents = []
+    tangents, steps = [], []
     for axis, size in ((frame.u_axis, width), (frame.v_axis, height)):
         c = (KR @ (axis / size)[..., None])[..., 0][:, :, None, None]  # (B, 3, 1, 1)
         step = (c[:, :2] - pixels * c[:, 2:3]) / safe_z
         tangents.append(step.abs().amax(1, keepdim=True))
+        steps.append(step)
+    # The flat quad's orientation in the view (one sign: the camera is outside the relief
+    # volume): wall triangles of the other face away, as the mesh culls them.
+    (ux, uy), (vx, vy) = steps[0].unbind(1), steps[1].unbind(1)
+    turn = torch.where(valid[:, 0], ux * vy - uy * vx, torch.zeros_like(ux)).sum((1, 2))
+    orientation = torch.where(turn < 0, -torch.ones_like(turn), torch.ones_like(turn))
     values, mask = splat_warp(pixels, key, valid, attributes, cam.size, VIEW_FILL_ITERATIONS,
-                              tangents=torch.cat(tangents, 1))
+                              tangents=torch.cat(tangents, 1), orientation=orientation)
     # Depth where the pixel's ray reaches the displacement found, (d - h) / (q . p): q . p
     # the rate at which the ray (at unit camera depth) changes height (in units of
     # `height`), h the camera's height.  With the camera outside the relief volume and d

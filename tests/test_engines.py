@@ -205,7 +205,7 @@ def test_splat_kernel_constants_are_the_references():
     from reliefops.ops import _splat_cpu
 
     for name in ("_RADIUS_EPS", "_SOURCE_EPS", "_SMOOTH_RATIO", "_MIN_DET", "_LINE_MIN_GAP",
-                 "_WALL_RATIO"):
+                 "_WALL_RATIO", "_STRETCH_RATIO"):
         assert getattr(_splat_cpu, name) == getattr(_splat, name), name
     assert _splat_cpu.FILL_ITERATIONS == _splat.VIEW_FILL_ITERATIONS
 

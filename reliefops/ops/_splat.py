@@ -77,6 +77,9 @@ _MAX_LINK_GAP = 16.0
 # In a view: neighbours farther apart than this multiple of the gap their source step makes
 # at one displacement straddle a wall (the height step, not the source step, made the gap).
 _WALL_RATIO = 3.0
+# In a view: neighbours farther apart than this multiple of that gap are drawn by the mesh's
+# triangles of the cells beside them, linked or not (see :func:`_stretched`).
+_STRETCH_RATIO = 1.5
 
 _EMPTY = -1
 
@@ -212,6 +215,16 @@ def _linked_by_tangents(grid_positions: torch.Tensor, valid: torch.Tensor,
 
     Returns:
         ``(B, 1, ...)`` bool with ``n - 1`` along ``dim``."""
+    gap, flat, both = _gaps(grid_positions, valid, sources, tangents, dim)
+    return both & ((gap <= _LINE_MIN_GAP) | (gap <= _WALL_RATIO * flat))
+
+
+def _gaps(grid_positions: torch.Tensor, valid: torch.Tensor, sources: torch.Tensor,
+          tangents: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per pair of grid neighbours along ``dim`` (``(B, 1, ...)``, ``n - 1`` along ``dim``):
+    its gap (max norm, cells), the gap its source step makes at one displacement
+    (``|source step| * max(t_k, t_k+1)``, ``tangents`` the cells per unit of source ``u``
+    (channel 0) or ``v`` (1) at fixed displacement) and whether both ends are valid."""
     n = grid_positions.shape[dim]
 
     def pair(x):
@@ -222,7 +235,23 @@ def _linked_by_tangents(grid_positions: torch.Tensor, valid: torch.Tensor,
     axis = 0 if dim == 3 else 1  # rows step source u, columns source v
     t1, t0 = pair(tangents[:, axis:axis + 1])
     flat = (s1[:, axis:axis + 1] - s0[:, axis:axis + 1]).abs() * torch.maximum(t0, t1)
-    return v0 & v1 & ((gap <= _LINE_MIN_GAP) | (gap <= _WALL_RATIO * flat))
+    return gap, flat, v0 & v1
+
+
+def _stretched(grid_positions: torch.Tensor, valid: torch.Tensor, sources: torch.Tensor,
+               tangents: torch.Tensor) -> dict[int, torch.Tensor]:
+    """Pairs of grid neighbours (as :func:`_links`) whose gap is more than a cell and more
+    than ``_STRETCH_RATIO`` times what their source step makes at one displacement
+    (:func:`_gaps`): linked or not, the footprints (each its vertex's source cell through
+    its own first-order model, the smoother side's at a height step) need not reach across
+    them, so the cells beside them are drawn as the mesh's triangles too
+    (:func:`_wall_cells`)."""
+    out = {}
+    for dim in (3, 2):
+        if grid_positions.shape[dim] >= 2:
+            gap, flat, both = _gaps(grid_positions, valid, sources, tangents, dim)
+            out[dim] = both & (gap > 1.0) & (gap > _STRETCH_RATIO * flat)
+    return out
 
 
 def _links(grid_positions: torch.Tensor, valid: torch.Tensor, sources: torch.Tensor | None = None,
@@ -261,61 +290,132 @@ def _footprints(values: torch.Tensor, links: dict[int, torch.Tensor]
     return low, high
 
 
-def _wall_lines(grid_positions, ray_param, valid, size, links):
-    """Cells along the segments between grid neighbours that land far apart (walls).
+def _wall_cells(valid: torch.Tensor, links: dict[int, torch.Tensor],
+                stretched: dict[int, torch.Tensor]) -> torch.Tensor:
+    """``(B, Hv - 1, Wv - 1)`` bool: the cells of the vertex grid with a wall on an edge (its
+    two ends valid and not linked, :func:`_links`): the cells the footprints leave to the
+    wall triangles (:func:`_wall_triangles`)."""
+    ok = valid[:, 0]
+    batch, hv, wv = ok.shape
+    cells = torch.zeros(batch, max(hv - 1, 0), max(wv - 1, 0), dtype=torch.bool,
+                        device=valid.device)
+    if hv < 2 or wv < 2:
+        return cells
+    rows = ok[:, :, 1:] & ok[:, :, :-1] & ~links[3][:, 0]  # (B, Hv, Wv - 1)
+    cols = ok[:, 1:] & ok[:, :-1] & ~links[2][:, 0]  # (B, Hv - 1, Wv)
+    if stretched:
+        rows, cols = rows | stretched[3][:, 0], cols | stretched[2][:, 0]
+    return rows[:, :-1] | rows[:, 1:] | cols[:, :, :-1] | cols[:, :, 1:]
 
-    Returns ``(cells, keys, pairs)``: flat cell indices (``B * Ho * Wo`` = outside), packed
-    z-test keys whose ids are ``num_vertices + pair`` and the ``(P, 2)`` flat vertex ids of
-    each long pair."""
+
+def _triangle_spans(p0, p1, p2, rows):
+    """The pixels ``[c0, c1]`` of row ``rows`` that a triangle covers: the centres within
+    ``_RADIUS_EPS`` (horizontally) of its part within ``_RADIUS_EPS`` of the row's line, so
+    shared edges never crack.  ``p* (n, 2)`` float, ``rows (n,)``; the span is the extent
+    of the triangle's three edges clipped to that slab (``c1 < c0``: none)."""
+    lo = torch.full_like(rows, float("inf"))
+    hi = torch.full_like(rows, float("-inf"))
+    for a, b in ((p0, p1), (p1, p2), (p2, p0)):
+        ex, ey = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+        flat = ey == 0
+        safe = torch.where(flat, torch.ones_like(ey), ey)
+        ta = (rows - _RADIUS_EPS - a[:, 1]) / safe
+        tb = (rows + _RADIUS_EPS - a[:, 1]) / safe
+        inside = (a[:, 1] >= rows - _RADIUS_EPS) & (a[:, 1] <= rows + _RADIUS_EPS)
+        t0 = torch.where(flat, torch.zeros_like(ta), torch.minimum(ta, tb).clamp_min(0.0))
+        t1 = torch.where(flat, torch.ones_like(ta), torch.maximum(ta, tb).clamp_max(1.0))
+        hit = torch.where(flat, inside, t0 <= t1)
+        x0, x1 = a[:, 0] + t0 * ex, a[:, 0] + t1 * ex
+        lo = torch.where(hit, torch.minimum(lo, torch.minimum(x0, x1)), lo)
+        hi = torch.where(hit, torch.maximum(hi, torch.maximum(x0, x1)), hi)
+    return torch.ceil(lo - _RADIUS_EPS), torch.floor(hi + _RADIUS_EPS)
+
+
+def _triangle_weights(p, p0, p1, p2, z0, z1, z2):
+    """Perspective-correct weights ``(n, 3)`` (summing to 1) of a triangle's corners at
+    pixels ``p`` (``(n, 2)``), and the depth there: the barycentric coordinates, clamped to
+    the triangle (a filled pixel just outside it takes its nearest edge's values, so the
+    attributes stay within the cell), each divided by its corner's depth key."""
+    # Written out term by term in the kernel's order (``_splat_cpu._triangle_weights``), so
+    # that both round alike.
+    e1, e2, dp = p1 - p0, p2 - p0, p - p0
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    l1 = (dp[:, 0] * e2[:, 1] - dp[:, 1] * e2[:, 0]) / det
+    l2 = (e1[:, 0] * dp[:, 1] - e1[:, 1] * dp[:, 0]) / det
+    l0 = (1.0 - l1 - l2).clamp_min(0.0)
+    l1, l2 = l1.clamp_min(0.0), l2.clamp_min(0.0)
+    norm = l0 + l1 + l2
+    w0, w1, w2 = l0 / norm / z0, l1 / norm / z1, l2 / norm / z2
+    total = w0 + w1 + w2
+    return torch.stack([w0 / total, w1 / total, w2 / total], 1), 1.0 / total
+
+
+def _wall_triangles(grid_positions, ray_param, valid, height, size, links, stretched,
+                    orientation):
+    """The mesh's two triangles of every wall cell (:func:`_wall_cells`), scan-converted.
+
+    A wall (two neighbours whose gap their source step does not explain) covers the stretched
+    cells on either side of it, as the mesh draws them: each such cell is split along the
+    diagonal of :func:`reliefops.ops.raster.cell_diagonals` (``height`` the values its rule
+    reads), a triangle with an invalid corner is dropped.  A triangle covers the pixels of
+    :func:`_triangle_spans` row by row (the candidates are its area plus its outline, never
+    its bounding box), with the perspective-correct depth of :func:`_triangle_weights`.  A
+    triangle whose orientation in the grid is not ``orientation`` (``(B,)`` +-1, that of
+    the flat quad) faces away, and the mesh culls it: it is not drawn either.
+
+    Returns ``(cells, keys, triangles)``: flat cell indices (``B * Ho * Wo`` = outside),
+    packed z-test keys whose ids are ``num_vertices + triangle`` and the ``(T, 3)`` flat
+    vertex ids of each triangle, in the order of the cells, first triangle first."""
+    from reliefops.ops.raster import cell_diagonals
+
     batch, _, hv, wv = grid_positions.shape
     ho, wo = size
     device = grid_positions.device
-    ids = torch.arange(batch * hv * wv, device=device).reshape(batch, hv, wv)
-    ok = valid[:, 0]
-    pos = grid_positions
-    ends = []
-    for di, dj in ((0, 1), (1, 0)):  # row and column neighbours
-        a = (slice(None), slice(0, hv - di), slice(0, wv - dj))
-        b = (slice(None), slice(di, hv), slice(dj, wv))
-        if (3 if dj else 2) not in links:
-            continue
-        gap = (pos[:, :, di:, dj:] - pos[:, :, :hv - di, :wv - dj]).abs().amax(1)
-        linked = links[3 if dj else 2][:, 0]
-        long = ok[a] & ok[b] & ~linked & torch.isfinite(gap)
-        ends.append(torch.stack([ids[a][long], ids[b][long]], 1))
-    if not ends:
-        ends.append(torch.zeros(0, 2, dtype=torch.int64, device=device))
-    pairs = torch.cat(ends)
     empty = torch.zeros(0, dtype=torch.int64, device=device)
-    if pairs.numel() == 0:
-        return empty, empty, pairs.reshape(0, 2)
-    pos_flat = pos.permute(0, 2, 3, 1).reshape(-1, 2)
+    walls = _wall_cells(valid, links, stretched)
+    if not bool(walls.any()):
+        return empty, empty, empty.reshape(0, 3)
+    diagonal = cell_diagonals(height, valid)[walls]
+    b, i, j = walls.nonzero().unbind(1)
+    a = (b * hv + i) * wv + j  # corners A (i, j), B (i, j + 1), C (i + 1, j), D (i + 1, j + 1)
+    bb, c, d = a + 1, a + wv, a + wv + 1
+    # along A-D: (A, B, D), (A, D, C); along B-C: (A, B, C), (D, C, B) (the mesh's order)
+    first = torch.stack([a, bb, torch.where(diagonal, d, c)], 1)
+    second = torch.where(diagonal[:, None], torch.stack([a, d, c], 1), torch.stack([d, c, bb], 1))
+    triangles = torch.stack([first, second], 1).reshape(-1, 3)
+    ok = valid.reshape(-1)
+    triangles = triangles[ok[triangles].all(1)]
+    pos_flat = grid_positions.permute(0, 2, 3, 1).reshape(-1, 2)
+    p0, p1, p2 = (pos_flat[triangles[:, k]] for k in range(3))
+    e1, e2 = p1 - p0, p2 - p0
+    area = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    # facing away or edge-on: nothing drawn (the triangle keeps its number)
+    facing = area * orientation.to(area.dtype)[triangles[:, 0] // (hv * wv)] > 0
+    ids = torch.arange(triangles.shape[0], device=device)[facing]
+    if ids.numel() == 0:
+        return empty, empty, triangles
+    ys = torch.stack([p0[ids, 1], p1[ids, 1], p2[ids, 1]], 1)
+    r0 = torch.ceil(ys.amin(1) - _RADIUS_EPS).clamp_min(0)
+    r1 = torch.floor(ys.amax(1) + _RADIUS_EPS).clamp_max(ho - 1)
+    count = (r1 - r0 + 1).clamp_min(0).long()
+    tri = torch.repeat_interleave(ids, count)
+    first_row = (torch.cumsum(count, 0) - count).repeat_interleave(count)
+    row = r0.repeat_interleave(count) + (torch.arange(tri.numel(), device=device) - first_row)
+    c0, c1 = _triangle_spans(p0[tri], p1[tri], p2[tri], row)
+    c0, c1 = c0.clamp_min(0), c1.clamp_max(wo - 1)
+    width = (c1 - c0 + 1).clamp_min(0).long()
+    span = torch.repeat_interleave(torch.arange(tri.numel(), device=device), width)
+    col = c0[span] + (torch.arange(span.numel(), device=device)
+                      - (torch.cumsum(width, 0) - width)[span]).to(c0.dtype)
+    tri, row = tri[span], row[span]
     s_flat = ray_param.reshape(-1)
-    xa, xb = pos_flat[pairs[:, 0]], pos_flat[pairs[:, 1]]
-    # Cap the samples per wall: views this oblique are beyond what a splat should fill.
-    steps = (xb - xa).abs().amax(1).clamp(max=max(ho, wo)).ceil().long() + 1
-    pair = torch.repeat_interleave(torch.arange(pairs.shape[0], device=device), steps)
-    start = torch.cumsum(steps, 0) - steps
-    k = torch.arange(pair.numel(), device=device) - start[pair]
-    t = (k.to(pos.dtype) / (steps[pair] - 1).to(pos.dtype))[:, None]
-    pa, pb = xa[pair], xb[pair]
-    point = torch.round(pa + t * (pb - pa))
-    # Along its major axis a line never rounds past its own end points (a wall ends where
-    # its vertices are); across it, the nearest cell row or column is drawn.
-    major = ((pb - pa).abs().argmax(1, keepdim=True) == torch.arange(2, device=device))
-    lo = torch.where(major, torch.ceil(torch.minimum(pa, pb) - _RADIUS_EPS), point)
-    hi = torch.where(major, torch.floor(torch.maximum(pa, pb) + _RADIUS_EPS), point)
-    point = torch.minimum(torch.maximum(point, lo), hi)
-    inside = ((point[:, 0] >= 0) & (point[:, 0] <= wo - 1) & (point[:, 1] >= 0)
-              & (point[:, 1] <= ho - 1))
-    b_idx = pairs[pair, 0] // (hv * wv)
-    cells = (b_idx * ho + point[:, 1].clamp(0, ho - 1).long()) * wo + point[:, 0].clamp(
-        0, wo - 1).long()
-    cells = torch.where(inside, cells, torch.full_like(cells, batch * ho * wo))
-    sa, sb = s_flat[pairs[pair, 0]], s_flat[pairs[pair, 1]]
-    depth = sa + t[:, 0].to(sa.dtype) * (sb - sa)
-    keys = (_as_int_key(depth) << 32) | (batch * hv * wv + pair)
-    return cells, keys, pairs
+    corners = triangles[tri]
+    _, depth = _triangle_weights(torch.stack([col, row], 1), p0[tri], p1[tri], p2[tri],
+                                 *(s_flat[corners[:, k]] for k in range(3)))
+    b_idx = corners[:, 0] // (hv * wv)
+    cells = (b_idx * ho + row.long()) * wo + col.long()
+    keys = (_as_int_key(depth) << 32) | (batch * hv * wv + tri)
+    return cells, keys, triangles
 
 
 def _max3(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -365,8 +465,8 @@ def _fill_holes(best: torch.Tensor, iterations: int) -> torch.Tensor:
 
 def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: torch.Tensor,
                attributes: torch.Tensor, size: tuple[int, int],
-               fill_iterations: int = _FILL_ITERATIONS, tangents: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+               fill_iterations: int = _FILL_ITERATIONS, tangents: torch.Tensor | None = None,
+               orientation: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Splat a warped texel vertex grid into a grid of cells, nearest wins, holes filled.
 
     Each valid vertex ``v`` at ``x_v`` covers the cells ``c`` whose source coordinates by its
@@ -405,6 +505,9 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
             at fixed displacement (the local magnification, known in a view): neighbours are
             then linked by :func:`_linked_by_tangents`, with no cap on their gap.  None
             (texture space): by :func:`_linked`, from the neighbouring gaps.
+        orientation: ``(B,)`` +-1, the orientation of the flat quad's image in the grid (the
+            sign of ``d(x, y)/d(u, v)`` at fixed displacement); wall triangles of the other
+            orientation face away and are not drawn.  None: +1 (texture space).
 
     Returns:
         ``(values, mask)``: ``(B, A, Ho, Wo)`` (0 where empty) and ``(B, 1, Ho, Wo)`` bool.
@@ -471,8 +574,13 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     cell = (vert // (hv * wv)) * (ho * wo) + cy.long() * wo + cx.long()
     best.scatter_reduce_(0, torch.where(ok, cell, torch.full_like(cell, dump)),
                          key.reshape(-1)[vert], reduce="amin", include_self=True)
-    line_cell, line_key, pairs = _wall_lines(grid_positions, ray_param, valid, size, links)
-    best.scatter_reduce_(0, line_cell, line_key, reduce="amin", include_self=True)
+    height = attributes[:, 2:3] if num_attr > 2 else ray_param
+    stretched = {} if tangents is None else _stretched(grid_positions, valid, sources, tangents)
+    if orientation is None:
+        orientation = torch.ones(batch, device=device)
+    wall_cell, wall_key, triangles = _wall_triangles(grid_positions, ray_param, valid, height,
+                                                     size, links, stretched, orientation)
+    best.scatter_reduce_(0, wall_cell, wall_key, reduce="amin", include_self=True)
     best = best[:dump].reshape(batch, ho, wo)
     best = torch.where(best == torch.iinfo(torch.int64).max, torch.full_like(best, _EMPTY), best)
     # --- hole filling (farther neighbour first), bounded by a closing ----------------------
@@ -486,8 +594,8 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     pos_flat = grid_positions.permute(0, 2, 3, 1).reshape(-1, 2)
     attr_flat = attributes.permute(0, 2, 3, 1).reshape(-1, num_attr)
     num_vertices = batch * hv * wv
-    on_line = winner >= num_vertices
-    vert = torch.where(on_line, torch.zeros_like(winner), winner)
+    on_wall = winner >= num_vertices
+    vert = torch.where(on_wall, torch.zeros_like(winner), winner)
     delta = p - pos_flat[vert]  # (n, 2)
     model_flat = model.permute(0, 3, 4, 1, 2).reshape(-1, num_attr, 2)
     step = (model_flat[vert] @ delta[:, :, None])[..., 0]
@@ -496,16 +604,18 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
                             per_vertex(src_high)[vert])
     step = torch.cat([step_uv, step[:, 2:]], 1)
     out = attr_flat[vert] + step.to(attributes.dtype)
-    if pairs.numel():
-        # Wall cells: linear interpolation between the pair's ends, at the projection of the
-        # cell centre on the segment (the stretched wall the mesh would draw).
-        line_ids = on_line.nonzero()[:, 0]
-        va, vb = pairs[winner[line_ids] - num_vertices].unbind(1)
-        xa, xb = pos_flat[va], pos_flat[vb]
-        seg = xb - xa
-        t = ((p[line_ids] - xa) * seg).sum(1) / (seg * seg).sum(1)
-        t = t.clamp(0, 1).to(attributes.dtype)[:, None]
-        out[line_ids] = attr_flat[va] + t * (attr_flat[vb] - attr_flat[va])
+    if triangles.numel():
+        # Wall pixels: the perspective-correct interpolation of the triangle's corners (the
+        # stretched cell the mesh draws), clamped to the triangle where a pixel was filled.
+        wall_ids = on_wall.nonzero()[:, 0]
+        corners = triangles[winner[wall_ids] - num_vertices]
+        s_flat = ray_param.reshape(-1)
+        weights, _ = _triangle_weights(p[wall_ids], *(pos_flat[corners[:, k]] for k in range(3)),
+                                       *(s_flat[corners[:, k]] for k in range(3)))
+        weights = weights.to(attributes.dtype)
+        out[wall_ids] = ((weights[:, 0:1] * attr_flat[corners[:, 0]]
+                          + weights[:, 1:2] * attr_flat[corners[:, 1]])
+                         + weights[:, 2:3] * attr_flat[corners[:, 2]])
     if num_attr > 2:
         # within the range of the valid vertices' values (per batch item)
         extra = attributes[:, 2:].permute(1, 0, 2, 3).reshape(num_attr - 2, batch, -1)

@@ -39,6 +39,7 @@ _SMOOTH_RATIO = 2.0
 _MIN_DET = 1e-8
 _LINE_MIN_GAP = 2.0
 _WALL_RATIO = 3.0
+_STRETCH_RATIO = 1.5
 FILL_ITERATIONS = 1  # the hole filling below is written for one ring (a 3x3 closing)
 _BLOCK = 16  # vertex rows whose models and footprints are made before their z-test
 
@@ -69,14 +70,22 @@ def _tangent(c, x, y, z, good):
 @_njit
 def _tangents(cb, px, py, pz, ok, tu, tv):
     """:func:`_tangent` along source ``u`` (``cb[1]``) and ``v`` (``cb[2]``) of every padded
-    vertex, for the links (:func:`_links`)."""
+    vertex, for the links (:func:`_links`); returns the orientation of the flat quad's image
+    (+-1: the sign of ``d(x, y)/d(u, v)`` at fixed displacement summed over the usable
+    vertices, as ``render._splat_torch``), whose wall triangles face the viewer."""
     hp, wp = px.shape
     cu, cv = cb[1], cb[2]
+    turn = 0.0
     for i in range(hp):
         xr, yr, zr, okr, ur, vr = px[i], py[i], pz[i], ok[i], tu[i], tv[i]
         for j in range(wp):
             ur[j] = _tangent(cu, xr[j], yr[j], zr[j], okr[j])
             vr[j] = _tangent(cv, xr[j], yr[j], zr[j], okr[j])
+            if okr[j]:
+                x, y, z = xr[j], yr[j], zr[j]
+                turn += (((cu[0] - x * cu[2]) / z) * ((cv[1] - y * cv[2]) / z)
+                         - ((cu[1] - y * cu[2]) / z) * ((cv[0] - x * cv[2]) / z))
+    return -1.0 if turn < 0 else 1.0
 
 
 @_njit
@@ -240,33 +249,41 @@ def _vertex_model(px, py, pd, ok, us, vs, n):
 
 
 @_njit_inline
-def _linked(gap, step, t0, t1):
+def _linked(gap, flat):
     """The view's link rule of ``_splat._linked_by_tangents``: a pair's max-norm ``gap`` is
-    short, or at most ``_WALL_RATIO`` times what its source ``step`` makes at one
-    displacement (the larger of its ends' tangents ``t0``, ``t1``)."""
-    return (gap <= _LINE_MIN_GAP) | (gap <= _WALL_RATIO * (abs(step) * max(t0, t1)))
+    short, or at most ``_WALL_RATIO`` times ``flat``, what its source step makes at one
+    displacement (times the larger of its ends' tangents)."""
+    return (gap <= _LINE_MIN_GAP) | (gap <= _WALL_RATIO * flat)
 
 
 @_njit
-def _links(px, py, ok, tu, tv, us, vs, link_row, link_col):
+def _links(px, py, ok, tu, tv, us, vs, link_row, link_col, stretch_row, stretch_col):
     """Which grid neighbours lie on one surface (as ``_splat._linked_by_tangents``):
     ``link_row[i, j]`` for padded vertices ``(i, j)`` and ``(i, j + 1)``, ``link_col[i, j]``
     for ``(i, j)`` and ``(i + 1, j)``; pairs with an unusable end (the padding ring
     included) are not linked.  Each pair is judged on its own two ends: the gap against the
-    tangents (:func:`_tangents`); ``us``, ``vs`` padded like the vertex arrays."""
+    tangents (:func:`_tangents`); ``us``, ``vs`` padded like the vertex arrays.  Also which
+    pairs are stretched beyond the footprints' reach (``stretch_*``, as
+    ``_splat._stretched``: more than a pixel and ``_STRETCH_RATIO`` times that gap)."""
     hp, wp = px.shape
     for i in range(hp):
-        xr, yr, okr, tr, link = px[i], py[i], ok[i], tu[i], link_row[i]
+        xr, yr, okr, tr, link, wide = px[i], py[i], ok[i], tu[i], link_row[i], stretch_row[i]
         for j in range(wp - 1):
             gap = max(abs(xr[j + 1] - xr[j]), abs(yr[j + 1] - yr[j]))
-            link[j] = okr[j] & okr[j + 1] & _linked(gap, us[j + 1] - us[j], tr[j], tr[j + 1])
+            flat = abs(us[j + 1] - us[j]) * max(tr[j], tr[j + 1])
+            both = okr[j] & okr[j + 1]
+            link[j] = both & _linked(gap, flat)
+            wide[j] = both & (gap > 1.0) & (gap > _STRETCH_RATIO * flat)
     for i in range(hp - 1):
         x0, y0, o0, t0 = px[i], py[i], ok[i], tv[i]
         x1, y1, o1, t1 = px[i + 1], py[i + 1], ok[i + 1], tv[i + 1]
-        link, step = link_col[i], vs[i + 1] - vs[i]
+        link, wide, step = link_col[i], stretch_col[i], abs(vs[i + 1] - vs[i])
         for j in range(wp):
             gap = max(abs(x1[j] - x0[j]), abs(y1[j] - y0[j]))
-            link[j] = o0[j] & o1[j] & _linked(gap, step, t0[j], t1[j])
+            flat = step * max(t0[j], t1[j])
+            both = o0[j] & o1[j]
+            link[j] = both & _linked(gap, flat)
+            wide[j] = both & (gap > 1.0) & (gap > _STRETCH_RATIO * flat)
 
 
 @_njit_inline
@@ -406,89 +423,156 @@ def _splat_rows(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z, 
                         od[c] = dj + (a4 * dx + a5 * dy)
 
 
+@_njit_inline
+def _split_along_ad(da, db, dc, dd, ok_a, ok_b, ok_c, ok_d):
+    """The diagonal rule of :func:`reliefops.ops.raster.cell_diagonals` for one cell with
+    corners A = (i, j), B = (i, j + 1), C = (i + 1, j), D = (i + 1, j + 1): True to split
+    along A-D (written out, as the constants above, for numba's per-file cache)."""
+    invalid = 4 - (int(ok_a) + int(ok_b) + int(ok_c) + int(ok_d))
+    if invalid == 1:
+        return not (ok_b and ok_c)
+    gap_ad = abs(da - dd)
+    gap_bc = abs(db - dc)
+    return gap_ad < gap_bc or (gap_ad == gap_bc and da + dd > db + dc)
+
+
+@_njit_inline
+def _add_triangle(tris, count, a, b, c, ok):
+    """Append the triangle ``(a, b, c)`` (padded flat indices) if its corners are usable."""
+    if ok[a] and ok[b] and ok[c]:
+        tris[count, 0], tris[count, 1], tris[count, 2] = a, b, c
+        return count + 1
+    return count
+
+
 @_njit
-def _wall_pairs(ok, link_row, link_col, pairs):
-    """The grid neighbours joined by a wall line: both usable, not linked (:func:`_links`);
-    row neighbours first, then column neighbours, each in raster order (the reference's
-    order, which numbers the lines).  Each row is counted first in a loop that vectorises and
-    only searched where it has any.  Writes ``pairs[n] = (a, b)`` (padded flat indices);
+def _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, tris):
+    """The mesh's triangles of every cell with a wall on an edge (its two ends usable, not
+    linked, or stretched: :func:`_links`), as ``_splat._wall_triangles``: cells in raster
+    order, each split by :func:`_split_along_ad` into ``(A, B, D), (A, D, C)`` or
+    ``(A, B, C), (D, C, B)``, a triangle with an unusable corner dropped (the reference's
+    order, which numbers them).  Writes ``tris[n] = (a, b, c)`` (padded flat indices);
     returns ``n``."""
     hv, wv = ok.shape[0] - 2, ok.shape[1] - 2
     wp = wv + 2
+    flat_ok, flat_d = ok.ravel(), pd.ravel()
     count = 0
-    for rows in (True, False):
-        for i in range(1, hv + 1):
-            o0 = ok[i]
-            o1, link = (ok[i], link_row[i]) if rows else (ok[i + 1], link_col[i])
-            shift = 1 if rows else 0
-            found = 0
-            for j in range(1, wv + 1):
-                found += o0[j] & o1[j + shift] & (not link[j])
-            if found == 0:
+    for i in range(1, hv):
+        o0, o1, top, bottom, side = ok[i], ok[i + 1], link_row[i], link_row[i + 1], link_col[i]
+        wide_top, wide_bottom, wide_side = stretch_row[i], stretch_row[i + 1], stretch_col[i]
+        for j in range(1, wv):
+            wall = ((o0[j] and o0[j + 1] and not top[j])
+                    or (o1[j] and o1[j + 1] and not bottom[j])
+                    or (o0[j] and o1[j] and not side[j])
+                    or (o0[j + 1] and o1[j + 1] and not side[j + 1])
+                    or wide_top[j] or wide_bottom[j] or wide_side[j] or wide_side[j + 1])
+            if not wall:
                 continue
-            for j in range(1, wv + 1):
-                if o0[j] and o1[j + shift] and not link[j]:
-                    pairs[count, 0] = i * wp + j
-                    pairs[count, 1] = i * wp + j + 1 if rows else (i + 1) * wp + j
-                    count += 1
+            a = i * wp + j
+            b, c, d = a + 1, a + wp, a + wp + 1
+            if _split_along_ad(flat_d[a], flat_d[b], flat_d[c], flat_d[d], flat_ok[a],
+                               flat_ok[b], flat_ok[c], flat_ok[d]):
+                count = _add_triangle(tris, count, a, b, d, flat_ok)
+                count = _add_triangle(tris, count, a, d, c, flat_ok)
+            else:
+                count = _add_triangle(tris, count, a, b, c, flat_ok)
+                count = _add_triangle(tris, count, d, c, b, flat_ok)
     return count
 
 
 @_njit_inline
-def _wall_value(a, b, r, c, px, py, pd, us, vs):
-    """``(u, v, d)`` of the wall line from vertex ``a`` to vertex ``b`` (padded flat indices;
-    ``us``, ``vs`` padded) at pixel ``(r, c)``: linear interpolation between its ends at the
-    projection of the pixel centre on the segment (as ``_splat.splat_warp``)."""
+def _edge_span(ax, ay, bx, by, row, lo, hi):
+    """The span ``(lo, hi)`` grown by the edge ``a``-``b`` clipped to the slab within
+    ``_RADIUS_EPS`` of ``row``, as ``_splat._triangle_spans`` (the same arithmetic)."""
+    ex, ey = bx - ax, by - ay
+    if ey == 0.0:
+        if not (ay >= row - _RADIUS_EPS and ay <= row + _RADIUS_EPS):
+            return lo, hi
+        t0, t1 = 0.0, 1.0
+    else:
+        ta = (row - _RADIUS_EPS - ay) / ey
+        tb = (row + _RADIUS_EPS - ay) / ey
+        t0, t1 = max(min(ta, tb), 0.0), min(max(ta, tb), 1.0)
+        if not t0 <= t1:
+            return lo, hi
+    x0, x1 = ax + t0 * ex, ax + t1 * ex
+    return min(lo, min(x0, x1)), max(hi, max(x0, x1))
+
+
+@_njit_inline
+def _triangle_weights(x, y, x0, y0, x1, y1, x2, y2, z0, z1, z2):
+    """Perspective-correct corner weights at pixel ``(x, y)`` and the depth there, as
+    ``_splat._triangle_weights`` term by term: the barycentric coordinates clamped to the
+    triangle (a filled pixel takes its nearest edge's values), each divided by its corner's
+    depth, normalised."""
+    e1x, e1y, e2x, e2y = x1 - x0, y1 - y0, x2 - x0, y2 - y0
+    dpx, dpy = x - x0, y - y0
+    det = e1x * e2y - e1y * e2x
+    l1 = (dpx * e2y - dpy * e2x) / det
+    l2 = (e1x * dpy - e1y * dpx) / det
+    l0 = max(1.0 - l1 - l2, 0.0)
+    l1, l2 = max(l1, 0.0), max(l2, 0.0)
+    norm = l0 + l1 + l2
+    w0, w1, w2 = l0 / norm / z0, l1 / norm / z1, l2 / norm / z2
+    total = w0 + w1 + w2
+    return w0 / total, w1 / total, w2 / total, 1.0 / total
+
+
+@_njit_inline
+def _wall_value(a, b, c, r, col, px, py, pz, pd, us, vs):
+    """``(u, v, d)`` of the wall triangle ``(a, b, c)`` (padded flat indices; ``us``, ``vs``
+    padded) at pixel ``(r, col)``: its corners' values with :func:`_triangle_weights` (as
+    ``_splat.splat_warp``)."""
     wp = us.shape[0]
-    ex, ey = px[b] - px[a], py[b] - py[a]
-    t = ((c - px[a]) * ex + (r - py[a]) * ey) / (ex * ex + ey * ey)
-    t = min(max(t, 0.0), 1.0)
-    ua, va = us[a % wp], vs[a // wp]
-    return (ua + t * (us[b % wp] - ua), va + t * (vs[b // wp] - va), pd[a] + t * (pd[b] - pd[a]))
+    w0, w1, w2, _ = _triangle_weights(float(col), float(r), px[a], py[a], px[b], py[b], px[c],
+                                      py[c], pz[a], pz[b], pz[c])
+    return ((w0 * us[a % wp] + w1 * us[b % wp]) + w2 * us[c % wp],
+            (w0 * vs[a // wp] + w1 * vs[b // wp]) + w2 * vs[c // wp],
+            (w0 * pd[a] + w1 * pd[b]) + w2 * pd[c])
 
 
 @_njit
-def _draw_walls(px, py, pz, pd, us, vs, pairs, count, ho, wo, best_z, best_id, out_u, out_v,
-                out_d):
-    """Each wall pair as a line of pixels with linearly interpolated depth (as
-    ``_splat._wall_lines``); line ``n`` has id ``len(px) + n`` (flat arrays).  A pixel a
-    line wins gets its :func:`_wall_value`."""
+def _draw_walls(px, py, pz, pd, us, vs, tris, count, orientation, ho, wo, best_z, best_id,
+                out_u, out_v, out_d):
+    """Each wall triangle scan-converted row by row (its span per row, as
+    ``_splat._wall_triangles``: cost its area and outline) with a z-test on its
+    perspective-correct depth; triangle ``n`` has id ``len(px) + n`` (flat arrays); one
+    whose orientation is not ``orientation`` (:func:`_tangents`) faces away and is not
+    drawn.  A pixel a triangle wins gets its :func:`_wall_value`."""
     num_vertices = px.shape[0]
-    cap = float(max(ho, wo))
     for n in range(count):
-        a, b = pairs[n, 0], pairs[n, 1]
-        xa, ya, xb, yb = px[a], py[a], px[b], py[b]
-        sa, sb = pz[a], pz[b]
-        ex, ey = xb - xa, yb - ya
-        steps = int(math.ceil(min(max(abs(ex), abs(ey)), cap))) + 1
-        major_x = abs(ex) >= abs(ey)
-        if major_x:
-            lo, hi = math.ceil(min(xa, xb) - _RADIUS_EPS), math.floor(max(xa, xb) + _RADIUS_EPS)
-        else:
-            lo, hi = math.ceil(min(ya, yb) - _RADIUS_EPS), math.floor(max(ya, yb) + _RADIUS_EPS)
+        a, b, c = tris[n, 0], tris[n, 1], tris[n, 2]
+        x0, y0, x1, y1, x2, y2 = px[a], py[a], px[b], py[b], px[c], py[c]
+        if not ((x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)) * orientation > 0.0:
+            continue  # facing away or edge-on: nothing to cover
+        r0 = int(max(math.ceil(min(min(y0, y1), y2) - _RADIUS_EPS), 0.0))
+        r1 = int(min(math.floor(max(max(y0, y1), y2) + _RADIUS_EPS), ho - 1.0))
         vid = np.int32(num_vertices + n)
-        for k in range(steps):
-            t = k / (steps - 1)
-            qx = np.rint(xa + t * ex)
-            qy = np.rint(ya + t * ey)
-            if major_x:
-                qx = min(max(qx, lo), hi)
-            else:
-                qy = min(max(qy, lo), hi)
-            if not (qx >= 0 and qx <= wo - 1 and qy >= 0 and qy <= ho - 1):
+        for r in range(r0, r1 + 1):
+            row = float(r)
+            lo, hi = np.inf, -np.inf
+            lo, hi = _edge_span(x0, y0, x1, y1, row, lo, hi)
+            lo, hi = _edge_span(x1, y1, x2, y2, row, lo, hi)
+            lo, hi = _edge_span(x2, y2, x0, y0, row, lo, hi)
+            if lo > hi:
                 continue
-            r, c = int(qy), int(qx)
-            z32 = np.float32(sa + t * (sb - sa))
-            if z32 < best_z[r, c] or (z32 == best_z[r, c] and vid < best_id[r, c]):
-                best_z[r, c] = z32
-                best_id[r, c] = vid
-                out_u[r, c], out_v[r, c], out_d[r, c] = _wall_value(a, b, r, c, px, py, pd,
-                                                                    us, vs)
+            c0 = int(max(math.ceil(lo - _RADIUS_EPS), 0.0))
+            c1 = int(min(math.floor(hi + _RADIUS_EPS), wo - 1.0))
+            zb, ib = best_z[r], best_id[r]
+            for col in range(c0, c1 + 1):
+                _, _, _, z = _triangle_weights(float(col), row, x0, y0, x1, y1, x2, y2, pz[a],
+                                               pz[b], pz[c])
+                z32 = np.float32(z)
+                if z32 < zb[col] or (z32 == zb[col] and vid < ib[col]):
+                    zb[col] = z32
+                    ib[col] = vid
+                    out_u[r, col], out_v[r, col], out_d[r, col] = _wall_value(
+                        a, b, c, r, col, px, py, pz, pd, us, vs)
 
 
 @_njit
-def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, pd, ok, us, vs,
-                pairs, link_row, link_col, out_u, out_v, out_d):
+def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, pz, pd, ok, us,
+                vs, tris, link_row, link_col, out_u, out_v, out_d):
     """One ring of hole filling from the farther neighbour, kept within the 3x3 closing of
     the coverage: ``_splat._fill_holes`` with ``VIEW_FILL_ITERATIONS = 1``, exactly.
 
@@ -554,9 +638,9 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, p
             out_v[r, c] = vs[i] + min(max(m2 * dx + m3 * dy, lo_v), hi_v)
             out_d[r, c] = pd[n] + (m4 * dx + m5 * dy)
         else:
-            line = n - px.shape[0]
+            wall = n - px.shape[0]
             out_u[r, c], out_v[r, c], out_d[r, c] = _wall_value(
-                pairs[line, 0], pairs[line, 1], r, c, px, py, pd, us, vs)
+                tris[wall, 0], tris[wall, 1], tris[wall, 2], r, c, px, py, pz, pd, us, vs)
 
 
 @_njit
@@ -608,10 +692,10 @@ class _Scratch:
         self.model = np.zeros((6, _BLOCK, wv + 2))
         self.box = np.zeros((4, _BLOCK, wv + 2), dtype=np.int32)
         # pairs of neighbours: one more row and column, past the last pair unlinked
-        self.link_row, self.link_col = (np.zeros((hv + 3, wv + 3), dtype=np.bool_)
-                                        for _ in range(2))
+        self.link_row, self.link_col, self.stretch_row, self.stretch_col = (
+            np.zeros((hv + 3, wv + 3), dtype=np.bool_) for _ in range(4))
         self.listed = np.empty(wv, dtype=np.int64)
-        self.pairs = np.empty((2 * hv * wv, 2), dtype=np.int64)
+        self.tris = np.empty((2 * hv * wv, 3), dtype=np.int64)  # wall triangles
         self.best_z = np.empty((ho, wo), dtype=np.float32)
         self.zbits = self.best_z.view(np.int32)
         self.best_id = np.empty((ho, wo), dtype=np.int32)
@@ -622,9 +706,9 @@ class _Scratch:
 
     def arrays(self):
         return (self.px, self.py, self.pz, self.pd, self.ok, self.tu, self.tv, self.link_row,
-                self.link_col, self.model, self.box, self.listed,
-                self.pairs, self.best_z, self.zbits, self.best_id, self.cover, self.dilated,
-                self.closed, self.holes)
+                self.link_col, self.stretch_row, self.stretch_col, self.model, self.box,
+                self.listed, self.tris, self.best_z, self.zbits, self.best_id, self.cover,
+                self.dilated, self.closed, self.holes)
 
 
 class _ScratchPool:
@@ -666,8 +750,9 @@ def _vertex_coordinates(height: int, width: int):
 
 @_njit
 def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad,
-                  out, grid, mask, px, py, pz, pd, ok, tu, tv, link_row, link_col, model, box,
-                  listed, pairs, best_z, zbits, best_id, cover, dilated, closed, holes):
+                  out, grid, mask, px, py, pz, pd, ok, tu, tv, link_row, link_col, stretch_row,
+                  stretch_col, model, box, listed, tris, best_z, zbits, best_id, cover, dilated,
+                  closed, holes):
     """Views ``b`` of a chunk, one after another through the same scratch.  Each block of
     vertex rows has its models, footprints and z-test in turn while it is in cache (the
     models and boxes are block buffers, never whole-grid arrays; blocks rather than single
@@ -684,8 +769,8 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
         out_u, out_v, out_d = out[b, 0], out[b, 1], out[b, 2]
         _project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], cb, near,
                  in_front[b], us, vs, px, py, pz, pd, ok)
-        _tangents(cb, px, py, pz, ok, tu, tv)
-        _links(px, py, ok, tu, tv, us_pad, vs_pad, link_row, link_col)
+        orientation = _tangents(cb, px, py, pz, ok, tu, tv)
+        _links(px, py, ok, tu, tv, us_pad, vs_pad, link_row, link_col, stretch_row, stretch_col)
         d_lo, d_hi = _value_range(pd, ok)
         best_z[:, :] = np.inf
         best_id[:, :] = -1
@@ -696,14 +781,14 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
                             i0, i1)
             _splat_rows(px, py, pz, pd, us_pad, vs_pad, link_row, link_col, model, box,
                         best_z, best_id, listed, out_u, out_v, out_d, i0, i1)
-        count = _wall_pairs(ok, link_row, link_col, pairs)
+        count = _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, tris)
         flat_x, flat_y, flat_z, flat_d = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
         if count:
-            _draw_walls(flat_x, flat_y, flat_z, flat_d, us_pad, vs_pad, pairs, count, ho, wo,
-                        best_z, best_id, out_u, out_v, out_d)
+            _draw_walls(flat_x, flat_y, flat_z, flat_d, us_pad, vs_pad, tris, count, orientation,
+                        ho, wo, best_z, best_id, out_u, out_v, out_d)
         _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, flat_x, flat_y,
-                    flat_d, ok.ravel(), us_pad, vs_pad, pairs, link_row, link_col, out_u, out_v,
-                    out_d)
+                    flat_z, flat_d, ok.ravel(), us_pad, vs_pad, tris, link_row, link_col, out_u,
+                    out_v, out_d)
         _finish(best_id, depth_coeffs[b], d_lo, d_hi, float(width), float(height), out[b],
                 grid[b], mask[b])
 

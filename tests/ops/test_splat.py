@@ -37,10 +37,9 @@ def grid(height, width, scale=1.0, dtype=torch.float64):
                          ids=["same", "magnified", "more", "much_more", "beyond_footprint"])
 def test_uniform_magnification_is_reconstructed_exactly_and_hole_free(scale):
     """A 6 x 7 vertex grid scaled about the origin: every cell inside the scaled grid is
-    covered while neighbours are linked (up to 16 cells apart) and holds the exact inverse
-    ``source = cell / scale``; beyond, wall lines and hole filling leave the squares between
-    the lines open; nothing is drawn more than half a cell outside (beyond the links the
-    edge is a line of cells drawn at the nearest cell column)."""
+    covered and holds the exact inverse ``source = cell / scale``, nothing outside: while
+    neighbours are linked (up to 16 cells apart) by the footprints, beyond by the cells'
+    triangles (before they were: wall lines, the 20-cell squares between them left open)."""
     src = grid(6, 7)
     pos = src * scale
     ok = torch.ones(1, 1, 6, 7, dtype=torch.bool)
@@ -48,18 +47,9 @@ def test_uniform_magnification_is_reconstructed_exactly_and_hole_free(scale):
     vals, mask = splat_warp(pos, torch.ones(1, 1, 6, 7, dtype=torch.float64), ok, src, size)
     cells = grid(*size)[0]
     inside = (cells[0] <= 6 * scale + 1e-9) & (cells[1] <= 5 * scale + 1e-9)
-    near = (cells[0] <= 6 * scale + 0.5) & (cells[1] <= 5 * scale + 0.5)
     m = mask[0, 0]
-    assert not bool(m[~near].any())
-    if scale <= 16.0:
-        assert torch.equal(m, inside)
-        torch.testing.assert_close(vals[0][:, m], cells[:, m] / scale, atol=1e-12, rtol=0)
-    else:
-        # Beyond the footprints' reach, neighbours are joined by wall lines (the fill closes
-        # two cells beside them, not the 20-cell squares between), which interpolate along
-        # the line only: within one source texel.
-        assert 0.05 < float(m[inside].float().mean()) < 0.3
-        assert float((vals[0][:, m] - cells[:, m] / scale).abs().max()) < 1.0
+    assert torch.equal(m, inside)
+    torch.testing.assert_close(vals[0][:, m], cells[:, m] / scale, atol=1e-12, rtol=0)
 
 
 @pytest.mark.parametrize("angle, scale", [(30.0, 1.0), (-50.0, 2.2), (75.0, 5.0)])

@@ -364,6 +364,129 @@ def visible_faces(obj: ReliefObject, cam: Camera) -> torch.Tensor:
     return sign * local[:, axis] > half[:, axis]
 
 
+def _camera_heights(obj: ReliefObject, cam: Camera) -> torch.Tensor:
+    """``(B, 6)`` each camera's height in each face's (inward) frame, in units of the box's
+    full extent along the face's axis: ``< 0`` outside the face's plane (a face it is in
+    front of), ``(0, 1)`` between that plane and the opposite one, ``> 1`` beyond the
+    opposite plane."""
+    local = _camera_local(obj, cam)
+    half = V.broadcast_batch(obj.half_extents, local.shape[0]).to(local.dtype)
+    axis = torch.tensor(_AXIS_OF_FACE, device=local.device)
+    sign = torch.tensor(_SIGN_OF_FACE, dtype=local.dtype, device=local.device)
+    return (half[:, axis] - sign * local[:, axis]) / (2 * half[:, axis])
+
+
+def _texel_normals(points: torch.Tensor, height: torch.Tensor) -> torch.Tensor:
+    """Outward unit normals ``(B, 6, 3, H, W)`` of every face's height field, from central
+    differences of its surface points ``(B, 6, 3, H, W)`` (NaN where empty); one-sided
+    beside an empty texel, NaN where a texel has no valid neighbour along u or v.
+    ``height``: ``(B, 6, 3)`` the faces' inward height vectors."""
+
+    def derivative(dim: int) -> torch.Tensor:
+        pad = [0, 0] * (points.ndim - 1 - dim)
+        nan = float("nan")
+        fwd = torch.nn.functional.pad(points.narrow(dim, 1, points.shape[dim] - 1)
+                                      - points.narrow(dim, 0, points.shape[dim] - 1),
+                                      pad + [0, 1], value=nan)
+        bwd = torch.nn.functional.pad(points.narrow(dim, 1, points.shape[dim] - 1)
+                                      - points.narrow(dim, 0, points.shape[dim] - 1),
+                                      pad + [1, 0], value=nan)
+        both = 0.5 * (fwd + bwd)
+        one = torch.where(torch.isnan(fwd), bwd, fwd)
+        return torch.where(torch.isnan(both), one, both)
+
+    normal = torch.cross(derivative(4), derivative(3), dim=2)
+    normal = normal / normal.norm(dim=2, keepdim=True).clamp_min(1e-300)
+    # Outward: against the face's inward height (the surface faces the face that sees it).
+    inward = (height[..., None, None] * normal).sum(2, keepdim=True)
+    return torch.where(inward > 0, -normal, normal)
+
+
+def _faces_holding(obj: ReliefObject, points: torch.Tensor, quality: torch.Tensor,
+                   min_quality: float) -> torch.Tensor:
+    """``(Bf, 6, 6, H, W)`` bool: whether face ``j`` also holds the surface point of texel
+    ``(k, i, j')`` of face ``k`` (dims: object batch, k, j, H, W): the point projects onto a
+    valid texel of face ``j`` sampled at least ``min_quality`` (:func:`face_sampling`), and
+    nothing face ``j`` sees there lies more than two texels in front of it (the point is the
+    first surface face ``j``'s inward ray meets, up to the reconstruction of steep slopes).
+    The diagonal (``j = k``) is False."""
+    _, disp, _, mask = obj.stacked()
+    dtype = points.dtype
+    h, w = obj.face_size
+    bp = points.shape[0]
+    center = V.broadcast_batch(obj.center.to(dtype), bp)
+    rot = V.broadcast_batch(obj.rotation.to(dtype), bp)
+    half = V.broadcast_batch(obj.half_extents.to(dtype), bp)
+    # Box-local points scaled to [-1, 1]^3: (Bp, 6, H, W, 3)
+    rel = points.permute(0, 1, 3, 4, 2) - center[:, None, None, None, :]
+    local = (rel @ rot[:, None, None]) / half[:, None, None, None, :]
+    M, S, T = face_axes(dtype, points.device)
+    a = local @ S.T  # (Bp, 6k, H, W, 6j)
+    b = local @ T.T
+    depth_j = (1 - local @ M.T) / 2
+    col = ((a + 1) / 2 * w - 0.5).round().long().clamp(0, w - 1)
+    row = ((b + 1) / 2 * h - 0.5).round().long().clamp(0, h - 1)
+    disp = V.broadcast_batch(disp, bp)[:, :, 0]  # (Bp, 6j, H, W)
+    valid = V.broadcast_batch(mask, bp)[:, :, 0] & (V.broadcast_batch(quality, bp)[:, :, 0]
+                                                     >= min_quality)
+    flat = (torch.arange(6, device=points.device) * h)[None, None, None, None, :] + row
+    flat = flat * w + col  # index into (6j, H, W)
+    seen = disp.reshape(bp, 1, -1).expand(-1, 6, -1).gather(
+        2, flat.reshape(bp, 6, -1)).reshape(flat.shape)
+    ok = valid.reshape(bp, 1, -1).expand(-1, 6, -1).gather(
+        2, flat.reshape(bp, 6, -1)).reshape(flat.shape)
+    axis = torch.tensor(_AXIS_OF_FACE, device=points.device)
+    full = 2 * half[:, axis]  # (Bp, 6j)
+    texel = torch.maximum(2 * (half[:, None, :] * S).norm(dim=-1) / w,
+                          2 * (half[:, None, :] * T).norm(dim=-1) / h)  # (Bp, 6j)
+    slack = (2 * texel / full)[:, None, None, None, :]
+    inside = (a.abs() <= 1) & (b.abs() <= 1)
+    holds = ok & inside & (seen >= depth_j - slack) & torch.isfinite(depth_j)
+    holds = holds & ~torch.eye(6, dtype=torch.bool, device=points.device)[None, :, None, None, :]
+    return holds.permute(0, 1, 4, 2, 3)
+
+
+def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.Tensor:
+    """``(B, 6)`` bool: the faces :func:`render_object` draws for each camera.
+
+    Every face the camera is in front of (:func:`visible_faces`), and every other face that
+    holds surface the camera can see and those faces do not: a valid texel whose outward
+    normal (estimated from the displacement) faces the camera and whose point no chosen
+    front face holds with a sampling quality of at least ``_HOLD_QUALITY``
+    (:func:`face_sampling`; a torus's inner wall below its equator, seen through the hole
+    from above, is held only by the bottom face). Extra faces are drawn by ``"mesh"`` only
+    (from inside their relief volume, or with ``cull="front"`` from beyond the opposite
+    plane); the other methods draw the faces in front.
+    """
+    front = visible_faces(obj, cam)
+    batch = front.shape[0]
+    if method != "mesh":
+        # The pre-warp and the splat need the camera outside the relief volume, and only
+        # the mesh can cull either side; the ray search is left as it was (measured worse
+        # with the extra faces).
+        return front
+    points = face_points(obj)  # (Bf, 6, 3, H, W)
+    quality = face_sampling(obj).to(points.dtype)
+    normal = _texel_normals(points, _frame_tensors(obj)[3].to(points.dtype))
+    held = _faces_holding(obj, points, quality, _HOLD_QUALITY)  # (Bf, 6k, 6j, H, W)
+    eye = V.broadcast_batch(cam.center.to(points.dtype), batch)
+    pts = V.broadcast_batch(points, batch) if points.shape[0] > 1 else points
+    to_eye = eye[:, None, :, None, None] - pts  # (B, 6, 3, H, W)
+    nrm = V.broadcast_batch(normal, batch) if normal.shape[0] > 1 else normal
+    # Facing the camera, and not at a grazing angle (which covers few pixels and is where
+    # every face's estimate of the normal is least sure). NaN (empty) compares False.
+    facing = (to_eye * nrm).sum(2) > _FACING_COSINE * to_eye.norm(dim=2)
+    hb = V.broadcast_batch(held, batch) if held.shape[0] > 1 else held.expand(batch, -1, -1,
+                                                                              -1, -1)
+    covered = (hb & front[:, None, :, None, None]).any(dim=2)  # (B, 6k, H, W)
+    needed = (facing & ~covered).flatten(2).any(dim=2)
+    return front | needed
+
+
+_HOLD_QUALITY = 0.2
+_FACING_COSINE = 0.25
+
+
 def _gather_batch(value, index: torch.Tensor, batch: int):
     """Index batched shading inputs (lights, cube maps, per-camera tensors) by camera."""
     if isinstance(value, (list, tuple)):
@@ -459,8 +582,12 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
                "from outside)", f"camera {b} at box-local {[round(x, 4) for x in local.tolist()]}"
                f" inside the box of half extents {[round(x, 4) for x in half.tolist()]}",
                "move the camera out or enlarge the box")
+    seen = chosen_faces(obj, cam, method)
     pairs = seen.nonzero()  # (N, 2): camera b, face k; row-major so faces stay sorted per camera
     cam_index, face_index = pairs[:, 0], pairs[:, 1]
+    # A camera beyond the face's opposite plane is in front of the face's own (inward)
+    # frame; every other camera is in front of the face rewritten about its opposite face.
+    beyond = _camera_heights(obj, cam)[cam_index, face_index] > 1
 
     color, disp, normal, mask = obj.stacked()
     tex_b = cam_index if color.shape[0] > 1 else torch.zeros_like(cam_index)
@@ -475,7 +602,8 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
     sub_cam = Camera(cams.K[cam_index], cams.R[cam_index], cams.t[cam_index], cam.size)
     options = {name: _gather_batch(value, cam_index, batch)
                for name, value in shading_options.items()}
-    result = _render_back_faces(render, tex, frame, sub_cam, method=method, shading=shading,
+    result = _render_back_faces(render, tex, frame, sub_cam, beyond, method=method,
+                                shading=shading,
                                 env=_gather_batch(env, cam_index, batch), eye=eye,
                                 lights=_gather_batch(lights, cam_index, batch), margin=margin,
                                 backend=backend, **options)
@@ -497,22 +625,59 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
 
 
 def _render_back_faces(render, tex: ReliefTexture, frame: ReliefFrame, cam: Camera,
-                       **kwargs) -> RenderResult:
-    """Render face textures whose camera sits on the back side of the (inward) frame.
+                       beyond: torch.Tensor, **kwargs) -> RenderResult:
+    """Render face textures (batch ``N``), each drawn from the side of the surface the
+    object's outside is on.
 
-    The faces' frames point inward; a camera outside sees them from behind. Rewriting a face
-    about its opposite face -- ``origin' = origin + height``, ``height' = -height``,
-    ``d' = 1 - d``, tangent normal z negated -- describes the same surface points with the
-    camera in front (``h > 1``), which is what :func:`reliefops.render` draws.
+    The faces' frames point inward; a camera outside a face's plane, or between it and the
+    opposite plane, sees it from behind. Rewriting a face about its opposite face --
+    ``origin' = origin + height``, ``height' = -height``, ``d' = 1 - d``, tangent normal z
+    negated -- describes the same surface points with the camera in front (``h' > 0``) and
+    the object's outward surfaces facing it, which is what :func:`reliefops.render` draws.
+    A camera beyond the opposite plane (``beyond``, ``(N,)`` bool) is in front of the face's
+    own frame (``h > 1``), but the surfaces it can see there (a torus's inner wall below the
+    equator, seen from above through the hole) face away from that frame's viewer side: those
+    items are drawn in their own frame with ``cull="front"`` (the triangles facing away), in
+    a second batched call.
     """
-    flipped_normal = None
-    if tex.normal is not None:
-        flipped_normal = tex.normal * torch.tensor([1.0, 1.0, -1.0], dtype=tex.normal.dtype,
-                                                   device=tex.normal.device)[None, :, None, None]
-    front_tex = ReliefTexture(tex.color, 1 - tex.displacement, flipped_normal, tex.mask)
-    front_frame = ReliefFrame(frame.origin + frame.height, frame.u_axis, frame.v_axis,
-                              -frame.height)
-    return render(front_tex, front_frame, cam, **kwargs)
+    parts = []
+    for group, own_frame in ((~beyond, False), (beyond, True)):
+        index = group.nonzero()[:, 0]
+        if index.numel() == 0:
+            continue
+        sub = ReliefTexture(tex.color[index], tex.displacement[index],
+                            None if tex.normal is None else tex.normal[index], tex.mask[index])
+        sub_frame = ReliefFrame(frame.origin[index], frame.u_axis[index], frame.v_axis[index],
+                                frame.height[index])
+        sub_cam = Camera(cam.K[index] if cam.K.shape[0] > 1 else cam.K,
+                         cam.R[index] if cam.R.shape[0] > 1 else cam.R,
+                         cam.t[index] if cam.t.shape[0] > 1 else cam.t, cam.size)
+        options = {name: _gather_batch(value, index, group.numel())
+                   for name, value in kwargs.items()}
+        if own_frame:
+            parts.append((index, render(sub, sub_frame, sub_cam, cull="front", **options)))
+            continue
+        flipped_normal = None
+        if sub.normal is not None:
+            flipped_normal = sub.normal * torch.tensor(
+                [1.0, 1.0, -1.0], dtype=sub.normal.dtype,
+                device=sub.normal.device)[None, :, None, None]
+        front_tex = ReliefTexture(sub.color, 1 - sub.displacement, flipped_normal, sub.mask)
+        front_frame = ReliefFrame(sub_frame.origin + sub_frame.height, sub_frame.u_axis,
+                                  sub_frame.v_axis, -sub_frame.height)
+        parts.append((index, render(front_tex, front_frame, sub_cam, **options)))
+    if len(parts) == 1:
+        return parts[0][1]
+    order = torch.argsort(torch.cat([index for index, _ in parts]))
+
+    def merge(name):
+        values = [getattr(result, name) for _, result in parts]
+        if any(v is None for v in values):
+            return None
+        return torch.cat(values)[order]
+
+    return RenderResult(color=merge("color"), depth=merge("depth"), mask=merge("mask"),
+                        coords=merge("coords"), normal=merge("normal"))
 
 
 def _scatter_and_composite(result: RenderResult, cam_index: torch.Tensor,
@@ -671,7 +836,7 @@ def _distance(op: str, sdf: Callable, points: torch.Tensor, eps: float) -> torch
 
 def _extend_rim(op: str, sdf: Callable, start: torch.Tensor, direction: torch.Tensor,
                 depth: torch.Tensor, hit: torch.Tensor, tolerance: torch.Tensor, steps: int,
-                eps: float, slack: float = 0.02) -> tuple[torch.Tensor, torch.Tensor]:
+                eps: float, slack: float = 0.002) -> tuple[torch.Tensor, torch.Tensor]:
     """Add the empty texels next to the silhouette whose ray grazes the surface.
 
     The renderer only draws cells whose four corners exist, so a face's surface stops at its
@@ -851,7 +1016,7 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
     points = start + depth[..., None] * direction[:, None, None, :]
     keep = hit
     if cut_gaps:
-        keep = _cut_gaps(op, sdf, points, depth, hit, (0.5 * spacing_v, 0.5 * spacing_u), eps)
+        keep = _cut_gaps(op, sdf, points, depth, hit, (1.0 * spacing_v, 1.0 * spacing_u), eps)
     flat = points.reshape(-1, 3)
     if color_fn is None:
         color = torch.ones(6, 3, *size, dtype=torch.float64)

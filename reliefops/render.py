@@ -43,8 +43,8 @@ def _check_inputs(op, tex, frame, cam):
 
 
 def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
-                    margin: int | str = "auto", side: str = "front", with_rays: bool = True
-                    ) -> dict[str, torch.Tensor]:
+                    margin: int | str = "auto", side: str = "front", with_rays: bool = True,
+                    cull: str = "back") -> dict[str, torch.Tensor]:
     """Which source texel every pixel sees, and at what camera depth.
 
     The geometric half of :func:`render` (no colour fetched):
@@ -68,6 +68,12 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     - ``"raymarch"``: no offset map; every pixel searches its own ray
       (:func:`reliefops.ops.raymarch.raymarch_surface`), depth is the ray parameter.
 
+    ``cull`` (``"mesh"`` only): ``"back"`` (default) draws the triangles that face the
+    viewer's side of the relief and culls the others; ``"front"`` draws only the triangles
+    facing away (the underside of steep walls seen from above: the surface of a relief
+    object's face seen by a camera beyond the face's opposite plane,
+    :func:`reliefops.objects.render_object`).
+
     Returns:
         dict with ``coords`` ``(B, 2, h, w)`` (NaN where empty), ``grid`` (the same with 0
         where empty: the finite sampling grid of the fetch; None when ``sampling_grid`` is
@@ -81,6 +87,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     batch = _check_inputs(op, tex, frame, cam)
     V.check_choice(op, "method", method, RENDER_METHODS)
     sign = _prewarp.viewer_sign(side)
+    cull_sign = _cull_sign(op, cull, method)
     dtype, device = tex.dtype, tex.device
     tex_size = tex.size
     if margin != "auto" and (isinstance(margin, bool) or not isinstance(margin, int)
@@ -93,7 +100,8 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         # 0 displacement where empty) and the fetch's grid_sample grid; its set-up is NumPy
         # float64 on the frames and cameras as given (a few microseconds, where the torch
         # path's small tensor ops cost a fifth of the kernel's time at 256x256).
-        values, depth, mask, sampling_grid = _fused_cpu(method, tex, frame, cam, batch, sign)
+        values, depth, mask, sampling_grid = _fused_cpu(method, tex, frame, cam, batch, sign,
+                                                        cull_sign=cull_sign)
         return {"coords": values[:, :2], "grid": None, "sampling_grid": sampling_grid,
                 "mask": mask, "depth": depth, "displacement": values[:, 2:3], "rays": rays}
     frame = frame.expand(batch).to(dtype=dtype, device=device)
@@ -116,14 +124,15 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     elif method in _DRAWN_IN_VIEW:
         near = 1e-6 * float(frame.u_axis.norm(dim=-1).min()) if batch else 0.0  # B = 0: no min
         if fused:
-            values, depth, mask, _ = _fused_cpu(method, tex, frame, cam, batch, sign)
+            values, depth, mask, _ = _fused_cpu(method, tex, frame, cam, batch, sign,
+                                                cull_sign=cull_sign)
         elif method == "mesh":
             # Front-facing triangles keep the orientation of the flat quad seen from the
             # viewer's side (sign of (a x b).f decides how the texel grid's handedness maps);
             # a camera on the wrong side of the plane sees no front face at all.
             a_x_b = torch.cross(frame.u_axis, frame.v_axis, dim=-1)
             front = -torch.sign((a_x_b * frame.height).sum(-1)) * sign
-            front = torch.where(_prewarp.viewer_in_front(h, sign), front,
+            front = torch.where(_prewarp.viewer_in_front(h, sign), front * cull_sign,
                                 torch.zeros_like(front))
             values, depth, mask = _mesh_torch(tex, frame, cam, front, near, batch)
         else:
@@ -150,6 +159,11 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         depth = z_plane * (safe_h - displacement) / safe_h
 
     depth = torch.where(mask, depth, torch.full_like(depth, float("inf")))
+    # Interpolated coordinates can round an ulp past the quad's border; the contract is
+    # [0, W] x [0, H] (the clamp passes gradients inside it).
+    height, width = tex_size
+    coords = torch.cat([coords[:, 0:1].clamp(0.0, float(width)),
+                        coords[:, 1:2].clamp(0.0, float(height))], dim=1)
     grid = torch.where(mask, coords, torch.zeros_like(coords))
     displacement = torch.where(mask, displacement, torch.zeros_like(displacement))
     # `grid` is the composed sampling grid with 0 where empty (finite, for the fetch);
@@ -157,6 +171,16 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     coords = torch.where(mask, coords, torch.full_like(coords, float("nan")))
     return {"coords": coords, "grid": grid, "sampling_grid": None, "mask": mask,
             "depth": depth, "displacement": displacement, "rays": rays}
+
+
+def _cull_sign(op, cull, method) -> float:
+    """+1 for ``cull="back"`` (the rasteriser's front-facing triangles drawn), -1 for
+    ``cull="front"`` (only the triangles facing away drawn; ``"mesh"`` only)."""
+    V.check_choice(op, "cull", cull, ("back", "front"))
+    if cull == "front" and method != "mesh":
+        V.fail(op, "cull", '"back" for method=' + repr(method)
+               + ' (only "mesh" draws triangles that can be culled)', repr(cull))
+    return 1.0 if cull == "back" else -1.0
 
 
 def _check_outside_the_volume(op, method, tex, h, sign, batch):
@@ -301,9 +325,10 @@ def _splat_torch(tex, frame, cam, in_front, near, batch):
     return values, depth, mask
 
 
-def _fused_cpu(method, tex, frame, cam, batch, sign, color=None):  # noqa: C901
+def _fused_cpu(method, tex, frame, cam, batch, sign, color=None, cull_sign=1.0):  # noqa: C901
     """``"mesh"`` as :func:`_mesh_torch` or ``"splat"`` as :func:`_splat_torch`, fused into
-    one compiled CPU kernel; ``frame`` and ``cam`` as given (batch 1 or ``batch``).  Given
+    one compiled CPU kernel; ``frame`` and ``cam`` as given (batch 1 or ``batch``);
+    ``cull_sign`` -1 draws the mesh's triangles facing away instead (``cull="front"``).  Given
     ``color`` (no gradient), also its fetch (see
     :func:`reliefops.ops._raster_cpu.render_mesh`) as a fifth item, and no sampling grid
     (None)."""
@@ -336,7 +361,8 @@ def _fused_cpu(method, tex, frame, cam, batch, sign, color=None):  # noqa: C901
     above = _prewarp.viewer_in_front(h, sign)
     if method == "splat":
         _check_outside_the_volume("render", method, tex, h, sign, batch)
-    front = np.broadcast_to(np.where(above, -np.sign(facing) * sign, 0.0), (batch,))
+    front = np.broadcast_to(np.where(above, -np.sign(facing) * sign * cull_sign, 0.0),
+                            (batch,))
     near = 1e-6 * float(np.sqrt((a * a).sum(-1)).min()) if batch else 0.0
     disp = tex.displacement.detach()[:, 0].numpy()
     valid = None if tex.mask is None else tex.mask[:, 0].numpy()
@@ -433,7 +459,7 @@ def _reflect_cpu(tex, frame, cam, env, eye, surface, batch, reflectivity, fresne
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
            shading: str = "color", env: CubeMap | None = None, eye: str = "per_pixel",
            lights=None, margin: int | str = "auto", backend: str = "torch",
-           side: str = "front", **shading_options) -> RenderResult:
+           side: str = "front", cull: str = "back", **shading_options) -> RenderResult:
     """Render a relief texture from a camera (batched).
 
     Convention:
@@ -477,6 +503,8 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
         side: ``"front"`` (default: the camera on the side ``height`` points to) or
             ``"back"`` (the camera on the other side, seeing the surface from below: object
             faces whose displacement is measured inward).
+        cull: ``"back"`` (default) or ``"front"`` (``"mesh"`` only: draw the triangles
+            facing away from the viewer's side instead, see :func:`visible_surface`).
         **shading_options: passed to :func:`reliefops.ops.shading.shade` (``reflectivity``,
             ``fresnel``, ``ambient``, ``specular``, ``shininess``, ``shadows``...).
 
@@ -500,6 +528,7 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     V.check_choice(op, "shading", shading, SHADINGS)
     V.check_choice(op, "eye", eye, EYE_MODES)
     V.check_choice(op, "backend", backend, _fetch.BACKENDS)
+    cull_sign = _cull_sign(op, cull, method)
     if shading == "color" and shading_options:
         V.fail(op, "shading_options", 'empty for shading="color"',
                ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
@@ -513,12 +542,12 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
         with torch.no_grad():
             values, depth, mask, _, color = _fused_cpu(method, tex, frame, cam, batch,
                                                        _prewarp.viewer_sign(side),
-                                                       color=tex.color)
+                                                       color=tex.color, cull_sign=cull_sign)
         return RenderResult(color=color, depth=depth, mask=mask, coords=values[:, :2])
     fused_reflect = _fused_reflect_options(tex, env, lights, backend, method, margin,
                                            shading, shading_options)
     surface = visible_surface(tex, frame, cam, method=method, margin=margin, side=side,
-                              with_rays=shading != "color" and fused_reflect is None)
+                              with_rays=shading != "color" and fused_reflect is None, cull=cull)
     coords, mask = surface["coords"], surface["mask"]
     if fused_reflect is not None and surface["sampling_grid"] is not None:
         return _reflect_cpu(tex, frame, cam, env, eye, surface, batch, **fused_reflect)

@@ -1,5 +1,6 @@
 """Analytic ray-traced truth for relief objects: spheres, unions of spheres, superellipsoids,
-planes.
+planes, a torus and boxes with boxes cut out of them, and which surface points a box's six
+faces hold.
 
 Written from the camera convention alone (imports only :class:`reliefops.types.Camera`), so a
 bug in the object code cannot hide in a shared helper. Everything is float64.
@@ -20,7 +21,9 @@ from reliefops.types import Camera
 
 __all__ = ["Hit", "pixel_rays", "trace_spheres", "trace_superellipsoid", "trace_plane",
            "sphere_sdf", "spheres_sdf", "superellipsoid_fn", "rotation_matrix", "ring_cameras",
-           "psnr", "iou", "compare", "depth_edges"]
+           "psnr", "iou", "compare", "depth_edges", "rays_spheres", "rays_torus",
+           "rays_box_minus_boxes", "trace_rays", "held_by_faces", "torus_fn",
+           "box_minus_boxes_sdf", "nonconvex_shapes", "held_metrics"]
 
 
 @dataclass
@@ -31,6 +34,7 @@ class Hit:
     depth: torch.Tensor
     points: torch.Tensor
     mask: torch.Tensor
+    eye: torch.Tensor | None = None
 
 
 def pixel_rays(cam: Camera) -> tuple[torch.Tensor, torch.Tensor]:
@@ -50,7 +54,7 @@ def _finish(center, rays, s) -> Hit:
     mask = torch.isfinite(s)
     points = center[:, :, None, None] + s * rays
     points = torch.where(mask, points, torch.full_like(points, float("nan")))
-    return Hit(s, points, mask)
+    return Hit(s, points, mask, center)
 
 
 def trace_spheres(cam: Camera, centers, radii) -> Hit:
@@ -247,3 +251,272 @@ def compare(out, truth: Hit, truth_color: torch.Tensor | None = None) -> dict[st
     if truth_color is not None:
         result["psnr"] = psnr(out.color, truth_color, both)
     return result
+
+
+# -- arbitrary rays: origins (..., 3), unit-free directions (..., 3) -> first t > 0 ----------
+
+def rays_spheres(origins: torch.Tensor, dirs: torch.Tensor, centers, radii) -> torch.Tensor:
+    """First ``t > 0`` where ``origins + t dirs`` meets the union of spheres (``+inf`` on a
+    miss); a ray starting inside a sphere meets it where it leaves."""
+    centers = torch.as_tensor(centers, dtype=torch.float64).reshape(-1, 3)
+    radii = torch.as_tensor(radii, dtype=torch.float64).reshape(-1)
+    best = torch.full(origins.shape[:-1], float("inf"), dtype=torch.float64)
+    a = (dirs * dirs).sum(-1)
+    for c, r in zip(centers, radii, strict=True):
+        oc = origins - c
+        b = 2 * (oc * dirs).sum(-1)
+        cc = (oc * oc).sum(-1) - r * r
+        disc = b * b - 4 * a * cc
+        root = torch.sqrt(disc.clamp_min(0))
+        s0, s1 = (-b - root) / (2 * a), (-b + root) / (2 * a)
+        s = torch.where(s0 > 0, s0, s1)
+        best = torch.minimum(best, torch.where((disc >= 0) & (s > 0), s,
+                                               torch.full_like(s, float("inf"))))
+    return best
+
+
+def rays_torus(origins: torch.Tensor, dirs: torch.Tensor, center, rotation, major: float,
+               minor: float) -> torch.Tensor:
+    """First ``t > 0`` on the torus ``(|x|^2 + R^2 - r^2)^2 = 4 R^2 (x_0^2 + x_2^2)`` (axis
+    along local y, ``X = center + rotation @ x``): the quartic in ``t`` solved as the
+    eigenvalues of its companion matrix, the smallest real positive root polished by Newton
+    steps in float64 (``+inf`` on a miss)."""
+    center = torch.as_tensor(center, dtype=torch.float64)
+    rot = torch.as_tensor(rotation, dtype=torch.float64)
+    norm = dirs.norm(dim=-1, keepdim=True)
+    o = (origins - center) @ rot  # local
+    d = (dirs / norm) @ rot
+    R2, r2 = major * major, minor * minor
+    b = (o * d).sum(-1)
+    k = (o * o).sum(-1) + R2 - r2
+    dxz = d[..., 0] ** 2 + d[..., 2] ** 2
+    oxz = o[..., 0] * d[..., 0] + o[..., 2] * d[..., 2]
+    c3 = 4 * b
+    c2 = 4 * b * b + 2 * k - 4 * R2 * dxz
+    c1 = 4 * b * k - 8 * R2 * oxz
+    c0 = k * k - 4 * R2 * (o[..., 0] ** 2 + o[..., 2] ** 2)
+    flat = [x.reshape(-1) for x in (c3, c2, c1, c0)]
+    n = flat[0].numel()
+    comp = torch.zeros(n, 4, 4, dtype=torch.float64)
+    comp[:, 0, :] = -torch.stack(flat, dim=-1)
+    comp[:, 1, 0] = comp[:, 2, 1] = comp[:, 3, 2] = 1.0
+    roots = torch.linalg.eigvals(comp)  # (n, 4) complex
+    t = roots.real.clone()
+
+    def poly(x):
+        return (((x + flat[0][:, None]) * x + flat[1][:, None]) * x + flat[2][:, None]) * x \
+            + flat[3][:, None]
+
+    def dpoly(x):
+        return ((4 * x + 3 * flat[0][:, None]) * x + 2 * flat[1][:, None]) * x \
+            + flat[2][:, None]
+
+    for _ in range(4):  # Newton polish: the eigenvalues are accurate to ~1e-8 relative
+        step = poly(t) / torch.where(dpoly(t).abs() > 1e-300, dpoly(t), torch.ones_like(t))
+        t = t - torch.where(step.abs() < 1e-3 * (1 + t.abs()), step, torch.zeros_like(step))
+    scale = 1 + t.abs()
+    # Real roots: a small imaginary part (a double root at a grazing ray splits into a pair)
+    # and a residual of the quartic near zero after polishing.
+    real = (roots.imag.abs() < 1e-5 * scale) & (poly(t).abs() < 1e-9 * scale ** 4 * (1 + R2))
+    t = torch.where(real & (t > 1e-12), t, torch.full_like(t, float("inf"))).amin(-1)
+    return (t.reshape(origins.shape[:-1]) / norm[..., 0])
+
+
+def _slab(origins, dirs, lo, hi):
+    """Entry and exit parameters of rays through the box ``[lo, hi]`` (``tnear > tfar`` on a
+    miss)."""
+    with torch.no_grad():
+        safe = torch.where(dirs == 0, torch.full_like(dirs, 1e-300), dirs)
+        t1, t2 = (lo - origins) / safe, (hi - origins) / safe
+    return torch.minimum(t1, t2).amax(-1), torch.maximum(t1, t2).amin(-1)
+
+
+def rays_box_minus_boxes(origins: torch.Tensor, dirs: torch.Tensor, solid, holes=(),
+                         rotation=None) -> torch.Tensor:
+    """First ``t > 0`` on the solid ``box \\ (hole_1 u hole_2 ...)`` (constructive solid
+    geometry of boxes ``(center, half)`` in a frame ``X = rotation @ x``): the ray's interval
+    through the solid box minus each hole's interval, kept as a set of intervals; the hit is
+    the smallest interval start ``> 0`` (0 where the ray starts inside the solid)."""
+    rot = torch.eye(3, dtype=torch.float64) if rotation is None else torch.as_tensor(
+        rotation, dtype=torch.float64)
+    o, d = origins @ rot, dirs @ rot
+
+    def bounds(box):
+        c, h = (torch.as_tensor(x, dtype=torch.float64) for x in box)
+        return c - h, c + h
+
+    lo, hi = _slab(o, d, *bounds(solid))
+    pieces = [(lo, hi)]
+    for hole in holes:
+        h0, h1 = _slab(o, d, *bounds(hole))
+        hit = h0 <= h1
+        new = []
+        for a, b in pieces:  # [a, b] minus [h0, h1] is [a, min(b, h0)] and [max(a, h1), b]
+            new.append((a, torch.where(hit, torch.minimum(b, h0), b)))
+            new.append((torch.where(hit, torch.maximum(a, h1), b), b))
+        pieces = new
+    best = torch.full(origins.shape[:-1], float("inf"), dtype=torch.float64)
+    for a, b in pieces:
+        live = (a < b) & (b > 0)
+        best = torch.minimum(best, torch.where(live, a.clamp_min(0),
+                                               torch.full_like(a, float("inf"))))
+    return best
+
+
+def trace_rays(cam: Camera, ray_fn) -> Hit:
+    """Camera depth of the first hit of ``ray_fn(origins, dirs) -> t`` for every pixel (the
+    ray at unit depth, so ``t`` is camera z)."""
+    center, rays = pixel_rays(cam)
+    dirs = rays.permute(0, 2, 3, 1)
+    origins = center[:, None, None, :].expand_as(dirs)
+    t = ray_fn(origins.reshape(-1, 3), dirs.reshape(-1, 3)).reshape(dirs.shape[:-1])
+    return _finish(center, rays, t[:, None])
+
+
+def held_by_faces(hit: Hit, ray_fn, center, half_extents, rotation=None,
+                  offset: float = 1e-7) -> torch.Tensor:
+    """``(B, 6, h, w)`` bool: whether face ``k`` (+X, -X, +Y, -Y, +Z, -Z) of the box holds
+    the true surface point of each pixel: the face's inward orthographic ray reaches it
+    before anything else, i.e. the ray from the point outward along the face's axis (started
+    ``offset`` off the surface toward the camera) leaves the box without meeting the object.
+    A point facing away from a face is not held by it (its outward ray re-enters the solid
+    at once)."""
+    center = torch.as_tensor(center, dtype=torch.float64)
+    half = torch.as_tensor(half_extents, dtype=torch.float64)
+    rot = torch.eye(3, dtype=torch.float64) if rotation is None else torch.as_tensor(
+        rotation, dtype=torch.float64)
+    b, _, h, w = hit.points.shape
+    on = hit.mask.permute(0, 2, 3, 1).reshape(-1)
+    pts = hit.points.permute(0, 2, 3, 1).reshape(-1, 3)[on]
+    # Start just off the surface toward the camera (outside the solid, also beside a wall
+    # parallel to the face's axis, which the face then holds edge-on).
+    eye = center_of(hit)
+    back = eye.reshape(b, 1, 1, 3).expand(b, h, w, 3).reshape(-1, 3)[on] - pts
+    start = pts + offset * back / back.norm(dim=-1, keepdim=True)
+    local = (start - center) @ rot
+    held = torch.zeros(b * h * w, 6, dtype=torch.bool)
+    for k, (axis, sign) in enumerate((a, s) for a in range(3) for s in (1.0, -1.0)):
+        direction = torch.zeros(3, dtype=torch.float64)
+        direction[axis] = sign
+        world_dir = (rot @ direction).expand_as(start)
+        t = ray_fn(start, world_dir)
+        held[on, k] = t > half[axis] - sign * local[:, axis]
+    return held.reshape(b, h, w, 6).permute(0, 3, 1, 2) & hit.mask
+
+
+def center_of(hit: Hit) -> torch.Tensor:
+    """The camera centres ``(B, 3)`` of a :class:`Hit` (stored by :func:`_finish`)."""
+    return hit.eye
+
+
+def torus_fn(center, rotation, major: float, minor: float):
+    """Exact signed distance of the torus of :func:`rays_torus`, on ``(N, 3)`` points."""
+    center = torch.as_tensor(center, dtype=torch.float64)
+    rot = torch.as_tensor(rotation, dtype=torch.float64)
+
+    def fn(points: torch.Tensor) -> torch.Tensor:
+        x = (points.to(torch.float64) - center) @ rot
+        ring = torch.sqrt(x[:, 0] ** 2 + x[:, 2] ** 2) - major
+        return torch.sqrt(ring ** 2 + x[:, 1] ** 2) - minor
+
+    return fn
+
+
+def box_minus_boxes_sdf(solid, holes=(), rotation=None):
+    """Signed distance bound ``max(box, -hole_1, -hole_2, ...)`` of
+    :func:`rays_box_minus_boxes`' solid, on ``(N, 3)`` points."""
+    rot = torch.eye(3, dtype=torch.float64) if rotation is None else torch.as_tensor(
+        rotation, dtype=torch.float64)
+
+    def box(p, c, h):
+        q = (p - torch.as_tensor(c, dtype=torch.float64)).abs() - torch.as_tensor(
+            h, dtype=torch.float64)
+        return q.clamp_min(0).norm(dim=-1) + q.amax(-1).clamp_max(0)
+
+    def fn(points: torch.Tensor) -> torch.Tensor:
+        p = points.to(torch.float64) @ rot
+        value = box(p, *solid)
+        for hole in holes:
+            value = torch.maximum(value, -box(p, *hole))
+        return value
+
+    return fn
+
+
+def nonconvex_shapes() -> dict[str, dict]:
+    """Test shapes with concavities, each ``dict(sdf, rays, box, target)``: ``sdf`` for
+    ``object_from_sdf``, ``rays(origins, dirs) -> t`` its exact ray intersection, ``box`` the
+    object's box (``center``, ``half_extents``, ``rotation``), ``target`` where cameras look.
+
+    - ``two_spheres``: two overlapping spheres of different radii (a crease between them, and
+      from the side each hides part of the other);
+    - ``two_spheres_tilted``: the same in a box turned against the line of their centres;
+    - ``torus``: a tilted torus (an inner wall seen through the hole, held only by the
+      faces across the axis);
+    - ``slot_block``: a block with a slot cut across its top (walls that no face sees head-on);
+    - ``window_box``: a box with windows recessed into three faces (sharp edges where the
+      faces meet; the object's box is the solid itself).
+    """
+    two_c, two_r = [[-0.35, 0.0, 0.0], [0.35, 0.1, 0.0]], [0.55, 0.5]
+    torus_rot = rotation_matrix([1.0, 0.0, 0.3], 0.5)
+    major, minor = 0.6, 0.22
+    slot = (([0.0, 0.0, 0.0], [0.7, 0.4, 0.45]), [([0.05, 0.4, 0.0], [0.15, 0.22, 0.5])])
+    windows = (([0.0, 0.0, 0.0], [0.5, 0.4, 0.45]),
+               [([0.1, 0.0, 0.45], [0.2, 0.15, 0.12]), ([0.5, 0.1, 0.0], [0.1, 0.15, 0.2]),
+                ([0.0, -0.4, 0.1], [0.2, 0.08, 0.15])])
+    eye = torch.eye(3, dtype=torch.float64)
+    # The two spheres again in a box turned against the line of their centres, so that from
+    # some faces one sphere hides part of the other at an oblique angle.
+    tilt = rotation_matrix([1.0, 2.0, 0.5], 0.6)
+    local = torch.tensor(two_c, dtype=torch.float64) @ tilt
+    radius = torch.tensor(two_r, dtype=torch.float64)[:, None]
+    lo, hi = (local - radius).amin(0), (local + radius).amax(0)
+    tilt_center = (tilt @ ((lo + hi) / 2)).tolist()
+    tilt_half = ((hi - lo) / 2 + 0.02).tolist()
+    return {
+        "two_spheres": dict(
+            sdf=spheres_sdf(two_c, two_r),
+            rays=lambda o, d: rays_spheres(o, d, two_c, two_r),
+            box=dict(center=[0.0, 0.05, 0.0], half_extents=[0.92, 0.62, 0.57], rotation=eye),
+            target=[0.0, 0.05, 0.0]),
+        "two_spheres_tilted": dict(
+            sdf=spheres_sdf(two_c, two_r),
+            rays=lambda o, d: rays_spheres(o, d, two_c, two_r),
+            box=dict(center=tilt_center, half_extents=tilt_half, rotation=tilt),
+            target=tilt_center),
+        "torus": dict(
+            sdf=torus_fn([0.0, 0.0, 0.0], torus_rot, major, minor),
+            rays=lambda o, d: rays_torus(o, d, [0.0, 0.0, 0.0], torus_rot, major, minor),
+            box=dict(center=[0.0, 0.0, 0.0], half_extents=[0.85, 0.245, 0.85],
+                     rotation=torus_rot),
+            target=[0.0, 0.0, 0.0]),
+        "slot_block": dict(
+            sdf=box_minus_boxes_sdf(*slot),
+            rays=lambda o, d: rays_box_minus_boxes(o, d, *slot),
+            box=dict(center=[0.0, 0.0, 0.0], half_extents=[0.72, 0.42, 0.47], rotation=eye),
+            target=[0.0, 0.0, 0.0]),
+        "window_box": dict(
+            sdf=box_minus_boxes_sdf(*windows),
+            rays=lambda o, d: rays_box_minus_boxes(o, d, *windows),
+            box=dict(center=[0.0, 0.0, 0.0], half_extents=[0.5, 0.4, 0.45], rotation=eye),
+            target=[0.0, 0.0, 0.0]),
+    }
+
+
+def held_metrics(out, truth: Hit, held: torch.Tensor, truth_color: torch.Tensor
+                 ) -> dict[str, torch.Tensor]:
+    """Fidelity judged on the pixels whose true surface some face holds.
+
+    ``held`` ``(B, 6, h, w)`` from :func:`held_by_faces`. Pixels whose true surface no face
+    holds are left out of both masks (what a box of six height fields cannot represent);
+    ``iou`` is the silhouette IoU over the rest, ``psnr`` the colour PSNR over held pixels
+    both cover, ``wrong`` the number of held pixels whose colour is off by more than 0.1
+    (max over channels) or that the render leaves empty.
+    """
+    held_any = held.any(dim=1, keepdim=True)
+    judged = ~(truth.mask & ~held_any)
+    both = out.mask & held_any
+    err = (out.color.double() - truth_color).abs().amax(1, keepdim=True)
+    wrong = held_any & (~out.mask | (err > 0.1))
+    return {"iou": iou(out.mask & judged, held_any), "psnr": psnr(out.color, truth_color, both),
+            "wrong": wrong.sum((1, 2, 3)), "held": held_any.sum((1, 2, 3))}

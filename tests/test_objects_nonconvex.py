@@ -1,0 +1,141 @@
+"""Non-convex relief objects against analytic ray traces, judged where the six faces can hold
+the surface.
+
+A box of six height fields holds a surface point when some face's inward orthographic ray
+reaches it before anything else (``tests.analytic.held_by_faces``, traced independently of
+the object code); these tests judge silhouettes and colours on the pixels whose true surface
+is held, from views all around (below, level, above; close and far), in one batched call.
+
+Before this fix (faces chosen only by which plane the camera is outside of, gaps cut where a
+chord left the surface by half a texel) the torus lost its inner wall below the equator
+(held only by the face across the axis, whose plane the camera is behind), and the window
+box and slot block had their walls cut open; figures at ``BARS``.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import reliefops.objects as ob
+from reliefops._validation import ReliefValueError
+from reliefops.objects import object_from_sdf, render_object
+from reliefops.render import render
+from reliefops.types import Camera, ReliefFrame, ReliefTexture
+from tests import analytic as A
+
+FACE_RES = 48
+VIEW = (64, 64)
+
+
+def color_fn(points: torch.Tensor) -> torch.Tensor:
+    """A smooth 3D colour field (values in [0.1, 0.9])."""
+    p = points.double()
+    return 0.5 + 0.4 * torch.stack([torch.sin(3 * p[:, 0] + 0.5), torch.cos(2.5 * p[:, 1]),
+                                    torch.sin(2 * p[:, 2] + 1)], dim=-1)
+
+
+def truth_color(hit) -> torch.Tensor:
+    b, _, h, w = hit.points.shape
+    c = color_fn(torch.nan_to_num(hit.points).permute(0, 2, 3, 1).reshape(-1, 3))
+    c = c.reshape(b, h, w, 3).permute(0, 3, 1, 2)
+    return torch.where(hit.mask, c, torch.zeros_like(c))
+
+
+def views(target) -> Camera:
+    """Ten views: eight far (3.4 from the target, below to above) and two close (2.1)."""
+    far = A.ring_cameras(target, 3.4, VIEW, 64.0, elevations=(-65.0, -25.0, 20.0, 62.0),
+                         azimuths=2)
+    near = A.ring_cameras(target, 2.1, VIEW, 38.0, elevations=(-40.0, 45.0), azimuths=1)
+    far, near = far.expand(far.batch), near.expand(near.batch)
+    return Camera(torch.cat([far.K, near.K]), torch.cat([far.R, near.R]),
+                  torch.cat([far.t, near.t]), VIEW)
+
+
+@pytest.fixture(scope="module")
+def built():
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            shape = A.nonconvex_shapes()[name]
+            obj = object_from_sdf(shape["sdf"], resolution=FACE_RES, color_fn=color_fn,
+                                  **shape["box"])
+            cam = views(shape["target"])
+            truth = A.trace_rays(cam, shape["rays"])
+            held = A.held_by_faces(truth, shape["rays"], **shape["box"])
+            cache[name] = (obj, cam, truth, held)
+        return cache[name]
+
+    return get
+
+
+# name: (IoU min, PSNR min over views). Measured after / before the fix (IoU min, PSNR min):
+# two_spheres 0.9873 / 0.9868 (45.1 / 41.8 dB), tilted 0.9848 / 0.9654, torus 0.9564 /
+# 0.9359, slot_block 0.9494 / 0.8867 (seams at its sharp outer edges remain), window_box
+# 1.0000 / 0.9727.
+BARS = {"two_spheres": (0.985, 30.0), "two_spheres_tilted": (0.98, 30.0),
+        "torus": (0.95, 30.0), "slot_block": (0.94, 30.0), "window_box": (0.995, 30.0)}
+
+
+@pytest.mark.parametrize("name", sorted(BARS))
+def test_nonconvex_objects_on_the_held_surface(built, name):
+    obj, cam, truth, held = built(name)
+    out = render_object(obj, cam)
+    m = A.held_metrics(out, truth, held, truth_color(truth))
+    iou_bar, psnr_bar = BARS[name]
+    assert float(m["iou"].min()) >= iou_bar, (name, m["iou"])
+    assert float(m["psnr"].min()) >= psnr_bar, (name, m["psnr"])
+
+
+def test_torus_inner_wall_comes_from_the_face_across_the_axis(built):
+    """Seen from above through the hole, the inner wall below the equator is held only by
+    the bottom face, whose plane the camera is behind: render_object chooses that face too
+    and draws it from the object's outside (cull="front" in its own frame)."""
+    obj, cam, truth, held = built("torus")
+    front = ob.visible_faces(obj, cam)
+    chosen = ob.chosen_faces(obj, cam)
+    only_behind = (held & ~front[:, :, None, None]).any(1) & ~(
+        held & front[:, :, None, None]).any(1)
+    assert int(only_behind.sum()) > 50  # the case exists in these views
+    out = render_object(obj, cam)
+    tc = truth_color(truth)
+    right = out.mask[:, 0] & ((out.color.double() - tc).abs().amax(1) < 0.1)
+    assert float(right[only_behind].double().mean()) >= 0.6
+    assert bool((chosen & ~front).any())
+    # Faces behind the camera's plane appear in the composite only where chosen.
+    used = torch.zeros_like(chosen)
+    used.scatter_(1, out.face.clamp_min(0).flatten(1), out.mask.flatten(1))
+    assert bool((used <= chosen).all())
+
+
+def test_convex_objects_draw_only_the_faces_in_front():
+    """A sphere: every point a camera sees is held well by a face it is in front of, so no
+    extra face is drawn (the render costs what it did)."""
+    obj = object_from_sdf(A.sphere_sdf([0.1, 0.0, 0.0], 0.8), [0.1, 0.0, 0.0], [0.85] * 3,
+                          resolution=32)
+    cam = A.ring_cameras([0.1, 0, 0], 3.5, (48, 48), 48.0, elevations=(-55.0, 5.0, 70.0))
+    assert torch.equal(ob.chosen_faces(obj, cam), ob.visible_faces(obj, cam))
+
+
+def test_cull_front_draws_the_triangles_facing_away():
+    """render(cull="front") draws exactly the wall triangles the default culls: a ridge seen
+    from above shows its near slope by default and its far slope with cull="front"."""
+    u = torch.linspace(-1, 1, 32, dtype=torch.float64)
+    ridge = (0.8 - 0.7 * u.abs())[None, :].expand(32, 32)[None, None].contiguous()
+    tex = ReliefTexture(torch.rand(1, 3, 32, 32, dtype=torch.float64), ridge)
+    frame = ReliefFrame.from_quad([0.0, 0.0, 0.0], (1.0, 1.0), height_scale=1.0).to(
+        torch.float64)
+    K = torch.tensor([[60.0, 0, 31.5], [0, 60.0, 31.5], [0, 0, 1]], dtype=torch.float64)
+    cam = Camera.look_at([[2.0, 0.1, -1.2]], [[0.0, 0.0, -0.4]], [[0.0, -1.0, 0.0]], K,
+                         (64, 64))
+    back = render(tex, frame, cam)
+    front = render(tex, frame, cam, cull="front")
+    assert int(back.mask.sum()) > 200 and int(front.mask.sum()) > 50
+    # Where both draw, the default shows the nearer slope.
+    both = back.mask & front.mask
+    assert bool((back.depth[both] <= front.depth[both] + 1e-9).all())
+    with pytest.raises(ReliefValueError, match="cull"):
+        render(tex, frame, cam, method="splat", cull="front")
+    with pytest.raises(ReliefValueError, match="cull"):
+        render(tex, frame, cam, cull="sideways")

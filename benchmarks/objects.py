@@ -45,6 +45,7 @@ from reliefops.types import Camera, ReliefFrame, ReliefTexture  # noqa: E402
 from tests import analytic as A  # noqa: E402
 
 SUPER_R = A.rotation_matrix([1.0, 2.0, 0.5], 0.6)
+FACE_NOTE = "48-texel faces, ten 64-px views"
 
 
 def color_fn(points: torch.Tensor) -> torch.Tensor:
@@ -153,6 +154,28 @@ def fidelity(quick: bool) -> tuple[list, dict]:
     return rows, payload
 
 
+def nonconvex(res: int = 48, view: int = 64) -> tuple[list, dict]:
+    """Non-convex shapes (``tests.analytic.nonconvex_shapes``) judged on the held surface
+    (``held_by_faces``/``held_metrics``), ten views as ``tests/test_objects_nonconvex.py``."""
+    from tests.test_objects_nonconvex import views
+
+    rows, payload = [], {}
+    for name, shape in A.nonconvex_shapes().items():
+        obj = object_from_sdf(shape["sdf"], resolution=res, color_fn=color_fn, **shape["box"])
+        cam = views(shape["target"])
+        truth = A.trace_rays(cam, shape["rays"])
+        held = A.held_by_faces(truth, shape["rays"], **shape["box"])
+        for method in ("mesh", "splat"):
+            m = A.held_metrics(render_object(obj, cam, method=method), truth, held,
+                               truth_color(truth))
+            row = [name, method, float(m["iou"].min()), float(m["psnr"].min()),
+                   float(m["psnr"].median())]
+            rows.append(row[:2] + [f"{row[2]:.4f}", f"{row[3]:.1f}", f"{row[4]:.1f}"])
+            payload[f"{name}_{method}"] = dict(zip(["shape", "method", "iou_min", "psnr_min",
+                                                    "psnr_median"], row, strict=True))
+    return rows, payload
+
+
 def to_png(path: Path, image: torch.Tensor) -> None:
     from reliefops.io import write_image
 
@@ -215,8 +238,11 @@ def main(argv=None) -> int:
     print("\nFidelity against the analytic ray trace (16 views all around):")
     print(table(frows, ["shape", "face px", "view px", "IoU min", "depth<=0.5% min",
                         "interior min", "median rel err max", "PSNR median", "PSNR min"]))
+    nrows, nc_payload = nonconvex()
+    print(f"\nNon-convex shapes on the held surface ({FACE_NOTE}):")
+    print(table(nrows, ["shape", "method", "IoU min", "PSNR min", "PSNR median"]))
     path = write_json("objects", {"machine": info, "speed": speed_payload,
-                                  "fidelity": fid_payload})
+                                  "fidelity": fid_payload, "nonconvex": nc_payload})
     print(f"\nwrote {path}")
     if args.gallery:
         for p in gallery(Path(__file__).resolve().parent.parent / "docs" / "img"):

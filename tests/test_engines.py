@@ -261,3 +261,88 @@ def test_splat_covers_what_mesh_covers_up_to_8_pixels_per_texel(monkeypatch, pix
         for out in (kernel, reference):
             iou = float((out.mask & mesh.mask).sum() / (out.mask | mesh.mask).sum())
             assert iou >= 0.98, (eye.tolist(), iou)
+
+
+def _random_relief_view(rng, transposed, side, pixels_per_texel, dtype=torch.float64):
+    """A seeded relief (one to three gaussians scaled to a random top, up to two square
+    blocks: walls; heights up to half the quad: steep slopes) on a unit quad, seen from a
+    random eye outside the relief volume (12-80 degrees of elevation, any azimuth) with the
+    focal length that gives the wanted median magnification.  ``transposed``: the other
+    handedness (axes and texture swapped); ``side="back"``: the height flipped."""
+    import math
+
+    size = int(rng.integers(20, 29))
+    v, u = torch.meshgrid(torch.arange(size, dtype=dtype) + 0.5,
+                          torch.arange(size, dtype=dtype) + 0.5, indexing="ij")
+    disp = torch.zeros_like(u)
+    for _ in range(int(rng.integers(1, 4))):
+        cu, cv = rng.uniform(0, size, 2)
+        sigma = rng.uniform(size / 12, size / 4)
+        disp = disp + rng.uniform(0.3, 1) * torch.exp(-((u - cu) ** 2 + (v - cv) ** 2)
+                                                      / (2 * sigma ** 2))
+    disp = disp / disp.max() * rng.uniform(0.3, 1.0)
+    for _ in range(int(rng.integers(0, 3))):
+        i0, j0 = (int(k) for k in rng.integers(0, size - 4, 2))
+        s = int(rng.integers(3, size // 2))
+        disp[i0:i0 + s, j0:j0 + s] = float(rng.uniform(0.2, 1.0))
+    color = torch.stack([torch.sin(u / 3) * 0.5 + 0.5, torch.cos(v / 4) * 0.5 + 0.5,
+                         (u + v) / (2 * size)])[None]
+    disp = disp.clamp(0, 1)[None, None]
+    frame = ro.ReliefFrame.from_quad(torch.zeros(3, dtype=dtype), (1.0, 1.0),
+                                     height_scale=float(rng.uniform(0.15, 0.5)))
+    if transposed:
+        frame = ro.ReliefFrame(frame.origin, frame.v_axis, frame.u_axis, frame.height)
+        color, disp = color.transpose(-1, -2), disp.transpose(-1, -2)
+    if side == "back":
+        frame = ro.ReliefFrame(frame.origin, frame.u_axis, frame.v_axis, -frame.height)
+    el, az = math.radians(rng.uniform(12, 80)), math.radians(rng.uniform(0, 360))
+    eye = rng.uniform(1.5, 3.0) * torch.tensor([math.cos(el) * math.cos(az),
+                                                math.cos(el) * math.sin(az), -math.sin(el)],
+                                               dtype=dtype)
+    tex = ro.ReliefTexture(color, disp)
+    pose = ro.Camera.look_at(eye, torch.zeros(3, dtype=dtype),
+                             torch.tensor([0.0, 0.0, -1.0], dtype=dtype),
+                             torch.eye(3, dtype=dtype), (1, 1))
+    o, a, b, f = frame.origin[0], frame.u_axis[0], frame.v_axis[0], frame.height[0]
+    box = torch.stack([o + i * a + j * b + k * f for i in (0, 1) for j in (0, 1)
+                       for k in (0, 1)]) @ pose.R[0].T + pose.t[0]
+    xy = box[:, :2] / box[:, 2:]
+    lo, hi = xy.min(0).values, xy.max(0).values
+
+    def view(focal):
+        w, h = (int(math.ceil(float(x) * focal)) + 6 for x in hi - lo)
+        principal = -lo * focal + 3.41  # silhouettes off the pixel centres
+        K = torch.tensor([[focal, 0, float(principal[0])], [0, focal, float(principal[1])],
+                          [0, 0, 1]], dtype=dtype)
+        return ro.Camera(K[None], pose.R, pose.t, (h, w))
+
+    measured = _median_pixels_per_texel(ro.render(tex, frame, view(40.0), side=side))
+    return tex, frame, view(40.0 * pixels_per_texel / measured)
+
+
+@pytest.mark.parametrize("transposed", [False, True], ids=["frame", "transposed_frame"])
+@pytest.mark.parametrize("side", ["front", "back"])
+def test_splat_covers_what_mesh_covers_on_random_reliefs_up_to_8_pixels_per_texel(
+        monkeypatch, transposed, side):
+    """Seeded reliefs with blocks (walls) and steep smooth slopes, 1-8 pixels per texel,
+    both handednesses and sides (10 scenes each, 40 in all): splat's mask against mesh's,
+    IoU >= 0.98 (0.975 at 1 pixel per texel, whose masks of a few hundred pixels differ
+    by their silhouettes' single pixels: measured 0.979 at worst there), and render's output
+    contract, by the kernel and by the torch reference.
+    Before walls were drawn as the mesh's triangles (one-pixel lines then): 60 of 192 such
+    scenes below 0.98, down to 0.82 at 5-8 pixels per texel."""
+    import numpy as np
+
+    from tests.ops.test_splat import _contract_violations
+
+    rng = np.random.default_rng(11 + 2 * transposed + (side == "back"))
+    for k in range(10):
+        pixels_per_texel = 1 + k % 8
+        tex, frame, view = _random_relief_view(rng, transposed, side, pixels_per_texel)
+        mesh = ro.render(tex, frame, view, side=side)
+        kernel = ro.render(tex, frame, view, method="splat", side=side)
+        reference = _splat_reference(monkeypatch, tex, frame, view, side=side)
+        for out in (kernel, reference):
+            iou = float((out.mask & mesh.mask).sum() / (out.mask | mesh.mask).sum())
+            assert iou >= (0.975 if pixels_per_texel == 1 else 0.98), (k, pixels_per_texel, iou)
+            assert not any(_contract_violations(out, tex.size).values()), k

@@ -6,10 +6,10 @@ texture-space offset map of :func:`reliefops.ops.prewarp.offset_map` (depth key
 ``z`` as the key; :mod:`reliefops.ops._splat_cpu` is the compiled CPU twin of that call).
 
 Every valid vertex covers the cells of its footprint; a z-test keeps the nearest vertex per
-cell; walls are drawn as lines; one or two rings of propagation that prefers the *farther*
-neighbour fill the cracks that remain (the background shows through a disocclusion, as a
-relief warp expects), bounded by a morphological closing so the silhouette never grows; each
-covered cell evaluates its winner's first-order model of the surface.
+cell; walls are drawn as the mesh's triangles; one or two rings of propagation that prefers
+the *farther* neighbour fill the cracks that remain (the background shows through a
+disocclusion, as a relief warp expects), bounded by a morphological closing so the
+silhouette never grows; each covered cell evaluates its winner's first-order model of the surface.
 
 - **Footprints: each vertex's own cell.**  A vertex owns the part of the source plane half
   way to each grid neighbour it is *linked* to (:func:`_linked`: on the same surface, not
@@ -23,8 +23,11 @@ covered cell evaluates its winner's first-order model of the surface.
 - **Linking.**  Two neighbours are linked when their gap is at most ``_LINE_MIN_GAP`` cells,
   or at most ``_SMOOTH_RATIO`` times the gaps beyond each of them along the same direction
   (a magnified surface spreads its vertices evenly; a wall is a jump against its
-  neighbours), and never beyond ``_MAX_LINK_GAP``.  Unlinked neighbours are joined by a
-  line of cells (the stretched wall the mesh draws).
+  neighbours), and never beyond ``_MAX_LINK_GAP``.  The cells beside unlinked neighbours
+  (or neighbours stretched beyond ``_STRETCH_RATIO`` of the flat gap, which footprints need
+  not bridge) are drawn as the mesh's two triangles (the stretched wall the mesh draws),
+  scan-converted with perspective-correct depth; back-facing ones are culled, and so are
+  footprints whose model faces away.
 - **Sub-cell reconstruction.**  A cell evaluates its winner's model
   ``a(p) = a_v + M_v (p - x_v)``, ``M_v`` (``A x 2``) the derivative of the attributes with
   respect to position, from the differences to the grid neighbours (one-sided on the
@@ -35,9 +38,9 @@ covered cell evaluates its winner's first-order model of the surface.
   ``scatter_reduce(amin)``; hole filling propagates the same keys with a max.
 
 Failure modes (measured in ``docs/methods.md``): cracks wider than the fill (walls seen very
-obliquely, large disocclusions) stay empty; walls are lines one cell thick; beyond
-``_MAX_LINK_GAP`` cells per texel (extreme magnification, a camera right at the surface) the
-surface is a lattice of lines with holes: ``render`` refuses a camera inside the relief
+obliquely, large disocclusions) stay empty; in texture space, beyond ``_MAX_LINK_GAP``
+cells per texel, and in a close-up view beyond about 8 pixels per texel, footprints of a
+smooth surface leave holes: ``render`` refuses a camera inside the relief
 volume for that reason, and close-ups belong to ``mesh``.
 """
 
@@ -529,6 +532,8 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
         return values, mask
     valid = valid & torch.isfinite(grid_positions).all(1, keepdim=True)
     sources = attributes[:, :2].to(grid_positions.dtype)
+    if orientation is None:
+        orientation = torch.ones(batch, device=device)
     links = _links(grid_positions, valid, sources, tangents)
     model, (low, high), (src_low, src_high) = _local_models(grid_positions, valid, attributes,
                                                             links)
@@ -539,8 +544,12 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     size_xy = torch.tensor([wo - 1, ho - 1], dtype=grid_positions.dtype,
                            device=device)[None, :, None, None]
     last = torch.minimum(torch.floor(grid_positions + high), size_xy)
-    extent = torch.where(valid, (last - first + 1).clamp_min(0),
-                         torch.zeros_like(first))  # cells per axis, 0 if invalid
+    # A vertex whose model turns the flat quad's way round faces away, and the mesh culls
+    # its triangles (seen from below through the quad's open border): no footprint.
+    det_m = model[:, 0, 0] * model[:, 1, 1] - model[:, 0, 1] * model[:, 1, 0]
+    facing = (det_m * orientation.to(det_m.dtype)[:, None, None] >= 0)[:, None]
+    extent = torch.where(valid & facing, (last - first + 1).clamp_min(0),
+                         torch.zeros_like(first))  # cells per axis, 0 if invalid or away
     # A candidate is covered when the vertex's model maps it into the vertex's cell in
     # source coordinates, with a little overlap towards linked neighbours (so neighbouring
     # cells leave no crack) and none past a free side (the quad's border stays exact).
@@ -576,8 +585,6 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
                          key.reshape(-1)[vert], reduce="amin", include_self=True)
     height = attributes[:, 2:3] if num_attr > 2 else ray_param
     stretched = {} if tangents is None else _stretched(grid_positions, valid, sources, tangents)
-    if orientation is None:
-        orientation = torch.ones(batch, device=device)
     wall_cell, wall_key, triangles = _wall_triangles(grid_positions, ray_param, valid, height,
                                                      size, links, stretched, orientation)
     best.scatter_reduce_(0, wall_cell, wall_key, reduce="amin", include_self=True)

@@ -3,7 +3,8 @@
 The splat of :func:`reliefops.ops._splat.splat_warp`, step for step, drawn straight into the
 view: the warped texel vertex grid is projected to pixels; neighbours are linked where they
 lie on one surface; every vertex covers the pixels that its first-order model maps into its
-source cell, with a z-test on camera depth; unlinked neighbours are joined by wall lines; one
+source cell, with a z-test on camera depth; the cells beside unlinked (or stretched) neighbours are
+drawn as the mesh's triangles; one
 ring of holes is filled from the farther neighbour within the closing of the coverage; each
 covered pixel holds its winner's model evaluated at its centre.  The torch function is the
 reference (any device; the same winners, so float64 agrees to rounding); this kernel does the
@@ -306,7 +307,8 @@ def _cell_bounds(u_lo, u_hi, v_lo, v_hi):
 
 
 @_njit
-def _footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i0, i1):
+def _footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i0, i1,
+                    orientation):
     """The footprint of every vertex of grid rows ``i0 <= i < i1`` (as
     ``_splat._local_models``): the pixels to test for its source cell
     (:func:`_source_cell`), ``box[:, i - i0, j + 1] = c0, c1, r0, r1`` (empty: ``c1 < c0``;
@@ -366,7 +368,10 @@ def _footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, 
             r0 = min(max(np.ceil(y - (lo_y + _RADIUS_EPS)), 0.0), ho)
             r1 = max(min(np.floor(y + (hi_y + _RADIUS_EPS)), ho - 1.0), -1.0)
             b0[j + 1] = np.int32(c0)
-            b1[j + 1] = np.int32(c1 if om[j + 1] else -1.0)
+            # a model turned against the flat quad's orientation faces away (the mesh culls
+            # it): no footprint, as the reference
+            facing = det_m * orientation >= 0.0
+            b1[j + 1] = np.int32(c1 if om[j + 1] and facing else -1.0)
             b2[j + 1] = np.int32(r0)
             b3[j + 1] = np.int32(r1)
 
@@ -583,7 +588,8 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, p
     ``(bits(z) << 32) | id`` of their 3x3 (the farthest surface; positive float32 values order
     as their bits), read from the coverage before any fill, and that winner's attributes
     at the pixel (its model, its source coordinates kept within its source cell as the
-    footprints' test bounds them, or its line; flat vertex arrays, ``us``, ``vs`` padded).
+    footprints' test bounds them, or its wall triangle's; flat vertex arrays, ``us``, ``vs``
+    padded).
     ``holes`` ``(ho * wo, 2)`` scratch; ``zbits`` the z-buffer's float32 seen as int32."""
     pad = 2
     hp, wp = ho + 2 * pad, wo + 2 * pad
@@ -778,7 +784,7 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
             i1 = min(i0 + _BLOCK, hv)
             _model_rows(px, py, pd, ok, us_pad, vs_pad, i0, i1, model)
             _footprint_rows(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, ho, wo,
-                            i0, i1)
+                            i0, i1, orientation)
             _splat_rows(px, py, pz, pd, us_pad, vs_pad, link_row, link_col, model, box,
                         best_z, best_id, listed, out_u, out_v, out_d, i0, i1)
         count = _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, tris)

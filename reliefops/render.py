@@ -248,13 +248,23 @@ def _mesh_torch(tex, frame, cam, front, near, batch):
     """The warped texel grid projected to the view and rasterised (any device)."""
     points, attributes, valid_v = _vertex_points(tex, frame, batch)
     pixels, z = _fetch.project_points(points, cam)
-    valid = valid_v & (z > near)
-    inv_z = torch.where(valid, 1.0 / torch.where(valid, z, torch.ones_like(z)),
-                        torch.zeros_like(z))
+    # Homogeneous pixels K (R X + t): a triangle with vertices behind the near plane is drawn
+    # where it is in front of the camera from these (its vertices there have no pixel).
+    view = cam.expand(batch) if cam.batch == 1 else cam
+    K, R, t = (x.to(points.dtype) for x in (view.K, view.R, view.t))
+    homogeneous = (K @ (R @ points.reshape(batch, 3, -1) + t[..., None])).reshape(points.shape)
+    in_front = z > near
+    pixels = torch.where(in_front, pixels, torch.zeros_like(pixels))
+    # w = 1/z in front; behind, any nonzero weight (the rasteriser divides the barycentrics
+    # of crossing triangles by it before the shared interpolation multiplies them again)
+    inv_z = torch.where(in_front, 1.0 / torch.where(in_front, z, torch.ones_like(z)),
+                        -1.0 / torch.clamp(z, max=-near).clamp(max=-1e-300))
+    inv_z = torch.where(valid_v, inv_z, torch.zeros_like(z))
     # the triangulation is the texture's (its mask, not the view's near plane)
     diagonal = cell_diagonals(attributes[:, 2:3], valid_v)
-    values, weight, mask = rasterize_grid_mesh(pixels, inv_z, valid, attributes, cam.size, front,
-                                               diagonal=diagonal)
+    values, weight, mask = rasterize_grid_mesh(pixels, inv_z, valid_v, attributes, cam.size,
+                                               front, diagonal=diagonal,
+                                               homogeneous=homogeneous, near=near)
     depth = torch.where(mask, 1.0 / torch.where(mask, weight, torch.ones_like(weight)),
                         torch.full_like(weight, float("inf")))
     return values, depth, mask

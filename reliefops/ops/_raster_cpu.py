@@ -83,17 +83,59 @@ def _clamped_barycentric(dx, dy, e1x, e1y, e2x, e2y, det):
 
 
 @_njit
+def _visibility_crossing(b, tri, hom, near, weight, i0, j0, i1, j1, i2, j2, front, ho, wo,
+                         poly_x, poly_y, best_w, best_tri, best_bary):
+    """:func:`_visibility` of a triangle with one or two vertices behind the near plane:
+    rasterised homogeneously over its clipped polygon (see :func:`_raster_crossing`); the
+    barycentrics handed back are ``l_i / w_i`` (``l_i`` the homogeneous ones times ``1/z``),
+    so that the caller's interpolation with the vertex weights (nonzero) is perspective
+    correct."""
+    ax, ay, az = hom[b, 0, i0, j0], hom[b, 1, i0, j0], hom[b, 2, i0, j0]
+    bx, by, bz = hom[b, 0, i1, j1], hom[b, 1, i1, j1], hom[b, 2, i1, j1]
+    cx, cy, cz = hom[b, 0, i2, j2], hom[b, 1, i2, j2], hom[b, 2, i2, j2]
+    e0x, e0y, e0z, e1x, e1y, e1z, e2x, e2y, e2z, det, ok = _homogeneous_setup(
+        ax, ay, az, bx, by, bz, cx, cy, cz, front)
+    if not ok or not _clip_to_near(ax, ay, az, bx, by, bz, cx, cy, cz, near, poly_x, poly_y):
+        return
+    w0, w1, w2 = weight[b, i0, j0], weight[b, i1, j1], weight[b, i2, j2]
+    r0, r1 = _sample_bounds(min(min(poly_y[0], poly_y[1]), min(poly_y[2], poly_y[3])),
+                            max(max(poly_y[0], poly_y[1]), max(poly_y[2], poly_y[3])), ho)
+    for r in range(r0, r1 + 1):
+        yr = float(r)
+        lo, hi = _polygon_row_span(poly_x, poly_y, yr)
+        if hi < lo:
+            continue
+        s0, s1 = _sample_bounds(lo, hi, wo)
+        for c in range(s0, s1 + 1):
+            lw0, lw1, lw2 = _homogeneous_weights(float(c), yr, e0x, e0y, e0z, e1x, e1y, e1z,
+                                                 e2x, e2y, e2z, det)
+            wfrag = lw0 + lw1 + lw2
+            if wfrag > 0 and wfrag > best_w[b, r, c]:
+                best_w[b, r, c] = wfrag
+                best_tri[b, r, c] = tri
+                best_bary[b, r, c, 0] = lw0 / w0
+                best_bary[b, r, c, 1] = lw1 / w1
+                best_bary[b, r, c, 2] = lw2 / w2
+
+
+@_njit
 def _visibility(px, py, weight, valid, front, diagonal, ho, wo, best_w, best_tri,
-                best_bary):  # noqa: C901
+                best_bary, hom, near):  # noqa: C901
     """Z-buffered scanline rasterisation of the two triangles of every cell.
 
     px, py, weight: (B, Hv, Wv) float64; valid: (B, Hv, Wv) bool; front: (B,) float64;
     diagonal: (B, Hv-1, Wv-1) bool (True: the cell is split along v[i,j]-v[i+1,j+1], see
-    :func:`reliefops.ops.raster.rasterize_grid_mesh` for the vertex order).
+    :func:`reliefops.ops.raster.rasterize_grid_mesh` for the vertex order);
+    hom: (B, 3, Hv, Wv) homogeneous pixels (third component camera z), or (0, 3, 1, 1)
+    when every vertex is in front: then a vertex is behind the near plane where
+    ``hom[:, 2] <= near``, triangles with one or two such vertices are rasterised
+    homogeneously (:func:`_visibility_crossing`) and those with three dropped.
     Writes best_w (B, ho, wo) (0 = empty), best_tri (B, ho, wo) (cell*2 + k, -1 = empty),
     best_bary (B, ho, wo, 3).
     """
     batch, hv, wv = px.shape
+    has_hom = hom.shape[0] > 0
+    poly_x, poly_y = np.empty(4), np.empty(4)
     for b in range(batch):
         for i in range(hv - 1):
             for j in range(wv - 1):
@@ -110,6 +152,17 @@ def _visibility(px, py, weight, valid, front, diagonal, ho, wo, best_w, best_tri
                         i0, j0, i1, j1, i2, j2 = i + 1, j + 1, i + 1, j, i, j + 1
                     if not (valid[b, i0, j0] and valid[b, i1, j1] and valid[b, i2, j2]):
                         continue
+                    if has_hom:
+                        behind = ((hom[b, 2, i0, j0] <= near) + (hom[b, 2, i1, j1] <= near)
+                                  + (hom[b, 2, i2, j2] <= near))
+                        if behind == 3:
+                            continue
+                        if behind > 0:
+                            _visibility_crossing(b, (i * (wv - 1) + j) * 2 + k, hom, near,
+                                                 weight, i0, j0, i1, j1, i2, j2, front[b],
+                                                 ho, wo, poly_x, poly_y, best_w, best_tri,
+                                                 best_bary)
+                            continue
                     x0, y0 = px[b, i0, j0], py[b, i0, j0]
                     x1, y1 = px[b, i1, j1], py[b, i1, j1]
                     x2, y2 = px[b, i2, j2], py[b, i2, j2]
@@ -150,8 +203,13 @@ def _visibility(px, py, weight, valid, front, diagonal, ho, wo, best_w, best_tri
 
 
 def visibility(px: np.ndarray, py: np.ndarray, weight: np.ndarray, valid: np.ndarray,
-               front: np.ndarray, size: tuple[int, int], diagonal: np.ndarray):
-    """Run the kernel; returns ``(best_w, best_tri, best_bary)`` NumPy arrays."""
+               front: np.ndarray, size: tuple[int, int], diagonal: np.ndarray,
+               homogeneous: np.ndarray | None = None, near: float = 0.0):
+    """Run the kernel; returns ``(best_w, best_tri, best_bary)`` NumPy arrays.
+    ``homogeneous``: None, or ``(B, 3, Hv, Wv)`` homogeneous pixels whose third component
+    is camera z, for triangles crossing the plane ``z = near`` (see :func:`_visibility`)."""
+    if homogeneous is None:
+        homogeneous = np.zeros((0, 3, 1, 1))
     batch = px.shape[0]
     ho, wo = size
     best_w = np.zeros((batch, ho, wo), dtype=np.float64)
@@ -163,7 +221,7 @@ def visibility(px: np.ndarray, py: np.ndarray, weight: np.ndarray, valid: np.nda
                 np.ascontiguousarray(valid, dtype=np.bool_),
                 np.ascontiguousarray(front, dtype=np.float64),
                 np.ascontiguousarray(diagonal, dtype=np.bool_), ho, wo, best_w, best_tri,
-                best_bary)
+                best_bary, np.ascontiguousarray(homogeneous, dtype=np.float64), float(near))
     return best_w, best_tri, best_bary
 
 
@@ -253,6 +311,132 @@ def _raster_triangle(x0, y0, w0, u0, v0, d0, x1, y1, w1, u1, v1, d1, x2, y2, w2,
 
 
 @_njit_inline
+def _polygon_row_span(poly_x, poly_y, yr):
+    """:func:`_row_span` of the convex polygon ``poly_x, poly_y`` (4 vertices in order; a
+    triangle repeats one): the x-interval it covers on the row ``y = yr``."""
+    lo = np.inf
+    hi = -np.inf
+    for e in range(4):
+        xa, ya = poly_x[e], poly_y[e]
+        xb, yb = poly_x[(e + 1) % 4], poly_y[(e + 1) % 4]
+        if ya > yb or (ya == yb and xa > xb):
+            xa, ya, xb, yb = xb, yb, xa, ya
+        if yr < ya - _EDGE_EPS or yr > yb + _EDGE_EPS:
+            continue
+        span = yb - ya
+        if span <= 0:
+            lo = min(lo, xa)
+            hi = max(hi, xb)
+        else:
+            t = min(max((yr - ya) / span, 0.0), 1.0)
+            xc = xa + t * (xb - xa)
+            lo = min(lo, xc)
+            hi = max(hi, xc)
+    return lo, hi
+
+
+@_njit_inline
+def _clip_to_near(ax, ay, az, bx, by, bz, cx, cy, cz, near, poly_x, poly_y):
+    """The part of triangle ``a, b, c`` (homogeneous pixels, third component camera z) in
+    front of the plane ``z = near`` (Sutherland-Hodgman), projected to pixels into
+    ``poly_x, poly_y``: 3 or 4 vertices in order, the last repeated to make 4.  For a
+    triangle with one or two vertices behind the plane.  Returns False when nothing is
+    left."""
+    count = 0
+    for e in range(3):
+        if e == 0:
+            px, py, pz, qx, qy, qz = ax, ay, az, bx, by, bz
+        elif e == 1:
+            px, py, pz, qx, qy, qz = bx, by, bz, cx, cy, cz
+        else:
+            px, py, pz, qx, qy, qz = cx, cy, cz, ax, ay, az
+        if pz > near and count < 4:
+            poly_x[count] = px / pz
+            poly_y[count] = py / pz
+            count += 1
+        if (pz > near) != (qz > near) and count < 4:
+            t = (near - pz) / (qz - pz)
+            poly_x[count] = (px + t * (qx - px)) / near
+            poly_y[count] = (py + t * (qy - py)) / near
+            count += 1
+    if count < 3:
+        return False
+    if count == 3:
+        poly_x[3] = poly_x[2]
+        poly_y[3] = poly_y[2]
+    return True
+
+
+@_njit_inline
+def _homogeneous_setup(ax, ay, az, bx, by, bz, cx, cy, cz, front):
+    """Homogeneous rasterisation (Olano & Greer 1997) of triangle ``a, b, c`` (homogeneous
+    pixels ``h = K (R X + t)``): with ``M = [a b c]``, pixel ``p = (x, y, 1)`` has
+    ``M^-1 p = adj(M) p / det M``, whose rows are ``b x c``, ``c x a``, ``a x b``.  Returns
+    those rows, ``det M`` and whether the triangle faces the viewer: ``det M`` is
+    ``z_a z_b z_c`` times the 2D signed area when all three are in front, so ``det M`` of
+    the sign ``front`` is the 2D rule continued through the near plane."""
+    e0x, e0y, e0z = by * cz - bz * cy, bz * cx - bx * cz, bx * cy - by * cx
+    e1x, e1y, e1z = cy * az - cz * ay, cz * ax - cx * az, cx * ay - cy * ax
+    e2x, e2y, e2z = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    det = ax * e0x + ay * e0y + az * e0z
+    scale = (math.sqrt(ax * ax + ay * ay + az * az) * math.sqrt(bx * bx + by * by + bz * bz)
+             * math.sqrt(cx * cx + cy * cy + cz * cz))
+    ok = det * front > 1e-12 * scale
+    return e0x, e0y, e0z, e1x, e1y, e1z, e2x, e2y, e2z, det, ok
+
+
+@_njit_inline
+def _homogeneous_weights(c, r, e0x, e0y, e0z, e1x, e1y, e1z, e2x, e2y, e2z, det):
+    """Barycentrics times ``1/z`` of pixel ``(c, r)`` in a triangle set up by
+    :func:`_homogeneous_setup` (``l = M^-1 p``: perspective-correct barycentrics
+    ``l / sum(l)``, ``sum(l) = 1/z``), clamped into the triangle; ``(0, 0, 0)`` outside it or
+    behind the camera.  Inside is tested on the barycentrics with the tolerance
+    ``_BARY_EPS`` of the 2D path (samples on an edge shared by two crossing triangles give
+    exactly opposite edge functions, so both take them: no cracks)."""
+    l0 = e0x * c + e0y * r + e0z
+    l1 = e1x * c + e1y * r + e1z
+    l2 = e2x * c + e2y * r + e2z
+    total = l0 + l1 + l2
+    if not total * det > 0:  # behind the camera (or on its plane)
+        return 0.0, 0.0, 0.0
+    tol = -_BARY_EPS * abs(total)
+    if total < 0:
+        l0, l1, l2, total = -l0, -l1, -l2, -total
+    if min(l0, min(l1, l2)) < tol:
+        return 0.0, 0.0, 0.0
+    l0, l1, l2 = max(l0, 0.0), max(l1, 0.0), max(l2, 0.0)
+    inv_z = total / abs(det)
+    norm = inv_z / (l0 + l1 + l2)
+    return l0 * norm, l1 * norm, l2 * norm
+
+
+@_njit_inline
+def _raster_crossing(ax, ay, az, ua, va, da, bx, by, bz, ub, vb, db, cx, cy, cz, uc, vc, dc,
+                     front, near, ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w):
+    """A triangle with one or two vertices behind the near plane (homogeneous pixels
+    ``a, b, c``): its part in front of the plane, rasterised homogeneously over the rows
+    and spans of that clipped polygon (clamped to the image)."""
+    e0x, e0y, e0z, e1x, e1y, e1z, e2x, e2y, e2z, det, ok = _homogeneous_setup(
+        ax, ay, az, bx, by, bz, cx, cy, cz, front)
+    if not ok or not _clip_to_near(ax, ay, az, bx, by, bz, cx, cy, cz, near, poly_x, poly_y):
+        return
+    r0, r1 = _sample_bounds(min(min(poly_y[0], poly_y[1]), min(poly_y[2], poly_y[3])),
+                            max(max(poly_y[0], poly_y[1]), max(poly_y[2], poly_y[3])), ho)
+    for r in range(r0, r1 + 1):
+        yr = float(r)
+        lo, hi = _polygon_row_span(poly_x, poly_y, yr)
+        if hi < lo:
+            continue
+        s0, s1 = _sample_bounds(lo, hi, wo)
+        for c in range(s0, s1 + 1):
+            lw0, lw1, lw2 = _homogeneous_weights(float(c), yr, e0x, e0y, e0z, e1x, e1y, e1z,
+                                                 e2x, e2y, e2z, det)
+            if lw0 + lw1 + lw2 > 0:
+                _write_fragment(r, c, lw0, lw1, lw2, ua, va, da, ub, vb, db, uc, vc, dc,
+                                out_u, out_v, out_d, best_w)
+
+
+@_njit_inline
 def _split_along_ad(da, db, dc, dd, ok_a, ok_b, ok_c, ok_d):
     """The diagonal rule of :func:`reliefops.ops.raster.cell_diagonals` for one cell with
     corners A = (i, j), B = (i, j + 1), C = (i + 1, j), D = (i + 1, j + 1): True to split
@@ -323,6 +507,77 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
     return False
 
 
+@_njit  # not inlined: rarely called, and kept out of the hot row loop's code
+def _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc, near, front,
+                           ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w):
+    """The triangles of a row of cells (vertex rows 0 and 1, as :func:`_raster_cell`) that
+    cross the near plane: those of the texture (no masked vertex) with one or two vertices
+    behind it, which the 2D path dropped (their vertices behind have w = 0).  ``x, y``:
+    pixels in front of the plane, homogeneous components behind it; ``hz``: camera z."""
+    for j in range(x0.shape[0] - 1):
+        ba, bb = hz0[j] <= near, hz0[j + 1] <= near
+        bc, bd = hz1[j] <= near, hz1[j + 1] <= near
+        if not (ba or bb or bc or bd) or (ba and bb and bc and bd):
+            continue
+        along_ad = _split_along_ad(d0[j], d0[j + 1], d1[j], d1[j + 1], t0[j], t0[j + 1],
+                                   t1[j], t1[j + 1])
+        ua, ub = us[j], us[j + 1]
+        ok_a, ok_b, ok_c, ok_d = t0[j], t0[j + 1], t1[j], t1[j + 1]
+        for k in range(2):
+            # the vertex order of the 2D path: ABD and ADC, or ABC and DCB
+            if along_ad:
+                if k == 0:
+                    first, second, third = 0, 1, 3
+                else:
+                    first, second, third = 0, 3, 2
+            elif k == 0:
+                first, second, third = 0, 1, 2
+            else:
+                first, second, third = 3, 2, 1
+            n_behind = 0
+            usable = True
+            for corner in (first, second, third):
+                if corner == 0:
+                    n_behind += ba
+                    usable &= ok_a
+                elif corner == 1:
+                    n_behind += bb
+                    usable &= ok_b
+                elif corner == 2:
+                    n_behind += bc
+                    usable &= ok_c
+                else:
+                    n_behind += bd
+                    usable &= ok_d
+            if not usable or n_behind == 0 or n_behind == 3:
+                continue
+            # corner attributes: A = (0, j), B = (0, j + 1), C = (1, j), D = (1, j + 1)
+            if first == 0:
+                p = (x0[j], y0[j], hz0[j], ua, va, d0[j])
+            else:
+                p = (x1[j + 1], y1[j + 1], hz1[j + 1], ub, vc, d1[j + 1])
+            if second == 1:
+                q = (x0[j + 1], y0[j + 1], hz0[j + 1], ub, va, d0[j + 1])
+            elif second == 3:
+                q = (x1[j + 1], y1[j + 1], hz1[j + 1], ub, vc, d1[j + 1])
+            else:
+                q = (x1[j], y1[j], hz1[j], ua, vc, d1[j])
+            if third == 3:
+                o = (x1[j + 1], y1[j + 1], hz1[j + 1], ub, vc, d1[j + 1])
+            elif third == 2:
+                o = (x1[j], y1[j], hz1[j], ua, vc, d1[j])
+            else:
+                o = (x0[j + 1], y0[j + 1], hz0[j + 1], ub, va, d0[j + 1])
+            # homogeneous pixels: (x z, y z, z) in front of the plane, as stored behind it
+            ps = p[2] if p[2] > near else 1.0
+            qs = q[2] if q[2] > near else 1.0
+            os = o[2] if o[2] > near else 1.0
+            _raster_crossing(p[0] * ps, p[1] * ps, p[2], p[3], p[4], p[5],
+                             q[0] * qs, q[1] * qs, q[2], q[3], q[4], q[5],
+                             o[0] * os, o[1] * os, o[2], o[3], o[4], o[5], front, near, ho, wo,
+                             poly_x, poly_y, out_u, out_v, out_d, best_w)
+
+
 @_njit
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):  # noqa: C901
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
@@ -362,6 +617,11 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
     # the texture's validity of the two vertex rows (the cells' diagonal rule reads it; w = 0
     # also marks vertices behind the near plane, which must not change the surface)
     t0, t1 = np.ones(wv, np.bool_), np.ones(wv, np.bool_)
+    # camera z of the two vertex rows: the triangles that cross the near plane are
+    # rasterised from the vertices' homogeneous pixels, (x z, y z, z) in front and (x, y, z)
+    # behind, where x, y hold the homogeneous components rather than a pixel
+    hz0, hz1 = np.empty(wv), np.empty(wv)
+    poly_x, poly_y = np.empty(4), np.empty(4)
     # per cell of a row: its box of samples, and the list of cells with a sample
     box_r0, box_r1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
     box_c0, box_c1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
@@ -377,6 +637,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
             w0, w1 = w1, w0
             d0, d1 = d1, d0
             t0, t1 = t1, t0
+            hz0, hz1 = hz1, hz0
             ti = min(max(row - 1, 0), height - 1)
             v = vs[row]
             # row constants: x_h = base + u cu + d cd
@@ -385,7 +646,8 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
             bz = cb[0, 2] + v * cb[2, 2]
             drow = disp[bb, ti]
             # Branch-free, so that the compiler vectorises the row (w = 0 marks a vertex
-            # behind the near plane; its x, y become 0, finite placeholders).
+            # behind the near plane; its x, y keep the homogeneous components, which the
+            # 2D path never reads but the triangles crossing the plane do).
             for j in range(wv):
                 d = drow[min(max(j - 1, 0), width - 1)]
                 u = us[j]
@@ -393,10 +655,12 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
                 hy = by + u * cb[1, 1] + d * cb[3, 1]
                 hz = bz + u * cb[1, 2] + d * cb[3, 2]
                 inv_z = 1.0 / hz if hz > near else 0.0
-                x1[j] = hx * inv_z
-                y1[j] = hy * inv_z
+                scale = inv_z if hz > near else 1.0
+                x1[j] = hx * scale
+                y1[j] = hy * scale
                 w1[j] = inv_z
                 d1[j] = d
+                hz1[j] = hz
             if bm > 0:  # masked-out texels are unusable vertices too
                 mrow = valid_tex[b if bm > 1 else 0, ti]
                 for j in range(wv):
@@ -450,6 +714,10 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
                                      x1[j], y1[j], w1[j], ua, vc, d1[j],
                                      x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
                                      front_b, ho, wo, out_u, out_v, out_d, best_w)
+            if front_b != 0 and min(hz0.min(), hz1.min()) <= near:
+                _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
+                                       near, front_b, ho, wo, poly_x, poly_y, out_u, out_v,
+                                       out_d, best_w)
         # The z-buffer held 1/z; hand back camera depth, +inf where nothing was drawn, and
         # the normalised sampling grid of the fetch.
         sx, sy = 2.0 / width, 2.0 / height

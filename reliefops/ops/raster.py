@@ -83,6 +83,8 @@ def rasterize_grid_mesh(
     front_sign: torch.Tensor,
     engine: str = "auto",
     diagonal: torch.Tensor | None = None,
+    homogeneous: torch.Tensor | None = None,
+    near: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Rasterise the two triangles of every cell of a warped vertex grid, nearest wins.
 
@@ -105,10 +107,24 @@ def rasterize_grid_mesh(
     sign (``front_sign`` is the sign front-facing triangles have; the others face away from
     the viewer and are culled), or when they are degenerate (area below 1e-12).
 
+    A view (``homogeneous`` given) can have vertices behind the camera, at or behind the
+    near plane ``z <= near``, with no pixel: triangles with one or two of them are drawn
+    where they are in front of the camera by homogeneous rasterisation (Olano & Greer
+    1997): with ``M = [h0 h1 h2]`` the vertices' homogeneous pixels, pixel ``p = (x, y, 1)``
+    is inside where ``l = M^-1 p`` is (all ``l_i >= 0``, ``sum(l) = 1/z > 0``), facing the
+    viewer where ``det M`` has the sign ``front_sign`` (the 2D rule continued), and
+    ``l / sum(l)`` are its perspective-correct barycentrics.  Only the pixels of the
+    triangle's part in front of the near plane are visited.  Triangles entirely behind it
+    are dropped; the others take the 2D path as without ``homogeneous``.
+
     Args:
         positions: ``(B, 2, Hv, Wv)`` vertex positions in grid space (x first).
-        weight: ``(B, 1, Hv, Wv)`` positive perspective weights.
-        valid: ``(B, 1, Hv, Wv)`` bool, False for vertices that must not be drawn.
+        weight: ``(B, 1, Hv, Wv)`` perspective weights, positive for the vertices in front;
+            with ``homogeneous``, nonzero for those behind the near plane too (``1/z``, or
+            any nonzero value: the barycentrics of a triangle crossing the plane are
+            handed to the interpolation divided by them).
+        valid: ``(B, 1, Hv, Wv)`` bool, False for vertices that must not be drawn (with
+            ``homogeneous``: the texture's validity, not the near plane's).
         attributes: ``(B, A, Hv, Wv)`` per-vertex attributes to interpolate.
         size: ``(Ho, Wo)`` of the output grid.
         front_sign: ``(B,)`` +1 or -1.
@@ -117,6 +133,10 @@ def rasterize_grid_mesh(
             Both find the same winners (up to exact ties); the interpolation is shared.
         diagonal: None (every cell split along ``v[i,j+1]``–``v[i+1,j]``) or ``(B, Hv-1,
             Wv-1)`` bool per cell (:func:`cell_diagonals` for a relief's vertex grid).
+        homogeneous: None (every vertex in front, as a texture-space offset map's are) or
+            ``(B, 3, Hv, Wv)`` homogeneous pixels ``K (R X + t)`` of the vertices (third
+            component camera z; ``positions`` their projections where it is > ``near``).
+        near: the near plane of ``homogeneous`` (camera z).
 
     Returns:
         ``(attributes, weight, mask)``: ``(B, A, Ho, Wo)`` interpolated attributes (0 where
@@ -147,10 +167,10 @@ def rasterize_grid_mesh(
         engine = "numba" if (positions.device.type == "cpu" and _raster_cpu.AVAILABLE) else "torch"
     if engine == "numba":
         covered_idx, win_vert, win_bary = _visibility_numba(positions, weight, valid, front_sign,
-                                                            size, diagonal)
+                                                            size, diagonal, homogeneous, near)
     else:
         covered_idx, win_vert, win_bary = _visibility_torch(positions, weight, valid, front_sign,
-                                                            size, diagonal)
+                                                            size, diagonal, homogeneous, near)
     if covered_idx.numel() == 0:
         return out_attr, out_weight, out_mask
     # Perspective-correct interpolation, shared by both engines (differentiable in
@@ -194,13 +214,15 @@ def _cell_vertices(hv: int, wv: int, diagonal: torch.Tensor) -> torch.Tensor:
     return ids.reshape(batch, -1, 3)
 
 
-def _visibility_numba(positions, weight, valid, front_sign, size, diagonal):
+def _visibility_numba(positions, weight, valid, front_sign, size, diagonal, homogeneous=None,
+                      near=0.0):
     batch, _, hv, wv = positions.shape
     pos = positions.detach().to(torch.float64).numpy()
+    hom = None if homogeneous is None else homogeneous.detach().to(torch.float64).numpy()
     best_w, best_tri, best_bary = _raster_cpu.visibility(
         pos[:, 0], pos[:, 1], weight.detach()[:, 0].to(torch.float64).numpy(),
         valid[:, 0].numpy(), front_sign.detach().to(torch.float64).numpy(), size,
-        diagonal.numpy())
+        diagonal.numpy(), hom, near)
     tri = torch.from_numpy(best_tri).reshape(-1)
     covered_idx = (tri >= 0).nonzero()[:, 0]
     tri = tri[covered_idx]
@@ -215,8 +237,107 @@ def _visibility_numba(positions, weight, valid, front_sign, size, diagonal):
     return covered_idx, win_vert, win_bary
 
 
-def _visibility_torch(positions, weight, valid, front_sign, size, diagonal):
-    """Vectorised scanline visibility: rows per triangle, then samples per row."""
+def _scan_polygons(px, py, ho, wo):
+    """The samples of convex polygons ``(N, n)`` (vertices in order) on a ``ho x wo`` grid:
+    rows per polygon, then samples per row, as ``(polygon, x, y)`` index tensors.
+
+    Each row is intersected with every edge; edge endpoints are put in a canonical order (by
+    y, then x) so the two triangles that share an edge compute bit-identical crossings: with
+    the inclusive rounding below this leaves no cracks."""
+    device, dtype = px.device, px.dtype
+    y_lo = torch.ceil(py.amin(1) - _EDGE_EPS).clamp(-1.0, ho + 1.0).clamp(min=0).long()
+    y_hi = torch.floor(py.amax(1) + _EDGE_EPS).clamp(-1.0, ho + 1.0).clamp(max=ho - 1).long()
+    row_counts = (y_hi - y_lo + 1).clamp_min(0)
+
+    # --- rows: one entry per (polygon, integer y) --------------------------------------
+    row_tri = torch.repeat_interleave(torch.arange(px.shape[0], device=device), row_counts)
+    row_start = torch.cumsum(row_counts, 0) - row_counts
+    row_y = y_lo[row_tri] + (torch.arange(row_tri.numel(), device=device) - row_start[row_tri])
+    y = row_y.to(dtype)
+    x_min = torch.full_like(y, float("inf"))
+    x_max = torch.full_like(y, float("-inf"))
+    rpx, rpy = px[row_tri], py[row_tri]
+    n = px.shape[1]
+    for a in range(n):
+        b = (a + 1) % n
+        xa, ya, xb, yb = rpx[:, a], rpy[:, a], rpx[:, b], rpy[:, b]
+        swap = (ya > yb) | ((ya == yb) & (xa > xb))
+        xa, xb = torch.where(swap, xb, xa), torch.where(swap, xa, xb)
+        ya, yb = torch.where(swap, yb, ya), torch.where(swap, ya, yb)
+        span = yb - ya
+        inside = (y >= ya - _EDGE_EPS) & (y <= yb + _EDGE_EPS)
+        frac = ((y - ya) / torch.where(span > 0, span, torch.ones_like(span))).clamp(0, 1)
+        x_cross = xa + frac * (xb - xa)
+        # A horizontal edge on the row covers its whole extent.
+        flat = span <= 0
+        x_min = torch.where(inside, torch.minimum(x_min, torch.where(flat, xa, x_cross)), x_min)
+        x_max = torch.where(inside, torch.maximum(x_max, torch.where(flat, xb, x_cross)), x_max)
+    # clamped before the integer conversion: a vertex near the camera plane projects far
+    x_lo = torch.ceil((x_min - _EDGE_EPS).clamp(min=-1.0)).clamp(min=0)
+    x_hi = torch.floor((x_max + _EDGE_EPS).clamp(max=wo + 1.0)).clamp(max=wo - 1)
+    span_counts = torch.where(torch.isfinite(x_min) & torch.isfinite(x_max),
+                              x_hi - x_lo + 1, torch.zeros_like(x_lo)).clamp_min(0).long()
+
+    # --- fragments: one entry per covered sample ----------------------------------------
+    frag_row = torch.repeat_interleave(torch.arange(row_tri.numel(), device=device), span_counts)
+    span_start = torch.cumsum(span_counts, 0) - span_counts
+    frag_x = x_lo.long()[frag_row] + (
+        torch.arange(frag_row.numel(), device=device) - span_start[frag_row]
+    )
+    return row_tri[frag_row], frag_x, row_y[frag_row]
+
+
+def _clip_to_near(h, near):
+    """``(N, 4)`` pixel x and y of the parts of triangles ``h`` ``(N, 3, 3)`` (homogeneous
+    pixels, vertex first) in front of the plane ``z = near``, each with one or two vertices
+    behind it (Sutherland-Hodgman: 3 or 4 vertices, the last repeated to make 4), as
+    :func:`reliefops.ops._raster_cpu._clip_to_near` computes them."""
+    xs, ys, keep = [], [], []
+    for e in range(3):
+        p, q = h[:, e], h[:, (e + 1) % 3]
+        p_front, q_front = p[:, 2] > near, q[:, 2] > near
+        safe = torch.where(p_front, p[:, 2], torch.ones_like(p[:, 2]))
+        xs.append(p[:, 0] / safe)
+        ys.append(p[:, 1] / safe)
+        keep.append(p_front)
+        dz = q[:, 2] - p[:, 2]
+        t = (near - p[:, 2]) / torch.where(dz != 0, dz, torch.ones_like(dz))
+        xs.append((p[:, 0] + t * (q[:, 0] - p[:, 0])) / near)
+        ys.append((p[:, 1] + t * (q[:, 1] - p[:, 1])) / near)
+        keep.append(p_front != q_front)
+    xs, ys, keep = torch.stack(xs, 1), torch.stack(ys, 1), torch.stack(keep, 1)
+    # the kept candidates in order (a stable sort puts them first), the third repeated
+    order = torch.sort((~keep).to(torch.int8), dim=1, stable=True).indices[:, :4]
+    count = keep.sum(1, keepdim=True)
+    order = torch.where((torch.arange(4, device=h.device) >= count), order[:, 2:3], order)
+    return xs.gather(1, order), ys.gather(1, order)
+
+
+def _homogeneous_weights(h, frag_x, frag_y, front):
+    """Barycentrics times ``1/z`` of samples ``(frag_x, frag_y)`` in triangles ``h``
+    ``(F, 3, 3)`` (homogeneous pixels, vertex first), clamped into the triangle, 0 outside
+    it or behind the camera; and whether each triangle faces the viewer (``det M`` of the
+    sign ``front``).  As :func:`reliefops.ops._raster_cpu._homogeneous_weights`."""
+    a, b, c = h[:, 0], h[:, 1], h[:, 2]
+    rows = torch.stack([torch.linalg.cross(b, c, dim=-1), torch.linalg.cross(c, a, dim=-1),
+                        torch.linalg.cross(a, b, dim=-1)], 1)  # adj(M): (F, 3, 3)
+    det = (a * rows[:, 0]).sum(-1)
+    p = torch.stack([frag_x, frag_y, torch.ones_like(frag_x)], -1)
+    lam = (rows * p[:, None]).sum(-1)  # (F, 3) = det M * l
+    total = lam.sum(1)
+    lam = lam * torch.where(total < 0, -1.0, 1.0)[:, None]
+    inside = (total * det > 0) & (lam.amin(1) >= -1e-7 * total.abs())
+    lam = lam.clamp_min(0)
+    norm = (total.abs() / det.abs()) / lam.sum(1).clamp_min(1e-300)
+    lw = torch.where(inside[:, None], lam * norm[:, None], torch.zeros_like(lam))
+    return lw
+
+
+def _visibility_torch(positions, weight, valid, front_sign, size, diagonal, homogeneous=None,
+                      near=0.0):
+    """Vectorised scanline visibility: rows per triangle, then samples per row; triangles
+    crossing the near plane (``homogeneous`` given) over their clipped polygons,
+    homogeneously (see :func:`rasterize_grid_mesh`)."""
     batch, _, hv, wv = positions.shape
     ho, wo = size
     device, dtype = positions.device, positions.dtype
@@ -237,6 +358,13 @@ def _visibility_torch(positions, weight, valid, front_sign, size, diagonal):
     tri_batch = torch.arange(batch, device=device).repeat_interleave(num_tri)
     sign = front_sign.to(dtype)[tri_batch]
     keep = valid_flat & (signed_area * sign > 1e-12)
+    crossing_ids = None
+    if homogeneous is not None:
+        hom_flat = homogeneous.permute(0, 2, 3, 1).reshape(-1, 3).to(dtype)
+        behind = (hom_flat[:, 2] <= near)[flat_vertex].sum(1)
+        keep &= behind == 0
+        crossing = valid_flat & (behind > 0) & (behind < 3) & (sign != 0)
+        crossing_ids = crossing.nonzero()[:, 0]
     keep &= torch.isfinite(px).all(1) & torch.isfinite(py).all(1)
     # Rows (integer y) each triangle spans, clipped to the grid.
     y_lo = torch.ceil(py.amin(1) - _EDGE_EPS).clamp(min=0)
@@ -245,53 +373,10 @@ def _visibility_torch(positions, weight, valid, front_sign, size, diagonal):
     x_hi_tri = torch.floor(px.amax(1) + _EDGE_EPS)
     keep &= (y_hi >= y_lo) & (x_hi_tri >= 0) & (x_lo_tri <= wo - 1)
     tri_ids = keep.nonzero()[:, 0]
-    if tri_ids.numel() == 0:
-        return none
-    px, py = px[tri_ids], py[tri_ids]
-    y_lo = y_lo[tri_ids].long()
-    row_counts = (y_hi[tri_ids].long() - y_lo + 1).clamp_min(0)
 
-    # --- rows: one entry per (triangle, integer y) -------------------------------------
-    row_tri = torch.repeat_interleave(torch.arange(tri_ids.numel(), device=device), row_counts)
-    row_start = torch.cumsum(row_counts, 0) - row_counts
-    row_y = y_lo[row_tri] + (torch.arange(row_tri.numel(), device=device) - row_start[row_tri])
-    y = row_y.to(dtype)
-    # Intersect the row with the three edges.  Edge endpoints are put in a canonical order
-    # (by y, then x) so the two triangles that share an edge compute bit-identical
-    # crossings: with the inclusive rounding below this leaves no cracks.
-    x_min = torch.full_like(y, float("inf"))
-    x_max = torch.full_like(y, float("-inf"))
-    rpx, rpy = px[row_tri], py[row_tri]
-    for a, b in ((0, 1), (1, 2), (2, 0)):
-        xa, ya, xb, yb = rpx[:, a], rpy[:, a], rpx[:, b], rpy[:, b]
-        swap = (ya > yb) | ((ya == yb) & (xa > xb))
-        xa, xb = torch.where(swap, xb, xa), torch.where(swap, xa, xb)
-        ya, yb = torch.where(swap, yb, ya), torch.where(swap, ya, yb)
-        span = yb - ya
-        inside = (y >= ya - _EDGE_EPS) & (y <= yb + _EDGE_EPS)
-        frac = ((y - ya) / torch.where(span > 0, span, torch.ones_like(span))).clamp(0, 1)
-        x_cross = xa + frac * (xb - xa)
-        # A horizontal edge on the row covers its whole extent.
-        flat = span <= 0
-        x_min = torch.where(inside, torch.minimum(x_min, torch.where(flat, xa, x_cross)), x_min)
-        x_max = torch.where(inside, torch.maximum(x_max, torch.where(flat, xb, x_cross)), x_max)
-    x_lo = torch.ceil(x_min - _EDGE_EPS).clamp(min=0)
-    x_hi = torch.floor(x_max + _EDGE_EPS).clamp(max=wo - 1)
-    span_counts = torch.where(torch.isfinite(x_lo) & torch.isfinite(x_hi),
-                              x_hi - x_lo + 1, torch.zeros_like(x_lo)).clamp_min(0).long()
-
-    # --- fragments: one entry per covered sample ----------------------------------------
-    frag_row = torch.repeat_interleave(torch.arange(row_tri.numel(), device=device), span_counts)
-    if frag_row.numel() == 0:
-        return none
-    span_start = torch.cumsum(span_counts, 0) - span_counts
-    frag_x = x_lo.long()[frag_row] + (
-        torch.arange(frag_row.numel(), device=device) - span_start[frag_row]
-    )
-    frag_y = row_y[frag_row]
-    frag_tri = row_tri[frag_row]  # index into tri_ids
+    frag_tri, frag_x, frag_y = _scan_polygons(px[tri_ids], py[tri_ids], ho, wo)
     # Barycentrics by the triangle's affine inverse.
-    tx, ty = px[frag_tri], py[frag_tri]
+    tx, ty = px[tri_ids][frag_tri], py[tri_ids][frag_tri]
     e1x, e1y = tx[:, 1] - tx[:, 0], ty[:, 1] - ty[:, 0]
     e2x, e2y = tx[:, 2] - tx[:, 0], ty[:, 2] - ty[:, 0]
     det = e1x * e2y - e2x * e1y
@@ -301,10 +386,35 @@ def _visibility_torch(positions, weight, valid, front_sign, size, diagonal):
     l0 = (1 - l1 - l2).clamp_min(0)
     bary = torch.stack([l0, l1, l2], dim=1)
     bary = bary / bary.sum(1, keepdim=True)
-
     global_tri = tri_ids[frag_tri]
     vert = flat_vertex[global_tri]  # (F, 3) flat vertex ids
     frag_weight = (bary * weight.reshape(-1)[vert]).sum(1)
+
+    if crossing_ids is not None and crossing_ids.numel() > 0:
+        h = hom_flat[flat_vertex[crossing_ids]]  # (Nc, 3 vertices, 3)
+        # facing the viewer: det M of the sign of front faces (tested per triangle first,
+        # so the pixels of back faces are never visited)
+        a, b, c = h[:, 0], h[:, 1], h[:, 2]
+        det_m = (a * torch.linalg.cross(b, c, dim=-1)).sum(-1)
+        scale = a.norm(dim=-1) * b.norm(dim=-1) * c.norm(dim=-1)
+        faces = det_m * sign[crossing_ids] > 1e-12 * scale
+        crossing_ids, h = crossing_ids[faces], h[faces]
+        cx, cy = _clip_to_near(h, near)
+        c_tri, c_x, c_y = _scan_polygons(cx, cy, ho, wo)
+        lw = _homogeneous_weights(h[c_tri], c_x.to(dtype), c_y.to(dtype), sign[crossing_ids][c_tri])
+        hit = lw.sum(1) > 0
+        c_tri, c_x, c_y, lw = c_tri[hit], c_x[hit], c_y[hit], lw[hit]
+        c_vert = flat_vertex[crossing_ids[c_tri]]
+        # handed to the interpolation as l_i / w_i: it multiplies them by the weights again
+        c_bary = lw / weight.reshape(-1)[c_vert]
+        global_tri = torch.cat([global_tri, crossing_ids[c_tri]])
+        vert = torch.cat([vert, c_vert])
+        bary = torch.cat([bary, c_bary])
+        frag_weight = torch.cat([frag_weight, lw.sum(1)])
+        frag_x, frag_y = torch.cat([frag_x, c_x]), torch.cat([frag_y, c_y])
+    if frag_weight.numel() == 0:
+        return none
+
     frag_batch = tri_batch[global_tri]
     pixel = (frag_batch * ho + frag_y) * wo + frag_x
     # z-test in one pass: the nearer fragment has the larger weight; pack (weight, id).

@@ -727,6 +727,10 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
                 mask[b, 0, r, c] = wz > 0
                 if wz > 0:
                     best_w[r, c] = 1.0 / wz
+                    # a weighted mean of border vertices can round past the border by an
+                    # ulp: the contract is coords within [0, W] x [0, H]
+                    out_u[r, c] = min(max(out_u[r, c], 0.0), float(width))
+                    out_v[r, c] = min(max(out_v[r, c], 0.0), float(height))
                     uc = min(max(out_u[r, c], 0.5), width - 0.5)
                     vc = min(max(out_v[r, c], 0.5), height - 0.5)
                     grid[b, r, c, 0] = uc * sx - 1.0

@@ -1,0 +1,83 @@
+"""Engine parity on the whole matrix of cases a compiled kernel meets.
+
+The compiled CPU kernels (mesh, splat, the reflection) and their torch references must agree
+on every combination of frame handedness x side x margin x batch x dtype x shading, not on
+one scene: the mesh kernel's handedness bug lived in exactly the half of this matrix that the
+earlier parity tests, all on one kind of frame, never ran.
+"""
+
+from __future__ import annotations
+
+import itertools
+from unittest import mock
+
+import pytest
+import torch
+
+import reliefops as ro
+from reliefops.ops import _raster_cpu
+from tests.relations import agreement, relation_world, swap_uv, to_dtype
+
+pytestmark = pytest.mark.skipif(not _raster_cpu.AVAILABLE, reason="numba is not installed")
+
+MATRIX = list(itertools.product(["left", "right"], ["front", "back"], ["auto", 0, 3],
+                                [1, 3], [torch.float32, torch.float64]))
+
+
+def _world(handedness, side, batch, dtype):
+    world = relation_world(side=side, size=(14, 18))
+    if handedness == "right":
+        world = swap_uv(world)
+    if batch == 1:
+        cam = world.cam
+        world.cam = ro.Camera(cam.K[:1], cam.R[:1], cam.t[:1], cam.size)
+    return to_dtype(world, dtype)
+
+
+@pytest.mark.parametrize("method", ["mesh", "splat"])
+@pytest.mark.parametrize(("handedness", "side", "margin", "batch", "dtype"), MATRIX,
+                         ids=lambda x: str(x).replace("torch.", ""))
+def test_compiled_equals_torch_reference(method, handedness, side, margin, batch, dtype):
+    world = _world(handedness, side, batch, dtype)
+
+    def render():
+        return ro.render(world.tex, world.frame, world.cam, method=method, side=side,
+                         margin=margin)
+
+    kernel = render()
+    with mock.patch.object(_raster_cpu, "AVAILABLE", False):
+        reference = render()
+    assert kernel.color.dtype == dtype and reference.color.dtype == dtype
+    figures = agreement(kernel, reference)
+    assert figures["common"] > 100 * batch, figures
+    precise = dtype == torch.float64
+    assert figures["mask"] <= (1e-3 if precise else 3e-3), figures
+    assert figures["coords_p99"] <= (1e-9 if precise else 1e-3), figures
+    assert figures["depth"] <= (1e-6 if precise else 1e-3), figures
+
+
+@pytest.mark.parametrize(("handedness", "side"), [("left", "front"), ("right", "front"),
+                                                  ("left", "back"), ("right", "back")])
+@pytest.mark.parametrize("method", ["mesh", "splat"])
+def test_compiled_reflection_equals_torch_shading(method, handedness, side):
+    """``shading="reflect"`` runs a compiled kernel on the CPU (no gradient, a cube map):
+    the torch shading path must give the same picture on both handednesses and sides."""
+    world = _world(handedness, side, 3, torch.float64)
+    faces = torch.rand(1, 6, 3, 8, 8, generator=torch.Generator().manual_seed(2),
+                       dtype=torch.float64)
+    env = ro.CubeMap(faces)
+    fused = ro.render(world.tex, world.frame, world.cam, method=method, side=side,
+                      shading="reflect", env=env)
+    # a gradient request sends the call down the torch path
+    color = world.tex.color.clone().requires_grad_(True)
+    tex = ro.ReliefTexture(color, world.tex.displacement)
+    shaded = ro.render(tex, world.frame, world.cam, method=method, side=side,
+                       shading="reflect", env=env)
+    both = fused.mask & shaded.mask
+    assert torch.equal(fused.mask, shaded.mask)
+    torch.testing.assert_close(fused.color.detach()[both.expand_as(fused.color)],
+                               shaded.color.detach()[both.expand_as(shaded.color)],
+                               rtol=0, atol=1e-9)
+    torch.testing.assert_close(fused.normal[both.expand_as(fused.normal)],
+                               shaded.normal.detach()[both.expand_as(shaded.normal)],
+                               rtol=0, atol=1e-9)

@@ -160,28 +160,19 @@ def test_opencv_fetch_is_invariant(method, relation, environment):
     _assert_within(figures, limits, (method, relation))
 
 
+@pytest.mark.parametrize("variant", ["normal_map", "mask"])
 @pytest.mark.parametrize("method", METHODS)
-def test_normal_maps_transform_with_the_relations(method, environment):
-    """A tangent-space normal map's x and y follow u and v: exchanged with them, negated
-    with a reversed axis."""
-    world = relation_world(normal_map=True)
+def test_normal_maps_and_masks_transform_with_the_relations(method, variant, environment):
+    """A tangent-space normal map's x and y follow u and v (exchanged with them, negated
+    with a reversed axis); a mask's empty texels move with the texture."""
+    world = relation_world(normal_map=variant == "normal_map", mask=variant == "mask")
+    shading = "lambert" if variant == "normal_map" else "color"
     for relation in ("swap_uv", "reverse_u", "reverse_v", "mirror"):
         related = _relate(world, relation)
-        expected = related.expect(_render(world, method, "lambert", "front", environment))
-        got = _render(related, method, "lambert", "front", environment)
+        expected = related.expect(_render(world, method, shading, "front", environment))
+        got = _render(related, method, shading, "front", environment)
         _assert_within(agreement(expected, got), _limits(method, relation),
-                       (method, relation))
-
-
-@pytest.mark.parametrize("method", METHODS)
-def test_masked_texture_is_invariant(method, environment):
-    world = relation_world(mask=True)
-    for relation in ("swap_uv", "reverse_u", "reverse_v", "mirror"):
-        related = _relate(world, relation)
-        expected = related.expect(_render(world, method, "color", "front", environment))
-        got = _render(related, method, "color", "front", environment)
-        _assert_within(agreement(expected, got), _limits(method, relation),
-                       (method, relation))
+                       (method, variant, relation))
 
 
 @pytest.mark.parametrize("method", METHODS)

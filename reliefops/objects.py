@@ -42,12 +42,14 @@ Convention:
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
 
 from reliefops import _validation as V
+from reliefops._cache import TensorCache
 from reliefops.ops.depth import zmin_stack
 from reliefops.types import (
     Camera,
@@ -457,6 +459,10 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
     from above, is held only by the bottom face). Extra faces are drawn by ``"mesh"`` only
     (from inside their relief volume, or with ``cull="front"`` from beyond the opposite
     plane); the other methods draw the faces in front.
+
+    The part that depends on the object alone (surface points, normals, which faces hold
+    which texels) is computed once per object and cached (:func:`_face_choice_data`); per
+    camera only the facing test runs.
     """
     front = visible_faces(obj, cam)
     batch = front.shape[0]
@@ -465,22 +471,71 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
         # the mesh can cull either side; the ray search is left as it was (measured worse
         # with the extra faces).
         return front
+    points, normal, offset, sq_norm, holders = _face_choice_data(obj)
+    eye = V.broadcast_batch(cam.center.to(points.dtype), batch)  # (B, 3)
+    # Facing the camera, and not at a grazing angle (which covers few pixels and is where
+    # every face's estimate of the normal is least sure): n . (e - p) > c |e - p|, with the
+    # per-texel n . p and |p|^2 precomputed so a camera costs two matrix products. NaN
+    # (empty texels) compares False.
+    if points.shape[0] == 1:
+        ahead = (normal[0] @ eye.T).T - offset  # (B, N)
+        dist2 = (eye * eye).sum(-1, keepdim=True) - 2 * (points[0] @ eye.T).T + sq_norm
+    else:
+        ahead = (normal @ eye[:, :, None])[..., 0] - offset
+        dist2 = (eye * eye).sum(-1, keepdim=True) - 2 * (points @ eye[:, :, None])[..., 0] \
+            + sq_norm
+    facing = (ahead > 0) & (ahead * ahead > _FACING_COSINE ** 2 * dist2)
+    bits = (front.to(torch.uint8) << torch.arange(6, dtype=torch.uint8,
+                                                   device=front.device)).sum(1, dtype=torch.uint8)
+    covered = (holders & bits[:, None]) != 0  # (B, N)
+    needed = (facing & ~covered).reshape(batch, 6, -1).any(dim=2)
+    return front | needed
+
+
+_OBJECT_CACHE = TensorCache(16)
+
+
+def _cached(obj: ReliefObject, name: str, compute: Callable[[], object]):
+    """``compute()`` for ``obj``, cached under ``name`` on the identity and in-place version
+    of every tensor of the object's box and faces' geometry (displacements, masks), so a
+    render of a static object pays for it once and an edited or rebuilt object misses."""
+    parts = [obj.center, obj.half_extents, obj.rotation]
+    for face in obj.faces:
+        parts += [face.displacement] + ([] if face.mask is None else [face.mask])
+    key = (name,) + tuple((id(t), t._version) for t in parts[1:])
+    hit = _OBJECT_CACHE.get(parts[0], key)
+    if hit is not None and all(ref() is t for ref, t in zip(hit[0], parts[1:], strict=True)):
+        return hit[1]
+    with torch.no_grad():
+        value = compute()
+    _OBJECT_CACHE.put(parts[0], (tuple(weakref.ref(t) for t in parts[1:]), value), key)
+    return value
+
+
+def _face_choice_data(obj: ReliefObject) -> tuple[torch.Tensor, ...]:
+    """The camera-independent part of :func:`chosen_faces`, over the ``N = 6 H W`` texels of
+    the faces in order: world surface points and outward unit normals ``(Bf, N, 3)`` (NaN
+    where empty), ``n . p`` and ``|p|^2`` ``(Bf, N)``, and ``(Bf, N)`` uint8 codes whose bit
+    ``j`` says that face ``j`` holds the texel's point (:func:`_faces_holding`); cached per
+    object (:func:`_cached`)."""
+    return _cached(obj, "face_choice", lambda: _compute_face_choice_data(obj))
+
+
+def _compute_face_choice_data(obj: ReliefObject) -> tuple[torch.Tensor, ...]:
+    """:func:`_face_choice_data` uncached."""
     points = face_points(obj)  # (Bf, 6, 3, H, W)
     quality = face_sampling(obj).to(points.dtype)
     normal = _texel_normals(points, _frame_tensors(obj)[3].to(points.dtype))
     held = _faces_holding(obj, points, quality, _HOLD_QUALITY)  # (Bf, 6k, 6j, H, W)
-    eye = V.broadcast_batch(cam.center.to(points.dtype), batch)
-    pts = V.broadcast_batch(points, batch) if points.shape[0] > 1 else points
-    to_eye = eye[:, None, :, None, None] - pts  # (B, 6, 3, H, W)
-    nrm = V.broadcast_batch(normal, batch) if normal.shape[0] > 1 else normal
-    # Facing the camera, and not at a grazing angle (which covers few pixels and is where
-    # every face's estimate of the normal is least sure). NaN (empty) compares False.
-    facing = (to_eye * nrm).sum(2) > _FACING_COSINE * to_eye.norm(dim=2)
-    hb = V.broadcast_batch(held, batch) if held.shape[0] > 1 else held.expand(batch, -1, -1,
-                                                                              -1, -1)
-    covered = (hb & front[:, None, :, None, None]).any(dim=2)  # (B, 6k, H, W)
-    needed = (facing & ~covered).flatten(2).any(dim=2)
-    return front | needed
+    weight = (1 << torch.arange(6, dtype=torch.uint8, device=held.device))
+    holders = (held.to(torch.uint8) * weight[None, None, :, None, None]).sum(
+        2, dtype=torch.uint8)
+    bf = points.shape[0]
+    points = points.permute(0, 1, 3, 4, 2).reshape(bf, -1, 3).contiguous()
+    normal = normal.permute(0, 1, 3, 4, 2).reshape(bf, -1, 3).contiguous()
+    value = (points, normal, (normal * points).sum(-1), (points * points).sum(-1),
+             holders.reshape(bf, -1))
+    return value
 
 
 _HOLD_QUALITY = 0.2
@@ -613,7 +668,7 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
 
         # The sampling quality of the texel each pixel sees, fetched like colour at the
         # source coordinates the render reports (NaN -> 0 where empty).
-        quality = face_sampling(obj).to(color.dtype)
+        quality = _cached(obj, "sampling", lambda: face_sampling(obj)).to(color.dtype)
         q_b = cam_index if quality.shape[0] > 1 else torch.zeros_like(cam_index)
         priority = sample_texels(quality[q_b, face_index], result.coords)
         _, S, T = face_axes(obj.half_extents.dtype, obj.half_extents.device)

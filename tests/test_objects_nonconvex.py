@@ -139,3 +139,46 @@ def test_cull_front_draws_the_triangles_facing_away():
         render(tex, frame, cam, method="splat", cull="front")
     with pytest.raises(ReliefValueError, match="cull"):
         render(tex, frame, cam, cull="sideways")
+
+
+def _chosen_uncached(obj, cam):
+    """chosen_faces as first written (everything recomputed per call, the facing test on
+    (B, 6, 3, H, W) differences): the reference for the cached, matrix-product version."""
+    front = ob.visible_faces(obj, cam)
+    batch = front.shape[0]
+    points = ob.face_points(obj)
+    quality = ob.face_sampling(obj).to(points.dtype)
+    normal = ob._texel_normals(points, ob._frame_tensors(obj)[3].to(points.dtype))
+    held = ob._faces_holding(obj, points, quality, ob._HOLD_QUALITY)
+    eye = cam.center.to(points.dtype).expand(batch, 3)
+    to_eye = eye[:, None, :, None, None] - points
+    facing = (to_eye * normal).sum(2) > ob._FACING_COSINE * to_eye.norm(dim=2)
+    covered = (held & front[:, None, :, None, None]).any(dim=2)
+    return front | (facing & ~covered).flatten(2).any(dim=2)
+
+
+def test_face_choice_cache_matches_recomputation_and_follows_edits(built):
+    """The per-object part of the face choice is cached: the choice equals the one
+    recomputed from scratch, for a batch-1 and a batch-2 object, and an in-place edit of a
+    face's mask is seen (the cache is keyed on the tensors' versions)."""
+    obj, cam, _, _ = built("torus")
+    chosen = ob.chosen_faces(obj, cam)
+    assert torch.equal(chosen, _chosen_uncached(obj, cam))
+    assert bool((chosen[:, 3] & ~ob.visible_faces(obj, cam)[:, 3]).any())  # an extra face
+    faces = [ReliefTexture(f.color.clone(), f.displacement.clone(), None, f.mask.clone())
+             for f in obj.faces]
+    copy = ob.ReliefObject(obj.center.clone(), obj.half_extents.clone(), obj.rotation.clone(),
+                           faces)
+    assert torch.equal(ob.chosen_faces(copy, cam), chosen)
+    faces[3].mask.zero_()  # the bottom face empties in place: never an extra face now
+    edited = ob.chosen_faces(copy, cam)
+    assert torch.equal(edited[:, 3], ob.visible_faces(obj, cam)[:, 3])
+    assert torch.equal(edited, _chosen_uncached(copy, cam))
+    # A batch of two objects (the torus and the edited copy), one camera each.
+    two = ob.ReliefObject(obj.center, obj.half_extents, obj.rotation, [
+        ReliefTexture(torch.cat([a.color, b.color]), torch.cat([a.displacement, b.displacement]),
+                      None, torch.cat([a.mask, b.mask])) for a, b in zip(obj.faces, faces,
+                                                                         strict=True)])
+    one = cam.expand(cam.batch)
+    pair = Camera(one.K[7:9], one.R[7:9], one.t[7:9], cam.size)
+    assert torch.equal(ob.chosen_faces(two, pair), _chosen_uncached(two, pair))

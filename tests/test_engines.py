@@ -204,8 +204,8 @@ def test_splat_kernel_constants_are_the_references():
     file), and its hole filling is written for the one ring the reference uses in a view."""
     from reliefops.ops import _splat_cpu
 
-    for name in ("_RADIUS_EPS", "_SOURCE_EPS", "_SMOOTH_RATIO", "_MIN_DET", "_LINE_MIN_GAP",
-                 "_WALL_RATIO", "_STRETCH_RATIO"):
+    for name in ("_RADIUS_EPS", "_SOURCE_EPS", "_EDGE_EPS", "_SMOOTH_RATIO", "_MIN_DET",
+                 "_LINE_MIN_GAP", "_WALL_RATIO", "_STRETCH_RATIO"):
         assert getattr(_splat_cpu, name) == getattr(_splat, name), name
     assert _splat_cpu.FILL_ITERATIONS == _splat.VIEW_FILL_ITERATIONS
 

@@ -231,16 +231,8 @@ def test_mesh_and_raymarch_agree(drawn):
     assert float(rel.median()) <= 5e-3, float(rel.median())
 
 
-# Found by this test and not fixed yet: on grazing views (3 degrees) of textures one texel
-# wide or tiny views, the splat kernel and its torch reference break a few ties differently
-# (3 of 4 pixels in one drawn case, 0.013 texel in another).  Strict: the test reports when
-# the two agree again.
-_SPLAT_TIES = pytest.mark.xfail(strict=True, reason="splat kernel vs torch reference: ties "
-                                "on degenerate grazing views (see comment)")
-
-
 @pytest.mark.skipif(not _raster_cpu.AVAILABLE, reason="numba is not installed")
-@pytest.mark.parametrize("method", ["mesh", pytest.param("splat", marks=_SPLAT_TIES)])
+@pytest.mark.parametrize("method", ["mesh", "splat"])
 @_PAIRWISE
 @given(drawn=scenes())
 def test_compiled_kernels_equal_torch_references(method, drawn):

@@ -16,7 +16,9 @@ silhouette never grows; each covered cell evaluates its winner's first-order mod
   across a wall); nothing towards an unlinked one, so coverage ends at the quad's border or
   a mask's edge exactly where the mesh's does.  A candidate cell is covered when the
   vertex's model maps it into that source cell (with ``_SOURCE_EPS`` of overlap towards
-  linked neighbours, so neighbouring cells leave no crack).  The cells tested are the box
+  linked neighbours, so neighbouring cells leave no crack, and within ``_EDGE_EPS`` cells
+  of it, as the mesh's edges, so a border through a cell centre is no tie that rounding
+  decides).  The cells tested are the box
   of the source cell's image through the model, so the footprint follows the local
   magnification and orientation: a rotated or magnified grid is tiled, a background
   vertex never wins through a gap in a magnified foreground.
@@ -56,6 +58,12 @@ _RADIUS_EPS = 1e-3
 # vertices' first-order models disagree slightly at the cell boundary between them, and a
 # pixel there must fall in at least one of the two cells.
 _SOURCE_EPS = 0.05
+# A sample within this distance (cells, i.e. pixels in a view; the mesh's edge tolerance,
+# ``raster._EDGE_EPS``) of a vertex's source cell is inside it, converted to source units
+# by the vertex's model (``|du/dx| + |du/dy|`` per cell): a quad border or a mask's edge
+# through a cell centre is then not a tie that the last bit of rounding decides (a framed
+# view puts the look-at point, a corner, on the principal point, a pixel centre).
+_EDGE_EPS = 1e-4
 # Hole filling: propagation steps (each fills one ring of cells) and the closing that bounds
 # it: holes up to 2 * _FILL_ITERATIONS cells across are filled, the silhouette never grows.
 _FILL_ITERATIONS = 2
@@ -576,10 +584,13 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     dx, dy = cx - pos_v[:, 0], cy - pos_v[:, 1]
     m_flat = model_xy.permute(0, 3, 4, 1, 2).reshape(-1, 2, 2)[vert]
     lo_flat, hi_flat = per_vertex(src_low)[vert], per_vertex(src_high)[vert]
+    # ... or within _EDGE_EPS cells of it (written out as the kernel does)
+    tol_flat = per_vertex(_EDGE_EPS * (model_xy[:, :, 0].abs() + model_xy[:, :, 1].abs()))[vert]
     ok = torch.ones_like(dx, dtype=torch.bool)
     for a in range(2):
         step = m_flat[:, a, 0] * dx + m_flat[:, a, 1] * dy
-        ok = ok & (step >= -lo_flat[:, a]) & (step <= hi_flat[:, a])
+        ok = ok & (step >= -lo_flat[:, a] - tol_flat[:, a]) & (step <= hi_flat[:, a]
+                                                                + tol_flat[:, a])
     cell = (vert // (hv * wv)) * (ho * wo) + cy.long() * wo + cx.long()
     best.scatter_reduce_(0, torch.where(ok, cell, torch.full_like(cell, dump)),
                          key.reshape(-1)[vert], reduce="amin", include_self=True)
@@ -606,7 +617,7 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     delta = p - pos_flat[vert]  # (n, 2)
     model_flat = model.permute(0, 3, 4, 1, 2).reshape(-1, num_attr, 2)
     step = (model_flat[vert] @ delta[:, :, None])[..., 0]
-    # within the winner's source cell (footprint cells already are; filled cells not)
+    # within the winner's source cell (footprint cells within _EDGE_EPS; filled cells not)
     step_uv = torch.minimum(torch.maximum(step[:, :2], -per_vertex(src_low)[vert]),
                             per_vertex(src_high)[vert])
     step = torch.cat([step_uv, step[:, 2:]], 1)

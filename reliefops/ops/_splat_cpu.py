@@ -36,6 +36,7 @@ __all__ = ["AVAILABLE", "render_splat"]
 # file changes (tests/test_engines.py checks that they agree).
 _RADIUS_EPS = 1e-3
 _SOURCE_EPS = 0.05
+_EDGE_EPS = 1e-4
 _SMOOTH_RATIO = 2.0
 _MIN_DET = 1e-8
 _LINE_MIN_GAP = 2.0
@@ -381,7 +382,8 @@ def _splat_rows(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z, 
                 listed, out_u, out_v, out_d, i0, i1):
     """Z-test every vertex of padded rows ``i0 < i <= i1`` on the pixels of its footprint:
     those of its box (the block's ``box``) that its model (the block's ``model``) maps into
-    its source cell (``_SOURCE_EPS`` beyond it towards linked neighbours).  The key is
+    its source cell (``_SOURCE_EPS`` beyond it towards linked neighbours), or within
+    ``_EDGE_EPS`` pixels of it (the value then kept in the cell).  The key is
     ``(float32 z, id)``, smallest first, as the torch reference's packed key; the id is the
     padded flat index, which orders vertices as the reference's ids do, and vertices go in
     that order, so a tie keeps the smaller id.  A pixel a vertex wins gets that vertex's
@@ -411,6 +413,11 @@ def _splat_rows(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z, 
             u_lo, u_hi, v_lo, v_hi = _source_cell(us[j] - us[j - 1], us[j + 1] - us[j], bv,
                                                   fv, lr[j - 1], lr[j], la[j], lm[j])
             lo_u, hi_u, lo_v, hi_v = _cell_bounds(u_lo, u_hi, v_lo, v_hi)
+            # a pixel within _EDGE_EPS of the cell is in it (its value kept in the cell)
+            tol_u = _EDGE_EPS * (abs(a0) + abs(a1))
+            tol_v = _EDGE_EPS * (abs(a2) + abs(a3))
+            in_lo_u, in_hi_u = lo_u - tol_u, hi_u + tol_u
+            in_lo_v, in_hi_v = lo_v - tol_v, hi_v + tol_v
             for r in range(r0[j], r1[j] + 1):
                 zb, ib = best_z[r], best_id[r]
                 ou, ov, od = out_u[r], out_v[r], out_d[r]
@@ -419,12 +426,12 @@ def _splat_rows(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z, 
                     dx = c - x
                     step_u = a0 * dx + a1 * dy
                     step_v = a2 * dx + a3 * dy
-                    if (step_u >= lo_u and step_u <= hi_u and step_v >= lo_v
-                            and step_v <= hi_v and z32 < zb[c]):
+                    if (step_u >= in_lo_u and step_u <= in_hi_u and step_v >= in_lo_v
+                            and step_v <= in_hi_v and z32 < zb[c]):
                         zb[c] = z32
                         ib[c] = vid
-                        ou[c] = uj + step_u
-                        ov[c] = vi + step_v
+                        ou[c] = uj + min(max(step_u, lo_u), hi_u)
+                        ov[c] = vi + min(max(step_v, lo_v), hi_v)
                         od[c] = dj + (a4 * dx + a5 * dy)
 
 

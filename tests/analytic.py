@@ -23,7 +23,7 @@ __all__ = ["Hit", "pixel_rays", "trace_spheres", "trace_superellipsoid", "trace_
            "sphere_sdf", "spheres_sdf", "superellipsoid_fn", "rotation_matrix", "ring_cameras",
            "psnr", "iou", "compare", "depth_edges", "rays_spheres", "rays_torus",
            "rays_box_minus_boxes", "trace_rays", "held_by_faces", "torus_fn",
-           "box_minus_boxes_sdf", "nonconvex_shapes", "held_metrics"]
+           "box_minus_boxes_sdf", "nonconvex_shapes", "held_metrics", "rim_band"]
 
 
 @dataclass
@@ -503,20 +503,60 @@ def nonconvex_shapes() -> dict[str, dict]:
     }
 
 
-def held_metrics(out, truth: Hit, held: torch.Tensor, truth_color: torch.Tensor
-                 ) -> dict[str, torch.Tensor]:
+def held_metrics(out, truth: Hit, held: torch.Tensor, truth_color: torch.Tensor,
+                 exclude: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Fidelity judged on the pixels whose true surface some face holds.
 
     ``held`` ``(B, 6, h, w)`` from :func:`held_by_faces`. Pixels whose true surface no face
     holds are left out of both masks (what a box of six height fields cannot represent);
     ``iou`` is the silhouette IoU over the rest, ``psnr`` the colour PSNR over held pixels
     both cover, ``wrong`` the number of held pixels whose colour is off by more than 0.1
-    (max over channels) or that the render leaves empty.
+    (max over channels) or that the render leaves empty. ``exclude`` ``(B, 1, h, w)``
+    (optional, e.g. :func:`rim_band`) leaves further pixels out of the IoU.
     """
     held_any = held.any(dim=1, keepdim=True)
     judged = ~(truth.mask & ~held_any)
+    if exclude is not None:
+        judged = judged & ~exclude
     both = out.mask & held_any
     err = (out.color.double() - truth_color).abs().amax(1, keepdim=True)
     wrong = held_any & (~out.mask | (err > 0.1))
-    return {"iou": iou(out.mask & judged, held_any), "psnr": psnr(out.color, truth_color, both),
+    return {"iou": iou(out.mask & judged, held_any & judged),
+            "psnr": psnr(out.color, truth_color, both),
             "wrong": wrong.sum((1, 2, 3)), "held": held_any.sum((1, 2, 3))}
+
+
+def rim_band(cam: Camera, ray_fn, center, half_extents, rotation=None, texel: float = 0.0,
+             samples: int = 8) -> torch.Tensor:
+    """``(B, 1, h, w)`` bool: the pixels whose held coverage (:func:`held_by_faces`, any
+    face) changes when the pixel's sample point moves by half a texel on the screen.
+
+    A face's rim is quantised to its texel grid: its last vertex lies anywhere within half
+    a texel of the true silhouette, so whether a pixel centre that close to the silhouette
+    is covered is not determined by the representation. The half texel (``texel``, world
+    units) is projected at the distance of the box's centre from each camera; ``samples``
+    offsets evenly around a circle of that radius are traced.
+    """
+    import math
+
+    cam = cam.expand(cam.batch).to(torch.float64)
+    eye = -(cam.R.transpose(-1, -2) @ cam.t[..., None])[..., 0]
+    dist = (eye - torch.as_tensor(center, dtype=torch.float64)).norm(dim=-1)  # (B,)
+    radius = 0.5 * texel * cam.K[:, 0, 0] / dist  # (B,) pixels
+
+    def held_any(K):
+        shifted = Camera(K, cam.R, cam.t, cam.size)
+        hit = trace_rays(shifted, ray_fn)
+        return held_by_faces(hit, ray_fn, center, half_extents, rotation).any(1, keepdim=True)
+
+    base = held_any(cam.K)
+    band = torch.zeros_like(base)
+    for k in range(samples):
+        angle = 2 * math.pi * k / samples
+        K = cam.K.clone()
+        # Sampling pixel (x + dx, y + dy) is sampling pixel (x, y) with the principal point
+        # moved by (-dx, -dy).
+        K[:, 0, 2] -= radius * math.cos(angle)
+        K[:, 1, 2] -= radius * math.sin(angle)
+        band |= held_any(K) != base
+    return band

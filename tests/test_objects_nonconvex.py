@@ -70,12 +70,15 @@ def built():
     return get
 
 
-# name: (IoU min, PSNR min over views). Measured after / before the fix (IoU min, PSNR min):
-# two_spheres 0.9873 / 0.9868 (45.1 / 41.8 dB), tilted 0.9848 / 0.9654, torus 0.9564 /
-# 0.9359, slot_block 0.9494 / 0.8867 (seams at its sharp outer edges remain), window_box
-# 1.0000 / 0.9727.
-BARS = {"two_spheres": (0.985, 30.0), "two_spheres_tilted": (0.98, 30.0),
-        "torus": (0.95, 30.0), "slot_block": (0.94, 30.0), "window_box": (0.995, 30.0)}
+# name: (IoU min, PSNR min over views, IoU min outside the half-texel rim band). Measured
+# after / before the held-surface fix (IoU min): two_spheres 0.9873 / 0.9868 (45.1 / 41.8
+# dB), tilted 0.9848 / 0.9654, torus 0.9564 / 0.9359, slot_block 0.9494 / 0.8867,
+# window_box 1.0000 / 0.9727. Outside the rim band (tests.analytic.rim_band): two_spheres
+# 0.9942, tilted 0.9961, torus 0.9711 (the inner equator band), slot_block 0.9774 (cracks
+# along its sharp outer edges), window_box 1.0000.
+BARS = {"two_spheres": (0.985, 30.0, 0.99), "two_spheres_tilted": (0.98, 30.0, 0.99),
+        "torus": (0.95, 30.0, 0.97), "slot_block": (0.94, 30.0, 0.975),
+        "window_box": (0.995, 30.0, 0.995)}
 
 
 @pytest.mark.parametrize("name", sorted(BARS))
@@ -83,9 +86,40 @@ def test_nonconvex_objects_on_the_held_surface(built, name):
     obj, cam, truth, held = built(name)
     out = render_object(obj, cam)
     m = A.held_metrics(out, truth, held, truth_color(truth))
-    iou_bar, psnr_bar = BARS[name]
+    iou_bar, psnr_bar, band_bar = BARS[name]
     assert float(m["iou"].min()) >= iou_bar, (name, m["iou"])
     assert float(m["psnr"].min()) >= psnr_bar, (name, m["psnr"])
+    # Where a pixel's coverage is decided by the rim's quantisation to the texel grid (its
+    # centre within half a texel of the held silhouette), either answer is the
+    # representation's; away from it the bar is tighter.
+    shape = A.nonconvex_shapes()[name]
+    texel = 2 * max(shape["box"]["half_extents"]) / FACE_RES
+    band = A.rim_band(cam, shape["rays"], texel=texel, **shape["box"])
+    banded = A.held_metrics(out, truth, held, truth_color(truth), exclude=band)
+    assert float(banded["iou"].min()) >= band_bar, (name, banded["iou"])
+    assert bool((banded["iou"] >= m["iou"] - 1e-12).all())
+
+
+def test_rim_band_is_the_silhouette_within_half_a_texel():
+    """The band holds the pixels next to the held silhouette and no others: for a sphere
+    seen head-on its pixels lie within half a projected texel (plus half a pixel's
+    diagonal) of the analytic outline, and it grows with the texel."""
+    import math
+
+    cam = A.ring_cameras([0.0, 0.0, 0.0], 3.0, (48, 48), 40.0, elevations=(10.0,), azimuths=1)
+    rays = lambda o, d: A.rays_spheres(o, d, [[0.0, 0.0, 0.0]], [0.6])  # noqa: E731
+    box = dict(center=[0.0, 0.0, 0.0], half_extents=[0.65] * 3)
+    small = A.rim_band(cam, rays, texel=0.03, **box)
+    large = A.rim_band(cam, rays, texel=0.12, **box)
+    assert int(small.sum()) > 5 and int(large.sum()) > 2 * int(small.sum())
+    # Distance of each pixel centre from the outline (a circle of radius r_px about the
+    # image centre, up to perspective: the sphere's angular radius asin(0.6 / 3)).
+    r_px = 40.0 * math.tan(math.asin(0.6 / 3.0))
+    ys, xs = torch.meshgrid(torch.arange(48.0), torch.arange(48.0), indexing="ij")
+    off = ((xs - 23.5) ** 2 + (ys - 23.5) ** 2).sqrt() - r_px
+    half_texel_px = 0.5 * 0.03 * 40.0 / 3.0
+    assert float(off[small[0, 0]].abs().max()) <= half_texel_px + 0.05
+    assert float(off.abs()[~small[0, 0]].min()) >= 0.0
 
 
 def test_torus_inner_wall_comes_from_the_face_across_the_axis(built):

@@ -165,13 +165,19 @@ def nonconvex(res: int = 48, view: int = 64) -> tuple[list, dict]:
         cam = views(shape["target"])
         truth = A.trace_rays(cam, shape["rays"])
         held = A.held_by_faces(truth, shape["rays"], **shape["box"])
+        # Pixels within half a projected texel of the held silhouette (rim quantisation).
+        band = A.rim_band(cam, shape["rays"], texel=2 * max(shape["box"]["half_extents"]) / res,
+                          **shape["box"])
         for method in ("mesh", "splat"):
-            m = A.held_metrics(render_object(obj, cam, method=method), truth, held,
-                               truth_color(truth))
-            row = [name, method, float(m["iou"].min()), float(m["psnr"].min()),
-                   float(m["psnr"].median())]
-            rows.append(row[:2] + [f"{row[2]:.4f}", f"{row[3]:.1f}", f"{row[4]:.1f}"])
-            payload[f"{name}_{method}"] = dict(zip(["shape", "method", "iou_min", "psnr_min",
+            out = render_object(obj, cam, method=method)
+            m = A.held_metrics(out, truth, held, truth_color(truth))
+            mb = A.held_metrics(out, truth, held, truth_color(truth), exclude=band)
+            row = [name, method, float(m["iou"].min()), float(mb["iou"].min()),
+                   float(m["psnr"].min()), float(m["psnr"].median())]
+            rows.append(row[:2] + [f"{row[2]:.4f}", f"{row[3]:.4f}", f"{row[4]:.1f}",
+                                   f"{row[5]:.1f}"])
+            payload[f"{name}_{method}"] = dict(zip(["shape", "method", "iou_min",
+                                                    "iou_min_outside_rim_band", "psnr_min",
                                                     "psnr_median"], row, strict=True))
     return rows, payload
 
@@ -240,7 +246,8 @@ def main(argv=None) -> int:
                         "interior min", "median rel err max", "PSNR median", "PSNR min"]))
     nrows, nc_payload = nonconvex()
     print(f"\nNon-convex shapes on the held surface ({FACE_NOTE}):")
-    print(table(nrows, ["shape", "method", "IoU min", "PSNR min", "PSNR median"]))
+    print(table(nrows, ["shape", "method", "IoU min", "IoU min outside rim band", "PSNR min",
+                        "PSNR median"]))
     path = write_json("objects", {"machine": info, "speed": speed_payload,
                                   "fidelity": fid_payload, "nonconvex": nc_payload})
     print(f"\nwrote {path}")

@@ -9,13 +9,15 @@ to each other.
 
 from __future__ import annotations
 
+import itertools
+
 import cv2
 import numpy as np
 import pytest
 import torch
 
-from reliefops.ops import _raster_cpu
-from reliefops.ops.raster import rasterize_grid_mesh
+from reliefops.ops import _raster_cpu, _splat_cpu
+from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from tests.checker import float32_default_dtype  # noqa: F401 (autouse fixture)
 
 ENGINES = ["torch", pytest.param("numba", marks=pytest.mark.skipif(
@@ -271,3 +273,20 @@ def test_rasteriser_gradient_flows_to_attributes():
         return rasterize_grid_mesh(pos, weight, valid, a, (8, 8), front, engine="torch")[0]
 
     assert torch.autograd.gradcheck(f, (attributes,), eps=1e-6, atol=1e-6)
+
+
+def test_diagonal_rule_is_one_rule_in_every_engine():
+    """``cell_diagonals`` (torch, every device) and the compiled kernels' per-cell copies
+    (the mesh's and the splat's wall triangles; numba's per-file cache does not follow a
+    change in another file's function, so each kernel file has its own) choose the same
+    diagonal for every pattern of corner heights and validity, ties included."""
+    heights = (0.0, 0.25, 0.5, 1.0)
+    for values in itertools.product(heights, repeat=4):
+        for valid in itertools.product((True, False), repeat=4):
+            d = torch.tensor(values, dtype=torch.float64).reshape(1, 1, 2, 2)
+            ok = torch.tensor(valid).reshape(1, 1, 2, 2)
+            want = bool(cell_diagonals(d, ok)[0, 0, 0])
+            args = (*values, *valid)
+            for module in (_raster_cpu, _splat_cpu):
+                rule = getattr(module._split_along_ad, "py_func", module._split_along_ad)
+                assert rule(*args) == want, (module.__name__, values, valid)

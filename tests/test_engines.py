@@ -205,7 +205,7 @@ def test_splat_kernel_constants_are_the_references():
     from reliefops.ops import _splat_cpu
 
     for name in ("_RADIUS_EPS", "_SOURCE_EPS", "_EDGE_EPS", "_SMOOTH_RATIO", "_MIN_DET",
-                 "_LINE_MIN_GAP", "_WALL_RATIO", "_STRETCH_RATIO"):
+                 "_LINE_MIN_GAP", "_WALL_RATIO", "_STRETCH_RATIO", "_FOLD_EPS"):
         assert getattr(_splat_cpu, name) == getattr(_splat, name), name
     assert _splat_cpu.FILL_ITERATIONS == _splat.VIEW_FILL_ITERATIONS
 
@@ -326,11 +326,11 @@ def test_splat_covers_what_mesh_covers_on_random_reliefs_up_to_8_pixels_per_texe
         monkeypatch, transposed, side):
     """Seeded reliefs with blocks (walls) and steep smooth slopes, 1-8 pixels per texel,
     both handednesses and sides (10 scenes each, 40 in all): splat's mask against mesh's,
-    IoU >= 0.98 (0.975 at 1 pixel per texel, whose masks of a few hundred pixels differ
-    by their silhouettes' single pixels: measured 0.979 at worst there), and render's output
-    contract, by the kernel and by the torch reference.
+    IoU >= 0.98, and render's output contract, by the kernel and by the torch reference.
     Before walls were drawn as the mesh's triangles (one-pixel lines then): 60 of 192 such
-    scenes below 0.98, down to 0.82 at 5-8 pixels per texel."""
+    scenes below 0.98, down to 0.82 at 5-8 pixels per texel; before the relief's own
+    silhouettes (cells with a triangle facing away) were drawn as the mesh's triangles,
+    0.979 at 1 pixel per texel (12 pixels of 565 differed, 4 now)."""
     import numpy as np
 
     from tests.ops.test_splat import _contract_violations
@@ -344,5 +344,5 @@ def test_splat_covers_what_mesh_covers_on_random_reliefs_up_to_8_pixels_per_texe
         reference = _splat_reference(monkeypatch, tex, frame, view, side=side)
         for out in (kernel, reference):
             iou = float((out.mask & mesh.mask).sum() / (out.mask | mesh.mask).sum())
-            assert iou >= (0.975 if pixels_per_texel == 1 else 0.98), (k, pixels_per_texel, iou)
+            assert iou >= 0.98, (k, pixels_per_texel, iou)
             assert not any(_contract_violations(out, tex.size).values()), k

@@ -29,7 +29,10 @@ silhouette never grows; each covered cell evaluates its winner's first-order mod
   (or neighbours stretched beyond ``_STRETCH_RATIO`` of the flat gap, which footprints need
   not bridge) are drawn as the mesh's two triangles (the stretched wall the mesh draws),
   scan-converted with perspective-correct depth; back-facing ones are culled, and so are
-  footprints whose model faces away.
+  footprints whose model faces away.  In a view, a vertex where the relief folds away (a
+  mesh triangle of a cell around it faces away: the relief's own silhouette, where a
+  first-order model spans the fold) draws no footprint, and the cells around it are drawn
+  as triangles too (:func:`_folded_vertices`).
 - **Sub-cell reconstruction.**  A cell evaluates its winner's model
   ``a(p) = a_v + M_v (p - x_v)``, ``M_v`` (``A x 2``) the derivative of the attributes with
   respect to position, from the differences to the grid neighbours (one-sided on the
@@ -91,6 +94,9 @@ _WALL_RATIO = 3.0
 # In a view: neighbours farther apart than this multiple of that gap are drawn by the mesh's
 # triangles of the cells beside them, linked or not (see :func:`_stretched`).
 _STRETCH_RATIO = 1.5
+# In a view: a triangle of the mesh faces away where its orientation is against the flat
+# quad's by more than this fraction of its edges' squared length (edge-on ones do not count).
+_FOLD_EPS = 1e-9
 
 _EMPTY = -1
 
@@ -302,7 +308,8 @@ def _footprints(values: torch.Tensor, links: dict[int, torch.Tensor]
 
 
 def _wall_cells(valid: torch.Tensor, links: dict[int, torch.Tensor],
-                stretched: dict[int, torch.Tensor]) -> torch.Tensor:
+                stretched: dict[int, torch.Tensor], folded: torch.Tensor | None = None
+                ) -> torch.Tensor:
     """``(B, Hv - 1, Wv - 1)`` bool: the cells of the vertex grid with a wall on an edge (its
     two ends valid and not linked, :func:`_links`): the cells the footprints leave to the
     wall triangles (:func:`_wall_triangles`)."""
@@ -316,7 +323,52 @@ def _wall_cells(valid: torch.Tensor, links: dict[int, torch.Tensor],
     cols = ok[:, 1:] & ok[:, :-1] & ~links[2][:, 0]  # (B, Hv - 1, Wv)
     if stretched:
         rows, cols = rows | stretched[3][:, 0], cols | stretched[2][:, 0]
-    return rows[:, :-1] | rows[:, 1:] | cols[:, :, :-1] | cols[:, :, 1:]
+    cells = rows[:, :-1] | rows[:, 1:] | cols[:, :, :-1] | cols[:, :, 1:]
+    if folded is not None:
+        f = folded[:, 0]
+        cells = cells | f[:, :-1, :-1] | f[:, :-1, 1:] | f[:, 1:, :-1] | f[:, 1:, 1:]
+    return cells
+
+
+def _folded_vertices(grid_positions: torch.Tensor, valid: torch.Tensor, height: torch.Tensor,
+                     orientation: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, Hv, Wv)`` bool: the valid corners of every cell the surface folds over in
+    (one of the mesh's two triangles of the cell, :func:`reliefops.ops.raster.cell_diagonals`,
+    faces away: its orientation in the grid is clearly not ``orientation``, more than
+    ``_FOLD_EPS`` of its edges' squared length).  A vertex there is where the relief turns
+    away from the viewer (its own silhouette): its first-order model, a difference across
+    the fold, maps its cell past the silhouette on one side and short of it on the other,
+    so it draws no footprint, and the cells around it are drawn as the mesh's triangles
+    (:func:`_wall_cells`), whose back faces are culled as the mesh culls them."""
+    from reliefops.ops.raster import cell_diagonals
+
+    batch, _, hv, wv = grid_positions.shape
+    out = torch.zeros_like(valid)
+    if hv < 2 or wv < 2:
+        return out
+    diagonal = cell_diagonals(height, valid)  # (B, Hv - 1, Wv - 1)
+    x, y, ok = grid_positions[:, 0], grid_positions[:, 1], valid[:, 0]
+
+    def corner(di, dj):
+        return (x[:, di:hv - 1 + di, dj:wv - 1 + dj], y[:, di:hv - 1 + di, dj:wv - 1 + dj],
+                ok[:, di:hv - 1 + di, dj:wv - 1 + dj])
+
+    a, b, c, d = corner(0, 0), corner(0, 1), corner(1, 0), corner(1, 1)
+    sign = orientation.to(x.dtype)[:, None, None]
+
+    def away(p0, p1, p2):  # written out as the kernel's _faces_away
+        e1x, e1y, e2x, e2y = p1[0] - p0[0], p1[1] - p0[1], p2[0] - p0[0], p2[1] - p0[1]
+        area = e1x * e2y - e1y * e2x
+        scale = (e1x * e1x + e1y * e1y) + (e2x * e2x + e2y * e2y)
+        return p0[2] & p1[2] & p2[2] & (area * sign < -_FOLD_EPS * scale)
+
+    folded = torch.where(diagonal, away(a, b, d) | away(a, d, c), away(a, b, c) | away(d, c, b))
+    body = out[:, 0]
+    for di in (0, 1):
+        for dj in (0, 1):
+            part = body[:, di:hv - 1 + di, dj:wv - 1 + dj]
+            part |= folded
+    return out & valid
 
 
 def _triangle_spans(p0, p1, p2, rows):
@@ -362,7 +414,7 @@ def _triangle_weights(p, p0, p1, p2, z0, z1, z2):
 
 
 def _wall_triangles(grid_positions, ray_param, valid, height, size, links, stretched,
-                    orientation):
+                    orientation, folded=None):
     """The mesh's two triangles of every wall cell (:func:`_wall_cells`), scan-converted.
 
     A wall (two neighbours whose gap their source step does not explain) covers the stretched
@@ -383,7 +435,7 @@ def _wall_triangles(grid_positions, ray_param, valid, height, size, links, stret
     ho, wo = size
     device = grid_positions.device
     empty = torch.zeros(0, dtype=torch.int64, device=device)
-    walls = _wall_cells(valid, links, stretched)
+    walls = _wall_cells(valid, links, stretched, folded)
     if not bool(walls.any()):
         return empty, empty, empty.reshape(0, 3)
     diagonal = cell_diagonals(height, valid)[walls]
@@ -556,7 +608,12 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     # its triangles (seen from below through the quad's open border): no footprint.
     det_m = model[:, 0, 0] * model[:, 1, 1] - model[:, 0, 1] * model[:, 1, 0]
     facing = (det_m * orientation.to(det_m.dtype)[:, None, None] >= 0)[:, None]
-    extent = torch.where(valid & facing, (last - first + 1).clamp_min(0),
+    height = attributes[:, 2:3] if num_attr > 2 else ray_param
+    # Where the relief folds away (its own silhouette), the mesh's triangles draw instead.
+    folded = None if tangents is None else _folded_vertices(grid_positions, valid, height,
+                                                            orientation)
+    drawn = valid & facing if folded is None else valid & facing & ~folded
+    extent = torch.where(drawn, (last - first + 1).clamp_min(0),
                          torch.zeros_like(first))  # cells per axis, 0 if invalid or away
     # A candidate is covered when the vertex's model maps it into the vertex's cell in
     # source coordinates, with a little overlap towards linked neighbours (so neighbouring
@@ -594,10 +651,10 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     cell = (vert // (hv * wv)) * (ho * wo) + cy.long() * wo + cx.long()
     best.scatter_reduce_(0, torch.where(ok, cell, torch.full_like(cell, dump)),
                          key.reshape(-1)[vert], reduce="amin", include_self=True)
-    height = attributes[:, 2:3] if num_attr > 2 else ray_param
     stretched = {} if tangents is None else _stretched(grid_positions, valid, sources, tangents)
     wall_cell, wall_key, triangles = _wall_triangles(grid_positions, ray_param, valid, height,
-                                                     size, links, stretched, orientation)
+                                                     size, links, stretched, orientation,
+                                                     folded)
     best.scatter_reduce_(0, wall_cell, wall_key, reduce="amin", include_self=True)
     best = best[:dump].reshape(batch, ho, wo)
     best = torch.where(best == torch.iinfo(torch.int64).max, torch.full_like(best, _EMPTY), best)

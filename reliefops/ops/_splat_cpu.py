@@ -42,6 +42,7 @@ _MIN_DET = 1e-8
 _LINE_MIN_GAP = 2.0
 _WALL_RATIO = 3.0
 _STRETCH_RATIO = 1.5
+_FOLD_EPS = 1e-9
 FILL_ITERATIONS = 1  # the hole filling below is written for one ring (a 3x3 closing)
 _BLOCK = 16  # vertex rows whose models and footprints are made before their z-test
 
@@ -309,7 +310,7 @@ def _cell_bounds(u_lo, u_hi, v_lo, v_hi):
 
 @_njit
 def _footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i0, i1,
-                    orientation):
+                    orientation, fold):
     """The footprint of every vertex of grid rows ``i0 <= i < i1`` (as
     ``_splat._local_models``): the pixels to test for its source cell
     (:func:`_source_cell`), ``box[:, i - i0, j + 1] = c0, c1, r0, r1`` (empty: ``c1 < c0``;
@@ -326,7 +327,7 @@ def _footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, 
     for i in range(i0, i1):
         xa, xm, xz = px[i], px[i + 1], px[i + 2]
         ya, ym, yz = py[i], py[i + 1], py[i + 2]
-        om = ok[i + 1]
+        om, fm = ok[i + 1], fold[i + 1]
         lr, la, lm = link_row[i + 1], link_col[i], link_col[i + 1]
         row = i - i0  # in the block buffers
         m0, m1, m2, m3 = model[0, row], model[1, row], model[2, row], model[3, row]
@@ -370,9 +371,10 @@ def _footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, 
             r1 = max(min(np.floor(y + (hi_y + _RADIUS_EPS)), ho - 1.0), -1.0)
             b0[j + 1] = np.int32(c0)
             # a model turned against the flat quad's orientation faces away (the mesh culls
-            # it): no footprint, as the reference
+            # it), and a folded vertex's cells are drawn as triangles: no footprint, as the
+            # reference
             facing = det_m * orientation >= 0.0
-            b1[j + 1] = np.int32(c1 if om[j + 1] and facing else -1.0)
+            b1[j + 1] = np.int32(c1 if om[j + 1] and facing and not fm[j + 1] else -1.0)
             b2[j + 1] = np.int32(r0)
             b3[j + 1] = np.int32(r1)
 
@@ -457,8 +459,60 @@ def _add_triangle(tris, count, a, b, c, ok):
     return count
 
 
+@_njit_inline
+def _faces_away(x0, y0, x1, y1, x2, y2, orientation):
+    """Whether a triangle clearly faces away: its orientation against ``orientation`` by more
+    than ``_FOLD_EPS`` of its edges' squared length (as ``_splat._folded_vertices``)."""
+    e1x, e1y, e2x, e2y = x1 - x0, y1 - y0, x2 - x0, y2 - y0
+    area = e1x * e2y - e1y * e2x
+    scale = (e1x * e1x + e1y * e1y) + (e2x * e2x + e2y * e2y)
+    return area * orientation < -_FOLD_EPS * scale
+
+
 @_njit
-def _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, tris):
+def _folds(px, py, pd, ok, orientation, fold, away):
+    """``fold[i, j]``: the usable corners of every cell one of whose mesh triangles (the split
+    of :func:`_split_along_ad`, a triangle with an unusable corner dropped) faces away
+    (:func:`_faces_away`), as ``_splat._folded_vertices``: the relief's own silhouette,
+    where a vertex draws no footprint and the cells around it are drawn as triangles
+    (:func:`_wall_triangles`).  Each row of cells is first tested without a branch (all
+    four triangles, the split selecting; ``away`` a row of integers), then its rare folded
+    cells mark their corners."""
+    hv, wv = ok.shape[0] - 2, ok.shape[1] - 2
+    fold[:, :] = False
+    for i in range(1, hv):
+        x0, x1, y0, y1 = px[i], px[i + 1], py[i], py[i + 1]
+        d0, d1, o0, o1 = pd[i], pd[i + 1], ok[i], ok[i + 1]
+        count = 0
+        for j in range(1, wv):
+            oa, ob, oc, od = (np.int32(o0[j]), np.int32(o0[j + 1]), np.int32(o1[j]),
+                              np.int32(o1[j + 1]))
+            xa, ya, xb, yb = x0[j], y0[j], x0[j + 1], y0[j + 1]
+            xc, yc, xd, yd = x1[j], y1[j], x1[j + 1], y1[j + 1]
+            da, db, dc, dd = d0[j], d0[j + 1], d1[j], d1[j + 1]
+            gap_ad, gap_bc = abs(da - dd), abs(db - dc)
+            three = np.int32(oa + ob + oc + od == 3)
+            by_gap = np.int32((gap_ad < gap_bc) | ((gap_ad == gap_bc) & (da + dd > db + dc)))
+            ad = three * (1 - ob * oc) + (1 - three) * by_gap  # _split_along_ad
+            abd = oa * ob * od * np.int32(_faces_away(xa, ya, xb, yb, xd, yd, orientation))
+            adc = oa * od * oc * np.int32(_faces_away(xa, ya, xd, yd, xc, yc, orientation))
+            abc = oa * ob * oc * np.int32(_faces_away(xa, ya, xb, yb, xc, yc, orientation))
+            dcb = od * oc * ob * np.int32(_faces_away(xd, yd, xc, yc, xb, yb, orientation))
+            hit = ad * (abd | adc) + (1 - ad) * (abc | dcb)
+            away[j] = hit
+            count += hit
+        if count == 0:
+            continue
+        for j in range(1, wv):
+            if away[j]:
+                fold[i, j] |= o0[j]
+                fold[i, j + 1] |= o0[j + 1]
+                fold[i + 1, j] |= o1[j]
+                fold[i + 1, j + 1] |= o1[j + 1]
+
+
+@_njit
+def _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, fold, tris):
     """The mesh's triangles of every cell with a wall on an edge (its two ends usable, not
     linked, or stretched: :func:`_links`), as ``_splat._wall_triangles``: cells in raster
     order, each split by :func:`_split_along_ad` into ``(A, B, D), (A, D, C)`` or
@@ -472,12 +526,14 @@ def _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, tris):
     for i in range(1, hv):
         o0, o1, top, bottom, side = ok[i], ok[i + 1], link_row[i], link_row[i + 1], link_col[i]
         wide_top, wide_bottom, wide_side = stretch_row[i], stretch_row[i + 1], stretch_col[i]
+        f0, f1 = fold[i], fold[i + 1]
         for j in range(1, wv):
             wall = ((o0[j] and o0[j + 1] and not top[j])
                     or (o1[j] and o1[j + 1] and not bottom[j])
                     or (o0[j] and o1[j] and not side[j])
                     or (o0[j + 1] and o1[j + 1] and not side[j + 1])
-                    or wide_top[j] or wide_bottom[j] or wide_side[j] or wide_side[j + 1])
+                    or wide_top[j] or wide_bottom[j] or wide_side[j] or wide_side[j + 1]
+                    or f0[j] or f0[j + 1] or f1[j] or f1[j + 1])
             if not wall:
                 continue
             a = i * wp + j
@@ -701,6 +757,7 @@ class _Scratch:
         self.px, self.py, self.pz, self.pd, self.tu, self.tv = (np.zeros(grid)
                                                                 for _ in range(6))
         self.ok = np.zeros(grid, dtype=np.bool_)  # the ring stays False
+        self.fold = np.zeros(grid, dtype=np.bool_)  # vertices where the relief folds away
         # a block of vertex rows' models and footprint boxes: made and consumed in turn
         self.model = np.zeros((6, _BLOCK, wv + 2))
         self.box = np.zeros((4, _BLOCK, wv + 2), dtype=np.int32)
@@ -708,6 +765,7 @@ class _Scratch:
         self.link_row, self.link_col, self.stretch_row, self.stretch_col = (
             np.zeros((hv + 3, wv + 3), dtype=np.bool_) for _ in range(4))
         self.listed = np.empty(wv, dtype=np.int64)
+        self.away = np.empty(wv, dtype=np.int32)  # a row of cells: whether each folds (see _folds)
         self.tris = np.empty((2 * hv * wv, 3), dtype=np.int64)  # wall triangles
         self.best_z = np.empty((ho, wo), dtype=np.float32)
         self.zbits = self.best_z.view(np.int32)
@@ -719,9 +777,9 @@ class _Scratch:
 
     def arrays(self):
         return (self.px, self.py, self.pz, self.pd, self.ok, self.tu, self.tv, self.link_row,
-                self.link_col, self.stretch_row, self.stretch_col, self.model, self.box,
-                self.listed, self.tris, self.best_z, self.zbits, self.best_id, self.cover,
-                self.dilated, self.closed, self.holes)
+                self.link_col, self.stretch_row, self.stretch_col, self.fold, self.model,
+                self.box, self.listed, self.away, self.tris, self.best_z, self.zbits, self.best_id,
+                self.cover, self.dilated, self.closed, self.holes)
 
 
 class _ScratchPool:
@@ -764,8 +822,8 @@ def _vertex_coordinates(height: int, width: int):
 @_njit
 def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad,
                   out, grid, mask, px, py, pz, pd, ok, tu, tv, link_row, link_col, stretch_row,
-                  stretch_col, model, box, listed, tris, best_z, zbits, best_id, cover, dilated,
-                  closed, holes):
+                  stretch_col, fold, model, box, listed, away, tris, best_z, zbits, best_id,
+                  cover, dilated, closed, holes):
     """Views ``b`` of a chunk, one after another through the same scratch.  Each block of
     vertex rows has its models, footprints and z-test in turn while it is in cache (the
     models and boxes are block buffers, never whole-grid arrays; blocks rather than single
@@ -785,16 +843,18 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
         orientation = _tangents(cb, px, py, pz, ok, tu, tv)
         _links(px, py, ok, tu, tv, us_pad, vs_pad, link_row, link_col, stretch_row, stretch_col)
         d_lo, d_hi = _value_range(pd, ok)
+        _folds(px, py, pd, ok, orientation, fold, away)
         best_z[:, :] = np.inf
         best_id[:, :] = -1
         for i0 in range(0, hv, _BLOCK):
             i1 = min(i0 + _BLOCK, hv)
             _model_rows(px, py, pd, ok, us_pad, vs_pad, i0, i1, model)
             _footprint_rows(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, ho, wo,
-                            i0, i1, orientation)
+                            i0, i1, orientation, fold)
             _splat_rows(px, py, pz, pd, us_pad, vs_pad, link_row, link_col, model, box,
                         best_z, best_id, listed, out_u, out_v, out_d, i0, i1)
-        count = _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, tris)
+        count = _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, fold,
+                                tris)
         flat_x, flat_y, flat_z, flat_d = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
         if count:
             _draw_walls(flat_x, flat_y, flat_z, flat_d, us_pad, vs_pad, tris, count, orientation,

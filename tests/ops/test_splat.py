@@ -302,3 +302,42 @@ def test_render_splat_keeps_its_contract_on_random_views_above_the_relief(transp
                 continue
             bad = _contract_violations(out, tex.size)
             assert not any(bad.values()), (k, engine, bad)
+
+
+@pytest.mark.parametrize("orientation", [1.0, -1.0])
+def test_folded_vertices_kernel_and_reference_agree(orientation):
+    """The relief's own silhouette (the corners of cells with a mesh triangle facing away):
+    the kernel's branch-free pass marks the vertices the reference marks, on random grids
+    with folds, edge-on cells, invalid corners and ties of the diagonal rule (heights drawn
+    from a few values)."""
+    import numpy as np
+
+    from reliefops.ops import _raster_cpu, _splat_cpu
+    from reliefops.ops._splat import _folded_vertices
+
+    if not _raster_cpu.AVAILABLE:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(3)
+    marked = 0
+    for _ in range(20):
+        hv, wv = (int(k) for k in rng.integers(2, 12, 2))
+        ys, xs = np.meshgrid(np.arange(hv, dtype=float), np.arange(wv, dtype=float),
+                             indexing="ij")
+        x = xs + rng.choice([0.0, 0.5, 1.5], (hv, wv)) * rng.normal(size=(hv, wv))
+        y = ys + rng.choice([0.0, 0.5, 1.5], (hv, wv)) * rng.normal(size=(hv, wv))
+        d = rng.choice([0.0, 0.25, 0.5, 1.0], (hv, wv))
+        ok = rng.random((hv, wv)) < 0.85
+        scratch = [np.zeros((hv + 2, wv + 2)) for _ in range(3)]
+        ok_pad = np.zeros((hv + 2, wv + 2), dtype=np.bool_)
+        for pad, full in zip((*scratch, ok_pad), (x, y, d, ok), strict=True):
+            pad[1:-1, 1:-1] = full
+        fold = np.zeros_like(ok_pad)
+        _splat_cpu._folds(*scratch, ok_pad, orientation, fold, np.empty(wv + 2, np.int32))
+        reference = _folded_vertices(torch.from_numpy(np.stack([x, y]))[None],
+                                     torch.from_numpy(ok)[None, None],
+                                     torch.from_numpy(d)[None, None],
+                                     torch.tensor([orientation], dtype=torch.float64))
+        assert (fold[1:-1, 1:-1] == reference[0, 0].numpy()).all()
+        assert not fold[0].any() and not fold[-1].any()
+        marked += int(fold.sum())
+    assert 0 < marked

@@ -13,7 +13,8 @@ compared with ``tests/groundtruth.py``'s exact ray-marcher of the bilinear heigh
 Every scene is also rendered **mirrored**: the world reflected in ``x = 0`` and the image
 flipped (``tests/relations.py: mirror``), which flips the frame's handedness and leaves the
 surface the same; it is compared with the flipped truth (the truth of the mirrored world, by
-the same identity).  Both columns are reported; they must agree within 0.5 dB.
+the same identity).  Both columns are reported; they must agree within 0.5 dB on every view
+below 80 dB (above it a render is the truth to rounding, whose dB figure is noise).
 
 Targets for ``mesh`` (both handednesses): median PSNR >= 50 dB, every view >= 33 dB, IoU
 >= 0.995, median camera depth error within 0.05 %.  For ``splat``: IoU >= 0.98 against
@@ -56,6 +57,9 @@ FULL = ((100, 2.0), (160, 1.5), (250, 1.0))
 QUICK = ((100, 1.0),)
 TARGETS = {"median_psnr": 50.0, "min_psnr": 33.0, "min_iou": 0.995, "max_depth": 0.0005,
            "mirror_db": 0.5, "splat_iou_vs_mesh": 0.98}
+# Views whose PSNR exceeds this agree with the truth to rounding: the mirrored columns'
+# difference is judged below it.
+MIRROR_DB_CEILING = 80.0
 # splat against mesh by magnification (pixels per texel), on these scenes at 48 texels
 MAGNIFICATIONS = (1.0, 2.0, 4.0, 6.0, 8.0)
 MAGNIFIED_SCENES = ("bumps", "steps", "pillars", "tilted_rolled")
@@ -129,8 +133,9 @@ def summarise(rows, methods) -> dict:
         ious = [x for r in mine for x in r["iou"]]
         depth = [x for r in mine for x in r["depth_median"]]
         mirrored = [x for r in mine for x in r["psnr_mirrored"]]
+        # Above ~80 dB both renders are the truth to rounding, and their dB moves with it.
         finite = [abs(a - b) for a, b in zip(psnr, mirrored, strict=True)
-                  if math.isfinite(a) and math.isfinite(b)]
+                  if math.isfinite(a) and math.isfinite(b) and min(a, b) < MIRROR_DB_CEILING]
         entry = {"views": len(psnr), "median_psnr": statistics.median(psnr),
                  "median_psnr_mirrored": statistics.median(mirrored),
                  "min_psnr_mirrored": min(mirrored),

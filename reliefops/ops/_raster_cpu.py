@@ -450,6 +450,18 @@ def _split_along_ad(da, db, dc, dd, ok_a, ok_b, ok_c, ok_d):
 
 
 @_njit_inline
+def _split_along_ad_flat(da, db, dc, dd, ok_a, ok_b, ok_c, ok_d):
+    """:func:`_split_along_ad` without branches (bitwise operators on booleans: ``^ True``
+    negates, where ``~`` would be Python's integer complement), for the vectorised row loop;
+    the same choice bit for bit."""
+    one_invalid = (ok_a ^ ok_b ^ ok_c ^ ok_d) & ((ok_a & ok_b) | (ok_c & ok_d))
+    gap_ad = abs(da - dd)
+    gap_bc = abs(db - dc)
+    by_gap = (gap_ad < gap_bc) | ((gap_ad == gap_bc) & (da + dd > db + dc))
+    return (one_invalid & ((ok_b & ok_c) ^ True)) | ((one_invalid ^ True) & by_gap)
+
+
+@_njit_inline
 def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, c0, c1, front,
                  along_ad, out_u, out_v, out_d, best_w):
     """The two triangles of cell ``j`` between vertex rows 0 and 1 (A = (0, j),
@@ -466,44 +478,38 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
     xc, yc, wc, dc = px1[j], py1[j], pw1[j], pd1[j]
     xd, yd, wd, dd = px1[j + 1], py1[j + 1], pw1[j + 1], pd1[j + 1]
     ua, ub = us[j], us[j + 1]
+    # The two triangles' vertices are selected first and sampled by one loop: a loop per
+    # split doubled the inlined body of the hot row loop and cost about a fifth of the
+    # kernel's time.  First triangle: A, B, then D (split along A-D) or C; second: A, D, C
+    # or D, C, B.
     if along_ad:
-        # ABD (vertex 0 = A) and ADC (vertex 0 = A)
-        e1x, e1y = xb - xa, yb - ya
-        e2x, e2y = xd - xa, yd - ya
-        det0 = e1x * e2y - e2x * e1y
-        f1x, f1y = xd - xa, yd - ya
-        f2x, f2y = xc - xa, yc - ya
-        det1 = f1x * f2y - f2x * f1y
-        ok0 = det0 * front > 1e-12 and min(wa, min(wb, wd)) > 0
-        ok1 = det1 * front > 1e-12 and min(wa, min(wd, wc)) > 0
-        for r in range(r0, r1 + 1):
-            for c in range(c0, c1 + 1):
-                if ok0:
-                    _sample_triangle(r, c, xa, ya, wa, ua, v0, da, e1x, e1y, e2x, e2y, det0,
-                                     front, wb, ub, v0, db, wd, ub, v1, dd, out_u, out_v,
-                                     out_d, best_w)
-                if ok1:
-                    _sample_triangle(r, c, xa, ya, wa, ua, v0, da, f1x, f1y, f2x, f2y, det1,
-                                     front, wd, ub, v1, dd, wc, ua, v1, dc, out_u, out_v,
-                                     out_d, best_w)
-        return False
+        x2, y2, w2, u2, s2, d2 = xd, yd, wd, ub, v1, dd
+        qx0, qy0, qw0, qu0, qs0, qd0 = xa, ya, wa, ua, v0, da
+        qx1, qy1, qw1, qu1, qs1, qd1 = xd, yd, wd, ub, v1, dd
+        qx2, qy2, qw2, qu2, qs2, qd2 = xc, yc, wc, ua, v1, dc
+    else:
+        x2, y2, w2, u2, s2, d2 = xc, yc, wc, ua, v1, dc
+        qx0, qy0, qw0, qu0, qs0, qd0 = xd, yd, wd, ub, v1, dd
+        qx1, qy1, qw1, qu1, qs1, qd1 = xc, yc, wc, ua, v1, dc
+        qx2, qy2, qw2, qu2, qs2, qd2 = xb, yb, wb, ub, v0, db
     e1x, e1y = xb - xa, yb - ya
-    e2x, e2y = xc - xa, yc - ya
+    e2x, e2y = x2 - xa, y2 - ya
     det0 = e1x * e2y - e2x * e1y
-    f1x, f1y = xc - xd, yc - yd
-    f2x, f2y = xb - xd, yb - yd
+    f1x, f1y = qx1 - qx0, qy1 - qy0
+    f2x, f2y = qx2 - qx0, qy2 - qy0
     det1 = f1x * f2y - f2x * f1y
     # front-facing, and no unusable vertex (w = 0)
-    ok0 = det0 * front > 1e-12 and min(wa, min(wb, wc)) > 0
-    ok1 = det1 * front > 1e-12 and min(wd, min(wb, wc)) > 0
+    ok0 = det0 * front > 1e-12 and min(wa, min(wb, w2)) > 0
+    ok1 = det1 * front > 1e-12 and min(qw0, min(qw1, qw2)) > 0
     for r in range(r0, r1 + 1):
         for c in range(c0, c1 + 1):
             if ok0:
                 _sample_triangle(r, c, xa, ya, wa, ua, v0, da, e1x, e1y, e2x, e2y, det0, front,
-                                 wb, ub, v0, db, wc, ua, v1, dc, out_u, out_v, out_d, best_w)
+                                 wb, ub, v0, db, w2, u2, s2, d2, out_u, out_v, out_d, best_w)
             if ok1:
-                _sample_triangle(r, c, xd, yd, wd, ub, v1, dd, f1x, f1y, f2x, f2y, det1, front,
-                                 wc, ua, v1, dc, wb, ub, v0, db, out_u, out_v, out_d, best_w)
+                _sample_triangle(r, c, qx0, qy0, qw0, qu0, qs0, qd0, f1x, f1y, f2x, f2y, det1,
+                                 front, qw1, qu1, qs1, qd1, qw2, qu2, qs2, qd2, out_u, out_v,
+                                 out_d, best_w)
     return False
 
 
@@ -578,6 +584,39 @@ def _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
                              poly_x, poly_y, out_u, out_v, out_d, best_w)
 
 
+@_njit_inline
+def _draw_cells(cells, count, along_ad, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc, box_r0,
+                box_r1, box_c0, box_c1, front, ho, wo, out_u, out_v, out_d, best_w):
+    """Draw the cells ``cells[:count]`` of the row between vertex rows 0 and 1, all split
+    along A-D (``along_ad``) or all along B-C: small boxes sample by sample, large ones as
+    two triangles by scanlines."""
+    for k in range(count):
+        j = cells[k]
+        if not _raster_cell(x0, y0, w0, d0, x1, y1, w1, d1, us, j, va, vc, box_r0[j],
+                            box_r1[j], box_c0[j], box_c1[j], front, along_ad, out_u, out_v,
+                            out_d, best_w):
+            continue
+        ua, ub = us[j], us[j + 1]
+        if along_ad:  # ABD and ADC
+            _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
+                             x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
+                             x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
+                             front, ho, wo, out_u, out_v, out_d, best_w)
+            _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
+                             x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
+                             x1[j], y1[j], w1[j], ua, vc, d1[j],
+                             front, ho, wo, out_u, out_v, out_d, best_w)
+        else:  # ABC and DCB
+            _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
+                             x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
+                             x1[j], y1[j], w1[j], ua, vc, d1[j],
+                             front, ho, wo, out_u, out_v, out_d, best_w)
+            _raster_triangle(x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
+                             x1[j], y1[j], w1[j], ua, vc, d1[j],
+                             x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
+                             front, ho, wo, out_u, out_v, out_d, best_w)
+
+
 @_njit
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):  # noqa: C901
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
@@ -625,7 +664,8 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
     # per cell of a row: its box of samples, and the list of cells with a sample
     box_r0, box_r1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
     box_c0, box_c1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
-    cells = np.empty(wv, np.int64)
+    cells, cells_ad = np.empty(wv, np.int64), np.empty(wv, np.int64)
+    diagonal = np.empty(wv, np.bool_)  # per cell of a row: split along A-D
     for b in range(batch):
         cb = coeffs[b]
         bb = b if bd > 1 else 0
@@ -682,38 +722,37 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
                 box_c0[j], box_c1[j] = _sample_bounds(
                     min(min(x0[j], x0[j + 1]), min(x1[j], x1[j + 1])),
                     max(max(x0[j], x0[j + 1]), max(x1[j], x1[j + 1])), wo)
-            count = 0
+            # The cells whose box holds a sample, listed without a branch in two lists, one
+            # per diagonal (the rule of cell_diagonals, branch-free so the loop vectorises).
+            # Each list is drawn by its own copy of the cell code with the diagonal a
+            # constant: one loop with the diagonal a variable cost a fifth of the kernel,
+            # whatever its pattern (the compiler specialises the triangles' set-up on it).
+            if bm > 0:
+                for j in range(wv - 1):
+                    diagonal[j] = _split_along_ad_flat(d0[j], d0[j + 1], d1[j], d1[j + 1],
+                                                       t0[j], t0[j + 1], t1[j], t1[j + 1])
+            else:  # every vertex valid: the rule is the gaps' comparison alone
+                for j in range(wv - 1):
+                    gap_ad = abs(d0[j] - d1[j + 1])
+                    gap_bc = abs(d0[j + 1] - d1[j])
+                    diagonal[j] = (gap_ad < gap_bc) | ((gap_ad == gap_bc)
+                                                       & (d0[j] + d1[j + 1] > d0[j + 1] + d1[j]))
+            count_bc = 0
+            count_ad = 0
             for j in range(wv - 1):
-                cells[count] = j
-                count += (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
+                has_sample = (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
+                along_ad = diagonal[j]
+                cells[count_bc] = j
+                cells_ad[count_ad] = j
+                count_bc += has_sample & (along_ad ^ True)
+                count_ad += has_sample & along_ad
             va, vc = vs[row - 1], vs[row]
-            for k in range(count):
-                j = cells[k]
-                along_ad = _split_along_ad(d0[j], d0[j + 1], d1[j], d1[j + 1], t0[j],
-                                           t0[j + 1], t1[j], t1[j + 1])
-                if not _raster_cell(x0, y0, w0, d0, x1, y1, w1, d1, us, j, va, vc, box_r0[j],
-                                    box_r1[j], box_c0[j], box_c1[j], front_b, along_ad, out_u,
-                                    out_v, out_d, best_w):
-                    continue
-                ua, ub = us[j], us[j + 1]
-                if along_ad:  # ABD and ADC
-                    _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
-                                     x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
-                                     x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
-                                     front_b, ho, wo, out_u, out_v, out_d, best_w)
-                    _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
-                                     x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
-                                     x1[j], y1[j], w1[j], ua, vc, d1[j],
-                                     front_b, ho, wo, out_u, out_v, out_d, best_w)
-                else:  # ABC and DCB
-                    _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
-                                     x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
-                                     x1[j], y1[j], w1[j], ua, vc, d1[j],
-                                     front_b, ho, wo, out_u, out_v, out_d, best_w)
-                    _raster_triangle(x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
-                                     x1[j], y1[j], w1[j], ua, vc, d1[j],
-                                     x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
-                                     front_b, ho, wo, out_u, out_v, out_d, best_w)
+            _draw_cells(cells, count_bc, False, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
+                        box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
+                        best_w)
+            _draw_cells(cells_ad, count_ad, True, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
+                        box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
+                        best_w)
             if front_b != 0 and min(hz0.min(), hz1.min()) <= near:
                 _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
                                        near, front_b, ho, wo, poly_x, poly_y, out_u, out_v,
@@ -721,6 +760,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
         # The z-buffer held 1/z; hand back camera depth, +inf where nothing was drawn, and
         # the normalised sampling grid of the fetch.
         sx, sy = 2.0 / width, 2.0 / height
+        span_u, span_v = float(width), float(height)
         for r in range(ho):
             for c in range(wo):
                 wz = best_w[r, c]
@@ -729,10 +769,12 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
                     best_w[r, c] = 1.0 / wz
                     # a weighted mean of border vertices can round past the border by an
                     # ulp: the contract is coords within [0, W] x [0, H]
-                    out_u[r, c] = min(max(out_u[r, c], 0.0), float(width))
-                    out_v[r, c] = min(max(out_v[r, c], 0.0), float(height))
-                    uc = min(max(out_u[r, c], 0.5), width - 0.5)
-                    vc = min(max(out_v[r, c], 0.5), height - 0.5)
+                    u = min(max(out_u[r, c], 0.0), span_u)
+                    v = min(max(out_v[r, c], 0.0), span_v)
+                    out_u[r, c] = u
+                    out_v[r, c] = v
+                    uc = min(max(u, 0.5), span_u - 0.5)
+                    vc = min(max(v, 0.5), span_v - 0.5)
                     grid[b, r, c, 0] = uc * sx - 1.0
                     grid[b, r, c, 1] = vc * sy - 1.0
                 else:  # the public convention of an empty pixel

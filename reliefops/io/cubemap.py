@@ -2,7 +2,7 @@
 
 Convention:
     Faces are ``(B, 6, C, S, S)`` in OpenGL order +X, -X, +Y, -Y, +Z, -Z with OpenGL's
-    per-face ``(s, t)`` orientation, row 0 = ``t = 0`` (DESIGN.md).  The cross layouts put
+    per-face ``(s, t)`` orientation, row 0 = ``t = 0`` (docs/conventions.md).  The cross layouts put
     every face in a grid cell of ``S x S`` pixels, stored as in memory (row 0 at the top),
     so that neighbouring faces share their edges texel for texel::
 

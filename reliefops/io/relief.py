@@ -26,7 +26,7 @@ Convention (separate images, :func:`load_relief_images`):
     displacement must already lie in ``[0, 1]`` (or pass ``normalize=True``).  Normal maps
     decode through :func:`reliefops.ops.shading.decode_normal_map` (the one decoder of the
     library): ``n = 2 rgb - 1`` in the texture's tangent frame (x along ``u_axis``, y along
-    ``v_axis``, z along ``height``; DESIGN.md's ``rgb = 0.5 n + 0.5``) for
+    ``v_axis``, z along ``height``; files store ``rgb = 0.5 n + 0.5``) for
     ``normal_convention="opengl"`` (default), with green negated for ``"directx"``;
     renormalised to unit length (zero vectors stay zero).
 """

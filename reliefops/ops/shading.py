@@ -3,7 +3,7 @@ self-shadowing and cube-map reflection mapping.
 
 Convention:
     Normal maps are ``(B, 3, H, W)`` tangent-frame vectors: x along ``u_axis``, y along
-    ``v_axis``, z along ``height`` (DESIGN.md); files store ``rgb = 0.5 n + 0.5``.  World
+    ``v_axis``, z along ``height`` (docs/conventions.md); files store ``rgb = 0.5 n + 0.5``.  World
     normals are unit vectors on the ``height`` side.  A :class:`DirectionalLight`'s
     ``direction`` points from the surface toward the light.  Reflection follows GLSL,
     ``R = I - 2 (N . I) N`` with ``I`` the unit incident direction from the eye to the
@@ -280,7 +280,7 @@ def decode_normal_map(rgb: torch.Tensor, convention: str = "opengl") -> torch.Te
     Args:
         rgb: ``(B, 3, H, W)`` float colours in ``[0, 1]`` (8-bit files: divide by 255).
         convention: ``"opengl"`` (default): ``n = 2 rgb - 1``, green is the component along
-            ``+v_axis`` (the file convention of DESIGN.md, ``rgb = 0.5 n + 0.5``);
+            ``+v_axis`` (the file convention of docs/conventions.md, ``rgb = 0.5 n + 0.5``);
             ``"directx"``: the green channel stores the opposite sign, so it is negated.
 
     Returns:

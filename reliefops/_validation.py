@@ -26,6 +26,7 @@ __all__ = [
     "check_choice",
     "check_finite",
     "check_size",
+    "check_unit_float",
 ]
 
 
@@ -158,3 +159,15 @@ def check_size(op: str, arg: str, size: object) -> tuple[int, int]:
     if not ok:
         fail(op, arg, "a (height, width) pair of positive integers", repr(size))
     return h, w
+
+
+def check_unit_float(op: str, arg: str, value) -> None:
+    """A float in ``[0, 1]``, or a tensor (checked where it is broadcast)."""
+    if isinstance(value, torch.Tensor):
+        return
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        fail(op, arg, "a float in [0, 1] or a tensor", repr(value), kind=ReliefTypeError)
+    if not 0.0 <= value <= 1.0:
+        fail(op, arg, "in [0, 1]", repr(value))

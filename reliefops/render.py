@@ -12,21 +12,23 @@ import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
-from reliefops.ops import _raster_cpu, _splat_cpu
+from reliefops.ops import _raster_cpu, _shade_cpu, _splat_cpu
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
+from reliefops.ops import shading as _shading
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from reliefops.types import Camera, CubeMap, ReliefFrame, ReliefTexture, RenderResult
 
 __all__ = ["render", "SHADINGS", "EYE_MODES", "RENDER_METHODS", "visible_surface"]
 
-SHADINGS = ("color", "lambert", "phong", "reflect")
+# "color" plus the lighting models of reliefops.ops.shading (one table)
+SHADINGS = ("color", *_shading.SHADINGS)
 # The offset-map methods plus the per-pixel ray search, which needs no offset map.
 RENDER_METHODS = (*_prewarp.METHODS, "raymarch")
 # The methods render draws straight into the view (the pre-warp plane sampled at the pixels'
 # base-plane points, see visible_surface); "two_pass" goes through a texture-space offset map.
 _DRAWN_IN_VIEW = ("mesh", "splat")
-EYE_MODES = ("per_pixel", "constant")
+EYE_MODES = _shading.EYE_MODES
 
 
 def _check_inputs(op, tex, frame, cam):
@@ -415,8 +417,6 @@ def _fused_reflect_options(tex, env, lights, backend, method, margin, shading,
     """The options of the compiled CPU reflection (:mod:`reliefops.ops._shade_cpu`) when it
     applies to this call, else None (the torch path runs): a mirror or a blend with the
     albedo (no lights), float reflectivity and Fresnel, nothing that asks for a gradient."""
-    from reliefops.ops import _shade_cpu
-    from reliefops.ops import shading as _shading
 
     if not (shading == "reflect" and backend == "torch" and method in _DRAWN_IN_VIEW
             and margin == "auto" and lights is None and _shade_cpu.AVAILABLE
@@ -429,9 +429,9 @@ def _fused_reflect_options(tex, env, lights, backend, method, margin, shading,
     if isinstance(reflectivity, torch.Tensor) or isinstance(fresnel, torch.Tensor):
         return None
     # the torch path's own checks (and errors) on the values
-    _shading._check_unit_float("shade", "reflectivity", reflectivity)
+    V.check_unit_float("shade", "reflectivity", reflectivity)
     if fresnel is not None:
-        _shading._check_unit_float("shade", "fresnel", fresnel)
+        V.check_unit_float("shade", "fresnel", fresnel)
     blend = fresnel is not None or float(reflectivity) != 1.0
     if blend and env.faces.shape[2] != tex.color.shape[1]:
         return None  # the torch path raises the channel mismatch
@@ -445,8 +445,6 @@ def _fused_reflect_options(tex, env, lights, backend, method, margin, shading,
 
 def _reflect_cpu(tex, frame, cam, env, eye, surface, batch, reflectivity, fresnel, blend):
     """``shading="reflect"`` by the compiled CPU kernel on the mesh kernel's grid."""
-    from reliefops.ops import _shade_cpu
-    from reliefops.ops import shading as _shading
     from reliefops.ops.cubemap import _atlas
 
     dtype = tex.dtype
@@ -567,7 +565,6 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
         albedo = _fetch_surface(tex.color, surface, backend, batch)
         return RenderResult(color=albedo, depth=surface["depth"], mask=mask, coords=coords)
 
-    from reliefops.ops import shading as _shading
 
     dtype, device = tex.dtype, tex.device
     frame_b = frame.expand(batch).to(dtype=dtype, device=device)

@@ -699,17 +699,6 @@ def _check_surface(op: str, surface) -> int:
     return V.check_batch(op, sizes)
 
 
-def _check_unit_float(op: str, arg: str, value) -> None:
-    if isinstance(value, torch.Tensor):
-        return
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        V.fail(op, arg, "a float in [0, 1] or a tensor", repr(value), kind=V.ReliefTypeError)
-    if not 0.0 <= value <= 1.0:
-        V.fail(op, arg, "in [0, 1]", repr(value))
-
-
 def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
           eye: str = "per_pixel", reflectivity=1.0, fresnel=None, ambient=0.0,
           specular=0.5, shininess: float = 32.0, shadows: bool = False,
@@ -766,9 +755,9 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
             V.fail(op, "env", "a reliefops.CubeMap", type(env).__name__,
                    "wrap faces with ro.CubeMap(faces)", V.ReliefTypeError)
         V.check_batch(op, {"surface": batch, "env": env.batch})
-        _check_unit_float(op, "reflectivity", reflectivity)
+        V.check_unit_float(op, "reflectivity", reflectivity)
         if fresnel is not None:
-            _check_unit_float(op, "fresnel", fresnel)
+            V.check_unit_float(op, "fresnel", fresnel)
 
     albedo = surface.albedo
     dtype = albedo.dtype

@@ -42,6 +42,7 @@ from reliefops.types import (
     ReliefTexture,
     RenderResult,
 )
+from reliefops.warp_frame import warp_frame
 
 __version__ = "0.1.0"
 
@@ -74,5 +75,6 @@ __all__ = [
     "sample_offset_map",
     "sample_texels",
     "visible_surface",
+    "warp_frame",
     "window_depth",
 ]

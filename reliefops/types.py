@@ -494,9 +494,12 @@ class RenderResult:
         color: ``(B, C, h, w)``, 0 where empty.
         depth: ``(B, 1, h, w)`` camera-space z, ``+inf`` where empty.
         mask: ``(B, 1, h, w)`` bool, True where relief is seen.
-        coords: ``(B, 2, h, w)`` source texel ``(u, v)`` seen at each pixel, NaN where empty.
+        coords: ``(B, 2, h, w)`` source texel ``(u, v)`` seen at each pixel, NaN where empty
+            (:func:`reliefops.warp_frame`: the source pixel ``(x, y)``, OpenCV's convention).
         normal: optional ``(B, 3, h, w)`` world-space unit normals, 0 where empty.
         face: optional ``(B, 1, h, w)`` int64 face index for objects (-1 where empty).
+        filled: optional ``(B, 1, h, w)`` bool, True where an op filled a hole on request
+            (:func:`reliefops.warp_frame` with ``fill``); those pixels are False in ``mask``.
     """
 
     color: torch.Tensor
@@ -505,6 +508,7 @@ class RenderResult:
     coords: torch.Tensor
     normal: torch.Tensor | None = None
     face: torch.Tensor | None = None
+    filled: torch.Tensor | None = None
 
     @property
     def alpha(self) -> torch.Tensor:

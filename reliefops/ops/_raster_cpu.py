@@ -120,7 +120,7 @@ def _visibility_crossing(b, tri, hom, near, weight, i0, j0, i1, j1, i2, j2, fron
 
 @_njit
 def _visibility(px, py, weight, valid, front, diagonal, ho, wo, best_w, best_tri,
-                best_bary, hom, near):  # noqa: C901
+                best_bary, hom, near, drop):  # noqa: C901
     """Z-buffered scanline rasterisation of the two triangles of every cell.
 
     px, py, weight: (B, Hv, Wv) float64; valid: (B, Hv, Wv) bool; front: (B,) float64;
@@ -130,11 +130,14 @@ def _visibility(px, py, weight, valid, front, diagonal, ho, wo, best_w, best_tri
     when every vertex is in front: then a vertex is behind the near plane where
     ``hom[:, 2] <= near``, triangles with one or two such vertices are rasterised
     homogeneously (:func:`_visibility_crossing`) and those with three dropped.
+    drop: (B, Hv-1, Wv-1, 2) bool, True for the triangles not to draw, or (0, 1, 1, 2) for
+    none.
     Writes best_w (B, ho, wo) (0 = empty), best_tri (B, ho, wo) (cell*2 + k, -1 = empty),
     best_bary (B, ho, wo, 3).
     """
     batch, hv, wv = px.shape
     has_hom = hom.shape[0] > 0
+    has_drop = drop.shape[0] > 0
     poly_x, poly_y = np.empty(4), np.empty(4)
     for b in range(batch):
         for i in range(hv - 1):
@@ -151,6 +154,8 @@ def _visibility(px, py, weight, valid, front, diagonal, ho, wo, best_w, best_tri
                     else:
                         i0, j0, i1, j1, i2, j2 = i + 1, j + 1, i + 1, j, i, j + 1
                     if not (valid[b, i0, j0] and valid[b, i1, j1] and valid[b, i2, j2]):
+                        continue
+                    if has_drop and drop[b, i, j, k]:
                         continue
                     if has_hom:
                         behind = ((hom[b, 2, i0, j0] <= near) + (hom[b, 2, i1, j1] <= near)
@@ -204,12 +209,16 @@ def _visibility(px, py, weight, valid, front, diagonal, ho, wo, best_w, best_tri
 
 def visibility(px: np.ndarray, py: np.ndarray, weight: np.ndarray, valid: np.ndarray,
                front: np.ndarray, size: tuple[int, int], diagonal: np.ndarray,
-               homogeneous: np.ndarray | None = None, near: float = 0.0):
+               homogeneous: np.ndarray | None = None, near: float = 0.0,
+               drop: np.ndarray | None = None):
     """Run the kernel; returns ``(best_w, best_tri, best_bary)`` NumPy arrays.
     ``homogeneous``: None, or ``(B, 3, Hv, Wv)`` homogeneous pixels whose third component
-    is camera z, for triangles crossing the plane ``z = near`` (see :func:`_visibility`)."""
+    is camera z, for triangles crossing the plane ``z = near`` (see :func:`_visibility`);
+    ``drop``: None, or ``(B, Hv-1, Wv-1, 2)`` bool, the triangles not to draw."""
     if homogeneous is None:
         homogeneous = np.zeros((0, 3, 1, 1))
+    if drop is None:
+        drop = np.zeros((0, 1, 1, 2), dtype=np.bool_)
     batch = px.shape[0]
     ho, wo = size
     best_w = np.zeros((batch, ho, wo), dtype=np.float64)
@@ -221,7 +230,8 @@ def visibility(px: np.ndarray, py: np.ndarray, weight: np.ndarray, valid: np.nda
                 np.ascontiguousarray(valid, dtype=np.bool_),
                 np.ascontiguousarray(front, dtype=np.float64),
                 np.ascontiguousarray(diagonal, dtype=np.bool_), ho, wo, best_w, best_tri,
-                best_bary, np.ascontiguousarray(homogeneous, dtype=np.float64), float(near))
+                best_bary, np.ascontiguousarray(homogeneous, dtype=np.float64), float(near),
+                np.ascontiguousarray(drop, dtype=np.bool_))
     return best_w, best_tri, best_bary
 
 

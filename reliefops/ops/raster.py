@@ -85,6 +85,7 @@ def rasterize_grid_mesh(
     diagonal: torch.Tensor | None = None,
     homogeneous: torch.Tensor | None = None,
     near: float = 0.0,
+    drop: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Rasterise the two triangles of every cell of a warped vertex grid, nearest wins.
 
@@ -105,7 +106,8 @@ def rasterize_grid_mesh(
 
     Triangles are dropped when any vertex is invalid, when their signed area has the wrong
     sign (``front_sign`` is the sign front-facing triangles have; the others face away from
-    the viewer and are culled), or when they are degenerate (area below 1e-12).
+    the viewer and are culled), when they are degenerate (area below 1e-12), or where
+    ``drop`` marks them (torn surfaces: a triangle the caller judges not to exist).
 
     A view (``homogeneous`` given) can have vertices behind the camera, at or behind the
     near plane ``z <= near``, with no pixel: triangles with one or two of them are drawn
@@ -137,6 +139,9 @@ def rasterize_grid_mesh(
             ``(B, 3, Hv, Wv)`` homogeneous pixels ``K (R X + t)`` of the vertices (third
             component camera z; ``positions`` their projections where it is > ``near``).
         near: the near plane of ``homogeneous`` (camera z).
+        drop: None or ``(B, Hv-1, Wv-1, 2)`` bool, True for triangle ``k`` of cell
+            ``(i, j)`` (``k = 0`` the one with ``v[i, j]`` first in the vertex lists above,
+            ``k = 1`` the other) that must not be drawn.
 
     Returns:
         ``(attributes, weight, mask)``: ``(B, A, Ho, Wo)`` interpolated attributes (0 where
@@ -167,10 +172,12 @@ def rasterize_grid_mesh(
         engine = "numba" if (positions.device.type == "cpu" and _raster_cpu.AVAILABLE) else "torch"
     if engine == "numba":
         covered_idx, win_vert, win_bary = _visibility_numba(positions, weight, valid, front_sign,
-                                                            size, diagonal, homogeneous, near)
+                                                            size, diagonal, homogeneous, near,
+                                                            drop)
     else:
         covered_idx, win_vert, win_bary = _visibility_torch(positions, weight, valid, front_sign,
-                                                            size, diagonal, homogeneous, near)
+                                                            size, diagonal, homogeneous, near,
+                                                            drop)
     if covered_idx.numel() == 0:
         return out_attr, out_weight, out_mask
     # Perspective-correct interpolation, shared by both engines (differentiable in
@@ -215,14 +222,14 @@ def _cell_vertices(hv: int, wv: int, diagonal: torch.Tensor) -> torch.Tensor:
 
 
 def _visibility_numba(positions, weight, valid, front_sign, size, diagonal, homogeneous=None,
-                      near=0.0):
+                      near=0.0, drop=None):
     batch, _, hv, wv = positions.shape
     pos = positions.detach().to(torch.float64).numpy()
     hom = None if homogeneous is None else homogeneous.detach().to(torch.float64).numpy()
     best_w, best_tri, best_bary = _raster_cpu.visibility(
         pos[:, 0], pos[:, 1], weight.detach()[:, 0].to(torch.float64).numpy(),
         valid[:, 0].numpy(), front_sign.detach().to(torch.float64).numpy(), size,
-        diagonal.numpy(), hom, near)
+        diagonal.numpy(), hom, near, None if drop is None else drop.numpy())
     tri = torch.from_numpy(best_tri).reshape(-1)
     covered_idx = (tri >= 0).nonzero()[:, 0]
     tri = tri[covered_idx]
@@ -334,7 +341,7 @@ def _homogeneous_weights(h, frag_x, frag_y, front):
 
 
 def _visibility_torch(positions, weight, valid, front_sign, size, diagonal, homogeneous=None,
-                      near=0.0):
+                      near=0.0, drop=None):
     """Vectorised scanline visibility: rows per triangle, then samples per row; triangles
     crossing the near plane (``homogeneous`` given) over their clipped polygons,
     homogeneously (see :func:`rasterize_grid_mesh`)."""
@@ -352,6 +359,8 @@ def _visibility_torch(positions, weight, valid, front_sign, size, diagonal, homo
     px = pos_flat[:, 0][flat_vertex]  # (N, 3)
     py = pos_flat[:, 1][flat_vertex]
     valid_flat = valid.reshape(-1)[flat_vertex].all(dim=1)
+    if drop is not None:  # (B, Hv-1, Wv-1, 2): triangle 2 * cell + k, as flat_vertex's order
+        valid_flat = valid_flat & ~drop.reshape(-1)
     signed_area = (px[:, 1] - px[:, 0]) * (py[:, 2] - py[:, 0]) - (
         px[:, 2] - px[:, 0]
     ) * (py[:, 1] - py[:, 0])

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from reliefops import _validation as V
+from reliefops.ops import _warp_cpu
 from reliefops.ops import fetch as _fetch
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from reliefops.types import RenderResult
@@ -34,10 +35,12 @@ CULLS = ("back", "none")
 ENGINES = ("auto", "torch", "numba")
 
 # Defaults of the tear rule, chosen on benchmarks/rgbd.py (see docs/rgbd.md): a triangle is
-# torn where its depths differ by more than 4 % of the nearest, or where it is seen from the
-# source at less than 3 degrees (a wall between two surfaces, stretched along the ray).
+# torn where the source sees it at less than 12 degrees (a wall between two surfaces, along
+# the rays: 0.01 % of the pixels drawn across a tear there, 0.78 % at 6 degrees), or where
+# its depths differ by more than 4 % of the nearest (a large jump seen at any angle; smooth
+# slopes stay whole up to tan(theta) = 0.04 f, 58 degrees at f = 40 pixels).
 DEFAULT_MAX_DEPTH_RATIO = 0.04
-DEFAULT_MIN_ANGLE_DEG = 3.0
+DEFAULT_MIN_ANGLE_DEG = 12.0
 _FILL_ITERATIONS = 256
 
 
@@ -103,9 +106,13 @@ def warp_frame(
         K_dst: target intrinsics (default ``K``).
         method: ``"mesh"`` (the only method: exact and hole-free).
         max_depth_ratio: relative depth jump above which a triangle is torn (default 0.04;
-            ``None``: never by depth).
-        min_angle_deg: grazing angle (degrees, in ``[0, 90)``) below which a triangle is
-            torn (default 3; ``None`` or 0: never by angle).
+            ``None``: never by depth).  Between neighbouring pixels a surface at angle
+            ``theta`` from the viewing direction has a jump of about ``tan(theta) / f``
+            (``f`` the focal length in pixels), so 0.04 keeps smooth surfaces up to 58
+            degrees at ``f = 40`` and 85 degrees at ``f = 300``.
+        min_angle_deg: grazing angle (degrees, in ``[0, 90)``) between the triangle and the
+            source ray below which it is torn (default 12; ``None`` or 0: never by angle).
+            Scale-free: it does not depend on the focal length or the depth units.
         cull: ``"back"`` or ``"none"`` (see above).
         fill: ``None`` (default: disocclusions stay holes), ``"far_side"`` (each pixel of
             a torn region that nothing covers takes the source pixel of its farthest
@@ -173,18 +180,98 @@ def warp_frame(
     z = V.broadcast_batch(depth, batch).to(work)
     valid = torch.isfinite(z) & (z > 0)
     z = torch.where(valid, z, torch.zeros_like(z))
-    ys, xs = torch.meshgrid(torch.arange(height, dtype=work, device=device),
-                            torch.arange(width, dtype=work, device=device), indexing="ij")
-    pix = torch.stack([xs, ys, torch.ones_like(xs)]).reshape(1, 3, -1)  # (1, 3, H*W)
     K_src = V.broadcast_batch(K, batch).to(work)
     K_out = V.broadcast_batch(K_dst, batch).to(work)
     T = V.broadcast_batch(pose, batch).to(work)
+    scale = float(z.detach().amax()) if z.numel() else 1.0
+    near = 1e-6 * (scale if scale > 0 else 1.0)
+    front = (torch.sign(torch.linalg.det(K_src[:, :2, :2]))
+             * torch.sign(torch.linalg.det(K_out[:, :2, :2])))
+    found = None
+    if _use_kernel(engine, device, depth, K, K_dst, pose):
+        found = _warp_kernel(z.detach(), K_src, K_out, T, front, cull, max_depth_ratio,
+                             min_angle_deg, fill is not None, near, size)
+        if found is not None and fill is None:
+            # the public outputs and the fetch grid straight from the z-buffer
+            np_dtype = np.float64 if dtype == torch.float64 else np.float32
+            out = _warp_cpu.finish(*found[:3], height, width, np_dtype)
+            depth_out, coords, grid, mask = (torch.from_numpy(x) for x in out)
+            color_out = torch.nn.functional.grid_sample(
+                V.broadcast_batch(color.to(dtype), batch), grid, mode="bilinear",
+                padding_mode="zeros", align_corners=False)
+            return RenderResult(color=color_out, depth=depth_out, mask=mask, coords=coords)
+        if found is not None:
+            found = _kernel_tensors(*found)
+    if found is None:  # the torch path (any device, gradients in depth and pose, clipping)
+        found = _warp_torch(z, valid, K_src, K_out, T, front, cull, max_depth_ratio,
+                            min_angle_deg, fill is not None, near, size,
+                            "torch" if engine == "torch" else engine)
+    values, w_win, mask, gap = found
+
+    filled = None
+    if fill is not None:
+        # the region a stretched surface would have covered, and nothing covers
+        values, w_win, filled = _fill_far_side(values, w_win, mask, gap)
+
+    drawn = mask if filled is None else (mask | filled)
+    depth_out = torch.where(drawn, 1.0 / torch.where(drawn, w_win, torch.ones_like(w_win)),
+                            torch.full_like(w_win, math.inf)).to(dtype)
+    coords = values.to(dtype)
+    grid = torch.where(drawn, coords, torch.zeros_like(coords)) + 0.5  # texel convention
+    fetched = _fetch.sample_finite(color.to(dtype), grid, "torch", batch)
+    color_out = fetched * drawn.to(dtype)
+    if fill == "inpaint":
+        color_out = _inpaint(color_out, filled)
+    coords = torch.where(drawn, coords, torch.full_like(coords, math.nan))
+    return RenderResult(color=color_out, depth=depth_out, mask=mask, coords=coords,
+                        filled=filled)
+
+
+def _use_kernel(engine, device, *tensors) -> bool:
+    """The compiled kernel draws CPU frames when nothing asks for a gradient of the
+    geometry (the torch path carries those); ``engine="torch"`` never, ``"numba"`` whenever
+    it can."""
+    if engine == "torch" or device.type != "cpu" or not _warp_cpu.AVAILABLE:
+        return False
+    return not any(t.requires_grad for t in tensors)
+
+
+def _warp_kernel(z, K_src, K_out, T, front, cull, max_depth_ratio, min_angle_deg,
+                 want_gap, near, size):
+    """The compiled CPU kernel: its z-buffer ``(best_w, x, y, gap)`` (NumPy) or None (a
+    vertex behind the near plane: the torch path clips it)."""
+    kinv = torch.linalg.inv(K_src)
+    M = K_out @ T[:, :3, :3] @ kinv
+    kt = (K_out @ T[:, :3, 3:])[..., 0]
+    return _warp_cpu.warp(z[:, 0].numpy(), kinv.numpy(), M.numpy(), kt.numpy(),
+                          front.numpy(), cull == "none", max_depth_ratio, min_angle_deg,
+                          want_gap, near, size)
+
+
+def _kernel_tensors(best_w, out_x, out_y, gap):
+    """The kernel's z-buffer as the torch path's ``(coords, weight, mask, gap)``."""
+    mask = torch.from_numpy(best_w > 0)[:, None]
+    values = torch.from_numpy(np.stack([out_x, out_y], 1))
+    values = torch.where(mask, values, torch.zeros_like(values))
+    weight = torch.from_numpy(best_w)[:, None]
+    gap = None if gap is None else torch.from_numpy(gap)[:, None]
+    return values, weight, mask, gap
+
+
+def _warp_torch(z, valid, K_src, K_out, T, front, cull, max_depth_ratio, min_angle_deg,
+                want_gap, near, size, engine):
+    """The vertex grid drawn by :func:`rasterize_grid_mesh` (either engine):
+    ``(coords, weight, mask, gap)``; differentiable in depth and pose through the weight
+    (the target depth)."""
+    batch, _, height, width = z.shape
+    device, work = z.device, z.dtype
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=work, device=device),
+                            torch.arange(width, dtype=work, device=device), indexing="ij")
+    pix = torch.stack([xs, ys, torch.ones_like(xs)]).reshape(1, 3, -1)  # (1, 3, H*W)
     rays = torch.linalg.solve(K_src, pix.expand(batch, -1, -1))  # K^-1 (x, y, 1), z = 1
     points = rays * z.reshape(batch, 1, -1)  # (B, 3, H*W) source camera coordinates
     homogeneous = K_out @ (T[:, :3, :3] @ points + T[:, :3, 3:])
     z_dst = homogeneous[:, 2:3]
-    scale = float(z[valid].max()) if bool(valid.any()) else 1.0
-    near = 1e-6 * scale
     in_front = z_dst > near
     safe = torch.where(in_front, z_dst, torch.ones_like(z_dst))
     positions = torch.where(in_front, homogeneous[:, :2] / safe, torch.zeros_like(safe))
@@ -196,9 +283,7 @@ def warp_frame(
     points = points.reshape(shape)
 
     diagonal = cell_diagonals(z, valid)
-    torn = _tears(points, valid, diagonal, max_depth_ratio, min_angle_deg)
-    front = (torch.sign(torch.linalg.det(K_src[:, :2, :2]))
-             * torch.sign(torch.linalg.det(K_out[:, :2, :2])))
+    torn = _tears(points.detach(), valid, diagonal, max_depth_ratio, min_angle_deg)
     attributes = torch.stack([xs, ys]).expand(batch, 2, height, width)
 
     def draw(sign, drop):
@@ -213,28 +298,12 @@ def warp_frame(
         values = torch.where(back_wins, values_b, values)
         w_win = torch.where(back_wins, w_b, w_win)
         mask = mask | mask_b
-
-    filled = None
-    if fill is not None:
-        # the region a stretched surface would have covered, and nothing covers
-        _, _, gap = draw(front, ~torn)
+    gap = None
+    if want_gap:
+        gap = draw(front, ~torn)[1]
         if cull == "none":
-            gap = gap | draw(-front, ~torn)[2]
-        hole = gap & ~mask
-        values, w_win, filled = _fill_far_side(values, w_win, mask, hole)
-
-    drawn = mask if filled is None else (mask | filled)
-    depth_out = torch.where(drawn, 1.0 / torch.where(drawn, w_win, torch.ones_like(w_win)),
-                            torch.full_like(w_win, math.inf)).to(dtype)
-    coords = values.to(dtype)
-    grid = torch.where(drawn, coords, torch.zeros_like(coords)) + 0.5  # texel convention
-    fetched = _fetch.sample_finite(color.to(dtype), grid, "torch", batch)
-    color_out = fetched * drawn.to(dtype)
-    if fill == "inpaint":
-        color_out = _inpaint(color_out, filled)
-    coords = torch.where(drawn, coords, torch.full_like(coords, math.nan))
-    return RenderResult(color=color_out, depth=depth_out, mask=mask, coords=coords,
-                        filled=filled)
+            gap = torch.maximum(gap, draw(-front, ~torn)[1])
+    return values, w_win, mask, gap
 
 
 def tear_mask(depth: torch.Tensor, K: torch.Tensor,
@@ -307,10 +376,13 @@ def _tears(points, valid, diagonal, max_depth_ratio, min_angle_deg) -> torch.Ten
     return torch.stack(out, -1)
 
 
-def _fill_far_side(values, weight, mask, hole):
-    """Grow the covered pixels into ``hole``, each hole pixel taking the attributes and
-    weight of its farthest (smallest weight = largest depth) covered 8-neighbour, until the
-    hole is full (at most ``_FILL_ITERATIONS`` rounds, one ring each)."""
+def _fill_far_side(values, weight, mask, sheet):
+    """Grow the far side of each tear into the hole it leaves: the pixels nothing covers
+    where a torn triangle would (``sheet`` > 0: the nearest torn triangle's ``1/z``), each
+    taking the attributes and weight of its farthest (smallest weight = largest depth)
+    known 8-neighbour, when that one lies behind the torn sheet (the near side never
+    grows), one ring a round until the hole is full (at most ``_FILL_ITERATIONS``)."""
+    hole = (sheet > 0) & ~mask
     filled = torch.zeros_like(mask)
     known = mask.clone()
     values, weight = values.clone(), weight.clone()
@@ -323,7 +395,8 @@ def _fill_far_side(values, weight, mask, hole):
         key = torch.where(known, -weight, torch.full_like(weight, -math.inf))
         best, index = torch.nn.functional.max_pool2d(key, 3, stride=1, padding=1,
                                                      return_indices=True)
-        grow = todo & torch.isfinite(best)
+        # -best is the neighbour's 1/z: behind the sheet where it is smaller than the sheet's
+        grow = todo & torch.isfinite(best) & (-best <= sheet * (1 + 1e-9))
         if not bool(grow.any()):
             break
         flat = index.reshape(batch, 1, -1)
@@ -339,17 +412,18 @@ def _fill_far_side(values, weight, mask, hole):
 
 def _inpaint(color, filled):
     """``cv2.inpaint`` (Telea, radius 3) of the colour where ``filled``; one call per image
-    at the OpenCV boundary (it has no batched form)."""
+    and channel at the OpenCV boundary (it has no batched form)."""
     import cv2
 
     if not bool(filled.any()):
         return color
-    images = color.detach().cpu().double().permute(0, 2, 3, 1).numpy()
+    images = color.detach().cpu().to(torch.float32).numpy()  # (B, C, h, w)
     holes = filled[:, 0].cpu().numpy().astype(np.uint8)
-    out = np.stack([np.atleast_3d(cv2.inpaint(img.astype(np.float32), hole, 3,
-                                              cv2.INPAINT_TELEA))
+    # float images are in-painted one channel at a time (OpenCV's float inpaint is 1-channel)
+    out = np.stack([np.stack([cv2.inpaint(np.ascontiguousarray(channel), hole, 3,
+                                          cv2.INPAINT_TELEA) for channel in img])
                     for img, hole in zip(images, holes, strict=True)])
-    painted = torch.from_numpy(out).to(color).permute(0, 3, 1, 2)
+    painted = torch.from_numpy(out).to(color)
     return torch.where(filled, painted, color)
 
 

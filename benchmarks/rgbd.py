@@ -235,6 +235,9 @@ def run(quick: bool = False) -> dict:
                       "ratio_to_warpFrame": t["ratio_median"],
                       "ratio_q1": t["ratio_q1"], "ratio_q3": t["ratio_q3"]})
 
+    figure(src, truth_dst, visible, ours, warpframe_result(src, Rt, K_np),
+           kornia_result(kcall, truth_dst))
+
     ratio_256 = next(s["ratio_to_warpFrame"] for s in speed
                      if s["size"] == "256x256" and s["name"] == "warp_frame")
     best = rows[0]
@@ -250,6 +253,46 @@ def run(quick: bool = False) -> dict:
                       "truth_pixels": int(truth_dst.mask.sum())},
             "rows": rows, "tear_sweep": sweep, "speed": speed, "targets": TARGETS,
             "targets_met": met, "seconds": time.perf_counter() - start}
+
+
+FIGURE = Path(__file__).resolve().parent.parent / "docs" / "img" / "rgbd.png"
+
+
+def figure(src, truth, visible, ours, warpframe, kornia, path=FIGURE) -> Path:
+    """``docs/img/rgbd.png``: source, cv2.warpFrame, kornia (given the true target depth),
+    ours, the ray-traced truth; below each warp, its errors (red: drawn across a tear,
+    i.e. not the surface the source sees; green: visible in the source but not drawn)."""
+    def rgb(color, mask):
+        img = (color[0] * mask[0]).clamp(0, 1).permute(1, 2, 0).double().numpy()
+        return np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
+
+    def errors(mask):
+        img = np.full((*mask.shape[-2:], 3), 24, np.uint8)
+        m, v = mask[0, 0].numpy(), visible[0, 0].numpy()
+        img[m & v] = (110, 110, 110)
+        img[m & ~v] = (230, 40, 40)
+        img[~m & v] = (40, 200, 40)
+        return img
+
+    src_mask = src["depth"] > 0
+    panels = [("source RGB-D", rgb(src["color"], src_mask), None),
+              ("cv2.warpFrame", rgb(warpframe[0], warpframe[1]), errors(warpframe[1])),
+              ("kornia (true depth)", rgb(kornia[0], kornia[1]), errors(kornia[1])),
+              ("ro.warp_frame", rgb(ours.color, ours.mask), errors(ours.mask)),
+              ("truth (ray-traced)", rgb(truth.color, truth.mask), errors(visible))]
+    h, w = panels[0][1].shape[:2]
+    pad, label = 6, 22
+    canvas = np.full((label + 2 * h + pad, len(panels) * (w + pad) - pad, 3), 255, np.uint8)
+    for k, (name, top, bottom) in enumerate(panels):
+        x0 = k * (w + pad)
+        canvas[label:label + h, x0:x0 + w] = top
+        if bottom is not None:
+            canvas[label + h + pad:label + 2 * h + pad, x0:x0 + w] = bottom
+        cv2.putText(canvas, name, (x0 + 4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
+    return path
 
 
 def report(result: dict) -> str:

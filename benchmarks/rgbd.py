@@ -30,6 +30,7 @@ Run: ``python benchmarks/rgbd.py [--quick] [--out PATH]``.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -70,10 +71,13 @@ def source_frame(truth) -> dict:
             "mask_u8": mask.astype(np.uint8) * 255}
 
 
-def on_source_surface(depth_dst, dst_cam, truth_src, src_cam) -> torch.Tensor:
+def on_source_surface(depth_dst, dst_cam, truth_src, src_cam, four: bool = False
+                      ) -> torch.Tensor:
     """Target pixels whose point (the pixel's ray at ``depth_dst``, camera z) lies on the
     surface the source sees: projected into the source, within ``VISIBLE_TOLERANCE`` of the
-    source truth's depth at one of the four source pixels around it."""
+    source truth's depth at the source pixel whose footprint holds it (the nearest pixel
+    centre), or, with ``four``, at one of the four source pixels around it (lenient: a
+    point up to a pixel beyond the outermost sample counts)."""
     h_dst, w_dst = depth_dst.shape[-2:]
     ys, xs = torch.meshgrid(torch.arange(h_dst, dtype=torch.float64),
                             torch.arange(w_dst, dtype=torch.float64), indexing="ij")
@@ -89,17 +93,20 @@ def on_source_surface(depth_dst, dst_cam, truth_src, src_cam) -> torch.Tensor:
     h, w = truth_src.depth.shape[-2:]
     src_depth = truth_src.depth[0, 0].double()
     ok = torch.zeros_like(z, dtype=torch.bool)
-    for dx in (0, 1):  # the four source pixels around the projection
-        for dy in (0, 1):
-            cx, cy = torch.floor(x) + dx, torch.floor(y) + dy
-            inside = (cx >= 0) & (cx <= w - 1) & (cy >= 0) & (cy <= h - 1) & (z > 0)
-            ci = torch.where(inside, cx, torch.zeros_like(cx)).long()
-            ri = torch.where(inside, cy, torch.zeros_like(cy)).long()
-            ok |= inside & ((src_depth[ri, ci] - z).abs() <= VISIBLE_TOLERANCE * z)
+    if four:  # the four source pixels around the projection
+        centres = [(torch.floor(x) + dx, torch.floor(y) + dy) for dx in (0, 1) for dy in (0, 1)]
+    else:  # the pixel whose footprint holds it
+        centres = [(torch.floor(x + 0.5), torch.floor(y + 0.5))]
+    for cx, cy in centres:
+        inside = (cx >= 0) & (cx <= w - 1) & (cy >= 0) & (cy <= h - 1) & (z > 0)
+        ci = torch.where(inside, cx, torch.zeros_like(cx)).long()
+        ri = torch.where(inside, cy, torch.zeros_like(cy)).long()
+        ok |= inside & ((src_depth[ri, ci] - z).abs() <= VISIBLE_TOLERANCE * z)
     return (ok & finite[0]).reshape(1, 1, h_dst, w_dst)
 
 
-def judge(color, mask, depth, truth, visible, dst_cam, truth_src, src_cam) -> dict:
+def judge(color, mask, depth, truth, visible, dst_cam, truth_src, src_cam,
+          visible_four=None) -> dict:
     """PSNR and IoU against the visible truth; the shares of the drawn pixels that are
     stretched (their point is on no surface the source sees: drawn across a tear) and
     occluded (their point is on the source's surface, but in the target a surface the source
@@ -110,6 +117,7 @@ def judge(color, mask, depth, truth, visible, dst_cam, truth_src, src_cam) -> di
     occluded = int((mask & on_surface & truth.mask & ~visible).sum())
     return {"psnr_db": C.psnr(color, truth.color.to(color.dtype), mask & visible),
             "iou": C.iou(mask, visible),
+            "iou_four": C.iou(mask, visible_four) if visible_four is not None else math.nan,
             "stretched_pct": 100.0 * stretched / max(drawn, 1),
             "occluded_pct": 100.0 * occluded / max(drawn, 1), "drawn": drawn}
 
@@ -176,6 +184,8 @@ def run(quick: bool = False) -> dict:
     truth_dst = C.cached_truth(tex, frame, dst_cam, gt)
     src = source_frame(truth_src)
     visible = on_source_surface(truth_dst.depth, dst_cam, truth_src, src_cam) & truth_dst.mask
+    visible_four = (on_source_surface(truth_dst.depth, dst_cam, truth_src, src_cam, four=True)
+                    & truth_dst.mask)
     Rt = pose(dst_cam) @ np.linalg.inv(pose(src_cam))
     K_np = src_cam.K[0].double().numpy()
     K_t = src_cam.K[:1].to(torch.float32)
@@ -185,7 +195,8 @@ def run(quick: bool = False) -> dict:
     rows = []
 
     def judged(color, mask, depth):
-        return judge(color, mask, depth, truth_dst, visible, dst_cam, truth_src, src_cam)
+        return judge(color, mask, depth, truth_dst, visible, dst_cam, truth_src, src_cam,
+                     visible_four)
 
     ours = ours_call(src, K_t, T_t, size)()
     rows.append({"name": "reliefops warp_frame", "variant": "mesh, torn (defaults)",
@@ -296,12 +307,14 @@ def figure(src, truth, visible, ours, warpframe, kornia, path=FIGURE) -> Path:
 
 
 def report(result: dict) -> str:
-    rows = [[r["name"], r["variant"], r["psnr_db"], r["iou"], r["stretched_pct"],
-             r["occluded_pct"]] for r in result["rows"]]
+    rows = [[r["name"], r["variant"], r["psnr_db"], f"{r['iou']:.4f}",
+             f"{r['iou_four']:.4f}", r["stretched_pct"], r["occluded_pct"]]
+            for r in result["rows"]]
     lines = ["### fidelity (256x256, pixels visible in the source)", "",
-             C.table(rows, ["peer", "variant", "PSNR dB", "IoU", "stretched %",
-                            "occluded %"]), ""]
-    sweep = [[str(s["max_depth_ratio"]), str(s["min_angle_deg"]), s["psnr_db"], s["iou"],
+             C.table(rows, ["peer", "variant", "PSNR dB", "IoU", "IoU (lenient)",
+                            "stretched %", "occluded %"]), ""]
+    sweep = [[str(s["max_depth_ratio"]), str(s["min_angle_deg"]), s["psnr_db"],
+              f"{s['iou']:.4f}",
               s["stretched_pct"], s["occluded_pct"]] for s in result["tear_sweep"]]
     lines += ["### the tear rule", "",
               C.table(sweep, ["max_depth_ratio", "min_angle_deg", "PSNR dB", "IoU",

@@ -57,6 +57,7 @@ def warp_frame(
     cull: str = "back",
     fill: str | None = None,
     engine: str = "auto",
+    extend: bool = True,
 ) -> RenderResult:
     r"""Re-project an RGB-D frame into another camera, hole-free and torn at discontinuities.
 
@@ -121,7 +122,15 @@ def warp_frame(
             ``cv2.inpaint``, Telea, radius 3, not differentiable there; coordinates and
             depth as ``"far_side"``).  The pixels filled are marked in ``result.filled``
             and stay False in ``result.mask``.
-        engine: the rasteriser's engine, ``"auto"``, ``"torch"`` or ``"numba"``.
+        engine: ``"auto"`` (the compiled CPU kernel where it applies: CPU tensors, no
+            gradient asked of depth or pose, every vertex in front of the target camera;
+            else the torch rasteriser), ``"torch"`` or ``"numba"`` (the kernel where it
+            applies, else the rasteriser's compiled engine).
+        extend: the surface covers the source pixels' whole footprints: at the borders of
+            the data (the image's, and those next to pixels without data) it reaches half a
+            pixel beyond the outermost pixel centres, at their depth, reporting (and
+            fetching) the border pixel there (default True).  False: it ends at the pixel
+            centres, as the vertices of a plain pixel grid do.
 
     Returns:
         :class:`~reliefops.RenderResult` in the target view: ``color`` ``(B, C, h, w)``,
@@ -180,6 +189,7 @@ def warp_frame(
     z = V.broadcast_batch(depth, batch).to(work)
     valid = torch.isfinite(z) & (z > 0)
     z = torch.where(valid, z, torch.zeros_like(z))
+    z, valid, pos, att = _vertex_grid(z, valid, extend)
     K_src = V.broadcast_batch(K, batch).to(work)
     K_out = V.broadcast_batch(K_dst, batch).to(work)
     T = V.broadcast_batch(pose, batch).to(work)
@@ -189,8 +199,8 @@ def warp_frame(
              * torch.sign(torch.linalg.det(K_out[:, :2, :2])))
     found = None
     if _use_kernel(engine, device, depth, K, K_dst, pose):
-        found = _warp_kernel(z.detach(), K_src, K_out, T, front, cull, max_depth_ratio,
-                             min_angle_deg, fill is not None, near, size)
+        found = _warp_kernel(z.detach(), pos, att, K_src, K_out, T, front, cull,
+                             max_depth_ratio, min_angle_deg, fill is not None, near, size)
         if found is not None and fill is None:
             # the public outputs and the fetch grid straight from the z-buffer
             np_dtype = np.float64 if dtype == torch.float64 else np.float32
@@ -203,8 +213,8 @@ def warp_frame(
         if found is not None:
             found = _kernel_tensors(*found)
     if found is None:  # the torch path (any device, gradients in depth and pose, clipping)
-        found = _warp_torch(z, valid, K_src, K_out, T, front, cull, max_depth_ratio,
-                            min_angle_deg, fill is not None, near, size,
+        found = _warp_torch(z, valid, pos, att, K_src, K_out, T, front, cull,
+                            max_depth_ratio, min_angle_deg, fill is not None, near, size,
                             "torch" if engine == "torch" else engine)
     values, w_win, mask, gap = found
 
@@ -227,6 +237,54 @@ def warp_frame(
                         filled=filled)
 
 
+def _vertex_grid(z, valid, extend):
+    """The vertex grid: ``(z, valid, pos, att)`` with ``pos`` each vertex's source pixel
+    ``(x, y)`` and ``att`` the source pixel it reports.  Without ``extend``, the pixel
+    centres.  With it, the grid gains a ring (one vertex beyond each image border) and every
+    pixel without data next to pixels with data (4-neighbours) becomes a vertex half a pixel
+    from them (``0.5`` times the sum of the directions to them), at their mean depth, that
+    reports the first of them (left, right, up, down): the surface then covers its pixels'
+    whole footprints, to their edges, as a camera's pixels do, instead of stopping at the
+    outermost pixel centres."""
+    batch, _, height, width = z.shape
+    device, work = z.device, z.dtype
+    if extend:
+        z = torch.nn.functional.pad(z, (1, 1, 1, 1))
+        valid = torch.nn.functional.pad(valid, (1, 1, 1, 1))
+    off = 1 if extend else 0
+    ys, xs = torch.meshgrid(torch.arange(z.shape[2], dtype=work, device=device) - off,
+                            torch.arange(z.shape[3], dtype=work, device=device) - off,
+                            indexing="ij")
+    pos = torch.stack([xs, ys]).expand(batch, 2, *z.shape[2:])
+    if not extend:
+        return z, valid, pos, pos
+    zp = torch.nn.functional.pad(z, (1, 1, 1, 1))
+    vp = torch.nn.functional.pad(valid, (1, 1, 1, 1))
+    h, w = z.shape[2:]
+    # neighbours: left, right, up, down, each (validity, depth, direction)
+    shifts = [((1, 0), (-1.0, 0.0)), ((1, 2), (1.0, 0.0)), ((0, 1), (0.0, -1.0)),
+              ((2, 1), (0.0, 1.0))]
+    count = torch.zeros_like(z)
+    depth_sum = torch.zeros_like(z)
+    off_x, off_y = torch.zeros_like(z), torch.zeros_like(z)
+    first_x = torch.full_like(z, math.nan)
+    first_y = torch.full_like(z, math.nan)
+    for (r, c), (dx, dy) in shifts:  # four shifted views, not a loop over pixels
+        ok = vp[..., r:r + h, c:c + w]
+        okf = ok.to(work)
+        count = count + okf
+        depth_sum = depth_sum + zp[..., r:r + h, c:c + w] * okf
+        off_x, off_y = off_x + 0.5 * dx * okf, off_y + 0.5 * dy * okf
+        take = ok & torch.isnan(first_x)
+        first_x = torch.where(take, xs + dx, first_x)
+        first_y = torch.where(take, ys + dy, first_y)
+    ext = ~valid & (count > 0)
+    z = torch.where(ext, depth_sum / count.clamp_min(1), z)
+    pos = torch.where(ext, pos + torch.cat([off_x, off_y], 1), pos)
+    att = torch.where(ext, torch.cat([first_x, first_y], 1), pos)
+    return z, valid | ext, pos, att
+
+
 def _use_kernel(engine, device, *tensors) -> bool:
     """The compiled kernel draws CPU frames when nothing asks for a gradient of the
     geometry (the torch path carries those); ``engine="torch"`` never, ``"numba"`` whenever
@@ -236,16 +294,16 @@ def _use_kernel(engine, device, *tensors) -> bool:
     return not any(t.requires_grad for t in tensors)
 
 
-def _warp_kernel(z, K_src, K_out, T, front, cull, max_depth_ratio, min_angle_deg,
+def _warp_kernel(z, pos, att, K_src, K_out, T, front, cull, max_depth_ratio, min_angle_deg,
                  want_gap, near, size):
     """The compiled CPU kernel: its z-buffer ``(best_w, x, y, gap)`` (NumPy) or None (a
     vertex behind the near plane: the torch path clips it)."""
     kinv = torch.linalg.inv(K_src)
     M = K_out @ T[:, :3, :3] @ kinv
     kt = (K_out @ T[:, :3, 3:])[..., 0]
-    return _warp_cpu.warp(z[:, 0].numpy(), kinv.numpy(), M.numpy(), kt.numpy(),
-                          front.numpy(), cull == "none", max_depth_ratio, min_angle_deg,
-                          want_gap, near, size)
+    return _warp_cpu.warp(z[:, 0].numpy(), pos.numpy(), att.numpy(), kinv.numpy(),
+                          M.numpy(), kt.numpy(), front.numpy(), cull == "none",
+                          max_depth_ratio, min_angle_deg, want_gap, near, size)
 
 
 def _kernel_tensors(best_w, out_x, out_y, gap):
@@ -258,17 +316,14 @@ def _kernel_tensors(best_w, out_x, out_y, gap):
     return values, weight, mask, gap
 
 
-def _warp_torch(z, valid, K_src, K_out, T, front, cull, max_depth_ratio, min_angle_deg,
-                want_gap, near, size, engine):
+def _warp_torch(z, valid, pos, att, K_src, K_out, T, front, cull, max_depth_ratio,
+                min_angle_deg, want_gap, near, size, engine):
     """The vertex grid drawn by :func:`rasterize_grid_mesh` (either engine):
     ``(coords, weight, mask, gap)``; differentiable in depth and pose through the weight
     (the target depth)."""
     batch, _, height, width = z.shape
-    device, work = z.device, z.dtype
-    ys, xs = torch.meshgrid(torch.arange(height, dtype=work, device=device),
-                            torch.arange(width, dtype=work, device=device), indexing="ij")
-    pix = torch.stack([xs, ys, torch.ones_like(xs)]).reshape(1, 3, -1)  # (1, 3, H*W)
-    rays = torch.linalg.solve(K_src, pix.expand(batch, -1, -1))  # K^-1 (x, y, 1), z = 1
+    pix = torch.cat([pos, torch.ones_like(pos[:, :1])], 1).reshape(batch, 3, -1)
+    rays = torch.linalg.solve(K_src, pix)  # K^-1 (x, y, 1), z = 1
     points = rays * z.reshape(batch, 1, -1)  # (B, 3, H*W) source camera coordinates
     homogeneous = K_out @ (T[:, :3, :3] @ points + T[:, :3, 3:])
     z_dst = homogeneous[:, 2:3]
@@ -284,7 +339,7 @@ def _warp_torch(z, valid, K_src, K_out, T, front, cull, max_depth_ratio, min_ang
 
     diagonal = cell_diagonals(z, valid)
     torn = _tears(points.detach(), valid, diagonal, max_depth_ratio, min_angle_deg)
-    attributes = torch.stack([xs, ys]).expand(batch, 2, height, width)
+    attributes = att
 
     def draw(sign, drop):
         return rasterize_grid_mesh(positions, weight, valid, attributes, size, sign,

@@ -48,7 +48,8 @@ def _torn(ax, ay, az, bx, by, bz, cx, cy, cz, use_ratio, max_ratio, use_angle, s
 
 
 @_njit_inline
-def _draw(px, py, pw, i0, j0, i1, j1, i2, j2, front, both, ho, wo, out_x, out_y, best_w):
+def _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, front, both, ho, wo, out_x, out_y,
+          best_w):
     """One triangle of the grid into a z-buffer (either orientation with ``both``): the
     conservative scanline of :func:`reliefops.ops._raster_cpu._visibility`, writing the
     perspective-correct source pixel of the nearest fragment."""
@@ -84,14 +85,16 @@ def _draw(px, py, pw, i0, j0, i1, j1, i2, j2, front, both, ho, wo, out_x, out_y,
             if wfrag > best_w[r, c]:
                 best_w[r, c] = wfrag
                 inv = 1.0 / wfrag
-                out_x[r, c] = (lw0 * j0 + lw1 * j1 + lw2 * j2) * inv
-                out_y[r, c] = (lw0 * i0 + lw1 * i1 + lw2 * i2) * inv
+                out_x[r, c] = (lw0 * ax[i0, j0] + lw1 * ax[i1, j1] + lw2 * ax[i2, j2]) * inv
+                out_y[r, c] = (lw0 * ay[i0, j0] + lw1 * ay[i1, j1] + lw2 * ay[i2, j2]) * inv
 
 
 @_njit
-def _warp(z, kinv, M, kt, front, both, use_ratio, max_ratio, use_angle, sin2, want_gap, near,
-          ho, wo, best_w, out_x, out_y, gap_w, gap_x, gap_y, scratch_d):  # noqa: C901
-    """z: (B, H, W) float64 (0 = no data); kinv, M = K_dst R K^-1: (B, 3, 3); kt = K_dst t:
+def _warp(z, pos, att, kinv, M, kt, front, both, use_ratio, max_ratio, use_angle, sin2,
+          want_gap, near, ho, wo, best_w, out_x, out_y, gap_w, gap_x, gap_y, scratch_d):  # noqa: C901
+    """z: (B, H, W) float64 (0 = no data); pos, att: (B, 2, H, W) each vertex's source
+    pixel (x, y) (where its point is, ``z K^-1 (x, y, 1)``) and the attribute it carries (the
+    source pixel reported and fetched); kinv, M = K_dst R K^-1: (B, 3, 3); kt = K_dst t:
     (B, 3); front: (B,) the sign of front faces; both: draw back faces too.  Writes best_w
     (B, ho, wo) 1/z of the winner (0 = empty) and out_x, out_y the source pixel; with
     want_gap, gap_w > 0 where a torn triangle covers.  Returns False (nothing usable written)
@@ -109,7 +112,7 @@ def _warp(z, kinv, M, kt, front, both, use_ratio, max_ratio, use_angle, sin2, wa
                 if not zz > 0:
                     pw[i, j] = 0.0
                     continue
-                x, y = float(j), float(i)
+                x, y = pos[b, 0, i, j], pos[b, 1, i, j]
                 sx[i, j] = zz * (kinv[b, 0, 0] * x + kinv[b, 0, 1] * y + kinv[b, 0, 2])
                 sy[i, j] = zz * (kinv[b, 1, 0] * x + kinv[b, 1, 1] * y + kinv[b, 1, 2])
                 hx = zz * (M[b, 0, 0] * x + M[b, 0, 1] * y + M[b, 0, 2]) + kt[b, 0]
@@ -122,6 +125,7 @@ def _warp(z, kinv, M, kt, front, both, use_ratio, max_ratio, use_angle, sin2, wa
                 py[i, j] = hy * inv
                 pw[i, j] = inv
         fb = front[b]
+        ax, ay = att[b, 0], att[b, 1]
         bw, ox, oy = best_w[b], out_x[b], out_y[b]
         gw, gx, gy = gap_w[b], gap_x[b], gap_y[b]
         for i in range(height - 1):
@@ -157,17 +161,17 @@ def _warp(z, kinv, M, kt, front, both, use_ratio, max_ratio, use_angle, sin2, wa
                     if torn and not want_gap:
                         continue
                     if torn:
-                        _draw(px, py, pw, i0, j0, i1, j1, i2, j2, fb, both, ho, wo, gx, gy,
-                              gw)
+                        _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, fb, both, ho, wo,
+                              gx, gy, gw)
                     else:
-                        _draw(px, py, pw, i0, j0, i1, j1, i2, j2, fb, both, ho, wo, ox, oy,
-                              bw)
+                        _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, fb, both, ho, wo,
+                              ox, oy, bw)
     return True
 
 
-def warp(z: np.ndarray, kinv: np.ndarray, M: np.ndarray, kt: np.ndarray, front: np.ndarray,
-         both: bool, max_ratio: float | None, min_angle_deg: float | None, want_gap: bool,
-         near: float, size: tuple[int, int]):
+def warp(z: np.ndarray, pos: np.ndarray, att: np.ndarray, kinv: np.ndarray, M: np.ndarray,
+         kt: np.ndarray, front: np.ndarray, both: bool, max_ratio: float | None,
+         min_angle_deg: float | None, want_gap: bool, near: float, size: tuple[int, int]):
     """Run the kernel; returns ``(best_w, out_x, out_y, gap)`` NumPy arrays (``gap``: the
     torn triangles' ``1/z``, 0 where none covers; None without ``want_gap``), or None when
     the torch path must draw this frame (a vertex behind the near plane)."""
@@ -182,6 +186,8 @@ def warp(z: np.ndarray, kinv: np.ndarray, M: np.ndarray, kt: np.ndarray, front: 
     scratch_d = np.empty((ho, wo))
     sin2 = 0.0 if min_angle_deg is None else math.sin(math.radians(min_angle_deg)) ** 2
     ok = _warp(np.ascontiguousarray(z, dtype=np.float64),
+               np.ascontiguousarray(pos, dtype=np.float64),
+               np.ascontiguousarray(att, dtype=np.float64),
                np.ascontiguousarray(kinv, dtype=np.float64),
                np.ascontiguousarray(M, dtype=np.float64),
                np.ascontiguousarray(kt, dtype=np.float64),

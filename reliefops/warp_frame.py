@@ -189,7 +189,12 @@ def warp_frame(
     z = V.broadcast_batch(depth, batch).to(work)
     valid = torch.isfinite(z) & (z > 0)
     z = torch.where(valid, z, torch.zeros_like(z))
-    z, valid, pos, att = _vertex_grid(z, valid, extend)
+    use_kernel = _use_kernel(engine, device, depth, K, K_dst, pose)
+    if use_kernel and extend:
+        z_ext, pos, att = (torch.from_numpy(x) for x in _warp_cpu.extend(z[:, 0].numpy()))
+        z, valid, pos, att = z_ext[:, None], z_ext[:, None] > 0, pos, att
+    else:
+        z, valid, pos, att = _vertex_grid(z, valid, extend)
     K_src = V.broadcast_batch(K, batch).to(work)
     K_out = V.broadcast_batch(K_dst, batch).to(work)
     T = V.broadcast_batch(pose, batch).to(work)
@@ -198,7 +203,7 @@ def warp_frame(
     front = (torch.sign(torch.linalg.det(K_src[:, :2, :2]))
              * torch.sign(torch.linalg.det(K_out[:, :2, :2])))
     found = None
-    if _use_kernel(engine, device, depth, K, K_dst, pose):
+    if use_kernel:
         found = _warp_kernel(z.detach(), pos, att, K_src, K_out, T, front, cull,
                              max_depth_ratio, min_angle_deg, fill is not None, near, size)
         if found is not None and fill is None:

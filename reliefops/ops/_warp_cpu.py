@@ -239,3 +239,51 @@ def finish(best_w, out_x, out_y, height: int, width: int, dtype):
     mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
     _finish(best_w, out_x, out_y, int(height), int(width), depth, coords, grid, mask)
     return depth, coords, grid, mask
+
+
+@_njit
+def _extend(z, out_z, pos, att):
+    """:func:`reliefops.warp_frame._vertex_grid` with ``extend`` on the CPU: ``z`` (B, H, W)
+    (0 = no data) into ``out_z`` (B, H+2, W+2) and the vertices' positions and attributes
+    ``pos``, ``att`` (B, 2, H+2, W+2), source pixels (the ring at -1 and W, H)."""
+    batch, height, width = z.shape
+    for b in range(batch):
+        for i in range(height + 2):
+            for j in range(width + 2):
+                x, y = float(j - 1), float(i - 1)
+                pos[b, 0, i, j], pos[b, 1, i, j] = x, y
+                att[b, 0, i, j], att[b, 1, i, j] = x, y
+                zi, zj = i - 1, j - 1
+                inside = 0 <= zi < height and 0 <= zj < width
+                if inside and z[b, zi, zj] > 0:
+                    out_z[b, i, j] = z[b, zi, zj]
+                    continue
+                out_z[b, i, j] = 0.0
+                count, total, ox, oy = 0, 0.0, 0.0, 0.0
+                first = True
+                for k in range(4):  # left, right, up, down: as the torch path
+                    dx, dy = (-1, 0) if k == 0 else (1, 0) if k == 1 else (0, -1) if k == 2 \
+                        else (0, 1)
+                    ni, nj = zi + dy, zj + dx
+                    if 0 <= ni < height and 0 <= nj < width and z[b, ni, nj] > 0:
+                        count += 1
+                        total += z[b, ni, nj]
+                        ox += 0.5 * dx
+                        oy += 0.5 * dy
+                        if first:
+                            att[b, 0, i, j], att[b, 1, i, j] = x + dx, y + dy
+                            first = False
+                if count > 0:
+                    out_z[b, i, j] = total / count
+                    pos[b, 0, i, j], pos[b, 1, i, j] = x + ox, y + oy
+
+
+def extend(z: np.ndarray):
+    """``(z, pos, att)`` of the extended vertex grid of ``z`` (B, H, W) (see
+    :func:`_extend`)."""
+    batch, height, width = z.shape
+    out_z = np.empty((batch, height + 2, width + 2))
+    pos = np.empty((batch, 2, height + 2, width + 2))
+    att = np.empty((batch, 2, height + 2, width + 2))
+    _extend(np.ascontiguousarray(z, dtype=np.float64), out_z, pos, att)
+    return out_z, pos, att

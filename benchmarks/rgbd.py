@@ -205,7 +205,7 @@ def run(quick: bool = False) -> dict:
     rows.append({"name": "reliefops warp_frame", "variant": "mesh, no tears",
                  **judged(no_tear.color, no_tear.mask, no_tear.depth)})
     filled = ours_call(src, K_t, T_t, size, fill="far_side")()
-    rows.append({"name": "reliefops warp_frame", "variant": 'fill="far_side" (mask | filled)',
+    rows.append({"name": "reliefops warp_frame", "variant": 'fill="far_side" (mask or filled)',
                  **judged(filled.color, filled.mask | filled.filled, filled.depth)})
     color, mask, depth = warpframe_result(src, Rt, K_np)
     rows.append({"name": "cv2.warpFrame", "variant": "u8, nearest splat",

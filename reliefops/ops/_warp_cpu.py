@@ -70,6 +70,7 @@ def _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, front, both, ho, wo, out_x
         return
     if max(x0, max(x1, x2)) + _EDGE_EPS < 0 or min(x0, min(x1, x2)) - _EDGE_EPS > wo - 1:
         return
+    inv_det = 1.0 / det
     for r in range(r0, r1 + 1):
         yr = float(r)
         lo, hi = _raster_cpu._row_span(x0, y0, x1, y1, x2, y2, yr)
@@ -77,9 +78,17 @@ def _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, front, both, ho, wo, out_x
             continue
         c0 = max(int(math.ceil(max(lo - _EDGE_EPS, -1.0))), 0)
         c1 = min(int(math.floor(min(hi + _EDGE_EPS, wo + 1.0))), wo - 1)
+        dy = yr - y0
         for c in range(c0, c1 + 1):
-            l0, l1, l2 = _raster_cpu._clamped_barycentric(c - x0, yr - y0, e1x, e1y, e2x,
-                                                          e2y, det)
+            # clamped barycentrics (as _raster_cpu._clamped_barycentric), one reciprocal of
+            # det per triangle and a renormalisation only where a sample was clamped
+            dx = c - x0
+            l1 = min(max((dx * e2y - e2x * dy) * inv_det, 0.0), 1.0)
+            l2 = min(max((e1x * dy - dx * e1y) * inv_det, 0.0), 1.0)
+            l0 = 1.0 - l1 - l2
+            if l0 < 0.0:
+                norm = 1.0 / (l1 + l2)
+                l0, l1, l2 = 0.0, l1 * norm, l2 * norm
             lw0, lw1, lw2 = l0 * w0, l1 * w1, l2 * w2
             wfrag = lw0 + lw1 + lw2
             if wfrag > best_w[r, c]:

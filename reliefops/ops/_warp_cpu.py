@@ -37,7 +37,8 @@ def _torn(ax, ay, az, bx, by, bz, cx, cy, cz, use_ratio, max_ratio, use_angle, s
         nx = e1y * e2z - e1z * e2y
         ny = e1z * e2x - e1x * e2z
         nz = e1x * e2y - e1y * e2x
-        mx, my, mz = (ax + bx + cx) / 3.0, (ay + by + cy) / 3.0, (az + bz + cz) / 3.0
+        # three times the centroid: the test is invariant to its scale
+        mx, my, mz = ax + bx + cx, ay + by + cy, az + bz + cz
         dot = nx * mx + ny * my + nz * mz
         nn = nx * nx + ny * ny + nz * nz
         mm = mx * mx + my * my + mz * mz

@@ -327,9 +327,10 @@ def _warp_torch(z, valid, pos, att, K_src, K_out, T, front, cull, max_depth_rati
     ``(coords, weight, mask, gap)``; differentiable in depth and pose through the weight
     (the target depth)."""
     batch, _, height, width = z.shape
-    pix = torch.cat([pos, torch.ones_like(pos[:, :1])], 1).reshape(batch, 3, -1)
+    n = height * width  # explicit sizes: a batch of 0 has no -1 to infer
+    pix = torch.cat([pos, torch.ones_like(pos[:, :1])], 1).reshape(batch, 3, n)
     rays = torch.linalg.solve(K_src, pix)  # K^-1 (x, y, 1), z = 1
-    points = rays * z.reshape(batch, 1, -1)  # (B, 3, H*W) source camera coordinates
+    points = rays * z.reshape(batch, 1, n)  # (B, 3, H*W) source camera coordinates
     homogeneous = K_out @ (T[:, :3, :3] @ points + T[:, :3, 3:])
     z_dst = homogeneous[:, 2:3]
     in_front = z_dst > near
@@ -337,10 +338,10 @@ def _warp_torch(z, valid, pos, att, K_src, K_out, T, front, cull, max_depth_rati
     positions = torch.where(in_front, homogeneous[:, :2] / safe, torch.zeros_like(safe))
     # w = 1/z in front; behind, any nonzero weight (see rasterize_grid_mesh)
     weight = torch.where(in_front, 1.0 / safe, -1.0 / torch.clamp(z_dst, max=-near))
-    weight = torch.where(valid.reshape(batch, 1, -1), weight, torch.zeros_like(weight))
-    shape = (batch, -1, height, width)
-    positions, weight, homogeneous = (x.reshape(shape) for x in (positions, weight, homogeneous))
-    points = points.reshape(shape)
+    weight = torch.where(valid.reshape(batch, 1, n), weight, torch.zeros_like(weight))
+    positions, weight, homogeneous, points = (
+        x.reshape(batch, x.shape[1], height, width)
+        for x in (positions, weight, homogeneous, points))
 
     diagonal = cell_diagonals(z, valid)
     torn = _tears(points.detach(), valid, diagonal, max_depth_ratio, min_angle_deg)

@@ -359,6 +359,17 @@ def test_errors():
         ro.warp_frame(color, depth, K, T, size=(0, 4))
 
 
+@pytest.mark.parametrize("engine", ["auto", "torch"])
+def test_empty_batch_and_thin_frames(engine):
+    K = _K(10.0, 8, 8)
+    out = ro.warp_frame(torch.rand(0, 3, 8, 8), torch.ones(0, 1, 8, 8), K, torch.eye(4),
+                        engine=engine)
+    assert out.color.shape == (0, 3, 8, 8)
+    row = ro.warp_frame(torch.rand(1, 3, 1, 8), torch.ones(1, 1, 1, 8), K, torch.eye(4),
+                        engine=engine)
+    assert bool(row.mask.all())  # a single row: the extended grid still has cells
+
+
 def test_no_data_is_not_drawn():
     color, depth = _frame()
     depth = depth.clone()

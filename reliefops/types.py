@@ -256,7 +256,7 @@ class Camera:
     Example:
         >>> K = torch.tensor([[100., 0, 63.5], [0, 100., 63.5], [0, 0, 1]])
         >>> cam = Camera.look_at([0., 0, -3], [0., 0, 0], [0., -1, 0], K, size=(128, 128))
-        >>> cam.center
+        >>> cam.center + 0.0  # + 0.0 turns the -0.0 of R^T t into 0.0
         tensor([[ 0.,  0., -3.]])
     """
 

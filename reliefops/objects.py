@@ -188,6 +188,9 @@ class ReliefObject:
             if (face.normal is None) != (ref.normal is None):
                 V.fail(op, name, "with a normal map if and only if faces[0] has one",
                        "normal=None" if face.normal is None else "a normal map")
+            if (face.offset is None) != (ref.offset is None):
+                V.fail(op, name, "with vertex offsets if and only if faces[0] has them",
+                       "offset=None" if face.offset is None else "vertex offsets")
         sizes = {"center": center.shape[0], "half_extents": half.shape[0],
                  "rotation": rotation.shape[0]}
         sizes.update({f"faces[{k}]": f.batch for k, f in enumerate(faces)})
@@ -235,6 +238,14 @@ class ReliefObject:
         mask = stack(lambda f: f.mask if f.mask is not None
                      else torch.ones_like(f.displacement, dtype=torch.bool))
         return color, disp, normal, mask
+
+    def stacked_offsets(self) -> torch.Tensor | None:
+        """The faces' lateral vertex offsets stacked along dim 1, ``(Bf, 6, 2, H, W)``, or
+        None when the faces have none."""
+        if self.faces[0].offset is None:
+            return None
+        bf = max(f.batch for f in self.faces)
+        return torch.stack([V.broadcast_batch(f.offset, bf) for f in self.faces], dim=1)
 
 
 def _frame_tensors(obj: ReliefObject) -> tuple[torch.Tensor, ...]:
@@ -286,6 +297,10 @@ def face_points(obj: ReliefObject) -> torch.Tensor:
     t = (torch.arange(h, dtype=dtype, device=device) + 0.5) / h
     pts = (origin + s[None, None, None, None, :] * u_axis + t[None, None, None, :, None] * v_axis
            + disp.to(dtype) * height)
+    offset = obj.stacked_offsets()
+    if offset is not None:  # rim vertices between texel centres
+        offset = offset.to(dtype)
+        pts = pts + (offset[:, :, 0:1] / w) * u_axis + (offset[:, :, 1:2] / h) * v_axis
     return torch.where(mask, pts, torch.full_like(pts, float("nan")))
 
 
@@ -315,6 +330,13 @@ def face_sampling(obj: ReliefObject) -> torch.Tensor:
     h, w = obj.face_size
     du = (2 * (half[:, None, :] * S).norm(dim=-1) / w)[:, :, None, None, None]
     dv = (2 * (half[:, None, :] * T).norm(dim=-1) / h)[:, :, None, None, None]
+    offset = obj.stacked_offsets()
+    if offset is not None:
+        # A rim vertex moved onto the silhouette (object_from_sdf) is where the face's ray
+        # grazes the surface: the surface is edge-on to the face there (quality 0), and its
+        # neighbours are silhouette texels as beside an empty one (the difference to the
+        # tangent point says nothing of their own slope).
+        mask = mask & (offset == 0).all(dim=2, keepdim=True)
 
     def steepest(dim: int, spacing: torch.Tensor) -> torch.Tensor:
         n = z.shape[dim] - 1
@@ -497,11 +519,13 @@ _OBJECT_CACHE = TensorCache(16)
 
 def _cached(obj: ReliefObject, name: str, compute: Callable[[], object]):
     """``compute()`` for ``obj``, cached under ``name`` on the identity and in-place version
-    of every tensor of the object's box and faces' geometry (displacements, masks), so a
-    render of a static object pays for it once and an edited or rebuilt object misses."""
+    of every tensor of the object's box and faces' geometry (displacements, masks, vertex
+    offsets), so a render of a static object pays for it once and an edited or rebuilt
+    object misses."""
     parts = [obj.center, obj.half_extents, obj.rotation]
     for face in obj.faces:
         parts += [face.displacement] + ([] if face.mask is None else [face.mask])
+        parts += [] if face.offset is None else [face.offset]
     key = (name,) + tuple((id(t), t._version) for t in parts[1:])
     hit = _OBJECT_CACHE.get(parts[0], key)
     if hit is not None and all(ref() is t for ref, t in zip(hit[0], parts[1:], strict=True)):
@@ -526,6 +550,12 @@ def _compute_face_choice_data(obj: ReliefObject) -> tuple[torch.Tensor, ...]:
     points = face_points(obj)  # (Bf, 6, 3, H, W)
     quality = face_sampling(obj).to(points.dtype)
     normal = _texel_normals(points, _frame_tensors(obj)[3].to(points.dtype))
+    offset = obj.stacked_offsets()
+    if offset is not None:
+        # A rim vertex on the silhouette is edge-on to its own face: it never calls for its
+        # face (its neighbours do where the face sees surface others do not).
+        rim = (offset != 0).any(dim=2, keepdim=True)
+        normal = torch.where(rim, torch.full_like(normal, float("nan")), normal)
     held = _faces_holding(obj, points, quality, _HOLD_QUALITY)  # (Bf, 6k, 6j, H, W)
     weight = (1 << torch.arange(6, dtype=torch.uint8, device=held.device))
     holders = (held.to(torch.uint8) * weight[None, None, :, None, None]).sum(
@@ -645,10 +675,14 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
     beyond = _camera_heights(obj, cam)[cam_index, face_index] > 1
 
     color, disp, normal, mask = obj.stacked()
+    offset = obj.stacked_offsets()
     tex_b = cam_index if color.shape[0] > 1 else torch.zeros_like(cam_index)
+    off_b = None if offset is None else (cam_index if offset.shape[0] > 1
+                                         else torch.zeros_like(cam_index))
     tex = ReliefTexture(color[tex_b, face_index], disp[tex_b, face_index],
                         None if normal is None else normal[tex_b, face_index],
-                        mask[tex_b, face_index])
+                        mask[tex_b, face_index],
+                        None if offset is None else offset[off_b, face_index])
     frames = _frame_tensors(obj)
     fr_b = cam_index if frames[0].shape[0] > 1 else torch.zeros_like(cam_index)
     origin, u_axis, v_axis, height = (x[fr_b, face_index].to(color.dtype) for x in frames)
@@ -701,7 +735,8 @@ def _render_back_faces(render, tex: ReliefTexture, frame: ReliefFrame, cam: Came
         if index.numel() == 0:
             continue
         sub = ReliefTexture(tex.color[index], tex.displacement[index],
-                            None if tex.normal is None else tex.normal[index], tex.mask[index])
+                            None if tex.normal is None else tex.normal[index], tex.mask[index],
+                            None if tex.offset is None else tex.offset[index])
         sub_frame = ReliefFrame(frame.origin[index], frame.u_axis[index], frame.v_axis[index],
                                 frame.height[index])
         sub_cam = Camera(cam.K[index] if cam.K.shape[0] > 1 else cam.K,
@@ -717,7 +752,9 @@ def _render_back_faces(render, tex: ReliefTexture, frame: ReliefFrame, cam: Came
             flipped_normal = sub.normal * torch.tensor(
                 [1.0, 1.0, -1.0], dtype=sub.normal.dtype,
                 device=sub.normal.device)[None, :, None, None]
-        front_tex = ReliefTexture(sub.color, 1 - sub.displacement, flipped_normal, sub.mask)
+        # the same (u, v) in the opposite face's frame: the lateral offsets carry over
+        front_tex = ReliefTexture(sub.color, 1 - sub.displacement, flipped_normal, sub.mask,
+                                  sub.offset)
         front_frame = ReliefFrame(sub_frame.origin + sub_frame.height, sub_frame.u_axis,
                                   sub_frame.v_axis, -sub_frame.height)
         parts.append((index, render(front_tex, front_frame, sub_cam, **options)))
@@ -939,6 +976,132 @@ def _extend_rim(op: str, sdf: Callable, start: torch.Tensor, direction: torch.Te
     return depth, hit
 
 
+def _ray_hits(op: str, sdf: Callable, origins: torch.Tensor, dirs: torch.Tensor,
+              fractions: torch.Tensor, chunk: int = 1 << 21) -> torch.Tensor:
+    """Whether each ray ``origins + f dirs`` (``(N, 3)`` each, ``f`` the dense ``fractions``)
+    has a sample with ``sdf <= 0``."""
+    n, k = origins.shape[0], fractions.numel()
+    out = torch.zeros(n, dtype=torch.bool, device=origins.device)
+    step = max(1, chunk // k)
+    for lo in range(0, n, step):
+        o, d = origins[lo:lo + step], dirs[lo:lo + step]
+        pts = o[:, None, :] + fractions[None, :, None] * d[:, None, :]
+        values = _call_field(op, "sdf", sdf, pts.reshape(-1, 3), 0).reshape(o.shape[0], k)
+        out[lo:lo + step] = (values <= 0).any(dim=-1)
+    return out
+
+
+def _surface_depth(op: str, sdf: Callable, origins: torch.Tensor, dirs: torch.Tensor,
+                   tol: torch.Tensor, steps: int, eps: float, slack: float = 1e-4
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depth fraction along rays ``(N, 3)`` where a rim vertex goes: the first point within
+    ``slack * tol`` of the ray's closest approach to the surface (for a ray that meets the
+    surface, of the surface itself: its first hit), and that closest distance
+    (:func:`_extend_rim`'s rule, for rays anywhere, with the closest approach refined
+    between the dense samples by a ternary search, so that a ray grazing a smooth surface
+    gets its tangent point rather than a point up to half a sample before it)."""
+    fractions = torch.linspace(0, 1, steps + 1, dtype=origins.dtype, device=origins.device)
+    pts = origins[:, None, :] + fractions[None, :, None] * dirs[:, None, :]
+    dist = _distance(op, sdf, pts.reshape(-1, 3), eps).reshape(-1, steps + 1)
+    closest, at = dist.amin(dim=-1), dist.argmin(dim=-1)
+    a = fractions[(at - 1).clamp_min(0)]
+    b = fractions[(at + 1).clamp_max(steps)]
+    for _ in range(40):
+        m1, m2 = a + (b - a) / 3, b - (b - a) / 3
+        f1 = _distance(op, sdf, origins + m1[:, None] * dirs, eps)
+        f2 = _distance(op, sdf, origins + m2[:, None] * dirs, eps)
+        b = torch.where(f1 < f2, m2, b)
+        a = torch.where(f1 < f2, a, m1)
+    refined = _distance(op, sdf, origins + (0.5 * (a + b))[:, None] * dirs, eps)
+    closest = torch.minimum(closest, refined)
+    level = closest.clamp_min(0) + slack * tol
+    near = dist <= level[:, None]
+    first = torch.argmax(near.to(torch.uint8), dim=-1)
+    hi = fractions[first]
+    lo = fractions[(first - 1).clamp_min(0)]
+    lo = torch.where(first == 0, hi, lo)
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        ok = _distance(op, sdf, origins + mid[:, None] * dirs, eps) <= level
+        hi = torch.where(ok, mid, hi)
+        lo = torch.where(ok, lo, mid)
+    return hi, closest
+
+
+def _subtexel_rim(op: str, sdf: Callable, start: torch.Tensor, direction: torch.Tensor,
+                  steps_uv: tuple[torch.Tensor, torch.Tensor], depth: torch.Tensor,
+                  hit: torch.Tensor, tolerance: torch.Tensor, steps: int, eps: float,
+                  bisections: int = 16) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rim vertices on the silhouette, between texel centres.
+
+    Every empty texel with a hit 4-neighbour becomes a rim vertex: along the grid line to
+    each hit neighbour the silhouette (where the face's inward ray first meets the surface)
+    is found by bisection; the vertex moves there (``offset``, texels, ``(6, 2, H, W)``, u
+    first), or, with crossings along both ``u`` and ``v``, to the foot of the perpendicular
+    on the line through the two crossings (the local silhouette). Its depth is the surface's
+    (or the ray's closest approach's) at that position (:func:`_surface_depth`). A texel
+    between hits on both sides of one axis keeps no offset along it and is kept only when
+    its ray passes within ``tolerance`` of the surface (as :func:`_extend_rim`).
+
+    Returns ``(depth, hit, offset)``.
+    """
+    faces, h, w = hit.shape
+    dtype, device = start.dtype, start.device
+    offset = torch.zeros(faces, 2, h, w, dtype=dtype, device=device)
+    pad = torch.nn.functional.pad(hit[:, None].float(), (1, 1, 1, 1))[:, 0] > 0
+    # neighbour hit along +u, -u, +v, -v
+    nb = {(0, 1): pad[:, 1:-1, 2:], (0, -1): pad[:, 1:-1, :-2],
+          (1, 1): pad[:, 2:, 1:-1], (1, -1): pad[:, :-2, 1:-1]}
+    cand = ~hit & (nb[(0, 1)] | nb[(0, -1)] | nb[(1, 1)] | nb[(1, -1)])
+    idx = cand.nonzero(as_tuple=True)
+    if idx[0].numel() == 0:
+        return depth, hit, offset
+    n = idx[0].numel()
+    origins = start[idx]  # (N, 3)
+    dirs = direction[idx[0]]
+    fractions = torch.linspace(0, 1, steps + 1, dtype=dtype, device=device)
+    cross = torch.zeros(n, 2, dtype=dtype, device=device)  # signed crossing per axis
+    has = torch.zeros(n, 2, dtype=torch.bool, device=device)
+    pinched = torch.zeros(n, 2, dtype=torch.bool, device=device)
+    for axis in (0, 1):
+        plus, minus = nb[(axis, 1)][idx], nb[(axis, -1)][idx]
+        pinched[:, axis] = plus & minus
+        one = plus ^ minus
+        sel = one.nonzero()[:, 0]
+        if sel.numel() == 0:
+            continue
+        sign = torch.where(plus[sel], 1.0, -1.0).to(dtype)
+        step = steps_uv[axis][idx[0][sel]] * sign[:, None]  # world step toward the hit
+        o, d = origins[sel], dirs[sel]
+        lo = torch.zeros(sel.numel(), dtype=dtype, device=device)  # a miss
+        hi = torch.ones_like(lo)  # a hit
+        for _ in range(bisections):
+            mid = 0.5 * (lo + hi)
+            inside = _ray_hits(op, sdf, o + mid[:, None] * step, d, fractions)
+            hi = torch.where(inside, mid, hi)
+            lo = torch.where(inside, lo, mid)
+        cross[sel, axis] = sign * lo  # the last miss: the vertex stays on the outside
+        has[sel, axis] = True
+    a, b = cross[:, 0], cross[:, 1]
+    both = has[:, 0] & has[:, 1]
+    norm = (a * a + b * b).clamp_min(1e-300)
+    foot_u = torch.where(both, a * b * b / norm, a)
+    foot_v = torch.where(both, a * a * b / norm, b)
+    place = (origins + foot_u[:, None] * steps_uv[0][idx[0]]
+             + foot_v[:, None] * steps_uv[1][idx[0]])
+    tol = tolerance[idx[0]]
+    frac, closest = _surface_depth(op, sdf, place, dirs, tol, steps, eps)
+    keep = has.any(1) | (closest <= tol)
+    sel = tuple(c[keep] for c in idx)
+    depth = depth.clone()
+    hit = hit.clone()
+    depth[sel] = frac[keep]
+    hit[sel] = True
+    offset[sel[0], 0, sel[1], sel[2]] = foot_u[keep]
+    offset[sel[0], 1, sel[1], sel[2]] = foot_v[keep]
+    return depth, hit, offset
+
+
 def _cut_gaps(op: str, sdf: Callable, points: torch.Tensor, depth: torch.Tensor,
               hit: torch.Tensor, tolerance: torch.Tensor, eps: float) -> torch.Tensor:
     """Mask the farther texel of neighbours whose connecting segment leaves the surface.
@@ -981,16 +1144,19 @@ def _tangent_normals(normal_world: torch.Tensor, rotation: torch.Tensor) -> torc
     return torch.einsum("fhwc,fac->fahw", normal_world, basis)
 
 
-def _faces_from_layers(depth, keep, color, normal, dtype) -> list[ReliefTexture]:
+def _faces_from_layers(depth, keep, color, normal, dtype, offset=None) -> list[ReliefTexture]:
     disp = torch.where(keep, depth, torch.ones_like(depth)).clamp(0, 1)[:, None]
     mask = keep[:, None]
     color = torch.where(mask, color, torch.zeros_like(color))
+    if offset is not None:
+        offset = torch.where(mask, offset, torch.zeros_like(offset)).clamp(-1, 1)
     faces = []
     for k in range(6):
         n = None if normal is None else torch.where(mask[k], normal[k],
                                                     torch.zeros_like(normal[k]))[None].to(dtype)
+        o = None if offset is None else offset[k][None].to(dtype)
         faces.append(ReliefTexture(color[k][None].to(dtype), disp[k][None].to(dtype), n,
-                                   mask[k][None]))
+                                   mask[k][None], o))
     return faces
 
 
@@ -998,7 +1164,7 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
                     rotation=None, resolution: int | tuple[int, int] = 64,
                     color_fn: Callable[[torch.Tensor], torch.Tensor] | None = None,
                     normals: bool = False, steps: int | None = None, bisections: int = 30,
-                    cut_gaps: bool = True, extend_rim: bool = True,
+                    cut_gaps: bool = True, extend_rim: bool | str = "subtexel",
                     dtype: torch.dtype = torch.float32) -> ReliefObject:
     """Build a :class:`ReliefObject` from an implicit surface by orthographic depth rendering.
 
@@ -1029,9 +1195,14 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
         cut_gaps: mask the farther texel at depth discontinuities (a neighbour segment that
             leaves the surface by more than half a texel), so the renderer draws no walls
             through empty space.
-        extend_rim: add the empty texels beside the silhouette whose ray grazes the surface
-            within half a texel, at the depth of closest approach, so a face's surface ends
-            within half a texel of the true silhouette rather than up to one texel inside.
+        extend_rim: ``"subtexel"`` (default): every empty texel beside a hit becomes a rim
+            vertex on the silhouette (found by bisection along the texel grid lines to its
+            hit neighbours), carried as a lateral vertex offset (``ReliefTexture.offset``)
+            that ``method="mesh"`` draws, so each face ends on its silhouette between texel
+            centres. ``True``: the texels whose ray grazes the surface within half a texel
+            are added at their centres, at the depth of closest approach (the face ends
+            within half a texel of the silhouette on either side, no offsets). ``False``:
+            the face ends at its last hit texel (up to a texel inside).
         dtype: dtype of the textures and box.
 
     Returns:
@@ -1065,7 +1236,19 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
     direction = inward * length[:, None]  # (6, 3) full-extent inward rays
     spacing_u, spacing_v = _texel_spacing(half, size)
     eps = 1e-4 * float(half.min())
-    if extend_rim:
+    if extend_rim not in (True, False, "subtexel"):
+        V.fail(op, "extend_rim", '"subtexel", True or False', repr(extend_rim))
+    offset = None
+    if extend_rim == "subtexel":
+        _, S, T = face_axes(torch.float64)
+        step_u = (2 * half * S / size[1]) @ rot.T  # (6, 3) world step of one texel along u
+        step_v = (2 * half * T / size[0]) @ rot.T
+        depth, hit, offset = _subtexel_rim(op, sdf, start, direction, (step_u, step_v), depth,
+                                           hit, 0.5 * torch.minimum(spacing_u, spacing_v),
+                                           steps, eps)
+        start = (start + offset[:, 0, :, :, None] * step_u[:, None, None, :]
+                 + offset[:, 1, :, :, None] * step_v[:, None, None, :])
+    elif extend_rim:
         depth, hit = _extend_rim(op, sdf, start, direction, depth, hit,
                                  0.5 * torch.minimum(spacing_u, spacing_v), steps, eps)
     points = start + depth[..., None] * direction[:, None, None, :]
@@ -1083,7 +1266,7 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
         grad = _gradient(op, sdf, flat, eps)
         grad = grad / grad.norm(dim=-1, keepdim=True).clamp_min(1e-300)
         normal = _tangent_normals(grad.reshape(6, *size, 3), rot)
-    faces = _faces_from_layers(depth, keep, color, normal, dtype)
+    faces = _faces_from_layers(depth, keep, color, normal, dtype, offset)
     return ReliefObject(center.to(dtype), half.to(dtype), rot.to(dtype), faces)
 
 

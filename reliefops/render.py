@@ -246,7 +246,7 @@ def _within_margin(plane: torch.Tensor, hit: torch.Tensor, margin: int,
 
 def _mesh_torch(tex, frame, cam, front, near, batch):
     """The warped texel grid projected to the view and rasterised (any device)."""
-    points, attributes, valid_v = _vertex_points(tex, frame, batch)
+    points, attributes, valid_v = _vertex_points(tex, frame, batch, lateral=True)
     pixels, z = _fetch.project_points(points, cam)
     # Homogeneous pixels K (R X + t): a triangle with vertices behind the near plane is drawn
     # where it is in front of the camera from these (its vertices there have no pixel).
@@ -270,16 +270,21 @@ def _mesh_torch(tex, frame, cam, front, near, batch):
     return values, depth, mask
 
 
-def _vertex_points(tex, frame, batch):
+def _vertex_points(tex, frame, batch, lateral=False):
     """World points ``X(u, v, d) = origin + (u / W) u_axis + (v / H) v_axis + d height`` of the
-    texel vertex grid, with its attributes ``(u, v, d)`` and validity."""
+    texel vertex grid, with its attributes ``(u, v, d)`` and validity.  ``lateral`` (the
+    mesh): the texture's ``offset``, if any, moves the vertices' ``(u, v)`` (not their
+    attributes)."""
     height, width = tex.size
     coords_v, disp_v, valid_v = _prewarp.texel_vertex_grid(tex)
     disp_v = V.broadcast_batch(disp_v, batch)
     valid_v = V.broadcast_batch(valid_v, batch)
+    place = coords_v
+    if lateral and tex.offset is not None:
+        place = coords_v + V.broadcast_batch(_prewarp.vertex_offsets(tex.offset), batch)
     points = (frame.origin[:, :, None, None]
-              + (coords_v[:, 0:1] / width) * frame.u_axis[:, :, None, None]
-              + (coords_v[:, 1:2] / height) * frame.v_axis[:, :, None, None]
+              + (place[:, 0:1] / width) * frame.u_axis[:, :, None, None]
+              + (place[:, 1:2] / height) * frame.v_axis[:, :, None, None]
               + disp_v * frame.height[:, :, None, None])
     attributes = torch.cat([V.broadcast_batch(coords_v, batch), disp_v], dim=1)
     return points, attributes, valid_v
@@ -390,9 +395,10 @@ def _fused_cpu(method, tex, frame, cam, batch, sign, color=None, cull_sign=1.0):
 
     out_dtype = np.float64 if tex.dtype == torch.float64 else np.float32
     if method == "mesh":
+        offset = None if tex.offset is None else tex.offset.detach().numpy()
         out, grid, mask = _raster_cpu.render_mesh(
             disp, valid, coeffs, front, cam.size, near, out_dtype,
-            threads=torch.get_num_threads(), fetch=fetch)
+            threads=torch.get_num_threads(), fetch=fetch, offset=offset)
     else:
         # Depth where each pixel's ray reaches the displacement found: the ray of pixel p at
         # unit camera depth changes height at the rate q . p, q = n R^T K^-1 with n the

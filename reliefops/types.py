@@ -68,6 +68,11 @@ class ReliefTexture:
             y along ``v_axis``, z along ``height``); normalised on use.
         mask: optional ``(B, 1, H, W)`` bool, False where the texel is empty (never drawn,
             never stretched into).
+        offset: optional ``(B, 2, H, W)`` lateral vertex offsets in texels (``u`` first), each
+            in ``[-1, 1]``: ``method="mesh"`` places the vertex of texel ``(u, v)`` at
+            ``(u + offset_u, v + offset_v)`` (its displacement and attributes unchanged), so a
+            rim can end between texel centres (:func:`reliefops.objects.object_from_sdf`
+            puts a face's rim vertices on the silhouette). The other methods ignore it.
 
     Texel ``(row i, col j)`` has its centre at ``(u, v) = (j + 0.5, i + 0.5)``.
 
@@ -81,6 +86,7 @@ class ReliefTexture:
     displacement: torch.Tensor
     normal: torch.Tensor | None = None
     mask: torch.Tensor | None = None
+    offset: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         op = "ReliefTexture"
@@ -113,10 +119,20 @@ class ReliefTexture:
                 V.fail(op, "mask", f"of spatial size {tuple(color.shape[-2:])} like `color`",
                        f"shape {tuple(mask.shape)}")
             sizes["mask"] = mask.shape[0]
+        if self.offset is not None:
+            offset = V.check_image(op, "offset", self.offset, channels=2)
+            if tuple(offset.shape[-2:]) != tuple(color.shape[-2:]):
+                V.fail(op, "offset", f"of spatial size {tuple(color.shape[-2:])} like `color`",
+                       f"shape {tuple(offset.shape)}")
+            V.check_finite(op, "offset", offset)
+            if offset.numel() and float(offset.abs().max()) > 1.0:
+                V.fail(op, "offset", "within [-1, 1] texels (a vertex stays within its cells)",
+                       f"max |offset| {float(offset.abs().max()):.4g}")
+            sizes["offset"] = offset.shape[0]
         V.check_batch(op, sizes)
         # Every op takes its dtype from the texture and mixes the fields in one computation:
         # a float64 displacement under float32 colour would silently change the output dtype.
-        for name in ("displacement", "normal", "mask"):
+        for name in ("displacement", "normal", "mask", "offset"):
             value = getattr(self, name)
             if value is None:
                 continue
@@ -132,7 +148,7 @@ class ReliefTexture:
     def batch(self) -> int:
         """The batch size (the fields' common batch size; a field of batch 1 broadcasts)."""
         sizes = [self.color.shape[0], self.displacement.shape[0]]
-        sizes += [t.shape[0] for t in (self.normal, self.mask) if t is not None]
+        sizes += [t.shape[0] for t in (self.normal, self.mask, self.offset) if t is not None]
         return _common_batch(sizes)
 
     @property
@@ -158,7 +174,7 @@ class ReliefTexture:
                 return moved.to(torch.bool)
             return t.to(*args, **kwargs)
         return _trusted(ReliefTexture, move(self.color), move(self.displacement),
-                        move(self.normal), move(self.mask, keep_dtype=True))
+                        move(self.normal), move(self.mask, keep_dtype=True), move(self.offset))
 
 
 @dataclass

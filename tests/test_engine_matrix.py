@@ -81,3 +81,64 @@ def test_compiled_reflection_equals_torch_shading(method, handedness, side):
     torch.testing.assert_close(fused.normal[both.expand_as(fused.normal)],
                                shaded.normal.detach()[both.expand_as(shaded.normal)],
                                rtol=0, atol=1e-9)
+
+
+def _with_offsets(tex: ro.ReliefTexture, seed: int = 5) -> ro.ReliefTexture:
+    """``tex`` with a mask (a hole and a ragged border strip) and lateral vertex offsets:
+    random within half a texel everywhere, and rim vertices on the border rows and columns
+    moved inward (the ring's rule), with some texels at exactly zero."""
+    gen = torch.Generator().manual_seed(seed)
+    h, w = tex.size
+    offset = (torch.rand(1, 2, h, w, generator=gen, dtype=torch.float64) - 0.5) * 0.9
+    offset[:, :, 3:6, 4:9] = 0.0
+    offset[:, 1, 0, ::2] = 0.7  # top row: moved inward (the ring follows)
+    offset[:, 1, -1, 1::3] = -0.6
+    offset[:, 0, ::3, 0] = 0.4
+    offset[:, 0, 1::2, -1] = -0.8
+    mask = torch.ones(1, 1, h, w, dtype=torch.bool)
+    mask[:, :, h // 2 - 2:h // 2 + 1, w // 2:w // 2 + 3] = False
+    mask[:, :, -2:, :: 4] = False
+    return ro.ReliefTexture(tex.color, tex.displacement, tex.normal, mask,
+                            offset.to(tex.dtype))
+
+
+@pytest.mark.parametrize(("handedness", "side", "margin", "batch", "dtype"), MATRIX,
+                         ids=lambda x: str(x).replace("torch.", ""))
+def test_compiled_equals_torch_reference_with_vertex_offsets(handedness, side, margin, batch,
+                                                             dtype):
+    """Lateral vertex offsets (object rims between texel centres) move the same vertices in
+    the fused mesh kernel and the torch mesh, ring rule included."""
+    world = _world(handedness, side, batch, dtype)
+    tex = _with_offsets(world.tex)
+
+    def render(t):
+        return ro.render(t, world.frame, world.cam, method="mesh", side=side, margin=margin)
+
+    kernel = render(tex)
+    with mock.patch.object(_raster_cpu, "AVAILABLE", False):
+        reference = render(tex)
+        plain = render(ro.ReliefTexture(tex.color, tex.displacement, tex.normal, tex.mask))
+    figures = agreement(kernel, reference)
+    assert figures["common"] > 100 * batch, figures
+    precise = dtype == torch.float64
+    assert figures["mask"] <= (1e-3 if precise else 3e-3), figures
+    assert figures["coords_p99"] <= (1e-9 if precise else 1e-3), figures
+    assert figures["depth"] <= (1e-6 if precise else 1e-3), figures
+    # the offsets do move the surface
+    assert agreement(reference, plain)["mask"] > 1e-3
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_zero_vertex_offsets_draw_the_plain_mesh_bit_for_bit(dtype):
+    """All-zero offsets and none draw the same picture, bit for bit, in the fused kernel
+    (whose default path is the one without offsets) and in the torch mesh."""
+    world = _world("left", "front", 3, dtype)
+    tex = world.tex
+    zero = ro.ReliefTexture(tex.color, tex.displacement, tex.normal, tex.mask,
+                            torch.zeros(1, 2, *tex.size, dtype=dtype))
+    for available in (True, False):
+        with mock.patch.object(_raster_cpu, "AVAILABLE", available):
+            a = ro.render(tex, world.frame, world.cam)
+            b = ro.render(zero, world.frame, world.cam)
+        for name in ("color", "depth", "mask", "coords"):
+            assert torch.equal(getattr(a, name).nan_to_num(7.0), getattr(b, name).nan_to_num(7.0))

@@ -326,7 +326,8 @@ def test_batched_objects_and_float32_float64():
                         torch.cat([a.rotation, b.rotation]),
                         [ReliefTexture(torch.cat([fa.color, fb.color]),
                                        torch.cat([fa.displacement, fb.displacement]), None,
-                                       torch.cat([fa.mask, fb.mask]))
+                                       torch.cat([fa.mask, fb.mask]),
+                                       torch.cat([fa.offset, fb.offset]))
                          for fa, fb in zip(a.faces, b.faces, strict=True)])
     cam = ring_cameras([0, 0, 0], 3.0, (48, 48), 50.0, elevations=(20.0,), azimuths=2)
     cam = cam.expand(cam.batch)
@@ -376,6 +377,7 @@ def test_save_load_round_trip_bit_exact(tmp_path):
     for a, b in zip(obj.faces, back.faces, strict=True):
         assert torch.equal(a.color, b.color) and torch.equal(a.displacement, b.displacement)
         assert torch.equal(a.mask, b.mask) and torch.equal(a.normal, b.normal)
+        assert a.offset is not None and torch.equal(a.offset, b.offset)
     for name in ("center", "half_extents", "rotation"):
         assert torch.equal(getattr(obj, name), getattr(back, name))
     # Every part is also a framed relief texture for the relief reader.

@@ -71,13 +71,14 @@ def built():
 
 
 # name: (IoU min, PSNR min over views, IoU min outside the half-texel rim band). Measured
-# after / before the held-surface fix (IoU min): two_spheres 0.9873 / 0.9868 (45.1 / 41.8
-# dB), tilted 0.9848 / 0.9654, torus 0.9564 / 0.9359, slot_block 0.9494 / 0.8867,
-# window_box 1.0000 / 0.9727. Outside the rim band (tests.analytic.rim_band): two_spheres
-# 0.9942, tilted 0.9961, torus 0.9711 (the inner equator band), slot_block 0.9774 (cracks
-# along its sharp outer edges), window_box 1.0000.
-BARS = {"two_spheres": (0.985, 30.0, 0.99), "two_spheres_tilted": (0.98, 30.0, 0.99),
-        "torus": (0.95, 30.0, 0.97), "slot_block": (0.94, 30.0, 0.975),
+# with rim vertices on the silhouette (object_from_sdf(extend_rim="subtexel"), the default),
+# IoU min / outside the band / PSNR min: two_spheres 0.9947 / 1.0000 / 60.2 dB, tilted
+# 0.9925 / 0.9980 / 43.5, torus 0.9945 / 0.9977 / 39.3, slot_block 0.9966 / 0.9965 / 39.4,
+# window_box 1.0000 / 1.0000 / 42.0. With rims at texel centres (extend_rim=True, before):
+# 0.9873 / 0.9942, 0.9848 / 0.9961, 0.9564 / 0.9711, 0.9494 / 0.9774, 1.0000 / 1.0000; and
+# before the held-surface fix: 0.9868, 0.9654, 0.9359, 0.8867, 0.9727.
+BARS = {"two_spheres": (0.99, 30.0, 0.995), "two_spheres_tilted": (0.99, 30.0, 0.995),
+        "torus": (0.99, 30.0, 0.995), "slot_block": (0.99, 30.0, 0.99),
         "window_box": (0.995, 30.0, 0.995)}
 
 
@@ -97,7 +98,9 @@ def test_nonconvex_objects_on_the_held_surface(built, name):
     band = A.rim_band(cam, shape["rays"], texel=texel, **shape["box"])
     banded = A.held_metrics(out, truth, held, truth_color(truth), exclude=band)
     assert float(banded["iou"].min()) >= band_bar, (name, banded["iou"])
-    assert bool((banded["iou"] >= m["iou"] - 1e-12).all())
+    # With rims on the silhouette the few errors left are no longer concentrated in the
+    # band: leaving it out may lower a view's IoU a little (slot_block: 0.9966 -> 0.9965).
+    assert bool((banded["iou"] >= m["iou"] - 2e-3).all()), (banded["iou"], m["iou"])
 
 
 def test_rim_band_is_the_silhouette_within_half_a_texel():
@@ -183,6 +186,10 @@ def _chosen_uncached(obj, cam):
     points = ob.face_points(obj)
     quality = ob.face_sampling(obj).to(points.dtype)
     normal = ob._texel_normals(points, ob._frame_tensors(obj)[3].to(points.dtype))
+    offset = obj.stacked_offsets()
+    if offset is not None:  # rim vertices on the silhouette never call for their face
+        rim = (offset != 0).any(dim=2, keepdim=True)
+        normal = torch.where(rim, torch.full_like(normal, float("nan")), normal)
     held = ob._faces_holding(obj, points, quality, ob._HOLD_QUALITY)
     eye = cam.center.to(points.dtype).expand(batch, 3)
     to_eye = eye[:, None, :, None, None] - points
@@ -199,8 +206,8 @@ def test_face_choice_cache_matches_recomputation_and_follows_edits(built):
     chosen = ob.chosen_faces(obj, cam)
     assert torch.equal(chosen, _chosen_uncached(obj, cam))
     assert bool((chosen[:, 3] & ~ob.visible_faces(obj, cam)[:, 3]).any())  # an extra face
-    faces = [ReliefTexture(f.color.clone(), f.displacement.clone(), None, f.mask.clone())
-             for f in obj.faces]
+    faces = [ReliefTexture(f.color.clone(), f.displacement.clone(), None, f.mask.clone(),
+                           f.offset.clone()) for f in obj.faces]
     copy = ob.ReliefObject(obj.center.clone(), obj.half_extents.clone(), obj.rotation.clone(),
                            faces)
     assert torch.equal(ob.chosen_faces(copy, cam), chosen)
@@ -211,8 +218,69 @@ def test_face_choice_cache_matches_recomputation_and_follows_edits(built):
     # A batch of two objects (the torus and the edited copy), one camera each.
     two = ob.ReliefObject(obj.center, obj.half_extents, obj.rotation, [
         ReliefTexture(torch.cat([a.color, b.color]), torch.cat([a.displacement, b.displacement]),
-                      None, torch.cat([a.mask, b.mask])) for a, b in zip(obj.faces, faces,
-                                                                         strict=True)])
+                      None, torch.cat([a.mask, b.mask]), torch.cat([a.offset, b.offset]))
+        for a, b in zip(obj.faces, faces, strict=True)])
     one = cam.expand(cam.batch)
     pair = Camera(one.K[7:9], one.R[7:9], one.t[7:9], cam.size)
     assert torch.equal(ob.chosen_faces(two, pair), _chosen_uncached(two, pair))
+
+
+def test_subtexel_rim_vertices_lie_on_the_silhouette():
+    """``extend_rim="subtexel"``: every empty texel beside a hit becomes a rim vertex moved
+    (less than a texel, toward its hit neighbours) onto the surface, and the faces end there:
+    the rendered silhouettes lose the half-texel overshoot of rims at texel centres."""
+    shape = A.nonconvex_shapes()["torus"]
+    obj = object_from_sdf(shape["sdf"], resolution=32, dtype=torch.float64, **shape["box"])
+    texel = 2 * max(shape["box"]["half_extents"]) / 32
+    points = ob.face_points(obj)  # the vertices, offsets included
+    offset = obj.stacked_offsets()
+    mask = obj.stacked()[3]
+    rim = mask[:, :, 0] & (offset != 0).any(dim=2)
+    assert int(rim.sum()) > 200 and float(offset.abs().max()) <= 1.0
+    assert not bool((offset != 0).any(dim=2)[~mask[:, :, 0]].any())
+    on_rim = points.permute(0, 1, 3, 4, 2)[rim]
+    dist = shape["sdf"](on_rim.reshape(-1, 3)).abs()
+    assert float(dist.max()) < 0.01 * texel
+    # rim vertices are where the face's ray grazes the surface: sampling quality 0
+    assert float(ob.face_sampling(obj)[rim[:, :, None]].max()) == 0.0
+    # without offsets (rims at texel centres) the same vertices would lie up to a texel off
+    centred = object_from_sdf(shape["sdf"], resolution=32, dtype=torch.float64,
+                              extend_rim=True, **shape["box"])
+    assert centred.faces[0].offset is None
+    with pytest.raises(ReliefValueError, match="extend_rim"):
+        object_from_sdf(shape["sdf"], resolution=8, extend_rim="yes", **shape["box"])
+
+
+def test_vertex_offsets_move_the_mesh_and_the_ring_follows_a_rim():
+    """A flat relief whose first row is a rim vertex moved 0.6 texel inward: the mesh starts
+    there (the border ring sits on that vertex instead of the quad's border), in the fused
+    kernel and the torch mesh alike; coords (attributes) stay the texels'."""
+    from unittest import mock
+
+    from reliefops.ops import _raster_cpu
+
+    h = w = 8
+    color = torch.rand(1, 3, h, w, dtype=torch.float64)
+    disp = torch.full((1, 1, h, w), 0.5, dtype=torch.float64)
+    offset = torch.zeros(1, 2, h, w, dtype=torch.float64)
+    offset[:, 1, 0] = 0.6
+    frame = ReliefFrame.from_quad([0.0, 0.0, 0.0], (1.0, 1.0), height_scale=0.2).to(
+        torch.float64)
+    K = torch.tensor([[200.0, 0, 99.5], [0, 200.0, 99.5], [0, 0, 1]], dtype=torch.float64)
+    cam = Camera.look_at([[0.0, 0.0, -3.0]], [[0.0, 0.0, 0.0]], [[0.0, -1.0, 0.0]], K,
+                         (200, 200))
+    plain = render(ReliefTexture(color, disp), frame, cam)
+    moved = render(ReliefTexture(color, disp, offset=offset), frame, cam)
+    with mock.patch.object(_raster_cpu, "AVAILABLE", False):
+        moved_torch = render(ReliefTexture(color, disp, offset=offset), frame, cam)
+    assert torch.equal(moved.mask, moved_torch.mask)
+    # the quad's v = 0 .. 1.1 texels (the first row's vertex at 0.5 + 0.6) are not drawn
+    rows = moved.mask[0, 0].any(dim=1).nonzero()[:, 0]
+    rows_plain = plain.mask[0, 0].any(dim=1).nonzero()[:, 0]
+    texel_px = float(plain.mask[0, 0].any(dim=1).sum()) / h
+    lost = float(rows.numel() - rows_plain.numel())
+    assert abs(-lost - 1.1 * texel_px) <= 1.5, (lost, texel_px)
+    with pytest.raises(ReliefValueError, match="offset"):
+        ReliefTexture(color, disp, offset=offset * 2)
+    with pytest.raises(ReliefValueError, match="offset"):
+        ReliefTexture(color, disp, offset=offset[:, :1])

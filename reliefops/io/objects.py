@@ -5,7 +5,8 @@ Convention (the object EXR):
     order +X, -X, +Y, -Y, +Z, -Z, float32, ZIP compression (lossless). Each part has the
     channels of a relief EXR (:mod:`reliefops.io.relief`): colour (``R, G, B`` ...),
     ``displacement`` (inward depth, fraction of the box's extent), ``mask`` (1 = texel
-    exists) and optionally ``N.x, N.y, N.z``. Header attributes of every part:
+    exists) and optionally ``N.x, N.y, N.z`` and the mesh's lateral vertex offsets
+    ``offset.u, offset.v`` (``ReliefTexture.offset``). Header attributes of every part:
 
     =========================  ==========================================================
     ``name``                   the face, ``"+X"`` ... ``"-Z"`` (the EXR part name)
@@ -36,6 +37,7 @@ from reliefops.io._core import atomic_path, check_readable, replace_when_done
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.relief import (
     NORMAL_CHANNELS,
+    OFFSET_CHANNELS,
     _find_color,
     color_channel_names,
     frame_attributes,
@@ -68,6 +70,9 @@ def _face_pixels(tex: ReliefTexture) -> tuple[np.ndarray, list[str]]:
                                                                  dtype=torch.bool)
     planes.append(plane(mask.float()))
     names.append("mask")
+    if tex.offset is not None:
+        planes.append(plane(tex.offset))
+        names += list(OFFSET_CHANNELS)
     return np.ascontiguousarray(np.concatenate(planes, axis=-1)), names
 
 
@@ -194,10 +199,12 @@ def load_object(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
                 return t.to(dtype=dtype, device=device)
 
             has_normal = all(n in index for n in NORMAL_CHANNELS)
+            has_offset = all(n in index for n in OFFSET_CHANNELS)
             try:
                 faces.append(ReliefTexture(plane(color_names), plane(["displacement"]),
                                            plane(list(NORMAL_CHANNELS)) if has_normal else None,
-                                           plane(["mask"]) > 0.5))
+                                           plane(["mask"]) > 0.5,
+                                           plane(list(OFFSET_CHANNELS)) if has_offset else None))
             except (V.ReliefValueError, V.ReliefTypeError) as err:
                 raise ReliefIOError(path, f"face {FACE_NAMES[k]} is not a valid relief "
                                     f"texture: {err}") from None

@@ -50,6 +50,8 @@ __all__ = ["save_relief", "load_relief", "load_relief_images", "color_channel_na
            "frame_attributes", "frame_from_spec"]
 
 NORMAL_CHANNELS = ("N.x", "N.y", "N.z")
+# lateral vertex offsets of the mesh (ReliefTexture.offset), texels
+OFFSET_CHANNELS = ("offset.u", "offset.v")
 FRAME_FIELDS = ("origin", "u_axis", "v_axis", "height")
 
 
@@ -150,6 +152,9 @@ def save_relief(path: str | os.PathLike, tex: ReliefTexture,
     if tex.mask is not None:
         planes.append(_single(op, "tex.mask", tex.mask.float()))
         names.append("mask")
+    if tex.offset is not None:
+        planes.append(_single(op, "tex.offset", tex.offset))
+        names += list(OFFSET_CHANNELS)
     attributes: dict[str, object] = {"reliefops:kind": "relief", "reliefops:version": 1}
     if frame is not None:
         attributes.update(frame_attributes(frame))
@@ -195,9 +200,11 @@ def load_relief(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
         return tensor.to(dtype=dtype, device=device)
 
     mask = plane(["mask"]) > 0.5 if "mask" in index else None
+    offset = (plane(list(OFFSET_CHANNELS)) if all(n in index for n in OFFSET_CHANNELS)
+              else None)
     try:
         tex = ReliefTexture(plane(color_names), plane(["displacement"]),
-                            plane(list(NORMAL_CHANNELS)) if present else None, mask)
+                            plane(list(NORMAL_CHANNELS)) if present else None, mask, offset)
     except (V.ReliefValueError, V.ReliefTypeError) as err:
         raise ReliefIOError(path, f"holds an invalid relief texture: {err}") from None
     return tex, frame_from_spec(path, spec, dtype, device)

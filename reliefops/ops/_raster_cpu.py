@@ -617,8 +617,22 @@ def _draw_cells(cells, count, along_ad, x0, y0, w0, d0, x1, y1, w1, d1, us, va, 
                              front, ho, wo, out_u, out_v, out_d, best_w)
 
 
+@_njit_inline
+def _ring_offset(offset, edge, side):
+    """The offset across the border of a ring vertex whose edge texel has ``offset`` across
+    it (:func:`reliefops.ops.prewarp.vertex_offsets`): on the border (0), or, where the edge
+    texel's vertex is moved, on that vertex (``edge`` +0.5 for the first ring, -0.5 for the
+    last; clamped to the border on ``side``)."""
+    if offset == 0.0:
+        return 0.0
+    if side < 0:
+        return max(offset + edge, 0.0)
+    return min(offset + edge, 0.0)
+
+
 @_njit
-def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):  # noqa: C901
+def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
+                 offset):
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
     disp: (Bd, H, W) displacement (float32 or float64);
@@ -633,6 +647,9 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
     ``padding_mode="border"``) and far outside the image where empty, so
     ``padding_mode="zeros"`` fetches exactly 0 there.
     mask: (B, 1, ho, wo) bool, on return True where something was drawn.
+    offset: (Bo, 2, H, W) lateral vertex offsets in texels (Bo = 0: none): the vertex of
+    texel (u, v) is projected at (u + offset_u, v + offset_v), its attributes unchanged; the
+    border ring as :func:`reliefops.ops.prewarp.vertex_offsets`.
 
     The vertex grid (texel centres plus the quad's border ring) is projected one row at a
     time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
@@ -666,6 +683,8 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
     box_c0, box_c1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
     cells, cells_ad = np.empty(wv, np.int64), np.empty(wv, np.int64)
     diagonal = np.empty(wv, np.bool_)  # per cell of a row: split along A-D
+    bo = offset.shape[0]
+    off_u, off_v = np.zeros(wv), np.zeros(wv)  # a vertex row's offsets (ring rules applied)
     for b in range(batch):
         cb = coeffs[b]
         bb = b if bd > 1 else 0
@@ -688,19 +707,53 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
             # Branch-free, so that the compiler vectorises the row (w = 0 marks a vertex
             # behind the near plane; its x, y keep the homogeneous components, which the
             # 2D path never reads but the triangles crossing the plane do).
-            for j in range(wv):
-                d = drow[min(max(j - 1, 0), width - 1)]
-                u = us[j]
-                hx = bx + u * cb[1, 0] + d * cb[3, 0]
-                hy = by + u * cb[1, 1] + d * cb[3, 1]
-                hz = bz + u * cb[1, 2] + d * cb[3, 2]
-                inv_z = 1.0 / hz if hz > near else 0.0
-                scale = inv_z if hz > near else 1.0
-                x1[j] = hx * scale
-                y1[j] = hy * scale
-                w1[j] = inv_z
-                d1[j] = d
-                hz1[j] = hz
+            if bo == 0:
+                for j in range(wv):
+                    d = drow[min(max(j - 1, 0), width - 1)]
+                    u = us[j]
+                    hx = bx + u * cb[1, 0] + d * cb[3, 0]
+                    hy = by + u * cb[1, 1] + d * cb[3, 1]
+                    hz = bz + u * cb[1, 2] + d * cb[3, 2]
+                    inv_z = 1.0 / hz if hz > near else 0.0
+                    scale = inv_z if hz > near else 1.0
+                    x1[j] = hx * scale
+                    y1[j] = hy * scale
+                    w1[j] = inv_z
+                    d1[j] = d
+                    hz1[j] = hz
+            else:
+                # Lateral offsets: the row's offsets with the ring's rules first (a short
+                # loop with branches), then the same branch-free projection at the moved
+                # (u, v): x_h = base + (u + ou) cu + ov cv + d cd.
+                orow = offset[b if bo > 1 else 0]
+                for j in range(wv):
+                    jj = min(max(j - 1, 0), width - 1)
+                    ou = float(orow[0, ti, jj])
+                    ov = float(orow[1, ti, jj])
+                    if j == 0:
+                        ou = _ring_offset(ou, 0.5, -1)
+                    elif j == wv - 1:
+                        ou = _ring_offset(ou, -0.5, 1)
+                    if row == 0:
+                        ov = _ring_offset(ov, 0.5, -1)
+                    elif row == hv - 1:
+                        ov = _ring_offset(ov, -0.5, 1)
+                    off_u[j] = ou
+                    off_v[j] = ov
+                for j in range(wv):
+                    d = drow[min(max(j - 1, 0), width - 1)]
+                    u = us[j] + off_u[j]
+                    ov = off_v[j]
+                    hx = bx + u * cb[1, 0] + d * cb[3, 0] + ov * cb[2, 0]
+                    hy = by + u * cb[1, 1] + d * cb[3, 1] + ov * cb[2, 1]
+                    hz = bz + u * cb[1, 2] + d * cb[3, 2] + ov * cb[2, 2]
+                    inv_z = 1.0 / hz if hz > near else 0.0
+                    scale = inv_z if hz > near else 1.0
+                    x1[j] = hx * scale
+                    y1[j] = hy * scale
+                    w1[j] = inv_z
+                    d1[j] = d
+                    hz1[j] = hz
             if bm > 0:  # masked-out texels are unusable vertices too
                 mrow = valid_tex[b if bm > 1 else 0, ti]
                 for j in range(wv):
@@ -788,7 +841,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask):
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
                 front: np.ndarray, size: tuple[int, int], near: float, dtype=np.float64,
-                threads: int = 1, fetch=None):
+                threads: int = 1, fetch=None, offset: np.ndarray | None = None):
     """Run the fused mesh kernel (and, given ``fetch``, the fetch of each chunk's views).
 
     Returns ``(out, grid, mask)``: ``out`` is ``(B, 4, ho, wo)`` of ``dtype`` with source ``u``,
@@ -807,10 +860,14 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     than the rasterisation of a 256x256 grid; every other output is written by the kernel's
     last pass, empty pixels included.  With ``threads > 1`` a batch is split into contiguous
     chunks rendered concurrently (the kernel releases the GIL; each chunk writes its own
-    slice of the outputs).
+    slice of the outputs).  ``offset``: None or ``(B, 2, H, W)`` lateral vertex offsets
+    (texels; see the kernel).
     """
     if valid_tex is None:
         valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
+    if offset is None:
+        offset = np.zeros((0, 2, 1, 1), dtype=disp.dtype)
+    offset = np.ascontiguousarray(offset)
     # float32 or float64 as given (a conversion would cost a pass over the texture)
     disp = np.ascontiguousarray(disp)
     valid_tex = np.ascontiguousarray(valid_tex, dtype=np.bool_)
@@ -820,7 +877,8 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
         _render_mesh(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
-                     front[b0:b1], ho, wo, float(near), out_part, grid_part, mask_part)
+                     front[b0:b1], ho, wo, float(near), out_part, grid_part, mask_part,
+                     chunk(offset, b0, b1))
 
     return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=True)
 

@@ -210,6 +210,29 @@ def texel_vertex_grid(tex: ReliefTexture) -> tuple[torch.Tensor, torch.Tensor, t
     return coords, disp, valid
 
 
+def vertex_offsets(offset: torch.Tensor) -> torch.Tensor:
+    """A texture's lateral vertex offsets ``(B, 2, H, W)`` on the vertex grid of
+    :func:`texel_vertex_grid`, ``(B, 2, H+2, W+2)``.
+
+    The border ring repeats its edge texel's offset along the border. Across it, a ring
+    vertex stays on the border, except where its edge texel's vertex is moved across the
+    border's direction (a rim vertex of a surface that ends inside the quad): there it sits
+    on that vertex (clamped to the border), so the rim ends at its vertices instead of being
+    stretched out to the border (the ring's cells are then degenerate, and not drawn).
+    """
+    ring = torch.nn.functional.pad(offset, (1, 1, 1, 1), mode="replicate")
+    ou, ov = ring[:, 0:1].clone(), ring[:, 1:2].clone()
+    zero = torch.zeros_like(ou[..., :, 0])
+    left, right = ou[..., :, 0], ou[..., :, -1]
+    ou[..., :, 0] = torch.where(left != 0, (left + 0.5).clamp_min(0.0), zero)
+    ou[..., :, -1] = torch.where(right != 0, (right - 0.5).clamp_max(0.0), zero)
+    zero = torch.zeros_like(ov[..., 0, :])
+    top, bottom = ov[..., 0, :], ov[..., -1, :]
+    ov[..., 0, :] = torch.where(top != 0, (top + 0.5).clamp_min(0.0), zero)
+    ov[..., -1, :] = torch.where(bottom != 0, (bottom - 0.5).clamp_max(0.0), zero)
+    return torch.cat([ou, ov], dim=1)
+
+
 def viewer_sign(side: str) -> int:
     """+1 for ``side="front"`` (camera on the side ``height`` points to, the surface seen
     from above), -1 for ``side="back"`` (camera on the other side: object faces whose

@@ -676,6 +676,12 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
 
     color, disp, normal, mask = obj.stacked()
     offset = obj.stacked_offsets()
+    if offset is not None and method != "mesh":
+        # Only the mesh draws vertices between texel centres: the other methods keep the rim
+        # vertices within half a texel of their centre (those extend_rim=True would add)
+        # where they are, at the silhouette's depth, and leave out the rest.
+        mask = mask & (offset.abs() <= 0.5).all(dim=2, keepdim=True)
+        offset = None
     tex_b = cam_index if color.shape[0] > 1 else torch.zeros_like(cam_index)
     off_b = None if offset is None else (cam_index if offset.shape[0] > 1
                                          else torch.zeros_like(cam_index))
@@ -977,17 +983,21 @@ def _extend_rim(op: str, sdf: Callable, start: torch.Tensor, direction: torch.Te
 
 
 def _ray_hits(op: str, sdf: Callable, origins: torch.Tensor, dirs: torch.Tensor,
-              fractions: torch.Tensor, chunk: int = 1 << 21) -> torch.Tensor:
+              fractions: torch.Tensor, block: int = 16) -> torch.Tensor:
     """Whether each ray ``origins + f dirs`` (``(N, 3)`` each, ``f`` the dense ``fractions``)
-    has a sample with ``sdf <= 0``."""
-    n, k = origins.shape[0], fractions.numel()
-    out = torch.zeros(n, dtype=torch.bool, device=origins.device)
-    step = max(1, chunk // k)
-    for lo in range(0, n, step):
-        o, d = origins[lo:lo + step], dirs[lo:lo + step]
-        pts = o[:, None, :] + fractions[None, :, None] * d[:, None, :]
-        values = _call_field(op, "sdf", sdf, pts.reshape(-1, 3), 0).reshape(o.shape[0], k)
-        out[lo:lo + step] = (values <= 0).any(dim=-1)
+    has a sample with ``sdf <= 0``; a block of depths at a time, over the rays not yet found
+    to hit (as :func:`_sdf_first_hit`)."""
+    out = torch.zeros(origins.shape[0], dtype=torch.bool, device=origins.device)
+    active = torch.arange(origins.shape[0], device=origins.device)
+    for lo in range(0, fractions.numel(), block):
+        if active.numel() == 0:
+            break
+        frac = fractions[lo:lo + block]
+        pts = origins[active, None, :] + frac[None, :, None] * dirs[active, None, :]
+        values = _call_field(op, "sdf", sdf, pts.reshape(-1, 3), 0).reshape(active.numel(), -1)
+        has = (values <= 0).any(dim=-1)
+        out[active[has]] = True
+        active = active[~has]
     return out
 
 
@@ -1031,7 +1041,7 @@ def _surface_depth(op: str, sdf: Callable, origins: torch.Tensor, dirs: torch.Te
 def _subtexel_rim(op: str, sdf: Callable, start: torch.Tensor, direction: torch.Tensor,
                   steps_uv: tuple[torch.Tensor, torch.Tensor], depth: torch.Tensor,
                   hit: torch.Tensor, tolerance: torch.Tensor, steps: int, eps: float,
-                  bisections: int = 16) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                  bisections: int = 12) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Rim vertices on the silhouette, between texel centres.
 
     Every empty texel with a hit 4-neighbour becomes a rim vertex: along the grid line to

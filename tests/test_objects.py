@@ -250,9 +250,9 @@ def test_box_object_is_exact_on_its_planes():
     """A box from its SDF: depth on its planes is exact to float precision.
 
     Known limitation, measured here: where two box faces meet at a sharp edge, each face's
-    texture stops within half a texel of the edge and no other face overlaps it, so seams
-    of up to one texel open along the box's edges (docs/objects.md); the silhouette IoU of
-    a 48-texel box in 64-px views is about 0.91-0.97, below the smooth shapes' 0.98.
+    texture ends at the edge (rim vertices on the silhouette) and no other face overlaps it
+    (docs/objects.md); the silhouette IoU of a 48-texel box in 64-px views is 0.95-1.00
+    (with rims at texel centres, extend_rim=True, seams up to a texel wide: 0.91-0.97).
     """
     center, half = [0.2, -0.1, 0.3], [0.25, 0.35, 0.3]
     obj = object_from_sdf(box_sdf(center, half), center, [0.5, 0.7, 0.6], resolution=FACE_RES,
@@ -261,7 +261,7 @@ def test_box_object_is_exact_on_its_planes():
                        dtype=torch.float64)
     out = render_object(obj, cam)
     depth, hit = box_truth(cam, center, half)
-    assert float(iou(out.mask, hit).min()) >= 0.9
+    assert float(iou(out.mask, hit).min()) >= 0.94
     from tests.analytic import Hit
 
     edges = depth_edges(Hit(depth, depth.expand(-1, 3, -1, -1), hit))

@@ -1022,14 +1022,18 @@ def _surface_depth(op: str, sdf: Callable, origins: torch.Tensor, dirs: torch.Te
         f2 = _distance(op, sdf, origins + m2[:, None] * dirs, eps)
         b = torch.where(f1 < f2, m2, b)
         a = torch.where(f1 < f2, a, m1)
-    refined = _distance(op, sdf, origins + (0.5 * (a + b))[:, None] * dirs, eps)
+    best = 0.5 * (a + b)
+    refined = _distance(op, sdf, origins + best[:, None] * dirs, eps)
     closest = torch.minimum(closest, refined)
     level = closest.clamp_min(0) + slack * tol
     near = dist <= level[:, None]
-    first = torch.argmax(near.to(torch.uint8), dim=-1)
-    hi = fractions[first]
+    # No dense sample that near (a ray grazing the surface between two samples): the
+    # refined closest point is, and the crossing lies between the sample before it and it.
+    sampled = near.any(dim=-1)
+    first = torch.where(sampled, torch.argmax(near.to(torch.uint8), dim=-1), at)
+    hi = torch.where(sampled, fractions[first], best)
     lo = fractions[(first - 1).clamp_min(0)]
-    lo = torch.where(first == 0, hi, lo)
+    lo = torch.where(sampled & (first == 0), hi, lo)
     for _ in range(30):
         mid = 0.5 * (lo + hi)
         ok = _distance(op, sdf, origins + mid[:, None] * dirs, eps) <= level

@@ -73,7 +73,7 @@ def built():
 # name: (IoU min, PSNR min over views, IoU min outside the half-texel rim band). Measured
 # with rim vertices on the silhouette (object_from_sdf(extend_rim="subtexel"), the default),
 # IoU min / outside the band / PSNR min: two_spheres 0.9947 / 1.0000 / 60.2 dB, tilted
-# 0.9925 / 0.9980 / 43.5, torus 0.9945 / 0.9977 / 39.3, slot_block 0.9966 / 0.9965 / 39.4,
+# 0.9944 / 1.0000 / 43.5, torus 0.9945 / 0.9977 / 39.3, slot_block 0.9966 / 0.9965 / 39.4,
 # window_box 1.0000 / 1.0000 / 42.0. With rims at texel centres (extend_rim=True, before):
 # 0.9873 / 0.9942, 0.9848 / 0.9961, 0.9564 / 0.9711, 0.9494 / 0.9774, 1.0000 / 1.0000; and
 # before the held-surface fix: 0.9868, 0.9654, 0.9359, 0.8867, 0.9727.

@@ -50,6 +50,7 @@ import torch
 
 from reliefops import _validation as V
 from reliefops._cache import TensorCache
+from reliefops.ops.cubemap import FACE_BASIS, FACE_NAMES
 from reliefops.ops.depth import zmin_stack
 from reliefops.types import (
     Camera,
@@ -75,14 +76,13 @@ __all__ = [
     "object_from_mesh",
 ]
 
-FACE_NAMES = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
-
-# OpenGL cube-map table: d_k(s, t) = M_k + a S_k + b T_k with a = 2s - 1, b = 2t - 1.
-_MAJOR = ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1))
-_S_AXIS = ((0, 0, -1), (0, 0, 1), (1, 0, 0), (1, 0, 0), (1, 0, 0), (-1, 0, 0))
-_T_AXIS = ((0, -1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1), (0, -1, 0), (0, -1, 0))
-_AXIS_OF_FACE = (0, 0, 1, 1, 2, 2)
-_SIGN_OF_FACE = (1, -1, 1, -1, 1, -1)
+# OpenGL cube-map table (reliefops.ops.cubemap's, the one copy): d_k(s, t) = M_k + a S_k
+# + b T_k with a = 2s - 1, b = 2t - 1; S, T and M are the columns of FACE_BASIS[k].
+_S_AXIS, _T_AXIS, _MAJOR = (tuple(tuple(row[col] for row in basis) for basis in FACE_BASIS)
+                            for col in range(3))
+# face k looks along axis k // 2, towards + for even k
+_AXIS_OF_FACE = tuple(k // 2 for k in range(6))
+_SIGN_OF_FACE = tuple(1 - 2 * (k % 2) for k in range(6))
 
 
 def face_axes(dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

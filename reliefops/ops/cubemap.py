@@ -49,6 +49,7 @@ from reliefops._cache import TensorCache
 
 __all__ = [
     "FACE_NAMES",
+    "FACE_BASIS",
     "check_faces",
     "check_directions",
     "direction_to_face",
@@ -70,9 +71,10 @@ __all__ = [
 
 FACE_NAMES = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
 
-# direction = _FACE_BASIS[face] @ (sc, tc, 1): the inverse of the major-axis table above
+# direction = FACE_BASIS[face] @ (sc, tc, 1): the inverse of the major-axis table above
 # (rows are x, y, z; columns the coefficients of sc, tc and the constant major component).
-_FACE_BASIS = (
+# The one copy of the cube's face table: reliefops.objects lays its faces out by it too.
+FACE_BASIS = (
     ((0, 0, 1), (0, -1, 0), (-1, 0, 0)),   # +X: ( 1, -tc, -sc)
     ((0, 0, -1), (0, -1, 0), (1, 0, 0)),   # -X: (-1, -tc,  sc)
     ((1, 0, 0), (0, 0, 1), (0, 1, 0)),     # +Y: (sc,   1,  tc)
@@ -222,7 +224,7 @@ def face_to_direction(face, s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         V.fail("face_to_direction", "face", "in 0..5 (+X, -X, +Y, -Y, +Z, -Z)",
                f"values in [{int(face.min())}, {int(face.max())}]")
     face, s, t = torch.broadcast_tensors(face.long(), s, t.to(s.dtype))
-    basis = torch.tensor(_FACE_BASIS, dtype=s.dtype, device=s.device)[face]  # (..., 3, 3)
+    basis = torch.tensor(FACE_BASIS, dtype=s.dtype, device=s.device)[face]  # (..., 3, 3)
     coeff = torch.stack([2 * s - 1, 2 * t - 1, torch.ones_like(s)], dim=-1)  # (..., 3)
     directions = (basis * coeff[..., None, :]).sum(-1)                        # (..., 3)
     if directions.ndim == 1:
@@ -254,7 +256,7 @@ def face_directions(size: int, *, dtype=torch.float32, device=None) -> torch.Ten
 
 def _face_coords_on(face: torch.Tensor, directions: torch.Tensor):
     """``(s, t)`` of ``directions`` (..., 3) projected onto the given faces (no argmax)."""
-    basis = torch.tensor(_FACE_BASIS, dtype=directions.dtype)[face]  # (..., 3, 3)
+    basis = torch.tensor(FACE_BASIS, dtype=directions.dtype)[face]  # (..., 3, 3)
     # basis is orthogonal with +-1 entries: its transpose inverts it.
     coeff = (basis.transpose(-1, -2) * directions[..., None, :]).sum(-1)  # (sc, tc, ma)
     return 0.5 * (coeff[..., 0] / coeff[..., 2] + 1), 0.5 * (coeff[..., 1] / coeff[..., 2] + 1)

@@ -723,6 +723,7 @@ def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask):
     past the horizon) is empty, as ``render._splat_torch``."""
     ho, wo = best_id.shape
     sx, sy = 2.0 / width, 2.0 / height
+    span_u, span_v = float(width), float(height)
     for r in range(ho):
         ids, out_u, out_v, out_d, out_z = best_id[r], out[0, r], out[1, r], out[2, r], out[3, r]
         grid_r, mask_r = grid[r], mask[0, r]
@@ -740,7 +741,12 @@ def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask):
                 grid_r[c, 0] = -3.0
                 grid_r[c, 1] = -3.0
                 continue
-            u, v = out_u[c], out_v[c]
+            # a footprint's model or a fill can round an ulp past the texture's border:
+            # the contract is coords within [0, W] x [0, H] (as the mesh kernel's)
+            u = min(max(out_u[c], 0.0), span_u)
+            v = min(max(out_v[c], 0.0), span_v)
+            out_u[c] = u
+            out_v[c] = v
             mask_r[c] = True
             out_z[c] = z
             grid_r[c, 0] = min(max(u, 0.5), width - 0.5) * sx - 1.0

@@ -341,3 +341,26 @@ def test_folded_vertices_kernel_and_reference_agree(orientation):
         assert not fold[0].any() and not fold[-1].any()
         marked += int(fold.sum())
     assert 0 < marked
+
+
+def test_splat_kernel_clamps_coords_an_ulp_past_the_border():
+    # Found by the long property profile: a footprint's linear model put a pixel at
+    # u = W + 4e-15 (texture 28 wide); the contract is coords within [0, W] x [0, H].
+    np = pytest.importorskip("numpy")
+    from reliefops.ops import _splat_cpu
+
+    if not _splat_cpu.AVAILABLE:
+        pytest.skip("the compiled splat kernel needs numba")
+    width, height = 28, 52
+    best_id = np.array([[0, 1, -1]], dtype=np.int64)
+    out = np.zeros((4, 1, 3))
+    out[0, 0] = [width + 4e-15, -1e-15, 3.0]  # u
+    out[1, 0] = [height + 1e-14, 5.0, 3.0]  # v
+    out[2, 0] = 0.1  # displacement
+    dq = np.array([0.0, 0.0, -1.0, 1.0])  # z = (d - h) / (q . (x, y, 1)) = 0.9 everywhere
+    grid = np.zeros((1, 3, 2))
+    mask = np.zeros((1, 1, 3), dtype=np.bool_)
+    _splat_cpu._finish(best_id, dq, 0.0, 0.2, width, height, out, grid, mask)
+    assert mask[0, 0].tolist() == [True, True, False]
+    assert out[0, 0, 0] == width and out[1, 0, 0] == height
+    assert out[0, 0, 1] == 0.0 and out[1, 0, 1] == 5.0

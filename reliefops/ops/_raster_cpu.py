@@ -118,6 +118,20 @@ def _visibility_crossing(b, tri, hom, near, weight, i0, j0, i1, j1, i2, j2, fron
                 best_bary[b, r, c, 2] = lw2 / w2
 
 
+@_njit_inline
+def _cell_triangle(i, j, along_ad, k):
+    """Vertex indices ``(i0, j0, i1, j1, i2, j2)`` of triangle ``k`` (0 or 1) of cell
+    ``(i, j)``: ``v[i,j] v[i,j+1] v[i+1,j]`` and ``v[i+1,j+1] v[i+1,j] v[i,j+1]``, or, split
+    along A-D, ``v[i,j] v[i,j+1] v[i+1,j+1]`` and ``v[i,j] v[i+1,j+1] v[i+1,j]``."""
+    if along_ad:
+        if k == 0:
+            return i, j, i, j + 1, i + 1, j + 1
+        return i, j, i + 1, j + 1, i + 1, j
+    if k == 0:
+        return i, j, i, j + 1, i + 1, j
+    return i + 1, j + 1, i + 1, j, i, j + 1
+
+
 @_njit
 def _visibility(px, py, weight, valid, front, diagonal, ho, wo, best_w, best_tri,
                 best_bary, hom, near, drop):  # noqa: C901
@@ -144,15 +158,7 @@ def _visibility(px, py, weight, valid, front, diagonal, ho, wo, best_w, best_tri
             for j in range(wv - 1):
                 along_ad = diagonal[b, i, j]
                 for k in range(2):
-                    if along_ad:
-                        if k == 0:
-                            i0, j0, i1, j1, i2, j2 = i, j, i, j + 1, i + 1, j + 1
-                        else:
-                            i0, j0, i1, j1, i2, j2 = i, j, i + 1, j + 1, i + 1, j
-                    elif k == 0:
-                        i0, j0, i1, j1, i2, j2 = i, j, i, j + 1, i + 1, j
-                    else:
-                        i0, j0, i1, j1, i2, j2 = i + 1, j + 1, i + 1, j, i, j + 1
+                    i0, j0, i1, j1, i2, j2 = _cell_triangle(i, j, along_ad, k)
                     if not (valid[b, i0, j0] and valid[b, i1, j1] and valid[b, i2, j2]):
                         continue
                     if has_drop and drop[b, i, j, k]:

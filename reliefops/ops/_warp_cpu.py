@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from reliefops.ops import _raster_cpu
-from reliefops.ops._raster_cpu import _njit, _njit_inline
+from reliefops.ops._raster_cpu import _cell_triangle, _njit, _njit_inline, _split_along_ad
 
 AVAILABLE = _raster_cpu.AVAILABLE
 _EDGE_EPS = _raster_cpu._EDGE_EPS
@@ -147,21 +147,10 @@ def _warp(z, pos, att, kinv, M, kt, front, both, use_ratio, max_ratio, use_angle
                     continue
                 za, zb = z[b, i, j], z[b, i, j + 1]
                 zc, zd = z[b, i + 1, j], z[b, i + 1, j + 1]
-                if count == 3:
-                    along_ad = not (ok_b and ok_c)
-                else:
-                    gap_ad, gap_bc = abs(za - zd), abs(zb - zc)
-                    along_ad = gap_ad < gap_bc or (gap_ad == gap_bc and za + zd > zb + zc)
+                # the corner rule of cell_diagonals, on the source depths
+                along_ad = _split_along_ad(za, zb, zc, zd, ok_a, ok_b, ok_c, ok_d)
                 for k in range(2):
-                    if along_ad:
-                        if k == 0:
-                            i0, j0, i1, j1, i2, j2 = i, j, i, j + 1, i + 1, j + 1
-                        else:
-                            i0, j0, i1, j1, i2, j2 = i, j, i + 1, j + 1, i + 1, j
-                    elif k == 0:
-                        i0, j0, i1, j1, i2, j2 = i, j, i, j + 1, i + 1, j
-                    else:
-                        i0, j0, i1, j1, i2, j2 = i + 1, j + 1, i + 1, j, i, j + 1
+                    i0, j0, i1, j1, i2, j2 = _cell_triangle(i, j, along_ad, k)
                     if not (pw[i0, j0] > 0 and pw[i1, j1] > 0 and pw[i2, j2] > 0):
                         continue
                     torn = _torn(sx[i0, j0], sy[i0, j0], z[b, i0, j0],

@@ -601,6 +601,21 @@ def _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
 
 
 @_njit_inline
+def _store_vertex(j, hx, hy, hz, d, near, x, y, w, disp, hz_row):
+    """Vertex ``j`` of a row from its homogeneous pixel ``(hx, hy, hz)``: pixel ``x, y`` and
+    ``w = 1/z`` in front of the near plane; behind it ``w = 0`` and ``x, y`` keep the
+    homogeneous components (the 2D path never reads them, the triangles crossing the plane
+    do).  Branch-free, so that the row loops calling it vectorise."""
+    inv_z = 1.0 / hz if hz > near else 0.0
+    scale = inv_z if hz > near else 1.0
+    x[j] = hx * scale
+    y[j] = hy * scale
+    w[j] = inv_z
+    disp[j] = d
+    hz_row[j] = hz
+
+
+@_njit_inline
 def _draw_cells(cells, count, along_ad, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc, box_r0,
                 box_r1, box_c0, box_c1, front, ho, wo, out_u, out_v, out_d, best_w):
     """Draw the cells ``cells[:count]`` of the row between vertex rows 0 and 1, all split
@@ -730,13 +745,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                     hx = bx + u * cb[1, 0] + d * cb[3, 0]
                     hy = by + u * cb[1, 1] + d * cb[3, 1]
                     hz = bz + u * cb[1, 2] + d * cb[3, 2]
-                    inv_z = 1.0 / hz if hz > near else 0.0
-                    scale = inv_z if hz > near else 1.0
-                    x1[j] = hx * scale
-                    y1[j] = hy * scale
-                    w1[j] = inv_z
-                    d1[j] = d
-                    hz1[j] = hz
+                    _store_vertex(j, hx, hy, hz, d, near, x1, y1, w1, d1, hz1)
             else:
                 # Lateral offsets: the row's offsets with the ring's rules first (a short
                 # loop with branches), then the same branch-free projection at the moved
@@ -763,13 +772,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                     hx = bx + u * cb[1, 0] + d * cb[3, 0] + ov * cb[2, 0]
                     hy = by + u * cb[1, 1] + d * cb[3, 1] + ov * cb[2, 1]
                     hz = bz + u * cb[1, 2] + d * cb[3, 2] + ov * cb[2, 2]
-                    inv_z = 1.0 / hz if hz > near else 0.0
-                    scale = inv_z if hz > near else 1.0
-                    x1[j] = hx * scale
-                    y1[j] = hy * scale
-                    w1[j] = inv_z
-                    d1[j] = d
-                    hz1[j] = hz
+                    _store_vertex(j, hx, hy, hz, d, near, x1, y1, w1, d1, hz1)
             if bm > 0:  # masked-out texels are unusable vertices too
                 mrow = valid_tex[b if bm > 1 else 0, ti]
                 for j in range(wv):

@@ -27,6 +27,7 @@ __all__ = [
     "check_finite",
     "check_size",
     "check_unit_float",
+    "check_same_size",
 ]
 
 
@@ -171,3 +172,11 @@ def check_unit_float(op: str, arg: str, value) -> None:
         fail(op, arg, "a float in [0, 1] or a tensor", repr(value), kind=ReliefTypeError)
     if not 0.0 <= value <= 1.0:
         fail(op, arg, "in [0, 1]", repr(value))
+
+
+def check_same_size(op: str, arg: str, value: torch.Tensor, like: torch.Tensor,
+                    like_arg: str = "color") -> None:
+    """``value``'s spatial size ``(H, W)`` (its last two dims) is ``like``'s."""
+    if tuple(value.shape[-2:]) != tuple(like.shape[-2:]):
+        fail(op, arg, f"of spatial size {tuple(like.shape[-2:])} like `{like_arg}`",
+             f"shape {tuple(value.shape)}")

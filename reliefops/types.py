@@ -92,9 +92,7 @@ class ReliefTexture:
         op = "ReliefTexture"
         color = V.check_image(op, "color", self.color)
         disp = V.check_image(op, "displacement", self.displacement, channels=1)
-        if tuple(disp.shape[-2:]) != tuple(color.shape[-2:]):
-            V.fail(op, "displacement", f"of spatial size {tuple(color.shape[-2:])} like `color`",
-                   f"shape {tuple(disp.shape)}")
+        V.check_same_size(op, "displacement", disp, color)
         V.check_finite(op, "displacement", disp)
         if disp.numel():
             lo, hi = float(disp.min()), float(disp.max())
@@ -105,9 +103,7 @@ class ReliefTexture:
         sizes = {"color": color.shape[0], "displacement": disp.shape[0]}
         if self.normal is not None:
             normal = V.check_image(op, "normal", self.normal, channels=3)
-            if tuple(normal.shape[-2:]) != tuple(color.shape[-2:]):
-                V.fail(op, "normal", f"of spatial size {tuple(color.shape[-2:])} like `color`",
-                       f"shape {tuple(normal.shape)}")
+            V.check_same_size(op, "normal", normal, color)
             V.check_finite(op, "normal", normal)
             sizes["normal"] = normal.shape[0]
         if self.mask is not None:
@@ -115,15 +111,11 @@ class ReliefTexture:
             if mask.dtype != torch.bool:
                 V.fail(op, "mask", "a bool tensor", f"dtype {mask.dtype}",
                        "use mask > 0.5", V.ReliefTypeError)
-            if tuple(mask.shape[-2:]) != tuple(color.shape[-2:]):
-                V.fail(op, "mask", f"of spatial size {tuple(color.shape[-2:])} like `color`",
-                       f"shape {tuple(mask.shape)}")
+            V.check_same_size(op, "mask", mask, color)
             sizes["mask"] = mask.shape[0]
         if self.offset is not None:
             offset = V.check_image(op, "offset", self.offset, channels=2)
-            if tuple(offset.shape[-2:]) != tuple(color.shape[-2:]):
-                V.fail(op, "offset", f"of spatial size {tuple(color.shape[-2:])} like `color`",
-                       f"shape {tuple(offset.shape)}")
+            V.check_same_size(op, "offset", offset, color)
             V.check_finite(op, "offset", offset)
             if offset.numel() and float(offset.abs().max()) > 1.0:
                 V.fail(op, "offset", "within [-1, 1] texels (a vertex stays within its cells)",

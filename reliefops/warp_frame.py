@@ -163,9 +163,7 @@ def warp_frame(
     V.check_choice(op, "engine", engine, ENGINES)
     color = V.check_image(op, "color", color)
     depth = V.check_image(op, "depth", depth, channels=1)
-    if tuple(depth.shape[-2:]) != tuple(color.shape[-2:]):
-        V.fail(op, "depth", f"of spatial size {tuple(color.shape[-2:])} like `color`",
-               f"shape {tuple(depth.shape)}")
+    V.check_same_size(op, "depth", depth, color)
     finite = torch.isfinite(depth)
     if bool((finite & (depth < 0)).any()):
         V.fail(op, "depth", ">= 0 where finite (camera z; 0 or non-finite = no data)",

@@ -34,6 +34,17 @@ def _world(handedness, side, batch, dtype):
     return to_dtype(world, dtype)
 
 
+def _assert_kernel_equals_reference(kernel, reference, batch, dtype):
+    """The compiled kernel's render against the torch reference's, to the precision of the
+    dtype: the same pixels up to ties, coords and depth to rounding."""
+    figures = agreement(kernel, reference)
+    assert figures["common"] > 100 * batch, figures
+    precise = dtype == torch.float64
+    assert figures["mask"] <= (1e-3 if precise else 3e-3), figures
+    assert figures["coords_p99"] <= (1e-9 if precise else 1e-3), figures
+    assert figures["depth"] <= (1e-6 if precise else 1e-3), figures
+
+
 @pytest.mark.parametrize("method", ["mesh", "splat"])
 @pytest.mark.parametrize(("handedness", "side", "margin", "batch", "dtype"), MATRIX,
                          ids=lambda x: str(x).replace("torch.", ""))
@@ -48,12 +59,7 @@ def test_compiled_equals_torch_reference(method, handedness, side, margin, batch
     with mock.patch.object(_raster_cpu, "AVAILABLE", False):
         reference = render()
     assert kernel.color.dtype == dtype and reference.color.dtype == dtype
-    figures = agreement(kernel, reference)
-    assert figures["common"] > 100 * batch, figures
-    precise = dtype == torch.float64
-    assert figures["mask"] <= (1e-3 if precise else 3e-3), figures
-    assert figures["coords_p99"] <= (1e-9 if precise else 1e-3), figures
-    assert figures["depth"] <= (1e-6 if precise else 1e-3), figures
+    _assert_kernel_equals_reference(kernel, reference, batch, dtype)
 
 
 @pytest.mark.parametrize(("handedness", "side"), [("left", "front"), ("right", "front"),
@@ -118,12 +124,7 @@ def test_compiled_equals_torch_reference_with_vertex_offsets(handedness, side, m
     with mock.patch.object(_raster_cpu, "AVAILABLE", False):
         reference = render(tex)
         plain = render(ro.ReliefTexture(tex.color, tex.displacement, tex.normal, tex.mask))
-    figures = agreement(kernel, reference)
-    assert figures["common"] > 100 * batch, figures
-    precise = dtype == torch.float64
-    assert figures["mask"] <= (1e-3 if precise else 3e-3), figures
-    assert figures["coords_p99"] <= (1e-9 if precise else 1e-3), figures
-    assert figures["depth"] <= (1e-6 if precise else 1e-3), figures
+    _assert_kernel_equals_reference(kernel, reference, batch, dtype)
     # the offsets do move the surface
     assert agreement(reference, plain)["mask"] > 1e-3
 

@@ -15,7 +15,7 @@ over rounds of the wall-clock time (``time.perf_counter``), reported as frames p
 the process CPU time (``time.process_time``) is kept beside it, as the load-robust measure on a
 shared machine.  The target of issue 3: reflection costs less than 1.5x plain colour.
 
-Reflection is rendered by the compiled CPU kernel (``reliefops/ops/_shade_cpu.py``) that
+Reflection is rendered by the compiled CPU kernel (``reliefops/engines/shade_cpu.py``) that
 ``render`` runs on the CPU when no gradient is asked for; a fourth row times the
 differentiable torch ops path (what ``render`` runs with gradients or on another device) on
 the same frames, for reference (not judged against the target).

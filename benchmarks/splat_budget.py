@@ -41,8 +41,8 @@ import _common as C  # noqa: E402
 import speed  # noqa: E402
 
 import reliefops as ro  # noqa: E402
-from reliefops.ops import _splat_cpu as S  # noqa: E402
-from reliefops.ops._raster_cpu import AVAILABLE, _njit  # noqa: E402
+from reliefops.engines import splat_cpu as S  # noqa: E402
+from reliefops.engines.mesh_cpu import AVAILABLE, _njit  # noqa: E402
 
 # -- the nearest floor -------------------------------------------------------------------------
 
@@ -70,7 +70,7 @@ def _nearest_floor(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs
                    vs_pad, out, grid, mask, px, py, pz, pd, ok, gaps, link_row, link_col,
                    model, box, listed, pairs, best_z, zbits, best_id, cover, dilated, closed,
                    holes):
-    """``_splat_cpu._render_splat``'s signature and outputs: its projection, hole filling
+    """``splat_cpu._render_splat``'s signature and outputs: its projection, hole filling
     (a filled pixel gets its winner's model, as in the splat) and output pass around
     :func:`_nearest_splat`."""
     bd, height, width = disp.shape
@@ -164,7 +164,7 @@ def _block_steps(steps, px, py, pz, pd, ok, us, vs, link_row, link_col, model, b
 
 
 def kernel_passes(tex, frame, cam, repeats: int) -> list[dict]:
-    """Each pass of ``_splat_cpu._render_splat`` timed alone (median and min ms) on the
+    """Each pass of ``splat_cpu._render_splat`` timed alone (median and min ms) on the
     arguments of a real call, captured once.  The models, footprints and z-test run block of
     rows by block, each needing the block's earlier steps, so they are timed cumulatively
     (models; models + footprints; models + footprints + z-test): a step's own cost is the

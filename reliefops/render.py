@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
-from reliefops.ops import _raster_cpu, _shade_cpu, _splat_cpu
+from reliefops.engines import mesh_cpu, shade_cpu, splat_cpu
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
 from reliefops.ops import shading as _shading
@@ -61,7 +61,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
       pre-warp plane sampled at each pixel's ``P`` (:mod:`reliefops.ops._splat`: each
       vertex's footprint is its own source cell mapped through its first-order model, z-test
       on camera ``z``, walls as lines, one ring of hole filling; a compiled kernel on the
-      CPU, :mod:`reliefops.ops._splat_cpu`, and the torch function elsewhere); depth
+      CPU, :mod:`reliefops.engines.splat_cpu`, and the torch function elsewhere); depth
       ``z(X) = z(P) (h - d) / h`` on the pixel's ray.
     - ``"two_pass"``: the texture-space offset map of
       :func:`reliefops.ops.prewarp.offset_map` (rows, then columns, of the texel grid),
@@ -95,7 +95,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
     if margin != "auto" and (isinstance(margin, bool) or not isinstance(margin, int)
                              or margin < 0):
         V.fail(op, "margin", '"auto" or a non-negative int (texels)', repr(margin))
-    fused = method in _DRAWN_IN_VIEW and device.type == "cpu" and _raster_cpu.AVAILABLE
+    fused = method in _DRAWN_IN_VIEW and device.type == "cpu" and mesh_cpu.AVAILABLE
     if fused and margin == "auto":
         rays = _fetch.pixel_rays(cam.expand(batch), dtype, device) if with_rays else None
         # The compiled kernel already writes the public convention (NaN coords, +inf depth,
@@ -347,7 +347,7 @@ def _fused_cpu(method, tex, frame, cam, batch, sign, color=None, cull_sign=1.0):
     one compiled CPU kernel; ``frame`` and ``cam`` as given (batch 1 or ``batch``);
     ``cull_sign`` -1 draws the mesh's triangles facing away instead (``cull="front"``).  Given
     ``color`` (no gradient), also its fetch (see
-    :func:`reliefops.ops._raster_cpu.render_mesh`) as a fifth item, and no sampling grid
+    :func:`reliefops.engines.mesh_cpu.render_mesh`) as a fifth item, and no sampling grid
     (None)."""
     height, width = tex.size
 
@@ -398,7 +398,7 @@ def _fused_cpu(method, tex, frame, cam, batch, sign, color=None, cull_sign=1.0):
     out_dtype = np.float64 if tex.dtype == torch.float64 else np.float32
     if method == "mesh":
         offset = None if tex.offset is None else tex.offset.detach().numpy()
-        out, grid, mask = _raster_cpu.render_mesh(
+        out, grid, mask = mesh_cpu.render_mesh(
             disp, valid, coeffs, front, cam.size, near, out_dtype,
             threads=torch.get_num_threads(), fetch=fetch, offset=offset)
     else:
@@ -409,7 +409,7 @@ def _fused_cpu(method, tex, frame, cam, batch, sign, color=None, cull_sign=1.0):
                   apply(R, a_x_b / np.where(facing != 0, facing, 1.0)[:, None]))
         depth_coeffs = np.concatenate([np.broadcast_to(q, (batch, 3)),
                                        np.broadcast_to(h[:, None], (batch, 1))], 1)
-        out, grid, mask = _splat_cpu.render_splat(
+        out, grid, mask = splat_cpu.render_splat(
             disp, valid, coeffs, depth_coeffs, np.broadcast_to(above, (batch,)), cam.size, near,
             out_dtype, threads=torch.get_num_threads(), fetch=fetch)
     packed = torch.from_numpy(out)
@@ -420,12 +420,12 @@ def _fused_cpu(method, tex, frame, cam, batch, sign, color=None, cull_sign=1.0):
 
 def _fused_reflect_options(tex, env, lights, backend, method, margin, shading,
                            shading_options) -> dict | None:
-    """The options of the compiled CPU reflection (:mod:`reliefops.ops._shade_cpu`) when it
+    """The options of the compiled CPU reflection (:mod:`reliefops.engines.shade_cpu`) when it
     applies to this call, else None (the torch path runs): a mirror or a blend with the
     albedo (no lights), float reflectivity and Fresnel, nothing that asks for a gradient."""
 
     if not (shading == "reflect" and backend == "torch" and method in _DRAWN_IN_VIEW
-            and margin == "auto" and lights is None and _shade_cpu.AVAILABLE
+            and margin == "auto" and lights is None and shade_cpu.AVAILABLE
             and tex.device.type == "cpu" and isinstance(env, CubeMap)
             and env.faces.dtype == tex.dtype and env.faces.device.type == "cpu"
             and set(shading_options) <= {"reflectivity", "fresnel"}):
@@ -461,7 +461,7 @@ def _reflect_cpu(tex, frame, cam, env, eye, surface, batch, reflectivity, fresne
     axis = cam_b.forward.double()
     axis = (axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-300)).numpy()
     V.check_batch("shade", {"surface": batch, "env": env.batch})
-    color, normal = _shade_cpu.reflect_on_grid(
+    color, normal = shade_cpu.reflect_on_grid(
         surface["sampling_grid"].numpy(), surface["mask"].numpy(), normals.detach().numpy(),
         tex.color.detach().numpy() if blend else None, _atlas(env.faces).detach().numpy(),
         env.faces.shape[-1], rays, axis, eye == "per_pixel", reflectivity, fresnel)
@@ -548,10 +548,10 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
                ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
     if (shading == "color" and backend == "torch" and method in _DRAWN_IN_VIEW
             and margin == "auto"
-            and batch > 1 and tex.device.type == "cpu" and _raster_cpu.AVAILABLE
+            and batch > 1 and tex.device.type == "cpu" and mesh_cpu.AVAILABLE
             and not (torch.is_grad_enabled() and tex.color.requires_grad)):
         # A batch on the CPU: each view's colour is fetched (the same grid_sample, view by
-        # view) by the kernel thread that drew it, right after; see _raster_cpu.render_mesh
+        # view) by the kernel thread that drew it, right after; see mesh_cpu.render_mesh
         # for why one grid_sample of the whole batch afterwards is slower.
         with torch.no_grad():
             values, depth, mask, _, color = _fused_cpu(method, tex, frame, cam, batch,

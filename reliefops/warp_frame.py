@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from reliefops import _validation as V
-from reliefops.ops import _warp_cpu
+from reliefops.engines import warp_cpu
 from reliefops.ops import fetch as _fetch
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from reliefops.types import RenderResult
@@ -189,7 +189,7 @@ def warp_frame(
     z = torch.where(valid, z, torch.zeros_like(z))
     use_kernel = _use_kernel(engine, device, depth, K, K_dst, pose)
     if use_kernel and extend:
-        z_ext, pos, att = (torch.from_numpy(x) for x in _warp_cpu.extend(z[:, 0].numpy()))
+        z_ext, pos, att = (torch.from_numpy(x) for x in warp_cpu.extend(z[:, 0].numpy()))
         z, valid, pos, att = z_ext[:, None], z_ext[:, None] > 0, pos, att
     else:
         z, valid, pos, att = _vertex_grid(z, valid, extend)
@@ -207,7 +207,7 @@ def warp_frame(
         if found is not None and fill is None:
             # the public outputs and the fetch grid straight from the z-buffer
             np_dtype = np.float64 if dtype == torch.float64 else np.float32
-            out = _warp_cpu.finish(*found[:3], height, width, np_dtype)
+            out = warp_cpu.finish(*found[:3], height, width, np_dtype)
             depth_out, coords, grid, mask = (torch.from_numpy(x) for x in out)
             color_out = torch.nn.functional.grid_sample(
                 V.broadcast_batch(color.to(dtype), batch), grid, mode="bilinear",
@@ -292,7 +292,7 @@ def _use_kernel(engine, device, *tensors) -> bool:
     """The compiled kernel draws CPU frames when nothing asks for a gradient of the
     geometry (the torch path carries those); ``engine="torch"`` never, ``"numba"`` whenever
     it can."""
-    if engine == "torch" or device.type != "cpu" or not _warp_cpu.AVAILABLE:
+    if engine == "torch" or device.type != "cpu" or not warp_cpu.AVAILABLE:
         return False
     return not any(t.requires_grad for t in tensors)
 
@@ -304,7 +304,7 @@ def _warp_kernel(z, pos, att, K_src, K_out, T, front, cull, max_depth_ratio, min
     kinv = torch.linalg.inv(K_src)
     M = K_out @ T[:, :3, :3] @ kinv
     kt = (K_out @ T[:, :3, 3:])[..., 0]
-    return _warp_cpu.warp(z[:, 0].numpy(), pos.numpy(), att.numpy(), kinv.numpy(),
+    return warp_cpu.warp(z[:, 0].numpy(), pos.numpy(), att.numpy(), kinv.numpy(),
                           M.numpy(), kt.numpy(), front.numpy(), cull == "none",
                           max_depth_ratio, min_angle_deg, want_gap, near, size)
 

@@ -15,10 +15,10 @@ import pytest
 import torch
 
 import reliefops as ro
-from reliefops.ops import _raster_cpu
+from reliefops.engines import mesh_cpu
 from tests.relations import agreement, relation_world, swap_uv, to_dtype
 
-pytestmark = pytest.mark.skipif(not _raster_cpu.AVAILABLE, reason="numba is not installed")
+pytestmark = pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba is not installed")
 
 MATRIX = list(itertools.product(["left", "right"], ["front", "back"], ["auto", 0, 3],
                                 [1, 3], [torch.float32, torch.float64]))
@@ -56,7 +56,7 @@ def test_compiled_equals_torch_reference(method, handedness, side, margin, batch
                          margin=margin)
 
     kernel = render()
-    with mock.patch.object(_raster_cpu, "AVAILABLE", False):
+    with mock.patch.object(mesh_cpu, "AVAILABLE", False):
         reference = render()
     assert kernel.color.dtype == dtype and reference.color.dtype == dtype
     _assert_kernel_equals_reference(kernel, reference, batch, dtype)
@@ -121,7 +121,7 @@ def test_compiled_equals_torch_reference_with_vertex_offsets(handedness, side, m
         return ro.render(t, world.frame, world.cam, method="mesh", side=side, margin=margin)
 
     kernel = render(tex)
-    with mock.patch.object(_raster_cpu, "AVAILABLE", False):
+    with mock.patch.object(mesh_cpu, "AVAILABLE", False):
         reference = render(tex)
         plain = render(ro.ReliefTexture(tex.color, tex.displacement, tex.normal, tex.mask))
     _assert_kernel_equals_reference(kernel, reference, batch, dtype)
@@ -138,7 +138,7 @@ def test_zero_vertex_offsets_draw_the_plain_mesh_bit_for_bit(dtype):
     zero = ro.ReliefTexture(tex.color, tex.displacement, tex.normal, tex.mask,
                             torch.zeros(1, 2, *tex.size, dtype=dtype))
     for available in (True, False):
-        with mock.patch.object(_raster_cpu, "AVAILABLE", available):
+        with mock.patch.object(mesh_cpu, "AVAILABLE", available):
             a = ro.render(tex, world.frame, world.cam)
             b = ro.render(zero, world.frame, world.cam)
         for name in ("color", "depth", "mask", "coords"):

@@ -1,5 +1,5 @@
 """The compiled CPU kernels agree with their vectorised torch references (the any-device
-paths): the mesh rasteriser, and the view-space splat (``_splat_cpu`` against
+paths): the mesh rasteriser, and the view-space splat (``splat_cpu`` against
 ``_splat.splat_warp`` on pixels, step for step: the same winners, so float64 agrees to
 rounding)."""
 
@@ -9,12 +9,13 @@ import pytest
 import torch
 
 import reliefops as ro
-from reliefops.ops import _raster_cpu, _splat
+from reliefops.engines import mesh_cpu
+from reliefops.ops import _splat
 from reliefops.ops.raster import rasterize_grid_mesh
 
 render_module = importlib.import_module("reliefops.render")
 
-pytestmark = pytest.mark.skipif(not _raster_cpu.AVAILABLE, reason="numba is not installed")
+pytestmark = pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba is not installed")
 
 
 def _scene(dtype=torch.float64, mask=False):
@@ -39,7 +40,7 @@ def _scene(dtype=torch.float64, mask=False):
 def test_fused_kernel_matches_torch_rasteriser(monkeypatch, mask):
     tex, frame, cam = _scene(mask=mask)
     fused = ro.render(tex, frame, cam)
-    monkeypatch.setattr(_raster_cpu, "AVAILABLE", False)
+    monkeypatch.setattr(mesh_cpu, "AVAILABLE", False)
     vectorised = ro.render(tex, frame, cam)
     assert torch.equal(fused.mask, vectorised.mask) or (
         (fused.mask != vectorised.mask).float().mean() < 1e-3)
@@ -68,7 +69,7 @@ def test_fused_kernel_matches_torch_rasteriser_close_up(monkeypatch, view):
     cam = ro.Camera.look_at(torch.tensor(eye, dtype=dtype), torch.tensor(target, dtype=dtype),
                             torch.tensor([0.0, -1, 0], dtype=dtype), K, (60, 80))
     fused = ro.render(tex, frame, cam)
-    monkeypatch.setattr(_raster_cpu, "AVAILABLE", False)
+    monkeypatch.setattr(mesh_cpu, "AVAILABLE", False)
     vectorised = ro.render(tex, frame, cam)
     assert (fused.mask != vectorised.mask).float().mean() < 1e-3
     both = fused.mask & vectorised.mask
@@ -135,7 +136,7 @@ def test_batched_colour_is_exactly_the_per_view_colour_on_any_thread_count(metho
 def _splat_reference(monkeypatch, tex, frame, cam, **kwargs):
     """``render(method="splat")`` through the torch reference (numba switched off)."""
     with monkeypatch.context() as patch:
-        patch.setattr(_raster_cpu, "AVAILABLE", False)
+        patch.setattr(mesh_cpu, "AVAILABLE", False)
         return ro.render(tex, frame, cam, method="splat", **kwargs)
 
 
@@ -202,12 +203,12 @@ def test_splat_kernel_float32_matches_its_torch_reference(monkeypatch):
 def test_splat_kernel_constants_are_the_references():
     """The kernel writes the reference's constants out (numba caches compiled code per
     file), and its hole filling is written for the one ring the reference uses in a view."""
-    from reliefops.ops import _splat_cpu
+    from reliefops.engines import splat_cpu
 
     for name in ("_RADIUS_EPS", "_SOURCE_EPS", "_EDGE_EPS", "_SMOOTH_RATIO", "_MIN_DET",
                  "_LINE_MIN_GAP", "_WALL_RATIO", "_STRETCH_RATIO", "_FOLD_EPS"):
-        assert getattr(_splat_cpu, name) == getattr(_splat, name), name
-    assert _splat_cpu.FILL_ITERATIONS == _splat.VIEW_FILL_ITERATIONS
+        assert getattr(splat_cpu, name) == getattr(_splat, name), name
+    assert splat_cpu.FILL_ITERATIONS == _splat.VIEW_FILL_ITERATIONS
 
 
 def _median_pixels_per_texel(out) -> float:

@@ -258,11 +258,11 @@ def test_viewer_inside_the_relief_volume_is_an_error_for_prewarp_methods(method,
 
 
 def test_viewer_inside_the_relief_volume_is_an_error_for_the_torch_splat(monkeypatch):
-    from reliefops.ops import _raster_cpu
+    from reliefops.engines import mesh_cpu
 
     sc, _ = case("pillars")
     cam = _camera_inside_the_volume(sc)
-    monkeypatch.setattr(_raster_cpu, "AVAILABLE", False)
+    monkeypatch.setattr(mesh_cpu, "AVAILABLE", False)
     with pytest.raises(ValueError, match="above the relief for method='splat'"):
         render(sc, "splat", cam=cam)
 

@@ -28,8 +28,8 @@ import pytest
 import torch
 
 import reliefops as ro
+from reliefops.engines import mesh_cpu
 from reliefops.objects import ReliefObject, render_object
-from reliefops.ops import _raster_cpu
 from tests.relations import (
     RELATIONS,
     World,
@@ -112,10 +112,10 @@ def _check(method, shading, side, relation, environment, backend="torch"):
 @pytest.fixture(params=["compiled", "torch"])
 def engine(request, monkeypatch):
     """The compiled CPU kernels (where numba is installed) or the torch references."""
-    if request.param == "compiled" and not _raster_cpu.AVAILABLE:
+    if request.param == "compiled" and not mesh_cpu.AVAILABLE:
         pytest.skip("numba is not installed")
     if request.param == "torch":
-        monkeypatch.setattr(_raster_cpu, "AVAILABLE", False)
+        monkeypatch.setattr(mesh_cpu, "AVAILABLE", False)
     return request.param
 
 

@@ -257,7 +257,7 @@ def test_vertex_offsets_move_the_mesh_and_the_ring_follows_a_rim():
     kernel and the torch mesh alike; coords (attributes) stay the texels'."""
     from unittest import mock
 
-    from reliefops.ops import _raster_cpu
+    from reliefops.engines import mesh_cpu
 
     h = w = 8
     color = torch.rand(1, 3, h, w, dtype=torch.float64)
@@ -271,7 +271,7 @@ def test_vertex_offsets_move_the_mesh_and_the_ring_follows_a_rim():
                          (200, 200))
     plain = render(ReliefTexture(color, disp), frame, cam)
     moved = render(ReliefTexture(color, disp, offset=offset), frame, cam)
-    with mock.patch.object(_raster_cpu, "AVAILABLE", False):
+    with mock.patch.object(mesh_cpu, "AVAILABLE", False):
         moved_torch = render(ReliefTexture(color, disp, offset=offset), frame, cam)
     assert torch.equal(moved.mask, moved_torch.mask)
     # the quad's v = 0 .. 1.1 texels (the first row's vertex at 0.5 + 0.6) are not drawn

@@ -31,7 +31,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import reliefops as ro
-from reliefops.ops import _raster_cpu
+from reliefops.engines import mesh_cpu
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
@@ -231,7 +231,7 @@ def test_mesh_and_raymarch_agree(drawn):
     assert float(rel.median()) <= 5e-3, float(rel.median())
 
 
-@pytest.mark.skipif(not _raster_cpu.AVAILABLE, reason="numba is not installed")
+@pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba is not installed")
 @pytest.mark.parametrize("method", ["mesh", "splat"])
 @_PAIRWISE
 @given(drawn=scenes())
@@ -241,7 +241,7 @@ def test_compiled_kernels_equal_torch_references(method, drawn):
     if drawn.regime == "inside" and method == "splat":
         return
     kernel = _render(drawn, method)
-    with mock.patch.object(_raster_cpu, "AVAILABLE", False):
+    with mock.patch.object(mesh_cpu, "AVAILABLE", False):
         reference = _render(drawn, method)
     union = int((kernel.mask | reference.mask).sum())
     differ = int((kernel.mask ^ reference.mask).sum())

@@ -3,7 +3,7 @@
 One algorithm, two grids: :func:`splat_warp` splats the warped texel vertex grid into the
 texture-space offset map of :func:`reliefops.ops.prewarp.offset_map` (depth key
 ``1 + k3 d``), and ``render`` splats it straight into the view (pixels as the grid, camera
-``z`` as the key; :mod:`reliefops.ops._splat_cpu` is the compiled CPU twin of that call).
+``z`` as the key; :mod:`reliefops.engines.splat_cpu` is the compiled CPU twin of that call).
 
 Every valid vertex covers the cells of its footprint; a z-test keeps the nearest vertex per
 cell; walls are drawn as the mesh's triangles; one or two rings of propagation that prefers
@@ -399,7 +399,7 @@ def _triangle_weights(p, p0, p1, p2, z0, z1, z2):
     pixels ``p`` (``(n, 2)``), and the depth there: the barycentric coordinates, clamped to
     the triangle (a filled pixel just outside it takes its nearest edge's values, so the
     attributes stay within the cell), each divided by its corner's depth key."""
-    # Written out term by term in the kernel's order (``_splat_cpu._triangle_weights``), so
+    # Written out term by term in the kernel's order (``splat_cpu._triangle_weights``), so
     # that both round alike.
     e1, e2, dp = p1 - p0, p2 - p0, p - p0
     det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-from reliefops.ops import _raster_cpu
+from reliefops.engines import mesh_cpu
 
 __all__ = ["rasterize_grid_mesh", "cell_diagonals"]
 
@@ -169,7 +169,7 @@ def rasterize_grid_mesh(
     if diagonal is None:
         diagonal = torch.zeros(batch, hv - 1, wv - 1, dtype=torch.bool, device=device)
     if engine == "auto":
-        engine = "numba" if (positions.device.type == "cpu" and _raster_cpu.AVAILABLE) else "torch"
+        engine = "numba" if (positions.device.type == "cpu" and mesh_cpu.AVAILABLE) else "torch"
     if engine == "numba":
         covered_idx, win_vert, win_bary = _visibility_numba(positions, weight, valid, front_sign,
                                                             size, diagonal, homogeneous, near,
@@ -226,7 +226,7 @@ def _visibility_numba(positions, weight, valid, front_sign, size, diagonal, homo
     batch, _, hv, wv = positions.shape
     pos = positions.detach().to(torch.float64).numpy()
     hom = None if homogeneous is None else homogeneous.detach().to(torch.float64).numpy()
-    best_w, best_tri, best_bary = _raster_cpu.visibility(
+    best_w, best_tri, best_bary = mesh_cpu.visibility(
         pos[:, 0], pos[:, 1], weight.detach()[:, 0].to(torch.float64).numpy(),
         valid[:, 0].numpy(), front_sign.detach().to(torch.float64).numpy(), size,
         diagonal.numpy(), hom, near, None if drop is None else drop.numpy())
@@ -298,7 +298,7 @@ def _clip_to_near(h, near):
     """``(N, 4)`` pixel x and y of the parts of triangles ``h`` ``(N, 3, 3)`` (homogeneous
     pixels, vertex first) in front of the plane ``z = near``, each with one or two vertices
     behind it (Sutherland-Hodgman: 3 or 4 vertices, the last repeated to make 4), as
-    :func:`reliefops.ops._raster_cpu._clip_to_near` computes them."""
+    :func:`reliefops.engines.mesh_cpu._clip_to_near` computes them."""
     xs, ys, keep = [], [], []
     for e in range(3):
         p, q = h[:, e], h[:, (e + 1) % 3]
@@ -324,7 +324,7 @@ def _homogeneous_weights(h, frag_x, frag_y, front):
     """Barycentrics times ``1/z`` of samples ``(frag_x, frag_y)`` in triangles ``h``
     ``(F, 3, 3)`` (homogeneous pixels, vertex first), clamped into the triangle, 0 outside
     it or behind the camera; and whether each triangle faces the viewer (``det M`` of the
-    sign ``front``).  As :func:`reliefops.ops._raster_cpu._homogeneous_weights`."""
+    sign ``front``).  As :func:`reliefops.engines.mesh_cpu._homogeneous_weights`."""
     a, b, c = h[:, 0], h[:, 1], h[:, 2]
     rows = torch.stack([torch.linalg.cross(b, c, dim=-1), torch.linalg.cross(c, a, dim=-1),
                         torch.linalg.cross(a, b, dim=-1)], 1)  # adj(M): (F, 3, 3)

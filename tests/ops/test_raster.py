@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import torch
 
-from reliefops.ops import _raster_cpu, _splat_cpu
+from reliefops.engines import mesh_cpu, splat_cpu
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from tests.checker import float32_default_dtype  # noqa: F401 (autouse fixture)
 
 ENGINES = ["torch", pytest.param("numba", marks=pytest.mark.skipif(
-    not _raster_cpu.AVAILABLE, reason="numba not installed"))]
+    not mesh_cpu.AVAILABLE, reason="numba not installed"))]
 
 
 def grid(hv, wv, spacing=1.0, offset=(0.0, 0.0), dtype=torch.float64):
@@ -244,7 +244,7 @@ def test_off_screen_and_huge_triangles_are_clipped(engine):
     assert not bool(mask.any())
 
 
-@pytest.mark.skipif(not _raster_cpu.AVAILABLE, reason="numba not installed")
+@pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba not installed")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_engines_agree(dtype):
     pos = smooth_warp(20, 22, amplitude=3.0, seed=4).to(dtype)  # strong warp: folds
@@ -287,6 +287,6 @@ def test_diagonal_rule_is_one_rule_in_every_engine():
             ok = torch.tensor(valid).reshape(1, 1, 2, 2)
             want = bool(cell_diagonals(d, ok)[0, 0, 0])
             args = (*values, *valid)
-            for module in (_raster_cpu, _splat_cpu):
+            for module in (mesh_cpu, splat_cpu):
                 rule = getattr(module._split_along_ad, "py_func", module._split_along_ad)
                 assert rule(*args) == want, (module.__name__, values, valid)

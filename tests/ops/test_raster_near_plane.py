@@ -17,10 +17,10 @@ import pytest
 import torch
 
 import reliefops as ro
-from reliefops.ops import _raster_cpu
+from reliefops.engines import mesh_cpu
 from reliefops.ops.raster import rasterize_grid_mesh
 
-_needs_numba = pytest.mark.skipif(not _raster_cpu.AVAILABLE, reason="numba is not installed")
+_needs_numba = pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba is not installed")
 
 
 def _iou(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -139,7 +139,7 @@ def test_fused_kernel_equals_torch_engine_across_the_near_plane(seed, transposed
     edge) and the same coordinates and depth to 1e-9 on 99 % of them."""
     tex, frame, cam = _repro() if seed < 0 else _sweep_scene(seed, transposed)
     kernel = ro.render(tex, frame, cam, method="mesh")
-    with mock.patch.object(_raster_cpu, "AVAILABLE", False):
+    with mock.patch.object(mesh_cpu, "AVAILABLE", False):
         reference = ro.render(tex, frame, cam, method="mesh")
     union = int((kernel.mask | reference.mask).sum())
     differ = int((kernel.mask ^ reference.mask).sum())

@@ -1,4 +1,4 @@
-"""The compiled CPU reflection (reliefops/ops/_shade_cpu.py) against render's torch ops path.
+"""The compiled CPU reflection (reliefops/engines/shade_cpu.py) against render's torch ops path.
 
 ``render(shading="reflect")`` runs the compiled kernel on the CPU when no gradient is asked
 for; the torch path (switched on here by disabling the kernel) is the reference, itself
@@ -13,11 +13,11 @@ import pytest
 import torch
 
 import reliefops as ro
-from reliefops.ops import _shade_cpu
+from reliefops.engines import shade_cpu
 
 render_module = importlib.import_module("reliefops.render")
 
-pytestmark = pytest.mark.skipif(not _shade_cpu.AVAILABLE, reason="numba is not installed")
+pytestmark = pytest.mark.skipif(not shade_cpu.AVAILABLE, reason="numba is not installed")
 
 
 def _scene(dtype, normal_map: bool):

@@ -218,16 +218,16 @@ def _orbit_view(color, disp, distance, elevation, azimuth, height_scale=0.25, fo
 def _render_splat(tex, frame, cam, engine, side="front"):
     """``render(method="splat")`` by the compiled kernel or the torch reference."""
     import reliefops as ro
-    from reliefops.ops import _raster_cpu
+    from reliefops.engines import mesh_cpu
 
-    if engine == "kernel" and not _raster_cpu.AVAILABLE:
+    if engine == "kernel" and not mesh_cpu.AVAILABLE:
         pytest.skip("numba is not installed")
-    previous = _raster_cpu.AVAILABLE
-    _raster_cpu.AVAILABLE = engine == "kernel"
+    previous = mesh_cpu.AVAILABLE
+    mesh_cpu.AVAILABLE = engine == "kernel"
     try:
         return ro.render(tex, frame, cam, method="splat", side=side)
     finally:
-        _raster_cpu.AVAILABLE = previous
+        mesh_cpu.AVAILABLE = previous
 
 
 def _contract_violations(out, tex_size) -> dict[str, int]:
@@ -312,10 +312,10 @@ def test_folded_vertices_kernel_and_reference_agree(orientation):
     from a few values)."""
     import numpy as np
 
-    from reliefops.ops import _raster_cpu, _splat_cpu
+    from reliefops.engines import mesh_cpu, splat_cpu
     from reliefops.ops._splat import _folded_vertices
 
-    if not _raster_cpu.AVAILABLE:
+    if not mesh_cpu.AVAILABLE:
         pytest.skip("numba is not installed")
     rng = np.random.default_rng(3)
     marked = 0
@@ -332,7 +332,7 @@ def test_folded_vertices_kernel_and_reference_agree(orientation):
         for pad, full in zip((*scratch, ok_pad), (x, y, d, ok), strict=True):
             pad[1:-1, 1:-1] = full
         fold = np.zeros_like(ok_pad)
-        _splat_cpu._folds(*scratch, ok_pad, orientation, fold, np.empty(wv + 2, np.int32))
+        splat_cpu._folds(*scratch, ok_pad, orientation, fold, np.empty(wv + 2, np.int32))
         reference = _folded_vertices(torch.from_numpy(np.stack([x, y]))[None],
                                      torch.from_numpy(ok)[None, None],
                                      torch.from_numpy(d)[None, None],
@@ -347,9 +347,9 @@ def test_splat_kernel_clamps_coords_an_ulp_past_the_border():
     # Found by the long property profile: a footprint's linear model put a pixel at
     # u = W + 4e-15 (texture 28 wide); the contract is coords within [0, W] x [0, H].
     np = pytest.importorskip("numpy")
-    from reliefops.ops import _splat_cpu
+    from reliefops.engines import splat_cpu
 
-    if not _splat_cpu.AVAILABLE:
+    if not splat_cpu.AVAILABLE:
         pytest.skip("the compiled splat kernel needs numba")
     width, height = 28, 52
     best_id = np.array([[0, 1, -1]], dtype=np.int64)
@@ -360,7 +360,7 @@ def test_splat_kernel_clamps_coords_an_ulp_past_the_border():
     dq = np.array([0.0, 0.0, -1.0, 1.0])  # z = (d - h) / (q . (x, y, 1)) = 0.9 everywhere
     grid = np.zeros((1, 3, 2))
     mask = np.zeros((1, 1, 3), dtype=np.bool_)
-    _splat_cpu._finish(best_id, dq, 0.0, 0.2, width, height, out, grid, mask)
+    splat_cpu._finish(best_id, dq, 0.0, 0.2, width, height, out, grid, mask)
     assert mask[0, 0].tolist() == [True, True, False]
     assert out[0, 0, 0] == width and out[1, 0, 0] == height
     assert out[0, 0, 1] == 0.0 and out[1, 0, 1] == 5.0

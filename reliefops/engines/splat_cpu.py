@@ -27,7 +27,10 @@ import threading
 
 import numpy as np
 
-from reliefops.ops._raster_cpu import AVAILABLE, _njit, _njit_inline, chunk, run_views
+from reliefops.engines._numba import AVAILABLE
+from reliefops.engines._numba import njit as _njit
+from reliefops.engines._numba import njit_inline as _njit_inline
+from reliefops.engines.mesh_cpu import chunk, run_views
 
 __all__ = ["AVAILABLE", "render_splat"]
 
@@ -876,7 +879,7 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
                  depth_coeffs: np.ndarray, in_front: np.ndarray, size: tuple[int, int],
                  near: float, dtype=np.float64, threads: int = 1, fetch=None):
     """Run the splat kernel on every view; the same outputs as
-    :func:`reliefops.ops._raster_cpu.render_mesh` (``(out, grid, mask)``, ``fetch``
+    :func:`reliefops.engines.mesh_cpu.render_mesh` (``(out, grid, mask)``, ``fetch``
     likewise), with ``in_front`` ``(B,)`` bool in place of the mesh's facing and
     ``depth_coeffs`` ``(B, 4)``: ``q0, q1, q2, h`` with ``q . (x, y, 1)`` the rate at which
     pixel ``(x, y)``'s ray (at unit camera depth) changes height (in units of ``height``) and

@@ -22,7 +22,9 @@ import math
 
 import numpy as np
 
-from reliefops.ops._raster_cpu import AVAILABLE, _njit, _njit_inline
+from reliefops.engines._numba import AVAILABLE
+from reliefops.engines._numba import njit as _njit
+from reliefops.engines._numba import njit_inline as _njit_inline
 
 __all__ = ["AVAILABLE", "reflect_on_grid"]
 

@@ -5,7 +5,7 @@ triangles with a z-test, writing the source pixel seen and the target depth per 
 The same surface as the torch path (:func:`reliefops.ops.raster.rasterize_grid_mesh` on the
 vertices, the diagonals of :func:`reliefops.ops.raster.cell_diagonals`, the tears of
 :func:`reliefops.warp_frame.tear_mask`), drawn by the rasteriser's own compiled triangle
-routine (:func:`reliefops.ops._raster_cpu._raster_triangle`); the two are tested against each
+routine (:func:`reliefops.engines.mesh_cpu._raster_triangle`); the two are tested against each
 other.  Frames with a vertex at or behind the target's near plane are left to the torch path
 (it clips such triangles homogeneously); this kernel then reports False.
 """
@@ -16,11 +16,13 @@ import math
 
 import numpy as np
 
-from reliefops.ops import _raster_cpu
-from reliefops.ops._raster_cpu import _cell_triangle, _njit, _njit_inline, _split_along_ad
+from reliefops.engines import mesh_cpu
+from reliefops.engines._numba import njit as _njit
+from reliefops.engines._numba import njit_inline as _njit_inline
+from reliefops.engines.mesh_cpu import _cell_triangle, _split_along_ad
 
-AVAILABLE = _raster_cpu.AVAILABLE
-_EDGE_EPS = _raster_cpu._EDGE_EPS
+AVAILABLE = mesh_cpu.AVAILABLE
+_EDGE_EPS = mesh_cpu._EDGE_EPS
 
 
 @_njit_inline
@@ -52,7 +54,7 @@ def _torn(ax, ay, az, bx, by, bz, cx, cy, cz, use_ratio, max_ratio, use_angle, s
 def _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, front, both, ho, wo, out_x, out_y,
           best_w):
     """One triangle of the grid into a z-buffer (either orientation with ``both``): the
-    conservative scanline of :func:`reliefops.ops._raster_cpu._visibility`, writing the
+    conservative scanline of :func:`reliefops.engines.mesh_cpu._visibility`, writing the
     perspective-correct source pixel of the nearest fragment."""
     x0, y0, w0 = px[i0, j0], py[i0, j0], pw[i0, j0]
     x1, y1, w1 = px[i1, j1], py[i1, j1], pw[i1, j1]
@@ -74,14 +76,14 @@ def _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, front, both, ho, wo, out_x
     inv_det = 1.0 / det
     for r in range(r0, r1 + 1):
         yr = float(r)
-        lo, hi = _raster_cpu._row_span(x0, y0, x1, y1, x2, y2, yr)
+        lo, hi = mesh_cpu._row_span(x0, y0, x1, y1, x2, y2, yr)
         if hi < lo:
             continue
         c0 = max(int(math.ceil(max(lo - _EDGE_EPS, -1.0))), 0)
         c1 = min(int(math.floor(min(hi + _EDGE_EPS, wo + 1.0))), wo - 1)
         dy = yr - y0
         for c in range(c0, c1 + 1):
-            # clamped barycentrics (as _raster_cpu._clamped_barycentric), one reciprocal of
+            # clamped barycentrics (as mesh_cpu._clamped_barycentric), one reciprocal of
             # det per triangle and a renormalisation only where a sample was clamped
             dx = c - x0
             l1 = min(max((dx * e2y - e2x * dy) * inv_det, 0.0), 1.0)

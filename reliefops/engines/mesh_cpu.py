@@ -16,20 +16,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-try:  # numba is a declared dependency; without it the torch engines do all the work.
-    import numba
-
-    _njit = numba.njit(cache=True, nogil=True, error_model="numpy")
-    _njit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-    AVAILABLE = True
-except ImportError:  # pragma: no cover - exercised only where numba is missing
-    AVAILABLE = False
-
-    def _njit(f):
-        return f
-
-    _njit_inline = _njit
-
+from reliefops.engines._numba import AVAILABLE  # noqa: F401  (re-exported)
+from reliefops.engines._numba import njit as _njit
+from reliefops.engines._numba import njit_inline as _njit_inline
 
 _EDGE_EPS = 1e-4
 # Barycentric tolerance of the small-triangle path (same role as _EDGE_EPS).

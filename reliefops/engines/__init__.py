@@ -1,0 +1,1 @@
+"""Compiled CPU kernels (numba) and the one place that chooses which engine runs."""

@@ -14,6 +14,7 @@ Example:
     True
 """
 
+from reliefops import engines
 from reliefops._validation import ReliefTypeError, ReliefValueError
 from reliefops.objects import ReliefObject, object_from_mesh, object_from_sdf, render_object
 from reliefops.ops.depth import (
@@ -62,6 +63,7 @@ __all__ = [
     "camera_depth_from_window",
     "composite",
     "composite_results",
+    "engines",
     "fetch_offset",
     "frame_coordinates",
     "ndc_depth",

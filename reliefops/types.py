@@ -9,8 +9,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 
+import cv2
+import numpy as np
 import torch
 
+from reliefops import _cubemap
 from reliefops import _validation as V
 
 __all__ = [
@@ -360,9 +363,6 @@ class Camera:
     def from_opencv(K, rvec, tvec, size) -> Camera:
         """From OpenCV's ``K``, Rodrigues ``rvec`` and ``tvec`` (NumPy or torch; ``(3,)``,
         ``(3, 1)`` or batched ``(B, 3)``)."""
-        import cv2
-        import numpy as np
-
         rv = np.asarray(rvec.detach().cpu() if isinstance(rvec, torch.Tensor) else rvec,
                         dtype=np.float64).reshape(-1, 3)
         tv = np.asarray(tvec.detach().cpu() if isinstance(tvec, torch.Tensor) else tvec,
@@ -375,9 +375,6 @@ class Camera:
 
     def to_opencv(self):
         """``(K, rvec, tvec)`` as NumPy float64 arrays, ``(B,3,3)``, ``(B,3)``, ``(B,3)``."""
-        import cv2
-        import numpy as np
-
         Rs = self.R.detach().cpu().double().numpy()
         rvecs = np.stack([cv2.Rodrigues(R)[0].reshape(3) for R in Rs])
         return (self.K.detach().cpu().double().numpy(), rvecs,
@@ -393,6 +390,8 @@ class Camera:
 
     def to_kornia(self):
         """A ``kornia.geometry.camera.PinholeCamera`` with the same intrinsics and pose."""
+        # Imported here, not at the top: kornia adds ~0.3 s to `import reliefops`, and only
+        # this conversion needs it.
         from kornia.geometry.camera import PinholeCamera
 
         batch = self.batch
@@ -418,8 +417,6 @@ class CubeMap:
     faces: torch.Tensor
 
     def __post_init__(self) -> None:
-        from reliefops.ops import cubemap as _cubemap
-
         _cubemap.check_faces("CubeMap", "faces", self.faces)
 
     @property
@@ -433,21 +430,15 @@ class CubeMap:
     def sample(self, directions: torch.Tensor) -> torch.Tensor:
         """Colours seen along world ``directions`` ``(B, 3, h, w)`` -> ``(B, C, h, w)``,
         bilinear and seamless across face edges; zero directions give zeros."""
-        from reliefops.ops import cubemap as _cubemap
-
         return _cubemap.sample_cubemap(self.faces, directions)
 
     @staticmethod
     def from_latlong(image: torch.Tensor, face_size: int | None = None) -> CubeMap:
         """From a lat-long ``(B, C, Hl, 2 Hl)`` map in OpenImageIO's y-up convention."""
-        from reliefops.ops import cubemap as _cubemap
-
         return CubeMap(_cubemap.latlong_to_cubemap(image, face_size))
 
     def to_latlong(self, height: int | None = None) -> torch.Tensor:
         """The lat-long ``(B, C, height, 2 height)`` map (OpenImageIO's y-up convention)."""
-        from reliefops.ops import cubemap as _cubemap
-
         return _cubemap.cubemap_to_latlong(self.faces, height)
 
     def to(self, *args, **kwargs) -> CubeMap:

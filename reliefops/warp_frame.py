@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from reliefops import _validation as V
+from reliefops import engines
 from reliefops.engines import warp_cpu
 from reliefops.ops import fetch as _fetch
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
@@ -32,7 +33,7 @@ __all__ = ["warp_frame", "tear_mask", "rgbd_from_opencv", "pose_from_kornia",
 METHODS = ("mesh",)
 FILLS = (None, "far_side", "inpaint")
 CULLS = ("back", "none")
-ENGINES = ("auto", "torch", "numba")
+ENGINES = ("auto", "torch", "compiled", "numba")
 
 # Defaults of the tear rule, chosen on benchmarks/rgbd.py (see docs/rgbd.md): a triangle is
 # torn where the source sees it at less than 12 degrees (a wall between two surfaces, along
@@ -122,10 +123,11 @@ def warp_frame(
             ``cv2.inpaint``, Telea, radius 3, not differentiable there; coordinates and
             depth as ``"far_side"``).  The pixels filled are marked in ``result.filled``
             and stay False in ``result.mask``.
-        engine: ``"auto"`` (the compiled CPU kernel where it applies: CPU tensors, no
-            gradient asked of depth or pose, every vertex in front of the target camera;
-            else the torch rasteriser), ``"torch"`` or ``"numba"`` (the kernel where it
-            applies, else the rasteriser's compiled engine).
+        engine: ``"auto"`` (the compiled CPU kernel where :func:`reliefops.engines.select`
+            picks it: CPU tensors, no gradient asked of depth or pose; a frame with a vertex
+            behind the target camera's near plane goes to the torch rasteriser, which
+            clips it), ``"torch"`` or ``"compiled"`` (``"numba"``, its older name: the
+            kernel, a ``ValueError`` where it cannot run).
         extend: the surface covers the source pixels' whole footprints: at the borders of
             the data (the image's, and those next to pixels without data) it reaches half a
             pixel beyond the outermost pixel centres, at their depth, reporting (and
@@ -289,12 +291,12 @@ def _vertex_grid(z, valid, extend):
 
 
 def _use_kernel(engine, device, *tensors) -> bool:
-    """The compiled kernel draws CPU frames when nothing asks for a gradient of the
-    geometry (the torch path carries those); ``engine="torch"`` never, ``"numba"`` whenever
-    it can."""
-    if engine == "torch" or device.type != "cpu" or not warp_cpu.AVAILABLE:
-        return False
-    return not any(t.requires_grad for t in tensors)
+    """Whether the compiled kernel draws this call (:func:`reliefops.engines.select`): CPU
+    frames where nothing asks for a gradient of the geometry (the torch path carries
+    those); ``engine="torch"`` never, ``"numba"`` whenever it can."""
+    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+    return engines.select("warp_frame", device=device, needs_grad=needs_grad,
+                          engine=engine).compiled
 
 
 def _warp_kernel(z, pos, att, K_src, K_out, T, front, cull, max_depth_ratio, min_angle_deg,

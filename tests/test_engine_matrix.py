@@ -9,12 +9,12 @@ earlier parity tests, all on one kind of frame, never ran.
 from __future__ import annotations
 
 import itertools
-from unittest import mock
 
 import pytest
 import torch
 
 import reliefops as ro
+from reliefops import engines
 from reliefops.engines import mesh_cpu
 from tests.relations import agreement, relation_world, swap_uv, to_dtype
 
@@ -55,8 +55,9 @@ def test_compiled_equals_torch_reference(method, handedness, side, margin, batch
         return ro.render(world.tex, world.frame, world.cam, method=method, side=side,
                          margin=margin)
 
-    kernel = render()
-    with mock.patch.object(mesh_cpu, "AVAILABLE", False):
+    with engines.forced("compiled"):
+        kernel = render()
+    with engines.forced("torch"):
         reference = render()
     assert kernel.color.dtype == dtype and reference.color.dtype == dtype
     _assert_kernel_equals_reference(kernel, reference, batch, dtype)
@@ -120,8 +121,9 @@ def test_compiled_equals_torch_reference_with_vertex_offsets(handedness, side, m
     def render(t):
         return ro.render(t, world.frame, world.cam, method="mesh", side=side, margin=margin)
 
-    kernel = render(tex)
-    with mock.patch.object(mesh_cpu, "AVAILABLE", False):
+    with engines.forced("compiled"):
+        kernel = render(tex)
+    with engines.forced("torch"):
         reference = render(tex)
         plain = render(ro.ReliefTexture(tex.color, tex.displacement, tex.normal, tex.mask))
     _assert_kernel_equals_reference(kernel, reference, batch, dtype)
@@ -137,8 +139,8 @@ def test_zero_vertex_offsets_draw_the_plain_mesh_bit_for_bit(dtype):
     tex = world.tex
     zero = ro.ReliefTexture(tex.color, tex.displacement, tex.normal, tex.mask,
                             torch.zeros(1, 2, *tex.size, dtype=dtype))
-    for available in (True, False):
-        with mock.patch.object(mesh_cpu, "AVAILABLE", available):
+    for engine in engines.ENGINES:
+        with engines.forced(engine):
             a = ro.render(tex, world.frame, world.cam)
             b = ro.render(zero, world.frame, world.cam)
         for name in ("color", "depth", "mask", "coords"):

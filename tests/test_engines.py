@@ -40,7 +40,7 @@ def _scene(dtype=torch.float64, mask=False):
 def test_fused_kernel_matches_torch_rasteriser(monkeypatch, mask):
     tex, frame, cam = _scene(mask=mask)
     fused = ro.render(tex, frame, cam)
-    monkeypatch.setattr(mesh_cpu, "AVAILABLE", False)
+    monkeypatch.setenv("RELIEFOPS_ENGINE", "torch")
     vectorised = ro.render(tex, frame, cam)
     assert torch.equal(fused.mask, vectorised.mask) or (
         (fused.mask != vectorised.mask).float().mean() < 1e-3)
@@ -69,7 +69,7 @@ def test_fused_kernel_matches_torch_rasteriser_close_up(monkeypatch, view):
     cam = ro.Camera.look_at(torch.tensor(eye, dtype=dtype), torch.tensor(target, dtype=dtype),
                             torch.tensor([0.0, -1, 0], dtype=dtype), K, (60, 80))
     fused = ro.render(tex, frame, cam)
-    monkeypatch.setattr(mesh_cpu, "AVAILABLE", False)
+    monkeypatch.setenv("RELIEFOPS_ENGINE", "torch")
     vectorised = ro.render(tex, frame, cam)
     assert (fused.mask != vectorised.mask).float().mean() < 1e-3
     both = fused.mask & vectorised.mask
@@ -136,7 +136,7 @@ def test_batched_colour_is_exactly_the_per_view_colour_on_any_thread_count(metho
 def _splat_reference(monkeypatch, tex, frame, cam, **kwargs):
     """``render(method="splat")`` through the torch reference (numba switched off)."""
     with monkeypatch.context() as patch:
-        patch.setattr(mesh_cpu, "AVAILABLE", False)
+        patch.setenv("RELIEFOPS_ENGINE", "torch")
         return ro.render(tex, frame, cam, method="splat", **kwargs)
 
 

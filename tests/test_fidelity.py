@@ -258,11 +258,10 @@ def test_viewer_inside_the_relief_volume_is_an_error_for_prewarp_methods(method,
 
 
 def test_viewer_inside_the_relief_volume_is_an_error_for_the_torch_splat(monkeypatch):
-    from reliefops.engines import mesh_cpu
 
     sc, _ = case("pillars")
     cam = _camera_inside_the_volume(sc)
-    monkeypatch.setattr(mesh_cpu, "AVAILABLE", False)
+    monkeypatch.setenv("RELIEFOPS_ENGINE", "torch")
     with pytest.raises(ValueError, match="above the relief for method='splat'"):
         render(sc, "splat", cam=cam)
 

@@ -115,7 +115,7 @@ def engine(request, monkeypatch):
     if request.param == "compiled" and not mesh_cpu.AVAILABLE:
         pytest.skip("numba is not installed")
     if request.param == "torch":
-        monkeypatch.setattr(mesh_cpu, "AVAILABLE", False)
+        monkeypatch.setenv("RELIEFOPS_ENGINE", "torch")
     return request.param
 
 

@@ -18,6 +18,7 @@ import pytest
 import torch
 
 import reliefops.objects as ob
+from reliefops import engines
 from reliefops._validation import ReliefValueError
 from reliefops.objects import object_from_sdf, render_object
 from reliefops.render import render
@@ -255,9 +256,7 @@ def test_vertex_offsets_move_the_mesh_and_the_ring_follows_a_rim():
     """A flat relief whose first row is a rim vertex moved 0.6 texel inward: the mesh starts
     there (the border ring sits on that vertex instead of the quad's border), in the fused
     kernel and the torch mesh alike; coords (attributes) stay the texels'."""
-    from unittest import mock
 
-    from reliefops.engines import mesh_cpu
 
     h = w = 8
     color = torch.rand(1, 3, h, w, dtype=torch.float64)
@@ -271,7 +270,7 @@ def test_vertex_offsets_move_the_mesh_and_the_ring_follows_a_rim():
                          (200, 200))
     plain = render(ReliefTexture(color, disp), frame, cam)
     moved = render(ReliefTexture(color, disp, offset=offset), frame, cam)
-    with mock.patch.object(mesh_cpu, "AVAILABLE", False):
+    with engines.forced("torch"):
         moved_torch = render(ReliefTexture(color, disp, offset=offset), frame, cam)
     assert torch.equal(moved.mask, moved_torch.mask)
     # the quad's v = 0 .. 1.1 texels (the first row's vertex at 0.5 + 0.6) are not drawn

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from unittest import mock
 
 import pytest
 import torch
@@ -31,6 +30,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import reliefops as ro
+from reliefops import engines
 from reliefops.engines import mesh_cpu
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
@@ -240,8 +240,9 @@ def test_compiled_kernels_equal_torch_references(method, drawn):
     same values to rounding."""
     if drawn.regime == "inside" and method == "splat":
         return
-    kernel = _render(drawn, method)
-    with mock.patch.object(mesh_cpu, "AVAILABLE", False):
+    with engines.forced("compiled"):
+        kernel = _render(drawn, method)
+    with engines.forced("torch"):
         reference = _render(drawn, method)
     union = int((kernel.mask | reference.mask).sum())
     differ = int((kernel.mask ^ reference.mask).sum())

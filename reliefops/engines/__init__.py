@@ -1,1 +1,210 @@
-"""Compiled CPU kernels (numba) and the one place that chooses which engine runs."""
+"""Which engine runs a call, and why: the one place that knows the compiled kernels exist.
+
+Every stage of the pipeline has a torch reference in :mod:`reliefops.ops`: it runs on any
+device, in any floating dtype, and is differentiable.  On the CPU some stages also have a
+compiled twin (numba) that does the same work in one pass over the texels, several times
+faster:
+
+=============  ===========================================  ==============================
+stage          what the compiled engine does                module
+=============  ===========================================  ==============================
+visibility     ``render``'s fragments for ``"mesh"`` and     :mod:`.mesh_cpu`,
+               ``"splat"`` (project, rasterise or splat,     :mod:`.splat_cpu`
+               z-test, write the fetch's sampling grid)
+color_batch    the same, with each view's colour fetched by  :mod:`.mesh_cpu`,
+               the thread that drew it (a batch of views)    :mod:`.splat_cpu`
+reflect        cube-map reflection on the visibility         :mod:`.shade_cpu`
+               kernel's sampling grid
+grid_mesh      :func:`reliefops.ops.raster.rasterize_grid_   :mod:`.mesh_cpu`
+               mesh`'s visibility (offset maps, warps)
+warp_frame     :func:`reliefops.warp_frame`'s mesh of an     :mod:`.warp_cpu`
+               RGB-D frame, fused with its tear rule (it
+               hands a frame with a vertex behind the
+               near plane back to the torch path, which
+               clips it)
+=============  ===========================================  ==============================
+
+:func:`select` is the only function that decides between them: the callers ask it and run
+what it answers.  A compiled engine runs where it computes the same public result as the
+reference (tests/test_engine_matrix.py holds the two against each other over handedness,
+side, margin, batch, dtype and masks): on CPU tensors, with numba installed, where no input
+of the stage asks for a gradient the kernel cannot give (it returns NumPy arrays), and for
+the options the kernel implements.  Everything else runs the torch reference.
+
+Forcing an engine, for tests and benchmarks: ``with reliefops.engines.forced("torch"):``
+(or ``"compiled"``, which raises a ``ValueError`` naming the condition where a compiled
+engine cannot run the call; see :func:`select`), or the environment variable
+``RELIEFOPS_ENGINE`` set to ``torch``, ``compiled`` or ``auto`` (the default).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+from reliefops import _validation as V
+from reliefops.engines._numba import AVAILABLE
+
+__all__ = ["ENGINES", "STAGES", "Choice", "forced", "select"]
+
+ENGINES = ("torch", "compiled")
+STAGES = ("visibility", "color_batch", "reflect", "grid_mesh", "warp_frame")
+# The render methods with a compiled visibility engine (the others are torch only).
+COMPILED_METHODS = ("mesh", "splat")
+
+# What forced() set: (engine, the stages it applies to, or None for all).
+_FORCED: contextvars.ContextVar[tuple[str, tuple[str, ...] | None] | None] = (
+    contextvars.ContextVar("reliefops_engine", default=None))
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The engine :func:`select` picked: ``engine`` (``"torch"`` or ``"compiled"``) and
+    ``reason``, one sentence saying why (for logs, benchmarks and error messages)."""
+
+    engine: str
+    reason: str
+
+    @property
+    def compiled(self) -> bool:
+        return self.engine == "compiled"
+
+
+@contextlib.contextmanager
+def forced(engine: str, stages: tuple[str, ...] | None = None) -> Iterator[None]:
+    """Run ``stages`` (default: every stage) with ``engine`` inside the block
+    (``"torch"``, ``"compiled"`` or ``"auto"``); it overrides ``RELIEFOPS_ENGINE``.
+
+    Example:
+        >>> import reliefops as ro
+        >>> with ro.engines.forced("torch"):
+        ...     ro.engines.select("grid_mesh", device="cpu").engine
+        'torch'
+        >>> with ro.engines.forced("torch", stages=("reflect",)):
+        ...     ro.engines.select("grid_mesh", device="cpu").engine
+        'compiled'
+    """
+    V.check_choice("engines.forced", "engine", engine, (*ENGINES, "auto"))
+    if stages is not None:
+        stages = tuple(stages)
+        for stage in stages:
+            V.check_choice("engines.forced", "stages", stage, STAGES)
+    token = _FORCED.set((engine, stages))
+    try:
+        yield
+    finally:
+        _FORCED.reset(token)
+
+
+def _forced_engine(stage: str) -> str:
+    forced_now = _FORCED.get()
+    if forced_now is not None:
+        engine, stages = forced_now
+        if stages is None or stage in stages:
+            return engine
+    engine = os.environ.get("RELIEFOPS_ENGINE", "auto") or "auto"
+    V.check_choice("engines.select", "RELIEFOPS_ENGINE", engine, (*ENGINES, "auto"))
+    return engine
+
+
+# The stages fused onto a compiled visibility engine (an optimisation of its output, not a
+# stage of their own): forcing "compiled" falls back to torch where they cannot run.
+_FUSED_STAGES = ("color_batch", "reflect")
+# Refusals that are a matter of speed, not of what the kernel computes: forcing "compiled"
+# overrides them.
+_SPEED_ONLY = "one view (the fused fetch pays off from two views on)"
+
+
+def _refusal(stage: str, *, device: str, method: str | None, needs_grad: bool,
+             margin: int | str, batch: int, shading: str, backend: str,
+             kernel_options: bool) -> str | None:
+    """Why the compiled engine of ``stage`` does not run this call, or None where it does.
+    The conditions, in order (the first that holds is the reason)."""
+    if not AVAILABLE:
+        return "numba is not installed"
+    if device != "cpu":
+        return f"the tensors are on {device}, the compiled kernels run on the CPU"
+    if needs_grad:
+        return ("an input asks for a gradient the compiled kernel does not give (it returns "
+                "arrays)")
+    if stage in ("visibility", "color_batch", "reflect") and method not in COMPILED_METHODS:
+        return f"method={method!r} has no compiled engine (only {COMPILED_METHODS})"
+    if stage == "color_batch":
+        if shading != "color":
+            return f'shading={shading!r} (the fused fetch is for shading="color")'
+        if backend != "torch":
+            return f"backend={backend!r} (the fused fetch is grid_sample's)"
+        if margin != "auto":
+            return "a margin (the fused fetch writes the unmasked view)"
+        if batch <= 1:
+            return _SPEED_ONLY
+    if stage == "reflect":
+        if shading != "reflect":
+            return f"shading={shading!r} (the kernel is the cube-map reflection)"
+        if backend != "torch":
+            return f"backend={backend!r} (the kernel reads the grid_sample grid)"
+        if margin != "auto":
+            return "a margin (the kernel reads the unmasked sampling grid)"
+        if not kernel_options:
+            return ("options the kernel does not implement (lights, tensor or extra "
+                    "shading options, or an environment on another device or dtype)")
+    return None
+
+
+def select(stage: str, *, device="cpu", method: str | None = None, needs_grad: bool = False,
+           margin: int | str = "auto", batch: int = 1, shading: str = "color",
+           backend: str = "torch", kernel_options: bool = True,
+           engine: str = "auto") -> Choice:
+    """Which engine runs ``stage`` of a call.
+
+    Args:
+        stage: one of :data:`STAGES` (see the module's table).
+        device: the device of the call's tensors (a ``torch.device`` or its type name).
+        method: the render method (stages ``"visibility"``, ``"color_batch"``,
+            ``"reflect"``).
+        needs_grad: whether an input the stage differentiates asks for a gradient (for
+            ``"visibility"``: the displacement, frame or camera; for ``"color_batch"``, also
+            the colour; for ``"reflect"``, also the environment and normals).
+        margin: ``render``'s margin.
+        batch: the number of views.
+        shading: ``render``'s shading.
+        backend: ``render``'s fetch backend.
+        kernel_options: for ``"reflect"``: whether the call's shading options are the ones
+            the kernel implements (computed by the caller from its options).
+        engine: the engine the call asks for (an op's own ``engine=`` argument):
+            ``"auto"``, or ``"torch"`` / ``"compiled"`` (``"numba"``, its older name), which
+            act as :func:`forced` does, for this call only.
+
+    Returns:
+        :class:`Choice`.  ``forced("torch")`` always gives the torch engine.
+        ``forced("compiled")`` gives the compiled one wherever it can compute the call (a
+        refusal for speed alone is overridden), raises a ``ValueError`` naming why where a
+        stage's compiled engine cannot, and leaves the stages fused onto the visibility
+        kernel (``"color_batch"``, ``"reflect"``) to torch where they cannot run.
+
+    Example:
+        >>> select("visibility", device="cpu", method="raymarch").engine
+        'torch'
+    """
+    V.check_choice("engines.select", "stage", stage, STAGES)
+    device = getattr(device, "type", device)
+    V.check_choice("engines.select", "engine", engine, (*ENGINES, "auto", "numba"))
+    engine = "compiled" if engine == "numba" else engine
+    force = _forced_engine(stage) if engine == "auto" else engine
+    if force == "torch":
+        return Choice("torch", "the torch engine is forced")
+    why = _refusal(stage, device=str(device), method=method, needs_grad=needs_grad,
+                   margin=margin, batch=batch, shading=shading, backend=backend,
+                   kernel_options=kernel_options)
+    if why is None:
+        return Choice("compiled", "CPU tensors, numba installed, nothing the kernel lacks")
+    if force == "compiled":
+        if why == _SPEED_ONLY:
+            return Choice("compiled", "the compiled engine is forced")
+        if stage not in _FUSED_STAGES:
+            V.fail("engines.select", "engine", f"a call the compiled {stage} engine can run",
+                   why, 'leave the engine on "auto" (engines.forced("auto")) for this call')
+    return Choice("torch", why)

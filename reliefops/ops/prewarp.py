@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from reliefops import _validation as V
+from reliefops.ops.projection import IN_PLANE_HEIGHT
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from reliefops.types import ReliefFrame, ReliefTexture
 
@@ -239,11 +240,6 @@ def viewer_sign(side: str) -> int:
     displacement is measured inward)."""
     V.check_choice("render", "side", side, ("front", "back"))
     return 1 if side == "front" else -1
-
-
-# A camera within this fraction of `height` of the base plane is in it: rounding puts a
-# camera placed exactly in the plane at |h| ~ 1e-17, on either side.
-IN_PLANE_HEIGHT = 1e-9
 
 
 def viewer_in_front(h, sign: int):

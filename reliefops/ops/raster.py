@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import torch
 
+from reliefops import engines
 from reliefops.engines import mesh_cpu
 
 __all__ = ["rasterize_grid_mesh", "cell_diagonals"]
@@ -130,9 +131,11 @@ def rasterize_grid_mesh(
         attributes: ``(B, A, Hv, Wv)`` per-vertex attributes to interpolate.
         size: ``(Ho, Wo)`` of the output grid.
         front_sign: ``(B,)`` +1 or -1.
-        engine: ``"auto"`` (the compiled CPU kernel for CPU tensors when numba is
-            available, else the vectorised torch rasteriser), ``"torch"`` or ``"numba"``.
-            Both find the same winners (up to exact ties); the interpolation is shared.
+        engine: ``"auto"`` (the engine :func:`reliefops.engines.select` picks: the compiled
+            CPU kernel for CPU tensors when numba is available and no gradient of the
+            positions or weights is asked for, else the vectorised torch rasteriser),
+            ``"torch"`` or ``"compiled"`` (``"numba"``, its older name).  Both find the same
+            winners (up to exact ties); the interpolation is shared.
         diagonal: None (every cell split along ``v[i,j+1]``–``v[i+1,j]``) or ``(B, Hv-1,
             Wv-1)`` bool per cell (:func:`cell_diagonals` for a relief's vertex grid).
         homogeneous: None (every vertex in front, as a texture-space offset map's are) or
@@ -168,9 +171,12 @@ def rasterize_grid_mesh(
 
     if diagonal is None:
         diagonal = torch.zeros(batch, hv - 1, wv - 1, dtype=torch.bool, device=device)
-    if engine == "auto":
-        engine = "numba" if (positions.device.type == "cpu" and mesh_cpu.AVAILABLE) else "torch"
-    if engine == "numba":
+    # Which engine finds the winners (reliefops.engines.select: the compiled kernel's
+    # barycentrics carry no gradient to the positions).
+    needs_grad = torch.is_grad_enabled() and any(
+        x is not None and x.requires_grad for x in (positions, weight, homogeneous))
+    if engines.select("grid_mesh", device=positions.device, needs_grad=needs_grad,
+                      engine=engine).compiled:
         covered_idx, win_vert, win_bary = _visibility_numba(positions, weight, valid, front_sign,
                                                             size, diagonal, homogeneous, near,
                                                             drop)

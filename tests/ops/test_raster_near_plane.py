@@ -10,13 +10,13 @@ alike; only triangles entirely behind the camera are dropped.
 from __future__ import annotations
 
 import math
-from unittest import mock
 
 import numpy as np
 import pytest
 import torch
 
 import reliefops as ro
+from reliefops import engines
 from reliefops.engines import mesh_cpu
 from reliefops.ops.raster import rasterize_grid_mesh
 
@@ -139,7 +139,7 @@ def test_fused_kernel_equals_torch_engine_across_the_near_plane(seed, transposed
     edge) and the same coordinates and depth to 1e-9 on 99 % of them."""
     tex, frame, cam = _repro() if seed < 0 else _sweep_scene(seed, transposed)
     kernel = ro.render(tex, frame, cam, method="mesh")
-    with mock.patch.object(mesh_cpu, "AVAILABLE", False):
+    with engines.forced("torch"):
         reference = ro.render(tex, frame, cam, method="mesh")
     union = int((kernel.mask | reference.mask).sum())
     differ = int((kernel.mask ^ reference.mask).sum())

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import reliefops as ro
+from reliefops import engines
 from reliefops.engines import shade_cpu
 
 render_module = importlib.import_module("reliefops.render")
@@ -44,8 +45,8 @@ def _scene(dtype, normal_map: bool):
 
 
 def _torch_path(monkeypatch, *args, **kwargs):
-    with monkeypatch.context() as patch:
-        patch.setattr(render_module, "_fused_reflect_options", lambda *a, **k: None)
+    """The torch shading on the same (compiled) fragments."""
+    with engines.forced("torch", stages=("reflect",)):
         return ro.render(*args, **kwargs)
 
 
@@ -59,8 +60,9 @@ def _torch_path(monkeypatch, *args, **kwargs):
 def test_compiled_reflection_matches_the_torch_path(monkeypatch, dtype, normal_map, eye,
                                                     options, method):
     tex, frame, cam, env = _scene(dtype, normal_map)
-    assert render_module._fused_reflect_options(tex, env, None, "torch", method, "auto",
-                                                "reflect", options) is not None
+    choice, _ = render_module._reflect_choice(tex, frame, cam, env, None, "torch", method,
+                                              "auto", "reflect", options, 1)
+    assert choice.compiled
     fused = ro.render(tex, frame, cam, method=method, shading="reflect", env=env, eye=eye,
                       **options)
     reference = _torch_path(monkeypatch, tex, frame, cam, method=method, shading="reflect",
@@ -80,21 +82,25 @@ def test_compiled_reflection_matches_the_torch_path(monkeypatch, dtype, normal_m
 
 def test_what_the_compiled_path_leaves_to_torch():
     tex, frame, cam, env = _scene(torch.float32, True)
-    options = render_module._fused_reflect_options
+
+    def engine(tex=tex, env=env, lights=None, backend="torch", method="mesh", margin="auto",
+               options=None):
+        choice, _ = render_module._reflect_choice(tex, frame, cam, env, lights, backend, method,
+                                                  margin, "reflect", options or {}, 1)
+        return choice.engine
+
     # lights (a Lambert base), tensor reflectivity, another backend or method, gradients
     light = ro.DirectionalLight([0.0, 0, 1.0], [1.0, 1, 1])
-    assert options(tex, env, light, "torch", "mesh", "auto", "reflect", {}) is None
-    assert options(tex, env, None, "torch", "mesh", "auto", "reflect",
-                   {"reflectivity": torch.tensor(0.5)}) is None
-    assert options(tex, env, None, "opencv", "mesh", "auto", "reflect", {}) is None
-    assert options(tex, env, None, "torch", "two_pass", "auto", "reflect", {}) is None
-    assert options(tex, env, None, "torch", "mesh", 0, "reflect", {}) is None
+    assert engine(lights=light) == "torch"
+    assert engine(options={"reflectivity": torch.tensor(0.5)}) == "torch"
+    assert engine(backend="opencv") == "torch"
+    assert engine(method="two_pass") == "torch"
+    assert engine(margin=0) == "torch"
     faces = env.faces.clone().requires_grad_(True)
-    assert options(tex, ro.CubeMap(faces), None, "torch", "mesh", "auto", "reflect",
-                   {}) is None
+    assert engine(env=ro.CubeMap(faces)) == "torch"
     with torch.no_grad():
-        assert options(tex, ro.CubeMap(faces), None, "torch", "mesh", "auto", "reflect",
-                       {}) is not None
+        assert engine(env=ro.CubeMap(faces)) == "compiled"
+    assert engine() == "compiled"
 
 
 def test_a_gradient_request_takes_the_differentiable_path():

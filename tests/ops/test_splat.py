@@ -218,16 +218,13 @@ def _orbit_view(color, disp, distance, elevation, azimuth, height_scale=0.25, fo
 def _render_splat(tex, frame, cam, engine, side="front"):
     """``render(method="splat")`` by the compiled kernel or the torch reference."""
     import reliefops as ro
+    from reliefops import engines
     from reliefops.engines import mesh_cpu
 
     if engine == "kernel" and not mesh_cpu.AVAILABLE:
         pytest.skip("numba is not installed")
-    previous = mesh_cpu.AVAILABLE
-    mesh_cpu.AVAILABLE = engine == "kernel"
-    try:
+    with engines.forced("compiled" if engine == "kernel" else "torch"):
         return ro.render(tex, frame, cam, method="splat", side=side)
-    finally:
-        mesh_cpu.AVAILABLE = previous
 
 
 def _contract_violations(out, tex_size) -> dict[str, int]:

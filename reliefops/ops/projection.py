@@ -1,0 +1,126 @@
+"""The view of a relief texture from a camera: the set-up every visibility engine shares.
+
+One function, :func:`relief_view`, computes what the mesh and splat engines need before they
+touch a texel: the projection of texel space to homogeneous pixels, the camera's height
+above the base plane, which side it sees, the front-face sign of the warped grid and the
+near plane.  It is written once over the array namespace of its inputs, so the torch
+engines evaluate it on tensors (differentiable in the frame and the camera) and the compiled
+kernels' set-up on NumPy float64 arrays (a few microseconds, where a dozen small tensor ops
+would cost a tenth of the kernel's time): the same maths, never restated.
+
+Convention:
+    Texel ``(u, v)`` with displacement ``d`` is the world point
+    ``X = origin + (u / W) u_axis + (v / H) v_axis + d height`` (``u`` first, texels; OpenCV
+    cameras ``x_cam = R X + t``, ``K``'s last row ``[0, 0, 1]``).  Its homogeneous pixel is
+    ``K x_cam = c0 + u c1 + v c2 + d c3``, whose third component is the camera ``z``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = ["ReliefView", "relief_view", "NEAR_FRACTION"]
+
+# The near plane, as a fraction of the frame's shortest u_axis: vertices nearer the camera
+# than this have no pixel (a relative 1e-6 of the texture's size: far below any texel).
+NEAR_FRACTION = 1e-6
+# A camera within this fraction of `height` of the base plane is in it: rounding puts a
+# camera placed exactly in the plane at |h| ~ 1e-17, on either side.
+IN_PLANE_HEIGHT = 1e-9
+
+
+@dataclass(frozen=True)
+class ReliefView:
+    """What :func:`relief_view` returns; arrays of the inputs' kind, batch ``B``.
+
+    Attributes:
+        coeffs: ``(B, 4, 3)`` rows ``c0, c1, c2, c3``: the homogeneous pixel of texel
+            ``(u, v)`` at displacement ``d`` is ``c0 + u c1 + v c2 + d c3``.
+        height: ``(B,)`` the camera's height ``h`` above the base plane, in units of the
+            frame's ``height`` vector (``h > 0``: on the side it points to).
+        in_front: ``(B,)`` bool, the camera strictly on the viewed side (``h * side > 1e-9``).
+        front: ``(B,)`` +1 or -1, the sign of the signed area of the triangles the mesh
+            draws (the flat quad's orientation in the view, times ``cull``), 0 where the
+            camera does not see the viewed side.
+        depth_rate: ``(B, 3)`` ``q`` with ``q . (x, y, 1)`` the rate at which the ray of
+            pixel ``(x, y)`` (at unit camera depth) changes height, in units of ``height``:
+            the point of displacement ``d`` on that ray is at camera depth
+            ``(d - h) / (q . p)``.
+        near: the near plane (camera ``z``).
+    """
+
+    coeffs: object
+    height: object
+    in_front: object
+    front: object
+    depth_rate: object
+    near: float
+
+
+def _cross(a, b, xp):
+    # np.cross and torch.linalg.cross differ in signature (and np.cross is slow on (B, 3))
+    return xp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
+
+
+def _apply(matrix, vector):
+    """Batched ``matrix @ vector``, batch 1 broadcasting."""
+    return (matrix @ vector[..., None])[..., 0]
+
+
+def relief_view(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[int, int],
+                side: int = 1, cull: float = 1.0) -> ReliefView:
+    """The projection of a relief texture's frame into a camera, and its visibility set-up.
+
+    Args:
+        origin, u_axis, v_axis, height: the frame's ``(B, 3)`` (or ``(1, 3)``) vectors.
+        K, R, t: the camera's ``(B, 3, 3)``, ``(B, 3, 3)``, ``(B, 3)`` (batch 1 broadcasts).
+        tex_size: ``(H, W)`` of the texture in texels.
+        side: +1 (the camera on the side ``height`` points to) or -1.
+        cull: +1 (draw the triangles facing the viewer) or -1 (those facing away).
+
+    All arrays are torch tensors or all NumPy arrays; the result is of the same kind and
+    dtype (call it in float64: the side and front decisions compare with 1e-9).
+
+    Returns:
+        :class:`ReliefView`.
+
+    Example:
+        >>> import torch
+        >>> view = relief_view(torch.zeros(1, 3), torch.tensor([[1., 0, 0]]),
+        ...                    torch.tensor([[0., 1, 0]]), torch.tensor([[0., 0, -1]]),
+        ...                    torch.eye(3)[None], torch.eye(3)[None],
+        ...                    torch.tensor([[0., 0, 2]]), (4, 4))
+        >>> view.height, view.front
+        (tensor([2.]), tensor([1.]))
+    """
+    xp = torch if isinstance(origin, torch.Tensor) else np
+    rows, cols = tex_size
+    KR = K @ R
+    c0 = _apply(KR, origin) + _apply(K, t)
+    c1, c2, c3 = _apply(KR, u_axis / cols), _apply(KR, v_axis / rows), _apply(KR, height)
+    batch = max(x.shape[0] for x in (c0, c1, c2, c3))
+    coeffs = xp.stack([xp.broadcast_to(c, (batch, 3)) for c in (c0, c1, c2, c3)], 1)
+    # h = (a x b).(C - O) / (a x b).f: the camera centre C = -R^T t in the frame's basis.
+    a_x_b = _cross(u_axis, v_axis, xp)
+    facing = (a_x_b * height).sum(-1)
+    safe_facing = xp.where(facing != 0, facing, xp.ones_like(facing))
+    center = -_apply(R.swapaxes(-1, -2), t)
+    h = xp.broadcast_to((a_x_b * (center - origin)).sum(-1) / safe_facing, (batch,))
+    in_front = h * side > IN_PLANE_HEIGHT
+    # Front-facing triangles keep the orientation of the flat quad seen from the viewer's
+    # side: the sign of (a x b).f decides how the texel grid's handedness maps to the view.
+    flat_sign = xp.broadcast_to(-xp.sign(facing) * (side * cull), (batch,))
+    front = xp.where(in_front, flat_sign, xp.zeros_like(flat_sign))
+    # q = n R^T K^-1 with n = (a x b) / ((a x b) . f), the third row of the basis' inverse.
+    normal = a_x_b / safe_facing[..., None]
+    depth_rate = xp.broadcast_to(_apply(xp.linalg.inv(K).swapaxes(-1, -2), _apply(R, normal)),
+                                 (batch, 3))
+    lengths = xp.sqrt((u_axis * u_axis).sum(-1))
+    near = NEAR_FRACTION * float(lengths.min()) if batch else 0.0
+    return ReliefView(coeffs=coeffs, height=h, in_front=in_front, front=front,
+                      depth_rate=depth_rate, near=near)

@@ -48,6 +48,7 @@ from reliefops.ops import fetch as fetch_ops  # noqa: E402
 from reliefops.ops import shading as shading_ops  # noqa: E402
 
 render_module = importlib.import_module("reliefops.render")  # the module, not ro.render
+fragments_module = importlib.import_module("reliefops.fragments")
 
 SEED = {"plain colour": {"software": 14.0, "seed hardware": 13.0},
         "reflection mapping": {"software": 8.3, "seed hardware": 10.4}}
@@ -122,12 +123,8 @@ def run(quick: bool = False) -> dict:
         # The differentiable torch ops path (what render runs when a gradient is asked for,
         # or on another device): the compiled CPU reflection switched off.
         def run_torch():
-            original_options = render_module._fused_reflect_options
-            render_module._fused_reflect_options = lambda *args, **kwargs: None
-            try:
+            with ro.engines.forced("torch", stages=("reflect",)):
                 draw()
-            finally:
-                render_module._fused_reflect_options = original_options
         return run_torch
 
     modes = {
@@ -155,9 +152,10 @@ def run(quick: bool = False) -> dict:
     finally:
         shading_ops.shade = original
     surface = captured["surface"]
-    found = ro.visible_surface(tex, frame, cam, with_rays=False)
-    options = render_module._fused_reflect_options(tex, env, None, "torch", "mesh", "auto",
-                                                   "reflect", {})
+    found = fragments_module.fragments(
+        fragments_module.make_call("render", tex, frame, cam, "mesh", "auto", "front", "back"))
+    _, options = render_module._reflect_choice(tex, frame, cam, env, None, "torch", "mesh",
+                                               "auto", "reflect", {}, 1)
 
     def reflect_kernel():
         return render_module._reflect_cpu(tex, frame, cam, env, "per_pixel", found, 1,

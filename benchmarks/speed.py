@@ -347,7 +347,6 @@ def run(quick: bool = False) -> dict:
                             "batched_over_singles": t_batch / t_singles})
 
     profile = profile_mesh(tex, frame, cam)
-    from reliefops.engines import mesh_cpu
 
     return {
         "benchmark": "speed",
@@ -359,7 +358,8 @@ def run(quick: bool = False) -> dict:
             "camera": "look-at, 40 deg from the quad normal, azimuth 35 deg, distance 1.6",
             "rgbd_frame": "ray-traced head-on reference view, same K, quad spans 98 %",
             "repeats": repeats, "warmup": warmup, "statistic": "median",
-            "mesh_raster_engine": "numba" if mesh_cpu.AVAILABLE else "torch",
+            "mesh_raster_engine": ro.engines.select("visibility", device="cpu",
+                                                    method="mesh").engine,
             "fidelity_truth": "tests/groundtruth.py raymarch" if truth is not None else None,
         },
         "rows": rows,

@@ -13,7 +13,7 @@ Every visibility engine returns the same :class:`Fragments` for the same inputs:
 The engines are registered in :data:`ENGINES` by ``(method, engine)``; which one runs is
 decided by :func:`reliefops.engines.select`, nowhere else.  The torch engines are the
 references: they compose :mod:`reliefops.ops` on any device and are differentiable.  The
-compiled engines take the same set-up (:func:`reliefops.ops.projection.relief_view`) and
+compiled engines take the same set-up (:func:`reliefops.ops.projection.relief_projection`) and
 run :mod:`reliefops.engines.mesh_cpu` / :mod:`reliefops.engines.splat_cpu`.
 """
 
@@ -33,7 +33,7 @@ from reliefops.engines import mesh_cpu, splat_cpu
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
 from reliefops.ops._splat import VIEW_FILL_ITERATIONS, splat_warp
-from reliefops.ops.projection import ReliefView, relief_view
+from reliefops.ops.projection import ReliefProjection, relief_projection
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from reliefops.ops.raymarch import raymarch_surface
 from reliefops.types import Camera, ReliefFrame, ReliefTexture
@@ -322,19 +322,19 @@ def check_outside_the_volume(op: str, method: str, tex: ReliefTexture, h, side: 
 # --- the torch engines (the references) -------------------------------------------------
 
 
-def _torch_view(call: _Call) -> tuple[ReliefFrame, Camera, ReliefView]:
+def _torch_view(call: _Call) -> tuple[ReliefFrame, Camera, ReliefProjection]:
     """The frame and camera expanded to the batch in the texture's dtype and device, and
-    their :func:`relief_view` (computed in float64: differentiable, exact decisions)."""
+    their :func:`relief_projection` (computed in float64: differentiable, exact decisions)."""
     dtype, device = call.tex.dtype, call.tex.device
     frame = call.frame.expand(call.batch).to(dtype=dtype, device=device)
     cam = call.cam.expand(call.batch).to(dtype=dtype, device=device)
-    view = relief_view(*(x.double() for x in (frame.origin, frame.u_axis, frame.v_axis,
+    view = relief_projection(*(x.double() for x in (frame.origin, frame.u_axis, frame.v_axis,
                                               frame.height, cam.K, cam.R, cam.t)),
                        call.tex.size, call.side, call.cull)
     return frame, cam, view
 
 
-def _vertex_homogeneous(call: _Call, view: ReliefView, lateral: bool):
+def _vertex_homogeneous(call: _Call, view: ReliefProjection, lateral: bool):
     """Homogeneous pixels ``c0 + u c1 + v c2 + d c3`` ``(B, 3, Hv, Wv)`` of the texel vertex
     grid, with its attributes ``(u, v, d)`` ``(B, 3, Hv, Wv)`` and validity.  ``lateral``
     (the mesh): the texture's ``offset``, if any, moves the vertices' ``(u, v)`` (not their
@@ -482,10 +482,10 @@ def _array(tensor: torch.Tensor) -> np.ndarray:
     return tensor.detach().cpu().numpy().astype(np.float64, copy=False)
 
 
-def compiled_view(call: _Call) -> ReliefView:
-    """:func:`relief_view` on NumPy float64 arrays of the frame and camera as given."""
+def compiled_view(call: _Call) -> ReliefProjection:
+    """:func:`relief_projection` on NumPy float64 arrays of the frame and camera as given."""
     frame, cam = call.frame, call.cam
-    return relief_view(*(_array(x) for x in (frame.origin, frame.u_axis, frame.v_axis,
+    return relief_projection(*(_array(x) for x in (frame.origin, frame.u_axis, frame.v_axis,
                                              frame.height, cam.K, cam.R, cam.t)),
                        call.tex.size, call.side, call.cull)
 

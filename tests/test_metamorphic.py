@@ -28,6 +28,7 @@ import pytest
 import torch
 
 import reliefops as ro
+from reliefops import engines, fragments
 from reliefops.engines import mesh_cpu
 from reliefops.objects import ReliefObject, render_object
 from tests.relations import (
@@ -109,22 +110,27 @@ def _check(method, shading, side, relation, environment, backend="torch"):
                    (method, shading, side, relation, backend))
 
 
-@pytest.fixture(params=["compiled", "torch"])
-def engine(request, monkeypatch):
-    """The compiled CPU kernels (where numba is installed) or the torch references."""
+@pytest.fixture(params=engines.ENGINES)
+def engine(request):
+    """Each visibility engine, forced (reliefops.engines.forced): the compiled CPU kernels
+    (where numba is installed) and the torch references."""
     if request.param == "compiled" and not mesh_cpu.AVAILABLE:
         pytest.skip("numba is not installed")
-    if request.param == "torch":
-        monkeypatch.setenv("RELIEFOPS_ENGINE", "torch")
-    return request.param
+    with engines.forced(request.param):
+        yield request.param
+
+
+def _skip_unregistered(method, engine):
+    """Every registered visibility engine gets every relation; the others are skipped."""
+    if (method, engine) not in fragments.ENGINES:
+        pytest.skip(f"no {engine} engine for {method!r}")
 
 
 @pytest.mark.parametrize("side", ["front", "back"])
 @pytest.mark.parametrize("relation", [*RELATIONS])
 @pytest.mark.parametrize("method", METHODS)
 def test_colour_render_is_invariant(method, relation, side, engine, environment):
-    if engine == "torch" and method in ("raymarch", "two_pass"):
-        pytest.skip("one engine only")
+    _skip_unregistered(method, engine)
     _check(method, "color", side, relation, environment)
 
 
@@ -134,8 +140,7 @@ def test_colour_render_is_invariant(method, relation, side, engine, environment)
 def test_shaded_render_is_invariant(method, shading, side, engine, environment):
     """Normals from the displacement's gradient, lights and reflections transform with the
     world (the compiled reflection kernel runs on the CPU for ``reflect``)."""
-    if engine == "torch" and method == "raymarch":
-        pytest.skip("one engine only")
+    _skip_unregistered(method, engine)
     if method == "raymarch" and shading == "phong":
         pytest.skip("raymarch's normals are checked with lambert (its cost is in the march)")
     relations = _relations_for(shading)
@@ -179,8 +184,7 @@ def test_normal_maps_and_masks_transform_with_the_relations(method, variant, env
 def test_batch_permutation(method, engine):
     """Permuting the cameras (and per-item textures and frames) permutes the renders, bit
     for bit."""
-    if engine == "torch" and method in ("raymarch", "two_pass"):
-        pytest.skip("one engine only")
+    _skip_unregistered(method, engine)
     world = relation_world()
     order = torch.tensor([2, 0, 1])
     batch = world.cam.batch
@@ -222,8 +226,7 @@ FLOAT32 = {"mesh": (2e-3, 1e-3), "splat": (5e-3, 2e-3), "raymarch": (3e-3, 2e-3)
 @pytest.mark.parametrize("side", ["front", "back"])
 @pytest.mark.parametrize("method", METHODS)
 def test_float32_agrees_with_float64(method, side, engine):
-    if engine == "torch" and method in ("raymarch", "two_pass"):
-        pytest.skip("one engine only")
+    _skip_unregistered(method, engine)
     world = relation_world(side=side)
     single = _render(to_dtype(world, torch.float32), method, "color", side, None)
     double = _render(world, method, "color", side, None)

@@ -1,6 +1,6 @@
 """The view of a relief texture from a camera: the set-up every visibility engine shares.
 
-One function, :func:`relief_view`, computes what the mesh and splat engines need before they
+One function, :func:`relief_projection`, computes what the mesh and splat engines need before they
 touch a texel: the projection of texel space to homogeneous pixels, the camera's height
 above the base plane, which side it sees, the front-face sign of the warped grid and the
 near plane.  It is written once over the array namespace of its inputs, so the torch
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["ReliefView", "relief_view", "NEAR_FRACTION"]
+__all__ = ["ReliefProjection", "relief_projection", "NEAR_FRACTION"]
 
 # The near plane, as a fraction of the frame's shortest u_axis: vertices nearer the camera
 # than this have no pixel (a relative 1e-6 of the texture's size: far below any texel).
@@ -33,8 +33,8 @@ IN_PLANE_HEIGHT = 1e-9
 
 
 @dataclass(frozen=True)
-class ReliefView:
-    """What :func:`relief_view` returns; arrays of the inputs' kind, batch ``B``.
+class ReliefProjection:
+    """What :func:`relief_projection` returns; arrays of the inputs' kind, batch ``B``.
 
     Attributes:
         coeffs: ``(B, 4, 3)`` rows ``c0, c1, c2, c3``: the homogeneous pixel of texel
@@ -72,8 +72,8 @@ def _apply(matrix, vector):
     return (matrix @ vector[..., None])[..., 0]
 
 
-def relief_view(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[int, int],
-                side: int = 1, cull: float = 1.0) -> ReliefView:
+def relief_projection(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[int, int],
+                side: int = 1, cull: float = 1.0) -> ReliefProjection:
     """The projection of a relief texture's frame into a camera, and its visibility set-up.
 
     Args:
@@ -87,11 +87,11 @@ def relief_view(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[int, in
     dtype (call it in float64: the side and front decisions compare with 1e-9).
 
     Returns:
-        :class:`ReliefView`.
+        :class:`ReliefProjection`.
 
     Example:
         >>> import torch
-        >>> view = relief_view(torch.zeros(1, 3), torch.tensor([[1., 0, 0]]),
+        >>> view = relief_projection(torch.zeros(1, 3), torch.tensor([[1., 0, 0]]),
         ...                    torch.tensor([[0., 1, 0]]), torch.tensor([[0., 0, -1]]),
         ...                    torch.eye(3)[None], torch.eye(3)[None],
         ...                    torch.tensor([[0., 0, 2]]), (4, 4))
@@ -122,5 +122,5 @@ def relief_view(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[int, in
                                  (batch, 3))
     lengths = xp.sqrt((u_axis * u_axis).sum(-1))
     near = NEAR_FRACTION * float(lengths.min()) if batch else 0.0
-    return ReliefView(coeffs=coeffs, height=h, in_front=in_front, front=front,
+    return ReliefProjection(coeffs=coeffs, height=h, in_front=in_front, front=front,
                       depth_rate=depth_rate, near=near)

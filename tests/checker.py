@@ -34,6 +34,7 @@ import pytest
 import torch
 
 import reliefops as ro
+from reliefops import fragments
 from reliefops.ops import fetch as fetch_ops
 from reliefops.ops import prewarp as prewarp_ops
 from reliefops.ops.raster import rasterize_grid_mesh
@@ -445,18 +446,36 @@ for _backend in fetch_ops.BACKENDS:
                         _bind(make_fetch_offset, backend=_backend), atol=_ATOL[_backend]))
 register(KernelCase("sample_offset_map", fetch_ops.sample_offset_map, make_sample_offset_map,
                     semantics=sampled_offset_semantics))
-# render's methods: the offset-map methods plus the per-pixel ray search.
+# render's methods: the offset-map methods plus the per-pixel ray search, each by every
+# visibility engine registered for it (reliefops.fragments.ENGINES), forced: a new engine
+# gets every check by being registered.
+
+
+def _forced(fn: Callable, engine: str) -> Callable:
+    def run(**kwargs):
+        tex = kwargs.get("tex")
+        if engine == "compiled" and tex is not None and tex.device.type != "cpu":
+            pytest.skip("the compiled engines run on the CPU")
+        with ro.engines.forced(engine):
+            return fn(**kwargs)
+    return run
+
+
 _RENDER_METHODS = {**_METHOD_MODULES, "raymarch": None}
-for _method, _module in _RENDER_METHODS.items():
-    register(KernelCase(f"visible_surface-{_method}", ro.visible_surface,
+for (_method, _engine) in sorted(fragments.ENGINES):
+    _module = _RENDER_METHODS[_method]
+    _requires = "numba" if _engine == "compiled" else _module
+    register(KernelCase(f"visible_surface-{_method}-{_engine}",
+                        _forced(ro.visible_surface, _engine),
                         lambda n, m, dt, dev, _method=_method: {
                             k: v for k, v in make_render(n, m, dt, dev, method=_method).items()
                             if k != "backend"},
-                        semantics=surface_semantics, requires=_module))
+                        semantics=surface_semantics, requires=_requires))
     for _backend in fetch_ops.BACKENDS:
-        register(KernelCase(f"render-{_method}-{_backend}", ro.render,
+        register(KernelCase(f"render-{_method}-{_engine}-{_backend}",
+                            _forced(ro.render, _engine),
                             _bind(make_render, method=_method, backend=_backend),
-                            semantics=render_semantics, requires=_module,
+                            semantics=render_semantics, requires=_requires,
                             atol=_ATOL[_backend]))
 for _method in ("mesh", "splat"):  # drawn in the view, then clipped to the margin
     register(KernelCase(f"render-{_method}-torch-margin0", ro.render,

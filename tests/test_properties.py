@@ -30,7 +30,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import reliefops as ro
-from reliefops import engines
+from reliefops import engines, fragments
 from reliefops.engines import mesh_cpu
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
@@ -187,15 +187,25 @@ def _assert_contract(out, drawn: Drawn) -> None:
     assert bool(torch.isnan(out.coords).all(1, keepdim=True)[~mask].all()), "coords where empty"
 
 
-@pytest.mark.parametrize("method", ["mesh", "splat", "two_pass", "raymarch"])
+# Every registered visibility engine of every method (a new engine is drawn by being
+# registered in reliefops.fragments.ENGINES).
+_ENGINES = [pytest.param(method, engine, id=f"{method}-{engine}",
+                         marks=[pytest.mark.skipif(
+                             engine == "compiled" and not mesh_cpu.AVAILABLE,
+                             reason="numba is not installed")])
+            for method, engine in sorted(fragments.ENGINES)]
+
+
+@pytest.mark.parametrize(("method", "engine"), _ENGINES)
 @_SETTINGS
 @given(drawn=scenes())
-def test_render_contract(method, drawn):
+def test_render_contract(method, engine, drawn):
     if drawn.regime == "inside" and method in ("splat", "two_pass"):
-        with pytest.raises(ValueError, match="above the relief"):
+        with pytest.raises(ValueError, match="above the relief"), engines.forced(engine):
             _render(drawn, method)
         return
-    out = _render(drawn, method)
+    with engines.forced(engine):
+        out = _render(drawn, method)
     _assert_contract(out, drawn)
     if drawn.regime == "wrong_side":
         assert not bool(out.mask.any()), "a camera behind the plane sees nothing"

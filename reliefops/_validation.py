@@ -8,6 +8,7 @@ helpers at their top; nothing else in the package validates inputs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -180,3 +181,79 @@ def check_same_size(op: str, arg: str, value: torch.Tensor, like: torch.Tensor,
     if tuple(value.shape[-2:]) != tuple(like.shape[-2:]):
         fail(op, arg, f"of spatial size {tuple(like.shape[-2:])} like `{like_arg}`",
              f"shape {tuple(value.shape)}")
+
+
+def check_intrinsics(op: str, arg: str, K) -> torch.Tensor:
+    """A ``(B, 3, 3)`` (or ``(3, 3)``) invertible pinhole intrinsic matrix with last row
+    ``[0, 0, 1]``; returned batched."""
+    K = check_mat3(op, arg, K)
+    Kd = K.detach().double()
+    det = torch.linalg.det(Kd)
+    scale = Kd[:, :2, :2].abs().amax(dim=(-1, -2)).clamp_min(1e-300)
+    if Kd.numel() and bool(((det.abs() / scale**2) < 1e-9).any()):
+        fail(op, arg, "an invertible intrinsic matrix (fx, fy non-zero, last row 0 0 1)",
+             f"det({arg}) = {det.abs().min().item():.3g}")
+    if bool((Kd[:, 2, :2] != 0).any()) or bool((Kd[:, 2, 2] != 1).any()):
+        fail(op, arg, "an intrinsic matrix with last row [0, 0, 1]",
+             f"last row {Kd[0, 2].tolist()}", f"divide {arg} by {arg}[2, 2]")
+    return K
+
+
+def check_rigid(op: str, arg: str, T) -> torch.Tensor:
+    """A ``(B, 4, 4)`` (or ``(4, 4)``) finite rigid transform ``[[R, t], [0, 0, 0, 1]]``
+    with ``R`` a rotation (float32: ``|R R^T - I| <= 1e-4``, float64: ``1e-8``); returned
+    batched."""
+    T = check_tensor(op, arg, T)
+    shape = tuple(T.shape)
+    if T.ndim == 2:
+        T = T[None]
+    if T.ndim != 3 or tuple(T.shape[-2:]) != (4, 4):
+        fail(op, arg, "of shape (B, 4, 4) or (4, 4)", f"shape {shape}")
+    check_float_image(op, arg, T)
+    check_finite(op, arg, T)
+    if not T.numel():
+        return T
+    Td = T.detach().double()
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=Td.device)
+    if bool((Td[:, 3] != bottom).any()):
+        fail(op, arg, "a rigid transform [[R, t], [0, 0, 0, 1]]",
+             f"last row {Td[0, 3].tolist()}")
+    R = Td[:, :3, :3]
+    eye = torch.eye(3, dtype=torch.float64, device=Td.device)
+    err = float((R @ R.transpose(-1, -2) - eye).abs().amax())
+    det = torch.linalg.det(R)
+    tol = 1e-4 if T.dtype == torch.float32 else 1e-8
+    if err > tol or bool((det <= 0).any()):
+        fail(op, arg, f"rigid: R orthonormal with det(R) = +1 (|R R^T - I| <= {tol:g})",
+             f"|R R^T - I| = {err:.3g} and det(R) = {float(det.min()):.4g}",
+             "orthonormalise R (e.g. by its SVD U V^T); scaling and mirroring are not "
+             "camera motions")
+    return T
+
+
+def check_optional_positive(op: str, arg: str, value) -> float | None:
+    """None, or a finite float > 0 (returned as a float)."""
+    if value is None:
+        return None
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        fail(op, arg, "a float > 0 or None", repr(value), kind=ReliefTypeError)
+    if not value > 0 or not math.isfinite(value):
+        fail(op, arg, "a finite float > 0 or None", repr(value))
+    return value
+
+
+def check_angle(op: str, arg: str, value) -> float | None:
+    """None, or an angle in ``[0, 90)`` degrees (returned as a float; 0 gives None: no
+    angle test)."""
+    if value is None:
+        return None
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        fail(op, arg, "a float in [0, 90) (degrees) or None", repr(value),
+             kind=ReliefTypeError)
+    if not 0.0 <= value < 90.0:
+        fail(op, arg, "in [0, 90) degrees", repr(value))
+    return None if value == 0.0 else value

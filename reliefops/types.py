@@ -278,7 +278,7 @@ class Camera:
 
     def __post_init__(self) -> None:
         op = "Camera"
-        K = V.check_mat3(op, "K", _as_tensor(self.K))
+        K = V.check_intrinsics(op, "K", _as_tensor(self.K))
         R = V.check_mat3(op, "R", _as_tensor(self.R))
         t = V.check_vec3(op, "t", _as_tensor(self.t))
         object.__setattr__(self, "K", K)
@@ -286,14 +286,6 @@ class Camera:
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "size", V.check_size(op, "size", self.size))
         V.check_batch(op, {"K": K.shape[0], "R": R.shape[0], "t": t.shape[0]})
-        det = torch.linalg.det(K.double())
-        scale = K.double()[:, :2, :2].abs().amax(dim=(-1, -2)).clamp_min(1e-300)
-        if bool(((det.abs() / scale**2) < 1e-9).any()):
-            V.fail(op, "K", "an invertible intrinsic matrix (fx, fy non-zero, last row 0 0 1)",
-                   f"det(K) = {det.abs().min().item():.3g}")
-        if bool((K[:, 2, :2].abs() > 0).any()) or bool((K[:, 2, 2] != 1).any()):
-            V.fail(op, "K", "an intrinsic matrix with last row [0, 0, 1]",
-                   f"last row {K[0, 2].tolist()}", "divide K by K[2, 2]")
         Rd = R.double()
         eye = torch.eye(3, dtype=torch.float64)
         # An empty batch (B = 0) has nothing to check; amax of an empty tensor would raise.

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import torch
 
@@ -171,13 +172,13 @@ def warp_frame(
         V.fail(op, "depth", ">= 0 where finite (camera z; 0 or non-finite = no data)",
                f"{int((finite & (depth < 0)).sum())} negative value(s), the lowest "
                f"{float(depth[finite].min()):.4g}", "use depth.clamp_min(0) to drop them")
-    K = _check_intrinsics(op, "K", K)
-    K_dst = K if K_dst is None else _check_intrinsics(op, "K_dst", K_dst)
-    pose = _check_rigid(op, "src_to_dst", src_to_dst)
+    K = V.check_intrinsics(op, "K", K)
+    K_dst = K if K_dst is None else V.check_intrinsics(op, "K_dst", K_dst)
+    pose = V.check_rigid(op, "src_to_dst", src_to_dst)
     height, width = color.shape[-2:]
     size = (int(height), int(width)) if size is None else V.check_size(op, "size", size)
-    max_depth_ratio = _check_optional_positive(op, "max_depth_ratio", max_depth_ratio)
-    min_angle_deg = _check_angle(op, "min_angle_deg", min_angle_deg)
+    max_depth_ratio = V.check_optional_positive(op, "max_depth_ratio", max_depth_ratio)
+    min_angle_deg = V.check_angle(op, "min_angle_deg", min_angle_deg)
     batch = V.check_batch(op, {"color": color.shape[0], "depth": depth.shape[0],
                                "K": K.shape[0], "src_to_dst": pose.shape[0],
                                "K_dst": K_dst.shape[0]})
@@ -391,9 +392,9 @@ def tear_mask(depth: torch.Tensor, K: torch.Tensor,
     """
     op = "tear_mask"
     depth = V.check_image(op, "depth", depth, channels=1)
-    K = _check_intrinsics(op, "K", K)
-    max_depth_ratio = _check_optional_positive(op, "max_depth_ratio", max_depth_ratio)
-    min_angle_deg = _check_angle(op, "min_angle_deg", min_angle_deg)
+    K = V.check_intrinsics(op, "K", K)
+    max_depth_ratio = V.check_optional_positive(op, "max_depth_ratio", max_depth_ratio)
+    min_angle_deg = V.check_angle(op, "min_angle_deg", min_angle_deg)
     batch = V.check_batch(op, {"depth": depth.shape[0], "K": K.shape[0]})
     height, width = depth.shape[-2:]
     z = V.broadcast_batch(depth, batch).double()
@@ -474,8 +475,6 @@ def _fill_far_side(values, weight, mask, sheet):
 def _inpaint(color, filled):
     """``cv2.inpaint`` (Telea, radius 3) of the colour where ``filled``; one call per image
     and channel at the OpenCV boundary (it has no batched form)."""
-    import cv2
-
     if not bool(filled.any()):
         return color
     images = color.detach().cpu().to(torch.float32).numpy()  # (B, C, h, w)
@@ -577,70 +576,3 @@ def pose_from_kornia(src, dst):
 
 
 # -- checks ------------------------------------------------------------------------------------
-
-def _check_intrinsics(op: str, arg: str, K) -> torch.Tensor:
-    K = V.check_mat3(op, arg, K)
-    Kd = K.detach().double()
-    det = torch.linalg.det(Kd)
-    scale = Kd[:, :2, :2].abs().amax(dim=(-1, -2)).clamp_min(1e-300)
-    if Kd.numel() and bool(((det.abs() / scale**2) < 1e-9).any()):
-        V.fail(op, arg, "an invertible intrinsic matrix (fx, fy non-zero, last row 0 0 1)",
-               f"det({arg}) = {det.abs().min().item():.3g}")
-    if bool((Kd[:, 2, :2] != 0).any()) or bool((Kd[:, 2, 2] != 1).any()):
-        V.fail(op, arg, "an intrinsic matrix with last row [0, 0, 1]",
-               f"last row {Kd[0, 2].tolist()}", f"divide {arg} by {arg}[2, 2]")
-    return K
-
-
-def _check_rigid(op: str, arg: str, T) -> torch.Tensor:
-    T = V.check_tensor(op, arg, T)
-    shape = tuple(T.shape)
-    if T.ndim == 2:
-        T = T[None]
-    if T.ndim != 3 or tuple(T.shape[-2:]) != (4, 4):
-        V.fail(op, arg, "of shape (B, 4, 4) or (4, 4)", f"shape {shape}")
-    V.check_float_image(op, arg, T)
-    V.check_finite(op, arg, T)
-    if not T.numel():
-        return T
-    Td = T.detach().double()
-    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=Td.device)
-    if bool((Td[:, 3] != bottom).any()):
-        V.fail(op, arg, "a rigid transform [[R, t], [0, 0, 0, 1]]",
-               f"last row {Td[0, 3].tolist()}")
-    R = Td[:, :3, :3]
-    eye = torch.eye(3, dtype=torch.float64, device=Td.device)
-    err = float((R @ R.transpose(-1, -2) - eye).abs().amax())
-    det = torch.linalg.det(R)
-    tol = 1e-4 if T.dtype == torch.float32 else 1e-8
-    if err > tol or bool((det <= 0).any()):
-        V.fail(op, arg, f"rigid: R orthonormal with det(R) = +1 (|R R^T - I| <= {tol:g})",
-               f"|R R^T - I| = {err:.3g} and det(R) = {float(det.min()):.4g}",
-               "orthonormalise R (e.g. by its SVD U V^T); scaling and mirroring are not "
-               "camera motions")
-    return T
-
-
-def _check_optional_positive(op: str, arg: str, value) -> float | None:
-    if value is None:
-        return None
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        V.fail(op, arg, "a float > 0 or None", repr(value), kind=V.ReliefTypeError)
-    if not value > 0 or not math.isfinite(value):
-        V.fail(op, arg, "a finite float > 0 or None", repr(value))
-    return value
-
-
-def _check_angle(op: str, arg: str, value) -> float | None:
-    if value is None:
-        return None
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        V.fail(op, arg, "a float in [0, 90) (degrees) or None", repr(value),
-               kind=V.ReliefTypeError)
-    if not 0.0 <= value < 90.0:
-        V.fail(op, arg, "in [0, 90) degrees", repr(value))
-    return None if value == 0.0 else value

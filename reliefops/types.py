@@ -98,7 +98,7 @@ class ReliefTexture:
         V.check_same_size(op, "displacement", disp, color)
         V.check_finite(op, "displacement", disp)
         if disp.numel():
-            lo, hi = float(disp.min()), float(disp.max())
+            lo, hi = float(disp.detach().min()), float(disp.detach().max())
             if lo < 0.0 or hi > 1.0:
                 V.fail(op, "displacement", "in [0, 1] (a fraction of the frame's `height`)",
                        f"values in [{lo:.4g}, {hi:.4g}]",

@@ -28,6 +28,7 @@ from reliefops.objects import (
     render_object,
     visible_faces,
 )
+from reliefops.objects.box import _AXIS_OF_FACE
 from reliefops.types import Camera, DirectionalLight, ReliefTexture
 from tests.analytic import (
     compare,
@@ -168,7 +169,7 @@ def test_mesh_and_sdf_faces_agree():
         both = mesh.faces[k].mask & sdf.faces[k].mask
         inner = both.sum() / sdf.faces[k].mask.sum()
         assert float(inner) > 0.97
-        full = 2 * torch.tensor(box["half_extents"])[ob._AXIS_OF_FACE[k]]
+        full = 2 * torch.tensor(box["half_extents"])[_AXIS_OF_FACE[k]]
         err = ((mesh.faces[k].displacement - sdf.faces[k].displacement) * full).abs()
         # Chordal error of a 64-ring sphere of radius 0.7 is 0.7 (1 - cos(pi / 64)) = 8.4e-4
         # radially; along the face axis it grows as 1 / cos toward the rim.

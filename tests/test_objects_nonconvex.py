@@ -20,6 +20,13 @@ import torch
 import reliefops.objects as ob
 from reliefops._validation import ReliefValueError
 from reliefops.objects import object_from_sdf, render_object
+from reliefops.objects.box import (
+    _FACING_COSINE,
+    _HOLD_QUALITY,
+    _faces_holding,
+    _frame_tensors,
+    _texel_normals,
+)
 from reliefops.render import render
 from reliefops.types import Camera, ReliefFrame, ReliefTexture
 from tests import analytic as A
@@ -185,15 +192,15 @@ def _chosen_uncached(obj, cam):
     batch = front.shape[0]
     points = ob.face_points(obj)
     quality = ob.face_sampling(obj).to(points.dtype)
-    normal = ob._texel_normals(points, ob._frame_tensors(obj)[3].to(points.dtype))
+    normal = _texel_normals(points, _frame_tensors(obj)[3].to(points.dtype))
     offset = obj.stacked_offsets()
     if offset is not None:  # rim vertices on the silhouette never call for their face
         rim = (offset != 0).any(dim=2, keepdim=True)
         normal = torch.where(rim, torch.full_like(normal, float("nan")), normal)
-    held = ob._faces_holding(obj, points, quality, ob._HOLD_QUALITY)
+    held = _faces_holding(obj, points, quality, _HOLD_QUALITY)
     eye = cam.center.to(points.dtype).expand(batch, 3)
     to_eye = eye[:, None, :, None, None] - points
-    facing = (to_eye * normal).sum(2) > ob._FACING_COSINE * to_eye.norm(dim=2)
+    facing = (to_eye * normal).sum(2) > _FACING_COSINE * to_eye.norm(dim=2)
     covered = (held & front[:, None, :, None, None]).any(dim=2)
     return front | (facing & ~covered).flatten(2).any(dim=2)
 

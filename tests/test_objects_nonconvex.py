@@ -20,11 +20,11 @@ import torch
 import reliefops.objects as ob
 from reliefops._validation import ReliefValueError
 from reliefops.objects import object_from_sdf, render_object
-from reliefops.objects.box import (
+from reliefops.objects.box import _frame_tensors
+from reliefops.objects.rendering import (
     _FACING_COSINE,
     _HOLD_QUALITY,
     _faces_holding,
-    _frame_tensors,
     _texel_normals,
 )
 from reliefops.render import render

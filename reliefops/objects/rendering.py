@@ -1,0 +1,448 @@
+"""Rendering a :class:`~reliefops.objects.box.ReliefObject`: which faces to draw, one batched
+:func:`reliefops.render` call over them, and the faces' z-compositing.
+
+:func:`render_object` draws the faces the camera is in front of (at most three), and the
+faces that alone hold surface the camera sees (:func:`chosen_faces`), in ONE batched
+:func:`reliefops.render` call, and z-composites them, preferring the best-sampled face where
+faces agree on the depth (:func:`reliefops.objects.box.face_sampling`).
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from collections.abc import Callable
+
+import torch
+
+from reliefops import _validation as V
+from reliefops._cache import TensorCache
+from reliefops.objects.box import (
+    _AXIS_OF_FACE,
+    ReliefObject,
+    _camera_heights,
+    _camera_local,
+    _frame_tensors,
+    face_axes,
+    face_points,
+    face_sampling,
+    visible_faces,
+)
+from reliefops.ops.depth import zmin_stack
+from reliefops.ops.fetch import sample_texels
+from reliefops.render import render
+from reliefops.types import (
+    Camera,
+    CubeMap,
+    DirectionalLight,
+    PointLight,
+    ReliefFrame,
+    ReliefTexture,
+    RenderResult,
+)
+
+__all__ = [
+    "chosen_faces",
+    "render_object",
+]
+
+
+def _texel_normals(points: torch.Tensor, height: torch.Tensor) -> torch.Tensor:
+    """Outward unit normals ``(B, 6, 3, H, W)`` of every face's height field, from central
+    differences of its surface points ``(B, 6, 3, H, W)`` (NaN where empty); one-sided
+    beside an empty texel, NaN where a texel has no valid neighbour along u or v.
+    ``height``: ``(B, 6, 3)`` the faces' inward height vectors."""
+
+    def derivative(dim: int) -> torch.Tensor:
+        pad = [0, 0] * (points.ndim - 1 - dim)
+        nan = float("nan")
+        fwd = torch.nn.functional.pad(points.narrow(dim, 1, points.shape[dim] - 1)
+                                      - points.narrow(dim, 0, points.shape[dim] - 1),
+                                      pad + [0, 1], value=nan)
+        bwd = torch.nn.functional.pad(points.narrow(dim, 1, points.shape[dim] - 1)
+                                      - points.narrow(dim, 0, points.shape[dim] - 1),
+                                      pad + [1, 0], value=nan)
+        both = 0.5 * (fwd + bwd)
+        one = torch.where(torch.isnan(fwd), bwd, fwd)
+        return torch.where(torch.isnan(both), one, both)
+
+    normal = torch.cross(derivative(4), derivative(3), dim=2)
+    normal = normal / normal.norm(dim=2, keepdim=True).clamp_min(1e-300)
+    # Outward: against the face's inward height (the surface faces the face that sees it).
+    inward = (height[..., None, None] * normal).sum(2, keepdim=True)
+    return torch.where(inward > 0, -normal, normal)
+
+
+def _faces_holding(obj: ReliefObject, points: torch.Tensor, quality: torch.Tensor,
+                   min_quality: float) -> torch.Tensor:
+    """``(Bf, 6, 6, H, W)`` bool: whether face ``j`` also holds the surface point of texel
+    ``(k, i, j')`` of face ``k`` (dims: object batch, k, j, H, W): the point projects onto a
+    valid texel of face ``j`` sampled at least ``min_quality`` (:func:`face_sampling`), and
+    nothing face ``j`` sees there lies more than two texels in front of it (the point is the
+    first surface face ``j``'s inward ray meets, up to the reconstruction of steep slopes).
+    The diagonal (``j = k``) is False."""
+    _, disp, _, mask = obj.stacked()
+    dtype = points.dtype
+    h, w = obj.face_size
+    bp = points.shape[0]
+    center = V.broadcast_batch(obj.center.to(dtype), bp)
+    rot = V.broadcast_batch(obj.rotation.to(dtype), bp)
+    half = V.broadcast_batch(obj.half_extents.to(dtype), bp)
+    # Box-local points scaled to [-1, 1]^3: (Bp, 6, H, W, 3)
+    rel = points.permute(0, 1, 3, 4, 2) - center[:, None, None, None, :]
+    local = (rel @ rot[:, None, None]) / half[:, None, None, None, :]
+    M, S, T = face_axes(dtype, points.device)
+    a = local @ S.T  # (Bp, 6k, H, W, 6j)
+    b = local @ T.T
+    depth_j = (1 - local @ M.T) / 2
+    col = ((a + 1) / 2 * w - 0.5).round().long().clamp(0, w - 1)
+    row = ((b + 1) / 2 * h - 0.5).round().long().clamp(0, h - 1)
+    disp = V.broadcast_batch(disp, bp)[:, :, 0]  # (Bp, 6j, H, W)
+    valid = V.broadcast_batch(mask, bp)[:, :, 0] & (V.broadcast_batch(quality, bp)[:, :, 0]
+                                                     >= min_quality)
+    flat = (torch.arange(6, device=points.device) * h)[None, None, None, None, :] + row
+    flat = flat * w + col  # index into (6j, H, W)
+    seen = disp.reshape(bp, 1, -1).expand(-1, 6, -1).gather(
+        2, flat.reshape(bp, 6, -1)).reshape(flat.shape)
+    ok = valid.reshape(bp, 1, -1).expand(-1, 6, -1).gather(
+        2, flat.reshape(bp, 6, -1)).reshape(flat.shape)
+    axis = torch.tensor(_AXIS_OF_FACE, device=points.device)
+    full = 2 * half[:, axis]  # (Bp, 6j)
+    texel = torch.maximum(2 * (half[:, None, :] * S).norm(dim=-1) / w,
+                          2 * (half[:, None, :] * T).norm(dim=-1) / h)  # (Bp, 6j)
+    slack = (2 * texel / full)[:, None, None, None, :]
+    inside = (a.abs() <= 1) & (b.abs() <= 1)
+    holds = ok & inside & (seen >= depth_j - slack) & torch.isfinite(depth_j)
+    holds = holds & ~torch.eye(6, dtype=torch.bool, device=points.device)[None, :, None, None, :]
+    return holds.permute(0, 1, 4, 2, 3)
+
+
+def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.Tensor:
+    """``(B, 6)`` bool: the faces :func:`render_object` draws for each camera.
+
+    Every face the camera is in front of (:func:`visible_faces`), and every other face that
+    holds surface the camera can see and those faces do not: a valid texel whose outward
+    normal (estimated from the displacement) faces the camera and whose point no chosen
+    front face holds with a sampling quality of at least ``_HOLD_QUALITY``
+    (:func:`face_sampling`; a torus's inner wall below its equator, seen through the hole
+    from above, is held only by the bottom face). Extra faces are drawn by ``"mesh"`` only
+    (from inside their relief volume, or with ``cull="front"`` from beyond the opposite
+    plane); the other methods draw the faces in front.
+
+    The part that depends on the object alone (surface points, normals, which faces hold
+    which texels) is computed once per object and cached (:func:`_face_choice_data`); per
+    camera only the facing test runs.
+    """
+    front = visible_faces(obj, cam)
+    batch = front.shape[0]
+    if method != "mesh":
+        # The pre-warp and the splat need the camera outside the relief volume, and only
+        # the mesh can cull either side; the ray search is left as it was (measured worse
+        # with the extra faces).
+        return front
+    points, normal, offset, sq_norm, holders = _face_choice_data(obj)
+    eye = V.broadcast_batch(cam.center.to(points.dtype), batch)  # (B, 3)
+    # Facing the camera, and not at a grazing angle (which covers few pixels and is where
+    # every face's estimate of the normal is least sure): n . (e - p) > c |e - p|, with the
+    # per-texel n . p and |p|^2 precomputed so a camera costs two matrix products. NaN
+    # (empty texels) compares False.
+    if points.shape[0] == 1:
+        ahead = (normal[0] @ eye.T).T - offset  # (B, N)
+        dist2 = (eye * eye).sum(-1, keepdim=True) - 2 * (points[0] @ eye.T).T + sq_norm
+    else:
+        ahead = (normal @ eye[:, :, None])[..., 0] - offset
+        dist2 = (eye * eye).sum(-1, keepdim=True) - 2 * (points @ eye[:, :, None])[..., 0] \
+            + sq_norm
+    facing = (ahead > 0) & (ahead * ahead > _FACING_COSINE ** 2 * dist2)
+    bits = (front.to(torch.uint8) << torch.arange(6, dtype=torch.uint8,
+                                                   device=front.device)).sum(1, dtype=torch.uint8)
+    covered = (holders & bits[:, None]) != 0  # (B, N)
+    needed = (facing & ~covered).reshape(batch, 6, -1).any(dim=2)
+    return front | needed
+
+
+_OBJECT_CACHE = TensorCache(16)
+
+
+def _cached(obj: ReliefObject, name: str, compute: Callable[[], object]):
+    """``compute()`` for ``obj``, cached under ``name`` on the identity and in-place version
+    of every tensor of the object's box and faces' geometry (displacements, masks, vertex
+    offsets), so a render of a static object pays for it once and an edited or rebuilt
+    object misses."""
+    parts = [obj.center, obj.half_extents, obj.rotation]
+    for face in obj.faces:
+        parts += [face.displacement] + ([] if face.mask is None else [face.mask])
+        parts += [] if face.offset is None else [face.offset]
+    key = (name,) + tuple((id(t), t._version) for t in parts[1:])
+    hit = _OBJECT_CACHE.get(parts[0], key)
+    if hit is not None and all(ref() is t for ref, t in zip(hit[0], parts[1:], strict=True)):
+        return hit[1]
+    with torch.no_grad():
+        value = compute()
+    _OBJECT_CACHE.put(parts[0], (tuple(weakref.ref(t) for t in parts[1:]), value), key)
+    return value
+
+
+def _face_choice_data(obj: ReliefObject) -> tuple[torch.Tensor, ...]:
+    """The camera-independent part of :func:`chosen_faces`, over the ``N = 6 H W`` texels of
+    the faces in order: world surface points and outward unit normals ``(Bf, N, 3)`` (NaN
+    where empty), ``n . p`` and ``|p|^2`` ``(Bf, N)``, and ``(Bf, N)`` uint8 codes whose bit
+    ``j`` says that face ``j`` holds the texel's point (:func:`_faces_holding`); cached per
+    object (:func:`_cached`)."""
+    return _cached(obj, "face_choice", lambda: _compute_face_choice_data(obj))
+
+
+def _compute_face_choice_data(obj: ReliefObject) -> tuple[torch.Tensor, ...]:
+    """:func:`_face_choice_data` uncached."""
+    points = face_points(obj)  # (Bf, 6, 3, H, W)
+    quality = face_sampling(obj).to(points.dtype)
+    normal = _texel_normals(points, _frame_tensors(obj)[3].to(points.dtype))
+    offset = obj.stacked_offsets()
+    if offset is not None:
+        # A rim vertex on the silhouette is edge-on to its own face: it never calls for its
+        # face (its neighbours do where the face sees surface others do not).
+        rim = (offset != 0).any(dim=2, keepdim=True)
+        normal = torch.where(rim, torch.full_like(normal, float("nan")), normal)
+    held = _faces_holding(obj, points, quality, _HOLD_QUALITY)  # (Bf, 6k, 6j, H, W)
+    weight = (1 << torch.arange(6, dtype=torch.uint8, device=held.device))
+    holders = (held.to(torch.uint8) * weight[None, None, :, None, None]).sum(
+        2, dtype=torch.uint8)
+    bf = points.shape[0]
+    points = points.permute(0, 1, 3, 4, 2).reshape(bf, -1, 3).contiguous()
+    normal = normal.permute(0, 1, 3, 4, 2).reshape(bf, -1, 3).contiguous()
+    value = (points, normal, (normal * points).sum(-1), (points * points).sum(-1),
+             holders.reshape(bf, -1))
+    return value
+
+
+_HOLD_QUALITY = 0.2
+_FACING_COSINE = 0.25
+
+
+def _gather_batch(value, index: torch.Tensor, batch: int):
+    """Index batched shading inputs (lights, cube maps, per-camera tensors) by camera."""
+    if isinstance(value, (list, tuple)):
+        return type(value)(_gather_batch(v, index, batch) for v in value)
+    if isinstance(value, CubeMap):
+        return CubeMap(value.faces[index]) if value.batch == batch and batch > 1 else value
+    if isinstance(value, DirectionalLight):
+        if batch > 1 and max(value.direction.shape[0], value.color.shape[0]) == batch:
+            return DirectionalLight(V.broadcast_batch(value.direction, batch)[index],
+                                    V.broadcast_batch(value.color, batch)[index])
+        return value
+    if isinstance(value, PointLight):
+        if batch > 1 and max(value.position.shape[0], value.color.shape[0]) == batch:
+            return PointLight(V.broadcast_batch(value.position, batch)[index],
+                              V.broadcast_batch(value.color, batch)[index], value.attenuation)
+        return value
+    if isinstance(value, torch.Tensor) and batch > 1 and value.ndim >= 2 \
+            and value.shape[0] == batch:
+        return value[index]
+    return value
+
+
+def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading: str = "color",
+                  env: CubeMap | None = None, eye: str = "per_pixel", lights=None,
+                  margin: int | str = "auto", backend: str = "torch",
+                  face_select: str = "sampling", **shading_options) -> RenderResult:
+    """Render a :class:`ReliefObject`: the visible faces in one batched render, z-composited.
+
+    For every camera, the faces whose plane it is in front of (:func:`visible_faces`, at most
+    three) are stacked into the batch dimension of ONE :func:`reliefops.render` call (no loop
+    over faces or cameras), each with its own frame (:func:`face_frames`), its mask (empty
+    texels never drawn or stretched into) and ``margin="auto"`` (samples that pre-warp beyond
+    the face's quad are kept, so silhouettes are not clipped); the per-face results are then
+    z-composited per pixel.
+
+    Two faces often see the same surface (a sphere's side is in the +X and the +Z face);
+    their depths then differ only by reconstruction error, and a plain z-min would pick
+    whichever face happens to reconstruct the surface slightly in front, often the one that
+    sees it at a grazing angle (coarse, stretched texels). ``face_select="sampling"``
+    (default) therefore takes, among the faces within one texel (the box's largest texel
+    size, in camera z) of the nearest sample, the one that samples the surface best
+    (:func:`face_sampling`, fetched per pixel at the source texel the render reports);
+    ``"nearest"`` is the plain z-min (the lower face index wins exact ties).
+
+    Convention:
+        As :func:`reliefops.render`: OpenCV camera, ``depth`` camera z (``+inf`` empty),
+        ``coords`` the source texel ``(u, v)`` in the winning face, ``face`` its index
+        (0..5 for +X..-Z, -1 where empty). Batched over cameras; an object of batch 1
+        broadcasts. Batched ``env`` / lights / per-camera tensors in ``shading_options``
+        (leading dim ``B``) are indexed per camera.
+
+    Args:
+        obj: the object, batch ``B`` or 1.
+        cam: camera(s), batch ``B`` or 1.
+        method, shading, env, eye, lights, margin, backend, **shading_options: passed to
+            :func:`reliefops.render` unchanged.
+        face_select: ``"sampling"`` or ``"nearest"`` (see above).
+
+    Returns:
+        :class:`RenderResult` with ``color (B, C, h, w)``, ``depth``/``mask``/``face``
+        ``(B, 1, h, w)``, ``coords (B, 2, h, w)`` and ``normal`` when render gives one.
+
+    Raises:
+        ReliefValueError: a camera inside (or on) the box: no face sees it from outside, and
+            the box representation holds no view from within.
+
+    Example:
+        >>> import reliefops as ro
+        >>> faces = [ReliefTexture(torch.rand(1, 3, 8, 8), torch.full((1, 1, 8, 8), 0.5))] * 6
+        >>> obj = ReliefObject(torch.zeros(3), torch.ones(3), torch.eye(3), faces)
+        >>> K = torch.tensor([[40., 0, 31.5], [0, 40., 31.5], [0, 0, 1]])
+        >>> cam = Camera.look_at([0., 0., 5.], [0., 0, 0], [0., -1, 0], K, (64, 64))
+        >>> out = render_object(obj, cam)
+        >>> float(out.depth[0, 0, 32, 32])  # the cube's middle slab, x_local = 0, seen at z 5 - 0
+        5.0
+    """
+    op = "render_object"
+    if not isinstance(obj, ReliefObject):
+        V.fail(op, "obj", "a ReliefObject", V._describe(obj), kind=V.ReliefTypeError)
+    if not isinstance(cam, Camera):
+        V.fail(op, "cam", "a reliefops.Camera", V._describe(cam), kind=V.ReliefTypeError)
+    V.check_choice(op, "face_select", face_select, ("sampling", "nearest"))
+    seen = visible_faces(obj, cam)  # (B, 6)
+    batch = seen.shape[0]
+    inside = ~seen.any(dim=1)
+    if bool(inside.any()):
+        b = int(inside.nonzero()[0, 0])
+        local = _camera_local(obj, cam)[b]
+        half = V.broadcast_batch(obj.half_extents, batch)[b]
+        V.fail(op, "cam", "outside the object's box (the six faces hold the object as seen "
+               "from outside)", f"camera {b} at box-local {[round(x, 4) for x in local.tolist()]}"
+               f" inside the box of half extents {[round(x, 4) for x in half.tolist()]}",
+               "move the camera out or enlarge the box")
+    seen = chosen_faces(obj, cam, method)
+    pairs = seen.nonzero()  # (N, 2): camera b, face k; row-major so faces stay sorted per camera
+    cam_index, face_index = pairs[:, 0], pairs[:, 1]
+    # A camera beyond the face's opposite plane is in front of the face's own (inward)
+    # frame; every other camera is in front of the face rewritten about its opposite face.
+    beyond = _camera_heights(obj, cam)[cam_index, face_index] > 1
+
+    color, disp, normal, mask = obj.stacked()
+    offset = obj.stacked_offsets()
+    if offset is not None and method != "mesh":
+        # Only the mesh draws vertices between texel centres: the other methods keep the rim
+        # vertices within half a texel of their centre (those extend_rim=True would add)
+        # where they are, at the silhouette's depth, and leave out the rest.
+        mask = mask & (offset.abs() <= 0.5).all(dim=2, keepdim=True)
+        offset = None
+    tex_b = cam_index if color.shape[0] > 1 else torch.zeros_like(cam_index)
+    off_b = None if offset is None else (cam_index if offset.shape[0] > 1
+                                         else torch.zeros_like(cam_index))
+    tex = ReliefTexture(color[tex_b, face_index], disp[tex_b, face_index],
+                        None if normal is None else normal[tex_b, face_index],
+                        mask[tex_b, face_index],
+                        None if offset is None else offset[off_b, face_index])
+    frames = _frame_tensors(obj)
+    fr_b = cam_index if frames[0].shape[0] > 1 else torch.zeros_like(cam_index)
+    origin, u_axis, v_axis, height = (x[fr_b, face_index].to(color.dtype) for x in frames)
+    frame = ReliefFrame(origin, u_axis, v_axis, height)
+    cams = cam.expand(batch)
+    sub_cam = Camera(cams.K[cam_index], cams.R[cam_index], cams.t[cam_index], cam.size)
+    options = {name: _gather_batch(value, cam_index, batch)
+               for name, value in shading_options.items()}
+    result = _render_back_faces(tex, frame, sub_cam, beyond, method=method,
+                                shading=shading,
+                                env=_gather_batch(env, cam_index, batch), eye=eye,
+                                lights=_gather_batch(lights, cam_index, batch), margin=margin,
+                                backend=backend, **options)
+    tolerance, priority = 0.0, None
+    if face_select == "sampling":
+        # The sampling quality of the texel each pixel sees, fetched like colour at the
+        # source coordinates the render reports (NaN -> 0 where empty).
+        quality = _cached(obj, "sampling", lambda: face_sampling(obj)).to(color.dtype)
+        q_b = cam_index if quality.shape[0] > 1 else torch.zeros_like(cam_index)
+        priority = sample_texels(quality[q_b, face_index], result.coords)
+        _, S, T = face_axes(obj.half_extents.dtype, obj.half_extents.device)
+        h, w = obj.face_size
+        texel = torch.maximum(2 * (obj.half_extents[:, None, :] * S).norm(dim=-1) / w,
+                              2 * (obj.half_extents[:, None, :] * T).norm(dim=-1) / h)
+        tolerance = float(texel.max())
+    return _scatter_and_composite(result, cam_index, face_index, batch, priority, tolerance)
+
+
+def _render_back_faces(tex: ReliefTexture, frame: ReliefFrame, cam: Camera,
+                       beyond: torch.Tensor, **kwargs) -> RenderResult:
+    """Render face textures (batch ``N``), each drawn from the side of the surface the
+    object's outside is on.
+
+    The faces' frames point inward; a camera outside a face's plane, or between it and the
+    opposite plane, sees it from behind. Rewriting a face about its opposite face --
+    ``origin' = origin + height``, ``height' = -height``, ``d' = 1 - d``, tangent normal z
+    negated -- describes the same surface points with the camera in front (``h' > 0``) and
+    the object's outward surfaces facing it, which is what :func:`reliefops.render` draws.
+    A camera beyond the opposite plane (``beyond``, ``(N,)`` bool) is in front of the face's
+    own frame (``h > 1``), but the surfaces it can see there (a torus's inner wall below the
+    equator, seen from above through the hole) face away from that frame's viewer side: those
+    items are drawn in their own frame with ``cull="front"`` (the triangles facing away), in
+    a second batched call.
+    """
+    parts = []
+    for group, own_frame in ((~beyond, False), (beyond, True)):
+        index = group.nonzero()[:, 0]
+        if index.numel() == 0:
+            continue
+        sub = ReliefTexture(tex.color[index], tex.displacement[index],
+                            None if tex.normal is None else tex.normal[index], tex.mask[index],
+                            None if tex.offset is None else tex.offset[index])
+        sub_frame = ReliefFrame(frame.origin[index], frame.u_axis[index], frame.v_axis[index],
+                                frame.height[index])
+        sub_cam = Camera(cam.K[index] if cam.K.shape[0] > 1 else cam.K,
+                         cam.R[index] if cam.R.shape[0] > 1 else cam.R,
+                         cam.t[index] if cam.t.shape[0] > 1 else cam.t, cam.size)
+        options = {name: _gather_batch(value, index, group.numel())
+                   for name, value in kwargs.items()}
+        if own_frame:
+            parts.append((index, render(sub, sub_frame, sub_cam, cull="front", **options)))
+            continue
+        flipped_normal = None
+        if sub.normal is not None:
+            flipped_normal = sub.normal * torch.tensor(
+                [1.0, 1.0, -1.0], dtype=sub.normal.dtype,
+                device=sub.normal.device)[None, :, None, None]
+        # the same (u, v) in the opposite face's frame: the lateral offsets carry over
+        front_tex = ReliefTexture(sub.color, 1 - sub.displacement, flipped_normal, sub.mask,
+                                  sub.offset)
+        front_frame = ReliefFrame(sub_frame.origin + sub_frame.height, sub_frame.u_axis,
+                                  sub_frame.v_axis, -sub_frame.height)
+        parts.append((index, render(front_tex, front_frame, sub_cam, **options)))
+    if len(parts) == 1:
+        return parts[0][1]
+    order = torch.argsort(torch.cat([index for index, _ in parts]))
+
+    def merge(name):
+        values = [getattr(result, name) for _, result in parts]
+        if any(v is None for v in values):
+            return None
+        return torch.cat(values)[order]
+
+    return RenderResult(color=merge("color"), depth=merge("depth"), mask=merge("mask"),
+                        coords=merge("coords"), normal=merge("normal"))
+
+
+def _scatter_and_composite(result: RenderResult, cam_index: torch.Tensor,
+                           face_index: torch.Tensor, batch: int,
+                           priority: torch.Tensor | None, tolerance: float) -> RenderResult:
+    """Place the per-(camera, face) renders into ``(B, S, ...)`` slots (``S <= 3``: the faces
+    each camera sees, in face order) and composite over the slots (see
+    :func:`reliefops.ops.depth.zmin_stack` for ``priority`` and ``tolerance``)."""
+    counts = torch.bincount(cam_index, minlength=batch)
+    starts = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(cam_index.numel(), device=cam_index.device) - starts[cam_index]
+    slots = int(counts.max())
+
+    def place(x: torch.Tensor | None, fill) -> torch.Tensor | None:
+        if x is None:
+            return None
+        buf = torch.full((batch, slots, *x.shape[1:]), fill, dtype=x.dtype, device=x.device)
+        buf[cam_index, slot] = x
+        return buf
+
+    size = result.mask.shape[-2:]
+    face = torch.full((batch, slots, 1, *size), -1, dtype=torch.int64, device=result.mask.device)
+    face[cam_index, slot] = face_index[:, None, None, None].expand(-1, 1, *size)
+    return zmin_stack(place(result.color, 0), place(result.depth, math.inf),
+                      place(result.mask, False), place(result.coords, math.nan),
+                      place(result.normal, 0), face, priority=place(priority, 0),
+                      tolerance=tolerance)

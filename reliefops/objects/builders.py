@@ -15,6 +15,7 @@ import torch
 
 from reliefops import _validation as V
 from reliefops.objects.box import _AXIS_OF_FACE, ReliefObject, face_axes, face_directions
+from reliefops.ops.raster import rasterize_triangles
 from reliefops.types import ReliefTexture, _as_tensor
 
 __all__ = [
@@ -498,94 +499,6 @@ def object_from_sdf(sdf: Callable[[torch.Tensor], torch.Tensor], center, half_ex
     return ReliefObject(center.to(dtype), half.to(dtype), rot.to(dtype), faces)
 
 
-def _rasterize_orthographic(uv: torch.Tensor, depth: torch.Tensor, size: tuple[int, int],
-                            budget: int = 1 << 22
-                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Z-buffer orthographic rasterisation of triangles on ``L`` layers (faces).
-
-    Args:
-        uv: ``(L, F, 3, 2)`` vertex texel coordinates per layer (``u`` first; texel
-            ``(i, j)`` centre at ``(j + 0.5, i + 0.5)``).
-        depth: ``(L, F, 3)`` vertex depths (smaller = nearer).
-        size: ``(H, W)``.
-
-    Returns:
-        ``(zbuf (L, H, W), triangle (L, H, W) int64 (-1 empty), barycentrics (L, H, W, 3))``.
-        A texel centre on a shared edge counts for both triangles (a small epsilon), so closed
-        meshes leave no cracks; the nearer triangle wins. Degenerate (edge-on) triangles are
-        skipped.
-    """
-    layers, ntri = uv.shape[:2]
-    h, w = size
-    dtype, device = uv.dtype, uv.device
-    umin, umax = uv[..., 0].amin(-1), uv[..., 0].amax(-1)
-    vmin, vmax = uv[..., 1].amin(-1), uv[..., 1].amax(-1)
-    j0 = torch.ceil(umin - 0.5).clamp(0, w).long()
-    j1 = torch.floor(umax - 0.5).clamp(-1, w - 1).long()
-    i0 = torch.ceil(vmin - 0.5).clamp(0, h).long()
-    i1 = torch.floor(vmax - 0.5).clamp(-1, h - 1).long()
-    bw = (j1 - j0 + 1).clamp_min(0).reshape(-1)
-    bh = (i1 - i0 + 1).clamp_min(0).reshape(-1)
-    e1 = uv[..., 1, :] - uv[..., 0, :]
-    e2 = uv[..., 2, :] - uv[..., 0, :]
-    area = (e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]).reshape(-1)
-    live = ((bw > 0) & (bh > 0) & (area.abs() > 1e-12)).nonzero()[:, 0]
-    # Sort by bounding-box size so each chunk pads to boxes of similar size (work stays close
-    # to the covered texels); a Python loop over chunks only, never over triangles.
-    live = live[torch.argsort(bw[live] * bh[live])]
-    flat_uv = uv.reshape(-1, 3, 2)
-    flat_depth = depth.reshape(-1, 3)
-    layer_of = torch.arange(layers, device=device).repeat_interleave(ntri)
-    cand_key, cand_z, cand_tri, cand_bary = [], [], [], []
-    start = 0
-    while start < live.numel():
-        # Exact padding of every prefix of this window: the running maxima of box sizes.
-        window = live[start:start + (1 << 16)]
-        run_w = torch.cummax(bw[window], 0).values
-        run_h = torch.cummax(bh[window], 0).values
-        cost = torch.arange(1, window.numel() + 1, device=device) * run_w * run_h
-        count = max(1, int((cost <= budget).sum()))
-        tri = live[start:start + count]
-        mw, mh = int(bw[tri].max()), int(bh[tri].max())
-        start += count
-        oy, ox = torch.meshgrid(torch.arange(mh, device=device), torch.arange(mw, device=device),
-                                indexing="ij")
-        jj = j0.reshape(-1)[tri][:, None, None] + ox
-        ii = i0.reshape(-1)[tri][:, None, None] + oy
-        inbox = (ox < bw[tri][:, None, None]) & (oy < bh[tri][:, None, None])
-        pu = jj.to(dtype) + 0.5
-        pv = ii.to(dtype) + 0.5
-        a, b, c = (flat_uv[tri, k][:, None, None, :] for k in range(3))
-        ar = area[tri][:, None, None]
-        # Edge functions give barycentrics directly (signed by the triangle's orientation).
-        w0 = ((b[..., 0] - pu) * (c[..., 1] - pv) - (b[..., 1] - pv) * (c[..., 0] - pu)) / ar
-        w1 = ((c[..., 0] - pu) * (a[..., 1] - pv) - (c[..., 1] - pv) * (a[..., 0] - pu)) / ar
-        w2 = 1 - w0 - w1
-        eps = 1e-9
-        inside = inbox & (w0 >= -eps) & (w1 >= -eps) & (w2 >= -eps)
-        sel = inside.nonzero(as_tuple=True)
-        bary = torch.stack([w0[sel], w1[sel], w2[sel]], dim=-1)
-        tri_sel = tri[sel[0]]
-        z = (bary * flat_depth[tri_sel]).sum(-1)
-        key = (layer_of[tri_sel] * h + ii[sel]) * w + jj[sel]
-        cand_key.append(key)
-        cand_z.append(z)
-        cand_tri.append(tri_sel % ntri)
-        cand_bary.append(bary)
-    zbuf = torch.full((layers * h * w,), math.inf, dtype=dtype, device=device)
-    tri_buf = torch.full((layers * h * w,), -1, dtype=torch.long, device=device)
-    bary_buf = torch.zeros(layers * h * w, 3, dtype=dtype, device=device)
-    if cand_key:
-        key = torch.cat(cand_key)
-        z = torch.cat(cand_z)
-        zbuf.scatter_reduce_(0, key, z, reduce="amin")
-        win = z == zbuf[key]  # exact: the same arithmetic produced both
-        tri_buf[key[win]] = torch.cat(cand_tri)[win]
-        bary_buf[key[win]] = torch.cat(cand_bary)[win]
-    return (zbuf.reshape(layers, h, w), tri_buf.reshape(layers, h, w),
-            bary_buf.reshape(layers, h, w, 3))
-
-
 def object_from_mesh(vertices, faces_idx, vertex_colors=None, center=None, half_extents=None,
                      rotation=None, resolution: int | tuple[int, int] = 64,
                      color_fn: Callable[[torch.Tensor], torch.Tensor] | None = None,
@@ -593,10 +506,12 @@ def object_from_mesh(vertices, faces_idx, vertex_colors=None, center=None, half_
                      dtype: torch.dtype = torch.float32) -> ReliefObject:
     """Build a :class:`ReliefObject` from a triangle mesh by orthographic rasterisation.
 
-    Each face of the box is an orthographic depth camera looking inward; a vectorised
-    z-buffer rasteriser (torch, no extra dependency) finds the nearest triangle at every texel
-    centre and interpolates its vertex attributes barycentrically (exact for an orthographic
-    view). Texels no triangle covers are empty.
+    Each face of the box is an orthographic depth camera looking inward; the package's
+    vectorised z-buffer rasteriser (:func:`reliefops.ops.raster.rasterize_triangles`, torch)
+    finds the nearest triangle at every texel centre and interpolates its vertex attributes
+    barycentrically (exact for an orthographic view). Texels no triangle covers are empty; a
+    texel centre on an edge two triangles share is covered by both, so closed meshes leave no
+    cracks.
 
     Convention:
         ``vertices`` ``(V, 3)`` world positions, ``faces_idx`` ``(F, 3)`` integer vertex
@@ -658,10 +573,26 @@ def object_from_mesh(vertices, faces_idx, vertex_colors=None, center=None, half_
     a = local @ S.T  # (V, 6)
     b = local @ T.T
     dep = (1 - local @ M.T) / 2  # inward depth fraction, 0 on the face
-    uv = torch.stack([(a + 1) / 2 * w, (b + 1) / 2 * h], dim=-1)  # (V, 6, 2)
-    tri_uv = uv[tris].permute(2, 0, 1, 3)  # (6, F, 3, 2)
-    tri_depth = dep[tris].permute(2, 0, 1)  # (6, F, 3)
-    zbuf, tri_buf, bary = _rasterize_orthographic(tri_uv, tri_depth, size)
+    # Texel (i, j)'s centre (j + 0.5, i + 0.5) is the rasteriser's sample (x, y) = (j, i).
+    grid = torch.stack([(a + 1) / 2 * w - 0.5, (b + 1) / 2 * h - 0.5], dim=-1)  # (V, 6, 2)
+    ntri = tris.shape[0]
+    # face k's copy of triangle f is triangle k F + f
+    tri_xy = grid[tris].permute(2, 0, 1, 3).reshape(6 * ntri, 3, 2)
+    tri_depth = dep[tris].permute(2, 0, 1).reshape(6 * ntri, 3)
+    layer = torch.arange(6, device=verts.device).repeat_interleave(ntri)
+    # The rasteriser's nearness is positive, larger = nearer: 2 - depth is so for all that
+    # lies less than a box extent beyond the box (anything farther ties at its floor, and a
+    # texel it wins is empty anyway, depth > 1). Orientation 0: both sides are drawn, only
+    # degenerate (edge-on) triangles are skipped.
+    texel, tri_win, bary_win = rasterize_triangles(tri_xy[..., 0], tri_xy[..., 1], 2 - tri_depth,
+                                                   size, image=layer, images=6)
+    zbuf = torch.full((6 * h * w,), math.inf, dtype=torch.float64, device=verts.device)
+    zbuf[texel] = (bary_win * tri_depth[tri_win]).sum(-1)
+    tri_buf = torch.full((6 * h * w,), -1, dtype=torch.long, device=verts.device)
+    tri_buf[texel] = tri_win % ntri
+    bary = torch.zeros(6 * h * w, 3, dtype=torch.float64, device=verts.device)
+    bary[texel] = bary_win
+    zbuf, tri_buf, bary = zbuf.reshape(6, h, w), tri_buf.reshape(6, h, w), bary.reshape(6, h, w, 3)
     hit = (tri_buf >= 0) & (zbuf >= 0) & (zbuf <= 1)
     depth = torch.where(hit, zbuf, torch.ones_like(zbuf))
     safe_tri = tri_buf.clamp_min(0)

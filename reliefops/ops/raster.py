@@ -1,11 +1,17 @@
-"""A vectorised, crack-free triangle rasteriser for warped texel grids.
+"""A vectorised, crack-free triangle rasteriser, and the warped texel grids drawn with it.
 
-This is the engine of the ``"mesh"`` method: the texel grid, displaced and warped, is a
-surface of two triangles per cell; rasterising it with a z-test gives an exact, hole-free
-offset map (no cracks at walls, no holes at disocclusions), in texture space or directly in
-view space.  It is written with whole-tensor operations only (a scanline decomposition with
-``repeat_interleave``), so the work is proportional to the covered samples, never to the
-triangles' bounding boxes, and there is no Python loop over triangles, pixels or the batch.
+:func:`rasterize_triangles` is the one torch z-buffer rasteriser of the package: triangle
+soups on a batch of sample grids, nearest wins.  It is written with whole-tensor operations
+only (a scanline decomposition with ``repeat_interleave``), so the work is proportional to
+the covered samples, never to the triangles' bounding boxes, and there is no Python loop
+over triangles, pixels or the batch (only over chunks of triangles, which bound the memory).
+
+:func:`rasterize_grid_mesh` is the engine of the ``"mesh"`` method: the texel grid,
+displaced and warped, is a surface of two triangles per cell; rasterising it with a z-test
+gives an exact, hole-free offset map (no cracks at walls, no holes at disocclusions), in
+texture space or directly in view space.  Its torch engine is :func:`rasterize_triangles`
+(plus the homogeneous rasterisation of triangles crossing the near plane);
+:func:`reliefops.objects.object_from_mesh` draws meshes into an object's faces with it too.
 """
 
 from __future__ import annotations
@@ -14,12 +20,15 @@ import torch
 
 from reliefops.engines import mesh_cpu
 
-__all__ = ["rasterize_grid_mesh", "cell_diagonals"]
+__all__ = ["rasterize_grid_mesh", "rasterize_triangles", "cell_diagonals"]
 
 # Samples within this distance (in grid units) of an edge count as inside: a conservative
 # rasteriser.  Shared edges are then covered twice and the z-test picks one, which is what
 # makes the result crack-free even where floating point puts a sample exactly on an edge.
 _EDGE_EPS = 1e-4
+# Samples of the triangles' bounding boxes (an upper bound of their fragments) rasterised in
+# one pass of rasterize_triangles: bounds its memory whatever the triangles' sizes.
+_CHUNK_SAMPLES = 1 << 22
 
 
 def _as_int_key(key: torch.Tensor) -> torch.Tensor:
@@ -342,15 +351,12 @@ def _homogeneous_weights(h, frag_x, frag_y, front):
 
 def _visibility_torch(positions, weight, valid, front_sign, size, diagonal, homogeneous=None,
                       near=0.0, drop=None):
-    """Vectorised scanline visibility: rows per triangle, then samples per row; triangles
-    crossing the near plane (``homogeneous`` given) over their clipped polygons,
-    homogeneously (see :func:`rasterize_grid_mesh`)."""
+    """The grid's triangles by :func:`rasterize_triangles`, those crossing the near plane
+    (``homogeneous`` given) over their clipped polygons, homogeneously, in the same z-test
+    (see :func:`rasterize_grid_mesh`)."""
     batch, _, hv, wv = positions.shape
-    ho, wo = size
-    device, dtype = positions.device, positions.dtype
-    none = (torch.zeros(0, dtype=torch.int64, device=device),
-            torch.zeros(0, 3, dtype=torch.int64, device=device),
-            torch.zeros(0, 3, dtype=dtype, device=device))
+    dtype = positions.dtype
+    device = positions.device
     tri_vertices = _cell_vertices(hv, wv, diagonal)
     num_tri = tri_vertices.shape[1]
     flat_vertex = tri_vertices + (torch.arange(batch, device=device) * hv * wv)[:, None, None]
@@ -361,75 +367,179 @@ def _visibility_torch(positions, weight, valid, front_sign, size, diagonal, homo
     valid_flat = valid.reshape(-1)[flat_vertex].all(dim=1)
     if drop is not None:  # (B, Hv-1, Wv-1, 2): triangle 2 * cell + k, as flat_vertex's order
         valid_flat = valid_flat & ~drop.reshape(-1)
-    signed_area = (px[:, 1] - px[:, 0]) * (py[:, 2] - py[:, 0]) - (
-        px[:, 2] - px[:, 0]
-    ) * (py[:, 1] - py[:, 0])
     tri_batch = torch.arange(batch, device=device).repeat_interleave(num_tri)
     sign = front_sign.to(dtype)[tri_batch]
-    keep = valid_flat & (signed_area * sign > 1e-12)
-    crossing_ids = None
+    # front_sign 0 (a viewer who sees no front face) draws nothing, where the shared
+    # rasteriser reads orientation 0 as both sides.
+    keep = valid_flat & (sign != 0)
+    extra = None
     if homogeneous is not None:
         hom_flat = homogeneous.permute(0, 2, 3, 1).reshape(-1, 3).to(dtype)
         behind = (hom_flat[:, 2] <= near)[flat_vertex].sum(1)
         keep &= behind == 0
         crossing = valid_flat & (behind > 0) & (behind < 3) & (sign != 0)
         crossing_ids = crossing.nonzero()[:, 0]
-    keep &= torch.isfinite(px).all(1) & torch.isfinite(py).all(1)
-    # Rows (integer y) each triangle spans, clipped to the grid.
-    y_lo = torch.ceil(py.amin(1) - _EDGE_EPS).clamp(min=0)
-    y_hi = torch.floor(py.amax(1) + _EDGE_EPS).clamp(max=ho - 1)
-    x_lo_tri = torch.ceil(px.amin(1) - _EDGE_EPS)
-    x_hi_tri = torch.floor(px.amax(1) + _EDGE_EPS)
-    keep &= (y_hi >= y_lo) & (x_hi_tri >= 0) & (x_lo_tri <= wo - 1)
-    tri_ids = keep.nonzero()[:, 0]
+        if crossing_ids.numel() > 0:
+            h = hom_flat[flat_vertex[crossing_ids]]  # (Nc, 3 vertices, 3)
+            # facing the viewer: det M of the sign of front faces (tested per triangle
+            # first, so the pixels of back faces are never visited)
+            a, b, c = h[:, 0], h[:, 1], h[:, 2]
+            det_m = (a * torch.linalg.cross(b, c, dim=-1)).sum(-1)
+            scale = a.norm(dim=-1) * b.norm(dim=-1) * c.norm(dim=-1)
+            faces = det_m * sign[crossing_ids] > 1e-12 * scale
+            crossing_ids, h = crossing_ids[faces], h[faces]
+            cx, cy = _clip_to_near(h, near)
+            c_tri, c_x, c_y = _scan_polygons(cx, cy, *size)
+            lw = _homogeneous_weights(h[c_tri], c_x.to(dtype), c_y.to(dtype),
+                                      sign[crossing_ids][c_tri])
+            hit = lw.sum(1) > 0
+            c_tri, c_x, c_y, lw = c_tri[hit], c_x[hit], c_y[hit], lw[hit]
+            c_vert = flat_vertex[crossing_ids[c_tri]]
+            # handed to the interpolation as l_i / w_i: it multiplies them by the weights
+            # again
+            c_bary = lw / weight.reshape(-1)[c_vert]
+            extra = (crossing_ids[c_tri], c_x, c_y, c_bary, lw.sum(1))
+    # The nearer fragment has the larger interpolated weight (affine in grid space).
+    covered_idx, tri, bary = rasterize_triangles(
+        px, py, weight.reshape(-1)[flat_vertex], size, image=tri_batch, images=batch,
+        orientation=sign, keep=keep, extra=extra)
+    return covered_idx, flat_vertex[tri], bary
 
-    frag_tri, frag_x, frag_y = _scan_polygons(px[tri_ids], py[tri_ids], ho, wo)
-    # Barycentrics by the triangle's affine inverse.
-    tx, ty = px[tri_ids][frag_tri], py[tri_ids][frag_tri]
+
+def _affine_barycentrics(tx: torch.Tensor, ty: torch.Tensor, x: torch.Tensor,
+                         y: torch.Tensor) -> torch.Tensor:
+    """``(F, 3)`` barycentrics of samples ``(x, y)`` ``(F,)`` in triangles ``(tx, ty)``
+    ``(F, 3)`` by the triangle's affine inverse, clamped into the triangle (a conservative
+    sample just outside an edge takes the edge's values) and summing to 1."""
+    dtype = tx.dtype
     e1x, e1y = tx[:, 1] - tx[:, 0], ty[:, 1] - ty[:, 0]
     e2x, e2y = tx[:, 2] - tx[:, 0], ty[:, 2] - ty[:, 0]
     det = e1x * e2y - e2x * e1y
-    dx, dy = frag_x.to(dtype) - tx[:, 0], frag_y.to(dtype) - ty[:, 0]
+    dx, dy = x.to(dtype) - tx[:, 0], y.to(dtype) - ty[:, 0]
     l1 = ((dx * e2y - e2x * dy) / det).clamp(0, 1)
     l2 = ((e1x * dy - dx * e1y) / det).clamp(0, 1)
     l0 = (1 - l1 - l2).clamp_min(0)
     bary = torch.stack([l0, l1, l2], dim=1)
-    bary = bary / bary.sum(1, keepdim=True)
-    global_tri = tri_ids[frag_tri]
-    vert = flat_vertex[global_tri]  # (F, 3) flat vertex ids
-    frag_weight = (bary * weight.reshape(-1)[vert]).sum(1)
+    return bary / bary.sum(1, keepdim=True)
 
-    if crossing_ids is not None and crossing_ids.numel() > 0:
-        h = hom_flat[flat_vertex[crossing_ids]]  # (Nc, 3 vertices, 3)
-        # facing the viewer: det M of the sign of front faces (tested per triangle first,
-        # so the pixels of back faces are never visited)
-        a, b, c = h[:, 0], h[:, 1], h[:, 2]
-        det_m = (a * torch.linalg.cross(b, c, dim=-1)).sum(-1)
-        scale = a.norm(dim=-1) * b.norm(dim=-1) * c.norm(dim=-1)
-        faces = det_m * sign[crossing_ids] > 1e-12 * scale
-        crossing_ids, h = crossing_ids[faces], h[faces]
-        cx, cy = _clip_to_near(h, near)
-        c_tri, c_x, c_y = _scan_polygons(cx, cy, ho, wo)
-        lw = _homogeneous_weights(h[c_tri], c_x.to(dtype), c_y.to(dtype), sign[crossing_ids][c_tri])
-        hit = lw.sum(1) > 0
-        c_tri, c_x, c_y, lw = c_tri[hit], c_x[hit], c_y[hit], lw[hit]
-        c_vert = flat_vertex[crossing_ids[c_tri]]
-        # handed to the interpolation as l_i / w_i: it multiplies them by the weights again
-        c_bary = lw / weight.reshape(-1)[c_vert]
-        global_tri = torch.cat([global_tri, crossing_ids[c_tri]])
-        vert = torch.cat([vert, c_vert])
-        bary = torch.cat([bary, c_bary])
-        frag_weight = torch.cat([frag_weight, lw.sum(1)])
-        frag_x, frag_y = torch.cat([frag_x, c_x]), torch.cat([frag_y, c_y])
-    if frag_weight.numel() == 0:
-        return none
 
-    frag_batch = tri_batch[global_tri]
-    pixel = (frag_batch * ho + frag_y) * wo + frag_x
-    # z-test in one pass: the nearer fragment has the larger weight; pack (weight, id).
-    packed = (_as_int_key(frag_weight) << 32) | torch.arange(frag_weight.numel(), device=device)
-    best = torch.full((batch * ho * wo,), -1, dtype=torch.int64, device=device)
-    best.scatter_reduce_(0, pixel, packed, reduce="amax", include_self=True)
-    covered_idx = (best >= 0).nonzero()[:, 0]
-    winner = best[covered_idx] & 0xFFFFFFFF
-    return covered_idx, vert[winner], bary[winner]
+def rasterize_triangles(
+    px: torch.Tensor,
+    py: torch.Tensor,
+    nearness: torch.Tensor,
+    size: tuple[int, int],
+    image: torch.Tensor | None = None,
+    images: int = 1,
+    orientation: int | torch.Tensor = 0,
+    keep: torch.Tensor | None = None,
+    extra: tuple[torch.Tensor, ...] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rasterise a triangle soup on a batch of sample grids, nearest wins (a z-buffer).
+
+    Convention:
+        - Grid space as :func:`rasterize_grid_mesh`'s: sample ``(row r, col c)`` sits at
+          ``(x, y) = (c, r)`` (sample centres at integer coordinates).
+        - Conservative: a sample within 1e-4 of an edge counts as inside, with its
+          barycentrics clamped onto the edge.  A sample on an edge two triangles share is
+          covered by both and the z-test picks one, so closed meshes leave no cracks even
+          where floating point puts a sample exactly on the edge.
+        - ``nearness`` is given per vertex and must be affine over each triangle in grid
+          space (``1 / z`` of a perspective view; an orthographic depth, negated and offset
+          to be positive); it is interpolated at every fragment, and the fragment with the
+          largest value wins.  Values are compared at float32 precision (values at or below
+          1e-30 all tie) and ties go to the later fragment: triangle order, then row, then
+          column, then ``extra``'s order.
+        - Triangles are dropped when ``keep`` is False, when a vertex is not finite, when
+          they cover no sample, and by ``orientation``: with the signed area
+          ``A = (x1 - x0)(y2 - y0) - (x2 - x0)(y1 - y0)``, +1 keeps ``A > 1e-12``, -1 keeps
+          ``A < -1e-12`` and 0 keeps both (``|A| > 1e-12``: only degenerate triangles go).
+
+    Args:
+        px, py: ``(N, 3)`` vertex x and y of the triangles in grid space.
+        nearness: ``(N, 3)`` per-vertex nearness (larger = nearer, positive).
+        size: ``(H, W)`` of every image's grid.
+        image: None (every triangle on image 0) or ``(N,)`` int64 image of each triangle,
+            in ``[0, images)``.
+        images: the number of images ``B``.
+        orientation: +1, -1 or 0 (see above), or ``(N,)`` per triangle.
+        keep: None or ``(N,)`` bool, False for the triangles not to draw.
+        extra: None or fragments rasterised otherwise that join the z-test after the
+            triangles' own (:func:`rasterize_grid_mesh`'s triangles crossing the near plane):
+            ``(triangle (F,) int64, x (F,) int64, y (F,) int64, barycentrics (F, 3),
+            nearness (F,))``.
+
+    Returns:
+        ``(sample, triangle, barycentrics)``: ``(P,)`` int64 flat index ``(b * H + r) * W + c``
+        of every covered sample in ascending order, ``(P,)`` int64 the triangle that wins
+        it, and ``(P, 3)`` the winner's barycentrics there (for its vertices in order,
+        summing to 1; ``extra``'s as given).
+
+    Example:
+        >>> px = torch.tensor([[0., 3., 0.], [0., 3., 0.]])
+        >>> py = torch.tensor([[0., 0., 3.], [0., 0., 3.]])
+        >>> near = torch.tensor([[1., 1., 1.], [2., 2., 2.]])  # triangle 1 is nearer
+        >>> sample, tri, bary = rasterize_triangles(px, py, near, (2, 2))
+        >>> sample.tolist(), tri.tolist()  # all four samples have x + y <= 3: inside
+        ([0, 1, 2, 3], [1, 1, 1, 1])
+        >>> [round(b, 4) for b in bary[3].tolist()]  # sample (x, y) = (1, 1)
+        [0.3333, 0.3333, 0.3333]
+    """
+    ho, wo = size
+    device, dtype = px.device, px.dtype
+    if image is None:
+        image = torch.zeros(px.shape[0], dtype=torch.int64, device=device)
+    orientation = torch.as_tensor(orientation, dtype=dtype, device=device)
+    signed_area = (px[:, 1] - px[:, 0]) * (py[:, 2] - py[:, 0]) - (
+        px[:, 2] - px[:, 0]
+    ) * (py[:, 1] - py[:, 0])
+    ok = torch.where(orientation == 0, signed_area.abs(), signed_area * orientation) > 1e-12
+    if keep is not None:
+        ok &= keep
+    ok &= torch.isfinite(px).all(1) & torch.isfinite(py).all(1)
+    # Rows (integer y) each triangle spans, clipped to the grid.
+    y_lo = torch.ceil(py.amin(1) - _EDGE_EPS).clamp(min=0)
+    y_hi = torch.floor(py.amax(1) + _EDGE_EPS).clamp(max=ho - 1)
+    x_lo = torch.ceil(px.amin(1) - _EDGE_EPS)
+    x_hi = torch.floor(px.amax(1) + _EDGE_EPS)
+    ok &= (y_hi >= y_lo) & (x_hi >= 0) & (x_lo <= wo - 1)
+    tri_ids = ok.nonzero()[:, 0]
+
+    # The z-test in one scatter per chunk: pack (key, fragment number) into an int64, so
+    # the amax is the nearest fragment, ties to the later one; the numbers run on across
+    # chunks, so the winners do not depend on where the chunks end.  Only the fragments'
+    # triangles and barycentrics outlive their chunk (the scan's temporaries do not).
+    best = torch.full((images * ho * wo,), -1, dtype=torch.int64, device=device)
+    frag_tris, frag_barys = [], []
+
+    def z_test(tri, x, y, bary, key):
+        pixel = (image[tri] * ho + y) * wo + x
+        first = sum(t.numel() for t in frag_tris)
+        packed = (_as_int_key(key) << 32) | (first + torch.arange(key.numel(), device=device))
+        best.scatter_reduce_(0, pixel, packed, reduce="amax", include_self=True)
+        frag_tris.append(tri)
+        frag_barys.append(bary)
+
+    # Chunks of whole triangles whose bounding boxes hold about _CHUNK_SAMPLES samples.
+    box = (y_hi - y_lo + 1)[tri_ids] * (x_hi.clamp(max=wo - 1) - x_lo.clamp(min=0) + 1)[tri_ids]
+    ends = torch.cumsum(box.to(torch.float64), 0)
+    start = 0
+    while start < tri_ids.numel():
+        done = 0.0 if start == 0 else float(ends[start - 1])
+        stop = max(start + 1, int(torch.searchsorted(ends, done + _CHUNK_SAMPLES, right=True)))
+        ids = tri_ids[start:stop]
+        start = stop
+        frag_tri, frag_x, frag_y = _scan_polygons(px[ids], py[ids], ho, wo)
+        tri = ids[frag_tri]
+        bary = _affine_barycentrics(px[tri], py[tri], frag_x, frag_y)
+        z_test(tri, frag_x, frag_y, bary, (bary * nearness[tri]).sum(1))
+    if extra is not None and extra[0].numel() > 0:
+        z_test(*extra)
+    if not frag_tris:
+        return (torch.zeros(0, dtype=torch.int64, device=device),
+                torch.zeros(0, dtype=torch.int64, device=device),
+                torch.zeros(0, 3, dtype=dtype, device=device))
+    covered = (best >= 0).nonzero()[:, 0]
+    winner = best[covered] & 0xFFFFFFFF
+    tri = frag_tris[0] if len(frag_tris) == 1 else torch.cat(frag_tris)
+    bary = frag_barys[0] if len(frag_barys) == 1 else torch.cat(frag_barys)
+    return covered, tri[winner], bary[winner]

@@ -1,4 +1,5 @@
-"""The warped-grid triangle rasteriser (reliefops.ops.raster.rasterize_grid_mesh).
+"""The triangle rasteriser (reliefops.ops.raster.rasterize_triangles) and the warped grids
+drawn with it (rasterize_grid_mesh).
 
 Oracles: point-in-polygon coverage of the warped grid's outline (OpenCV's
 ``pointPolygonTest``), barycentric reproduction of affine attributes, the closed form of
@@ -16,8 +17,9 @@ import numpy as np
 import pytest
 import torch
 
+import reliefops.ops.raster as raster_ops
 from reliefops.engines import mesh_cpu, splat_cpu
-from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
+from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh, rasterize_triangles
 from tests.checker import float32_default_dtype  # noqa: F401 (autouse fixture)
 
 ENGINES = ["torch", pytest.param("numba", marks=pytest.mark.skipif(
@@ -290,3 +292,91 @@ def test_diagonal_rule_is_one_rule_in_every_engine():
             for module in (mesh_cpu, splat_cpu):
                 rule = getattr(module._split_along_ad, "py_func", module._split_along_ad)
                 assert rule(*args) == want, (module.__name__, values, valid)
+
+
+def random_soup(seed, count=40, images=3, size=(23, 19)):
+    gen = torch.Generator().manual_seed(seed)
+    centre = torch.rand(count, 1, 2, generator=gen, dtype=torch.float64) * torch.tensor(
+        [size[1] + 4.0, size[0] + 4.0], dtype=torch.float64) - 2
+    xy = centre + (torch.rand(count, 3, 2, generator=gen, dtype=torch.float64) - 0.5) * 12
+    nearness = torch.rand(count, 3, generator=gen, dtype=torch.float64) + 0.5
+    image = torch.randint(0, images, (count,), generator=gen)
+    return xy[..., 0], xy[..., 1], nearness, image
+
+
+def edge_functions(px, py, x, y):
+    """``(N, S)`` barycentrics of samples ``(x, y)`` ``(S,)`` in every triangle, by the signed
+    sub-areas (either orientation)."""
+    def cross(a, b):
+        return (px[:, b, None] - px[:, a, None]) * (y[None] - py[:, a, None]) - (
+            x[None] - px[:, a, None]) * (py[:, b, None] - py[:, a, None])
+    area = (px[:, 1] - px[:, 0]) * (py[:, 2] - py[:, 0]) - (px[:, 2] - px[:, 0]) * (
+        py[:, 1] - py[:, 0])
+    return torch.stack([cross(1, 2), cross(2, 0), cross(0, 1)], -1) / area[:, None, None]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_triangle_soup_matches_a_brute_force_z_buffer(seed):
+    """Away from edges (1e-3 grid units), coverage, winner and barycentrics are those of a
+    brute-force z-buffer over every (triangle, sample) pair, both orientations drawn."""
+    size, images = (23, 19), 3
+    px, py, nearness, image = random_soup(seed, images=images, size=size)
+    sample, tri, bary = rasterize_triangles(px, py, nearness, size, image=image, images=images)
+    ys, xs = torch.meshgrid(torch.arange(size[0], dtype=torch.float64),
+                            torch.arange(size[1], dtype=torch.float64), indexing="ij")
+    lam = edge_functions(px, py, xs.reshape(-1), ys.reshape(-1))  # (N, S, 3)
+    inside = lam.amin(-1) > 1e-3
+    margin = lam.amin(-1).abs() > 1e-3
+    key = torch.where(inside, (lam * nearness[:, None]).sum(-1), -torch.inf)  # (N, S)
+    covered = torch.zeros(images, size[0] * size[1], dtype=torch.bool)
+    covered[image[:, None].expand_as(inside)[inside], inside.nonzero()[:, 1]] = True
+    got = torch.zeros(images * size[0] * size[1], dtype=torch.bool)
+    got[sample] = True
+    sure = torch.zeros(images, size[0] * size[1], dtype=torch.bool)
+    sure.index_put_((image[:, None].expand_as(margin)[~margin], (~margin).nonzero()[:, 1]),
+                    torch.tensor(True))
+    sure = ~sure.reshape(-1)  # no triangle edge within the margin of the sample
+    assert torch.equal(got[sure], covered.reshape(-1)[sure])
+    for s, t, b in zip(sample.tolist(), tri.tolist(), bary, strict=True):
+        if not sure[s]:
+            continue
+        img, pix = divmod(s, size[0] * size[1])
+        mine = key[:, pix].masked_fill(image != img, -torch.inf)
+        assert int(mine.argmax()) == t
+        torch.testing.assert_close(b, lam[t, pix], rtol=0, atol=1e-9)
+
+
+def test_triangle_soup_winners_do_not_depend_on_chunks(monkeypatch):
+    """Chunking bounds memory only: one triangle per chunk gives the same winners, ties
+    included (equal nearness everywhere)."""
+    px, py, _, image = random_soup(7, count=60)
+    ties = torch.ones(60, 3, dtype=torch.float64)
+    want = rasterize_triangles(px, py, ties, (23, 19), image=image, images=3)
+    for chunk in (1, 37):
+        monkeypatch.setattr(raster_ops, "_CHUNK_SAMPLES", chunk)
+        got = rasterize_triangles(px, py, ties, (23, 19), image=image, images=3)
+        assert all(torch.equal(a, b) for a, b in zip(want, got, strict=True))
+
+
+def test_triangle_soup_orientation_and_closed_fans():
+    """Orientation +1 / -1 keeps one winding, 0 both; a closed fan whose edges run through
+    sample centres covers every sample of its hull with no crack, reproducing x and y."""
+    # eight triangles around (2, 2) over the square [0, 4]^2, alternately wound
+    ring = [(0, 0), (2, 0), (4, 0), (4, 2), (4, 4), (2, 4), (0, 4), (0, 2)]
+    tris = [((2, 2), ring[k], ring[(k + 1) % 8]) for k in range(8)]
+    tris = [t if k % 2 == 0 else (t[0], t[2], t[1]) for k, t in enumerate(tris)]
+    xy = torch.tensor(tris, dtype=torch.float64)
+    px, py = xy[..., 0], xy[..., 1]
+    near = torch.ones(8, 3, dtype=torch.float64)
+    sample, tri, bary = rasterize_triangles(px, py, near, (5, 5))
+    assert sample.tolist() == list(range(25))
+    torch.testing.assert_close((bary * px[tri]).sum(1), (sample % 5).double())
+    torch.testing.assert_close((bary * py[tri]).sum(1), (sample // 5).double())
+    area = (px[:, 1] - px[:, 0]) * (py[:, 2] - py[:, 0]) - (px[:, 2] - px[:, 0]) * (
+        py[:, 1] - py[:, 0])
+    for orientation in (1, -1):
+        _, tri, _ = rasterize_triangles(px, py, near, (5, 5), orientation=orientation)
+        assert bool((area[tri] * orientation > 0).all())
+    degenerate = torch.tensor([[0.0, 2.0, 4.0]], dtype=torch.float64)
+    assert rasterize_triangles(degenerate, degenerate, near[:1], (5, 5))[0].numel() == 0
+

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import reliefops as ro  # noqa: E402
-from reliefops import demo  # noqa: E402
+from reliefops.app import demo  # noqa: E402
 from reliefops.io import save_cubemap, write_image  # noqa: E402
 from reliefops.objects import render_object  # noqa: E402
 from reliefops.ops.depth import composite  # noqa: E402

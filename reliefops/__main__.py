@@ -2,6 +2,6 @@
 
 import sys
 
-from reliefops.cli import main
+from reliefops.app.cli import main
 
 sys.exit(main())

@@ -11,7 +11,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from reliefops.cli import main
+from reliefops.app.cli import main
 from reliefops.io import load_render, read_image, save_relief
 
 ROOT = Path(__file__).resolve().parents[1]

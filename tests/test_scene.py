@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import reliefops as ro
+from reliefops.app.scene import SceneError, load_scene, parse_scene, render_scene
 from reliefops.io import (
     load_relief,
     load_render,
@@ -18,7 +19,6 @@ from reliefops.io import (
     save_relief,
     write_image,
 )
-from reliefops.scene import SceneError, load_scene, parse_scene, render_scene
 
 
 def _tex(size=32):
@@ -215,7 +215,7 @@ def test_load_errors_are_scene_errors(tmp_path):
 
 
 def test_reliefs_and_objects_are_z_composited(tmp_path, relief_file):
-    from reliefops.demo import demo_object
+    from reliefops.app.demo import demo_object
     from reliefops.objects import render_object
 
     text = """

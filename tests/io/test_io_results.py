@@ -151,7 +151,7 @@ def test_info_describes_render_and_relief(tmp_path):
 
 
 def test_info_describes_relief_object(tmp_path):
-    from reliefops.demo import demo_object
+    from reliefops.app.demo import demo_object
     from reliefops.io import save_object
 
     text = describe(save_object(tmp_path / "o.exr", demo_object(8)))

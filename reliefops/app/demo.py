@@ -16,8 +16,8 @@ import torch
 
 from reliefops.types import Camera, CubeMap, DirectionalLight, ReliefFrame, ReliefTexture
 
-__all__ = ["demo_texture", "demo_frame", "demo_environment", "demo_object", "orbit_cameras",
-           "intrinsics", "environment_background", "UP"]
+__all__ = ["demo_texture", "demo_frame", "demo_environment", "demo_object", "demo_lights",
+           "orbit_cameras", "intrinsics", "environment_background", "sky", "run_demo", "UP"]
 
 UP = (0.0, -1.0, 0.0)
 

@@ -98,7 +98,7 @@ def _setup(args) -> None:
 
 
 def _cmd_demo(args) -> int:
-    from reliefops.demo import run_demo
+    from reliefops.app.demo import run_demo
 
     if args.views < 1 or args.size < 16:
         raise ValueError(f"--views must be >= 1 and --size >= 16, but got --views {args.views} "
@@ -112,7 +112,7 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_render(args) -> int:
-    from reliefops.scene import load_scene, parse_scene, render_scene
+    from reliefops.app.scene import load_scene, parse_scene, render_scene
 
     spec = parse_scene(args.scene)
     if args.check:
@@ -142,8 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return EXIT_USAGE
     from reliefops._validation import ReliefTypeError, ReliefValueError
+    from reliefops.app.scene import SceneError
     from reliefops.io.errors import ReliefIOError
-    from reliefops.scene import SceneError
 
     try:
         _setup(args)

@@ -511,8 +511,8 @@ def load_scene(spec: SceneSpec, device: str | torch.device = "cpu") -> Scene:
             or camera the types reject (degenerate axes, a non-rotation R).
     """
     from reliefops import _validation as V
-    from reliefops import demo
     from reliefops import io as rio
+    from reliefops.app import demo
     from reliefops.types import Camera, DirectionalLight, PointLight, ReliefFrame
 
     dtype = torch.float64 if spec.render["dtype"] == "float64" else torch.float32
@@ -637,8 +637,8 @@ def render_scene(scene: Scene, out_dir: str | os.PathLike | None = None,
     """
     from tqdm import tqdm
 
-    from reliefops import demo
     from reliefops import io as rio
+    from reliefops.app import demo
     from reliefops.ops.depth import composite_results
     from reliefops.render import render
 

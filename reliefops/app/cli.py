@@ -11,6 +11,13 @@ import argparse
 import sys
 from pathlib import Path
 
+import torch
+
+from reliefops._validation import ReliefTypeError, ReliefValueError
+from reliefops.app.demo import run_demo
+from reliefops.app.scene import SceneError, load_scene, parse_scene, render_scene
+from reliefops.io import ReliefIOError, describe
+
 __all__ = ["main", "build_parser"]
 
 EXIT_USAGE = 2
@@ -80,8 +87,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _setup(args) -> None:
-    import torch
-
     if args.threads is not None:
         if args.threads < 1:
             raise ValueError(f"--threads must be a positive integer, but got {args.threads}")
@@ -98,8 +103,6 @@ def _setup(args) -> None:
 
 
 def _cmd_demo(args) -> int:
-    from reliefops.app.demo import run_demo
-
     if args.views < 1 or args.size < 16:
         raise ValueError(f"--views must be >= 1 and --size >= 16, but got --views {args.views} "
                          f"--size {args.size}")
@@ -112,8 +115,6 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_render(args) -> int:
-    from reliefops.app.scene import load_scene, parse_scene, render_scene
-
     spec = parse_scene(args.scene)
     if args.check:
         views = sum(c.pose.get("views", 1) for c in spec.cameras)
@@ -127,8 +128,6 @@ def _cmd_render(args) -> int:
 
 
 def _cmd_info(args) -> int:
-    from reliefops.io import describe
-
     texts = [describe(path) for path in args.files]
     print("\n\n".join(texts))
     return 0
@@ -141,10 +140,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE
-    from reliefops._validation import ReliefTypeError, ReliefValueError
-    from reliefops.app.scene import SceneError
-    from reliefops.io.errors import ReliefIOError
-
     try:
         _setup(args)
         return {"demo": _cmd_demo, "render": _cmd_render, "info": _cmd_info}[args.command](args)

@@ -11,9 +11,15 @@ Convention:
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
+from tqdm import tqdm
 
+from reliefops.io import save_cubemap, save_object, save_relief, save_render, write_image
+from reliefops.objects import ReliefObject, object_from_sdf, render_object
+from reliefops.ops.cubemap import face_directions
+from reliefops.render import render
 from reliefops.types import Camera, CubeMap, DirectionalLight, ReliefFrame, ReliefTexture
 
 __all__ = ["demo_texture", "demo_frame", "demo_environment", "demo_object", "demo_lights",
@@ -99,17 +105,13 @@ def sky(directions: torch.Tensor) -> torch.Tensor:
 def demo_environment(face_size: int = 64, dtype: torch.dtype = torch.float32) -> CubeMap:
     """The procedural environment as a ``(1, 6, 3, S, S)`` cube map (sampled at the face
     texel centres)."""
-    from reliefops.ops.cubemap import face_directions
-
     directions = face_directions(face_size, dtype=torch.float64)  # (6, 3, S, S)
     return CubeMap(sky(directions)[None].to(dtype))
 
 
-def demo_object(resolution: int = 48, dtype: torch.dtype = torch.float32):
+def demo_object(resolution: int = 48, dtype: torch.dtype = torch.float32) -> ReliefObject:
     """A procedural object as six relief textures on a box: a bumpy rounded superellipsoid,
     striped by height (built with :func:`reliefops.objects.object_from_sdf`)."""
-    from reliefops.objects import object_from_sdf
-
     def sdf(points: torch.Tensor) -> torch.Tensor:
         # A rounded superellipsoid (|x|^4 + |y|^4 + |z|^4 = r^4) with gentle bumps.
         p = points.abs()
@@ -203,13 +205,6 @@ def run_demo(out_dir, views: int = 6, size: int = 256, texture_size: int = 128,
     relief EXR with its frame), the object (``demo_object.exr``) and the environment
     (``demo_environment.png``, a horizontal cross): inputs for your own scene files.
     """
-    from pathlib import Path
-
-    from tqdm import tqdm
-
-    from reliefops import io as rio
-    from reliefops.render import render
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tex = demo_texture(texture_size).to(device)
@@ -218,9 +213,8 @@ def run_demo(out_dir, views: int = 6, size: int = 256, texture_size: int = 128,
     lights = [DirectionalLight(li.direction.to(device), li.color.to(device))
               for li in demo_lights()]
     shading = dict(shading="reflect", env=env, lights=lights, reflectivity=0.35)
-    written = [rio.save_relief(out / "demo_relief_texture.exr", tex.to("cpu"),
-                               frame.to(device="cpu"))]
-    written += rio.save_cubemap(out / "demo_environment.png", env.to("cpu"))
+    written = [save_relief(out / "demo_relief_texture.exr", tex.to("cpu"), frame.to(device="cpu"))]
+    written += save_cubemap(out / "demo_environment.png", env.to("cpu"))
     jobs = [("relief", orbit_cameras(views, 2.2, 35.0, (size, size)))]
     obj = None
     if with_object:
@@ -233,8 +227,6 @@ def run_demo(out_dir, views: int = 6, size: int = 256, texture_size: int = 128,
             if kind == "object" and obj is None:
                 bar.set_postfix_str("building the object's six faces")
                 obj = demo_object().to(device=device)
-                from reliefops.io.objects import save_object
-
                 written.append(save_object(out / "demo_object.exr", obj.to(device="cpu")))
             strip = []
             for start in range(0, cams.batch, chunk):  # batched: one render call per chunk
@@ -245,20 +237,18 @@ def run_demo(out_dir, views: int = 6, size: int = 256, texture_size: int = 128,
                 if kind == "relief":
                     result = render(tex, frame, cam, **shading)
                 else:
-                    from reliefops.objects import render_object
-
                     result = render_object(obj, cam, **shading)
                 backdrop = environment_background(env, cam)
                 composed = torch.where(result.mask, result.color, backdrop).clamp(0, 1)
                 for k in range(stop - start):
                     stem = out / f"demo_{kind}_{start + k:03d}"
-                    written.append(rio.write_image(stem.with_suffix(".png"), composed[k]))
+                    written.append(write_image(stem.with_suffix(".png"), composed[k]))
                     view = type(result)(*(None if x is None else x[k:k + 1] for x in (
                         result.color, result.depth, result.mask, result.coords, result.normal,
                         result.face)))
-                    written.append(rio.save_render(stem.with_suffix(".exr"), view))
+                    written.append(save_render(stem.with_suffix(".exr"), view))
                     strip.append(composed[k])
                     bar.update(1)
-            written.append(rio.write_image(out / f"demo_{kind}_strip.png",
+            written.append(write_image(out / f"demo_{kind}_strip.png",
                                            torch.cat(strip, dim=-1)))
     return written

@@ -35,12 +35,36 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tqdm import tqdm
+
+from reliefops._validation import ReliefTypeError, ReliefValueError
+from reliefops.app.demo import (
+    demo_environment,
+    demo_frame,
+    demo_object,
+    demo_texture,
+    environment_background,
+    orbit_cameras,
+)
+from reliefops.io import (
+    load_cubemap,
+    load_object,
+    load_relief,
+    load_relief_images,
+    save_depth_png,
+    save_render,
+)
+from reliefops.objects import render_object
+from reliefops.ops.depth import composite_results
 
 # The renderer's own lists of choices, so the scene file accepts exactly what render does.
 from reliefops.ops.fetch import BACKENDS
 from reliefops.render import EYE_MODES as EYES
-from reliefops.render import RENDER_METHODS, SHADINGS
+from reliefops.render import RENDER_METHODS, SHADINGS, render
+from reliefops.types import Camera, DirectionalLight, PointLight, ReliefFrame
 
+# TOML: the standard library's tomllib from Python 3.11; on 3.10 its backport tomli (declared
+# in pyproject.toml's dependencies for python_version < '3.11').
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -510,18 +534,13 @@ def load_scene(spec: SceneSpec, device: str | torch.device = "cpu") -> Scene:
         SceneError: a relief file without a frame and no frame/quad in the scene; a frame
             or camera the types reject (degenerate axes, a non-rotation R).
     """
-    from reliefops import _validation as V
-    from reliefops import io as rio
-    from reliefops.app import demo
-    from reliefops.types import Camera, DirectionalLight, PointLight, ReliefFrame
-
     dtype = torch.float64 if spec.render["dtype"] == "float64" else torch.float32
     path = spec.path
 
     def wrap(where: str, fn):
         try:
             return fn()
-        except (V.ReliefValueError, V.ReliefTypeError) as err:
+        except (ReliefValueError, ReliefTypeError) as err:
             raise SceneError(f"{path}: {where}: {err}") from None
 
     reliefs = []
@@ -529,14 +548,13 @@ def load_scene(spec: SceneSpec, device: str | torch.device = "cpu") -> Scene:
         where = f"[[relief]] #{i + 1}"
         frame = None
         if r.file is not None:
-            tex, frame = rio.load_relief(r.file, dtype=dtype, device=device)
+            tex, frame = load_relief(r.file, dtype=dtype, device=device)
         elif r.color is not None:
-            tex = rio.load_relief_images(r.color, r.displacement, r.normal, r.mask,
-                                         normal_convention=r.normal_convention,
-                                         invert=r.invert, normalize=r.normalize, dtype=dtype,
-                                         device=device)
+            tex = load_relief_images(r.color, r.displacement, r.normal, r.mask,
+                                     normal_convention=r.normal_convention, invert=r.invert,
+                                     normalize=r.normalize, dtype=dtype, device=device)
         else:
-            tex, frame = demo.demo_texture(dtype=dtype).to(device), demo.demo_frame(dtype)
+            tex, frame = demo_texture(dtype=dtype).to(device), demo_frame(dtype)
         if r.frame is not None:
             frame = wrap(where + ": frame", lambda r=r: ReliefFrame(
                 *(_tensor(r.frame[k], dtype, device) for k in ("origin", "u_axis", "v_axis",
@@ -555,11 +573,9 @@ def load_scene(spec: SceneSpec, device: str | torch.device = "cpu") -> Scene:
     objects = []
     for o in spec.objects:
         if o.file is not None:
-            from reliefops.io.objects import load_object
-
             obj = load_object(o.file, dtype=dtype, device=device)
         else:
-            obj = demo.demo_object(o.resolution, dtype=dtype).to(device=device)
+            obj = demo_object(o.resolution, dtype=dtype).to(device=device)
         objects.append((o.name, obj))
 
     cameras = []
@@ -578,10 +594,9 @@ def load_scene(spec: SceneSpec, device: str | torch.device = "cpu") -> Scene:
                               c.size)
             if p["kind"] == "opencv":
                 return Camera.from_opencv(K, p["rvec"], p["tvec"], c.size).to(device=device)
-            cams = demo.orbit_cameras(p["views"], p["radius"], p["elevation_deg"], c.size,
-                                      target=p["target"], axis=p["axis"],
-                                      start_deg=p["start_deg"], sweep_deg=p["sweep_deg"],
-                                      dtype=dtype)
+            cams = orbit_cameras(p["views"], p["radius"], p["elevation_deg"], c.size,
+                                 target=p["target"], axis=p["axis"], start_deg=p["start_deg"],
+                                 sweep_deg=p["sweep_deg"], dtype=dtype)
             return Camera(K.expand(p["views"], 3, 3), cams.R, cams.t, c.size).to(device=device)
 
         cameras.append((c.name, wrap(where, build)))
@@ -601,10 +616,10 @@ def load_scene(spec: SceneSpec, device: str | torch.device = "cpu") -> Scene:
     if spec.environment is not None:
         e = spec.environment
         if e["file"] is not None:
-            env = rio.load_cubemap(e["file"], layout=e["layout"], face_size=e["face_size"],
-                                   dtype=dtype, device=device)
+            env = load_cubemap(e["file"], layout=e["layout"], face_size=e["face_size"],
+                               dtype=dtype, device=device)
         else:
-            env = demo.demo_environment(e["face_size"] or 64, dtype=dtype).to(device)
+            env = demo_environment(e["face_size"] or 64, dtype=dtype).to(device)
     return Scene(spec, reliefs, objects, cameras, lights, env)
 
 
@@ -635,13 +650,6 @@ def render_scene(scene: Scene, out_dir: str | os.PathLike | None = None,
     Returns:
         The paths written, in order.
     """
-    from tqdm import tqdm
-
-    from reliefops import io as rio
-    from reliefops.app import demo
-    from reliefops.ops.depth import composite_results
-    from reliefops.render import render
-
     spec = scene.spec
     out = Path(out_dir) if out_dir is not None else spec.output["dir"]
     out.mkdir(parents=True, exist_ok=True)
@@ -662,24 +670,22 @@ def render_scene(scene: Scene, out_dir: str | os.PathLike | None = None,
                 cam = _slice_camera(cams, start, stop)
                 results = [render(tex, frame, cam, **options) for _, tex, frame in scene.reliefs]
                 if scene.objects:
-                    from reliefops.objects import render_object
-
                     results += [render_object(obj, cam, **options) for _, obj in scene.objects]
                 result = results[0] if len(results) == 1 else composite_results(results)
                 for k in range(stop - start):
                     stem = out / f"{spec.output['name']}_{cam_name}_{start + k:03d}"
                     written += _write_view(stem, _slice_result(result, k), spec.output,
-                                           scene.env, _slice_camera(cam, k, k + 1), demo, rio)
+                                           scene.env, _slice_camera(cam, k, k + 1))
                     bar.update(1)
     return written
 
 
-def _write_view(stem: Path, result, output: dict, env, cam, demo, rio) -> list[Path]:
+def _write_view(stem: Path, result, output: dict, env, cam) -> list[Path]:
     written = []
     background = output["background"]
     if "png" in output["formats"] or "jpg" in output["formats"]:
         if background == "environment":
-            backdrop = demo.environment_background(env, cam).to(result.color.dtype)
+            backdrop = environment_background(env, cam).to(result.color.dtype)
         elif background == "black":
             backdrop = torch.zeros_like(result.color)
         else:
@@ -690,13 +696,13 @@ def _write_view(stem: Path, result, output: dict, env, cam, demo, rio) -> list[P
         color = torch.where(result.mask, result.color, backdrop.expand_as(result.color))
         composed = type(result)(color, result.depth, result.mask, result.coords)
         if "png" in output["formats"]:
-            written.append(rio.save_render(stem.with_suffix(".png"), composed,
-                                           alpha=output["alpha"]))
+            written.append(save_render(stem.with_suffix(".png"), composed,
+                                       alpha=output["alpha"]))
         if "jpg" in output["formats"]:
-            written.append(rio.save_render(stem.with_suffix(".jpg"), composed))
+            written.append(save_render(stem.with_suffix(".jpg"), composed))
     if "exr" in output["formats"]:
-        written.append(rio.save_render(stem.with_suffix(".exr"), result))
+        written.append(save_render(stem.with_suffix(".exr"), result))
     if "depth_png" in output["formats"]:
-        written.append(rio.save_depth_png(stem.with_name(stem.name + "_depth.png"),
-                                          result.depth[:1], output["depth_scale"]))
+        written.append(save_depth_png(stem.with_name(stem.name + "_depth.png"),
+                                      result.depth[:1], output["depth_scale"]))
     return written

@@ -32,6 +32,12 @@ from reliefops import _validation as V
 from reliefops.io._core import open_spec, read_pixels
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.images import write_image
+from reliefops.ops.cubemap import (
+    cross_to_cubemap,
+    cubemap_to_cross,
+    cubemap_to_latlong,
+    latlong_to_cubemap,
+)
 from reliefops.types import CubeMap
 
 __all__ = ["save_cubemap", "load_cubemap", "FACE_FILE_NAMES", "LAYOUTS"]
@@ -48,8 +54,6 @@ def _faces_tensor(faces: np.ndarray, dtype, device) -> torch.Tensor:
 
 
 def _cross_to_faces(path, pixels: np.ndarray, layout: str, dtype, device) -> torch.Tensor:
-    from reliefops.ops.cubemap import cross_to_cubemap
-
     (cols, rows) = (4, 3) if layout == "hcross" else (3, 4)
     height, width = pixels.shape[:2]
     size = width // cols
@@ -123,8 +127,6 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
         return CubeMap(_faces_tensor(np.stack(faces), dtype, device))
     pixels, _ = read_pixels(path)
     if layout == "latlong":
-        from reliefops.ops.cubemap import latlong_to_cubemap
-
         height, width = pixels.shape[:2]
         if width != 2 * height:
             raise ReliefIOError(path, f"is {width}x{height}; a lat-long map is 2H x H",
@@ -160,8 +162,6 @@ def save_cubemap(path: str | os.PathLike, env: CubeMap, layout: str = "hcross",
         V.fail(op, "index", f"a batch index in [0, {env.batch})", index)
     faces = env.faces[index].detach().cpu().float()  # (6, C, S, S)
     if layout == "latlong":
-        from reliefops.ops.cubemap import cubemap_to_latlong
-
         image = cubemap_to_latlong(faces[None], latlong_height)[0]
         return [write_image(path, image.permute(1, 2, 0).numpy(), bits=bits)]
     if layout == "faces":
@@ -171,7 +171,5 @@ def save_cubemap(path: str | os.PathLike, env: CubeMap, layout: str = "hcross",
         faces_np = faces.permute(0, 2, 3, 1).numpy()
         return [write_image(str(path).replace("{face}", name), faces_np[k], bits=bits)
                 for k, name in enumerate(FACE_FILE_NAMES)]
-    from reliefops.ops.cubemap import cubemap_to_cross
-
     cross = cubemap_to_cross(faces[None], _CROSS_NAMES[layout])[0]
     return [write_image(path, cross.permute(1, 2, 0).numpy(), bits=bits)]

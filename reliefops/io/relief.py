@@ -44,6 +44,7 @@ from reliefops import _validation as V
 from reliefops.io._core import open_spec, read_pixels, write_pixels
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.images import read_image
+from reliefops.ops.shading import decode_normal_map
 from reliefops.types import ReliefFrame, ReliefTexture
 
 __all__ = ["save_relief", "load_relief", "load_relief_images", "color_channel_names",
@@ -298,8 +299,6 @@ def load_relief_images(color_path: str | os.PathLike, displacement_path: str | o
         if rgb.shape[-1] not in (3, 4):
             raise ReliefIOError(normal_path, f"has {rgb.shape[-1]} channel(s); a normal map "
                                 "needs 3 (RGB, n = 2 rgb - 1)")
-        from reliefops.ops.shading import decode_normal_map
-
         normal = decode_normal_map(tensor(rgb[..., :3]).double(), normal_convention).to(dtype)
     mask = None
     if mask_path is not None:

@@ -53,6 +53,8 @@ from __future__ import annotations
 
 import torch
 
+from reliefops.ops.raster import cell_diagonals
+
 __all__ = ["splat_warp"]
 
 # A vertex at exactly half a cell from two cells covers both (float noise never opens a gap).
@@ -340,8 +342,6 @@ def _folded_vertices(grid_positions: torch.Tensor, valid: torch.Tensor, height: 
     the fold, maps its cell past the silhouette on one side and short of it on the other,
     so it draws no footprint, and the cells around it are drawn as the mesh's triangles
     (:func:`_wall_cells`), whose back faces are culled as the mesh culls them."""
-    from reliefops.ops.raster import cell_diagonals
-
     batch, _, hv, wv = grid_positions.shape
     out = torch.zeros_like(valid)
     if hv < 2 or wv < 2:
@@ -429,8 +429,6 @@ def _wall_triangles(grid_positions, ray_param, valid, height, size, links, stret
     Returns ``(cells, keys, triangles)``: flat cell indices (``B * Ho * Wo`` = outside),
     packed z-test keys whose ids are ``num_vertices + triangle`` and the ``(T, 3)`` flat
     vertex ids of each triangle, in the order of the cells, first triangle first."""
-    from reliefops.ops.raster import cell_diagonals
-
     batch, _, hv, wv = grid_positions.shape
     ho, wo = size
     device = grid_positions.device

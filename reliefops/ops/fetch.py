@@ -9,13 +9,14 @@ and ``cv2.remap`` with ``INTER_LINEAR | WARP_RELATIVE_MAP`` (``"opencv"``).
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
 from reliefops._cache import TensorCache
-from reliefops.ops.prewarp import OffsetMap
+from reliefops.ops.prewarp import OffsetMap, _plane_basis, frame_coordinates
 from reliefops.types import Camera, ReliefFrame
 
 __all__ = [
@@ -76,8 +77,6 @@ def plane_intersections(frame: ReliefFrame, camera: Camera, tex_size: tuple[int,
     Returns:
         ``(P, z_plane, hit)``: ``(B, 2, h, w)``, ``(B, 1, h, w)`` and ``(B, 1, h, w)`` bool.
     """
-    from reliefops.ops.prewarp import _plane_basis, frame_coordinates
-
     batch = V.check_batch("plane_intersections", {"frame": frame.batch, "camera": camera.batch})
     dtype = frame.origin.dtype
     frame, camera = frame.expand(batch), camera.expand(batch)
@@ -198,8 +197,6 @@ def _sample_opencv(image: torch.Tensor, coords: torch.Tensor, batch: int) -> tor
     (:func:`_remap_groups`), and float64 images as a float32 high part plus a float32
     remainder, summed back in float64.
     """
-    import cv2
-
     _, channels, height, width = image.shape
     out_h, out_w = coords.shape[-2:]
     dtype = image.dtype
@@ -264,8 +261,6 @@ def _remap_items(image: torch.Tensor, map_x: np.ndarray, map_y: np.ndarray, flag
     and channel group of the float32 CPU ``image`` (``(B, C, H, W)`` or batch 1), with the
     ``(B, h, w)`` maps, a zero border value, written straight into the channel-first
     result."""
-    import cv2
-
     batch, out_h, out_w = map_x.shape
     channels = image.shape[1]
     items = _channels_last(image)
@@ -295,8 +290,6 @@ def remap_on_grid(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     Returns:
         ``(B, C, h, w)`` float32.
     """
-    import cv2
-
     batch, out_h, out_w = grid.shape[:3]
     _, channels, height, width = image.shape
     if batch == 0 or channels == 0 or out_h == 0 or out_w == 0:

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import torch
 
 from reliefops import _validation as V
+from reliefops.ops._splat import splat_warp
+from reliefops.ops._two_pass import two_pass_warp
 from reliefops.ops.projection import IN_PLANE_HEIGHT
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from reliefops.types import ReliefFrame, ReliefTexture
@@ -401,13 +403,9 @@ def offset_map(tex: ReliefTexture, frame: ReliefFrame, camera_center: torch.Tens
             grid_positions, 1.0 / safe_param, valid, attributes, size,
             torch.ones(batch, dtype=dtype, device=device), diagonal=diagonal)
     elif method == "two_pass":
-        from reliefops.ops._two_pass import two_pass_warp
-
         values, mask = two_pass_warp(grid_positions, safe_param, valid, attributes, size,
                                      epipole[:, :, 0, 0] - shift[:, :, 0, 0])
     else:
-        from reliefops.ops._splat import splat_warp
-
         values, mask = splat_warp(grid_positions, safe_param, valid, attributes, size)
     cells = texel_centers(size, dtype, device)[None] + shift - 0.5
     offsets = torch.where(mask, values[:, :2] - cells, torch.zeros_like(values[:, :2]))

@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
+from reliefops.ops.fetch import pixel_rays
+from reliefops.ops.prewarp import _plane_basis, frame_coordinates, viewer_in_front, viewer_sign
 from reliefops.types import Camera, ReliefFrame, ReliefTexture
 
 __all__ = ["raymarch_surface"]
@@ -79,9 +81,6 @@ def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: 
         ``(B, 1, h, w)``, ``depth`` ``(B, 1, h, w)`` (+inf where empty) and ``displacement``
         ``(B, 1, h, w)`` (0 where empty).
     """
-    from reliefops.ops.fetch import pixel_rays
-    from reliefops.ops.prewarp import _plane_basis, frame_coordinates, viewer_in_front, viewer_sign
-
     op = "render"
     sign = viewer_sign(side)
     if not (steps_per_texel > 0):

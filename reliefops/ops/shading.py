@@ -20,7 +20,8 @@ import torch.nn.functional as F
 
 from reliefops import _validation as V
 from reliefops._cache import TensorCache
-from reliefops.types import DirectionalLight, PointLight, ReliefFrame
+from reliefops.ops.cubemap import reflect, sample_cubemap
+from reliefops.types import CubeMap, DirectionalLight, PointLight, ReliefFrame, ReliefTexture
 
 
 @dataclass
@@ -245,8 +246,6 @@ def texel_normals(tex, frame: ReliefFrame) -> torch.Tensor:
         >>> texel_normals(tex, frame)[0, :, 0, 0].tolist()
         [0.0, 0.0, -1.0]
     """
-    from reliefops.types import ReliefTexture
-
     if not isinstance(tex, ReliefTexture):
         V.fail("texel_normals", "tex", "a reliefops.ReliefTexture", type(tex).__name__, None,
                V.ReliefTypeError)
@@ -658,8 +657,6 @@ def reflection_shading(albedo: torch.Tensor, normal: torch.Tensor, incident: tor
     Returns:
         ``(B, C, h, w)``; with ``w == 1`` (the default mirror) exactly ``env(R)``.
     """
-    from reliefops.ops.cubemap import reflect, sample_cubemap
-
     R = reflect(incident.expand_as(normal) if incident.shape[-1] == 1 else incident, normal)
     mirrored = sample_cubemap(env.faces, R)
     base = albedo if base is None else base
@@ -746,8 +743,6 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
         V.fail(op, "lights", f"at least one light for shading={shading!r}", repr(lights),
                "pass lights=ro.DirectionalLight(direction, color)")
     if shading == "reflect":
-        from reliefops.types import CubeMap
-
         if env is None:
             V.fail(op, "env", 'a reliefops.CubeMap for shading="reflect"', "None",
                    "pass env=ro.CubeMap(faces) or ro.CubeMap.from_latlong(image)")

@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import torch
 
-from reliefops.ops.raster import cell_diagonals
+from reliefops.ops.raster import cell_diagonals, packed_key
 
 __all__ = ["splat_warp"]
 
@@ -101,11 +101,6 @@ _STRETCH_RATIO = 1.5
 _FOLD_EPS = 1e-9
 
 _EMPTY = -1
-
-
-def _as_int_key(key: torch.Tensor) -> torch.Tensor:
-    """Order-preserving int64 image of positive float keys (their float32 IEEE bits)."""
-    return key.to(torch.float32).clamp_min(1e-30).view(torch.int32).to(torch.int64)
 
 
 def _neighbour_differences(values: torch.Tensor, valid: torch.Tensor, dim: int
@@ -475,7 +470,7 @@ def _wall_triangles(grid_positions, ray_param, valid, height, size, links, stret
                                  *(s_flat[corners[:, k]] for k in range(3)))
     b_idx = corners[:, 0] // (hv * wv)
     cells = (b_idx * ho + row.long()) * wo + col.long()
-    keys = (_as_int_key(depth) << 32) | (batch * hv * wv + tri)
+    keys = (packed_key(depth) << 32) | (batch * hv * wv + tri)
     return cells, keys, triangles
 
 
@@ -621,7 +616,7 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
     model_xy = model[:, :2].to(grid_positions.dtype)  # (B, 2, 2, Hv, Wv): u, v by x, y
     dump = batch * ho * wo
     vertex_id = torch.arange(batch * hv * wv, device=device).reshape(batch, hv, wv)
-    key = (_as_int_key(ray_param[:, 0]) << 32) | vertex_id
+    key = (packed_key(ray_param[:, 0]) << 32) | vertex_id
     best = torch.full((dump + 1,), torch.iinfo(torch.int64).max, dtype=torch.int64,
                       device=device)
     per_x = extent[:, 0].reshape(-1).long()

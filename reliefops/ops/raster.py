@@ -32,8 +32,10 @@ _EDGE_EPS = 1e-4
 _CHUNK_SAMPLES = 1 << 22
 
 
-def _as_int_key(key: torch.Tensor) -> torch.Tensor:
-    """Order-preserving int64 image of positive float32 keys (their IEEE bit patterns)."""
+def packed_key(key: torch.Tensor) -> torch.Tensor:
+    """Order-preserving int64 image of positive float keys (their float32 IEEE bit
+    patterns): shifted left by 32 and or-ed with an index, one ``scatter_reduce`` finds the
+    winner of a z-test and which fragment it was (the rasteriser's and the splat's)."""
     return key.to(torch.float32).clamp_min(1e-30).view(torch.int32).to(torch.int64)
 
 
@@ -520,7 +522,7 @@ def rasterize_triangles(
     def z_test(tri, x, y, bary, key):
         pixel = (image[tri] * ho + y) * wo + x
         first = sum(t.numel() for t in frag_tris)
-        packed = (_as_int_key(key) << 32) | (first + torch.arange(key.numel(), device=device))
+        packed = (packed_key(key) << 32) | (first + torch.arange(key.numel(), device=device))
         best.scatter_reduce_(0, pixel, packed, reduce="amax", include_self=True)
         frag_tris.append(tri)
         frag_barys.append(bary)

@@ -329,8 +329,8 @@ def _torch_view(call: _Call) -> tuple[ReliefFrame, Camera, ReliefProjection]:
     frame = call.frame.expand(call.batch).to(dtype=dtype, device=device)
     cam = call.cam.expand(call.batch).to(dtype=dtype, device=device)
     view = relief_projection(*(x.double() for x in (frame.origin, frame.u_axis, frame.v_axis,
-                                              frame.height, cam.K, cam.R, cam.t)),
-                       call.tex.size, call.side, call.cull)
+                                                    frame.height, cam.K, cam.R, cam.t)),
+                             call.tex.size, call.side, call.cull)
     return frame, cam, view
 
 
@@ -486,8 +486,8 @@ def compiled_view(call: _Call) -> ReliefProjection:
     """:func:`relief_projection` on NumPy float64 arrays of the frame and camera as given."""
     frame, cam = call.frame, call.cam
     return relief_projection(*(_array(x) for x in (frame.origin, frame.u_axis, frame.v_axis,
-                                             frame.height, cam.K, cam.R, cam.t)),
-                       call.tex.size, call.side, call.cull)
+                                                   frame.height, cam.K, cam.R, cam.t)),
+                             call.tex.size, call.side, call.cull, batch=call.batch)
 
 
 def run_compiled(call: _Call, color: torch.Tensor | None = None):

@@ -199,3 +199,32 @@ def test_camera_gradients_reach_the_translation():
     depth = torch.where(out.mask, out.depth, torch.zeros_like(out.depth))
     depth.sum().backward()
     assert t.grad is not None and float(t.grad.abs().sum()) > 0
+
+
+@pytest.mark.parametrize("engine", [
+    "torch", pytest.param("compiled", marks=needs_numba)])
+@pytest.mark.parametrize("method", ["mesh", "splat", "two_pass", "raymarch"])
+def test_a_batch_of_textures_in_one_frame_and_camera_gives_a_batch_of_views(method, engine):
+    """Only the texture is batched: every output has the texture's batch, item b equal to
+    texture b rendered alone (the compiled engines once returned the frame's batch 1)."""
+    if (method, engine) not in fragments.ENGINES:
+        pytest.skip(f"no {engine} engine for {method!r}")
+    tex, frame, cam = _scene()
+    g = torch.Generator().manual_seed(5)
+    other = ro.ReliefTexture(torch.rand(1, 3, 12, 16, generator=g, dtype=torch.float64),
+                             torch.rand(1, 1, 12, 16, generator=g, dtype=torch.float64) * 0.5)
+    both = ro.ReliefTexture(torch.cat([tex.color, other.color]),
+                            torch.cat([tex.displacement, other.displacement]))
+    with engines.forced(engine):
+        out = ro.render(both, frame, cam, method=method)
+        alone = [ro.render(t, frame, cam, method=method) for t in (tex, other)]
+        surface = ro.visible_surface(both, frame, cam, method=method)
+    for name in ("color", "depth", "mask", "coords"):
+        value = getattr(out, name)
+        assert value.shape[0] == 2, (name, value.shape)
+        for b in range(2):
+            torch.testing.assert_close(value[b:b + 1].nan_to_num(-7.0),
+                                       getattr(alone[b], name).nan_to_num(-7.0),
+                                       rtol=1e-9, atol=1e-9)
+    for name in ("coords", "mask", "depth", "displacement", "rays"):
+        assert surface[name].shape[0] == 2, name

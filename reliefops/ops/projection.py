@@ -73,7 +73,8 @@ def _apply(matrix, vector):
 
 
 def relief_projection(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[int, int],
-                side: int = 1, cull: float = 1.0) -> ReliefProjection:
+                      side: int = 1, cull: float = 1.0, batch: int | None = None
+                      ) -> ReliefProjection:
     """The projection of a relief texture's frame into a camera, and its visibility set-up.
 
     Args:
@@ -82,6 +83,8 @@ def relief_projection(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[i
         tex_size: ``(H, W)`` of the texture in texels.
         side: +1 (the camera on the side ``height`` points to) or -1.
         cull: +1 (draw the triangles facing the viewer) or -1 (those facing away).
+        batch: the call's batch, where it is larger than the frame's and camera's (a batch
+            of textures seen in one frame by one camera); default: theirs.
 
     All arrays are torch tensors or all NumPy arrays; the result is of the same kind and
     dtype (call it in float64: the side and front decisions compare with 1e-9).
@@ -101,15 +104,15 @@ def relief_projection(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[i
     xp = torch if isinstance(origin, torch.Tensor) else np
     rows, cols = tex_size
     KR = K @ R
+    center = -_apply(R.swapaxes(-1, -2), t)
     c0 = _apply(KR, origin) + _apply(K, t)
     c1, c2, c3 = _apply(KR, u_axis / cols), _apply(KR, v_axis / rows), _apply(KR, height)
-    batch = max(x.shape[0] for x in (c0, c1, c2, c3))
+    batch = max([x.shape[0] for x in (c0, c1, c2, c3, center)] + [batch or 0])
     coeffs = xp.stack([xp.broadcast_to(c, (batch, 3)) for c in (c0, c1, c2, c3)], 1)
     # h = (a x b).(C - O) / (a x b).f: the camera centre C = -R^T t in the frame's basis.
     a_x_b = _cross(u_axis, v_axis, xp)
     facing = (a_x_b * height).sum(-1)
     safe_facing = xp.where(facing != 0, facing, xp.ones_like(facing))
-    center = -_apply(R.swapaxes(-1, -2), t)
     h = xp.broadcast_to((a_x_b * (center - origin)).sum(-1) / safe_facing, (batch,))
     in_front = h * side > IN_PLANE_HEIGHT
     # Front-facing triangles keep the orientation of the flat quad seen from the viewer's

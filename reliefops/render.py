@@ -8,6 +8,8 @@ offset-texture fetch per attribute through the fragments' fetch plan + per-pixel
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from reliefops import _validation as V
@@ -23,6 +25,7 @@ from reliefops.fragments import (
     run_compiled,
     visible_surface,
 )
+from reliefops.ops import antialias
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import shading as _shading
 from reliefops.ops.cubemap import cube_atlas
@@ -33,6 +36,29 @@ __all__ = ["render", "SHADINGS", "EYE_MODES", "RENDER_METHODS", "visible_surface
 # "color" plus the lighting models of reliefops.ops.shading (one table)
 SHADINGS = ("color", *_shading.SHADINGS)
 EYE_MODES = _shading.EYE_MODES
+
+
+def _repeat_option(value, samples: int):
+    """A batched tensor option (``(B, ...)``, B > 1) repeated for the sub-pixel views."""
+    if isinstance(value, torch.Tensor) and value.ndim > 0 and value.shape[0] > 1:
+        return value.repeat_interleave(samples, dim=0)
+    return value
+
+
+def _repeat_env(env, samples: int):
+    if isinstance(env, CubeMap) and env.batch > 1:
+        return CubeMap(env.faces.repeat_interleave(samples, dim=0))
+    return env
+
+
+def _repeat_lights(lights, samples: int):
+    if lights is None:
+        return None
+    many = isinstance(lights, (list, tuple))
+    repeated = [type(light)(*(_repeat_option(getattr(light, f.name), samples)
+                              for f in dataclasses.fields(light)))
+                for light in (lights if many else [lights])]
+    return repeated if many else repeated[0]
 
 
 def _reflect_kernel_options(tex, env, lights, shading_options) -> dict | None:
@@ -99,7 +125,8 @@ def _reflect_cpu(tex, frame, cam, env, eye, found: Fragments, batch, reflectivit
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
            shading: str = "color", env: CubeMap | None = None, eye: str = "per_pixel",
            lights=None, margin: int | str = "auto", backend: str = "torch",
-           side: str = "front", cull: str = "back", **shading_options) -> RenderResult:
+           side: str = "front", cull: str = "back", samples: int = 1,
+           **shading_options) -> RenderResult:
     """Render a relief texture from a camera (batched).
 
     Convention:
@@ -145,6 +172,12 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
             faces whose displacement is measured inward).
         cull: ``"back"`` (default) or ``"front"`` (``"mesh"`` only: draw the triangles
             facing away from the viewer's side instead, see :func:`visible_surface`).
+        samples: 1 (default: one sample at each pixel centre), 4 or 16 sub-pixel samples
+            per pixel on a fixed rotated-grid pattern (antialiasing,
+            :mod:`reliefops.ops.antialias`): ``color`` is then premultiplied by the coverage
+            (the mean over the samples), ``alpha`` the coverage, ``mask`` where any sample
+            drew, ``depth`` the nearest sample's, ``coords``/``normal`` those of the drawn
+            sample nearest the pixel centre.  Costs about ``samples`` renders.
         **shading_options: passed to :func:`reliefops.ops.shading.shade` (``reflectivity``,
             ``fresnel``, ``ambient``, ``specular``, ``shininess``, ``shadows``...).
 
@@ -165,6 +198,16 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     """
     op = "render"
     batch = check_inputs(op, tex, frame, cam)
+    V.check_choice(op, "samples", samples, antialias.SAMPLES)
+    if samples > 1:
+        # every sub-pixel sample of every view is one more view of the batch (b * S + s)
+        out = render(tex.repeat_interleave(samples), frame.repeat_interleave(samples),
+                     antialias.subpixel_cameras(cam, batch, samples), method=method,
+                     shading=shading, env=_repeat_env(env, samples), eye=eye,
+                     lights=_repeat_lights(lights, samples), margin=margin, backend=backend,
+                     side=side, cull=cull,
+                     **{k: _repeat_option(v, samples) for k, v in shading_options.items()})
+        return antialias.resolve(out, batch, samples)
     V.check_choice(op, "shading", shading, SHADINGS)
     V.check_choice(op, "eye", eye, EYE_MODES)
     V.check_choice(op, "backend", backend, _fetch.BACKENDS)

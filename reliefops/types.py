@@ -47,6 +47,14 @@ def _common_batch(sizes: list[int]) -> int:
     return others[0] if others else 1
 
 
+def _repeat_items(x: torch.Tensor | None, repeats: int) -> torch.Tensor | None:
+    """``x`` with each batch item ``repeats`` times in a row; a batch of 1 broadcasts and
+    stays 1."""
+    if x is None or x.shape[0] == 1:
+        return x
+    return x.repeat_interleave(repeats, dim=0)
+
+
 def _as_tensor(x, dtype=None) -> torch.Tensor:
     """Sequences and NumPy arrays become tensors; tensors pass through untouched."""
     if isinstance(x, torch.Tensor):
@@ -171,6 +179,12 @@ class ReliefTexture:
         return _trusted(ReliefTexture, move(self.color), move(self.displacement),
                         move(self.normal), move(self.mask, keep_dtype=True), move(self.offset))
 
+    def repeat_interleave(self, repeats: int) -> ReliefTexture:
+        """Every batch item ``repeats`` times in a row (item ``b`` at ``b * repeats + k``); a
+        batch of 1 stays 1 (it broadcasts)."""
+        return _trusted(ReliefTexture, *(_repeat_items(getattr(self, f.name), repeats)
+                                         for f in fields(self)))
+
 
 @dataclass
 class ReliefFrame:
@@ -226,6 +240,11 @@ class ReliefFrame:
 
     def to(self, *args, **kwargs) -> ReliefFrame:
         return _trusted(ReliefFrame, *(getattr(self, f.name).to(*args, **kwargs)
+                                       for f in fields(self)))
+
+    def repeat_interleave(self, repeats: int) -> ReliefFrame:
+        """Every batch item ``repeats`` times in a row; a batch of 1 stays 1."""
+        return _trusted(ReliefFrame, *(_repeat_items(getattr(self, f.name), repeats)
                                        for f in fields(self)))
 
     @property
@@ -316,6 +335,11 @@ class Camera:
     def to(self, *args, **kwargs) -> Camera:
         return _trusted(Camera, self.K.to(*args, **kwargs), self.R.to(*args, **kwargs),
                         self.t.to(*args, **kwargs), self.size)
+
+    def repeat_interleave(self, repeats: int) -> Camera:
+        """Every batch item ``repeats`` times in a row; a batch of 1 stays 1."""
+        return _trusted(Camera, _repeat_items(self.K, repeats), _repeat_items(self.R, repeats),
+                        _repeat_items(self.t, repeats), self.size)
 
     def with_size(self, size: tuple[int, int]) -> Camera:
         return replace(self, size=size)
@@ -491,6 +515,9 @@ class RenderResult:
         face: optional ``(B, 1, h, w)`` int64 face index for objects (-1 where empty).
         filled: optional ``(B, 1, h, w)`` bool, True where an op filled a hole on request
             (:func:`reliefops.warp_frame` with ``fill``); those pixels are False in ``mask``.
+        coverage: optional ``(B, 1, h, w)`` float in ``[0, 1]``, the fraction of a pixel's
+            sub-pixel samples that drew relief (``render(samples=S)``); read it as
+            :attr:`alpha`.
     """
 
     color: torch.Tensor
@@ -500,8 +527,12 @@ class RenderResult:
     normal: torch.Tensor | None = None
     face: torch.Tensor | None = None
     filled: torch.Tensor | None = None
+    coverage: torch.Tensor | None = None
 
     @property
     def alpha(self) -> torch.Tensor:
-        """The mask as a float ``(B, 1, h, w)`` alpha channel."""
+        """``(B, 1, h, w)`` coverage in ``[0, 1]``: the sub-pixel samples' coverage of an
+        antialiased render, else the mask as a float."""
+        if self.coverage is not None:
+            return self.coverage
         return self.mask.to(self.color.dtype)

@@ -505,3 +505,28 @@ def _raymarch(tex, frame, cam, iterations, max_elements, side) -> Truth:
         direction=direction.permute(0, 2, 1).reshape(batch, 3, h_img, w_img),
         below=below.reshape(batch, 1, h_img, w_img),
     )
+
+
+def supersampled(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, n: int = 8
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The box-filtered truth of one view: :func:`raymarch` at ``n x n`` ordered sub-pixel
+    positions of every pixel (``((j + 1/2) / n - 1/2, (i + 1/2) / n - 1/2)`` from its
+    centre), averaged.
+
+    Args:
+        cam: one camera (batch 1).
+
+    Returns:
+        ``(color (1, C, h, w), coverage (1, 1, h, w))``: the mean colour over the pixel's
+        area with 0 where the relief is not seen (premultiplied by the coverage), and the
+        fraction of the area that sees relief.  Float64.
+    """
+    offsets = torch.tensor([((j + 0.5) / n - 0.5, (i + 0.5) / n - 0.5)
+                            for i in range(n) for j in range(n)], dtype=torch.float64)
+    K = cam.K.double()[:1].expand(n * n, 3, 3).clone()
+    K[:, 0, 2] -= offsets[:, 0]  # the camera sees sub-pixel (x + ox) at its pixel x
+    K[:, 1, 2] -= offsets[:, 1]
+    views = Camera(K, cam.R.double()[:1].expand(n * n, 3, 3), cam.t.double()[:1].expand(n * n, 3),
+                   cam.size)
+    truth = raymarch(tex.to(torch.float64), frame.to(torch.float64), views)
+    return truth.color.mean(0, keepdim=True), truth.mask.double().mean(0, keepdim=True)

@@ -104,3 +104,26 @@ def test_sixteen_samples_reach_the_supersampled_truth():
         assert psnr[1] < psnr[4] < psnr[16], (name, psnr)
     assert total > 500
     assert good / total >= 0.97, good / total
+
+
+def test_composite_lays_an_antialiased_silhouette_over_the_scene():
+    """Against a far, constant scene the composite is the premultiplied "over": the relief's
+    colour plus the scene's through the uncovered part of each pixel; point sampled, it is
+    the z-test's colour."""
+    tex, frame, cam = _one_view("bumps")
+    background = torch.tensor([0.2, 0.5, 0.9], dtype=F64).reshape(1, 3, 1, 1)
+    scene_color = background.expand(1, 3, *cam.size)
+    scene_depth = torch.full((1, 1, *cam.size), 1e3, dtype=F64)
+    soft = ro.render(tex, frame, cam, samples=16)
+    out = ro.composite(soft, scene_color, scene_depth)
+    inside = soft.mask
+    expected = soft.color + (1 - soft.alpha) * scene_color
+    torch.testing.assert_close(out.color[inside.expand_as(out.color)],
+                               expected[inside.expand_as(expected)])
+    torch.testing.assert_close(out.color[~inside.expand_as(out.color)],
+                               scene_color[~inside.expand_as(scene_color)])
+    edge = (soft.alpha > 0) & (soft.alpha < 1)
+    assert int(edge.sum()) > 20  # the blend happens somewhere
+    hard = ro.render(tex, frame, cam)
+    plain = ro.composite(hard, scene_color, scene_depth)
+    assert torch.equal(plain.color, torch.where(hard.mask, hard.color, scene_color))

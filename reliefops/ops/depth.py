@@ -211,9 +211,13 @@ def composite(result: RenderResult, scene_color: torch.Tensor,
 
     Returns:
         A :class:`RenderResult` of the common batch: ``color`` the winner's colour (the
-        scene's where it wins, 0 where both are empty), ``depth`` the z-min, ``mask`` True
-        where anything (relief or scene) is seen, ``coords``/``normal``/``face`` the relief's
-        where the relief wins and NaN / 0 / -1 elsewhere. Where the relief won:
+        scene's where it wins, 0 where both are empty; where the relief wins, its colour
+        over the scene's, ``color + (1 - alpha) * scene_color``, which is the relief's own
+        colour for a point-sampled render, alpha 1, and blends an antialiased
+        ``render(samples=S)`` silhouette, whose colour is premultiplied by its coverage),
+        ``depth`` the z-min, ``mask`` True where anything (relief or scene) is seen,
+        ``coords``/``normal``/``face`` the relief's where the relief wins and NaN / 0 / -1
+        elsewhere. Where the relief won:
         ``torch.isfinite(out.coords[:, :1])``.
 
     Example:
@@ -247,8 +251,13 @@ def composite(result: RenderResult, scene_color: torch.Tensor,
                                               torch.full_like(result.depth, float("inf"))), batch)
     relief_wins = rel_depth < depth  # (B,1,h,w); empty relief (+inf) never wins
     mask = relief_wins | torch.isfinite(depth)
-    out_color = torch.where(relief_wins, V.broadcast_batch(result.color, batch),
-                            torch.where(torch.isfinite(depth), color, torch.zeros_like(color)))
+    scene_seen = torch.where(torch.isfinite(depth), color, torch.zeros_like(color))
+    # An antialiased relief (alpha < 1 on its silhouette) lies over the scene: its colour is
+    # premultiplied by the coverage, so "over" adds the scene through the uncovered part.
+    # Point-sampled renders have alpha 0 or 1 and give the z-test's colour exactly.
+    alpha = V.broadcast_batch(result.alpha.to(dtype), batch)
+    over = V.broadcast_batch(result.color, batch) + (1 - alpha) * scene_seen
+    out_color = torch.where(relief_wins, over, scene_seen)
     out_depth = torch.minimum(rel_depth, depth)
     coords = torch.where(relief_wins, V.broadcast_batch(result.coords, batch),
                          _empty_like_coords(V.broadcast_batch(result.coords, batch)))

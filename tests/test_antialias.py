@@ -127,3 +127,25 @@ def test_composite_lays_an_antialiased_silhouette_over_the_scene():
     hard = ro.render(tex, frame, cam)
     plain = ro.composite(hard, scene_color, scene_depth)
     assert torch.equal(plain.color, torch.where(hard.mask, hard.color, scene_color))
+
+
+def test_render_object_antialiases_its_silhouette():
+    """A cube's silhouette: 16 samples give fractional coverage on its outline, the resolve
+    of the sixteen sub-pixel object renders, and the point-sampled render for samples=1."""
+    faces = [ro.ReliefTexture(torch.rand(1, 3, 8, 8, generator=torch.Generator().manual_seed(k),
+                                         dtype=F64), torch.full((1, 1, 8, 8), 0.2, dtype=F64))
+             for k in range(6)]
+    obj = ro.ReliefObject(torch.zeros(3, dtype=F64), torch.ones(3, dtype=F64),
+                          torch.eye(3, dtype=F64), faces)
+    K = torch.tensor([[40.0, 0, 23.5], [0, 40.0, 23.5], [0, 0, 1]], dtype=F64)
+    cam = ro.Camera.look_at(torch.tensor([2.5, 1.5, 4.0], dtype=F64), torch.zeros(3, dtype=F64),
+                            torch.tensor([0.0, -1, 0], dtype=F64), K, (48, 48))
+    soft = ro.render_object(obj, cam, samples=16)
+    each = ro.render_object(obj, antialias.subpixel_cameras(cam, 1, 16))
+    torch.testing.assert_close(soft.alpha, each.mask.to(F64).mean(0, keepdim=True))
+    torch.testing.assert_close(soft.color, each.color.mean(0, keepdim=True))
+    assert int(((soft.alpha > 0) & (soft.alpha < 1)).sum()) > 40
+    assert soft.face.shape == (1, 1, 48, 48)
+    assert bool((soft.face[soft.mask] >= 0).all()) and bool((soft.face[~soft.mask] == -1).all())
+    hard = ro.render_object(obj, cam, samples=1)
+    assert torch.equal(hard.color, ro.render_object(obj, cam).color)

@@ -28,6 +28,7 @@ from reliefops.objects.box import (
     face_sampling,
     visible_faces,
 )
+from reliefops.ops import antialias
 from reliefops.ops.depth import zmin_stack
 from reliefops.ops.fetch import sample_texels
 from reliefops.render import render
@@ -241,10 +242,21 @@ def _gather_batch(value, index: torch.Tensor, batch: int):
     return value
 
 
+def _repeat_object(obj: ReliefObject, samples: int) -> ReliefObject:
+    """``obj`` with each batch item ``samples`` times in a row (batch 1 stays 1)."""
+    if obj.batch == 1:
+        return obj
+    def repeat(x):
+        return x if x.shape[0] == 1 else x.repeat_interleave(samples, dim=0)
+    return ReliefObject(repeat(obj.center), repeat(obj.half_extents), repeat(obj.rotation),
+                        [face.repeat_interleave(samples) for face in obj.faces])
+
+
 def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading: str = "color",
                   env: CubeMap | None = None, eye: str = "per_pixel", lights=None,
                   margin: int | str = "auto", backend: str = "torch",
-                  face_select: str = "sampling", **shading_options) -> RenderResult:
+                  face_select: str = "sampling", samples: int = 1,
+                  **shading_options) -> RenderResult:
     """Render a :class:`ReliefObject`: the visible faces in one batched render, z-composited.
 
     For every camera, the faces whose plane it is in front of (:func:`visible_faces`, at most
@@ -276,6 +288,10 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
         method, shading, env, eye, lights, margin, backend, **shading_options: passed to
             :func:`reliefops.render` unchanged.
         face_select: ``"sampling"`` or ``"nearest"`` (see above).
+        samples: 1, 4 or 16 sub-pixel samples per pixel (antialiasing, as
+            :func:`reliefops.render`'s ``samples``): each sample's view is the whole object
+            render (faces chosen and z-composited per sample), then resolved; ``face`` is
+            the drawn sample's nearest the pixel centre.
 
     Returns:
         :class:`RenderResult` with ``color (B, C, h, w)``, ``depth``/``mask``/``face``
@@ -301,6 +317,15 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
     if not isinstance(cam, Camera):
         V.fail(op, "cam", "a reliefops.Camera", V._describe(cam), kind=V.ReliefTypeError)
     V.check_choice(op, "face_select", face_select, ("sampling", "nearest"))
+    V.check_choice(op, "samples", samples, antialias.SAMPLES)
+    if samples > 1:
+        # every sub-pixel sample of every view is one more view of the batch (b * S + s)
+        batch = V.check_batch(op, {"obj": obj.batch, "cam": cam.batch})
+        views = antialias.subpixel_cameras(cam, batch, samples)
+        out = render_object(_repeat_object(obj, samples), views, method=method,
+                            shading=shading, env=env, eye=eye, lights=lights, margin=margin,
+                            backend=backend, face_select=face_select, **shading_options)
+        return antialias.resolve(out, batch, samples)
     seen = visible_faces(obj, cam)  # (B, 6)
     batch = seen.shape[0]
     inside = ~seen.any(dim=1)

@@ -27,9 +27,12 @@ Convention:
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 import os
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,7 +73,9 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-__all__ = ["SceneError", "SceneSpec", "parse_scene", "load_scene", "render_scene", "Scene"]
+__all__ = ["SceneError", "SceneSpec", "parse_scene", "load_scene", "render_scene", "Scene",
+           "collect_unknown_keys", "read_toml", "parse_render_table",
+           "parse_environment_table"]
 
 FORMATS = ("png", "jpg", "exr", "depth_png")
 LAYOUTS = ("auto", "hcross", "vcross", "faces", "latlong")
@@ -96,6 +101,13 @@ class SceneError(ValueError):
     """A scene file is malformed: the message names the file, the key and the fix."""
 
 
+# While a list is set here (:func:`collect_unknown_keys`), readers report every unknown key of
+# their table into it and read on, instead of raising at the first: the dataset spec reports
+# all of its errors at once, and an unknown key must not hide the errors after it.
+_UNKNOWN_KEYS: contextvars.ContextVar[list[str] | None] = contextvars.ContextVar(
+    "reliefops_scene_unknown_keys", default=None)
+
+
 # -- small validated readers -----------------------------------------------------------------
 
 class _Reader:
@@ -104,9 +116,17 @@ class _Reader:
     def __init__(self, path: Path, where: str, table: dict[str, Any], allowed: set[str]):
         self.path, self.where, self.table = path, where, table
         unknown = sorted(set(table) - allowed)
+        sink = _UNKNOWN_KEYS.get()
+        for key in unknown if sink is not None else unknown[:1]:
+            try:
+                self.fail(key, "is not a known key", "allowed keys: "
+                          + ", ".join(sorted(allowed)) + "; see docs/scene-file.md")
+            except SceneError as err:
+                if sink is None:
+                    raise
+                sink.append(str(err))
         if unknown:
-            self.fail(unknown[0], "is not a known key", "allowed keys: "
-                      + ", ".join(sorted(allowed)) + "; see docs/scene-file.md")
+            self.table = {k: v for k, v in table.items() if k in allowed}
 
     def fail(self, key: str | None, problem: str, fix: str | None = None):
         where = f"{self.path}: {self.where}" + (f": key '{key}'" if key else "")
@@ -390,44 +410,40 @@ def _as_list(path: Path, data: dict, key: str) -> list[dict]:
     return value
 
 
-def parse_scene(path: str | os.PathLike) -> SceneSpec:
-    """Read and validate a scene file; nothing is loaded or rendered.
+@contextlib.contextmanager
+def collect_unknown_keys() -> Iterator[list[str]]:
+    """Within the block, readers append one message per unknown key to the yielded list and
+    carry on, instead of raising :class:`SceneError` at the first (other errors still raise)."""
+    sink: list[str] = []
+    token = _UNKNOWN_KEYS.set(sink)
+    try:
+        yield sink
+    finally:
+        _UNKNOWN_KEYS.reset(token)
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """The parsed TOML of a scene (or dataset spec) file.
 
     Raises:
-        SceneError: a missing or unreadable file, invalid TOML (with line and column), an
-            unknown, missing or ill-typed key, a referenced file that does not exist, or an
-            inconsistent combination; one line naming the file, the key and the fix.
+        SceneError: a missing file, a folder, unreadable bytes or invalid TOML (with line and
+            column).
     """
-    path = Path(path)
     if not path.is_file():
         raise SceneError(f"{path}: scene file does not exist" + (
             " (it is a folder)" if path.is_dir() else ""))
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as err:
         raise SceneError(f"{path}: invalid TOML: {err}") from None
     except (OSError, UnicodeDecodeError) as err:
         raise SceneError(f"{path}: cannot read the scene file: {err}") from None
-    top = _Reader(path, "top level", data, _TOP_KEYS)
 
-    reliefs = [_relief(path, i, t) for i, t in enumerate(_as_list(path, data, "relief"))]
-    objects = []
-    for i, t in enumerate(_as_list(path, data, "object")):
-        r = _Reader(path, f"[[object]] #{i + 1}", t, _OBJECT_KEYS)
-        sources = [k for k in ("file", "builtin") if r.has(k)]
-        if len(sources) != 1:
-            r.fail(None, "needs exactly one source: file (an object EXR from "
-                   "reliefops.io.save_object) or builtin = \"demo\"")
-        objects.append(ObjectSpec(r.get("name", str, f"object{i + 1}"), r.file("file"),
-                                  r.choice("builtin", ("demo",), "demo") if r.has("builtin")
-                                  else None, r.integer("resolution", 48, minimum=4)))
-    if not reliefs and not objects:
-        top.fail(None, "has nothing to render", "add a [[relief]] or an [[object]] table")
-    cameras = [_camera(path, i, t) for i, t in enumerate(_as_list(path, data, "camera"))]
-    if not cameras:
-        top.fail(None, "has no camera", "add a [[camera]] table with size, fov_deg and a pose")
-    lights = [_light(path, i, t) for i, t in enumerate(_as_list(path, data, "light"))]
 
+def parse_render_table(path: Path, top: _Reader, have_lights: bool,
+                       ) -> tuple[dict[str, Any], dict[str, Any], _Reader]:
+    """The ``[render]`` table: the render options, the shading options and its reader (for
+    checks that need other tables, e.g. ``"reflect"`` needs an environment)."""
     render_r = top.table_of("render", _RENDER_KEYS) or _Reader(path, "[render]", {},
                                                                 _RENDER_KEYS)
     margin = render_r.get("margin", (str, int), "auto")
@@ -452,10 +468,15 @@ def parse_scene(path: str | os.PathLike) -> SceneSpec:
     if shading_options and render_opts["shading"] == "color":
         render_r.fail(sorted(shading_options)[0], "only applies to a lit shading",
                       "set shading = \"lambert\", \"phong\" or \"reflect\", or drop it")
-    if render_opts["shading"] in ("lambert", "phong") and not lights:
+    if render_opts["shading"] in ("lambert", "phong") and not have_lights:
         render_r.fail("shading", f"\"{render_opts['shading']}\" needs at least one light",
                       "add a [[light]] table with direction = [x, y, z]")
 
+    return render_opts, shading_options, render_r
+
+
+def parse_environment_table(path: Path, top: _Reader) -> dict[str, Any] | None:
+    """The ``[environment]`` table, or None."""
     environment = None
     env_r = top.table_of("environment", _ENV_KEYS)
     if env_r is not None:
@@ -469,6 +490,41 @@ def parse_scene(path: str | os.PathLike) -> SceneSpec:
                        "builtin": env_r.choice("builtin", ("sky",), "sky")
                        if env_r.has("builtin") else None,
                        "layout": layout, "face_size": env_r.integer("face_size", minimum=1)}
+    return environment
+
+
+def parse_scene(path: str | os.PathLike) -> SceneSpec:
+    """Read and validate a scene file; nothing is loaded or rendered.
+
+    Raises:
+        SceneError: a missing or unreadable file, invalid TOML (with line and column), an
+            unknown, missing or ill-typed key, a referenced file that does not exist, or an
+            inconsistent combination; one line naming the file, the key and the fix.
+    """
+    path = Path(path)
+    data = read_toml(path)
+    top = _Reader(path, "top level", data, _TOP_KEYS)
+
+    reliefs = [_relief(path, i, t) for i, t in enumerate(_as_list(path, data, "relief"))]
+    objects = []
+    for i, t in enumerate(_as_list(path, data, "object")):
+        r = _Reader(path, f"[[object]] #{i + 1}", t, _OBJECT_KEYS)
+        sources = [k for k in ("file", "builtin") if r.has(k)]
+        if len(sources) != 1:
+            r.fail(None, "needs exactly one source: file (an object EXR from "
+                   "reliefops.io.save_object) or builtin = \"demo\"")
+        objects.append(ObjectSpec(r.get("name", str, f"object{i + 1}"), r.file("file"),
+                                  r.choice("builtin", ("demo",), "demo") if r.has("builtin")
+                                  else None, r.integer("resolution", 48, minimum=4)))
+    if not reliefs and not objects:
+        top.fail(None, "has nothing to render", "add a [[relief]] or an [[object]] table")
+    cameras = [_camera(path, i, t) for i, t in enumerate(_as_list(path, data, "camera"))]
+    if not cameras:
+        top.fail(None, "has no camera", "add a [[camera]] table with size, fov_deg and a pose")
+    lights = [_light(path, i, t) for i, t in enumerate(_as_list(path, data, "light"))]
+
+    render_opts, shading_options, render_r = parse_render_table(path, top, bool(lights))
+    environment = parse_environment_table(path, top)
     if render_opts["shading"] == "reflect" and environment is None:
         render_r.fail("shading", "\"reflect\" needs an environment",
                       "add [environment] with file = \"sky.exr\" or builtin = \"sky\"")

@@ -11,6 +11,7 @@ Every write is atomic (a temporary file in the same folder, then :func:`os.repla
 every unreadable, truncated or mismatched file raises :class:`ReliefIOError` naming the path.
 """
 
+from reliefops.io._core import write_npz
 from reliefops.io.cubemap import load_cubemap, save_cubemap
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.images import (
@@ -44,4 +45,5 @@ __all__ = [
     "describe",
     "save_object",
     "load_object",
+    "write_npz",
 ]

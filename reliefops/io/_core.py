@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import os
 import uuid
+import zipfile
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
@@ -20,7 +21,8 @@ import OpenImageIO as oiio
 
 from reliefops.io.errors import ReliefIOError
 
-__all__ = ["open_spec", "read_pixels", "write_pixels", "atomic_path", "check_readable"]
+__all__ = ["open_spec", "read_pixels", "write_pixels", "write_npz", "atomic_path",
+           "check_readable"]
 
 _NP_TO_OIIO = {
     np.dtype(np.uint8): oiio.UINT8,
@@ -106,6 +108,8 @@ def _set_attribute(spec: oiio.ImageSpec, name: str, value) -> None:
         spec.attribute(name, value)
     elif isinstance(value, (tuple, list)) and len(value) == 3:
         spec.attribute(name, oiio.TypeDesc("vector"), tuple(float(v) for v in value))
+    elif isinstance(value, (tuple, list)) and len(value) == 9:  # a 3x3 matrix, row-major
+        spec.attribute(name, oiio.TypeDesc("matrix33"), tuple(float(v) for v in value))
     else:  # pragma: no cover - internal misuse
         raise TypeError(f"unsupported attribute {name}={value!r}")
 
@@ -173,3 +177,37 @@ def replace_when_done(path: Path, tmp: Path, out):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+# A fixed member timestamp: numpy.savez stamps each member with the wall clock, so two runs
+# would write different bytes; 1980-01-01 is the earliest time a zip entry can hold.
+_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Path:
+    """Write ``arrays`` as an uncompressed ``.npz`` (what :func:`numpy.load` reads) atomically
+    and reproducibly: the same arrays give the same bytes (fixed member timestamps).
+
+    Raises:
+        ReliefIOError: missing folder or a failed write.
+    """
+    path = Path(path)
+    if not path.parent.exists():
+        raise ReliefIOError(path, f"folder {str(path.parent)!r} does not exist",
+                            "create it first")
+    tmp = atomic_path(path)
+    try:
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as archive:
+            for name, array in arrays.items():
+                with archive.open(zipfile.ZipInfo(f"{name}.npy", _ZIP_EPOCH), "w",
+                                  force_zip64=True) as member:
+                    np.lib.format.write_array(member, np.asanyarray(array),
+                                              allow_pickle=False)
+        os.replace(tmp, path)
+    except BaseException as err:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        if isinstance(err, OSError):
+            raise ReliefIOError(path, f"write failed ({err})") from None
+        raise
+    return path

@@ -21,6 +21,7 @@ Convention (16-bit depth PNG, :func:`save_depth_png`):
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +51,8 @@ def _color_names(channels: int) -> list[str]:
 
 
 def save_render(path: str | os.PathLike, result: RenderResult, index: int = 0,
-                alpha: bool = False, bits: int = 8) -> Path:
+                alpha: bool = False, bits: int = 8,
+                attributes: Mapping[str, object] | None = None) -> Path:
     """Save one view of a :class:`RenderResult`.
 
     Args:
@@ -61,6 +63,9 @@ def save_render(path: str | os.PathLike, result: RenderResult, index: int = 0,
         index: which batch item to save.
         alpha: PNG/TIFF only: append the mask as an alpha channel.
         bits: PNG/TIFF only: 8 or 16 bits per channel (JPEG is always 8).
+        attributes: extra header attributes (str, int, float, 3-vectors, row-major 3x3
+            matrices as 9 numbers), e.g. the camera, or a fixed ``DateTime`` (OpenImageIO
+            otherwise stamps EXRs with the wall clock, so two writes differ).
 
     Returns:
         The path written (atomically).
@@ -94,7 +99,8 @@ def save_render(path: str | os.PathLike, result: RenderResult, index: int = 0,
             planes.append(_item(op, result.face, index).astype(np.float32))
             names.append("face")
         return write_pixels(path, np.concatenate(planes, axis=-1), channel_names=names,
-                            attributes={"reliefops:kind": "render", "reliefops:version": 1},
+                            attributes={"reliefops:kind": "render", "reliefops:version": 1,
+                                        **(attributes or {})},
                             compression="zip")
     if ext not in _COLOR_EXT:
         V.fail(op, "path", "an .exr, .png, .jpg or .tif file", repr(os.fspath(path)))
@@ -108,7 +114,7 @@ def save_render(path: str | os.PathLike, result: RenderResult, index: int = 0,
     if alpha:
         color = np.concatenate([color, _item(op, result.mask, index).astype(np.float32)], -1)
     names = None if not alpha else color_channel_names(color.shape[-1])
-    return write_pixels(path, quantize(color, bits), channel_names=names)
+    return write_pixels(path, quantize(color, bits), channel_names=names, attributes=attributes)
 
 
 def load_render(path: str | os.PathLike, dtype: torch.dtype = torch.float32) -> RenderResult:

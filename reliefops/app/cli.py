@@ -1,8 +1,10 @@
-"""The ``reliefops`` command line: ``demo``, ``render SCENE.toml`` and ``info FILE``.
+"""The ``reliefops`` command line: ``demo``, ``render SCENE.toml``, ``dataset SPEC.toml`` and
+``info FILE``.
 
 Every command takes ``--device`` (``cpu``, ``cuda``, ``cuda:1`` ...) and ``--threads`` (torch
 CPU threads).  Errors the user can fix (a missing file, a bad scene key, an unreadable image)
-print one line on stderr, ``reliefops: error: ...``, and exit with status 2; no traceback.
+print one line on stderr, ``reliefops: error: ...`` (a bad dataset spec: one such line per
+problem, all of them), and exit with status 2; no traceback.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 import torch
 
 from reliefops._validation import ReliefTypeError, ReliefValueError
+from reliefops.app.dataset import DatasetError, parse_dataset, run_dataset
 from reliefops.app.demo import run_demo
 from reliefops.app.scene import SceneError, load_scene, parse_scene, render_scene
 from reliefops.io import ReliefIOError, describe
@@ -78,6 +81,27 @@ def build_parser() -> argparse.ArgumentParser:
                         help="only validate the scene file (and that its files exist)")
     render.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    dataset = sub.add_parser(
+        "dataset", parents=[common], help="render a dataset of views from a TOML spec",
+        description="Render a dataset: many textures (relief files, globs, a seeded "
+                    "procedural generator) times seeded random or orbit views, written as "
+                    "PNG / EXR / 16-bit depth PNG / .npz per view, with DIR/manifest.jsonl "
+                    "(one line per finished view: camera K, R, t, frame, files) and "
+                    "DIR/transforms.json (nerfstudio / instant-ngp). Reruns resume. "
+                    "Reference: docs/dataset.md.")
+    dataset.add_argument("spec", metavar="SPEC.toml", help="the dataset spec")
+    dataset.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    dataset.add_argument("--workers", type=int, default=None, metavar="N",
+                         help="rendering processes (default: the CPU count; 1: this process)")
+    dataset.add_argument("--batch", type=int, default=8, metavar="B",
+                         help="views per render call (default 8)")
+    dataset.add_argument("--overwrite", action="store_true",
+                         help="delete a previous run's files in DIR and start over (default: "
+                              "resume, skipping the views already in the manifest)")
+    dataset.add_argument("--check", action="store_true",
+                         help="only validate the spec (and that its files exist)")
+    dataset.add_argument("--quiet", action="store_true", help="no progress bar")
+
     info = sub.add_parser(
         "info", parents=[common], help="describe what an image file holds",
         description="Describe a relief texture, relief object, render, cube map or plain "
@@ -127,6 +151,20 @@ def _cmd_render(args) -> int:
     return 0
 
 
+def _cmd_dataset(args) -> int:
+    spec = parse_dataset(args.spec)
+    if args.check:
+        print(f"{args.spec}: ok ({len(spec.textures)} texture(s), {len(spec.samplers)} "
+              f"view table(s), {len(spec.scene.cameras)} camera table(s))")
+        return 0
+    summary = run_dataset(spec, args.out, workers=args.workers, batch=args.batch,
+                          overwrite=args.overwrite, progress=not args.quiet,
+                          device=args.device)
+    print(f"{summary.out}: {summary.total} view(s), {summary.rendered} rendered, "
+          f"{summary.skipped} already done")
+    return 0
+
+
 def _cmd_info(args) -> int:
     texts = [describe(path) for path in args.files]
     print("\n\n".join(texts))
@@ -142,7 +180,12 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         _setup(args)
-        return {"demo": _cmd_demo, "render": _cmd_render, "info": _cmd_info}[args.command](args)
+        return {"demo": _cmd_demo, "render": _cmd_render, "dataset": _cmd_dataset,
+                "info": _cmd_info}[args.command](args)
+    except DatasetError as err:
+        for line in err.errors:
+            print(f"reliefops: error: {' '.join(line.split())}", file=sys.stderr)
+        return EXIT_USAGE
     except (SceneError, ReliefIOError, ReliefValueError, ReliefTypeError, ValueError) as err:
         message = " ".join(str(err).split())  # one line, whatever the source
         print(f"reliefops: error: {message}", file=sys.stderr)

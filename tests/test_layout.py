@@ -77,7 +77,7 @@ LAYERS = {
     "reliefops.ops": 2,
     "reliefops.fragments": 3, "reliefops.render": 3, "reliefops.warp_frame": 3,
     "reliefops.objects": 4,
-    "reliefops.io": 5, "reliefops.modules": 5,
+    "reliefops.io": 5, "reliefops.modules": 5, "reliefops.data": 5,
     "reliefops.app": 6, "reliefops": 6, "reliefops.__main__": 6,
     **{f"reliefops.{name}": 6 for name in ALIASES},
 }

@@ -35,6 +35,7 @@ from reliefops.app.dataset import (
 )
 from reliefops.app.demo import demo_frame, orbit_cameras
 from reliefops.data import ReliefViews, RenderedViews
+from reliefops.io import save_relief
 from reliefops.render import render
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -332,3 +333,40 @@ def test_relief_views_render_on_the_fly_in_dataloader_workers():
     assert torch.allclose(batches[1]["depth"], direct.depth)
     assert torch.equal(batches[1]["mask"], direct.mask)
     assert torch.equal(batches[0]["R"], cams.R)
+
+
+def test_relief_files_globs_scene_reliefs_and_fixed_cameras(tmp_path):
+    (tmp_path / "reliefs").mkdir()
+    frame = demo_frame()
+    for name, seed in (("a", 3), ("reliefs/b", 4), ("reliefs/c", 5)):
+        save_relief(tmp_path / f"{name}.exr", procedural_texture(seed, 12, torch.float32), frame)
+    (tmp_path / "spec.toml").write_text("""
+[[relief]]
+name = "demo"
+builtin = "demo"
+
+[[camera]]
+name = "front"
+size = [16, 16]
+fov_deg = 40
+eye = [0.2, -0.1, -2.0]
+
+[dataset]
+outputs = ["npz"]
+textures = { files = ["a.exr"], glob = "reliefs/*.exr" }
+
+[[dataset.views]]
+name = "r"
+count = 2
+size = [16, 20]
+""")
+    out = tmp_path / "out"
+    summary = run_dataset(tmp_path / "spec.toml", out, workers=1, batch=4, progress=False)
+    lines = [json.loads(li) for li in (out / "manifest.jsonl").read_text().splitlines()]
+    assert summary.total == 4 * 3 == len(lines)
+    assert [li["view"] for li in lines[:3]] == ["demo_front_0000", "demo_r_0000", "demo_r_0001"]
+    assert [li["texture"] for li in lines[::3]] == ["demo", "a", "b", "c"]
+    assert [li["size"] for li in lines[:3]] == [[16, 16], [16, 20], [16, 20]]
+    # The fixed camera is the same for every texture; the random ones differ per texture.
+    assert lines[0]["R"] == lines[3]["R"] and lines[1]["R"] != lines[4]["R"]
+    assert set(lines[0]["files"]) == {"npz"}

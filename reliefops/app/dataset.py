@@ -645,13 +645,13 @@ def plan_views(spec: DatasetSpec, frames: list | None = None) -> list[View]:
             cam = _orbit(sampler, frame) if sampler.kind == "orbit" else _random_cameras(
                 sampler, frame, rng)
             sets.append((sampler.name, cam, j))
-        for cam_name, cam, j in sets:
+        for s, (cam_name, cam, _) in enumerate(sets):
             n = cam.batch
             lights = None
             if spec.lights is not None:
-                stream = len(spec.samplers) + (0 if j is None else j) + 1
+                # Its own stream per (texture, camera set): adding lights changes no camera.
                 lights = _lights_for(spec.lights, frame, np.random.default_rng(
-                    [spec.seed, k, stream, 1]), n)
+                    [spec.seed, k, s, 1]), n)
             K, R, t = (x.expand(n, *x.shape[1:]) for x in (cam.K, cam.R, cam.t))
             for i in range(n):
                 index = len(views)

@@ -370,3 +370,13 @@ size = [16, 20]
     # The fixed camera is the same for every texture; the random ones differ per texture.
     assert lines[0]["R"] == lines[3]["R"] and lines[1]["R"] != lines[4]["R"]
     assert set(lines[0]["files"]) == {"npz"}
+
+
+@pytest.mark.skipif(os.environ.get("RELIEFOPS_TEST_RAY") != "1",
+                    reason="starting Ray costs ~20 s: RELIEFOPS_TEST_RAY=1 runs this test")
+def test_ray_shards_give_the_files_of_a_local_run(reference, spec_path, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    summary = run_dataset(spec_path, out, batch=BATCH, progress=False, ray_address="local")
+    assert summary.rendered == TOTAL
+    assert _tree(out) == _tree(reference)

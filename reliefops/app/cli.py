@@ -95,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
                          help="rendering processes (default: the CPU count; 1: this process)")
     dataset.add_argument("--batch", type=int, default=8, metavar="B",
                          help="views per render call (default 8)")
+    dataset.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                         help="render the shards as Ray tasks (optional dependency: pip "
+                              "install 'reliefops[ray]'): a local Ray without ADDRESS, else "
+                              "the cluster at ADDRESS (its workers must see DIR)")
     dataset.add_argument("--overwrite", action="store_true",
                          help="delete a previous run's files in DIR and start over (default: "
                               "resume, skipping the views already in the manifest)")
@@ -159,7 +163,7 @@ def _cmd_dataset(args) -> int:
         return 0
     summary = run_dataset(spec, args.out, workers=args.workers, batch=args.batch,
                           overwrite=args.overwrite, progress=not args.quiet,
-                          device=args.device)
+                          device=args.device, ray_address=args.ray)
     print(f"{summary.out}: {summary.total} view(s), {summary.rendered} rendered, "
           f"{summary.skipped} already done")
     return 0

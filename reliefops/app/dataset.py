@@ -822,6 +822,47 @@ def _work(task: tuple[list[View], set[str]]) -> list[dict[str, Any]]:
     return _WORKER(task)
 
 
+def _render_shard(spec: DatasetSpec, out: Path, device: str,
+                  tasks: list[tuple[list[View], set[str]]]) -> list[dict[str, Any]]:
+    """One Ray task: the batches of one shard, rendered and written like a local worker's."""
+    torch.set_num_threads(1)
+    renderer = _Renderer(spec, out, device)
+    return [line for task in tasks for line in renderer(task)]
+
+
+def _run_ray(address: str, spec: DatasetSpec, out: Path, device: str,
+             tasks: list[tuple[list[View], set[str]]], finished: Callable) -> None:
+    """Render the tasks as Ray tasks, one per shard (the shard of a batch's first view);
+    ``finished`` gets each shard's manifest lines as it completes."""
+    try:
+        import ray  # optional dependency: pip install "reliefops[ray]"
+    except ImportError:
+        raise ReliefValueError("reliefops dataset: `--ray` needs the optional dependency ray "
+                               "(pip install \"reliefops[ray]\" or pip install ray), but got "
+                               "no module named 'ray'") from None
+    started = not ray.is_initialized()
+    if started:
+        # A bare --ray starts a local Ray; an address joins a cluster, whose workers must see
+        # DIR at the same path (a shared filesystem): they write the files themselves.
+        ray.init(address=None if address == "local" else address, include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)
+    try:
+        shards: dict[int, list] = {}
+        for task in tasks:
+            shards.setdefault(task[0][0].index // spec.shard_size, []).append(task)
+        remote = ray.remote(num_cpus=1, max_retries=2)(_render_shard)
+        spec_ref = ray.put(spec)
+        pending = [remote.remote(spec_ref, out, device, shard) for _, shard in
+                   sorted(shards.items())]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                finished(ray.get(ref))
+    finally:
+        if started:
+            ray.shutdown()
+
+
 # -- the run: resume, workers, manifest, transforms -------------------------------------------
 
 def _write_text(path: Path, text: str) -> None:
@@ -957,7 +998,8 @@ def _remove_previous(out: Path, views: list[View], spec: DatasetSpec) -> None:
 
 def run_dataset(spec: DatasetSpec | str | os.PathLike, out: str | os.PathLike,
                 workers: int | None = None, batch: int = 8, overwrite: bool = False,
-                progress: bool = True, device: str | torch.device = "cpu") -> RunSummary:
+                progress: bool = True, device: str | torch.device = "cpu",
+                ray_address: str | None = None) -> RunSummary:
     """Render every view of a dataset spec into ``out`` (resumable).
 
     Args:
@@ -969,6 +1011,10 @@ def run_dataset(spec: DatasetSpec | str | os.PathLike, out: str | os.PathLike,
             already in ``out/manifest.jsonl`` (with all their files) are skipped.
         progress: show a tqdm bar (views, views/s, ETA) on stderr.
         device: torch device to render on.
+        ray_address: render the shards as Ray tasks instead of local workers: ``"local"``
+            starts a Ray on this machine, anything else is passed to ``ray.init(address=...)``
+            (the cluster's workers must see ``out`` at the same path). The files are the
+            same as a local run's.
 
     Returns:
         :class:`RunSummary`.
@@ -1019,7 +1065,9 @@ def run_dataset(spec: DatasetSpec | str | os.PathLike, out: str | os.PathLike,
             rendered += len(lines)
             bar.update(len(lines))
 
-        if workers == 1 or not tasks:
+        if ray_address is not None and tasks:
+            _run_ray(ray_address, spec, out, str(device), tasks, finished)
+        elif workers == 1 or not tasks:
             threads = torch.get_num_threads()
             torch.set_num_threads(1)  # as in the workers: results must not depend on --workers
             try:

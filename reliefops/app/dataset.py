@@ -34,6 +34,7 @@ Convention:
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import ctypes
 import hashlib
@@ -173,6 +174,12 @@ class DatasetSpec:
     fingerprint: str = ""
 
 
+class _DatasetReader(_Reader):
+    """A reader of the ``[dataset]`` tables (its messages point at docs/dataset.md)."""
+
+    doc = "docs/dataset.md"
+
+
 class _Errors:
     """Collects :class:`SceneError` messages so that every problem is reported at once."""
 
@@ -223,7 +230,7 @@ def _views_table(path: Path, index: int, table: Any, errors: _Errors) -> ViewSam
     if not isinstance(table, dict):
         errors.lines.append(f"{path}: {where}: must be a table, but got {table!r}")
         return None
-    r = _Reader(path, where, table, _VIEW_KEYS)
+    r = _DatasetReader(path, where, table, _VIEW_KEYS)
     name = errors.take(lambda: r.get("name", str, f"views{index + 1}"), f"views{index + 1}")
     _name(r, errors, "name", name)
     kind = errors.take(lambda: r.choice("kind", VIEW_KINDS, "random"), "random")
@@ -383,11 +390,16 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
                                                     []))]
         environment = errors.take(lambda: parse_environment_table(path, top))
 
-        ds = errors.take(lambda: top.table_of("dataset", _DATASET_KEYS))
+        # The [dataset] tables' messages point at docs/dataset.md, the scene tables' at
+        # docs/scene-file.md.
+        dataset_top = _DatasetReader(path, "top level", {"dataset": data.get("dataset")},
+                                     {"dataset"})
+        ds = errors.take(lambda: dataset_top.table_of("dataset", _DATASET_KEYS)
+                         if "dataset" in data else None)
         if ds is None and "dataset" not in data:
             errors.lines.append(f"{path}: top level: has no [dataset] table (add one with "
                                 f"textures and [[dataset.views]]; see docs/dataset.md)")
-        ds = ds or _Reader(path, "[dataset]", {}, _DATASET_KEYS)
+        ds = ds or _DatasetReader(path, "[dataset]", {}, _DATASET_KEYS)
         textures = _textures(path, ds, errors)
         view_tables = errors.take(lambda: ds.get("views", list, []), [])
         samplers = [_views_table(path, i, t, errors) for i, t in enumerate(view_tables)]
@@ -430,10 +442,7 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
     reliefs = [r for r in reliefs if r is not None]
     cameras = [c for c in cameras if c is not None]
     for i, r in enumerate(reliefs):
-        where = _Reader(path, f"[[relief]] #{i + 1}", {}, set())
-        _name(where, errors, "name", r.name)
-        if r.file is not None and r.frame is None and r.quad is None:
-            pass  # a relief EXR stores its frame; checked when it is loaded
+        _name(_Reader(path, f"[[relief]] #{i + 1}", {}, set()), errors, "name", r.name)
     for i, c in enumerate(cameras):
         _name(_Reader(path, f"[[camera]] #{i + 1}", {}, _CAMERA_KEYS), errors, "name", c.name)
     textures = [TextureSource(r.name, r) for r in reliefs] + textures
@@ -1080,8 +1089,15 @@ def run_dataset(spec: DatasetSpec | str | os.PathLike, out: str | os.PathLike,
             context = multiprocessing.get_context("spawn")  # no fork of a threaded torch
             with context.Pool(workers, initializer=_init_worker,
                               initargs=(spec, out, str(device))) as pool:
-                for lines in pool.imap(_work, tasks):
-                    finished(lines)
+                # A bounded window of batches in flight (Pool.imap would queue every task at
+                # once): memory stays flat however many views the plan has.
+                window: collections.deque = collections.deque()
+                for task in tasks:
+                    window.append(pool.apply_async(_work, (task,)))
+                    if len(window) >= 4 * workers:
+                        finished(window.popleft().get())
+                while window:
+                    finished(window.popleft().get())
     # The final order is the plan's, whatever order the batches finished in.
     lines = [done[v.id] for v in views]
     _write_text(out / MANIFEST, "".join(_json_line(line) for line in lines))

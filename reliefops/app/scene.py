@@ -113,6 +113,8 @@ _UNKNOWN_KEYS: contextvars.ContextVar[list[str] | None] = contextvars.ContextVar
 class _Reader:
     """Reads one table of the scene with messages that say where ("file: [table]: key")."""
 
+    doc = "docs/scene-file.md"  # named in the unknown-key message
+
     def __init__(self, path: Path, where: str, table: dict[str, Any], allowed: set[str]):
         self.path, self.where, self.table = path, where, table
         unknown = sorted(set(table) - allowed)
@@ -120,7 +122,7 @@ class _Reader:
         for key in unknown if sink is not None else unknown[:1]:
             try:
                 self.fail(key, "is not a known key", "allowed keys: "
-                          + ", ".join(sorted(allowed)) + "; see docs/scene-file.md")
+                          + ", ".join(sorted(allowed)) + f"; see {self.doc}")
             except SceneError as err:
                 if sink is None:
                     raise
@@ -216,7 +218,7 @@ class _Reader:
         if value is None:
             return None
         where = f"[{key}]" if self.where == "top level" else f"{self.where}.{key}"
-        return _Reader(self.path, where, value, allowed)
+        return type(self)(self.path, where, value, allowed)
 
 
 # -- the validated scene (plain data, nothing loaded) ------------------------------------------

@@ -380,3 +380,10 @@ def test_ray_shards_give_the_files_of_a_local_run(reference, spec_path, tmp_path
     summary = run_dataset(spec_path, out, batch=BATCH, progress=False, ray_address="local")
     assert summary.rendered == TOTAL
     assert _tree(out) == _tree(reference)
+
+
+def test_cli_check_validates_without_an_output_folder(spec_path, capsys):
+    assert main(["dataset", str(spec_path), "--check"]) == 0
+    assert "ok (2 texture(s), 2 view table(s)" in capsys.readouterr().out
+    assert main(["dataset", str(spec_path)]) == 2
+    assert "--out DIR is required" in capsys.readouterr().err

@@ -90,7 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "DIR/transforms.json (nerfstudio / instant-ngp). Reruns resume. "
                     "Reference: docs/dataset.md.")
     dataset.add_argument("spec", metavar="SPEC.toml", help="the dataset spec")
-    dataset.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    dataset.add_argument("--out", default=None, metavar="DIR",
+                         help="output folder (created; required unless --check)")
     dataset.add_argument("--workers", type=int, default=None, metavar="N",
                          help="rendering processes (default: the CPU count; 1: this process)")
     dataset.add_argument("--batch", type=int, default=8, metavar="B",
@@ -161,6 +162,9 @@ def _cmd_dataset(args) -> int:
         print(f"{args.spec}: ok ({len(spec.textures)} texture(s), {len(spec.samplers)} "
               f"view table(s), {len(spec.scene.cameras)} camera table(s))")
         return 0
+    if args.out is None:
+        raise ValueError("reliefops dataset: --out DIR is required (the output folder), but "
+                         "got none (add --out DIR, or --check to validate only)")
     summary = run_dataset(spec, args.out, workers=args.workers, batch=args.batch,
                           overwrite=args.overwrite, progress=not args.quiet,
                           device=args.device, ray_address=args.ray)

@@ -410,7 +410,7 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
         if render.get("shading") == "reflect" and environment is None and render_r:
             errors.take(lambda: render_r.fail("shading", "\"reflect\" needs an environment",
                                               "add [environment] with builtin = \"sky\""))
-        if light_sampler is not None and render.get("shading", "color") == "color":
+        if light_sampler is not None and render_r is not None and render["shading"] == "color":
             errors.lines.append(f"{path}: [dataset.lights]: lights only apply to a lit "
                                 f"shading (set [render] shading = \"lambert\" or \"phong\", "
                                 f"or drop [dataset.lights])")

@@ -188,11 +188,12 @@ def test_exr_headers_carry_the_camera_and_a_fixed_date(reference):
 
 def test_resume_after_sigkill_ends_with_the_files_of_an_uninterrupted_run(
         reference, spec_path, tmp_path):
+    # Killed with two workers, resumed with one: the files of the reference (one worker).
     out = tmp_path / "killed"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(ROOT), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen([sys.executable, "-m", "reliefops", "dataset", str(spec_path),
-                             "--out", str(out), "--workers", "1", "--batch", str(BATCH),
+                             "--out", str(out), "--workers", "2", "--batch", str(BATCH),
                              "--quiet"], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     manifest = out / "manifest.jsonl"
@@ -205,6 +206,7 @@ def test_resume_after_sigkill_ends_with_the_files_of_an_uninterrupted_run(
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     proc.stderr.close()
+    time.sleep(0.3)  # the workers die with the main process (PR_SET_PDEATHSIG): let them go
     done = manifest.read_bytes().count(b"\n")
     assert 3 <= done < TOTAL, "the run must be cut short for this test to mean anything"
     summary = run_dataset(spec_path, out, workers=1, batch=BATCH, progress=False)

@@ -389,3 +389,13 @@ def test_cli_check_validates_without_an_output_folder(spec_path, capsys):
     assert "ok (2 texture(s), 2 view table(s)" in capsys.readouterr().out
     assert main(["dataset", str(spec_path)]) == 2
     assert "--out DIR is required" in capsys.readouterr().err
+
+
+def test_another_specs_folder_is_refused_and_bad_options_name_the_flag(reference, tmp_path):
+    other = tmp_path / "other.toml"
+    other.write_text(SPEC.replace("seed = 7", "seed = 8"))
+    with pytest.raises(ValueError, match=r"reliefops dataset: `--out` must be a new folder or "
+                       r"one of this spec's dataset .*--overwrite"):
+        run_dataset(other, reference, workers=1, progress=False)
+    with pytest.raises(ValueError, match=r"`--batch` must be a positive number.*but got 0"):
+        run_dataset(other, tmp_path / "x", batch=0, progress=False)

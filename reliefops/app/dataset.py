@@ -55,7 +55,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from reliefops._validation import ReliefValueError
+from reliefops._validation import fail
 from reliefops.app.demo import demo_frame, orbit_cameras
 from reliefops.app.scene import (
     _CAMERA_KEYS,
@@ -91,6 +91,7 @@ VIEW_KINDS = ("random", "orbit")
 # the same spec must give the same bytes.
 FIXED_DATETIME = "2000:01:01 00:00:00"
 STATE_VERSION = 1
+_OP = "reliefops dataset"
 
 _TOP_KEYS = {"render", "relief", "camera", "light", "environment", "dataset"}
 _DATASET_KEYS = {"seed", "shard_size", "outputs", "depth_scale", "background", "alpha",
@@ -846,9 +847,8 @@ def _run_ray(address: str, spec: DatasetSpec, out: Path, device: str,
     try:
         import ray  # optional dependency: pip install "reliefops[ray]"
     except ImportError:
-        raise ReliefValueError("reliefops dataset: `--ray` needs the optional dependency ray "
-                               "(pip install \"reliefops[ray]\" or pip install ray), but got "
-                               "no module named 'ray'") from None
+        fail(_OP, "--ray", "used with the optional dependency ray installed",
+             "no module named 'ray'", "pip install \"reliefops[ray]\" or pip install ray")
     started = not ray.is_initialized()
     if started:
         # A bare --ray starts a local Ray; an address joins a cluster, whose workers must see
@@ -975,17 +975,15 @@ def _check_state(out: Path, spec: DatasetSpec, overwrite: bool, views: list[View
         except (OSError, json.JSONDecodeError):
             old = {}
         if old.get("spec_sha256") != spec.fingerprint or old.get("version") != STATE_VERSION:
-            raise ReliefValueError(
-                f"reliefops dataset: `--out` {out} holds a dataset of another spec "
-                f"({old.get('spec', 'unknown')}, sha256 {str(old.get('spec_sha256'))[:12]}); "
-                "resuming would mix two datasets (pass --overwrite to start over, or choose "
-                f"another --out), but got the spec {spec.path} (sha256 "
-                f"{spec.fingerprint[:12]})")
+            fail(_OP, "--out", f"a new folder or one of this spec's dataset (resuming into "
+                 f"another spec's would mix two datasets; {out} holds one of "
+                 f"{old.get('spec', 'unknown')}, sha256 {str(old.get('spec_sha256'))[:12]})",
+                 f"the spec {spec.path} (sha256 {spec.fingerprint[:12]})",
+                 "pass --overwrite to start over, or choose another --out")
     elif not state_path.is_file() and not overwrite and (out / MANIFEST).is_file():
-        raise ReliefValueError(
-            f"reliefops dataset: `--out` {out} has a {MANIFEST} but no {STATE}, so it is "
-            "not known to come from this spec (pass --overwrite to start over), but got "
-            f"{spec.path}")
+        fail(_OP, "--out", f"a new folder or one of this spec's dataset ({out} has a "
+             f"{MANIFEST} but no {STATE}, so it is not known to come from this spec)",
+             f"the spec {spec.path}", "pass --overwrite to start over")
     _write_text(state_path, json.dumps(state, indent=1) + "\n")
 
 
@@ -1030,14 +1028,16 @@ def run_dataset(spec: DatasetSpec | str | os.PathLike, out: str | os.PathLike,
 
     Raises:
         DatasetError: a bad spec (every error at once).
-        ReliefValueError: ``out`` holds another spec's dataset, bad ``workers`` / ``batch``.
+        ReliefValueError: ``out`` holds another spec's dataset, bad ``workers`` / ``batch``,
+            ``ray_address`` without the ray package.
     """
     if not isinstance(spec, DatasetSpec):
         spec = parse_dataset(spec)
     if workers is not None and workers < 1:
-        raise ReliefValueError(f"reliefops dataset: `--workers` must be >= 1, but got {workers}")
+        fail(_OP, "--workers", "a positive number of processes", workers,
+             "leave it out for one per CPU")
     if batch < 1:
-        raise ReliefValueError(f"reliefops dataset: `--batch` must be >= 1, but got {batch}")
+        fail(_OP, "--batch", "a positive number of views per render call", batch)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     views = plan_views(spec)

@@ -374,9 +374,8 @@ size = [16, 20]
     assert set(lines[0]["files"]) == {"npz"}
 
 
-@pytest.mark.skipif(os.environ.get("RELIEFOPS_TEST_RAY") != "1",
-                    reason="starting Ray costs ~20 s: RELIEFOPS_TEST_RAY=1 runs this test")
 def test_ray_shards_give_the_files_of_a_local_run(reference, spec_path, tmp_path):
+    """On a local Ray instance (the optional extra: CI installs it; skipped without it)."""
     pytest.importorskip("ray")
     out = tmp_path / "ray"
     summary = run_dataset(spec_path, out, batch=BATCH, progress=False, ray_address="local")

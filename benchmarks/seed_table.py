@@ -152,10 +152,9 @@ def run(quick: bool = False) -> dict:
     finally:
         shading_ops.shade = original
     surface = captured["surface"]
-    found = fragments_module.fragments(
-        fragments_module.make_call("render", tex, frame, cam, "mesh", "auto", "front", "back"))
-    _, options = render_module._reflect_choice(tex, frame, cam, env, None, "torch", "mesh",
-                                               "auto", "reflect", {}, 1)
+    call = fragments_module.make_call("render", tex, frame, cam, "mesh", "auto", "front", "back")
+    found = fragments_module.fragments(call)
+    _, options = render_module._reflect_choice(call, env, None, "torch", "reflect", {})
 
     def reflect_kernel():
         return render_module._reflect_cpu(tex, frame, cam, env, "per_pixel", found, 1,

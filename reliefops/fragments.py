@@ -113,6 +113,7 @@ class _Call:
     side: int  # +1 front, -1 back
     cull: float  # +1 back faces culled, -1 front faces
     margin: int | str
+    needs_grad: bool  # the fragments' inputs ask for a gradient (geometry_needs_grad)
 
 
 def check_inputs(op: str, tex, frame, cam) -> int:
@@ -155,20 +156,24 @@ def geometry_needs_grad(tex: ReliefTexture, frame: ReliefFrame, cam: Camera) -> 
     return any(x is not None and x.requires_grad for x in sources)
 
 
-def make_call(op: str, tex, frame, cam, method: str, margin, side: str, cull: str) -> _Call:
-    batch = check_inputs(op, tex, frame, cam)
+def make_call(op: str, tex, frame, cam, method: str, margin, side: str, cull: str,
+              batch: int | None = None) -> _Call:
+    """The validated call of the fragment stage (``batch``: already checked by the
+    caller's :func:`check_inputs`)."""
+    if batch is None:
+        batch = check_inputs(op, tex, frame, cam)
     V.check_choice(op, "method", method, RENDER_METHODS)
     sign = _prewarp.viewer_sign(side)
     cull_value = cull_sign(op, cull, method)
     _check_margin(op, margin)
-    return _Call(tex, frame, cam, batch, method, sign, cull_value, margin)
+    return _Call(tex, frame, cam, batch, method, sign, cull_value, margin,
+                 geometry_needs_grad(tex, frame, cam))
 
 
 def choose(call: _Call) -> engines.Choice:
     """The visibility engine of ``call`` (:func:`reliefops.engines.select`)."""
     return engines.select("visibility", device=call.tex.device, method=call.method,
-                          needs_grad=geometry_needs_grad(call.tex, call.frame, call.cam),
-                          margin=call.margin, batch=call.batch)
+                          needs_grad=call.needs_grad, margin=call.margin, batch=call.batch)
 
 
 def fragments(call: _Call, engine: str | None = None) -> Fragments:

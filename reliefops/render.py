@@ -20,7 +20,6 @@ from reliefops.fragments import (
     Fragments,
     check_inputs,
     fragments,
-    geometry_needs_grad,
     make_call,
     run_compiled,
     visible_surface,
@@ -85,18 +84,19 @@ def _reflect_kernel_options(tex, env, lights, shading_options) -> dict | None:
             "fresnel": None if fresnel is None else float(fresnel), "blend": blend}
 
 
-def _reflect_choice(tex, frame, cam, env, lights, backend, method, margin, shading,
-                    shading_options, batch) -> tuple[engines.Choice, dict | None]:
+def _reflect_choice(call, env, lights, backend, shading, shading_options
+                    ) -> tuple[engines.Choice, dict | None]:
     """The engine of ``shading="reflect"`` (:func:`reliefops.engines.select`) and the
     kernel's options where it is the compiled one."""
+    tex = call.tex
     options = None
     if shading == "reflect":
         options = _reflect_kernel_options(tex, env, lights, shading_options)
     sources = (tex.color, env.faces if isinstance(env, CubeMap) else None, tex.normal)
-    needs_grad = geometry_needs_grad(tex, frame, cam) or (torch.is_grad_enabled() and any(
+    needs_grad = call.needs_grad or (torch.is_grad_enabled() and any(
         x is not None and x.requires_grad for x in sources))
-    choice = engines.select("reflect", device=tex.device, method=method,
-                            needs_grad=needs_grad, margin=margin, batch=batch,
+    choice = engines.select("reflect", device=tex.device, method=call.method,
+                            needs_grad=needs_grad, margin=call.margin, batch=call.batch,
                             shading=shading, backend=backend,
                             kernel_options=options is not None)
     return choice, options
@@ -211,13 +211,12 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     V.check_choice(op, "shading", shading, SHADINGS)
     V.check_choice(op, "eye", eye, EYE_MODES)
     V.check_choice(op, "backend", backend, _fetch.BACKENDS)
-    call = make_call(op, tex, frame, cam, method, margin, side, cull)
+    call = make_call(op, tex, frame, cam, method, margin, side, cull, batch=batch)
     if shading == "color" and shading_options:
         V.fail(op, "shading_options", 'empty for shading="color"',
                ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
     if shading == "color":
-        needs_grad = geometry_needs_grad(tex, frame, cam) or (
-            torch.is_grad_enabled() and tex.color.requires_grad)
+        needs_grad = call.needs_grad or (torch.is_grad_enabled() and tex.color.requires_grad)
         if engines.select("color_batch", device=tex.device, method=method,
                           needs_grad=needs_grad, margin=margin, batch=batch,
                           backend=backend).compiled:
@@ -231,8 +230,8 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
         return RenderResult(color=albedo, depth=found.depth, mask=found.mask,
                             coords=found.coords)
 
-    choice, reflect_options = _reflect_choice(tex, frame, cam, env, lights, backend, method,
-                                              margin, shading, shading_options, batch)
+    choice, reflect_options = _reflect_choice(call, env, lights, backend, shading,
+                                              shading_options)
     found = fragments(call)
     if choice.compiled and found.plan.sampling_grid() is not None:
         return _reflect_cpu(tex, frame, cam, env, eye, found, batch, **reflect_options)

@@ -32,7 +32,7 @@ NEAR_FRACTION = 1e-6
 IN_PLANE_HEIGHT = 1e-9
 
 
-@dataclass(frozen=True)
+@dataclass
 class ReliefProjection:
     """What :func:`relief_projection` returns; arrays of the inputs' kind, batch ``B``.
 
@@ -48,7 +48,7 @@ class ReliefProjection:
         depth_rate: ``(B, 3)`` ``q`` with ``q . (x, y, 1)`` the rate at which the ray of
             pixel ``(x, y)`` (at unit camera depth) changes height, in units of ``height``:
             the point of displacement ``d`` on that ray is at camera depth
-            ``(d - h) / (q . p)``.
+            ``(d - h) / (q . p)`` (computed on first use: only the splat needs it).
         near: the near plane (camera ``z``).
     """
 
@@ -56,15 +56,28 @@ class ReliefProjection:
     height: object
     in_front: object
     front: object
-    depth_rate: object
     near: float
+    # what depth_rate is computed from: K, R and n = (a x b) / ((a x b) . f)
+    _rate_inputs: tuple = ()
+    _depth_rate: object = None
+
+    @property
+    def depth_rate(self):
+        if self._depth_rate is None:
+            K, R, normal, batch = self._rate_inputs
+            xp = torch if isinstance(K, torch.Tensor) else np
+            # q = n R^T K^-1: the third row of the basis' inverse, through the camera
+            rate = _apply(xp.linalg.inv(K).swapaxes(-1, -2), _apply(R, normal))
+            self._depth_rate = _to_batch(rate, batch, xp)
+        return self._depth_rate
 
 
 def _cross(a, b, xp):
-    # np.cross and torch.linalg.cross differ in signature (and np.cross is slow on (B, 3))
-    return xp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
+    # np.cross and torch.linalg.cross differ in signature (and np.cross is slow on (B, 3)):
+    # a x b = a[1:] b[2:] - ... as two products of rolled copies (two ops, not nine)
+    a1, b1 = a[..., [1, 2, 0]], b[..., [1, 2, 0]]
+    a2, b2 = a[..., [2, 0, 1]], b[..., [2, 0, 1]]
+    return a1 * b2 - a2 * b1
 
 
 def _apply(matrix, vector):
@@ -104,26 +117,29 @@ def relief_projection(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[i
     xp = torch if isinstance(origin, torch.Tensor) else np
     rows, cols = tex_size
     KR = K @ R
-    center = -_apply(R.swapaxes(-1, -2), t)
+    # c1, c2, c3 = K R (u_axis / W), K R (v_axis / H), K R height: one product with the basis
+    basis = xp.stack([u_axis / cols, v_axis / rows, height], -1)  # columns a, b, f
     c0 = _apply(KR, origin) + _apply(K, t)
-    c1, c2, c3 = _apply(KR, u_axis / cols), _apply(KR, v_axis / rows), _apply(KR, height)
-    batch = max([x.shape[0] for x in (c0, c1, c2, c3, center)] + [batch or 0])
-    coeffs = xp.stack([xp.broadcast_to(c, (batch, 3)) for c in (c0, c1, c2, c3)], 1)
+    coeffs = xp.concatenate([c0[:, None], (KR @ basis).swapaxes(-1, -2)], 1)  # (B, 4, 3)
+    center = -_apply(R.swapaxes(-1, -2), t)
+    batch = max(coeffs.shape[0], center.shape[0], batch or 0)
     # h = (a x b).(C - O) / (a x b).f: the camera centre C = -R^T t in the frame's basis.
     a_x_b = _cross(u_axis, v_axis, xp)
     facing = (a_x_b * height).sum(-1)
     safe_facing = xp.where(facing != 0, facing, xp.ones_like(facing))
-    h = xp.broadcast_to((a_x_b * (center - origin)).sum(-1) / safe_facing, (batch,))
+    h = _to_batch((a_x_b * (center - origin)).sum(-1) / safe_facing, batch, xp)
     in_front = h * side > IN_PLANE_HEIGHT
     # Front-facing triangles keep the orientation of the flat quad seen from the viewer's
     # side: the sign of (a x b).f decides how the texel grid's handedness maps to the view.
-    flat_sign = xp.broadcast_to(-xp.sign(facing) * (side * cull), (batch,))
+    flat_sign = _to_batch(-xp.sign(facing) * (side * cull), batch, xp)
     front = xp.where(in_front, flat_sign, xp.zeros_like(flat_sign))
-    # q = n R^T K^-1 with n = (a x b) / ((a x b) . f), the third row of the basis' inverse.
-    normal = a_x_b / safe_facing[..., None]
-    depth_rate = xp.broadcast_to(_apply(xp.linalg.inv(K).swapaxes(-1, -2), _apply(R, normal)),
-                                 (batch, 3))
     lengths = xp.sqrt((u_axis * u_axis).sum(-1))
     near = NEAR_FRACTION * float(lengths.min()) if batch else 0.0
-    return ReliefProjection(coeffs=coeffs, height=h, in_front=in_front, front=front,
-                      depth_rate=depth_rate, near=near)
+    return ReliefProjection(coeffs=_to_batch(coeffs, batch, xp), height=h, in_front=in_front,
+                            front=front, near=near,
+                            _rate_inputs=(K, R, a_x_b / safe_facing[..., None], batch))
+
+
+def _to_batch(x, batch: int, xp):
+    """``x`` broadcast to ``batch`` items (a view; no copy where it has them already)."""
+    return x if x.shape[0] == batch else xp.broadcast_to(x, (batch, *x.shape[1:]))

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import reliefops as ro
-from reliefops import engines
+from reliefops import engines, fragments
 from reliefops.engines import shade_cpu
 
 render_module = importlib.import_module("reliefops.render")
@@ -60,8 +60,8 @@ def _torch_path(monkeypatch, *args, **kwargs):
 def test_compiled_reflection_matches_the_torch_path(monkeypatch, dtype, normal_map, eye,
                                                     options, method):
     tex, frame, cam, env = _scene(dtype, normal_map)
-    choice, _ = render_module._reflect_choice(tex, frame, cam, env, None, "torch", method,
-                                              "auto", "reflect", options, 1)
+    call = fragments.make_call("render", tex, frame, cam, method, "auto", "front", "back")
+    choice, _ = render_module._reflect_choice(call, env, None, "torch", "reflect", options)
     assert choice.compiled
     fused = ro.render(tex, frame, cam, method=method, shading="reflect", env=env, eye=eye,
                       **options)
@@ -85,8 +85,9 @@ def test_what_the_compiled_path_leaves_to_torch():
 
     def engine(tex=tex, env=env, lights=None, backend="torch", method="mesh", margin="auto",
                options=None):
-        choice, _ = render_module._reflect_choice(tex, frame, cam, env, lights, backend, method,
-                                                  margin, "reflect", options or {}, 1)
+        call = fragments.make_call("render", tex, frame, cam, method, margin, "front", "back")
+        choice, _ = render_module._reflect_choice(call, env, lights, backend, "reflect",
+                                                  options or {})
         return choice.engine
 
     # lights (a Lambert base), tensor reflectivity, another backend or method, gradients

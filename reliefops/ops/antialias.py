@@ -100,16 +100,19 @@ def resolve(result: RenderResult, batch: int, samples: int) -> RenderResult:
     mask = split(result.mask)
     color = split(result.color)
     dtype = color.dtype
-    coverage = mask.to(dtype).mean(1)
+    coverage = mask.sum(1, dtype=dtype) / samples
     offsets = sample_offsets(samples, torch.float64)
-    # the drawn sample nearest the centre: the lowest rank among those drawn
-    rank = torch.argsort(torch.argsort((offsets * offsets).sum(1), stable=True))
-    rank = rank.to(mask.device).reshape(1, samples, 1, 1, 1)
-    keyed = torch.where(mask, rank, torch.full_like(rank, samples))
-    nearest = keyed.argmin(1, keepdim=True)  # (B, 1, 1, h, w)
+    # The drawn sample nearest the centre: walk the samples from the farthest to the nearest
+    # (ties: the pattern's order), each drawn one replacing the choice (S passes over the
+    # image; an argmin over the sample dimension of an integer key costs ~10x more).
+    order = torch.argsort((offsets * offsets).sum(1), stable=True).tolist()
+    nearest = torch.zeros_like(mask[:, 0], dtype=torch.int64)  # (B, 1, h, w)
+    for s in reversed(order):
+        nearest = torch.where(mask[:, s], s, nearest)
+    nearest = nearest[:, None]  # (B, 1, 1, h, w)
     any_drawn = mask.any(1)
     coords = _gather_samples(split(result.coords), nearest)
-    coords = torch.where(any_drawn, coords, torch.full_like(coords, float("nan")))
+    coords = torch.where(any_drawn, coords, float("nan"))
     normal = None if result.normal is None else _gather_samples(split(result.normal), nearest)
     face = None if result.face is None else _gather_samples(split(result.face), nearest)
     return RenderResult(color=color.mean(1), depth=split(result.depth).amin(1), mask=any_drawn,

@@ -11,6 +11,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
+import reliefops
 from reliefops.app.cli import main
 from reliefops.io import load_render, read_image, save_relief
 
@@ -98,3 +99,10 @@ def test_module_entry_point_and_help():
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and proc.stderr.startswith("reliefops: error: missing.png")
     assert "Traceback" not in proc.stderr
+
+
+def test_version_prints_the_package_version(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"reliefops {reliefops.__version__}"

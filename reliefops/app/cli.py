@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from reliefops import __version__
 from reliefops._validation import ReliefTypeError, ReliefValueError
 from reliefops.app.dataset import DatasetError, parse_dataset, run_dataset
 from reliefops.app.demo import run_demo
@@ -48,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "describe an image file.",
         epilog="Run 'reliefops COMMAND --help' for a command's options; the scene file "
                "format is documented in docs/scene-file.md.")
+    parser.add_argument("--version", action="version", version=f"reliefops {__version__}",
+                        help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     demo = sub.add_parser(

@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+import torch
 
 import reliefops
 from reliefops.app.cli import main
-from reliefops.io import load_render, read_image, save_relief
+from reliefops.io import load_render, read_image, save_depth_png, save_relief
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -106,3 +107,10 @@ def test_version_prints_the_package_version(capsys):
         main(["--version"])
     assert exit_info.value.code == 0
     assert capsys.readouterr().out.strip() == f"reliefops {reliefops.__version__}"
+
+
+def test_info_shows_a_depth_png_in_scene_units(tmp_path, capsys):
+    path = save_depth_png(tmp_path / "z.png", torch.full((1, 1, 30, 40), 2.0), scale=1000)
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "depth image" in out and "[2, 2] scene units" in out and "cube map" not in out

@@ -112,8 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = sub.add_parser(
         "info", parents=[common], help="describe what an image file holds",
-        description="Describe a relief texture, relief object, render, cube map or plain "
-                    "image file: size, channels, stored frame, value ranges.")
+        description="Describe a relief texture, relief object, render, 16-bit depth PNG "
+                    "(depth in scene units, by the scale stored in the file), cube map or "
+                    "plain image file: size, channels, stored frame, value ranges.")
     info.add_argument("files", nargs="+", metavar="FILE", help="image file(s)")
     return parser
 

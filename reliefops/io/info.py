@@ -8,6 +8,7 @@ import os
 import numpy as np
 
 from reliefops.io._core import read_pixels
+from reliefops.io.results import DEPTH_PNG_KIND
 
 __all__ = ["describe"]
 
@@ -23,6 +24,34 @@ def _range(array: np.ndarray) -> str:
     return f"[{finite.min():.6g}, {finite.max():.6g}]"
 
 
+# The occupied cells (row, column) of the cross layouts in reliefops.io.cubemap.
+_CROSSES = {"horizontal": ((4, 3), {(0, 1), (1, 0), (1, 1), (1, 2), (1, 3), (2, 1)}),
+            "vertical": ((3, 4), {(0, 1), (1, 0), (1, 1), (1, 2), (2, 1), (3, 1)})}
+
+
+def _cross(pixels: np.ndarray) -> str | None:
+    """``"horizontal"`` / ``"vertical"`` when the image is a cube-map cross: square cells and
+    nothing but zeros in the cells the cross leaves empty; otherwise None.  The aspect ratio
+    alone is not enough: a 4:3 render or depth image is no cube map."""
+    h, w = pixels.shape[:2]
+    for name, ((cols, rows), filled) in _CROSSES.items():
+        if w * rows != h * cols or w % cols:
+            continue
+        size = w // cols
+        if all(not np.any(pixels[r * size:(r + 1) * size, c * size:(c + 1) * size])
+               for r in range(rows) for c in range(cols) if (r, c) not in filled):
+            return name
+    return None
+
+
+def _depth_scale(spec) -> float | None:
+    try:
+        scale = float(spec.getattribute("reliefops:depth_scale"))
+    except (TypeError, ValueError):
+        return None
+    return scale if np.isfinite(scale) and scale > 0 else None
+
+
 def describe(path: str | os.PathLike) -> str:
     """A multi-line description of an image file: format, size, channels, what reliefops
     sees in it (relief texture, render, cube map, object face or plain image), the stored
@@ -36,6 +65,7 @@ def describe(path: str | os.PathLike) -> str:
     index = {n: i for i, n in enumerate(names)}
     kind_attr = spec.getattribute("reliefops:kind")
     h, w = pixels.shape[:2]
+    scale = _depth_scale(spec)
     lines = [f"file:     {os.fspath(path)}",
              f"pixels:   {w} x {h}, {len(names)} channel(s) of {spec.format}",
              f"channels: {', '.join(names)}"]
@@ -46,11 +76,13 @@ def describe(path: str | os.PathLike) -> str:
         kind = "relief texture (reliefops.io.load_relief)"
     elif "A" in index and "Z" in index:
         kind = "render (colour, alpha = mask, Z = camera depth; reliefops.io.load_render)"
+    elif kind_attr == DEPTH_PNG_KIND and scale is not None and len(names) == 1:
+        kind = (f"depth image: 16-bit camera z x {scale:.6g}, 0 = empty "
+                f"(reliefops.io.load_depth_png(path, scale={scale:.6g}))")
     elif kind_attr:
         kind = str(kind_attr)
-    elif w * 3 == h * 4 or w * 4 == h * 3:
-        kind = ("image; loads as a cube map in a "
-                f"{'horizontal' if w > h else 'vertical'} cross (reliefops.io.load_cubemap)")
+    elif (cross := _cross(pixels)) is not None:
+        kind = f"image; loads as a cube map in a {cross} cross (reliefops.io.load_cubemap)"
     elif w == 2 * h:
         kind = "image; loads as a lat-long environment (reliefops.io.load_cubemap)"
     else:
@@ -70,7 +102,7 @@ def describe(path: str | os.PathLike) -> str:
     for attr in spec.extra_attribs:
         if attr.name.startswith("reliefops:") and attr.name[10:] not in (
                 "kind", "frame", "origin", "u_axis", "v_axis", "height", "physical_width",
-                "physical_height", "height_scale"):
+                "physical_height", "height_scale", "depth_scale"):
             lines.append(f"{attr.name[10:] + ':':10s}{attr.value}")
     if "mask" in index:
         lines.append(f"mask:     {100 * (pixels[..., index['mask']] > 0.5).mean():.1f} % of "
@@ -80,6 +112,15 @@ def describe(path: str | os.PathLike) -> str:
         lines.append(f"coverage: {100 * seen.mean():.1f} % of pixels show relief")
         lines.append(f"depth Z:  {_range(pixels[..., index['Z']][seen])} (camera z; +inf "
                      "where empty)")
+    if kind.startswith("depth image"):
+        # read_pixels gives a 16-bit file in 0..1; back to the stored integers, then to
+        # scene units (metres for a scene in metres).
+        stored = np.rint(pixels[..., 0].astype(np.float64) * 65535)
+        seen = stored > 0
+        lines.append(f"coverage: {100 * seen.mean():.1f} % of pixels have depth")
+        lines.append(f"depth:    {_range(stored[seen] / scale)} scene units (camera z; "
+                     "metres for a scene in metres)")
+        return "\n".join(lines)
     for name in names:
         if name not in ("mask", "A", "Z"):
             lines.append(f"  {name:14s} {_range(pixels[..., index[name]])}")

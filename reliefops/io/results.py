@@ -169,6 +169,9 @@ def _depth_array(op: str, depth) -> np.ndarray:
     return depth
 
 
+DEPTH_PNG_KIND = "depth_png"
+
+
 def save_depth_png(path: str | os.PathLike, depth, scale: float = 1000.0) -> Path:
     """Save camera depth as a 16-bit PNG: ``value = round(z * scale)``, 0 where empty.
 
@@ -176,7 +179,8 @@ def save_depth_png(path: str | os.PathLike, depth, scale: float = 1000.0) -> Pat
         path: destination ``.png`` (or ``.tif``).
         depth: one depth image (tensor or array, see :func:`load_depth_png` for the shapes),
             camera z, ``+inf`` (or NaN, or 0) where empty.
-        scale: stored units per scene unit (1000: millimetres for a scene in metres).
+        scale: stored units per scene unit (1000: millimetres for a scene in metres); kept
+            in the file's metadata (``reliefops:depth_scale``, read by ``reliefops info``).
 
     Raises:
         ReliefValueError: a non-positive scale, negative depth, or depth that does not fit
@@ -209,7 +213,11 @@ def save_depth_png(path: str | os.PathLike, depth, scale: float = 1000.0) -> Pat
             V.fail(op, "scale", f"at least {0.5 / lo:.6g} so the smallest depth {lo:.6g} does "
                    "not round to 0 (0 means empty)", repr(scale))
     stored = np.where(valid, np.rint(np.where(valid, z, 0.0) * scale), 0.0).astype(np.uint16)
-    return write_pixels(path, stored[..., None])
+    # The scale travels with the file (``reliefops info`` shows the depth in scene units).
+    # As a string: PNG keeps only text metadata, a float attribute would be dropped.
+    return write_pixels(path, stored[..., None],
+                        attributes={"reliefops:kind": DEPTH_PNG_KIND,
+                                    "reliefops:depth_scale": repr(float(scale))})
 
 
 def load_depth_png(path: str | os.PathLike, scale: float = 1000.0,

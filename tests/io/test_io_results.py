@@ -14,12 +14,13 @@ from reliefops.io import (
     load_depth_png,
     load_render,
     read_image,
+    save_cubemap,
     save_depth_png,
     save_render,
     write_image,
 )
 from reliefops.io.info import describe
-from reliefops.types import RenderResult
+from reliefops.types import CubeMap, RenderResult
 
 
 def _result(batch=2, h=6, w=9, channels=3, extras=False):
@@ -156,3 +157,38 @@ def test_info_describes_relief_object(tmp_path):
 
     text = describe(save_object(tmp_path / "o.exr", demo_object(8)))
     assert "kind:     relief object: six faces + box" in text and "box:" in text
+
+
+def test_info_depth_png_in_scene_units_and_not_a_cube_map(tmp_path):
+    # 6 x 8 is 4:3, the aspect ratio of a horizontal cross: it must still read as depth.
+    z = torch.full((1, 1, 6, 8), 1.25)
+    z[..., 0, 0] = math.inf
+    z[..., 3, 5] = 2.5
+    path = save_depth_png(tmp_path / "z.png", z, scale=10000)
+    text = describe(path)
+    assert "cube map" not in text
+    assert "kind:     depth image: 16-bit camera z x 10000" in text
+    assert "depth:    [1.25, 2.5] scene units" in text
+    assert f"coverage: {100 * 47 / 48:.1f} %" in text
+    # The scale read back from the file is what load_depth_png needs.
+    assert load_depth_png(path, scale=10000)[0, 0, 3, 5].item() == pytest.approx(2.5)
+
+
+@pytest.mark.parametrize("suffix", [".png", ".exr"])
+def test_info_4_by_3_render_is_an_image_not_a_cube_map(tmp_path, suffix):
+    # A render that fills its 48 x 36 view: the cross's empty cells are not empty.
+    h, w = 36, 48
+    result = RenderResult(torch.full((1, 3, h, w), 0.5), torch.ones(1, 1, h, w),
+                          torch.ones(1, 1, h, w, dtype=torch.bool),
+                          torch.zeros(1, 2, h, w))
+    text = describe(save_render(tmp_path / f"v{suffix}", result))
+    assert "cube map" not in text
+
+
+@pytest.mark.parametrize("layout, name", [("hcross", "horizontal"), ("vcross", "vertical")])
+def test_info_cube_map_cross_is_detected(tmp_path, layout, name):
+    g = torch.Generator().manual_seed(3)
+    env = CubeMap(0.1 + 0.9 * torch.rand(1, 6, 3, 8, 8, generator=g))
+    path = save_cubemap(tmp_path / f"env_{layout}.png", env, layout=layout)
+    path = path[0] if isinstance(path, list) else path
+    assert f"loads as a cube map in a {name} cross" in describe(path)

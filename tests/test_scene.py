@@ -4,12 +4,15 @@
 from __future__ import annotations
 
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 import reliefops as ro
+from reliefops.app.demo import demo_object
 from reliefops.app.scene import SceneError, load_scene, parse_scene, render_scene
 from reliefops.io import (
     load_relief,
@@ -243,3 +246,28 @@ eye = [0.4, -0.3, -3]
     obj = render_object(demo_object(12), cam)
     assert bool(obj.mask.any()) and bool((relief.mask & ~obj.mask).any())
     torch.testing.assert_close(got.depth, torch.minimum(relief.depth, obj.depth))
+
+
+def test_docs_complete_example_keeps_every_relief_outside_the_object(tmp_path):
+    # docs/scene-file.md's example renders its reliefs beside the demo object; a relief
+    # inside the object's box would be hidden by it.
+    text = (Path(__file__).resolve().parents[1] / "docs" / "scene-file.md").read_text()
+    example = text.split("## A complete example", 1)[1].split("```toml\n", 1)[1]
+    example = example.split("```", 1)[0]
+    (tmp_path / "scene.toml").write_text(example)
+    for name in re.findall(r'"([\w.]+\.(?:png|exr))"', example):
+        (tmp_path / name).touch()  # parse_scene checks that the files exist, not what they hold
+    spec = parse_scene(tmp_path / "scene.toml")
+    obj = demo_object(8)
+    lo = (obj.center - obj.half_extents).reshape(3).double()
+    hi = (obj.center + obj.half_extents).reshape(3).double()
+    assert torch.allclose(obj.rotation.reshape(3, 3).double(), torch.eye(3, dtype=torch.double))
+    demo = [r for r in spec.reliefs if r.file is not None and r.file.name.startswith("demo")]
+    assert len(demo) == 1 and demo[0].quad is not None
+    frame = ro.ReliefFrame.from_quad(**demo[0].quad)
+    corners = torch.stack([(frame.origin + a * frame.u_axis + b * frame.v_axis
+                            + c * frame.height).reshape(3).double()
+                           for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+    # Separated from the box along some axis: the whole relief volume is outside it.
+    assert any(bool((corners[:, k] > hi[k]).all() or (corners[:, k] < lo[k]).all())
+               for k in range(3))

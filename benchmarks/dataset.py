@@ -23,7 +23,9 @@ high-water mark and no run inherits another's caches or pool:
   outputs; the overhead is ``dataset / render-only - 1``.
 
 Run: ``python benchmarks/dataset.py [--quick] [--out PATH]``; writes
-``benchmarks/results/dataset.json``.
+``benchmarks/results/dataset.json``.  On the 2-core development machine the full run takes
+about 2-3 minutes (the 2,000-view run is most of it; over the contract's ~2 minutes when the
+machine is busy), ``--quick`` 30-45 s (the pool's start-up, twice, is most of it).
 """
 
 from __future__ import annotations
@@ -205,7 +207,7 @@ def main(argv=None) -> int:
     if argv[:1] == ["--child"]:
         return child(argv[1:])
     return C.script_main("dataset", __doc__, run, report,
-                         "200 vs 50 views of 96x96 (~30 s)", argv)
+                         "200 vs 50 views of 96x96 (~30-45 s)", argv)
 
 
 if __name__ == "__main__":

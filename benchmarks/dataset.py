@@ -152,7 +152,11 @@ def run(quick: bool = False) -> dict:
                 "workers2_large": measure("dataset", large, 2)}
     w1, w2 = runs["workers1_small"], runs["workers2_small"]
     big = runs["workers2_large"]
-    marginal = (big["views"] - w2["views"]) / max(big["seconds"] - w2["seconds"], 1e-9)
+    extra = big["seconds"] - w2["seconds"]
+    # Start-up varies by seconds from run to run on a busy machine: the marginal rate means
+    # something only when the extra views took most of the large run (n/a otherwise).
+    marginal = ((big["views"] - w2["views"]) / extra if extra > 0.5 * big["seconds"]
+                else float("nan"))
     return {"benchmark": "dataset", "quick": quick, "machine": C.machine_info(),
             "view": [plan["size"], plan["size"]], "views_small": plan["small"],
             "views_large": plan["large"], "batch": BATCH, "outputs": ["png", "exr"],
@@ -165,6 +169,10 @@ def run(quick: bool = False) -> dict:
             "rss_growth_workers": (runs["workers2_large"]["rss_workers_mib"]
                                    / w2["rss_workers_mib"]),
             "seconds": time.perf_counter() - started}
+
+
+def _times(value: float) -> str:
+    return "n/a" if value != value else f"{value:.2f}x"  # NaN: the marginal rate was n/a
 
 
 def report(result: dict) -> str:
@@ -185,9 +193,9 @@ def report(result: dict) -> str:
              C.table([["speed-up, 2 workers over 1 (whole runs, small spec)",
                        f"{result['speedup_2_over_1']:.2f}x"],
                       ["2 workers, marginal views/s (large - small, start-up cancels)",
-                       f"{result['marginal_views_per_s_2']:.2f}"],
+                       C.fmt(result["marginal_views_per_s_2"])],
                       ["speed-up, 2 workers (marginal) over 1",
-                       f"{result['speedup_2_over_1_marginal']:.2f}x"],
+                       _times(result["speedup_2_over_1_marginal"])],
                       ["write overhead (dataset --workers 1 over render only)",
                        f"{100 * result['write_overhead']:+.0f} %"],
                       [f"peak RSS main, {result['views_large']} over "

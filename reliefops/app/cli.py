@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from reliefops import __version__
 from reliefops._validation import ReliefTypeError, ReliefValueError
 from reliefops.app.dataset import DatasetError, parse_dataset, run_dataset
 from reliefops.app.demo import run_demo
@@ -48,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "describe an image file.",
         epilog="Run 'reliefops COMMAND --help' for a command's options; the scene file "
                "format is documented in docs/scene-file.md.")
+    parser.add_argument("--version", action="version", version=f"reliefops {__version__}",
+                        help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     demo = sub.add_parser(
@@ -109,8 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = sub.add_parser(
         "info", parents=[common], help="describe what an image file holds",
-        description="Describe a relief texture, relief object, render, cube map or plain "
-                    "image file: size, channels, stored frame, value ranges.")
+        description="Describe a relief texture, relief object, render, 16-bit depth PNG "
+                    "(depth in scene units, by the scale stored in the file), cube map or "
+                    "plain image file: size, channels, stored frame, value ranges.")
     info.add_argument("files", nargs="+", metavar="FILE", help="image file(s)")
     return parser
 

@@ -336,6 +336,14 @@ class Camera:
         return _trusted(Camera, self.K.to(*args, **kwargs), self.R.to(*args, **kwargs),
                         self.t.to(*args, **kwargs), self.size)
 
+    def with_principal_offset(self, offsets: torch.Tensor) -> Camera:
+        """The cameras with the principal point moved by ``-offsets`` ``(B, 2)`` pixels
+        (``x`` first): each sees the image point ``(x + ox, y + oy)`` at its pixel
+        ``(x, y)``.  Still a valid camera, so it is not validated again."""
+        shift = torch.zeros_like(self.K)
+        shift[:, :2, 2] = offsets.to(self.K.dtype)
+        return _trusted(Camera, self.K - shift, self.R, self.t, self.size)
+
     def repeat_interleave(self, repeats: int) -> Camera:
         """Every batch item ``repeats`` times in a row; a batch of 1 stays 1."""
         return _trusted(Camera, _repeat_items(self.K, repeats), _repeat_items(self.R, repeats),

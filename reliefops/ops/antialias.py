@@ -74,11 +74,10 @@ def subpixel_cameras(cam: Camera, batch: int, samples: int) -> Camera:
     seeing sample ``s`` of every pixel at that pixel (principal point moved by minus the
     offset)."""
     cam = cam.expand(batch)
-    K, R, t = (x.repeat_interleave(samples, dim=0) for x in (cam.K, cam.R, cam.t))
-    offsets = sample_offsets(samples, K.dtype, K.device).repeat(batch, 1)  # (B*S, 2)
-    shift = torch.zeros_like(K)
-    shift[:, :2, 2] = offsets
-    return Camera(K - shift, R, t, cam.size)
+    # item b * S + s: a batch of one broadcasts, a larger one repeats each camera S times
+    views = cam.expand(samples) if batch == 1 else cam.repeat_interleave(samples)
+    offsets = sample_offsets(samples, cam.K.dtype, cam.K.device).repeat(batch, 1)  # (B*S, 2)
+    return views.with_principal_offset(offsets)
 
 
 def _gather_samples(value: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

@@ -43,9 +43,6 @@ __all__ = ["Fragments", "FetchPlan", "ENGINES", "RENDER_METHODS", "visible_surfa
 
 # The offset-map methods plus the per-pixel ray search, which needs no offset map.
 RENDER_METHODS = (*_prewarp.METHODS, "raymarch")
-# The methods drawn straight into the view (the pre-warp plane sampled at the pixels'
-# base-plane points); "two_pass" goes through a texture-space offset map.
-_DRAWN_IN_VIEW = ("mesh", "splat")
 
 
 class FetchPlan:

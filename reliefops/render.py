@@ -184,7 +184,8 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     Returns:
         :class:`RenderResult` with ``color (B, C, h, w)`` (0 where empty), ``depth
         (B, 1, h, w)`` (camera z, +inf where empty), ``mask (B, 1, h, w)`` and ``coords
-        (B, 2, h, w)`` (NaN where empty); ``normal`` (world, 0 where empty) for lit shadings.
+        (B, 2, h, w)`` (NaN where empty); ``normal`` (world, 0 where empty) for lit shadings;
+        ``alpha (B, 1, h, w)``: the coverage with ``samples > 1``, else the mask as a float.
 
     Example:
         >>> import reliefops as ro

@@ -145,6 +145,14 @@ def broadcast_batch(x: torch.Tensor, batch: int) -> torch.Tensor:
     return x.expand(batch, *x.shape[1:])
 
 
+def repeat_batch(x: torch.Tensor | None, repeats: int) -> torch.Tensor | None:
+    """Each batch item of ``x`` ``repeats`` times in a row (item ``b`` at ``b * repeats +
+    k``); None, and a batch of 1 (it broadcasts), stay as they are."""
+    if x is None or x.shape[0] == 1:
+        return x
+    return x.repeat_interleave(repeats, dim=0)
+
+
 def check_choice(op: str, arg: str, value: object, choices: Sequence[object]) -> None:
     """``value`` must be one of ``choices``."""
     if value not in choices:

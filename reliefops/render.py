@@ -38,16 +38,14 @@ EYE_MODES = _shading.EYE_MODES
 
 
 def _repeat_option(value, samples: int):
-    """A batched tensor option (``(B, ...)``, B > 1) repeated for the sub-pixel views."""
-    if isinstance(value, torch.Tensor) and value.ndim > 0 and value.shape[0] > 1:
-        return value.repeat_interleave(samples, dim=0)
+    """A batched tensor option (``(B, ...)``) repeated for the sub-pixel views."""
+    if isinstance(value, torch.Tensor) and value.ndim > 0:
+        return V.repeat_batch(value, samples)
     return value
 
 
 def _repeat_env(env, samples: int):
-    if isinstance(env, CubeMap) and env.batch > 1:
-        return CubeMap(env.faces.repeat_interleave(samples, dim=0))
-    return env
+    return env.repeat_interleave(samples) if isinstance(env, CubeMap) else env
 
 
 def _repeat_lights(lights, samples: int):

@@ -47,14 +47,6 @@ def _common_batch(sizes: list[int]) -> int:
     return others[0] if others else 1
 
 
-def _repeat_items(x: torch.Tensor | None, repeats: int) -> torch.Tensor | None:
-    """``x`` with each batch item ``repeats`` times in a row; a batch of 1 broadcasts and
-    stays 1."""
-    if x is None or x.shape[0] == 1:
-        return x
-    return x.repeat_interleave(repeats, dim=0)
-
-
 def _as_tensor(x, dtype=None) -> torch.Tensor:
     """Sequences and NumPy arrays become tensors; tensors pass through untouched."""
     if isinstance(x, torch.Tensor):
@@ -182,7 +174,7 @@ class ReliefTexture:
     def repeat_interleave(self, repeats: int) -> ReliefTexture:
         """Every batch item ``repeats`` times in a row (item ``b`` at ``b * repeats + k``); a
         batch of 1 stays 1 (it broadcasts)."""
-        return _trusted(ReliefTexture, *(_repeat_items(getattr(self, f.name), repeats)
+        return _trusted(ReliefTexture, *(V.repeat_batch(getattr(self, f.name), repeats)
                                          for f in fields(self)))
 
 
@@ -244,7 +236,7 @@ class ReliefFrame:
 
     def repeat_interleave(self, repeats: int) -> ReliefFrame:
         """Every batch item ``repeats`` times in a row; a batch of 1 stays 1."""
-        return _trusted(ReliefFrame, *(_repeat_items(getattr(self, f.name), repeats)
+        return _trusted(ReliefFrame, *(V.repeat_batch(getattr(self, f.name), repeats)
                                        for f in fields(self)))
 
     @property
@@ -346,8 +338,8 @@ class Camera:
 
     def repeat_interleave(self, repeats: int) -> Camera:
         """Every batch item ``repeats`` times in a row; a batch of 1 stays 1."""
-        return _trusted(Camera, _repeat_items(self.K, repeats), _repeat_items(self.R, repeats),
-                        _repeat_items(self.t, repeats), self.size)
+        return _trusted(Camera, V.repeat_batch(self.K, repeats), V.repeat_batch(self.R, repeats),
+                        V.repeat_batch(self.t, repeats), self.size)
 
     def with_size(self, size: tuple[int, int]) -> Camera:
         return replace(self, size=size)
@@ -467,6 +459,10 @@ class CubeMap:
 
     def to(self, *args, **kwargs) -> CubeMap:
         return CubeMap(self.faces.to(*args, **kwargs))
+
+    def repeat_interleave(self, repeats: int) -> CubeMap:
+        """Every batch item ``repeats`` times in a row; a batch of 1 stays 1."""
+        return _trusted(CubeMap, V.repeat_batch(self.faces, repeats))
 
 
 @dataclass

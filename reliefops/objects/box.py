@@ -186,6 +186,16 @@ class ReliefObject:
         return max([self.center.shape[0], self.half_extents.shape[0], self.rotation.shape[0]]
                    + [f.batch for f in self.faces])
 
+    def repeat_interleave(self, repeats: int) -> ReliefObject:
+        """Every batch item ``repeats`` times in a row (item ``b`` at ``b * repeats + k``);
+        a batch of 1 stays 1."""
+        if self.batch == 1:
+            return self
+        return ReliefObject(V.repeat_batch(self.center, repeats),
+                            V.repeat_batch(self.half_extents, repeats),
+                            V.repeat_batch(self.rotation, repeats),
+                            [face.repeat_interleave(repeats) for face in self.faces])
+
     @property
     def face_size(self) -> tuple[int, int]:
         """``(H, W)`` of every face."""

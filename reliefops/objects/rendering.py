@@ -242,16 +242,6 @@ def _gather_batch(value, index: torch.Tensor, batch: int):
     return value
 
 
-def _repeat_object(obj: ReliefObject, samples: int) -> ReliefObject:
-    """``obj`` with each batch item ``samples`` times in a row (batch 1 stays 1)."""
-    if obj.batch == 1:
-        return obj
-    def repeat(x):
-        return x if x.shape[0] == 1 else x.repeat_interleave(samples, dim=0)
-    return ReliefObject(repeat(obj.center), repeat(obj.half_extents), repeat(obj.rotation),
-                        [face.repeat_interleave(samples) for face in obj.faces])
-
-
 def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading: str = "color",
                   env: CubeMap | None = None, eye: str = "per_pixel", lights=None,
                   margin: int | str = "auto", backend: str = "torch",
@@ -322,7 +312,7 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
         # every sub-pixel sample of every view is one more view of the batch (b * S + s)
         batch = V.check_batch(op, {"obj": obj.batch, "cam": cam.batch})
         views = antialias.subpixel_cameras(cam, batch, samples)
-        out = render_object(_repeat_object(obj, samples), views, method=method,
+        out = render_object(obj.repeat_interleave(samples), views, method=method,
                             shading=shading, env=env, eye=eye, lights=lights, margin=margin,
                             backend=backend, face_select=face_select, **shading_options)
         return antialias.resolve(out, batch, samples)

@@ -66,6 +66,14 @@ class FetchPlan:
         return fetched * self.mask.to(fetched.dtype)
 
 
+def _sample_on_kernel_grid(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """``image`` ``(B, C, H, W)`` at a compiled kernel's ``(B, h, w, 2)`` grid: the grid is
+    clamped to the texel centres and far outside where empty, so zeros padding gives the
+    masked fetch in one pass."""
+    return F.grid_sample(image, grid.to(image.dtype), mode="bilinear", padding_mode="zeros",
+                         align_corners=False)
+
+
 class _KernelGridPlan(FetchPlan):
     """The compiled kernels' plan: their ``(B, h, w, 2)`` ``grid_sample`` grid, clamped to
     the texel centres (border padding) and far outside the image where empty, so a
@@ -80,8 +88,7 @@ class _KernelGridPlan(FetchPlan):
 
     def fetch(self, image: torch.Tensor, backend: str, batch: int) -> torch.Tensor:
         if backend == "torch":
-            return F.grid_sample(V.broadcast_batch(image, batch), self.grid.to(image.dtype),
-                                 mode="bilinear", padding_mode="zeros", align_corners=False)
+            return _sample_on_kernel_grid(V.broadcast_batch(image, batch), self.grid)
         if image.dtype == torch.float32:  # cv2.remap on the same grid: one call, no mask
             return _fetch.remap_on_grid(image, self.grid)
         return super().fetch(image, backend, batch)
@@ -509,11 +516,10 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
         fetched = torch.empty((batch, color.shape[1], *cam.size), dtype=color.dtype)
 
         def fetch(b0, b1, grid_chunk):
-            # the same grid_sample as _KernelGridPlan.fetch, on this chunk of views
+            # the plan's fetch, on this chunk of views
             image = color if color.shape[0] == 1 else color[b0:b1]
-            fetched[b0:b1] = F.grid_sample(image.expand(b1 - b0, -1, -1, -1),
-                                           torch.from_numpy(grid_chunk), mode="bilinear",
-                                           padding_mode="zeros", align_corners=False)
+            fetched[b0:b1] = _sample_on_kernel_grid(image.expand(b1 - b0, -1, -1, -1),
+                                                    torch.from_numpy(grid_chunk))
 
     out_dtype = np.float64 if tex.dtype == torch.float64 else np.float32
     if call.method == "mesh":

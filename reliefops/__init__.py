@@ -17,6 +17,7 @@ Example:
 from reliefops import engines
 from reliefops._validation import ReliefTypeError, ReliefValueError
 from reliefops.objects import ReliefObject, object_from_mesh, object_from_sdf, render_object
+from reliefops.ops.cubemap import environment_rotation
 from reliefops.ops.depth import (
     camera_depth_from_ndc,
     camera_depth_from_window,
@@ -64,6 +65,7 @@ __all__ = [
     "composite",
     "composite_results",
     "engines",
+    "environment_rotation",
     "fetch_offset",
     "frame_coordinates",
     "ndc_depth",

@@ -68,6 +68,8 @@ __all__ = [
     "split_faces",
     "stack_faces",
     "reflect",
+    "environment_rotation",
+    "rotate_cubemap",
 ]
 
 FACE_NAMES = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
@@ -547,13 +549,17 @@ def sample_latlong(image: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
     return (out * (1 - w_top - w_bottom) + w_top * top + w_bottom * bottom)
 
 
-def latlong_to_cubemap(image: torch.Tensor, face_size: int | None = None) -> torch.Tensor:
+def latlong_to_cubemap(image: torch.Tensor, face_size: int | None = None,
+                       rotation: torch.Tensor | None = None) -> torch.Tensor:
     """Resample a lat-long environment into cube-map faces.
 
     Args:
         image: ``(B, C, Hl, Wl)`` lat-long map in OpenImageIO's y-up convention.
         face_size: ``S``; default ``max(1, Hl // 2)`` (the same angular resolution at the
             face centres as the map at its equator for ``Wl = 2 Hl``).
+        rotation: optional ``(3, 3)`` or ``(Br, 3, 3)`` rotation placing the map in the
+            world (``world = R @ map direction``, see :func:`environment_rotation`); the
+            map is sampled once along ``R^T d``, with no second resampling.
 
     Returns:
         ``(B, 6, C, S, S)`` faces; each texel is the bilinear lat-long lookup along the
@@ -570,8 +576,10 @@ def latlong_to_cubemap(image: torch.Tensor, face_size: int | None = None) -> tor
         face_size = max(1, image.shape[-2] // 2)
     if isinstance(face_size, bool) or not isinstance(face_size, int) or face_size < 1:
         V.fail(op, "face_size", "a positive int (or None for Hl // 2)", repr(face_size))
-    dirs = face_directions(face_size, dtype=image.dtype, device=image.device)  # (6,3,S,S)
-    dirs = dirs.permute(1, 0, 2, 3)[None]                                     # (1,3,6,S,S)
+    if rotation is not None:
+        rotation = V.check_rotation(op, "rotation", rotation)
+        V.check_batch(op, {"image": image.shape[0], "rotation": rotation.shape[0]})
+    dirs = _environment_directions(face_size, rotation, image.dtype, image.device)
     return sample_latlong(image, dirs).permute(0, 2, 1, 3, 4).contiguous()
 
 
@@ -721,3 +729,114 @@ def reflect(incident: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
     normal = check_directions("reflect", "normal", normal)
     V.check_batch("reflect", {"incident": incident.shape[0], "normal": normal.shape[0]})
     return incident - 2 * (normal * incident).sum(1, keepdim=True) * normal
+
+
+def _rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The smallest rotation ``(3, 3)`` taking unit ``a`` to unit ``b``; for opposite
+    vectors the half turn about ``z`` (about ``x`` when ``a`` lies along ``z``)."""
+    cos = float(a @ b)
+    if cos < -1 + 1e-12:
+        axis = torch.tensor([0.0, 0.0, 1.0], dtype=a.dtype)
+        if abs(float(a[2])) > 0.9:
+            axis = torch.tensor([1.0, 0.0, 0.0], dtype=a.dtype)
+        axis = axis - (axis @ a) * a
+        axis = axis / axis.norm()
+        return 2 * torch.outer(axis, axis) - torch.eye(3, dtype=a.dtype)
+    v = torch.linalg.cross(a, b)
+    vx = torch.tensor([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]],
+                      dtype=a.dtype)
+    return torch.eye(3, dtype=a.dtype) + vx + vx @ vx / (1 + cos)
+
+
+def environment_rotation(up=(0.0, -1.0, 0.0), yaw_deg: float = 0.0,
+                         native_up=(0.0, 1.0, 0.0)) -> torch.Tensor:
+    """The rotation that places an environment in the world: ``world = R @ environment``.
+
+    ``R`` is the smallest rotation taking the environment's own up direction
+    ``native_up`` to the world direction ``up`` (for opposite directions: the half turn
+    about ``z``, so the map's centre keeps looking along ``+z``), followed by a turn of
+    ``yaw_deg`` degrees about ``up`` (right-handed: counter-clockwise seen from the tip of
+    ``up``).  A lat-long map's up is ``+y`` (its top row); so is a cube map's ``+Y`` face.
+
+    Args:
+        up: world direction (any length, not zero) the environment's up should point to.
+            The default ``(0, -1, 0)`` matches the OpenCV-style cameras whose image up is
+            world ``-y``, so a sky-up lat-long shows its sky at the top of such views.
+        yaw_deg: turn about ``up``, degrees.
+        native_up: the environment's own up direction; ``(0, 1, 0)`` for files.
+
+    Returns:
+        ``(3, 3)`` float64.  Use it with :meth:`reliefops.CubeMap.rotated` or
+        :meth:`reliefops.CubeMap.from_latlong`.
+
+    Example:
+        >>> R = environment_rotation(up=(0, -1, 0))
+        >>> R @ torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+        tensor([ 0., -1.,  0.], dtype=torch.float64)
+    """
+    op = "environment_rotation"
+    vectors = []
+    for arg, value in (("up", up), ("native_up", native_up)):
+        vector = torch.as_tensor(value, dtype=torch.float64).flatten() if not isinstance(
+            value, torch.Tensor) else value.detach().to(torch.float64).flatten().cpu()
+        if vector.numel() != 3 or not bool(torch.isfinite(vector).all()) or float(
+                vector.norm()) == 0:
+            V.fail(op, arg, "a finite non-zero 3-vector", repr(value))
+        vectors.append(vector / vector.norm())
+    yaw = float(yaw_deg) if isinstance(yaw_deg, (int, float)) and not isinstance(
+        yaw_deg, bool) else float("nan")
+    if not math.isfinite(yaw):
+        V.fail(op, "yaw_deg", "a finite number of degrees", repr(yaw_deg))
+    world_up, own_up = vectors
+    align = _rotation_between(own_up, world_up)
+    # Rodrigues' formula for the turn about world_up.
+    k = world_up
+    kx = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]],
+                      dtype=torch.float64)
+    angle = math.radians(yaw)
+    turn = torch.eye(3, dtype=torch.float64) + math.sin(angle) * kx + (
+        1 - math.cos(angle)) * (kx @ kx)
+    return turn @ align
+
+
+def _environment_directions(face_size: int, rotation: torch.Tensor | None, dtype,
+                            device) -> torch.Tensor:
+    """Directions in the environment's own frame seen through the world cube's texel
+    centres: ``(Br, 3, 6, S, S)`` with ``Br`` the rotations' batch (1 without one)."""
+    world = face_directions(face_size, dtype=torch.float64, device=device)  # (6,3,S,S)
+    world = world.permute(1, 0, 2, 3)[None]                               # (1,3,6,S,S)
+    if rotation is not None:
+        # environment = R^T world, per rotation.
+        world = torch.einsum("bji,zjfhw->bifhw", rotation.to(torch.float64), world)
+    return world.to(dtype)
+
+
+def rotate_cubemap(faces: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
+    """Resample cube-map faces so the environment turns by ``rotation``.
+
+    The result ``new`` satisfies ``new(d) = faces(R^T d)`` for every world direction
+    ``d``: what the environment showed along ``e`` it now shows along ``R e``.
+
+    Args:
+        faces: ``(B, 6, C, S, S)``.
+        rotation: ``(3, 3)`` or ``(Br, 3, 3)`` rotation (e.g. from
+            :func:`environment_rotation`); batch 1 on either side broadcasts.
+
+    Returns:
+        ``(B', 6, C, S, S)`` in the faces' dtype; each texel is the seamless bilinear lookup
+        along the rotated direction through its centre.  Rotations by multiples of 90
+        degrees about an axis move texels exactly.
+
+    Example:
+        >>> faces = torch.rand(1, 6, 3, 4, 4)
+        >>> quarter = environment_rotation(up=(1, 0, 0))       # +y to +x
+        >>> back = rotate_cubemap(rotate_cubemap(faces, quarter), quarter.T)
+        >>> bool((back - faces).abs().max() < 1e-5)
+        True
+    """
+    op = "rotate_cubemap"
+    faces = check_faces(op, "faces", faces)
+    rotation = V.check_rotation(op, "rotation", rotation)
+    V.check_batch(op, {"faces": faces.shape[0], "rotation": rotation.shape[0]})
+    dirs = _environment_directions(faces.shape[-1], rotation, faces.dtype, faces.device)
+    return sample_cubemap(faces, dirs).permute(0, 2, 1, 3, 4).contiguous()

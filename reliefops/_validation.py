@@ -226,17 +226,32 @@ def check_rigid(op: str, arg: str, T) -> torch.Tensor:
     if bool((Td[:, 3] != bottom).any()):
         fail(op, arg, "a rigid transform [[R, t], [0, 0, 0, 1]]",
              f"last row {Td[0, 3].tolist()}")
-    R = Td[:, :3, :3]
-    eye = torch.eye(3, dtype=torch.float64, device=Td.device)
+    _check_orthonormal(op, arg, Td[:, :3, :3], T.dtype, "R ",
+                       "scaling and mirroring are not camera motions")
+    return T
+
+
+def _check_orthonormal(op: str, arg: str, R: torch.Tensor, dtype: torch.dtype, name: str,
+                       why: str) -> None:
+    eye = torch.eye(3, dtype=torch.float64, device=R.device)
     err = float((R @ R.transpose(-1, -2) - eye).abs().amax())
     det = torch.linalg.det(R)
-    tol = 1e-4 if T.dtype == torch.float32 else 1e-8
+    tol = 1e-4 if dtype == torch.float32 else 1e-8
     if err > tol or bool((det <= 0).any()):
-        fail(op, arg, f"rigid: R orthonormal with det(R) = +1 (|R R^T - I| <= {tol:g})",
+        fail(op, arg, f"{'rigid: ' if name else 'a rotation: '}{name}orthonormal with "
+             f"det({name.strip() or 'R'}) = +1 (|R R^T - I| <= {tol:g})",
              f"|R R^T - I| = {err:.3g} and det(R) = {float(det.min()):.4g}",
-             "orthonormalise R (e.g. by its SVD U V^T); scaling and mirroring are not "
-             "camera motions")
-    return T
+             f"orthonormalise {name.strip() or 'it'} (e.g. by its SVD U V^T); {why}")
+
+
+def check_rotation(op: str, arg: str, R) -> torch.Tensor:
+    """A ``(B, 3, 3)`` (or ``(3, 3)``) finite rotation matrix (orthonormal, ``det = +1``,
+    to the tolerances of :func:`check_rigid`); returned batched."""
+    R = check_mat3(op, arg, R)
+    if R.numel():
+        _check_orthonormal(op, arg, R.detach().double(), R.dtype, "",
+                           "a mirrored environment is not a rotation")
+    return R
 
 
 def check_optional_positive(op: str, arg: str, value) -> float | None:

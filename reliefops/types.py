@@ -449,9 +449,22 @@ class CubeMap:
         return _cubemap.sample_cubemap(self.faces, directions)
 
     @staticmethod
-    def from_latlong(image: torch.Tensor, face_size: int | None = None) -> CubeMap:
-        """From a lat-long ``(B, C, Hl, 2 Hl)`` map in OpenImageIO's y-up convention."""
-        return CubeMap(_cubemap.latlong_to_cubemap(image, face_size))
+    def from_latlong(image: torch.Tensor, face_size: int | None = None,
+                     rotation: torch.Tensor | None = None) -> CubeMap:
+        """From a lat-long ``(B, C, Hl, 2 Hl)`` map in OpenImageIO's y-up convention.
+
+        ``rotation`` (optional ``(3, 3)`` or ``(B, 3, 3)``) places the map in the world,
+        ``world = R @ map direction``; build it with
+        :func:`reliefops.environment_rotation`, e.g. ``environment_rotation(up=(0, -1,
+        0))`` to show a sky-up map's sky toward world ``-y``."""
+        return CubeMap(_cubemap.latlong_to_cubemap(image, face_size, rotation))
+
+    def rotated(self, rotation: torch.Tensor) -> CubeMap:
+        """This environment turned by ``rotation`` ``(3, 3)`` or ``(B, 3, 3)``: what it
+        showed along ``e`` it shows along ``R e`` (one bilinear resampling; see
+        :func:`reliefops.ops.cubemap.rotate_cubemap`).  A batch of rotations gives a batch
+        of cube maps."""
+        return _trusted(CubeMap, _cubemap.rotate_cubemap(self.faces, rotation))
 
     def to_latlong(self, height: int | None = None) -> torch.Tensor:
         """The lat-long ``(B, C, height, 2 height)`` map (OpenImageIO's y-up convention)."""

@@ -271,3 +271,100 @@ def test_docs_complete_example_keeps_every_relief_outside_the_object(tmp_path):
     # Separated from the box along some axis: the whole relief volume is outside it.
     assert any(bool((corners[:, k] > hi[k]).all() or (corners[:, k] < lo[k]).all())
                for k in range(3))
+
+
+def test_every_error_of_a_scene_file_is_reported_at_once(tmp_path, relief_file):
+    """One bad value must not hide the next: each bad key of every table gets its own line,
+    in file order, and the CLI prints one line each."""
+    text = ('[[relief]]\nfile = "nope.exr"\n'
+            '[[camera]]\nsize = [8, 8]\nfov_deg = 40\neye = [0, 0, -2]\nup = [0, 1]\n'
+            '[[camera]]\nsize = [8, 8]\nfov_deg = 400\neye = [0, 0, -2]\n'
+            '[render]\nmethod = "magic"\nshading = "glow"\nmargin = -3\ncolour = 1\n'
+            '[[light]]\ndirection = "up"\n'
+            '[output]\nformats = ["gif"]\ndepth_scale = -1\nalpha = "yes"\n')
+    path = _write(tmp_path, text)
+    with pytest.raises(SceneError) as info:
+        parse_scene(path)
+    lines = info.value.errors
+    expected = [r"\[\[relief\]\] #1: key 'file': file 'nope.exr' does not exist",
+                r"\[\[camera\]\] #1: key 'up': must be a list of 3 finite numbers",
+                r"\[\[camera\]\] #2: key 'fov_deg': must be in \(0, 180\)",
+                r"\[\[light\]\] #1: key 'direction': must be a list",
+                r"\[render\]: key 'colour': is not a known key",
+                r"\[render\]: key 'margin': must be \"auto\" or a non-negative integer",
+                r"\[render\]: key 'method': must be one of",
+                r"\[render\]: key 'shading': must be one of",
+                r"\[output\]: key 'formats': must list formats among",
+                r"\[output\]: key 'depth_scale': must be > 0",
+                r"\[output\]: key 'alpha': must be true/false"]
+    for pattern in expected:
+        assert sum(bool(re.search(pattern, line)) for line in lines) == 1, (pattern, lines)
+    assert len(lines) == len(expected), lines
+    assert all(line.startswith(f"{path}: ") for line in lines)
+    assert str(info.value) == "\n".join(lines)
+
+    import contextlib
+    import io
+
+    from reliefops.app.cli import main
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        assert main(["render", str(path)]) == 2
+    printed = stderr.getvalue().splitlines()
+    assert len(printed) == len(expected) and all(
+        line.startswith("reliefops: error: ") for line in printed)
+
+
+def _sky_up_latlong(tmp_path):
+    """A lat-long in OpenImageIO's y-up convention: blue sky in the top half, brown ground
+    in the bottom half, a red marker at the image centre (the map's +z)."""
+    image = np.zeros((32, 64, 3), np.float32)
+    image[:16] = (0.2, 0.4, 1.0)
+    image[16:] = (0.4, 0.25, 0.1)
+    image[14:18, 30:34] = (1.0, 0.0, 0.0)
+    return write_image(tmp_path / "sky_latlong.exr", image)
+
+
+ENV_SCENE = """
+[output]
+dir = "out"
+formats = ["png"]
+background = "environment"
+
+[[relief]]
+file = "bump.exr"
+quad = {{ center = [0, 0, 5], size = [0.1, 0.1] }}
+
+[[camera]]
+size = [32, 32]
+fov_deg = 90
+eye = [0, 0, 0]
+target = [0, 0, 1]
+
+[environment]
+file = "sky_latlong.exr"
+{extra}
+"""
+
+
+def _backdrop(tmp_path, extra):
+    path = _write(tmp_path, ENV_SCENE.format(extra=extra))
+    (image_path,) = render_scene(load_scene(parse_scene(path)), progress=False)
+    return read_image(image_path)
+
+
+def test_sky_up_latlong_shows_its_sky_at_the_top_with_the_default_camera_up(
+        tmp_path, relief_file):
+    """The docs' cameras have image up = world -y; a sky-up lat-long must show its sky at
+    the top of their views by default (it rendered upside down), and `up` turns it."""
+    _sky_up_latlong(tmp_path)
+    default = _backdrop(tmp_path, "")
+    top, bottom = default[:8].mean((0, 1)), default[-8:].mean((0, 1))
+    assert top[2] > 0.9 and bottom[2] < 0.2, (top, bottom)          # sky above, ground below
+    assert default[16, 16, 0] > 0.9 > default[16, 16, 1] + 0.5       # the map's +z ahead
+    flipped = _backdrop(tmp_path, "up = [0, 1, 0]")  # the map unrotated: world +y is its sky
+    assert flipped[:8].mean((0, 1))[2] < 0.2 and flipped[-8:].mean((0, 1))[2] > 0.9
+    turned = _backdrop(tmp_path, "yaw_deg = 180")    # the marker now behind the camera
+    assert turned[:8].mean((0, 1))[2] > 0.9 and turned[14:18, 14:18, 0].max() < 0.5
+    _fails(tmp_path, ENV_SCENE.format(extra="up = [0, 0, 0]"),
+           r"\[environment\]: key 'up': must be a non-zero vector")

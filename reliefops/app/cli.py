@@ -17,7 +17,7 @@ import torch
 
 from reliefops import __version__
 from reliefops._validation import ReliefTypeError, ReliefValueError
-from reliefops.app.dataset import DatasetError, parse_dataset, run_dataset
+from reliefops.app.dataset import parse_dataset, run_dataset
 from reliefops.app.demo import run_demo
 from reliefops.app.scene import SceneError, load_scene, parse_scene, render_scene
 from reliefops.io import ReliefIOError, describe
@@ -194,11 +194,11 @@ def main(argv: list[str] | None = None) -> int:
         _setup(args)
         return {"demo": _cmd_demo, "render": _cmd_render, "dataset": _cmd_dataset,
                 "info": _cmd_info}[args.command](args)
-    except DatasetError as err:
+    except SceneError as err:  # a dataset spec's or scene file's every error, a line each
         for line in err.errors:
             print(f"reliefops: error: {' '.join(line.split())}", file=sys.stderr)
         return EXIT_USAGE
-    except (SceneError, ReliefIOError, ReliefValueError, ReliefTypeError, ValueError) as err:
+    except (ReliefIOError, ReliefValueError, ReliefTypeError, ValueError) as err:
         message = " ".join(str(err).split())  # one line, whatever the source
         print(f"reliefops: error: {message}", file=sys.stderr)
         return EXIT_USAGE

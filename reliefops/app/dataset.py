@@ -65,10 +65,11 @@ from reliefops.app.scene import (
     SceneSpec,
     _as_list,
     _camera,
+    _Errors,
     _light,
     _Reader,
     _relief,
-    collect_unknown_keys,
+    collect_errors,
     load_scene,
     parse_environment_table,
     parse_render_table,
@@ -112,8 +113,7 @@ class DatasetError(SceneError):
     message is those lines joined by newlines)."""
 
     def __init__(self, errors: list[str]):
-        super().__init__("\n".join(errors))
-        self.errors = list(errors)
+        super().__init__(list(errors))
 
 
 # -- the validated spec (plain data, nothing loaded) -------------------------------------------
@@ -179,20 +179,6 @@ class _DatasetReader(_Reader):
     """A reader of the ``[dataset]`` tables (its messages point at docs/dataset.md)."""
 
     doc = "docs/dataset.md"
-
-
-class _Errors:
-    """Collects :class:`SceneError` messages so that every problem is reported at once."""
-
-    def __init__(self) -> None:
-        self.lines: list[str] = []
-
-    def take(self, fn: Callable[[], Any], default: Any = None) -> Any:
-        try:
-            return fn()
-        except SceneError as err:
-            self.lines.extend(getattr(err, "errors", None) or [str(err)])
-            return default
 
 
 def _range(r: _Reader, errors: _Errors, key: str, default, lo: float | None = None,
@@ -371,7 +357,7 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
     path = Path(path)
     data = read_toml(path)
     errors = _Errors()
-    with collect_unknown_keys() as unknown:
+    with collect_errors() as unknown:
         top = _Reader(path, "top level", data, _TOP_KEYS)
         for key in ("object", "output"):
             if key in data:

@@ -32,7 +32,7 @@ import contextvars
 import math
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,6 +58,7 @@ from reliefops.io import (
     save_render,
 )
 from reliefops.objects import render_object
+from reliefops.ops.cubemap import environment_rotation
 from reliefops.ops.depth import composite_results
 
 # The renderer's own lists of choices, so the scene file accepts exactly what render does.
@@ -74,7 +75,7 @@ else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 __all__ = ["SceneError", "SceneSpec", "parse_scene", "load_scene", "render_scene", "Scene",
-           "collect_unknown_keys", "read_toml", "parse_render_table",
+           "collect_errors", "read_toml", "parse_render_table",
            "parse_environment_table"]
 
 FORMATS = ("png", "jpg", "exr", "depth_png")
@@ -94,18 +95,44 @@ _CAMERA_KEYS = {"name", "size", "K", "fx", "fy", "cx", "cy", "fov_deg", "eye", "
 _ORBIT_KEYS = {"target", "radius", "elevation_deg", "views", "axis", "start_deg", "sweep_deg",
                "up"}
 _LIGHT_KEYS = {"type", "direction", "position", "color", "attenuation"}
-_ENV_KEYS = {"file", "layout", "face_size", "builtin"}
+_ENV_KEYS = {"file", "layout", "face_size", "builtin", "up", "yaw_deg"}
 
 
 class SceneError(ValueError):
-    """A scene file is malformed: the message names the file, the key and the fix."""
+    """A scene file is malformed: the message names the file, the key and the fix.
+
+    ``errors`` holds every problem found, one line each; the message is those lines joined
+    by newlines (one line for a single problem)."""
+
+    def __init__(self, errors: str | list[str]):
+        errors = [errors] if isinstance(errors, str) else list(errors)
+        super().__init__("\n".join(errors))
+        self.errors = errors
 
 
-# While a list is set here (:func:`collect_unknown_keys`), readers report every unknown key of
-# their table into it and read on, instead of raising at the first: the dataset spec reports
-# all of its errors at once, and an unknown key must not hide the errors after it.
-_UNKNOWN_KEYS: contextvars.ContextVar[list[str] | None] = contextvars.ContextVar(
-    "reliefops_scene_unknown_keys", default=None)
+class _Errors:
+    """Collects :class:`SceneError` messages so that every problem is reported at once."""
+
+    def __init__(self, lines: list[str] | None = None) -> None:
+        self.lines: list[str] = [] if lines is None else lines
+
+    def take(self, fn: Callable[[], Any], default: Any = None) -> Any:
+        """``fn()``, or ``default`` after recording the :class:`SceneError` it raised."""
+        try:
+            return fn()
+        except SceneError as err:
+            self.lines.extend(err.errors)
+            return default
+
+
+# While a list is set here (:func:`collect_errors`), readers report every unknown key of their
+# table, and every bad value of a key that has a default, into it and read on with the
+# default, instead of raising at the first: a file's errors are reported all at once, and one
+# bad key must not hide the errors after it.  Errors that leave nothing sensible to read on
+# with (a missing required key, an inconsistent combination) still raise; the caller collects
+# them table by table.
+_COLLECTED: contextvars.ContextVar[list[str] | None] = contextvars.ContextVar(
+    "reliefops_scene_errors", default=None)
 
 
 # -- small validated readers -----------------------------------------------------------------
@@ -118,7 +145,7 @@ class _Reader:
     def __init__(self, path: Path, where: str, table: dict[str, Any], allowed: set[str]):
         self.path, self.where, self.table = path, where, table
         unknown = sorted(set(table) - allowed)
-        sink = _UNKNOWN_KEYS.get()
+        sink = _COLLECTED.get()
         for key in unknown if sink is not None else unknown[:1]:
             try:
                 self.fail(key, "is not a known key", "allowed keys: "
@@ -137,7 +164,22 @@ class _Reader:
     def has(self, key: str) -> bool:
         return key in self.table
 
+    def _or_default(self, default, read: Callable[[], Any]):
+        """``read()``; while collecting, a bad value with a default is recorded and the
+        default read on."""
+        sink = _COLLECTED.get()
+        if sink is None or default is None:
+            return read()
+        try:
+            return read()
+        except SceneError as err:
+            sink.extend(err.errors)
+            return default
+
     def get(self, key: str, kind, default=None, required: bool = False):
+        return self._or_default(default, lambda: self._get(key, kind, default, required))
+
+    def _get(self, key: str, kind, default=None, required: bool = False):
         if key not in self.table:
             if required:
                 self.fail(key, "is missing", f"add {key} = ...")
@@ -147,12 +189,17 @@ class _Reader:
         if float in kinds and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
         if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
-            names = " or ".join(k.__name__ for k in kinds).replace("str", "a string").replace(
-                "float", "a number").replace("int", "an integer").replace("bool", "true/false")
+            words = {str: "a string", float: "a number", int: "an integer",
+                     bool: "true/false", list: "a list", dict: "a table"}
+            names = " or ".join(words.get(k, k.__name__) for k in kinds)
             self.fail(key, f"must be {names}, but got {value!r}")
         return value
 
     def number(self, key: str, default=None, required=False, positive=False, minimum=None):
+        return self._or_default(default, lambda: self._number(key, default, required,
+                                                              positive, minimum))
+
+    def _number(self, key: str, default, required, positive, minimum):
         value = self.get(key, float, default, required)
         if value is None:
             return None
@@ -165,19 +212,29 @@ class _Reader:
         return value
 
     def integer(self, key: str, default=None, required=False, minimum=None):
-        value = self.get(key, int, default, required)
-        if value is not None and minimum is not None and value < minimum:
-            self.fail(key, f"must be >= {minimum}, but got {value!r}")
-        return value
+        def read():
+            value = self.get(key, int, default, required)
+            if value is not None and minimum is not None and value < minimum:
+                self.fail(key, f"must be >= {minimum}, but got {value!r}")
+            return value
+
+        return self._or_default(default, read)
 
     def choice(self, key: str, choices, default):
-        value = self.get(key, str, default)
-        if value not in choices:
-            self.fail(key, f"must be one of {', '.join(repr(c) for c in choices)}, "
-                      f"but got {value!r}")
-        return value
+        def read():
+            value = self.get(key, str, default)
+            if value not in choices:
+                self.fail(key, f"must be one of {', '.join(repr(c) for c in choices)}, "
+                          f"but got {value!r}")
+            return value
+
+        return self._or_default(default, read)
 
     def vector(self, key: str, length: int = 3, default=None, required=False):
+        return self._or_default(default, lambda: self._vector(key, length, default,
+                                                              required))
+
+    def _vector(self, key: str, length: int, default, required):
         value = self.get(key, list, default, required)
         if value is None:
             return None
@@ -188,6 +245,9 @@ class _Reader:
         return [float(v) for v in value]
 
     def matrix(self, key: str, default=None):
+        return self._or_default(default, lambda: self._matrix(key, default))
+
+    def _matrix(self, key: str, default):
         value = self.get(key, list, default)
         if value is None:
             return None
@@ -413,15 +473,16 @@ def _as_list(path: Path, data: dict, key: str) -> list[dict]:
 
 
 @contextlib.contextmanager
-def collect_unknown_keys() -> Iterator[list[str]]:
-    """Within the block, readers append one message per unknown key to the yielded list and
-    carry on, instead of raising :class:`SceneError` at the first (other errors still raise)."""
+def collect_errors() -> Iterator[list[str]]:
+    """Within the block, readers append one message per unknown key, and per bad value of a
+    key with a default, to the yielded list and read on, instead of raising
+    :class:`SceneError` at the first (errors with nothing to read on with still raise)."""
     sink: list[str] = []
-    token = _UNKNOWN_KEYS.set(sink)
+    token = _COLLECTED.set(sink)
     try:
         yield sink
     finally:
-        _UNKNOWN_KEYS.reset(token)
+        _COLLECTED.reset(token)
 
 
 def read_toml(path: Path) -> dict[str, Any]:
@@ -448,9 +509,14 @@ def parse_render_table(path: Path, top: _Reader, have_lights: bool,
     checks that need other tables, e.g. ``"reflect"`` needs an environment)."""
     render_r = top.table_of("render", _RENDER_KEYS) or _Reader(path, "[render]", {},
                                                                 _RENDER_KEYS)
-    margin = render_r.get("margin", (str, int), "auto")
-    if margin != "auto" and (isinstance(margin, str) or margin < 0):
-        render_r.fail("margin", f"must be \"auto\" or a non-negative integer, but got {margin!r}")
+    def read_margin():
+        margin = render_r.get("margin", (str, int), "auto")
+        if margin != "auto" and (isinstance(margin, str) or margin < 0):
+            render_r.fail("margin", f"must be \"auto\" or a non-negative integer, but got "
+                          f"{margin!r}")
+        return margin
+
+    margin = render_r._or_default("auto", read_margin)
     render_opts = {
         "method": render_r.choice("method", RENDER_METHODS, "mesh"),
         "shading": render_r.choice("shading", SHADINGS, "color"),
@@ -491,8 +557,21 @@ def parse_environment_table(path: Path, top: _Reader) -> dict[str, Any] | None:
                                           or "{face}" in str(env_r.table.get("file", ""))),
                        "builtin": env_r.choice("builtin", ("sky",), "sky")
                        if env_r.has("builtin") else None,
-                       "layout": layout, "face_size": env_r.integer("face_size", minimum=1)}
+                       "layout": layout, "face_size": env_r.integer("face_size", minimum=1),
+                       "up": env_r.vector("up", default=[0.0, -1.0, 0.0]),
+                       "yaw_deg": env_r.number("yaw_deg", default=0.0)}
+        if not any(environment["up"]):
+            env_r.fail("up", "must be a non-zero vector (the world direction of the "
+                       "environment's up)", "e.g. up = [0, -1, 0]")
     return environment
+
+
+def environment_placement(environment: dict[str, Any]) -> torch.Tensor:
+    """The ``(3, 3)`` rotation that puts a parsed ``[environment]`` in the world: its up
+    (a file's ``+y``, the top of a lat-long; the built-in sky's ``-y``) to ``up``, then
+    ``yaw_deg`` about ``up``."""
+    native_up = (0.0, -1.0, 0.0) if environment["builtin"] else (0.0, 1.0, 0.0)
+    return environment_rotation(environment["up"], environment["yaw_deg"], native_up)
 
 
 def parse_scene(path: str | os.PathLike) -> SceneSpec:
@@ -505,65 +584,104 @@ def parse_scene(path: str | os.PathLike) -> SceneSpec:
     """
     path = Path(path)
     data = read_toml(path)
-    top = _Reader(path, "top level", data, _TOP_KEYS)
+    # Every table is read even after an error in another, and every bad key with a default
+    # is reported and read on with the default: the user sees all of a file's errors at once.
+    with collect_errors() as lines:
+        errors = _Errors(lines)
+        top = _Reader(path, "top level", data, _TOP_KEYS)
 
-    reliefs = [_relief(path, i, t) for i, t in enumerate(_as_list(path, data, "relief"))]
-    objects = []
-    for i, t in enumerate(_as_list(path, data, "object")):
-        r = _Reader(path, f"[[object]] #{i + 1}", t, _OBJECT_KEYS)
-        sources = [k for k in ("file", "builtin") if r.has(k)]
-        if len(sources) != 1:
-            r.fail(None, "needs exactly one source: file (an object EXR from "
-                   "reliefops.io.save_object) or builtin = \"demo\"")
-        objects.append(ObjectSpec(r.get("name", str, f"object{i + 1}"), r.file("file"),
-                                  r.choice("builtin", ("demo",), "demo") if r.has("builtin")
-                                  else None, r.integer("resolution", 48, minimum=4)))
-    if not reliefs and not objects:
-        top.fail(None, "has nothing to render", "add a [[relief]] or an [[object]] table")
-    cameras = [_camera(path, i, t) for i, t in enumerate(_as_list(path, data, "camera"))]
-    if not cameras:
-        top.fail(None, "has no camera", "add a [[camera]] table with size, fov_deg and a pose")
-    lights = [_light(path, i, t) for i, t in enumerate(_as_list(path, data, "light"))]
+        def tables(key: str) -> list[dict]:
+            return errors.take(lambda: _as_list(path, data, key), [])
 
-    render_opts, shading_options, render_r = parse_render_table(path, top, bool(lights))
-    environment = parse_environment_table(path, top)
-    if render_opts["shading"] == "reflect" and environment is None:
-        render_r.fail("shading", "\"reflect\" needs an environment",
-                      "add [environment] with file = \"sky.exr\" or builtin = \"sky\"")
+        relief_tables, object_tables = tables("relief"), tables("object")
+        camera_tables, light_tables = tables("camera"), tables("light")
+        reliefs = [errors.take(lambda i=i, t=t: _relief(path, i, t))
+                   for i, t in enumerate(relief_tables)]
+        objects = [errors.take(lambda i=i, t=t: _object(path, i, t))
+                   for i, t in enumerate(object_tables)]
+        if not relief_tables and not object_tables and "relief" not in data and (
+                "object" not in data):
+            errors.take(lambda: top.fail(None, "has nothing to render",
+                                         "add a [[relief]] or an [[object]] table"))
+        cameras = [errors.take(lambda i=i, t=t: _camera(path, i, t))
+                   for i, t in enumerate(camera_tables)]
+        if not camera_tables and "camera" not in data:
+            errors.take(lambda: top.fail(None, "has no camera", "add a [[camera]] table with "
+                                         "size, fov_deg and a pose"))
+        lights = [errors.take(lambda i=i, t=t: _light(path, i, t))
+                  for i, t in enumerate(light_tables)]
 
+        render_opts, shading_options, render_r = errors.take(
+            lambda: parse_render_table(path, top, bool(light_tables)), (None, None, None))
+        environment_failed = len(lines)
+        environment = errors.take(lambda: parse_environment_table(path, top))
+        environment_failed = len(lines) > environment_failed
+        if (render_opts is not None and render_opts["shading"] == "reflect"
+                and environment is None and not environment_failed):
+            errors.take(lambda: render_r.fail(
+                "shading", "\"reflect\" needs an environment",
+                "add [environment] with file = \"sky.exr\" or builtin = \"sky\""))
+        output = errors.take(lambda: _output(path, top, environment is not None
+                                             or environment_failed))
+    if lines:
+        raise SceneError(lines)
+    return SceneSpec(path, reliefs, objects, cameras, lights, environment, render_opts,
+                     shading_options, output)
+
+
+def _object(path: Path, index: int, table: dict) -> ObjectSpec:
+    r = _Reader(path, f"[[object]] #{index + 1}", table, _OBJECT_KEYS)
+    sources = [k for k in ("file", "builtin") if r.has(k)]
+    if len(sources) != 1:
+        r.fail(None, "needs exactly one source: file (an object EXR from "
+               "reliefops.io.save_object) or builtin = \"demo\"")
+    return ObjectSpec(r.get("name", str, f"object{index + 1}"), r.file("file"),
+                      r.choice("builtin", ("demo",), "demo") if r.has("builtin") else None,
+                      r.integer("resolution", 48, minimum=4))
+
+
+def _output(path: Path, top: _Reader, have_environment: bool) -> dict[str, Any]:
+    """The ``[output]`` table."""
     out_r = top.table_of("output", _OUTPUT_KEYS) or _Reader(path, "[output]", {}, _OUTPUT_KEYS)
+    collecting = _COLLECTED.get()
+    errors = _Errors(collecting if collecting is not None else [])
     formats = out_r.get("formats", list, ["png", "exr"])
     for fmt in formats:
         if fmt not in FORMATS:
-            out_r.fail("formats", f"must list formats among {', '.join(FORMATS)}, but got "
-                       f"{fmt!r}")
+            errors.take(lambda fmt=fmt: out_r.fail(
+                "formats", f"must list formats among {', '.join(FORMATS)}, but got {fmt!r}"))
     if not formats:
-        out_r.fail("formats", "must name at least one format", "e.g. formats = [\"png\", "
-                   "\"exr\"]")
+        errors.take(lambda: out_r.fail("formats", "must name at least one format",
+                                       "e.g. formats = [\"png\", \"exr\"]"))
     background = out_r.get("background", (str, list), "black")
     if isinstance(background, str) and background not in ("black", "environment"):
-        out_r.fail("background", f"must be \"black\", \"environment\" or [r, g, b], but got "
-                   f"{background!r}")
+        errors.take(lambda: out_r.fail("background", f"must be \"black\", \"environment\" or "
+                                       f"[r, g, b], but got {background!r}"))
+        background = "black"
     if isinstance(background, list):
-        background = out_r.vector("background")
-    if background == "environment" and environment is None:
-        out_r.fail("background", "\"environment\" needs an [environment] table")
+        background = out_r.vector("background", default=[0.0, 0.0, 0.0])
+    if background == "environment" and not have_environment:
+        errors.take(lambda: out_r.fail("background",
+                                       "\"environment\" needs an [environment] table"))
     name = out_r.get("name", str, "view")
     if not name or any(c in name for c in "/\\"):
-        out_r.fail("name", f"must be a plain file-name prefix, but got {name!r}")
+        errors.take(lambda: out_r.fail("name", f"must be a plain file-name prefix, but got "
+                                       f"{name!r}"))
     dir_value = out_r.get("dir", str, None)
     output = {
         "dir": (path.parent / dir_value) if dir_value else path.parent / f"{path.stem}_out",
         "name": name,
-        "formats": list(dict.fromkeys(formats)),
+        "formats": list(dict.fromkeys(f for f in formats if f in FORMATS)),
         "depth_scale": out_r.number("depth_scale", default=1000.0, positive=True),
         "background": background,
         "alpha": out_r.get("alpha", bool, False),
     }
     if output["alpha"] and "jpg" in formats and len(formats) == 1:
-        out_r.fail("alpha", "has no effect on jpg (no alpha channel)", "add \"png\"")
-    return SceneSpec(path, reliefs, objects, cameras, lights, environment, render_opts,
-                     shading_options, output)
+        errors.take(lambda: out_r.fail("alpha", "has no effect on jpg (no alpha channel)",
+                                       "add \"png\""))
+    if collecting is None and errors.lines:
+        raise SceneError(errors.lines)
+    return output
 
 
 # -- loading and rendering --------------------------------------------------------------------
@@ -673,11 +791,14 @@ def load_scene(spec: SceneSpec, device: str | torch.device = "cpu") -> Scene:
     env = None
     if spec.environment is not None:
         e = spec.environment
+        rotation = environment_placement(e)
         if e["file"] is not None:
             env = load_cubemap(e["file"], layout=e["layout"], face_size=e["face_size"],
-                               dtype=dtype, device=device)
+                               dtype=dtype, device=device, rotation=rotation)
         else:
             env = demo_environment(e["face_size"] or 64, dtype=dtype).to(device)
+            if not torch.equal(rotation, torch.eye(3, dtype=rotation.dtype)):
+                env = env.rotated(rotation.to(dtype=dtype, device=device))
     return Scene(spec, reliefs, objects, cameras, lights, env)
 
 

@@ -85,7 +85,8 @@ def _detect_layout(path: Path) -> str:
 
 def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int | None = None,
                  dtype: torch.dtype = torch.float32,
-                 device: torch.device | str | None = None) -> CubeMap:
+                 device: torch.device | str | None = None,
+                 rotation: torch.Tensor | None = None) -> CubeMap:
     """Load an environment as a :class:`CubeMap` (batch 1).
 
     Args:
@@ -96,6 +97,10 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
             latlong``.
         face_size: lat-long only: the cube's face size (default: the converter's).
         dtype, device: of the faces (integer files scale to ``[0, 1]``).
+        rotation: optional ``(3, 3)`` rotation placing the environment in the world
+            (``world = R @ file direction``; see :func:`reliefops.environment_rotation`).
+            A lat-long file is sampled once along the rotated directions; a cube map is
+            resampled by :meth:`reliefops.CubeMap.rotated`.
 
     Raises:
         ReliefIOError: missing/unreadable files, sizes that fit no layout, face images of
@@ -124,7 +129,7 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
                                     f"{faces[0].shape[1]}x{faces[0].shape[0]}x"
                                     f"{faces[0].shape[2]}", "all six faces must match")
             faces.append(pixels)
-        return CubeMap(_faces_tensor(np.stack(faces), dtype, device))
+        return _rotated(CubeMap(_faces_tensor(np.stack(faces), dtype, device)), rotation)
     pixels, _ = read_pixels(path)
     if layout == "latlong":
         height, width = pixels.shape[:2]
@@ -132,8 +137,17 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
             raise ReliefIOError(path, f"is {width}x{height}; a lat-long map is 2H x H",
                                 "resize it to twice as wide as high")
         image = torch.from_numpy(pixels).permute(2, 0, 1)[None].to(dtype=dtype, device=device)
-        return CubeMap(latlong_to_cubemap(image, face_size))
-    return CubeMap(_cross_to_faces(path, pixels, layout, dtype, device))
+        if rotation is not None:
+            rotation = torch.as_tensor(rotation).to(dtype=dtype, device=device)
+        return CubeMap(latlong_to_cubemap(image, face_size, rotation))
+    return _rotated(CubeMap(_cross_to_faces(path, pixels, layout, dtype, device)), rotation)
+
+
+def _rotated(env: CubeMap, rotation) -> CubeMap:
+    if rotation is None:
+        return env
+    return env.rotated(torch.as_tensor(rotation).to(dtype=env.faces.dtype,
+                                                    device=env.faces.device))
 
 
 def save_cubemap(path: str | os.PathLike, env: CubeMap, layout: str = "hcross",

@@ -419,3 +419,96 @@ def test_cached_atlas_follows_in_place_edits():
     before = cm.sample_cubemap(faces, d)
     faces.mul_(2.0)  # bumps the version counter: the cached padded atlas must not be reused
     torch.testing.assert_close(cm.sample_cubemap(faces, d), 2 * before)
+
+
+# -- placing an environment in the world ----------------------------------------------------
+
+def _random_rotation(seed: int) -> torch.Tensor:
+    q, r = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(seed),
+                                       dtype=torch.float64))
+    q = q * torch.sign(torch.diagonal(r))
+    return q if torch.linalg.det(q) > 0 else -q
+
+
+@pytest.mark.parametrize("up", [(0, -1, 0), (0, 1, 0), (1, 0, 0), (0.3, -2, 0.5),
+                                (0, 0, -1), (0, 0, 1)])
+@pytest.mark.parametrize("yaw_deg", [0.0, 37.0, -90.0])
+def test_environment_rotation_takes_the_environment_up_to_up(up, yaw_deg):
+    R = cm.environment_rotation(up, yaw_deg)
+    up_unit = torch.tensor(up, dtype=torch.float64)
+    up_unit = up_unit / up_unit.norm()
+    assert torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-12)
+    assert float(torch.linalg.det(R)) == pytest.approx(1.0)
+    assert torch.allclose(R @ torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), up_unit,
+                          atol=1e-12)
+    # The yaw turns about up, right-handed: the yawed frame's forward is the unyawed one
+    # turned by yaw_deg about up.
+    forward0 = cm.environment_rotation(up, 0.0)[:, 2]
+    forward = R[:, 2]
+    cos = float(forward0 @ forward)
+    sin = float(torch.linalg.cross(forward0, forward) @ up_unit)
+    assert math.degrees(math.atan2(sin, cos)) == pytest.approx(yaw_deg, abs=1e-9)
+
+
+def test_environment_rotation_opposite_up_keeps_looking_along_plus_z():
+    R = cm.environment_rotation((0, -1, 0))
+    assert torch.equal(R, torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64)))
+    assert torch.equal(cm.environment_rotation((0, -1, 0), native_up=(0, -1, 0)),
+                       torch.eye(3, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_rotated_cubemap_shows_the_analytic_environment_turned(seed):
+    """new(d) = env(R^T d) for an analytic environment, to its resampling error."""
+    R = _random_rotation(seed)
+    rotated = ro.CubeMap(env_faces(48)).rotated(R)
+    d = random_directions(500, seed)
+    truth = smooth_env(torch.einsum("ji,bjn->bin", R, d))
+    assert (rotated.sample(d) - truth).abs().max() < 1e-2
+    # ... and close to one lookup of the unrotated cube map along R^T d.
+    direct = ro.CubeMap(env_faces(48)).sample(torch.einsum("ji,bjn->bin", R, d))
+    assert (rotated.sample(d) - direct).abs().max() < 1e-2
+
+
+def test_quarter_turns_move_texels_exactly_and_a_batch_of_rotations_gives_a_batch():
+    faces = torch.rand(1, 6, 3, 5, 5, dtype=torch.float64)
+    quarter = cm.environment_rotation((1, 0, 0))
+    assert torch.allclose(cm.rotate_cubemap(faces, quarter),
+                          cm.rotate_cubemap(faces, quarter).round(decimals=12), atol=0)
+    back = cm.rotate_cubemap(cm.rotate_cubemap(faces, quarter), quarter.T)
+    assert (back - faces).abs().max() < 1e-12
+    rotations = torch.stack([torch.eye(3, dtype=torch.float64), quarter])
+    both = ro.CubeMap(faces).rotated(rotations)
+    assert both.batch == 2
+    assert torch.allclose(both.faces[0], faces[0], atol=1e-12)
+    assert torch.allclose(both.faces[1], cm.rotate_cubemap(faces, quarter)[0])
+
+
+def test_latlong_import_with_rotation_samples_the_map_once():
+    """from_latlong(rotation=R) equals the lat-long sampled along R^T d, and agrees with
+    importing first and rotating after (which resamples twice)."""
+    height = 32
+    i, j = torch.meshgrid(torch.arange(height, dtype=torch.float64),
+                          torch.arange(2 * height, dtype=torch.float64), indexing="ij")
+    dirs = cm.latlong_to_direction(((j + 0.5) / (2 * height))[None],
+                                   ((i + 0.5) / height)[None])
+    image = smooth_env(dirs)
+    R = _random_rotation(7)
+    once = ro.CubeMap.from_latlong(image, 24, rotation=R)
+    world = cm.face_directions(24, dtype=torch.float64).permute(1, 0, 2, 3)[None]
+    expected = cm.sample_latlong(image, torch.einsum("ji,bjfhw->bifhw", R, world))
+    assert torch.allclose(once.faces, expected.permute(0, 2, 1, 3, 4), atol=1e-12)
+    twice = ro.CubeMap.from_latlong(image, 24).rotated(R)
+    assert (once.faces - twice.faces).abs().max() < 2e-2
+
+
+def test_environment_rotation_errors():
+    with pytest.raises(ValueError, match=r"environment_rotation: `up` must be a finite "
+                       r"non-zero 3-vector, but got \(0, 0, 0\)"):
+        cm.environment_rotation((0, 0, 0))
+    with pytest.raises(ValueError, match=r"environment_rotation: `yaw_deg` must be a finite"):
+        cm.environment_rotation((0, 1, 0), float("nan"))
+    with pytest.raises(ValueError, match=r"rotate_cubemap: `rotation` must be a rotation"):
+        cm.rotate_cubemap(torch.rand(1, 6, 3, 4, 4), torch.diag(torch.tensor([1.0, 1, -1])))
+    with pytest.raises(ValueError, match=r"rotate_cubemap: `rotation` must be of shape"):
+        cm.rotate_cubemap(torch.rand(1, 6, 3, 4, 4), torch.eye(4))

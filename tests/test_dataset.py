@@ -33,10 +33,12 @@ from reliefops.app.dataset import (
     run_dataset,
     transforms_json,
 )
-from reliefops.app.demo import demo_frame, orbit_cameras
+from reliefops.app.demo import demo_environment, demo_frame, orbit_cameras
 from reliefops.data import ReliefViews, RenderedViews
-from reliefops.io import save_relief
+from reliefops.io import load_render, read_image, save_relief
+from reliefops.ops.cubemap import environment_rotation
 from reliefops.render import render
+from reliefops.types import Camera
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -398,3 +400,91 @@ def test_another_specs_folder_is_refused_and_bad_options_name_the_flag(reference
         run_dataset(other, reference, workers=1, progress=False)
     with pytest.raises(ValueError, match=r"`--batch` must be a positive number.*but got 0"):
         run_dataset(other, tmp_path / "x", batch=0, progress=False)
+
+
+AA_SPEC = """
+[render]
+shading = "reflect"
+
+[environment]
+builtin = "sky"
+face_size = 16
+
+[dataset]
+seed = 3
+samples = 4
+outputs = ["png", "exr", "npz"]
+alpha = true
+textures = { procedural = { count = 1, size = 24 } }
+environment = { yaw_deg = [0, 360] }
+
+[[dataset.views]]
+count = 3
+size = [24, 24]
+distance = 2.0
+elevation_deg = [40, 70]
+"""
+
+
+def test_samples_and_a_turned_environment_reach_the_files_and_the_manifest(tmp_path):
+    """`samples = 4` renders each view antialiased (coverage in the EXR's A, the mask in its
+    own channel, an unassociated PNG alpha) exactly as render(samples=4) does, and
+    `[dataset.environment]` turns the sky per view by the yaw the manifest records."""
+    path = tmp_path / "aa.toml"
+    path.write_text(AA_SPEC)
+    out = tmp_path / "out"
+    run_dataset(path, out, workers=1, batch=3, progress=False)
+    lines = [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines()]
+    yaws = [line["environment"]["yaw_deg"] for line in lines]
+    assert len(set(yaws)) == 3 and all(0 <= y < 360 for y in yaws)
+    assert all(line["environment"]["up"] == [0.0, -1.0, 0.0] for line in lines)
+
+    spec = parse_dataset(path)
+    tex, frame = load_texture(spec, 0)
+    env = demo_environment(16).rotated(torch.stack([
+        environment_rotation([0, -1, 0], y, native_up=[0, -1, 0]) for y in yaws]).float())
+    cam = Camera(torch.tensor([line["K"] for line in lines]),
+                 torch.tensor([line["R"] for line in lines]),
+                 torch.tensor([line["t"] for line in lines]), (24, 24))
+    truth = render(tex, frame, cam, shading="reflect", env=env, samples=4)
+    edge = (truth.coverage > 0) & (truth.coverage < 1)
+    assert bool(edge.any())                                # the views have silhouettes
+    for b, line in enumerate(lines):
+        saved = load_render(out / line["files"]["exr"])
+        assert torch.equal(saved.coverage, truth.coverage[b:b + 1])
+        assert torch.equal(saved.mask, truth.mask[b:b + 1])
+        assert torch.allclose(saved.color, truth.color[b:b + 1], atol=1e-6)
+        # The PNG's bytes, as written (OpenImageIO would associate them on reading).
+        stored = oiio.ImageSpec()
+        stored.attribute("oiio:UnassociatedAlpha", 1)
+        png_in = oiio.ImageInput.open(str(out / line["files"]["png"]), stored)
+        png = torch.from_numpy(png_in.read_image("float")).permute(2, 0, 1)
+        png_in.close()
+        alpha = truth.coverage[b]
+        assert (png[3] - alpha[0]).abs().max() <= 0.5 / 255 + 1e-6
+        straight = torch.where(alpha > 0, truth.color[b] / alpha.clamp_min(1e-12), 0)
+        assert (png[:3] - straight.clamp(0, 1)).abs().max() <= 0.5 / 255 + 1e-5
+        # Read back associated, it is the premultiplied (clipped) render, to 8 bits.
+        associated = torch.from_numpy(read_image(out / line["files"]["png"])).permute(2, 0, 1)
+        assert (associated[:3] - straight.clamp(0, 1) * alpha).abs().max() <= 1.5 / 255
+        arrays = np.load(out / line["files"]["npz"])
+        assert np.array_equal(arrays["alpha"], truth.coverage[b].numpy())
+    # The turn is real: the same views under the unturned sky differ.
+    unturned = render(tex, frame, cam, shading="reflect", env=demo_environment(16),
+                      samples=4)
+    assert (unturned.color - truth.color).abs().max() > 0.1
+
+
+def test_samples_and_environment_keys_are_checked(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(AA_SPEC.replace("samples = 4", "samples = 3").replace(
+        "[environment]\nbuiltin = \"sky\"\nface_size = 16\n", "").replace(
+        "shading = \"reflect\"", "shading = \"color\"").replace(
+        "yaw_deg = [0, 360]", "yaw_deg = [0, 360], pitch = 1"))
+    with pytest.raises(DatasetError) as info:
+        parse_dataset(path)
+    text = "\n".join(info.value.errors)
+    assert re.search(r"\[dataset\]: key 'samples': must be one of 1, 4, 16", text), text
+    assert re.search(r"\[dataset\]\.environment: key 'pitch': is not a known key", text), text
+    assert re.search(r"\[dataset\]\.environment: turns the environment, but the spec has no "
+                     r"\[environment\] table", text), text

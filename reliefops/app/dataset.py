@@ -76,6 +76,7 @@ from reliefops.app.scene import (
     read_toml,
 )
 from reliefops.io import save_depth_png, save_render, write_npz
+from reliefops.ops.cubemap import environment_rotation
 from reliefops.ops.shading import texel_normals
 from reliefops.render import render
 from reliefops.types import Camera, DirectionalLight, ReliefTexture, RenderResult
@@ -96,7 +97,7 @@ _OP = "reliefops dataset"
 
 _TOP_KEYS = {"render", "relief", "camera", "light", "environment", "dataset"}
 _DATASET_KEYS = {"seed", "shard_size", "outputs", "depth_scale", "background", "alpha",
-                 "pattern", "textures", "views", "lights"}
+                 "pattern", "textures", "views", "lights", "environment", "samples"}
 _TEXTURE_KEYS = {"files", "glob", "procedural"}
 _PROCEDURAL_KEYS = {"count", "seed", "size"}
 _VIEW_KEYS = {"name", "kind", "count", "size", "fov_deg", "distance", "elevation_deg",
@@ -104,6 +105,8 @@ _VIEW_KEYS = {"name", "kind", "count", "size", "fov_deg", "distance", "elevation
 _RANDOM_ONLY = ("azimuth_deg", "roll_deg", "jitter")
 _ORBIT_ONLY = ("axis", "start_deg", "sweep_deg")
 _LIGHTS_KEYS = {"count", "elevation_deg", "azimuth_deg", "intensity", "color"}
+_ENVIRONMENT_KEYS = {"yaw_deg"}
+SAMPLES = (1, 4, 16)
 # Names become file names: one plain path component, nothing that could climb out of DIR.
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
@@ -156,6 +159,14 @@ class LightSampler:
     color: tuple[float, float, float]
 
 
+@dataclass(frozen=True)
+class EnvironmentSampler:
+    """``[dataset.environment]``: each view turns the ``[environment]`` about its ``up`` by
+    a yaw drawn from ``yaw_deg``."""
+
+    yaw_deg: tuple[float, float]
+
+
 @dataclass
 class DatasetSpec:
     """A validated dataset spec: every key checked, every referenced file known to exist."""
@@ -173,6 +184,8 @@ class DatasetSpec:
     alpha: bool = False
     pattern: str = "shard_{shard:05d}/{view}"
     fingerprint: str = ""
+    samples: int = 1                   # sub-pixel samples per pixel (render(samples=))
+    environment: EnvironmentSampler | None = None
 
 
 class _DatasetReader(_Reader):
@@ -329,6 +342,18 @@ def _lights(path: Path, ds: _Reader, errors: _Errors) -> LightSampler | None:
                           [1.0, 1.0, 1.0])))
 
 
+def _environment_sampler(ds: _Reader, errors: _Errors, have_environment: bool,
+                         ) -> EnvironmentSampler | None:
+    er = errors.take(lambda: ds.table_of("environment", _ENVIRONMENT_KEYS))
+    if er is None:
+        return None
+    if not have_environment:
+        errors.take(lambda: er.fail(None, "turns the environment, but the spec has no "
+                                    "[environment] table", "add [environment] with "
+                                    "builtin = \"sky\" or a file"))
+    return EnvironmentSampler(_range(er, errors, "yaw_deg", [0.0, 360.0]) or (0.0, 360.0))
+
+
 def _check_pattern(ds: _Reader, errors: _Errors, pattern: str) -> None:
     def check():
         try:
@@ -391,6 +416,7 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
         view_tables = errors.take(lambda: ds.get("views", list, []), [])
         samplers = [_views_table(path, i, t, errors) for i, t in enumerate(view_tables)]
         light_sampler = _lights(path, ds, errors)
+        environment_sampler = _environment_sampler(ds, errors, environment is not None)
         render_opts = errors.take(lambda: parse_render_table(
             path, top, bool(lights) or light_sampler is not None), ({}, {}, None))
         render, shading_options, render_r = render_opts
@@ -423,6 +449,10 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
         alpha = errors.take(lambda: ds.get("alpha", bool, False), False)
         pattern = errors.take(lambda: ds.get("pattern", str, "shard_{shard:05d}/{view}"),
                               "shard_{shard:05d}/{view}")
+        samples = errors.take(lambda: ds.integer("samples", default=1), 1)
+        if samples not in SAMPLES:
+            errors.take(lambda: ds.fail("samples", f"must be one of 1, 4, 16 (sub-pixel "
+                                        f"samples per pixel), but got {samples!r}"))
         _check_pattern(ds, errors, pattern)
     errors.lines[:0] = unknown  # unknown keys first, in the order of the tables
 
@@ -456,7 +486,7 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
     fingerprint = hashlib.sha256(path.read_bytes()).hexdigest()
     return DatasetSpec(path, scene, textures, samplers, light_sampler, seed, shard_size,
                        list(dict.fromkeys(outputs)), depth_scale, background, alpha, pattern,
-                       fingerprint)
+                       fingerprint, samples=samples, environment=environment_sampler)
 
 
 # -- textures --------------------------------------------------------------------------------
@@ -531,6 +561,7 @@ class View:
     frame: dict
     stem: str           # the files' path relative to DIR, without extension
     lights: list | None = None
+    environment_yaw_deg: float | None = None  # [dataset.environment]'s turn of this view
 
 
 def _frame_basis(frame) -> tuple[np.ndarray, ...]:
@@ -648,6 +679,11 @@ def plan_views(spec: DatasetSpec, frames: list | None = None) -> list[View]:
                 # Its own stream per (texture, camera set): adding lights changes no camera.
                 lights = _lights_for(spec.lights, frame, np.random.default_rng(
                     [spec.seed, k, s, 1]), n)
+            yaws = None
+            if spec.environment is not None:
+                # Its own stream too: turning the environment changes no camera or light.
+                low, high = spec.environment.yaw_deg
+                yaws = np.random.default_rng([spec.seed, k, s, 2]).uniform(low, high, n)
             K, R, t = (x.expand(n, *x.shape[1:]) for x in (cam.K, cam.R, cam.t))
             for i in range(n):
                 index = len(views)
@@ -657,7 +693,8 @@ def plan_views(spec: DatasetSpec, frames: list | None = None) -> list[View]:
                 views.append(View(index, vid, k, cam_name, group, tuple(cam.size),
                                   _rounded(K[i], dtype), _rounded(R[i], dtype),
                                   _rounded(t[i], dtype), frame_dict, stem,
-                                  None if lights is None else lights[i]))
+                                  None if lights is None else lights[i],
+                                  None if yaws is None else float(yaws[i])))
             group += 1
     return views
 
@@ -688,6 +725,9 @@ def record(spec: DatasetSpec, view: View) -> dict[str, Any]:
             "size": list(view.size), "frame": view.frame, "files": _files(spec, view)}
     if view.lights is not None:
         line["lights"] = [{"direction": d, "color": c} for d, c in view.lights]
+    if view.environment_yaw_deg is not None:
+        line["environment"] = {"up": spec.scene.environment["up"],
+                               "yaw_deg": view.environment_yaw_deg}
     return line
 
 
@@ -725,9 +765,15 @@ def _write_view(spec: DatasetSpec, out: Path, view: View, result: RenderResult) 
         else:
             backdrop = torch.tensor(spec.background, dtype=result.color.dtype).view(
                 1, -1, 1, 1)[:, :result.color.shape[1]].expand_as(result.color)
-        color = torch.where(result.mask, result.color, backdrop)
+        # "Over" the backdrop: the colour is premultiplied by the alpha (a coverage for
+        # antialiased views, else the mask), so the backdrop shows through the rest.
+        color = result.color + (1 - result.alpha) * backdrop
+        if spec.alpha and result.coverage is not None:
+            color = result.color  # saved unassociated: the backdrop must not mix in
         save_render(out / files["png"], RenderResult(color, result.depth, result.mask,
-                                                     result.coords), alpha=spec.alpha)
+                                                     result.coords,
+                                                     coverage=result.coverage),
+                    alpha=spec.alpha)
     if "exr" in files:
         save_render(out / files["exr"], result, attributes=_camera_attributes(view, spec))
     if "depth_png" in files:
@@ -735,6 +781,8 @@ def _write_view(spec: DatasetSpec, out: Path, view: View, result: RenderResult) 
     if "npz" in files:
         arrays = {name: getattr(result, name)[0].detach().cpu().numpy()
                   for name in ("color", "depth", "mask", "coords", "normal")}
+        if result.coverage is not None:
+            arrays["alpha"] = result.coverage[0].detach().cpu().numpy()
         arrays.update(K=np.asarray(view.K), R=np.asarray(view.R), t=np.asarray(view.t))
         write_npz(out / files["npz"], arrays)
 
@@ -778,8 +826,14 @@ class _Renderer:
                                      device=device),
                         torch.tensor([v.lights[k][1] for v in views], dtype=dtype,
                                      device=device)))
-            options.update(env=self.env, lights=lights or None, **spec.scene.shading_options)
-        result = render(tex, frame, cam, **options)
+            env = self.env
+            if env is not None and views[0].environment_yaw_deg is not None:
+                up = spec.scene.environment["up"]
+                env = env.rotated(torch.stack([
+                    environment_rotation(up, v.environment_yaw_deg, native_up=up)
+                    for v in views]).to(dtype=env.faces.dtype, device=device))
+            options.update(env=env, lights=lights or None, **spec.scene.shading_options)
+        result = render(tex, frame, cam, samples=spec.samples, **options)
         normal = result.normal if result.normal is not None else _view_normals(tex, frame,
                                                                                result)
         written = []
@@ -788,7 +842,9 @@ class _Renderer:
                 continue
             one = RenderResult(*(x[b:b + 1].cpu() for x in (result.color, result.depth,
                                                             result.mask, result.coords,
-                                                            normal)))
+                                                            normal)),
+                               coverage=None if result.coverage is None
+                               else result.coverage[b:b + 1].cpu())
             _write_view(spec, self.out, view, one)
             written.append(record(spec, view))
         return written

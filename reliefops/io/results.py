@@ -4,12 +4,14 @@ PNG depth.
 Convention (the render EXR):
     float32, ZIP compression.  Channels: colour (``R, G, B`` [``A`` of the colour] or
     ``Y`` / ``color.i``, see :func:`reliefops.io.relief.color_channel_names`), then
-    ``A`` = the mask as alpha (1 where relief is seen, 0 elsewhere; a 4-channel colour's own
+    ``A`` = the alpha (the mask: 1 where relief is seen, 0 elsewhere; for an antialiased
+    render, ``render(samples=S)``, the coverage in ``[0, 1]``; a 4-channel colour's own
     alpha is stored as ``color.alpha``), ``Z`` = camera-space depth (OpenCV/kornia ``z``,
     ``+inf`` where empty), ``coords.u, coords.v`` = the source texel seen (NaN where empty),
-    and, when the result has them, ``N.x, N.y, N.z`` world normals and ``face`` (object face
-    index, -1 where empty).  Colour is 0 where empty, i.e. premultiplied by the binary alpha,
-    as EXR expects.  Header: ``reliefops:kind = "render"``.
+    and, when the result has them, ``N.x, N.y, N.z`` world normals, ``face`` (object face
+    index, -1 where empty) and ``mask`` (an antialiased render's "any sample drew here").
+    Colour is premultiplied by the alpha (0 where empty), as EXR expects.  Header:
+    ``reliefops:kind = "render"``.
 
 Convention (16-bit depth PNG, :func:`save_depth_png`):
     ``value = round(z * scale)`` as uint16, ``0`` = no depth (empty pixels).  With a scene in
@@ -56,12 +58,16 @@ def save_render(path: str | os.PathLike, result: RenderResult, index: int = 0,
     """Save one view of a :class:`RenderResult`.
 
     Args:
-        path: ``.exr`` for colour + alpha (mask) + Z (camera depth) + coords [+ normals,
-            face]; ``.png`` / ``.jpg`` / ``.tif`` for colour only (clipped to ``[0, 1]``,
-            no colour-space conversion).
+        path: ``.exr`` for colour + alpha + Z (camera depth) + coords [+ normals, face];
+            ``.png`` / ``.jpg`` / ``.tif`` for colour only (clipped to ``[0, 1]``, no
+            colour-space conversion).  Alpha is :attr:`RenderResult.alpha`: the mask, or
+            an antialiased render's coverage (its mask then goes in an EXR ``mask``
+            channel).
         result: the render.
         index: which batch item to save.
-        alpha: PNG/TIFF only: append the mask as an alpha channel.
+        alpha: PNG/TIFF only: append :attr:`RenderResult.alpha` as an alpha channel
+            (unassociated, as PNG defines it: an antialiased colour is divided by its
+            coverage).
         bits: PNG/TIFF only: 8 or 16 bits per channel (JPEG is always 8).
         attributes: extra header attributes (str, int, float, 3-vectors, row-major 3x3
             matrices as 9 numbers), e.g. the camera, or a fixed ``DateTime`` (OpenImageIO
@@ -88,10 +94,15 @@ def save_render(path: str | os.PathLike, result: RenderResult, index: int = 0,
     ext = Path(path).suffix.lower()
     color = _item(op, result.color, index).astype(np.float32)
     if ext == ".exr":
-        planes = [color, _item(op, result.mask, index).astype(np.float32),
+        # An antialiased render's A is its coverage (OpenEXR's alpha is associated, as the
+        # render's colour is); its mask ("any sample drew here") then gets its own channel.
+        planes = [color, _item(op, result.alpha, index).astype(np.float32),
                   _item(op, result.depth, index).astype(np.float32),
                   _item(op, result.coords, index).astype(np.float32)]
         names = _color_names(color.shape[-1]) + ["A", "Z", "coords.u", "coords.v"]
+        if result.coverage is not None:
+            planes.append(_item(op, result.mask, index).astype(np.float32))
+            names.append("mask")
         if result.normal is not None:
             planes.append(_item(op, result.normal, index).astype(np.float32))
             names += ["N.x", "N.y", "N.z"]
@@ -112,8 +123,15 @@ def save_render(path: str | os.PathLike, result: RenderResult, index: int = 0,
     if bits not in (8, 16):
         V.fail(op, "bits", "8 or 16", repr(bits))
     if alpha:
-        color = np.concatenate([color, _item(op, result.mask, index).astype(np.float32)], -1)
+        coverage = _item(op, result.alpha, index).astype(np.float32)
+        if result.coverage is not None:
+            # PNG and TIFF alpha is unassociated: divide the coverage back out of the colour.
+            color = np.where(coverage > 0, color / np.maximum(coverage, 1e-12), 0.0)
+        color = np.concatenate([color, coverage], -1)
     names = None if not alpha else color_channel_names(color.shape[-1])
+    if alpha:
+        # The pixels are unassociated already: OpenImageIO must not divide them again.
+        attributes = {"oiio:UnassociatedAlpha": 1, **(attributes or {})}
     return write_pixels(path, quantize(color, bits), channel_names=names, attributes=attributes)
 
 
@@ -143,14 +161,16 @@ def load_render(path: str | os.PathLike, dtype: torch.dtype = torch.float32) -> 
     else:
         color_names = sorted((n for n in names if n.startswith("color.")),
                              key=lambda n: int(n[6:]))
-    mask = plane(["A"]) > 0.5
+    # A render saved with coverage keeps its mask in "mask" and its coverage in A.
+    coverage = plane(["A"]) if "mask" in index else None
+    mask = plane(["mask"] if "mask" in index else ["A"]) > 0.5
     h, w = pixels.shape[:2]
     coords = (plane(["coords.u", "coords.v"]) if "coords.u" in index
               else torch.full((1, 2, h, w), float("nan"), dtype=dtype))
     normal = plane(["N.x", "N.y", "N.z"]) if "N.x" in index else None
     face = plane(["face"]).to(torch.int64) if "face" in index else None
     color = plane(color_names) if color_names else torch.zeros(1, 0, h, w, dtype=dtype)
-    return RenderResult(color, plane(["Z"]), mask, coords, normal, face)
+    return RenderResult(color, plane(["Z"]), mask, coords, normal, face, coverage=coverage)
 
 
 def _depth_array(op: str, depth) -> np.ndarray:

@@ -9,6 +9,7 @@ import OpenImageIO as oiio
 import pytest
 import torch
 
+import reliefops as ro
 from reliefops.io import (
     ReliefIOError,
     load_depth_png,
@@ -192,3 +193,23 @@ def test_info_cube_map_cross_is_detected(tmp_path, layout, name):
     path = save_cubemap(tmp_path / f"env_{layout}.png", env, layout=layout)
     path = path[0] if isinstance(path, list) else path
     assert f"loads as a cube map in a {name} cross" in describe(path)
+
+
+def test_an_antialiased_render_saves_its_coverage_as_alpha_and_its_mask_beside(tmp_path):
+    tex = ro.ReliefTexture(torch.rand(1, 3, 16, 16), torch.rand(1, 1, 16, 16) * 0.5)
+    frame = ro.ReliefFrame.from_quad([0.0, 0.0, 0.0], (1.0, 1.0), 0.2)
+    K = torch.tensor([[30.0, 0, 15.5], [0, 30.0, 15.5], [0, 0, 1]])
+    cam = ro.Camera.look_at([0.2, -0.3, -2.0], [0.0, 0, 0], [0.0, -1, 0], K, (32, 32))
+    result = ro.render(tex, frame, cam, samples=4)
+    assert bool(((result.coverage > 0) & (result.coverage < 1)).any())
+    loaded = load_render(save_render(tmp_path / "aa.exr", result))
+    assert torch.equal(loaded.coverage, result.coverage)
+    assert torch.equal(loaded.mask, result.mask)
+    assert torch.equal(loaded.color, result.color)
+    # A point-sampled render keeps the old layout: A is the mask, no coverage.
+    plain = ro.render(tex, frame, cam)
+    loaded = load_render(save_render(tmp_path / "plain.exr", plain))
+    assert loaded.coverage is None and torch.equal(loaded.mask, plain.mask)
+    channels = oiio.ImageInput.open(str(tmp_path / "plain.exr"))
+    assert "mask" not in channels.spec().channelnames
+    channels.close()

@@ -12,7 +12,12 @@ high-water mark and no run inherits another's caches or pool:
   worker imports torch and reliefops, a second or two); the speed-up is the 2-worker rate
   over the 1-worker rate on the same spec.  Since the pool's start-up dominates a short
   run, the 2-worker *marginal* rate is given too: the views the large spec has beyond the
-  small one over the extra seconds it took (start-up cancels), and the speed-up by it.
+  small one over the extra seconds it took (start-up cancels), and the speed-up by it; and
+  the large spec runs with 1 and 2 workers too, whose whole-run ratio is what a user making
+  a dataset at scale sees.
+- **Ray** (where the ``ray`` extra is installed): the same small and large specs through
+  ``run_dataset(ray_address="local")``, a local Ray instance started by the call (its
+  start-up included, as the pool's is in the local rows).
 - **peak RSS** (``resource.getrusage``: ``RUSAGE_SELF`` for the main process,
   ``RUSAGE_CHILDREN`` for the largest reaped worker) of a 2-worker run of a large spec
   (2,000 views; ``--quick``: 200) against a small one (200; ``--quick``: 50).  The dataset
@@ -30,6 +35,7 @@ machine is busy), ``--quick`` 30-45 s (the pool's start-up, twice, is most of it
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import resource
 import subprocess
@@ -120,7 +126,8 @@ def child(argv: list[str]) -> int:
     else:
         with tempfile.TemporaryDirectory(prefix="reliefops-bench-dataset-") as out:
             summary = D.run_dataset(spec_path, out, workers=workers, batch=BATCH,
-                                    progress=False)
+                                    progress=False,
+                                    ray_address="local" if mode == "ray" else None)
             views = summary.rendered
     seconds = time.perf_counter() - started
     print(json.dumps({"mode": mode, "workers": workers, "views": views, "seconds": seconds,
@@ -149,7 +156,13 @@ def run(quick: bool = False) -> dict:
         runs = {"render_only_small": measure("render", small, 1),
                 "workers1_small": measure("dataset", small, 1),
                 "workers2_small": measure("dataset", small, 2),
+                "workers1_large": measure("dataset", large, 1),
                 "workers2_large": measure("dataset", large, 2)}
+        if importlib.util.find_spec("ray") is not None:
+            # A local Ray instance started by run_dataset (its start-up included, as the
+            # pool's is in the local rows); on a cluster the shards spread over its nodes.
+            runs["ray_small"] = measure("ray", small, 2)
+            runs["ray_large"] = measure("ray", large, 2)
     w1, w2 = runs["workers1_small"], runs["workers2_small"]
     big = runs["workers2_large"]
     extra = big["seconds"] - w2["seconds"]
@@ -162,6 +175,8 @@ def run(quick: bool = False) -> dict:
             "views_large": plan["large"], "batch": BATCH, "outputs": ["png", "exr"],
             "method": "mesh", "threads_per_process": 1, "runs": runs,
             "speedup_2_over_1": w2["views_per_s"] / w1["views_per_s"],
+            "speedup_2_over_1_large": (big["views_per_s"]
+                                       / runs["workers1_large"]["views_per_s"]),
             "marginal_views_per_s_2": marginal,
             "speedup_2_over_1_marginal": marginal / w1["views_per_s"],
             "write_overhead": w1["seconds"] / runs["render_only_small"]["seconds"] - 1,
@@ -181,9 +196,13 @@ def report(result: dict) -> str:
     labels = {"render_only_small": "ro.render only, in-process (nothing written)",
               "workers1_small": "dataset --workers 1 (png + exr)",
               "workers2_small": "dataset --workers 2 (png + exr)",
-              "workers2_large": "dataset --workers 2 (png + exr)"}
+              "workers1_large": "dataset --workers 1 (png + exr)",
+              "workers2_large": "dataset --workers 2 (png + exr)",
+              "ray_small": "dataset --ray (local Ray, png + exr)",
+              "ray_large": "dataset --ray (local Ray, png + exr)"}
     rows = [[labels[k], r["views"], r["seconds"], r["views_per_s"], r["rss_main_mib"],
-             r["rss_workers_mib"] if r["workers"] > 1 else "-"] for k, r in runs.items()]
+             r["rss_workers_mib"] if r["workers"] > 1 and r["mode"] != "ray" else "-"]
+            for k, r in runs.items()]
     note = (" (--quick: fewer, smaller views than the full run's 200 / 2,000 at 256x256)"
             if result["quick"] else "")
     lines = [f"## reliefops dataset: {size} views, colour PNG + EXR, mesh, batch "
@@ -192,6 +211,8 @@ def report(result: dict) -> str:
                             "peak RSS worker MiB"]), "",
              C.table([["speed-up, 2 workers over 1 (whole runs, small spec)",
                        f"{result['speedup_2_over_1']:.2f}x"],
+                      [f"speed-up, 2 workers over 1 (whole runs, {result['views_large']} "
+                       f"views)", f"{result['speedup_2_over_1_large']:.2f}x"],
                       ["2 workers, marginal views/s (large - small, start-up cancels)",
                        C.fmt(result["marginal_views_per_s_2"])],
                       ["speed-up, 2 workers (marginal) over 1",

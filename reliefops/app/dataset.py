@@ -847,7 +847,23 @@ class _Renderer:
                                else result.coverage[b:b + 1].cpu())
             _write_view(spec, self.out, view, one)
             written.append(record(spec, view))
+        _return_freed_memory()
         return written
+
+
+def _return_freed_memory() -> None:
+    # Each batch allocates and frees many buffers of many sizes (the render, its slices,
+    # the files' pixels); glibc keeps the freed pages in fragmented heaps, so a long run's
+    # resident memory crept up with the view count (+35 MiB over 800 views of 128^2).
+    # Handing them back after every batch keeps it flat; it costs well under a millisecond.
+    with contextlib.suppress(OSError, AttributeError):
+        _LIBC.malloc_trim(0)
+
+
+try:  # glibc only; elsewhere nothing to do
+    _LIBC = ctypes.CDLL("libc.so.6")
+except OSError:
+    _LIBC = None
 
 
 _WORKER: _Renderer | None = None

@@ -29,13 +29,13 @@ import torch.nn.functional as F
 
 from reliefops import _validation as V
 from reliefops import engines
-from reliefops.engines import mesh_cpu, splat_cpu
+from reliefops.engines import mesh_cpu, raymarch_cpu, splat_cpu
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
 from reliefops.ops._splat import VIEW_FILL_ITERATIONS, splat_warp
 from reliefops.ops.projection import ReliefProjection, relief_projection
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
-from reliefops.ops.raymarch import raymarch_surface
+from reliefops.ops.raymarch import march_setup, raymarch_surface
 from reliefops.types import Camera, ReliefFrame, ReliefTexture
 
 __all__ = ["Fragments", "FetchPlan", "ENGINES", "RENDER_METHODS", "visible_surface",
@@ -487,6 +487,33 @@ def _raymarch_torch(call: _Call) -> Fragments:
 # --- the compiled engines ------------------------------------------------------------------
 
 
+def _raymarch_compiled(call: _Call) -> Fragments:
+    """The torch reference's search (same set-up, same samples), ray by ray, stopping at
+    each ray's hit (:mod:`reliefops.engines.raymarch_cpu`)."""
+    tex, batch = call.tex, call.batch
+    dtype = tex.dtype
+    frame = call.frame.expand(batch).to(dtype=dtype)
+    cam = call.cam.expand(batch).to(dtype=dtype)
+    rays = march_setup(tex, frame, cam, "front" if call.side > 0 else "back", 2.0)
+    disp = V.broadcast_batch(tex.displacement.detach(), batch)[:, 0].numpy()
+    valid = None if tex.mask is None else V.broadcast_batch(tex.mask, batch)[:, 0].numpy()
+    coords, depth, displacement, mask = raymarch_cpu.march(
+        disp, valid, *(rays[k].detach().numpy() for k in ("eye", "delta", "t_enter",
+                                                          "t_exit", "live", "fractions")),
+        rays["sign"], 24, np.float64 if dtype == torch.float64 else np.float32,
+        threads=torch.get_num_threads())
+    h, w = cam.size
+
+    def image(array: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(array).reshape(batch, -1, h, w)
+
+    mask_image = image(mask)
+    margin = _margin_mask(call, frame, cam)
+    if margin is not None:
+        mask_image = mask_image & margin
+    return _finish(call, image(coords), image(depth), mask_image, image(displacement))
+
+
 def _array(tensor: torch.Tensor) -> np.ndarray:
     return tensor.detach().cpu().numpy().astype(np.float64, copy=False)
 
@@ -560,4 +587,5 @@ ENGINES: dict[tuple[str, str], Callable[[_Call], Fragments]] = {
     ("splat", "compiled"): _compiled,
     ("two_pass", "torch"): _two_pass_torch,
     ("raymarch", "torch"): _raymarch_torch,
+    ("raymarch", "compiled"): _raymarch_compiled,
 }

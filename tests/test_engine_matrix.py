@@ -1,9 +1,9 @@
 """Engine parity on the whole matrix of cases a compiled kernel meets.
 
-The compiled CPU kernels (mesh, splat, the reflection) and their torch references must agree
-on every combination of frame handedness x side x margin x batch x dtype x shading, not on
-one scene: the mesh kernel's handedness bug lived in exactly the half of this matrix that the
-earlier parity tests, all on one kind of frame, never ran.
+The compiled CPU kernels (mesh, splat, the ray-march, the reflection) and their torch
+references must agree on every combination of frame handedness x side x margin x batch x
+dtype x shading, not on one scene: the mesh kernel's handedness bug lived in exactly the half
+of this matrix that the earlier parity tests, all on one kind of frame, never ran.
 """
 
 from __future__ import annotations
@@ -61,6 +61,47 @@ def test_compiled_equals_torch_reference(method, handedness, side, margin, batch
         reference = render()
     assert kernel.color.dtype == dtype and reference.color.dtype == dtype
     _assert_kernel_equals_reference(kernel, reference, batch, dtype)
+
+
+# The torch ray-march is slow: the margin of 3 texels (a mask, tested by the others) and the
+# batch of 1 (the kernel loops views the same way) are left to the mesh and splat rows.
+# The masked rows run in float64, where the agreement is exact.
+RAYMARCH_MATRIX = [(*case, False) for case in MATRIX if case[2] != 3 and case[3] == 3] + [
+    (*case, True) for case in MATRIX if case[2] != 3 and case[3] == 3
+    and case[4] == torch.float64]
+
+
+@pytest.mark.parametrize(("handedness", "side", "margin", "batch", "dtype", "masked"),
+                         RAYMARCH_MATRIX, ids=lambda x: str(x).replace("torch.", ""))
+def test_compiled_raymarch_equals_torch_reference(handedness, side, margin, batch, dtype,
+                                                  masked):
+    """The compiled ray-march walks the reference's samples: in float64 the same hits
+    exactly; in float32 to float32 rounding (the reference rounds each step, it does not)."""
+    world = _world(handedness, side, batch, dtype)
+    tex = world.tex
+    if masked:  # a hole and a notch: rays pass under empty texels to their next crossing
+        valid = torch.ones_like(tex.displacement, dtype=torch.bool)
+        valid[..., 4:9, 5:11] = False
+        valid[..., :, :2] = False
+        tex = ro.ReliefTexture(tex.color, tex.displacement, mask=valid)
+
+    def render():
+        return ro.render(tex, world.frame, world.cam, method="raymarch", side=side,
+                         margin=margin)
+
+    with engines.forced("compiled"):
+        kernel = render()
+    with engines.forced("torch"):
+        reference = render()
+    if dtype == torch.float64:
+        assert torch.equal(kernel.mask, reference.mask)
+        assert int(kernel.mask.sum()) > 100 * batch
+        seen = kernel.mask.expand_as(kernel.coords)
+        assert float((kernel.coords - reference.coords)[seen].abs().max()) <= 1e-12
+        assert torch.allclose(kernel.depth[kernel.mask], reference.depth[kernel.mask],
+                              rtol=1e-12, atol=0)
+    else:
+        _assert_kernel_equals_reference(kernel, reference, batch, dtype)
 
 
 @pytest.mark.parametrize(("handedness", "side"), [("left", "front"), ("right", "front"),

@@ -13,6 +13,7 @@ import torch
 
 import reliefops as ro
 from reliefops import engines, fragments
+from reliefops.app.demo import demo_frame, demo_texture, orbit_cameras
 from reliefops.engines import mesh_cpu
 from reliefops.ops.projection import relief_projection
 
@@ -47,7 +48,8 @@ def test_cpu_calls_without_gradients_take_the_compiled_engines():
 @pytest.mark.parametrize(("stage", "call", "reason"), [
     ("visibility", {"device": "cuda", "method": "mesh"}, "on cuda"),
     ("visibility", {"method": "mesh", "needs_grad": True}, "gradient"),
-    ("visibility", {"method": "raymarch"}, "no compiled engine"),
+    ("color_batch", {"method": "raymarch", "batch": 4}, "no fused color_batch kernel"),
+    ("reflect", {"method": "raymarch", "shading": "reflect"}, "no fused reflect kernel"),
     ("visibility", {"method": "two_pass"}, "no compiled engine"),
     ("color_batch", {"method": "mesh", "batch": 1}, "one view"),
     ("color_batch", {"method": "mesh", "batch": 4, "backend": "opencv"}, "backend"),
@@ -91,8 +93,8 @@ def test_forcing_compiled_overrides_speed_only_refusals_and_raises_on_the_others
         # ... a primary stage that cannot run is an error naming why
         with pytest.raises(ValueError, match=r"engines.select: `engine` must be a call the "
                                              r"compiled visibility engine can run.*but got "
-                                             r"method='raymarch' has no compiled engine"):
-            engines.select("visibility", device="cpu", method="raymarch")
+                                             r"method='two_pass' has no compiled engine"):
+            engines.select("visibility", device="cpu", method="two_pass")
 
 
 def test_the_environment_variable_forces_an_engine(monkeypatch):
@@ -228,3 +230,24 @@ def test_a_batch_of_textures_in_one_frame_and_camera_gives_a_batch_of_views(meth
                                        rtol=1e-9, atol=1e-9)
     for name in ("coords", "mask", "depth", "displacement", "rays"):
         assert surface[name].shape[0] == 2, name
+
+
+@needs_numba
+def test_compiled_raymarch_is_bit_identical_on_any_thread_count():
+    """One view's rays split across threads: the same bits as on one thread."""
+    tex, frame = demo_texture(32, dtype=torch.float64), demo_frame(dtype=torch.float64)
+    cam = orbit_cameras(1, 2.2, 40.0, (48, 40), dtype=torch.float64)
+    threads = torch.get_num_threads()
+    try:
+        results = []
+        for count in (1, 2, 3):
+            torch.set_num_threads(count)
+            assert engines.select("visibility", device="cpu", method="raymarch").compiled
+            results.append(ro.render(tex, frame, cam, method="raymarch"))
+    finally:
+        torch.set_num_threads(threads)
+    assert int(results[0].mask.sum()) > 300
+    for other in results[1:]:
+        for name in ("mask", "depth", "coords", "color"):
+            assert torch.equal(getattr(other, name).nan_to_num(), getattr(
+                results[0], name).nan_to_num()), name

@@ -53,7 +53,10 @@ __all__ = ["ENGINES", "STAGES", "Choice", "forced", "select"]
 ENGINES = ("torch", "compiled")
 STAGES = ("visibility", "color_batch", "reflect", "grid_mesh", "warp_frame")
 # The render methods with a compiled visibility engine (the others are torch only).
-COMPILED_METHODS = ("mesh", "splat")
+COMPILED_METHODS = ("mesh", "splat", "raymarch")
+# The methods whose compiled kernel also fetches colour or reflects (stages "color_batch",
+# "reflect", fused onto it): the rasterisers, which write the fetch's sampling grid.
+FUSED_METHODS = ("mesh", "splat")
 
 # What forced() set: (engine, the stages it applies to, or None for all).
 _FORCED: contextvars.ContextVar[tuple[str, tuple[str, ...] | None] | None] = (
@@ -132,6 +135,9 @@ def _refusal(stage: str, *, device: str, method: str | None, needs_grad: bool,
                 "arrays)")
     if stage in ("visibility", "color_batch", "reflect") and method not in COMPILED_METHODS:
         return f"method={method!r} has no compiled engine (only {COMPILED_METHODS})"
+    if stage in ("color_batch", "reflect") and method not in FUSED_METHODS:
+        return (f"method={method!r} has no fused {stage} kernel (only {FUSED_METHODS}); "
+                "its fragments are fetched by the torch fetch")
     if stage == "color_batch":
         if shading != "color":
             return f'shading={shading!r} (the fused fetch is for shading="color")'
@@ -186,7 +192,7 @@ def select(stage: str, *, device="cpu", method: str | None = None, needs_grad: b
         kernel (``"color_batch"``, ``"reflect"``) to torch where they cannot run.
 
     Example:
-        >>> select("visibility", device="cpu", method="raymarch").engine
+        >>> select("visibility", device="cpu", method="two_pass").engine
         'torch'
     """
     V.check_choice("engines.select", "stage", stage, STAGES)

@@ -19,7 +19,7 @@ from reliefops.ops.fetch import pixel_rays
 from reliefops.ops.prewarp import _plane_basis, frame_coordinates, viewer_in_front, viewer_sign
 from reliefops.types import Camera, ReliefFrame, ReliefTexture
 
-__all__ = ["raymarch_surface"]
+__all__ = ["raymarch_surface", "march_setup"]
 
 # Rays per chunk: bounds the (steps x rays) working set of the linear search.
 _CHUNK_SAMPLES = 1 << 22
@@ -46,40 +46,17 @@ def _height_at(disp: torch.Tensor, valid: torch.Tensor | None, u: torch.Tensor, 
     return d, inside
 
 
-def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str = "front",
-                     steps_per_texel: float = 2.0, refinements: int = 24
-                     ) -> dict[str, torch.Tensor]:
-    """The first surface point along every pixel's ray, by linear + binary search.
-
-    Convention:
-        The relief is the bilinear, border-clamped height field of ``tex.displacement`` over
-        the quad ``[0, W] x [0, H]`` (texel centres at half integers), with no side walls.
-        A ray hits where it first crosses from the viewer's side of the surface to the other
-        (from above to below for ``side="front"``; from below to above for ``"back"``) over
-        a texel that holds surface.  A ray that enters the relief's box through a side below
-        the surface, or passes under the surface of an empty texel, hits nothing there: it
-        can only hit where it later comes through the surface from the viewer's side.
-        Pixel rays are ``R^T K^-1 (x, y, 1)`` (OpenCV, pixel centres at integers), so the ray
-        parameter at the hit is the camera depth.
-
-    The linear search takes ``ceil(steps_per_texel * max(H, W))`` steps over each ray's
-    segment inside the slab ``0 <= d <= 1`` and the quad (so at least ``steps_per_texel``
-    per texel crossed); features thinner than a step can be missed, as in any relief-mapping
-    shader; ``refinements`` bisection steps then place the crossing.  A camera behind or in
-    the base plane (``h <= 0`` for ``side="front"``) sees nothing, as with every method.
-
-    Args:
-        tex: batch ``B`` or 1 (``mask`` respected: empty texels hold no surface).
-        frame: batch ``B`` or 1.
-        cam: batch ``B`` or 1.
-        side: ``"front"`` or ``"back"``.
-        steps_per_texel: linear-search density.
-        refinements: bisection steps.
+def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
+                steps_per_texel: float) -> dict:
+    """The rays of :func:`raymarch_surface` in the frame's coordinates and the segment of each
+    inside the relief's box; shared by the torch search and the compiled one
+    (:mod:`reliefops.engines.raymarch_cpu`) so both march exactly the same samples.
 
     Returns:
-        dict with ``coords`` ``(B, 2, h, w)`` (source ``(u, v)``, 0 where empty), ``mask``
-        ``(B, 1, h, w)``, ``depth`` ``(B, 1, h, w)`` (+inf where empty) and ``displacement``
-        ``(B, 1, h, w)`` (0 where empty).
+        dict: ``eye`` ``(B, 3)`` and ``delta`` ``(B, 3, N)`` (``p(t) = eye + t delta``, ``t``
+        the camera depth, ``N = h w``), ``t_enter``, ``t_exit``, ``live`` ``(B, N)``,
+        ``fractions`` ``(S + 1,)`` (the linear search's samples along each segment),
+        ``steps`` ``S``, ``sign`` (+1 front, -1 back) and ``batch``; in ``tex``'s dtype.
     """
     op = "render"
     sign = viewer_sign(side)
@@ -125,6 +102,52 @@ def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: 
     # the same way whatever else is in the batch: batched == looped.
     steps = max(8, math.ceil(steps_per_texel * max(height, width)))
 
+    fractions = torch.linspace(0, 1, steps + 1, dtype=dtype, device=device)
+    return {"eye": eye, "delta": delta, "t_enter": t_enter, "t_exit": t_exit, "live": live,
+            "fractions": fractions, "steps": steps, "sign": sign, "batch": batch}
+
+
+def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str = "front",
+                     steps_per_texel: float = 2.0, refinements: int = 24
+                     ) -> dict[str, torch.Tensor]:
+    """The first surface point along every pixel's ray, by linear + binary search.
+
+    Convention:
+        The relief is the bilinear, border-clamped height field of ``tex.displacement`` over
+        the quad ``[0, W] x [0, H]`` (texel centres at half integers), with no side walls.
+        A ray hits where it first crosses from the viewer's side of the surface to the other
+        (from above to below for ``side="front"``; from below to above for ``"back"``) over
+        a texel that holds surface.  A ray that enters the relief's box through a side below
+        the surface, or passes under the surface of an empty texel, hits nothing there: it
+        can only hit where it later comes through the surface from the viewer's side.
+        Pixel rays are ``R^T K^-1 (x, y, 1)`` (OpenCV, pixel centres at integers), so the ray
+        parameter at the hit is the camera depth.
+
+    The linear search takes ``ceil(steps_per_texel * max(H, W))`` steps over each ray's
+    segment inside the slab ``0 <= d <= 1`` and the quad (so at least ``steps_per_texel``
+    per texel crossed); features thinner than a step can be missed, as in any relief-mapping
+    shader; ``refinements`` bisection steps then place the crossing.  A camera behind or in
+    the base plane (``h <= 0`` for ``side="front"``) sees nothing, as with every method.
+
+    Args:
+        tex: batch ``B`` or 1 (``mask`` respected: empty texels hold no surface).
+        frame: batch ``B`` or 1.
+        cam: batch ``B`` or 1.
+        side: ``"front"`` or ``"back"``.
+        steps_per_texel: linear-search density.
+        refinements: bisection steps.
+
+    Returns:
+        dict with ``coords`` ``(B, 2, h, w)`` (source ``(u, v)``, 0 where empty), ``mask``
+        ``(B, 1, h, w)``, ``depth`` ``(B, 1, h, w)`` (+inf where empty) and ``displacement``
+        ``(B, 1, h, w)`` (0 where empty).
+    """
+    rays = march_setup(tex, frame, cam, side, steps_per_texel)
+    sign, batch, steps = rays["sign"], rays["batch"], rays["steps"]
+    dtype, device = tex.dtype, tex.device
+    out_h, out_w = cam.size
+    delta, eye, t_enter, t_exit, live = (rays[k] for k in ("delta", "eye", "t_enter",
+                                                             "t_exit", "live"))
     n_rays = out_h * out_w
     coords = torch.zeros(batch, 2, n_rays, dtype=dtype, device=device)
     depth = torch.full((batch, 1, out_h * out_w), float("inf"), dtype=dtype, device=device)
@@ -142,7 +165,7 @@ def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: 
         def point(t, el=el, dl=dl):
             return el[:, :, None] + t[:, None] * dl  # (B, 3, ...)
 
-        fractions = torch.linspace(0, 1, steps + 1, dtype=dtype, device=device)
+        fractions = rays["fractions"]
         ts = t0[..., None] + (t1 - t0)[..., None] * fractions  # (B, n, S+1)
         p = el[:, :, None, None] + ts[:, None] * dl[..., None]
         surf, _ = _height_at(disp, None, p[:, 0].flatten(1), p[:, 1].flatten(1), all_items)

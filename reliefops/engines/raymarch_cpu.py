@@ -71,45 +71,15 @@ def _holds_surface(valid, b, u, v):
     return valid[b, tv, tu]
 
 
-@njit_inline
-def _chunk_clear(bound, cell, u_a, v_a, u_b, v_b, d_a, d_b, sign):
-    """Whether every sample between two ends of a chunk is surely on the viewer's side:
-    the ray's height over the chunk (linear: its ends bound it) clears the height field's
-    bound (max for the front, min for the back) over every texel the chunk's bilinear reads
-    can touch (the ends' box, one texel wider each side)."""
-    n_cells_v, n_cells_u = bound.shape[1], bound.shape[2]
-    width, height = n_cells_u * cell, n_cells_v * cell
-    u_lo = min(max(int(math.floor(min(u_a, u_b))) - 1, 0), width - 1)
-    u_hi = min(max(int(math.floor(max(u_a, u_b))) + 1, 0), width - 1)
-    v_lo = min(max(int(math.floor(min(v_a, v_b))) - 1, 0), height - 1)
-    v_hi = min(max(int(math.floor(max(v_a, v_b))) + 1, 0), height - 1)
-    if sign > 0:
-        ray = min(d_a, d_b) - 1e-9
-    else:
-        ray = -(max(d_a, d_b) + 1e-9)
-    for cv in range(v_lo // cell, v_hi // cell + 1):
-        for cu in range(u_lo // cell, u_hi // cell + 1):
-            if not ray > bound[0, cv, cu]:
-                return False
-    return True
-
-
 @njit
 def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
-                refinements, coarse, coarse_cell, coarse_len, fine, fine_cell, fine_len,
-                first_ray, last_ray, coords, depth, disp_seen, mask):
-    """Rays ``first_ray .. last_ray - 1`` of every view (``(B, ..., N)`` arrays).
-
-    Chunks of ``coarse_len`` then ``fine_len`` samples that the bound pyramids
-    (``coarse``/``fine``: per view, ``sign``-signed max over cells of ``*_cell`` texels)
-    prove crossing-free are skipped whole; the samples that remain are the reference's,
-    evaluated in its order, so the first crossing found is the reference's."""
+                refinements, first_ray, last_ray, coords, depth, disp_seen, mask):
+    """Rays ``first_ray .. last_ray - 1`` of every view (``(B, ..., N)`` arrays): the
+    reference's samples in its order, so the first crossing found is the reference's."""
     batch = delta.shape[0]
     steps = fractions.shape[0] - 1
     for b in range(batch):
         ex, ey, ez = eye[b, 0], eye[b, 1], eye[b, 2]
-        coarse_b = coarse[b:b + 1]
-        fine_b = fine[b:b + 1]
         for n in range(first_ray, last_ray):
             if not live[b, n]:
                 continue
@@ -120,30 +90,7 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
             u, v = ex + t_prev * dx, ey + t_prev * dy
             gap_prev = sign * (ez + t_prev * dz - _height(disp, b, u, v))
             exists_prev = (not has_mask) or _holds_surface(valid, b, u, v)
-            k = 1
-            while k <= steps:
-                if gap_prev > 0.0:
-                    # Samples k .. k + len - 1 with no crossing among them (and none with
-                    # sample k - 1, whose gap is > 0) are skipped: the last becomes k - 1.
-                    skip = 0
-                    for level in range(2):
-                        length = coarse_len if level == 0 else fine_len
-                        if skip or k + length - 1 > steps:
-                            continue
-                        t_a = t0 + span * fractions[k]
-                        t_b = t0 + span * fractions[k + length - 1]
-                        if _chunk_clear(coarse_b if level == 0 else fine_b,
-                                        coarse_cell if level == 0 else fine_cell,
-                                        ex + t_a * dx, ey + t_a * dy, ex + t_b * dx,
-                                        ey + t_b * dy, ez + t_a * dz, ez + t_b * dz, sign):
-                            skip = length
-                    if skip:
-                        k += skip
-                        t_prev = t0 + span * fractions[k - 1]
-                        if has_mask:
-                            exists_prev = _holds_surface(valid, b, ex + t_prev * dx,
-                                                         ey + t_prev * dy)
-                        continue
+            for k in range(1, steps + 1):
                 t_k = t0 + span * fractions[k]
                 u, v = ex + t_k * dx, ey + t_k * dy
                 gap_k = sign * (ez + t_k * dz - _height(disp, b, u, v))
@@ -166,27 +113,6 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                         mask[b, n] = True
                         break
                 t_prev, gap_prev, exists_prev = t_k, gap_k, exists_k
-                k += 1
-
-
-def _bound_pyramid(disp: np.ndarray, cell: int, sign: float) -> np.ndarray:
-    """``(B, ceil(H / cell), ceil(W / cell))``: per cell of ``cell x cell`` texels the
-    largest height (front) or the negated smallest (back), the border cells padded by
-    repeating the edge texels (so they bound what the clamped reads see)."""
-    batch, height, width = disp.shape
-    rows, cols = -(-height // cell), -(-width // cell)
-    padded = np.pad(disp, ((0, 0), (0, rows * cell - height), (0, cols * cell - width)),
-                    mode="edge")
-    blocks = padded.reshape(batch, rows, cell, cols, cell)
-    bound = blocks.max(axis=(2, 4)) if sign > 0 else -blocks.min(axis=(2, 4))
-    return np.ascontiguousarray(bound, dtype=np.float64)
-
-
-# Chunk lengths (samples) and the pyramid cells they are tested against: a chunk of L
-# samples spans at most L / 2 texels per axis (>= 2 samples per texel), L / 2 + 3 with the
-# bilinear reads and the floor, so it meets at most 2 x 2 cells of this size.
-_COARSE = (32, 32)
-_FINE = (8, 8)
 
 
 def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np.ndarray,
@@ -220,9 +146,7 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
             np.ascontiguousarray(delta, dtype=np.float64),
             np.ascontiguousarray(t_enter, dtype=np.float64),
             np.ascontiguousarray(t_exit, dtype=np.float64), np.ascontiguousarray(live),
-            np.ascontiguousarray(fractions, dtype=np.float64), float(sign), int(refinements),
-            _bound_pyramid(disp, _COARSE[1], sign), _COARSE[1], _COARSE[0],
-            _bound_pyramid(disp, _FINE[1], sign), _FINE[1], _FINE[0])
+            np.ascontiguousarray(fractions, dtype=np.float64), float(sign), int(refinements))
     outputs = (coords, depth, disp_seen, mask)
     threads = max(1, min(int(threads), n_rays))
     if threads == 1:

@@ -141,3 +141,21 @@ def test_time_paired_needs_its_reference():
     with pytest.raises(ValueError, match=r"time_paired: reference 'warpFrame' is not one of "
                                          r"the calls \['op'\]"):
         C.time_paired({"op": lambda: None}, "warpFrame")
+
+
+def test_gpu_check_builds_every_call_and_claims_nothing_without_cuda():
+    """benchmarks/gpu.py's calls run (here on the CPU, tiny) and agree with themselves; with
+    no CUDA device it measures nothing and says so."""
+    import gpu  # noqa: PLC0415  (benchmarks/ is on the path above)
+    calls = gpu._calls(24, 2, "cpu")
+    assert set(calls) == {*(f"render {m}" for m in gpu.METHODS), "render mesh reflect",
+                          "warp_frame"}
+    for call in calls.values():
+        result = call()
+        assert result.color.shape[0] == 2
+        figures = gpu._agreement(result, result)
+        assert figures["iou"] == 1.0 and figures["depth_max_relative"] == 0.0
+    if not torch.cuda.is_available():
+        result = gpu.run(quick=True)
+        assert result["cuda"] is False and result["rows"] == []
+        assert "no CUDA device on this machine, nothing measured" in gpu.report(result)

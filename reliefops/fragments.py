@@ -504,14 +504,14 @@ def _raymarch_compiled(call: _Call) -> Fragments:
         threads=torch.get_num_threads())
     h, w = cam.size
 
-    def image(array: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(array).reshape(batch, -1, h, w)
+    def image(array: np.ndarray, channels: int = 1) -> torch.Tensor:
+        return torch.from_numpy(array).reshape(batch, channels, h, w)
 
     mask_image = image(mask)
     margin = _margin_mask(call, frame, cam)
     if margin is not None:
         mask_image = mask_image & margin
-    return _finish(call, image(coords), image(depth), mask_image, image(displacement))
+    return _finish(call, image(coords, 2), image(depth), mask_image, image(displacement))
 
 
 def _array(tensor: torch.Tensor) -> np.ndarray:

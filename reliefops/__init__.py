@@ -14,8 +14,9 @@ Example:
     True
 """
 
-from reliefops import engines
+from reliefops import budget, engines
 from reliefops._validation import ReliefTypeError, ReliefValueError
+from reliefops.budget import memory_budget, set_memory_budget
 from reliefops.objects import ReliefObject, object_from_mesh, object_from_sdf, render_object
 from reliefops.ops.depth import (
     camera_depth_from_ndc,
@@ -59,6 +60,7 @@ __all__ = [
     "ReliefTypeError",
     "ReliefValueError",
     "RenderResult",
+    "budget",
     "camera_depth_from_ndc",
     "camera_depth_from_window",
     "composite",
@@ -66,6 +68,7 @@ __all__ = [
     "engines",
     "fetch_offset",
     "frame_coordinates",
+    "memory_budget",
     "ndc_depth",
     "object_from_mesh",
     "object_from_sdf",
@@ -76,6 +79,7 @@ __all__ = [
     "render_object",
     "sample_offset_map",
     "sample_texels",
+    "set_memory_budget",
     "visible_surface",
     "warp_frame",
     "window_depth",

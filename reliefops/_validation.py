@@ -160,14 +160,21 @@ def check_choice(op: str, arg: str, value: object, choices: Sequence[object]) ->
 
 
 def check_size(op: str, arg: str, size: object) -> tuple[int, int]:
-    """An image size ``(height, width)`` of positive ints."""
+    """An image size ``(height, width)`` of positive finite integers (``inf``, NaN, ``2.5``,
+    booleans and strings are refused)."""
     try:
-        h, w = (int(s) for s in size)  # type: ignore[union-attr]
-        ok = all(float(s) == int(s) for s in size) and h > 0 and w > 0  # type: ignore[union-attr]
-    except (TypeError, ValueError):
+        values = tuple(size)  # type: ignore[arg-type]
+        ok = len(values) == 2 and not any(isinstance(s, (bool, str, bytes)) for s in values)
+        if ok:
+            # float() first: int(inf) raises OverflowError, float(inf) is finite-checked
+            ok = all(math.isfinite(float(s)) and float(s) == int(s) for s in values)
+        if ok:
+            h, w = (int(s) for s in values)
+            ok = h > 0 and w > 0
+    except (TypeError, ValueError, OverflowError):
         ok = False
     if not ok:
-        fail(op, arg, "a (height, width) pair of positive integers", repr(size))
+        fail(op, arg, "a (height, width) pair of positive finite integers", repr(size))
     return h, w
 
 

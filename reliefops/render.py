@@ -13,6 +13,7 @@ import dataclasses
 import torch
 
 from reliefops import _validation as V
+from reliefops import budget as _budget
 from reliefops import engines
 from reliefops.engines import shade_cpu
 from reliefops.fragments import (
@@ -28,7 +29,14 @@ from reliefops.ops import antialias
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import shading as _shading
 from reliefops.ops.cubemap import cube_atlas
-from reliefops.types import Camera, CubeMap, ReliefFrame, ReliefTexture, RenderResult
+from reliefops.types import (
+    Camera,
+    CubeMap,
+    ReliefFrame,
+    ReliefTexture,
+    RenderResult,
+    _trusted,
+)
 
 __all__ = ["render", "SHADINGS", "EYE_MODES", "RENDER_METHODS", "visible_surface"]
 
@@ -56,6 +64,52 @@ def _repeat_lights(lights, samples: int):
                               for f in dataclasses.fields(light)))
                 for light in (lights if many else [lights])]
     return repeated if many else repeated[0]
+
+
+def _take_views(value, start: int, stop: int, batch: int):
+    """Views ``start:stop`` of a batched render input: tensors (``ndim >= 2``, leading dim
+    ``batch``), the batched tensors of a type (texture, frame, camera, cube map, light), and
+    lists of them; anything of batch 1 (it broadcasts) or unbatched stays as it is."""
+    if isinstance(value, (list, tuple)):
+        return type(value)(_take_views(v, start, stop, batch) for v in value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        parts = [getattr(value, f.name) for f in dataclasses.fields(value)]
+        return _trusted(type(value), *(
+            p[start:stop] if isinstance(p, torch.Tensor) and p.ndim >= 1
+            and p.shape[0] == batch else p for p in parts))
+    if isinstance(value, torch.Tensor) and value.ndim >= 2 and value.shape[0] == batch:
+        return value[start:stop]
+    return value
+
+
+def _render_budget(tex: ReliefTexture, cam: Camera, batch: int, method: str, margin,
+                   shading: str, samples: int) -> int:
+    """Views per render call that fit the memory budget (:mod:`reliefops.budget`): the
+    whole batch when it fits; raises when not even one view (with its sub-pixel samples)
+    fits next to the outputs."""
+    height, width = tex.size
+    if method == "raymarch":
+        texels = 0  # no pre-warp: the ray marcher reads the texture in place
+    elif isinstance(margin, int) and not isinstance(margin, bool) and margin > 0:
+        texels = (height + 2 * margin) * (width + 2 * margin)
+    else:
+        texels = height * width  # "auto" and 0: the texture's own grid (at least)
+    h, w = cam.size
+    return _budget.chunk_for_budget(
+        "render", batch, (h * samples, w), tex.color.shape[1], tex.color.element_size(),
+        lit=shading != "color", prewarp_texels=texels * samples)
+
+
+def _render_in_chunks(chunk: int, batch: int, args: tuple, options: dict) -> RenderResult:
+    """``render`` of a batch too large for the budget at once, ``chunk`` views per call,
+    concatenated (every view is independent of the others, so the result is the same)."""
+    parts = []
+    for start in range(0, batch, chunk):
+        stop = min(start + chunk, batch)
+        parts.append(render(*_take_views(args, start, stop, batch),
+                            **_take_views(options, start, stop, batch)))
+    return RenderResult(*(None if getattr(parts[0], f.name) is None else torch.cat(
+        [getattr(p, f.name) for p in parts]) for f in dataclasses.fields(RenderResult)))
 
 
 def _reflect_kernel_options(tex, env, lights, shading_options) -> dict | None:
@@ -198,6 +252,11 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     op = "render"
     batch = check_inputs(op, tex, frame, cam)
     V.check_choice(op, "samples", samples, antialias.SAMPLES)
+    chunk = _render_budget(tex, cam, batch, method, margin, shading, samples)
+    if chunk < batch:
+        return _render_in_chunks(chunk, batch, (tex, frame, cam), dict(
+            method=method, shading=shading, env=env, eye=eye, lights=lights, margin=margin,
+            backend=backend, side=side, cull=cull, samples=samples, **shading_options))
     if samples > 1:
         # every sub-pixel sample of every view is one more view of the batch (b * S + s)
         out = render(tex.repeat_interleave(samples), frame.repeat_interleave(samples),

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from reliefops import _validation as V
+from reliefops import budget as _budget
 from reliefops import engines
 from reliefops.engines import warp_cpu
 from reliefops.ops import fetch as _fetch
@@ -184,6 +185,11 @@ def warp_frame(
                                "K_dst": K_dst.shape[0]})
     dtype = torch.promote_types(color.dtype, depth.dtype)
     device = color.device
+    # float64 vertex grid and triangles of the source, z-buffer and outputs of the target
+    source_px, target_px = float(batch) * height * width, float(batch) * size[0] * size[1]
+    _budget.check_memory(op, 8 * (_budget.WARP_SOURCE_SCALARS * source_px + (
+        _budget.WARP_TARGET_SCALARS + color.shape[1]) * target_px),
+        f"{batch} frame(s) of {int(height)}x{int(width)} to {size[0]}x{size[1]}")
 
     # -- the vertex grid in the source camera, then in the target ---------------------------
     work = torch.float64  # exact enough that the identity pose lands on the pixel centres

@@ -75,6 +75,7 @@ from reliefops.app.scene import (
     read_toml,
 )
 from reliefops.io import save_depth_png, save_render, write_npz
+from reliefops.io._core import atomic_path, sweep_stale_temporaries
 from reliefops.ops.shading import texel_normals
 from reliefops.render import render
 from reliefops.types import Camera, DirectionalLight, ReliefTexture, RenderResult
@@ -875,7 +876,7 @@ def _run_ray(address: str, spec: DatasetSpec, out: Path, device: str,
 # -- the run: resume, workers, manifest, transforms -------------------------------------------
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = atomic_path(path)  # carries the pid: a killed run's leftover is swept later
     try:
         tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, path)
@@ -905,21 +906,11 @@ def read_manifest(out: Path) -> list[dict[str, Any]]:
     return lines
 
 
-_TEMP = re.compile(r"^\..+\.tmp(\.[A-Za-z0-9]+)?$")
-
-
 def _clean_temporaries(out: Path, folders: Iterable[Path]) -> int:
-    """Delete the temporary files a killed run left (``.name.<pid>-<id>.tmp.ext``)."""
-    removed = 0
-    for folder in {out, *folders}:
-        if not folder.is_dir():
-            continue
-        for entry in folder.iterdir():
-            if entry.is_file() and _TEMP.match(entry.name):
-                with contextlib.suppress(FileNotFoundError):
-                    entry.unlink()
-                    removed += 1
-    return removed
+    """Delete the temporary files a killed run left (``.name.<pid>-<id>.tmp.ext``) whose
+    writer is gone (a concurrent run's live temporaries stay)."""
+    return sum(len(sweep_stale_temporaries(folder, force=True))
+               for folder in {out, *folders} if folder.is_dir())
 
 
 def transforms_json(lines: list[dict[str, Any]]) -> dict[str, Any]:

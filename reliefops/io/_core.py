@@ -5,12 +5,22 @@ the file's :class:`OpenImageIO.ImageSpec`; every failure becomes a :class:`Relie
 naming the path.  Writing goes to a temporary file in the destination's folder and is moved
 over the final name with :func:`os.replace` only once it is complete, so an interrupted or
 failed write never leaves a half-written file under the final name.
+
+Temporary names carry the writer's pid (``.<stem>.<pid>-<id>.tmp<ext>``).  A writer killed
+by SIGKILL (or SIGTERM outside the CLI, which turns SIGTERM into a clean exit) cannot delete
+its temporary, so every writer sweeps the stale temporaries of its target folder, once per
+folder and process every few minutes, before it writes: those whose pid no longer runs and
+those older than a day (a pid the system has since reused).  A live writer's temporary,
+this process's or another's, is never touched.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
+import threading
+import time
 import uuid
 import zipfile
 from collections.abc import Iterator, Mapping, Sequence
@@ -19,10 +29,22 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
+from reliefops import budget as _budget
 from reliefops.io.errors import ReliefIOError
 
 __all__ = ["open_spec", "read_pixels", "write_pixels", "write_npz", "atomic_path",
-           "check_readable"]
+           "check_readable", "sweep_stale_temporaries", "TEMP_NAME"]
+
+# The temporary names of atomic_path (and of every other atomic writer of reliefops).
+TEMP_NAME = re.compile(r"^\.(?P<stem>.*)\.(?P<pid>[0-9]+)-(?P<token>[0-9a-f]{8})"
+                       r"\.tmp(?P<suffix>\.[A-Za-z0-9]+)?$")
+# A temporary this old is stale whatever its pid says: the pid may have been reused.
+STALE_AFTER_S = 24 * 3600
+# A folder is swept at most this often per process (a dataset writes thousands of files
+# into one folder: listing it before every write would cost more than the writes).
+SWEEP_EVERY_S = 600.0
+_swept: dict[str, float] = {}
+_swept_lock = threading.Lock()
 
 _NP_TO_OIIO = {
     np.dtype(np.uint8): oiio.UINT8,
@@ -96,9 +118,52 @@ def read_pixels(path: str | os.PathLike, native: bool = False,
 
 def atomic_path(path: str | os.PathLike) -> Path:
     """A fresh temporary name beside ``path`` that keeps its extension (OpenImageIO picks
-    the file format from the extension)."""
+    the file format from the extension) and carries this process's pid."""
     path = Path(path)
     return path.with_name(f".{path.stem}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+
+
+def _pid_running(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, OSError):
+        return True  # it exists (another user's), or we cannot tell: keep the file
+    return True
+
+
+def sweep_stale_temporaries(folder: str | os.PathLike, force: bool = False) -> list[Path]:
+    """Delete the stale temporaries (see the module docstring) in ``folder``; returns them.
+
+    Args:
+        folder: the folder to sweep (not its subfolders).
+        force: sweep even if this process swept the folder a moment ago.
+    """
+    folder = Path(folder)
+    key = os.path.abspath(folder)
+    now = time.time()
+    with _swept_lock:
+        if not force and now - _swept.get(key, -SWEEP_EVERY_S) < SWEEP_EVERY_S:
+            return []
+        _swept[key] = now
+    removed = []
+    with contextlib.suppress(OSError):
+        with os.scandir(folder) as entries:
+            for entry in entries:
+                match = TEMP_NAME.match(entry.name)
+                if match is None or not entry.is_file(follow_symlinks=False):
+                    continue
+                with contextlib.suppress(OSError):
+                    age = now - entry.stat(follow_symlinks=False).st_mtime
+                    pid = int(match.group("pid"))
+                    live = pid == os.getpid() or _pid_running(pid)
+                    if age > STALE_AFTER_S or not live:
+                        os.unlink(entry.path)
+                        removed.append(Path(entry.path))
+    return removed
 
 
 def _set_attribute(spec: oiio.ImageSpec, name: str, value) -> None:
@@ -136,6 +201,10 @@ def write_pixels(path: str | os.PathLike, pixels: np.ndarray,
         raise ReliefIOError(path, f"folder {str(path.parent)!r} does not exist",
                             "create it first, e.g. with --out pointing at an existing folder")
     height, width, channels = pixels.shape
+    _budget.check_memory("write_pixels", float(pixels.nbytes) * _budget.WRITER_COPIES,
+                         f"{path.name}: {width}x{height}, {channels} channel(s) of "
+                         f"{pixels.dtype}")
+    sweep_stale_temporaries(path.parent)
     tmp = atomic_path(path)
     out = oiio.ImageOutput.create(str(tmp))
     if out is None:
@@ -195,13 +264,17 @@ def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Path
     if not path.parent.exists():
         raise ReliefIOError(path, f"folder {str(path.parent)!r} does not exist",
                             "create it first")
+    arrays = {name: np.asanyarray(array) for name, array in arrays.items()}
+    _budget.check_memory("write_npz", float(sum(a.nbytes for a in arrays.values())),
+                         f"{path.name}: {len(arrays)} array(s)")
+    sweep_stale_temporaries(path.parent)
     tmp = atomic_path(path)
     try:
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as archive:
             for name, array in arrays.items():
                 with archive.open(zipfile.ZipInfo(f"{name}.npy", _ZIP_EPOCH), "w",
                                   force_zip64=True) as member:
-                    np.lib.format.write_array(member, np.asanyarray(array),
+                    np.lib.format.write_array(member, array,
                                               allow_pickle=False)
         os.replace(tmp, path)
     except BaseException as err:

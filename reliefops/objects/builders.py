@@ -14,6 +14,7 @@ from collections.abc import Callable
 import torch
 
 from reliefops import _validation as V
+from reliefops import budget as _budget
 from reliefops.objects.box import _AXIS_OF_FACE, ReliefObject, face_axes, face_directions
 from reliefops.ops.raster import rasterize_triangles
 from reliefops.types import ReliefTexture, _as_tensor
@@ -42,7 +43,11 @@ def _box_tensors(op: str, center, half_extents, rotation, dtype) -> tuple[torch.
 def _face_size(op: str, resolution) -> tuple[int, int]:
     if isinstance(resolution, int) and not isinstance(resolution, bool):
         resolution = (resolution, resolution)
-    return V.check_size(op, "resolution", resolution)
+    size = V.check_size(op, "resolution", resolution)
+    # six faces of float64 rays, samples and attributes per texel
+    _budget.check_memory(op, 6.0 * size[0] * size[1] * _budget.OBJECT_TEXEL_BYTES,
+                         f"six faces of {size[0]}x{size[1]} texels")
+    return size
 
 
 def _face_rays(center, half, rotation, size) -> tuple[torch.Tensor, ...]:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from reliefops import _validation as V
+from reliefops import budget as _budget
 from reliefops.ops._splat import splat_warp
 from reliefops.ops._two_pass import two_pass_warp
 from reliefops.ops.projection import IN_PLANE_HEIGHT
@@ -394,6 +395,10 @@ def offset_map(tex: ReliefTexture, frame: ReliefFrame, camera_center: torch.Tens
     prewarped = torch.where(valid, prewarped, torch.zeros_like(prewarped))
     u0, v0, u1, v1 = prewarp_domain(prewarped, valid, tex.size, margin, visible_box)
     size = (v1 - v0, u1 - u0)
+    # "auto" grows the domain up to 5 x 5 the texture: known only now, before the maps.
+    _budget.check_memory("offset_map", float(batch) * size[0] * size[1] * (
+        _budget.PREWARP_WORK_SCALARS * coords.element_size()),
+        f"{batch} view(s) of a {size[0]}x{size[1]} pre-warp domain (margin={margin!r})")
     # Grid space of the map: cell (y, x) centre at (u0 + x + 0.5, v0 + y + 0.5) -> (x, y).
     shift = torch.tensor([u0 + 0.5, v0 + 0.5], dtype=dtype, device=device)[None, :, None, None]
     grid_positions = prewarped - shift

@@ -1,22 +1,37 @@
 """The ``reliefops`` command line: ``demo``, ``render SCENE.toml``, ``dataset SPEC.toml`` and
 ``info FILE``.
 
-Every command takes ``--device`` (``cpu``, ``cuda``, ``cuda:1`` ...) and ``--threads`` (torch
-CPU threads).  Errors the user can fix (a missing file, a bad scene key, an unreadable image)
-print one line on stderr, ``reliefops: error: ...`` (a bad dataset spec: one such line per
-problem, all of them), and exit with status 2; no traceback.
+Every command takes ``--device`` (``cpu``, ``cuda``, ``cuda:1`` ...), ``--threads`` (torch
+CPU threads), ``--memory-budget`` (``4GiB``, ``50%``, ``off``: see :mod:`reliefops.budget`)
+and ``--debug``.
+
+Exit status (docs/errors.md):
+
+* 0: done.
+* 2: an error the user can fix (a missing file, a bad scene key, an unreadable image, an
+  output folder that is a file, a request past the memory budget): one line on stderr,
+  ``reliefops: error: ...`` naming the file and key (a bad dataset spec: one such line per
+  problem, all of them); no traceback.  Nothing has been written.
+* 1: an internal error (a bug): one line, ``reliefops: internal error: ...``, and the hint
+  to rerun with ``--debug``, which prints the traceback as well.
+* 130: interrupted (Ctrl-C); 143: terminated (SIGTERM).  Temporary files are removed.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import signal
 import sys
-from pathlib import Path
+import traceback
 
 import torch
 
 from reliefops import __version__
+from reliefops import budget as _budget
 from reliefops._validation import ReliefTypeError, ReliefValueError
+from reliefops.app import _output
 from reliefops.app.dataset import DatasetError, parse_dataset, run_dataset
 from reliefops.app.demo import run_demo
 from reliefops.app.scene import SceneError, load_scene, parse_scene, render_scene
@@ -25,6 +40,13 @@ from reliefops.io import ReliefIOError, describe
 __all__ = ["main", "build_parser"]
 
 EXIT_USAGE = 2
+EXIT_INTERNAL = 1
+EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+
+# The errors a user can fix: printed as one line, exit status 2.
+USER_ERRORS = (SceneError, ReliefIOError, ReliefValueError, ReliefTypeError, ValueError,
+               MemoryError)
 
 
 def _common(top: bool) -> argparse.ArgumentParser:
@@ -36,6 +58,15 @@ def _common(top: bool) -> argparse.ArgumentParser:
                        help="torch device to render on: cpu (default), cuda, cuda:1, ...")
     group.add_argument("--threads", type=int, default=None if top else argparse.SUPPRESS,
                        metavar="N", help="torch CPU threads (default: torch's choice)")
+    group.add_argument("--memory-budget", default=None if top else argparse.SUPPRESS,
+                       metavar="SIZE",
+                       help="refuse requests estimated to need more memory: bytes (4GiB, "
+                            "500MB), a percentage of the available memory (50%%) or off "
+                            f"(default: ${_budget.ENV_VAR}, else "
+                            f"{round(_budget.DEFAULT_FRACTION * 100)}%% of the available memory)")
+    group.add_argument("--debug", action="store_true",
+                       default=False if top else argparse.SUPPRESS,
+                       help="print the traceback of an error")
     return common
 
 
@@ -133,13 +164,16 @@ def _setup(args) -> None:
         raise ValueError(f"--device {args.device}: CUDA is not available in this torch build "
                          "(use --device cpu)")
     args.device = device
+    if args.memory_budget is not None:
+        _budget.parse_bytes(args.memory_budget, "--memory-budget")
 
 
 def _cmd_demo(args) -> int:
     if args.views < 1 or args.size < 16:
         raise ValueError(f"--views must be >= 1 and --size >= 16, but got --views {args.views} "
                          f"--size {args.size}")
-    paths = run_demo(Path(args.out), views=args.views, size=args.size,
+    out = _output.check_output_folder(args.out, "--out")
+    paths = run_demo(out, views=args.views, size=args.size,
                      with_object=not args.no_object, progress=not args.quiet,
                      device=args.device)
     for path in paths:
@@ -149,13 +183,17 @@ def _cmd_demo(args) -> int:
 
 def _cmd_render(args) -> int:
     spec = parse_scene(args.scene)
+    if args.out is not None:
+        _output.check_output_folder(args.out, "--out")
+    else:
+        _output.check_output_folder(spec.output["dir"], f"{spec.path}: [output]: key 'dir'")
     if args.check:
         views = sum(c.pose.get("views", 1) for c in spec.cameras)
         print(f"{args.scene}: ok ({len(spec.reliefs)} relief(s), {len(spec.objects)} "
               f"object(s), {views} view(s))")
         return 0
     scene = load_scene(spec, device=args.device)
-    for path in render_scene(scene, args.out, progress=not args.quiet):
+    for path in render_scene(scene, args.out, progress=not args.quiet, where="--out"):
         print(path)
     return 0
 
@@ -169,7 +207,8 @@ def _cmd_dataset(args) -> int:
     if args.out is None:
         raise ValueError("reliefops dataset: --out DIR is required (the output folder), but "
                          "got none (add --out DIR, or --check to validate only)")
-    summary = run_dataset(spec, args.out, workers=args.workers, batch=args.batch,
+    out = _output.check_output_folder(args.out, "--out")
+    summary = run_dataset(spec, out, workers=args.workers, batch=args.batch,
                           overwrite=args.overwrite, progress=not args.quiet,
                           device=args.device, ray_address=args.ray)
     print(f"{summary.out}: {summary.total} view(s), {summary.rendered} rendered, "
@@ -183,28 +222,92 @@ def _cmd_info(args) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _memory_budget(value: str | None):
+    """The command's budget: in the environment too, so that worker processes (the
+    dataset's) inherit it."""
+    if value is None:
+        yield
+        return
+    before = os.environ.get(_budget.ENV_VAR)
+    os.environ[_budget.ENV_VAR] = value
+    try:
+        with _budget.memory_budget(value):
+            yield
+    finally:
+        if before is None:
+            os.environ.pop(_budget.ENV_VAR, None)
+        else:
+            os.environ[_budget.ENV_VAR] = before
+
+
+class _Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that writers delete their temporaries."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated
+
+
+@contextlib.contextmanager
+def _sigterm_cleans_up():
+    try:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split())  # one line, whatever the source
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit status (0 ok, 2 a user error)."""
+    """Run the command line; returns the exit status (0 ok, 2 a user error, 1 an internal
+    error; see the module docstring)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE
+    debug = getattr(args, "debug", False)
     try:
-        _setup(args)
-        return {"demo": _cmd_demo, "render": _cmd_render, "dataset": _cmd_dataset,
-                "info": _cmd_info}[args.command](args)
+        with _sigterm_cleans_up():
+            _setup(args)
+            with _memory_budget(args.memory_budget):
+                return {"demo": _cmd_demo, "render": _cmd_render, "dataset": _cmd_dataset,
+                        "info": _cmd_info}[args.command](args)
     except DatasetError as err:
+        if debug:
+            traceback.print_exc()
         for line in err.errors:
             print(f"reliefops: error: {' '.join(line.split())}", file=sys.stderr)
         return EXIT_USAGE
-    except (SceneError, ReliefIOError, ReliefValueError, ReliefTypeError, ValueError) as err:
-        message = " ".join(str(err).split())  # one line, whatever the source
+    except USER_ERRORS as err:
+        if debug:
+            traceback.print_exc()
+        message = _one_line(err)
+        if isinstance(err, MemoryError):
+            message = (f"out of memory ({message or 'the allocation failed'}); make the "
+                       "request smaller or lower --memory-budget so it is refused earlier")
         print(f"reliefops: error: {message}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("reliefops: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except _Terminated:
+        print("reliefops: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
+    except Exception as err:  # a bug: short by default, the traceback on request
+        if debug:
+            traceback.print_exc()
+        print(f"reliefops: internal error: {type(err).__name__}: {_one_line(err)[:300]}"
+              + ("" if debug else " (rerun with --debug for the traceback)"), file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -55,6 +55,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from reliefops import budget as _budget
 from reliefops._validation import fail
 from reliefops.app.demo import demo_frame, orbit_cameras
 from reliefops.app.scene import (
@@ -105,6 +106,9 @@ _RANDOM_ONLY = ("azimuth_deg", "roll_deg", "jitter")
 _ORBIT_ONLY = ("axis", "start_deg", "sweep_deg")
 _LIGHTS_KEYS = {"count", "elevation_deg", "azimuth_deg", "intensity", "color"}
 # Names become file names: one plain path component, nothing that could climb out of DIR.
+# procedural_texture's float64 working arrays per texel (coordinates, noise octaves,
+# colour, displacement, gradients)
+PROCEDURAL_TEXEL_BYTES = 256
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -273,7 +277,11 @@ def _size(r: _Reader) -> tuple[int, int]:
                                   for s in value):
         r.fail("size", f"must be [height, width] in pixels (two positive integers), but got "
                f"{value!r}")
-    return int(value[0]), int(value[1])
+    size = int(value[0]), int(value[1])
+    # one lit float32 view: a request past the budget is refused before anything is written
+    r.fits("size", "render", sum(_budget.render_estimate(1, size, 3, 4, lit=True)),
+           f"one view of {size[0]}x{size[1]}")
+    return size
 
 
 def _textures(path: Path, ds: _Reader, errors: _Errors) -> list[TextureSource]:
@@ -325,6 +333,9 @@ def _textures(path: Path, ds: _Reader, errors: _Errors) -> list[TextureSource]:
         count = errors.take(lambda: proc.integer("count", default=4, minimum=1), 0)
         seed = errors.take(lambda: proc.integer("seed", default=0, minimum=0), 0)
         size = errors.take(lambda: proc.integer("size", default=64, minimum=4), 64)
+        errors.take(lambda: proc.fits("size", "procedural_texture",
+                                      float(size) ** 2 * PROCEDURAL_TEXEL_BYTES,
+                                      f"a {size}x{size} texture"))
         sources += [TextureSource(f"procedural_{k:04d}", seed=seed + k, size=size)
                     for k in range(count or 0)]
     return sources

@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from reliefops import budget as _budget
 from reliefops.io import save_cubemap, save_object, save_relief, save_render, write_image
 from reliefops.objects import ReliefObject, object_from_sdf, render_object
 from reliefops.ops.cubemap import face_directions
@@ -23,7 +24,8 @@ from reliefops.render import render
 from reliefops.types import Camera, CubeMap, DirectionalLight, ReliefFrame, ReliefTexture
 
 __all__ = ["demo_texture", "demo_frame", "demo_environment", "demo_object", "demo_lights",
-           "orbit_cameras", "intrinsics", "environment_background", "sky", "run_demo", "UP"]
+           "orbit_cameras", "intrinsics", "environment_background", "sky", "run_demo", "UP",
+           "check_demo_budget"]
 
 UP = (0.0, -1.0, 0.0)
 
@@ -191,6 +193,21 @@ def environment_background(env: CubeMap, cam: Camera) -> torch.Tensor:
     return env.sample(rays.reshape(-1, 3, h, w))
 
 
+def check_demo_budget(views: int, size: int, texture_size: int = 128,
+                      with_object: bool = True) -> None:
+    """Refuse a demo whose peak memory is past the budget (:mod:`reliefops.budget`), before
+    anything is built or written: one render call of two lit views, the backdrop and the
+    composite of them, and the contact strip of every view (``views x 3 x size^2``)."""
+    outputs, working = _budget.render_estimate(2, (size, size), 3, 4, lit=True,
+                                               prewarp_texels=texture_size**2)
+    strip = 2.0 * views * 3 * size * size * 4  # the strip's images and their concatenation
+    backdrop = 2.0 * 2 * 3 * size * size * 4
+    estimate = outputs + working + strip + backdrop
+    if with_object:
+        estimate += 6.0 * 48**2 * _budget.OBJECT_TEXEL_BYTES
+    _budget.check_memory("demo", estimate, f"{views} view(s) of {size}x{size}")
+
+
 def run_demo(out_dir, views: int = 6, size: int = 256, texture_size: int = 128,
              with_object: bool = True, progress: bool = True, device="cpu") -> list:
     """Render the built-in scene and write its files; returns the paths written.
@@ -205,6 +222,7 @@ def run_demo(out_dir, views: int = 6, size: int = 256, texture_size: int = 128,
     relief EXR with its frame), the object (``demo_object.exr``) and the environment
     (``demo_environment.png``, a horizontal cross): inputs for your own scene files.
     """
+    check_demo_budget(views, size, texture_size, with_object)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tex = demo_texture(texture_size).to(device)

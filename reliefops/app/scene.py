@@ -40,7 +40,9 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
+from reliefops import budget as _budget
 from reliefops._validation import ReliefTypeError, ReliefValueError
+from reliefops.app import _output
 from reliefops.app.demo import (
     demo_environment,
     demo_frame,
@@ -213,6 +215,24 @@ class _Reader:
                           f"scene file's folder {self.path.parent}")
         return resolved
 
+    def fits(self, key: str, op: str, estimate: float, what: str) -> None:
+        """Fail naming ``key`` when ``estimate`` bytes exceed the memory budget."""
+        try:
+            _budget.check_memory(op, estimate, what)
+        except ReliefValueError as err:
+            self.fail(key, f"is too large: {err}")
+
+    def name_part(self, key: str, default: str) -> str:
+        """A string that becomes part of file names: no separators, '..', NUL, control
+        characters or leading dot."""
+        value = self.get(key, str, default)
+        reason = _output.bad_name_reason(value)
+        if reason is not None:
+            self.fail(key, f"must be a plain file name without separators, '..', NUL, "
+                      f"control characters or a leading dot (it names files inside the "
+                      f"output folder); it {reason}, but got {value!r}")
+        return value
+
     def table_of(self, key: str, allowed: set[str]) -> _Reader | None:
         value = self.get(key, dict)
         if value is None:
@@ -297,13 +317,16 @@ def _intrinsics(r: _Reader, size: tuple[int, int]) -> list[list[float]]:
 
 def _camera(path: Path, index: int, table: dict) -> CameraSpec:
     r = _Reader(path, f"[[camera]] #{index + 1}", table, _CAMERA_KEYS)
-    name = r.get("name", str, f"camera{index + 1}")
+    name = r.name_part("name", f"camera{index + 1}")
     size_list = r.get("size", list, required=True)
     if (len(size_list) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0
                                        for s in size_list)):
         r.fail("size", f"must be [height, width] in pixels (two positive integers), "
                f"but got {size_list!r}")
     size = (int(size_list[0]), int(size_list[1]))
+    # one view, lit, in float32 (the smallest a render of this size can need)
+    r.fits("size", "render", sum(_budget.render_estimate(1, size, 3, 4, lit=True)),
+           f"one view of {size[0]}x{size[1]}")
     K = _intrinsics(r, size)
     ways = [w for w in ("eye", "R", "rvec", "orbit") if r.has(w)]
     if len(ways) != 1:
@@ -451,6 +474,11 @@ def parse_render_table(path: Path, top: _Reader, have_lights: bool,
     margin = render_r.get("margin", (str, int), "auto")
     if margin != "auto" and (isinstance(margin, str) or margin < 0):
         render_r.fail("margin", f"must be \"auto\" or a non-negative integer, but got {margin!r}")
+    if margin != "auto":
+        # the pre-warp domain of the smallest texture (1 x 1) grown by the margin
+        render_r.fits("margin", "render", float(2 * margin + 1) ** 2
+                      * _budget.PREWARP_WORK_SCALARS * 4,
+                      f"a pre-warp domain of at least {2 * margin + 1}^2 texels")
     render_opts = {
         "method": render_r.choice("method", RENDER_METHODS, "mesh"),
         "shading": render_r.choice("shading", SHADINGS, "color"),
@@ -515,9 +543,13 @@ def parse_scene(path: str | os.PathLike) -> SceneSpec:
         if len(sources) != 1:
             r.fail(None, "needs exactly one source: file (an object EXR from "
                    "reliefops.io.save_object) or builtin = \"demo\"")
+        resolution = r.integer("resolution", 48, minimum=4)
+        r.fits("resolution", "object_from_sdf",
+               6.0 * resolution**2 * _budget.OBJECT_TEXEL_BYTES,
+               f"six faces of {resolution}x{resolution} texels")
         objects.append(ObjectSpec(r.get("name", str, f"object{i + 1}"), r.file("file"),
                                   r.choice("builtin", ("demo",), "demo") if r.has("builtin")
-                                  else None, r.integer("resolution", 48, minimum=4)))
+                                  else None, resolution))
     if not reliefs and not objects:
         top.fail(None, "has nothing to render", "add a [[relief]] or an [[object]] table")
     cameras = [_camera(path, i, t) for i, t in enumerate(_as_list(path, data, "camera"))]
@@ -548,10 +580,11 @@ def parse_scene(path: str | os.PathLike) -> SceneSpec:
         background = out_r.vector("background")
     if background == "environment" and environment is None:
         out_r.fail("background", "\"environment\" needs an [environment] table")
-    name = out_r.get("name", str, "view")
-    if not name or any(c in name for c in "/\\"):
-        out_r.fail("name", f"must be a plain file-name prefix, but got {name!r}")
+    name = out_r.name_part("name", "view")
     dir_value = out_r.get("dir", str, None)
+    if dir_value is not None and ("\0" in dir_value or not dir_value):
+        out_r.fail("dir", f"must be a folder path without NUL characters, but got "
+                   f"{dir_value!r}")
     output = {
         "dir": (path.parent / dir_value) if dir_value else path.parent / f"{path.stem}_out",
         "name": name,
@@ -696,8 +729,106 @@ def _slice_result(result, k: int):
                         part(result.coords), part(result.normal), part(result.face))
 
 
+def _box_corners(frame) -> torch.Tensor:
+    """``(B, 8, 3)`` world corners of a relief frame's volume (base quad to ``height``)."""
+    f = frame.to(dtype=torch.float64, device="cpu")
+    steps = torch.tensor([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)],
+                         dtype=torch.float64)
+    axes = torch.stack([f.u_axis, f.v_axis, f.height], dim=1).expand(
+        max(f.origin.shape[0], f.u_axis.shape[0], f.v_axis.shape[0], f.height.shape[0]), 3, 3)
+    return f.origin[:, None, :] + steps @ axes
+
+
+def _object_corners(obj) -> torch.Tensor:
+    """``(B, 8, 3)`` world corners of a relief object's box."""
+    signs = torch.tensor([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)],
+                         dtype=torch.float64)
+    center = obj.center.detach().to(device="cpu", dtype=torch.float64).reshape(-1, 3)
+    half = obj.half_extents.detach().to(device="cpu", dtype=torch.float64).reshape(-1, 3)
+    rotation = obj.rotation.detach().to(device="cpu", dtype=torch.float64).reshape(-1, 3, 3)
+    local = signs[None] * half[:, None, :]
+    return center[:, None, :] + local @ rotation.transpose(-1, -2)
+
+
+def _depth_range(scene: Scene, cams) -> tuple[float, float] | None:
+    """The nearest and farthest camera z (in front of the cameras) any corner of what the
+    scene draws can have in ``cams``: every drawn depth lies in it."""
+    corners = [_box_corners(frame) for _, _, frame in scene.reliefs]
+    corners += [_object_corners(obj) for _, obj in scene.objects]
+    R = cams.R.detach().to(device="cpu", dtype=torch.float64)
+    t = cams.t.detach().to(device="cpu", dtype=torch.float64)
+    zs = []
+    for points in corners:
+        # (cams, points): z = R[2] . X + t[2], every corner against every camera
+        pts = points.reshape(-1, 3)
+        zs.append(R[:, 2, :] @ pts.T + t[:, 2:3])
+    z = torch.cat(zs, dim=1)
+    z = z[z > 0]
+    return (float(z.min()), float(z.max())) if z.numel() else None
+
+
+def _check_depth_scale(scene: Scene, where: str) -> None:
+    """Refuse a ``depth_scale`` at which the scene's depths cannot fit a 16-bit PNG, before
+    anything is rendered or written (from the bounds of what is drawn: the farthest point
+    of a relief's volume or an object's box must fit)."""
+    scale = scene.spec.output["depth_scale"]
+    for cam_name, cams in scene.cameras:
+        bounds = _depth_range(scene, cams)
+        if bounds is None:
+            continue
+        _, far = bounds
+        if far * scale > 65535:
+            raise SceneError(f"{where}: key 'depth_scale': must be at most {65535 / far:.6g} "
+                             f"so the farthest depth {far:.6g} camera {cam_name!r} can see "
+                             f"fits in a 16-bit depth PNG, but got {scale!r}")
+
+
+def _check_chunk_depths(result, scale: float, where: str) -> None:
+    """The rendered depths of one chunk fit ``depth_scale`` (checked before the chunk's
+    files are written); save_depth_png's own rules, named by the scene key."""
+    z = result.depth.detach().to(device="cpu", dtype=torch.float64)
+    valid = torch.isfinite(z) & (z != 0)
+    if not bool(valid.any()):
+        return
+    lo, hi = float(z[valid].min()), float(z[valid].max())
+    if hi * scale > 65535:
+        raise SceneError(f"{where}: key 'depth_scale': must be at most {65535 / hi:.6g} so "
+                         f"the largest depth {hi:.6g} fits in 16 bits, but got {scale!r}")
+    if lo * scale < 0.5:
+        raise SceneError(f"{where}: key 'depth_scale': must be at least {0.5 / lo:.6g} so the "
+                         f"smallest depth {lo:.6g} does not round to 0 (0 means empty), but "
+                         f"got {scale!r}")
+
+
+def _check_render_budget(scene: Scene, chunk: int, lit: bool) -> None:
+    """Every camera's chunk of views must fit the memory budget, for every relief and
+    object at once (they are z-composited), before anything is written."""
+    spec = scene.spec
+    for i, (cam_name, cams) in enumerate(scene.cameras):
+        views = min(chunk, cams.batch)
+        layers = [(tex.size, tex.color.shape[1], tex.color.element_size())
+                  for _, tex, _ in scene.reliefs]
+        layers += [(obj.faces[0].size, obj.faces[0].color.shape[1],
+                    obj.faces[0].color.element_size()) for _, obj in scene.objects]
+        total = 0.0
+        margin = spec.render["margin"]
+        for (th, tw), channels, itemsize in layers:
+            grow = 2 * margin if isinstance(margin, int) else 0
+            outputs, working = _budget.render_estimate(
+                views, cams.size, channels, itemsize, lit, (th + grow) * (tw + grow))
+            total += outputs + working  # the layers' results are all held to composite
+        try:
+            _budget.check_memory("render", total, f"{views} view(s) of {cams.size[0]}x"
+                                 f"{cams.size[1]} per chunk of camera {cam_name!r}, "
+                                 f"{len(layers)} layer(s)")
+        except ReliefValueError as err:
+            raise SceneError(f"{spec.path}: [[camera]] #{i + 1}: key 'size': is too large: "
+                             f"{err}") from None
+
+
 def render_scene(scene: Scene, out_dir: str | os.PathLike | None = None,
-                 progress: bool = True, chunk: int = 4) -> list[Path]:
+                 progress: bool = True, chunk: int = 4, where: str | None = None
+                 ) -> list[Path]:
     """Render every camera's views of every relief and object, z-composited into one image
     per view, and write the requested formats.
 
@@ -705,17 +836,47 @@ def render_scene(scene: Scene, out_dir: str | os.PathLike | None = None,
     background), ``.exr`` (colour, A = mask, Z = camera depth, coords) and
     ``_depth.png`` (16-bit, ``round(z * depth_scale)``, 0 = empty).
 
+    Everything is checked before the first file is written: the output folder (a folder or
+    a new one in an existing folder), every file name (inside the folder), the memory
+    budget of every camera's chunk of views and the depth scale against the depths the
+    cameras can see.
+
+    Args:
+        scene: a loaded scene.
+        out_dir: the output folder (default: the scene's ``[output] dir``).
+        progress: show a progress bar.
+        chunk: views per render call.
+        where: how errors name ``out_dir`` (the CLI: ``"--out"``).
+
     Returns:
         The paths written, in order.
+
+    Raises:
+        SceneError: any of the checks above, naming the file and key.
     """
     spec = scene.spec
-    out = Path(out_dir) if out_dir is not None else spec.output["dir"]
-    out.mkdir(parents=True, exist_ok=True)
+    if out_dir is None:
+        out_where = f"{spec.path}: [output]: key 'dir'"
+        out = _output.check_output_folder(spec.output["dir"], out_where)
+    else:
+        out_where = where or f"output folder {os.fspath(out_dir)!r}"
+        out = _output.check_output_folder(out_dir, out_where)
     options = dict(method=spec.render["method"], shading=spec.render["shading"],
                    eye=spec.render["eye"], margin=spec.render["margin"],
                    backend=spec.render["backend"])
     if spec.render["shading"] != "color":
         options.update(env=scene.env, lights=scene.lights or None, **spec.shading_options)
+    stems = {}
+    for i, (cam_name, cams) in enumerate(scene.cameras):
+        for k in range(cams.batch):
+            name = f"{spec.output['name']}_{cam_name}_{k:03d}"
+            stems[cam_name, k] = _output.confined(
+                out, name, f"{spec.path}: [[camera]] #{i + 1}: key 'name'")
+    _check_render_budget(scene, chunk, spec.render["shading"] != "color")
+    output_where = f"{spec.path}: [output]"
+    if "depth_png" in spec.output["formats"]:
+        _check_depth_scale(scene, output_where)
+    _output.make_output_folder(out, out_where)
     total = sum(cam.batch for _, cam in scene.cameras)
     written: list[Path] = []
     with tqdm(total=total, desc="render", unit="view", disable=not progress or total < 2,
@@ -730,10 +891,11 @@ def render_scene(scene: Scene, out_dir: str | os.PathLike | None = None,
                 if scene.objects:
                     results += [render_object(obj, cam, **options) for _, obj in scene.objects]
                 result = results[0] if len(results) == 1 else composite_results(results)
+                if "depth_png" in spec.output["formats"]:
+                    _check_chunk_depths(result, spec.output["depth_scale"], output_where)
                 for k in range(stop - start):
-                    stem = out / f"{spec.output['name']}_{cam_name}_{start + k:03d}"
-                    written += _write_view(stem, _slice_result(result, k), spec.output,
-                                           scene.env, _slice_camera(cam, k, k + 1))
+                    written += _write_view(stems[cam_name, start + k], _slice_result(result, k),
+                                           spec.output, scene.env, _slice_camera(cam, k, k + 1))
                     bar.update(1)
     return written
 

@@ -72,6 +72,8 @@ def _take_views(value, start: int, stop: int, batch: int):
     lists of them; anything of batch 1 (it broadcasts) or unbatched stays as it is."""
     if isinstance(value, (list, tuple)):
         return type(value)(_take_views(v, start, stop, batch) for v in value)
+    if isinstance(value, dict):
+        return {k: _take_views(v, start, stop, batch) for k, v in value.items()}
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         parts = [getattr(value, f.name) for f in dataclasses.fields(value)]
         return _trusted(type(value), *(

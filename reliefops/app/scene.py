@@ -80,6 +80,8 @@ __all__ = ["SceneError", "SceneSpec", "parse_scene", "load_scene", "render_scene
            "parse_environment_table"]
 
 FORMATS = ("png", "jpg", "exr", "depth_png")
+# how each format's file name ends after the view's stem (see _write_view)
+_FORMAT_ENDINGS = {"png": ".png", "jpg": ".jpg", "exr": ".exr", "depth_png": "_depth.png"}
 LAYOUTS = ("auto", "hcross", "vcross", "faces", "latlong")
 SHADING_OPTIONS = ("reflectivity", "fresnel", "ambient", "specular", "shininess", "shadows")
 
@@ -870,8 +872,10 @@ def render_scene(scene: Scene, out_dir: str | os.PathLike | None = None,
     for i, (cam_name, cams) in enumerate(scene.cameras):
         for k in range(cams.batch):
             name = f"{spec.output['name']}_{cam_name}_{k:03d}"
-            stems[cam_name, k] = _output.confined(
-                out, name, f"{spec.path}: [[camera]] #{i + 1}: key 'name'")
+            where = f"{spec.path}: [[camera]] #{i + 1}: key 'name'"
+            stems[cam_name, k] = _output.confined(out, name, where)
+            for fmt in spec.output["formats"]:
+                _output.confined(out, name + _FORMAT_ENDINGS[fmt], where)
     _check_render_budget(scene, chunk, spec.render["shading"] != "color")
     output_where = f"{spec.path}: [output]"
     if "depth_png" in spec.output["formats"]:

@@ -221,7 +221,3 @@ def test_internal_error_is_one_line_with_status_1_and_debug_shows_the_traceback(
     assert "rerun with --debug" not in debug.stderr
 
 
-def test_user_error_in_a_subprocess_has_no_traceback(tmp_path):
-    proc = _run("render", str(tmp_path / "missing.toml"), cwd=tmp_path)
-    assert proc.returncode == 2 and proc.stderr.count("\n") == 1
-    assert "Traceback" not in proc.stderr

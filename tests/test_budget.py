@@ -63,7 +63,8 @@ def test_huge_render_is_refused_fast_naming_estimate_budget_and_knob(relief):
 def test_two_pass_margin_of_a_million_is_refused(relief):
     tex, frame = relief
     cam = orbit_cameras(1, 2.2, 35.0, (16, 16))
-    with pytest.raises(ro.ReliefValueError, match=r"render: .*a pre-warp domain of 4000128001024 texels"):
+    with pytest.raises(ro.ReliefValueError,
+                       match=r"render: .*a pre-warp domain of 4000128001024 texels"):
         ro.render(tex, frame, cam, method="two_pass", margin=10**6)
 
 

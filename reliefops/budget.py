@@ -119,9 +119,11 @@ def available_memory() -> int:
             for line in meminfo:
                 if line.startswith("MemAvailable:"):
                     return int(line.split()[1]) * 1024
-    with contextlib.suppress(ImportError, AttributeError):
+    try:
         import psutil  # optional: not a dependency
-
+    except ImportError:
+        pass
+    else:
         return int(psutil.virtual_memory().available)
     with contextlib.suppress(ValueError, OSError, AttributeError):
         return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))

@@ -2,7 +2,7 @@
 parts of file names, and the confinement of every written path to the output folder.
 
 Everything here only looks (nothing is created), so a command can check all of its outputs
-before it writes its first file.  Errors are :class:`~reliefops.app.scene.SceneError`
+before it writes its first file.  Errors are :class:`~reliefops.app.errors.SceneError`
 (a ``ValueError``: the CLI prints it as one line and exits with status 2) and start with
 ``where``: the file and key, or the flag (``--out``), the value came from.
 """
@@ -12,14 +12,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from reliefops.app.errors import SceneError
+
 __all__ = ["check_output_folder", "check_name_part", "confined", "make_output_folder",
            "bad_name_reason"]
 
 
 def _fail(message: str):
-    # imported here: reliefops.app.scene imports this module
-    from reliefops.app.scene import SceneError
-
     raise SceneError(message)
 
 

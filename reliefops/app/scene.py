@@ -51,6 +51,7 @@ from reliefops.app.demo import (
     environment_background,
     orbit_cameras,
 )
+from reliefops.app.errors import SceneError
 from reliefops.io import (
     load_cubemap,
     load_object,
@@ -99,10 +100,6 @@ _ORBIT_KEYS = {"target", "radius", "elevation_deg", "views", "axis", "start_deg"
                "up"}
 _LIGHT_KEYS = {"type", "direction", "position", "color", "attenuation"}
 _ENV_KEYS = {"file", "layout", "face_size", "builtin"}
-
-
-class SceneError(ValueError):
-    """A scene file is malformed: the message names the file, the key and the fix."""
 
 
 # While a list is set here (:func:`collect_unknown_keys`), readers report every unknown key of

@@ -174,7 +174,7 @@ def check_size(op: str, arg: str, size: object) -> tuple[int, int]:
     except (TypeError, ValueError, OverflowError):
         ok = False
     if not ok:
-        fail(op, arg, "a (height, width) pair of positive finite integers", repr(size))
+        fail(op, arg, "a (height, width) pair of positive integers", repr(size))
     return h, w
 
 

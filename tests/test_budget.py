@@ -73,7 +73,7 @@ def test_non_finite_and_fractional_sizes_are_value_errors():
     for size in [(math.inf, 10), (10, math.nan), (2.5, 10), (True, 10), ("10", 10), (10,)]:
         with pytest.raises(ro.ReliefValueError,
                            match=r"Camera: `size` must be a \(height, width\) pair of positive "
-                                 r"finite integers, but got"):
+                                 r"integers, but got"):
             ro.Camera(K, torch.eye(3), torch.zeros(3), size)
 
 

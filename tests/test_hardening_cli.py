@@ -198,6 +198,15 @@ def test_a_symlink_out_of_the_folder_is_not_followed(tmp_path, relief_file, caps
     assert not outside.exists()
 
 
+@pytest.mark.parametrize("target,kind", [("/tmp", "a folder"),
+                                         ("/dev/zero", "not a regular file")])
+def test_a_scene_file_key_naming_a_folder_or_device_says_so(tmp_path, capsys, target, kind):
+    scene = _scene(tmp_path, f'[[relief]]\nfile = "{target}"\n{CAMERA}')
+    assert main(["render", str(scene), "--check"]) == 2
+    _one_line_error(capsys, rf"\[\[relief\]\] #1: key 'file': file '{target}' exists but is "
+                            rf"{kind}")
+
+
 # -- internal errors and --debug -----------------------------------------------------------------
 
 def _run(*argv: str, cwd: Path) -> subprocess.CompletedProcess:

@@ -209,6 +209,10 @@ class _Reader:
             resolved = self.path.parent / resolved
         probe = [Path(str(resolved).replace("{face}", "px"))] if pattern else [resolved]
         for p in probe:
+            if p.exists() and not p.is_file():
+                kind = "a folder" if p.is_dir() else "not a regular file (a device or a pipe)"
+                self.fail(key, f"file {value!r} exists but is {kind}",
+                          "name an image file")
             if not p.is_file():
                 self.fail(key, f"file {value!r} does not exist", "paths are relative to the "
                           f"scene file's folder {self.path.parent}")

@@ -18,6 +18,7 @@ from reliefops import budget, engines
 from reliefops._validation import ReliefTypeError, ReliefValueError
 from reliefops.budget import memory_budget, set_memory_budget
 from reliefops.objects import ReliefObject, object_from_mesh, object_from_sdf, render_object
+from reliefops.ops.cubemap import environment_rotation
 from reliefops.ops.depth import (
     camera_depth_from_ndc,
     camera_depth_from_window,
@@ -66,6 +67,7 @@ __all__ = [
     "composite",
     "composite_results",
     "engines",
+    "environment_rotation",
     "fetch_offset",
     "frame_coordinates",
     "memory_budget",

@@ -32,7 +32,7 @@ from reliefops import __version__
 from reliefops import budget as _budget
 from reliefops._validation import ReliefTypeError, ReliefValueError
 from reliefops.app import _output
-from reliefops.app.dataset import DatasetError, parse_dataset, run_dataset
+from reliefops.app.dataset import parse_dataset, run_dataset
 from reliefops.app.demo import run_demo
 from reliefops.app.scene import SceneError, load_scene, parse_scene, render_scene
 from reliefops.io import ReliefIOError, describe
@@ -281,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
             with _memory_budget(args.memory_budget):
                 return {"demo": _cmd_demo, "render": _cmd_render, "dataset": _cmd_dataset,
                         "info": _cmd_info}[args.command](args)
-    except DatasetError as err:
+    except SceneError as err:  # a dataset spec's or scene file's every error, a line each
         if debug:
             traceback.print_exc()
         for line in err.errors:

@@ -1162,4 +1162,7 @@ def run_dataset(spec: DatasetSpec | str | os.PathLike, out: str | os.PathLike,
     lines = [done[v.id] for v in views]
     _write_text(out / MANIFEST, "".join(_json_line(line) for line in lines))
     _write_text(out / TRANSFORMS, json.dumps(transforms_json(lines), indent=1) + "\n")
+    # Again at the end: a killed run's worker still alive at the start (it dies with its
+    # parent, a moment later) kept its temporary then; it is gone now.
+    _clean_temporaries(out, folders)
     return RunSummary(len(views), len(views) - rendered, rendered, out)

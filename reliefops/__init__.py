@@ -14,8 +14,9 @@ Example:
     True
 """
 
-from reliefops import engines
+from reliefops import budget, engines
 from reliefops._validation import ReliefTypeError, ReliefValueError
+from reliefops.budget import memory_budget, set_memory_budget
 from reliefops.objects import ReliefObject, object_from_mesh, object_from_sdf, render_object
 from reliefops.ops.cubemap import environment_rotation
 from reliefops.ops.depth import (
@@ -60,6 +61,7 @@ __all__ = [
     "ReliefTypeError",
     "ReliefValueError",
     "RenderResult",
+    "budget",
     "camera_depth_from_ndc",
     "camera_depth_from_window",
     "composite",
@@ -68,6 +70,7 @@ __all__ = [
     "environment_rotation",
     "fetch_offset",
     "frame_coordinates",
+    "memory_budget",
     "ndc_depth",
     "object_from_mesh",
     "object_from_sdf",
@@ -78,6 +81,7 @@ __all__ = [
     "render_object",
     "sample_offset_map",
     "sample_texels",
+    "set_memory_budget",
     "visible_surface",
     "warp_frame",
     "window_depth",

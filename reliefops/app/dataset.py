@@ -55,6 +55,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from reliefops import budget as _budget
 from reliefops._validation import fail
 from reliefops.app.demo import demo_frame, orbit_cameras
 from reliefops.app.scene import (
@@ -76,6 +77,7 @@ from reliefops.app.scene import (
     read_toml,
 )
 from reliefops.io import save_depth_png, save_render, write_npz
+from reliefops.io._core import atomic_path, sweep_stale_temporaries
 from reliefops.ops.cubemap import environment_rotation
 from reliefops.ops.shading import texel_normals
 from reliefops.render import render
@@ -108,6 +110,9 @@ _LIGHTS_KEYS = {"count", "elevation_deg", "azimuth_deg", "intensity", "color"}
 _ENVIRONMENT_KEYS = {"yaw_deg"}
 SAMPLES = (1, 4, 16)
 # Names become file names: one plain path component, nothing that could climb out of DIR.
+# procedural_texture's float64 working arrays per texel (coordinates, noise octaves,
+# colour, displacement, gradients)
+PROCEDURAL_TEXEL_BYTES = 256
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -271,7 +276,11 @@ def _size(r: _Reader) -> tuple[int, int]:
                                   for s in value):
         r.fail("size", f"must be [height, width] in pixels (two positive integers), but got "
                f"{value!r}")
-    return int(value[0]), int(value[1])
+    size = int(value[0]), int(value[1])
+    # one lit float32 view: a request past the budget is refused before anything is written
+    r.fits("size", "render", sum(_budget.render_estimate(1, size, 3, 4, lit=True)),
+           f"one view of {size[0]}x{size[1]}")
+    return size
 
 
 def _textures(path: Path, ds: _Reader, errors: _Errors) -> list[TextureSource]:
@@ -323,6 +332,9 @@ def _textures(path: Path, ds: _Reader, errors: _Errors) -> list[TextureSource]:
         count = errors.take(lambda: proc.integer("count", default=4, minimum=1), 0)
         seed = errors.take(lambda: proc.integer("seed", default=0, minimum=0), 0)
         size = errors.take(lambda: proc.integer("size", default=64, minimum=4), 64)
+        errors.take(lambda: proc.fits("size", "procedural_texture",
+                                      float(size) ** 2 * PROCEDURAL_TEXEL_BYTES,
+                                      f"a {size}x{size} texture"))
         sources += [TextureSource(f"procedural_{k:04d}", seed=seed + k, size=size)
                     for k in range(count or 0)]
     return sources
@@ -933,7 +945,7 @@ def _run_ray(address: str, spec: DatasetSpec, out: Path, device: str,
 # -- the run: resume, workers, manifest, transforms -------------------------------------------
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = atomic_path(path)  # carries the pid: a killed run's leftover is swept later
     try:
         tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, path)
@@ -963,21 +975,11 @@ def read_manifest(out: Path) -> list[dict[str, Any]]:
     return lines
 
 
-_TEMP = re.compile(r"^\..+\.tmp(\.[A-Za-z0-9]+)?$")
-
-
 def _clean_temporaries(out: Path, folders: Iterable[Path]) -> int:
-    """Delete the temporary files a killed run left (``.name.<pid>-<id>.tmp.ext``)."""
-    removed = 0
-    for folder in {out, *folders}:
-        if not folder.is_dir():
-            continue
-        for entry in folder.iterdir():
-            if entry.is_file() and _TEMP.match(entry.name):
-                with contextlib.suppress(FileNotFoundError):
-                    entry.unlink()
-                    removed += 1
-    return removed
+    """Delete the temporary files a killed run left (``.name.<pid>-<id>.tmp.ext``) whose
+    writer is gone (a concurrent run's live temporaries stay)."""
+    return sum(len(sweep_stale_temporaries(folder, force=True))
+               for folder in {out, *folders} if folder.is_dir())
 
 
 def transforms_json(lines: list[dict[str, Any]]) -> dict[str, Any]:
@@ -1160,4 +1162,7 @@ def run_dataset(spec: DatasetSpec | str | os.PathLike, out: str | os.PathLike,
     lines = [done[v.id] for v in views]
     _write_text(out / MANIFEST, "".join(_json_line(line) for line in lines))
     _write_text(out / TRANSFORMS, json.dumps(transforms_json(lines), indent=1) + "\n")
+    # Again at the end: a killed run's worker still alive at the start (it dies with its
+    # parent, a moment later) kept its temporary then; it is gone now.
+    _clean_temporaries(out, folders)
     return RunSummary(len(views), len(views) - rendered, rendered, out)

@@ -298,9 +298,15 @@ def _footprints(values: torch.Tensor, links: dict[int, torch.Tensor]
             nb_start, me_start = max(step, 0), max(-step, 0)
             delta = values.narrow(dim, nb_start, n - 1) - values.narrow(dim, me_start, n - 1)
             half = torch.where(linked, 0.5 * delta, torch.zeros_like(delta))
-            lo, hi = low.narrow(dim, me_start, n - 1), high.narrow(dim, me_start, n - 1)
-            lo.copy_(torch.maximum(lo, -half))
-            hi.copy_(torch.maximum(hi, half))
+            # Back to the full grid, zero where a vertex has no neighbour on this side (a
+            # zero never raises the running maximum: low and high are >= 0).  Out of place,
+            # not a copy_ into views: the maximum's backward reads its inputs (a gradient
+            # w.r.t. the displacement or the camera flows through the footprints).
+            before, after = (0, 1) if me_start == 0 else (1, 0)
+            pad = (before, after, 0, 0) if dim == 3 else (0, 0, before, after)
+            full = torch.nn.functional.pad(half, pad)
+            low = torch.maximum(low, -full)
+            high = torch.maximum(high, full)
     return low, high
 
 
@@ -691,8 +697,10 @@ def splat_warp(grid_positions: torch.Tensor, ray_param: torch.Tensor, valid: tor
         big = torch.finfo(extra.dtype).max
         lowest = torch.where(keep, extra, torch.full_like(extra, big)).amin(2)  # (A - 2, B)
         highest = torch.where(keep, extra, torch.full_like(extra, -big)).amax(2)
-        out[:, 2:] = torch.minimum(torch.maximum(out[:, 2:], lowest.T[b_idx]),
-                                   highest.T[b_idx])
+        # out of place: the clamp's backward reads the values it clamps (a gradient w.r.t.
+        # the displacement or the camera flows through here)
+        clamped = torch.minimum(torch.maximum(out[:, 2:], lowest.T[b_idx]), highest.T[b_idx])
+        out = torch.cat([out[:, :2], clamped], 1)
     values[b_idx, :, rest // wo, rest % wo] = out
     mask.view(batch, -1)[b_idx, rest] = True
     return values, mask

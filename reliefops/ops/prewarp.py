@@ -308,13 +308,15 @@ def prewarp_domain(prewarped: torch.Tensor, valid: torch.Tensor, tex_size: tuple
     height, width = tex_size
     if margin == "auto":
         if bool(valid.any()):
-            u = prewarped[:, 0:1][valid]
-            v = prewarped[:, 1:2][valid]
+            # the box is a size, not a differentiable value
+            u = prewarped[:, 0:1].detach()[valid]
+            v = prewarped[:, 1:2].detach()[valid]
             box = [float(u.min()), float(v.min()), float(u.max()), float(v.max())]
         else:
             box = [0.0, 0.0, float(width), float(height)]
         if visible_box is not None:
-            vb = [float(x) for x in visible_box]
+            vb = [float(x.detach()) if isinstance(x, torch.Tensor) else float(x)
+                  for x in visible_box]
             box = [max(box[0], vb[0]), max(box[1], vb[1]), min(box[2], vb[2]), min(box[3], vb[3])]
         lim_u, lim_v = _MAX_MARGIN_FACTOR * width, _MAX_MARGIN_FACTOR * height
         u0 = int(max(min(torch.floor(torch.tensor(box[0])).item(), 0), -lim_u))

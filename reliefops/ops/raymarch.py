@@ -46,6 +46,32 @@ def _height_at(disp: torch.Tensor, valid: torch.Tensor | None, u: torch.Tensor, 
     return d, inside
 
 
+def _implicit_hit(t_hit, hit, point, disp, batch_index, sign, span, steps):
+    """The hit parameters ``t_hit`` with the gradient of the implicit function theorem.
+
+    At a crossing ``g(t) = sign (p_z(t) - d(p_u(t), p_v(t))) = 0``, so ``dt = -dg / g'(t)``:
+    one Newton step ``t - (g - g.detach()) / g'`` keeps the value and gives the exact
+    first-order gradient w.r.t. the displacement and the ray (camera).  ``g'`` comes from a
+    central difference along the ray (a tenth of a search step), detached; where it is
+    near zero (a grazing ray) the step is skipped.
+    """
+    t_hit = t_hit.detach()
+    g = sign * (point(t_hit)[:, 2] - _height_at(disp, None, point(t_hit)[:, 0],
+                                                 point(t_hit)[:, 1], batch_index)[0])
+    with torch.no_grad():
+        eps = (span / steps * 0.1).clamp_min(1e-12)
+        ahead, behind = point(t_hit + eps), point(t_hit - eps)
+        g_ahead = sign * (ahead[:, 2] - _height_at(disp, None, ahead[:, 0], ahead[:, 1],
+                                                   batch_index)[0])
+        g_behind = sign * (behind[:, 2] - _height_at(disp, None, behind[:, 0], behind[:, 1],
+                                                     batch_index)[0])
+        slope = (g_ahead - g_behind) / (2 * eps)
+        usable = hit & (slope.abs() > 1e-9)
+        slope = torch.where(usable, slope, torch.ones_like(slope))
+    correction = torch.where(usable, (g - g.detach()) / slope, torch.zeros_like(g))
+    return t_hit - correction
+
+
 def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str = "front",
                      steps_per_texel: float = 2.0, refinements: int = 24
                      ) -> dict[str, torch.Tensor]:
@@ -133,6 +159,10 @@ def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: 
     disp = V.broadcast_batch(tex.displacement, batch)
     valid = None if tex.mask is None else V.broadcast_batch(tex.mask, batch)[:, 0]
     all_items = torch.arange(batch, device=device)
+    # The search is discrete: its result follows the displacement and the camera only
+    # through one implicit step (_implicit_hit), taken when a gradient is asked for.
+    differentiable = torch.is_grad_enabled() and any(
+        x.requires_grad for x in (disp, eye, delta))
     chunk = max(1, _CHUNK_SAMPLES // max(1, batch * (steps + 1)))
     for start in range(0, n_rays if batch else 0, chunk):  # bounded memory, not a per-pixel loop
         sl = slice(start, min(n_rays, start + chunk))
@@ -183,6 +213,8 @@ def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: 
             hit |= found
             crossing.scatter_(-1, first[..., None], False)
             pending = pending & ~found & crossing.any(-1)
+        if differentiable:
+            hi = _implicit_hit(hi, hit, point, disp, all_items, sign, t1 - t0, steps)
         ph = point(hi)
         sh, _ = _height_at(disp, None, ph[:, 0], ph[:, 1], all_items)
         coords[:, :, sl] = torch.where(hit[:, None], ph[:, :2], torch.zeros_like(ph[:, :2]))

@@ -29,6 +29,9 @@ __all__ = [
     "check_size",
     "check_unit_float",
     "check_same_size",
+    "check_nonempty_image",
+    "check_move_target",
+    "check_finite_float",
 ]
 
 
@@ -59,11 +62,72 @@ def _describe(x: object) -> str:
 
 
 def check_tensor(op: str, arg: str, x: object) -> torch.Tensor:
-    """``x`` must be a torch tensor."""
+    """``x`` must be a torch tensor that holds data (not on the ``meta`` device)."""
     if not isinstance(x, torch.Tensor):
         fail(op, arg, "a torch.Tensor", _describe(x),
              "convert NumPy arrays with torch.from_numpy or reliefops.io", ReliefTypeError)
+    if x.is_meta:  # type: ignore[union-attr]
+        # meta tensors have shapes but no values: nothing to validate or render
+        fail(op, arg, "a tensor with data (on 'cpu' or 'cuda')", "a tensor on device 'meta'",
+             "build it on a real device, e.g. torch.zeros(..., device='cpu')")
     return x  # type: ignore[return-value]
+
+
+def check_nonempty_image(op: str, arg: str, x: torch.Tensor) -> None:
+    """A ``(B, C, H, W)`` image with ``C, H, W >= 1`` (an empty batch ``B = 0`` is fine:
+    it gives empty outputs)."""
+    if min(x.shape[1:], default=0) < 1:
+        fail(op, arg, "non-empty: at least 1 channel and 1 x 1 texels (B, C >= 1, H >= 1, "
+             "W >= 1)", f"shape {tuple(x.shape)}")
+
+
+def check_move_target(op: str, args: tuple, kwargs: dict) -> None:
+    """The arguments of a ``.to(...)`` of a reliefops type: a device that exists here and a
+    float dtype (float32 or float64), checked before any tensor moves."""
+    device = kwargs.get("device")
+    dtype = kwargs.get("dtype")
+    for value in args:
+        if isinstance(value, torch.dtype):
+            dtype = value
+        elif isinstance(value, torch.Tensor):
+            device, dtype = value.device, value.dtype
+        elif isinstance(value, (str, torch.device, int)) and not isinstance(value, bool):
+            device = value
+    if device is not None:
+        try:
+            device = torch.device(device)
+        except (RuntimeError, TypeError, ValueError):
+            fail(op, "device", "a torch device such as 'cpu' or 'cuda'", repr(device))
+        if device.type == "meta":
+            fail(op, "device", "a device that holds data ('cpu' or an available 'cuda')",
+                 "'meta'", "meta tensors have no values to validate or render")
+        if device.type == "cuda" and not torch.cuda.is_available():
+            fail(op, "device", "an available device", repr(str(device)),
+                 "this torch build or machine has no CUDA device; use 'cpu'")
+        if device.type not in ("cpu", "cuda"):
+            backend = getattr(torch, device.type, None)
+            available = getattr(backend, "is_available", None)
+            if available is None or not available():
+                fail(op, "device", "an available device ('cpu' or 'cuda')",
+                     repr(str(device)), "use 'cpu'")
+    if dtype is not None and dtype not in (torch.float32, torch.float64):
+        fail(op, "dtype", "torch.float32 or torch.float64", repr(dtype),
+             "reliefops computes in float32 or float64", ReliefTypeError)
+
+
+def check_finite_float(op: str, arg: str, value, nonzero: bool = False) -> float:
+    """A finite real number (optionally non-zero), returned as a float."""
+    if isinstance(value, (bool, str, bytes)) or (
+            isinstance(value, torch.Tensor) and value.numel() != 1):
+        fail(op, arg, "a real number", _describe(value), kind=ReliefTypeError)
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        fail(op, arg, "a real number", _describe(value), kind=ReliefTypeError)
+    if not math.isfinite(number) or (nonzero and number == 0.0):
+        fail(op, arg, "a finite non-zero number" if nonzero else "a finite number",
+             repr(value))
+    return number
 
 
 def check_float_image(op: str, arg: str, x: torch.Tensor) -> None:

@@ -198,6 +198,9 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     op = "render"
     batch = check_inputs(op, tex, frame, cam)
     V.check_choice(op, "samples", samples, antialias.SAMPLES)
+    V.check_choice(op, "shading", shading, SHADINGS)
+    # before any work: an unknown option would otherwise surface as shade()'s TypeError
+    _shading.check_shading_options(op, shading, shading_options)
     if samples > 1:
         # every sub-pixel sample of every view is one more view of the batch (b * S + s)
         out = render(tex.repeat_interleave(samples), frame.repeat_interleave(samples),
@@ -211,9 +214,6 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     V.check_choice(op, "eye", eye, EYE_MODES)
     V.check_choice(op, "backend", backend, _fetch.BACKENDS)
     call = make_call(op, tex, frame, cam, method, margin, side, cull, batch=batch)
-    if shading == "color" and shading_options:
-        V.fail(op, "shading_options", 'empty for shading="color"',
-               ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
     if shading == "color":
         needs_grad = call.needs_grad or (torch.is_grad_enabled() and tex.color.requires_grad)
         if engines.select("color_batch", device=tex.device, method=method,

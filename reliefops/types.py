@@ -94,6 +94,9 @@ class ReliefTexture:
     def __post_init__(self) -> None:
         op = "ReliefTexture"
         color = V.check_image(op, "color", self.color)
+        # an empty texture has no texel to draw; every op would fail deep inside
+        V.check_nonempty_image(op, "color", color)
+        V.check_finite(op, "color", color)
         disp = V.check_image(op, "displacement", self.displacement, channels=1)
         V.check_same_size(op, "displacement", disp, color)
         V.check_finite(op, "displacement", disp)
@@ -160,7 +163,15 @@ class ReliefTexture:
         return self.color.device
 
     def to(self, *args, **kwargs) -> ReliefTexture:
-        """Move/cast every tensor like ``Tensor.to`` (the mask keeps its bool dtype)."""
+        """Move/cast every tensor like ``Tensor.to`` (the mask keeps its bool dtype).
+
+        Raises:
+            ReliefValueError: a device that is not available here (``"cuda"`` without
+                CUDA) or ``"meta"``.
+            ReliefTypeError: a dtype other than float32 / float64.
+        """
+        V.check_move_target("ReliefTexture.to", args, kwargs)
+
         def move(t, keep_dtype=False):
             if t is None:
                 return None
@@ -231,6 +242,8 @@ class ReliefFrame:
                                        for f in fields(self)))
 
     def to(self, *args, **kwargs) -> ReliefFrame:
+        """Move/cast every field like ``Tensor.to`` (checked as :meth:`ReliefTexture.to`)."""
+        V.check_move_target("ReliefFrame.to", args, kwargs)
         return _trusted(ReliefFrame, *(getattr(self, f.name).to(*args, **kwargs)
                                        for f in fields(self)))
 
@@ -254,15 +267,31 @@ class ReliefFrame:
         The quad lies in the world ``z = center_z`` plane with ``u`` along +x, ``v`` along +y,
         and the relief rising toward ``-z`` scaled by ``height_scale``; ``rotation``
         (``(3, 3)``) rotates the three axes about ``center``.
+
+        Raises:
+            ReliefTypeError: ``center`` / ``rotation`` not tensors or sequences of floats,
+                ``size`` not a pair, ``height_scale`` not a number.
+            ReliefValueError: wrong shapes, non-finite values, a zero width, height or
+                ``height_scale``.
         """
-        center = _as_tensor(center, torch.float32)
-        dtype = center.dtype
-        width, heightw = (float(s) for s in size)
-        u = torch.tensor([width, 0.0, 0.0], dtype=dtype)
-        v = torch.tensor([0.0, heightw, 0.0], dtype=dtype)
-        f = torch.tensor([0.0, 0.0, -float(height_scale)], dtype=dtype)
+        op = "ReliefFrame.from_quad"
+        center = V.check_vec3(op, "center", _as_tensor(center, torch.float32))
+        dtype, device = center.dtype, center.device
+        if isinstance(size, (str, bytes)) or not hasattr(size, "__len__") or len(size) != 2:
+            V.fail(op, "size", "a (width, height) pair of finite non-zero numbers (world "
+                   "units)", V._describe(size), kind=V.ReliefTypeError)
+        width, heightw = (V.check_finite_float(op, "size", s, nonzero=True) for s in size)
+        scale = V.check_finite_float(op, "height_scale", height_scale, nonzero=True)
+        u = torch.tensor([width, 0.0, 0.0], dtype=dtype, device=device)
+        v = torch.tensor([0.0, heightw, 0.0], dtype=dtype, device=device)
+        f = torch.tensor([0.0, 0.0, -scale], dtype=dtype, device=device)
+        if center.shape[0] == 1:
+            center = center[0]  # a single quad keeps the (3,) fields it always had
         if rotation is not None:
-            rotation = _as_tensor(rotation).to(dtype)
+            rotation = V.check_mat3(op, "rotation", _as_tensor(rotation)).to(dtype=dtype,
+                                                                             device=device)
+            if rotation.shape[0] == 1:
+                rotation = rotation[0]
             u, v, f = rotation @ u, rotation @ v, rotation @ f
         return ReliefFrame(center - 0.5 * u - 0.5 * v, u, v, f)
 
@@ -325,6 +354,9 @@ class Camera:
                         V.broadcast_batch(self.t, batch), self.size)
 
     def to(self, *args, **kwargs) -> Camera:
+        """Move/cast ``K``, ``R``, ``t`` like ``Tensor.to`` (checked as
+        :meth:`ReliefTexture.to`)."""
+        V.check_move_target("Camera.to", args, kwargs)
         return _trusted(Camera, self.K.to(*args, **kwargs), self.R.to(*args, **kwargs),
                         self.t.to(*args, **kwargs), self.size)
 
@@ -433,7 +465,9 @@ class CubeMap:
     faces: torch.Tensor
 
     def __post_init__(self) -> None:
-        _cubemap.check_faces("CubeMap", "faces", self.faces)
+        faces = _cubemap.check_faces("CubeMap", "faces", self.faces)
+        # once here, not in check_faces: the ops that take faces run on validated cube maps
+        V.check_finite("CubeMap", "faces", faces)
 
     @property
     def batch(self) -> int:
@@ -458,6 +492,8 @@ class CubeMap:
         return _cubemap.cubemap_to_latlong(self.faces, height)
 
     def to(self, *args, **kwargs) -> CubeMap:
+        """Move/cast the faces like ``Tensor.to`` (checked as :meth:`ReliefTexture.to`)."""
+        V.check_move_target("CubeMap.to", args, kwargs)
         return CubeMap(self.faces.to(*args, **kwargs))
 
     def repeat_interleave(self, repeats: int) -> CubeMap:

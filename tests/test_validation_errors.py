@@ -334,3 +334,107 @@ def test_viewer_inside_the_relief_volume_texture_space_methods_raise(method):
     with raises(ValueError, "render", "`cam`", "above the relief", f"method='{method}'",
                 "method='mesh'", "batch item 0", "h = 0.5"):
         ro.render(tex, frame(), cam, method=method)
+
+
+# ----------------------------------------------------------------------------------------
+# issue 14: values that passed unchecked, and raw errors from inside
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_texture_colour_must_be_finite(bad):
+    c = color(1, 3, 8, 8)
+    c[0, 1, 2, 3] = bad
+    with raises(ValueError, "ReliefTexture", "`color`", "finite", "nan_to_num",
+                "1 non-finite value"):
+        ro.ReliefTexture(c, disp(1, 1, 8, 8))
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_cubemap_faces_must_be_finite(bad):
+    faces = color(1, 6, 3, 4, 4)
+    faces[0, 4, 0, 1, 1] = bad
+    with raises(ValueError, "CubeMap", "`faces`", "finite", "1 non-finite value"):
+        ro.CubeMap(faces)
+
+
+@pytest.mark.parametrize("shape", [(1, 3, 0, 0), (1, 3, 4, 0), (1, 3, 0, 4), (1, 0, 4, 4)])
+def test_empty_texture_is_refused_at_construction(shape):
+    with raises(ValueError, "ReliefTexture", "`color`", "non-empty", "1 x 1 texels",
+                f"shape {tuple(shape)}".replace("(", r"\(").replace(")", r"\)")):
+        ro.ReliefTexture(torch.rand(*shape), torch.rand(shape[0], 1, *shape[2:]))
+
+
+def test_an_empty_batch_of_textures_is_still_allowed():
+    assert ro.ReliefTexture(color(0, 3, 4, 4), disp(0, 1, 4, 4)).batch == 0
+
+
+@pytest.mark.parametrize("call, kind, fragments", [
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0.0], (1, 1)), ValueError,
+     ("from_quad", "`center`", r"\(B, 3\) or \(3,\)", r"shape \(2,\)")),
+    (lambda: ro.ReliefFrame.from_quad("abc", (1, 1)), TypeError,
+     ("from_quad", "`center`", "torch.Tensor", "str 'abc'")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (1.0,)), TypeError,
+     ("from_quad", "`size`", r"\(width, height\) pair", r"tuple \(1.0,\)")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], 5), TypeError,
+     ("from_quad", "`size`", r"\(width, height\) pair", "int 5")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (1.0, "wide")), TypeError,
+     ("from_quad", "`size`", "a real number", "str 'wide'")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (float("inf"), 1.0)), ValueError,
+     ("from_quad", "`size`", "finite non-zero", "inf")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (1.0, 1.0), height_scale="x"), TypeError,
+     ("from_quad", "`height_scale`", "a real number", "str 'x'")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (1.0, 1.0), height_scale=0.0), ValueError,
+     ("from_quad", "`height_scale`", "finite non-zero", "0.0")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (1.0, 1.0), rotation=torch.eye(2)),
+     ValueError, ("from_quad", "`rotation`", r"\(B, 3, 3\) or \(3, 3\)", r"shape \(2, 2\)")),
+], ids=["center_2d", "center_str", "size_short", "size_int", "size_str", "size_inf",
+        "scale_str", "scale_zero", "rotation_2x2"])
+def test_from_quad_bad_arguments(call, kind, fragments):
+    with raises(kind, *fragments):
+        call()
+
+
+def test_from_quad_good_arguments_unchanged():
+    frame = ro.ReliefFrame.from_quad([0.0, 0, 0], (2.0, 1.0), 0.5, rotation=torch.eye(3))
+    torch.testing.assert_close(frame.origin, torch.tensor([[-1.0, -0.5, 0.0]]))
+    torch.testing.assert_close(frame.height, torch.tensor([[0.0, 0.0, -0.5]]))
+
+
+@pytest.mark.parametrize("shading", ["lambert", "phong"])
+def test_render_unknown_shading_option_is_named(shading):
+    light = ro.DirectionalLight(vec(0.0, 0, -1), vec(1.0, 1, 1))
+    with raises(ValueError, "render", "`shading_options`", "reflectivity", "shininess",
+                "shadow_bias", "'foo'"):
+        ro.render(texture(), frame(), camera(), shading=shading, lights=light, foo=1)
+
+
+def test_render_object_unknown_shading_option_is_named():
+    obj = ro.ReliefObject(torch.zeros(3), torch.ones(3), torch.eye(3), [texture()] * 6)
+    light = ro.DirectionalLight(vec(0.0, 0, -1), vec(1.0, 1, 1))
+    with raises(ValueError, "render_object", "`shading_options`", "ambient", "'foo'"):
+        ro.render_object(obj, camera(), shading="lambert", lights=light, foo=1)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal without CUDA")
+@pytest.mark.parametrize("move", [
+    lambda: texture().to("cuda"),
+    lambda: texture().to(device="cuda:0"),
+    lambda: frame().to("cuda"),
+    lambda: camera().to(torch.device("cuda")),
+    lambda: ro.CubeMap(color(1, 6, 3, 2, 2)).to("cuda"),
+], ids=["texture", "texture_kwarg", "frame", "camera", "cubemap"])
+def test_moving_to_cuda_without_cuda_is_a_clear_error(move):
+    with raises(ValueError, r"\.to", "`device`", "an available device", "no CUDA", "'cuda"):
+        move()
+
+
+def test_meta_tensors_are_refused():
+    with raises(ValueError, "ReliefTexture", "`color`", "a tensor with data", "'meta'"):
+        ro.ReliefTexture(color(1, 3, 4, 4).to("meta"), disp(1, 1, 4, 4).to("meta"))
+    with raises(ValueError, "ReliefTexture.to", "`device`", "holds data", "'meta'"):
+        texture().to("meta")
+
+
+def test_moving_to_an_integer_dtype_is_refused():
+    with raises(TypeError, "ReliefTexture.to", "`dtype`", "float32 or torch.float64",
+                "torch.int32"):
+        texture().to(torch.int32)

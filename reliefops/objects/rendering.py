@@ -29,9 +29,10 @@ from reliefops.objects.box import (
     visible_faces,
 )
 from reliefops.ops import antialias
+from reliefops.ops import shading as _shading
 from reliefops.ops.depth import zmin_stack
 from reliefops.ops.fetch import sample_texels
-from reliefops.render import render
+from reliefops.render import SHADINGS, render
 from reliefops.types import (
     Camera,
     CubeMap,
@@ -308,6 +309,8 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
         V.fail(op, "cam", "a reliefops.Camera", V._describe(cam), kind=V.ReliefTypeError)
     V.check_choice(op, "face_select", face_select, ("sampling", "nearest"))
     V.check_choice(op, "samples", samples, antialias.SAMPLES)
+    V.check_choice(op, "shading", shading, SHADINGS)
+    _shading.check_shading_options(op, shading, shading_options)
     if samples > 1:
         # every sub-pixel sample of every view is one more view of the batch (b * S + s)
         batch = V.check_batch(op, {"obj": obj.batch, "cam": cam.batch})

@@ -12,6 +12,7 @@ Convention:
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass
 
@@ -69,6 +70,8 @@ __all__ = [
     "incident_directions",
     "reflection_shading",
     "shade",
+    "SHADING_OPTIONS",
+    "check_shading_options",
 ]
 
 SHADINGS = ("lambert", "phong", "reflect")
@@ -789,3 +792,27 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
     # or 0 * NaN (from non-finite inputs at empty pixels) nan_to_num turns into 0.
     color = color * mask.to(color.dtype)
     return torch.nan_to_num(color, nan=0.0, posinf=math.inf, neginf=-math.inf)
+
+
+# The options of shade() a caller passes through (render's **shading_options): its keyword
+# arguments but the ones render sets itself.  From the signature, so the two cannot drift.
+SHADING_OPTIONS = tuple(name for name, p in inspect.signature(shade).parameters.items()
+                        if p.kind is inspect.Parameter.KEYWORD_ONLY
+                        and name not in ("lights", "env", "eye"))
+
+
+def check_shading_options(op: str, shading: str, options: dict) -> None:
+    """Every name in ``options`` is an option of :func:`shade` (:data:`SHADING_OPTIONS`);
+    none at all for ``shading="color"``.
+
+    Raises:
+        ReliefValueError: naming the unknown option(s) and the accepted ones.
+    """
+    if shading == "color" and options:
+        V.fail(op, "shading_options", 'empty for shading="color"',
+               ", ".join(sorted(options)), "choose a lit shading or drop them")
+    unknown = sorted(name for name in options if name not in SHADING_OPTIONS)
+    if unknown:
+        V.fail(op, "shading_options", "options of the lit shadings: "
+               + ", ".join(SHADING_OPTIONS), ", ".join(repr(n) for n in unknown),
+               "check the spelling; lights, env and eye are render's own arguments")

@@ -9,7 +9,9 @@ helpers at their top; nothing else in the package validates inputs.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 
@@ -32,6 +34,7 @@ __all__ = [
     "check_nonempty_image",
     "check_move_target",
     "check_finite_float",
+    "check_path",
 ]
 
 
@@ -329,3 +332,25 @@ def check_angle(op: str, arg: str, value) -> float | None:
     if not 0.0 <= value < 90.0:
         fail(op, arg, "in [0, 90) degrees", repr(value))
     return None if value == 0.0 else value
+
+
+def check_path(op: str, arg: str, path: object) -> Path:
+    """A file-system path: ``str``, ``bytes`` (decoded with :func:`os.fsdecode`, as the OS
+    does) or an :class:`os.PathLike`; returned as a :class:`~pathlib.Path`.
+
+    Raises:
+        ReliefTypeError: anything else (None, a number, an open file object).
+        ReliefValueError: an empty path, or a NUL character (no file system allows one).
+    """
+    if isinstance(path, os.PathLike):
+        path = os.fspath(path)
+    if isinstance(path, bytes):
+        path = os.fsdecode(path)
+    if not isinstance(path, str):
+        fail(op, arg, "a path (str, bytes or os.PathLike)", _describe(path),
+             "pass the file's name, e.g. 'texture.exr'", ReliefTypeError)
+    if not path:
+        fail(op, arg, "a non-empty path", repr(path))
+    if "\0" in path:
+        fail(op, arg, "a path without NUL characters", repr(path))
+    return Path(path)

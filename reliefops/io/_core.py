@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
+from reliefops.io._native import native_stderr
 from reliefops.io.errors import ReliefIOError
 
 __all__ = ["open_spec", "read_pixels", "write_pixels", "write_npz", "atomic_path",
@@ -49,6 +50,42 @@ def check_readable(path: str | os.PathLike) -> Path:
     return path
 
 
+def check_writable(path: Path) -> None:
+    """``path`` can be written: its folder exists and it is not itself a folder (checked
+    before any temporary file exists, so the error names the target, not the temporary).
+
+    Raises:
+        ReliefIOError: naming ``path``.
+    """
+    if not path.parent.exists():
+        raise ReliefIOError(path, f"folder {str(path.parent)!r} does not exist",
+                            "create it first, e.g. with --out pointing at an existing folder")
+    if path.is_dir():
+        raise ReliefIOError(path, "is a folder, so no file can be written under that name",
+                            "pass a file name inside it, e.g. " + repr(str(path / "out.exr")))
+
+
+@contextlib.contextmanager
+def quiet_native(path: str | os.PathLike) -> Iterator[None]:
+    """Run OpenImageIO calls with the native libraries' stderr lines captured
+    (:func:`reliefops.io._native.native_stderr`); a :class:`ReliefIOError` raised inside
+    gains those of the lines its message does not already hold, on its one line."""
+    failure = None
+    with native_stderr() as native:
+        try:
+            yield
+        except ReliefIOError as err:
+            failure = err
+    if failure is None:
+        return
+    # a library line usually repeats OpenImageIO's message after its own prefix
+    extra = [line for line in native.lines
+             if line.split(": ", 1)[-1].strip() not in failure.problem]
+    if extra:
+        raise ReliefIOError(failure.path, f"{failure.problem} [{'; '.join(extra)}]") from None
+    raise failure
+
+
 @contextlib.contextmanager
 def _open(path: str | os.PathLike) -> Iterator[oiio.ImageInput]:
     path = check_readable(path)
@@ -63,7 +100,7 @@ def _open(path: str | os.PathLike) -> Iterator[oiio.ImageInput]:
 
 def open_spec(path: str | os.PathLike) -> oiio.ImageSpec:
     """The header (:class:`OpenImageIO.ImageSpec`) of ``path``'s first subimage, no pixels."""
-    with _open(path) as inp:
+    with quiet_native(path), _open(path) as inp:
         return inp.spec()
 
 
@@ -79,7 +116,7 @@ def read_pixels(path: str | os.PathLike, native: bool = False,
     Raises:
         ReliefIOError: missing, unreadable, truncated or corrupted files.
     """
-    with _open(path) as inp:
+    with quiet_native(path), _open(path) as inp:
         spec = inp.spec()
         if spec.deep:
             raise ReliefIOError(path, "is a deep image; reliefops reads flat images only")
@@ -132,9 +169,7 @@ def write_pixels(path: str | os.PathLike, pixels: np.ndarray,
         pixels = pixels[..., None]
     if pixels.dtype not in _NP_TO_OIIO:  # pragma: no cover - callers convert first
         raise TypeError(f"write_pixels: unsupported dtype {pixels.dtype}")
-    if not path.parent.exists():
-        raise ReliefIOError(path, f"folder {str(path.parent)!r} does not exist",
-                            "create it first, e.g. with --out pointing at an existing folder")
+    check_writable(path)
     height, width, channels = pixels.shape
     tmp = atomic_path(path)
     out = oiio.ImageOutput.create(str(tmp))

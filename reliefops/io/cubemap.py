@@ -104,7 +104,7 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
     """
     op = "load_cubemap"
     V.check_choice(op, "layout", layout, ("auto",) + LAYOUTS)
-    path = Path(path)
+    path = V.check_path(op, "path", path)
     if layout == "auto":
         layout = _detect_layout(path)
     if layout == "faces":
@@ -158,6 +158,7 @@ def save_cubemap(path: str | os.PathLike, env: CubeMap, layout: str = "hcross",
     if not isinstance(env, CubeMap):
         V.fail(op, "env", "a CubeMap", type(env).__name__, kind=V.ReliefTypeError)
     V.check_choice(op, "layout", layout, LAYOUTS)
+    path = V.check_path(op, "path", path)
     if not -env.batch <= index < env.batch:
         V.fail(op, "index", f"a batch index in [0, {env.batch})", index)
     faces = env.faces[index].detach().cpu().float()  # (6, C, S, S)

@@ -48,6 +48,7 @@ def read_image(path: str | os.PathLike, dtype=np.float32) -> np.ndarray:
         >>> read_image(p).shape, float(read_image(p).max())
         ((2, 3, 3), 1.0)
     """
+    path = V.check_path("read_image", "path", path)
     pixels, _ = read_pixels(path, native=True)
     if dtype is None:
         return pixels
@@ -88,7 +89,7 @@ def write_image(path: str | os.PathLike, image, bits: int | None = None,
     Raises:
         ReliefIOError: unknown extension, missing folder or a failed write.
     """
-    path = Path(path)
+    path = V.check_path("write_image", "path", path)
     if isinstance(image, torch.Tensor):
         image = to_numpy_image(image)
     image = np.asarray(image)
@@ -121,6 +122,7 @@ def write_image(path: str | os.PathLike, image, bits: int | None = None,
 def load_image(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
                device: torch.device | str | None = None) -> torch.Tensor:
     """Read an image file as a ``(1, C, H, W)`` tensor (integer files scaled to ``[0, 1]``)."""
+    path = V.check_path("load_image", "path", path)
     return from_numpy_image(read_image(path, np.float64), dtype=dtype, device=device)
 
 

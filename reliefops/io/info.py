@@ -7,7 +7,10 @@ import os
 
 import numpy as np
 
+from reliefops import _validation as V
 from reliefops.io._core import read_pixels
+from reliefops.io.errors import ReliefIOError
+from reliefops.io.relief import relief_channels
 from reliefops.io.results import DEPTH_PNG_KIND
 
 __all__ = ["describe"]
@@ -60,6 +63,7 @@ def describe(path: str | os.PathLike) -> str:
     Raises:
         ReliefIOError: missing, unreadable or truncated files.
     """
+    path = V.check_path("describe", "path", path)
     pixels, spec = read_pixels(path)
     names = list(spec.channelnames)
     index = {n: i for i, n in enumerate(names)}
@@ -73,7 +77,12 @@ def describe(path: str | os.PathLike) -> str:
         kind = ("relief object: six faces + box in a multi-part EXR; this is face "
                 f"{spec.getattribute('reliefops:face')} (reliefops.io.load_object)")
     elif "displacement" in index:
-        kind = "relief texture (reliefops.io.load_relief)"
+        try:
+            relief_channels(path, names)
+            kind = "relief texture (reliefops.io.load_relief)"
+        except ReliefIOError as err:
+            # describe what is there, but never call a file loadable that load_relief refuses
+            kind = f"relief texture channels, but not loadable: {err.problem}"
     elif "A" in index and "Z" in index:
         kind = "render (colour, alpha = mask, Z = camera depth; reliefops.io.load_render)"
     elif kind_attr == DEPTH_PNG_KIND and scale is not None and len(names) == 1:

@@ -33,7 +33,14 @@ import OpenImageIO as oiio
 import torch
 
 from reliefops import _validation as V
-from reliefops.io._core import atomic_path, check_readable, replace_when_done
+from reliefops.io._core import (
+    _oiio_error,
+    atomic_path,
+    check_readable,
+    check_writable,
+    quiet_native,
+    replace_when_done,
+)
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.relief import (
     NORMAL_CHANNELS,
@@ -41,6 +48,7 @@ from reliefops.io.relief import (
     _find_color,
     color_channel_names,
     frame_attributes,
+    json_numbers,
 )
 from reliefops.objects import FACE_NAMES, ReliefObject, face_frames
 from reliefops.types import ReliefTexture
@@ -104,13 +112,11 @@ def save_object(path: str | os.PathLike, obj: ReliefObject) -> Path:
     if obj.batch != 1:
         V.fail(op, "obj", "a batch of 1 (one file holds one object)", f"batch {obj.batch}",
                "save each object in its own file")
-    path = Path(path)
+    path = V.check_path(op, "path", path)
     if path.suffix.lower() != ".exr":
         V.fail(op, "path", "an .exr file (multi-part OpenEXR holds the six faces)",
                repr(os.fspath(path)))
-    if not path.parent.exists():
-        raise ReliefIOError(path, f"folder {str(path.parent)!r} does not exist",
-                            "create it first")
+    check_writable(path)
     box = {"center": obj.center[0].double().tolist(),
            "half_extents": obj.half_extents[0].double().tolist(),
            "rotation": obj.rotation[0].double().reshape(-1).tolist()}
@@ -140,16 +146,16 @@ def save_object(path: str | os.PathLike, obj: ReliefObject) -> Path:
         if not out.supports("multiimage"):
             raise ReliefIOError(path, "this OpenImageIO's EXR writer has no multi-part support")
         if not out.open(str(tmp), specs):
-            raise ReliefIOError(path, f"cannot open for writing ({out.geterror()})")
+            raise ReliefIOError(path, f"cannot open for writing ({_oiio_error(out)})")
         for k, (spec, pixels) in enumerate(zip(specs, images, strict=True)):
             if k > 0 and not out.open(str(tmp), spec, "AppendSubimage"):
                 raise ReliefIOError(path, f"cannot append face {FACE_NAMES[k]} "
-                                    f"({out.geterror()})")
+                                    f"({_oiio_error(out)})")
             if not out.write_image(pixels):
                 raise ReliefIOError(path, f"write of face {FACE_NAMES[k]} failed "
-                                    f"({out.geterror()})")
+                                    f"({_oiio_error(out)})")
         if not out.close():
-            raise ReliefIOError(path, f"write failed ({out.geterror()})")
+            raise ReliefIOError(path, f"write failed ({_oiio_error(out)})")
     return path
 
 
@@ -164,10 +170,33 @@ def load_object(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
         ReliefIOError: missing, unreadable or truncated file, not a relief-object file,
             fewer than six parts, a malformed box, or faces a ReliefObject cannot hold.
     """
-    path = check_readable(path)
+    path = check_readable(V.check_path("load_object", "path", path))
+    with quiet_native(path):
+        faces, box_text = _read_faces(path, dtype, device)
+    try:
+        box = json.loads(box_text)
+        if not isinstance(box, dict):
+            raise ValueError(f"expected a JSON object, got {type(box).__name__}")
+        center = torch.tensor(json_numbers(box["center"], 3), dtype=torch.float64)
+        half = torch.tensor(json_numbers(box["half_extents"], 3), dtype=torch.float64)
+        rotation = torch.tensor(json_numbers(box["rotation"], 9),
+                                dtype=torch.float64).reshape(3, 3)
+    except (TypeError, ValueError, KeyError, RuntimeError) as err:
+        raise ReliefIOError(path, f"has a malformed 'reliefops:box' attribute ({err})",
+                            "re-save it with reliefops.io.objects.save_object") from None
+    try:
+        return ReliefObject(center.to(dtype=dtype, device=device),
+                            half.to(dtype=dtype, device=device),
+                            rotation.to(dtype=dtype, device=device), faces)
+    except (V.ReliefValueError, V.ReliefTypeError) as err:
+        raise ReliefIOError(path, f"does not hold a valid object: {err}") from None
+
+
+def _read_faces(path: Path, dtype, device) -> tuple[list[ReliefTexture], str | None]:
+    """The six faces of an object EXR and its ``reliefops:box`` text."""
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise ReliefIOError(path, f"not a readable image ({oiio.geterror()})")
+        raise ReliefIOError(path, f"not a readable image ({_oiio_error()})")
     faces, box_text = [], None
     try:
         for k in range(6):
@@ -184,11 +213,11 @@ def load_object(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
             pixels = inp.read_image(k, 0, 0, spec.nchannels, "float")
             if pixels is None:
                 raise ReliefIOError(path, f"truncated or corrupted face {FACE_NAMES[k]} "
-                                    f"({inp.geterror()})")
+                                    f"({_oiio_error(inp)})")
             pixels = np.asarray(pixels).reshape(spec.height, spec.width, spec.nchannels)
             names = list(spec.channelnames)
             index = {n: i for i, n in enumerate(names)}
-            color_names = _find_color(names)
+            color_names = _find_color(path, names)
             if color_names is None or "displacement" not in index or "mask" not in index:
                 raise ReliefIOError(path, f"face {FACE_NAMES[k]} lacks colour, "
                                     f"'displacement' or 'mask' (channels: {', '.join(names)})")
@@ -210,17 +239,4 @@ def load_object(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
                                     f"texture: {err}") from None
     finally:
         inp.close()
-    try:
-        box = json.loads(box_text)
-        center = torch.tensor(box["center"], dtype=torch.float64)
-        half = torch.tensor(box["half_extents"], dtype=torch.float64)
-        rotation = torch.tensor(box["rotation"], dtype=torch.float64).reshape(3, 3)
-    except (TypeError, ValueError, KeyError, RuntimeError) as err:
-        raise ReliefIOError(path, f"has a malformed 'reliefops:box' attribute ({err})",
-                            "re-save it with reliefops.io.objects.save_object") from None
-    try:
-        return ReliefObject(center.to(dtype=dtype, device=device),
-                            half.to(dtype=dtype, device=device),
-                            rotation.to(dtype=dtype, device=device), faces)
-    except (V.ReliefValueError, V.ReliefTypeError) as err:
-        raise ReliefIOError(path, f"does not hold a valid object: {err}") from None
+    return faces, box_text

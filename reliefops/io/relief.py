@@ -67,12 +67,86 @@ def color_channel_names(channels: int) -> list[str]:
     return [f"color.{i}" for i in range(channels)]
 
 
-def _find_color(names: list[str]) -> list[str] | None:
+_INDEXED_COLOR = "color."
+
+
+def _find_color(path, names: list[str]) -> list[str] | None:
+    """The colour channels among ``names``: ``R, G, B[, A]``, ``Y``, else ``color.0`` ...
+    ``color.{C-1}`` in index order; None when there are none.
+
+    Raises:
+        ReliefIOError: an indexed colour channel whose suffix is no index (``color.x``), an
+            index given twice, or indices with a gap (``color.0, color.2``): the colour
+            would be misread.
+    """
     for candidate in (["R", "G", "B", "A"], ["R", "G", "B"], ["Y"]):
         if all(c in names for c in candidate):
             return candidate
-    indexed = sorted((n for n in names if n.startswith("color.")), key=lambda n: int(n[6:]))
-    return indexed or None
+    indexed = [n for n in names if n.startswith(_INDEXED_COLOR)]
+    if not indexed:
+        return None
+    by_index: dict[int, str] = {}
+    for name in indexed:
+        suffix = name[len(_INDEXED_COLOR):]
+        if not (suffix.isascii() and suffix.isdigit()):
+            raise ReliefIOError(path, f"has a colour channel {name!r} whose suffix is not an "
+                                f"index (indexed colour is color.0, color.1, ...; channels: "
+                                f"{', '.join(names)})",
+                                "rename the channels, e.g. with oiiotool --chnames")
+        if int(suffix) in by_index:
+            raise ReliefIOError(path, f"has colour channels {by_index[int(suffix)]!r} and "
+                                f"{name!r} with the same index")
+        by_index[int(suffix)] = name
+    if sorted(by_index) != list(range(len(by_index))):
+        expected = ", ".join(f"color.{i}" for i in range(len(by_index)))
+        raise ReliefIOError(path, f"has colour channels {', '.join(sorted(indexed))} with a "
+                            f"gap in their indices (expected {expected})",
+                            "a missing channel would shift every later one; re-save it")
+    return [by_index[i] for i in range(len(by_index))]
+
+
+def relief_channels(path, names: list[str]) -> list[str]:
+    """The colour channels of a relief file with channels ``names`` (what
+    :func:`load_relief` reads), after every check of the channel set.
+
+    Raises:
+        ReliefIOError: no ``displacement``, no or malformed colour channels
+            (:func:`_find_color`), an incomplete normal map.
+    """
+    index = set(names)
+    if "displacement" not in index:
+        raise ReliefIOError(path, f"has no 'displacement' channel, so it is not a relief "
+                            f"file (channels: {', '.join(names)})",
+                            "for a colour image plus a displacement image use "
+                            "reliefops.io.load_relief_images")
+    color_names = _find_color(path, names)
+    if color_names is None:
+        raise ReliefIOError(path, f"has no colour channels (R,G,B[,A], Y or color.N; "
+                            f"channels: {', '.join(names)})")
+    present = [n for n in NORMAL_CHANNELS if n in index]
+    if present and len(present) != 3:
+        raise ReliefIOError(path, f"has an incomplete normal map: {', '.join(present)} "
+                            "without all of N.x, N.y, N.z")
+    return color_names
+
+
+def json_numbers(value, length: int) -> list[float]:
+    """``value`` (parsed JSON) as ``length`` finite floats.
+
+    Raises:
+        ValueError: not a list of ``length`` numbers (booleans and strings are no numbers,
+            though Python's ``float`` would take them), or a non-finite one.
+    """
+    if not isinstance(value, list) or len(value) != length:
+        raise ValueError(f"expected a list of {length} numbers, got {str(value)[:80]}")
+    numbers = []
+    for x in value:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise ValueError(f"expected numbers, got {type(x).__name__} {x!r}")
+        if not np.isfinite(x):
+            raise ValueError(f"expected finite numbers, got {x!r}")
+        numbers.append(float(x))
+    return numbers
 
 
 def _single(op: str, arg: str, t: torch.Tensor | None) -> np.ndarray | None:
@@ -107,7 +181,9 @@ def frame_from_spec(path, spec, dtype=torch.float32, device=None) -> ReliefFrame
         return None
     try:
         data = json.loads(text)
-        vectors = [torch.tensor([float(x) for x in data[name]], dtype=dtype, device=device)
+        if not isinstance(data, dict):
+            raise ValueError(f"expected a JSON object, got {type(data).__name__}")
+        vectors = [torch.tensor(json_numbers(data[name], 3), dtype=dtype, device=device)
                    for name in FRAME_FIELDS]
         return ReliefFrame(*vectors)
     except (ValueError, KeyError, TypeError) as err:
@@ -141,7 +217,8 @@ def save_relief(path: str | os.PathLike, tex: ReliefTexture,
     op = "save_relief"
     if not isinstance(tex, ReliefTexture):
         V.fail(op, "tex", "a ReliefTexture", type(tex).__name__, kind=V.ReliefTypeError)
-    if Path(path).suffix.lower() != ".exr":
+    path = V.check_path(op, "path", path)
+    if path.suffix.lower() != ".exr":
         V.fail(op, "path", "an .exr file (the only format with named float channels)",
                repr(os.fspath(path)))
     color = _single(op, "tex.color", tex.color)
@@ -178,22 +255,12 @@ def load_relief(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
             channel, an incomplete normal (``N.x, N.y, N.z``), or values a relief cannot
             hold (displacement outside ``[0, 1]``, non-finite values).
     """
+    path = V.check_path("load_relief", "path", path)
     pixels, spec = read_pixels(path, native=False)
     names = list(spec.channelnames)
     index = {n: i for i, n in enumerate(names)}
-    if "displacement" not in index:
-        raise ReliefIOError(path, f"has no 'displacement' channel, so it is not a relief "
-                            f"file (channels: {', '.join(names)})",
-                            "for a colour image plus a displacement image use "
-                            "reliefops.io.load_relief_images")
-    color_names = _find_color(names)
-    if color_names is None:
-        raise ReliefIOError(path, f"has no colour channels (R,G,B[,A], Y or color.N; "
-                            f"channels: {', '.join(names)})")
+    color_names = relief_channels(path, names)
     present = [n for n in NORMAL_CHANNELS if n in index]
-    if present and len(present) != 3:
-        raise ReliefIOError(path, f"has an incomplete normal map: {', '.join(present)} "
-                            "without all of N.x, N.y, N.z")
 
     def plane(channel_names):
         array = pixels[..., [index[n] for n in channel_names]]
@@ -251,6 +318,12 @@ def load_relief_images(color_path: str | os.PathLike, displacement_path: str | o
     """
     op = "load_relief_images"
     V.check_choice(op, "normal_convention", normal_convention, ("opengl", "directx"))
+    color_path = V.check_path(op, "color_path", color_path)
+    displacement_path = V.check_path(op, "displacement_path", displacement_path)
+    if normal_path is not None:
+        normal_path = V.check_path(op, "normal_path", normal_path)
+    if mask_path is not None:
+        mask_path = V.check_path(op, "mask_path", mask_path)
     color = read_image(color_path, np.float64)
     disp_all = read_image(displacement_path, np.float64)
     if disp_all.shape[:2] != color.shape[:2]:
@@ -312,4 +385,5 @@ def load_relief_images(color_path: str | os.PathLike, displacement_path: str | o
 
 def is_relief_file(path: str | os.PathLike) -> bool:
     """True when ``path`` is an image whose channels include ``displacement``."""
+    path = V.check_path("is_relief_file", "path", path)
     return "displacement" in list(open_spec(path).channelnames)

@@ -85,7 +85,8 @@ def save_render(path: str | os.PathLike, result: RenderResult, index: int = 0,
     op = "save_render"
     if not isinstance(result, RenderResult):
         V.fail(op, "result", "a RenderResult", type(result).__name__, kind=V.ReliefTypeError)
-    ext = Path(path).suffix.lower()
+    path = V.check_path(op, "path", path)
+    ext = path.suffix.lower()
     color = _item(op, result.color, index).astype(np.float32)
     if ext == ".exr":
         planes = [color, _item(op, result.mask, index).astype(np.float32),
@@ -123,6 +124,7 @@ def load_render(path: str | os.PathLike, dtype: torch.dtype = torch.float32) -> 
     Raises:
         ReliefIOError: missing/unreadable/truncated file, or no ``A`` / ``Z`` channel.
     """
+    path = V.check_path("load_render", "path", path)
     pixels, spec = read_pixels(path)
     names = list(spec.channelnames)
     index = {n: i for i, n in enumerate(names)}
@@ -198,7 +200,8 @@ def save_depth_png(path: str | os.PathLike, depth, scale: float = 1000.0) -> Pat
     if not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0):
         V.fail(op, "scale", "a positive finite number (stored units per scene unit)",
                repr(scale))
-    if Path(path).suffix.lower() not in {".png", ".tif", ".tiff"}:
+    path = V.check_path(op, "path", path)
+    if path.suffix.lower() not in {".png", ".tif", ".tiff"}:
         V.fail(op, "path", "a .png or .tif file (16-bit)", repr(os.fspath(path)))
     z = _depth_array(op, depth)
     valid = np.isfinite(z) & (z != 0)
@@ -230,6 +233,7 @@ def load_depth_png(path: str | os.PathLike, scale: float = 1000.0,
     """
     if not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0):
         V.fail("load_depth_png", "scale", "a positive finite number", repr(scale))
+    path = V.check_path("load_depth_png", "path", path)
     pixels, _ = read_pixels(path, native=True)
     if pixels.dtype != np.uint16 or pixels.shape[-1] != 1:
         raise ReliefIOError(path, f"is {pixels.shape[-1]}-channel {pixels.dtype}, not a 1-channel "

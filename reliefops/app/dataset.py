@@ -288,9 +288,13 @@ def _textures(path: Path, ds: _Reader, errors: _Errors) -> list[TextureSource]:
         def one(value=value):
             if not isinstance(value, str):
                 t.fail("files", f"must list file names (strings), but got {value!r}")
-            p = Path(value).expanduser()
-            p = p if p.is_absolute() else path.parent / p
-            if not p.is_file():
+            try:
+                p = Path(value).expanduser()
+                p = p if p.is_absolute() else path.parent / p
+                exists = p.is_file()
+            except (RuntimeError, OSError) as err:  # "~nouser", a name too long
+                t.fail("files", f"file {value!r} cannot be looked up ({err})")
+            if not exists:
                 t.fail("files", f"file {value!r} does not exist", "paths are relative to the "
                        f"spec file's folder {path.parent}")
             return p
@@ -302,12 +306,15 @@ def _textures(path: Path, ds: _Reader, errors: _Errors) -> list[TextureSource]:
             if not isinstance(pattern, str):
                 t.fail("glob", f"must be a pattern (a string) or a list of them, but got "
                        f"{pattern!r}")
-            base = Path(pattern).expanduser()
-            if base.is_absolute():
-                hits = sorted(Path(base.anchor).glob(str(base.relative_to(base.anchor))))
-            else:
-                hits = sorted(path.parent.glob(pattern))
-            hits = [h for h in hits if h.is_file()]
+            try:
+                base = Path(pattern).expanduser()
+                if base.is_absolute():
+                    hits = sorted(Path(base.anchor).glob(str(base.relative_to(base.anchor))))
+                else:
+                    hits = sorted(path.parent.glob(pattern))
+                hits = [h for h in hits if h.is_file()]
+            except (RuntimeError, OSError, ValueError) as err:  # "", "~nouser", too long
+                t.fail("glob", f"pattern {pattern!r} cannot be searched ({err})")
             if not hits:
                 t.fail("glob", f"pattern {pattern!r} matches no file", "patterns are relative "
                        f"to the spec file's folder {path.parent}")

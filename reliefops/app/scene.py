@@ -203,12 +203,20 @@ class _Reader:
         value = self.get(key, str, None, required)
         if value is None:
             return None
-        resolved = Path(value).expanduser()
+        try:
+            resolved = Path(value).expanduser()
+        except RuntimeError:  # "~name/..." of a user this machine does not know
+            self.fail(key, f"file {value!r} starts with '~' but names no known user's home "
+                      "folder", "write the path out, or relative to the scene file")
         if not resolved.is_absolute():
             resolved = self.path.parent / resolved
         probe = [Path(str(resolved).replace("{face}", "px"))] if pattern else [resolved]
         for p in probe:
-            if not p.is_file():
+            try:
+                exists = p.is_file()
+            except OSError as err:  # a name too long, a folder that cannot be searched
+                self.fail(key, f"file {value!r} cannot be looked up ({err.strerror})")
+            if not exists:
                 self.fail(key, f"file {value!r} does not exist", "paths are relative to the "
                           f"scene file's folder {self.path.parent}")
         return resolved

@@ -23,7 +23,7 @@ from reliefops.io._native import native_stderr
 from reliefops.io.errors import ReliefIOError
 
 __all__ = ["open_spec", "read_pixels", "write_pixels", "write_npz", "atomic_path",
-           "check_readable"]
+           "check_readable", "text_attribute"]
 
 _NP_TO_OIIO = {
     np.dtype(np.uint8): oiio.UINT8,
@@ -33,11 +33,31 @@ _NP_TO_OIIO = {
 }
 
 
+def _geterror(source) -> str:
+    """``source.geterror()``; a message that is not UTF-8 (a corrupted file's bytes echoed
+    in it) makes the binding raise UnicodeDecodeError, and is replaced by a note."""
+    try:
+        return source.geterror()
+    except UnicodeDecodeError:
+        return "OpenImageIO's message holds bytes that are not UTF-8 (from a corrupted header)"
+
+
 def _oiio_error(obj=None) -> str:
-    message = obj.geterror() if obj is not None else ""
-    message = message or oiio.geterror()
+    message = _geterror(obj) if obj is not None else ""
+    message = message or _geterror(oiio)
     message = " ".join(message.split())  # libraries report multi-line errors: keep one line
     return message or "unknown OpenImageIO error"
+
+
+def text_attribute(spec: oiio.ImageSpec, name: str) -> str | None:
+    """The string header attribute ``name``, or None when it is missing or holds another
+    type (a corrupted or foreign file: an array where a string belongs must not reach a
+    comparison)."""
+    try:
+        value = spec.getattribute(name)
+    except UnicodeDecodeError:  # bytes that are not UTF-8
+        return None
+    return value if isinstance(value, str) else None
 
 
 def check_readable(path: str | os.PathLike) -> Path:
@@ -127,7 +147,8 @@ def read_pixels(path: str | os.PathLike, native: bool = False,
     if pixels.ndim == 2:  # single-channel images come back as H x W in some builds
         pixels = pixels[..., None]
     if pixels.dtype == np.float64:
-        pixels = pixels.astype(np.float32)
+        with np.errstate(invalid="ignore", over="ignore"):  # signalling NaN, huge values
+            pixels = pixels.astype(np.float32)
     return pixels, spec
 
 

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from reliefops import _validation as V
-from reliefops.io._core import open_spec, read_pixels
+from reliefops.io._core import open_spec, read_pixels, text_attribute
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.images import write_image
 from reliefops.ops.cubemap import (
@@ -68,7 +68,7 @@ def _detect_layout(path: Path) -> str:
     if "{face}" in str(path):
         return "faces"
     spec = open_spec(path)
-    layout = spec.getattribute("reliefops:layout")
+    layout = text_attribute(spec, "reliefops:layout")
     if layout in LAYOUTS:
         return layout
     w, h = spec.width, spec.height
@@ -81,6 +81,15 @@ def _detect_layout(path: Path) -> str:
     raise ReliefIOError(path, f"is {w}x{h}, which is no cube-map layout (4:3 horizontal cross, "
                         "3:4 vertical cross, 2:1 lat-long)",
                         "pass layout= explicitly, or '{face}' in the path for six files")
+
+
+def _cubemap(path, faces: torch.Tensor) -> CubeMap:
+    """The :class:`CubeMap` of faces read from ``path``; values a cube map cannot hold
+    (NaN, infinity) are the file's fault, so the error names it."""
+    try:
+        return CubeMap(faces)
+    except (V.ReliefValueError, V.ReliefTypeError) as err:
+        raise ReliefIOError(path, f"holds an invalid cube map: {err}") from None
 
 
 def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int | None = None,
@@ -124,7 +133,7 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
                                     f"{faces[0].shape[1]}x{faces[0].shape[0]}x"
                                     f"{faces[0].shape[2]}", "all six faces must match")
             faces.append(pixels)
-        return CubeMap(_faces_tensor(np.stack(faces), dtype, device))
+        return _cubemap(path, _faces_tensor(np.stack(faces), dtype, device))
     pixels, _ = read_pixels(path)
     if layout == "latlong":
         height, width = pixels.shape[:2]
@@ -132,8 +141,8 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
             raise ReliefIOError(path, f"is {width}x{height}; a lat-long map is 2H x H",
                                 "resize it to twice as wide as high")
         image = torch.from_numpy(pixels).permute(2, 0, 1)[None].to(dtype=dtype, device=device)
-        return CubeMap(latlong_to_cubemap(image, face_size))
-    return CubeMap(_cross_to_faces(path, pixels, layout, dtype, device))
+        return _cubemap(path, latlong_to_cubemap(image, face_size))
+    return _cubemap(path, _cross_to_faces(path, pixels, layout, dtype, device))
 
 
 def save_cubemap(path: str | os.PathLike, env: CubeMap, layout: str = "hcross",

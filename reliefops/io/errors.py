@@ -4,7 +4,21 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["ReliefIOError"]
+__all__ = ["ReliefIOError", "one_line"]
+
+
+def one_line(text: str) -> str:
+    r"""``text`` with control characters (a newline in a corrupted channel name) and
+    undecodable bytes (surrogate escapes) written as escapes: a message stays one printable
+    line, whatever a file's header holds.
+
+    Example:
+        >>> print(one_line("chan\nnel"))
+        chan\nnel
+    """
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 class ReliefIOError(OSError):
@@ -25,8 +39,8 @@ class ReliefIOError(OSError):
     """
 
     def __init__(self, path: str | os.PathLike, problem: str, fix: str | None = None) -> None:
-        self.path = os.fspath(path)
-        self.problem = problem if fix is None else f"{problem} ({fix})"
+        self.path = one_line(os.fsdecode(os.fspath(path)))
+        self.problem = one_line(problem if fix is None else f"{problem} ({fix})")
         # Deliberately not OSError's (errno, strerror, filename) form: that would print
         # "[Errno None] None: ..." instead of our message.
         super().__init__(f"{self.path}: {self.problem}")

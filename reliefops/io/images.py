@@ -53,9 +53,12 @@ def read_image(path: str | os.PathLike, dtype=np.float32) -> np.ndarray:
     if dtype is None:
         return pixels
     dtype = np.dtype(dtype)
-    if pixels.dtype in _INT_MAX:
-        return (pixels.astype(np.float64) / _INT_MAX[pixels.dtype]).astype(dtype)
-    return pixels.astype(dtype)
+    # A signalling NaN (a flipped bit in a float file) raises NumPy's "invalid value" flag
+    # on any cast; it stays a NaN, which the callers that need finite values refuse.
+    with np.errstate(invalid="ignore", over="ignore"):
+        if pixels.dtype in _INT_MAX:
+            return (pixels.astype(np.float64) / _INT_MAX[pixels.dtype]).astype(dtype)
+        return pixels.astype(dtype)
 
 
 def quantize(image: np.ndarray, bits: int) -> np.ndarray:

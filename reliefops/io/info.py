@@ -8,7 +8,7 @@ import os
 import numpy as np
 
 from reliefops import _validation as V
-from reliefops.io._core import read_pixels
+from reliefops.io._core import read_pixels, text_attribute
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.relief import relief_channels
 from reliefops.io.results import DEPTH_PNG_KIND
@@ -50,9 +50,14 @@ def _cross(pixels: np.ndarray) -> str | None:
 def _depth_scale(spec) -> float | None:
     try:
         scale = float(spec.getattribute("reliefops:depth_scale"))
-    except (TypeError, ValueError):
+    except (TypeError, ValueError):  # missing, a string, an array, undecodable bytes
         return None
     return scale if np.isfinite(scale) and scale > 0 else None
+
+
+def _face_index(spec) -> str:
+    face = spec.getattribute("reliefops:face")
+    return str(face) if isinstance(face, int) else "(unknown)"
 
 
 def describe(path: str | os.PathLike) -> str:
@@ -67,7 +72,7 @@ def describe(path: str | os.PathLike) -> str:
     pixels, spec = read_pixels(path)
     names = list(spec.channelnames)
     index = {n: i for i, n in enumerate(names)}
-    kind_attr = spec.getattribute("reliefops:kind")
+    kind_attr = text_attribute(spec, "reliefops:kind")
     h, w = pixels.shape[:2]
     scale = _depth_scale(spec)
     lines = [f"file:     {os.fspath(path)}",
@@ -75,7 +80,7 @@ def describe(path: str | os.PathLike) -> str:
              f"channels: {', '.join(names)}"]
     if kind_attr == "relief_object":
         kind = ("relief object: six faces + box in a multi-part EXR; this is face "
-                f"{spec.getattribute('reliefops:face')} (reliefops.io.load_object)")
+                f"{_face_index(spec)} (reliefops.io.load_object)")
     elif "displacement" in index:
         try:
             relief_channels(path, names)
@@ -97,7 +102,7 @@ def describe(path: str | os.PathLike) -> str:
     else:
         kind = "image (reliefops.io.read_image)"
     lines.append(f"kind:     {kind}")
-    frame_text = spec.getattribute("reliefops:frame")
+    frame_text = text_attribute(spec, "reliefops:frame")
     if frame_text:
         try:
             frame = json.loads(frame_text)

@@ -40,6 +40,7 @@ from reliefops.io._core import (
     check_writable,
     quiet_native,
     replace_when_done,
+    text_attribute,
 )
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.relief import (
@@ -205,11 +206,11 @@ def _read_faces(path: Path, dtype, device) -> tuple[list[ReliefTexture], str | N
                                     "(+X, -X, +Y, -Y, +Z, -Z)",
                                     "write it with reliefops.io.objects.save_object")
             spec = inp.spec()
-            if spec.getattribute("reliefops:kind") != _KIND:
+            if text_attribute(spec, "reliefops:kind") != _KIND:
                 raise ReliefIOError(path, "is not a relief-object file (no "
                                     f"reliefops:kind = {_KIND!r} in part {k})",
                                     "for a single relief texture use reliefops.io.load_relief")
-            box_text = box_text or spec.getattribute("reliefops:box")
+            box_text = box_text or text_attribute(spec, "reliefops:box")
             pixels = inp.read_image(k, 0, 0, spec.nchannels, "float")
             if pixels is None:
                 raise ReliefIOError(path, f"truncated or corrupted face {FACE_NAMES[k]} "

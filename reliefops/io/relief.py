@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from reliefops import _validation as V
-from reliefops.io._core import open_spec, read_pixels, write_pixels
+from reliefops.io._core import open_spec, read_pixels, text_attribute, write_pixels
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.images import read_image
 from reliefops.ops.shading import decode_normal_map
@@ -176,7 +176,7 @@ def frame_attributes(frame: ReliefFrame) -> dict[str, object]:
 
 def frame_from_spec(path, spec, dtype=torch.float32, device=None) -> ReliefFrame | None:
     """The frame stored in a header by :func:`frame_attributes`, or None when there is none."""
-    text = spec.getattribute("reliefops:frame")
+    text = text_attribute(spec, "reliefops:frame")
     if text is None:
         return None
     try:

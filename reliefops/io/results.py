@@ -31,7 +31,7 @@ from reliefops import _validation as V
 from reliefops.io._core import read_pixels, write_pixels
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.images import quantize
-from reliefops.io.relief import color_channel_names
+from reliefops.io.relief import _find_color, color_channel_names
 from reliefops.types import RenderResult
 
 __all__ = ["save_render", "load_render", "save_depth_png", "load_depth_png"]
@@ -138,19 +138,34 @@ def load_render(path: str | os.PathLike, dtype: torch.dtype = torch.float32) -> 
         array = pixels[..., [index[n] for n in channel_names]]
         return torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1)[None].to(dtype)
 
+    def group(channel_names):
+        """The plane of a channel group, None when none of it is there; part of one would
+        be misread."""
+        present = [n for n in channel_names if n in index]
+        if not present:
+            return None
+        if len(present) != len(channel_names):
+            raise ReliefIOError(path, f"has {', '.join(present)} without all of "
+                                f"{', '.join(channel_names)}", "re-save it with save_render")
+        return plane(channel_names)
+
     if "R" in index:
         color_names = [n for n in ("R", "G", "B", "color.alpha") if n in index]
     elif "Y" in index:
         color_names = ["Y"]
     else:
-        color_names = sorted((n for n in names if n.startswith("color.")),
-                             key=lambda n: int(n[6:]))
+        color_names = _find_color(path, names) or []
     mask = plane(["A"]) > 0.5
     h, w = pixels.shape[:2]
-    coords = (plane(["coords.u", "coords.v"]) if "coords.u" in index
-              else torch.full((1, 2, h, w), float("nan"), dtype=dtype))
-    normal = plane(["N.x", "N.y", "N.z"]) if "N.x" in index else None
-    face = plane(["face"]).to(torch.int64) if "face" in index else None
+    coords = group(["coords.u", "coords.v"])
+    if coords is None:
+        coords = torch.full((1, 2, h, w), float("nan"), dtype=dtype)
+    normal = group(["N.x", "N.y", "N.z"])
+    face = plane(["face"]) if "face" in index else None
+    if face is not None:
+        if not bool(torch.isfinite(face).all()):
+            raise ReliefIOError(path, "holds non-finite face indices")
+        face = face.to(torch.int64)
     color = plane(color_names) if color_names else torch.zeros(1, 0, h, w, dtype=dtype)
     return RenderResult(color, plane(["Z"]), mask, coords, normal, face)
 

@@ -400,6 +400,8 @@ def sample_cubemap(faces: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
     batch = V.check_batch(op, {"faces": faces.shape[0], "directions": directions.shape[0]})
     _, _, C, S, _ = faces.shape
     rest = tuple(directions.shape[2:])
+    if directions.numel() == 0:  # no direction (or no view): an empty result, no sampling
+        return faces.new_zeros(batch, C, *rest)
     directions = directions.to(faces.dtype)
     # A sum is non-finite iff a component is (or it overflows): one fast reduction.
     finite = torch.isfinite(directions.sum(1))
@@ -566,6 +568,7 @@ def latlong_to_cubemap(image: torch.Tensor, face_size: int | None = None) -> tor
     """
     op = "latlong_to_cubemap"
     image = V.check_image(op, "image", image)
+    V.check_nonempty_image(op, "image", image)
     if face_size is None:
         face_size = max(1, image.shape[-2] // 2)
     if isinstance(face_size, bool) or not isinstance(face_size, int) or face_size < 1:

@@ -52,7 +52,11 @@ def fail(op: str, arg: str, expected: str, got: object, fix: str | None = None,
     message = f"{op}: `{arg}` must be {expected}"
     if fix:
         message += f" ({fix})"
-    message += f", but got {got}"
+    got = str(got)
+    if not got.isprintable():  # a tensor's repr, a name with a newline: keep one line
+        got = " ".join(got.split())
+        got = "".join(c if c.isprintable() else repr(c)[1:-1] for c in got)
+    message += f", but got {got[:300]}"
     raise kind(message)
 
 
@@ -116,6 +120,21 @@ def check_move_target(op: str, args: tuple, kwargs: dict) -> None:
     if dtype is not None and dtype not in (torch.float32, torch.float64):
         fail(op, "dtype", "torch.float32 or torch.float64", repr(dtype),
              "reliefops computes in float32 or float64", ReliefTypeError)
+
+
+def check_instance(op: str, arg: str, value: object, cls: type, what: str,
+                   fix: str | None = None):
+    """``value`` is a ``cls`` (named ``what`` in the message), else ReliefTypeError."""
+    if not isinstance(value, cls):
+        fail(op, arg, what, _describe(value), fix, ReliefTypeError)
+    return value
+
+
+def check_bool(op: str, arg: str, value: object) -> bool:
+    """``value`` is True or False (not a tensor, whose truth value may be ambiguous)."""
+    if not isinstance(value, bool):
+        fail(op, arg, "True or False", _describe(value), kind=ReliefTypeError)
+    return value
 
 
 def check_finite_float(op: str, arg: str, value, nonzero: bool = False) -> float:
@@ -222,8 +241,11 @@ def repeat_batch(x: torch.Tensor | None, repeats: int) -> torch.Tensor | None:
 
 def check_choice(op: str, arg: str, value: object, choices: Sequence[object]) -> None:
     """``value`` must be one of ``choices``."""
-    if value not in choices:
-        fail(op, arg, "one of " + ", ".join(repr(c) for c in choices), repr(value))
+    expected = "one of " + ", ".join(repr(c) for c in choices)
+    # `in` would compare a tensor or an array elementwise (ambiguous truth values)
+    if not isinstance(value, (str, int, float, type(None))) or value not in choices:
+        fail(op, arg, expected, repr(value) if isinstance(value, (str, int, float, type(None)))
+             else _describe(value))
 
 
 def check_size(op: str, arg: str, size: object) -> tuple[int, int]:
@@ -231,7 +253,7 @@ def check_size(op: str, arg: str, size: object) -> tuple[int, int]:
     try:
         h, w = (int(s) for s in size)  # type: ignore[union-attr]
         ok = all(float(s) == int(s) for s in size) and h > 0 and w > 0  # type: ignore[union-attr]
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError, RuntimeError):  # inf, NaN, tensors
         ok = False
     if not ok:
         fail(op, arg, "a (height, width) pair of positive integers", repr(size))

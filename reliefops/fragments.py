@@ -145,8 +145,9 @@ def cull_sign(op: str, cull: str, method: str) -> float:
 
 
 def _check_margin(op: str, margin) -> None:
-    if margin != "auto" and (isinstance(margin, bool) or not isinstance(margin, int)
-                             or margin < 0):
+    if isinstance(margin, str) and margin == "auto":
+        return
+    if isinstance(margin, bool) or not isinstance(margin, int) or margin < 0:
         V.fail(op, "margin", '"auto" or a non-negative int (texels)', repr(margin))
 
 
@@ -239,6 +240,7 @@ def visible_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method:
         (torch.Size([1, 2, 32, 32]), True)
     """
     call = make_call("render", tex, frame, cam, method, margin, side, cull)
+    V.check_bool("visible_surface", "with_rays", with_rays)
     found = fragments(call)
     rays = (_fetch.pixel_rays(cam.expand(call.batch), tex.dtype, tex.device) if with_rays
             else None)

@@ -52,11 +52,28 @@ def _as_tensor(x, dtype=None) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
         return x
     if isinstance(x, (list, tuple)) or hasattr(x, "__array__"):
-        t = torch.as_tensor(x)
+        try:
+            t = torch.as_tensor(x)
+        except (TypeError, ValueError, RuntimeError):
+            return x  # strings, None, ragged lists: the caller's check_tensor names it
         if not t.is_floating_point():
             t = t.to(dtype or torch.get_default_dtype())
         return t
     return x
+
+
+def _opencv_vectors(op: str, arg: str, value) -> np.ndarray:
+    """OpenCV's ``rvec`` / ``tvec`` (NumPy or torch; ``(3,)``, ``(3, 1)`` or ``(B, 3)``) as a
+    float64 ``(B, 3)`` array."""
+    try:
+        array = np.asarray(value.detach().cpu() if isinstance(value, torch.Tensor) else value,
+                           dtype=np.float64)
+    except (TypeError, ValueError, RuntimeError):
+        V.fail(op, arg, "a vector of 3 floats (NumPy or torch; (3,), (3, 1) or (B, 3))",
+               V._describe(value), kind=V.ReliefTypeError)
+    if array.size == 0 or array.size % 3:
+        V.fail(op, arg, "of shape (3,), (3, 1) or (B, 3)", f"shape {array.shape}")
+    return array.reshape(-1, 3)
 
 
 @dataclass
@@ -277,7 +294,9 @@ class ReliefFrame:
         op = "ReliefFrame.from_quad"
         center = V.check_vec3(op, "center", _as_tensor(center, torch.float32))
         dtype, device = center.dtype, center.device
-        if isinstance(size, (str, bytes)) or not hasattr(size, "__len__") or len(size) != 2:
+        if isinstance(size, (torch.Tensor, np.ndarray)) and size.ndim == 1:
+            size = size.tolist()
+        if not isinstance(size, (tuple, list)) or len(size) != 2:
             V.fail(op, "size", "a (width, height) pair of finite non-zero numbers (world "
                    "units)", V._describe(size), kind=V.ReliefTypeError)
         width, heightw = (V.check_finite_float(op, "size", s, nonzero=True) for s in size)
@@ -411,12 +430,13 @@ class Camera:
     def from_opencv(K, rvec, tvec, size) -> Camera:
         """From OpenCV's ``K``, Rodrigues ``rvec`` and ``tvec`` (NumPy or torch; ``(3,)``,
         ``(3, 1)`` or batched ``(B, 3)``)."""
-        rv = np.asarray(rvec.detach().cpu() if isinstance(rvec, torch.Tensor) else rvec,
-                        dtype=np.float64).reshape(-1, 3)
-        tv = np.asarray(tvec.detach().cpu() if isinstance(tvec, torch.Tensor) else tvec,
-                        dtype=np.float64).reshape(-1, 3)
+        op = "Camera.from_opencv"
+        rv = _opencv_vectors(op, "rvec", rvec)
+        tv = _opencv_vectors(op, "tvec", tvec)
+        if not np.isfinite(rv).all():
+            V.fail(op, "rvec", "finite", f"{int((~np.isfinite(rv)).sum())} non-finite value(s)")
         Rs = np.stack([cv2.Rodrigues(r)[0] for r in rv])  # tiny per-camera loop at the boundary
-        Kt = _as_tensor(K)
+        Kt = V.check_tensor(op, "K", _as_tensor(K))
         dtype = Kt.dtype if Kt.is_floating_point() else torch.float64
         return Camera(Kt.to(dtype), torch.from_numpy(Rs).to(dtype),
                       torch.from_numpy(tv).to(dtype), size)
@@ -535,7 +555,7 @@ class PointLight:
         p = V.check_vec3(op, "position", _as_tensor(self.position))
         c = V.check_vec3(op, "color", _as_tensor(self.color))
         V.check_batch(op, {"position": p.shape[0], "color": c.shape[0]})
-        if not (float(self.attenuation) >= 0):
+        if not (V.check_finite_float(op, "attenuation", self.attenuation) >= 0):
             V.fail(op, "attenuation", ">= 0", repr(self.attenuation))
         object.__setattr__(self, "position", p)
         object.__setattr__(self, "color", c)

@@ -24,6 +24,7 @@ __all__ = ["read_image", "write_image", "load_image", "from_numpy_image", "to_nu
 
 _INT_MAX = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
 _FLOAT_EXT = {".exr", ".hdr"}
+_NUMPY_OUTPUT_DTYPES = tuple(np.dtype(t) for t in (np.float32, np.float64, np.uint8, np.uint16))
 
 
 def read_image(path: str | os.PathLike, dtype=np.float32) -> np.ndarray:
@@ -145,7 +146,13 @@ def from_numpy_image(image, dtype: torch.dtype = torch.float32,
         >>> from_numpy_image(np.zeros((4, 5, 3), np.uint8)).shape
         torch.Size([1, 3, 4, 5])
     """
-    array = np.asarray(image)
+    if isinstance(image, torch.Tensor):
+        image = V.check_tensor("from_numpy_image", "image", image).detach().cpu()
+    try:
+        array = np.asarray(image)
+    except (TypeError, ValueError, RuntimeError):
+        V.fail("from_numpy_image", "image", "an image array", V._describe(image),
+               kind=V.ReliefTypeError)
     if array.ndim == 2:
         array = array[..., None]
     if array.ndim == 3:
@@ -192,7 +199,13 @@ def to_numpy_image(image: torch.Tensor, dtype=np.float32, bgr: bool = False) -> 
         array = array.astype(np.float32)
     if bgr and array.shape[-1] in (3, 4):
         array = np.concatenate([array[..., 2::-1], array[..., 3:]], axis=-1)
-    dtype = np.dtype(dtype)
+    try:
+        dtype = np.dtype(dtype)
+    except (TypeError, ValueError):  # not a dtype at all (a tensor, a string like "8.5")
+        dtype = None
+    if dtype not in _NUMPY_OUTPUT_DTYPES:
+        V.fail("to_numpy_image", "dtype", "one of np.float32, np.float64, np.uint8, np.uint16",
+               repr(dtype), kind=V.ReliefTypeError)
     if dtype in (np.dtype(np.uint8), np.dtype(np.uint16)):
         array = quantize(array, 8 if dtype == np.uint8 else 16)
     else:

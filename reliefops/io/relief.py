@@ -235,6 +235,7 @@ def save_relief(path: str | os.PathLike, tex: ReliefTexture,
         names += list(OFFSET_CHANNELS)
     attributes: dict[str, object] = {"reliefops:kind": "relief", "reliefops:version": 1}
     if frame is not None:
+        V.check_instance(op, "frame", frame, ReliefFrame, "a reliefops.ReliefFrame or None")
         attributes.update(frame_attributes(frame))
     pixels = np.concatenate(planes, axis=-1)
     return write_pixels(path, pixels, channel_names=names, attributes=attributes,

@@ -172,8 +172,12 @@ def load_render(path: str | os.PathLike, dtype: torch.dtype = torch.float32) -> 
 
 def _depth_array(op: str, depth) -> np.ndarray:
     if isinstance(depth, torch.Tensor):
-        depth = depth.detach().cpu().double().numpy()
-    depth = np.asarray(depth, dtype=np.float64)
+        depth = V.check_tensor(op, "depth", depth).detach().cpu().double().numpy()
+    try:
+        depth = np.asarray(depth, dtype=np.float64)
+    except (TypeError, ValueError):
+        V.fail(op, "depth", "a depth image (tensor or array of floats)", V._describe(depth),
+               kind=V.ReliefTypeError)
     if depth.ndim == 4 and depth.shape[:2] == (1, 1):
         depth = depth[0, 0]
     elif depth.ndim == 3 and depth.shape[0] == 1:
@@ -212,7 +216,8 @@ def save_depth_png(path: str | os.PathLike, depth, scale: float = 1000.0) -> Pat
         [1.5, inf]
     """
     op = "save_depth_png"
-    if not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0):
+    if not (isinstance(scale, (int, float)) and not isinstance(scale, bool)
+            and np.isfinite(scale) and scale > 0):
         V.fail(op, "scale", "a positive finite number (stored units per scene unit)",
                repr(scale))
     path = V.check_path(op, "path", path)

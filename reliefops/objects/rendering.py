@@ -32,7 +32,7 @@ from reliefops.ops import antialias
 from reliefops.ops import shading as _shading
 from reliefops.ops.depth import zmin_stack
 from reliefops.ops.fetch import sample_texels
-from reliefops.render import SHADINGS, render
+from reliefops.render import RENDER_METHODS, SHADINGS, render
 from reliefops.types import (
     Camera,
     CubeMap,
@@ -308,6 +308,7 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
     if not isinstance(cam, Camera):
         V.fail(op, "cam", "a reliefops.Camera", V._describe(cam), kind=V.ReliefTypeError)
     V.check_choice(op, "face_select", face_select, ("sampling", "nearest"))
+    V.check_choice(op, "method", method, RENDER_METHODS)
     V.check_choice(op, "samples", samples, antialias.SAMPLES)
     V.check_choice(op, "shading", shading, SHADINGS)
     _shading.check_shading_options(op, shading, shading_options)

@@ -48,6 +48,11 @@ def _near_far(op: str, near: float | torch.Tensor, far: float | torch.Tensor,
     """
     out = []
     for name, value in (("near", near), ("far", far)):
+        if isinstance(value, bool) or not isinstance(value, (int, float, torch.Tensor)):
+            V.fail(op, name, "a float, a 0-d tensor or a (B,) tensor", V._describe(value),
+                   kind=V.ReliefTypeError)
+        if isinstance(value, torch.Tensor):
+            V.check_tensor(op, name, value)  # not a meta tensor
         t = torch.as_tensor(value, dtype=like.dtype, device=like.device)
         if t.ndim == 1:
             t = t.reshape(-1, *([1] * (like.ndim - 1))) if like.ndim > 1 else t
@@ -130,6 +135,7 @@ def camera_depth_from_window(window: torch.Tensor, near: float | torch.Tensor,
     window = V.check_tensor(op, "window", window)
     V.check_float_image(op, "window", window)
     n, f = _near_far(op, near, far, window)
+    V.check_bool(op, "far_is_empty", far_is_empty)
     z = f * n / (f - window * (f - n))
     if far_is_empty:
         z = torch.where(window >= 1, torch.full_like(z, float("inf")), z)
@@ -162,6 +168,8 @@ def camera_depth_from_ndc(ndc: torch.Tensor, near: float | torch.Tensor,
         >>> camera_depth_from_ndc(torch.tensor([-1.0, 1.0]), near=1.0, far=10.0)
         tensor([1., inf])
     """
+    ndc = V.check_tensor("camera_depth_from_ndc", "ndc", ndc)
+    V.check_float_image("camera_depth_from_ndc", "ndc", ndc)
     return camera_depth_from_window((ndc + 1) / 2, near, far, far_is_empty)
 
 

@@ -148,6 +148,7 @@ def sample_texels(image: torch.Tensor, coords: torch.Tensor, backend: str = "tor
     op = "sample_texels"
     V.check_choice(op, "backend", backend, BACKENDS)
     V.check_image(op, "image", image)
+    V.check_nonempty_image(op, "image", image)  # no texel to sample
     V.check_image(op, "coords", coords, channels=2)
     batch = V.check_batch(op, {"image": image.shape[0], "coords": coords.shape[0]})
     empty = torch.isnan(coords).any(dim=1, keepdim=True)

@@ -80,6 +80,7 @@ def frame_coordinates(frame: ReliefFrame, camera_center: torch.Tensor,
         >>> frame_coordinates(frame, torch.tensor([2., 1, -3]), (8, 8))
         tensor([[4., 2., 3.]])
     """
+    V.check_instance("frame_coordinates", "frame", frame, ReliefFrame, "a reliefops.ReliefFrame")
     center = V.check_vec3("frame_coordinates", "camera_center", camera_center)
     tex_size = V.check_size("frame_coordinates", "tex_size", tex_size)
     batch = V.check_batch("frame_coordinates", {"frame": frame.batch, "camera_center":
@@ -110,6 +111,7 @@ def prewarp_constants(frame: ReliefFrame, camera_center: torch.Tensor,
         >>> prewarp_constants(frame, torch.tensor([2., 1, -3]), (8, 8))
         tensor([[-1.3333, -0.6667, -0.3333]])
     """
+    V.check_instance("prewarp_constants", "frame", frame, ReliefFrame, "a reliefops.ReliefFrame")
     center = V.check_vec3("prewarp_constants", "camera_center", camera_center)
     tex_size = V.check_size("prewarp_constants", "tex_size", tex_size)
     batch = V.check_batch("prewarp_constants", {"frame": frame.batch,
@@ -306,7 +308,10 @@ def prewarp_domain(prewarped: torch.Tensor, valid: torch.Tensor, tex_size: tuple
     ``2 x`` the texture's size beyond each edge.
     """
     height, width = tex_size
-    if margin == "auto":
+    if not (isinstance(margin, str) and margin == "auto") and (
+            isinstance(margin, bool) or not isinstance(margin, int) or margin < 0):
+        V.fail("offset_map", "margin", '"auto" or a non-negative int (texels)', repr(margin))
+    if isinstance(margin, str):
         if bool(valid.any()):
             # the box is a size, not a differentiable value
             u = prewarped[:, 0:1].detach()[valid]
@@ -369,6 +374,8 @@ def offset_map(tex: ReliefTexture, frame: ReliefFrame, camera_center: torch.Tens
         >>> bool(om.mask.all()), float(om.offsets.abs().max())  # flat: every texel stays put
         (True, 0.0)
     """
+    V.check_instance("offset_map", "tex", tex, ReliefTexture, "a reliefops.ReliefTexture")
+    V.check_instance("offset_map", "frame", frame, ReliefFrame, "a reliefops.ReliefFrame")
     V.check_choice("offset_map", "method", method, METHODS)
     center = V.check_vec3("offset_map", "camera_center", camera_center)
     sign = viewer_sign(side)

@@ -699,6 +699,21 @@ def _check_surface(op: str, surface) -> int:
     return V.check_batch(op, sizes)
 
 
+def _check_weight_tensor(op: str, arg: str, weight: torch.Tensor, albedo: torch.Tensor) -> None:
+    """A tensor weight broadcasts to ``(B, 1, h, w)`` of ``albedo``, is float and finite."""
+    V.check_tensor(op, arg, weight)
+    target = (albedo.shape[0], 1, *albedo.shape[2:])
+    try:
+        shape = torch.broadcast_shapes(weight.shape, target)
+    except RuntimeError:
+        shape = None
+    if shape != target:
+        V.fail(op, arg, f"a float in [0, 1] or a tensor broadcasting to {target}",
+               f"shape {tuple(weight.shape)}")
+    V.check_float_image(op, arg, weight)
+    V.check_finite(op, arg, weight)
+
+
 def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
           eye: str = "per_pixel", reflectivity=1.0, fresnel=None, ambient=0.0,
           specular=0.5, shininess: float = 32.0, shadows: bool = False,
@@ -754,8 +769,13 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
                    "wrap faces with ro.CubeMap(faces)", V.ReliefTypeError)
         V.check_batch(op, {"surface": batch, "env": env.batch})
         V.check_unit_float(op, "reflectivity", reflectivity)
+        if isinstance(reflectivity, torch.Tensor):
+            _check_weight_tensor(op, "reflectivity", reflectivity, surface.albedo)
         if fresnel is not None:
-            V.check_unit_float(op, "fresnel", fresnel)
+            if isinstance(fresnel, torch.Tensor) and fresnel.numel() != 1:
+                V.fail(op, "fresnel", "a float in [0, 1] (Schlick's F0) or None",
+                       V._describe(fresnel), kind=V.ReliefTypeError)
+            V.check_unit_float(op, "fresnel", float(fresnel))
 
     albedo = surface.albedo
     dtype = albedo.dtype

@@ -615,8 +615,10 @@ def perturb(rng: random.Random, valid):
     if isinstance(valid, bool):
         return rng.choice([None, "yes", 1, 0.5])
     if isinstance(valid, (int, float)):
+        # no huge sizes: refusing those is the resource budget's work, and until it lands
+        # they would take the machine's memory rather than test an argument check
         return rng.choice([-valid - 1, 0, math.nan, -math.inf, math.inf, str(valid), -1e30,
-                           valid + 0.5, 10**6, None])
+                           valid + 0.5, 65, None])
     if isinstance(valid, str):
         return rng.choice(["", valid.upper(), valid + "x", None, 3, "../" + valid])
     if isinstance(valid, tuple):

@@ -55,6 +55,10 @@ def _near_far(op: str, near: float | torch.Tensor, far: float | torch.Tensor,
             V.check_tensor(op, name, value)  # not a meta tensor
         t = torch.as_tensor(value, dtype=like.dtype, device=like.device)
         if t.ndim == 1:
+            batch = like.shape[0] if like.ndim else 1
+            if t.shape[0] not in (1, batch):
+                V.fail(op, name, f"a float, a 0-d tensor or a (B,) tensor with B = {batch} "
+                       "(the depth's batch) or 1", f"shape {tuple(t.shape)}")
             t = t.reshape(-1, *([1] * (like.ndim - 1))) if like.ndim > 1 else t
         elif t.ndim != 0:
             V.fail(op, name, "a float, a 0-d tensor or a (B,) tensor", f"shape {tuple(t.shape)}")

@@ -43,6 +43,18 @@ CATEGORIES = ("scene-trees", "scene-mutations", "files", "ops")
 DEADLINE_S = 20.0
 
 
+def fuzz_settings(scale: float = 1.0):
+    """The hypothesis settings of a fuzz test: the "fuzz-ci" profile (or "fuzz-long" under
+    ``HYPOTHESIS_PROFILE=long``, registered in tests/conftest.py) with ``max_examples``
+    scaled by ``scale`` (a cheap case runs more often than an expensive one)."""
+    from hypothesis import HealthCheck, settings
+
+    name = "fuzz-long" if os.environ.get("HYPOTHESIS_PROFILE") == "long" else "fuzz-ci"
+    profile = settings.get_profile(name)
+    return settings(profile, max_examples=max(1, int(profile.max_examples * scale)),
+                    suppress_health_check=[HealthCheck.too_slow])
+
+
 @dataclass
 class Outcome:
     """How one case ended: ``clean`` or not, and what happened (for the report)."""
@@ -372,6 +384,10 @@ def mutate_bytes(rng: random.Random, data: bytes) -> bytes:
 def _load(loader: str, path: str) -> None:
     from reliefops import io
 
+    if loader == "__segfault__":  # the harness's own check that a crash is counted
+        import ctypes
+
+        ctypes.string_at(0)
     if loader == "load_cubemap":
         io.load_cubemap(path)
     elif loader == "describe":

@@ -190,3 +190,79 @@ def test_paths_of_other_types_are_a_clear_type_error(call):
 def test_a_nul_in_a_path_is_a_clear_value_error(tmp_path):
     with pytest.raises(ValueError, match=r"load_relief: `path` must be a path without NUL"):
         load_relief(str(tmp_path / "a\0b.exr"))
+
+
+# ----------------------------------------------------------------------------------------
+# found by the fuzz suite (tests/fuzz/test_fuzz_files.py)
+
+def test_an_openimageio_message_that_is_not_utf8_is_still_a_relief_io_error(tmp_path):
+    path = write_image(tmp_path / "u.exr", np.zeros((4, 4, 3), np.float32))
+    data = bytearray(path.read_bytes())
+    at = data.index(b"channels")
+    data[at:at + 3] = b"\xff\xfe\xfd"  # the attribute name, echoed in OpenImageIO's error
+    size_at = data.index(b"chlist", at) + 7
+    data[size_at:size_at + 4] = (3).to_bytes(4, "little")  # and a size that fails
+    (tmp_path / "bad.exr").write_bytes(bytes(data))
+    for load in (load_image, load_relief, describe, load_object):
+        with pytest.raises(ReliefIOError, match=r"bad\.exr: not a readable image.*not UTF-8"):
+            load(tmp_path / "bad.exr")
+
+
+def test_header_attributes_of_another_type_are_ignored_not_compared(tmp_path):
+    path = tmp_path / "arr.exr"
+    spec = oiio.ImageSpec(4, 4, 4, oiio.FLOAT)
+    spec.channelnames = ("R", "G", "B", "displacement")
+    for name in ("reliefops:kind", "reliefops:frame", "reliefops:layout", "reliefops:box"):
+        spec.attribute(name, oiio.TypeDesc("float[4]"), (1.0, 2.0, 3.0, 4.0))
+    out = oiio.ImageOutput.create(str(path))
+    assert out.open(str(path), spec)
+    assert out.write_image(np.full((4, 4, 4), 0.25, np.float32)) and out.close()
+    assert "relief texture (reliefops.io.load_relief)" in describe(path)
+    tex, frame = load_relief(path)
+    assert frame is None and tex.size == (4, 4)
+    with pytest.raises(ReliefIOError, match=r"arr\.exr: is not a relief-object file"):
+        load_object(path)
+
+
+def test_channel_names_with_control_characters_keep_the_error_on_one_line(tmp_path):
+    path = _write_exr(tmp_path / "nl.exr", np.zeros((4, 4, 2)), ["R", "coo\nrds"])
+    with pytest.raises(ReliefIOError, match=r"nl\.exr: has no 'displacement' channel") as info:
+        load_relief(path)
+    assert "\n" not in str(info.value) and r"coo\nrds" in str(info.value)
+
+
+@pytest.mark.parametrize("names, fragment", [
+    (["R", "G", "B", "A", "Z", "coords.u"], r"has coords\.u without all of coords\.u, coords\.v"),
+    (["R", "G", "B", "A", "Z", "N.x", "N.z"], r"has N\.x, N\.z without all of N\.x, N\.y, N\.z"),
+    (["color.x", "color.y", "A", "Z"],
+     r"has a colour channel 'color\.x' whose suffix is not an index"),
+], ids=["coords", "normal", "color_x"])
+def test_load_render_refuses_partial_channel_groups(tmp_path, names, fragment):
+    from reliefops.io import load_render
+
+    path = _write_exr(tmp_path / "r.exr", np.full((4, 4, len(names)), 0.5), names)
+    with pytest.raises(ReliefIOError, match=r"r\.exr: " + fragment):
+        load_render(path)
+
+
+def test_a_signalling_nan_in_a_float_file_reads_without_a_warning(tmp_path):
+    import warnings
+
+    from reliefops.io import read_image
+
+    pixels = np.zeros((2, 2, 1), np.float32)
+    pixels.view(np.uint32)[0, 0, 0] = 0x7F800001  # a signalling NaN, as a flipped bit makes
+    path = write_image(tmp_path / "snan.tif", pixels)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        image = read_image(path, np.float64)
+    assert np.isnan(image[0, 0, 0]) and image[1, 1, 0] == 0
+
+
+def test_a_cube_map_file_holding_nan_is_a_relief_io_error(tmp_path):
+    image = np.full((4, 8, 3), 0.5, np.float32)
+    image[1, 2, 0] = np.nan
+    path = write_image(tmp_path / "sky.exr", image)
+    with pytest.raises(ReliefIOError, match=r"sky\.exr: holds an invalid cube map: CubeMap: "
+                                            r"`faces` must be finite"):
+        load_cubemap(path, layout="latlong")

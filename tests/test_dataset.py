@@ -398,3 +398,19 @@ def test_another_specs_folder_is_refused_and_bad_options_name_the_flag(reference
         run_dataset(other, reference, workers=1, progress=False)
     with pytest.raises(ValueError, match=r"`--batch` must be a positive number.*but got 0"):
         run_dataset(other, tmp_path / "x", batch=0, progress=False)
+
+
+@pytest.mark.parametrize("textures, pattern", [
+    ('{ glob = "" }', r"key 'glob': pattern '' cannot be searched"),
+    ('{ files = ["~nouser_reliefops_xyz/a.exr"] }',
+     r"key 'files': file '~nouser_reliefops_xyz/a\.exr' cannot be looked up"),
+    ('{ files = ["' + "x" * 300 + '.exr"] }', r"key 'files': file 'x+\.exr' cannot be looked up"),
+], ids=["empty_glob", "unknown_user", "name_too_long"])
+def test_texture_paths_that_cannot_be_looked_up_are_dataset_errors(tmp_path, textures, pattern):
+    """Found by the fuzz suite: these raised ValueError / RuntimeError / OSError."""
+    path = tmp_path / "spec.toml"
+    path.write_text(SPEC.replace("textures = { procedural = { count = 2, size = 24 } }",
+                                 f"textures = {textures}"))
+    with pytest.raises(DatasetError) as info:
+        parse_dataset(path)
+    assert any(re.search(pattern, line) for line in info.value.errors), info.value.errors

@@ -271,3 +271,15 @@ def test_docs_complete_example_keeps_every_relief_outside_the_object(tmp_path):
     # Separated from the box along some axis: the whole relief volume is outside it.
     assert any(bool((corners[:, k] > hi[k]).all() or (corners[:, k] < lo[k]).all())
                for k in range(3))
+
+
+# -- found by the fuzz suite (tests/fuzz/test_fuzz_scene.py) --------------------------------
+
+@pytest.mark.parametrize("value, pattern", [
+    ("~nouser_reliefops_xyz/a.exr", r"key 'file': file '~nouser_reliefops_xyz/a\.exr' starts "
+                                    r"with '~' but names no known user's home folder"),
+    ("x" * 300 + ".exr", r"key 'file': file 'x+\.exr' cannot be looked up \(File name too "
+                         r"long\)"),
+], ids=["unknown_user", "name_too_long"])
+def test_file_keys_that_cannot_be_looked_up_are_scene_errors(tmp_path, value, pattern):
+    _fails(tmp_path, f'[[relief]]\nfile = "{value}"\n' + CAM, r"\[\[relief\]\] #1: " + pattern)

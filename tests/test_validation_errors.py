@@ -438,3 +438,104 @@ def test_moving_to_an_integer_dtype_is_refused():
     with raises(TypeError, "ReliefTexture.to", "`dtype`", "float32 or torch.float64",
                 "torch.int32"):
         texture().to(torch.int32)
+
+
+# ----------------------------------------------------------------------------------------
+# found by the fuzz suite (tests/fuzz/test_fuzz_ops.py): each raised a raw error from inside
+
+def _light():
+    return ro.DirectionalLight(vec(0.0, 0, -1), vec(1.0, 1, 1))
+
+
+def _env():
+    return ro.CubeMap(color(1, 6, 3, 4, 4))
+
+
+@pytest.mark.parametrize("call, kind, fragments", [
+    # a tensor or an array where a choice belongs: one line, not an elementwise comparison
+    (lambda: ro.render(texture(), frame(), camera(), backend=torch.zeros(2, 3)), ValueError,
+     ("render", "`backend`", "'torch', 'opencv'", r"a torch.float32 tensor of shape \(2, 3\)")),
+    (lambda: ro.render(texture(), frame(), camera(), method=np.zeros(3)), ValueError,
+     ("render", "`method`", "'mesh'", r"ndarray of shape \(3,\)")),
+    (lambda: ro.render(texture(), frame(), camera(), margin=np.zeros(2)), ValueError,
+     ("render", "`margin`", "non-negative int", "array")),
+    (lambda: P.offset_map(texture(), frame(), vec(0.0, 0, -2), method="two_pass",
+                          margin=torch.zeros(3, 3)), ValueError,
+     ("offset_map", "`margin`", "non-negative int", "tensor")),
+    # the type of the frame / texture argument
+    (lambda: P.prewarp_constants(None, vec(0.0, 0, -2), (8, 8)), TypeError,
+     ("prewarp_constants", "`frame`", "ReliefFrame", "NoneType None")),
+    (lambda: P.frame_coordinates((1, 2), vec(0.0, 0, -2), (8, 8)), TypeError,
+     ("frame_coordinates", "`frame`", "ReliefFrame", r"tuple \(1, 2\)")),
+    (lambda: P.offset_map("tex", frame(), vec(0.0, 0, -2)), TypeError,
+     ("offset_map", "`tex`", "ReliefTexture", "str 'tex'")),
+    # values that went to float() / torch.as_tensor / np.asarray unchecked
+    (lambda: ro.PointLight(vec(0.0, 0, -1), vec(1.0, 1, 1), attenuation=torch.ones(2)),
+     TypeError, ("PointLight", "`attenuation`", "a real number", "tensor")),
+    (lambda: ro.PointLight(vec(0.0, 0, -1), vec(1.0, 1, 1), attenuation=None), TypeError,
+     ("PointLight", "`attenuation`", "a real number", "NoneType None")),
+    (lambda: ro.ReliefFrame(["a", "b", "c"], vec(1.0, 0, 0), vec(0.0, 1, 0), vec(0.0, 0, 1)),
+     TypeError, ("ReliefFrame", "`origin`", "torch.Tensor", "list")),
+    (lambda: ro.Camera.look_at([None, 0, 0], vec(0.0, 0, 0), vec(0.0, -1, 0), K(), (8, 8)),
+     TypeError, ("look_at", "`eye`", "torch.Tensor", "list")),
+    (lambda: ro.Camera.from_opencv(K(), "abc", np.zeros(3), (8, 8)), TypeError,
+     ("from_opencv", "`rvec`", "a vector of 3 floats", "str 'abc'")),
+    (lambda: ro.Camera.from_opencv(K(), np.zeros(1), np.zeros(3), (8, 8)), ValueError,
+     ("from_opencv", "`rvec`", r"\(3,\), \(3, 1\) or \(B, 3\)", r"shape \(1,\)")),
+    (lambda: ro.Camera.from_opencv(("a",), np.zeros(3), np.zeros(3), (8, 8)), TypeError,
+     ("from_opencv", "`K`", "torch.Tensor", "tuple")),
+    (lambda: ro.Camera(K(), torch.eye(3), vec(0.0, 0, 2), (float("inf"), 10)), ValueError,
+     ("Camera", "`size`", "positive integers", r"\(inf, 10\)")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], torch.tensor(1.0)), TypeError,
+     ("from_quad", "`size`", r"\(width, height\) pair", "tensor")),
+    (lambda: ro.visible_surface(texture(), frame(), camera(), with_rays=torch.ones(2)),
+     TypeError, ("visible_surface", "`with_rays`", "True or False", "tensor")),
+    (lambda: ro.camera_depth_from_window(torch.zeros(2), 1.0, 2.0, far_is_empty=torch.ones(2)),
+     TypeError, ("camera_depth_from_window", "`far_is_empty`", "True or False")),
+    (lambda: ro.ndc_depth(torch.ones(4), None, 10.0), TypeError,
+     ("window_depth", "`near`", "a float, a 0-d tensor or a \\(B,\\) tensor", "NoneType")),
+    (lambda: ro.window_depth(torch.ones(2, 1, 4, 4), torch.ones(3), 10.0), ValueError,
+     ("window_depth", "`near`", "B = 2", r"shape \(3,\)")),
+    (lambda: ro.window_depth(torch.ones(4), torch.ones((), device="meta"), 10.0), ValueError,
+     ("window_depth", "`near`", "a tensor with data", "'meta'")),
+    (lambda: ro.sample_texels(color(1, 3, 8, 0), torch.zeros(1, 2, 4, 4)), ValueError,
+     ("sample_texels", "`image`", "non-empty", r"\(1, 3, 8, 0\)")),
+    (lambda: ro.CubeMap.from_latlong(color(1, 3, 0, 10)), ValueError,
+     ("latlong_to_cubemap", "`image`", "non-empty", r"\(1, 3, 0, 10\)")),
+    (lambda: ro.render(texture(), frame(), camera(), shading="reflect", env=_env(),
+                       reflectivity=torch.ones(1, 1, 4, 4)), ValueError,
+     ("shade", "`reflectivity`", r"broadcasting to \(1, 1, 16, 16\)", r"\(1, 1, 4, 4\)")),
+    (lambda: ro.render(texture(), frame(), camera(), shading="reflect", env=_env(),
+                       fresnel=torch.ones(3)), TypeError,
+     ("shade", "`fresnel`", "a float in \\[0, 1\\]", "tensor")),
+], ids=["choice_tensor", "choice_array", "margin_array", "offset_map_margin",
+        "prewarp_frame", "frame_coordinates_frame", "offset_map_tex", "attenuation_tensor",
+        "attenuation_none", "frame_strings", "look_at_none", "rvec_str", "rvec_size",
+        "opencv_K", "size_inf", "quad_size_0d", "with_rays", "far_is_empty", "near_none",
+        "near_batch", "near_meta", "sample_texels_empty", "latlong_empty",
+        "reflectivity_shape", "fresnel_tensor"])
+def test_fuzz_found_bad_arguments(call, kind, fragments):
+    with raises(kind, *fragments) as info:
+        call()
+    assert "\n" not in str(info.value)
+
+
+def test_fuzz_found_io_arguments(tmp_path):
+    from reliefops import io
+
+    with raises(TypeError, "save_depth_png", "`depth`", "a depth image", "dict"):
+        io.save_depth_png(tmp_path / "d.png", {"a": 1})
+    with raises(TypeError, "to_numpy_image", "`dtype`", "np.float32", "float 8.5"):
+        io.to_numpy_image(color(1, 3, 2, 2), dtype=8.5)
+    with raises(ValueError, "from_numpy_image", "`image`", "a tensor with data", "'meta'"):
+        io.from_numpy_image(torch.zeros(2, 2, 3, device="meta"))
+    with raises(TypeError, "save_relief", "`frame`", "ReliefFrame or None", "bool True"):
+        io.save_relief(tmp_path / "r.exr", texture(), True)
+    assert not list(tmp_path.iterdir())
+
+
+def test_an_empty_set_of_directions_samples_an_empty_image():
+    from reliefops.ops.cubemap import sample_cubemap
+
+    out = sample_cubemap(color(1, 6, 3, 4, 4), torch.zeros(1, 3, 0, 4))
+    assert out.shape == (1, 3, 0, 4)

@@ -199,13 +199,15 @@ def to_numpy_image(image: torch.Tensor, dtype=np.float32, bgr: bool = False) -> 
         array = array.astype(np.float32)
     if bgr and array.shape[-1] in (3, 4):
         array = np.concatenate([array[..., 2::-1], array[..., 3:]], axis=-1)
+    requested = dtype
     try:
-        dtype = np.dtype(dtype)
-    except (TypeError, ValueError):  # not a dtype at all (a tensor, a string like "8.5")
+        # np.dtype(None) is float64: None is refused, not taken as the default
+        dtype = None if requested is None else np.dtype(requested)
+    except (TypeError, ValueError):  # not a dtype at all (a tensor, a number)
         dtype = None
-    if dtype not in _NUMPY_OUTPUT_DTYPES:
+    if dtype is None or dtype not in _NUMPY_OUTPUT_DTYPES:
         V.fail("to_numpy_image", "dtype", "one of np.float32, np.float64, np.uint8, np.uint16",
-               repr(dtype), kind=V.ReliefTypeError)
+               V._describe(requested), kind=V.ReliefTypeError)
     if dtype in (np.dtype(np.uint8), np.dtype(np.uint16)):
         array = quantize(array, 8 if dtype == np.uint8 else 16)
     else:

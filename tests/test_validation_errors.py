@@ -539,3 +539,5 @@ def test_an_empty_set_of_directions_samples_an_empty_image():
 
     out = sample_cubemap(color(1, 6, 3, 4, 4), torch.zeros(1, 3, 0, 4))
     assert out.shape == (1, 3, 0, 4)
+    # no views: one environment broadcast to a batch of 0 (this one raised a reshape error)
+    assert sample_cubemap(color(1, 6, 3, 4, 4), torch.zeros(0, 3, 4, 4)).shape == (0, 3, 4, 4)

@@ -35,7 +35,7 @@ import _common as C  # noqa: E402
 from tests.fuzz import cases  # noqa: E402
 
 # Cases per category (a file case is one mutated file through every loader).
-COUNTS = {"scene-trees": 3000, "scene-mutations": 3000, "files": 400, "ops": 3000}
+COUNTS = {"scene-trees": 3000, "scene-mutations": 3000, "files": 2000, "ops": 3000}
 SEED = 14
 
 

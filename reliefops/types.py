@@ -56,6 +56,8 @@ def _as_tensor(x, dtype=None) -> torch.Tensor:
             t = torch.as_tensor(x)
         except (TypeError, ValueError, RuntimeError):
             return x  # strings, None, ragged lists: the caller's check_tensor names it
+        if t.is_complex():
+            return t  # never cast silently to real: the caller's dtype check names it
         if not t.is_floating_point():
             t = t.to(dtype or torch.get_default_dtype())
         return t
@@ -345,7 +347,7 @@ class Camera:
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "size", V.check_size(op, "size", self.size))
         V.check_batch(op, {"K": K.shape[0], "R": R.shape[0], "t": t.shape[0]})
-        Rd = R.double()
+        Rd = R.detach().double()  # a check, not part of a gradient
         eye = torch.eye(3, dtype=torch.float64)
         # An empty batch (B = 0) has nothing to check; amax of an empty tensor would raise.
         err = (Rd @ Rd.transpose(-1, -2) - eye).abs().amax() if Rd.numel() else Rd.new_zeros(())
@@ -437,6 +439,9 @@ class Camera:
             V.fail(op, "rvec", "finite", f"{int((~np.isfinite(rv)).sum())} non-finite value(s)")
         Rs = np.stack([cv2.Rodrigues(r)[0] for r in rv])  # tiny per-camera loop at the boundary
         Kt = V.check_tensor(op, "K", _as_tensor(K))
+        if Kt.is_complex():
+            V.fail(op, "K", "a real (float or integer) matrix", f"dtype {Kt.dtype}",
+                   kind=V.ReliefTypeError)
         dtype = Kt.dtype if Kt.is_floating_point() else torch.float64
         return Camera(Kt.to(dtype), torch.from_numpy(Rs).to(dtype),
                       torch.from_numpy(tv).to(dtype), size)

@@ -541,3 +541,36 @@ def test_an_empty_set_of_directions_samples_an_empty_image():
     assert out.shape == (1, 3, 0, 4)
     # no views: one environment broadcast to a batch of 0 (this one raised a reshape error)
     assert sample_cubemap(color(1, 6, 3, 4, 4), torch.zeros(0, 3, 4, 4)).shape == (0, 3, 4, 4)
+
+
+@pytest.mark.parametrize("call, fragments", [
+    (lambda: ro.ReliefFrame(np.zeros(3, np.complex64), vec(1.0, 0, 0), vec(0.0, 1, 0),
+                            vec(0.0, 0, 1)), ("ReliefFrame", "`origin`", "complex64")),
+    (lambda: ro.Camera.from_opencv(torch.eye(3, dtype=torch.complex64), np.zeros(3),
+                                   np.zeros(3), (8, 8)), ("from_opencv", "`K`", "complex64")),
+    (lambda: __import__("reliefops.io").io.to_numpy_image(torch.zeros(1, 3, 2, 2,
+                                                                      dtype=torch.complex64)),
+     ("to_numpy_image", "`image`", "a real tensor", "complex64")),
+], ids=["frame", "from_opencv_K", "to_numpy_image"])
+def test_complex_values_are_refused_not_cast_to_real(call, fragments):
+    """Found by the fuzz suite: complex inputs lost their imaginary part with a warning."""
+    with raises(TypeError, *fragments):
+        call()
+
+
+def test_write_image_refuses_complex_pixels(tmp_path):
+    from reliefops import io
+
+    with raises(TypeError, "write_image", "`image`", "float pixels", "complex64"):
+        io.write_image(tmp_path / "c.png", np.zeros((2, 2, 3), np.complex64))
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_camera_whose_rotation_requires_grad_validates_without_a_warning():
+    import warnings
+
+    cam = camera()
+    R = cam.R.clone().requires_grad_(True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ro.Camera(cam.K, R, cam.t, cam.size)

@@ -102,6 +102,10 @@ def write_image(path: str | os.PathLike, image, bits: int | None = None,
     if image.ndim != 3:
         V.fail("write_image", "image", "an H x W x C or H x W array",
                f"shape {tuple(image.shape)}")
+    if not (np.issubdtype(image.dtype, np.floating) or image.dtype in _INT_MAX
+            or image.dtype == np.bool_):
+        V.fail("write_image", "image", "uint8, uint16, bool or float pixels",
+               f"dtype {image.dtype}", kind=V.ReliefTypeError)
     ext = path.suffix.lower()
     if bits not in (None, 8, 16, 32):
         V.fail("write_image", "bits", "None, 8, 16 or 32", repr(bits))
@@ -194,6 +198,9 @@ def to_numpy_image(image: torch.Tensor, dtype=np.float32, bgr: bool = False) -> 
     if squeeze_batch:
         image = image[None]
     V.check_image("to_numpy_image", "image", image, float_only=False)
+    if image.is_complex():
+        V.fail("to_numpy_image", "image", "a real tensor", f"dtype {image.dtype}",
+               kind=V.ReliefTypeError)
     array = image.detach().cpu().permute(0, 2, 3, 1).numpy()
     if image.dtype == torch.bool:
         array = array.astype(np.float32)

@@ -551,7 +551,11 @@ def test_an_empty_set_of_directions_samples_an_empty_image():
     (lambda: __import__("reliefops.io").io.to_numpy_image(torch.zeros(1, 3, 2, 2,
                                                                       dtype=torch.complex64)),
      ("to_numpy_image", "`image`", "a real tensor", "complex64")),
-], ids=["frame", "from_opencv_K", "to_numpy_image"])
+    (lambda: ro.Camera.from_opencv(K(), np.zeros(3, np.complex64), np.zeros(3), (8, 8)),
+     ("from_opencv", "`rvec`", "real floats", "complex64")),
+    (lambda: ro.ndc_depth(torch.ones(3), torch.tensor(1 + 0j), 10.0),
+     ("window_depth", "`near`", "a real clip plane", "complex64")),
+], ids=["frame", "from_opencv_K", "to_numpy_image", "rvec", "near"])
 def test_complex_values_are_refused_not_cast_to_real(call, fragments):
     """Found by the fuzz suite: complex inputs lost their imaginary part with a warning."""
     with raises(TypeError, *fragments):

@@ -53,6 +53,9 @@ def _near_far(op: str, near: float | torch.Tensor, far: float | torch.Tensor,
                    kind=V.ReliefTypeError)
         if isinstance(value, torch.Tensor):
             V.check_tensor(op, name, value)  # not a meta tensor
+            if value.is_complex():
+                V.fail(op, name, "a real clip plane", f"dtype {value.dtype}",
+                       kind=V.ReliefTypeError)
         t = torch.as_tensor(value, dtype=like.dtype, device=like.device)
         if t.ndim == 1:
             batch = like.shape[0] if like.ndim else 1

@@ -13,6 +13,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -135,6 +136,23 @@ def check_bool(op: str, arg: str, value: object) -> bool:
     if not isinstance(value, bool):
         fail(op, arg, "True or False", _describe(value), kind=ReliefTypeError)
     return value
+
+
+def check_real(op: str, arg: str, value: object, expected: str) -> None:
+    """``value`` (a tensor, an array or a nested sequence) is not complex: converting it to a
+    float would drop its imaginary part with no more than a warning.
+
+    A tensor is asked directly: ``np.iscomplexobj`` would convert it to an array first, which
+    fails on meta tensors and on tensors that require grad."""
+    if isinstance(value, torch.Tensor):
+        complex_values = check_tensor(op, arg, value).is_complex()
+    else:
+        try:
+            complex_values = bool(np.iscomplexobj(value))
+        except (TypeError, ValueError):  # ragged lists and the like: the caller's check
+            complex_values = False
+    if complex_values:
+        fail(op, arg, expected, _describe(value), kind=ReliefTypeError)
 
 
 def check_finite_float(op: str, arg: str, value, nonzero: bool = False) -> float:

@@ -67,8 +67,7 @@ def _as_tensor(x, dtype=None) -> torch.Tensor:
 def _opencv_vectors(op: str, arg: str, value) -> np.ndarray:
     """OpenCV's ``rvec`` / ``tvec`` (NumPy or torch; ``(3,)``, ``(3, 1)`` or ``(B, 3)``) as a
     float64 ``(B, 3)`` array."""
-    if np.iscomplexobj(value) or (isinstance(value, torch.Tensor) and value.is_complex()):
-        V.fail(op, arg, "a vector of 3 real floats", V._describe(value), kind=V.ReliefTypeError)
+    V.check_real(op, arg, value, "a vector of 3 real floats")
     try:
         array = np.asarray(value.detach().cpu() if isinstance(value, torch.Tensor) else value,
                            dtype=np.float64)

@@ -578,3 +578,15 @@ def test_a_camera_whose_rotation_requires_grad_validates_without_a_warning():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         ro.Camera(cam.K, R, cam.t, cam.size)
+
+
+def test_meta_and_requires_grad_tensors_pass_the_complex_check(tmp_path):
+    """Found by the fuzz suite after the complex check: np.iscomplexobj converted tensors."""
+    from reliefops import io
+
+    with raises(ValueError, "from_opencv", "`rvec`", "a tensor with data", "'meta'"):
+        ro.Camera.from_opencv(K(), torch.zeros(3, device="meta"), np.zeros(3), (8, 8))
+    with raises(ValueError, "save_depth_png", "`depth`", "a tensor with data", "'meta'"):
+        io.save_depth_png(tmp_path / "m.png", torch.ones(4, 4, device="meta"))
+    io.save_depth_png(tmp_path / "g.png", torch.ones(4, 4).requires_grad_(True))
+    assert [p.name for p in tmp_path.iterdir()] == ["g.png"]

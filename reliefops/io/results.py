@@ -191,8 +191,7 @@ def load_render(path: str | os.PathLike, dtype: torch.dtype = torch.float32) -> 
 
 
 def _depth_array(op: str, depth) -> np.ndarray:
-    if np.iscomplexobj(depth) or (isinstance(depth, torch.Tensor) and depth.is_complex()):
-        V.fail(op, "depth", "real camera depths", V._describe(depth), kind=V.ReliefTypeError)
+    V.check_real(op, "depth", depth, "real camera depths")
     if isinstance(depth, torch.Tensor):
         depth = V.check_tensor(op, "depth", depth).detach().cpu().double().numpy()
     try:

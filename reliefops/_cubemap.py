@@ -429,6 +429,10 @@ def _sample_broadcast(image: torch.Tensor, grid: torch.Tensor, batch: int) -> to
     ``(batch, C, N)`` with ``N`` the points per item.  One image and many point sets (one
     environment, many views) folds the batch into the points: no copies of the image."""
     channels = image.shape[1]
+    if batch == 0 or image.shape[0] == 0 or grid.shape[0] == 0:
+        # no views: nothing to sample (the reshapes below cannot infer -1 from 0 elements)
+        points = math.prod(grid.shape[1:-1])
+        return image.new_zeros(0, channels, points)
     grid = grid.reshape(grid.shape[0], -1, 1, 2)
     if image.shape[0] == 1 and batch > 1:
         grid = grid.reshape(1, -1, 1, 2)

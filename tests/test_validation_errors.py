@@ -590,3 +590,12 @@ def test_meta_and_requires_grad_tensors_pass_the_complex_check(tmp_path):
         io.save_depth_png(tmp_path / "m.png", torch.ones(4, 4, device="meta"))
     io.save_depth_png(tmp_path / "g.png", torch.ones(4, 4).requires_grad_(True))
     assert [p.name for p in tmp_path.iterdir()] == ["g.png"]
+
+
+def test_an_empty_batch_of_lat_long_maps_is_a_clear_error_not_a_reshape_error():
+    """Found by the fuzz suite: CubeMap.from_latlong of a batch of 0 failed in a reshape."""
+    from reliefops.ops.cubemap import latlong_to_cubemap
+
+    assert latlong_to_cubemap(color(0, 3, 8, 16)).shape == (0, 6, 3, 4, 4)
+    with raises(ValueError, "CubeMap", "`faces`", "non-empty", r"\(0, 6, 3, 4, 4\)"):
+        ro.CubeMap.from_latlong(color(0, 3, 8, 16))

@@ -402,6 +402,8 @@ def sample_cubemap(faces: torch.Tensor, directions: torch.Tensor) -> torch.Tenso
     batch = V.check_batch(op, {"faces": faces.shape[0], "directions": directions.shape[0]})
     _, _, C, S, _ = faces.shape
     rest = tuple(directions.shape[2:])
+    if directions.numel() == 0:  # no direction (or no view): an empty result, no sampling
+        return faces.new_zeros(batch, C, *rest)
     directions = directions.to(faces.dtype)
     # A sum is non-finite iff a component is (or it overflows): one fast reduction.
     finite = torch.isfinite(directions.sum(1))
@@ -427,6 +429,10 @@ def _sample_broadcast(image: torch.Tensor, grid: torch.Tensor, batch: int) -> to
     ``(batch, C, N)`` with ``N`` the points per item.  One image and many point sets (one
     environment, many views) folds the batch into the points: no copies of the image."""
     channels = image.shape[1]
+    if batch == 0 or image.shape[0] == 0 or grid.shape[0] == 0:
+        # no views: nothing to sample (the reshapes below cannot infer -1 from 0 elements)
+        points = math.prod(grid.shape[1:-1])
+        return image.new_zeros(0, channels, points)
     grid = grid.reshape(grid.shape[0], -1, 1, 2)
     if image.shape[0] == 1 and batch > 1:
         grid = grid.reshape(1, -1, 1, 2)
@@ -572,6 +578,7 @@ def latlong_to_cubemap(image: torch.Tensor, face_size: int | None = None,
     """
     op = "latlong_to_cubemap"
     image = V.check_image(op, "image", image)
+    V.check_nonempty_image(op, "image", image)
     if face_size is None:
         face_size = max(1, image.shape[-2] // 2)
     if isinstance(face_size, bool) or not isinstance(face_size, int) or face_size < 1:

@@ -9,8 +9,11 @@ helpers at their top; nothing else in the package validates inputs.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
+from pathlib import Path
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -29,6 +32,10 @@ __all__ = [
     "check_size",
     "check_unit_float",
     "check_same_size",
+    "check_nonempty_image",
+    "check_move_target",
+    "check_finite_float",
+    "check_path",
 ]
 
 
@@ -46,7 +53,11 @@ def fail(op: str, arg: str, expected: str, got: object, fix: str | None = None,
     message = f"{op}: `{arg}` must be {expected}"
     if fix:
         message += f" ({fix})"
-    message += f", but got {got}"
+    got = str(got)
+    if not got.isprintable():  # a tensor's repr, a name with a newline: keep one line
+        got = " ".join(got.split())
+        got = "".join(c if c.isprintable() else repr(c)[1:-1] for c in got)
+    message += f", but got {got[:300]}"
     raise kind(message)
 
 
@@ -59,11 +70,104 @@ def _describe(x: object) -> str:
 
 
 def check_tensor(op: str, arg: str, x: object) -> torch.Tensor:
-    """``x`` must be a torch tensor."""
+    """``x`` must be a torch tensor that holds data (not on the ``meta`` device)."""
     if not isinstance(x, torch.Tensor):
         fail(op, arg, "a torch.Tensor", _describe(x),
              "convert NumPy arrays with torch.from_numpy or reliefops.io", ReliefTypeError)
+    if x.is_meta:  # type: ignore[union-attr]
+        # meta tensors have shapes but no values: nothing to validate or render
+        fail(op, arg, "a tensor with data (on 'cpu' or 'cuda')", "a tensor on device 'meta'",
+             "build it on a real device, e.g. torch.zeros(..., device='cpu')")
     return x  # type: ignore[return-value]
+
+
+def check_nonempty_image(op: str, arg: str, x: torch.Tensor) -> None:
+    """A ``(B, C, H, W)`` image with ``C, H, W >= 1`` (an empty batch ``B = 0`` is fine:
+    it gives empty outputs)."""
+    if min(x.shape[1:], default=0) < 1:
+        fail(op, arg, "non-empty: at least 1 channel and 1 x 1 texels (B, C >= 1, H >= 1, "
+             "W >= 1)", f"shape {tuple(x.shape)}")
+
+
+def check_move_target(op: str, args: tuple, kwargs: dict) -> None:
+    """The arguments of a ``.to(...)`` of a reliefops type: a device that exists here and a
+    float dtype (float32 or float64), checked before any tensor moves."""
+    device = kwargs.get("device")
+    dtype = kwargs.get("dtype")
+    for value in args:
+        if isinstance(value, torch.dtype):
+            dtype = value
+        elif isinstance(value, torch.Tensor):
+            device, dtype = value.device, value.dtype
+        elif isinstance(value, (str, torch.device, int)) and not isinstance(value, bool):
+            device = value
+    if device is not None:
+        try:
+            device = torch.device(device)
+        except (RuntimeError, TypeError, ValueError):
+            fail(op, "device", "a torch device such as 'cpu' or 'cuda'", repr(device))
+        if device.type == "meta":
+            fail(op, "device", "a device that holds data ('cpu' or an available 'cuda')",
+                 "'meta'", "meta tensors have no values to validate or render")
+        if device.type == "cuda" and not torch.cuda.is_available():
+            fail(op, "device", "an available device", repr(str(device)),
+                 "this torch build or machine has no CUDA device; use 'cpu'")
+        if device.type not in ("cpu", "cuda"):
+            backend = getattr(torch, device.type, None)
+            available = getattr(backend, "is_available", None)
+            if available is None or not available():
+                fail(op, "device", "an available device ('cpu' or 'cuda')",
+                     repr(str(device)), "use 'cpu'")
+    if dtype is not None and dtype not in (torch.float32, torch.float64):
+        fail(op, "dtype", "torch.float32 or torch.float64", repr(dtype),
+             "reliefops computes in float32 or float64", ReliefTypeError)
+
+
+def check_instance(op: str, arg: str, value: object, cls: type, what: str,
+                   fix: str | None = None):
+    """``value`` is a ``cls`` (named ``what`` in the message), else ReliefTypeError."""
+    if not isinstance(value, cls):
+        fail(op, arg, what, _describe(value), fix, ReliefTypeError)
+    return value
+
+
+def check_bool(op: str, arg: str, value: object) -> bool:
+    """``value`` is True or False (not a tensor, whose truth value may be ambiguous)."""
+    if not isinstance(value, bool):
+        fail(op, arg, "True or False", _describe(value), kind=ReliefTypeError)
+    return value
+
+
+def check_real(op: str, arg: str, value: object, expected: str) -> None:
+    """``value`` (a tensor, an array or a nested sequence) is not complex: converting it to a
+    float would drop its imaginary part with no more than a warning.
+
+    A tensor is asked directly: ``np.iscomplexobj`` would convert it to an array first, which
+    fails on meta tensors and on tensors that require grad."""
+    if isinstance(value, torch.Tensor):
+        complex_values = check_tensor(op, arg, value).is_complex()
+    else:
+        try:
+            complex_values = bool(np.iscomplexobj(value))
+        except (TypeError, ValueError):  # ragged lists and the like: the caller's check
+            complex_values = False
+    if complex_values:
+        fail(op, arg, expected, _describe(value), kind=ReliefTypeError)
+
+
+def check_finite_float(op: str, arg: str, value, nonzero: bool = False) -> float:
+    """A finite real number (optionally non-zero), returned as a float."""
+    if isinstance(value, (bool, str, bytes)) or (
+            isinstance(value, torch.Tensor) and value.numel() != 1):
+        fail(op, arg, "a real number", _describe(value), kind=ReliefTypeError)
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        fail(op, arg, "a real number", _describe(value), kind=ReliefTypeError)
+    if not math.isfinite(number) or (nonzero and number == 0.0):
+        fail(op, arg, "a finite non-zero number" if nonzero else "a finite number",
+             repr(value))
+    return number
 
 
 def check_float_image(op: str, arg: str, x: torch.Tensor) -> None:
@@ -155,8 +259,11 @@ def repeat_batch(x: torch.Tensor | None, repeats: int) -> torch.Tensor | None:
 
 def check_choice(op: str, arg: str, value: object, choices: Sequence[object]) -> None:
     """``value`` must be one of ``choices``."""
-    if value not in choices:
-        fail(op, arg, "one of " + ", ".join(repr(c) for c in choices), repr(value))
+    expected = "one of " + ", ".join(repr(c) for c in choices)
+    # `in` would compare a tensor or an array elementwise (ambiguous truth values)
+    if not isinstance(value, (str, int, float, type(None))) or value not in choices:
+        fail(op, arg, expected, repr(value) if isinstance(value, (str, int, float, type(None)))
+             else _describe(value))
 
 
 def check_size(op: str, arg: str, size: object) -> tuple[int, int]:
@@ -171,7 +278,7 @@ def check_size(op: str, arg: str, size: object) -> tuple[int, int]:
         if ok:
             h, w = (int(s) for s in values)
             ok = h > 0 and w > 0
-    except (TypeError, ValueError, OverflowError):
+    except (TypeError, ValueError, OverflowError, RuntimeError):  # inf, NaN, tensors
         ok = False
     if not ok:
         fail(op, arg, "a (height, width) pair of positive integers", repr(size))
@@ -287,3 +394,25 @@ def check_angle(op: str, arg: str, value) -> float | None:
     if not 0.0 <= value < 90.0:
         fail(op, arg, "in [0, 90) degrees", repr(value))
     return None if value == 0.0 else value
+
+
+def check_path(op: str, arg: str, path: object) -> Path:
+    """A file-system path: ``str``, ``bytes`` (decoded with :func:`os.fsdecode`, as the OS
+    does) or an :class:`os.PathLike`; returned as a :class:`~pathlib.Path`.
+
+    Raises:
+        ReliefTypeError: anything else (None, a number, an open file object).
+        ReliefValueError: an empty path, or a NUL character (no file system allows one).
+    """
+    if isinstance(path, os.PathLike):
+        path = os.fspath(path)
+    if isinstance(path, bytes):
+        path = os.fsdecode(path)
+    if not isinstance(path, str):
+        fail(op, arg, "a path (str, bytes or os.PathLike)", _describe(path),
+             "pass the file's name, e.g. 'texture.exr'", ReliefTypeError)
+    if not path:
+        fail(op, arg, "a non-empty path", repr(path))
+    if "\0" in path:
+        fail(op, arg, "a path without NUL characters", repr(path))
+    return Path(path)

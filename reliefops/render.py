@@ -254,6 +254,10 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     op = "render"
     batch = check_inputs(op, tex, frame, cam)
     V.check_choice(op, "samples", samples, antialias.SAMPLES)
+    V.check_choice(op, "method", method, RENDER_METHODS)
+    V.check_choice(op, "shading", shading, SHADINGS)
+    # before any work: an unknown option would otherwise surface as shade()'s TypeError
+    _shading.check_shading_options(op, shading, shading_options)
     chunk = _render_budget(tex, cam, batch, method, margin, shading, samples)
     if chunk < batch:
         return _render_in_chunks(chunk, batch, (tex, frame, cam), dict(
@@ -272,9 +276,6 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
     V.check_choice(op, "eye", eye, EYE_MODES)
     V.check_choice(op, "backend", backend, _fetch.BACKENDS)
     call = make_call(op, tex, frame, cam, method, margin, side, cull, batch=batch)
-    if shading == "color" and shading_options:
-        V.fail(op, "shading_options", 'empty for shading="color"',
-               ", ".join(sorted(shading_options)), "choose a lit shading or drop them")
     if shading == "color":
         needs_grad = call.needs_grad or (torch.is_grad_enabled() and tex.color.requires_grad)
         if engines.select("color_batch", device=tex.device, method=method,

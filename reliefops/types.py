@@ -52,11 +52,31 @@ def _as_tensor(x, dtype=None) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
         return x
     if isinstance(x, (list, tuple)) or hasattr(x, "__array__"):
-        t = torch.as_tensor(x)
+        try:
+            t = torch.as_tensor(x)
+        except (TypeError, ValueError, RuntimeError):
+            return x  # strings, None, ragged lists: the caller's check_tensor names it
+        if t.is_complex():
+            return t  # never cast silently to real: the caller's dtype check names it
         if not t.is_floating_point():
             t = t.to(dtype or torch.get_default_dtype())
         return t
     return x
+
+
+def _opencv_vectors(op: str, arg: str, value) -> np.ndarray:
+    """OpenCV's ``rvec`` / ``tvec`` (NumPy or torch; ``(3,)``, ``(3, 1)`` or ``(B, 3)``) as a
+    float64 ``(B, 3)`` array."""
+    V.check_real(op, arg, value, "a vector of 3 real floats")
+    try:
+        array = np.asarray(value.detach().cpu() if isinstance(value, torch.Tensor) else value,
+                           dtype=np.float64)
+    except (TypeError, ValueError, RuntimeError):
+        V.fail(op, arg, "a vector of 3 floats (NumPy or torch; (3,), (3, 1) or (B, 3))",
+               V._describe(value), kind=V.ReliefTypeError)
+    if array.size == 0 or array.size % 3:
+        V.fail(op, arg, "of shape (3,), (3, 1) or (B, 3)", f"shape {array.shape}")
+    return array.reshape(-1, 3)
 
 
 @dataclass
@@ -94,6 +114,9 @@ class ReliefTexture:
     def __post_init__(self) -> None:
         op = "ReliefTexture"
         color = V.check_image(op, "color", self.color)
+        # an empty texture has no texel to draw; every op would fail deep inside
+        V.check_nonempty_image(op, "color", color)
+        V.check_finite(op, "color", color)
         disp = V.check_image(op, "displacement", self.displacement, channels=1)
         V.check_same_size(op, "displacement", disp, color)
         V.check_finite(op, "displacement", disp)
@@ -160,7 +183,15 @@ class ReliefTexture:
         return self.color.device
 
     def to(self, *args, **kwargs) -> ReliefTexture:
-        """Move/cast every tensor like ``Tensor.to`` (the mask keeps its bool dtype)."""
+        """Move/cast every tensor like ``Tensor.to`` (the mask keeps its bool dtype).
+
+        Raises:
+            ReliefValueError: a device that is not available here (``"cuda"`` without
+                CUDA) or ``"meta"``.
+            ReliefTypeError: a dtype other than float32 / float64.
+        """
+        V.check_move_target("ReliefTexture.to", args, kwargs)
+
         def move(t, keep_dtype=False):
             if t is None:
                 return None
@@ -231,6 +262,8 @@ class ReliefFrame:
                                        for f in fields(self)))
 
     def to(self, *args, **kwargs) -> ReliefFrame:
+        """Move/cast every field like ``Tensor.to`` (checked as :meth:`ReliefTexture.to`)."""
+        V.check_move_target("ReliefFrame.to", args, kwargs)
         return _trusted(ReliefFrame, *(getattr(self, f.name).to(*args, **kwargs)
                                        for f in fields(self)))
 
@@ -254,15 +287,33 @@ class ReliefFrame:
         The quad lies in the world ``z = center_z`` plane with ``u`` along +x, ``v`` along +y,
         and the relief rising toward ``-z`` scaled by ``height_scale``; ``rotation``
         (``(3, 3)``) rotates the three axes about ``center``.
+
+        Raises:
+            ReliefTypeError: ``center`` / ``rotation`` not tensors or sequences of floats,
+                ``size`` not a pair, ``height_scale`` not a number.
+            ReliefValueError: wrong shapes, non-finite values, a zero width, height or
+                ``height_scale``.
         """
-        center = _as_tensor(center, torch.float32)
-        dtype = center.dtype
-        width, heightw = (float(s) for s in size)
-        u = torch.tensor([width, 0.0, 0.0], dtype=dtype)
-        v = torch.tensor([0.0, heightw, 0.0], dtype=dtype)
-        f = torch.tensor([0.0, 0.0, -float(height_scale)], dtype=dtype)
+        op = "ReliefFrame.from_quad"
+        center = V.check_vec3(op, "center", _as_tensor(center, torch.float32))
+        dtype, device = center.dtype, center.device
+        if isinstance(size, (torch.Tensor, np.ndarray)) and size.ndim == 1:
+            size = size.tolist()
+        if not isinstance(size, (tuple, list)) or len(size) != 2:
+            V.fail(op, "size", "a (width, height) pair of finite non-zero numbers (world "
+                   "units)", V._describe(size), kind=V.ReliefTypeError)
+        width, heightw = (V.check_finite_float(op, "size", s, nonzero=True) for s in size)
+        scale = V.check_finite_float(op, "height_scale", height_scale, nonzero=True)
+        u = torch.tensor([width, 0.0, 0.0], dtype=dtype, device=device)
+        v = torch.tensor([0.0, heightw, 0.0], dtype=dtype, device=device)
+        f = torch.tensor([0.0, 0.0, -scale], dtype=dtype, device=device)
+        if center.shape[0] == 1:
+            center = center[0]  # a single quad keeps the (3,) fields it always had
         if rotation is not None:
-            rotation = _as_tensor(rotation).to(dtype)
+            rotation = V.check_mat3(op, "rotation", _as_tensor(rotation)).to(dtype=dtype,
+                                                                             device=device)
+            if rotation.shape[0] == 1:
+                rotation = rotation[0]
             u, v, f = rotation @ u, rotation @ v, rotation @ f
         return ReliefFrame(center - 0.5 * u - 0.5 * v, u, v, f)
 
@@ -297,7 +348,7 @@ class Camera:
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "size", V.check_size(op, "size", self.size))
         V.check_batch(op, {"K": K.shape[0], "R": R.shape[0], "t": t.shape[0]})
-        Rd = R.double()
+        Rd = R.detach().double()  # a check, not part of a gradient
         eye = torch.eye(3, dtype=torch.float64)
         # An empty batch (B = 0) has nothing to check; amax of an empty tensor would raise.
         err = (Rd @ Rd.transpose(-1, -2) - eye).abs().amax() if Rd.numel() else Rd.new_zeros(())
@@ -325,6 +376,9 @@ class Camera:
                         V.broadcast_batch(self.t, batch), self.size)
 
     def to(self, *args, **kwargs) -> Camera:
+        """Move/cast ``K``, ``R``, ``t`` like ``Tensor.to`` (checked as
+        :meth:`ReliefTexture.to`)."""
+        V.check_move_target("Camera.to", args, kwargs)
         return _trusted(Camera, self.K.to(*args, **kwargs), self.R.to(*args, **kwargs),
                         self.t.to(*args, **kwargs), self.size)
 
@@ -379,12 +433,16 @@ class Camera:
     def from_opencv(K, rvec, tvec, size) -> Camera:
         """From OpenCV's ``K``, Rodrigues ``rvec`` and ``tvec`` (NumPy or torch; ``(3,)``,
         ``(3, 1)`` or batched ``(B, 3)``)."""
-        rv = np.asarray(rvec.detach().cpu() if isinstance(rvec, torch.Tensor) else rvec,
-                        dtype=np.float64).reshape(-1, 3)
-        tv = np.asarray(tvec.detach().cpu() if isinstance(tvec, torch.Tensor) else tvec,
-                        dtype=np.float64).reshape(-1, 3)
+        op = "Camera.from_opencv"
+        rv = _opencv_vectors(op, "rvec", rvec)
+        tv = _opencv_vectors(op, "tvec", tvec)
+        if not np.isfinite(rv).all():
+            V.fail(op, "rvec", "finite", f"{int((~np.isfinite(rv)).sum())} non-finite value(s)")
         Rs = np.stack([cv2.Rodrigues(r)[0] for r in rv])  # tiny per-camera loop at the boundary
-        Kt = _as_tensor(K)
+        Kt = V.check_tensor(op, "K", _as_tensor(K))
+        if Kt.is_complex():
+            V.fail(op, "K", "a real (float or integer) matrix", f"dtype {Kt.dtype}",
+                   kind=V.ReliefTypeError)
         dtype = Kt.dtype if Kt.is_floating_point() else torch.float64
         return Camera(Kt.to(dtype), torch.from_numpy(Rs).to(dtype),
                       torch.from_numpy(tv).to(dtype), size)
@@ -433,7 +491,9 @@ class CubeMap:
     faces: torch.Tensor
 
     def __post_init__(self) -> None:
-        _cubemap.check_faces("CubeMap", "faces", self.faces)
+        faces = _cubemap.check_faces("CubeMap", "faces", self.faces)
+        # once here, not in check_faces: the ops that take faces run on validated cube maps
+        V.check_finite("CubeMap", "faces", faces)
 
     @property
     def batch(self) -> int:
@@ -471,6 +531,8 @@ class CubeMap:
         return _cubemap.cubemap_to_latlong(self.faces, height)
 
     def to(self, *args, **kwargs) -> CubeMap:
+        """Move/cast the faces like ``Tensor.to`` (checked as :meth:`ReliefTexture.to`)."""
+        V.check_move_target("CubeMap.to", args, kwargs)
         return CubeMap(self.faces.to(*args, **kwargs))
 
     def repeat_interleave(self, repeats: int) -> CubeMap:
@@ -512,7 +574,7 @@ class PointLight:
         p = V.check_vec3(op, "position", _as_tensor(self.position))
         c = V.check_vec3(op, "color", _as_tensor(self.color))
         V.check_batch(op, {"position": p.shape[0], "color": c.shape[0]})
-        if not (float(self.attenuation) >= 0):
+        if not (V.check_finite_float(op, "attenuation", self.attenuation) >= 0):
             V.fail(op, "attenuation", ">= 0", repr(self.attenuation))
         object.__setattr__(self, "position", p)
         object.__setattr__(self, "color", c)

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import reliefops as ro
+from reliefops.app import cli
 from reliefops.app.cli import main
 from reliefops.io import save_relief
 
@@ -214,19 +215,33 @@ def _run(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
-def test_internal_error_is_one_line_with_status_1_and_debug_shows_the_traceback(tmp_path):
-    # Rendering on torch's meta device (shapes without data) fails inside torch: not an
-    # error the CLI knows as the user's, so it stands for any internal failure here.
-    argv = ("demo", "--device", "meta", "--views", "1", "--size", "16", "--quiet",
-            "--no-object", "--out", str(tmp_path / "m"))
-    proc = _run(*argv, cwd=tmp_path)
-    assert proc.returncode == 1, proc.stderr
+def test_a_device_without_data_is_the_users_error(tmp_path):
+    # torch's meta device holds shapes, no values: refused up front, one line, status 2.
+    proc = _run("demo", "--device", "meta", "--views", "1", "--size", "16", "--quiet",
+                "--no-object", "--out", str(tmp_path / "m"), cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
-    assert proc.stderr.startswith("reliefops: internal error: ")
-    assert "(rerun with --debug for the traceback)" in proc.stderr
-    debug = _run(*argv, "--debug", cwd=tmp_path)
-    assert debug.returncode == 1
-    assert "Traceback (most recent call last)" in debug.stderr
-    assert "rerun with --debug" not in debug.stderr
+    assert "must be a device that holds data" in proc.stderr
+
+
+def test_internal_error_is_one_line_with_status_1_and_debug_shows_the_traceback(
+        tmp_path, monkeypatch, capsys):
+    # A failure the CLI does not know as the user's: a bug inside the renderer stands in
+    # (no user input reaches one any more; the fuzz suites keep it so).
+    def broken(*args, **kwargs):
+        raise RuntimeError("an internal failure\nover two lines")
+
+    monkeypatch.setattr(cli, "run_demo", broken)
+    argv = ["demo", "--views", "1", "--size", "16", "--quiet", "--no-object", "--out",
+            str(tmp_path / "m")]
+    assert main(argv) == 1
+    stderr = capsys.readouterr().err
+    assert stderr.count("\n") == 1 and "Traceback" not in stderr, stderr
+    assert stderr.startswith("reliefops: internal error: ")
+    assert "(rerun with --debug for the traceback)" in stderr
+    assert main([*argv, "--debug"]) == 1
+    debug = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in debug
+    assert "rerun with --debug" not in debug
 
 

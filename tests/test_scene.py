@@ -368,3 +368,15 @@ def test_sky_up_latlong_shows_its_sky_at_the_top_with_the_default_camera_up(
     assert turned[:8].mean((0, 1))[2] > 0.9 and turned[14:18, 14:18, 0].max() < 0.5
     _fails(tmp_path, ENV_SCENE.format(extra="up = [0, 0, 0]"),
            r"\[environment\]: key 'up': must be a non-zero vector")
+
+
+# -- found by the fuzz suite (tests/fuzz/test_fuzz_scene.py) --------------------------------
+
+@pytest.mark.parametrize("value, pattern", [
+    ("~nouser_reliefops_xyz/a.exr", r"key 'file': file '~nouser_reliefops_xyz/a\.exr' starts "
+                                    r"with '~' but names no known user's home folder"),
+    ("x" * 300 + ".exr", r"key 'file': file 'x+\.exr' cannot be looked up \(File name too "
+                         r"long\)"),
+], ids=["unknown_user", "name_too_long"])
+def test_file_keys_that_cannot_be_looked_up_are_scene_errors(tmp_path, value, pattern):
+    _fails(tmp_path, f'[[relief]]\nfile = "{value}"\n' + CAM, r"\[\[relief\]\] #1: " + pattern)

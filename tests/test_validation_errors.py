@@ -334,3 +334,268 @@ def test_viewer_inside_the_relief_volume_texture_space_methods_raise(method):
     with raises(ValueError, "render", "`cam`", "above the relief", f"method='{method}'",
                 "method='mesh'", "batch item 0", "h = 0.5"):
         ro.render(tex, frame(), cam, method=method)
+
+
+# ----------------------------------------------------------------------------------------
+# issue 14: values that passed unchecked, and raw errors from inside
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_texture_colour_must_be_finite(bad):
+    c = color(1, 3, 8, 8)
+    c[0, 1, 2, 3] = bad
+    with raises(ValueError, "ReliefTexture", "`color`", "finite", "nan_to_num",
+                "1 non-finite value"):
+        ro.ReliefTexture(c, disp(1, 1, 8, 8))
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_cubemap_faces_must_be_finite(bad):
+    faces = color(1, 6, 3, 4, 4)
+    faces[0, 4, 0, 1, 1] = bad
+    with raises(ValueError, "CubeMap", "`faces`", "finite", "1 non-finite value"):
+        ro.CubeMap(faces)
+
+
+@pytest.mark.parametrize("shape", [(1, 3, 0, 0), (1, 3, 4, 0), (1, 3, 0, 4), (1, 0, 4, 4)])
+def test_empty_texture_is_refused_at_construction(shape):
+    with raises(ValueError, "ReliefTexture", "`color`", "non-empty", "1 x 1 texels",
+                f"shape {tuple(shape)}".replace("(", r"\(").replace(")", r"\)")):
+        ro.ReliefTexture(torch.rand(*shape), torch.rand(shape[0], 1, *shape[2:]))
+
+
+def test_an_empty_batch_of_textures_is_still_allowed():
+    assert ro.ReliefTexture(color(0, 3, 4, 4), disp(0, 1, 4, 4)).batch == 0
+
+
+@pytest.mark.parametrize("call, kind, fragments", [
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0.0], (1, 1)), ValueError,
+     ("from_quad", "`center`", r"\(B, 3\) or \(3,\)", r"shape \(2,\)")),
+    (lambda: ro.ReliefFrame.from_quad("abc", (1, 1)), TypeError,
+     ("from_quad", "`center`", "torch.Tensor", "str 'abc'")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (1.0,)), TypeError,
+     ("from_quad", "`size`", r"\(width, height\) pair", r"tuple \(1.0,\)")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], 5), TypeError,
+     ("from_quad", "`size`", r"\(width, height\) pair", "int 5")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (1.0, "wide")), TypeError,
+     ("from_quad", "`size`", "a real number", "str 'wide'")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (float("inf"), 1.0)), ValueError,
+     ("from_quad", "`size`", "finite non-zero", "inf")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (1.0, 1.0), height_scale="x"), TypeError,
+     ("from_quad", "`height_scale`", "a real number", "str 'x'")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (1.0, 1.0), height_scale=0.0), ValueError,
+     ("from_quad", "`height_scale`", "finite non-zero", "0.0")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], (1.0, 1.0), rotation=torch.eye(2)),
+     ValueError, ("from_quad", "`rotation`", r"\(B, 3, 3\) or \(3, 3\)", r"shape \(2, 2\)")),
+], ids=["center_2d", "center_str", "size_short", "size_int", "size_str", "size_inf",
+        "scale_str", "scale_zero", "rotation_2x2"])
+def test_from_quad_bad_arguments(call, kind, fragments):
+    with raises(kind, *fragments):
+        call()
+
+
+def test_from_quad_good_arguments_unchanged():
+    frame = ro.ReliefFrame.from_quad([0.0, 0, 0], (2.0, 1.0), 0.5, rotation=torch.eye(3))
+    torch.testing.assert_close(frame.origin, torch.tensor([[-1.0, -0.5, 0.0]]))
+    torch.testing.assert_close(frame.height, torch.tensor([[0.0, 0.0, -0.5]]))
+
+
+@pytest.mark.parametrize("shading", ["lambert", "phong"])
+def test_render_unknown_shading_option_is_named(shading):
+    light = ro.DirectionalLight(vec(0.0, 0, -1), vec(1.0, 1, 1))
+    with raises(ValueError, "render", "`shading_options`", "reflectivity", "shininess",
+                "shadow_bias", "'foo'"):
+        ro.render(texture(), frame(), camera(), shading=shading, lights=light, foo=1)
+
+
+def test_render_object_unknown_shading_option_is_named():
+    obj = ro.ReliefObject(torch.zeros(3), torch.ones(3), torch.eye(3), [texture()] * 6)
+    light = ro.DirectionalLight(vec(0.0, 0, -1), vec(1.0, 1, 1))
+    with raises(ValueError, "render_object", "`shading_options`", "ambient", "'foo'"):
+        ro.render_object(obj, camera(), shading="lambert", lights=light, foo=1)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal without CUDA")
+@pytest.mark.parametrize("move", [
+    lambda: texture().to("cuda"),
+    lambda: texture().to(device="cuda:0"),
+    lambda: frame().to("cuda"),
+    lambda: camera().to(torch.device("cuda")),
+    lambda: ro.CubeMap(color(1, 6, 3, 2, 2)).to("cuda"),
+], ids=["texture", "texture_kwarg", "frame", "camera", "cubemap"])
+def test_moving_to_cuda_without_cuda_is_a_clear_error(move):
+    with raises(ValueError, r"\.to", "`device`", "an available device", "no CUDA", "'cuda"):
+        move()
+
+
+def test_meta_tensors_are_refused():
+    with raises(ValueError, "ReliefTexture", "`color`", "a tensor with data", "'meta'"):
+        ro.ReliefTexture(color(1, 3, 4, 4).to("meta"), disp(1, 1, 4, 4).to("meta"))
+    with raises(ValueError, "ReliefTexture.to", "`device`", "holds data", "'meta'"):
+        texture().to("meta")
+
+
+def test_moving_to_an_integer_dtype_is_refused():
+    with raises(TypeError, "ReliefTexture.to", "`dtype`", "float32 or torch.float64",
+                "torch.int32"):
+        texture().to(torch.int32)
+
+
+# ----------------------------------------------------------------------------------------
+# found by the fuzz suite (tests/fuzz/test_fuzz_ops.py): each raised a raw error from inside
+
+def _light():
+    return ro.DirectionalLight(vec(0.0, 0, -1), vec(1.0, 1, 1))
+
+
+def _env():
+    return ro.CubeMap(color(1, 6, 3, 4, 4))
+
+
+@pytest.mark.parametrize("call, kind, fragments", [
+    # a tensor or an array where a choice belongs: one line, not an elementwise comparison
+    (lambda: ro.render(texture(), frame(), camera(), backend=torch.zeros(2, 3)), ValueError,
+     ("render", "`backend`", "'torch', 'opencv'", r"a torch.float32 tensor of shape \(2, 3\)")),
+    (lambda: ro.render(texture(), frame(), camera(), method=np.zeros(3)), ValueError,
+     ("render", "`method`", "'mesh'", r"ndarray of shape \(3,\)")),
+    (lambda: ro.render(texture(), frame(), camera(), margin=np.zeros(2)), ValueError,
+     ("render", "`margin`", "non-negative int", "array")),
+    (lambda: P.offset_map(texture(), frame(), vec(0.0, 0, -2), method="two_pass",
+                          margin=torch.zeros(3, 3)), ValueError,
+     ("offset_map", "`margin`", "non-negative int", "tensor")),
+    # the type of the frame / texture argument
+    (lambda: P.prewarp_constants(None, vec(0.0, 0, -2), (8, 8)), TypeError,
+     ("prewarp_constants", "`frame`", "ReliefFrame", "NoneType None")),
+    (lambda: P.frame_coordinates((1, 2), vec(0.0, 0, -2), (8, 8)), TypeError,
+     ("frame_coordinates", "`frame`", "ReliefFrame", r"tuple \(1, 2\)")),
+    (lambda: P.offset_map("tex", frame(), vec(0.0, 0, -2)), TypeError,
+     ("offset_map", "`tex`", "ReliefTexture", "str 'tex'")),
+    # values that went to float() / torch.as_tensor / np.asarray unchecked
+    (lambda: ro.PointLight(vec(0.0, 0, -1), vec(1.0, 1, 1), attenuation=torch.ones(2)),
+     TypeError, ("PointLight", "`attenuation`", "a real number", "tensor")),
+    (lambda: ro.PointLight(vec(0.0, 0, -1), vec(1.0, 1, 1), attenuation=None), TypeError,
+     ("PointLight", "`attenuation`", "a real number", "NoneType None")),
+    (lambda: ro.ReliefFrame(["a", "b", "c"], vec(1.0, 0, 0), vec(0.0, 1, 0), vec(0.0, 0, 1)),
+     TypeError, ("ReliefFrame", "`origin`", "torch.Tensor", "list")),
+    (lambda: ro.Camera.look_at([None, 0, 0], vec(0.0, 0, 0), vec(0.0, -1, 0), K(), (8, 8)),
+     TypeError, ("look_at", "`eye`", "torch.Tensor", "list")),
+    (lambda: ro.Camera.from_opencv(K(), "abc", np.zeros(3), (8, 8)), TypeError,
+     ("from_opencv", "`rvec`", "a vector of 3 floats", "str 'abc'")),
+    (lambda: ro.Camera.from_opencv(K(), np.zeros(1), np.zeros(3), (8, 8)), ValueError,
+     ("from_opencv", "`rvec`", r"\(3,\), \(3, 1\) or \(B, 3\)", r"shape \(1,\)")),
+    (lambda: ro.Camera.from_opencv(("a",), np.zeros(3), np.zeros(3), (8, 8)), TypeError,
+     ("from_opencv", "`K`", "torch.Tensor", "tuple")),
+    (lambda: ro.Camera(K(), torch.eye(3), vec(0.0, 0, 2), (float("inf"), 10)), ValueError,
+     ("Camera", "`size`", "positive integers", r"\(inf, 10\)")),
+    (lambda: ro.ReliefFrame.from_quad([0.0, 0, 0], torch.tensor(1.0)), TypeError,
+     ("from_quad", "`size`", r"\(width, height\) pair", "tensor")),
+    (lambda: ro.visible_surface(texture(), frame(), camera(), with_rays=torch.ones(2)),
+     TypeError, ("visible_surface", "`with_rays`", "True or False", "tensor")),
+    (lambda: ro.camera_depth_from_window(torch.zeros(2), 1.0, 2.0, far_is_empty=torch.ones(2)),
+     TypeError, ("camera_depth_from_window", "`far_is_empty`", "True or False")),
+    (lambda: ro.ndc_depth(torch.ones(4), None, 10.0), TypeError,
+     ("window_depth", "`near`", "a float, a 0-d tensor or a \\(B,\\) tensor", "NoneType")),
+    (lambda: ro.window_depth(torch.ones(2, 1, 4, 4), torch.ones(3), 10.0), ValueError,
+     ("window_depth", "`near`", "B = 2", r"shape \(3,\)")),
+    (lambda: ro.window_depth(torch.ones(4), torch.ones((), device="meta"), 10.0), ValueError,
+     ("window_depth", "`near`", "a tensor with data", "'meta'")),
+    (lambda: ro.sample_texels(color(1, 3, 8, 0), torch.zeros(1, 2, 4, 4)), ValueError,
+     ("sample_texels", "`image`", "non-empty", r"\(1, 3, 8, 0\)")),
+    (lambda: ro.CubeMap.from_latlong(color(1, 3, 0, 10)), ValueError,
+     ("latlong_to_cubemap", "`image`", "non-empty", r"\(1, 3, 0, 10\)")),
+    (lambda: ro.render(texture(), frame(), camera(), shading="reflect", env=_env(),
+                       reflectivity=torch.ones(1, 1, 4, 4)), ValueError,
+     ("shade", "`reflectivity`", r"broadcasting to \(1, 1, 16, 16\)", r"\(1, 1, 4, 4\)")),
+    (lambda: ro.render(texture(), frame(), camera(), shading="reflect", env=_env(),
+                       fresnel=torch.ones(3)), TypeError,
+     ("shade", "`fresnel`", "a float in \\[0, 1\\]", "tensor")),
+], ids=["choice_tensor", "choice_array", "margin_array", "offset_map_margin",
+        "prewarp_frame", "frame_coordinates_frame", "offset_map_tex", "attenuation_tensor",
+        "attenuation_none", "frame_strings", "look_at_none", "rvec_str", "rvec_size",
+        "opencv_K", "size_inf", "quad_size_0d", "with_rays", "far_is_empty", "near_none",
+        "near_batch", "near_meta", "sample_texels_empty", "latlong_empty",
+        "reflectivity_shape", "fresnel_tensor"])
+def test_fuzz_found_bad_arguments(call, kind, fragments):
+    with raises(kind, *fragments) as info:
+        call()
+    assert "\n" not in str(info.value)
+
+
+def test_fuzz_found_io_arguments(tmp_path):
+    from reliefops import io
+
+    with raises(TypeError, "save_depth_png", "`depth`", "a depth image", "dict"):
+        io.save_depth_png(tmp_path / "d.png", {"a": 1})
+    with raises(TypeError, "to_numpy_image", "`dtype`", "np.float32", "float 8.5"):
+        io.to_numpy_image(color(1, 3, 2, 2), dtype=8.5)
+    with raises(ValueError, "from_numpy_image", "`image`", "a tensor with data", "'meta'"):
+        io.from_numpy_image(torch.zeros(2, 2, 3, device="meta"))
+    with raises(TypeError, "save_relief", "`frame`", "ReliefFrame or None", "bool True"):
+        io.save_relief(tmp_path / "r.exr", texture(), True)
+    assert not list(tmp_path.iterdir())
+
+
+def test_an_empty_set_of_directions_samples_an_empty_image():
+    from reliefops.ops.cubemap import sample_cubemap
+
+    out = sample_cubemap(color(1, 6, 3, 4, 4), torch.zeros(1, 3, 0, 4))
+    assert out.shape == (1, 3, 0, 4)
+    # no views: one environment broadcast to a batch of 0 (this one raised a reshape error)
+    assert sample_cubemap(color(1, 6, 3, 4, 4), torch.zeros(0, 3, 4, 4)).shape == (0, 3, 4, 4)
+
+
+@pytest.mark.parametrize("call, fragments", [
+    (lambda: ro.ReliefFrame(np.zeros(3, np.complex64), vec(1.0, 0, 0), vec(0.0, 1, 0),
+                            vec(0.0, 0, 1)), ("ReliefFrame", "`origin`", "complex64")),
+    (lambda: ro.Camera.from_opencv(torch.eye(3, dtype=torch.complex64), np.zeros(3),
+                                   np.zeros(3), (8, 8)), ("from_opencv", "`K`", "complex64")),
+    (lambda: __import__("reliefops.io").io.to_numpy_image(torch.zeros(1, 3, 2, 2,
+                                                                      dtype=torch.complex64)),
+     ("to_numpy_image", "`image`", "a real tensor", "complex64")),
+    (lambda: ro.Camera.from_opencv(K(), np.zeros(3, np.complex64), np.zeros(3), (8, 8)),
+     ("from_opencv", "`rvec`", "real floats", "complex64")),
+    (lambda: ro.ndc_depth(torch.ones(3), torch.tensor(1 + 0j), 10.0),
+     ("window_depth", "`near`", "a real clip plane", "complex64")),
+], ids=["frame", "from_opencv_K", "to_numpy_image", "rvec", "near"])
+def test_complex_values_are_refused_not_cast_to_real(call, fragments):
+    """Found by the fuzz suite: complex inputs lost their imaginary part with a warning."""
+    with raises(TypeError, *fragments):
+        call()
+
+
+def test_write_image_refuses_complex_pixels(tmp_path):
+    from reliefops import io
+
+    with raises(TypeError, "write_image", "`image`", "float pixels", "complex64"):
+        io.write_image(tmp_path / "c.png", np.zeros((2, 2, 3), np.complex64))
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_camera_whose_rotation_requires_grad_validates_without_a_warning():
+    import warnings
+
+    cam = camera()
+    R = cam.R.clone().requires_grad_(True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ro.Camera(cam.K, R, cam.t, cam.size)
+
+
+def test_meta_and_requires_grad_tensors_pass_the_complex_check(tmp_path):
+    """Found by the fuzz suite after the complex check: np.iscomplexobj converted tensors."""
+    from reliefops import io
+
+    with raises(ValueError, "from_opencv", "`rvec`", "a tensor with data", "'meta'"):
+        ro.Camera.from_opencv(K(), torch.zeros(3, device="meta"), np.zeros(3), (8, 8))
+    with raises(ValueError, "save_depth_png", "`depth`", "a tensor with data", "'meta'"):
+        io.save_depth_png(tmp_path / "m.png", torch.ones(4, 4, device="meta"))
+    io.save_depth_png(tmp_path / "g.png", torch.ones(4, 4).requires_grad_(True))
+    assert [p.name for p in tmp_path.iterdir()] == ["g.png"]
+
+
+def test_an_empty_batch_of_lat_long_maps_is_a_clear_error_not_a_reshape_error():
+    """Found by the fuzz suite: CubeMap.from_latlong of a batch of 0 failed in a reshape."""
+    from reliefops.ops.cubemap import latlong_to_cubemap
+
+    assert latlong_to_cubemap(color(0, 3, 8, 16)).shape == (0, 6, 3, 4, 4)
+    with raises(ValueError, "CubeMap", "`faces`", "non-empty", r"\(0, 6, 3, 4, 4\)"):
+        ro.CubeMap.from_latlong(color(0, 3, 8, 16))

@@ -256,16 +256,24 @@ class _Reader:
         value = self.get(key, str, None, required)
         if value is None:
             return None
-        resolved = Path(value).expanduser()
+        try:
+            resolved = Path(value).expanduser()
+        except RuntimeError:  # "~name/..." of a user this machine does not know
+            self.fail(key, f"file {value!r} starts with '~' but names no known user's home "
+                      "folder", "write the path out, or relative to the scene file")
         if not resolved.is_absolute():
             resolved = self.path.parent / resolved
         probe = [Path(str(resolved).replace("{face}", "px"))] if pattern else [resolved]
         for p in probe:
-            if p.exists() and not p.is_file():
+            try:
+                exists, is_file = p.exists(), p.is_file()
+            except OSError as err:  # a name too long, a folder that cannot be searched
+                self.fail(key, f"file {value!r} cannot be looked up ({err.strerror})")
+            if exists and not is_file:
                 kind = "a folder" if p.is_dir() else "not a regular file (a device or a pipe)"
                 self.fail(key, f"file {value!r} exists but is {kind}",
                           "name an image file")
-            if not p.is_file():
+            if not is_file:
                 self.fail(key, f"file {value!r} does not exist", "paths are relative to the "
                           f"scene file's folder {self.path.parent}")
         return resolved

@@ -30,10 +30,11 @@ import numpy as np
 import OpenImageIO as oiio
 
 from reliefops import budget as _budget
+from reliefops.io._native import native_stderr
 from reliefops.io.errors import ReliefIOError
 
 __all__ = ["open_spec", "read_pixels", "write_pixels", "write_npz", "atomic_path",
-           "check_readable", "sweep_stale_temporaries", "TEMP_NAME"]
+           "check_readable", "sweep_stale_temporaries", "TEMP_NAME", "text_attribute"]
 
 # The temporary names of atomic_path (and of every other atomic writer of reliefops).
 TEMP_NAME = re.compile(r"^\.(?P<stem>.*)\.(?P<pid>[0-9]+)-(?P<token>[0-9a-f]{8})"
@@ -54,11 +55,31 @@ _NP_TO_OIIO = {
 }
 
 
+def _geterror(source) -> str:
+    """``source.geterror()``; a message that is not UTF-8 (a corrupted file's bytes echoed
+    in it) makes the binding raise UnicodeDecodeError, and is replaced by a note."""
+    try:
+        return source.geterror()
+    except UnicodeDecodeError:
+        return "OpenImageIO's message holds bytes that are not UTF-8 (from a corrupted header)"
+
+
 def _oiio_error(obj=None) -> str:
-    message = obj.geterror() if obj is not None else ""
-    message = message or oiio.geterror()
+    message = _geterror(obj) if obj is not None else ""
+    message = message or _geterror(oiio)
     message = " ".join(message.split())  # libraries report multi-line errors: keep one line
     return message or "unknown OpenImageIO error"
+
+
+def text_attribute(spec: oiio.ImageSpec, name: str) -> str | None:
+    """The string header attribute ``name``, or None when it is missing or holds another
+    type (a corrupted or foreign file: an array where a string belongs must not reach a
+    comparison)."""
+    try:
+        value = spec.getattribute(name)
+    except UnicodeDecodeError:  # bytes that are not UTF-8
+        return None
+    return value if isinstance(value, str) else None
 
 
 def check_readable(path: str | os.PathLike) -> Path:
@@ -69,6 +90,42 @@ def check_readable(path: str | os.PathLike) -> Path:
     if path.is_dir():
         raise ReliefIOError(path, "is a folder, not an image file")
     return path
+
+
+def check_writable(path: Path) -> None:
+    """``path`` can be written: its folder exists and it is not itself a folder (checked
+    before any temporary file exists, so the error names the target, not the temporary).
+
+    Raises:
+        ReliefIOError: naming ``path``.
+    """
+    if not path.parent.exists():
+        raise ReliefIOError(path, f"folder {str(path.parent)!r} does not exist",
+                            "create it first, e.g. with --out pointing at an existing folder")
+    if path.is_dir():
+        raise ReliefIOError(path, "is a folder, so no file can be written under that name",
+                            "pass a file name inside it, e.g. " + repr(str(path / "out.exr")))
+
+
+@contextlib.contextmanager
+def quiet_native(path: str | os.PathLike) -> Iterator[None]:
+    """Run OpenImageIO calls with the native libraries' stderr lines captured
+    (:func:`reliefops.io._native.native_stderr`); a :class:`ReliefIOError` raised inside
+    gains those of the lines its message does not already hold, on its one line."""
+    failure = None
+    with native_stderr() as native:
+        try:
+            yield
+        except ReliefIOError as err:
+            failure = err
+    if failure is None:
+        return
+    # a library line usually repeats OpenImageIO's message after its own prefix
+    extra = [line for line in native.lines
+             if line.split(": ", 1)[-1].strip() not in failure.problem]
+    if extra:
+        raise ReliefIOError(failure.path, f"{failure.problem} [{'; '.join(extra)}]") from None
+    raise failure
 
 
 @contextlib.contextmanager
@@ -85,7 +142,7 @@ def _open(path: str | os.PathLike) -> Iterator[oiio.ImageInput]:
 
 def open_spec(path: str | os.PathLike) -> oiio.ImageSpec:
     """The header (:class:`OpenImageIO.ImageSpec`) of ``path``'s first subimage, no pixels."""
-    with _open(path) as inp:
+    with quiet_native(path), _open(path) as inp:
         return inp.spec()
 
 
@@ -101,7 +158,7 @@ def read_pixels(path: str | os.PathLike, native: bool = False,
     Raises:
         ReliefIOError: missing, unreadable, truncated or corrupted files.
     """
-    with _open(path) as inp:
+    with quiet_native(path), _open(path) as inp:
         spec = inp.spec()
         if spec.deep:
             raise ReliefIOError(path, "is a deep image; reliefops reads flat images only")
@@ -112,7 +169,8 @@ def read_pixels(path: str | os.PathLike, native: bool = False,
     if pixels.ndim == 2:  # single-channel images come back as H x W in some builds
         pixels = pixels[..., None]
     if pixels.dtype == np.float64:
-        pixels = pixels.astype(np.float32)
+        with np.errstate(invalid="ignore", over="ignore"):  # signalling NaN, huge values
+            pixels = pixels.astype(np.float32)
     return pixels, spec
 
 
@@ -197,9 +255,7 @@ def write_pixels(path: str | os.PathLike, pixels: np.ndarray,
         pixels = pixels[..., None]
     if pixels.dtype not in _NP_TO_OIIO:  # pragma: no cover - callers convert first
         raise TypeError(f"write_pixels: unsupported dtype {pixels.dtype}")
-    if not path.parent.exists():
-        raise ReliefIOError(path, f"folder {str(path.parent)!r} does not exist",
-                            "create it first, e.g. with --out pointing at an existing folder")
+    check_writable(path)
     height, width, channels = pixels.shape
     _budget.check_memory("write_pixels", float(pixels.nbytes) * _budget.WRITER_COPIES,
                          f"{path.name}: {width}x{height}, {channels} channel(s) of "

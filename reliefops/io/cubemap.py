@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from reliefops import _validation as V
-from reliefops.io._core import open_spec, read_pixels
+from reliefops.io._core import open_spec, read_pixels, text_attribute
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.images import write_image
 from reliefops.ops.cubemap import (
@@ -68,7 +68,7 @@ def _detect_layout(path: Path) -> str:
     if "{face}" in str(path):
         return "faces"
     spec = open_spec(path)
-    layout = spec.getattribute("reliefops:layout")
+    layout = text_attribute(spec, "reliefops:layout")
     if layout in LAYOUTS:
         return layout
     w, h = spec.width, spec.height
@@ -81,6 +81,15 @@ def _detect_layout(path: Path) -> str:
     raise ReliefIOError(path, f"is {w}x{h}, which is no cube-map layout (4:3 horizontal cross, "
                         "3:4 vertical cross, 2:1 lat-long)",
                         "pass layout= explicitly, or '{face}' in the path for six files")
+
+
+def _cubemap(path, faces: torch.Tensor) -> CubeMap:
+    """The :class:`CubeMap` of faces read from ``path``; values a cube map cannot hold
+    (NaN, infinity) are the file's fault, so the error names it."""
+    try:
+        return CubeMap(faces)
+    except (V.ReliefValueError, V.ReliefTypeError) as err:
+        raise ReliefIOError(path, f"holds an invalid cube map: {err}") from None
 
 
 def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int | None = None,
@@ -109,7 +118,7 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
     """
     op = "load_cubemap"
     V.check_choice(op, "layout", layout, ("auto",) + LAYOUTS)
-    path = Path(path)
+    path = V.check_path(op, "path", path)
     if layout == "auto":
         layout = _detect_layout(path)
     if layout == "faces":
@@ -129,7 +138,8 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
                                     f"{faces[0].shape[1]}x{faces[0].shape[0]}x"
                                     f"{faces[0].shape[2]}", "all six faces must match")
             faces.append(pixels)
-        return _rotated(CubeMap(_faces_tensor(np.stack(faces), dtype, device)), rotation)
+        return _rotated(_cubemap(path, _faces_tensor(np.stack(faces), dtype, device)),
+                        rotation)
     pixels, _ = read_pixels(path)
     if layout == "latlong":
         height, width = pixels.shape[:2]
@@ -139,8 +149,9 @@ def load_cubemap(path: str | os.PathLike, layout: str = "auto", face_size: int |
         image = torch.from_numpy(pixels).permute(2, 0, 1)[None].to(dtype=dtype, device=device)
         if rotation is not None:
             rotation = torch.as_tensor(rotation).to(dtype=dtype, device=device)
-        return CubeMap(latlong_to_cubemap(image, face_size, rotation))
-    return _rotated(CubeMap(_cross_to_faces(path, pixels, layout, dtype, device)), rotation)
+        return _cubemap(path, latlong_to_cubemap(image, face_size, rotation))
+    return _rotated(_cubemap(path, _cross_to_faces(path, pixels, layout, dtype, device)),
+                    rotation)
 
 
 def _rotated(env: CubeMap, rotation) -> CubeMap:
@@ -172,6 +183,7 @@ def save_cubemap(path: str | os.PathLike, env: CubeMap, layout: str = "hcross",
     if not isinstance(env, CubeMap):
         V.fail(op, "env", "a CubeMap", type(env).__name__, kind=V.ReliefTypeError)
     V.check_choice(op, "layout", layout, LAYOUTS)
+    path = V.check_path(op, "path", path)
     if not -env.batch <= index < env.batch:
         V.fail(op, "index", f"a batch index in [0, {env.batch})", index)
     faces = env.faces[index].detach().cpu().float()  # (6, C, S, S)

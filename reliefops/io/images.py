@@ -24,6 +24,7 @@ __all__ = ["read_image", "write_image", "load_image", "from_numpy_image", "to_nu
 
 _INT_MAX = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
 _FLOAT_EXT = {".exr", ".hdr"}
+_NUMPY_OUTPUT_DTYPES = tuple(np.dtype(t) for t in (np.float32, np.float64, np.uint8, np.uint16))
 
 
 def read_image(path: str | os.PathLike, dtype=np.float32) -> np.ndarray:
@@ -48,13 +49,17 @@ def read_image(path: str | os.PathLike, dtype=np.float32) -> np.ndarray:
         >>> read_image(p).shape, float(read_image(p).max())
         ((2, 3, 3), 1.0)
     """
+    path = V.check_path("read_image", "path", path)
     pixels, _ = read_pixels(path, native=True)
     if dtype is None:
         return pixels
     dtype = np.dtype(dtype)
-    if pixels.dtype in _INT_MAX:
-        return (pixels.astype(np.float64) / _INT_MAX[pixels.dtype]).astype(dtype)
-    return pixels.astype(dtype)
+    # A signalling NaN (a flipped bit in a float file) raises NumPy's "invalid value" flag
+    # on any cast; it stays a NaN, which the callers that need finite values refuse.
+    with np.errstate(invalid="ignore", over="ignore"):
+        if pixels.dtype in _INT_MAX:
+            return (pixels.astype(np.float64) / _INT_MAX[pixels.dtype]).astype(dtype)
+        return pixels.astype(dtype)
 
 
 def quantize(image: np.ndarray, bits: int) -> np.ndarray:
@@ -88,7 +93,7 @@ def write_image(path: str | os.PathLike, image, bits: int | None = None,
     Raises:
         ReliefIOError: unknown extension, missing folder or a failed write.
     """
-    path = Path(path)
+    path = V.check_path("write_image", "path", path)
     if isinstance(image, torch.Tensor):
         image = to_numpy_image(image)
     image = np.asarray(image)
@@ -97,6 +102,10 @@ def write_image(path: str | os.PathLike, image, bits: int | None = None,
     if image.ndim != 3:
         V.fail("write_image", "image", "an H x W x C or H x W array",
                f"shape {tuple(image.shape)}")
+    if not (np.issubdtype(image.dtype, np.floating) or image.dtype in _INT_MAX
+            or image.dtype == np.bool_):
+        V.fail("write_image", "image", "uint8, uint16, bool or float pixels",
+               f"dtype {image.dtype}", kind=V.ReliefTypeError)
     ext = path.suffix.lower()
     if bits not in (None, 8, 16, 32):
         V.fail("write_image", "bits", "None, 8, 16 or 32", repr(bits))
@@ -121,6 +130,7 @@ def write_image(path: str | os.PathLike, image, bits: int | None = None,
 def load_image(path: str | os.PathLike, dtype: torch.dtype = torch.float32,
                device: torch.device | str | None = None) -> torch.Tensor:
     """Read an image file as a ``(1, C, H, W)`` tensor (integer files scaled to ``[0, 1]``)."""
+    path = V.check_path("load_image", "path", path)
     return from_numpy_image(read_image(path, np.float64), dtype=dtype, device=device)
 
 
@@ -140,7 +150,13 @@ def from_numpy_image(image, dtype: torch.dtype = torch.float32,
         >>> from_numpy_image(np.zeros((4, 5, 3), np.uint8)).shape
         torch.Size([1, 3, 4, 5])
     """
-    array = np.asarray(image)
+    if isinstance(image, torch.Tensor):
+        image = V.check_tensor("from_numpy_image", "image", image).detach().cpu()
+    try:
+        array = np.asarray(image)
+    except (TypeError, ValueError, RuntimeError):
+        V.fail("from_numpy_image", "image", "an image array", V._describe(image),
+               kind=V.ReliefTypeError)
     if array.ndim == 2:
         array = array[..., None]
     if array.ndim == 3:
@@ -182,12 +198,23 @@ def to_numpy_image(image: torch.Tensor, dtype=np.float32, bgr: bool = False) -> 
     if squeeze_batch:
         image = image[None]
     V.check_image("to_numpy_image", "image", image, float_only=False)
+    if image.is_complex():
+        V.fail("to_numpy_image", "image", "a real tensor", f"dtype {image.dtype}",
+               kind=V.ReliefTypeError)
     array = image.detach().cpu().permute(0, 2, 3, 1).numpy()
     if image.dtype == torch.bool:
         array = array.astype(np.float32)
     if bgr and array.shape[-1] in (3, 4):
         array = np.concatenate([array[..., 2::-1], array[..., 3:]], axis=-1)
-    dtype = np.dtype(dtype)
+    requested = dtype
+    try:
+        # np.dtype(None) is float64: None is refused, not taken as the default
+        dtype = None if requested is None else np.dtype(requested)
+    except (TypeError, ValueError):  # not a dtype at all (a tensor, a number)
+        dtype = None
+    if dtype is None or dtype not in _NUMPY_OUTPUT_DTYPES:
+        V.fail("to_numpy_image", "dtype", "one of np.float32, np.float64, np.uint8, np.uint16",
+               V._describe(requested), kind=V.ReliefTypeError)
     if dtype in (np.dtype(np.uint8), np.dtype(np.uint16)):
         array = quantize(array, 8 if dtype == np.uint8 else 16)
     else:

@@ -7,7 +7,10 @@ import os
 
 import numpy as np
 
-from reliefops.io._core import read_pixels
+from reliefops import _validation as V
+from reliefops.io._core import read_pixels, text_attribute
+from reliefops.io.errors import ReliefIOError
+from reliefops.io.relief import relief_channels
 from reliefops.io.results import DEPTH_PNG_KIND
 
 __all__ = ["describe"]
@@ -47,9 +50,14 @@ def _cross(pixels: np.ndarray) -> str | None:
 def _depth_scale(spec) -> float | None:
     try:
         scale = float(spec.getattribute("reliefops:depth_scale"))
-    except (TypeError, ValueError):
+    except (TypeError, ValueError):  # missing, a string, an array, undecodable bytes
         return None
     return scale if np.isfinite(scale) and scale > 0 else None
+
+
+def _face_index(spec) -> str:
+    face = spec.getattribute("reliefops:face")
+    return str(face) if isinstance(face, int) else "(unknown)"
 
 
 def describe(path: str | os.PathLike) -> str:
@@ -60,10 +68,11 @@ def describe(path: str | os.PathLike) -> str:
     Raises:
         ReliefIOError: missing, unreadable or truncated files.
     """
+    path = V.check_path("describe", "path", path)
     pixels, spec = read_pixels(path)
     names = list(spec.channelnames)
     index = {n: i for i, n in enumerate(names)}
-    kind_attr = spec.getattribute("reliefops:kind")
+    kind_attr = text_attribute(spec, "reliefops:kind")
     h, w = pixels.shape[:2]
     scale = _depth_scale(spec)
     lines = [f"file:     {os.fspath(path)}",
@@ -71,9 +80,14 @@ def describe(path: str | os.PathLike) -> str:
              f"channels: {', '.join(names)}"]
     if kind_attr == "relief_object":
         kind = ("relief object: six faces + box in a multi-part EXR; this is face "
-                f"{spec.getattribute('reliefops:face')} (reliefops.io.load_object)")
+                f"{_face_index(spec)} (reliefops.io.load_object)")
     elif "displacement" in index:
-        kind = "relief texture (reliefops.io.load_relief)"
+        try:
+            relief_channels(path, names)
+            kind = "relief texture (reliefops.io.load_relief)"
+        except ReliefIOError as err:
+            # describe what is there, but never call a file loadable that load_relief refuses
+            kind = f"relief texture channels, but not loadable: {err.problem}"
     elif "A" in index and "Z" in index:
         kind = "render (colour, alpha = mask, Z = camera depth; reliefops.io.load_render)"
     elif kind_attr == DEPTH_PNG_KIND and scale is not None and len(names) == 1:
@@ -88,7 +102,7 @@ def describe(path: str | os.PathLike) -> str:
     else:
         kind = "image (reliefops.io.read_image)"
     lines.append(f"kind:     {kind}")
-    frame_text = spec.getattribute("reliefops:frame")
+    frame_text = text_attribute(spec, "reliefops:frame")
     if frame_text:
         try:
             frame = json.loads(frame_text)

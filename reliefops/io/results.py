@@ -33,7 +33,7 @@ from reliefops import _validation as V
 from reliefops.io._core import read_pixels, write_pixels
 from reliefops.io.errors import ReliefIOError
 from reliefops.io.images import quantize
-from reliefops.io.relief import color_channel_names
+from reliefops.io.relief import _find_color, color_channel_names
 from reliefops.types import RenderResult
 
 __all__ = ["save_render", "load_render", "save_depth_png", "load_depth_png"]
@@ -91,7 +91,8 @@ def save_render(path: str | os.PathLike, result: RenderResult, index: int = 0,
     op = "save_render"
     if not isinstance(result, RenderResult):
         V.fail(op, "result", "a RenderResult", type(result).__name__, kind=V.ReliefTypeError)
-    ext = Path(path).suffix.lower()
+    path = V.check_path(op, "path", path)
+    ext = path.suffix.lower()
     color = _item(op, result.color, index).astype(np.float32)
     if ext == ".exr":
         # An antialiased render's A is its coverage (OpenEXR's alpha is associated, as the
@@ -141,6 +142,7 @@ def load_render(path: str | os.PathLike, dtype: torch.dtype = torch.float32) -> 
     Raises:
         ReliefIOError: missing/unreadable/truncated file, or no ``A`` / ``Z`` channel.
     """
+    path = V.check_path("load_render", "path", path)
     pixels, spec = read_pixels(path)
     names = list(spec.channelnames)
     index = {n: i for i, n in enumerate(names)}
@@ -154,29 +156,49 @@ def load_render(path: str | os.PathLike, dtype: torch.dtype = torch.float32) -> 
         array = pixels[..., [index[n] for n in channel_names]]
         return torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1)[None].to(dtype)
 
+    def group(channel_names):
+        """The plane of a channel group, None when none of it is there; part of one would
+        be misread."""
+        present = [n for n in channel_names if n in index]
+        if not present:
+            return None
+        if len(present) != len(channel_names):
+            raise ReliefIOError(path, f"has {', '.join(present)} without all of "
+                                f"{', '.join(channel_names)}", "re-save it with save_render")
+        return plane(channel_names)
+
     if "R" in index:
         color_names = [n for n in ("R", "G", "B", "color.alpha") if n in index]
     elif "Y" in index:
         color_names = ["Y"]
     else:
-        color_names = sorted((n for n in names if n.startswith("color.")),
-                             key=lambda n: int(n[6:]))
+        color_names = _find_color(path, names) or []
     # A render saved with coverage keeps its mask in "mask" and its coverage in A.
     coverage = plane(["A"]) if "mask" in index else None
     mask = plane(["mask"] if "mask" in index else ["A"]) > 0.5
     h, w = pixels.shape[:2]
-    coords = (plane(["coords.u", "coords.v"]) if "coords.u" in index
-              else torch.full((1, 2, h, w), float("nan"), dtype=dtype))
-    normal = plane(["N.x", "N.y", "N.z"]) if "N.x" in index else None
-    face = plane(["face"]).to(torch.int64) if "face" in index else None
+    coords = group(["coords.u", "coords.v"])
+    if coords is None:
+        coords = torch.full((1, 2, h, w), float("nan"), dtype=dtype)
+    normal = group(["N.x", "N.y", "N.z"])
+    face = plane(["face"]) if "face" in index else None
+    if face is not None:
+        if not bool(torch.isfinite(face).all()):
+            raise ReliefIOError(path, "holds non-finite face indices")
+        face = face.to(torch.int64)
     color = plane(color_names) if color_names else torch.zeros(1, 0, h, w, dtype=dtype)
     return RenderResult(color, plane(["Z"]), mask, coords, normal, face, coverage=coverage)
 
 
 def _depth_array(op: str, depth) -> np.ndarray:
+    V.check_real(op, "depth", depth, "real camera depths")
     if isinstance(depth, torch.Tensor):
-        depth = depth.detach().cpu().double().numpy()
-    depth = np.asarray(depth, dtype=np.float64)
+        depth = V.check_tensor(op, "depth", depth).detach().cpu().double().numpy()
+    try:
+        depth = np.asarray(depth, dtype=np.float64)
+    except (TypeError, ValueError):
+        V.fail(op, "depth", "a depth image (tensor or array of floats)", V._describe(depth),
+               kind=V.ReliefTypeError)
     if depth.ndim == 4 and depth.shape[:2] == (1, 1):
         depth = depth[0, 0]
     elif depth.ndim == 3 and depth.shape[0] == 1:
@@ -215,10 +237,12 @@ def save_depth_png(path: str | os.PathLike, depth, scale: float = 1000.0) -> Pat
         [1.5, inf]
     """
     op = "save_depth_png"
-    if not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0):
+    if not (isinstance(scale, (int, float)) and not isinstance(scale, bool)
+            and np.isfinite(scale) and scale > 0):
         V.fail(op, "scale", "a positive finite number (stored units per scene unit)",
                repr(scale))
-    if Path(path).suffix.lower() not in {".png", ".tif", ".tiff"}:
+    path = V.check_path(op, "path", path)
+    if path.suffix.lower() not in {".png", ".tif", ".tiff"}:
         V.fail(op, "path", "a .png or .tif file (16-bit)", repr(os.fspath(path)))
     z = _depth_array(op, depth)
     valid = np.isfinite(z) & (z != 0)
@@ -250,6 +274,7 @@ def load_depth_png(path: str | os.PathLike, scale: float = 1000.0,
     """
     if not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0):
         V.fail("load_depth_png", "scale", "a positive finite number", repr(scale))
+    path = V.check_path("load_depth_png", "path", path)
     pixels, _ = read_pixels(path, native=True)
     if pixels.dtype != np.uint16 or pixels.shape[-1] != 1:
         raise ReliefIOError(path, f"is {pixels.shape[-1]}-channel {pixels.dtype}, not a 1-channel "

@@ -81,6 +81,7 @@ def frame_coordinates(frame: ReliefFrame, camera_center: torch.Tensor,
         >>> frame_coordinates(frame, torch.tensor([2., 1, -3]), (8, 8))
         tensor([[4., 2., 3.]])
     """
+    V.check_instance("frame_coordinates", "frame", frame, ReliefFrame, "a reliefops.ReliefFrame")
     center = V.check_vec3("frame_coordinates", "camera_center", camera_center)
     tex_size = V.check_size("frame_coordinates", "tex_size", tex_size)
     batch = V.check_batch("frame_coordinates", {"frame": frame.batch, "camera_center":
@@ -111,6 +112,7 @@ def prewarp_constants(frame: ReliefFrame, camera_center: torch.Tensor,
         >>> prewarp_constants(frame, torch.tensor([2., 1, -3]), (8, 8))
         tensor([[-1.3333, -0.6667, -0.3333]])
     """
+    V.check_instance("prewarp_constants", "frame", frame, ReliefFrame, "a reliefops.ReliefFrame")
     center = V.check_vec3("prewarp_constants", "camera_center", camera_center)
     tex_size = V.check_size("prewarp_constants", "tex_size", tex_size)
     batch = V.check_batch("prewarp_constants", {"frame": frame.batch,
@@ -307,15 +309,20 @@ def prewarp_domain(prewarped: torch.Tensor, valid: torch.Tensor, tex_size: tuple
     ``2 x`` the texture's size beyond each edge.
     """
     height, width = tex_size
-    if margin == "auto":
+    if not (isinstance(margin, str) and margin == "auto") and (
+            isinstance(margin, bool) or not isinstance(margin, int) or margin < 0):
+        V.fail("offset_map", "margin", '"auto" or a non-negative int (texels)', repr(margin))
+    if isinstance(margin, str):
         if bool(valid.any()):
-            u = prewarped[:, 0:1][valid]
-            v = prewarped[:, 1:2][valid]
+            # the box is a size, not a differentiable value
+            u = prewarped[:, 0:1].detach()[valid]
+            v = prewarped[:, 1:2].detach()[valid]
             box = [float(u.min()), float(v.min()), float(u.max()), float(v.max())]
         else:
             box = [0.0, 0.0, float(width), float(height)]
         if visible_box is not None:
-            vb = [float(x) for x in visible_box]
+            vb = [float(x.detach()) if isinstance(x, torch.Tensor) else float(x)
+                  for x in visible_box]
             box = [max(box[0], vb[0]), max(box[1], vb[1]), min(box[2], vb[2]), min(box[3], vb[3])]
         lim_u, lim_v = _MAX_MARGIN_FACTOR * width, _MAX_MARGIN_FACTOR * height
         u0 = int(max(min(torch.floor(torch.tensor(box[0])).item(), 0), -lim_u))
@@ -368,6 +375,8 @@ def offset_map(tex: ReliefTexture, frame: ReliefFrame, camera_center: torch.Tens
         >>> bool(om.mask.all()), float(om.offsets.abs().max())  # flat: every texel stays put
         (True, 0.0)
     """
+    V.check_instance("offset_map", "tex", tex, ReliefTexture, "a reliefops.ReliefTexture")
+    V.check_instance("offset_map", "frame", frame, ReliefFrame, "a reliefops.ReliefFrame")
     V.check_choice("offset_map", "method", method, METHODS)
     center = V.check_vec3("offset_map", "camera_center", camera_center)
     sign = viewer_sign(side)

@@ -12,6 +12,7 @@ Convention:
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass
 
@@ -69,6 +70,8 @@ __all__ = [
     "incident_directions",
     "reflection_shading",
     "shade",
+    "SHADING_OPTIONS",
+    "check_shading_options",
 ]
 
 SHADINGS = ("lambert", "phong", "reflect")
@@ -696,6 +699,21 @@ def _check_surface(op: str, surface) -> int:
     return V.check_batch(op, sizes)
 
 
+def _check_weight_tensor(op: str, arg: str, weight: torch.Tensor, albedo: torch.Tensor) -> None:
+    """A tensor weight broadcasts to ``(B, 1, h, w)`` of ``albedo``, is float and finite."""
+    V.check_tensor(op, arg, weight)
+    target = (albedo.shape[0], 1, *albedo.shape[2:])
+    try:
+        shape = torch.broadcast_shapes(weight.shape, target)
+    except RuntimeError:
+        shape = None
+    if shape != target:
+        V.fail(op, arg, f"a float in [0, 1] or a tensor broadcasting to {target}",
+               f"shape {tuple(weight.shape)}")
+    V.check_float_image(op, arg, weight)
+    V.check_finite(op, arg, weight)
+
+
 def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
           eye: str = "per_pixel", reflectivity=1.0, fresnel=None, ambient=0.0,
           specular=0.5, shininess: float = 32.0, shadows: bool = False,
@@ -751,8 +769,13 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
                    "wrap faces with ro.CubeMap(faces)", V.ReliefTypeError)
         V.check_batch(op, {"surface": batch, "env": env.batch})
         V.check_unit_float(op, "reflectivity", reflectivity)
+        if isinstance(reflectivity, torch.Tensor):
+            _check_weight_tensor(op, "reflectivity", reflectivity, surface.albedo)
         if fresnel is not None:
-            V.check_unit_float(op, "fresnel", fresnel)
+            if isinstance(fresnel, torch.Tensor) and fresnel.numel() != 1:
+                V.fail(op, "fresnel", "a float in [0, 1] (Schlick's F0) or None",
+                       V._describe(fresnel), kind=V.ReliefTypeError)
+            V.check_unit_float(op, "fresnel", float(fresnel))
 
     albedo = surface.albedo
     dtype = albedo.dtype
@@ -789,3 +812,27 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
     # or 0 * NaN (from non-finite inputs at empty pixels) nan_to_num turns into 0.
     color = color * mask.to(color.dtype)
     return torch.nan_to_num(color, nan=0.0, posinf=math.inf, neginf=-math.inf)
+
+
+# The options of shade() a caller passes through (render's **shading_options): its keyword
+# arguments but the ones render sets itself.  From the signature, so the two cannot drift.
+SHADING_OPTIONS = tuple(name for name, p in inspect.signature(shade).parameters.items()
+                        if p.kind is inspect.Parameter.KEYWORD_ONLY
+                        and name not in ("lights", "env", "eye"))
+
+
+def check_shading_options(op: str, shading: str, options: dict) -> None:
+    """Every name in ``options`` is an option of :func:`shade` (:data:`SHADING_OPTIONS`);
+    none at all for ``shading="color"``.
+
+    Raises:
+        ReliefValueError: naming the unknown option(s) and the accepted ones.
+    """
+    if shading == "color" and options:
+        V.fail(op, "shading_options", 'empty for shading="color"',
+               ", ".join(sorted(options)), "choose a lit shading or drop them")
+    unknown = sorted(name for name in options if name not in SHADING_OPTIONS)
+    if unknown:
+        V.fail(op, "shading_options", "options of the lit shadings: "
+               + ", ".join(SHADING_OPTIONS), ", ".join(repr(n) for n in unknown),
+               "check the spelling; lights, env and eye are render's own arguments")

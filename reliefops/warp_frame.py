@@ -167,11 +167,6 @@ def warp_frame(
     color = V.check_image(op, "color", color)
     depth = V.check_image(op, "depth", depth, channels=1)
     V.check_same_size(op, "depth", depth, color)
-    finite = torch.isfinite(depth)
-    if bool((finite & (depth < 0)).any()):
-        V.fail(op, "depth", ">= 0 where finite (camera z; 0 or non-finite = no data)",
-               f"{int((finite & (depth < 0)).sum())} negative value(s), the lowest "
-               f"{float(depth[finite].min()):.4g}", "use depth.clamp_min(0) to drop them")
     K = V.check_intrinsics(op, "K", K)
     K_dst = K if K_dst is None else V.check_intrinsics(op, "K_dst", K_dst)
     pose = V.check_rigid(op, "src_to_dst", src_to_dst)
@@ -185,40 +180,40 @@ def warp_frame(
     dtype = torch.promote_types(color.dtype, depth.dtype)
     device = color.device
 
-    # -- the vertex grid in the source camera, then in the target ---------------------------
-    work = torch.float64  # exact enough that the identity pose lands on the pixel centres
-    z = V.broadcast_batch(depth, batch).to(work)
-    valid = torch.isfinite(z) & (z > 0)
-    z = torch.where(valid, z, torch.zeros_like(z))
-    use_kernel = _use_kernel(engine, device, depth, K, K_dst, pose)
-    if use_kernel and extend:
-        z_ext, pos, att = (torch.from_numpy(x) for x in warp_cpu.extend(z[:, 0].numpy()))
-        z, valid, pos, att = z_ext[:, None], z_ext[:, None] > 0, pos, att
-    else:
-        z, valid, pos, att = _vertex_grid(z, valid, extend)
-    K_src = V.broadcast_batch(K, batch).to(work)
-    K_out = V.broadcast_batch(K_dst, batch).to(work)
-    T = V.broadcast_batch(pose, batch).to(work)
-    scale = float(z.detach().amax()) if z.numel() else 1.0
-    near = 1e-6 * (scale if scale > 0 else 1.0)
-    front = (torch.sign(torch.linalg.det(K_src[:, :2, :2]))
-             * torch.sign(torch.linalg.det(K_out[:, :2, :2])))
     found = None
-    if use_kernel:
-        found = _warp_kernel(z.detach(), pos, att, K_src, K_out, T, front, cull,
-                             max_depth_ratio, min_angle_deg, fill is not None, near, size)
-        if found is not None and fill is None:
-            # the public outputs and the fetch grid straight from the z-buffer
-            np_dtype = np.float64 if dtype == torch.float64 else np.float32
-            out = warp_cpu.finish(*found[:3], height, width, np_dtype)
-            depth_out, coords, grid, mask = (torch.from_numpy(x) for x in out)
-            color_out = torch.nn.functional.grid_sample(
-                V.broadcast_batch(color.to(dtype), batch), grid, mode="bilinear",
-                padding_mode="zeros", align_corners=False)
-            return RenderResult(color=color_out, depth=depth_out, mask=mask, coords=coords)
-        if found is not None:
-            found = _kernel_tensors(*found)
+    if _use_kernel(engine, device, depth, K, K_dst, pose):
+        # the compiled kernel checks the depth's sign in its first pass over it
+        geometry = _kernel_geometry(K, K_dst, pose, batch)
+        depth_np = depth.detach().to(dtype)[:, 0].numpy()
+        if fill is None:
+            result = _warp_compiled(color, depth, depth_np, geometry, dtype, cull, extend,
+                                    max_depth_ratio, min_angle_deg, size, batch, engine)
+            if result is not None:
+                return result
+        else:
+            status, buffers = warp_cpu.warp_buffers(
+                depth_np, *geometry, extend, cull == "none", max_depth_ratio, min_angle_deg,
+                True, size)
+            _check_kernel_status(op, status, depth)
+            if status == warp_cpu.DRAWN:
+                found = _kernel_tensors(*buffers)
+    else:
+        _check_depth_sign(op, depth)
+
     if found is None:  # the torch path (any device, gradients in depth and pose, clipping)
+        # -- the vertex grid in the source camera, then in the target ----------------------
+        work = torch.float64  # exact enough that the identity pose lands on the pixel centres
+        z = V.broadcast_batch(depth, batch).to(work)
+        valid = torch.isfinite(z) & (z > 0)
+        z = torch.where(valid, z, torch.zeros_like(z))
+        z, valid, pos, att = _vertex_grid(z, valid, extend)
+        K_src = V.broadcast_batch(K, batch).to(work)
+        K_out = V.broadcast_batch(K_dst, batch).to(work)
+        T = V.broadcast_batch(pose, batch).to(work)
+        scale = float(z.detach().amax()) if z.numel() else 1.0
+        near = 1e-6 * (scale if scale > 0 else 1.0)
+        front = (torch.sign(torch.linalg.det(K_src[:, :2, :2]))
+                 * torch.sign(torch.linalg.det(K_out[:, :2, :2])))
         found = _warp_torch(z, valid, pos, att, K_src, K_out, T, front, cull,
                             max_depth_ratio, min_angle_deg, fill is not None, near, size,
                             "torch" if engine == "torch" else engine)
@@ -300,16 +295,65 @@ def _use_kernel(engine, device, *tensors) -> bool:
                           engine=engine).compiled
 
 
-def _warp_kernel(z, pos, att, K_src, K_out, T, front, cull, max_depth_ratio, min_angle_deg,
-                 want_gap, near, size):
-    """The compiled CPU kernel: its z-buffer ``(best_w, x, y, gap)`` (NumPy) or None (a
-    vertex behind the near plane: the torch path clips it)."""
-    kinv = torch.linalg.inv(K_src)
+def _kernel_geometry(K, K_dst, pose, batch):
+    """The compiled kernel's camera terms, float64 NumPy ``(kinv, M, kt, front)``:
+    ``K^-1``, ``M = K_dst R K^-1``, ``kt = K_dst t`` and the sign of front faces (see
+    :func:`warp_frame`), one per batch item (small matrices: NumPy costs a fraction of what
+    torch's per-op dispatch does)."""
+    def as64(x, shape):
+        return np.broadcast_to(x.detach().numpy().astype(np.float64, copy=False), shape)
+
+    K_src = as64(K, (batch, 3, 3))
+    K_out = as64(K_dst, (batch, 3, 3))
+    T = as64(pose, (batch, 4, 4))
+    kinv = np.linalg.inv(K_src)
     M = K_out @ T[:, :3, :3] @ kinv
     kt = (K_out @ T[:, :3, 3:])[..., 0]
-    return warp_cpu.warp(z[:, 0].numpy(), pos.numpy(), att.numpy(), kinv.numpy(),
-                          M.numpy(), kt.numpy(), front.numpy(), cull == "none",
-                          max_depth_ratio, min_angle_deg, want_gap, near, size)
+    front = np.sign(np.linalg.det(K_src[:, :2, :2])) * np.sign(np.linalg.det(K_out[:, :2, :2]))
+    return kinv, M, kt, front
+
+
+def _warp_compiled(color, depth, depth_np, geometry, dtype, cull, extend, max_depth_ratio,
+                   min_angle_deg, size, batch, engine):
+    """The kernel's public outputs as a :class:`RenderResult`, the colour fetched by the
+    kernel (bilinear at ``coords``) where :func:`reliefops.engines.select` picks the fused
+    fetch (``"warp_color"``: nothing asks for a gradient of the colour), else by
+    ``grid_sample`` on the kernel's grid; None where the torch path must draw the frame (a
+    vertex behind the near plane)."""
+    needs_grad = torch.is_grad_enabled() and color.requires_grad
+    fused = engines.select("warp_color", device=color.device, needs_grad=needs_grad,
+                           engine=engine).compiled
+    color = color.to(dtype)
+    color_np = np.ascontiguousarray(color.detach().numpy()) if fused else None
+    status, depth_out, coords, mask, color_out, grid = warp_cpu.warp_outputs(
+        np.ascontiguousarray(depth_np), color_np, *geometry, extend, cull == "none",
+        max_depth_ratio, min_angle_deg, size)
+    _check_kernel_status("warp_frame", status, depth)
+    if status != warp_cpu.DRAWN:
+        return None
+    if fused:
+        color_out = torch.from_numpy(color_out)
+    else:
+        color_out = torch.nn.functional.grid_sample(
+            V.broadcast_batch(color, batch), torch.from_numpy(grid), mode="bilinear",
+            padding_mode="zeros", align_corners=False)
+    return RenderResult(color=color_out, depth=torch.from_numpy(depth_out),
+                        mask=torch.from_numpy(mask), coords=torch.from_numpy(coords))
+
+
+def _check_kernel_status(op, status, depth):
+    """Raise the depth-sign error where the kernel found a negative depth."""
+    if status == warp_cpu.NEGATIVE_DEPTH:
+        _check_depth_sign(op, depth)
+
+
+def _check_depth_sign(op, depth):
+    """``depth >= 0`` where finite (0 and non-finite values are "no data")."""
+    finite = torch.isfinite(depth)
+    if bool((finite & (depth < 0)).any()):
+        V.fail(op, "depth", ">= 0 where finite (camera z; 0 or non-finite = no data)",
+               f"{int((finite & (depth < 0)).sum())} negative value(s), the lowest "
+               f"{float(depth[finite].min()):.4g}", "use depth.clamp_min(0) to drop them")
 
 
 def _kernel_tensors(best_w, out_x, out_y, gap):

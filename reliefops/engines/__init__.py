@@ -22,6 +22,11 @@ warp_frame     :func:`reliefops.warp_frame`'s mesh of an     :mod:`.warp_cpu`
                hands a frame with a vertex behind the
                near plane back to the torch path, which
                clips it)
+warp_color     the same, with the colour fetched bilinearly  :mod:`.warp_cpu`
+               by the kernel at the source pixel each
+               target pixel sees (``grid_sample``'s
+               result; not where the colour needs a
+               gradient)
 =============  ===========================================  ==============================
 
 :func:`select` is the only function that decides between them: the callers ask it and run
@@ -51,7 +56,7 @@ from reliefops.engines._numba import AVAILABLE
 __all__ = ["ENGINES", "STAGES", "Choice", "forced", "select"]
 
 ENGINES = ("torch", "compiled")
-STAGES = ("visibility", "color_batch", "reflect", "grid_mesh", "warp_frame")
+STAGES = ("visibility", "color_batch", "reflect", "grid_mesh", "warp_frame", "warp_color")
 # The render methods with a compiled visibility engine (the others are torch only).
 COMPILED_METHODS = ("mesh", "splat")
 
@@ -112,7 +117,7 @@ def _forced_engine(stage: str) -> str:
 
 # The stages fused onto a compiled visibility engine (an optimisation of its output, not a
 # stage of their own): forcing "compiled" falls back to torch where they cannot run.
-_FUSED_STAGES = ("color_batch", "reflect")
+_FUSED_STAGES = ("color_batch", "reflect", "warp_color")
 # Refusals that are a matter of speed, not of what the kernel computes: forcing "compiled"
 # overrides them.
 _SPEED_ONLY = "one view (the fused fetch pays off from two views on)"
@@ -167,7 +172,8 @@ def select(stage: str, *, device="cpu", method: str | None = None, needs_grad: b
             ``"reflect"``).
         needs_grad: whether an input the stage differentiates asks for a gradient (for
             ``"visibility"``: the displacement, frame or camera; for ``"color_batch"``, also
-            the colour; for ``"reflect"``, also the environment and normals).
+            the colour; for ``"reflect"``, also the environment and normals; for
+            ``"warp_color"``, the colour).
         margin: ``render``'s margin.
         batch: the number of views.
         shading: ``render``'s shading.
@@ -183,7 +189,8 @@ def select(stage: str, *, device="cpu", method: str | None = None, needs_grad: b
         ``forced("compiled")`` gives the compiled one wherever it can compute the call (a
         refusal for speed alone is overridden), raises a ``ValueError`` naming why where a
         stage's compiled engine cannot, and leaves the stages fused onto the visibility
-        kernel (``"color_batch"``, ``"reflect"``) to torch where they cannot run.
+        kernel (``"color_batch"``, ``"reflect"``, ``"warp_color"``) to torch where they
+        cannot run.
 
     Example:
         >>> select("visibility", device="cpu", method="raymarch").engine

@@ -1,13 +1,36 @@
-"""Compiled CPU kernel of :func:`reliefops.warp_frame` (numba): one pass that projects an
-RGB-D frame's pixel grid to the target camera, splits and tears its cells and rasterises the
-triangles with a z-test, writing the source pixel seen and the target depth per pixel.
+"""Compiled CPU kernel of :func:`reliefops.warp_frame` (numba): one pass that builds an RGB-D
+frame's vertex grid, projects it to the target camera, splits and tears its cells,
+rasterises the triangles with a z-test and writes the public outputs (target depth, source
+pixel seen, mask and, unless the colour needs a gradient, the colour fetched bilinearly).
 
-The same surface as the torch path (:func:`reliefops.ops.raster.rasterize_grid_mesh` on the
-vertices, the diagonals of :func:`reliefops.ops.raster.cell_diagonals`, the tears of
-:func:`reliefops.warp_frame.tear_mask`), drawn by the rasteriser's own compiled triangle
-routine (:func:`reliefops.engines.mesh_cpu._raster_triangle`); the two are tested against each
-other.  Frames with a vertex at or behind the target's near plane are left to the torch path
-(it clips such triangles homogeneously); this kernel then reports False.
+The same surface as the torch path: the vertex grid of
+:func:`reliefops.warp_frame._vertex_grid` (``extend``: the ring and the pixels without data
+next to data), :func:`reliefops.ops.raster.rasterize_grid_mesh` on it with the diagonals of
+:func:`reliefops.ops.raster.cell_diagonals` and the tears of
+:func:`reliefops.warp_frame.tear_mask`; the two are tested against each other.  Frames with
+a vertex at or behind the target's near plane are left to the torch path (it clips such
+triangles homogeneously); this kernel then reports so.
+
+The loop is that of the relief mesh kernel (:func:`reliefops.engines.mesh_cpu._render_mesh`),
+taken further:
+
+- the vertex grid is built and projected one row at a time into two row buffers that swap
+  (:func:`_vertex_sites`, :func:`_project_row`: loops without branches, which the
+  compiler vectorises);
+- each new row then gets, for every cell above it, in loops without branches: the
+  diagonal, both triangles' orientation, validity and tear test (:func:`_cell_flags`), and
+  the sample box (:func:`_cell_boxes`); the cells with a triangle to draw and a sample in
+  their box are then listed in two lists, one per diagonal (:func:`_list_cells`);
+- each list is drawn by its own copy of the cell code (the diagonal a constant,
+  :func:`_draw_cells`): a box of at most 16 samples is tested sample by sample against the
+  two triangles, without a branch on the outcome (:func:`_sample`: the z-buffer is loaded
+  and stored whatever the test says, since half the tests fail in no predictable pattern);
+  larger boxes, and the torn triangles of ``fill``'s gap buffer, are rasterised by
+  conservative scanlines (:func:`_draw`);
+- the z-buffer holds, per sample, ``1/z`` and the source pixel times ``1/z`` (its
+  perspective-correct interpolation before the division), interleaved: the division is
+  done once per pixel by the last pass, which also writes the outputs and fetches the
+  colour.
 """
 
 from __future__ import annotations
@@ -19,56 +42,81 @@ import numpy as np
 from reliefops.engines import mesh_cpu
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
-from reliefops.engines.mesh_cpu import _cell_triangle, _split_along_ad
+from reliefops.engines.mesh_cpu import _split_along_ad_flat
 
 AVAILABLE = mesh_cpu.AVAILABLE
 _EDGE_EPS = mesh_cpu._EDGE_EPS
+_BARY_EPS = mesh_cpu._BARY_EPS
+# A cell whose sample box holds more samples than this is drawn by scanlines (as the relief
+# mesh kernel's :func:`reliefops.engines.mesh_cpu._raster_cell`).
+_SMALL_BOX = 16
+
+# What the kernel reports (its return value).
+DRAWN = 0
+BEHIND_NEAR_PLANE = 1  # a vertex with data at or behind the target's near plane
+NEGATIVE_DEPTH = 2  # a finite negative depth (the caller raises its error)
+
+# The fields of a vertex row (_vertex_sites, _project_row): target pixel x, y and w = 1/z
+# (0: no data), source depth (0: no data), source camera x, y, the attribute (the source
+# pixel reported).
+_FIELDS = 8
 
 
 @_njit_inline
 def _torn(ax, ay, az, bx, by, bz, cx, cy, cz, use_ratio, max_ratio, use_angle, sin2):
-    """The tear rule of one triangle (source camera points): depth ratio, grazing angle."""
-    if use_ratio:
-        lo = min(az, min(bz, cz))
-        hi = max(az, max(bz, cz))
-        if hi > (1.0 + max_ratio) * lo:
-            return True
-    if use_angle:
-        e1x, e1y, e1z = bx - ax, by - ay, bz - az
-        e2x, e2y, e2z = cx - ax, cy - ay, cz - az
-        nx = e1y * e2z - e1z * e2y
-        ny = e1z * e2x - e1x * e2z
-        nz = e1x * e2y - e1y * e2x
-        # three times the centroid: the test is invariant to its scale
-        mx, my, mz = ax + bx + cx, ay + by + cy, az + bz + cz
-        dot = nx * mx + ny * my + nz * mz
-        nn = nx * nx + ny * ny + nz * nz
-        mm = mx * mx + my * my + mz * mz
-        # |n . m| < sin(angle) |n| |m|, squared (the torch path: the same to rounding)
-        if dot * dot < sin2 * nn * mm:
-            return True
-    return False
+    """The tear rule of one triangle (source camera points), without branches: the depth
+    ratio, or the grazing angle ``|n . m| < sin(angle) |n| |m|`` (squared) of its normal
+    ``n`` and three times its centroid ``m`` (the ray to it; the test does not depend on its
+    scale): the torch path's :func:`reliefops.warp_frame._tears` to rounding."""
+    lo = min(az, min(bz, cz))
+    hi = max(az, max(bz, cz))
+    by_ratio = hi > (1.0 + max_ratio) * lo
+    e1x, e1y, e1z = bx - ax, by - ay, bz - az
+    e2x, e2y, e2z = cx - ax, cy - ay, cz - az
+    nx = e1y * e2z - e1z * e2y
+    ny = e1z * e2x - e1x * e2z
+    nz = e1x * e2y - e1y * e2x
+    mx, my, mz = ax + bx + cx, ay + by + cy, az + bz + cz
+    dot = nx * mx + ny * my + nz * mz
+    nn = nx * nx + ny * ny + nz * nz
+    mm = mx * mx + my * my + mz * mz
+    by_angle = dot * dot < sin2 * nn * mm
+    return (use_ratio & by_ratio) | (use_angle & by_angle)
 
 
 @_njit_inline
-def _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, front, both, ho, wo, out_x, out_y,
-          best_w):
-    """One triangle of the grid into a z-buffer (either orientation with ``both``): the
-    conservative scanline of :func:`reliefops.engines.mesh_cpu._visibility`, writing the
-    perspective-correct source pixel of the nearest fragment."""
-    x0, y0, w0 = px[i0, j0], py[i0, j0], pw[i0, j0]
-    x1, y1, w1 = px[i1, j1], py[i1, j1], pw[i1, j1]
-    x2, y2, w2 = px[i2, j2], py[i2, j2], pw[i2, j2]
+def _bounds(lo, hi, size):
+    """The integer samples ``ceil(lo - eps) .. floor(hi + eps)`` clipped to ``[0, size)``;
+    both ends clamped before the integer conversion (a vertex near the camera plane projects
+    arbitrarily far, an empty range has infinite ends, and a float beyond int64 has no
+    integer)."""
+    first = int(math.ceil(min(max(lo - _EDGE_EPS, -1.0), size + 1.0)))
+    last = int(math.floor(min(max(hi + _EDGE_EPS, -2.0), size + 1.0)))
+    return max(first, 0), min(last, size - 1)
+
+
+@_njit_inline
+def _write(zbuf, r, c, lw0, lw1, lw2, u0, v0, u1, v1, u2, v2):
+    """The z-test of a fragment with barycentrics times vertex ``w = 1/z`` (``lw``): its
+    ``1/z`` is their sum; if nearer than the sample's, store it and the source pixel times
+    it."""
+    wfrag = lw0 + lw1 + lw2
+    if wfrag > zbuf[r, c, 0]:
+        zbuf[r, c, 0] = wfrag
+        zbuf[r, c, 1] = lw0 * u0 + lw1 * u1 + lw2 * u2
+        zbuf[r, c, 2] = lw0 * v0 + lw1 * v1 + lw2 * v2
+
+
+@_njit_inline
+def _draw(x0, y0, w0, u0, v0, x1, y1, w1, u1, v1, x2, y2, w2, u2, v2, ho, wo, zbuf):
+    """One triangle (target pixels ``x, y``, weights ``w = 1/z``, attributes ``u, v``: the
+    source pixel it reports; drawable: its caller checked validity and orientation) into a
+    z-buffer by conservative scanline spans (:func:`reliefops.engines.mesh_cpu._row_span`)
+    with clamped barycentrics, as :func:`reliefops.engines.mesh_cpu._raster_triangle`."""
     e1x, e1y = x1 - x0, y1 - y0
     e2x, e2y = x2 - x0, y2 - y0
     det = e1x * e2y - e2x * e1y
-    if both:
-        if abs(det) <= 1e-12:
-            return
-    elif det * front <= 1e-12:
-        return
-    r0 = max(int(math.ceil(max(min(y0, min(y1, y2)) - _EDGE_EPS, -1.0))), 0)
-    r1 = min(int(math.floor(min(max(y0, max(y1, y2)) + _EDGE_EPS, ho + 1.0))), ho - 1)
+    r0, r1 = _bounds(min(y0, min(y1, y2)), max(y0, max(y1, y2)), ho)
     if r1 < r0:
         return
     if max(x0, max(x1, x2)) + _EDGE_EPS < 0 or min(x0, min(x1, x2)) - _EDGE_EPS > wo - 1:
@@ -79,8 +127,7 @@ def _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, front, both, ho, wo, out_x
         lo, hi = mesh_cpu._row_span(x0, y0, x1, y1, x2, y2, yr)
         if hi < lo:
             continue
-        c0 = max(int(math.ceil(max(lo - _EDGE_EPS, -1.0))), 0)
-        c1 = min(int(math.floor(min(hi + _EDGE_EPS, wo + 1.0))), wo - 1)
+        c0, c1 = _bounds(lo, hi, wo)
         dy = yr - y0
         for c in range(c0, c1 + 1):
             # clamped barycentrics (as mesh_cpu._clamped_barycentric), one reciprocal of
@@ -92,199 +139,497 @@ def _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, front, both, ho, wo, out_x
             if l0 < 0.0:
                 norm = 1.0 / (l1 + l2)
                 l0, l1, l2 = 0.0, l1 * norm, l2 * norm
-            lw0, lw1, lw2 = l0 * w0, l1 * w1, l2 * w2
-            wfrag = lw0 + lw1 + lw2
-            if wfrag > best_w[r, c]:
-                best_w[r, c] = wfrag
-                inv = 1.0 / wfrag
-                out_x[r, c] = (lw0 * ax[i0, j0] + lw1 * ax[i1, j1] + lw2 * ax[i2, j2]) * inv
-                out_y[r, c] = (lw0 * ay[i0, j0] + lw1 * ay[i1, j1] + lw2 * ay[i2, j2]) * inv
+            _write(zbuf, r, c, l0 * w0, l1 * w1, l2 * w2, u0, v0, u1, v1, u2, v2)
+
+
+@_njit_inline
+def _sample(zbuf, r, c, x0, y0, w0, u0, v0, e1x, e1y, e2x, e2y, inv_det, w1, u1, v1, w2, u2,
+            v2):
+    """z-test sample ``(c, r)`` against the triangle of vertex 0 and edges ``e1``, ``e2``
+    (``inv_det = 1 / (e1 x e2)``): inside where every barycentric is at least
+    ``-_BARY_EPS`` (a tolerance that includes the samples on shared edges from both sides:
+    no cracks), as :func:`reliefops.engines.mesh_cpu._sample_triangle`.  The sample's three
+    z-buffer values are loaded and stored whatever the outcome (selects, not branches)."""
+    dy = r - y0
+    dx = c - x0
+    l1 = (dx * e2y - e2x * dy) * inv_det
+    l2 = (e1x * dy - dx * e1y) * inv_det
+    l0 = 1.0 - l1 - l2
+    inside = min(l0, min(l1, l2)) >= -_BARY_EPS
+    lw0, lw1, lw2 = max(l0, 0.0) * w0, max(l1, 0.0) * w1, max(l2, 0.0) * w2
+    wfrag = lw0 + lw1 + lw2
+    old_w, old_x, old_y = zbuf[r, c, 0], zbuf[r, c, 1], zbuf[r, c, 2]
+    wins = inside & (wfrag > old_w)
+    new_x = lw0 * u0 + lw1 * u1 + lw2 * u2
+    new_y = lw0 * v0 + lw1 * v1 + lw2 * v2
+    zbuf[r, c, 0] = wfrag if wins else old_w
+    zbuf[r, c, 1] = new_x if wins else old_x
+    zbuf[r, c, 2] = new_y if wins else old_y
+
+
+@_njit_inline
+def _clean_row(depth, b, p, out):
+    """Source pixel row ``p``'s depths as float64 into ``out`` (``W + 4``: two zeros of
+    padding each side), 0 for no data (non-finite or not positive, or a row outside the
+    image)."""
+    _, height, width = depth.shape
+    out[0], out[1], out[width + 2], out[width + 3] = 0.0, 0.0, 0.0, 0.0
+    if 0 <= p < height:
+        for j in range(width):
+            z = float(depth[b, p, j])
+            out[j + 2] = z if (z > 0.0) & (z < np.inf) else 0.0  # NaN fails both
+    else:
+        for j in range(width):
+            out[j + 2] = 0.0
+
+
+@_njit_inline
+def _vertex_sites(z_up, z_mid, z_down, pi, extend, out):
+    """The vertices of source pixel row ``pi`` into ``out`` (``(_FIELDS, Wv)``; fields 0, 1:
+    the source pixel where the vertex is, 3: its depth, 6, 7: the source pixel it reports),
+    from the clean depth rows ``pi - 1``, ``pi``, ``pi + 1`` (:func:`_clean_row`), in a loop
+    without branches.  The grid of :func:`reliefops.warp_frame._vertex_grid`: the pixel
+    centres; with ``extend`` also a ring beyond the borders, and every pixel without data
+    next to data (4-neighbours) a vertex half a pixel from them (half the sum of the
+    directions to them) at their mean depth, reporting the first of them (left, right, up,
+    down)."""
+    y = float(pi)
+    if not extend:
+        for j in range(out.shape[1]):
+            x = float(j)
+            out[0, j] = x
+            out[1, j] = y
+            out[3, j] = z_mid[j + 2]
+            out[6, j] = x
+            out[7, j] = y
+        return
+    for j in range(out.shape[1]):
+        k = j + 1  # the vertex's pixel (j - 1) in the padded clean rows
+        x = float(j - 1)
+        z = z_mid[k]
+        zl, zr, zu, zd = z_mid[k - 1], z_mid[k + 1], z_up[k], z_down[k]
+        ok_l, ok_r, ok_u, ok_d = zl > 0.0, zr > 0.0, zu > 0.0, zd > 0.0
+        count = float(int(ok_l) + int(ok_r) + int(ok_u) + int(ok_d))
+        # the sum in the torch path's order; no data is 0, which adds nothing
+        mean = (((zl + zr) + zu) + zd) / max(count, 1.0)
+        grow = (z == 0.0) & (count > 0.0)
+        first_x = x - 1.0 if ok_l else (x + 1.0 if ok_r else x)
+        first_y = y if ok_l | ok_r else (y - 1.0 if ok_u else (y + 1.0 if ok_d else y))
+        out[0, j] = x + 0.5 * (int(ok_r) - int(ok_l)) if grow else x
+        out[1, j] = y + 0.5 * (int(ok_d) - int(ok_u)) if grow else y
+        out[3, j] = mean if grow else z
+        out[6, j] = first_x if grow else x
+        out[7, j] = first_y if grow else y
+
+
+@_njit_inline
+def _project_row(kinv, M, kt, near, out):
+    """Project the vertex row ``out`` (sites from :func:`_vertex_sites`) in place, in a loop
+    without branches: fields 0, 1 the target pixel, 2 ``w = 1/z`` (0 without data), 4, 5
+    the source camera x, y.  Returns whether a vertex with data is at or behind the near
+    plane.  The matrices' entries are read once, before the loop (the compiler cannot tell
+    that the row's stores leave them alone)."""
+    m00, m01, m02 = M[0, 0], M[0, 1], M[0, 2]
+    m10, m11, m12 = M[1, 0], M[1, 1], M[1, 2]
+    m20, m21, m22 = M[2, 0], M[2, 1], M[2, 2]
+    k00, k01, k02 = kinv[0, 0], kinv[0, 1], kinv[0, 2]
+    k10, k11, k12 = kinv[1, 0], kinv[1, 1], kinv[1, 2]
+    t0, t1, t2 = kt[0], kt[1], kt[2]
+    behind = 0
+    for j in range(out.shape[1]):
+        px, py, z = out[0, j], out[1, j], out[3, j]
+        hx = z * (m00 * px + m01 * py + m02) + t0
+        hy = z * (m10 * px + m11 * py + m12) + t1
+        hz = z * (m20 * px + m21 * py + m22) + t2
+        valid = z > 0.0
+        behind += valid & ((hz > near) ^ True)
+        inv = 1.0 / hz
+        out[0, j] = hx * inv
+        out[1, j] = hy * inv
+        out[2, j] = inv if valid else 0.0
+        out[4, j] = z * (k00 * px + k01 * py + k02)
+        out[5, j] = z * (k10 * px + k11 * py + k12)
+    return behind > 0
+
+
+@_njit_inline
+def _cell_flags(prev, cur, front, both, use_ratio, max_ratio, use_angle, sin2, want_gap,
+                flags):
+    """Every cell between vertex rows ``prev`` and ``cur`` (A = (prev, j),
+    B = (prev, j + 1), C = (cur, j), D = (cur, j + 1)), in a loop without branches
+    (selects): its diagonal (the rule of :func:`reliefops.ops.raster.cell_diagonals` on the
+    source depths) and its two triangles (ABD, ADC or ABC, DCB: the vertex order of
+    :func:`reliefops.ops.raster.rasterize_grid_mesh`), each drawn where its vertices have
+    data, it faces the target (either way with ``both``) and the tear rule keeps it.
+    ``flags``: bit 0, 1: triangle 0, 1 drawn; bit 2, 3: triangle 0, 1 torn (for the gap
+    buffer, with ``want_gap``); bit 4: split along A-D."""
+    for j in range(prev.shape[1] - 1):
+        xa, ya, wa, za, sxa, sya = (prev[0, j], prev[1, j], prev[2, j], prev[3, j],
+                                    prev[4, j], prev[5, j])
+        xb, yb, wb, zb, sxb, syb = (prev[0, j + 1], prev[1, j + 1], prev[2, j + 1],
+                                    prev[3, j + 1], prev[4, j + 1], prev[5, j + 1])
+        xc, yc, wc, zc, sxc, syc = (cur[0, j], cur[1, j], cur[2, j], cur[3, j], cur[4, j],
+                                    cur[5, j])
+        xd, yd, wd, zd, sxd, syd = (cur[0, j + 1], cur[1, j + 1], cur[2, j + 1],
+                                    cur[3, j + 1], cur[4, j + 1], cur[5, j + 1])
+        ok_a, ok_b, ok_c, ok_d = wa > 0.0, wb > 0.0, wc > 0.0, wd > 0.0
+        ad = _split_along_ad_flat(za, zb, zc, zd, ok_a, ok_b, ok_c, ok_d)
+        # triangle 0: A, B, then D (along A-D) or C; triangle 1: A, D, C or D, C, B
+        x2 = xd if ad else xc
+        y2 = yd if ad else yc
+        z2 = zd if ad else zc
+        sx2 = sxd if ad else sxc
+        sy2 = syd if ad else syc
+        ok2 = ok_d if ad else ok_c
+        qx0 = xa if ad else xd
+        qy0 = ya if ad else yd
+        qz0 = za if ad else zd
+        qsx0 = sxa if ad else sxd
+        qsy0 = sya if ad else syd
+        ok_q0 = ok_a if ad else ok_d
+        qx1 = xd if ad else xc
+        qy1 = yd if ad else yc
+        qz1 = zd if ad else zc
+        qsx1 = sxd if ad else sxc
+        qsy1 = syd if ad else syc
+        ok_q1 = ok_d if ad else ok_c
+        qx2 = xc if ad else xb
+        qy2 = yc if ad else yb
+        qz2 = zc if ad else zb
+        qsx2 = sxc if ad else sxb
+        qsy2 = syc if ad else syb
+        ok_q2 = ok_c if ad else ok_b
+        det0 = (xb - xa) * (y2 - ya) - (x2 - xa) * (yb - ya)
+        det1 = (qx1 - qx0) * (qy2 - qy0) - (qx2 - qx0) * (qy1 - qy0)
+        if both:  # a loop invariant: the compiler takes it out of the loop
+            facing0 = abs(det0) > 1e-12
+            facing1 = abs(det1) > 1e-12
+        else:
+            facing0 = det0 * front > 1e-12
+            facing1 = det1 * front > 1e-12
+        live0 = ok_a & ok_b & ok2 & facing0
+        live1 = ok_q0 & ok_q1 & ok_q2 & facing1
+        torn0 = _torn(sxa, sya, za, sxb, syb, zb, sx2, sy2, z2, use_ratio, max_ratio,
+                      use_angle, sin2)
+        torn1 = _torn(qsx0, qsy0, qz0, qsx1, qsy1, qz1, qsx2, qsy2, qz2, use_ratio,
+                      max_ratio, use_angle, sin2)
+        draw0 = live0 & (torn0 ^ True)
+        draw1 = live1 & (torn1 ^ True)
+        gap0 = live0 & torn0 & want_gap
+        gap1 = live1 & torn1 & want_gap
+        flags[j] = (int(draw0) | (int(draw1) << 1) | (int(gap0) << 2) | (int(gap1) << 3)
+                    | (int(ad) << 4))
+
+
+@_njit_inline
+def _cell_boxes(prev, cur, ho, wo, box):
+    """The sample box of every cell between vertex rows ``prev`` and ``cur`` (of its
+    vertices with data), in a loop without branches: ``box[:, j]`` = rows ``r0..r1``,
+    columns ``c0..c1`` (empty where ``r1 < r0`` or ``c1 < c0``).  Kept apart from
+    :func:`_cell_flags`: one loop doing both is more than the compiler vectorises."""
+    inf = np.inf
+    for j in range(prev.shape[1] - 1):
+        xa, xb, xc, xd = prev[0, j], prev[0, j + 1], cur[0, j], cur[0, j + 1]
+        ya, yb, yc, yd = prev[1, j], prev[1, j + 1], cur[1, j], cur[1, j + 1]
+        ok_a, ok_b = prev[2, j] > 0.0, prev[2, j + 1] > 0.0
+        ok_c, ok_d = cur[2, j] > 0.0, cur[2, j + 1] > 0.0
+        x_lo = min(min(xa if ok_a else inf, xb if ok_b else inf),
+                   min(xc if ok_c else inf, xd if ok_d else inf))
+        x_hi = max(max(xa if ok_a else -inf, xb if ok_b else -inf),
+                   max(xc if ok_c else -inf, xd if ok_d else -inf))
+        y_lo = min(min(ya if ok_a else inf, yb if ok_b else inf),
+                   min(yc if ok_c else inf, yd if ok_d else inf))
+        y_hi = max(max(ya if ok_a else -inf, yb if ok_b else -inf),
+                   max(yc if ok_c else -inf, yd if ok_d else -inf))
+        r0, r1 = _bounds(y_lo, y_hi, ho)
+        c0, c1 = _bounds(x_lo, x_hi, wo)
+        box[0, j] = r0
+        box[1, j] = r1
+        box[2, j] = c0
+        box[3, j] = c1
+
+
+@_njit_inline
+def _list_cells(box, flags, cells_bc, cells_ad):
+    """The cells with a triangle to draw (or, for the gap buffer, a torn one) and a sample
+    in their box, listed without a branch in two lists, one per diagonal.  Returns the two
+    counts."""
+    count_bc = 0
+    count_ad = 0
+    for j in range(flags.shape[0] - 1):
+        cell = flags[j]
+        listed = ((cell & 15) != 0) & (box[1, j] >= box[0, j]) & (box[3, j] >= box[2, j])
+        ad = (cell & 16) != 0
+        cells_bc[count_bc] = j
+        cells_ad[count_ad] = j
+        count_bc += listed & (ad ^ True)
+        count_ad += listed & ad
+    return count_bc, count_ad
+
+
+@_njit_inline
+def _draw_cells(cells, count, along_ad, prev, cur, box, flags, ho, wo, zbuf, gap):
+    """Draw the cells ``cells[:count]`` between vertex rows ``prev`` and ``cur``, all split
+    along A-D (``along_ad``, a constant at each call: the vertex selections fold away) or
+    all along B-C, with their ``flags`` (see :func:`_cell_flags`): the small boxes sample by
+    sample, the large ones by scanlines, the torn triangles into ``gap``."""
+    if along_ad:  # vertex row and column offset of the triangles' vertices 0, 1, 2
+        pa0, pa1, pa2, da0, da1, da2 = prev, prev, cur, 0, 1, 1
+        pb0, pb1, pb2, db0, db1, db2 = prev, cur, cur, 0, 1, 0
+    else:
+        pa0, pa1, pa2, da0, da1, da2 = prev, prev, cur, 0, 1, 0
+        pb0, pb1, pb2, db0, db1, db2 = cur, cur, prev, 1, 0, 1
+    for k in range(count):
+        j = cells[k]
+        ja0, ja1, ja2, jb0, jb1, jb2 = j + da0, j + da1, j + da2, j + db0, j + db1, j + db2
+        xa0, ya0, wa0, ua0, va0 = pa0[0, ja0], pa0[1, ja0], pa0[2, ja0], pa0[6, ja0], pa0[7, ja0]
+        xa1, ya1, wa1, ua1, va1 = pa1[0, ja1], pa1[1, ja1], pa1[2, ja1], pa1[6, ja1], pa1[7, ja1]
+        xa2, ya2, wa2, ua2, va2 = pa2[0, ja2], pa2[1, ja2], pa2[2, ja2], pa2[6, ja2], pa2[7, ja2]
+        xb0, yb0, wb0, ub0, vb0 = pb0[0, jb0], pb0[1, jb0], pb0[2, jb0], pb0[6, jb0], pb0[7, jb0]
+        xb1, yb1, wb1, ub1, vb1 = pb1[0, jb1], pb1[1, jb1], pb1[2, jb1], pb1[6, jb1], pb1[7, jb1]
+        xb2, yb2, wb2, ub2, vb2 = pb2[0, jb2], pb2[1, jb2], pb2[2, jb2], pb2[6, jb2], pb2[7, jb2]
+        cell = flags[j]
+        draw0, draw1 = (cell & 1) != 0, (cell & 2) != 0
+        if cell & 12:  # a torn triangle, and fill asks where it would have drawn
+            if cell & 4:
+                _draw(xa0, ya0, wa0, ua0, va0, xa1, ya1, wa1, ua1, va1, xa2, ya2, wa2, ua2,
+                      va2, ho, wo, gap)
+            if cell & 8:
+                _draw(xb0, yb0, wb0, ub0, vb0, xb1, yb1, wb1, ub1, vb1, xb2, yb2, wb2, ub2,
+                      vb2, ho, wo, gap)
+        r0, r1, c0, c1 = box[0, j], box[1, j], box[2, j], box[3, j]
+        if (r1 - r0 + 1) * (c1 - c0 + 1) > _SMALL_BOX:
+            if draw0:
+                _draw(xa0, ya0, wa0, ua0, va0, xa1, ya1, wa1, ua1, va1, xa2, ya2, wa2, ua2,
+                      va2, ho, wo, zbuf)
+            if draw1:
+                _draw(xb0, yb0, wb0, ub0, vb0, xb1, yb1, wb1, ub1, vb1, xb2, yb2, wb2, ub2,
+                      vb2, ho, wo, zbuf)
+            continue
+        e1x, e1y, e2x, e2y = xa1 - xa0, ya1 - ya0, xa2 - xa0, ya2 - ya0
+        f1x, f1y, f2x, f2y = xb1 - xb0, yb1 - yb0, xb2 - xb0, yb2 - yb0
+        inv_a = 1.0 / (e1x * e2y - e2x * e1y)
+        inv_b = 1.0 / (f1x * f2y - f2x * f1y)
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                if draw0:
+                    _sample(zbuf, r, c, xa0, ya0, wa0, ua0, va0, e1x, e1y, e2x, e2y, inv_a,
+                            wa1, ua1, va1, wa2, ua2, va2)
+                if draw1:
+                    _sample(zbuf, r, c, xb0, yb0, wb0, ub0, vb0, f1x, f1y, f2x, f2y, inv_b,
+                            wb1, ub1, vb1, wb2, ub2, vb2)
+
+
+@_njit_inline
+def _bilinear(image, b, x, y, out, ob, r, c):
+    """``out[ob, :, r, c]`` = ``image[b]`` bilinearly at pixel ``(x, y)`` (pixel centres at
+    integers): ``grid_sample(align_corners=False, padding_mode="zeros")`` at that pixel,
+    the neighbours outside the image contributing nothing."""
+    channels, height, width = image.shape[1], image.shape[2], image.shape[3]
+    fx0 = math.floor(x)
+    fy0 = math.floor(y)
+    ix0, iy0 = int(fx0), int(fy0)
+    ix1, iy1 = ix0 + 1, iy0 + 1
+    tx, ty = x - fx0, y - fy0
+    w_nw = (1.0 - tx) * (1.0 - ty)
+    w_ne = tx * (1.0 - ty)
+    w_sw = (1.0 - tx) * ty
+    w_se = tx * ty
+    in_x0, in_x1 = (ix0 >= 0) & (ix0 < width), (ix1 >= 0) & (ix1 < width)
+    in_y0, in_y1 = (iy0 >= 0) & (iy0 < height), (iy1 >= 0) & (iy1 < height)
+    for ch in range(channels):
+        value = 0.0
+        if in_y0:
+            if in_x0:
+                value += image[b, ch, iy0, ix0] * w_nw
+            if in_x1:
+                value += image[b, ch, iy0, ix1] * w_ne
+        if in_y1:
+            if in_x0:
+                value += image[b, ch, iy1, ix0] * w_sw
+            if in_x1:
+                value += image[b, ch, iy1, ix1] * w_se
+        out[ob, ch, r, c] = value
 
 
 @_njit
-def _warp(z, pos, att, kinv, M, kt, front, both, use_ratio, max_ratio, use_angle, sin2,
-          want_gap, near, ho, wo, best_w, out_x, out_y, gap_w, gap_x, gap_y, scratch_d):  # noqa: C901
-    """z: (B, H, W) float64 (0 = no data); pos, att: (B, 2, H, W) each vertex's source
-    pixel (x, y) (where its point is, ``z K^-1 (x, y, 1)``) and the attribute it carries (the
-    source pixel reported and fetched); kinv, M = K_dst R K^-1: (B, 3, 3); kt = K_dst t:
-    (B, 3); front: (B,) the sign of front faces; both: draw back faces too.  Writes best_w
-    (B, ho, wo) 1/z of the winner (0 = empty) and out_x, out_y the source pixel; with
-    want_gap, gap_w > 0 where a torn triangle covers.  Returns False (nothing usable written)
-    when a vertex with data is at or behind the near plane."""
-    batch, height, width = z.shape
-    sx = np.empty((height, width))
-    sy = np.empty((height, width))
-    px = np.empty((height, width))
-    py = np.empty((height, width))
-    pw = np.empty((height, width))
-    for b in range(batch):
+def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio,  # noqa: C901
+          use_angle, sin2, want_gap, zbuf, gap, finish, fetch, out_depth, out_coords,
+          out_mask, out_color, out_grid):
+    """The kernel.
+
+    depth: (Bd, H, W) source camera z, float32 or float64 (0 or non-finite: no data; Bd 1
+    broadcasts); color: (Bc, C, H, W) (Bc 1 broadcasts; read only with ``fetch``);
+    kinv: (B, 3, 3) source K^-1; M = K_dst R K^-1: (B, 3, 3); kt = K_dst t: (B, 3);
+    front: (B,) the sign of front faces in the target; extend, both: as the torch path;
+    the tear rule (``use_ratio``, ``max_ratio``, ``use_angle``, ``sin2`` = sin^2 of the
+    angle); want_gap: draw the torn triangles into ``gap``.
+
+    zbuf: z-buffers (Bz, ho, wo, 3) float64: ``1/z`` (0 = empty) and the source pixel times
+    it while drawing.  Without ``finish`` (Bz = B) they are the result, divided through on
+    return (the source pixel itself), with ``gap`` (B, ho, wo, 3) the torn triangles' where
+    ``want_gap`` (else (1, 1, 1, 3)).  With ``finish`` zbuf is (1, ho, wo, 3) scratch for one
+    frame at a time, and each frame ends by writing the public outputs of the output dtype:
+    out_depth (B, 1, ho, wo) camera z (+inf empty), out_coords (B, 2, ho, wo) the source
+    pixel (NaN empty, clamped into the image), out_mask (B, 1, ho, wo), and with ``fetch``
+    out_color (B, C, ho, wo) (0 empty), else out_grid (B, ho, wo, 2) the ``grid_sample``
+    grid (``align_corners=False``; far outside where empty, so zeros padding fetches 0).
+
+    Returns DRAWN, NEGATIVE_DEPTH (nothing drawn) or BEHIND_NEAR_PLANE (nothing usable
+    written).
+    """
+    batch = kinv.shape[0]
+    bd, height, width = depth.shape
+    bc = color.shape[0]
+    ho, wo = zbuf.shape[1], zbuf.shape[2]
+    # the sign check, and the near plane: 1e-6 of the largest depth, as the torch path
+    scale = 0.0
+    negative = False
+    for b in range(bd):
         for i in range(height):
             for j in range(width):
-                zz = z[b, i, j]
-                if not zz > 0:
-                    pw[i, j] = 0.0
-                    continue
-                x, y = pos[b, 0, i, j], pos[b, 1, i, j]
-                sx[i, j] = zz * (kinv[b, 0, 0] * x + kinv[b, 0, 1] * y + kinv[b, 0, 2])
-                sy[i, j] = zz * (kinv[b, 1, 0] * x + kinv[b, 1, 1] * y + kinv[b, 1, 2])
-                hx = zz * (M[b, 0, 0] * x + M[b, 0, 1] * y + M[b, 0, 2]) + kt[b, 0]
-                hy = zz * (M[b, 1, 0] * x + M[b, 1, 1] * y + M[b, 1, 2]) + kt[b, 1]
-                hz = zz * (M[b, 2, 0] * x + M[b, 2, 1] * y + M[b, 2, 2]) + kt[b, 2]
-                if not hz > near:
-                    return False
-                inv = 1.0 / hz
-                px[i, j] = hx * inv
-                py[i, j] = hy * inv
-                pw[i, j] = inv
-        fb = front[b]
-        ax, ay = att[b, 0], att[b, 1]
-        bw, ox, oy = best_w[b], out_x[b], out_y[b]
-        gw, gx, gy = gap_w[b], gap_x[b], gap_y[b]
-        for i in range(height - 1):
-            for j in range(width - 1):
-                ok_a, ok_b = pw[i, j] > 0, pw[i, j + 1] > 0
-                ok_c, ok_d = pw[i + 1, j] > 0, pw[i + 1, j + 1] > 0
-                count = int(ok_a) + int(ok_b) + int(ok_c) + int(ok_d)
-                if count < 3:
-                    continue
-                za, zb = z[b, i, j], z[b, i, j + 1]
-                zc, zd = z[b, i + 1, j], z[b, i + 1, j + 1]
-                # the corner rule of cell_diagonals, on the source depths
-                along_ad = _split_along_ad(za, zb, zc, zd, ok_a, ok_b, ok_c, ok_d)
-                for k in range(2):
-                    i0, j0, i1, j1, i2, j2 = _cell_triangle(i, j, along_ad, k)
-                    if not (pw[i0, j0] > 0 and pw[i1, j1] > 0 and pw[i2, j2] > 0):
-                        continue
-                    torn = _torn(sx[i0, j0], sy[i0, j0], z[b, i0, j0],
-                                 sx[i1, j1], sy[i1, j1], z[b, i1, j1],
-                                 sx[i2, j2], sy[i2, j2], z[b, i2, j2],
-                                 use_ratio, max_ratio, use_angle, sin2)
-                    if torn and not want_gap:
-                        continue
-                    if torn:
-                        _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, fb, both, ho, wo,
-                              gx, gy, gw)
-                    else:
-                        _draw(px, py, pw, ax, ay, i0, j0, i1, j1, i2, j2, fb, both, ho, wo,
-                              ox, oy, bw)
-    return True
-
-
-def warp(z: np.ndarray, pos: np.ndarray, att: np.ndarray, kinv: np.ndarray, M: np.ndarray,
-         kt: np.ndarray, front: np.ndarray, both: bool, max_ratio: float | None,
-         min_angle_deg: float | None, want_gap: bool, near: float, size: tuple[int, int]):
-    """Run the kernel; returns ``(best_w, out_x, out_y, gap)`` NumPy arrays (``gap``: the
-    torn triangles' ``1/z``, 0 where none covers; None without ``want_gap``), or None when
-    the torch path must draw this frame (a vertex behind the near plane)."""
-    batch = z.shape[0]
-    ho, wo = size
-    best_w = np.zeros((batch, ho, wo))
-    out_x = np.empty((batch, ho, wo))
-    out_y = np.empty((batch, ho, wo))
-    gap_shape = (batch, ho, wo) if want_gap else (batch, 1, 1)
-    gap_w = np.zeros(gap_shape)
-    gap_x, gap_y = np.empty(gap_shape), np.empty(gap_shape)
-    scratch_d = np.empty((ho, wo))
-    sin2 = 0.0 if min_angle_deg is None else math.sin(math.radians(min_angle_deg)) ** 2
-    ok = _warp(np.ascontiguousarray(z, dtype=np.float64),
-               np.ascontiguousarray(pos, dtype=np.float64),
-               np.ascontiguousarray(att, dtype=np.float64),
-               np.ascontiguousarray(kinv, dtype=np.float64),
-               np.ascontiguousarray(M, dtype=np.float64),
-               np.ascontiguousarray(kt, dtype=np.float64),
-               np.ascontiguousarray(front, dtype=np.float64), bool(both),
-               max_ratio is not None, 0.0 if max_ratio is None else float(max_ratio),
-               min_angle_deg is not None, sin2, bool(want_gap), float(near), ho, wo,
-               best_w, out_x, out_y, gap_w, gap_x, gap_y, scratch_d)
-    if not ok:
-        return None
-    return best_w, out_x, out_y, gap_w if want_gap else None
-
-
-@_njit
-def _finish(best_w, out_x, out_y, height, width, depth, coords, grid, mask):
-    """The public outputs from the z-buffer, in one pass: depth ``1/w`` (+inf empty),
-    coords the source pixel (NaN empty, clamped into the grid), the ``grid_sample`` grid
-    (``align_corners=False``; far outside where empty, so zeros padding fetches 0) and the
-    mask."""
-    batch, ho, wo = best_w.shape
+                z = float(depth[b, i, j])
+                negative |= (z < 0.0) & (z > -np.inf)
+                scale = max(scale, z if z < np.inf else 0.0)  # NaN: not > scale
+    if negative:
+        return NEGATIVE_DEPTH
+    near = 1e-6 * (scale if scale > 0 else 1.0)
+    hv = height + 2 if extend else height
+    wv = width + 2 if extend else width
+    clean = np.empty((3, width + 4))  # clean depth rows (_clean_row), by row index mod 3
+    prev, cur = np.empty((_FIELDS, wv)), np.empty((_FIELDS, wv))  # vertex rows, swapped
+    box = np.empty((4, wv), np.int64)
+    flags = np.empty(wv, np.int64)
+    cells_bc, cells_ad = np.empty(wv, np.int64), np.empty(wv, np.int64)
     sx, sy = 2.0 / width, 2.0 / height
+    off = 1 if extend else 0
     for b in range(batch):
+        zb = zbuf[0 if finish else b]
+        gb = gap[b if want_gap else 0]
+        zb[:] = 0.0
+        db = b if bd > 1 else 0
+        _clean_row(depth, db, -off - 1, clean[(-off - 1 + 3) % 3])
+        _clean_row(depth, db, -off, clean[(-off + 3) % 3])
+        for row in range(hv):
+            pi = row - off
+            _clean_row(depth, db, pi + 1, clean[(pi + 4) % 3])
+            prev, cur = cur, prev
+            _vertex_sites(clean[(pi + 2) % 3], clean[(pi + 3) % 3], clean[(pi + 4) % 3], pi,
+                          extend, cur)
+            if _project_row(kinv[b], M[b], kt[b], near, cur):
+                return BEHIND_NEAR_PLANE
+            if row == 0:
+                continue
+            _cell_flags(prev, cur, front[b], both, use_ratio, max_ratio, use_angle, sin2,
+                        want_gap, flags)
+            _cell_boxes(prev, cur, ho, wo, box)
+            count_bc, count_ad = _list_cells(box, flags, cells_bc, cells_ad)
+            _draw_cells(cells_bc, count_bc, False, prev, cur, box, flags, ho, wo, zb, gb)
+            _draw_cells(cells_ad, count_ad, True, prev, cur, box, flags, ho, wo, zb, gb)
+        if not finish:  # the source pixel itself (the fill path reads the z-buffers)
+            for r in range(ho):
+                for c in range(wo):
+                    w = zb[r, c, 0]
+                    if w > 0:
+                        inv = 1.0 / w
+                        zb[r, c, 1] *= inv
+                        zb[r, c, 2] *= inv
+            continue
+        cb = b if bc > 1 else 0
         for r in range(ho):
             for c in range(wo):
-                w = best_w[b, r, c]
+                w = zb[r, c, 0]
                 if w > 0:
-                    x = min(max(out_x[b, r, c], 0.0), width - 1.0)
-                    y = min(max(out_y[b, r, c], 0.0), height - 1.0)
-                    depth[b, 0, r, c] = 1.0 / w
-                    coords[b, 0, r, c] = x
-                    coords[b, 1, r, c] = y
-                    grid[b, r, c, 0] = (x + 0.5) * sx - 1.0
-                    grid[b, r, c, 1] = (y + 0.5) * sy - 1.0
-                    mask[b, 0, r, c] = True
+                    inv = 1.0 / w
+                    x = min(max(zb[r, c, 1] * inv, 0.0), width - 1.0)
+                    y = min(max(zb[r, c, 2] * inv, 0.0), height - 1.0)
+                    out_depth[b, 0, r, c] = inv
+                    out_coords[b, 0, r, c] = x
+                    out_coords[b, 1, r, c] = y
+                    out_mask[b, 0, r, c] = True
+                    if fetch:
+                        _bilinear(color, cb, x, y, out_color, b, r, c)
+                    else:
+                        out_grid[b, r, c, 0] = (x + 0.5) * sx - 1.0
+                        out_grid[b, r, c, 1] = (y + 0.5) * sy - 1.0
                 else:
-                    depth[b, 0, r, c] = np.inf
-                    coords[b, 0, r, c] = np.nan
-                    coords[b, 1, r, c] = np.nan
-                    grid[b, r, c, 0] = -3.0
-                    grid[b, r, c, 1] = -3.0
-                    mask[b, 0, r, c] = False
+                    out_depth[b, 0, r, c] = np.inf
+                    out_coords[b, 0, r, c] = np.nan
+                    out_coords[b, 1, r, c] = np.nan
+                    out_mask[b, 0, r, c] = False
+                    if fetch:
+                        for ch in range(out_color.shape[1]):
+                            out_color[b, ch, r, c] = 0.0
+                    else:
+                        out_grid[b, r, c, 0] = -3.0
+                        out_grid[b, r, c, 1] = -3.0
+    return DRAWN
 
 
-def finish(best_w, out_x, out_y, height: int, width: int, dtype):
-    """``(depth, coords, grid, mask)`` NumPy arrays of ``dtype`` (see :func:`_finish`)."""
-    batch, ho, wo = best_w.shape
-    depth = np.empty((batch, 1, ho, wo), dtype=dtype)
-    coords = np.empty((batch, 2, ho, wo), dtype=dtype)
-    grid = np.empty((batch, ho, wo, 2), dtype=dtype)
-    mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
-    _finish(best_w, out_x, out_y, int(height), int(width), depth, coords, grid, mask)
-    return depth, coords, grid, mask
+def _tear_args(max_ratio: float | None, min_angle_deg: float | None):
+    sin2 = 0.0 if min_angle_deg is None else math.sin(math.radians(min_angle_deg)) ** 2
+    return (max_ratio is not None, 0.0 if max_ratio is None else float(max_ratio),
+            min_angle_deg is not None, sin2)
 
 
-@_njit
-def _extend(z, out_z, pos, att):
-    """:func:`reliefops.warp_frame._vertex_grid` with ``extend`` on the CPU: ``z`` (B, H, W)
-    (0 = no data) into ``out_z`` (B, H+2, W+2) and the vertices' positions and attributes
-    ``pos``, ``att`` (B, 2, H+2, W+2), source pixels (the ring at -1 and W, H)."""
-    batch, height, width = z.shape
-    for b in range(batch):
-        for i in range(height + 2):
-            for j in range(width + 2):
-                x, y = float(j - 1), float(i - 1)
-                pos[b, 0, i, j], pos[b, 1, i, j] = x, y
-                att[b, 0, i, j], att[b, 1, i, j] = x, y
-                zi, zj = i - 1, j - 1
-                inside = 0 <= zi < height and 0 <= zj < width
-                if inside and z[b, zi, zj] > 0:
-                    out_z[b, i, j] = z[b, zi, zj]
-                    continue
-                out_z[b, i, j] = 0.0
-                count, total, ox, oy = 0, 0.0, 0.0, 0.0
-                first = True
-                for k in range(4):  # left, right, up, down: as the torch path
-                    dx, dy = (-1, 0) if k == 0 else (1, 0) if k == 1 else (0, -1) if k == 2 \
-                        else (0, 1)
-                    ni, nj = zi + dy, zj + dx
-                    if 0 <= ni < height and 0 <= nj < width and z[b, ni, nj] > 0:
-                        count += 1
-                        total += z[b, ni, nj]
-                        ox += 0.5 * dx
-                        oy += 0.5 * dy
-                        if first:
-                            att[b, 0, i, j], att[b, 1, i, j] = x + dx, y + dy
-                            first = False
-                if count > 0:
-                    out_z[b, i, j] = total / count
-                    pos[b, 0, i, j], pos[b, 1, i, j] = x + ox, y + oy
+def _geometry(kinv, M, kt, front):
+    return (np.ascontiguousarray(kinv, dtype=np.float64), np.ascontiguousarray(M, np.float64),
+            np.ascontiguousarray(kt, dtype=np.float64),
+            np.ascontiguousarray(front, dtype=np.float64))
 
 
-def extend(z: np.ndarray):
-    """``(z, pos, att)`` of the extended vertex grid of ``z`` (B, H, W) (see
-    :func:`_extend`)."""
-    batch, height, width = z.shape
-    out_z = np.empty((batch, height + 2, width + 2))
-    pos = np.empty((batch, 2, height + 2, width + 2))
-    att = np.empty((batch, 2, height + 2, width + 2))
-    _extend(np.ascontiguousarray(z, dtype=np.float64), out_z, pos, att)
-    return out_z, pos, att
+_NO_GAP = np.zeros((1, 1, 1, 3))
+
+
+def warp_outputs(depth: np.ndarray, color: np.ndarray | None, kinv, M, kt, front,
+                 extend: bool, both: bool, max_ratio: float | None,
+                 min_angle_deg: float | None, size: tuple[int, int]):
+    """The public outputs of a frame in one call: ``(status, depth, coords, mask, color,
+    grid)`` NumPy arrays of ``depth``'s dtype (see :func:`_warp`; ``color`` None: not
+    fetched, the ``grid_sample`` grid returned instead; else ``grid`` None).  ``status``
+    is :data:`DRAWN`, or :data:`BEHIND_NEAR_PLANE` / :data:`NEGATIVE_DEPTH` (the arrays are
+    then unusable).  ``color`` has ``depth``'s dtype."""
+    batch = kinv.shape[0]
+    ho, wo = size
+    dtype = depth.dtype
+    zbuf = np.empty((1, ho, wo, 3))
+    out_depth = np.empty((batch, 1, ho, wo), dtype)
+    out_coords = np.empty((batch, 2, ho, wo), dtype)
+    out_mask = np.empty((batch, 1, ho, wo), np.bool_)
+    fetch = color is not None
+    if fetch:
+        out_color = np.empty((batch, color.shape[1], ho, wo), dtype)
+        out_grid = np.empty((1, 1, 1, 2), dtype)
+    else:
+        color = np.zeros((1, 1, 1, 1), dtype)
+        out_color = np.empty((1, 1, 1, 1), dtype)
+        out_grid = np.empty((batch, ho, wo, 2), dtype)
+    status = _warp(depth, color, *_geometry(kinv, M, kt, front), bool(extend), bool(both),
+                   *_tear_args(max_ratio, min_angle_deg), False, zbuf, _NO_GAP, True, fetch,
+                   out_depth, out_coords, out_mask, out_color, out_grid)
+    return (status, out_depth, out_coords, out_mask, out_color if fetch else None,
+            None if fetch else out_grid)
+
+
+def warp_buffers(depth: np.ndarray, kinv, M, kt, front, extend: bool, both: bool,
+                 max_ratio: float | None, min_angle_deg: float | None, want_gap: bool,
+                 size: tuple[int, int]):
+    """The z-buffers of a frame: ``(status, (best_w, out_x, out_y, gap))`` float64
+    ``(B, ho, wo)`` arrays (``best_w`` 1/z of the winner, 0 empty; ``out_x``, ``out_y`` the
+    source pixel, where ``best_w > 0``; ``gap`` the torn triangles' 1/z, 0 where none
+    covers, None without ``want_gap``), for the callers that post-process them
+    (``fill``)."""
+    batch = kinv.shape[0]
+    ho, wo = size
+    zbuf = np.empty((batch, ho, wo, 3))
+    gap = np.empty((batch, ho, wo, 3)) if want_gap else _NO_GAP
+    if want_gap:
+        gap[..., 0] = 0.0
+    dtype = depth.dtype
+    status = _warp(depth, np.zeros((1, 1, 1, 1), dtype), *_geometry(kinv, M, kt, front),
+                   bool(extend), bool(both), *_tear_args(max_ratio, min_angle_deg),
+                   bool(want_gap), zbuf, gap, False, False, np.empty((1, 1, 1, 1), dtype),
+                   np.empty((1, 1, 1, 1), dtype), np.empty((1, 1, 1, 1), np.bool_),
+                   np.empty((1, 1, 1, 1), dtype), np.empty((1, 1, 1, 2), dtype))
+    return status, (zbuf[..., 0], zbuf[..., 1], zbuf[..., 2],
+                    gap[..., 0] if want_gap else None)

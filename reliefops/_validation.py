@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -191,17 +192,47 @@ def check_same_size(op: str, arg: str, value: torch.Tensor, like: torch.Tensor,
              f"shape {tuple(value.shape)}")
 
 
+def _host_float64(x: torch.Tensor):
+    """``x`` as a float64 NumPy array where it is on the CPU (small matrices: NumPy's checks
+    cost a fraction of torch's per-op dispatch), else None."""
+    if x.device.type != "cpu":
+        return None
+    return x.detach().numpy().astype(np.float64, copy=False)
+
+
 def check_intrinsics(op: str, arg: str, K) -> torch.Tensor:
     """A ``(B, 3, 3)`` (or ``(3, 3)``) invertible pinhole intrinsic matrix with last row
     ``[0, 0, 1]``; returned batched."""
-    K = check_mat3(op, arg, K)
-    Kd = K.detach().double()
-    det = torch.linalg.det(Kd)
-    scale = Kd[:, :2, :2].abs().amax(dim=(-1, -2)).clamp_min(1e-300)
-    if Kd.numel() and bool(((det.abs() / scale**2) < 1e-9).any()):
+    K = check_tensor(op, arg, K)
+    shape = tuple(K.shape)  # as given, before the batch dimension is added
+    if K.ndim == 2:
+        K = K[None]
+    if K.ndim != 3 or tuple(K.shape[-2:]) != (3, 3):
+        fail(op, arg, "of shape (B, 3, 3) or (3, 3)", f"shape {shape}")
+    check_float_image(op, arg, K)
+    Kd = _host_float64(K)
+    if Kd is None:  # on an accelerator: the same checks in torch
+        check_finite(op, arg, K)
+        Kd = K.detach().double()
+        det = torch.linalg.det(Kd)
+        scale = Kd[:, :2, :2].abs().amax(dim=(-1, -2)).clamp_min(1e-300)
+        singular = Kd.numel() and bool(((det.abs() / scale**2) < 1e-9).any())
+        det_min = det.abs().min().item() if singular else 0.0
+        last_row_ok = not (bool((Kd[:, 2, :2] != 0).any()) or bool((Kd[:, 2, 2] != 1).any()))
+    else:
+        finite = np.isfinite(Kd)
+        if not finite.all():
+            fail(op, arg, "finite", f"{int((~finite).sum())} non-finite value(s)",
+                 "replace NaN/inf, e.g. with torch.nan_to_num")
+        det = np.linalg.det(Kd) if Kd.size else np.zeros(0)
+        scale = np.maximum(np.abs(Kd[:, :2, :2]).max(axis=(-1, -2), initial=0.0), 1e-300)
+        singular = bool(((np.abs(det) / scale**2) < 1e-9).any())
+        det_min = float(np.abs(det).min()) if singular else 0.0
+        last_row_ok = not ((Kd[:, 2, :2] != 0).any() or (Kd[:, 2, 2] != 1).any())
+    if singular:
         fail(op, arg, "an invertible intrinsic matrix (fx, fy non-zero, last row 0 0 1)",
-             f"det({arg}) = {det.abs().min().item():.3g}")
-    if bool((Kd[:, 2, :2] != 0).any()) or bool((Kd[:, 2, 2] != 1).any()):
+             f"det({arg}) = {det_min:.3g}")
+    if not last_row_ok:
         fail(op, arg, "an intrinsic matrix with last row [0, 0, 1]",
              f"last row {Kd[0, 2].tolist()}", f"divide {arg} by {arg}[2, 2]")
     return K
@@ -218,22 +249,36 @@ def check_rigid(op: str, arg: str, T) -> torch.Tensor:
     if T.ndim != 3 or tuple(T.shape[-2:]) != (4, 4):
         fail(op, arg, "of shape (B, 4, 4) or (4, 4)", f"shape {shape}")
     check_float_image(op, arg, T)
-    check_finite(op, arg, T)
-    if not T.numel():
-        return T
-    Td = T.detach().double()
-    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=Td.device)
-    if bool((Td[:, 3] != bottom).any()):
+    Td = _host_float64(T)
+    if Td is None:  # on an accelerator: the same checks in torch
+        check_finite(op, arg, T)
+        if not T.numel():
+            return T
+        Td = T.detach().double()
+        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=Td.device)
+        bottom_ok = not bool((Td[:, 3] != bottom).any())
+        R = Td[:, :3, :3]
+        eye = torch.eye(3, dtype=torch.float64, device=Td.device)
+        err = float((R @ R.transpose(-1, -2) - eye).abs().amax()) if bottom_ok else 0.0
+        det_min = float(torch.linalg.det(R).min()) if bottom_ok else 1.0
+    else:
+        finite = np.isfinite(Td)
+        if not finite.all():
+            fail(op, arg, "finite", f"{int((~finite).sum())} non-finite value(s)",
+                 "replace NaN/inf, e.g. with torch.nan_to_num")
+        if not T.numel():
+            return T
+        bottom_ok = not (Td[:, 3] != np.array([0.0, 0.0, 0.0, 1.0])).any()
+        R = Td[:, :3, :3]
+        err = float(np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max()) if bottom_ok else 0.0
+        det_min = float(np.linalg.det(R).min()) if bottom_ok else 1.0
+    if not bottom_ok:
         fail(op, arg, "a rigid transform [[R, t], [0, 0, 0, 1]]",
              f"last row {Td[0, 3].tolist()}")
-    R = Td[:, :3, :3]
-    eye = torch.eye(3, dtype=torch.float64, device=Td.device)
-    err = float((R @ R.transpose(-1, -2) - eye).abs().amax())
-    det = torch.linalg.det(R)
     tol = 1e-4 if T.dtype == torch.float32 else 1e-8
-    if err > tol or bool((det <= 0).any()):
+    if err > tol or det_min <= 0:
         fail(op, arg, f"rigid: R orthonormal with det(R) = +1 (|R R^T - I| <= {tol:g})",
-             f"|R R^T - I| = {err:.3g} and det(R) = {float(det.min()):.4g}",
+             f"|R R^T - I| = {err:.3g} and det(R) = {det_min:.4g}",
              "orthonormalise R (e.g. by its SVD U V^T); scaling and mirroring are not "
              "camera motions")
     return T

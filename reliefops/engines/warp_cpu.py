@@ -36,6 +36,7 @@ taken further:
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
@@ -350,21 +351,94 @@ def _cell_boxes(prev, cur, ho, wo, box):
 
 
 @_njit_inline
-def _list_cells(box, flags, cells_bc, cells_ad):
+def _single_samples(prev, cur, box, flags, fragment):
+    """The fragment of every cell whose box is one sample (nearly all of them where the
+    target samples the source about one to one), in a loop without branches: the sample
+    tested against the cell's drawn triangles as :func:`_sample` does, the nearer one kept
+    where both hold it (the first on a tie: what drawing them in turn gives), into
+    ``fragment[:, j]`` = ``1/z``, source x and y times it (``1/z`` = 0: neither holds
+    it).  Computed for every cell, used for the ones :func:`_list_cells` lists as
+    single."""
+    for j in range(prev.shape[1] - 1):
+        r, c = float(box[0, j]), float(box[2, j])
+        cell = flags[j]
+        ad = (cell & 16) != 0
+        xa, ya, wa, ua, va = prev[0, j], prev[1, j], prev[2, j], prev[6, j], prev[7, j]
+        xb, yb, wb, ub, vb = (prev[0, j + 1], prev[1, j + 1], prev[2, j + 1], prev[6, j + 1],
+                              prev[7, j + 1])
+        xc, yc, wc, uc, vc = cur[0, j], cur[1, j], cur[2, j], cur[6, j], cur[7, j]
+        xd, yd, wd, ud, vd = (cur[0, j + 1], cur[1, j + 1], cur[2, j + 1], cur[6, j + 1],
+                              cur[7, j + 1])
+        # triangle 0: A, B, then D (along A-D) or C; triangle 1: A, D, C or D, C, B
+        x2, y2, w2, u2, v2 = (xd, yd, wd, ud, vd) if ad else (xc, yc, wc, uc, vc)
+        qx0, qy0, qw0, qu0, qv0 = (xa, ya, wa, ua, va) if ad else (xd, yd, wd, ud, vd)
+        qx1, qy1, qw1, qu1, qv1 = (xd, yd, wd, ud, vd) if ad else (xc, yc, wc, uc, vc)
+        qx2, qy2, qw2, qu2, qv2 = (xc, yc, wc, uc, vc) if ad else (xb, yb, wb, ub, vb)
+        w0, x0, y0, in0 = _fragment(r, c, xa, ya, wa, ua, va, xb, yb, wb, ub, vb, x2, y2, w2,
+                                    u2, v2)
+        w1, x1, y1, in1 = _fragment(r, c, qx0, qy0, qw0, qu0, qv0, qx1, qy1, qw1, qu1, qv1,
+                                    qx2, qy2, qw2, qu2, qv2)
+        in0 = in0 & ((cell & 1) != 0)
+        in1 = in1 & ((cell & 2) != 0)
+        second = in1 & ((in0 ^ True) | (w1 > w0))
+        fragment[0, j] = w1 if second else (w0 if in0 else 0.0)
+        fragment[1, j] = x1 if second else x0
+        fragment[2, j] = y1 if second else y0
+
+
+@_njit_inline
+def _fragment(r, c, x0, y0, w0, u0, v0, x1, y1, w1, u1, v1, x2, y2, w2, u2, v2):
+    """Sample ``(c, r)`` in a triangle: ``(1/z, source x times it, source y times it,
+    inside)`` as :func:`_sample` computes them."""
+    e1x, e1y = x1 - x0, y1 - y0
+    e2x, e2y = x2 - x0, y2 - y0
+    inv_det = 1.0 / (e1x * e2y - e2x * e1y)
+    dy = r - y0
+    dx = c - x0
+    l1 = (dx * e2y - e2x * dy) * inv_det
+    l2 = (e1x * dy - dx * e1y) * inv_det
+    l0 = 1.0 - l1 - l2
+    inside = min(l0, min(l1, l2)) >= -_BARY_EPS
+    lw0, lw1, lw2 = max(l0, 0.0) * w0, max(l1, 0.0) * w1, max(l2, 0.0) * w2
+    return (lw0 + lw1 + lw2, lw0 * u0 + lw1 * u1 + lw2 * u2, lw0 * v0 + lw1 * v1 + lw2 * v2,
+            inside)
+
+
+@_njit_inline
+def _list_cells(box, flags, cells_single, cells_bc, cells_ad):
     """The cells with a triangle to draw (or, for the gap buffer, a torn one) and a sample
-    in their box, listed without a branch in two lists, one per diagonal.  Returns the two
-    counts."""
+    in their box, listed without a branch in three lists: those whose box is one sample and
+    that have no torn triangle for the gap buffer (:func:`_single_samples` has their
+    fragment), and the others, one list per diagonal.  Returns the three counts."""
+    count_single = 0
     count_bc = 0
     count_ad = 0
     for j in range(flags.shape[0] - 1):
         cell = flags[j]
-        listed = ((cell & 15) != 0) & (box[1, j] >= box[0, j]) & (box[3, j] >= box[2, j])
+        rows, cols = box[1, j] - box[0, j], box[3, j] - box[2, j]
+        listed = ((cell & 15) != 0) & (rows >= 0) & (cols >= 0)
+        single = (rows == 0) & (cols == 0) & ((cell & 12) == 0)
         ad = (cell & 16) != 0
+        cells_single[count_single] = j
         cells_bc[count_bc] = j
         cells_ad[count_ad] = j
-        count_bc += listed & (ad ^ True)
-        count_ad += listed & ad
-    return count_bc, count_ad
+        count_single += listed & single
+        count_bc += listed & (single ^ True) & (ad ^ True)
+        count_ad += listed & (single ^ True) & ad
+    return count_single, count_bc, count_ad
+
+
+@_njit_inline
+def _draw_single(cells, count, box, fragment, zbuf):
+    """The z-test of the fragments of the single-sample cells ``cells[:count]``."""
+    for k in range(count):
+        j = cells[k]
+        r, c = box[0, j], box[2, j]
+        w = fragment[0, j]
+        if w > zbuf[r, c, 0]:
+            zbuf[r, c, 0] = w
+            zbuf[r, c, 1] = fragment[1, j]
+            zbuf[r, c, 2] = fragment[2, j]
 
 
 @_njit_inline
@@ -469,7 +543,8 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
     it while drawing.  Without ``finish`` (Bz = B) they are the result, divided through on
     return (the source pixel itself), with ``gap`` (B, ho, wo, 3) the torn triangles' where
     ``want_gap`` (else (1, 1, 1, 3)).  With ``finish`` zbuf is (1, ho, wo, 3) scratch for one
-    frame at a time, and each frame ends by writing the public outputs of the output dtype:
+    frame at a time, given with its ``1/z`` zeroed and left so (unless the kernel stops at
+    the near plane), and each frame ends by writing the public outputs of the output dtype:
     out_depth (B, 1, ho, wo) camera z (+inf empty), out_coords (B, 2, ho, wo) the source
     pixel (NaN empty, clamped into the image), out_mask (B, 1, ho, wo), and with ``fetch``
     out_color (B, C, ho, wo) (0 empty), else out_grid (B, ho, wo, 2) the ``grid_sample``
@@ -501,12 +576,15 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
     box = np.empty((4, wv), np.int64)
     flags = np.empty(wv, np.int64)
     cells_bc, cells_ad = np.empty(wv, np.int64), np.empty(wv, np.int64)
+    cells_single = np.empty(wv, np.int64)
+    fragment = np.empty((3, wv))
     sx, sy = 2.0 / width, 2.0 / height
     off = 1 if extend else 0
     for b in range(batch):
         zb = zbuf[0 if finish else b]
         gb = gap[b if want_gap else 0]
-        zb[:] = 0.0
+        if not finish:  # (with finish, the scratch z-buffer comes zeroed: see warp_outputs)
+            zb[:] = 0.0
         db = b if bd > 1 else 0
         _clean_row(depth, db, -off - 1, clean[(-off - 1 + 3) % 3])
         _clean_row(depth, db, -off, clean[(-off + 3) % 3])
@@ -523,7 +601,10 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
             _cell_flags(prev, cur, front[b], both, use_ratio, max_ratio, use_angle, sin2,
                         want_gap, flags)
             _cell_boxes(prev, cur, ho, wo, box)
-            count_bc, count_ad = _list_cells(box, flags, cells_bc, cells_ad)
+            _single_samples(prev, cur, box, flags, fragment)
+            count_single, count_bc, count_ad = _list_cells(box, flags, cells_single, cells_bc,
+                                                           cells_ad)
+            _draw_single(cells_single, count_single, box, fragment, zb)
             _draw_cells(cells_bc, count_bc, False, prev, cur, box, flags, ho, wo, zb, gb)
             _draw_cells(cells_ad, count_ad, True, prev, cur, box, flags, ho, wo, zb, gb)
         if not finish:  # the source pixel itself (the fill path reads the z-buffers)
@@ -539,6 +620,7 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
         for r in range(ho):
             for c in range(wo):
                 w = zb[r, c, 0]
+                zb[r, c, 0] = 0.0  # zeroed for the next frame (and call) as it is read
                 if w > 0:
                     inv = 1.0 / w
                     x = min(max(zb[r, c, 1] * inv, 0.0), width - 1.0)
@@ -579,6 +661,18 @@ def _geometry(kinv, M, kt, front):
 
 
 _NO_GAP = np.zeros((1, 1, 1, 3))
+# Per thread, the last output size's scratch z-buffer, kept between calls with its 1/z
+# zeroed (the output pass zeroes it as it reads it): a fresh 1.5 MB buffer per 256x256 call
+# costs a memset or first-touch page faults, a tenth of the kernel's time.
+_SCRATCH = threading.local()
+
+
+def _scratch_zbuf(size: tuple[int, int]) -> np.ndarray:
+    zbuf = getattr(_SCRATCH, "zbuf", None)
+    if zbuf is None or zbuf.shape[1:3] != tuple(size):
+        zbuf = np.zeros((1, *size, 3))
+        _SCRATCH.zbuf = zbuf
+    return zbuf
 
 
 def warp_outputs(depth: np.ndarray, color: np.ndarray | None, kinv, M, kt, front,
@@ -592,7 +686,10 @@ def warp_outputs(depth: np.ndarray, color: np.ndarray | None, kinv, M, kt, front
     batch = kinv.shape[0]
     ho, wo = size
     dtype = depth.dtype
-    zbuf = np.empty((1, ho, wo, 3))
+    zbuf = _scratch_zbuf(size)
+    # taken for the call: a call from this thread re-entered meanwhile (none can be) or a
+    # kernel that stopped half-way leaves no dirty buffer behind
+    _SCRATCH.zbuf = None
     out_depth = np.empty((batch, 1, ho, wo), dtype)
     out_coords = np.empty((batch, 2, ho, wo), dtype)
     out_mask = np.empty((batch, 1, ho, wo), np.bool_)
@@ -607,6 +704,8 @@ def warp_outputs(depth: np.ndarray, color: np.ndarray | None, kinv, M, kt, front
     status = _warp(depth, color, *_geometry(kinv, M, kt, front), bool(extend), bool(both),
                    *_tear_args(max_ratio, min_angle_deg), False, zbuf, _NO_GAP, True, fetch,
                    out_depth, out_coords, out_mask, out_color, out_grid)
+    if status != BEHIND_NEAR_PLANE:  # (that one stops half-way: the buffer is dirty)
+        _SCRATCH.zbuf = zbuf
     return (status, out_depth, out_coords, out_mask, out_color if fetch else None,
             None if fetch else out_grid)
 

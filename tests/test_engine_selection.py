@@ -40,6 +40,7 @@ def test_cpu_calls_without_gradients_take_the_compiled_engines():
     assert engines.select("visibility", device=torch.device("cpu"), method="splat").compiled
     assert engines.select("grid_mesh", device="cpu").compiled
     assert engines.select("warp_frame", device="cpu").compiled
+    assert engines.select("warp_color", device="cpu").compiled
     assert engines.select("color_batch", device="cpu", method="mesh", batch=4).compiled
     assert engines.select("reflect", device="cpu", method="mesh", shading="reflect").compiled
 
@@ -56,6 +57,7 @@ def test_cpu_calls_without_gradients_take_the_compiled_engines():
      "options"),
     ("reflect", {"method": "mesh", "shading": "reflect", "backend": "opencv"}, "backend"),
     ("grid_mesh", {"needs_grad": True}, "gradient"),
+    ("warp_color", {"needs_grad": True}, "gradient"),
 ])
 @needs_numba
 def test_each_refusal_names_its_reason(stage, call, reason):
@@ -88,6 +90,7 @@ def test_forcing_compiled_overrides_speed_only_refusals_and_raises_on_the_others
         # a fused stage that cannot run falls back to torch ...
         assert not engines.select("color_batch", device="cpu", method="mesh", batch=4,
                                   margin=0).compiled
+        assert not engines.select("warp_color", device="cpu", needs_grad=True).compiled
         # ... a primary stage that cannot run is an error naming why
         with pytest.raises(ValueError, match=r"engines.select: `engine` must be a call the "
                                              r"compiled visibility engine can run.*but got "

@@ -378,3 +378,131 @@ def test_no_data_is_not_drawn():
     depth[..., :, 10:12] = float("inf")
     out = ro.warp_frame(color, depth, _K(), torch.eye(4, dtype=torch.float64))
     assert not bool(out.mask[..., :, :12].any()) and bool(out.mask[..., :, 12:].all())
+
+
+# -- the compiled kernel's own paths ------------------------------------------------------------
+
+def _stepped_frame(dtype=torch.float64, batch=1):
+    """A frame with a box in front (tears around it), no-data pixels and a hole of NaN."""
+    color, depth = _frame(dtype=dtype, seed=1)
+    depth = depth.clone()
+    depth[..., 10:18, 12:20] = 1.5
+    depth[..., 0, 0] = 0.0
+    depth[..., 20:23, 3:9] = float("nan")
+    if batch > 1:
+        color = torch.cat([color, color.flip(-1)])
+        depth = torch.cat([depth, depth * 1.05])
+    return color, depth
+
+
+_KERNEL_CASES = [
+    # (name, options, mirrored K)
+    ("defaults", {}, False),
+    ("no tears", {"max_depth_ratio": None, "min_angle_deg": None}, False),
+    ("ratio only", {"min_angle_deg": None}, False),
+    ("both sides", {"cull": "none"}, False),
+    ("mirrored K", {}, True),
+    ("mirrored K, both sides", {"cull": "none"}, True),
+    ("pixel centres", {"extend": False}, False),
+    ("other size", {"size": (40, 36)}, False),
+]
+
+
+@pytest.mark.parametrize(("name", "options", "mirrored"), _KERNEL_CASES,
+                         ids=[c[0] for c in _KERNEL_CASES])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_colour_fetch_is_grid_samples(name, options, mirrored, dtype):
+    """The kernel's own bilinear fetch (engine stage "warp_color") gives grid_sample's
+    colour at the same coordinates; everything else is the same arrays."""
+    color, depth = _stepped_frame(dtype, batch=2)
+    K = _K(dtype=dtype)
+    if mirrored:
+        K[0, 0] = -K[0, 0]
+    poses = torch.stack([_pose(10, (0.15, 0.0, 0.05)), _pose(-6, (0.0, 0.1, 0.1), axis=0)])
+    fused = ro.warp_frame(color, depth, K, poses.to(dtype), **options)
+    with ro.engines.forced("torch", stages=("warp_color",)):
+        sampled = ro.warp_frame(color, depth, K, poses.to(dtype), **options)
+    assert bool(fused.mask.any()) and not bool(fused.mask.all())
+    assert torch.equal(fused.mask, sampled.mask)
+    assert torch.equal(fused.depth, sampled.depth)
+    torch.testing.assert_close(fused.coords, sampled.coords, rtol=0, atol=0, equal_nan=True)
+    # float32: grid_sample works from a float32 grid (rounding of 1e-7 of the image size)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(fused.color, sampled.color, rtol=0, atol=tol)
+    assert fused.color.dtype == dtype and fused.depth.dtype == dtype
+
+
+@pytest.mark.parametrize(("name", "options", "mirrored"), _KERNEL_CASES,
+                         ids=[c[0] for c in _KERNEL_CASES])
+def test_kernel_matches_the_torch_path(name, options, mirrored):
+    """The compiled kernel against the torch path over the options, both handednesses and a
+    batch of two: the same pixels, the same source pixels (edges: tie-breaks)."""
+    color, depth = _stepped_frame(batch=2)
+    K = _K()
+    if mirrored:
+        K[0, 0] = -K[0, 0]
+    poses = torch.stack([_pose(10, (0.15, 0.0, 0.05)), _pose(-6, (0.0, 0.1, 0.1), axis=0)])
+    a = ro.warp_frame(color, depth, K, poses, engine="compiled", **options)
+    b = ro.warp_frame(color, depth, K, poses, engine="torch", **options)
+    assert float((a.mask == b.mask).double().mean()) > 0.995
+    both = a.mask & b.mask
+    err = (a.coords - b.coords).abs()[both.expand(-1, 2, -1, -1)]
+    assert float(err.median()) < 1e-9 and float(err.max()) < 1e-4
+    colour = (a.color - b.color).abs()[both.expand(-1, 3, -1, -1)]
+    assert float(colour.median()) < 1e-9
+    assert bool(a.mask.any())
+
+
+@pytest.mark.parametrize("cull", ["back", "none"])
+def test_kernel_fill_matches_the_torch_path(cull):
+    color, depth = _stepped_frame()
+    T = _pose(10, (0.15, 0.0, 0.05))
+    a = ro.warp_frame(color, depth, _K(), T, engine="compiled", cull=cull, fill="far_side")
+    b = ro.warp_frame(color, depth, _K(), T, engine="torch", cull=cull, fill="far_side")
+    assert bool(a.filled.any())
+    assert float((a.filled == b.filled).double().mean()) > 0.995
+    assert float((a.mask == b.mask).double().mean()) > 0.995
+
+
+def test_negative_depth_is_refused_by_either_engine():
+    color, depth = _frame()
+    depth = depth.clone()
+    depth[..., 5, 7] = -0.5
+    for engine in ("compiled", "torch"):
+        with pytest.raises(ro.ReliefValueError, match=r"1 negative value\(s\), the lowest -0.5"):
+            ro.warp_frame(color, depth, _K(), torch.eye(4, dtype=torch.float64),
+                          engine=engine)
+
+
+def test_scratch_z_buffer_is_clean_after_every_kind_of_call():
+    """The kernel's scratch z-buffer (kept between calls) never carries a frame into the
+    next: after a frame it hands to the torch path (a vertex behind the near plane), a
+    refused one, one of another size and a batch, the first call's result is unchanged."""
+    color, depth = _stepped_frame()
+    T = _pose(10, (0.15, 0.0, 0.05))
+    first = ro.warp_frame(color, depth, _K(), T)
+    ro.warp_frame(color, depth, _K(), _pose(0, (0.0, 0.0, -1.9)))  # behind the near plane
+    bad = depth.clone()
+    bad[..., 3, 3] = -1.0
+    with pytest.raises(ro.ReliefValueError):
+        ro.warp_frame(color, bad, _K(), T)
+    ro.warp_frame(color, depth, _K(), T, size=(20, 24))
+    ro.warp_frame(color.expand(3, -1, -1, -1), depth, _K(), T)
+    again = ro.warp_frame(color, depth, _K(), T)
+    for field in ("color", "depth", "mask", "coords"):
+        torch.testing.assert_close(getattr(again, field), getattr(first, field), rtol=0,
+                                   atol=0, equal_nan=True)
+
+
+def test_colour_gradient_takes_the_grid_sample_fetch():
+    """A colour that asks for a gradient is fetched by grid_sample (the engine contract's
+    "warp_color" refusal): the gradient reaches it, and the values are the fused fetch's."""
+    color, depth = _stepped_frame()
+    T = _pose(10, (0.15, 0.0, 0.05))
+    plain = ro.warp_frame(color, depth, _K(), T)
+    leaf = color.clone().requires_grad_(True)
+    out = ro.warp_frame(leaf, depth, _K(), T)
+    assert out.color.requires_grad
+    out.color.sum().backward()
+    assert leaf.grad is not None and float(leaf.grad.sum()) > 0
+    torch.testing.assert_close(out.color.detach(), plain.color, rtol=0, atol=1e-12)

@@ -429,8 +429,16 @@ def _list_cells(box, flags, cells_single, cells_bc, cells_ad):
 
 
 @_njit_inline
-def _draw_single(cells, count, box, fragment, zbuf):
-    """The z-test of the fragments of the single-sample cells ``cells[:count]``."""
+def _draw_single(cells, count, box, fragment, zbuf, fetch, image, height, width, out_color):
+    """The z-test of the fragments of the single-sample cells ``cells[:count]``; with
+    ``fetch``, a fragment that wins also fetches its colour into ``out_color[b]`` (as the
+    output pass would: the same arithmetic on the same values) and marks it fetched
+    (``zbuf[..., 3]`` = its ``1/z``).  Fetched here, the source rows read are the ones
+    being drawn, in cache; fetched by the output pass, in the target's order, the reads
+    sweep the source image.  ``image``, ``out_color``: one frame's, flat (see
+    :func:`_bilinear`)."""
+    wo = zbuf.shape[1]
+    plane = zbuf.shape[0] * wo
     for k in range(count):
         j = cells[k]
         r, c = box[0, j], box[2, j]
@@ -439,6 +447,12 @@ def _draw_single(cells, count, box, fragment, zbuf):
             zbuf[r, c, 0] = w
             zbuf[r, c, 1] = fragment[1, j]
             zbuf[r, c, 2] = fragment[2, j]
+            if fetch:
+                inv = 1.0 / w
+                x = min(max(fragment[1, j] * inv, 0.0), width - 1.0)
+                y = min(max(fragment[2, j] * inv, 0.0), height - 1.0)
+                _bilinear(image, height, width, x, y, out_color, r * wo + c, plane)
+                zbuf[r, c, 3] = w
 
 
 @_njit_inline
@@ -495,35 +509,34 @@ def _draw_cells(cells, count, along_ad, prev, cur, box, flags, ho, wo, zbuf, gap
 
 
 @_njit_inline
-def _bilinear(image, b, x, y, out, ob, r, c):
-    """``out[ob, :, r, c]`` = ``image[b]`` bilinearly at pixel ``(x, y)`` (pixel centres at
-    integers): ``grid_sample(align_corners=False, padding_mode="zeros")`` at that pixel,
-    the neighbours outside the image contributing nothing."""
-    channels, height, width = image.shape[1], image.shape[2], image.shape[3]
-    fx0 = math.floor(x)
-    fy0 = math.floor(y)
-    ix0, iy0 = int(fx0), int(fy0)
-    ix1, iy1 = ix0 + 1, iy0 + 1
-    tx, ty = x - fx0, y - fy0
+def _bilinear(image, height, width, x, y, out, pixel, plane):
+    """``grid_sample(align_corners=False, padding_mode="zeros")`` of ``image`` (one frame's
+    ``(C, H, W)``, flat) at source pixel ``(x, y)`` (pixel centres at integers; within the
+    image: ``0 <= x <= W - 1``, ``0 <= y <= H - 1``) into ``out[ch * plane + pixel]`` (one
+    frame's ``(C, ho, wo)``, flat): the right and lower neighbours outside the image (where
+    ``x = W - 1`` or ``y = H - 1``, their weight 0) contribute nothing, as grid_sample's
+    zero padding.  Flat offsets: a 4-D index costs more integer arithmetic than the fetch's
+    arithmetic itself."""
+    ix0 = int(x)  # x >= 0: the floor
+    iy0 = int(y)
+    tx, ty = x - ix0, y - iy0
     w_nw = (1.0 - tx) * (1.0 - ty)
     w_ne = tx * (1.0 - ty)
     w_sw = (1.0 - tx) * ty
     w_se = tx * ty
-    in_x0, in_x1 = (ix0 >= 0) & (ix0 < width), (ix1 >= 0) & (ix1 < width)
-    in_y0, in_y1 = (iy0 >= 0) & (iy0 < height), (iy1 >= 0) & (iy1 < height)
-    for ch in range(channels):
-        value = 0.0
-        if in_y0:
-            if in_x0:
-                value += image[b, ch, iy0, ix0] * w_nw
-            if in_x1:
-                value += image[b, ch, iy0, ix1] * w_ne
-        if in_y1:
-            if in_x0:
-                value += image[b, ch, iy1, ix0] * w_sw
-            if in_x1:
-                value += image[b, ch, iy1, ix1] * w_se
-        out[ob, ch, r, c] = value
+    right, below = ix0 + 1 < width, iy0 + 1 < height
+    size = height * width
+    nw = iy0 * width + ix0
+    for ch in range(image.shape[0] // size):
+        at = ch * size + nw
+        value = image[at] * w_nw
+        if right:
+            value += image[at + 1] * w_ne
+        if below:
+            value += image[at + width] * w_sw
+            if right:
+                value += image[at + width + 1] * w_se
+        out[ch * plane + pixel] = value
 
 
 @_njit
@@ -539,10 +552,11 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
     the tear rule (``use_ratio``, ``max_ratio``, ``use_angle``, ``sin2`` = sin^2 of the
     angle); want_gap: draw the torn triangles into ``gap``.
 
-    zbuf: z-buffers (Bz, ho, wo, 3) float64: ``1/z`` (0 = empty) and the source pixel times
-    it while drawing.  Without ``finish`` (Bz = B) they are the result, divided through on
-    return (the source pixel itself), with ``gap`` (B, ho, wo, 3) the torn triangles' where
-    ``want_gap`` (else (1, 1, 1, 3)).  With ``finish`` zbuf is (1, ho, wo, 3) scratch for one
+    zbuf: z-buffers (Bz, ho, wo, 4) float64: ``1/z`` (0 = empty), the source pixel times it
+    while drawing, and the ``1/z`` of the fragment whose colour ``out_color`` holds (see
+    :func:`_draw_single`).  Without ``finish`` (Bz = B) they are the result, divided through on
+    return (the source pixel itself), with ``gap`` (B, ho, wo, 4) the torn triangles' where
+    ``want_gap`` (else (1, 1, 1, 4)).  With ``finish`` zbuf is (1, ho, wo, 4) scratch for one
     frame at a time, given with its ``1/z`` zeroed and left so (unless the kernel stops at
     the near plane), and each frame ends by writing the public outputs of the output dtype:
     out_depth (B, 1, ho, wo) camera z (+inf empty), out_coords (B, 2, ho, wo) the source
@@ -583,6 +597,9 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
     for b in range(batch):
         zb = zbuf[0 if finish else b]
         gb = gap[b if want_gap else 0]
+        # flat views of this frame's colour and its output (see _bilinear)
+        image = color[b if bc > 1 else 0].reshape(color[0].size)
+        out_b = out_color[b if fetch else 0].reshape(out_color[0].size)
         if not finish:  # (with finish, the scratch z-buffer comes zeroed: see warp_outputs)
             zb[:] = 0.0
         db = b if bd > 1 else 0
@@ -604,7 +621,8 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
             _single_samples(prev, cur, box, flags, fragment)
             count_single, count_bc, count_ad = _list_cells(box, flags, cells_single, cells_bc,
                                                            cells_ad)
-            _draw_single(cells_single, count_single, box, fragment, zb)
+            _draw_single(cells_single, count_single, box, fragment, zb, fetch, image, height,
+                         width, out_b)
             _draw_cells(cells_bc, count_bc, False, prev, cur, box, flags, ho, wo, zb, gb)
             _draw_cells(cells_ad, count_ad, True, prev, cur, box, flags, ho, wo, zb, gb)
         if not finish:  # the source pixel itself (the fill path reads the z-buffers)
@@ -616,11 +634,13 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
                         zb[r, c, 1] *= inv
                         zb[r, c, 2] *= inv
             continue
-        cb = b if bc > 1 else 0
         for r in range(ho):
             for c in range(wo):
                 w = zb[r, c, 0]
-                zb[r, c, 0] = 0.0  # zeroed for the next frame (and call) as it is read
+                fetched = zb[r, c, 3] == w  # its colour fetched when it was drawn
+                # zeroed for the next frame (and call) as they are read
+                zb[r, c, 0] = 0.0
+                zb[r, c, 3] = 0.0
                 if w > 0:
                     inv = 1.0 / w
                     x = min(max(zb[r, c, 1] * inv, 0.0), width - 1.0)
@@ -630,7 +650,8 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
                     out_coords[b, 1, r, c] = y
                     out_mask[b, 0, r, c] = True
                     if fetch:
-                        _bilinear(color, cb, x, y, out_color, b, r, c)
+                        if not fetched:
+                            _bilinear(image, height, width, x, y, out_b, r * wo + c, ho * wo)
                     else:
                         out_grid[b, r, c, 0] = (x + 0.5) * sx - 1.0
                         out_grid[b, r, c, 1] = (y + 0.5) * sy - 1.0
@@ -660,7 +681,7 @@ def _geometry(kinv, M, kt, front):
             np.ascontiguousarray(front, dtype=np.float64))
 
 
-_NO_GAP = np.zeros((1, 1, 1, 3))
+_NO_GAP = np.zeros((1, 1, 1, 4))
 # Per thread, the last output size's scratch z-buffer, kept between calls with its 1/z
 # zeroed (the output pass zeroes it as it reads it): a fresh 1.5 MB buffer per 256x256 call
 # costs a memset or first-touch page faults, a tenth of the kernel's time.
@@ -670,7 +691,7 @@ _SCRATCH = threading.local()
 def _scratch_zbuf(size: tuple[int, int]) -> np.ndarray:
     zbuf = getattr(_SCRATCH, "zbuf", None)
     if zbuf is None or zbuf.shape[1:3] != tuple(size):
-        zbuf = np.zeros((1, *size, 3))
+        zbuf = np.zeros((1, *size, 4))
         _SCRATCH.zbuf = zbuf
     return zbuf
 
@@ -720,8 +741,8 @@ def warp_buffers(depth: np.ndarray, kinv, M, kt, front, extend: bool, both: bool
     (``fill``)."""
     batch = kinv.shape[0]
     ho, wo = size
-    zbuf = np.empty((batch, ho, wo, 3))
-    gap = np.empty((batch, ho, wo, 3)) if want_gap else _NO_GAP
+    zbuf = np.empty((batch, ho, wo, 4))
+    gap = np.empty((batch, ho, wo, 4)) if want_gap else _NO_GAP
     if want_gap:
         gap[..., 0] = 0.0
     dtype = depth.dtype

@@ -19,18 +19,21 @@ taken further:
   compiler vectorises);
 - each new row then gets, for every cell above it, in loops without branches: the
   diagonal, both triangles' orientation, validity and tear test (:func:`_cell_flags`), and
-  the sample box (:func:`_cell_boxes`); the cells with a triangle to draw and a sample in
-  their box are then listed in two lists, one per diagonal (:func:`_list_cells`);
-- each list is drawn by its own copy of the cell code (the diagonal a constant,
-  :func:`_draw_cells`): a box of at most 16 samples is tested sample by sample against the
-  two triangles, without a branch on the outcome (:func:`_sample`: the z-buffer is loaded
-  and stored whatever the test says, since half the tests fail in no predictable pattern);
-  larger boxes, and the torn triangles of ``fill``'s gap buffer, are rasterised by
-  conservative scanlines (:func:`_draw`);
-- the z-buffer holds, per sample, ``1/z`` and the source pixel times ``1/z`` (its
-  perspective-correct interpolation before the division), interleaved: the division is
-  done once per pixel by the last pass, which also writes the outputs and fetches the
-  colour.
+  the sample box (:func:`_cell_boxes`), and where the box is one sample (nearly always, at
+  about one-to-one sampling) that sample's fragment (:func:`_single_samples`); the cells
+  with a triangle to draw and a sample in their box are then listed (:func:`_list_cells`)
+  and the single-sample ones z-tested, their colour fetched as they win
+  (:func:`_draw_single`);
+- the other cells are listed by diagonal, and each list drawn by its own copy of the cell
+  code (the diagonal a constant, :func:`_draw_cells`): a box of at most 16 samples is
+  tested sample by sample against the two triangles, without a branch on the outcome
+  (:func:`_sample`: the z-buffer is loaded and stored whatever the test says, since half
+  the tests fail in no predictable pattern); larger boxes, and the torn triangles of
+  ``fill``'s gap buffer, are rasterised by conservative scanlines (:func:`_draw`);
+- the z-buffer holds, per sample, ``1/z``, the source pixel times ``1/z`` (its
+  perspective-correct interpolation before the division) and the ``1/z`` whose colour is
+  fetched, interleaved: the division is done once per pixel by the last pass, which also
+  writes the outputs and fetches the colour where a fragment that won was not fetched.
 """
 
 from __future__ import annotations
@@ -405,43 +408,48 @@ def _fragment(r, c, x0, y0, w0, u0, v0, x1, y1, w1, u1, v1, x2, y2, w2, u2, v2):
 
 
 @_njit_inline
-def _list_cells(box, flags, cells_single, cells_bc, cells_ad):
+def _list_cells(box, flags, cells):
     """The cells with a triangle to draw (or, for the gap buffer, a torn one) and a sample
-    in their box, listed without a branch in three lists: those whose box is one sample and
-    that have no torn triangle for the gap buffer (:func:`_single_samples` has their
-    fragment), and the others, one list per diagonal.  Returns the three counts."""
-    count_single = 0
-    count_bc = 0
-    count_ad = 0
+    in their box, listed without a branch (one counter: a list per kind of cell costs a
+    loop-carried dependency each).  Returns their count."""
+    count = 0
     for j in range(flags.shape[0] - 1):
-        cell = flags[j]
-        rows, cols = box[1, j] - box[0, j], box[3, j] - box[2, j]
-        listed = ((cell & 15) != 0) & (rows >= 0) & (cols >= 0)
-        single = (rows == 0) & (cols == 0) & ((cell & 12) == 0)
-        ad = (cell & 16) != 0
-        cells_single[count_single] = j
-        cells_bc[count_bc] = j
-        cells_ad[count_ad] = j
-        count_single += listed & single
-        count_bc += listed & (single ^ True) & (ad ^ True)
-        count_ad += listed & (single ^ True) & ad
-    return count_single, count_bc, count_ad
+        listed = (((flags[j] & 15) != 0) & (box[1, j] >= box[0, j])
+                  & (box[3, j] >= box[2, j]))
+        cells[count] = j
+        count += listed
+    return count
 
 
 @_njit_inline
-def _draw_single(cells, count, box, fragment, zbuf, fetch, image, height, width, out_color):
-    """The z-test of the fragments of the single-sample cells ``cells[:count]``; with
-    ``fetch``, a fragment that wins also fetches its colour into ``out_color[b]`` (as the
+def _draw_single(cells, count, box, flags, fragment, zbuf, fetch, image, height, width,
+                 out_color, cells_bc, cells_ad):
+    """The z-test of the fragments of the listed cells whose box is one sample and that have
+    no torn triangle for the gap buffer (:func:`_single_samples` has their fragment); with
+    ``fetch``, a fragment that wins also fetches its colour into ``out_color`` (as the
     output pass would: the same arithmetic on the same values) and marks it fetched
     (``zbuf[..., 3]`` = its ``1/z``).  Fetched here, the source rows read are the ones
     being drawn, in cache; fetched by the output pass, in the target's order, the reads
     sweep the source image.  ``image``, ``out_color``: one frame's, flat (see
-    :func:`_bilinear`)."""
+    :func:`_bilinear`).  The other cells (a few in a hundred at one-to-one sampling) are
+    listed into ``cells_bc``, ``cells_ad`` by their diagonal, for :func:`_draw_cells`;
+    returns their counts."""
     wo = zbuf.shape[1]
     plane = zbuf.shape[0] * wo
+    count_bc = 0
+    count_ad = 0
     for k in range(count):
         j = cells[k]
         r, c = box[0, j], box[2, j]
+        cell = flags[j]
+        if (box[1, j] != r) | (box[3, j] != c) | ((cell & 12) != 0):
+            if cell & 16:
+                cells_ad[count_ad] = j
+                count_ad += 1
+            else:
+                cells_bc[count_bc] = j
+                count_bc += 1
+            continue
         w = fragment[0, j]
         if w > zbuf[r, c, 0]:
             zbuf[r, c, 0] = w
@@ -453,6 +461,7 @@ def _draw_single(cells, count, box, fragment, zbuf, fetch, image, height, width,
                 y = min(max(fragment[2, j] * inv, 0.0), height - 1.0)
                 _bilinear(image, height, width, x, y, out_color, r * wo + c, plane)
                 zbuf[r, c, 3] = w
+    return count_bc, count_ad
 
 
 @_njit_inline
@@ -590,7 +599,7 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
     box = np.empty((4, wv), np.int64)
     flags = np.empty(wv, np.int64)
     cells_bc, cells_ad = np.empty(wv, np.int64), np.empty(wv, np.int64)
-    cells_single = np.empty(wv, np.int64)
+    cells = np.empty(wv, np.int64)
     fragment = np.empty((3, wv))
     sx, sy = 2.0 / width, 2.0 / height
     off = 1 if extend else 0
@@ -619,10 +628,9 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
                         want_gap, flags)
             _cell_boxes(prev, cur, ho, wo, box)
             _single_samples(prev, cur, box, flags, fragment)
-            count_single, count_bc, count_ad = _list_cells(box, flags, cells_single, cells_bc,
-                                                           cells_ad)
-            _draw_single(cells_single, count_single, box, fragment, zb, fetch, image, height,
-                         width, out_b)
+            count = _list_cells(box, flags, cells)
+            count_bc, count_ad = _draw_single(cells, count, box, flags, fragment, zb, fetch,
+                                              image, height, width, out_b, cells_bc, cells_ad)
             _draw_cells(cells_bc, count_bc, False, prev, cur, box, flags, ho, wo, zb, gb)
             _draw_cells(cells_ad, count_ad, True, prev, cur, box, flags, ho, wo, zb, gb)
         if not finish:  # the source pixel itself (the fill path reads the z-buffers)

@@ -183,7 +183,7 @@ def warp_frame(
     found = None
     if _use_kernel(engine, device, depth, K, K_dst, pose):
         # the compiled kernel checks the depth's sign in its first pass over it
-        geometry = _kernel_geometry(K, K_dst, pose, batch)
+        geometry = _kernel_geometry(K, K_dst, pose)
         depth_np = depth.detach().to(dtype)[:, 0].numpy()
         if fill is None:
             result = _warp_compiled(color, depth, depth_np, geometry, dtype, cull, extend,
@@ -192,8 +192,8 @@ def warp_frame(
                 return result
         else:
             status, buffers = warp_cpu.warp_buffers(
-                depth_np, *geometry, extend, cull == "none", max_depth_ratio, min_angle_deg,
-                True, size)
+                np.ascontiguousarray(depth_np), *geometry, batch, extend, cull == "none",
+                max_depth_ratio, min_angle_deg, True, size)
             _check_kernel_status(op, status, depth)
             if status == warp_cpu.DRAWN:
                 found = _kernel_tensors(*buffers)
@@ -295,22 +295,13 @@ def _use_kernel(engine, device, *tensors) -> bool:
                           engine=engine).compiled
 
 
-def _kernel_geometry(K, K_dst, pose, batch):
-    """The compiled kernel's camera terms, float64 NumPy ``(kinv, M, kt, front)``:
-    ``K^-1``, ``M = K_dst R K^-1``, ``kt = K_dst t`` and the sign of front faces (see
-    :func:`warp_frame`), one per batch item (small matrices: NumPy costs a fraction of what
-    torch's per-op dispatch does)."""
-    def as64(x, shape):
-        return np.broadcast_to(x.detach().numpy().astype(np.float64, copy=False), shape)
-
-    K_src = as64(K, (batch, 3, 3))
-    K_out = as64(K_dst, (batch, 3, 3))
-    T = as64(pose, (batch, 4, 4))
-    kinv = np.linalg.inv(K_src)
-    M = K_out @ T[:, :3, :3] @ kinv
-    kt = (K_out @ T[:, :3, 3:])[..., 0]
-    front = np.sign(np.linalg.det(K_src[:, :2, :2])) * np.sign(np.linalg.det(K_out[:, :2, :2]))
-    return kinv, M, kt, front
+def _kernel_geometry(K, K_dst, pose):
+    """The compiled kernel's cameras: ``K``, ``K_dst`` and ``src_to_dst`` as float64 NumPy
+    arrays (a batch of 1 broadcasts in the kernel, which derives ``K^-1``,
+    ``K_dst R K^-1``, ``K_dst t`` and the front-face sign per frame: small matrices, whose
+    NumPy or torch calls would cost more than the arithmetic)."""
+    return tuple(np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)
+                 for x in (K, K_dst, pose))
 
 
 def _warp_compiled(color, depth, depth_np, geometry, dtype, cull, extend, max_depth_ratio,
@@ -326,7 +317,7 @@ def _warp_compiled(color, depth, depth_np, geometry, dtype, cull, extend, max_de
     color = color.to(dtype)
     color_np = np.ascontiguousarray(color.detach().numpy()) if fused else None
     status, depth_out, coords, mask, color_out, grid = warp_cpu.warp_outputs(
-        np.ascontiguousarray(depth_np), color_np, *geometry, extend, cull == "none",
+        np.ascontiguousarray(depth_np), color_np, *geometry, batch, extend, cull == "none",
         max_depth_ratio, min_angle_deg, size)
     _check_kernel_status("warp_frame", status, depth)
     if status != warp_cpu.DRAWN:

@@ -548,16 +548,47 @@ def _bilinear(image, height, width, x, y, out, pixel, plane):
         out[ch * plane + pixel] = value
 
 
+@_njit_inline
+def _camera_terms(K, K_dst, T, kinv, M, kt):
+    """The camera terms of one frame from its source and target intrinsics ``K``,
+    ``K_dst`` (3, 3) and rigid ``T`` (4, 4), into ``kinv`` = ``K^-1`` (the adjugate over the
+    determinant), ``M = K_dst R K^-1`` and ``kt = K_dst t``; returns the sign of front faces,
+    ``sign(det K[:2, :2]) sign(det K_dst[:2, :2])`` (see :func:`reliefops.warp_frame`)."""
+    a, b, c = K[0, 0], K[0, 1], K[0, 2]
+    d, e, f = K[1, 0], K[1, 1], K[1, 2]
+    g, h, i = K[2, 0], K[2, 1], K[2, 2]
+    co0, co1, co2 = e * i - f * h, f * g - d * i, d * h - e * g
+    inv_det = 1.0 / (a * co0 + b * co1 + c * co2)
+    kinv[0, 0], kinv[0, 1], kinv[0, 2] = co0 * inv_det, (c * h - b * i) * inv_det, \
+        (b * f - c * e) * inv_det
+    kinv[1, 0], kinv[1, 1], kinv[1, 2] = co1 * inv_det, (a * i - c * g) * inv_det, \
+        (c * d - a * f) * inv_det
+    kinv[2, 0], kinv[2, 1], kinv[2, 2] = co2 * inv_det, (b * g - a * h) * inv_det, \
+        (a * e - b * d) * inv_det
+    for r in range(3):
+        for col in range(3):
+            total = 0.0
+            for k in range(3):
+                kr = K_dst[r, 0] * T[0, k] + K_dst[r, 1] * T[1, k] + K_dst[r, 2] * T[2, k]
+                total += kr * kinv[k, col]
+            M[r, col] = total
+        kt[r] = K_dst[r, 0] * T[0, 3] + K_dst[r, 1] * T[1, 3] + K_dst[r, 2] * T[2, 3]
+    det_src = K[0, 0] * K[1, 1] - K[0, 1] * K[1, 0]
+    det_dst = K_dst[0, 0] * K_dst[1, 1] - K_dst[0, 1] * K_dst[1, 0]
+    return float(np.sign(det_src) * np.sign(det_dst))
+
+
 @_njit
-def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio,  # noqa: C901
+def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio,  # noqa: C901
           use_angle, sin2, want_gap, zbuf, gap, finish, fetch, out_depth, out_coords,
           out_mask, out_color, out_grid):
     """The kernel.
 
     depth: (Bd, H, W) source camera z, float32 or float64 (0 or non-finite: no data; Bd 1
     broadcasts); color: (Bc, C, H, W) (Bc 1 broadcasts; read only with ``fetch``);
-    kinv: (B, 3, 3) source K^-1; M = K_dst R K^-1: (B, 3, 3); kt = K_dst t: (B, 3);
-    front: (B,) the sign of front faces in the target; extend, both: as the torch path;
+    batch: B, the frames; K, K_dst: (Bk, 3, 3) the source and target intrinsics, T: (Bt, 4,
+    4) the rigid transform from source to target camera, float64 (a batch of 1
+    broadcasts); extend, both: as the torch path;
     the tear rule (``use_ratio``, ``max_ratio``, ``use_angle``, ``sin2`` = sin^2 of the
     angle); want_gap: draw the torn triangles into ``gap``.
 
@@ -576,7 +607,6 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
     Returns DRAWN, NEGATIVE_DEPTH (nothing drawn) or BEHIND_NEAR_PLANE (nothing usable
     written).
     """
-    batch = kinv.shape[0]
     bd, height, width = depth.shape
     bc = color.shape[0]
     ho, wo = zbuf.shape[1], zbuf.shape[2]
@@ -603,7 +633,11 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
     fragment = np.empty((3, wv))
     sx, sy = 2.0 / width, 2.0 / height
     off = 1 if extend else 0
+    kinv, M, kt = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
     for b in range(batch):
+        front = _camera_terms(K[b if K.shape[0] > 1 else 0],
+                              K_dst[b if K_dst.shape[0] > 1 else 0],
+                              T[b if T.shape[0] > 1 else 0], kinv, M, kt)
         zb = zbuf[0 if finish else b]
         gb = gap[b if want_gap else 0]
         # flat views of this frame's colour and its output (see _bilinear)
@@ -620,11 +654,11 @@ def _warp(depth, color, kinv, M, kt, front, extend, both, use_ratio, max_ratio, 
             prev, cur = cur, prev
             _vertex_sites(clean[(pi + 2) % 3], clean[(pi + 3) % 3], clean[(pi + 4) % 3], pi,
                           extend, cur)
-            if _project_row(kinv[b], M[b], kt[b], near, cur):
+            if _project_row(kinv, M, kt, near, cur):
                 return BEHIND_NEAR_PLANE
             if row == 0:
                 continue
-            _cell_flags(prev, cur, front[b], both, use_ratio, max_ratio, use_angle, sin2,
+            _cell_flags(prev, cur, front, both, use_ratio, max_ratio, use_angle, sin2,
                         want_gap, flags)
             _cell_boxes(prev, cur, ho, wo, box)
             _single_samples(prev, cur, box, flags, fragment)
@@ -683,10 +717,10 @@ def _tear_args(max_ratio: float | None, min_angle_deg: float | None):
             min_angle_deg is not None, sin2)
 
 
-def _geometry(kinv, M, kt, front):
-    return (np.ascontiguousarray(kinv, dtype=np.float64), np.ascontiguousarray(M, np.float64),
-            np.ascontiguousarray(kt, dtype=np.float64),
-            np.ascontiguousarray(front, dtype=np.float64))
+def _geometry(K, K_dst, T):
+    return (np.ascontiguousarray(K, dtype=np.float64),
+            np.ascontiguousarray(K_dst, dtype=np.float64),
+            np.ascontiguousarray(T, dtype=np.float64))
 
 
 _NO_GAP = np.zeros((1, 1, 1, 4))
@@ -704,15 +738,15 @@ def _scratch_zbuf(size: tuple[int, int]) -> np.ndarray:
     return zbuf
 
 
-def warp_outputs(depth: np.ndarray, color: np.ndarray | None, kinv, M, kt, front,
+def warp_outputs(depth: np.ndarray, color: np.ndarray | None, K, K_dst, T, batch: int,
                  extend: bool, both: bool, max_ratio: float | None,
                  min_angle_deg: float | None, size: tuple[int, int]):
     """The public outputs of a frame in one call: ``(status, depth, coords, mask, color,
     grid)`` NumPy arrays of ``depth``'s dtype (see :func:`_warp`; ``color`` None: not
     fetched, the ``grid_sample`` grid returned instead; else ``grid`` None).  ``status``
     is :data:`DRAWN`, or :data:`BEHIND_NEAR_PLANE` / :data:`NEGATIVE_DEPTH` (the arrays are
-    then unusable).  ``color`` has ``depth``'s dtype."""
-    batch = kinv.shape[0]
+    then unusable).  ``color`` has ``depth``'s dtype; ``K``, ``K_dst`` ``(Bk, 3, 3)``, ``T``
+    ``(Bt, 4, 4)`` (a batch of 1 broadcasts to ``batch``)."""
     ho, wo = size
     dtype = depth.dtype
     zbuf = _scratch_zbuf(size)
@@ -730,7 +764,7 @@ def warp_outputs(depth: np.ndarray, color: np.ndarray | None, kinv, M, kt, front
         color = np.zeros((1, 1, 1, 1), dtype)
         out_color = np.empty((1, 1, 1, 1), dtype)
         out_grid = np.empty((batch, ho, wo, 2), dtype)
-    status = _warp(depth, color, *_geometry(kinv, M, kt, front), bool(extend), bool(both),
+    status = _warp(int(batch), depth, color, *_geometry(K, K_dst, T), bool(extend), bool(both),
                    *_tear_args(max_ratio, min_angle_deg), False, zbuf, _NO_GAP, True, fetch,
                    out_depth, out_coords, out_mask, out_color, out_grid)
     if status != BEHIND_NEAR_PLANE:  # (that one stops half-way: the buffer is dirty)
@@ -739,7 +773,7 @@ def warp_outputs(depth: np.ndarray, color: np.ndarray | None, kinv, M, kt, front
             None if fetch else out_grid)
 
 
-def warp_buffers(depth: np.ndarray, kinv, M, kt, front, extend: bool, both: bool,
+def warp_buffers(depth: np.ndarray, K, K_dst, T, batch: int, extend: bool, both: bool,
                  max_ratio: float | None, min_angle_deg: float | None, want_gap: bool,
                  size: tuple[int, int]):
     """The z-buffers of a frame: ``(status, (best_w, out_x, out_y, gap))`` float64
@@ -747,14 +781,13 @@ def warp_buffers(depth: np.ndarray, kinv, M, kt, front, extend: bool, both: bool
     source pixel, where ``best_w > 0``; ``gap`` the torn triangles' 1/z, 0 where none
     covers, None without ``want_gap``), for the callers that post-process them
     (``fill``)."""
-    batch = kinv.shape[0]
     ho, wo = size
     zbuf = np.empty((batch, ho, wo, 4))
     gap = np.empty((batch, ho, wo, 4)) if want_gap else _NO_GAP
     if want_gap:
         gap[..., 0] = 0.0
     dtype = depth.dtype
-    status = _warp(depth, np.zeros((1, 1, 1, 1), dtype), *_geometry(kinv, M, kt, front),
+    status = _warp(int(batch), depth, np.zeros((1, 1, 1, 1), dtype), *_geometry(K, K_dst, T),
                    bool(extend), bool(both), *_tear_args(max_ratio, min_angle_deg),
                    bool(want_gap), zbuf, gap, False, False, np.empty((1, 1, 1, 1), dtype),
                    np.empty((1, 1, 1, 1), dtype), np.empty((1, 1, 1, 1), np.bool_),

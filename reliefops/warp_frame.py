@@ -182,7 +182,7 @@ def warp_frame(
 
     found = None
     if _use_kernel(engine, device, depth, K, K_dst, pose):
-        # the compiled kernel checks the depth's sign in its first pass over it
+        # the compiled kernel checks the depth's sign as it reads it
         geometry = _kernel_geometry(K, K_dst, pose)
         depth_np = depth.detach().to(dtype)[:, 0].numpy()
         if fill is None:
@@ -197,10 +197,9 @@ def warp_frame(
             _check_kernel_status(op, status, depth)
             if status == warp_cpu.DRAWN:
                 found = _kernel_tensors(*buffers)
-    else:
-        _check_depth_sign(op, depth)
 
     if found is None:  # the torch path (any device, gradients in depth and pose, clipping)
+        _check_depth_sign(op, depth)
         # -- the vertex grid in the source camera, then in the target ----------------------
         work = torch.float64  # exact enough that the identity pose lands on the pixel centres
         z = V.broadcast_batch(depth, batch).to(work)

@@ -472,6 +472,12 @@ def test_negative_depth_is_refused_by_either_engine():
         with pytest.raises(ro.ReliefValueError, match=r"1 negative value\(s\), the lowest -0.5"):
             ro.warp_frame(color, depth, _K(), torch.eye(4, dtype=torch.float64),
                           engine=engine)
+    # the kernel can stop at a vertex behind the near plane before it reads the negative
+    # value: the torch path it hands the frame to checks the sign
+    depth[..., 30, 30] = -0.5
+    depth[..., 5, 7] = 2.0
+    with pytest.raises(ro.ReliefValueError, match=r"1 negative value\(s\)"):
+        ro.warp_frame(color, depth, _K(), _pose(0, (0.0, 0.0, -1.9)))
 
 
 def test_scratch_z_buffer_is_clean_after_every_kind_of_call():

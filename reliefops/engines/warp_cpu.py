@@ -175,16 +175,23 @@ def _sample(zbuf, r, c, x0, y0, w0, u0, v0, e1x, e1y, e2x, e2y, inv_det, w1, u1,
 def _clean_row(depth, b, p, out):
     """Source pixel row ``p``'s depths as float64 into ``out`` (``W + 4``: two zeros of
     padding each side), 0 for no data (non-finite or not positive, or a row outside the
-    image)."""
+    image).  Returns the row's largest depth with data (0 without) and whether it has a
+    finite negative depth (the kernel's checks, taken as it reads the depths)."""
     _, height, width = depth.shape
     out[0], out[1], out[width + 2], out[width + 3] = 0.0, 0.0, 0.0, 0.0
+    top = 0.0
+    negative = False
     if 0 <= p < height:
         for j in range(width):
             z = float(depth[b, p, j])
-            out[j + 2] = z if (z > 0.0) & (z < np.inf) else 0.0  # NaN fails both
+            ok = (z > 0.0) & (z < np.inf)  # NaN fails both
+            out[j + 2] = z if ok else 0.0
+            top = max(top, z if ok else 0.0)
+            negative |= (z < 0.0) & (z > -np.inf)
     else:
         for j in range(width):
             out[j + 2] = 0.0
+    return top, negative
 
 
 @_njit_inline
@@ -227,33 +234,34 @@ def _vertex_sites(z_up, z_mid, z_down, pi, extend, out):
 
 
 @_njit_inline
-def _project_row(kinv, M, kt, near, out):
+def _project_row(kinv, M, kt, out):
     """Project the vertex row ``out`` (sites from :func:`_vertex_sites`) in place, in a loop
     without branches: fields 0, 1 the target pixel, 2 ``w = 1/z`` (0 without data), 4, 5
-    the source camera x, y.  Returns whether a vertex with data is at or behind the near
-    plane.  The matrices' entries are read once, before the loop (the compiler cannot tell
-    that the row's stores leave them alone)."""
+    the source camera x, y.  Returns the smallest target camera z of a vertex with data
+    (+inf without: the caller compares it with the near plane).  The matrices' entries are
+    read once, before the loop (the compiler cannot tell that the row's stores leave them
+    alone)."""
     m00, m01, m02 = M[0, 0], M[0, 1], M[0, 2]
     m10, m11, m12 = M[1, 0], M[1, 1], M[1, 2]
     m20, m21, m22 = M[2, 0], M[2, 1], M[2, 2]
     k00, k01, k02 = kinv[0, 0], kinv[0, 1], kinv[0, 2]
     k10, k11, k12 = kinv[1, 0], kinv[1, 1], kinv[1, 2]
     t0, t1, t2 = kt[0], kt[1], kt[2]
-    behind = 0
+    lowest = np.inf
     for j in range(out.shape[1]):
         px, py, z = out[0, j], out[1, j], out[3, j]
         hx = z * (m00 * px + m01 * py + m02) + t0
         hy = z * (m10 * px + m11 * py + m12) + t1
         hz = z * (m20 * px + m21 * py + m22) + t2
         valid = z > 0.0
-        behind += valid & ((hz > near) ^ True)
+        lowest = min(lowest, hz if valid else np.inf)
         inv = 1.0 / hz
         out[0, j] = hx * inv
         out[1, j] = hy * inv
         out[2, j] = inv if valid else 0.0
         out[4, j] = z * (k00 * px + k01 * py + k02)
         out[5, j] = z * (k10 * px + k11 * py + k12)
-    return behind > 0
+    return lowest
 
 
 @_njit_inline
@@ -604,24 +612,19 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
     out_color (B, C, ho, wo) (0 empty), else out_grid (B, ho, wo, 2) the ``grid_sample``
     grid (``align_corners=False``; far outside where empty, so zeros padding fetches 0).
 
-    Returns DRAWN, NEGATIVE_DEPTH (nothing drawn) or BEHIND_NEAR_PLANE (nothing usable
-    written).
+    Returns DRAWN, NEGATIVE_DEPTH or BEHIND_NEAR_PLANE (nothing usable written; the latter
+    may come first where a frame has both).
     """
     bd, height, width = depth.shape
     bc = color.shape[0]
     ho, wo = zbuf.shape[1], zbuf.shape[2]
-    # the sign check, and the near plane: 1e-6 of the largest depth, as the torch path
+    # The sign check and the near plane (1e-6 of the largest depth, as the torch path) are
+    # taken as the rows are read, not by a pass of their own: a vertex at or behind the
+    # plane of the largest depth read so far stops the kernel at once (that plane is at or
+    # before the final one), the final plane and the sign are checked at the end.
     scale = 0.0
     negative = False
-    for b in range(bd):
-        for i in range(height):
-            for j in range(width):
-                z = float(depth[b, i, j])
-                negative |= (z < 0.0) & (z > -np.inf)
-                scale = max(scale, z if z < np.inf else 0.0)  # NaN: not > scale
-    if negative:
-        return NEGATIVE_DEPTH
-    near = 1e-6 * (scale if scale > 0 else 1.0)
+    lowest = np.inf  # the smallest target camera z of a vertex with data
     hv = height + 2 if extend else height
     wv = width + 2 if extend else width
     clean = np.empty((3, width + 4))  # clean depth rows (_clean_row), by row index mod 3
@@ -646,15 +649,20 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
         if not finish:  # (with finish, the scratch z-buffer comes zeroed: see warp_outputs)
             zb[:] = 0.0
         db = b if bd > 1 else 0
-        _clean_row(depth, db, -off - 1, clean[(-off - 1 + 3) % 3])
-        _clean_row(depth, db, -off, clean[(-off + 3) % 3])
+        for p in range(-off - 1, -off + 1):
+            top, neg = _clean_row(depth, db, p, clean[(p + 3) % 3])
+            scale = max(scale, top)
+            negative |= neg
         for row in range(hv):
             pi = row - off
-            _clean_row(depth, db, pi + 1, clean[(pi + 4) % 3])
+            top, neg = _clean_row(depth, db, pi + 1, clean[(pi + 4) % 3])
+            scale = max(scale, top)
+            negative |= neg
             prev, cur = cur, prev
             _vertex_sites(clean[(pi + 2) % 3], clean[(pi + 3) % 3], clean[(pi + 4) % 3], pi,
                           extend, cur)
-            if _project_row(kinv, M, kt, near, cur):
+            lowest = min(lowest, _project_row(kinv, M, kt, cur))
+            if lowest <= 1e-6 * (scale if scale > 0 else 1.0):
                 return BEHIND_NEAR_PLANE
             if row == 0:
                 continue
@@ -708,6 +716,10 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
                     else:
                         out_grid[b, r, c, 0] = -3.0
                         out_grid[b, r, c, 1] = -3.0
+    if negative:
+        return NEGATIVE_DEPTH
+    if lowest <= 1e-6 * (scale if scale > 0 else 1.0):
+        return BEHIND_NEAR_PLANE
     return DRAWN
 
 

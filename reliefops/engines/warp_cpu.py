@@ -592,7 +592,7 @@ def _camera_terms(K, K_dst, T, kinv, M, kt):
 @_njit
 def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio,  # noqa: C901
           use_angle, sin2, want_gap, zbuf, gap, finish, fetch, out_depth, out_coords,
-          out_mask, out_color, out_grid):
+          out_mask, out_color, out_grid, colour):
     """The kernel.
 
     depth: (Bd, H, W) source camera z, float32 or float64 (0 or non-finite: no data; Bd 1
@@ -614,6 +614,8 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
     pixel (NaN empty, clamped into the image), out_mask (B, 1, ho, wo), and with ``fetch``
     out_color (B, C, ho, wo) (0 empty), else out_grid (B, ho, wo, 2) the ``grid_sample``
     grid (``align_corners=False``; far outside where empty, so zeros padding fetches 0).
+    colour: (ho * wo * C) of the output dtype with ``fetch``, scratch for the colours
+    fetched as fragments win (:func:`_draw_single`).
 
     Returns DRAWN, NEGATIVE_DEPTH or BEHIND_NEAR_PLANE (nothing usable written; the latter
     may come first where a frame has both).
@@ -641,8 +643,6 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
     off = 1 if extend else 0
     kinv, M, kt = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
     channels = color.shape[1]
-    # the colours fetched as fragments win, a pixel's channels side by side (_draw_single)
-    colour = np.empty(ho * wo * channels if fetch else 1, out_color.dtype)
     for b in range(batch):
         front = _camera_terms(K[b if K.shape[0] > 1 else 0],
                               K_dst[b if K_dst.shape[0] > 1 else 0],
@@ -761,6 +761,15 @@ def _scratch_zbuf(size: tuple[int, int]) -> np.ndarray:
     return zbuf
 
 
+def _scratch_colour(count: int, dtype) -> np.ndarray:
+    """The kernel's scratch for fetched colours (any content), kept per thread likewise."""
+    colour = getattr(_SCRATCH, "colour", None)
+    if colour is None or colour.size != count or colour.dtype != dtype:
+        colour = np.empty(count, dtype)
+        _SCRATCH.colour = colour
+    return colour
+
+
 def warp_outputs(depth: np.ndarray, color: np.ndarray | None, K, K_dst, T, batch: int,
                  extend: bool, both: bool, max_ratio: float | None,
                  min_angle_deg: float | None, size: tuple[int, int]):
@@ -783,13 +792,15 @@ def warp_outputs(depth: np.ndarray, color: np.ndarray | None, K, K_dst, T, batch
     if fetch:
         out_color = np.empty((batch, color.shape[1], ho, wo), dtype)
         out_grid = np.empty((1, 1, 1, 2), dtype)
+        colour = _scratch_colour(ho * wo * color.shape[1], dtype)
     else:
+        colour = np.empty(1, dtype)
         color = np.zeros((1, 1, 1, 1), dtype)
         out_color = np.empty((1, 1, 1, 1), dtype)
         out_grid = np.empty((batch, ho, wo, 2), dtype)
     status = _warp(int(batch), depth, color, *_geometry(K, K_dst, T), bool(extend), bool(both),
                    *_tear_args(max_ratio, min_angle_deg), False, zbuf, _NO_GAP, True, fetch,
-                   out_depth, out_coords, out_mask, out_color, out_grid)
+                   out_depth, out_coords, out_mask, out_color, out_grid, colour)
     if status != BEHIND_NEAR_PLANE:  # (that one stops half-way: the buffer is dirty)
         _SCRATCH.zbuf = zbuf
     return (status, out_depth, out_coords, out_mask, out_color if fetch else None,
@@ -814,6 +825,7 @@ def warp_buffers(depth: np.ndarray, K, K_dst, T, batch: int, extend: bool, both:
                    bool(extend), bool(both), *_tear_args(max_ratio, min_angle_deg),
                    bool(want_gap), zbuf, gap, False, False, np.empty((1, 1, 1, 1), dtype),
                    np.empty((1, 1, 1, 1), dtype), np.empty((1, 1, 1, 1), np.bool_),
-                   np.empty((1, 1, 1, 1), dtype), np.empty((1, 1, 1, 2), dtype))
+                   np.empty((1, 1, 1, 1), dtype), np.empty((1, 1, 1, 2), dtype),
+                   np.empty(1, dtype))
     return status, (zbuf[..., 0], zbuf[..., 1], zbuf[..., 2],
                     gap[..., 0] if want_gap else None)

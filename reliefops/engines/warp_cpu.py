@@ -431,21 +431,19 @@ def _list_cells(box, flags, cells):
 
 @_njit_inline
 def _draw_single(cells, count, box, flags, fragment, zbuf, fetch, image, height, width,
-                 fetched, cells_bc, cells_ad):
+                 out_color, cells_bc, cells_ad):
     """The z-test of the fragments of the listed cells whose box is one sample and that have
     no torn triangle for the gap buffer (:func:`_single_samples` has their fragment); with
-    ``fetch``, a fragment that wins also fetches its colour into ``fetched`` (``(ho * wo *
-    C)``: a pixel's channels side by side, which the output pass copies into the colour's
-    planes; written into the planes here, the three stores of a fetch fall on addresses a
-    plane apart and the fetch took a third longer) as the output pass would (the same
-    arithmetic on the same values), and marks it fetched (``zbuf[..., 3]`` = its ``1/z``).
-    Fetched here, the source rows read are the ones being drawn, in cache; fetched by the
-    output pass, in the target's order, the reads sweep the source image.  ``image``: one
-    frame's, flat (see :func:`_bilinear`).  The other cells (a few in a hundred at
-    one-to-one sampling) are listed into ``cells_bc``, ``cells_ad`` by their diagonal, for
-    :func:`_draw_cells`; returns their counts."""
+    ``fetch``, a fragment that wins also fetches its colour into ``out_color`` (as the
+    output pass would: the same arithmetic on the same values) and marks it fetched
+    (``zbuf[..., 3]`` = its ``1/z``).  Fetched here, the source rows read are the ones
+    being drawn, in cache; fetched by the output pass, in the target's order, the reads
+    sweep the source image.  ``image``, ``out_color``: one frame's, flat (see
+    :func:`_bilinear`).  The other cells (a few in a hundred at one-to-one sampling) are
+    listed into ``cells_bc``, ``cells_ad`` by their diagonal, for :func:`_draw_cells`;
+    returns their counts."""
     wo = zbuf.shape[1]
-    channels = image.shape[0] // (height * width)
+    plane = zbuf.shape[0] * wo
     count_bc = 0
     count_ad = 0
     for k in range(count):
@@ -469,7 +467,7 @@ def _draw_single(cells, count, box, flags, fragment, zbuf, fetch, image, height,
                 inv = 1.0 / w
                 x = min(max(fragment[1, j] * inv, 0.0), width - 1.0)
                 y = min(max(fragment[2, j] * inv, 0.0), height - 1.0)
-                _bilinear(image, height, width, x, y, fetched, (r * wo + c) * channels, 1)
+                _bilinear(image, height, width, x, y, out_color, r * wo + c, plane)
                 zbuf[r, c, 3] = w
     return count_bc, count_ad
 
@@ -528,15 +526,14 @@ def _draw_cells(cells, count, along_ad, prev, cur, box, flags, ho, wo, zbuf, gap
 
 
 @_njit_inline
-def _bilinear(image, height, width, x, y, out, base, step):
+def _bilinear(image, height, width, x, y, out, pixel, plane):
     """``grid_sample(align_corners=False, padding_mode="zeros")`` of ``image`` (one frame's
     ``(C, H, W)``, flat) at source pixel ``(x, y)`` (pixel centres at integers; within the
-    image: ``0 <= x <= W - 1``, ``0 <= y <= H - 1``) into ``out[base + ch * step]`` (one
-    frame's ``(C, ho, wo)`` flat: ``base`` the pixel, ``step`` the plane; or a pixel's
-    channels in a row: ``base`` the pixel times C, ``step`` 1): the right and lower
-    neighbours outside the image (where ``x = W - 1`` or ``y = H - 1``, their weight 0)
-    contribute nothing, as grid_sample's zero padding.  Flat offsets: a 4-D index costs
-    more integer arithmetic than the fetch's arithmetic itself."""
+    image: ``0 <= x <= W - 1``, ``0 <= y <= H - 1``) into ``out[ch * plane + pixel]`` (one
+    frame's ``(C, ho, wo)``, flat): the right and lower neighbours outside the image (where
+    ``x = W - 1`` or ``y = H - 1``, their weight 0) contribute nothing, as grid_sample's
+    zero padding.  Flat offsets: a 4-D index costs more integer arithmetic than the fetch's
+    arithmetic itself."""
     ix0 = int(x)  # x >= 0: the floor
     iy0 = int(y)
     tx, ty = x - ix0, y - iy0
@@ -556,7 +553,7 @@ def _bilinear(image, height, width, x, y, out, base, step):
             value += image[at + width] * w_sw
             if right:
                 value += image[at + width + 1] * w_se
-        out[base + ch * step] = value
+        out[ch * plane + pixel] = value
 
 
 @_njit_inline
@@ -592,7 +589,7 @@ def _camera_terms(K, K_dst, T, kinv, M, kt):
 @_njit
 def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio,  # noqa: C901
           use_angle, sin2, want_gap, zbuf, gap, finish, fetch, out_depth, out_coords,
-          out_mask, out_color, out_grid, colour):
+          out_mask, out_color, out_grid):
     """The kernel.
 
     depth: (Bd, H, W) source camera z, float32 or float64 (0 or non-finite: no data; Bd 1
@@ -614,8 +611,6 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
     pixel (NaN empty, clamped into the image), out_mask (B, 1, ho, wo), and with ``fetch``
     out_color (B, C, ho, wo) (0 empty), else out_grid (B, ho, wo, 2) the ``grid_sample``
     grid (``align_corners=False``; far outside where empty, so zeros padding fetches 0).
-    colour: (ho * wo * C) of the output dtype with ``fetch``, scratch for the colours
-    fetched as fragments win (:func:`_draw_single`).
 
     Returns DRAWN, NEGATIVE_DEPTH or BEHIND_NEAR_PLANE (nothing usable written; the latter
     may come first where a frame has both).
@@ -642,7 +637,6 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
     sx, sy = 2.0 / width, 2.0 / height
     off = 1 if extend else 0
     kinv, M, kt = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
-    channels = color.shape[1]
     for b in range(batch):
         front = _camera_terms(K[b if K.shape[0] > 1 else 0],
                               K_dst[b if K_dst.shape[0] > 1 else 0],
@@ -678,8 +672,7 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
             _single_samples(prev, cur, box, flags, fragment)
             count = _list_cells(box, flags, cells)
             count_bc, count_ad = _draw_single(cells, count, box, flags, fragment, zb, fetch,
-                                              image, height, width, colour, cells_bc,
-                                              cells_ad)
+                                              image, height, width, out_b, cells_bc, cells_ad)
             _draw_cells(cells_bc, count_bc, False, prev, cur, box, flags, ho, wo, zb, gb)
             _draw_cells(cells_ad, count_ad, True, prev, cur, box, flags, ho, wo, zb, gb)
         if not finish:  # the source pixel itself (the fill path reads the z-buffers)
@@ -694,7 +687,7 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
         for r in range(ho):
             for c in range(wo):
                 w = zb[r, c, 0]
-                fetched = zb[r, c, 3] == w  # its colour fetched when it was drawn (colour)
+                fetched = zb[r, c, 3] == w  # its colour fetched when it was drawn
                 # zeroed for the next frame (and call) as they are read
                 zb[r, c, 0] = 0.0
                 zb[r, c, 3] = 0.0
@@ -707,11 +700,7 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
                     out_coords[b, 1, r, c] = y
                     out_mask[b, 0, r, c] = True
                     if fetch:
-                        if fetched:
-                            at = (r * wo + c) * channels
-                            for ch in range(channels):
-                                out_color[b, ch, r, c] = colour[at + ch]
-                        else:
+                        if not fetched:
                             _bilinear(image, height, width, x, y, out_b, r * wo + c, ho * wo)
                     else:
                         out_grid[b, r, c, 0] = (x + 0.5) * sx - 1.0
@@ -761,15 +750,6 @@ def _scratch_zbuf(size: tuple[int, int]) -> np.ndarray:
     return zbuf
 
 
-def _scratch_colour(count: int, dtype) -> np.ndarray:
-    """The kernel's scratch for fetched colours (any content), kept per thread likewise."""
-    colour = getattr(_SCRATCH, "colour", None)
-    if colour is None or colour.size != count or colour.dtype != dtype:
-        colour = np.empty(count, dtype)
-        _SCRATCH.colour = colour
-    return colour
-
-
 def warp_outputs(depth: np.ndarray, color: np.ndarray | None, K, K_dst, T, batch: int,
                  extend: bool, both: bool, max_ratio: float | None,
                  min_angle_deg: float | None, size: tuple[int, int]):
@@ -792,15 +772,13 @@ def warp_outputs(depth: np.ndarray, color: np.ndarray | None, K, K_dst, T, batch
     if fetch:
         out_color = np.empty((batch, color.shape[1], ho, wo), dtype)
         out_grid = np.empty((1, 1, 1, 2), dtype)
-        colour = _scratch_colour(ho * wo * color.shape[1], dtype)
     else:
-        colour = np.empty(1, dtype)
         color = np.zeros((1, 1, 1, 1), dtype)
         out_color = np.empty((1, 1, 1, 1), dtype)
         out_grid = np.empty((batch, ho, wo, 2), dtype)
     status = _warp(int(batch), depth, color, *_geometry(K, K_dst, T), bool(extend), bool(both),
                    *_tear_args(max_ratio, min_angle_deg), False, zbuf, _NO_GAP, True, fetch,
-                   out_depth, out_coords, out_mask, out_color, out_grid, colour)
+                   out_depth, out_coords, out_mask, out_color, out_grid)
     if status != BEHIND_NEAR_PLANE:  # (that one stops half-way: the buffer is dirty)
         _SCRATCH.zbuf = zbuf
     return (status, out_depth, out_coords, out_mask, out_color if fetch else None,
@@ -825,7 +803,6 @@ def warp_buffers(depth: np.ndarray, K, K_dst, T, batch: int, extend: bool, both:
                    bool(extend), bool(both), *_tear_args(max_ratio, min_angle_deg),
                    bool(want_gap), zbuf, gap, False, False, np.empty((1, 1, 1, 1), dtype),
                    np.empty((1, 1, 1, 1), dtype), np.empty((1, 1, 1, 1), np.bool_),
-                   np.empty((1, 1, 1, 1), dtype), np.empty((1, 1, 1, 2), dtype),
-                   np.empty(1, dtype))
+                   np.empty((1, 1, 1, 1), dtype), np.empty((1, 1, 1, 2), dtype))
     return status, (zbuf[..., 0], zbuf[..., 1], zbuf[..., 2],
                     gap[..., 0] if want_gap else None)

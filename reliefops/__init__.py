@@ -14,9 +14,11 @@ Example:
     True
 """
 
-from reliefops import engines
+from reliefops import budget, engines
 from reliefops._validation import ReliefTypeError, ReliefValueError
+from reliefops.budget import memory_budget, set_memory_budget
 from reliefops.objects import ReliefObject, object_from_mesh, object_from_sdf, render_object
+from reliefops.ops.cubemap import environment_rotation
 from reliefops.ops.depth import (
     camera_depth_from_ndc,
     camera_depth_from_window,
@@ -59,13 +61,16 @@ __all__ = [
     "ReliefTypeError",
     "ReliefValueError",
     "RenderResult",
+    "budget",
     "camera_depth_from_ndc",
     "camera_depth_from_window",
     "composite",
     "composite_results",
     "engines",
+    "environment_rotation",
     "fetch_offset",
     "frame_coordinates",
+    "memory_budget",
     "ndc_depth",
     "object_from_mesh",
     "object_from_sdf",
@@ -76,6 +81,7 @@ __all__ = [
     "render_object",
     "sample_offset_map",
     "sample_texels",
+    "set_memory_budget",
     "visible_surface",
     "warp_frame",
     "window_depth",

@@ -161,11 +161,18 @@ def check_choice(op: str, arg: str, value: object, choices: Sequence[object]) ->
 
 
 def check_size(op: str, arg: str, size: object) -> tuple[int, int]:
-    """An image size ``(height, width)`` of positive ints."""
+    """An image size ``(height, width)`` of positive finite integers (``inf``, NaN, ``2.5``,
+    booleans and strings are refused)."""
     try:
-        h, w = (int(s) for s in size)  # type: ignore[union-attr]
-        ok = all(float(s) == int(s) for s in size) and h > 0 and w > 0  # type: ignore[union-attr]
-    except (TypeError, ValueError):
+        values = tuple(size)  # type: ignore[arg-type]
+        ok = len(values) == 2 and not any(isinstance(s, (bool, str, bytes)) for s in values)
+        if ok:
+            # float() first: int(inf) raises OverflowError, float(inf) is finite-checked
+            ok = all(math.isfinite(float(s)) and float(s) == int(s) for s in values)
+        if ok:
+            h, w = (int(s) for s in values)
+            ok = h > 0 and w > 0
+    except (TypeError, ValueError, OverflowError):
         ok = False
     if not ok:
         fail(op, arg, "a (height, width) pair of positive integers", repr(size))
@@ -257,10 +264,6 @@ def check_rigid(op: str, arg: str, T) -> torch.Tensor:
         Td = T.detach().double()
         bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=Td.device)
         bottom_ok = not bool((Td[:, 3] != bottom).any())
-        R = Td[:, :3, :3]
-        eye = torch.eye(3, dtype=torch.float64, device=Td.device)
-        err = float((R @ R.transpose(-1, -2) - eye).abs().amax()) if bottom_ok else 0.0
-        det_min = float(torch.linalg.det(R).min()) if bottom_ok else 1.0
     else:
         finite = np.isfinite(Td)
         if not finite.all():
@@ -269,19 +272,44 @@ def check_rigid(op: str, arg: str, T) -> torch.Tensor:
         if not T.numel():
             return T
         bottom_ok = not (Td[:, 3] != np.array([0.0, 0.0, 0.0, 1.0])).any()
-        R = Td[:, :3, :3]
-        err = float(np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max()) if bottom_ok else 0.0
-        det_min = float(np.linalg.det(R).min()) if bottom_ok else 1.0
     if not bottom_ok:
         fail(op, arg, "a rigid transform [[R, t], [0, 0, 0, 1]]",
              f"last row {Td[0, 3].tolist()}")
-    tol = 1e-4 if T.dtype == torch.float32 else 1e-8
-    if err > tol or det_min <= 0:
-        fail(op, arg, f"rigid: R orthonormal with det(R) = +1 (|R R^T - I| <= {tol:g})",
-             f"|R R^T - I| = {err:.3g} and det(R) = {det_min:.4g}",
-             "orthonormalise R (e.g. by its SVD U V^T); scaling and mirroring are not "
-             "camera motions")
+    _check_orthonormal(op, arg, Td[:, :3, :3], T.dtype, "R ",
+                       "scaling and mirroring are not camera motions")
     return T
+
+
+def _orthonormality(R) -> tuple[float, float]:
+    """``|R R^T - I|`` (its largest entry) and the smallest ``det(R)`` of a batch of float64
+    3x3 matrices, NumPy (on the CPU: a fraction of torch's per-op cost) or torch."""
+    if isinstance(R, np.ndarray):
+        return (float(np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max()),
+                float(np.linalg.det(R).min()))
+    eye = torch.eye(3, dtype=torch.float64, device=R.device)
+    return (float((R @ R.transpose(-1, -2) - eye).abs().amax()),
+            float(torch.linalg.det(R).min()))
+
+
+def _check_orthonormal(op: str, arg: str, R, dtype: torch.dtype, name: str,
+                       why: str) -> None:
+    err, det_min = _orthonormality(R)
+    tol = 1e-4 if dtype == torch.float32 else 1e-8
+    if err > tol or det_min <= 0:
+        fail(op, arg, f"{'rigid: ' if name else 'a rotation: '}{name}orthonormal with "
+             f"det({name.strip() or 'R'}) = +1 (|R R^T - I| <= {tol:g})",
+             f"|R R^T - I| = {err:.3g} and det(R) = {det_min:.4g}",
+             f"orthonormalise {name.strip() or 'it'} (e.g. by its SVD U V^T); {why}")
+
+
+def check_rotation(op: str, arg: str, R) -> torch.Tensor:
+    """A ``(B, 3, 3)`` (or ``(3, 3)``) finite rotation matrix (orthonormal, ``det = +1``,
+    to the tolerances of :func:`check_rigid`); returned batched."""
+    R = check_mat3(op, arg, R)
+    if R.numel():
+        _check_orthonormal(op, arg, R.detach().double(), R.dtype, "",
+                           "a mirrored environment is not a rotation")
+    return R
 
 
 def check_optional_positive(op: str, arg: str, value) -> float | None:

@@ -55,6 +55,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from reliefops import budget as _budget
 from reliefops._validation import fail
 from reliefops.app.demo import demo_frame, orbit_cameras
 from reliefops.app.scene import (
@@ -65,16 +66,19 @@ from reliefops.app.scene import (
     SceneSpec,
     _as_list,
     _camera,
+    _Errors,
     _light,
     _Reader,
     _relief,
-    collect_unknown_keys,
+    collect_errors,
     load_scene,
     parse_environment_table,
     parse_render_table,
     read_toml,
 )
 from reliefops.io import save_depth_png, save_render, write_npz
+from reliefops.io._core import atomic_path, sweep_stale_temporaries
+from reliefops.ops.cubemap import environment_rotation
 from reliefops.ops.shading import texel_normals
 from reliefops.render import render
 from reliefops.types import Camera, DirectionalLight, ReliefTexture, RenderResult
@@ -95,7 +99,7 @@ _OP = "reliefops dataset"
 
 _TOP_KEYS = {"render", "relief", "camera", "light", "environment", "dataset"}
 _DATASET_KEYS = {"seed", "shard_size", "outputs", "depth_scale", "background", "alpha",
-                 "pattern", "textures", "views", "lights"}
+                 "pattern", "textures", "views", "lights", "environment", "samples"}
 _TEXTURE_KEYS = {"files", "glob", "procedural"}
 _PROCEDURAL_KEYS = {"count", "seed", "size"}
 _VIEW_KEYS = {"name", "kind", "count", "size", "fov_deg", "distance", "elevation_deg",
@@ -103,7 +107,12 @@ _VIEW_KEYS = {"name", "kind", "count", "size", "fov_deg", "distance", "elevation
 _RANDOM_ONLY = ("azimuth_deg", "roll_deg", "jitter")
 _ORBIT_ONLY = ("axis", "start_deg", "sweep_deg")
 _LIGHTS_KEYS = {"count", "elevation_deg", "azimuth_deg", "intensity", "color"}
+_ENVIRONMENT_KEYS = {"yaw_deg"}
+SAMPLES = (1, 4, 16)
 # Names become file names: one plain path component, nothing that could climb out of DIR.
+# procedural_texture's float64 working arrays per texel (coordinates, noise octaves,
+# colour, displacement, gradients)
+PROCEDURAL_TEXEL_BYTES = 256
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -112,8 +121,7 @@ class DatasetError(SceneError):
     message is those lines joined by newlines)."""
 
     def __init__(self, errors: list[str]):
-        super().__init__("\n".join(errors))
-        self.errors = list(errors)
+        super().__init__(list(errors))
 
 
 # -- the validated spec (plain data, nothing loaded) -------------------------------------------
@@ -156,6 +164,14 @@ class LightSampler:
     color: tuple[float, float, float]
 
 
+@dataclass(frozen=True)
+class EnvironmentSampler:
+    """``[dataset.environment]``: each view turns the ``[environment]`` about its ``up`` by
+    a yaw drawn from ``yaw_deg``."""
+
+    yaw_deg: tuple[float, float]
+
+
 @dataclass
 class DatasetSpec:
     """A validated dataset spec: every key checked, every referenced file known to exist."""
@@ -173,26 +189,14 @@ class DatasetSpec:
     alpha: bool = False
     pattern: str = "shard_{shard:05d}/{view}"
     fingerprint: str = ""
+    samples: int = 1                   # sub-pixel samples per pixel (render(samples=))
+    environment: EnvironmentSampler | None = None
 
 
 class _DatasetReader(_Reader):
     """A reader of the ``[dataset]`` tables (its messages point at docs/dataset.md)."""
 
     doc = "docs/dataset.md"
-
-
-class _Errors:
-    """Collects :class:`SceneError` messages so that every problem is reported at once."""
-
-    def __init__(self) -> None:
-        self.lines: list[str] = []
-
-    def take(self, fn: Callable[[], Any], default: Any = None) -> Any:
-        try:
-            return fn()
-        except SceneError as err:
-            self.lines.extend(getattr(err, "errors", None) or [str(err)])
-            return default
 
 
 def _range(r: _Reader, errors: _Errors, key: str, default, lo: float | None = None,
@@ -272,7 +276,11 @@ def _size(r: _Reader) -> tuple[int, int]:
                                   for s in value):
         r.fail("size", f"must be [height, width] in pixels (two positive integers), but got "
                f"{value!r}")
-    return int(value[0]), int(value[1])
+    size = int(value[0]), int(value[1])
+    # one lit float32 view: a request past the budget is refused before anything is written
+    r.fits("size", "render", sum(_budget.render_estimate(1, size, 3, 4, lit=True)),
+           f"one view of {size[0]}x{size[1]}")
+    return size
 
 
 def _textures(path: Path, ds: _Reader, errors: _Errors) -> list[TextureSource]:
@@ -324,6 +332,9 @@ def _textures(path: Path, ds: _Reader, errors: _Errors) -> list[TextureSource]:
         count = errors.take(lambda: proc.integer("count", default=4, minimum=1), 0)
         seed = errors.take(lambda: proc.integer("seed", default=0, minimum=0), 0)
         size = errors.take(lambda: proc.integer("size", default=64, minimum=4), 64)
+        errors.take(lambda: proc.fits("size", "procedural_texture",
+                                      float(size) ** 2 * PROCEDURAL_TEXEL_BYTES,
+                                      f"a {size}x{size} texture"))
         sources += [TextureSource(f"procedural_{k:04d}", seed=seed + k, size=size)
                     for k in range(count or 0)]
     return sources
@@ -341,6 +352,18 @@ def _lights(path: Path, ds: _Reader, errors: _Errors) -> LightSampler | None:
         _range(lr, errors, "intensity", [0.7, 1.2], 0.0) or (1.0, 1.0),
         tuple(errors.take(lambda: lr.vector("color", default=[1.0, 1.0, 1.0]),
                           [1.0, 1.0, 1.0])))
+
+
+def _environment_sampler(ds: _Reader, errors: _Errors, have_environment: bool,
+                         ) -> EnvironmentSampler | None:
+    er = errors.take(lambda: ds.table_of("environment", _ENVIRONMENT_KEYS))
+    if er is None:
+        return None
+    if not have_environment:
+        errors.take(lambda: er.fail(None, "turns the environment, but the spec has no "
+                                    "[environment] table", "add [environment] with "
+                                    "builtin = \"sky\" or a file"))
+    return EnvironmentSampler(_range(er, errors, "yaw_deg", [0.0, 360.0]) or (0.0, 360.0))
 
 
 def _check_pattern(ds: _Reader, errors: _Errors, pattern: str) -> None:
@@ -371,7 +394,7 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
     path = Path(path)
     data = read_toml(path)
     errors = _Errors()
-    with collect_unknown_keys() as unknown:
+    with collect_errors() as unknown:
         top = _Reader(path, "top level", data, _TOP_KEYS)
         for key in ("object", "output"):
             if key in data:
@@ -405,6 +428,7 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
         view_tables = errors.take(lambda: ds.get("views", list, []), [])
         samplers = [_views_table(path, i, t, errors) for i, t in enumerate(view_tables)]
         light_sampler = _lights(path, ds, errors)
+        environment_sampler = _environment_sampler(ds, errors, environment is not None)
         render_opts = errors.take(lambda: parse_render_table(
             path, top, bool(lights) or light_sampler is not None), ({}, {}, None))
         render, shading_options, render_r = render_opts
@@ -437,6 +461,10 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
         alpha = errors.take(lambda: ds.get("alpha", bool, False), False)
         pattern = errors.take(lambda: ds.get("pattern", str, "shard_{shard:05d}/{view}"),
                               "shard_{shard:05d}/{view}")
+        samples = errors.take(lambda: ds.integer("samples", default=1), 1)
+        if samples not in SAMPLES:
+            errors.take(lambda: ds.fail("samples", f"must be one of 1, 4, 16 (sub-pixel "
+                                        f"samples per pixel), but got {samples!r}"))
         _check_pattern(ds, errors, pattern)
     errors.lines[:0] = unknown  # unknown keys first, in the order of the tables
 
@@ -470,7 +498,7 @@ def parse_dataset(path: str | os.PathLike) -> DatasetSpec:
     fingerprint = hashlib.sha256(path.read_bytes()).hexdigest()
     return DatasetSpec(path, scene, textures, samplers, light_sampler, seed, shard_size,
                        list(dict.fromkeys(outputs)), depth_scale, background, alpha, pattern,
-                       fingerprint)
+                       fingerprint, samples=samples, environment=environment_sampler)
 
 
 # -- textures --------------------------------------------------------------------------------
@@ -545,6 +573,7 @@ class View:
     frame: dict
     stem: str           # the files' path relative to DIR, without extension
     lights: list | None = None
+    environment_yaw_deg: float | None = None  # [dataset.environment]'s turn of this view
 
 
 def _frame_basis(frame) -> tuple[np.ndarray, ...]:
@@ -662,6 +691,11 @@ def plan_views(spec: DatasetSpec, frames: list | None = None) -> list[View]:
                 # Its own stream per (texture, camera set): adding lights changes no camera.
                 lights = _lights_for(spec.lights, frame, np.random.default_rng(
                     [spec.seed, k, s, 1]), n)
+            yaws = None
+            if spec.environment is not None:
+                # Its own stream too: turning the environment changes no camera or light.
+                low, high = spec.environment.yaw_deg
+                yaws = np.random.default_rng([spec.seed, k, s, 2]).uniform(low, high, n)
             K, R, t = (x.expand(n, *x.shape[1:]) for x in (cam.K, cam.R, cam.t))
             for i in range(n):
                 index = len(views)
@@ -671,7 +705,8 @@ def plan_views(spec: DatasetSpec, frames: list | None = None) -> list[View]:
                 views.append(View(index, vid, k, cam_name, group, tuple(cam.size),
                                   _rounded(K[i], dtype), _rounded(R[i], dtype),
                                   _rounded(t[i], dtype), frame_dict, stem,
-                                  None if lights is None else lights[i]))
+                                  None if lights is None else lights[i],
+                                  None if yaws is None else float(yaws[i])))
             group += 1
     return views
 
@@ -702,6 +737,9 @@ def record(spec: DatasetSpec, view: View) -> dict[str, Any]:
             "size": list(view.size), "frame": view.frame, "files": _files(spec, view)}
     if view.lights is not None:
         line["lights"] = [{"direction": d, "color": c} for d, c in view.lights]
+    if view.environment_yaw_deg is not None:
+        line["environment"] = {"up": spec.scene.environment["up"],
+                               "yaw_deg": view.environment_yaw_deg}
     return line
 
 
@@ -739,9 +777,15 @@ def _write_view(spec: DatasetSpec, out: Path, view: View, result: RenderResult) 
         else:
             backdrop = torch.tensor(spec.background, dtype=result.color.dtype).view(
                 1, -1, 1, 1)[:, :result.color.shape[1]].expand_as(result.color)
-        color = torch.where(result.mask, result.color, backdrop)
+        # "Over" the backdrop: the colour is premultiplied by the alpha (a coverage for
+        # antialiased views, else the mask), so the backdrop shows through the rest.
+        color = result.color + (1 - result.alpha) * backdrop
+        if spec.alpha and result.coverage is not None:
+            color = result.color  # saved unassociated: the backdrop must not mix in
         save_render(out / files["png"], RenderResult(color, result.depth, result.mask,
-                                                     result.coords), alpha=spec.alpha)
+                                                     result.coords,
+                                                     coverage=result.coverage),
+                    alpha=spec.alpha)
     if "exr" in files:
         save_render(out / files["exr"], result, attributes=_camera_attributes(view, spec))
     if "depth_png" in files:
@@ -749,6 +793,8 @@ def _write_view(spec: DatasetSpec, out: Path, view: View, result: RenderResult) 
     if "npz" in files:
         arrays = {name: getattr(result, name)[0].detach().cpu().numpy()
                   for name in ("color", "depth", "mask", "coords", "normal")}
+        if result.coverage is not None:
+            arrays["alpha"] = result.coverage[0].detach().cpu().numpy()
         arrays.update(K=np.asarray(view.K), R=np.asarray(view.R), t=np.asarray(view.t))
         write_npz(out / files["npz"], arrays)
 
@@ -792,8 +838,14 @@ class _Renderer:
                                      device=device),
                         torch.tensor([v.lights[k][1] for v in views], dtype=dtype,
                                      device=device)))
-            options.update(env=self.env, lights=lights or None, **spec.scene.shading_options)
-        result = render(tex, frame, cam, **options)
+            env = self.env
+            if env is not None and views[0].environment_yaw_deg is not None:
+                up = spec.scene.environment["up"]
+                env = env.rotated(torch.stack([
+                    environment_rotation(up, v.environment_yaw_deg, native_up=up)
+                    for v in views]).to(dtype=env.faces.dtype, device=device))
+            options.update(env=env, lights=lights or None, **spec.scene.shading_options)
+        result = render(tex, frame, cam, samples=spec.samples, **options)
         normal = result.normal if result.normal is not None else _view_normals(tex, frame,
                                                                                result)
         written = []
@@ -802,10 +854,28 @@ class _Renderer:
                 continue
             one = RenderResult(*(x[b:b + 1].cpu() for x in (result.color, result.depth,
                                                             result.mask, result.coords,
-                                                            normal)))
+                                                            normal)),
+                               coverage=None if result.coverage is None
+                               else result.coverage[b:b + 1].cpu())
             _write_view(spec, self.out, view, one)
             written.append(record(spec, view))
+        _return_freed_memory()
         return written
+
+
+def _return_freed_memory() -> None:
+    # Each batch allocates and frees many buffers of many sizes (the render, its slices,
+    # the files' pixels); glibc keeps the freed pages in fragmented heaps, so a long run's
+    # resident memory crept up with the view count (+35 MiB over 800 views of 128^2).
+    # Handing them back after every batch keeps it flat; it costs well under a millisecond.
+    with contextlib.suppress(OSError, AttributeError):
+        _LIBC.malloc_trim(0)
+
+
+try:  # glibc only; elsewhere nothing to do
+    _LIBC = ctypes.CDLL("libc.so.6")
+except OSError:
+    _LIBC = None
 
 
 _WORKER: _Renderer | None = None
@@ -875,7 +945,7 @@ def _run_ray(address: str, spec: DatasetSpec, out: Path, device: str,
 # -- the run: resume, workers, manifest, transforms -------------------------------------------
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = atomic_path(path)  # carries the pid: a killed run's leftover is swept later
     try:
         tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, path)
@@ -905,21 +975,11 @@ def read_manifest(out: Path) -> list[dict[str, Any]]:
     return lines
 
 
-_TEMP = re.compile(r"^\..+\.tmp(\.[A-Za-z0-9]+)?$")
-
-
 def _clean_temporaries(out: Path, folders: Iterable[Path]) -> int:
-    """Delete the temporary files a killed run left (``.name.<pid>-<id>.tmp.ext``)."""
-    removed = 0
-    for folder in {out, *folders}:
-        if not folder.is_dir():
-            continue
-        for entry in folder.iterdir():
-            if entry.is_file() and _TEMP.match(entry.name):
-                with contextlib.suppress(FileNotFoundError):
-                    entry.unlink()
-                    removed += 1
-    return removed
+    """Delete the temporary files a killed run left (``.name.<pid>-<id>.tmp.ext``) whose
+    writer is gone (a concurrent run's live temporaries stay)."""
+    return sum(len(sweep_stale_temporaries(folder, force=True))
+               for folder in {out, *folders} if folder.is_dir())
 
 
 def transforms_json(lines: list[dict[str, Any]]) -> dict[str, Any]:
@@ -1102,4 +1162,7 @@ def run_dataset(spec: DatasetSpec | str | os.PathLike, out: str | os.PathLike,
     lines = [done[v.id] for v in views]
     _write_text(out / MANIFEST, "".join(_json_line(line) for line in lines))
     _write_text(out / TRANSFORMS, json.dumps(transforms_json(lines), indent=1) + "\n")
+    # Again at the end: a killed run's worker still alive at the start (it dies with its
+    # parent, a moment later) kept its temporary then; it is gone now.
+    _clean_temporaries(out, folders)
     return RunSummary(len(views), len(views) - rendered, rendered, out)

@@ -32,6 +32,7 @@ from hypothesis import strategies as st
 import reliefops as ro
 from reliefops import engines, fragments
 from reliefops.engines import mesh_cpu
+from tests.groundtruth import bilinear_height
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
@@ -216,6 +217,26 @@ def _iou(a, b) -> float:
     return 1.0 if union == 0 else int((a & b).sum()) / union
 
 
+def _triangulation_gap(drawn) -> float:
+    """The largest world distance between the mesh's surface and the bilinear one: at a
+    cell's centre, ``|d00 + d11 - d01 - d10| / 4`` of the relief height, whichever diagonal
+    the cell is split along."""
+    d = drawn.tex.displacement[0, 0]
+    corners = (d[:-1, :-1] + d[1:, 1:] - d[:-1, 1:] - d[1:, :-1]).abs()
+    if not corners.numel():  # one row or one column of texels: no cell
+        return 0.0
+    return float(corners.max()) / 4 * float(drawn.frame.height[0].norm())
+
+
+def _eye_clearance(drawn) -> float:
+    """How far the eye is from the bilinear surface below or above it (world units)."""
+    eye = ro.frame_coordinates(drawn.frame, drawn.cam.center, drawn.tex.size)[0]
+    rows = torch.zeros(1, dtype=torch.long)
+    height = bilinear_height(drawn.tex.displacement[:, 0], rows, eye[None, None, 0],
+                             eye[None, None, 1])
+    return abs(float(eye[2]) - float(height)) * float(drawn.frame.height[0].norm())
+
+
 @_PAIRWISE
 @given(drawn=scenes())
 def test_mesh_and_raymarch_agree(drawn):
@@ -230,6 +251,13 @@ def test_mesh_and_raymarch_agree(drawn):
     _assert_contract(mesh, drawn)
     if drawn.masked:
         return
+    gap = _triangulation_gap(drawn)
+    if _eye_clearance(drawn) <= gap:
+        # An eye inside the relief, between the triangulated surface and the bilinear one:
+        # the two surfaces disagree on which side of them the eye is, so one sees the
+        # relief from above and the other from below (nothing).  Found by the derandomised
+        # profile: an eye 0.1 of the height above a bump's flank, inside the 0.004 gap.
+        return
     union = int((mesh.mask | ray.mask).sum())
     differ = int((mesh.mask ^ ray.mask).sum())
     if union < 100:
@@ -237,8 +265,13 @@ def test_mesh_and_raymarch_agree(drawn):
     outline = 2 * math.sqrt(union)  # a one-pixel band around a compact silhouette
     assert differ <= max(0.02 * union, outline), (differ, union, _iou(mesh.mask, ray.mask))
     both = mesh.mask & ray.mask
-    rel = ((mesh.depth - ray.depth).abs() / ray.depth)[both]
-    assert float(rel.median()) <= 5e-3, float(rel.median())
+    difference = (mesh.depth - ray.depth).abs()[both]
+    rel = difference / ray.depth[both]
+    # Relative to depth for an eye away from the relief; an eye close to the surface sees
+    # depths of the order of the two surfaces' gap, so there the gap bounds the difference
+    # (along a ray, a few times the gap at the grazing angles of such views).
+    assert float(rel.median()) <= 5e-3 or float(difference.median()) <= 3 * gap, (
+        float(rel.median()), float(difference.median()), gap)
 
 
 @pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba is not installed")

@@ -147,13 +147,11 @@ def _draw(x0, y0, w0, u0, v0, x1, y1, w1, u1, v1, x2, y2, w2, u2, v2, ho, wo, zb
 
 
 @_njit_inline
-def _sample(zbuf, r, c, x0, y0, w0, u0, v0, e1x, e1y, e2x, e2y, inv_det, w1, u1, v1, w2, u2,
-            v2):
-    """z-test sample ``(c, r)`` against the triangle of vertex 0 and edges ``e1``, ``e2``
-    (``inv_det = 1 / (e1 x e2)``): inside where every barycentric is at least
-    ``-_BARY_EPS`` (a tolerance that includes the samples on shared edges from both sides:
-    no cracks), as :func:`reliefops.engines.mesh_cpu._sample_triangle`.  The sample's three
-    z-buffer values are loaded and stored whatever the outcome (selects, not branches)."""
+def _barycentric(r, c, x0, y0, e1x, e1y, e2x, e2y, inv_det, w0, u0, v0, w1, u1, v1, w2, u2,
+                 v2):
+    """Sample ``(c, r)`` against the triangle of vertex 0 and edges ``e1``, ``e2``
+    (``inv_det = 1 / (e1 x e2)``): ``(1/z, source x times it, source y times it, inside)``,
+    inside where every barycentric is at least ``-_BARY_EPS``."""
     dy = r - y0
     dx = c - x0
     l1 = (dx * e2y - e2x * dy) * inv_det
@@ -161,11 +159,22 @@ def _sample(zbuf, r, c, x0, y0, w0, u0, v0, e1x, e1y, e2x, e2y, inv_det, w1, u1,
     l0 = 1.0 - l1 - l2
     inside = min(l0, min(l1, l2)) >= -_BARY_EPS
     lw0, lw1, lw2 = max(l0, 0.0) * w0, max(l1, 0.0) * w1, max(l2, 0.0) * w2
-    wfrag = lw0 + lw1 + lw2
+    return (lw0 + lw1 + lw2, lw0 * u0 + lw1 * u1 + lw2 * u2, lw0 * v0 + lw1 * v1 + lw2 * v2,
+            inside)
+
+
+@_njit_inline
+def _sample(zbuf, r, c, x0, y0, w0, u0, v0, e1x, e1y, e2x, e2y, inv_det, w1, u1, v1, w2, u2,
+            v2):
+    """z-test sample ``(c, r)`` against the triangle of vertex 0 and edges ``e1``, ``e2``
+    (``inv_det = 1 / (e1 x e2)``): inside where every barycentric is at least
+    ``-_BARY_EPS`` (a tolerance that includes the samples on shared edges from both sides:
+    no cracks), as :func:`reliefops.engines.mesh_cpu._sample_triangle`.  The sample's three
+    z-buffer values are loaded and stored whatever the outcome (selects, not branches)."""
+    wfrag, new_x, new_y, inside = _barycentric(r, c, x0, y0, e1x, e1y, e2x, e2y, inv_det,
+                                               w0, u0, v0, w1, u1, v1, w2, u2, v2)
     old_w, old_x, old_y = zbuf[r, c, 0], zbuf[r, c, 1], zbuf[r, c, 2]
     wins = inside & (wfrag > old_w)
-    new_x = lw0 * u0 + lw1 * u1 + lw2 * u2
-    new_y = lw0 * v0 + lw1 * v1 + lw2 * v2
     zbuf[r, c, 0] = wfrag if wins else old_w
     zbuf[r, c, 1] = new_x if wins else old_x
     zbuf[r, c, 2] = new_y if wins else old_y
@@ -404,15 +413,8 @@ def _fragment(r, c, x0, y0, w0, u0, v0, x1, y1, w1, u1, v1, x2, y2, w2, u2, v2):
     e1x, e1y = x1 - x0, y1 - y0
     e2x, e2y = x2 - x0, y2 - y0
     inv_det = 1.0 / (e1x * e2y - e2x * e1y)
-    dy = r - y0
-    dx = c - x0
-    l1 = (dx * e2y - e2x * dy) * inv_det
-    l2 = (e1x * dy - dx * e1y) * inv_det
-    l0 = 1.0 - l1 - l2
-    inside = min(l0, min(l1, l2)) >= -_BARY_EPS
-    lw0, lw1, lw2 = max(l0, 0.0) * w0, max(l1, 0.0) * w1, max(l2, 0.0) * w2
-    return (lw0 + lw1 + lw2, lw0 * u0 + lw1 * u1 + lw2 * u2, lw0 * v0 + lw1 * v1 + lw2 * v2,
-            inside)
+    return _barycentric(r, c, x0, y0, e1x, e1y, e2x, e2y, inv_det, w0, u0, v0, w1, u1, v1,
+                        w2, u2, v2)
 
 
 @_njit_inline

@@ -15,7 +15,13 @@ from tests.fuzz import cases
 
 @pytest.fixture(scope="module")
 def ops_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("fuzz_ops")
+    folder = tmp_path_factory.mktemp("fuzz_ops")
+    # Every op once, untimed, before any case runs under the hang deadline: on a cold numba
+    # cache (a fresh clone in CI) the first call of a compiled engine compiles it, which
+    # can take longer than the deadline and would be judged a hang.
+    for fn, kwargs in cases.op_specs(cases._valid(), folder).values():
+        fn(**kwargs)
+    return folder
 
 
 def test_every_op_spec_succeeds_with_its_valid_arguments(ops_dir):

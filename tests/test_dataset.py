@@ -35,7 +35,7 @@ from reliefops.app.dataset import (
 )
 from reliefops.app.demo import demo_environment, demo_frame, orbit_cameras
 from reliefops.data import ReliefViews, RenderedViews
-from reliefops.io import load_render, read_image, save_relief
+from reliefops.io import _core, load_render, read_image, save_relief
 from reliefops.ops.cubemap import environment_rotation
 from reliefops.render import render
 from reliefops.types import Camera
@@ -208,7 +208,13 @@ def test_resume_after_sigkill_ends_with_the_files_of_an_uninterrupted_run(
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     proc.stderr.close()
-    time.sleep(0.3)  # the workers die with the main process (PR_SET_PDEATHSIG): let them go
+    # The workers die with the main process (PR_SET_PDEATHSIG); on a loaded machine that
+    # can take a moment: wait until no writer of a temporary in DIR is still running.
+    gone_by = time.monotonic() + 30
+    while time.monotonic() < gone_by and any(
+            _core._pid_running(int(m.group("pid"))) for m in (
+                _core.TEMP_NAME.match(p.name) for p in out.rglob(".*.tmp*")) if m):
+        time.sleep(0.05)
     done = manifest.read_bytes().count(b"\n")
     assert 3 <= done < TOTAL, "the run must be cut short for this test to mean anything"
     summary = run_dataset(spec_path, out, workers=1, batch=BATCH, progress=False)

@@ -190,6 +190,11 @@ def _pid_running(pid: int) -> bool:
         return False
     except (PermissionError, OverflowError, OSError):
         return True  # it exists (another user's), or we cannot tell: keep the file
+    # A killed writer is a zombie until its parent (or init) reaps it: it writes no more.
+    with contextlib.suppress(OSError, IndexError):
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        if stat[stat.rindex(")") + 2:].startswith(("Z", "X")):
+            return False
     return True
 
 

@@ -14,6 +14,10 @@ Pictures (all PNG; each caption in the docs names its file):
 - ``depth.png``: a render's camera depth (``Z``), false-coloured.
 - ``composite.png``: a relief z-composited with a polygon plane cutting through it.
 - ``object_turn.png``: the demo object turning (a strip of views).
+
+Not rendered here, since they take minutes of optimisation: ``inverse_heights.png``,
+``inverse_views.png``, ``inverse_loss.png`` and ``inverse_pose.png`` (docs/inverse.md) come
+from ``python examples/inverse.py --out docs/img``.
 """
 
 from __future__ import annotations

@@ -45,8 +45,9 @@ def test_a_displacement_map_is_recovered_from_four_views(inverse):
 
 def test_a_camera_pose_is_recovered_from_one_view(inverse):
     # the start: the centre off by 5% of the camera-to-target distance, the viewing axis
-    # turned by about 3 degrees; the bound: 1%
-    experiment = inverse.pose_experiment(relief_size=16, image_size=32, steps=100)
+    # turned by about 3 degrees; the bound: 1%, which this small version (16 x 16 texels,
+    # one 32 x 32 view) reaches after about 50 steps, ending near 0.05% (about 3 s)
+    experiment = inverse.pose_experiment(relief_size=16, image_size=32, steps=80)
     errors = experiment.found.center_error
     assert errors[0] == pytest.approx(0.05, rel=1e-9)
     assert experiment.found.rotation_error_deg[0] > 2

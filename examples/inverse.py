@@ -711,7 +711,7 @@ def pose_experiment(relief_size: int = 32, image_size: int = 64, steps: int = 15
 def height_pictures(experiments: list[HeightExperiment], out: Path) -> list[Path]:
     """``inverse_heights.png`` (per experiment: truth, start, result, 10 x |error|),
     ``inverse_views.png`` (the first experiment's target, start and result views) and
-    ``inverse_loss.png`` (every experiment's loss curve)."""
+    ``inverse_loss.png`` (the first two experiments' loss and RMSE curves)."""
     rows = []
     for experiment in experiments:
         scale = max(1, 128 // experiment.truth.shape[-1])
@@ -729,25 +729,25 @@ def height_pictures(experiments: list[HeightExperiment], out: Path) -> list[Path
                                     first.cams)
     written.append(write_image(out / "inverse_views.png", side_by_side(
         [views_picture(v) for v in (first.target, start_views, result_views)], axis=-2)))
-    # at most three loss curves (blue, orange, green), and the first experiment's RMSE in
-    # purple whatever their number
-    losses = [e.found.losses for e in experiments[:3]]
+    # the first two experiments' image loss (blue, orange) and height RMSE (green, purple)
+    shown = experiments[:2]
+    colours = CURVE_COLOURS[:len(shown)] + CURVE_COLOURS[2:2 + len(shown)]
     written.append(write_image(out / "inverse_loss.png", loss_plot(
-        [*losses, first.found.rmse], [*CURVE_COLOURS[:len(losses)], CURVE_COLOURS[3]])))
+        [e.found.losses for e in shown] + [e.found.rmse for e in shown], colours)))
     return written
 
 
 def pose_picture(experiment: PoseExperiment, out: Path) -> Path:
     """``inverse_pose.png``: the observed view, the start's view, the recovered view, and
-    4 x |difference| of the start and of the result."""
+    4 x |difference| of the start and of the result, each pixel 2 x 2."""
     found = experiment.found
     with torch.no_grad(), ro.engines.forced("torch"):
         start = ro.render(experiment.tex, experiment.frame, found.start, method="mesh").color
         end = ro.render(experiment.tex, experiment.frame, found.camera, method="mesh").color
     images = [experiment.view, start, end, (start - experiment.view).abs() * 4,
               (end - experiment.view).abs() * 4]
-    return write_image(out / "inverse_pose.png",
-                       side_by_side([im[0].clamp(0, 1) for im in images]))
+    return write_image(out / "inverse_pose.png", side_by_side(
+        [im[0].clamp(0, 1).repeat_interleave(2, -1).repeat_interleave(2, -2) for im in images]))
 
 
 def figures_table(experiments: list[HeightExperiment], pose: PoseExperiment | None) -> str:
@@ -784,7 +784,14 @@ def main(argv: list[str] | None = None) -> None:
                         help="16x16 relief, 4 views of 32x32, 60 steps; pose: 100 steps (seconds)")
     parser.add_argument("--extra", action="store_true",
                         help="also a lambert loss and 4 samples per pixel (32x32 relief)")
+    # One thread by default: these renders are small (a 64 x 64 view is a few thousand
+    # triangles), and on a machine shared with other jobs torch's intra-op pool of 2 was
+    # 4 to 7 times slower per step than one thread, in measurements.
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     args = parser.parse_args(argv)
+    if args.threads < 1:
+        _fail("--threads", "a positive int", args.threads)
+    torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.quick:
         experiments = [height_experiment(16, 4, 32, 60)]

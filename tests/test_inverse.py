@@ -23,11 +23,16 @@ def inverse():
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module     # dataclasses look their module up there
     spec.loader.exec_module(module)
+    # One torch thread, as the example's script runs: these renders are small, and on a
+    # shared machine the intra-op pool of 2 was several times slower than one thread.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     yield module
+    torch.set_num_threads(threads)
     del sys.modules[spec.name]
 
 
-# 16 x 16 texels seen in 4 views of 32 x 32 pixels, 60 steps: about 5 s on 2 cores; the
+# 16 x 16 texels seen in 4 views of 32 x 32 pixels, 60 steps: a few seconds; the
 # RMSE falls from 0.26 to about 0.013 (displacement units, i.e. of the relief's height).
 HEIGHT_BOUND = 0.03
 

@@ -9,6 +9,7 @@ helpers at their top; nothing else in the package validates inputs.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -283,6 +284,15 @@ def check_size(op: str, arg: str, size: object) -> tuple[int, int]:
     if not ok:
         fail(op, arg, "a (height, width) pair of positive integers", repr(size))
     return h, w
+
+
+def check_positive_int(op: str, arg: str, value: object) -> int:
+    """A positive Python (or NumPy) integer, not a bool; returns it as an ``int``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        fail(op, arg, "a positive int", repr(value), kind=ReliefTypeError)
+    if int(value) < 1:
+        fail(op, arg, "a positive int", repr(value))
+    return int(value)
 
 
 def check_unit_float(op: str, arg: str, value) -> None:

@@ -9,6 +9,7 @@ offset-texture fetch per attribute through the fragments' fetch plan + per-pixel
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 
@@ -121,21 +122,30 @@ def _reflect_kernel_options(tex, env, lights, shading_options) -> dict | None:
     texture's dtype."""
     if not (lights is None and isinstance(env, CubeMap) and env.faces.dtype == tex.dtype
             and env.faces.device.type == "cpu"
-            and set(shading_options) <= {"reflectivity", "fresnel"}):
+            and set(shading_options) <= {"reflectivity", "fresnel", "env_filter",
+                                         "roughness", "env_lod_bias"}):
         return None
     reflectivity = shading_options.get("reflectivity", 1.0)
     fresnel = shading_options.get("fresnel")
-    if isinstance(reflectivity, torch.Tensor) or isinstance(fresnel, torch.Tensor):
+    filtered = {k: shading_options.get(k, default) for k, default in
+                (("env_filter", "mip"), ("roughness", 0.0), ("env_lod_bias", 0.0))}
+    if any(isinstance(v, torch.Tensor) for v in (reflectivity, fresnel, *filtered.values())):
         return None
     # the torch path's own checks (and errors) on the values
     V.check_unit_float("shade", "reflectivity", reflectivity)
     if fresnel is not None:
         V.check_unit_float("shade", "fresnel", fresnel)
+    V.check_choice("shade", "env_filter", filtered["env_filter"], _shading.ENV_FILTERS)
+    filtered["roughness"] = V.check_finite_float("shade", "roughness", filtered["roughness"])
+    V.check_unit_float("shade", "roughness", filtered["roughness"])
+    filtered["env_lod_bias"] = V.check_finite_float("shade", "env_lod_bias",
+                                                    filtered["env_lod_bias"])
     blend = fresnel is not None or float(reflectivity) != 1.0
     if blend and env.faces.shape[2] != tex.color.shape[1]:
         return None  # the torch path raises the channel mismatch
     return {"reflectivity": float(reflectivity),
-            "fresnel": None if fresnel is None else float(fresnel), "blend": blend}
+            "fresnel": None if fresnel is None else float(fresnel), "blend": blend,
+            **filtered}
 
 
 def _reflect_choice(call, env, lights, backend, shading, shading_options
@@ -157,9 +167,12 @@ def _reflect_choice(call, env, lights, backend, shading, shading_options
 
 
 def _reflect_cpu(tex, frame, cam, env, eye, found: Fragments, batch, reflectivity, fresnel,
-                 blend):
+                 blend, env_filter, roughness, env_lod_bias):
     """``shading="reflect"`` by the compiled CPU kernel on the compiled visibility engine's
-    sampling grid."""
+    sampling grid.  A filtered (``"mip"``) or glossy lookup needs every pixel's reflected
+    direction before any is looked up (its footprint comes from the neighbours'): the
+    kernel hands them over and the torch lookup of :func:`reliefops.ops.shading.shade`
+    follows."""
     dtype = tex.dtype
     normals = _shading.texel_normals(tex, frame.to(dtype=dtype))
     cam_b = cam.expand(batch)
@@ -168,12 +181,22 @@ def _reflect_cpu(tex, frame, cam, env, eye, found: Fragments, batch, reflectivit
     axis = cam_b.forward.double()
     axis = (axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-300)).numpy()
     V.check_batch("shade", {"surface": batch, "env": env.batch})
-    color, normal = shade_cpu.reflect_on_grid(
+    faces = env.faces if roughness == 0 else _shading.prefilter_cubemap(env.faces, roughness)
+    defer = env_filter == "mip"
+    outputs = shade_cpu.reflect_on_grid(
         found.plan.sampling_grid().numpy(), found.mask.numpy(), normals.detach().numpy(),
-        tex.color.detach().numpy() if blend else None, cube_atlas(env.faces).detach().numpy(),
-        env.faces.shape[-1], rays, axis, eye == "per_pixel", reflectivity, fresnel)
-    return RenderResult(color=torch.from_numpy(color), depth=found.depth, mask=found.mask,
-                        coords=found.coords, normal=torch.from_numpy(normal))
+        tex.color.detach().numpy() if blend else None, cube_atlas(faces).detach().numpy(),
+        faces.shape[-1], rays, axis, eye == "per_pixel", reflectivity, fresnel, defer)
+    normal = torch.from_numpy(outputs[1])
+    if not defer:
+        color = torch.from_numpy(outputs[0])
+    else:
+        base, reflected, weight = (torch.from_numpy(outputs[k]) for k in (0, 2, 3))
+        env_color = _shading.sample_cubemap_filtered(faces, reflected, found.mask, env_lod_bias)
+        color = base + weight * (env_color - base) if blend else env_color * weight
+        color = color * found.mask.to(color.dtype)
+    return RenderResult(color=color, depth=found.depth, mask=found.mask, coords=found.coords,
+                        normal=normal)
 
 
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
@@ -265,12 +288,17 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
             backend=backend, side=side, cull=cull, samples=samples, **shading_options))
     if samples > 1:
         # every sub-pixel sample of every view is one more view of the batch (b * S + s)
+        options = {k: _repeat_option(v, samples) for k, v in shading_options.items()}
+        if shading == "reflect" and options.get("env_filter", "mip") == "mip":
+            # each sample covers 1/S of the pixel's area: its footprint is 1/sqrt(S) of
+            # the pixel's across, so its filtered lookup is log2(S)/2 levels sharper
+            bias = V.check_finite_float(op, "env_lod_bias", options.get("env_lod_bias", 0.0))
+            options["env_lod_bias"] = bias - 0.5 * math.log2(samples)
         out = render(tex.repeat_interleave(samples), frame.repeat_interleave(samples),
                      antialias.subpixel_cameras(cam, batch, samples), method=method,
                      shading=shading, env=_repeat_env(env, samples), eye=eye,
                      lights=_repeat_lights(lights, samples), margin=margin, backend=backend,
-                     side=side, cull=cull,
-                     **{k: _repeat_option(v, samples) for k, v in shading_options.items()})
+                     side=side, cull=cull, **options)
         return antialias.resolve(out, batch, samples)
     V.check_choice(op, "shading", shading, SHADINGS)
     V.check_choice(op, "eye", eye, EYE_MODES)

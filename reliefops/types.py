@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import torch
 
-from reliefops import _cubemap
+from reliefops import _cubemap, _cubemip
 from reliefops import _validation as V
 
 __all__ = [
@@ -525,6 +525,12 @@ class CubeMap:
         :func:`reliefops.ops.cubemap.rotate_cubemap`).  A batch of rotations gives a batch
         of cube maps."""
         return _trusted(CubeMap, _cubemap.rotate_cubemap(self.faces, rotation))
+
+    def prefiltered(self, roughness: float, face_size: int | None = None) -> CubeMap:
+        """This environment as a rough mirror reflects it: convolved with the Phong lobe of
+        ``roughness`` in ``[0, 1]`` (:func:`reliefops.ops.cubemap.prefilter_cubemap`;
+        ``render(..., roughness=r)`` does this itself and caches it)."""
+        return _trusted(CubeMap, _cubemip.prefilter_cubemap(self.faces, roughness, face_size))
 
     def to_latlong(self, height: int | None = None) -> torch.Tensor:
         """The lat-long ``(B, C, height, 2 height)`` map (OpenImageIO's y-up convention)."""

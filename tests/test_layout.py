@@ -72,7 +72,7 @@ print(sorted(m for m in sys.modules if m in {aliases!r}))
 # decides.
 LAYERS = {
     "reliefops._validation": 0, "reliefops._cache": 0, "reliefops._cubemap": 0,
-    "reliefops.budget": 0,
+    "reliefops._cubemip": 0, "reliefops.budget": 0,
     "reliefops.engines": 0,
     "reliefops.types": 1,
     "reliefops.ops": 2,

@@ -159,6 +159,15 @@ def test_render_gradients_reach_env_normal_map_and_albedo():
     def f(faces, normal_map, albedo):
         tex = ro.ReliefTexture(albedo, s.tex.displacement, normal=normal_map)
         return ro.render(tex, s.frame, cam, shading="reflect", env=ro.CubeMap(faces),
-                         reflectivity=0.7).color
+                         reflectivity=0.7, env_filter="point").color
 
     assert torch.autograd.gradcheck(f, (faces, normal_map, albedo), eps=1e-6, atol=1e-5)
+
+    # the filtered lookup's level of detail (from the normals' differences) carries no
+    # gradient, so it is checked with the normals fixed
+    def filtered(faces, albedo):
+        tex = ro.ReliefTexture(albedo, s.tex.displacement, normal=normal_map.detach())
+        return ro.render(tex, s.frame, cam, shading="reflect", env=ro.CubeMap(faces),
+                         reflectivity=0.7).color
+
+    assert torch.autograd.gradcheck(filtered, (faces, albedo), eps=1e-6, atol=1e-5)

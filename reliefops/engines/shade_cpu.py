@@ -52,14 +52,17 @@ def _texel_weights(gx, gy, height, width):
 
 @_njit
 def _reflect_on_grid(grid, mask, normals, albedo, atlas, size, rays, axis, per_pixel,
-                     blend, reflectivity, f0, tiny, out_color, out_normal):  # noqa: C901
+                     blend, reflectivity, f0, tiny, defer, out_color, out_normal,
+                     out_reflect, out_weight):  # noqa: C901
     """grid: (B, h, w, 2) the mesh kernel's sampling grid; mask: (B, 1, h, w);
     normals: (Bn, 3, H, W) world normals per texel; albedo: (Ba, C, H, W), read only when
     blend is set; atlas: (Be, C, 6 P, P) padded cube faces, P = size + 2; rays: (B, 3, 3)
     the matrix R^T K^-1 of each view; axis: (B, 3) its unit viewing axis; f0 < 0: no
     Fresnel; tiny: the smallest normal float of the dtype (the torch path's clamp of a
     squared norm).  Writes out_color (B, C, h, w) and out_normal (B, 3, h, w) where mask is
-    True (they come zero-filled).
+    True (they come zero-filled).  With ``defer`` set the cube map is not read: out_reflect
+    (B, 3, h, w) gets the reflected direction (0 where invalid), out_weight (B, 1, h, w) the
+    blend weight and out_color the albedo (when blended), for a filtered lookup afterwards.
 
     Per image row, in passes over its covered pixels: those that read texels or cube faces
     (gathers), and between them the arithmetic (normalisation, incident direction,
@@ -79,6 +82,7 @@ def _reflect_on_grid(grid, mask, normals, albedo, atlas, size, rays, axis, per_p
     weights = np.empty((4, n))  # their bilinear weights
     nxs, nys, nzs = np.empty(n), np.empty(n), np.empty(n)
     cube_x, cube_y, blend_w = np.empty(n), np.empty(n), np.empty(n)
+    refl = np.empty((3, n))
     for b in range(batch):
         nb = normals[b if bn > 1 else 0]
         ab = albedo[b if ba > 1 else 0]
@@ -88,15 +92,16 @@ def _reflect_on_grid(grid, mask, normals, albedo, atlas, size, rays, axis, per_p
         for r in range(ho):
             _reflect_row(grid, mask, nb, ab, eb, m, b, r, wo, height, width, channels,
                          padded, scale, axis_x, axis_y, axis_z, per_pixel, blend,
-                         reflectivity, f0, tiny, cols, taps, weights, nxs, nys, nzs, cube_x,
-                         cube_y, blend_w, out_color, out_normal)
+                         reflectivity, f0, tiny, defer, cols, taps, weights, nxs, nys, nzs,
+                         cube_x, cube_y, blend_w, refl, out_color, out_normal, out_reflect,
+                         out_weight)
 
 
 @_njit
 def _reflect_row(grid, mask, nb, ab, eb, m, b, r, wo, height, width, channels, padded, scale,
-                 axis_x, axis_y, axis_z, per_pixel, blend, reflectivity, f0, tiny, cols,
-                 taps, weights, nxs, nys, nzs, cube_x, cube_y, blend_w, out_color,
-                 out_normal):  # noqa: C901
+                 axis_x, axis_y, axis_z, per_pixel, blend, reflectivity, f0, tiny, defer,
+                 cols, taps, weights, nxs, nys, nzs, cube_x, cube_y, blend_w, refl,
+                 out_color, out_normal, out_reflect, out_weight):  # noqa: C901
     """Row ``r`` of view ``b`` (see :func:`_reflect_on_grid`)."""
     # 1. The covered pixels, listed without a branch (covered and empty pixels alternate
     # unpredictably at the relief's silhouette).
@@ -163,6 +168,9 @@ def _reflect_row(grid, mask, nb, ab, eb, m, b, r, wo, height, width, channels, p
         fresnel = f0 + (1.0 - f0) * (fade * fade) * (fade * fade) * fade
         weight = reflectivity * fresnel if f0 >= 0 else reflectivity
         blend_w[p] = weight if valid else -1.0
+        refl[0, p] = rx if valid else 0.0
+        refl[1, p] = ry if valid else 0.0
+        refl[2, p] = rz if valid else 0.0
     # 4. The cube map's bilinear lookup, the blend with the albedo, the writes.
     for p in range(count):
         c = cols[p]
@@ -170,6 +178,19 @@ def _reflect_row(grid, mask, nb, ab, eb, m, b, r, wo, height, width, channels, p
         out_normal[b, 1, r, c] = nys[p]
         out_normal[b, 2, r, c] = nzs[p]
         weight = blend_w[p]
+        if defer:
+            # the filtered lookup follows in torch: hand over R, the weight and the base
+            out_reflect[b, 0, r, c] = refl[0, p]
+            out_reflect[b, 1, r, c] = refl[1, p]
+            out_reflect[b, 2, r, c] = refl[2, p]
+            out_weight[b, 0, r, c] = max(weight, 0.0) if weight >= 0 else reflectivity
+            if blend:
+                ya, yb, xa, xb = taps[0, p], taps[1, p], taps[2, p], taps[3, p]
+                w00, w01, w10, w11 = weights[0, p], weights[1, p], weights[2, p], weights[3, p]
+                for k in range(channels):
+                    out_color[b, k, r, c] = (w00 * ab[k, ya, xa] + w01 * ab[k, ya, xb]
+                                             + w10 * ab[k, yb, xa] + w11 * ab[k, yb, xb])
+            continue
         px, py = cube_x[p], cube_y[p]
         x0 = int(px)
         y0 = int(py)
@@ -199,17 +220,24 @@ def _reflect_row(grid, mask, nb, ab, eb, m, b, r, wo, height, width, channels, p
 def reflect_on_grid(grid: np.ndarray, mask: np.ndarray, normals: np.ndarray,
                     albedo: np.ndarray | None, atlas: np.ndarray, size: int,
                     rays: np.ndarray, axis: np.ndarray, per_pixel: bool,
-                    reflectivity: float, fresnel: float | None):
+                    reflectivity: float, fresnel: float | None, defer: bool = False):
     """Run the kernel; returns ``(color (B, C, h, w), normal (B, 3, h, w))`` NumPy arrays
     of ``normals.dtype``.  ``albedo`` None: a pure mirror (``reflectivity`` 1, no
-    Fresnel)."""
+    Fresnel).
+
+    ``defer``: the cube map is not looked up; returns ``(base, normal, reflected (B, 3, h,
+    w), weight (B, 1, h, w))`` instead, ``base`` the fetched albedo (zeros for a mirror), so
+    that the caller filters the lookup and blends ``base + weight (env(R) - base)``."""
     batch, ho, wo = grid.shape[:3]
     dtype = normals.dtype
-    channels = atlas.shape[1]
+    channels = atlas.shape[1] if albedo is None else albedo.shape[1]
     # zero-filled (the empty pixels' value) by np.full: calloc'ed pages would be zeroed on
     # first touch inside the kernel's scattered writes
     color = np.full((batch, channels, ho, wo), 0.0, dtype=dtype)
     normal = np.full((batch, 3, ho, wo), 0.0, dtype=dtype)
+    shape = (batch, 3, ho, wo) if defer else (1, 3, 1, 1)
+    reflected = np.full(shape, 0.0, dtype=dtype)
+    weight = np.full((shape[0], 1, *shape[2:]), 0.0, dtype=dtype)
     blend = albedo is not None
     if albedo is None:
         albedo = np.zeros((1, channels, 1, 1), dtype=dtype)  # not read
@@ -219,5 +247,8 @@ def reflect_on_grid(grid: np.ndarray, mask: np.ndarray, normals: np.ndarray,
                      np.ascontiguousarray(rays, dtype=np.float64),
                      np.ascontiguousarray(axis, dtype=np.float64), bool(per_pixel), blend,
                      float(reflectivity), -1.0 if fresnel is None else float(fresnel),
-                     float(np.finfo(dtype).tiny), color, normal)
+                     float(np.finfo(dtype).tiny), bool(defer), color, normal, reflected,
+                     weight)
+    if defer:
+        return color, normal, reflected, weight
     return color, normal

@@ -21,7 +21,13 @@ import torch.nn.functional as F
 
 from reliefops import _validation as V
 from reliefops._cache import TensorCache
-from reliefops.ops.cubemap import reflect, sample_cubemap
+from reliefops.ops.cubemap import (
+    ENV_FILTERS,
+    prefilter_cubemap,
+    reflect,
+    sample_cubemap,
+    sample_cubemap_filtered,
+)
 from reliefops.types import CubeMap, DirectionalLight, PointLight, ReliefFrame, ReliefTexture
 
 
@@ -56,6 +62,7 @@ __all__ = [
     "SurfaceSample",
     "SHADINGS",
     "EYE_MODES",
+    "ENV_FILTERS",
     "tangent_to_world",
     "normals_from_displacement",
     "texel_normals",
@@ -643,7 +650,9 @@ def incident_directions(surface: SurfaceSample, eye: str = "per_pixel") -> torch
 
 def reflection_shading(albedo: torch.Tensor, normal: torch.Tensor, incident: torch.Tensor,
                        env, *, reflectivity=1.0, fresnel=None,
-                       base: torch.Tensor | None = None) -> torch.Tensor:
+                       base: torch.Tensor | None = None, env_filter: str = "mip",
+                       roughness: float = 0.0, env_lod_bias: float = 0.0,
+                       valid: torch.Tensor | None = None) -> torch.Tensor:
     """Cube-map reflection: ``w env(R) + (1 - w) base``, ``R = I - 2 (N . I) N``.
 
     Args:
@@ -656,12 +665,26 @@ def reflection_shading(albedo: torch.Tensor, normal: torch.Tensor, incident: tor
             schlick_fresnel(-N . I, F0)``.
         base: the non-reflected colour (default ``albedo``; :func:`shade` passes the lit
             albedo when lights are given).
+        env_filter: ``"mip"`` (default): each pixel's lookup is filtered over the footprint
+            of ``R`` across the pixel (trilinear on the cube map's seamless mip pyramid,
+            :func:`reliefops.ops.cubemap.sample_cubemap_filtered`); ``"point"``: the
+            bilinear lookup at ``R`` alone.
+        roughness: in ``[0, 1]``; above 0 the environment is first convolved with the
+            Phong lobe of that roughness
+            (:func:`reliefops.ops.cubemap.prefilter_cubemap`): glossy reflections.
+        env_lod_bias: added to the filtered lookup's level of detail.
+        valid: ``(B, 1, h, w)`` bool, the pixels that hold a surface (the footprint's
+            differences are taken between valid neighbours only).
 
     Returns:
         ``(B, C, h, w)``; with ``w == 1`` (the default mirror) exactly ``env(R)``.
     """
     R = reflect(incident.expand_as(normal) if incident.shape[-1] == 1 else incident, normal)
-    mirrored = sample_cubemap(env.faces, R)
+    faces = env.faces if roughness == 0 else prefilter_cubemap(env.faces, roughness)
+    if env_filter == "point":
+        mirrored = sample_cubemap(faces, R)
+    else:
+        mirrored = sample_cubemap_filtered(faces, R, valid, env_lod_bias)
     base = albedo if base is None else base
     if fresnel is None and not isinstance(reflectivity, torch.Tensor) and reflectivity == 1:
         return mirrored
@@ -717,7 +740,8 @@ def _check_weight_tensor(op: str, arg: str, weight: torch.Tensor, albedo: torch.
 def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
           eye: str = "per_pixel", reflectivity=1.0, fresnel=None, ambient=0.0,
           specular=0.5, shininess: float = 32.0, shadows: bool = False,
-          shadow_bias: float = 1e-3) -> torch.Tensor:
+          shadow_bias: float = 1e-3, env_filter: str = "mip", roughness: float = 0.0,
+          env_lod_bias: float = 0.0) -> torch.Tensor:
     """Per-pixel shading of the relief's visible points (what :func:`reliefops.render` calls
     for ``shading != "color"``).
 
@@ -740,6 +764,13 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
         shadows: self-shadowing of directional lights by the height field
             (:func:`self_shadow`); point lights are not shadowed.
         shadow_bias: see :func:`self_shadow`.
+        env_filter: ``"mip"`` (default: each reflection lookup filtered over its pixel's
+            footprint on the cube map's mip pyramid, no single-pixel speckles) or
+            ``"point"`` (one bilinear lookup at the reflected direction).
+        roughness: ``"reflect"`` only: 0 (default) a mirror; in ``(0, 1]`` the environment
+            convolved with a Phong lobe of exponent ``2 / roughness^2 - 2`` (glossy).
+        env_lod_bias: level-of-detail bias of the filtered lookup (``render`` with
+            ``samples=S`` adds ``-log2(S) / 2``: each sample covers ``1 / S`` of the pixel).
 
     Returns:
         ``(B, C, h, w)``, 0 where ``surface.mask`` is False.
@@ -776,6 +807,13 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
                 V.fail(op, "fresnel", "a float in [0, 1] (Schlick's F0) or None",
                        V._describe(fresnel), kind=V.ReliefTypeError)
             V.check_unit_float(op, "fresnel", float(fresnel))
+    V.check_choice(op, "env_filter", env_filter, ENV_FILTERS)
+    roughness = V.check_finite_float(op, "roughness", roughness)
+    V.check_unit_float(op, "roughness", roughness)
+    env_lod_bias = V.check_finite_float(op, "env_lod_bias", env_lod_bias)
+    if roughness and shading != "reflect":
+        V.fail(op, "roughness", 'a shading="reflect" option (0 for the others)',
+               repr(roughness), 'use shading="reflect" or drop roughness')
 
     albedo = surface.albedo
     dtype = albedo.dtype
@@ -807,7 +845,9 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
             base = lambert(albedo, normal, light_list, position=surface.position,
                            ambient=ambient, visibility=visibility)
         color = reflection_shading(albedo, normal, incident, env, reflectivity=reflectivity,
-                                   fresnel=fresnel, base=base)
+                                   fresnel=fresnel, base=base, env_filter=env_filter,
+                                   roughness=roughness, env_lod_bias=env_lod_bias,
+                                   valid=mask)
     # 0 where the mask is False: a product (torch.where is ~10x slower on CPU) whose 0 * inf
     # or 0 * NaN (from non-finite inputs at empty pixels) nan_to_num turns into 0.
     color = color * mask.to(color.dtype)

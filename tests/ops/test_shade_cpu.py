@@ -59,6 +59,23 @@ def _torch_path(monkeypatch, *args, **kwargs):
 @pytest.mark.parametrize("method", ["mesh", "splat"])
 def test_compiled_reflection_matches_the_torch_path(monkeypatch, dtype, normal_map, eye,
                                                     options, method):
+    """The default lookup (``env_filter="mip"``): R from the kernel, filtered in torch."""
+    _compare_paths(monkeypatch, dtype, normal_map, eye, options, method)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("options", [{}, {"reflectivity": 0.9, "fresnel": 0.04}],
+                         ids=["mirror", "fresnel"])
+@pytest.mark.parametrize("lookup", [{"env_filter": "point"},
+                                    {"roughness": 0.4, "env_lod_bias": 0.5},
+                                    {"env_filter": "point", "roughness": 0.7}],
+                         ids=["point", "glossy-mip", "glossy-point"])
+def test_compiled_lookups_match_the_torch_path(monkeypatch, dtype, options, lookup):
+    """The point lookup inside the kernel, and glossy (prefiltered) environments."""
+    _compare_paths(monkeypatch, dtype, True, "per_pixel", {**options, **lookup}, "mesh")
+
+
+def _compare_paths(monkeypatch, dtype, normal_map, eye, options, method):
     tex, frame, cam, env = _scene(dtype, normal_map)
     call = fragments.make_call("render", tex, frame, cam, method, "auto", "front", "back")
     choice, _ = render_module._reflect_choice(call, env, None, "torch", "reflect", options)
@@ -102,6 +119,9 @@ def test_what_the_compiled_path_leaves_to_torch():
     with torch.no_grad():
         assert engine(env=ro.CubeMap(faces)) == "compiled"
     assert engine() == "compiled"
+    # every lookup option is the kernel's (point, or mip/glossy filtered after it)
+    assert engine(options={"env_filter": "point", "roughness": 0.3}) == "compiled"
+    assert engine(options={"env_lod_bias": torch.tensor(1.0)}) == "torch"
 
 
 def test_a_gradient_request_takes_the_differentiable_path():

@@ -226,7 +226,9 @@ def test_phong_view_vector_follows_the_eye_mode():
 
 def test_reflect_shading_matches_the_analytic_environment_per_pixel():
     s = make_surface(h=16, w=16, seed=5)
-    got = sh.shade("reflect", s, env=env_map(64))
+    # random normals: neighbouring pixels reflect far apart, so the filtered lookup blurs;
+    # the point lookup is the formula itself
+    got = sh.shade("reflect", s, env=env_map(64), env_filter="point")
     incident = unit(s.position - s.camera_center.view(1, 3, 1, 1))
     r = incident - 2 * (s.normal * incident).sum(1, keepdim=True) * s.normal
     assert (got - smooth_env(r)).abs().max() < 5e-3
@@ -234,11 +236,11 @@ def test_reflect_shading_matches_the_analytic_environment_per_pixel():
 
 def test_reflect_shading_constant_eye_uses_the_view_axis():
     s = make_surface(h=8, w=8, seed=6)
-    got = sh.shade("reflect", s, env=env_map(64), eye="constant")
+    got = sh.shade("reflect", s, env=env_map(64), eye="constant", env_filter="point")
     incident = s.view_axis.view(1, 3, 1, 1)
     r = incident - 2 * (s.normal * incident).sum(1, keepdim=True) * s.normal
     assert (got - smooth_env(r)).abs().max() < 5e-3
-    per_pixel = sh.shade("reflect", s, env=env_map(64), eye="per_pixel")
+    per_pixel = sh.shade("reflect", s, env=env_map(64), eye="per_pixel", env_filter="point")
     assert (got - per_pixel).abs().max() > 1e-2  # the two modes differ for a near camera
 
 
@@ -352,9 +354,21 @@ def test_gradcheck_reflect_to_env_normal_map_and_albedo():
                           camera_center=base.camera_center, view_axis=base.view_axis,
                           displacement=base.displacement, frame=base.frame)
         return sh.shade("reflect", s, env=ro.CubeMap(faces), reflectivity=0.6, lights=sun(),
-                        fresnel=0.1)
+                        fresnel=0.1, env_filter="point")
 
     assert torch.autograd.gradcheck(f, (faces, normal_map, albedo), eps=1e-6, atol=1e-5)
+
+    # the filtered lookup: its level of detail carries no gradient (as on GPUs), so with the
+    # geometry fixed it is differentiable in the environment and the albedo
+    def filtered(faces, albedo):
+        s = SurfaceSample(albedo=albedo, normal=sh.tangent_to_world(normal_map.detach(), frame),
+                          position=base.position, mask=base.mask, coords=base.coords,
+                          camera_center=base.camera_center, view_axis=base.view_axis,
+                          displacement=base.displacement, frame=base.frame)
+        return sh.shade("reflect", s, env=ro.CubeMap(faces), reflectivity=0.6, fresnel=0.1,
+                        roughness=0.5)
+
+    assert torch.autograd.gradcheck(filtered, (faces, albedo), eps=1e-6, atol=1e-5)
 
 
 def test_gradcheck_phong_and_normals_from_displacement():

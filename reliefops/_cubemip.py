@@ -1,0 +1,397 @@
+"""Filtered cube-map lookups: a seamless mip pyramid, level of detail from the footprint of
+the looked-up direction across a pixel, and roughness-prefiltered (glossy) environments.
+
+Convention:
+    Faces are ``(B, 6, C, S, S)`` in the layout of :mod:`reliefops.ops.cubemap`.  Level ``k``
+    of the pyramid has faces of ``S_k = max(1, S // 2^k)`` texels, each the area average of
+    the level above (``F.interpolate(mode="area")``: 2 x 2 texels for even sizes); levels
+    run down to ``1 x 1``, so ``L = floor(log2 S) + 1`` levels.  Every level is sampled
+    through the one-texel ring of :func:`reliefops.ops.cubemap.pad_faces`: bilinear, and
+    continuous across face edges and corners at every level.
+
+    The level of detail of a lookup follows OpenGL's isotropic rule on the selected face:
+    with ``u = sc / |ma|``, ``v = tc / |ma|`` the face coordinates in ``[-1, 1]`` of the
+    direction ``R`` and ``x, y`` the image's column and row,
+
+    ``rho = (S / 2) max(|d(u, v)/dx|, |d(u, v)/dy|)`` (texels of level 0 per pixel) and
+    ``lod = clamp(log2(rho) + bias, 0, L - 1)``.
+
+    The derivatives are one-sided differences of ``R`` between neighbouring pixels (the
+    smaller of the forward and backward one where both neighbours hold a direction, so a
+    crease of the surface does not blur the pixels beside it), differentiated through the
+    face projection of the pixel's own face.  The colour is the linear blend of the two
+    nearest levels (trilinear: ``GL_LINEAR_MIPMAP_LINEAR``).
+
+Edge cases:
+    A pixel with no valid neighbour in a direction takes that derivative as 0 (a lone pixel
+    is looked up at level 0, like a point lookup).  Zero-length or non-finite directions
+    give colour 0 and no gradient, as :func:`reliefops.ops.cubemap.sample_cubemap`.  The
+    level of detail carries no gradient (as on GPUs); the colour's gradient flows to the
+    faces (through every level) and to the directions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from reliefops import _validation as V
+from reliefops._cache import TensorCache
+from reliefops._cubemap import (
+    _major_axis,
+    _sample_broadcast,
+    check_directions,
+    check_faces,
+    face_directions,
+    pad_faces,
+)
+
+__all__ = [
+    "ENV_FILTERS",
+    "mip_levels",
+    "environment_lod",
+    "sample_cubemap_lod",
+    "sample_cubemap_filtered",
+    "phong_exponent",
+    "prefilter_cubemap",
+]
+
+ENV_FILTERS = ("mip", "point")
+
+
+def mip_levels(faces: torch.Tensor) -> list[torch.Tensor]:
+    """The cube map's mip pyramid, level 0 first.
+
+    Args:
+        faces: ``(B, 6, C, S, S)``.
+
+    Returns:
+        ``floor(log2 S) + 1`` tensors ``(B, 6, C, S_k, S_k)``, ``S_k = max(1, S // 2^k)``;
+        level 0 is ``faces`` itself, each further level the area average of the one above.
+
+    Example:
+        >>> [tuple(level.shape[-2:]) for level in mip_levels(torch.rand(1, 6, 3, 8, 8))]
+        [(8, 8), (4, 4), (2, 2), (1, 1)]
+    """
+    faces = check_faces("mip_levels", "faces", faces)
+    B, _, C, S, _ = faces.shape
+    levels = [faces]
+    while levels[-1].shape[-1] > 1:
+        size = levels[-1].shape[-1] // 2
+        flat = levels[-1].reshape(B * 6, C, *levels[-1].shape[-2:])
+        levels.append(F.interpolate(flat, size=(size, size), mode="area")
+                      .reshape(B, 6, C, size, size))
+    return levels
+
+
+class _MipAtlas:
+    """Every level's padded faces in one ``(B, C, H, S + 2)`` image (levels stacked from
+    the top, each level's six faces stacked too), and where each level starts."""
+
+    def __init__(self, faces: torch.Tensor):
+        levels = mip_levels(faces)
+        B, _, C, S, _ = faces.shape
+        width = S + 2
+        blocks, offsets, sizes = [], [], []
+        row = 0
+        for level in levels:
+            size = level.shape[-1]
+            padded = pad_faces(level).permute(0, 2, 1, 3, 4)  # (B, C, 6, P, P)
+            block = padded.reshape(B, C, 6 * (size + 2), size + 2)
+            blocks.append(F.pad(block, (0, width - (size + 2))))
+            offsets.append(row)
+            sizes.append(size)
+            row += 6 * (size + 2)
+        self.image = torch.cat(blocks, dim=2)
+        dtype, device = faces.dtype, faces.device
+        self.offsets = torch.tensor(offsets, dtype=dtype, device=device)
+        self.sizes = torch.tensor(sizes, dtype=dtype, device=device)
+        self.levels = len(levels)
+        self.face_size = S
+
+
+_MIP_CACHE = TensorCache(8)
+
+
+def _mip_atlas(faces: torch.Tensor) -> _MipAtlas:
+    """The atlas of ``faces``, cached (by identity and version) when no gradient is needed:
+    a fixed environment looked up by many renders builds its pyramid once."""
+    if faces.requires_grad and torch.is_grad_enabled():
+        return _MipAtlas(faces)
+    atlas = _MIP_CACHE.get(faces)
+    if atlas is None:
+        atlas = _MIP_CACHE.put(faces, _MipAtlas(faces.detach()))
+    return atlas
+
+
+def _face_derivative(sc, tc, ma, pick, sgn, delta: torch.Tensor) -> torch.Tensor:
+    """``|d(u, v)|`` for a change ``delta`` ``(B, 3, ...)`` of the direction, on the face
+    the direction itself selects (``u = sc / ma``, ``v = tc / ma``; quotient rule)."""
+    pick_x, pick_y, pick_z = pick
+    dx, dy, dz = delta.unbind(1)
+    d_sc = sgn * (pick_z * dx - pick_x * dz) + pick_y * dx
+    d_tc = pick_y * sgn * dz - (1 - pick_y) * dy
+    d_ma = sgn * (pick_x * dx + pick_y * dy + pick_z * dz)
+    inverse = 1.0 / (ma * ma)
+    du = (d_sc * ma - sc * d_ma) * inverse
+    dv = (d_tc * ma - tc * d_ma) * inverse
+    return torch.sqrt(du * du + dv * dv)
+
+
+def environment_lod(directions: torch.Tensor, face_size: int,
+                    valid: torch.Tensor | None = None, bias: float = 0.0) -> torch.Tensor:
+    """Level of detail of each pixel's cube-map lookup, from the footprint of its direction.
+
+    Args:
+        directions: ``(B, 3, h, w)`` directions of an image's pixels (e.g. reflected ones).
+        face_size: ``S``, the level-0 face size of the cube map to be looked up.
+        valid: optional ``(B, 1, h, w)`` bool: pixels holding a direction (e.g. the render's
+            mask); others neither get nor lend a derivative.
+        bias: added to ``log2(rho)`` before the clamp (negative: sharper, e.g.
+            ``-0.5 log2(S)`` for one of ``S`` sub-pixel samples).
+
+    Returns:
+        ``(B, h, w)`` levels in ``[0, floor(log2 S)]`` (float, no gradient): see the module
+        docstring for the equations.
+
+    Example:
+        >>> d = torch.randn(1, 3, 8, 8)
+        >>> lod = environment_lod(d, 16)
+        >>> lod.shape, bool(lod.min() >= 0), bool(lod.max() <= 4)
+        (torch.Size([1, 8, 8]), True, True)
+    """
+    op = "environment_lod"
+    directions = check_directions(op, "directions", directions)
+    if directions.ndim != 4:
+        V.fail(op, "directions", "of shape (B, 3, h, w) (an image of directions)",
+               f"shape {tuple(directions.shape)}")
+    size = V.check_positive_int(op, "face_size", face_size)
+    levels = int(math.floor(math.log2(size))) + 1
+    with torch.no_grad():
+        R = torch.nan_to_num(directions.detach(), nan=0.0, posinf=0.0, neginf=0.0)
+        ok = (R * R).sum(1) > 0
+        if valid is not None:
+            ok = ok & valid[:, 0].to(torch.bool)
+        face, sc, tc, ma = _major_axis(R)
+        pick_x = (face < 2).to(R.dtype)
+        pick_y = ((face >= 2) & (face < 4)).to(R.dtype)
+        pick_z = (face >= 4).to(R.dtype)
+        sgn = 1 - 2 * torch.remainder(face, 2)
+        ma = torch.where(ok, ma, torch.ones_like(ma))
+        pick = (pick_x, pick_y, pick_z)
+        rho = []
+        for dim in (3, 2):  # columns (x), then rows (y)
+            n = R.shape[dim]
+            if n < 2:
+                rho.append(torch.zeros_like(ma))
+                continue
+            step = R.narrow(dim, 1, n - 1) - R.narrow(dim, 0, n - 1)      # R[i+1] - R[i]
+            both = ok.narrow(dim - 1, 1, n - 1) & ok.narrow(dim - 1, 0, n - 1)
+            inf = torch.tensor(math.inf, dtype=R.dtype, device=R.device)
+            # forward difference at i (to i + 1), backward at i (from i - 1)
+            fwd = F.pad(step, (0, 1) if dim == 3 else (0, 0, 0, 1))
+            bwd = F.pad(step, (1, 0) if dim == 3 else (0, 0, 1, 0))
+            fwd_ok = F.pad(both, (0, 1) if dim == 3 else (0, 0, 0, 1))
+            bwd_ok = F.pad(both, (1, 0) if dim == 3 else (0, 0, 1, 0))
+            d_fwd = torch.where(fwd_ok, _face_derivative(sc, tc, ma, pick, sgn, fwd), inf)
+            d_bwd = torch.where(bwd_ok, _face_derivative(sc, tc, ma, pick, sgn, bwd), inf)
+            nearest = torch.minimum(d_fwd, d_bwd)
+            rho.append(torch.where(torch.isinf(nearest), torch.zeros_like(nearest), nearest))
+        footprint = torch.maximum(rho[0], rho[1]) * (size / 2.0)
+        lod = torch.log2(footprint.clamp_min(1e-30)) + float(bias)
+        return lod.clamp(0, levels - 1)
+
+
+def sample_cubemap_lod(faces: torch.Tensor, directions: torch.Tensor,
+                       lod: torch.Tensor) -> torch.Tensor:
+    """Trilinear, seamless lookup of a cube map at a given level of detail.
+
+    Args:
+        faces: ``(B, 6, C, S, S)``.
+        directions: ``(B, 3, ...)`` directions, any length; batch 1 broadcasts against N.
+        lod: ``(B, ...)`` (or broadcasting to it) levels; clamped to ``[0, L - 1]``.  Level
+            0 is :func:`reliefops.ops.cubemap.sample_cubemap`'s bilinear lookup.
+
+    Returns:
+        ``(B, C, ...)``: ``(1 - f) level_k(R) + f level_{k+1}(R)``, ``k = floor(lod)``,
+        ``f = lod - k``; 0 (and no gradient) for zero or non-finite directions.
+
+    Example:
+        >>> faces = torch.rand(1, 6, 3, 8, 8)
+        >>> sample_cubemap_lod(faces, torch.randn(1, 3, 4, 5), torch.full((1, 4, 5), 1.5)).shape
+        torch.Size([1, 3, 4, 5])
+    """
+    op = "sample_cubemap_lod"
+    faces = check_faces(op, "faces", faces)
+    directions = check_directions(op, "directions", directions)
+    lod = V.check_tensor(op, "lod", lod)
+    batch = V.check_batch(op, {"faces": faces.shape[0], "directions": directions.shape[0]})
+    _, _, C, S, _ = faces.shape
+    rest = tuple(directions.shape[2:])
+    try:
+        lod = torch.broadcast_to(lod.detach(), (directions.shape[0], *rest))
+    except RuntimeError:
+        V.fail(op, "lod", f"a tensor broadcasting to {(directions.shape[0], *rest)}",
+               f"shape {tuple(lod.shape)}")
+    if directions.numel() == 0:
+        return faces.new_zeros(batch, C, *rest)
+    atlas = _mip_atlas(faces)
+    directions = directions.to(faces.dtype)
+    finite = torch.isfinite(directions.sum(1))
+    face, sc, tc, ma = _major_axis(torch.nan_to_num(directions, nan=0.0, posinf=0.0,
+                                                    neginf=0.0))
+    valid = (finite & (ma > 0)).to(faces.dtype)
+    inverse = valid / (ma + (1 - valid))
+    s = 0.5 * (sc * inverse + 1)  # in [0, 1] on the face
+    t = 0.5 * (tc * inverse + 1)
+    lod = torch.nan_to_num(lod.to(faces.dtype), nan=0.0).clamp(0, atlas.levels - 1)
+    low = lod.floor()
+    frac = lod - low
+    low_index = low.long()
+    high_index = (low_index + 1).clamp_max(atlas.levels - 1)
+    height, width = atlas.image.shape[-2:]
+
+    def at_level(index):
+        size = atlas.sizes[index]
+        # continuous pixel coordinates (edges at integers) inside the padded face, then
+        # grid_sample's normalised ones (align_corners=False)
+        x = 1 + s * size
+        y = atlas.offsets[index] + face * (size + 2) + 1 + t * size
+        grid = torch.stack([2 * x / width - 1, 2 * y / height - 1], dim=-1)
+        return _sample_broadcast(atlas.image, grid, batch).reshape(batch, C, *rest)
+
+    colour = at_level(low_index)
+    if bool((frac > 0).any()):
+        f = V.broadcast_batch(frac, batch).reshape(batch, 1, *rest)
+        colour = colour + f * (at_level(high_index) - colour)
+    return colour * V.broadcast_batch(valid, batch).reshape(batch, 1, *rest)
+
+
+def sample_cubemap_filtered(faces: torch.Tensor, directions: torch.Tensor,
+                            valid: torch.Tensor | None = None,
+                            bias: float = 0.0) -> torch.Tensor:
+    """A cube map looked up along an image of directions, each pixel filtered over its
+    footprint: :func:`environment_lod` then :func:`sample_cubemap_lod`.
+
+    Args:
+        faces: ``(B, 6, C, S, S)``.
+        directions: ``(B, 3, h, w)``.
+        valid: optional ``(B, 1, h, w)`` bool, the pixels holding a direction.
+        bias: level-of-detail bias (see :func:`environment_lod`).
+
+    Returns:
+        ``(B, C, h, w)``.
+
+    Example:
+        >>> faces = torch.rand(1, 6, 3, 8, 8)
+        >>> sample_cubemap_filtered(faces, torch.randn(1, 3, 4, 5)).shape
+        torch.Size([1, 3, 4, 5])
+    """
+    faces = check_faces("sample_cubemap_filtered", "faces", faces)
+    lod = environment_lod(directions, faces.shape[-1], valid, bias)
+    return sample_cubemap_lod(faces, directions, lod)
+
+
+# -- glossy prefiltering ----------------------------------------------------------------------
+
+def phong_exponent(roughness: float) -> float:
+    """The Phong exponent ``n = 2 / roughness^2 - 2`` of a roughness in ``(0, 1]`` (the
+    Blinn-Phong equivalent of a Beckmann roughness; Walter et al. 2007): roughness 1 is the
+    uniform hemisphere (``n = 0``), smaller is glossier."""
+    return 2.0 / (roughness * roughness) - 2.0
+
+
+def _texel_solid_angles(size: int, dtype, device) -> torch.Tensor:
+    """``(6, S, S)`` solid angle of every texel: ``du dv / (1 + u^2 + v^2)^(3/2)`` at the
+    centre, ``du = dv = 2 / S`` (they sum to ``4 pi`` within 1 % for ``S >= 4``)."""
+    centres = (torch.arange(size, dtype=torch.float64, device=device) + 0.5) / size * 2 - 1
+    v, u = torch.meshgrid(centres, centres, indexing="ij")
+    area = (2.0 / size) ** 2 / (1 + u * u + v * v) ** 1.5
+    return area.expand(6, size, size).to(dtype)
+
+
+_PREFILTER_CACHE = TensorCache(8)
+# The prefilter's matrix of weights is built this many output texels at a time (memory).
+_PREFILTER_CHUNK = 1024
+
+
+def prefilter_cubemap(faces: torch.Tensor, roughness: float,
+                      face_size: int | None = None) -> torch.Tensor:
+    """The environment convolved with a normalised Phong lobe: what a rough mirror reflects.
+
+    Args:
+        faces: ``(B, 6, C, S, S)``.
+        roughness: in ``[0, 1]``; 0 returns ``faces`` unchanged (a mirror).
+        face_size: the result's face size; default: the smallest power-of-two fraction of
+            ``S`` whose texels stay below a third of the lobe's width (never above ``S``).
+
+    Returns:
+        ``(B, 6, C, S', S')``:
+        ``out(e) = sum_j w_j c_j / sum_j w_j``, ``w_j = max(0, e . d_j)^n omega_j`` over the
+        texels ``j`` (directions ``d_j``, solid angles ``omega_j``) of the pyramid level
+        whose face size is ``S'``, ``n = phong_exponent(roughness)``.  For a linear
+        environment ``c(d) = a . d + b`` this is ``a . e (n + 1) / (n + 2) + b`` (the
+        lobe's mean cosine).  Cached per faces tensor and roughness when no gradient is
+        needed.
+
+    Example:
+        >>> faces = torch.ones(1, 6, 3, 8, 8)
+        >>> bool(torch.allclose(prefilter_cubemap(faces, 0.5), torch.ones(1, 6, 3, 8, 8)))
+        True
+    """
+    op = "prefilter_cubemap"
+    faces = check_faces(op, "faces", faces)
+    V.check_unit_float(op, "roughness", roughness)
+    roughness = float(roughness)
+    S = faces.shape[-1]
+    if roughness == 0.0:
+        return faces
+    exponent = phong_exponent(roughness)
+    if face_size is None:
+        # the lobe's angular width ~ 1 / sqrt(n + 1); a face spans pi / 2 over S' texels
+        width = 1.0 / math.sqrt(exponent + 1.0)
+        face_size = S
+        while face_size > 4 and face_size % 2 == 0 and (math.pi / 2) / (face_size // 2) < width / 3:
+            face_size //= 2
+    face_size = V.check_positive_int(op, "face_size", face_size)
+    if face_size > S:
+        V.fail(op, "face_size", f"at most the cube map's face size {S}", repr(face_size))
+    grad = faces.requires_grad and torch.is_grad_enabled()
+    if not grad:
+        hit = _PREFILTER_CACHE.get(faces, (roughness, face_size))
+        if hit is not None:
+            return hit
+    source = faces
+    for level in mip_levels(faces) if not grad else [faces]:
+        source = level
+        if level.shape[-1] <= face_size:
+            break
+    if grad:  # the pyramid with gradients, down to the chosen size
+        while source.shape[-1] > face_size:
+            B, _, C, size, _ = source.shape
+            source = F.interpolate(source.reshape(B * 6, C, size, size),
+                                   size=(size // 2, size // 2), mode="area"
+                                   ).reshape(B, 6, C, size // 2, size // 2)
+    B, _, C, Si, _ = source.shape
+    dtype, device = faces.dtype, faces.device
+    compute = torch.float64 if dtype == torch.float64 else torch.float32
+    d_in = face_directions(Si, dtype=torch.float64, device=device)          # (6, 3, Si, Si)
+    d_in = (d_in / d_in.norm(dim=1, keepdim=True)).permute(0, 2, 3, 1).reshape(-1, 3)
+    omega = _texel_solid_angles(Si, torch.float64, device).reshape(-1)
+    d_out = face_directions(face_size, dtype=torch.float64, device=device)
+    d_out = (d_out / d_out.norm(dim=1, keepdim=True)).permute(0, 2, 3, 1).reshape(-1, 3)
+    values = source.permute(0, 1, 3, 4, 2).reshape(B, -1, C).to(compute)    # (B, 6 Si^2, C)
+    d_in, omega, d_out = d_in.to(compute), omega.to(compute), d_out.to(compute)
+    parts = []
+    for start in range(0, d_out.shape[0], _PREFILTER_CHUNK):
+        cosine = (d_out[start:start + _PREFILTER_CHUNK] @ d_in.T).clamp_min(0)
+        weights = cosine.pow(exponent) * omega if exponent > 0 else (cosine > 0) * omega
+        weights = weights / weights.sum(1, keepdim=True)
+        parts.append(torch.einsum("oi,bic->boc", weights, values))
+    out = torch.cat(parts, dim=1).reshape(B, 6, face_size, face_size, C)
+    out = out.permute(0, 1, 4, 2, 3).to(dtype).contiguous()
+    if not grad:
+        _PREFILTER_CACHE.put(faces, out, (roughness, face_size))
+    return out

@@ -41,7 +41,6 @@ from reliefops import _validation as V
 from reliefops._cache import TensorCache
 from reliefops._cubemap import (
     _major_axis,
-    _sample_broadcast,
     check_directions,
     check_faces,
     face_directions,
@@ -51,8 +50,10 @@ from reliefops._cubemap import (
 __all__ = [
     "ENV_FILTERS",
     "mip_levels",
+    "direction_derivatives",
     "environment_lod",
     "sample_cubemap_lod",
+    "sample_cubemap_grad",
     "sample_cubemap_filtered",
     "phong_exponent",
     "prefilter_cubemap",
@@ -126,35 +127,101 @@ def _mip_atlas(faces: torch.Tensor) -> _MipAtlas:
     return atlas
 
 
-def _face_derivative(sc, tc, ma, pick, sgn, delta: torch.Tensor) -> torch.Tensor:
-    """``|d(u, v)|`` for a change ``delta`` ``(B, 3, ...)`` of the direction, on the face
-    the direction itself selects (``u = sc / ma``, ``v = tc / ma``; quotient rule)."""
-    pick_x, pick_y, pick_z = pick
+def _face_change(R: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """``|d(u, v)|`` ``(B, ...)`` for a change ``delta`` ``(B, 3, ...)`` of the directions
+    ``R``, on the face each direction of ``R`` selects (``u = sc / ma``, ``v = tc / ma``;
+    quotient rule).  0 for a zero ``R``."""
+    face, sc, tc, ma = _major_axis(R)
+    pick_x = (face < 2).to(R.dtype)
+    pick_y = ((face >= 2) & (face < 4)).to(R.dtype)
+    pick_z = (face >= 4).to(R.dtype)
+    sgn = 1 - 2 * torch.remainder(face, 2)
     dx, dy, dz = delta.unbind(1)
     d_sc = sgn * (pick_z * dx - pick_x * dz) + pick_y * dx
     d_tc = pick_y * sgn * dz - (1 - pick_y) * dy
     d_ma = sgn * (pick_x * dx + pick_y * dy + pick_z * dz)
-    inverse = 1.0 / (ma * ma)
+    inverse = torch.where(ma > 0, 1.0 / (ma * ma).clamp_min(1e-300), torch.zeros_like(ma))
     du = (d_sc * ma - sc * d_ma) * inverse
     dv = (d_tc * ma - tc * d_ma) * inverse
     return torch.sqrt(du * du + dv * dv)
 
 
+def _check_direction_image(op: str, directions) -> torch.Tensor:
+    directions = check_directions(op, "directions", directions)
+    if directions.ndim != 4:
+        V.fail(op, "directions", "of shape (B, 3, h, w) (an image of directions)",
+               f"shape {tuple(directions.shape)}")
+    return directions
+
+
+def direction_derivatives(directions: torch.Tensor, valid: torch.Tensor | None = None
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Screen-space derivatives ``(dR/dx, dR/dy)`` of an image of directions.
+
+    Args:
+        directions: ``(B, 3, h, w)``, e.g. the reflected directions of a render's pixels.
+        valid: optional ``(B, 1, h, w)`` bool, the pixels holding a direction; the others
+            neither get nor lend a difference.
+
+    Returns:
+        Two ``(B, 3, h, w)`` tensors (no gradient).  Along each image axis: the forward
+        difference ``R[i + 1] - R[i]`` or the backward one ``R[i] - R[i - 1]``, whichever
+        moves the face coordinates less (where both neighbours are valid; the one that is,
+        else 0).  Taking the smaller keeps a crease of the surface (where the directions
+        jump) from widening the footprint of the pixels beside it.
+
+    Example:
+        >>> d = torch.randn(1, 3, 4, 5)
+        >>> [tuple(x.shape) for x in direction_derivatives(d)]
+        [(1, 3, 4, 5), (1, 3, 4, 5)]
+    """
+    op = "direction_derivatives"
+    directions = _check_direction_image(op, directions)
+    with torch.no_grad():
+        R = torch.nan_to_num(directions.detach(), nan=0.0, posinf=0.0, neginf=0.0)
+        ok = (R * R).sum(1, keepdim=True) > 0
+        if valid is not None:
+            ok = ok & valid.to(torch.bool)
+        out = []
+        for dim in (3, 2):  # columns (x), then rows (y)
+            n = R.shape[dim]
+            if n < 2:
+                out.append(torch.zeros_like(R))
+                continue
+            step = R.narrow(dim, 1, n - 1) - R.narrow(dim, 0, n - 1)      # R[i+1] - R[i]
+            both = ok.narrow(dim, 1, n - 1) & ok.narrow(dim, 0, n - 1)
+            after = (0, 1) if dim == 3 else (0, 0, 0, 1)
+            before = (1, 0) if dim == 3 else (0, 0, 1, 0)
+            fwd, bwd = F.pad(step, after), F.pad(step, before)
+            fwd_ok, bwd_ok = F.pad(both, after), F.pad(both, before)
+            inf = torch.tensor(math.inf, dtype=R.dtype, device=R.device)
+            change_fwd = torch.where(fwd_ok[:, 0], _face_change(R, fwd), inf)
+            change_bwd = torch.where(bwd_ok[:, 0], _face_change(R, bwd), inf)
+            use_fwd = (change_fwd <= change_bwd) & fwd_ok[:, 0]
+            use_bwd = ~use_fwd & bwd_ok[:, 0]
+            out.append(fwd * use_fwd[:, None] + bwd * use_bwd[:, None])
+        return out[0], out[1]
+
+
+def _footprints(R, dRdx, dRdy, size: int):
+    """Texels of level 0 per pixel along x and along y (``(S / 2) |d(u, v)|``)."""
+    return _face_change(R, dRdx) * (size / 2.0), _face_change(R, dRdy) * (size / 2.0)
+
+
 def environment_lod(directions: torch.Tensor, face_size: int,
                     valid: torch.Tensor | None = None, bias: float = 0.0) -> torch.Tensor:
-    """Level of detail of each pixel's cube-map lookup, from the footprint of its direction.
+    """Isotropic level of detail of each pixel's cube-map lookup (OpenGL's rule).
 
     Args:
         directions: ``(B, 3, h, w)`` directions of an image's pixels (e.g. reflected ones).
         face_size: ``S``, the level-0 face size of the cube map to be looked up.
-        valid: optional ``(B, 1, h, w)`` bool: pixels holding a direction (e.g. the render's
-            mask); others neither get nor lend a derivative.
-        bias: added to ``log2(rho)`` before the clamp (negative: sharper, e.g.
-            ``-0.5 log2(S)`` for one of ``S`` sub-pixel samples).
+        valid: optional ``(B, 1, h, w)`` bool: pixels holding a direction (see
+            :func:`direction_derivatives`).
+        bias: added to ``log2(rho)`` before the clamp (negative: sharper).
 
     Returns:
-        ``(B, h, w)`` levels in ``[0, floor(log2 S)]`` (float, no gradient): see the module
-        docstring for the equations.
+        ``(B, h, w)`` levels ``clamp(log2(max(rho_x, rho_y)) + bias, 0, floor(log2 S))``
+        (float, no gradient); see the module docstring.
 
     Example:
         >>> d = torch.randn(1, 3, 8, 8)
@@ -163,45 +230,82 @@ def environment_lod(directions: torch.Tensor, face_size: int,
         (torch.Size([1, 8, 8]), True, True)
     """
     op = "environment_lod"
-    directions = check_directions(op, "directions", directions)
-    if directions.ndim != 4:
-        V.fail(op, "directions", "of shape (B, 3, h, w) (an image of directions)",
-               f"shape {tuple(directions.shape)}")
+    directions = _check_direction_image(op, directions)
     size = V.check_positive_int(op, "face_size", face_size)
     levels = int(math.floor(math.log2(size))) + 1
     with torch.no_grad():
         R = torch.nan_to_num(directions.detach(), nan=0.0, posinf=0.0, neginf=0.0)
-        ok = (R * R).sum(1) > 0
-        if valid is not None:
-            ok = ok & valid[:, 0].to(torch.bool)
-        face, sc, tc, ma = _major_axis(R)
-        pick_x = (face < 2).to(R.dtype)
-        pick_y = ((face >= 2) & (face < 4)).to(R.dtype)
-        pick_z = (face >= 4).to(R.dtype)
-        sgn = 1 - 2 * torch.remainder(face, 2)
-        ma = torch.where(ok, ma, torch.ones_like(ma))
-        pick = (pick_x, pick_y, pick_z)
-        rho = []
-        for dim in (3, 2):  # columns (x), then rows (y)
-            n = R.shape[dim]
-            if n < 2:
-                rho.append(torch.zeros_like(ma))
-                continue
-            step = R.narrow(dim, 1, n - 1) - R.narrow(dim, 0, n - 1)      # R[i+1] - R[i]
-            both = ok.narrow(dim - 1, 1, n - 1) & ok.narrow(dim - 1, 0, n - 1)
-            inf = torch.tensor(math.inf, dtype=R.dtype, device=R.device)
-            # forward difference at i (to i + 1), backward at i (from i - 1)
-            fwd = F.pad(step, (0, 1) if dim == 3 else (0, 0, 0, 1))
-            bwd = F.pad(step, (1, 0) if dim == 3 else (0, 0, 1, 0))
-            fwd_ok = F.pad(both, (0, 1) if dim == 3 else (0, 0, 0, 1))
-            bwd_ok = F.pad(both, (1, 0) if dim == 3 else (0, 0, 1, 0))
-            d_fwd = torch.where(fwd_ok, _face_derivative(sc, tc, ma, pick, sgn, fwd), inf)
-            d_bwd = torch.where(bwd_ok, _face_derivative(sc, tc, ma, pick, sgn, bwd), inf)
-            nearest = torch.minimum(d_fwd, d_bwd)
-            rho.append(torch.where(torch.isinf(nearest), torch.zeros_like(nearest), nearest))
-        footprint = torch.maximum(rho[0], rho[1]) * (size / 2.0)
+        rho_x, rho_y = _footprints(R, *direction_derivatives(R, valid), size)
+        footprint = torch.maximum(rho_x, rho_y)
         lod = torch.log2(footprint.clamp_min(1e-30)) + float(bias)
         return lod.clamp(0, levels - 1)
+
+
+class _Points:
+    """Directions flattened to a list of points, with the atlas of every batch item stacked
+    into one image (item ``b``'s rows follow item ``b - 1``'s), so that any subset of points
+    is one ``grid_sample`` call."""
+
+    def __init__(self, faces: torch.Tensor, directions: torch.Tensor, batch: int):
+        self.atlas = _mip_atlas(faces)
+        image = self.atlas.image                                          # (Bf, C, H, W)
+        self.channels = image.shape[1]
+        self.height = image.shape[2]
+        self.stacked = image.transpose(0, 1).reshape(1, self.channels, -1, image.shape[3])
+        self.rest = tuple(directions.shape[2:])
+        points = math.prod(self.rest)
+        d = directions.to(faces.dtype).expand(batch, 3, *self.rest)
+        self.R = d.reshape(batch, 3, points).transpose(1, 2).reshape(-1, 3)  # (N, 3)
+        item = torch.arange(batch, device=faces.device).repeat_interleave(points)
+        self.item = item.to(faces.dtype) if faces.shape[0] > 1 else torch.zeros_like(
+            item, dtype=faces.dtype)
+        self.batch = batch
+
+    def lookup(self, R: torch.Tensor, lod: torch.Tensor, index=None) -> torch.Tensor:
+        """Trilinear colours ``(n, C)`` along ``R`` ``(n, 3)`` at levels ``lod`` ``(n,)``
+        (``index``: which of the points they are, for their batch item; default all)."""
+        atlas = self.atlas
+        finite = torch.isfinite(R.sum(1))
+        face, sc, tc, ma = _major_axis(torch.nan_to_num(R, nan=0.0, posinf=0.0,
+                                                        neginf=0.0)[..., None])
+        face, sc, tc, ma = face[:, 0], sc[:, 0], tc[:, 0], ma[:, 0]
+        valid = (finite & (ma > 0)).to(R.dtype)
+        inverse = valid / (ma + (1 - valid))
+        s = 0.5 * (sc * inverse + 1)
+        t = 0.5 * (tc * inverse + 1)
+        item = self.item if index is None else self.item[index]
+        lod = torch.nan_to_num(lod, nan=0.0).clamp(0, atlas.levels - 1)
+        low = lod.floor()
+        frac = (lod - low)[:, None]
+        low_index = low.long()
+        width = self.stacked.shape[-1]
+        total = self.stacked.shape[-2]
+
+        def at_level(level):
+            size = atlas.sizes[level]
+            # continuous pixel coordinates (edges at integers) inside the padded face, then
+            # grid_sample's normalised ones (align_corners=False)
+            x = 1 + s * size
+            y = item * self.height + atlas.offsets[level] + face * (size + 2) + 1 + t * size
+            grid = torch.stack([2 * x / width - 1, 2 * y / total - 1], dim=-1)
+            out = F.grid_sample(self.stacked, grid.view(1, -1, 1, 2), mode="bilinear",
+                                padding_mode="border", align_corners=False)
+            return out.view(self.channels, -1).T                           # (n, C)
+
+        colour = at_level(low_index)
+        if bool((frac > 0).any()):
+            high_index = (low_index + 1).clamp_max(atlas.levels - 1)
+            colour = colour + frac * (at_level(high_index) - colour)
+        return colour * valid[:, None]
+
+    def image(self, colours: torch.Tensor) -> torch.Tensor:
+        """``(N, C)`` -> ``(B, C, ...)``."""
+        return colours.reshape(self.batch, -1, self.channels).transpose(1, 2).reshape(
+            self.batch, self.channels, *self.rest)
+
+
+def _batch_of(op, faces, directions):
+    return V.check_batch(op, {"faces": faces.shape[0], "directions": directions.shape[0]})
 
 
 def sample_cubemap_lod(faces: torch.Tensor, directions: torch.Tensor,
@@ -227,59 +331,109 @@ def sample_cubemap_lod(faces: torch.Tensor, directions: torch.Tensor,
     faces = check_faces(op, "faces", faces)
     directions = check_directions(op, "directions", directions)
     lod = V.check_tensor(op, "lod", lod)
-    batch = V.check_batch(op, {"faces": faces.shape[0], "directions": directions.shape[0]})
-    _, _, C, S, _ = faces.shape
+    batch = _batch_of(op, faces, directions)
     rest = tuple(directions.shape[2:])
     try:
-        lod = torch.broadcast_to(lod.detach(), (directions.shape[0], *rest))
+        lod = torch.broadcast_to(lod.detach(), (batch, *rest))
     except RuntimeError:
-        V.fail(op, "lod", f"a tensor broadcasting to {(directions.shape[0], *rest)}",
+        V.fail(op, "lod", f"a tensor broadcasting to {(batch, *rest)}",
                f"shape {tuple(lod.shape)}")
-    if directions.numel() == 0:
-        return faces.new_zeros(batch, C, *rest)
-    atlas = _mip_atlas(faces)
-    directions = directions.to(faces.dtype)
-    finite = torch.isfinite(directions.sum(1))
-    face, sc, tc, ma = _major_axis(torch.nan_to_num(directions, nan=0.0, posinf=0.0,
-                                                    neginf=0.0))
-    valid = (finite & (ma > 0)).to(faces.dtype)
-    inverse = valid / (ma + (1 - valid))
-    s = 0.5 * (sc * inverse + 1)  # in [0, 1] on the face
-    t = 0.5 * (tc * inverse + 1)
-    lod = torch.nan_to_num(lod.to(faces.dtype), nan=0.0).clamp(0, atlas.levels - 1)
-    low = lod.floor()
-    frac = lod - low
-    low_index = low.long()
-    high_index = (low_index + 1).clamp_max(atlas.levels - 1)
-    height, width = atlas.image.shape[-2:]
+    if batch == 0 or directions.numel() == 0:
+        return faces.new_zeros(batch, faces.shape[2], *rest)
+    points = _Points(faces, directions, batch)
+    return points.image(points.lookup(points.R, lod.reshape(-1).to(faces.dtype)))
 
-    def at_level(index):
-        size = atlas.sizes[index]
-        # continuous pixel coordinates (edges at integers) inside the padded face, then
-        # grid_sample's normalised ones (align_corners=False)
-        x = 1 + s * size
-        y = atlas.offsets[index] + face * (size + 2) + 1 + t * size
-        grid = torch.stack([2 * x / width - 1, 2 * y / height - 1], dim=-1)
-        return _sample_broadcast(atlas.image, grid, batch).reshape(batch, C, *rest)
 
-    colour = at_level(low_index)
-    if bool((frac > 0).any()):
-        f = V.broadcast_batch(frac, batch).reshape(batch, 1, *rest)
-        colour = colour + f * (at_level(high_index) - colour)
-    return colour * V.broadcast_batch(valid, batch).reshape(batch, 1, *rest)
+def sample_cubemap_grad(faces: torch.Tensor, directions: torch.Tensor, dRdx: torch.Tensor,
+                        dRdy: torch.Tensor, bias: float = 0.0,
+                        max_anisotropy: int = 8) -> torch.Tensor:
+    """Anisotropic, seamless lookup of a cube map with explicit derivatives (GLSL
+    ``textureGrad`` with anisotropic filtering).
+
+    Args:
+        faces: ``(B, 6, C, S, S)``.
+        directions: ``(B, 3, ...)`` directions ``R``; batch 1 broadcasts against N.
+        dRdx, dRdy: the change of ``R`` across the footprint's two sides (a pixel's
+            ``dR/dx`` and ``dR/dy``), shaped like ``directions``.
+        bias: level-of-detail bias: the derivatives are scaled by ``2^bias`` (the level
+            moves by ``bias``, the anisotropic spread shrinks or grows with it).
+        max_anisotropy: 1 (isotropic trilinear) to 16; a power of two.
+
+    Returns:
+        ``(B, C, ...)``.  With ``rho_x, rho_y`` the footprint's sides in level-0 texels
+        (module docstring), ``major``/``minor`` the longer/shorter: ``N = min(2^ceil(log2
+        (major / minor)), max_anisotropy)`` trilinear lookups at ``lod = log2(major / N)``
+        along ``R + ((k + 1/2) / N - 1/2) dR_major``, ``k < N``, averaged (the
+        footprint assembly of GPU anisotropic filtering).  Gradients flow to the faces and
+        to ``directions`` (not through the derivatives or the level of detail).
+
+    Example:
+        >>> faces = torch.rand(1, 6, 3, 8, 8)
+        >>> d = torch.randn(1, 3, 4, 5)
+        >>> sample_cubemap_grad(faces, d, 0.1 * torch.randn(1, 3, 4, 5),
+        ...                     torch.zeros(1, 3, 4, 5)).shape
+        torch.Size([1, 3, 4, 5])
+    """
+    op = "sample_cubemap_grad"
+    faces = check_faces(op, "faces", faces)
+    directions = check_directions(op, "directions", directions)
+    for arg, value in (("dRdx", dRdx), ("dRdy", dRdy)):
+        value = check_directions(op, arg, value)
+        if value.shape[2:] != directions.shape[2:]:
+            V.fail(op, arg, f"shaped like directions {tuple(directions.shape)}",
+                   f"shape {tuple(value.shape)}")
+    if max_anisotropy not in (1, 2, 4, 8, 16):
+        V.fail(op, "max_anisotropy", "one of 1, 2, 4, 8, 16", repr(max_anisotropy))
+    bias = V.check_finite_float(op, "bias", bias)
+    batch = _batch_of(op, faces, directions)
+    rest = tuple(directions.shape[2:])
+    if batch == 0 or directions.numel() == 0:
+        return faces.new_zeros(batch, faces.shape[2], *rest)
+    points = _Points(faces, directions, batch)
+    size = faces.shape[-1]
+    with torch.no_grad():
+        def flat(x):
+            x = x.detach().to(faces.dtype).expand(batch, 3, *rest)
+            return x.reshape(batch, 3, -1).transpose(1, 2).reshape(-1, 3)
+        R0 = torch.nan_to_num(points.R.detach(), nan=0.0, posinf=0.0, neginf=0.0)
+        # the bias scales the footprint itself: the level and the anisotropic spread
+        scale = 2.0 ** bias
+        dx, dy = flat(dRdx) * scale, flat(dRdy) * scale
+        rho_x, rho_y = _footprints(R0[..., None], dx[..., None], dy[..., None], size)
+        rho_x, rho_y = rho_x[:, 0], rho_y[:, 0]
+        x_major = rho_x >= rho_y
+        major = torch.where(x_major, rho_x, rho_y)
+        minor = torch.where(x_major, rho_y, rho_x)
+        axis = torch.where(x_major[:, None], dx, dy)
+        ratio = major / minor.clamp_min(1e-30)
+        count = torch.exp2(torch.ceil(torch.log2(ratio.clamp(1, max_anisotropy))))
+        count = torch.where(major > 0, count, torch.ones_like(count))
+        lod = torch.log2((major / count).clamp_min(1e-30))
+    total = None
+    for k in range(int(count.max()) if count.numel() else 1):
+        index = None if k == 0 else torch.nonzero(count > k)[:, 0]
+        n = count if index is None else count[index]
+        offset = ((k + 0.5) / n - 0.5)[:, None]
+        R = points.R if index is None else points.R[index]
+        step = axis if index is None else axis[index]
+        colour = points.lookup(R + offset * step, lod if index is None else lod[index],
+                               index) / n[:, None]
+        total = colour if total is None else total.index_add(0, index, colour)
+    return points.image(total)
 
 
 def sample_cubemap_filtered(faces: torch.Tensor, directions: torch.Tensor,
-                            valid: torch.Tensor | None = None,
-                            bias: float = 0.0) -> torch.Tensor:
+                            valid: torch.Tensor | None = None, bias: float = 0.0,
+                            max_anisotropy: int = 8) -> torch.Tensor:
     """A cube map looked up along an image of directions, each pixel filtered over its
-    footprint: :func:`environment_lod` then :func:`sample_cubemap_lod`.
+    footprint: :func:`direction_derivatives` then :func:`sample_cubemap_grad`.
 
     Args:
         faces: ``(B, 6, C, S, S)``.
         directions: ``(B, 3, h, w)``.
         valid: optional ``(B, 1, h, w)`` bool, the pixels holding a direction.
-        bias: level-of-detail bias (see :func:`environment_lod`).
+        bias: level-of-detail bias.
+        max_anisotropy: see :func:`sample_cubemap_grad`.
 
     Returns:
         ``(B, C, h, w)``.
@@ -289,9 +443,11 @@ def sample_cubemap_filtered(faces: torch.Tensor, directions: torch.Tensor,
         >>> sample_cubemap_filtered(faces, torch.randn(1, 3, 4, 5)).shape
         torch.Size([1, 3, 4, 5])
     """
-    faces = check_faces("sample_cubemap_filtered", "faces", faces)
-    lod = environment_lod(directions, faces.shape[-1], valid, bias)
-    return sample_cubemap_lod(faces, directions, lod)
+    op = "sample_cubemap_filtered"
+    faces = check_faces(op, "faces", faces)
+    directions = _check_direction_image(op, directions)
+    dRdx, dRdy = direction_derivatives(directions, valid)
+    return sample_cubemap_grad(faces, directions, dRdx, dRdy, bias, max_anisotropy)
 
 
 # -- glossy prefiltering ----------------------------------------------------------------------

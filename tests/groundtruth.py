@@ -530,3 +530,88 @@ def supersampled(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, n: int = 8
                    cam.size)
     truth = raymarch(tex.to(torch.float64), frame.to(torch.float64), views)
     return truth.color.mean(0, keepdim=True), truth.mask.double().mean(0, keepdim=True)
+
+
+def reflection_supersampled(tex: ReliefTexture, frame: ReliefFrame, cam: Camera,
+                            environment, n: int = 8, roughness_lobe=None
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The box-filtered truth of a mirror reflection: :func:`raymarch` at ``n x n`` ordered
+    sub-pixel positions of every pixel; at each hit the shading normal (``tex.normal``, a
+    tangent-frame normal map, bilinear and border-clamped at the hit, turned into the world
+    by the unit frame axes, ``normalize(x T + y B + z N)``), the mirror direction
+    ``R = I - 2 (N . I) N`` of the ray direction ``I``, and ``environment(R)``; averaged.
+
+    Args:
+        environment: the analytic environment, a function of unit directions ``(P, 3)``
+            float64 -> colours ``(P, C)``.
+        roughness_lobe: optional ``(K, 3)`` unit directions and ``(K,)`` weights
+            ``(directions, weights)`` about ``+z``: each sub-sample's colour is then the
+            weighted sum of ``environment`` over the lobe turned to ``R`` (a glossy truth).
+
+    Returns:
+        ``(color (1, C, h, w), coverage (1, 1, h, w))`` as :func:`supersampled`.  Float64.
+    """
+    if tex.normal is None:
+        raise ValueError("reflection_supersampled: `tex` needs a normal map, but got None")
+    offsets = torch.tensor([((j + 0.5) / n - 0.5, (i + 0.5) / n - 0.5)
+                            for i in range(n) for j in range(n)], dtype=torch.float64)
+    K = cam.K.double()[:1].expand(n * n, 3, 3).clone()
+    K[:, 0, 2] -= offsets[:, 0]
+    K[:, 1, 2] -= offsets[:, 1]
+    views = Camera(K, cam.R.double()[:1].expand(n * n, 3, 3), cam.t.double()[:1].expand(n * n, 3),
+                   cam.size)
+    tex64, frame64 = tex.to(torch.float64), frame.to(torch.float64)
+    truth = raymarch(tex64, frame64, views)
+    height, width = tex.size
+    coords = torch.nan_to_num(truth.coords)                               # (V, 2, h, w)
+    grid = torch.stack([2 * coords[:, 0] / width - 1, 2 * coords[:, 1] / height - 1], -1)
+    normal_tangent = F.grid_sample(tex64.normal.expand(n * n, -1, -1, -1), grid,
+                                   mode="bilinear", padding_mode="border", align_corners=False)
+    axes = [getattr(frame64, name)[0] for name in ("u_axis", "v_axis", "height")]
+    axes = [a / a.norm() for a in axes]
+    normal = sum(normal_tangent[:, k:k + 1] * axes[k].view(1, 3, 1, 1) for k in range(3))
+    normal = normal / normal.norm(dim=1, keepdim=True).clamp_min(1e-300)
+    incident = truth.direction
+    R = incident - 2 * (normal * incident).sum(1, keepdim=True) * normal  # (V, 3, h, w)
+    R = R / R.norm(dim=1, keepdim=True).clamp_min(1e-300)
+    points = R.permute(0, 2, 3, 1).reshape(-1, 3)
+    if roughness_lobe is None:
+        colours = environment(points)
+    else:
+        lobe, weights = roughness_lobe
+        colours = _lobe_average(environment, points, lobe, weights)
+    colours = colours.reshape(n * n, *R.shape[2:], -1).permute(0, 3, 1, 2)
+    colours = torch.where(truth.mask, colours, torch.zeros_like(colours))
+    return colours.mean(0, keepdim=True), truth.mask.double().mean(0, keepdim=True)
+
+
+def _lobe_average(environment, directions: torch.Tensor, lobe: torch.Tensor,
+                  weights: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
+    """``sum_k w_k environment(M(d) l_k)`` for every unit direction ``d`` ``(P, 3)``, ``M(d)``
+    a rotation taking ``+z`` to ``d`` (any one: the lobe is symmetric about its axis)."""
+    out = []
+    for start in range(0, directions.shape[0], chunk):
+        d = directions[start:start + chunk]
+        helper = torch.where(d[:, 2:3].abs() < 0.9, torch.tensor([[0.0, 0, 1]]),
+                             torch.tensor([[1.0, 0, 0]])).to(d)
+        x = torch.linalg.cross(helper, d)
+        x = x / x.norm(dim=1, keepdim=True)
+        y = torch.linalg.cross(d, x)
+        frame = torch.stack([x, y, d], dim=2)                              # (p, 3, 3)
+        turned = torch.einsum("pij,kj->pki", frame, lobe)                  # (p, K, 3)
+        values = environment(turned.reshape(-1, 3)).reshape(d.shape[0], lobe.shape[0], -1)
+        out.append((values * weights.view(1, -1, 1)).sum(1))
+    return torch.cat(out)
+
+
+def phong_lobe(exponent: float, count: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+    """Quadrature of the normalised Phong lobe ``cos^n`` about ``+z`` on the hemisphere:
+    ``count`` Fibonacci-spiral directions of equal solid angle and their weights
+    ``cos^n / sum cos^n`` (directions ``(K, 3)``, weights ``(K,)``, float64)."""
+    k = torch.arange(count, dtype=torch.float64) + 0.5
+    z = 1 - k / count                      # uniform in cos on the hemisphere: equal areas
+    phi = k * math.pi * (3 - math.sqrt(5))
+    r = torch.sqrt(1 - z * z)
+    lobe = torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=1)
+    weights = z ** exponent
+    return lobe, weights / weights.sum()

@@ -41,6 +41,7 @@ __all__ = [
     "rotation",
     "psnr",
     "iou",
+    "speckle_count",
     "depth_relative_error",
     "compare",
 ]
@@ -344,6 +345,20 @@ def psnr(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor, peak: float = 1.0
     count = m.sum(dim=(1, 2, 3)) * a.shape[1]
     mse = err / count
     return 10 * torch.log10(peak**2 / mse)
+
+
+def speckle_count(image: torch.Tensor, mask: torch.Tensor, threshold: float = 0.25
+                  ) -> torch.Tensor:
+    """Per-view count ``(B,)`` of speckles: pixels of ``image`` ``(B, C, h, w)`` differing
+    from the median of their 3 x 3 neighbourhood by more than ``threshold`` (in any channel),
+    counted where the whole neighbourhood lies inside ``mask`` ``(B, 1, h, w)`` (silhouettes
+    are the coverage's business, not the shading's)."""
+    B, C, h, w = image.shape
+    patches = F.unfold(image.double().reshape(B * C, 1, h, w), 3, padding=1)
+    median = patches.reshape(B, C, 9, h, w).median(2).values
+    off = (image.double() - median).abs().amax(1, keepdim=True) > threshold
+    inside = F.max_pool2d((~mask.bool()).double(), 3, stride=1, padding=1) == 0
+    return (off & inside).sum(dim=(1, 2, 3))
 
 
 def iou(m1: torch.Tensor, m2: torch.Tensor) -> torch.Tensor:

@@ -8,10 +8,15 @@ box-filters.  The renders look up a cube map sampled from the same analytic envi
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
+from environments import (
+    bumpy_mirror,
+    checker_environment,
+    cube_of,
+    mirror_sphere,
+    star_environment,
+)
 from groundtruth import phong_lobe, reflection_supersampled
 from scenes import orbit_camera, psnr, speckle_count
 
@@ -19,67 +24,6 @@ import reliefops as ro
 from reliefops.ops import cubemap as cm
 
 F64 = torch.float64
-
-
-def checker_environment(directions: torch.Tensor) -> torch.Tensor:
-    """A high-contrast, smooth-edged checker in longitude and latitude ``(P, 3) -> (P, 3)``:
-    ten cells per half turn."""
-    d = directions / directions.norm(dim=-1, keepdim=True)
-    longitude = torch.atan2(d[:, 0], d[:, 2])
-    latitude = torch.asin(d[:, 1].clamp(-1, 1))
-    value = 0.5 + 0.45 * torch.tanh(4 * torch.sin(10 * longitude) * torch.sin(10 * latitude))
-    return torch.stack([value, 0.2 + 0.6 * value, 1 - 0.9 * value], dim=1)
-
-
-_STARS = 200
-
-
-def star_environment(directions: torch.Tensor) -> torch.Tensor:
-    """A dim sky with 200 small bright stars (Gaussian spots of 1.2 degrees on a Fibonacci
-    sphere) ``(P, 3) -> (P, 3)``: what a curved mirror turns into single-pixel speckles when
-    each pixel looks up one direction."""
-    d = directions / directions.norm(dim=-1, keepdim=True)
-    k = torch.arange(_STARS, dtype=F64) + 0.5
-    z = 1 - 2 * k / _STARS
-    phi = k * math.pi * (3 - math.sqrt(5))
-    r = torch.sqrt(1 - z * z)
-    centres = torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=1)
-    width = 1 - math.cos(math.radians(1.2))
-    spots = torch.cat([torch.exp((chunk @ centres.T - 1) / width).sum(1)
-                       for chunk in d.split(65536)]).clamp(0, 1)
-    value = 0.25 + 0.15 * d[:, 1] + 0.75 * spots
-    return torch.stack([value, value, 0.9 * value + 0.1], dim=1)
-
-
-def cube_of(environment, size: int) -> ro.CubeMap:
-    directions = cm.face_directions(size, dtype=F64)               # (6, 3, S, S)
-    points = directions.permute(0, 2, 3, 1).reshape(-1, 3)
-    colours = environment(points).reshape(6, size, size, -1).permute(0, 3, 1, 2)
-    return ro.CubeMap(colours[None].contiguous())
-
-
-def bumpy_mirror(size: int = 48):
-    """Smooth Gaussian bumps with their exact normal map (tangent frame)."""
-    coords = (torch.arange(size, dtype=F64) + 0.5) / size
-    y, x = torch.meshgrid(coords, coords, indexing="ij")
-    height_scale = 0.25
-    displacement = torch.zeros_like(x)
-    d_dx = torch.zeros_like(x)
-    d_dy = torch.zeros_like(x)
-    for cx, cy, sigma, amp in [(0.3, 0.35, 0.12, 0.9), (0.7, 0.3, 0.08, 0.7),
-                               (0.55, 0.7, 0.15, 0.8), (0.2, 0.8, 0.07, 0.5)]:
-        g = amp * torch.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * sigma ** 2))
-        displacement = displacement + g
-        d_dx = d_dx - g * (x - cx) / sigma ** 2
-        d_dy = d_dy - g * (y - cy) / sigma ** 2
-    # X = x u + y v + d h with unit u, v and |h| = height_scale: n ~ (-s d_x, -s d_y, 1)
-    normal = torch.stack([-height_scale * d_dx, -height_scale * d_dy, torch.ones_like(x)])
-    normal = normal / normal.norm(dim=0, keepdim=True)
-    color = torch.full((1, 3, size, size), 0.5, dtype=F64)
-    tex = ro.ReliefTexture(color, displacement.clamp(0, 1)[None, None], normal=normal[None])
-    frame = ro.ReliefFrame.from_quad(torch.zeros(3, dtype=F64), (1.0, 1.0),
-                                     height_scale=height_scale)
-    return tex, frame
 
 
 @pytest.fixture(scope="module")
@@ -159,3 +103,49 @@ def test_glossy_reflections_match_the_lobe_integrated_truth(mirror_scene):
     figure = float(psnr(glossy.color, truth, inside)[0])
     assert figure > 35.0, figure
     assert figure > float(psnr(mirror.color, truth, inside)[0]) + 10.0
+
+
+def test_filtered_lookups_against_openimageio_texture_system(tmp_path):
+    """OpenImageIO's ``TextureSystem.environment`` (lat-long, mip-mapped by ``make_texture``,
+    given the same R, dR/dx, dR/dy) and the filtered cube-map lookup, both against the
+    box-filtered truth of a mirror sphere in an analytic checker."""
+    oiio = pytest.importorskip("OpenImageIO")
+    height = 128
+    s = ((torch.arange(2 * height, dtype=F64) + 0.5) / (2 * height))[None].expand(height, -1)
+    t = ((torch.arange(height, dtype=F64) + 0.5) / height)[:, None].expand(-1, 2 * height)
+    directions = cm.latlong_to_direction(s.reshape(1, -1), t.reshape(1, -1))  # (1, 3, P)
+    latlong = checker_environment(directions[0].T).T.reshape(1, 3, height, 2 * height)
+    latlong = latlong.float().double()  # what the float32 file holds
+    path = str(tmp_path / "env.exr")
+    pixels = latlong[0].permute(1, 2, 0).float().numpy()
+    assert oiio.ImageBufAlgo.make_texture(oiio.MakeTxEnvLatl, oiio.ImageBuf(pixels), path,
+                                          oiio.ImageSpec()), oiio.geterror()
+
+    size, focal = 64, 80.0
+    sub, sub_hits = mirror_sphere(size, 8, focal)
+    values = checker_environment(sub.permute(0, 2, 3, 1).reshape(-1, 3))
+    values = values.reshape(64, size, size, 3).permute(0, 3, 1, 2) * sub_hits
+    truth = values.mean(0, keepdim=True)
+    centre, hit = mirror_sphere(size, 1, focal)
+    inside = (sub_hits.all(0, keepdim=True) & hit)
+    cube = ro.CubeMap.from_latlong(latlong, 64)
+    ours = cm.sample_cubemap_filtered(cube.faces, centre, hit)
+    point = cm.sample_cubemap(cube.faces, centre)
+    dRdx, dRdy = cm.direction_derivatives(centre, hit)
+
+    system = oiio.TextureSystem()
+    options = oiio.TextureOpt()
+    options.interpmode = oiio.InterpMode.Bilinear
+    theirs = torch.zeros_like(ours)
+    for row, col in torch.nonzero(inside[0, 0]).tolist():
+        theirs[0, :, row, col] = torch.tensor(system.environment(
+            path, options, centre[0, :, row, col].tolist(), dRdx[0, :, row, col].tolist(),
+            dRdy[0, :, row, col].tolist(), 3), dtype=F64)
+    figures = {name: float(psnr(image, truth, inside)[0])
+               for name, image in (("ours", ours), ("oiio", theirs), ("point", point))}
+    agreement = float(psnr(ours, theirs, inside)[0])
+    # both filters remove the minified checker's aliasing; ours is the closer to the box
+    # filter (OpenImageIO's filter is wider), and the two agree on what they keep
+    assert figures["ours"] > figures["point"] + 4.0, figures
+    assert figures["ours"] >= figures["oiio"], figures
+    assert agreement > 20.0, (agreement, figures)

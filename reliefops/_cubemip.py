@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
+from reliefops import engines
 from reliefops._cache import TensorCache
 from reliefops._cubemap import (
     _major_axis,
@@ -46,6 +47,7 @@ from reliefops._cubemap import (
     face_directions,
     pad_faces,
 )
+from reliefops.engines import envmap_cpu
 
 __all__ = [
     "ENV_FILTERS",
@@ -446,6 +448,27 @@ def sample_cubemap_filtered(faces: torch.Tensor, directions: torch.Tensor,
     op = "sample_cubemap_filtered"
     faces = check_faces(op, "faces", faces)
     directions = _check_direction_image(op, directions)
+    if valid is not None:
+        valid = V.check_image(op, "valid", valid, channels=1, float_only=False)
+        if valid.shape[2:] != directions.shape[2:] or valid.dtype != torch.bool:
+            V.fail(op, "valid", f"a bool (B, 1, {directions.shape[2]}, {directions.shape[3]})"
+                   " mask", f"{valid.dtype} of shape {tuple(valid.shape)}")
+    needs_grad = torch.is_grad_enabled() and (faces.requires_grad or directions.requires_grad)
+    choice = engines.select("env_lookup", device=faces.device, needs_grad=needs_grad)
+    if choice.compiled and directions.device == faces.device:
+        if max_anisotropy not in (1, 2, 4, 8, 16):
+            V.fail(op, "max_anisotropy", "one of 1, 2, 4, 8, 16", repr(max_anisotropy))
+        bias = V.check_finite_float(op, "bias", bias)
+        batch = _batch_of(op, faces, directions)
+        atlas = _mip_atlas(faces)
+        d = directions.detach().expand(batch, *directions.shape[1:])
+        mask = (torch.ones(1, 1, 1, 1, dtype=torch.bool) if valid is None else valid
+                ).expand(batch, 1, *directions.shape[2:])
+        out = envmap_cpu.filtered_lookup(d.numpy(), mask.numpy(), atlas.image.numpy(),
+                                         atlas.offsets.double().numpy(),
+                                         atlas.sizes.double().numpy(), faces.shape[-1], bias,
+                                         max_anisotropy)
+        return torch.from_numpy(out)
     dRdx, dRdy = direction_derivatives(directions, valid)
     return sample_cubemap_grad(faces, directions, dRdx, dRdy, bias, max_anisotropy)
 

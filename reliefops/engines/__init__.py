@@ -27,6 +27,9 @@ warp_color     the same, with the colour fetched bilinearly  :mod:`.warp_cpu`
                target pixel sees (``grid_sample``'s
                result; not where the colour needs a
                gradient)
+env_lookup     the filtered cube-map lookup of an image of   :mod:`.envmap_cpu`
+               directions (footprint from the neighbours,
+               anisotropic trilinear on the mip atlas)
 =============  ===========================================  ==============================
 
 :func:`select` is the only function that decides between them: the callers ask it and run
@@ -56,7 +59,8 @@ from reliefops.engines._numba import AVAILABLE
 __all__ = ["ENGINES", "STAGES", "Choice", "forced", "select"]
 
 ENGINES = ("torch", "compiled")
-STAGES = ("visibility", "color_batch", "reflect", "grid_mesh", "warp_frame", "warp_color")
+STAGES = ("visibility", "color_batch", "reflect", "grid_mesh", "warp_frame", "warp_color",
+          "env_lookup")
 # The render methods with a compiled visibility engine (the others are torch only).
 COMPILED_METHODS = ("mesh", "splat", "raymarch")
 # The methods whose compiled kernel also fetches colour or reflects (stages "color_batch",
@@ -179,7 +183,7 @@ def select(stage: str, *, device="cpu", method: str | None = None, needs_grad: b
         needs_grad: whether an input the stage differentiates asks for a gradient (for
             ``"visibility"``: the displacement, frame or camera; for ``"color_batch"``, also
             the colour; for ``"reflect"``, also the environment and normals; for
-            ``"warp_color"``, the colour).
+            ``"warp_color"``, the colour; for ``"env_lookup"``, the faces and directions).
         margin: ``render``'s margin.
         batch: the number of views.
         shading: ``render``'s shading.

@@ -231,3 +231,37 @@ def test_render_refuses_bad_lookup_options():
         ro.render(tex, frame, cam, shading="lambert", lights=light, roughness=0.5)
     with pytest.raises(TypeError, match=r"shade: `env_lod_bias` must be a real number"):
         ro.render(tex, frame, cam, shading="reflect", env=env, env_lod_bias="sharp")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("batches", [(1, 1), (1, 3), (3, 3), (3, 1)], ids=str)
+@pytest.mark.parametrize("options", [{}, {"bias": -1.5}, {"max_anisotropy": 1},
+                                     {"bias": 0.7, "max_anisotropy": 16}], ids=str)
+def test_the_compiled_lookup_is_the_torch_reference(dtype, batches, options):
+    """reliefops/engines/envmap_cpu.py against the torch ops, with masks, zero and
+    non-finite directions, creases, both batch broadcasts, every anisotropy limit."""
+    from reliefops import engines
+    from reliefops.engines import envmap_cpu
+    if not envmap_cpu.AVAILABLE:
+        pytest.skip("numba is not installed")
+    faces_batch, directions_batch = batches
+    g = torch.Generator().manual_seed(11)
+    faces = torch.rand(faces_batch, 6, 3, 16, 16, generator=g, dtype=dtype)
+    d = _pinhole_directions(9.0, 12, dtype).expand(directions_batch, -1, -1, -1).clone()
+    d = d + 0.3 * torch.randn(d.shape, generator=g, dtype=dtype)
+    d[:, 0, :, 7:] += 6.0                      # a crease
+    d[:, :, 2, 2] = 0.0                        # a zero direction
+    d[:, 1, 5, 5] = math.nan                   # a non-finite one
+    d[:, 2, 9, 1] = math.inf
+    valid = torch.rand(directions_batch, 1, 12, 12, generator=g) > 0.15
+    assert engines.select("env_lookup", device="cpu").compiled
+    compiled = cm.sample_cubemap_filtered(faces, d, valid, **options)
+    with engines.forced("torch", stages=("env_lookup",)):
+        reference = cm.sample_cubemap_filtered(faces, d, valid, **options)
+    assert compiled.dtype == dtype and compiled.shape == reference.shape
+    atol = 1e-4 if dtype == torch.float32 else 1e-10
+    torch.testing.assert_close(compiled, reference, atol=atol, rtol=0)
+    grad_faces = faces.clone().requires_grad_(True)
+    assert not engines.select("env_lookup", device="cpu", needs_grad=True).compiled
+    cm.sample_cubemap_filtered(grad_faces, d, valid, **options).sum().backward()
+    assert grad_faces.grad is not None

@@ -14,6 +14,10 @@ Pictures (all PNG; each caption in the docs names its file):
 - ``depth.png``: a render's camera depth (``Z``), false-coloured.
 - ``composite.png``: a relief z-composited with a polygon plane cutting through it.
 - ``object_turn.png``: the demo object turning (a strip of views).
+- ``antialiasing.png``: a crop of one demo view with ``samples=1`` and ``samples=16``,
+  magnified 3x.
+- ``reflections.png``: a bumpy mirror under a sky of small stars: point lookups, filtered
+  lookups (the default), the 8 x 8 supersampled ray-traced truth, and ``roughness=0.1``.
 """
 
 from __future__ import annotations
@@ -143,6 +147,35 @@ def main() -> None:
     single = ro.RenderResult(res.color[:1], res.depth[:1], res.mask[:1], res.coords[:1])
     comp = composite(single, plane_color, plane_depth)
     written.append(write_image(OUT / "composite.png", comp.color[0].clamp(0, 1)))
+
+    # Antialiasing: one demo view with 1 and 16 samples, a crop magnified 3x (nearest).
+    view = demo.orbit_cameras(1, 2.2, 35.0, (192, 192), start_deg=20.0)
+    crops = []
+    for samples in (1, 16):
+        out = ro.render(tex, frame, view, shading="reflect", env=env, lights=lights,
+                        reflectivity=0.35, samples=samples)
+        over = (out.color + (1 - out.alpha) * demo.environment_background(env, view))[0]
+        crop = over[:, 40:104, 60:124].clamp(0, 1)
+        crops.append(crop.repeat_interleave(3, 1).repeat_interleave(3, 2))
+    written.append(write_image(OUT / "antialiasing.png", _strip(crops)))
+
+    # Filtered reflections: a bumpy mirror under a sky of small stars, point lookups,
+    # filtered lookups and the 8 x 8 supersampled ray-traced truth; then a glossy one.
+    from tests.environments import bumpy_mirror, cube_of, star_environment
+    from tests.groundtruth import reflection_supersampled
+    from tests.scenes import orbit_camera
+
+    mirror_tex, mirror_frame = bumpy_mirror(64)
+    mirror_cam = orbit_camera(mirror_frame, mirror_tex.size, azimuth=30.0, elevation=55.0,
+                              distance=2.2, magnification=2.0)
+    stars = cube_of(star_environment, 128)
+    shots = [ro.render(mirror_tex, mirror_frame, mirror_cam, shading="reflect", env=stars,
+                       env_filter=f, **extra).color[0]
+             for f, extra in (("point", {}), ("mip", {}), ("mip", {"roughness": 0.1}))]
+    truth, _ = reflection_supersampled(mirror_tex, mirror_frame, mirror_cam, star_environment)
+    shots.insert(2, truth[0].float())
+    written.append(write_image(OUT / "reflections.png",
+                               _strip([shot.clamp(0, 1) for shot in shots])))
     for path in written:
         print(path.relative_to(ROOT))
 

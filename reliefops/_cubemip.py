@@ -58,6 +58,9 @@ __all__ = [
     "sample_cubemap_grad",
     "sample_cubemap_filtered",
     "phong_exponent",
+    "lobe_width",
+    "glossy_footprint",
+    "glossy_is_prefiltered",
     "prefilter_cubemap",
 ]
 
@@ -347,8 +350,8 @@ def sample_cubemap_lod(faces: torch.Tensor, directions: torch.Tensor,
 
 
 def sample_cubemap_grad(faces: torch.Tensor, directions: torch.Tensor, dRdx: torch.Tensor,
-                        dRdy: torch.Tensor, bias: float = 0.0,
-                        max_anisotropy: int = 8) -> torch.Tensor:
+                        dRdy: torch.Tensor, bias: float = 0.0, max_anisotropy: int = 8,
+                        min_footprint: float = 0.0) -> torch.Tensor:
     """Anisotropic, seamless lookup of a cube map with explicit derivatives (GLSL
     ``textureGrad`` with anisotropic filtering).
 
@@ -360,6 +363,8 @@ def sample_cubemap_grad(faces: torch.Tensor, directions: torch.Tensor, dRdx: tor
         bias: level-of-detail bias: the derivatives are scaled by ``2^bias`` (the level
             moves by ``bias``, the anisotropic spread shrinks or grows with it).
         max_anisotropy: 1 (isotropic trilinear) to 16; a power of two.
+        min_footprint: the least side of the footprint, in level-0 texels (a glossy
+            lobe's width: see :func:`glossy_footprint`); both sides are raised to it.
 
     Returns:
         ``(B, C, ...)``.  With ``rho_x, rho_y`` the footprint's sides in level-0 texels
@@ -402,7 +407,8 @@ def sample_cubemap_grad(faces: torch.Tensor, directions: torch.Tensor, dRdx: tor
         scale = 2.0 ** bias
         dx, dy = flat(dRdx) * scale, flat(dRdy) * scale
         rho_x, rho_y = _footprints(R0[..., None], dx[..., None], dy[..., None], size)
-        rho_x, rho_y = rho_x[:, 0], rho_y[:, 0]
+        floor = V.check_finite_float(op, "min_footprint", min_footprint)
+        rho_x, rho_y = rho_x[:, 0].clamp_min(floor), rho_y[:, 0].clamp_min(floor)
         x_major = rho_x >= rho_y
         major = torch.where(x_major, rho_x, rho_y)
         minor = torch.where(x_major, rho_y, rho_x)
@@ -410,6 +416,9 @@ def sample_cubemap_grad(faces: torch.Tensor, directions: torch.Tensor, dRdx: tor
         ratio = major / minor.clamp_min(1e-30)
         count = torch.exp2(torch.ceil(torch.log2(ratio.clamp(1, max_anisotropy))))
         count = torch.where(major > 0, count, torch.ones_like(count))
+        # a pixel without a derivative along the major side (a floor, no real extent)
+        # takes one lookup
+        count = torch.where((axis * axis).sum(1) > 0, count, torch.ones_like(count))
         lod = torch.log2((major / count).clamp_min(1e-30))
     total = None
     for k in range(int(count.max()) if count.numel() else 1):
@@ -426,7 +435,8 @@ def sample_cubemap_grad(faces: torch.Tensor, directions: torch.Tensor, dRdx: tor
 
 def sample_cubemap_filtered(faces: torch.Tensor, directions: torch.Tensor,
                             valid: torch.Tensor | None = None, bias: float = 0.0,
-                            max_anisotropy: int = 8) -> torch.Tensor:
+                            max_anisotropy: int = 8, min_footprint: float = 0.0
+                            ) -> torch.Tensor:
     """A cube map looked up along an image of directions, each pixel filtered over its
     footprint: :func:`direction_derivatives` then :func:`sample_cubemap_grad`.
 
@@ -435,7 +445,7 @@ def sample_cubemap_filtered(faces: torch.Tensor, directions: torch.Tensor,
         directions: ``(B, 3, h, w)``.
         valid: optional ``(B, 1, h, w)`` bool, the pixels holding a direction.
         bias: level-of-detail bias.
-        max_anisotropy: see :func:`sample_cubemap_grad`.
+        max_anisotropy, min_footprint: see :func:`sample_cubemap_grad`.
 
     Returns:
         ``(B, C, h, w)``.
@@ -464,13 +474,15 @@ def sample_cubemap_filtered(faces: torch.Tensor, directions: torch.Tensor,
         d = directions.detach().expand(batch, *directions.shape[1:])
         mask = (torch.ones(1, 1, 1, 1, dtype=torch.bool) if valid is None else valid
                 ).expand(batch, 1, *directions.shape[2:])
+        floor = V.check_finite_float(op, "min_footprint", min_footprint)
         out = envmap_cpu.filtered_lookup(d.numpy(), mask.numpy(), atlas.image.numpy(),
                                          atlas.offsets.double().numpy(),
                                          atlas.sizes.double().numpy(), faces.shape[-1], bias,
-                                         max_anisotropy)
+                                         max_anisotropy, floor)
         return torch.from_numpy(out)
     dRdx, dRdy = direction_derivatives(directions, valid)
-    return sample_cubemap_grad(faces, directions, dRdx, dRdy, bias, max_anisotropy)
+    return sample_cubemap_grad(faces, directions, dRdx, dRdy, bias, max_anisotropy,
+                               min_footprint)
 
 
 # -- glossy prefiltering ----------------------------------------------------------------------
@@ -480,6 +492,38 @@ def phong_exponent(roughness: float) -> float:
     Blinn-Phong equivalent of a Beckmann roughness; Walter et al. 2007): roughness 1 is the
     uniform hemisphere (``n = 0``), smaller is glossier."""
     return 2.0 / (roughness * roughness) - 2.0
+
+
+# The largest face of the dense Phong sum (6 S^2 outputs times 6 S^2 inputs: 38 M weights at
+# 32), and the narrowest lobe read from it: one of its texels wide (roughness ~0.07).  The
+# dense sum at 32 texels beats the pyramid's filter down to there (26 against 23.5 dB at
+# roughness 0.1 in tests/test_reflection_filtering.py's scene); narrower lobes are closer
+# to a mirror than to that 32-texel blur.
+PREFILTER_MAX_FACE = 32
+_NARROWEST_EXACT_LOBE = (math.pi / 2) / PREFILTER_MAX_FACE
+
+
+def lobe_width(roughness: float) -> float:
+    """The Phong lobe's angular width ``1 / sqrt(n + 1)`` in radians (its standard
+    deviation about the mirror direction, for large ``n``)."""
+    return 1.0 / math.sqrt(phong_exponent(roughness) + 1.0)
+
+
+def glossy_footprint(roughness: float, face_size: int) -> float:
+    """The footprint floor, in level-0 texels of an ``S = face_size`` cube map, that stands
+    in for a lobe too narrow for the dense prefilter (:func:`prefilter_cubemap`): twice the
+    lobe's width in radians at the face centre's ``S / 2`` texels per radian (the pyramid's
+    trilinear filter at that footprint matched the lobe-integrated truth best); 0 where the
+    lobe is wide enough to be prefiltered."""
+    if roughness <= 0 or lobe_width(roughness) >= _NARROWEST_EXACT_LOBE:
+        return 0.0
+    return 2.0 * lobe_width(roughness) * face_size / 2.0
+
+
+def glossy_is_prefiltered(roughness: float) -> bool:
+    """Whether a glossy lookup of this roughness reads the exact Phong prefilter (wide
+    lobes) rather than the pyramid at the lobe's footprint (narrow ones)."""
+    return roughness > 0 and lobe_width(roughness) >= _NARROWEST_EXACT_LOBE
 
 
 def _texel_solid_angles(size: int, dtype, device) -> torch.Tensor:
@@ -504,7 +548,9 @@ def prefilter_cubemap(faces: torch.Tensor, roughness: float,
         faces: ``(B, 6, C, S, S)``.
         roughness: in ``[0, 1]``; 0 returns ``faces`` unchanged (a mirror).
         face_size: the result's face size; default: the smallest power-of-two fraction of
-            ``S`` whose texels stay below a third of the lobe's width (never above ``S``).
+            ``S`` whose texels stay below a third of the lobe's width, at most 32 (the
+            dense sum costs ``(6 S'^2)^2``); narrower lobes than 32 texels resolve are
+            what :func:`glossy_footprint` is for.
 
     Returns:
         ``(B, 6, C, S', S')``:
@@ -529,10 +575,13 @@ def prefilter_cubemap(faces: torch.Tensor, roughness: float,
         return faces
     exponent = phong_exponent(roughness)
     if face_size is None:
-        # the lobe's angular width ~ 1 / sqrt(n + 1); a face spans pi / 2 over S' texels
-        width = 1.0 / math.sqrt(exponent + 1.0)
+        # the lobe's angular width ~ 1 / sqrt(n + 1); a face spans pi / 2 over S' texels;
+        # at most PREFILTER_MAX_FACE (the dense sum's cost grows as S'^4)
+        width = lobe_width(roughness)
         face_size = S
-        while face_size > 4 and face_size % 2 == 0 and (math.pi / 2) / (face_size // 2) < width / 3:
+        while face_size > 4 and face_size % 2 == 0 and (
+                face_size > PREFILTER_MAX_FACE
+                or (math.pi / 2) / (face_size // 2) < width / 3):
             face_size //= 2
     face_size = V.check_positive_int(op, "face_size", face_size)
     if face_size > S:

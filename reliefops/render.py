@@ -181,8 +181,9 @@ def _reflect_cpu(tex, frame, cam, env, eye, found: Fragments, batch, reflectivit
     axis = cam_b.forward.double()
     axis = (axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-300)).numpy()
     V.check_batch("shade", {"surface": batch, "env": env.batch})
-    faces = env.faces if roughness == 0 else _shading.prefilter_cubemap(env.faces, roughness)
-    defer = env_filter == "mip"
+    # the kernel's own lookup is the plain point lookup; anything else is deferred
+    defer = env_filter == "mip" or roughness > 0
+    faces = env.faces
     outputs = shade_cpu.reflect_on_grid(
         found.plan.sampling_grid().numpy(), found.mask.numpy(), normals.detach().numpy(),
         tex.color.detach().numpy() if blend else None, cube_atlas(faces).detach().numpy(),
@@ -192,7 +193,8 @@ def _reflect_cpu(tex, frame, cam, env, eye, found: Fragments, batch, reflectivit
         color = torch.from_numpy(outputs[0])
     else:
         base, reflected, weight = (torch.from_numpy(outputs[k]) for k in (0, 2, 3))
-        env_color = _shading.sample_cubemap_filtered(faces, reflected, found.mask, env_lod_bias)
+        env_color = _shading.environment_lookup(faces, reflected, found.mask, env_filter,
+                                                roughness, env_lod_bias)
         color = base + weight * (env_color - base) if blend else env_color * weight
         color = color * found.mask.to(color.dtype)
     return RenderResult(color=color, depth=found.depth, mask=found.mask, coords=found.coords,

@@ -606,10 +606,12 @@ def _lobe_average(environment, directions: torch.Tensor, lobe: torch.Tensor,
 
 def phong_lobe(exponent: float, count: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
     """Quadrature of the normalised Phong lobe ``cos^n`` about ``+z`` on the hemisphere:
-    ``count`` Fibonacci-spiral directions of equal solid angle and their weights
+    ``count`` Fibonacci-spiral directions of equal solid angle over the cap where
+    ``cos^n > 1e-8`` (the whole hemisphere for small ``n``) and their weights
     ``cos^n / sum cos^n`` (directions ``(K, 3)``, weights ``(K,)``, float64)."""
+    z_min = 0.0 if exponent <= 0 else max(0.0, math.exp(math.log(1e-8) / exponent))
     k = torch.arange(count, dtype=torch.float64) + 0.5
-    z = 1 - k / count                      # uniform in cos on the hemisphere: equal areas
+    z = 1 - (1 - z_min) * k / count        # uniform in cos over the cap: equal areas
     phi = k * math.pi * (3 - math.sqrt(5))
     r = torch.sqrt(1 - z * z)
     lobe = torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=1)

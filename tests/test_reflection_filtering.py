@@ -149,3 +149,26 @@ def test_filtered_lookups_against_openimageio_texture_system(tmp_path):
     assert figures["ours"] > figures["point"] + 4.0, figures
     assert figures["ours"] >= figures["oiio"], figures
     assert agreement > 20.0, (agreement, figures)
+
+
+def test_narrow_glossy_lobes_against_the_lobe_integrated_truth(mirror_scene):
+    """roughness 0.1 (a 4-degree lobe) is the dense prefilter at 32 texels a face; 0.05 (2
+    degrees, under one of its texels) the pyramid at twice the lobe's width.  Both
+    approximate the lobe (coarse texels, the pyramid's filter): 31.9 and 26.0 dB here,
+    against the mirror's 18.4 and 24.8 dB."""
+    tex, frame, cam = mirror_scene
+    env = cube_of(checker_environment, 64)
+    assert cm.glossy_is_prefiltered(0.1) and not cm.glossy_is_prefiltered(0.05)
+    mirror = ro.render(tex, frame, cam, shading="reflect", env=env)
+    # (roughness, least PSNR, least gain over the mirror): at 0.05 the lobe is about a
+    # pixel's footprint here, so the mirror's filtered lookup is already close
+    for roughness, bound, gain in ((0.1, 30.0, 10.0), (0.05, 25.0, 0.5)):
+        # a lobe this narrow is comparable to a pixel's footprint: the truth samples 2 x 2
+        lobe = phong_lobe(cm.phong_exponent(roughness), count=512)
+        truth, coverage = reflection_supersampled(tex, frame, cam, checker_environment, n=2,
+                                                  roughness_lobe=lobe)
+        glossy = ro.render(tex, frame, cam, shading="reflect", env=env, roughness=roughness)
+        inside = _interior(coverage, glossy, mirror)
+        figure = float(psnr(glossy.color, truth, inside)[0])
+        mirrored = float(psnr(mirror.color, truth, inside)[0])
+        assert figure > bound and figure > mirrored + gain, (roughness, figure, mirrored)

@@ -146,7 +146,7 @@ def _derivative(clean, usable, b, i, j, di, dj, sel):
 
 @_njit
 def _filtered_lookup(R, clean, usable, atlas, offsets, sizes, size, scale, max_anisotropy,
-                     out):
+                     floor, out):
     """R: (B, 3, h, w) directions; clean: R with non-finite components 0; usable: (B, h, w)
     bool, the pixels that lend and take differences (inside the mask, clean R non-zero);
     atlas: (Be, C, H, W) the mip atlas; offsets, sizes: (L,) each level's first row and face
@@ -170,8 +170,8 @@ def _filtered_lookup(R, clean, usable, atlas, offsets, sizes, size, scale, max_a
                     yx, yy, yz = _derivative(clean, usable, b, i, j, 1, 0, sel)
                     xx, xy, xz = xx * scale, xy * scale, xz * scale
                     yx, yy, yz = yx * scale, yy * scale, yz * scale
-                    rho_x = _face_change(sel, xx, xy, xz) * half
-                    rho_y = _face_change(sel, yx, yy, yz) * half
+                    rho_x = max(_face_change(sel, xx, xy, xz) * half, floor)
+                    rho_y = max(_face_change(sel, yx, yy, yz) * half, floor)
                     x_major = rho_x >= rho_y
                     major = rho_x if x_major else rho_y
                     minor = rho_y if x_major else rho_x
@@ -179,11 +179,13 @@ def _filtered_lookup(R, clean, usable, atlas, offsets, sizes, size, scale, max_a
                         ax, ay, az = xx, xy, xz
                     else:
                         ax, ay, az = yx, yy, yz
-                    if major > 0:
+                    if major > 0 and ax * ax + ay * ay + az * az > 0:
                         ratio = min(max(major / max(minor, 1e-30), 1.0),
                                     float(max_anisotropy))
                         count = int(2.0 ** math.ceil(math.log2(ratio)))
                     lod = math.log2(max(major / count, 1e-30))
+                elif floor > 0:
+                    lod = math.log2(floor)
                 for k in range(channels):
                     acc[k] = 0.0
                 for n in range(count):
@@ -197,7 +199,7 @@ def _filtered_lookup(R, clean, usable, atlas, offsets, sizes, size, scale, max_a
 
 def filtered_lookup(directions: np.ndarray, valid: np.ndarray, atlas: np.ndarray,
                     offsets: np.ndarray, sizes: np.ndarray, size: int, bias: float,
-                    max_anisotropy: int) -> np.ndarray:
+                    max_anisotropy: int, min_footprint: float = 0.0) -> np.ndarray:
     """Run the kernel; returns the ``(B, C, h, w)`` colours in the atlas's dtype.
 
     ``directions`` ``(B, 3, h, w)`` (batch ``B``; an atlas of batch 1 serves every item),
@@ -211,5 +213,5 @@ def filtered_lookup(directions: np.ndarray, valid: np.ndarray, atlas: np.ndarray
     _filtered_lookup(directions, clean, usable, np.ascontiguousarray(atlas),
                      np.ascontiguousarray(offsets, dtype=np.float64),
                      np.ascontiguousarray(sizes, dtype=np.float64), float(size),
-                     float(2.0 ** bias), int(max_anisotropy), out)
+                     float(2.0 ** bias), int(max_anisotropy), float(min_footprint), out)
     return out

@@ -23,10 +23,13 @@ from reliefops import _validation as V
 from reliefops._cache import TensorCache
 from reliefops.ops.cubemap import (
     ENV_FILTERS,
+    glossy_footprint,
+    glossy_is_prefiltered,
     prefilter_cubemap,
     reflect,
     sample_cubemap,
     sample_cubemap_filtered,
+    sample_cubemap_lod,
 )
 from reliefops.types import CubeMap, DirectionalLight, PointLight, ReliefFrame, ReliefTexture
 
@@ -75,6 +78,7 @@ __all__ = [
     "frame_light_direction",
     "self_shadow",
     "incident_directions",
+    "environment_lookup",
     "reflection_shading",
     "shade",
     "SHADING_OPTIONS",
@@ -648,6 +652,36 @@ def incident_directions(surface: SurfaceSample, eye: str = "per_pixel") -> torch
     return _normalize(surface.position - center)
 
 
+def environment_lookup(faces: torch.Tensor, R: torch.Tensor, valid: torch.Tensor | None,
+                       env_filter: str = "mip", roughness: float = 0.0,
+                       env_lod_bias: float = 0.0) -> torch.Tensor:
+    """The environment seen along an image of reflected directions ``R`` ``(B, 3, h, w)``:
+    what :func:`reflection_shading` (and render's compiled reflection) look up.
+
+    * ``env_filter="point"``: one bilinear lookup at ``R``; ``"mip"``: filtered over each
+      pixel's footprint (:func:`reliefops.ops.cubemap.sample_cubemap_filtered`).
+    * ``roughness > 0``: a lobe at least one texel of a 32-texel face wide (roughness >=
+      about 0.07) reads the exact Phong prefilter
+      (:func:`reliefops.ops.cubemap.prefilter_cubemap`); a narrower one reads the pyramid
+      with the footprint raised to the lobe's width
+      (:func:`reliefops.ops.cubemap.glossy_footprint`), an approximation of the lobe by
+      the pyramid's filter.
+    """
+    floor = 0.0
+    if roughness > 0:
+        if glossy_is_prefiltered(roughness):
+            faces = prefilter_cubemap(faces, roughness)
+        else:
+            floor = glossy_footprint(roughness, faces.shape[-1])
+    if env_filter == "point":
+        if floor == 0:
+            return sample_cubemap(faces, R)
+        lod = torch.full((R.shape[0], *R.shape[2:]), math.log2(floor), dtype=faces.dtype,
+                         device=faces.device)
+        return sample_cubemap_lod(faces, R, lod)
+    return sample_cubemap_filtered(faces, R, valid, env_lod_bias, min_footprint=floor)
+
+
 def reflection_shading(albedo: torch.Tensor, normal: torch.Tensor, incident: torch.Tensor,
                        env, *, reflectivity=1.0, fresnel=None,
                        base: torch.Tensor | None = None, env_filter: str = "mip",
@@ -669,9 +703,8 @@ def reflection_shading(albedo: torch.Tensor, normal: torch.Tensor, incident: tor
             of ``R`` across the pixel (trilinear on the cube map's seamless mip pyramid,
             :func:`reliefops.ops.cubemap.sample_cubemap_filtered`); ``"point"``: the
             bilinear lookup at ``R`` alone.
-        roughness: in ``[0, 1]``; above 0 the environment is first convolved with the
-            Phong lobe of that roughness
-            (:func:`reliefops.ops.cubemap.prefilter_cubemap`): glossy reflections.
+        roughness: in ``[0, 1]``; above 0 the environment is seen through the Phong lobe
+            of that roughness: glossy reflections (see :func:`environment_lookup`).
         env_lod_bias: added to the filtered lookup's level of detail.
         valid: ``(B, 1, h, w)`` bool, the pixels that hold a surface (the footprint's
             differences are taken between valid neighbours only).
@@ -680,11 +713,7 @@ def reflection_shading(albedo: torch.Tensor, normal: torch.Tensor, incident: tor
         ``(B, C, h, w)``; with ``w == 1`` (the default mirror) exactly ``env(R)``.
     """
     R = reflect(incident.expand_as(normal) if incident.shape[-1] == 1 else incident, normal)
-    faces = env.faces if roughness == 0 else prefilter_cubemap(env.faces, roughness)
-    if env_filter == "point":
-        mirrored = sample_cubemap(faces, R)
-    else:
-        mirrored = sample_cubemap_filtered(faces, R, valid, env_lod_bias)
+    mirrored = environment_lookup(env.faces, R, valid, env_filter, roughness, env_lod_bias)
     base = albedo if base is None else base
     if fresnel is None and not isinstance(reflectivity, torch.Tensor) and reflectivity == 1:
         return mirrored

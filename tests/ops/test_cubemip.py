@@ -150,12 +150,12 @@ def test_gradcheck_of_the_filtered_lookup_in_faces_and_directions():
     """The level of detail (and the anisotropic count) carries no gradient: in the faces the
     filtered lookup is linear; in the directions the trilinear lookup at a fixed level is
     what differentiates."""
-    faces = torch.rand(1, 6, 2, 4, 4, dtype=F64, requires_grad=True)
-    d = torch.randn(1, 3, 3, 3, dtype=F64)
+    faces = torch.rand(1, 6, 1, 4, 4, dtype=F64, requires_grad=True)
+    d = torch.randn(1, 3, 2, 3, dtype=F64)
     dx, dy = cm.direction_derivatives(d)
     assert torch.autograd.gradcheck(
         lambda f: cm.sample_cubemap_grad(f, d, dx, dy), (faces,), eps=1e-6, atol=1e-5)
-    lod = torch.full((1, 3, 3), 0.6, dtype=F64)
+    lod = torch.full((1, 2, 3), 0.6, dtype=F64)
     assert torch.autograd.gradcheck(lambda f, r: cm.sample_cubemap_lod(f, r, lod),
                                     (faces, d.clone().requires_grad_(True)), eps=1e-6,
                                     atol=1e-5)
@@ -236,7 +236,8 @@ def test_render_refuses_bad_lookup_options():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
 @pytest.mark.parametrize("batches", [(1, 1), (1, 3), (3, 3), (3, 1)], ids=str)
 @pytest.mark.parametrize("options", [{}, {"bias": -1.5}, {"max_anisotropy": 1},
-                                     {"bias": 0.7, "max_anisotropy": 16}], ids=str)
+                                     {"bias": 0.7, "max_anisotropy": 16},
+                                     {"min_footprint": 3.0}], ids=str)
 def test_the_compiled_lookup_is_the_torch_reference(dtype, batches, options):
     """reliefops/engines/envmap_cpu.py against the torch ops, with masks, zero and
     non-finite directions, creases, both batch broadcasts, every anisotropy limit."""

@@ -1,0 +1,261 @@
+"""Image quality against supersampled ray-traced truths: antialiasing and filtered reflections.
+
+Three tables, each against an independent truth that is box-filtered over 8 x 8 ordered
+sub-pixel rays per pixel:
+
+* **antialiasing** (``render(..., samples=S)``, S = 1, 4, 16). The truth is
+  ``tests/groundtruth.py: supersampled``. For each scene of ``tests/scenes.py`` (first view,
+  float64) the table gives the colour PSNR over the whole image, silhouettes included, and
+  the share of edge pixels whose coverage (``RenderResult.alpha``) is within 0.1 of the
+  truth's. Edge pixels are those whose true coverage lies strictly between 0 and 1. Targets
+  at S = 16: PSNR >= 35 dB on every scene, coverage within 0.1 on >= 97 % of edge pixels.
+* **reflections** (``shading="reflect"``, ``env_filter`` point or mip, S = 1, 4, 16). The
+  truth is ``tests/groundtruth.py: reflection_supersampled``: ray-marched hits reflected about
+  the normal map, with an analytic environment looked up along each sub-pixel ray's mirror
+  direction (``tests/environments.py``: a sky of small stars, a high-contrast checker).
+  * The table gives the PSNR over the covered interior and the speckle count: pixels more
+    than 0.25 from their 3 x 3 median, counted where the whole neighbourhood is covered.
+  * Target: the filtered count within 2x of the truth's.
+  * Also the demo's reflective relief (``reliefops demo``'s settings, six 256 x 256 views),
+    against its own 8 x 8 supersampled point-lookup render.
+* **OpenImageIO**: ``TextureSystem.environment`` on a lat-long map with the same R,
+  dR/dx, dR/dy, against the filtered cube-map lookup, on a mirror sphere in an analytic
+  checker.
+
+And the cost: the median milliseconds of one 256 x 256 view, single-threaded. The rows are
+``samples=4`` and ``samples=16`` against ``samples=1`` (target for S = 4: < 4.5x), and the
+filtered reflection against the point lookup.
+
+Run: ``python benchmarks/quality.py [--quick]`` (about 4 minutes on 2 cores; ``--quick``
+about 1); writes ``benchmarks/results/quality.json``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+for path in (str(ROOT), str(ROOT / "benchmarks"), str(ROOT / "tests")):
+    if path not in sys.path:
+        sys.path.insert(0, path)
+
+import torch  # noqa: E402
+from _common import machine_info, machine_line, table, threads, time_call  # noqa: E402
+
+import reliefops as ro  # noqa: E402
+from reliefops.app import demo  # noqa: E402
+from reliefops.ops import cubemap as cm  # noqa: E402
+from tests.environments import (  # noqa: E402
+    bumpy_mirror,
+    checker_environment,
+    cube_of,
+    mirror_sphere,
+    star_environment,
+)
+from tests.groundtruth import reflection_supersampled, supersampled  # noqa: E402
+from tests.scenes import SCENES, orbit_camera, psnr, scene, speckle_count  # noqa: E402
+
+F64 = torch.float64
+SAMPLES = (1, 4, 16)
+
+
+def _one_view(name: str, size: int):
+    sc = scene(name, size=size)
+    cam = ro.Camera(sc.cam.K[:1], sc.cam.R[:1], sc.cam.t[:1], sc.cam.size)
+    return sc.tex.to(F64), sc.frame.to(F64), cam.to(F64)
+
+
+def antialiasing(quick: bool) -> list[dict]:
+    rows = []
+    for name in (list(SCENES)[:3] if quick else SCENES):
+        tex, frame, cam = _one_view(name, 24)
+        truth_color, truth_alpha = supersampled(tex, frame, cam)
+        edge = (truth_alpha > 0) & (truth_alpha < 1)
+        row = {"scene": name, "edge_pixels": int(edge.sum())}
+        for samples in SAMPLES:
+            out = ro.render(tex, frame, cam, samples=samples)
+            mse = ((out.color - truth_color) ** 2).mean()
+            row[f"psnr_{samples}"] = float(10 * torch.log10(1 / mse))
+            close = ((out.alpha - truth_alpha).abs() <= 0.1)[edge]
+            row[f"alpha_ok_{samples}"] = float(close.double().mean())
+        rows.append(row)
+    return rows
+
+
+def reflections(quick: bool) -> list[dict]:
+    tex, frame = bumpy_mirror()
+    cam = orbit_camera(frame, tex.size, azimuth=30.0, elevation=55.0, distance=2.2,
+                       magnification=1.2)
+    rows = []
+    for env_name, function in (("stars", star_environment), ("checker", checker_environment)):
+        truth, coverage = reflection_supersampled(tex, frame, cam, function)
+        env = cube_of(function, 128)
+        for samples in ((1, 16) if quick else SAMPLES):
+            renders = {f: ro.render(tex, frame, cam, shading="reflect", env=env, env_filter=f,
+                                    samples=samples) for f in ("point", "mip")}
+            inside = coverage >= 1
+            for r in renders.values():
+                inside = inside & r.mask
+            row = {"scene": f"bumpy mirror, {env_name}", "samples": samples,
+                   "truth_speckles": int(speckle_count(truth, inside)[0])}
+            for name, r in renders.items():
+                row[f"psnr_{name}"] = float(psnr(r.color, truth, inside)[0])
+                row[f"speckles_{name}"] = int(speckle_count(r.color, inside)[0])
+            rows.append(row)
+    return rows
+
+
+def demo_speckles(quick: bool) -> dict:
+    """The demo's relief views (its reflect settings), against 8 x 8 supersampled point
+    lookups of the same renderer."""
+    views = 2 if quick else 6
+    tex, frame, env = demo.demo_texture(128), demo.demo_frame(), demo.demo_environment(64)
+    cams = demo.orbit_cameras(views, 2.2, 35.0, (256, 256))
+    result = {}
+    for label, options in (("mirror", {}),
+                           ("demo (reflectivity 0.35 over Lambert)",
+                            {"lights": demo.demo_lights(), "reflectivity": 0.35})):
+        counts = {"point": [], "mip": [], "truth": []}
+        for v in range(views):
+            cam = ro.Camera(cams.K[v:v + 1], cams.R[v:v + 1], cams.t[v:v + 1], cams.size)
+            n = 8
+            offsets = torch.tensor([((j + 0.5) / n - 0.5, (i + 0.5) / n - 0.5)
+                                    for i in range(n) for j in range(n)], dtype=F64)
+            sub = ro.render(tex, frame, cam.expand(n * n).with_principal_offset(offsets),
+                            shading="reflect", env=env, env_filter="point", **options)
+            truth = sub.color.mean(0, keepdim=True)
+            full = sub.mask.all(0, keepdim=True)
+            for f in ("point", "mip"):
+                out = ro.render(tex, frame, cam, shading="reflect", env=env, env_filter=f,
+                                **options)
+                counts[f].append(int(speckle_count(out.color, full & out.mask)[0]))
+            counts["truth"].append(int(speckle_count(truth, full)[0]))
+        result[label] = counts
+    return result
+
+
+def openimageio(tmp: Path) -> dict | None:
+    try:
+        import OpenImageIO as oiio
+    except ImportError:
+        return None
+    height = 128
+    s = ((torch.arange(2 * height, dtype=F64) + 0.5) / (2 * height))[None].expand(height, -1)
+    t = ((torch.arange(height, dtype=F64) + 0.5) / height)[:, None].expand(-1, 2 * height)
+    directions = cm.latlong_to_direction(s.reshape(1, -1), t.reshape(1, -1))
+    latlong = checker_environment(directions[0].T).T.reshape(1, 3, height, 2 * height)
+    latlong = latlong.float().double()
+    path = str(tmp / "quality_env.exr")
+    ok = oiio.ImageBufAlgo.make_texture(
+        oiio.MakeTxEnvLatl, oiio.ImageBuf(latlong[0].permute(1, 2, 0).float().numpy()), path,
+        oiio.ImageSpec())
+    if not ok:
+        return {"error": oiio.geterror()}
+    size, focal = 64, 80.0
+    sub, sub_hits = mirror_sphere(size, 8, focal)
+    values = checker_environment(sub.permute(0, 2, 3, 1).reshape(-1, 3))
+    truth = (values.reshape(64, size, size, 3).permute(0, 3, 1, 2) * sub_hits).mean(
+        0, keepdim=True)
+    centre, hit = mirror_sphere(size, 1, focal)
+    inside = sub_hits.all(0, keepdim=True) & hit
+    cube = ro.CubeMap.from_latlong(latlong, 64)
+    ours = cm.sample_cubemap_filtered(cube.faces, centre, hit)
+    point = cm.sample_cubemap(cube.faces, centre)
+    dRdx, dRdy = cm.direction_derivatives(centre, hit)
+    system = oiio.TextureSystem()
+    options = oiio.TextureOpt()
+    options.interpmode = oiio.InterpMode.Bilinear
+    theirs = torch.zeros_like(ours)
+    for row, col in torch.nonzero(inside[0, 0]).tolist():
+        theirs[0, :, row, col] = torch.tensor(system.environment(
+            path, options, centre[0, :, row, col].tolist(), dRdx[0, :, row, col].tolist(),
+            dRdy[0, :, row, col].tolist(), 3), dtype=F64)
+    return {"psnr_filtered": float(psnr(ours, truth, inside)[0]),
+            "psnr_oiio": float(psnr(theirs, truth, inside)[0]),
+            "psnr_point": float(psnr(point, truth, inside)[0]),
+            "psnr_filtered_vs_oiio": float(psnr(ours, theirs, inside)[0])}
+
+
+def cost(quick: bool) -> dict:
+    tex, frame = demo.demo_texture(128), demo.demo_frame()
+    env = demo.demo_environment(64)
+    cams = demo.orbit_cameras(1, 2.2, 35.0, (256, 256))
+    repeats = 5 if quick else 15
+    calls = {f"color, samples={s}": (lambda s=s: ro.render(tex, frame, cams, samples=s))
+             for s in SAMPLES}
+    calls["reflect, point lookup"] = lambda: ro.render(tex, frame, cams, shading="reflect",
+                                                       env=env, env_filter="point")
+    calls["reflect, filtered (default)"] = lambda: ro.render(tex, frame, cams,
+                                                             shading="reflect", env=env)
+    calls["reflect, glossy 0.3"] = lambda: ro.render(tex, frame, cams, shading="reflect",
+                                                     env=env, roughness=0.3)
+    with threads(1):
+        return {name: time_call(fn, repeats=repeats, warmup=2)["median_ms"]
+                for name, fn in calls.items()}
+
+
+def run(quick: bool = False) -> dict:
+    started = time.perf_counter()
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        oiio_figures = openimageio(Path(tmp))
+    return {"benchmark": "quality", "quick": quick, "machine": machine_info(),
+            "antialiasing": antialiasing(quick), "reflections": reflections(quick),
+            "demo_speckles": demo_speckles(quick), "openimageio": oiio_figures,
+            "cost_ms": cost(quick), "seconds": time.perf_counter() - started}
+
+
+def report(result: dict) -> str:
+    aa = result["antialiasing"]
+    lines = ["## antialiasing: PSNR (dB, whole image) and coverage within 0.1 of the truth "
+             "(share of edge pixels)", "",
+             table([[r["scene"], r["edge_pixels"]] + [r[f"psnr_{s}"] for s in SAMPLES]
+                    + [r[f"alpha_ok_{s}"] for s in SAMPLES] for r in aa],
+                   ["scene", "edge px"] + [f"PSNR S={s}" for s in SAMPLES]
+                   + [f"alpha ok S={s}" for s in SAMPLES]), ""]
+    edge_total = sum(r["edge_pixels"] for r in aa)
+    share = sum(r["alpha_ok_16"] * r["edge_pixels"] for r in aa) / max(edge_total, 1)
+    lines += [f"S=16: min PSNR {min(r['psnr_16'] for r in aa):.2f} dB (target >= 35), "
+              f"coverage within 0.1 on {100 * share:.1f} % of {edge_total} edge pixels "
+              "(target >= 97 %)", ""]
+    lines += ["## reflections: PSNR over the covered interior, speckles (> 0.25 from the 3x3 "
+              "median)", "",
+              table([[r["scene"], r["samples"], r["psnr_point"], r["psnr_mip"],
+                      r["speckles_point"], r["speckles_mip"], r["truth_speckles"]]
+                     for r in result["reflections"]],
+                    ["scene", "S", "PSNR point", "PSNR filtered", "speckles point",
+                     "speckles filtered", "speckles truth"]), ""]
+    lines += ["### the demo's relief, 256x256 views, speckles per view", ""]
+    lines += [table([[label, counts["point"], counts["mip"], counts["truth"]]
+                     for label, counts in result["demo_speckles"].items()],
+                    ["shading", "point", "filtered", "8x8 supersampled point"]), ""]
+    if result["openimageio"]:
+        o = result["openimageio"]
+        lines += ["## OpenImageIO TextureSystem.environment (mirror sphere, checker, dB "
+                  "against the 8x8 truth)", "",
+                  table([[o.get("psnr_filtered"), o.get("psnr_oiio"), o.get("psnr_point"),
+                          o.get("psnr_filtered_vs_oiio")]],
+                        ["filtered cube map", "OpenImageIO", "point lookup",
+                         "filtered vs OpenImageIO"]), ""]
+    c = result["cost_ms"]
+    base = c["color, samples=1"]
+    point = c["reflect, point lookup"]
+    lines += ["## cost: one 256x256 view, 1 thread (median ms)", "",
+              table([[name, ms, ms / (point if name.startswith("reflect") else base)]
+                     for name, ms in c.items()],
+                    ["call", "ms", "x samples=1 (colour) / x point (reflect)"]), "",
+              f"samples=4 costs {c['color, samples=4'] / base:.2f}x samples=1 (target < 4.5x)",
+              "", machine_line(result["machine"])]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    from _common import script_main
+    return script_main("quality", __doc__, run, report, "fewer scenes and views (~1 min)",
+                       argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

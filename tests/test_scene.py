@@ -380,3 +380,29 @@ def test_sky_up_latlong_shows_its_sky_at_the_top_with_the_default_camera_up(
 ], ids=["unknown_user", "name_too_long"])
 def test_file_keys_that_cannot_be_looked_up_are_scene_errors(tmp_path, value, pattern):
     _fails(tmp_path, f'[[relief]]\nfile = "{value}"\n' + CAM, r"\[\[relief\]\] #1: " + pattern)
+
+
+def test_reflection_lookup_keys_reach_render_and_bad_ones_are_refused(tmp_path, relief_file):
+    text = BASIC.replace('formats = ["png", "exr", "depth_png"]', 'formats = ["exr"]') + \
+        '\n[render]\nshading = "reflect"\nroughness = 0.3\nenv_filter = "point"\n' \
+        '\n[environment]\nbuiltin = "sky"\n'
+    spec = parse_scene(_write(tmp_path, text))
+    scene = load_scene(spec)
+    (path,) = render_scene(scene, progress=False)
+    got = load_render(path)
+    _, tex, frame = scene.reliefs[0]
+    cam = scene.cameras[0][1]
+    expected = ro.render(tex, frame, cam, shading="reflect", env=scene.env,
+                         roughness=0.3, env_filter="point")
+    torch.testing.assert_close(got.color, expected.color, atol=1e-6, rtol=0)
+    bad = text.replace("roughness = 0.3", "roughness = 1.5")
+    with pytest.raises(SceneError, match=r"\[render\]: key 'roughness': must be in \[0, 1\], "
+                                         r"but got 1.5"):
+        parse_scene(_write(tmp_path, bad))
+    bad = text.replace('env_filter = "point"', 'env_filter = "box"')
+    with pytest.raises(SceneError, match=r"key 'env_filter'.*'box'"):
+        parse_scene(_write(tmp_path, bad))
+    bad = text.replace('shading = "reflect"', 'shading = "color"')
+    with pytest.raises(SceneError, match=r"key 'env_filter': only applies to shading = "
+                                         r"\"reflect\""):
+        parse_scene(_write(tmp_path, bad))

@@ -61,7 +61,7 @@ from reliefops.io import (
     save_render,
 )
 from reliefops.objects import render_object
-from reliefops.ops.cubemap import environment_rotation
+from reliefops.ops.cubemap import ENV_FILTERS, environment_rotation
 from reliefops.ops.depth import composite_results
 
 # The renderer's own lists of choices, so the scene file accepts exactly what render does.
@@ -85,7 +85,8 @@ FORMATS = ("png", "jpg", "exr", "depth_png")
 # how each format's file name ends after the view's stem (see _write_view)
 _FORMAT_ENDINGS = {"png": ".png", "jpg": ".jpg", "exr": ".exr", "depth_png": "_depth.png"}
 LAYOUTS = ("auto", "hcross", "vcross", "faces", "latlong")
-SHADING_OPTIONS = ("reflectivity", "fresnel", "ambient", "specular", "shininess", "shadows")
+SHADING_OPTIONS = ("reflectivity", "fresnel", "ambient", "specular", "shininess", "shadows",
+                   "env_filter", "roughness")
 
 _TOP_KEYS = {"output", "render", "relief", "object", "camera", "light", "environment"}
 _OUTPUT_KEYS = {"dir", "name", "formats", "depth_scale", "background", "alpha"}
@@ -564,6 +565,16 @@ def parse_render_table(path: Path, top: _Reader, have_lights: bool,
         shading_options["fresnel"] = render_r.number("fresnel", minimum=0.0)
     if render_r.has("shadows"):
         shading_options["shadows"] = render_r.get("shadows", bool)
+    for key, read in (("env_filter", lambda: render_r.choice("env_filter", ENV_FILTERS, "mip")),
+                      ("roughness", lambda: render_r.number("roughness", minimum=0.0))):
+        if render_r.has(key):
+            if render_opts["shading"] != "reflect":
+                render_r.fail(key, 'only applies to shading = "reflect"',
+                              'set shading = "reflect", or drop it')
+            shading_options[key] = read()
+    if shading_options.get("roughness", 0.0) > 1.0:
+        render_r.fail("roughness", f"must be in [0, 1], but got {shading_options['roughness']}",
+                      "0 is a mirror, 1 the roughest")
     if shading_options and render_opts["shading"] == "color":
         render_r.fail(sorted(shading_options)[0], "only applies to a lit shading",
                       "set shading = \"lambert\", \"phong\" or \"reflect\", or drop it")

@@ -133,7 +133,11 @@ def relief_projection(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[i
     # side: the sign of (a x b).f decides how the texel grid's handedness maps to the view.
     flat_sign = _to_batch(-xp.sign(facing) * (side * cull), batch, xp)
     front = xp.where(in_front, flat_sign, xp.zeros_like(flat_sign))
+    # The near plane is a threshold (a decision, not a value with a gradient): detached, so
+    # a frame that asks for a gradient does not warn on the conversion to a float.
     lengths = xp.sqrt((u_axis * u_axis).sum(-1))
+    if xp is torch:
+        lengths = lengths.detach()
     near = NEAR_FRACTION * float(lengths.min()) if batch else 0.0
     return ReliefProjection(coeffs=_to_batch(coeffs, batch, xp), height=h, in_front=in_front,
                             front=front, near=near,

@@ -21,6 +21,7 @@ from reliefops.fragments import (
     Fragments,
     check_inputs,
     fragments,
+    geometry_needs_grad,
     make_call,
     run_compiled,
     visible_surface,
@@ -271,7 +272,17 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
                      lights=_repeat_lights(lights, samples), margin=margin, backend=backend,
                      side=side, cull=cull,
                      **{k: _repeat_option(v, samples) for k, v in shading_options.items()})
-        return antialias.resolve(out, batch, samples)
+        resolved = antialias.resolve(out, batch, samples)
+        if not geometry_needs_grad(tex, frame, cam):
+            return resolved
+        # The silhouettes' and occlusion boundaries' motion: a zero-valued term with their
+        # gradient (docs/gradients.md); the forward value stays the resolve's.
+        views = antialias.subpixel_cameras(cam, batch, samples)
+        color_edges, coverage_edges = antialias.edge_gradients(
+            out, tex.repeat_interleave(samples), frame.repeat_interleave(samples), views,
+            batch, samples)
+        return dataclasses.replace(resolved, color=resolved.color + color_edges,
+                                   coverage=resolved.coverage + coverage_edges)
     V.check_choice(op, "shading", shading, SHADINGS)
     V.check_choice(op, "eye", eye, EYE_MODES)
     V.check_choice(op, "backend", backend, _fetch.BACKENDS)

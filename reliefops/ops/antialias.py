@@ -33,16 +33,29 @@ The resolve (:func:`resolve`):
 - ``depth``: the nearest sample's camera depth (``+inf`` where none drew);
 - ``coords``, ``normal``, ``face``: of the drawn sample nearest the pixel centre (ties in the
   pattern's order), so they stay a texel the pixel really sees.
+
+Edge gradients (:func:`edge_gradients`, docs/gradients.md): a sample's visibility is a step
+function of the geometry, so the resolve alone gives the coverage no gradient.  Where a
+geometric input asks for one, ``render`` adds to ``color`` and ``coverage`` a term whose value
+is exactly zero and whose gradient is the motion of the silhouettes and occlusion boundaries
+between neighbouring samples (nvdiffrast's analytic antialiasing, Laine et al. 2020, as a
+gradient only): the forward value stays the resolve's, bit for bit.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 from reliefops import _validation as V
-from reliefops.types import Camera, RenderResult
+from reliefops.types import Camera, ReliefFrame, ReliefTexture, RenderResult
 
-__all__ = ["SAMPLES", "sample_offsets", "subpixel_cameras", "resolve"]
+__all__ = ["SAMPLES", "sample_offsets", "subpixel_cameras", "resolve", "edge_gradients"]
+
+# Two neighbouring samples that both see relief are on one continuous surface when their
+# source texels are at most this far apart (per axis, texels); farther, an occlusion boundary
+# lies between them (the offset-map fetch's rule, reliefops.ops.fetch._CONTINUITY_TEXELS).
+CONTINUITY_TEXELS = 2.5
 
 SAMPLES = (1, 4, 16)
 
@@ -116,3 +129,165 @@ def resolve(result: RenderResult, batch: int, samples: int) -> RenderResult:
     face = None if result.face is None else _gather_samples(split(result.face), nearest)
     return RenderResult(color=color.mean(1), depth=split(result.depth).amin(1), mask=any_drawn,
                         coords=coords, normal=normal, face=face, coverage=coverage)
+
+
+def _material_pixels(result: RenderResult, tex: ReliefTexture, frame: ReliefFrame,
+                     cam: Camera) -> torch.Tensor:
+    """``(N, 2, h, w)`` pixel ``(x, y)`` of the surface point each sample sees, as a function
+    of the geometry with that point held fixed on the relief: source ``(u, v)`` detached, its
+    displacement the bilinear (border-clamped) height of ``tex`` there.  Its value is the
+    pixel itself; its gradient is the screen-space velocity of the surface point (and so of
+    the silhouette edge through it: an edge of the relief is made of surface points).
+    Empty samples get the pixel of the frame's origin, finite, with no use downstream."""
+    drawn = result.mask
+    dtype = result.color.dtype
+    coords = torch.where(drawn, result.coords, torch.zeros_like(result.coords)).detach()
+    height, width = tex.size
+    batch = coords.shape[0]
+    grid = torch.stack([coords[:, 0] * (2.0 / width) - 1.0,
+                        coords[:, 1] * (2.0 / height) - 1.0], dim=-1)
+    d = F.grid_sample(V.broadcast_batch(tex.displacement.to(dtype), batch), grid,
+                      mode="bilinear", padding_mode="border", align_corners=False)
+    frame = frame.expand(batch).to(dtype=dtype)
+    cam = cam.expand(batch).to(dtype=dtype)
+
+    def column(vector):  # (N, 3) -> (N, 3, 1, 1)
+        return vector[:, :, None, None]
+
+    points = (column(frame.origin) + coords[:, 0:1] / width * column(frame.u_axis)
+              + coords[:, 1:2] / height * column(frame.v_axis) + d * column(frame.height))
+    homogeneous = torch.einsum("bij,bjhw->bihw", cam.K @ cam.R, points) + column(
+        (cam.K @ cam.t[..., None])[..., 0])
+    z = homogeneous[:, 2:3]
+    # A drawn sample's point is in front of the camera; the guard keeps empty samples' (and
+    # their zero gradients') arithmetic finite.
+    safe_z = torch.where(drawn & (z > 0), z, torch.ones_like(z))
+    return homogeneous[:, :2] / safe_z
+
+
+def _inner_neighbours(motion, mask, coords, axis: int):
+    """Each sample's neighbour's ``motion`` before and after it along ``axis``, where that
+    neighbour sees the same continuous surface (else the sample's own motion, no
+    extrapolation)."""
+    n = motion.shape[axis]
+    neighbours = []
+    for step in (-1, 1):
+        # the neighbour at offset `step`, the image's edge replicated (its own sample)
+        index = (torch.arange(n, device=motion.device) + step).clamp(0, n - 1)
+
+        def at(x, index=index):
+            return x.index_select(axis, index)
+
+        same = at(mask) & mask & ((at(coords) - coords).abs().amax(1, keepdim=True)
+                                  <= CONTINUITY_TEXELS)
+        neighbours.append(torch.where(same, at(motion), motion))
+    return neighbours
+
+
+def _edge_terms(color, mask, depth, coords, motion, mixed, axis: int):
+    """The zero-valued edge terms of the neighbour pairs along ``axis`` (-1: horizontal, x;
+    -2: vertical, y) of ``(N, C, h, w)`` sample images: ``(color term, coverage term)`` on
+    the pixel of each pair the edge lies in (``mixed`` ``(N, 1, h, w)``: the pixels whose
+    samples straddle a boundary)."""
+    n = color.shape[axis]
+
+    def first(x):
+        return x.narrow(axis, 0, n - 1)
+
+    def second(x):
+        return x.narrow(axis, 1, n - 1)
+
+    drawn_a, drawn_b = first(mask), second(mask)
+    jump = (first(coords) - second(coords)).abs().amax(1, keepdim=True) > CONTINUITY_TEXELS
+    silhouette = drawn_a != drawn_b
+    boundary = silhouette | (drawn_a & drawn_b & jump)
+    # The nearer sample's surface owns the edge (an empty sample is at +inf); the edge moves
+    # with that surface's points.  Front first in the pair: the edge lies after it along the
+    # axis, so the front grows by the edge's motion; front second: by minus it.
+    front_first = first(depth) < second(depth)
+    sign = torch.where(front_first, 1.0, -1.0).to(color.dtype)
+    # The edge lies between the samples, on average half way: the front's motion there, by
+    # linear extrapolation from the front sample and its neighbour on the far side from the
+    # edge (where that one sees the same surface).  The front sample's own motion, always
+    # nearer the front's inside, would bias an expanding or shrinking silhouette inwards.
+    inner = _inner_neighbours(motion, mask, coords, axis)
+    velocity = torch.where(front_first, 1.5 * first(motion) - 0.5 * first(inner[0]),
+                           1.5 * second(motion) - 0.5 * second(inner[1])) * sign
+    front_color = torch.where(front_first, first(color), second(color))
+    back_color = torch.where(front_first, second(color), first(color))
+    zero = torch.zeros((), dtype=color.dtype, device=color.device)
+    color_term = torch.where(boundary, (front_color - back_color).detach() * velocity, zero)
+    coverage_term = torch.where(silhouette, velocity, zero)
+
+    # The edge lies in the pixel of the pair that its samples show straddling a boundary
+    # (``mixed``); where both or neither do, half to each.
+    mixed_a, mixed_b = first(mixed), second(mixed)
+    share = torch.where(mixed_a == mixed_b, 0.5, torch.where(mixed_a, 1.0, 0.0)).to(color.dtype)
+    after, before = ([0, 1, 0, 0], [1, 0, 0, 0]) if axis == -1 else ([0, 0, 0, 1], [0, 0, 1, 0])
+
+    def split(term):
+        return F.pad(term * share, after) + F.pad(term * (1 - share), before)
+
+    return split(color_term), split(coverage_term)
+
+
+def edge_gradients(result: RenderResult, tex: ReliefTexture, frame: ReliefFrame,
+                   views: Camera, batch: int, samples: int
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Zero-valued ``(color, coverage)`` terms ``(B, C, h, w)``, ``(B, 1, h, w)`` whose
+    gradient is that of the box-filtered colour and coverage through the motion of the
+    silhouettes and occlusion boundaries (nvdiffrast's analytic antialiasing, Laine et al.
+    2020, section 4, reduced to its gradient).
+
+    Every sub-pixel sample image (one of ``result``'s ``B * S`` items, item ``b * S + s``)
+    is a point-sampled image with one sample per pixel.  Between two neighbouring samples
+    ``a, b`` one pixel apart along ``x`` (likewise ``y``) that straddle a silhouette (one
+    drawn, one empty) or an occlusion boundary (both drawn, source texels more than
+    :data:`CONTINUITY_TEXELS` apart), the edge belongs to the nearer sample's surface ``f``
+    and moves with it; with ``x_f`` the pixel of the surface point ``f`` sees
+    (:func:`_material_pixels`), the front's share of the segment grows by ``dx_f`` per unit
+    of the geometry (``-dx_f`` where the front is the second of the pair), ``dx_f``
+    extrapolated from the front sample half a pixel on to the pair's midpoint (where the edge
+    lies on average) along the front surface.  Summed over rows
+    (a row is one pixel high), ``sum dx_f sign`` is ``oint v_x n_x dl``; the ``y`` pairs give
+    ``oint v_y n_y dl``: together the change of the front's area, with no edge normal needed.
+    So
+
+    ``color += (1 / S) sum_pairs (c_f - c_b) sg dx_f`` and
+    ``coverage += (1 / S) sum_silhouettes sg dx_f``
+
+    on each pixel of a pair, with ``delta x_f = x_f - detach(x_f)`` (value 0), ``c_f, c_b``
+    the two samples' colours (detached) and ``sg`` the sign above, on the pixel of the pair
+    whose samples straddle the boundary (half on each where both or neither do).  Pairs need
+    both samples in the image: an edge inside the outermost row or column of pixels gets
+    only the part of its gradient that its pairs with samples inside the image see.
+
+    Args:
+        result: the ``B * S`` sub-pixel renders (before :func:`resolve`).
+        tex, frame: as rendered (batch ``B * S`` or 1).
+        views: the sub-pixel cameras (:func:`subpixel_cameras`).
+        batch: ``B``.
+        samples: ``S``.
+
+    Returns:
+        ``(color_term, coverage_term)``: add them to the resolve's ``color`` and ``coverage``.
+    """
+    motion = _material_pixels(result, tex, frame, views)
+    color, mask, depth = result.color, result.mask, result.depth
+    coords = torch.nan_to_num(result.coords, nan=0.0).detach()
+    # The pixels whose samples straddle a boundary: some drawn and some not, or drawn samples
+    # whose source texels are farther apart than one continuous surface's.
+    drawn = mask.reshape(batch, samples, 1, *mask.shape[2:])
+    seen = coords.reshape(batch, samples, 2, *coords.shape[2:])
+    spread = (torch.where(drawn, seen, -torch.inf).amax(1)
+              - torch.where(drawn, seen, torch.inf).amin(1))
+    partial = drawn.any(1) & ~drawn.all(1)
+    mixed = partial | (drawn.any(1) & (spread.amax(1, keepdim=True) > CONTINUITY_TEXELS))
+    mixed = mixed.repeat_interleave(samples, 0)
+    color_x, coverage_x = _edge_terms(color, mask, depth, coords, motion[:, 0:1], mixed, -1)
+    color_y, coverage_y = _edge_terms(color, mask, depth, coords, motion[:, 1:2], mixed, -2)
+
+    def mean(term):
+        return term.reshape(batch, samples, *term.shape[1:]).mean(1)
+
+    return mean(color_x + color_y), mean(coverage_x + coverage_y)

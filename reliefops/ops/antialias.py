@@ -272,7 +272,8 @@ def edge_gradients(result: RenderResult, tex: ReliefTexture, frame: ReliefFrame,
     Returns:
         ``(color_term, coverage_term)``: add them to the resolve's ``color`` and ``coverage``.
     """
-    motion = _material_pixels(result, tex, frame, views)
+    pixels = _material_pixels(result, tex, frame, views)
+    motion = pixels - pixels.detach()  # value 0: only its gradient is used
     color, mask, depth = result.color, result.mask, result.depth
     coords = torch.nan_to_num(result.coords, nan=0.0).detach()
     # The pixels whose samples straddle a boundary: some drawn and some not, or drawn samples

@@ -232,9 +232,18 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
             :mod:`reliefops.ops.antialias`): ``color`` is then premultiplied by the coverage
             (the mean over the samples), ``alpha`` the coverage, ``mask`` where any sample
             drew, ``depth`` the nearest sample's, ``coords``/``normal`` those of the drawn
-            sample nearest the pixel centre.  Costs about ``samples`` renders.
+            sample nearest the pixel centre.  Costs about ``samples`` renders.  Where the
+            displacement, frame or camera asks for a gradient, ``color`` and ``alpha`` also
+            carry the silhouettes' motion (zero-valued edge terms,
+            :func:`reliefops.ops.antialias.edge_gradients`); with 1 sample they carry none.
         **shading_options: passed to :func:`reliefops.ops.shading.shade` (``reflectivity``,
             ``fresnel``, ``ambient``, ``specular``, ``shininess``, ``shadows``...).
+
+    Gradients (docs/gradients.md): w.r.t. the colour, displacement, frame and camera, by
+    the torch engines (a call that needs them never runs a compiled kernel).  A pixel's
+    gradient is that of the surface point its centre sees: at an occlusion boundary the
+    front surface's alone, and visibility (which surface, whether any: ``mask``, ``alpha``
+    with ``samples=1``) carries none; ``samples > 1`` adds the silhouettes' motion.
 
     Returns:
         :class:`RenderResult` with ``color (B, C, h, w)`` (0 where empty), ``depth

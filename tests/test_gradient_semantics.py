@@ -273,6 +273,36 @@ def test_silhouette_gradients_match_a_finite_difference_of_the_supersampled_trut
     assert abs(float(analytic[2] / numeric[2]) - 1) < 0.05
 
 
+@pytest.mark.parametrize("method", ["mesh", "raymarch"])
+def test_occlusion_boundary_gradients_match_a_finite_difference_of_the_supersampled_truth(
+        method):
+    """The block on its floor (a bright top, a dark floor): its sides hide the floor behind
+    them, so the summed colour changes with the camera through the occlusion boundaries as
+    much as through the quad's silhouette.  samples=16 agrees with the box-filtered truth
+    within 10 % (the y and z components; x is ~0 by the scene's symmetry), samples=1, which
+    has only the interior's gradient, does not."""
+    _, frame, cam = _block_scene()
+    color = torch.full((1, 3, 8, 8), 0.2, dtype=F64)
+    color[..., 2:6, 2:6] = 1.0
+    tex = ro.ReliefTexture(color, _block(0.0))
+    grads = {}
+    for samples in (1, 16):
+        t = cam.t.clone().requires_grad_(True)
+        out = ro.render(tex, *_moved(frame, cam, t=t), method=method, samples=samples)
+        grads[samples], = torch.autograd.grad(out.color.sum(), t)
+    eps = 0.01
+    numeric = []
+    for k in (1, 2):
+        step = torch.zeros_like(cam.t)
+        step[0, k] = eps
+        numeric.append((_truth_color_sum(tex, *_moved(frame, cam, t=cam.t + step))
+                        - _truth_color_sum(tex, *_moved(frame, cam, t=cam.t - step)))
+                       / (2 * eps))
+    numeric = torch.tensor(numeric, dtype=F64)
+    torch.testing.assert_close(grads[16][0, 1:], numeric, rtol=0.1, atol=0.0)
+    assert not torch.allclose(grads[1][0, 1:], numeric, rtol=0.5, atol=0.0)
+
+
 def test_coverage_gradient_is_the_silhouettes_alone():
     """alpha's gradient (samples=16) matches the truth's coverage sum; an occlusion boundary
     inside the relief moves colour between two surfaces but not coverage."""

@@ -1,0 +1,151 @@
+"""Filtered and glossy reflections against analytic truths.
+
+The truth (tests/groundtruth.py, ``reflection_supersampled``) ray-marches 8 x 8 sub-pixel
+rays per pixel, reflects each about the normal map at its hit and looks the analytic
+environment up along the mirror direction (or integrates it over the Phong lobe), then
+box-filters.  The renders look up a cube map sampled from the same analytic environment.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from environments import (
+    bumpy_mirror,
+    checker_environment,
+    cube_of,
+    mirror_sphere,
+    star_environment,
+)
+from groundtruth import phong_lobe, reflection_supersampled
+from scenes import orbit_camera, psnr, speckle_count
+
+import reliefops as ro
+from reliefops.ops import cubemap as cm
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def mirror_scene():
+    tex, frame = bumpy_mirror()
+    cam = orbit_camera(frame, tex.size, azimuth=30.0, elevation=55.0, distance=2.2,
+                       magnification=1.2)
+    return tex, frame, cam
+
+
+@pytest.fixture(scope="module")
+def star_truth(mirror_scene):
+    return reflection_supersampled(*mirror_scene, star_environment)
+
+
+@pytest.fixture(scope="module")
+def star_cube():
+    return cube_of(star_environment, 128)
+
+
+def _interior(coverage, *renders):
+    inside = coverage >= 1.0
+    for r in renders:
+        inside = inside & r.mask
+    return inside
+
+
+def test_filtered_reflections_have_the_truths_speckles_and_point_lookups_do_not(
+        mirror_scene, star_truth, star_cube):
+    tex, frame, cam = mirror_scene
+    truth, coverage = star_truth
+    env = star_cube
+    point = ro.render(tex, frame, cam, shading="reflect", env=env, env_filter="point")
+    mip = ro.render(tex, frame, cam, shading="reflect", env=env)
+    inside = _interior(coverage, point, mip)
+    assert int(inside.sum()) > 2000
+    counts = {name: int(speckle_count(image, inside)[0])
+              for name, image in (("truth", truth), ("point", point.color),
+                                  ("mip", mip.color))}
+    # point lookups hit or miss the minified stars: many times the truth's speckles; the
+    # filtered lookup is within 2x of the truth's count
+    assert counts["point"] > 4 * max(counts["truth"], 1), counts
+    assert counts["mip"] <= 2 * max(counts["truth"], 1), counts
+    point_db = float(psnr(point.color, truth, inside)[0])
+    mip_db = float(psnr(mip.color, truth, inside)[0])
+    assert mip_db > 35.0 and mip_db > point_db + 6.0, (point_db, mip_db)
+
+
+def test_filtered_reflections_with_samples_keep_the_supersampled_fidelity(
+        mirror_scene, star_truth):
+    """With samples=16 each sample's footprint shrinks to its share of the pixel (a
+    level-of-detail bias of -2): the filter must not blur what the samples resolve."""
+    tex, frame, cam = mirror_scene
+    truth, coverage = star_truth
+    env = cube_of(star_environment, 128)
+    point = ro.render(tex, frame, cam, shading="reflect", env=env, env_filter="point",
+                      samples=16)
+    mip = ro.render(tex, frame, cam, shading="reflect", env=env, samples=16)
+    inside = _interior(coverage, point, mip)
+    point_db = float(psnr(point.color, truth, inside)[0])
+    mip_db = float(psnr(mip.color, truth, inside)[0])
+    assert mip_db > 40.0 and mip_db > point_db - 0.25, (point_db, mip_db)
+    assert int(speckle_count(mip.color, inside)[0]) <= 2 * max(
+        int(speckle_count(truth, inside)[0]), 1)
+
+
+def test_glossy_reflections_match_the_lobe_integrated_truth(mirror_scene):
+    tex, frame, cam = mirror_scene
+    env = cube_of(checker_environment, 64)
+    roughness = 0.3
+    lobe = phong_lobe(cm.phong_exponent(roughness), count=1024)
+    truth, coverage = reflection_supersampled(tex, frame, cam, checker_environment, n=1,
+                                              roughness_lobe=lobe)
+    glossy = ro.render(tex, frame, cam, shading="reflect", env=env, roughness=roughness)
+    mirror = ro.render(tex, frame, cam, shading="reflect", env=env)
+    inside = _interior(coverage, glossy, mirror)
+    figure = float(psnr(glossy.color, truth, inside)[0])
+    assert figure > 35.0, figure
+    assert figure > float(psnr(mirror.color, truth, inside)[0]) + 10.0
+
+
+def test_filtered_lookups_against_openimageio_texture_system(tmp_path):
+    """OpenImageIO's ``TextureSystem.environment`` (lat-long, mip-mapped by ``make_texture``,
+    given the same R, dR/dx, dR/dy) and the filtered cube-map lookup, both against the
+    box-filtered truth of a mirror sphere in an analytic checker."""
+    oiio = pytest.importorskip("OpenImageIO")
+    height = 128
+    s = ((torch.arange(2 * height, dtype=F64) + 0.5) / (2 * height))[None].expand(height, -1)
+    t = ((torch.arange(height, dtype=F64) + 0.5) / height)[:, None].expand(-1, 2 * height)
+    directions = cm.latlong_to_direction(s.reshape(1, -1), t.reshape(1, -1))  # (1, 3, P)
+    latlong = checker_environment(directions[0].T).T.reshape(1, 3, height, 2 * height)
+    latlong = latlong.float().double()  # what the float32 file holds
+    path = str(tmp_path / "env.exr")
+    pixels = latlong[0].permute(1, 2, 0).float().numpy()
+    assert oiio.ImageBufAlgo.make_texture(oiio.MakeTxEnvLatl, oiio.ImageBuf(pixels), path,
+                                          oiio.ImageSpec()), oiio.geterror()
+
+    size, focal = 64, 80.0
+    sub, sub_hits = mirror_sphere(size, 8, focal)
+    values = checker_environment(sub.permute(0, 2, 3, 1).reshape(-1, 3))
+    values = values.reshape(64, size, size, 3).permute(0, 3, 1, 2) * sub_hits
+    truth = values.mean(0, keepdim=True)
+    centre, hit = mirror_sphere(size, 1, focal)
+    inside = (sub_hits.all(0, keepdim=True) & hit)
+    cube = ro.CubeMap.from_latlong(latlong, 64)
+    ours = cm.sample_cubemap_filtered(cube.faces, centre, hit)
+    point = cm.sample_cubemap(cube.faces, centre)
+    dRdx, dRdy = cm.direction_derivatives(centre, hit)
+
+    system = oiio.TextureSystem()
+    options = oiio.TextureOpt()
+    options.interpmode = oiio.InterpMode.Bilinear
+    theirs = torch.zeros_like(ours)
+    for row, col in torch.nonzero(inside[0, 0]).tolist():
+        theirs[0, :, row, col] = torch.tensor(system.environment(
+            path, options, centre[0, :, row, col].tolist(), dRdx[0, :, row, col].tolist(),
+            dRdy[0, :, row, col].tolist(), 3), dtype=F64)
+    figures = {name: float(psnr(image, truth, inside)[0])
+               for name, image in (("ours", ours), ("oiio", theirs), ("point", point))}
+    agreement = float(psnr(ours, theirs, inside)[0])
+    # both filters remove the minified checker's aliasing; ours is the closer to the box
+    # filter (OpenImageIO's filter is wider), and the two agree on what they keep
+    assert figures["ours"] > figures["point"] + 4.0, figures
+    assert figures["ours"] >= figures["oiio"], figures
+    assert agreement > 20.0, (agreement, figures)

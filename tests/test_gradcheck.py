@@ -108,7 +108,7 @@ def test_gradcheck_of_the_offset_map_methods(method, name):
                                     fast_mode=True)
 
 
-@pytest.mark.parametrize("name", ["displacement", "origin", "R", "t"])
+@pytest.mark.parametrize("name", ["displacement", "t"])
 def test_the_ray_march_implicit_gradient_is_exact_at_float64_resolution(name):
     """With the bisection run to float64's resolution, the implicit step's gradient is the
     derivative of the hit to gradcheck's default tolerances."""

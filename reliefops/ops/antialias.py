@@ -246,21 +246,20 @@ def edge_gradients(result: RenderResult, tex: ReliefTexture, frame: ReliefFrame,
     :data:`CONTINUITY_TEXELS` apart), the edge belongs to the nearer sample's surface ``f``
     and moves with it; with ``x_f`` the pixel of the surface point ``f`` sees
     (:func:`_material_pixels`), the front's share of the segment grows by ``dx_f`` per unit
-    of the geometry (``-dx_f`` where the front is the second of the pair), ``dx_f``
-    extrapolated from the front sample half a pixel on to the pair's midpoint (where the edge
-    lies on average) along the front surface.  Summed over rows
-    (a row is one pixel high), ``sum dx_f sign`` is ``oint v_x n_x dl``; the ``y`` pairs give
-    ``oint v_y n_y dl``: together the change of the front's area, with no edge normal needed.
-    So
+    of the geometry (``-dx_f`` where the front is the second of the pair), ``x_f``
+    extrapolated along the front surface from its sample half a pixel on, to the pair's
+    midpoint (where the edge lies on average).  Summed over rows (a row is one pixel high),
+    ``sum sg dx_f`` is ``oint v_x n_x dl``; the ``y`` pairs give ``oint v_y n_y dl``:
+    together the change of the front's area, with no edge normal needed.  So
 
     ``color += (1 / S) sum_pairs (c_f - c_b) sg dx_f`` and
     ``coverage += (1 / S) sum_silhouettes sg dx_f``
 
-    on each pixel of a pair, with ``delta x_f = x_f - detach(x_f)`` (value 0), ``c_f, c_b``
-    the two samples' colours (detached) and ``sg`` the sign above, on the pixel of the pair
-    whose samples straddle the boundary (half on each where both or neither do).  Pairs need
-    both samples in the image: an edge inside the outermost row or column of pixels gets
-    only the part of its gradient that its pairs with samples inside the image see.
+    with ``dx_f = x_f - detach(x_f)`` (value 0), ``c_f, c_b`` the two samples' colours
+    (detached) and ``sg`` the sign above, on the pixel of the pair whose samples straddle the
+    boundary (half on each where both or neither do).  Pairs need both samples in the image:
+    an edge inside the outermost row or column of pixels gets only the part of its gradient
+    that its pairs with samples inside the image see.
 
     Args:
         result: the ``B * S`` sub-pixel renders (before :func:`resolve`).

@@ -345,3 +345,32 @@ def test_every_method_gets_edge_gradients(method):
     mesh = ro.render(tex, *_moved(frame, cam, t=t_mesh), samples=4)
     grad_mesh, = torch.autograd.grad(mesh.color.sum(), t_mesh)
     torch.testing.assert_close(grad, grad_mesh, rtol=0.1, atol=0.5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_edge_terms_on_a_batch_of_lit_views(dtype):
+    """Two cameras, lambert shading, samples=4, either precision: finite gradients w.r.t. the
+    displacement, the frame and the camera, and each view's gradient is its own render's."""
+    tex, frame, cam = _quad_scene(constant_color=False)
+    eyes = torch.tensor([[0.15, -0.2, -1.3], [-0.1, 0.1, -1.4]], dtype=F64)
+    cams = ro.Camera.look_at(eyes, torch.zeros(2, 3, dtype=F64), torch.tensor([0.0, -1, 0],
+                             dtype=F64), cam.K.expand(2, 3, 3), cam.size).to(dtype)
+    light = ro.DirectionalLight(torch.tensor([0.2, -0.3, -1.0], dtype=dtype),
+                                torch.ones(3, dtype=dtype))
+    displacement = tex.displacement.to(dtype).requires_grad_(True)
+    origin = frame.origin.to(dtype).requires_grad_(True)
+    t = cams.t.clone().requires_grad_(True)
+    frame_x = ro.ReliefFrame(origin, frame.u_axis.to(dtype), frame.v_axis.to(dtype),
+                             frame.height.to(dtype))
+    out = ro.render(ro.ReliefTexture(tex.color.to(dtype), displacement), frame_x,
+                    ro.Camera(cams.K, cams.R, t, cams.size), shading="lambert", lights=light,
+                    samples=4)
+    grads = torch.autograd.grad(out.color.sum() + out.alpha.sum(), (displacement, origin, t))
+    assert all(bool(torch.isfinite(g).all()) and float(g.abs().sum()) > 0 for g in grads)
+    t_one = cams.t[1:].clone().requires_grad_(True)
+    one = ro.render(ro.ReliefTexture(tex.color.to(dtype), tex.displacement.to(dtype)),
+                    frame.to(dtype), ro.Camera(cams.K[1:], cams.R[1:], t_one, cams.size),
+                    shading="lambert", lights=light, samples=4)
+    grad_one, = torch.autograd.grad(one.color.sum() + one.alpha.sum(), t_one)
+    tolerance = 1e-4 if dtype == torch.float32 else 1e-10
+    torch.testing.assert_close(grads[2][1:], grad_one, rtol=tolerance, atol=tolerance)

@@ -314,10 +314,10 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
             return resolved
         # The silhouettes' and occlusion boundaries' motion: a zero-valued term with their
         # gradient (docs/gradients.md); the forward value stays the resolve's.
-        views = antialias.subpixel_cameras(cam, batch, samples)
-        color_edges, coverage_edges = antialias.edge_gradients(
-            out, tex.repeat_interleave(samples), frame.repeat_interleave(samples), views,
-            batch, samples)
+        pixels = antialias.surface_pixels(out, tex.repeat_interleave(samples),
+                                          frame.repeat_interleave(samples),
+                                          antialias.subpixel_cameras(cam, batch, samples))
+        color_edges, coverage_edges = antialias.edge_gradients(out, pixels, batch, samples)
         return dataclasses.replace(resolved, color=resolved.color + color_edges,
                                    coverage=resolved.coverage + coverage_edges)
     V.check_choice(op, "shading", shading, SHADINGS)

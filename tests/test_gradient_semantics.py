@@ -374,3 +374,34 @@ def test_edge_terms_on_a_batch_of_lit_views(dtype):
     grad_one, = torch.autograd.grad(one.color.sum() + one.alpha.sum(), t_one)
     tolerance = 1e-4 if dtype == torch.float32 else 1e-10
     torch.testing.assert_close(grads[2][1:], grad_one, rtol=tolerance, atol=tolerance)
+
+
+def test_render_object_gets_edge_terms_too():
+    """A relief box, samples=16: the forward value is the plain resolve's, and the coverage's
+    gradient w.r.t. the camera's distance (t_z) is within 15 % of a finite difference of the
+    16-sample coverage over a step of 0.03 (large enough to average its 1/16 steps);
+    samples=1 gives coverage no gradient."""
+    gen = torch.Generator().manual_seed(0)
+    faces = [ro.ReliefTexture(torch.rand(1, 3, 8, 8, generator=gen, dtype=F64),
+                              0.1 + 0.2 * torch.rand(1, 1, 8, 8, generator=gen, dtype=F64))
+             for _ in range(6)]
+    obj = ro.ReliefObject(torch.zeros(3, dtype=F64), torch.tensor([0.5, 0.4, 0.3], dtype=F64),
+                          torch.eye(3, dtype=F64), faces)
+    K = torch.tensor([[30.0, 0, 15.5], [0, 30.0, 15.5], [0, 0, 1]], dtype=F64)
+    cam = ro.Camera.look_at([1.6, -1.2, 2.2], [0.0, 0, 0], [0.0, -1, 0], K, (32, 32))
+
+    def render(t, samples):
+        return ro.render_object(obj, ro.Camera(cam.K, cam.R, t, cam.size), samples=samples)
+
+    assert not render(cam.t.clone().requires_grad_(True), 1).alpha.requires_grad
+    t = cam.t.clone().requires_grad_(True)
+    out = render(t, 16)
+    grad, = torch.autograd.grad(out.alpha.sum(), t)
+    with torch.no_grad(), engines.forced("torch"):
+        plain = render(cam.t, 16)
+        assert torch.equal(out.color.detach(), plain.color)
+        assert torch.equal(out.alpha.detach(), plain.alpha)
+        step = torch.tensor([[0.0, 0.0, 0.03]], dtype=F64)
+        numeric = float(render(cam.t + step, 16).alpha.sum()
+                        - render(cam.t - step, 16).alpha.sum()) / 0.06
+    assert abs(float(grad[0, 2]) / numeric - 1) < 0.15

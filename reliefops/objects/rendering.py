@@ -9,6 +9,7 @@ faces agree on the depth (:func:`reliefops.objects.box.face_sampling`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import weakref
 from collections.abc import Callable
@@ -243,6 +244,55 @@ def _gather_batch(value, index: torch.Tensor, batch: int):
     return value
 
 
+def _object_needs_grad(obj: ReliefObject, cam: Camera) -> bool:
+    """Whether the object's geometry (box, faces' displacement or offsets) or the camera asks
+    for a gradient."""
+    if not torch.is_grad_enabled():
+        return False
+    sources = [obj.center, obj.half_extents, obj.rotation, cam.K, cam.R, cam.t]
+    sources += [x for face in obj.faces for x in (face.displacement, face.offset)]
+    return any(x is not None and x.requires_grad for x in sources)
+
+
+def _largest_texel(obj: ReliefObject) -> torch.Tensor:
+    """``(B,)`` the box's largest texel size (world units) over its faces' two axes."""
+    _, S, T = face_axes(obj.half_extents.dtype, obj.half_extents.device)
+    h, w = obj.face_size
+    half = obj.half_extents[:, None, :]
+    return torch.maximum(2 * (half * S).norm(dim=-1) / w,
+                         2 * (half * T).norm(dim=-1) / h).amax(1).detach()
+
+
+def _surface_points(result: RenderResult, obj: ReliefObject) -> torch.Tensor:
+    """``(N, 3, h, w)`` world point of the surface each sample of a ``render_object`` result
+    sees, held fixed on its face: the face's source ``(u, v)`` detached, the displacement the
+    bilinear height of that face there (:func:`reliefops.ops.antialias.surface_pixels` for
+    objects); 0 where empty."""
+    drawn = result.mask
+    dtype = result.color.dtype
+    n = drawn.shape[0]
+    face = torch.where(drawn, result.face, torch.zeros_like(result.face)).long()  # (N, 1, h, w)
+    coords = torch.where(drawn, result.coords, torch.zeros_like(result.coords)).detach()
+    height, width = obj.face_size
+    grid = torch.stack([coords[:, 0] * (2.0 / width) - 1.0,
+                        coords[:, 1] * (2.0 / height) - 1.0], dim=-1)
+    displacement = V.broadcast_batch(obj.stacked()[1][:, :, 0].to(dtype), n)  # (N, 6, H, W)
+    d = torch.nn.functional.grid_sample(displacement, grid, mode="bilinear",
+                                        padding_mode="border", align_corners=False)
+    d = d.gather(1, face)  # the seen face's
+    flat = face.flatten(1)  # (N, h w)
+
+    def of_face(vector):  # (Bo, 6, 3) -> (N, 3, h, w): the seen face's
+        vector = V.broadcast_batch(vector.to(dtype), n)
+        picked = vector.gather(1, flat[..., None].expand(-1, -1, 3))  # (N, h w, 3)
+        return picked.transpose(1, 2).reshape(n, 3, *face.shape[2:])
+
+    origin, u_axis, v_axis, normal = _frame_tensors(obj)
+    points = (of_face(origin) + coords[:, 0:1] / width * of_face(u_axis)
+              + coords[:, 1:2] / height * of_face(v_axis) + d * of_face(normal))
+    return points * drawn.to(dtype)
+
+
 def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading: str = "color",
                   env: CubeMap | None = None, eye: str = "per_pixel", lights=None,
                   margin: int | str = "auto", backend: str = "torch",
@@ -282,7 +332,9 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
         samples: 1, 4 or 16 sub-pixel samples per pixel (antialiasing, as
             :func:`reliefops.render`'s ``samples``): each sample's view is the whole object
             render (faces chosen and z-composited per sample), then resolved; ``face`` is
-            the drawn sample's nearest the pixel centre.
+            the drawn sample's nearest the pixel centre.  Where the geometry or camera asks
+            for a gradient, ``color`` and ``alpha`` also carry the silhouettes' motion, as
+            :func:`reliefops.render`'s (docs/gradients.md).
 
     Returns:
         :class:`RenderResult` with ``color (B, C, h, w)``, ``depth``/``mask``/``face``
@@ -316,10 +368,21 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
         # every sub-pixel sample of every view is one more view of the batch (b * S + s)
         batch = V.check_batch(op, {"obj": obj.batch, "cam": cam.batch})
         views = antialias.subpixel_cameras(cam, batch, samples)
-        out = render_object(obj.repeat_interleave(samples), views, method=method,
+        repeated = obj.repeat_interleave(samples)
+        out = render_object(repeated, views, method=method,
                             shading=shading, env=env, eye=eye, lights=lights, margin=margin,
                             backend=backend, face_select=face_select, **shading_options)
-        return antialias.resolve(out, batch, samples)
+        resolved = antialias.resolve(out, batch, samples)
+        if not _object_needs_grad(obj, cam):
+            return resolved
+        # The silhouettes' and occlusion boundaries' motion, as render's (docs/gradients.md)
+        points = _surface_points(out, repeated)
+        texel = _largest_texel(repeated)  # (Bo,): world units per texel
+        color_edges, coverage_edges = antialias.edge_gradients(
+            out, antialias.project_surface_points(points, out.mask, views), batch, samples,
+            continuity=points.detach() / texel.to(points.dtype)[:, None, None, None])
+        return dataclasses.replace(resolved, color=resolved.color + color_edges,
+                                   coverage=resolved.coverage + coverage_edges)
     seen = visible_faces(obj, cam)  # (B, 6)
     batch = seen.shape[0]
     inside = ~seen.any(dim=1)

@@ -50,7 +50,8 @@ import torch.nn.functional as F
 from reliefops import _validation as V
 from reliefops.types import Camera, ReliefFrame, ReliefTexture, RenderResult
 
-__all__ = ["SAMPLES", "sample_offsets", "subpixel_cameras", "resolve", "edge_gradients"]
+__all__ = ["SAMPLES", "sample_offsets", "subpixel_cameras", "resolve", "edge_gradients",
+           "surface_pixels", "project_surface_points"]
 
 # Two neighbouring samples that both see relief are on one continuous surface when their
 # source texels are at most this far apart (per axis, texels); farther, an occlusion boundary
@@ -131,14 +132,28 @@ def resolve(result: RenderResult, batch: int, samples: int) -> RenderResult:
                         coords=coords, normal=normal, face=face, coverage=coverage)
 
 
-def _material_pixels(result: RenderResult, tex: ReliefTexture, frame: ReliefFrame,
-                     cam: Camera) -> torch.Tensor:
-    """``(N, 2, h, w)`` pixel ``(x, y)`` of the surface point each sample sees, as a function
-    of the geometry with that point held fixed on the relief: source ``(u, v)`` detached, its
-    displacement the bilinear (border-clamped) height of ``tex`` there.  Its value is the
-    pixel itself; its gradient is the screen-space velocity of the surface point (and so of
-    the silhouette edge through it: an edge of the relief is made of surface points).
-    Empty samples get the pixel of the frame's origin, finite, with no use downstream."""
+def project_surface_points(points: torch.Tensor, drawn: torch.Tensor, cam: Camera
+                           ) -> torch.Tensor:
+    """``(N, 2, h, w)`` pixels ``(x, y)`` of world points ``(N, 3, h, w)`` seen by ``cam``
+    (batch ``N`` or 1); empty samples (``drawn`` False) get a finite placeholder."""
+    cam = cam.expand(points.shape[0]).to(dtype=points.dtype)
+    homogeneous = torch.einsum("bij,bjhw->bihw", cam.K @ cam.R, points) + (
+        cam.K @ cam.t[..., None])[:, :, :, None]
+    z = homogeneous[:, 2:3]
+    # A drawn sample's point is in front of the camera; the guard keeps empty samples' (and
+    # their zero gradients') arithmetic finite.
+    safe_z = torch.where(drawn & (z > 0), z, torch.ones_like(z))
+    return homogeneous[:, :2] / safe_z
+
+
+def surface_pixels(result: RenderResult, tex: ReliefTexture, frame: ReliefFrame,
+                   cam: Camera) -> torch.Tensor:
+    """``(N, 2, h, w)`` pixel ``(x, y)`` of the surface point each sample of ``render``'s
+    ``result`` sees, as a function of the geometry with that point held fixed on the relief:
+    source ``(u, v)`` detached, its displacement the bilinear (border-clamped) height of
+    ``tex`` there.  Its value is the pixel itself; its gradient is the screen-space velocity
+    of the surface point (and so of the silhouette edge through it: an edge of the relief is
+    made of surface points).  Empty samples get a finite placeholder, unused downstream."""
     drawn = result.mask
     dtype = result.color.dtype
     coords = torch.where(drawn, result.coords, torch.zeros_like(result.coords)).detach()
@@ -149,20 +164,13 @@ def _material_pixels(result: RenderResult, tex: ReliefTexture, frame: ReliefFram
     d = F.grid_sample(V.broadcast_batch(tex.displacement.to(dtype), batch), grid,
                       mode="bilinear", padding_mode="border", align_corners=False)
     frame = frame.expand(batch).to(dtype=dtype)
-    cam = cam.expand(batch).to(dtype=dtype)
 
     def column(vector):  # (N, 3) -> (N, 3, 1, 1)
         return vector[:, :, None, None]
 
     points = (column(frame.origin) + coords[:, 0:1] / width * column(frame.u_axis)
               + coords[:, 1:2] / height * column(frame.v_axis) + d * column(frame.height))
-    homogeneous = torch.einsum("bij,bjhw->bihw", cam.K @ cam.R, points) + column(
-        (cam.K @ cam.t[..., None])[..., 0])
-    z = homogeneous[:, 2:3]
-    # A drawn sample's point is in front of the camera; the guard keeps empty samples' (and
-    # their zero gradients') arithmetic finite.
-    safe_z = torch.where(drawn & (z > 0), z, torch.ones_like(z))
-    return homogeneous[:, :2] / safe_z
+    return project_surface_points(points, drawn, cam)
 
 
 def _inner_neighbours(motion, mask, coords, axis: int):
@@ -231,8 +239,8 @@ def _edge_terms(color, mask, depth, coords, motion, mixed, axis: int):
     return split(color_term), split(coverage_term)
 
 
-def edge_gradients(result: RenderResult, tex: ReliefTexture, frame: ReliefFrame,
-                   views: Camera, batch: int, samples: int
+def edge_gradients(result: RenderResult, pixels: torch.Tensor, batch: int, samples: int,
+                   continuity: torch.Tensor | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Zero-valued ``(color, coverage)`` terms ``(B, C, h, w)``, ``(B, 1, h, w)`` whose
     gradient is that of the box-filtered colour and coverage through the motion of the
@@ -244,9 +252,9 @@ def edge_gradients(result: RenderResult, tex: ReliefTexture, frame: ReliefFrame,
     ``a, b`` one pixel apart along ``x`` (likewise ``y``) that straddle a silhouette (one
     drawn, one empty) or an occlusion boundary (both drawn, source texels more than
     :data:`CONTINUITY_TEXELS` apart), the edge belongs to the nearer sample's surface ``f``
-    and moves with it; with ``x_f`` the pixel of the surface point ``f`` sees
-    (:func:`_material_pixels`), the front's share of the segment grows by ``dx_f`` per unit
-    of the geometry (``-dx_f`` where the front is the second of the pair), ``x_f``
+    and moves with it; with ``x_f`` the pixel of the surface point ``f`` sees (``pixels``,
+    :func:`surface_pixels`), the front's share of the segment grows by ``dx_f`` per unit of
+    the geometry (``-dx_f`` where the front is the second of the pair), ``x_f``
     extrapolated along the front surface from its sample half a pixel on, to the pair's
     midpoint (where the edge lies on average).  Summed over rows (a row is one pixel high),
     ``sum sg dx_f`` is ``oint v_x n_x dl``; the ``y`` pairs give ``oint v_y n_y dl``:
@@ -263,22 +271,26 @@ def edge_gradients(result: RenderResult, tex: ReliefTexture, frame: ReliefFrame,
 
     Args:
         result: the ``B * S`` sub-pixel renders (before :func:`resolve`).
-        tex, frame: as rendered (batch ``B * S`` or 1).
-        views: the sub-pixel cameras (:func:`subpixel_cameras`).
+        pixels: ``(B * S, 2, h, w)`` the pixel of the surface point each sample sees, held
+            fixed on the surface (:func:`surface_pixels` for ``render``'s results); its value
+            is not used, only its gradient.
         batch: ``B``.
         samples: ``S``.
+        continuity: ``(B * S, K, h, w)`` what two neighbouring drawn samples are compared by
+            (more than :data:`CONTINUITY_TEXELS` apart in any channel: an occlusion
+            boundary), in texels; default ``result.coords`` (one texture's source texels).
 
     Returns:
         ``(color_term, coverage_term)``: add them to the resolve's ``color`` and ``coverage``.
     """
-    pixels = _material_pixels(result, tex, frame, views)
     motion = pixels - pixels.detach()  # value 0: only its gradient is used
     color, mask, depth = result.color, result.mask, result.depth
-    coords = torch.nan_to_num(result.coords, nan=0.0).detach()
+    coords = result.coords if continuity is None else continuity
+    coords = torch.nan_to_num(coords, nan=0.0).detach()
     # The pixels whose samples straddle a boundary: some drawn and some not, or drawn samples
     # whose source texels are farther apart than one continuous surface's.
     drawn = mask.reshape(batch, samples, 1, *mask.shape[2:])
-    seen = coords.reshape(batch, samples, 2, *coords.shape[2:])
+    seen = coords.reshape(batch, samples, *coords.shape[1:])
     spread = (torch.where(drawn, seen, -torch.inf).amax(1)
               - torch.where(drawn, seen, torch.inf).amin(1))
     partial = drawn.any(1) & ~drawn.all(1)

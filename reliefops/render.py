@@ -22,6 +22,7 @@ from reliefops.fragments import (
     Fragments,
     check_inputs,
     fragments,
+    geometry_needs_grad,
     make_call,
     run_compiled,
     visible_surface,
@@ -256,9 +257,18 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
             :mod:`reliefops.ops.antialias`): ``color`` is then premultiplied by the coverage
             (the mean over the samples), ``alpha`` the coverage, ``mask`` where any sample
             drew, ``depth`` the nearest sample's, ``coords``/``normal`` those of the drawn
-            sample nearest the pixel centre.  Costs about ``samples`` renders.
+            sample nearest the pixel centre.  Costs about ``samples`` renders.  Where the
+            displacement, frame or camera asks for a gradient, ``color`` and ``alpha`` also
+            carry the silhouettes' motion (zero-valued edge terms,
+            :func:`reliefops.ops.antialias.edge_gradients`); with 1 sample they carry none.
         **shading_options: passed to :func:`reliefops.ops.shading.shade` (``reflectivity``,
             ``fresnel``, ``ambient``, ``specular``, ``shininess``, ``shadows``...).
+
+    Gradients (docs/gradients.md): w.r.t. the colour, displacement, frame and camera, by
+    the torch engines (a call that needs them never runs a compiled kernel).  A pixel's
+    gradient is that of the surface point its centre sees: at an occlusion boundary the
+    front surface's alone, and visibility (which surface, whether any: ``mask``, ``alpha``
+    with ``samples=1``) carries none; ``samples > 1`` adds the silhouettes' motion.
 
     Returns:
         :class:`RenderResult` with ``color (B, C, h, w)`` (0 where empty), ``depth
@@ -301,7 +311,17 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
                      shading=shading, env=_repeat_env(env, samples), eye=eye,
                      lights=_repeat_lights(lights, samples), margin=margin, backend=backend,
                      side=side, cull=cull, **options)
-        return antialias.resolve(out, batch, samples)
+        resolved = antialias.resolve(out, batch, samples)
+        if not geometry_needs_grad(tex, frame, cam):
+            return resolved
+        # The silhouettes' and occlusion boundaries' motion: a zero-valued term with their
+        # gradient (docs/gradients.md); the forward value stays the resolve's.
+        pixels = antialias.surface_pixels(out, tex.repeat_interleave(samples),
+                                          frame.repeat_interleave(samples),
+                                          antialias.subpixel_cameras(cam, batch, samples))
+        color_edges, coverage_edges = antialias.edge_gradients(out, pixels, batch, samples)
+        return dataclasses.replace(resolved, color=resolved.color + color_edges,
+                                   coverage=resolved.coverage + coverage_edges)
     V.check_choice(op, "shading", shading, SHADINGS)
     V.check_choice(op, "eye", eye, EYE_MODES)
     V.check_choice(op, "backend", backend, _fetch.BACKENDS)

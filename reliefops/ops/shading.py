@@ -21,7 +21,16 @@ import torch.nn.functional as F
 
 from reliefops import _validation as V
 from reliefops._cache import TensorCache
-from reliefops.ops.cubemap import reflect, sample_cubemap
+from reliefops.ops.cubemap import (
+    ENV_FILTERS,
+    glossy_footprint,
+    glossy_is_prefiltered,
+    prefilter_cubemap,
+    reflect,
+    sample_cubemap,
+    sample_cubemap_filtered,
+    sample_cubemap_lod,
+)
 from reliefops.types import CubeMap, DirectionalLight, PointLight, ReliefFrame, ReliefTexture
 
 
@@ -56,6 +65,7 @@ __all__ = [
     "SurfaceSample",
     "SHADINGS",
     "EYE_MODES",
+    "ENV_FILTERS",
     "tangent_to_world",
     "normals_from_displacement",
     "texel_normals",
@@ -68,6 +78,7 @@ __all__ = [
     "frame_light_direction",
     "self_shadow",
     "incident_directions",
+    "environment_lookup",
     "reflection_shading",
     "shade",
     "SHADING_OPTIONS",
@@ -641,9 +652,41 @@ def incident_directions(surface: SurfaceSample, eye: str = "per_pixel") -> torch
     return _normalize(surface.position - center)
 
 
+def environment_lookup(faces: torch.Tensor, R: torch.Tensor, valid: torch.Tensor | None,
+                       env_filter: str = "mip", roughness: float = 0.0,
+                       env_lod_bias: float = 0.0) -> torch.Tensor:
+    """The environment seen along an image of reflected directions ``R`` ``(B, 3, h, w)``:
+    what :func:`reflection_shading` (and render's compiled reflection) look up.
+
+    * ``env_filter="point"``: one bilinear lookup at ``R``; ``"mip"``: filtered over each
+      pixel's footprint (:func:`reliefops.ops.cubemap.sample_cubemap_filtered`).
+    * ``roughness > 0``: a lobe at least one texel of a 32-texel face wide (roughness >=
+      about 0.07) reads the exact Phong prefilter
+      (:func:`reliefops.ops.cubemap.prefilter_cubemap`); a narrower one reads the pyramid
+      with the footprint raised to the lobe's width
+      (:func:`reliefops.ops.cubemap.glossy_footprint`), an approximation of the lobe by
+      the pyramid's filter.
+    """
+    floor = 0.0
+    if roughness > 0:
+        if glossy_is_prefiltered(roughness):
+            faces = prefilter_cubemap(faces, roughness)
+        else:
+            floor = glossy_footprint(roughness, faces.shape[-1])
+    if env_filter == "point":
+        if floor == 0:
+            return sample_cubemap(faces, R)
+        lod = torch.full((R.shape[0], *R.shape[2:]), math.log2(floor), dtype=faces.dtype,
+                         device=faces.device)
+        return sample_cubemap_lod(faces, R, lod)
+    return sample_cubemap_filtered(faces, R, valid, env_lod_bias, min_footprint=floor)
+
+
 def reflection_shading(albedo: torch.Tensor, normal: torch.Tensor, incident: torch.Tensor,
                        env, *, reflectivity=1.0, fresnel=None,
-                       base: torch.Tensor | None = None) -> torch.Tensor:
+                       base: torch.Tensor | None = None, env_filter: str = "mip",
+                       roughness: float = 0.0, env_lod_bias: float = 0.0,
+                       valid: torch.Tensor | None = None) -> torch.Tensor:
     """Cube-map reflection: ``w env(R) + (1 - w) base``, ``R = I - 2 (N . I) N``.
 
     Args:
@@ -656,12 +699,21 @@ def reflection_shading(albedo: torch.Tensor, normal: torch.Tensor, incident: tor
             schlick_fresnel(-N . I, F0)``.
         base: the non-reflected colour (default ``albedo``; :func:`shade` passes the lit
             albedo when lights are given).
+        env_filter: ``"mip"`` (default): each pixel's lookup is filtered over the footprint
+            of ``R`` across the pixel (trilinear on the cube map's seamless mip pyramid,
+            :func:`reliefops.ops.cubemap.sample_cubemap_filtered`); ``"point"``: the
+            bilinear lookup at ``R`` alone.
+        roughness: in ``[0, 1]``; above 0 the environment is seen through the Phong lobe
+            of that roughness: glossy reflections (see :func:`environment_lookup`).
+        env_lod_bias: added to the filtered lookup's level of detail.
+        valid: ``(B, 1, h, w)`` bool, the pixels that hold a surface (the footprint's
+            differences are taken between valid neighbours only).
 
     Returns:
         ``(B, C, h, w)``; with ``w == 1`` (the default mirror) exactly ``env(R)``.
     """
     R = reflect(incident.expand_as(normal) if incident.shape[-1] == 1 else incident, normal)
-    mirrored = sample_cubemap(env.faces, R)
+    mirrored = environment_lookup(env.faces, R, valid, env_filter, roughness, env_lod_bias)
     base = albedo if base is None else base
     if fresnel is None and not isinstance(reflectivity, torch.Tensor) and reflectivity == 1:
         return mirrored
@@ -717,7 +769,8 @@ def _check_weight_tensor(op: str, arg: str, weight: torch.Tensor, albedo: torch.
 def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
           eye: str = "per_pixel", reflectivity=1.0, fresnel=None, ambient=0.0,
           specular=0.5, shininess: float = 32.0, shadows: bool = False,
-          shadow_bias: float = 1e-3) -> torch.Tensor:
+          shadow_bias: float = 1e-3, env_filter: str = "mip", roughness: float = 0.0,
+          env_lod_bias: float = 0.0) -> torch.Tensor:
     """Per-pixel shading of the relief's visible points (what :func:`reliefops.render` calls
     for ``shading != "color"``).
 
@@ -740,6 +793,13 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
         shadows: self-shadowing of directional lights by the height field
             (:func:`self_shadow`); point lights are not shadowed.
         shadow_bias: see :func:`self_shadow`.
+        env_filter: ``"mip"`` (default: each reflection lookup filtered over its pixel's
+            footprint on the cube map's mip pyramid, no single-pixel speckles) or
+            ``"point"`` (one bilinear lookup at the reflected direction).
+        roughness: ``"reflect"`` only: 0 (default) a mirror; in ``(0, 1]`` the environment
+            convolved with a Phong lobe of exponent ``2 / roughness^2 - 2`` (glossy).
+        env_lod_bias: level-of-detail bias of the filtered lookup (``render`` with
+            ``samples=S`` adds ``-log2(S) / 2``: each sample covers ``1 / S`` of the pixel).
 
     Returns:
         ``(B, C, h, w)``, 0 where ``surface.mask`` is False.
@@ -776,6 +836,13 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
                 V.fail(op, "fresnel", "a float in [0, 1] (Schlick's F0) or None",
                        V._describe(fresnel), kind=V.ReliefTypeError)
             V.check_unit_float(op, "fresnel", float(fresnel))
+    V.check_choice(op, "env_filter", env_filter, ENV_FILTERS)
+    roughness = V.check_finite_float(op, "roughness", roughness)
+    V.check_unit_float(op, "roughness", roughness)
+    env_lod_bias = V.check_finite_float(op, "env_lod_bias", env_lod_bias)
+    if roughness and shading != "reflect":
+        V.fail(op, "roughness", 'a shading="reflect" option (0 for the others)',
+               repr(roughness), 'use shading="reflect" or drop roughness')
 
     albedo = surface.albedo
     dtype = albedo.dtype
@@ -807,7 +874,9 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
             base = lambert(albedo, normal, light_list, position=surface.position,
                            ambient=ambient, visibility=visibility)
         color = reflection_shading(albedo, normal, incident, env, reflectivity=reflectivity,
-                                   fresnel=fresnel, base=base)
+                                   fresnel=fresnel, base=base, env_filter=env_filter,
+                                   roughness=roughness, env_lod_bias=env_lod_bias,
+                                   valid=mask)
     # 0 where the mask is False: a product (torch.where is ~10x slower on CPU) whose 0 * inf
     # or 0 * NaN (from non-finite inputs at empty pixels) nan_to_num turns into 0.
     color = color * mask.to(color.dtype)

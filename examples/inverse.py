@@ -12,7 +12,8 @@ gradient of an image loss with Adam:
   multi-frequency colour map) from a ring of cameras around the quad's normal; the unknown
   displacement starts flat at 0.5 and is a sum of bilinearly upsampled grids of 4, 8, ...
   texels (coarse levels move whole regions at once), with a small smoothness prior;
-- **pose**: one view filling the image (no silhouette, whose motion has no gradient); the
+- **pose**: one view filling the image (no silhouette: with one sample per pixel its
+  motion has no gradient); the
   camera is ``look_at(eye, target)`` rolled by an angle, all three optimised, from a start
   whose centre is off by 5% of the camera-to-target distance.
 
@@ -225,21 +226,30 @@ class MultiscaleHeight(torch.nn.Module):
         return total.clamp(0.0, 1.0)
 
 
-def covered_color_loss(rendered: ro.RenderResult, target: ro.RenderResult) -> torch.Tensor:
-    """Mean squared colour difference over the pixels that both renders cover.
+def covered_color_loss(rendered: ro.RenderResult, target: ro.RenderResult,
+                       every_pixel: bool = False) -> torch.Tensor:
+    """Mean squared colour difference over the pixels that both renders cover (or, with
+    ``every_pixel``, over the whole images).
 
     Why only there: a pixel that one render covers and the other does not changes when the
-    relief's outline moves, which has no gradient (the mask is a step); counted, such
-    pixels would still pull the colour of the texels next to them (the border texels then
-    rise to hide the background, in experiments).
+    relief's outline moves, which with one sample per pixel has no gradient (the mask is a
+    step); counted, such pixels would still pull the colour of the texels next to them (the
+    border texels then rise to hide the background, in experiments).
+
+    With ``samples > 1`` the renders' colour carries the outline's motion too (edge terms,
+    ``docs/gradients.md``), which ``every_pixel`` lets the loss use; on the bump relief it
+    did worse than the covered pixels alone (``docs/inverse.md``).
 
     Args:
         rendered: the current renders, ``color (V, C, h, w)``, ``mask (V, 1, h, w)``.
         target: the target renders, the same shapes.
+        every_pixel: count every pixel, covered or not.
 
     Returns:
         A scalar.
     """
+    if every_pixel:
+        return ((rendered.color - target.color) ** 2).mean()
     both = (rendered.mask & target.mask).to(rendered.color.dtype)
     squared = (rendered.color - target.color) ** 2 * both
     return squared.sum() / (both.sum() * rendered.color.shape[1]).clamp_min(1)
@@ -285,6 +295,7 @@ def recover_displacement(color: torch.Tensor, frame: ro.ReliefFrame, cams: ro.Ca
                          target: ro.RenderResult, steps: int = 300, lr: float = 0.01,
                          smoothness: float = 0.1, start: float = 0.5,
                          shading: str = "color", samples: int = 1,
+                         every_pixel: bool = False,
                          truth: torch.Tensor | None = None) -> HeightRecovery:
     """Recover a displacement map from ``V`` views by gradient descent (Adam).
 
@@ -302,6 +313,7 @@ def recover_displacement(color: torch.Tensor, frame: ro.ReliefFrame, cams: ro.Ca
         start: the flat start's displacement.
         shading: the shading of ``target`` (see :func:`render_views`).
         samples: sub-pixel samples per pixel of the renders.
+        every_pixel: the loss counts every pixel (see :func:`covered_color_loss`).
         truth: optional ``(1, 1, H, W)`` true displacement, only to record the RMSE.
 
     Returns:
@@ -323,7 +335,7 @@ def recover_displacement(color: torch.Tensor, frame: ro.ReliefFrame, cams: ro.Ca
         if truth is not None:
             found.rmse.append(height_rmse(displacement.detach(), truth))
         loss = covered_color_loss(render_views(color, displacement, frame, cams, shading,
-                                               samples), target)
+                                               samples), target, every_pixel)
         (loss + smoothness * roughness(displacement)).backward()
         optimiser.step()
         found.losses.append(float(loss.detach()))
@@ -448,8 +460,8 @@ def recover_pose(tex: ro.ReliefTexture, frame: ro.ReliefFrame, view: torch.Tenso
     Args:
         tex: the known relief texture.
         frame: its frame.
-        view: ``(1, C, h, w)`` the observed colour (the relief should fill it: an outline's
-            motion has no gradient).
+        view: ``(1, C, h, w)`` the observed colour (the relief should fill it: with one
+            sample per pixel, an outline's motion has no gradient).
         K: ``(3, 3)`` known intrinsics.
         start: ``(eye, target, roll)``, e.g. from :func:`perturbed_pose`.
         steps: optimiser steps.
@@ -663,7 +675,8 @@ class HeightExperiment:
 
 def height_experiment(relief_size: int, views: int, image_size: int, steps: int,
                       shading: str = "color", samples: int = 1, lr: float = 0.01,
-                      smoothness: float = 0.1, tilt_deg: float = 35.0) -> HeightExperiment:
+                      smoothness: float = 0.1, tilt_deg: float = 35.0,
+                      every_pixel: bool = False) -> HeightExperiment:
     """Render the target views of :func:`bump_relief` and recover it from them."""
     truth, color = bump_relief(relief_size), wave_texture(relief_size)
     frame, cams = relief_frame(), ring_cameras(views, image_size, tilt_deg)
@@ -671,9 +684,10 @@ def height_experiment(relief_size: int, views: int, image_size: int, steps: int,
         target = render_views(color, truth, frame, cams, shading, samples)
     found = recover_displacement(color, frame, cams, target, steps=steps, lr=lr,
                                  smoothness=smoothness, shading=shading, samples=samples,
-                                 truth=truth)
-    name = f"{relief_size}x{relief_size}, {shading}" + (f", {samples} spp" if samples > 1
-                                                         else "")
+                                 every_pixel=every_pixel, truth=truth)
+    name = (f"{relief_size}x{relief_size}, {shading}" + (f", {samples} spp" if samples > 1
+                                                          else "")
+            + (", every pixel" if every_pixel else ""))
     return HeightExperiment(name, truth, color, frame, cams, target, found, views, image_size)
 
 
@@ -783,7 +797,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="16x16 relief, 4 views of 32x32, 60 steps; pose: 100 steps (seconds)")
     parser.add_argument("--extra", action="store_true",
-                        help="also a lambert loss and 4 samples per pixel (32x32 relief)")
+                        help="also a lambert loss, and 4 samples per pixel with the covered "
+                        "pixels and with every pixel in the loss (32x32 relief)")
     # One thread by default: these renders are small (a 64 x 64 view is a few thousand
     # triangles), and on a machine shared with other jobs torch's intra-op pool of 2 was
     # 4 to 7 times slower per step than one thread, in measurements.
@@ -801,7 +816,9 @@ def main(argv: list[str] | None = None) -> None:
                        height_experiment(64, 8, 128, args.steps)]
         if args.extra:
             experiments += [height_experiment(32, 8, 64, args.steps, shading="lambert"),
-                            height_experiment(32, 8, 64, args.steps, samples=4)]
+                            height_experiment(32, 8, 64, args.steps, samples=4),
+                            height_experiment(32, 8, 64, args.steps, samples=4,
+                                              every_pixel=True)]
         pose = pose_experiment(32, 64, args.pose_steps)
     written = height_pictures(experiments, args.out) + [pose_picture(pose, args.out)]
     print(figures_table(experiments, pose))

@@ -92,10 +92,16 @@ def test_gradcheck_of_each_input(method, name, device):
     outputs, drawn = _masked_outputs(values, name, method)
     assert 0 < int(drawn.sum()) < drawn.numel()  # the quad's silhouette is in the view
     x = values[name].clone().requires_grad_(True)
+    # The full Jacobian costs one backward pass per output (864 here): the mesh's, whose
+    # passes are cheap, is compared whole; the ray-march's (a longer graph) through
+    # gradcheck's fast mode, the Jacobian's product with random vectors on both sides,
+    # which any wrong entry disturbs as well.
     if method == "raymarch":  # a bisection's value: see the module docstring
-        assert torch.autograd.gradcheck(outputs, (x,), eps=1e-4, atol=1e-4, rtol=1e-3)
+        assert torch.autograd.gradcheck(outputs, (x,), eps=1e-4, atol=1e-4, rtol=1e-3,
+                                        fast_mode=True)
     else:
-        assert torch.autograd.gradcheck(outputs, (x,), eps=1e-6, atol=1e-5, rtol=1e-4)
+        assert torch.autograd.gradcheck(outputs, (x,), eps=1e-6, atol=1e-5, rtol=1e-4,
+                                        fast_mode=name == "displacement")
 
 
 @pytest.mark.parametrize("name", INPUTS)

@@ -117,7 +117,7 @@ def demo_speckles(quick: bool) -> dict:
     for label, options in (("mirror", {}),
                            ("demo (reflectivity 0.35 over Lambert)",
                             {"lights": demo.demo_lights(), "reflectivity": 0.35})):
-        counts = {"point": [], "mip": [], "truth": []}
+        counts = {"point": [], "mip": [], "mip16": [], "truth": []}
         for v in range(views):
             cam = ro.Camera(cams.K[v:v + 1], cams.R[v:v + 1], cams.t[v:v + 1], cams.size)
             n = 8
@@ -131,6 +131,8 @@ def demo_speckles(quick: bool) -> dict:
                 out = ro.render(tex, frame, cam, shading="reflect", env=env, env_filter=f,
                                 **options)
                 counts[f].append(int(speckle_count(out.color, full & out.mask)[0]))
+            out = ro.render(tex, frame, cam, shading="reflect", env=env, samples=16, **options)
+            counts["mip16"].append(int(speckle_count(out.color, full & out.mask)[0]))
             counts["truth"].append(int(speckle_count(truth, full)[0]))
         result[label] = counts
     return result
@@ -228,9 +230,13 @@ def report(result: dict) -> str:
                     ["scene", "S", "PSNR point", "PSNR filtered", "speckles point",
                      "speckles filtered", "speckles truth"]), ""]
     lines += ["### the demo's relief, 256x256 views, speckles per view", ""]
-    lines += [table([[label, counts["point"], counts["mip"], counts["truth"]]
+    lines += [table([[label, counts["point"], counts["mip"], counts["mip16"], counts["truth"]]
                      for label, counts in result["demo_speckles"].items()],
-                    ["shading", "point", "filtered", "8x8 supersampled point"]), ""]
+                    ["shading", "point", "filtered", "filtered, samples=16",
+                     "8x8 supersampled point"]), "",
+              "(the filtered render's excess over the truth at samples=1 sits on the ring's "
+              "and the plinths' occlusion edges: geometric aliasing, which samples=16 "
+              "resolves)", ""]
     if result["openimageio"]:
         o = result["openimageio"]
         lines += ["## OpenImageIO TextureSystem.environment (mirror sphere, checker, dB "

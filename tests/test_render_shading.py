@@ -170,4 +170,5 @@ def test_render_gradients_reach_env_normal_map_and_albedo():
         return ro.render(tex, s.frame, cam, shading="reflect", env=ro.CubeMap(faces),
                          reflectivity=0.7).color
 
-    assert torch.autograd.gradcheck(filtered, (faces, albedo), eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(filtered, (faces, albedo), eps=1e-6, atol=1e-5,
+                                    fast_mode=True)

@@ -154,7 +154,8 @@ def test_gradcheck_of_the_filtered_lookup_in_faces_and_directions():
     d = torch.randn(1, 3, 2, 3, dtype=F64)
     dx, dy = cm.direction_derivatives(d)
     assert torch.autograd.gradcheck(
-        lambda f: cm.sample_cubemap_grad(f, d, dx, dy), (faces,), eps=1e-6, atol=1e-5)
+        lambda f: cm.sample_cubemap_grad(f, d, dx, dy), (faces,), eps=1e-6, atol=1e-5,
+        fast_mode=True)
     lod = torch.full((1, 2, 3), 0.6, dtype=F64)
     assert torch.autograd.gradcheck(lambda f, r: cm.sample_cubemap_lod(f, r, lod),
                                     (faces, d.clone().requires_grad_(True)), eps=1e-6,

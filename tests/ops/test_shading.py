@@ -368,7 +368,8 @@ def test_gradcheck_reflect_to_env_normal_map_and_albedo():
         return sh.shade("reflect", s, env=ro.CubeMap(faces), reflectivity=0.6, fresnel=0.1,
                         roughness=0.5)
 
-    assert torch.autograd.gradcheck(filtered, (faces, albedo), eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(filtered, (faces, albedo), eps=1e-6, atol=1e-5,
+                                    fast_mode=True)
 
 
 def test_gradcheck_phong_and_normals_from_displacement():

@@ -46,12 +46,11 @@ from _common import machine_info, machine_line, table, threads, time_call  # noq
 
 import reliefops as ro  # noqa: E402
 from reliefops.app import demo  # noqa: E402
-from reliefops.ops import cubemap as cm  # noqa: E402
 from tests.environments import (  # noqa: E402
     bumpy_mirror,
     checker_environment,
     cube_of,
-    mirror_sphere,
+    openimageio_comparison,
     star_environment,
 )
 from tests.groundtruth import reflection_supersampled, supersampled  # noqa: E402
@@ -143,41 +142,7 @@ def openimageio(tmp: Path) -> dict | None:
         import OpenImageIO as oiio
     except ImportError:
         return None
-    height = 128
-    s = ((torch.arange(2 * height, dtype=F64) + 0.5) / (2 * height))[None].expand(height, -1)
-    t = ((torch.arange(height, dtype=F64) + 0.5) / height)[:, None].expand(-1, 2 * height)
-    directions = cm.latlong_to_direction(s.reshape(1, -1), t.reshape(1, -1))
-    latlong = checker_environment(directions[0].T).T.reshape(1, 3, height, 2 * height)
-    latlong = latlong.float().double()
-    path = str(tmp / "quality_env.exr")
-    ok = oiio.ImageBufAlgo.make_texture(
-        oiio.MakeTxEnvLatl, oiio.ImageBuf(latlong[0].permute(1, 2, 0).float().numpy()), path,
-        oiio.ImageSpec())
-    if not ok:
-        return {"error": oiio.geterror()}
-    size, focal = 64, 80.0
-    sub, sub_hits = mirror_sphere(size, 8, focal)
-    values = checker_environment(sub.permute(0, 2, 3, 1).reshape(-1, 3))
-    truth = (values.reshape(64, size, size, 3).permute(0, 3, 1, 2) * sub_hits).mean(
-        0, keepdim=True)
-    centre, hit = mirror_sphere(size, 1, focal)
-    inside = sub_hits.all(0, keepdim=True) & hit
-    cube = ro.CubeMap.from_latlong(latlong, 64)
-    ours = cm.sample_cubemap_filtered(cube.faces, centre, hit)
-    point = cm.sample_cubemap(cube.faces, centre)
-    dRdx, dRdy = cm.direction_derivatives(centre, hit)
-    system = oiio.TextureSystem()
-    options = oiio.TextureOpt()
-    options.interpmode = oiio.InterpMode.Bilinear
-    theirs = torch.zeros_like(ours)
-    for row, col in torch.nonzero(inside[0, 0]).tolist():
-        theirs[0, :, row, col] = torch.tensor(system.environment(
-            path, options, centre[0, :, row, col].tolist(), dRdx[0, :, row, col].tolist(),
-            dRdy[0, :, row, col].tolist(), 3), dtype=F64)
-    return {"psnr_filtered": float(psnr(ours, truth, inside)[0]),
-            "psnr_oiio": float(psnr(theirs, truth, inside)[0]),
-            "psnr_point": float(psnr(point, truth, inside)[0]),
-            "psnr_filtered_vs_oiio": float(psnr(ours, theirs, inside)[0])}
+    return openimageio_comparison(tmp, oiio)
 
 
 def cost(quick: bool) -> dict:
@@ -241,8 +206,7 @@ def report(result: dict) -> str:
         o = result["openimageio"]
         lines += ["## OpenImageIO TextureSystem.environment (mirror sphere, checker, dB "
                   "against the 8x8 truth)", "",
-                  table([[o.get("psnr_filtered"), o.get("psnr_oiio"), o.get("psnr_point"),
-                          o.get("psnr_filtered_vs_oiio")]],
+                  table([[o["filtered"], o["oiio"], o["point"], o["filtered_vs_oiio"]]],
                         ["filtered cube map", "OpenImageIO", "point lookup",
                          "filtered vs OpenImageIO"]), ""]
     c = result["cost_ms"]

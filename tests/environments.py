@@ -12,9 +12,10 @@ import torch
 
 import reliefops as ro
 from reliefops.ops import cubemap as cm
+from tests.scenes import psnr
 
 __all__ = ["checker_environment", "star_environment", "cube_of", "bumpy_mirror",
-           "mirror_sphere"]
+           "mirror_sphere", "openimageio_comparison"]
 
 F64 = torch.float64
 
@@ -103,3 +104,48 @@ def mirror_sphere(size: int, n: int, focal: float):
             directions.append(mirrored.permute(2, 0, 1))
             hits.append((disc > 0)[None])
     return torch.stack(directions), torch.stack(hits)
+
+
+def openimageio_comparison(folder, oiio) -> dict[str, float]:
+    """OpenImageIO's ``TextureSystem.environment`` against the filtered cube-map lookup on a
+    mirror sphere in the analytic checker: PSNR (dB) of each against the 8 x 8 box-filtered
+    truth, over the pixels whose whole area sees the sphere.
+
+    The lat-long map (128 x 256, float32) is mip-mapped by ``make_texture`` into
+    ``folder``; both lookups get the same R, dR/dx and dR/dy (:func:`reliefops.ops.cubemap.
+    direction_derivatives`).  Returns ``{"filtered", "oiio", "point", "filtered_vs_oiio"}``.
+    """
+    height = 128
+    s = ((torch.arange(2 * height, dtype=F64) + 0.5) / (2 * height))[None].expand(height, -1)
+    t = ((torch.arange(height, dtype=F64) + 0.5) / height)[:, None].expand(-1, 2 * height)
+    directions = cm.latlong_to_direction(s.reshape(1, -1), t.reshape(1, -1))  # (1, 3, P)
+    latlong = checker_environment(directions[0].T).T.reshape(1, 3, height, 2 * height)
+    latlong = latlong.float().double()  # what the float32 file holds
+    path = str(folder / "env.exr")
+    pixels = latlong[0].permute(1, 2, 0).float().numpy()
+    if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxEnvLatl, oiio.ImageBuf(pixels), path,
+                                          oiio.ImageSpec()):
+        raise RuntimeError(f"make_texture failed: {oiio.geterror()}")
+    size, focal = 64, 80.0
+    sub, sub_hits = mirror_sphere(size, 8, focal)
+    values = checker_environment(sub.permute(0, 2, 3, 1).reshape(-1, 3))
+    truth = (values.reshape(64, size, size, 3).permute(0, 3, 1, 2) * sub_hits).mean(
+        0, keepdim=True)
+    centre, hit = mirror_sphere(size, 1, focal)
+    inside = sub_hits.all(0, keepdim=True) & hit
+    cube = ro.CubeMap.from_latlong(latlong, 64)
+    ours = cm.sample_cubemap_filtered(cube.faces, centre, hit)
+    point = cm.sample_cubemap(cube.faces, centre)
+    dRdx, dRdy = cm.direction_derivatives(centre, hit)
+    system = oiio.TextureSystem()
+    options = oiio.TextureOpt()
+    options.interpmode = oiio.InterpMode.Bilinear
+    theirs = torch.zeros_like(ours)
+    for row, col in torch.nonzero(inside[0, 0]).tolist():
+        theirs[0, :, row, col] = torch.tensor(system.environment(
+            path, options, centre[0, :, row, col].tolist(), dRdx[0, :, row, col].tolist(),
+            dRdy[0, :, row, col].tolist(), 3), dtype=F64)
+    figures = {name: float(psnr(image, truth, inside)[0])
+               for name, image in (("filtered", ours), ("oiio", theirs), ("point", point))}
+    figures["filtered_vs_oiio"] = float(psnr(ours, theirs, inside)[0])
+    return figures

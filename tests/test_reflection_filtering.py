@@ -14,7 +14,7 @@ from environments import (
     bumpy_mirror,
     checker_environment,
     cube_of,
-    mirror_sphere,
+    openimageio_comparison,
     star_environment,
 )
 from groundtruth import phong_lobe, reflection_supersampled
@@ -110,45 +110,12 @@ def test_filtered_lookups_against_openimageio_texture_system(tmp_path):
     given the same R, dR/dx, dR/dy) and the filtered cube-map lookup, both against the
     box-filtered truth of a mirror sphere in an analytic checker."""
     oiio = pytest.importorskip("OpenImageIO")
-    height = 128
-    s = ((torch.arange(2 * height, dtype=F64) + 0.5) / (2 * height))[None].expand(height, -1)
-    t = ((torch.arange(height, dtype=F64) + 0.5) / height)[:, None].expand(-1, 2 * height)
-    directions = cm.latlong_to_direction(s.reshape(1, -1), t.reshape(1, -1))  # (1, 3, P)
-    latlong = checker_environment(directions[0].T).T.reshape(1, 3, height, 2 * height)
-    latlong = latlong.float().double()  # what the float32 file holds
-    path = str(tmp_path / "env.exr")
-    pixels = latlong[0].permute(1, 2, 0).float().numpy()
-    assert oiio.ImageBufAlgo.make_texture(oiio.MakeTxEnvLatl, oiio.ImageBuf(pixels), path,
-                                          oiio.ImageSpec()), oiio.geterror()
-
-    size, focal = 64, 80.0
-    sub, sub_hits = mirror_sphere(size, 8, focal)
-    values = checker_environment(sub.permute(0, 2, 3, 1).reshape(-1, 3))
-    values = values.reshape(64, size, size, 3).permute(0, 3, 1, 2) * sub_hits
-    truth = values.mean(0, keepdim=True)
-    centre, hit = mirror_sphere(size, 1, focal)
-    inside = (sub_hits.all(0, keepdim=True) & hit)
-    cube = ro.CubeMap.from_latlong(latlong, 64)
-    ours = cm.sample_cubemap_filtered(cube.faces, centre, hit)
-    point = cm.sample_cubemap(cube.faces, centre)
-    dRdx, dRdy = cm.direction_derivatives(centre, hit)
-
-    system = oiio.TextureSystem()
-    options = oiio.TextureOpt()
-    options.interpmode = oiio.InterpMode.Bilinear
-    theirs = torch.zeros_like(ours)
-    for row, col in torch.nonzero(inside[0, 0]).tolist():
-        theirs[0, :, row, col] = torch.tensor(system.environment(
-            path, options, centre[0, :, row, col].tolist(), dRdx[0, :, row, col].tolist(),
-            dRdy[0, :, row, col].tolist(), 3), dtype=F64)
-    figures = {name: float(psnr(image, truth, inside)[0])
-               for name, image in (("ours", ours), ("oiio", theirs), ("point", point))}
-    agreement = float(psnr(ours, theirs, inside)[0])
+    figures = openimageio_comparison(tmp_path, oiio)
     # both filters remove the minified checker's aliasing; ours is the closer to the box
     # filter (OpenImageIO's filter is wider), and the two agree on what they keep
-    assert figures["ours"] > figures["point"] + 4.0, figures
-    assert figures["ours"] >= figures["oiio"], figures
-    assert agreement > 20.0, (agreement, figures)
+    assert figures["filtered"] > figures["point"] + 4.0, figures
+    assert figures["filtered"] >= figures["oiio"], figures
+    assert figures["filtered_vs_oiio"] > 20.0, figures
 
 
 def test_narrow_glossy_lobes_against_the_lobe_integrated_truth(mirror_scene):

@@ -42,7 +42,7 @@ for path in (str(ROOT), str(ROOT / "benchmarks"), str(ROOT / "tests")):
         sys.path.insert(0, path)
 
 import torch  # noqa: E402
-from _common import machine_info, machine_line, table, threads, time_call  # noqa: E402
+from _common import machine_info, machine_line, table, threads, time_paired  # noqa: E402
 
 import reliefops as ro  # noqa: E402
 from reliefops.app import demo  # noqa: E402
@@ -145,22 +145,33 @@ def openimageio(tmp: Path) -> dict | None:
     return openimageio_comparison(tmp, oiio)
 
 
+def _cost_of(tex, frame, cam, env, rounds: int) -> dict:
+    def view(**options):
+        return lambda: ro.render(tex, frame, cam, **options)
+
+    colour = {f"color, samples={s}": view(samples=s) for s in SAMPLES}
+    reflect = {"reflect, point lookup": view(shading="reflect", env=env, env_filter="point"),
+               "reflect, filtered (default)": view(shading="reflect", env=env),
+               "reflect, glossy 0.3": view(shading="reflect", env=env, roughness=0.3)}
+    return {**time_paired(colour, "color, samples=1", rounds=rounds, block=5),
+            **time_paired(reflect, "reflect, point lookup", rounds=rounds, block=5)}
+
+
 def cost(quick: bool) -> dict:
-    tex, frame = demo.demo_texture(128), demo.demo_frame()
+    """Paired timings (``_common.time_paired``: the calls take turns, each ratio is to the
+    same round's reference) of one 256 x 256 view, single-threaded, on two scenes: the
+    demo's relief (128 texels) and the benchmarks' 256-texel relief."""
+    import _common as C
+    scenes = {"demo relief": (demo.demo_texture(128), demo.demo_frame(),
+                              demo.orbit_cameras(1, 2.2, 35.0, (256, 256))),
+              "256-texel relief": (C.bench_texture(256), C.bench_frame(), C.bench_camera(256))}
     env = demo.demo_environment(64)
-    cams = demo.orbit_cameras(1, 2.2, 35.0, (256, 256))
-    repeats = 5 if quick else 15
-    calls = {f"color, samples={s}": (lambda s=s: ro.render(tex, frame, cams, samples=s))
-             for s in SAMPLES}
-    calls["reflect, point lookup"] = lambda: ro.render(tex, frame, cams, shading="reflect",
-                                                       env=env, env_filter="point")
-    calls["reflect, filtered (default)"] = lambda: ro.render(tex, frame, cams,
-                                                             shading="reflect", env=env)
-    calls["reflect, glossy 0.3"] = lambda: ro.render(tex, frame, cams, shading="reflect",
-                                                     env=env, roughness=0.3)
+    rounds = 8 if quick else 30
+    out = {}
     with threads(1):
-        return {name: time_call(fn, repeats=repeats, warmup=2)["median_ms"]
-                for name, fn in calls.items()}
+        for label, (tex, frame, cam) in scenes.items():
+            out[label] = _cost_of(tex, frame, cam, env, rounds)
+    return out
 
 
 def run(quick: bool = False) -> dict:
@@ -209,15 +220,16 @@ def report(result: dict) -> str:
                   table([[o["filtered"], o["oiio"], o["point"], o["filtered_vs_oiio"]]],
                         ["filtered cube map", "OpenImageIO", "point lookup",
                          "filtered vs OpenImageIO"]), ""]
-    c = result["cost_ms"]
-    base = c["color, samples=1"]
-    point = c["reflect, point lookup"]
-    lines += ["## cost: one 256x256 view, 1 thread (median ms)", "",
-              table([[name, ms, ms / (point if name.startswith("reflect") else base)]
-                     for name, ms in c.items()],
-                    ["call", "ms", "x samples=1 (colour) / x point (reflect)"]), "",
-              f"samples=4 costs {c['color, samples=4'] / base:.2f}x samples=1 (target < 4.5x)",
-              "", machine_line(result["machine"])]
+    lines += ["## cost: one 256x256 view, 1 thread (paired rounds: median ms, and the median "
+              "of the per-round ratios to samples=1 / to the point lookup)", ""]
+    rows = []
+    for label, calls in result["cost_ms"].items():
+        rows += [[label, name, figures["median_ms"], figures["ratio_median"]]
+                 for name, figures in calls.items()]
+    lines += [table(rows, ["scene", "call", "ms", "ratio"]), ""]
+    lines += [", ".join(f"{label}: samples=4 costs {calls['color, samples=4']['ratio_median']:.2f}x"
+                        for label, calls in result["cost_ms"].items())
+              + " samples=1 (target < 4.5x)", "", machine_line(result["machine"])]
     return "\n".join(lines)
 
 

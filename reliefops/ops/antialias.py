@@ -119,11 +119,12 @@ def resolve(result: RenderResult, batch: int, samples: int) -> RenderResult:
     # (ties: the pattern's order), each drawn one replacing the choice (S passes over the
     # image; an argmin over the sample dimension of an integer key costs ~10x more).
     order = torch.argsort((offsets * offsets).sum(1), stable=True).tolist()
-    nearest = torch.zeros_like(mask[:, 0], dtype=torch.int64)  # (B, 1, h, w)
+    # (int8 while walking: an eighth of int64's memory traffic; gather wants int64 after)
+    nearest = torch.zeros_like(mask[:, 0], dtype=torch.int8)  # (B, 1, h, w)
     for s in reversed(order):
         nearest = torch.where(mask[:, s], s, nearest)
-    nearest = nearest[:, None]  # (B, 1, 1, h, w)
-    any_drawn = mask.any(1)
+    nearest = nearest.long()[:, None]  # (B, 1, 1, h, w)
+    any_drawn = coverage > 0
     coords = _gather_samples(split(result.coords), nearest)
     coords = torch.where(any_drawn, coords, float("nan"))
     normal = None if result.normal is None else _gather_samples(split(result.normal), nearest)

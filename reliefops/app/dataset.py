@@ -77,7 +77,7 @@ from reliefops.app.scene import (
     read_toml,
 )
 from reliefops.io import save_depth_png, save_render, write_npz
-from reliefops.io._core import atomic_path, sweep_stale_temporaries
+from reliefops.io._core import atomic_path, set_io_threads, sweep_stale_temporaries
 from reliefops.ops.cubemap import environment_rotation
 from reliefops.ops.shading import texel_normals
 from reliefops.render import render
@@ -895,12 +895,21 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)
 
 
-def _init_worker(spec: DatasetSpec, out: Path, device: str) -> None:
+def _share_the_cores(processes: int) -> None:
+    """OpenImageIO's threads (EXR compression) split between the processes writing at once:
+    with its default of every core per process, two workers on two cores run four threads,
+    and the second worker gained 1.45x instead of 2x (benchmarks/dataset.py)."""
+    set_io_threads(max(1, (os.cpu_count() or 1) // max(1, processes)))
+
+
+def _init_worker(spec: DatasetSpec, out: Path, device: str, processes: int = 1) -> None:
     global _WORKER
     _die_with_parent()
     # One thread per process: parallelism is across processes, and every process computes
-    # with the same thread count, so results do not depend on --workers.
+    # with the same thread count, so results do not depend on --workers (the file encoding's
+    # threads change nothing in the files).
     torch.set_num_threads(1)
+    _share_the_cores(processes)
     _WORKER = _Renderer(spec, out, device)
 
 
@@ -913,6 +922,7 @@ def _render_shard(spec: DatasetSpec, out: Path, device: str,
                   tasks: list[tuple[list[View], set[str]]]) -> list[dict[str, Any]]:
     """One Ray task: the batches of one shard, rendered and written like a local worker's."""
     torch.set_num_threads(1)
+    _share_the_cores(os.cpu_count() or 1)  # Ray runs a task per core at once
     renderer = _Renderer(spec, out, device)
     return [line for task in tasks for line in renderer(task)]
 
@@ -1155,7 +1165,7 @@ def run_dataset(spec: DatasetSpec | str | os.PathLike, out: str | os.PathLike,
         else:
             context = multiprocessing.get_context("spawn")  # no fork of a threaded torch
             with context.Pool(workers, initializer=_init_worker,
-                              initargs=(spec, out, str(device))) as pool:
+                              initargs=(spec, out, str(device), workers)) as pool:
                 # A bounded window of batches in flight (Pool.imap would queue every task at
                 # once): memory stays flat however many views the plan has.
                 window: collections.deque = collections.deque()

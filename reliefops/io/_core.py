@@ -34,7 +34,8 @@ from reliefops.io._native import native_stderr
 from reliefops.io.errors import ReliefIOError
 
 __all__ = ["open_spec", "read_pixels", "write_pixels", "write_npz", "atomic_path",
-           "check_readable", "sweep_stale_temporaries", "TEMP_NAME", "text_attribute"]
+           "check_readable", "sweep_stale_temporaries", "TEMP_NAME", "text_attribute",
+           "set_io_threads"]
 
 # The temporary names of atomic_path (and of every other atomic writer of reliefops).
 TEMP_NAME = re.compile(r"^\.(?P<stem>.*)\.(?P<pid>[0-9]+)-(?P<token>[0-9a-f]{8})"
@@ -345,3 +346,14 @@ def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Path
             raise ReliefIOError(path, f"write failed ({err})") from None
         raise
     return path
+
+
+def set_io_threads(count: int) -> None:
+    """How many threads OpenImageIO may use inside one file's read or write (its ``threads``
+    and ``exr_threads`` attributes; OpenEXR compresses a file's blocks on them).  By default
+    it uses every core, which is right for one process; N processes writing at once (the
+    dataset command's workers) oversubscribe the cores with it, so each takes
+    ``cores // N``.  Process-wide; 0 restores OpenImageIO's default (all cores)."""
+    count = int(count)
+    oiio.attribute("threads", count)
+    oiio.attribute("exr_threads", count)  # 0: follow "threads"

@@ -142,3 +142,24 @@ def test_the_cli_turns_sigterm_into_a_clean_exit(tmp_path):
     assert proc.returncode == 143, err
     assert "reliefops: terminated" in err and "Traceback" not in err
     assert _temporaries(out) == []
+
+
+def test_io_threads_are_shared_between_the_dataset_workers():
+    """Each of N writing processes takes cores // N of OpenImageIO's threads (EXR
+    compression), at least one; 0 restores OpenImageIO's default."""
+    import os
+
+    import OpenImageIO as oiio
+
+    from reliefops.app import dataset
+    from reliefops.io._core import set_io_threads
+    try:
+        dataset._share_the_cores(2)
+        expected = max(1, (os.cpu_count() or 1) // 2)
+        assert oiio.get_int_attribute("threads") == expected
+        assert oiio.get_int_attribute("exr_threads") == expected
+        dataset._share_the_cores(10 ** 6)
+        assert oiio.get_int_attribute("threads") == 1
+    finally:
+        set_io_threads(0)
+    assert oiio.get_int_attribute("exr_threads") == 0

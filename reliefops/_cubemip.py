@@ -19,13 +19,17 @@ Convention:
     The derivatives are one-sided differences of ``R`` between neighbouring pixels (the
     smaller of the forward and backward one where both neighbours hold a direction, so a
     crease of the surface does not blur the pixels beside it), differentiated through the
-    face projection of the pixel's own face.  The colour is the linear blend of the two
-    nearest levels (trilinear: ``GL_LINEAR_MIPMAP_LINEAR``).
+    face projection of the pixel's own face.  Each lookup is the linear blend of the two
+    nearest levels (trilinear: ``GL_LINEAR_MIPMAP_LINEAR``); :func:`sample_cubemap_grad`
+    (what :func:`sample_cubemap_filtered` runs) takes up to ``max_anisotropy`` of them
+    along the footprint's longer side at the level of its shorter one (anisotropic
+    filtering), and ``min_footprint`` raises both sides to a floor (narrow glossy lobes).
 
 Edge cases:
     A pixel with no valid neighbour in a direction takes that derivative as 0 (a lone pixel
-    is looked up at level 0, like a point lookup).  Zero-length or non-finite directions
-    give colour 0 and no gradient, as :func:`reliefops.ops.cubemap.sample_cubemap`.  The
+    is looked up at level 0, like a point lookup, or at the floor's level).  Zero-length or
+    non-finite directions give colour 0 and no gradient, as
+    :func:`reliefops.ops.cubemap.sample_cubemap`.  The
     level of detail carries no gradient (as on GPUs); the colour's gradient flows to the
     faces (through every level) and to the directions.
 """

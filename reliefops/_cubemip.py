@@ -313,6 +313,15 @@ class _Points:
             self.batch, self.channels, *self.rest)
 
 
+def _check_filter_options(op: str, bias, max_anisotropy, min_footprint
+                          ) -> tuple[float, float]:
+    """The filtered lookup's options, checked once for both engines: ``(bias, floor)``."""
+    if max_anisotropy not in (1, 2, 4, 8, 16):
+        V.fail(op, "max_anisotropy", "one of 1, 2, 4, 8, 16", repr(max_anisotropy))
+    return (V.check_finite_float(op, "bias", bias),
+            V.check_finite_float(op, "min_footprint", min_footprint))
+
+
 def _batch_of(op, faces, directions):
     return V.check_batch(op, {"faces": faces.shape[0], "directions": directions.shape[0]})
 
@@ -393,9 +402,7 @@ def sample_cubemap_grad(faces: torch.Tensor, directions: torch.Tensor, dRdx: tor
         if value.shape[2:] != directions.shape[2:]:
             V.fail(op, arg, f"shaped like directions {tuple(directions.shape)}",
                    f"shape {tuple(value.shape)}")
-    if max_anisotropy not in (1, 2, 4, 8, 16):
-        V.fail(op, "max_anisotropy", "one of 1, 2, 4, 8, 16", repr(max_anisotropy))
-    bias = V.check_finite_float(op, "bias", bias)
+    bias, floor = _check_filter_options(op, bias, max_anisotropy, min_footprint)
     batch = _batch_of(op, faces, directions)
     rest = tuple(directions.shape[2:])
     if batch == 0 or directions.numel() == 0:
@@ -411,7 +418,6 @@ def sample_cubemap_grad(faces: torch.Tensor, directions: torch.Tensor, dRdx: tor
         scale = 2.0 ** bias
         dx, dy = flat(dRdx) * scale, flat(dRdy) * scale
         rho_x, rho_y = _footprints(R0[..., None], dx[..., None], dy[..., None], size)
-        floor = V.check_finite_float(op, "min_footprint", min_footprint)
         rho_x, rho_y = rho_x[:, 0].clamp_min(floor), rho_y[:, 0].clamp_min(floor)
         x_major = rho_x >= rho_y
         major = torch.where(x_major, rho_x, rho_y)
@@ -470,15 +476,12 @@ def sample_cubemap_filtered(faces: torch.Tensor, directions: torch.Tensor,
     needs_grad = torch.is_grad_enabled() and (faces.requires_grad or directions.requires_grad)
     choice = engines.select("env_lookup", device=faces.device, needs_grad=needs_grad)
     if choice.compiled and directions.device == faces.device:
-        if max_anisotropy not in (1, 2, 4, 8, 16):
-            V.fail(op, "max_anisotropy", "one of 1, 2, 4, 8, 16", repr(max_anisotropy))
-        bias = V.check_finite_float(op, "bias", bias)
+        bias, floor = _check_filter_options(op, bias, max_anisotropy, min_footprint)
         batch = _batch_of(op, faces, directions)
         atlas = _mip_atlas(faces)
         d = directions.detach().expand(batch, *directions.shape[1:])
         mask = (torch.ones(1, 1, 1, 1, dtype=torch.bool) if valid is None else valid
                 ).expand(batch, 1, *directions.shape[2:])
-        floor = V.check_finite_float(op, "min_footprint", min_footprint)
         out = envmap_cpu.filtered_lookup(d.numpy(), mask.numpy(), atlas.image.numpy(),
                                          atlas.offsets.double().numpy(),
                                          atlas.sizes.double().numpy(), faces.shape[-1], bias,
@@ -595,17 +598,8 @@ def prefilter_cubemap(faces: torch.Tensor, roughness: float,
         hit = _PREFILTER_CACHE.get(faces, (roughness, face_size))
         if hit is not None:
             return hit
-    source = faces
-    for level in mip_levels(faces) if not grad else [faces]:
-        source = level
-        if level.shape[-1] <= face_size:
-            break
-    if grad:  # the pyramid with gradients, down to the chosen size
-        while source.shape[-1] > face_size:
-            B, _, C, size, _ = source.shape
-            source = F.interpolate(source.reshape(B * 6, C, size, size),
-                                   size=(size // 2, size // 2), mode="area"
-                                   ).reshape(B, 6, C, size // 2, size // 2)
+    # the first pyramid level at most face_size (differentiable: area averages)
+    source = next(level for level in mip_levels(faces) if level.shape[-1] <= face_size)
     B, _, C, Si, _ = source.shape
     dtype, device = faces.dtype, faces.device
     compute = torch.float64 if dtype == torch.float64 else torch.float32

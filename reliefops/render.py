@@ -136,11 +136,8 @@ def _reflect_kernel_options(tex, env, lights, shading_options) -> dict | None:
     V.check_unit_float("shade", "reflectivity", reflectivity)
     if fresnel is not None:
         V.check_unit_float("shade", "fresnel", fresnel)
-    V.check_choice("shade", "env_filter", filtered["env_filter"], _shading.ENV_FILTERS)
-    filtered["roughness"] = V.check_finite_float("shade", "roughness", filtered["roughness"])
-    V.check_unit_float("shade", "roughness", filtered["roughness"])
-    filtered["env_lod_bias"] = V.check_finite_float("shade", "env_lod_bias",
-                                                    filtered["env_lod_bias"])
+    filtered["roughness"], filtered["env_lod_bias"] = _shading.check_lookup_options(
+        "shade", filtered["env_filter"], filtered["roughness"], filtered["env_lod_bias"])
     blend = fresnel is not None or float(reflectivity) != 1.0
     if blend and env.faces.shape[2] != tex.color.shape[1]:
         return None  # the torch path raises the channel mismatch

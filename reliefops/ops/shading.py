@@ -82,6 +82,7 @@ __all__ = [
     "reflection_shading",
     "shade",
     "SHADING_OPTIONS",
+    "check_lookup_options",
     "check_shading_options",
 ]
 
@@ -836,10 +837,7 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
                 V.fail(op, "fresnel", "a float in [0, 1] (Schlick's F0) or None",
                        V._describe(fresnel), kind=V.ReliefTypeError)
             V.check_unit_float(op, "fresnel", float(fresnel))
-    V.check_choice(op, "env_filter", env_filter, ENV_FILTERS)
-    roughness = V.check_finite_float(op, "roughness", roughness)
-    V.check_unit_float(op, "roughness", roughness)
-    env_lod_bias = V.check_finite_float(op, "env_lod_bias", env_lod_bias)
+    roughness, env_lod_bias = check_lookup_options(op, env_filter, roughness, env_lod_bias)
     if roughness and shading != "reflect":
         V.fail(op, "roughness", 'a shading="reflect" option (0 for the others)',
                repr(roughness), 'use shading="reflect" or drop roughness')
@@ -888,6 +886,21 @@ def shade(shading: str, surface: SurfaceSample, *, lights=None, env=None,
 SHADING_OPTIONS = tuple(name for name, p in inspect.signature(shade).parameters.items()
                         if p.kind is inspect.Parameter.KEYWORD_ONLY
                         and name not in ("lights", "env", "eye"))
+
+
+def check_lookup_options(op: str, env_filter, roughness, env_lod_bias
+                         ) -> tuple[float, float]:
+    """The environment lookup's options (:func:`environment_lookup`), checked for both
+    reflection engines: returns ``(roughness, env_lod_bias)`` as floats.
+
+    Raises:
+        ReliefValueError / ReliefTypeError: an unknown ``env_filter``, a ``roughness``
+            outside ``[0, 1]``, a bias that is not a finite number.
+    """
+    V.check_choice(op, "env_filter", env_filter, ENV_FILTERS)
+    roughness = V.check_finite_float(op, "roughness", roughness)
+    V.check_unit_float(op, "roughness", roughness)
+    return roughness, V.check_finite_float(op, "env_lod_bias", env_lod_bias)
 
 
 def check_shading_options(op: str, shading: str, options: dict) -> None:

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from reliefops import _validation as V
 from reliefops import engines
 from reliefops.engines import mesh_cpu, raymarch_cpu, splat_cpu
+from reliefops.engines._threads import one_torch_thread
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
 from reliefops.ops._splat import VIEW_FILL_ITERATIONS, splat_warp
@@ -451,7 +452,15 @@ def _splat_torch(call: _Call) -> Fragments:
 
 def _two_pass_torch(call: _Call) -> Fragments:
     """Oliveira's serial pre-warp into a texture-space offset map, read at each pixel's
-    base-plane point ``P``; depth ``z(P) (h - d) / h``."""
+    base-plane point ``P``; depth ``z(P) (h - d) / h``.  On the CPU, on one torch thread:
+    its hundreds of small ops lose far more to the threads' hand-offs than they gain on a
+    loaded machine (see :func:`reliefops.engines._threads.one_torch_thread`)."""
+    with one_torch_thread(call.tex.device):
+        return _two_pass_on(call)
+
+
+def _two_pass_on(call: _Call) -> Fragments:
+    """:func:`_two_pass_torch` on the threads in force."""
     tex = call.tex
     frame, cam, view = _torch_view(call)
     check_outside_the_volume("render", call.method, tex, view.height, call.side, call.batch)

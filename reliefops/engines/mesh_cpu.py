@@ -11,14 +11,17 @@ way).  The two engines are tested against each other.
 
 from __future__ import annotations
 
+import functools
 import math
-from concurrent.futures import ThreadPoolExecutor
+import threading
 
 import numpy as np
 
+from reliefops.engines import _threads
 from reliefops.engines._numba import AVAILABLE  # noqa: F401  (re-exported)
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
+from reliefops.engines._threads import row_owners, run_tasks
 
 _EDGE_EPS = 1e-4
 # Barycentric tolerance of the small-triangle path (same role as _EDGE_EPS).
@@ -285,9 +288,11 @@ def _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, det, fron
 
 @_njit_inline
 def _raster_triangle(x0, y0, w0, u0, v0, d0, x1, y1, w1, u1, v1, d1, x2, y2, w2, u2, v2, d2,
-                     front, ho, wo, out_u, out_v, out_d, best_w):
+                     front, ho, wo, out_u, out_v, out_d, best_w, own):
     """One triangle whose cell covers many samples (magnified): conservative scanline
-    spans (:func:`_row_span`), or its box's samples when that box is small."""
+    spans (:func:`_row_span`), or its box's samples when that box is small; only the rows
+    ``own`` marks are written (the choice between the two is made on the whole box, so a
+    row's samples do not depend on which rows a thread owns)."""
     e1x, e1y = x1 - x0, y1 - y0
     e2x, e2y = x2 - x0, y2 - y0
     det = e1x * e2y - e2x * e1y
@@ -299,11 +304,15 @@ def _raster_triangle(x0, y0, w0, u0, v0, d0, x1, y1, w1, u1, v1, d1, x2, y2, w2,
         return
     if (r1 - r0 + 1) * (c1 - c0 + 1) <= 16:
         for r in range(r0, r1 + 1):
+            if not own[r]:
+                continue
             for c in range(c0, c1 + 1):
                 _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, det, front,
                                  w1, u1, v1, d1, w2, u2, v2, d2, out_u, out_v, out_d, best_w)
         return
     for r in range(r0, r1 + 1):
+        if not own[r]:
+            continue
         yr = float(r)
         lo, hi = _row_span(x0, y0, x1, y1, x2, y2, yr)
         if hi < lo:
@@ -417,10 +426,10 @@ def _homogeneous_weights(c, r, e0x, e0y, e0z, e1x, e1y, e1z, e2x, e2y, e2z, det)
 
 @_njit_inline
 def _raster_crossing(ax, ay, az, ua, va, da, bx, by, bz, ub, vb, db, cx, cy, cz, uc, vc, dc,
-                     front, near, ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w):
+                     front, near, ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w, own):
     """A triangle with one or two vertices behind the near plane (homogeneous pixels
     ``a, b, c``): its part in front of the plane, rasterised homogeneously over the rows
-    and spans of that clipped polygon (clamped to the image)."""
+    and spans of that clipped polygon (clamped to the image; the rows ``own`` marks)."""
     e0x, e0y, e0z, e1x, e1y, e1z, e2x, e2y, e2z, det, ok = _homogeneous_setup(
         ax, ay, az, bx, by, bz, cx, cy, cz, front)
     if not ok or not _clip_to_near(ax, ay, az, bx, by, bz, cx, cy, cz, near, poly_x, poly_y):
@@ -428,6 +437,8 @@ def _raster_crossing(ax, ay, az, ua, va, da, bx, by, bz, ub, vb, db, cx, cy, cz,
     r0, r1 = _sample_bounds(min(min(poly_y[0], poly_y[1]), min(poly_y[2], poly_y[3])),
                             max(max(poly_y[0], poly_y[1]), max(poly_y[2], poly_y[3])), ho)
     for r in range(r0, r1 + 1):
+        if not own[r]:
+            continue
         yr = float(r)
         lo, hi = _polygon_row_span(poly_x, poly_y, yr)
         if hi < lo:
@@ -468,14 +479,14 @@ def _split_along_ad_flat(da, db, dc, dd, ok_a, ok_b, ok_c, ok_d):
 
 @_njit_inline
 def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, c0, c1, front,
-                 along_ad, out_u, out_v, out_d, best_w):
+                 along_ad, out_u, out_v, out_d, best_w, own):
     """The two triangles of cell ``j`` between vertex rows 0 and 1 (A = (0, j),
     B = (0, j + 1), C = (1, j), D = (1, j + 1)): ABC and DCB, or ABD and ADC when
     ``along_ad``; the cell's box holds the samples ``r0..r1`` x ``c0..c1`` (not empty).
 
     A small box is tested sample by sample against both triangles.  Returns True when the
     box is too large for that and the caller must rasterise the two triangles by
-    scanlines."""
+    scanlines.  Only the rows ``own`` marks are written."""
     if (r1 - r0 + 1) * (c1 - c0 + 1) > 16:
         return True
     xa, ya, wa, da = px0[j], py0[j], pw0[j], pd0[j]
@@ -507,6 +518,8 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
     ok0 = det0 * front > 1e-12 and min(wa, min(wb, w2)) > 0
     ok1 = det1 * front > 1e-12 and min(qw0, min(qw1, qw2)) > 0
     for r in range(r0, r1 + 1):
+        if not own[r]:
+            continue
         for c in range(c0, c1 + 1):
             if ok0:
                 _sample_triangle(r, c, xa, ya, wa, ua, v0, da, e1x, e1y, e2x, e2y, det0, front,
@@ -520,7 +533,7 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
 
 @_njit  # not inlined: rarely called, and kept out of the hot row loop's code
 def _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc, near, front,
-                           ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w):
+                           ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w, own):
     """The triangles of a row of cells (vertex rows 0 and 1, as :func:`_raster_cell`) that
     cross the near plane: those of the texture (no masked vertex) with one or two vertices
     behind it, which the 2D path dropped (their vertices behind have w = 0).  ``x, y``:
@@ -586,7 +599,7 @@ def _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
             _raster_crossing(p[0] * ps, p[1] * ps, p[2], p[3], p[4], p[5],
                              q[0] * qs, q[1] * qs, q[2], q[3], q[4], q[5],
                              o[0] * os, o[1] * os, o[2], o[3], o[4], o[5], front, near, ho, wo,
-                             poly_x, poly_y, out_u, out_v, out_d, best_w)
+                             poly_x, poly_y, out_u, out_v, out_d, best_w, own)
 
 
 @_njit_inline
@@ -606,7 +619,7 @@ def _store_vertex(j, hx, hy, hz, d, near, x, y, w, disp, hz_row):
 
 @_njit_inline
 def _draw_cells(cells, count, along_ad, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc, box_r0,
-                box_r1, box_c0, box_c1, front, ho, wo, out_u, out_v, out_d, best_w):
+                box_r1, box_c0, box_c1, front, ho, wo, out_u, out_v, out_d, best_w, own):
     """Draw the cells ``cells[:count]`` of the row between vertex rows 0 and 1, all split
     along A-D (``along_ad``) or all along B-C: small boxes sample by sample, large ones as
     two triangles by scanlines."""
@@ -614,27 +627,27 @@ def _draw_cells(cells, count, along_ad, x0, y0, w0, d0, x1, y1, w1, d1, us, va, 
         j = cells[k]
         if not _raster_cell(x0, y0, w0, d0, x1, y1, w1, d1, us, j, va, vc, box_r0[j],
                             box_r1[j], box_c0[j], box_c1[j], front, along_ad, out_u, out_v,
-                            out_d, best_w):
+                            out_d, best_w, own):
             continue
         ua, ub = us[j], us[j + 1]
         if along_ad:  # ABD and ADC
             _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
                              x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
                              x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
-                             front, ho, wo, out_u, out_v, out_d, best_w)
+                             front, ho, wo, out_u, out_v, out_d, best_w, own)
             _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
                              x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
                              x1[j], y1[j], w1[j], ua, vc, d1[j],
-                             front, ho, wo, out_u, out_v, out_d, best_w)
+                             front, ho, wo, out_u, out_v, out_d, best_w, own)
         else:  # ABC and DCB
             _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
                              x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
                              x1[j], y1[j], w1[j], ua, vc, d1[j],
-                             front, ho, wo, out_u, out_v, out_d, best_w)
+                             front, ho, wo, out_u, out_v, out_d, best_w, own)
             _raster_triangle(x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
                              x1[j], y1[j], w1[j], ua, vc, d1[j],
                              x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
-                             front, ho, wo, out_u, out_v, out_d, best_w)
+                             front, ho, wo, out_u, out_v, out_d, best_w, own)
 
 
 @_njit_inline
@@ -650,9 +663,109 @@ def _ring_offset(offset, edge, side):
     return min(offset + edge, 0.0)
 
 
+@_njit_inline
+def _vertex_coordinate(k, count, size):
+    """Source coordinate of vertex ``k`` of ``count`` along an axis of ``size`` texels: the
+    texel centres, with the quad's border for the ring (0 and ``size``)."""
+    return 0.0 if k == 0 else (float(size) if k == count - 1 else k - 0.5)
+
+
+@_njit_inline
+def _project_row(row, cb, drow, orow, mrow, has_offset, has_mask, hv, wv, height, width, us,
+                 near, x1, y1, w1, d1, t1, hz1, off_u, off_v):
+    """Project vertex row ``row`` (texel row ``drow`` of the displacement; ``orow`` its
+    offsets when ``has_offset``, ``mrow`` its mask when ``has_mask``) into the row buffers
+    ``x1, y1, w1, d1, t1, hz1`` (see :func:`_render_mesh`); ``off_u, off_v`` scratch."""
+    ti = min(max(row - 1, 0), height - 1)
+    v = _vertex_coordinate(row, hv, height)
+    # row constants: x_h = base + u cu + d cd
+    bx = cb[0, 0] + v * cb[2, 0]
+    by = cb[0, 1] + v * cb[2, 1]
+    bz = cb[0, 2] + v * cb[2, 2]
+    # Branch-free, so that the compiler vectorises the row (w = 0 marks a vertex
+    # behind the near plane; its x, y keep the homogeneous components, which the
+    # 2D path never reads but the triangles crossing the plane do).
+    if not has_offset:
+        for j in range(wv):
+            d = drow[min(max(j - 1, 0), width - 1)]
+            u = us[j]
+            hx = bx + u * cb[1, 0] + d * cb[3, 0]
+            hy = by + u * cb[1, 1] + d * cb[3, 1]
+            hz = bz + u * cb[1, 2] + d * cb[3, 2]
+            _store_vertex(j, hx, hy, hz, d, near, x1, y1, w1, d1, hz1)
+    else:
+        # Lateral offsets: the row's offsets with the ring's rules first (a short
+        # loop with branches), then the same branch-free projection at the moved
+        # (u, v): x_h = base + (u + ou) cu + ov cv + d cd.
+        for j in range(wv):
+            jj = min(max(j - 1, 0), width - 1)
+            ou = float(orow[0, ti, jj])
+            ov = float(orow[1, ti, jj])
+            if j == 0:
+                ou = _ring_offset(ou, 0.5, -1)
+            elif j == wv - 1:
+                ou = _ring_offset(ou, -0.5, 1)
+            if row == 0:
+                ov = _ring_offset(ov, 0.5, -1)
+            elif row == hv - 1:
+                ov = _ring_offset(ov, -0.5, 1)
+            off_u[j] = ou
+            off_v[j] = ov
+        for j in range(wv):
+            d = drow[min(max(j - 1, 0), width - 1)]
+            u = us[j] + off_u[j]
+            ov = off_v[j]
+            hx = bx + u * cb[1, 0] + d * cb[3, 0] + ov * cb[2, 0]
+            hy = by + u * cb[1, 1] + d * cb[3, 1] + ov * cb[2, 1]
+            hz = bz + u * cb[1, 2] + d * cb[3, 2] + ov * cb[2, 2]
+            _store_vertex(j, hx, hy, hz, d, near, x1, y1, w1, d1, hz1)
+    if has_mask:  # masked-out texels are unusable vertices too
+        for j in range(wv):
+            t1[j] = mrow[min(max(j - 1, 0), width - 1)]
+            if not t1[j]:
+                x1[j] = 0.0
+                y1[j] = 0.0
+                w1[j] = 0.0
+
+
+@_njit_inline
+def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own):
+    """The z-buffer held 1/z; hand back camera depth, +inf where nothing was drawn, and
+    the normalised sampling grid of the fetch (the owned rows of view ``b``)."""
+    ho, wo = best_w.shape
+    sx, sy = 2.0 / width, 2.0 / height
+    span_u, span_v = float(width), float(height)
+    for r in range(ho):
+        if not own[r]:
+            continue
+        for c in range(wo):
+            wz = best_w[r, c]
+            mask[b, 0, r, c] = wz > 0
+            if wz > 0:
+                best_w[r, c] = 1.0 / wz
+                # a weighted mean of border vertices can round past the border by an
+                # ulp: the contract is coords within [0, W] x [0, H]
+                u = min(max(out_u[r, c], 0.0), span_u)
+                v = min(max(out_v[r, c], 0.0), span_v)
+                out_u[r, c] = u
+                out_v[r, c] = v
+                uc = min(max(u, 0.5), span_u - 0.5)
+                vc = min(max(v, 0.5), span_v - 0.5)
+                grid[b, r, c, 0] = uc * sx - 1.0
+                grid[b, r, c, 1] = vc * sy - 1.0
+            else:  # the public convention of an empty pixel
+                best_w[r, c] = np.inf
+                out_u[r, c] = np.nan
+                out_v[r, c] = np.nan
+                out_d[r, c] = 0.0
+                grid[b, r, c, 0] = -3.0
+                grid[b, r, c, 1] = -3.0
+
+
 @_njit
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
-                 offset):
+                 offset, own, owned_before, projected, px, py, pw, pd, pt, phz, row_lo, row_hi,
+                 row_behind):
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
     disp: (Bd, H, W) displacement (float32 or float64);
@@ -670,22 +783,37 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     offset: (Bo, 2, H, W) lateral vertex offsets in texels (Bo = 0: none): the vertex of
     texel (u, v) is projected at (u + offset_u, v + offset_v), its attributes unchanged; the
     border ring as :func:`reliefops.ops.prewarp.vertex_offsets`.
+    own: (ho,) bool, the output rows to write (the others are left as they are), and
+    owned_before: (ho + 1,) int64, the number of owned rows before each row (see
+    :func:`reliefops.engines._threads.row_owners`).
+    projected: False to project the vertices here; True for one view (B = 1) whose vertex
+    grid :func:`_project_band` already projected into ``px, py, pw, pd, pt, phz``
+    ``(Hv, Wv)`` with each vertex row's y-extent ``row_lo, row_hi`` and ``row_behind``
+    (``(Hv,)``); ignored (any shape) when False.
 
     The vertex grid (texel centres plus the quad's border ring) is projected one row at a
     time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
     every call, and first-touch page faults cost more than the projection itself); each new
     row then rasterises the row of cells above it.
+
+    One view split between threads: each thread runs this kernel on the projected grid (a
+    shared pass before) and its own output rows.  It walks the same cells in the same order
+    and draws the same fragments, writing only those on its rows, so each pixel meets the
+    single-threaded fragments in the single-threaded order and the z-test (a tie keeps the
+    first) keeps the same winner: the same bits.  A row of cells whose vertices' y-extent
+    meets no owned row is skipped (no cell of it could write one).
     """
     batch = coeffs.shape[0]
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
+    bo = offset.shape[0]
     hv, wv = height + 2, width + 2
     us = np.empty(wv)
     vs = np.empty(hv)
     for j in range(wv):
-        us[j] = 0.0 if j == 0 else (float(width) if j == wv - 1 else j - 0.5)
+        us[j] = _vertex_coordinate(j, wv, width)
     for i in range(hv):
-        vs[i] = 0.0 if i == 0 else (float(height) if i == hv - 1 else i - 0.5)
+        vs[i] = _vertex_coordinate(i, hv, height)
     # previous (x0 ...) and current (x1 ...) vertex row: pixel x, y, w = 1/z (0 for an
     # unusable vertex: behind the near plane or masked out), displacement
     x0, y0, w0, d0 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
@@ -703,75 +831,44 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     box_c0, box_c1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
     cells, cells_ad = np.empty(wv, np.int64), np.empty(wv, np.int64)
     diagonal = np.empty(wv, np.bool_)  # per cell of a row: split along A-D
-    bo = offset.shape[0]
     off_u, off_v = np.zeros(wv), np.zeros(wv)  # a vertex row's offsets (ring rules applied)
+    no_offset = np.zeros((2, 1, 1), dtype=offset.dtype)
+    owns_every_row = owned_before[ho] == ho
     for b in range(batch):
         cb = coeffs[b]
         bb = b if bd > 1 else 0
         front_b = front[b]
         out_u, out_v, out_d, best_w = out[b, 0], out[b, 1], out[b, 2], out[b, 3]
+        orows = offset[b if bo > 1 else 0] if bo > 0 else no_offset
         for row in range(hv):
-            x0, x1 = x1, x0
-            y0, y1 = y1, y0
-            w0, w1 = w1, w0
-            d0, d1 = d1, d0
-            t0, t1 = t1, t0
-            hz0, hz1 = hz1, hz0
-            ti = min(max(row - 1, 0), height - 1)
-            v = vs[row]
-            # row constants: x_h = base + u cu + d cd
-            bx = cb[0, 0] + v * cb[2, 0]
-            by = cb[0, 1] + v * cb[2, 1]
-            bz = cb[0, 2] + v * cb[2, 2]
-            drow = disp[bb, ti]
-            # Branch-free, so that the compiler vectorises the row (w = 0 marks a vertex
-            # behind the near plane; its x, y keep the homogeneous components, which the
-            # 2D path never reads but the triangles crossing the plane do).
-            if bo == 0:
-                for j in range(wv):
-                    d = drow[min(max(j - 1, 0), width - 1)]
-                    u = us[j]
-                    hx = bx + u * cb[1, 0] + d * cb[3, 0]
-                    hy = by + u * cb[1, 1] + d * cb[3, 1]
-                    hz = bz + u * cb[1, 2] + d * cb[3, 2]
-                    _store_vertex(j, hx, hy, hz, d, near, x1, y1, w1, d1, hz1)
+            if projected:
+                if row == 0:
+                    continue
+                x0, y0, w0, d0, t0, hz0 = (px[row - 1], py[row - 1], pw[row - 1],
+                                           pd[row - 1], pt[row - 1], phz[row - 1])
+                x1, y1, w1, d1, t1, hz1 = px[row], py[row], pw[row], pd[row], pt[row], phz[row]
+                lo = min(row_lo[row - 1], row_lo[row])
+                hi = max(row_hi[row - 1], row_hi[row])
+                # the skip needs an extent: none with a vertex behind the near plane (the
+                # crossing triangles' rows come from their clipped polygons) or a NaN y
+                if not (row_behind[row - 1] or row_behind[row]) and lo <= hi:
+                    r0, r1 = _sample_bounds(lo, hi, ho)
+                    if (r1 < r0 or owned_before[min(max(r1 + 1, 0), ho)]
+                            <= owned_before[min(max(r0, 0), ho)]):
+                        continue
             else:
-                # Lateral offsets: the row's offsets with the ring's rules first (a short
-                # loop with branches), then the same branch-free projection at the moved
-                # (u, v): x_h = base + (u + ou) cu + ov cv + d cd.
-                orow = offset[b if bo > 1 else 0]
-                for j in range(wv):
-                    jj = min(max(j - 1, 0), width - 1)
-                    ou = float(orow[0, ti, jj])
-                    ov = float(orow[1, ti, jj])
-                    if j == 0:
-                        ou = _ring_offset(ou, 0.5, -1)
-                    elif j == wv - 1:
-                        ou = _ring_offset(ou, -0.5, 1)
-                    if row == 0:
-                        ov = _ring_offset(ov, 0.5, -1)
-                    elif row == hv - 1:
-                        ov = _ring_offset(ov, -0.5, 1)
-                    off_u[j] = ou
-                    off_v[j] = ov
-                for j in range(wv):
-                    d = drow[min(max(j - 1, 0), width - 1)]
-                    u = us[j] + off_u[j]
-                    ov = off_v[j]
-                    hx = bx + u * cb[1, 0] + d * cb[3, 0] + ov * cb[2, 0]
-                    hy = by + u * cb[1, 1] + d * cb[3, 1] + ov * cb[2, 1]
-                    hz = bz + u * cb[1, 2] + d * cb[3, 2] + ov * cb[2, 2]
-                    _store_vertex(j, hx, hy, hz, d, near, x1, y1, w1, d1, hz1)
-            if bm > 0:  # masked-out texels are unusable vertices too
-                mrow = valid_tex[b if bm > 1 else 0, ti]
-                for j in range(wv):
-                    t1[j] = mrow[min(max(j - 1, 0), width - 1)]
-                    if not t1[j]:
-                        x1[j] = 0.0
-                        y1[j] = 0.0
-                        w1[j] = 0.0
-            if row == 0:
-                continue
+                x0, x1 = x1, x0
+                y0, y1 = y1, y0
+                w0, w1 = w1, w0
+                d0, d1 = d1, d0
+                t0, t1 = t1, t0
+                hz0, hz1 = hz1, hz0
+                ti = min(max(row - 1, 0), height - 1)
+                mrow = valid_tex[b if bm > 1 else 0, ti] if bm > 0 else t1
+                _project_row(row, cb, disp[bb, ti], orows, mrow, bo > 0, bm > 0, hv, wv,
+                             height, width, us, near, x1, y1, w1, d1, t1, hz1, off_u, off_v)
+                if row == 0:
+                    continue
             # The sample box of every cell of the row, in a loop the compiler vectorises;
             # then the cells whose box holds a sample are listed without a branch (at 1-2x
             # magnification a third to a half of the cells hold none, in no predictable
@@ -798,53 +895,83 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                     gap_bc = abs(d0[j + 1] - d1[j])
                     diagonal[j] = (gap_ad < gap_bc) | ((gap_ad == gap_bc)
                                                        & (d0[j] + d1[j + 1] > d0[j + 1] + d1[j]))
+            # A cell is drawn only where its box meets an owned row (tested without a loop
+            # over the rows: the owned rows before r1 + 1 against those before r0).
+            # (Two copies of the loop: the lookups cost a tenth of the kernel where every
+            # row is owned.)
             count_bc = 0
             count_ad = 0
-            for j in range(wv - 1):
-                has_sample = (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
-                along_ad = diagonal[j]
-                cells[count_bc] = j
-                cells_ad[count_ad] = j
-                count_bc += has_sample & (along_ad ^ True)
-                count_ad += has_sample & along_ad
+            if owns_every_row:
+                for j in range(wv - 1):
+                    has_sample = (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
+                    along_ad = diagonal[j]
+                    cells[count_bc] = j
+                    cells_ad[count_ad] = j
+                    count_bc += has_sample & (along_ad ^ True)
+                    count_ad += has_sample & along_ad
+            else:
+                for j in range(wv - 1):
+                    first_row = min(max(box_r0[j], 0), ho)
+                    past_row = min(max(box_r1[j] + 1, 0), ho)
+                    has_sample = ((box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
+                                  & (owned_before[past_row] > owned_before[first_row]))
+                    along_ad = diagonal[j]
+                    cells[count_bc] = j
+                    cells_ad[count_ad] = j
+                    count_bc += has_sample & (along_ad ^ True)
+                    count_ad += has_sample & along_ad
             va, vc = vs[row - 1], vs[row]
             _draw_cells(cells, count_bc, False, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
                         box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
-                        best_w)
+                        best_w, own)
             _draw_cells(cells_ad, count_ad, True, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
                         box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
-                        best_w)
+                        best_w, own)
             if front_b != 0 and min(hz0.min(), hz1.min()) <= near:
                 _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
                                        near, front_b, ho, wo, poly_x, poly_y, out_u, out_v,
-                                       out_d, best_w)
-        # The z-buffer held 1/z; hand back camera depth, +inf where nothing was drawn, and
-        # the normalised sampling grid of the fetch.
-        sx, sy = 2.0 / width, 2.0 / height
-        span_u, span_v = float(width), float(height)
-        for r in range(ho):
-            for c in range(wo):
-                wz = best_w[r, c]
-                mask[b, 0, r, c] = wz > 0
-                if wz > 0:
-                    best_w[r, c] = 1.0 / wz
-                    # a weighted mean of border vertices can round past the border by an
-                    # ulp: the contract is coords within [0, W] x [0, H]
-                    u = min(max(out_u[r, c], 0.0), span_u)
-                    v = min(max(out_v[r, c], 0.0), span_v)
-                    out_u[r, c] = u
-                    out_v[r, c] = v
-                    uc = min(max(u, 0.5), span_u - 0.5)
-                    vc = min(max(v, 0.5), span_v - 0.5)
-                    grid[b, r, c, 0] = uc * sx - 1.0
-                    grid[b, r, c, 1] = vc * sy - 1.0
-                else:  # the public convention of an empty pixel
-                    best_w[r, c] = np.inf
-                    out_u[r, c] = np.nan
-                    out_v[r, c] = np.nan
-                    out_d[r, c] = 0.0
-                    grid[b, r, c, 0] = -3.0
-                    grid[b, r, c, 1] = -3.0
+                                       out_d, best_w, own)
+        _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own)
+
+
+@_njit
+def _project_band(disp, valid_tex, cb, near, offset, first_row, last_row, px, py, pw, pd, pt,
+                  phz, row_lo, row_hi, row_behind):
+    """One thread's share of a view's projection, for :func:`_render_mesh` with
+    ``projected``: vertex rows ``first_row <= i < last_row`` into the whole-grid arrays
+    ``px, py, pw, pd, pt, phz`` ``(Hv, Wv)`` (the row buffers of :func:`_render_mesh`), with
+    each row's extent in y (``row_lo``, ``row_hi``; NaN where a y is not a number) and
+    whether a vertex lies behind the near plane (``row_behind``).  ``disp`` ``(H, W)``,
+    ``valid_tex`` ``(H, W)`` or ``(0, 0)``, ``offset`` ``(2, H, W)`` or ``(0, 1, 1)``: the
+    view's."""
+    height, width = disp.shape
+    hv, wv = px.shape
+    has_mask = valid_tex.shape[0] > 0
+    has_offset = offset.shape[0] > 0
+    us = np.empty(wv)
+    for j in range(wv):
+        us[j] = _vertex_coordinate(j, wv, width)
+    off_u, off_v = np.zeros(wv), np.zeros(wv)
+    for row in range(first_row, last_row):
+        ti = min(max(row - 1, 0), height - 1)
+        mrow = valid_tex[ti] if has_mask else pt[row]
+        if not has_mask:
+            pt[row, :] = True
+        _project_row(row, cb, disp[ti], offset, mrow, has_offset, has_mask, hv, wv, height,
+                     width, us, near, px[row], py[row], pw[row], pd[row], pt[row], phz[row],
+                     off_u, off_v)
+        y, hz = py[row], phz[row]
+        lo, hi = np.inf, -np.inf
+        unordered = False  # a NaN y: no extent to skip the row on
+        behind = False
+        for j in range(wv):
+            lo = min(lo, y[j])
+            hi = max(hi, y[j])
+            unordered |= y[j] != y[j]
+            behind |= hz[j] <= near
+        row_lo[row] = np.nan if unordered else lo
+        row_hi[row] = np.nan if unordered else hi
+        row_behind[row] = behind
 
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
@@ -866,10 +993,12 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     The z-buffer is zero-filled by a plain write rather than ``np.zeros``: calloc'ed pages
     are only zeroed on first touch, inside the kernel's scattered writes, which costs more
     than the rasterisation of a 256x256 grid; every other output is written by the kernel's
-    last pass, empty pixels included.  With ``threads > 1`` a batch is split into contiguous
-    chunks rendered concurrently (the kernel releases the GIL; each chunk writes its own
-    slice of the outputs).  ``offset``: None or ``(B, 2, H, W)`` lateral vertex offsets
-    (texels; see the kernel).
+    last pass, empty pixels included.  With ``threads > 1`` a batch of at least as many views
+    is split into contiguous chunks rendered concurrently (the kernel releases the GIL; each
+    chunk writes its own slice of the outputs); fewer views (one, say) are split by output
+    rows instead, every thread drawing its stripes of every view (see :func:`run_views`),
+    with the single-threaded result bit for bit.  ``offset``: None or ``(B, 2, H, W)``
+    lateral vertex offsets (texels; see the kernel).
     """
     if valid_tex is None:
         valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
@@ -886,9 +1015,87 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
         _render_mesh(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
                      front[b0:b1], ho, wo, float(near), out_part, grid_part, mask_part,
-                     chunk(offset, b0, b1))
+                     chunk(offset, b0, b1), *_every_row(ho), False, *_NOT_PROJECTED)
 
-    return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=True)
+    def draw_split(out, grid, mask, parts: int) -> None:
+        height, width = disp.shape[1:]
+        owners = [row_owners(ho, part, parts) for part in range(parts)]
+        # the vertex rows of each thread's share of the projection: contiguous ranges
+        bounds = np.linspace(0, height + 2, parts + 1).astype(np.int64)
+        scratch = _GRIDS.take((height + 2, width + 2))
+        def project(b: int, part: int) -> None:
+            view_mask = (valid_tex[b if valid_tex.shape[0] > 1 else 0]
+                         if valid_tex.shape[0] else _NO_MASK)
+            view_offset = (offset[b if offset.shape[0] > 1 else 0]
+                           if offset.shape[0] else _NO_OFFSET.astype(offset.dtype))
+            _project_band(disp[b if disp.shape[0] > 1 else 0], view_mask, coeffs[b],
+                          float(near), view_offset, int(bounds[part]), int(bounds[part + 1]),
+                          *scratch)
+
+        def raster(b: int, part: int) -> None:
+            _render_mesh(chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1), coeffs[b:b + 1],
+                         front[b:b + 1], ho, wo, float(near), out[b:b + 1], grid[b:b + 1],
+                         mask[b:b + 1], chunk(offset, b, b + 1), *owners[part], True,
+                         *scratch)
+
+        try:
+            for b in range(coeffs.shape[0]):
+                # two passes, each split between the threads: every thread's rows of cells
+                # need vertex rows that others project
+                run_tasks(functools.partial(project, b), parts)
+                run_tasks(functools.partial(raster, b), parts)
+        finally:
+            _GRIDS.give(scratch)
+
+    return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=True,
+                     draw_split=draw_split)
+
+
+@functools.lru_cache(maxsize=8)
+def _every_row(height: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`row_owners` of the one part that owns every row (read-only, shared)."""
+    rows = row_owners(height, 0, 1)
+    for array in rows:
+        array.flags.writeable = False
+    return rows
+
+
+# the projected grid's arguments of _render_mesh where it projects itself (unread)
+_NOT_PROJECTED = (*(np.zeros((1, 1)) for _ in range(4)), np.zeros((1, 1), dtype=np.bool_),
+                  np.zeros((1, 1)), np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.bool_))
+# placeholders of a view with no mask / no lateral offsets (see _project_band)
+_NO_MASK = np.zeros((0, 0), dtype=np.bool_)
+_NO_OFFSET = np.zeros((0, 1, 1))
+
+
+class _GridScratch:
+    """Whole-grid projection arrays of the split path (:func:`_project_band`), reused
+    across calls: fresh pages would be paid in first-touch page faults on every call.  Sets
+    keyed by the vertex grid's shape, one per concurrent call."""
+
+    def __init__(self, keep: int = 4):
+        self._free: list[tuple[tuple[int, int], tuple[np.ndarray, ...]]] = []
+        self._lock = threading.Lock()
+        self._keep = keep
+
+    def take(self, shape: tuple[int, int]) -> tuple[np.ndarray, ...]:
+        with self._lock:
+            for k, (key, arrays) in enumerate(self._free):
+                if key == shape:
+                    del self._free[k]
+                    return arrays
+        hv, wv = shape
+        grids = tuple(np.empty(shape) for _ in range(4))  # x, y, w, displacement
+        return (*grids[:4], np.ones(shape, dtype=np.bool_), np.empty(shape),
+                np.empty(hv), np.empty(hv), np.empty(hv, dtype=np.bool_))
+
+    def give(self, arrays: tuple[np.ndarray, ...]) -> None:
+        with self._lock:
+            self._free.insert(0, (arrays[0].shape, arrays))
+            del self._free[self._keep:]
+
+
+_GRIDS = _GridScratch()
 
 
 def chunk(array: np.ndarray, b0: int, b1: int) -> np.ndarray:
@@ -898,13 +1105,33 @@ def chunk(array: np.ndarray, b0: int, b1: int) -> np.ndarray:
 
 
 def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetch,
-              zero_depth: bool):
+              zero_depth: bool, draw_split=None):
     """Allocate the outputs of a per-view kernel and run ``draw(b0, b1, out, grid, mask)``
-    on contiguous chunks of views, concurrently with ``threads > 1`` (the kernels release the
-    GIL; each chunk writes its own slices).  ``out`` is ``(B, 4, ho, wo)`` (u, v,
-    displacement, depth; the depth slot zero-filled with ``zero_depth``), ``grid``
-    ``(B, ho, wo, 2)``, ``mask`` ``(B, 1, ho, wo)``; see :func:`render_mesh` for ``fetch``."""
+    concurrently with ``threads > 1`` (the kernels release the GIL).
+
+    A batch of at least ``threads`` views is split into contiguous chunks, one per thread,
+    each writing its own slices.  Fewer views, given ``draw_split(out, grid, mask, parts)``
+    (a kernel that splits each view between ``parts`` threads by output rows, see
+    :mod:`reliefops.engines._threads`), run through it: one view uses all the threads,
+    bit-identically.  ``out`` is ``(B, 4, ho, wo)`` (u, v, displacement, depth; the depth
+    slot zero-filled with ``zero_depth``), ``grid`` ``(B, ho, wo, 2)``, ``mask``
+    ``(B, 1, ho, wo)``; see :func:`render_mesh` for ``fetch``."""
     ho, wo = size
+    threads = max(int(threads), 1)
+    # no thread without a stripe of rows (read here, so that tests can vary the stripes)
+    parts = min(threads, -(-ho // _threads.STRIPE_ROWS))
+    if draw_split is not None and 1 <= batch < parts:
+        out = np.empty((batch, 4, ho, wo), dtype=dtype)
+        if zero_depth:
+            out[:, 3] = 0.0
+        grid = np.empty((batch, ho, wo, 2), dtype=dtype)
+        mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
+        draw_split(out, grid, mask, parts)
+        if fetch is None:
+            return out, grid, mask
+        # Few views: one fetch of them all (torch's own threads split it).
+        fetch(0, batch, grid)
+        return out, None, mask
     out = np.empty((batch, 4, ho, wo), dtype=dtype)
     if zero_depth:
         out[:, 3] = 0.0
@@ -929,6 +1156,5 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
         run(0, batch)
     else:
         bounds = np.linspace(0, batch, chunks + 1).astype(int)
-        with ThreadPoolExecutor(max_workers=chunks) as pool:
-            list(pool.map(run, bounds[:-1], bounds[1:]))
+        run_tasks(lambda k: run(int(bounds[k]), int(bounds[k + 1])), chunks)
     return out, grid, mask

@@ -1,0 +1,118 @@
+"""The thread pool the compiled CPU kernels split their work on, and the row bands of one
+view.
+
+The kernels release the GIL (numba ``nogil``), so plain Python threads run them in
+parallel.  A pool made per call would start and join its threads every call: on a 256x256
+view that is a noticeable share of a ~1 ms kernel, so the pool is made once and kept (its
+threads sleep between calls).  Its tasks never wait on other tasks of the pool, so calls
+from several user threads at once share it without a deadlock.
+
+Row bands: one view is split between threads by output rows.  Every thread walks the whole
+view's geometry in the single-threaded order but writes only the pixels of the rows it owns,
+so each pixel meets the same fragments in the same order as on one thread and the z-test
+(whose ties keep the first fragment) picks the same winner: the result is bit-identical
+whatever the thread count.  The rows are dealt in interleaved stripes rather than one
+contiguous band per thread, so a view that covers only part of the image still keeps every
+thread busy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import torch
+
+__all__ = ["STRIPE_ROWS", "one_torch_thread", "row_owners", "run_tasks"]
+
+# Output rows per stripe: a cell whose box straddles two threads' stripes is set up by both
+# (the duplicated work is about cell height / STRIPE_ROWS), and finer stripes balance views
+# that cover few rows better.
+STRIPE_ROWS = 16
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_SIZE = 0
+_LOCK = threading.Lock()
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """The shared pool, grown to at least ``workers`` threads (it is never shrunk: idle
+    threads cost nothing but their stacks)."""
+    global _POOL, _POOL_SIZE
+    with _LOCK:
+        if _POOL is None or _POOL_SIZE < workers:
+            old = _POOL
+            _POOL = ThreadPoolExecutor(max_workers=workers,
+                                       thread_name_prefix="reliefops-kernel")
+            _POOL_SIZE = workers
+            if old is not None:
+                old.shutdown(wait=False)
+        return _POOL
+
+
+def run_tasks(task: Callable[[int], None], count: int) -> None:
+    """Run ``task(k)`` for ``k`` in ``range(count)`` concurrently: ``count - 1`` of them on
+    the shared pool and the last on the calling thread (which would otherwise only wait).
+    Re-raises the first task's exception, after every task has finished (the tasks write
+    into shared outputs, which must not be handed back half written)."""
+    if count <= 1:
+        if count == 1:
+            task(0)
+        return
+    futures = [_pool(count - 1).submit(task, k) for k in range(count - 1)]
+    error = None
+    try:
+        task(count - 1)
+    except BaseException as exc:  # noqa: BLE001 - re-raised below, after the others finish
+        error = exc
+    for future in futures:
+        try:
+            future.result()
+        except BaseException as exc:  # noqa: BLE001
+            error = error if error is not None else exc
+    if error is not None:
+        raise error
+
+
+def row_owners(height: int, part: int, parts: int) -> tuple[np.ndarray, np.ndarray]:
+    """The output rows thread ``part`` of ``parts`` writes: ``owned`` ``(height,)`` bool, and
+    ``owned_before`` ``(height + 1,)`` int64, the number of owned rows before each row (so
+    rows ``r0..r1`` hold an owned one iff ``owned_before[r1 + 1] > owned_before[r0]``, a
+    test without a loop).  Stripes of :data:`STRIPE_ROWS` rows dealt in turn; one part owns
+    every row."""
+    rows = np.arange(height)
+    owned = (rows // STRIPE_ROWS) % max(int(parts), 1) == part
+    owned_before = np.zeros(height + 1, dtype=np.int64)
+    np.cumsum(owned, out=owned_before[1:])
+    return owned, owned_before
+
+
+@contextlib.contextmanager
+def one_torch_thread(device) -> Iterator[None]:
+    """torch's CPU ops of the block on the calling thread alone (a no-op off the CPU).
+
+    For a chain of hundreds of small ops (~10^5 elements, just above torch's grain size):
+    each op forks a team of OpenMP threads, which wait for each other at its end by
+    spinning.  On a machine with more runnable threads than cores a team member is often
+    descheduled for a time slice while the other spins, so every op costs milliseconds: the
+    two-pass warp took 3,480 ms on 2 threads against 140 ms on 1 (a plain 128k-element add,
+    100 us -> 1 ms).  On an idle machine the second thread saved under a third.  One thread
+    also gives the one-thread result whatever the thread count.  With torch's OpenMP
+    backend the count is the calling thread's (another thread's calls are unaffected); it
+    is restored on exit.
+    """
+    if getattr(device, "type", device) != "cpu":
+        yield
+        return
+    before = torch.get_num_threads()
+    if before == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

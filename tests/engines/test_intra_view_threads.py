@@ -1,0 +1,271 @@
+"""One view split between threads by output rows (``reliefops.engines._threads``): the
+compiled mesh and splat engines give the single-threaded result bit for bit on 2 and 3
+threads (an odd count), over the cases the kernels meet: both frame handednesses, front and
+back, masks, margins, lateral offsets, float32 and float64, one view and a batch smaller
+than the thread count (the split path) or not, a quad on part of the rows or inside one
+stripe, views that see nothing, empty batches, close, grazing and inside-the-relief
+cameras.
+
+Stripes of 16 rows leave small images one or two stripes; the tests also run with thinner
+stripes (``STRIPE_ROWS`` patched), where most cells straddle two threads' rows.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import reliefops as ro
+from reliefops import engines
+from reliefops.engines import _threads, mesh_cpu
+from tests.relations import relation_world, swap_uv, to_dtype
+from tests.scenes import orbit_camera
+
+pytestmark = pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba is not installed")
+
+THREADS = (2, 3)
+OUTPUTS = ("color", "depth", "mask", "coords", "normal")
+
+
+@contextlib.contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """torch's intra-op thread count (the kernels' count) set inside the block only."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def stripe_rows(rows: int) -> Iterator[None]:
+    before = _threads.STRIPE_ROWS
+    _threads.STRIPE_ROWS = rows
+    try:
+        yield
+    finally:
+        _threads.STRIPE_ROWS = before
+
+
+def _assert_same_bits(one, other, context) -> None:
+    for name in OUTPUTS:
+        a, b = getattr(one, name), getattr(other, name)
+        if a is None:
+            assert b is None, (name, context)
+            continue
+        assert a.dtype == b.dtype and a.shape == b.shape, (name, context)
+        # NaN (empty coords) compared as a value: the same bits, not "both unequal"
+        assert torch.equal(a.nan_to_num(-7.0), b.nan_to_num(-7.0)), (name, context)
+        assert torch.equal(a.isnan(), b.isnan()), (name, context)
+
+
+def _render_on_threads(render, counts=(1, *THREADS)):
+    results = {}
+    for count in counts:
+        with torch_threads(count), engines.forced("compiled", stages=("visibility",)):
+            results[count] = render()
+    return results
+
+
+def _check(render, context, min_seen: int = 50) -> None:
+    results = _render_on_threads(render)
+    assert int(results[1].mask.sum()) >= min_seen, context
+    for count in THREADS:
+        _assert_same_bits(results[1], results[count], (count, *context))
+
+
+def _world(handedness: str, side: str, batch: int, dtype, mask: bool = False):
+    world = relation_world(side=side, size=(14, 18), mask=mask)
+    if handedness == "right":  # u x v against the height axis
+        world = swap_uv(world)
+    cam = world.cam
+    world.cam = ro.Camera(cam.K[:batch], cam.R[:batch], cam.t[:batch], cam.size)
+    return to_dtype(world, dtype)
+
+
+MATRIX = list(itertools.product(["left", "right"], ["front", "back"], ["auto", 3],
+                                [1, 2], [torch.float32, torch.float64], [False, True]))
+
+
+@pytest.mark.parametrize("method", ["mesh", "splat"])
+@pytest.mark.parametrize(("handedness", "side", "margin", "batch", "dtype", "masked"), MATRIX,
+                         ids=lambda x: str(x).replace("torch.", ""))
+@pytest.mark.parametrize("rows", [16, 3])
+def test_one_view_on_several_threads_is_the_single_threaded_view(method, handedness, side,
+                                                                 margin, batch, dtype, masked,
+                                                                 rows):
+    """Batch 1 and 2 (fewer views than 3 threads: the split path, the texture broadcast to
+    every view), every output."""
+    world = _world(handedness, side, batch, dtype, masked)
+
+    def render():
+        return ro.render(world.tex, world.frame, world.cam, method=method, side=side,
+                         margin=margin)
+
+    with stripe_rows(rows):
+        _check(render, (method, rows))
+
+
+@pytest.mark.parametrize("rows", [16, 1])
+def test_split_views_with_lateral_offsets_and_a_batch_of_textures(rows):
+    """Vertex offsets and a mask per view (not broadcast), two views on three threads."""
+    world = _world("left", "front", 2, torch.float64)
+    h, w = world.tex.size
+    gen = torch.Generator().manual_seed(4)
+    offset = (torch.rand(2, 2, h, w, generator=gen, dtype=torch.float64) - 0.5) * 0.8
+    mask = torch.rand(2, 1, h, w, generator=gen) > 0.15
+    tex = ro.ReliefTexture(world.tex.color.expand(2, -1, -1, -1),
+                           world.tex.displacement.expand(2, -1, -1, -1).clone(), None, mask,
+                           offset)
+
+    def render():
+        return ro.render(tex, world.frame, world.cam, method="mesh")
+
+    with stripe_rows(rows):
+        _check(render, ("offsets", rows))
+
+
+def _close_cameras(dtype):
+    """A magnified close-up (the scanline path), a camera inside the relief volume with
+    vertices behind it (the near-plane crossing path), and a grazing one."""
+    world = relation_world(size=(14, 18))
+    frame = world.frame
+    cams = {"magnified": orbit_camera(frame, (14, 18), 30.0, 60.0, 0.45, magnification=6.0),
+            "grazing": orbit_camera(frame, (14, 18), 120.0, 4.0, 1.6, magnification=3.0)}
+    # inside the relief volume, looking along the quad: vertices behind the camera
+    K = torch.tensor([[[60.0, 0, 39.5], [0, 60.0, 29.5], [0, 0, 1]]], dtype=torch.float64)
+    eye = frame.origin[0] + 0.1 * frame.u_axis[0] + 0.4 * frame.v_axis[0] + 0.12 * frame.height[0]
+    target = frame.origin[0] + 0.8 * frame.u_axis[0] + 0.5 * frame.v_axis[0]
+    up = -frame.v_axis[0]
+    cams["inside"] = ro.Camera.look_at(eye, target, up, K[0], (60, 80))
+    return to_dtype(world, dtype), cams
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("view", ["magnified", "grazing", "inside"])
+@pytest.mark.parametrize("method", ["mesh", "splat"])
+def test_close_grazing_and_inside_cameras(dtype, view, method):
+    world, cams = _close_cameras(dtype)
+    cam = cams[view].to(dtype)
+    if method == "splat" and view == "inside":
+        pytest.skip("the splat refuses a camera inside the relief volume")
+
+    def render():
+        return ro.render(world.tex, world.frame, cam, method=method)
+
+    for rows in (16, 2):
+        with stripe_rows(rows):
+            _check(render, (view, method, rows), min_seen=20)
+
+
+@pytest.mark.parametrize("method", ["mesh", "splat"])
+@pytest.mark.parametrize("placement", ["inside_one_stripe", "part_of_the_rows", "nothing"])
+def test_quad_on_few_rows_or_none(method, placement):
+    """A far view whose quad fills a few rows (all in one thread's stripe, or a part of the
+    image), and a view that looks away (every thread's rows empty)."""
+    world = relation_world(size=(14, 18))
+    frame = world.frame
+    base = orbit_camera(frame, (14, 18), 35.0, 50.0, 2.2, magnification=1.0)
+    K = base.K.clone()
+    size = (96, 64)
+    K[:, 0, 2] = size[1] / 2
+    K[:, 1, 2] = {"inside_one_stripe": 8.0, "part_of_the_rows": 40.0, "nothing": 40.0}[placement]
+    R = base.R
+    if placement == "nothing":  # turned half round: the quad is behind the camera
+        flip = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=R.dtype))
+        R = flip @ R
+    cam = ro.Camera(K, R, base.t, size)
+
+    def render():
+        return ro.render(world.tex, world.frame, cam, method=method)
+
+    results = _render_on_threads(render)
+    rows_seen = results[1].mask[0, 0].any(1).nonzero()
+    if placement == "nothing":
+        assert not results[1].mask.any()
+    else:
+        assert rows_seen.numel() > 3
+        if placement == "inside_one_stripe":
+            assert int(rows_seen.max()) < _threads.STRIPE_ROWS
+        else:
+            assert rows_seen.numel() < size[0] * 3 // 4
+    for count in THREADS:
+        _assert_same_bits(results[1], results[count], (placement, count))
+
+
+def test_empty_batch_and_more_threads_than_stripes():
+    """No views at all, and a view with fewer stripes than threads (every thread that runs
+    owns some rows), at the engine level."""
+    disp = np.random.default_rng(0).random((1, 6, 7)).astype(np.float32)
+    coeffs = np.zeros((0, 4, 3))
+    out, grid, mask = mesh_cpu.render_mesh(disp, None, coeffs, np.zeros(0), (20, 10), 1e-6,
+                                           np.float32, threads=3)
+    assert out.shape == (0, 4, 20, 10) and grid.shape == (0, 20, 10, 2)
+    assert mask.shape == (0, 1, 20, 10)
+    world = relation_world(size=(14, 18))
+    cam = orbit_camera(world.frame, (14, 18), 35.0, 50.0, 2.2, magnification=1.0)
+    assert cam.size[0] <= 2 * _threads.STRIPE_ROWS  # at most two stripes for three threads
+
+    def render():
+        return ro.render(world.tex, world.frame, cam, method="mesh")
+
+    results = _render_on_threads(render, (1, 3, 5))
+    for count in (3, 5):
+        _assert_same_bits(results[1], results[count], count)
+
+
+def test_row_owners_deal_every_row_to_exactly_one_part():
+    for height, parts, rows in [(1, 2, 16), (33, 3, 16), (100, 2, 1), (7, 4, 3)]:
+        with stripe_rows(rows):
+            owners = [_threads.row_owners(height, part, parts) for part in range(parts)]
+        owned = np.stack([o for o, _ in owners])
+        assert (owned.sum(0) == 1).all()
+        for o, before in owners:
+            assert before[0] == 0 and (np.diff(before) == o).all()
+
+
+def test_a_failing_task_is_raised_after_the_others_finish():
+    done = []
+
+    def task(k):
+        if k == 0:
+            raise ValueError("task 0")
+        done.append(k)
+
+    with pytest.raises(ValueError, match="task 0"):
+        _threads.run_tasks(task, 3)
+    assert sorted(done) == [1, 2]
+
+
+@settings(max_examples=25, deadline=None)
+@given(azimuth=st.floats(0.0, 360.0), elevation=st.floats(8.0, 85.0),
+       distance=st.floats(0.6, 3.0), magnification=st.floats(0.5, 4.0),
+       rows=st.integers(1, 24), right_handed=st.booleans(), back=st.booleans())
+def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation, distance,
+                                                              magnification, rows,
+                                                              right_handed, back):
+    world = relation_world(size=(10, 12), side="back" if back else "front")
+    if right_handed:
+        world = swap_uv(world)
+    frame = world.frame
+    if back:  # orbit_camera frames the relief above the quad: frame it from the other side
+        frame = ro.ReliefFrame(frame.origin, frame.u_axis, frame.v_axis, -frame.height)
+    cam = orbit_camera(frame, (10, 12), azimuth, elevation, distance,
+                       magnification=magnification, max_size=160)
+    side = "back" if back else "front"
+
+    def render():
+        return ro.render(world.tex, world.frame, cam, method="mesh", side=side)
+
+    with stripe_rows(rows):
+        results = _render_on_threads(render)
+    for count in THREADS:
+        _assert_same_bits(results[1], results[count], (count, rows))

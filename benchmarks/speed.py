@@ -26,7 +26,9 @@ the pixels both cover, and the IoU of the coverage masks.
 
 Also: batched throughput (16 views of one texture in one call against 16 single calls), the
 ratios to warpFrame that issue 2 sets as targets (mesh <= 3x, splat <= 1.5x), and a profile
-of ``render(method="mesh")`` single-threaded (torch.profiler ops + cProfile functions).  The
+of ``render(method="mesh")`` single-threaded (torch.profiler ops + cProfile functions), and
+one view's thread scaling: ``mesh``, ``splat`` and ``two_pass`` on 2 threads over 1, in paired
+rounds (the JSON's ``one_view_threads``; targets: mesh and splat <= 0.65, two_pass <= 1).  The
 targets are judged on paired rounds (``_common.time_paired``: warpFrame and each targeted call
 timed in alternating blocks of 10, the median of the rounds' ratios), which a machine whose
 speed drifts between rows does not bias.
@@ -90,6 +92,31 @@ def relative_pose(ref_cam, cam) -> np.ndarray:
 
 
 # -- one row each ------------------------------------------------------------------------------
+
+def thread_scaling(tex, frame, cam, rounds: int, budget_s: float) -> list[dict]:
+    """One view on 2 threads against 1 (the compiled mesh and splat split one view by output
+    rows; two_pass runs on one torch thread): paired rounds, each timing both counts in
+    turn, so a drifting machine compares the same moment."""
+    results = []
+    for method, target in (("mesh", 0.65), ("splat", 0.65), ("two_pass", 1.0)):
+        def on_threads(count, method=method):
+            def call():
+                with C.threads(count):
+                    return ro.render(tex, frame, cam, method=method)
+            return call
+
+        load_before = C.machine_info()["load_average"]
+        timing = C.time_paired({"1": on_threads(1), "2": on_threads(2)}, "1", rounds,
+                               warmup=2, budget_s=budget_s, block=5)
+        two = timing["2"]
+        results.append({"method": method, "ms_1_thread": timing["1"]["median_ms"],
+                        "ms_2_threads": two["median_ms"], "ratio_median": two["ratio_median"],
+                        "ratio_q1": two["ratio_q1"], "ratio_q3": two["ratio_q3"],
+                        "rounds": two["rounds"], "target": target,
+                        "load_average_before": load_before,
+                        "load_average_after": C.machine_info()["load_average"]})
+    return results
+
 
 def reliefops_call(tex, frame, cam, method, backend):
     return lambda: ro.render(tex, frame, cam, method=method, backend=backend)
@@ -346,6 +373,8 @@ def run(quick: bool = False) -> dict:
                             "single_ms": single, "batched_over_single": t_batch / single,
                             "batched_over_singles": t_batch / t_singles})
 
+    one_view_threads = thread_scaling(tex, frame, cam, rounds=6 if quick else 30,
+                                      budget_s=row_budget_s * (1 if quick else 5))
     profile = profile_mesh(tex, frame, cam)
 
     return {
@@ -365,6 +394,7 @@ def run(quick: bool = False) -> dict:
         "rows": rows,
         "ratios": ratios,
         "batched": batched,
+        "one_view_threads": one_view_threads,
         "profile_mesh_1_thread": profile,
         "seconds": time.perf_counter() - started,
     }
@@ -402,6 +432,16 @@ def report(result: dict) -> str:
               C.table(batch_rows, ["method", "threads", "1 view ms", f"{BATCH_VIEWS} in 1 call ms",
                                    f"{BATCH_VIEWS} calls ms", "x single view",
                                    f"1 call / {BATCH_VIEWS} calls"]), ""]
+    scaling = result.get("one_view_threads") or []
+    scale_rows = [[r["method"], r["ms_1_thread"], r["ms_2_threads"], r["ratio_median"],
+                   f"{r['ratio_q1']:.2f}-{r['ratio_q3']:.2f}", r["rounds"], r["target"]]
+                  for r in scaling]
+    if scale_rows:
+        lines += ["### one view, 2 threads / 1 thread (paired rounds)", "",
+                  f"load average before: {scaling[0]['load_average_before']}, after: "
+                  f"{scaling[-1]['load_average_after']}", "",
+                  C.table(scale_rows, ["method", "1 thread ms", "2 threads ms",
+                                       "2 / 1 (median)", "quartiles", "rounds", "target"]), ""]
     prof = result["profile_mesh_1_thread"]
     op_rows = [[o["op"], o["calls_per_render"], o["self_ms_per_render"], 100 * o["share"]]
                for o in prof["torch_ops"]]

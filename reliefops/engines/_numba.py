@@ -10,7 +10,7 @@ from __future__ import annotations
 try:
     import numba
 
-    # cache: compiled once per machine; nogil: the batch's views run on threads;
+    # cache: compiled once per machine; nogil: the kernels run on a thread pool (_threads.py);
     # error_model="numpy": a division by zero gives inf/NaN as in NumPy, no exception check.
     njit = numba.njit(cache=True, nogil=True, error_model="numpy")
     njit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")

@@ -37,6 +37,8 @@ from reliefops.engines._numba import njit, njit_inline
 
 __all__ = ["march"]
 
+START_LEVEL = 99
+
 
 @njit_inline
 def _height(disp, b, u, v):
@@ -71,44 +73,378 @@ def _holds_surface(valid, b, u, v):
     return valid[b, tv, tu]
 
 
+# --- proving stretches of a ray free of crossings ------------------------------------------
+#
+# The reference's samples are dense (``steps`` of them along every segment, ~10-50 per
+# texel), but a crossing can only lie where the ray comes close to the surface.  Before each
+# sample the kernel proves, with bounds of the height field, the longest stretch of the ray
+# on which ``gap`` keeps the sign it has now (by more than ``_MARGIN``), and jumps over the
+# samples in it: with every sample of the stretch on the same side no pair of them is a
+# crossing, so the first crossing found is the reference's, sample for sample.  The proofs:
+#
+# - a min/max pyramid of the height field (level 0: each cell's four corner texels, level
+#   ``L``: blocks of ``2^L x 2^L`` cells), walked as in maximum-mipmap ray tracing (Tevs et
+#   al. 2008): a block whose height range the ray's ``d`` range clears is skipped whole, and
+#   the walk climbs a level; one it does not clear is split (a level down);
+# - in a single cell the bilinear height along the ray is a quadratic in ``t``, so the first
+#   ``t`` where the gap comes within ``_MARGIN`` of zero is a root, solved exactly.
+#
+# Bilinear interpolation is a convex combination of the four corners, so each bound holds
+# for the clamped border strips too (they repeat the edge texels).  ``_MARGIN`` (in units of
+# the relief's height) absorbs every rounding of the bounds and roots: a sample within it of
+# the surface is always evaluated, never skipped.
+
+_MARGIN = 1e-7
+
+
+@njit
+def _pyramid(disp):
+    """Min/max pyramid of ``disp`` ``(B, H, W)`` (``H, W >= 2``): ``(low, high, nx, ny,
+    offset)``, level ``L``'s block ``(j, i)`` at ``offset[L] + j nx[L] + i`` of each view's
+    row of ``low``/``high``; level 0 the ``(H - 1) x (W - 1)`` cells between texel centres."""
+    batch, height, width = disp.shape
+    levels = 1
+    nx, ny = width - 1, height - 1
+    while nx > 1 or ny > 1:
+        nx, ny = (nx + 1) // 2, (ny + 1) // 2
+        levels += 1
+    level_nx = np.empty(levels, dtype=np.int64)
+    level_ny = np.empty(levels, dtype=np.int64)
+    offset = np.empty(levels, dtype=np.int64)
+    nx, ny, total = width - 1, height - 1, 0
+    for level in range(levels):
+        level_nx[level], level_ny[level], offset[level] = nx, ny, total
+        total += nx * ny
+        nx, ny = (nx + 1) // 2, (ny + 1) // 2
+    low = np.empty((batch, total), dtype=np.float64)
+    high = np.empty((batch, total), dtype=np.float64)
+    for b in range(batch):
+        nx = width - 1
+        for j in range(height - 1):
+            for i in range(width - 1):
+                a, c = disp[b, j, i], disp[b, j, i + 1]
+                e, f = disp[b, j + 1, i], disp[b, j + 1, i + 1]
+                low[b, j * nx + i] = min(min(a, c), min(e, f))
+                high[b, j * nx + i] = max(max(a, c), max(e, f))
+        for level in range(1, levels):
+            nx, ny, at = level_nx[level], level_ny[level], offset[level]
+            fine_nx, fine_ny, fine_at = level_nx[level - 1], level_ny[level - 1], offset[level - 1]
+            for j in range(ny):
+                for i in range(nx):
+                    lo, hi = np.inf, -np.inf
+                    for jj in range(2 * j, min(2 * j + 2, fine_ny)):
+                        for ii in range(2 * i, min(2 * i + 2, fine_nx)):
+                            lo = min(lo, low[b, fine_at + jj * fine_nx + ii])
+                            hi = max(hi, high[b, fine_at + jj * fine_nx + ii])
+                    low[b, at + j * nx + i], high[b, at + j * nx + i] = lo, hi
+    return low, high, level_nx, level_ny, offset
+
+
+@njit_inline
+def _block_along(p, dp, inv_dp, t, size, count):
+    """The block (of ``size`` cells, ``count`` of them, the first and last reaching out to
+    infinity) that the ray ``p + t dp`` is in just after ``t``, and the ``t`` it leaves it
+    (``inv_dp = 1 / dp``: a multiply, not a division, in the walk's inner loop)."""
+    i = min(max(int(math.floor((p + t * dp) * (1.0 / size))), 0), count - 1)
+    if dp > 0.0:
+        if i == count - 1:
+            return i, np.inf
+        leave = ((i + 1) * size - p) * inv_dp
+        if leave <= t:  # rounded onto the boundary it is crossing: the next block
+            i += 1
+            if i == count - 1:
+                return i, np.inf
+            leave = ((i + 1) * size - p) * inv_dp
+        return i, leave
+    if dp < 0.0:
+        if i == 0:
+            return i, np.inf
+        leave = (i * size - p) * inv_dp
+        if leave <= t:
+            i -= 1
+            if i == 0:
+                return i, np.inf
+            leave = (i * size - p) * inv_dp
+        return i, leave
+    return i, np.inf
+
+
+@njit_inline
+def _region_along(p, dp, t, n):
+    """The interpolation region along one axis of ``n`` texels that the ray is in just after
+    ``t``: ``-1`` (the clamped strip before the first centre), ``0 .. n - 2`` (between
+    centres ``r`` and ``r + 1``), ``n - 1`` (the strip after the last), and when it leaves."""
+    r = min(max(int(math.floor(p + t * dp)), -1), n - 1)
+    if dp > 0.0:
+        if r == n - 1:
+            return r, np.inf
+        leave = (r + 1 - p) / dp
+        if leave <= t:
+            r += 1
+            if r == n - 1:
+                return r, np.inf
+            leave = (r + 1 - p) / dp
+        return r, leave
+    if dp < 0.0:
+        if r == -1:
+            return r, np.inf
+        leave = (r - p) / dp
+        if leave <= t:
+            r -= 1
+            if r == -1:
+                return r, np.inf
+            leave = (r - p) / dp
+        return r, leave
+    return r, np.inf
+
+
+@njit_inline
+def _corners_along(r, p, dp, t, n):
+    """Texels ``(first, second)`` and the weight ``a + b (t' - t)`` of the second in region
+    ``r``: in the strips the weight is 0 (the edge texel repeats)."""
+    if r < 0:
+        return 0, 0, 0.0, 0.0
+    if r >= n - 1:
+        return n - 1, n - 1, 0.0, 0.0
+    return r, r + 1, p + t * dp - r, dp
+
+
+@njit_inline
+def _cell_first_near(disp, b, px, py, ez, dx, dy, dz, sigma, t, t_limit):
+    """In the cell the ray is in after ``t``: ``(True, t*)`` with ``t*`` the first ``t' >= t``
+    where ``sigma (d - h)`` comes down to ``_MARGIN``, or ``(False, t_leave)`` where it stays
+    above it until the ray leaves the cell (or reaches ``t_limit``)."""
+    height, width = disp.shape[1], disp.shape[2]
+    rx, leave_x = _region_along(px, dx, t, width)
+    ry, leave_y = _region_along(py, dy, t, height)
+    leave = min(leave_x, leave_y, t_limit)
+    if not leave > t:
+        return True, t
+    xa, xb, ax, bx = _corners_along(rx, px, dx, t, width)
+    ya, yb, ay, by = _corners_along(ry, py, dy, t, height)
+    c00, c10 = disp[b, ya, xa], disp[b, ya, xb]
+    c01, c11 = disp[b, yb, xa], disp[b, yb, xb]
+    # h = c00 + p wx + q wy + r wx wy with wx = ax + bx s, wy = ay + by s, s = t' - t
+    p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
+    h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
+    h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
+    h2 = r_ * bx * by
+    # sigma (d - h) - margin = qa s^2 + qb s + qc
+    qc = sigma * (ez + t * dz - h0) - _MARGIN
+    if qc <= 0.0:
+        return True, t
+    qb = sigma * (dz - h1)
+    qa = -sigma * h2
+    root = np.inf
+    if qa == 0.0:
+        if qb < 0.0:
+            root = -qc / qb
+    else:
+        disc = qb * qb - 4.0 * qa * qc
+        if disc >= 0.0:
+            # the two roots without cancellation; qc > 0, so their product is qc / qa
+            half = -0.5 * (qb + math.copysign(math.sqrt(disc), qb))
+            if half != 0.0:
+                first, second = half / qa, qc / half
+                if first > 0.0:
+                    root = first
+                if second > 0.0 and second < root:
+                    root = second
+    # a hair short of the root: the proven stretch may only shrink
+    if root * (1.0 + 1e-10) <= leave - t:
+        return True, t + root * (1.0 - 1e-10)
+    return False, leave
+
+
+@njit_inline
+def _proven_until(disp, low, high, level_nx, level_ny, offset, b, px, py, ez, dx, dy, dz,
+                  inv_dx, inv_dy, sigma, t, t_limit, level):
+    """The largest ``t' <= t_limit`` such that ``sigma (d - h) > _MARGIN`` on ``[t, t']``
+    (``t`` itself if none is proven), and the pyramid level the walk ended on (the next
+    walk of the ray starts there)."""
+    top = level_nx.shape[0] - 1
+    while t < t_limit:
+        size = float(1 << level)
+        nx = level_nx[level]
+        i, leave_x = _block_along(px, dx, inv_dx, t, size, nx)
+        j, leave_y = _block_along(py, dy, inv_dy, t, size, level_ny[level])
+        leave = min(leave_x, leave_y, t_limit)
+        if not leave > t:
+            return t, level
+        at = offset[level] + j * nx + i
+        d_start, d_end = ez + t * dz, ez + leave * dz
+        if sigma > 0.0:
+            clear = min(d_start, d_end) - high[b, at] > _MARGIN
+        else:
+            clear = low[b, at] - max(d_start, d_end) > _MARGIN
+        if clear:
+            t = leave
+            level = min(level + 1, top)
+        elif level > 0:
+            level -= 1
+        else:
+            near, t_next = _cell_first_near(disp, b, px, py, ez, dx, dy, dz, sigma, t,
+                                            t_limit)
+            if near:
+                return max(t, t_next), 0
+            t = t_next
+            level = min(1, top)
+    return t_limit, level
+
+
+@njit_inline
+def _last_sample_by(t0, span, fractions, k, t_until):
+    """The last sample index ``>= k`` whose ``t`` (computed as the march computes it) is
+    ``<= t_until``."""
+    steps = fractions.shape[0] - 1
+    if not span > 0.0:
+        return k
+    guess = min(max(int((t_until - t0) / span * steps), k), steps)
+    while guess < steps and t0 + span * fractions[guess + 1] <= t_until:
+        guess += 1
+    while guess > k and t0 + span * fractions[guess] > t_until:
+        guess -= 1
+    return guess
+
+
+@njit_inline
+def _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements):
+    """The reference's refinement: ``refinements`` bisections of ``[low_t, high_t]`` (gap
+    above zero at ``low_t``, not at ``high_t``); the upper end."""
+    for _ in range(refinements):
+        mid = 0.5 * (low_t + high_t)
+        if sign * (ez + mid * dz - _height(disp, b, ex + mid * dx, ey + mid * dy)) <= 0.0:
+            high_t = mid
+        else:
+            low_t = mid
+    return high_t
+
+
+# The gap at a bisection point is read from the cell's quadratic where it is farther than
+# this from zero (the quadratic and the direct bilinear read differ by ~1e-15), directly
+# otherwise: every decision is the direct read's.
+_DECIDED = 1e-10
+
+
+@njit_inline
+def _bisect_in_cell(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements):
+    """:func:`_bisect`'s result, with the height along the ray taken from the quadratic of
+    the one cell ``[low_t, high_t]`` lies in (3 multiply-adds a step instead of a bilinear
+    read); an interval across a cell boundary is bisected directly."""
+    height, width = disp.shape[1], disp.shape[2]
+    px, py = ex - 0.5, ey - 0.5
+    rx, leave_x = _region_along(px, dx, low_t, width)
+    ry, leave_y = _region_along(py, dy, low_t, height)
+    if not min(leave_x, leave_y) > high_t:
+        return _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements)
+    xa, xb, ax, bx = _corners_along(rx, px, dx, low_t, width)
+    ya, yb, ay, by = _corners_along(ry, py, dy, low_t, height)
+    c00, c10 = disp[b, ya, xa], disp[b, ya, xb]
+    c01, c11 = disp[b, yb, xa], disp[b, yb, xb]
+    p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
+    h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
+    h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
+    h2 = r_ * bx * by
+    # gap = ga s^2 + gb s + gc, s = t - low_t: its one root in the interval (the gap is
+    # above zero at one end, not at the other) decides every bisection step but those
+    # within `band` of it, which read the height directly.
+    gc = sign * (ez + low_t * dz - h0)
+    gb = sign * (dz - h1)
+    ga = -sign * h2
+    width_t = high_t - low_t
+    root = -1.0
+    if ga == 0.0:
+        if gb != 0.0:
+            root = -gc / gb
+    else:
+        disc = gb * gb - 4.0 * ga * gc
+        if disc >= 0.0:
+            half = -0.5 * (gb + math.copysign(math.sqrt(disc), gb))
+            if half != 0.0:
+                first, second = half / ga, gc / half
+                first_in = first >= 0.0 and first <= width_t
+                second_in = second >= 0.0 and second <= width_t
+                if first_in != second_in:
+                    root = first if first_in else second
+    slope = abs(gb + 2.0 * ga * root)
+    if not (root >= 0.0 and root <= width_t and slope > 1e-6):
+        return _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements)
+    band = _DECIDED / slope + 1e-15 * (abs(low_t) + width_t)
+    above, below = low_t + root + band, low_t + root - band
+    for _ in range(refinements):
+        mid = 0.5 * (low_t + high_t)
+        if mid > above:
+            high_t = mid
+        elif mid < below:
+            low_t = mid
+        elif sign * (ez + mid * dz - _height(disp, b, ex + mid * dx, ey + mid * dy)) <= 0.0:
+            high_t = mid
+        else:
+            low_t = mid
+    return high_t
+
+
 @njit
 def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
-                refinements, first_ray, last_ray, coords, depth, disp_seen, mask):
+                refinements, low, high, level_nx, level_ny, offset, skipping, start_level,
+                first_ray, last_ray, coords, depth, disp_seen, mask):
     """Rays ``first_ray .. last_ray - 1`` of every view (``(B, ..., N)`` arrays): the
-    reference's samples in its order, so the first crossing found is the reference's."""
+    reference's samples in its order, so the first crossing found is the reference's; with
+    ``skipping``, the samples of stretches proven free of crossings are jumped over."""
     batch = delta.shape[0]
     steps = fractions.shape[0] - 1
+    top = level_nx.shape[0] - 1
     for b in range(batch):
         ex, ey, ez = eye[b, 0], eye[b, 1], eye[b, 2]
+        px, py = ex - 0.5, ey - 0.5  # grid_sample's pixel coordinates of texel (0, 0)
         for n in range(first_ray, last_ray):
             if not live[b, n]:
                 continue
             dx, dy, dz = delta[b, 0, n], delta[b, 1, n], delta[b, 2, n]
+            inv_dx, inv_dy = 1.0 / dx, 1.0 / dy  # inf where 0: unused there
             t0, t1 = t_enter[b, n], t_exit[b, n]
             span = t1 - t0
+            t_last = t0 + span * fractions[steps]
             t_prev = t0 + span * fractions[0]
             u, v = ex + t_prev * dx, ey + t_prev * dy
             gap_prev = sign * (ez + t_prev * dz - _height(disp, b, u, v))
             exists_prev = (not has_mask) or _holds_surface(valid, b, u, v)
-            for k in range(1, steps + 1):
+            level = min(top, start_level)
+            k = 0
+            while k < steps:
+                if skipping:
+                    sigma = sign if gap_prev > 0.0 else -sign
+                    t_safe, level = _proven_until(disp, low, high, level_nx, level_ny,
+                                                  offset, b, px, py, ez, dx, dy, dz, inv_dx,
+                                                  inv_dy, sigma, t_prev, t_last, level)
+                    if t_safe > t_prev:
+                        skip_to = _last_sample_by(t0, span, fractions, k, t_safe)
+                        if skip_to > k:
+                            # every sample up to skip_to has gap_prev's sign: no crossing
+                            k = skip_to
+                            t_prev = t0 + span * fractions[k]
+                            if has_mask:
+                                exists_prev = _holds_surface(valid, b, ex + t_prev * dx,
+                                                             ey + t_prev * dy)
+                            if k >= steps:
+                                break
+                k += 1
                 t_k = t0 + span * fractions[k]
                 u, v = ex + t_k * dx, ey + t_k * dy
                 gap_k = sign * (ez + t_k * dz - _height(disp, b, u, v))
                 exists_k = (not has_mask) or _holds_surface(valid, b, u, v)
                 if gap_prev > 0.0 and gap_k <= 0.0 and (exists_prev or exists_k):
-                    low, high = t_prev, t_k
-                    for _ in range(refinements):
-                        mid = 0.5 * (low + high)
-                        mu, mv = ex + mid * dx, ey + mid * dy
-                        if sign * (ez + mid * dz - _height(disp, b, mu, mv)) <= 0.0:
-                            high = mid
-                        else:
-                            low = mid
-                    hu, hv = ex + high * dx, ey + high * dy
+                    if skipping:
+                        high_t = _bisect_in_cell(disp, b, ex, ey, ez, dx, dy, dz, sign,
+                                                 t_prev, t_k, refinements)
+                    else:
+                        high_t = _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, t_prev, t_k,
+                                         refinements)
+                    hu, hv = ex + high_t * dx, ey + high_t * dy
                     if (not has_mask) or _holds_surface(valid, b, hu, hv):
                         coords[b, 0, n] = hu
                         coords[b, 1, n] = hv
-                        depth[b, n] = high
+                        depth[b, n] = high_t
                         disp_seen[b, n] = min(max(_height(disp, b, hu, hv), 0.0), 1.0)
                         mask[b, n] = True
                         break
@@ -117,7 +453,8 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
 
 def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np.ndarray,
           t_enter: np.ndarray, t_exit: np.ndarray, live: np.ndarray, fractions: np.ndarray,
-          sign: float, refinements: int, out_dtype, threads: int = 1):
+          sign: float, refinements: int, out_dtype, threads: int = 1,
+          skipping: bool = True):
     """March every ray; returns ``(coords (B, 2, N), depth (B, N), displacement (B, N),
     mask (B, N))`` in the reference's convention.
 
@@ -128,7 +465,9 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
         sign: +1 (front) or -1 (back).
         refinements: bisection steps.
         out_dtype: the outputs' float dtype.
-        threads: rays split into this many contiguous ranges on a thread pool.
+        threads: rays split over this many threads (the same result for any count).
+        skipping: jump over the samples of stretches proven free of crossings (the same
+            result; False walks every sample, the plain march the tests compare it with).
     """
     batch, _, n_rays = delta.shape
     coords = np.zeros((batch, 2, n_rays), dtype=out_dtype)
@@ -141,21 +480,32 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     disp = np.ascontiguousarray(disp, dtype=np.float64)
     if disp.shape[0] != batch:
         disp = np.ascontiguousarray(np.broadcast_to(disp, (batch, *disp.shape[1:])))
+    # The pyramid needs a cell between texel centres both ways; a one-texel-wide relief
+    # is marched sample by sample.
+    skipping = bool(skipping) and disp.shape[1] >= 2 and disp.shape[2] >= 2 and batch > 0
+    if skipping:
+        pyramid = _pyramid(disp)
+    else:
+        empty = np.zeros((batch, 1))
+        pyramid = (empty, empty, *(np.zeros(1, dtype=np.int64) for _ in range(3)))
     args = (disp, np.ascontiguousarray(valid),
             has_mask, np.ascontiguousarray(eye, dtype=np.float64),
             np.ascontiguousarray(delta, dtype=np.float64),
             np.ascontiguousarray(t_enter, dtype=np.float64),
             np.ascontiguousarray(t_exit, dtype=np.float64), np.ascontiguousarray(live),
-            np.ascontiguousarray(fractions, dtype=np.float64), float(sign), int(refinements))
+            np.ascontiguousarray(fractions, dtype=np.float64), float(sign), int(refinements),
+            *pyramid, skipping, START_LEVEL)
     outputs = (coords, depth, disp_seen, mask)
     threads = max(1, min(int(threads), n_rays))
     if threads == 1:
         _march_rays(*args, 0, n_rays, *outputs)
         return outputs
-    # Interleaved row bands would balance better, but contiguous ranges keep each thread's
-    # writes in its own cache lines; rays are independent, so the split never changes a bit.
-    bounds = np.linspace(0, n_rays, threads + 1).astype(np.int64)
+    # Rays cost very different amounts (a miss outside the quad nothing, a grazing ray
+    # hundreds of cells), so the rays go out in many small ranges, taken by whichever thread
+    # is free; rays are independent, so the split never changes a bit.
+    pieces = min(n_rays, 16 * threads)
+    bounds = np.linspace(0, n_rays, pieces + 1).astype(np.int64)
     with ThreadPoolExecutor(threads) as pool:
         list(pool.map(lambda k: _march_rays(*args, int(bounds[k]), int(bounds[k + 1]),
-                                            *outputs), range(threads)))
+                                            *outputs), range(pieces)))
     return outputs

@@ -1,0 +1,126 @@
+"""The compiled ray-march's fast path (:mod:`reliefops.engines.raymarch_cpu`) against its own
+plain march, sample by sample.
+
+The fast path jumps over the samples of stretches it proves free of crossings (a min/max
+pyramid of the height field, a quadratic per cell) and decides the bisection steps from the
+cell's quadratic.  Its contract is the plain march's result bit for bit: the same first
+crossing, the same refined point.  The plain march is the reference's sample order (tested
+against the torch reference in tests/test_engine_matrix.py), so equality here carries the
+reference's semantics to the fast path on every input drawn: any ray (inside, outside or
+across the quad, axis-aligned, vertical, horizontal, from below), any height field (flat,
+steep, out of [0, 1], one texel wide), masks, both sides, any sample density.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from reliefops.engines import raymarch_cpu
+from reliefops.engines._numba import AVAILABLE
+
+pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba is not installed")
+
+_SETTINGS = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                           HealthCheck.data_too_large])
+
+
+def _march_both(disp, valid, eye, delta, t_enter, t_exit, steps, sign, refinements=24,
+                threads=1):
+    live = t_exit > t_enter
+    fractions = np.linspace(0.0, 1.0, steps + 1)
+    args = (disp, valid, eye, delta, t_enter, t_exit, live, fractions, sign, refinements,
+            np.float64)
+    plain = raymarch_cpu.march(*args, skipping=False)
+    fast = raymarch_cpu.march(*args, threads=threads)
+    return plain, fast
+
+
+def _assert_identical(plain, fast, strict=True):
+    for name, a, b in zip(("coords", "depth", "displacement", "mask"), plain, fast, strict=True):
+        assert np.array_equal(a, b), (name, np.argwhere(a != b)[:5])
+
+
+@st.composite
+def _scene(draw):
+    height = draw(st.integers(1, 12))
+    width = draw(st.integers(1, 12))
+    batch = draw(st.integers(1, 2))
+    seed = draw(st.integers(0, 2**31 - 1))
+    rng = np.random.default_rng(seed)
+    kind = draw(st.sampled_from(["random", "flat", "steps", "wide-range", "quantised"]))
+    if kind == "random":
+        disp = rng.random((batch, height, width))
+    elif kind == "flat":
+        disp = np.full((batch, height, width), draw(st.sampled_from([0.0, 0.5, 1.0])))
+    elif kind == "steps":
+        disp = (rng.random((batch, height, width)) > 0.5).astype(np.float64)
+    elif kind == "wide-range":
+        disp = rng.random((batch, height, width)) * 5.0 - 2.0
+    else:  # ties everywhere: samples land exactly on the surface of flat cells
+        disp = np.round(rng.random((batch, height, width)) * 4.0) / 4.0
+    valid = None
+    if draw(st.booleans()):
+        valid = rng.random((batch, height, width)) > 0.3
+    n_rays = draw(st.integers(1, 40))
+    # eyes anywhere around (and inside) the box; directions random, with exact zeros drawn
+    eye = np.stack([rng.uniform(-4, width + 4, batch), rng.uniform(-4, height + 4, batch),
+                    rng.uniform(-1.5, 2.5, batch)], axis=1)
+    delta = rng.normal(size=(batch, 3, n_rays)) * np.array([width, height, 1.0])[None, :, None]
+    zero_axes = draw(st.sampled_from(["none", "u", "v", "uv", "d"]))
+    for axis, name in ((0, "u"), (1, "v"), (2, "d")):
+        if name in zero_axes:
+            delta[:, axis] = 0.0
+    t_enter = rng.uniform(-0.5, 1.0, (batch, n_rays))
+    t_exit = t_enter + rng.uniform(-0.2, 3.0, (batch, n_rays))
+    steps = draw(st.sampled_from([8, 13, 64, 257]))
+    sign = draw(st.sampled_from([1.0, -1.0]))
+    return disp, valid, eye, delta, t_enter, t_exit, steps, sign
+
+
+@_SETTINGS
+@given(_scene())
+def test_fast_march_equals_plain_march(scene):
+    _assert_identical(*_march_both(*scene))
+
+
+def _grazing_scene(size, sign, seed=0):
+    """Rays from a camera over a relief at the benchmark's scale: dense samples, most of
+    every ray skipped; the rays pass just over ridges (grazing) and through the slab."""
+    rng = np.random.default_rng(seed)
+    v, u = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5, indexing="ij")
+    disp = 0.5 + 0.3 * np.sin(u / 5.0) * np.cos(v / 7.0) + 0.05 * rng.random((size, size))
+    disp = disp[None]
+    n_rays = 400
+    eye = np.array([[size * 0.3, size * 0.4, 3.0 if sign > 0 else -2.0]])
+    target = np.stack([rng.uniform(0, size, n_rays), rng.uniform(0, size, n_rays),
+                       np.full(n_rays, 0.5)])
+    delta = (target - eye[0][:, None])[None] / 2.0
+    # the segment inside the slab: d from 1 to 0 (front) or 0 to 1 (back)
+    dz = delta[0, 2]
+    t_top = (1.0 + 1e-4 - eye[0, 2]) / dz
+    t_bottom = (-1e-4 - eye[0, 2]) / dz
+    t_enter, t_exit = np.minimum(t_top, t_bottom)[None], np.maximum(t_top, t_bottom)[None]
+    return disp, None, eye, delta, t_enter, t_exit, 512, sign
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+@pytest.mark.parametrize("threads", [1, 3])
+def test_fast_march_equals_plain_march_at_scale(sign, threads):
+    plain, fast = _march_both(*_grazing_scene(64, sign), threads=threads)
+    assert plain[3].sum() > 100
+    _assert_identical(plain, fast)
+
+
+def test_flat_relief_seen_head_on_skips_to_the_surface():
+    """A vertical ray onto a flat relief: every sample but the crossing's pair is proven and
+    skipped (dx = dy = 0: the walk never leaves its column of blocks)."""
+    disp = np.full((1, 16, 16), 0.25)
+    eye = np.array([[7.3, 8.6, 2.0]])
+    delta = np.array([[[0.0], [0.0], [-1.0]]])
+    t_enter, t_exit = np.array([[1.0 - 1e-4]]), np.array([[2.0 + 1e-4]])
+    plain, fast = _march_both(disp, None, eye, delta, t_enter, t_exit, 4096, 1.0)
+    _assert_identical(plain, fast)
+    assert fast[3][0, 0] and abs(fast[1][0, 0] - 1.75) < 1e-6

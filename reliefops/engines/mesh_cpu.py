@@ -765,7 +765,7 @@ def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own)
 @_njit
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
                  offset, own, owned_before, projected, px, py, pw, pd, pt, phz, row_lo, row_hi,
-                 row_behind):
+                 row_behind, boxes, diagonals):
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
     disp: (Bd, H, W) displacement (float32 or float64);
@@ -789,7 +789,9 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     projected: False to project the vertices here; True for one view (B = 1) whose vertex
     grid :func:`_project_band` already projected into ``px, py, pw, pd, pt, phz``
     ``(Hv, Wv)`` with each vertex row's y-extent ``row_lo, row_hi`` and ``row_behind``
-    (``(Hv,)``); ignored (any shape) when False.
+    (``(Hv,)``), and :func:`_cell_boxes_band` its cells' sample boxes ``boxes``
+    ``(4, Hv, Wv)`` (r0, r1, c0, c1 of the cells of row ``i - 1`` to ``i`` at ``[:, i]``) and
+    ``diagonals`` ``(Hv, Wv)``; ignored (any shape) when False.
 
     The vertex grid (texel centres plus the quad's border ring) is projected one row at a
     time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
@@ -856,6 +858,9 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                     if (r1 < r0 or owned_before[min(max(r1 + 1, 0), ho)]
                             <= owned_before[min(max(r0, 0), ho)]):
                         continue
+                box_r0, box_r1, box_c0, box_c1 = (boxes[0, row], boxes[1, row], boxes[2, row],
+                                                  boxes[3, row])
+                diagonal = diagonals[row]
             else:
                 x0, x1 = x1, x0
                 y0, y1 = y1, y0
@@ -869,32 +874,33 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                              height, width, us, near, x1, y1, w1, d1, t1, hz1, off_u, off_v)
                 if row == 0:
                     continue
-            # The sample box of every cell of the row, in a loop the compiler vectorises;
-            # then the cells whose box holds a sample are listed without a branch (at 1-2x
-            # magnification a third to a half of the cells hold none, in no predictable
-            # pattern).
-            for j in range(wv - 1):
-                box_r0[j], box_r1[j] = _sample_bounds(
-                    min(min(y0[j], y0[j + 1]), min(y1[j], y1[j + 1])),
-                    max(max(y0[j], y0[j + 1]), max(y1[j], y1[j + 1])), ho)
-                box_c0[j], box_c1[j] = _sample_bounds(
-                    min(min(x0[j], x0[j + 1]), min(x1[j], x1[j + 1])),
-                    max(max(x0[j], x0[j + 1]), max(x1[j], x1[j + 1])), wo)
-            # The cells whose box holds a sample, listed without a branch in two lists, one
-            # per diagonal (the rule of cell_diagonals, branch-free so the loop vectorises).
-            # Each list is drawn by its own copy of the cell code with the diagonal a
-            # constant: one loop with the diagonal a variable cost a fifth of the kernel,
-            # whatever its pattern (the compiler specialises the triangles' set-up on it).
-            if bm > 0:
+            if not projected:  # (else made by _cell_boxes_band)
+                # The sample box of every cell of the row, in a loop the compiler vectorises;
+                # then the cells whose box holds a sample are listed without a branch (at 1-2x
+                # magnification a third to a half of the cells hold none, in no predictable
+                # pattern).
                 for j in range(wv - 1):
-                    diagonal[j] = _split_along_ad_flat(d0[j], d0[j + 1], d1[j], d1[j + 1],
-                                                       t0[j], t0[j + 1], t1[j], t1[j + 1])
-            else:  # every vertex valid: the rule is the gaps' comparison alone
-                for j in range(wv - 1):
-                    gap_ad = abs(d0[j] - d1[j + 1])
-                    gap_bc = abs(d0[j + 1] - d1[j])
-                    diagonal[j] = (gap_ad < gap_bc) | ((gap_ad == gap_bc)
-                                                       & (d0[j] + d1[j + 1] > d0[j + 1] + d1[j]))
+                    box_r0[j], box_r1[j] = _sample_bounds(
+                        min(min(y0[j], y0[j + 1]), min(y1[j], y1[j + 1])),
+                        max(max(y0[j], y0[j + 1]), max(y1[j], y1[j + 1])), ho)
+                    box_c0[j], box_c1[j] = _sample_bounds(
+                        min(min(x0[j], x0[j + 1]), min(x1[j], x1[j + 1])),
+                        max(max(x0[j], x0[j + 1]), max(x1[j], x1[j + 1])), wo)
+                # The cells whose box holds a sample, listed without a branch in two lists, one
+                # per diagonal (the rule of cell_diagonals, branch-free so the loop vectorises).
+                # Each list is drawn by its own copy of the cell code with the diagonal a
+                # constant: one loop with the diagonal a variable cost a fifth of the kernel,
+                # whatever its pattern (the compiler specialises the triangles' set-up on it).
+                if bm > 0:
+                    for j in range(wv - 1):
+                        diagonal[j] = _split_along_ad_flat(d0[j], d0[j + 1], d1[j], d1[j + 1],
+                                                           t0[j], t0[j + 1], t1[j], t1[j + 1])
+                else:  # every vertex valid: the rule is the gaps' comparison alone
+                    for j in range(wv - 1):
+                        gap_ad = abs(d0[j] - d1[j + 1])
+                        gap_bc = abs(d0[j + 1] - d1[j])
+                        diagonal[j] = (gap_ad < gap_bc) | (
+                            (gap_ad == gap_bc) & (d0[j] + d1[j + 1] > d0[j + 1] + d1[j]))
             # A cell is drawn only where its box meets an owned row (tested without a loop
             # over the rows: the owned rows before r1 + 1 against those before r0).
             # (Two copies of the loop: the lookups cost a tenth of the kernel where every
@@ -932,6 +938,38 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                                        near, front_b, ho, wo, poly_x, poly_y, out_u, out_v,
                                        out_d, best_w, own)
         _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own)
+
+
+@_njit
+def _cell_boxes_band(px, py, pd, pt, has_mask, ho, wo, first_row, last_row, boxes, diagonals):
+    """One thread's share of the cells' sample boxes and diagonals of a projected grid (see
+    :func:`_render_mesh` with ``projected``): the cells between vertex rows ``i - 1`` and
+    ``i`` for ``first_row <= i < last_row``, by the same loops as :func:`_render_mesh`'s (so
+    the same values; the thread tests check it).  A pass of its own, shared between the
+    threads: every thread drawing a row of cells would otherwise redo them."""
+    hv, wv = px.shape
+    for row in range(max(first_row, 1), last_row):
+        x0, y0, d0, t0 = px[row - 1], py[row - 1], pd[row - 1], pt[row - 1]
+        x1, y1, d1, t1 = px[row], py[row], pd[row], pt[row]
+        box_r0, box_r1, box_c0, box_c1 = boxes[0, row], boxes[1, row], boxes[2, row], boxes[3, row]
+        diagonal = diagonals[row]
+        for j in range(wv - 1):
+            box_r0[j], box_r1[j] = _sample_bounds(
+                min(min(y0[j], y0[j + 1]), min(y1[j], y1[j + 1])),
+                max(max(y0[j], y0[j + 1]), max(y1[j], y1[j + 1])), ho)
+            box_c0[j], box_c1[j] = _sample_bounds(
+                min(min(x0[j], x0[j + 1]), min(x1[j], x1[j + 1])),
+                max(max(x0[j], x0[j + 1]), max(x1[j], x1[j + 1])), wo)
+        if has_mask:
+            for j in range(wv - 1):
+                diagonal[j] = _split_along_ad_flat(d0[j], d0[j + 1], d1[j], d1[j + 1],
+                                                   t0[j], t0[j + 1], t1[j], t1[j + 1])
+        else:
+            for j in range(wv - 1):
+                gap_ad = abs(d0[j] - d1[j + 1])
+                gap_bc = abs(d0[j + 1] - d1[j])
+                diagonal[j] = (gap_ad < gap_bc) | ((gap_ad == gap_bc)
+                                                   & (d0[j] + d1[j + 1] > d0[j + 1] + d1[j]))
 
 
 @_njit
@@ -1030,7 +1068,11 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                            if offset.shape[0] else _NO_OFFSET.astype(offset.dtype))
             _project_band(disp[b if disp.shape[0] > 1 else 0], view_mask, coeffs[b],
                           float(near), view_offset, int(bounds[part]), int(bounds[part + 1]),
-                          *scratch)
+                          *scratch[:9])
+
+        def box(part: int) -> None:
+            _cell_boxes_band(*scratch[:2], *scratch[3:5], valid_tex.shape[0] > 0, ho, wo,
+                             int(bounds[part]), int(bounds[part + 1]), *scratch[9:])
 
         def raster(b: int, part: int) -> None:
             _render_mesh(chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1), coeffs[b:b + 1],
@@ -1043,6 +1085,7 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                 # two passes, each split between the threads: every thread's rows of cells
                 # need vertex rows that others project
                 run_tasks(functools.partial(project, b), parts)
+                run_tasks(box, parts)
                 run_tasks(functools.partial(raster, b), parts)
         finally:
             _GRIDS.give(scratch)
@@ -1062,7 +1105,8 @@ def _every_row(height: int) -> tuple[np.ndarray, np.ndarray]:
 
 # the projected grid's arguments of _render_mesh where it projects itself (unread)
 _NOT_PROJECTED = (*(np.zeros((1, 1)) for _ in range(4)), np.zeros((1, 1), dtype=np.bool_),
-                  np.zeros((1, 1)), np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.bool_))
+                  np.zeros((1, 1)), np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.bool_),
+                  np.zeros((4, 1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.bool_))
 # placeholders of a view with no mask / no lateral offsets (see _project_band)
 _NO_MASK = np.zeros((0, 0), dtype=np.bool_)
 _NO_OFFSET = np.zeros((0, 1, 1))
@@ -1086,8 +1130,11 @@ class _GridScratch:
                     return arrays
         hv, wv = shape
         grids = tuple(np.empty(shape) for _ in range(4))  # x, y, w, displacement
+        # x, y, w, displacement, validity, camera z; per vertex row: y-extent, behind the
+        # near plane; per cell: sample box (r0, r1, c0, c1) and diagonal
         return (*grids[:4], np.ones(shape, dtype=np.bool_), np.empty(shape),
-                np.empty(hv), np.empty(hv), np.empty(hv, dtype=np.bool_))
+                np.empty(hv), np.empty(hv), np.empty(hv, dtype=np.bool_),
+                np.empty((4, hv, wv), dtype=np.int64), np.empty(shape, dtype=np.bool_))
 
     def give(self, arrays: tuple[np.ndarray, ...]) -> None:
         with self._lock:

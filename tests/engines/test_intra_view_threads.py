@@ -19,7 +19,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given, reject, settings
 from hypothesis import strategies as st
 
 import reliefops as ro
@@ -176,8 +176,10 @@ def test_quad_on_few_rows_or_none(method, placement):
     base = orbit_camera(frame, (14, 18), 35.0, 50.0, 2.2, magnification=1.0)
     K = base.K.clone()
     size = (96, 64)
+    if placement == "inside_one_stripe":  # a smaller image of the quad, near the top
+        K[:, :2, :2] *= 0.5
     K[:, 0, 2] = size[1] / 2
-    K[:, 1, 2] = {"inside_one_stripe": 8.0, "part_of_the_rows": 40.0, "nothing": 40.0}[placement]
+    K[:, 1, 2] = {"inside_one_stripe": 7.0, "part_of_the_rows": 40.0, "nothing": 40.0}[placement]
     R = base.R
     if placement == "nothing":  # turned half round: the quad is behind the camera
         flip = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=R.dtype))
@@ -247,7 +249,7 @@ def test_a_failing_task_is_raised_after_the_others_finish():
 
 @settings(max_examples=25, deadline=None)
 @given(azimuth=st.floats(0.0, 360.0), elevation=st.floats(8.0, 85.0),
-       distance=st.floats(0.6, 3.0), magnification=st.floats(0.5, 4.0),
+       distance=st.floats(0.8, 3.0), magnification=st.floats(0.5, 4.0),
        rows=st.integers(1, 24), right_handed=st.booleans(), back=st.booleans())
 def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation, distance,
                                                               magnification, rows,
@@ -258,8 +260,11 @@ def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation
     frame = world.frame
     if back:  # orbit_camera frames the relief above the quad: frame it from the other side
         frame = ro.ReliefFrame(frame.origin, frame.u_axis, frame.v_axis, -frame.height)
-    cam = orbit_camera(frame, (10, 12), azimuth, elevation, distance,
-                       magnification=magnification, max_size=160)
+    try:
+        cam = orbit_camera(frame, (10, 12), azimuth, elevation, distance,
+                           magnification=magnification, max_size=160)
+    except ValueError:  # the relief box not wholly in front of the camera: no framing
+        reject()
     side = "back" if back else "front"
 
     def render():

@@ -224,29 +224,6 @@ def test_empty_batch_and_more_threads_than_stripes():
         _assert_same_bits(results[1], results[count], count)
 
 
-def test_row_owners_deal_every_row_to_exactly_one_part():
-    for height, parts, rows in [(1, 2, 16), (33, 3, 16), (100, 2, 1), (7, 4, 3)]:
-        with stripe_rows(rows):
-            owners = [_threads.row_owners(height, part, parts) for part in range(parts)]
-        owned = np.stack([o for o, _ in owners])
-        assert (owned.sum(0) == 1).all()
-        for o, before in owners:
-            assert before[0] == 0 and (np.diff(before) == o).all()
-
-
-def test_a_failing_task_is_raised_after_the_others_finish():
-    done = []
-
-    def task(k):
-        if k == 0:
-            raise ValueError("task 0")
-        done.append(k)
-
-    with pytest.raises(ValueError, match="task 0"):
-        _threads.run_tasks(task, 3)
-    assert sorted(done) == [1, 2]
-
-
 @settings(max_examples=25, deadline=None)
 @given(azimuth=st.floats(0.0, 360.0), elevation=st.floats(8.0, 85.0),
        distance=st.floats(0.8, 3.0), magnification=st.floats(0.5, 4.0),

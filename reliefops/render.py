@@ -17,6 +17,7 @@ from reliefops import _validation as V
 from reliefops import budget as _budget
 from reliefops import engines
 from reliefops.engines import shade_cpu
+from reliefops.engines._threads import one_torch_thread
 from reliefops.fragments import (
     RENDER_METHODS,
     Fragments,
@@ -283,6 +284,14 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
         >>> out.color.shape, out.depth.shape
         (torch.Size([1, 3, 64, 64]), torch.Size([1, 1, 64, 64]))
     """
+    if method == "two_pass" and torch.get_num_threads() > 1 and isinstance(tex, ReliefTexture):
+        # The whole call (its checks and fetch too) on one torch thread: see
+        # reliefops.engines._threads.one_torch_thread for why that is faster, and it gives
+        # the one-thread result bit for bit.
+        with one_torch_thread(tex.device):
+            return render(tex, frame, cam, method=method, shading=shading, env=env, eye=eye,
+                          lights=lights, margin=margin, backend=backend, side=side, cull=cull,
+                          samples=samples, **shading_options)
     op = "render"
     batch = check_inputs(op, tex, frame, cam)
     V.check_choice(op, "samples", samples, antialias.SAMPLES)

@@ -21,7 +21,7 @@ from reliefops.engines import _threads
 from reliefops.engines._numba import AVAILABLE  # noqa: F401  (re-exported)
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
-from reliefops.engines._threads import row_owners, run_tasks
+from reliefops.engines._threads import balanced_cuts, row_bands, row_owners, run_tasks
 
 _EDGE_EPS = 1e-4
 # Barycentric tolerance of the small-triangle path (same role as _EDGE_EPS).
@@ -974,12 +974,14 @@ def _cell_boxes_band(px, py, pd, pt, has_mask, ho, wo, first_row, last_row, boxe
 
 @_njit
 def _project_band(disp, valid_tex, cb, near, offset, first_row, last_row, px, py, pw, pd, pt,
-                  phz, row_lo, row_hi, row_behind):
+                  phz, row_lo, row_hi, row_behind, row_weight):
     """One thread's share of a view's projection, for :func:`_render_mesh` with
     ``projected``: vertex rows ``first_row <= i < last_row`` into the whole-grid arrays
     ``px, py, pw, pd, pt, phz`` ``(Hv, Wv)`` (the row buffers of :func:`_render_mesh`), with
     each row's extent in y (``row_lo``, ``row_hi``; NaN where a y is not a number) and
-    whether a vertex lies behind the near plane (``row_behind``).  ``disp`` ``(H, W)``,
+    whether a vertex lies behind the near plane (``row_behind``); ``row_weight`` ``(ho,)``
+    counts the usable vertices (``w > 0``) on each output row, to balance the threads' bands
+    (:func:`reliefops.engines._threads.balanced_cuts`).  ``disp`` ``(H, W)``,
     ``valid_tex`` ``(H, W)`` or ``(0, 0)``, ``offset`` ``(2, H, W)`` or ``(0, 1, 1)``: the
     view's."""
     height, width = disp.shape
@@ -990,6 +992,8 @@ def _project_band(disp, valid_tex, cb, near, offset, first_row, last_row, px, py
     for j in range(wv):
         us[j] = _vertex_coordinate(j, wv, width)
     off_u, off_v = np.zeros(wv), np.zeros(wv)
+    ho = row_weight.shape[0]
+    row_weight[:] = 0
     for row in range(first_row, last_row):
         ti = min(max(row - 1, 0), height - 1)
         mrow = valid_tex[ti] if has_mask else pt[row]
@@ -1010,6 +1014,10 @@ def _project_band(disp, valid_tex, cb, near, offset, first_row, last_row, px, py
         row_lo[row] = np.nan if unordered else lo
         row_hi[row] = np.nan if unordered else hi
         row_behind[row] = behind
+        w = pw[row]
+        for j in range(wv):
+            if w[j] > 0 and y[j] > -1.0 and y[j] < ho:
+                row_weight[min(max(int(y[j] + 0.5), 0), ho - 1)] += 1
 
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
@@ -1034,7 +1042,7 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     last pass, empty pixels included.  With ``threads > 1`` a batch of at least as many views
     is split into contiguous chunks rendered concurrently (the kernel releases the GIL; each
     chunk writes its own slice of the outputs); fewer views (one, say) are split by output
-    rows instead, every thread drawing its stripes of every view (see :func:`run_views`),
+    rows instead, every thread drawing its band of rows of every view (see :func:`run_views`),
     with the single-threaded result bit for bit.  ``offset``: None or ``(B, 2, H, W)``
     lateral vertex offsets (texels; see the kernel).
     """
@@ -1057,7 +1065,9 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
 
     def draw_split(out, grid, mask, parts: int) -> None:
         height, width = disp.shape[1:]
-        owners = [row_owners(ho, part, parts) for part in range(parts)]
+        stripes = _threads.STRIPE_ROWS
+        owners = ([row_owners(ho, part, parts) for part in range(parts)] if stripes else None)
+        row_weight = np.empty((parts, ho), dtype=np.int64)
         # the vertex rows of each thread's share of the projection: contiguous ranges
         bounds = np.linspace(0, height + 2, parts + 1).astype(np.int64)
         scratch = _GRIDS.take((height + 2, width + 2))
@@ -1068,16 +1078,16 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                            if offset.shape[0] else _NO_OFFSET.astype(offset.dtype))
             _project_band(disp[b if disp.shape[0] > 1 else 0], view_mask, coeffs[b],
                           float(near), view_offset, int(bounds[part]), int(bounds[part + 1]),
-                          *scratch[:9])
+                          *scratch[:9], row_weight[part])
 
         def box(part: int) -> None:
             _cell_boxes_band(*scratch[:2], *scratch[3:5], valid_tex.shape[0] > 0, ho, wo,
                              int(bounds[part]), int(bounds[part + 1]), *scratch[9:])
 
-        def raster(b: int, part: int) -> None:
+        def raster(b: int, bands, part: int) -> None:
             _render_mesh(chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1), coeffs[b:b + 1],
                          front[b:b + 1], ho, wo, float(near), out[b:b + 1], grid[b:b + 1],
-                         mask[b:b + 1], chunk(offset, b, b + 1), *owners[part], True,
+                         mask[b:b + 1], chunk(offset, b, b + 1), *bands[part], True,
                          *scratch)
 
         try:
@@ -1085,8 +1095,9 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                 # two passes, each split between the threads: every thread's rows of cells
                 # need vertex rows that others project
                 run_tasks(functools.partial(project, b), parts)
+                bands = owners or row_bands(ho, balanced_cuts(row_weight.sum(0), parts))
                 run_tasks(box, parts)
-                run_tasks(functools.partial(raster, b), parts)
+                run_tasks(functools.partial(raster, b, bands), parts)
         finally:
             _GRIDS.give(scratch)
 
@@ -1165,8 +1176,8 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
     ``(B, 1, ho, wo)``; see :func:`render_mesh` for ``fetch``."""
     ho, wo = size
     threads = max(int(threads), 1)
-    # no thread without a stripe of rows (read here, so that tests can vary the stripes)
-    parts = min(threads, -(-ho // _threads.STRIPE_ROWS))
+    # no thread without a row (STRIPE_ROWS read here, so that tests can vary the split)
+    parts = min(threads, -(-ho // (_threads.STRIPE_ROWS or 1)))
     if draw_split is not None and 1 <= batch < parts:
         out = np.empty((batch, 4, ho, wo), dtype=dtype)
         if zero_depth:

@@ -6,8 +6,8 @@ than the thread count (the split path) or not, a quad on part of the rows or ins
 stripe, views that see nothing, empty batches, close, grazing and inside-the-relief
 cameras.
 
-Stripes of 16 rows leave small images one or two stripes; the tests also run with thinner
-stripes (``STRIPE_ROWS`` patched), where most cells straddle two threads' rows.
+The threads own balanced bands of rows by default; the tests also run with interleaved stripes
+(``STRIPE_ROWS`` patched), where most cells straddle two threads' rows.
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ MATRIX = list(itertools.product(["left", "right"], ["front", "back"], ["auto", 3
 @pytest.mark.parametrize("method", ["mesh", "splat"])
 @pytest.mark.parametrize(("handedness", "side", "margin", "batch", "dtype", "masked"), MATRIX,
                          ids=lambda x: str(x).replace("torch.", ""))
-@pytest.mark.parametrize("rows", [16, 3])
+@pytest.mark.parametrize("rows", [None, 3])
 def test_one_view_on_several_threads_is_the_single_threaded_view(method, handedness, side,
                                                                  margin, batch, dtype, masked,
                                                                  rows):
@@ -114,7 +114,7 @@ def test_one_view_on_several_threads_is_the_single_threaded_view(method, handedn
         _check(render, (method, rows))
 
 
-@pytest.mark.parametrize("rows", [16, 1])
+@pytest.mark.parametrize("rows", [None, 1])
 def test_split_views_with_lateral_offsets_and_a_batch_of_textures(rows):
     """Vertex offsets and a mask per view (not broadcast), two views on three threads."""
     world = _world("left", "front", 2, torch.float64)
@@ -161,7 +161,7 @@ def test_close_grazing_and_inside_cameras(dtype, view, method):
     def render():
         return ro.render(world.tex, world.frame, cam, method=method)
 
-    for rows in (16, 2):
+    for rows in (None, 2):
         with stripe_rows(rows):
             _check(render, (view, method, rows), min_seen=20)
 
@@ -196,7 +196,7 @@ def test_quad_on_few_rows_or_none(method, placement):
     else:
         assert rows_seen.numel() > 3
         if placement == "inside_one_stripe":
-            assert int(rows_seen.max()) < _threads.STRIPE_ROWS
+            assert int(rows_seen.max()) < 16
         else:
             assert rows_seen.numel() < size[0] * 3 // 4
     for count in THREADS:
@@ -214,12 +214,13 @@ def test_empty_batch_and_more_threads_than_stripes():
     assert mask.shape == (0, 1, 20, 10)
     world = relation_world(size=(14, 18))
     cam = orbit_camera(world.frame, (14, 18), 35.0, 50.0, 2.2, magnification=1.0)
-    assert cam.size[0] <= 2 * _threads.STRIPE_ROWS  # at most two stripes for three threads
+    assert cam.size[0] <= 32  # at most two 16-row stripes for three threads
 
     def render():
         return ro.render(world.tex, world.frame, cam, method="mesh")
 
-    results = _render_on_threads(render, (1, 3, 5))
+    with stripe_rows(16):
+        results = _render_on_threads(render, (1, 3, 5))
     for count in (3, 5):
         _assert_same_bits(results[1], results[count], count)
 
@@ -227,7 +228,8 @@ def test_empty_batch_and_more_threads_than_stripes():
 @settings(max_examples=25, deadline=None)
 @given(azimuth=st.floats(0.0, 360.0), elevation=st.floats(8.0, 85.0),
        distance=st.floats(0.8, 3.0), magnification=st.floats(0.5, 4.0),
-       rows=st.integers(1, 24), right_handed=st.booleans(), back=st.booleans())
+       rows=st.one_of(st.none(), st.integers(1, 24)), right_handed=st.booleans(),
+       back=st.booleans())
 def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation, distance,
                                                               magnification, rows,
                                                               right_handed, back):

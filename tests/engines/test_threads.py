@@ -26,6 +26,21 @@ def test_row_owners_deal_every_row_to_exactly_one_part():
             assert before[0] == 0 and (np.diff(before) == o).all()
 
 
+def test_balanced_bands_cover_every_row_once_and_share_the_weight():
+    weight = np.zeros(100, dtype=np.int64)
+    weight[20:40] = 5
+    weight[70:80] = 10
+    for parts in (1, 2, 3):
+        cuts = _threads.balanced_cuts(weight, parts)
+        assert cuts[0] == 0 and cuts[-1] == 100 and (np.diff(cuts) >= 0).all()
+        bands = _threads.row_bands(100, cuts)
+        owned = np.stack([o for o, _ in bands])
+        assert (owned.sum(0) == 1).all()
+        shares = [int(weight[o].sum()) for o, _ in bands]
+        assert max(shares) - min(shares) <= 2 * 10  # within a row or two of even
+    assert (_threads.balanced_cuts(np.zeros(9, dtype=np.int64), 3) == [0, 3, 6, 9]).all()
+
+
 def test_a_failing_task_is_raised_after_the_others_finish():
     done = []
 

@@ -35,7 +35,7 @@ from reliefops.ops import prewarp as _prewarp
 from reliefops.ops._splat import VIEW_FILL_ITERATIONS, splat_warp
 from reliefops.ops.projection import ReliefProjection, relief_projection
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
-from reliefops.ops.raymarch import march_setup, raymarch_surface
+from reliefops.ops.raymarch import _SLAB_EPS, march_setup, raymarch_surface
 from reliefops.types import Camera, ReliefFrame, ReliefTexture
 
 __all__ = ["Fragments", "FetchPlan", "ENGINES", "RENDER_METHODS", "visible_surface",
@@ -496,12 +496,14 @@ def _raymarch_compiled(call: _Call) -> Fragments:
     dtype = tex.dtype
     frame = call.frame.expand(batch).to(dtype=dtype)
     cam = call.cam.expand(batch).to(dtype=dtype)
-    rays = march_setup(tex, frame, cam, "front" if call.side > 0 else "back", 2.0)
+    rays = march_setup(tex, frame, cam, "front" if call.side > 0 else "back", 2.0, clip=False)
+    eye, delta = rays["eye"].detach().numpy(), rays["delta"].detach().numpy()
+    t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, tex.size, _SLAB_EPS,
+                                                     rays["in_front"].numpy())
     disp = V.broadcast_batch(tex.displacement.detach(), batch)[:, 0].numpy()
     valid = None if tex.mask is None else V.broadcast_batch(tex.mask, batch)[:, 0].numpy()
     coords, depth, displacement, mask = raymarch_cpu.march(
-        disp, valid, *(rays[k].detach().numpy() for k in ("eye", "delta", "t_enter",
-                                                          "t_exit", "live", "fractions")),
+        disp, valid, eye, delta, t_enter, t_exit, live, rays["fractions"].numpy(),
         rays["sign"], 24, np.float64 if dtype == torch.float64 else np.float32,
         threads=torch.get_num_threads())
     h, w = cam.size

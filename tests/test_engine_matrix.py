@@ -75,8 +75,10 @@ RAYMARCH_MATRIX = [(*case, False) for case in MATRIX if case[2] != 3 and case[3]
                          RAYMARCH_MATRIX, ids=lambda x: str(x).replace("torch.", ""))
 def test_compiled_raymarch_equals_torch_reference(handedness, side, margin, batch, dtype,
                                                   masked):
-    """The compiled ray-march walks the reference's samples: in float64 the same hits
-    exactly; in float32 to float32 rounding (the reference rounds each step, it does not)."""
+    """The compiled ray-march finds the reference's crossings: in float64 the same pixels,
+    each at the exact root of its cell's quadratic, which the reference's 24 bisections of a
+    sample interval approach to within 2^-24 of it (here ~1e-8 texel); in float32 to
+    float32 rounding (the reference rounds each step, the kernel does not)."""
     world = _world(handedness, side, batch, dtype)
     tex = world.tex
     if masked:  # a hole and a notch: rays pass under empty texels to their next crossing
@@ -97,9 +99,9 @@ def test_compiled_raymarch_equals_torch_reference(handedness, side, margin, batc
         assert torch.equal(kernel.mask, reference.mask)
         assert int(kernel.mask.sum()) > 100 * batch
         seen = kernel.mask.expand_as(kernel.coords)
-        assert float((kernel.coords - reference.coords)[seen].abs().max()) <= 1e-12
+        assert float((kernel.coords - reference.coords)[seen].abs().max()) <= 1e-6
         assert torch.allclose(kernel.depth[kernel.mask], reference.depth[kernel.mask],
-                              rtol=1e-12, atol=0)
+                              rtol=1e-8, atol=0)
     else:
         _assert_kernel_equals_reference(kernel, reference, batch, dtype)
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from reliefops.engines._numba import njit, njit_inline
 
-__all__ = ["march"]
+__all__ = ["clip_to_box", "march"]
 
 START_LEVEL = 99
 
@@ -95,6 +95,8 @@ def _holds_surface(valid, b, u, v):
 # the surface is always evaluated, never skipped.
 
 _MARGIN = 1e-7
+# 2^-level for every level a pyramid can have (a lookup, not a division, per step)
+_INV_SIZE = np.array([2.0 ** -level for level in range(64)])
 
 
 @njit
@@ -141,11 +143,12 @@ def _pyramid(disp):
 
 
 @njit_inline
-def _block_along(p, dp, inv_dp, t, size, count):
+def _block_along(p, dp, inv_dp, t, size, inv_size, count):
     """The block (of ``size`` cells, ``count`` of them, the first and last reaching out to
     infinity) that the ray ``p + t dp`` is in just after ``t``, and the ``t`` it leaves it
-    (``inv_dp = 1 / dp``: a multiply, not a division, in the walk's inner loop)."""
-    i = min(max(int(math.floor((p + t * dp) * (1.0 / size))), 0), count - 1)
+    (``inv_dp = 1 / dp``, ``inv_size = 1 / size``: multiplies, not divisions, in the walk's
+    inner loop, whose every step waits on the one before)."""
+    i = min(max(int(math.floor((p + t * dp) * inv_size)), 0), count - 1)
     if dp > 0.0:
         if i == count - 1:
             return i, np.inf
@@ -170,7 +173,7 @@ def _block_along(p, dp, inv_dp, t, size, count):
 
 
 @njit_inline
-def _region_along(p, dp, t, n):
+def _region_along(p, dp, inv_dp, t, n):
     """The interpolation region along one axis of ``n`` texels that the ray is in just after
     ``t``: ``-1`` (the clamped strip before the first centre), ``0 .. n - 2`` (between
     centres ``r`` and ``r + 1``), ``n - 1`` (the strip after the last), and when it leaves."""
@@ -178,22 +181,22 @@ def _region_along(p, dp, t, n):
     if dp > 0.0:
         if r == n - 1:
             return r, np.inf
-        leave = (r + 1 - p) / dp
+        leave = (r + 1 - p) * inv_dp
         if leave <= t:
             r += 1
             if r == n - 1:
                 return r, np.inf
-            leave = (r + 1 - p) / dp
+            leave = (r + 1 - p) * inv_dp
         return r, leave
     if dp < 0.0:
         if r == -1:
             return r, np.inf
-        leave = (r - p) / dp
+        leave = (r - p) * inv_dp
         if leave <= t:
             r -= 1
             if r == -1:
                 return r, np.inf
-            leave = (r - p) / dp
+            leave = (r - p) * inv_dp
         return r, leave
     return r, np.inf
 
@@ -210,13 +213,13 @@ def _corners_along(r, p, dp, t, n):
 
 
 @njit_inline
-def _cell_first_near(disp, b, px, py, ez, dx, dy, dz, sigma, t, t_limit):
+def _cell_first_near(disp, b, px, py, ez, dx, dy, dz, inv_dx, inv_dy, sigma, t, t_limit):
     """In the cell the ray is in after ``t``: ``(True, t*)`` with ``t*`` the first ``t' >= t``
     where ``sigma (d - h)`` comes down to ``_MARGIN``, or ``(False, t_leave)`` where it stays
     above it until the ray leaves the cell (or reaches ``t_limit``)."""
     height, width = disp.shape[1], disp.shape[2]
-    rx, leave_x = _region_along(px, dx, t, width)
-    ry, leave_y = _region_along(py, dy, t, height)
+    rx, leave_x = _region_along(px, dx, inv_dx, t, width)
+    ry, leave_y = _region_along(py, dy, inv_dy, t, height)
     leave = min(leave_x, leave_y, t_limit)
     if not leave > t:
         return True, t
@@ -257,17 +260,33 @@ def _cell_first_near(disp, b, px, py, ez, dx, dy, dz, sigma, t, t_limit):
 
 
 @njit_inline
+def _leave_block(i, p, dp, inv_dp, size, count):
+    """The ``t`` at which the ray leaves block ``i`` (of ``count`` of ``size`` cells; the
+    first and last reach out to infinity) along one axis."""
+    if dp > 0.0:
+        return np.inf if i == count - 1 else ((i + 1) * size - p) * inv_dp
+    if dp < 0.0:
+        return np.inf if i == 0 else (i * size - p) * inv_dp
+    return np.inf
+
+
+@njit_inline
 def _proven_until(disp, low, high, level_nx, level_ny, offset, b, px, py, ez, dx, dy, dz,
                   inv_dx, inv_dy, sigma, t, t_limit, level):
     """The largest ``t' <= t_limit`` such that ``sigma (d - h) > _MARGIN`` on ``[t, t']``
     (``t`` itself if none is proven), and the pyramid level the walk ended on (the next
-    walk of the ray starts there)."""
+    walk of the ray starts there).
+
+    Along a level the walk steps from block to block (a DDA: the next block is the
+    neighbour across the boundary the ray left by, its exit a multiply-add away), so a step
+    does not wait on locating the ray again; it locates it (``_block_along``) only where it
+    changes level downwards or leaves a cell."""
     top = level_nx.shape[0] - 1
+    size, inv_size = float(1 << level), _INV_SIZE[level]
+    nx, ny = level_nx[level], level_ny[level]
+    i, leave_x = _block_along(px, dx, inv_dx, t, size, inv_size, nx)
+    j, leave_y = _block_along(py, dy, inv_dy, t, size, inv_size, ny)
     while t < t_limit:
-        size = float(1 << level)
-        nx = level_nx[level]
-        i, leave_x = _block_along(px, dx, inv_dx, t, size, nx)
-        j, leave_y = _block_along(py, dy, inv_dy, t, size, level_ny[level])
         leave = min(leave_x, leave_y, t_limit)
         if not leave > t:
             return t, level
@@ -279,16 +298,44 @@ def _proven_until(disp, low, high, level_nx, level_ny, offset, b, px, py, ez, dx
             clear = low[b, at] - max(d_start, d_end) > _MARGIN
         if clear:
             t = leave
-            level = min(level + 1, top)
-        elif level > 0:
+            if not t < t_limit:
+                break
+            # Climb only where the ray crossed a boundary of the parent block: inside the
+            # same parent the walk would test the block it just split again.
+            climb = False
+            step_x, step_y = leave_x <= leave_y, leave_y <= leave_x
+            if step_x:
+                climb |= (i + 1 if dx > 0.0 else i) & 1 == 0
+                i += 1 if dx > 0.0 else -1
+            if step_y:
+                climb |= (j + 1 if dy > 0.0 else j) & 1 == 0
+                j += 1 if dy > 0.0 else -1
+            if climb and level < top:
+                level += 1
+                size, inv_size = size * 2.0, inv_size * 0.5
+                nx, ny = level_nx[level], level_ny[level]
+                i, j = i >> 1, j >> 1
+                leave_x = _leave_block(i, px, dx, inv_dx, size, nx)
+                leave_y = _leave_block(j, py, dy, inv_dy, size, ny)
+            else:
+                if step_x:
+                    leave_x = _leave_block(i, px, dx, inv_dx, size, nx)
+                if step_y:
+                    leave_y = _leave_block(j, py, dy, inv_dy, size, ny)
+            continue
+        if level > 0:
             level -= 1
         else:
-            near, t_next = _cell_first_near(disp, b, px, py, ez, dx, dy, dz, sigma, t,
-                                            t_limit)
+            near, t_next = _cell_first_near(disp, b, px, py, ez, dx, dy, dz, inv_dx, inv_dy,
+                                            sigma, t, t_limit)
             if near:
                 return max(t, t_next), 0
             t = t_next
             level = min(1, top)
+        size, inv_size = float(1 << level), _INV_SIZE[level]
+        nx, ny = level_nx[level], level_ny[level]
+        i, leave_x = _block_along(px, dx, inv_dx, t, size, inv_size, nx)
+        j, leave_y = _block_along(py, dy, inv_dy, t, size, inv_size, ny)
     return t_limit, level
 
 
@@ -320,21 +367,22 @@ def _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements):
     return high_t
 
 
-# The gap at a bisection point is read from the cell's quadratic where it is farther than
-# this from zero (the quadratic and the direct bilinear read differ by ~1e-15), directly
-# otherwise: every decision is the direct read's.
-_DECIDED = 1e-10
-
-
 @njit_inline
-def _bisect_in_cell(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements):
-    """:func:`_bisect`'s result, with the height along the ray taken from the quadratic of
-    the one cell ``[low_t, high_t]`` lies in (3 multiply-adds a step instead of a bilinear
-    read); an interval across a cell boundary is bisected directly."""
+def _crossing_in_cell(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low_t, high_t,
+                      refinements):
+    """Where the gap crosses zero between ``low_t`` (above zero) and ``high_t`` (not): the
+    root of the cell's quadratic, solved exactly, where both ends lie in one cell.
+
+    There the quadratic has exactly one root in the interval (its sign differs at the ends),
+    so it is the limit the reference's bisection converges to: this returns that limit, not
+    the ``refinements``-th step (which lies up to ``(high_t - low_t) 2^-refinements`` past
+    it, on the far side).  An interval across a cell boundary may hold several roots, of
+    which the bisection picks one by its midpoints: it is bisected as the reference does.
+    """
     height, width = disp.shape[1], disp.shape[2]
     px, py = ex - 0.5, ey - 0.5
-    rx, leave_x = _region_along(px, dx, low_t, width)
-    ry, leave_y = _region_along(py, dy, low_t, height)
+    rx, leave_x = _region_along(px, dx, inv_dx, low_t, width)
+    ry, leave_y = _region_along(py, dy, inv_dy, low_t, height)
     if not min(leave_x, leave_y) > high_t:
         return _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements)
     xa, xb, ax, bx = _corners_along(rx, px, dx, low_t, width)
@@ -345,13 +393,14 @@ def _bisect_in_cell(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refine
     h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
     h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
     h2 = r_ * bx * by
-    # gap = ga s^2 + gb s + gc, s = t - low_t: its one root in the interval (the gap is
-    # above zero at one end, not at the other) decides every bisection step but those
-    # within `band` of it, which read the height directly.
+    # gap = ga s^2 + gb s + gc, s = t - low_t
     gc = sign * (ez + low_t * dz - h0)
     gb = sign * (dz - h1)
     ga = -sign * h2
     width_t = high_t - low_t
+    # the ends' signs are the direct reads'; the quadratic may round them the other way
+    # by ~1e-16: its root may then sit a hair outside the interval
+    slack = 1e-9 * width_t
     root = -1.0
     if ga == 0.0:
         if gb != 0.0:
@@ -362,26 +411,15 @@ def _bisect_in_cell(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refine
             half = -0.5 * (gb + math.copysign(math.sqrt(disc), gb))
             if half != 0.0:
                 first, second = half / ga, gc / half
-                first_in = first >= 0.0 and first <= width_t
-                second_in = second >= 0.0 and second <= width_t
+                first_in = first >= -slack and first <= width_t + slack
+                second_in = second >= -slack and second <= width_t + slack
                 if first_in != second_in:
                     root = first if first_in else second
     slope = abs(gb + 2.0 * ga * root)
-    if not (root >= 0.0 and root <= width_t and slope > 1e-6):
+    if not (root >= -slack and root <= width_t + slack and slope > 1e-9):
+        # a near-tangent crossing (or one the rounding hides): the direct bisection
         return _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements)
-    band = _DECIDED / slope + 1e-15 * (abs(low_t) + width_t)
-    above, below = low_t + root + band, low_t + root - band
-    for _ in range(refinements):
-        mid = 0.5 * (low_t + high_t)
-        if mid > above:
-            high_t = mid
-        elif mid < below:
-            low_t = mid
-        elif sign * (ez + mid * dz - _height(disp, b, ex + mid * dx, ey + mid * dy)) <= 0.0:
-            high_t = mid
-        else:
-            low_t = mid
-    return high_t
+    return low_t + min(max(root, 0.0), width_t)
 
 
 @njit
@@ -395,21 +433,28 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
     steps = fractions.shape[0] - 1
     top = level_nx.shape[0] - 1
     for b in range(batch):
-        ex, ey, ez = eye[b, 0], eye[b, 1], eye[b, 2]
+        ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
         px, py = ex - 0.5, ey - 0.5  # grid_sample's pixel coordinates of texel (0, 0)
         for n in range(first_ray, last_ray):
             if not live[b, n]:
                 continue
-            dx, dy, dz = delta[b, 0, n], delta[b, 1, n], delta[b, 2, n]
+            dx = np.float64(delta[b, 0, n])
+            dy = np.float64(delta[b, 1, n])
+            dz = np.float64(delta[b, 2, n])
             inv_dx, inv_dy = 1.0 / dx, 1.0 / dy  # inf where 0: unused there
-            t0, t1 = t_enter[b, n], t_exit[b, n]
+            t0, t1 = np.float64(t_enter[b, n]), np.float64(t_exit[b, n])
             span = t1 - t0
             t_last = t0 + span * fractions[steps]
             t_prev = t0 + span * fractions[0]
             u, v = ex + t_prev * dx, ey + t_prev * dy
             gap_prev = sign * (ez + t_prev * dz - _height(disp, b, u, v))
             exists_prev = (not has_mask) or _holds_surface(valid, b, u, v)
-            level = min(top, start_level)
+            # The first level: blocks about a quarter of the ray's run across the quad
+            # (coarser ones rarely clear, finer ones take more steps).
+            run = abs(span) * max(abs(dx), abs(dy))
+            level = 0
+            while level < top and level < start_level and run >= 8.0 * (1 << level):
+                level += 1
             k = 0
             while k < steps:
                 if skipping:
@@ -435,8 +480,8 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                 exists_k = (not has_mask) or _holds_surface(valid, b, u, v)
                 if gap_prev > 0.0 and gap_k <= 0.0 and (exists_prev or exists_k):
                     if skipping:
-                        high_t = _bisect_in_cell(disp, b, ex, ey, ez, dx, dy, dz, sign,
-                                                 t_prev, t_k, refinements)
+                        high_t = _crossing_in_cell(disp, b, ex, ey, ez, dx, dy, dz, inv_dx,
+                                                   inv_dy, sign, t_prev, t_k, refinements)
                     else:
                         high_t = _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, t_prev, t_k,
                                          refinements)
@@ -449,6 +494,50 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                         mask[b, n] = True
                         break
                 t_prev, gap_prev, exists_prev = t_k, gap_k, exists_k
+
+
+@njit
+def _clip(eye, delta, bounds, tiny, huge, in_front, t_enter, t_exit, live):
+    """:func:`reliefops.ops.raymarch.clip_to_box`, operation for operation in the arrays'
+    dtype (``bounds`` ``(3, 2)``, ``tiny``, ``huge`` of it too), so float32 rounds as the
+    torch reference does."""
+    batch, _, n_rays = delta.shape
+    for b in range(batch):
+        for n in range(n_rays):
+            enter = tiny - tiny  # 0 in the dtype
+            leave = huge
+            for axis in range(3):
+                low, high = bounds[axis, 0], bounds[axis, 1]
+                e = eye[b, axis]
+                da = delta[b, axis, n]
+                if abs(da) <= tiny:  # parallel to the slab: all of it or none of it
+                    lo = -huge if (e >= low and e <= high) else huge
+                    hi = huge
+                else:
+                    t0, t1 = (low - e) / da, (high - e) / da
+                    lo, hi = min(t0, t1), max(t0, t1)
+                enter, leave = max(enter, lo), min(leave, hi)
+            t_enter[b, n], t_exit[b, n] = enter, leave
+            live[b, n] = leave > enter and in_front[b]
+
+
+def clip_to_box(eye: np.ndarray, delta: np.ndarray, size: tuple[int, int], slab_eps: float,
+                in_front: np.ndarray):
+    """:func:`reliefops.ops.raymarch.clip_to_box` compiled: ``(t_enter, t_exit, live)``,
+    bit for bit the torch reference's in float32 and float64 (``eye`` ``(B, 3)``, ``delta``
+    ``(B, 3, N)`` of one dtype, ``in_front`` ``(B,)``)."""
+    dtype = delta.dtype
+    height, width = size
+    # torch turns each Python scalar of the reference into the tensors' dtype
+    bounds = np.array([[0.0, width], [0.0, height], [-slab_eps, 1 + slab_eps]], dtype=dtype)
+    batch, _, n_rays = delta.shape
+    t_enter = np.empty((batch, n_rays), dtype=dtype)
+    t_exit = np.empty((batch, n_rays), dtype=dtype)
+    live = np.empty((batch, n_rays), dtype=np.bool_)
+    _clip(np.ascontiguousarray(eye), np.ascontiguousarray(delta), bounds, dtype.type(1e-12),
+          dtype.type(1e30), np.ascontiguousarray(in_front, dtype=np.bool_), t_enter, t_exit,
+          live)
+    return t_enter, t_exit, live
 
 
 def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np.ndarray,
@@ -488,11 +577,13 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     else:
         empty = np.zeros((batch, 1))
         pyramid = (empty, empty, *(np.zeros(1, dtype=np.int64) for _ in range(3)))
+    # The rays stay in their dtype (the kernel reads each value into float64 once).
+    float_type = np.float64 if delta.dtype == np.float64 else np.float32
     args = (disp, np.ascontiguousarray(valid),
-            has_mask, np.ascontiguousarray(eye, dtype=np.float64),
-            np.ascontiguousarray(delta, dtype=np.float64),
-            np.ascontiguousarray(t_enter, dtype=np.float64),
-            np.ascontiguousarray(t_exit, dtype=np.float64), np.ascontiguousarray(live),
+            has_mask, np.ascontiguousarray(eye, dtype=float_type),
+            np.ascontiguousarray(delta, dtype=float_type),
+            np.ascontiguousarray(t_enter, dtype=float_type),
+            np.ascontiguousarray(t_exit, dtype=float_type), np.ascontiguousarray(live),
             np.ascontiguousarray(fractions, dtype=np.float64), float(sign), int(refinements),
             *pyramid, skipping, START_LEVEL)
     outputs = (coords, depth, disp_seen, mask)

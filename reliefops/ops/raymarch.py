@@ -73,7 +73,7 @@ def _implicit_hit(t_hit, hit, point, disp, batch_index, sign, span, steps):
 
 
 def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
-                steps_per_texel: float) -> dict:
+                steps_per_texel: float, clip: bool = True) -> dict:
     """The rays of :func:`raymarch_surface` in the frame's coordinates and the segment of each
     inside the relief's box; shared by the torch search and the compiled one
     (:mod:`reliefops.engines.raymarch_cpu`) so both march exactly the same samples.
@@ -83,6 +83,10 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
         the camera depth, ``N = h w``), ``t_enter``, ``t_exit``, ``live`` ``(B, N)``,
         ``fractions`` ``(S + 1,)`` (the linear search's samples along each segment),
         ``steps`` ``S``, ``sign`` (+1 front, -1 back) and ``batch``; in ``tex``'s dtype.
+        With ``clip=False`` the segments are left out (``t_enter``, ``t_exit``, ``live``
+        absent) for the caller to clip (:func:`clip_to_box`'s arithmetic, compiled in
+        :func:`reliefops.engines.raymarch_cpu.clip_to_box`), and ``in_front`` ``(B,)`` says
+        which cameras see the relief's side.
     """
     op = "render"
     sign = viewer_sign(side)
@@ -103,10 +107,38 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
     delta = torch.einsum("bij,bjhw->bihw", basis_inv,
                          pixel_rays(cam.to(torch.float64), torch.float64, device))
     delta = delta.flatten(2).to(dtype)  # (B, 3, N)
+    in_front = viewer_in_front(eye[:, 2], sign)
+    # A fixed number of steps from the texture's size alone (a segment inside the quad
+    # advances at most max(W, H) texels along its dominant axis), so every ray is searched
+    # the same way whatever else is in the batch: batched == looped.
+    steps = max(8, math.ceil(steps_per_texel * max(height, width)))
+
+    fractions = torch.linspace(0, 1, steps + 1, dtype=dtype, device=device)
+    rays = {"eye": eye, "delta": delta, "fractions": fractions, "steps": steps, "sign": sign,
+            "batch": batch, "in_front": in_front}
+    if clip:
+        rays["t_enter"], rays["t_exit"], rays["live"] = clip_to_box(eye, delta, tex.size,
+                                                                    in_front)
+    return rays
+
+
+def clip_to_box(eye: torch.Tensor, delta: torch.Tensor, size: tuple[int, int],
+                in_front: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The segment of each ray ``eye + t delta`` in front of the camera and inside the
+    relief's box: the quad ``[0, W] x [0, H]`` in ``u, v`` and the slab ``0 <= d <= 1``,
+    taken a hair (``_SLAB_EPS``) thicker so the first sample is strictly on the viewer's
+    side even where the relief touches ``d = 0`` or ``1`` (slab clipping per axis).
+
+    Args:
+        eye: ``(B, 3)``; delta: ``(B, 3, N)``; size: ``(H, W)``; in_front: ``(B,)`` bool,
+            the cameras that see the relief's side (the others see nothing).
+
+    Returns:
+        ``t_enter``, ``t_exit`` ``(B, N)`` and ``live`` ``(B, N)`` (a non-empty segment,
+        camera in front), in ``delta``'s dtype.
+    """
+    height, width = size
     e = eye[:, :, None]
-    # The part of each ray in front of the camera and inside the relief's box: the quad in
-    # u and v, the slab 0 <= d <= 1 taken a hair thicker, so the first sample is strictly on
-    # the viewer's side even where the relief touches d = 0 or 1 (slab clipping per axis).
     t_enter = torch.zeros_like(delta[:, 0])
     t_exit = torch.full_like(delta[:, 0], 1e30)
     for axis, (low, high) in enumerate(((0.0, width), (0.0, height),
@@ -122,15 +154,8 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
         t_enter, t_exit = torch.maximum(t_enter, lo), torch.minimum(t_exit, hi)
     # Like every method, a relief is seen from its own side only: a camera behind or in
     # the base plane (h <= 0 for side="front") sees nothing.
-    live = (t_exit > t_enter) & viewer_in_front(eye[:, 2], sign)[:, None]
-    # A fixed number of steps from the texture's size alone (a segment inside the quad
-    # advances at most max(W, H) texels along its dominant axis), so every ray is searched
-    # the same way whatever else is in the batch: batched == looped.
-    steps = max(8, math.ceil(steps_per_texel * max(height, width)))
-
-    fractions = torch.linspace(0, 1, steps + 1, dtype=dtype, device=device)
-    return {"eye": eye, "delta": delta, "t_enter": t_enter, "t_exit": t_exit, "live": live,
-            "fractions": fractions, "steps": steps, "sign": sign, "batch": batch}
+    live = (t_exit > t_enter) & in_front[:, None]
+    return t_enter, t_exit, live
 
 
 def raymarch_surface(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str = "front",

@@ -27,20 +27,40 @@ _SETTINGS = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                            HealthCheck.data_too_large])
 
 
-def _march_both(disp, valid, eye, delta, t_enter, t_exit, steps, sign, refinements=24,
-                threads=1):
+def _march_args(scene, refinements=24):
+    disp, valid, eye, delta, t_enter, t_exit, steps, sign = scene
     live = t_exit > t_enter
     fractions = np.linspace(0.0, 1.0, steps + 1)
-    args = (disp, valid, eye, delta, t_enter, t_exit, live, fractions, sign, refinements,
+    return (disp, valid, eye, delta, t_enter, t_exit, live, fractions, sign, refinements,
             np.float64)
+
+
+def _march_both(*scene, threads=1):
+    args = _march_args(scene)
     plain = raymarch_cpu.march(*args, skipping=False)
     fast = raymarch_cpu.march(*args, threads=threads)
     return plain, fast
 
 
-def _assert_identical(plain, fast, strict=True):
-    for name, a, b in zip(("coords", "depth", "displacement", "mask"), plain, fast, strict=True):
-        assert np.array_equal(a, b), (name, np.argwhere(a != b)[:5])
+def _assert_same_hits(plain, fast, scene, refinements=24):
+    """The same rays hit, at the same crossing: the fast path's exact root lies within the
+    plain march's last bisection interval on the viewer's side of its point
+    (``(t_exit - t_enter) / steps 2^-refinements`` along the ray)."""
+    t_enter, t_exit, steps, delta = scene[4], scene[5], scene[6], scene[3]
+    coords_p, depth_p, disp_p, mask_p = plain
+    coords_f, depth_f, disp_f, mask_f = fast
+    assert np.array_equal(mask_p, mask_f), np.argwhere(mask_p != mask_f)[:5]
+    hit = mask_p
+    assert np.array_equal(np.isinf(depth_p), ~hit) and np.array_equal(np.isinf(depth_f), ~hit)
+    rounding = 1e-12 * (1 + np.abs(depth_p))
+    allowed_t = 1.01 * (t_exit - t_enter) / steps * 2.0 ** -refinements + rounding
+    behind = depth_p - depth_f  # the bisection's point lies past the root
+    assert np.all(behind[hit] >= -rounding[hit]), behind[hit].min()
+    assert np.all(behind[hit] <= allowed_t[hit]), (behind - allowed_t)[hit].max()
+    texels_per_t = np.abs(delta[:, :2]).max(axis=1)
+    allowed_uv = allowed_t * texels_per_t + 1e-12 * (1 + np.abs(coords_p).max(axis=1))
+    assert np.all(np.abs(coords_p - coords_f).max(axis=1)[hit] <= allowed_uv[hit])
+    assert not disp_p[~hit].any() and not disp_f[~hit].any()
 
 
 @st.composite
@@ -82,8 +102,8 @@ def _scene(draw):
 
 @_SETTINGS
 @given(_scene())
-def test_fast_march_equals_plain_march(scene):
-    _assert_identical(*_march_both(*scene))
+def test_fast_march_finds_the_plain_marchs_crossings(scene):
+    _assert_same_hits(*_march_both(*scene), scene)
 
 
 def _grazing_scene(size, sign, seed=0):
@@ -108,19 +128,52 @@ def _grazing_scene(size, sign, seed=0):
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 @pytest.mark.parametrize("threads", [1, 3])
-def test_fast_march_equals_plain_march_at_scale(sign, threads):
-    plain, fast = _march_both(*_grazing_scene(64, sign), threads=threads)
+def test_fast_march_finds_the_plain_marchs_crossings_at_scale(sign, threads):
+    scene = _grazing_scene(64, sign)
+    plain, fast = _march_both(*scene, threads=threads)
     assert plain[3].sum() > 100
-    _assert_identical(plain, fast)
+    _assert_same_hits(plain, fast, scene)
+    # any thread count gives the one-thread result bit for bit
+    single = raymarch_cpu.march(*_march_args(scene), threads=1)
+    for a, b in zip(fast, single, strict=True):
+        assert np.array_equal(a, b)
 
 
 def test_flat_relief_seen_head_on_skips_to_the_surface():
     """A vertical ray onto a flat relief: every sample but the crossing's pair is proven and
-    skipped (dx = dy = 0: the walk never leaves its column of blocks)."""
-    disp = np.full((1, 16, 16), 0.25)
-    eye = np.array([[7.3, 8.6, 2.0]])
-    delta = np.array([[[0.0], [0.0], [-1.0]]])
-    t_enter, t_exit = np.array([[1.0 - 1e-4]]), np.array([[2.0 + 1e-4]])
-    plain, fast = _march_both(disp, None, eye, delta, t_enter, t_exit, 4096, 1.0)
-    _assert_identical(plain, fast)
-    assert fast[3][0, 0] and abs(fast[1][0, 0] - 1.75) < 1e-6
+    skipped (dx = dy = 0: the walk never leaves its column of blocks); the crossing is the
+    flat cell's exact root, d = 2 - t = 0.25."""
+    scene = (np.full((1, 16, 16), 0.25), None, np.array([[7.3, 8.6, 2.0]]),
+             np.array([[[0.0], [0.0], [-1.0]]]), np.array([[1.0 - 1e-4]]),
+             np.array([[2.0 + 1e-4]]), 4096, 1.0)
+    plain, fast = _march_both(*scene)
+    _assert_same_hits(plain, fast, scene)
+    assert fast[3][0, 0] and fast[1][0, 0] == 1.75
+
+
+@_SETTINGS
+@given(st.integers(0, 2**31 - 1), st.sampled_from([np.float32, np.float64]),
+       st.sampled_from(["none", "u", "v", "d", "tiny"]))
+def test_compiled_box_clip_equals_the_torch_clip(seed, dtype, degenerate):
+    """The compiled clip of the rays to the relief's box is the torch reference's bit for bit
+    in both dtypes: rays parallel to a face (|delta| <= 1e-12), eyes inside and outside."""
+    import torch
+
+    from reliefops.ops.raymarch import _SLAB_EPS, clip_to_box
+
+    rng = np.random.default_rng(seed)
+    batch, n_rays, size = 2, 64, (int(rng.integers(1, 40)), int(rng.integers(1, 40)))
+    eye = np.stack([rng.uniform(-10, 50, batch), rng.uniform(-10, 50, batch),
+                    rng.uniform(-2, 3, batch)], axis=1).astype(dtype)
+    delta = rng.normal(size=(batch, 3, n_rays)).astype(dtype) * 20
+    if degenerate == "tiny":
+        delta[:, 2, ::3] = 1e-13
+    elif degenerate != "none":
+        delta[:, "uvd".index(degenerate), ::2] = 0.0
+    in_front = np.array([True, bool(rng.integers(0, 2))])
+    expected = clip_to_box(torch.from_numpy(eye), torch.from_numpy(delta), size,
+                           torch.from_numpy(in_front))
+    got = raymarch_cpu.clip_to_box(eye, delta, size, _SLAB_EPS, in_front)
+    for a, b in zip(expected, got, strict=True):
+        assert a.numpy().dtype == b.dtype
+        assert np.array_equal(a.numpy(), b)

@@ -490,8 +490,9 @@ def _raymarch_torch(call: _Call) -> Fragments:
 
 
 def _raymarch_compiled(call: _Call) -> Fragments:
-    """The torch reference's search (same set-up, same samples), ray by ray, stopping at
-    each ray's hit (:mod:`reliefops.engines.raymarch_cpu`)."""
+    """The torch reference's search (same set-up, same samples, same first crossing), ray
+    by ray, skipping the stretches it proves crossing-free
+    (:mod:`reliefops.engines.raymarch_cpu`)."""
     tex, batch = call.tex, call.batch
     dtype = tex.dtype
     frame = call.frame.expand(batch).to(dtype=dtype)

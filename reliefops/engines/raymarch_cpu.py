@@ -1,29 +1,41 @@
 """The compiled CPU ray-march: :func:`reliefops.ops.raymarch.raymarch_surface`'s search, one
 ray at a time.
 
-The torch reference evaluates every linear-search sample of every ray, then refines the
-first crossing.  This kernel marches each ray's samples in order and stops at its first
-crossing that lies on surface, so its work is the samples in front of the hit, not all of
-them.  It walks exactly the reference's samples (the same set-up,
-:func:`reliefops.ops.raymarch.march_setup`: the same segments and fractions), with the same
-rules:
+The torch reference evaluates every linear-search sample of every ray (``2 max(H, W)`` of
+them along each segment, tens per texel crossed), then bisects the first crossing.  This
+kernel finds the same crossing with a fraction of the work, on the same samples (the same
+set-up, :func:`reliefops.ops.raymarch.march_setup`, and the same box clip,
+:func:`clip_to_box`) and the same rules:
 
 - the height is the bilinear, border-clamped displacement as ``grid_sample``
   (``align_corners=False``, ``padding_mode="border"``) reads it;
 - a crossing is a sample pair with ``gap > 0`` then ``gap <= 0``, ``gap = sign (d_ray -
-  height)``; with a mask, one of the pair must lie over a texel that holds surface;
-- ``refinements`` bisections place it; with a mask, a refined point over an empty texel is
-  no hit and the ray goes on to its next crossing.
+  height)``; with a mask, one of the pair must lie over a texel that holds surface; a
+  crossing placed over an empty texel is no hit and the ray goes on to its next one.
+
+How it does less:
+
+- before each sample it proves the longest stretch of the ray on which ``gap`` keeps its
+  sign (a min/max pyramid of the height field walked as maximum mipmaps, then the exact
+  quadratic of the cell where the bounds stop), and jumps over the samples in it: they hold
+  no crossing, so the first crossing found is the reference's, sample for sample;
+- it places the crossing at the exact root of the cell's quadratic where the sample pair
+  lies in one cell (the root is unique there, and it is the limit of the reference's
+  bisection, which stops up to ``(t_k - t_(k-1)) 2^-refinements`` past it); a pair across a
+  cell boundary, or a near-tangent crossing, is bisected as the reference does.
 
 Convention:
     Inputs and outputs as the reference's (``coords`` in texels ``(u, v)``, 0 where empty;
     depth the ray parameter, ``+inf`` where empty).  Arithmetic is float64 whatever the
-    texture's dtype: float64 results agree with the torch reference to ~1e-12 texel;
-    float32 ones to float32 rounding (the reference rounds every step to float32).
+    texture's dtype: float64 results agree with the torch reference to its last bisection
+    interval (6e-9 texel, 2e-11 relative depth on the benchmark scene); float32 ones to
+    the reference's float32 rounding of ``t`` (5e-5 texel, 2e-7 relative depth there).
+    ``march(..., skipping=False)`` is the plain march of every sample with the reference's
+    bisection; tests/engines/test_raymarch_cpu.py holds the fast path to it on random rays.
 
-Rays are independent, so splitting them across threads (``threads > 1``: row bands of
-every view on a thread pool; the kernel releases the GIL) gives the single-threaded result
-bit for bit.
+Rays are independent, so splitting them across threads (``threads > 1``: small ranges of
+rays taken by whichever thread is free; the kernel releases the GIL) gives the
+single-threaded result bit for bit.
 """
 
 from __future__ import annotations
@@ -36,8 +48,6 @@ import numpy as np
 from reliefops.engines._numba import njit, njit_inline
 
 __all__ = ["clip_to_box", "march"]
-
-START_LEVEL = 99
 
 
 @njit_inline
@@ -424,8 +434,8 @@ def _crossing_in_cell(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low
 
 @njit
 def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
-                refinements, low, high, level_nx, level_ny, offset, skipping, start_level,
-                first_ray, last_ray, coords, depth, disp_seen, mask):
+                refinements, low, high, level_nx, level_ny, offset, skipping, first_ray,
+                last_ray, coords, depth, disp_seen, mask):
     """Rays ``first_ray .. last_ray - 1`` of every view (``(B, ..., N)`` arrays): the
     reference's samples in its order, so the first crossing found is the reference's; with
     ``skipping``, the samples of stretches proven free of crossings are jumped over."""
@@ -453,7 +463,7 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
             # (coarser ones rarely clear, finer ones take more steps).
             run = abs(span) * max(abs(dx), abs(dy))
             level = 0
-            while level < top and level < start_level and run >= 8.0 * (1 << level):
+            while level < top and run >= 8.0 * (1 << level):
                 level += 1
             k = 0
             while k < steps:
@@ -585,7 +595,7 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
             np.ascontiguousarray(t_enter, dtype=float_type),
             np.ascontiguousarray(t_exit, dtype=float_type), np.ascontiguousarray(live),
             np.ascontiguousarray(fractions, dtype=np.float64), float(sign), int(refinements),
-            *pyramid, skipping, START_LEVEL)
+            *pyramid, skipping)
     outputs = (coords, depth, disp_seen, mask)
     threads = max(1, min(int(threads), n_rays))
     if threads == 1:

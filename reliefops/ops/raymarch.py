@@ -76,7 +76,7 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
                 steps_per_texel: float, clip: bool = True) -> dict:
     """The rays of :func:`raymarch_surface` in the frame's coordinates and the segment of each
     inside the relief's box; shared by the torch search and the compiled one
-    (:mod:`reliefops.engines.raymarch_cpu`) so both march exactly the same samples.
+    (:mod:`reliefops.engines.raymarch_cpu`) so both search exactly the same samples.
 
     Returns:
         dict: ``eye`` ``(B, 3)`` and ``delta`` ``(B, 3, N)`` (``p(t) = eye + t delta``, ``t``

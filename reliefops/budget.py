@@ -9,7 +9,7 @@ The budget, in the order it is looked up:
    ``"1e9"`` bytes, ``"50%"`` of the available memory, or ``"off"``);
 3. the default: :data:`DEFAULT_FRACTION` (75 %) of the memory available when the check runs
    (``MemAvailable`` of ``/proc/meminfo``, else psutil, else the physical memory from
-   ``os.sysconf``, else :data:`FALLBACK_AVAILABLE` = 8 GiB).
+   ``os.sysconf``, else :data:`FALLBACK_AVAILABLE` = 8 GiB; read at most every 0.25 s).
 
 The CLI's ``--memory-budget`` sets (1) for the command.  A request past the budget raises
 :class:`~reliefops.ReliefValueError` naming the op, the estimate, the budget and the knobs;
@@ -30,6 +30,7 @@ import contextvars
 import math
 import os
 import re
+import time
 from collections.abc import Iterator
 
 from reliefops._validation import ReliefValueError
@@ -112,8 +113,26 @@ def parse_bytes(value: object, what: str = "memory budget") -> tuple[str, float]
                            f"{value!r}")
 
 
+# The last reading of the available memory and when it was taken: every render asks, and
+# reading /proc/meminfo costs 0.1-0.7 ms, a sixth of a small render; memory that can change
+# the verdict on a request does not come and go within a fraction of a second.
+_AVAILABLE_MAX_AGE_S = 0.25
+_last_available: tuple[float, int] | None = None
+
+
 def available_memory() -> int:
-    """Bytes of memory available to a new allocation now (see the module docstring)."""
+    """Bytes of memory available to a new allocation now (see the module docstring), read
+    at most every quarter of a second."""
+    global _last_available
+    now = time.monotonic()
+    if _last_available is not None and now - _last_available[0] < _AVAILABLE_MAX_AGE_S:
+        return _last_available[1]
+    available = _read_available_memory()
+    _last_available = (now, available)
+    return available
+
+
+def _read_available_memory() -> int:
     with contextlib.suppress(OSError, ValueError):
         with open("/proc/meminfo", encoding="ascii") as meminfo:
             for line in meminfo:

@@ -48,6 +48,21 @@ def test_default_budget_is_a_fraction_of_the_available_memory(monkeypatch):
                                                     rel=0.05)
 
 
+def test_available_memory_is_read_at_most_every_quarter_second(monkeypatch):
+    """Every render asks for the available memory; /proc/meminfo is read again only once
+    the last reading is 0.25 s old."""
+    readings = iter([1000, 2000, 3000])
+    clock = [100.0]
+    monkeypatch.setattr(budget, "_read_available_memory", lambda: next(readings))
+    monkeypatch.setattr(budget.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(budget, "_last_available", None)
+    assert budget.available_memory() == 1000
+    clock[0] += 0.2
+    assert budget.available_memory() == 1000
+    clock[0] += 0.1
+    assert budget.available_memory() == 2000
+
+
 def test_huge_render_is_refused_fast_naming_estimate_budget_and_knob(relief):
     tex, frame = relief
     cam = orbit_cameras(1, 2.2, 35.0, (100000, 100000))

@@ -19,10 +19,11 @@ How it does less:
   sign (a min/max pyramid of the height field walked as maximum mipmaps, then the exact
   quadratic of the cell where the bounds stop), and jumps over the samples in it: they hold
   no crossing, so the first crossing found is the reference's, sample for sample;
-- it places the crossing at the exact root of the cell's quadratic where the sample pair
-  lies in one cell (the root is unique there, and it is the limit of the reference's
-  bisection, which stops up to ``(t_k - t_(k-1)) 2^-refinements`` past it); a pair across a
-  cell boundary, or a near-tangent crossing, is bisected as the reference does.
+- it places the crossing at the exact root of the gap (a quadratic in each cell the
+  sample step crosses) where the step holds exactly one root: the limit of the reference's
+  bisection, which stops up to ``(t_k - t_(k-1)) 2^-refinements`` past it; a step holding
+  several roots (a feature thinner than the step), or a near-tangent one, is bisected as
+  the reference does.
 
 Convention:
     Inputs and outputs as the reference's (``coords`` in texels ``(u, v)``, 0 where empty;
@@ -378,58 +379,87 @@ def _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements):
 
 
 @njit_inline
-def _crossing_in_cell(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low_t, high_t,
-                      refinements):
-    """Where the gap crosses zero between ``low_t`` (above zero) and ``high_t`` (not): the
-    root of the cell's quadratic, solved exactly, where both ends lie in one cell.
-
-    There the quadratic has exactly one root in the interval (its sign differs at the ends),
-    so it is the limit the reference's bisection converges to: this returns that limit, not
-    the ``refinements``-th step (which lies up to ``(high_t - low_t) 2^-refinements`` past
-    it, on the far side).  An interval across a cell boundary may hold several roots, of
-    which the bisection picks one by its midpoints: it is bisected as the reference does.
-    """
+def _roots_in_piece(disp, b, px, py, ez, dx, dy, dz, inv_dx, inv_dy, sign, start, end):
+    """The roots of the gap in ``[start, end]``, a stretch of the ray inside one cell (the
+    cell it is in just after ``start``): ``(count, t_root, |slope|)``, the last two of the
+    last root counted.  ``count`` is 2 for a double root (a tangent: no sign change, but
+    not a crossing the caller can place alone)."""
     height, width = disp.shape[1], disp.shape[2]
-    px, py = ex - 0.5, ey - 0.5
-    rx, leave_x = _region_along(px, dx, inv_dx, low_t, width)
-    ry, leave_y = _region_along(py, dy, inv_dy, low_t, height)
-    if not min(leave_x, leave_y) > high_t:
-        return _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements)
-    xa, xb, ax, bx = _corners_along(rx, px, dx, low_t, width)
-    ya, yb, ay, by = _corners_along(ry, py, dy, low_t, height)
+    rx, _ = _region_along(px, dx, inv_dx, start, width)
+    ry, _ = _region_along(py, dy, inv_dy, start, height)
+    xa, xb, ax, bx = _corners_along(rx, px, dx, start, width)
+    ya, yb, ay, by = _corners_along(ry, py, dy, start, height)
     c00, c10 = disp[b, ya, xa], disp[b, ya, xb]
     c01, c11 = disp[b, yb, xa], disp[b, yb, xb]
     p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
     h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
     h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
     h2 = r_ * bx * by
-    # gap = ga s^2 + gb s + gc, s = t - low_t
-    gc = sign * (ez + low_t * dz - h0)
+    # gap = ga s^2 + gb s + gc, s = t - start
+    gc = sign * (ez + start * dz - h0)
     gb = sign * (dz - h1)
     ga = -sign * h2
-    width_t = high_t - low_t
-    # the ends' signs are the direct reads'; the quadratic may round them the other way
-    # by ~1e-16: its root may then sit a hair outside the interval
-    slack = 1e-9 * width_t
-    root = -1.0
+    span = end - start
+    # a root a hair outside the stretch may be the rounding of one at its end: counted, so
+    # that one at a cell boundary counts in both cells and the caller bisects instead
+    slack = 1e-9 * span
+    count, t_root, slope = 0, start, 0.0
     if ga == 0.0:
         if gb != 0.0:
             root = -gc / gb
+            if root >= -slack and root <= span + slack:
+                count, t_root, slope = 1, start + root, abs(gb)
+        elif gc == 0.0:
+            count = 2  # the gap is 0 all along: no single crossing
     else:
         disc = gb * gb - 4.0 * ga * gc
-        if disc >= 0.0:
+        if disc == 0.0:
+            root = -gb / (2.0 * ga)
+            if root >= -slack and root <= span + slack:
+                count = 2
+        elif disc > 0.0:
+            # the two roots without cancellation
             half = -0.5 * (gb + math.copysign(math.sqrt(disc), gb))
-            if half != 0.0:
-                first, second = half / ga, gc / half
-                first_in = first >= -slack and first <= width_t + slack
-                second_in = second >= -slack and second <= width_t + slack
-                if first_in != second_in:
-                    root = first if first_in else second
-    slope = abs(gb + 2.0 * ga * root)
-    if not (root >= -slack and root <= width_t + slack and slope > 1e-9):
-        # a near-tangent crossing (or one the rounding hides): the direct bisection
+            for root in (half / ga, gc / half):
+                if root >= -slack and root <= span + slack:
+                    count += 1
+                    t_root, slope = start + root, abs(gb + 2.0 * ga * root)
+    return count, t_root, slope
+
+
+@njit_inline
+def _crossing_root(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low_t, high_t,
+                   refinements):
+    """Where the gap crosses zero between ``low_t`` (above zero) and ``high_t`` (not).
+
+    The interval is cut where the ray crosses cell boundaries (the gap is a quadratic in
+    each piece); where the pieces hold exactly one root between them, that root is the
+    limit the reference's bisection converges to, and it is returned, solved exactly (the
+    bisection's ``refinements``-th step lies up to ``(high_t - low_t) 2^-refinements``
+    past it, on the far side).  Where they hold several (a feature thinner than the
+    sample step), or a near-tangent one, the bisection picks among them by its midpoints:
+    the interval is bisected as the reference does."""
+    px, py = ex - 0.5, ey - 0.5
+    height, width = disp.shape[1], disp.shape[2]
+    total, t_root, slope = 0, low_t, 0.0
+    start = low_t
+    for _ in range(4):  # a sample step crosses a cell boundary or two; more: bisect
+        _, leave_x = _region_along(px, dx, inv_dx, start, width)
+        _, leave_y = _region_along(py, dy, inv_dy, start, height)
+        end = min(leave_x, leave_y, high_t)
+        if not end > start:
+            break
+        count, t_piece, slope_piece = _roots_in_piece(disp, b, px, py, ez, dx, dy, dz,
+                                                      inv_dx, inv_dy, sign, start, end)
+        if count:
+            total += count
+            t_root, slope = t_piece, slope_piece
+        start = end
+        if not start < high_t:
+            break
+    if start < high_t or total != 1 or not slope > 1e-9:
         return _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements)
-    return low_t + min(max(root, 0.0), width_t)
+    return min(max(t_root, low_t), high_t)
 
 
 @njit
@@ -490,8 +520,8 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                 exists_k = (not has_mask) or _holds_surface(valid, b, u, v)
                 if gap_prev > 0.0 and gap_k <= 0.0 and (exists_prev or exists_k):
                     if skipping:
-                        high_t = _crossing_in_cell(disp, b, ex, ey, ez, dx, dy, dz, inv_dx,
-                                                   inv_dy, sign, t_prev, t_k, refinements)
+                        high_t = _crossing_root(disp, b, ex, ey, ez, dx, dy, dz, inv_dx,
+                                                inv_dy, sign, t_prev, t_k, refinements)
                     else:
                         high_t = _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, t_prev, t_k,
                                          refinements)

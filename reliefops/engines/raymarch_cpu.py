@@ -473,6 +473,9 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
     steps = fractions.shape[0] - 1
     top = level_nx.shape[0] - 1
     for b in range(batch):
+        # the whole height range: the pyramid's top block
+        top_low = low[b, offset[top]] if skipping else 0.0
+        top_high = high[b, offset[top]] if skipping else 0.0
         ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
         px, py = ex - 0.5, ey - 0.5  # grid_sample's pixel coordinates of texel (0, 0)
         for n in range(first_ray, last_ray):
@@ -487,7 +490,12 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
             t_last = t0 + span * fractions[steps]
             t_prev = t0 + span * fractions[0]
             u, v = ex + t_prev * dx, ey + t_prev * dy
-            gap_prev = sign * (ez + t_prev * dz - _height(disp, b, u, v))
+            d_first = ez + t_prev * dz
+            if skipping and (sign * (d_first - (top_high if sign > 0.0 else top_low))
+                             > _MARGIN):
+                gap_prev = 1.0  # clear of the whole height range: only its sign is read
+            else:
+                gap_prev = sign * (d_first - _height(disp, b, u, v))
             exists_prev = (not has_mask) or _holds_surface(valid, b, u, v)
             # The first level: blocks about a quarter of the ray's run across the quad
             # (coarser ones rarely clear, finer ones take more steps).

@@ -516,7 +516,13 @@ def _raymarch_compiled(call: _Call) -> Fragments:
     margin = _margin_mask(call, frame, cam)
     if margin is not None:
         mask_image = mask_image & margin
-    return _finish(call, image(coords, 2), image(depth), mask_image, image(displacement))
+    found = _finish(call, image(coords, 2), image(depth), mask_image, image(displacement))
+    if margin is None:
+        # the fetch's grid written as the rasterising kernels write theirs: one zeros-padded
+        # grid_sample, no masking passes around it
+        grid = raymarch_cpu.sampling_grid(coords, mask, tex.size).reshape(batch, h, w, 2)
+        found.plan = _KernelGridPlan(found.coords, found.mask, torch.from_numpy(grid))
+    return found
 
 
 def _array(tensor: torch.Tensor) -> np.ndarray:

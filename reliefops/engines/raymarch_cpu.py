@@ -48,7 +48,7 @@ import numpy as np
 
 from reliefops.engines._numba import njit, njit_inline
 
-__all__ = ["clip_to_box", "march"]
+__all__ = ["clip_to_box", "march", "sampling_grid"]
 
 
 @njit_inline
@@ -586,6 +586,32 @@ def clip_to_box(eye: np.ndarray, delta: np.ndarray, size: tuple[int, int], slab_
           dtype.type(1e30), np.ascontiguousarray(in_front, dtype=np.bool_), t_enter, t_exit,
           live)
     return t_enter, t_exit, live
+
+
+@njit
+def _grid(coords, mask, width, height, grid):
+    batch, _, n_rays = coords.shape
+    for b in range(batch):
+        for n in range(n_rays):
+            if mask[b, n]:
+                x = min(max(coords[b, 0, n] - 0.5, 0.0), width - 1.0)
+                y = min(max(coords[b, 1, n] - 0.5, 0.0), height - 1.0)
+                grid[b, n, 0] = (x + 0.5) * (2.0 / width) - 1.0
+                grid[b, n, 1] = (y + 0.5) * (2.0 / height) - 1.0
+            else:
+                grid[b, n, 0] = -3.0
+                grid[b, n, 1] = -3.0
+
+
+def sampling_grid(coords: np.ndarray, mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The ``grid_sample`` grid (``align_corners=False``, ``(B, N, 2)``, ``coords``' dtype)
+    of :func:`march`'s hits, as the rasterising kernels write theirs: clamped to the texel
+    centres (``grid_sample``'s border padding, done here) and far outside the image where
+    empty, so one zeros-padded ``grid_sample`` gives the masked fetch."""
+    height, width = size
+    grid = np.empty((coords.shape[0], coords.shape[2], 2), dtype=coords.dtype)
+    _grid(coords, mask, float(width), float(height), grid)
+    return grid
 
 
 def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np.ndarray,

@@ -159,3 +159,43 @@ def test_gpu_check_builds_every_call_and_claims_nothing_without_cuda():
         result = gpu.run(quick=True)
         assert result["cuda"] is False and result["rows"] == []
         assert "no CUDA device on this machine, nothing measured" in gpu.report(result)
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+@pytest.mark.parametrize("masked", [False, True])
+def test_relief_mesh_reproduces_the_mesh_method(mirrored, masked):
+    """benchmarks/_relief_mesh.py's triangles, cast by brute force (every ray against every
+    triangle, no peer), give ``render(method="mesh")``'s coverage, depth, texel coordinates
+    and colour: the exact peers of benchmarks/peers.py intersect these same triangles, so
+    their agreement columns measure the peers, not a different surface.  ``mirrored``: the
+    frame of the other handedness (v_axis reversed), whose front normals flip; ``masked``:
+    triangles touching an empty texel are left out."""
+    import _relief_mesh as M  # noqa: PLC0415
+
+    import reliefops as ro  # noqa: PLC0415
+
+    dtype = torch.float64
+    tex = C.bench_texture(12, dtype=dtype)
+    if masked:
+        v, u = torch.meshgrid(torch.arange(12.0), torch.arange(12.0), indexing="ij")
+        tex = ro.ReliefTexture(tex.color, tex.displacement,
+                               mask=((u - 6) ** 2 + (v - 5) ** 2 < 30)[None, None])
+    frame = C.bench_frame(dtype=dtype)
+    if mirrored:
+        frame = ro.ReliefFrame(frame.origin + frame.v_axis, frame.u_axis, -frame.v_axis,
+                               frame.height)
+    cam = C.bench_camera(24, azimuth_deg=[35.0, 200.0], dtype=dtype)
+    mesh = M.relief_mesh(tex, frame)
+    origins, directions = M.pixel_rays(cam)
+    hits = M.brute_force_cast(mesh, origins.numpy(), directions.numpy(), 24, 24)
+    ours = M.HitFinisher(mesh, dtype)(hits, directions, tex.color)
+    surface = ro.visible_surface(tex, frame, cam, method="mesh")
+    rendered = ro.render(tex, frame, cam, method="mesh")
+    assert bool(surface["mask"].any())
+    assert torch.equal(ours["mask"], surface["mask"])
+    both = surface["mask"]
+    torch.testing.assert_close(ours["depth"][both], surface["depth"][both], rtol=1e-12, atol=0)
+    torch.testing.assert_close(ours["coords"][both.expand(-1, 2, -1, -1)],
+                               surface["coords"][both.expand(-1, 2, -1, -1)],
+                               rtol=0, atol=1e-10)
+    torch.testing.assert_close(ours["color"], rendered.color, rtol=0, atol=1e-10)

@@ -43,12 +43,14 @@ class ReliefMesh:
         front_normals: ``(M, 3)`` each triangle's normal, oriented to the relief's front
             side (the side ``height`` points to): a hit is front-facing when the ray
             direction has a negative dot product with it.
+        texture_size: ``(H, W)`` of the texture, in texels.
     """
 
     vertices: np.ndarray
     triangles: np.ndarray
     texel_coords: np.ndarray
     front_normals: np.ndarray
+    texture_size: tuple[int, int]
 
 
 def relief_mesh(tex, frame) -> ReliefMesh:
@@ -107,7 +109,7 @@ def relief_mesh(tex, frame) -> ReliefMesh:
     # u_axis x v_axis: flip it to the side `height` points to.
     if np.dot(np.cross(u_axis, v_axis), up) < 0:
         normals = -normals
-    return ReliefMesh(vertices, triangles, texel_coords, normals)
+    return ReliefMesh(vertices, triangles, texel_coords, normals, (height, width))
 
 
 def pixel_rays(cam) -> tuple[torch.Tensor, torch.Tensor]:
@@ -145,15 +147,28 @@ class HitFinisher:
     """From a cast's :class:`Hits` to what ``render(method="mesh")`` returns.
 
     Built once per mesh (the per-triangle tables as tensors), then called per cast: the
-    shared, timed tail of every peer's pipeline.
+    shared, timed tail of every peer's pipeline.  The tables are 1-D, one per component
+    (``u`` of the first vertex and its two edges, likewise ``v`` and the front normal),
+    because a 1-D ``index_select`` is several times faster than gathering rows of an
+    ``(M, 3, 2)`` table and summing over a length-3 axis (13.8 -> about 3 ms per 256x256
+    view): a slow tail would bill the peers for this module's code.
     """
 
     def __init__(self, mesh: ReliefMesh, dtype: torch.dtype = torch.float32):
         self.dtype = dtype
-        tri = torch.from_numpy(mesh.triangles.astype(np.int64))
-        coords = torch.from_numpy(mesh.texel_coords).to(dtype)
-        self.triangle_coords = coords[tri]  # (M, 3, 2)
-        self.front_normals = torch.from_numpy(mesh.front_normals).to(dtype)  # (M, 3)
+        tri = mesh.triangles.astype(np.int64)
+        height, width = mesh.texture_size
+        # The grid_sample (align_corners=False) coordinates of each vertex: x = 2 u / W - 1,
+        # so the interpolated hit is already the sampling grid (no per-pixel rescale).
+        grid = mesh.texel_coords / np.array([width / 2.0, height / 2.0]) - 1.0
+        first, second, third = (grid[tri[:, k]] for k in range(3))
+
+        def table(values):
+            return torch.from_numpy(np.ascontiguousarray(values)).to(dtype)
+
+        self.grid_tables = [(table(first[:, c]), table(second[:, c] - first[:, c]),
+                             table(third[:, c] - first[:, c])) for c in range(2)]
+        self.normal_tables = [table(mesh.front_normals[:, c]) for c in range(3)]
 
     def __call__(self, hits: Hits, directions: torch.Tensor, color: torch.Tensor
                  ) -> dict[str, torch.Tensor]:
@@ -163,31 +178,46 @@ class HitFinisher:
             hits: the cast's nearest hits, ``B`` views of ``h x w``.
             directions: ``(B, h * w, 3)`` the rays cast (:func:`pixel_rays`), for the facing.
             color: ``(1, C, H, W)`` the texture's colour, fetched bilinearly at the hits'
-                texel coordinates (``reliefops.ops.fetch``'s convention).
+                texel coordinates (``reliefops.ops.fetch``'s convention: ``grid_sample``,
+                border padding).
 
         Returns:
             dict with ``depth`` ``(B, 1, h, w)`` (+inf where empty), ``mask``
-            ``(B, 1, h, w)``, ``coords`` ``(B, 2, h, w)`` and ``color`` ``(B, C, h, w)``
-            (0 where empty), like ``render(method="mesh")``.
+            ``(B, 1, h, w)``, ``coords`` ``(B, 2, h, w)`` (texels, 0 where empty) and
+            ``color`` ``(B, C, h, w)`` (0 where empty), like ``render(method="mesh")``.
         """
         batch, rows, cols = hits.t.shape
-        hit = torch.isfinite(hits.t)
-        triangle = torch.where(hit, hits.triangle, torch.zeros_like(hits.triangle))
-        flat = triangle.reshape(-1)
+        hit = torch.isfinite(hits.t).reshape(-1)
+        triangle = hits.triangle.reshape(-1).to(torch.int64)
+        index = torch.where(hit, triangle, torch.zeros_like(triangle))
+        rays = directions.reshape(-1, 3).to(self.dtype)
         # A ray that first meets a triangle's back (the relief's underside at the quad's
         # border, seen from outside) would meet no front face after it on a height field
         # seen from its front side: `mesh` culls back faces, so that pixel is empty.
-        facing = (self.front_normals[flat] * directions.reshape(-1, 3).to(self.dtype)).sum(-1)
-        mask = hit & (facing < 0).reshape(batch, rows, cols)
-        b1, b2 = hits.barycentric.to(self.dtype).unbind(-1)
-        weights = torch.stack([1 - b1 - b2, b1, b2], dim=-1).reshape(-1, 3, 1)
-        coords = (self.triangle_coords[flat] * weights).sum(1).reshape(batch, rows, cols, 2)
-        coords = torch.where(mask[..., None], coords, torch.zeros_like(coords))
-        coords = coords.permute(0, 3, 1, 2)
-        mask = mask[:, None]
-        colour = _fetch.sample_finite(color, coords, "torch", batch) * mask
+        facing = torch.zeros_like(rays[:, 0])
+        for c, normal in enumerate(self.normal_tables):
+            facing.addcmul_(normal.index_select(0, index), rays[:, c])
+        mask = hit & (facing < 0)
+        b1 = hits.barycentric[..., 0].reshape(-1).to(self.dtype)
+        b2 = hits.barycentric[..., 1].reshape(-1).to(self.dtype)
+        grid = torch.empty(batch * rows * cols, 2, dtype=self.dtype)
+        for c, (base, edge1, edge2) in enumerate(self.grid_tables):
+            value = base.index_select(0, index)
+            value.addcmul_(edge1.index_select(0, index), b1)
+            value.addcmul_(edge2.index_select(0, index), b2)
+            grid[:, c] = value
+        grid = grid.reshape(batch, rows, cols, 2)
+        mask = mask.reshape(batch, 1, rows, cols)
+        image = color.to(self.dtype).expand(batch, -1, -1, -1)
+        colour = torch.nn.functional.grid_sample(image, grid, mode="bilinear",
+                                                 padding_mode="border", align_corners=False)
+        colour = colour * mask
+        height, width = color.shape[-2:]
+        coords = (grid.permute(0, 3, 1, 2) + 1.0) * torch.tensor(
+            [width / 2.0, height / 2.0], dtype=self.dtype).reshape(1, 2, 1, 1)
+        coords = torch.where(mask, coords, torch.zeros_like(coords))
         depth = torch.where(mask, hits.t[:, None].to(self.dtype),
-                            torch.full_like(coords[:, :1], float("inf")))
+                            torch.full_like(mask, float("inf"), dtype=self.dtype))
         return {"depth": depth, "mask": mask, "coords": coords, "color": colour}
 
 

@@ -102,8 +102,11 @@ class MitsubaPeer:
         shape = mi.Mesh("relief", mesh.vertices.shape[0], mesh.triangles.shape[0],
                         has_vertex_normals=False, has_vertex_texcoords=False)
         params = mi.traverse(shape)
-        params["vertex_positions"] = mi.Float(mesh.vertices.astype(np.float32).ravel())
-        params["faces"] = mi.UInt32(mesh.triangles.astype(np.uint32).ravel())
+        # The parameters' own array types: mi.Float in the vectorised variants, a dynamic
+        # array in the scalar ones (where mi.Float is one number).
+        params["vertex_positions"] = type(params["vertex_positions"])(
+            mesh.vertices.astype(np.float32).ravel())
+        params["faces"] = type(params["faces"])(mesh.triangles.astype(np.uint32).ravel())
         params.update()
         self.scene = mi.load_dict({"type": "scene", "relief": shape})
         # The first query (the intersection kernel traced and compiled) belongs to set-up.
@@ -272,7 +275,8 @@ def run(quick: bool = False) -> dict:
         finisher = M.HitFinisher(mesh, tex.dtype)
 
         rows: list[dict] = []
-        contenders: dict[str, object] = {}  # name -> callable, timed against the mesh
+        # name -> (callable, runs per block), each timed against the mesh
+        contenders: dict[str, tuple] = {}
         peers = []
         for peer_type in EXACT_PEERS:
             try:
@@ -290,7 +294,8 @@ def run(quick: bool = False) -> dict:
             for timed, call in (("cast", lambda peer=peer, rays=rays: peer.cast(rays)),
                                 ("pipeline", full)):
                 name = f"{label}: {timed}"
-                contenders[name] = call
+                # A scalar variant takes about a second per view: blocks of one.
+                contenders[name] = (call, 1 if peer.scalar else block)
                 rows.append({"contender": name, "timed": timed, "exact": "yes",
                              "setup_ms": peer.setup_ms, **figures, "note": peer.note})
 
@@ -305,14 +310,14 @@ def run(quick: bool = False) -> dict:
             view_truth = C.cached_truth(tex, frame, cam, groundtruth)
             K = cam.K[0].double().numpy()
             Rt = speed.relative_pose(ref_cam, cam)
-            contenders["cv2.warpFrame"] = speed.warpframe_call(rgbd, Rt, K)
+            contenders["cv2.warpFrame"] = (speed.warpframe_call(rgbd, Rt, K), block)
             rows.append({"contender": "cv2.warpFrame", "timed": "warp", "exact": "no",
                          "setup_ms": None, **warpframe_agreement(rgbd, Rt, K, reference),
                          "note": "RGB-D u8 frame, nearest splat, no hole filling"})
             depth, pose, K_t = speed.kornia_inputs(rgbd, Rt, K, view_truth.depth,
                                                    view_truth.mask)
-            contenders["kornia warp_frame_depth"] = speed.kornia_call(
-                rgbd["color_float"], depth, pose, K_t)
+            contenders["kornia warp_frame_depth"] = (speed.kornia_call(
+                rgbd["color_float"], depth, pose, K_t), block)
             rows.append({"contender": "kornia warp_frame_depth", "timed": "warp",
                          "exact": "no", "setup_ms": None,
                          **kornia_agreement(rgbd, depth, pose, K_t, view_truth, reference),
@@ -321,9 +326,9 @@ def run(quick: bool = False) -> dict:
         # One paired series per contender (the mesh and it alone): in rounds shared with
         # other heavy calls, each would also pay for the others' working sets.
         mesh_ms = []
-        for name, call in contenders.items():
+        for name, (call, runs) in contenders.items():
             timing = C.time_paired({REFERENCE: mesh_call(), name: call}, REFERENCE, rounds,
-                                   warmup, budget_s=budget_s, block=block)
+                                   warmup, budget_s=budget_s, block=runs)
             mesh_ms.append(timing[REFERENCE]["median_ms"])
             row = next(r for r in rows if r["contender"] == name)
             row.update({key: timing[name][key] for key in

@@ -21,6 +21,7 @@ series per contender, alternating blocks, the median and quartiles of the rounds
   ray generation + intersection + interpolation + fetch;
 - **Open3D** ``o3d.t.geometry.RaycastingScene``: likewise (``cast_rays(nthreads=1)``; its BVH
   is built on the first query, which the set-up includes);
+- **NVIDIA Warp** ``wp.mesh_query_ray`` in a CPU kernel (serial): likewise;
 - **cv2.warpFrame** and **kornia** ``warp_frame_depth``: ``benchmarks/speed.py``'s RGB-D
   peers (its functions), inexact: they warp a ray-traced RGB-D frame, they do not intersect
   the relief.
@@ -187,7 +188,67 @@ class Open3DPeer:
         return M.Hits(t.reshape(shape), prim.reshape(shape), uv.reshape(*shape, 2))
 
 
-EXACT_PEERS = (MitsubaPeer, Open3DPeer)
+class WarpPeer:
+    """NVIDIA Warp's ``mesh_query_ray`` on the CPU (``benchmarks/_warp_kernels.py``).
+
+    Warp's CPU kernels run on one thread (a serial loop over the launch), so there is no
+    thread setting to make.
+    """
+
+    name = "NVIDIA Warp"
+
+    def __init__(self, mesh: M.ReliefMesh):
+        try:
+            import warp as wp
+
+            wp.config.quiet = True  # no banner in the tables' output
+            wp.init()
+            import _warp_kernels
+        except Exception as error:
+            raise PeerUnavailable(f"warp not importable ({type(error).__name__}: "
+                                  f"{error})"[:160]) from error
+        self.wp, self.kernels = wp, _warp_kernels
+        self.version = wp.__version__
+        self.variant = "mesh_query_ray, cpu"
+        self.scalar = False
+        self.note = "kernel compiled on first use (then cached on disk), in set-up"
+        started = time.perf_counter()
+        self.mesh = wp.Mesh(points=wp.array(mesh.vertices.astype(np.float32), dtype=wp.vec3,
+                                            device="cpu"),
+                            indices=wp.array(mesh.triangles.ravel(), dtype=wp.int32,
+                                             device="cpu"))
+        self.cast(self.rays(torch.zeros(1, 1, 3), torch.tensor([[[0.0, 0.0, 1.0]]])))
+        self.setup_ms = (time.perf_counter() - started) * 1e3
+
+    def rays(self, origins: torch.Tensor, directions: torch.Tensor):
+        wp = self.wp
+        # Zero-copy views of the torch tensors (kept alive with them).
+        o = origins.reshape(-1, 3).contiguous()
+        d = directions.reshape(-1, 3).contiguous()
+        return (o, d, wp.from_torch(o, dtype=wp.vec3), wp.from_torch(d, dtype=wp.vec3))
+
+    def cast(self, rays):
+        wp = self.wp
+        count = rays[0].shape[0]
+        t = wp.empty(count, dtype=float, device="cpu")
+        face = wp.empty(count, dtype=wp.int32, device="cpu")
+        bary = wp.empty(count, dtype=wp.vec2, device="cpu")
+        wp.launch(self.kernels.cast_rays, dim=count,
+                  inputs=[self.mesh.id, rays[2], rays[3], t, face, bary], device="cpu")
+        wp.synchronize()
+        return t, face, bary
+
+    def hits(self, found, batch: int, rows: int, cols: int) -> M.Hits:
+        shape = (batch, rows, cols)
+        t, face, bary = (self.wp.to_torch(x) for x in found)
+        # Warp's (u, v) weigh the first and second vertex; Hits wants the second's and
+        # the third's.
+        b1, b2 = bary[:, 1], 1.0 - bary[:, 0] - bary[:, 1]
+        return M.Hits(t.reshape(shape), face.to(torch.int64).reshape(shape),
+                      torch.stack([b1, b2], dim=-1).reshape(*shape, 2))
+
+
+EXACT_PEERS = (MitsubaPeer, Open3DPeer, WarpPeer)
 
 
 def pipeline(peer, finisher: M.HitFinisher, tex, cam):

@@ -201,7 +201,9 @@ class WarpPeer:
         try:
             import warp as wp
 
-            wp.config.quiet = True  # no banner in the tables' output
+            # No banner, no "module loaded" lines among the tables (the CUDA-driver warning
+            # on a machine without one comes before the config is read).
+            wp.config.log_level = wp.LOG_WARNING
             wp.init()
             import _warp_kernels
         except Exception as error:
@@ -320,7 +322,7 @@ def run(quick: bool = False) -> dict:
     started = time.perf_counter()
     machine = C.machine_info()
     rounds, warmup, block = (4, 1, 3) if quick else (20, 2, 10)
-    batch_views, batch_rounds = (16, 1) if quick else (BATCH_VIEWS, 4)
+    batch_views, batch_rounds = (16, 1) if quick else (BATCH_VIEWS, 3)
     budget_s = 6.0 if quick else 30.0
     tex, frame, cam = C.bench_texture(VIEW), C.bench_frame(), C.bench_camera(VIEW)
     rows_px, cols_px = cam.size

@@ -199,3 +199,45 @@ def test_relief_mesh_reproduces_the_mesh_method(mirrored, masked):
                                surface["coords"][both.expand(-1, 2, -1, -1)],
                                rtol=0, atol=1e-10)
     torch.testing.assert_close(ours["color"], rendered.color, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("peer_name", ["MitsubaPeer", "Open3DPeer", "WarpPeer"])
+def test_exact_peers_cast_the_relief_mesh_like_the_brute_force(peer_name):
+    """Where a peer of benchmarks/peers.py is installed (the optional ``bench`` extra, not in
+    CI), its cast on a tiny scene gives the brute force's coverage and depth and, through
+    its barycentric convention, the same colour (Warp's weigh other vertices than Embree's)."""
+    import _relief_mesh as M  # noqa: PLC0415
+    import peers  # noqa: PLC0415
+
+    tex = C.bench_texture(12)
+    frame = C.bench_frame()
+    cam = C.bench_camera(24, azimuth_deg=[35.0, 200.0])
+    mesh = M.relief_mesh(tex, frame)
+    try:
+        peer = getattr(peers, peer_name)(mesh)
+    except peers.PeerUnavailable as reason:
+        pytest.skip(str(reason))
+    origins, directions = M.pixel_rays(cam)
+    finisher = M.HitFinisher(mesh)
+    ours = peers.pipeline(peer, finisher, tex, cam)()
+    hits = M.brute_force_cast(mesh, origins.numpy(), directions.numpy(), 24, 24)
+    brute = finisher(hits, directions, tex.color)
+    assert torch.equal(ours["mask"], brute["mask"])
+    both = brute["mask"]
+    torch.testing.assert_close(ours["depth"][both], brute["depth"][both].float(), rtol=1e-5,
+                               atol=0)
+    torch.testing.assert_close(ours["color"], brute["color"].float(), rtol=0, atol=1e-4)
+
+
+def test_a_missing_peer_is_a_reason_not_an_error(monkeypatch):
+    """benchmarks/peers.py without a peer: the peer raises PeerUnavailable naming why, which
+    its row of the table shows."""
+    import _relief_mesh as M  # noqa: PLC0415
+    import peers  # noqa: PLC0415
+
+    monkeypatch.setitem(sys.modules, "open3d", None)  # import open3d now raises
+    mesh = M.relief_mesh(C.bench_texture(4), C.bench_frame())
+    with pytest.raises(peers.PeerUnavailable, match="open3d not importable"):
+        peers.Open3DPeer(mesh)
+    row = peers._unavailable_row("Open3D", "yes", "open3d not importable (ImportError)")
+    assert "skipped: open3d not importable" in row["note"]

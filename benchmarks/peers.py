@@ -166,7 +166,8 @@ class Open3DPeer:
         self.variant = "RaycastingScene"
         self.scalar = False
         started = time.perf_counter()
-        self.scene = o3d.t.geometry.RaycastingScene()
+        # One thread for the BVH build too, like the casts (the set-up is single-threaded).
+        self.scene = o3d.t.geometry.RaycastingScene(nthreads=1)
         self.scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
                                  o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
         # Open3D builds its BVH on the first query: part of the set-up.

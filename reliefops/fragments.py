@@ -497,8 +497,10 @@ def _raymarch_compiled(call: _Call) -> Fragments:
     dtype = tex.dtype
     frame = call.frame.expand(batch).to(dtype=dtype)
     cam = call.cam.expand(batch).to(dtype=dtype)
-    rays = march_setup(tex, frame, cam, "front" if call.side > 0 else "back", 2.0, clip=False)
-    eye, delta = rays["eye"].detach().numpy(), rays["delta"].detach().numpy()
+    rays = march_setup(tex, frame, cam, "front" if call.side > 0 else "back", 2.0, clip=False,
+                       pixel_rays_out=False)
+    eye = rays["eye"].detach().numpy()
+    delta = raymarch_cpu.pixel_deltas(rays["ray_matrix"].numpy(), cam.size, eye.dtype)
     t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, tex.size, _SLAB_EPS,
                                                      rays["in_front"].numpy())
     disp = V.broadcast_batch(tex.displacement.detach(), batch)[:, 0].numpy()

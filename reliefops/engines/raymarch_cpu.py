@@ -48,7 +48,7 @@ import numpy as np
 
 from reliefops.engines._numba import njit, njit_inline
 
-__all__ = ["clip_to_box", "march", "sampling_grid"]
+__all__ = ["clip_to_box", "march", "pixel_deltas", "sampling_grid"]
 
 
 @njit_inline
@@ -586,6 +586,30 @@ def clip_to_box(eye: np.ndarray, delta: np.ndarray, size: tuple[int, int], slab_
           dtype.type(1e30), np.ascontiguousarray(in_front, dtype=np.bool_), t_enter, t_exit,
           live)
     return t_enter, t_exit, live
+
+
+@njit
+def _deltas(matrix, height, width, delta):
+    batch = matrix.shape[0]
+    for b in range(batch):
+        m = matrix[b]
+        for y in range(height):
+            for x in range(width):
+                n = y * width + x
+                fx, fy = float(x), float(y)
+                for axis in range(3):
+                    delta[b, axis, n] = m[axis, 0] * fx + m[axis, 1] * fy + m[axis, 2]
+
+
+def pixel_deltas(ray_matrix: np.ndarray, size: tuple[int, int], dtype) -> np.ndarray:
+    """Every pixel's ray direction in the frame's coordinates, ``(B, 3, h w)`` of ``dtype``:
+    ``ray_matrix (x, y, 1)`` at pixel ``(x, y)`` (row-major pixels), in float64 then
+    rounded, as :func:`reliefops.ops.raymarch.march_setup` forms them (to a few ulps: it
+    applies the two matrices in turn)."""
+    height, width = size
+    delta = np.empty((ray_matrix.shape[0], 3, height * width), dtype=np.float64)
+    _deltas(np.ascontiguousarray(ray_matrix, dtype=np.float64), height, width, delta)
+    return delta if dtype == np.float64 else delta.astype(dtype)
 
 
 @njit

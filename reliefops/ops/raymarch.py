@@ -73,7 +73,8 @@ def _implicit_hit(t_hit, hit, point, disp, batch_index, sign, span, steps):
 
 
 def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
-                steps_per_texel: float, clip: bool = True) -> dict:
+                steps_per_texel: float, clip: bool = True, pixel_rays_out: bool = True
+                ) -> dict:
     """The rays of :func:`raymarch_surface` in the frame's coordinates and the segment of each
     inside the relief's box; shared by the torch search and the compiled one
     (:mod:`reliefops.engines.raymarch_cpu`) so both search exactly the same samples.
@@ -86,7 +87,11 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
         With ``clip=False`` the segments are left out (``t_enter``, ``t_exit``, ``live``
         absent) for the caller to clip (:func:`clip_to_box`'s arithmetic, compiled in
         :func:`reliefops.engines.raymarch_cpu.clip_to_box`), and ``in_front`` ``(B,)`` says
-        which cameras see the relief's side.
+        which cameras see the relief's side.  With ``pixel_rays_out=False`` (and
+        ``clip=False``) ``delta`` is left out too, and ``ray_matrix`` ``(B, 3, 3)`` float64
+        (``delta = ray_matrix (x, y, 1)`` at pixel ``(x, y)``) is given instead, for the
+        compiled engine to form the rays (:func:`reliefops.engines.raymarch_cpu.
+        pixel_deltas`).
     """
     op = "render"
     sign = viewer_sign(side)
@@ -104,9 +109,6 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
     # one, and the search would amplify that into batched != looped.)
     eye = frame_coordinates(frame.to(torch.float64), cam.center.double(), tex.size).to(dtype)
     basis_inv = torch.linalg.inv(_plane_basis(frame, tex.size).double())
-    delta = torch.einsum("bij,bjhw->bihw", basis_inv,
-                         pixel_rays(cam.to(torch.float64), torch.float64, device))
-    delta = delta.flatten(2).to(dtype)  # (B, 3, N)
     in_front = viewer_in_front(eye[:, 2], sign)
     # A fixed number of steps from the texture's size alone (a segment inside the quad
     # advances at most max(W, H) texels along its dominant axis), so every ray is searched
@@ -114,8 +116,17 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
     steps = max(8, math.ceil(steps_per_texel * max(height, width)))
 
     fractions = torch.linspace(0, 1, steps + 1, dtype=dtype, device=device)
-    rays = {"eye": eye, "delta": delta, "fractions": fractions, "steps": steps, "sign": sign,
+    rays = {"eye": eye, "fractions": fractions, "steps": steps, "sign": sign,
             "batch": batch, "in_front": in_front}
+    if not pixel_rays_out and not clip:
+        # pixel_rays' matrix R^T K^-1, in float64 as there, after the frame's inverse basis
+        cam64 = cam.to(torch.float64)
+        rays["ray_matrix"] = basis_inv @ (cam64.R.transpose(-1, -2)
+                                          @ torch.linalg.inv(cam64.K))
+        return rays
+    delta = torch.einsum("bij,bjhw->bihw", basis_inv,
+                         pixel_rays(cam.to(torch.float64), torch.float64, device))
+    rays["delta"] = delta = delta.flatten(2).to(dtype)  # (B, 3, N)
     if clip:
         rays["t_enter"], rays["t_exit"], rays["live"] = clip_to_box(eye, delta, tex.size,
                                                                     in_front)

@@ -177,3 +177,26 @@ def test_compiled_box_clip_equals_the_torch_clip(seed, dtype, degenerate):
     for a, b in zip(expected, got, strict=True):
         assert a.numpy().dtype == b.dtype
         assert np.array_equal(a.numpy(), b)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_compiled_pixel_rays_equal_the_reference_rays_to_a_few_ulps(dtype):
+    """The compiled engine forms the pixel rays from one matrix; the reference by two
+    einsums: the same directions to a few ulps of their largest component, batched over
+    different cameras."""
+    import torch
+
+    import reliefops as ro
+    from reliefops.ops.raymarch import march_setup
+    from tests.relations import relation_world, to_dtype
+
+    world = to_dtype(relation_world(side="front", size=(14, 18)), getattr(torch, dtype))
+    reference = march_setup(world.tex, world.frame, world.cam, "front", 2.0)["delta"].numpy()
+    rays = march_setup(world.tex, world.frame, world.cam, "front", 2.0, clip=False,
+                       pixel_rays_out=False)
+    got = raymarch_cpu.pixel_deltas(rays["ray_matrix"].numpy(), world.cam.size,
+                                    reference.dtype)
+    assert got.dtype == reference.dtype and got.shape == reference.shape
+    assert reference.shape[0] > 1 and isinstance(world.cam, ro.Camera)
+    ulp = np.spacing(np.abs(reference).max(axis=2, keepdims=True))
+    assert np.all(np.abs(got - reference) <= 8 * ulp)

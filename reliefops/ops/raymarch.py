@@ -147,6 +147,13 @@ def clip_to_box(eye: torch.Tensor, delta: torch.Tensor, size: tuple[int, int],
     Returns:
         ``t_enter``, ``t_exit`` ``(B, N)`` and ``live`` ``(B, N)`` (a non-empty segment,
         camera in front), in ``delta``'s dtype.
+
+    Example:
+        >>> eye = torch.tensor([[2.0, 2.0, 3.0]])  # above a 4x4 quad, 3 heights up
+        >>> delta = torch.tensor([[[0.0], [0.0], [-1.0]]])  # straight down
+        >>> t_enter, t_exit, live = clip_to_box(eye, delta, (4, 4), torch.tensor([True]))
+        >>> [round(float(t), 4) for t in (t_enter[0, 0], t_exit[0, 0])], bool(live[0, 0])
+        ([1.9999, 3.0001], True)
     """
     height, width = size
     e = eye[:, :, None]

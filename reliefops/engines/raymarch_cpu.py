@@ -497,11 +497,11 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
             else:
                 gap_prev = sign * (d_first - _height(disp, b, u, v))
             exists_prev = (not has_mask) or _holds_surface(valid, b, u, v)
-            # The first level: blocks about a quarter of the ray's run across the quad
-            # (coarser ones rarely clear, finer ones take more steps).
+            # The first level: blocks a quarter to a half of the ray's run across the quad
+            # (coarser ones rarely clear, finer ones take more steps; measured).
             run = abs(span) * max(abs(dx), abs(dy))
             level = 0
-            while level < top and run >= 8.0 * (1 << level):
+            while level < top and run >= 4.0 * (1 << level):
                 level += 1
             k = 0
             while k < steps:

@@ -764,9 +764,164 @@ def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own)
 
 @_njit
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
+                 offset, own, owned_before):
+    """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
+
+    disp: (Bd, H, W) displacement (float32 or float64);
+    valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
+    coeffs: (B, 4, 3) with x_h = c0 + u c1 + v c2 + d c3 the homogeneous pixel of texel
+    (u, v, d) (its third component is camera z); front: (B,) orientation of front faces.
+    out: (B, 4, ho, wo): on return source u, v (NaN where empty), displacement seen (0 where
+    empty) and camera depth (+inf where empty); slot 3 zero-filled on entry (the kernel
+    z-tests on 1/z there), the others need no initial value.
+    grid: (B, ho, wo, 2), any initial value; on return the ``grid_sample`` grid
+    (``align_corners=False``) of the source texels, clamped to the texel centres (which is
+    ``padding_mode="border"``) and far outside the image where empty, so
+    ``padding_mode="zeros"`` fetches exactly 0 there.
+    mask: (B, 1, ho, wo) bool, on return True where something was drawn.
+    offset: (Bo, 2, H, W) lateral vertex offsets in texels (Bo = 0: none): the vertex of
+    texel (u, v) is projected at (u + offset_u, v + offset_v), its attributes unchanged; the
+    border ring as :func:`reliefops.ops.prewarp.vertex_offsets`.
+    own: (ho,) bool, the output rows to write (the others are left as they are), and
+    owned_before: (ho + 1,) int64, the number of owned rows before each row (see
+    :func:`reliefops.engines._threads.row_owners`).
+    The vertex grid (texel centres plus the quad's border ring) is projected one row at a
+    time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
+    every call, and first-touch page faults cost more than the projection itself); each new
+    row then rasterises the row of cells above it.
+
+    One view split between threads: each thread runs :func:`_render_mesh_split`, the same
+    code, on the projected grid (a shared pass before) and its own output rows.  It walks
+    the same cells in the same order and draws the same fragments, writing only those on
+    its rows, so each pixel meets the single-threaded fragments in the single-threaded order
+    and the z-test (a tie keeps the first) keeps the same winner: the same bits.  A row of
+    cells whose vertices' y-extent meets no owned
+    row is skipped (no cell of it could write one).
+    """
+    batch = coeffs.shape[0]
+    bd, height, width = disp.shape
+    bm = valid_tex.shape[0]
+    bo = offset.shape[0]
+    hv, wv = height + 2, width + 2
+    us = np.empty(wv)
+    vs = np.empty(hv)
+    for j in range(wv):
+        us[j] = _vertex_coordinate(j, wv, width)
+    for i in range(hv):
+        vs[i] = _vertex_coordinate(i, hv, height)
+    # previous (x0 ...) and current (x1 ...) vertex row: pixel x, y, w = 1/z (0 for an
+    # unusable vertex: behind the near plane or masked out), displacement
+    x0, y0, w0, d0 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
+    x1, y1, w1, d1 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
+    # the texture's validity of the two vertex rows (the cells' diagonal rule reads it; w = 0
+    # also marks vertices behind the near plane, which must not change the surface)
+    t0, t1 = np.ones(wv, np.bool_), np.ones(wv, np.bool_)
+    # camera z of the two vertex rows: the triangles that cross the near plane are
+    # rasterised from the vertices' homogeneous pixels, (x z, y z, z) in front and (x, y, z)
+    # behind, where x, y hold the homogeneous components rather than a pixel
+    hz0, hz1 = np.empty(wv), np.empty(wv)
+    poly_x, poly_y = np.empty(4), np.empty(4)
+    # per cell of a row: its box of samples, and the list of cells with a sample
+    box_r0, box_r1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
+    box_c0, box_c1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
+    cells, cells_ad = np.empty(wv, np.int64), np.empty(wv, np.int64)
+    diagonal = np.empty(wv, np.bool_)  # per cell of a row: split along A-D
+    off_u, off_v = np.zeros(wv), np.zeros(wv)  # a vertex row's offsets (ring rules applied)
+    no_offset = np.zeros((2, 1, 1), dtype=offset.dtype)
+    owns_every_row = owned_before[ho] == ho
+    for b in range(batch):
+        cb = coeffs[b]
+        bb = b if bd > 1 else 0
+        front_b = front[b]
+        out_u, out_v, out_d, best_w = out[b, 0], out[b, 1], out[b, 2], out[b, 3]
+        orows = offset[b if bo > 1 else 0] if bo > 0 else no_offset
+        for row in range(hv):
+            x0, x1 = x1, x0
+            y0, y1 = y1, y0
+            w0, w1 = w1, w0
+            d0, d1 = d1, d0
+            t0, t1 = t1, t0
+            hz0, hz1 = hz1, hz0
+            ti = min(max(row - 1, 0), height - 1)
+            mrow = valid_tex[b if bm > 1 else 0, ti] if bm > 0 else t1
+            _project_row(row, cb, disp[bb, ti], orows, mrow, bo > 0, bm > 0, hv, wv,
+                         height, width, us, near, x1, y1, w1, d1, t1, hz1, off_u, off_v)
+            if row == 0:
+                continue
+            # The sample box of every cell of the row, in a loop the compiler vectorises;
+            # then the cells whose box holds a sample are listed without a branch (at 1-2x
+            # magnification a third to a half of the cells hold none, in no predictable
+            # pattern).
+            for j in range(wv - 1):
+                box_r0[j], box_r1[j] = _sample_bounds(
+                    min(min(y0[j], y0[j + 1]), min(y1[j], y1[j + 1])),
+                    max(max(y0[j], y0[j + 1]), max(y1[j], y1[j + 1])), ho)
+                box_c0[j], box_c1[j] = _sample_bounds(
+                    min(min(x0[j], x0[j + 1]), min(x1[j], x1[j + 1])),
+                    max(max(x0[j], x0[j + 1]), max(x1[j], x1[j + 1])), wo)
+            # The cells whose box holds a sample, listed without a branch in two lists, one
+            # per diagonal (the rule of cell_diagonals, branch-free so the loop vectorises).
+            # Each list is drawn by its own copy of the cell code with the diagonal a
+            # constant: one loop with the diagonal a variable cost a fifth of the kernel,
+            # whatever its pattern (the compiler specialises the triangles' set-up on it).
+            if bm > 0:
+                for j in range(wv - 1):
+                    diagonal[j] = _split_along_ad_flat(d0[j], d0[j + 1], d1[j], d1[j + 1],
+                                                       t0[j], t0[j + 1], t1[j], t1[j + 1])
+            else:  # every vertex valid: the rule is the gaps' comparison alone
+                for j in range(wv - 1):
+                    gap_ad = abs(d0[j] - d1[j + 1])
+                    gap_bc = abs(d0[j + 1] - d1[j])
+                    diagonal[j] = (gap_ad < gap_bc) | (
+                        (gap_ad == gap_bc) & (d0[j] + d1[j + 1] > d0[j + 1] + d1[j]))
+            # A cell is drawn only where its box meets an owned row (tested without a loop
+            # over the rows: the owned rows before r1 + 1 against those before r0).
+            # (Two copies of the loop: the lookups cost a tenth of the kernel where every
+            # row is owned.)
+            count_bc = 0
+            count_ad = 0
+            if owns_every_row:
+                for j in range(wv - 1):
+                    has_sample = (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
+                    along_ad = diagonal[j]
+                    cells[count_bc] = j
+                    cells_ad[count_ad] = j
+                    count_bc += has_sample & (along_ad ^ True)
+                    count_ad += has_sample & along_ad
+            else:
+                for j in range(wv - 1):
+                    first_row = min(max(box_r0[j], 0), ho)
+                    past_row = min(max(box_r1[j] + 1, 0), ho)
+                    has_sample = ((box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
+                                  & (owned_before[past_row] > owned_before[first_row]))
+                    along_ad = diagonal[j]
+                    cells[count_bc] = j
+                    cells_ad[count_ad] = j
+                    count_bc += has_sample & (along_ad ^ True)
+                    count_ad += has_sample & along_ad
+            va, vc = vs[row - 1], vs[row]
+            _draw_cells(cells, count_bc, False, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
+                        box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
+                        best_w, own)
+            _draw_cells(cells_ad, count_ad, True, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
+                        box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
+                        best_w, own)
+            if front_b != 0 and min(hz0.min(), hz1.min()) <= near:
+                _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
+                                       near, front_b, ho, wo, poly_x, poly_y, out_u, out_v,
+                                       out_d, best_w, own)
+        _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own)
+
+
+
+
+@_njit
+def _render_mesh_split(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
                  offset, own, owned_before, projected, px, py, pw, pd, pt, phz, row_lo, row_hi,
                  row_behind, boxes, diagonals):
-    """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
+    """:func:`_render_mesh` for one view's share of the rows on one of several threads
+    (``projected`` True; False runs :func:`_render_mesh`'s path).  A kernel of its own: the
+    branch on ``projected`` cost the one-thread kernel a tenth of its time.
 
     disp: (Bd, H, W) displacement (float32 or float64);
     valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
@@ -943,7 +1098,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
 @_njit
 def _cell_boxes_band(px, py, pd, pt, has_mask, ho, wo, first_row, last_row, boxes, diagonals):
     """One thread's share of the cells' sample boxes and diagonals of a projected grid (see
-    :func:`_render_mesh` with ``projected``): the cells between vertex rows ``i - 1`` and
+    :func:`_render_mesh_split`): the cells between vertex rows ``i - 1`` and
     ``i`` for ``first_row <= i < last_row``, by the same loops as :func:`_render_mesh`'s (so
     the same values; the thread tests check it).  A pass of its own, shared between the
     threads: every thread drawing a row of cells would otherwise redo them."""
@@ -975,9 +1130,9 @@ def _cell_boxes_band(px, py, pd, pt, has_mask, ho, wo, first_row, last_row, boxe
 @_njit
 def _project_band(disp, valid_tex, cb, near, offset, first_row, last_row, px, py, pw, pd, pt,
                   phz, row_lo, row_hi, row_behind, row_weight):
-    """One thread's share of a view's projection, for :func:`_render_mesh` with
-    ``projected``: vertex rows ``first_row <= i < last_row`` into the whole-grid arrays
-    ``px, py, pw, pd, pt, phz`` ``(Hv, Wv)`` (the row buffers of :func:`_render_mesh`), with
+    """One thread's share of a view's projection, for :func:`_render_mesh_split`: vertex
+    rows ``first_row <= i < last_row`` into the whole-grid arrays ``px, py, pw, pd, pt, phz``
+    ``(Hv, Wv)`` (the row buffers of :func:`_render_mesh`), with
     each row's extent in y (``row_lo``, ``row_hi``; NaN where a y is not a number) and
     whether a vertex lies behind the near plane (``row_behind``); ``row_weight`` ``(ho,)``
     counts the usable vertices (``w > 0``) on each output row, to balance the threads' bands
@@ -1061,7 +1216,7 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
         _render_mesh(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
                      front[b0:b1], ho, wo, float(near), out_part, grid_part, mask_part,
-                     chunk(offset, b0, b1), *_every_row(ho), False, *_NOT_PROJECTED)
+                     chunk(offset, b0, b1), *_every_row(ho))
 
     def draw_split(out, grid, mask, parts: int) -> None:
         height, width = disp.shape[1:]
@@ -1085,10 +1240,10 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                              int(bounds[part]), int(bounds[part + 1]), *scratch[9:])
 
         def raster(b: int, bands, part: int) -> None:
-            _render_mesh(chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1), coeffs[b:b + 1],
-                         front[b:b + 1], ho, wo, float(near), out[b:b + 1], grid[b:b + 1],
-                         mask[b:b + 1], chunk(offset, b, b + 1), *bands[part], True,
-                         *scratch)
+            _render_mesh_split(chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1),
+                               coeffs[b:b + 1], front[b:b + 1], ho, wo, float(near),
+                               out[b:b + 1], grid[b:b + 1], mask[b:b + 1],
+                               chunk(offset, b, b + 1), *bands[part], True, *scratch)
 
         try:
             for b in range(coeffs.shape[0]):
@@ -1114,10 +1269,6 @@ def _every_row(height: int) -> tuple[np.ndarray, np.ndarray]:
     return rows
 
 
-# the projected grid's arguments of _render_mesh where it projects itself (unread)
-_NOT_PROJECTED = (*(np.zeros((1, 1)) for _ in range(4)), np.zeros((1, 1), dtype=np.bool_),
-                  np.zeros((1, 1)), np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.bool_),
-                  np.zeros((4, 1, 1), dtype=np.int64), np.zeros((1, 1), dtype=np.bool_))
 # placeholders of a view with no mask / no lateral offsets (see _project_band)
 _NO_MASK = np.zeros((0, 0), dtype=np.bool_)
 _NO_OFFSET = np.zeros((0, 1, 1))

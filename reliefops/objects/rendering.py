@@ -14,10 +14,14 @@ import math
 import weakref
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
 from reliefops import _validation as V
+from reliefops import budget as _budget
+from reliefops import engines
 from reliefops._cache import TensorCache
+from reliefops.engines import mesh_cpu, object_cpu, splat_cpu
 from reliefops.objects.box import (
     _AXIS_OF_FACE,
     ReliefObject,
@@ -33,7 +37,8 @@ from reliefops.ops import antialias
 from reliefops.ops import shading as _shading
 from reliefops.ops.depth import zmin_stack
 from reliefops.ops.fetch import sample_texels
-from reliefops.render import RENDER_METHODS, SHADINGS, render
+from reliefops.ops.projection import relief_projection
+from reliefops.render import EYE_MODES, RENDER_METHODS, SHADINGS, render
 from reliefops.types import (
     Camera,
     CubeMap,
@@ -167,15 +172,17 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
 _OBJECT_CACHE = TensorCache(16)
 
 
-def _cached(obj: ReliefObject, name: str, compute: Callable[[], object]):
+def _cached(obj: ReliefObject, name: str, compute: Callable[[], object],
+            extra: list[torch.Tensor] = ()):
     """``compute()`` for ``obj``, cached under ``name`` on the identity and in-place version
     of every tensor of the object's box and faces' geometry (displacements, masks, vertex
-    offsets), so a render of a static object pays for it once and an edited or rebuilt
-    object misses."""
+    offsets) and of the ``extra`` tensors it also reads (the faces' colour), so a render of
+    a static object pays for it once and an edited or rebuilt object misses."""
     parts = [obj.center, obj.half_extents, obj.rotation]
     for face in obj.faces:
         parts += [face.displacement] + ([] if face.mask is None else [face.mask])
         parts += [] if face.offset is None else [face.offset]
+    parts += list(extra)
     key = (name,) + tuple((id(t), t._version) for t in parts[1:])
     hit = _OBJECT_CACHE.get(parts[0], key)
     if hit is not None and all(ref() is t for ref, t in zip(hit[0], parts[1:], strict=True)):
@@ -400,6 +407,10 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
     # A camera beyond the face's opposite plane is in front of the face's own (inward)
     # frame; every other camera is in front of the face rewritten about its opposite face.
     beyond = _camera_heights(obj, cam)[cam_index, face_index] > 1
+    if _fused_applies(obj, cam, method, shading, eye, margin, backend, shading_options,
+                      pairs.shape[0]):
+        return _render_fused(obj, cam, method, face_select, cam_index, face_index, beyond,
+                             batch)
 
     color, disp, normal, mask = obj.stacked()
     offset = obj.stacked_offsets()
@@ -528,3 +539,186 @@ def _scatter_and_composite(result: RenderResult, cam_index: torch.Tensor,
                       place(result.mask, False), place(result.coords, math.nan),
                       place(result.normal, 0), face, priority=place(priority, 0),
                       tolerance=tolerance)
+
+
+# The methods whose compiled kernel draws the faces' batch for the fused path (the
+# rasterisers: they write the fetch's sampling grid).
+_FUSED_METHODS = ("mesh", "splat")
+
+
+def _fused_applies(obj: ReliefObject, cam: Camera, method: str, shading: str, eye: str,
+                   margin, backend: str, shading_options: dict, items: int) -> bool:
+    """Whether :func:`_render_fused` draws this call: the compiled visibility engine is the
+    one :func:`reliefops.engines.select` picks (so ``engines.forced("torch")`` runs the
+    torch references), flat colour fetched by ``grid_sample`` with ``margin="auto"`` (what
+    the fused fetch reproduces), nothing asks for a gradient, and the items' views fit the
+    memory budget at once.  Everything else (lit shadings, other backends and margins,
+    gradients, batches larger than the budget, invalid options, which the reference path
+    reports) runs the per-group :func:`reliefops.render` path."""
+    if method not in _FUSED_METHODS or shading != "color" or backend != "torch" \
+            or shading_options or eye not in EYE_MODES:
+        return False
+    if not (isinstance(margin, str) and margin == "auto"):
+        return False
+    color = obj.faces[0].color
+    needs_grad = _object_needs_grad(obj, cam) or (
+        torch.is_grad_enabled() and any(f.color.requires_grad for f in obj.faces))
+    if not engines.select("visibility", device=color.device, method=method,
+                          needs_grad=needs_grad, margin=margin, batch=max(items, 1)).compiled:
+        return False
+    if not object_cpu.AVAILABLE or items == 0:
+        return False
+    height, width = obj.face_size
+    outputs, working = _budget.render_estimate(items, cam.size, color.shape[1],
+                                               color.element_size(), False, height * width)
+    return outputs + working <= _budget.current_budget()
+
+
+def _fused_face_data(obj: ReliefObject) -> dict:
+    """The per-object inputs of :func:`_render_fused`, as the per-group path would build
+    them on every call, built once per object and cached (:func:`_cached`, whose key also
+    holds the faces' colour here):
+
+    - ``disp``: ``(Bf, 12, H, W)`` NumPy, the six displacements and then the six rewritten
+      about their opposite face (``1 - d``, computed in the texture's dtype as
+      :func:`_render_back_faces` does);
+    - ``mask``: ``(Bf, 6, H, W)`` bool NumPy; ``mask_no_offsets`` the same for the methods
+      that keep only the rim vertices within half a texel (see :func:`render_object`);
+    - ``offset``: ``(Bf, 6, 2, H, W)`` NumPy or None;
+    - ``color``: ``(Bf, 6, C, H, W)`` tensor; ``quality``: ``(Bq, 6, 1, H, W)``
+      :func:`face_sampling` in the colour's dtype;
+    - ``frames``: the faces' ``origin, u_axis, v_axis, height`` ``(Bo, 6, 3)`` NumPy in the
+      colour's dtype (the per-group path casts the frames to it before rewriting them).
+    """
+    def compute() -> dict:
+        color, disp, _, mask = obj.stacked()
+        offset = obj.stacked_offsets()
+        mask_no_offsets = mask
+        if offset is not None:
+            mask_no_offsets = mask & (offset.abs() <= 0.5).all(dim=2, keepdim=True)
+        disp = disp.detach()
+        return {
+            "disp": torch.cat([disp[:, :, 0], 1 - disp[:, :, 0]], dim=1).numpy(),
+            "mask": mask[:, :, 0].contiguous().numpy(),
+            "mask_no_offsets": mask_no_offsets[:, :, 0].contiguous().numpy(),
+            "offset": None if offset is None else offset.detach().contiguous().numpy(),
+            "color": color.detach().contiguous(),
+            "quality": _cached(obj, "sampling", lambda: face_sampling(obj)).to(color.dtype),
+            "frames": tuple(x.detach().to(color.dtype).numpy() for x in _frame_tensors(obj)),
+        }
+
+    colors = [face.color for face in obj.faces]
+    return _cached(obj, "fused", compute, extra=colors)
+
+
+def _item_index(index: torch.Tensor, batch: int) -> torch.Tensor:
+    """``index`` into a per-object tensor of batch ``batch`` (0 where it broadcasts)."""
+    return index if batch > 1 else torch.zeros_like(index)
+
+
+def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
+                  cam_index: torch.Tensor, face_index: torch.Tensor, beyond: torch.Tensor,
+                  batch: int) -> RenderResult:
+    """:func:`render_object`'s faces drawn in ONE compiled kernel call and composited by
+    :mod:`reliefops.engines.object_cpu`: the result of the per-group path to the bit.
+
+    One item per (camera, face) pair (``cam_index``, ``face_index``, ``(N,)``, sorted by
+    camera): a face the camera is behind is drawn rewritten about its opposite face with the
+    back faces culled, one seen from beyond its opposite plane (``beyond``) in its own frame
+    with the front faces culled, both in the same batch (the kernel culls per item).  The
+    composite fetches each drawn pixel's colour once, from its winning face, and the
+    sampling quality only where two or more faces are candidates (``grid_sample`` at those
+    points gives the values the full-view fetch gives there).
+
+    Args:
+        obj, cam, method, face_select: as :func:`render_object`.
+        cam_index, face_index: ``(N,)`` int64 the items.
+        beyond: ``(N,)`` bool, the camera beyond the face's opposite plane.
+        batch: the number of cameras ``B``.
+
+    Returns:
+        :class:`RenderResult` ``color (B, C, h, w)``, ``depth``/``mask``/``face``
+        ``(B, 1, h, w)``, ``coords (B, 2, h, w)``.
+    """
+    data = _fused_face_data(obj)
+    color = data["color"]
+    dtype = color.dtype
+    items = cam_index.numel()
+    height, width = obj.face_size
+    cam_np, face_np = cam_index.numpy(), face_index.numpy()
+    own = beyond.numpy()
+    tex_b = _item_index(cam_index, color.shape[0]).numpy()
+    # The displacement as drawn: the face's own (beyond) or rewritten about its opposite face.
+    disp = data["disp"][tex_b, face_np + 6 * (~own)]
+    mask = data["mask" if method == "mesh" else "mask_no_offsets"][tex_b, face_np]
+    offset = None
+    if data["offset"] is not None and method == "mesh":
+        off_b = tex_b if data["offset"].shape[0] > 1 else np.zeros_like(tex_b)
+        offset = data["offset"][off_b, face_np]
+    origin, u_axis, v_axis, height_axis = data["frames"]
+    fr_b = tex_b if origin.shape[0] > 1 else np.zeros_like(tex_b)
+    origin, u_axis, v_axis, height_axis = (x[fr_b, face_np] for x in
+                                           (origin, u_axis, v_axis, height_axis))
+    # origin' = origin + height, height' = -height (in the colour's dtype, as the per-group
+    # path rewrites its frames) where the face is drawn about its opposite face
+    flip = ~own[:, None]
+    origin = np.where(flip, origin + height_axis, origin)
+    height_axis = np.where(flip, -height_axis, height_axis)
+    cams = cam.expand(batch)
+    K, R, t = (x.detach()[cam_index].numpy().astype(np.float64)
+               for x in (cams.K, cams.R, cams.t))
+    # cull "back" (+1) for the rewritten faces, "front" (-1) for those seen from beyond
+    cull = np.where(own, -1.0, 1.0)
+    view = relief_projection(*(x.astype(np.float64) for x in (origin, u_axis, v_axis,
+                                                               height_axis)),
+                             K, R, t, (height, width), 1, cull, batch=items)
+    out_dtype = np.float64 if dtype == torch.float64 else np.float32
+    threads = torch.get_num_threads()
+    if method == "mesh":
+        out, grid, drawn = mesh_cpu.render_mesh(disp, mask, view.coeffs, view.front,
+                                                cam.size, view.near, out_dtype,
+                                                threads=threads, offset=offset)
+    else:
+        depth_coeffs = np.concatenate([view.depth_rate, view.height[:, None]], 1)
+        out, grid, drawn = splat_cpu.render_splat(disp, mask, view.coeffs, depth_coeffs,
+                                                  view.in_front, cam.size, view.near,
+                                                  out_dtype, threads=threads)
+    starts = np.zeros(batch + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cam_np, minlength=batch), out=starts[1:])
+    sampling = face_select == "sampling"
+    tolerance = np.array([_largest_texel(obj).max() if sampling else 0.0], dtype=out_dtype)
+    winner, pair_pixel, pair_item = object_cpu.nearest_items(out, drawn, starts, tolerance,
+                                                             sampling)
+    if pair_pixel.size:
+        # The candidates' sampling quality, fetched as sample_texels fetches it at the
+        # source texel the render reports: grid = coords * (2 / W, 2 / H) - 1, border.
+        quality = data["quality"]
+        q_b = _item_index(cam_index, quality.shape[0])
+        pair_coords = out.reshape(items, 4, -1)[pair_item, :2,
+                                                pair_pixel % (out.shape[2] * out.shape[3])]
+        scale = torch.tensor([2.0 / width, 2.0 / height], dtype=dtype)
+        points = (torch.from_numpy(pair_coords) * scale - 1.0).numpy()
+        packed, slot = object_cpu.pack_by_item(pair_item, points, items, 0.0)
+        fetched = torch.nn.functional.grid_sample(
+            quality[q_b, face_index], torch.from_numpy(packed), mode="bilinear",
+            padding_mode="border", align_corners=False)
+        priority = fetched.numpy()[pair_item, 0, 0, slot]
+        object_cpu.prefer_sampled(winner, pair_pixel, pair_item, priority)
+    h, w = cam.size
+    depth = np.empty((batch, 1, h, w), dtype=out_dtype)
+    coords = np.empty((batch, 2, h, w), dtype=out_dtype)
+    covered = np.empty((batch, 1, h, w), dtype=np.bool_)
+    face = np.empty((batch, 1, h, w), dtype=np.int64)
+    fetch_pixel, fetch_item, fetch_grid = object_cpu.write_winners(
+        out, grid, winner, face_np.astype(np.int64), depth, coords, covered, face)
+    # Each drawn pixel's colour from its winning face: grid_sample (zeros padding) at the
+    # winner's kernel grid, the per-group path's fetch at that pixel.
+    packed, slot = object_cpu.pack_by_item(fetch_item, fetch_grid, items, -3.0)
+    fetched = torch.nn.functional.grid_sample(
+        color[_item_index(cam_index, color.shape[0]), face_index], torch.from_numpy(packed),
+        mode="bilinear", padding_mode="zeros", align_corners=False)
+    image = np.zeros((batch, color.shape[2], h, w), dtype=out_dtype)
+    object_cpu.scatter_rows(fetched.numpy(), fetch_item, slot, fetch_pixel, image)
+    return RenderResult(color=torch.from_numpy(image), depth=torch.from_numpy(depth),
+                        mask=torch.from_numpy(covered), coords=torch.from_numpy(coords),
+                        face=torch.from_numpy(face))

@@ -1,0 +1,211 @@
+"""Compiled CPU kernels of :func:`reliefops.objects.render_object`'s compositing (numba).
+
+The object's faces are drawn by the mesh or splat kernel as one batch of views (one item per
+camera and face it needs, the items of a camera contiguous); these kernels then composite the
+items of every camera in a few passes over the pixels, where the torch composite
+(:func:`reliefops.ops.depth.zmin_stack`) scattered every item into a ``(B, S, ...)`` stack and
+ran a dozen whole-stack passes, and fetched every item's colour and sampling quality at every
+pixel of the view:
+
+1. :func:`nearest_items`: per pixel, the first nearest drawn item (z-min, the lower item
+   wins ties) and, for the sampling-aware choice, the candidates within the tolerance of it
+   at the pixels where there are two or more (elsewhere the nearest item wins whatever its
+   quality);
+2. the caller fetches the candidates' sampling quality (:func:`pack_by_item` +
+   ``grid_sample``: only at those pixels, the values are ``grid_sample``'s to the bit) and
+   :func:`prefer_sampled` lets the best-sampled candidate win (the first on ties);
+3. :func:`write_winners` writes each pixel's depth, coords, mask and face from its winner and
+   lists the pixels whose colour to fetch: one fetch per drawn pixel, not one per item, and
+   :func:`scatter_rows` puts the fetched colours in place.
+
+Every decision compares the values the torch composite compares, in the same dtype and order,
+so the result is the torch composite's bit for bit (tests/test_objects_fused.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from reliefops.engines._numba import AVAILABLE
+from reliefops.engines._numba import njit as _njit
+
+__all__ = ["AVAILABLE", "nearest_items", "pack_by_item", "prefer_sampled", "scatter_rows",
+           "write_winners"]
+
+
+@_njit
+def nearest_items(out, mask, starts, tolerance, collect):
+    """The first nearest drawn item of every pixel, and the sampling candidates.
+
+    Args:
+        out: ``(N, 4, h, w)`` the items' kernel outputs (u, v, displacement, depth).
+        mask: ``(N, 1, h, w)`` bool, where each item drew.
+        starts: ``(B + 1,)`` int64: camera ``b``'s items are ``starts[b]:starts[b + 1]``.
+        tolerance: ``(1,)`` of ``out``'s dtype: a candidate's depth is at most the nearest
+            depth plus this (added in that dtype, as torch adds a Python float to a tensor).
+        collect: whether to list the candidates (the sampling-aware choice) at all.
+
+    Returns:
+        ``winner (B, h, w)`` int64, the global item index (-1 where nothing drew), and the
+        candidates at pixels with two or more: ``pair_pixel (P,)`` (flat ``(b, r, c)``
+        index) and ``pair_item (P,)``, grouped by pixel in item order.
+    """
+    batch = starts.shape[0] - 1
+    height, width = out.shape[2], out.shape[3]
+    winner = np.full((batch, height, width), -1, dtype=np.int64)
+    limit_of = np.empty((batch, height, width), dtype=out.dtype)
+    count = 0
+    for b in range(batch):
+        for r in range(height):
+            for c in range(width):
+                best = -1
+                nearest = np.inf
+                for n in range(starts[b], starts[b + 1]):
+                    if mask[n, 0, r, c] and (best < 0 or out[n, 3, r, c] < nearest):
+                        best = n
+                        nearest = out[n, 3, r, c]
+                winner[b, r, c] = best
+                if not collect or best < 0:
+                    continue
+                limit = out[best, 3, r, c] + tolerance[0]
+                limit_of[b, r, c] = limit
+                candidates = 0
+                for n in range(starts[b], starts[b + 1]):
+                    if mask[n, 0, r, c] and out[n, 3, r, c] <= limit:
+                        candidates += 1
+                if candidates >= 2:
+                    count += candidates
+    pair_pixel = np.empty(count, dtype=np.int64)
+    pair_item = np.empty(count, dtype=np.int64)
+    if count == 0:
+        return winner, pair_pixel, pair_item
+    k = 0
+    for b in range(batch):
+        for r in range(height):
+            for c in range(width):
+                if winner[b, r, c] < 0:
+                    continue
+                limit = limit_of[b, r, c]
+                first = k
+                for n in range(starts[b], starts[b + 1]):
+                    if mask[n, 0, r, c] and out[n, 3, r, c] <= limit:
+                        pair_pixel[k] = (b * height + r) * width + c
+                        pair_item[k] = n
+                        k += 1
+                if k - first < 2:
+                    k = first  # a single candidate: the nearest item wins
+    return winner, pair_pixel, pair_item
+
+
+@_njit
+def prefer_sampled(winner, pair_pixel, pair_item, priority):
+    """Let the candidate of highest ``priority`` ``(P,)`` win at each listed pixel (the
+    first in item order on ties: the torch composite's running ``>``), in place."""
+    flat = winner.reshape(-1)
+    k = 0
+    total = pair_pixel.shape[0]
+    while k < total:
+        pixel = pair_pixel[k]
+        best, best_score = pair_item[k], priority[k]
+        k += 1
+        while k < total and pair_pixel[k] == pixel:
+            if priority[k] > best_score:
+                best, best_score = pair_item[k], priority[k]
+            k += 1
+        flat[pixel] = best
+
+
+@_njit
+def write_winners(out, grid, winner, item_face, depth, coords, mask, face):
+    """The winners' depth, coords, mask and face, and the list of colour fetches.
+
+    Args:
+        out, grid: the items' kernel outputs ``(N, 4, h, w)`` and ``grid_sample`` grids
+            ``(N, h, w, 2)``.
+        winner: ``(B, h, w)`` int64 item per pixel, -1 where empty.
+        item_face: ``(N,)`` int64 the face of each item.
+        depth, coords, mask, face: the outputs ``(B, 1, h, w)``, ``(B, 2, h, w)``,
+            ``(B, 1, h, w)`` bool, ``(B, 1, h, w)`` int64; written everywhere (``+inf``,
+            NaN, False, -1 where empty).
+
+    Returns:
+        ``fetch_pixel (P,)`` flat ``(b, r, c)``, ``fetch_item (P,)`` and ``fetch_grid
+        (P, 2)``: where to fetch each drawn pixel's colour (the winner's kernel grid).
+    """
+    batch, height, width = winner.shape
+    drawn = 0
+    for b in range(batch):
+        for r in range(height):
+            for c in range(width):
+                if winner[b, r, c] >= 0:
+                    drawn += 1
+    fetch_pixel = np.empty(drawn, dtype=np.int64)
+    fetch_item = np.empty(drawn, dtype=np.int64)
+    fetch_grid = np.empty((drawn, 2), dtype=grid.dtype)
+    k = 0
+    for b in range(batch):
+        for r in range(height):
+            for c in range(width):
+                n = winner[b, r, c]
+                if n < 0:
+                    depth[b, 0, r, c] = np.inf
+                    coords[b, 0, r, c] = np.nan
+                    coords[b, 1, r, c] = np.nan
+                    mask[b, 0, r, c] = False
+                    face[b, 0, r, c] = -1
+                    continue
+                depth[b, 0, r, c] = out[n, 3, r, c]
+                coords[b, 0, r, c] = out[n, 0, r, c]
+                coords[b, 1, r, c] = out[n, 1, r, c]
+                mask[b, 0, r, c] = True
+                face[b, 0, r, c] = item_face[n]
+                fetch_pixel[k] = (b * height + r) * width + c
+                fetch_item[k] = n
+                fetch_grid[k, 0] = grid[n, r, c, 0]
+                fetch_grid[k, 1] = grid[n, r, c, 1]
+                k += 1
+    return fetch_pixel, fetch_item, fetch_grid
+
+
+@_njit
+def pack_by_item(item, points, items, fill):
+    """Lay scattered sample points out as one ``grid_sample`` grid per item.
+
+    Args:
+        item: ``(P,)`` int64 the item (image) each point samples.
+        points: ``(P, 2)`` the points' ``grid_sample`` coordinates.
+        items: ``N``, the number of images.
+        fill: the coordinate of the unused slots.
+
+    Returns:
+        ``grid (N, 1, L, 2)`` (``L`` the most points of one item, at least 1) and ``slot
+        (P,)``: point ``p`` is ``grid[item[p], 0, slot[p]]``.
+    """
+    count = np.zeros(items, dtype=np.int64)
+    for p in range(item.shape[0]):
+        count[item[p]] += 1
+    longest = max(1, count.max()) if items > 0 else 1
+    grid = np.full((items, 1, longest, 2), fill, dtype=points.dtype)
+    slot = np.empty(item.shape[0], dtype=np.int64)
+    count[:] = 0
+    for p in range(item.shape[0]):
+        n = item[p]
+        slot[p] = count[n]
+        grid[n, 0, count[n], 0] = points[p, 0]
+        grid[n, 0, count[n], 1] = points[p, 1]
+        count[n] += 1
+    return grid, slot
+
+
+@_njit
+def scatter_rows(values, item, slot, pixel, image):
+    """``image`` ``(B, C, h, w)`` at flat pixel ``pixel[p]`` gets ``values[item[p], :, 0,
+    slot[p]]`` (``values`` ``(N, C, 1, L)``: a ``grid_sample`` of :func:`pack_by_item`'s
+    grid), in place."""
+    batch, channels, height, width = image.shape
+    flat = image.reshape(batch, channels, height * width)
+    for p in range(pixel.shape[0]):
+        b = pixel[p] // (height * width)
+        q = pixel[p] - b * height * width
+        for ch in range(channels):
+            flat[b, ch, q] = values[item[p], ch, 0, slot[p]]

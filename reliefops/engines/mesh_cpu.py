@@ -652,7 +652,7 @@ def _ring_offset(offset, edge, side):
 
 @_njit
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
-                 offset):
+                 offset, touched):
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
     disp: (Bd, H, W) displacement (float32 or float64);
@@ -670,6 +670,12 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     offset: (Bo, 2, H, W) lateral vertex offsets in texels (Bo = 0: none): the vertex of
     texel (u, v) is projected at (u + offset_u, v + offset_v), its attributes unchanged; the
     border ring as :func:`reliefops.ops.prewarp.vertex_offsets`.
+    touched: (B, 4) int64, or (0, 4) for the whole view: on return each view's box of
+    pixels its cells could draw, rows ``[0]:[1]`` and columns ``[2]:[3]`` (half-open; empty
+    where nothing could be drawn); out, grid and mask are then written inside that box
+    only (outside it nothing was drawn and they keep what they held: for a caller that
+    reads the box alone, as :func:`reliefops.objects.render_object`'s composite, a view
+    that covers a third of the image is finished in a third of the time).
 
     The vertex grid (texel centres plus the quad's border ring) is projected one row at a
     time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
@@ -705,7 +711,10 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     diagonal = np.empty(wv, np.bool_)  # per cell of a row: split along A-D
     bo = offset.shape[0]
     off_u, off_v = np.zeros(wv), np.zeros(wv)  # a vertex row's offsets (ring rules applied)
+    track = touched.shape[0] > 0
     for b in range(batch):
+        min_x, max_x, min_y, max_y = np.inf, -np.inf, np.inf, -np.inf
+        crossing = False
         cb = coeffs[b]
         bb = b if bd > 1 else 0
         front_b = front[b]
@@ -770,6 +779,13 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                         x1[j] = 0.0
                         y1[j] = 0.0
                         w1[j] = 0.0
+            if track:
+                # the hull of the usable vertices holds every triangle the 2D path draws (a
+                # triangle with an unusable vertex, w = 0, is not drawn)
+                for j in range(wv):
+                    if w1[j] > 0:
+                        min_x, max_x = min(min_x, x1[j]), max(max_x, x1[j])
+                        min_y, max_y = min(min_y, y1[j]), max(max_y, y1[j])
             if row == 0:
                 continue
             # The sample box of every cell of the row, in a loop the compiler vectorises;
@@ -815,6 +831,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                         box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
                         best_w)
             if front_b != 0 and min(hz0.min(), hz1.min()) <= near:
+                crossing = True  # triangles clipped at the near plane: the whole view
                 _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
                                        near, front_b, ho, wo, poly_x, poly_y, out_u, out_v,
                                        out_d, best_w)
@@ -822,8 +839,20 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
         # the normalised sampling grid of the fetch.
         sx, sy = 2.0 / width, 2.0 / height
         span_u, span_v = float(width), float(height)
-        for r in range(ho):
-            for c in range(wo):
+        r_begin, r_end, c_begin, c_end = 0, ho, 0, wo
+        if track and not crossing:
+            r_end = c_end = 0  # no usable vertex: nothing drawn
+            if min_x <= max_x:
+                r_begin, r_last = _sample_bounds(min_y, max_y, ho)
+                c_begin, c_last = _sample_bounds(min_x, max_x, wo)
+                r_end, c_end = max(r_last + 1, r_begin), max(c_last + 1, c_begin)
+            if r_end <= r_begin or c_end <= c_begin:
+                r_begin = r_end = c_begin = c_end = 0
+        if track:
+            touched[b, 0], touched[b, 1] = r_begin, r_end
+            touched[b, 2], touched[b, 3] = c_begin, c_end
+        for r in range(r_begin, r_end):
+            for c in range(c_begin, c_end):
                 wz = best_w[r, c]
                 mask[b, 0, r, c] = wz > 0
                 if wz > 0:
@@ -849,7 +878,9 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
                 front: np.ndarray, size: tuple[int, int], near: float, dtype=np.float64,
-                threads: int = 1, fetch=None, offset: np.ndarray | None = None):
+                threads: int = 1, fetch=None, offset: np.ndarray | None = None,
+                outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                touched: np.ndarray | None = None):
     """Run the fused mesh kernel (and, given ``fetch``, the fetch of each chunk's views).
 
     Returns ``(out, grid, mask)``: ``out`` is ``(B, 4, ho, wo)`` of ``dtype`` with source ``u``,
@@ -869,7 +900,10 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     last pass, empty pixels included.  With ``threads > 1`` a batch is split into contiguous
     chunks rendered concurrently (the kernel releases the GIL; each chunk writes its own
     slice of the outputs).  ``offset``: None or ``(B, 2, H, W)`` lateral vertex offsets
-    (texels; see the kernel).
+    (texels; see the kernel).  ``outputs``: optional ``(out, grid, mask)`` arrays of those
+    shapes and ``dtype`` to write into (see :func:`run_views`).  ``touched``: optional
+    ``(B, 4)`` int64 array that receives each view's box of drawn pixels, the outputs then
+    written inside it only (see the kernel).
     """
     if valid_tex is None:
         valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
@@ -882,13 +916,15 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
     front = np.ascontiguousarray(front, dtype=np.float64)
     ho, wo = size
+    boxes = np.zeros((0, 4), dtype=np.int64) if touched is None else touched
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
         _render_mesh(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
                      front[b0:b1], ho, wo, float(near), out_part, grid_part, mask_part,
-                     chunk(offset, b0, b1))
+                     chunk(offset, b0, b1), boxes[b0:b1] if boxes.shape[0] else boxes)
 
-    return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=True)
+    return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=True,
+                     outputs=outputs)
 
 
 def chunk(array: np.ndarray, b0: int, b1: int) -> np.ndarray:
@@ -898,19 +934,26 @@ def chunk(array: np.ndarray, b0: int, b1: int) -> np.ndarray:
 
 
 def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetch,
-              zero_depth: bool):
+              zero_depth: bool, outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
     """Allocate the outputs of a per-view kernel and run ``draw(b0, b1, out, grid, mask)``
     on contiguous chunks of views, concurrently with ``threads > 1`` (the kernels release the
     GIL; each chunk writes its own slices).  ``out`` is ``(B, 4, ho, wo)`` (u, v,
     displacement, depth; the depth slot zero-filled with ``zero_depth``), ``grid``
-    ``(B, ho, wo, 2)``, ``mask`` ``(B, 1, ho, wo)``; see :func:`render_mesh` for ``fetch``."""
+    ``(B, ho, wo, 2)``, ``mask`` ``(B, 1, ho, wo)``; see :func:`render_mesh` for ``fetch``.
+    ``outputs``: ``(out, grid, mask)`` of those shapes to write into instead (no fetch): a
+    caller that consumes them before its next call keeps them between calls, so it pays
+    no first-touch page faults (:func:`reliefops.objects.render_object`)."""
     ho, wo = size
-    out = np.empty((batch, 4, ho, wo), dtype=dtype)
+    if outputs is not None:
+        out, grid, mask = outputs
+    else:
+        out = np.empty((batch, 4, ho, wo), dtype=dtype)
+        # With a fetch the grid is scratch, one view at a time (see render_mesh); else
+        # returned.
+        grid = None if fetch is not None else np.empty((batch, ho, wo, 2), dtype=dtype)
+        mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
     if zero_depth:
         out[:, 3] = 0.0
-    # With a fetch the grid is scratch, one view at a time (see render_mesh); else returned.
-    grid = None if fetch is not None else np.empty((batch, ho, wo, 2), dtype=dtype)
-    mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
 
     def run(b0: int, b1: int) -> None:
         if fetch is None:

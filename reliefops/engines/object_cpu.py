@@ -24,22 +24,56 @@ so the result is the torch composite's bit for bit (tests/test_objects_fused.py)
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import njit as _njit
 
 __all__ = ["AVAILABLE", "nearest_items", "pack_by_item", "prefer_sampled", "scatter_rows",
-           "write_winners"]
+           "scratch_views", "write_winners"]
+
+# The items' views are scratch (consumed by the composite before the call returns): kept
+# between calls up to this size, since fresh pages cost first-touch page faults on every call
+# (measured: 4 items of a 256x256 view drew in 2.3 ms with fresh arrays on an idle machine,
+# and up to 3x that with another process faulting pages); larger batches allocate per call.
+_SCRATCH_KEEP_BYTES = 48 << 20
+_SCRATCH = threading.local()
+
+
+def scratch_views(items: int, size: tuple[int, int], dtype) -> tuple[np.ndarray, ...]:
+    """``(out (N, 4, h, w), grid (N, h, w, 2), mask (N, 1, h, w))`` arrays of ``dtype`` for a
+    kernel's ``outputs``, reused between calls of this thread (see ``_SCRATCH_KEEP_BYTES``);
+    their content is undefined."""
+    h, w = size
+    dtype = np.dtype(dtype)
+    per_item = h * w * (6 * dtype.itemsize + 1)
+    if items * per_item > _SCRATCH_KEEP_BYTES:
+        return (np.empty((items, 4, h, w), dtype), np.empty((items, h, w, 2), dtype),
+                np.empty((items, 1, h, w), np.bool_))
+    kept = getattr(_SCRATCH, "views", {})
+    _SCRATCH.views = kept
+    key = (h, w, dtype.str)
+    buffers = kept.get(key)
+    if buffers is None or buffers[0].shape[0] < items:
+        kept.clear()  # one view size at a time: a caller alternating sizes pays, not grows
+        buffers = (np.empty((items, 4, h, w), dtype), np.empty((items, h, w, 2), dtype),
+                   np.empty((items, 1, h, w), np.bool_))
+        kept[key] = buffers
+    return tuple(b[:items] for b in buffers)
 
 
 @_njit
-def nearest_items(out, mask, starts, tolerance, collect):
+def nearest_items(out, mask, boxes, starts, tolerance, collect):
     """The first nearest drawn item of every pixel, and the sampling candidates.
 
     Args:
         out: ``(N, 4, h, w)`` the items' kernel outputs (u, v, displacement, depth).
         mask: ``(N, 1, h, w)`` bool, where each item drew.
+        boxes: ``(N, 4)`` int64 each item's box of pixels, rows ``[0]:[1]``, columns
+            ``[2]:[3]`` (the kernel's ``touched``): nothing is drawn outside it, and ``out``
+            and ``mask`` are not read there.
         starts: ``(B + 1,)`` int64: camera ``b``'s items are ``starts[b]:starts[b + 1]``.
         tolerance: ``(1,)`` of ``out``'s dtype: a candidate's depth is at most the nearest
             depth plus this (added in that dtype, as torch adds a Python float to a tensor).
@@ -53,47 +87,52 @@ def nearest_items(out, mask, starts, tolerance, collect):
     batch = starts.shape[0] - 1
     height, width = out.shape[2], out.shape[3]
     winner = np.full((batch, height, width), -1, dtype=np.int64)
-    limit_of = np.empty((batch, height, width), dtype=out.dtype)
-    count = 0
+    candidates = np.zeros((batch, height, width) if collect else (0, 0, 0), dtype=np.int64)
+    nearest = np.empty((height, width), dtype=out.dtype)
+    total = 0
     for b in range(batch):
+        best = winner[b]
+        nearest[:] = np.inf
+        # item by item over its own box: contiguous rows, and in item order a strict < keeps
+        # the first minimum (the lower item wins ties)
+        for n in range(starts[b], starts[b + 1]):
+            for r in range(boxes[n, 0], boxes[n, 1]):
+                for c in range(boxes[n, 2], boxes[n, 3]):
+                    if mask[n, 0, r, c] and (best[r, c] < 0 or out[n, 3, r, c] < nearest[r, c]):
+                        best[r, c] = n
+                        nearest[r, c] = out[n, 3, r, c]
+        if not collect:
+            continue
+        count = candidates[b]
         for r in range(height):
             for c in range(width):
-                best = -1
-                nearest = np.inf
-                for n in range(starts[b], starts[b + 1]):
-                    if mask[n, 0, r, c] and (best < 0 or out[n, 3, r, c] < nearest):
-                        best = n
-                        nearest = out[n, 3, r, c]
-                winner[b, r, c] = best
-                if not collect or best < 0:
-                    continue
-                limit = out[best, 3, r, c] + tolerance[0]
-                limit_of[b, r, c] = limit
-                candidates = 0
-                for n in range(starts[b], starts[b + 1]):
-                    if mask[n, 0, r, c] and out[n, 3, r, c] <= limit:
-                        candidates += 1
-                if candidates >= 2:
-                    count += candidates
-    pair_pixel = np.empty(count, dtype=np.int64)
-    pair_item = np.empty(count, dtype=np.int64)
-    if count == 0:
-        return winner, pair_pixel, pair_item
+                if best[r, c] >= 0:
+                    nearest[r, c] = nearest[r, c] + tolerance[0]  # the limit, in out's dtype
+        for n in range(starts[b], starts[b + 1]):
+            for r in range(boxes[n, 0], boxes[n, 1]):
+                for c in range(boxes[n, 2], boxes[n, 3]):
+                    if mask[n, 0, r, c] and out[n, 3, r, c] <= nearest[r, c]:
+                        count[r, c] += 1
+        for r in range(height):
+            for c in range(width):
+                if count[r, c] >= 2:
+                    total += count[r, c]
+    pair_pixel = np.empty(total, dtype=np.int64)
+    pair_item = np.empty(total, dtype=np.int64)
     k = 0
     for b in range(batch):
         for r in range(height):
             for c in range(width):
-                if winner[b, r, c] < 0:
+                if not collect or candidates[b, r, c] < 2:
                     continue
-                limit = limit_of[b, r, c]
-                first = k
+                # a single candidate is the nearest item, which wins whatever its quality
+                limit = out[winner[b, r, c], 3, r, c] + tolerance[0]
                 for n in range(starts[b], starts[b + 1]):
-                    if mask[n, 0, r, c] and out[n, 3, r, c] <= limit:
+                    if boxes[n, 0] <= r < boxes[n, 1] and boxes[n, 2] <= c < boxes[n, 3] \
+                            and mask[n, 0, r, c] and out[n, 3, r, c] <= limit:
                         pair_pixel[k] = (b * height + r) * width + c
                         pair_item[k] = n
                         k += 1
-                if k - first < 2:
-                    k = first  # a single candidate: the nearest item wins
     return winner, pair_pixel, pair_item
 
 

@@ -877,13 +877,15 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
 
 def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
                  depth_coeffs: np.ndarray, in_front: np.ndarray, size: tuple[int, int],
-                 near: float, dtype=np.float64, threads: int = 1, fetch=None):
+                 near: float, dtype=np.float64, threads: int = 1, fetch=None,
+                 outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
     """Run the splat kernel on every view; the same outputs as
     :func:`reliefops.engines.mesh_cpu.render_mesh` (``(out, grid, mask)``, ``fetch``
     likewise), with ``in_front`` ``(B,)`` bool in place of the mesh's facing and
     ``depth_coeffs`` ``(B, 4)``: ``q0, q1, q2, h`` with ``q . (x, y, 1)`` the rate at which
     pixel ``(x, y)``'s ray (at unit camera depth) changes height (in units of ``height``) and
-    ``h`` the camera's height, so that depth is ``(d - h) / (q . (x, y, 1))``."""
+    ``h`` the camera's height, so that depth is ``(d - h) / (q . (x, y, 1))``; ``outputs``
+    as :func:`reliefops.engines.mesh_cpu.run_views`'s."""
     height, width = disp.shape[1:]
     us, vs, us_pad, vs_pad = _vertex_coordinates(height, width)
     disp = np.ascontiguousarray(disp)
@@ -905,4 +907,5 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
         finally:
             _POOL.give(scratch)
 
-    return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=False)
+    return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=False,
+                     outputs=outputs)

@@ -674,21 +674,29 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
                              K, R, t, (height, width), 1, cull, batch=items)
     out_dtype = np.float64 if dtype == torch.float64 else np.float32
     threads = torch.get_num_threads()
+    scratch = object_cpu.scratch_views(items, cam.size, out_dtype)
+    # each item's box of drawn pixels: outside it the scratch views are neither written by
+    # the kernel nor read by the composite
+    boxes = np.zeros((items, 4), dtype=np.int64)
     if method == "mesh":
         out, grid, drawn = mesh_cpu.render_mesh(disp, mask, view.coeffs, view.front,
                                                 cam.size, view.near, out_dtype,
-                                                threads=threads, offset=offset)
+                                                threads=threads, offset=offset,
+                                                outputs=scratch, touched=boxes)
     else:
+        boxes[:] = (0, cam.size[0], 0, cam.size[1])
         depth_coeffs = np.concatenate([view.depth_rate, view.height[:, None]], 1)
         out, grid, drawn = splat_cpu.render_splat(disp, mask, view.coeffs, depth_coeffs,
                                                   view.in_front, cam.size, view.near,
-                                                  out_dtype, threads=threads)
+                                                  out_dtype, threads=threads,
+                                                  outputs=scratch)
     starts = np.zeros(batch + 1, dtype=np.int64)
     np.cumsum(np.bincount(cam_np, minlength=batch), out=starts[1:])
     sampling = face_select == "sampling"
-    tolerance = np.array([_largest_texel(obj).max() if sampling else 0.0], dtype=out_dtype)
-    winner, pair_pixel, pair_item = object_cpu.nearest_items(out, drawn, starts, tolerance,
-                                                             sampling)
+    tolerance = np.array([float(_largest_texel(obj).max()) if sampling else 0.0],
+                         dtype=out_dtype)
+    winner, pair_pixel, pair_item = object_cpu.nearest_items(out, drawn, boxes, starts,
+                                                             tolerance, sampling)
     if pair_pixel.size:
         # The candidates' sampling quality, fetched as sample_texels fetches it at the
         # source texel the render reports: grid = coords * (2 / W, 2 / H) - 1, border.

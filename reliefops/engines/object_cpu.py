@@ -31,8 +31,8 @@ import numpy as np
 from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import njit as _njit
 
-__all__ = ["AVAILABLE", "nearest_items", "pack_by_item", "prefer_sampled", "scatter_rows",
-           "scratch_views", "write_winners"]
+__all__ = ["AVAILABLE", "candidate_points", "nearest_items", "pack_by_item", "prefer_sampled",
+           "scatter_rows", "scratch_views", "write_winners"]
 
 # The items' views are scratch (consumed by the composite before the call returns): kept
 # between calls up to this size, since fresh pages cost first-touch page faults on every call
@@ -137,19 +137,39 @@ def nearest_items(out, mask, boxes, starts, tolerance, collect):
 
 
 @_njit
-def prefer_sampled(winner, pair_pixel, pair_item, priority):
-    """Let the candidate of highest ``priority`` ``(P,)`` win at each listed pixel (the
-    first in item order on ties: the torch composite's running ``>``), in place."""
+def candidate_points(out, pair_pixel, pair_item, scale, shift):
+    """``(P, 2)`` the ``grid_sample`` coordinates of each candidate's source texel, as
+    :func:`reliefops.ops.fetch.sample_texels` makes them from the render's coords:
+    ``u * scale[0] - shift[0]``, ``v * scale[1] - shift[0]`` in ``out``'s dtype (``scale``
+    ``(2,)`` = ``(2 / W, 2 / H)`` and ``shift`` ``(1,)`` = 1 of that dtype), so the fetch
+    gives the values the full-view fetch gives at those pixels."""
+    pixels = out.shape[2] * out.shape[3]
+    points = np.empty((pair_pixel.shape[0], 2), dtype=out.dtype)
+    for p in range(pair_pixel.shape[0]):
+        q = pair_pixel[p] % pixels
+        r, c = q // out.shape[3], q % out.shape[3]
+        points[p, 0] = out[pair_item[p], 0, r, c] * scale[0] - shift[0]
+        points[p, 1] = out[pair_item[p], 1, r, c] * scale[1] - shift[0]
+    return points
+
+
+@_njit
+def prefer_sampled(winner, pair_pixel, pair_item, quality, image, slot):
+    """Let the candidate of highest sampling quality win at each listed pixel (the first in
+    item order on ties: the torch composite's running ``>``), in place.  Candidate ``p``'s
+    quality is ``quality[image[p], 0, 0, slot[p]]`` (a ``grid_sample`` of
+    :func:`pack_by_item`'s grid)."""
     flat = winner.reshape(-1)
     k = 0
     total = pair_pixel.shape[0]
     while k < total:
         pixel = pair_pixel[k]
-        best, best_score = pair_item[k], priority[k]
+        best, best_score = pair_item[k], quality[image[k], 0, 0, slot[k]]
         k += 1
         while k < total and pair_pixel[k] == pixel:
-            if priority[k] > best_score:
-                best, best_score = pair_item[k], priority[k]
+            score = quality[image[k], 0, 0, slot[k]]
+            if score > best_score:
+                best, best_score = pair_item[k], score
             k += 1
         flat[pixel] = best
 
@@ -208,16 +228,19 @@ def write_winners(out, grid, winner, item_face, depth, coords, mask, face):
 
 @_njit
 def pack_by_item(item, points, items, fill):
-    """Lay scattered sample points out as one ``grid_sample`` grid per item.
+    """Lay scattered sample points out as one ``grid_sample`` grid per image.
+
+    ``grid_sample`` computes every output sample from its own grid point alone, so a point
+    fetched here gives the value it gives in any other layout, such as the full view's.
 
     Args:
-        item: ``(P,)`` int64 the item (image) each point samples.
+        item: ``(P,)`` int64 the image each point samples.
         points: ``(P, 2)`` the points' ``grid_sample`` coordinates.
         items: ``N``, the number of images.
         fill: the coordinate of the unused slots.
 
     Returns:
-        ``grid (N, 1, L, 2)`` (``L`` the most points of one item, at least 1) and ``slot
+        ``grid (N, 1, L, 2)`` (``L`` the most points of one image, at least 1) and ``slot
         (P,)``: point ``p`` is ``grid[item[p], 0, slot[p]]``.
     """
     count = np.zeros(items, dtype=np.int64)

@@ -588,7 +588,8 @@ def _fused_face_data(obj: ReliefObject) -> dict:
     - ``color``: ``(Bf, 6, C, H, W)`` tensor; ``quality``: ``(Bq, 6, 1, H, W)``
       :func:`face_sampling` in the colour's dtype;
     - ``frames``: the faces' ``origin, u_axis, v_axis, height`` ``(Bo, 6, 3)`` NumPy in the
-      colour's dtype (the per-group path casts the frames to it before rewriting them).
+      colour's dtype (the per-group path casts the frames to it before rewriting them);
+    - ``tolerance``: the sampling-aware choice's tolerance, the box's largest texel.
     """
     def compute() -> dict:
         color, disp, _, mask = obj.stacked()
@@ -603,8 +604,10 @@ def _fused_face_data(obj: ReliefObject) -> dict:
             "mask_no_offsets": mask_no_offsets[:, :, 0].contiguous().numpy(),
             "offset": None if offset is None else offset.detach().contiguous().numpy(),
             "color": color.detach().contiguous(),
-            "quality": _cached(obj, "sampling", lambda: face_sampling(obj)).to(color.dtype),
+            "quality": _cached(obj, "sampling", lambda: face_sampling(obj)).to(
+                color.dtype).contiguous(),
             "frames": tuple(x.detach().to(color.dtype).numpy() for x in _frame_tensors(obj)),
+            "tolerance": float(_largest_texel(obj).max()),
         }
 
     colors = [face.color for face in obj.faces]
@@ -614,6 +617,20 @@ def _fused_face_data(obj: ReliefObject) -> dict:
 def _item_index(index: torch.Tensor, batch: int) -> torch.Tensor:
     """``index`` into a per-object tensor of batch ``batch`` (0 where it broadcasts)."""
     return index if batch > 1 else torch.zeros_like(index)
+
+
+def _face_images(stacked: torch.Tensor, object_index: np.ndarray, face: np.ndarray
+                 ) -> tuple[torch.Tensor, np.ndarray]:
+    """The face images ``(M, C, H, W)`` the items read and each item's row in them:
+    ``stacked`` ``(Bs, 6, C, H, W)`` seen as ``Bs * 6`` images (no copy) when the object has
+    one batch item, else only the images some item reads (a batch of objects need not copy
+    all of its faces).  ``object_index``, ``face``: ``(N,)`` the items' object and face."""
+    rows = (object_index if stacked.shape[0] > 1 else np.zeros_like(object_index)) * 6 + face
+    images = stacked.reshape(-1, *stacked.shape[2:])
+    if stacked.shape[0] == 1:
+        return images, rows
+    used, rows = np.unique(rows, return_inverse=True)
+    return images[torch.from_numpy(used)], rows.reshape(-1)
 
 
 def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
@@ -693,25 +710,23 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
     starts = np.zeros(batch + 1, dtype=np.int64)
     np.cumsum(np.bincount(cam_np, minlength=batch), out=starts[1:])
     sampling = face_select == "sampling"
-    tolerance = np.array([float(_largest_texel(obj).max()) if sampling else 0.0],
-                         dtype=out_dtype)
+    tolerance = np.array([data["tolerance"] if sampling else 0.0], dtype=out_dtype)
     winner, pair_pixel, pair_item = object_cpu.nearest_items(out, drawn, boxes, starts,
                                                              tolerance, sampling)
     if pair_pixel.size:
         # The candidates' sampling quality, fetched as sample_texels fetches it at the
-        # source texel the render reports: grid = coords * (2 / W, 2 / H) - 1, border.
-        quality = data["quality"]
-        q_b = _item_index(cam_index, quality.shape[0])
-        pair_coords = out.reshape(items, 4, -1)[pair_item, :2,
-                                                pair_pixel % (out.shape[2] * out.shape[3])]
-        scale = torch.tensor([2.0 / width, 2.0 / height], dtype=dtype)
-        points = (torch.from_numpy(pair_coords) * scale - 1.0).numpy()
-        packed, slot = object_cpu.pack_by_item(pair_item, points, items, 0.0)
-        fetched = torch.nn.functional.grid_sample(
-            quality[q_b, face_index], torch.from_numpy(packed), mode="bilinear",
-            padding_mode="border", align_corners=False)
-        priority = fetched.numpy()[pair_item, 0, 0, slot]
-        object_cpu.prefer_sampled(winner, pair_pixel, pair_item, priority)
+        # source texel the render reports (grid = coords * (2 / W, 2 / H) - 1, border).
+        images, rows = _face_images(data["quality"], cam_np, face_np)
+        points = object_cpu.candidate_points(out, pair_pixel, pair_item,
+                                             np.array([2.0 / width, 2.0 / height], out_dtype),
+                                             np.ones(1, out_dtype))
+        pair_rows = rows[pair_item]
+        packed, slot = object_cpu.pack_by_item(pair_rows, points, images.shape[0], 0.0)
+        quality = torch.nn.functional.grid_sample(
+            images, torch.from_numpy(packed), mode="bilinear", padding_mode="border",
+            align_corners=False)
+        object_cpu.prefer_sampled(winner, pair_pixel, pair_item, quality.numpy(), pair_rows,
+                                  slot)
     h, w = cam.size
     depth = np.empty((batch, 1, h, w), dtype=out_dtype)
     coords = np.empty((batch, 2, h, w), dtype=out_dtype)
@@ -721,12 +736,14 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
         out, grid, winner, face_np.astype(np.int64), depth, coords, covered, face)
     # Each drawn pixel's colour from its winning face: grid_sample (zeros padding) at the
     # winner's kernel grid, the per-group path's fetch at that pixel.
-    packed, slot = object_cpu.pack_by_item(fetch_item, fetch_grid, items, -3.0)
-    fetched = torch.nn.functional.grid_sample(
-        color[_item_index(cam_index, color.shape[0]), face_index], torch.from_numpy(packed),
-        mode="bilinear", padding_mode="zeros", align_corners=False)
+    images, rows = _face_images(color, cam_np, face_np)
+    fetch_rows = rows[fetch_item]
+    packed, slot = object_cpu.pack_by_item(fetch_rows, fetch_grid, images.shape[0], -3.0)
+    fetched = torch.nn.functional.grid_sample(images, torch.from_numpy(packed),
+                                              mode="bilinear", padding_mode="zeros",
+                                              align_corners=False)
     image = np.zeros((batch, color.shape[2], h, w), dtype=out_dtype)
-    object_cpu.scatter_rows(fetched.numpy(), fetch_item, slot, fetch_pixel, image)
+    object_cpu.scatter_rows(fetched.numpy(), fetch_rows, slot, fetch_pixel, image)
     return RenderResult(color=torch.from_numpy(image), depth=torch.from_numpy(depth),
                         mask=torch.from_numpy(covered), coords=torch.from_numpy(coords),
                         face=torch.from_numpy(face))

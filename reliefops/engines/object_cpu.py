@@ -240,8 +240,9 @@ def pack_by_item(item, points, items, fill):
         fill: the coordinate of the unused slots.
 
     Returns:
-        ``grid (N, 1, L, 2)`` (``L`` the most points of one image, at least 1) and ``slot
-        (P,)``: point ``p`` is ``grid[item[p], 0, slot[p]]``.
+        ``grid (N, 1, L, 2)`` (``L`` the most points of one image, at least 1), ``slot
+        (P,)`` (point ``p`` is ``grid[item[p], 0, slot[p]]``) and ``count (N,)`` the points
+        of each image (its row's slots beyond are ``fill``).
     """
     count = np.zeros(items, dtype=np.int64)
     for p in range(item.shape[0]):
@@ -256,7 +257,7 @@ def pack_by_item(item, points, items, fill):
         grid[n, 0, count[n], 0] = points[p, 0]
         grid[n, 0, count[n], 1] = points[p, 1]
         count[n] += 1
-    return grid, slot
+    return grid, slot, count
 
 
 @_njit

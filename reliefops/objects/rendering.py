@@ -633,6 +633,34 @@ def _face_images(stacked: torch.Tensor, object_index: np.ndarray, face: np.ndarr
     return images[torch.from_numpy(used)], rows.reshape(-1)
 
 
+# Up to this many face images, :func:`_sample_packed` samples each in a call of its own.
+_SAMPLE_CALLS_MAX = 6
+
+
+def _sample_packed(images: torch.Tensor, packed: np.ndarray, count: np.ndarray,
+                   padding: str) -> torch.Tensor:
+    """``grid_sample`` (bilinear, ``align_corners=False``) of ``images`` ``(M, C, H, W)`` at
+    :func:`reliefops.engines.object_cpu.pack_by_item`'s grid ``packed`` ``(M, 1, L, 2)``:
+    ``(M, C, 1, L)``, defined at the first ``count[m]`` slots of each row.
+
+    One image's points often outnumber another's tenfold (the face that sees the surface
+    squarely wins most pixels), so one call over the padded grid samples several times the
+    points there are: up to ``_SAMPLE_CALLS_MAX`` images (one object's six faces), each is
+    sampled at its own points in a call of its own; a batch of objects' many faces in one
+    padded call."""
+    grid = torch.from_numpy(packed)
+    if images.shape[0] > _SAMPLE_CALLS_MAX:
+        return torch.nn.functional.grid_sample(images, grid, mode="bilinear",
+                                               padding_mode=padding, align_corners=False)
+    values = torch.empty((images.shape[0], images.shape[1], 1, packed.shape[2]),
+                         dtype=images.dtype)
+    for row in np.flatnonzero(count).tolist():
+        values[row:row + 1, :, :, :count[row]] = torch.nn.functional.grid_sample(
+            images[row:row + 1], grid[row:row + 1, :, :count[row]], mode="bilinear",
+            padding_mode=padding, align_corners=False)
+    return values
+
+
 def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
                   cam_index: torch.Tensor, face_index: torch.Tensor, beyond: torch.Tensor,
                   batch: int) -> RenderResult:
@@ -721,10 +749,8 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
                                              np.array([2.0 / width, 2.0 / height], out_dtype),
                                              np.ones(1, out_dtype))
         pair_rows = rows[pair_item]
-        packed, slot = object_cpu.pack_by_item(pair_rows, points, images.shape[0], 0.0)
-        quality = torch.nn.functional.grid_sample(
-            images, torch.from_numpy(packed), mode="bilinear", padding_mode="border",
-            align_corners=False)
+        packed, slot, count = object_cpu.pack_by_item(pair_rows, points, images.shape[0], 0.0)
+        quality = _sample_packed(images, packed, count, "border")
         object_cpu.prefer_sampled(winner, pair_pixel, pair_item, quality.numpy(), pair_rows,
                                   slot)
     h, w = cam.size
@@ -738,10 +764,9 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
     # winner's kernel grid, the per-group path's fetch at that pixel.
     images, rows = _face_images(color, cam_np, face_np)
     fetch_rows = rows[fetch_item]
-    packed, slot = object_cpu.pack_by_item(fetch_rows, fetch_grid, images.shape[0], -3.0)
-    fetched = torch.nn.functional.grid_sample(images, torch.from_numpy(packed),
-                                              mode="bilinear", padding_mode="zeros",
-                                              align_corners=False)
+    packed, slot, count = object_cpu.pack_by_item(fetch_rows, fetch_grid, images.shape[0],
+                                                  -3.0)
+    fetched = _sample_packed(images, packed, count, "zeros")
     image = np.zeros((batch, color.shape[2], h, w), dtype=out_dtype)
     object_cpu.scatter_rows(fetched.numpy(), fetch_rows, slot, fetch_pixel, image)
     return RenderResult(color=torch.from_numpy(image), depth=torch.from_numpy(depth),

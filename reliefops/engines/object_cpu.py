@@ -31,8 +31,8 @@ import numpy as np
 from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import njit as _njit
 
-__all__ = ["AVAILABLE", "candidate_points", "nearest_items", "pack_by_item", "prefer_sampled",
-           "scatter_rows", "scratch_views", "write_winners"]
+__all__ = ["AVAILABLE", "candidate_points", "nearest_items", "needed_faces", "pack_by_item",
+           "prefer_sampled", "scatter_rows", "scratch_views", "write_winners"]
 
 # The items' views are scratch (consumed by the composite before the call returns): kept
 # between calls up to this size, since fresh pages cost first-touch page faults on every call
@@ -272,3 +272,51 @@ def scatter_rows(values, item, slot, pixel, image):
         q = pixel[p] - b * height * width
         for ch in range(channels):
             flat[b, ch, q] = values[item[p], ch, 0, slot[p]]
+
+
+@_njit
+def needed_faces(points, normal, offset, sq_norm, holders, eye, front, texels, cosine):
+    """Which faces hold surface a camera sees that its front faces do not
+    (:func:`reliefops.objects.chosen_faces`), face by face with an early exit.
+
+    Args:
+        points, normal: ``(Bf, N, 3)`` world surface points and outward unit normals of the
+            ``N = 6 H W`` texels, face by face (NaN where empty).
+        offset, sq_norm: ``(Bf, N)`` ``n . p`` and ``|p|^2``.
+        holders: ``(Bf, N)`` uint8, bit ``j`` set where face ``j`` holds the texel's point.
+        eye: ``(B, 3)`` float64 camera centres.
+        front: ``(B, 6)`` bool the faces each camera is in front of (never needed: drawn).
+        texels: ``H W``, the texels of one face.
+        cosine: the facing test's cosine ``c``.
+
+    Returns:
+        ``(B, 6)`` bool: face ``k`` has a valid texel facing camera ``b`` (``n . (e - p) >
+        c |e - p|``, in float64) whose point no front face of ``b`` holds.
+    """
+    batch = eye.shape[0]
+    needed = np.zeros((batch, 6), dtype=np.bool_)
+    c2 = cosine * cosine
+    for b in range(batch):
+        bf = b if points.shape[0] > 1 else 0
+        ex, ey, ez = eye[b, 0], eye[b, 1], eye[b, 2]
+        e2 = ex * ex + ey * ey + ez * ez
+        bits = 0
+        for k in range(6):
+            if front[b, k]:
+                bits |= 1 << k
+        for k in range(6):
+            if front[b, k]:
+                continue
+            for i in range(k * texels, (k + 1) * texels):
+                if holders[bf, i] & bits:
+                    continue
+                ahead = (normal[bf, i, 0] * ex + normal[bf, i, 1] * ey
+                         + normal[bf, i, 2] * ez) - offset[bf, i]
+                if not ahead > 0:  # NaN (an empty texel) too
+                    continue
+                dist2 = e2 - 2.0 * (points[bf, i, 0] * ex + points[bf, i, 1] * ey
+                                    + points[bf, i, 2] * ez) + sq_norm[bf, i]
+                if ahead * ahead > c2 * dist2:
+                    needed[b, k] = True
+                    break
+    return needed

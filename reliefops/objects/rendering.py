@@ -139,9 +139,17 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
 
     The part that depends on the object alone (surface points, normals, which faces hold
     which texels) is computed once per object and cached (:func:`_face_choice_data`); per
-    camera only the facing test runs.
+    camera only the facing test runs: on the CPU by a compiled kernel face by face, which
+    stops at a face's first texel that calls for it and skips the faces in front
+    (:func:`reliefops.engines.object_cpu.needed_faces`, in float64), elsewhere as torch
+    products over every texel (in the object's dtype).
     """
-    front = visible_faces(obj, cam)
+    return _chosen_faces(obj, cam, method, visible_faces(obj, cam))
+
+
+def _chosen_faces(obj: ReliefObject, cam: Camera, method: str, front: torch.Tensor
+                  ) -> torch.Tensor:
+    """:func:`chosen_faces` given the faces in front ``(B, 6)`` (:func:`visible_faces`)."""
     batch = front.shape[0]
     if method != "mesh":
         # The pre-warp and the splat need the camera outside the relief volume, and only
@@ -149,6 +157,13 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
         # with the extra faces).
         return front
     points, normal, offset, sq_norm, holders = _face_choice_data(obj)
+    if object_cpu.AVAILABLE and points.device.type == "cpu":
+        h, w = obj.face_size
+        eye = V.broadcast_batch(cam.center.detach().to(torch.float64), batch)
+        needed = object_cpu.needed_faces(points.numpy(), normal.numpy(), offset.numpy(),
+                                         sq_norm.numpy(), holders.numpy(), eye.numpy(),
+                                         front.numpy(), h * w, _FACING_COSINE)
+        return front | torch.from_numpy(needed)
     eye = V.broadcast_batch(cam.center.to(points.dtype), batch)  # (B, 3)
     # Facing the camera, and not at a grazing angle (which covers few pixels and is where
     # every face's estimate of the normal is least sure): n . (e - p) > c |e - p|, with the
@@ -167,6 +182,14 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
     covered = (holders & bits[:, None]) != 0  # (B, N)
     needed = (facing & ~covered).reshape(batch, 6, -1).any(dim=2)
     return front | needed
+
+
+def _in_front(heights: torch.Tensor) -> torch.Tensor:
+    """:func:`visible_faces` from :func:`_camera_heights` ``(B, 6)``: ``h < 0`` exactly when
+    ``sign * local > half`` (``half - sign * local`` of two distinct floats keeps the sign
+    of the exact difference, and ``2 half > 0``), so one camera-to-box transform serves
+    both."""
+    return heights < 0
 
 
 _OBJECT_CACHE = TensorCache(16)
@@ -390,7 +413,8 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
             continuity=points.detach() / texel.to(points.dtype)[:, None, None, None])
         return dataclasses.replace(resolved, color=resolved.color + color_edges,
                                    coverage=resolved.coverage + coverage_edges)
-    seen = visible_faces(obj, cam)  # (B, 6)
+    heights = _camera_heights(obj, cam)  # (B, 6)
+    seen = _in_front(heights)
     batch = seen.shape[0]
     inside = ~seen.any(dim=1)
     if bool(inside.any()):
@@ -401,12 +425,12 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
                "from outside)", f"camera {b} at box-local {[round(x, 4) for x in local.tolist()]}"
                f" inside the box of half extents {[round(x, 4) for x in half.tolist()]}",
                "move the camera out or enlarge the box")
-    seen = chosen_faces(obj, cam, method)
+    seen = _chosen_faces(obj, cam, method, seen)
     pairs = seen.nonzero()  # (N, 2): camera b, face k; row-major so faces stay sorted per camera
     cam_index, face_index = pairs[:, 0], pairs[:, 1]
     # A camera beyond the face's opposite plane is in front of the face's own (inward)
     # frame; every other camera is in front of the face rewritten about its opposite face.
-    beyond = _camera_heights(obj, cam)[cam_index, face_index] > 1
+    beyond = heights[cam_index, face_index] > 1
     if _fused_applies(obj, cam, method, shading, eye, margin, backend, shading_options,
                       pairs.shape[0]):
         return _render_fused(obj, cam, method, face_select, cam_index, face_index, beyond,

@@ -1,12 +1,15 @@
 """Relief objects: speed of ``render_object`` beside a single relief texture, and fidelity.
 
-Speed (single-threaded, median after warm-up, see ``benchmarks/README.md``): one object with
-six 128x128 faces (a superellipsoid built by ``object_from_sdf``) rendered into a 256x256
-view with ``render_object`` (the camera sees three faces: one batched render of three faces
-plus the sampling-aware z-composite), beside ``render`` of a single relief texture with the
-same total texels (6 x 128 x 128 = 98304 = 384 x 256) into the same 256x256 view, and the
-object with the plain z-min (``face_select="nearest"``). Also: ``object_from_sdf`` build
-time, and 16 views of the object in one call against 16 single calls.
+Speed (single-threaded, see ``benchmarks/README.md``): one object with six 128x128 faces (a
+superellipsoid built by ``object_from_sdf``) rendered into a 256x256 view with
+``render_object`` (the faces the camera needs drawn in one compiled kernel call, then the
+sampling-aware z-composite), beside ``render`` of a single relief texture with the same
+total texels (6 x 128 x 128 = 98304 = 384 x 256) into the same 256x256 view, the object with
+the plain z-min (``face_select="nearest"``) and by the per-group path it replaced (one
+``render`` per group of faces, the torch composite).  These four are timed paired in one
+process (``time_paired``): the column is the median over rounds of object / texture within
+a round, with its quartiles.  Also: ``object_from_sdf`` build time, and 16 views of the
+object in one call against 16 single calls (unpaired).
 
 Fidelity (``--quick`` skips the 128-texel rows): sphere, rotated superellipsoid and two
 overlapping spheres against an analytic ray trace (``tests/analytic.py``) from 16 views all
@@ -22,6 +25,7 @@ colour PSNR (median / min over views).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -36,9 +40,14 @@ from benchmarks._common import (  # noqa: E402
     table,
     threads,
     time_call,
+    time_paired,
     write_json,
 )
-from reliefops.objects import object_from_sdf, render_object  # noqa: E402
+from reliefops.objects import (  # noqa: E402
+    object_from_sdf,
+    render_object,
+    rendering,  # noqa: E402
+)
 from reliefops.ops.depth import composite  # noqa: E402
 from reliefops.render import render  # noqa: E402
 from reliefops.types import Camera, ReliefFrame, ReliefTexture  # noqa: E402
@@ -87,6 +96,19 @@ def view_camera(batch_eyes, size=256, focal=None, target=(0.0, 0.0, 0.0)) -> Cam
                           (size, size))
 
 
+@contextlib.contextmanager
+def per_group_path():
+    """``render_object`` by the per-group path inside the block: one ``render`` call per
+    group of faces and the torch z-composite, what it ran before the fused path (and still
+    runs for lit shadings, gradients, other backends and margins)."""
+    real = rendering._fused_applies
+    rendering._fused_applies = lambda *args, **kwargs: False
+    try:
+        yield
+    finally:
+        rendering._fused_applies = real
+
+
 def speed(quick: bool) -> tuple[list, dict]:
     sdf, box, _, _ = shapes()["superellipsoid"]
     with threads(1):
@@ -94,10 +116,6 @@ def speed(quick: bool) -> tuple[list, dict]:
                           repeats=1 if quick else 3, warmup=0)
         obj = object_from_sdf(sdf, resolution=128, color_fn=color_fn, **box)
         cam = view_camera([[2.2, 1.4, 2.6]])
-        repeats = 5 if quick else 20
-        t_obj = time_call(lambda: render_object(obj, cam), repeats=repeats)
-        t_near = time_call(lambda: render_object(obj, cam, face_select="nearest"),
-                           repeats=repeats)
         # One relief texture with the same number of texels, seen obliquely, same view size.
         v, u = torch.meshgrid(torch.linspace(0, 1, 256), torch.linspace(0, 1, 384),
                               indexing="ij")
@@ -106,7 +124,19 @@ def speed(quick: bool) -> tuple[list, dict]:
         frame = ReliefFrame.from_quad([0.0, 0.0, 0.0], (1.5, 1.0), height_scale=0.2)
         cam_tex = Camera.look_at([[0.6, -0.5, -1.9]], [[0.0, 0.0, 0.0]], [[0.0, -1.0, 0.0]],
                                  cam.K, (256, 256))
-        t_tex = time_call(lambda: render(tex, frame, cam_tex), repeats=repeats)
+
+        def object_per_group():
+            with per_group_path():
+                render_object(obj, cam)
+
+        # Paired in one process (benchmarks/_common.py: time_paired): every ratio compares
+        # the object with the texture within one round, the same moment of a shared machine.
+        paired = time_paired({
+            "texture": lambda: render(tex, frame, cam_tex),
+            "object": lambda: render_object(obj, cam),
+            "object_nearest": lambda: render_object(obj, cam, face_select="nearest"),
+            "object_per_group": object_per_group,
+        }, "texture", rounds=8 if quick else 40, block=5, budget_s=10.0 if quick else 120.0)
         ring = A.ring_cameras([0, 0, 0], 3.6, (256, 256), 0.95 * 256,
                               elevations=(-50.0, -10.0, 30.0, 70.0), azimuths=4)
         t_16 = time_call(lambda: render_object(obj, ring), repeats=2 if quick else 5, warmup=1)
@@ -115,21 +145,33 @@ def speed(quick: bool) -> tuple[list, dict]:
         t_16s = time_call(lambda: [render_object(obj, c) for c in singles],
                           repeats=2 if quick else 5, warmup=1)
     faces_seen = int(render_object(obj, cam).face.unique().ge(0).sum())
+    texture_ms = paired["texture"]["median_ms"]
+
+    def ratio(name):
+        r = paired[name]
+        return f"{r['ratio_median']:.2f} [{r['ratio_q1']:.2f}, {r['ratio_q3']:.2f}]"
+
     rows = [
         ["object_from_sdf (6 x 128^2 faces)", build["median_ms"], "-"],
-        [f"render_object, 1 view ({faces_seen} faces drawn)", t_obj["median_ms"],
-         t_obj["median_ms"] / t_tex["median_ms"]],
-        ["render_object face_select=nearest", t_near["median_ms"],
-         t_near["median_ms"] / t_tex["median_ms"]],
-        ["render, one 384x256 texture (same texels)", t_tex["median_ms"], 1.0],
+        [f"render_object, 1 view ({faces_seen} faces seen)", paired["object"]["median_ms"],
+         ratio("object")],
+        ["render_object face_select=nearest", paired["object_nearest"]["median_ms"],
+         ratio("object_nearest")],
+        ["render_object, per-group path (before)", paired["object_per_group"]["median_ms"],
+         ratio("object_per_group")],
+        ["render, one 384x256 texture (same texels)", texture_ms, "1.00"],
         ["render_object, 16 views in one call", t_16["median_ms"],
-         t_16["median_ms"] / t_tex["median_ms"]],
+         f"{t_16['median_ms'] / texture_ms:.2f} (unpaired)"],
         ["render_object, 16 single calls", t_16s["median_ms"],
-         t_16s["median_ms"] / t_tex["median_ms"]],
+         f"{t_16s['median_ms'] / texture_ms:.2f} (unpaired)"],
     ]
-    payload = {"build_ms": build, "object_ms": t_obj, "object_nearest_ms": t_near,
-               "texture_ms": t_tex, "object_16_views_ms": t_16, "object_16_single_ms": t_16s,
-               "faces_drawn": faces_seen}
+    payload = {"build_ms": build, "object_ms": paired["object"],
+               "object_nearest_ms": paired["object_nearest"],
+               "object_per_group_ms": paired["object_per_group"],
+               "texture_ms": paired["texture"], "object_16_views_ms": t_16,
+               "object_16_single_ms": t_16s, "faces_seen": faces_seen,
+               "ratio_note": "ratio_* keys: object / texture per paired round "
+                             "(median, quartiles; benchmarks/_common.py time_paired)"}
     return rows, payload
 
 
@@ -239,7 +281,7 @@ def main(argv=None) -> int:
     print(machine_line(info))
     rows, speed_payload = speed(args.quick)
     print("\nSpeed, single-threaded (one 256x256 view):")
-    print(table(rows, ["work", "median ms", "x single texture"]))
+    print(table(rows, ["work", "median ms", "x single texture, paired median [q1, q3]"]))
     frows, fid_payload = fidelity(args.quick)
     print("\nFidelity against the analytic ray trace (16 views all around):")
     print(table(frows, ["shape", "face px", "view px", "IoU min", "depth<=0.5% min",

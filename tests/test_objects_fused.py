@@ -176,6 +176,22 @@ def test_batched_objects(monkeypatch, sphere, superellipsoid):
     assert_identical(fused(monkeypatch, both, cam), reference(monkeypatch, both, cam))
 
 
+def test_batched_boxes_sharing_one_set_of_faces(monkeypatch, sphere):
+    """Two boxes (centre, extents, rotation of batch 2) with the same faces (batch 1): each
+    camera's items read its own box's frames and the shared faces."""
+    rotation = torch.stack([torch.eye(3), A.rotation_matrix([0.0, 1.0, 0.3], 0.4).float()])
+    boxes = ReliefObject(torch.tensor([[0.1, 0.0, 0.0], [0.5, -0.2, 0.1]]),
+                         torch.tensor([[0.85] * 3, [0.8, 0.9, 0.85]]), rotation, sphere.faces)
+    cam = cameras([[2.0, 1.2, 2.4], [-1.5, -2.0, 1.0]])
+    out = fused(monkeypatch, boxes, cam)
+    assert_identical(out, reference(monkeypatch, boxes, cam))
+    one = fused(monkeypatch, ReliefObject(boxes.center[1:], boxes.half_extents[1:],
+                                          boxes.rotation[1:], sphere.faces),
+                Camera(cam.K[1:] if cam.K.shape[0] > 1 else cam.K, cam.R[1:], cam.t[1:],
+                       cam.size))
+    assert torch.equal(out.color[1:], one.color) and torch.equal(out.face[1:], one.face)
+
+
 def test_masked_and_empty_faces(monkeypatch):
     """Flat faces with holes cut in their masks, one face empty, no vertex offsets."""
     gen = torch.Generator().manual_seed(3)

@@ -722,10 +722,11 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
     mask = data["mask" if method == "mesh" else "mask_no_offsets"][tex_b, face_np]
     offset = None
     if data["offset"] is not None and method == "mesh":
-        off_b = tex_b if data["offset"].shape[0] > 1 else np.zeros_like(tex_b)
+        off_b = cam_np if data["offset"].shape[0] > 1 else np.zeros_like(cam_np)
         offset = data["offset"][off_b, face_np]
     origin, u_axis, v_axis, height_axis = data["frames"]
-    fr_b = tex_b if origin.shape[0] > 1 else np.zeros_like(tex_b)
+    # the box may be batched where the faces are not (one set of faces, several boxes)
+    fr_b = cam_np if origin.shape[0] > 1 else np.zeros_like(cam_np)
     origin, u_axis, v_axis, height_axis = (x[fr_b, face_np] for x in
                                            (origin, u_axis, v_axis, height_axis))
     # origin' = origin + height, height' = -height (in the colour's dtype, as the per-group

@@ -35,7 +35,9 @@ import numpy as np
 
 from reliefops.engines._numba import njit, njit_inline
 
-__all__ = ["march"]
+__all__ = ["clip_to_box", "march"]
+
+START_LEVEL = 99
 
 
 @njit_inline
@@ -71,53 +73,477 @@ def _holds_surface(valid, b, u, v):
     return valid[b, tv, tu]
 
 
+# --- proving stretches of a ray free of crossings ------------------------------------------
+#
+# The reference's samples are dense (``steps`` of them along every segment, ~10-50 per
+# texel), but a crossing can only lie where the ray comes close to the surface.  Before each
+# sample the kernel proves, with bounds of the height field, the longest stretch of the ray
+# on which ``gap`` keeps the sign it has now (by more than ``_MARGIN``), and jumps over the
+# samples in it: with every sample of the stretch on the same side no pair of them is a
+# crossing, so the first crossing found is the reference's, sample for sample.  The proofs:
+#
+# - a min/max pyramid of the height field (level 0: each cell's four corner texels, level
+#   ``L``: blocks of ``2^L x 2^L`` cells), walked as in maximum-mipmap ray tracing (Tevs et
+#   al. 2008): a block whose height range the ray's ``d`` range clears is skipped whole, and
+#   the walk climbs a level; one it does not clear is split (a level down);
+# - in a single cell the bilinear height along the ray is a quadratic in ``t``, so the first
+#   ``t`` where the gap comes within ``_MARGIN`` of zero is a root, solved exactly.
+#
+# Bilinear interpolation is a convex combination of the four corners, so each bound holds
+# for the clamped border strips too (they repeat the edge texels).  ``_MARGIN`` (in units of
+# the relief's height) absorbs every rounding of the bounds and roots: a sample within it of
+# the surface is always evaluated, never skipped.
+
+_MARGIN = 1e-7
+# 2^-level for every level a pyramid can have (a lookup, not a division, per step)
+_INV_SIZE = np.array([2.0 ** -level for level in range(64)])
+
+
+@njit
+def _pyramid(disp):
+    """Min/max pyramid of ``disp`` ``(B, H, W)`` (``H, W >= 2``): ``(low, high, nx, ny,
+    offset)``, level ``L``'s block ``(j, i)`` at ``offset[L] + j nx[L] + i`` of each view's
+    row of ``low``/``high``; level 0 the ``(H - 1) x (W - 1)`` cells between texel centres."""
+    batch, height, width = disp.shape
+    levels = 1
+    nx, ny = width - 1, height - 1
+    while nx > 1 or ny > 1:
+        nx, ny = (nx + 1) // 2, (ny + 1) // 2
+        levels += 1
+    level_nx = np.empty(levels, dtype=np.int64)
+    level_ny = np.empty(levels, dtype=np.int64)
+    offset = np.empty(levels, dtype=np.int64)
+    nx, ny, total = width - 1, height - 1, 0
+    for level in range(levels):
+        level_nx[level], level_ny[level], offset[level] = nx, ny, total
+        total += nx * ny
+        nx, ny = (nx + 1) // 2, (ny + 1) // 2
+    low = np.empty((batch, total), dtype=np.float64)
+    high = np.empty((batch, total), dtype=np.float64)
+    for b in range(batch):
+        nx = width - 1
+        for j in range(height - 1):
+            for i in range(width - 1):
+                a, c = disp[b, j, i], disp[b, j, i + 1]
+                e, f = disp[b, j + 1, i], disp[b, j + 1, i + 1]
+                low[b, j * nx + i] = min(min(a, c), min(e, f))
+                high[b, j * nx + i] = max(max(a, c), max(e, f))
+        for level in range(1, levels):
+            nx, ny, at = level_nx[level], level_ny[level], offset[level]
+            fine_nx, fine_ny, fine_at = level_nx[level - 1], level_ny[level - 1], offset[level - 1]
+            for j in range(ny):
+                for i in range(nx):
+                    lo, hi = np.inf, -np.inf
+                    for jj in range(2 * j, min(2 * j + 2, fine_ny)):
+                        for ii in range(2 * i, min(2 * i + 2, fine_nx)):
+                            lo = min(lo, low[b, fine_at + jj * fine_nx + ii])
+                            hi = max(hi, high[b, fine_at + jj * fine_nx + ii])
+                    low[b, at + j * nx + i], high[b, at + j * nx + i] = lo, hi
+    return low, high, level_nx, level_ny, offset
+
+
+@njit_inline
+def _block_along(p, dp, inv_dp, t, size, inv_size, count):
+    """The block (of ``size`` cells, ``count`` of them, the first and last reaching out to
+    infinity) that the ray ``p + t dp`` is in just after ``t``, and the ``t`` it leaves it
+    (``inv_dp = 1 / dp``, ``inv_size = 1 / size``: multiplies, not divisions, in the walk's
+    inner loop, whose every step waits on the one before)."""
+    i = min(max(int(math.floor((p + t * dp) * inv_size)), 0), count - 1)
+    if dp > 0.0:
+        if i == count - 1:
+            return i, np.inf
+        leave = ((i + 1) * size - p) * inv_dp
+        if leave <= t:  # rounded onto the boundary it is crossing: the next block
+            i += 1
+            if i == count - 1:
+                return i, np.inf
+            leave = ((i + 1) * size - p) * inv_dp
+        return i, leave
+    if dp < 0.0:
+        if i == 0:
+            return i, np.inf
+        leave = (i * size - p) * inv_dp
+        if leave <= t:
+            i -= 1
+            if i == 0:
+                return i, np.inf
+            leave = (i * size - p) * inv_dp
+        return i, leave
+    return i, np.inf
+
+
+@njit_inline
+def _region_along(p, dp, inv_dp, t, n):
+    """The interpolation region along one axis of ``n`` texels that the ray is in just after
+    ``t``: ``-1`` (the clamped strip before the first centre), ``0 .. n - 2`` (between
+    centres ``r`` and ``r + 1``), ``n - 1`` (the strip after the last), and when it leaves."""
+    r = min(max(int(math.floor(p + t * dp)), -1), n - 1)
+    if dp > 0.0:
+        if r == n - 1:
+            return r, np.inf
+        leave = (r + 1 - p) * inv_dp
+        if leave <= t:
+            r += 1
+            if r == n - 1:
+                return r, np.inf
+            leave = (r + 1 - p) * inv_dp
+        return r, leave
+    if dp < 0.0:
+        if r == -1:
+            return r, np.inf
+        leave = (r - p) * inv_dp
+        if leave <= t:
+            r -= 1
+            if r == -1:
+                return r, np.inf
+            leave = (r - p) * inv_dp
+        return r, leave
+    return r, np.inf
+
+
+@njit_inline
+def _corners_along(r, p, dp, t, n):
+    """Texels ``(first, second)`` and the weight ``a + b (t' - t)`` of the second in region
+    ``r``: in the strips the weight is 0 (the edge texel repeats)."""
+    if r < 0:
+        return 0, 0, 0.0, 0.0
+    if r >= n - 1:
+        return n - 1, n - 1, 0.0, 0.0
+    return r, r + 1, p + t * dp - r, dp
+
+
+@njit_inline
+def _cell_first_near(disp, b, px, py, ez, dx, dy, dz, inv_dx, inv_dy, sigma, t, t_limit):
+    """In the cell the ray is in after ``t``: ``(True, t*)`` with ``t*`` the first ``t' >= t``
+    where ``sigma (d - h)`` comes down to ``_MARGIN``, or ``(False, t_leave)`` where it stays
+    above it until the ray leaves the cell (or reaches ``t_limit``)."""
+    height, width = disp.shape[1], disp.shape[2]
+    rx, leave_x = _region_along(px, dx, inv_dx, t, width)
+    ry, leave_y = _region_along(py, dy, inv_dy, t, height)
+    leave = min(leave_x, leave_y, t_limit)
+    if not leave > t:
+        return True, t
+    xa, xb, ax, bx = _corners_along(rx, px, dx, t, width)
+    ya, yb, ay, by = _corners_along(ry, py, dy, t, height)
+    c00, c10 = disp[b, ya, xa], disp[b, ya, xb]
+    c01, c11 = disp[b, yb, xa], disp[b, yb, xb]
+    # h = c00 + p wx + q wy + r wx wy with wx = ax + bx s, wy = ay + by s, s = t' - t
+    p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
+    h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
+    h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
+    h2 = r_ * bx * by
+    # sigma (d - h) - margin = qa s^2 + qb s + qc
+    qc = sigma * (ez + t * dz - h0) - _MARGIN
+    if qc <= 0.0:
+        return True, t
+    qb = sigma * (dz - h1)
+    qa = -sigma * h2
+    root = np.inf
+    if qa == 0.0:
+        if qb < 0.0:
+            root = -qc / qb
+    else:
+        disc = qb * qb - 4.0 * qa * qc
+        if disc >= 0.0:
+            # the two roots without cancellation; qc > 0, so their product is qc / qa
+            half = -0.5 * (qb + math.copysign(math.sqrt(disc), qb))
+            if half != 0.0:
+                first, second = half / qa, qc / half
+                if first > 0.0:
+                    root = first
+                if second > 0.0 and second < root:
+                    root = second
+    # a hair short of the root: the proven stretch may only shrink
+    if root * (1.0 + 1e-10) <= leave - t:
+        return True, t + root * (1.0 - 1e-10)
+    return False, leave
+
+
+@njit_inline
+def _leave_block(i, p, dp, inv_dp, size, count):
+    """The ``t`` at which the ray leaves block ``i`` (of ``count`` of ``size`` cells; the
+    first and last reach out to infinity) along one axis."""
+    if dp > 0.0:
+        return np.inf if i == count - 1 else ((i + 1) * size - p) * inv_dp
+    if dp < 0.0:
+        return np.inf if i == 0 else (i * size - p) * inv_dp
+    return np.inf
+
+
+@njit_inline
+def _proven_until(disp, low, high, level_nx, level_ny, offset, b, px, py, ez, dx, dy, dz,
+                  inv_dx, inv_dy, sigma, t, t_limit, level):
+    """The largest ``t' <= t_limit`` such that ``sigma (d - h) > _MARGIN`` on ``[t, t']``
+    (``t`` itself if none is proven), and the pyramid level the walk ended on (the next
+    walk of the ray starts there).
+
+    Along a level the walk steps from block to block (a DDA: the next block is the
+    neighbour across the boundary the ray left by, its exit a multiply-add away), so a step
+    does not wait on locating the ray again; it locates it (``_block_along``) only where it
+    changes level downwards or leaves a cell."""
+    top = level_nx.shape[0] - 1
+    size, inv_size = float(1 << level), _INV_SIZE[level]
+    nx, ny = level_nx[level], level_ny[level]
+    i, leave_x = _block_along(px, dx, inv_dx, t, size, inv_size, nx)
+    j, leave_y = _block_along(py, dy, inv_dy, t, size, inv_size, ny)
+    while t < t_limit:
+        leave = min(leave_x, leave_y, t_limit)
+        if not leave > t:
+            return t, level
+        at = offset[level] + j * nx + i
+        d_start, d_end = ez + t * dz, ez + leave * dz
+        if sigma > 0.0:
+            clear = min(d_start, d_end) - high[b, at] > _MARGIN
+        else:
+            clear = low[b, at] - max(d_start, d_end) > _MARGIN
+        if clear:
+            t = leave
+            if not t < t_limit:
+                break
+            # Climb only where the ray crossed a boundary of the parent block: inside the
+            # same parent the walk would test the block it just split again.
+            climb = False
+            step_x, step_y = leave_x <= leave_y, leave_y <= leave_x
+            if step_x:
+                climb |= (i + 1 if dx > 0.0 else i) & 1 == 0
+                i += 1 if dx > 0.0 else -1
+            if step_y:
+                climb |= (j + 1 if dy > 0.0 else j) & 1 == 0
+                j += 1 if dy > 0.0 else -1
+            if climb and level < top:
+                level += 1
+                size, inv_size = size * 2.0, inv_size * 0.5
+                nx, ny = level_nx[level], level_ny[level]
+                i, j = i >> 1, j >> 1
+                leave_x = _leave_block(i, px, dx, inv_dx, size, nx)
+                leave_y = _leave_block(j, py, dy, inv_dy, size, ny)
+            else:
+                if step_x:
+                    leave_x = _leave_block(i, px, dx, inv_dx, size, nx)
+                if step_y:
+                    leave_y = _leave_block(j, py, dy, inv_dy, size, ny)
+            continue
+        if level > 0:
+            level -= 1
+        else:
+            near, t_next = _cell_first_near(disp, b, px, py, ez, dx, dy, dz, inv_dx, inv_dy,
+                                            sigma, t, t_limit)
+            if near:
+                return max(t, t_next), 0
+            t = t_next
+            level = min(1, top)
+        size, inv_size = float(1 << level), _INV_SIZE[level]
+        nx, ny = level_nx[level], level_ny[level]
+        i, leave_x = _block_along(px, dx, inv_dx, t, size, inv_size, nx)
+        j, leave_y = _block_along(py, dy, inv_dy, t, size, inv_size, ny)
+    return t_limit, level
+
+
+@njit_inline
+def _last_sample_by(t0, span, fractions, k, t_until):
+    """The last sample index ``>= k`` whose ``t`` (computed as the march computes it) is
+    ``<= t_until``."""
+    steps = fractions.shape[0] - 1
+    if not span > 0.0:
+        return k
+    guess = min(max(int((t_until - t0) / span * steps), k), steps)
+    while guess < steps and t0 + span * fractions[guess + 1] <= t_until:
+        guess += 1
+    while guess > k and t0 + span * fractions[guess] > t_until:
+        guess -= 1
+    return guess
+
+
+@njit_inline
+def _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements):
+    """The reference's refinement: ``refinements`` bisections of ``[low_t, high_t]`` (gap
+    above zero at ``low_t``, not at ``high_t``); the upper end."""
+    for _ in range(refinements):
+        mid = 0.5 * (low_t + high_t)
+        if sign * (ez + mid * dz - _height(disp, b, ex + mid * dx, ey + mid * dy)) <= 0.0:
+            high_t = mid
+        else:
+            low_t = mid
+    return high_t
+
+
+@njit_inline
+def _crossing_in_cell(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low_t, high_t,
+                      refinements):
+    """Where the gap crosses zero between ``low_t`` (above zero) and ``high_t`` (not): the
+    root of the cell's quadratic, solved exactly, where both ends lie in one cell.
+
+    There the quadratic has exactly one root in the interval (its sign differs at the ends),
+    so it is the limit the reference's bisection converges to: this returns that limit, not
+    the ``refinements``-th step (which lies up to ``(high_t - low_t) 2^-refinements`` past
+    it, on the far side).  An interval across a cell boundary may hold several roots, of
+    which the bisection picks one by its midpoints: it is bisected as the reference does.
+    """
+    height, width = disp.shape[1], disp.shape[2]
+    px, py = ex - 0.5, ey - 0.5
+    rx, leave_x = _region_along(px, dx, inv_dx, low_t, width)
+    ry, leave_y = _region_along(py, dy, inv_dy, low_t, height)
+    if not min(leave_x, leave_y) > high_t:
+        return _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements)
+    xa, xb, ax, bx = _corners_along(rx, px, dx, low_t, width)
+    ya, yb, ay, by = _corners_along(ry, py, dy, low_t, height)
+    c00, c10 = disp[b, ya, xa], disp[b, ya, xb]
+    c01, c11 = disp[b, yb, xa], disp[b, yb, xb]
+    p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
+    h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
+    h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
+    h2 = r_ * bx * by
+    # gap = ga s^2 + gb s + gc, s = t - low_t
+    gc = sign * (ez + low_t * dz - h0)
+    gb = sign * (dz - h1)
+    ga = -sign * h2
+    width_t = high_t - low_t
+    # the ends' signs are the direct reads'; the quadratic may round them the other way
+    # by ~1e-16: its root may then sit a hair outside the interval
+    slack = 1e-9 * width_t
+    root = -1.0
+    if ga == 0.0:
+        if gb != 0.0:
+            root = -gc / gb
+    else:
+        disc = gb * gb - 4.0 * ga * gc
+        if disc >= 0.0:
+            half = -0.5 * (gb + math.copysign(math.sqrt(disc), gb))
+            if half != 0.0:
+                first, second = half / ga, gc / half
+                first_in = first >= -slack and first <= width_t + slack
+                second_in = second >= -slack and second <= width_t + slack
+                if first_in != second_in:
+                    root = first if first_in else second
+    slope = abs(gb + 2.0 * ga * root)
+    if not (root >= -slack and root <= width_t + slack and slope > 1e-9):
+        # a near-tangent crossing (or one the rounding hides): the direct bisection
+        return _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements)
+    return low_t + min(max(root, 0.0), width_t)
+
+
 @njit
 def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
-                refinements, first_ray, last_ray, coords, depth, disp_seen, mask):
+                refinements, low, high, level_nx, level_ny, offset, skipping, start_level,
+                first_ray, last_ray, coords, depth, disp_seen, mask):
     """Rays ``first_ray .. last_ray - 1`` of every view (``(B, ..., N)`` arrays): the
-    reference's samples in its order, so the first crossing found is the reference's."""
+    reference's samples in its order, so the first crossing found is the reference's; with
+    ``skipping``, the samples of stretches proven free of crossings are jumped over."""
     batch = delta.shape[0]
     steps = fractions.shape[0] - 1
+    top = level_nx.shape[0] - 1
     for b in range(batch):
-        ex, ey, ez = eye[b, 0], eye[b, 1], eye[b, 2]
+        ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
+        px, py = ex - 0.5, ey - 0.5  # grid_sample's pixel coordinates of texel (0, 0)
         for n in range(first_ray, last_ray):
             if not live[b, n]:
                 continue
-            dx, dy, dz = delta[b, 0, n], delta[b, 1, n], delta[b, 2, n]
-            t0, t1 = t_enter[b, n], t_exit[b, n]
+            dx = np.float64(delta[b, 0, n])
+            dy = np.float64(delta[b, 1, n])
+            dz = np.float64(delta[b, 2, n])
+            inv_dx, inv_dy = 1.0 / dx, 1.0 / dy  # inf where 0: unused there
+            t0, t1 = np.float64(t_enter[b, n]), np.float64(t_exit[b, n])
             span = t1 - t0
+            t_last = t0 + span * fractions[steps]
             t_prev = t0 + span * fractions[0]
             u, v = ex + t_prev * dx, ey + t_prev * dy
             gap_prev = sign * (ez + t_prev * dz - _height(disp, b, u, v))
             exists_prev = (not has_mask) or _holds_surface(valid, b, u, v)
-            for k in range(1, steps + 1):
+            # The first level: blocks about a quarter of the ray's run across the quad
+            # (coarser ones rarely clear, finer ones take more steps).
+            run = abs(span) * max(abs(dx), abs(dy))
+            level = 0
+            while level < top and level < start_level and run >= 8.0 * (1 << level):
+                level += 1
+            k = 0
+            while k < steps:
+                if skipping:
+                    sigma = sign if gap_prev > 0.0 else -sign
+                    t_safe, level = _proven_until(disp, low, high, level_nx, level_ny,
+                                                  offset, b, px, py, ez, dx, dy, dz, inv_dx,
+                                                  inv_dy, sigma, t_prev, t_last, level)
+                    if t_safe > t_prev:
+                        skip_to = _last_sample_by(t0, span, fractions, k, t_safe)
+                        if skip_to > k:
+                            # every sample up to skip_to has gap_prev's sign: no crossing
+                            k = skip_to
+                            t_prev = t0 + span * fractions[k]
+                            if has_mask:
+                                exists_prev = _holds_surface(valid, b, ex + t_prev * dx,
+                                                             ey + t_prev * dy)
+                            if k >= steps:
+                                break
+                k += 1
                 t_k = t0 + span * fractions[k]
                 u, v = ex + t_k * dx, ey + t_k * dy
                 gap_k = sign * (ez + t_k * dz - _height(disp, b, u, v))
                 exists_k = (not has_mask) or _holds_surface(valid, b, u, v)
                 if gap_prev > 0.0 and gap_k <= 0.0 and (exists_prev or exists_k):
-                    low, high = t_prev, t_k
-                    for _ in range(refinements):
-                        mid = 0.5 * (low + high)
-                        mu, mv = ex + mid * dx, ey + mid * dy
-                        if sign * (ez + mid * dz - _height(disp, b, mu, mv)) <= 0.0:
-                            high = mid
-                        else:
-                            low = mid
-                    hu, hv = ex + high * dx, ey + high * dy
+                    if skipping:
+                        high_t = _crossing_in_cell(disp, b, ex, ey, ez, dx, dy, dz, inv_dx,
+                                                   inv_dy, sign, t_prev, t_k, refinements)
+                    else:
+                        high_t = _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, t_prev, t_k,
+                                         refinements)
+                    hu, hv = ex + high_t * dx, ey + high_t * dy
                     if (not has_mask) or _holds_surface(valid, b, hu, hv):
                         coords[b, 0, n] = hu
                         coords[b, 1, n] = hv
-                        depth[b, n] = high
+                        depth[b, n] = high_t
                         disp_seen[b, n] = min(max(_height(disp, b, hu, hv), 0.0), 1.0)
                         mask[b, n] = True
                         break
                 t_prev, gap_prev, exists_prev = t_k, gap_k, exists_k
 
 
+@njit
+def _clip(eye, delta, bounds, tiny, huge, in_front, t_enter, t_exit, live):
+    """:func:`reliefops.ops.raymarch.clip_to_box`, operation for operation in the arrays'
+    dtype (``bounds`` ``(3, 2)``, ``tiny``, ``huge`` of it too), so float32 rounds as the
+    torch reference does."""
+    batch, _, n_rays = delta.shape
+    for b in range(batch):
+        for n in range(n_rays):
+            enter = tiny - tiny  # 0 in the dtype
+            leave = huge
+            for axis in range(3):
+                low, high = bounds[axis, 0], bounds[axis, 1]
+                e = eye[b, axis]
+                da = delta[b, axis, n]
+                if abs(da) <= tiny:  # parallel to the slab: all of it or none of it
+                    lo = -huge if (e >= low and e <= high) else huge
+                    hi = huge
+                else:
+                    t0, t1 = (low - e) / da, (high - e) / da
+                    lo, hi = min(t0, t1), max(t0, t1)
+                enter, leave = max(enter, lo), min(leave, hi)
+            t_enter[b, n], t_exit[b, n] = enter, leave
+            live[b, n] = leave > enter and in_front[b]
+
+
+def clip_to_box(eye: np.ndarray, delta: np.ndarray, size: tuple[int, int], slab_eps: float,
+                in_front: np.ndarray):
+    """:func:`reliefops.ops.raymarch.clip_to_box` compiled: ``(t_enter, t_exit, live)``,
+    bit for bit the torch reference's in float32 and float64 (``eye`` ``(B, 3)``, ``delta``
+    ``(B, 3, N)`` of one dtype, ``in_front`` ``(B,)``)."""
+    dtype = delta.dtype
+    height, width = size
+    # torch turns each Python scalar of the reference into the tensors' dtype
+    bounds = np.array([[0.0, width], [0.0, height], [-slab_eps, 1 + slab_eps]], dtype=dtype)
+    batch, _, n_rays = delta.shape
+    t_enter = np.empty((batch, n_rays), dtype=dtype)
+    t_exit = np.empty((batch, n_rays), dtype=dtype)
+    live = np.empty((batch, n_rays), dtype=np.bool_)
+    _clip(np.ascontiguousarray(eye), np.ascontiguousarray(delta), bounds, dtype.type(1e-12),
+          dtype.type(1e30), np.ascontiguousarray(in_front, dtype=np.bool_), t_enter, t_exit,
+          live)
+    return t_enter, t_exit, live
+
+
 def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np.ndarray,
           t_enter: np.ndarray, t_exit: np.ndarray, live: np.ndarray, fractions: np.ndarray,
-          sign: float, refinements: int, out_dtype, threads: int = 1):
+          sign: float, refinements: int, out_dtype, threads: int = 1,
+          skipping: bool = True):
     """March every ray; returns ``(coords (B, 2, N), depth (B, N), displacement (B, N),
     mask (B, N))`` in the reference's convention.
 
@@ -128,7 +554,9 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
         sign: +1 (front) or -1 (back).
         refinements: bisection steps.
         out_dtype: the outputs' float dtype.
-        threads: rays split into this many contiguous ranges on a thread pool.
+        threads: rays split over this many threads (the same result for any count).
+        skipping: jump over the samples of stretches proven free of crossings (the same
+            result; False walks every sample, the plain march the tests compare it with).
     """
     batch, _, n_rays = delta.shape
     coords = np.zeros((batch, 2, n_rays), dtype=out_dtype)
@@ -141,21 +569,34 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     disp = np.ascontiguousarray(disp, dtype=np.float64)
     if disp.shape[0] != batch:
         disp = np.ascontiguousarray(np.broadcast_to(disp, (batch, *disp.shape[1:])))
+    # The pyramid needs a cell between texel centres both ways; a one-texel-wide relief
+    # is marched sample by sample.
+    skipping = bool(skipping) and disp.shape[1] >= 2 and disp.shape[2] >= 2 and batch > 0
+    if skipping:
+        pyramid = _pyramid(disp)
+    else:
+        empty = np.zeros((batch, 1))
+        pyramid = (empty, empty, *(np.zeros(1, dtype=np.int64) for _ in range(3)))
+    # The rays stay in their dtype (the kernel reads each value into float64 once).
+    float_type = np.float64 if delta.dtype == np.float64 else np.float32
     args = (disp, np.ascontiguousarray(valid),
-            has_mask, np.ascontiguousarray(eye, dtype=np.float64),
-            np.ascontiguousarray(delta, dtype=np.float64),
-            np.ascontiguousarray(t_enter, dtype=np.float64),
-            np.ascontiguousarray(t_exit, dtype=np.float64), np.ascontiguousarray(live),
-            np.ascontiguousarray(fractions, dtype=np.float64), float(sign), int(refinements))
+            has_mask, np.ascontiguousarray(eye, dtype=float_type),
+            np.ascontiguousarray(delta, dtype=float_type),
+            np.ascontiguousarray(t_enter, dtype=float_type),
+            np.ascontiguousarray(t_exit, dtype=float_type), np.ascontiguousarray(live),
+            np.ascontiguousarray(fractions, dtype=np.float64), float(sign), int(refinements),
+            *pyramid, skipping, START_LEVEL)
     outputs = (coords, depth, disp_seen, mask)
     threads = max(1, min(int(threads), n_rays))
     if threads == 1:
         _march_rays(*args, 0, n_rays, *outputs)
         return outputs
-    # Interleaved row bands would balance better, but contiguous ranges keep each thread's
-    # writes in its own cache lines; rays are independent, so the split never changes a bit.
-    bounds = np.linspace(0, n_rays, threads + 1).astype(np.int64)
+    # Rays cost very different amounts (a miss outside the quad nothing, a grazing ray
+    # hundreds of cells), so the rays go out in many small ranges, taken by whichever thread
+    # is free; rays are independent, so the split never changes a bit.
+    pieces = min(n_rays, 16 * threads)
+    bounds = np.linspace(0, n_rays, pieces + 1).astype(np.int64)
     with ThreadPoolExecutor(threads) as pool:
         list(pool.map(lambda k: _march_rays(*args, int(bounds[k]), int(bounds[k + 1]),
-                                            *outputs), range(threads)))
+                                            *outputs), range(pieces)))
     return outputs

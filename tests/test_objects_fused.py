@@ -211,6 +211,18 @@ def test_masked_and_empty_faces(monkeypatch):
         assert not torch.isnan(out.color).any()
 
 
+@pytest.mark.parametrize("lead", [0.0, 2.0])
+def test_estimated_and_exact_quality_choose_alike(monkeypatch, superellipsoid, lead):
+    """The candidates' quality is estimated and fetched exactly only where two come within
+    ``_CLEAR_LEAD``: with no lead every pixel but exact ties is settled by the estimate, with a lead above
+    any quality difference every pixel takes the exact fetch; both pick what the torch
+    composite picks on these views (the estimate's rounding is far below their gaps)."""
+    monkeypatch.setattr(rendering, "_CLEAR_LEAD", lead)
+    cam = view_matrix(superellipsoid)
+    assert_identical(fused(monkeypatch, superellipsoid, cam),
+                     reference(monkeypatch, superellipsoid, cam))
+
+
 @pytest.mark.parametrize("name", sorted(A.nonconvex_shapes()))
 def test_nonconvex_shapes(monkeypatch, name):
     """The shapes whose faces are drawn from beyond their opposite plane too (the torus's

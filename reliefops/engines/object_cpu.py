@@ -24,6 +24,7 @@ so the result is the torch composite's bit for bit (tests/test_objects_fused.py)
 
 from __future__ import annotations
 
+import math
 import threading
 
 import numpy as np
@@ -32,7 +33,8 @@ from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import njit as _njit
 
 __all__ = ["AVAILABLE", "candidate_points", "nearest_items", "needed_faces", "pack_by_item",
-           "prefer_sampled", "scatter_rows", "scratch_views", "write_winners"]
+           "prefer_sampled", "prefer_sampled_clear", "scatter_rows", "scratch_views",
+           "write_winners"]
 
 # The items' views are scratch (consumed by the composite before the call returns): kept
 # between calls up to this size, since fresh pages cost first-touch page faults on every call
@@ -320,3 +322,68 @@ def needed_faces(points, normal, offset, sq_norm, holders, eye, front, texels, c
                     needed[b, k] = True
                     break
     return needed
+
+
+@_njit
+def prefer_sampled_clear(winner, pair_pixel, pair_item, out, quality, rows, scale, shift,
+                         margin):
+    """Settle the sampling-aware choice where it is clear without ``grid_sample``'s exact
+    quality, and list the pixels where it is not.
+
+    Each candidate's quality is estimated by a bilinear, border-clamped read of its face's
+    quality image at the grid point :func:`candidate_points` makes, which differs from
+    ``grid_sample``'s value only by rounding (a few ulps of the coordinate times the
+    texels' difference: below 1e-4 for qualities in ``[0, 1]``).  Where one candidate's
+    estimate exceeds every other's by more than ``margin`` it is the exact first maximum
+    too, and wins (written to ``winner``); the other pixels' candidates are returned for the
+    exact fetch (:func:`prefer_sampled`).
+
+    Args:
+        winner, pair_pixel, pair_item: as :func:`nearest_items` returns them.
+        out: ``(N, 4, h, w)`` the items' kernel outputs.
+        quality: ``(M, H, W)`` the face quality images; ``rows`` ``(N,)`` each item's.
+        scale, shift: as :func:`candidate_points`.
+        margin: the lead that settles a pixel.
+
+    Returns:
+        ``keep (P,)`` bool: the candidates of the pixels left open.
+    """
+    flat = winner.reshape(-1)
+    pixels = out.shape[2] * out.shape[3]
+    height, width = quality.shape[1], quality.shape[2]
+    total = pair_pixel.shape[0]
+    keep = np.zeros(total, dtype=np.bool_)
+    estimate = np.empty(total)
+    for p in range(total):
+        q = pair_pixel[p] % pixels
+        r, c = q // out.shape[3], q % out.shape[3]
+        n = pair_item[p]
+        gx = float(out[n, 0, r, c] * scale[0] - shift[0])
+        gy = float(out[n, 1, r, c] * scale[1] - shift[0])
+        x = min(max((gx + 1.0) * (width / 2.0) - 0.5, 0.0), width - 1.0)
+        y = min(max((gy + 1.0) * (height / 2.0) - 0.5, 0.0), height - 1.0)
+        x0, y0 = int(math.floor(x)), int(math.floor(y))
+        x1, y1 = min(x0 + 1, width - 1), min(y0 + 1, height - 1)
+        fx, fy = x - x0, y - y0
+        image = quality[rows[n]]
+        estimate[p] = ((image[y0, x0] * (1.0 - fx) + image[y0, x1] * fx) * (1.0 - fy)
+                       + (image[y1, x0] * (1.0 - fx) + image[y1, x1] * fx) * fy)
+    k = 0
+    while k < total:
+        first = k
+        best = k
+        k += 1
+        while k < total and pair_pixel[k] == pair_pixel[first]:
+            if estimate[k] > estimate[best]:
+                best = k
+            k += 1
+        clear = True
+        for p in range(first, k):
+            if p != best and estimate[p] >= estimate[best] - margin:
+                clear = False
+        if clear:
+            flat[pair_pixel[first]] = pair_item[best]
+        else:
+            for p in range(first, k):
+                keep[p] = True
+    return keep

@@ -657,6 +657,10 @@ def _face_images(stacked: torch.Tensor, object_index: np.ndarray, face: np.ndarr
     return images[torch.from_numpy(used)], rows.reshape(-1)
 
 
+# The lead in estimated sampling quality (in [0, 1]) that settles the choice between faces
+# without grid_sample's exact value: ten times the estimate's worst rounding error
+# (reliefops.engines.object_cpu.prefer_sampled_clear).
+_CLEAR_LEAD = 1e-3
 # Up to this many face images, :func:`_sample_packed` samples each in a call of its own.
 _SAMPLE_CALLS_MAX = 6
 
@@ -768,11 +772,17 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
                                                              tolerance, sampling)
     if pair_pixel.size:
         # The candidates' sampling quality, fetched as sample_texels fetches it at the
-        # source texel the render reports (grid = coords * (2 / W, 2 / H) - 1, border).
+        # source texel the render reports (grid = coords * (2 / W, 2 / H) - 1, border);
+        # first estimated, and fetched exactly only where two candidates come close.
         images, rows = _face_images(data["quality"], cam_np, face_np)
-        points = object_cpu.candidate_points(out, pair_pixel, pair_item,
-                                             np.array([2.0 / width, 2.0 / height], out_dtype),
-                                             np.ones(1, out_dtype))
+        scale = np.array([2.0 / width, 2.0 / height], out_dtype)
+        shift = np.ones(1, out_dtype)
+        open_pairs = object_cpu.prefer_sampled_clear(
+            winner, pair_pixel, pair_item, out, images[:, 0].numpy(), rows, scale, shift,
+            _CLEAR_LEAD)
+        pair_pixel, pair_item = pair_pixel[open_pairs], pair_item[open_pairs]
+    if pair_pixel.size:
+        points = object_cpu.candidate_points(out, pair_pixel, pair_item, scale, shift)
         pair_rows = rows[pair_item]
         packed, slot, count = object_cpu.pack_by_item(pair_rows, points, images.shape[0], 0.0)
         quality = _sample_packed(images, packed, count, "border")

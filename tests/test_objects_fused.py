@@ -214,9 +214,10 @@ def test_masked_and_empty_faces(monkeypatch):
 @pytest.mark.parametrize("lead", [0.0, 2.0])
 def test_estimated_and_exact_quality_choose_alike(monkeypatch, superellipsoid, lead):
     """The candidates' quality is estimated and fetched exactly only where two come within
-    ``_CLEAR_LEAD``: with no lead every pixel but exact ties is settled by the estimate, with a lead above
-    any quality difference every pixel takes the exact fetch; both pick what the torch
-    composite picks on these views (the estimate's rounding is far below their gaps)."""
+    ``_CLEAR_LEAD``: with no lead every pixel but exact ties is settled by the estimate,
+    with a lead above any quality difference every pixel takes the exact fetch; both pick
+    what the torch composite picks on these views (the estimate's rounding is far below
+    their gaps)."""
     monkeypatch.setattr(rendering, "_CLEAR_LEAD", lead)
     cam = view_matrix(superellipsoid)
     assert_identical(fused(monkeypatch, superellipsoid, cam),

@@ -153,7 +153,7 @@ def speed(quick: bool) -> tuple[list, dict]:
 
     rows = [
         ["object_from_sdf (6 x 128^2 faces)", build["median_ms"], "-"],
-        [f"render_object, 1 view ({faces_seen} faces seen)", paired["object"]["median_ms"],
+        [f"render_object, 1 view ({faces_seen} faces drawn)", paired["object"]["median_ms"],
          ratio("object")],
         ["render_object face_select=nearest", paired["object_nearest"]["median_ms"],
          ratio("object_nearest")],
@@ -169,7 +169,7 @@ def speed(quick: bool) -> tuple[list, dict]:
                "object_nearest_ms": paired["object_nearest"],
                "object_per_group_ms": paired["object_per_group"],
                "texture_ms": paired["texture"], "object_16_views_ms": t_16,
-               "object_16_single_ms": t_16s, "faces_seen": faces_seen,
+               "object_16_single_ms": t_16s, "faces_drawn": faces_seen,
                "ratio_note": "ratio_* keys: object / texture per paired round "
                              "(median, quartiles; benchmarks/_common.py time_paired)"}
     return rows, payload

@@ -490,14 +490,17 @@ def _raymarch_torch(call: _Call) -> Fragments:
 
 
 def _raymarch_compiled(call: _Call) -> Fragments:
-    """The torch reference's search (same set-up, same samples), ray by ray, stopping at
-    each ray's hit (:mod:`reliefops.engines.raymarch_cpu`)."""
+    """The torch reference's search (same set-up, same samples, same first crossing), ray
+    by ray, skipping the stretches it proves crossing-free
+    (:mod:`reliefops.engines.raymarch_cpu`)."""
     tex, batch = call.tex, call.batch
     dtype = tex.dtype
     frame = call.frame.expand(batch).to(dtype=dtype)
     cam = call.cam.expand(batch).to(dtype=dtype)
-    rays = march_setup(tex, frame, cam, "front" if call.side > 0 else "back", 2.0, clip=False)
-    eye, delta = rays["eye"].detach().numpy(), rays["delta"].detach().numpy()
+    rays = march_setup(tex, frame, cam, "front" if call.side > 0 else "back", 2.0, clip=False,
+                       pixel_rays_out=False)
+    eye = rays["eye"].detach().numpy()
+    delta = raymarch_cpu.pixel_deltas(rays["ray_matrix"].numpy(), cam.size, eye.dtype)
     t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, tex.size, _SLAB_EPS,
                                                      rays["in_front"].numpy())
     disp = V.broadcast_batch(tex.displacement.detach(), batch)[:, 0].numpy()
@@ -515,7 +518,13 @@ def _raymarch_compiled(call: _Call) -> Fragments:
     margin = _margin_mask(call, frame, cam)
     if margin is not None:
         mask_image = mask_image & margin
-    return _finish(call, image(coords, 2), image(depth), mask_image, image(displacement))
+    found = _finish(call, image(coords, 2), image(depth), mask_image, image(displacement))
+    if margin is None:
+        # the fetch's grid written as the rasterising kernels write theirs: one zeros-padded
+        # grid_sample, no masking passes around it
+        grid = raymarch_cpu.sampling_grid(coords, mask, tex.size).reshape(batch, h, w, 2)
+        found.plan = _KernelGridPlan(found.coords, found.mask, torch.from_numpy(grid))
+    return found
 
 
 def _array(tensor: torch.Tensor) -> np.ndarray:

@@ -1,29 +1,42 @@
 """The compiled CPU ray-march: :func:`reliefops.ops.raymarch.raymarch_surface`'s search, one
 ray at a time.
 
-The torch reference evaluates every linear-search sample of every ray, then refines the
-first crossing.  This kernel marches each ray's samples in order and stops at its first
-crossing that lies on surface, so its work is the samples in front of the hit, not all of
-them.  It walks exactly the reference's samples (the same set-up,
-:func:`reliefops.ops.raymarch.march_setup`: the same segments and fractions), with the same
-rules:
+The torch reference evaluates every linear-search sample of every ray (``2 max(H, W)`` of
+them along each segment, tens per texel crossed), then bisects the first crossing.  This
+kernel finds the same crossing with a fraction of the work, on the same samples (the same
+set-up, :func:`reliefops.ops.raymarch.march_setup`, and the same box clip,
+:func:`clip_to_box`) and the same rules:
 
 - the height is the bilinear, border-clamped displacement as ``grid_sample``
   (``align_corners=False``, ``padding_mode="border"``) reads it;
 - a crossing is a sample pair with ``gap > 0`` then ``gap <= 0``, ``gap = sign (d_ray -
-  height)``; with a mask, one of the pair must lie over a texel that holds surface;
-- ``refinements`` bisections place it; with a mask, a refined point over an empty texel is
-  no hit and the ray goes on to its next crossing.
+  height)``; with a mask, one of the pair must lie over a texel that holds surface; a
+  crossing placed over an empty texel is no hit and the ray goes on to its next one.
+
+How it does less:
+
+- before each sample it proves the longest stretch of the ray on which ``gap`` keeps its
+  sign (a min/max pyramid of the height field walked as maximum mipmaps, then the exact
+  quadratic of the cell where the bounds stop), and jumps over the samples in it: they hold
+  no crossing, so the first crossing found is the reference's, sample for sample;
+- it places the crossing at the exact root of the gap (a quadratic in each cell the
+  sample step crosses) where the step holds exactly one root: the limit of the reference's
+  bisection, which stops up to ``(t_k - t_(k-1)) 2^-refinements`` past it; a step holding
+  several roots (a feature thinner than the step), or a near-tangent one, is bisected as
+  the reference does.
 
 Convention:
     Inputs and outputs as the reference's (``coords`` in texels ``(u, v)``, 0 where empty;
     depth the ray parameter, ``+inf`` where empty).  Arithmetic is float64 whatever the
-    texture's dtype: float64 results agree with the torch reference to ~1e-12 texel;
-    float32 ones to float32 rounding (the reference rounds every step to float32).
+    texture's dtype: float64 results agree with the torch reference to its last bisection
+    interval (6e-9 texel, 2e-11 relative depth on the benchmark scene); float32 ones to
+    the reference's float32 rounding of ``t`` (5e-5 texel, 2e-7 relative depth there).
+    ``march(..., skipping=False)`` is the plain march of every sample with the reference's
+    bisection; tests/engines/test_raymarch_cpu.py holds the fast path to it on random rays.
 
-Rays are independent, so splitting them across threads (``threads > 1``: row bands of
-every view on a thread pool; the kernel releases the GIL) gives the single-threaded result
-bit for bit.
+Rays are independent, so splitting them across threads (``threads > 1``: small ranges of
+rays taken by whichever thread is free; the kernel releases the GIL) gives the
+single-threaded result bit for bit.
 """
 
 from __future__ import annotations
@@ -35,9 +48,7 @@ import numpy as np
 
 from reliefops.engines._numba import njit, njit_inline
 
-__all__ = ["clip_to_box", "march"]
-
-START_LEVEL = 99
+__all__ = ["clip_to_box", "march", "pixel_deltas", "sampling_grid"]
 
 
 @njit_inline
@@ -368,64 +379,93 @@ def _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements):
 
 
 @njit_inline
-def _crossing_in_cell(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low_t, high_t,
-                      refinements):
-    """Where the gap crosses zero between ``low_t`` (above zero) and ``high_t`` (not): the
-    root of the cell's quadratic, solved exactly, where both ends lie in one cell.
-
-    There the quadratic has exactly one root in the interval (its sign differs at the ends),
-    so it is the limit the reference's bisection converges to: this returns that limit, not
-    the ``refinements``-th step (which lies up to ``(high_t - low_t) 2^-refinements`` past
-    it, on the far side).  An interval across a cell boundary may hold several roots, of
-    which the bisection picks one by its midpoints: it is bisected as the reference does.
-    """
+def _roots_in_piece(disp, b, px, py, ez, dx, dy, dz, inv_dx, inv_dy, sign, start, end):
+    """The roots of the gap in ``[start, end]``, a stretch of the ray inside one cell (the
+    cell it is in just after ``start``): ``(count, t_root, |slope|)``, the last two of the
+    last root counted.  ``count`` is 2 for a double root (a tangent: no sign change, but
+    not a crossing the caller can place alone)."""
     height, width = disp.shape[1], disp.shape[2]
-    px, py = ex - 0.5, ey - 0.5
-    rx, leave_x = _region_along(px, dx, inv_dx, low_t, width)
-    ry, leave_y = _region_along(py, dy, inv_dy, low_t, height)
-    if not min(leave_x, leave_y) > high_t:
-        return _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements)
-    xa, xb, ax, bx = _corners_along(rx, px, dx, low_t, width)
-    ya, yb, ay, by = _corners_along(ry, py, dy, low_t, height)
+    rx, _ = _region_along(px, dx, inv_dx, start, width)
+    ry, _ = _region_along(py, dy, inv_dy, start, height)
+    xa, xb, ax, bx = _corners_along(rx, px, dx, start, width)
+    ya, yb, ay, by = _corners_along(ry, py, dy, start, height)
     c00, c10 = disp[b, ya, xa], disp[b, ya, xb]
     c01, c11 = disp[b, yb, xa], disp[b, yb, xb]
     p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
     h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
     h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
     h2 = r_ * bx * by
-    # gap = ga s^2 + gb s + gc, s = t - low_t
-    gc = sign * (ez + low_t * dz - h0)
+    # gap = ga s^2 + gb s + gc, s = t - start
+    gc = sign * (ez + start * dz - h0)
     gb = sign * (dz - h1)
     ga = -sign * h2
-    width_t = high_t - low_t
-    # the ends' signs are the direct reads'; the quadratic may round them the other way
-    # by ~1e-16: its root may then sit a hair outside the interval
-    slack = 1e-9 * width_t
-    root = -1.0
+    span = end - start
+    # a root a hair outside the stretch may be the rounding of one at its end: counted, so
+    # that one at a cell boundary counts in both cells and the caller bisects instead
+    slack = 1e-9 * span
+    count, t_root, slope = 0, start, 0.0
     if ga == 0.0:
         if gb != 0.0:
             root = -gc / gb
+            if root >= -slack and root <= span + slack:
+                count, t_root, slope = 1, start + root, abs(gb)
+        elif gc == 0.0:
+            count = 2  # the gap is 0 all along: no single crossing
     else:
         disc = gb * gb - 4.0 * ga * gc
-        if disc >= 0.0:
+        if disc == 0.0:
+            root = -gb / (2.0 * ga)
+            if root >= -slack and root <= span + slack:
+                count = 2
+        elif disc > 0.0:
+            # the two roots without cancellation
             half = -0.5 * (gb + math.copysign(math.sqrt(disc), gb))
-            if half != 0.0:
-                first, second = half / ga, gc / half
-                first_in = first >= -slack and first <= width_t + slack
-                second_in = second >= -slack and second <= width_t + slack
-                if first_in != second_in:
-                    root = first if first_in else second
-    slope = abs(gb + 2.0 * ga * root)
-    if not (root >= -slack and root <= width_t + slack and slope > 1e-9):
-        # a near-tangent crossing (or one the rounding hides): the direct bisection
+            for root in (half / ga, gc / half):
+                if root >= -slack and root <= span + slack:
+                    count += 1
+                    t_root, slope = start + root, abs(gb + 2.0 * ga * root)
+    return count, t_root, slope
+
+
+@njit_inline
+def _crossing_root(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low_t, high_t,
+                   refinements):
+    """Where the gap crosses zero between ``low_t`` (above zero) and ``high_t`` (not).
+
+    The interval is cut where the ray crosses cell boundaries (the gap is a quadratic in
+    each piece); where the pieces hold exactly one root between them, that root is the
+    limit the reference's bisection converges to, and it is returned, solved exactly (the
+    bisection's ``refinements``-th step lies up to ``(high_t - low_t) 2^-refinements``
+    past it, on the far side).  Where they hold several (a feature thinner than the
+    sample step), or a near-tangent one, the bisection picks among them by its midpoints:
+    the interval is bisected as the reference does."""
+    px, py = ex - 0.5, ey - 0.5
+    height, width = disp.shape[1], disp.shape[2]
+    total, t_root, slope = 0, low_t, 0.0
+    start = low_t
+    for _ in range(4):  # a sample step crosses a cell boundary or two; more: bisect
+        _, leave_x = _region_along(px, dx, inv_dx, start, width)
+        _, leave_y = _region_along(py, dy, inv_dy, start, height)
+        end = min(leave_x, leave_y, high_t)
+        if not end > start:
+            break
+        count, t_piece, slope_piece = _roots_in_piece(disp, b, px, py, ez, dx, dy, dz,
+                                                      inv_dx, inv_dy, sign, start, end)
+        if count:
+            total += count
+            t_root, slope = t_piece, slope_piece
+        start = end
+        if not start < high_t:
+            break
+    if start < high_t or total != 1 or not slope > 1e-9:
         return _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements)
-    return low_t + min(max(root, 0.0), width_t)
+    return min(max(t_root, low_t), high_t)
 
 
 @njit
 def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
-                refinements, low, high, level_nx, level_ny, offset, skipping, start_level,
-                first_ray, last_ray, coords, depth, disp_seen, mask):
+                refinements, low, high, level_nx, level_ny, offset, skipping, first_ray,
+                last_ray, coords, depth, disp_seen, mask):
     """Rays ``first_ray .. last_ray - 1`` of every view (``(B, ..., N)`` arrays): the
     reference's samples in its order, so the first crossing found is the reference's; with
     ``skipping``, the samples of stretches proven free of crossings are jumped over."""
@@ -433,6 +473,9 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
     steps = fractions.shape[0] - 1
     top = level_nx.shape[0] - 1
     for b in range(batch):
+        # the whole height range: the pyramid's top block
+        top_low = low[b, offset[top]] if skipping else 0.0
+        top_high = high[b, offset[top]] if skipping else 0.0
         ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
         px, py = ex - 0.5, ey - 0.5  # grid_sample's pixel coordinates of texel (0, 0)
         for n in range(first_ray, last_ray):
@@ -447,13 +490,18 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
             t_last = t0 + span * fractions[steps]
             t_prev = t0 + span * fractions[0]
             u, v = ex + t_prev * dx, ey + t_prev * dy
-            gap_prev = sign * (ez + t_prev * dz - _height(disp, b, u, v))
+            d_first = ez + t_prev * dz
+            if skipping and (sign * (d_first - (top_high if sign > 0.0 else top_low))
+                             > _MARGIN):
+                gap_prev = 1.0  # clear of the whole height range: only its sign is read
+            else:
+                gap_prev = sign * (d_first - _height(disp, b, u, v))
             exists_prev = (not has_mask) or _holds_surface(valid, b, u, v)
-            # The first level: blocks about a quarter of the ray's run across the quad
-            # (coarser ones rarely clear, finer ones take more steps).
+            # The first level: blocks a quarter to a half of the ray's run across the quad
+            # (coarser ones rarely clear, finer ones take more steps; measured).
             run = abs(span) * max(abs(dx), abs(dy))
             level = 0
-            while level < top and level < start_level and run >= 8.0 * (1 << level):
+            while level < top and run >= 4.0 * (1 << level):
                 level += 1
             k = 0
             while k < steps:
@@ -480,8 +528,8 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                 exists_k = (not has_mask) or _holds_surface(valid, b, u, v)
                 if gap_prev > 0.0 and gap_k <= 0.0 and (exists_prev or exists_k):
                     if skipping:
-                        high_t = _crossing_in_cell(disp, b, ex, ey, ez, dx, dy, dz, inv_dx,
-                                                   inv_dy, sign, t_prev, t_k, refinements)
+                        high_t = _crossing_root(disp, b, ex, ey, ez, dx, dy, dz, inv_dx,
+                                                inv_dy, sign, t_prev, t_k, refinements)
                     else:
                         high_t = _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, t_prev, t_k,
                                          refinements)
@@ -540,6 +588,56 @@ def clip_to_box(eye: np.ndarray, delta: np.ndarray, size: tuple[int, int], slab_
     return t_enter, t_exit, live
 
 
+@njit
+def _deltas(matrix, height, width, delta):
+    batch = matrix.shape[0]
+    for b in range(batch):
+        m = matrix[b]
+        for y in range(height):
+            for x in range(width):
+                n = y * width + x
+                fx, fy = float(x), float(y)
+                for axis in range(3):
+                    delta[b, axis, n] = m[axis, 0] * fx + m[axis, 1] * fy + m[axis, 2]
+
+
+def pixel_deltas(ray_matrix: np.ndarray, size: tuple[int, int], dtype) -> np.ndarray:
+    """Every pixel's ray direction in the frame's coordinates, ``(B, 3, h w)`` of ``dtype``:
+    ``ray_matrix (x, y, 1)`` at pixel ``(x, y)`` (row-major pixels), in float64 then
+    rounded, as :func:`reliefops.ops.raymarch.march_setup` forms them (to a few ulps: it
+    applies the two matrices in turn)."""
+    height, width = size
+    delta = np.empty((ray_matrix.shape[0], 3, height * width), dtype=np.float64)
+    _deltas(np.ascontiguousarray(ray_matrix, dtype=np.float64), height, width, delta)
+    return delta if dtype == np.float64 else delta.astype(dtype)
+
+
+@njit
+def _grid(coords, mask, width, height, grid):
+    batch, _, n_rays = coords.shape
+    for b in range(batch):
+        for n in range(n_rays):
+            if mask[b, n]:
+                x = min(max(coords[b, 0, n] - 0.5, 0.0), width - 1.0)
+                y = min(max(coords[b, 1, n] - 0.5, 0.0), height - 1.0)
+                grid[b, n, 0] = (x + 0.5) * (2.0 / width) - 1.0
+                grid[b, n, 1] = (y + 0.5) * (2.0 / height) - 1.0
+            else:
+                grid[b, n, 0] = -3.0
+                grid[b, n, 1] = -3.0
+
+
+def sampling_grid(coords: np.ndarray, mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The ``grid_sample`` grid (``align_corners=False``, ``(B, N, 2)``, ``coords``' dtype)
+    of :func:`march`'s hits, as the rasterising kernels write theirs: clamped to the texel
+    centres (``grid_sample``'s border padding, done here) and far outside the image where
+    empty, so one zeros-padded ``grid_sample`` gives the masked fetch."""
+    height, width = size
+    grid = np.empty((coords.shape[0], coords.shape[2], 2), dtype=coords.dtype)
+    _grid(coords, mask, float(width), float(height), grid)
+    return grid
+
+
 def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np.ndarray,
           t_enter: np.ndarray, t_exit: np.ndarray, live: np.ndarray, fractions: np.ndarray,
           sign: float, refinements: int, out_dtype, threads: int = 1,
@@ -585,7 +683,7 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
             np.ascontiguousarray(t_enter, dtype=float_type),
             np.ascontiguousarray(t_exit, dtype=float_type), np.ascontiguousarray(live),
             np.ascontiguousarray(fractions, dtype=np.float64), float(sign), int(refinements),
-            *pyramid, skipping, START_LEVEL)
+            *pyramid, skipping)
     outputs = (coords, depth, disp_seen, mask)
     threads = max(1, min(int(threads), n_rays))
     if threads == 1:

@@ -14,10 +14,14 @@ import math
 import weakref
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
 from reliefops import _validation as V
+from reliefops import budget as _budget
+from reliefops import engines
 from reliefops._cache import TensorCache
+from reliefops.engines import mesh_cpu, object_cpu, splat_cpu
 from reliefops.objects.box import (
     _AXIS_OF_FACE,
     ReliefObject,
@@ -33,7 +37,8 @@ from reliefops.ops import antialias
 from reliefops.ops import shading as _shading
 from reliefops.ops.depth import zmin_stack
 from reliefops.ops.fetch import sample_texels
-from reliefops.render import RENDER_METHODS, SHADINGS, render
+from reliefops.ops.projection import relief_projection
+from reliefops.render import EYE_MODES, RENDER_METHODS, SHADINGS, render
 from reliefops.types import (
     Camera,
     CubeMap,
@@ -134,9 +139,17 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
 
     The part that depends on the object alone (surface points, normals, which faces hold
     which texels) is computed once per object and cached (:func:`_face_choice_data`); per
-    camera only the facing test runs.
+    camera only the facing test runs: on the CPU by a compiled kernel face by face, which
+    stops at a face's first texel that calls for it and skips the faces in front
+    (:func:`reliefops.engines.object_cpu.needed_faces`, in float64), elsewhere as torch
+    products over every texel (in the object's dtype).
     """
-    front = visible_faces(obj, cam)
+    return _chosen_faces(obj, cam, method, visible_faces(obj, cam))
+
+
+def _chosen_faces(obj: ReliefObject, cam: Camera, method: str, front: torch.Tensor
+                  ) -> torch.Tensor:
+    """:func:`chosen_faces` given the faces in front ``(B, 6)`` (:func:`visible_faces`)."""
     batch = front.shape[0]
     if method != "mesh":
         # The pre-warp and the splat need the camera outside the relief volume, and only
@@ -144,6 +157,13 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
         # with the extra faces).
         return front
     points, normal, offset, sq_norm, holders = _face_choice_data(obj)
+    if object_cpu.AVAILABLE and points.device.type == "cpu":
+        h, w = obj.face_size
+        eye = V.broadcast_batch(cam.center.detach().to(torch.float64), batch)
+        needed = object_cpu.needed_faces(points.numpy(), normal.numpy(), offset.numpy(),
+                                         sq_norm.numpy(), holders.numpy(), eye.numpy(),
+                                         front.numpy(), h * w, _FACING_COSINE)
+        return front | torch.from_numpy(needed)
     eye = V.broadcast_batch(cam.center.to(points.dtype), batch)  # (B, 3)
     # Facing the camera, and not at a grazing angle (which covers few pixels and is where
     # every face's estimate of the normal is least sure): n . (e - p) > c |e - p|, with the
@@ -164,18 +184,28 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
     return front | needed
 
 
+def _in_front(heights: torch.Tensor) -> torch.Tensor:
+    """:func:`visible_faces` from :func:`_camera_heights` ``(B, 6)``: ``h < 0`` exactly when
+    ``sign * local > half`` (``half - sign * local`` of two distinct floats keeps the sign
+    of the exact difference, and ``2 half > 0``), so one camera-to-box transform serves
+    both."""
+    return heights < 0
+
+
 _OBJECT_CACHE = TensorCache(16)
 
 
-def _cached(obj: ReliefObject, name: str, compute: Callable[[], object]):
+def _cached(obj: ReliefObject, name: str, compute: Callable[[], object],
+            extra: list[torch.Tensor] = ()):
     """``compute()`` for ``obj``, cached under ``name`` on the identity and in-place version
     of every tensor of the object's box and faces' geometry (displacements, masks, vertex
-    offsets), so a render of a static object pays for it once and an edited or rebuilt
-    object misses."""
+    offsets) and of the ``extra`` tensors it also reads (the faces' colour), so a render of
+    a static object pays for it once and an edited or rebuilt object misses."""
     parts = [obj.center, obj.half_extents, obj.rotation]
     for face in obj.faces:
         parts += [face.displacement] + ([] if face.mask is None else [face.mask])
         parts += [] if face.offset is None else [face.offset]
+    parts += list(extra)
     key = (name,) + tuple((id(t), t._version) for t in parts[1:])
     hit = _OBJECT_CACHE.get(parts[0], key)
     if hit is not None and all(ref() is t for ref, t in zip(hit[0], parts[1:], strict=True)):
@@ -383,7 +413,8 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
             continuity=points.detach() / texel.to(points.dtype)[:, None, None, None])
         return dataclasses.replace(resolved, color=resolved.color + color_edges,
                                    coverage=resolved.coverage + coverage_edges)
-    seen = visible_faces(obj, cam)  # (B, 6)
+    heights = _camera_heights(obj, cam)  # (B, 6)
+    seen = _in_front(heights)
     batch = seen.shape[0]
     inside = ~seen.any(dim=1)
     if bool(inside.any()):
@@ -394,12 +425,16 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
                "from outside)", f"camera {b} at box-local {[round(x, 4) for x in local.tolist()]}"
                f" inside the box of half extents {[round(x, 4) for x in half.tolist()]}",
                "move the camera out or enlarge the box")
-    seen = chosen_faces(obj, cam, method)
+    seen = _chosen_faces(obj, cam, method, seen)
     pairs = seen.nonzero()  # (N, 2): camera b, face k; row-major so faces stay sorted per camera
     cam_index, face_index = pairs[:, 0], pairs[:, 1]
     # A camera beyond the face's opposite plane is in front of the face's own (inward)
     # frame; every other camera is in front of the face rewritten about its opposite face.
-    beyond = _camera_heights(obj, cam)[cam_index, face_index] > 1
+    beyond = heights[cam_index, face_index] > 1
+    if _fused_applies(obj, cam, method, shading, eye, margin, backend, shading_options,
+                      pairs.shape[0]):
+        return _render_fused(obj, cam, method, face_select, cam_index, face_index, beyond,
+                             batch)
 
     color, disp, normal, mask = obj.stacked()
     offset = obj.stacked_offsets()
@@ -528,3 +563,247 @@ def _scatter_and_composite(result: RenderResult, cam_index: torch.Tensor,
                       place(result.mask, False), place(result.coords, math.nan),
                       place(result.normal, 0), face, priority=place(priority, 0),
                       tolerance=tolerance)
+
+
+# The methods whose compiled kernel draws the faces' batch for the fused path (the
+# rasterisers: they write the fetch's sampling grid).
+_FUSED_METHODS = ("mesh", "splat")
+
+
+def _fused_applies(obj: ReliefObject, cam: Camera, method: str, shading: str, eye: str,
+                   margin, backend: str, shading_options: dict, items: int) -> bool:
+    """Whether :func:`_render_fused` draws this call: the compiled visibility engine is the
+    one :func:`reliefops.engines.select` picks (so ``engines.forced("torch")`` runs the
+    torch references), flat colour fetched by ``grid_sample`` with ``margin="auto"`` (what
+    the fused fetch reproduces), nothing asks for a gradient, and the items' views fit the
+    memory budget at once.  Everything else (lit shadings, other backends and margins,
+    gradients, batches larger than the budget, invalid options, which the reference path
+    reports) runs the per-group :func:`reliefops.render` path."""
+    if method not in _FUSED_METHODS or shading != "color" or backend != "torch" \
+            or shading_options or eye not in EYE_MODES:
+        return False
+    if not (isinstance(margin, str) and margin == "auto"):
+        return False
+    color = obj.faces[0].color
+    needs_grad = _object_needs_grad(obj, cam) or (
+        torch.is_grad_enabled() and any(f.color.requires_grad for f in obj.faces))
+    if not engines.select("visibility", device=color.device, method=method,
+                          needs_grad=needs_grad, margin=margin, batch=max(items, 1)).compiled:
+        return False
+    if not object_cpu.AVAILABLE or items == 0:
+        return False
+    height, width = obj.face_size
+    outputs, working = _budget.render_estimate(items, cam.size, color.shape[1],
+                                               color.element_size(), False, height * width)
+    return outputs + working <= _budget.current_budget()
+
+
+def _fused_face_data(obj: ReliefObject) -> dict:
+    """The per-object inputs of :func:`_render_fused`, as the per-group path would build
+    them on every call, built once per object and cached (:func:`_cached`, whose key also
+    holds the faces' colour here):
+
+    - ``disp``: ``(Bf, 12, H, W)`` NumPy, the six displacements and then the six rewritten
+      about their opposite face (``1 - d``, computed in the texture's dtype as
+      :func:`_render_back_faces` does);
+    - ``mask``: ``(Bf, 6, H, W)`` bool NumPy; ``mask_no_offsets`` the same for the methods
+      that keep only the rim vertices within half a texel (see :func:`render_object`);
+    - ``offset``: ``(Bf, 6, 2, H, W)`` NumPy or None;
+    - ``color``: ``(Bf, 6, C, H, W)`` tensor; ``quality``: ``(Bq, 6, 1, H, W)``
+      :func:`face_sampling` in the colour's dtype;
+    - ``frames``: the faces' ``origin, u_axis, v_axis, height`` ``(Bo, 6, 3)`` NumPy in the
+      colour's dtype (the per-group path casts the frames to it before rewriting them);
+    - ``tolerance``: the sampling-aware choice's tolerance, the box's largest texel.
+    """
+    def compute() -> dict:
+        color, disp, _, mask = obj.stacked()
+        offset = obj.stacked_offsets()
+        mask_no_offsets = mask
+        if offset is not None:
+            mask_no_offsets = mask & (offset.abs() <= 0.5).all(dim=2, keepdim=True)
+        disp = disp.detach()
+        return {
+            "disp": torch.cat([disp[:, :, 0], 1 - disp[:, :, 0]], dim=1).numpy(),
+            "mask": mask[:, :, 0].contiguous().numpy(),
+            "mask_no_offsets": mask_no_offsets[:, :, 0].contiguous().numpy(),
+            "offset": None if offset is None else offset.detach().contiguous().numpy(),
+            "color": color.detach().contiguous(),
+            "quality": _cached(obj, "sampling", lambda: face_sampling(obj)).to(
+                color.dtype).contiguous(),
+            "frames": tuple(x.detach().to(color.dtype).numpy() for x in _frame_tensors(obj)),
+            "tolerance": float(_largest_texel(obj).max()),
+        }
+
+    colors = [face.color for face in obj.faces]
+    return _cached(obj, "fused", compute, extra=colors)
+
+
+def _item_index(index: torch.Tensor, batch: int) -> torch.Tensor:
+    """``index`` into a per-object tensor of batch ``batch`` (0 where it broadcasts)."""
+    return index if batch > 1 else torch.zeros_like(index)
+
+
+def _face_images(stacked: torch.Tensor, object_index: np.ndarray, face: np.ndarray
+                 ) -> tuple[torch.Tensor, np.ndarray]:
+    """The face images ``(M, C, H, W)`` the items read and each item's row in them:
+    ``stacked`` ``(Bs, 6, C, H, W)`` seen as ``Bs * 6`` images (no copy) when the object has
+    one batch item, else only the images some item reads (a batch of objects need not copy
+    all of its faces).  ``object_index``, ``face``: ``(N,)`` the items' object and face."""
+    rows = (object_index if stacked.shape[0] > 1 else np.zeros_like(object_index)) * 6 + face
+    images = stacked.reshape(-1, *stacked.shape[2:])
+    if stacked.shape[0] == 1:
+        return images, rows
+    used, rows = np.unique(rows, return_inverse=True)
+    return images[torch.from_numpy(used)], rows.reshape(-1)
+
+
+# The lead in estimated sampling quality (in [0, 1]) that settles the choice between faces
+# without grid_sample's exact value: ten times the estimate's worst rounding error
+# (reliefops.engines.object_cpu.prefer_sampled_clear).
+_CLEAR_LEAD = 1e-3
+# Up to this many face images, :func:`_sample_packed` samples each in a call of its own.
+_SAMPLE_CALLS_MAX = 6
+
+
+def _sample_packed(images: torch.Tensor, packed: np.ndarray, count: np.ndarray,
+                   padding: str) -> torch.Tensor:
+    """``grid_sample`` (bilinear, ``align_corners=False``) of ``images`` ``(M, C, H, W)`` at
+    :func:`reliefops.engines.object_cpu.pack_by_item`'s grid ``packed`` ``(M, 1, L, 2)``:
+    ``(M, C, 1, L)``, defined at the first ``count[m]`` slots of each row.
+
+    One image's points often outnumber another's tenfold (the face that sees the surface
+    squarely wins most pixels), so one call over the padded grid samples several times the
+    points there are: up to ``_SAMPLE_CALLS_MAX`` images (one object's six faces), each is
+    sampled at its own points in a call of its own; a batch of objects' many faces in one
+    padded call."""
+    grid = torch.from_numpy(packed)
+    if images.shape[0] > _SAMPLE_CALLS_MAX:
+        return torch.nn.functional.grid_sample(images, grid, mode="bilinear",
+                                               padding_mode=padding, align_corners=False)
+    values = torch.empty((images.shape[0], images.shape[1], 1, packed.shape[2]),
+                         dtype=images.dtype)
+    for row in np.flatnonzero(count).tolist():
+        values[row:row + 1, :, :, :count[row]] = torch.nn.functional.grid_sample(
+            images[row:row + 1], grid[row:row + 1, :, :count[row]], mode="bilinear",
+            padding_mode=padding, align_corners=False)
+    return values
+
+
+def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
+                  cam_index: torch.Tensor, face_index: torch.Tensor, beyond: torch.Tensor,
+                  batch: int) -> RenderResult:
+    """:func:`render_object`'s faces drawn in ONE compiled kernel call and composited by
+    :mod:`reliefops.engines.object_cpu`: the result of the per-group path to the bit.
+
+    One item per (camera, face) pair (``cam_index``, ``face_index``, ``(N,)``, sorted by
+    camera): a face the camera is behind is drawn rewritten about its opposite face with the
+    back faces culled, one seen from beyond its opposite plane (``beyond``) in its own frame
+    with the front faces culled, both in the same batch (the kernel culls per item).  The
+    composite fetches each drawn pixel's colour once, from its winning face, and the
+    sampling quality only where two or more faces are candidates (``grid_sample`` at those
+    points gives the values the full-view fetch gives there).
+
+    Args:
+        obj, cam, method, face_select: as :func:`render_object`.
+        cam_index, face_index: ``(N,)`` int64 the items.
+        beyond: ``(N,)`` bool, the camera beyond the face's opposite plane.
+        batch: the number of cameras ``B``.
+
+    Returns:
+        :class:`RenderResult` ``color (B, C, h, w)``, ``depth``/``mask``/``face``
+        ``(B, 1, h, w)``, ``coords (B, 2, h, w)``.
+    """
+    data = _fused_face_data(obj)
+    color = data["color"]
+    dtype = color.dtype
+    items = cam_index.numel()
+    height, width = obj.face_size
+    cam_np, face_np = cam_index.numpy(), face_index.numpy()
+    own = beyond.numpy()
+    tex_b = _item_index(cam_index, color.shape[0]).numpy()
+    # The displacement as drawn: the face's own (beyond) or rewritten about its opposite face.
+    disp = data["disp"][tex_b, face_np + 6 * (~own)]
+    mask = data["mask" if method == "mesh" else "mask_no_offsets"][tex_b, face_np]
+    offset = None
+    if data["offset"] is not None and method == "mesh":
+        off_b = cam_np if data["offset"].shape[0] > 1 else np.zeros_like(cam_np)
+        offset = data["offset"][off_b, face_np]
+    origin, u_axis, v_axis, height_axis = data["frames"]
+    # the box may be batched where the faces are not (one set of faces, several boxes)
+    fr_b = cam_np if origin.shape[0] > 1 else np.zeros_like(cam_np)
+    origin, u_axis, v_axis, height_axis = (x[fr_b, face_np] for x in
+                                           (origin, u_axis, v_axis, height_axis))
+    # origin' = origin + height, height' = -height (in the colour's dtype, as the per-group
+    # path rewrites its frames) where the face is drawn about its opposite face
+    flip = ~own[:, None]
+    origin = np.where(flip, origin + height_axis, origin)
+    height_axis = np.where(flip, -height_axis, height_axis)
+    cams = cam.expand(batch)
+    K, R, t = (x.detach()[cam_index].numpy().astype(np.float64)
+               for x in (cams.K, cams.R, cams.t))
+    # cull "back" (+1) for the rewritten faces, "front" (-1) for those seen from beyond
+    cull = np.where(own, -1.0, 1.0)
+    view = relief_projection(*(x.astype(np.float64) for x in (origin, u_axis, v_axis,
+                                                               height_axis)),
+                             K, R, t, (height, width), 1, cull, batch=items)
+    out_dtype = np.float64 if dtype == torch.float64 else np.float32
+    threads = torch.get_num_threads()
+    scratch = object_cpu.scratch_views(items, cam.size, out_dtype)
+    # each item's box of drawn pixels: outside it the scratch views are neither written by
+    # the kernel nor read by the composite
+    boxes = np.zeros((items, 4), dtype=np.int64)
+    if method == "mesh":
+        out, grid, drawn = mesh_cpu.render_mesh(disp, mask, view.coeffs, view.front,
+                                                cam.size, view.near, out_dtype,
+                                                threads=threads, offset=offset,
+                                                outputs=scratch, touched=boxes)
+    else:
+        boxes[:] = (0, cam.size[0], 0, cam.size[1])
+        depth_coeffs = np.concatenate([view.depth_rate, view.height[:, None]], 1)
+        out, grid, drawn = splat_cpu.render_splat(disp, mask, view.coeffs, depth_coeffs,
+                                                  view.in_front, cam.size, view.near,
+                                                  out_dtype, threads=threads,
+                                                  outputs=scratch)
+    starts = np.zeros(batch + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cam_np, minlength=batch), out=starts[1:])
+    sampling = face_select == "sampling"
+    tolerance = np.array([data["tolerance"] if sampling else 0.0], dtype=out_dtype)
+    winner, pair_pixel, pair_item = object_cpu.nearest_items(out, drawn, boxes, starts,
+                                                             tolerance, sampling)
+    if pair_pixel.size:
+        # The candidates' sampling quality, fetched as sample_texels fetches it at the
+        # source texel the render reports (grid = coords * (2 / W, 2 / H) - 1, border);
+        # first estimated, and fetched exactly only where two candidates come close.
+        images, rows = _face_images(data["quality"], cam_np, face_np)
+        scale = np.array([2.0 / width, 2.0 / height], out_dtype)
+        shift = np.ones(1, out_dtype)
+        open_pairs = object_cpu.prefer_sampled_clear(
+            winner, pair_pixel, pair_item, out, images[:, 0].numpy(), rows, scale, shift,
+            _CLEAR_LEAD)
+        pair_pixel, pair_item = pair_pixel[open_pairs], pair_item[open_pairs]
+    if pair_pixel.size:
+        points = object_cpu.candidate_points(out, pair_pixel, pair_item, scale, shift)
+        pair_rows = rows[pair_item]
+        packed, slot, count = object_cpu.pack_by_item(pair_rows, points, images.shape[0], 0.0)
+        quality = _sample_packed(images, packed, count, "border")
+        object_cpu.prefer_sampled(winner, pair_pixel, pair_item, quality.numpy(), pair_rows,
+                                  slot)
+    h, w = cam.size
+    depth = np.empty((batch, 1, h, w), dtype=out_dtype)
+    coords = np.empty((batch, 2, h, w), dtype=out_dtype)
+    covered = np.empty((batch, 1, h, w), dtype=np.bool_)
+    face = np.empty((batch, 1, h, w), dtype=np.int64)
+    fetch_pixel, fetch_item, fetch_grid = object_cpu.write_winners(
+        out, grid, winner, face_np.astype(np.int64), depth, coords, covered, face)
+    # Each drawn pixel's colour from its winning face: grid_sample (zeros padding) at the
+    # winner's kernel grid, the per-group path's fetch at that pixel.
+    images, rows = _face_images(color, cam_np, face_np)
+    fetch_rows = rows[fetch_item]
+    packed, slot, count = object_cpu.pack_by_item(fetch_rows, fetch_grid, images.shape[0],
+                                                  -3.0)
+    fetched = _sample_packed(images, packed, count, "zeros")
+    image = np.zeros((batch, color.shape[2], h, w), dtype=out_dtype)
+    object_cpu.scatter_rows(fetched.numpy(), fetch_rows, slot, fetch_pixel, image)
+    return RenderResult(color=torch.from_numpy(image), depth=torch.from_numpy(depth),
+                        mask=torch.from_numpy(covered), coords=torch.from_numpy(coords),
+                        face=torch.from_numpy(face))

@@ -35,18 +35,18 @@ Convention:
     bisection; tests/engines/test_raymarch_cpu.py holds the fast path to it on random rays.
 
 Rays are independent, so splitting them across threads (``threads > 1``: small ranges of
-rays taken by whichever thread is free; the kernel releases the GIL) gives the
-single-threaded result bit for bit.
+rays spread over the image, on the kernels' shared pool, :mod:`reliefops.engines._threads`;
+the kernel releases the GIL) gives the single-threaded result bit for bit.
 """
 
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from reliefops.engines._numba import njit, njit_inline
+from reliefops.engines._threads import run_tasks
 
 __all__ = ["clip_to_box", "march", "pixel_deltas", "sampling_grid"]
 
@@ -690,11 +690,15 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
         _march_rays(*args, 0, n_rays, *outputs)
         return outputs
     # Rays cost very different amounts (a miss outside the quad nothing, a grazing ray
-    # hundreds of cells), so the rays go out in many small ranges, taken by whichever thread
-    # is free; rays are independent, so the split never changes a bit.
+    # hundreds of cells), so each thread takes many small ranges spread over the image
+    # (every threads-th of 16 per thread) on the kernels' shared pool; rays are
+    # independent, so the split never changes a bit.
     pieces = min(n_rays, 16 * threads)
     bounds = np.linspace(0, n_rays, pieces + 1).astype(np.int64)
-    with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(lambda k: _march_rays(*args, int(bounds[k]), int(bounds[k + 1]),
-                                            *outputs), range(pieces)))
+
+    def task(k: int) -> None:
+        for piece in range(k, pieces, threads):
+            _march_rays(*args, int(bounds[piece]), int(bounds[piece + 1]), *outputs)
+
+    run_tasks(task, threads)
     return outputs

@@ -98,7 +98,7 @@ def thread_scaling(tex, frame, cam, rounds: int, budget_s: float) -> list[dict]:
     rows; two_pass runs on one torch thread): paired rounds, each timing both counts in
     turn, so a drifting machine compares the same moment."""
     results = []
-    for method, target in (("mesh", 0.65), ("splat", 0.65), ("two_pass", 1.0)):
+    for method, target in (("mesh", 0.65), ("splat", 0.65), ("raymarch", 0.65), ("two_pass", 1.0)):
         def on_threads(count, method=method):
             def call():
                 with C.threads(count):

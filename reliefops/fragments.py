@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from reliefops import _validation as V
 from reliefops import engines
 from reliefops.engines import mesh_cpu, raymarch_cpu, splat_cpu
-from reliefops.engines._threads import one_torch_thread
+from reliefops.engines._threads import kernel_threads, one_torch_thread
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
 from reliefops.ops._splat import VIEW_FILL_ITERATIONS, splat_warp
@@ -517,7 +517,7 @@ def _raymarch_compiled(call: _Call) -> Fragments:
     coords, depth, displacement, mask = raymarch_cpu.march(
         disp, valid, eye, delta, t_enter, t_exit, live, rays["fractions"].numpy(),
         rays["sign"], 24, np.float64 if dtype == torch.float64 else np.float32,
-        threads=torch.get_num_threads())
+        threads=kernel_threads())
     h, w = cam.size
 
     def image(array: np.ndarray, channels: int = 1) -> torch.Tensor:
@@ -575,12 +575,12 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
         offset = None if tex.offset is None else tex.offset.detach().numpy()
         out, grid, mask = mesh_cpu.render_mesh(
             disp, valid, view.coeffs, view.front, cam.size, view.near, out_dtype,
-            threads=torch.get_num_threads(), fetch=fetch, offset=offset)
+            threads=kernel_threads(), fetch=fetch, offset=offset)
     else:
         depth_coeffs = np.concatenate([view.depth_rate, view.height[:, None]], 1)
         out, grid, mask = splat_cpu.render_splat(
             disp, valid, view.coeffs, depth_coeffs, view.in_front, cam.size, view.near,
-            out_dtype, threads=torch.get_num_threads(), fetch=fetch)
+            out_dtype, threads=kernel_threads(), fetch=fetch)
     packed = torch.from_numpy(out)
     sampling_grid = None if grid is None else torch.from_numpy(grid)
     found = packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), sampling_grid

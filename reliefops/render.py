@@ -17,7 +17,7 @@ from reliefops import _validation as V
 from reliefops import budget as _budget
 from reliefops import engines
 from reliefops.engines import shade_cpu
-from reliefops.engines._threads import one_torch_thread
+from reliefops.engines._threads import kernels_keep_threads, one_torch_thread
 from reliefops.fragments import (
     RENDER_METHODS,
     Fragments,
@@ -200,6 +200,20 @@ def _reflect_cpu(tex, frame, cam, env, eye, found: Fragments, batch, reflectivit
                         normal=normal)
 
 
+def _kernels_on_cpu(tex, frame, cam, method) -> bool:
+    """Whether a call would run a compiled kernel on several threads: CPU tensors, a method
+    with a compiled engine, numba installed, no gradient asked for, more than one thread."""
+    if not (isinstance(tex, ReliefTexture) and isinstance(frame, ReliefFrame)
+            and isinstance(cam, Camera)):
+        return False  # check_inputs names the wrong argument
+    if (torch.get_num_threads() <= 1 or tex.device.type != "cpu" or not engines.AVAILABLE
+            or method not in engines.COMPILED_METHODS):
+        return False
+    if torch.is_grad_enabled() and tex.color.requires_grad:
+        return False
+    return not geometry_needs_grad(tex, frame, cam)
+
+
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",
            shading: str = "color", env: CubeMap | None = None, eye: str = "per_pixel",
            lights=None, margin: int | str = "auto", backend: str = "torch",
@@ -289,6 +303,14 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
         # reliefops.engines._threads.one_torch_thread for why that is faster, and it gives
         # the one-thread result bit for bit.
         with one_torch_thread(tex.device):
+            return render(tex, frame, cam, method=method, shading=shading, env=env, eye=eye,
+                          lights=lights, margin=margin, backend=backend, side=side, cull=cull,
+                          samples=samples, **shading_options)
+    if _kernels_on_cpu(tex, frame, cam, method):
+        # A compiled render's torch ops on one thread, its kernels on all of them: see
+        # reliefops.engines._threads.kernels_keep_threads (torch's spinning OpenMP workers
+        # would take the core the kernel's second thread needs).
+        with kernels_keep_threads(tex.device):
             return render(tex, frame, cam, method=method, shading=shading, env=env, eye=eye,
                           lights=lights, margin=margin, backend=backend, side=side, cull=cull,
                           samples=samples, **shading_options)

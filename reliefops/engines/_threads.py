@@ -22,6 +22,7 @@ put many cells on edges between threads.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -29,14 +30,21 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
-__all__ = ["STRIPE_ROWS", "balanced_cuts", "one_torch_thread", "row_bands", "row_owners",
-           "run_tasks"]
+__all__ = ["SPLIT_MIN_PIXELS", "STRIPE_ROWS", "balanced_cuts", "kernel_threads",
+           "kernels_keep_threads", "one_torch_thread", "row_bands", "row_owners", "run_tasks"]
 
 # None: one balanced band of output rows per thread.  A number: interleaved stripes of that
 # many rows instead (tests; on the benchmark view 16-row stripes cost each thread 70 % of
 # the one-thread kernel, against 50-60 % for bands, since most cells of a slanted row of
 # cells then lie on stripe edges).
 STRIPE_ROWS: int | None = None
+
+# Views with fewer pixels are not split by rows (one view per thread as for batches): on
+# the 2-core development machine, with torch's ops on one thread, one 256x256 view on 2
+# threads took 1.12x its 1-thread time (paired median; the three hand-offs between the
+# split's passes cost more than the second thread saves), one 512x512 view 0.92x.  Read at
+# call time, so that tests can split small views.
+SPLIT_MIN_PIXELS = 200_000
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
@@ -146,3 +154,38 @@ def one_torch_thread(device) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+# The thread count the compiled kernels split their work over, where a caller runs torch's
+# own ops on one thread (kernels_keep_threads); None: torch's count.
+_KERNEL_THREADS: contextvars.ContextVar[int | None] = contextvars.ContextVar(
+    "reliefops_kernel_threads", default=None)
+
+
+def kernel_threads() -> int:
+    """The threads a compiled kernel may use now: ``torch.get_num_threads()``, or the count
+    :func:`kernels_keep_threads` saved."""
+    saved = _KERNEL_THREADS.get()
+    return torch.get_num_threads() if saved is None else saved
+
+
+@contextlib.contextmanager
+def kernels_keep_threads(device) -> Iterator[None]:
+    """torch's CPU ops of the block on one thread (:func:`one_torch_thread`) while the
+    compiled kernels keep the caller's thread count (:func:`kernel_threads`).
+
+    Around a compiled render: its torch ops (the fetch, the masks) are a few
+    milliseconds, and on two threads each leaves torch's OpenMP worker spinning after it,
+    on the core the kernel's second thread needs: one view on 2 threads measured 1.44x its
+    1-thread time (mesh, idle machine) and the ray-march's split gained nothing.  On one
+    torch thread the kernels' threads have the cores to themselves.
+    """
+    if getattr(device, "type", device) != "cpu":
+        yield
+        return
+    token = _KERNEL_THREADS.set(kernel_threads())
+    try:
+        with one_torch_thread(device):
+            yield
+    finally:
+        _KERNEL_THREADS.reset(token)

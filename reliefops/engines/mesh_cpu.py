@@ -1375,7 +1375,8 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
     threads = max(int(threads), 1)
     # no thread without a row (STRIPE_ROWS read here, so that tests can vary the split)
     parts = min(threads, -(-ho // (_threads.STRIPE_ROWS or 1)))
-    if draw_split is not None and outputs is None and 1 <= batch < parts:
+    if (draw_split is not None and outputs is None and 1 <= batch < parts
+            and ho * wo >= _threads.SPLIT_MIN_PIXELS):
         out = np.empty((batch, 4, ho, wo), dtype=dtype)
         if zero_depth:
             out[:, 3] = 0.0

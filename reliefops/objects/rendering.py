@@ -22,6 +22,7 @@ from reliefops import budget as _budget
 from reliefops import engines
 from reliefops._cache import TensorCache
 from reliefops.engines import mesh_cpu, object_cpu, splat_cpu
+from reliefops.engines._threads import kernel_threads, kernels_keep_threads
 from reliefops.objects.box import (
     _AXIS_OF_FACE,
     ReliefObject,
@@ -323,6 +324,22 @@ def _surface_points(result: RenderResult, obj: ReliefObject) -> torch.Tensor:
     return points * drawn.to(dtype)
 
 
+def _kernels_on_cpu(obj: ReliefObject, cam: Camera, method: str) -> bool:
+    """Whether the call would run compiled kernels on several threads (as
+    ``reliefops.render``'s test): CPU, a compiled method, no gradient, several threads."""
+    if (torch.get_num_threads() <= 1 or obj.center.device.type != "cpu"
+            or not engines.AVAILABLE or method not in engines.COMPILED_METHODS):
+        return False
+    if not torch.is_grad_enabled():
+        return True
+    tensors = [obj.center, obj.half_extents, obj.rotation, cam.K, cam.R, cam.t]
+    for face in obj.faces:
+        tensors += [face.color, face.displacement]
+        if face.offset is not None:
+            tensors.append(face.offset)
+    return not any(x.requires_grad for x in tensors)
+
+
 def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading: str = "color",
                   env: CubeMap | None = None, eye: str = "per_pixel", lights=None,
                   margin: int | str = "auto", backend: str = "torch",
@@ -390,6 +407,13 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
     if not isinstance(cam, Camera):
         V.fail(op, "cam", "a reliefops.Camera", V._describe(cam), kind=V.ReliefTypeError)
     V.check_choice(op, "face_select", face_select, ("sampling", "nearest"))
+    if _kernels_on_cpu(obj, cam, method):
+        # the compiled render's torch ops on one thread, its kernels on all of them (see
+        # reliefops.engines._threads.kernels_keep_threads)
+        with kernels_keep_threads(obj.center.device):
+            return render_object(obj, cam, method=method, shading=shading, env=env, eye=eye,
+                                 lights=lights, margin=margin, backend=backend,
+                                 face_select=face_select, samples=samples, **shading_options)
     V.check_choice(op, "method", method, RENDER_METHODS)
     V.check_choice(op, "samples", samples, antialias.SAMPLES)
     V.check_choice(op, "shading", shading, SHADINGS)
@@ -747,7 +771,7 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
                                                                height_axis)),
                              K, R, t, (height, width), 1, cull, batch=items)
     out_dtype = np.float64 if dtype == torch.float64 else np.float32
-    threads = torch.get_num_threads()
+    threads = kernel_threads()
     scratch = object_cpu.scratch_views(items, cam.size, out_dtype)
     # each item's box of drawn pixels: outside it the scratch views are neither written by
     # the kernel nor read by the composite

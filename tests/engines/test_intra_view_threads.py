@@ -45,6 +45,13 @@ def torch_threads(count: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+@pytest.fixture(autouse=True)
+def _split_small_views(monkeypatch):
+    """The views here are small: split them anyway (the split is skipped below
+    ``SPLIT_MIN_PIXELS`` for speed, never for what it computes)."""
+    monkeypatch.setattr(_threads, "SPLIT_MIN_PIXELS", 0)
+
+
 @contextlib.contextmanager
 def stripe_rows(rows: int) -> Iterator[None]:
     before = _threads.STRIPE_ROWS

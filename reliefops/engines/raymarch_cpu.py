@@ -224,6 +224,23 @@ def _corners_along(r, p, dp, t, n):
 
 
 @njit_inline
+def _height_along(disp, b, px, py, dx, dy, rx, ry, t):
+    """The bilinear height along the ray in interpolation region ``(rx, ry)`` (see
+    :func:`_region_along`) as a quadratic in ``s = t' - t``: ``(h0, h1, h2)``,
+    ``h = h0 + h1 s + h2 s^2``."""
+    height, width = disp.shape[1], disp.shape[2]
+    xa, xb, ax, bx = _corners_along(rx, px, dx, t, width)
+    ya, yb, ay, by = _corners_along(ry, py, dy, t, height)
+    c00, c10 = disp[b, ya, xa], disp[b, ya, xb]
+    c01, c11 = disp[b, yb, xa], disp[b, yb, xb]
+    # h = c00 + p wx + q wy + r wx wy with wx = ax + bx s, wy = ay + by s
+    p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
+    return (c00 + p_ * ax + q_ * ay + r_ * ax * ay,
+            p_ * bx + q_ * by + r_ * (ax * by + ay * bx),
+            r_ * bx * by)
+
+
+@njit_inline
 def _cell_first_near(disp, b, px, py, ez, dx, dy, dz, inv_dx, inv_dy, sigma, t, t_limit):
     """In the cell the ray is in after ``t``: ``(True, t*)`` with ``t*`` the first ``t' >= t``
     where ``sigma (d - h)`` comes down to ``_MARGIN``, or ``(False, t_leave)`` where it stays
@@ -234,15 +251,7 @@ def _cell_first_near(disp, b, px, py, ez, dx, dy, dz, inv_dx, inv_dy, sigma, t, 
     leave = min(leave_x, leave_y, t_limit)
     if not leave > t:
         return True, t
-    xa, xb, ax, bx = _corners_along(rx, px, dx, t, width)
-    ya, yb, ay, by = _corners_along(ry, py, dy, t, height)
-    c00, c10 = disp[b, ya, xa], disp[b, ya, xb]
-    c01, c11 = disp[b, yb, xa], disp[b, yb, xb]
-    # h = c00 + p wx + q wy + r wx wy with wx = ax + bx s, wy = ay + by s, s = t' - t
-    p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
-    h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
-    h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
-    h2 = r_ * bx * by
+    h0, h1, h2 = _height_along(disp, b, px, py, dx, dy, rx, ry, t)
     # sigma (d - h) - margin = qa s^2 + qb s + qc
     qc = sigma * (ez + t * dz - h0) - _MARGIN
     if qc <= 0.0:
@@ -387,14 +396,7 @@ def _roots_in_piece(disp, b, px, py, ez, dx, dy, dz, inv_dx, inv_dy, sign, start
     height, width = disp.shape[1], disp.shape[2]
     rx, _ = _region_along(px, dx, inv_dx, start, width)
     ry, _ = _region_along(py, dy, inv_dy, start, height)
-    xa, xb, ax, bx = _corners_along(rx, px, dx, start, width)
-    ya, yb, ay, by = _corners_along(ry, py, dy, start, height)
-    c00, c10 = disp[b, ya, xa], disp[b, ya, xb]
-    c01, c11 = disp[b, yb, xa], disp[b, yb, xb]
-    p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
-    h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
-    h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
-    h2 = r_ * bx * by
+    h0, h1, h2 = _height_along(disp, b, px, py, dx, dy, rx, ry, start)
     # gap = ga s^2 + gb s + gc, s = t - start
     gc = sign * (ez + start * dz - h0)
     gb = sign * (dz - h1)

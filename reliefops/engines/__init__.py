@@ -9,8 +9,11 @@ faster:
 stage          what the compiled engine does                module
 =============  ===========================================  ==============================
 visibility     ``render``'s fragments for ``"mesh"`` and     :mod:`.mesh_cpu`,
-               ``"splat"`` (project, rasterise or splat,     :mod:`.splat_cpu`
-               z-test, write the fetch's sampling grid)
+               ``"splat"`` (project, rasterise or splat,     :mod:`.splat_cpu`,
+               z-test, write the fetch's sampling grid),     :mod:`.raymarch_cpu`
+               and for ``"raymarch"`` (the reference's
+               first crossing, crossing-free stretches
+               proven and skipped)
 color_batch    the same, with each view's colour fetched by  :mod:`.mesh_cpu`,
                the thread that drew it (a batch of views)    :mod:`.splat_cpu`
 reflect        cube-map reflection on the visibility         :mod:`.shade_cpu`

@@ -204,8 +204,8 @@ def _kernels_on_cpu(tex, frame, cam, method) -> bool:
     """Whether a call would run a compiled kernel on several threads: CPU tensors, a method
     with a compiled engine, numba installed, no gradient asked for, more than one thread."""
     if not (isinstance(tex, ReliefTexture) and isinstance(frame, ReliefFrame)
-            and isinstance(cam, Camera)):
-        return False  # check_inputs names the wrong argument
+            and isinstance(cam, Camera) and isinstance(method, str)):
+        return False  # the checks below name the wrong argument
     if (torch.get_num_threads() <= 1 or tex.device.type != "cpu" or not engines.AVAILABLE
             or method not in engines.COMPILED_METHODS):
         return False
@@ -298,7 +298,8 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
         >>> out.color.shape, out.depth.shape
         (torch.Size([1, 3, 64, 64]), torch.Size([1, 1, 64, 64]))
     """
-    if method == "two_pass" and torch.get_num_threads() > 1 and isinstance(tex, ReliefTexture):
+    if (isinstance(method, str) and method == "two_pass" and torch.get_num_threads() > 1
+            and isinstance(tex, ReliefTexture)):
         # The whole call (its checks and fetch too) on one torch thread: see
         # reliefops.engines._threads.one_torch_thread for why that is faster, and it gives
         # the one-thread result bit for bit.

@@ -327,8 +327,9 @@ def _surface_points(result: RenderResult, obj: ReliefObject) -> torch.Tensor:
 def _kernels_on_cpu(obj: ReliefObject, cam: Camera, method: str) -> bool:
     """Whether the call would run compiled kernels on several threads (as
     ``reliefops.render``'s test): CPU, a compiled method, no gradient, several threads."""
-    if (torch.get_num_threads() <= 1 or obj.center.device.type != "cpu"
-            or not engines.AVAILABLE or method not in engines.COMPILED_METHODS):
+    if (not isinstance(method, str) or torch.get_num_threads() <= 1
+            or obj.center.device.type != "cpu" or not engines.AVAILABLE
+            or method not in engines.COMPILED_METHODS):
         return False
     if not torch.is_grad_enabled():
         return True

@@ -52,6 +52,8 @@ def _assert_same_hits(plain, fast, scene, refinements=24):
     assert np.array_equal(mask_p, mask_f), np.argwhere(mask_p != mask_f)[:5]
     hit = mask_p
     assert np.array_equal(np.isinf(depth_p), ~hit) and np.array_equal(np.isinf(depth_f), ~hit)
+    # compared where both hit (elsewhere depth is inf in both, checked above)
+    depth_p, depth_f = np.where(hit, depth_p, 0.0), np.where(hit, depth_f, 0.0)
     rounding = 1e-12 * (1 + np.abs(depth_p))
     allowed_t = 1.01 * (t_exit - t_enter) / steps * 2.0 ** -refinements + rounding
     behind = depth_p - depth_f  # the bisection's point lies past the root

@@ -506,8 +506,8 @@ def _raymarch_compiled(call: _Call) -> Fragments:
     dtype = tex.dtype
     frame = call.frame.expand(batch).to(dtype=dtype)
     cam = call.cam.expand(batch).to(dtype=dtype)
-    rays = march_setup(tex, frame, cam, "front" if call.side > 0 else "back", 2.0, clip=False,
-                       pixel_rays_out=False)
+    rays = march_setup(tex, frame, cam, "front" if call.side > 0 else "back", 2.0,
+                       for_kernel=True)
     eye = rays["eye"].detach().numpy()
     delta = raymarch_cpu.pixel_deltas(rays["ray_matrix"].numpy(), cam.size, eye.dtype)
     t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, tex.size, _SLAB_EPS,

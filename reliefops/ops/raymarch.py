@@ -73,8 +73,7 @@ def _implicit_hit(t_hit, hit, point, disp, batch_index, sign, span, steps):
 
 
 def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
-                steps_per_texel: float, clip: bool = True, pixel_rays_out: bool = True
-                ) -> dict:
+                steps_per_texel: float, for_kernel: bool = False) -> dict:
     """The rays of :func:`raymarch_surface` in the frame's coordinates and the segment of each
     inside the relief's box; shared by the torch search and the compiled one
     (:mod:`reliefops.engines.raymarch_cpu`) so both search exactly the same samples.
@@ -84,14 +83,13 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
         the camera depth, ``N = h w``), ``t_enter``, ``t_exit``, ``live`` ``(B, N)``,
         ``fractions`` ``(S + 1,)`` (the linear search's samples along each segment),
         ``steps`` ``S``, ``sign`` (+1 front, -1 back) and ``batch``; in ``tex``'s dtype.
-        With ``clip=False`` the segments are left out (``t_enter``, ``t_exit``, ``live``
-        absent) for the caller to clip (:func:`clip_to_box`'s arithmetic, compiled in
-        :func:`reliefops.engines.raymarch_cpu.clip_to_box`), and ``in_front`` ``(B,)`` says
-        which cameras see the relief's side.  With ``pixel_rays_out=False`` (and
-        ``clip=False``) ``delta`` is left out too, and ``ray_matrix`` ``(B, 3, 3)`` float64
-        (``delta = ray_matrix (x, y, 1)`` at pixel ``(x, y)``) is given instead, for the
-        compiled engine to form the rays (:func:`reliefops.engines.raymarch_cpu.
-        pixel_deltas`).
+        With ``for_kernel=True`` neither the rays nor their segments are formed
+        (``delta``, ``t_enter``, ``t_exit``, ``live`` absent): ``ray_matrix`` ``(B, 3, 3)``
+        float64 (``delta = ray_matrix (x, y, 1)`` at pixel ``(x, y)``) and ``in_front``
+        ``(B,)`` (the cameras that see the relief's side) are given instead, for the
+        compiled engine to form and clip them
+        (:func:`reliefops.engines.raymarch_cpu.pixel_deltas`, :func:`clip_to_box`'s
+        arithmetic compiled in :func:`reliefops.engines.raymarch_cpu.clip_to_box`).
     """
     op = "render"
     sign = viewer_sign(side)
@@ -118,7 +116,7 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
     fractions = torch.linspace(0, 1, steps + 1, dtype=dtype, device=device)
     rays = {"eye": eye, "fractions": fractions, "steps": steps, "sign": sign,
             "batch": batch, "in_front": in_front}
-    if not pixel_rays_out and not clip:
+    if for_kernel:
         # pixel_rays' matrix R^T K^-1, in float64 as there, after the frame's inverse basis
         cam64 = cam.to(torch.float64)
         rays["ray_matrix"] = basis_inv @ (cam64.R.transpose(-1, -2)
@@ -127,9 +125,7 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
     delta = torch.einsum("bij,bjhw->bihw", basis_inv,
                          pixel_rays(cam.to(torch.float64), torch.float64, device))
     rays["delta"] = delta = delta.flatten(2).to(dtype)  # (B, 3, N)
-    if clip:
-        rays["t_enter"], rays["t_exit"], rays["live"] = clip_to_box(eye, delta, tex.size,
-                                                                    in_front)
+    rays["t_enter"], rays["t_exit"], rays["live"] = clip_to_box(eye, delta, tex.size, in_front)
     return rays
 
 

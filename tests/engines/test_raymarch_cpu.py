@@ -194,8 +194,8 @@ def test_compiled_pixel_rays_equal_the_reference_rays_to_a_few_ulps(dtype):
 
     world = to_dtype(relation_world(side="front", size=(14, 18)), getattr(torch, dtype))
     reference = march_setup(world.tex, world.frame, world.cam, "front", 2.0)["delta"].numpy()
-    rays = march_setup(world.tex, world.frame, world.cam, "front", 2.0, clip=False,
-                       pixel_rays_out=False)
+    rays = march_setup(world.tex, world.frame, world.cam, "front", 2.0,
+                       for_kernel=True)
     got = raymarch_cpu.pixel_deltas(rays["ray_matrix"].numpy(), world.cam.size,
                                     reference.dtype)
     assert got.dtype == reference.dtype and got.shape == reference.shape

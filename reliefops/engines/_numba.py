@@ -7,6 +7,8 @@ references do all the work.
 
 from __future__ import annotations
 
+import numpy as np
+
 try:
     import numba
 
@@ -27,4 +29,11 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 
     njit_inline = njit
 
-__all__ = ["AVAILABLE", "njit", "njit_inline"]
+# An array index known to be in range, given to numba as an unsigned integer: numba wraps a
+# signed index at every access (a negative one counts from the end), in code the compiler
+# removes only where it can prove the index non-negative (a loop counter); at a computed
+# index (a texel, a block of a pyramid) it doubled the instructions of a bilinear fetch.
+# Only at the index itself: numba's sum of an unsigned and a signed integer is a float.
+index = np.uint64
+
+__all__ = ["AVAILABLE", "index", "njit", "njit_inline"]

@@ -45,7 +45,7 @@ import math
 
 import numpy as np
 
-from reliefops.engines._numba import njit, njit_inline
+from reliefops.engines._numba import index, njit, njit_inline
 from reliefops.engines._threads import run_tasks
 
 __all__ = ["clip_to_box", "march", "pixel_deltas", "sampling_grid"]
@@ -231,8 +231,10 @@ def _height_along(disp, b, px, py, dx, dy, rx, ry, t):
     height, width = disp.shape[1], disp.shape[2]
     xa, xb, ax, bx = _corners_along(rx, px, dx, t, width)
     ya, yb, ay, by = _corners_along(ry, py, dy, t, height)
-    c00, c10 = disp[b, ya, xa], disp[b, ya, xb]
-    c01, c11 = disp[b, yb, xa], disp[b, yb, xb]
+    # unsigned indices (see reliefops.engines._numba.index), as the walk's below
+    ua, ub, va, vb = index(xa), index(xb), index(ya), index(yb)
+    c00, c10 = disp[b, va, ua], disp[b, va, ub]
+    c01, c11 = disp[b, vb, ua], disp[b, vb, ub]
     # h = c00 + p wx + q wy + r wx wy with wx = ax + bx s, wy = ay + by s
     p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
     return (c00 + p_ * ax + q_ * ay + r_ * ax * ay,
@@ -302,20 +304,20 @@ def _proven_until(disp, low, high, level_nx, level_ny, offset, b, px, py, ez, dx
     does not wait on locating the ray again; it locates it (``_block_along``) only where it
     changes level downwards or leaves a cell."""
     top = level_nx.shape[0] - 1
-    size, inv_size = float(1 << level), _INV_SIZE[level]
-    nx, ny = level_nx[level], level_ny[level]
+    size, inv_size = float(1 << level), _INV_SIZE[index(level)]
+    nx, ny = level_nx[index(level)], level_ny[index(level)]
     i, leave_x = _block_along(px, dx, inv_dx, t, size, inv_size, nx)
     j, leave_y = _block_along(py, dy, inv_dy, t, size, inv_size, ny)
     while t < t_limit:
         leave = min(leave_x, leave_y, t_limit)
         if not leave > t:
             return t, level
-        at = offset[level] + j * nx + i
+        at = offset[index(level)] + j * nx + i
         d_start, d_end = ez + t * dz, ez + leave * dz
         if sigma > 0.0:
-            clear = min(d_start, d_end) - high[b, at] > _MARGIN
+            clear = min(d_start, d_end) - high[b, index(at)] > _MARGIN
         else:
-            clear = low[b, at] - max(d_start, d_end) > _MARGIN
+            clear = low[b, index(at)] - max(d_start, d_end) > _MARGIN
         if clear:
             t = leave
             if not t < t_limit:
@@ -333,7 +335,7 @@ def _proven_until(disp, low, high, level_nx, level_ny, offset, b, px, py, ez, dx
             if climb and level < top:
                 level += 1
                 size, inv_size = size * 2.0, inv_size * 0.5
-                nx, ny = level_nx[level], level_ny[level]
+                nx, ny = level_nx[index(level)], level_ny[index(level)]
                 i, j = i >> 1, j >> 1
                 leave_x = _leave_block(i, px, dx, inv_dx, size, nx)
                 leave_y = _leave_block(j, py, dy, inv_dy, size, ny)
@@ -352,8 +354,8 @@ def _proven_until(disp, low, high, level_nx, level_ny, offset, b, px, py, ez, dx
                 return max(t, t_next), 0
             t = t_next
             level = min(1, top)
-        size, inv_size = float(1 << level), _INV_SIZE[level]
-        nx, ny = level_nx[level], level_ny[level]
+        size, inv_size = float(1 << level), _INV_SIZE[index(level)]
+        nx, ny = level_nx[index(level)], level_ny[index(level)]
         i, leave_x = _block_along(px, dx, inv_dx, t, size, inv_size, nx)
         j, leave_y = _block_along(py, dy, inv_dy, t, size, inv_size, ny)
     return t_limit, level

@@ -44,6 +44,7 @@ import threading
 import numpy as np
 
 from reliefops.engines import mesh_cpu
+from reliefops.engines._numba import index as _index
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines.mesh_cpu import _split_along_ad_flat
@@ -546,16 +547,17 @@ def _bilinear(image, height, width, x, y, out, pixel, plane):
     right, below = ix0 + 1 < width, iy0 + 1 < height
     size = height * width
     nw = iy0 * width + ix0
+    # unsigned indices (see reliefops.engines._numba.index)
     for ch in range(image.shape[0] // size):
         at = ch * size + nw
-        value = image[at] * w_nw
+        value = image[_index(at)] * w_nw
         if right:
-            value += image[at + 1] * w_ne
+            value += image[_index(at + 1)] * w_ne
         if below:
-            value += image[at + width] * w_sw
+            value += image[_index(at + width)] * w_sw
             if right:
-                value += image[at + width + 1] * w_se
-        out[ch * plane + pixel] = value
+                value += image[_index(at + width + 1)] * w_se
+        out[_index(ch * plane + pixel)] = value
 
 
 @_njit_inline

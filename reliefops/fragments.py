@@ -552,8 +552,9 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
     """``"mesh"`` or ``"splat"`` by one compiled CPU kernel: ``(values (B, 3, h, w) = (u, v,
     d), depth, mask, sampling grid)``, already in the public convention (NaN coords,
     ``+inf`` depth, 0 displacement where empty).  Given ``color`` (no gradient), also its
-    fetch as a fifth item (each view's, by the thread that drew it; see
-    :func:`reliefops.engines.mesh_cpu.render_mesh`), and no sampling grid (None)."""
+    fetch as a fifth item, and no sampling grid (None): fetched by the mesh kernel itself
+    as it writes each pixel, and for ``"splat"`` each view's by the thread that drew it
+    (see :func:`reliefops.engines.mesh_cpu.render_mesh`)."""
     tex, batch, cam = call.tex, call.batch, call.cam
     view = compiled_view(call)
     if call.method == "splat":
@@ -561,6 +562,16 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
     disp = tex.displacement.detach()[:, 0].numpy()
     valid = None if tex.mask is None else tex.mask[:, 0].numpy()
     fetch = fetched = None
+    out_dtype = np.float64 if tex.dtype == torch.float64 else np.float32
+    if color is not None and call.method == "mesh":
+        # the mesh kernel fetches the colour itself, as it writes each pixel
+        offset = None if tex.offset is None else tex.offset.detach().numpy()
+        out, _, mask, color_out = mesh_cpu.render_mesh(
+            disp, valid, view.coeffs, view.front, cam.size, view.near, out_dtype,
+            threads=kernel_threads(), offset=offset, color=color.detach().numpy())
+        packed = torch.from_numpy(out)
+        return (packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), None,
+                torch.from_numpy(color_out))
     if color is not None:
         fetched = torch.empty((batch, color.shape[1], *cam.size), dtype=color.dtype)
 
@@ -570,7 +581,6 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
             fetched[b0:b1] = _sample_on_kernel_grid(image.expand(b1 - b0, -1, -1, -1),
                                                     torch.from_numpy(grid_chunk))
 
-    out_dtype = np.float64 if tex.dtype == torch.float64 else np.float32
     if call.method == "mesh":
         offset = None if tex.offset is None else tex.offset.detach().numpy()
         out, grid, mask = mesh_cpu.render_mesh(

@@ -14,8 +14,12 @@ visibility     ``render``'s fragments for ``"mesh"`` and     :mod:`.mesh_cpu`,
                and for ``"raymarch"`` (the reference's
                first crossing, crossing-free stretches
                proven and skipped)
-color_batch    the same, with each view's colour fetched by  :mod:`.mesh_cpu`,
-               the thread that drew it (a batch of views)    :mod:`.splat_cpu`
+color_batch    the same, with the colour fetched: by the     :mod:`.mesh_cpu`,
+               mesh kernel itself as it writes each pixel    :mod:`.splat_cpu`
+               (bilinear at the pixel's texel, as
+               ``grid_sample``; any batch), by the thread
+               that drew each view for ``"splat"`` (a
+               batch of views)
 reflect        cube-map reflection on the visibility         :mod:`.shade_cpu`
                kernel's sampling grid
 grid_mesh      :func:`reliefops.ops.raster.rasterize_grid_   :mod:`.mesh_cpu`
@@ -130,7 +134,7 @@ def _forced_engine(stage: str) -> str:
 _FUSED_STAGES = ("color_batch", "reflect", "warp_color")
 # Refusals that are a matter of speed, not of what the kernel computes: forcing "compiled"
 # overrides them.
-_SPEED_ONLY = "one view (the fused fetch pays off from two views on)"
+_SPEED_ONLY = "one splat view (its per-view fetch pays off from two views on)"
 
 
 def _refusal(stage: str, *, device: str, method: str | None, needs_grad: bool,
@@ -157,7 +161,7 @@ def _refusal(stage: str, *, device: str, method: str | None, needs_grad: bool,
             return f"backend={backend!r} (the fused fetch is grid_sample's)"
         if margin != "auto":
             return "a margin (the fused fetch writes the unmasked view)"
-        if batch <= 1:
+        if batch <= 1 and method != "mesh":
             return _SPEED_ONLY
     if stage == "reflect":
         if shading != "reflect":

@@ -19,6 +19,7 @@ import numpy as np
 
 from reliefops.engines import _threads
 from reliefops.engines._numba import AVAILABLE  # noqa: F401  (re-exported)
+from reliefops.engines._numba import index as _index
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines._threads import balanced_cuts, row_bands, row_owners, run_tasks
@@ -729,13 +730,48 @@ def _project_row(row, cb, drow, orow, mrow, has_offset, has_mask, hv, wv, height
 
 
 @_njit_inline
+def _fetch_texel(color, x, y, out, r, c):
+    """``color`` ``(C, H, W)`` bilinearly at texel ``(x, y)`` (texel centres at integers,
+    within ``0 <= x <= W - 1``, ``0 <= y <= H - 1``) into ``out[:, r, c]``: what
+    ``grid_sample(align_corners=False, padding_mode="zeros")`` gives at that point (the right
+    and lower neighbours beyond the last centre, whose weight is 0 there, add nothing)."""
+    height, width = color.shape[1], color.shape[2]
+    ix0 = int(x)  # x >= 0: the floor
+    iy0 = int(y)
+    tx, ty = x - ix0, y - iy0
+    w_nw = (1.0 - tx) * (1.0 - ty)
+    w_ne = tx * (1.0 - ty)
+    w_sw = (1.0 - tx) * ty
+    w_se = tx * ty
+    right, below = ix0 + 1 < width, iy0 + 1 < height
+    # unsigned indices (see reliefops.engines._numba.index)
+    x0, y0 = _index(ix0), _index(iy0)
+    x1, y1 = _index(ix0 + 1), _index(iy0 + 1)
+    for ch in range(color.shape[0]):
+        value = color[ch, y0, x0] * w_nw
+        if right:
+            value += color[ch, y0, x1] * w_ne
+        if below:
+            value += color[ch, y1, x0] * w_sw
+            if right:
+                value += color[ch, y1, x1] * w_se
+        out[ch, r, c] = value
+
+
+@_njit_inline
 def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own, r_begin,
-                 r_end, c_begin, c_end):
+                 r_end, c_begin, c_end, color, out_color):
     """The z-buffer held 1/z; hand back camera depth, +inf where nothing was drawn, and
     the normalised sampling grid of the fetch (the owned rows of view ``b``, within rows
-    ``r_begin:r_end`` and columns ``c_begin:c_end``)."""
+    ``r_begin:r_end`` and columns ``c_begin:c_end``).  With a ``color`` ``(Bc, C, H, W)``
+    (``Bc`` 0: none) its fetch instead of the grid: ``out_color[b]`` ``(C, ho, wo)``, 0
+    where empty (:func:`_fetch_texel` at the grid's point)."""
     sx, sy = 2.0 / width, 2.0 / height
     span_u, span_v = float(width), float(height)
+    fetch = color.shape[0] > 0
+    if fetch:
+        texture = color[b if color.shape[0] > 1 else 0]
+        fetched = out_color[b]
     for r in range(r_begin, r_end):
         if not own[r]:
             continue
@@ -752,20 +788,27 @@ def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own,
                 out_v[r, c] = v
                 uc = min(max(u, 0.5), span_u - 0.5)
                 vc = min(max(v, 0.5), span_v - 0.5)
-                grid[b, r, c, 0] = uc * sx - 1.0
-                grid[b, r, c, 1] = vc * sy - 1.0
+                if fetch:
+                    _fetch_texel(texture, uc - 0.5, vc - 0.5, fetched, r, c)
+                else:
+                    grid[b, r, c, 0] = uc * sx - 1.0
+                    grid[b, r, c, 1] = vc * sy - 1.0
             else:  # the public convention of an empty pixel
                 best_w[r, c] = np.inf
                 out_u[r, c] = np.nan
                 out_v[r, c] = np.nan
                 out_d[r, c] = 0.0
-                grid[b, r, c, 0] = -3.0
-                grid[b, r, c, 1] = -3.0
+                if fetch:
+                    for ch in range(fetched.shape[0]):
+                        fetched[ch, r, c] = 0.0
+                else:
+                    grid[b, r, c, 0] = -3.0
+                    grid[b, r, c, 1] = -3.0
 
 
 @_njit
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
-                 offset, own, owned_before, touched):
+                 offset, own, owned_before, touched, color, out_color):
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
     disp: (Bd, H, W) displacement (float32 or float64);
@@ -792,6 +835,10 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     only (outside it nothing was drawn and they keep what they held: for a caller that
     reads the box alone, as :func:`reliefops.objects.render_object`'s composite, a view
     that covers a third of the image is finished in a third of the time).
+    color: (Bc, C, H, W) the texture's colour to fetch (Bc 1 broadcasts), or (0, 1, 1, 1)
+    for none; with it out_color (B, C, ho, wo) receives each pixel's bilinear fetch at its
+    texel (0 where empty; ``grid_sample`` on the grid gives the same to rounding) and the
+    grid is not written (any shape).
     The vertex grid (texel centres plus the quad's border ring) is projected one row at a
     time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
     every call, and first-touch page faults cost more than the projection itself); each new
@@ -941,7 +988,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
             touched[b, 0], touched[b, 1] = r_begin, r_end
             touched[b, 2], touched[b, 3] = c_begin, c_end
         _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own, r_begin,
-                     r_end, c_begin, c_end)
+                     r_end, c_begin, c_end, color, out_color)
 
 
 
@@ -949,7 +996,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
 @_njit
 def _render_mesh_split(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
                  offset, own, owned_before, projected, px, py, pw, pd, pt, phz, row_lo, row_hi,
-                 row_behind, boxes, diagonals):
+                 row_behind, boxes, diagonals, color, out_color):
     """:func:`_render_mesh` for one view's share of the rows on one of several threads
     (``projected`` True; False runs :func:`_render_mesh`'s path).  A kernel of its own: the
     branch on ``projected`` cost the one-thread kernel a tenth of its time.
@@ -978,6 +1025,7 @@ def _render_mesh_split(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, 
     (``(Hv,)``), and :func:`_cell_boxes_band` its cells' sample boxes ``boxes``
     ``(4, Hv, Wv)`` (r0, r1, c0, c1 of the cells of row ``i - 1`` to ``i`` at ``[:, i]``) and
     ``diagonals`` ``(Hv, Wv)``; ignored (any shape) when False.
+    color, out_color: as :func:`_render_mesh`.
 
     The vertex grid (texel centres plus the quad's border ring) is projected one row at a
     time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
@@ -1124,7 +1172,7 @@ def _render_mesh_split(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, 
                                        near, front_b, ho, wo, poly_x, poly_y, out_u, out_v,
                                        out_d, best_w, own)
         _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own, 0, ho, 0,
-                     wo)
+                     wo, color, out_color)
 
 
 @_njit
@@ -1211,8 +1259,9 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                 front: np.ndarray, size: tuple[int, int], near: float, dtype=np.float64,
                 threads: int = 1, fetch=None, offset: np.ndarray | None = None,
                 outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                touched: np.ndarray | None = None):
-    """Run the fused mesh kernel (and, given ``fetch``, the fetch of each chunk's views).
+                touched: np.ndarray | None = None, color: np.ndarray | None = None):
+    """Run the fused mesh kernel (and, given ``fetch``, the fetch of each chunk's views;
+    given ``color``, the kernel's own fetch).
 
     Returns ``(out, grid, mask)``: ``out`` is ``(B, 4, ho, wo)`` of ``dtype`` with source ``u``,
     ``v`` (NaN where empty), displacement seen (0 where empty) and camera depth (+inf where
@@ -1238,6 +1287,15 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     ``touched``: optional ``(B, 4)`` int64 array that receives each view's box of drawn
     pixels, the outputs then written inside it only (see the kernel); with either, views
     are not split by rows.
+
+    ``color``: optional ``(Bc, C, H, W)`` colour of the texture (``Bc`` 1 broadcasts; not with
+    ``fetch``, ``outputs`` or ``touched``): the kernel fetches it bilinearly at each drawn
+    pixel's texel as it writes the pixel (what ``grid_sample`` on the grid gives, to
+    rounding; 0 where empty), in the same pass, by the thread that owns the pixel's row.
+    Returns ``(out, None, mask, color_out)`` then, ``color_out`` ``(B, C, ho, wo)`` of
+    ``dtype``: no grid is written, and no ``grid_sample`` runs after the kernel, when the
+    texture has left the cache (on the 256x256 benchmark view that call took 1.5 ms, the
+    kernel's own fetch 0.6 ms).
     """
     if valid_tex is None:
         valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
@@ -1251,12 +1309,26 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     front = np.ascontiguousarray(front, dtype=np.float64)
     ho, wo = size
     boxes = np.zeros((0, 4), dtype=np.int64) if touched is None else touched
+    batch = coeffs.shape[0]
+    fused = color is not None
+    if fused:
+        if fetch is not None or outputs is not None or touched is not None:
+            raise ValueError("mesh_cpu.render_mesh: `color` must be given alone, without "
+                             "fetch, outputs or touched, but got one of them too; pass "
+                             "color alone")
+        color = np.ascontiguousarray(color)
+        color_out = np.empty((batch, color.shape[1], ho, wo), dtype=dtype)
+    else:  # the kernel's "no colour" (Bc = 0), of a fixed type: no extra compile
+        color = color_out = np.zeros((0, 1, 1, 1), dtype=dtype)
+    no_grid = np.zeros((1, 1, 1, 2), dtype=dtype)
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
         _render_mesh(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
-                     front[b0:b1], ho, wo, float(near), out_part, grid_part, mask_part,
+                     front[b0:b1], ho, wo, float(near), out_part,
+                     no_grid if fused else grid_part, mask_part,
                      chunk(offset, b0, b1), *_every_row(ho),
-                     boxes[b0:b1] if boxes.shape[0] else boxes)
+                     boxes[b0:b1] if boxes.shape[0] else boxes, chunk(color, b0, b1),
+                     color_out[b0:b1] if fused else color_out)
 
     def draw_split(out, grid, mask, parts: int) -> None:
         height, width = disp.shape[1:]
@@ -1282,8 +1354,10 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
         def raster(b: int, bands, part: int) -> None:
             _render_mesh_split(chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1),
                                coeffs[b:b + 1], front[b:b + 1], ho, wo, float(near),
-                               out[b:b + 1], grid[b:b + 1], mask[b:b + 1],
-                               chunk(offset, b, b + 1), *bands[part], True, *scratch)
+                               out[b:b + 1], no_grid if fused else grid[b:b + 1],
+                               mask[b:b + 1], chunk(offset, b, b + 1), *bands[part], True,
+                               *scratch, chunk(color, b, b + 1),
+                               color_out[b:b + 1] if fused else color_out)
 
         try:
             for b in range(coeffs.shape[0]):
@@ -1298,8 +1372,9 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
 
     # (the split path writes whole views into fresh outputs)
     split = draw_split if outputs is None and touched is None else None
-    return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=True,
-                     draw_split=split, outputs=outputs)
+    out, grid, mask = run_views(draw, batch, size, dtype, threads, fetch, zero_depth=True,
+                                draw_split=split, outputs=outputs, with_grid=not fused)
+    return (out, None, mask, color_out) if fused else (out, grid, mask)
 
 
 @functools.lru_cache(maxsize=8)
@@ -1357,7 +1432,8 @@ def chunk(array: np.ndarray, b0: int, b1: int) -> np.ndarray:
 
 def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetch,
               zero_depth: bool, draw_split=None,
-              outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
+              outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+              with_grid: bool = True):
     """Allocate the outputs of a per-view kernel and run ``draw(b0, b1, out, grid, mask)``
     concurrently with ``threads > 1`` (the kernels release the GIL).
 
@@ -1370,7 +1446,8 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
     ``(B, 1, ho, wo)``; see :func:`render_mesh` for ``fetch``.  ``outputs``: ``(out, grid,
     mask)`` of those shapes to write into instead (no fetch, no split): a caller that
     consumes them before its next call keeps them between calls, so it pays no first-touch
-    page faults (:func:`reliefops.objects.render_object`)."""
+    page faults (:func:`reliefops.objects.render_object`).  ``with_grid`` False: the kernel
+    writes no grid (it fetches the colour itself); ``grid`` is then None throughout."""
     ho, wo = size
     threads = max(int(threads), 1)
     # no thread without a row (STRIPE_ROWS read here, so that tests can vary the split)
@@ -1380,7 +1457,7 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
         out = np.empty((batch, 4, ho, wo), dtype=dtype)
         if zero_depth:
             out[:, 3] = 0.0
-        grid = np.empty((batch, ho, wo, 2), dtype=dtype)
+        grid = np.empty((batch, ho, wo, 2), dtype=dtype) if with_grid else None
         mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
         draw_split(out, grid, mask, parts)
         if fetch is None:
@@ -1394,14 +1471,15 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
         out = np.empty((batch, 4, ho, wo), dtype=dtype)
         # With a fetch the grid is scratch, one view at a time (see render_mesh); else
         # returned.
-        grid = None if fetch is not None else np.empty((batch, ho, wo, 2), dtype=dtype)
+        grid = (None if fetch is not None or not with_grid
+                else np.empty((batch, ho, wo, 2), dtype=dtype))
         mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
     if zero_depth:
         out[:, 3] = 0.0
 
     def run(b0: int, b1: int) -> None:
         if fetch is None:
-            draw(b0, b1, out[b0:b1], grid[b0:b1], mask[b0:b1])
+            draw(b0, b1, out[b0:b1], None if grid is None else grid[b0:b1], mask[b0:b1])
             return
         # One view at a time through a small scratch grid, fetched while it is still in
         # cache: a whole batch's grid is fresh memory, whose first-touch page faults cost

@@ -201,17 +201,14 @@ def _reflect_cpu(tex, frame, cam, env, eye, found: Fragments, batch, reflectivit
 
 
 def _kernels_on_cpu(tex, frame, cam, method) -> bool:
-    """Whether a call would run a compiled kernel on several threads: CPU tensors, a method
-    with a compiled engine, numba installed, no gradient asked for, more than one thread."""
+    """Whether a call would run a compiled kernel on several threads
+    (:func:`reliefops.engines.compiled_on_threads` of its tensors)."""
     if not (isinstance(tex, ReliefTexture) and isinstance(frame, ReliefFrame)
-            and isinstance(cam, Camera) and isinstance(method, str)):
+            and isinstance(cam, Camera)):
         return False  # the checks below name the wrong argument
-    if (torch.get_num_threads() <= 1 or tex.device.type != "cpu" or not engines.AVAILABLE
-            or method not in engines.COMPILED_METHODS):
-        return False
-    if torch.is_grad_enabled() and tex.color.requires_grad:
-        return False
-    return not geometry_needs_grad(tex, frame, cam)
+    return engines.compiled_on_threads(
+        tex.device, method, (tex.color, tex.displacement, tex.offset, frame.origin,
+                             frame.u_axis, frame.v_axis, frame.height, cam.K, cam.R, cam.t))
 
 
 def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "mesh",

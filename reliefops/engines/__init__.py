@@ -60,10 +60,12 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import torch
+
 from reliefops import _validation as V
 from reliefops.engines._numba import AVAILABLE
 
-__all__ = ["ENGINES", "STAGES", "Choice", "forced", "select"]
+__all__ = ["ENGINES", "STAGES", "Choice", "compiled_on_threads", "forced", "select"]
 
 ENGINES = ("torch", "compiled")
 STAGES = ("visibility", "color_batch", "reflect", "grid_mesh", "warp_frame", "warp_color",
@@ -232,3 +234,28 @@ def select(stage: str, *, device="cpu", method: str | None = None, needs_grad: b
             V.fail("engines.select", "engine", f"a call the compiled {stage} engine can run",
                    why, 'leave the engine on "auto" (engines.forced("auto")) for this call')
     return Choice("torch", why)
+
+
+def compiled_on_threads(device, method, tensors) -> bool:
+    """Whether a render call runs compiled kernels on several threads: more than one torch
+    thread, ``device`` the CPU (a ``torch.device`` or its type name), numba installed, a
+    ``method`` with a compiled engine, and none of ``tensors`` (None entries skipped) asking
+    for a gradient.  ``render`` and ``render_object`` then run their torch ops on one thread
+    while the kernels keep the caller's count
+    (:func:`reliefops.engines._threads.kernels_keep_threads`).
+
+    Example:
+        >>> import reliefops as ro
+        >>> ro.engines.compiled_on_threads("cuda", "mesh", [])
+        False
+        >>> ro.engines.compiled_on_threads("cpu", "two_pass", [])
+        False
+    """
+    if (not isinstance(method, str) or torch.get_num_threads() <= 1
+            or getattr(device, "type", device) != "cpu" or not AVAILABLE
+            or method not in COMPILED_METHODS):
+        return False
+    if not torch.is_grad_enabled():
+        return True
+    return not any(x is not None and x.requires_grad for x in tensors)
+

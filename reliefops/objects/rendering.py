@@ -325,20 +325,12 @@ def _surface_points(result: RenderResult, obj: ReliefObject) -> torch.Tensor:
 
 
 def _kernels_on_cpu(obj: ReliefObject, cam: Camera, method: str) -> bool:
-    """Whether the call would run compiled kernels on several threads (as
-    ``reliefops.render``'s test): CPU, a compiled method, no gradient, several threads."""
-    if (not isinstance(method, str) or torch.get_num_threads() <= 1
-            or obj.center.device.type != "cpu" or not engines.AVAILABLE
-            or method not in engines.COMPILED_METHODS):
-        return False
-    if not torch.is_grad_enabled():
-        return True
+    """Whether the call would run compiled kernels on several threads
+    (:func:`reliefops.engines.compiled_on_threads` of its tensors)."""
     tensors = [obj.center, obj.half_extents, obj.rotation, cam.K, cam.R, cam.t]
     for face in obj.faces:
-        tensors += [face.color, face.displacement]
-        if face.offset is not None:
-            tensors.append(face.offset)
-    return not any(x.requires_grad for x in tensors)
+        tensors += [face.color, face.displacement, face.offset]
+    return engines.compiled_on_threads(obj.center.device, method, tensors)
 
 
 def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading: str = "color",
@@ -521,34 +513,38 @@ def _render_back_faces(tex: ReliefTexture, frame: ReliefFrame, cam: Camera,
     a second batched call.
     """
     parts = []
-    for group, own_frame in ((~beyond, False), (beyond, True)):
-        index = group.nonzero()[:, 0]
-        if index.numel() == 0:
-            continue
-        sub = ReliefTexture(tex.color[index], tex.displacement[index],
-                            None if tex.normal is None else tex.normal[index], tex.mask[index],
-                            None if tex.offset is None else tex.offset[index])
-        sub_frame = ReliefFrame(frame.origin[index], frame.u_axis[index], frame.v_axis[index],
-                                frame.height[index])
-        sub_cam = Camera(cam.K[index] if cam.K.shape[0] > 1 else cam.K,
-                         cam.R[index] if cam.R.shape[0] > 1 else cam.R,
-                         cam.t[index] if cam.t.shape[0] > 1 else cam.t, cam.size)
-        options = {name: _gather_batch(value, index, group.numel())
-                   for name, value in kwargs.items()}
-        if own_frame:
-            parts.append((index, render(sub, sub_frame, sub_cam, cull="front", **options)))
-            continue
-        flipped_normal = None
-        if sub.normal is not None:
-            flipped_normal = sub.normal * torch.tensor(
-                [1.0, 1.0, -1.0], dtype=sub.normal.dtype,
-                device=sub.normal.device)[None, :, None, None]
-        # the same (u, v) in the opposite face's frame: the lateral offsets carry over
-        front_tex = ReliefTexture(sub.color, 1 - sub.displacement, flipped_normal, sub.mask,
-                                  sub.offset)
-        front_frame = ReliefFrame(sub_frame.origin + sub_frame.height, sub_frame.u_axis,
-                                  sub_frame.v_axis, -sub_frame.height)
-        parts.append((index, render(front_tex, front_frame, sub_cam, **options)))
+    # Flat colour by grid_sample on the kernel's grid, as the fused path fetches it
+    # (_render_fused), rather than by the mesh kernel's own fetch (the same to rounding):
+    # the object's colour does not depend on the path that drew it.
+    with engines.forced("torch", stages=("color_batch",)):
+        for group, own_frame in ((~beyond, False), (beyond, True)):
+            index = group.nonzero()[:, 0]
+            if index.numel() == 0:
+                continue
+            sub = ReliefTexture(tex.color[index], tex.displacement[index],
+                                None if tex.normal is None else tex.normal[index], tex.mask[index],
+                                None if tex.offset is None else tex.offset[index])
+            sub_frame = ReliefFrame(frame.origin[index], frame.u_axis[index], frame.v_axis[index],
+                                    frame.height[index])
+            sub_cam = Camera(cam.K[index] if cam.K.shape[0] > 1 else cam.K,
+                             cam.R[index] if cam.R.shape[0] > 1 else cam.R,
+                             cam.t[index] if cam.t.shape[0] > 1 else cam.t, cam.size)
+            options = {name: _gather_batch(value, index, group.numel())
+                       for name, value in kwargs.items()}
+            if own_frame:
+                parts.append((index, render(sub, sub_frame, sub_cam, cull="front", **options)))
+                continue
+            flipped_normal = None
+            if sub.normal is not None:
+                flipped_normal = sub.normal * torch.tensor(
+                    [1.0, 1.0, -1.0], dtype=sub.normal.dtype,
+                    device=sub.normal.device)[None, :, None, None]
+            # the same (u, v) in the opposite face's frame: the lateral offsets carry over
+            front_tex = ReliefTexture(sub.color, 1 - sub.displacement, flipped_normal, sub.mask,
+                                      sub.offset)
+            front_frame = ReliefFrame(sub_frame.origin + sub_frame.height, sub_frame.u_axis,
+                                      sub_frame.v_axis, -sub_frame.height)
+            parts.append((index, render(front_tex, front_frame, sub_cam, **options)))
     if len(parts) == 1:
         return parts[0][1]
     order = torch.argsort(torch.cat([index for index, _ in parts]))

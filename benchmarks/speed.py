@@ -28,7 +28,9 @@ Also: batched throughput (16 views of one texture in one call against 16 single 
 ratios to warpFrame that issue 2 sets as targets (mesh <= 3x, splat <= 1.5x), and a profile
 of ``render(method="mesh")`` single-threaded (torch.profiler ops + cProfile functions), and
 one view's thread scaling: ``mesh``, ``splat`` and ``two_pass`` on 2 threads over 1, in paired
-rounds (the JSON's ``one_view_threads``; targets: mesh and splat <= 0.65, two_pass <= 1).  The
+rounds (the JSON's ``one_view_threads``; targets: mesh and splat <= 0.65, two_pass <= 1), and
+what the machine gives a second thread on work of that length without reliefops
+(``machine_parallelism``: square roots split in two on the kernels' pool).  The
 targets are judged on paired rounds (``_common.time_paired``: warpFrame and each targeted call
 timed in alternating blocks of 10, the median of the rounds' ratios), which a machine whose
 speed drifts between rows does not bias.
@@ -39,7 +41,9 @@ Run: ``python benchmarks/speed.py [--quick] [--out PATH]``.
 from __future__ import annotations
 
 import cProfile
+import functools
 import io
+import math
 import pstats
 import sys
 import time
@@ -115,6 +119,55 @@ def thread_scaling(tex, frame, cam, rounds: int, budget_s: float) -> list[dict]:
                         "rounds": two["rounds"], "target": target,
                         "load_average_before": load_before,
                         "load_average_after": C.machine_info()["load_average"]})
+    return results
+
+
+@functools.lru_cache(maxsize=1)
+def _busy_loop():
+    """A numba loop of independent square roots (no memory traffic, releases the GIL)."""
+    import numba
+
+    @numba.njit(nogil=True)
+    def busy(count):
+        total = 0.0
+        for k in range(count):
+            total += math.sqrt(k + 1.0)
+        return total
+
+    busy(10)
+    return busy
+
+
+def machine_parallelism(rounds: int, budget_s: float) -> list[dict]:
+    """What the machine gives a second thread, without reliefops: the same number of square
+    roots on one thread, or split in two halves on the kernels' thread pool
+    (``reliefops.engines._threads.run_tasks``), for work of about 3 ms (one ``mesh`` view) and
+    20 ms (one ``raymarch`` view) on one thread; paired rounds.  A 2 / 1 ratio near 0.5 says
+    the second core is there for such work, near 1 that it is not (a virtual core that
+    wakes slowly, or shares its physical core)."""
+    from reliefops.engines._threads import run_tasks
+
+    busy = _busy_loop()
+    start = time.perf_counter()
+    busy(1_000_000)
+    per_count = (time.perf_counter() - start) / 1_000_000
+    results = []
+    for work_ms in (3.0, 20.0):
+        count = max(int(work_ms * 1e-3 / per_count), 2)
+
+        def one(count=count):
+            busy(count)
+
+        def two(count=count):
+            run_tasks(lambda part: busy(count // 2), 2)
+
+        timing = C.time_paired({"1": one, "2": two}, "1", rounds, warmup=2, budget_s=budget_s,
+                               block=5)
+        results.append({"work_ms_1_thread": timing["1"]["median_ms"],
+                        "ms_2_threads": timing["2"]["median_ms"],
+                        "ratio_median": timing["2"]["ratio_median"],
+                        "ratio_q1": timing["2"]["ratio_q1"],
+                        "ratio_q3": timing["2"]["ratio_q3"], "rounds": timing["2"]["rounds"]})
     return results
 
 
@@ -375,6 +428,8 @@ def run(quick: bool = False) -> dict:
 
     one_view_threads = thread_scaling(tex, frame, cam, rounds=6 if quick else 30,
                                       budget_s=row_budget_s * (1 if quick else 5))
+    parallelism = machine_parallelism(rounds=6 if quick else 30,
+                                      budget_s=row_budget_s * (1 if quick else 3))
     profile = profile_mesh(tex, frame, cam)
 
     return {
@@ -395,6 +450,7 @@ def run(quick: bool = False) -> dict:
         "ratios": ratios,
         "batched": batched,
         "one_view_threads": one_view_threads,
+        "machine_parallelism": parallelism,
         "profile_mesh_1_thread": profile,
         "seconds": time.perf_counter() - started,
     }
@@ -442,6 +498,14 @@ def report(result: dict) -> str:
                   f"{scaling[-1]['load_average_after']}", "",
                   C.table(scale_rows, ["method", "1 thread ms", "2 threads ms",
                                        "2 / 1 (median)", "quartiles", "rounds", "target"]), ""]
+    probe = result.get("machine_parallelism") or []
+    if probe:
+        probe_rows = [[r["work_ms_1_thread"], r["ms_2_threads"], r["ratio_median"],
+                       f"{r['ratio_q1']:.2f}-{r['ratio_q3']:.2f}", r["rounds"]] for r in probe]
+        lines += ["### the machine's second thread: square roots split in two on the kernels' "
+                  "pool (no reliefops work)", "",
+                  C.table(probe_rows, ["1 thread ms", "2 threads ms", "2 / 1 (median)",
+                                       "quartiles", "rounds"]), ""]
     prof = result["profile_mesh_1_thread"]
     op_rows = [[o["op"], o["calls_per_render"], o["self_ms_per_render"], 100 * o["share"]]
                for o in prof["torch_ops"]]

@@ -256,3 +256,20 @@ def test_compiled_raymarch_is_bit_identical_on_any_thread_count():
         for name in ("mask", "depth", "coords", "color"):
             assert torch.equal(getattr(other, name).nan_to_num(), getattr(
                 results[0], name).nan_to_num()), name
+
+
+def test_forced_blocks_nest_stage_by_stage():
+    """An inner block for some stages keeps the outer block's engine for the others, and the
+    innermost block naming a stage decides it."""
+    with engines.forced("torch"):
+        with engines.forced("auto", stages=("reflect",)):
+            assert engines.select("visibility", device="cpu", method="mesh").engine == "torch"
+            assert engines.select("grid_mesh", device="cpu").engine == "torch"
+            reflect = engines.select("reflect", device="cpu", method="mesh", shading="reflect")
+            assert reflect.engine == ("compiled" if engines.AVAILABLE else "torch")
+        with engines.forced("torch", stages=("color_batch",)), engines.forced("auto"):
+            assert engines.select("grid_mesh", device="cpu").engine == (
+                "compiled" if engines.AVAILABLE else "torch")
+        assert engines.select("grid_mesh", device="cpu").engine == "torch"
+    assert engines.select("grid_mesh", device="cpu").engine == (
+        "compiled" if engines.AVAILABLE else "torch")

@@ -76,9 +76,10 @@ COMPILED_METHODS = ("mesh", "splat", "raymarch")
 # "reflect", fused onto it): the rasterisers, which write the fetch's sampling grid.
 FUSED_METHODS = ("mesh", "splat")
 
-# What forced() set: (engine, the stages it applies to, or None for all).
-_FORCED: contextvars.ContextVar[tuple[str, tuple[str, ...] | None] | None] = (
-    contextvars.ContextVar("reliefops_engine", default=None))
+# What the forced() blocks around the call set, outermost first: (engine, the stages it
+# applies to, or None for all).
+_FORCED: contextvars.ContextVar[tuple[tuple[str, tuple[str, ...] | None], ...]] = (
+    contextvars.ContextVar("reliefops_engine", default=()))
 
 
 @dataclass(frozen=True)
@@ -97,7 +98,10 @@ class Choice:
 @contextlib.contextmanager
 def forced(engine: str, stages: tuple[str, ...] | None = None) -> Iterator[None]:
     """Run ``stages`` (default: every stage) with ``engine`` inside the block
-    (``"torch"``, ``"compiled"`` or ``"auto"``); it overrides ``RELIEFOPS_ENGINE``.
+    (``"torch"``, ``"compiled"`` or ``"auto"``); it overrides ``RELIEFOPS_ENGINE``.  Blocks
+    nest: a stage takes the engine of the innermost block that names it (or names every
+    stage), so an inner block for some stages leaves the outer block's choice for the
+    others.
 
     Example:
         >>> import reliefops as ro
@@ -107,13 +111,16 @@ def forced(engine: str, stages: tuple[str, ...] | None = None) -> Iterator[None]
         >>> with ro.engines.forced("torch", stages=("reflect",)):
         ...     ro.engines.select("grid_mesh", device="cpu").engine
         'compiled'
+        >>> with ro.engines.forced("torch"), ro.engines.forced("auto", stages=("reflect",)):
+        ...     ro.engines.select("grid_mesh", device="cpu").engine
+        'torch'
     """
     V.check_choice("engines.forced", "engine", engine, (*ENGINES, "auto"))
     if stages is not None:
         stages = tuple(stages)
         for stage in stages:
             V.check_choice("engines.forced", "stages", stage, STAGES)
-    token = _FORCED.set((engine, stages))
+    token = _FORCED.set((*_FORCED.get(), (engine, stages)))
     try:
         yield
     finally:
@@ -121,9 +128,7 @@ def forced(engine: str, stages: tuple[str, ...] | None = None) -> Iterator[None]
 
 
 def _forced_engine(stage: str) -> str:
-    forced_now = _FORCED.get()
-    if forced_now is not None:
-        engine, stages = forced_now
+    for engine, stages in reversed(_FORCED.get()):  # the innermost block naming the stage
         if stages is None or stage in stages:
             return engine
     engine = os.environ.get("RELIEFOPS_ENGINE", "auto") or "auto"

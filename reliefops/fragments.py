@@ -563,9 +563,9 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
     valid = None if tex.mask is None else tex.mask[:, 0].numpy()
     fetch = fetched = None
     out_dtype = np.float64 if tex.dtype == torch.float64 else np.float32
+    offset = None if tex.offset is None else tex.offset.detach().numpy()
     if color is not None and call.method == "mesh":
         # the mesh kernel fetches the colour itself, as it writes each pixel
-        offset = None if tex.offset is None else tex.offset.detach().numpy()
         out, _, mask, color_out = mesh_cpu.render_mesh(
             disp, valid, view.coeffs, view.front, cam.size, view.near, out_dtype,
             threads=kernel_threads(), offset=offset, color=color.detach().numpy())
@@ -582,7 +582,6 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
                                                     torch.from_numpy(grid_chunk))
 
     if call.method == "mesh":
-        offset = None if tex.offset is None else tex.offset.detach().numpy()
         out, grid, mask = mesh_cpu.render_mesh(
             disp, valid, view.coeffs, view.front, cam.size, view.near, out_dtype,
             threads=kernel_threads(), fetch=fetch, offset=offset)

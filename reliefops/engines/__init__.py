@@ -263,4 +263,3 @@ def compiled_on_threads(device, method, tensors) -> bool:
     if not torch.is_grad_enabled():
         return True
     return not any(x is not None and x.requires_grad for x in tensors)
-

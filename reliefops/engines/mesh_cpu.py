@@ -730,20 +730,27 @@ def _project_row(row, cb, drow, orow, mrow, has_offset, has_mask, hv, wv, height
 
 
 @_njit_inline
+def bilinear_taps(x, y, width, height):
+    """The bilinear footprint of point ``(x, y)`` (texel or pixel centres at integers, within
+    ``0 <= x <= W - 1``, ``0 <= y <= H - 1``): ``(ix0, iy0, w_nw, w_ne, w_sw, w_se, right,
+    below)``, the upper-left tap, the four weights, and whether the right and lower taps lie
+    in the image (where they do not, their weight is 0 and ``grid_sample``'s zero padding
+    adds nothing for them)."""
+    ix0 = int(x)  # x >= 0: the floor
+    iy0 = int(y)
+    tx, ty = x - ix0, y - iy0
+    return (ix0, iy0, (1.0 - tx) * (1.0 - ty), tx * (1.0 - ty), (1.0 - tx) * ty, tx * ty,
+            ix0 + 1 < width, iy0 + 1 < height)
+
+
+@_njit_inline
 def _fetch_texel(color, x, y, out, r, c):
     """``color`` ``(C, H, W)`` bilinearly at texel ``(x, y)`` (texel centres at integers,
     within ``0 <= x <= W - 1``, ``0 <= y <= H - 1``) into ``out[:, r, c]``: what
     ``grid_sample(align_corners=False, padding_mode="zeros")`` gives at that point (the right
     and lower neighbours beyond the last centre, whose weight is 0 there, add nothing)."""
-    height, width = color.shape[1], color.shape[2]
-    ix0 = int(x)  # x >= 0: the floor
-    iy0 = int(y)
-    tx, ty = x - ix0, y - iy0
-    w_nw = (1.0 - tx) * (1.0 - ty)
-    w_ne = tx * (1.0 - ty)
-    w_sw = (1.0 - tx) * ty
-    w_se = tx * ty
-    right, below = ix0 + 1 < width, iy0 + 1 < height
+    ix0, iy0, w_nw, w_ne, w_sw, w_se, right, below = bilinear_taps(
+        x, y, color.shape[2], color.shape[1])
     # unsigned indices (see reliefops.engines._numba.index)
     x0, y0 = _index(ix0), _index(iy0)
     x1, y1 = _index(ix0 + 1), _index(iy0 + 1)

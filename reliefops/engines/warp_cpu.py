@@ -537,14 +537,8 @@ def _bilinear(image, height, width, x, y, out, pixel, plane):
     ``x = W - 1`` or ``y = H - 1``, their weight 0) contribute nothing, as grid_sample's
     zero padding.  Flat offsets: a 4-D index costs more integer arithmetic than the fetch's
     arithmetic itself."""
-    ix0 = int(x)  # x >= 0: the floor
-    iy0 = int(y)
-    tx, ty = x - ix0, y - iy0
-    w_nw = (1.0 - tx) * (1.0 - ty)
-    w_ne = tx * (1.0 - ty)
-    w_sw = (1.0 - tx) * ty
-    w_se = tx * ty
-    right, below = ix0 + 1 < width, iy0 + 1 < height
+    ix0, iy0, w_nw, w_ne, w_sw, w_se, right, below = mesh_cpu.bilinear_taps(x, y, width,
+                                                                            height)
     size = height * width
     nw = iy0 * width + ix0
     # unsigned indices (see reliefops.engines._numba.index)

@@ -554,23 +554,30 @@ def _clip(eye, delta, bounds, tiny, huge, in_front, t_enter, t_exit, live):
     dtype (``bounds`` ``(3, 2)``, ``tiny``, ``huge`` of it too), so float32 rounds as the
     torch reference does."""
     batch, _, n_rays = delta.shape
+    zero = tiny - tiny  # 0 in the dtype
     for b in range(batch):
+        enter, leave = t_enter[b], t_exit[b]
         for n in range(n_rays):
-            enter = tiny - tiny  # 0 in the dtype
-            leave = huge
-            for axis in range(3):
-                low, high = bounds[axis, 0], bounds[axis, 1]
-                e = eye[b, axis]
+            enter[n] = zero
+            leave[n] = huge
+        # One slab at a time over all the rays, without a branch (selects), so that the
+        # compiler vectorises the divisions: a loop per ray over the slabs ran scalar.
+        for axis in range(3):
+            low, high = bounds[axis, 0], bounds[axis, 1]
+            e = eye[b, axis]
+            # parallel to the slab: all of it or none of it
+            outside = huge if not (e >= low and e <= high) else -huge
+            for n in range(n_rays):
                 da = delta[b, axis, n]
-                if abs(da) <= tiny:  # parallel to the slab: all of it or none of it
-                    lo = -huge if (e >= low and e <= high) else huge
-                    hi = huge
-                else:
-                    t0, t1 = (low - e) / da, (high - e) / da
-                    lo, hi = min(t0, t1), max(t0, t1)
-                enter, leave = max(enter, lo), min(leave, hi)
-            t_enter[b, n], t_exit[b, n] = enter, leave
-            live[b, n] = leave > enter and in_front[b]
+                parallel = abs(da) <= tiny
+                t0, t1 = (low - e) / da, (high - e) / da
+                lo = outside if parallel else min(t0, t1)
+                hi = huge if parallel else max(t0, t1)
+                enter[n] = max(enter[n], lo)
+                leave[n] = min(leave[n], hi)
+        front = in_front[b]
+        for n in range(n_rays):
+            live[b, n] = (leave[n] > enter[n]) & front
 
 
 def clip_to_box(eye: np.ndarray, delta: np.ndarray, size: tuple[int, int], slab_eps: float,

@@ -735,9 +735,11 @@ def bilinear_taps(x, y, width, height):
     ``0 <= x <= W - 1``, ``0 <= y <= H - 1``): ``(ix0, iy0, w_nw, w_ne, w_sw, w_se, right,
     below)``, the upper-left tap, the four weights, and whether the right and lower taps lie
     in the image (where they do not, their weight is 0 and ``grid_sample``'s zero padding
-    adds nothing for them)."""
-    ix0 = int(x)  # x >= 0: the floor
-    iy0 = int(y)
+    adds nothing for them).  The tap is clamped into the image all the same: the callers
+    index with it unchecked (and unsigned), so a point that broke the contract (a NaN)
+    reads a wrong texel rather than memory outside the image."""
+    ix0 = min(max(int(x), 0), width - 1)  # x >= 0: the floor
+    iy0 = min(max(int(y), 0), height - 1)
     tx, ty = x - ix0, y - iy0
     return (ix0, iy0, (1.0 - tx) * (1.0 - ty), tx * (1.0 - ty), (1.0 - tx) * ty, tx * ty,
             ix0 + 1 < width, iy0 + 1 < height)

@@ -86,6 +86,18 @@ def stack_cameras(cams: list[Camera]) -> Camera:
                   torch.cat([c.t for c in cams]), cams[0].size)
 
 
+def stack_objects(objects: list[ro.ReliefObject]) -> ro.ReliefObject:
+    """One batched relief object from several of batch 1 with faces of the same sizes
+    (every face with a mask and offsets, as object_from_sdf builds them)."""
+    faces = [ReliefTexture(torch.cat([f.color for f in same]),
+                           torch.cat([f.displacement for f in same]), None,
+                           torch.cat([f.mask for f in same]), torch.cat([f.offset for f in same]))
+             for same in zip(*(o.faces for o in objects), strict=True)]
+    return ro.ReliefObject(torch.cat([o.center for o in objects]),
+                           torch.cat([o.half_extents for o in objects]),
+                           torch.cat([o.rotation for o in objects]), faces)
+
+
 def orbit_camera(frame: ReliefFrame, tex_size: tuple[int, int], azimuth: float,
                  elevation: float, distance: float, magnification: float = 1.0,
                  roll: float = 0.0, target=(0.5, 0.5, 0.3), border: int = 3,

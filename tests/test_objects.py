@@ -43,6 +43,7 @@ from tests.analytic import (
     trace_spheres,
     trace_superellipsoid,
 )
+from tests.scenes import stack_objects
 
 FACE_RES = 48
 VIEW = (72, 72)
@@ -322,14 +323,7 @@ def test_batched_objects_and_float32_float64():
                         color_fn=color_fn)
     b = object_from_sdf(sphere_sdf([0.1, 0, 0], 0.5), [0.1, 0, 0], [0.6] * 3, resolution=24,
                         color_fn=color_fn)
-    both = ReliefObject(torch.cat([a.center, b.center]), torch.cat([a.half_extents,
-                                                                    b.half_extents]),
-                        torch.cat([a.rotation, b.rotation]),
-                        [ReliefTexture(torch.cat([fa.color, fb.color]),
-                                       torch.cat([fa.displacement, fb.displacement]), None,
-                                       torch.cat([fa.mask, fb.mask]),
-                                       torch.cat([fa.offset, fb.offset]))
-                         for fa, fb in zip(a.faces, b.faces, strict=True)])
+    both = stack_objects([a, b])
     cam = ring_cameras([0, 0, 0], 3.0, (48, 48), 50.0, elevations=(20.0,), azimuths=2)
     cam = cam.expand(cam.batch)
     batched = render_object(both, cam)

@@ -24,6 +24,7 @@ from reliefops.engines import mesh_cpu, object_cpu
 from reliefops.objects import ReliefObject, chosen_faces, object_from_sdf, render_object
 from reliefops.types import Camera, DirectionalLight, ReliefTexture
 from tests import analytic as A
+from tests.scenes import stack_objects
 from tests.test_objects_nonconvex import views as nonconvex_views
 
 pytestmark = pytest.mark.skipif(not object_cpu.AVAILABLE, reason="numba is not installed")
@@ -164,14 +165,7 @@ def test_batched_objects(monkeypatch, sphere, superellipsoid):
     """Two objects, one per camera (every item reads its own object's faces and box)."""
     a, b = sphere, object_from_sdf(A.sphere_sdf([0, 0, 0], 0.6), [0, 0, 0], [0.7, 0.65, 0.75],
                                    resolution=20, color_fn=color_fn)
-    both = ReliefObject(torch.cat([a.center, b.center]),
-                        torch.cat([a.half_extents, b.half_extents]),
-                        torch.cat([a.rotation, b.rotation]),
-                        [ReliefTexture(torch.cat([fa.color, fb.color]),
-                                       torch.cat([fa.displacement, fb.displacement]), None,
-                                       torch.cat([fa.mask, fb.mask]),
-                                       torch.cat([fa.offset, fb.offset]))
-                         for fa, fb in zip(a.faces, b.faces, strict=True)])
+    both = stack_objects([a, b])
     cam = cameras([[2.0, 1.2, 2.4], [-1.5, -2.0, 1.0]])
     assert_identical(fused(monkeypatch, both, cam), reference(monkeypatch, both, cam))
 

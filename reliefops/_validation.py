@@ -260,9 +260,10 @@ def repeat_batch(x: torch.Tensor | None, repeats: int) -> torch.Tensor | None:
 
 def check_choice(op: str, arg: str, value: object, choices: Sequence[object]) -> None:
     """``value`` must be one of ``choices``."""
-    expected = "one of " + ", ".join(repr(c) for c in choices)
     # `in` would compare a tensor or an array elementwise (ambiguous truth values)
     if not isinstance(value, (str, int, float, type(None))) or value not in choices:
+        # (the message built only here: every op checks its choices on every call)
+        expected = "one of " + ", ".join(repr(c) for c in choices)
         fail(op, arg, expected, repr(value) if isinstance(value, (str, int, float, type(None)))
              else _describe(value))
 
@@ -323,6 +324,31 @@ def _host_float64(x: torch.Tensor):
     return x.detach().numpy().astype(np.float64, copy=False)
 
 
+# Up to this many matrices, the CPU checks of check_intrinsics, check_rigid and
+# check_rotation run on Python floats: each NumPy call on a 3x3 costs 3-9 us, and a call's
+# checks took about 50 us, a tenth of a small compiled op.  Larger batches go to NumPy
+# (tests/test_validation.py holds the two paths to the same verdicts).
+_SMALL_BATCH = 8
+
+
+def _small_host_lists(x: torch.Tensor):
+    """``x`` ``(B, n, n)`` as nested Python floats where it is on the CPU and ``B <=
+    _SMALL_BATCH``, else None."""
+    if x.device.type != "cpu" or x.shape[0] > _SMALL_BATCH:
+        return None
+    return x.detach().tolist()
+
+
+def _count_nonfinite(matrices) -> int:
+    return sum(not math.isfinite(value) for m in matrices for row in m for value in row)
+
+
+def _det3(m) -> float:
+    """The determinant of a 3x3 nested list (of its upper-left 3x3)."""
+    (a, b, c), (d, e, f), (g, h, i) = m[0][:3], m[1][:3], m[2][:3]
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
 def check_intrinsics(op: str, arg: str, K) -> torch.Tensor:
     """A ``(B, 3, 3)`` (or ``(3, 3)``) invertible pinhole intrinsic matrix with last row
     ``[0, 0, 1]``; returned batched."""
@@ -333,8 +359,21 @@ def check_intrinsics(op: str, arg: str, K) -> torch.Tensor:
     if K.ndim != 3 or tuple(K.shape[-2:]) != (3, 3):
         fail(op, arg, "of shape (B, 3, 3) or (3, 3)", f"shape {shape}")
     check_float_image(op, arg, K)
-    Kd = _host_float64(K)
-    if Kd is None:  # on an accelerator: the same checks in torch
+    small = _small_host_lists(K)
+    Kd = None if small is not None else _host_float64(K)
+    if small is not None:  # a few matrices on the CPU: Python floats
+        nonfinite = _count_nonfinite(small)
+        if nonfinite:
+            fail(op, arg, "finite", f"{nonfinite} non-finite value(s)",
+                 "replace NaN/inf, e.g. with torch.nan_to_num")
+        dets = [_det3(m) for m in small]
+        ratios = [abs(det) / max(abs(m[0][0]), abs(m[0][1]), abs(m[1][0]), abs(m[1][1]),
+                                 1e-300) ** 2 for det, m in zip(dets, small)]
+        singular = any(ratio < 1e-9 for ratio in ratios)
+        det_min = min(abs(det) for det in dets) if singular else 0.0
+        last_row_ok = all(m[2] == [0.0, 0.0, 1.0] for m in small)
+        last_row = small[0][2] if small else None
+    elif Kd is None:  # on an accelerator: the same checks in torch
         check_finite(op, arg, K)
         Kd = K.detach().double()
         det = torch.linalg.det(Kd)
@@ -342,6 +381,7 @@ def check_intrinsics(op: str, arg: str, K) -> torch.Tensor:
         singular = Kd.numel() and bool(((det.abs() / scale**2) < 1e-9).any())
         det_min = det.abs().min().item() if singular else 0.0
         last_row_ok = not (bool((Kd[:, 2, :2] != 0).any()) or bool((Kd[:, 2, 2] != 1).any()))
+        last_row = Kd[0, 2].tolist() if not last_row_ok else None
     else:
         finite = np.isfinite(Kd)
         if not finite.all():
@@ -352,12 +392,13 @@ def check_intrinsics(op: str, arg: str, K) -> torch.Tensor:
         singular = bool(((np.abs(det) / scale**2) < 1e-9).any())
         det_min = float(np.abs(det).min()) if singular else 0.0
         last_row_ok = not ((Kd[:, 2, :2] != 0).any() or (Kd[:, 2, 2] != 1).any())
+        last_row = Kd[0, 2].tolist() if not last_row_ok else None
     if singular:
         fail(op, arg, "an invertible intrinsic matrix (fx, fy non-zero, last row 0 0 1)",
              f"det({arg}) = {det_min:.3g}")
     if not last_row_ok:
         fail(op, arg, "an intrinsic matrix with last row [0, 0, 1]",
-             f"last row {Kd[0, 2].tolist()}", f"divide {arg} by {arg}[2, 2]")
+             f"last row {last_row}", f"divide {arg} by {arg}[2, 2]")
     return K
 
 
@@ -372,6 +413,20 @@ def check_rigid(op: str, arg: str, T) -> torch.Tensor:
     if T.ndim != 3 or tuple(T.shape[-2:]) != (4, 4):
         fail(op, arg, "of shape (B, 4, 4) or (4, 4)", f"shape {shape}")
     check_float_image(op, arg, T)
+    small = _small_host_lists(T)
+    if small is not None:  # a few matrices on the CPU: Python floats
+        nonfinite = _count_nonfinite(small)
+        if nonfinite:
+            fail(op, arg, "finite", f"{nonfinite} non-finite value(s)",
+                 "replace NaN/inf, e.g. with torch.nan_to_num")
+        if not small:
+            return T
+        for m in small:
+            if m[3] != [0.0, 0.0, 0.0, 1.0]:
+                fail(op, arg, "a rigid transform [[R, t], [0, 0, 0, 1]]", f"last row {m[3]}")
+        _check_orthonormal(op, arg, small, T.dtype, "R ",
+                           "scaling and mirroring are not camera motions")
+        return T
     Td = _host_float64(T)
     if Td is None:  # on an accelerator: the same checks in torch
         check_finite(op, arg, T)
@@ -397,8 +452,19 @@ def check_rigid(op: str, arg: str, T) -> torch.Tensor:
 
 
 def _orthonormality(R) -> tuple[float, float]:
-    """``|R R^T - I|`` (its largest entry) and the smallest ``det(R)`` of a batch of float64
-    3x3 matrices, NumPy (on the CPU: a fraction of torch's per-op cost) or torch."""
+    """``|R R^T - I|`` (its largest entry) and the smallest ``det(R)`` of a batch of 3x3
+    matrices (of the upper-left 3x3 of each): nested Python floats (a few on the CPU), a
+    float64 NumPy array (more on the CPU: a fraction of torch's per-op cost) or a float64
+    tensor."""
+    if isinstance(R, list):
+        err, det_min = 0.0, math.inf
+        for m in R:
+            (a, b, c), (d, e, f), (g, h, i) = m[0][:3], m[1][:3], m[2][:3]
+            err = max(err, abs(a * a + b * b + c * c - 1.0), abs(d * d + e * e + f * f - 1.0),
+                      abs(g * g + h * h + i * i - 1.0), abs(a * d + b * e + c * f),
+                      abs(a * g + b * h + c * i), abs(d * g + e * h + f * i))
+            det_min = min(det_min, _det3(m))
+        return err, det_min
     if isinstance(R, np.ndarray):
         return (float(np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max()),
                 float(np.linalg.det(R).min()))
@@ -423,8 +489,9 @@ def check_rotation(op: str, arg: str, R) -> torch.Tensor:
     to the tolerances of :func:`check_rigid`); returned batched."""
     R = check_mat3(op, arg, R)
     if R.numel():
-        _check_orthonormal(op, arg, R.detach().double(), R.dtype, "",
-                           "a mirrored environment is not a rotation")
+        small = _small_host_lists(R)
+        _check_orthonormal(op, arg, R.detach().double() if small is None else small, R.dtype,
+                           "", "a mirrored environment is not a rotation")
     return R
 
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import math
+import re
 
 import numpy as np
 import pytest
@@ -599,3 +601,123 @@ def test_an_empty_batch_of_lat_long_maps_is_a_clear_error_not_a_reshape_error():
     assert latlong_to_cubemap(color(0, 3, 8, 16)).shape == (0, 6, 3, 4, 4)
     with raises(ValueError, "CubeMap", "`faces`", "non-empty", r"\(0, 6, 3, 4, 4\)"):
         ro.CubeMap.from_latlong(color(0, 3, 8, 16))
+
+
+# --- the matrix checks' two CPU paths ----------------------------------------------------
+#
+# check_intrinsics, check_rigid and check_rotation check up to _SMALL_BATCH matrices on
+# Python floats and more with NumPy; both must reach the same verdict, with the same message
+# (the figures in it to their printed digits).
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from reliefops import _validation as V  # noqa: E402
+
+
+class _Verdict:
+    """A check's verdict on ``copies`` of one matrix: "ok" or the error's type and message;
+    equal to another where the messages agree with their figures masked, and the figures
+    to their printed digits (a count of non-finite values counted per matrix)."""
+
+    _NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+
+    def __init__(self, check, matrix: torch.Tensor, copies: int):
+        batch = matrix[None].expand(copies, *matrix.shape).contiguous()
+        try:
+            check("op", "arg", batch)
+            self.text = "ok"
+        except ValueError as error:
+            self.text = f"{type(error).__name__}: {error}"
+        self.masked = self._NUMBER.sub("#", self.text)
+        self.figures = [float(x) for x in self._NUMBER.findall(self.text)]
+        if "non-finite" in self.text:
+            self.figures = []
+
+    def __eq__(self, other) -> bool:
+        if isinstance(other, str):
+            return self.text == other
+        return self.masked == other.masked and len(self.figures) == len(other.figures) and all(
+            math.isclose(a, b, rel_tol=2e-3, abs_tol=1e-12)
+            for a, b in zip(self.figures, other.figures))
+
+    def __repr__(self) -> str:
+        return repr(self.text)
+
+
+def _verdict(check, matrix: torch.Tensor, copies: int) -> _Verdict:
+    return _Verdict(check, matrix, copies)
+
+
+def _rotation(angles) -> torch.Tensor:
+    a, b, c = angles
+    rx = torch.tensor([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    ry = torch.tensor([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    rz = torch.tensor([[np.cos(c), -np.sin(c), 0], [np.sin(c), np.cos(c), 0], [0, 0, 1]])
+    return (rz @ ry @ rx).to(torch.float64)
+
+
+_ANGLES = st.tuples(*(st.floats(-3.1, 3.1) for _ in range(3)))
+# far from the checks' thresholds (1e-4 and 1e-8 for R, 1e-9 for K), so that the two
+# paths' roundings cannot fall on either side of one
+_NOISE = st.sampled_from([0.0, 1e-12, 1e-3, 0.2])
+_DEFECT = st.sampled_from(["none", "nan", "inf", "last_row", "mirror", "singular"])
+
+
+def _defective(matrix: torch.Tensor, defect: str, rigid: bool) -> torch.Tensor:
+    matrix = matrix.clone()
+    if defect == "nan":
+        matrix[0, 1] = float("nan")
+    elif defect == "inf":
+        matrix[1, 2] = float("inf")
+    elif defect == "last_row":
+        matrix[-1, 0] = 0.5
+    elif defect == "mirror":
+        matrix[:, 0] = -matrix[:, 0] if rigid else matrix[:, 0]
+        if not rigid:
+            matrix[0, 0], matrix[0, 1] = -matrix[0, 0], matrix[0, 1]
+    elif defect == "singular":
+        matrix[1, :2] = matrix[0, :2] if not rigid else matrix[1, :2]
+        if rigid:
+            matrix[:3, 1] = matrix[:3, 0]
+    return matrix
+
+
+@settings(max_examples=60, deadline=None)
+@given(_ANGLES, st.floats(-5, 5), _NOISE, _DEFECT, st.sampled_from([torch.float32,
+                                                                    torch.float64]))
+def test_check_rigid_gives_one_verdict_for_a_few_matrices_and_many(angles, shift, noise,
+                                                                   defect, dtype):
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = _rotation(angles) + noise * torch.linspace(-1, 1, 9,
+                                                           dtype=torch.float64).view(3, 3)
+    T[:3, 3] = torch.tensor([shift, -0.5 * shift, 2.0])
+    T = _defective(T, defect, rigid=True).to(dtype)
+    few = _verdict(V.check_rigid, T, 1)
+    assert few == _verdict(V.check_rigid, T, V._SMALL_BATCH)
+    assert few == _verdict(V.check_rigid, T, V._SMALL_BATCH + 1)  # the NumPy path
+    if defect == "none" and noise <= 1e-12:
+        assert few == "ok"
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-400, 400).filter(lambda f: abs(f) > 1), st.floats(-400, 400),
+       st.floats(-10, 10), _DEFECT, st.sampled_from([torch.float32, torch.float64]))
+def test_check_intrinsics_gives_one_verdict_for_a_few_matrices_and_many(fx, fy, skew, defect,
+                                                                        dtype):
+    fy = fy if abs(fy) > 1 else 0.0  # a zero focal length: singular
+    K = torch.tensor([[fx, skew, 31.5], [0.0, fy, 23.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    K = _defective(K, defect, rigid=False).to(dtype)
+    few = _verdict(V.check_intrinsics, K, 1)
+    assert few == _verdict(V.check_intrinsics, K, V._SMALL_BATCH + 1)
+    if defect == "none" and fy != 0.0:
+        assert few == "ok"
+
+
+@settings(max_examples=40, deadline=None)
+@given(_ANGLES, _NOISE, st.sampled_from(["none", "nan", "mirror"]))
+def test_check_rotation_gives_one_verdict_for_a_few_matrices_and_many(angles, noise, defect):
+    R = _rotation(angles) + noise * torch.linspace(-1, 1, 9, dtype=torch.float64).view(3, 3)
+    R = _defective(R, defect, rigid=True)
+    few = _verdict(V.check_rotation, R, 1)
+    assert few == _verdict(V.check_rotation, R, V._SMALL_BATCH + 1)

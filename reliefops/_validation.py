@@ -340,6 +340,10 @@ def _small_host_lists(x: torch.Tensor):
 
 
 def _count_nonfinite(matrices) -> int:
+    # a finite sum has finite terms (the count is taken only where it is not: a NaN, an
+    # inf, or finite terms whose sum overflows)
+    if math.isfinite(sum(sum(row) for m in matrices for row in m)):
+        return 0
     return sum(not math.isfinite(value) for m in matrices for row in m for value in row)
 
 

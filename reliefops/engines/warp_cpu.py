@@ -47,6 +47,7 @@ from reliefops.engines import mesh_cpu
 from reliefops.engines._numba import index as _index
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
+from reliefops.engines._numba import prefetch as _prefetch
 from reliefops.engines.mesh_cpu import _split_along_ad_flat
 
 AVAILABLE = mesh_cpu.AVAILABLE
@@ -55,6 +56,8 @@ _BARY_EPS = mesh_cpu._BARY_EPS
 # A cell whose sample box holds more samples than this is drawn by scanlines (as the relief
 # mesh kernel's :func:`reliefops.engines.mesh_cpu._raster_cell`).
 _SMALL_BOX = 16
+# How far ahead in a row's list of cells _draw_single asks for the z-buffer's line.
+_PREFETCH_CELLS = 8
 
 # What the kernel reports (its return value).
 DRAWN = 0
@@ -244,34 +247,47 @@ def _vertex_sites(z_up, z_mid, z_down, pi, extend, out):
 
 
 @_njit_inline
-def _project_row(kinv, M, kt, out):
+def _project_row(kinv, M, kt, out, lows):
     """Project the vertex row ``out`` (sites from :func:`_vertex_sites`) in place, in a loop
     without branches: fields 0, 1 the target pixel, 2 ``w = 1/z`` (0 without data), 4, 5
     the source camera x, y.  Returns the smallest target camera z of a vertex with data
-    (+inf without: the caller compares it with the near plane).  The matrices' entries are
-    read once, before the loop (the compiler cannot tell that the row's stores leave them
-    alone)."""
+    (+inf without: the caller compares it with the near plane), from ``lows`` (scratch of
+    the row's length) in a loop of its own: a running minimum in the projection's loop kept
+    it from vectorising (the compiler may not reorder a float reduction), and its divisions
+    ran one at a time.  The matrices' entries are read once, before the loop (the compiler
+    cannot tell that the row's stores leave them alone)."""
     m00, m01, m02 = M[0, 0], M[0, 1], M[0, 2]
     m10, m11, m12 = M[1, 0], M[1, 1], M[1, 2]
     m20, m21, m22 = M[2, 0], M[2, 1], M[2, 2]
     k00, k01, k02 = kinv[0, 0], kinv[0, 1], kinv[0, 2]
     k10, k11, k12 = kinv[1, 0], kinv[1, 1], kinv[1, 2]
     t0, t1, t2 = kt[0], kt[1], kt[2]
-    lowest = np.inf
-    for j in range(out.shape[1]):
+    count = out.shape[1]
+    for j in range(count):
         px, py, z = out[0, j], out[1, j], out[3, j]
         hx = z * (m00 * px + m01 * py + m02) + t0
         hy = z * (m10 * px + m11 * py + m12) + t1
         hz = z * (m20 * px + m21 * py + m22) + t2
         valid = z > 0.0
-        lowest = min(lowest, hz if valid else np.inf)
+        lows[j] = hz if valid else np.inf
         inv = 1.0 / hz
         out[0, j] = hx * inv
         out[1, j] = hy * inv
         out[2, j] = inv if valid else 0.0
         out[4, j] = z * (k00 * px + k01 * py + k02)
         out[5, j] = z * (k10 * px + k11 * py + k12)
-    return lowest
+    # four running minima (the minimum is exact in any order: only the chain of
+    # dependent comparisons is shortened)
+    low0 = low1 = low2 = low3 = np.inf
+    quads = count - count % 4
+    for j in range(0, quads, 4):
+        low0 = min(low0, lows[j])
+        low1 = min(low1, lows[j + 1])
+        low2 = min(low2, lows[j + 2])
+        low3 = min(low3, lows[j + 3])
+    for j in range(quads, count):
+        low0 = min(low0, lows[j])
+    return min(min(low0, low1), min(low2, low3))
 
 
 @_njit_inline
@@ -450,6 +466,11 @@ def _draw_single(cells, count, box, flags, fragment, zbuf, fetch, image, height,
     count_bc = 0
     count_ad = 0
     for k in range(count):
+        # The z-buffer's lines have left the caches since the last frame's output pass
+        # (2 MB at 256x256): the test waited on each load.  Asked for a few cells ahead,
+        # they arrive in time (about 3 % of the call, paired; 4 to 8 cells measured alike).
+        ahead = cells[min(k + _PREFETCH_CELLS, count - 1)]
+        _prefetch(zbuf, (box[0, ahead] * wo + box[2, ahead]) * 4)
         j = cells[k]
         r, c = box[0, j], box[2, j]
         cell = flags[j]
@@ -635,6 +656,7 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
     sx, sy = 2.0 / width, 2.0 / height
     off = 1 if extend else 0
     kinv, M, kt = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+    lows = np.empty(wv)  # _project_row's scratch
     for b in range(batch):
         front = _camera_terms(K[b if K.shape[0] > 1 else 0],
                               K_dst[b if K_dst.shape[0] > 1 else 0],
@@ -659,7 +681,7 @@ def _warp(batch, depth, color, K, K_dst, T, extend, both, use_ratio, max_ratio, 
             prev, cur = cur, prev
             _vertex_sites(clean[(pi + 2) % 3], clean[(pi + 3) % 3], clean[(pi + 4) % 3], pi,
                           extend, cur)
-            lowest = min(lowest, _project_row(kinv, M, kt, cur))
+            lowest = min(lowest, _project_row(kinv, M, kt, cur, lows))
             if lowest <= 1e-6 * (scale if scale > 0 else 1.0):
                 return BEHIND_NEAR_PLANE
             if row == 0:

@@ -372,7 +372,7 @@ def check_intrinsics(op: str, arg: str, K) -> torch.Tensor:
                  "replace NaN/inf, e.g. with torch.nan_to_num")
         dets = [_det3(m) for m in small]
         ratios = [abs(det) / max(abs(m[0][0]), abs(m[0][1]), abs(m[1][0]), abs(m[1][1]),
-                                 1e-300) ** 2 for det, m in zip(dets, small)]
+                                 1e-300) ** 2 for det, m in zip(dets, small, strict=True)]
         singular = any(ratio < 1e-9 for ratio in ratios)
         det_min = min(abs(det) for det in dets) if singular else 0.0
         last_row_ok = all(m[2] == [0.0, 0.0, 1.0] for m in small)

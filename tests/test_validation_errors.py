@@ -639,7 +639,7 @@ class _Verdict:
             return self.text == other
         return self.masked == other.masked and len(self.figures) == len(other.figures) and all(
             math.isclose(a, b, rel_tol=2e-3, abs_tol=1e-12)
-            for a, b in zip(self.figures, other.figures))
+            for a, b in zip(self.figures, other.figures, strict=True))
 
     def __repr__(self) -> str:
         return repr(self.text)

@@ -19,6 +19,7 @@ run :mod:`reliefops.engines.mesh_cpu` / :mod:`reliefops.engines.splat_cpu`.
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -498,10 +499,11 @@ def _raymarch_torch(call: _Call) -> Fragments:
 # --- the compiled engines ------------------------------------------------------------------
 
 
-def _raymarch_compiled(call: _Call) -> Fragments:
-    """The torch reference's search (same set-up, same samples, same first crossing), ray
-    by ray, skipping the stretches it proves crossing-free
-    (:mod:`reliefops.engines.raymarch_cpu`)."""
+def _raymarch_arrays(call: _Call, color: torch.Tensor | None = None,
+                     empty_coords: float = 0.0):
+    """:func:`reliefops.engines.raymarch_cpu.march` on the call's rays: ``(coords, depth,
+    displacement, mask)`` arrays ``(B, ..., N)`` and, given ``color``, its fetch at the
+    hits ``(B, C, N)``."""
     tex, batch = call.tex, call.batch
     dtype = tex.dtype
     frame = call.frame.expand(batch).to(dtype=dtype)
@@ -514,26 +516,38 @@ def _raymarch_compiled(call: _Call) -> Fragments:
                                                      rays["in_front"].numpy())
     disp = V.broadcast_batch(tex.displacement.detach(), batch)[:, 0].numpy()
     valid = None if tex.mask is None else V.broadcast_batch(tex.mask, batch)[:, 0].numpy()
-    coords, depth, displacement, mask = raymarch_cpu.march(
+    return raymarch_cpu.march(
         disp, valid, eye, delta, t_enter, t_exit, live, rays["fractions"].numpy(),
         rays["sign"], 24, np.float64 if dtype == torch.float64 else np.float32,
-        threads=kernel_threads())
-    h, w = cam.size
+        threads=kernel_threads(), empty_coords=empty_coords,
+        color=None if color is None else color.detach().numpy())
+
+
+def _raymarch_compiled(call: _Call) -> Fragments:
+    """The torch reference's search (same set-up, same samples, same first crossing), ray
+    by ray, skipping the stretches it proves crossing-free
+    (:mod:`reliefops.engines.raymarch_cpu`)."""
+    batch, (h, w) = call.batch, call.cam.size
+    margin = call.margin != "auto"
+    # Without a margin the kernel writes the public convention itself (NaN coordinates,
+    # +inf depth, 0 displacement where empty; a hit lies in the quad, so no clamp).
+    coords, depth, displacement, mask = _raymarch_arrays(
+        call, empty_coords=0.0 if margin else math.nan)
 
     def image(array: np.ndarray, channels: int = 1) -> torch.Tensor:
         return torch.from_numpy(array).reshape(batch, channels, h, w)
 
-    mask_image = image(mask)
-    margin = _margin_mask(call, frame, cam)
-    if margin is not None:
-        mask_image = mask_image & margin
-    found = _finish(call, image(coords, 2), image(depth), mask_image, image(displacement))
-    if margin is None:
-        # the fetch's grid written as the rasterising kernels write theirs: one zeros-padded
-        # grid_sample, no masking passes around it
-        grid = raymarch_cpu.sampling_grid(coords, mask, tex.size).reshape(batch, h, w, 2)
-        found.plan = _KernelGridPlan(found.coords, found.mask, torch.from_numpy(grid))
-    return found
+    if margin:
+        frame = call.frame.expand(batch).to(dtype=call.tex.dtype)
+        cam = call.cam.expand(batch).to(dtype=call.tex.dtype)
+        mask_image = image(mask) & _margin_mask(call, frame, cam)
+        return _finish(call, image(coords, 2), image(depth), mask_image, image(displacement))
+    # the fetch's grid written as the rasterising kernels write theirs: one zeros-padded
+    # grid_sample, no masking passes around it
+    grid = raymarch_cpu.sampling_grid(coords, mask, call.tex.size).reshape(batch, h, w, 2)
+    coords_image, mask_image = image(coords, 2), image(mask)
+    return Fragments(coords_image, image(depth), mask_image, image(displacement),
+                     _KernelGridPlan(coords_image, mask_image, torch.from_numpy(grid)))
 
 
 def _array(tensor: torch.Tensor) -> np.ndarray:
@@ -549,13 +563,28 @@ def compiled_view(call: _Call) -> ReliefProjection:
 
 
 def run_compiled(call: _Call, color: torch.Tensor | None = None):
-    """``"mesh"`` or ``"splat"`` by one compiled CPU kernel: ``(values (B, 3, h, w) = (u, v,
-    d), depth, mask, sampling grid)``, already in the public convention (NaN coords,
-    ``+inf`` depth, 0 displacement where empty).  Given ``color`` (no gradient), also its
-    fetch as a fifth item, and no sampling grid (None): fetched by the mesh kernel itself
-    as it writes each pixel, and for ``"splat"`` each view's by the thread that drew it
-    (see :func:`reliefops.engines.mesh_cpu.render_mesh`)."""
+    """``"mesh"``, ``"splat"`` or ``"raymarch"`` by one compiled CPU kernel: ``(values (B,
+    3, h, w) = (u, v, d), depth, mask, sampling grid)``, already in the public convention
+    (NaN coords, ``+inf`` depth, 0 displacement where empty; ``call.margin`` "auto").
+    Given ``color`` (no gradient), also its fetch as a fifth item, and no sampling grid
+    (None): fetched by the mesh kernel itself as it writes each pixel, by the ray-march at
+    each hit, and for ``"splat"`` each view's by the thread that drew it (see
+    :func:`reliefops.engines.mesh_cpu.render_mesh`)."""
     tex, batch, cam = call.tex, call.batch, call.cam
+    if call.method == "raymarch":
+        if color is None:
+            found = _raymarch_compiled(call)
+            return (torch.cat([found.coords, found.displacement], 1), found.depth,
+                    found.mask, found.plan.sampling_grid())
+        # the colour fetched by the kernel at each hit
+        coords, depth, displacement, mask, fetched = _raymarch_arrays(
+            call, color, empty_coords=math.nan)
+        h, w = cam.size
+        values = np.concatenate([coords, displacement[:, None]], 1)
+        return (torch.from_numpy(values).reshape(batch, 3, h, w),
+                torch.from_numpy(depth).reshape(batch, 1, h, w),
+                torch.from_numpy(mask).reshape(batch, 1, h, w), None,
+                torch.from_numpy(fetched).reshape(batch, color.shape[1], h, w))
     view = compiled_view(call)
     if call.method == "splat":
         check_outside_the_volume("render", call.method, tex, view.height, call.side, batch)

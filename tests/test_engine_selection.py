@@ -45,13 +45,15 @@ def test_cpu_calls_without_gradients_take_the_compiled_engines():
     assert engines.select("color_batch", device="cpu", method="mesh", batch=4).compiled
     # the mesh kernel fetches the colour itself: one view too
     assert engines.select("color_batch", device="cpu", method="mesh", batch=1).compiled
+    # and so does the ray-march, at each hit
+    assert engines.select("color_batch", device="cpu", method="raymarch", batch=1).compiled
     assert engines.select("reflect", device="cpu", method="mesh", shading="reflect").compiled
 
 
 @pytest.mark.parametrize(("stage", "call", "reason"), [
     ("visibility", {"device": "cuda", "method": "mesh"}, "on cuda"),
     ("visibility", {"method": "mesh", "needs_grad": True}, "gradient"),
-    ("color_batch", {"method": "raymarch", "batch": 4}, "no fused color_batch kernel"),
+    ("color_batch", {"method": "two_pass", "batch": 4}, "no compiled engine"),
     ("reflect", {"method": "raymarch", "shading": "reflect"}, "no fused reflect kernel"),
     ("visibility", {"method": "two_pass"}, "no compiled engine"),
     ("color_batch", {"method": "splat", "batch": 1}, "one splat view"),

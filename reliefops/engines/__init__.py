@@ -15,11 +15,11 @@ visibility     ``render``'s fragments for ``"mesh"`` and     :mod:`.mesh_cpu`,
                first crossing, crossing-free stretches
                proven and skipped)
 color_batch    the same, with the colour fetched: by the     :mod:`.mesh_cpu`,
-               mesh kernel itself as it writes each pixel    :mod:`.splat_cpu`
-               (bilinear at the pixel's texel, as
-               ``grid_sample``; any batch), by the thread
-               that drew each view for ``"splat"`` (a
-               batch of views)
+               mesh kernel itself as it writes each pixel    :mod:`.splat_cpu`,
+               and by the ray-march at each hit (bilinear    :mod:`.raymarch_cpu`
+               at the texel, as ``grid_sample``; any
+               batch), by the thread that drew each view
+               for ``"splat"`` (a batch of views)
 reflect        cube-map reflection on the visibility         :mod:`.shade_cpu`
                kernel's sampling grid
 grid_mesh      :func:`reliefops.ops.raster.rasterize_grid_   :mod:`.mesh_cpu`
@@ -72,9 +72,9 @@ STAGES = ("visibility", "color_batch", "reflect", "grid_mesh", "warp_frame", "wa
           "env_lookup")
 # The render methods with a compiled visibility engine (the others are torch only).
 COMPILED_METHODS = ("mesh", "splat", "raymarch")
-# The methods whose compiled kernel also fetches colour or reflects (stages "color_batch",
-# "reflect", fused onto it): the rasterisers, which write the fetch's sampling grid.
-FUSED_METHODS = ("mesh", "splat")
+# The methods whose compiled kernel also fetches colour (stage "color_batch", fused onto
+# it) and reflects (stage "reflect": the rasterisers, on the sampling grid they write).
+FUSED_METHODS = {"color_batch": ("mesh", "splat", "raymarch"), "reflect": ("mesh", "splat")}
 
 # What the forced() blocks around the call set, outermost first: (engine, the stages it
 # applies to, or None for all).
@@ -158,8 +158,9 @@ def _refusal(stage: str, *, device: str, method: str | None, needs_grad: bool,
                 "arrays)")
     if stage in ("visibility", "color_batch", "reflect") and method not in COMPILED_METHODS:
         return f"method={method!r} has no compiled engine (only {COMPILED_METHODS})"
-    if stage in ("color_batch", "reflect") and method not in FUSED_METHODS:
-        return (f"method={method!r} has no fused {stage} kernel (only {FUSED_METHODS}); "
+    if stage in ("color_batch", "reflect") and method not in FUSED_METHODS[stage]:
+        return (f"method={method!r} has no fused {stage} kernel (only "
+                f"{FUSED_METHODS[stage]}); "
                 "its fragments are fetched by the torch fetch")
     if stage == "color_batch":
         if shading != "color":
@@ -168,7 +169,7 @@ def _refusal(stage: str, *, device: str, method: str | None, needs_grad: bool,
             return f"backend={backend!r} (the fused fetch is grid_sample's)"
         if margin != "auto":
             return "a margin (the fused fetch writes the unmasked view)"
-        if batch <= 1 and method != "mesh":
+        if batch <= 1 and method == "splat":
             return _SPEED_ONLY
     if stage == "reflect":
         if shading != "reflect":

@@ -47,6 +47,7 @@ import numpy as np
 
 from reliefops.engines._numba import index, njit, njit_inline
 from reliefops.engines._threads import run_tasks
+from reliefops.engines.mesh_cpu import _fetch_texel
 
 __all__ = ["clip_to_box", "march", "pixel_deltas", "sampling_grid"]
 
@@ -469,13 +470,19 @@ def _crossing_root(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low_t,
 @njit
 def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
                 refinements, low, high, level_nx, level_ny, offset, skipping, first_ray,
-                last_ray, coords, depth, disp_seen, mask):
+                last_ray, color, coords, depth, disp_seen, mask, out_color):
     """Rays ``first_ray .. last_ray - 1`` of every view (``(B, ..., N)`` arrays): the
     reference's samples in its order, so the first crossing found is the reference's; with
-    ``skipping``, the samples of stretches proven free of crossings are jumped over."""
+    ``skipping``, the samples of stretches proven free of crossings are jumped over.  With
+    a ``color`` ``(Bc, C, H, W)`` (``Bc`` 0: none), each hit also fetches it, bilinearly at
+    the hit's texel, into ``out_color`` ``(B, C, 1, N)``: ``grid_sample``'s value there
+    (:func:`reliefops.engines.mesh_cpu._fetch_texel`), read while the texels around the
+    hit are in cache."""
     batch = delta.shape[0]
     steps = fractions.shape[0] - 1
     top = level_nx.shape[0] - 1
+    height, width = disp.shape[1], disp.shape[2]
+    fetch = color.shape[0] > 0
     for b in range(batch):
         # the whole height range: the pyramid's top block
         top_low = low[b, offset[top]] if skipping else 0.0
@@ -544,6 +551,12 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                         depth[b, n] = high_t
                         disp_seen[b, n] = min(max(_height(disp, b, hu, hv), 0.0), 1.0)
                         mask[b, n] = True
+                        if fetch:
+                            # the sampling grid's point: the texel centres, clamped
+                            _fetch_texel(color[b if color.shape[0] > 1 else 0],
+                                         min(max(hu - 0.5, 0.0), width - 1.0),
+                                         min(max(hv - 0.5, 0.0), height - 1.0),
+                                         out_color[b], 0, n)
                         break
                 t_prev, gap_prev, exists_prev = t_k, gap_k, exists_k
 
@@ -652,9 +665,12 @@ def sampling_grid(coords: np.ndarray, mask: np.ndarray, size: tuple[int, int]) -
 def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np.ndarray,
           t_enter: np.ndarray, t_exit: np.ndarray, live: np.ndarray, fractions: np.ndarray,
           sign: float, refinements: int, out_dtype, threads: int = 1,
-          skipping: bool = True):
+          skipping: bool = True, color: np.ndarray | None = None,
+          empty_coords: float = 0.0):
     """March every ray; returns ``(coords (B, 2, N), depth (B, N), displacement (B, N),
-    mask (B, N))`` in the reference's convention.
+    mask (B, N))`` in the reference's convention (``coords`` ``empty_coords`` where
+    nothing is hit: 0 as the reference, NaN for the public convention), and with ``color``
+    also its fetch at the hits, ``(B, C, N)``, 0 elsewhere.
 
     Args:
         disp: ``(B, H, W)`` displacement (batch ``B`` or 1, broadcast by the caller).
@@ -666,12 +682,24 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
         threads: rays split over this many threads (the same result for any count).
         skipping: jump over the samples of stretches proven free of crossings (the same
             result; False walks every sample, the plain march the tests compare it with).
+        color: ``(Bc, C, H, W)`` of ``out_dtype`` (``Bc`` 1 or ``B``), fetched at each hit
+            by the kernel: ``grid_sample``'s bilinear value at the hit's texel (with
+            ``align_corners=False``, clamped to the texel centres), computed from the hit
+            in float64 where the sampling grid rounds it to ``out_dtype``.
+        empty_coords: the coordinates written where a ray hits nothing.
     """
     batch, _, n_rays = delta.shape
-    coords = np.zeros((batch, 2, n_rays), dtype=out_dtype)
+    coords = np.full((batch, 2, n_rays), empty_coords, dtype=out_dtype)
     depth = np.full((batch, n_rays), np.inf, dtype=out_dtype)
     disp_seen = np.zeros((batch, n_rays), dtype=out_dtype)
     mask = np.zeros((batch, n_rays), dtype=np.bool_)
+    fetch = color is not None
+    if fetch:
+        color = np.ascontiguousarray(color, dtype=out_dtype)
+        out_color = np.zeros((batch, color.shape[1], 1, n_rays), dtype=out_dtype)
+    else:
+        color = np.zeros((0, 1, 1, 1), dtype=out_dtype)
+        out_color = np.zeros((1, 1, 1, 1), dtype=out_dtype)
     has_mask = valid is not None
     if valid is None:
         valid = np.zeros((0, disp.shape[1], disp.shape[2]), dtype=np.bool_)
@@ -698,18 +726,19 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     outputs = (coords, depth, disp_seen, mask)
     threads = max(1, min(int(threads), n_rays))
     if threads == 1:
-        _march_rays(*args, 0, n_rays, *outputs)
-        return outputs
-    # Rays cost very different amounts (a miss outside the quad nothing, a grazing ray
-    # hundreds of cells), so each thread takes many small ranges spread over the image
-    # (every threads-th of 16 per thread) on the kernels' shared pool; rays are
-    # independent, so the split never changes a bit.
-    pieces = min(n_rays, 16 * threads)
-    bounds = np.linspace(0, n_rays, pieces + 1).astype(np.int64)
+        _march_rays(*args, 0, n_rays, color, *outputs, out_color)
+    else:
+        # Rays cost very different amounts (a miss outside the quad nothing, a grazing ray
+        # hundreds of cells), so each thread takes many small ranges spread over the image
+        # (every threads-th of 16 per thread) on the kernels' shared pool; rays are
+        # independent, so the split never changes a bit.
+        pieces = min(n_rays, 16 * threads)
+        bounds = np.linspace(0, n_rays, pieces + 1).astype(np.int64)
 
-    def task(k: int) -> None:
-        for piece in range(k, pieces, threads):
-            _march_rays(*args, int(bounds[piece]), int(bounds[piece + 1]), *outputs)
+        def task(k: int) -> None:
+            for piece in range(k, pieces, threads):
+                _march_rays(*args, int(bounds[piece]), int(bounds[piece + 1]), color,
+                            *outputs, out_color)
 
-    run_tasks(task, threads)
-    return outputs
+        run_tasks(task, threads)
+    return outputs if not fetch else (*outputs, out_color[:, :, 0])

@@ -33,13 +33,13 @@ def _one(cam: ro.Camera, index: int) -> ro.Camera:
                      cam.size)
 
 
-def _renders(tex, frame, cam, **options):
+def _renders(tex, frame, cam, method="mesh", **options):
     """(the kernel's fetch, grid_sample on the kernel's grid)"""
     with engines.forced("compiled", stages=("visibility", "color_batch")):
-        fused = ro.render(tex, frame, cam, method="mesh", **options)
+        fused = ro.render(tex, frame, cam, method=method, **options)
     with engines.forced("compiled", stages=("visibility",)), \
             engines.forced("torch", stages=("color_batch",)):
-        sampled = ro.render(tex, frame, cam, method="mesh", **options)
+        sampled = ro.render(tex, frame, cam, method=method, **options)
     return fused, sampled
 
 

@@ -686,13 +686,25 @@ def _project_row(row, cb, drow, orow, mrow, has_offset, has_mask, hv, wv, height
     # Branch-free, so that the compiler vectorises the row (w = 0 marks a vertex
     # behind the near plane; its x, y keep the homogeneous components, which the
     # 2D path never reads but the triangles crossing the plane do).
+    # the coefficients in locals: read in the loop, they were read again at every vertex
+    # (the compiler cannot tell that the row's stores leave them alone)
+    cu0, cu1, cu2 = cb[1, 0], cb[1, 1], cb[1, 2]
+    cd0, cd1, cd2 = cb[3, 0], cb[3, 1], cb[3, 2]
     if not has_offset:
-        for j in range(wv):
+        # The ring's two vertices read the edge texels; between them vertex j reads texel
+        # j - 1, a plain stride the compiler vectorises (the clamped index kept the whole
+        # row scalar).
+        for j in (0, wv - 1):
             d = drow[min(max(j - 1, 0), width - 1)]
             u = us[j]
-            hx = bx + u * cb[1, 0] + d * cb[3, 0]
-            hy = by + u * cb[1, 1] + d * cb[3, 1]
-            hz = bz + u * cb[1, 2] + d * cb[3, 2]
+            _store_vertex(j, bx + u * cu0 + d * cd0, by + u * cu1 + d * cd1,
+                          bz + u * cu2 + d * cd2, d, near, x1, y1, w1, d1, hz1)
+        for j in range(1, wv - 1):
+            d = drow[j - 1]
+            u = us[j]
+            hx = bx + u * cu0 + d * cd0
+            hy = by + u * cu1 + d * cd1
+            hz = bz + u * cu2 + d * cd2
             _store_vertex(j, hx, hy, hz, d, near, x1, y1, w1, d1, hz1)
     else:
         # Lateral offsets: the row's offsets with the ring's rules first (a short
@@ -716,9 +728,9 @@ def _project_row(row, cb, drow, orow, mrow, has_offset, has_mask, hv, wv, height
             d = drow[min(max(j - 1, 0), width - 1)]
             u = us[j] + off_u[j]
             ov = off_v[j]
-            hx = bx + u * cb[1, 0] + d * cb[3, 0] + ov * cb[2, 0]
-            hy = by + u * cb[1, 1] + d * cb[3, 1] + ov * cb[2, 1]
-            hz = bz + u * cb[1, 2] + d * cb[3, 2] + ov * cb[2, 2]
+            hx = bx + u * cu0 + d * cd0 + ov * cb[2, 0]
+            hy = by + u * cu1 + d * cd1 + ov * cb[2, 1]
+            hz = bz + u * cu2 + d * cd2 + ov * cb[2, 2]
             _store_vertex(j, hx, hy, hz, d, near, x1, y1, w1, d1, hz1)
     if has_mask:  # masked-out texels are unusable vertices too
         for j in range(wv):

@@ -20,6 +20,7 @@ import numpy as np
 from reliefops.engines import _threads
 from reliefops.engines._numba import AVAILABLE  # noqa: F401  (re-exported)
 from reliefops.engines._numba import index as _index
+from reliefops.engines._numba import prefetch as _prefetch
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines._threads import balanced_cuts, row_bands, row_owners, run_tasks
@@ -779,6 +780,11 @@ def _fetch_texel(color, x, y, out, r, c):
         out[ch, r, c] = value
 
 
+# How many pixels ahead along a row _finish_rows asks for the texels it will fetch (4 and
+# 16 measured no better, 8 about 0.96x the render, paired).
+_FETCH_AHEAD = 8
+
+
 @_njit_inline
 def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own, r_begin,
                  r_end, c_begin, c_end, color, out_color):
@@ -793,10 +799,23 @@ def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own,
     if fetch:
         texture = color[b if color.shape[0] > 1 else 0]
         fetched = out_color[b]
+        plane, row = texture.shape[1] * texture.shape[2], texture.shape[2]
     for r in range(r_begin, r_end):
         if not own[r]:
             continue
         for c in range(c_begin, c_end):
+            if fetch:
+                # The texels of the pixel _FETCH_AHEAD along, asked for now: the fetch
+                # waited on the texture's lines (in L2, not L1) at every pixel.  That
+                # pixel's u, v may be unwritten (empty): the argument order of the
+                # clamps takes a NaN to 0, and a prefetch never faults.
+                ahead = min(c + _FETCH_AHEAD, c_end - 1)
+                ax = min(span_u - 1.0, max(0.0, out_u[r, ahead] - 0.5))
+                ay = min(span_v - 1.0, max(0.0, out_v[r, ahead] - 0.5))
+                tap = int(ay) * row + int(ax)
+                for ch in range(texture.shape[0]):
+                    _prefetch(texture, ch * plane + tap)
+                    _prefetch(texture, ch * plane + tap + row)
             wz = best_w[r, c]
             mask[b, 0, r, c] = wz > 0
             if wz > 0:

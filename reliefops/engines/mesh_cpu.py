@@ -20,9 +20,9 @@ import numpy as np
 from reliefops.engines import _threads
 from reliefops.engines._numba import AVAILABLE  # noqa: F401  (re-exported)
 from reliefops.engines._numba import index as _index
-from reliefops.engines._numba import prefetch as _prefetch
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
+from reliefops.engines._numba import prefetch as _prefetch
 from reliefops.engines._threads import balanced_cuts, row_bands, row_owners, run_tasks
 
 _EDGE_EPS = 1e-4

@@ -47,7 +47,7 @@ from reliefops.engines import mesh_cpu
 from reliefops.engines._numba import index as _index
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
-from reliefops.engines._numba import prefetch as _prefetch
+from reliefops.engines._numba import prefetch_write as _prefetch_write
 from reliefops.engines.mesh_cpu import _split_along_ad_flat
 
 AVAILABLE = mesh_cpu.AVAILABLE
@@ -470,7 +470,7 @@ def _draw_single(cells, count, box, flags, fragment, zbuf, fetch, image, height,
         # (2 MB at 256x256): the test waited on each load.  Asked for a few cells ahead,
         # they arrive in time (about 3 % of the call, paired; 4 to 8 cells measured alike).
         ahead = cells[min(k + _PREFETCH_CELLS, count - 1)]
-        _prefetch(zbuf, (box[0, ahead] * wo + box[2, ahead]) * 4)
+        _prefetch_write(zbuf, (box[0, ahead] * wo + box[2, ahead]) * 4)
         j = cells[k]
         r, c = box[0, j], box[2, j]
         cell = flags[j]

@@ -13,7 +13,8 @@ thread): ``mesh``, ``splat``, ``raymarch`` (``render(method=...)``) and ``warp_f
 (the RGB-D scene of ``rgbd.py``).
 
 Run: ``python benchmarks/kernel_profile.py mesh [--seconds 6] [--out PATH]``; prints the
-tables and writes ``benchmarks/results/kernel_profile_<call>.json``.  Needs ``perf`` and
+tables and writes ``benchmarks/results/kernel_profile_<call>.json`` (not kept in git: the
+offsets are this build's).  Needs ``perf`` and
 ``objdump`` on the path, and a kernel setting that lets this user sample its own processes
 (``kernel.perf_event_paranoid`` <= 2); it says so and exits 2 where they are missing.
 """

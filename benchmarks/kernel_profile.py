@@ -85,6 +85,11 @@ def child(name: str, folder: Path, seconds: float) -> None:
         {"ms_per_call": (time.perf_counter() - started) / max(calls, 1) * 1e3}))
 
 
+def _fail(message: str):
+    print(f"kernel_profile: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def _disassembly(code: Path, address: int) -> dict[int, str]:
     text = subprocess.run(["objdump", "-D", "-b", "binary", "-mi386:x86-64",
                            f"--adjust-vma={address:#x}", str(code)], capture_output=True,
@@ -105,15 +110,14 @@ def _disassembly(code: Path, address: int) -> dict[int, str]:
 def profile(name: str, seconds: float) -> dict:
     missing = [tool for tool in ("perf", "objdump") if shutil.which(tool) is None]
     if missing:
-        raise SystemExit(f"kernel_profile: {', '.join(missing)} not found on the path; "
-                         "install linux-perf / binutils")
+        _fail(f"{', '.join(missing)} not found on the path; install linux-perf / binutils")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         proc = subprocess.Popen([sys.executable, __file__, name, "--child", str(folder),
                                  "--seconds", str(seconds + 4)])
         while not (folder / "ready.json").exists():
             if proc.poll() is not None:
-                raise SystemExit(f"kernel_profile: the {name} call failed (exit {proc.returncode})")
+                _fail(f"the {name} call failed (exit {proc.returncode})")
             time.sleep(0.2)
         ready = json.loads((folder / "ready.json").read_text())
         time.sleep(1.0)
@@ -122,8 +126,8 @@ def profile(name: str, seconds: float) -> dict:
                                  "sleep", str(seconds)], capture_output=True, text=True)
         proc.wait()
         if record.returncode != 0:
-            raise SystemExit("kernel_profile: perf record failed (is kernel.perf_event_"
-                             f"paranoid above 2?): {record.stderr.strip()[-300:]}")
+            _fail("perf record failed (is kernel.perf_event_paranoid above 2?): "
+                  f"{record.stderr.strip()[-300:]}")
         script = subprocess.run(["perf", "script", "-i", str(folder / "perf.data"), "-F",
                                  "ip,dso"], capture_output=True, text=True).stdout
         done = json.loads((folder / "done.json").read_text())

@@ -33,11 +33,14 @@ import _common as C  # noqa: E402
 
 # The scripts in their documented order; other non-helper scripts found are run after them.
 KNOWN = ("speed", "splat_budget", "fidelity", "seed_table", "objects")
+# Tools beside the benchmarks, run by hand with their own arguments (kernel_profile needs
+# Linux perf and names the call to profile): never run here.
+TOOLS = ("kernel_profile",)
 
 
 def discover() -> list[str]:
     found = sorted(p.stem for p in HERE.glob("*.py")
-                   if not p.stem.startswith("_") and p.stem != "run_all")
+                   if not p.stem.startswith("_") and p.stem not in ("run_all", *TOOLS))
     return list(KNOWN) + [name for name in found if name not in KNOWN]
 
 

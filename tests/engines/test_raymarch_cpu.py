@@ -202,3 +202,25 @@ def test_compiled_pixel_rays_equal_the_reference_rays_to_a_few_ulps(dtype):
     assert reference.shape[0] > 1 and isinstance(world.cam, ro.Camera)
     ulp = np.spacing(np.abs(reference).max(axis=2, keepdims=True))
     assert np.all(np.abs(got - reference) <= 8 * ulp)
+
+
+def test_march_returns_the_fetch_only_when_asked():
+    """``march`` hands back four arrays, five with ``color``; its coordinates where nothing
+    is hit are ``empty_coords`` (0, the reference's, or NaN, the public convention)."""
+    disp = np.zeros((1, 4, 4))
+    eye = np.array([[2.0, 2.0, 3.0]])
+    delta = np.array([[[0.0, 5.0], [0.0, 0.0], [-1.0, 0.0]]])  # down onto the quad; away
+    t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, (4, 4), 1e-4,
+                                                     np.array([True]))
+    fractions = np.linspace(0.0, 1.0, 17)
+    args = (disp, None, eye, delta, t_enter, t_exit, live, fractions, 1.0, 24, np.float64)
+    plain = raymarch_cpu.march(*args)
+    assert len(plain) == 4 and plain[0][0, 0, 1] == 0.0
+    color = np.arange(48.0).reshape(1, 3, 4, 4)
+    coords, depth, _, mask, fetched = raymarch_cpu.march(*args, color=color,
+                                                         empty_coords=np.nan)
+    assert mask[0].tolist() == [True, False]
+    assert np.isnan(coords[0, :, 1]).all() and np.isinf(depth[0, 1])
+    # the hit at texel (2, 2): the four texels around it, equally
+    np.testing.assert_allclose(fetched[0, :, 0], color[0, :, 1:3, 1:3].mean(axis=(1, 2)))
+    assert (fetched[0, :, 1] == 0).all()

@@ -1,10 +1,12 @@
-"""The mesh kernel's own colour fetch (``render_mesh(..., color=...)``, the ``color_batch``
-stage of ``"mesh"``) against ``grid_sample`` on the same kernel's sampling grid (the stage
-forced to torch): the same colour to rounding, and the same visibility bit for bit, over
-the cases it meets: float32 and float64, one to five channels, a colour shared by a batch
-of cameras or one per view, texture masks, lateral offsets, views that reach the texture's
-border texels (where the bilinear footprint is clamped) and views from behind, magnified
-and minified, one view split between threads or not.
+"""The compiled kernels' own colour fetch (the ``color_batch`` stage of ``"mesh"``, whose
+kernel fetches as it writes each pixel, ``render_mesh(..., color=...)``, and of
+``"raymarch"``, which fetches at each hit, ``raymarch_cpu.march(..., color=...)``) against
+``grid_sample`` on the same kernel's sampling grid (the stage forced to torch): the same
+colour to rounding, and the same visibility bit for bit, over the cases it meets: float32
+and float64, one to five channels, a colour shared by a batch of cameras or one per view,
+texture masks, lateral offsets (mesh), views that reach the texture's border texels (where
+the bilinear footprint is clamped) and views from behind, magnified and minified,
+hypothesis-drawn cameras, one view split between threads or not.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ from reliefops.engines import _threads, mesh_cpu
 from tests.scenes import SCENES, orbit_camera, scene, stack_cameras
 
 pytestmark = pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba is not installed")
+
+# the methods whose compiled kernel fetches the colour itself at any batch
+METHODS = ["mesh", "raymarch"]
 
 # grid_sample reads a grid rounded to the colour's dtype, the kernel the float64 texel: the
 # float32 grid moves grid_sample's point by up to W 2^-24 texels (W <= 36 here), times a
@@ -64,41 +69,47 @@ def _with_color(tex, channels, seed, dtype, batch=1, mask=None):
                             .to(dtype).contiguous(), mask=mask)
 
 
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("name", SCENES)
-def test_the_kernels_fetch_is_grid_samples_on_every_scene(name, dtype):
-    world = scene(name, size=24, magnification=1.6)
+def test_the_kernels_fetch_is_grid_samples_on_every_scene(name, dtype, method):
+    world = scene(name, size=24 if method == "mesh" else 20, magnification=1.6)
     tex = _with_color(world.tex, 3, seed=1, dtype=dtype)
-    fused, sampled = _renders(tex, world.frame.to(dtype=dtype), world.cam.to(dtype=dtype))
+    fused, sampled = _renders(tex, world.frame.to(dtype=dtype), world.cam.to(dtype=dtype),
+                              method=method)
     assert fused.mask.any()
     _assert_same_render(fused, sampled, dtype)
 
 
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("channels", [1, 2, 5])
 @pytest.mark.parametrize("per_view", [False, True])
 @pytest.mark.parametrize("side", ["front", "back"])
-def test_channels_batches_and_sides(channels, per_view, side):
+def test_channels_batches_and_sides(channels, per_view, side, method):
     world = scene("bumps", size=20, magnification=0.7)  # minified: several texels per pixel
     cams = stack_cameras([_one(world.cam, 0), _one(world.cam, 1), _one(world.cam, 0)])
     tex = _with_color(world.tex, channels, seed=channels, dtype=torch.float32,
                       batch=3 if per_view else 1)
-    fused, sampled = _renders(tex, world.frame, cams, side=side)
+    fused, sampled = _renders(tex, world.frame, cams, method=method, side=side)
     _assert_same_render(fused, sampled, torch.float32)
 
 
-def test_masked_textures_and_lateral_offsets():
+@pytest.mark.parametrize("method", METHODS)
+def test_masked_textures_and_lateral_offsets(method):
     world = scene("steps", size=24, magnification=2.0)
     generator = torch.Generator().manual_seed(3)
     mask = torch.rand(1, 1, 24, 24, generator=generator) > 0.2
     tex = _with_color(world.tex, 3, seed=4, dtype=torch.float64, mask=mask)
     offset = (torch.rand(1, 2, 24, 24, generator=generator, dtype=torch.float64) - 0.5) * 0.4
-    tex = ro.ReliefTexture(tex.color, tex.displacement, mask=mask, offset=offset)
-    fused, sampled = _renders(tex, world.frame, world.cam)
+    if method == "mesh":  # (the ray-march has no lateral offsets: it marches the mask alone)
+        tex = ro.ReliefTexture(tex.color, tex.displacement, mask=mask, offset=offset)
+    fused, sampled = _renders(tex, world.frame, world.cam, method=method)
     assert fused.mask.any() and not fused.mask.all()
     _assert_same_render(fused, sampled, torch.float64)
 
 
-def test_views_onto_the_border_texels_clamp_the_footprint():
+@pytest.mark.parametrize("method", METHODS)
+def test_views_onto_the_border_texels_clamp_the_footprint(method):
     """A head-on view of a 6x6 texture magnified about 4x, the whole quad in view: the
     pixels between the quad's edge and the outermost texel centres read those texels alone
     (the footprint clamped, as grid_sample's zero padding with the grid clamped to the
@@ -110,7 +121,7 @@ def test_views_onto_the_border_texels_clamp_the_footprint():
     K = torch.tensor([[25.0, 0, 15.5], [0, 25.0, 15.5], [0, 0, 1]], dtype=torch.float64)
     cam = ro.Camera.look_at([[0.0, 0.0, -1.0]], [[0.0, 0.0, 0.0]], [[0.0, -1.0, 0.0]],
                             K, (32, 32))
-    fused, sampled = _renders(tex, frame, cam)
+    fused, sampled = _renders(tex, frame, cam, method=method)
     u = fused.coords[:, 0][fused.mask[:, 0]]
     v = fused.coords[:, 1][fused.mask[:, 0]]
     # pixels beyond the border centres, on every side
@@ -118,9 +129,10 @@ def test_views_onto_the_border_texels_clamp_the_footprint():
     _assert_same_render(fused, sampled, torch.float64)
 
 
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("threads", [2, 3])
-def test_one_view_split_between_threads_fetches_the_same_bits(monkeypatch, threads):
-    monkeypatch.setattr(_threads, "SPLIT_MIN_PIXELS", 0)
+def test_one_view_split_between_threads_fetches_the_same_bits(monkeypatch, threads, method):
+    monkeypatch.setattr(_threads, "SPLIT_MIN_PIXELS", 0)  # (the mesh kernel's rows)
     world = scene("tilted_rolled", size=24, magnification=1.5)
     tex = _with_color(world.tex, 3, seed=6, dtype=torch.float32)
     before = torch.get_num_threads()
@@ -128,7 +140,7 @@ def test_one_view_split_between_threads_fetches_the_same_bits(monkeypatch, threa
     try:
         for count in (1, threads):
             torch.set_num_threads(count)
-            results.append(ro.render(tex, world.frame, _one(world.cam, 0), method="mesh"))
+            results.append(ro.render(tex, world.frame, _one(world.cam, 0), method=method))
     finally:
         torch.set_num_threads(before)
     one, split = results
@@ -138,14 +150,15 @@ def test_one_view_split_between_threads_fetches_the_same_bits(monkeypatch, threa
 
 @settings(max_examples=25, deadline=None)
 @given(azimuth=st.floats(0, 360), elevation=st.floats(12, 89), distance=st.floats(0.9, 3.0),
-       magnification=st.floats(0.4, 3.0), seed=st.integers(0, 2**16))
+       magnification=st.floats(0.4, 3.0), seed=st.integers(0, 2**16),
+       method=st.sampled_from(METHODS))
 def test_any_camera_fetches_what_grid_sample_fetches(azimuth, elevation, distance,
-                                                     magnification, seed):
+                                                     magnification, seed, method):
     world = scene("nonsquare", size=16)
     cam = orbit_camera(world.frame, world.tex.size, azimuth, elevation, distance,
                        magnification, max_size=64)
     tex = _with_color(world.tex, 3, seed=seed, dtype=torch.float32)
-    fused, sampled = _renders(tex, world.frame, cam)
+    fused, sampled = _renders(tex, world.frame, cam, method=method)
     _assert_same_render(fused, sampled, torch.float32)
 
 

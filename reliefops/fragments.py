@@ -514,8 +514,10 @@ def _raymarch_arrays(call: _Call, color: torch.Tensor | None = None,
     delta = raymarch_cpu.pixel_deltas(rays["ray_matrix"].numpy(), cam.size, eye.dtype)
     t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, tex.size, _SLAB_EPS,
                                                      rays["in_front"].numpy())
-    disp = V.broadcast_batch(tex.displacement.detach(), batch)[:, 0].numpy()
-    valid = None if tex.mask is None else V.broadcast_batch(tex.mask, batch)[:, 0].numpy()
+    # the height field's own batch (1 or B): one seen by B views gets one pyramid
+    fields = max(tex.displacement.shape[0], 1 if tex.mask is None else tex.mask.shape[0])
+    disp = V.broadcast_batch(tex.displacement.detach(), fields)[:, 0].numpy()
+    valid = None if tex.mask is None else V.broadcast_batch(tex.mask, fields)[:, 0].numpy()
     return raymarch_cpu.march(
         disp, valid, eye, delta, t_enter, t_exit, live, rays["fractions"].numpy(),
         rays["sign"], 24, np.float64 if dtype == torch.float64 else np.float32,

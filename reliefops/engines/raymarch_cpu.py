@@ -484,9 +484,12 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
     height, width = disp.shape[1], disp.shape[2]
     fetch = color.shape[0] > 0
     for b in range(batch):
+        # the view's texture: its displacement, mask and pyramid (one for every view where
+        # the batch shares one texture)
+        bt = b if disp.shape[0] > 1 else 0
         # the whole height range: the pyramid's top block
-        top_low = low[b, offset[top]] if skipping else 0.0
-        top_high = high[b, offset[top]] if skipping else 0.0
+        top_low = low[bt, offset[top]] if skipping else 0.0
+        top_high = high[bt, offset[top]] if skipping else 0.0
         ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
         px, py = ex - 0.5, ey - 0.5  # grid_sample's pixel coordinates of texel (0, 0)
         for n in range(first_ray, last_ray):
@@ -506,8 +509,8 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                              > _MARGIN):
                 gap_prev = 1.0  # clear of the whole height range: only its sign is read
             else:
-                gap_prev = sign * (d_first - _height(disp, b, u, v))
-            exists_prev = (not has_mask) or _holds_surface(valid, b, u, v)
+                gap_prev = sign * (d_first - _height(disp, bt, u, v))
+            exists_prev = (not has_mask) or _holds_surface(valid, bt, u, v)
             # The first level: blocks a quarter to a half of the ray's run across the quad
             # (coarser ones rarely clear, finer ones take more steps; measured).
             run = abs(span) * max(abs(dx), abs(dy))
@@ -519,7 +522,7 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                 if skipping:
                     sigma = sign if gap_prev > 0.0 else -sign
                     t_safe, level = _proven_until(disp, low, high, level_nx, level_ny,
-                                                  offset, b, px, py, ez, dx, dy, dz, inv_dx,
+                                                  offset, bt, px, py, ez, dx, dy, dz, inv_dx,
                                                   inv_dy, sigma, t_prev, t_last, level)
                     if t_safe > t_prev:
                         skip_to = _last_sample_by(t0, span, fractions, k, t_safe)
@@ -528,28 +531,28 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                             k = skip_to
                             t_prev = t0 + span * fractions[k]
                             if has_mask:
-                                exists_prev = _holds_surface(valid, b, ex + t_prev * dx,
+                                exists_prev = _holds_surface(valid, bt, ex + t_prev * dx,
                                                              ey + t_prev * dy)
                             if k >= steps:
                                 break
                 k += 1
                 t_k = t0 + span * fractions[k]
                 u, v = ex + t_k * dx, ey + t_k * dy
-                gap_k = sign * (ez + t_k * dz - _height(disp, b, u, v))
-                exists_k = (not has_mask) or _holds_surface(valid, b, u, v)
+                gap_k = sign * (ez + t_k * dz - _height(disp, bt, u, v))
+                exists_k = (not has_mask) or _holds_surface(valid, bt, u, v)
                 if gap_prev > 0.0 and gap_k <= 0.0 and (exists_prev or exists_k):
                     if skipping:
-                        high_t = _crossing_root(disp, b, ex, ey, ez, dx, dy, dz, inv_dx,
+                        high_t = _crossing_root(disp, bt, ex, ey, ez, dx, dy, dz, inv_dx,
                                                 inv_dy, sign, t_prev, t_k, refinements)
                     else:
-                        high_t = _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, t_prev, t_k,
+                        high_t = _bisect(disp, bt, ex, ey, ez, dx, dy, dz, sign, t_prev, t_k,
                                          refinements)
                     hu, hv = ex + high_t * dx, ey + high_t * dy
-                    if (not has_mask) or _holds_surface(valid, b, hu, hv):
+                    if (not has_mask) or _holds_surface(valid, bt, hu, hv):
                         coords[b, 0, n] = hu
                         coords[b, 1, n] = hv
                         depth[b, n] = high_t
-                        disp_seen[b, n] = min(max(_height(disp, b, hu, hv), 0.0), 1.0)
+                        disp_seen[b, n] = min(max(_height(disp, bt, hu, hv), 0.0), 1.0)
                         mask[b, n] = True
                         if fetch:
                             # the sampling grid's point: the texel centres, clamped
@@ -673,8 +676,9 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     also its fetch at the hits, ``(B, C, N)``, 0 elsewhere.
 
     Args:
-        disp: ``(B, H, W)`` displacement (batch ``B`` or 1, broadcast by the caller).
-        valid: ``(B, H, W)`` bool texel mask, or None.
+        disp: ``(Bt, H, W)`` displacement, ``Bt`` 1 (one texture seen by every view: its
+            pyramid built once) or ``B``.
+        valid: ``(Bt, H, W)`` bool texel mask, or None.
         eye, delta, t_enter, t_exit, live, fractions: :func:`march_setup`'s arrays.
         sign: +1 (front) or -1 (back).
         refinements: bisection steps.
@@ -703,16 +707,20 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     has_mask = valid is not None
     if valid is None:
         valid = np.zeros((0, disp.shape[1], disp.shape[2]), dtype=np.bool_)
+    # one texture for the whole batch or one per view: its pyramid is built once per texture
     disp = np.ascontiguousarray(disp, dtype=np.float64)
-    if disp.shape[0] != batch:
-        disp = np.ascontiguousarray(np.broadcast_to(disp, (batch, *disp.shape[1:])))
+    if disp.shape[0] not in (1, batch) or (has_mask and valid.shape[0] != disp.shape[0]):
+        raise ValueError(f"raymarch_cpu.march: `disp` and `valid` must have batch 1 or "
+                         f"{batch} (the rays'), one for both, but got {disp.shape[0]} and "
+                         f"{valid.shape[0] if has_mask else 'no mask'}; pass the "
+                         "texture's own batch")
     # The pyramid needs a cell between texel centres both ways; a one-texel-wide relief
     # is marched sample by sample.
     skipping = bool(skipping) and disp.shape[1] >= 2 and disp.shape[2] >= 2 and batch > 0
     if skipping:
         pyramid = _pyramid(disp)
     else:
-        empty = np.zeros((batch, 1))
+        empty = np.zeros((disp.shape[0], 1))
         pyramid = (empty, empty, *(np.zeros(1, dtype=np.int64) for _ in range(3)))
     # The rays stay in their dtype (the kernel reads each value into float64 once).
     float_type = np.float64 if delta.dtype == np.float64 else np.float32

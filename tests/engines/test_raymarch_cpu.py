@@ -224,3 +224,29 @@ def test_march_returns_the_fetch_only_when_asked():
     # the hit at texel (2, 2): the four texels around it, equally
     np.testing.assert_allclose(fetched[0, :, 0], color[0, :, 1:3, 1:3].mean(axis=(1, 2)))
     assert (fetched[0, :, 1] == 0).all()
+
+
+def test_one_texture_for_a_batch_of_rays_is_each_view_alone():
+    """A height field of batch 1 for a batch of rays: one pyramid, shared, and each view's
+    result the one it gets alone; a batch that is neither 1 nor the rays' is refused."""
+    rng = np.random.default_rng(5)
+    disp = rng.random((1, 6, 7))
+    eye = np.array([[1.0, 2.0, 3.0], [6.0, 1.0, 2.5], [3.5, 3.0, 4.0]])
+    delta = rng.normal(size=(3, 3, 40))
+    delta[:, 2] = -np.abs(delta[:, 2]) - 0.2  # towards the base plane
+    t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, (6, 7), 1e-4,
+                                                     np.array([True, True, True]))
+    fractions = np.linspace(0.0, 1.0, 29)
+    shared = raymarch_cpu.march(disp, None, eye, delta, t_enter, t_exit, live, fractions,
+                                1.0, 24, np.float64)
+    assert shared[3].any()
+    for b in range(3):
+        alone = raymarch_cpu.march(disp, None, eye[b:b + 1], delta[b:b + 1], t_enter[b:b + 1],
+                                   t_exit[b:b + 1], live[b:b + 1], fractions, 1.0, 24,
+                                   np.float64)
+        for got, want in zip(shared, alone, strict=True):
+            np.testing.assert_array_equal(got[b:b + 1], want)
+    with pytest.raises(ValueError, match=r"raymarch_cpu.march: `disp` and `valid` must have "
+                                         r"batch 1 or 3.*but got 2 and no mask"):
+        raymarch_cpu.march(np.concatenate([disp, disp]), None, eye, delta, t_enter, t_exit,
+                           live, fractions, 1.0, 24, np.float64)

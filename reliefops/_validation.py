@@ -327,7 +327,7 @@ def _host_float64(x: torch.Tensor):
 # Up to this many matrices, the CPU checks of check_intrinsics, check_rigid and
 # check_rotation run on Python floats: each NumPy call on a 3x3 costs 3-9 us, and a call's
 # checks took about 50 us, a tenth of a small compiled op.  Larger batches go to NumPy
-# (tests/test_validation.py holds the two paths to the same verdicts).
+# (tests/test_validation_errors.py holds the two paths to the same verdicts).
 _SMALL_BATCH = 8
 
 

@@ -571,13 +571,10 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
     Given ``color`` (no gradient), also its fetch as a fifth item, and no sampling grid
     (None): fetched by the mesh kernel itself as it writes each pixel, by the ray-march at
     each hit, and for ``"splat"`` each view's by the thread that drew it (see
-    :func:`reliefops.engines.mesh_cpu.render_mesh`)."""
+    :func:`reliefops.engines.mesh_cpu.render_mesh`).  ``"raymarch"`` comes here with a
+    ``color`` only: its visibility alone is :func:`_raymarch_compiled`'s."""
     tex, batch, cam = call.tex, call.batch, call.cam
     if call.method == "raymarch":
-        if color is None:
-            found = _raymarch_compiled(call)
-            return (torch.cat([found.coords, found.displacement], 1), found.depth,
-                    found.mask, found.plan.sampling_grid())
         # the colour fetched by the kernel at each hit
         coords, depth, displacement, mask, fetched = _raymarch_arrays(
             call, color, empty_coords=math.nan)

@@ -759,6 +759,22 @@ def bilinear_taps(x, y, width, height):
 
 
 @_njit_inline
+def prefetch_footprint(image, x, y):
+    """Ask for the lines of the bilinear footprint of point ``(x, y)`` (texel centres at
+    integers) in ``image`` ``(C, H, W)``, C-contiguous: both of its rows, every channel
+    (:func:`reliefops.engines._numba.prefetch`).  The point is clamped into the image in
+    an order that takes a NaN to 0, so an unwritten or empty pixel's point asks for a
+    texel of the image, and the hint never changes a value."""
+    height, width = image.shape[1], image.shape[2]
+    tap = (int(min(height - 1.0, max(0.0, y))) * width
+           + int(min(width - 1.0, max(0.0, x))))
+    plane = height * width
+    for ch in range(image.shape[0]):
+        _prefetch(image, ch * plane + tap)
+        _prefetch(image, ch * plane + tap + width)
+
+
+@_njit_inline
 def _fetch_texel(color, x, y, out, r, c):
     """``color`` ``(C, H, W)`` bilinearly at texel ``(x, y)`` (texel centres at integers,
     within ``0 <= x <= W - 1``, ``0 <= y <= H - 1``) into ``out[:, r, c]``: what
@@ -799,7 +815,6 @@ def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own,
     if fetch:
         texture = color[b if color.shape[0] > 1 else 0]
         fetched = out_color[b]
-        plane, row = texture.shape[1] * texture.shape[2], texture.shape[2]
     for r in range(r_begin, r_end):
         if not own[r]:
             continue
@@ -807,15 +822,9 @@ def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own,
             if fetch:
                 # The texels of the pixel _FETCH_AHEAD along, asked for now: the fetch
                 # waited on the texture's lines (in L2, not L1) at every pixel.  That
-                # pixel's u, v may be unwritten (empty): the argument order of the
-                # clamps takes a NaN to 0, and a prefetch never faults.
+                # pixel's u, v may be unwritten (empty): prefetch_footprint clamps a NaN.
                 ahead = min(c + _FETCH_AHEAD, c_end - 1)
-                ax = min(span_u - 1.0, max(0.0, out_u[r, ahead] - 0.5))
-                ay = min(span_v - 1.0, max(0.0, out_v[r, ahead] - 0.5))
-                tap = int(ay) * row + int(ax)
-                for ch in range(texture.shape[0]):
-                    _prefetch(texture, ch * plane + tap)
-                    _prefetch(texture, ch * plane + tap + row)
+                prefetch_footprint(texture, out_u[r, ahead] - 0.5, out_v[r, ahead] - 0.5)
             wz = best_w[r, c]
             mask[b, 0, r, c] = wz > 0
             if wz > 0:

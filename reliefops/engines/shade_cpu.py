@@ -25,7 +25,7 @@ import numpy as np
 from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
-from reliefops.engines._numba import prefetch as _prefetch
+from reliefops.engines.mesh_cpu import prefetch_footprint
 
 __all__ = ["AVAILABLE", "reflect_on_grid"]
 
@@ -112,17 +112,12 @@ def _reflect_row(grid, mask, nb, ab, eb, m, b, r, wo, height, width, channels, p
         count += mask[b, 0, r, c]
     # 2. The world normal's bilinear fetch (grid_sample's taps: align_corners=False,
     # zeros padding; the grid is clamped to texel centres where covered).
-    plane = height * width
     for p in range(count):
         # the normal texels of the covered pixel 8 along, asked for now (they are in L2,
         # not L1, when the fetch reaches them: about 0.97x the reflection frame, paired)
         ahead = cols[min(p + 8, count - 1)]
-        gx = min(width - 1.0, max(0.0, ((grid[b, r, ahead, 0] + 1.0) * width - 1.0) * 0.5))
-        gy = min(height - 1.0, max(0.0, ((grid[b, r, ahead, 1] + 1.0) * height - 1.0) * 0.5))
-        tap = int(gy) * width + int(gx)
-        for ch in range(3):
-            _prefetch(nb, ch * plane + tap)
-            _prefetch(nb, ch * plane + tap + width)
+        prefetch_footprint(nb, ((grid[b, r, ahead, 0] + 1.0) * width - 1.0) * 0.5,
+                           ((grid[b, r, ahead, 1] + 1.0) * height - 1.0) * 0.5)
         c = cols[p]
         xa, xb, ya, yb, w00, w01, w10, w11 = _texel_weights(
             grid[b, r, c, 0], grid[b, r, c, 1], height, width)

@@ -1,5 +1,4 @@
-"""The thread pool the compiled CPU kernels split their work on, and the row bands of one
-view.
+"""The thread pool the compiled CPU kernels split their work on.
 
 The kernels release the GIL (numba ``nogil``), so plain Python threads run them in
 parallel.  A pool made per call would start and join its threads every call: on a 256x256
@@ -7,16 +6,9 @@ view that is a noticeable share of a ~1 ms kernel, so the pool is made once and 
 threads sleep between calls).  Its tasks never wait on other tasks of the pool, so calls
 from several user threads at once share it without a deadlock.
 
-Row bands: one view is split between threads by output rows.  Every thread walks the whole
-view's geometry in the single-threaded order but writes only the pixels of the rows it owns,
-so each pixel meets the same fragments in the same order as on one thread and the z-test
-(whose ties keep the first fragment) picks the same winner: the result is bit-identical
-whatever the thread count and whichever rows each thread owns.  Each thread owns one
-contiguous band (a cell on a band's edge is set up by both threads, so few edges waste
-least), the bands cut where they hold equal numbers of projected vertices
-(:func:`balanced_cuts`), so a view that covers only part of the image still keeps every
-thread busy.  Interleaved stripes (:data:`STRIPE_ROWS`) are kept for the tests, where they
-put many cells on edges between threads.
+A batch of views is split by views; one view is split by the kernel that draws it (the mesh
+kernel by rows of cells, :func:`reliefops.engines.mesh_cpu.render_mesh`; the ray-march by
+rays), each bit-identically.
 """
 
 from __future__ import annotations
@@ -27,24 +19,16 @@ import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
 import torch
 
-__all__ = ["SPLIT_MIN_PIXELS", "STRIPE_ROWS", "balanced_cuts", "kernel_threads",
-           "kernels_keep_threads", "one_torch_thread", "row_bands", "row_owners", "run_tasks"]
+__all__ = ["SPLIT_MIN_PIXELS", "kernel_threads", "kernels_keep_threads", "one_torch_thread",
+           "run_tasks"]
 
-# None: one balanced band of output rows per thread.  A number: interleaved stripes of that
-# many rows instead (tests; on the benchmark view 16-row stripes cost each thread 70 % of
-# the one-thread kernel, against 50-60 % for bands, since most cells of a slanted row of
-# cells then lie on stripe edges).
-STRIPE_ROWS: int | None = None
-
-# Views with fewer pixels are not split by rows (one view per thread as for batches): on
-# the 2-core development machine, with torch's ops on one thread, one 256x256 view on 2
-# threads took 1.12x its 1-thread time (paired median; the three hand-offs between the
-# split's passes cost more than the second thread saves), one 512x512 view 0.92x.  Read at
-# call time, so that tests can split small views.
-SPLIT_MIN_PIXELS = 200_000
+# Views with fewer pixels are not split between threads (one view per thread as for
+# batches): below it the two hand-offs of the mesh kernel's split (about 80 us each on the
+# 2-core development machine) are a large share of the render.  Read at call time, so that
+# tests can split small views.
+SPLIT_MIN_PIXELS = 65_536
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
@@ -88,44 +72,6 @@ def run_tasks(task: Callable[[int], None], count: int) -> None:
             error = error if error is not None else exc
     if error is not None:
         raise error
-
-
-def balanced_cuts(row_weight: np.ndarray, parts: int) -> np.ndarray:
-    """The first row of each of ``parts`` contiguous bands (and the end, ``parts + 1``
-    values) that share ``row_weight`` (the projected vertices per output row) evenly; equal
-    bands where there is no weight."""
-    height = row_weight.shape[0]
-    total = int(row_weight.sum())
-    if total <= 0:
-        return np.linspace(0, height, parts + 1).astype(np.int64)
-    cumulative = np.cumsum(row_weight)
-    cuts = np.searchsorted(cumulative, total * np.arange(1, parts) / parts, side="left") + 1
-    return np.concatenate([[0], np.minimum(cuts, height), [height]]).astype(np.int64)
-
-
-def row_bands(height: int, cuts: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """:func:`row_owners`' pair for each contiguous band ``cuts[k] <= row < cuts[k + 1]``."""
-    bands = []
-    for first, last in zip(cuts[:-1], cuts[1:], strict=True):
-        owned = np.zeros(height, dtype=np.bool_)
-        owned[first:last] = True
-        owned_before = np.zeros(height + 1, dtype=np.int64)
-        np.cumsum(owned, out=owned_before[1:])
-        bands.append((owned, owned_before))
-    return bands
-
-
-def row_owners(height: int, part: int, parts: int) -> tuple[np.ndarray, np.ndarray]:
-    """The output rows thread ``part`` of ``parts`` writes: ``owned`` ``(height,)`` bool, and
-    ``owned_before`` ``(height + 1,)`` int64, the number of owned rows before each row (so
-    rows ``r0..r1`` hold an owned one iff ``owned_before[r1 + 1] > owned_before[r0]``, a
-    test without a loop).  Stripes of :data:`STRIPE_ROWS` rows (16 where that is None)
-    dealt in turn; one part owns every row."""
-    rows = np.arange(height)
-    owned = (rows // (STRIPE_ROWS or 16)) % max(int(parts), 1) == part
-    owned_before = np.zeros(height + 1, dtype=np.int64)
-    np.cumsum(owned, out=owned_before[1:])
-    return owned, owned_before
 
 
 @contextlib.contextmanager

@@ -11,7 +11,6 @@ way).  The two engines are tested against each other.
 
 from __future__ import annotations
 
-import functools
 import math
 import threading
 
@@ -23,7 +22,7 @@ from reliefops.engines._numba import index as _index
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines._numba import prefetch as _prefetch
-from reliefops.engines._threads import balanced_cuts, row_bands, row_owners, run_tasks
+from reliefops.engines._threads import run_tasks
 
 _EDGE_EPS = 1e-4
 # Barycentric tolerance of the small-triangle path (same role as _EDGE_EPS).
@@ -290,11 +289,9 @@ def _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, det, fron
 
 @_njit_inline
 def _raster_triangle(x0, y0, w0, u0, v0, d0, x1, y1, w1, u1, v1, d1, x2, y2, w2, u2, v2, d2,
-                     front, ho, wo, out_u, out_v, out_d, best_w, own):
+                     front, ho, wo, out_u, out_v, out_d, best_w):
     """One triangle whose cell covers many samples (magnified): conservative scanline
-    spans (:func:`_row_span`), or its box's samples when that box is small; only the rows
-    ``own`` marks are written (the choice between the two is made on the whole box, so a
-    row's samples do not depend on which rows a thread owns)."""
+    spans (:func:`_row_span`), or its box's samples when that box is small."""
     e1x, e1y = x1 - x0, y1 - y0
     e2x, e2y = x2 - x0, y2 - y0
     det = e1x * e2y - e2x * e1y
@@ -306,15 +303,11 @@ def _raster_triangle(x0, y0, w0, u0, v0, d0, x1, y1, w1, u1, v1, d1, x2, y2, w2,
         return
     if (r1 - r0 + 1) * (c1 - c0 + 1) <= 16:
         for r in range(r0, r1 + 1):
-            if not own[r]:
-                continue
             for c in range(c0, c1 + 1):
                 _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, det, front,
                                  w1, u1, v1, d1, w2, u2, v2, d2, out_u, out_v, out_d, best_w)
         return
     for r in range(r0, r1 + 1):
-        if not own[r]:
-            continue
         yr = float(r)
         lo, hi = _row_span(x0, y0, x1, y1, x2, y2, yr)
         if hi < lo:
@@ -428,10 +421,10 @@ def _homogeneous_weights(c, r, e0x, e0y, e0z, e1x, e1y, e1z, e2x, e2y, e2z, det)
 
 @_njit_inline
 def _raster_crossing(ax, ay, az, ua, va, da, bx, by, bz, ub, vb, db, cx, cy, cz, uc, vc, dc,
-                     front, near, ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w, own):
+                     front, near, ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w):
     """A triangle with one or two vertices behind the near plane (homogeneous pixels
     ``a, b, c``): its part in front of the plane, rasterised homogeneously over the rows
-    and spans of that clipped polygon (clamped to the image; the rows ``own`` marks)."""
+    and spans of that clipped polygon (clamped to the image)."""
     e0x, e0y, e0z, e1x, e1y, e1z, e2x, e2y, e2z, det, ok = _homogeneous_setup(
         ax, ay, az, bx, by, bz, cx, cy, cz, front)
     if not ok or not _clip_to_near(ax, ay, az, bx, by, bz, cx, cy, cz, near, poly_x, poly_y):
@@ -439,8 +432,6 @@ def _raster_crossing(ax, ay, az, ua, va, da, bx, by, bz, ub, vb, db, cx, cy, cz,
     r0, r1 = _sample_bounds(min(min(poly_y[0], poly_y[1]), min(poly_y[2], poly_y[3])),
                             max(max(poly_y[0], poly_y[1]), max(poly_y[2], poly_y[3])), ho)
     for r in range(r0, r1 + 1):
-        if not own[r]:
-            continue
         yr = float(r)
         lo, hi = _polygon_row_span(poly_x, poly_y, yr)
         if hi < lo:
@@ -481,14 +472,14 @@ def _split_along_ad_flat(da, db, dc, dd, ok_a, ok_b, ok_c, ok_d):
 
 @_njit_inline
 def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, c0, c1, front,
-                 along_ad, out_u, out_v, out_d, best_w, own):
+                 along_ad, out_u, out_v, out_d, best_w):
     """The two triangles of cell ``j`` between vertex rows 0 and 1 (A = (0, j),
     B = (0, j + 1), C = (1, j), D = (1, j + 1)): ABC and DCB, or ABD and ADC when
     ``along_ad``; the cell's box holds the samples ``r0..r1`` x ``c0..c1`` (not empty).
 
     A small box is tested sample by sample against both triangles.  Returns True when the
     box is too large for that and the caller must rasterise the two triangles by
-    scanlines.  Only the rows ``own`` marks are written."""
+    scanlines."""
     if (r1 - r0 + 1) * (c1 - c0 + 1) > 16:
         return True
     xa, ya, wa, da = px0[j], py0[j], pw0[j], pd0[j]
@@ -520,8 +511,6 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
     ok0 = det0 * front > 1e-12 and min(wa, min(wb, w2)) > 0
     ok1 = det1 * front > 1e-12 and min(qw0, min(qw1, qw2)) > 0
     for r in range(r0, r1 + 1):
-        if not own[r]:
-            continue
         for c in range(c0, c1 + 1):
             if ok0:
                 _sample_triangle(r, c, xa, ya, wa, ua, v0, da, e1x, e1y, e2x, e2y, det0, front,
@@ -535,7 +524,7 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
 
 @_njit  # not inlined: rarely called, and kept out of the hot row loop's code
 def _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc, near, front,
-                           ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w, own):
+                           ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w):
     """The triangles of a row of cells (vertex rows 0 and 1, as :func:`_raster_cell`) that
     cross the near plane: those of the texture (no masked vertex) with one or two vertices
     behind it, which the 2D path dropped (their vertices behind have w = 0).  ``x, y``:
@@ -601,7 +590,7 @@ def _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
             _raster_crossing(p[0] * ps, p[1] * ps, p[2], p[3], p[4], p[5],
                              q[0] * qs, q[1] * qs, q[2], q[3], q[4], q[5],
                              o[0] * os, o[1] * os, o[2], o[3], o[4], o[5], front, near, ho, wo,
-                             poly_x, poly_y, out_u, out_v, out_d, best_w, own)
+                             poly_x, poly_y, out_u, out_v, out_d, best_w)
 
 
 @_njit_inline
@@ -621,7 +610,7 @@ def _store_vertex(j, hx, hy, hz, d, near, x, y, w, disp, hz_row):
 
 @_njit_inline
 def _draw_cells(cells, count, along_ad, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc, box_r0,
-                box_r1, box_c0, box_c1, front, ho, wo, out_u, out_v, out_d, best_w, own):
+                box_r1, box_c0, box_c1, front, ho, wo, out_u, out_v, out_d, best_w):
     """Draw the cells ``cells[:count]`` of the row between vertex rows 0 and 1, all split
     along A-D (``along_ad``) or all along B-C: small boxes sample by sample, large ones as
     two triangles by scanlines."""
@@ -629,27 +618,27 @@ def _draw_cells(cells, count, along_ad, x0, y0, w0, d0, x1, y1, w1, d1, us, va, 
         j = cells[k]
         if not _raster_cell(x0, y0, w0, d0, x1, y1, w1, d1, us, j, va, vc, box_r0[j],
                             box_r1[j], box_c0[j], box_c1[j], front, along_ad, out_u, out_v,
-                            out_d, best_w, own):
+                            out_d, best_w):
             continue
         ua, ub = us[j], us[j + 1]
         if along_ad:  # ABD and ADC
             _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
                              x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
                              x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
-                             front, ho, wo, out_u, out_v, out_d, best_w, own)
+                             front, ho, wo, out_u, out_v, out_d, best_w)
             _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
                              x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
                              x1[j], y1[j], w1[j], ua, vc, d1[j],
-                             front, ho, wo, out_u, out_v, out_d, best_w, own)
+                             front, ho, wo, out_u, out_v, out_d, best_w)
         else:  # ABC and DCB
             _raster_triangle(x0[j], y0[j], w0[j], ua, va, d0[j],
                              x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
                              x1[j], y1[j], w1[j], ua, vc, d1[j],
-                             front, ho, wo, out_u, out_v, out_d, best_w, own)
+                             front, ho, wo, out_u, out_v, out_d, best_w)
             _raster_triangle(x1[j + 1], y1[j + 1], w1[j + 1], ub, vc, d1[j + 1],
                              x1[j], y1[j], w1[j], ua, vc, d1[j],
                              x0[j + 1], y0[j + 1], w0[j + 1], ub, va, d0[j + 1],
-                             front, ho, wo, out_u, out_v, out_d, best_w, own)
+                             front, ho, wo, out_u, out_v, out_d, best_w)
 
 
 @_njit_inline
@@ -802,10 +791,10 @@ _FETCH_AHEAD = 8
 
 
 @_njit_inline
-def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own, r_begin,
+def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, r_begin,
                  r_end, c_begin, c_end, color, out_color):
     """The z-buffer held 1/z; hand back camera depth, +inf where nothing was drawn, and
-    the normalised sampling grid of the fetch (the owned rows of view ``b``, within rows
+    the normalised sampling grid of the fetch (view ``b``, within rows
     ``r_begin:r_end`` and columns ``c_begin:c_end``).  With a ``color`` ``(Bc, C, H, W)``
     (``Bc`` 0: none) its fetch instead of the grid: ``out_color[b]`` ``(C, ho, wo)``, 0
     where empty (:func:`_fetch_texel` at the grid's point)."""
@@ -816,8 +805,6 @@ def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own,
         texture = color[b if color.shape[0] > 1 else 0]
         fetched = out_color[b]
     for r in range(r_begin, r_end):
-        if not own[r]:
-            continue
         for c in range(c_begin, c_end):
             if fetch:
                 # The texels of the pixel _FETCH_AHEAD along, asked for now: the fetch
@@ -857,7 +844,7 @@ def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own,
 
 @_njit
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
-                 offset, own, owned_before, touched, color, out_color):
+                 offset, touched, color, out_color, first_cells, last_cells, finish):
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
     disp: (Bd, H, W) displacement (float32 or float64);
@@ -875,9 +862,6 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     offset: (Bo, 2, H, W) lateral vertex offsets in texels (Bo = 0: none): the vertex of
     texel (u, v) is projected at (u + offset_u, v + offset_v), its attributes unchanged; the
     border ring as :func:`reliefops.ops.prewarp.vertex_offsets`.
-    own: (ho,) bool, the output rows to write (the others are left as they are), and
-    owned_before: (ho + 1,) int64, the number of owned rows before each row (see
-    :func:`reliefops.engines._threads.row_owners`).
     touched: (B, 4) int64, or (0, 4) for the whole view: on return each view's box of
     pixels its cells could draw, rows ``[0]:[1]`` and columns ``[2]:[3]`` (half-open; empty
     where nothing could be drawn); out, grid and mask are then written inside that box
@@ -888,18 +872,19 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     for none; with it out_color (B, C, ho, wo) receives each pixel's bilinear fetch at its
     texel (0 where empty; ``grid_sample`` on the grid gives the same to rounding) and the
     grid is not written (any shape).
+    first_cells, last_cells: the rows of cells drawn, ``first_cells <= k < last_cells``
+    (row ``k`` between vertex rows ``k`` and ``k + 1``; all of them: 0 and ``H + 1``).
+    finish: False leaves the z-buffer as drawn, for :func:`_merge_finish` (``out`` holds
+    u, v, displacement and 1/z of each pixel's nearest fragment, 1/z 0 where none; grid,
+    mask and out_color are not written); True finishes the pixels.
     The vertex grid (texel centres plus the quad's border ring) is projected one row at a
     time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
     every call, and first-touch page faults cost more than the projection itself); each new
     row then rasterises the row of cells above it.
 
-    One view split between threads: each thread runs :func:`_render_mesh_split`, the same
-    code, on the projected grid (a shared pass before) and its own output rows.  It walks
-    the same cells in the same order and draws the same fragments, writing only those on
-    its rows, so each pixel meets the single-threaded fragments in the single-threaded order
-    and the z-test (a tie keeps the first) keeps the same winner: the same bits.  A row of
-    cells whose vertices' y-extent meets no owned
-    row is skipped (no cell of it could write one).
+    One view split between threads: each thread draws a contiguous range of the rows of
+    cells into a z-buffer of its own (``finish`` False), and :func:`_merge_finish` takes at
+    each pixel the fragment the single-threaded z-test keeps (see there): the same bits.
     """
     batch = coeffs.shape[0]
     bd, height, width = disp.shape
@@ -931,7 +916,6 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     diagonal = np.empty(wv, np.bool_)  # per cell of a row: split along A-D
     off_u, off_v = np.zeros(wv), np.zeros(wv)  # a vertex row's offsets (ring rules applied)
     no_offset = np.zeros((2, 1, 1), dtype=offset.dtype)
-    owns_every_row = owned_before[ho] == ho
     track = touched.shape[0] > 0
     for b in range(batch):
         min_x, max_x, min_y, max_y = np.inf, -np.inf, np.inf, -np.inf
@@ -941,7 +925,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
         front_b = front[b]
         out_u, out_v, out_d, best_w = out[b, 0], out[b, 1], out[b, 2], out[b, 3]
         orows = offset[b if bo > 1 else 0] if bo > 0 else no_offset
-        for row in range(hv):
+        for row in range(first_cells, last_cells + 1):
             x0, x1 = x1, x0
             y0, y1 = y1, y0
             w0, w1 = w1, w0
@@ -959,7 +943,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                     if w1[j] > 0:
                         min_x, max_x = min(min_x, x1[j]), max(max_x, x1[j])
                         min_y, max_y = min(min_y, y1[j]), max(max_y, y1[j])
-            if row == 0:
+            if row == first_cells:
                 continue
             # The sample box of every cell of the row, in a loop the compiler vectorises;
             # then the cells whose box holds a sample are listed without a branch (at 1-2x
@@ -987,43 +971,27 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                     gap_bc = abs(d0[j + 1] - d1[j])
                     diagonal[j] = (gap_ad < gap_bc) | (
                         (gap_ad == gap_bc) & (d0[j] + d1[j + 1] > d0[j + 1] + d1[j]))
-            # A cell is drawn only where its box meets an owned row (tested without a loop
-            # over the rows: the owned rows before r1 + 1 against those before r0).
-            # (Two copies of the loop: the lookups cost a tenth of the kernel where every
-            # row is owned.)
             count_bc = 0
             count_ad = 0
-            if owns_every_row:
-                for j in range(wv - 1):
-                    has_sample = (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
-                    along_ad = diagonal[j]
-                    cells[count_bc] = j
-                    cells_ad[count_ad] = j
-                    count_bc += has_sample & (along_ad ^ True)
-                    count_ad += has_sample & along_ad
-            else:
-                for j in range(wv - 1):
-                    first_row = min(max(box_r0[j], 0), ho)
-                    past_row = min(max(box_r1[j] + 1, 0), ho)
-                    has_sample = ((box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
-                                  & (owned_before[past_row] > owned_before[first_row]))
-                    along_ad = diagonal[j]
-                    cells[count_bc] = j
-                    cells_ad[count_ad] = j
-                    count_bc += has_sample & (along_ad ^ True)
-                    count_ad += has_sample & along_ad
+            for j in range(wv - 1):
+                has_sample = (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
+                along_ad = diagonal[j]
+                cells[count_bc] = j
+                cells_ad[count_ad] = j
+                count_bc += has_sample & (along_ad ^ True)
+                count_ad += has_sample & along_ad
             va, vc = vs[row - 1], vs[row]
             _draw_cells(cells, count_bc, False, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
                         box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
-                        best_w, own)
+                        best_w)
             _draw_cells(cells_ad, count_ad, True, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
                         box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
-                        best_w, own)
+                        best_w)
             if front_b != 0 and min(hz0.min(), hz1.min()) <= near:
                 crossing = True  # triangles clipped at the near plane: the whole view
                 _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
                                        near, front_b, ho, wo, poly_x, poly_y, out_u, out_v,
-                                       out_d, best_w, own)
+                                       out_d, best_w)
         r_begin, r_end, c_begin, c_end = 0, ho, 0, wo
         if track and not crossing:
             r_end = c_end = 0  # no usable vertex: nothing drawn
@@ -1036,272 +1004,109 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
         if track:
             touched[b, 0], touched[b, 1] = r_begin, r_end
             touched[b, 2], touched[b, 3] = c_begin, c_end
-        _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own, r_begin,
+        if not finish:
+            continue
+        _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, r_begin,
                      r_end, c_begin, c_end, color, out_color)
 
 
 
 
 @_njit
-def _render_mesh_split(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
-                 offset, own, owned_before, projected, px, py, pw, pd, pt, phz, row_lo, row_hi,
-                 row_behind, boxes, diagonals, color, out_color):
-    """:func:`_render_mesh` for one view's share of the rows on one of several threads
-    (``projected`` True; False runs :func:`_render_mesh`'s path).  A kernel of its own: the
-    branch on ``projected`` cost the one-thread kernel a tenth of its time.
+def _merge_finish(out, others, grid, mask, r_begin, r_end, color, out_color, width, height):
+    """Rows ``r_begin:r_end`` of one view drawn in parts, then finished
+    (:func:`_finish_rows`).
 
-    disp: (Bd, H, W) displacement (float32 or float64);
-    valid_tex: (Bm, H, W) bool (Bm = 0: no mask);
-    coeffs: (B, 4, 3) with x_h = c0 + u c1 + v c2 + d c3 the homogeneous pixel of texel
-    (u, v, d) (its third component is camera z); front: (B,) orientation of front faces.
-    out: (B, 4, ho, wo): on return source u, v (NaN where empty), displacement seen (0 where
-    empty) and camera depth (+inf where empty); slot 3 zero-filled on entry (the kernel
-    z-tests on 1/z there), the others need no initial value.
-    grid: (B, ho, wo, 2), any initial value; on return the ``grid_sample`` grid
-    (``align_corners=False``) of the source texels, clamped to the texel centres (which is
-    ``padding_mode="border"``) and far outside the image where empty, so
-    ``padding_mode="zeros"`` fetches exactly 0 there.
-    mask: (B, 1, ho, wo) bool, on return True where something was drawn.
-    offset: (Bo, 2, H, W) lateral vertex offsets in texels (Bo = 0: none): the vertex of
-    texel (u, v) is projected at (u + offset_u, v + offset_v), its attributes unchanged; the
-    border ring as :func:`reliefops.ops.prewarp.vertex_offsets`.
-    own: (ho,) bool, the output rows to write (the others are left as they are), and
-    owned_before: (ho + 1,) int64, the number of owned rows before each row (see
-    :func:`reliefops.engines._threads.row_owners`).
-    projected: False to project the vertices here; True for one view (B = 1) whose vertex
-    grid :func:`_project_band` already projected into ``px, py, pw, pd, pt, phz``
-    ``(Hv, Wv)`` with each vertex row's y-extent ``row_lo, row_hi`` and ``row_behind``
-    (``(Hv,)``), and :func:`_cell_boxes_band` its cells' sample boxes ``boxes``
-    ``(4, Hv, Wv)`` (r0, r1, c0, c1 of the cells of row ``i - 1`` to ``i`` at ``[:, i]``) and
-    ``diagonals`` ``(Hv, Wv)``; ignored (any shape) when False.
-    color, out_color: as :func:`_render_mesh`.
-
-    The vertex grid (texel centres plus the quad's border ring) is projected one row at a
-    time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
-    every call, and first-touch page faults cost more than the projection itself); each new
-    row then rasterises the row of cells above it.
-
-    One view split between threads: each thread runs this kernel on the projected grid (a
-    shared pass before) and its own output rows.  It walks the same cells in the same order
-    and draws the same fragments, writing only those on its rows, so each pixel meets the
-    single-threaded fragments in the single-threaded order and the z-test (a tie keeps the
-    first) keeps the same winner: the same bits.  A row of cells whose vertices' y-extent
-    meets no owned row is skipped (no cell of it could write one).
+    ``out`` ``(1, 4, ho, wo)`` holds the first part's z-buffer (u, v, displacement, 1/z),
+    ``others`` ``(P - 1, 4, ho, wo)`` the later parts', each drawn from a later range of the
+    rows of cells.  The single-threaded z-test keeps, at each pixel, the first fragment of
+    the largest 1/z in the cells' order (a tie keeps the earlier); that fragment is the
+    winner of the first part holding that largest 1/z.  So each later part replaces the
+    pixel only where its 1/z is strictly larger: the single-threaded result, bit for bit,
+    wherever the parts are cut.
     """
-    batch = coeffs.shape[0]
-    bd, height, width = disp.shape
-    bm = valid_tex.shape[0]
-    bo = offset.shape[0]
-    hv, wv = height + 2, width + 2
-    us = np.empty(wv)
-    vs = np.empty(hv)
-    for j in range(wv):
-        us[j] = _vertex_coordinate(j, wv, width)
-    for i in range(hv):
-        vs[i] = _vertex_coordinate(i, hv, height)
-    # previous (x0 ...) and current (x1 ...) vertex row: pixel x, y, w = 1/z (0 for an
-    # unusable vertex: behind the near plane or masked out), displacement
-    x0, y0, w0, d0 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
-    x1, y1, w1, d1 = np.empty(wv), np.empty(wv), np.empty(wv), np.empty(wv)
-    # the texture's validity of the two vertex rows (the cells' diagonal rule reads it; w = 0
-    # also marks vertices behind the near plane, which must not change the surface)
-    t0, t1 = np.ones(wv, np.bool_), np.ones(wv, np.bool_)
-    # camera z of the two vertex rows: the triangles that cross the near plane are
-    # rasterised from the vertices' homogeneous pixels, (x z, y z, z) in front and (x, y, z)
-    # behind, where x, y hold the homogeneous components rather than a pixel
-    hz0, hz1 = np.empty(wv), np.empty(wv)
-    poly_x, poly_y = np.empty(4), np.empty(4)
-    # per cell of a row: its box of samples, and the list of cells with a sample
-    box_r0, box_r1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
-    box_c0, box_c1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
-    cells, cells_ad = np.empty(wv, np.int64), np.empty(wv, np.int64)
-    diagonal = np.empty(wv, np.bool_)  # per cell of a row: split along A-D
-    off_u, off_v = np.zeros(wv), np.zeros(wv)  # a vertex row's offsets (ring rules applied)
-    no_offset = np.zeros((2, 1, 1), dtype=offset.dtype)
-    owns_every_row = owned_before[ho] == ho
-    for b in range(batch):
-        cb = coeffs[b]
-        bb = b if bd > 1 else 0
-        front_b = front[b]
-        out_u, out_v, out_d, best_w = out[b, 0], out[b, 1], out[b, 2], out[b, 3]
-        orows = offset[b if bo > 1 else 0] if bo > 0 else no_offset
-        for row in range(hv):
-            if projected:
-                if row == 0:
-                    continue
-                x0, y0, w0, d0, t0, hz0 = (px[row - 1], py[row - 1], pw[row - 1],
-                                           pd[row - 1], pt[row - 1], phz[row - 1])
-                x1, y1, w1, d1, t1, hz1 = px[row], py[row], pw[row], pd[row], pt[row], phz[row]
-                lo = min(row_lo[row - 1], row_lo[row])
-                hi = max(row_hi[row - 1], row_hi[row])
-                # the skip needs an extent: none with a vertex behind the near plane (the
-                # crossing triangles' rows come from their clipped polygons) or a NaN y
-                if not (row_behind[row - 1] or row_behind[row]) and lo <= hi:
-                    r0, r1 = _sample_bounds(lo, hi, ho)
-                    if (r1 < r0 or owned_before[min(max(r1 + 1, 0), ho)]
-                            <= owned_before[min(max(r0, 0), ho)]):
-                        continue
-                box_r0, box_r1, box_c0, box_c1 = (boxes[0, row], boxes[1, row], boxes[2, row],
-                                                  boxes[3, row])
-                diagonal = diagonals[row]
-            else:
-                x0, x1 = x1, x0
-                y0, y1 = y1, y0
-                w0, w1 = w1, w0
-                d0, d1 = d1, d0
-                t0, t1 = t1, t0
-                hz0, hz1 = hz1, hz0
-                ti = min(max(row - 1, 0), height - 1)
-                mrow = valid_tex[b if bm > 1 else 0, ti] if bm > 0 else t1
-                _project_row(row, cb, disp[bb, ti], orows, mrow, bo > 0, bm > 0, hv, wv,
-                             height, width, us, near, x1, y1, w1, d1, t1, hz1, off_u, off_v)
-                if row == 0:
-                    continue
-            if not projected:  # (else made by _cell_boxes_band)
-                # The sample box of every cell of the row, in a loop the compiler vectorises;
-                # then the cells whose box holds a sample are listed without a branch (at 1-2x
-                # magnification a third to a half of the cells hold none, in no predictable
-                # pattern).
-                for j in range(wv - 1):
-                    box_r0[j], box_r1[j] = _sample_bounds(
-                        min(min(y0[j], y0[j + 1]), min(y1[j], y1[j + 1])),
-                        max(max(y0[j], y0[j + 1]), max(y1[j], y1[j + 1])), ho)
-                    box_c0[j], box_c1[j] = _sample_bounds(
-                        min(min(x0[j], x0[j + 1]), min(x1[j], x1[j + 1])),
-                        max(max(x0[j], x0[j + 1]), max(x1[j], x1[j + 1])), wo)
-                # The cells whose box holds a sample, listed without a branch in two lists, one
-                # per diagonal (the rule of cell_diagonals, branch-free so the loop vectorises).
-                # Each list is drawn by its own copy of the cell code with the diagonal a
-                # constant: one loop with the diagonal a variable cost a fifth of the kernel,
-                # whatever its pattern (the compiler specialises the triangles' set-up on it).
-                if bm > 0:
-                    for j in range(wv - 1):
-                        diagonal[j] = _split_along_ad_flat(d0[j], d0[j + 1], d1[j], d1[j + 1],
-                                                           t0[j], t0[j + 1], t1[j], t1[j + 1])
-                else:  # every vertex valid: the rule is the gaps' comparison alone
-                    for j in range(wv - 1):
-                        gap_ad = abs(d0[j] - d1[j + 1])
-                        gap_bc = abs(d0[j + 1] - d1[j])
-                        diagonal[j] = (gap_ad < gap_bc) | (
-                            (gap_ad == gap_bc) & (d0[j] + d1[j + 1] > d0[j + 1] + d1[j]))
-            # A cell is drawn only where its box meets an owned row (tested without a loop
-            # over the rows: the owned rows before r1 + 1 against those before r0).
-            # (Two copies of the loop: the lookups cost a tenth of the kernel where every
-            # row is owned.)
-            count_bc = 0
-            count_ad = 0
-            if owns_every_row:
-                for j in range(wv - 1):
-                    has_sample = (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
-                    along_ad = diagonal[j]
-                    cells[count_bc] = j
-                    cells_ad[count_ad] = j
-                    count_bc += has_sample & (along_ad ^ True)
-                    count_ad += has_sample & along_ad
-            else:
-                for j in range(wv - 1):
-                    first_row = min(max(box_r0[j], 0), ho)
-                    past_row = min(max(box_r1[j] + 1, 0), ho)
-                    has_sample = ((box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
-                                  & (owned_before[past_row] > owned_before[first_row]))
-                    along_ad = diagonal[j]
-                    cells[count_bc] = j
-                    cells_ad[count_ad] = j
-                    count_bc += has_sample & (along_ad ^ True)
-                    count_ad += has_sample & along_ad
-            va, vc = vs[row - 1], vs[row]
-            _draw_cells(cells, count_bc, False, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
-                        box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
-                        best_w, own)
-            _draw_cells(cells_ad, count_ad, True, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
-                        box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
-                        best_w, own)
-            if front_b != 0 and min(hz0.min(), hz1.min()) <= near:
-                _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
-                                       near, front_b, ho, wo, poly_x, poly_y, out_u, out_v,
-                                       out_d, best_w, own)
-        _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, own, 0, ho, 0,
-                     wo, color, out_color)
+    wo = out.shape[3]
+    out_u, out_v, out_d, best_w = out[0, 0], out[0, 1], out[0, 2], out[0, 3]
+    for p in range(others.shape[0]):
+        part_u, part_v, part_d, part_w = others[p, 0], others[p, 1], others[p, 2], others[p, 3]
+        for r in range(r_begin, r_end):
+            # selects, not branches: the loop vectorises (which part wins is a coin flip
+            # along the seam between them)
+            for c in range(wo):
+                take = part_w[r, c] > best_w[r, c]
+                out_u[r, c] = part_u[r, c] if take else out_u[r, c]
+                out_v[r, c] = part_v[r, c] if take else out_v[r, c]
+                out_d[r, c] = part_d[r, c] if take else out_d[r, c]
+                best_w[r, c] = part_w[r, c] if take else best_w[r, c]
+    _finish_rows(0, width, height, out_u, out_v, out_d, best_w, grid, mask, r_begin, r_end,
+                 0, wo, color, out_color)
 
 
 @_njit
-def _cell_boxes_band(px, py, pd, pt, has_mask, ho, wo, first_row, last_row, boxes, diagonals):
-    """One thread's share of the cells' sample boxes and diagonals of a projected grid (see
-    :func:`_render_mesh_split`): the cells between vertex rows ``i - 1`` and
-    ``i`` for ``first_row <= i < last_row``, by the same loops as :func:`_render_mesh`'s (so
-    the same values; the thread tests check it).  A pass of its own, shared between the
-    threads: every thread drawing a row of cells would otherwise redo them."""
-    hv, wv = px.shape
-    for row in range(max(first_row, 1), last_row):
-        x0, y0, d0, t0 = px[row - 1], py[row - 1], pd[row - 1], pt[row - 1]
-        x1, y1, d1, t1 = px[row], py[row], pd[row], pt[row]
-        box_r0, box_r1, box_c0, box_c1 = boxes[0, row], boxes[1, row], boxes[2, row], boxes[3, row]
-        diagonal = diagonals[row]
-        for j in range(wv - 1):
-            box_r0[j], box_r1[j] = _sample_bounds(
-                min(min(y0[j], y0[j + 1]), min(y1[j], y1[j + 1])),
-                max(max(y0[j], y0[j + 1]), max(y1[j], y1[j + 1])), ho)
-            box_c0[j], box_c1[j] = _sample_bounds(
-                min(min(x0[j], x0[j + 1]), min(x1[j], x1[j + 1])),
-                max(max(x0[j], x0[j + 1]), max(x1[j], x1[j + 1])), wo)
-        if has_mask:
-            for j in range(wv - 1):
-                diagonal[j] = _split_along_ad_flat(d0[j], d0[j + 1], d1[j], d1[j + 1],
-                                                   t0[j], t0[j + 1], t1[j], t1[j + 1])
-        else:
-            for j in range(wv - 1):
-                gap_ad = abs(d0[j] - d1[j + 1])
-                gap_bc = abs(d0[j + 1] - d1[j])
-                diagonal[j] = (gap_ad < gap_bc) | ((gap_ad == gap_bc)
-                                                   & (d0[j] + d1[j + 1] > d0[j + 1] + d1[j]))
+def _clear(plane):
+    """Zero a z-buffer plane (on the thread that then draws into it)."""
+    for r in range(plane.shape[0]):
+        for c in range(plane.shape[1]):
+            plane[r, c] = 0.0
+
+
+# The cost of one cell against one drawn pixel, for balancing the split (measured on the
+# benchmark view: each part's kernel time alone within 10 % of the other's).
+_CELL_COST = 1.0
 
 
 @_njit
-def _project_band(disp, valid_tex, cb, near, offset, first_row, last_row, px, py, pw, pd, pt,
-                  phz, row_lo, row_hi, row_behind, row_weight):
-    """One thread's share of a view's projection, for :func:`_render_mesh_split`: vertex
-    rows ``first_row <= i < last_row`` into the whole-grid arrays ``px, py, pw, pd, pt, phz``
-    ``(Hv, Wv)`` (the row buffers of :func:`_render_mesh`), with
-    each row's extent in y (``row_lo``, ``row_hi``; NaN where a y is not a number) and
-    whether a vertex lies behind the near plane (``row_behind``); ``row_weight`` ``(ho,)``
-    counts the usable vertices (``w > 0``) on each output row, to balance the threads' bands
-    (:func:`reliefops.engines._threads.balanced_cuts`).  ``disp`` ``(H, W)``,
-    ``valid_tex`` ``(H, W)`` or ``(0, 0)``, ``offset`` ``(2, H, W)`` or ``(0, 1, 1)``: the
-    view's."""
-    height, width = disp.shape
-    hv, wv = px.shape
-    has_mask = valid_tex.shape[0] > 0
-    has_offset = offset.shape[0] > 0
-    us = np.empty(wv)
-    for j in range(wv):
-        us[j] = _vertex_coordinate(j, wv, width)
-    off_u, off_v = np.zeros(wv), np.zeros(wv)
-    ho = row_weight.shape[0]
-    row_weight[:] = 0
-    for row in range(first_row, last_row):
-        ti = min(max(row - 1, 0), height - 1)
-        mrow = valid_tex[ti] if has_mask else pt[row]
-        if not has_mask:
-            pt[row, :] = True
-        _project_row(row, cb, disp[ti], offset, mrow, has_offset, has_mask, hv, wv, height,
-                     width, us, near, px[row], py[row], pw[row], pd[row], pt[row], phz[row],
-                     off_u, off_v)
-        y, hz = py[row], phz[row]
-        lo, hi = np.inf, -np.inf
-        unordered = False  # a NaN y: no extent to skip the row on
-        behind = False
-        for j in range(wv):
-            lo = min(lo, y[j])
-            hi = max(hi, y[j])
-            unordered |= y[j] != y[j]
-            behind |= hz[j] <= near
-        row_lo[row] = np.nan if unordered else lo
-        row_hi[row] = np.nan if unordered else hi
-        row_behind[row] = behind
-        w = pw[row]
-        for j in range(wv):
-            if w[j] > 0 and y[j] > -1.0 and y[j] < ho:
-                row_weight[min(max(int(y[j] + 0.5), 0), ho - 1)] += 1
+def _balanced_cuts(cb, height, width, ho, wo, near, cuts):
+    """Cut the ``H + 1`` rows of cells of one view into ``len(cuts) - 1`` contiguous
+    ranges of about equal cost (``cuts`` ``(P + 1,)``, written): a row's cost is
+    :data:`_CELL_COST` per cell plus the pixels of the image its strip of the quad covers
+    at mid height (the homography ``cb`` ``(4, 3)`` of the view's coefficients, each strip's
+    corners clamped to the image).  Where a corner lies behind the near plane the rows are
+    cut evenly.  Any cut gives the same result (see :func:`_merge_finish`): only the
+    threads' balance depends on it."""
+    rows = height + 1
+    parts = cuts.shape[0] - 1
+    weight = np.empty(rows)
+    even = False
+    x_prev = np.empty(2)
+    y_prev = np.empty(2)
+    x_now = np.empty(2)
+    y_now = np.empty(2)
+    for i in range(rows + 1):
+        v = 0.0 if i == 0 else (float(height) if i == rows else i - 0.5)
+        for side in range(2):
+            u = float(width) * side
+            hx = cb[0, 0] + u * cb[1, 0] + v * cb[2, 0] + 0.5 * cb[3, 0]
+            hy = cb[0, 1] + u * cb[1, 1] + v * cb[2, 1] + 0.5 * cb[3, 1]
+            hz = cb[0, 2] + u * cb[1, 2] + v * cb[2, 2] + 0.5 * cb[3, 2]
+            if not hz > near:
+                even = True
+                hz = 1.0
+            x_now[side] = min(max(hx / hz, 0.0), float(wo))
+            y_now[side] = min(max(hy / hz, 0.0), float(ho))
+        if i > 0:
+            # the shoelace area of the strip's quadrilateral
+            area = 0.5 * abs((x_prev[0] * y_prev[1] - x_prev[1] * y_prev[0])
+                             + (x_prev[1] * y_now[1] - x_now[1] * y_prev[1])
+                             + (x_now[1] * y_now[0] - x_now[0] * y_now[1])
+                             + (x_now[0] * y_prev[0] - x_prev[0] * y_now[0]))
+            weight[i - 1] = area + _CELL_COST * (width + 1)
+        x_prev[0], x_prev[1] = x_now[0], x_now[1]
+        y_prev[0], y_prev[1] = y_now[0], y_now[1]
+    total = 0.0
+    for k in range(rows):
+        total += weight[k]
+    cuts[0] = 0
+    cuts[parts] = rows
+    part, running = 1, 0.0
+    for k in range(rows):
+        running += 1.0 if even else weight[k]
+        while part < parts and running >= (rows if even else total) * part / parts:
+            cuts[part] = k + 1
+            part += 1
+    while part < parts:
+        cuts[part] = rows
+        part += 1
 
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
@@ -1328,9 +1133,12 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     than the rasterisation of a 256x256 grid; every other output is written by the kernel's
     last pass, empty pixels included.  With ``threads > 1`` a batch of at least as many views
     is split into contiguous chunks rendered concurrently (the kernel releases the GIL; each
-    chunk writes its own slice of the outputs); fewer views (one, say) are split by output
-    rows instead, every thread drawing its band of rows of every view (see :func:`run_views`),
-    with the single-threaded result bit for bit.  ``offset``: None or ``(B, 2, H, W)``
+    chunk writes its own slice of the outputs); fewer views (one, say) are split inside
+    each view instead (from ``_threads.SPLIT_MIN_PIXELS`` pixels): every thread draws a
+    contiguous range of the rows of cells into a z-buffer of its own, cut where the ranges
+    cover about equal areas of the image (:func:`_balanced_cuts`), then every thread merges
+    and finishes a band of output rows (:func:`_merge_finish`), with the single-threaded
+    result bit for bit.  ``offset``: None or ``(B, 2, H, W)``
     lateral vertex offsets (texels; see the kernel).  ``outputs``: optional ``(out, grid,
     mask)`` arrays of those shapes and ``dtype`` to write into (see :func:`run_views`).
     ``touched``: optional ``(B, 4)`` int64 array that receives each view's box of drawn
@@ -1375,49 +1183,42 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
         _render_mesh(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
                      front[b0:b1], ho, wo, float(near), out_part,
                      no_grid if fused else grid_part, mask_part,
-                     chunk(offset, b0, b1), *_every_row(ho),
+                     chunk(offset, b0, b1),
                      boxes[b0:b1] if boxes.shape[0] else boxes, chunk(color, b0, b1),
-                     color_out[b0:b1] if fused else color_out)
+                     color_out[b0:b1] if fused else color_out, 0, disp.shape[1] + 1, True)
 
     def draw_split(out, grid, mask, parts: int) -> None:
         height, width = disp.shape[1:]
-        stripes = _threads.STRIPE_ROWS
-        owners = ([row_owners(ho, part, parts) for part in range(parts)] if stripes else None)
-        row_weight = np.empty((parts, ho), dtype=np.int64)
-        # the vertex rows of each thread's share of the projection: contiguous ranges
-        bounds = np.linspace(0, height + 2, parts + 1).astype(np.int64)
-        scratch = _GRIDS.take((height + 2, width + 2))
-        def project(b: int, part: int) -> None:
-            view_mask = (valid_tex[b if valid_tex.shape[0] > 1 else 0]
-                         if valid_tex.shape[0] else _NO_MASK)
-            view_offset = (offset[b if offset.shape[0] > 1 else 0]
-                           if offset.shape[0] else _NO_OFFSET.astype(offset.dtype))
-            _project_band(disp[b if disp.shape[0] > 1 else 0], view_mask, coeffs[b],
-                          float(near), view_offset, int(bounds[part]), int(bounds[part + 1]),
-                          *scratch[:9], row_weight[part])
-
-        def box(part: int) -> None:
-            _cell_boxes_band(*scratch[:2], *scratch[3:5], valid_tex.shape[0] > 0, ho, wo,
-                             int(bounds[part]), int(bounds[part + 1]), *scratch[9:])
-
-        def raster(b: int, bands, part: int) -> None:
-            _render_mesh_split(chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1),
-                               coeffs[b:b + 1], front[b:b + 1], ho, wo, float(near),
-                               out[b:b + 1], no_grid if fused else grid[b:b + 1],
-                               mask[b:b + 1], chunk(offset, b, b + 1), *bands[part], True,
-                               *scratch, chunk(color, b, b + 1),
-                               color_out[b:b + 1] if fused else color_out)
-
+        parts = max(1, min(parts, height + 1))  # no part without a row of cells
+        # the later parts' z-buffers (the first part draws into the view's outputs)
+        others = _PARTS.take((parts - 1, 4, ho, wo), dtype)
+        cuts = np.empty(parts + 1, dtype=np.int64)
+        row_cuts = np.linspace(0, ho, parts + 1).astype(np.int64)
+        no_box = np.zeros((0, 4), dtype=np.int64)
         try:
-            for b in range(coeffs.shape[0]):
-                # two passes, each split between the threads: every thread's rows of cells
-                # need vertex rows that others project
-                run_tasks(functools.partial(project, b), parts)
-                bands = owners or row_bands(ho, balanced_cuts(row_weight.sum(0), parts))
-                run_tasks(box, parts)
-                run_tasks(functools.partial(raster, b, bands), parts)
+            for b in range(batch):
+                _balanced_cuts(coeffs[b], height, width, ho, wo, float(near), cuts)
+
+                def raster(part: int, b: int = b) -> None:
+                    target = out[b:b + 1] if part == 0 else others[part - 1:part]
+                    if part:
+                        _clear(target[0, 3])  # (the first part's is zeroed by run_views)
+                    _render_mesh(chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1),
+                                 coeffs[b:b + 1], front[b:b + 1], ho, wo, float(near), target,
+                                 no_grid, mask[b:b + 1], chunk(offset, b, b + 1), no_box,
+                                 color[:0], color_out, int(cuts[part]), int(cuts[part + 1]),
+                                 False)
+
+                def finish(part: int, b: int = b) -> None:
+                    _merge_finish(out[b:b + 1], others, no_grid if fused else grid[b:b + 1],
+                                  mask[b:b + 1], int(row_cuts[part]), int(row_cuts[part + 1]),
+                                  chunk(color, b, b + 1),
+                                  color_out[b:b + 1] if fused else color_out, width, height)
+
+                run_tasks(raster, parts)
+                run_tasks(finish, parts)
         finally:
-            _GRIDS.give(scratch)
+            _PARTS.give(others)
 
     # (the split path writes whole views into fresh outputs)
     split = draw_split if outputs is None and touched is None else None
@@ -1426,51 +1227,31 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     return (out, None, mask, color_out) if fused else (out, grid, mask)
 
 
-@functools.lru_cache(maxsize=8)
-def _every_row(height: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`row_owners` of the one part that owns every row (read-only, shared)."""
-    rows = row_owners(height, 0, 1)
-    for array in rows:
-        array.flags.writeable = False
-    return rows
-
-
-# placeholders of a view with no mask / no lateral offsets (see _project_band)
-_NO_MASK = np.zeros((0, 0), dtype=np.bool_)
-_NO_OFFSET = np.zeros((0, 1, 1))
-
-
-class _GridScratch:
-    """Whole-grid projection arrays of the split path (:func:`_project_band`), reused
-    across calls: fresh pages would be paid in first-touch page faults on every call.  Sets
-    keyed by the vertex grid's shape, one per concurrent call."""
+class _PartScratch:
+    """The later parts' outputs of the cell-row split, reused across calls (fresh pages
+    cost first-touch page faults inside the kernel's scattered writes)."""
 
     def __init__(self, keep: int = 4):
-        self._free: list[tuple[tuple[int, int], tuple[np.ndarray, ...]]] = []
+        self._free: list[np.ndarray] = []
         self._lock = threading.Lock()
         self._keep = keep
 
-    def take(self, shape: tuple[int, int]) -> tuple[np.ndarray, ...]:
+    def take(self, shape: tuple[int, ...], dtype) -> np.ndarray:
         with self._lock:
-            for k, (key, arrays) in enumerate(self._free):
-                if key == shape:
+            for k, array in enumerate(self._free):
+                if array.shape == shape and array.dtype == dtype:
                     del self._free[k]
-                    return arrays
-        hv, wv = shape
-        grids = tuple(np.empty(shape) for _ in range(4))  # x, y, w, displacement
-        # x, y, w, displacement, validity, camera z; per vertex row: y-extent, behind the
-        # near plane; per cell: sample box (r0, r1, c0, c1) and diagonal
-        return (*grids[:4], np.ones(shape, dtype=np.bool_), np.empty(shape),
-                np.empty(hv), np.empty(hv), np.empty(hv, dtype=np.bool_),
-                np.empty((4, hv, wv), dtype=np.int64), np.empty(shape, dtype=np.bool_))
+                    return array
+        return np.empty(shape, dtype=dtype)
 
-    def give(self, arrays: tuple[np.ndarray, ...]) -> None:
+    def give(self, array: np.ndarray) -> None:
         with self._lock:
-            self._free.insert(0, (arrays[0].shape, arrays))
+            self._free.insert(0, array)
             del self._free[self._keep:]
 
 
-_GRIDS = _GridScratch()
+_PARTS = _PartScratch()
+
 
 
 def chunk(array: np.ndarray, b0: int, b1: int) -> np.ndarray:
@@ -1488,8 +1269,8 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
 
     A batch of at least ``threads`` views is split into contiguous chunks, one per thread,
     each writing its own slices.  Fewer views, given ``draw_split(out, grid, mask, parts)``
-    (a kernel that splits each view between ``parts`` threads by output rows, see
-    :mod:`reliefops.engines._threads`), run through it: one view uses all the threads,
+    (a kernel that splits each view between ``parts`` threads, see :func:`render_mesh`),
+    run through it: one view uses all the threads,
     bit-identically.  ``out`` is ``(B, 4, ho, wo)`` (u, v, displacement, depth; the depth
     slot zero-filled with ``zero_depth``), ``grid`` ``(B, ho, wo, 2)``, ``mask``
     ``(B, 1, ho, wo)``; see :func:`render_mesh` for ``fetch``.  ``outputs``: ``(out, grid,
@@ -1499,8 +1280,7 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
     writes no grid (it fetches the colour itself); ``grid`` is then None throughout."""
     ho, wo = size
     threads = max(int(threads), 1)
-    # no thread without a row (STRIPE_ROWS read here, so that tests can vary the split)
-    parts = min(threads, -(-ho // (_threads.STRIPE_ROWS or 1)))
+    parts = threads
     if (draw_split is not None and outputs is None and 1 <= batch < parts
             and ho * wo >= _threads.SPLIT_MIN_PIXELS):
         out = np.empty((batch, 4, ho, wo), dtype=dtype)

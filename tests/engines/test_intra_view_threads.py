@@ -1,13 +1,14 @@
-"""One view split between threads by output rows (``reliefops.engines._threads``): the
-compiled mesh and splat engines give the single-threaded result bit for bit on 2 and 3
-threads (an odd count), over the cases the kernels meet: both frame handednesses, front and
-back, masks, margins, lateral offsets, float32 and float64, one view and a batch smaller
-than the thread count (the split path) or not, a quad on part of the rows or inside one
-stripe, views that see nothing, empty batches, close, grazing and inside-the-relief
-cameras.
+"""One view split between threads (the mesh kernel's rows of cells, each thread's range into
+a z-buffer of its own, merged): the compiled mesh and splat engines give the
+single-threaded result bit for bit on 2 and 3 threads (an odd count), over the cases the
+kernels meet: both frame handednesses, front and back, masks, margins, lateral offsets,
+float32 and float64, one view and a batch smaller than the thread count (the split path)
+or not, a quad on part of the rows, views that see nothing, empty batches, close, grazing
+and inside-the-relief cameras.
 
-The threads own balanced bands of rows by default; the tests also run with interleaved stripes
-(``STRIPE_ROWS`` patched), where most cells straddle two threads' rows.
+The merge claims the same bits wherever the ranges are cut, so the tests cut them where
+the balance puts them and also where it never would (:func:`forced_cuts`): a range of one
+row, an empty one, ranges skewed to one end.
 """
 
 from __future__ import annotations
@@ -52,14 +53,40 @@ def _split_small_views(monkeypatch):
     monkeypatch.setattr(_threads, "SPLIT_MIN_PIXELS", 0)
 
 
+CUTS = (None, "skewed", "empty", "one_row")
+
+
 @contextlib.contextmanager
-def stripe_rows(rows: int) -> Iterator[None]:
-    before = _threads.STRIPE_ROWS
-    _threads.STRIPE_ROWS = rows
+def forced_cuts(style) -> Iterator[None]:
+    """The mesh kernel's split cut as ``style`` says instead of balanced (None: balanced):
+    ``"skewed"`` ranges growing with the cube of the part, ``"empty"`` a first range with
+    no row, ``"one_row"`` one row in every range but the last; a tuple of fractions of the
+    rows: the inner cuts there (sorted; as many as the parts need, the rest even)."""
+    if style is None:
+        yield
+        return
+    balanced = mesh_cpu._balanced_cuts
+
+    def cut(cb, height, width, ho, wo, near, cuts):
+        rows, parts = height + 1, cuts.shape[0] - 1
+        k = np.arange(parts + 1)
+        if style == "skewed":
+            cuts[:] = np.floor(rows * (k / parts) ** 3)
+        elif style == "empty":
+            cuts[:] = np.floor(rows * np.maximum(k - 1, 0) / max(parts - 1, 1))
+        elif style == "one_row":
+            cuts[:] = np.minimum(k, rows)
+        else:
+            inner = sorted(style)[:parts - 1]
+            inner += [(len(inner) + 1 + j) / parts for j in range(parts - 1 - len(inner))]
+            cuts[:] = np.floor(rows * np.array([0.0, *sorted(inner), 1.0]))
+        cuts[parts] = rows
+
+    mesh_cpu._balanced_cuts = cut
     try:
         yield
     finally:
-        _threads.STRIPE_ROWS = before
+        mesh_cpu._balanced_cuts = balanced
 
 
 def _assert_same_bits(one, other, context) -> None:
@@ -105,10 +132,10 @@ MATRIX = list(itertools.product(["left", "right"], ["front", "back"], ["auto", 3
 @pytest.mark.parametrize("method", ["mesh", "splat"])
 @pytest.mark.parametrize(("handedness", "side", "margin", "batch", "dtype", "masked"), MATRIX,
                          ids=lambda x: str(x).replace("torch.", ""))
-@pytest.mark.parametrize("rows", [None, 3])
+@pytest.mark.parametrize("cuts", [None, "skewed"])
 def test_one_view_on_several_threads_is_the_single_threaded_view(method, handedness, side,
                                                                  margin, batch, dtype, masked,
-                                                                 rows):
+                                                                 cuts):
     """Batch 1 and 2 (fewer views than 3 threads: the split path, the texture broadcast to
     every view), every output."""
     world = _world(handedness, side, batch, dtype, masked)
@@ -117,12 +144,12 @@ def test_one_view_on_several_threads_is_the_single_threaded_view(method, handedn
         return ro.render(world.tex, world.frame, world.cam, method=method, side=side,
                          margin=margin)
 
-    with stripe_rows(rows):
-        _check(render, (method, rows))
+    with forced_cuts(cuts):
+        _check(render, (method, cuts))
 
 
-@pytest.mark.parametrize("rows", [None, 1])
-def test_split_views_with_lateral_offsets_and_a_batch_of_textures(rows):
+@pytest.mark.parametrize("cuts", CUTS)
+def test_split_views_with_lateral_offsets_and_a_batch_of_textures(cuts):
     """Vertex offsets and a mask per view (not broadcast), two views on three threads."""
     world = _world("left", "front", 2, torch.float64)
     h, w = world.tex.size
@@ -136,8 +163,8 @@ def test_split_views_with_lateral_offsets_and_a_batch_of_textures(rows):
     def render():
         return ro.render(tex, world.frame, world.cam, method="mesh")
 
-    with stripe_rows(rows):
-        _check(render, ("offsets", rows))
+    with forced_cuts(cuts):
+        _check(render, ("offsets", cuts))
 
 
 def _close_cameras(dtype):
@@ -168,25 +195,26 @@ def test_close_grazing_and_inside_cameras(dtype, view, method):
     def render():
         return ro.render(world.tex, world.frame, cam, method=method)
 
-    for rows in (None, 2):
-        with stripe_rows(rows):
-            _check(render, (view, method, rows), min_seen=20)
+    for cuts in CUTS:
+        with forced_cuts(cuts):
+            _check(render, (view, method, cuts), min_seen=20)
 
 
 @pytest.mark.parametrize("method", ["mesh", "splat"])
-@pytest.mark.parametrize("placement", ["inside_one_stripe", "part_of_the_rows", "nothing"])
+@pytest.mark.parametrize("placement", ["top_rows", "part_of_the_rows", "nothing"])
 def test_quad_on_few_rows_or_none(method, placement):
-    """A far view whose quad fills a few rows (all in one thread's stripe, or a part of the
-    image), and a view that looks away (every thread's rows empty)."""
+    """A far view whose quad fills a few rows (at the top, inside the first thread's band
+    of output rows, or a part of the image), and a view that looks away (every thread's
+    cells drawing nothing)."""
     world = relation_world(size=(14, 18))
     frame = world.frame
     base = orbit_camera(frame, (14, 18), 35.0, 50.0, 2.2, magnification=1.0)
     K = base.K.clone()
     size = (96, 64)
-    if placement == "inside_one_stripe":  # a smaller image of the quad, near the top
+    if placement == "top_rows":  # a smaller image of the quad, near the top
         K[:, :2, :2] *= 0.5
     K[:, 0, 2] = size[1] / 2
-    K[:, 1, 2] = {"inside_one_stripe": 7.0, "part_of_the_rows": 40.0, "nothing": 40.0}[placement]
+    K[:, 1, 2] = {"top_rows": 7.0, "part_of_the_rows": 40.0, "nothing": 40.0}[placement]
     R = base.R
     if placement == "nothing":  # turned half round: the quad is behind the camera
         flip = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=R.dtype))
@@ -202,43 +230,46 @@ def test_quad_on_few_rows_or_none(method, placement):
         assert not results[1].mask.any()
     else:
         assert rows_seen.numel() > 3
-        if placement == "inside_one_stripe":
-            assert int(rows_seen.max()) < 16
+        if placement == "top_rows":
+            assert int(rows_seen.max()) < size[0] // 3
         else:
             assert rows_seen.numel() < size[0] * 3 // 4
     for count in THREADS:
         _assert_same_bits(results[1], results[count], (placement, count))
 
 
-def test_empty_batch_and_more_threads_than_stripes():
-    """No views at all, and a view with fewer stripes than threads (every thread that runs
-    owns some rows), at the engine level."""
+def test_empty_batch_and_more_threads_than_rows_of_cells():
+    """No views at all, and a texture of one and of two texel rows (two and three rows of
+    cells, the border ring's included) on five threads, at the engine level and through
+    ``render``."""
     disp = np.random.default_rng(0).random((1, 6, 7)).astype(np.float32)
     coeffs = np.zeros((0, 4, 3))
     out, grid, mask = mesh_cpu.render_mesh(disp, None, coeffs, np.zeros(0), (20, 10), 1e-6,
                                            np.float32, threads=3)
     assert out.shape == (0, 4, 20, 10) and grid.shape == (0, 20, 10, 2)
     assert mask.shape == (0, 1, 20, 10)
-    world = relation_world(size=(14, 18))
-    cam = orbit_camera(world.frame, (14, 18), 35.0, 50.0, 2.2, magnification=1.0)
-    assert cam.size[0] <= 32  # at most two 16-row stripes for three threads
+    for rows in (1, 2):
+        world = relation_world(size=(rows, 18))
+        cam = orbit_camera(world.frame, (rows, 18), 35.0, 50.0, 2.2, magnification=1.0)
 
-    def render():
-        return ro.render(world.tex, world.frame, cam, method="mesh")
+        def render(world=world, cam=cam):
+            return ro.render(world.tex, world.frame, cam, method="mesh")
 
-    with stripe_rows(16):
         results = _render_on_threads(render, (1, 3, 5))
-    for count in (3, 5):
-        _assert_same_bits(results[1], results[count], count)
+        assert results[1].mask.any()
+        for count in (3, 5):
+            _assert_same_bits(results[1], results[count], (rows, count))
 
 
 @settings(max_examples=25, deadline=None)
 @given(azimuth=st.floats(0.0, 360.0), elevation=st.floats(8.0, 85.0),
        distance=st.floats(0.8, 3.0), magnification=st.floats(0.5, 4.0),
-       rows=st.one_of(st.none(), st.integers(1, 24)), right_handed=st.booleans(),
+       cuts=st.one_of(st.sampled_from(CUTS),
+                      st.tuples(st.floats(0.0, 1.0), st.floats(0.0, 1.0))),
+       right_handed=st.booleans(),
        back=st.booleans())
 def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation, distance,
-                                                              magnification, rows,
+                                                              magnification, cuts,
                                                               right_handed, back):
     world = relation_world(size=(10, 12), side="back" if back else "front")
     if right_handed:
@@ -256,7 +287,7 @@ def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation
     def render():
         return ro.render(world.tex, world.frame, cam, method="mesh", side=side)
 
-    with stripe_rows(rows):
+    with forced_cuts(cuts):
         results = _render_on_threads(render)
     for count in THREADS:
-        _assert_same_bits(results[1], results[count], (count, rows))
+        _assert_same_bits(results[1], results[count], (count, cuts))

@@ -1,6 +1,7 @@
-"""The kernels' thread helpers (``reliefops.engines._threads``): the row stripes, the shared
-pool, and the one-thread scope of the two-pass warp (whose result must not depend on the
-thread count, and which must hand the caller's count back)."""
+"""The kernels' thread helpers (``reliefops.engines._threads``): the shared pool, the mesh
+kernel's balance of one view's rows of cells between threads, and the one-thread scope of
+the two-pass warp (whose result must not depend on the thread count, and which must hand
+the caller's count back)."""
 
 from __future__ import annotations
 
@@ -11,34 +12,47 @@ import pytest
 import torch
 
 import reliefops as ro
-from reliefops.engines import _threads
-from tests.engines.test_intra_view_threads import stripe_rows, torch_threads
+from reliefops.engines import _threads, mesh_cpu
+from tests.engines.test_intra_view_threads import torch_threads
 from tests.relations import relation_world
 
 
-def test_row_owners_deal_every_row_to_exactly_one_part():
-    for height, parts, rows in [(1, 2, 16), (33, 3, 16), (100, 2, 1), (7, 4, 3)]:
-        with stripe_rows(rows):
-            owners = [_threads.row_owners(height, part, parts) for part in range(parts)]
-        owned = np.stack([o for o, _ in owners])
-        assert (owned.sum(0) == 1).all()
-        for o, before in owners:
-            assert before[0] == 0 and (np.diff(before) == o).all()
+def _head_on(scale, oy, depth=1.0):
+    """Coefficients of a head-on view: texel (u, v) at pixel (4 + scale u, oy + scale v)."""
+    return np.array([[4.0 * depth, oy * depth, depth], [scale * depth, 0, 0],
+                     [0, scale * depth, 0], [0, 0, 0]])
 
 
-def test_balanced_bands_cover_every_row_once_and_share_the_weight():
-    weight = np.zeros(100, dtype=np.int64)
-    weight[20:40] = 5
-    weight[70:80] = 10
-    for parts in (1, 2, 3):
-        cuts = _threads.balanced_cuts(weight, parts)
-        assert cuts[0] == 0 and cuts[-1] == 100 and (np.diff(cuts) >= 0).all()
-        bands = _threads.row_bands(100, cuts)
-        owned = np.stack([o for o, _ in bands])
-        assert (owned.sum(0) == 1).all()
-        shares = [int(weight[o].sum()) for o, _ in bands]
-        assert max(shares) - min(shares) <= 2 * 10  # within a row or two of even
-    assert (_threads.balanced_cuts(np.zeros(9, dtype=np.int64), 3) == [0, 3, 6, 9]).all()
+def _strip_weights(height, width, scale, oy, ho, wo):
+    """Each row of cells' cost as the balance counts it, computed here row by row: the
+    image rows its strip covers times the strip's width on the image, plus one per cell."""
+    edges = np.array([0.0, *(np.arange(height) + 0.5), height])
+    y = np.clip(oy + scale * edges, 0, ho)
+    x_span = np.clip(4 + scale * width, 0, wo) - np.clip(4, 0, wo)
+    return np.diff(y) * x_span + mesh_cpu._CELL_COST * (width + 1)
+
+
+@pytest.mark.parametrize("parts", [1, 2, 3, 5])
+@pytest.mark.parametrize("oy", [2.0, -150.0])  # the whole quad in the image, or its top out
+def test_balanced_cuts_share_the_image_area_evenly(parts, oy):
+    height, width, scale, ho, wo = 100, 60, 2.0, 220, 140
+    cuts = np.empty(parts + 1, dtype=np.int64)
+    mesh_cpu._balanced_cuts(_head_on(scale, oy), height, width, ho, wo, 1e-6, cuts)
+    assert cuts[0] == 0 and cuts[-1] == height + 1 and (np.diff(cuts) >= 0).all()
+    weight = _strip_weights(height, width, scale, oy, ho, wo)
+    shares = [weight[cuts[k]:cuts[k + 1]].sum() for k in range(parts)]
+    # each share within one row's cost of an even share
+    assert max(abs(share - weight.sum() / parts) for share in shares) <= weight.max() + 1e-9
+    if oy < 0 and parts > 1:  # the rows above the image cost a cell each: the first
+        assert cuts[1] > (height + 1) // parts  # range is longer than an even one
+
+
+def test_balanced_cuts_are_even_with_a_corner_behind_the_near_plane():
+    cuts = np.empty(4, dtype=np.int64)
+    coeffs = _head_on(2.0, 2.0)
+    coeffs[2, 2] = -0.02  # z = 1 - 0.02 v: behind the plane z = 0.5 past v = 25
+    mesh_cpu._balanced_cuts(coeffs, 100, 60, 220, 140, 0.5, cuts)
+    assert list(cuts) == [0, 34, 68, 101]
 
 
 def test_a_failing_task_is_raised_after_the_others_finish():

@@ -1027,19 +1027,22 @@ def _merge_finish(out, others, grid, mask, r_begin, r_end, color, out_color, wid
     """
     wo = out.shape[3]
     out_u, out_v, out_d, best_w = out[0, 0], out[0, 1], out[0, 2], out[0, 3]
-    for p in range(others.shape[0]):
-        part_u, part_v, part_d, part_w = others[p, 0], others[p, 1], others[p, 2], others[p, 3]
-        for r in range(r_begin, r_end):
+    for r in range(r_begin, r_end):
+        # a row at a time, merged then finished while it is in cache
+        for p in range(others.shape[0]):
+            part_u, part_v, part_d, part_w = (others[p, 0, r], others[p, 1, r],
+                                              others[p, 2, r], others[p, 3, r])
+            row_u, row_v, row_d, row_w = out_u[r], out_v[r], out_d[r], best_w[r]
             # selects, not branches: the loop vectorises (which part wins is a coin flip
             # along the seam between them)
             for c in range(wo):
-                take = part_w[r, c] > best_w[r, c]
-                out_u[r, c] = part_u[r, c] if take else out_u[r, c]
-                out_v[r, c] = part_v[r, c] if take else out_v[r, c]
-                out_d[r, c] = part_d[r, c] if take else out_d[r, c]
-                best_w[r, c] = part_w[r, c] if take else best_w[r, c]
-    _finish_rows(0, width, height, out_u, out_v, out_d, best_w, grid, mask, r_begin, r_end,
-                 0, wo, color, out_color)
+                take = part_w[c] > row_w[c]
+                row_u[c] = part_u[c] if take else row_u[c]
+                row_v[c] = part_v[c] if take else row_v[c]
+                row_d[c] = part_d[c] if take else row_d[c]
+                row_w[c] = part_w[c] if take else row_w[c]
+        _finish_rows(0, width, height, out_u, out_v, out_d, best_w, grid, mask, r, r + 1,
+                     0, wo, color, out_color)
 
 
 @_njit
@@ -1050,28 +1053,52 @@ def _clear(plane):
             plane[r, c] = 0.0
 
 
-# The cost of one cell against one drawn pixel, for balancing the split (measured on the
-# benchmark view: each part's kernel time alone within 10 % of the other's).
+# The cost of one cell, and of finishing an empty pixel, against one drawn pixel, for
+# balancing the split (on the benchmark view each part's time alone came within 10 % of
+# the other's).
 _CELL_COST = 1.0
+_EMPTY_PIXEL_COST = 0.25
+
+
+@_njit_inline
+def _cut_evenly(weight, total, cuts):
+    """``cuts`` ``(P + 1,)``: the ``P`` contiguous ranges of ``weight`` of about equal sums."""
+    rows, parts = weight.shape[0], cuts.shape[0] - 1
+    cuts[0] = 0
+    cuts[parts] = rows
+    part, running = 1, 0.0
+    for k in range(rows):
+        running += weight[k]
+        while part < parts and running >= total * part / parts:
+            cuts[part] = k + 1
+            part += 1
+    while part < parts:
+        cuts[part] = rows
+        part += 1
 
 
 @_njit
-def _balanced_cuts(cb, height, width, ho, wo, near, cuts):
-    """Cut the ``H + 1`` rows of cells of one view into ``len(cuts) - 1`` contiguous
-    ranges of about equal cost (``cuts`` ``(P + 1,)``, written): a row's cost is
-    :data:`_CELL_COST` per cell plus the pixels of the image its strip of the quad covers
-    at mid height (the homography ``cb`` ``(4, 3)`` of the view's coefficients, each strip's
-    corners clamped to the image).  Where a corner lies behind the near plane the rows are
-    cut evenly.  Any cut gives the same result (see :func:`_merge_finish`): only the
-    threads' balance depends on it."""
+def _balanced_cuts(cb, height, width, ho, wo, near, cuts, row_cuts):
+    """Cut one view's work for ``P`` threads: its ``H + 1`` rows of cells (``cuts``
+    ``(P + 1,)``, written) and its ``ho`` output rows (``row_cuts``, written) into
+    contiguous ranges of about equal cost; returns whether the first cells lie at the
+    bottom of the image (then thread ``k`` finishes band ``P - 1 - k``, near its own cells).
+
+    The quad is projected at mid height through ``cb`` ``(4, 3)`` (the view's coefficients):
+    a row of cells costs :data:`_CELL_COST` per cell plus the pixels its strip covers (the
+    strip's corners clamped to the image), an output row its pixels inside the quad plus
+    :data:`_EMPTY_PIXEL_COST` per other pixel.  Where a corner lies behind the near plane
+    both are cut evenly.  Any cut gives the same result (see :func:`_merge_finish`): only
+    the threads' balance depends on it."""
     rows = height + 1
-    parts = cuts.shape[0] - 1
     weight = np.empty(rows)
-    even = False
-    x_prev = np.empty(2)
-    y_prev = np.empty(2)
-    x_now = np.empty(2)
-    y_now = np.empty(2)
+    row_weight = np.empty(ho)
+    behind = False
+    x_prev, y_prev = np.empty(2), np.empty(2)
+    x_now, y_now = np.empty(2), np.empty(2)
+    # the quad's corners (u, v) = (0, 0), (W, 0), (W, H), (0, H), unclamped
+    corner_x, corner_y = np.empty(4), np.empty(4)
+    total = 0.0
     for i in range(rows + 1):
         v = 0.0 if i == 0 else (float(height) if i == rows else i - 0.5)
         for side in range(2):
@@ -1080,8 +1107,11 @@ def _balanced_cuts(cb, height, width, ho, wo, near, cuts):
             hy = cb[0, 1] + u * cb[1, 1] + v * cb[2, 1] + 0.5 * cb[3, 1]
             hz = cb[0, 2] + u * cb[1, 2] + v * cb[2, 2] + 0.5 * cb[3, 2]
             if not hz > near:
-                even = True
+                behind = True
                 hz = 1.0
+            if i == 0 or i == rows:
+                k = side if i == 0 else 3 - side
+                corner_x[k], corner_y[k] = hx / hz, hy / hz
             x_now[side] = min(max(hx / hz, 0.0), float(wo))
             y_now[side] = min(max(hy / hz, 0.0), float(ho))
         if i > 0:
@@ -1090,23 +1120,35 @@ def _balanced_cuts(cb, height, width, ho, wo, near, cuts):
                              + (x_prev[1] * y_now[1] - x_now[1] * y_prev[1])
                              + (x_now[1] * y_now[0] - x_now[0] * y_now[1])
                              + (x_now[0] * y_prev[0] - x_prev[0] * y_now[0]))
-            weight[i - 1] = area + _CELL_COST * (width + 1)
+            weight[i - 1] = 1.0 if behind else area + _CELL_COST * (width + 1)
+            total += weight[i - 1]
         x_prev[0], x_prev[1] = x_now[0], x_now[1]
         y_prev[0], y_prev[1] = y_now[0], y_now[1]
+    if behind:
+        total = float(rows)
+        for k in range(rows):
+            weight[k] = 1.0
+    _cut_evenly(weight, total, cuts)
+    # output rows: the quad's span at each row's pixel centres (the projected quad is
+    # convex, all of it in front of the camera)
     total = 0.0
-    for k in range(rows):
-        total += weight[k]
-    cuts[0] = 0
-    cuts[parts] = rows
-    part, running = 1, 0.0
-    for k in range(rows):
-        running += 1.0 if even else weight[k]
-        while part < parts and running >= (rows if even else total) * part / parts:
-            cuts[part] = k + 1
-            part += 1
-    while part < parts:
-        cuts[part] = rows
-        part += 1
+    for r in range(ho):
+        covered = 0.0
+        if not behind:
+            y = float(r)
+            lo, hi = np.inf, -np.inf
+            for k in range(4):
+                ax, ay = corner_x[k], corner_y[k]
+                bx, by = corner_x[(k + 1) % 4], corner_y[(k + 1) % 4]
+                if (ay <= y) != (by <= y):
+                    x = ax + (y - ay) * (bx - ax) / (by - ay)
+                    lo, hi = min(lo, x), max(hi, x)
+            covered = max(min(hi, float(wo)) - max(lo, 0.0), 0.0)
+        row_weight[r] = covered + _EMPTY_PIXEL_COST * (wo - covered)
+        total += row_weight[r]
+    _cut_evenly(row_weight, total, row_cuts)
+    # the first rows of cells (v = 0) below the last (v = H) on the image
+    return (not behind) and (corner_y[0] + corner_y[1] > corner_y[2] + corner_y[3])
 
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
@@ -1193,11 +1235,12 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
         # the later parts' z-buffers (the first part draws into the view's outputs)
         others = _PARTS.take((parts - 1, 4, ho, wo), dtype)
         cuts = np.empty(parts + 1, dtype=np.int64)
-        row_cuts = np.linspace(0, ho, parts + 1).astype(np.int64)
+        row_cuts = np.empty(parts + 1, dtype=np.int64)
         no_box = np.zeros((0, 4), dtype=np.int64)
         try:
             for b in range(batch):
-                _balanced_cuts(coeffs[b], height, width, ho, wo, float(near), cuts)
+                bottom_first = _balanced_cuts(coeffs[b], height, width, ho, wo, float(near),
+                                              cuts, row_cuts)
 
                 def raster(part: int, b: int = b) -> None:
                     target = out[b:b + 1] if part == 0 else others[part - 1:part]
@@ -1209,9 +1252,13 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                                  color[:0], color_out, int(cuts[part]), int(cuts[part + 1]),
                                  False)
 
-                def finish(part: int, b: int = b) -> None:
+                def finish(part: int, b: int = b, bottom_first: bool = bottom_first) -> None:
+                    # (on 2 threads the pool's thread draws the first cells and finishes
+                    # the first band: the band where they lie, so their pixels are in its
+                    # cache)
+                    band = parts - 1 - part if bottom_first else part
                     _merge_finish(out[b:b + 1], others, no_grid if fused else grid[b:b + 1],
-                                  mask[b:b + 1], int(row_cuts[part]), int(row_cuts[part + 1]),
+                                  mask[b:b + 1], int(row_cuts[band]), int(row_cuts[band + 1]),
                                   chunk(color, b, b + 1),
                                   color_out[b:b + 1] if fused else color_out, width, height)
 
@@ -1242,7 +1289,12 @@ class _PartScratch:
                 if array.shape == shape and array.dtype == dtype:
                     del self._free[k]
                     return array
-        return np.empty(shape, dtype=dtype)
+        # Written once, all of it: the merge reads the whole buffer, and the pages a part
+        # never draws on would otherwise stay unwritten, which cost the merge of a 256x256
+        # view 2 ms on every call (0.9 ms once written).
+        array = np.empty(shape, dtype=dtype)
+        array.fill(0.0)
+        return array
 
     def give(self, array: np.ndarray) -> None:
         with self._lock:

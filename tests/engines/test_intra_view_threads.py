@@ -58,17 +58,19 @@ CUTS = (None, "skewed", "empty", "one_row")
 
 @contextlib.contextmanager
 def forced_cuts(style) -> Iterator[None]:
-    """The mesh kernel's split cut as ``style`` says instead of balanced (None: balanced):
-    ``"skewed"`` ranges growing with the cube of the part, ``"empty"`` a first range with
-    no row, ``"one_row"`` one row in every range but the last; a tuple of fractions of the
-    rows: the inner cuts there (sorted; as many as the parts need, the rest even)."""
+    """The mesh kernel's split cut as ``style`` says instead of balanced (None: balanced),
+    its rows of cells and its output rows alike: ``"skewed"`` ranges growing with the cube
+    of the part, ``"empty"`` a first range with no row, ``"one_row"`` one row in every
+    range but the last; a tuple of fractions of the rows: the inner cuts there (sorted; as
+    many as the parts need, the rest even).  The threads finish the bands of output rows in
+    reversed order for some styles."""
     if style is None:
         yield
         return
     balanced = mesh_cpu._balanced_cuts
 
-    def cut(cb, height, width, ho, wo, near, cuts):
-        rows, parts = height + 1, cuts.shape[0] - 1
+    def cut_rows(rows, cuts):
+        parts = cuts.shape[0] - 1
         k = np.arange(parts + 1)
         if style == "skewed":
             cuts[:] = np.floor(rows * (k / parts) ** 3)
@@ -81,6 +83,12 @@ def forced_cuts(style) -> Iterator[None]:
             inner += [(len(inner) + 1 + j) / parts for j in range(parts - 1 - len(inner))]
             cuts[:] = np.floor(rows * np.array([0.0, *sorted(inner), 1.0]))
         cuts[parts] = rows
+
+    def cut(cb, height, width, ho, wo, near, cuts, row_cuts):
+        cut_rows(height + 1, cuts)
+        cut_rows(ho, row_cuts)
+        # the bands finished in either order
+        return style in ("skewed", "one_row") or (isinstance(style, tuple) and style[0] > 0.5)
 
     mesh_cpu._balanced_cuts = cut
     try:

@@ -37,7 +37,10 @@ def _strip_weights(height, width, scale, oy, ho, wo):
 def test_balanced_cuts_share_the_image_area_evenly(parts, oy):
     height, width, scale, ho, wo = 100, 60, 2.0, 220, 140
     cuts = np.empty(parts + 1, dtype=np.int64)
-    mesh_cpu._balanced_cuts(_head_on(scale, oy), height, width, ho, wo, 1e-6, cuts)
+    row_cuts = np.empty(parts + 1, dtype=np.int64)
+    bottom_first = mesh_cpu._balanced_cuts(_head_on(scale, oy), height, width, ho, wo, 1e-6,
+                                           cuts, row_cuts)
+    assert not bottom_first  # v grows down the image
     assert cuts[0] == 0 and cuts[-1] == height + 1 and (np.diff(cuts) >= 0).all()
     weight = _strip_weights(height, width, scale, oy, ho, wo)
     shares = [weight[cuts[k]:cuts[k + 1]].sum() for k in range(parts)]
@@ -45,14 +48,31 @@ def test_balanced_cuts_share_the_image_area_evenly(parts, oy):
     assert max(abs(share - weight.sum() / parts) for share in shares) <= weight.max() + 1e-9
     if oy < 0 and parts > 1:  # the rows above the image cost a cell each: the first
         assert cuts[1] > (height + 1) // parts  # range is longer than an even one
+    # the output rows: the quad covers rows oy .. oy + 200 (clamped), columns 4 .. 124
+    covered = np.clip(np.arange(ho) - oy, 0, None) <= scale * height
+    covered &= np.arange(ho) >= oy
+    row_weight = np.where(covered, 120 + mesh_cpu._EMPTY_PIXEL_COST * 20,
+                          mesh_cpu._EMPTY_PIXEL_COST * wo)
+    assert row_cuts[0] == 0 and row_cuts[-1] == ho and (np.diff(row_cuts) >= 0).all()
+    row_shares = [row_weight[row_cuts[k]:row_cuts[k + 1]].sum() for k in range(parts)]
+    assert max(abs(share - row_weight.sum() / parts) for share in row_shares) <= (
+        row_weight.max() + 1e-9)
 
 
 def test_balanced_cuts_are_even_with_a_corner_behind_the_near_plane():
-    cuts = np.empty(4, dtype=np.int64)
+    cuts, row_cuts = np.empty(4, dtype=np.int64), np.empty(4, dtype=np.int64)
     coeffs = _head_on(2.0, 2.0)
     coeffs[2, 2] = -0.02  # z = 1 - 0.02 v: behind the plane z = 0.5 past v = 25
-    mesh_cpu._balanced_cuts(coeffs, 100, 60, 220, 140, 0.5, cuts)
+    assert not mesh_cpu._balanced_cuts(coeffs, 100, 60, 220, 140, 0.5, cuts, row_cuts)
     assert list(cuts) == [0, 34, 68, 101]
+    assert list(row_cuts) == [0, 74, 147, 220]
+
+
+def test_balanced_cuts_say_when_the_first_cells_lie_at_the_bottom():
+    coeffs = _head_on(2.0, 2.0)
+    coeffs[0, 1], coeffs[2, 1] = 210.0, -2.0  # v grows up the image
+    cuts, row_cuts = np.empty(3, dtype=np.int64), np.empty(3, dtype=np.int64)
+    assert mesh_cpu._balanced_cuts(coeffs, 100, 60, 220, 140, 1e-6, cuts, row_cuts)
 
 
 def test_a_failing_task_is_raised_after_the_others_finish():

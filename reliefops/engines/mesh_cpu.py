@@ -1262,8 +1262,11 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                                   chunk(color, b, b + 1),
                                   color_out[b:b + 1] if fused else color_out, width, height)
 
-                run_tasks(raster, parts)
-                run_tasks(finish, parts)
+                if parts == 2:
+                    _raster_then_finish(raster, finish)
+                else:
+                    run_tasks(raster, parts)
+                    run_tasks(finish, parts)
         finally:
             _PARTS.give(others)
 
@@ -1272,6 +1275,28 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     out, grid, mask = run_views(draw, batch, size, dtype, threads, fetch, zero_depth=True,
                                 draw_split=split, outputs=outputs, with_grid=not fused)
     return (out, None, mask, color_out) if fused else (out, grid, mask)
+
+
+def _raster_then_finish(raster, finish) -> None:
+    """Both passes of a split in two, with one hand-off instead of two: the pool's task and
+    the calling thread each draw, meet at a barrier, and finish.  (Only for two parts: the
+    pool's task then waits on the calling thread alone, which is running, never on a task
+    queued behind another call's; with more, two rounds of :func:`run_tasks`.)"""
+    barrier = threading.Barrier(2)
+
+    def task(part: int) -> None:
+        try:
+            raster(part)
+        except BaseException:
+            barrier.abort()  # the other thread must not wait for this one
+            raise
+        try:
+            barrier.wait()
+        except threading.BrokenBarrierError:
+            return  # the other part failed: its error is the one raised
+        finish(part)
+
+    run_tasks(task, 2)
 
 
 class _PartScratch:

@@ -299,3 +299,29 @@ def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation
         results = _render_on_threads(render)
     for count in THREADS:
         _assert_same_bits(results[1], results[count], (count, cuts))
+
+
+@pytest.mark.parametrize("failing", ["first", "last"])
+def test_a_part_that_fails_raises_and_leaves_the_pool_working(monkeypatch, failing):
+    """With two threads the parts meet at a barrier between drawing and finishing: a part
+    that raises must not leave the other waiting there (a hang), its error must be the one
+    raised, and the next call must run as usual."""
+    world = _world("left", "front", 1, torch.float64)
+    kernel = mesh_cpu._render_mesh
+
+    def failing_kernel(*args):
+        first_cells = args[-3]
+        if (first_cells == 0) == (failing == "first") and not args[-1]:
+            raise RuntimeError(f"part {failing} failed")
+        return kernel(*args)
+
+    def render():
+        return ro.render(world.tex, world.frame, world.cam, method="mesh")
+
+    monkeypatch.setattr(mesh_cpu, "_render_mesh", failing_kernel)
+    with torch_threads(2), engines.forced("compiled", stages=("visibility",)):
+        with pytest.raises(RuntimeError, match=f"part {failing} failed"):
+            render()
+    monkeypatch.setattr(mesh_cpu, "_render_mesh", kernel)
+    results = _render_on_threads(render, (1, 2))
+    _assert_same_bits(results[1], results[2], failing)

@@ -16,13 +16,13 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
 __all__ = ["SPLIT_MIN_PIXELS", "kernel_threads", "kernels_keep_threads", "one_torch_thread",
-           "run_tasks"]
+           "run_phases", "run_tasks"]
 
 # Views with fewer pixels are not split between threads (one view per thread as for
 # batches): below it the two hand-offs of the mesh kernel's split (about 80 us each on the
@@ -70,6 +70,76 @@ def run_tasks(task: Callable[[int], None], count: int) -> None:
             future.result()
         except BaseException as exc:  # noqa: BLE001
             error = error if error is not None else exc
+    if error is not None:
+        raise error
+
+
+def run_phases(phases: Sequence[tuple[Callable[[int], None], int]], count: int) -> None:
+    """Run the items of each phase, ``fn(k)`` for ``k`` in ``range(items)``, phase after
+    phase, on the calling thread and ``count - 1`` tasks of the shared pool: every
+    participant claims the next unclaimed item of the current phase until none is left,
+    then waits until the phase's items are done (by whoever claimed them) before the next.
+
+    The items of a phase must write disjoint outputs (then who runs which changes no bit).
+    Claiming, rather than one fixed share per thread, keeps a thread that is late off the
+    critical path: where a pool thread starts late (on a loaded machine, or a virtual one
+    whose second core is away), the calling thread takes its items too, and it never waits
+    for a pool task that has claimed nothing (it returns while such a task may still be
+    queued: that task then finds nothing left and returns).  A participant waits only on
+    items another participant is running, never on a queued task, so calls from several
+    threads at once share the pool without a deadlock.
+
+    The first exception raised by an item is re-raised once no item is running any more
+    (the items write into shared outputs, which must not be handed back half written);
+    after it no participant claims another item.
+    """
+    if count <= 1:
+        for fn, items in phases:
+            for k in range(items):
+                fn(k)
+        return
+    cond = threading.Condition()
+    claimed = [0] * len(phases)
+    done = [0] * len(phases)
+    state: dict = {"error": None, "running": 0, "closed": False}
+
+    def participant() -> None:
+        for phase, (fn, items) in enumerate(phases):
+            while True:
+                with cond:
+                    if state["error"] is not None or state["closed"]:
+                        return
+                    if claimed[phase] >= items:
+                        break
+                    k = claimed[phase]
+                    claimed[phase] += 1
+                    state["running"] += 1
+                try:
+                    fn(k)
+                except BaseException as exc:  # noqa: BLE001 - re-raised by the caller
+                    with cond:
+                        state["running"] -= 1
+                        if state["error"] is None:
+                            state["error"] = exc
+                        cond.notify_all()
+                    return
+                with cond:
+                    state["running"] -= 1
+                    done[phase] += 1
+                    cond.notify_all()
+            with cond:
+                while done[phase] < items and state["error"] is None:
+                    cond.wait()
+
+    pool = _pool(count - 1)
+    for _ in range(count - 1):
+        pool.submit(participant)
+    participant()
+    with cond:
+        while state["running"]:
+            cond.wait()
+        state["closed"] = True
+        error = state["error"]
     if error is not None:
         raise error
 

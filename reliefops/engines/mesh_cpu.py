@@ -22,7 +22,7 @@ from reliefops.engines._numba import index as _index
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines._numba import prefetch as _prefetch
-from reliefops.engines._threads import run_tasks
+from reliefops.engines._threads import run_phases, run_tasks
 
 _EDGE_EPS = 1e-4
 # Barycentric tolerance of the small-triangle path (same role as _EDGE_EPS).
@@ -1253,20 +1253,17 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                                  False)
 
                 def finish(part: int, b: int = b, bottom_first: bool = bottom_first) -> None:
-                    # (on 2 threads the pool's thread draws the first cells and finishes
-                    # the first band: the band where they lie, so their pixels are in its
-                    # cache)
+                    # Band k lies where range k's cells do: a thread that claims range k
+                    # and then band k (the usual order: each claims the next item as it
+                    # comes free) finds their pixels in its cache.
                     band = parts - 1 - part if bottom_first else part
                     _merge_finish(out[b:b + 1], others, no_grid if fused else grid[b:b + 1],
                                   mask[b:b + 1], int(row_cuts[band]), int(row_cuts[band + 1]),
                                   chunk(color, b, b + 1),
                                   color_out[b:b + 1] if fused else color_out, width, height)
 
-                if parts == 2:
-                    _raster_then_finish(raster, finish)
-                else:
-                    run_tasks(raster, parts)
-                    run_tasks(finish, parts)
+                # each thread claims the next range to draw, then the next band to finish
+                run_phases(((raster, parts), (finish, parts)), parts)
         finally:
             _PARTS.give(others)
 
@@ -1275,28 +1272,6 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     out, grid, mask = run_views(draw, batch, size, dtype, threads, fetch, zero_depth=True,
                                 draw_split=split, outputs=outputs, with_grid=not fused)
     return (out, None, mask, color_out) if fused else (out, grid, mask)
-
-
-def _raster_then_finish(raster, finish) -> None:
-    """Both passes of a split in two, with one hand-off instead of two: the pool's task and
-    the calling thread each draw, meet at a barrier, and finish.  (Only for two parts: the
-    pool's task then waits on the calling thread alone, which is running, never on a task
-    queued behind another call's; with more, two rounds of :func:`run_tasks`.)"""
-    barrier = threading.Barrier(2)
-
-    def task(part: int) -> None:
-        try:
-            raster(part)
-        except BaseException:
-            barrier.abort()  # the other thread must not wait for this one
-            raise
-        try:
-            barrier.wait()
-        except threading.BrokenBarrierError:
-            return  # the other part failed: its error is the one raised
-        finish(part)
-
-    run_tasks(task, 2)
 
 
 class _PartScratch:

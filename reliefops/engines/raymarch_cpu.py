@@ -35,8 +35,9 @@ Convention:
     bisection; tests/engines/test_raymarch_cpu.py holds the fast path to it on random rays.
 
 Rays are independent, so splitting them across threads (``threads > 1``: small ranges of
-rays spread over the image, on the kernels' shared pool, :mod:`reliefops.engines._threads`;
-the kernel releases the GIL) gives the single-threaded result bit for bit.
+rays, each thread claiming the next, on the kernels' shared pool,
+:func:`reliefops.engines._threads.run_phases`; the kernel releases the GIL) gives the
+single-threaded result bit for bit.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ import math
 import numpy as np
 
 from reliefops.engines._numba import index, njit, njit_inline
-from reliefops.engines._threads import run_tasks
+from reliefops.engines._threads import run_phases
 from reliefops.engines.mesh_cpu import _fetch_texel
 
 __all__ = ["clip_to_box", "march", "pixel_deltas", "sampling_grid"]
@@ -737,16 +738,15 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
         _march_rays(*args, 0, n_rays, color, *outputs, out_color)
     else:
         # Rays cost very different amounts (a miss outside the quad nothing, a grazing ray
-        # hundreds of cells), so each thread takes many small ranges spread over the image
-        # (every threads-th of 16 per thread) on the kernels' shared pool; rays are
-        # independent, so the split never changes a bit.
+        # hundreds of cells), so the rays are cut into many small ranges (16 per thread),
+        # each thread claiming the next as it comes free (a thread that starts late takes
+        # fewer); rays are independent, so the split never changes a bit.
         pieces = min(n_rays, 16 * threads)
         bounds = np.linspace(0, n_rays, pieces + 1).astype(np.int64)
 
-        def task(k: int) -> None:
-            for piece in range(k, pieces, threads):
-                _march_rays(*args, int(bounds[piece]), int(bounds[piece + 1]), color,
-                            *outputs, out_color)
+        def piece(k: int) -> None:
+            _march_rays(*args, int(bounds[k]), int(bounds[k + 1]), color, *outputs,
+                        out_color)
 
-        run_tasks(task, threads)
+        run_phases(((piece, pieces),), threads)
     return outputs if not fetch else (*outputs, out_color[:, :, 0])

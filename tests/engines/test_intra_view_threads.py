@@ -303,9 +303,9 @@ def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation
 
 @pytest.mark.parametrize("failing", ["first", "last"])
 def test_a_part_that_fails_raises_and_leaves_the_pool_working(monkeypatch, failing):
-    """With two threads the parts meet at a barrier between drawing and finishing: a part
-    that raises must not leave the other waiting there (a hang), its error must be the one
-    raised, and the next call must run as usual."""
+    """The threads wait for every range to be drawn before finishing: a part that raises
+    must not leave the others waiting (a hang), its error must be the one raised, and the
+    next call must run as usual."""
     world = _world("left", "front", 1, torch.float64)
     kernel = mesh_cpu._render_mesh
 

@@ -6,6 +6,7 @@ the caller's count back)."""
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -87,6 +88,67 @@ def test_a_failing_task_is_raised_after_the_others_finish():
         _threads.run_tasks(task, 3)
     assert sorted(done) == [1, 2]
 
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 5])
+def test_run_phases_runs_every_item_once_phase_after_phase(count):
+    log, lock = [], threading.Lock()
+
+    def item(phase):
+        def run(k):
+            with lock:
+                log.append((phase, k, "start"))
+            time.sleep(0.001 * (k % 3))  # items of unequal length
+            with lock:
+                log.append((phase, k, "end"))
+        return run
+
+    _threads.run_phases([(item(0), 7), (item(1), 4), (item(2), 0), (item(3), 1)], count)
+    starts = [(phase, k) for phase, k, what in log if what == "start"]
+    assert sorted(starts) == [(0, k) for k in range(7)] + [(1, k) for k in range(4)] + [(3, 0)]
+    # no item of a phase starts before every item of the phase before has ended
+    for position, (phase, _, what) in enumerate(log):
+        if what == "start" and phase > 0:
+            earlier_ends = sum(1 for p, _, w in log[:position] if p < phase and w == "end")
+            assert earlier_ends == sum(1 for p, _, w in log if p < phase and w == "end")
+
+
+def test_run_phases_does_not_wait_for_a_pool_that_is_busy():
+    """Every pool thread held by another call: the calling thread runs every item itself
+    and returns (it never waits on a task that is still queued)."""
+    _threads.run_phases([(lambda k: None, 1)], 2)  # the pool exists
+    release = threading.Event()
+    holders = [_threads._pool(1).submit(release.wait, 10) for _ in range(_threads._POOL_SIZE)]
+    try:
+        ran = []
+        start = time.perf_counter()
+        _threads.run_phases([(ran.append, 5), (ran.append, 2)], 2)
+        assert ran == [0, 1, 2, 3, 4, 0, 1]
+        assert time.perf_counter() - start < 5.0
+    finally:
+        release.set()
+        for holder in holders:
+            holder.result()
+
+
+@pytest.mark.parametrize("count", [1, 2, 3])
+def test_run_phases_raises_the_first_error_after_the_running_items(count):
+    finished, lock = [], threading.Lock()
+
+    def item(k):
+        if k == 2:
+            raise ValueError("item 2 failed")
+        time.sleep(0.005)
+        with lock:
+            finished.append(k)
+
+    later = []
+    with pytest.raises(ValueError, match="item 2 failed"):
+        _threads.run_phases([(item, 6), (later.append, 3)], count)
+    assert later == []  # no phase after the error
+    snapshot = list(finished)
+    time.sleep(0.05)
+    assert finished == snapshot  # nothing was still running when it was raised
 
 
 def test_one_torch_thread_restores_the_count_and_leaves_other_threads_alone():

@@ -522,7 +522,8 @@ def _raymarch_arrays(call: _Call, color: torch.Tensor | None = None,
         disp, valid, eye, delta, t_enter, t_exit, live, rays["fractions"].numpy(),
         rays["sign"], 24, np.float64 if dtype == torch.float64 else np.float32,
         threads=kernel_threads(), empty_coords=empty_coords,
-        color=None if color is None else color.detach().numpy())
+        color=None if color is None else color.detach().numpy(),
+        ray_matrix=rays["ray_matrix"].numpy(), view_width=cam.size[1])
 
 
 def _raymarch_compiled(call: _Call) -> Fragments:

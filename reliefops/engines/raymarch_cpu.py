@@ -19,6 +19,10 @@ How it does less:
   sign (a min/max pyramid of the height field walked as maximum mipmaps, then the exact
   quadratic of the cell where the bounds stop), and jumps over the samples in it: they hold
   no crossing, so the first crossing found is the reference's, sample for sample;
+- for the rays of a view it starts the first walk where the ray may first enter a 4x4-cell
+  block's height range, found for all the view's rays at once by rasterising the blocks'
+  boxes (:func:`_block_entries`): the walk down from the top of the relief volume, the
+  same for neighbouring rays, is not repeated ray by ray;
 - it places the crossing at the exact root of the gap (a quadratic in each cell the
   sample step crosses) where the step holds exactly one root: the limit of the reference's
   bisection, which stops up to ``(t_k - t_(k-1)) 2^-refinements`` past it; a step holding
@@ -468,10 +472,109 @@ def _crossing_root(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low_t,
     return min(max(t_root, low_t), high_t)
 
 
+# The level whose blocks' boxes block_entries tests each ray against: 4 x 4 cells
+# (coarser boxes are entered earlier, finer ones cost more pairs of box and pixel).
+_ENTRY_LEVEL = 2
+
+
+@njit
+def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_exit, live,
+                   inverse, width, height, view_w, t_start):
+    """For every ray ``n`` of every view, ``t_start[b, n]``: a ``t`` before which the ray
+    is clear of the height range of every block of ``level`` it passes over (by more than
+    ``_MARGIN``), or ``-inf`` where that is not proven (the view's boxes not all in front of
+    the camera).
+
+    The blocks' boxes (their cells' ``u, v`` extent, the first and last reaching out to the
+    quad's border, times their ``[low, high]`` widened by ``2 _MARGIN``) are rasterised:
+    each box's eight corners are projected (``inverse`` ``(B, 3, 3)`` takes a frame vector
+    to ``t (x, y, 1)``), and every ray whose pixel lies in the projection's bounding box
+    (widened by a pixel: the rays are rounded) is clipped to the box; the earliest entry
+    over the boxes is ``t_start``, a hair early.  A ray outside every box cannot change
+    sides of the surface (it would cross a box to do so: the surface is continuous across
+    blocks, and a block's box holds all its heights), so a ray on the viewer's side at its
+    first sample stays there until ``t_start``: the walk starts there.
+    """
+    batch = delta.shape[0]
+    n_rays = delta.shape[2]
+    view_h = n_rays // view_w
+    nx, ny, at = level_nx[level], level_ny[level], offset[level]
+    size = 1 << level
+    slack = 2.0 * _MARGIN
+    bt_shared = low.shape[0] == 1
+    # per ray: 1 / delta (a huge finite stand-in where 0, so that no NaN arises: a ray
+    # parallel to a slab is then inside it everywhere or nowhere, or, with its eye on the
+    # slab's face, inside from t = 0, which only makes its start earlier), and an infinite
+    # stand-in for rays that are not live
+    inv = np.empty((n_rays, 4))  # (a ray's three side by side: one line per ray)
+    first = np.empty(n_rays)
+    for b in range(batch):
+        bt = 0 if bt_shared else b
+        for axis in range(3):
+            for n in range(n_rays):
+                da = np.float64(delta[b, axis, n])
+                inv[n, axis] = 1.0 / da if da != 0.0 else 1e300
+        for n in range(n_rays):
+            first[n] = t_exit[b, n] if live[b, n] else np.inf
+        ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
+        m = inverse[b]
+        in_front = True
+        for j in range(ny):
+            # the block rows' v extent: cells j size .. (j + 1) size between texel centres
+            # (v = cell + 0.5), the first and last to the border
+            v_lo = 0.0 if j == 0 else j * size + 0.5
+            v_hi = float(height) if j == ny - 1 else (j + 1) * size + 0.5
+            for i in range(nx):
+                u_lo = 0.0 if i == 0 else i * size + 0.5
+                u_hi = float(width) if i == nx - 1 else (i + 1) * size + 0.5
+                d_lo = low[bt, at + j * nx + i] - slack
+                d_hi = high[bt, at + j * nx + i] + slack
+                x_min, x_max, y_min, y_max = np.inf, -np.inf, np.inf, -np.inf
+                for corner in range(8):
+                    qu = (u_hi if corner & 1 else u_lo) - ex
+                    qv = (v_hi if corner & 2 else v_lo) - ey
+                    qd = (d_hi if corner & 4 else d_lo) - ez
+                    hx = m[0, 0] * qu + m[0, 1] * qv + m[0, 2] * qd
+                    hy = m[1, 0] * qu + m[1, 1] * qv + m[1, 2] * qd
+                    hz = m[2, 0] * qu + m[2, 1] * qv + m[2, 2] * qd
+                    if not hz > 1e-9:
+                        in_front = False
+                    else:
+                        x_min, x_max = min(x_min, hx / hz), max(x_max, hx / hz)
+                        y_min, y_max = min(y_min, hy / hz), max(y_max, hy / hz)
+                if not in_front:
+                    break
+                c0 = max(int(math.floor(x_min)) - 1, 0)
+                c1 = min(int(math.ceil(x_max)) + 1, view_w - 1)
+                r0 = max(int(math.floor(y_min)) - 1, 0)
+                r1 = min(int(math.ceil(y_max)) + 1, view_h - 1)
+                a_u, b_u = u_lo - ex, u_hi - ex
+                a_v, b_v = v_lo - ey, v_hi - ey
+                a_d, b_d = d_lo - ez, d_hi - ez
+                for r in range(r0, r1 + 1):
+                    # the slab clip of each ray, without a branch (the loop vectorises)
+                    for n in range(r * view_w + c0, r * view_w + c1 + 1):
+                        iu, iv, id_ = inv[n, 0], inv[n, 1], inv[n, 2]
+                        tu0, tu1 = a_u * iu, b_u * iu
+                        tv0, tv1 = a_v * iv, b_v * iv
+                        td0, td1 = a_d * id_, b_d * id_
+                        enter = max(max(min(tu0, tu1), min(tv0, tv1)), min(td0, td1))
+                        leave = min(min(max(tu0, tu1), max(tv0, tv1)), max(td0, td1))
+                        first[n] = min(first[n], enter if enter <= leave else np.inf)
+            if not in_front:
+                break
+        if not in_front:
+            for n in range(n_rays):
+                t_start[b, n] = -np.inf
+            continue
+        for n in range(n_rays):
+            t_start[b, n] = first[n] - (1e-9 * abs(first[n]) + 1e-12)
+
+
 @njit
 def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
-                refinements, low, high, level_nx, level_ny, offset, skipping, first_ray,
-                last_ray, color, coords, depth, disp_seen, mask, out_color):
+                refinements, low, high, level_nx, level_ny, offset, skipping, t_start,
+                first_ray, last_ray, color, coords, depth, disp_seen, mask, out_color):
     """Rays ``first_ray .. last_ray - 1`` of every view (``(B, ..., N)`` arrays): the
     reference's samples in its order, so the first crossing found is the reference's; with
     ``skipping``, the samples of stretches proven free of crossings are jumped over.  With
@@ -519,12 +622,19 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
             while level < top and run >= 4.0 * (1 << level):
                 level += 1
             k = 0
+            # where the ray may first come near the surface (block_entries: before it, it
+            # is clear of every block's height range), used while it is on the viewer's side
+            t_clear = t_start[b, n] if t_start.shape[0] > 0 else -np.inf
             while k < steps:
                 if skipping:
                     sigma = sign if gap_prev > 0.0 else -sign
+                    t_from = max(t_prev, t_clear) if gap_prev > 0.0 else t_prev
+                    t_clear = -np.inf  # (the first walk only)
+                    if t_from > t_prev:  # inside a block's box: its cells, not coarser
+                        level = min(level, _ENTRY_LEVEL - 1)
                     t_safe, level = _proven_until(disp, low, high, level_nx, level_ny,
                                                   offset, bt, px, py, ez, dx, dy, dz, inv_dx,
-                                                  inv_dy, sigma, t_prev, t_last, level)
+                                                  inv_dy, sigma, t_from, t_last, level)
                     if t_safe > t_prev:
                         skip_to = _last_sample_by(t0, span, fractions, k, t_safe)
                         if skip_to > k:
@@ -670,7 +780,8 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
           t_enter: np.ndarray, t_exit: np.ndarray, live: np.ndarray, fractions: np.ndarray,
           sign: float, refinements: int, out_dtype, threads: int = 1,
           skipping: bool = True, color: np.ndarray | None = None,
-          empty_coords: float = 0.0):
+          empty_coords: float = 0.0, ray_matrix: np.ndarray | None = None,
+          view_width: int = 0):
     """March every ray; returns ``(coords (B, 2, N), depth (B, N), displacement (B, N),
     mask (B, N))`` in the reference's convention (``coords`` ``empty_coords`` where
     nothing is hit: 0 as the reference, NaN for the public convention), and with ``color``
@@ -692,6 +803,12 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
             ``align_corners=False``, clamped to the texel centres), computed from the hit
             in float64 where the sampling grid rounds it to ``out_dtype``.
         empty_coords: the coordinates written where a ray hits nothing.
+        ray_matrix: ``(B, 3, 3)``, given when the rays are a view's pixels (``delta[:, :,
+            y w + x] = ray_matrix (x, y, 1)``, :func:`pixel_deltas`'s rows of ``view_width``
+            pixels): each ray's walk then starts where it may first enter a block's height
+            range (:func:`_block_entries`, the boxes rasterised over the view); the same
+            result, fewer steps (10.4 on the benchmark view without, 2.9 with).
+        view_width: the view's width in pixels, with ``ray_matrix``.
     """
     batch, _, n_rays = delta.shape
     coords = np.full((batch, 2, n_rays), empty_coords, dtype=out_dtype)
@@ -733,6 +850,13 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
             np.ascontiguousarray(fractions, dtype=np.float64), float(sign), int(refinements),
             *pyramid, skipping)
     outputs = (coords, depth, disp_seen, mask)
+    t_start = np.zeros((0, 0))
+    if skipping and ray_matrix is not None and pyramid[2].shape[0] > _ENTRY_LEVEL:
+        t_start = np.empty((batch, n_rays))
+        _block_entries(*pyramid[:5], _ENTRY_LEVEL, args[3], args[4], args[6], args[7],
+                       np.linalg.inv(np.asarray(ray_matrix, dtype=np.float64)),
+                       disp.shape[2], disp.shape[1], int(view_width), t_start)
+    args = (*args, t_start)
     threads = max(1, min(int(threads), n_rays))
     if threads == 1:
         _march_rays(*args, 0, n_rays, color, *outputs, out_color)

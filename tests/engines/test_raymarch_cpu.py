@@ -250,3 +250,109 @@ def test_one_texture_for_a_batch_of_rays_is_each_view_alone():
                                          r"batch 1 or 3.*but got 2 and no mask"):
         raymarch_cpu.march(np.concatenate([disp, disp]), None, eye, delta, t_enter, t_exit,
                            live, fractions, 1.0, 24, np.float64)
+
+
+# --- the block entries: where each pixel's ray may first come near the surface -------------
+
+
+def _pixel_scene(rng, size, view, sign, inside=False):
+    """A random height field and a pinhole view of it: the eye above (below, for ``sign``
+    -1) the quad, or inside the relief volume, rays through ``view`` pixel centres, clipped
+    to the box as the render clips them."""
+    height, width = size
+    disp = rng.random((1, height, width))
+    if rng.random() < 0.5:  # a plateau with sharp walls
+        disp[:, height // 3:, width // 4:width // 2] = 0.9
+    if inside:
+        eye = np.array([[width * 0.4, height * 0.5, 0.3]])
+    else:
+        eye = np.array([[rng.uniform(-0.5, 1.5) * width, rng.uniform(-0.5, 1.5) * height,
+                         sign * rng.uniform(1.5, 4.0) + (1.0 if sign < 0 else 0.0)]])
+    target = np.array([rng.uniform(0.2, 0.8) * width, rng.uniform(0.2, 0.8) * height, 0.5])
+    forward = target - eye[0]
+    forward /= np.linalg.norm(forward)
+    side = np.cross(forward, [0.0, 1.0, 0.3])
+    side /= np.linalg.norm(side)
+    up = np.cross(forward, side)
+    h, w = view
+    focal = rng.uniform(0.6, 1.6) * w
+    # delta = M (x, y, 1): camera depth along forward
+    matrix = np.stack([side / focal, up / focal,
+                       forward - (side * (w - 1) / 2 + up * (h - 1) / 2) / focal], axis=1)
+    matrix = matrix[None] * np.array([1.0, 1.0, 4.0])[None, :, None]  # d in units of 1/4
+    delta = raymarch_cpu.pixel_deltas(matrix, view, np.float64)
+    t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, size, 1e-4,
+                                                     np.array([True]))
+    return disp, eye, delta, t_enter, t_exit, live, matrix
+
+
+def _bilinear(disp, u, v):
+    height, width = disp.shape
+    x = np.clip(u - 0.5, 0.0, width - 1.0)
+    y = np.clip(v - 0.5, 0.0, height - 1.0)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+    wx, wy = x - x0, y - y0
+    top = disp[y0, x0] * (1 - wx) + disp[y0, x1] * wx
+    bottom = disp[y1, x0] * (1 - wx) + disp[y1, x1] * wx
+    return top * (1 - wy) + bottom * wy
+
+
+@_SETTINGS
+@given(st.integers(0, 2**31 - 1), st.sampled_from([1.0, -1.0]),
+       st.sampled_from([(9, 13), (24, 17), (40, 40)]), st.booleans())
+def test_block_entries_start_the_walk_where_the_march_finds_the_same_crossings(
+        seed, sign, size, masked):
+    """With the block entries (``ray_matrix`` given) the fast march gives what it gives
+    without them, bit for bit, and both what the plain march finds; before its entry each
+    ray that starts on the viewer's side stays there (the gap sampled densely)."""
+    rng = np.random.default_rng(seed)
+    view = (int(rng.integers(6, 30)), int(rng.integers(6, 30)))
+    disp, eye, delta, t_enter, t_exit, live, matrix = _pixel_scene(rng, size, view, sign)
+    valid = rng.random(disp.shape) > 0.2 if masked else None
+    steps = int(rng.choice([16, 64, 2 * max(size)]))
+    fractions = np.linspace(0.0, 1.0, steps + 1)
+    args = (disp, valid, eye, delta, t_enter, t_exit, live, fractions, sign, 24, np.float64)
+    without = raymarch_cpu.march(*args)
+    with_entries = raymarch_cpu.march(*args, ray_matrix=matrix, view_width=view[1])
+    for a, b in zip(without, with_entries, strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+    plain = raymarch_cpu.march(*args, skipping=False)
+    scene = (disp, valid, eye, delta, t_enter, t_exit, steps, sign)
+    _assert_same_hits(plain, with_entries, scene)
+    # the entries themselves
+    low, high, level_nx, level_ny, offset = raymarch_cpu._pyramid(disp)
+    if level_nx.shape[0] <= raymarch_cpu._ENTRY_LEVEL:
+        return
+    t_start = np.empty(delta.shape[0:1] + delta.shape[2:])
+    raymarch_cpu._block_entries(low, high, level_nx, level_ny, offset,
+                                raymarch_cpu._ENTRY_LEVEL, eye, delta, t_exit, live,
+                                np.linalg.inv(matrix), size[1], size[0], view[1], t_start)
+    for n in np.flatnonzero(live[0]):
+        t0, t1 = t_enter[0, n], min(t_start[0, n], t_exit[0, n])
+        if not t1 > t0:
+            continue
+        t = np.linspace(t0, t1, 200)
+        point = eye[0][:, None] + delta[0][:, n, None] * t
+        gap = sign * (point[2] - _bilinear(disp[0], point[0], point[1]))
+        if gap[0] > 0:
+            assert np.all(gap > 0), (n, gap.min())
+
+
+def test_block_entries_are_not_used_with_the_camera_inside_the_relief():
+    rng = np.random.default_rng(3)
+    size, view = (20, 20), (12, 16)
+    disp, eye, delta, t_enter, t_exit, live, matrix = _pixel_scene(rng, size, view, 1.0,
+                                                                   inside=True)
+    low, high, level_nx, level_ny, offset = raymarch_cpu._pyramid(disp)
+    t_start = np.empty(delta.shape[0:1] + delta.shape[2:])
+    raymarch_cpu._block_entries(low, high, level_nx, level_ny, offset,
+                                raymarch_cpu._ENTRY_LEVEL, eye, delta, t_exit, live,
+                                np.linalg.inv(matrix), size[1], size[0], view[1], t_start)
+    assert np.all(t_start == -np.inf)
+    fractions = np.linspace(0.0, 1.0, 41)
+    args = (disp, None, eye, delta, t_enter, t_exit, live, fractions, 1.0, 24, np.float64)
+    for a, b in zip(raymarch_cpu.march(*args),
+                    raymarch_cpu.march(*args, ray_matrix=matrix, view_width=view[1]),
+                    strict=True):
+        assert np.array_equal(a, b, equal_nan=True)

@@ -479,8 +479,9 @@ _ENTRY_LEVEL = 2
 
 @njit
 def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_exit, live,
-                   inverse, width, height, view_w, t_start):
-    """For every ray ``n`` of every view, ``t_start[b, n]``: a ``t`` before which the ray
+                   inverse, width, height, view_w, row_begin, row_end, inv, first, t_start):
+    """For every ray ``n`` of every view on the pixel rows ``row_begin:row_end``,
+    ``t_start[b, n]``: a ``t`` before which the ray
     is clear of the height range of every block of ``level`` it passes over (by more than
     ``_MARGIN``), or ``-inf`` where that is not proven (the view's boxes not all in front of
     the camera).
@@ -494,10 +495,12 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
     sides of the surface (it would cross a box to do so: the surface is continuous across
     blocks, and a block's box holds all its heights), so a ray on the viewer's side at its
     first sample stays there until ``t_start``: the walk starts there.
+
+    ``inv`` ``(N, 4)`` and ``first`` ``(N,)`` are scratch (their rows of the band only are
+    written, so bands of rows can run on threads of their own).
     """
     batch = delta.shape[0]
-    n_rays = delta.shape[2]
-    view_h = n_rays // view_w
+    ray_begin, ray_end = row_begin * view_w, row_end * view_w
     nx, ny, at = level_nx[level], level_ny[level], offset[level]
     size = 1 << level
     slack = 2.0 * _MARGIN
@@ -506,15 +509,13 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
     # parallel to a slab is then inside it everywhere or nowhere, or, with its eye on the
     # slab's face, inside from t = 0, which only makes its start earlier), and an infinite
     # stand-in for rays that are not live
-    inv = np.empty((n_rays, 4))  # (a ray's three side by side: one line per ray)
-    first = np.empty(n_rays)
     for b in range(batch):
         bt = 0 if bt_shared else b
         for axis in range(3):
-            for n in range(n_rays):
+            for n in range(ray_begin, ray_end):
                 da = np.float64(delta[b, axis, n])
                 inv[n, axis] = 1.0 / da if da != 0.0 else 1e300
-        for n in range(n_rays):
+        for n in range(ray_begin, ray_end):
             first[n] = t_exit[b, n] if live[b, n] else np.inf
         ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
         m = inverse[b]
@@ -546,8 +547,8 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
                     break
                 c0 = max(int(math.floor(x_min)) - 1, 0)
                 c1 = min(int(math.ceil(x_max)) + 1, view_w - 1)
-                r0 = max(int(math.floor(y_min)) - 1, 0)
-                r1 = min(int(math.ceil(y_max)) + 1, view_h - 1)
+                r0 = max(int(math.floor(y_min)) - 1, row_begin)
+                r1 = min(int(math.ceil(y_max)) + 1, row_end - 1)
                 a_u, b_u = u_lo - ex, u_hi - ex
                 a_v, b_v = v_lo - ey, v_hi - ey
                 a_d, b_d = d_lo - ez, d_hi - ez
@@ -564,10 +565,10 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
             if not in_front:
                 break
         if not in_front:
-            for n in range(n_rays):
+            for n in range(ray_begin, ray_end):
                 t_start[b, n] = -np.inf
             continue
-        for n in range(n_rays):
+        for n in range(ray_begin, ray_end):
             t_start[b, n] = first[n] - (1e-9 * abs(first[n]) + 1e-12)
 
 
@@ -851,26 +852,32 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
             *pyramid, skipping)
     outputs = (coords, depth, disp_seen, mask)
     t_start = np.zeros((0, 0))
+    threads = max(1, min(int(threads), n_rays))
+    entries = []  # the block entries' phase: bands of pixel rows
     if skipping and ray_matrix is not None and pyramid[2].shape[0] > _ENTRY_LEVEL:
         t_start = np.empty((batch, n_rays))
-        _block_entries(*pyramid[:5], _ENTRY_LEVEL, args[3], args[4], args[6], args[7],
-                       np.linalg.inv(np.asarray(ray_matrix, dtype=np.float64)),
-                       disp.shape[2], disp.shape[1], int(view_width), t_start)
+        view_h = n_rays // int(view_width)
+        rows = np.linspace(0, view_h, threads + 1).astype(np.int64)
+        scratch = np.empty((n_rays, 4)), np.empty(n_rays)
+        inverse = np.linalg.inv(np.asarray(ray_matrix, dtype=np.float64))
+
+        def band(k: int) -> None:
+            _block_entries(*pyramid[:5], _ENTRY_LEVEL, args[3], args[4], args[6], args[7],
+                           inverse, disp.shape[2], disp.shape[1], int(view_width),
+                           int(rows[k]), int(rows[k + 1]), *scratch, t_start)
+
+        entries = [(band, threads)]
     args = (*args, t_start)
-    threads = max(1, min(int(threads), n_rays))
-    if threads == 1:
-        _march_rays(*args, 0, n_rays, color, *outputs, out_color)
-    else:
-        # Rays cost very different amounts (a miss outside the quad nothing, a grazing ray
-        # hundreds of cells), so the rays are cut into many small ranges (16 per thread),
-        # each thread claiming the next as it comes free (a thread that starts late takes
-        # fewer); rays are independent, so the split never changes a bit.
-        pieces = min(n_rays, 16 * threads)
-        bounds = np.linspace(0, n_rays, pieces + 1).astype(np.int64)
+    # Rays cost very different amounts (a miss outside the quad nothing, a grazing ray
+    # hundreds of cells), so the rays are cut into many small ranges (16 per thread), each
+    # thread claiming the next as it comes free (a thread that starts late takes fewer);
+    # rays are independent, so the split never changes a bit.  The block entries come
+    # first, in bands of pixel rows.
+    pieces = min(n_rays, 16 * threads) if threads > 1 else 1
+    bounds = np.linspace(0, n_rays, pieces + 1).astype(np.int64)
 
-        def piece(k: int) -> None:
-            _march_rays(*args, int(bounds[k]), int(bounds[k + 1]), color, *outputs,
-                        out_color)
+    def piece(k: int) -> None:
+        _march_rays(*args, int(bounds[k]), int(bounds[k + 1]), color, *outputs, out_color)
 
-        run_phases(((piece, pieces),), threads)
+    run_phases((*entries, (piece, pieces)), threads)
     return outputs if not fetch else (*outputs, out_color[:, :, 0])

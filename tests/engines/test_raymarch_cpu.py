@@ -286,6 +286,21 @@ def _pixel_scene(rng, size, view, sign, inside=False):
     return disp, eye, delta, t_enter, t_exit, live, matrix
 
 
+def _entries(disp, eye, delta, t_exit, live, matrix, size, view, bands=1):
+    """:func:`raymarch_cpu._block_entries` of the whole view, in ``bands`` bands of rows."""
+    low, high, level_nx, level_ny, offset = raymarch_cpu._pyramid(disp)
+    n_rays = delta.shape[2]
+    t_start = np.full(delta.shape[0:1] + delta.shape[2:], np.nan)
+    scratch = np.empty((n_rays, 4)), np.empty(n_rays)
+    rows = np.linspace(0, view[0], bands + 1).astype(np.int64)
+    for k in range(bands):
+        raymarch_cpu._block_entries(low, high, level_nx, level_ny, offset,
+                                    raymarch_cpu._ENTRY_LEVEL, eye, delta, t_exit, live,
+                                    np.linalg.inv(matrix), size[1], size[0], view[1],
+                                    int(rows[k]), int(rows[k + 1]), *scratch, t_start)
+    return t_start
+
+
 def _bilinear(disp, u, v):
     height, width = disp.shape
     x = np.clip(u - 0.5, 0.0, width - 1.0)
@@ -324,10 +339,13 @@ def test_block_entries_start_the_walk_where_the_march_finds_the_same_crossings(
     low, high, level_nx, level_ny, offset = raymarch_cpu._pyramid(disp)
     if level_nx.shape[0] <= raymarch_cpu._ENTRY_LEVEL:
         return
-    t_start = np.empty(delta.shape[0:1] + delta.shape[2:])
-    raymarch_cpu._block_entries(low, high, level_nx, level_ny, offset,
-                                raymarch_cpu._ENTRY_LEVEL, eye, delta, t_exit, live,
-                                np.linalg.inv(matrix), size[1], size[0], view[1], t_start)
+    t_start = _entries(disp, eye, delta, t_exit, live, matrix, size, view)
+    # bands of rows (as threads run them) give the whole view's entries
+    assert np.array_equal(_entries(disp, eye, delta, t_exit, live, matrix, size, view, 3),
+                          t_start, equal_nan=True)
+    threaded = raymarch_cpu.march(*args, ray_matrix=matrix, view_width=view[1], threads=3)
+    for a, b in zip(with_entries, threaded, strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
     for n in np.flatnonzero(live[0]):
         t0, t1 = t_enter[0, n], min(t_start[0, n], t_exit[0, n])
         if not t1 > t0:
@@ -344,11 +362,7 @@ def test_block_entries_are_not_used_with_the_camera_inside_the_relief():
     size, view = (20, 20), (12, 16)
     disp, eye, delta, t_enter, t_exit, live, matrix = _pixel_scene(rng, size, view, 1.0,
                                                                    inside=True)
-    low, high, level_nx, level_ny, offset = raymarch_cpu._pyramid(disp)
-    t_start = np.empty(delta.shape[0:1] + delta.shape[2:])
-    raymarch_cpu._block_entries(low, high, level_nx, level_ny, offset,
-                                raymarch_cpu._ENTRY_LEVEL, eye, delta, t_exit, live,
-                                np.linalg.inv(matrix), size[1], size[0], view[1], t_start)
+    t_start = _entries(disp, eye, delta, t_exit, live, matrix, size, view)
     assert np.all(t_start == -np.inf)
     fractions = np.linspace(0.0, 1.0, 41)
     args = (disp, None, eye, delta, t_enter, t_exit, live, fractions, 1.0, 24, np.float64)

@@ -3,8 +3,9 @@
 The kernels release the GIL (numba ``nogil``), so plain Python threads run them in
 parallel.  A pool made per call would start and join its threads every call: on a 256x256
 view that is a noticeable share of a ~1 ms kernel, so the pool is made once and kept (its
-threads sleep between calls).  Its tasks never wait on other tasks of the pool, so calls
-from several user threads at once share it without a deadlock.
+threads sleep between calls).  Its tasks never wait on a task that is still queued (only on
+work another thread is running, :func:`run_phases`), so calls from several user threads at
+once share it without a deadlock.
 
 A batch of views is split by views; one view is split by the kernel that draws it (the mesh
 kernel by rows of cells, :func:`reliefops.engines.mesh_cpu.render_mesh`; the ray-march by
@@ -25,9 +26,10 @@ __all__ = ["SPLIT_MIN_PIXELS", "kernel_threads", "kernels_keep_threads", "one_to
            "run_phases", "run_tasks"]
 
 # Views with fewer pixels are not split between threads (one view per thread as for
-# batches): below it the two hand-offs of the mesh kernel's split (about 80 us each on the
-# 2-core development machine) are a large share of the render.  Read at call time, so that
-# tests can split small views.
+# batches): below it the wake-ups between threads (about 80 us each on the 2-core
+# development machine; the mesh kernel's split waits for one between drawing and
+# finishing) are a large share of the render.  Read at call time, so that tests can split
+# small views.
 SPLIT_MIN_PIXELS = 65_536
 
 _POOL: ThreadPoolExecutor | None = None

@@ -1082,7 +1082,8 @@ def _balanced_cuts(cb, height, width, ho, wo, near, cuts, row_cuts):
     """Cut one view's work for ``P`` threads: its ``H + 1`` rows of cells (``cuts``
     ``(P + 1,)``, written) and its ``ho`` output rows (``row_cuts``, written) into
     contiguous ranges of about equal cost; returns whether the first cells lie at the
-    bottom of the image (then thread ``k`` finishes band ``P - 1 - k``, near its own cells).
+    bottom of the image (then finishing item ``k`` takes band ``P - 1 - k``, near range
+    ``k``'s cells).
 
     The quad is projected at mid height through ``cb`` ``(4, 3)`` (the view's coefficients):
     a row of cells costs :data:`_CELL_COST` per cell plus the pixels its strip covers (the

@@ -12,7 +12,6 @@ way).  The two engines are tested against each other.
 from __future__ import annotations
 
 import math
-import threading
 
 import numpy as np
 
@@ -22,6 +21,7 @@ from reliefops.engines._numba import index as _index
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines._numba import prefetch as _prefetch
+from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases, run_tasks
 
 _EDGE_EPS = 1e-4
@@ -1234,7 +1234,8 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
         height, width = disp.shape[1:]
         parts = max(1, min(parts, height + 1))  # no part without a row of cells
         # the later parts' z-buffers (the first part draws into the view's outputs)
-        others = _PARTS.take((parts - 1, 4, ho, wo), dtype)
+        key = ((parts - 1, 4, ho, wo), np.dtype(dtype))
+        others = _PARTS.take(key)
         cuts = np.empty(parts + 1, dtype=np.int64)
         row_cuts = np.empty(parts + 1, dtype=np.int64)
         no_box = np.zeros((0, 4), dtype=np.int64)
@@ -1266,7 +1267,7 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                 # each thread claims the next range to draw, then the next band to finish
                 run_phases(((raster, parts), (finish, parts)), parts)
         finally:
-            _PARTS.give(others)
+            _PARTS.give(key, others)
 
     # (the split path writes whole views into fresh outputs)
     split = draw_split if outputs is None and touched is None else None
@@ -1275,35 +1276,19 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     return (out, None, mask, color_out) if fused else (out, grid, mask)
 
 
-class _PartScratch:
-    """The later parts' outputs of the cell-row split, reused across calls (fresh pages
-    cost first-touch page faults inside the kernel's scattered writes)."""
-
-    def __init__(self, keep: int = 4):
-        self._free: list[np.ndarray] = []
-        self._lock = threading.Lock()
-        self._keep = keep
-
-    def take(self, shape: tuple[int, ...], dtype) -> np.ndarray:
-        with self._lock:
-            for k, array in enumerate(self._free):
-                if array.shape == shape and array.dtype == dtype:
-                    del self._free[k]
-                    return array
-        # Written once, all of it: the merge reads the whole buffer, and the pages a part
-        # never draws on would otherwise stay unwritten, which cost the merge of a 256x256
-        # view 2 ms on every call (0.9 ms once written).
-        array = np.empty(shape, dtype=dtype)
-        array.fill(0.0)
-        return array
-
-    def give(self, array: np.ndarray) -> None:
-        with self._lock:
-            self._free.insert(0, array)
-            del self._free[self._keep:]
+def _part_buffers(key) -> np.ndarray:
+    """The later parts' outputs of the cell-row split, ``key`` ``(shape, dtype)``.  Written
+    once, all of it: the merge reads the whole buffer, and the pages a part never draws on
+    would otherwise stay unwritten, which cost the merge of a 256x256 view 2 ms on every
+    call (0.9 ms once written)."""
+    shape, dtype = key
+    array = np.empty(shape, dtype=dtype)
+    array.fill(0.0)
+    return array
 
 
-_PARTS = _PartScratch()
+# kept between calls (fresh pages cost first-touch page faults inside the kernel's writes)
+_PARTS = ScratchPool(_part_buffers, keep=4)
 
 
 

@@ -15,21 +15,21 @@ vertex rows by block through small buffers, and a winning vertex writes its attr
 wins, so no model of the whole grid is ever stored.
 
 Scratch memory (the vertex grid's projection and links, the block buffers, the z-buffer, the
-fill's byte images) is kept between calls (:class:`_ScratchPool`): fresh pages would be paid
-in first-touch page faults on every call.
+fill's byte images) is kept between calls (:class:`reliefops.engines._scratch.ScratchPool`):
+fresh pages would be paid in first-touch page faults on every call.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-import threading
 
 import numpy as np
 
 from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
+from reliefops.engines._scratch import ScratchPool
 from reliefops.engines.mesh_cpu import chunk, run_views
 
 __all__ = ["AVAILABLE", "render_splat"]
@@ -761,7 +761,6 @@ class _Scratch:
     one unusable vertex all round (see :func:`_project`)."""
 
     def __init__(self, hv: int, wv: int, ho: int, wo: int):
-        self.shape = (hv, wv, ho, wo)
         grid = (hv + 2, wv + 2)
         self.px, self.py, self.pz, self.pd, self.tu, self.tv = (np.zeros(grid)
                                                                 for _ in range(6))
@@ -791,28 +790,8 @@ class _Scratch:
                 self.cover, self.dilated, self.closed, self.holes)
 
 
-class _ScratchPool:
-    """Scratch sets reused across calls, one per concurrently running chunk of views."""
-
-    def __init__(self, keep: int = 8):
-        self._free: list[_Scratch] = []
-        self._lock = threading.Lock()
-        self._keep = keep
-
-    def take(self, shape) -> _Scratch:
-        with self._lock:
-            for k, s in enumerate(self._free):
-                if s.shape == shape:
-                    return self._free.pop(k)
-        return _Scratch(*shape)
-
-    def give(self, scratch: _Scratch) -> None:
-        with self._lock:
-            self._free.insert(0, scratch)
-            del self._free[self._keep:]
-
-
-_POOL = _ScratchPool()
+# one scratch set per concurrently running chunk of views
+_POOL = ScratchPool(lambda shape: _Scratch(*shape), keep=8)
 
 
 @functools.lru_cache(maxsize=16)
@@ -899,13 +878,14 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
     ho, wo = size
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
-        scratch = _POOL.take((height + 2, width + 2, ho, wo))
+        key = (height + 2, width + 2, ho, wo)
+        scratch = _POOL.take(key)
         try:
             _render_splat(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
                           depth_coeffs[b0:b1], in_front[b0:b1], float(near), us, vs, us_pad,
                           vs_pad, out_part, grid_part, mask_part, *scratch.arrays())
         finally:
-            _POOL.give(scratch)
+            _POOL.give(key, scratch)
 
     return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=False,
                      outputs=outputs)

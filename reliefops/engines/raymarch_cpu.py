@@ -854,6 +854,10 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     t_start = np.zeros((0, 0))
     threads = max(1, min(int(threads), n_rays))
     entries = []  # the block entries' phase: bands of pixel rows
+    if ray_matrix is not None and (int(view_width) < 1 or n_rays % int(view_width)):
+        raise ValueError(f"raymarch_cpu.march: with `ray_matrix` the rays are a view's "
+                         f"pixels, so `view_width` must divide their count {n_rays}, but "
+                         f"got view_width={view_width}; pass the view's width")
     if skipping and ray_matrix is not None and pyramid[2].shape[0] > _ENTRY_LEVEL:
         t_start = np.empty((batch, n_rays))
         view_h = n_rays // int(view_width)

@@ -370,3 +370,15 @@ def test_block_entries_are_not_used_with_the_camera_inside_the_relief():
                     raymarch_cpu.march(*args, ray_matrix=matrix, view_width=view[1]),
                     strict=True):
         assert np.array_equal(a, b, equal_nan=True)
+
+
+@pytest.mark.parametrize("view_width", [0, 7])
+def test_block_entries_refuse_a_width_that_is_not_the_views(view_width):
+    rng = np.random.default_rng(5)
+    size, view = (20, 20), (12, 16)
+    disp, eye, delta, t_enter, t_exit, live, matrix = _pixel_scene(rng, size, view, 1.0)
+    args = (disp, None, eye, delta, t_enter, t_exit, live, np.linspace(0.0, 1.0, 41), 1.0,
+            24, np.float64)
+    with pytest.raises(ValueError, match="raymarch_cpu.march: with `ray_matrix`.*"
+                                         f"but got view_width={view_width}"):
+        raymarch_cpu.march(*args, ray_matrix=matrix, view_width=view_width)

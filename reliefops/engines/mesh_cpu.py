@@ -522,6 +522,84 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
     return False
 
 
+@_njit_inline
+def _single_sample(j, x0, y0, w0, d0, x1, y1, w1, d1, us, v0, v1, r, c, along_ad, front):
+    """The fragment of cell ``j`` (vertex rows 0 and 1, corners as :func:`_raster_cell`) at
+    its one sample ``(c, r)``: ``(1/z, u, v, displacement)``, 1/z -1.0 where neither of its
+    triangles holds the sample.
+
+    :func:`_raster_cell`'s two z-tests of that sample, without a branch: the same values bit
+    for bit, and the same winner (the second triangle where its 1/z is strictly larger, as
+    its z-test after the first's), so that the loop over a row's cells vectorises.  At 1-2x
+    magnification nearly every cell holds one sample or none, and the two branches per
+    cell of the sampled path (which triangle holds it) went either way half the time."""
+    xa, ya, wa, da = x0[j], y0[j], w0[j], d0[j]
+    xb, yb, wb, db = x0[j + 1], y0[j + 1], w0[j + 1], d0[j + 1]
+    xc, yc, wc, dc = x1[j], y1[j], w1[j], d1[j]
+    xd, yd, wd, dd = x1[j + 1], y1[j + 1], w1[j + 1], d1[j + 1]
+    ua, ub = us[j], us[j + 1]
+    # the vertices of _raster_cell's two triangles, selected per cell
+    x2 = xd if along_ad else xc
+    y2 = yd if along_ad else yc
+    w2 = wd if along_ad else wc
+    u2 = ub if along_ad else ua
+    d2 = dd if along_ad else dc
+    qx0 = xa if along_ad else xd
+    qy0 = ya if along_ad else yd
+    qw0 = wa if along_ad else wd
+    qu0 = ua if along_ad else ub
+    qs0 = v0 if along_ad else v1
+    qd0 = da if along_ad else dd
+    qx1 = xd if along_ad else xc
+    qy1 = yd if along_ad else yc
+    qw1 = wd if along_ad else wc
+    qu1 = ub if along_ad else ua
+    qd1 = dd if along_ad else dc
+    qx2 = xc if along_ad else xb
+    qy2 = yc if along_ad else yb
+    qw2 = wc if along_ad else wb
+    qu2 = ua if along_ad else ub
+    qs2 = v1 if along_ad else v0
+    qd2 = dc if along_ad else db
+    w_first, u_first, v_first, d_first = _sample_weights(
+        r, c, xa, ya, wa, ua, v0, da, xb - xa, yb - ya, x2 - xa, y2 - ya, front, wb, ub, v0, db,
+        w2, u2, v1, d2)
+    w_second, u_second, v_second, d_second = _sample_weights(
+        r, c, qx0, qy0, qw0, qu0, qs0, qd0, qx1 - qx0, qy1 - qy0, qx2 - qx0, qy2 - qy0, front,
+        qw1, qu1, v1, qd1, qw2, qu2, qs2, qd2)
+    second = w_second > w_first
+    return (w_second if second else w_first, u_second if second else u_first,
+            v_second if second else v_first, d_second if second else d_first)
+
+
+@_njit_inline
+def _sample_weights(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, front, w1, u1, v1, d1,
+                    w2, u2, v2, d2):
+    """:func:`_sample_triangle`'s fragment at ``(c, r)`` without a branch: ``(1/z, u, v,
+    displacement)`` by the same expressions, 1/z -1.0 where it writes nothing (back face,
+    unusable vertex, sample outside, or a 1/z that is not a number)."""
+    det = e1x * e2y - e2x * e1y
+    usable = (det * front > 1e-12) & (min(w0, min(w1, w2)) > 0)
+    dy = r - y0
+    dx = c - x0
+    a1 = dx * e2y - e2x * dy
+    a2 = e1x * dy - dx * e1y
+    a0 = det - a1 - a2
+    outside = min(a0 * front, min(a1 * front, a2 * front)) < -_BARY_EPS * det * front
+    inv_det = 1.0 / det
+    l1 = a1 * inv_det
+    l2 = a2 * inv_det
+    lw0 = max(1.0 - l1 - l2, 0.0) * w0
+    lw1 = max(l1, 0.0) * w1
+    lw2 = max(l2, 0.0) * w2
+    wfrag = lw0 + lw1 + lw2
+    inv = 1.0 / wfrag
+    # a NaN 1/z fails every z-test: the same as no fragment
+    keep = usable & (outside ^ True) & (wfrag == wfrag)
+    return (wfrag if keep else -1.0, (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv,
+            (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv, (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv)
+
+
 @_njit  # not inlined: rarely called, and kept out of the hot row loop's code
 def _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc, near, front,
                            ho, wo, poly_x, poly_y, out_u, out_v, out_d, best_w):
@@ -914,6 +992,10 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     box_c0, box_c1 = np.empty(wv, np.int64), np.empty(wv, np.int64)
     cells, cells_ad = np.empty(wv, np.int64), np.empty(wv, np.int64)
     diagonal = np.empty(wv, np.bool_)  # per cell of a row: split along A-D
+    # per cell of a row whose box holds one sample: its fragment there (1/z -1 for none)
+    single_w, single_u = np.empty(wv), np.empty(wv)
+    single_v, single_d = np.empty(wv), np.empty(wv)
+    cells_one = np.empty(wv, np.int64)
     off_u, off_v = np.zeros(wv), np.zeros(wv)  # a vertex row's offsets (ring rules applied)
     no_offset = np.zeros((2, 1, 1), dtype=offset.dtype)
     track = touched.shape[0] > 0
@@ -925,6 +1007,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
         front_b = front[b]
         out_u, out_v, out_d, best_w = out[b, 0], out[b, 1], out[b, 2], out[b, 3]
         orows = offset[b if bo > 1 else 0] if bo > 0 else no_offset
+        behind1 = 0
         for row in range(first_cells, last_cells + 1):
             x0, x1 = x1, x0
             y0, y1 = y1, y0
@@ -936,6 +1019,12 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
             mrow = valid_tex[b if bm > 1 else 0, ti] if bm > 0 else t1
             _project_row(row, cb, disp[bb, ti], orows, mrow, bo > 0, bm > 0, hv, wv,
                          height, width, us, near, x1, y1, w1, d1, t1, hz1, off_u, off_v)
+            # how many of the row's vertices lie behind the near plane (a count vectorises,
+            # where the minimum of the z's, a NaN-aware reduction, did not)
+            behind0 = behind1
+            behind1 = 0
+            for j in range(wv):
+                behind1 += hz1[j] <= near
             if track:
                 # the hull of the usable vertices holds every triangle the 2D path draws (a
                 # triangle with an unusable vertex, w = 0, is not drawn)
@@ -971,23 +1060,48 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                     gap_bc = abs(d0[j + 1] - d1[j])
                     diagonal[j] = (gap_ad < gap_bc) | (
                         (gap_ad == gap_bc) & (d0[j] + d1[j + 1] > d0[j + 1] + d1[j]))
+            va, vc = vs[row - 1], vs[row]
+            # The cells whose box holds one sample: their fragments in one branch-free loop
+            # the compiler vectorises (_single_sample), then z-tested in cell order.
+            for j in range(wv - 1):
+                one = (box_r1[j] == box_r0[j]) & (box_c1[j] == box_c0[j])
+                fw, fu, fv, fd = _single_sample(j, x0, y0, w0, d0, x1, y1, w1, d1, us, va,
+                                                vc, float(box_r0[j]), float(box_c0[j]),
+                                                diagonal[j], front_b)
+                single_w[j] = fw if one else -1.0
+                single_u[j] = fu
+                single_v[j] = fv
+                single_d[j] = fd
+            count_one = 0
+            for j in range(wv - 1):
+                cells_one[count_one] = j
+                count_one += single_w[j] > 0
+            for k in range(count_one):
+                j = cells_one[k]
+                r, c = box_r0[j], box_c0[j]
+                if single_w[j] > best_w[r, c]:
+                    best_w[r, c] = single_w[j]
+                    out_u[r, c] = single_u[j]
+                    out_v[r, c] = single_v[j]
+                    out_d[r, c] = single_d[j]
+            # the other cells with a sample, in two lists, one per diagonal
             count_bc = 0
             count_ad = 0
             for j in range(wv - 1):
-                has_sample = (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j])
+                many = (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j]) & (
+                    (box_r1[j] > box_r0[j]) | (box_c1[j] > box_c0[j]))
                 along_ad = diagonal[j]
                 cells[count_bc] = j
                 cells_ad[count_ad] = j
-                count_bc += has_sample & (along_ad ^ True)
-                count_ad += has_sample & along_ad
-            va, vc = vs[row - 1], vs[row]
+                count_bc += many & (along_ad ^ True)
+                count_ad += many & along_ad
             _draw_cells(cells, count_bc, False, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
                         box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
                         best_w)
             _draw_cells(cells_ad, count_ad, True, x0, y0, w0, d0, x1, y1, w1, d1, us, va, vc,
                         box_r0, box_r1, box_c0, box_c1, front_b, ho, wo, out_u, out_v, out_d,
                         best_w)
-            if front_b != 0 and min(hz0.min(), hz1.min()) <= near:
+            if front_b != 0 and behind0 + behind1 > 0:
                 crossing = True  # triangles clipped at the near plane: the whole view
                 _raster_crossing_cells(x0, y0, hz0, d0, t0, x1, y1, hz1, d1, t1, us, va, vc,
                                        near, front_b, ho, wo, poly_x, poly_y, out_u, out_v,

@@ -863,11 +863,6 @@ def _fetch_texel(color, x, y, out, r, c):
         out[ch, r, c] = value
 
 
-# How many pixels ahead along a row _finish_rows asks for the texels it will fetch (4 and
-# 16 measured no better, 8 about 0.96x the render, paired).
-_FETCH_AHEAD = 8
-
-
 @_njit_inline
 def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, r_begin,
                  r_end, c_begin, c_end, color, out_color):
@@ -884,12 +879,6 @@ def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, r_be
         fetched = out_color[b]
     for r in range(r_begin, r_end):
         for c in range(c_begin, c_end):
-            if fetch:
-                # The texels of the pixel _FETCH_AHEAD along, asked for now: the fetch
-                # waited on the texture's lines (in L2, not L1) at every pixel.  That
-                # pixel's u, v may be unwritten (empty): prefetch_footprint clamps a NaN.
-                ahead = min(c + _FETCH_AHEAD, c_end - 1)
-                prefetch_footprint(texture, out_u[r, ahead] - 0.5, out_v[r, ahead] - 0.5)
             wz = best_w[r, c]
             mask[b, 0, r, c] = wz > 0
             if wz > 0:

@@ -1349,8 +1349,9 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
 
                 def raster(part: int, b: int = b) -> None:
                     target = out[b:b + 1] if part == 0 else others[part - 1:part]
-                    if part:
-                        _clear(target[0, 3])  # (the first part's is zeroed by run_views)
+                    # each part zeroes its own z-buffer, the first's included (run_views
+                    # leaves the split's to it: one thread zeroing it held the others up)
+                    _clear(target[0, 3])
                     _render_mesh(chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1),
                                  coeffs[b:b + 1], front[b:b + 1], ho, wo, float(near), target,
                                  no_grid, mask[b:b + 1], chunk(offset, b, b + 1), no_box,
@@ -1413,7 +1414,8 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
     (a kernel that splits each view between ``parts`` threads, see :func:`render_mesh`),
     run through it: one view uses all the threads,
     bit-identically.  ``out`` is ``(B, 4, ho, wo)`` (u, v, displacement, depth; the depth
-    slot zero-filled with ``zero_depth``), ``grid`` ``(B, ho, wo, 2)``, ``mask``
+    slot zero-filled with ``zero_depth``, but for ``draw_split``, which zeroes it itself),
+    ``grid`` ``(B, ho, wo, 2)``, ``mask``
     ``(B, 1, ho, wo)``; see :func:`render_mesh` for ``fetch``.  ``outputs``: ``(out, grid,
     mask)`` of those shapes to write into instead (no fetch, no split): a caller that
     consumes them before its next call keeps them between calls, so it pays no first-touch
@@ -1424,9 +1426,8 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
     parts = threads
     if (draw_split is not None and outputs is None and 1 <= batch < parts
             and ho * wo >= _threads.SPLIT_MIN_PIXELS):
+        # (draw_split zeroes the depth slot itself, each thread its part: see render_mesh)
         out = np.empty((batch, 4, ho, wo), dtype=dtype)
-        if zero_depth:
-            out[:, 3] = 0.0
         grid = np.empty((batch, ho, wo, 2), dtype=dtype) if with_grid else None
         mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
         draw_split(out, grid, mask, parts)

@@ -24,12 +24,12 @@ so the result is the torch composite's bit for bit (tests/test_objects_fused.py)
 
 from __future__ import annotations
 
-import math
 import threading
 
 import numpy as np
 
 from reliefops.engines._numba import AVAILABLE
+from reliefops.engines._numba import index as _index
 from reliefops.engines._numba import njit as _njit
 
 __all__ = ["AVAILABLE", "candidate_points", "nearest_items", "needed_faces", "pack_by_item",
@@ -349,25 +349,33 @@ def prefer_sampled_clear(winner, pair_pixel, pair_item, out, quality, rows, scal
         ``keep (P,)`` bool: the candidates of the pixels left open.
     """
     flat = winner.reshape(-1)
-    pixels = out.shape[2] * out.shape[3]
     height, width = quality.shape[1], quality.shape[2]
     total = pair_pixel.shape[0]
     keep = np.zeros(total, dtype=np.bool_)
     estimate = np.empty(total)
+    # Unsigned indices (engines._numba.index): numba wraps a signed computed index (a
+    # negative one counts from the end) at every access, and a signed division of the
+    # pixel index takes sign fix-ups; every index here is non-negative.
+    pixels, view_w = _index(out.shape[2] * out.shape[3]), _index(out.shape[3])
     for p in range(total):
-        q = pair_pixel[p] % pixels
-        r, c = q // out.shape[3], q % out.shape[3]
-        n = pair_item[p]
+        q = _index(pair_pixel[p]) % pixels
+        r = q // view_w
+        c = q - r * view_w
+        n = _index(pair_item[p])
         gx = float(out[n, 0, r, c] * scale[0] - shift[0])
         gy = float(out[n, 1, r, c] * scale[1] - shift[0])
         x = min(max((gx + 1.0) * (width / 2.0) - 0.5, 0.0), width - 1.0)
         y = min(max((gy + 1.0) * (height / 2.0) - 0.5, 0.0), height - 1.0)
-        x0, y0 = int(math.floor(x)), int(math.floor(y))
-        x1, y1 = min(x0 + 1, width - 1), min(y0 + 1, height - 1)
+        # x, y >= 0 (NaN clamps to 0 above): the truncation is the floor
+        x0, y0 = int(x), int(y)
         fx, fy = x - x0, y - y0
-        image = quality[rows[n]]
-        estimate[p] = ((image[y0, x0] * (1.0 - fx) + image[y0, x1] * fx) * (1.0 - fy)
-                       + (image[y1, x0] * (1.0 - fx) + image[y1, x1] * fx) * fy)
+        image = _index(rows[n])
+        left, right = _index(x0), _index(min(x0 + 1, width - 1))
+        top, bottom = _index(y0), _index(min(y0 + 1, height - 1))
+        estimate[p] = ((quality[image, top, left] * (1.0 - fx)
+                        + quality[image, top, right] * fx) * (1.0 - fy)
+                       + (quality[image, bottom, left] * (1.0 - fx)
+                          + quality[image, bottom, right] * fx) * fy)
     k = 0
     while k < total:
         first = k

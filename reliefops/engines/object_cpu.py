@@ -98,11 +98,18 @@ def nearest_items(out, mask, boxes, starts, tolerance, collect):
         # item by item over its own box: contiguous rows, and in item order a strict < keeps
         # the first minimum (the lower item wins ties)
         for n in range(starts[b], starts[b + 1]):
+            # unsigned indices (engines._numba.index): a loop from a box's bound is not
+            # known to be non-negative, and numba wrapped every access
+            item = _index(n)
             for r in range(boxes[n, 0], boxes[n, 1]):
+                row = _index(r)
                 for c in range(boxes[n, 2], boxes[n, 3]):
-                    if mask[n, 0, r, c] and (best[r, c] < 0 or out[n, 3, r, c] < nearest[r, c]):
-                        best[r, c] = n
-                        nearest[r, c] = out[n, 3, r, c]
+                    col = _index(c)
+                    if mask[item, 0, row, col] and (best[row, col] < 0
+                                                    or out[item, 3, row, col]
+                                                    < nearest[row, col]):
+                        best[row, col] = n
+                        nearest[row, col] = out[item, 3, row, col]
         if not collect:
             continue
         count = candidates[b]
@@ -111,10 +118,13 @@ def nearest_items(out, mask, boxes, starts, tolerance, collect):
                 if best[r, c] >= 0:
                     nearest[r, c] = nearest[r, c] + tolerance[0]  # the limit, in out's dtype
         for n in range(starts[b], starts[b + 1]):
+            item = _index(n)
             for r in range(boxes[n, 0], boxes[n, 1]):
+                row = _index(r)
                 for c in range(boxes[n, 2], boxes[n, 3]):
-                    if mask[n, 0, r, c] and out[n, 3, r, c] <= nearest[r, c]:
-                        count[r, c] += 1
+                    col = _index(c)
+                    if mask[item, 0, row, col] and out[item, 3, row, col] <= nearest[row, col]:
+                        count[row, col] += 1
         for r in range(height):
             for c in range(width):
                 if count[r, c] >= 2:

@@ -25,6 +25,10 @@ from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases, run_tasks
 
 _EDGE_EPS = 1e-4
+# Whether render_mesh z-tests the single-sample cells in their own vectorised pass (the
+# kernel's ``single_pass``): always, but for the tests that compare it with drawing those
+# cells cell by cell, bit for bit.
+SINGLE_SAMPLE_PASS = True
 # Barycentric tolerance of the small-triangle path (same role as _EDGE_EPS).
 _BARY_EPS = 1e-7
 
@@ -911,7 +915,8 @@ def _finish_rows(b, width, height, out_u, out_v, out_d, best_w, grid, mask, r_be
 
 @_njit
 def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask,  # noqa: C901
-                 offset, touched, color, out_color, first_cells, last_cells, finish):
+                 offset, touched, color, out_color, first_cells, last_cells, finish,
+                 single_pass):
     """Fused CPU path of ``render(method="mesh")``: project, rasterise, interpolate.
 
     disp: (Bd, H, W) displacement (float32 or float64);
@@ -944,6 +949,9 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
     finish: False leaves the z-buffer as drawn, for :func:`_merge_finish` (``out`` holds
     u, v, displacement and 1/z of each pixel's nearest fragment, 1/z 0 where none; grid,
     mask and out_color are not written); True finishes the pixels.
+    single_pass: the cells whose box holds one sample z-tested from the branch-free pass
+    (:func:`_single_sample`); False draws them cell by cell like the others, for the tests
+    that hold the pass to that path (:data:`SINGLE_SAMPLE_PASS`).
     The vertex grid (texel centres plus the quad's border ring) is projected one row at a
     time into two row buffers that swap (whole-grid scratch arrays would be fresh pages
     every call, and first-touch page faults cost more than the projection itself); each new
@@ -1053,7 +1061,7 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
             # The cells whose box holds one sample: their fragments in one branch-free loop
             # the compiler vectorises (_single_sample), then z-tested in cell order.
             for j in range(wv - 1):
-                one = (box_r1[j] == box_r0[j]) & (box_c1[j] == box_c0[j])
+                one = single_pass & (box_r1[j] == box_r0[j]) & (box_c1[j] == box_c0[j])
                 fw, fu, fv, fd = _single_sample(j, x0, y0, w0, d0, x1, y1, w1, d1, us, va,
                                                 vc, float(box_r0[j]), float(box_c0[j]),
                                                 diagonal[j], front_b)
@@ -1073,12 +1081,13 @@ def _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, out, grid, mask, 
                     out_u[r, c] = single_u[j]
                     out_v[r, c] = single_v[j]
                     out_d[r, c] = single_d[j]
-            # the other cells with a sample, in two lists, one per diagonal
+            # the other cells with a sample (all of them without ``single_pass``), in two
+            # lists, one per diagonal
             count_bc = 0
             count_ad = 0
             for j in range(wv - 1):
                 many = (box_r1[j] >= box_r0[j]) & (box_c1[j] >= box_c0[j]) & (
-                    (box_r1[j] > box_r0[j]) | (box_c1[j] > box_c0[j]))
+                    (box_r1[j] > box_r0[j]) | (box_c1[j] > box_c0[j]) | (single_pass ^ True))
                 along_ad = diagonal[j]
                 cells[count_bc] = j
                 cells_ad[count_ad] = j
@@ -1331,7 +1340,8 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                      no_grid if fused else grid_part, mask_part,
                      chunk(offset, b0, b1),
                      boxes[b0:b1] if boxes.shape[0] else boxes, chunk(color, b0, b1),
-                     color_out[b0:b1] if fused else color_out, 0, disp.shape[1] + 1, True)
+                     color_out[b0:b1] if fused else color_out, 0, disp.shape[1] + 1, True,
+                     SINGLE_SAMPLE_PASS)
 
     def draw_split(out, grid, mask, parts: int) -> None:
         height, width = disp.shape[1:]
@@ -1356,7 +1366,7 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                                  coeffs[b:b + 1], front[b:b + 1], ho, wo, float(near), target,
                                  no_grid, mask[b:b + 1], chunk(offset, b, b + 1), no_box,
                                  color[:0], color_out, int(cuts[part]), int(cuts[part + 1]),
-                                 False)
+                                 False, SINGLE_SAMPLE_PASS)
 
                 def finish(part: int, b: int = b, bottom_first: bool = bottom_first) -> None:
                     # Band k lies where range k's cells do: a thread that claims range k

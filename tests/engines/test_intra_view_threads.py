@@ -310,8 +310,9 @@ def test_a_part_that_fails_raises_and_leaves_the_pool_working(monkeypatch, faili
     kernel = mesh_cpu._render_mesh
 
     def failing_kernel(*args):
-        first_cells = args[-3]
-        if (first_cells == 0) == (failing == "first") and not args[-1]:
+        # (..., first_cells, last_cells, finish, single_pass)
+        first_cells, finish = args[-4], args[-2]
+        if (first_cells == 0) == (failing == "first") and not finish:
             raise RuntimeError(f"part {failing} failed")
         return kernel(*args)
 

@@ -299,3 +299,24 @@ def to_dtype(world: World, dtype) -> World:
               for light in world.lights]
     return World(world.tex.to(dtype), world.frame.to(dtype), world.cam.to(dtype), lights,
                  world.expect)
+
+
+def orbit_world(size: tuple[int, int], azimuth: float, elevation: float, distance: float,
+                magnification: float, right_handed: bool, back: bool, roll: float = 0.0,
+                max_size: int = 160) -> tuple[World, Camera, str]:
+    """:func:`relation_world` of ``size`` (its ``u`` and ``v`` swapped with
+    ``right_handed``, seen from below with ``back``) and a
+    :func:`tests.scenes.orbit_camera` on it: ``(world, camera, side)``, for the tests that
+    draw random views.  Raises ``ValueError`` where the relief box is not wholly in front
+    of that camera (no framing; a hypothesis test rejects the example)."""
+    from tests.scenes import orbit_camera
+
+    world = relation_world(size=size, side="back" if back else "front")
+    if right_handed:
+        world = swap_uv(world)
+    frame = world.frame
+    if back:  # orbit_camera frames the relief above the quad: frame it from the other side
+        frame = ReliefFrame(frame.origin, frame.u_axis, frame.v_axis, -frame.height)
+    cam = orbit_camera(frame, size, azimuth, elevation, distance,
+                       magnification=magnification, roll=roll, max_size=max_size)
+    return world, cam, "back" if back else "front"

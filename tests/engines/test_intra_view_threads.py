@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 import reliefops as ro
 from reliefops import engines
 from reliefops.engines import _threads, mesh_cpu
-from tests.relations import relation_world, swap_uv, to_dtype
+from tests.relations import orbit_world, relation_world, swap_uv, to_dtype
 from tests.scenes import orbit_camera
 
 pytestmark = pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba is not installed")
@@ -279,18 +279,11 @@ def test_empty_batch_and_more_threads_than_rows_of_cells():
 def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation, distance,
                                                               magnification, cuts,
                                                               right_handed, back):
-    world = relation_world(size=(10, 12), side="back" if back else "front")
-    if right_handed:
-        world = swap_uv(world)
-    frame = world.frame
-    if back:  # orbit_camera frames the relief above the quad: frame it from the other side
-        frame = ro.ReliefFrame(frame.origin, frame.u_axis, frame.v_axis, -frame.height)
     try:
-        cam = orbit_camera(frame, (10, 12), azimuth, elevation, distance,
-                           magnification=magnification, max_size=160)
+        world, cam, side = orbit_world((10, 12), azimuth, elevation, distance, magnification,
+                                       right_handed, back)
     except ValueError:  # the relief box not wholly in front of the camera: no framing
         reject()
-    side = "back" if back else "front"
 
     def render():
         return ro.render(world.tex, world.frame, cam, method="mesh", side=side)

@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 import reliefops as ro
 from reliefops.engines import _threads, mesh_cpu
 from reliefops.ops.projection import relief_projection
-from tests.relations import relation_world, swap_uv, to_dtype
+from tests.relations import orbit_world, relation_world, swap_uv, to_dtype
 from tests.scenes import orbit_camera
 
 pytestmark = pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba is not installed")
@@ -166,18 +166,11 @@ def test_the_pass_on_a_view_split_between_threads(monkeypatch):
        roll=st.floats(0.0, 360.0), right_handed=st.booleans(), back=st.booleans())
 def test_random_views_draw_what_cell_by_cell_draws(azimuth, elevation, distance,
                                                    magnification, roll, right_handed, back):
-    world = relation_world(size=(10, 12), side="back" if back else "front")
-    if right_handed:
-        world = swap_uv(world)
-    frame = world.frame
-    if back:  # orbit_camera frames the relief above the quad: frame it from the other side
-        frame = ro.ReliefFrame(frame.origin, frame.u_axis, frame.v_axis, -frame.height)
     try:
-        cam = orbit_camera(frame, (10, 12), azimuth, elevation, distance,
-                           magnification=magnification, roll=roll, max_size=160)
+        world, cam, side = orbit_world((10, 12), azimuth, elevation, distance, magnification,
+                                       right_handed, back, roll=roll)
     except ValueError:  # the relief box not wholly in front of the camera: no framing
         reject()
-    side = "back" if back else "front"
     renders = []
     for single_pass in (True, False):
         # (hypothesis runs the body many times: set and restore by hand, no fixture)

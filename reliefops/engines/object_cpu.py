@@ -374,10 +374,11 @@ def prefer_sampled_clear(winner, pair_pixel, pair_item, out, quality, rows, scal
         n = _index(pair_item[p])
         gx = float(out[n, 0, r, c] * scale[0] - shift[0])
         gy = float(out[n, 1, r, c] * scale[1] - shift[0])
-        x = min(max((gx + 1.0) * (width / 2.0) - 0.5, 0.0), width - 1.0)
-        y = min(max((gy + 1.0) * (height / 2.0) - 0.5, 0.0), height - 1.0)
-        # x, y >= 0 (NaN clamps to 0 above): the truncation is the floor
-        x0, y0 = int(x), int(y)
+        # clamped in an order that takes a NaN to 0 (a candidate is a drawn pixel, whose
+        # coords are finite, but an unsigned index must never come from a NaN)
+        x = min(width - 1.0, max(0.0, (gx + 1.0) * (width / 2.0) - 0.5))
+        y = min(height - 1.0, max(0.0, (gy + 1.0) * (height / 2.0) - 0.5))
+        x0, y0 = int(x), int(y)  # x, y >= 0: the truncation is the floor
         fx, fy = x - x0, y - y0
         image = _index(rows[n])
         left, right = _index(x0), _index(min(x0 + 1, width - 1))

@@ -249,6 +249,14 @@ def _sample_bounds(lo, hi, size):
 
 
 @_njit_inline
+def _perspective_attributes(lw0, lw1, lw2, inv, u0, v0, d0, u1, v1, d1, u2, v2, d2):
+    """The perspective-correct ``u, v, d`` of a fragment with barycentrics times vertex
+    ``w`` ``lw`` and ``inv`` = 1 / their sum (the fragment's ``z``)."""
+    return ((lw0 * u0 + lw1 * u1 + lw2 * u2) * inv, (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv,
+            (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv)
+
+
+@_njit_inline
 def _write_fragment(r, c, lw0, lw1, lw2, u0, v0, d0, u1, v1, d1, u2, v2, d2, out_u, out_v,
                     out_d, best_w):
     """The z-test of a fragment with barycentrics ``l`` times vertex ``w = 1/z`` (``lw``):
@@ -257,10 +265,34 @@ def _write_fragment(r, c, lw0, lw1, lw2, u0, v0, d0, u1, v1, d1, u2, v2, d2, out
     wfrag = lw0 + lw1 + lw2
     if wfrag > best_w[r, c]:
         best_w[r, c] = wfrag
-        inv = 1.0 / wfrag
-        out_u[r, c] = (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv
-        out_v[r, c] = (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv
-        out_d[r, c] = (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv
+        out_u[r, c], out_v[r, c], out_d[r, c] = _perspective_attributes(
+            lw0, lw1, lw2, 1.0 / wfrag, u0, v0, d0, u1, v1, d1, u2, v2, d2)
+
+
+@_njit_inline
+def _edge_functions(r, c, x0, y0, e1x, e1y, e2x, e2y, det, front):
+    """The unnormalised barycentrics ``det * l1``, ``det * l2`` of sample ``(c, r)`` in the
+    triangle of vertex 0 and edges ``e1``, ``e2`` (``det = e1 x e2``, of the sign
+    ``front``), and whether the sample lies outside it (a barycentric below
+    ``-_BARY_EPS``)."""
+    dy = r - y0
+    dx = c - x0
+    a1 = dx * e2y - e2x * dy
+    a2 = e1x * dy - dx * e1y
+    a0 = det - a1 - a2
+    # Scaled by ``front`` (the sign of ``det``) the edge functions are ``|det| * l``: the
+    # test must see them so, or for a clockwise triangle the minimum picks the wrong one.
+    return a1, a2, min(a0 * front, min(a1 * front, a2 * front)) < -_BARY_EPS * det * front
+
+
+@_njit_inline
+def _vertex_weights(a1, a2, det, w0, w1, w2):
+    """The barycentrics of :func:`_edge_functions`, clamped to 0 from below, times the
+    vertices' ``w = 1/z``."""
+    inv_det = 1.0 / det
+    l1 = a1 * inv_det
+    l2 = a2 * inv_det
+    return max(1.0 - l1 - l2, 0.0) * w0, max(l1, 0.0) * w1, max(l2, 0.0) * w2
 
 
 @_njit_inline
@@ -275,20 +307,12 @@ def _sample_triangle(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, det, fron
     ``det * l``, so the division by ``det`` happens only for samples inside (most tested
     samples are not, and a branch waiting on a division is a slow branch to mispredict).
     """
-    dy = r - y0
-    dx = c - x0
-    a1 = dx * e2y - e2x * dy
-    a2 = e1x * dy - dx * e1y
-    a0 = det - a1 - a2
-    # Scaled by ``front`` (the sign of ``det``) the edge functions are ``|det| * l``: the
-    # test must see them so, or for a clockwise triangle the minimum picks the wrong one.
-    if min(a0 * front, min(a1 * front, a2 * front)) < -_BARY_EPS * det * front:
+    a1, a2, outside = _edge_functions(r, c, x0, y0, e1x, e1y, e2x, e2y, det, front)
+    if outside:
         return
-    inv_det = 1.0 / det
-    l1 = a1 * inv_det
-    l2 = a2 * inv_det
-    _write_fragment(r, c, max(1.0 - l1 - l2, 0.0) * w0, max(l1, 0.0) * w1, max(l2, 0.0) * w2,
-                    u0, v0, d0, u1, v1, d1, u2, v2, d2, out_u, out_v, out_d, best_w)
+    lw0, lw1, lw2 = _vertex_weights(a1, a2, det, w0, w1, w2)
+    _write_fragment(r, c, lw0, lw1, lw2, u0, v0, d0, u1, v1, d1, u2, v2, d2, out_u, out_v,
+                    out_d, best_w)
 
 
 @_njit_inline
@@ -584,24 +608,14 @@ def _sample_weights(r, c, x0, y0, w0, u0, v0, d0, e1x, e1y, e2x, e2y, front, w1,
     unusable vertex, sample outside, or a 1/z that is not a number)."""
     det = e1x * e2y - e2x * e1y
     usable = (det * front > 1e-12) & (min(w0, min(w1, w2)) > 0)
-    dy = r - y0
-    dx = c - x0
-    a1 = dx * e2y - e2x * dy
-    a2 = e1x * dy - dx * e1y
-    a0 = det - a1 - a2
-    outside = min(a0 * front, min(a1 * front, a2 * front)) < -_BARY_EPS * det * front
-    inv_det = 1.0 / det
-    l1 = a1 * inv_det
-    l2 = a2 * inv_det
-    lw0 = max(1.0 - l1 - l2, 0.0) * w0
-    lw1 = max(l1, 0.0) * w1
-    lw2 = max(l2, 0.0) * w2
+    a1, a2, outside = _edge_functions(r, c, x0, y0, e1x, e1y, e2x, e2y, det, front)
+    lw0, lw1, lw2 = _vertex_weights(a1, a2, det, w0, w1, w2)
     wfrag = lw0 + lw1 + lw2
-    inv = 1.0 / wfrag
+    u, v, d = _perspective_attributes(lw0, lw1, lw2, 1.0 / wfrag, u0, v0, d0, u1, v1, d1,
+                                      u2, v2, d2)
     # a NaN 1/z fails every z-test: the same as no fragment
     keep = usable & (outside ^ True) & (wfrag == wfrag)
-    return (wfrag if keep else -1.0, (lw0 * u0 + lw1 * u1 + lw2 * u2) * inv,
-            (lw0 * v0 + lw1 * v1 + lw2 * v2) * inv, (lw0 * d0 + lw1 * d1 + lw2 * d2) * inv)
+    return wfrag if keep else -1.0, u, v, d
 
 
 @_njit  # not inlined: rarely called, and kept out of the hot row loop's code

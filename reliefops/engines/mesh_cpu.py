@@ -499,6 +499,29 @@ def _split_along_ad_flat(da, db, dc, dd, ok_a, ok_b, ok_c, ok_d):
 
 
 @_njit_inline
+def _either(condition, p, q):
+    """Vertex ``p`` where ``condition``, else ``q`` (``(x, y, w, u, v, d)`` tuples), value by
+    value: selects, not a branch, so a loop over cells that calls it still vectorises."""
+    return (p[0] if condition else q[0], p[1] if condition else q[1],
+            p[2] if condition else q[2], p[3] if condition else q[3],
+            p[4] if condition else q[4], p[5] if condition else q[5])
+
+
+@_njit_inline
+def _cell_triangles(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, along_ad):
+    """The two triangles of cell ``j`` between vertex rows 0 and 1 (pixel ``x, y``, ``w``
+    and displacement per vertex; ``us`` the vertices' ``u``, ``v0``, ``v1`` the rows' ``v``),
+    each three ``(x, y, w, u, v, d)`` vertices: with A = (0, j), B = (0, j + 1),
+    C = (1, j), D = (1, j + 1), ABD and ADC when ``along_ad``, else ABC and DCB."""
+    a = (px0[j], py0[j], pw0[j], us[j], v0, pd0[j])
+    b = (px0[j + 1], py0[j + 1], pw0[j + 1], us[j + 1], v0, pd0[j + 1])
+    c = (px1[j], py1[j], pw1[j], us[j], v1, pd1[j])
+    d = (px1[j + 1], py1[j + 1], pw1[j + 1], us[j + 1], v1, pd1[j + 1])
+    return ((a, b, _either(along_ad, d, c)),
+            (_either(along_ad, a, d), _either(along_ad, d, c), _either(along_ad, c, b)))
+
+
+@_njit_inline
 def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, c0, c1, front,
                  along_ad, out_u, out_v, out_d, best_w):
     """The two triangles of cell ``j`` between vertex rows 0 and 1 (A = (0, j),
@@ -510,25 +533,14 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
     scanlines."""
     if (r1 - r0 + 1) * (c1 - c0 + 1) > 16:
         return True
-    xa, ya, wa, da = px0[j], py0[j], pw0[j], pd0[j]
-    xb, yb, wb, db = px0[j + 1], py0[j + 1], pw0[j + 1], pd0[j + 1]
-    xc, yc, wc, dc = px1[j], py1[j], pw1[j], pd1[j]
-    xd, yd, wd, dd = px1[j + 1], py1[j + 1], pw1[j + 1], pd1[j + 1]
-    ua, ub = us[j], us[j + 1]
     # The two triangles' vertices are selected first and sampled by one loop: a loop per
     # split doubled the inlined body of the hot row loop and cost about a fifth of the
-    # kernel's time.  First triangle: A, B, then D (split along A-D) or C; second: A, D, C
-    # or D, C, B.
-    if along_ad:
-        x2, y2, w2, u2, s2, d2 = xd, yd, wd, ub, v1, dd
-        qx0, qy0, qw0, qu0, qs0, qd0 = xa, ya, wa, ua, v0, da
-        qx1, qy1, qw1, qu1, qs1, qd1 = xd, yd, wd, ub, v1, dd
-        qx2, qy2, qw2, qu2, qs2, qd2 = xc, yc, wc, ua, v1, dc
-    else:
-        x2, y2, w2, u2, s2, d2 = xc, yc, wc, ua, v1, dc
-        qx0, qy0, qw0, qu0, qs0, qd0 = xd, yd, wd, ub, v1, dd
-        qx1, qy1, qw1, qu1, qs1, qd1 = xc, yc, wc, ua, v1, dc
-        qx2, qy2, qw2, qu2, qs2, qd2 = xb, yb, wb, ub, v0, db
+    # kernel's time.
+    first, second = _cell_triangles(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1,
+                                    along_ad)
+    (xa, ya, wa, ua, sa, da), (xb, yb, wb, ub, sb, db), (x2, y2, w2, u2, s2, d2) = first
+    ((qx0, qy0, qw0, qu0, qs0, qd0), (qx1, qy1, qw1, qu1, qs1, qd1),
+     (qx2, qy2, qw2, qu2, qs2, qd2)) = second
     e1x, e1y = xb - xa, yb - ya
     e2x, e2y = x2 - xa, y2 - ya
     det0 = e1x * e2y - e2x * e1y
@@ -541,8 +553,8 @@ def _raster_cell(px0, py0, pw0, pd0, px1, py1, pw1, pd1, us, j, v0, v1, r0, r1, 
     for r in range(r0, r1 + 1):
         for c in range(c0, c1 + 1):
             if ok0:
-                _sample_triangle(r, c, xa, ya, wa, ua, v0, da, e1x, e1y, e2x, e2y, det0, front,
-                                 wb, ub, v0, db, w2, u2, s2, d2, out_u, out_v, out_d, best_w)
+                _sample_triangle(r, c, xa, ya, wa, ua, sa, da, e1x, e1y, e2x, e2y, det0, front,
+                                 wb, ub, sb, db, w2, u2, s2, d2, out_u, out_v, out_d, best_w)
             if ok1:
                 _sample_triangle(r, c, qx0, qy0, qw0, qu0, qs0, qd0, f1x, f1y, f2x, f2y, det1,
                                  front, qw1, qu1, qs1, qd1, qw2, qu2, qs2, qd2, out_u, out_v,
@@ -561,43 +573,19 @@ def _single_sample(j, x0, y0, w0, d0, x1, y1, w1, d1, us, v0, v1, r, c, along_ad
     its z-test after the first's), so that the loop over a row's cells vectorises.  At 1-2x
     magnification nearly every cell holds one sample or none, and the two branches per
     cell of the sampled path (which triangle holds it) went either way half the time."""
-    xa, ya, wa, da = x0[j], y0[j], w0[j], d0[j]
-    xb, yb, wb, db = x0[j + 1], y0[j + 1], w0[j + 1], d0[j + 1]
-    xc, yc, wc, dc = x1[j], y1[j], w1[j], d1[j]
-    xd, yd, wd, dd = x1[j + 1], y1[j + 1], w1[j + 1], d1[j + 1]
-    ua, ub = us[j], us[j + 1]
-    # the vertices of _raster_cell's two triangles, selected per cell
-    x2 = xd if along_ad else xc
-    y2 = yd if along_ad else yc
-    w2 = wd if along_ad else wc
-    u2 = ub if along_ad else ua
-    d2 = dd if along_ad else dc
-    qx0 = xa if along_ad else xd
-    qy0 = ya if along_ad else yd
-    qw0 = wa if along_ad else wd
-    qu0 = ua if along_ad else ub
-    qs0 = v0 if along_ad else v1
-    qd0 = da if along_ad else dd
-    qx1 = xd if along_ad else xc
-    qy1 = yd if along_ad else yc
-    qw1 = wd if along_ad else wc
-    qu1 = ub if along_ad else ua
-    qd1 = dd if along_ad else dc
-    qx2 = xc if along_ad else xb
-    qy2 = yc if along_ad else yb
-    qw2 = wc if along_ad else wb
-    qu2 = ua if along_ad else ub
-    qs2 = v1 if along_ad else v0
-    qd2 = dc if along_ad else db
+    first, second = _cell_triangles(x0, y0, w0, d0, x1, y1, w1, d1, us, j, v0, v1, along_ad)
+    (xa, ya, wa, ua, sa, da), (xb, yb, wb, ub, sb, db), (x2, y2, w2, u2, s2, d2) = first
+    ((qx0, qy0, qw0, qu0, qs0, qd0), (qx1, qy1, qw1, qu1, qs1, qd1),
+     (qx2, qy2, qw2, qu2, qs2, qd2)) = second
     w_first, u_first, v_first, d_first = _sample_weights(
-        r, c, xa, ya, wa, ua, v0, da, xb - xa, yb - ya, x2 - xa, y2 - ya, front, wb, ub, v0, db,
-        w2, u2, v1, d2)
+        r, c, xa, ya, wa, ua, sa, da, xb - xa, yb - ya, x2 - xa, y2 - ya, front, wb, ub, sb, db,
+        w2, u2, s2, d2)
     w_second, u_second, v_second, d_second = _sample_weights(
         r, c, qx0, qy0, qw0, qu0, qs0, qd0, qx1 - qx0, qy1 - qy0, qx2 - qx0, qy2 - qy0, front,
-        qw1, qu1, v1, qd1, qw2, qu2, qs2, qd2)
-    second = w_second > w_first
-    return (w_second if second else w_first, u_second if second else u_first,
-            v_second if second else v_first, d_second if second else d_first)
+        qw1, qu1, qs1, qd1, qw2, qu2, qs2, qd2)
+    take_second = w_second > w_first
+    return (w_second if take_second else w_first, u_second if take_second else u_first,
+            v_second if take_second else v_first, d_second if take_second else d_first)
 
 
 @_njit_inline

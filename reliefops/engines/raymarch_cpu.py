@@ -51,6 +51,7 @@ import math
 import numpy as np
 
 from reliefops.engines._numba import index, njit, njit_inline
+from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases
 from reliefops.engines.mesh_cpu import _fetch_texel
 
@@ -116,27 +117,28 @@ _MARGIN = 1e-7
 _INV_SIZE = np.array([2.0 ** -level for level in range(64)])
 
 
+def pyramid_levels(height: int, width: int):
+    """The min/max pyramid's layout for a ``height x width`` field (both ``>= 2``):
+    ``(nx, ny, offset)`` int64 arrays, level ``L``'s block ``(j, i)`` at ``offset[L] + j
+    nx[L] + i``, level 0 the ``(H - 1) x (W - 1)`` cells between texel centres, each level
+    half the one below (rounded up) down to a single block; and the blocks' total."""
+    sizes = [(width - 1, height - 1)]
+    while sizes[-1] != (1, 1):
+        nx, ny = sizes[-1]
+        sizes.append(((nx + 1) // 2, (ny + 1) // 2))
+    level_nx = np.array([nx for nx, _ in sizes], dtype=np.int64)
+    level_ny = np.array([ny for _, ny in sizes], dtype=np.int64)
+    counts = level_nx * level_ny
+    offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    return level_nx, level_ny, offset, int(counts.sum())
+
+
 @njit
-def _pyramid(disp):
-    """Min/max pyramid of ``disp`` ``(B, H, W)`` (``H, W >= 2``): ``(low, high, nx, ny,
-    offset)``, level ``L``'s block ``(j, i)`` at ``offset[L] + j nx[L] + i`` of each view's
-    row of ``low``/``high``; level 0 the ``(H - 1) x (W - 1)`` cells between texel centres."""
+def _fill_pyramid(disp, level_nx, level_ny, offset, low, high):
+    """Min/max pyramid of ``disp`` ``(B, H, W)`` (``H, W >= 2``) into ``low``/``high``
+    ``(B, total)`` in :func:`pyramid_levels`' layout."""
     batch, height, width = disp.shape
-    levels = 1
-    nx, ny = width - 1, height - 1
-    while nx > 1 or ny > 1:
-        nx, ny = (nx + 1) // 2, (ny + 1) // 2
-        levels += 1
-    level_nx = np.empty(levels, dtype=np.int64)
-    level_ny = np.empty(levels, dtype=np.int64)
-    offset = np.empty(levels, dtype=np.int64)
-    nx, ny, total = width - 1, height - 1, 0
-    for level in range(levels):
-        level_nx[level], level_ny[level], offset[level] = nx, ny, total
-        total += nx * ny
-        nx, ny = (nx + 1) // 2, (ny + 1) // 2
-    low = np.empty((batch, total), dtype=np.float64)
-    high = np.empty((batch, total), dtype=np.float64)
+    levels = level_nx.shape[0]
     for b in range(batch):
         nx = width - 1
         for j in range(height - 1):
@@ -149,13 +151,27 @@ def _pyramid(disp):
             nx, ny, at = level_nx[level], level_ny[level], offset[level]
             fine_nx, fine_ny, fine_at = level_nx[level - 1], level_ny[level - 1], offset[level - 1]
             for j in range(ny):
+                # the block's 2x2 finer blocks, the last row or column taken twice where the
+                # finer level has an odd count (a min and a max over the same values)
+                row0 = fine_at + 2 * j * fine_nx
+                row1 = fine_at + min(2 * j + 1, fine_ny - 1) * fine_nx
                 for i in range(nx):
-                    lo, hi = np.inf, -np.inf
-                    for jj in range(2 * j, min(2 * j + 2, fine_ny)):
-                        for ii in range(2 * i, min(2 * i + 2, fine_nx)):
-                            lo = min(lo, low[b, fine_at + jj * fine_nx + ii])
-                            hi = max(hi, high[b, fine_at + jj * fine_nx + ii])
-                    low[b, at + j * nx + i], high[b, at + j * nx + i] = lo, hi
+                    i0, i1 = 2 * i, min(2 * i + 1, fine_nx - 1)
+                    low[b, at + j * nx + i] = min(min(low[b, row0 + i0], low[b, row0 + i1]),
+                                                  min(low[b, row1 + i0], low[b, row1 + i1]))
+                    high[b, at + j * nx + i] = max(max(high[b, row0 + i0],
+                                                       high[b, row0 + i1]),
+                                                   max(high[b, row1 + i0],
+                                                       high[b, row1 + i1]))
+
+
+def _pyramid(disp: np.ndarray):
+    """The min/max pyramid of ``disp`` ``(B, H, W)`` float64 in new arrays: ``(low, high,
+    nx, ny, offset)`` (:func:`pyramid_levels`, :func:`_fill_pyramid`)."""
+    level_nx, level_ny, offset, total = pyramid_levels(disp.shape[1], disp.shape[2])
+    low = np.empty((disp.shape[0], total))
+    high = np.empty((disp.shape[0], total))
+    _fill_pyramid(disp, level_nx, level_ny, offset, low, high)
     return low, high, level_nx, level_ny, offset
 
 
@@ -496,7 +512,7 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
     blocks, and a block's box holds all its heights), so a ray on the viewer's side at its
     first sample stays there until ``t_start``: the walk starts there.
 
-    ``inv`` ``(N, 4)`` and ``first`` ``(N,)`` are scratch (their rows of the band only are
+    ``inv`` ``(3, N)`` and ``first`` ``(N,)`` are scratch (their rows of the band only are
     written, so bands of rows can run on threads of their own).
     """
     batch = delta.shape[0]
@@ -514,7 +530,7 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
         for axis in range(3):
             for n in range(ray_begin, ray_end):
                 da = np.float64(delta[b, axis, n])
-                inv[n, axis] = 1.0 / da if da != 0.0 else 1e300
+                inv[axis, n] = 1.0 / da if da != 0.0 else 1e300
         for n in range(ray_begin, ray_end):
             first[n] = t_exit[b, n] if live[b, n] else np.inf
         ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
@@ -555,7 +571,7 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
                 for r in range(r0, r1 + 1):
                     # the slab clip of each ray, without a branch (the loop vectorises)
                     for n in range(r * view_w + c0, r * view_w + c1 + 1):
-                        iu, iv, id_ = inv[n, 0], inv[n, 1], inv[n, 2]
+                        iu, iv, id_ = inv[0, n], inv[1, n], inv[2, n]
                         tu0, tu1 = a_u * iu, b_u * iu
                         tv0, tv1 = a_v * iv, b_v * iv
                         td0, td1 = a_d * id_, b_d * id_
@@ -827,20 +843,56 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     if valid is None:
         valid = np.zeros((0, disp.shape[1], disp.shape[2]), dtype=np.bool_)
     # one texture for the whole batch or one per view: its pyramid is built once per texture
-    disp = np.ascontiguousarray(disp, dtype=np.float64)
     if disp.shape[0] not in (1, batch) or (has_mask and valid.shape[0] != disp.shape[0]):
         raise ValueError(f"raymarch_cpu.march: `disp` and `valid` must have batch 1 or "
                          f"{batch} (the rays'), one for both, but got {disp.shape[0]} and "
                          f"{valid.shape[0] if has_mask else 'no mask'}; pass the "
                          "texture's own batch")
+    key = (*disp.shape, batch, n_rays)
+    scratch = _SCRATCH.take(key)
+    try:
+        return _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live,
+                      fractions, sign, refinements, threads, skipping, color, fetch, coords,
+                      depth, disp_seen, mask, out_color, ray_matrix, view_width)
+    finally:
+        _SCRATCH.give(key, scratch)
+
+
+class _MarchScratch:
+    """One call's scratch, kept between calls (:class:`ScratchPool`: fresh pages would be
+    paid in first-touch page faults inside the kernels): the height field in float64, its
+    min/max pyramid, the block entries and their per-ray scratch."""
+
+    def __init__(self, key: tuple[int, int, int, int, int]):
+        fields, height, width, batch, n_rays = key
+        self.disp = np.empty((fields, height, width))
+        if height >= 2 and width >= 2:
+            *self.levels, total = pyramid_levels(height, width)
+        else:  # no pyramid (see _march)
+            self.levels, total = [np.zeros(1, dtype=np.int64)] * 3, 1
+        self.low, self.high = np.empty((fields, total)), np.empty((fields, total))
+        self.t_start = np.empty((batch, n_rays))
+        self.inv, self.first = np.empty((3, n_rays)), np.empty(n_rays)
+
+
+# two sets: a call and one beside it (a batch's views are one call)
+_SCRATCH = ScratchPool(_MarchScratch, keep=2)
+
+
+def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
+           refinements, threads, skipping, color, fetch, coords, depth, disp_seen, mask,
+           out_color, ray_matrix, view_width):
+    """:func:`march` with its outputs made and its scratch taken."""
+    batch, _, n_rays = delta.shape
+    if not (disp.dtype == np.float64 and disp.flags.c_contiguous):
+        np.copyto(scratch.disp, disp)  # float64 arithmetic whatever the texture's dtype
+        disp = scratch.disp
     # The pyramid needs a cell between texel centres both ways; a one-texel-wide relief
     # is marched sample by sample.
     skipping = bool(skipping) and disp.shape[1] >= 2 and disp.shape[2] >= 2 and batch > 0
     if skipping:
-        pyramid = _pyramid(disp)
-    else:
-        empty = np.zeros((disp.shape[0], 1))
-        pyramid = (empty, empty, *(np.zeros(1, dtype=np.int64) for _ in range(3)))
+        _fill_pyramid(disp, *scratch.levels, scratch.low, scratch.high)
+    pyramid = (scratch.low, scratch.high, *scratch.levels)
     # The rays stay in their dtype (the kernel reads each value into float64 once).
     float_type = np.float64 if delta.dtype == np.float64 else np.float32
     args = (disp, np.ascontiguousarray(valid),
@@ -859,16 +911,16 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
                          f"pixels, so `view_width` must divide their count {n_rays}, but "
                          f"got view_width={view_width}; pass the view's width")
     if skipping and ray_matrix is not None and pyramid[2].shape[0] > _ENTRY_LEVEL:
-        t_start = np.empty((batch, n_rays))
+        t_start = scratch.t_start
         view_h = n_rays // int(view_width)
         rows = np.linspace(0, view_h, threads + 1).astype(np.int64)
-        scratch = np.empty((n_rays, 4)), np.empty(n_rays)
         inverse = np.linalg.inv(np.asarray(ray_matrix, dtype=np.float64))
 
         def band(k: int) -> None:
             _block_entries(*pyramid[:5], _ENTRY_LEVEL, args[3], args[4], args[6], args[7],
                            inverse, disp.shape[2], disp.shape[1], int(view_width),
-                           int(rows[k]), int(rows[k + 1]), *scratch, t_start)
+                           int(rows[k]), int(rows[k + 1]), scratch.inv, scratch.first,
+                           t_start)
 
         entries = [(band, threads)]
     args = (*args, t_start)

@@ -291,7 +291,7 @@ def _entries(disp, eye, delta, t_exit, live, matrix, size, view, bands=1):
     low, high, level_nx, level_ny, offset = raymarch_cpu._pyramid(disp)
     n_rays = delta.shape[2]
     t_start = np.full(delta.shape[0:1] + delta.shape[2:], np.nan)
-    scratch = np.empty((n_rays, 4)), np.empty(n_rays)
+    scratch = np.empty((3, n_rays)), np.empty(n_rays)
     rows = np.linspace(0, view[0], bands + 1).astype(np.int64)
     for k in range(bands):
         raymarch_cpu._block_entries(low, high, level_nx, level_ny, offset,

@@ -412,14 +412,11 @@ def _bisect(disp, b, ex, ey, ez, dx, dy, dz, sign, low_t, high_t, refinements):
 
 
 @njit_inline
-def _roots_in_piece(disp, b, px, py, ez, dx, dy, dz, inv_dx, inv_dy, sign, start, end):
-    """The roots of the gap in ``[start, end]``, a stretch of the ray inside one cell (the
-    cell it is in just after ``start``): ``(count, t_root, |slope|)``, the last two of the
-    last root counted.  ``count`` is 2 for a double root (a tangent: no sign change, but
-    not a crossing the caller can place alone)."""
-    height, width = disp.shape[1], disp.shape[2]
-    rx, _ = _region_along(px, dx, inv_dx, start, width)
-    ry, _ = _region_along(py, dy, inv_dy, start, height)
+def _roots_in_piece(disp, b, px, py, ez, dx, dy, dz, rx, ry, sign, start, end):
+    """The roots of the gap in ``[start, end]``, a stretch of the ray inside one cell
+    (interpolation region ``(rx, ry)``, the one it is in just after ``start``): ``(count,
+    t_root, |slope|)``, the last two of the last root counted.  ``count`` is 2 for a double
+    root (a tangent: no sign change, but not a crossing the caller can place alone)."""
     h0, h1, h2 = _height_along(disp, b, px, py, dx, dy, rx, ry, start)
     # gap = ga s^2 + gb s + gc, s = t - start
     gc = sign * (ez + start * dz - h0)
@@ -470,13 +467,13 @@ def _crossing_root(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low_t,
     total, t_root, slope = 0, low_t, 0.0
     start = low_t
     for _ in range(4):  # a sample step crosses a cell boundary or two; more: bisect
-        _, leave_x = _region_along(px, dx, inv_dx, start, width)
-        _, leave_y = _region_along(py, dy, inv_dy, start, height)
+        rx, leave_x = _region_along(px, dx, inv_dx, start, width)
+        ry, leave_y = _region_along(py, dy, inv_dy, start, height)
         end = min(leave_x, leave_y, high_t)
         if not end > start:
             break
-        count, t_piece, slope_piece = _roots_in_piece(disp, b, px, py, ez, dx, dy, dz,
-                                                      inv_dx, inv_dy, sign, start, end)
+        count, t_piece, slope_piece = _roots_in_piece(disp, b, px, py, ez, dx, dy, dz, rx,
+                                                      ry, sign, start, end)
         if count:
             total += count
             t_root, slope = t_piece, slope_piece
@@ -588,6 +585,140 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
             t_start[b, n] = first[n] - (1e-9 * abs(first[n]) + 1e-12)
 
 
+# --- the first cells after the block entries, many rays at once ----------------------------
+#
+# Counted on the benchmark view, 42 % of the rays that enter a block's box come near the
+# surface in the cell they enter it in, 87 % within two cells, 95 % within three; the walk
+# found that cell ray by ray, each step a chain of dependent, mispredicted branches.  For a
+# chunk of rays at once, the cells after the entry are instead tested in loops without a
+# branch, which the compiler vectorises (the loads of the cells' corner texels go in a loop
+# of their own: a gather stays scalar on this compiler's targets): the same proof as the
+# walk's at its finest level (:func:`_cell_first_near`, the exact quadratic of the cell),
+# written with selects.  A ray that comes near in one of those cells needs no walk before
+# its first sample; one that does not starts its walk where they end.
+
+_ENTRY_CHUNK = 128  # rays whose first cells are tested together (their state stays in L1)
+_ENTRY_CELLS = 3  # cells tested after each entry (measured: 2 and 4 gained less)
+
+
+@njit_inline
+def _region_select(p, dp, inv_dp, t, n):
+    """:func:`_region_along` without a branch (``r`` as a float): the same region and
+    ``t`` of leaving it."""
+    r = min(max(math.floor(p + t * dp), -1.0), n - 1.0)
+    forward, backward = dp > 0.0, dp < 0.0
+    # rounded onto the boundary it is crossing: the next region
+    leave = ((r + 1.0 if forward else r) - p) * inv_dp
+    at_end = (r == n - 1.0) if forward else (r == -1.0)
+    moved = (forward | backward) & (not at_end) & (leave <= t)
+    r = r + (1.0 if forward else -1.0) if moved else r
+    leave = ((r + 1.0 if forward else r) - p) * inv_dp if moved else leave
+    at_end = (r == n - 1.0) if forward else (r == -1.0)
+    return r, np.inf if (at_end or not (forward | backward)) else leave
+
+
+@njit_inline
+def _corners_select(r, p, dp, t, n):
+    """:func:`_corners_along` without a branch (texels as floats)."""
+    inside = (r >= 0.0) & (r < n - 1.0)
+    first = min(max(r, 0.0), n - 1.0)
+    return (first, min(r + 1.0, n - 1.0) if inside else first,
+            (p + t * dp - r) if inside else 0.0, dp if inside else 0.0)
+
+
+@njit_inline
+def _entry_cells(disp, bt, px, py, ez, sign, delta, t_enter, t_exit, live, t_start, b,
+                 f_first, f_last, begin, end, cells, rays, state, corners, weights, texels,
+                 nears, proven_t, proven_near):
+    """For rays ``begin .. end - 1`` of view ``b`` (at most ``_ENTRY_CHUNK``), the first
+    ``cells`` cells after each live ray's block entry ``t = max(t_first, t_start)``:
+    ``proven_t[n - begin]``, ``proven_near[n - begin]`` as :func:`_cell_first_near` gives
+    them cell after cell (``sigma = sign``: the proof holds for a ray whose first sample is
+    on the viewer's side): ``True`` and the first ``t`` where the gap comes within
+    ``_MARGIN`` of zero in one of them, or ``False`` and where the last one ends (the gap
+    above ``_MARGIN`` up to it).  A ray without an entry gets ``(t, False)``.
+
+    Scratch: ``rays`` ``(_ENTRY_CHUNK,)`` int64, ``state`` ``(7, _ENTRY_CHUNK)``,
+    ``corners`` ``(4, _ENTRY_CHUNK)`` uint64, ``weights`` and ``texels`` ``(4,
+    _ENTRY_CHUNK)``, ``nears`` ``(_ENTRY_CHUNK,)`` bool."""
+    height, width = float(disp.shape[1]), float(disp.shape[2])
+    plane = disp[bt]
+    dxs, dys, dzs, ts, t_lasts, leaves, found_t = (state[0], state[1], state[2], state[3],
+                                                   state[4], state[5], state[6])
+    # the rays with an entry, packed (without a branch: each written, kept if it has one)
+    count = 0
+    for n in range(begin, end):
+        t0, t1 = np.float64(t_enter[b, n]), np.float64(t_exit[b, n])
+        span = t1 - t0
+        t_first = t0 + span * f_first
+        t = max(t_first, t_start[b, n])
+        proven_t[n - begin] = t
+        proven_near[n - begin] = False
+        rays[count] = n
+        dxs[count] = np.float64(delta[b, 0, n])
+        dys[count] = np.float64(delta[b, 1, n])
+        dzs[count] = np.float64(delta[b, 2, n])
+        ts[count] = t
+        t_lasts[count] = t0 + span * f_last
+        count += 1 if (live[b, n] and t > t_first and t < np.inf) else 0
+    for _ in range(cells):
+        if count == 0:
+            break
+        # the cell each ray is in, its corner texels and the bilinear weights along the ray
+        for k in range(count):
+            dx, dy, t = dxs[k], dys[k], ts[k]
+            rx, leave_x = _region_select(px, dx, 1.0 / dx, t, width)
+            ry, leave_y = _region_select(py, dy, 1.0 / dy, t, height)
+            leaves[k] = min(leave_x, leave_y, t_lasts[k])
+            xa, xb, ax, bx = _corners_select(rx, px, dx, t, width)
+            ya, yb, ay, by = _corners_select(ry, py, dy, t, height)
+            corners[0, k], corners[1, k] = index(xa), index(xb)
+            corners[2, k], corners[3, k] = index(ya), index(yb)
+            weights[0, k], weights[1, k], weights[2, k], weights[3, k] = ax, bx, ay, by
+        for k in range(count):
+            ua, ub, va, vb = corners[0, k], corners[1, k], corners[2, k], corners[3, k]
+            texels[0, k], texels[1, k] = plane[va, ua], plane[va, ub]
+            texels[2, k], texels[3, k] = plane[vb, ua], plane[vb, ub]
+        # _height_along's quadratic and _cell_first_near's root, with selects
+        for k in range(count):
+            t, leave = ts[k], leaves[k]
+            ax, bx, ay, by = weights[0, k], weights[1, k], weights[2, k], weights[3, k]
+            c00, c10, c01, c11 = texels[0, k], texels[1, k], texels[2, k], texels[3, k]
+            p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
+            h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
+            h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
+            h2 = r_ * bx * by
+            dz = dzs[k]
+            qc = sign * (ez + t * dz - h0) - _MARGIN
+            qb = sign * (dz - h1)
+            qa = -sign * h2
+            linear = -qc / qb
+            disc = qb * qb - 4.0 * qa * qc
+            half = -0.5 * (qb + math.copysign(math.sqrt(max(disc, 0.0)), qb))
+            first, second = half / qa, qc / half
+            quadratic = min(first if first > 0.0 else np.inf,
+                            second if second > 0.0 else np.inf)
+            quadratic = quadratic if (disc >= 0.0 and half != 0.0) else np.inf
+            root = (linear if qb < 0.0 else np.inf) if qa == 0.0 else quadratic
+            at_once = (not leave > t) | (qc <= 0.0)
+            near = at_once | (root * (1.0 + 1e-10) <= leave - t)
+            nears[k] = near
+            found_t[k] = t if at_once else max(t, t + root * (1.0 - 1e-10))
+            ts[k] = leave
+        # the rays that came near are done; the others go on from the cell's end
+        kept = 0
+        for k in range(count):
+            n = rays[k]
+            near = nears[k]
+            proven_t[n - begin] = found_t[k] if near else ts[k]
+            proven_near[n - begin] = near
+            rays[kept] = n
+            dxs[kept], dys[kept], dzs[kept] = dxs[k], dys[k], dzs[k]
+            ts[kept], t_lasts[kept] = ts[k], t_lasts[k]
+            kept += 0 if near else 1
+        count = kept
+
+
 @njit
 def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
                 refinements, low, high, level_nx, level_ny, offset, skipping, t_start,
@@ -604,6 +735,14 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
     top = level_nx.shape[0] - 1
     height, width = disp.shape[1], disp.shape[2]
     fetch = color.shape[0] > 0
+    # the block entries' first cells, a chunk of rays at a time (_entry_cells), and scratch
+    entries = skipping and t_start.shape[0] > 0
+    rays = np.empty(_ENTRY_CHUNK, dtype=np.int64)
+    state = np.empty((7, _ENTRY_CHUNK))
+    corners = np.empty((4, _ENTRY_CHUNK), dtype=np.uint64)
+    weights, texels = np.empty((4, _ENTRY_CHUNK)), np.empty((4, _ENTRY_CHUNK))
+    nears = np.empty(_ENTRY_CHUNK, dtype=np.bool_)
+    proven_t, proven_near = np.empty(_ENTRY_CHUNK), np.empty(_ENTRY_CHUNK, dtype=np.bool_)
     for b in range(batch):
         # the view's texture: its displacement, mask and pyramid (one for every view where
         # the batch shares one texture)
@@ -613,7 +752,15 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
         top_high = high[bt, offset[top]] if skipping else 0.0
         ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
         px, py = ex - 0.5, ey - 0.5  # grid_sample's pixel coordinates of texel (0, 0)
+        begin = first_ray
         for n in range(first_ray, last_ray):
+            if entries and (n - first_ray) % _ENTRY_CHUNK == 0:
+                # the next chunk of rays: their first cells after the block entries
+                begin = n
+                _entry_cells(disp, bt, px, py, ez, sign, delta, t_enter, t_exit, live,
+                             t_start, b, fractions[0], fractions[steps], begin,
+                             min(begin + _ENTRY_CHUNK, last_ray), _ENTRY_CELLS, rays, state,
+                             corners, weights, texels, nears, proven_t, proven_near)
             if not live[b, n]:
                 continue
             dx = np.float64(delta[b, 0, n])
@@ -647,11 +794,20 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                     sigma = sign if gap_prev > 0.0 else -sign
                     t_from = max(t_prev, t_clear) if gap_prev > 0.0 else t_prev
                     t_clear = -np.inf  # (the first walk only)
-                    if t_from > t_prev:  # inside a block's box: its cells, not coarser
-                        level = min(level, _ENTRY_LEVEL - 1)
-                    t_safe, level = _proven_until(disp, low, high, level_nx, level_ny,
-                                                  offset, bt, px, py, ez, dx, dy, dz, inv_dx,
-                                                  inv_dy, sigma, t_from, t_last, level)
+                    walk = True
+                    if t_from > t_prev:
+                        # inside a block's box, its first cells tested (_entry_cells):
+                        # near the surface in one of them, or the walk goes on after
+                        # them, at the cells' level
+                        level = 0
+                        if proven_near[n - begin]:
+                            t_safe, walk = proven_t[n - begin], False
+                        else:
+                            t_from = proven_t[n - begin]
+                    if walk:
+                        t_safe, level = _proven_until(
+                            disp, low, high, level_nx, level_ny, offset, bt, px, py, ez,
+                            dx, dy, dz, inv_dx, inv_dy, sigma, t_from, t_last, level)
                     if t_safe > t_prev:
                         skip_to = _last_sample_by(t0, span, fractions, k, t_safe)
                         if skip_to > k:

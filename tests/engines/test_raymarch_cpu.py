@@ -382,3 +382,88 @@ def test_block_entries_refuse_a_width_that_is_not_the_views(view_width):
     with pytest.raises(ValueError, match="raymarch_cpu.march: with `ray_matrix`.*"
                                          f"but got view_width={view_width}"):
         raymarch_cpu.march(*args, ray_matrix=matrix, view_width=view_width)
+
+
+def _first_cells(disp, eye, delta, t_enter, t_exit, live, t_start, fractions, sign, cells):
+    """:func:`raymarch_cpu._entry_cells` over every ray, chunk by chunk as the march runs it:
+    ``(t, near)`` per ray."""
+    chunk = raymarch_cpu._ENTRY_CHUNK
+    n_rays = delta.shape[2]
+    proven_t, proven_near = np.empty(n_rays), np.zeros(n_rays, dtype=bool)
+    scratch = (np.empty(chunk, dtype=np.int64), np.empty((7, chunk)),
+               np.empty((4, chunk), dtype=np.uint64), np.empty((4, chunk)),
+               np.empty((4, chunk)), np.empty(chunk, dtype=bool))
+    for begin in range(0, n_rays, chunk):
+        end = min(begin + chunk, n_rays)
+        out_t, out_near = np.empty(chunk), np.empty(chunk, dtype=bool)
+        raymarch_cpu._entry_cells(disp, 0, eye[0, 0] - 0.5, eye[0, 1] - 0.5, eye[0, 2], sign,
+                                  delta, t_enter, t_exit, live, t_start, 0, fractions[0],
+                                  fractions[-1], begin, end, cells, *scratch, out_t,
+                                  out_near)
+        proven_t[begin:end], proven_near[begin:end] = out_t[:end - begin], out_near[:end - begin]
+    return proven_t, proven_near
+
+
+@_SETTINGS
+@given(st.integers(0, 2**31 - 1), st.sampled_from([1.0, -1.0]),
+       st.sampled_from([(9, 13), (24, 17), (40, 40)]), st.integers(1, 4))
+def test_the_first_cells_after_an_entry_are_the_walks_cell_proofs(seed, sign, size, cells):
+    """The cells after each ray's block entry, tested many rays at once without a branch,
+    give what :func:`raymarch_cpu._cell_first_near` gives cell after cell, bit for bit, and
+    the stretch they prove is clear (the gap sampled densely) where the ray's first sample
+    is on the viewer's side."""
+    _check_first_cells(seed, sign, size, cells)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_the_first_cells_come_near_for_some_rays_and_not_for_others(sign):
+    """On views that see the relief, some rays come near the surface in the first cell
+    after their entry and some do not (both paths of the march are taken)."""
+    counts = [_check_first_cells(seed, sign, (40, 40), 1) for seed in range(24)]
+    entered = sum(c[0] for c in counts)
+    near = sum(c[1] for c in counts)
+    assert entered > 100 and 5 <= near <= entered - 5, (entered, near)
+
+
+def _check_first_cells(seed, sign, size, cells):
+    """The checks of the test above; returns (rays entered, rays near)."""
+    rng = np.random.default_rng(seed)
+    view = (int(rng.integers(6, 30)), int(rng.integers(6, 30)))
+    disp, eye, delta, t_enter, t_exit, live, matrix = _pixel_scene(rng, size, view, sign)
+    low, high, level_nx, level_ny, offset = raymarch_cpu._pyramid(disp)
+    if level_nx.shape[0] <= raymarch_cpu._ENTRY_LEVEL:
+        return 0, 0
+    t_start = _entries(disp, eye, delta, t_exit, live, matrix, size, view)
+    fractions = np.linspace(0.0, 1.0, 2 * max(size) + 1)
+    proven_t, proven_near = _first_cells(disp, eye, delta, t_enter, t_exit, live, t_start,
+                                         fractions, sign, cells)
+    px, py, ez = eye[0, 0] - 0.5, eye[0, 1] - 0.5, eye[0, 2]
+    entered = 0
+    for n in range(delta.shape[2]):
+        t_first = t_enter[0, n] + (t_exit[0, n] - t_enter[0, n]) * fractions[0]
+        t_last = t_enter[0, n] + (t_exit[0, n] - t_enter[0, n]) * fractions[-1]
+        t = max(t_first, t_start[0, n])
+        if not (live[0, n] and t > t_first and t < np.inf):
+            assert (proven_t[n], proven_near[n]) == (t, False)
+            continue
+        entered += 1
+        dx, dy, dz = delta[0, :, n]
+        # the walk's cell proofs, one cell after another
+        near, t_cell = False, t
+        for _ in range(cells):
+            near, t_next = raymarch_cpu._cell_first_near(disp, 0, px, py, ez, dx, dy, dz,
+                                                         1.0 / dx, 1.0 / dy, sign, t_cell,
+                                                         t_last)
+            t_cell = max(t_cell, t_next) if near else t_next
+            if near:
+                break
+        assert (proven_t[n], proven_near[n]) == (t_cell, near), n
+        gap_first = sign * (eye[0, 2] + t_first * dz
+                            - _bilinear(disp[0], eye[0, 0] + t_first * dx,
+                                        eye[0, 1] + t_first * dy))
+        if gap_first > 0 and proven_t[n] > t_enter[0, n]:
+            ts = np.linspace(t_enter[0, n], min(proven_t[n], t_exit[0, n]), 300)
+            point = eye[0][:, None] + delta[0][:, n, None] * ts
+            gap = sign * (point[2] - _bilinear(disp[0], point[0], point[1]))
+            assert np.all(gap > 0), (n, gap.min())
+    return entered, int(proven_near.sum())

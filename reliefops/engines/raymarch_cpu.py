@@ -719,6 +719,140 @@ def _entry_cells(disp, bt, px, py, ez, sign, delta, t_enter, t_exit, live, t_sta
         count = kept
 
 
+# --- the crossings' roots, many rays at once ------------------------------------------------
+#
+# Where the march finds its crossing (a sample pair), :func:`_crossing_root` solves the gap's
+# quadratic in each cell the pair's step crosses: for one ray at a time, a chain of
+# dependent divisions, square roots and branches.  Without a mask (where a crossing is
+# always the ray's hit) the march instead notes the pair and goes on to the next ray; the
+# chunk's pairs are then solved together, piece by piece, in loops without a branch as the
+# first cells are (:func:`_crossing_roots`), and a pair the pieces do not settle (several
+# roots, a near-tangent one, more pieces than four) is bisected as before.
+
+
+@njit_inline
+def _crossing_roots(disp, bt, ex, ey, ez, sign, refinements, count, pairs, work, corners,
+                    weights, texels, totals, active, going_on):
+    """:func:`_crossing_root` of ``count`` sample pairs at once: pair ``k`` is the ray
+    ``p + t delta`` with ``pairs[0:3, k]`` its ``delta`` and ``pairs[3, k], pairs[4, k]``
+    the pair's ``t`` (``low_t``, ``high_t``); the crossing's ``t`` is written to
+    ``pairs[5, k]``.  The same operations as there, in the same order, so the same bits.
+
+    The pairs still being cut into pieces are packed at the front of ``work`` (rows: the
+    ray's ``delta``, ``high_t``, the next piece's ``start``, the root and slope so far, the
+    piece's end), so that the loops read them in order and vectorise; each pair's state is
+    written back to ``pairs`` (rows 6-8: ``start``, root, slope) and ``totals`` (the roots
+    counted) as it leaves.  Scratch: ``pairs`` ``(9, _ENTRY_CHUNK)``, ``work`` ``(8,
+    _ENTRY_CHUNK)``, ``totals`` and ``active`` int64 and ``going_on`` bool
+    ``(_ENTRY_CHUNK,)``, the rest as :func:`_entry_cells`'."""
+    height, width = float(disp.shape[1]), float(disp.shape[2])
+    plane = disp[bt]
+    px, py = ex - 0.5, ey - 0.5
+    dxs, dys, dzs, highs, starts, roots, slopes, ends = (work[0], work[1], work[2], work[3],
+                                                         work[4], work[5], work[6], work[7])
+    for k in range(count):
+        dxs[k], dys[k], dzs[k], highs[k] = pairs[0, k], pairs[1, k], pairs[2, k], pairs[4, k]
+        starts[k], roots[k], slopes[k], totals[k] = pairs[3, k], pairs[3, k], 0.0, 0
+        active[k] = k
+    remaining = count
+    for _ in range(4):  # a sample step crosses a cell boundary or two; more: bisect
+        if remaining == 0:
+            break
+        for j in range(remaining):
+            dx, dy, start = dxs[j], dys[j], starts[j]
+            rx, leave_x = _region_select(px, dx, 1.0 / dx, start, width)
+            ry, leave_y = _region_select(py, dy, 1.0 / dy, start, height)
+            ends[j] = min(leave_x, leave_y, highs[j])
+            xa, xb, ax, bx = _corners_select(rx, px, dx, start, width)
+            ya, yb, ay, by = _corners_select(ry, py, dy, start, height)
+            corners[0, j], corners[1, j] = index(xa), index(xb)
+            corners[2, j], corners[3, j] = index(ya), index(yb)
+            weights[0, j], weights[1, j], weights[2, j], weights[3, j] = ax, bx, ay, by
+        for j in range(remaining):
+            ua, ub, va, vb = corners[0, j], corners[1, j], corners[2, j], corners[3, j]
+            texels[0, j], texels[1, j] = plane[va, ua], plane[va, ub]
+            texels[2, j], texels[3, j] = plane[vb, ua], plane[vb, ub]
+        # _height_along's quadratic and _roots_in_piece, with selects
+        for j in range(remaining):
+            start, end, high_t, dz = starts[j], ends[j], highs[j], dzs[j]
+            ax, bx, ay, by = weights[0, j], weights[1, j], weights[2, j], weights[3, j]
+            c00, c10, c01, c11 = texels[0, j], texels[1, j], texels[2, j], texels[3, j]
+            p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
+            h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
+            h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
+            h2 = r_ * bx * by
+            gc = sign * (ez + start * dz - h0)
+            gb = sign * (dz - h1)
+            ga = -sign * h2
+            span = end - start
+            slack = 1e-9 * span
+            # ga == 0: the linear root (or, with gb and gc 0 too, the gap 0 all along)
+            linear = -gc / gb
+            linear_in = (gb != 0.0) & (linear >= -slack) & (linear <= span + slack)
+            linear_count = 1 if linear_in else (2 if (gb == 0.0 and gc == 0.0) else 0)
+            # otherwise a double root, or two
+            disc = gb * gb - 4.0 * ga * gc
+            double = -gb / (2.0 * ga)
+            half = -0.5 * (gb + math.copysign(math.sqrt(max(disc, 0.0)), gb))
+            first, second = half / ga, gc / half
+            first_in = (disc > 0.0) & (first >= -slack) & (first <= span + slack)
+            second_in = (disc > 0.0) & (second >= -slack) & (second <= span + slack)
+            double_in = (disc == 0.0) & (double >= -slack) & (double <= span + slack)
+            quad_count = 2 if double_in else (1 if first_in else 0) + (1 if second_in else 0)
+            last = second if second_in else first  # the last root counted
+            linear_case = ga == 0.0
+            piece_count = linear_count if linear_case else quad_count
+            # a piece that counts roots hands its last one on, at start (slope 0) where that
+            # is a double root or the gap is 0 all along (counted 2: bisected)
+            placed = linear_in if linear_case else (first_in | second_in)
+            t_piece = start + (linear if linear_case else last)
+            slope_piece = abs(gb) if linear_case else abs(gb + 2.0 * ga * last)
+            going = end > start
+            counted = going & (piece_count > 0)
+            totals[j] += piece_count if going else 0
+            roots[j] = (t_piece if placed else start) if counted else roots[j]
+            slopes[j] = (slope_piece if placed else 0.0) if counted else slopes[j]
+            starts[j] = end if going else start
+            # on to the next piece, unless this one did not start (bisected) or was the last
+            going_on[j] = going and end < high_t
+        # the pairs that are done leave their state; the others are packed
+        kept = 0
+        for j in range(remaining):
+            k = active[j]
+            pairs[6, k], pairs[7, k], pairs[8, k] = starts[j], roots[j], slopes[j]
+            pairs[5, k] = float(totals[j])
+            active[kept] = k
+            dxs[kept], dys[kept], dzs[kept], highs[kept] = dxs[j], dys[j], dzs[j], highs[j]
+            starts[kept], roots[kept], slopes[kept] = starts[j], roots[j], slopes[j]
+            totals[kept] = totals[j]
+            kept += 1 if going_on[j] else 0
+        remaining = kept
+    for k in range(count):
+        low_t, high_t = pairs[3, k], pairs[4, k]
+        start, root, slope, total = pairs[6, k], pairs[7, k], pairs[8, k], pairs[5, k]
+        if start < high_t or total != 1.0 or not slope > 1e-9:
+            pairs[5, k] = _bisect(disp, bt, ex, ey, ez, pairs[0, k], pairs[1, k], pairs[2, k],
+                                  sign, low_t, high_t, refinements)
+        else:
+            pairs[5, k] = min(max(root, low_t), high_t)
+
+@njit_inline
+def _write_hit(disp, bt, ex, ey, dx, dy, high_t, b, n, color, coords, depth, disp_seen, mask,
+               out_color):
+    """Ray ``n`` of view ``b`` hits at ``t = high_t``: its outputs, and with a ``color``
+    its fetch there (the sampling grid's point: the texel centres, clamped)."""
+    height, width = disp.shape[1], disp.shape[2]
+    hu, hv = ex + high_t * dx, ey + high_t * dy
+    coords[b, 0, n] = hu
+    coords[b, 1, n] = hv
+    depth[b, n] = high_t
+    disp_seen[b, n] = min(max(_height(disp, bt, hu, hv), 0.0), 1.0)
+    mask[b, n] = True
+    if color.shape[0] > 0:
+        _fetch_texel(color[b if color.shape[0] > 1 else 0], min(max(hu - 0.5, 0.0), width - 1.0),
+                     min(max(hv - 0.5, 0.0), height - 1.0), out_color[b], 0, n)
+
+
 @njit
 def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
                 refinements, low, high, level_nx, level_ny, offset, skipping, t_start,
@@ -729,12 +863,15 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
     a ``color`` ``(Bc, C, H, W)`` (``Bc`` 0: none), each hit also fetches it, bilinearly at
     the hit's texel, into ``out_color`` ``(B, C, 1, N)``: ``grid_sample``'s value there
     (:func:`reliefops.engines.mesh_cpu._fetch_texel`), read while the texels around the
-    hit are in cache."""
+    hit are in cache.
+
+    The rays go in chunks of ``_ENTRY_CHUNK``: with block entries (``t_start``), each
+    chunk's first cells after them are tested first (:func:`_entry_cells`); without a mask,
+    each chunk's crossings are solved together after its rays are marched
+    (:func:`_crossing_roots`)."""
     batch = delta.shape[0]
     steps = fractions.shape[0] - 1
     top = level_nx.shape[0] - 1
-    height, width = disp.shape[1], disp.shape[2]
-    fetch = color.shape[0] > 0
     # the block entries' first cells, a chunk of rays at a time (_entry_cells), and scratch
     entries = skipping and t_start.shape[0] > 0
     rays = np.empty(_ENTRY_CHUNK, dtype=np.int64)
@@ -743,6 +880,15 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
     weights, texels = np.empty((4, _ENTRY_CHUNK)), np.empty((4, _ENTRY_CHUNK))
     nears = np.empty(_ENTRY_CHUNK, dtype=np.bool_)
     proven_t, proven_near = np.empty(_ENTRY_CHUNK), np.empty(_ENTRY_CHUNK, dtype=np.bool_)
+    # without a mask a crossing is the ray's hit: its root is solved with the chunk's others
+    # (_crossing_roots), the rays waiting in `waiting`
+    deferred = skipping and not has_mask
+    chunked = entries or deferred
+    pairs, work = np.empty((9, _ENTRY_CHUNK)), np.empty((8, _ENTRY_CHUNK))
+    waiting = np.empty(_ENTRY_CHUNK, dtype=np.int64)
+    totals = np.empty(_ENTRY_CHUNK, dtype=np.int64)
+    active = np.empty(_ENTRY_CHUNK, dtype=np.int64)
+    going_on = np.empty(_ENTRY_CHUNK, dtype=np.bool_)
     for b in range(batch):
         # the view's texture: its displacement, mask and pyramid (one for every view where
         # the batch shares one texture)
@@ -752,16 +898,26 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
         top_high = high[bt, offset[top]] if skipping else 0.0
         ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
         px, py = ex - 0.5, ey - 0.5  # grid_sample's pixel coordinates of texel (0, 0)
-        begin = first_ray
-        for n in range(first_ray, last_ray):
-            if entries and (n - first_ray) % _ENTRY_CHUNK == 0:
-                # the next chunk of rays: their first cells after the block entries
+        begin, pending = first_ray, 0
+        for n in range(first_ray, last_ray + 1):
+            if chunked and ((n - first_ray) % _ENTRY_CHUNK == 0 or n == last_ray):
+                # the chunk's crossings, then the next chunk's first cells after the entries
+                if pending:
+                    _crossing_roots(disp, bt, ex, ey, ez, sign, refinements, pending, pairs,
+                                    work, corners, weights, texels, totals, active, going_on)
+                    for k in range(pending):
+                        _write_hit(disp, bt, ex, ey, pairs[0, k], pairs[1, k], pairs[5, k],
+                                   b, waiting[k], color, coords, depth, disp_seen, mask,
+                                   out_color)
+                    pending = 0
                 begin = n
-                _entry_cells(disp, bt, px, py, ez, sign, delta, t_enter, t_exit, live,
-                             t_start, b, fractions[0], fractions[steps], begin,
-                             min(begin + _ENTRY_CHUNK, last_ray), _ENTRY_CELLS, rays, state,
-                             corners, weights, texels, nears, proven_t, proven_near)
-            if not live[b, n]:
+                if entries and n < last_ray:
+                    _entry_cells(disp, bt, px, py, ez, sign, delta, t_enter, t_exit, live,
+                                 t_start, b, fractions[0], fractions[steps], begin,
+                                 min(begin + _ENTRY_CHUNK, last_ray), _ENTRY_CELLS, rays,
+                                 state, corners, weights, texels, nears, proven_t,
+                                 proven_near)
+            if n == last_ray or not live[b, n]:
                 continue
             dx = np.float64(delta[b, 0, n])
             dy = np.float64(delta[b, 1, n])
@@ -825,25 +981,22 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                 gap_k = sign * (ez + t_k * dz - _height(disp, bt, u, v))
                 exists_k = (not has_mask) or _holds_surface(valid, bt, u, v)
                 if gap_prev > 0.0 and gap_k <= 0.0 and (exists_prev or exists_k):
+                    if deferred:
+                        pairs[0, pending], pairs[1, pending], pairs[2, pending] = dx, dy, dz
+                        pairs[3, pending], pairs[4, pending] = t_prev, t_k
+                        waiting[pending] = n
+                        pending += 1
+                        break
                     if skipping:
                         high_t = _crossing_root(disp, bt, ex, ey, ez, dx, dy, dz, inv_dx,
                                                 inv_dy, sign, t_prev, t_k, refinements)
                     else:
                         high_t = _bisect(disp, bt, ex, ey, ez, dx, dy, dz, sign, t_prev, t_k,
                                          refinements)
-                    hu, hv = ex + high_t * dx, ey + high_t * dy
-                    if (not has_mask) or _holds_surface(valid, bt, hu, hv):
-                        coords[b, 0, n] = hu
-                        coords[b, 1, n] = hv
-                        depth[b, n] = high_t
-                        disp_seen[b, n] = min(max(_height(disp, bt, hu, hv), 0.0), 1.0)
-                        mask[b, n] = True
-                        if fetch:
-                            # the sampling grid's point: the texel centres, clamped
-                            _fetch_texel(color[b if color.shape[0] > 1 else 0],
-                                         min(max(hu - 0.5, 0.0), width - 1.0),
-                                         min(max(hv - 0.5, 0.0), height - 1.0),
-                                         out_color[b], 0, n)
+                    if (not has_mask) or _holds_surface(valid, bt, ex + high_t * dx,
+                                                        ey + high_t * dy):
+                        _write_hit(disp, bt, ex, ey, dx, dy, high_t, b, n, color, coords,
+                                   depth, disp_seen, mask, out_color)
                         break
                 t_prev, gap_prev, exists_prev = t_k, gap_k, exists_k
 

@@ -467,3 +467,40 @@ def _check_first_cells(seed, sign, size, cells):
             gap = sign * (point[2] - _bilinear(disp[0], point[0], point[1]))
             assert np.all(gap > 0), (n, gap.min())
     return entered, int(proven_near.sum())
+
+
+@_SETTINGS
+@given(st.integers(0, 2**31 - 1), st.sampled_from([1.0, -1.0]),
+       st.sampled_from([(9, 13), (24, 17), (40, 40)]), st.sampled_from([8, 32, 80]))
+def test_the_crossings_solved_together_are_each_rays_root(seed, sign, size, steps):
+    """:func:`raymarch_cpu._crossing_roots` (a chunk's sample pairs at once, without a
+    branch) gives :func:`raymarch_cpu._crossing_root`'s crossing of every pair bit for bit:
+    single roots, several in one step (bisected), pairs across cell boundaries and the
+    clamped border strips, coarse and fine sample steps."""
+    rng = np.random.default_rng(seed)
+    view = (int(rng.integers(6, 30)), int(rng.integers(6, 30)))
+    disp, eye, delta, t_enter, t_exit, live, _ = _pixel_scene(rng, size, view, sign)
+    ex, ey, ez = eye[0]
+    pairs = []
+    for n in np.flatnonzero(live[0]):
+        t = t_enter[0, n] + (t_exit[0, n] - t_enter[0, n]) * np.linspace(0.0, 1.0, steps + 1)
+        point = eye[0][:, None] + delta[0][:, n, None] * t
+        gap = sign * (point[2] - _bilinear(disp[0], point[0], point[1]))
+        crossing = np.flatnonzero((gap[:-1] > 0) & (gap[1:] <= 0))
+        if crossing.size:
+            pairs.append((*delta[0, :, n], t[crossing[0]], t[crossing[0] + 1]))
+    chunk = raymarch_cpu._ENTRY_CHUNK
+    for begin in range(0, len(pairs), chunk):
+        batch = np.array(pairs[begin:begin + chunk]).T
+        count = batch.shape[1]
+        state = np.zeros((9, chunk))
+        state[:5, :count] = batch
+        scratch = (np.empty((8, chunk)), np.empty((4, chunk), dtype=np.uint64),
+                   np.empty((4, chunk)), np.empty((4, chunk)), np.empty(chunk, dtype=np.int64),
+                   np.empty(chunk, dtype=np.int64), np.empty(chunk, dtype=bool))
+        raymarch_cpu._crossing_roots(disp, 0, ex, ey, ez, sign, 24, count, state, *scratch)
+        for k in range(count):
+            dx, dy, dz, low_t, high_t = batch[:, k]
+            expected = raymarch_cpu._crossing_root(disp, 0, ex, ey, ez, dx, dy, dz, 1.0 / dx,
+                                                   1.0 / dy, sign, low_t, high_t, 24)
+            assert state[5, k] == expected, (k, state[5, k], expected)

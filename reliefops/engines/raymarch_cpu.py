@@ -488,6 +488,13 @@ def _crossing_root(disp, b, ex, ey, ez, dx, dy, dz, inv_dx, inv_dy, sign, low_t,
 # The level whose blocks' boxes block_entries tests each ray against: 4 x 4 cells
 # (coarser boxes are entered earlier, finer ones cost more pairs of box and pixel).
 _ENTRY_LEVEL = 2
+# How far (in pixels) outside a box's projected bounding box a pixel's ray may still meet
+# the box: the march's rays are the pixels' exact rays rounded to the texture's dtype (a
+# float32 direction is off by 2^-24 of itself: a few 1e-5 pixel at 256 pixels, 1e-3 at
+# 16384, more through a strongly skewed frame), while the boxes are projected in float64.
+# A quarter pixel costs no more than a twentieth (measured); a whole one on each side
+# tested twice the pairs of box and pixel.
+_PIXEL_SLACK = 0.25
 
 
 @njit
@@ -503,7 +510,8 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
     quad's border, times their ``[low, high]`` widened by ``2 _MARGIN``) are rasterised:
     each box's eight corners are projected (``inverse`` ``(B, 3, 3)`` takes a frame vector
     to ``t (x, y, 1)``), and every ray whose pixel lies in the projection's bounding box
-    (widened by a pixel: the rays are rounded) is clipped to the box; the earliest entry
+    (widened by ``_PIXEL_SLACK``: the rays are rounded) is clipped to the box; the earliest
+    entry
     over the boxes is ``t_start``, a hair early.  A ray outside every box cannot change
     sides of the surface (it would cross a box to do so: the surface is continuous across
     blocks, and a block's box holds all its heights), so a ray on the viewer's side at its
@@ -558,10 +566,12 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
                         y_min, y_max = min(y_min, hy / hz), max(y_max, hy / hz)
                 if not in_front:
                     break
-                c0 = max(int(math.floor(x_min)) - 1, 0)
-                c1 = min(int(math.ceil(x_max)) + 1, view_w - 1)
-                r0 = max(int(math.floor(y_min)) - 1, row_begin)
-                r1 = min(int(math.ceil(y_max)) + 1, row_end - 1)
+                # the pixels (centres at integers) inside the bounding box, widened by
+                # _PIXEL_SLACK for the rays' rounding
+                c0 = max(int(math.ceil(x_min - _PIXEL_SLACK)), 0)
+                c1 = min(int(math.floor(x_max + _PIXEL_SLACK)), view_w - 1)
+                r0 = max(int(math.ceil(y_min - _PIXEL_SLACK)), row_begin)
+                r1 = min(int(math.floor(y_max + _PIXEL_SLACK)), row_end - 1)
                 a_u, b_u = u_lo - ex, u_hi - ex
                 a_v, b_v = v_lo - ey, v_hi - ey
                 a_d, b_d = d_lo - ez, d_hi - ez

@@ -255,10 +255,11 @@ def test_one_texture_for_a_batch_of_rays_is_each_view_alone():
 # --- the block entries: where each pixel's ray may first come near the surface -------------
 
 
-def _pixel_scene(rng, size, view, sign, inside=False):
+def _pixel_scene(rng, size, view, sign, inside=False, dtype=np.float64):
     """A random height field and a pinhole view of it: the eye above (below, for ``sign``
-    -1) the quad, or inside the relief volume, rays through ``view`` pixel centres, clipped
-    to the box as the render clips them."""
+    -1) the quad, or inside the relief volume, rays through ``view`` pixel centres (their
+    directions rounded to ``dtype``, as a float32 render's are), clipped to the box as the
+    render clips them."""
     height, width = size
     disp = rng.random((1, height, width))
     if rng.random() < 0.5:  # a plateau with sharp walls
@@ -280,7 +281,7 @@ def _pixel_scene(rng, size, view, sign, inside=False):
     matrix = np.stack([side / focal, up / focal,
                        forward - (side * (w - 1) / 2 + up * (h - 1) / 2) / focal], axis=1)
     matrix = matrix[None] * np.array([1.0, 1.0, 4.0])[None, :, None]  # d in units of 1/4
-    delta = raymarch_cpu.pixel_deltas(matrix, view, np.float64)
+    delta = raymarch_cpu.pixel_deltas(matrix, view, dtype).astype(np.float64)
     t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, size, 1e-4,
                                                      np.array([True]))
     return disp, eye, delta, t_enter, t_exit, live, matrix
@@ -315,15 +316,19 @@ def _bilinear(disp, u, v):
 
 @_SETTINGS
 @given(st.integers(0, 2**31 - 1), st.sampled_from([1.0, -1.0]),
-       st.sampled_from([(9, 13), (24, 17), (40, 40)]), st.booleans())
+       st.sampled_from([(9, 13), (24, 17), (40, 40)]), st.booleans(),
+       st.sampled_from([np.float64, np.float32]))
 def test_block_entries_start_the_walk_where_the_march_finds_the_same_crossings(
-        seed, sign, size, masked):
+        seed, sign, size, masked, ray_dtype):
     """With the block entries (``ray_matrix`` given) the fast march gives what it gives
     without them, bit for bit, and both what the plain march finds; before its entry each
-    ray that starts on the viewer's side stays there (the gap sampled densely)."""
+    ray that starts on the viewer's side stays there (the gap sampled densely), float32
+    rays (the pixels' exact rays rounded, the boxes projected from the exact ones)
+    included."""
     rng = np.random.default_rng(seed)
     view = (int(rng.integers(6, 30)), int(rng.integers(6, 30)))
-    disp, eye, delta, t_enter, t_exit, live, matrix = _pixel_scene(rng, size, view, sign)
+    disp, eye, delta, t_enter, t_exit, live, matrix = _pixel_scene(rng, size, view, sign,
+                                                                   dtype=ray_dtype)
     valid = rng.random(disp.shape) > 0.2 if masked else None
     steps = int(rng.choice([16, 64, 2 * max(size)]))
     fractions = np.linspace(0.0, 1.0, steps + 1)

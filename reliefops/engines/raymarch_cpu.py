@@ -655,7 +655,7 @@ def _entry_cells(disp, bt, px, py, ez, sign, delta, t_enter, t_exit, live, t_sta
     plane = disp[bt]
     dxs, dys, dzs, ts, t_lasts, leaves, found_t = (state[0], state[1], state[2], state[3],
                                                    state[4], state[5], state[6])
-    # the rays with an entry, packed (without a branch: each written, kept if it has one)
+    # the rays with an entry, packed
     count = 0
     for n in range(begin, end):
         t0, t1 = np.float64(t_enter[b, n]), np.float64(t_exit[b, n])
@@ -664,13 +664,15 @@ def _entry_cells(disp, bt, px, py, ez, sign, delta, t_enter, t_exit, live, t_sta
         t = max(t_first, t_start[b, n])
         proven_t[n - begin] = t
         proven_near[n - begin] = False
+        if not (live[b, n] and t > t_first and t < np.inf):
+            continue  # (rays without an entry come in runs: a branch predicted well)
         rays[count] = n
         dxs[count] = np.float64(delta[b, 0, n])
         dys[count] = np.float64(delta[b, 1, n])
         dzs[count] = np.float64(delta[b, 2, n])
         ts[count] = t
         t_lasts[count] = t0 + span * f_last
-        count += 1 if (live[b, n] and t > t_first and t < np.inf) else 0
+        count += 1
     for _ in range(cells):
         if count == 0:
             break
@@ -932,7 +934,6 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
             dx = np.float64(delta[b, 0, n])
             dy = np.float64(delta[b, 1, n])
             dz = np.float64(delta[b, 2, n])
-            inv_dx, inv_dy = 1.0 / dx, 1.0 / dy  # inf where 0: unused there
             t0, t1 = np.float64(t_enter[b, n]), np.float64(t_exit[b, n])
             span = t1 - t0
             t_last = t0 + span * fractions[steps]
@@ -945,12 +946,7 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
             else:
                 gap_prev = sign * (d_first - _height(disp, bt, u, v))
             exists_prev = (not has_mask) or _holds_surface(valid, bt, u, v)
-            # The first level: blocks a quarter to a half of the ray's run across the quad
-            # (coarser ones rarely clear, finer ones take more steps; measured).
-            run = abs(span) * max(abs(dx), abs(dy))
-            level = 0
-            while level < top and run >= 4.0 * (1 << level):
-                level += 1
+            level = -1  # the walk's level, chosen at its first step (most rays never walk)
             k = 0
             # where the ray may first come near the surface (block_entries: before it, it
             # is clear of every block's height range), used while it is on the viewer's side
@@ -971,9 +967,18 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                         else:
                             t_from = proven_t[n - begin]
                     if walk:
+                        if level < 0:
+                            # blocks a quarter to a half of the ray's run across the quad
+                            # (coarser ones rarely clear, finer ones take more steps;
+                            # measured)
+                            run = abs(span) * max(abs(dx), abs(dy))
+                            level = 0
+                            while level < top and run >= 4.0 * (1 << level):
+                                level += 1
+                        # (1 / delta: inf where 0, unused there)
                         t_safe, level = _proven_until(
                             disp, low, high, level_nx, level_ny, offset, bt, px, py, ez,
-                            dx, dy, dz, inv_dx, inv_dy, sigma, t_from, t_last, level)
+                            dx, dy, dz, 1.0 / dx, 1.0 / dy, sigma, t_from, t_last, level)
                     if t_safe > t_prev:
                         skip_to = _last_sample_by(t0, span, fractions, k, t_safe)
                         if skip_to > k:
@@ -998,8 +1003,8 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                         pending += 1
                         break
                     if skipping:
-                        high_t = _crossing_root(disp, bt, ex, ey, ez, dx, dy, dz, inv_dx,
-                                                inv_dy, sign, t_prev, t_k, refinements)
+                        high_t = _crossing_root(disp, bt, ex, ey, ez, dx, dy, dz, 1.0 / dx,
+                                                1.0 / dy, sign, t_prev, t_k, refinements)
                     else:
                         high_t = _bisect(disp, bt, ex, ey, ez, dx, dy, dz, sign, t_prev, t_k,
                                          refinements)

@@ -849,6 +849,80 @@ def _crossing_roots(disp, bt, ex, ey, ez, sign, refinements, count, pairs, work,
             pairs[5, k] = min(max(root, low_t), high_t)
 
 @njit_inline
+def _first_samples(disp, bt, ex, ey, ez, sign, delta, t_enter, t_exit, b, fractions, top,
+                   begin, end, proven_t, proven_near, rays, samples, corners, texels,
+                   handled, pairs, waiting, pending):
+    """After :func:`_entry_cells`, without a mask: the march's next steps for the chunk's
+    rays that came near in their first cells, many at once.  For each such ray whose first
+    sample is clear of the whole height range (``top``: the range's bound on the viewer's
+    side; the gap there is above 0) and before the proven ``t``, as the march takes them:
+    the last sample at or before that ``t`` (:func:`_last_sample_by`), the sample after it
+    and the gap there (:func:`_height`'s arithmetic, the texel loads in a loop of their
+    own).  A crossing between the two is noted for :func:`_crossing_roots` (``pairs``,
+    ``waiting``; returns the pending pairs' new count), and a ray whose proven stretch
+    passes its last sample hits nothing: both are ``handled`` (the march skips them).  Any
+    other ray is left to the march, from its start.
+
+    Scratch: ``rays`` ``(_ENTRY_CHUNK,)`` int64, ``samples`` ``(8, _ENTRY_CHUNK)``, the
+    rest as :func:`_entry_cells`'."""
+    height, width = disp.shape[1], disp.shape[2]
+    plane = disp[bt]
+    steps = fractions.shape[0] - 1
+    dxs, dys, dzs, t_prevs, t_ks, xs, ys, gaps = (samples[0], samples[1], samples[2],
+                                                  samples[3], samples[4], samples[5],
+                                                  samples[6], samples[7])
+    count = 0
+    for n in range(begin, end):
+        handled[n - begin] = False
+        if not proven_near[n - begin]:
+            continue
+        t0, t1 = np.float64(t_enter[b, n]), np.float64(t_exit[b, n])
+        span = t1 - t0
+        t_first = t0 + span * fractions[0]
+        dz = np.float64(delta[b, 2, n])
+        t_safe = proven_t[n - begin]
+        if not (sign * (ez + t_first * dz - top) > _MARGIN and t_safe > t_first):
+            continue
+        skip_to = _last_sample_by(t0, span, fractions, 0, t_safe)
+        if skip_to >= steps:
+            handled[n - begin] = True  # proven clear to its last sample: no hit
+            continue
+        dx, dy = np.float64(delta[b, 0, n]), np.float64(delta[b, 1, n])
+        t_k = t0 + span * fractions[skip_to + 1]
+        rays[count] = n
+        dxs[count], dys[count], dzs[count] = dx, dy, dz
+        t_prevs[count], t_ks[count] = t0 + span * fractions[skip_to], t_k
+        xs[count], ys[count] = ex + t_k * dx, ey + t_k * dy
+        count += 1
+    # _height at the samples: the texels and weights, the loads, the bilinear value
+    for k in range(count):
+        x = min(max(xs[k] - 0.5, 0.0), width - 1.0)
+        y = min(max(ys[k] - 0.5, 0.0), height - 1.0)
+        x0, y0 = math.floor(x), math.floor(y)
+        corners[0, k], corners[1, k] = index(x0), index(min(x0 + 1.0, width - 1.0))
+        corners[2, k], corners[3, k] = index(y0), index(min(y0 + 1.0, height - 1.0))
+        xs[k], ys[k] = x - x0, y - y0
+    for k in range(count):
+        x0, x1, y0, y1 = corners[0, k], corners[1, k], corners[2, k], corners[3, k]
+        texels[0, k], texels[1, k] = plane[y0, x0], plane[y0, x1]
+        texels[2, k], texels[3, k] = plane[y1, x0], plane[y1, x1]
+    for k in range(count):
+        wx, wy = xs[k], ys[k]
+        upper = texels[0, k] * (1.0 - wx) + texels[1, k] * wx
+        lower = texels[2, k] * (1.0 - wx) + texels[3, k] * wx
+        gaps[k] = sign * (ez + t_ks[k] * dzs[k] - (upper * (1.0 - wy) + lower * wy))
+    for k in range(count):
+        if gaps[k] <= 0.0:  # a crossing: the gap above 0 at the sample before
+            n = rays[k]
+            pairs[0, pending], pairs[1, pending], pairs[2, pending] = dxs[k], dys[k], dzs[k]
+            pairs[3, pending], pairs[4, pending] = t_prevs[k], t_ks[k]
+            waiting[pending] = n
+            pending += 1
+            handled[n - begin] = True
+    return pending
+
+
+@njit_inline
 def _write_hit(disp, bt, ex, ey, dx, dy, high_t, b, n, color, coords, depth, disp_seen, mask,
                out_color):
     """Ray ``n`` of view ``b`` hits at ``t = high_t``: its outputs, and with a ``color``
@@ -901,6 +975,10 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
     totals = np.empty(_ENTRY_CHUNK, dtype=np.int64)
     active = np.empty(_ENTRY_CHUNK, dtype=np.int64)
     going_on = np.empty(_ENTRY_CHUNK, dtype=np.bool_)
+    # with both, the first samples after the first cells too (_first_samples)
+    first_done = entries and deferred
+    samples = np.empty((8, _ENTRY_CHUNK))
+    handled = np.zeros(_ENTRY_CHUNK, dtype=np.bool_)
     for b in range(batch):
         # the view's texture: its displacement, mask and pyramid (one for every view where
         # the batch shares one texture)
@@ -929,7 +1007,13 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                                  min(begin + _ENTRY_CHUNK, last_ray), _ENTRY_CELLS, rays,
                                  state, corners, weights, texels, nears, proven_t,
                                  proven_near)
-            if n == last_ray or not live[b, n]:
+                    if deferred:
+                        pending = _first_samples(
+                            disp, bt, ex, ey, ez, sign, delta, t_enter, t_exit, b, fractions,
+                            top_high if sign > 0.0 else top_low, begin,
+                            min(begin + _ENTRY_CHUNK, last_ray), proven_t, proven_near, rays,
+                            samples, corners, texels, handled, pairs, waiting, pending)
+            if n == last_ray or not live[b, n] or (first_done and handled[n - begin]):
                 continue
             dx = np.float64(delta[b, 0, n])
             dy = np.float64(delta[b, 1, n])

@@ -607,7 +607,7 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
 # written with selects.  A ray that comes near in one of those cells needs no walk before
 # its first sample; one that does not starts its walk where they end.
 
-_ENTRY_CHUNK = 128  # rays whose first cells are tested together (their state stays in L1)
+_ENTRY_CHUNK = 256  # rays whose first cells are tested together (128 took 1.05x, 512 the same)
 _ENTRY_CELLS = 3  # cells tested after each entry (measured: 2 and 4 gained less)
 
 

@@ -28,6 +28,10 @@ How it does less:
   bisection, which stops up to ``(t_k - t_(k-1)) 2^-refinements`` past it; a step holding
   several roots (a feature thinner than the step), or a near-tangent one, is bisected as
   the reference does.
+- the steps most rays take after their entry (the first cells' proofs, the sample after
+  them, the crossing's root) are done for a chunk of rays at once, in loops without a
+  branch that the compiler vectorises (:func:`_entry_cells`, :func:`_first_samples`,
+  :func:`_crossing_roots`), with the scalar code's arithmetic: the same bits.
 
 Convention:
     Inputs and outputs as the reference's (``coords`` in texels ``(u, v)``, 0 where empty;

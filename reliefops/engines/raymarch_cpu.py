@@ -515,8 +515,7 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
     each box's eight corners are projected (``inverse`` ``(B, 3, 3)`` takes a frame vector
     to ``t (x, y, 1)``), and every ray whose pixel lies in the projection's bounding box
     (widened by ``_PIXEL_SLACK``: the rays are rounded) is clipped to the box; the earliest
-    entry
-    over the boxes is ``t_start``, a hair early.  A ray outside every box cannot change
+    entry over the boxes is ``t_start``, a hair early.  A ray outside every box cannot change
     sides of the surface (it would cross a box to do so: the surface is continuous across
     blocks, and a block's box holds all its heights), so a ray on the viewer's side at its
     first sample stays there until ``t_start``: the walk starts there.
@@ -606,13 +605,13 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
 # found that cell ray by ray, each step a chain of dependent, mispredicted branches.  For a
 # chunk of rays at once, the cells after the entry are instead tested in loops without a
 # branch, which the compiler vectorises (the loads of the cells' corner texels go in a loop
-# of their own: a gather stays scalar on this compiler's targets): the same proof as the
+# of their own: with them in the same loop it was not vectorised): the same proof as the
 # walk's at its finest level (:func:`_cell_first_near`, the exact quadratic of the cell),
 # written with selects.  A ray that comes near in one of those cells needs no walk before
 # its first sample; one that does not starts its walk where they end.
 
 _ENTRY_CHUNK = 256  # rays whose first cells are tested together (128 took 1.05x, 512 the same)
-_ENTRY_CELLS = 3  # cells tested after each entry (measured: 2 and 4 gained less)
+_ENTRY_CELLS = 3  # cells tested after each entry (2 took 1.04-1.05x the render, 4 the same)
 
 
 @njit_inline
@@ -756,11 +755,12 @@ def _crossing_roots(disp, bt, ex, ey, ez, sign, refinements, count, pairs, work,
 
     The pairs still being cut into pieces are packed at the front of ``work`` (rows: the
     ray's ``delta``, ``high_t``, the next piece's ``start``, the root and slope so far, the
-    piece's end), so that the loops read them in order and vectorise; each pair's state is
-    written back to ``pairs`` (rows 6-8: ``start``, root, slope) and ``totals`` (the roots
-    counted) as it leaves.  Scratch: ``pairs`` ``(9, _ENTRY_CHUNK)``, ``work`` ``(8,
-    _ENTRY_CHUNK)``, ``totals`` and ``active`` int64 and ``going_on`` bool
-    ``(_ENTRY_CHUNK,)``, the rest as :func:`_entry_cells`'."""
+    piece's end) and ``totals`` (the roots counted so far), so that the loops read them in
+    order and vectorise; ``active`` holds each packed pair's own index.  Each pair's state
+    is written back to ``pairs`` (rows 5-8: the roots counted, ``start``, root, slope) as
+    it leaves, and row 5 then takes its crossing.  Scratch: ``pairs`` ``(9,
+    _ENTRY_CHUNK)``, ``work`` ``(8, _ENTRY_CHUNK)``, ``totals`` and ``active`` int64 and
+    ``going_on`` bool ``(_ENTRY_CHUNK,)``, the rest as :func:`_entry_cells`'."""
     height, width = float(disp.shape[1]), float(disp.shape[2])
     plane = disp[bt]
     px, py = ex - 0.5, ey - 0.5
@@ -851,6 +851,7 @@ def _crossing_roots(disp, bt, ex, ey, ez, sign, refinements, count, pairs, work,
                                   sign, low_t, high_t, refinements)
         else:
             pairs[5, k] = min(max(root, low_t), high_t)
+
 
 @njit_inline
 def _first_samples(disp, bt, ex, ey, ez, sign, delta, t_enter, t_exit, b, fractions, top,
@@ -1261,19 +1262,31 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
                          f"{valid.shape[0] if has_mask else 'no mask'}; pass the "
                          "texture's own batch")
     key = (*disp.shape, batch, n_rays)
-    scratch = _SCRATCH.take(key)
+    # kept between calls up to _KEEP_BYTES (a large batch's is made for the call alone:
+    # the pool would hold it after the call)
+    kept = _MarchScratch.bytes(key) <= _KEEP_BYTES
+    scratch = _SCRATCH.take(key) if kept else _MarchScratch(key)
     try:
         return _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live,
                       fractions, sign, refinements, threads, skipping, color, fetch, coords,
                       depth, disp_seen, mask, out_color, ray_matrix, view_width)
     finally:
-        _SCRATCH.give(key, scratch)
+        if kept:
+            _SCRATCH.give(key, scratch)
 
 
 class _MarchScratch:
     """One call's scratch, kept between calls (:class:`ScratchPool`: fresh pages would be
     paid in first-touch page faults inside the kernels): the height field in float64, its
     min/max pyramid, the block entries and their per-ray scratch."""
+
+    @staticmethod
+    def bytes(key: tuple[int, int, int, int, int]) -> int:
+        """About the bytes a scratch set of ``key`` holds, from above: the float64 height
+        field, its pyramid (two arrays of at most 4/3 of the cells), the entries and their
+        per-ray scratch."""
+        fields, height, width, batch, n_rays = key
+        return 8 * (4 * fields * height * width + (batch + 4) * n_rays)
 
     def __init__(self, key: tuple[int, int, int, int, int]):
         fields, height, width, batch, n_rays = key
@@ -1287,8 +1300,10 @@ class _MarchScratch:
         self.inv, self.first = np.empty((3, n_rays)), np.empty(n_rays)
 
 
-# two sets: a call and one beside it (a batch's views are one call)
+# two sets: a call and one beside it (a batch's views are one call), each of at most
+# _KEEP_BYTES (a 256x256 view of a 256x256 texture holds 4.3 MB, 64 such views 36 MB)
 _SCRATCH = ScratchPool(_MarchScratch, keep=2)
+_KEEP_BYTES = 64 * 2**20
 
 
 def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,

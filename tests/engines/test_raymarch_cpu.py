@@ -509,3 +509,45 @@ def test_the_crossings_solved_together_are_each_rays_root(seed, sign, size, step
             expected = raymarch_cpu._crossing_root(disp, 0, ex, ey, ez, dx, dy, dz, 1.0 / dx,
                                                    1.0 / dy, sign, low_t, high_t, 24)
             assert state[5, k] == expected, (k, state[5, k], expected)
+
+
+def test_kept_scratch_never_carries_one_call_into_the_next(monkeypatch):
+    """The call's scratch (float64 height field, pyramid, entries) is reused between calls
+    of one shape: a call on another height field, another view or from threads at the same
+    time gives what a fresh scratch gives; a set over ``_KEEP_BYTES`` is not kept."""
+    import concurrent.futures
+
+    rng = np.random.default_rng(11)
+    size, view = (24, 17), (20, 22)
+    scenes = []
+    for sign, scale in ((1.0, 0.2), (1.0, 1.0), (-1.0, 0.5)):
+        # a low relief, then a tall one (a kept pyramid of the first would hide the second)
+        disp, eye, delta, t_enter, t_exit, live, matrix = _pixel_scene(rng, size, view, sign)
+        args = ((disp * scale).astype(np.float32), None, eye, delta, t_enter, t_exit, live,
+                np.linspace(0.0, 1.0, 49), sign, 24, np.float64)
+        scenes.append((args, matrix))
+
+    def run(scene):
+        args, matrix = scene
+        return raymarch_cpu.march(*args, ray_matrix=matrix, view_width=view[1])
+
+    fresh = []
+    for scene in scenes:
+        monkeypatch.setattr(raymarch_cpu, "_SCRATCH",
+                            raymarch_cpu.ScratchPool(raymarch_cpu._MarchScratch, keep=2))
+        fresh.append(run(scene))
+    monkeypatch.setattr(raymarch_cpu, "_SCRATCH",
+                        raymarch_cpu.ScratchPool(raymarch_cpu._MarchScratch, keep=2))
+    for _ in range(2):  # one scratch set, taken by each scene in turn
+        for scene, expected in zip(scenes, fresh, strict=True):
+            for a, b in zip(run(scene), expected, strict=True):
+                assert np.array_equal(a, b, equal_nan=True)
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        for got, expected in zip(pool.map(run, scenes * 4), fresh * 4, strict=True):
+            for a, b in zip(got, expected, strict=True):
+                assert np.array_equal(a, b, equal_nan=True)
+    monkeypatch.setattr(raymarch_cpu, "_KEEP_BYTES", 0)
+    pool = raymarch_cpu.ScratchPool(raymarch_cpu._MarchScratch, keep=2)
+    monkeypatch.setattr(raymarch_cpu, "_SCRATCH", pool)
+    run(scenes[0])
+    assert pool._free == []

@@ -640,6 +640,42 @@ def _corners_select(r, p, dp, t, n):
 
 
 @njit_inline
+def _cells_at(plane, px, py, dxs, dys, ts, limits, count, leaves, corners, weights, texels):
+    """For rays ``k < count`` (packed: ``dxs``, ``dys``, ``ts``), the cell each is in just
+    after ``ts[k]`` (:func:`_region_along`, without a branch), where it leaves it (capped at
+    ``limits[k]``, into ``leaves``), its corner texels (``corners``: the indices; the loads,
+    in a loop of their own, into ``texels``: ``c00, c10, c01, c11``) and the bilinear
+    weights along the ray (``weights``: :func:`_corners_along`'s ``ax, bx, ay, by``)."""
+    height, width = float(plane.shape[0]), float(plane.shape[1])
+    for k in range(count):
+        dx, dy, t = dxs[k], dys[k], ts[k]
+        rx, leave_x = _region_select(px, dx, 1.0 / dx, t, width)
+        ry, leave_y = _region_select(py, dy, 1.0 / dy, t, height)
+        leaves[k] = min(leave_x, leave_y, limits[k])
+        xa, xb, ax, bx = _corners_select(rx, px, dx, t, width)
+        ya, yb, ay, by = _corners_select(ry, py, dy, t, height)
+        corners[0, k], corners[1, k] = index(xa), index(xb)
+        corners[2, k], corners[3, k] = index(ya), index(yb)
+        weights[0, k], weights[1, k], weights[2, k], weights[3, k] = ax, bx, ay, by
+    for k in range(count):
+        ua, ub, va, vb = corners[0, k], corners[1, k], corners[2, k], corners[3, k]
+        texels[0, k], texels[1, k] = plane[va, ua], plane[va, ub]
+        texels[2, k], texels[3, k] = plane[vb, ua], plane[vb, ub]
+
+
+@njit_inline
+def _along_at(weights, texels, k):
+    """:func:`_height_along`'s quadratic ``(h0, h1, h2)`` of packed ray ``k`` from
+    :func:`_cells_at`'s weights and texels."""
+    ax, bx, ay, by = weights[0, k], weights[1, k], weights[2, k], weights[3, k]
+    c00, c10, c01, c11 = texels[0, k], texels[1, k], texels[2, k], texels[3, k]
+    p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
+    return (c00 + p_ * ax + q_ * ay + r_ * ax * ay,
+            p_ * bx + q_ * by + r_ * (ax * by + ay * bx),
+            r_ * bx * by)
+
+
+@njit_inline
 def _entry_cells(disp, bt, px, py, ez, sign, delta, t_enter, t_exit, live, t_start, b,
                  f_first, f_last, begin, end, cells, rays, state, corners, weights, texels,
                  nears, proven_t, proven_near):
@@ -654,7 +690,6 @@ def _entry_cells(disp, bt, px, py, ez, sign, delta, t_enter, t_exit, live, t_sta
     Scratch: ``rays`` ``(_ENTRY_CHUNK,)`` int64, ``state`` ``(7, _ENTRY_CHUNK)``,
     ``corners`` ``(4, _ENTRY_CHUNK)`` uint64, ``weights`` and ``texels`` ``(4,
     _ENTRY_CHUNK)``, ``nears`` ``(_ENTRY_CHUNK,)`` bool."""
-    height, width = float(disp.shape[1]), float(disp.shape[2])
     plane = disp[bt]
     dxs, dys, dzs, ts, t_lasts, leaves, found_t = (state[0], state[1], state[2], state[3],
                                                    state[4], state[5], state[6])
@@ -679,30 +714,12 @@ def _entry_cells(disp, bt, px, py, ez, sign, delta, t_enter, t_exit, live, t_sta
     for _ in range(cells):
         if count == 0:
             break
-        # the cell each ray is in, its corner texels and the bilinear weights along the ray
-        for k in range(count):
-            dx, dy, t = dxs[k], dys[k], ts[k]
-            rx, leave_x = _region_select(px, dx, 1.0 / dx, t, width)
-            ry, leave_y = _region_select(py, dy, 1.0 / dy, t, height)
-            leaves[k] = min(leave_x, leave_y, t_lasts[k])
-            xa, xb, ax, bx = _corners_select(rx, px, dx, t, width)
-            ya, yb, ay, by = _corners_select(ry, py, dy, t, height)
-            corners[0, k], corners[1, k] = index(xa), index(xb)
-            corners[2, k], corners[3, k] = index(ya), index(yb)
-            weights[0, k], weights[1, k], weights[2, k], weights[3, k] = ax, bx, ay, by
-        for k in range(count):
-            ua, ub, va, vb = corners[0, k], corners[1, k], corners[2, k], corners[3, k]
-            texels[0, k], texels[1, k] = plane[va, ua], plane[va, ub]
-            texels[2, k], texels[3, k] = plane[vb, ua], plane[vb, ub]
+        _cells_at(plane, px, py, dxs, dys, ts, t_lasts, count, leaves, corners, weights,
+                  texels)
         # _height_along's quadratic and _cell_first_near's root, with selects
         for k in range(count):
             t, leave = ts[k], leaves[k]
-            ax, bx, ay, by = weights[0, k], weights[1, k], weights[2, k], weights[3, k]
-            c00, c10, c01, c11 = texels[0, k], texels[1, k], texels[2, k], texels[3, k]
-            p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
-            h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
-            h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
-            h2 = r_ * bx * by
+            h0, h1, h2 = _along_at(weights, texels, k)
             dz = dzs[k]
             qc = sign * (ez + t * dz - h0) - _MARGIN
             qb = sign * (dz - h1)
@@ -761,7 +778,6 @@ def _crossing_roots(disp, bt, ex, ey, ez, sign, refinements, count, pairs, work,
     it leaves, and row 5 then takes its crossing.  Scratch: ``pairs`` ``(9,
     _ENTRY_CHUNK)``, ``work`` ``(8, _ENTRY_CHUNK)``, ``totals`` and ``active`` int64 and
     ``going_on`` bool ``(_ENTRY_CHUNK,)``, the rest as :func:`_entry_cells`'."""
-    height, width = float(disp.shape[1]), float(disp.shape[2])
     plane = disp[bt]
     px, py = ex - 0.5, ey - 0.5
     dxs, dys, dzs, highs, starts, roots, slopes, ends = (work[0], work[1], work[2], work[3],
@@ -774,29 +790,12 @@ def _crossing_roots(disp, bt, ex, ey, ez, sign, refinements, count, pairs, work,
     for _ in range(4):  # a sample step crosses a cell boundary or two; more: bisect
         if remaining == 0:
             break
-        for j in range(remaining):
-            dx, dy, start = dxs[j], dys[j], starts[j]
-            rx, leave_x = _region_select(px, dx, 1.0 / dx, start, width)
-            ry, leave_y = _region_select(py, dy, 1.0 / dy, start, height)
-            ends[j] = min(leave_x, leave_y, highs[j])
-            xa, xb, ax, bx = _corners_select(rx, px, dx, start, width)
-            ya, yb, ay, by = _corners_select(ry, py, dy, start, height)
-            corners[0, j], corners[1, j] = index(xa), index(xb)
-            corners[2, j], corners[3, j] = index(ya), index(yb)
-            weights[0, j], weights[1, j], weights[2, j], weights[3, j] = ax, bx, ay, by
-        for j in range(remaining):
-            ua, ub, va, vb = corners[0, j], corners[1, j], corners[2, j], corners[3, j]
-            texels[0, j], texels[1, j] = plane[va, ua], plane[va, ub]
-            texels[2, j], texels[3, j] = plane[vb, ua], plane[vb, ub]
+        _cells_at(plane, px, py, dxs, dys, starts, highs, remaining, ends, corners, weights,
+                  texels)
         # _height_along's quadratic and _roots_in_piece, with selects
         for j in range(remaining):
             start, end, high_t, dz = starts[j], ends[j], highs[j], dzs[j]
-            ax, bx, ay, by = weights[0, j], weights[1, j], weights[2, j], weights[3, j]
-            c00, c10, c01, c11 = texels[0, j], texels[1, j], texels[2, j], texels[3, j]
-            p_, q_, r_ = c10 - c00, c01 - c00, c00 - c10 - c01 + c11
-            h0 = c00 + p_ * ax + q_ * ay + r_ * ax * ay
-            h1 = p_ * bx + q_ * by + r_ * (ax * by + ay * bx)
-            h2 = r_ * bx * by
+            h0, h1, h2 = _along_at(weights, texels, j)
             gc = sign * (ez + start * dz - h0)
             gb = sign * (dz - h1)
             ga = -sign * h2

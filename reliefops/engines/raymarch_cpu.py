@@ -212,41 +212,30 @@ def _block_along(p, dp, inv_dp, t, size, inv_size, count):
 @njit_inline
 def _region_along(p, dp, inv_dp, t, n):
     """The interpolation region along one axis of ``n`` texels that the ray is in just after
-    ``t``: ``-1`` (the clamped strip before the first centre), ``0 .. n - 2`` (between
-    centres ``r`` and ``r + 1``), ``n - 1`` (the strip after the last), and when it leaves."""
-    r = min(max(int(math.floor(p + t * dp)), -1), n - 1)
-    if dp > 0.0:
-        if r == n - 1:
-            return r, np.inf
-        leave = (r + 1 - p) * inv_dp
-        if leave <= t:
-            r += 1
-            if r == n - 1:
-                return r, np.inf
-            leave = (r + 1 - p) * inv_dp
-        return r, leave
-    if dp < 0.0:
-        if r == -1:
-            return r, np.inf
-        leave = (r - p) * inv_dp
-        if leave <= t:
-            r -= 1
-            if r == -1:
-                return r, np.inf
-            leave = (r - p) * inv_dp
-        return r, leave
-    return r, np.inf
+    ``t`` (a float): ``-1`` (the clamped strip before the first centre), ``0 .. n - 2``
+    (between centres ``r`` and ``r + 1``), ``n - 1`` (the strip after the last), and when it
+    leaves.  Without a branch, so that the chunked loops that call it vectorise."""
+    r = min(max(math.floor(p + t * dp), -1.0), n - 1.0)
+    forward, backward = dp > 0.0, dp < 0.0
+    # rounded onto the boundary it is crossing: the next region
+    leave = ((r + 1.0 if forward else r) - p) * inv_dp
+    at_end = (r == n - 1.0) if forward else (r == -1.0)
+    moved = (forward | backward) & (not at_end) & (leave <= t)
+    r = r + (1.0 if forward else -1.0) if moved else r
+    leave = ((r + 1.0 if forward else r) - p) * inv_dp if moved else leave
+    at_end = (r == n - 1.0) if forward else (r == -1.0)
+    return r, np.inf if (at_end or not (forward | backward)) else leave
 
 
 @njit_inline
 def _corners_along(r, p, dp, t, n):
-    """Texels ``(first, second)`` and the weight ``a + b (t' - t)`` of the second in region
-    ``r``: in the strips the weight is 0 (the edge texel repeats)."""
-    if r < 0:
-        return 0, 0, 0.0, 0.0
-    if r >= n - 1:
-        return n - 1, n - 1, 0.0, 0.0
-    return r, r + 1, p + t * dp - r, dp
+    """Texels ``(first, second)`` (floats) and the weight ``a + b (t' - t)`` of the second
+    in region ``r``: in the strips the weight is 0 (the edge texel repeats).  Without a
+    branch."""
+    inside = (r >= 0.0) & (r < n - 1.0)
+    first = min(max(r, 0.0), n - 1.0)
+    return (first, min(r + 1.0, n - 1.0) if inside else first,
+            (p + t * dp - r) if inside else 0.0, dp if inside else 0.0)
 
 
 @njit_inline
@@ -615,31 +604,6 @@ _ENTRY_CELLS = 3  # cells tested after each entry (2 took 1.04-1.05x the render,
 
 
 @njit_inline
-def _region_select(p, dp, inv_dp, t, n):
-    """:func:`_region_along` without a branch (``r`` as a float): the same region and
-    ``t`` of leaving it."""
-    r = min(max(math.floor(p + t * dp), -1.0), n - 1.0)
-    forward, backward = dp > 0.0, dp < 0.0
-    # rounded onto the boundary it is crossing: the next region
-    leave = ((r + 1.0 if forward else r) - p) * inv_dp
-    at_end = (r == n - 1.0) if forward else (r == -1.0)
-    moved = (forward | backward) & (not at_end) & (leave <= t)
-    r = r + (1.0 if forward else -1.0) if moved else r
-    leave = ((r + 1.0 if forward else r) - p) * inv_dp if moved else leave
-    at_end = (r == n - 1.0) if forward else (r == -1.0)
-    return r, np.inf if (at_end or not (forward | backward)) else leave
-
-
-@njit_inline
-def _corners_select(r, p, dp, t, n):
-    """:func:`_corners_along` without a branch (texels as floats)."""
-    inside = (r >= 0.0) & (r < n - 1.0)
-    first = min(max(r, 0.0), n - 1.0)
-    return (first, min(r + 1.0, n - 1.0) if inside else first,
-            (p + t * dp - r) if inside else 0.0, dp if inside else 0.0)
-
-
-@njit_inline
 def _cells_at(plane, px, py, dxs, dys, ts, limits, count, leaves, corners, weights, texels):
     """For rays ``k < count`` (packed: ``dxs``, ``dys``, ``ts``), the cell each is in just
     after ``ts[k]`` (:func:`_region_along`, without a branch), where it leaves it (capped at
@@ -649,11 +613,11 @@ def _cells_at(plane, px, py, dxs, dys, ts, limits, count, leaves, corners, weigh
     height, width = float(plane.shape[0]), float(plane.shape[1])
     for k in range(count):
         dx, dy, t = dxs[k], dys[k], ts[k]
-        rx, leave_x = _region_select(px, dx, 1.0 / dx, t, width)
-        ry, leave_y = _region_select(py, dy, 1.0 / dy, t, height)
+        rx, leave_x = _region_along(px, dx, 1.0 / dx, t, width)
+        ry, leave_y = _region_along(py, dy, 1.0 / dy, t, height)
         leaves[k] = min(leave_x, leave_y, limits[k])
-        xa, xb, ax, bx = _corners_select(rx, px, dx, t, width)
-        ya, yb, ay, by = _corners_select(ry, py, dy, t, height)
+        xa, xb, ax, bx = _corners_along(rx, px, dx, t, width)
+        ya, yb, ay, by = _corners_along(ry, py, dy, t, height)
         corners[0, k], corners[1, k] = index(xa), index(xb)
         corners[2, k], corners[3, k] = index(ya), index(yb)
         weights[0, k], weights[1, k], weights[2, k], weights[3, k] = ax, bx, ay, by
@@ -774,8 +738,8 @@ def _crossing_roots(disp, bt, ex, ey, ez, sign, refinements, count, pairs, work,
     ray's ``delta``, ``high_t``, the next piece's ``start``, the root and slope so far, the
     piece's end) and ``totals`` (the roots counted so far), so that the loops read them in
     order and vectorise; ``active`` holds each packed pair's own index.  Each pair's state
-    is written back to ``pairs`` (rows 5-8: the roots counted, ``start``, root, slope) as
-    it leaves, and row 5 then takes its crossing.  Scratch: ``pairs`` ``(9,
+    is written back to ``pairs`` (rows 6-9: ``start``, root, slope, the roots counted) as
+    it leaves.  Scratch: ``pairs`` ``(10,
     _ENTRY_CHUNK)``, ``work`` ``(8, _ENTRY_CHUNK)``, ``totals`` and ``active`` int64 and
     ``going_on`` bool ``(_ENTRY_CHUNK,)``, the rest as :func:`_entry_cells`'."""
     plane = disp[bt]
@@ -835,7 +799,7 @@ def _crossing_roots(disp, bt, ex, ey, ez, sign, refinements, count, pairs, work,
         for j in range(remaining):
             k = active[j]
             pairs[6, k], pairs[7, k], pairs[8, k] = starts[j], roots[j], slopes[j]
-            pairs[5, k] = float(totals[j])
+            pairs[9, k] = float(totals[j])
             active[kept] = k
             dxs[kept], dys[kept], dzs[kept], highs[kept] = dxs[j], dys[j], dzs[j], highs[j]
             starts[kept], roots[kept], slopes[kept] = starts[j], roots[j], slopes[j]
@@ -844,7 +808,7 @@ def _crossing_roots(disp, bt, ex, ey, ez, sign, refinements, count, pairs, work,
         remaining = kept
     for k in range(count):
         low_t, high_t = pairs[3, k], pairs[4, k]
-        start, root, slope, total = pairs[6, k], pairs[7, k], pairs[8, k], pairs[5, k]
+        start, root, slope, total = pairs[6, k], pairs[7, k], pairs[8, k], pairs[9, k]
         if start < high_t or total != 1.0 or not slope > 1e-9:
             pairs[5, k] = _bisect(disp, bt, ex, ey, ez, pairs[0, k], pairs[1, k], pairs[2, k],
                                   sign, low_t, high_t, refinements)
@@ -974,7 +938,7 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
     # (_crossing_roots), the rays waiting in `waiting`
     deferred = skipping and not has_mask
     chunked = entries or deferred
-    pairs, work = np.empty((9, _ENTRY_CHUNK)), np.empty((8, _ENTRY_CHUNK))
+    pairs, work = np.empty((10, _ENTRY_CHUNK)), np.empty((8, _ENTRY_CHUNK))
     waiting = np.empty(_ENTRY_CHUNK, dtype=np.int64)
     totals = np.empty(_ENTRY_CHUNK, dtype=np.int64)
     active = np.empty(_ENTRY_CHUNK, dtype=np.int64)

@@ -498,7 +498,7 @@ def test_the_crossings_solved_together_are_each_rays_root(seed, sign, size, step
     for begin in range(0, len(pairs), chunk):
         batch = np.array(pairs[begin:begin + chunk]).T
         count = batch.shape[1]
-        state = np.zeros((9, chunk))
+        state = np.zeros((10, chunk))
         state[:5, :count] = batch
         scratch = (np.empty((8, chunk)), np.empty((4, chunk), dtype=np.uint64),
                    np.empty((4, chunk)), np.empty((4, chunk)), np.empty(chunk, dtype=np.int64),

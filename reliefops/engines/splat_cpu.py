@@ -26,10 +26,12 @@ import math
 
 import numpy as np
 
+from reliefops.engines import mesh_cpu
 from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines._scratch import ScratchPool
+from reliefops.engines._threads import run_phases
 from reliefops.engines.mesh_cpu import chunk, run_views
 
 __all__ = ["AVAILABLE", "render_splat"]
@@ -62,58 +64,82 @@ def _project_vertex(cb, bx, by, bz, u, d, near, in_front):
     return hx * inv_z, hy * inv_z, hz, good
 
 
-@_njit_inline
-def _tangent(c, x, y, z, good):
-    """Pixels per unit of a source coordinate at fixed displacement (max norm) at a vertex
-    projected to ``(x, y)`` at depth ``z``: ``(c_xy - (x, y) c_z) / z`` with ``c`` the
-    homogeneous pixel's rate along that coordinate (as ``render._splat_torch``); 0 where
-    the vertex is unusable."""
-    if not good:
-        return 0.0
-    return max(abs((c[0] - x * c[2]) / z), abs((c[1] - y * c[2]) / z))
+@_njit
+def _tangent_rows(cb, px, py, pz, ok, tu, tv, terms, row_turn, r0, r1):
+    """The tangents along source ``u`` (``cb[1]``) and ``v`` (``cb[2]``) of the padded
+    vertices of rows ``r0 <= r < r1``, for the links (:func:`_link_rows`): pixels per unit
+    of the source coordinate at fixed displacement (max norm) at a vertex projected to ``(x,
+    y)`` at depth ``z``, ``(c_xy - (x, y) c_z) / z`` with ``c`` the homogeneous pixel's rate
+    along that coordinate (as ``render._splat_torch``; 0 where the vertex is unusable); and
+    each row's
+    share of the flat quad's orientation in ``row_turn[r]``: the sum, in column order, of
+    ``d(x, y)/d(u, v)`` at fixed displacement over its usable vertices (:func:`_orientation`
+    adds the rows up).  The terms go through the row buffer ``terms`` and are summed in a
+    loop of their own: a running sum inside the loop kept it from vectorising (its
+    divisions then cost a third of the splat)."""
+    wp = px.shape[1]
+    cu, cv = cb[1], cb[2]
+    for r in range(r0, r1):
+        xr, yr, zr, okr, ur, vr = px[r], py[r], pz[r], ok[r], tu[r], tv[r]
+        for j in range(wp):
+            good = okr[j]
+            x, y = xr[j], yr[j]
+            z = zr[j] if good else 1.0
+            ux, uy = (cu[0] - x * cu[2]) / z, (cu[1] - y * cu[2]) / z
+            vx, vy = (cv[0] - x * cv[2]) / z, (cv[1] - y * cv[2]) / z
+            ur[j] = max(abs(ux), abs(uy)) if good else 0.0
+            vr[j] = max(abs(vx), abs(vy)) if good else 0.0
+            terms[j] = ux * vy - uy * vx if good else 0.0
+        total = 0.0
+        for j in range(wp):
+            total += terms[j]
+        row_turn[r] = total
 
 
 @_njit
-def _tangents(cb, px, py, pz, ok, tu, tv):
-    """:func:`_tangent` along source ``u`` (``cb[1]``) and ``v`` (``cb[2]``) of every padded
-    vertex, for the links (:func:`_links`); returns the orientation of the flat quad's image
-    (+-1: the sign of ``d(x, y)/d(u, v)`` at fixed displacement summed over the usable
-    vertices, as ``render._splat_torch``), whose wall triangles face the viewer."""
-    hp, wp = px.shape
-    cu, cv = cb[1], cb[2]
+def _orientation(row_turn):
+    """The orientation of the flat quad's image (+-1, as ``render._splat_torch``): the sign
+    of the rows' shares (:func:`_tangent_rows`) added in row order (the same sum however
+    the rows were split), whose wall triangles face the viewer."""
     turn = 0.0
-    for i in range(hp):
-        xr, yr, zr, okr, ur, vr = px[i], py[i], pz[i], ok[i], tu[i], tv[i]
-        for j in range(wp):
-            ur[j] = _tangent(cu, xr[j], yr[j], zr[j], okr[j])
-            vr[j] = _tangent(cv, xr[j], yr[j], zr[j], okr[j])
-            if okr[j]:
-                x, y, z = xr[j], yr[j], zr[j]
-                turn += (((cu[0] - x * cu[2]) / z) * ((cv[1] - y * cv[2]) / z)
-                         - ((cu[1] - y * cu[2]) / z) * ((cv[0] - x * cv[2]) / z))
+    for r in range(row_turn.shape[0]):
+        turn += row_turn[r]
     return -1.0 if turn < 0 else 1.0
 
 
 @_njit
-def _value_range(pd, ok):
-    """The lowest and highest displacement of the usable vertices (``(0, 0)`` if none): a
-    pixel's first-order displacement is kept within them (as ``_splat.splat_warp``)."""
+def _value_range(pd, ok, r0, r1):
+    """The lowest and highest displacement of the usable vertices of padded rows ``r0 <= r
+    < r1`` (``(inf, -inf)`` if none; :func:`_range_of` combines the parts')."""
     lo, hi = np.inf, -np.inf
-    hp, wp = pd.shape
-    for i in range(hp):
+    wp = pd.shape[1]
+    for i in range(r0, r1):
         dr, okr = pd[i], ok[i]
         for j in range(wp):
             if okr[j]:
                 lo = min(lo, dr[j])
                 hi = max(hi, dr[j])
+    return lo, hi
+
+
+@_njit
+def _range_of(ranges):
+    """The usable vertices' displacement range from the parts' ``ranges`` ``(P, 2)`` (the
+    parts' :func:`_value_range`), ``(0, 0)`` if none: a pixel's first-order displacement
+    is kept within it (as ``_splat.splat_warp``)."""
+    lo, hi = np.inf, -np.inf
+    for k in range(ranges.shape[0]):
+        lo = min(lo, ranges[k, 0])
+        hi = max(hi, ranges[k, 1])
     if lo > hi:
         return 0.0, 0.0
     return lo, hi
 
 
 @_njit
-def _project(disp_b, mask_b, cb, near, in_front, us, vs, px, py, pz, pd, ok):
-    """Pixel position, camera depth, displacement and usability of every grid vertex.
+def _project(disp_b, mask_b, cb, near, in_front, us, vs, px, py, pz, pd, ok, i0, i1):
+    """Pixel position, camera depth, displacement and usability of the grid vertices of rows
+    ``i0 <= i < i1``.
 
     The vertex arrays are padded by one unusable vertex all round (vertex ``(i, j)`` of the
     grid at ``[i + 1, j + 1]``; the ring is written once, by the scratch), so that every
@@ -121,10 +147,10 @@ def _project(disp_b, mask_b, cb, near, in_front, us, vs, px, py, pz, pd, ok):
     that form are the ones the compiler vectorises.  ``ok`` is False behind the near plane,
     for masked-out texels and for a camera on the wrong side of the base plane
     (``in_front`` False); positions there are 0 (finite)."""
-    hv, wv = len(vs), len(us)
+    wv = len(us)
     height, width = disp_b.shape
     has_mask = mask_b.shape[0] > 0
-    for i in range(hv):
+    for i in range(i0, i1):
         ti = min(max(i - 1, 0), height - 1)
         v = vs[i]
         bx = cb[0, 0] + v * cb[2, 0]
@@ -263,16 +289,18 @@ def _linked(gap, flat):
 
 
 @_njit
-def _links(px, py, ok, tu, tv, us, vs, link_row, link_col, stretch_row, stretch_col):
-    """Which grid neighbours lie on one surface (as ``_splat._linked_by_tangents``):
-    ``link_row[i, j]`` for padded vertices ``(i, j)`` and ``(i, j + 1)``, ``link_col[i, j]``
-    for ``(i, j)`` and ``(i + 1, j)``; pairs with an unusable end (the padding ring
-    included) are not linked.  Each pair is judged on its own two ends: the gap against the
-    tangents (:func:`_tangents`); ``us``, ``vs`` padded like the vertex arrays.  Also which
-    pairs are stretched beyond the footprints' reach (``stretch_*``, as
-    ``_splat._stretched``: more than a pixel and ``_STRETCH_RATIO`` times that gap)."""
+def _link_rows(px, py, ok, tu, tv, us, vs, link_row, link_col, stretch_row, stretch_col, r0,
+               r1):
+    """Which grid neighbours lie on one surface (as ``_splat._linked_by_tangents``), for the
+    pairs that start on padded rows ``r0 <= i < r1``: ``link_row[i, j]`` for padded vertices
+    ``(i, j)`` and ``(i, j + 1)``, ``link_col[i, j]`` for ``(i, j)`` and ``(i + 1, j)``;
+    pairs with an unusable end (the padding ring included) are not linked.  Each pair is
+    judged on its own two ends: the gap against the tangents (:func:`_tangent_rows`);
+    ``us``, ``vs`` padded like the vertex arrays.  Also which pairs are stretched beyond the
+    footprints' reach (``stretch_*``, as ``_splat._stretched``: more than a pixel and
+    ``_STRETCH_RATIO`` times that gap)."""
     hp, wp = px.shape
-    for i in range(hp):
+    for i in range(r0, r1):
         xr, yr, okr, tr, link, wide = px[i], py[i], ok[i], tu[i], link_row[i], stretch_row[i]
         for j in range(wp - 1):
             gap = max(abs(xr[j + 1] - xr[j]), abs(yr[j + 1] - yr[j]))
@@ -280,7 +308,7 @@ def _links(px, py, ok, tu, tv, us, vs, link_row, link_col, stretch_row, stretch_
             both = okr[j] & okr[j + 1]
             link[j] = both & _linked(gap, flat)
             wide[j] = both & (gap > 1.0) & (gap > _STRETCH_RATIO * flat)
-    for i in range(hp - 1):
+    for i in range(r0, min(r1, hp - 1)):
         x0, y0, o0, t0 = px[i], py[i], ok[i], tv[i]
         x1, y1, o1, t1 = px[i + 1], py[i + 1], ok[i + 1], tv[i + 1]
         link, wide, step = link_col[i], stretch_col[i], abs(vs[i + 1] - vs[i])
@@ -454,12 +482,16 @@ def _split_along_ad(da, db, dc, dd, ok_a, ok_b, ok_c, ok_d):
 
 
 @_njit_inline
-def _add_triangle(tris, count, a, b, c, ok):
-    """Append the triangle ``(a, b, c)`` (padded flat indices) if its corners are usable."""
-    if ok[a] and ok[b] and ok[c]:
-        tris[count, 0], tris[count, 1], tris[count, 2] = a, b, c
-        return count + 1
-    return count
+def _cell_triangle(a, k, flat_d, flat_ok, wp):
+    """The corners of the ``k``-th (0 or 1) mesh triangle of the cell whose first corner is
+    ``a`` (padded flat index; B, C, D to its right, below, below right): ``(A, B, D)`` and
+    ``(A, D, C)`` where :func:`_split_along_ad` splits it along A-D, else ``(A, B, C)`` and
+    ``(D, C, B)``."""
+    b, c, d = a + 1, a + wp, a + wp + 1
+    if _split_along_ad(flat_d[a], flat_d[b], flat_d[c], flat_d[d], flat_ok[a], flat_ok[b],
+                       flat_ok[c], flat_ok[d]):
+        return (a, b, d) if k == 0 else (a, d, c)
+    return (a, b, c) if k == 0 else (d, c, b)
 
 
 @_njit_inline
@@ -473,20 +505,18 @@ def _faces_away(x0, y0, x1, y1, x2, y2, orientation):
 
 
 @_njit
-def _folds(px, py, pd, ok, orientation, fold, away):
-    """``fold[i, j]``: the usable corners of every cell one of whose mesh triangles (the split
-    of :func:`_split_along_ad`, a triangle with an unusable corner dropped) faces away
-    (:func:`_faces_away`), as ``_splat._folded_vertices``: the relief's own silhouette,
-    where a vertex draws no footprint and the cells around it are drawn as triangles
-    (:func:`_wall_triangles`).  Each row of cells is first tested without a branch (all
-    four triangles, the split selecting; ``away`` a row of integers), then its rare folded
-    cells mark their corners."""
+def _away_rows(px, py, pd, ok, orientation, away, r0, r1):
+    """``away[i, j]`` (1 or 0) for the cells of padded rows ``r0 <= i < r1`` (corners ``(i,
+    j)`` to ``(i + 1, j + 1)``, ``1 <= i < Hv``, ``1 <= j < Wv``): whether one of the cell's
+    mesh triangles (the split of :func:`_split_along_ad`, a triangle with an unusable corner
+    dropped) faces away (:func:`_faces_away`), as ``_splat._folded_vertices``: the relief's
+    own silhouette.  Without a branch (all four triangles, the split selecting); the other
+    entries of ``away`` stay 0 (:func:`_fold_rows` reads them as cells that do not fold)."""
     hv, wv = ok.shape[0] - 2, ok.shape[1] - 2
-    fold[:, :] = False
-    for i in range(1, hv):
+    for i in range(max(r0, 1), min(r1, hv)):
         x0, x1, y0, y1 = px[i], px[i + 1], py[i], py[i + 1]
         d0, d1, o0, o1 = pd[i], pd[i + 1], ok[i], ok[i + 1]
-        count = 0
+        row = away[i]
         for j in range(1, wv):
             oa, ob, oc, od = (np.int32(o0[j]), np.int32(o0[j + 1]), np.int32(o1[j]),
                               np.int32(o1[j + 1]))
@@ -501,32 +531,47 @@ def _folds(px, py, pd, ok, orientation, fold, away):
             adc = oa * od * oc * np.int32(_faces_away(xa, ya, xd, yd, xc, yc, orientation))
             abc = oa * ob * oc * np.int32(_faces_away(xa, ya, xb, yb, xc, yc, orientation))
             dcb = od * oc * ob * np.int32(_faces_away(xd, yd, xc, yc, xb, yb, orientation))
-            hit = ad * (abd | adc) + (1 - ad) * (abc | dcb)
-            away[j] = hit
-            count += hit
-        if count == 0:
-            continue
-        for j in range(1, wv):
-            if away[j]:
-                fold[i, j] |= o0[j]
-                fold[i, j + 1] |= o0[j + 1]
-                fold[i + 1, j] |= o1[j]
-                fold[i + 1, j + 1] |= o1[j + 1]
+            row[j] = ad * (abd | adc) + (1 - ad) * (abc | dcb)
 
 
 @_njit
-def _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, fold, tris):
-    """The mesh's triangles of every cell with a wall on an edge (its two ends usable, not
-    linked, or stretched: :func:`_links`), as ``_splat._wall_triangles``: cells in raster
-    order, each split by :func:`_split_along_ad` into ``(A, B, D), (A, D, C)`` or
-    ``(A, B, C), (D, C, B)``, a triangle with an unusable corner dropped (the reference's
-    order, which numbers them).  Writes ``tris[n] = (a, b, c)`` (padded flat indices);
-    returns ``n``."""
+def _fold_rows(away, ok, fold, r0, r1):
+    """``fold[r, j]`` for padded vertex rows ``r0 <= r < r1``: a usable corner of a cell
+    that folds (:func:`_away_rows`, complete for the rows around), where a vertex draws no
+    footprint and the cells around it are drawn as triangles (:func:`_wall_triangles`).
+    Each part of a split view makes the rows it reads in a ``fold`` of its own."""
+    hp, wp = ok.shape
+    for r in range(r0, r1):
+        row = fold[r]
+        if r == 0 or r == hp - 1:  # the padding ring
+            row[:] = False
+            continue
+        a0, a1, o = away[r - 1], away[r], ok[r]
+        row[0] = False
+        row[wp - 1] = False
+        for j in range(1, wp - 1):
+            row[j] = o[j] & ((a0[j - 1] | a0[j] | a1[j - 1] | a1[j]) != 0)
+
+
+@_njit
+def _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, fold, tris, i0,
+                    i1):
+    """The mesh's triangles of every cell of padded rows ``i0 <= i < i1`` with a wall on an
+    edge (its two ends usable, not linked, or stretched: :func:`_link_rows`; or a folded
+    corner), as ``_splat._wall_triangles``: cells in raster order, each split by
+    :func:`_split_along_ad` into ``(A, B, D), (A, D, C)`` or ``(A, B, C), (D, C, B)``, a
+    triangle with an unusable corner dropped.  Writes ``tris[n] = (a, b, c, slot)``
+    (padded flat indices; ``slot = 2 a + k`` for the cell's ``k``-th triangle, which
+    :func:`_cell_triangle` turns back into its corners); returns ``n``.
+
+    A triangle is numbered by its slot, not by its place in a list: the slots order the
+    triangles as the reference's list does (cells in raster order), and every part of a
+    split view numbers its cells' triangles as the whole view would."""
     hv, wv = ok.shape[0] - 2, ok.shape[1] - 2
     wp = wv + 2
     flat_ok, flat_d = ok.ravel(), pd.ravel()
     count = 0
-    for i in range(1, hv):
+    for i in range(max(i0, 1), min(i1, hv)):
         o0, o1, top, bottom, side = ok[i], ok[i + 1], link_row[i], link_row[i + 1], link_col[i]
         wide_top, wide_bottom, wide_side = stretch_row[i], stretch_row[i + 1], stretch_col[i]
         f0, f1 = fold[i], fold[i + 1]
@@ -540,14 +585,12 @@ def _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, fold, 
             if not wall:
                 continue
             a = i * wp + j
-            b, c, d = a + 1, a + wp, a + wp + 1
-            if _split_along_ad(flat_d[a], flat_d[b], flat_d[c], flat_d[d], flat_ok[a],
-                               flat_ok[b], flat_ok[c], flat_ok[d]):
-                count = _add_triangle(tris, count, a, b, d, flat_ok)
-                count = _add_triangle(tris, count, a, d, c, flat_ok)
-            else:
-                count = _add_triangle(tris, count, a, b, c, flat_ok)
-                count = _add_triangle(tris, count, d, c, b, flat_ok)
+            for k in range(2):
+                p, q, t = _cell_triangle(a, k, flat_d, flat_ok, wp)
+                if flat_ok[p] and flat_ok[q] and flat_ok[t]:
+                    tris[count, 0], tris[count, 1], tris[count, 2] = p, q, t
+                    tris[count, 3] = 2 * a + k
+                    count += 1
     return count
 
 
@@ -607,9 +650,10 @@ def _draw_walls(px, py, pz, pd, us, vs, tris, count, orientation, ho, wo, best_z
                 out_u, out_v, out_d):
     """Each wall triangle scan-converted row by row (its span per row, as
     ``_splat._wall_triangles``: cost its area and outline) with a z-test on its
-    perspective-correct depth; triangle ``n`` has id ``len(px) + n`` (flat arrays); one
-    whose orientation is not ``orientation`` (:func:`_tangents`) faces away and is not
-    drawn.  A pixel a triangle wins gets its :func:`_wall_value`."""
+    perspective-correct depth; triangle ``n`` has id ``len(px) + tris[n, 3]`` (flat
+    arrays; its slot, :func:`_wall_triangles`); one whose orientation is not
+    ``orientation`` (:func:`_orientation`) faces away and is not drawn.  A pixel a triangle
+    wins gets its :func:`_wall_value`."""
     num_vertices = px.shape[0]
     for n in range(count):
         a, b, c = tris[n, 0], tris[n, 1], tris[n, 2]
@@ -618,7 +662,7 @@ def _draw_walls(px, py, pz, pd, us, vs, tris, count, orientation, ho, wo, best_z
             continue  # facing away or edge-on: nothing to cover
         r0 = int(max(math.ceil(min(min(y0, y1), y2) - _RADIUS_EPS), 0.0))
         r1 = int(min(math.floor(max(max(y0, y1), y2) + _RADIUS_EPS), ho - 1.0))
-        vid = np.int32(num_vertices + n)
+        vid = np.int32(num_vertices + tris[n, 3])
         for r in range(r0, r1 + 1):
             row = float(r)
             lo, hi = np.inf, -np.inf
@@ -642,44 +686,86 @@ def _draw_walls(px, py, pz, pd, us, vs, tris, count, orientation, ho, wo, best_z
 
 
 @_njit
-def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, pz, pd, ok, us,
-                vs, tris, link_row, link_col, out_u, out_v, out_d):
+def _cover_rows(best_id, cover, r0, r1):
+    """The coverage before any fill, ``cover[r + 2, c + 2] = best_id[r, c] >= 0``, for output
+    rows ``r0 <= r < r1`` (``cover`` ``(ho + 4, wo + 4)`` uint8, its 2-pixel border 0)."""
+    wo = best_id.shape[1]
+    for r in range(r0, r1):
+        crow, irow = cover[r + 2], best_id[r]
+        for c in range(wo):
+            crow[c + 2] = irow[c] >= 0
+
+
+@_njit
+def _merge_rows(best_z, best_id, out_u, out_v, out_d, part_z, part_id, part_out, cover, r0,
+                r1):
+    """Output rows ``r0 <= r < r1`` of a split view's parts merged into the first's
+    (``best_z``, ``best_id``, ``out_*``), then their coverage (:func:`_cover_rows`).  Each
+    later part ``p`` drew its vertices and walls into ``part_z[p]``, ``part_id[p]``,
+    ``part_out[p]`` (``u, v, d``); a pixel keeps the smallest key ``(z, id)`` of all parts.
+    That is the single-threaded winner bit for bit: drawn one after another, vertices in
+    id order with ``z < best`` and walls with ``z < best or (z == best and id < best id)``
+    each leave the pixel the smallest key of what it saw, and the smallest key of all
+    candidates does not depend on how they were grouped.  The winner's attributes come from
+    its own part, where it wrote them."""
+    wo = best_id.shape[1]
+    for r in range(r0, r1):
+        zb, ib, ou, ov, od = best_z[r], best_id[r], out_u[r], out_v[r], out_d[r]
+        for p in range(part_z.shape[0]):
+            zp, ip = part_z[p, r], part_id[p, r]
+            pu, pv, pdd = part_out[p, 0, r], part_out[p, 1, r], part_out[p, 2, r]
+            for c in range(wo):
+                take = (zp[c] < zb[c]) | ((zp[c] == zb[c]) & (ip[c] < ib[c]))
+                zb[c] = zp[c] if take else zb[c]
+                ib[c] = ip[c] if take else ib[c]
+                ou[c] = pu[c] if take else ou[c]
+                ov[c] = pv[c] if take else ov[c]
+                od[c] = pdd[c] if take else od[c]
+    _cover_rows(best_id, cover, r0, r1)
+
+
+@_njit
+def _fill_rows(zbits, best_id, cover, rowwise, dilated, eroded, holes, r0, r1, px, py, pz, pd,
+               ok, us, vs, link_row, link_col, out_u, out_v, out_d):
     """One ring of hole filling from the farther neighbour, kept within the 3x3 closing of
-    the coverage: ``_splat._fill_holes`` with ``VIEW_FILL_ITERATIONS = 1``, exactly.
+    the coverage, for output rows ``r0 <= r < r1``: ``_splat._fill_holes`` with
+    ``VIEW_FILL_ITERATIONS = 1``, exactly.
 
     The closing is computed with separable 3-wide passes on byte images padded by 2
-    (``cover``, ``dilated``, ``closed``: ``(ho + 4, wo + 4)`` uint8; row views and fixed
-    offsets, so they vectorise); only the empty pixels inside it (one-pixel cracks, walls'
-    gaps, concave corners of the silhouette: few) then take the largest packed key
-    ``(bits(z) << 32) | id`` of their 3x3 (the farthest surface; positive float32 values order
-    as their bits), read from the coverage before any fill, and that winner's attributes
-    at the pixel (its model, its source coordinates kept within its source cell as the
-    footprints' test bounds them, or its wall triangle's; flat vertex arrays, ``us``, ``vs``
-    padded).
-    ``holes`` ``(ho * wo, 2)`` scratch; ``zbits`` the z-buffer's float32 seen as int32."""
+    (``cover``, the coverage before any fill, :func:`_cover_rows`, complete for the whole
+    view; ``rowwise``, ``dilated``, ``eroded``: ``(ho + 4, wo + 4)`` uint8 scratch of this
+    band's own, of which it writes the rows it reads; row views and fixed offsets, so they
+    vectorise); only the empty pixels inside it (one-pixel cracks, walls' gaps, concave
+    corners of the silhouette: few) then take the largest packed key ``(bits(z) << 32) |
+    id`` of their 3x3 among the covered pixels (the farthest surface; positive float32
+    values order as their bits), and that winner's attributes at the pixel (its model, its
+    source coordinates kept within its source cell as the footprints' test bounds them, or
+    its wall triangle's, :func:`_cell_triangle`; flat vertex arrays, ``us``, ``vs``
+    padded).  A band reads only ``cover`` and covered pixels, which no band's fill writes:
+    bands filled at once give the single-threaded fill.  ``holes`` ``(ho * wo, 2)``
+    scratch; ``zbits`` the z-buffer's float32 seen as int32."""
     pad = 2
-    hp, wp = ho + 2 * pad, wo + 2 * pad
-    for r in range(ho):
-        crow, irow = cover[r + pad], best_id[r]
-        for c in range(wo):
-            crow[c + pad] = irow[c] >= 0
-    # dilation: any covered pixel within 1 (along rows into `dilated`, then columns)
-    for r in range(hp):
-        a, o = cover[r], dilated[r]
+    ho, wo = best_id.shape
+    wp = wo + 2 * pad
+    if r0 >= r1:
+        return
+    # the closing's rows this band reads: eroded rows r0 + 1 .. r1 + 2 (padded) from the
+    # same rows dilated, from rows r0 .. r1 + 3 dilated along rows
+    for r in range(r0, r1 + 4):  # dilation along rows ...
+        a, o = cover[r], rowwise[r]
         for c in range(wp - 2):
             o[c + 1] = a[c] | a[c + 1] | a[c + 2]
-    for r in range(hp - 2):
-        a0, a1, a2, o = dilated[r], dilated[r + 1], dilated[r + 2], closed[r + 1]
+    for r in range(r0 + 1, r1 + 3):  # ... then along columns
+        a0, a1, a2, o = rowwise[r - 1], rowwise[r], rowwise[r + 1], dilated[r]
         for c in range(1, wp - 1):
             o[c] = a0[c] | a1[c] | a2[c]
-    # erosion of the dilation: along rows (into `dilated`), then columns at each pixel
-    for r in range(1, hp - 1):
-        a, o = closed[r], dilated[r]
+    for r in range(r0 + 1, r1 + 3):  # erosion of the dilation along rows (columns below)
+        a, o = dilated[r], eroded[r]
         for c in range(wo):
             o[c + pad] = a[c + 1] & a[c + 2] & a[c + 3]
     count = 0
-    for r in range(ho):
-        a0, a1, a2, crow = dilated[r + 1], dilated[r + 2], dilated[r + 3], cover[r + pad]
+    for r in range(r0, r1):
+        a0, a1, a2, crow = eroded[r + 1], eroded[r + 2], eroded[r + 3], cover[r + pad]
         for c in range(wo):
             cp = c + pad
             if a0[cp] & a1[cp] & a2[cp] & (crow[cp] == 0):  # rare: a branch predicts well
@@ -690,18 +776,18 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, p
         best = np.int64(-1)
         for rr in range(max(r - 1, 0), min(r + 2, ho)):
             for cc in range(max(c - 1, 0), min(c + 2, wo)):
-                if best_id[rr, cc] >= 0:
+                if cover[rr + pad, cc + pad]:
                     best = max(best, (np.int64(zbits[rr, cc]) << 32) | np.int64(best_id[rr, cc]))
         holes[k, 1] = best & 0xFFFFFFFF
-    for k in range(count):  # written after all are found: each reads the coverage
+    for k in range(count):
         r, c = holes[k, 0] // wo, holes[k, 0] % wo
         n = holes[k, 1]
         best_id[r, c] = np.int32(n)
         if n < px.shape[0]:  # the winner's model, recomputed (see _vertex_model)
             m0, m1, m2, m3, m4, m5 = _vertex_model(px, py, pd, ok, us, vs, n)
             dx, dy = c - px[n], r - py[n]
-            wp = us.shape[0]
-            i, j = n // wp, n % wp
+            wpv = us.shape[0]
+            i, j = n // wpv, n % wpv
             u_lo, u_hi, v_lo, v_hi = _source_cell(
                 us[j] - us[j - 1], us[j + 1] - us[j], vs[i] - vs[i - 1], vs[i + 1] - vs[i],
                 link_row[i, j - 1], link_row[i, j], link_col[i - 1, j], link_col[i, j])
@@ -710,24 +796,25 @@ def _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px, py, p
             out_v[r, c] = vs[i] + min(max(m2 * dx + m3 * dy, lo_v), hi_v)
             out_d[r, c] = pd[n] + (m4 * dx + m5 * dy)
         else:
-            wall = n - px.shape[0]
-            out_u[r, c], out_v[r, c], out_d[r, c] = _wall_value(
-                tris[wall, 0], tris[wall, 1], tris[wall, 2], r, c, px, py, pz, pd, us, vs)
+            slot = n - px.shape[0]
+            a, b, t = _cell_triangle(slot // 2, slot % 2, pd, ok, us.shape[0])
+            out_u[r, c], out_v[r, c], out_d[r, c] = _wall_value(a, b, t, r, c, px, py, pz, pd,
+                                                                us, vs)
 
 
 @_njit
-def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask):
-    """Every pixel's camera depth where its ray reaches the displacement found (written by
-    the z-tests and the fill in ``out[2]``, kept within ``[d_lo, d_hi]``, the usable
-    vertices' range), ``z(P) (h - d) / h`` with ``z(P) = -h / (q . (x, y, 1))`` (``dq = q0,
-    q1, q2, h``: ``(d - h) / (q . (x, y, 1))``), the fetch grid and the empty-pixel
-    convention (as the mesh kernel).  A pixel whose ray does not reach that displacement in
-    front of the camera (not a finite positive depth: a footprint's linear model reached
-    past the horizon) is empty, as ``render._splat_torch``."""
-    ho, wo = best_id.shape
+def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask, r0, r1):
+    """Output rows ``r0 <= r < r1``: every pixel's camera depth where its ray reaches the
+    displacement found (written by the z-tests and the fill in ``out[2]``, kept within
+    ``[d_lo, d_hi]``, the usable vertices' range), ``z(P) (h - d) / h`` with ``z(P) = -h /
+    (q . (x, y, 1))`` (``dq = q0, q1, q2, h``: ``(d - h) / (q . (x, y, 1))``), the fetch grid
+    and the empty-pixel convention (as the mesh kernel).  A pixel whose ray does not reach
+    that displacement in front of the camera (not a finite positive depth: a footprint's
+    linear model reached past the horizon) is empty, as ``render._splat_torch``."""
+    wo = best_id.shape[1]
     sx, sy = 2.0 / width, 2.0 / height
     span_u, span_v = float(width), float(height)
-    for r in range(ho):
+    for r in range(r0, r1):
         ids, out_u, out_v, out_d, out_z = best_id[r], out[0, r], out[1, r], out[2, r], out[3, r]
         grid_r, mask_r = grid[r], mask[0, r]
         for c in range(wo):
@@ -757,41 +844,72 @@ def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask):
 
 
 class _Scratch:
-    """One chunk's working memory (see the module docstring); the vertex arrays padded by
-    one unusable vertex all round (see :func:`_project`)."""
+    """One chunk's (or one split view's) shared working memory (see the module docstring);
+    the vertex arrays padded by one unusable vertex all round (see :func:`_project`)."""
 
     def __init__(self, hv: int, wv: int, ho: int, wo: int):
         grid = (hv + 2, wv + 2)
         self.px, self.py, self.pz, self.pd, self.tu, self.tv = (np.zeros(grid)
                                                                 for _ in range(6))
         self.ok = np.zeros(grid, dtype=np.bool_)  # the ring stays False
+        self.row_turn = np.zeros(hv + 2)  # each padded row's share of the orientation
+        # whether each cell folds (see _away_rows); the entries of no cell stay 0
+        self.away = np.zeros(grid, dtype=np.int32)
+        # pairs of neighbours: one more row and column, past the last pair unlinked
+        self.link_row, self.link_col, self.stretch_row, self.stretch_col = (
+            np.zeros((hv + 3, wv + 3), dtype=np.bool_) for _ in range(4))
+        self.best_z = np.empty((ho, wo), dtype=np.float32)
+        self.zbits = self.best_z.view(np.int32)
+        self.best_id = np.empty((ho, wo), dtype=np.int32)
+        # the coverage before the fill, its 2-pixel border 0 (empty)
+        self.cover = np.zeros((ho + 4, wo + 4), dtype=np.uint8)
+
+    def arrays(self):
+        return (self.px, self.py, self.pz, self.pd, self.ok, self.tu, self.tv, self.row_turn,
+                self.away, self.link_row, self.link_col, self.stretch_row, self.stretch_col,
+                self.best_z, self.zbits, self.best_id, self.cover)
+
+
+class _Part:
+    """The working memory of one part of a view (its vertex rows' models, footprints, folds
+    and wall triangles) and of one band of its output rows (the fill's byte images): each
+    thread of a split view has its own."""
+
+    def __init__(self, hv: int, wv: int, ho: int, wo: int):
+        grid = (hv + 2, wv + 2)
+        self.terms = np.zeros(wv + 2)  # a row's orientation terms (see _tangent_rows)
         self.fold = np.zeros(grid, dtype=np.bool_)  # vertices where the relief folds away
         # a block of vertex rows' models and footprint boxes: made and consumed in turn
         self.model = np.zeros((6, _BLOCK, wv + 2))
         self.box = np.zeros((4, _BLOCK, wv + 2), dtype=np.int32)
-        # pairs of neighbours: one more row and column, past the last pair unlinked
-        self.link_row, self.link_col, self.stretch_row, self.stretch_col = (
-            np.zeros((hv + 3, wv + 3), dtype=np.bool_) for _ in range(4))
         self.listed = np.empty(wv, dtype=np.int64)
-        self.away = np.empty(wv, dtype=np.int32)  # a row of cells: whether each folds (see _folds)
-        self.tris = np.empty((2 * hv * wv, 3), dtype=np.int64)  # wall triangles
-        self.best_z = np.empty((ho, wo), dtype=np.float32)
-        self.zbits = self.best_z.view(np.int32)
-        self.best_id = np.empty((ho, wo), dtype=np.int32)
-        # the byte images' 2-pixel borders stay 0 (empty)
-        self.cover, self.dilated, self.closed = (np.zeros((ho + 4, wo + 4), dtype=np.uint8)
-                                                 for _ in range(3))
+        self.tris = np.empty((2 * hv * wv, 4), dtype=np.int32)  # wall triangles, their slots
+        self.rowwise, self.dilated, self.eroded = (np.zeros((ho + 4, wo + 4), dtype=np.uint8)
+                                                   for _ in range(3))
         self.holes = np.empty((ho * wo, 2), dtype=np.int64)
 
     def arrays(self):
-        return (self.px, self.py, self.pz, self.pd, self.ok, self.tu, self.tv, self.link_row,
-                self.link_col, self.stretch_row, self.stretch_col, self.fold, self.model,
-                self.box, self.listed, self.away, self.tris, self.best_z, self.zbits, self.best_id,
-                self.cover, self.dilated, self.closed, self.holes)
+        return (self.terms, self.fold, self.model, self.box, self.listed, self.tris)
+
+    def fill_arrays(self):
+        return self.rowwise, self.dilated, self.eroded, self.holes
 
 
-# one scratch set per concurrently running chunk of views
+def _later_parts(key) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The z-buffers, ids and ``u, v, d`` of a split view's later parts, ``key`` ``(parts -
+    1, ho, wo, dtype)`` (the first part draws into the view's own)."""
+    count, ho, wo, dtype = key
+    return (np.empty((count, ho, wo), dtype=np.float32),
+            np.empty((count, ho, wo), dtype=np.int32),
+            np.empty((count, 3, ho, wo), dtype=dtype))
+
+
+# kept between calls (fresh pages cost first-touch page faults inside the kernels' writes):
+# one shared set per concurrently running chunk of views or split view, one part set per
+# thread of it, and the later parts' buffers of a split view
 _POOL = ScratchPool(lambda shape: _Scratch(*shape), keep=8)
+_PART_POOL = ScratchPool(lambda shape: _Part(*shape), keep=8)
+_LATER_POOL = ScratchPool(_later_parts, keep=4)
 
 
 @functools.lru_cache(maxsize=16)
@@ -807,51 +925,113 @@ def _vertex_coordinates(height: int, width: int):
     return arrays
 
 
+# --- the passes of one view, each over a range of rows ------------------------------------
+# A single-threaded view runs each over all its rows (_render_splat); a split view runs
+# them phase by phase, every thread a range (render_splat's draw_split).
+
+
+@_njit
+def _prepare_part(disp_b, mask_b, cb, near, in_front, us, vs, px, py, pz, pd, ok, tu, tv,
+                  terms, row_turn, r0, r1):
+    """Phase 1, padded vertex rows ``r0 <= r < r1``: their projection (:func:`_project`) and
+    tangents with the rows' shares of the orientation (:func:`_tangent_rows`)."""
+    hv = len(vs)
+    _project(disp_b, mask_b, cb, near, in_front, us, vs, px, py, pz, pd, ok, max(r0, 1) - 1,
+             min(r1, hv + 1) - 1)
+    _tangent_rows(cb, px, py, pz, ok, tu, tv, terms, row_turn, r0, r1)
+
+
+@_njit
+def _link_part(px, py, pd, ok, tu, tv, us_pad, vs_pad, link_row, link_col, stretch_row,
+               stretch_col, away, row_turn, ranges, k, r0, r1):
+    """Phase 2, padded rows ``r0 <= r < r1`` (every row projected): the links of the pairs
+    that start there (:func:`_link_rows`), which of their cells fold (:func:`_away_rows`)
+    and their displacement range into ``ranges[k]``."""
+    _link_rows(px, py, ok, tu, tv, us_pad, vs_pad, link_row, link_col, stretch_row,
+               stretch_col, r0, r1)
+    _away_rows(px, py, pd, ok, _orientation(row_turn), away, r0, r1)
+    ranges[k, 0], ranges[k, 1] = _value_range(pd, ok, r0, r1)
+
+
+@_njit
+def _draw_part(px, py, pz, pd, ok, us_pad, vs_pad, link_row, link_col, stretch_row,
+               stretch_col, away, row_turn, v0, v1, fold, model, box, listed, tris, best_z,
+               best_id, out_u, out_v, out_d):
+    """Phase 3, vertex rows ``v0 <= i < v1`` (every row linked): their folds (the rows they
+    read, into this part's ``fold``), the models, footprints and z-test of each block of
+    rows in turn while it is in cache (the models and boxes are block buffers, never
+    whole-grid arrays; blocks rather than single rows, since every call of a compiled
+    function costs a reference count per array argument), then the wall triangles of the
+    cells below them, into ``best_z``, ``best_id``, ``out_*`` (cleared first).  The winners
+    write their attributes as they win, so no pass gathers models afterwards."""
+    hp = px.shape[0]
+    ho, wo = best_id.shape
+    best_z[:, :] = np.inf
+    best_id[:, :] = -1
+    if v0 >= v1:
+        return
+    orientation = _orientation(row_turn)
+    _fold_rows(away, ok, fold, v0 + 1, min(v1 + 2, hp))
+    for i0 in range(v0, v1, _BLOCK):
+        i1 = min(i0 + _BLOCK, v1)
+        _model_rows(px, py, pd, ok, us_pad, vs_pad, i0, i1, model)
+        _footprint_rows(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, ho, wo, i0,
+                        i1, orientation, fold)
+        _splat_rows(px, py, pz, pd, us_pad, vs_pad, link_row, link_col, model, box, best_z,
+                    best_id, listed, out_u, out_v, out_d, i0, i1)
+    count = _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, fold, tris,
+                            v0 + 1, v1 + 1)
+    if count:
+        _draw_walls(px.ravel(), py.ravel(), pz.ravel(), pd.ravel(), us_pad, vs_pad, tris, count,
+                    orientation, ho, wo, best_z, best_id, out_u, out_v, out_d)
+
+
+@_njit
+def _finish_part(zbits, best_id, cover, rowwise, dilated, eroded, holes, px, py, pz, pd, ok,
+                 us_pad, vs_pad, link_row, link_col, out_b, grid_b, mask_b, dq, ranges, width,
+                 height, r0, r1):
+    """Phase 5, output rows ``r0 <= r < r1`` (every row drawn, merged and its coverage
+    written): the hole fill (:func:`_fill_rows`) and the output pass (:func:`_finish`)."""
+    d_lo, d_hi = _range_of(ranges)
+    _fill_rows(zbits, best_id, cover, rowwise, dilated, eroded, holes, r0, r1, px.ravel(),
+               py.ravel(), pz.ravel(), pd.ravel(), ok.ravel(), us_pad, vs_pad, link_row,
+               link_col, out_b[0], out_b[1], out_b[2])
+    _finish(best_id, dq, d_lo, d_hi, width, height, out_b, grid_b, mask_b, r0, r1)
+
+
 @_njit
 def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad,
-                  out, grid, mask, px, py, pz, pd, ok, tu, tv, link_row, link_col, stretch_row,
-                  stretch_col, fold, model, box, listed, away, tris, best_z, zbits, best_id,
-                  cover, dilated, closed, holes):
-    """Views ``b`` of a chunk, one after another through the same scratch.  Each block of
-    vertex rows has its models, footprints and z-test in turn while it is in cache (the
-    models and boxes are block buffers, never whole-grid arrays; blocks rather than single
-    rows, since every call of a compiled function costs a reference count per array
-    argument); the winners write their attributes as they win, so no pass gathers models
-    afterwards."""
+                  out, grid, mask, px, py, pz, pd, ok, tu, tv, row_turn, away, link_row,
+                  link_col, stretch_row, stretch_col, best_z, zbits, best_id, cover, terms,
+                  fold, model, box, listed, tris, rowwise, dilated, eroded, holes):
+    """Views ``b`` of a chunk, one after another through the same scratch, each with the
+    passes of a split view's phases over all its rows (one part: nothing to merge)."""
     batch = coeffs.shape[0]
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
-    ho, wo = best_id.shape
-    hv = px.shape[0] - 2
+    ho = best_id.shape[0]
+    hp, hv = px.shape[0], px.shape[0] - 2
+    ranges = np.empty((1, 2))
     for b in range(batch):
         cb = coeffs[b]
-        out_u, out_v, out_d = out[b, 0], out[b, 1], out[b, 2]
-        _project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], cb, near,
-                 in_front[b], us, vs, px, py, pz, pd, ok)
-        orientation = _tangents(cb, px, py, pz, ok, tu, tv)
-        _links(px, py, ok, tu, tv, us_pad, vs_pad, link_row, link_col, stretch_row, stretch_col)
-        d_lo, d_hi = _value_range(pd, ok)
-        _folds(px, py, pd, ok, orientation, fold, away)
-        best_z[:, :] = np.inf
-        best_id[:, :] = -1
-        for i0 in range(0, hv, _BLOCK):
-            i1 = min(i0 + _BLOCK, hv)
-            _model_rows(px, py, pd, ok, us_pad, vs_pad, i0, i1, model)
-            _footprint_rows(px, py, ok, us_pad, vs_pad, link_row, link_col, model, box, ho, wo,
-                            i0, i1, orientation, fold)
-            _splat_rows(px, py, pz, pd, us_pad, vs_pad, link_row, link_col, model, box,
-                        best_z, best_id, listed, out_u, out_v, out_d, i0, i1)
-        count = _wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, fold,
-                                tris)
-        flat_x, flat_y, flat_z, flat_d = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
-        if count:
-            _draw_walls(flat_x, flat_y, flat_z, flat_d, us_pad, vs_pad, tris, count, orientation,
-                        ho, wo, best_z, best_id, out_u, out_v, out_d)
-        _fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, flat_x, flat_y,
-                    flat_z, flat_d, ok.ravel(), us_pad, vs_pad, tris, link_row, link_col, out_u,
-                    out_v, out_d)
-        _finish(best_id, depth_coeffs[b], d_lo, d_hi, float(width), float(height), out[b],
-                grid[b], mask[b])
+        _prepare_part(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], cb, near,
+                      in_front[b], us, vs, px, py, pz, pd, ok, tu, tv, terms, row_turn, 0, hp)
+        _link_part(px, py, pd, ok, tu, tv, us_pad, vs_pad, link_row, link_col, stretch_row,
+                   stretch_col, away, row_turn, ranges, 0, 0, hp)
+        _draw_part(px, py, pz, pd, ok, us_pad, vs_pad, link_row, link_col, stretch_row,
+                   stretch_col, away, row_turn, 0, hv, fold, model, box, listed, tris, best_z,
+                   best_id, out[b, 0], out[b, 1], out[b, 2])
+        _cover_rows(best_id, cover, 0, ho)
+        _finish_part(zbits, best_id, cover, rowwise, dilated, eroded, holes, px, py, pz, pd, ok,
+                     us_pad, vs_pad, link_row, link_col, out[b], grid[b], mask[b],
+                     depth_coeffs[b], ranges, float(width), float(height), 0, ho)
+
+
+def _even_cuts(rows: int, parts: int) -> np.ndarray:
+    """The cuts ``(parts + 1,)`` of ``rows`` padded vertex rows into ranges for the split's
+    first two phases, whose work is the same per vertex: even ranges (any cut gives the
+    same result)."""
+    return np.linspace(0, rows, parts + 1).astype(np.int64)
 
 
 def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
@@ -864,7 +1044,19 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
     ``depth_coeffs`` ``(B, 4)``: ``q0, q1, q2, h`` with ``q . (x, y, 1)`` the rate at which
     pixel ``(x, y)``'s ray (at unit camera depth) changes height (in units of ``height``) and
     ``h`` the camera's height, so that depth is ``(d - h) / (q . (x, y, 1))``; ``outputs``
-    as :func:`reliefops.engines.mesh_cpu.run_views`'s."""
+    as :func:`reliefops.engines.mesh_cpu.run_views`'s.
+
+    With ``threads > 1`` a batch of at least as many views is split by views, as the mesh
+    kernel's; fewer views (from ``_threads.SPLIT_MIN_PIXELS`` pixels) are split inside each
+    view, bit-identically, in five phases (:func:`reliefops.engines._threads.run_phases`:
+    every thread claims the next range of a phase, and a phase starts once the last has
+    ended): the projection and tangents of ranges of vertex rows, their links and folds,
+    then ranges of vertex rows drawn (footprints and walls) into a z-buffer of each part's
+    own, cut where they cover about equal areas of the image (the mesh kernel's
+    ``_balanced_cuts``), the parts merged band of output rows by band (:func:`_merge_rows`:
+    the smallest key of all parts is the single-threaded winner), and the bands filled and
+    finished (:func:`_fill_rows` reads only the coverage before the fill, complete by
+    then)."""
     height, width = disp.shape[1:]
     us, vs, us_pad, vs_pad = _vertex_coordinates(height, width)
     disp = np.ascontiguousarray(disp)
@@ -876,16 +1068,87 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
     in_front = np.ascontiguousarray(in_front, dtype=np.bool_)
 
     ho, wo = size
+    key = (height + 2, width + 2, ho, wo)
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
-        key = (height + 2, width + 2, ho, wo)
-        scratch = _POOL.take(key)
+        scratch, part = _POOL.take(key), _PART_POOL.take(key)
         try:
             _render_splat(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
                           depth_coeffs[b0:b1], in_front[b0:b1], float(near), us, vs, us_pad,
-                          vs_pad, out_part, grid_part, mask_part, *scratch.arrays())
+                          vs_pad, out_part, grid_part, mask_part, *scratch.arrays(),
+                          *part.arrays(), *part.fill_arrays())
         finally:
+            _PART_POOL.give(key, part)
             _POOL.give(key, scratch)
 
+    def draw_split(out, grid, mask, parts: int) -> None:
+        hp, hv = height + 4, height + 2  # padded and plain vertex rows
+        parts = max(1, min(parts, hv))  # no part without a row of vertices
+        later_key = (parts - 1, ho, wo, np.dtype(dtype))
+        scratch = _POOL.take(key)
+        own = [_PART_POOL.take(key) for _ in range(parts)]
+        part_z, part_id, part_out = _LATER_POOL.take(later_key)
+        ranges = np.empty((parts, 2))
+        even = _even_cuts(hp, parts)
+        cuts = np.empty(parts + 1, dtype=np.int64)
+        row_cuts = np.empty(parts + 1, dtype=np.int64)
+        (px, py, pz, pd, ok, tu, tv, row_turn, away, link_row, link_col, stretch_row,
+         stretch_col, best_z, zbits, best_id, cover) = scratch.arrays()
+        try:
+            for b in range(coeffs.shape[0]):
+                cb = coeffs[b]
+                # the mesh kernel's cut of its H + 1 rows of cells, for the H + 2 rows of
+                # vertices (the last range takes the last row too)
+                bottom_first = mesh_cpu._balanced_cuts(cb, height, width, ho, wo, float(near),
+                                                       cuts, row_cuts)
+                cuts[parts] = hv
+                disp_b = disp[b if disp.shape[0] > 1 else 0]
+                mask_b = valid_tex[b if valid_tex.shape[0] > 1 else 0]
+
+                def prepare(k: int, cb=cb, disp_b=disp_b, mask_b=mask_b, b=b) -> None:
+                    _prepare_part(disp_b, mask_b, cb, float(near), in_front[b], us, vs, px, py,
+                                  pz, pd, ok, tu, tv, own[k].terms, row_turn, int(even[k]),
+                                  int(even[k + 1]))
+
+                def link(k: int) -> None:
+                    _link_part(px, py, pd, ok, tu, tv, us_pad, vs_pad, link_row, link_col,
+                               stretch_row, stretch_col, away, row_turn, ranges, k,
+                               int(even[k]), int(even[k + 1]))
+
+                def draw_part(k: int, b=b) -> None:
+                    if k == 0:
+                        z, ids, values = best_z, best_id, out[b, :3]
+                    else:
+                        z, ids, values = part_z[k - 1], part_id[k - 1], part_out[k - 1]
+                    _draw_part(px, py, pz, pd, ok, us_pad, vs_pad, link_row, link_col,
+                               stretch_row, stretch_col, away, row_turn, int(cuts[k]),
+                               int(cuts[k + 1]), own[k].fold, own[k].model, own[k].box,
+                               own[k].listed, own[k].tris, z, ids, values[0], values[1],
+                               values[2])
+
+                def band(k: int, bottom_first=bottom_first) -> tuple[int, int]:
+                    # band k lies where range k's vertices do (see render_mesh)
+                    j = parts - 1 - k if bottom_first else k
+                    return int(row_cuts[j]), int(row_cuts[j + 1])
+
+                def merge(k: int, b=b) -> None:
+                    _merge_rows(best_z, best_id, out[b, 0], out[b, 1], out[b, 2], part_z,
+                                part_id, part_out, cover, *band(k))
+
+                def finish(k: int, b=b) -> None:
+                    _finish_part(zbits, best_id, cover, *own[k].fill_arrays(), px, py, pz, pd,
+                                 ok, us_pad, vs_pad, link_row, link_col, out[b], grid[b],
+                                 mask[b], depth_coeffs[b], ranges, float(width),
+                                 float(height), *band(k))
+
+                run_phases(((prepare, parts), (link, parts), (draw_part, parts),
+                            (merge, parts), (finish, parts)), parts)
+        finally:
+            _LATER_POOL.give(later_key, (part_z, part_id, part_out))
+            for part in own:
+                _PART_POOL.give(key, part)
+            _POOL.give(key, scratch)
+
+    split = draw_split if outputs is None else None
     return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=False,
-                     outputs=outputs)
+                     draw_split=split, outputs=outputs)

@@ -1,10 +1,12 @@
 """One view split between threads (the mesh kernel's rows of cells, each thread's range into
-a z-buffer of its own, merged): the compiled mesh and splat engines give the
-single-threaded result bit for bit on 2 and 3 threads (an odd count), over the cases the
-kernels meet: both frame handednesses, front and back, masks, margins, lateral offsets,
-float32 and float64, one view and a batch smaller than the thread count (the split path)
-or not, a quad on part of the rows, views that see nothing, empty batches, close, grazing
-and inside-the-relief cameras.
+a z-buffer of its own, merged; the splat's vertex rows likewise, after their projection,
+links and folds by ranges of rows, and its fill and output pass by bands): the compiled
+mesh and splat engines give the single-threaded result bit for bit on 2 and 3 threads (an
+odd count), over the cases the kernels meet: both frame handednesses, front and back,
+masks, margins, lateral offsets, float32 and float64, one view and a batch smaller than
+the thread count (the split path) or not, a quad on part of the rows, views that see
+nothing, empty batches, close, grazing and inside-the-relief cameras, random views, and
+for the splat views that draw walls, fold and fill holes.
 
 The merge claims the same bits wherever the ranges are cut, so the tests cut them where
 the balance puts them and also where it never would (:func:`forced_cuts`): a range of one
@@ -25,7 +27,7 @@ from hypothesis import strategies as st
 
 import reliefops as ro
 from reliefops import engines
-from reliefops.engines import _threads, mesh_cpu
+from reliefops.engines import _threads, mesh_cpu, splat_cpu
 from tests.relations import orbit_world, relation_world, swap_uv, to_dtype
 from tests.scenes import orbit_camera
 
@@ -59,11 +61,12 @@ CUTS = (None, "skewed", "empty", "one_row")
 @contextlib.contextmanager
 def forced_cuts(style) -> Iterator[None]:
     """The mesh kernel's split cut as ``style`` says instead of balanced (None: balanced),
-    its rows of cells and its output rows alike: ``"skewed"`` ranges growing with the cube
-    of the part, ``"empty"`` a first range with no row, ``"one_row"`` one row in every
-    range but the last; a tuple of fractions of the rows: the inner cuts there (sorted; as
-    many as the parts need, the rest even).  The threads finish the bands of output rows in
-    reversed order for some styles."""
+    its rows of cells and its output rows alike (the splat's split takes the same cuts for
+    its vertex rows and bands, and the rows of its first two phases are cut in that style
+    too): ``"skewed"`` ranges growing with the cube of the part, ``"empty"`` a first range
+    with no row, ``"one_row"`` one row in every range but the last; a tuple of fractions of
+    the rows: the inner cuts there (sorted; as many as the parts need, the rest even).  The
+    threads finish the bands of output rows in reversed order for some styles."""
     if style is None:
         yield
         return
@@ -90,11 +93,19 @@ def forced_cuts(style) -> Iterator[None]:
         # the bands finished in either order
         return style in ("skewed", "one_row") or (isinstance(style, tuple) and style[0] > 0.5)
 
+    def even(rows, parts):
+        cuts = np.empty(parts + 1, dtype=np.int64)
+        cut_rows(rows, cuts)
+        return cuts
+
+    even_cuts = splat_cpu._even_cuts
     mesh_cpu._balanced_cuts = cut
+    splat_cpu._even_cuts = even
     try:
         yield
     finally:
         mesh_cpu._balanced_cuts = balanced
+        splat_cpu._even_cuts = even_cuts
 
 
 def _assert_same_bits(one, other, context) -> None:
@@ -269,6 +280,7 @@ def test_empty_batch_and_more_threads_than_rows_of_cells():
             _assert_same_bits(results[1], results[count], (rows, count))
 
 
+@pytest.mark.parametrize("method", ["mesh", "splat"])
 @settings(max_examples=25, deadline=None)
 @given(azimuth=st.floats(0.0, 360.0), elevation=st.floats(8.0, 85.0),
        distance=st.floats(0.8, 3.0), magnification=st.floats(0.5, 4.0),
@@ -276,8 +288,8 @@ def test_empty_batch_and_more_threads_than_rows_of_cells():
                       st.tuples(st.floats(0.0, 1.0), st.floats(0.0, 1.0))),
        right_handed=st.booleans(),
        back=st.booleans())
-def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation, distance,
-                                                              magnification, cuts,
+def test_random_views_split_between_threads_are_bit_identical(method, azimuth, elevation,
+                                                              distance, magnification, cuts,
                                                               right_handed, back):
     try:
         world, cam, side = orbit_world((10, 12), azimuth, elevation, distance, magnification,
@@ -286,7 +298,13 @@ def test_random_views_split_between_threads_are_bit_identical(azimuth, elevation
         reject()
 
     def render():
-        return ro.render(world.tex, world.frame, cam, method="mesh", side=side)
+        return ro.render(world.tex, world.frame, cam, method=method, side=side)
+
+    if method == "splat":
+        try:
+            render()
+        except ValueError:  # the splat refuses a camera inside the relief volume
+            reject()
 
     with forced_cuts(cuts):
         results = _render_on_threads(render)
@@ -319,3 +337,71 @@ def test_a_part_that_fails_raises_and_leaves_the_pool_working(monkeypatch, faili
     monkeypatch.setattr(mesh_cpu, "_render_mesh", kernel)
     results = _render_on_threads(render, (1, 2))
     _assert_same_bits(results[1], results[2], failing)
+
+
+def _splat_features(args) -> dict[str, int]:
+    """What a view of ``splat_cpu.render_splat(*args)`` (its first view) draws besides
+    footprints, found with the kernel's own passes over the whole view: its wall triangles,
+    its folded vertices and the holes its fill closes."""
+    disp, valid, coeffs, depth_coeffs, in_front, size, near = args[:7]
+    height, width = disp.shape[1:]
+    us, vs, us_pad, vs_pad = splat_cpu._vertex_coordinates(height, width)
+    ho, wo = size
+    shared = splat_cpu._Scratch(height + 2, width + 2, ho, wo)
+    part = splat_cpu._Part(height + 2, width + 2, ho, wo)
+    (px, py, pz, pd, ok, tu, tv, row_turn, away, link_row, link_col, stretch_row, stretch_col,
+     best_z, zbits, best_id, cover) = shared.arrays()
+    valid = np.zeros((1, 0, 0), dtype=np.bool_) if valid is None else valid
+    hp, hv = height + 4, height + 2
+    ranges = np.empty((1, 2))
+    splat_cpu._prepare_part(np.ascontiguousarray(disp[0]), valid[0], coeffs[0], near,
+                            bool(in_front[0]), us, vs, px, py, pz, pd, ok, tu, tv, part.terms,
+                            row_turn, 0, hp)
+    splat_cpu._link_part(px, py, pd, ok, tu, tv, us_pad, vs_pad, link_row, link_col,
+                         stretch_row, stretch_col, away, row_turn, ranges, 0, 0, hp)
+    out = np.empty((4, ho, wo))
+    splat_cpu._draw_part(px, py, pz, pd, ok, us_pad, vs_pad, link_row, link_col, stretch_row,
+                         stretch_col, away, row_turn, 0, hv, part.fold, part.model, part.box,
+                         part.listed, part.tris, best_z, best_id, out[0], out[1], out[2])
+    walls = splat_cpu._wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col,
+                                      part.fold, part.tris, 0, hp)
+    drawn = best_id >= 0
+    splat_cpu._cover_rows(best_id, cover, 0, ho)
+    splat_cpu._finish_part(zbits, best_id, cover, *part.fill_arrays(), px, py, pz, pd, ok,
+                           us_pad, vs_pad, link_row, link_col, out, np.empty((ho, wo, 2)),
+                           np.empty((1, ho, wo), dtype=np.bool_), depth_coeffs[0], ranges,
+                           float(width), float(height), 0, ho)
+    return {"walls": int(walls), "folded": int(part.fold.sum()),
+            "holes": int(((best_id >= 0) & ~drawn).sum())}
+
+
+@pytest.mark.parametrize("cuts", CUTS)
+def test_splat_split_with_walls_folds_and_holes(monkeypatch, cuts):
+    """The splat's own passes split between threads (its vertex rows' projection, links and
+    folds, its parts' footprints and walls, the merge, the fill and the output pass by bands
+    of output rows) on views that draw walls, fold (the relief's own silhouette) and fill
+    holes, each of which is checked to happen: the single-threaded result bit for bit."""
+    captured = []
+    real = splat_cpu.render_splat
+
+    def capturing(*args, **kwargs):
+        captured.append(args)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(splat_cpu, "render_splat", capturing)
+    world = relation_world(size=(30, 40))
+    frame = world.frame
+    cams = [orbit_camera(frame, (30, 40), 35.0, 50.0, 2.2, magnification=2.5),
+            orbit_camera(frame, (30, 40), 120.0, 6.0, 1.6, magnification=2.0),
+            orbit_camera(frame, (30, 40), 300.0, 70.0, 1.3, magnification=4.0)]
+    totals = {"walls": 0, "folded": 0, "holes": 0}
+    for cam in cams:
+        def render(cam=cam):
+            return ro.render(world.tex, world.frame, cam, method="splat")
+
+        with forced_cuts(cuts):
+            _check(render, ("splat features", cuts))
+        for name, count in _splat_features(captured[0]).items():
+            totals[name] += count
+        captured.clear()
+    assert all(count > 0 for count in totals.values()), totals

@@ -306,7 +306,7 @@ def test_folded_vertices_kernel_and_reference_agree(orientation):
     """The relief's own silhouette (the corners of cells with a mesh triangle facing away):
     the kernel's branch-free pass marks the vertices the reference marks, on random grids
     with folds, edge-on cells, invalid corners and ties of the diagonal rule (heights drawn
-    from a few values)."""
+    from a few values), whether its rows are made in one range or two."""
     import numpy as np
 
     from reliefops.engines import mesh_cpu, splat_cpu
@@ -328,8 +328,18 @@ def test_folded_vertices_kernel_and_reference_agree(orientation):
         ok_pad = np.zeros((hv + 2, wv + 2), dtype=np.bool_)
         for pad, full in zip((*scratch, ok_pad), (x, y, d, ok), strict=True):
             pad[1:-1, 1:-1] = full
+        # the cells' flags and the vertices' folds made in two ranges of rows each (as the
+        # parts of a split view make them) and in one
+        away = np.zeros((hv + 2, wv + 2), dtype=np.int32)
+        cut = int(rng.integers(0, hv + 3))
+        for r0, r1 in ((0, cut), (cut, hv + 2)):
+            splat_cpu._away_rows(*scratch, ok_pad, orientation, away, r0, r1)
         fold = np.zeros_like(ok_pad)
-        splat_cpu._folds(*scratch, ok_pad, orientation, fold, np.empty(wv + 2, np.int32))
+        splat_cpu._fold_rows(away, ok_pad, fold, 0, hv + 2)
+        in_parts = np.ones_like(ok_pad)  # every entry written: none left from this
+        for r0, r1 in ((0, hv + 2 - cut), (hv + 2 - cut, hv + 2)):
+            splat_cpu._fold_rows(away, ok_pad, in_parts, r0, r1)
+        assert (in_parts == fold).all()
         reference = _folded_vertices(torch.from_numpy(np.stack([x, y]))[None],
                                      torch.from_numpy(ok)[None, None],
                                      torch.from_numpy(d)[None, None],
@@ -357,7 +367,7 @@ def test_splat_kernel_clamps_coords_an_ulp_past_the_border():
     dq = np.array([0.0, 0.0, -1.0, 1.0])  # z = (d - h) / (q . (x, y, 1)) = 0.9 everywhere
     grid = np.zeros((1, 3, 2))
     mask = np.zeros((1, 1, 3), dtype=np.bool_)
-    splat_cpu._finish(best_id, dq, 0.0, 0.2, width, height, out, grid, mask)
+    splat_cpu._finish(best_id, dq, 0.0, 0.2, width, height, out, grid, mask, 0, 1)
     assert mask[0, 0].tolist() == [True, True, False]
     assert out[0, 0, 0] == width and out[1, 0, 0] == height
     assert out[0, 0, 1] == 0.0 and out[1, 0, 1] == 5.0

@@ -13,9 +13,9 @@ One thread, the speed benchmark's scene (a 256x256 relief texture into a 256x256
   winning vertex's texel: no sub-texel model, no footprint, no walls; the few filled pixels
   get their winner's model, as the splat's do).  The floor is what
   any splat pays in this pipeline before it does the work that makes it accurate.
-* **The render's split**, medians inside the same calls: the kernel, the colour fetch
-  (``grid_sample``) and the rest (argument checks, the NumPy set-up of the camera
-  coefficients, wrapping the outputs).
+* **The render's split**, medians inside the same calls: the kernel (which fetches the
+  colour itself, in its output pass) and the rest (argument checks, the NumPy set-up of the
+  camera coefficients, wrapping the outputs).
 * **The kernel's passes**, each timed alone on the scene's own data.
 * **Fidelity** against the ray-traced truth (PSNR over pixels both cover, mask IoU) of the
   splat, the floor and warpFrame.
@@ -32,7 +32,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -67,28 +66,37 @@ def _nearest_splat(px, py, pz, pd, ok, us, vs, best_z, best_id, out_u, out_v, ou
 
 @_njit
 def _nearest_floor(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad,
-                   vs_pad, out, grid, mask, px, py, pz, pd, ok, gaps, link_row, link_col,
-                   model, box, listed, pairs, best_z, zbits, best_id, cover, dilated, closed,
-                   holes):
+                   vs_pad, out, grid, mask, px, py, pz, pd, ok, tu, tv, row_turn, away,
+                   link_row, link_col, stretch_row, stretch_col, best_z, zbits, best_id, cover,
+                   terms, fold, model, box, listed, tris, rowwise, dilated, eroded, holes,
+                   color, out_color):
     """``splat_cpu._render_splat``'s signature and outputs: its projection, hole filling
-    (a filled pixel gets its winner's model, as in the splat) and output pass around
-    :func:`_nearest_splat`."""
+    (a filled pixel gets its winner's model, as in the splat, its cell a point: no links)
+    and output pass with its colour fetch around :func:`_nearest_splat`."""
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
-    ho, wo = best_id.shape
+    ho = best_id.shape[0]
+    hv = px.shape[0] - 2
+    fetch = color.shape[1] > 0
+    link_row[:, :] = False
+    link_col[:, :] = False
     for b in range(coeffs.shape[0]):
         out_u, out_v, out_d = out[b, 0], out[b, 1], out[b, 2]
         S._project(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], coeffs[b], near,
-                   in_front[b], us, vs, px, py, pz, pd, ok)
+                   in_front[b], us, vs, px, py, pz, pd, ok, 0, hv)
+        lo, hi = S._value_range(pd, ok, 0, px.shape[0])
+        ranges = np.empty((1, 2))
+        ranges[0, 0], ranges[0, 1] = lo, hi
         best_z[:, :] = np.inf
         best_id[:, :] = -1
         _nearest_splat(px, py, pz, pd, ok, us_pad, vs_pad, best_z, best_id, out_u, out_v,
                        out_d)
-        S._fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, px.ravel(),
-                      py.ravel(), pd.ravel(), ok.ravel(), us_pad, vs_pad, pairs, out_u, out_v,
-                      out_d)
-        S._finish(best_id, depth_coeffs[b], float(width), float(height), out[b], grid[b],
-                  mask[b])
+        S._cover_rows(best_id, cover, 0, ho)
+        S._finish_part(zbits, best_id, cover, rowwise, dilated, eroded, holes, px, py, pz, pd,
+                       ok, us_pad, vs_pad, link_row, link_col, out[b], grid[0 if fetch else b],
+                       mask[b], depth_coeffs[b], ranges, float(width), float(height), 0, ho,
+                       color[b if color.shape[0] > 1 else 0],
+                       out_color[b if out_color.shape[0] > 1 else 0])
 
 
 @contextlib.contextmanager
@@ -112,52 +120,52 @@ def _floor_call(tex, frame, cam):
 # -- the render's split ------------------------------------------------------------------------
 
 def render_split(tex, frame, cam, rounds: int) -> dict[str, float]:
-    """Median ms of the splat kernel, the ``grid_sample`` fetch and the rest, inside the same
-    ``render`` calls (both wrapped with a timer for the duration)."""
-    spent = {"kernel": [], "fetch": []}
-    real_kernel, real_fetch = S._render_splat, F.grid_sample
+    """Median ms of the splat kernel (with its colour fetch, in its output pass) and the
+    rest, inside the same ``render`` calls (the kernel wrapped with a timer for the
+    duration)."""
+    spent = []
+    real_kernel = S._render_splat
 
-    def timed(fn, key):
-        def wrapper(*args, **kwargs):
-            start = time.perf_counter()
-            result = fn(*args, **kwargs)
-            spent[key].append((time.perf_counter() - start) * 1e3)
-            return result
-        return wrapper
+    def timed(*args):
+        start = time.perf_counter()
+        result = real_kernel(*args)
+        spent.append((time.perf_counter() - start) * 1e3)
+        return result
 
     totals = []
     for _ in range(3):
         ro.render(tex, frame, cam, method="splat")
-    S._render_splat, F.grid_sample = timed(real_kernel, "kernel"), timed(real_fetch, "fetch")
+    S._render_splat = timed
     try:
         for _ in range(rounds):
             start = time.perf_counter()
             ro.render(tex, frame, cam, method="splat")
             totals.append((time.perf_counter() - start) * 1e3)
     finally:
-        S._render_splat, F.grid_sample = real_kernel, real_fetch
-    rest = [t - k - f for t, k, f in zip(totals, spent["kernel"], spent["fetch"], strict=True)]
-    return {"render": statistics.median(totals), "kernel": statistics.median(spent["kernel"]),
-            "fetch": statistics.median(spent["fetch"]), "rest": statistics.median(rest)}
+        S._render_splat = real_kernel
+    rest = [t - k for t, k in zip(totals, spent, strict=True)]
+    return {"render": statistics.median(totals), "kernel": statistics.median(spent),
+            "rest": statistics.median(rest)}
 
 
 # -- the kernel's passes -----------------------------------------------------------------------
 
 @_njit
-def _block_steps(steps, px, py, pz, pd, ok, us, vs, link_row, link_col, model, box, best_z,
-                 best_id, listed, out_u, out_v, out_d, ho, wo):
-    """The kernel's block loop with its first ``steps`` steps of each block (1: models; 2:
-    + footprints; 3: + z-test, after clearing the z-buffer): each step needs the block's
-    earlier ones."""
+def _block_steps(steps, px, py, pz, pd, ok, us, vs, link_row, link_col, away, orientation,
+                 fold, model, box, best_z, best_id, listed, out_u, out_v, out_d, ho, wo):
+    """The kernel's block loop (``splat_cpu._draw_part`` on the whole view) with its first
+    ``steps`` steps of each block (1: the folds once, then models; 2: + footprints; 3: +
+    z-test, after clearing the z-buffer): each step needs the block's earlier ones."""
     if steps >= 3:
         best_z[:, :] = np.inf
         best_id[:, :] = -1
+    S._fold_rows(away, ok, fold, 0, px.shape[0])
     for i0 in range(0, px.shape[0] - 2, S._BLOCK):
         i1 = min(i0 + S._BLOCK, px.shape[0] - 2)
         S._model_rows(px, py, pd, ok, us, vs, i0, i1, model)
         if steps >= 2:
             S._footprint_rows(px, py, ok, us, vs, link_row, link_col, model, box, ho, wo, i0,
-                              i1)
+                              i1, orientation, fold)
         if steps >= 3:
             S._splat_rows(px, py, pz, pd, us, vs, link_row, link_col, model, box, best_z,
                           best_id, listed, out_u, out_v, out_d, i0, i1)
@@ -179,53 +187,66 @@ def kernel_passes(tex, frame, cam, repeats: int) -> list[dict]:
     with _swapped_kernel(capture):
         ro.render(tex, frame, cam, method="splat")
     (disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad, out, grid,
-     mask, px, py, pz, pd, ok, gaps, link_row, link_col, model, box, listed, pairs, best_z,
-     zbits, best_id, cover, dilated, closed, holes) = captured["args"]
+     mask, px, py, pz, pd, ok, tu, tv, row_turn, away, link_row, link_col, stretch_row,
+     stretch_col, best_z, zbits, best_id, cover, terms, fold, model, box, listed, tris,
+     rowwise, dilated, eroded, holes, color, out_color) = captured["args"]
     ho, wo = best_id.shape
     height, width = disp.shape[1:]
+    hp = px.shape[0]
     out_u, out_v, out_d = out[0, 0], out[0, 1], out[0, 2]
-    flat = px.ravel(), py.ravel(), pz.ravel(), pd.ravel()
-    count = S._wall_pairs(ok, link_row, link_col, pairs)
+    ranges = np.empty((1, 2))
+    orientation = S._orientation(row_turn)
+    S._link_part(px, py, pd, ok, tu, tv, us_pad, vs_pad, link_row, link_col, stretch_row,
+                 stretch_col, away, row_turn, ranges, 0, 0, hp)
 
     def blocks(steps):
         return lambda: _block_steps(steps, px, py, pz, pd, ok, us_pad, vs_pad, link_row,
-                                    link_col, model, box, best_z, best_id, listed, out_u,
-                                    out_v, out_d, ho, wo)
-
-    z_test = blocks(3)
+                                    link_col, away, orientation, fold, model, box, best_z,
+                                    best_id, listed, out_u, out_v, out_d, ho, wo)
 
     def walls():
-        S._wall_pairs(ok, link_row, link_col, pairs)
-        S._draw_walls(*flat, us_pad, vs_pad, pairs, count, ho, wo, best_z, best_id, out_u,
-                      out_v, out_d)
+        count = S._wall_triangles(ok, pd, link_row, link_col, stretch_row, stretch_col, fold,
+                                  tris, 0, hp)
+        S._draw_walls(px.ravel(), py.ravel(), pz.ravel(), pd.ravel(), us_pad, vs_pad, tris,
+                      count, orientation, ho, wo, best_z, best_id, out_u, out_v, out_d)
 
-    z_test()
+    blocks(3)()
     walls()
     drawn = best_id.copy()
 
     def fill():
         best_id[:] = drawn
-        S._fill_holes(zbits, best_id, cover, dilated, closed, holes, ho, wo, flat[0], flat[1],
-                      flat[3], ok.ravel(), us_pad, vs_pad, pairs, out_u, out_v, out_d)
+        S._cover_rows(best_id, cover, 0, ho)
+        S._fill_rows(zbits, best_id, cover, rowwise, dilated, eroded, holes, 0, ho, px.ravel(),
+                     py.ravel(), pz.ravel(), pd.ravel(), ok.ravel(), us_pad, vs_pad, link_row,
+                     link_col, out_u, out_v, out_d)
+
+    d_lo, d_hi = S._range_of(ranges)
+    fetch = color.shape[1] > 0
+    texture, fetched = color[0], out_color[0]
 
     passes = {
-        "project": lambda: S._project(disp[0], valid_tex[0], coeffs[0], near, in_front[0], us,
-                                      vs, px, py, pz, pd, ok),
-        "links": lambda: S._links(px, py, ok, gaps, link_row, link_col),
-        "models": blocks(1),
+        "projection + tangents": lambda: S._prepare_part(
+            disp[0], valid_tex[0], coeffs[0], near, in_front[0], us, vs, px, py, pz, pd, ok,
+            tu, tv, terms, row_turn, 0, hp),
+        "links + folds' cells + range": lambda: S._link_part(
+            px, py, pd, ok, tu, tv, us_pad, vs_pad, link_row, link_col, stretch_row,
+            stretch_col, away, row_turn, ranges, 0, 0, hp),
+        "folds + models": blocks(1),
         "+ footprints": blocks(2),
-        "+ z-test (and its clear)": z_test,
-        "wall pairs + lines": walls,
-        "hole filling (copy + fill)": fill,
-        "output pass": lambda: S._finish(best_id, depth_coeffs[0], float(width),
-                                         float(height), out[0], grid[0], mask[0]),
+        "+ z-test (and its clear)": blocks(3),
+        "wall triangles + their scan": walls,
+        "coverage + hole filling (copy + fill)": fill,
+        "output pass" + (" + colour fetch" if fetch else ""): lambda: S._finish(
+            best_id, depth_coeffs[0], d_lo, d_hi, float(width), float(height), out[0],
+            grid[0], mask[0], 0, ho, texture, fetched),
         "whole kernel": lambda: real(*captured["args"]),
     }
     rows = []
     for name, fn in passes.items():
         timing = C.time_call(fn, repeats, 3)
         rows.append({"pass": name, "median_ms": timing["median_ms"], "min_ms": timing["min_ms"]})
-    fill()  # leave the captured state as the kernel left it
+    real(*captured["args"])  # leave the captured state as the kernel left it
     return rows
 
 
@@ -280,7 +301,7 @@ def report(result: dict) -> str:
              p["iou"]] for p in result["paired"]]
     split = result["split"]
     split_rows = [[part, split[part], 100 * split[part] / split["render"]]
-                  for part in ("kernel", "fetch", "rest")] + [["render", split["render"], 100.0]]
+                  for part in ("kernel", "rest")] + [["render", split["render"], 100.0]]
     pass_rows = [[p["pass"], p["median_ms"], p["min_ms"]] for p in result["passes"]]
     return "\n".join([
         f"## splat budget: 256x256 relief texture -> 256x256 view, 1 thread ({machine})", "",

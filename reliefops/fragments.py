@@ -570,9 +570,9 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
     3, h, w) = (u, v, d), depth, mask, sampling grid)``, already in the public convention
     (NaN coords, ``+inf`` depth, 0 displacement where empty; ``call.margin`` "auto").
     Given ``color`` (no gradient), also its fetch as a fifth item, and no sampling grid
-    (None): fetched by the mesh kernel itself as it writes each pixel, by the ray-march at
-    each hit, and for ``"splat"`` each view's by the thread that drew it (see
-    :func:`reliefops.engines.mesh_cpu.render_mesh`).  ``"raymarch"`` comes here with a
+    (None): fetched by the mesh and splat kernels themselves as they finish each pixel, by
+    the ray-march at each hit (see :func:`reliefops.engines.mesh_cpu.render_mesh`).
+    ``"raymarch"`` comes here with a
     ``color`` only: its visibility alone is :func:`_raymarch_compiled`'s."""
     tex, batch, cam = call.tex, call.batch, call.cam
     if call.method == "raymarch":
@@ -590,39 +590,33 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
         check_outside_the_volume("render", call.method, tex, view.height, call.side, batch)
     disp = tex.displacement.detach()[:, 0].numpy()
     valid = None if tex.mask is None else tex.mask[:, 0].numpy()
-    fetch = fetched = None
     out_dtype = np.float64 if tex.dtype == torch.float64 else np.float32
     offset = None if tex.offset is None else tex.offset.detach().numpy()
-    if color is not None and call.method == "mesh":
-        # the mesh kernel fetches the colour itself, as it writes each pixel
-        out, _, mask, color_out = mesh_cpu.render_mesh(
-            disp, valid, view.coeffs, view.front, cam.size, view.near, out_dtype,
-            threads=kernel_threads(), offset=offset, color=color.detach().numpy())
+    if color is not None:
+        # the kernel fetches the colour itself, as it writes each pixel
+        if call.method == "mesh":
+            out, _, mask, color_out = mesh_cpu.render_mesh(
+                disp, valid, view.coeffs, view.front, cam.size, view.near, out_dtype,
+                threads=kernel_threads(), offset=offset, color=color.detach().numpy())
+        else:
+            depth_coeffs = np.concatenate([view.depth_rate, view.height[:, None]], 1)
+            out, _, mask, color_out = splat_cpu.render_splat(
+                disp, valid, view.coeffs, depth_coeffs, view.in_front, cam.size, view.near,
+                out_dtype, threads=kernel_threads(), color=color.detach().numpy())
         packed = torch.from_numpy(out)
         return (packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), None,
                 torch.from_numpy(color_out))
-    if color is not None:
-        fetched = torch.empty((batch, color.shape[1], *cam.size), dtype=color.dtype)
-
-        def fetch(b0, b1, grid_chunk):
-            # the plan's fetch, on this chunk of views
-            image = color if color.shape[0] == 1 else color[b0:b1]
-            fetched[b0:b1] = _sample_on_kernel_grid(image.expand(b1 - b0, -1, -1, -1),
-                                                    torch.from_numpy(grid_chunk))
-
     if call.method == "mesh":
         out, grid, mask = mesh_cpu.render_mesh(
             disp, valid, view.coeffs, view.front, cam.size, view.near, out_dtype,
-            threads=kernel_threads(), fetch=fetch, offset=offset)
+            threads=kernel_threads(), offset=offset)
     else:
         depth_coeffs = np.concatenate([view.depth_rate, view.height[:, None]], 1)
         out, grid, mask = splat_cpu.render_splat(
             disp, valid, view.coeffs, depth_coeffs, view.in_front, cam.size, view.near,
-            out_dtype, threads=kernel_threads(), fetch=fetch)
+            out_dtype, threads=kernel_threads())
     packed = torch.from_numpy(out)
-    sampling_grid = None if grid is None else torch.from_numpy(grid)
-    found = packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), sampling_grid
-    return found if color is None else (*found, fetched)
+    return packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), torch.from_numpy(grid)
 
 
 def _compiled(call: _Call) -> Fragments:

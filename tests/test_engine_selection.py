@@ -45,7 +45,8 @@ def test_cpu_calls_without_gradients_take_the_compiled_engines():
     assert engines.select("color_batch", device="cpu", method="mesh", batch=4).compiled
     # the mesh kernel fetches the colour itself: one view too
     assert engines.select("color_batch", device="cpu", method="mesh", batch=1).compiled
-    # and so does the ray-march, at each hit
+    # and so do the splat kernel and the ray-march, at each hit
+    assert engines.select("color_batch", device="cpu", method="splat", batch=1).compiled
     assert engines.select("color_batch", device="cpu", method="raymarch", batch=1).compiled
     assert engines.select("reflect", device="cpu", method="mesh", shading="reflect").compiled
 
@@ -56,7 +57,6 @@ def test_cpu_calls_without_gradients_take_the_compiled_engines():
     ("color_batch", {"method": "two_pass", "batch": 4}, "no compiled engine"),
     ("reflect", {"method": "raymarch", "shading": "reflect"}, "no fused reflect kernel"),
     ("visibility", {"method": "two_pass"}, "no compiled engine"),
-    ("color_batch", {"method": "splat", "batch": 1}, "one splat view"),
     ("color_batch", {"method": "mesh", "batch": 4, "backend": "opencv"}, "backend"),
     ("color_batch", {"method": "mesh", "batch": 4, "margin": 0}, "margin"),
     ("reflect", {"method": "mesh", "shading": "reflect", "kernel_options": False},
@@ -90,7 +90,7 @@ def test_forcing_one_stage_leaves_the_others_alone():
 
 
 @needs_numba
-def test_forcing_compiled_overrides_speed_only_refusals_and_raises_on_the_others():
+def test_forcing_compiled_falls_back_on_fused_stages_and_raises_on_the_others():
     with engines.forced("compiled"):
         assert engines.select("color_batch", device="cpu", method="splat", batch=1).compiled
         # a fused stage that cannot run falls back to torch ...

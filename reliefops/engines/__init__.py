@@ -14,12 +14,11 @@ visibility     ``render``'s fragments for ``"mesh"`` and     :mod:`.mesh_cpu`,
                and for ``"raymarch"`` (the reference's
                first crossing, crossing-free stretches
                proven and skipped)
-color_batch    the same, with the colour fetched: by the     :mod:`.mesh_cpu`,
-               mesh kernel itself as it writes each pixel    :mod:`.splat_cpu`,
-               and by the ray-march at each hit (bilinear    :mod:`.raymarch_cpu`
-               at the texel, as ``grid_sample``; any
-               batch), by the thread that drew each view
-               for ``"splat"`` (a batch of views)
+color_batch    the same, with the colour fetched by the      :mod:`.mesh_cpu`,
+               kernel itself: the mesh and splat kernels     :mod:`.splat_cpu`,
+               as they finish each pixel, the ray-march at   :mod:`.raymarch_cpu`
+               each hit (bilinear at the texel, as
+               ``grid_sample``; any batch)
 reflect        cube-map reflection on the visibility         :mod:`.shade_cpu`
                kernel's sampling grid
 grid_mesh      :func:`reliefops.ops.raster.rasterize_grid_   :mod:`.mesh_cpu`
@@ -139,9 +138,6 @@ def _forced_engine(stage: str) -> str:
 # The stages fused onto a compiled visibility engine (an optimisation of its output, not a
 # stage of their own): forcing "compiled" falls back to torch where they cannot run.
 _FUSED_STAGES = ("color_batch", "reflect", "warp_color")
-# Refusals that are a matter of speed, not of what the kernel computes: forcing "compiled"
-# overrides them.
-_SPEED_ONLY = "one splat view (its per-view fetch pays off from two views on)"
 
 
 def _refusal(stage: str, *, device: str, method: str | None, needs_grad: bool,
@@ -169,8 +165,6 @@ def _refusal(stage: str, *, device: str, method: str | None, needs_grad: bool,
             return f"backend={backend!r} (the fused fetch is grid_sample's)"
         if margin != "auto":
             return "a margin (the fused fetch writes the unmasked view)"
-        if batch <= 1 and method == "splat":
-            return _SPEED_ONLY
     if stage == "reflect":
         if shading != "reflect":
             return f"shading={shading!r} (the kernel is the cube-map reflection)"
@@ -234,8 +228,6 @@ def select(stage: str, *, device="cpu", method: str | None = None, needs_grad: b
     if why is None:
         return Choice("compiled", "CPU tensors, numba installed, nothing the kernel lacks")
     if force == "compiled":
-        if why == _SPEED_ONLY:
-            return Choice("compiled", "the compiled engine is forced")
         if stage not in _FUSED_STAGES:
             V.fail("engines.select", "engine", f"a call the compiled {stage} engine can run",
                    why, 'leave the engine on "auto" (engines.forced("auto")) for this call')

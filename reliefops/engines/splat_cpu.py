@@ -14,6 +14,11 @@ torch operations (a 256x256 view: about 1.2 ms against 44 ms; ``docs/design-deci
 vertex rows by block through small buffers, and a winning vertex writes its attributes as it
 wins, so no model of the whole grid is ever stored.
 
+Every pass runs over a range of rows: a batch goes one view per thread, each view through
+all its rows (:func:`_render_splat`); one view is split between threads phase by phase, each
+thread a range of rows of each (:func:`render_splat`), with the single-threaded result bit
+for bit.  The output pass also fetches the colour, given one.
+
 Scratch memory (the vertex grid's projection and links, the block buffers, the z-buffer, the
 fill's byte images) is kept between calls (:class:`reliefops.engines._scratch.ScratchPool`):
 fresh pages would be paid in first-touch page faults on every call.
@@ -32,7 +37,7 @@ from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases
-from reliefops.engines.mesh_cpu import chunk, run_views
+from reliefops.engines.mesh_cpu import _fetch_texel, chunk, run_views
 
 __all__ = ["AVAILABLE", "render_splat"]
 
@@ -803,20 +808,25 @@ def _fill_rows(zbits, best_id, cover, rowwise, dilated, eroded, holes, r0, r1, p
 
 
 @_njit
-def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask, r0, r1):
+def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask, r0, r1, texture,
+            fetched):
     """Output rows ``r0 <= r < r1``: every pixel's camera depth where its ray reaches the
     displacement found (written by the z-tests and the fill in ``out[2]``, kept within
     ``[d_lo, d_hi]``, the usable vertices' range), ``z(P) (h - d) / h`` with ``z(P) = -h /
     (q . (x, y, 1))`` (``dq = q0, q1, q2, h``: ``(d - h) / (q . (x, y, 1))``), the fetch grid
     and the empty-pixel convention (as the mesh kernel).  A pixel whose ray does not reach
     that displacement in front of the camera (not a finite positive depth: a footprint's
-    linear model reached past the horizon) is empty, as ``render._splat_torch``."""
+    linear model reached past the horizon) is empty, as ``render._splat_torch``.  With a
+    ``texture`` ``(C, H, W)`` (``C`` 0: none) its fetch at each pixel's texel into
+    ``fetched`` ``(C, ho, wo)`` instead of the grid (what ``grid_sample`` on the grid gives,
+    to rounding: :func:`reliefops.engines.mesh_cpu._fetch_texel`), 0 where empty."""
     wo = best_id.shape[1]
     sx, sy = 2.0 / width, 2.0 / height
     span_u, span_v = float(width), float(height)
+    fetch = texture.shape[0] > 0
     for r in range(r0, r1):
         ids, out_u, out_v, out_d, out_z = best_id[r], out[0, r], out[1, r], out[2, r], out[3, r]
-        grid_r, mask_r = grid[r], mask[0, r]
+        mask_r = mask[0, r]
         for c in range(wo):
             z = np.inf
             if ids[c] >= 0:
@@ -828,8 +838,12 @@ def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask, r0, r1):
                 out_v[c] = np.nan
                 out_d[c] = 0.0
                 out_z[c] = np.inf
-                grid_r[c, 0] = -3.0
-                grid_r[c, 1] = -3.0
+                if fetch:
+                    for ch in range(fetched.shape[0]):
+                        fetched[ch, r, c] = 0.0
+                else:
+                    grid[r, c, 0] = -3.0
+                    grid[r, c, 1] = -3.0
                 continue
             # a footprint's model or a fill can round an ulp past the texture's border:
             # the contract is coords within [0, W] x [0, H] (as the mesh kernel's)
@@ -839,8 +853,13 @@ def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask, r0, r1):
             out_v[c] = v
             mask_r[c] = True
             out_z[c] = z
-            grid_r[c, 0] = min(max(u, 0.5), width - 0.5) * sx - 1.0
-            grid_r[c, 1] = min(max(v, 0.5), height - 0.5) * sy - 1.0
+            uc = min(max(u, 0.5), width - 0.5)
+            vc = min(max(v, 0.5), height - 0.5)
+            if fetch:
+                _fetch_texel(texture, uc - 0.5, vc - 0.5, fetched, r, c)
+            else:
+                grid[r, c, 0] = uc * sx - 1.0
+                grid[r, c, 1] = vc * sy - 1.0
 
 
 class _Scratch:
@@ -989,29 +1008,36 @@ def _draw_part(px, py, pz, pd, ok, us_pad, vs_pad, link_row, link_col, stretch_r
 @_njit
 def _finish_part(zbits, best_id, cover, rowwise, dilated, eroded, holes, px, py, pz, pd, ok,
                  us_pad, vs_pad, link_row, link_col, out_b, grid_b, mask_b, dq, ranges, width,
-                 height, r0, r1):
+                 height, r0, r1, texture, fetched):
     """Phase 5, output rows ``r0 <= r < r1`` (every row drawn, merged and its coverage
-    written): the hole fill (:func:`_fill_rows`) and the output pass (:func:`_finish`)."""
+    written): the hole fill (:func:`_fill_rows`) and the output pass (:func:`_finish`, with
+    its fetch of ``texture`` given one)."""
     d_lo, d_hi = _range_of(ranges)
     _fill_rows(zbits, best_id, cover, rowwise, dilated, eroded, holes, r0, r1, px.ravel(),
                py.ravel(), pz.ravel(), pd.ravel(), ok.ravel(), us_pad, vs_pad, link_row,
                link_col, out_b[0], out_b[1], out_b[2])
-    _finish(best_id, dq, d_lo, d_hi, width, height, out_b, grid_b, mask_b, r0, r1)
+    _finish(best_id, dq, d_lo, d_hi, width, height, out_b, grid_b, mask_b, r0, r1, texture,
+            fetched)
 
 
 @_njit
 def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs, us_pad, vs_pad,
                   out, grid, mask, px, py, pz, pd, ok, tu, tv, row_turn, away, link_row,
                   link_col, stretch_row, stretch_col, best_z, zbits, best_id, cover, terms,
-                  fold, model, box, listed, tris, rowwise, dilated, eroded, holes):
+                  fold, model, box, listed, tris, rowwise, dilated, eroded, holes, color,
+                  out_color):
     """Views ``b`` of a chunk, one after another through the same scratch, each with the
-    passes of a split view's phases over all its rows (one part: nothing to merge)."""
+    passes of a split view's phases over all its rows (one part: nothing to merge).  With a
+    ``color`` ``(Bc, C, H, W)`` (``Bc`` 1 broadcasts; ``C`` 0: none) its fetch into
+    ``out_color`` ``(B, C, ho, wo)`` instead of the grid (``grid`` is then any array of one
+    view, unread)."""
     batch = coeffs.shape[0]
     bd, height, width = disp.shape
     bm = valid_tex.shape[0]
     ho = best_id.shape[0]
     hp, hv = px.shape[0], px.shape[0] - 2
     ranges = np.empty((1, 2))
+    fetch = color.shape[1] > 0
     for b in range(batch):
         cb = coeffs[b]
         _prepare_part(disp[b if bd > 1 else 0], valid_tex[b if bm > 1 else 0], cb, near,
@@ -1023,8 +1049,10 @@ def _render_splat(disp, valid_tex, coeffs, depth_coeffs, in_front, near, us, vs,
                    best_id, out[b, 0], out[b, 1], out[b, 2])
         _cover_rows(best_id, cover, 0, ho)
         _finish_part(zbits, best_id, cover, rowwise, dilated, eroded, holes, px, py, pz, pd, ok,
-                     us_pad, vs_pad, link_row, link_col, out[b], grid[b], mask[b],
-                     depth_coeffs[b], ranges, float(width), float(height), 0, ho)
+                     us_pad, vs_pad, link_row, link_col, out[b], grid[0 if fetch else b],
+                     mask[b], depth_coeffs[b], ranges, float(width), float(height), 0, ho,
+                     color[b if color.shape[0] > 1 else 0],
+                     out_color[b if out_color.shape[0] > 1 else 0])
 
 
 def _even_cuts(rows: int, parts: int) -> np.ndarray:
@@ -1037,10 +1065,13 @@ def _even_cuts(rows: int, parts: int) -> np.ndarray:
 def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
                  depth_coeffs: np.ndarray, in_front: np.ndarray, size: tuple[int, int],
                  near: float, dtype=np.float64, threads: int = 1, fetch=None,
-                 outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
+                 outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 color: np.ndarray | None = None):
     """Run the splat kernel on every view; the same outputs as
-    :func:`reliefops.engines.mesh_cpu.render_mesh` (``(out, grid, mask)``, ``fetch``
-    likewise), with ``in_front`` ``(B,)`` bool in place of the mesh's facing and
+    :func:`reliefops.engines.mesh_cpu.render_mesh` (``(out, grid, mask)``, ``fetch`` and
+    ``color`` likewise: given ``color`` ``(Bc, C, H, W)``, the kernel's own fetch in its
+    output pass, by the thread that finishes the pixel's row, and ``(out, None, mask,
+    color_out)``), with ``in_front`` ``(B,)`` bool in place of the mesh's facing and
     ``depth_coeffs`` ``(B, 4)``: ``q0, q1, q2, h`` with ``q . (x, y, 1)`` the rate at which
     pixel ``(x, y)``'s ray (at unit camera depth) changes height (in units of ``height``) and
     ``h`` the camera's height, so that depth is ``(d - h) / (q . (x, y, 1))``; ``outputs``
@@ -1069,14 +1100,26 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
 
     ho, wo = size
     key = (height + 2, width + 2, ho, wo)
+    batch = coeffs.shape[0]
+    fused = color is not None
+    if fused:
+        if fetch is not None or outputs is not None:
+            raise ValueError("splat_cpu.render_splat: `color` must be given alone, without "
+                             "fetch or outputs, but got one of them too; pass color alone")
+        color = np.ascontiguousarray(color)
+        color_out = np.empty((batch, color.shape[1], ho, wo), dtype=dtype)
+    else:  # the kernel's "no colour" (C = 0), of a fixed type: no extra compile
+        color = color_out = np.zeros((1, 0, 1, 1), dtype=dtype)
+    no_grid = np.zeros((1, 1, 1, 2), dtype=dtype)
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
         scratch, part = _POOL.take(key), _PART_POOL.take(key)
         try:
             _render_splat(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
                           depth_coeffs[b0:b1], in_front[b0:b1], float(near), us, vs, us_pad,
-                          vs_pad, out_part, grid_part, mask_part, *scratch.arrays(),
-                          *part.arrays(), *part.fill_arrays())
+                          vs_pad, out_part, no_grid if fused else grid_part, mask_part,
+                          *scratch.arrays(), *part.arrays(), *part.fill_arrays(),
+                          chunk(color, b0, b1), color_out[b0:b1] if fused else color_out)
         finally:
             _PART_POOL.give(key, part)
             _POOL.give(key, scratch)
@@ -1137,9 +1180,11 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
 
                 def finish(k: int, b=b) -> None:
                     _finish_part(zbits, best_id, cover, *own[k].fill_arrays(), px, py, pz, pd,
-                                 ok, us_pad, vs_pad, link_row, link_col, out[b], grid[b],
-                                 mask[b], depth_coeffs[b], ranges, float(width),
-                                 float(height), *band(k))
+                                 ok, us_pad, vs_pad, link_row, link_col, out[b],
+                                 no_grid[0] if fused else grid[b], mask[b], depth_coeffs[b],
+                                 ranges, float(width), float(height), *band(k),
+                                 color[b if color.shape[0] > 1 else 0],
+                                 color_out[b if fused else 0])
 
                 run_phases(((prepare, parts), (link, parts), (draw_part, parts),
                             (merge, parts), (finish, parts)), parts)
@@ -1150,5 +1195,6 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
             _POOL.give(key, scratch)
 
     split = draw_split if outputs is None else None
-    return run_views(draw, coeffs.shape[0], size, dtype, threads, fetch, zero_depth=False,
-                     draw_split=split, outputs=outputs)
+    out, grid, mask = run_views(draw, batch, size, dtype, threads, fetch, zero_depth=False,
+                                draw_split=split, outputs=outputs, with_grid=not fused)
+    return (out, None, mask, color_out) if fused else (out, grid, mask)

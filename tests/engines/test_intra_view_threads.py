@@ -370,7 +370,8 @@ def _splat_features(args) -> dict[str, int]:
     splat_cpu._finish_part(zbits, best_id, cover, *part.fill_arrays(), px, py, pz, pd, ok,
                            us_pad, vs_pad, link_row, link_col, out, np.empty((ho, wo, 2)),
                            np.empty((1, ho, wo), dtype=np.bool_), depth_coeffs[0], ranges,
-                           float(width), float(height), 0, ho)
+                           float(width), float(height), 0, ho, np.zeros((0, 1, 1)),
+                           np.zeros((0, 1, 1)))
     return {"walls": int(walls), "folded": int(part.fold.sum()),
             "holes": int(((best_id >= 0) & ~drawn).sum())}
 

@@ -1,5 +1,6 @@
 """The compiled kernels' own colour fetch (the ``color_batch`` stage of ``"mesh"``, whose
-kernel fetches as it writes each pixel, ``render_mesh(..., color=...)``, and of
+kernel fetches as it writes each pixel, ``render_mesh(..., color=...)``, of ``"splat"``,
+whose kernel fetches in its output pass, ``render_splat(..., color=...)``, and of
 ``"raymarch"``, which fetches at each hit, ``raymarch_cpu.march(..., color=...)``) against
 ``grid_sample`` on the same kernel's sampling grid (the stage forced to torch): the same
 colour to rounding, and the same visibility bit for bit, over the cases it meets: float32
@@ -14,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import reliefops as ro
@@ -25,7 +26,7 @@ from tests.scenes import SCENES, orbit_camera, scene, stack_cameras
 pytestmark = pytest.mark.skipif(not mesh_cpu.AVAILABLE, reason="numba is not installed")
 
 # the methods whose compiled kernel fetches the colour itself at any batch
-METHODS = ["mesh", "raymarch"]
+METHODS = ["mesh", "splat", "raymarch"]
 
 # grid_sample reads a grid rounded to the colour's dtype, the kernel the float64 texel: the
 # float32 grid moves grid_sample's point by up to W 2^-24 texels (W <= 36 here), times a
@@ -158,8 +159,24 @@ def test_any_camera_fetches_what_grid_sample_fetches(azimuth, elevation, distanc
     cam = orbit_camera(world.frame, world.tex.size, azimuth, elevation, distance,
                        magnification, max_size=64)
     tex = _with_color(world.tex, 3, seed=seed, dtype=torch.float32)
-    fused, sampled = _renders(tex, world.frame, cam, method=method)
+    try:
+        fused, sampled = _renders(tex, world.frame, cam, method=method)
+    except ValueError:  # the splat refuses a camera inside the relief volume
+        assume(method != "splat")
+        raise
     _assert_same_render(fused, sampled, torch.float32)
+
+
+def test_splat_color_goes_alone():
+    from reliefops.engines import splat_cpu
+
+    disp = np.zeros((1, 4, 4), dtype=np.float32)
+    with pytest.raises(ValueError, match=r"splat_cpu.render_splat: `color` must be given "
+                                         r"alone.*but got one of them too"):
+        splat_cpu.render_splat(disp, None, np.zeros((1, 4, 3)), np.zeros((1, 4)),
+                               np.ones(1, dtype=bool), (4, 4), 1e-6, np.float32,
+                               fetch=lambda *args: None,
+                               color=np.zeros((1, 3, 4, 4), dtype=np.float32))
 
 
 def test_color_goes_alone():

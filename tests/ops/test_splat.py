@@ -367,7 +367,8 @@ def test_splat_kernel_clamps_coords_an_ulp_past_the_border():
     dq = np.array([0.0, 0.0, -1.0, 1.0])  # z = (d - h) / (q . (x, y, 1)) = 0.9 everywhere
     grid = np.zeros((1, 3, 2))
     mask = np.zeros((1, 1, 3), dtype=np.bool_)
-    splat_cpu._finish(best_id, dq, 0.0, 0.2, width, height, out, grid, mask, 0, 1)
+    splat_cpu._finish(best_id, dq, 0.0, 0.2, width, height, out, grid, mask, 0, 1,
+                      np.zeros((0, 1, 1)), np.zeros((0, 1, 1)))
     assert mask[0, 0].tolist() == [True, True, False]
     assert out[0, 0, 0] == width and out[1, 0, 0] == height
     assert out[0, 0, 1] == 0.0 and out[1, 0, 1] == 5.0

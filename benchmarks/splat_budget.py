@@ -271,10 +271,12 @@ def run(quick: bool = False) -> dict:
              "render mesh": speed.reliefops_call(tex, frame, cam, "mesh", "torch"),
              "nearest floor": _floor_call(tex, frame, cam)}
     fidelity = {"cv2.warpFrame": speed.warpframe_fidelity(rgbd, Rt, K, truth)}
-    for name in ("render splat", "render mesh", "nearest floor"):
-        out = calls[name]()
-        fidelity[name] = speed.fidelity(out.color, out.mask, truth)
     with C.threads(1):
+        # (one thread: on more, one view is split between them and the floor's swapped
+        # kernel, a single-threaded one, is not called)
+        for name in ("render splat", "render mesh", "nearest floor"):
+            out = calls[name]()
+            fidelity[name] = speed.fidelity(out.color, out.mask, truth)
         paired = C.time_paired(calls, "cv2.warpFrame", rounds, 5)
         split = render_split(tex, frame, cam, 5 * rounds)
         passes = kernel_passes(tex, frame, cam, 50 if quick else 300)

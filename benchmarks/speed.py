@@ -25,10 +25,11 @@ Fidelity (where cheap): PSNR (dB) of each result against the ray-traced truth of
 the pixels both cover, and the IoU of the coverage masks.
 
 Also: batched throughput (16 views of one texture in one call against 16 single calls), the
-ratios to warpFrame that issue 2 sets as targets (mesh <= 3x, splat <= 1.5x), and a profile
+ratios to warpFrame set as targets (mesh <= 2.5x, issue 15's, tightened from issue 2's 3x;
+splat <= 1.5x, issue 2's), and a profile
 of ``render(method="mesh")`` single-threaded (torch.profiler ops + cProfile functions), and
-one view's thread scaling: ``mesh``, ``splat`` and ``two_pass`` on 2 threads over 1, in paired
-rounds (the JSON's ``one_view_threads``; targets: mesh and splat <= 0.65, two_pass <= 1), and
+one view's thread scaling: ``mesh``, ``splat``, ``raymarch`` and ``two_pass`` on 2 threads
+over 1, in paired rounds (the JSON's ``one_view_threads``; targets: <= 0.65, two_pass <= 1), and
 what the machine gives a second thread on work of that length without reliefops
 (``machine_parallelism``: square roots split in two on the kernels' pool).  The
 targets are judged on paired rounds (``_common.time_paired``: warpFrame and each targeted call
@@ -347,7 +348,7 @@ def run(quick: bool = False) -> dict:
     # splat) are judged on paired rounds (C.time_paired), the others on the medians of
     # their own rows.
     ratios = []
-    targets = {"mesh": 3.0, "splat": 1.5, "two_pass": None, "raymarch": None}
+    targets = {"mesh": 2.5, "splat": 1.5, "two_pass": None, "raymarch": None}
     paired_rounds = 6 if quick else 20
     for threads in (1, None):
         label = C.thread_label(threads)

@@ -99,24 +99,36 @@ def relative_pose(ref_cam, cam) -> np.ndarray:
 # -- one row each ------------------------------------------------------------------------------
 
 def thread_scaling(tex, frame, cam, rounds: int, budget_s: float) -> list[dict]:
-    """One view on 2 threads against 1 (the compiled mesh and splat split one view by output
-    rows; two_pass runs on one torch thread): paired rounds, each timing both counts in
-    turn, so a drifting machine compares the same moment."""
+    """One view on 2 threads against 1 (the compiled engines split one view between their
+    threads; two_pass runs on one torch thread): paired rounds, each timing both counts in
+    turn, so a drifting machine compares the same moment.  For the compiled engines also
+    two views on 2 threads (one view per thread, nothing split, nothing shared) in the same
+    rounds: over one view on 1 thread, it says what the machine gives a second thread on
+    this very work (1.0: a full core), and half of it is the best a split of one view could
+    reach here."""
     results = []
+    two_cams = ro.Camera(cam.K.expand(2, -1, -1), cam.R.expand(2, -1, -1),
+                         cam.t.expand(2, -1), cam.size)
     for method, target in (("mesh", 0.65), ("splat", 0.65), ("raymarch", 0.65), ("two_pass", 1.0)):
-        def on_threads(count, method=method):
+        def on_threads(count, method=method, cams=cam):
             def call():
                 with C.threads(count):
-                    return ro.render(tex, frame, cam, method=method)
+                    return ro.render(tex, frame, cams, method=method)
             return call
 
         load_before = C.machine_info()["load_average"]
-        timing = C.time_paired({"1": on_threads(1), "2": on_threads(2)}, "1", rounds,
-                               warmup=2, budget_s=budget_s, block=5)
+        calls = {"1": on_threads(1), "2": on_threads(2)}
+        if method != "two_pass":
+            calls["2 views"] = on_threads(2, cams=two_cams)
+        timing = C.time_paired(calls, "1", rounds, warmup=2, budget_s=budget_s, block=5)
         two = timing["2"]
+        views = timing.get("2 views")
         results.append({"method": method, "ms_1_thread": timing["1"]["median_ms"],
                         "ms_2_threads": two["median_ms"], "ratio_median": two["ratio_median"],
                         "ratio_q1": two["ratio_q1"], "ratio_q3": two["ratio_q3"],
+                        "two_views_ms": None if views is None else views["median_ms"],
+                        "two_views_ratio_median": (None if views is None
+                                                   else views["ratio_median"]),
                         "rounds": two["rounds"], "target": target,
                         "load_average_before": load_before,
                         "load_average_after": C.machine_info()["load_average"]})
@@ -490,15 +502,25 @@ def report(result: dict) -> str:
                                    f"{BATCH_VIEWS} calls ms", "x single view",
                                    f"1 call / {BATCH_VIEWS} calls"]), ""]
     scaling = result.get("one_view_threads") or []
+    def views(r, key):
+        value = r.get(key)
+        return "-" if value is None else value
+
     scale_rows = [[r["method"], r["ms_1_thread"], r["ms_2_threads"], r["ratio_median"],
-                   f"{r['ratio_q1']:.2f}-{r['ratio_q3']:.2f}", r["rounds"], r["target"]]
+                   f"{r['ratio_q1']:.2f}-{r['ratio_q3']:.2f}",
+                   views(r, "two_views_ratio_median"),
+                   "-" if r.get("two_views_ratio_median") is None
+                   else r["two_views_ratio_median"] / 2, r["rounds"], r["target"]]
                   for r in scaling]
     if scale_rows:
         lines += ["### one view, 2 threads / 1 thread (paired rounds)", "",
                   f"load average before: {scaling[0]['load_average_before']}, after: "
                   f"{scaling[-1]['load_average_after']}", "",
                   C.table(scale_rows, ["method", "1 thread ms", "2 threads ms",
-                                       "2 / 1 (median)", "quartiles", "rounds", "target"]), ""]
+                                       "2 / 1 (median)", "quartiles",
+                                       "2 views on 2 threads / 1 view on 1",
+                                       "best split here (half of it)", "rounds",
+                                       "target"]), ""]
     probe = result.get("machine_parallelism") or []
     if probe:
         probe_rows = [[r["work_ms_1_thread"], r["ms_2_threads"], r["ratio_median"],

@@ -927,7 +927,7 @@ def _later_parts(key) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 # one shared set per concurrently running chunk of views or split view, one part set per
 # thread of it, and the later parts' buffers of a split view
 _POOL = ScratchPool(lambda shape: _Scratch(*shape), keep=8)
-_PART_POOL = ScratchPool(lambda shape: _Part(*shape), keep=8)
+_PART_POOL = ScratchPool(lambda shape: _Part(*shape), keep=32)
 _LATER_POOL = ScratchPool(_later_parts, keep=4)
 
 

@@ -1325,15 +1325,10 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     boxes = np.zeros((0, 4), dtype=np.int64) if touched is None else touched
     batch = coeffs.shape[0]
     fused = color is not None
-    if fused:
-        if fetch is not None or outputs is not None or touched is not None:
-            raise ValueError("mesh_cpu.render_mesh: `color` must be given alone, without "
-                             "fetch, outputs or touched, but got one of them too; pass "
-                             "color alone")
-        color = np.ascontiguousarray(color)
-        color_out = np.empty((batch, color.shape[1], ho, wo), dtype=dtype)
-    else:  # the kernel's "no colour" (Bc = 0), of a fixed type: no extra compile
-        color = color_out = np.zeros((0, 1, 1, 1), dtype=dtype)
+    # the kernel's "no colour" is Bc = 0
+    color, color_out = fused_color("mesh_cpu.render_mesh", color, batch, size, dtype,
+                                   {"fetch": fetch, "outputs": outputs, "touched": touched},
+                                   (0, 1, 1, 1))
     no_grid = np.zeros((1, 1, 1, 2), dtype=dtype)
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
@@ -1406,6 +1401,24 @@ def _part_buffers(key) -> np.ndarray:
 # kept between calls (fresh pages cost first-touch page faults inside the kernel's writes)
 _PARTS = ScratchPool(_part_buffers, keep=4)
 
+
+
+def fused_color(op: str, color: np.ndarray | None, batch: int, size: tuple[int, int], dtype,
+                others: dict, none_shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """A kernel's colour to fetch and the ``(B, C, ho, wo)`` array of ``dtype`` it fetches
+    into, for ``color`` ``(Bc, C, H, W)`` given; where it is None, one zero-size array of
+    ``none_shape`` for both, the kernel's "no colour" (of a fixed type: no extra compile).
+    ``others``: the arguments that cannot come with a colour, by name (None where not
+    given)."""
+    if color is None:
+        empty = np.zeros(none_shape, dtype=dtype)
+        return empty, empty
+    if any(value is not None for value in others.values()):
+        names = ", ".join(others)
+        raise ValueError(f"{op}: `color` must be given alone, without {names}, but got one "
+                         f"of them too; pass color alone")
+    color = np.ascontiguousarray(color)
+    return color, np.empty((batch, color.shape[1], *size), dtype=dtype)
 
 
 def chunk(array: np.ndarray, b0: int, b1: int) -> np.ndarray:

@@ -37,7 +37,7 @@ from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases
-from reliefops.engines.mesh_cpu import _fetch_texel, chunk, run_views
+from reliefops.engines.mesh_cpu import _fetch_texel, chunk, fused_color, run_views
 
 __all__ = ["AVAILABLE", "render_splat"]
 
@@ -1102,14 +1102,9 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
     key = (height + 2, width + 2, ho, wo)
     batch = coeffs.shape[0]
     fused = color is not None
-    if fused:
-        if fetch is not None or outputs is not None:
-            raise ValueError("splat_cpu.render_splat: `color` must be given alone, without "
-                             "fetch or outputs, but got one of them too; pass color alone")
-        color = np.ascontiguousarray(color)
-        color_out = np.empty((batch, color.shape[1], ho, wo), dtype=dtype)
-    else:  # the kernel's "no colour" (C = 0), of a fixed type: no extra compile
-        color = color_out = np.zeros((1, 0, 1, 1), dtype=dtype)
+    # the kernel's "no colour" is C = 0
+    color, color_out = fused_color("splat_cpu.render_splat", color, batch, size, dtype,
+                                   {"fetch": fetch, "outputs": outputs}, (1, 0, 1, 1))
     no_grid = np.zeros((1, 1, 1, 2), dtype=dtype)
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:

@@ -406,3 +406,39 @@ def test_splat_split_with_walls_folds_and_holes(monkeypatch, cuts):
             totals[name] += count
         captured.clear()
     assert all(count > 0 for count in totals.values()), totals
+
+
+def test_split_views_rendered_from_several_threads_at_once():
+    """Four user threads at once, each rendering split views (mesh and splat, two sizes of
+    texture and view, so the kernels' scratch pools hand out sets of several keys at once)
+    on the shared pool: every result is its single-threaded one bit for bit, and nothing
+    waits forever (the pool's threads are busy with the other calls' phases)."""
+    import concurrent.futures
+
+    worlds = [relation_world(size=(14, 18)), relation_world(size=(20, 12), seed=5)]
+    jobs = []
+    for world in worlds:
+        for method in ("mesh", "splat"):
+            for view in range(world.cam.batch):
+                cam = world.cam
+                one = ro.Camera(cam.K[view:view + 1], cam.R[view:view + 1],
+                                cam.t[view:view + 1], cam.size)
+                jobs.append((world, one, method))
+
+    def render(job):
+        world, cam, method = job
+        return ro.render(world.tex, world.frame, cam, method=method)
+
+    with engines.forced("compiled", stages=("visibility",)):
+        with torch_threads(1):
+            expected = [render(job) for job in jobs]
+
+        def on_two_threads(job):
+            torch.set_num_threads(2)  # (this worker thread's own count)
+            return [render(job) for _ in range(3)]
+
+        with concurrent.futures.ThreadPoolExecutor(4) as pool:
+            results = list(pool.map(on_two_threads, jobs * 2, timeout=300))
+    for k, repeats in enumerate(results):
+        for result in repeats:
+            _assert_same_bits(expected[k % len(jobs)], result, ("concurrent", k))

@@ -76,12 +76,11 @@ def _tangent_rows(cb, px, py, pz, ok, tu, tv, terms, row_turn, r0, r1):
     of the source coordinate at fixed displacement (max norm) at a vertex projected to ``(x,
     y)`` at depth ``z``, ``(c_xy - (x, y) c_z) / z`` with ``c`` the homogeneous pixel's rate
     along that coordinate (as ``render._splat_torch``; 0 where the vertex is unusable); and
-    each row's
-    share of the flat quad's orientation in ``row_turn[r]``: the sum, in column order, of
-    ``d(x, y)/d(u, v)`` at fixed displacement over its usable vertices (:func:`_orientation`
-    adds the rows up).  The terms go through the row buffer ``terms`` and are summed in a
-    loop of their own: a running sum inside the loop kept it from vectorising (its
-    divisions then cost a third of the splat)."""
+    each row's share of the flat quad's orientation in ``row_turn[r]``: the sum, in column
+    order, of ``d(x, y)/d(u, v)`` at fixed displacement over its usable vertices
+    (:func:`_orientation` adds the rows up).  The terms go through the row buffer ``terms``
+    and are summed in a loop of their own: a running sum inside the loop kept it from
+    vectorising (its divisions then took about 15 % of the kernel)."""
     wp = px.shape[1]
     cu, cv = cb[1], cb[2]
     for r in range(r0, r1):

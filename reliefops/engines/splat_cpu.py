@@ -37,7 +37,13 @@ from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases
-from reliefops.engines.mesh_cpu import _fetch_texel, chunk, fused_color, run_views
+from reliefops.engines.mesh_cpu import (
+    _fetch_texel,
+    chunk,
+    fused_color,
+    prefetch_rows_ahead,
+    run_views,
+)
 
 __all__ = ["AVAILABLE", "render_splat"]
 
@@ -818,12 +824,15 @@ def _finish(best_id, dq, d_lo, d_hi, width, height, out, grid, mask, r0, r1, tex
     linear model reached past the horizon) is empty, as ``render._splat_torch``.  With a
     ``texture`` ``(C, H, W)`` (``C`` 0: none) its fetch at each pixel's texel into
     ``fetched`` ``(C, ho, wo)`` instead of the grid (what ``grid_sample`` on the grid gives,
-    to rounding: :func:`reliefops.engines.mesh_cpu._fetch_texel`), 0 where empty."""
+    to rounding: :func:`reliefops.engines.mesh_cpu._fetch_texel`), 0 where empty, the
+    texture's lines asked for a few rows ahead (``mesh_cpu.prefetch_rows_ahead``)."""
     wo = best_id.shape[1]
     sx, sy = 2.0 / width, 2.0 / height
     span_u, span_v = float(width), float(height)
     fetch = texture.shape[0] > 0
     for r in range(r0, r1):
+        if fetch:  # (rows up to r1 are filled)
+            prefetch_rows_ahead(texture, out[0], out[1], best_id, r, r1, 0, wo, span_u, span_v)
         ids, out_u, out_v, out_d, out_z = best_id[r], out[0, r], out[1, r], out[2, r], out[3, r]
         mask_r = mask[0, r]
         for c in range(wo):

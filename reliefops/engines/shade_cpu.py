@@ -91,6 +91,17 @@ def _reflect_on_grid(grid, mask, normals, albedo, atlas, size, rays, axis, per_p
         m = rays[b]
         axis_x, axis_y, axis_z = axis[b, 0], axis[b, 1], axis[b, 2]
         for r in range(ho):
+            # the texels two rows down, asked for now (as the mesh kernel's output pass,
+            # mesh_cpu.prefetch_rows_ahead): the normals, and the albedo where blended
+            ra = r + 2
+            if ra < ho:
+                for c in range(0, wo, 4):
+                    if mask[b, 0, ra, c]:
+                        gx = ((grid[b, ra, c, 0] + 1.0) * width - 1.0) * 0.5
+                        gy = ((grid[b, ra, c, 1] + 1.0) * height - 1.0) * 0.5
+                        prefetch_footprint(nb, gx, gy)
+                        if blend:
+                            prefetch_footprint(ab, gx, gy)
             _reflect_row(grid, mask, nb, ab, eb, m, b, r, wo, height, width, channels,
                          padded, scale, axis_x, axis_y, axis_z, per_pixel, blend,
                          reflectivity, f0, tiny, defer, cols, taps, weights, nxs, nys, nzs,

@@ -884,7 +884,7 @@ def prefetch_rows_ahead(texture, out_u, out_v, drawn, r, r_stop, c_begin, c_end,
     ring's), at its ``u, v`` clamped as the fetch clamps them: by the time the output pass
     reaches that row, the lines have come.  A hint: it changes no value.  The fetch's
     loads were its stalls (the texture leaves the caches during the raster); on a loaded
-    machine, where a miss costs most, the mesh kernel took 0.75-0.93x its time with this,
+    machine, where a miss costs most, the mesh kernel took 0.80-0.93x its time with this,
     0.99-1.00x at a quiet minute (paired)."""
     ra = r + FETCH_AHEAD_ROWS
     if ra >= r_stop:

@@ -57,7 +57,7 @@ import numpy as np
 from reliefops.engines._numba import index, njit, njit_inline
 from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases
-from reliefops.engines.mesh_cpu import _fetch_texel
+from reliefops.engines.mesh_cpu import _fetch_texel, prefetch_footprint
 
 __all__ = ["clip_to_box", "march", "pixel_deltas", "sampling_grid"]
 
@@ -891,33 +891,25 @@ def _first_samples(disp, bt, ex, ey, ez, sign, delta, t_enter, t_exit, b, fracti
 
 
 @njit_inline
-def _write_hit(disp, bt, ex, ey, dx, dy, high_t, b, n, color, coords, depth, disp_seen, mask,
-               out_color):
-    """Ray ``n`` of view ``b`` hits at ``t = high_t``: its outputs, and with a ``color``
-    its fetch there (the sampling grid's point: the texel centres, clamped)."""
-    height, width = disp.shape[1], disp.shape[2]
+def _write_hit(disp, bt, ex, ey, dx, dy, high_t, b, n, coords, depth, disp_seen, mask):
+    """Ray ``n`` of view ``b`` hits at ``t = high_t``: its outputs (the colour is fetched
+    after the march, :func:`_fetch_hits`)."""
     hu, hv = ex + high_t * dx, ey + high_t * dy
     coords[b, 0, n] = hu
     coords[b, 1, n] = hv
     depth[b, n] = high_t
     disp_seen[b, n] = min(max(_height(disp, bt, hu, hv), 0.0), 1.0)
     mask[b, n] = True
-    if color.shape[0] > 0:
-        _fetch_texel(color[b if color.shape[0] > 1 else 0], min(max(hu - 0.5, 0.0), width - 1.0),
-                     min(max(hv - 0.5, 0.0), height - 1.0), out_color[b], 0, n)
 
 
 @njit
 def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
                 refinements, low, high, level_nx, level_ny, offset, skipping, t_start,
-                first_ray, last_ray, color, coords, depth, disp_seen, mask, out_color):
+                first_ray, last_ray, coords, depth, disp_seen, mask):
     """Rays ``first_ray .. last_ray - 1`` of every view (``(B, ..., N)`` arrays): the
     reference's samples in its order, so the first crossing found is the reference's; with
-    ``skipping``, the samples of stretches proven free of crossings are jumped over.  With
-    a ``color`` ``(Bc, C, H, W)`` (``Bc`` 0: none), each hit also fetches it, bilinearly at
-    the hit's texel, into ``out_color`` ``(B, C, 1, N)``: ``grid_sample``'s value there
-    (:func:`reliefops.engines.mesh_cpu._fetch_texel`), read while the texels around the
-    hit are in cache.
+    ``skipping``, the samples of stretches proven free of crossings are jumped over (the
+    colour is fetched afterwards, :func:`_fetch_hits`).
 
     The rays go in chunks of ``_ENTRY_CHUNK``: with block entries (``t_start``), each
     chunk's first cells after them are tested first (:func:`_entry_cells`); without a mask,
@@ -965,8 +957,7 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                                     work, corners, weights, texels, totals, active, going_on)
                     for k in range(pending):
                         _write_hit(disp, bt, ex, ey, pairs[0, k], pairs[1, k], pairs[5, k],
-                                   b, waiting[k], color, coords, depth, disp_seen, mask,
-                                   out_color)
+                                   b, waiting[k], coords, depth, disp_seen, mask)
                     pending = 0
                 begin = n
                 if entries and n < last_ray:
@@ -1062,10 +1053,35 @@ def _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fracti
                                          refinements)
                     if (not has_mask) or _holds_surface(valid, bt, ex + high_t * dx,
                                                         ey + high_t * dy):
-                        _write_hit(disp, bt, ex, ey, dx, dy, high_t, b, n, color, coords,
-                                   depth, disp_seen, mask, out_color)
+                        _write_hit(disp, bt, ex, ey, dx, dy, high_t, b, n, coords, depth,
+                                   disp_seen, mask)
                         break
                 t_prev, gap_prev, exists_prev = t_k, gap_k, exists_k
+
+
+@njit
+def _fetch_hits(color, coords, mask, out_color, first_ray, last_ray, view_width):
+    """The colour at the hits of rays ``first_ray .. last_ray - 1`` of every view, after
+    their march, in pixel order: ``color`` ``(Bc, C, H, W)`` bilinearly at each hit's
+    texel (the sampling grid's point: the texel centres, clamped;
+    :func:`reliefops.engines.mesh_cpu._fetch_texel`) into ``out_color`` ``(B, C, 1, N)``
+    (left as it is at a miss).  The texture's lines of the hits two rows of pixels ahead
+    (``view_width`` rays a row; 0: unknown, no hint) are asked for at every fourth ray,
+    as the mesh kernel's output pass does (``mesh_cpu.prefetch_rows_ahead``)."""
+    height, width = color.shape[2], color.shape[3]
+    ahead = 2 * view_width
+    for b in range(coords.shape[0]):
+        texture = color[b if color.shape[0] > 1 else 0]
+        fetched = out_color[b]
+        hit_u, hit_v, hit = coords[b, 0], coords[b, 1], mask[b]
+        for n in range(first_ray, last_ray):
+            m = n + ahead
+            if ahead > 0 and (n & 3) == 0 and m < last_ray and hit[m]:
+                prefetch_footprint(texture, min(max(hit_u[m] - 0.5, 0.0), width - 1.0),
+                                   min(max(hit_v[m] - 0.5, 0.0), height - 1.0))
+            if hit[n]:
+                _fetch_texel(texture, min(max(hit_u[n] - 0.5, 0.0), width - 1.0),
+                             min(max(hit_v[n] - 0.5, 0.0), height - 1.0), fetched, 0, n)
 
 
 @njit
@@ -1192,9 +1208,10 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
         skipping: jump over the samples of stretches proven free of crossings (the same
             result; False walks every sample, the plain march the tests compare it with).
         color: ``(Bc, C, H, W)`` of ``out_dtype`` (``Bc`` 1 or ``B``), fetched at each hit
-            by the kernel: ``grid_sample``'s bilinear value at the hit's texel (with
-            ``align_corners=False``, clamped to the texel centres), computed from the hit
-            in float64 where the sampling grid rounds it to ``out_dtype``.
+            after the march, by the thread that marched it (:func:`_fetch_hits`):
+            ``grid_sample``'s bilinear value at the hit's texel (with
+            ``align_corners=False``, clamped to the texel centres), at the hit as the
+            coordinates give it (in ``out_dtype``, as the sampling grid has it).
         empty_coords: the coordinates written where a ray hits nothing.
         ray_matrix: ``(B, 3, 3)``, given when the rays are a view's pixels (``delta[:, :,
             y w + x] = ray_matrix (x, y, 1)``, :func:`pixel_deltas`'s rows of ``view_width``
@@ -1322,8 +1339,14 @@ def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fr
     pieces = min(n_rays, 16 * threads) if threads > 1 else 1
     bounds = np.linspace(0, n_rays, pieces + 1).astype(np.int64)
 
+    # the colour is fetched after each range is marched (_fetch_hits), in pixel order
+    rows_of = int(view_width) if ray_matrix is not None else 0
+
     def piece(k: int) -> None:
-        _march_rays(*args, int(bounds[k]), int(bounds[k + 1]), color, *outputs, out_color)
+        first, last = int(bounds[k]), int(bounds[k + 1])
+        _march_rays(*args, first, last, *outputs)
+        if fetch:
+            _fetch_hits(color, coords, mask, out_color, first, last, rows_of)
 
     run_phases((*entries, (piece, pieces)), threads)
     return outputs if not fetch else (*outputs, out_color[:, :, 0])

@@ -57,7 +57,12 @@ import numpy as np
 from reliefops.engines._numba import index, njit, njit_inline
 from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases
-from reliefops.engines.mesh_cpu import _fetch_texel, prefetch_footprint
+from reliefops.engines.mesh_cpu import (
+    FETCH_AHEAD_ROWS,
+    FETCH_AHEAD_STEP,
+    _fetch_texel,
+    prefetch_footprint,
+)
 
 __all__ = ["clip_to_box", "march", "pixel_deltas", "sampling_grid"]
 
@@ -1065,18 +1070,19 @@ def _fetch_hits(color, coords, mask, out_color, first_ray, last_ray, view_width)
     their march, in pixel order: ``color`` ``(Bc, C, H, W)`` bilinearly at each hit's
     texel (the sampling grid's point: the texel centres, clamped;
     :func:`reliefops.engines.mesh_cpu._fetch_texel`) into ``out_color`` ``(B, C, 1, N)``
-    (left as it is at a miss).  The texture's lines of the hits two rows of pixels ahead
-    (``view_width`` rays a row; 0: unknown, no hint) are asked for at every fourth ray,
-    as the mesh kernel's output pass does (``mesh_cpu.prefetch_rows_ahead``)."""
+    (left as it is at a miss).  The texture's lines of the hits ``FETCH_AHEAD_ROWS`` rows
+    of pixels ahead (``view_width`` rays a row; 0: unknown, no hint) are asked for at every
+    ``FETCH_AHEAD_STEP``-th ray, as the mesh kernel's output pass does
+    (``mesh_cpu.prefetch_rows_ahead``)."""
     height, width = color.shape[2], color.shape[3]
-    ahead = 2 * view_width
+    ahead = FETCH_AHEAD_ROWS * view_width
     for b in range(coords.shape[0]):
         texture = color[b if color.shape[0] > 1 else 0]
         fetched = out_color[b]
         hit_u, hit_v, hit = coords[b, 0], coords[b, 1], mask[b]
         for n in range(first_ray, last_ray):
             m = n + ahead
-            if ahead > 0 and (n & 3) == 0 and m < last_ray and hit[m]:
+            if ahead > 0 and (n - first_ray) % FETCH_AHEAD_STEP == 0 and m < last_ray and hit[m]:
                 prefetch_footprint(texture, min(max(hit_u[m] - 0.5, 0.0), width - 1.0),
                                    min(max(hit_v[m] - 0.5, 0.0), height - 1.0))
             if hit[n]:
@@ -1225,13 +1231,10 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     depth = np.full((batch, n_rays), np.inf, dtype=out_dtype)
     disp_seen = np.zeros((batch, n_rays), dtype=out_dtype)
     mask = np.zeros((batch, n_rays), dtype=np.bool_)
-    fetch = color is not None
-    if fetch:
+    out_color = None  # the colour is fetched after the march (_fetch_hits), if given
+    if color is not None:
         color = np.ascontiguousarray(color, dtype=out_dtype)
         out_color = np.zeros((batch, color.shape[1], 1, n_rays), dtype=out_dtype)
-    else:
-        color = np.zeros((0, 1, 1, 1), dtype=out_dtype)
-        out_color = np.zeros((1, 1, 1, 1), dtype=out_dtype)
     has_mask = valid is not None
     if valid is None:
         valid = np.zeros((0, disp.shape[1], disp.shape[2]), dtype=np.bool_)
@@ -1248,8 +1251,8 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     scratch = _SCRATCH.take(key) if kept else _MarchScratch(key)
     try:
         return _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live,
-                      fractions, sign, refinements, threads, skipping, color, fetch, coords,
-                      depth, disp_seen, mask, out_color, ray_matrix, view_width)
+                      fractions, sign, refinements, threads, skipping, color, coords, depth,
+                      disp_seen, mask, out_color, ray_matrix, view_width)
     finally:
         if kept:
             _SCRATCH.give(key, scratch)
@@ -1287,7 +1290,7 @@ _KEEP_BYTES = 64 * 2**20
 
 
 def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
-           refinements, threads, skipping, color, fetch, coords, depth, disp_seen, mask,
+           refinements, threads, skipping, color, coords, depth, disp_seen, mask,
            out_color, ray_matrix, view_width):
     """:func:`march` with its outputs made and its scratch taken."""
     batch, _, n_rays = delta.shape
@@ -1345,8 +1348,8 @@ def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fr
     def piece(k: int) -> None:
         first, last = int(bounds[k]), int(bounds[k + 1])
         _march_rays(*args, first, last, *outputs)
-        if fetch:
+        if color is not None:
             _fetch_hits(color, coords, mask, out_color, first, last, rows_of)
 
     run_phases((*entries, (piece, pieces)), threads)
-    return outputs if not fetch else (*outputs, out_color[:, :, 0])
+    return outputs if color is None else (*outputs, out_color[:, :, 0])

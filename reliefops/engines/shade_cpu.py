@@ -25,7 +25,7 @@ import numpy as np
 from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
-from reliefops.engines.mesh_cpu import prefetch_footprint
+from reliefops.engines.mesh_cpu import FETCH_AHEAD_ROWS, FETCH_AHEAD_STEP, prefetch_footprint
 
 __all__ = ["AVAILABLE", "reflect_on_grid"]
 
@@ -91,11 +91,11 @@ def _reflect_on_grid(grid, mask, normals, albedo, atlas, size, rays, axis, per_p
         m = rays[b]
         axis_x, axis_y, axis_z = axis[b, 0], axis[b, 1], axis[b, 2]
         for r in range(ho):
-            # the texels two rows down, asked for now (as the mesh kernel's output pass,
+            # the texels a few rows down, asked for now (as the mesh kernel's output pass,
             # mesh_cpu.prefetch_rows_ahead): the normals, and the albedo where blended
-            ra = r + 2
+            ra = r + FETCH_AHEAD_ROWS
             if ra < ho:
-                for c in range(0, wo, 4):
+                for c in range(0, wo, FETCH_AHEAD_STEP):
                     if mask[b, 0, ra, c]:
                         gx = ((grid[b, ra, c, 0] + 1.0) * width - 1.0) * 0.5
                         gy = ((grid[b, ra, c, 1] + 1.0) * height - 1.0) * 0.5

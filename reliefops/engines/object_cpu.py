@@ -7,16 +7,18 @@ items of every camera in a few passes over the pixels, where the torch composite
 ran a dozen whole-stack passes, and fetched every item's colour and sampling quality at every
 pixel of the view:
 
-1. :func:`nearest_items`: per pixel, the first nearest drawn item (z-min, the lower item
+1. :func:`choose_winners`: per pixel, the first nearest drawn item (z-min, the lower item
    wins ties) and, for the sampling-aware choice, the candidates within the tolerance of it
-   at the pixels where there are two or more (elsewhere the nearest item wins whatever its
-   quality);
-2. the caller fetches the candidates' sampling quality (:func:`pack_by_item` +
-   ``grid_sample``: only at those pixels, the values are ``grid_sample``'s to the bit) and
-   :func:`prefer_sampled` lets the best-sampled candidate win (the first on ties);
-3. :func:`write_winners` writes each pixel's depth, coords, mask and face from its winner and
-   lists the pixels whose colour to fetch: one fetch per drawn pixel, not one per item, and
-   :func:`scatter_rows` puts the fetched colours in place.
+   where there are two or more (elsewhere the nearest item wins whatever its quality), the
+   best-sampled one chosen from an estimate of their quality where it is clear, and the
+   rest listed;
+2. for those few, the caller fetches the candidates' exact sampling quality
+   (:func:`candidate_points`, :func:`pack_by_item` + ``grid_sample``: only at those pixels,
+   the values are ``grid_sample``'s to the bit) and :func:`prefer_sampled` lets the
+   best-sampled candidate win (the first on ties);
+3. :func:`write_winners` writes each pixel's depth, coords, mask and face from its winner,
+   and its colour, fetched from the winning face as the mesh and splat kernels fetch it:
+   one fetch per drawn pixel, not one per item.
 
 Every decision compares the values the torch composite compares, in the same dtype and order,
 so the result is the torch composite's bit for bit (tests/test_objects_fused.py).
@@ -31,10 +33,15 @@ import numpy as np
 from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import index as _index
 from reliefops.engines._numba import njit as _njit
+from reliefops.engines.mesh_cpu import (
+    FETCH_AHEAD_ROWS,
+    FETCH_AHEAD_STEP,
+    _fetch_texel,
+    prefetch_footprint,
+)
 
-__all__ = ["AVAILABLE", "candidate_points", "nearest_items", "needed_faces", "pack_by_item",
-           "prefer_sampled", "prefer_sampled_clear", "scatter_rows", "scratch_views",
-           "write_winners"]
+__all__ = ["AVAILABLE", "candidate_points", "choose_winners", "needed_faces", "pack_by_item",
+           "prefer_sampled", "scratch_views", "write_winners"]
 
 # The items' views are scratch (consumed by the composite before the call returns): kept
 # between calls up to this size, since fresh pages cost first-touch page faults on every call
@@ -67,8 +74,24 @@ def scratch_views(items: int, size: tuple[int, int], dtype) -> tuple[np.ndarray,
 
 
 @_njit
-def nearest_items(out, mask, boxes, starts, tolerance, collect):
-    """The first nearest drawn item of every pixel, and the sampling candidates.
+def choose_winners(out, mask, boxes, starts, tolerance, collect, quality, rows, scale, shift,
+                   margin):  # noqa: C901
+    """Every pixel's winning item, in one pass over each camera's pixels, and the
+    candidates left for the exact sampling quality.
+
+    Per pixel, over the camera's items in order:
+
+    1. the first nearest drawn item (z-min, strict ``<``: the lower item wins ties);
+    2. for the sampling-aware choice (``collect``), the candidates: the items drawn there
+       whose depth is at most the nearest depth plus ``tolerance`` (added in ``out``'s
+       dtype, as torch adds a Python float to a tensor).  One candidate is the nearest item,
+       which wins whatever its quality.  With two or more, each candidate's quality is
+       estimated by a bilinear, border-clamped read of its face's quality image at the grid
+       point :func:`candidate_points` makes, which differs from ``grid_sample``'s value only
+       by rounding (a few ulps of the coordinate times the texels' difference: below 1e-4
+       for qualities in ``[0, 1]``).  Where one candidate's estimate exceeds every other's
+       by more than ``margin`` it is the exact first maximum too, and wins; the other
+       pixels' candidates are returned, for the exact fetch (:func:`prefer_sampled`).
 
     Args:
         out: ``(N, 4, h, w)`` the items' kernel outputs (u, v, displacement, depth).
@@ -77,75 +100,112 @@ def nearest_items(out, mask, boxes, starts, tolerance, collect):
             ``[2]:[3]`` (the kernel's ``touched``): nothing is drawn outside it, and ``out``
             and ``mask`` are not read there.
         starts: ``(B + 1,)`` int64: camera ``b``'s items are ``starts[b]:starts[b + 1]``.
-        tolerance: ``(1,)`` of ``out``'s dtype: a candidate's depth is at most the nearest
-            depth plus this (added in that dtype, as torch adds a Python float to a tensor).
-        collect: whether to list the candidates (the sampling-aware choice) at all.
+        tolerance: ``(1,)`` of ``out``'s dtype.
+        collect: whether to make the sampling-aware choice at all.
+        quality: ``(M, H, W)`` the face quality images; ``rows`` ``(N,)`` each item's.
+        scale, shift: as :func:`candidate_points`.
+        margin: the lead that settles a pixel.
 
     Returns:
-        ``winner (B, h, w)`` int64, the global item index (-1 where nothing drew), and the
-        candidates at pixels with two or more: ``pair_pixel (P,)`` (flat ``(b, r, c)``
-        index) and ``pair_item (P,)``, grouped by pixel in item order.
+        ``winner (B, h, w)`` int64, the global item index (-1 where nothing drew), ``union
+        (B, 4)`` int64 each camera's box of pixels its items may have drawn (the union of
+        their boxes, as ``boxes``; all 0 where none drew), and the open pixels'
+        candidates: ``pair_pixel (P,)`` (flat ``(b, r, c)`` index) and ``pair_item (P,)``,
+        grouped by pixel in pixel order, in item order within a pixel.
     """
     batch = starts.shape[0] - 1
     height, width = out.shape[2], out.shape[3]
+    q_height, q_width = quality.shape[1], quality.shape[2]
     winner = np.full((batch, height, width), -1, dtype=np.int64)
-    candidates = np.zeros((batch, height, width) if collect else (0, 0, 0), dtype=np.int64)
-    nearest = np.empty((height, width), dtype=out.dtype)
+    union = np.zeros((batch, 4), dtype=np.int64)
+    most = 1
+    capacity = 0
+    for b in range(batch):
+        most = max(most, starts[b + 1] - starts[b])
+    if collect:
+        # at most one candidate per item and pixel of its box
+        for n in range(boxes.shape[0]):
+            capacity += max(boxes[n, 1] - boxes[n, 0], 0) * max(boxes[n, 3] - boxes[n, 2], 0)
+    pair_pixel = np.empty(capacity, dtype=np.int64)
+    pair_item = np.empty(capacity, dtype=np.int64)
+    candidate = np.empty(most, dtype=np.int64)
+    estimate = np.empty(most)
     total = 0
     for b in range(batch):
-        best = winner[b]
-        nearest[:] = np.inf
-        # item by item over its own box: contiguous rows, and in item order a strict < keeps
-        # the first minimum (the lower item wins ties)
-        for n in range(starts[b], starts[b + 1]):
+        s0, s1 = starts[b], starts[b + 1]
+        # the union of the camera's boxes: elsewhere nothing is drawn
+        r_lo, r_hi, c_lo, c_hi = height, 0, width, 0
+        for n in range(s0, s1):
+            if boxes[n, 1] > boxes[n, 0] and boxes[n, 3] > boxes[n, 2]:
+                r_lo, r_hi = min(r_lo, boxes[n, 0]), max(r_hi, boxes[n, 1])
+                c_lo, c_hi = min(c_lo, boxes[n, 2]), max(c_hi, boxes[n, 3])
+        if r_hi <= r_lo or c_hi <= c_lo:
+            r_lo = r_hi = c_lo = c_hi = 0  # nothing drawn
+        union[b, 0], union[b, 1], union[b, 2], union[b, 3] = r_lo, r_hi, c_lo, c_hi
+        best_row = winner[b]
+        for r in range(r_lo, r_hi):
             # unsigned indices (engines._numba.index): a loop from a box's bound is not
             # known to be non-negative, and numba wrapped every access
-            item = _index(n)
-            for r in range(boxes[n, 0], boxes[n, 1]):
-                row = _index(r)
-                for c in range(boxes[n, 2], boxes[n, 3]):
-                    col = _index(c)
-                    if mask[item, 0, row, col] and (best[row, col] < 0
-                                                    or out[item, 3, row, col]
-                                                    < nearest[row, col]):
-                        best[row, col] = n
-                        nearest[row, col] = out[item, 3, row, col]
-        if not collect:
-            continue
-        count = candidates[b]
-        for r in range(height):
-            for c in range(width):
-                if best[r, c] >= 0:
-                    nearest[r, c] = nearest[r, c] + tolerance[0]  # the limit, in out's dtype
-        for n in range(starts[b], starts[b + 1]):
-            item = _index(n)
-            for r in range(boxes[n, 0], boxes[n, 1]):
-                row = _index(r)
-                for c in range(boxes[n, 2], boxes[n, 3]):
-                    col = _index(c)
-                    if mask[item, 0, row, col] and out[item, 3, row, col] <= nearest[row, col]:
-                        count[row, col] += 1
-        for r in range(height):
-            for c in range(width):
-                if count[r, c] >= 2:
-                    total += count[r, c]
-    pair_pixel = np.empty(total, dtype=np.int64)
-    pair_item = np.empty(total, dtype=np.int64)
-    k = 0
-    for b in range(batch):
-        for r in range(height):
-            for c in range(width):
-                if not collect or candidates[b, r, c] < 2:
-                    continue
-                # a single candidate is the nearest item, which wins whatever its quality
-                limit = out[winner[b, r, c], 3, r, c] + tolerance[0]
-                for n in range(starts[b], starts[b + 1]):
+            row = _index(r)
+            for c in range(c_lo, c_hi):
+                col = _index(c)
+                best = -1
+                for n in range(s0, s1):
+                    item = _index(n)
                     if boxes[n, 0] <= r < boxes[n, 1] and boxes[n, 2] <= c < boxes[n, 3] \
-                            and mask[n, 0, r, c] and out[n, 3, r, c] <= limit:
-                        pair_pixel[k] = (b * height + r) * width + c
-                        pair_item[k] = n
-                        k += 1
-    return winner, pair_pixel, pair_item
+                            and mask[item, 0, row, col] and (
+                                best < 0 or out[item, 3, row, col] < out[_index(best), 3, row,
+                                                                         col]):
+                        best = n
+                if best < 0:
+                    continue
+                best_row[row, col] = best
+                if not collect:
+                    continue
+                limit = out[_index(best), 3, row, col] + tolerance[0]  # in out's dtype
+                count = 0
+                for n in range(s0, s1):
+                    item = _index(n)
+                    if boxes[n, 0] <= r < boxes[n, 1] and boxes[n, 2] <= c < boxes[n, 3] \
+                            and mask[item, 0, row, col] and out[item, 3, row, col] <= limit:
+                        candidate[count] = n
+                        count += 1
+                if count < 2:
+                    continue
+                lead = 0
+                for k in range(count):
+                    item = _index(candidate[k])
+                    gx = float(out[item, 0, row, col] * scale[0] - shift[0])
+                    gy = float(out[item, 1, row, col] * scale[1] - shift[0])
+                    # clamped in an order that takes a NaN to 0 (a candidate is a drawn
+                    # pixel, whose coords are finite, but an unsigned index must never come
+                    # from a NaN)
+                    x = min(q_width - 1.0, max(0.0, (gx + 1.0) * (q_width / 2.0) - 0.5))
+                    y = min(q_height - 1.0, max(0.0, (gy + 1.0) * (q_height / 2.0) - 0.5))
+                    x0, y0 = int(x), int(y)  # x, y >= 0: the truncation is the floor
+                    fx, fy = x - x0, y - y0
+                    image = _index(rows[item])
+                    left, right = _index(x0), _index(min(x0 + 1, q_width - 1))
+                    top, bottom = _index(y0), _index(min(y0 + 1, q_height - 1))
+                    estimate[k] = ((quality[image, top, left] * (1.0 - fx)
+                                    + quality[image, top, right] * fx) * (1.0 - fy)
+                                   + (quality[image, bottom, left] * (1.0 - fx)
+                                      + quality[image, bottom, right] * fx) * fy)
+                    if estimate[k] > estimate[lead]:
+                        lead = k
+                clear = True
+                for k in range(count):
+                    if k != lead and estimate[k] >= estimate[lead] - margin:
+                        clear = False
+                if clear:
+                    best_row[row, col] = candidate[lead]
+                    continue
+                pixel = (b * height + r) * width + c
+                for k in range(count):
+                    pair_pixel[total] = pixel
+                    pair_item[total] = candidate[k]
+                    total += 1
+    return winner, union, pair_pixel[:total], pair_item[:total]
 
 
 @_njit
@@ -187,55 +247,75 @@ def prefer_sampled(winner, pair_pixel, pair_item, quality, image, slot):
 
 
 @_njit
-def write_winners(out, grid, winner, item_face, depth, coords, mask, face):
-    """The winners' depth, coords, mask and face, and the list of colour fetches.
+def write_winners(out, winner, union, item_face, color, rows, depth, coords, mask, face,
+                  image):
+    """The winners' depth, coords, mask and face, and their colour, fetched from each
+    pixel's winning item.
+
+    The colour is the mesh and splat kernels' own fetch
+    (:func:`reliefops.engines.mesh_cpu._fetch_texel`, what ``grid_sample(align_corners=False,
+    padding_mode="zeros")`` gives, to rounding) at the winner's texel, from its coords as
+    those kernels fetch at them: the colour :func:`reliefops.render` gives that item's
+    pixel, to the bit.  One fetch per drawn pixel, not one per item; the texture lines of
+    the row two rows down are asked for as each row is fetched
+    (:func:`reliefops.engines.mesh_cpu.prefetch_rows_ahead`'s hint).
 
     Args:
-        out, grid: the items' kernel outputs ``(N, 4, h, w)`` and ``grid_sample`` grids
-            ``(N, h, w, 2)``.
+        out: ``(N, 4, h, w)`` the items' kernel outputs (u, v, displacement, depth).
         winner: ``(B, h, w)`` int64 item per pixel, -1 where empty.
+        union: ``(B, 4)`` int64 each camera's box holding its drawn pixels, rows
+            ``[0]:[1]``, columns ``[2]:[3]`` (:func:`choose_winners`).
         item_face: ``(N,)`` int64 the face of each item.
-        depth, coords, mask, face: the outputs ``(B, 1, h, w)``, ``(B, 2, h, w)``,
-            ``(B, 1, h, w)`` bool, ``(B, 1, h, w)`` int64; written everywhere (``+inf``,
-            NaN, False, -1 where empty).
-
-    Returns:
-        ``fetch_pixel (P,)`` flat ``(b, r, c)``, ``fetch_item (P,)`` and ``fetch_grid
-        (P, 2)``: where to fetch each drawn pixel's colour (the winner's kernel grid).
+        color: ``(M, C, H, W)`` the face colour images; ``rows`` ``(N,)`` each item's.
+        depth, coords, mask, face, image: the outputs ``(B, 1, h, w)``, ``(B, 2, h, w)``,
+            ``(B, 1, h, w)`` bool, ``(B, 1, h, w)`` int64, ``(B, C, h, w)``; written
+            everywhere (``+inf``, NaN, False, -1, 0 where empty).
     """
     batch, height, width = winner.shape
-    drawn = 0
+    span_u, span_v = float(color.shape[3]), float(color.shape[2])
     for b in range(batch):
+        fetched = image[b]
         for r in range(height):
+            ahead = r + FETCH_AHEAD_ROWS
+            if ahead < height:
+                for c in range(0, width, FETCH_AHEAD_STEP):
+                    n = winner[b, ahead, c]
+                    if n >= 0:
+                        item = _index(n)
+                        prefetch_footprint(color[_index(rows[item])],
+                                           min(max(out[item, 0, ahead, c], 0.5),
+                                               span_u - 0.5) - 0.5,
+                                           min(max(out[item, 1, ahead, c], 0.5),
+                                               span_v - 0.5) - 0.5)
+            # the empty pixel's values first, in loops the compiler vectorises, then the
+            # winners over them
             for c in range(width):
-                if winner[b, r, c] >= 0:
-                    drawn += 1
-    fetch_pixel = np.empty(drawn, dtype=np.int64)
-    fetch_item = np.empty(drawn, dtype=np.int64)
-    fetch_grid = np.empty((drawn, 2), dtype=grid.dtype)
-    k = 0
-    for b in range(batch):
-        for r in range(height):
-            for c in range(width):
+                depth[b, 0, r, c] = np.inf
+                coords[b, 0, r, c] = np.nan
+                coords[b, 1, r, c] = np.nan
+                mask[b, 0, r, c] = False
+                face[b, 0, r, c] = -1
+            for ch in range(fetched.shape[0]):
+                for c in range(width):
+                    fetched[ch, r, c] = 0.0
+            if r < union[b, 0] or r >= union[b, 1]:
+                continue
+            for c in range(union[b, 2], union[b, 3]):
                 n = winner[b, r, c]
                 if n < 0:
-                    depth[b, 0, r, c] = np.inf
-                    coords[b, 0, r, c] = np.nan
-                    coords[b, 1, r, c] = np.nan
-                    mask[b, 0, r, c] = False
-                    face[b, 0, r, c] = -1
                     continue
-                depth[b, 0, r, c] = out[n, 3, r, c]
-                coords[b, 0, r, c] = out[n, 0, r, c]
-                coords[b, 1, r, c] = out[n, 1, r, c]
+                item = _index(n)
+                u, v = out[item, 0, r, c], out[item, 1, r, c]
+                depth[b, 0, r, c] = out[item, 3, r, c]
+                coords[b, 0, r, c] = u
+                coords[b, 1, r, c] = v
                 mask[b, 0, r, c] = True
-                face[b, 0, r, c] = item_face[n]
-                fetch_pixel[k] = (b * height + r) * width + c
-                fetch_item[k] = n
-                fetch_grid[k, 0] = grid[n, r, c, 0]
-                fetch_grid[k, 1] = grid[n, r, c, 1]
-                k += 1
-    return fetch_pixel, fetch_item, fetch_grid
+                face[b, 0, r, c] = item_face[item]
+                # the kernels' fetch point: their coords (within [0, W] x [0, H]) clamped to
+                # the outermost texel centres
+                _fetch_texel(color[_index(rows[item])],
+                             min(max(u, 0.5), span_u - 0.5) - 0.5,
+                             min(max(v, 0.5), span_v - 0.5) - 0.5, fetched, r, c)
 
 
 @_njit
@@ -270,20 +350,6 @@ def pack_by_item(item, points, items, fill):
         grid[n, 0, count[n], 1] = points[p, 1]
         count[n] += 1
     return grid, slot, count
-
-
-@_njit
-def scatter_rows(values, item, slot, pixel, image):
-    """``image`` ``(B, C, h, w)`` at flat pixel ``pixel[p]`` gets ``values[item[p], :, 0,
-    slot[p]]`` (``values`` ``(N, C, 1, L)``: a ``grid_sample`` of :func:`pack_by_item`'s
-    grid), in place."""
-    batch, channels, height, width = image.shape
-    flat = image.reshape(batch, channels, height * width)
-    for p in range(pixel.shape[0]):
-        b = pixel[p] // (height * width)
-        q = pixel[p] - b * height * width
-        for ch in range(channels):
-            flat[b, ch, q] = values[item[p], ch, 0, slot[p]]
 
 
 @_njit
@@ -332,77 +398,3 @@ def needed_faces(points, normal, offset, sq_norm, holders, eye, front, texels, c
                     needed[b, k] = True
                     break
     return needed
-
-
-@_njit
-def prefer_sampled_clear(winner, pair_pixel, pair_item, out, quality, rows, scale, shift,
-                         margin):
-    """Settle the sampling-aware choice where it is clear without ``grid_sample``'s exact
-    quality, and list the pixels where it is not.
-
-    Each candidate's quality is estimated by a bilinear, border-clamped read of its face's
-    quality image at the grid point :func:`candidate_points` makes, which differs from
-    ``grid_sample``'s value only by rounding (a few ulps of the coordinate times the
-    texels' difference: below 1e-4 for qualities in ``[0, 1]``).  Where one candidate's
-    estimate exceeds every other's by more than ``margin`` it is the exact first maximum
-    too, and wins (written to ``winner``); the other pixels' candidates are returned for the
-    exact fetch (:func:`prefer_sampled`).
-
-    Args:
-        winner, pair_pixel, pair_item: as :func:`nearest_items` returns them.
-        out: ``(N, 4, h, w)`` the items' kernel outputs.
-        quality: ``(M, H, W)`` the face quality images; ``rows`` ``(N,)`` each item's.
-        scale, shift: as :func:`candidate_points`.
-        margin: the lead that settles a pixel.
-
-    Returns:
-        ``keep (P,)`` bool: the candidates of the pixels left open.
-    """
-    flat = winner.reshape(-1)
-    height, width = quality.shape[1], quality.shape[2]
-    total = pair_pixel.shape[0]
-    keep = np.zeros(total, dtype=np.bool_)
-    estimate = np.empty(total)
-    # Unsigned indices (engines._numba.index): numba wraps a signed computed index (a
-    # negative one counts from the end) at every access, and a signed division of the
-    # pixel index takes sign fix-ups; every index here is non-negative.
-    pixels, view_w = _index(out.shape[2] * out.shape[3]), _index(out.shape[3])
-    for p in range(total):
-        q = _index(pair_pixel[p]) % pixels
-        r = q // view_w
-        c = q - r * view_w
-        n = _index(pair_item[p])
-        gx = float(out[n, 0, r, c] * scale[0] - shift[0])
-        gy = float(out[n, 1, r, c] * scale[1] - shift[0])
-        # clamped in an order that takes a NaN to 0 (a candidate is a drawn pixel, whose
-        # coords are finite, but an unsigned index must never come from a NaN)
-        x = min(width - 1.0, max(0.0, (gx + 1.0) * (width / 2.0) - 0.5))
-        y = min(height - 1.0, max(0.0, (gy + 1.0) * (height / 2.0) - 0.5))
-        x0, y0 = int(x), int(y)  # x, y >= 0: the truncation is the floor
-        fx, fy = x - x0, y - y0
-        image = _index(rows[n])
-        left, right = _index(x0), _index(min(x0 + 1, width - 1))
-        top, bottom = _index(y0), _index(min(y0 + 1, height - 1))
-        estimate[p] = ((quality[image, top, left] * (1.0 - fx)
-                        + quality[image, top, right] * fx) * (1.0 - fy)
-                       + (quality[image, bottom, left] * (1.0 - fx)
-                          + quality[image, bottom, right] * fx) * fy)
-    k = 0
-    while k < total:
-        first = k
-        best = k
-        k += 1
-        while k < total and pair_pixel[k] == pair_pixel[first]:
-            if estimate[k] > estimate[best]:
-                best = k
-            k += 1
-        clear = True
-        for p in range(first, k):
-            if p != best and estimate[p] >= estimate[best] - margin:
-                clear = False
-        if clear:
-            flat[pair_pixel[first]] = pair_item[best]
-        else:
-            for p in range(first, k):
-                keep[p] = True
-    return keep

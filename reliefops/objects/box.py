@@ -44,6 +44,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from reliefops import _validation as V
@@ -350,13 +351,32 @@ def face_sampling(obj: ReliefObject) -> torch.Tensor:
     return torch.where(mask, quality, torch.zeros_like(quality))
 
 
+def _camera_eyes(cam: Camera) -> np.ndarray:
+    """``(Bc, 3)`` float64 NumPy camera centres ``C = -R^T t`` of CPU cameras, from the values
+    given in float64 (detached)."""
+    R, t = (x.detach().numpy().astype(np.float64) for x in (cam.R, cam.t))
+    return -(np.swapaxes(R, -1, -2) @ t[..., None])[..., 0]
+
+
 def _camera_local(obj: ReliefObject, cam: Camera) -> torch.Tensor:
-    """``(B, 3)`` camera centres in the box's local frame."""
+    """``(B, 3)`` float64 camera centres in the box's local frame, ``R_box^T (C - c)`` with
+    ``C = -R^T t``, computed in float64 from the values given (detached: the faces a camera
+    sees are decisions, with no gradient).
+
+    On the CPU in NumPy: these few 3-vector products, as torch ops, cost a render of an
+    object more than its composite did (each small op's dispatch, with the render's kernels
+    between calls, took 15-100 us)."""
     batch = V.check_batch("render_object", {"obj": obj.batch, "cam": cam.batch})
-    center = V.broadcast_batch(cam.center.to(obj.center.dtype), batch)
-    rel = center - V.broadcast_batch(obj.center, batch)
-    rot = V.broadcast_batch(obj.rotation.to(obj.center.dtype), batch)
-    return (rot.transpose(-1, -2) @ rel[..., None])[..., 0]
+    tensors = (cam.R, cam.t, obj.center, obj.rotation)
+    if all(x.device.type == "cpu" for x in tensors):
+        center, rotation = (x.detach().numpy().astype(np.float64) for x in tensors[2:])
+        rel = _camera_eyes(cam) - center
+        local = (np.swapaxes(rotation, -1, -2) @ rel[..., None])[..., 0]
+        return torch.from_numpy(np.broadcast_to(local, (batch, 3)).copy())
+    R, t, center, rotation = (x.detach().to(torch.float64) for x in tensors)
+    eye = -(R.transpose(-1, -2) @ t[..., None])[..., 0]
+    rel = V.broadcast_batch(eye, batch) - V.broadcast_batch(center, batch)
+    return (V.broadcast_batch(rotation, batch).transpose(-1, -2) @ rel[..., None])[..., 0]
 
 
 def visible_faces(obj: ReliefObject, cam: Camera) -> torch.Tensor:
@@ -372,20 +392,23 @@ def visible_faces(obj: ReliefObject, cam: Camera) -> torch.Tensor:
         >>> visible_faces(obj, cam).tolist()
         [[True, False, True, False, False, False]]
     """
-    local = _camera_local(obj, cam)
-    half = V.broadcast_batch(obj.half_extents, local.shape[0]).to(local.dtype)
-    axis = torch.tensor(_AXIS_OF_FACE, device=local.device)
-    sign = torch.tensor(_SIGN_OF_FACE, dtype=local.dtype, device=local.device)
-    return sign * local[:, axis] > half[:, axis]
+    # h < 0 exactly when sign * local > half: half - sign * local of two distinct floats
+    # keeps the sign of the exact difference, and 2 half > 0
+    return _camera_heights(obj, cam) < 0
 
 
 def _camera_heights(obj: ReliefObject, cam: Camera) -> torch.Tensor:
     """``(B, 6)`` each camera's height in each face's (inward) frame, in units of the box's
     full extent along the face's axis: ``< 0`` outside the face's plane (a face it is in
     front of), ``(0, 1)`` between that plane and the opposite one, ``> 1`` beyond the
-    opposite plane."""
+    opposite plane; float64 (see :func:`_camera_local`)."""
     local = _camera_local(obj, cam)
-    half = V.broadcast_batch(obj.half_extents, local.shape[0]).to(local.dtype)
+    if local.device.type == "cpu":
+        half = obj.half_extents.detach().numpy().astype(np.float64)[:, _AXIS_OF_FACE]
+        sign = np.array(_SIGN_OF_FACE, dtype=np.float64)
+        local_np = local.numpy()[:, _AXIS_OF_FACE]
+        return torch.from_numpy((half - sign * local_np) / (2 * half))
+    half = V.broadcast_batch(obj.half_extents.detach(), local.shape[0]).to(local.dtype)
     axis = torch.tensor(_AXIS_OF_FACE, device=local.device)
     sign = torch.tensor(_SIGN_OF_FACE, dtype=local.dtype, device=local.device)
     return (half[:, axis] - sign * local[:, axis]) / (2 * half[:, axis])

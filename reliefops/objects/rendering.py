@@ -26,6 +26,7 @@ from reliefops.engines._threads import kernel_threads, kernels_keep_threads
 from reliefops.objects.box import (
     _AXIS_OF_FACE,
     ReliefObject,
+    _camera_eyes,
     _camera_heights,
     _camera_local,
     _frame_tensors,
@@ -158,11 +159,11 @@ def _chosen_faces(obj: ReliefObject, cam: Camera, method: str, front: torch.Tens
         # with the extra faces).
         return front
     points, normal, offset, sq_norm, holders = _face_choice_data(obj)
-    if object_cpu.AVAILABLE and points.device.type == "cpu":
+    if object_cpu.AVAILABLE and points.device.type == "cpu" and cam.R.device.type == "cpu":
         h, w = obj.face_size
-        eye = V.broadcast_batch(cam.center.detach().to(torch.float64), batch)
+        eye = np.broadcast_to(_camera_eyes(cam), (batch, 3)).copy()
         needed = object_cpu.needed_faces(points.numpy(), normal.numpy(), offset.numpy(),
-                                         sq_norm.numpy(), holders.numpy(), eye.numpy(),
+                                         sq_norm.numpy(), holders.numpy(), eye,
                                          front.numpy(), h * w, _FACING_COSINE)
         return front | torch.from_numpy(needed)
     eye = V.broadcast_batch(cam.center.to(points.dtype), batch)  # (B, 3)
@@ -513,38 +514,34 @@ def _render_back_faces(tex: ReliefTexture, frame: ReliefFrame, cam: Camera,
     a second batched call.
     """
     parts = []
-    # Flat colour by grid_sample on the kernel's grid, as the fused path fetches it
-    # (_render_fused), rather than by the mesh kernel's own fetch (the same to rounding):
-    # the object's colour does not depend on the path that drew it.
-    with engines.forced("torch", stages=("color_batch",)):
-        for group, own_frame in ((~beyond, False), (beyond, True)):
-            index = group.nonzero()[:, 0]
-            if index.numel() == 0:
-                continue
-            sub = ReliefTexture(tex.color[index], tex.displacement[index],
-                                None if tex.normal is None else tex.normal[index], tex.mask[index],
-                                None if tex.offset is None else tex.offset[index])
-            sub_frame = ReliefFrame(frame.origin[index], frame.u_axis[index], frame.v_axis[index],
-                                    frame.height[index])
-            sub_cam = Camera(cam.K[index] if cam.K.shape[0] > 1 else cam.K,
-                             cam.R[index] if cam.R.shape[0] > 1 else cam.R,
-                             cam.t[index] if cam.t.shape[0] > 1 else cam.t, cam.size)
-            options = {name: _gather_batch(value, index, group.numel())
-                       for name, value in kwargs.items()}
-            if own_frame:
-                parts.append((index, render(sub, sub_frame, sub_cam, cull="front", **options)))
-                continue
-            flipped_normal = None
-            if sub.normal is not None:
-                flipped_normal = sub.normal * torch.tensor(
-                    [1.0, 1.0, -1.0], dtype=sub.normal.dtype,
-                    device=sub.normal.device)[None, :, None, None]
-            # the same (u, v) in the opposite face's frame: the lateral offsets carry over
-            front_tex = ReliefTexture(sub.color, 1 - sub.displacement, flipped_normal, sub.mask,
-                                      sub.offset)
-            front_frame = ReliefFrame(sub_frame.origin + sub_frame.height, sub_frame.u_axis,
-                                      sub_frame.v_axis, -sub_frame.height)
-            parts.append((index, render(front_tex, front_frame, sub_cam, **options)))
+    for group, own_frame in ((~beyond, False), (beyond, True)):
+        index = group.nonzero()[:, 0]
+        if index.numel() == 0:
+            continue
+        sub = ReliefTexture(tex.color[index], tex.displacement[index],
+                            None if tex.normal is None else tex.normal[index], tex.mask[index],
+                            None if tex.offset is None else tex.offset[index])
+        sub_frame = ReliefFrame(frame.origin[index], frame.u_axis[index], frame.v_axis[index],
+                                frame.height[index])
+        sub_cam = Camera(cam.K[index] if cam.K.shape[0] > 1 else cam.K,
+                         cam.R[index] if cam.R.shape[0] > 1 else cam.R,
+                         cam.t[index] if cam.t.shape[0] > 1 else cam.t, cam.size)
+        options = {name: _gather_batch(value, index, group.numel())
+                   for name, value in kwargs.items()}
+        if own_frame:
+            parts.append((index, render(sub, sub_frame, sub_cam, cull="front", **options)))
+            continue
+        flipped_normal = None
+        if sub.normal is not None:
+            flipped_normal = sub.normal * torch.tensor(
+                [1.0, 1.0, -1.0], dtype=sub.normal.dtype,
+                device=sub.normal.device)[None, :, None, None]
+        # the same (u, v) in the opposite face's frame: the lateral offsets carry over
+        front_tex = ReliefTexture(sub.color, 1 - sub.displacement, flipped_normal, sub.mask,
+                                  sub.offset)
+        front_frame = ReliefFrame(sub_frame.origin + sub_frame.height, sub_frame.u_axis,
+                                  sub_frame.v_axis, -sub_frame.height)
+        parts.append((index, render(front_tex, front_frame, sub_cam, **options)))
     if len(parts) == 1:
         return parts[0][1]
     order = torch.argsort(torch.cat([index for index, _ in parts]))
@@ -587,19 +584,19 @@ def _scatter_and_composite(result: RenderResult, cam_index: torch.Tensor,
 
 
 # The methods whose compiled kernel draws the faces' batch for the fused path (the
-# rasterisers: they write the fetch's sampling grid).
+# rasterisers: they write the z-buffers and coords the composite reads).
 _FUSED_METHODS = ("mesh", "splat")
 
 
 def _fused_applies(obj: ReliefObject, cam: Camera, method: str, shading: str, eye: str,
                    margin, backend: str, shading_options: dict, items: int) -> bool:
-    """Whether :func:`_render_fused` draws this call: the compiled visibility engine is the
-    one :func:`reliefops.engines.select` picks (so ``engines.forced("torch")`` runs the
-    torch references), flat colour fetched by ``grid_sample`` with ``margin="auto"`` (what
-    the fused fetch reproduces), nothing asks for a gradient, and the items' views fit the
-    memory budget at once.  Everything else (lit shadings, other backends and margins,
-    gradients, batches larger than the budget, invalid options, which the reference path
-    reports) runs the per-group :func:`reliefops.render` path."""
+    """Whether :func:`_render_fused` draws this call: the compiled visibility engine and
+    the kernels' colour fetch are the ones :func:`reliefops.engines.select` picks (so
+    ``engines.forced("torch")`` runs the torch references), flat colour with
+    ``margin="auto"``, nothing asks for a gradient, and the items' views fit the memory
+    budget at once.  Everything else (lit shadings, other backends and margins, gradients,
+    batches larger than the budget, invalid options, which the reference path reports) runs
+    the per-group :func:`reliefops.render` path."""
     if method not in _FUSED_METHODS or shading != "color" or backend != "torch" \
             or shading_options or eye not in EYE_MODES:
         return False
@@ -608,9 +605,14 @@ def _fused_applies(obj: ReliefObject, cam: Camera, method: str, shading: str, ey
     color = obj.faces[0].color
     needs_grad = _object_needs_grad(obj, cam) or (
         torch.is_grad_enabled() and any(f.color.requires_grad for f in obj.faces))
-    if not engines.select("visibility", device=color.device, method=method,
-                          needs_grad=needs_grad, margin=margin, batch=max(items, 1)).compiled:
-        return False
+    for stage in ("visibility", "color_batch"):
+        # the colour too: the per-group path's render fetches it by the kernels' fetch,
+        # which the composite's reproduces (engines.forced("torch", stages=("color_batch",))
+        # runs the per-group path, with grid_sample's fetch)
+        if not engines.select(stage, device=color.device, method=method,
+                              needs_grad=needs_grad, margin=margin, batch=max(items, 1),
+                              backend=backend).compiled:
+            return False
     if not object_cpu.AVAILABLE or items == 0:
         return False
     height, width = obj.face_size
@@ -680,10 +682,12 @@ def _face_images(stacked: torch.Tensor, object_index: np.ndarray, face: np.ndarr
 
 # The lead in estimated sampling quality (in [0, 1]) that settles the choice between faces
 # without grid_sample's exact value: ten times the estimate's worst rounding error
-# (reliefops.engines.object_cpu.prefer_sampled_clear).
+# (reliefops.engines.object_cpu.choose_winners).
 _CLEAR_LEAD = 1e-3
-# Up to this many face images, :func:`_sample_packed` samples each in a call of its own.
+# Up to this many face images, :func:`_sample_packed` samples each in a call of its own
+# where the padded grid would hold more than _SAMPLE_PADDED_MAX points.
 _SAMPLE_CALLS_MAX = 6
+_SAMPLE_PADDED_MAX = 4096
 
 
 def _sample_packed(images: torch.Tensor, packed: np.ndarray, count: np.ndarray,
@@ -695,10 +699,12 @@ def _sample_packed(images: torch.Tensor, packed: np.ndarray, count: np.ndarray,
     One image's points often outnumber another's tenfold (the face that sees the surface
     squarely wins most pixels), so one call over the padded grid samples several times the
     points there are: up to ``_SAMPLE_CALLS_MAX`` images (one object's six faces), each is
-    sampled at its own points in a call of its own; a batch of objects' many faces in one
-    padded call."""
+    sampled at its own points in a call of its own; a batch of objects' many faces, or a
+    few points (the padded grid up to ``_SAMPLE_PADDED_MAX``: a call costs more than
+    that), in one padded call."""
     grid = torch.from_numpy(packed)
-    if images.shape[0] > _SAMPLE_CALLS_MAX:
+    if images.shape[0] > _SAMPLE_CALLS_MAX or packed.shape[0] * packed.shape[2] \
+            <= _SAMPLE_PADDED_MAX:
         return torch.nn.functional.grid_sample(images, grid, mode="bilinear",
                                                padding_mode=padding, align_corners=False)
     values = torch.empty((images.shape[0], images.shape[1], 1, packed.shape[2]),
@@ -708,6 +714,36 @@ def _sample_packed(images: torch.Tensor, packed: np.ndarray, count: np.ndarray,
             images[row:row + 1], grid[row:row + 1, :, :count[row]], mode="bilinear",
             padding_mode=padding, align_corners=False)
     return values
+
+
+# Per object, the items' textures of this many sets of items are kept (a camera moving
+# around an object draws a few sets of faces over and over).
+_ITEM_SETS_KEPT = 8
+
+
+def _item_textures(data: dict, method: str, tex_b: np.ndarray, face: np.ndarray,
+                   own: np.ndarray, cam_index: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The items' ``(N, H, W)`` displacement as drawn (the face's own where ``own``, else
+    rewritten about its opposite face), ``(N, H, W)`` mask and ``(N, 2, H, W)`` lateral
+    offsets (None without, or for a method other than the mesh), gathered from
+    :func:`_fused_face_data`'s ``data``; the last ``_ITEM_SETS_KEPT`` sets of items are kept
+    in ``data`` (the gather copies a few hundred kB a call)."""
+    offset_b = None
+    if data["offset"] is not None and method == "mesh":
+        offset_b = cam_index if data["offset"].shape[0] > 1 else np.zeros_like(cam_index)
+    key = (method, tex_b.tobytes(), face.tobytes(), own.tobytes(),
+           None if offset_b is None else offset_b.tobytes())
+    kept = data.setdefault("items", {})
+    hit = kept.get(key)
+    if hit is not None:
+        return hit
+    disp = data["disp"][tex_b, face + 6 * (~own)]
+    mask = data["mask" if method == "mesh" else "mask_no_offsets"][tex_b, face]
+    offset = None if offset_b is None else data["offset"][offset_b, face]
+    if len(kept) >= _ITEM_SETS_KEPT:
+        kept.pop(next(iter(kept)))
+    kept[key] = (disp, mask, offset)
+    return disp, mask, offset
 
 
 def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
@@ -742,13 +778,7 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
     cam_np, face_np = cam_index.numpy(), face_index.numpy()
     own = beyond.numpy()
     tex_b = _item_index(cam_index, color.shape[0]).numpy()
-    # The displacement as drawn: the face's own (beyond) or rewritten about its opposite face.
-    disp = data["disp"][tex_b, face_np + 6 * (~own)]
-    mask = data["mask" if method == "mesh" else "mask_no_offsets"][tex_b, face_np]
-    offset = None
-    if data["offset"] is not None and method == "mesh":
-        off_b = cam_np if data["offset"].shape[0] > 1 else np.zeros_like(cam_np)
-        offset = data["offset"][off_b, face_np]
+    disp, mask, offset = _item_textures(data, method, tex_b, face_np, own, cam_np)
     origin, u_axis, v_axis, height_axis = data["frames"]
     # the box may be batched where the faces are not (one set of faces, several boxes)
     fr_b = cam_np if origin.shape[0] > 1 else np.zeros_like(cam_np)
@@ -759,9 +789,8 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
     flip = ~own[:, None]
     origin = np.where(flip, origin + height_axis, origin)
     height_axis = np.where(flip, -height_axis, height_axis)
-    cams = cam.expand(batch)
-    K, R, t = (x.detach()[cam_index].numpy().astype(np.float64)
-               for x in (cams.K, cams.R, cams.t))
+    K, R, t = (np.broadcast_to(x.detach().numpy(), (batch, *x.shape[1:]))[cam_np].astype(
+        np.float64) for x in (cam.K, cam.R, cam.t))
     # cull "back" (+1) for the rewritten faces, "front" (-1) for those seen from beyond
     cull = np.where(own, -1.0, 1.0)
     view = relief_projection(*(x.astype(np.float64) for x in (origin, u_axis, v_axis,
@@ -774,57 +803,47 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
     # the kernel nor read by the composite
     boxes = np.zeros((items, 4), dtype=np.int64)
     if method == "mesh":
-        out, grid, drawn = mesh_cpu.render_mesh(disp, mask, view.coeffs, view.front,
-                                                cam.size, view.near, out_dtype,
-                                                threads=threads, offset=offset,
-                                                outputs=scratch, touched=boxes)
+        out, _, drawn = mesh_cpu.render_mesh(disp, mask, view.coeffs, view.front, cam.size,
+                                             view.near, out_dtype, threads=threads,
+                                             offset=offset, outputs=scratch, touched=boxes)
     else:
         boxes[:] = (0, cam.size[0], 0, cam.size[1])
         depth_coeffs = np.concatenate([view.depth_rate, view.height[:, None]], 1)
-        out, grid, drawn = splat_cpu.render_splat(disp, mask, view.coeffs, depth_coeffs,
-                                                  view.in_front, cam.size, view.near,
-                                                  out_dtype, threads=threads,
-                                                  outputs=scratch)
+        out, _, drawn = splat_cpu.render_splat(disp, mask, view.coeffs, depth_coeffs,
+                                               view.in_front, cam.size, view.near, out_dtype,
+                                               threads=threads, outputs=scratch)
     starts = np.zeros(batch + 1, dtype=np.int64)
     np.cumsum(np.bincount(cam_np, minlength=batch), out=starts[1:])
     sampling = face_select == "sampling"
     tolerance = np.array([data["tolerance"] if sampling else 0.0], dtype=out_dtype)
-    winner, pair_pixel, pair_item = object_cpu.nearest_items(out, drawn, boxes, starts,
-                                                             tolerance, sampling)
-    if pair_pixel.size:
-        # The candidates' sampling quality, fetched as sample_texels fetches it at the
-        # source texel the render reports (grid = coords * (2 / W, 2 / H) - 1, border);
-        # first estimated, and fetched exactly only where two candidates come close.
-        images, rows = _face_images(data["quality"], cam_np, face_np)
-        scale = np.array([2.0 / width, 2.0 / height], out_dtype)
-        shift = np.ones(1, out_dtype)
-        open_pairs = object_cpu.prefer_sampled_clear(
-            winner, pair_pixel, pair_item, out, images[:, 0].numpy(), rows, scale, shift,
-            _CLEAR_LEAD)
-        pair_pixel, pair_item = pair_pixel[open_pairs], pair_item[open_pairs]
+    # The candidates' sampling quality, as sample_texels fetches it at the source texel the
+    # render reports (grid = coords * (2 / W, 2 / H) - 1, border): first estimated, and
+    # fetched exactly only where two candidates come close.
+    quality, quality_rows = _face_images(data["quality"], cam_np, face_np)
+    scale = np.array([2.0 / width, 2.0 / height], out_dtype)
+    shift = np.ones(1, out_dtype)
+    winner, union, pair_pixel, pair_item = object_cpu.choose_winners(
+        out, drawn, boxes, starts, tolerance, sampling, quality[:, 0].numpy(), quality_rows,
+        scale, shift, _CLEAR_LEAD)
     if pair_pixel.size:
         points = object_cpu.candidate_points(out, pair_pixel, pair_item, scale, shift)
-        pair_rows = rows[pair_item]
-        packed, slot, count = object_cpu.pack_by_item(pair_rows, points, images.shape[0], 0.0)
-        quality = _sample_packed(images, packed, count, "border")
-        object_cpu.prefer_sampled(winner, pair_pixel, pair_item, quality.numpy(), pair_rows,
+        pair_rows = quality_rows[pair_item]
+        packed, slot, count = object_cpu.pack_by_item(pair_rows, points, quality.shape[0],
+                                                      0.0)
+        exact = _sample_packed(quality, packed, count, "border")
+        object_cpu.prefer_sampled(winner, pair_pixel, pair_item, exact.numpy(), pair_rows,
                                   slot)
     h, w = cam.size
     depth = np.empty((batch, 1, h, w), dtype=out_dtype)
     coords = np.empty((batch, 2, h, w), dtype=out_dtype)
     covered = np.empty((batch, 1, h, w), dtype=np.bool_)
     face = np.empty((batch, 1, h, w), dtype=np.int64)
-    fetch_pixel, fetch_item, fetch_grid = object_cpu.write_winners(
-        out, grid, winner, face_np.astype(np.int64), depth, coords, covered, face)
-    # Each drawn pixel's colour from its winning face: grid_sample (zeros padding) at the
-    # winner's kernel grid, the per-group path's fetch at that pixel.
+    # Each drawn pixel's colour from its winning face, as the kernels fetch it (the
+    # per-group path's render fetches it there so)
     images, rows = _face_images(color, cam_np, face_np)
-    fetch_rows = rows[fetch_item]
-    packed, slot, count = object_cpu.pack_by_item(fetch_rows, fetch_grid, images.shape[0],
-                                                  -3.0)
-    fetched = _sample_packed(images, packed, count, "zeros")
-    image = np.zeros((batch, color.shape[2], h, w), dtype=out_dtype)
-    object_cpu.scatter_rows(fetched.numpy(), fetch_rows, slot, fetch_pixel, image)
+    image = np.empty((batch, color.shape[2], h, w), dtype=out_dtype)
+    object_cpu.write_winners(out, winner, union, face_np.astype(np.int64), images.numpy(),
+                             rows, depth, coords, covered, face, image)
     return RenderResult(color=torch.from_numpy(image), depth=torch.from_numpy(depth),
                         mask=torch.from_numpy(covered), coords=torch.from_numpy(coords),
                         face=torch.from_numpy(face))

@@ -162,13 +162,11 @@ def run(quick: bool = False) -> dict:
         shading_ops.shade = original
     surface = captured["surface"]
     call = fragments_module.make_call("render", tex, frame, cam, "mesh", "auto", "front", "back")
-    found = fragments_module.fragments(call)
     _, options = render_module._reflect_choice(call, env, None, "torch", "reflect",
                                                {"env_filter": "point"})
 
     def reflect_kernel():
-        return render_module._reflect_cpu(tex, frame, cam, env, "per_pixel", found, 1,
-                                          **options)
+        return render_module._reflect_cpu(call, env, "per_pixel", **options)
 
     stages = {
         "texel_normals (cached)": lambda: shading_ops.texel_normals(tex, frame),
@@ -177,7 +175,8 @@ def run(quick: bool = False) -> dict:
         "shade(reflect, constant eye), torch ops": lambda: original(
             "reflect", surface, env=env, eye="constant", env_filter="point"),
         "  of which sample_cubemap": lambda: cm.sample_cubemap(env.faces, surface.normal),
-        "compiled CPU reflection on the mesh grid (render's path)": lambda: reflect_kernel(),
+        "compiled CPU reflection, the mesh kernel's normal fetch included (render's path)":
+            lambda: reflect_kernel(),
         "plain render, one texture": lambda: ro.render(tex, frame, cam),
     }
     with C.threads(1):

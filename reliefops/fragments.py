@@ -20,6 +20,7 @@ run :mod:`reliefops.engines.mesh_cpu` / :mod:`reliefops.engines.splat_cpu`.
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ import torch.nn.functional as F
 
 from reliefops import _validation as V
 from reliefops import engines
+from reliefops._cache import TensorCache
 from reliefops.engines import mesh_cpu, raymarch_cpu, splat_cpu
 from reliefops.engines._threads import kernel_threads, one_torch_thread
 from reliefops.ops import fetch as _fetch
@@ -517,13 +519,39 @@ def _raymarch_arrays(call: _Call, color: torch.Tensor | None = None,
     # the height field's own batch (1 or B): one seen by B views gets one pyramid
     fields = max(tex.displacement.shape[0], 1 if tex.mask is None else tex.mask.shape[0])
     disp = V.broadcast_batch(tex.displacement.detach(), fields)[:, 0].numpy()
+    field = _height_field(tex.displacement, disp)
     valid = None if tex.mask is None else V.broadcast_batch(tex.mask, fields)[:, 0].numpy()
     return raymarch_cpu.march(
         disp, valid, eye, delta, t_enter, t_exit, live, rays["fractions"].numpy(),
         rays["sign"], 24, np.float64 if dtype == torch.float64 else np.float32,
         threads=kernel_threads(), empty_coords=empty_coords,
         color=None if color is None else color.detach().numpy(),
-        ray_matrix=rays["ray_matrix"].numpy(), view_width=cam.size[1])
+        ray_matrix=rays["ray_matrix"].numpy(), view_width=cam.size[1], field=field)
+
+
+# The ray-march's float64 height fields and their pyramids (raymarch_cpu.height_field), kept
+# per displacement tensor (by identity and in-place version) up to this size each: a
+# texture seen from many views, one call after another, builds them once (on the 256x256
+# benchmark texture they took 0.2 ms of a 5 ms render).
+_HEIGHT_FIELDS = TensorCache(4)
+_HEIGHT_FIELDS_LOCK = threading.Lock()
+_HEIGHT_FIELD_KEEP_BYTES = 16 << 20
+
+
+def _height_field(displacement: torch.Tensor, disp: np.ndarray) -> tuple | None:
+    """:func:`reliefops.engines.raymarch_cpu.height_field` of ``disp`` (``displacement``'s
+    ``(Bt, H, W)`` array), kept for the tensor (:data:`_HEIGHT_FIELDS`); None (built by
+    the march itself) for a field above the size kept."""
+    if 4 * 8 * disp.size > _HEIGHT_FIELD_KEEP_BYTES:
+        return None
+    extra = (disp.shape,)
+    with _HEIGHT_FIELDS_LOCK:
+        hit = _HEIGHT_FIELDS.get(displacement, extra)
+    if hit is not None:
+        return hit
+    field = raymarch_cpu.height_field(disp)
+    with _HEIGHT_FIELDS_LOCK:
+        return _HEIGHT_FIELDS.put(displacement, field, extra)
 
 
 def _raymarch_compiled(call: _Call) -> Fragments:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import torch
 
 from reliefops import _validation as V
@@ -20,8 +21,8 @@ from reliefops.engines import shade_cpu
 from reliefops.engines._threads import kernels_keep_threads, one_torch_thread
 from reliefops.fragments import (
     RENDER_METHODS,
-    Fragments,
     check_inputs,
+    choose,
     fragments,
     geometry_needs_grad,
     make_call,
@@ -165,38 +166,54 @@ def _reflect_choice(call, env, lights, backend, shading, shading_options
     return choice, options
 
 
-def _reflect_cpu(tex, frame, cam, env, eye, found: Fragments, batch, reflectivity, fresnel,
-                 blend, env_filter, roughness, env_lod_bias):
-    """``shading="reflect"`` by the compiled CPU kernel on the compiled visibility engine's
-    sampling grid.  A filtered (``"mip"``) or glossy lookup needs every pixel's reflected
-    direction before any is looked up (its footprint comes from the neighbours'): the
-    kernel hands them over and the torch lookup of :func:`reliefops.ops.shading.shade`
-    follows."""
+def _reflect_cpu(call, env, eye, reflectivity, fresnel, blend, env_filter, roughness,
+                 env_lod_bias):
+    """``shading="reflect"`` by the compiled CPU kernels: the mesh or splat kernel fetches
+    the world normals (and the albedo where it is blended) as it writes each pixel, as it
+    fetches colour, and :func:`reliefops.engines.shade_cpu.reflect_fetched` shades them.  A
+    filtered (``"mip"``) or glossy lookup needs every pixel's reflected direction before
+    any is looked up (its footprint comes from the neighbours'): the kernel hands them over
+    and the torch lookup of :func:`reliefops.ops.shading.shade` follows."""
+    tex, frame, cam, batch = call.tex, call.frame, call.cam, call.batch
     dtype = tex.dtype
-    normals = _shading.texel_normals(tex, frame.to(dtype=dtype))
-    cam_b = cam.expand(batch)
-    K_inv = torch.linalg.inv(cam_b.K.double())
-    rays = (cam_b.R.double().transpose(-1, -2) @ K_inv).numpy()
-    axis = cam_b.forward.double()
-    axis = (axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-300)).numpy()
+    normals = _shading.texel_normals(
+        tex, frame if frame.origin.dtype == dtype else frame.to(dtype=dtype)).detach()
+    texture = normals
+    if blend:
+        # one fetch of albedo and normals (C + 3 channels)
+        both = max(tex.color.shape[0], normals.shape[0])
+        texture = torch.cat([tex.color.detach().expand(both, -1, -1, -1),
+                             normals.expand(both, -1, -1, -1)], dim=1)
+    # The views' matrices in float64 NumPy: as torch ops, these few 3x3 products cost a
+    # tenth of the reflection frame (each small op's dispatch, between the kernels).
+    K, R = (np.broadcast_to(x.detach().numpy().astype(np.float64), (batch, 3, 3))
+            for x in (cam.K, cam.R))
+    rays = np.swapaxes(R, -1, -2) @ np.linalg.inv(K)
+    axis = R[:, 2, :]
+    axis = axis / np.maximum(np.sqrt((axis * axis).sum(-1, keepdims=True)), 1e-300)
     V.check_batch("shade", {"surface": batch, "env": env.batch})
+    values, depth, mask, _, fetched = run_compiled(call, color=texture)
     # the kernel's own lookup is the plain point lookup; anything else is deferred
     defer = env_filter == "mip" or roughness > 0
     faces = env.faces
-    outputs = shade_cpu.reflect_on_grid(
-        found.plan.sampling_grid().numpy(), found.mask.numpy(), normals.detach().numpy(),
-        tex.color.detach().numpy() if blend else None, cube_atlas(faces).detach().numpy(),
-        faces.shape[-1], rays, axis, eye == "per_pixel", reflectivity, fresnel, defer)
-    normal = torch.from_numpy(outputs[1])
+    normal_at = tex.color.shape[1] if blend else 0
+    outputs = shade_cpu.reflect_fetched(
+        fetched.numpy(), normal_at, mask.numpy(), cube_atlas(faces).detach().numpy(),
+        faces.shape[-1], rays, axis, eye == "per_pixel", reflectivity, fresnel, blend, defer)
+    normal = fetched[:, normal_at:normal_at + 3]
     if not defer:
-        color = torch.from_numpy(outputs[0])
+        color = torch.from_numpy(outputs)
     else:
-        base, reflected, weight = (torch.from_numpy(outputs[k]) for k in (0, 2, 3))
-        env_color = _shading.environment_lookup(faces, reflected, found.mask, env_filter,
+        reflected, weight = (torch.from_numpy(x) for x in outputs)
+        env_color = _shading.environment_lookup(faces, reflected, mask, env_filter,
                                                 roughness, env_lod_bias)
-        color = base + weight * (env_color - base) if blend else env_color * weight
-        color = color * found.mask.to(color.dtype)
-    return RenderResult(color=color, depth=found.depth, mask=found.mask, coords=found.coords,
+        if blend:
+            base = fetched[:, :normal_at]
+            color = base + weight * (env_color - base)
+        else:
+            color = env_color * weight
+        color = color * mask.to(color.dtype)
+    return RenderResult(color=color, depth=depth, mask=mask, coords=values[:, :2],
                         normal=normal)
 
 
@@ -369,9 +386,10 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
 
     choice, reflect_options = _reflect_choice(call, env, lights, backend, shading,
                                               shading_options)
+    if choice.compiled and choose(call).compiled:
+        # (the reflect stage's choice implies margin "auto" and a mesh or splat call)
+        return _reflect_cpu(call, env, eye, **reflect_options)
     found = fragments(call)
-    if choice.compiled and found.plan.sampling_grid() is not None:
-        return _reflect_cpu(tex, frame, cam, env, eye, found, batch, **reflect_options)
     rays = _fetch.pixel_rays(cam.expand(batch), tex.dtype, tex.device)
     coords, mask = found.coords, found.mask
     dtype, device = tex.dtype, tex.device

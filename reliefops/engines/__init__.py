@@ -19,8 +19,10 @@ color_batch    the same, with the colour fetched by the      :mod:`.mesh_cpu`,
                as they finish each pixel, the ray-march at   :mod:`.raymarch_cpu`
                each hit (bilinear at the texel, as
                ``grid_sample``; any batch)
-reflect        cube-map reflection on the visibility         :mod:`.shade_cpu`
-               kernel's sampling grid
+reflect        cube-map reflection: the mesh and splat       :mod:`.shade_cpu`
+               kernels fetch the world normals (and the
+               albedo where blended) as they fetch colour,
+               then one pass shades them
 grid_mesh      :func:`reliefops.ops.raster.rasterize_grid_   :mod:`.mesh_cpu`
                mesh`'s visibility (offset maps, warps)
 warp_frame     :func:`reliefops.warp_frame`'s mesh of an     :mod:`.warp_cpu`
@@ -169,9 +171,9 @@ def _refusal(stage: str, *, device: str, method: str | None, needs_grad: bool,
         if shading != "reflect":
             return f"shading={shading!r} (the kernel is the cube-map reflection)"
         if backend != "torch":
-            return f"backend={backend!r} (the kernel reads the grid_sample grid)"
+            return f"backend={backend!r} (the kernels fetch the normals as grid_sample does)"
         if margin != "auto":
-            return "a margin (the kernel reads the unmasked sampling grid)"
+            return "a margin (the kernels fetch the normals into the unmasked view)"
         if not kernel_options:
             return ("options the kernel does not implement (lights, tensor or extra "
                     "shading options, or an environment on another device or dtype)")

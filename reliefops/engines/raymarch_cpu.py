@@ -184,6 +184,20 @@ def _pyramid(disp: np.ndarray):
     return low, high, level_nx, level_ny, offset
 
 
+def height_field(disp: np.ndarray) -> tuple[np.ndarray, ...]:
+    """What :func:`march` derives from a displacement ``(B, H, W)`` before it marches: the
+    field in float64 (C-contiguous) and its min/max pyramid, ``(disp, low, high, nx, ny,
+    offset)`` (:func:`_pyramid`; a stand-in of one block, not read, for a field less than two
+    texels wide).  Made once for a texture seen by many views and handed to
+    :func:`march` (``field``), it is not rebuilt on every call."""
+    disp = np.ascontiguousarray(disp, dtype=np.float64)
+    if disp.shape[1] >= 2 and disp.shape[2] >= 2:
+        return (disp, *_pyramid(disp))
+    return (disp, np.zeros((disp.shape[0], 1)), np.zeros((disp.shape[0], 1)),
+            np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64),
+            np.zeros(1, dtype=np.int64))
+
+
 @njit_inline
 def _block_along(p, dp, inv_dp, t, size, inv_size, count):
     """The block (of ``size`` cells, ``count`` of them, the first and last reaching out to
@@ -1196,7 +1210,7 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
           sign: float, refinements: int, out_dtype, threads: int = 1,
           skipping: bool = True, color: np.ndarray | None = None,
           empty_coords: float = 0.0, ray_matrix: np.ndarray | None = None,
-          view_width: int = 0):
+          view_width: int = 0, field: tuple[np.ndarray, ...] | None = None):
     """March every ray; returns ``(coords (B, 2, N), depth (B, N), displacement (B, N),
     mask (B, N))`` in the reference's convention (``coords`` ``empty_coords`` where
     nothing is hit: 0 as the reference, NaN for the public convention), and with ``color``
@@ -1225,6 +1239,8 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
             range (:func:`_block_entries`, the boxes rasterised over the view); the same
             result, fewer steps (10.4 on the benchmark view without, 2.9 with).
         view_width: the view's width in pixels, with ``ray_matrix``.
+        field: :func:`height_field` of ``disp``, made beforehand (a texture seen by many
+            views keeps it): the field is then neither converted nor its pyramid built.
     """
     batch, _, n_rays = delta.shape
     coords = np.full((batch, 2, n_rays), empty_coords, dtype=out_dtype)
@@ -1252,7 +1268,7 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     try:
         return _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live,
                       fractions, sign, refinements, threads, skipping, color, coords, depth,
-                      disp_seen, mask, out_color, ray_matrix, view_width)
+                      disp_seen, mask, out_color, ray_matrix, view_width, field)
     finally:
         if kept:
             _SCRATCH.give(key, scratch)
@@ -1291,18 +1307,21 @@ _KEEP_BYTES = 64 * 2**20
 
 def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
            refinements, threads, skipping, color, coords, depth, disp_seen, mask,
-           out_color, ray_matrix, view_width):
+           out_color, ray_matrix, view_width, field):
     """:func:`march` with its outputs made and its scratch taken."""
     batch, _, n_rays = delta.shape
-    if not (disp.dtype == np.float64 and disp.flags.c_contiguous):
-        np.copyto(scratch.disp, disp)  # float64 arithmetic whatever the texture's dtype
-        disp = scratch.disp
     # The pyramid needs a cell between texel centres both ways; a one-texel-wide relief
     # is marched sample by sample.
     skipping = bool(skipping) and disp.shape[1] >= 2 and disp.shape[2] >= 2 and batch > 0
-    if skipping:
-        _fill_pyramid(disp, *scratch.levels, scratch.low, scratch.high)
-    pyramid = (scratch.low, scratch.high, *scratch.levels)
+    if field is not None:
+        disp, pyramid = field[0], field[1:]
+    else:
+        if not (disp.dtype == np.float64 and disp.flags.c_contiguous):
+            np.copyto(scratch.disp, disp)  # float64 arithmetic whatever the texture's dtype
+            disp = scratch.disp
+        if skipping:
+            _fill_pyramid(disp, *scratch.levels, scratch.low, scratch.high)
+        pyramid = (scratch.low, scratch.high, *scratch.levels)
     # The rays stay in their dtype (the kernel reads each value into float64 once).
     float_type = np.float64 if delta.dtype == np.float64 else np.float32
     args = (disp, np.ascontiguousarray(valid),

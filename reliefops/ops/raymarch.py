@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -105,8 +106,14 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
     # p(t) = eye + t * delta, t = camera depth.
     # (In float64, then rounded: a batched float32 einsum rounds differently from a single
     # one, and the search would amplify that into batched != looped.)
-    eye = frame_coordinates(frame.to(torch.float64), cam.center.double(), tex.size).to(dtype)
-    basis_inv = torch.linalg.inv(_plane_basis(frame, tex.size).double())
+    if for_kernel and device.type == "cpu":
+        # The compiled engine's set-up: the same solve and inverses in float64, in NumPy
+        # (a dozen small torch ops cost the 256x256 ray-march a tenth of its time).
+        eye, basis_inv, ray_matrix = _kernel_setup(frame, cam, tex.size, dtype)
+    else:
+        eye = frame_coordinates(frame.to(torch.float64), cam.center.double(),
+                                tex.size).to(dtype)
+        basis_inv = torch.linalg.inv(_plane_basis(frame, tex.size).double())
     in_front = viewer_in_front(eye[:, 2], sign)
     # A fixed number of steps from the texture's size alone (a segment inside the quad
     # advances at most max(W, H) texels along its dominant axis), so every ray is searched
@@ -117,6 +124,9 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
     rays = {"eye": eye, "fractions": fractions, "steps": steps, "sign": sign,
             "batch": batch, "in_front": in_front}
     if for_kernel:
+        if device.type == "cpu":
+            rays["ray_matrix"] = ray_matrix
+            return rays
         # pixel_rays' matrix R^T K^-1, in float64 as there, after the frame's inverse basis
         cam64 = cam.to(torch.float64)
         rays["ray_matrix"] = basis_inv @ (cam64.R.transpose(-1, -2)
@@ -127,6 +137,25 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
     rays["delta"] = delta = delta.flatten(2).to(dtype)  # (B, 3, N)
     rays["t_enter"], rays["t_exit"], rays["live"] = clip_to_box(eye, delta, tex.size, in_front)
     return rays
+
+
+def _kernel_setup(frame: ReliefFrame, cam: Camera, size: tuple[int, int], dtype
+                  ) -> tuple[torch.Tensor, np.ndarray, torch.Tensor]:
+    """:func:`march_setup`'s ``eye`` (in ``dtype``), the frame's inverse basis and
+    ``ray_matrix`` for CPU tensors (``frame``, ``cam`` expanded, in ``dtype``), computed as
+    the torch set-up computes them (:func:`reliefops.ops.prewarp.frame_coordinates`'s
+    solve, the inverses, the products, all in float64 from the same values) in NumPy."""
+    height, width = size
+    origin, u_axis, v_axis, normal = (x.detach().numpy().astype(np.float64) for x in (
+        frame.origin, frame.u_axis, frame.v_axis, frame.height))
+    basis = np.stack([u_axis / width, v_axis / height, normal], axis=-1)  # (B, 3, 3)
+    # the camera centre as the torch set-up has it: in the camera's dtype, then float64
+    center = cam.center.detach().numpy().astype(np.float64)
+    eye = np.linalg.solve(basis, (center - origin)[..., None])[..., 0]
+    basis_inv = np.linalg.inv(basis)
+    K, R = (x.detach().numpy().astype(np.float64) for x in (cam.K, cam.R))
+    ray_matrix = basis_inv @ (np.swapaxes(R, -1, -2) @ np.linalg.inv(K))
+    return (torch.from_numpy(eye).to(dtype), basis_inv, torch.from_numpy(ray_matrix))
 
 
 def clip_to_box(eye: torch.Tensor, delta: torch.Tensor, size: tuple[int, int],

@@ -238,6 +238,14 @@ def normals_from_displacement(displacement: torch.Tensor, frame: ReliefFrame) ->
     return _normalize(normal)
 
 
+def _value_key(t: torch.Tensor) -> tuple:
+    """A small tensor's value as a cache key: its shape and bytes on the CPU (one call, where
+    ``tolist`` took a few torch ops), its values as a tuple elsewhere."""
+    if t.device.type == "cpu":
+        return (tuple(t.shape), t.dtype, t.detach().numpy().tobytes())
+    return tuple(t.detach().cpu().reshape(-1).tolist())
+
+
 def texel_normals(tex, frame: ReliefFrame) -> torch.Tensor:
     """Per-texel world unit normals of a relief texture: its normal map turned into world
     space (:func:`tangent_to_world`), or, without one, the displacement's gradient
@@ -271,8 +279,7 @@ def texel_normals(tex, frame: ReliefFrame) -> torch.Tensor:
     if cacheable:
         # A static texture seen by many cameras (the seed's case) converts its normals once.
         # The key: the map by identity and in-place version, the (tiny) frame by value.
-        key = (source.dtype, str(source.device),
-               tuple(tuple(t.detach().cpu().reshape(-1).tolist()) for t in tensors[1:]))
+        key = (source.dtype, str(source.device), tuple(_value_key(t) for t in tensors[1:]))
         hit = _NORMALS_CACHE.get(source, key)
         if hit is not None:
             return hit

@@ -258,6 +258,24 @@ def test_falls_back_where_the_fused_path_does_not_apply(monkeypatch, sphere):
     assert not ran
 
 
+def test_the_torch_colour_fetch_forced_runs_the_per_group_path(monkeypatch, sphere):
+    """The composite fetches colour as the kernels do; with the torch fetch forced
+    (engines.forced("torch", stages=("color_batch",))) the per-group path runs, its render
+    fetching by grid_sample: the same image to rounding, and the same geometry to the bit."""
+    cam = cameras([[2.0, 1.2, 2.4], [-1.5, 2.5, 1.0]])
+    out = fused(monkeypatch, sphere, cam)
+    ran = []
+    with monkeypatch.context() as patch:
+        patch.setattr(rendering, "_render_fused", lambda *a, **k: ran.append(1))
+        with engines.forced("torch", stages=("color_batch",)):
+            forced = render_object(sphere, cam)
+    assert not ran
+    for name in ("depth", "mask", "face"):
+        assert torch.equal(getattr(out, name), getattr(forced, name)), name
+    assert out.mask.sum() > 500
+    torch.testing.assert_close(out.color, forced.color, atol=1e-6, rtol=0)
+
+
 def test_chosen_faces_kernel_matches_the_torch_products(monkeypatch, superellipsoid):
     """The compiled face choice (float64, early exit) picks what the torch products over
     every texel pick, for the views of the matrix and a ring of close views."""

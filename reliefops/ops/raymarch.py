@@ -146,13 +146,19 @@ def _kernel_setup(frame: ReliefFrame, cam: Camera, size: tuple[int, int], dtype
     the torch set-up computes them (:func:`reliefops.ops.prewarp.frame_coordinates`'s
     solve, the inverses, the products, all in float64 from the same values) in NumPy."""
     height, width = size
-    origin, u_axis, v_axis, normal = (x.detach().numpy().astype(np.float64) for x in (
+    origin, u_axis, v_axis, normal = (x.detach().numpy() for x in (
         frame.origin, frame.u_axis, frame.v_axis, frame.height))
-    basis = np.stack([u_axis / width, v_axis / height, normal], axis=-1)  # (B, 3, 3)
+
+    def basis(u, v, f):  # (B, 3, 3), columns u / W, v / H, f (_plane_basis)
+        return np.stack([u / width, v / height, f], axis=-1).astype(np.float64)
+
     # the camera centre as the torch set-up has it: in the camera's dtype, then float64
     center = cam.center.detach().numpy().astype(np.float64)
-    eye = np.linalg.solve(basis, (center - origin)[..., None])[..., 0]
-    basis_inv = np.linalg.inv(basis)
+    # frame_coordinates solves with the frame in float64; the inverse basis is the frame's
+    # dtype's, then float64 (as the torch set-up divides)
+    as64 = [x.astype(np.float64) for x in (u_axis, v_axis, normal)]
+    eye = np.linalg.solve(basis(*as64), (center - origin.astype(np.float64))[..., None])[..., 0]
+    basis_inv = np.linalg.inv(basis(u_axis, v_axis, normal))
     K, R = (x.detach().numpy().astype(np.float64) for x in (cam.K, cam.R))
     ray_matrix = basis_inv @ (np.swapaxes(R, -1, -2) @ np.linalg.inv(K))
     return (torch.from_numpy(eye).to(dtype), basis_inv, torch.from_numpy(ray_matrix))

@@ -551,3 +551,79 @@ def test_kept_scratch_never_carries_one_call_into_the_next(monkeypatch):
     monkeypatch.setattr(raymarch_cpu, "_SCRATCH", pool)
     run(scenes[0])
     assert pool._free == []
+
+
+def test_a_kept_height_field_is_the_one_the_march_builds(monkeypatch):
+    """``field`` (raymarch_cpu.height_field, made beforehand) gives the march's own result
+    bit for bit; render keeps one per displacement tensor and sees an in-place edit (the
+    tensor's version) and a new tensor, never an old field."""
+    import torch
+
+    import reliefops as ro
+    import reliefops.fragments as fragments
+    from tests.relations import relation_world
+
+    rng = np.random.default_rng(5)
+    size, view = (24, 17), (20, 22)
+    disp, eye, delta, t_enter, t_exit, live, matrix = _pixel_scene(rng, size, view, 1.0)
+    args = (disp.astype(np.float32), None, eye, delta, t_enter, t_exit, live,
+            np.linspace(0.0, 1.0, 49), 1.0, 24, np.float64)
+    own = raymarch_cpu.march(*args, ray_matrix=matrix, view_width=view[1])
+    kept = raymarch_cpu.march(*args, ray_matrix=matrix, view_width=view[1],
+                              field=raymarch_cpu.height_field(disp.astype(np.float32)))
+    for a, b in zip(own, kept, strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+
+    world = relation_world(side="front", size=(14, 18))
+    displacement = world.tex.displacement.clone()
+    tex = ro.ReliefTexture(world.tex.color, displacement)
+
+    def render(texture):
+        return ro.render(texture, world.frame, world.cam, method="raymarch")
+
+    def same(a, b):
+        return all(torch.equal(torch.nan_to_num(getattr(a, n)), torch.nan_to_num(getattr(b, n)))
+                   for n in ("color", "depth", "mask", "coords"))
+
+    first = render(tex)
+    assert fragments._HEIGHT_FIELDS.get(displacement, ((displacement.shape[0], 14, 18),))
+    assert same(render(tex), first)
+    with torch.no_grad():
+        displacement.mul_(0.5)  # in place: a new version of the same tensor
+    edited = render(tex)
+    fresh = render(ro.ReliefTexture(world.tex.color, displacement.clone()))
+    assert same(edited, fresh) and not same(edited, first)
+    monkeypatch.setattr(fragments, "_HEIGHT_FIELD_KEEP_BYTES", 0)  # built by the march
+    assert same(render(tex), fresh)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_the_compiled_set_up_is_the_torch_set_up(dtype):
+    """march_setup(for_kernel=True) on the CPU forms the eye and the ray matrix in NumPy:
+    the torch set-up's values (the eye rounded to the dtype alike, the matrix to a few ulps),
+    over views all around, from both sides."""
+    import torch
+
+    from reliefops.ops import prewarp
+    from reliefops.ops.raymarch import march_setup
+    from tests.relations import relation_world, to_dtype
+
+    for side in ("front", "back"):
+        world = to_dtype(relation_world(side=side, size=(14, 18)), getattr(torch, dtype))
+        frame, cam = world.frame, world.cam
+        rays = march_setup(world.tex, frame, cam, side, 2.0, for_kernel=True)
+        frame_b = frame.expand(cam.batch).to(dtype=world.tex.dtype)
+        cam_b = cam.expand(cam.batch).to(dtype=world.tex.dtype)
+        eye = prewarp.frame_coordinates(frame_b.to(torch.float64), cam_b.center.double(),
+                                        world.tex.size).to(world.tex.dtype)
+        basis_inv = torch.linalg.inv(prewarp._plane_basis(frame_b, world.tex.size).double())
+        cam64 = cam_b.to(torch.float64)
+        matrix = basis_inv @ (cam64.R.transpose(-1, -2) @ torch.linalg.inv(cam64.K))
+        assert rays["eye"].dtype == eye.dtype and cam.batch > 1
+        scale = eye.abs().max()
+        assert float((rays["eye"] - eye).abs().max()) <= 4 * float(
+            torch.finfo(eye.dtype).eps * scale)
+        assert torch.equal(rays["in_front"], prewarp.viewer_in_front(
+            eye[:, 2], prewarp.viewer_sign(side)))
+        np.testing.assert_allclose(rays["ray_matrix"].numpy(), matrix.numpy(), rtol=0,
+                                   atol=1e-14 * float(matrix.abs().max()))

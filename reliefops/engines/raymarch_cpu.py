@@ -1157,15 +1157,19 @@ def clip_to_box(eye: np.ndarray, delta: np.ndarray, size: tuple[int, int], slab_
 
 @njit
 def _deltas(matrix, height, width, delta):
+    """``delta[b, axis, y w + x] = (m[axis, 0] x + m[axis, 1] y) + m[axis, 2]`` in float64,
+    rounded to ``delta``'s dtype as it is stored; axis by axis and row by row, so that the
+    loop over a row's pixels vectorises (with the axis innermost it did not)."""
     batch = matrix.shape[0]
     for b in range(batch):
-        m = matrix[b]
-        for y in range(height):
-            for x in range(width):
-                n = y * width + x
-                fx, fy = float(x), float(y)
-                for axis in range(3):
-                    delta[b, axis, n] = m[axis, 0] * fx + m[axis, 1] * fy + m[axis, 2]
+        for axis in range(3):
+            m0, m1, m2 = matrix[b, axis, 0], matrix[b, axis, 1], matrix[b, axis, 2]
+            out = delta[b, axis]
+            for y in range(height):
+                row_term = m1 * float(y)
+                start = y * width
+                for x in range(width):
+                    out[start + x] = (m0 * float(x) + row_term) + m2
 
 
 def pixel_deltas(ray_matrix: np.ndarray, size: tuple[int, int], dtype) -> np.ndarray:
@@ -1174,9 +1178,11 @@ def pixel_deltas(ray_matrix: np.ndarray, size: tuple[int, int], dtype) -> np.nda
     rounded, as :func:`reliefops.ops.raymarch.march_setup` forms them (to a few ulps: it
     applies the two matrices in turn)."""
     height, width = size
-    delta = np.empty((ray_matrix.shape[0], 3, height * width), dtype=np.float64)
+    # written in the rays' dtype directly (no float64 copy of the whole view)
+    delta = np.empty((ray_matrix.shape[0], 3, height * width),
+                     dtype=np.float64 if dtype == np.float64 else np.float32)
     _deltas(np.ascontiguousarray(ray_matrix, dtype=np.float64), height, width, delta)
-    return delta if dtype == np.float64 else delta.astype(dtype)
+    return delta
 
 
 @njit
@@ -1342,7 +1348,7 @@ def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fr
     if skipping and ray_matrix is not None and pyramid[2].shape[0] > _ENTRY_LEVEL:
         t_start = scratch.t_start
         view_h = n_rays // int(view_width)
-        rows = np.linspace(0, view_h, threads + 1).astype(np.int64)
+        rows = [view_h * k // threads for k in range(threads + 1)]
         inverse = np.linalg.inv(np.asarray(ray_matrix, dtype=np.float64))
 
         def band(k: int) -> None:
@@ -1359,7 +1365,7 @@ def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fr
     # rays are independent, so the split never changes a bit.  The block entries come
     # first, in bands of pixel rows.
     pieces = min(n_rays, 16 * threads) if threads > 1 else 1
-    bounds = np.linspace(0, n_rays, pieces + 1).astype(np.int64)
+    bounds = [n_rays * k // pieces for k in range(pieces + 1)]
 
     # the colour is fetched after each range is marched (_fetch_hits), in pixel order
     rows_of = int(view_width) if ray_matrix is not None else 0

@@ -537,21 +537,46 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
     size = 1 << level
     slack = 2.0 * _MARGIN
     bt_shared = low.shape[0] == 1
+    pu = np.empty((3, 2 * nx))
+    pv = np.empty((3, 2 * ny))
     # per ray: 1 / delta (a huge finite stand-in where 0, so that no NaN arises: a ray
     # parallel to a slab is then inside it everywhere or nowhere, or, with its eye on the
     # slab's face, inside from t = 0, which only makes its start earlier), and an infinite
     # stand-in for rays that are not live
+    # One-dimensional rows and unsigned indices (engines._numba.index): with a signed index
+    # into two-dimensional arrays the compiler vectorised the per-ray loops with gathers and
+    # scatters (an index that may be negative wraps) and left the pixel loop scalar; the
+    # function took 1.6x its time so.
+    inv_u, inv_v, inv_d = inv[0], inv[1], inv[2]
     for b in range(batch):
         bt = 0 if bt_shared else b
         for axis in range(3):
+            d_row, inv_row = delta[b, axis], inv[axis]
             for n in range(ray_begin, ray_end):
-                da = np.float64(delta[b, axis, n])
-                inv[axis, n] = 1.0 / da if da != 0.0 else 1e300
+                k = index(n)
+                da = np.float64(d_row[k])
+                inv_row[k] = 1.0 / da if da != 0.0 else 1e300
+        exit_row, live_row = t_exit[b], live[b]
         for n in range(ray_begin, ray_end):
-            first[n] = t_exit[b, n] if live[b, n] else np.inf
+            k = index(n)
+            first[k] = exit_row[k] if live_row[k] else np.inf
         ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
         m = inverse[b]
         in_front = True
+        for i in range(nx):
+            u_lo = 0.0 if i == 0 else i * size + 0.5
+            u_hi = float(width) if i == nx - 1 else (i + 1) * size + 0.5
+            for side in range(2):
+                qu = (u_hi if side else u_lo) - ex
+                for comp in range(3):
+                    pu[comp, 2 * i + side] = m[comp, 0] * qu
+        for j in range(ny):
+            v_lo = 0.0 if j == 0 else j * size + 0.5
+            v_hi = float(height) if j == ny - 1 else (j + 1) * size + 0.5
+            for side in range(2):
+                qv = (v_hi if side else v_lo) - ey
+                for comp in range(3):
+                    pv[comp, 2 * j + side] = m[comp, 1] * qv
         for j in range(ny):
             # the block rows' v extent: cells j size .. (j + 1) size between texel centres
             # (v = cell + 0.5), the first and last to the border
@@ -563,18 +588,23 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
                 d_lo = low[bt, at + j * nx + i] - slack
                 d_hi = high[bt, at + j * nx + i] + slack
                 x_min, x_max, y_min, y_max = np.inf, -np.inf, np.inf, -np.inf
+                # the corners' products: u's and v's per column and row of blocks, d's
+                # here (each coordinate of a corner the same sum in the same order)
+                qd_lo, qd_hi = d_lo - ez, d_hi - ez
                 for corner in range(8):
-                    qu = (u_hi if corner & 1 else u_lo) - ex
-                    qv = (v_hi if corner & 2 else v_lo) - ey
-                    qd = (d_hi if corner & 4 else d_lo) - ez
-                    hx = m[0, 0] * qu + m[0, 1] * qv + m[0, 2] * qd
-                    hy = m[1, 0] * qu + m[1, 1] * qv + m[1, 2] * qd
-                    hz = m[2, 0] * qu + m[2, 1] * qv + m[2, 2] * qd
-                    if not hz > 1e-9:
-                        in_front = False
-                    else:
-                        x_min, x_max = min(x_min, hx / hz), max(x_max, hx / hz)
-                        y_min, y_max = min(y_min, hy / hz), max(y_max, hy / hz)
+                    cu = 2 * i + (corner & 1)
+                    cv = 2 * j + ((corner >> 1) & 1)
+                    qd = qd_hi if corner & 4 else qd_lo
+                    hx = pu[0, cu] + pv[0, cv] + m[0, 2] * qd
+                    hy = pu[1, cu] + pv[1, cv] + m[1, 2] * qd
+                    hz = pu[2, cu] + pv[2, cv] + m[2, 2] * qd
+                    front_ok = hz > 1e-9
+                    in_front = in_front & front_ok
+                    px, py = hx / hz, hy / hz
+                    x_min = min(x_min, px) if front_ok else x_min
+                    x_max = max(x_max, px) if front_ok else x_max
+                    y_min = min(y_min, py) if front_ok else y_min
+                    y_max = max(y_max, py) if front_ok else y_max
                 if not in_front:
                     break
                 # the pixels (centres at integers) inside the bounding box, widened by
@@ -589,21 +619,23 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
                 for r in range(r0, r1 + 1):
                     # the slab clip of each ray, without a branch (the loop vectorises)
                     for n in range(r * view_w + c0, r * view_w + c1 + 1):
-                        iu, iv, id_ = inv[0, n], inv[1, n], inv[2, n]
+                        k = index(n)
+                        iu, iv, id_ = inv_u[k], inv_v[k], inv_d[k]
                         tu0, tu1 = a_u * iu, b_u * iu
                         tv0, tv1 = a_v * iv, b_v * iv
                         td0, td1 = a_d * id_, b_d * id_
                         enter = max(max(min(tu0, tu1), min(tv0, tv1)), min(td0, td1))
                         leave = min(min(max(tu0, tu1), max(tv0, tv1)), max(td0, td1))
-                        first[n] = min(first[n], enter if enter <= leave else np.inf)
+                        first[k] = min(first[k], enter if enter <= leave else np.inf)
             if not in_front:
                 break
         if not in_front:
             for n in range(ray_begin, ray_end):
                 t_start[b, n] = -np.inf
             continue
+        start_row = t_start[b]
         for n in range(ray_begin, ray_end):
-            t_start[b, n] = first[n] - (1e-9 * abs(first[n]) + 1e-12)
+            start_row[n] = first[n] - (1e-9 * abs(first[n]) + 1e-12)
 
 
 # --- the first cells after the block entries, many rays at once ----------------------------

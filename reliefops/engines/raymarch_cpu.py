@@ -1188,6 +1188,110 @@ def clip_to_box(eye: np.ndarray, delta: np.ndarray, size: tuple[int, int], slab_
 
 
 @njit
+def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, texels, eye,
+                matrix):
+    """:func:`view_setup` into ``eye`` ``(B, 3)`` and ``matrix`` ``(B, 3, 3)`` (float64);
+    ``texels`` ``(2,)`` ``(W, H)`` in the frame's dtype."""
+    basis = np.empty((3, 3))
+    inverse = np.empty((3, 3))
+    k_inv = np.empty((3, 3))
+    for b in range(eye.shape[0]):
+        bf = b if origin.shape[0] > 1 else 0
+        bc = b if R.shape[0] > 1 else 0
+        bk = b if K.shape[0] > 1 else 0
+        # the camera centre -R^T t in the camera's dtype (as Camera.center), then float64
+        center = np.empty(3)
+        for i in range(3):
+            center[i] = -(R[bc, 0, i] * t[bc, 0] + R[bc, 1, i] * t[bc, 1]
+                          + R[bc, 2, i] * t[bc, 2])
+        # the eye: the frame in float64, C = origin + u_e a + v_e b + h f solved
+        for i in range(3):
+            basis[i, 0] = np.float64(u_axis[bf, i]) / width
+            basis[i, 1] = np.float64(v_axis[bf, i]) / height
+            basis[i, 2] = np.float64(height_axis[bf, i])
+        rhs = np.empty((3, 1))
+        for i in range(3):
+            rhs[i, 0] = center[i] - np.float64(origin[bf, i])
+        solution = np.empty((3, 1))
+        _solve3(basis, rhs, solution)
+        for i in range(3):
+            eye[b, i] = solution[i, 0]
+        # the inverse basis from the frame's dtype's columns (a / W, b / H rounded there)
+        for i in range(3):
+            basis[i, 0] = np.float64(u_axis[bf, i] / texels[0])
+            basis[i, 1] = np.float64(v_axis[bf, i] / texels[1])
+        _solve3(basis, np.eye(3), inverse)
+        kk = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                kk[i, j] = K[bk, i, j]
+        _solve3(kk, np.eye(3), k_inv)
+        # basis^-1 (R^T K^-1), as the torch set-up's two products
+        for i in range(3):
+            for j in range(3):
+                rk = (R[bc, 0, i] * k_inv[0, j] + R[bc, 1, i] * k_inv[1, j]) \
+                    + R[bc, 2, i] * k_inv[2, j]
+                matrix[b, i, j] = rk
+        for j in range(3):
+            c0, c1, c2 = matrix[b, 0, j], matrix[b, 1, j], matrix[b, 2, j]
+            for i in range(3):
+                matrix[b, i, j] = (inverse[i, 0] * c0 + inverse[i, 1] * c1) + inverse[i, 2] * c2
+
+
+@njit
+def _solve3(a_in, rhs, out):
+    """``out = a_in^-1 rhs`` for ``a_in`` ``(3, 3)``, ``rhs`` ``(3, K)`` float64: Gaussian
+    elimination with partial pivoting (LAPACK's method), then back substitution; a singular
+    matrix gives inf/NaN (no pivot is tested)."""
+    a = a_in.copy()
+    x = rhs.astype(np.float64)
+    for col in range(3):
+        pivot = col
+        for row in range(col + 1, 3):
+            if abs(a[row, col]) > abs(a[pivot, col]):
+                pivot = row
+        if pivot != col:
+            for k in range(3):
+                a[col, k], a[pivot, k] = a[pivot, k], a[col, k]
+            for k in range(x.shape[1]):
+                x[col, k], x[pivot, k] = x[pivot, k], x[col, k]
+        for row in range(col + 1, 3):
+            factor = a[row, col] / a[col, col]
+            for k in range(col, 3):
+                a[row, k] -= factor * a[col, k]
+            for k in range(x.shape[1]):
+                x[row, k] -= factor * x[col, k]
+    for k in range(x.shape[1]):
+        for row in range(2, -1, -1):
+            total = x[row, k]
+            for j in range(row + 1, 3):
+                total -= a[row, j] * out[j, k]
+            out[row, k] = total / a[row, row]
+
+
+def view_setup(origin: np.ndarray, u_axis: np.ndarray, v_axis: np.ndarray,
+               height_axis: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+               size: tuple[int, int], batch: int) -> tuple[np.ndarray, np.ndarray]:
+    """The compiled engine's rays, from the frame ``(Bf, 3)`` vectors and the camera's
+    ``R``, ``t``, ``K`` (batch 1 broadcasts), all in the texture's dtype: ``eye (B, 3)``,
+    the camera centre in the frame's coordinates (:func:`reliefops.ops.prewarp.
+    frame_coordinates`), and ``matrix (B, 3, 3)`` with ``delta = matrix (x, y, 1)`` at
+    pixel ``(x, y)`` (the frame's inverse basis times ``R^T K^-1``), both float64.  The
+    torch set-up's arithmetic (:func:`reliefops.ops.raymarch.march_setup`), in one
+    compiled call: to a few ulps, the solve and the inverses by elimination with partial
+    pivoting as LAPACK's.  One call rather than a dozen small NumPy and torch ops, each of
+    which took 20-200 us right after a render (their code out of the caches)."""
+    height, width = size
+    eye = np.empty((batch, 3))
+    matrix = np.empty((batch, 3, 3))
+    texels = np.array([width, height], dtype=u_axis.dtype)
+    _view_setup(*(np.ascontiguousarray(x) for x in (origin, u_axis, v_axis, height_axis, R, t,
+                                                     K)), float(width), float(height), texels,
+                eye, matrix)
+    return eye, matrix
+
+
+@njit
 def _deltas(matrix, height, width, delta):
     """``delta[b, axis, y w + x] = (m[axis, 0] x + m[axis, 1] y) + m[axis, 2]`` in float64,
     rounded to ``delta``'s dtype as it is stored; axis by axis and row by row, so that the

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
 from reliefops import _validation as V
+from reliefops.engines import raymarch_cpu
 from reliefops.ops.fetch import pixel_rays
 from reliefops.ops.prewarp import _plane_basis, frame_coordinates, viewer_in_front, viewer_sign
 from reliefops.types import Camera, ReliefFrame, ReliefTexture
@@ -107,9 +107,10 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
     # (In float64, then rounded: a batched float32 einsum rounds differently from a single
     # one, and the search would amplify that into batched != looped.)
     if for_kernel and device.type == "cpu":
-        # The compiled engine's set-up: the same solve and inverses in float64, in NumPy
-        # (a dozen small torch ops cost the 256x256 ray-march a tenth of its time).
-        eye, basis_inv, ray_matrix = _kernel_setup(frame, cam, tex.size, dtype)
+        # The compiled engine's set-up: the same solve and inverses in float64, compiled
+        # (as a dozen small torch ops right after a render it took a tenth of the
+        # 256x256 ray-march).
+        eye, ray_matrix = _kernel_setup(frame, cam, tex.size, dtype)
     else:
         eye = frame_coordinates(frame.to(torch.float64), cam.center.double(),
                                 tex.size).to(dtype)
@@ -140,28 +141,16 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
 
 
 def _kernel_setup(frame: ReliefFrame, cam: Camera, size: tuple[int, int], dtype
-                  ) -> tuple[torch.Tensor, np.ndarray, torch.Tensor]:
-    """:func:`march_setup`'s ``eye`` (in ``dtype``), the frame's inverse basis and
-    ``ray_matrix`` for CPU tensors (``frame``, ``cam`` expanded, in ``dtype``), computed as
-    the torch set-up computes them (:func:`reliefops.ops.prewarp.frame_coordinates`'s
-    solve, the inverses, the products, all in float64 from the same values) in NumPy."""
-    height, width = size
-    origin, u_axis, v_axis, normal = (x.detach().numpy() for x in (
-        frame.origin, frame.u_axis, frame.v_axis, frame.height))
-
-    def basis(u, v, f):  # (B, 3, 3), columns u / W, v / H, f (_plane_basis)
-        return np.stack([u / width, v / height, f], axis=-1).astype(np.float64)
-
-    # the camera centre as the torch set-up has it: in the camera's dtype, then float64
-    center = cam.center.detach().numpy().astype(np.float64)
-    # frame_coordinates solves with the frame in float64; the inverse basis is the frame's
-    # dtype's, then float64 (as the torch set-up divides)
-    as64 = [x.astype(np.float64) for x in (u_axis, v_axis, normal)]
-    eye = np.linalg.solve(basis(*as64), (center - origin.astype(np.float64))[..., None])[..., 0]
-    basis_inv = np.linalg.inv(basis(u_axis, v_axis, normal))
-    K, R = (x.detach().numpy().astype(np.float64) for x in (cam.K, cam.R))
-    ray_matrix = basis_inv @ (np.swapaxes(R, -1, -2) @ np.linalg.inv(K))
-    return (torch.from_numpy(eye).to(dtype), basis_inv, torch.from_numpy(ray_matrix))
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`march_setup`'s ``eye`` (in ``dtype``) and ``ray_matrix`` for CPU tensors
+    (``frame``, ``cam`` expanded, in ``dtype``), by the compiled
+    :func:`reliefops.engines.raymarch_cpu.view_setup`: the torch set-up's arithmetic
+    (:func:`reliefops.ops.prewarp.frame_coordinates`'s solve, the inverses, the products)
+    to a few ulps."""
+    arrays = [x.detach().numpy() for x in (frame.origin, frame.u_axis, frame.v_axis,
+                                           frame.height, cam.R, cam.t, cam.K)]
+    eye, matrix = raymarch_cpu.view_setup(*arrays, size, cam.batch)
+    return torch.from_numpy(eye).to(dtype), torch.from_numpy(matrix)
 
 
 def clip_to_box(eye: torch.Tensor, delta: torch.Tensor, size: tuple[int, int],

@@ -627,3 +627,29 @@ def test_the_compiled_set_up_is_the_torch_set_up(dtype):
             eye[:, 2], prewarp.viewer_sign(side)))
         np.testing.assert_allclose(rays["ray_matrix"].numpy(), matrix.numpy(), rtol=0,
                                    atol=1e-14 * float(matrix.abs().max()))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_view_setup_solves_as_lapack_does(seed):
+    """view_setup's eye and ray matrix against np.linalg's solve and inverses of the same
+    float64 values, over random frames and cameras (frames whose first basis row is nearly 0
+    need the pivot), to a few ulps of each result."""
+    rng = np.random.default_rng(seed)
+    batch, size = 5, (12, 20)
+    origin = rng.normal(size=(batch, 3))
+    u_axis, v_axis, height_axis = (rng.normal(size=(batch, 3)) for _ in range(3))
+    u_axis[::2, 0] = 0.0
+    v_axis[::2, 0] = 0.0
+    height_axis[::2, 0] = 1e-3  # row 0 of the basis small, 0 but for f's: the pivot moves
+    q, _ = np.linalg.qr(rng.normal(size=(batch, 3, 3)))
+    R = q * np.sign(np.linalg.det(q))[:, None, None]
+    t = rng.normal(size=(batch, 3))
+    K = np.array([[50.0, 0.3, 9.5], [0.0, 45.0, 6.5], [0.0, 0.0, 1.0]])[None]
+    eye, matrix = raymarch_cpu.view_setup(origin, u_axis, v_axis, height_axis, R, t, K,
+                                          size, batch)
+    basis = np.stack([u_axis / size[1], v_axis / size[0], height_axis], -1)
+    center = -(np.swapaxes(R, -1, -2) @ t[..., None])[..., 0]
+    want_eye = np.linalg.solve(basis, (center - origin)[..., None])[..., 0]
+    want = np.linalg.inv(basis) @ (np.swapaxes(R, -1, -2) @ np.linalg.inv(K))
+    np.testing.assert_allclose(eye, want_eye, rtol=0, atol=1e-12 * np.abs(want_eye).max())
+    np.testing.assert_allclose(matrix, want, rtol=0, atol=1e-12 * np.abs(want).max())

@@ -506,11 +506,10 @@ def _raymarch_arrays(call: _Call, color: torch.Tensor | None = None,
     """:func:`reliefops.engines.raymarch_cpu.march` on the call's rays: ``(coords, depth,
     displacement, mask)`` arrays ``(B, ..., N)`` and, given ``color``, its fetch at the
     hits ``(B, C, N)``."""
-    tex, batch = call.tex, call.batch
+    tex, cam = call.tex, call.cam
     dtype = tex.dtype
-    frame = call.frame.expand(batch).to(dtype=dtype)
-    cam = call.cam.expand(batch).to(dtype=dtype)
-    rays = march_setup(tex, frame, cam, "front" if call.side > 0 else "back", 2.0,
+    # (march_setup broadcasts and casts the frame and camera itself)
+    rays = march_setup(tex, call.frame, cam, "front" if call.side > 0 else "back", 2.0,
                        for_kernel=True)
     eye = rays["eye"].detach().numpy()
     delta = raymarch_cpu.pixel_deltas(rays["ray_matrix"].numpy(), cam.size, eye.dtype)

@@ -1196,30 +1196,35 @@ def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, tex
     inverse = np.empty((3, 3))
     k_inv = np.empty((3, 3))
     for b in range(eye.shape[0]):
-        bf = b if origin.shape[0] > 1 else 0
+        # each input broadcasts on its own (batch 1 or B)
+        bo = b if origin.shape[0] > 1 else 0
+        bu = b if u_axis.shape[0] > 1 else 0
+        bv = b if v_axis.shape[0] > 1 else 0
+        bh = b if height_axis.shape[0] > 1 else 0
         bc = b if R.shape[0] > 1 else 0
+        bt = b if t.shape[0] > 1 else 0
         bk = b if K.shape[0] > 1 else 0
         # the camera centre -R^T t in the camera's dtype (as Camera.center), then float64
         center = np.empty(3)
         for i in range(3):
-            center[i] = -(R[bc, 0, i] * t[bc, 0] + R[bc, 1, i] * t[bc, 1]
-                          + R[bc, 2, i] * t[bc, 2])
+            center[i] = -(R[bc, 0, i] * t[bt, 0] + R[bc, 1, i] * t[bt, 1]
+                          + R[bc, 2, i] * t[bt, 2])
         # the eye: the frame in float64, C = origin + u_e a + v_e b + h f solved
         for i in range(3):
-            basis[i, 0] = np.float64(u_axis[bf, i]) / width
-            basis[i, 1] = np.float64(v_axis[bf, i]) / height
-            basis[i, 2] = np.float64(height_axis[bf, i])
+            basis[i, 0] = np.float64(u_axis[bu, i]) / width
+            basis[i, 1] = np.float64(v_axis[bv, i]) / height
+            basis[i, 2] = np.float64(height_axis[bh, i])
         rhs = np.empty((3, 1))
         for i in range(3):
-            rhs[i, 0] = center[i] - np.float64(origin[bf, i])
+            rhs[i, 0] = center[i] - np.float64(origin[bo, i])
         solution = np.empty((3, 1))
         _solve3(basis, rhs, solution)
         for i in range(3):
             eye[b, i] = solution[i, 0]
         # the inverse basis from the frame's dtype's columns (a / W, b / H rounded there)
         for i in range(3):
-            basis[i, 0] = np.float64(u_axis[bf, i] / texels[0])
-            basis[i, 1] = np.float64(v_axis[bf, i] / texels[1])
+            basis[i, 0] = np.float64(u_axis[bu, i] / texels[0])
+            basis[i, 1] = np.float64(v_axis[bv, i] / texels[1])
         _solve3(basis, np.eye(3), inverse)
         kk = np.empty((3, 3))
         for i in range(3):

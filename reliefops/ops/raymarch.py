@@ -98,36 +98,37 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
         V.fail(op, "steps_per_texel", "> 0", repr(steps_per_texel))
     batch = V.check_batch(op, {"tex": tex.batch, "frame": frame.batch, "cam": cam.batch})
     dtype, device = tex.dtype, tex.device
+    height, width = tex.size
+    # A fixed number of steps from the texture's size alone (a segment inside the quad
+    # advances at most max(W, H) texels along its dominant axis), so every ray is searched
+    # the same way whatever else is in the batch: batched == looped.
+    steps = max(8, math.ceil(steps_per_texel * max(height, width)))
+    if for_kernel and all(x.device.type == "cpu" for x in (
+            tex.displacement, frame.origin, frame.u_axis, frame.v_axis, frame.height, cam.K,
+            cam.R, cam.t)):
+        # The compiled engine's set-up: the same solve and inverses in float64, compiled,
+        # from the frame and camera in the texture's dtype (as a dozen small torch ops
+        # right after a render it took a tenth of the 256x256 ray-march).
+        eye, ray_matrix = _kernel_setup(frame, cam, tex.size, dtype, batch)
+        return {"eye": eye, "fractions": _fractions(steps, dtype), "steps": steps,
+                "sign": sign, "batch": batch, "in_front": viewer_in_front(eye[:, 2], sign),
+                "ray_matrix": ray_matrix}
     frame = frame.expand(batch).to(dtype=dtype, device=device)
     cam = cam.expand(batch).to(dtype=dtype, device=device)
-    height, width = tex.size
     out_h, out_w = cam.size
     # Rays in the frame's own coordinates (u, v in texels, d in fractions of `height`):
     # p(t) = eye + t * delta, t = camera depth.
     # (In float64, then rounded: a batched float32 einsum rounds differently from a single
     # one, and the search would amplify that into batched != looped.)
-    if for_kernel and device.type == "cpu":
-        # The compiled engine's set-up: the same solve and inverses in float64, compiled
-        # (as a dozen small torch ops right after a render it took a tenth of the
-        # 256x256 ray-march).
-        eye, ray_matrix = _kernel_setup(frame, cam, tex.size, dtype)
-    else:
-        eye = frame_coordinates(frame.to(torch.float64), cam.center.double(),
-                                tex.size).to(dtype)
-        basis_inv = torch.linalg.inv(_plane_basis(frame, tex.size).double())
+    eye = frame_coordinates(frame.to(torch.float64), cam.center.double(),
+                            tex.size).to(dtype)
+    basis_inv = torch.linalg.inv(_plane_basis(frame, tex.size).double())
     in_front = viewer_in_front(eye[:, 2], sign)
-    # A fixed number of steps from the texture's size alone (a segment inside the quad
-    # advances at most max(W, H) texels along its dominant axis), so every ray is searched
-    # the same way whatever else is in the batch: batched == looped.
-    steps = max(8, math.ceil(steps_per_texel * max(height, width)))
 
     fractions = torch.linspace(0, 1, steps + 1, dtype=dtype, device=device)
     rays = {"eye": eye, "fractions": fractions, "steps": steps, "sign": sign,
             "batch": batch, "in_front": in_front}
     if for_kernel:
-        if device.type == "cpu":
-            rays["ray_matrix"] = ray_matrix
-            return rays
         # pixel_rays' matrix R^T K^-1, in float64 as there, after the frame's inverse basis
         cam64 = cam.to(torch.float64)
         rays["ray_matrix"] = basis_inv @ (cam64.R.transpose(-1, -2)
@@ -140,17 +141,35 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
     return rays
 
 
-def _kernel_setup(frame: ReliefFrame, cam: Camera, size: tuple[int, int], dtype
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`march_setup`'s ``eye`` (in ``dtype``) and ``ray_matrix`` for CPU tensors
-    (``frame``, ``cam`` expanded, in ``dtype``), by the compiled
-    :func:`reliefops.engines.raymarch_cpu.view_setup`: the torch set-up's arithmetic
-    (:func:`reliefops.ops.prewarp.frame_coordinates`'s solve, the inverses, the products)
-    to a few ulps."""
-    arrays = [x.detach().numpy() for x in (frame.origin, frame.u_axis, frame.v_axis,
-                                           frame.height, cam.R, cam.t, cam.K)]
-    eye, matrix = raymarch_cpu.view_setup(*arrays, size, cam.batch)
-    return torch.from_numpy(eye).to(dtype), torch.from_numpy(matrix)
+def _kernel_setup(frame: ReliefFrame, cam: Camera, size: tuple[int, int], dtype,
+                  batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`march_setup`'s ``eye`` ``(B, 3)`` (in ``dtype``) and ``ray_matrix`` for CPU
+    tensors, by the compiled :func:`reliefops.engines.raymarch_cpu.view_setup` on the
+    frame's and camera's values in ``dtype`` (as the torch set-up casts them): the torch
+    set-up's arithmetic (:func:`reliefops.ops.prewarp.frame_coordinates`'s solve, the
+    inverses, the products) to a few ulps."""
+    as_dtype = torch.empty((), dtype=dtype).numpy().dtype
+    arrays = [x.detach().numpy().astype(as_dtype, copy=False)
+              for x in (frame.origin, frame.u_axis, frame.v_axis, frame.height, cam.R, cam.t,
+                        cam.K)]
+    eye, matrix = raymarch_cpu.view_setup(*arrays, size, batch)
+    return torch.from_numpy(eye.astype(as_dtype)), torch.from_numpy(matrix)
+
+
+# The linear search's fractions of the compiled engine's set-up, by (steps, dtype): the
+# values torch.linspace gives (read only).
+_FRACTIONS: dict = {}
+
+
+def _fractions(steps: int, dtype) -> torch.Tensor:
+    """``torch.linspace(0, 1, steps + 1, dtype=dtype)`` (CPU), kept between calls."""
+    key = (steps, dtype)
+    kept = _FRACTIONS.get(key)
+    if kept is None:
+        if len(_FRACTIONS) > 16:
+            _FRACTIONS.clear()
+        kept = _FRACTIONS[key] = torch.linspace(0, 1, steps + 1, dtype=dtype)
+    return kept
 
 
 def clip_to_box(eye: torch.Tensor, delta: torch.Tensor, size: tuple[int, int],

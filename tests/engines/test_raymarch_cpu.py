@@ -653,3 +653,22 @@ def test_view_setup_solves_as_lapack_does(seed):
     want = np.linalg.inv(basis) @ (np.swapaxes(R, -1, -2) @ np.linalg.inv(K))
     np.testing.assert_allclose(eye, want_eye, rtol=0, atol=1e-12 * np.abs(want_eye).max())
     np.testing.assert_allclose(matrix, want, rtol=0, atol=1e-12 * np.abs(want).max())
+
+
+def test_view_setup_broadcasts_each_input_on_its_own():
+    """A batch of views from inputs of batch 1 or B each (one rotation, B translations; B
+    origins, one set of axes): every view is the one computed alone."""
+    rng = np.random.default_rng(1)
+    origin = rng.normal(size=(3, 3))
+    u_axis, v_axis, height_axis = (rng.normal(size=(1, 3)) for _ in range(3))
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R = (q * np.sign(np.linalg.det(q)))[None]
+    t = rng.normal(size=(3, 3))
+    K = np.array([[50.0, 0.0, 9.5], [0.0, 45.0, 6.5], [0.0, 0.0, 1.0]])[None]
+    eye, matrix = raymarch_cpu.view_setup(origin, u_axis, v_axis, height_axis, R, t, K,
+                                          (12, 20), 3)
+    for b in range(3):
+        one_eye, one_matrix = raymarch_cpu.view_setup(origin[b:b + 1], u_axis, v_axis,
+                                                      height_axis, R, t[b:b + 1], K,
+                                                      (12, 20), 1)
+        assert np.array_equal(one_eye[0], eye[b]) and np.array_equal(one_matrix[0], matrix[b])

@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import numpy as np
 import torch
 
 from reliefops import _validation as V
@@ -184,13 +183,6 @@ def _reflect_cpu(call, env, eye, reflectivity, fresnel, blend, env_filter, rough
         both = max(tex.color.shape[0], normals.shape[0])
         texture = torch.cat([tex.color.detach().expand(both, -1, -1, -1),
                              normals.expand(both, -1, -1, -1)], dim=1)
-    # The views' matrices in float64 NumPy: as torch ops, these few 3x3 products cost a
-    # tenth of the reflection frame (each small op's dispatch, between the kernels).
-    K, R = (np.broadcast_to(x.detach().numpy().astype(np.float64), (batch, 3, 3))
-            for x in (cam.K, cam.R))
-    rays = np.swapaxes(R, -1, -2) @ np.linalg.inv(K)
-    axis = R[:, 2, :]
-    axis = axis / np.maximum(np.sqrt((axis * axis).sum(-1, keepdims=True)), 1e-300)
     V.check_batch("shade", {"surface": batch, "env": env.batch})
     values, depth, mask, _, fetched = run_compiled(call, color=texture)
     # the kernel's own lookup is the plain point lookup; anything else is deferred
@@ -199,7 +191,8 @@ def _reflect_cpu(call, env, eye, reflectivity, fresnel, blend, env_filter, rough
     normal_at = tex.color.shape[1] if blend else 0
     outputs = shade_cpu.reflect_fetched(
         fetched.numpy(), normal_at, mask.numpy(), cube_atlas(faces).detach().numpy(),
-        faces.shape[-1], rays, axis, eye == "per_pixel", reflectivity, fresnel, blend, defer)
+        faces.shape[-1], cam.K.detach().numpy(), cam.R.detach().numpy(), eye == "per_pixel",
+        reflectivity, fresnel, blend, defer)
     normal = fetched[:, normal_at:normal_at + 3]
     if not defer:
         color = torch.from_numpy(outputs)

@@ -54,6 +54,7 @@ import math
 
 import numpy as np
 
+from reliefops.engines._linalg import solve3
 from reliefops.engines._numba import index, njit, njit_inline
 from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases
@@ -1218,19 +1219,19 @@ def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, tex
         for i in range(3):
             rhs[i, 0] = center[i] - np.float64(origin[bo, i])
         solution = np.empty((3, 1))
-        _solve3(basis, rhs, solution)
+        solve3(basis, rhs, solution)
         for i in range(3):
             eye[b, i] = solution[i, 0]
         # the inverse basis from the frame's dtype's columns (a / W, b / H rounded there)
         for i in range(3):
             basis[i, 0] = np.float64(u_axis[bu, i] / texels[0])
             basis[i, 1] = np.float64(v_axis[bv, i] / texels[1])
-        _solve3(basis, np.eye(3), inverse)
+        solve3(basis, np.eye(3), inverse)
         kk = np.empty((3, 3))
         for i in range(3):
             for j in range(3):
                 kk[i, j] = K[bk, i, j]
-        _solve3(kk, np.eye(3), k_inv)
+        solve3(kk, np.eye(3), k_inv)
         # basis^-1 (R^T K^-1), as the torch set-up's two products
         for i in range(3):
             for j in range(3):
@@ -1241,37 +1242,6 @@ def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, tex
             c0, c1, c2 = matrix[b, 0, j], matrix[b, 1, j], matrix[b, 2, j]
             for i in range(3):
                 matrix[b, i, j] = (inverse[i, 0] * c0 + inverse[i, 1] * c1) + inverse[i, 2] * c2
-
-
-@njit
-def _solve3(a_in, rhs, out):
-    """``out = a_in^-1 rhs`` for ``a_in`` ``(3, 3)``, ``rhs`` ``(3, K)`` float64: Gaussian
-    elimination with partial pivoting (LAPACK's method), then back substitution; a singular
-    matrix gives inf/NaN (no pivot is tested)."""
-    a = a_in.copy()
-    x = rhs.astype(np.float64)
-    for col in range(3):
-        pivot = col
-        for row in range(col + 1, 3):
-            if abs(a[row, col]) > abs(a[pivot, col]):
-                pivot = row
-        if pivot != col:
-            for k in range(3):
-                a[col, k], a[pivot, k] = a[pivot, k], a[col, k]
-            for k in range(x.shape[1]):
-                x[col, k], x[pivot, k] = x[pivot, k], x[col, k]
-        for row in range(col + 1, 3):
-            factor = a[row, col] / a[col, col]
-            for k in range(col, 3):
-                a[row, k] -= factor * a[col, k]
-            for k in range(x.shape[1]):
-                x[row, k] -= factor * x[col, k]
-    for k in range(x.shape[1]):
-        for row in range(2, -1, -1):
-            total = x[row, k]
-            for j in range(row + 1, 3):
-                total -= a[row, j] * out[j, k]
-            out[row, k] = total / a[row, row]
 
 
 def view_setup(origin: np.ndarray, u_axis: np.ndarray, v_axis: np.ndarray,

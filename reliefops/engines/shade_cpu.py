@@ -23,6 +23,7 @@ import math
 
 import numpy as np
 
+from reliefops.engines._linalg import solve3
 from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines.mesh_cpu import prefetch_footprint
@@ -37,12 +38,14 @@ ENV_AHEAD = 8
 
 
 @_njit
-def _reflect_fetched(fetched, normal_at, mask, atlas, size, rays, axis, per_pixel, blend,
+def _reflect_fetched(fetched, normal_at, mask, atlas, size, K, R, per_pixel, blend,
                      reflectivity, f0, tiny, defer, out_color, out_reflect, out_weight):
     """fetched: (B, K, h, w) the rasteriser's fetch: the world normal (not yet normalised)
     in channels ``normal_at:normal_at + 3``, the albedo in channels ``0:C`` when ``blend``
     is set; mask: (B, 1, h, w); atlas: (Be, C, 6 P, P) padded cube faces, P = size + 2;
-    rays: (B, 3, 3) the matrix R^T K^-1 of each view; axis: (B, 3) its unit viewing axis;
+    K, R: (Bk, 3, 3), (Br, 3, 3) the cameras (batch 1 broadcasts), read in float64: the
+    rays' matrix R^T K^-1 of each view (K inverted by elimination with partial pivoting,
+    as LAPACK's) and its unit viewing axis R[2] / |R[2]| are formed here;
     f0 < 0: no Fresnel; tiny: the smallest normal float of the dtype (the torch path's
     clamp of a squared norm).  Normalises the normal channels of ``fetched`` in place and
     writes out_color (B, C, h, w) where mask is True (it may be ``fetched``'s albedo
@@ -64,11 +67,26 @@ def _reflect_fetched(fetched, normal_at, mask, atlas, size, rays, axis, per_pixe
     nxs, nys, nzs = np.empty(wo), np.empty(wo), np.empty(wo)
     cube_x, cube_y, blend_w = np.empty(wo), np.empty(wo), np.empty(wo)
     refl = np.empty((3, wo))
+    k_in, k_inv, rays = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     for b in range(batch):
         eb = atlas[b if be > 1 else 0]
+        bk, br = (b if K.shape[0] > 1 else 0), (b if R.shape[0] > 1 else 0)
+        for i in range(3):
+            for j in range(3):
+                k_in[i, j] = K[bk, i, j]
+        solve3(k_in, np.eye(3), k_inv)
+        for i in range(3):
+            for j in range(3):
+                rays[i, j] = (np.float64(R[br, 0, i]) * k_inv[0, j]
+                              + np.float64(R[br, 1, i]) * k_inv[1, j]) \
+                    + np.float64(R[br, 2, i]) * k_inv[2, j]
+        axis_x, axis_y, axis_z = (np.float64(R[br, 2, 0]), np.float64(R[br, 2, 1]),
+                                  np.float64(R[br, 2, 2]))
+        length = max(math.sqrt(axis_x * axis_x + axis_y * axis_y + axis_z * axis_z), 1e-300)
+        axis_x, axis_y, axis_z = axis_x / length, axis_y / length, axis_z / length
         for r in range(ho):
-            _reflect_row(fetched, normal_at, mask, eb, rays[b], b, r, wo, channels, padded,
-                         scale, axis[b, 0], axis[b, 1], axis[b, 2], per_pixel, blend,
+            _reflect_row(fetched, normal_at, mask, eb, rays, b, r, wo, channels, padded,
+                         scale, axis_x, axis_y, axis_z, per_pixel, blend,
                          reflectivity, f0, tiny, defer, cols, nxs, nys, nzs, cube_x, cube_y,
                          blend_w, refl, out_color, out_reflect, out_weight)
 
@@ -178,7 +196,7 @@ def _reflect_row(fetched, normal_at, mask, eb, m, b, r, wo, channels, padded, sc
 
 
 def reflect_fetched(fetched: np.ndarray, normal_at: int, mask: np.ndarray,
-                    atlas: np.ndarray, size: int, rays: np.ndarray, axis: np.ndarray,
+                    atlas: np.ndarray, size: int, K: np.ndarray, R: np.ndarray,
                     per_pixel: bool, reflectivity: float, fresnel: float | None,
                     blend: bool, defer: bool = False):
     """Run the kernel on the rasteriser's fetch ``fetched`` ``(B, K, h, w)`` (0 where
@@ -206,8 +224,7 @@ def reflect_fetched(fetched: np.ndarray, normal_at: int, mask: np.ndarray,
     weight = np.full((shape[0], 1, *shape[2:]), 0.0, dtype=dtype)
     _reflect_fetched(fetched, int(normal_at), np.ascontiguousarray(mask),
                      np.ascontiguousarray(atlas), int(size),
-                     np.ascontiguousarray(rays, dtype=np.float64),
-                     np.ascontiguousarray(axis, dtype=np.float64), bool(per_pixel),
+                     np.ascontiguousarray(K), np.ascontiguousarray(R), bool(per_pixel),
                      bool(blend), float(reflectivity),
                      -1.0 if fresnel is None else float(fresnel),
                      float(np.finfo(dtype).tiny), bool(defer), color, reflected, weight)

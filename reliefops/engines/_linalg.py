@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from reliefops.engines._numba import njit
+from reliefops.engines._numba import njit, njit_inline
 
-__all__ = ["solve3"]
+__all__ = ["camera_rays", "solve3"]
 
 
 @njit
@@ -43,3 +43,21 @@ def solve3(a_in, rhs, out):
             for j in range(row + 1, 3):
                 total -= a[row, j] * out[j, k]
             out[row, k] = total / a[row, row]
+
+
+@njit_inline
+def camera_rays(K, R, bk, br, out):
+    """``out`` ``(3, 3)`` = ``R[br]^T K[bk]^-1`` in float64 (the matrix that takes a pixel
+    ``(x, y, 1)`` to its ray's direction in world coordinates): ``K`` inverted by
+    :func:`solve3`, the product summed ``(a0 b0 + a1 b1) + a2 b2`` as a matrix product."""
+    k_in = np.empty((3, 3))
+    k_inv = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            k_in[i, j] = K[bk, i, j]
+    solve3(k_in, np.eye(3), k_inv)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = (np.float64(R[br, 0, i]) * k_inv[0, j]
+                         + np.float64(R[br, 1, i]) * k_inv[1, j]) \
+                + np.float64(R[br, 2, i]) * k_inv[2, j]

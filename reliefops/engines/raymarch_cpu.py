@@ -54,7 +54,7 @@ import math
 
 import numpy as np
 
-from reliefops.engines._linalg import solve3
+from reliefops.engines._linalg import camera_rays, solve3
 from reliefops.engines._numba import index, njit, njit_inline
 from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases
@@ -510,6 +510,28 @@ _ENTRY_LEVEL = 2
 _PIXEL_SLACK = 0.25
 
 
+@njit_inline
+def _block_extent(i, count, size, extent):
+    """Block ``i`` of ``count`` along an axis: its cells ``i size .. (i + 1) size`` between
+    texel centres (``+ 0.5``), the first from 0 and the last to the border ``extent``."""
+    lo = 0.0 if i == 0 else i * size + 0.5
+    hi = float(extent) if i == count - 1 else (i + 1) * size + 0.5
+    return lo, hi
+
+
+@njit_inline
+def _extent_products(m, column, count, size, extent, eye, out):
+    """``out[comp, 2 i + side] = m[comp, column] (bound - eye)`` for the low (``side`` 0)
+    and high bound of each of the ``count`` blocks along one axis (:func:`_block_extent`):
+    the corners' terms of that axis in :func:`_block_entries`' projections."""
+    for i in range(count):
+        lo, hi = _block_extent(i, count, size, extent)
+        for side in range(2):
+            q = (hi if side else lo) - eye
+            for comp in range(3):
+                out[comp, 2 * i + side] = m[comp, column] * q
+
+
 @njit
 def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_exit, live,
                    inverse, width, height, view_w, row_begin, row_end, inv, first, t_start):
@@ -564,28 +586,14 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
         ex, ey, ez = np.float64(eye[b, 0]), np.float64(eye[b, 1]), np.float64(eye[b, 2])
         m = inverse[b]
         in_front = True
-        for i in range(nx):
-            u_lo = 0.0 if i == 0 else i * size + 0.5
-            u_hi = float(width) if i == nx - 1 else (i + 1) * size + 0.5
-            for side in range(2):
-                qu = (u_hi if side else u_lo) - ex
-                for comp in range(3):
-                    pu[comp, 2 * i + side] = m[comp, 0] * qu
-        for j in range(ny):
-            v_lo = 0.0 if j == 0 else j * size + 0.5
-            v_hi = float(height) if j == ny - 1 else (j + 1) * size + 0.5
-            for side in range(2):
-                qv = (v_hi if side else v_lo) - ey
-                for comp in range(3):
-                    pv[comp, 2 * j + side] = m[comp, 1] * qv
+        _extent_products(m, 0, nx, size, width, ex, pu)
+        _extent_products(m, 1, ny, size, height, ey, pv)
         for j in range(ny):
             # the block rows' v extent: cells j size .. (j + 1) size between texel centres
             # (v = cell + 0.5), the first and last to the border
-            v_lo = 0.0 if j == 0 else j * size + 0.5
-            v_hi = float(height) if j == ny - 1 else (j + 1) * size + 0.5
+            v_lo, v_hi = _block_extent(j, ny, size, height)
             for i in range(nx):
-                u_lo = 0.0 if i == 0 else i * size + 0.5
-                u_hi = float(width) if i == nx - 1 else (i + 1) * size + 0.5
+                u_lo, u_hi = _block_extent(i, nx, size, width)
                 d_lo = low[bt, at + j * nx + i] - slack
                 d_hi = high[bt, at + j * nx + i] + slack
                 x_min, x_max, y_min, y_max = np.inf, -np.inf, np.inf, -np.inf
@@ -1195,7 +1203,7 @@ def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, tex
     ``texels`` ``(2,)`` ``(W, H)`` in the frame's dtype."""
     basis = np.empty((3, 3))
     inverse = np.empty((3, 3))
-    k_inv = np.empty((3, 3))
+    rays = np.empty((3, 3))
     for b in range(eye.shape[0]):
         # each input broadcasts on its own (batch 1 or B)
         bo = b if origin.shape[0] > 1 else 0
@@ -1227,17 +1235,11 @@ def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, tex
             basis[i, 0] = np.float64(u_axis[bu, i] / texels[0])
             basis[i, 1] = np.float64(v_axis[bv, i] / texels[1])
         solve3(basis, np.eye(3), inverse)
-        kk = np.empty((3, 3))
-        for i in range(3):
-            for j in range(3):
-                kk[i, j] = K[bk, i, j]
-        solve3(kk, np.eye(3), k_inv)
         # basis^-1 (R^T K^-1), as the torch set-up's two products
+        camera_rays(K, R, bk, bc, rays)
         for i in range(3):
             for j in range(3):
-                rk = (R[bc, 0, i] * k_inv[0, j] + R[bc, 1, i] * k_inv[1, j]) \
-                    + R[bc, 2, i] * k_inv[2, j]
-                matrix[b, i, j] = rk
+                matrix[b, i, j] = rays[i, j]
         for j in range(3):
             c0, c1, c2 = matrix[b, 0, j], matrix[b, 1, j], matrix[b, 2, j]
             for i in range(3):

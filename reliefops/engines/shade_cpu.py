@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from reliefops.engines._linalg import solve3
+from reliefops.engines._linalg import camera_rays
 from reliefops.engines._numba import AVAILABLE
 from reliefops.engines._numba import njit as _njit
 from reliefops.engines.mesh_cpu import prefetch_footprint
@@ -67,19 +67,11 @@ def _reflect_fetched(fetched, normal_at, mask, atlas, size, K, R, per_pixel, ble
     nxs, nys, nzs = np.empty(wo), np.empty(wo), np.empty(wo)
     cube_x, cube_y, blend_w = np.empty(wo), np.empty(wo), np.empty(wo)
     refl = np.empty((3, wo))
-    k_in, k_inv, rays = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    rays = np.empty((3, 3))
     for b in range(batch):
         eb = atlas[b if be > 1 else 0]
-        bk, br = (b if K.shape[0] > 1 else 0), (b if R.shape[0] > 1 else 0)
-        for i in range(3):
-            for j in range(3):
-                k_in[i, j] = K[bk, i, j]
-        solve3(k_in, np.eye(3), k_inv)
-        for i in range(3):
-            for j in range(3):
-                rays[i, j] = (np.float64(R[br, 0, i]) * k_inv[0, j]
-                              + np.float64(R[br, 1, i]) * k_inv[1, j]) \
-                    + np.float64(R[br, 2, i]) * k_inv[2, j]
+        br = b if R.shape[0] > 1 else 0
+        camera_rays(K, R, b if K.shape[0] > 1 else 0, br, rays)
         axis_x, axis_y, axis_z = (np.float64(R[br, 2, 0]), np.float64(R[br, 2, 1]),
                                   np.float64(R[br, 2, 2]))
         length = max(math.sqrt(axis_x * axis_x + axis_y * axis_y + axis_z * axis_z), 1e-300)

@@ -276,6 +276,24 @@ def test_the_torch_colour_fetch_forced_runs_the_per_group_path(monkeypatch, sphe
     torch.testing.assert_close(out.color, forced.color, atol=1e-6, rtol=0)
 
 
+def test_user_threads_rendering_one_object_share_its_kept_items(monkeypatch, sphere):
+    """Threads of the user's rendering one object from views that draw different sets of
+    faces (the object keeps the items' textures of its last sets, _item_textures, with
+    fewer slots than sets here) each get the single-threaded render."""
+    import concurrent.futures
+
+    monkeypatch.setattr(rendering, "_ITEM_SETS_KEPT", 2)
+    eyes = [[2.0, 1.2, 2.4], [-1.5, 2.5, 1.0], [0.3, -2.6, -1.2], [-2.2, -0.4, 2.0],
+            [1.1, 0.2, -2.7], [2.6, -1.0, -0.5]]
+    views = [cameras([eye]) for eye in eyes]
+    expected = [render_object(sphere, cam) for cam in views]
+    assert len({tuple(chosen_faces(sphere, cam)[0].tolist()) for cam in views}) > 2
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda cam: render_object(sphere, cam), views * 4))
+    for out, ref in zip(got, expected * 4, strict=True):
+        assert_identical(out, ref)
+
+
 def test_chosen_faces_kernel_matches_the_torch_products(monkeypatch, superellipsoid):
     """The compiled face choice (float64, early exit) picks what the torch products over
     every texel pick, for the views of the matrix and a ring of close views."""

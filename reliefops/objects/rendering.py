@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import weakref
 from collections.abc import Callable
 
@@ -719,6 +720,7 @@ def _sample_packed(images: torch.Tensor, packed: np.ndarray, count: np.ndarray,
 # Per object, the items' textures of this many sets of items are kept (a camera moving
 # around an object draws a few sets of faces over and over).
 _ITEM_SETS_KEPT = 8
+_ITEM_SETS_LOCK = threading.Lock()
 
 
 def _item_textures(data: dict, method: str, tex_b: np.ndarray, face: np.ndarray,
@@ -733,16 +735,18 @@ def _item_textures(data: dict, method: str, tex_b: np.ndarray, face: np.ndarray,
         offset_b = cam_index if data["offset"].shape[0] > 1 else np.zeros_like(cam_index)
     key = (method, tex_b.tobytes(), face.tobytes(), own.tobytes(),
            None if offset_b is None else offset_b.tobytes())
-    kept = data.setdefault("items", {})
-    hit = kept.get(key)
+    with _ITEM_SETS_LOCK:  # threads rendering one object share its kept sets
+        hit = data.setdefault("items", {}).get(key)
     if hit is not None:
         return hit
     disp = data["disp"][tex_b, face + 6 * (~own)]
     mask = data["mask" if method == "mesh" else "mask_no_offsets"][tex_b, face]
     offset = None if offset_b is None else data["offset"][offset_b, face]
-    if len(kept) >= _ITEM_SETS_KEPT:
-        kept.pop(next(iter(kept)))
-    kept[key] = (disp, mask, offset)
+    with _ITEM_SETS_LOCK:
+        kept = data["items"]
+        while len(kept) >= _ITEM_SETS_KEPT:
+            kept.pop(next(iter(kept)))
+        kept[key] = (disp, mask, offset)
     return disp, mask, offset
 
 

@@ -20,7 +20,6 @@ run :mod:`reliefops.engines.mesh_cpu` / :mod:`reliefops.engines.splat_cpu`.
 from __future__ import annotations
 
 import math
-import threading
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -533,7 +532,6 @@ def _raymarch_arrays(call: _Call, color: torch.Tensor | None = None,
 # texture seen from many views, one call after another, builds them once (on the 256x256
 # benchmark texture they took 0.2 ms of a 5 ms render).
 _HEIGHT_FIELDS = TensorCache(4)
-_HEIGHT_FIELDS_LOCK = threading.Lock()
 _HEIGHT_FIELD_KEEP_BYTES = 16 << 20
 
 
@@ -544,13 +542,10 @@ def _height_field(displacement: torch.Tensor, disp: np.ndarray) -> tuple | None:
     if 4 * 8 * disp.size > _HEIGHT_FIELD_KEEP_BYTES:
         return None
     extra = (disp.shape,)
-    with _HEIGHT_FIELDS_LOCK:
-        hit = _HEIGHT_FIELDS.get(displacement, extra)
+    hit = _HEIGHT_FIELDS.get(displacement, extra)
     if hit is not None:
         return hit
-    field = raymarch_cpu.height_field(disp)
-    with _HEIGHT_FIELDS_LOCK:
-        return _HEIGHT_FIELDS.put(displacement, field, extra)
+    return _HEIGHT_FIELDS.put(displacement, raymarch_cpu.height_field(disp), extra)
 
 
 def _raymarch_compiled(call: _Call) -> Fragments:

@@ -34,3 +34,23 @@ def test_drops_dead_sources_first_then_the_oldest():
     cache.put(third, 2)  # full of live entries: the oldest goes
     assert cache.get(keep[0]) is None
     assert cache.get(keep[1]) == 1 and cache.get(third) == 2
+
+
+def test_tensor_cache_shared_by_threads():
+    """Threads putting and getting at once (more sources than slots, some dying) never see
+    another source's value nor fail while another thread evicts."""
+    import concurrent.futures
+
+    cache = TensorCache(3)
+
+    def work(k: int) -> bool:
+        ok = True
+        for step in range(300):
+            source = torch.full((2,), float(k * 1000 + step))
+            cache.put(source, float(source[0]), ("x",))
+            hit = cache.get(source, ("x",))
+            ok &= hit is None or hit == float(source[0])
+        return ok
+
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        assert all(pool.map(work, range(8)))

@@ -1136,13 +1136,16 @@ def _fetch_hits(color, coords, mask, out_color, first_ray, last_ray, view_width)
         fetched = out_color[b]
         hit_u, hit_v, hit = coords[b, 0], coords[b, 1], mask[b]
         for n in range(first_ray, last_ray):
-            m = n + ahead
-            if ahead > 0 and (n - first_ray) % FETCH_AHEAD_STEP == 0 and m < last_ray and hit[m]:
-                prefetch_footprint(texture, min(max(hit_u[m] - 0.5, 0.0), width - 1.0),
-                                   min(max(hit_v[m] - 0.5, 0.0), height - 1.0))
-            if hit[n]:
-                _fetch_texel(texture, min(max(hit_u[n] - 0.5, 0.0), width - 1.0),
-                             min(max(hit_v[n] - 0.5, 0.0), height - 1.0), fetched, 0, n)
+            # unsigned indices (engines._numba.index): no wrap-around test at each access
+            k = index(n)
+            if ahead > 0 and (n - first_ray) % FETCH_AHEAD_STEP == 0 and n + ahead < last_ray:
+                m = index(n + ahead)
+                if hit[m]:
+                    prefetch_footprint(texture, min(max(hit_u[m] - 0.5, 0.0), width - 1.0),
+                                       min(max(hit_v[m] - 0.5, 0.0), height - 1.0))
+            if hit[k]:
+                _fetch_texel(texture, min(max(hit_u[k] - 0.5, 0.0), width - 1.0),
+                             min(max(hit_v[k] - 0.5, 0.0), height - 1.0), fetched, 0, k)
 
 
 @njit

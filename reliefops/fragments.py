@@ -614,31 +614,23 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
     valid = None if tex.mask is None else tex.mask[:, 0].numpy()
     out_dtype = np.float64 if tex.dtype == torch.float64 else np.float32
     offset = None if tex.offset is None else tex.offset.detach().numpy()
-    if color is not None:
-        # the kernel fetches the colour itself, as it writes each pixel
-        if call.method == "mesh":
-            out, _, mask, color_out = mesh_cpu.render_mesh(
-                disp, valid, view.coeffs, view.front, cam.size, view.near, out_dtype,
-                threads=kernel_threads(), offset=offset, color=color.detach().numpy())
-        else:
-            depth_coeffs = np.concatenate([view.depth_rate, view.height[:, None]], 1)
-            out, _, mask, color_out = splat_cpu.render_splat(
-                disp, valid, view.coeffs, depth_coeffs, view.in_front, cam.size, view.near,
-                out_dtype, threads=kernel_threads(), color=color.detach().numpy())
-        packed = torch.from_numpy(out)
-        return (packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), None,
-                torch.from_numpy(color_out))
+    # given a colour, the kernel fetches it itself as it writes each pixel, and writes no grid
+    fetch = {} if color is None else {"color": color.detach().numpy()}
     if call.method == "mesh":
-        out, grid, mask = mesh_cpu.render_mesh(
+        drawn = mesh_cpu.render_mesh(
             disp, valid, view.coeffs, view.front, cam.size, view.near, out_dtype,
-            threads=kernel_threads(), offset=offset)
+            threads=kernel_threads(), offset=offset, **fetch)
     else:
         depth_coeffs = np.concatenate([view.depth_rate, view.height[:, None]], 1)
-        out, grid, mask = splat_cpu.render_splat(
+        drawn = splat_cpu.render_splat(
             disp, valid, view.coeffs, depth_coeffs, view.in_front, cam.size, view.near,
-            out_dtype, threads=kernel_threads())
+            out_dtype, threads=kernel_threads(), **fetch)
+    out, grid, mask = drawn[:3]
     packed = torch.from_numpy(out)
-    return packed[:, :3], packed[:, 3:4], torch.from_numpy(mask), torch.from_numpy(grid)
+    found = packed[:, :3], packed[:, 3:4], torch.from_numpy(mask)
+    if color is None:
+        return (*found, torch.from_numpy(grid))
+    return (*found, None, torch.from_numpy(drawn[3]))
 
 
 def _compiled(call: _Call) -> Fragments:

@@ -1310,22 +1310,16 @@ def _balanced_cuts(cb, height, width, ho, wo, near, cuts, row_cuts):
 
 def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
                 front: np.ndarray, size: tuple[int, int], near: float, dtype=np.float64,
-                threads: int = 1, fetch=None, offset: np.ndarray | None = None,
+                threads: int = 1, offset: np.ndarray | None = None,
                 outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                 touched: np.ndarray | None = None, color: np.ndarray | None = None):
-    """Run the fused mesh kernel (and, given ``fetch``, the fetch of each chunk's views;
-    given ``color``, the kernel's own fetch).
+    """Run the fused mesh kernel (given ``color``, with its own fetch).
 
     Returns ``(out, grid, mask)``: ``out`` is ``(B, 4, ho, wo)`` of ``dtype`` with source ``u``,
     ``v`` (NaN where empty), displacement seen (0 where empty) and camera depth (+inf where
     empty); ``grid`` is the ``(B, ho, wo, 2)`` sampling grid for
     ``grid_sample(..., padding_mode="zeros", align_corners=False)`` (see the kernel);
-    ``mask`` the ``(B, 1, ho, wo)`` coverage.  ``fetch(b0, b1, grid_part)``, if given, is
-    called right after views ``b0:b1`` are rasterised, with their grid, by the thread that
-    drew them; ``grid`` is then None (the grid is per-view scratch).  That is for batches:
-    with several threads, one ``grid_sample`` after the pool would run alone and leave
-    torch's OpenMP workers spinning for milliseconds on the cores the next call's kernel
-    threads need; with one, a whole batch's grid would be fresh memory paid in page faults.
+    ``mask`` the ``(B, 1, ho, wo)`` coverage.
 
     The z-buffer is zero-filled by a plain write rather than ``np.zeros``: calloc'ed pages
     are only zeroed on first touch, inside the kernel's scattered writes, which costs more
@@ -1345,7 +1339,7 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     are not split by rows.
 
     ``color``: optional ``(Bc, C, H, W)`` colour of the texture (``Bc`` 1 broadcasts; not with
-    ``fetch``, ``outputs`` or ``touched``): the kernel fetches it bilinearly at each drawn
+    ``outputs`` or ``touched``): the kernel fetches it bilinearly at each drawn
     pixel's texel as it writes the pixel (what ``grid_sample`` on the grid gives, to
     rounding; 0 where empty), in the same pass, by the thread that owns the pixel's row.
     Returns ``(out, None, mask, color_out)`` then, ``color_out`` ``(B, C, ho, wo)`` of
@@ -1369,7 +1363,7 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     fused = color is not None
     # the kernel's "no colour" is Bc = 0
     color, color_out = fused_color("mesh_cpu.render_mesh", color, batch, size, dtype,
-                                   {"fetch": fetch, "outputs": outputs, "touched": touched},
+                                   {"outputs": outputs, "touched": touched},
                                    (0, 1, 1, 1))
     no_grid = np.zeros((1, 1, 1, 2), dtype=dtype)
 
@@ -1424,7 +1418,7 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
 
     # (the split path writes whole views into fresh outputs)
     split = draw_split if outputs is None and touched is None else None
-    out, grid, mask = run_views(draw, batch, size, dtype, threads, fetch, zero_depth=True,
+    out, grid, mask = run_views(draw, batch, size, dtype, threads, zero_depth=True,
                                 draw_split=split, outputs=outputs, with_grid=not fused)
     return (out, None, mask, color_out) if fused else (out, grid, mask)
 
@@ -1469,7 +1463,7 @@ def chunk(array: np.ndarray, b0: int, b1: int) -> np.ndarray:
     return array if array.shape[0] <= 1 else array[b0:b1]
 
 
-def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetch,
+def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int,
               zero_depth: bool, draw_split=None,
               outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
               with_grid: bool = True):
@@ -1483,8 +1477,8 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
     bit-identically.  ``out`` is ``(B, 4, ho, wo)`` (u, v, displacement, depth; the depth
     slot zero-filled with ``zero_depth``, but for ``draw_split``, which zeroes it itself),
     ``grid`` ``(B, ho, wo, 2)``, ``mask``
-    ``(B, 1, ho, wo)``; see :func:`render_mesh` for ``fetch``.  ``outputs``: ``(out, grid,
-    mask)`` of those shapes to write into instead (no fetch, no split): a caller that
+    ``(B, 1, ho, wo)``.  ``outputs``: ``(out, grid, mask)`` of those shapes to write into
+    instead (no split): a caller that
     consumes them before its next call keeps them between calls, so it pays no first-touch
     page faults (:func:`reliefops.objects.render_object`).  ``with_grid`` False: the kernel
     writes no grid (it fetches the colour itself); ``grid`` is then None throughout."""
@@ -1498,34 +1492,18 @@ def run_views(draw, batch: int, size: tuple[int, int], dtype, threads: int, fetc
         grid = np.empty((batch, ho, wo, 2), dtype=dtype) if with_grid else None
         mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
         draw_split(out, grid, mask, parts)
-        if fetch is None:
-            return out, grid, mask
-        # Few views: one fetch of them all (torch's own threads split it).
-        fetch(0, batch, grid)
-        return out, None, mask
+        return out, grid, mask
     if outputs is not None:
         out, grid, mask = outputs
     else:
         out = np.empty((batch, 4, ho, wo), dtype=dtype)
-        # With a fetch the grid is scratch, one view at a time (see render_mesh); else
-        # returned.
-        grid = (None if fetch is not None or not with_grid
-                else np.empty((batch, ho, wo, 2), dtype=dtype))
+        grid = np.empty((batch, ho, wo, 2), dtype=dtype) if with_grid else None
         mask = np.empty((batch, 1, ho, wo), dtype=np.bool_)
     if zero_depth:
         out[:, 3] = 0.0
 
     def run(b0: int, b1: int) -> None:
-        if fetch is None:
-            draw(b0, b1, out[b0:b1], None if grid is None else grid[b0:b1], mask[b0:b1])
-            return
-        # One view at a time through a small scratch grid, fetched while it is still in
-        # cache: a whole batch's grid is fresh memory, whose first-touch page faults cost
-        # more than its fetch.
-        scratch = np.empty((1, ho, wo, 2), dtype=dtype)
-        for item in range(b0, b1):
-            draw(item, item + 1, out[item:item + 1], scratch, mask[item:item + 1])
-            fetch(item, item + 1, scratch)
+        draw(b0, b1, out[b0:b1], None if grid is None else grid[b0:b1], mask[b0:b1])
 
     chunks = min(max(int(threads), 1), batch)
     if chunks <= 1:

@@ -1072,12 +1072,12 @@ def _even_cuts(rows: int, parts: int) -> np.ndarray:
 
 def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarray,
                  depth_coeffs: np.ndarray, in_front: np.ndarray, size: tuple[int, int],
-                 near: float, dtype=np.float64, threads: int = 1, fetch=None,
+                 near: float, dtype=np.float64, threads: int = 1,
                  outputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                  color: np.ndarray | None = None):
     """Run the splat kernel on every view; the same outputs as
-    :func:`reliefops.engines.mesh_cpu.render_mesh` (``(out, grid, mask)``, ``fetch`` and
-    ``color`` likewise: given ``color`` ``(Bc, C, H, W)``, the kernel's own fetch in its
+    :func:`reliefops.engines.mesh_cpu.render_mesh` (``(out, grid, mask)``, and ``color``
+    likewise: given ``color`` ``(Bc, C, H, W)``, the kernel's own fetch in its
     output pass, by the thread that finishes the pixel's row, and ``(out, None, mask,
     color_out)``), with ``in_front`` ``(B,)`` bool in place of the mesh's facing and
     ``depth_coeffs`` ``(B, 4)``: ``q0, q1, q2, h`` with ``q . (x, y, 1)`` the rate at which
@@ -1112,7 +1112,7 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
     fused = color is not None
     # the kernel's "no colour" is C = 0
     color, color_out = fused_color("splat_cpu.render_splat", color, batch, size, dtype,
-                                   {"fetch": fetch, "outputs": outputs}, (1, 0, 1, 1))
+                                   {"outputs": outputs}, (1, 0, 1, 1))
     no_grid = np.zeros((1, 1, 1, 2), dtype=dtype)
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
@@ -1198,6 +1198,6 @@ def render_splat(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndar
             _POOL.give(key, scratch)
 
     split = draw_split if outputs is None else None
-    out, grid, mask = run_views(draw, batch, size, dtype, threads, fetch, zero_depth=False,
+    out, grid, mask = run_views(draw, batch, size, dtype, threads, zero_depth=False,
                                 draw_split=split, outputs=outputs, with_grid=not fused)
     return (out, None, mask, color_out) if fused else (out, grid, mask)

@@ -175,7 +175,9 @@ def test_splat_color_goes_alone():
                                          r"alone.*but got one of them too"):
         splat_cpu.render_splat(disp, None, np.zeros((1, 4, 3)), np.zeros((1, 4)),
                                np.ones(1, dtype=bool), (4, 4), 1e-6, np.float32,
-                               fetch=lambda *args: None,
+                               outputs=(np.zeros((1, 4, 4, 4), np.float32),
+                                        np.zeros((1, 4, 4, 2), np.float32),
+                                        np.zeros((1, 1, 4, 4), bool)),
                                color=np.zeros((1, 3, 4, 4), dtype=np.float32))
 
 
@@ -185,5 +187,5 @@ def test_color_goes_alone():
     with pytest.raises(ValueError, match=r"mesh_cpu.render_mesh: `color` must be given "
                                          r"alone.*but got one of them too"):
         mesh_cpu.render_mesh(disp, None, coeffs, np.ones(1), (4, 4), 1e-6, np.float32,
-                             fetch=lambda *args: None,
+                             touched=np.zeros((1, 4), dtype=np.int64),
                              color=np.zeros((1, 3, 4, 4), dtype=np.float32))

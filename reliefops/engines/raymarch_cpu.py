@@ -1204,9 +1204,9 @@ def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, tex
                 matrix):
     """:func:`view_setup` into ``eye`` ``(B, 3)`` and ``matrix`` ``(B, 3, 3)`` (float64);
     ``texels`` ``(2,)`` ``(W, H)`` in the frame's dtype."""
-    basis = np.empty((3, 3))
-    inverse = np.empty((3, 3))
-    rays = np.empty((3, 3))
+    basis, inverse, rays = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    identity = np.eye(3)
+    center, rhs, solution = np.empty(3), np.empty((3, 1)), np.empty((3, 1))
     for b in range(eye.shape[0]):
         # each input broadcasts on its own (batch 1 or B)
         bo = b if origin.shape[0] > 1 else 0
@@ -1217,7 +1217,6 @@ def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, tex
         bt = b if t.shape[0] > 1 else 0
         bk = b if K.shape[0] > 1 else 0
         # the camera centre -R^T t in the camera's dtype (as Camera.center), then float64
-        center = np.empty(3)
         for i in range(3):
             center[i] = -(R[bc, 0, i] * t[bt, 0] + R[bc, 1, i] * t[bt, 1]
                           + R[bc, 2, i] * t[bt, 2])
@@ -1226,10 +1225,8 @@ def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, tex
             basis[i, 0] = np.float64(u_axis[bu, i]) / width
             basis[i, 1] = np.float64(v_axis[bv, i]) / height
             basis[i, 2] = np.float64(height_axis[bh, i])
-        rhs = np.empty((3, 1))
         for i in range(3):
             rhs[i, 0] = center[i] - np.float64(origin[bo, i])
-        solution = np.empty((3, 1))
         solve3(basis, rhs, solution)
         for i in range(3):
             eye[b, i] = solution[i, 0]
@@ -1237,16 +1234,13 @@ def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, tex
         for i in range(3):
             basis[i, 0] = np.float64(u_axis[bu, i] / texels[0])
             basis[i, 1] = np.float64(v_axis[bv, i] / texels[1])
-        solve3(basis, np.eye(3), inverse)
+        solve3(basis, identity, inverse)
         # basis^-1 (R^T K^-1), as the torch set-up's two products
         camera_rays(K, R, bk, bc, rays)
         for i in range(3):
             for j in range(3):
-                matrix[b, i, j] = rays[i, j]
-        for j in range(3):
-            c0, c1, c2 = matrix[b, 0, j], matrix[b, 1, j], matrix[b, 2, j]
-            for i in range(3):
-                matrix[b, i, j] = (inverse[i, 0] * c0 + inverse[i, 1] * c1) + inverse[i, 2] * c2
+                matrix[b, i, j] = (inverse[i, 0] * rays[0, j]
+                                   + inverse[i, 1] * rays[1, j]) + inverse[i, 2] * rays[2, j]
 
 
 def view_setup(origin: np.ndarray, u_axis: np.ndarray, v_axis: np.ndarray,

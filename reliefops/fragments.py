@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from reliefops import _validation as V
 from reliefops import engines
 from reliefops._cache import TensorCache
-from reliefops.engines import mesh_cpu, raymarch_cpu, splat_cpu
+from reliefops.engines import mesh_cpu, projection_cpu, raymarch_cpu, splat_cpu
 from reliefops.engines._threads import kernel_threads, one_torch_thread
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
@@ -576,15 +576,22 @@ def _raymarch_compiled(call: _Call) -> Fragments:
 
 
 def _array(tensor: torch.Tensor) -> np.ndarray:
-    return tensor.detach().cpu().numpy().astype(np.float64, copy=False)
+    """A CPU tensor's values as a NumPy array (a view where the dtype is float32 or float64;
+    the compiled set-up reads either as float64)."""
+    tensor = tensor.detach()
+    if tensor.dtype not in (torch.float32, torch.float64):
+        tensor = tensor.double()
+    return tensor.numpy()
 
 
 def compiled_view(call: _Call) -> ReliefProjection:
-    """:func:`relief_projection` on NumPy float64 arrays of the frame and camera as given."""
+    """:func:`relief_projection` of the frame and camera as given, for the compiled kernels:
+    its compiled restatement (:func:`reliefops.engines.projection_cpu.relief_view`) on their
+    values in float64 (NumPy arrays)."""
     frame, cam = call.frame, call.cam
-    return relief_projection(*(_array(x) for x in (frame.origin, frame.u_axis, frame.v_axis,
-                                                   frame.height, cam.K, cam.R, cam.t)),
-                             call.tex.size, call.side, call.cull, batch=call.batch)
+    return projection_cpu.relief_view(*(_array(x) for x in (
+        frame.origin, frame.u_axis, frame.v_axis, frame.height, cam.K, cam.R, cam.t)),
+        call.tex.size, call.side, call.cull, batch=call.batch)
 
 
 def run_compiled(call: _Call, color: torch.Tensor | None = None):

@@ -3,10 +3,14 @@
 One function, :func:`relief_projection`, computes what the mesh and splat engines need before they
 touch a texel: the projection of texel space to homogeneous pixels, the camera's height
 above the base plane, which side it sees, the front-face sign of the warped grid and the
-near plane.  It is written once over the array namespace of its inputs, so the torch
-engines evaluate it on tensors (differentiable in the frame and the camera) and the compiled
-kernels' set-up on NumPy float64 arrays (a few microseconds, where a dozen small tensor ops
-would cost a tenth of the kernel's time): the same maths, never restated.
+near plane.  It is written once over the array namespace of its inputs (torch tensors,
+differentiable in the frame and the camera, or NumPy arrays).  The compiled kernels' set-up
+runs its compiled restatement, :func:`reliefops.engines.projection_cpu.relief_view`: as
+NumPy ops it was some thirty small ops, which right after a render cost a tenth of the
+kernel's time, and as one compiled call it is a few microseconds.  The restatement keeps
+this function's products, sums, thresholds and decisions, and
+tests/engines/test_projection_cpu.py holds it to this function in float64 torch, to a few
+ulps, over random frames and cameras.
 
 Convention:
     Texel ``(u, v)`` with displacement ``d`` is the world point

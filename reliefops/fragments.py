@@ -510,21 +510,18 @@ def _raymarch_arrays(call: _Call, color: torch.Tensor | None = None,
     # (march_setup broadcasts and casts the frame and camera itself)
     rays = march_setup(tex, call.frame, cam, "front" if call.side > 0 else "back", 2.0,
                        for_kernel=True)
-    eye = rays["eye"].detach().numpy()
-    delta = raymarch_cpu.pixel_deltas(rays["ray_matrix"].numpy(), cam.size, eye.dtype)
-    t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, tex.size, _SLAB_EPS,
-                                                     rays["in_front"].numpy())
+    # (the rays are formed and clipped by the march's threads: march_view)
     # the height field's own batch (1 or B): one seen by B views gets one pyramid
     fields = max(tex.displacement.shape[0], 1 if tex.mask is None else tex.mask.shape[0])
     disp = V.broadcast_batch(tex.displacement.detach(), fields)[:, 0].numpy()
     field = _height_field(tex.displacement, disp)
     valid = None if tex.mask is None else V.broadcast_batch(tex.mask, fields)[:, 0].numpy()
-    return raymarch_cpu.march(
-        disp, valid, eye, delta, t_enter, t_exit, live, rays["fractions"].numpy(),
+    return raymarch_cpu.march_view(
+        disp, valid, rays["eye"].numpy(), rays["ray_matrix"].numpy(),
+        rays["in_front"].numpy(), cam.size, _SLAB_EPS, rays["fractions"].numpy(),
         rays["sign"], 24, np.float64 if dtype == torch.float64 else np.float32,
         threads=kernel_threads(), empty_coords=empty_coords,
-        color=None if color is None else color.detach().numpy(),
-        ray_matrix=rays["ray_matrix"].numpy(), view_width=cam.size[1], field=field)
+        color=None if color is None else color.detach().numpy(), field=field)
 
 
 # The ray-march's float64 height fields and their pyramids (raymarch_cpu.height_field), kept

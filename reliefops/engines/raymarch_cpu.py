@@ -1153,31 +1153,46 @@ def _clip(eye, delta, bounds, tiny, huge, in_front, t_enter, t_exit, live):
     """:func:`reliefops.ops.raymarch.clip_to_box`, operation for operation in the arrays'
     dtype (``bounds`` ``(3, 2)``, ``tiny``, ``huge`` of it too), so float32 rounds as the
     torch reference does."""
-    batch, _, n_rays = delta.shape
+    for b in range(delta.shape[0]):
+        _clip_rays(eye, delta, bounds, tiny, huge, in_front, t_enter, t_exit, live, b, 0,
+                   delta.shape[2])
+
+
+@njit_inline
+def _clip_rays(eye, delta, bounds, tiny, huge, in_front, t_enter, t_exit, live, b, begin,
+               end):
+    """:func:`_clip` of rays ``begin .. end - 1`` of view ``b`` (each ray's arithmetic is its
+    own: a range gives the whole call's values).  Unsigned indices (``index``): from a
+    range whose start is an argument the compiler cannot prove them non-negative, and the
+    wrap of a negative index kept the loops scalar (12x their time)."""
     zero = tiny - tiny  # 0 in the dtype
-    for b in range(batch):
-        enter, leave = t_enter[b], t_exit[b]
-        for n in range(n_rays):
-            enter[n] = zero
-            leave[n] = huge
-        # One slab at a time over all the rays, without a branch (selects), so that the
-        # compiler vectorises the divisions: a loop per ray over the slabs ran scalar.
-        for axis in range(3):
-            low, high = bounds[axis, 0], bounds[axis, 1]
-            e = eye[b, axis]
-            # parallel to the slab: all of it or none of it
-            outside = huge if not (e >= low and e <= high) else -huge
-            for n in range(n_rays):
-                da = delta[b, axis, n]
-                parallel = abs(da) <= tiny
-                t0, t1 = (low - e) / da, (high - e) / da
-                lo = outside if parallel else min(t0, t1)
-                hi = huge if parallel else max(t0, t1)
-                enter[n] = max(enter[n], lo)
-                leave[n] = min(leave[n], hi)
-        front = in_front[b]
-        for n in range(n_rays):
-            live[b, n] = (leave[n] > enter[n]) & front
+    enter, leave = t_enter[b], t_exit[b]
+    for n in range(begin, end):
+        k = index(n)
+        enter[k] = zero
+        leave[k] = huge
+    # One slab at a time over all the rays, without a branch (selects), so that the
+    # compiler vectorises the divisions: a loop per ray over the slabs ran scalar.
+    for axis in range(3):
+        low, high = bounds[axis, 0], bounds[axis, 1]
+        e = eye[b, axis]
+        # parallel to the slab: all of it or none of it
+        outside = huge if not (e >= low and e <= high) else -huge
+        d_row = delta[b, axis]
+        for n in range(begin, end):
+            k = index(n)
+            da = d_row[k]
+            parallel = abs(da) <= tiny
+            t0, t1 = (low - e) / da, (high - e) / da
+            lo = outside if parallel else min(t0, t1)
+            hi = huge if parallel else max(t0, t1)
+            enter[k] = max(enter[k], lo)
+            leave[k] = min(leave[k], hi)
+    front = in_front[b]
+    live_row = live[b]
+    for n in range(begin, end):
+        k = index(n)
+        live_row[k] = (leave[k] > enter[k]) & front
 
 
 def clip_to_box(eye: np.ndarray, delta: np.ndarray, size: tuple[int, int], slab_eps: float,
@@ -1268,18 +1283,25 @@ def view_setup(origin: np.ndarray, u_axis: np.ndarray, v_axis: np.ndarray,
 @njit
 def _deltas(matrix, height, width, delta):
     """``delta[b, axis, y w + x] = (m[axis, 0] x + m[axis, 1] y) + m[axis, 2]`` in float64,
-    rounded to ``delta``'s dtype as it is stored; axis by axis and row by row, so that the
-    loop over a row's pixels vectorises (with the axis innermost it did not)."""
-    batch = matrix.shape[0]
-    for b in range(batch):
-        for axis in range(3):
-            m0, m1, m2 = matrix[b, axis, 0], matrix[b, axis, 1], matrix[b, axis, 2]
-            out = delta[b, axis]
-            for y in range(height):
-                row_term = m1 * float(y)
-                start = y * width
-                for x in range(width):
-                    out[start + x] = (m0 * float(x) + row_term) + m2
+    rounded to ``delta``'s dtype as it is stored (:func:`_deltas_rows` of every row)."""
+    for b in range(matrix.shape[0]):
+        _deltas_rows(matrix, b, width, 0, height, delta)
+
+
+@njit_inline
+def _deltas_rows(matrix, b, width, row_begin, row_end, delta):
+    """:func:`_deltas` of view ``b``'s pixel rows ``row_begin .. row_end - 1``: axis by axis
+    and row by row, so that the loop over a row's pixels vectorises (with the axis
+    innermost it did not)."""
+    for axis in range(3):
+        m0, m1, m2 = matrix[b, axis, 0], matrix[b, axis, 1], matrix[b, axis, 2]
+        out = delta[b, axis]
+        for y in range(row_begin, row_end):
+            row_term = m1 * float(y)
+            start = y * width
+            for x in range(width):
+                # (unsigned: see _clip_rays)
+                out[index(start + x)] = (m0 * float(x) + row_term) + m2
 
 
 def pixel_deltas(ray_matrix: np.ndarray, size: tuple[int, int], dtype) -> np.ndarray:
@@ -1321,12 +1343,98 @@ def sampling_grid(coords: np.ndarray, mask: np.ndarray, size: tuple[int, int]) -
     return grid
 
 
+@njit
+def _view_band(ray_matrix, eye, in_front, bounds, tiny, huge, view_w, row_begin, row_end,
+               delta, t_enter, t_exit, live, coords, depth, disp_seen, mask, out_color,
+               empty_coords, entries, low, high, level_nx, level_ny, offset, level, width,
+               height, inv, first, t_start):
+    """Pixel rows ``row_begin .. row_end - 1`` of every view made ready for the march, in one
+    compiled call (:func:`march_view`'s first phase, a band of rows per item): the rays
+    (:func:`_deltas_rows`), their segments in the box (:func:`_clip_rays`), the outputs
+    written empty (``coords`` ``empty_coords``, ``depth`` inf, ``disp_seen`` 0, ``mask``
+    False, ``out_color`` 0) and, with ``entries``, the block entries
+    (:func:`_block_entries`, the ray matrix inverted here by :func:`solve3`)."""
+    view_h = row_end - row_begin
+    begin, end = row_begin * view_w, row_end * view_w
+    for b in range(delta.shape[0]):
+        _deltas_rows(ray_matrix, b, view_w, row_begin, row_end, delta)
+        _clip_rays(eye, delta, bounds, tiny, huge, in_front, t_enter, t_exit, live, b, begin,
+                   end)
+        coords_u, coords_v, depth_row = coords[b, 0], coords[b, 1], depth[b]
+        seen_row, mask_row = disp_seen[b], mask[b]
+        for n in range(begin, end):
+            k = index(n)  # (unsigned: see _clip_rays)
+            coords_u[k] = empty_coords
+            coords_v[k] = empty_coords
+            depth_row[k] = np.inf
+            seen_row[k] = 0.0
+            mask_row[k] = False
+        if out_color.shape[0]:
+            for c in range(out_color.shape[1]):
+                color_row = out_color[b, c, 0]
+                for n in range(begin, end):
+                    color_row[index(n)] = 0.0
+    if entries and view_h > 0:
+        inverse = np.empty((delta.shape[0], 3, 3))
+        for b in range(delta.shape[0]):
+            solve3(np.ascontiguousarray(ray_matrix[b]), np.eye(3), inverse[b])
+        _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_exit, live,
+                       inverse, width, height, view_w, row_begin, row_end, inv, first, t_start)
+
+
+def march_view(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray,
+               ray_matrix: np.ndarray, in_front: np.ndarray, size: tuple[int, int],
+               slab_eps: float, fractions: np.ndarray, sign: float, refinements: int,
+               out_dtype, threads: int = 1, color: np.ndarray | None = None,
+               empty_coords: float = 0.0, field: tuple[np.ndarray, ...] | None = None):
+    """:func:`march` of a view's pixel rays, formed and clipped by the march's own threads:
+    :func:`pixel_deltas`'s rays of ``ray_matrix``, :func:`clip_to_box`'s segments, then the
+    march, with the same values bit for bit (tests/engines/test_raymarch_cpu.py).
+
+    The rays, their segments, the empty outputs and the block entries are made in one
+    compiled call per band of pixel rows (:func:`_view_band`), the bands shared out between
+    the threads as the march's ranges of rays are: as NumPy calls ahead of the march
+    (``pixel_deltas``, ``clip_to_box``, the outputs' fills, an inverse) they took 0.4 ms of a
+    5 ms render on the calling thread alone.
+
+    Args:
+        disp, valid, fractions, sign, refinements, out_dtype, threads, color, empty_coords,
+            field: as :func:`march`.
+        eye: ``(B, 3)`` in the rays' dtype (float32 or float64; the rays, their segments
+            and their arithmetic in it, as :func:`clip_to_box`).
+        ray_matrix: ``(B, 3, 3)`` float64, ``delta = ray_matrix (x, y, 1)`` at pixel ``(x,
+            y)``.
+        in_front: ``(B,)`` bool, the cameras that see the relief's side.
+        size: the view's ``(h, w)``.
+        slab_eps: :func:`clip_to_box`'s slab widening.
+
+    Returns:
+        as :func:`march`, with ``N = h w`` rays in row-major pixel order.
+    """
+    view_h, view_w = size
+    n_rays = view_h * view_w
+    batch = ray_matrix.shape[0]
+    dtype = np.dtype(np.float64 if eye.dtype == np.float64 else np.float32)
+    eye = np.ascontiguousarray(eye, dtype=dtype)
+    height, width = disp.shape[1], disp.shape[2]
+    bounds = np.array([[0.0, width], [0.0, height], [-slab_eps, 1 + slab_eps]], dtype=dtype)
+    rays = (np.empty((batch, 3, n_rays), dtype=dtype), np.empty((batch, n_rays), dtype=dtype),
+            np.empty((batch, n_rays), dtype=dtype), np.empty((batch, n_rays), dtype=np.bool_))
+    prepare = (np.ascontiguousarray(ray_matrix, dtype=np.float64), eye,
+               np.ascontiguousarray(in_front, dtype=np.bool_), bounds, dtype.type(1e-12),
+               dtype.type(1e30))
+    return march(disp, valid, eye, *rays, fractions, sign, refinements, out_dtype,
+                 threads=threads, color=color, empty_coords=empty_coords,
+                 ray_matrix=ray_matrix, view_width=view_w, field=field, _prepare=prepare)
+
+
 def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np.ndarray,
           t_enter: np.ndarray, t_exit: np.ndarray, live: np.ndarray, fractions: np.ndarray,
           sign: float, refinements: int, out_dtype, threads: int = 1,
           skipping: bool = True, color: np.ndarray | None = None,
           empty_coords: float = 0.0, ray_matrix: np.ndarray | None = None,
-          view_width: int = 0, field: tuple[np.ndarray, ...] | None = None):
+          view_width: int = 0, field: tuple[np.ndarray, ...] | None = None,
+          _prepare: tuple | None = None):
     """March every ray; returns ``(coords (B, 2, N), depth (B, N), displacement (B, N),
     mask (B, N))`` in the reference's convention (``coords`` ``empty_coords`` where
     nothing is hit: 0 as the reference, NaN for the public convention), and with ``color``
@@ -1357,16 +1465,22 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
         view_width: the view's width in pixels, with ``ray_matrix``.
         field: :func:`height_field` of ``disp``, made beforehand (a texture seen by many
             views keeps it): the field is then neither converted nor its pyramid built.
+        _prepare: (:func:`march_view`'s) the ray matrix, eye, ``in_front``, box bounds and
+            the clip's two constants: ``delta``, ``t_enter``, ``t_exit``, ``live`` and the
+            outputs are then written by the march's first phase (:func:`_view_band`).
     """
     batch, _, n_rays = delta.shape
-    coords = np.full((batch, 2, n_rays), empty_coords, dtype=out_dtype)
-    depth = np.full((batch, n_rays), np.inf, dtype=out_dtype)
-    disp_seen = np.zeros((batch, n_rays), dtype=out_dtype)
-    mask = np.zeros((batch, n_rays), dtype=np.bool_)
+    # written empty here, or by the first phase's bands (_view_band)
+    fill = np.empty if _prepare is not None else None
+    coords = (fill or np.full)((batch, 2, n_rays), *(() if fill else (empty_coords,)),
+                               dtype=out_dtype)
+    depth = (fill or np.full)((batch, n_rays), *(() if fill else (np.inf,)), dtype=out_dtype)
+    disp_seen = (fill or np.zeros)((batch, n_rays), dtype=out_dtype)
+    mask = (fill or np.zeros)((batch, n_rays), dtype=np.bool_)
     out_color = None  # the colour is fetched after the march (_fetch_hits), if given
     if color is not None:
         color = np.ascontiguousarray(color, dtype=out_dtype)
-        out_color = np.zeros((batch, color.shape[1], 1, n_rays), dtype=out_dtype)
+        out_color = (fill or np.zeros)((batch, color.shape[1], 1, n_rays), dtype=out_dtype)
     has_mask = valid is not None
     if valid is None:
         valid = np.zeros((0, disp.shape[1], disp.shape[2]), dtype=np.bool_)
@@ -1384,7 +1498,8 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
     try:
         return _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live,
                       fractions, sign, refinements, threads, skipping, color, coords, depth,
-                      disp_seen, mask, out_color, ray_matrix, view_width, field)
+                      disp_seen, mask, out_color, ray_matrix, view_width, field, _prepare,
+                      empty_coords)
     finally:
         if kept:
             _SCRATCH.give(key, scratch)
@@ -1423,7 +1538,7 @@ _KEEP_BYTES = 64 * 2**20
 
 def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
            refinements, threads, skipping, color, coords, depth, disp_seen, mask,
-           out_color, ray_matrix, view_width, field):
+           out_color, ray_matrix, view_width, field, prepare=None, empty_coords=0.0):
     """:func:`march` with its outputs made and its scratch taken."""
     batch, _, n_rays = delta.shape
     # The pyramid needs a cell between texel centres both ways; a one-texel-wide relief
@@ -1455,10 +1570,26 @@ def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fr
         raise ValueError(f"raymarch_cpu.march: with `ray_matrix` the rays are a view's "
                          f"pixels, so `view_width` must divide their count {n_rays}, but "
                          f"got view_width={view_width}; pass the view's width")
-    if skipping and ray_matrix is not None and pyramid[2].shape[0] > _ENTRY_LEVEL:
+    with_entries = (skipping and ray_matrix is not None
+                    and pyramid[2].shape[0] > _ENTRY_LEVEL)
+    if with_entries:
         t_start = scratch.t_start
+    if with_entries or prepare is not None:
         view_h = n_rays // int(view_width)
         rows = [view_h * k // threads for k in range(threads + 1)]
+    if prepare is not None:
+        # the rays, their segments, the empty outputs and the entries, band by band
+        no_color = np.zeros((0, 0, 1, 0), dtype=coords.dtype)
+
+        def band(k: int) -> None:
+            _view_band(*prepare, int(view_width), int(rows[k]), int(rows[k + 1]), args[4],
+                       args[5], args[6], args[7], coords, depth, disp_seen, mask,
+                       no_color if out_color is None else out_color, float(empty_coords),
+                       with_entries, *pyramid[:5], _ENTRY_LEVEL, disp.shape[2], disp.shape[1],
+                       scratch.inv, scratch.first, t_start if with_entries else scratch.t_start)
+
+        entries = [(band, threads)]
+    elif with_entries:
         inverse = np.linalg.inv(np.asarray(ray_matrix, dtype=np.float64))
 
         def band(k: int) -> None:

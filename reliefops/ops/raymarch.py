@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -109,10 +110,9 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
         # The compiled engine's set-up: the same solve and inverses in float64, compiled,
         # from the frame and camera in the texture's dtype (as a dozen small torch ops
         # right after a render it took a tenth of the 256x256 ray-march).
-        eye, ray_matrix = _kernel_setup(frame, cam, tex.size, dtype, batch)
+        eye, ray_matrix, in_front = _kernel_setup(frame, cam, tex.size, dtype, batch, sign)
         return {"eye": eye, "fractions": _fractions(steps, dtype), "steps": steps,
-                "sign": sign, "batch": batch, "in_front": viewer_in_front(eye[:, 2], sign),
-                "ray_matrix": ray_matrix}
+                "sign": sign, "batch": batch, "in_front": in_front, "ray_matrix": ray_matrix}
     frame = frame.expand(batch).to(dtype=dtype, device=device)
     cam = cam.expand(batch).to(dtype=dtype, device=device)
     out_h, out_w = cam.size
@@ -142,18 +142,26 @@ def march_setup(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, side: str,
 
 
 def _kernel_setup(frame: ReliefFrame, cam: Camera, size: tuple[int, int], dtype,
-                  batch: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`march_setup`'s ``eye`` ``(B, 3)`` (in ``dtype``) and ``ray_matrix`` for CPU
-    tensors, by the compiled :func:`reliefops.engines.raymarch_cpu.view_setup` on the
-    frame's and camera's values in ``dtype`` (as the torch set-up casts them): the torch
-    set-up's arithmetic (:func:`reliefops.ops.prewarp.frame_coordinates`'s solve, the
-    inverses, the products) to a few ulps."""
-    as_dtype = torch.empty((), dtype=dtype).numpy().dtype
+                  batch: int, sign: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`march_setup`'s ``eye`` ``(B, 3)`` (in ``dtype``), ``ray_matrix`` and
+    ``in_front`` for CPU tensors, by the compiled
+    :func:`reliefops.engines.raymarch_cpu.view_setup` on the frame's and camera's values in
+    ``dtype`` (as the torch set-up casts them): the torch set-up's arithmetic
+    (:func:`reliefops.ops.prewarp.frame_coordinates`'s solve, the inverses, the products) to
+    a few ulps; ``in_front`` decided on the eye as rounded to ``dtype``, as there."""
+    as_dtype = _NUMPY_DTYPES.get(dtype)
+    if as_dtype is None:
+        as_dtype = torch.empty((), dtype=dtype).numpy().dtype
     arrays = [x.detach().numpy().astype(as_dtype, copy=False)
               for x in (frame.origin, frame.u_axis, frame.v_axis, frame.height, cam.R, cam.t,
                         cam.K)]
     eye, matrix = raymarch_cpu.view_setup(*arrays, size, batch)
-    return torch.from_numpy(eye.astype(as_dtype)), torch.from_numpy(matrix)
+    eye = eye.astype(as_dtype)
+    return (torch.from_numpy(eye), torch.from_numpy(matrix),
+            torch.from_numpy(viewer_in_front(eye[:, 2], sign)))
+
+
+_NUMPY_DTYPES = {torch.float32: np.dtype(np.float32), torch.float64: np.dtype(np.float64)}
 
 
 # The linear search's fractions of the compiled engine's set-up, by (steps, dtype): the

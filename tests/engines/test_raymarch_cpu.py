@@ -302,6 +302,38 @@ def _entries(disp, eye, delta, t_exit, live, matrix, size, view, bands=1):
     return t_start
 
 
+@_SETTINGS
+@given(st.integers(0, 2**31 - 1), st.sampled_from([1.0, -1.0]),
+       st.sampled_from([(9, 13), (24, 17), (40, 40), (1, 6)]), st.booleans(),
+       st.sampled_from([np.float64, np.float32]), st.sampled_from([1, 2, 3]),
+       st.booleans(), st.sampled_from([0.0, np.nan]))
+def test_march_view_forms_and_clips_the_rays_as_pixel_deltas_and_clip_to_box(
+        seed, sign, size, masked, ray_dtype, threads, colored, empty_coords):
+    """march_view (the rays formed, clipped and the outputs written empty by the march's own
+    bands) gives march on pixel_deltas' rays and clip_to_box's segments, bit for bit, for
+    every output and the colour's fetch: both dtypes, masks, threads, both sides, a field
+    one texel high (no pyramid, no entries), a camera that sees the other side."""
+    rng = np.random.default_rng(seed)
+    view = (int(rng.integers(1, 30)), int(rng.integers(1, 30)))
+    disp, eye, _, _, _, _, matrix = _pixel_scene(rng, size, view, sign)
+    eye = eye.astype(ray_dtype)
+    in_front = np.array([rng.random() < 0.9])
+    valid = rng.random(disp.shape) > 0.2 if masked else None
+    color = rng.random((1, 3, *size)).astype(ray_dtype) if colored else None
+    fractions = np.linspace(0.0, 1.0, 2 * max(size) + 1)
+    delta = raymarch_cpu.pixel_deltas(matrix, view, ray_dtype)
+    t_enter, t_exit, live = raymarch_cpu.clip_to_box(eye, delta, size, 1e-4, in_front)
+    options = {"threads": threads, "color": color, "empty_coords": empty_coords}
+    want = raymarch_cpu.march(disp, valid, eye, delta, t_enter, t_exit, live, fractions, sign,
+                              24, ray_dtype, ray_matrix=matrix, view_width=view[1], **options)
+    got = raymarch_cpu.march_view(disp, valid, eye, matrix, in_front, view, 1e-4, fractions,
+                                  sign, 24, ray_dtype, **options)
+    assert len(got) == len(want) == (5 if colored else 4)
+    for a, b in zip(got, want, strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert np.array_equal(a, b, equal_nan=True)
+
+
 def _bilinear(disp, u, v):
     height, width = disp.shape
     x = np.clip(u - 0.5, 0.0, width - 1.0)

@@ -882,8 +882,11 @@ def _first_samples(disp, bt, ex, ey, ez, sign, delta, t_enter, t_exit, b, fracti
                    handled, pairs, waiting, pending):
     """After :func:`_entry_cells`, without a mask: the march's next steps for the chunk's
     rays that came near in their first cells, many at once.  For each such ray whose first
-    sample is clear of the whole height range (``top``: the range's bound on the viewer's
-    side; the gap there is above 0) and before the proven ``t``, as the march takes them:
+    sample is on the viewer's side (clear of the whole height range, ``top``: the range's
+    bound on the viewer's side; or, below it, with the gap there above 0 as the march
+    computes it: a ray that enters the box through a side, 3844 of the 39377 live rays of
+    the benchmark view, which the march took one at a time at 1.7x the cost of the
+    others) and before the proven ``t``, as the march takes them:
     the last sample at or before that ``t`` (:func:`_last_sample_by`), the sample after it
     and the gap there (:func:`_height`'s arithmetic, the texel loads in a loop of their
     own).  A crossing between the two is noted for :func:`_crossing_roots` (``pairs``,
@@ -909,13 +912,23 @@ def _first_samples(disp, bt, ex, ey, ez, sign, delta, t_enter, t_exit, b, fracti
         t_first = t0 + span * fractions[0]
         dz = np.float64(delta[b, 2, n])
         t_safe = proven_t[n - begin]
-        if not (sign * (ez + t_first * dz - top) > _MARGIN and t_safe > t_first):
+        if not t_safe > t_first:
             continue
+        dx, dy = np.float64(delta[b, 0, n]), np.float64(delta[b, 1, n])
+        d_first = ez + t_first * dz
+        if not sign * (d_first - top) > _MARGIN:
+            # below the top of the height range (a ray that enters the box through a side):
+            # the gap at its first sample as the march computes it; only its sign is read,
+            # and the march goes on from the entry only where it is above 0 (on the viewer's
+            # side)
+            gap_first = sign * (d_first - _height(disp, bt, ex + t_first * dx,
+                                                  ey + t_first * dy))
+            if not gap_first > 0.0:
+                continue
         skip_to = _last_sample_by(t0, span, fractions, 0, t_safe)
         if skip_to >= steps:
             handled[n - begin] = True  # proven clear to its last sample: no hit
             continue
-        dx, dy = np.float64(delta[b, 0, n]), np.float64(delta[b, 1, n])
         t_k = t0 + span * fractions[skip_to + 1]
         rays[count] = n
         dxs[count], dys[count], dzs[count] = dx, dy, dz

@@ -562,6 +562,8 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
     bt_shared = low.shape[0] == 1
     pu = np.empty((3, 2 * nx))
     pv = np.empty((3, 2 * ny))
+    # a row of blocks' boxes: their pixel bounds, whether all corners are in front, d range
+    boxes, fronts, box_d = np.empty((4, nx)), np.empty(nx, dtype=np.bool_), np.empty((2, nx))
     # per ray: 1 / delta (a huge finite stand-in where 0, so that no NaN arises: a ray
     # parallel to a slab is then inside it everywhere or nowhere, or, with its eye on the
     # slab's face, inside from t = 0, which only makes its start earlier), and an infinite
@@ -592,11 +594,14 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
             # the block rows' v extent: cells j size .. (j + 1) size between texel centres
             # (v = cell + 0.5), the first and last to the border
             v_lo, v_hi = _block_extent(j, ny, size, height)
+            # the row's boxes projected first, block after block in a loop without a branch
+            # (the compiler vectorises it across the blocks; with the pixels' loops in the
+            # same loop it ran one corner at a time)
             for i in range(nx):
-                u_lo, u_hi = _block_extent(i, nx, size, width)
                 d_lo = low[bt, at + j * nx + i] - slack
                 d_hi = high[bt, at + j * nx + i] + slack
                 x_min, x_max, y_min, y_max = np.inf, -np.inf, np.inf, -np.inf
+                row_front = True
                 # the corners' products: u's and v's per column and row of blocks, d's
                 # here (each coordinate of a corner the same sum in the same order)
                 qd_lo, qd_hi = d_lo - ez, d_hi - ez
@@ -608,14 +613,23 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
                     hy = pu[1, cu] + pv[1, cv] + m[1, 2] * qd
                     hz = pu[2, cu] + pv[2, cv] + m[2, 2] * qd
                     front_ok = hz > 1e-9
-                    in_front = in_front & front_ok
+                    row_front = row_front & front_ok
                     px, py = hx / hz, hy / hz
                     x_min = min(x_min, px) if front_ok else x_min
                     x_max = max(x_max, px) if front_ok else x_max
                     y_min = min(y_min, py) if front_ok else y_min
                     y_max = max(y_max, py) if front_ok else y_max
-                if not in_front:
-                    break
+                boxes[0, i], boxes[1, i], boxes[2, i], boxes[3, i] = x_min, x_max, y_min, y_max
+                fronts[i] = row_front
+                box_d[0, i], box_d[1, i] = d_lo, d_hi
+            for i in range(nx):
+                in_front = in_front & fronts[i]
+            if not in_front:
+                break
+            for i in range(nx):
+                u_lo, u_hi = _block_extent(i, nx, size, width)
+                x_min, x_max, y_min, y_max = boxes[0, i], boxes[1, i], boxes[2, i], boxes[3, i]
+                d_lo, d_hi = box_d[0, i], box_d[1, i]
                 # the pixels (centres at integers) inside the bounding box, widened by
                 # _PIXEL_SLACK for the rays' rounding
                 c0 = max(int(math.ceil(x_min - _PIXEL_SLACK)), 0)
@@ -636,8 +650,6 @@ def _block_entries(low, high, level_nx, level_ny, offset, level, eye, delta, t_e
                         enter = max(max(min(tu0, tu1), min(tv0, tv1)), min(td0, td1))
                         leave = min(min(max(tu0, tu1), max(tv0, tv1)), max(td0, td1))
                         first[k] = min(first[k], enter if enter <= leave else np.inf)
-            if not in_front:
-                break
         if not in_front:
             for n in range(ray_begin, ray_end):
                 t_start[b, n] = -np.inf

@@ -150,7 +150,9 @@ def relief_view(origin: np.ndarray, u_axis: np.ndarray, v_axis: np.ndarray,
     arrays = [np.ascontiguousarray(x, dtype=np.float64)
               for x in (origin, u_axis, v_axis, height, K, R, t)]
     cull = np.ascontiguousarray(np.atleast_1d(cull), dtype=np.float64)
-    count = max(max(x.shape[0] for x in arrays), batch or 0)
+    # the inputs' batch as broadcasting gives it (1 against 0 is 0, as in the reference)
+    sizes = [x.shape[0] for x in arrays if x.shape[0] != 1]
+    count = max(sizes[0] if sizes else 1, batch or 0)
     if cull.shape[0] not in (1, count):
         raise ValueError(f"projection_cpu.relief_view: `cull` must be one value or one per "
                          f"view ({count}), but got {cull.shape[0]} values; pass one per view")

@@ -144,9 +144,17 @@ def test_float32_inputs_are_read_as_float64():
 
 
 def test_an_empty_batch():
+    """No views, and a frame of batch 1 against a camera of batch 0 (broadcast to 0, as the
+    reference broadcasts)."""
     arrays = [x[:0] for x in _scene(6, 2, [False] * 2)]
     view = relief_view(*arrays, (10, 10), 1, 1.0)
     assert view.coeffs.shape == (0, 4, 3) and view.near == 0.0
+    one_frame = [x[:1] for x in _scene(6, 2, [False] * 2)[:4]]
+    mixed = [*one_frame, *arrays[4:]]  # the frame of batch 1, the camera of batch 0
+    view = relief_view(*mixed, (10, 10), 1, 1.0)
+    want = _reference(mixed, (10, 10), 1, 1.0, None)
+    assert view.coeffs.shape == want["coeffs"].shape == (0, 4, 3)
+    assert view.near == want["near"]
 
 
 def test_a_cull_per_view_must_match_the_views():

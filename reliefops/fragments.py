@@ -31,12 +31,12 @@ import torch.nn.functional as F
 from reliefops import _validation as V
 from reliefops import engines
 from reliefops._cache import TensorCache
-from reliefops.engines import mesh_cpu, projection_cpu, raymarch_cpu, splat_cpu
+from reliefops.engines import mesh_cpu, raymarch_cpu, splat_cpu
 from reliefops.engines._threads import kernel_threads, one_torch_thread
 from reliefops.ops import fetch as _fetch
 from reliefops.ops import prewarp as _prewarp
 from reliefops.ops._splat import VIEW_FILL_ITERATIONS, splat_warp
-from reliefops.ops.projection import ReliefProjection, relief_projection
+from reliefops.ops.projection import ReliefProjection, compiled_projection, relief_projection
 from reliefops.ops.raster import cell_diagonals, rasterize_grid_mesh
 from reliefops.ops.raymarch import _SLAB_EPS, march_setup, raymarch_surface
 from reliefops.types import Camera, ReliefFrame, ReliefTexture
@@ -583,10 +583,10 @@ def _array(tensor: torch.Tensor) -> np.ndarray:
 
 def compiled_view(call: _Call) -> ReliefProjection:
     """:func:`relief_projection` of the frame and camera as given, for the compiled kernels:
-    its compiled restatement (:func:`reliefops.engines.projection_cpu.relief_view`) on their
-    values in float64 (NumPy arrays)."""
+    its compiled restatement (:func:`compiled_projection`) on their values in float64 (NumPy
+    arrays)."""
     frame, cam = call.frame, call.cam
-    return projection_cpu.relief_view(*(_array(x) for x in (
+    return compiled_projection(*(_array(x) for x in (
         frame.origin, frame.u_axis, frame.v_axis, frame.height, cam.K, cam.R, cam.t)),
         call.tex.size, call.side, call.cull, batch=call.batch)
 

@@ -1,5 +1,5 @@
 """The compiled kernels' view set-up: :func:`reliefops.ops.projection.relief_projection` in one
-compiled call.
+compiled call (through :func:`reliefops.ops.projection.compiled_projection`).
 
 The mesh and splat kernels (and the objects' fused path) need, before they touch a texel,
 the projection of texel space to homogeneous pixels, the camera's height above the base
@@ -10,7 +10,8 @@ view the set-up took 0.33-0.37 ms of a 1.5-3.5 ms render, all of it on one threa
 the kernels' split.  Here it is one compiled call of a few microseconds.
 
 It restates the reference's arithmetic (its products and sums in the same order, the same
-decisions against the same thresholds, imported from it), in float64;
+decisions against the same thresholds, handed in by the reference's module: this layer
+imports nothing above it), in float64;
 tests/engines/test_projection_cpu.py holds it to the reference evaluated in float64 torch,
 to a few ulps, over random frames and cameras (both handednesses, both sides, batches that
 broadcast).
@@ -30,14 +31,13 @@ import numpy as np
 
 from reliefops.engines._linalg import solve3
 from reliefops.engines._numba import njit
-from reliefops.ops.projection import IN_PLANE_HEIGHT, NEAR_FRACTION, ReliefProjection
 
 __all__ = ["relief_view"]
 
 
 @njit
-def _project(origin, u_axis, v_axis, height_axis, K, R, t, cols, rows, side, cull, coeffs,
-             height, in_front, front, depth_rate):
+def _project(origin, u_axis, v_axis, height_axis, K, R, t, cols, rows, side, cull,
+             in_plane_height, near_fraction, coeffs, height, in_front, front, depth_rate):
     """:func:`relief_view` into ``coeffs`` ``(B, 4, 3)``, ``height``, ``front``, ``in_front``
     ``(B,)`` and ``depth_rate`` ``(B, 3)`` (float64, ``in_front`` bool); each input has
     batch 1 (broadcast) or ``B``.  Returns the near plane."""
@@ -89,7 +89,7 @@ def _project(origin, u_axis, v_axis, height_axis, K, R, t, cols, rows, side, cul
             offset = offset + cross[i] * (center - origin[bo, i])
         h = offset / safe_facing
         height[b] = h
-        seen = h * side > IN_PLANE_HEIGHT
+        seen = h * side > in_plane_height
         in_front[b] = seen
         facing_sign = 1.0 if facing > 0.0 else (-1.0 if facing < 0.0 else 0.0)
         front[b] = -facing_sign * (side * cull[bc]) if seen else 0.0
@@ -112,14 +112,16 @@ def _project(origin, u_axis, v_axis, height_axis, K, R, t, cols, rows, side, cul
         length = math.sqrt((u_axis[b, 0] * u_axis[b, 0] + u_axis[b, 1] * u_axis[b, 1])
                            + u_axis[b, 2] * u_axis[b, 2])
         shortest = min(shortest, length)
-    return NEAR_FRACTION * shortest if coeffs.shape[0] else 0.0
+    return near_fraction * shortest if coeffs.shape[0] else 0.0
 
 
 def relief_view(origin: np.ndarray, u_axis: np.ndarray, v_axis: np.ndarray,
                 height: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-                tex_size: tuple[int, int], side: int = 1, cull=1.0,
-                batch: int | None = None) -> ReliefProjection:
-    """:func:`reliefops.ops.projection.relief_projection` of NumPy arrays, compiled.
+                tex_size: tuple[int, int], side: int, cull, batch: int | None,
+                in_plane_height: float, near_fraction: float):
+    """:func:`reliefops.ops.projection.relief_projection` of NumPy arrays, compiled; called
+    through :func:`reliefops.ops.projection.compiled_projection`, which passes the
+    reference's two thresholds and wraps the result.
 
     Args:
         origin, u_axis, v_axis, height: the frame's ``(Bf, 3)`` vectors.
@@ -128,24 +130,19 @@ def relief_view(origin: np.ndarray, u_axis: np.ndarray, v_axis: np.ndarray,
         side: +1 (the camera on the side ``height`` points to) or -1.
         cull: +1 or -1, or a ``(B,)`` array of them (one per view).
         batch: the call's batch where it is larger than the inputs' (each input has batch 1,
-            broadcast, or the call's); default: the largest of theirs.
+            broadcast, or the call's); None: theirs, as broadcasting gives it.
+        in_plane_height: a camera with ``|h|`` at most this is in the base plane.
+        near_fraction: the near plane as a fraction of the frame's shortest ``u_axis``.
+
+    Every input is converted to float64 (a copy only where it is not).
+
+    Returns:
+        ``(coeffs (B, 4, 3), height (B,), in_front (B,) bool, front (B,), near (float),
+        depth_rate (B, 3))``, float64 NumPy arrays: the fields of
+        :class:`reliefops.ops.projection.ReliefProjection`.
 
     Raises:
         ValueError: ``cull`` holds neither one value nor one per view.
-
-    Every input is converted to float64 (a copy only where it is not); the result's arrays
-    are float64 NumPy arrays (``in_front`` bool), its ``depth_rate`` computed with the rest.
-
-    Returns:
-        :class:`reliefops.ops.projection.ReliefProjection`.
-
-    Example:
-        >>> import numpy as np
-        >>> view = relief_view(np.zeros((1, 3)), np.array([[1., 0, 0]]),
-        ...                    np.array([[0., 1, 0]]), np.array([[0., 0, -1]]),
-        ...                    np.eye(3)[None], np.eye(3)[None], np.array([[0., 0, 2]]), (4, 4))
-        >>> view.height, view.front
-        (array([2.]), array([1.]))
     """
     arrays = [np.ascontiguousarray(x, dtype=np.float64)
               for x in (origin, u_axis, v_axis, height, K, R, t)]
@@ -162,7 +159,7 @@ def relief_view(origin: np.ndarray, u_axis: np.ndarray, v_axis: np.ndarray,
     in_front = np.empty(count, dtype=np.bool_)
     front = np.empty(count)
     depth_rate = np.empty((count, 3))
-    near = _project(*arrays, float(cols), float(rows), float(side), cull, coeffs, heights,
-                    in_front, front, depth_rate)
-    return ReliefProjection(coeffs=coeffs, height=heights, in_front=in_front, front=front,
-                            near=float(near), _depth_rate=depth_rate)
+    near = _project(*arrays, float(cols), float(rows), float(side), cull,
+                    float(in_plane_height), float(near_fraction), coeffs, heights, in_front,
+                    front, depth_rate)
+    return coeffs, heights, in_front, front, float(near), depth_rate

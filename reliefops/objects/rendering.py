@@ -22,7 +22,7 @@ from reliefops import _validation as V
 from reliefops import budget as _budget
 from reliefops import engines
 from reliefops._cache import TensorCache
-from reliefops.engines import mesh_cpu, object_cpu, projection_cpu, splat_cpu
+from reliefops.engines import mesh_cpu, object_cpu, splat_cpu
 from reliefops.engines._threads import kernel_threads, kernels_keep_threads
 from reliefops.objects.box import (
     _AXIS_OF_FACE,
@@ -40,6 +40,7 @@ from reliefops.ops import antialias
 from reliefops.ops import shading as _shading
 from reliefops.ops.depth import zmin_stack
 from reliefops.ops.fetch import sample_texels
+from reliefops.ops.projection import compiled_projection
 from reliefops.render import EYE_MODES, RENDER_METHODS, SHADINGS, render
 from reliefops.types import (
     Camera,
@@ -796,8 +797,8 @@ def _render_fused(obj: ReliefObject, cam: Camera, method: str, face_select: str,
         np.float64) for x in (cam.K, cam.R, cam.t))
     # cull "back" (+1) for the rewritten faces, "front" (-1) for those seen from beyond
     cull = np.where(own, -1.0, 1.0)
-    view = projection_cpu.relief_view(origin, u_axis, v_axis, height_axis, K, R, t,
-                                      (height, width), 1, cull, batch=items)
+    view = compiled_projection(origin, u_axis, v_axis, height_axis, K, R, t, (height, width),
+                               1, cull, batch=items)
     out_dtype = np.float64 if dtype == torch.float64 else np.float32
     threads = kernel_threads()
     scratch = object_cpu.scratch_views(items, cam.size, out_dtype)

@@ -5,7 +5,8 @@ touch a texel: the projection of texel space to homogeneous pixels, the camera's
 above the base plane, which side it sees, the front-face sign of the warped grid and the
 near plane.  It is written once over the array namespace of its inputs (torch tensors,
 differentiable in the frame and the camera, or NumPy arrays).  The compiled kernels' set-up
-runs its compiled restatement, :func:`reliefops.engines.projection_cpu.relief_view`: as
+runs its compiled restatement, :func:`compiled_projection`
+(:func:`reliefops.engines.projection_cpu.relief_view`): as
 NumPy ops it was some thirty small ops, which right after a render cost a tenth of the
 kernel's time, and as one compiled call it is a few microseconds.  The restatement keeps
 this function's products, sums, thresholds and decisions, and
@@ -26,7 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["ReliefProjection", "relief_projection", "NEAR_FRACTION"]
+from reliefops.engines import projection_cpu
+
+__all__ = ["ReliefProjection", "relief_projection", "compiled_projection", "NEAR_FRACTION"]
 
 # The near plane, as a fraction of the frame's shortest u_axis: vertices nearer the camera
 # than this have no pixel (a relative 1e-6 of the texture's size: far below any texel).
@@ -146,6 +149,30 @@ def relief_projection(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[i
     return ReliefProjection(coeffs=_to_batch(coeffs, batch, xp), height=h, in_front=in_front,
                             front=front, near=near,
                             _rate_inputs=(K, R, a_x_b / safe_facing[..., None], batch))
+
+
+def compiled_projection(origin, u_axis, v_axis, height, K, R, t, tex_size: tuple[int, int],
+                        side: int = 1, cull=1.0, batch: int | None = None
+                        ) -> ReliefProjection:
+    """:func:`relief_projection` of NumPy arrays (any float dtype, read as float64) by its
+    compiled restatement, :func:`reliefops.engines.projection_cpu.relief_view`: the compiled
+    kernels' set-up, one call of microseconds.  ``cull`` may be one value per view.  The
+    result holds float64 NumPy arrays, its ``depth_rate`` computed with the rest.
+
+    Example:
+        >>> import numpy as np
+        >>> view = compiled_projection(np.zeros((1, 3)), np.array([[1., 0, 0]]),
+        ...                            np.array([[0., 1, 0]]), np.array([[0., 0, -1]]),
+        ...                            np.eye(3)[None], np.eye(3)[None],
+        ...                            np.array([[0., 0, 2]]), (4, 4))
+        >>> view.height, view.front
+        (array([2.]), array([1.]))
+    """
+    coeffs, h, in_front, front, near, depth_rate = projection_cpu.relief_view(
+        origin, u_axis, v_axis, height, K, R, t, tex_size, side, cull, batch,
+        IN_PLANE_HEIGHT, NEAR_FRACTION)
+    return ReliefProjection(coeffs=coeffs, height=h, in_front=in_front, front=front,
+                            near=near, _depth_rate=depth_rate)
 
 
 def _to_batch(x, batch: int, xp):

@@ -1,6 +1,7 @@
-"""The compiled view set-up (:func:`reliefops.engines.projection_cpu.relief_view`) against the
-reference it restates, :func:`reliefops.ops.projection.relief_projection`, evaluated on
-float64 torch tensors (the torch engines' own call).
+"""The compiled view set-up (:func:`reliefops.engines.projection_cpu.relief_view`, called
+through :func:`reliefops.ops.projection.compiled_projection`) against the reference it
+restates, :func:`reliefops.ops.projection.relief_projection`, evaluated on float64 torch
+tensors (the torch engines' own call).
 
 Drawn at random: frames of either handedness (``(a x b) . f`` of either sign), cameras on
 either side and in the base plane, either ``side`` and ``cull``, a ``cull`` per view, inputs
@@ -17,13 +18,12 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from reliefops.engines import projection_cpu
 from reliefops.engines._numba import AVAILABLE
+from reliefops.ops.projection import compiled_projection as relief_view
 from reliefops.ops.projection import relief_projection
 
 pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba is not installed")
-
-if AVAILABLE:
-    from reliefops.engines.projection_cpu import relief_view
 
 _SETTINGS = settings(deadline=None, max_examples=60,
                      suppress_health_check=[HealthCheck.too_slow])
@@ -162,3 +162,15 @@ def test_a_cull_per_view_must_match_the_views():
     with pytest.raises(ValueError, match=r"relief_view: `cull` must be one value or one per "
                                          r"view \(2\), but got 3 values"):
         relief_view(*arrays, (10, 10), 1, np.ones(3))
+
+
+def test_the_thresholds_are_the_callers():
+    """The kernel decides with the thresholds it is handed (the reference's, passed by
+    compiled_projection): a camera 1e-6 above the plane is in front at 1e-9, not at 1e-5."""
+    origin, u_axis = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]])
+    v_axis, height = np.array([[0.0, 1.0, 0.0]]), np.array([[0.0, 0.0, 1.0]])
+    K, R, t = np.eye(3)[None], np.eye(3)[None], np.array([[0.0, 0.0, -1e-6]])
+    for threshold, seen in ((1e-9, True), (1e-5, False)):
+        _, h, in_front, _, near, _ = projection_cpu.relief_view(
+            origin, u_axis, v_axis, height, K, R, t, (8, 8), 1, 1.0, None, threshold, 0.5)
+        assert h[0] == pytest.approx(1e-6) and bool(in_front[0]) is seen and near == 0.5

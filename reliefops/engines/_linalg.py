@@ -11,7 +11,14 @@ import numpy as np
 
 from reliefops.engines._numba import njit, njit_inline
 
-__all__ = ["camera_rays", "solve3"]
+__all__ = ["batch_item", "camera_rays", "solve3"]
+
+
+@njit_inline
+def batch_item(array, b):
+    """The item of ``array`` that item ``b`` of a batch reads: ``b``, or 0 where ``array`` has
+    batch 1 (broadcast)."""
+    return b if array.shape[0] > 1 else 0
 
 
 @njit

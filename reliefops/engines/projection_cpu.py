@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from reliefops.engines._linalg import solve3
+from reliefops.engines._linalg import batch_item, solve3
 from reliefops.engines._numba import njit
 
 __all__ = ["relief_view"]
@@ -48,14 +48,9 @@ def _project(origin, u_axis, v_axis, height_axis, K, R, t, cols, rows, side, cul
     identity = np.eye(3)
     k_in = np.empty((3, 3))
     for b in range(coeffs.shape[0]):
-        bo = b if origin.shape[0] > 1 else 0
-        bu = b if u_axis.shape[0] > 1 else 0
-        bv = b if v_axis.shape[0] > 1 else 0
-        bh = b if height_axis.shape[0] > 1 else 0
-        bk = b if K.shape[0] > 1 else 0
-        br = b if R.shape[0] > 1 else 0
-        bt = b if t.shape[0] > 1 else 0
-        bc = b if cull.shape[0] > 1 else 0
+        bo, bu, bv = batch_item(origin, b), batch_item(u_axis, b), batch_item(v_axis, b)
+        bh, bk, br = batch_item(height_axis, b), batch_item(K, b), batch_item(R, b)
+        bt, bc = batch_item(t, b), batch_item(cull, b)
         # K R, then its products with the basis' columns (u_axis / W, v_axis / H, height)
         for i in range(3):
             for j in range(3):

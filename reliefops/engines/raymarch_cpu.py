@@ -54,7 +54,7 @@ import math
 
 import numpy as np
 
-from reliefops.engines._linalg import camera_rays, solve3
+from reliefops.engines._linalg import batch_item, camera_rays, solve3
 from reliefops.engines._numba import index, njit, njit_inline
 from reliefops.engines._scratch import ScratchPool
 from reliefops.engines._threads import run_phases
@@ -1249,13 +1249,9 @@ def _view_setup(origin, u_axis, v_axis, height_axis, R, t, K, width, height, tex
     center, rhs, solution = np.empty(3), np.empty((3, 1)), np.empty((3, 1))
     for b in range(eye.shape[0]):
         # each input broadcasts on its own (batch 1 or B)
-        bo = b if origin.shape[0] > 1 else 0
-        bu = b if u_axis.shape[0] > 1 else 0
-        bv = b if v_axis.shape[0] > 1 else 0
-        bh = b if height_axis.shape[0] > 1 else 0
-        bc = b if R.shape[0] > 1 else 0
-        bt = b if t.shape[0] > 1 else 0
-        bk = b if K.shape[0] > 1 else 0
+        bo, bu, bv = batch_item(origin, b), batch_item(u_axis, b), batch_item(v_axis, b)
+        bh, bc = batch_item(height_axis, b), batch_item(R, b)
+        bt, bk = batch_item(t, b), batch_item(K, b)
         # the camera centre -R^T t in the camera's dtype (as Camera.center), then float64
         for i in range(3):
             center[i] = -(R[bc, 0, i] * t[bt, 0] + R[bc, 1, i] * t[bt, 1]

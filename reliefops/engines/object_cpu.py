@@ -40,8 +40,57 @@ from reliefops.engines.mesh_cpu import (
     prefetch_footprint,
 )
 
-__all__ = ["AVAILABLE", "candidate_points", "choose_winners", "needed_faces", "pack_by_item",
-           "prefer_sampled", "scratch_views", "write_winners"]
+__all__ = ["AVAILABLE", "camera_in_box", "candidate_points", "choose_winners", "needed_faces",
+           "pack_by_item", "prefer_sampled", "scratch_views", "write_winners"]
+
+@_njit
+def _camera_in_box(R, t, center, rotation, half, eyes, local, heights):
+    """:func:`camera_in_box` into ``eyes`` ``(Bc, 3)``, ``local`` ``(B, 3)`` and ``heights``
+    ``(B, 6)`` (float64); ``R``, ``t`` the cameras' ``(Bc, ...)``, ``center``, ``rotation``,
+    ``half`` the boxes' ``(Bo, ...)``, each batch 1 or ``B``."""
+    for b in range(eyes.shape[0]):
+        for i in range(3):
+            eyes[b, i] = -((np.float64(R[b, 0, i]) * np.float64(t[b, 0])
+                            + np.float64(R[b, 1, i]) * np.float64(t[b, 1]))
+                           + np.float64(R[b, 2, i]) * np.float64(t[b, 2]))
+    rel = np.empty(3)
+    for b in range(local.shape[0]):
+        bc = b if eyes.shape[0] > 1 else 0
+        bo = b if center.shape[0] > 1 else 0
+        br = b if rotation.shape[0] > 1 else 0
+        bh = b if half.shape[0] > 1 else 0
+        for i in range(3):
+            rel[i] = eyes[bc, i] - np.float64(center[bo, i])
+        for i in range(3):
+            local[b, i] = (np.float64(rotation[br, 0, i]) * rel[0]
+                           + np.float64(rotation[br, 1, i]) * rel[1]) \
+                + np.float64(rotation[br, 2, i]) * rel[2]
+        for k in range(6):
+            axis, sign = k // 2, 1.0 - 2.0 * (k % 2)
+            extent = np.float64(half[bh, axis])
+            heights[b, k] = (extent - sign * local[b, axis]) / (2.0 * extent)
+
+
+def camera_in_box(R: np.ndarray, t: np.ndarray, center: np.ndarray, rotation: np.ndarray,
+                  half: np.ndarray, batch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cameras seen from the boxes, in one compiled call, float64 whatever the inputs'
+    dtype: ``eyes`` ``(Bc, 3)`` the camera centres ``C = -R^T t``; ``local`` ``(B, 3)``
+    those centres in each box's frame, ``R_box^T (C - c)``; ``heights`` ``(B, 6)`` each
+    camera's height in each face's inward frame, in units of the box's full extent along
+    the face's axis (face ``k`` on axis ``k // 2``, its outward normal of sign ``1 - 2 (k %
+    2)``): ``(half - sign local) / (2 half)``, below 0 in front of the face's plane.
+
+    As a dozen NumPy ops ahead of an object's render these took 0.3-0.5 ms right after the
+    previous render's kernels (each small op's code out of the caches); compiled, a few
+    microseconds.
+    """
+    arrays = [np.ascontiguousarray(x) for x in (R, t, center, rotation, half)]
+    eyes = np.empty((arrays[0].shape[0], 3))
+    local = np.empty((batch, 3))
+    heights = np.empty((batch, 6))
+    _camera_in_box(*arrays, eyes, local, heights)
+    return eyes, local, heights
+
 
 # The items' views are scratch (consumed by the composite before the call returns): kept
 # between calls up to this size, since fresh pages cost first-touch page faults on every call

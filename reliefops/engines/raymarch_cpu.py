@@ -897,8 +897,8 @@ def _first_samples(disp, bt, ex, ey, ez, sign, delta, t_enter, t_exit, b, fracti
     sample is on the viewer's side (clear of the whole height range, ``top``: the range's
     bound on the viewer's side; or, below it, with the gap there above 0 as the march
     computes it: a ray that enters the box through a side, 3844 of the 39377 live rays of
-    the benchmark view, which the march took one at a time at 1.7x the cost of the
-    others) and before the proven ``t``, as the march takes them:
+    the benchmark view, which the march had taken one at a time) and before the proven
+    ``t``, as the march takes them:
     the last sample at or before that ``t`` (:func:`_last_sample_by`), the sample after it
     and the gap there (:func:`_height`'s arithmetic, the texel loads in a loop of their
     own).  A crossing between the two is noted for :func:`_crossing_roots` (``pairs``,
@@ -1491,17 +1491,24 @@ def march(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray, delta: np
             outputs are then written by the march's first phase (:func:`_view_band`).
     """
     batch, _, n_rays = delta.shape
-    # written empty here, or by the first phase's bands (_view_band)
-    fill = np.empty if _prepare is not None else None
-    coords = (fill or np.full)((batch, 2, n_rays), *(() if fill else (empty_coords,)),
-                               dtype=out_dtype)
-    depth = (fill or np.full)((batch, n_rays), *(() if fill else (np.inf,)), dtype=out_dtype)
-    disp_seen = (fill or np.zeros)((batch, n_rays), dtype=out_dtype)
-    mask = (fill or np.zeros)((batch, n_rays), dtype=np.bool_)
-    out_color = None  # the colour is fetched after the march (_fetch_hits), if given
+    channels = 0 if color is None else color.shape[1]
+    if _prepare is None:
+        coords = np.full((batch, 2, n_rays), empty_coords, dtype=out_dtype)
+        depth = np.full((batch, n_rays), np.inf, dtype=out_dtype)
+        disp_seen = np.zeros((batch, n_rays), dtype=out_dtype)
+        mask = np.zeros((batch, n_rays), dtype=np.bool_)
+        out_color = np.zeros((batch, channels, 1, n_rays), dtype=out_dtype)
+    else:  # written empty by the first phase's bands (_view_band)
+        coords = np.empty((batch, 2, n_rays), dtype=out_dtype)
+        depth = np.empty((batch, n_rays), dtype=out_dtype)
+        disp_seen = np.empty((batch, n_rays), dtype=out_dtype)
+        mask = np.empty((batch, n_rays), dtype=np.bool_)
+        out_color = np.empty((batch, channels, 1, n_rays), dtype=out_dtype)
+    # the colour is fetched after the march (_fetch_hits), if given
     if color is not None:
         color = np.ascontiguousarray(color, dtype=out_dtype)
-        out_color = (fill or np.zeros)((batch, color.shape[1], 1, n_rays), dtype=out_dtype)
+    else:
+        out_color = None
     has_mask = valid is not None
     if valid is None:
         valid = np.zeros((0, disp.shape[1], disp.shape[2]), dtype=np.bool_)

@@ -48,6 +48,7 @@ import numpy as np
 import torch
 
 from reliefops import _validation as V
+from reliefops.engines import object_cpu
 from reliefops.ops.cubemap import FACE_BASIS, FACE_NAMES
 from reliefops.types import Camera, ReliefFrame, ReliefTexture, _as_tensor
 
@@ -358,6 +359,18 @@ def _camera_eyes(cam: Camera) -> np.ndarray:
     return -(np.swapaxes(R, -1, -2) @ t[..., None])[..., 0]
 
 
+def _camera_in_box_cpu(obj: ReliefObject, cam: Camera, batch: int):
+    """:func:`reliefops.engines.object_cpu.camera_in_box` of CPU tensors (detached):
+    ``(eyes (Bc, 3), local (B, 3), heights (B, 6))`` float64 NumPy arrays, or None where the
+    tensors are not all on the CPU or numba is missing."""
+    tensors = (cam.R, cam.t, obj.center, obj.rotation, obj.half_extents)
+    if not (object_cpu.AVAILABLE and all(x.device.type == "cpu" for x in tensors)):
+        return None
+    arrays = [x.detach() if x.dtype in (torch.float32, torch.float64) else x.detach().double()
+              for x in tensors]
+    return object_cpu.camera_in_box(*(x.numpy() for x in arrays), batch)
+
+
 def _camera_local(obj: ReliefObject, cam: Camera) -> torch.Tensor:
     """``(B, 3)`` float64 camera centres in the box's local frame, ``R_box^T (C - c)`` with
     ``C = -R^T t``, computed in float64 from the values given (detached: the faces a camera
@@ -367,6 +380,9 @@ def _camera_local(obj: ReliefObject, cam: Camera) -> torch.Tensor:
     object more than its composite did (each small op's dispatch, with the render's kernels
     between calls, took 15-100 us)."""
     batch = V.check_batch("render_object", {"obj": obj.batch, "cam": cam.batch})
+    compiled = _camera_in_box_cpu(obj, cam, batch)
+    if compiled is not None:
+        return torch.from_numpy(compiled[1])
     tensors = (cam.R, cam.t, obj.center, obj.rotation)
     if all(x.device.type == "cpu" for x in tensors):
         center, rotation = (x.detach().numpy().astype(np.float64) for x in tensors[2:])
@@ -401,7 +417,12 @@ def _camera_heights(obj: ReliefObject, cam: Camera) -> torch.Tensor:
     """``(B, 6)`` each camera's height in each face's (inward) frame, in units of the box's
     full extent along the face's axis: ``< 0`` outside the face's plane (a face it is in
     front of), ``(0, 1)`` between that plane and the opposite one, ``> 1`` beyond the
-    opposite plane; float64 (see :func:`_camera_local`)."""
+    opposite plane; float64 (see :func:`_camera_local`).  On the CPU one compiled call
+    (:func:`reliefops.engines.object_cpu.camera_in_box`)."""
+    compiled = _camera_in_box_cpu(
+        obj, cam, V.check_batch("render_object", {"obj": obj.batch, "cam": cam.batch}))
+    if compiled is not None:
+        return torch.from_numpy(compiled[2])
     local = _camera_local(obj, cam)
     if local.device.type == "cpu":
         half = obj.half_extents.detach().numpy().astype(np.float64)[:, _AXIS_OF_FACE]

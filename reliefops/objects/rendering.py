@@ -29,6 +29,7 @@ from reliefops.objects.box import (
     ReliefObject,
     _camera_eyes,
     _camera_heights,
+    _camera_in_box_cpu,
     _camera_local,
     _frame_tensors,
     face_axes,
@@ -150,9 +151,10 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
     return _chosen_faces(obj, cam, method, visible_faces(obj, cam))
 
 
-def _chosen_faces(obj: ReliefObject, cam: Camera, method: str, front: torch.Tensor
-                  ) -> torch.Tensor:
-    """:func:`chosen_faces` given the faces in front ``(B, 6)`` (:func:`visible_faces`)."""
+def _chosen_faces(obj: ReliefObject, cam: Camera, method: str, front: torch.Tensor,
+                  eyes: np.ndarray | None = None) -> torch.Tensor:
+    """:func:`chosen_faces` given the faces in front ``(B, 6)`` (:func:`visible_faces`) and,
+    on the CPU, optionally the camera centres ``(Bc, 3)`` float64 (:func:`_camera_eyes`)."""
     batch = front.shape[0]
     if method != "mesh":
         # The pre-warp and the splat need the camera outside the relief volume, and only
@@ -162,7 +164,7 @@ def _chosen_faces(obj: ReliefObject, cam: Camera, method: str, front: torch.Tens
     points, normal, offset, sq_norm, holders = _face_choice_data(obj)
     if object_cpu.AVAILABLE and points.device.type == "cpu" and cam.R.device.type == "cpu":
         h, w = obj.face_size
-        eye = np.broadcast_to(_camera_eyes(cam), (batch, 3)).copy()
+        eye = np.broadcast_to(_camera_eyes(cam) if eyes is None else eyes, (batch, 3)).copy()
         needed = object_cpu.needed_faces(points.numpy(), normal.numpy(), offset.numpy(),
                                          sq_norm.numpy(), holders.numpy(), eye,
                                          front.numpy(), h * w, _FACING_COSINE)
@@ -432,7 +434,10 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
             continuity=points.detach() / texel.to(points.dtype)[:, None, None, None])
         return dataclasses.replace(resolved, color=resolved.color + color_edges,
                                    coverage=resolved.coverage + coverage_edges)
-    heights = _camera_heights(obj, cam)  # (B, 6)
+    # the cameras in the boxes (on the CPU one compiled call, its eyes reused below)
+    in_box = _camera_in_box_cpu(obj, cam, V.check_batch(op, {"obj": obj.batch,
+                                                             "cam": cam.batch}))
+    heights = _camera_heights(obj, cam) if in_box is None else torch.from_numpy(in_box[2])
     seen = _in_front(heights)
     batch = seen.shape[0]
     inside = ~seen.any(dim=1)
@@ -444,7 +449,7 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
                "from outside)", f"camera {b} at box-local {[round(x, 4) for x in local.tolist()]}"
                f" inside the box of half extents {[round(x, 4) for x in half.tolist()]}",
                "move the camera out or enlarge the box")
-    seen = _chosen_faces(obj, cam, method, seen)
+    seen = _chosen_faces(obj, cam, method, seen, None if in_box is None else in_box[0])
     pairs = seen.nonzero()  # (N, 2): camera b, face k; row-major so faces stay sorted per camera
     cam_index, face_index = pairs[:, 0], pairs[:, 1]
     # A camera beyond the face's opposite plane is in front of the face's own (inward)

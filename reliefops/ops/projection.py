@@ -6,12 +6,11 @@ above the base plane, which side it sees, the front-face sign of the warped grid
 near plane.  It is written once over the array namespace of its inputs (torch tensors,
 differentiable in the frame and the camera, or NumPy arrays).  The compiled kernels' set-up
 runs its compiled restatement, :func:`compiled_projection`
-(:func:`reliefops.engines.projection_cpu.relief_view`): as
-NumPy ops it was some thirty small ops, which right after a render cost a tenth of the
-kernel's time, and as one compiled call it is a few microseconds.  The restatement keeps
-this function's products, sums, thresholds and decisions, and
-tests/engines/test_projection_cpu.py holds it to this function in float64 torch, to a few
-ulps, over random frames and cameras.
+(:func:`reliefops.engines.projection_cpu.relief_view`): as NumPy ops it was some thirty
+small ops, which right after a render cost a tenth of the kernel's time; as one compiled
+call it is a few microseconds.  The restatement keeps this function's products, sums,
+thresholds and decisions, and tests/engines/test_projection_cpu.py holds it to this
+function in float64 torch, to a few ulps, over random frames and cameras.
 
 Convention:
     Texel ``(u, v)`` with displacement ``d`` is the world point

@@ -44,7 +44,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from reliefops import _validation as V
@@ -352,13 +351,6 @@ def face_sampling(obj: ReliefObject) -> torch.Tensor:
     return torch.where(mask, quality, torch.zeros_like(quality))
 
 
-def _camera_eyes(cam: Camera) -> np.ndarray:
-    """``(Bc, 3)`` float64 NumPy camera centres ``C = -R^T t`` of CPU cameras, from the values
-    given in float64 (detached)."""
-    R, t = (x.detach().numpy().astype(np.float64) for x in (cam.R, cam.t))
-    return -(np.swapaxes(R, -1, -2) @ t[..., None])[..., 0]
-
-
 def _camera_in_box_cpu(obj: ReliefObject, cam: Camera, batch: int):
     """:func:`reliefops.engines.object_cpu.camera_in_box` of CPU tensors (detached):
     ``(eyes (Bc, 3), local (B, 3), heights (B, 6))`` float64 NumPy arrays, or None where the
@@ -376,20 +368,15 @@ def _camera_local(obj: ReliefObject, cam: Camera) -> torch.Tensor:
     ``C = -R^T t``, computed in float64 from the values given (detached: the faces a camera
     sees are decisions, with no gradient).
 
-    On the CPU in NumPy: these few 3-vector products, as torch ops, cost a render of an
-    object more than its composite did (each small op's dispatch, with the render's kernels
-    between calls, took 15-100 us)."""
+    On the CPU one compiled call (:func:`_camera_in_box_cpu`): these few 3-vector products,
+    as torch or NumPy ops, cost a render of an object more than its composite did (each
+    small op's dispatch, with the render's kernels between calls, took 15-100 us)."""
     batch = V.check_batch("render_object", {"obj": obj.batch, "cam": cam.batch})
     compiled = _camera_in_box_cpu(obj, cam, batch)
     if compiled is not None:
         return torch.from_numpy(compiled[1])
-    tensors = (cam.R, cam.t, obj.center, obj.rotation)
-    if all(x.device.type == "cpu" for x in tensors):
-        center, rotation = (x.detach().numpy().astype(np.float64) for x in tensors[2:])
-        rel = _camera_eyes(cam) - center
-        local = (np.swapaxes(rotation, -1, -2) @ rel[..., None])[..., 0]
-        return torch.from_numpy(np.broadcast_to(local, (batch, 3)).copy())
-    R, t, center, rotation = (x.detach().to(torch.float64) for x in tensors)
+    R, t, center, rotation = (x.detach().to(torch.float64)
+                              for x in (cam.R, cam.t, obj.center, obj.rotation))
     eye = -(R.transpose(-1, -2) @ t[..., None])[..., 0]
     rel = V.broadcast_batch(eye, batch) - V.broadcast_batch(center, batch)
     return (V.broadcast_batch(rotation, batch).transpose(-1, -2) @ rel[..., None])[..., 0]
@@ -424,11 +411,6 @@ def _camera_heights(obj: ReliefObject, cam: Camera) -> torch.Tensor:
     if compiled is not None:
         return torch.from_numpy(compiled[2])
     local = _camera_local(obj, cam)
-    if local.device.type == "cpu":
-        half = obj.half_extents.detach().numpy().astype(np.float64)[:, _AXIS_OF_FACE]
-        sign = np.array(_SIGN_OF_FACE, dtype=np.float64)
-        local_np = local.numpy()[:, _AXIS_OF_FACE]
-        return torch.from_numpy((half - sign * local_np) / (2 * half))
     half = V.broadcast_batch(obj.half_extents.detach(), local.shape[0]).to(local.dtype)
     axis = torch.tensor(_AXIS_OF_FACE, device=local.device)
     sign = torch.tensor(_SIGN_OF_FACE, dtype=local.dtype, device=local.device)

@@ -27,7 +27,6 @@ from reliefops.engines._threads import kernel_threads, kernels_keep_threads
 from reliefops.objects.box import (
     _AXIS_OF_FACE,
     ReliefObject,
-    _camera_eyes,
     _camera_heights,
     _camera_in_box_cpu,
     _camera_local,
@@ -154,7 +153,8 @@ def chosen_faces(obj: ReliefObject, cam: Camera, method: str = "mesh") -> torch.
 def _chosen_faces(obj: ReliefObject, cam: Camera, method: str, front: torch.Tensor,
                   eyes: np.ndarray | None = None) -> torch.Tensor:
     """:func:`chosen_faces` given the faces in front ``(B, 6)`` (:func:`visible_faces`) and,
-    on the CPU, optionally the camera centres ``(Bc, 3)`` float64 (:func:`_camera_eyes`)."""
+    optionally the CPU cameras' centres ``(Bc, 3)`` float64 (:func:`_camera_in_box_cpu`'s
+    first array; computed here where not given)."""
     batch = front.shape[0]
     if method != "mesh":
         # The pre-warp and the splat need the camera outside the relief volume, and only
@@ -162,9 +162,12 @@ def _chosen_faces(obj: ReliefObject, cam: Camera, method: str, front: torch.Tens
         # with the extra faces).
         return front
     points, normal, offset, sq_norm, holders = _face_choice_data(obj)
-    if object_cpu.AVAILABLE and points.device.type == "cpu" and cam.R.device.type == "cpu":
+    if eyes is None and points.device.type == "cpu":
+        in_box = _camera_in_box_cpu(obj, cam, batch)  # None without numba or off the CPU
+        eyes = None if in_box is None else in_box[0]
+    if eyes is not None and points.device.type == "cpu":
         h, w = obj.face_size
-        eye = np.broadcast_to(_camera_eyes(cam) if eyes is None else eyes, (batch, 3)).copy()
+        eye = np.broadcast_to(eyes, (batch, 3)).copy()
         needed = object_cpu.needed_faces(points.numpy(), normal.numpy(), offset.numpy(),
                                          sq_norm.numpy(), holders.numpy(), eye,
                                          front.numpy(), h * w, _FACING_COSINE)

@@ -210,6 +210,13 @@ def _reflect_cpu(call, env, eye, reflectivity, fresnel, blend, env_filter, rough
                         normal=normal)
 
 
+def _call_pixels(tex: ReliefTexture, frame: ReliefFrame, cam: Camera) -> int:
+    """The pixels a render call draws, all its views' (``_kernels_on_cpu`` checked the
+    types)."""
+    height, width = cam.size
+    return height * width * max(tex.batch, frame.batch, cam.batch)
+
+
 def _kernels_on_cpu(tex, frame, cam, method) -> bool:
     """Whether a call would run a compiled kernel on several threads
     (:func:`reliefops.engines.compiled_on_threads` of its tensors)."""
@@ -318,7 +325,7 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
         # A compiled render's torch ops on one thread, its kernels on all of them: see
         # reliefops.engines._threads.kernels_keep_threads (torch's spinning OpenMP workers
         # would take the core the kernel's second thread needs).
-        with kernels_keep_threads(tex.device):
+        with kernels_keep_threads(tex.device, _call_pixels(tex, frame, cam)):
             return render(tex, frame, cam, method=method, shading=shading, env=env, eye=eye,
                           lights=lights, margin=margin, backend=backend, side=side, cull=cull,
                           samples=samples, **shading_options)

@@ -22,7 +22,8 @@ from reliefops.engines._numba import njit as _njit
 from reliefops.engines._numba import njit_inline as _njit_inline
 from reliefops.engines._numba import prefetch as _prefetch
 from reliefops.engines._scratch import ScratchPool
-from reliefops.engines._threads import run_phases, run_tasks
+from reliefops.engines._sync import claim, item_done, team_begin, team_end, wait_done
+from reliefops.engines._threads import run_tasks, run_team
 
 _EDGE_EPS = 1e-4
 # Whether render_mesh z-tests the single-sample cells in their own vectorised pass (the
@@ -1184,6 +1185,51 @@ def _merge_finish(out, others, grid, mask, r_begin, r_end, color, out_color, wid
                      0, wo, color, out_color, r_end)
 
 
+@_njit
+def _split_view(state, bases, slots, spins, me, last, disp, valid_tex, coeffs, front, ho, wo,
+                near, out, others, grid, mask, offset, no_box, color, out_color, cuts,
+                row_cuts, bottom_first, single_pass):
+    """Participant ``me`` of one view split between threads
+    (:func:`reliefops.engines._threads.run_team`): it claims ranges of the rows of cells
+    (``cuts``) and draws each into its z-buffer (range 0 into ``out``, range ``k`` into
+    ``others[k - 1]``), then, once every range is drawn, claims bands of output rows
+    (``row_cuts``) and merges and finishes each (:func:`_merge_finish`).  It claims range
+    ``me`` first, then the band where the first range it drew lies: a thread that draws
+    range ``k`` and finishes band ``k`` finds their pixels in its cache (the first cells
+    lie at the bottom of the image with ``bottom_first``, band ``k`` is then row band
+    ``P - 1 - k``).  ``last``: also wait until every band is finished.  Returns
+    :func:`reliefops.engines._sync.team_end`'s outcome."""
+    team_begin(state, slots, me)
+    parts = cuts.shape[0] - 1
+    height, width = disp.shape[1], disp.shape[2]
+    first = -1
+    while True:
+        k = claim(state, bases, me, 0, parts, me % parts if first < 0 else first)
+        if k < 0:
+            break
+        target = out if k == 0 else others[k - 1:k]
+        # each part zeroes its own z-buffer (one thread zeroing them held the others up)
+        _clear(target[0, 3])
+        _render_mesh(disp, valid_tex, coeffs, front, ho, wo, near, target, grid, mask,
+                     offset, no_box, color[:0], out_color, cuts[k], cuts[k + 1], False,
+                     single_pass)
+        item_done(state, bases, me, 0)
+        if first < 0:
+            first = k
+    if not wait_done(state, bases, 0, parts):
+        return team_end(state, bases, slots, me, last, 0, 0, spins)
+    prefer = first if first >= 0 else me % parts
+    while True:
+        k = claim(state, bases, me, 1, parts, prefer)
+        if k < 0:
+            break
+        band = parts - 1 - k if bottom_first else k
+        _merge_finish(out, others, grid, mask, row_cuts[band], row_cuts[band + 1], color,
+                      out_color, width, height)
+        item_done(state, bases, me, 1)
+    return team_end(state, bases, slots, me, last, 2, parts, spins)
+
+
 @_njit_inline
 def _merge_row(out_u, out_v, out_d, best_w, others, r, wo):
     """Row ``r`` of the later parts merged into the first's (see :func:`_merge_finish`)."""
@@ -1390,29 +1436,15 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
                 bottom_first = _balanced_cuts(coeffs[b], height, width, ho, wo, float(near),
                                               cuts, row_cuts)
 
-                def raster(part: int, b: int = b) -> None:
-                    target = out[b:b + 1] if part == 0 else others[part - 1:part]
-                    # each part zeroes its own z-buffer, the first's included (run_views
-                    # leaves the split's to it: one thread zeroing it held the others up)
-                    _clear(target[0, 3])
-                    _render_mesh(chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1),
-                                 coeffs[b:b + 1], front[b:b + 1], ho, wo, float(near), target,
-                                 no_grid, mask[b:b + 1], chunk(offset, b, b + 1), no_box,
-                                 color[:0], color_out, int(cuts[part]), int(cuts[part + 1]),
-                                 False, SINGLE_SAMPLE_PASS)
-
-                def finish(part: int, b: int = b, bottom_first: bool = bottom_first) -> None:
-                    # Band k lies where range k's cells do: a thread that claims range k
-                    # and then band k (the usual order: each claims the next item as it
-                    # comes free) finds their pixels in its cache.
-                    band = parts - 1 - part if bottom_first else part
-                    _merge_finish(out[b:b + 1], others, no_grid if fused else grid[b:b + 1],
-                                  mask[b:b + 1], int(row_cuts[band]), int(row_cuts[band + 1]),
-                                  chunk(color, b, b + 1),
-                                  color_out[b:b + 1] if fused else color_out, width, height)
-
-                # each thread claims the next range to draw, then the next band to finish
-                run_phases(((raster, parts), (finish, parts)), parts)
+                # each thread claims the next range to draw, then the band near it to
+                # finish, inside one compiled call (_split_view)
+                run_team(_split_view, (
+                    chunk(disp, b, b + 1), chunk(valid_tex, b, b + 1), coeffs[b:b + 1],
+                    front[b:b + 1], ho, wo, float(near), out[b:b + 1], others,
+                    no_grid if fused else grid[b:b + 1], mask[b:b + 1],
+                    chunk(offset, b, b + 1), no_box, chunk(color, b, b + 1),
+                    color_out[b:b + 1] if fused else color_out, cuts, row_cuts,
+                    bool(bottom_first), SINGLE_SAMPLE_PASS), parts, (parts, parts))
         finally:
             _PARTS.give(key, others)
 

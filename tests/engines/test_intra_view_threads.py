@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import threading
 from collections.abc import Iterator
 
 import numpy as np
@@ -314,27 +315,32 @@ def test_random_views_split_between_threads_are_bit_identical(method, azimuth, e
 
 @pytest.mark.parametrize("failing", ["first", "last"])
 def test_a_part_that_fails_raises_and_leaves_the_pool_working(monkeypatch, failing):
-    """The threads wait for every range to be drawn before finishing: a part that raises
-    must not leave the others waiting (a hang), its error must be the one raised, and the
-    next call must run as usual."""
+    """The threads wait for every range to be drawn before finishing: a participant that
+    raises must not leave the others waiting (a hang), its error must be the one raised,
+    and the next call must run as usual.  (The participants' own claims and waits after an
+    error inside a compiled call are tested in tests/engines/test_sync.py.)"""
     world = _world("left", "front", 1, torch.float64)
-    kernel = mesh_cpu._render_mesh
+    participant = mesh_cpu._split_view
+    raised = threading.Event()
 
-    def failing_kernel(*args):
-        # (..., first_cells, last_cells, finish, single_pass)
-        first_cells, finish = args[-4], args[-2]
-        if (first_cells == 0) == (failing == "first") and not finish:
+    def failing_participant(state, bases, slots, spins, me, last, *args):
+        if (me == 0) == (failing == "first"):
+            raised.set()
             raise RuntimeError(f"part {failing} failed")
-        return kernel(*args)
+        if failing == "last":
+            # the caller starts once the pool's participant has failed (else it could
+            # draw the whole view before the pool thread starts)
+            raised.wait(10)
+        return participant(state, bases, slots, spins, me, last, *args)
 
     def render():
         return ro.render(world.tex, world.frame, world.cam, method="mesh")
 
-    monkeypatch.setattr(mesh_cpu, "_render_mesh", failing_kernel)
+    monkeypatch.setattr(mesh_cpu, "_split_view", failing_participant)
     with torch_threads(2), engines.forced("compiled", stages=("visibility",)):
         with pytest.raises(RuntimeError, match=f"part {failing} failed"):
             render()
-    monkeypatch.setattr(mesh_cpu, "_render_mesh", kernel)
+    monkeypatch.setattr(mesh_cpu, "_split_view", participant)
     results = _render_on_threads(render, (1, 2))
     _assert_same_bits(results[1], results[2], failing)
 

@@ -17,7 +17,12 @@ from reliefops import _validation as V
 from reliefops import budget as _budget
 from reliefops import engines
 from reliefops.engines import shade_cpu
-from reliefops.engines._threads import kernels_keep_threads, one_torch_thread
+from reliefops.engines._threads import (
+    kernel_threads,
+    kernels_keep_threads,
+    one_torch_thread,
+    stand_down,
+)
 from reliefops.fragments import (
     RENDER_METHODS,
     check_inputs,
@@ -321,7 +326,9 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
             return render(tex, frame, cam, method=method, shading=shading, env=env, eye=eye,
                           lights=lights, margin=margin, backend=backend, side=side, cull=cull,
                           samples=samples, **shading_options)
-    if _kernels_on_cpu(tex, frame, cam, method):
+    if kernel_threads() == 1:
+        stand_down()  # no pool thread spins beside a one-thread render (_threads.wake)
+    elif _kernels_on_cpu(tex, frame, cam, method):
         # A compiled render's torch ops on one thread, its kernels on all of them: see
         # reliefops.engines._threads.kernels_keep_threads (torch's spinning OpenMP workers
         # would take the core the kernel's second thread needs).

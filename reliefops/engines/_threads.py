@@ -40,7 +40,7 @@ from reliefops.engines import _sync
 from reliefops.engines._numba import AVAILABLE
 
 __all__ = ["SPLIT_MIN_PIXELS", "STANDBY_S", "kernel_threads", "kernels_keep_threads",
-           "one_torch_thread", "run_phases", "run_tasks", "run_team", "wake"]
+           "one_torch_thread", "run_phases", "run_tasks", "run_team", "stand_down", "wake"]
 
 # Views with fewer pixels are not split between threads (one view per thread as for
 # batches): below it the wake-ups between threads (about 80 us each on the 2-core
@@ -140,10 +140,13 @@ def wake(threads: int) -> None:
 
 
 def stand_down() -> None:
-    """Stop the pool threads standing by with no task handed (they go back to sleep)."""
+    """Send the pool threads standing by with no task handed back to sleep (a render on
+    one thread calls it: a spinning thread beside it would slow it)."""
+    if not _SLOTS.any():
+        return
     with _LOCK:
-        for slot in range(_sync.MAX_TEAM):
-            _sync.compare_exchange(_SLOTS, slot, _sync.STANDING, _sync.FREE)
+        for slot in np.flatnonzero(_SLOTS == _sync.STANDING):
+            _sync.compare_exchange(_SLOTS, int(slot), _sync.STANDING, _sync.FREE)
 
 
 def _hand(task: Callable[[], int | None]) -> int:

@@ -23,7 +23,7 @@ from reliefops import budget as _budget
 from reliefops import engines
 from reliefops._cache import TensorCache
 from reliefops.engines import mesh_cpu, object_cpu, splat_cpu
-from reliefops.engines._threads import kernel_threads, kernels_keep_threads
+from reliefops.engines._threads import kernel_threads, kernels_keep_threads, stand_down
 from reliefops.objects.box import (
     _AXIS_OF_FACE,
     ReliefObject,
@@ -407,10 +407,14 @@ def render_object(obj: ReliefObject, cam: Camera, method: str = "mesh", shading:
     if not isinstance(cam, Camera):
         V.fail(op, "cam", "a reliefops.Camera", V._describe(cam), kind=V.ReliefTypeError)
     V.check_choice(op, "face_select", face_select, ("sampling", "nearest"))
-    if _kernels_on_cpu(obj, cam, method):
+    if kernel_threads() == 1:
+        stand_down()  # no pool thread spins beside a one-thread render (_threads.wake)
+    elif _kernels_on_cpu(obj, cam, method):
         # the compiled render's torch ops on one thread, its kernels on all of them (see
-        # reliefops.engines._threads.kernels_keep_threads)
-        with kernels_keep_threads(obj.center.device):
+        # reliefops.engines._threads.kernels_keep_threads); the pool woken for the faces'
+        # views (all of the camera's pixels, as if each saw one face)
+        height, width = cam.size
+        with kernels_keep_threads(obj.center.device, height * width * cam.batch):
             return render_object(obj, cam, method=method, shading=shading, env=env, eye=eye,
                                  lights=lights, margin=margin, backend=backend,
                                  face_select=face_select, samples=samples, **shading_options)

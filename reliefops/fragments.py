@@ -23,6 +23,7 @@ import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -575,10 +576,15 @@ def _raymarch_compiled(call: _Call) -> Fragments:
 def _array(tensor: torch.Tensor) -> np.ndarray:
     """A CPU tensor's values as a NumPy array (a view where the dtype is float32 or float64;
     the compiled set-up reads either as float64)."""
-    tensor = tensor.detach()
     if tensor.dtype not in (torch.float32, torch.float64):
         tensor = tensor.double()
-    return tensor.numpy()
+    return _numpy(tensor)
+
+
+def _numpy(tensor: torch.Tensor) -> np.ndarray:
+    """A CPU tensor's NumPy view (through ``detach`` only where it asks for a gradient: right
+    after a render each distinct torch op costs tens of microseconds)."""
+    return (tensor.detach() if tensor.requires_grad else tensor).numpy()
 
 
 def compiled_view(call: _Call) -> ReliefProjection:
@@ -591,35 +597,48 @@ def compiled_view(call: _Call) -> ReliefProjection:
         call.tex.size, call.side, call.cull, batch=call.batch)
 
 
-def run_compiled(call: _Call, color: torch.Tensor | None = None):
-    """``"mesh"``, ``"splat"`` or ``"raymarch"`` by one compiled CPU kernel: ``(values (B,
-    3, h, w) = (u, v, d), depth, mask, sampling grid)``, already in the public convention
-    (NaN coords, ``+inf`` depth, 0 displacement where empty; ``call.margin`` "auto").
-    Given ``color`` (no gradient), also its fetch as a fifth item, and no sampling grid
-    (None): fetched by the mesh and splat kernels themselves as they finish each pixel, by
-    the ray-march at each hit (see :func:`reliefops.engines.mesh_cpu.render_mesh`).
-    ``"raymarch"`` comes here with a
-    ``color`` only: its visibility alone is :func:`_raymarch_compiled`'s."""
+class Drawn(NamedTuple):
+    """What a compiled kernel drew (:func:`run_compiled`), CPU tensors over its NumPy
+    outputs, in the public convention (NaN coords, ``+inf`` depth, 0 displacement where
+    empty): ``coords (B, 2, h, w)``, ``displacement (B, 1, h, w)``, ``depth (B, 1, h,
+    w)``, ``mask (B, 1, h, w)``; ``grid`` the fetch's ``(B, h, w, 2)`` sampling grid (None
+    where the kernel fetched ``color (B, C, h, w)`` itself; ``color`` None where not)."""
+
+    coords: torch.Tensor
+    displacement: torch.Tensor
+    depth: torch.Tensor
+    mask: torch.Tensor
+    grid: torch.Tensor | None
+    color: torch.Tensor | None
+
+
+def run_compiled(call: _Call, color: torch.Tensor | None = None) -> Drawn:
+    """``"mesh"``, ``"splat"`` or ``"raymarch"`` by one compiled CPU kernel
+    (:class:`Drawn`; ``call.margin`` "auto").  Given ``color`` (no gradient), also its
+    fetch, and no sampling grid: fetched by the mesh and splat kernels themselves as they
+    finish each pixel, by the ray-march at each hit (see
+    :func:`reliefops.engines.mesh_cpu.render_mesh`).  ``"raymarch"`` comes here with a
+    ``color`` only: its visibility alone is :func:`_raymarch_compiled`'s.  The outputs are
+    sliced as NumPy arrays, each then wrapped once (``torch.from_numpy``): after a render
+    a torch slice costs several times a NumPy one."""
     tex, batch, cam = call.tex, call.batch, call.cam
+    h, w = cam.size
     if call.method == "raymarch":
         # the colour fetched by the kernel at each hit
         coords, depth, displacement, mask, fetched = _raymarch_arrays(
             call, color, empty_coords=math.nan)
-        h, w = cam.size
-        values = np.concatenate([coords, displacement[:, None]], 1)
-        return (torch.from_numpy(values).reshape(batch, 3, h, w),
-                torch.from_numpy(depth).reshape(batch, 1, h, w),
-                torch.from_numpy(mask).reshape(batch, 1, h, w), None,
-                torch.from_numpy(fetched).reshape(batch, color.shape[1], h, w))
+        return Drawn(*(torch.from_numpy(x.reshape(batch, -1, h, w))
+                       for x in (coords, displacement, depth, mask, )), None,
+                     torch.from_numpy(fetched.reshape(batch, -1, h, w)))
     view = compiled_view(call)
     if call.method == "splat":
         check_outside_the_volume("render", call.method, tex, view.height, call.side, batch)
-    disp = tex.displacement.detach()[:, 0].numpy()
-    valid = None if tex.mask is None else tex.mask[:, 0].numpy()
+    disp = _numpy(tex.displacement)[:, 0]
+    valid = None if tex.mask is None else tex.mask.numpy()[:, 0]
     out_dtype = np.float64 if tex.dtype == torch.float64 else np.float32
-    offset = None if tex.offset is None else tex.offset.detach().numpy()
+    offset = None if tex.offset is None else _numpy(tex.offset)
     # given a colour, the kernel fetches it itself as it writes each pixel, and writes no grid
-    fetch = {} if color is None else {"color": color.detach().numpy()}
+    fetch = {} if color is None else {"color": _numpy(color)}
     if call.method == "mesh":
         drawn = mesh_cpu.render_mesh(
             disp, valid, view.coeffs, view.front, cam.size, view.near, out_dtype,
@@ -630,24 +649,23 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None):
             disp, valid, view.coeffs, depth_coeffs, view.in_front, cam.size, view.near,
             out_dtype, threads=kernel_threads(), **fetch)
     out, grid, mask = drawn[:3]
-    packed = torch.from_numpy(out)
-    found = packed[:, :3], packed[:, 3:4], torch.from_numpy(mask)
-    if color is None:
-        return (*found, torch.from_numpy(grid))
-    return (*found, None, torch.from_numpy(drawn[3]))
+    return Drawn(torch.from_numpy(out[:, :2]), torch.from_numpy(out[:, 2:3]),
+                 torch.from_numpy(out[:, 3:4]), torch.from_numpy(mask),
+                 None if grid is None else torch.from_numpy(grid),
+                 None if color is None else torch.from_numpy(drawn[3]))
 
 
 def _compiled(call: _Call) -> Fragments:
-    values, depth, mask, grid = run_compiled(call)
+    drawn = run_compiled(call)
     if call.margin == "auto":
         # The kernel already writes the public convention and the fetch's grid.
-        return Fragments(values[:, :2], depth, mask, values[:, 2:3],
-                         _KernelGridPlan(values[:, :2], mask, grid))
+        return Fragments(drawn.coords, drawn.depth, drawn.mask, drawn.displacement,
+                         _KernelGridPlan(drawn.coords, drawn.mask, drawn.grid))
     frame = call.frame.expand(call.batch).to(dtype=call.tex.dtype)
     cam = call.cam.expand(call.batch).to(dtype=call.tex.dtype)
-    mask = mask & _margin_mask(call, frame, cam)
-    return _finish(call, torch.nan_to_num(values[:, :2], nan=0.0), depth, mask,
-                   values[:, 2:3])
+    mask = drawn.mask & _margin_mask(call, frame, cam)
+    return _finish(call, torch.nan_to_num(drawn.coords, nan=0.0), drawn.depth, mask,
+                   drawn.displacement)
 
 
 # Every visibility engine, by (method, engine): a new engine gets the whole test matrix

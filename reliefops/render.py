@@ -189,7 +189,8 @@ def _reflect_cpu(call, env, eye, reflectivity, fresnel, blend, env_filter, rough
         texture = torch.cat([tex.color.detach().expand(both, -1, -1, -1),
                              normals.expand(both, -1, -1, -1)], dim=1)
     V.check_batch("shade", {"surface": batch, "env": env.batch})
-    values, depth, mask, _, fetched = run_compiled(call, color=texture)
+    drawn = run_compiled(call, color=texture)
+    depth, mask, fetched = drawn.depth, drawn.mask, drawn.color
     # the kernel's own lookup is the plain point lookup; anything else is deferred
     defer = env_filter == "mip" or roughness > 0
     faces = env.faces
@@ -211,7 +212,7 @@ def _reflect_cpu(call, env, eye, reflectivity, fresnel, blend, env_filter, rough
         else:
             color = env_color * weight
         color = color * mask.to(color.dtype)
-    return RenderResult(color=color, depth=depth, mask=mask, coords=values[:, :2],
+    return RenderResult(color=color, depth=depth, mask=mask, coords=drawn.coords,
                         normal=normal)
 
 
@@ -384,8 +385,9 @@ def render(tex: ReliefTexture, frame: ReliefFrame, cam: Camera, method: str = "m
             # Each view's colour is fetched (the same grid_sample, view by view) by the
             # kernel thread that drew it, right after; see mesh_cpu.render_mesh for why one
             # grid_sample of the whole batch afterwards is slower.
-            values, depth, mask, _, color = run_compiled(call, color=tex.color.detach())
-            return RenderResult(color=color, depth=depth, mask=mask, coords=values[:, :2])
+            drawn = run_compiled(call, color=tex.color)
+            return RenderResult(color=drawn.color, depth=drawn.depth, mask=drawn.mask,
+                                coords=drawn.coords)
         found = fragments(call)
         albedo = found.plan.fetch(tex.color, backend, batch)
         return RenderResult(color=albedo, depth=found.depth, mask=found.mask,

@@ -57,7 +57,8 @@ import numpy as np
 from reliefops.engines._linalg import batch_item, camera_rays, solve3
 from reliefops.engines._numba import index, njit, njit_inline
 from reliefops.engines._scratch import ScratchPool
-from reliefops.engines._threads import run_phases
+from reliefops.engines._sync import claim, item_done, team_begin, team_end, wait_done
+from reliefops.engines._threads import run_phases, run_team
 from reliefops.engines.mesh_cpu import (
     FETCH_AHEAD_ROWS,
     FETCH_AHEAD_STEP,
@@ -1403,6 +1404,50 @@ def _view_band(ray_matrix, eye, in_front, bounds, tiny, huge, view_w, row_begin,
                        inverse, width, height, view_w, row_begin, row_end, inv, first, t_start)
 
 
+@njit
+def _march_team(state, bases, slots, spins, me, last, ray_matrix, eye_rays, in_front, bounds,
+                tiny, huge, view_w, rows, delta, t_enter, t_exit, live, coords, depth,
+                disp_seen, mask, out_color, empty_coords, entries, low, high, level_nx,
+                level_ny, offset, level, width, height, inv, first, t_band, disp, valid,
+                has_mask, eye, fractions, sign, refinements, skipping, t_start, pieces, color,
+                rows_of):
+    """Participant ``me`` of one view's march split between threads
+    (:func:`reliefops.engines._threads.run_team`): it claims bands of pixel rows
+    (``rows``) and makes them ready (:func:`_view_band`), then, once every band is, claims
+    ranges of rays (``pieces``) and marches them (:func:`_march_rays`), fetching their
+    colour (:func:`_fetch_hits`; ``color`` of batch 0: none).  ``t_band``: where the bands
+    write their block entries, ``t_start`` what the march reads (``(0, 0)``: none).  Returns
+    :func:`reliefops.engines._sync.team_end`'s outcome."""
+    team_begin(state, slots, me)
+    bands = rows.shape[0] - 1
+    ranges = pieces.shape[0] - 1
+    claimed = -1
+    while True:
+        k = claim(state, bases, me, 0, bands, me % bands if claimed < 0 else claimed)
+        if k < 0:
+            break
+        _view_band(ray_matrix, eye_rays, in_front, bounds, tiny, huge, view_w, rows[k],
+                   rows[k + 1], delta, t_enter, t_exit, live, coords, depth, disp_seen, mask,
+                   out_color, empty_coords, entries, low, high, level_nx, level_ny, offset,
+                   level, width, height, inv, first, t_band)
+        item_done(state, bases, me, 0)
+        claimed = k
+    if not wait_done(state, bases, 0, bands):
+        return team_end(state, bases, slots, me, last, 0, 0, spins)
+    while True:
+        # (the ranges in order: the rays of a range cost alike, a thread takes the next)
+        k = claim(state, bases, me, 1, ranges, 0)
+        if k < 0:
+            break
+        _march_rays(disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fractions, sign,
+                    refinements, low, high, level_nx, level_ny, offset, skipping, t_start,
+                    pieces[k], pieces[k + 1], coords, depth, disp_seen, mask)
+        if color.shape[0]:
+            _fetch_hits(color, coords, mask, out_color, pieces[k], pieces[k + 1], rows_of)
+        item_done(state, bases, me, 1)
+    return team_end(state, bases, slots, me, last, 2, ranges, spins)
+
+
 def march_view(disp: np.ndarray, valid: np.ndarray | None, eye: np.ndarray,
                ray_matrix: np.ndarray, in_front: np.ndarray, size: tuple[int, int],
                slab_eps: float, fractions: np.ndarray, sign: float, refinements: int,
@@ -1606,18 +1651,22 @@ def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fr
         view_h = n_rays // int(view_width)
         rows = [view_h * k // threads for k in range(threads + 1)]
     if prepare is not None:
-        # the rays, their segments, the empty outputs and the entries, band by band
+        # the rays, their segments, the empty outputs and the entries, band by band, then
+        # the ranges of rays, in one compiled call per thread (_march_team)
         no_color = np.zeros((0, 0, 1, 0), dtype=coords.dtype)
-
-        def band(k: int) -> None:
-            _view_band(*prepare, int(view_width), int(rows[k]), int(rows[k + 1]), args[4],
-                       args[5], args[6], args[7], coords, depth, disp_seen, mask,
-                       no_color if out_color is None else out_color, float(empty_coords),
-                       with_entries, *pyramid[:5], _ENTRY_LEVEL, disp.shape[2], disp.shape[1],
-                       scratch.inv, scratch.first, t_start if with_entries else scratch.t_start)
-
-        entries = [(band, threads)]
-    elif with_entries:
+        fetched = no_color if out_color is None else out_color
+        pieces = min(n_rays, 16 * threads) if threads > 1 else 1
+        run_team(_march_team, (
+            *prepare, int(view_width), np.asarray(rows, dtype=np.int64), *args[4:8], coords,
+            depth, disp_seen, mask, fetched, float(empty_coords), with_entries,
+            *pyramid[:5], _ENTRY_LEVEL, disp.shape[2], disp.shape[1], scratch.inv,
+            scratch.first, t_start if with_entries else scratch.t_start, *args[:4],
+            *args[8:11], args[16], t_start,
+            np.asarray([n_rays * k // pieces for k in range(pieces + 1)], dtype=np.int64),
+            np.zeros((0, 1, 1, 1), dtype=coords.dtype) if color is None else color,
+            int(view_width)), threads, (threads, pieces))
+        return outputs if color is None else (*outputs, out_color[:, :, 0])
+    if with_entries:
         inverse = np.linalg.inv(np.asarray(ray_matrix, dtype=np.float64))
 
         def band(k: int) -> None:

@@ -627,9 +627,9 @@ def run_compiled(call: _Call, color: torch.Tensor | None = None) -> Drawn:
         # the colour fetched by the kernel at each hit
         coords, depth, displacement, mask, fetched = _raymarch_arrays(
             call, color, empty_coords=math.nan)
-        return Drawn(*(torch.from_numpy(x.reshape(batch, -1, h, w))
-                       for x in (coords, displacement, depth, mask, )), None,
-                     torch.from_numpy(fetched.reshape(batch, -1, h, w)))
+        return Drawn(*(torch.from_numpy(x.reshape(batch, channels, h, w)) for x, channels in (
+            (coords, 2), (displacement, 1), (depth, 1), (mask, 1))), None,
+            torch.from_numpy(fetched.reshape(batch, color.shape[1], h, w)))
     view = compiled_view(call)
     if call.method == "splat":
         check_outside_the_volume("render", call.method, tex, view.height, call.side, batch)

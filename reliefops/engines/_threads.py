@@ -129,7 +129,7 @@ def wake(threads: int) -> None:
     with _LOCK:
         # threads standing by, or running a task after which they will
         ready = int(np.count_nonzero(_SLOTS != _sync.FREE))
-        pool = _pool_locked(wanted)
+        pool = _pool_locked(max(wanted, ready) + 1)
         for slot in range(_sync.MAX_TEAM):
             if ready >= wanted:
                 break
@@ -152,9 +152,11 @@ def stand_down() -> None:
 def _hand(task: Callable[[], int | None]) -> int:
     """Hand ``task`` to a pool thread standing by, if one is (its slot then ``HANDED``, to
     be rung); returns the slot, or -1."""
+    if not _SLOTS.any():
+        return -1
     with _LOCK:
-        for slot in range(_sync.MAX_TEAM):
-            if _SLOTS[slot] != _sync.STANDING or _HANDED[slot] is not None:
+        for slot in np.flatnonzero(_SLOTS == _sync.STANDING).tolist():
+            if _HANDED[slot] is not None:
                 continue
             _HANDED[slot] = task
             if _sync.compare_exchange(_SLOTS, slot, _sync.STANDING,
@@ -171,7 +173,15 @@ def _dispatch(task: Callable[[], None], workers: int) -> None:
     if slot >= 0:
         _sync.compare_exchange(_SLOTS, slot, _sync.HANDED, _sync.RUNG)
         return
-    _pool(workers).submit(task)
+    _queue(task, workers)
+
+
+def _queue(task: Callable[[], object], workers: int) -> None:
+    """Submit ``task`` to the pool's queue, the pool grown to ``workers`` threads besides
+    those that stand by (a thread standing by takes the tasks handed to it, one after
+    another, and never the queue's: without threads of their own, queued tasks could wait
+    for as long as another caller keeps rendering)."""
+    _pool(workers + int(np.count_nonzero(_SLOTS != _sync.FREE))).submit(task)
 
 
 def run_team(participant: Callable, args: tuple, parts: int,
@@ -218,7 +228,7 @@ def run_team(participant: Callable, args: tuple, parts: int,
                 state[_sync.RING + state[_sync.RINGS]] = slot
                 state[_sync.RINGS] += 1
             else:
-                _pool(parts - 1).submit(task)
+                _queue(task, parts - 1)
         member(0)()
     except BaseException:
         state[_sync.ABORT] = 1  # a task not yet started then claims nothing

@@ -11,6 +11,7 @@ way).  The two engines are tested against each other.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -1394,9 +1395,9 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     kernel's own fetch 0.6 ms).
     """
     if valid_tex is None:
-        valid_tex = np.zeros((0, 1, 1), dtype=np.bool_)
+        valid_tex = placeholder((0, 1, 1), np.bool_)
     if offset is None:
-        offset = np.zeros((0, 2, 1, 1), dtype=disp.dtype)
+        offset = placeholder((0, 2, 1, 1), disp.dtype)
     offset = np.ascontiguousarray(offset)
     # float32 or float64 as given (a conversion would cost a pass over the texture)
     disp = np.ascontiguousarray(disp)
@@ -1404,14 +1405,14 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
     coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
     front = np.ascontiguousarray(front, dtype=np.float64)
     ho, wo = size
-    boxes = np.zeros((0, 4), dtype=np.int64) if touched is None else touched
+    boxes = placeholder((0, 4), np.int64) if touched is None else touched
     batch = coeffs.shape[0]
     fused = color is not None
     # the kernel's "no colour" is Bc = 0
     color, color_out = fused_color("mesh_cpu.render_mesh", color, batch, size, dtype,
                                    {"outputs": outputs, "touched": touched},
                                    (0, 1, 1, 1))
-    no_grid = np.zeros((1, 1, 1, 2), dtype=dtype)
+    no_grid = placeholder((1, 1, 1, 2), dtype)
 
     def draw(b0: int, b1: int, out_part, grid_part, mask_part) -> None:
         _render_mesh(chunk(disp, b0, b1), chunk(valid_tex, b0, b1), coeffs[b0:b1],
@@ -1430,7 +1431,7 @@ def render_mesh(disp: np.ndarray, valid_tex: np.ndarray | None, coeffs: np.ndarr
         others = _PARTS.take(key)
         cuts = np.empty(parts + 1, dtype=np.int64)
         row_cuts = np.empty(parts + 1, dtype=np.int64)
-        no_box = np.zeros((0, 4), dtype=np.int64)
+        no_box = placeholder((0, 4), np.int64)
         try:
             for b in range(batch):
                 bottom_first = _balanced_cuts(coeffs[b], height, width, ho, wo, float(near),
@@ -1471,6 +1472,18 @@ _PARTS = ScratchPool(_part_buffers, keep=4)
 
 
 
+@functools.lru_cache(maxsize=64)
+def _placeholder(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+    return np.zeros(shape, dtype=dtype)
+
+
+def placeholder(shape: tuple[int, ...], dtype) -> np.ndarray:
+    """A kernel's "none" argument of ``shape`` and ``dtype`` (zero-size, or one the kernel
+    never writes), made once and shared: right after a render each ``np.zeros`` costs ten
+    microseconds."""
+    return _placeholder(tuple(shape), np.dtype(dtype))
+
+
 def fused_color(op: str, color: np.ndarray | None, batch: int, size: tuple[int, int], dtype,
                 others: dict, none_shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     """A kernel's colour to fetch and the ``(B, C, ho, wo)`` array of ``dtype`` it fetches
@@ -1479,7 +1492,7 @@ def fused_color(op: str, color: np.ndarray | None, batch: int, size: tuple[int, 
     ``others``: the arguments that cannot come with a colour, by name (None where not
     given)."""
     if color is None:
-        empty = np.zeros(none_shape, dtype=dtype)
+        empty = placeholder(none_shape, dtype)
         return empty, empty
     if any(value is not None for value in others.values()):
         names = ", ".join(others)

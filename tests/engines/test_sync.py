@@ -167,3 +167,31 @@ def test_team_state_layout():
     assert len(state) == bases[-1] + 3
     assert (state[_sync.LINGER:_sync.LINGER + _sync.MAX_TEAM] == -1).all()
     assert not state[:_sync.LINGER].any() and not state[bases[0]:].any()
+
+
+def test_queued_tasks_do_not_wait_for_threads_standing_by():
+    """A pool thread kept standing by by one caller's stream of tasks never takes the
+    queue's: a task another caller queues meanwhile gets a thread of its own."""
+    stop = threading.Event()
+
+    def keep_handing():
+        while not stop.is_set():
+            _threads.wake(2)
+            _threads.run_tasks(lambda k: time.sleep(0.0002), 2)
+
+    streams = [threading.Thread(target=keep_handing) for _ in range(2)]
+    for stream in streams:
+        stream.start()
+    try:
+        time.sleep(0.05)
+        for _ in range(20):
+            start = time.perf_counter()
+            ran = []
+            _threads.run_tasks(ran.append, 3)
+            assert sorted(ran) == [0, 1, 2]
+            assert time.perf_counter() - start < 1.0
+    finally:
+        stop.set()
+        for stream in streams:
+            stream.join()
+        _threads.stand_down()

@@ -25,6 +25,7 @@ from reliefops.engines._threads import (
 )
 from reliefops.fragments import (
     RENDER_METHODS,
+    _numpy,
     check_inputs,
     choose,
     fragments,
@@ -180,14 +181,16 @@ def _reflect_cpu(call, env, eye, reflectivity, fresnel, blend, env_filter, rough
     and the torch lookup of :func:`reliefops.ops.shading.shade` follows."""
     tex, frame, cam, batch = call.tex, call.frame, call.cam, call.batch
     dtype = tex.dtype
+    # (a NumPy view of each tensor, through detach only where one asks for a gradient:
+    # right after a render each distinct torch op costs tens of microseconds)
     normals = _shading.texel_normals(
-        tex, frame if frame.origin.dtype == dtype else frame.to(dtype=dtype)).detach()
+        tex, frame if frame.origin.dtype == dtype else frame.to(dtype=dtype))
     texture = normals
     if blend:
         # one fetch of albedo and normals (C + 3 channels)
         both = max(tex.color.shape[0], normals.shape[0])
         texture = torch.cat([tex.color.detach().expand(both, -1, -1, -1),
-                             normals.expand(both, -1, -1, -1)], dim=1)
+                             normals.detach().expand(both, -1, -1, -1)], dim=1)
     V.check_batch("shade", {"surface": batch, "env": env.batch})
     drawn = run_compiled(call, color=texture)
     depth, mask, fetched = drawn.depth, drawn.mask, drawn.color
@@ -195,11 +198,11 @@ def _reflect_cpu(call, env, eye, reflectivity, fresnel, blend, env_filter, rough
     defer = env_filter == "mip" or roughness > 0
     faces = env.faces
     normal_at = tex.color.shape[1] if blend else 0
+    fetched_array = fetched.numpy()
     outputs = shade_cpu.reflect_fetched(
-        fetched.numpy(), normal_at, mask.numpy(), cube_atlas(faces).detach().numpy(),
-        faces.shape[-1], cam.K.detach().numpy(), cam.R.detach().numpy(), eye == "per_pixel",
-        reflectivity, fresnel, blend, defer)
-    normal = fetched[:, normal_at:normal_at + 3]
+        fetched_array, normal_at, mask.numpy(), _numpy(cube_atlas(faces)), faces.shape[-1],
+        _numpy(cam.K), _numpy(cam.R), eye == "per_pixel", reflectivity, fresnel, blend, defer)
+    normal = torch.from_numpy(fetched_array[:, normal_at:normal_at + 3])
     if not defer:
         color = torch.from_numpy(outputs)
     else:

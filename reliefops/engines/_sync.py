@@ -80,33 +80,28 @@ if AVAILABLE:
     def _int64_array(array) -> bool:
         return isinstance(array, numba.types.Array) and array.dtype == numba.types.int64
 
-    @intrinsic
-    def atomic_exchange(typingctx, array, flat_index, value):
-        """``array.flat[flat_index] = value`` atomically; returns the value it held."""
-        if not (_int64_array(array) and isinstance(flat_index, numba.types.Integer)
-                and isinstance(value, numba.types.Integer)):
-            return None
+    def _read_modify_write(operation: str):
+        """An intrinsic ``(array, flat_index, value) -> old`` doing LLVM's ``atomicrmw
+        operation`` on the element (sequentially consistent)."""
 
-        def codegen(context, builder, signature, args):
-            new = context.cast(builder, args[2], signature.args[2], numba.types.int64)
-            return builder.atomic_rmw("xchg", _element(context, builder, signature, args), new,
-                                      "seq_cst")
+        def typing(typingctx, array, flat_index, value):
+            if not (_int64_array(array) and isinstance(flat_index, numba.types.Integer)
+                    and isinstance(value, numba.types.Integer)):
+                return None
 
-        return numba.types.int64(array, flat_index, value), codegen
+            def codegen(context, builder, signature, args):
+                operand = context.cast(builder, args[2], signature.args[2], numba.types.int64)
+                return builder.atomic_rmw(operation, _element(context, builder, signature, args),
+                                          operand, "seq_cst")
 
-    @intrinsic
-    def atomic_add(typingctx, array, flat_index, value):
-        """``array.flat[flat_index] += value`` atomically; returns the value it held."""
-        if not (_int64_array(array) and isinstance(flat_index, numba.types.Integer)
-                and isinstance(value, numba.types.Integer)):
-            return None
+            return numba.types.int64(array, flat_index, value), codegen
 
-        def codegen(context, builder, signature, args):
-            step = context.cast(builder, args[2], signature.args[2], numba.types.int64)
-            return builder.atomic_rmw("add", _element(context, builder, signature, args), step,
-                                      "seq_cst")
+        return intrinsic(typing)
 
-        return numba.types.int64(array, flat_index, value), codegen
+    # ``array.flat[flat_index] = value`` atomically; returns the value it held.
+    atomic_exchange = _read_modify_write("xchg")
+    # ``array.flat[flat_index] += value`` atomically; returns the value it held.
+    atomic_add = _read_modify_write("add")
 
     @intrinsic
     def atomic_compare_exchange(typingctx, array, flat_index, expected, value):

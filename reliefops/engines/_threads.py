@@ -18,11 +18,12 @@ render wakes them as it starts (:func:`wake`, from :func:`kernels_keep_threads`)
 spin, for up to :data:`STANDBY_S`, until its kernels hand them their work; a team's pool
 thread spins the same way after its part, for the next call's.  On the 2-core development
 machine a sleeping thread took 80-200 us to wake and then waited for the GIL, against a
-1-3 ms render; in consecutive renders, standing by took one view on 2 threads to
-0.92-0.94x its time (paired).  The spinning thread holds its core meanwhile (a ``pause``
-between reads): on this machine, whose two cores share a physical core, a thread spinning
-beside a one-thread render slowed it by 7-32 %, so :func:`stand_down` sends the threads
-back to sleep, and a render on one thread never wakes them.
+1-3 ms render; in consecutive renders, standing by took one view on 2 threads to 0.92x,
+0.94x, 0.99x, 0.97x and 1.03x its time in five paired runs (a few percent at best).  The
+spinning thread holds its core meanwhile (a ``pause`` between reads): on this machine,
+whose two cores share a physical core, a thread spinning beside a one-thread render slowed
+it by 7-32 %, so a render on one thread never wakes them and first sends any standing by
+back to sleep (:func:`stand_down`).
 """
 from __future__ import annotations
 

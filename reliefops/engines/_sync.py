@@ -66,6 +66,7 @@ SPINS_BEFORE_YIELD = 2048
 FREE, STANDING, HANDED, RUNG, BUSY_SLOT = 0, 1, 2, 3, 4
 
 _MACHINE = platform.machine().lower()
+_X86 = _MACHINE in ("x86_64", "amd64", "i386", "i686", "x86")
 
 if AVAILABLE:
     import numba
@@ -147,7 +148,7 @@ if AVAILABLE:
         saves power."""
 
         def codegen(context, builder, signature, args):
-            if _MACHINE in ("x86_64", "amd64", "i386", "i686", "x86"):
+            if _X86:
                 _hint_call(builder, "llvm.x86.sse2.pause", [], [])
             elif _MACHINE in ("aarch64", "arm64"):
                 i32 = ir.IntType(32)
@@ -164,7 +165,7 @@ if AVAILABLE:
         def codegen(context, builder, signature, args):
             if sys.platform != "win32":
                 _hint_call(builder, "sched_yield", [], [], ir.IntType(32))
-            elif _MACHINE in ("x86_64", "amd64", "i386", "i686", "x86"):
+            elif _X86:
                 _hint_call(builder, "llvm.x86.sse2.pause", [], [])
             return context.get_dummy_value()
 

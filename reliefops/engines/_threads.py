@@ -9,9 +9,9 @@ without a deadlock.
 
 A batch of views is split by views; one view is split by the kernel that draws it (the mesh
 kernel by rows of cells, :func:`reliefops.engines.mesh_cpu.render_mesh`; the ray-march by
-rays), each bit-identically.  The mesh kernel's split runs as a *team*
-(:func:`run_team`): one compiled call per thread that claims, draws and waits without
-coming back to Python (:mod:`reliefops.engines._sync`).
+rays), each bit-identically.  The mesh kernel's and the ray-march's splits of a view run
+as *teams* (:func:`run_team`): one compiled call per thread that claims, draws and waits
+without coming back to Python (:mod:`reliefops.engines._sync`).
 
 Between calls the pool's threads sleep, except around a render on several threads: the
 render wakes them as it starts (:func:`wake`, from :func:`kernels_keep_threads`), and they
@@ -25,6 +25,7 @@ whose two cores share a physical core, a thread spinning beside a one-thread ren
 it by 7-32 %, so a render on one thread never wakes them and first sends any standing by
 back to sleep (:func:`stand_down`).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -239,9 +240,11 @@ def run_team(participant: Callable, args: tuple, parts: int,
         for k in range(int(state[_sync.RINGS])):
             _sync.compare_exchange(_SLOTS, int(state[_sync.RING + k]), _sync.HANDED,
                                    _sync.RUNG)
+        if state[_sync.ABORT]:
+            # whatever raised, nothing is handed back while a participant still writes
+            while state[_sync.BUSY:_sync.BUSY + parts].any():
+                time.sleep(1e-4)
     if state[_sync.ABORT]:
-        while state[_sync.BUSY:_sync.BUSY + parts].any():
-            time.sleep(1e-4)
         raise errors[0]
 
 

@@ -1650,19 +1650,25 @@ def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fr
     if with_entries or prepare is not None:
         view_h = n_rays // int(view_width)
         rows = [view_h * k // threads for k in range(threads + 1)]
+    # Rays cost very different amounts (a miss outside the quad nothing, a grazing ray
+    # hundreds of cells), so the rays are cut into many small ranges (16 per thread), each
+    # thread claiming the next as it comes free (a thread that starts late takes fewer);
+    # rays are independent, so the split never changes a bit.  The block entries come
+    # first, in bands of pixel rows.
+    pieces = min(n_rays, 16 * threads) if threads > 1 else 1
+    bounds = [n_rays * k // pieces for k in range(pieces + 1)]
     if prepare is not None:
         # the rays, their segments, the empty outputs and the entries, band by band, then
         # the ranges of rays, in one compiled call per thread (_march_team)
         no_color = np.zeros((0, 0, 1, 0), dtype=coords.dtype)
         fetched = no_color if out_color is None else out_color
-        pieces = min(n_rays, 16 * threads) if threads > 1 else 1
         run_team(_march_team, (
             *prepare, int(view_width), np.asarray(rows, dtype=np.int64), *args[4:8], coords,
             depth, disp_seen, mask, fetched, float(empty_coords), with_entries,
             *pyramid[:5], _ENTRY_LEVEL, disp.shape[2], disp.shape[1], scratch.inv,
             scratch.first, t_start if with_entries else scratch.t_start, *args[:4],
             *args[8:11], args[16], t_start,
-            np.asarray([n_rays * k // pieces for k in range(pieces + 1)], dtype=np.int64),
+            np.asarray(bounds, dtype=np.int64),
             np.zeros((0, 1, 1, 1), dtype=coords.dtype) if color is None else color,
             int(view_width)), threads, (threads, pieces))
         return outputs if color is None else (*outputs, out_color[:, :, 0])
@@ -1677,13 +1683,6 @@ def _march(scratch, disp, valid, has_mask, eye, delta, t_enter, t_exit, live, fr
 
         entries = [(band, threads)]
     args = (*args, t_start)
-    # Rays cost very different amounts (a miss outside the quad nothing, a grazing ray
-    # hundreds of cells), so the rays are cut into many small ranges (16 per thread), each
-    # thread claiming the next as it comes free (a thread that starts late takes fewer);
-    # rays are independent, so the split never changes a bit.  The block entries come
-    # first, in bands of pixel rows.
-    pieces = min(n_rays, 16 * threads) if threads > 1 else 1
-    bounds = [n_rays * k // pieces for k in range(pieces + 1)]
 
     # the colour is fetched after each range is marched (_fetch_hits), in pixel order
     rows_of = int(view_width) if ray_matrix is not None else 0
